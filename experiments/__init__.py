@@ -1,0 +1,1 @@
+"""One module per study; ``experiments.run_all`` is the main job."""

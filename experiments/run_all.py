@@ -1,0 +1,74 @@
+"""The main job: run every study at a quick scale (``--full``: the paper's
+scale) and write ``out/report.html`` with every figure and table.
+
+Each study module in :data:`STUDIES` exposes ``run(out, full) -> list[Section]``;
+``out`` is its own folder under the output folder. A study writes its data
+as it goes and resumes from them when run again, so an interrupted main job
+loses nothing; ``--fresh`` starts every study from scratch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import platform
+import shutil
+import sys
+import time
+import traceback
+from pathlib import Path
+
+STUDIES = [
+    # (module, folder): added as studies land, in report order
+]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--full", action="store_true", help="the paper's scale (hours) instead of the quick one")
+    ap.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
+    ap.add_argument("--only", nargs="*", help="run only these studies (module names)")
+    ap.add_argument("--fresh", action="store_true", help="discard saved results and recompute")
+    args = ap.parse_args(argv)
+
+    import si_mitsuba
+    import mitsuba as mi
+    import drjit as dr
+    from si_mitsuba.study.report import Section, write_report
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    sections: list[Section] = []
+    failed = []
+    for module, folder in STUDIES:
+        if args.only and module not in args.only:
+            continue
+        sub = args.out / folder
+        if args.fresh and sub.exists():
+            shutil.rmtree(sub)
+        sub.mkdir(parents=True, exist_ok=True)
+        print(f"== {module} ({'full' if args.full else 'quick'} scale) -> {sub}", flush=True)
+        t0 = time.perf_counter()
+        try:
+            mod = importlib.import_module(f"experiments.{module}")
+            sections += mod.run(sub, full=args.full)
+        except Exception:
+            failed.append(module)
+            tb = traceback.format_exc()
+            print(tb, file=sys.stderr)
+            sections.append(Section(f"{module}: FAILED", "This study raised an error; the report is incomplete.\n\n" + tb))
+        print(f"   {module}: {time.perf_counter() - t0:.1f} s", flush=True)
+
+    meta = (f"scale: {'full (paper)' if args.full else 'quick'}; variant {si_mitsuba.variant}; "
+            f"mitsuba {mi.__version__}, drjit {dr.__version__}; python {platform.python_version()}; "
+            f"{platform.node()}, {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    report = write_report(args.out / "report.html", "si-mitsuba: stochastic iteration and its random numbers",
+                          sections, meta)
+    print(f"report: {report.resolve()}")
+    if failed:
+        print(f"FAILED studies: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Uniform sequences exact to their published definitions (placeholder until the generators land)."""

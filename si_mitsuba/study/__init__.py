@@ -1,0 +1,1 @@
+"""The study layer: output files, the report, timing and error metrics."""
