@@ -1,0 +1,5 @@
+"""Light transport on patches: the patch atlas (atlas.py), first-shot
+emission of delta emitters (first_shot.py), the random transport operators
+and the iteration."""
+
+from .atlas import AtlasError, PatchAtlas, build_atlas  # noqa: F401

@@ -1,0 +1,210 @@
+"""Parametrisations of shapes into patches of exact area.
+
+Two kinds of parametrisation, both with patch areas exact in closed form:
+
+* **Triangles** (every Mitsuba mesh: ``rectangle``, ``cube``, ``obj``,
+  ``ply``, ``serialized`` and merged meshes). Triangle ``t`` with
+  resolution ``n`` is split into ``n^2`` congruent sub-triangles in
+  barycentric coordinates ``(b1, b2)`` (Mitsuba's ``prim_uv``; the point is
+  ``p0 + b1 (p1 - p0) + b2 (p2 - p0)``). Row ``j`` (``floor(n b2)``) holds
+  ``n - j`` upward and ``n - j - 1`` downward sub-triangles, interleaved:
+  cell ``(i, j)`` up has index ``j (2n - j) + 2i``, down ``j (2n - j) + 2i + 1``.
+  Each has area ``A_t / n^2``.
+
+* **Equal-area grids** of the analytic shapes, in parameters in which area is
+  linear, so a uniform grid has equal cells and a uniform point in a cell is
+  a uniform point on the surface:
+
+  ======== ====================================== ==========================
+  shape    grid parameters (local frame)           cell area
+  ======== ====================================== ==========================
+  sphere   ``phi / 2 pi`` (n_u), ``(z + 1) / 2`` (n_v) ``4 pi r^2 / (n_u n_v)``
+           (zones of equal height: Archimedes)
+  disk     ``phi / 2 pi`` (n_u), ``r^2`` (n_v)       ``pi a / (n_u n_v)``
+           (annuli of equal area)
+  cylinder ``phi / 2 pi`` (n_u), ``z`` (n_v)         ``2 pi r h / (n_u n_v)``
+  ======== ====================================== ==========================
+
+  (``a`` is the area scale of the disk's ``to_world``.) Cell ``(iu, iv)``
+  has index ``iv n_u + iu``.
+
+This module holds the numpy code that builds the per-shape tables at build
+time and the Dr.Jit closed forms that map a hit to its cell and a cell
+parameter to a point (used inside symbolic loops, so no Python branching on
+array values).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+# Shape kinds in the atlas's per-shape table.
+KIND_NONE = 0
+KIND_MESH = 1
+KIND_SPHERE = 2
+KIND_DISK = 3
+KIND_CYLINDER = 4
+
+KIND_NAMES = {KIND_MESH: "mesh", KIND_SPHERE: "sphere", KIND_DISK: "disk",
+              KIND_CYLINDER: "cylinder"}
+
+# Cell codes pack two 15-bit cell coordinates and a flag (the downward
+# sub-triangle); bit 31 marks the back layer in per-patch codes.
+CELL_BITS = 15
+CELL_MAX = (1 << CELL_BITS) - 1
+DOWN_BIT = 1 << 30
+BACK_BIT = 1 << 31
+
+# A triangle with area below this fraction of its longest edge squared is
+# degenerate (zero area in float32 geometry).
+DEGENERATE_RELATIVE_AREA = 1e-12
+
+
+# ---------------------------------------------------------------------------
+# Build time (numpy, float64)
+# ---------------------------------------------------------------------------
+
+@dataclass
+class TriangleGrid:
+    """Subdivision of a triangle mesh (numpy, one entry per triangle/patch)."""
+    n: np.ndarray            # (T,) uint32 resolution per triangle (0: skipped)
+    first: np.ndarray        # (T,) uint32 first sub-triangle (within the layer)
+    area: np.ndarray         # (T,) float64 triangle areas
+    normal: np.ndarray       # (T, 3) float64 unit normals (Mitsuba orientation)
+    patch_tri: np.ndarray    # (P,) uint32 triangle of each patch
+    patch_code: np.ndarray   # (P,) uint32 packed (i, j, down)
+    patch_area: np.ndarray   # (P,) float64
+    skipped: int             # zero-area triangles
+
+    @property
+    def count(self) -> int:
+        return int(self.patch_tri.size)
+
+
+def triangle_areas(v0, v1, v2):
+    """Areas (float64) and unnormalised normals of triangles."""
+    c = np.cross(v1 - v0, v2 - v0)
+    return 0.5 * np.linalg.norm(c, axis=1), c
+
+
+def triangle_grid(vertices: np.ndarray, faces: np.ndarray, flipped: bool,
+                  target_area: float) -> TriangleGrid:
+    """Split every triangle into n^2 sub-triangles, n = round(sqrt(A / a))."""
+    v = vertices.astype(np.float64)
+    f = faces.astype(np.int64)
+    v0, v1, v2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area, c = triangle_areas(v0, v1, v2)
+    edge2 = np.max(np.stack([np.sum((v1 - v0) ** 2, 1),
+                             np.sum((v2 - v1) ** 2, 1),
+                             np.sum((v0 - v2) ** 2, 1)]), axis=0)
+    good = (area > DEGENERATE_RELATIVE_AREA * edge2) & np.isfinite(area)
+    safe = np.where(good, 2.0 * area, 1.0)
+    normal = c / safe[:, None] * (-1.0 if flipped else 1.0)
+    n = np.where(good, np.clip(np.rint(np.sqrt(area / target_area)), 1,
+                               CELL_MAX), 0).astype(np.int64)
+    counts = n * n
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    total = int(counts.sum())
+    patch_tri = np.repeat(np.arange(f.shape[0], dtype=np.int64), counts)
+    k = np.arange(total, dtype=np.int64) - np.repeat(first, counts)
+    i, j, down = decode_subtriangle_numpy(k, n[patch_tri])
+    code = (i | (j << CELL_BITS) | (down.astype(np.int64) << 30))
+    return TriangleGrid(
+        n=n.astype(np.uint32), first=first.astype(np.uint32), area=area,
+        normal=normal, patch_tri=patch_tri.astype(np.uint32),
+        patch_code=code.astype(np.uint32),
+        patch_area=(area[patch_tri] / counts[patch_tri]),
+        skipped=int((~good).sum()))
+
+
+def decode_subtriangle_numpy(k, n):
+    """Sub-triangle index k of resolution n -> (i, j, down), exactly."""
+    k = np.asarray(k, dtype=np.int64)
+    n = np.asarray(n, dtype=np.int64)
+    # Row j starts at j (2n - j) = n^2 - (n - j)^2.
+    j = np.floor(n - np.sqrt(np.maximum(n * n - k, 0))).astype(np.int64)
+    j = np.clip(j, 0, n - 1)
+    # Fix float rounding of the square root by one row either way.
+    start = j * (2 * n - j)
+    j = np.where(start > k, j - 1, j)
+    start = j * (2 * n - j)
+    nxt = (j + 1) * (2 * n - j - 1)
+    j = np.where(k >= nxt, j + 1, j)
+    start = j * (2 * n - j)
+    r = k - start
+    return r // 2, j, (r % 2) == 1
+
+
+def subtriangle_index_numpy(b1, b2, n):
+    """Reference (numpy) of :func:`subtriangle_index`, for tests."""
+    n = np.asarray(n, dtype=np.int64)
+    x, y = np.asarray(b1) * n, np.asarray(b2) * n
+    i = np.clip(np.floor(x), 0, n - 1).astype(np.int64)
+    j = np.clip(np.floor(y), 0, n - 1).astype(np.int64)
+    over = i + j > n - 1
+    i = np.where(over, n - 1 - j, i)
+    down = (~over) & ((x - i) + (y - j) >= 1) & (i + j <= n - 2)
+    return j * (2 * n - j) + 2 * i + down
+
+
+def grid_resolution(patches: float, aspect: float) -> tuple[int, int]:
+    """(n_u, n_v) with n_u n_v ~ patches and n_u / n_v ~ aspect."""
+    patches = max(1.0, patches)
+    n_v = int(np.clip(round(math.sqrt(patches / max(aspect, 1e-9))), 1,
+                      CELL_MAX))
+    n_u = int(np.clip(round(patches / n_v), 1, CELL_MAX))
+    return n_u, n_v
+
+
+# ---------------------------------------------------------------------------
+# Dr.Jit closed forms (usable in symbolic loops)
+# ---------------------------------------------------------------------------
+
+def subtriangle_index(b1: mi.Float, b2: mi.Float, n: mi.UInt32) -> mi.UInt32:
+    """Index of the sub-triangle holding barycentric (b1, b2) at resolution n.
+
+    Points slightly outside the triangle (rounding) go to the nearest
+    sub-triangle of the border, never to a neighbour's index range.
+    """
+    nf = mi.Float(n)
+    x, y = b1 * nf, b2 * nf
+    nm1 = mi.Int32(n) - 1
+    i = dr.clip(mi.Int32(dr.floor(x)), 0, nm1)
+    j = dr.clip(mi.Int32(dr.floor(y)), 0, nm1)
+    over = (i + j) > nm1
+    i = dr.select(over, nm1 - j, i)
+    down = ~over & ((x - mi.Float(i)) + (y - mi.Float(j)) >= 1) & \
+        ((i + j) < nm1)
+    row = j * (2 * mi.Int32(n) - j)
+    return mi.UInt32(row + 2 * i + dr.select(down, 1, 0))
+
+
+def subtriangle_corners(code: mi.UInt32):
+    """(A, B, C) of a packed sub-triangle cell, in units of 1/n barycentric."""
+    i = mi.Float(code & CELL_MAX)
+    j = mi.Float((code >> CELL_BITS) & CELL_MAX)
+    down = (code & DOWN_BIT) != 0
+    # Up: (i, j), (i+1, j), (i, j+1); down: (i+1, j+1), (i, j+1), (i+1, j).
+    a = mi.Point2f(dr.select(down, i + 1, i), dr.select(down, j + 1, j))
+    b = mi.Point2f(dr.select(down, i, i + 1), dr.select(down, j + 1, j))
+    c = mi.Point2f(dr.select(down, i + 1, i), dr.select(down, j, j + 1))
+    return a, b, c
+
+
+def grid_cell(su: mi.Float, sv: mi.Float, n_u: mi.UInt32, n_v: mi.UInt32):
+    """Cell index of grid parameters (su, sv) in [0, 1]^2 (clamped)."""
+    iu = dr.clip(mi.Int32(dr.floor(su * mi.Float(n_u))), 0, mi.Int32(n_u) - 1)
+    iv = dr.clip(mi.Int32(dr.floor(sv * mi.Float(n_v))), 0, mi.Int32(n_v) - 1)
+    return mi.UInt32(iv) * n_u + mi.UInt32(iu)
+
+
+def azimuth_fraction(x: mi.Float, y: mi.Float) -> mi.Float:
+    """phi / (2 pi) in [0, 1) of a local point, Mitsuba's u convention."""
+    phi = dr.atan2(y, x)
+    phi = dr.select(phi < 0, phi + dr.two_pi, phi)
+    return phi * dr.inv_two_pi
