@@ -372,7 +372,7 @@ class PatchAtlas:
         kinds = set(int(e.kind) for e in entries)
         self._has_mesh = g.KIND_MESH in kinds
         self._has_analytic = bool(kinds - {g.KIND_MESH})
-        self._needs_point = bool(kinds & {g.KIND_SPHERE, g.KIND_CYLINDER})
+        self._needs_point = self._has_analytic
         dr.make_opaque(self.area, self._patch_shape, self._patch_elem,
                        self._patch_code, self._shape_kind, self._front_base,
                        self._back_base, self._tri_offset, self._n_u, self._n_v,
@@ -572,8 +572,8 @@ class PatchAtlas:
         """The patch a ray hits, and whether there is one on that side.
 
         ``ray`` is the ``mi.Ray3f`` that gave ``pi`` (or only its direction,
-        a ``mi.Vector3f``, when the atlas has no sphere or cylinder, whose
-        hits need the point). The layer is the side the ray arrives on:
+        a ``mi.Vector3f``, when all shapes with patches are meshes: the
+        analytic shapes' patches need the hit point). The layer is the side the ray arrives on:
         front where ``dot(n, d) < 0`` with Mitsuba's geometric normal.
         ``valid`` is False where the surface has no patch on that side.
         Usable inside a symbolic ``dr.while_loop``.
@@ -585,7 +585,8 @@ class PatchAtlas:
             if self._needs_point:
                 raise AtlasError("lookup: parameter ray must be the mi.Ray3f "
                                  "(not only its direction) when the scene "
-                                 "has a sphere or cylinder with patches")
+                                 "has a sphere, disk or cylinder with "
+                                 "patches")
         active = mi.Bool(active) & pi.is_valid()
         shape = dr.select(active, pi.shape_index, 0)
         kind = dr.gather(mi.UInt32, self._shape_kind, shape, active)
@@ -607,13 +608,10 @@ class PatchAtlas:
             m = active & (kind != g.KIND_MESH)
             disk = kind == g.KIND_DISK
             sphere = kind == g.KIND_SPHERE
-            if o is not None and self._needs_point:
-                q = self._affine(self._to_local, shape, o + d * pi.t, m)
-            else:
-                q = mi.Point3f(0.0)
-            # The disk's preliminary intersection holds its local (x, y).
-            qx = dr.select(disk, pi.prim_uv.x, q.x)
-            qy = dr.select(disk, pi.prim_uv.y, q.y)
+            # Local coordinates from the hit point: spheres and cylinders
+            # leave pi.prim_uv empty, disks do on some backends.
+            q = self._affine(self._to_local, shape, o + d * pi.t, m)
+            qx, qy = q.x, q.y
             su = g.azimuth_fraction(qx, qy)
             sv = dr.select(sphere, 0.5 * (dr.clip(q.z, -1.0, 1.0) + 1.0),
                            dr.select(disk, qx * qx + qy * qy, q.z))
