@@ -1,1 +1,78 @@
-"""Uniform sequences exact to their published definitions (placeholder until the generators land)."""
+"""The uniform sequences of the study, exact to their published definitions.
+
+Structured like ``numpy.random``: a *bit source* per algorithm (state and raw
+integer steps, one small module each: :mod:`.rand`, :mod:`.drand48`,
+:mod:`.mt19937`, :mod:`.mother`, :mod:`.truerandom`, :mod:`.pcg32`,
+:mod:`.radical_inverse` (Halton, Hammersley), :mod:`.pi_powers`) and its
+consumers: :class:`~.stream.Stream` on the host (numpy) and :mod:`.lanes`
+in Dr.Jit. Definitions and check values: ``generators.md`` and DESIGN.md
+section 4.
+
+>>> from si_mitsuba import generators as G
+>>> s = G.create("rand", seed=1)
+>>> s.uniform(2)                      # rand()/32767: 41/32767, 18467/32767
+array([0.00125126, 0.56358531])
+>>> L = G.lanes("mt19937", [1, 2, 3])  # three streams side by side in Dr.Jit
+>>> L.next_float64()                  # == create("mt19937", seed).uniform(1) per lane
+
+Independent streams are the same generator seeded ``seed, seed+1, ...``, as a
+C program calling ``srand(seed + trial)`` would have them. For the LCGs
+(``rand``, ``drand48``) these are offsets on one cycle, so neighbouring seeds
+give correlated streams: faithful to the paper, not a bug. ``pcg32`` seeds
+are the lanes of Mitsuba's ``independent`` sampler (see :mod:`.pcg32`). The
+deterministic sequences (``halton``, ``hammersley``, ``pi_powers``) have one
+stream: their seed is ignored. ``truerandom`` without a file is not
+reproducible (see :mod:`.truerandom`).
+"""
+
+from __future__ import annotations
+
+from .errors import GeneratorError
+from .lanes import Lanes, make_lanes as _make_lanes
+from .pcg32 import pcg32_seed
+from .pi_powers import MAX_LENGTH as PI_POWERS_MAX, pi_powers
+from .points_jit import (halton_value, halton_value_f32, hammersley_value, hammersley_value_f32,
+                         radical_inverse, radical_inverse_f32, to_float32)
+from .registry import SPECS as _SPECS, build as _build, check_params as _check_params, spec as _spec
+from .stream import Stream
+
+__all__ = ["names", "is_deterministic", "create", "lanes", "GeneratorError", "Stream", "Lanes",
+           "radical_inverse", "halton_value", "hammersley_value", "radical_inverse_f32",
+           "halton_value_f32", "hammersley_value_f32", "to_float32", "pcg32_seed", "pi_powers",
+           "PI_POWERS_MAX"]
+
+
+def names() -> list[str]:
+    """The generator names, in the order of DESIGN.md section 4."""
+    return list(_SPECS)
+
+
+def is_deterministic(name: str) -> bool:
+    """True for the one-stream sequences (halton, hammersley, pi_powers)."""
+    return _spec(name).deterministic
+
+
+def create(name: str, seed: int = 1, **params) -> Stream:
+    """One host stream of generator ``name``.
+
+    ``seed``: an integer in ``[0, 2**32)`` (``pcg32``: ``[0, 2**64)``),
+    ignored by the deterministic sequences. ``params``: ``hammersley``
+    ``m=10000``; ``truerandom`` ``path=None`` (a file of bytes) and
+    ``segment=None`` (values per seed in that file).
+    """
+    s = _spec(name)
+    _check_params(name, params)
+    source = _build(name, [seed], params)
+    return Stream(name, source, None if s.deterministic else int(seed))
+
+
+def lanes(name: str, seeds, block: int | None = None, **params) -> Lanes:
+    """``len(seeds)`` streams side by side in Dr.Jit; lane ``j`` equals
+    ``create(name, seeds[j], **params)`` value for value.
+
+    ``block``: values per lane loaded at a time by the host-buffered
+    generators (``mt19937``, ``truerandom``, ``pi_powers``); default
+    ``min(4096, 2**24 // width)`` but at least 64. Ignored by the others.
+    """
+    _check_params(name, params)
+    return _make_lanes(name, seeds, _spec(name), block, params)

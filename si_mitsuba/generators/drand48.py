@@ -1,0 +1,47 @@
+"""``drand48``: the 48-bit linear congruential generator of POSIX.
+
+``x <- (0x5DEECE66D x + 0xB) mod 2**48``, value ``x / 2**48`` (the state
+after the step; exact in float64). ``srand48(seed)`` sets
+``x_0 = ((seed mod 2**32) << 16) | 0x330E``; streams seeded ``s, s+1, ...``
+are offsets on one cycle (correlated neighbours, as in C).
+
+Raw output: the 48-bit state (host); as a 32-bit integer (lanes'
+``next_uint32``) its high 32 bits ``x >> 16``, the bits of ``mrand48``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._affine import affine_states
+from .bitsource import BitSource, as_seed_array
+
+MULTIPLIER = 0x5DEECE66D
+INCREMENT = 0xB
+MASK48 = (1 << 48) - 1
+SEED_LOW = 0x330E
+SEED_BITS = 32
+
+
+def seed_state(seed: int) -> int:
+    """``srand48(seed)``: the initial 48-bit state."""
+    return ((seed & 0xFFFFFFFF) << 16) | SEED_LOW
+
+
+class Drand48Bits(BitSource):
+    name = "drand48"
+
+    def __init__(self, seeds):
+        seeds = as_seed_array(seeds, SEED_BITS)
+        self.state = np.array([seed_state(int(s)) for s in seeds], dtype=np.uint64)
+        super().__init__(len(self.state))
+
+    def raw(self, n: int) -> np.ndarray:
+        """The next ``n`` 48-bit states (uint64)."""
+        states = affine_states(self.state, INCREMENT, MULTIPLIER, n, mask=MASK48)
+        if n:
+            self.state = states[:, -1].copy()
+        return states
+
+    def to_unit(self, raw: np.ndarray) -> np.ndarray:
+        return raw.astype(np.float64) * 2.0**-48      # exact: 48 bits fit a double

@@ -1,0 +1,164 @@
+"""``pi_powers``: the fractional parts of ``pi**n``, ``n = 1, 2, ...``, exact.
+
+Franklin's theorem makes ``{xi**n}`` infinite-uniform for almost every
+``xi > 1``; whether ``xi = pi`` is one of them is unknown (the paper's
+``QMC iteration (pi^n)``). In double precision the sequence is worthless
+beyond a few dozen terms (``math.pi**25`` has the fractional part
+0.76171875, the true one is 0.7645490099281244; from ``n = 32`` on every
+double ``pi**n`` is an integer), so here it is computed with integers only:
+
+1. ``pi`` to ``F + 32`` bits by Machin's formula
+   ``pi = 16 atan(1/5) - 4 atan(1/239)`` in fixed point, giving ``P`` with
+   ``|P - pi 2**F| <= 2``.
+2. Fixed-point powers ``Q_1 = P``, ``Q_n = floor(Q_{n-1} P / 2**F)``, with a
+   rigorous integer bound ``E_n >= |Q_n - pi**n 2**F|`` carried along
+   (``E_n = ceil(E_{n-1} 355/113) + 2 floor((Q_{n-1} + E_{n-1}) / 2**F) + 3``,
+   from ``|P - p| <= 2`` and ``355/113 > pi + 2**(1-F)``).
+3. The value is ``frac(Q_n / 2**F)`` rounded to double, accepted only if
+   both ends of ``[Q_n - E_n, Q_n + E_n]`` have the same integer part and
+   round to the same double: then it is the correctly rounded fractional
+   part of ``pi**n``. ``F = ceil(N log2 pi) + ceil(log2 N) + 53 + 40`` for
+   ``N`` values; if any value is undecided, everything is recomputed with 64
+   more bits (never a float fallback).
+
+The cost grows about quadratically in ``N`` (``N`` multiplications of
+``~2F``-bit by ``F``-bit integers, ``F ~ 1.65 N``); see :data:`MAX_LENGTH`.
+Results are cached on disk (``$SI_MITSUBA_CACHE`` or
+``~/.cache/si_mitsuba``, file ``pi_powers_<N>.npy``, written atomically), so
+only the first run pays. The sequence is deterministic: the seed is ignored.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .bitsource import BitSource
+from .errors import GeneratorError, check_count
+
+MAX_LENGTH = 50_000      # values offered: about 4 min once on 2 shared cores (10^4: ~4 s), then cached
+GUARD_BITS = 40
+_FIRST_CHUNK = 10_000    # a stream computes at least this many values at once (cheap, cached)
+_CACHE_RE = re.compile(r"pi_powers_(\d+)\.npy$")
+
+
+# --------------------------------------------------------------------- pi in fixed point
+def _atan_inverse(x: int, scale_bits: int) -> int:
+    """``atan(1/x) * 2**scale_bits`` by its Taylor series, truncating each
+    term (error below 2 per term)."""
+    power = (1 << scale_bits) // x
+    total, k, x2, sign = 0, 1, x * x, 1
+    while power:
+        total += sign * (power // k)
+        power //= x2
+        k += 2
+        sign = -sign
+    return total
+
+
+def pi_fixed(bits: int) -> int:
+    """``P`` with ``|P - pi * 2**bits| <= 2`` (Machin's formula, 32 guard bits)."""
+    work = bits + 32
+    pi_work = 16 * _atan_inverse(5, work) - 4 * _atan_inverse(239, work)
+    return pi_work >> 32
+
+
+# --------------------------------------------------------------------- the powers
+def _compute(count: int, frac_bits: int) -> np.ndarray | None:
+    """The first ``count`` values at ``frac_bits`` fractional bits, or
+    ``None`` if some value cannot be decided at that precision."""
+    P = pi_fixed(frac_bits)
+    mask = (1 << frac_bits) - 1
+    one = 1 << frac_bits
+    out = np.empty(count, dtype=np.float64)
+    Q, E = P, 2                       # pi**1 and its error bound, in units of 2**-frac_bits
+    for n in range(count):
+        lo, hi = Q - E, Q + E
+        if lo >> frac_bits != hi >> frac_bits:
+            return None               # an integer lies inside the error interval
+        value = (lo & mask) / one     # int / int: correctly rounded in CPython
+        if value != (hi & mask) / one:
+            return None               # the interval straddles a rounding boundary
+        out[n] = value
+        E = (E * 355 + 112) // 113 + 2 * ((Q + E) >> frac_bits) + 3
+        Q = (Q * P) >> frac_bits
+    return out
+
+
+def compute_pi_powers(count: int) -> np.ndarray:
+    """The first ``count`` values, computed now (no cache)."""
+    count = check_count(count, "count")
+    frac_bits = math.ceil(count * math.log2(math.pi)) + math.ceil(math.log2(count + 1)) + 53 + GUARD_BITS
+    while True:
+        out = _compute(count, frac_bits)
+        if out is not None:
+            return out
+        frac_bits += 64
+
+
+# --------------------------------------------------------------------- the cache
+def cache_dir() -> Path:
+    return Path(os.environ.get("SI_MITSUBA_CACHE") or Path.home() / ".cache" / "si_mitsuba")
+
+
+def _cached_lengths(folder: Path) -> list[int]:
+    if not folder.is_dir():
+        return []
+    return sorted(int(m.group(1)) for p in folder.iterdir() if (m := _CACHE_RE.match(p.name)))
+
+
+def pi_powers(count: int) -> np.ndarray:
+    """The first ``count`` values (``count <= MAX_LENGTH``), from the disk
+    cache where a long enough file exists, else computed and cached."""
+    count = check_count(count, "count")
+    if count > MAX_LENGTH:
+        raise GeneratorError(f"pi_powers: {count} values asked, but at most MAX_LENGTH = {MAX_LENGTH} "
+                             f"are offered (exact integer arithmetic; the cost grows ~quadratically)")
+    folder = cache_dir()
+    for length in _cached_lengths(folder):
+        if length >= count:
+            try:
+                values = np.load(folder / f"pi_powers_{length}.npy")
+            except (OSError, ValueError):
+                continue                      # unreadable: ignore it and recompute
+            if values.shape == (length,):
+                return values[:count].copy()
+    values = compute_pi_powers(count)
+    try:
+        from ..study.output import atomic_write
+
+        atomic_write(folder / f"pi_powers_{count}.npy", lambda tmp: np.save(tmp, values))
+    except OSError:
+        pass                                  # a read-only home: compute again next time
+    return values
+
+
+class PiPowersSource(BitSource):
+    name = "pi_powers"
+    deterministic = True
+    has_raw = False
+
+    def __init__(self):
+        super().__init__(1)
+        self.position = 0                      # values consumed
+        self.computed = np.empty(0)            # the prefix known so far
+
+    def available(self) -> int:
+        return MAX_LENGTH - self.position
+
+    def values(self, n: int) -> np.ndarray:
+        n = check_count(n)
+        end = self.position + n
+        if end > MAX_LENGTH:
+            raise GeneratorError(f"pi_powers: the stream would pass MAX_LENGTH = {MAX_LENGTH} values "
+                                 f"({self.position} used, {n} more asked)")
+        if end > len(self.computed):
+            # grow geometrically so repeated small requests cost no more than one big one
+            self.computed = pi_powers(min(MAX_LENGTH, max(end, 2 * len(self.computed), _FIRST_CHUNK)))
+        out = self.computed[self.position:end].reshape(1, n)
+        self.position = end
+        return out.copy()
