@@ -1,0 +1,260 @@
+"""The ``stochastic_iteration`` integrator plugin (DESIGN.md section 5)."""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from si_mitsuba.transport.directions import OFFSETS, RandomDirections, values_per_step
+from si_mitsuba.transport.display import surface_radiance
+from si_mitsuba.transport.iteration import StochasticIteration
+
+STRATEGIES = ("directions",)
+PLANNED_STRATEGIES = ("shooting", "combined")
+
+# Chosen by measurement on the stiff closed furnace (benchmarks/bench_integrator.py).
+DEFAULT_DIRECTIONS = 3
+
+
+class StochasticIterationIntegrator(mi.SamplingIntegrator):
+    r"""
+    Stochastic iteration (:monosp:`stochastic_iteration`)
+    -----------------------------------------------------
+
+    Solves diffuse light transport on patches by iterating a *random*
+    transport operator, ``L_m = Le + T*_m L_{m-1}`` from ``L_0 = Le``, and
+    averaging the iterates in float64 (Szirmay-Kalos, the paper's
+    section IV). The operator is the random-directions one: per step
+    ``directions`` bundles of ``lines x lines`` parallel lines along
+    directions uniform on the sphere carry the radiance of every patch to
+    the patch it sees (``si_mitsuba.transport.directions``). Its randomness
+    comes from the nested ``<sampler>`` alone; the sensor's sampler drives
+    pixel sampling of the image, so the display never consumes the studied
+    sequence.
+
+    **One** ``mi.render`` call takes **one** step, then returns the image of
+    the current mean through the sensor: each camera ray's hit shows its
+    patch's mean radiance (area emitters seen directly show their exact
+    emission; the environment shows where rays leave), or with ``gather``
+    one bounce of final gather from the patch solution.
+
+    What it leaves out: non-diffuse reflection (refused by the atlas, or
+    replaced by the BSDF's diffuse reflectance with
+    ``diffuse_approximation``), participating media, and variation of
+    radiance within a patch (the solution is piecewise constant). Point,
+    spot and directional emitters enter as first-shot emission of the
+    patches (the atlas computes their direct light once). The iterates of a
+    stiff scene (albedo near 1, closed) swing by large factors and the mean
+    starts low (``L_0 = Le``): its start-up bias decays like
+    ``1 / (M (1 - rho))`` after ``M`` steps; ``burn_in`` leaves the first
+    iterates out.
+
+    .. pluginparameters::
+
+     * - strategy
+       - |string|
+       - The random transport operator: ``directions`` (random parallel
+         line bundles). ``shooting`` and ``combined`` are not implemented
+         yet. (Default: ``directions``)
+     * - lines
+       - |int|
+       - ``N``: each bundle is ``N x N`` lines over the scene's bounding
+         sphere. (Default: 256)
+     * - patches
+       - |int|
+       - The patch budget for the whole scene (the atlas spreads it by area).
+         (Default: 16384)
+     * - offset
+       - |string|
+       - Grid offset of a bundle: ``jitter`` (two more sampler values per
+         step; unbiased) or ``fixed`` (cell centres: the paper's 2D
+         randomization point; biased by the grid). (Default: ``jitter``)
+     * - directions
+       - |int|
+       - ``D`` bundles per step: 1 takes a uniform direction from two sampler
+         values (the paper); ``D > 1`` rotates a fixed well-spread set of
+         ``D`` axes by one random rotation (three values). (Default: 3)
+     * - burn_in
+       - |int|
+       - Iterates left out of the mean. (Default: 0, as the paper)
+     * - gather
+       - |bool|
+       - Display with one bounce of final gather. (Default: |false|)
+     * - diffuse_approximation
+       - |bool|
+       - Treat non-diffuse BSDFs by their diffuse reflectance instead of
+         refusing them. (Default: |false|)
+     * - (nested sampler)
+       - |sampler|
+       - The transport's sequence; seeded once (``seed(0, 1)``, one lane)
+         and advanced after each step. (Default: ``pcg32`` of si-mitsuba,
+         or Mitsuba's ``independent`` where that is absent)
+
+    Sampler values per step: 4 (``directions`` 1, ``jitter``), 2 (1,
+    ``fixed``), 5 (``D > 1``, ``jitter``), 3 (``D > 1``, ``fixed``).
+
+    Python API on the integrator object: ``iterations`` (steps taken),
+    ``patch_radiance()`` (numpy ``P x 3``, the mean), ``patch_areas()``
+    (numpy ``P``), ``step(scene, count=1)`` (steps without an image),
+    ``render_mean(scene, sensor=0, seed=0, spp=0)`` (the image of the current
+    mean, no step), ``reset()`` (back to ``L_0 = Le``, the transport sampler
+    reseeded), ``atlas`` (the patch atlas, built on the first step for a
+    scene and rebuilt when another scene comes).
+
+    .. tabs::
+
+        .. code-tab:: xml
+
+            <integrator type="stochastic_iteration">
+                <integer name="lines" value="256"/>
+                <integer name="patches" value="16384"/>
+                <sampler type="halton"/>
+            </integrator>
+
+        .. code-tab:: python
+
+            integrator = mi.load_dict({
+                'type': 'stochastic_iteration',
+                'lines': 256,
+                'sampler': {'type': 'mt19937', 'seed': 7},
+            })
+            image = mi.render(scene, integrator=integrator)   # one step
+            integrator.step(scene, count=99)                  # 99 more, no image
+            image = integrator.render_mean(scene)             # the mean after 100
+    """
+
+    def __init__(self, props: mi.Properties):
+        super().__init__(props)
+        self.strategy = props.get("strategy", "directions")
+        if self.strategy not in STRATEGIES:
+            if self.strategy in PLANNED_STRATEGIES:
+                raise ValueError(f"stochastic_iteration: strategy {self.strategy!r} is not implemented yet "
+                                 f"(available: {', '.join(STRATEGIES)})")
+            raise ValueError(f"stochastic_iteration: unknown strategy {self.strategy!r} "
+                             f"(valid: {', '.join(STRATEGIES + PLANNED_STRATEGIES)})")
+        self.lines = _positive_int(props, "lines", 256)
+        self.patches = _positive_int(props, "patches", 16384)
+        self.directions = _positive_int(props, "directions", DEFAULT_DIRECTIONS)
+        self.burn_in = _positive_int(props, "burn_in", 0, minimum=0)
+        self.offset = props.get("offset", "jitter")
+        if self.offset not in OFFSETS:
+            raise ValueError(f"stochastic_iteration: unknown offset {self.offset!r} (valid: {', '.join(OFFSETS)})")
+        self.gather = bool(props.get("gather", False))
+        self.diffuse_approximation = bool(props.get("diffuse_approximation", False))
+
+        samplers = [props[k] for k in props.keys() if isinstance(props[k], mi.Sampler)]
+        if len(samplers) > 1:
+            raise ValueError("stochastic_iteration: at most one nested <sampler> (the transport's)")
+        self.transport_sampler = samplers[0] if samplers else _default_sampler()
+        self.transport_sampler.seed(0, 1)
+
+        unknown = [k for k in props.unqueried() if not isinstance(props[k], mi.Sampler)]
+        if unknown:
+            raise ValueError(f"stochastic_iteration: unknown parameter(s) {', '.join(unknown)}")
+
+        self._scene = None
+        self.atlas = None
+        self._operator = None
+        self._iteration = None
+        self._rendering = False
+
+    # ------------------------------------------------------------ Python API
+    @property
+    def iterations(self) -> int:
+        return 0 if self._iteration is None else self._iteration.iterations
+
+    @property
+    def values_per_step(self) -> int:
+        """Sampler values one step takes from the transport's sampler."""
+        return values_per_step(self.directions, self.offset)
+
+    def step(self, scene: mi.Scene, count: int = 1) -> None:
+        """Take ``count`` steps of the iteration on ``scene`` without an image."""
+        self._prepare(scene)
+        self._iteration.step(self._operator, self.transport_sampler, count)
+
+    def reset(self) -> None:
+        """Back to ``L_0 = Le`` and no iterations; the transport sampler is
+        reseeded, so the same steps follow again."""
+        self.transport_sampler.seed(0, 1)
+        if self._iteration is not None:
+            self._iteration.reset()
+
+    def patch_radiance(self) -> np.ndarray:
+        """The mean radiance of every patch, numpy ``(P, 3)`` float64 (before
+        any kept iterate: the latest iterate, ``Le`` before the first step)."""
+        self._require_atlas("patch_radiance()")
+        return self._iteration.mean_numpy()
+
+    def patch_areas(self) -> np.ndarray:
+        """The area of every patch, numpy ``(P,)`` float64."""
+        self._require_atlas("patch_areas()")
+        return np.asarray(self.atlas.area64, dtype=np.float64)
+
+    def render_mean(self, scene: mi.Scene, sensor=0, seed: int = 0, spp: int = 0) -> mi.TensorXf:
+        """The image of the current mean through ``sensor``, without a step."""
+        self._prepare(scene)
+        return self._image(scene, sensor, seed, spp, True, True)
+
+    # ------------------------------------------------------------ Mitsuba API
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        # The base class's render dispatches back to this override once.
+        if self._rendering:
+            return super().render(scene, sensor, seed, spp, develop, evaluate)
+        self.step(scene)
+        return self._image(scene, sensor, seed, spp, develop, evaluate)
+
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        L, hit = surface_radiance(scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active),
+                                  self.gather, sampler)
+        return mi.Spectrum(L), mi.Bool(active), []
+
+    def to_string(self):
+        return (f"StochasticIterationIntegrator[strategy={self.strategy}, lines={self.lines}, "
+                f"patches={self.patches}, offset={self.offset}, directions={self.directions}, "
+                f"burn_in={self.burn_in}, gather={self.gather}, iterations={self.iterations}]")
+
+    # ------------------------------------------------------------ internals
+    def _image(self, scene, sensor, seed, spp, develop, evaluate):
+        self._rendering = True
+        try:
+            return super().render(scene, sensor, seed, spp, develop, evaluate)
+        finally:
+            self._rendering = False
+
+    def _prepare(self, scene: mi.Scene) -> None:
+        """Build the atlas, operator and iteration for ``scene`` unless they
+        belong to it already."""
+        if self._scene is scene:
+            return
+        from si_mitsuba.transport.atlas import build_atlas
+
+        self.atlas = build_atlas(scene, patches=self.patches,
+                                 diffuse_approximation=self.diffuse_approximation, first_shot=True)
+        self._operator = RandomDirections(scene, self.atlas, self.lines, self.directions, self.offset)
+        self._iteration = StochasticIteration(self.atlas.emission, self.burn_in)
+        self.transport_sampler.seed(0, 1)
+        self._scene = scene
+
+    def _require_atlas(self, what: str) -> None:
+        if self._iteration is None:
+            raise RuntimeError(f"stochastic_iteration: {what} needs a scene first "
+                               "(call mi.render, step(scene) or render_mean(scene))")
+
+
+def _positive_int(props: mi.Properties, name: str, default: int, minimum: int = 1) -> int:
+    value = props.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"stochastic_iteration: parameter {name!r} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _default_sampler() -> mi.Sampler:
+    try:
+        return mi.load_dict({"type": "pcg32"})
+    except RuntimeError:  # si-mitsuba's samplers are not registered
+        return mi.load_dict({"type": "independent"})
+
+
+mi.register_integrator("stochastic_iteration", lambda props: StochasticIterationIntegrator(props))

@@ -1,0 +1,295 @@
+"""The random-directions transport operator (the paper's first randomization;
+DESIGN.md section 5).
+
+One step of the operator takes a few values from the transport's sampler,
+turns them into ``D`` directions that are each uniform on the sphere, and
+casts for every direction ``w`` an ``N x N`` bundle of parallel lines that
+covers the scene's bounding sphere (cell area ``dA = (2R/N)^2``). Each line is
+followed through *all* of its intersections in one compiled loop. Between two
+consecutive hits ``p`` (first) and ``q`` along ``w`` lies free space: when the
+side of ``p`` that faces ``+w`` and the side of ``q`` that faces ``-w`` both
+carry patches, ``L_q dA`` goes to ``Phi_p`` and ``L_p dA`` to ``Phi_q`` (so a
+bundle transports along ``w`` and ``-w`` at once). The segment in front of a
+line's first hit and the one behind its last hit see the environment emitter,
+if the scene has one. Then
+
+    (T* L)_i = 2 rho_i Phi_i / (D A_i).
+
+The factor 2: for a patch of area ``A`` and normal ``n``, a bundle along
+``w`` with random grid offset meets it, on average, in ``A (n.w)^+ / dA``
+lines, so ``E[Phi_i | w] = A_i [ (n.w)^+ L(w) + (n.-w)^+ L(-w) ]`` with
+``L(v)`` the radiance arriving from ``v``. With ``w`` uniform on the sphere
+(pdf ``1/4pi``) both terms together integrate ``cos`` times incident radiance
+over the hemisphere once with weight ``2/4pi``:
+``E[Phi_i] = A_i/(2pi) * pi sum_j F_ij L_j``, so ``2 rho_i Phi_i / A_i`` has
+mean ``rho_i sum_j F_ij L_j``. ``tests/test_directions.py`` checks the factor
+on the two-plate form factor.
+
+Sampler values taken per step (``values_per_step``):
+
+=============  ==========  ======================================================
+``directions``  ``offset``  values
+=============  ==========  ======================================================
+1              jitter      4: ``next_2d`` direction, ``next_2d`` grid offset
+1              fixed       2: ``next_2d`` direction (the paper's 2D point)
+D > 1          jitter      5: ``next_2d`` + ``next_1d`` rotation, ``next_2d`` offset
+D > 1          fixed       3: ``next_2d`` + ``next_1d`` rotation
+=============  ==========  ======================================================
+
+``D > 1`` rotates a fixed set of ``D`` well-spread axes (``axis_set``) by one
+uniformly random rotation, so every direction of the set is uniform on the
+sphere (unbiased) while the set stays stratified; all ``D`` bundles share the
+grid offset. ``fixed`` puts the lines at the cell centres of a grid tied to
+``w``'s frame: the estimate is then biased by the grid (the count of lines
+meeting a patch is not its projected area on average).
+
+Lines whose offset misses the disc of the bounding sphere are never traced.
+Hits closer than ``eps`` along a line (``eps = 2^-16`` times the scene's
+size) count as one: a line through an edge of two triangles, or through
+coincident (coplanar, touching) faces, is counted once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+OFFSETS = ("jitter", "fixed")
+
+# Largest float32 below 1: a sequence such as rand() can return exactly 1.
+_ONE_MINUS_EPS = float(np.nextafter(np.float32(1), np.float32(0)))
+
+# Hits closer than this fraction of the scene's size along a line are one hit.
+_EPS_SCALE = 2.0 ** -16
+
+
+def clamp_unit(u):
+    """Clamp sampler values to [0, 1): generators such as ``rand`` return 1."""
+    return dr.clip(u, 0.0, _ONE_MINUS_EPS)
+
+
+def uniform_direction(u: mi.Point2f) -> mi.Vector3f:
+    """A uniform direction on the sphere from ``u`` in [0, 1]^2."""
+    return mi.warp.square_to_uniform_sphere(clamp_unit(u))
+
+
+def axis_set(count: int) -> np.ndarray:
+    """``count`` well-spread axes (unit vectors, one per antipodal pair), as a
+    ``(count, 3)`` array: the z axis for 1, the coordinate axes for 3, the cube
+    diagonals for 4, the icosahedron's vertex axes for 6, else a spherical
+    Fibonacci set on the upper hemisphere."""
+    if count < 1:
+        raise ValueError(f"directions must be >= 1, got {count}")
+    if count == 1:
+        a = np.array([[0.0, 0.0, 1.0]])
+    elif count == 3:
+        a = np.eye(3)
+    elif count == 4:
+        a = np.array([[1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]], dtype=float)
+    elif count == 6:
+        g = (1 + 5 ** 0.5) / 2
+        a = np.array([[0, 1, g], [0, 1, -g], [1, g, 0], [1, -g, 0], [g, 0, 1], [-g, 0, 1]], dtype=float)
+    else:
+        k = np.arange(count) + 0.5
+        z = 1 - k / count
+        phi = k * math.pi * (3 - 5 ** 0.5)
+        r = np.sqrt(1 - z * z)
+        a = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+
+def uniform_rotation(u: mi.Point2f, u3: mi.Float) -> mi.Matrix3f:
+    """A uniformly random rotation from three values (Shoemake's unit
+    quaternion: uniform on S^3, hence uniform on SO(3))."""
+    u, u3 = clamp_unit(u), clamp_unit(u3)
+    r1, r2 = dr.sqrt(1 - u.x), dr.sqrt(u.x)
+    s1, c1 = dr.sincos(dr.two_pi * u.y)
+    s2, c2 = dr.sincos(dr.two_pi * u3)
+    q = mi.Quaternion4f(r1 * s1, r1 * c1, r2 * s2, r2 * c2)
+    return dr.quat_to_matrix(mi.Matrix3f, q)
+
+
+def values_per_step(directions: int, offset: str) -> int:
+    """How many sampler values one step takes (table in the module docstring)."""
+    return (2 if directions == 1 else 3) + (2 if offset == "jitter" else 0)
+
+
+class RandomDirections:
+    """The random-directions operator ``T*`` of one scene and patch atlas.
+
+    ``op(L, sampler)`` draws one step's directions from ``sampler`` (it does
+    not advance it) and returns ``T* L`` as ``mi.Color3f`` over the patches.
+    """
+
+    def __init__(self, scene: mi.Scene, atlas, lines: int = 256, directions: int = 3,
+                 offset: str = "jitter"):
+        if int(lines) < 1:
+            raise ValueError(f"lines must be >= 1 (the bundle is lines x lines), got {lines}")
+        if int(directions) < 1:
+            raise ValueError(f"directions must be >= 1 (directions per step), got {directions}")
+        if offset not in OFFSETS:
+            raise ValueError(f"offset must be one of {', '.join(OFFSETS)}, got {offset!r}")
+        self.scene, self.atlas = scene, atlas
+        self.lines, self.directions, self.offset = int(lines), int(directions), offset
+
+        sphere = scene.bbox().bounding_sphere()
+        center = np.array(sphere.center, dtype=np.float64).reshape(3)
+        radius = float(sphere.radius)
+        scale = max(radius, 1e-30) + float(np.abs(center).max())
+        # Slightly larger than the bounding sphere: tangent lines are kept.
+        self.radius = radius * (1 + 1e-4) + 1e-6 * scale
+        self.center = mi.ScalarPoint3f(*center)
+        self.eps = _EPS_SCALE * scale
+        self.cell_area = (2 * self.radius / self.lines) ** 2
+        self.axes = mi.Vector3f(*[axis_set(self.directions)[:, k].astype(np.float32) for k in range(3)])
+        self.environment = scene.environment()
+
+        # 2 rho / (D A) per patch; a patch of zero area (never produced by
+        # the atlas, guarded all the same) receives nothing.
+        area64 = np.asarray(atlas.area64, dtype=np.float64)
+        inv = np.divide(2.0 / self.directions, area64, out=np.zeros_like(area64), where=area64 > 0)
+        inv = np.minimum(inv, np.finfo(np.float32).max)
+        self.gain = atlas.rho * mi.Float(inv.astype(np.float32))
+        dr.eval(self.gain)
+
+    @property
+    def values_per_step(self) -> int:
+        return values_per_step(self.directions, self.offset)
+
+    @property
+    def lines_per_step(self) -> int:
+        return self.lines * self.lines * self.directions
+
+    # ------------------------------------------------------------------
+    def draw(self, sampler: mi.Sampler):
+        """One step's random values: the ``D`` directions and the grid offset,
+        made opaque so that the compiled kernels are reused every step."""
+        # A sampler of wavefront 1 may hand out literals: make them opaque
+        # before any arithmetic, or each step compiles its own kernel.
+        u = mi.Point2f(sampler.next_2d())
+        u3 = mi.Float(sampler.next_1d()) if self.directions > 1 else None
+        jitter = mi.Point2f(sampler.next_2d()) if self.offset == "jitter" else mi.Point2f(0.5, 0.5)
+        # The sampler's state must be evaluated with its values, or the next
+        # step's kernel replays every earlier draw.
+        sampler.schedule_state()
+        dr.make_opaque(u, u3, jitter)
+        if self.directions == 1:
+            dirs = uniform_direction(u)
+        else:
+            dirs = uniform_rotation(u, u3) @ self.axes
+        dirs, jitter = mi.Vector3f(dirs), clamp_unit(jitter)
+        dr.eval(dirs, jitter)
+        return dirs, jitter
+
+    def bundle(self, dirs: mi.Vector3f, jitter: mi.Point2f):
+        """Origins, directions and mask of the ``D * N * N`` lines of one step."""
+        n = self.lines
+        idx = dr.arange(mi.UInt32, self.lines_per_step)
+        which, cell = idx // (n * n), idx % (n * n)
+        w = dr.gather(mi.Vector3f, dirs, which)
+        e1, e2 = mi.coordinate_system(w)
+        h = 2 * self.radius / n
+        x = (mi.Float(cell % n) + jitter.x) * h - self.radius
+        y = (mi.Float(cell // n) + jitter.y) * h - self.radius
+        # Lines outside the disc of the bounding sphere cannot meet the scene.
+        active = dr.fma(x, x, y * y) <= self.radius * self.radius
+        o = self.center + x * e1 + y * e2 - w * (1.01 * self.radius)
+        return mi.Point3f(o), w, active
+
+    def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+        dirs, jitter = self.draw(sampler)
+        return self.gain * self.flux(L, *self.bundle(dirs, jitter))
+
+    # ------------------------------------------------------------------
+    def environment_radiance(self, toward: mi.Vector3f, active: mi.Bool) -> mi.Color3f:
+        """Radiance of the environment emitter arriving from direction ``toward``."""
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        si.wi = -toward
+        return mi.Color3f(self.environment.eval(si, active))
+
+    def flux(self, L: mi.Color3f, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.Color3f:
+        """``Phi`` per patch: the radiance each patch receives along the lines,
+        times the cell area."""
+        atlas, dA = self.atlas, self.cell_area
+        phi = dr.zeros(mi.Color3f, atlas.count)
+        env = self.environment is not None
+        env_behind = self.environment_radiance(-w, active) * dA if env else None
+
+        def visit(ray, pi, hit, state):
+            first, prev, prev_ok, prev_L = state
+            # The side the line arrives on faces the segment behind the hit,
+            # the other side the segment ahead. Both lookups start at the hit
+            # point itself (analytic shapes locate patches by the point).
+            at_hit = mi.PreliminaryIntersection3f(pi)
+            at_hit.t = dr.select(hit, 0.0, pi.t)
+            p = dr.fma(ray.d, pi.t, ray.o)
+            arrive, arrive_ok = atlas.lookup(at_hit, mi.Ray3f(p, w), hit)
+            ahead, ahead_ok = atlas.lookup(at_hit, mi.Ray3f(p, -w), hit)
+            arrive_ok &= hit
+            ahead_ok &= hit
+
+            # --------------- exchange across the segment behind -----------
+            pair = arrive_ok & prev_ok & ~first
+            L_arrive = dr.gather(mi.Color3f, L, arrive, pair)
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, L_arrive * dA, prev, pair)
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, prev_L * dA, arrive, pair)
+            if env:
+                dr.scatter_reduce(dr.ReduceOp.Add, phi, env_behind, arrive, arrive_ok & first)
+
+            # --------------- the hit becomes the segment's start ----------
+            prev = dr.select(hit, ahead, prev)
+            prev_ok = dr.select(hit, ahead_ok, prev_ok)
+            prev_L = dr.select(hit, dr.gather(mi.Color3f, L, ahead, ahead_ok), prev_L)
+            first = first & ~hit
+            return first, prev, prev_ok, prev_L
+
+        state = (mi.Bool(True),                 # no hit yet on this line
+                 mi.UInt32(0),                  # patch facing the segment ahead of the last hit
+                 mi.Bool(False),                # ... and whether that side has a patch
+                 dr.zeros(mi.Color3f))          # ... and its radiance
+        state = walk_lines(self.scene, o, w, active, self.eps, visit, state)
+
+        if env:
+            # The side facing +w at a line's last hit sees the environment.
+            _, prev, prev_ok, _ = state
+            L_ahead = self.environment_radiance(w, prev_ok) * dA
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, L_ahead, prev, prev_ok)
+        return phi
+
+    def hit_counts(self, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.UInt32:
+        """The bare walk: the number of hits of each line (no patches, no transport)."""
+        return bare_walk(self.scene, o, w, active, self.eps)
+
+
+@dr.syntax
+def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float,
+               visit, state):
+    """Follow the lines ``o + t w`` through all their hits in one symbolic
+    loop, calling ``state = visit(ray, pi, hit, state)`` at every hit (``hit``
+    is the lane mask; ``pi`` the preliminary intersection of ``ray``). ``Ray3f`` has no
+    ``mint``: each lane restarts at ``o + (t_hit + eps) w`` measured from its
+    fixed origin, so hits within ``eps`` of the previous one are skipped and
+    rounding does not accumulate along the line."""
+    # --------------------------- loop state ---------------------------
+    t = mi.Float(0)               # distance along the line where the search resumes
+    active = mi.Bool(active)      # lines that may have further hits
+    state = state                 # the visitor's state
+
+    while active:
+        ray = mi.Ray3f(dr.fma(w, t, o), w)
+        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
+        hit = active & pi.is_valid()
+        state = visit(ray, pi, hit, state)
+        t = dr.select(hit, t + pi.t + eps, t)
+        active = hit
+    return state
+
+
+def bare_walk(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float) -> mi.UInt32:
+    """The number of hits of each line, by the same walk the operator uses."""
+    def count(ray, pi, hit, n):
+        return n + dr.select(hit, 1, 0)
+    return walk_lines(scene, o, w, active, eps, count, mi.UInt32(0))
