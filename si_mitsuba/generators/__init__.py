@@ -3,7 +3,7 @@
 Structured like ``numpy.random``: a *bit source* per algorithm (state and raw
 integer steps, one small module each: :mod:`.rand`, :mod:`.drand48`,
 :mod:`.mt19937`, :mod:`.mother`, :mod:`.truerandom`, :mod:`.pcg32`,
-:mod:`.radical_inverse` (Halton, Hammersley), :mod:`.pi_powers`) and its
+:mod:`.radical_inverse` (Halton, Hammersley), :mod:`.powers_of_pi`) and its
 consumers: :class:`~.stream.Stream` on the host (numpy) and :mod:`.lanes`
 in Dr.Jit. Definitions and check values: ``generators.md`` and DESIGN.md
 section 4.
@@ -30,7 +30,7 @@ from __future__ import annotations
 from .errors import GeneratorError
 from .lanes import Lanes, make_lanes as _make_lanes
 from .pcg32 import pcg32_seed
-from .pi_powers import MAX_LENGTH as PI_POWERS_MAX, pi_powers
+from .powers_of_pi import MAX_LENGTH as PI_POWERS_MAX, pi_powers
 from .points_jit import (halton_value, halton_value_f32, hammersley_value, hammersley_value_f32,
                          radical_inverse, radical_inverse_f32, to_float32)
 from .registry import SPECS as _SPECS, build as _build, check_params as _check_params, spec as _spec

@@ -11,7 +11,7 @@ from .errors import GeneratorError
 from .mother import MotherBits
 from .mt19937 import MT19937Bits
 from .pcg32 import PCG32Bits
-from .pi_powers import PiPowersSource
+from .powers_of_pi import PiPowersSource
 from .radical_inverse import HaltonSource, HammersleySource
 from .rand import RandBits
 from .truerandom import TrueRandomBits
