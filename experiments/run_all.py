@@ -20,6 +20,7 @@ from pathlib import Path
 
 STUDIES = [
     # (module, folder): added as studies land, in report order
+    ("uniformity", "uniformity"),
 ]
 
 
