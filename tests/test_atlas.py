@@ -7,7 +7,8 @@ sub-triangle numbering written out in numpy.
 """
 
 import math
-import warnings
+import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -56,6 +57,18 @@ def write_ply(path, sx, sy):
     return sx * sy
 
 
+def write_serialized(path, sx, sy):
+    """A Mitsuba .serialized (format version 4, single precision) quad of
+    sx by sy in z = 0."""
+    v = np.array([[0, 0, 0], [sx, 0, 0], [sx, sy, 0], [0, sy, 0]], "<f4")
+    f = np.array([[0, 1, 2], [0, 2, 3]], "<u4")
+    body = struct.pack("<I", 0x1000) + b"quad\0" + \
+        struct.pack("<QQ", len(v), len(f)) + v.tobytes() + f.tobytes()
+    path.write_bytes(struct.pack("<HH", 0x041C, 4) + zlib.compress(body) +
+                     struct.pack("<QI", 0, 1))
+    return sx * sy
+
+
 # ---------------------------------------------------------------------------
 # Areas
 # ---------------------------------------------------------------------------
@@ -63,6 +76,7 @@ def write_ply(path, sx, sy):
 def test_patch_areas_sum_to_exact_surface_areas(tmp_path):
     obj_area = write_obj(tmp_path / "tet.obj")
     ply_area = write_ply(tmp_path / "quad.ply", 1.5, 0.5)
+    ser_area = write_serialized(tmp_path / "quad.serialized", 0.75, 2.0)
     scene = load(
         rect={"type": "rectangle",
               "to_world": T().translate([0, 0, -3]).rotate([0, 1, 0], 20)
@@ -72,6 +86,9 @@ def test_patch_areas_sum_to_exact_surface_areas(tmp_path):
         tet={"type": "obj", "filename": str(tmp_path / "tet.obj"),
              "to_world": T().translate([-4, 0, 0]).scale(2.0)},
         quad={"type": "ply", "filename": str(tmp_path / "quad.ply")},
+        ser={"type": "serialized",
+             "filename": str(tmp_path / "quad.serialized"),
+             "to_world": T().translate([0, 0, 6]).scale([2.0, 1.0, 1.0])},
         sph={"type": "sphere", "center": [0, 4, 0], "radius": 0.7},
         disk={"type": "disk", "to_world": T().translate([0, -4, 0])
               .rotate([1, 0, 0], 40).scale([1.5, 0.5, 1.0])},
@@ -84,6 +101,7 @@ def test_patch_areas_sum_to_exact_surface_areas(tmp_path):
         "cube": 2 * (1 * 2 + 1 * 4 + 2 * 4),   # faces of 1 x 2 x 4
         "tet": 4 * obj_area,
         "quad": ply_area,
+        "ser": 2.0 * ser_area,
         "sph": 4 * math.pi * 0.7 ** 2,
         "disk": math.pi * 1.5 * 0.5,
         "cyl": 2 * math.pi * 0.3 * math.sqrt(1 + 4 + 1),

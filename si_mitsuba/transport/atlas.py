@@ -105,7 +105,8 @@ class _Entry:
     layers: list
     area: float
     grid: object = None                  # TriangleGrid or (n_u, n_v)
-    local_frame: tuple = None            # analytic: (to_world 3x4, normal 3x3)
+    local_frame: tuple = None            # mesh: (vertices, faces); analytic:
+                                         #   (to_world, normal matrix, to_local)
 
 
 def shape_name(shape) -> str:
@@ -138,7 +139,6 @@ class PatchAtlas:
         if len(scene.emitters()) == 0:
             warnings.warn("build_atlas: the scene has no emitter; the "
                           "solution is zero everywhere", stacklevel=3)
-            mi.Log(mi.LogLevel.Warn, "build_atlas: scene without emitters")
 
         # Resolution from the budget; layers found black are dropped, and
         # the budget is spread again if they held a noticeable share.
@@ -169,7 +169,7 @@ class PatchAtlas:
         self.emission = mi.Color3f(emission.T.astype(np.float32))
         dr.make_opaque(self.rho, self.emission_area, self.emission)
         if self.skipped_zero_area:
-            mi.Log(mi.LogLevel.Info, f"build_atlas: skipped "
+            mi.Log(mi.LogLevel.Warn, f"build_atlas: skipped "
                    f"{self.skipped_zero_area} zero-area triangles")
 
     # ------------------------------------------------------------------
@@ -190,9 +190,9 @@ class PatchAtlas:
             if kind is None:
                 if bsdf is not None or emitter is not None:
                     raise AtlasError(
-                        f"shape '{name}': shape type {shape.shape_type()} "
-                        f"({shape.class_name()}) is not supported by the "
-                        f"patch atlas (meshes, sphere, disk, cylinder are)")
+                        f"shape '{name}': {shape.class_name()} shapes are "
+                        f"not supported by the patch atlas (meshes, sphere, "
+                        f"disk and cylinder are)")
                 continue
             flags = int(bsdf.flags()) if bsdf is not None else 0
             if bsdf is not None and flags & _NON_DIFFUSE_LOBES:
@@ -555,6 +555,9 @@ class PatchAtlas:
 
         The normal points into the half-space the patch's side sees.
         """
+        if self.count == 0:
+            raise AtlasError("sample: the atlas has no patches (no shape "
+                             "reflects or emits)")
         st = mi.Point2f(u)
         if self._has_mesh:
             kind = dr.gather(mi.UInt32, self._shape_kind, dr.gather(

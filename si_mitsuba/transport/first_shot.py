@@ -13,10 +13,11 @@ centroids of the patch's own ``m x m`` barycentric subdivision on triangles,
 the midpoints of an ``m x m`` grid of equal-area cells on spheres, disks and
 cylinders): a midpoint rule, so the error of a smooth, unshadowed patch is
 O((h / m)^2 |f''| / f) with h the patch size, and a shadow edge through a
-patch is resolved to 1 / m^2 of its area. The default m = 4 (16 rays per
-patch and emitter) measured a mean relative error of about 1e-4 and a maximum of
-about 4e-3 on the unshadowed floor of tests/test_first_shot.py (patch size
-about a fifth of the light's height).
+patch is resolved to 1 / m^2 of its area. Measured (tests/test_first_shot.py:
+a point light 1 above a floor of patches about 0.1 wide): the largest
+relative error of a patch's E is 1.9e-3 with m = 1 and 1.2e-4 with the
+default m = 4 (16 shadow rays per patch and emitter), falling as 1 / m^2;
+the area of a box's shadow comes out 0.7 % off at 16384 patches.
 
 Area and environment emitters are not handled here (lines hit them).
 """
