@@ -139,6 +139,35 @@ def test_patch_areas_are_near_uniform_at_a_budget():
         assert 0.8 < a[0] / target < 1.25, name
 
 
+def test_budget_goes_to_the_shapes_that_get_patches():
+    # A large black floor gets no patches; the small white square gets the
+    # whole budget, not a share in proportion to its area.
+    scene = load(
+        black={"type": "rectangle", "to_world": T().scale(10.0),
+               "bsdf": {"type": "diffuse", "reflectance":
+                        {"type": "rgb", "value": [0, 0, 0]}}},
+        white={"type": "rectangle", "to_world": T().translate([0, 0, 1])})
+    atlas = build_atlas(scene, patches=2000)
+    assert [r.name for r in atlas.shapes] == ["white"]
+    assert abs(atlas.count - 2000) < 100
+
+
+def test_more_triangles_than_the_budget_warns(tmp_path):
+    rows = ["v %d %d 0" % (x, y) for y in range(11) for x in range(11)]
+    faces = []
+    for y in range(10):
+        for x in range(10):
+            a = 1 + x + 11 * y
+            faces += ["f %d %d %d" % (a, a + 1, a + 12),
+                      "f %d %d %d" % (a, a + 12, a + 11)]
+    (tmp_path / "grid.obj").write_text("\n".join(rows + faces) + "\n")
+    scene = load(g={"type": "obj", "filename": str(tmp_path / "grid.obj")})
+    with pytest.warns(UserWarning, match="patches"):
+        atlas = build_atlas(scene, patches=20)
+    assert atlas.count == 200                 # one patch per triangle
+    assert atlas.area64.sum() == pytest.approx(100.0, rel=1e-9)
+
+
 # ---------------------------------------------------------------------------
 # Sub-triangle numbering
 # ---------------------------------------------------------------------------

@@ -86,8 +86,9 @@ def sub_triangles(v0, v1, v2, n):
     return v0 + b[..., :1] * (v1 - v0) + b[..., 1:] * (v2 - v0)
 
 
-def exact_point_irradiance(scene, atlas, name):
-    """Mean irradiance of every patch of a rectangle from the point light."""
+def exact_point_irradiance(scene, atlas, name, light=LIGHT, side=1):
+    """Mean irradiance of every patch of a rectangle from a point light at
+    `light`, on the front (side = 1) or back (-1) of the rectangle."""
     rec = next(r for r in atlas.shapes if r.name == name)
     shape = scene.shapes()[rec.index]
     v = np.asarray(shape.vertex_positions_buffer(), np.float64).reshape(-1, 3)
@@ -95,8 +96,8 @@ def exact_point_irradiance(scene, atlas, name):
     n = rec.resolution[0]
     assert rec.resolution == (n, n)
     tris = np.concatenate([sub_triangles(*v[face], n) for face in f])
-    rel = tris - np.asarray(LIGHT)
-    normal = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    rel = tris - np.asarray(light)
+    normal = side * np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     area = 0.5 * np.linalg.norm(normal, axis=1)
     facing = np.einsum("ij,ij->i", normal, -rel[:, 0]) > 0
     omega = solid_angle(rel[:, 0], rel[:, 1], rel[:, 2]) * facing
@@ -132,6 +133,27 @@ def test_point_light_patch_irradiance_is_the_exact_solid_angle_integral():
     assert worst["floor", 4] < 3e-4 and worst["wall", 4] < 3e-4
     for name in ("floor", "wall"):
         assert 10 < worst[name, 1] / worst[name, 4] < 22, name
+
+
+def test_back_layer_of_a_twosided_floor_gets_the_light_from_below():
+    # The light below a twosided floor: the back layer gets the exact
+    # solid-angle integral, the front nothing.
+    below = point_light()
+    below["position"] = [LIGHT[0], LIGHT[1], -LIGHT[2]]
+    scene = mi.load_dict({"type": "scene", "light": below, "floor": {
+        "type": "rectangle", "to_world": T().scale([2, 2, 1]),
+        "bsdf": {"type": "twosided", "bsdf": diffuse(RHO_FLOOR)}}})
+    atlas = build_atlas(scene, patches=2048)
+    rec = atlas.shapes[0]
+    assert rec.layers == ("front", "back")
+    e = atlas.first_shot_irradiance
+    front = e[rec.first:rec.first + rec.count]
+    back = e[rec.first + rec.count:rec.first + 2 * rec.count]
+    assert np.all(front == 0)
+    _, e_exact, _ = exact_point_irradiance(scene, atlas, "floor",
+                                           below["position"], side=-1)
+    # Measured 3.1e-4: the midpoint error 1.2e-4 at 37^2 scaled by h^2.
+    assert np.max(np.abs(back - e_exact) / e_exact) < 6e-4
 
 
 def test_directional_light_gives_e_cos_theta_and_nothing_behind():

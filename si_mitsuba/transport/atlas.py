@@ -168,6 +168,11 @@ class PatchAtlas:
                 emission = le + rho / math.pi * e_fs
         self.emission = mi.Color3f(emission.T.astype(np.float32))
         dr.make_opaque(self.rho, self.emission_area, self.emission)
+        if self.count > 2 * self.budget:
+            # Every triangle gets at least one patch.
+            warnings.warn(f"build_atlas: {self.count} patches for a budget "
+                          f"(parameter patches) of {self.budget}: the scene "
+                          f"has more triangles than the budget", stacklevel=3)
         if self.skipped_zero_area:
             mi.Log(mi.LogLevel.Warn, f"build_atlas: skipped "
                    f"{self.skipped_zero_area} zero-area triangles")
