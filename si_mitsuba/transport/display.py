@@ -36,7 +36,7 @@ def surface_radiance(scene: mi.Scene, atlas, radiance: mi.Color3f, ray: mi.Ray3f
     pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
     hit = active & pi.is_valid()
     si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
-    patch, has_patch = atlas.lookup(pi, ray.d, hit)
+    patch, has_patch = atlas.lookup(pi, ray, hit)
     has_patch &= hit
 
     # Area emission at the hit itself (the patch holds its average); a null
@@ -53,7 +53,7 @@ def surface_radiance(scene: mi.Scene, atlas, radiance: mi.Color3f, ray: mi.Ray3f
         ray2 = si.spawn_ray(d)
         pi2 = scene.ray_intersect_preliminary(ray2, coherent=False, active=has_patch)
         hit2 = has_patch & pi2.is_valid()
-        patch2, ok2 = atlas.lookup(pi2, ray2.d, hit2)
+        patch2, ok2 = atlas.lookup(pi2, ray2, hit2)
         incoming = dr.gather(mi.Color3f, radiance, patch2, ok2 & hit2)
         incoming += environment_radiance(scene, ray2, has_patch & ~hit2)
         first_shot = atlas.emission - atlas.emission_area
