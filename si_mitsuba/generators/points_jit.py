@@ -46,11 +46,23 @@ def divide_exactly(x, constant: float):
     return x / dr.opaque(type(x), constant)
 
 
+def _reverse_bits(i):
+    """The 32 bits of a UInt32 array in reverse order (swap halves, bytes, ...)."""
+    i = (i << 16) | (i >> 16)
+    i = ((i & 0x00FF00FF) << 8) | ((i & 0xFF00FF00) >> 8)
+    i = ((i & 0x0F0F0F0F) << 4) | ((i & 0xF0F0F0F0) >> 4)
+    i = ((i & 0x33333333) << 2) | ((i & 0xCCCCCCCC) >> 2)
+    return ((i & 0x55555555) << 1) | ((i & 0xAAAAAAAA) >> 1)
+
+
 def radical_inverse(base: int, index):
     """``phi_base(index)`` as Float64, for a UInt32 ``index`` (exact)."""
     m = backend()
     base = check_int(base, "base", 2, 1 << 16)
     i = _index(index)
+    if base == 2:
+        # the mirrored bits of a uint32 over 2**32: exact in float64
+        return m.Float64(_reverse_bits(i)) * 2.0**-32
     digits = math.ceil(32 / math.log2(base))         # base-b digits of the largest uint32
     num = m.UInt64(0)
     den = m.UInt64(1)
