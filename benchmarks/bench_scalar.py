@@ -5,7 +5,7 @@ same run (the machines are shared and noisy: only the ratios mean much).
 Seeded generators run ``--trials`` lanes side by side; the deterministic
 sequences have one stream, so they are compared with a one-lane pcg32 run.
 Each configuration is run once to warm the kernel cache, then timed as the
-best of ``--repeat`` runs.
+best of ``--repeat`` runs, the configurations interleaved.
 
     python benchmarks/bench_scalar.py [--steps 1000000] [--trials 256] [--repeat 3]
 """
@@ -16,17 +16,21 @@ import argparse
 import time
 
 
-def _timed(name, a, steps, trials, repeat):
+def _configs(names, trials):
+    from si_mitsuba import generators as G
+
+    # (generator, lanes): the deterministic sequences have one stream, compared with one pcg32 lane
+    out = [(n, 1 if G.is_deterministic(n) else trials) for n in names]
+    return out + [("pcg32", 1)]
+
+
+def _run(name, a, steps, trials):
     from si_mitsuba import scalar
 
     steps = min(steps, scalar.sequence_length(name) or steps)
-    scalar.run(name, a, min(steps, 1000), trials=trials, checkpoints=[min(steps, 1000)])  # compile, fill caches
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        scalar.run(name, a, steps, trials=trials, checkpoints=[steps])
-        best = min(best, time.perf_counter() - t0)
-    return steps * trials / best, best
+    t0 = time.perf_counter()
+    scalar.run(name, a, steps, trials=trials, checkpoints=[steps])
+    return steps * trials, time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
@@ -40,17 +44,22 @@ def main(argv=None) -> int:
     import si_mitsuba
     from si_mitsuba import generators as G
 
-    print(f"scalar model, a = {args.a}, {args.steps} steps; variant {si_mitsuba.variant}")
-    base = {}
-    for width in (args.trials, 1):
-        base[width] = _timed("pcg32", args.a, args.steps, width, args.repeat)[0]
+    print(f"scalar model, a = {args.a}, {args.steps} steps per trial (pi_powers: up to its length); "
+          f"variant {si_mitsuba.variant}; best of {args.repeat}, configurations interleaved")
+    configs = _configs(G.names(), args.trials)
+    for name, width in configs:                       # warm-up: compile the kernels, fill caches
+        _run(name, args.a, 1000, width)
+    best = {c: (0, float("inf")) for c in configs}
+    for _ in range(args.repeat):                      # round robin, so load changes hit all alike
+        for c in configs:
+            n, sec = _run(c[0], args.a, args.steps, c[1])
+            if sec < best[c][1]:
+                best[c] = (n, sec)
+    rate = {c: n / sec for c, (n, sec) in best.items()}
     print(f"{'generator':<12}{'lanes':>7}{'lane-steps/s':>16}{'seconds':>10}{'vs pcg32':>10}")
-    for name in G.names():
-        width = 1 if G.is_deterministic(name) else args.trials
-        rate, sec = _timed(name, args.a, args.steps, width, args.repeat)
-        print(f"{name:<12}{width:>7}{rate:>16.4g}{sec:>10.3f}{rate / base[width]:>10.3f}", flush=True)
-    print(f"(pcg32 reference: {base[args.trials]:.4g} lane-steps/s at {args.trials} lanes, "
-          f"{base[1]:.4g} at 1 lane)")
+    for c in configs:
+        ref = rate[("pcg32", c[1])]
+        print(f"{c[0]:<12}{c[1]:>7}{rate[c]:>16.4g}{best[c][1]:>10.3f}{rate[c] / ref:>10.3f}")
     return 0
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 STUDIES = [
     # (module, folder): added as studies land, in report order
+    ("scalar_model", "scalar_model"),
     ("uniformity", "uniformity"),
 ]
 

@@ -95,51 +95,67 @@ def _limit_row(name: str, a: float, d: dict, ideal_mean: float, ideal_sd: float)
         se_kind = "ideal"
     z = (mean - ideal_mean) / se if se > 0 else math.inf * np.sign(mean - ideal_mean)
     verdict = "bias" if abs(z) > Z_BIAS else "variance"
-    return [a, name, T, int(d["checkpoints"][-1]), mean / exact, se / exact, f"{se_kind}",
+    return [f"{a:g}", name, T, int(d["checkpoints"][-1]), mean / exact, se / exact, f"{se_kind}",
             (mean - exact) / exact, float(z), float(d["median_error"][-1]), verdict]
 
 
-def _rand_quantized_limit(a: float) -> float:
-    """The limit an i.i.d. generator with rand()'s 32768 levels j/32767 would
-    give: a_eff = P(r < a), limit Le / (1 - a_eff), relative to the exact one."""
+def _rand_levels_contraction(a: float) -> float:
+    """P(r < a) for r uniform on rand()'s 32768 values j/32767: the contraction
+    an ideal generator restricted to rand's levels would realise."""
     from si_mitsuba.generators import rand as R
 
     levels = np.arange(R.RAND_MAX + 1, dtype=np.float64) / float(R.RAND_MAX)
-    a_eff = np.count_nonzero(levels < a) / levels.size
-    return (1.0 - a) / (1.0 - a_eff)
+    return np.count_nonzero(levels < a) / levels.size
 
 
 def _figure(a: float, results: dict, ideal: dict, out: Path):
+    """Three panels: seeded generators against iterations (median, 10-90 % band,
+    one single-seed curve), the deterministic sequences against iterations,
+    and every generator's median against wall time."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from si_mitsuba.study.output import save_figure
 
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5), sharey=True)
-    colors = plt.get_cmap("tab10")
-    for ax, xkey in zip(axes, ("iterations", "seconds")):
-        for i, (name, d) in enumerate(results.items()):
-            c = colors(i % 10)
-            M = np.asarray(d["checkpoints"], dtype=np.float64)
-            x = M if xkey == "iterations" else np.asarray(d["seconds"]) / d["settings"]["trials"]
-            med = np.asarray(d["median_error"])
-            if d["settings"]["trials"] > 1:
-                ax.fill_between(x, np.maximum(d["q10_error"], 1e-12), np.maximum(d["q90_error"], 1e-12),
-                                color=c, alpha=0.12, lw=0)
-                ax.loglog(x, med, color=c, lw=1.8, label=f"{name} (median of {d['settings']['trials']})")
-                ax.loglog(x, np.maximum(d["single_seed_error"], 1e-12), color=c, lw=0.6, alpha=0.8)
-            else:
-                ax.loglog(x, np.maximum(med, 1e-12), color=c, lw=1.8, ls="--", label=f"{name} (one stream)")
-        if xkey == "iterations":
-            ax.loglog(ideal["M"], ideal["q50"], color="k", lw=2.2, ls=":", label="ideal generator (median)")
-            ax.fill_between(ideal["M"], ideal["q10"], ideal["q90"], color="k", alpha=0.06, lw=0)
-            ax.set_xlabel("number of iterations M")
+    fig, axes = plt.subplots(1, 3, figsize=(18, 5.2), sharey=True)
+    colors = {name: plt.get_cmap("tab10")(i % 10) for i, name in enumerate(results)}
+    tiny = 1e-12   # log axes: an exact hit (error 0) is drawn at the bottom
+    for ax in axes[:2]:
+        ax.loglog(ideal["M"], ideal["q50"], color="k", lw=2.2, ls=":", label="ideal generator: median")
+        ax.fill_between(ideal["M"], ideal["q10"], ideal["q90"], color="k", alpha=0.07, lw=0,
+                        label="ideal generator: 10-90 %")
+        ax.set_xlabel("number of iterations M")
+    for name, d in results.items():
+        c = colors[name]
+        M = np.asarray(d["checkpoints"], dtype=np.float64)
+        med = np.maximum(np.asarray(d["median_error"]), tiny)
+        T = d["settings"]["trials"]
+        if T > 1:
+            ax = axes[0]
+            ax.fill_between(M, np.maximum(d["q10_error"], tiny), np.maximum(d["q90_error"], tiny),
+                            color=c, alpha=0.10, lw=0)
+            ax.loglog(M, med, color=c, lw=1.8, label=f"{name}: median of {T}")
+            ax.loglog(M, np.maximum(d["single_seed_error"], tiny), color=c, lw=0.5, alpha=0.7)
+            axes[2].loglog(np.asarray(d["seconds"]) / T, med, color=c, lw=1.6, label=name)
         else:
-            ax.set_xlabel("wall time per trial (s): lane-batch time / trials, 2 shared cores")
+            axes[1].loglog(M, med, color=c, lw=1.8, ls="--", label=f"{name} (one stream)")
+            axes[2].loglog(np.asarray(d["seconds"]), med, color=c, lw=1.6, ls="--", label=name)
+    if "pcg32" in results:
+        d = results["pcg32"]
+        axes[1].loglog(d["checkpoints"], np.maximum(d["median_error"], tiny), color=colors["pcg32"], lw=1,
+                       label="pcg32: median (for comparison)")
+    axes[0].set_title("seeded generators (thin: one seed)")
+    axes[1].set_title("deterministic sequences")
+    axes[2].set_title("median error against wall time")
+    axes[2].set_xlabel("wall time per trial (s) = lane-batch time / trials")
+    for ax in axes:
         ax.grid(True, which="both", alpha=0.25)
+        ax.legend(fontsize=7.5, loc="lower left")
     axes[0].set_ylabel("relative error |mean - exact| / exact")
-    axes[0].set_ylim(1e-6, 10)
-    axes[0].legend(fontsize=7.5, loc="lower left")
+    floor = min(float(np.asarray(d["q10_error"] if d["settings"]["trials"] > 1 else d["median_error"])[-1])
+                for d in results.values())
+    axes[0].set_ylim(max(1e-7, 0.2 * floor) if floor > 0 else 1e-7, 3 * max(
+        1.0, max(float(np.max(d["median_error"])) for d in results.values())))
     fig.suptitle(f"Scalar model L = Le + a L, a = {a}: error of stochastic iteration")
     return save_figure(fig, out / f"scalar_error_a{a}.png")
 
@@ -168,18 +184,28 @@ def run(out: Path, full: bool) -> list:
         q = scalar.ideal_error_quantiles(a, M_all)
         ideal = dict(M=M_all, q10=q[0], q50=q[1], q90=q[2])
         path = _figure(a, results, ideal, out)
-        rq = _rand_quantized_limit(a)
+        a_eff = _rand_levels_contraction(a)
+        rq = (1.0 - a) / (1.0 - a_eff)      # limit of i.i.d. draws on rand's levels / exact
         figures.append(Figure(path, (
-            f"a = {a}: median relative error (thick) with 10-90 % band over trials and one single-seed "
-            f"curve (thin, seed {SEED}) for each seeded generator, the one stream of each deterministic "
-            f"sequence (dashed), and an ideal generator's median and 10-90 % band (dotted black: exact "
-            f"mean and variance of the estimate for i.i.d. uniform r, normal approximation), against "
-            f"iterations (left) and against wall time per trial (right).")))
+            f"a = {a}: relative error against iterations for the seeded generators (left: median over "
+            f"trials, 10-90 % band, thin single-seed curve, seed {SEED}) and the deterministic sequences "
+            f"(middle: their one stream), each with an ideal generator's median and 10-90 % band (dotted "
+            f"black: exact mean and variance of the estimate for i.i.d. uniform r, normal approximation); "
+            f"right: the medians against wall time per trial.")))
         for name, d in results.items():
             cps = np.asarray(d["checkpoints"])
             m, v = scalar.ideal_moments(a, [int(cps[-1])])
             rows.append(_limit_row(name, a, d, float(m[0]), float(math.sqrt(v[0]))))
-        summary[str(a)] = dict(rand_quantized_limit_ratio=rq,
+        rand_check = {}
+        if "rand" in results:
+            # is rand's bias more than its 15-bit levels explain? compare with i.i.d. draws on them
+            d = results["rand"]
+            est = np.asarray(d["estimate"])[-1] / d["exact"]
+            mq, _ = scalar.ideal_moments(a_eff, [int(d["checkpoints"][-1])], 1.0 - a)
+            se = float(np.std(est, ddof=1) / math.sqrt(est.size))
+            rand_check = dict(a_eff=a_eff, mean_over_exact=float(est.mean()), se=se,
+                              levels_ideal_over_exact=float(mq[0]), z=float((est.mean() - mq[0]) / se))
+        summary[str(a)] = dict(rand_quantized_limit_ratio=rq, rand_check=rand_check,
                                ideal=dict(M=M_all, q10=q[0], q50=q[1], q90=q[2]))
     from si_mitsuba.study.output import write_json
     header = ["a", "generator", "trials", "M", "mean estimate / exact", "standard error / exact",
@@ -202,7 +228,11 @@ def run(out: Path, full: bool) -> list:
         f"\n\nrand's uniform values are j/32767 (32768 levels), so even i.i.d. draws from its levels would "
         f"change the probability of r < a: the limit relative to the exact one would be {rq_text}. "
         f"A bias larger than that comes from the sequence's order (runs of consecutive values), which is the "
-        f"paper's point about k-uniformity."
+        f"paper's point about k-uniformity. Measured rand final estimate / exact against i.i.d. draws on its "
+        f"levels after the same M (z = difference / standard error): "
+        + "; ".join(f"a = {a}: {c['mean_over_exact']:.4f} +- {c['se']:.4f} vs {c['levels_ideal_over_exact']:.4f}, "
+                    f"z = {c['z']:+.2f}" for a in A_VALUES if (c := summary[str(a)]["rand_check"]))
+        + "."
         + ("\n\n" + " ".join(notes) + "." if notes else "")
         + "\n\ntruerandom reads os.urandom (not reproducible between runs, not a physical source)."
           " Wall time is the lane batch's time divided by the trials (deterministic sequences run one lane),"

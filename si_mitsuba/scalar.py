@@ -33,10 +33,10 @@ What is computed, and how
   uses the stream seeded ``seed + t``. Host-buffered generators (mt19937,
   truerandom) are refilled between chunks of at most their ``capacity``.
 * The deterministic sequences (halton, hammersley, pi_powers) have one
-  stream: ``trials`` must be 1. Their values come from the host stream
-  (:func:`si_mitsuba.generators.create`) in blocks; hammersley repeats after
-  ``m`` values, pi_powers ends at its maximal length (asking for more is a
-  GeneratorError raised before anything runs).
+  stream: ``trials`` must be 1, and the run is one lane of the same loop.
+  Hammersley repeats after ``m`` values; pi_powers ends at its maximal
+  length (:func:`sequence_length`; asking for more is a GeneratorError
+  raised before anything runs).
 
 What it leaves out
 ------------------
@@ -75,10 +75,9 @@ from . import generators as G
 #: the largest M with M (M + 3) / 2 <= 2^64 - 1.
 MAX_ITERATIONS = 6_074_000_998
 
-# Steps per compiled loop launch: keeps the UInt32 step counter far from
-# wrapping and bounds the host buffer of a deterministic stream.
+# Steps per compiled loop launch: keeps the UInt32 step counter far from wrapping.
 _MAX_CHUNK = 1 << 30
-_HOST_BLOCK = 1 << 20
+_HOST_BLOCK = 1 << 20     # values per numpy block in ideal_moments
 
 
 @dataclass
@@ -214,22 +213,6 @@ def _steps_lanes(lanes, k: mi.UInt64, S: mi.UInt64, count: mi.UInt32, a: mi.Floa
     return k, S
 
 
-@dr.syntax
-def _steps_buffer(values: mi.Float64, k: mi.UInt64, S: mi.UInt64, count: mi.UInt32, a: mi.Float64):
-    """``count`` steps of one stream whose next values are ``values[0..count)``."""
-    # --------------------- Configure loop state ----------------------
-    k = mi.UInt64(k)                  # run length k_m: L_m = Le * k_m
-    S = mi.UInt64(S)                  # exact sum k_1 + ... + k_m
-    i = dr.zeros(mi.UInt32, 1)        # steps taken in this launch = index into values
-
-    while i < count:
-        r = dr.gather(mi.Float64, values, i)
-        k = dr.select(r < a, k + 1, mi.UInt64(1))
-        S += k
-        i += 1
-    return k, S
-
-
 def _mean(sums: np.ndarray, M: int, Le: float) -> np.ndarray:
     """The mean of ``L_1..L_M`` of each trial, ``Le * S / M``, correctly rounded
     to float64 (so it equals a double-precision reference sum wherever that
@@ -283,24 +266,19 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
                                "sequence with a single stream (its seed is ignored): use trials=1")
 
     # --------------------- Set up the streams ----------------------
-    if deterministic:
-        limit = sequence_length(name)
-        if limit is not None and iterations > limit:
-            raise G.GeneratorError(f"scalar.run: `iterations` = {iterations} exceeds the length of "
-                                   f"the {name} sequence ({limit} values)")
-        stream = G.create(name, seed=seed, **params)
-        lanes = None
-        width = 1
-    else:
-        seeds = [seed + t for t in range(trials)]
-        try:
-            lanes = G.lanes(name, seeds, **params)
-        except G.GeneratorError as e:
-            if trials > 1 and "seed" in str(e):
-                raise G.GeneratorError(f"scalar.run: `seed` = {seed} with `trials` = {trials} uses the "
-                                       f"seeds {seed} .. {seed + trials - 1}: {e}") from e
-            raise
-        width = lanes.width
+    limit = sequence_length(name)
+    if limit is not None and iterations > limit:
+        raise G.GeneratorError(f"scalar.run: `iterations` = {iterations} exceeds the length of "
+                               f"the {name} sequence ({limit} values)")
+    seeds = [seed + t for t in range(trials)]
+    try:
+        lanes = G.lanes(name, seeds, **params)
+    except G.GeneratorError as e:
+        if trials > 1 and "seed" in str(e):
+            raise G.GeneratorError(f"scalar.run: `seed` = {seed} with `trials` = {trials} uses the "
+                                   f"seeds {seed} .. {seed + trials - 1}: {e}") from e
+        raise
+    width = lanes.width
 
     a_opaque = dr.opaque(mi.Float64, a)
     k = dr.full(mi.UInt64, 1, width)      # k_0 = 1: L_0 = Le
@@ -315,22 +293,16 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
     # --------------------- Step from checkpoint to checkpoint ----------------------
     for j, target in enumerate(cps.tolist()):
         while done < target:
-            chunk = min(target - done, _MAX_CHUNK)
-            if deterministic:
-                chunk = min(chunk, _HOST_BLOCK)
-                values = mi.Float64(np.asarray(stream.uniform(chunk), dtype=np.float64))
-                k, S = _steps_buffer(values, k, S, dr.opaque(mi.UInt32, chunk), a_opaque)
-            else:
+            capacity = lanes.capacity      # math.inf for in-register generators
+            if capacity < 1:
+                lanes.refill()             # host-buffered: load each lane's next block
                 capacity = lanes.capacity
                 if capacity < 1:
-                    lanes.refill()
-                    capacity = lanes.capacity
-                chunk = int(min(chunk, capacity))
-                k, S = _steps_lanes(lanes, k, S, dr.opaque(mi.UInt32, chunk), a_opaque)
-            if lanes is None:
-                dr.eval(k, S)
-            else:
-                dr.eval(k, S, lanes)      # the generator state too: keep the lazy graph flat
+                    raise G.GeneratorError(f"scalar.run: the {name} stream ended after {done} values "
+                                           f"(`iterations` = {iterations})")
+            chunk = int(min(target - done, _MAX_CHUNK, capacity))
+            k, S = _steps_lanes(lanes, k, S, dr.opaque(mi.UInt32, chunk), a_opaque)
+            dr.eval(k, S, lanes)           # the generator state too: keep the lazy graph flat
             done += chunk
         sums[j] = S.numpy().astype(np.uint64)
         seconds[j] = time.perf_counter() - t0
@@ -345,14 +317,19 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
 
 
 def sequence_length(generator: str) -> int | None:
-    """How many values the one stream of a finite sequence offers (pi_powers:
-    its ``MAX_LENGTH``, the price of exact integer arithmetic), or ``None``
-    where the stream does not end (hammersley repeats after ``m``)."""
+    """How many values the one stream of a finite sequence offers, or ``None``
+    where the stream does not end for the model's purposes: pi_powers has
+    ``PI_POWERS_MAX`` (the price of exact integer arithmetic), halton the
+    uint32 indices 1 .. 2^32 - 1; hammersley repeats after ``m`` values and
+    the seeded generators cycle (periods far beyond ``MAX_ITERATIONS``,
+    except rand's 2^32, which a run of 6e9 steps would pass once)."""
     name = _check_generator(generator)
     if name == "pi_powers":
-        from .generators.pi_powers import MAX_LENGTH
+        return int(G.PI_POWERS_MAX)
+    if name == "halton":
+        from .generators.radical_inverse import MAX_INDEX
 
-        return int(MAX_LENGTH)
+        return int(MAX_INDEX)
     return None
 
 

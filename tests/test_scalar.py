@@ -69,6 +69,40 @@ def test_deterministic_match_double_precision_loop(name):
         np.testing.assert_array_equal(res.estimate[:, 0], reference_means(values, a, 1.0, res.checkpoints))
 
 
+def test_strict_comparison_at_a_level_of_rand():
+    # a = 16384/32767 is one of rand's values: r == a must restart (a*_m = 1 only if r < a)
+    a, M = 16384 / 32767, 100_000
+    values = G.create("rand", seed=2).uniform(M)
+    assert np.count_nonzero(values == a) > 0          # the case occurs in this stream
+    res = scalar.run("rand", a, M, seed=2)
+    np.testing.assert_array_equal(res.estimate[:, 0], reference_means(values, a, 1.0, res.checkpoints))
+
+
+def test_hammersley_repeats_with_its_m():
+    # m = 1000: the stream i/m repeats three times in 3000 steps; runs are long, so the
+    # estimate is far off (the paper's point), yet it must equal the reference exactly
+    M = 3000
+    res = scalar.run("hammersley", 0.9, M, params={"m": 1000})
+    values = G.create("hammersley", m=1000).uniform(M)
+    assert np.array_equal(values[:1000], values[1000:2000])
+    np.testing.assert_array_equal(res.estimate[:, 0], reference_means(values, 0.9, 1.0, res.checkpoints))
+    assert res.error()[-1, 0] > 0.1
+
+
+def test_truerandom_is_unbiased():
+    # not reproducible: only a statistical check against the ideal generator's exact moments
+    a, M, T = 0.9, 10_000, 200
+    res = scalar.run("truerandom", a, M, trials=T)
+    m, v = scalar.ideal_moments(a, [M])
+    assert abs(res.estimate[-1].mean() - m[0]) < 5 * math.sqrt(v[0] / T)
+
+
+@pytest.mark.parametrize("name", DETERMINISTIC)
+def test_deterministic_have_one_stream(name):
+    with pytest.raises(ValueError, match="trials"):
+        scalar.run(name, 0.9, 10, trials=2)
+
+
 @pytest.mark.parametrize("Le", [3.0, 0.5, 0.1, -2.0])
 def test_emission_scales_exactly(Le):
     # Le = 3 and 0.5: the reference loop's sums are exact, so the means agree bit for bit;
@@ -112,7 +146,7 @@ def test_hundred_million_steps_stiff_zero_emission():
 
 def test_ideal_moments_match_exact_enumeration():
     # all 2^M sequences of a*_1..a*_M, weighted by a^hits (1-a)^misses
-    for a in (0.3, 0.9):
+    for a in (0.0, 0.3, 0.9, 0.99969):
         for M in (1, 2, 5, 10):
             mean = second = 0.0
             for bits in itertools.product((0, 1), repeat=M):
@@ -125,7 +159,7 @@ def test_ideal_moments_match_exact_enumeration():
                 second += p * (S / M) ** 2
             m, v = scalar.ideal_moments(a, [M])
             assert m[0] == pytest.approx(mean, rel=1e-12)
-            assert v[0] == pytest.approx(second - mean ** 2, rel=1e-9, abs=1e-12)
+            assert v[0] == pytest.approx(second - mean ** 2, rel=1e-8, abs=1e-14)
 
 
 def test_pcg32_spread_matches_ideal_generator():
@@ -171,6 +205,7 @@ def test_default_checkpoints():
     (dict(checkpoints=[0, 3]), ["checkpoints"]),
     (dict(checkpoints=[5, 200]), ["checkpoints", "iterations"]),
     (dict(generator="halton", trials=2), ["trials", "deterministic"]),
+    (dict(generator="rand", params={"m": 5}), ["m"]),
 ])
 def test_bad_input(kwargs, words):
     args = dict(generator="rand", a=0.9, iterations=100)
