@@ -142,7 +142,8 @@ def run(out: Path, full: bool = False) -> list:
                           "Hammersley's lie on the diagonal itself (its 1D stream i/m increases by 1/m)."),
             Figure(chi, "Chi-square of non-overlapping k-tuples divided by its degrees of freedom, per "
                         "generator and k: about 1 means uniform; Halton and Hammersley are far below 1 at "
-                        "k = 1 and thousands of times above it from k = 2 on."),
+                        "k = 1 and thousands of times above it from k = 2 on (ratios below 1e-4, "
+                        "Halton's exact 0 at k = 1, are drawn at 1e-4)."),
         ],
         tables=[Table(f"k-uniformity diagnostics (seed {s['seed']}); p: upper-tail p-value, b: cells per axis",
                       header, rows)],

@@ -40,6 +40,8 @@ from .errors import GeneratorError, check_int
 from .points_jit import divide_exactly, halton_value, hammersley_value, radical_inverse, to_float32
 from .radical_inverse import MAX_DIM, MAX_INDEX
 from . import drand48 as _drand48, mother as _mother, rand as _rand
+from .mother import MotherBits
+from .pcg32 import seed_state as pcg32_state
 
 DEFAULT_DEVICE_ENTRIES = 1 << 24      # default block: at most this many buffered values in all
 
@@ -170,15 +172,6 @@ class PCG32Lanes(Lanes):
         self._settle()
         return f
 
-
-def tea_jit(v0, v1, rounds: int = 4):
-    """Mitsuba's ``sample_tea_32`` on Dr.Jit UInt32 arrays."""
-    total = 0
-    for _ in range(rounds):
-        total = (total + 0x9E3779B9) & 0xFFFFFFFF
-        v0 = v0 + (((v1 << 4) + 0xA341316C) ^ (v1 + total) ^ ((v1 >> 5) + 0xC8013EA4))
-        v1 = v1 + (((v0 << 4) + 0xAD90777D) ^ (v0 + total) ^ ((v0 >> 5) + 0x7E95761E))
-    return v0, v1
 
 
 # ===================================================================== points
@@ -359,15 +352,13 @@ def make_lanes(name: str, seeds, spec, block: int | None, params: dict) -> Lanes
     if name == "drand48":
         return new(Drand48Lanes, x=m.UInt64([_drand48.seed_state(s) for s in seeds]))
     if name == "mother":
-        state = _mother.seed_state(np.array(seeds, dtype=np.uint64))
-        _mother._steps_numpy(state, _mother.DISCARD)
-        cols = [m.UInt32(state[:, k].astype(np.uint32)) for k in range(5)]
+        state = np.array(MotherBits(seeds).words, dtype=np.uint32)     # seeded, 19 steps discarded
+        cols = [m.UInt32(state[:, k]) for k in range(5)]
         return new(MotherLanes, x1=cols[0], x2=cols[1], x3=cols[2], x4=cols[3], carry=cols[4])
     if name == "pcg32":
-        s = np.array(seeds, dtype=np.uint64)
-        v0, v1 = tea_jit(m.UInt32((s >> np.uint64(32)).astype(np.uint32)), m.UInt32((s & np.uint64(0xFFFFFFFF)).astype(np.uint32)))
+        state, inc = pcg32_state(np.array(seeds, dtype=np.uint64))      # TEA + PCG32.seed, as independent
         rng = m.PCG32()
-        rng.seed(m.UInt64(v0), m.UInt64(v1))
+        rng.state, rng.inc = m.UInt64(state), m.UInt64(inc)
         return new(PCG32Lanes, rng=rng)
     if name in ("halton", "hammersley"):
         if name == "hammersley":

@@ -157,8 +157,8 @@ class PiPowersSource(BitSource):
             raise GeneratorError(f"pi_powers: the stream would pass MAX_LENGTH = {MAX_LENGTH} values "
                                  f"({self.position} used, {n} more asked)")
         if end > len(self.computed):
-            # grow geometrically so repeated small requests cost no more than one big one
-            self.computed = pi_powers(min(MAX_LENGTH, max(end, 2 * len(self.computed), _FIRST_CHUNK)))
+            # a cheap first chunk, then straight to the whole length (cached once, so never paid twice)
+            self.computed = pi_powers(min(MAX_LENGTH, _FIRST_CHUNK) if end <= _FIRST_CHUNK else MAX_LENGTH)
         out = self.computed[self.position:end].reshape(1, n)
         self.position = end
         return out.copy()
