@@ -27,6 +27,9 @@ def test_names_and_determinism():
     assert G.names() == ["rand", "drand48", "mt19937", "mother", "truerandom",
                          "halton", "hammersley", "pi_powers", "pcg32"]
     assert [n for n in G.names() if G.is_deterministic(n)] == ["halton", "hammersley", "pi_powers"]
+    for name in ("halton", "hammersley", "pi_powers"):          # one stream: the seed is ignored
+        np.testing.assert_array_equal(G.create(name, 5).uniform(50), G.create(name, 1).uniform(50))
+    assert not np.array_equal(G.create("rand", 5).uniform(50), G.create("rand", 1).uniform(50))
 
 
 # ----------------------------------------------------------------------- check values

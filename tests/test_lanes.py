@@ -180,6 +180,14 @@ def test_pi_powers_lanes_stop_at_max(monkeypatch):
         L.next_float64()
 
 
+def test_truerandom_lanes_from_the_os():
+    L = G.lanes("truerandom", [0, 1, 2], block=10)
+    v = np.array([L.next_float64().numpy() for _ in range(10)])
+    assert v.shape == (10, 3) and v.min() >= 0.0 and v.max() < 1.0
+    assert len(np.unique(v)) == 30                     # 30 distinct 32-bit draws (collision odds ~1e-7)
+    assert L.capacity == 0
+
+
 def test_lanes_bad_arguments(true_bytes):
     with pytest.raises(G.GeneratorError, match="at least one seed"):
         G.lanes("rand", [])
