@@ -1,0 +1,626 @@
+r"""
+.. _sampler-generators:
+
+Generator samplers (:monosp:`rand`, :monosp:`drand48`, :monosp:`mt19937`, :monosp:`mother`, :monosp:`truerandom`, :monosp:`halton`, :monosp:`hammersley`, :monosp:`pi_powers`, :monosp:`pcg32`)
+-----------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------
+
+Every generator of :func:`si_mitsuba.generators.names` as a Mitsuba sampler of
+the same name, so Mitsuba's own integrators (``path``, ``volpath``, ``prb``,
+...) and the ``stochastic_iteration`` integrator can draw from the sequences
+the study compares.
+
+.. pluginparameters::
+
+ * - seed
+   - |int|
+   - Seed offset, in [0, 2^32) (Default: 0, as Mitsuba's ``independent``).
+     Seeded generators: the stream of lane ``j`` is seeded
+     ``seed + s*W + j``. Deterministic ones: the point index starts at
+     ``seed`` (see below).
+
+ * - sample_count
+   - |int|
+   - Number of samples per pixel, at least 1 (Default: 4)
+
+ * - block
+   - |int|
+   - ``mt19937``, ``truerandom``, ``pi_powers`` only: values each lane can
+     draw in one pass of a render (Default: 256; ``pi_powers``: 64)
+
+ * - m
+   - |int|
+   - ``hammersley`` only: the size of the point set (Default: 10000)
+
+ * - path
+   - |string|
+   - ``truerandom`` only: a file of true random bytes; without it the bytes
+     come from ``os.urandom`` and a render is not reproducible. Lane
+     seeded ``q`` reads the file's values ``[q*block, (q+1)*block)`` (4
+     bytes each), so the file must hold ``(seed + (s+1)*W) * block * 4``
+     bytes; a shorter file is an error, never a wrap-around. (Default: none)
+
+**What a lane draws.** Mitsuba seeds a sampler with ``seed(s, W)`` before a
+render (``s``: the render's seed, ``W``: the wavefront size, pixels times
+samples per pixel in one pass); every lane of the wavefront is one sample.
+
+* Seeded generators (``rand``, ``drand48``, ``mt19937``, ``mother``,
+  ``truerandom``, ``pcg32``): lane ``j`` draws the stream seeded ``seed + s*W
+  + j``, the one :func:`si_mitsuba.generators.create` gives for that seed, so
+  successive renders (``s = 0, 1, ...``) never reuse a stream. ``next_1d``
+  takes the lane's next value, ``next_2d`` its next two (consecutive values of
+  the stream: the paper's point is that a consumer of k-tuples sees the
+  generator's consecutive tuples). ``advance()`` leaves the streams where they
+  are: they continue. A seed past the generator's range (``2^32``;
+  ``pcg32``: ``2^64``) is an error. With ``seed = 0`` and ``s = 0``,
+  ``pcg32`` is exactly Mitsuba's ``independent`` seeded 0.
+* ``halton`` and ``hammersley``: lane ``j`` is the point of number
+  ``p = seed + (s + k)*W + j``, ``k`` the number of ``advance()`` calls since
+  seeding (Halton index ``p + 1``, as Halton points start at 1; Hammersley
+  point ``p mod m``), so a 1-lane wavefront takes point ``k`` at step ``k``.
+  ``next_1d`` / ``next_2d`` walk that point's coordinates: Halton bases 2, 3,
+  5, 7, ...; Hammersley ``(p/m, phi_2, phi_3, ...)``. They offer 64 (Halton)
+  and 65 (Hammersley) coordinates: Mitsuba's ``path`` uses 2 + 6 per bounce,
+  so ``max_depth`` up to 10 fits; a lane asking for more is an error.
+* ``pi_powers``: the one stream of fractional parts of ``pi^n``, cut into
+  blocks: the lane of point number ``p`` (as for Halton) reads the values
+  ``p*block .. p*block + block - 1`` (``n = p*block + 1, ...``) in order. The
+  stream is exact only up to :data:`si_mitsuba.generators.PI_POWERS_MAX`
+  values, so ``(seed + (s+k+1)*W) * block`` must stay below it: a small
+  image (e.g. 16 x 16 at 4 samples per pixel with ``block`` 64).
+
+Values are float32: the float64 value of the stream rounded to nearest,
+never rounded up to 1 from below (:func:`si_mitsuba.generators.to_float32`);
+``rand`` (``rand()/32767``) can give exactly 0 and 1, as in the paper.
+``pcg32`` gives Dr.Jit's ``next_float32`` (23 random bits). A draw masked off
+(``active`` false) leaves that lane's stream or coordinate where it was, as
+Mitsuba's ``independent`` does.
+
+**Limits and errors.** The state per lane is small: a few words for the
+in-register generators, a point index and a coordinate counter for the
+deterministic ones. ``mt19937`` (624 words of state), ``truerandom`` and
+``pi_powers`` read a block of values per lane, made on the host before the
+render: ``W * block * 4`` bytes. A lane that draws more than ``block`` values
+in one pass (or more coordinates than a point has) cannot be stopped inside
+the compiled loop; its values past the end are wrong, and the error, naming
+the sampler, the limit and the parameter to raise, comes at the sampler's
+next ``seed`` (``mi.render`` reseeds the sensor's sampler after every
+render, so ``mi.render`` itself raises) or at the next ``advance()``, or at
+once when the draw is eager. :meth:`GeneratorSampler.check` raises it on
+demand. Between passes of a multi-pass render, ``advance()`` refills the
+blocks where the streams stand. Bad parameters (a negative seed, a string
+where an integer belongs, an unknown parameter, ``sample_count < 1``,
+``block < 1``, a missing or too short ``truerandom`` file) are errors when the
+sampler is made or seeded.
+
+What it leaves out: scalar variants (the samplers are vectorised over the
+wavefront); the ``stratified``-style sample splitting of Mitsuba's
+low-discrepancy samplers (the study wants the raw sequences).
+
+.. tabs::
+
+    .. code-tab:: xml
+
+        <sensor type="perspective">
+            <sampler type="mother">
+                <integer name="seed" value="3"/>
+                <integer name="sample_count" value="4"/>
+            </sampler>
+        </sensor>
+
+    .. code-tab:: python
+
+        'sampler': {'type': 'mt19937', 'seed': 3, 'sample_count': 4, 'block': 512}
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from si_mitsuba import generators as G
+from si_mitsuba.generators.errors import check_int
+from si_mitsuba.generators.radical_inverse import MAX_DIM, MAX_INDEX
+
+_KEEP_WAVEFRONT = 2**32 - 1   # Mitsuba's "wavefront size not given": seed() keeps the last one
+_BLOCK = 256                  # mt19937, truerandom: default values per lane and pass (path uses
+                              # 2 + 6 per bounce; a fixed default keeps a file's layout image-independent)
+_PI_POWERS_BLOCK = 64         # pi_powers: default values per point
+_PI_CHUNK = 4096              # pi_powers values are fetched in whole chunks of this many
+
+
+class SamplerError(G.GeneratorError):
+    """A bad parameter or a limit of a generator sampler (a ValueError)."""
+
+
+# ---------------------------------------------------------------------- helpers
+def _host_int(value, what: str) -> int:
+    """A Python int from an int or a width-1 Dr.Jit integer array."""
+    if dr.is_array_v(value):
+        if dr.width(value) != 1:
+            raise SamplerError(f"{what} must be one value, got an array of width {dr.width(value)}")
+        value = value[0]
+    return check_int(value, what, 0)
+
+
+def _all_active(active) -> bool:
+    """True when the mask is a plain or literal ``True`` (no select needed)."""
+    if isinstance(active, bool):
+        return active
+    return (dr.is_array_v(active) and active.state == dr.VarState.Literal
+            and dr.width(active) == 1 and bool(active[0]))
+
+
+def _integer(props, key: str, default, lo: int, who: str):
+    """Integer parameter ``key`` of ``props`` (``default`` if absent), at least ``lo``."""
+    if not props.has_property(key):
+        return default
+    try:
+        return check_int(props.get(key), key, lo)
+    except G.GeneratorError as e:
+        raise SamplerError(f"{who} sampler: parameter {e}") from None
+
+
+class _Guard:
+    """The per-lane limit of a sampler (values of a block, coordinates of a
+    point) and what went past it.
+
+    A plain object, so Dr.Jit's loop traversal leaves it alone: ``over`` is a
+    one-word device buffer that draws inside a compiled loop write to (a side
+    effect, executed with the render's own kernel, so reading it later costs
+    no second evaluation of the loop).
+    """
+
+    def __init__(self, limit: int, over=None, bound=0):
+        self.limit = limit
+        self.over = dr.zeros(mi.UInt32, 1) if over is None else mi.UInt32(over)
+        dr.make_opaque(self.over)      # largest per-lane count past the limit (0: none)
+        self.bound = bound             # upper bound of every lane's count from eager draws;
+                                       # None once a draw was traced inside a loop
+
+    def copy(self) -> _Guard:
+        return _Guard(self.limit, self.over, self.bound)
+
+
+class _Family:
+    """Deferred limit checks shared by a sampler and its clones and forks.
+
+    A draw inside a compiled loop cannot raise. A sampler with a limit notes
+    itself here when it draws, and the next ``seed`` of any member checks them
+    all: ``mi.render`` reseeds the sensor's sampler after every render, while
+    the ``mi.ad`` integrators render with a clone of it.
+    """
+
+    def __init__(self):
+        self.pending = []        # samplers that drew under a limit since their last check
+
+    def note(self, sampler) -> None:
+        if not any(s is sampler for s in self.pending):
+            self.pending.append(sampler)
+
+    def check(self) -> None:
+        pending, self.pending = self.pending, []
+        for s in pending:
+            s._check_limits()
+
+
+# ======================================================================
+class GeneratorSampler(mi.Sampler):
+    """What every generator sampler shares: parameters, Mitsuba's seeding
+    protocol, masking, the limit guard, ``clone`` and ``fork``.
+
+    A subclass implements ``_start(first, W)`` (state for the lanes whose
+    streams or points are numbered ``first .. first+W-1``), ``_values(n)`` (the
+    next ``n`` values of every lane as mi.Float, advancing the state),
+    ``_state()`` / ``_set_state()`` (the Dr.Jit state, one PyTree: what a
+    masked draw keeps), and, where a lane can run out, ``_count()`` (per-lane
+    draws against ``self._guard``) and ``_over_text(count)``.
+    """
+
+    generator = "?"      # the generator's name (set on each registered class)
+
+    def __init__(self, props: mi.Properties):
+        super().__init__(props)              # seed and sample_count: uint32, checked by Mitsuba
+        self._props = mi.Properties(props)   # for clone() and fork()
+        self.base_seed = props.get("seed", 0)
+        if self.sample_count() < 1:
+            raise SamplerError(f"{self.generator} sampler: sample_count must be at least 1, "
+                               f"got {self.sample_count()}")
+        self._read_params(props)
+        self._family = _Family()
+        self._guard = None           # _Guard where a lane can run out, else None
+        self._in_seed = False        # seed() re-enters itself once through Mitsuba's base class
+        self._render_seed = None     # s of the last seed(s, W); None: not seeded
+        self._advances = 0           # k: advance() calls since seeding
+
+    def _read_params(self, props) -> None:
+        """The generator's own parameters (none by default)."""
+
+    # ------------------------------------------------------------ Mitsuba protocol
+    def seed(self, seed, wavefront_size: int = _KEEP_WAVEFRONT) -> None:
+        if self._in_seed:                    # the re-entry from super().seed(): base class only
+            super().seed(seed, wavefront_size)
+            return
+        self._family.check()                 # errors of earlier draws come first
+        self._in_seed = True
+        try:
+            super().seed(seed, wavefront_size)
+        finally:
+            self._in_seed = False
+        s, W = _host_int(seed, "seed (the render seed s)"), self.wavefront_size()
+        self._render_seed, self._advances = s, 0
+        self._start(self.base_seed + s * W, W)
+
+    def advance(self) -> None:
+        super().advance()
+        if self._render_seed is not None:
+            self._family.check()             # a new pass starts from a sound state
+            self._advances += 1
+            self._advanced()
+
+    def _advanced(self) -> None:
+        """Seeded streams continue across advance(): nothing by default."""
+
+    def schedule_state(self) -> None:
+        super().schedule_state()
+        if self._render_seed is not None:
+            dr.schedule(self._state())
+
+    def next_1d(self, active=True):
+        return self._draw(1, active)[0]
+
+    def next_2d(self, active=True):
+        u, v = self._draw(2, active)
+        return mi.Point2f(u, v)
+
+    def check(self) -> None:
+        """Raise now a limit error pending on this sampler, its clones or forks
+        (reading it back evaluates a pending render)."""
+        self._family.check()
+
+    # ------------------------------------------------------------ drawing
+    def _draw(self, n: int, active) -> list:
+        if self._render_seed is None:
+            raise SamplerError(f"{self.generator} sampler: not seeded; call seed(seed, wavefront_size) first")
+        guard = self._guard
+        if guard is not None:
+            count = self._count()            # per-lane draws before this one
+            self._before_draw(guard, count, n, active)
+        if _all_active(active):
+            values = self._values(n)
+        else:
+            before = dr.copy(self._state())
+            values = self._values(n)
+            self._set_state(dr.select(active, self._state(), before))
+        if guard is not None:
+            values = self._guarded(guard, count, n, active, values)
+        return values
+
+    def _before_draw(self, guard: _Guard, count, n: int, active) -> None:
+        """Eager draws raise before a lane goes past the limit; traced ones defer."""
+        self._family.note(self)
+        if dr.flag(dr.JitFlag.SymbolicScope):
+            guard.bound = None
+            return
+        if guard.bound is not None:
+            guard.bound += n
+            if guard.bound <= guard.limit:
+                return                       # no lane can be past it: no read-back
+        self._check_limits()
+        most = int(dr.max(dr.select(active, count + n, 0))[0])
+        if most > guard.limit:
+            raise SamplerError(self._over_text(most))
+
+    def _guarded(self, guard: _Guard, count, n: int, active, values) -> list:
+        """Past the limit a lane gets a hashed filler value, only so that the
+        integrator's loop stays finite (a repeated value could keep a path
+        alive for ever); the guard records it, and the error follows."""
+        ids = self._lane_ids()
+        out = [dr.select(count + i < guard.limit, v, mi.sample_tea_float32(ids, count + i))
+               for i, v in enumerate(values)]
+        past = mi.Bool(active) & (count + n > guard.limit)
+        dr.scatter_reduce(dr.ReduceOp.Max, guard.over, count + n, 0, past)
+        return out
+
+    def _check_limits(self) -> None:
+        if self._guard is not None:
+            most = int(self._guard.over[0])
+            if most > 0:
+                raise SamplerError(self._over_text(most) + " (the render's values past the limit were wrong)")
+
+    def _lane_ids(self):
+        return dr.arange(mi.UInt32, self.wavefront_size())
+
+    # ------------------------------------------------------------ copies
+    def _sibling(self) -> GeneratorSampler:
+        """An unseeded sampler of the same class and parameters, in the same family."""
+        other = type(self)(mi.Properties(self._props))
+        other.set_sample_count(self.sample_count())
+        other._family = self._family
+        return other
+
+    def fork(self) -> GeneratorSampler:
+        return self._sibling()
+
+    def clone(self) -> GeneratorSampler:
+        other = self._sibling()
+        if self._render_seed is not None:
+            other._in_seed = True            # the wavefront size, through the base class only
+            try:
+                mi.Sampler.seed(other, 0, self.wavefront_size())
+            finally:
+                other._in_seed = False
+            other._render_seed, other._advances = self._render_seed, self._advances
+            other._guard = None if self._guard is None else self._guard.copy()
+            other._copy_from(self)
+        return other
+
+    def _copy_from(self, other) -> None:
+        self._set_state(dr.copy(other._state()))
+
+    def to_string(self) -> str:
+        seeded = (f"s={self._render_seed}, W={self.wavefront_size()}"
+                  if self._render_seed is not None else "not seeded")
+        return (f"{type(self).__name__}[generator={self.generator!r}, seed={self.base_seed}, "
+                f"sample_count={self.sample_count()}, {seeded}]")
+
+
+# ======================================================================
+class StreamSampler(GeneratorSampler):
+    """Seeded generators: lane ``j`` draws the stream seeded ``seed + s*W + j``
+    (:func:`si_mitsuba.generators.lanes`)."""
+
+    def _lane_params(self) -> dict:
+        return {}
+
+    def _start(self, first: int, W: int) -> None:
+        try:
+            if first + W > 2**64:
+                raise G.GeneratorError(f"seed must be below 2**64, got {first + W - 1}")
+            seeds = np.arange(W, dtype=np.uint64) + np.uint64(first)
+            self._lanes = G.lanes(self.generator, seeds, **self._lane_params())
+        except G.GeneratorError as e:
+            raise SamplerError(
+                f"{self.generator} sampler: lane seeds seed + s*W + j = {first} .. {first + W - 1} "
+                f"(seed={self.base_seed}, s={self._render_seed}, W={W}): {e}") from e
+
+    def _values(self, n: int) -> list:
+        return [self._lanes.next_float32() for _ in range(n)]
+
+    def _state(self):
+        return self._lanes
+
+    def _set_state(self, state) -> None:
+        self._lanes = state
+
+
+class BufferedStreamSampler(StreamSampler):
+    """``mt19937`` and ``truerandom``: each lane reads a block of its stream,
+    made on the host (``block`` values per lane and pass)."""
+
+    def _read_params(self, props) -> None:
+        self.block = _integer(props, "block", _BLOCK, 1, self.generator)
+
+    def _lane_params(self) -> dict:
+        return {"block": self.block}
+
+    def _start(self, first: int, W: int) -> None:
+        super()._start(first, W)
+        self._fresh_block()
+
+    def _fresh_block(self) -> None:
+        self._drawn = dr.zeros(mi.UInt32, self._lanes.width)     # values drawn from this block
+        self._guard = _Guard(self._lanes.capacity)               # known on the host here
+
+    def _values(self, n: int) -> list:
+        self._drawn = self._drawn + n
+        return super()._values(n)
+
+    def _count(self):
+        return self._drawn
+
+    def _state(self):
+        return (self._lanes, self._drawn)
+
+    def _set_state(self, state) -> None:
+        self._lanes, self._drawn = state
+
+    def _over_text(self, most: int) -> str:
+        return (f"{self.generator} sampler: a lane drew {most} values in one pass, more than its block of "
+                f"{self._guard.limit} (W={self._lanes.width} lanes); raise the sampler's block parameter, e.g. "
+                f"<integer name=\"block\" value=\"{max(2 * self._guard.limit, most)}\"/> (memory: W x block x 4 "
+                f"bytes), or render fewer bounces or fewer samples per pass")
+
+    def _advanced(self) -> None:
+        # between passes: a fresh block, starting where each lane's stream stands
+        try:
+            self._lanes.refill()
+        except G.GeneratorError as e:
+            raise SamplerError(f"{self.generator} sampler, advance(): {e}") from e
+        self._fresh_block()
+
+
+class TrueRandomSampler(BufferedStreamSampler):
+    """``truerandom``: ``os.urandom``, or the bytes of the file ``path`` (lane
+    seeded ``q`` reads its values ``[q*block, (q+1)*block)``)."""
+
+    def _read_params(self, props) -> None:
+        super()._read_params(props)
+        self.path = None
+        if props.has_property("path"):
+            path = props.get("path")
+            if not isinstance(path, str):
+                raise SamplerError(f"truerandom sampler: parameter path must be a string (a file name), "
+                                   f"got {path!r}")
+            self.path = str(mi.Thread.thread().file_resolver().resolve(path))
+
+    def _lane_params(self) -> dict:
+        params = super()._lane_params()
+        if self.path is not None:
+            params.update(path=self.path, segment=self.block)
+        return params
+
+
+# ======================================================================
+class PointSampler(GeneratorSampler):
+    """Deterministic sequences: lane ``j`` is point ``p = seed + (s+k)*W + j``,
+    and ``next_1d`` / ``next_2d`` walk its coordinates."""
+
+    dimensions = 0               # coordinates a point offers
+    coordinate = "coordinate"
+
+    def _start(self, first: int, W: int) -> None:
+        self._first, self._width = first, W
+        self._place()
+
+    def _advanced(self) -> None:
+        self._place()
+
+    def _place(self) -> None:
+        """The lanes' point numbers after ``k`` advances; coordinates restart."""
+        first = self._first + self._advances * self._width
+        self._reserve(first + self._width - 1)
+        self._point = dr.opaque(mi.UInt32, first) + dr.arange(mi.UInt32, self._width)
+        self._dim = dr.opaque(mi.UInt32, 0)
+        self._guard = _Guard(self.dimensions)
+
+    def _reserve(self, last: int) -> None:
+        """Raise if point number ``last`` is past the sequence's uint32 indices."""
+        if last + 1 > MAX_INDEX:
+            raise SamplerError(
+                f"{self.generator} sampler: point number {last} = seed + (s + k)*W + j (seed={self.base_seed}, "
+                f"s={self._render_seed}, k={self._advances}, W={self._width}) is past the uint32 indices "
+                f"of the sequence; use a smaller seed or render seed")
+
+    def _values(self, n: int) -> list:
+        dim = self._dim
+        values = [self._coordinate(self._point, dim + i) for i in range(n)]
+        self._dim = dim + n
+        return values
+
+    def _coordinate(self, point, dim):
+        raise NotImplementedError
+
+    def _count(self):
+        return self._dim
+
+    def _lane_ids(self):
+        return self._point
+
+    def _state(self):
+        return self._dim
+
+    def _set_state(self, state) -> None:
+        self._dim = state
+
+    def _copy_from(self, other) -> None:
+        self._first, self._width = other._first, other._width
+        self._point = mi.UInt32(other._point)
+        self._dim = mi.UInt32(other._dim)
+
+    def _over_text(self, most: int) -> str:
+        return (f"{self.generator} sampler: a lane used {most} {self.coordinate}s of its point, but a point "
+                f"offers {self.dimensions}; Mitsuba's path uses 2 + 6 per bounce: set the integrator's "
+                f"max_depth to at most {max((self.dimensions - 2) // 6, 1)}")
+
+
+def _by_dimension(coordinate, dims: int):
+    """``dr.switch`` targets, target ``d`` computing coordinate ``d``: the
+    generators take the dimension as a Python int (it shapes the kernel),
+    while inside a loop a lane's dimension is known only per lane."""
+    return [lambda point, d=d: coordinate(point, d) for d in range(dims)]
+
+
+class HaltonSampler(PointSampler):
+    generator = "halton"
+    dimensions = MAX_DIM
+    _targets = _by_dimension(G.halton_value_f32, MAX_DIM)
+
+    def _coordinate(self, point, dim):
+        # Halton indices start at 1: point number p is index p + 1
+        return dr.switch(dr.minimum(dim, self.dimensions - 1), self._targets, point + 1)
+
+
+class HammersleySampler(PointSampler):
+    generator = "hammersley"
+    dimensions = MAX_DIM + 1            # p/m, then one radical inverse per prime
+
+    def _read_params(self, props) -> None:
+        self.m = _integer(props, "m", 10000, 1, "hammersley")
+        if self.m > MAX_INDEX:
+            raise SamplerError(f"hammersley sampler: parameter m must be at most {MAX_INDEX}, got {self.m}")
+        self._targets = _by_dimension(lambda point, d: G.hammersley_value_f32(point, d, self.m),
+                                      self.dimensions)
+
+    def _coordinate(self, point, dim):
+        return dr.switch(dr.minimum(dim, self.dimensions - 1), self._targets, point)
+
+
+class PiPowersSampler(PointSampler):
+    """``pi_powers``: point number ``p`` reads values ``p*block ..`` of the one stream."""
+
+    generator = "pi_powers"
+    coordinate = "value"
+
+    def _read_params(self, props) -> None:
+        self.dimensions = _integer(props, "block", _PI_POWERS_BLOCK, 1, "pi_powers")
+        self._table = _PiTable()
+
+    def _reserve(self, last: int) -> None:
+        need = (last + 1) * self.dimensions
+        if need > G.PI_POWERS_MAX:
+            raise SamplerError(
+                f"pi_powers sampler: points up to number {last} = seed + (s + k)*W + j (seed={self.base_seed}, "
+                f"s={self._render_seed}, k={self._advances}, W={self._width}) with block={self.dimensions} need "
+                f"{need} values of the stream, but it is exact only up to PI_POWERS_MAX = {G.PI_POWERS_MAX}; "
+                f"use a smaller image, fewer samples per pixel, a smaller block or a smaller seed")
+        self._table.extend(need)
+
+    def _coordinate(self, point, dim):
+        index = point * self.dimensions + dr.minimum(dim, self.dimensions - 1)
+        return dr.gather(mi.Float, self._table.values, index)
+
+    def _over_text(self, most: int) -> str:
+        return (f"pi_powers sampler: a lane drew {most} values, more than its block of {self.dimensions}; "
+                f"raise the sampler's block parameter (<integer name=\"block\" value=\"{most}\"/>; the stream "
+                f"then needs W x block values per render) or render fewer bounces")
+
+    def _sibling(self):
+        other = super()._sibling()
+        other._table = self._table           # one stream: share the values fetched so far
+        return other
+
+
+class _PiTable:
+    """The first values of the pi_powers stream as float32 on the device (a
+    plain object, so Dr.Jit's loop traversal leaves the table alone)."""
+
+    def __init__(self):
+        self.values = mi.Float()
+        self.length = 0
+
+    def extend(self, need: int) -> None:
+        if need > self.length:
+            # whole chunks, so the disk cache of the stream keeps few lengths (no
+            # geometric growth: each length is computed afresh, at a cost that
+            # grows faster than linearly)
+            length = min(G.PI_POWERS_MAX, -(-need // _PI_CHUNK) * _PI_CHUNK)
+            self.values = G.to_float32(dr.float64_array_t(mi.Float)(G.pi_powers(length)))
+            self.length = length
+
+
+# ======================================================================
+def _stream_class(name: str):
+    base = {"mt19937": BufferedStreamSampler, "truerandom": TrueRandomSampler}.get(name, StreamSampler)
+    title = {"rand": "Rand", "drand48": "Drand48", "mt19937": "MT19937", "mother": "Mother",
+             "truerandom": "TrueRandom", "pcg32": "PCG32"}.get(name, name.capitalize())
+    return type(f"{title}Sampler", (base,), {"generator": name, "__doc__": base.__doc__})
+
+
+#: The sampler class of each generator name
+SAMPLERS = {name: {"halton": HaltonSampler, "hammersley": HammersleySampler,
+                   "pi_powers": PiPowersSampler}.get(name) or _stream_class(name)
+            for name in G.names()}
+
+for _name, _cls in SAMPLERS.items():
+    mi.register_sampler(_name, lambda props, _cls=_cls: _cls(props))
