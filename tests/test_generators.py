@@ -182,9 +182,16 @@ def test_double_precision_pi_powers_are_wrong_and_ours_are_not():
 
 
 def test_pi_powers_precision_check_refuses_too_few_bits():
-    # 100 powers need ~165 integer bits: at 100 fractional bits the error interval holds integers
-    assert pp._compute(100, 100) is None
-    assert pp._compute(100, 400) is not None
+    # pi**1 .. pi**100 need ~165 + 53 bits: at 100 fractional bits the error interval holds integers
+    P = pp.pi_fixed(100)
+    assert pp._segment(1, 100, 100, P) is None
+    good = pp._segment(1, 100, 400, pp.pi_fixed(400))
+    # a segment started by binary powering at n = 41 continues the same sequence
+    later = pp._segment(41, 60, 400, pp.pi_fixed(400))
+    np.testing.assert_array_equal(later, good[40:])
+    lo, hi = pp._power_bounds(pp.pi_fixed(400), 37, 400)
+    exact = pp.compute_pi_powers(37)[-1]
+    assert lo <= hi and (lo & ((1 << 400) - 1)) / 2**400 == exact
 
 
 def test_pi_powers_cache_and_limit(tmp_path, monkeypatch):
