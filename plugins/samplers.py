@@ -114,6 +114,9 @@ low-discrepancy samplers (the study wants the raw sequences).
 
 from __future__ import annotations
 
+import copy
+import os
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -153,7 +156,7 @@ def _all_active(active) -> bool:
 
 def _integer(props, key: str, default, lo: int, who: str):
     """Integer parameter ``key`` of ``props`` (``default`` if absent), at least ``lo``."""
-    if not props.has_property(key):
+    if not key in props:
         return default
     try:
         return check_int(props.get(key), key, lo)
@@ -229,7 +232,7 @@ class GeneratorSampler(mi.Sampler):
         self._read_params(props)
         self._family = _Family()
         self._guard = None           # _Guard where a lane can run out, else None
-        self._in_seed = False        # seed() re-enters itself once through Mitsuba's base class
+        self._in_base = False        # inside _base(): an override re-entered from Mitsuba's base class
         self._render_seed = None     # s of the last seed(s, W); None: not seeded
         self._advances = 0           # k: advance() calls since seeding
 
@@ -237,22 +240,29 @@ class GeneratorSampler(mi.Sampler):
         """The generator's own parameters (none by default)."""
 
     # ------------------------------------------------------------ Mitsuba protocol
-    def seed(self, seed, wavefront_size: int = _KEEP_WAVEFRONT) -> None:
-        if self._in_seed:                    # the re-entry from super().seed(): base class only
-            super().seed(seed, wavefront_size)
-            return
-        self._family.check()                 # errors of earlier draws come first
-        self._in_seed = True
+    def _base(self, method: str, *args) -> None:
+        """Mitsuba's base-class ``method``. Called from the override, it
+        re-enters the override once (through the C++ trampoline): that inner
+        call must do the base class's part only."""
+        self._in_base = True
         try:
-            super().seed(seed, wavefront_size)
+            getattr(super(), method)(*args)
         finally:
-            self._in_seed = False
+            self._in_base = False
+
+    def seed(self, seed, wavefront_size: int = _KEEP_WAVEFRONT) -> None:
+        if self._in_base:
+            return super().seed(seed, wavefront_size)
+        self._family.check()                 # errors of earlier draws come first
+        self._base("seed", seed, wavefront_size)
         s, W = _host_int(seed, "seed (the render seed s)"), self.wavefront_size()
         self._render_seed, self._advances = s, 0
         self._start(self.base_seed + s * W, W)
 
     def advance(self) -> None:
-        super().advance()
+        if self._in_base:
+            return super().advance()
+        self._base("advance")
         if self._render_seed is not None:
             self._family.check()             # a new pass starts from a sound state
             self._advances += 1
@@ -262,7 +272,9 @@ class GeneratorSampler(mi.Sampler):
         """Seeded streams continue across advance(): nothing by default."""
 
     def schedule_state(self) -> None:
-        super().schedule_state()
+        if self._in_base:
+            return super().schedule_state()
+        self._base("schedule_state")
         if self._render_seed is not None:
             dr.schedule(self._state())
 
@@ -345,11 +357,7 @@ class GeneratorSampler(mi.Sampler):
     def clone(self) -> GeneratorSampler:
         other = self._sibling()
         if self._render_seed is not None:
-            other._in_seed = True            # the wavefront size, through the base class only
-            try:
-                mi.Sampler.seed(other, 0, self.wavefront_size())
-            finally:
-                other._in_seed = False
+            other._base("seed", 0, self.wavefront_size())      # the wavefront size only
             other._render_seed, other._advances = self._render_seed, self._advances
             other._guard = None if self._guard is None else self._guard.copy()
             other._copy_from(self)
@@ -431,6 +439,12 @@ class BufferedStreamSampler(StreamSampler):
                 f"<integer name=\"block\" value=\"{max(2 * self._guard.limit, most)}\"/> (memory: W x block x 4 "
                 f"bytes), or render fewer bounces or fewer samples per pass")
 
+    def _copy_from(self, other) -> None:
+        # the host side of the lanes (the bit source, the block) must not be
+        # shared: a refill of one would move the other's block
+        self._lanes = copy.deepcopy(other._lanes)
+        self._drawn = mi.UInt32(other._drawn)
+
     def _advanced(self) -> None:
         # between passes: a fresh block, starting where each lane's stream stands
         try:
@@ -447,18 +461,30 @@ class TrueRandomSampler(BufferedStreamSampler):
     def _read_params(self, props) -> None:
         super()._read_params(props)
         self.path = None
-        if props.has_property("path"):
+        if "path" in props:
             path = props.get("path")
             if not isinstance(path, str):
                 raise SamplerError(f"truerandom sampler: parameter path must be a string (a file name), "
                                    f"got {path!r}")
-            self.path = str(mi.Thread.thread().file_resolver().resolve(path))
+            self.path = str(mi.file_resolver().resolve(path))
+            if not os.path.isfile(self.path):
+                raise SamplerError(f"truerandom sampler: parameter path: no such file {path!r}")
 
     def _lane_params(self) -> dict:
         params = super()._lane_params()
         if self.path is not None:
             params.update(path=self.path, segment=self.block)
         return params
+
+    def _start(self, first: int, W: int) -> None:
+        super()._start(first, W)
+        if self._guard.limit < self.block:       # the lanes got what the file has: too little
+            held = os.path.getsize(self.path) // 4
+            raise SamplerError(
+                f"truerandom sampler: parameter path: {self.path!r} is too short: lanes seeded {first} .. "
+                f"{first + W - 1} (seed={self.base_seed} + s={self._render_seed} x W={W} + j) read its values "
+                f"[seed x block, (seed+1) x block) with block={self.block}, up to value {(first + W) * self.block}, "
+                f"but the file holds {held} values (4 bytes each); it is never read twice")
 
 
 # ======================================================================
