@@ -55,8 +55,9 @@ def is_deterministic(name: str) -> bool:
 def create(name: str, seed: int = 1, **params) -> Stream:
     """One host stream of generator ``name``.
 
-    ``seed``: an integer in ``[0, 2**32)`` (``pcg32``: ``[0, 2**64)``),
-    ignored by the deterministic sequences. ``params``: ``hammersley``
+    ``seed``: an integer in ``[0, 2**32)`` (``pcg32``: ``[0, 2**64)``, see
+    :func:`pcg32_seed`); the deterministic sequences ignore it (a bad one is
+    still an error). ``params``: ``hammersley``
     ``m=10000``; ``truerandom`` ``path=None`` (a file of bytes) and
     ``segment=None`` (values per seed in that file).
     """

@@ -44,7 +44,7 @@ import numpy as np
 from .bitsource import BitSource
 from .errors import GeneratorError, check_count
 
-MAX_LENGTH = 50_000      # values offered: about 4 min once on 2 shared cores (10^4: ~4 s), then cached
+MAX_LENGTH = 50_000      # measured once: 10^4 values 5.8 s, 5*10^4 281 s (2 cores, load ~6); then cached
 GUARD_BITS = 40
 SEGMENT = 1000           # values computed at one precision
 _FIRST_CHUNK = 10_000    # a stream computes at least this many values at once (cheap, cached)
