@@ -154,7 +154,7 @@ class PatchAtlas:
         entries = [e for e in entries if e.layers]
         rho, le = rho[kept], le[kept]
         self._assemble(entries, None)
-        self._validate(entries, rho, le)
+        self._validate(rho, le)
 
         self.rho = mi.Color3f(rho.T.astype(np.float32))
         self.emission_area = mi.Color3f(le.T.astype(np.float32))
@@ -414,6 +414,8 @@ class PatchAtlas:
             if emitter is not None and not mi.has_flag(
                     emitter.flags(), mi.EmitterFlags.Surface):
                 emitter = None
+            if rec.count == 0:       # a mesh of zero-area triangles only
+                continue
             for k, layer in enumerate(rec.layers):
                 start = rec.first + k * rec.count
                 patch = dr.arange(mi.UInt32, start, start + rec.count)
@@ -459,7 +461,7 @@ class PatchAtlas:
                 sl = slice(rec.first + k * rec.count,
                            rec.first + (k + 1) * rec.count)
                 # NaN counts as not black, so validation reports it.
-                live = ~((rho[sl] == 0).all() and (le[sl] == 0).all())
+                live = not ((rho[sl] == 0).all() and (le[sl] == 0).all())
                 if live:
                     layers.append(layer)
                     keep[sl] = True
@@ -468,7 +470,7 @@ class PatchAtlas:
             e.layers = layers
         return keep, dropped_area
 
-    def _validate(self, entries, rho, le):
+    def _validate(self, rho, le):
         for rec in self.shapes:
             sl = slice(rec.first, rec.first + rec.total)
             for what, values in (("reflectance", rho[sl]),
