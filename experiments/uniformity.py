@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 
 SEED = 1
 KS = (1, 2, 3, 4)

@@ -240,7 +240,6 @@ def test_truerandom_os_source():
 
 # ----------------------------------------------------------------------- pcg32
 def test_pcg32_matches_drjit_pcg32():
-    import drjit as dr
     from si_mitsuba.generators.pcg32 import tea
     from si_mitsuba.generators._jit import backend
     m = backend()

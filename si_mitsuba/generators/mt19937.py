@@ -22,6 +22,7 @@ N, M = 624, 397
 MATRIX_A = np.uint32(0x9908B0DF)
 UPPER = np.uint32(0x80000000)
 LOWER = np.uint32(0x7FFFFFFF)
+ONE = np.uint32(1)
 SEED_BITS = 32
 
 
@@ -38,7 +39,7 @@ def init_genrand(seeds: np.ndarray) -> np.ndarray:
 
 def _mix(upper_from: np.ndarray, lower_from: np.ndarray, far: np.ndarray) -> np.ndarray:
     y = (upper_from & UPPER) | (lower_from & LOWER)
-    return far ^ (y >> np.uint32(1)) ^ np.where((y & np.uint32(1)).astype(bool), MATRIX_A, np.uint32(0))
+    return far ^ (y >> ONE) ^ ((y & ONE) * MATRIX_A)        # MATRIX_A where y is odd
 
 
 def twist(mt: np.ndarray) -> None:
