@@ -358,14 +358,14 @@ class PatchAtlas:
         self._patch_shape = mi.UInt32(cat(p_shape, np.uint32))
         self._patch_elem = mi.UInt32(cat(p_elem, np.uint32))
         self._patch_code = mi.UInt32(cat(p_code, np.uint32))
-        self._shape_kind = mi.UInt32(kind)
-        self._front_base = mi.UInt32(front_base)
-        self._back_base = mi.UInt32(back_base)
-        self._tri_offset = mi.UInt32(tri_offset)
-        self._n_u = mi.UInt32(n_u)
-        self._n_v = mi.UInt32(n_v)
-        self._tri_n = mi.UInt32(cat(tri_n, np.uint32))
-        self._tri_first = mi.UInt32(cat(tri_first, np.uint32))
+        # Per-shape and per-triangle records are packed, so one gather of a
+        # vector fetches a record (the lookup runs once per line hit).
+        self._shape_kind_np = kind
+        self._shape_table = mi.UInt32(np.stack(
+            [kind, tri_offset, front_base, back_base], 1).ravel())
+        self._grid_table = mi.UInt32(np.stack([n_u, n_v], 1).ravel())
+        self._tri_table = mi.UInt32(np.stack(
+            [cat(tri_n, np.uint32), cat(tri_first, np.uint32)], 1).ravel())
         self._tri_normal = _vector(cat(tri_normal, np.float64, (0, 3)))
         tp = cat(tri_p, np.float64, (0, 3, 3))
         self._tri_p0 = _vector(tp[:, 0])
@@ -379,9 +379,8 @@ class PatchAtlas:
         self._has_analytic = bool(kinds - {g.KIND_MESH})
         self._needs_point = self._has_analytic
         dr.make_opaque(self.area, self._patch_shape, self._patch_elem,
-                       self._patch_code, self._shape_kind, self._front_base,
-                       self._back_base, self._tri_offset, self._n_u, self._n_v,
-                       self._tri_n, self._tri_first, self._tri_normal,
+                       self._patch_code, self._shape_table, self._grid_table,
+                       self._tri_table, self._tri_normal,
                        self._tri_p0, self._tri_e1, self._tri_e2,
                        *self._to_world, *self._to_local, *self._normal_m)
 
@@ -500,7 +499,8 @@ class PatchAtlas:
         """
         shape = dr.gather(mi.UInt32, self._patch_shape, patch, active)
         code = dr.gather(mi.UInt32, self._patch_code, patch, active)
-        kind = dr.gather(mi.UInt32, self._shape_kind, shape, active)
+        record = dr.gather(mi.Vector4u, self._shape_table, shape, active)
+        kind = record.x
         p = dr.zeros(mi.Point3f, dr.width(patch))
         n = dr.zeros(mi.Vector3f, dr.width(patch))
         prim_uv = dr.zeros(mi.Point2f, dr.width(patch))
@@ -508,7 +508,7 @@ class PatchAtlas:
         if self._has_mesh:
             m = active & (kind == g.KIND_MESH)
             tri = dr.gather(mi.UInt32, self._patch_elem, patch, m)
-            res = mi.Float(dr.gather(mi.UInt32, self._tri_n, tri, m))
+            res = mi.Float(dr.gather(mi.Vector2u, self._tri_table, tri, m).x)
             a, b, c = g.subtriangle_corners(code)
             bary = (a + (b - a) * s + (c - a) * t) / res
             p0 = dr.gather(mi.Point3f, self._tri_p0, tri, m)
@@ -517,12 +517,11 @@ class PatchAtlas:
             p[m] = p0 + e1 * bary.x + e2 * bary.y
             n[m] = dr.gather(mi.Vector3f, self._tri_normal, tri, m)
             prim_uv[m] = bary
-            offset = dr.gather(mi.UInt32, self._tri_offset, shape, m)
-            prim_index[m] = tri - offset
+            prim_index[m] = tri - record.y
         if self._has_analytic:
             m = active & (kind != g.KIND_MESH)
-            nu = dr.gather(mi.UInt32, self._n_u, shape, m)
-            nv = dr.gather(mi.UInt32, self._n_v, shape, m)
+            grid = dr.gather(mi.Vector2u, self._grid_table, shape, m)
+            nu, nv = grid.x, grid.y
             gu = (mi.Float(code & g.CELL_MAX) + s) / mi.Float(nu)
             gv = (mi.Float((code >> g.CELL_BITS) & g.CELL_MAX) + t) / \
                 mi.Float(nv)
@@ -567,8 +566,8 @@ class PatchAtlas:
                              "reflects or emits)")
         st = mi.Point2f(u)
         if self._has_mesh:
-            kind = dr.gather(mi.UInt32, self._shape_kind, dr.gather(
-                mi.UInt32, self._patch_shape, patch, active), active)
+            shape = dr.gather(mi.UInt32, self._patch_shape, patch, active)
+            kind = dr.gather(mi.Vector4u, self._shape_table, shape, active).x
             tri = mi.warp.square_to_uniform_triangle(u)
             st = dr.select(kind == g.KIND_MESH, tri, st)
         p, n, _, _ = self._locate(patch, st.x, st.y, active)
@@ -599,16 +598,16 @@ class PatchAtlas:
                                  "patches")
         active = mi.Bool(active) & pi.is_valid()
         shape = dr.select(active, pi.shape_index, 0)
-        kind = dr.gather(mi.UInt32, self._shape_kind, shape, active)
+        record = dr.gather(mi.Vector4u, self._shape_table, shape, active)
+        kind, tri_offset = record.x, record.y
         active &= kind != g.KIND_NONE
         local = mi.UInt32(0)
         front = mi.Bool(True)
         if self._has_mesh:
             m = active & (kind == g.KIND_MESH)
-            tri = dr.gather(mi.UInt32, self._tri_offset, shape, m) + \
-                pi.prim_index
-            res = dr.gather(mi.UInt32, self._tri_n, tri, m)
-            first = dr.gather(mi.UInt32, self._tri_first, tri, m)
+            tri = tri_offset + pi.prim_index
+            tri_record = dr.gather(mi.Vector2u, self._tri_table, tri, m)
+            res, first = tri_record.x, tri_record.y
             normal = dr.gather(mi.Vector3f, self._tri_normal, tri, m)
             k = g.subtriangle_index(pi.prim_uv.x, pi.prim_uv.y, res)
             local = dr.select(m, first + k, local)
@@ -625,8 +624,8 @@ class PatchAtlas:
             su = g.azimuth_fraction(qx, qy)
             sv = dr.select(sphere, 0.5 * (dr.clip(q.z, -1.0, 1.0) + 1.0),
                            dr.select(disk, qx * qx + qy * qy, q.z))
-            nu = dr.gather(mi.UInt32, self._n_u, shape, m)
-            nv = dr.gather(mi.UInt32, self._n_v, shape, m)
+            grid = dr.gather(mi.Vector2u, self._grid_table, shape, m)
+            nu, nv = grid.x, grid.y
             n_local = mi.Vector3f(dr.select(disk, 0.0, qx),
                                   dr.select(disk, 0.0, qy),
                                   dr.select(sphere, q.z,
@@ -634,9 +633,7 @@ class PatchAtlas:
             normal = self._linear(self._normal_m, shape, n_local, m)
             local = dr.select(m, g.grid_cell(su, sv, nu, nv), local)
             front = dr.select(m, dr.dot(normal, d) < 0, front)
-        base = dr.select(front,
-                         dr.gather(mi.UInt32, self._front_base, shape, active),
-                         dr.gather(mi.UInt32, self._back_base, shape, active))
+        base = dr.select(front, record.z, record.w)
         valid = active & (base != INVALID)
         return dr.select(valid, base + local, 0), valid
 

@@ -65,8 +65,7 @@ def first_shot_irradiance(scene: mi.Scene, atlas, m: int = 4):
         return None
     tri_st, grid_st = stratified_parameters(m)
     per_patch = m * m
-    is_mesh = np.asarray(dr.gather(mi.UInt32, atlas._shape_kind,
-                                   atlas._patch_shape)) == g.KIND_MESH
+    is_mesh = atlas._shape_kind_np[atlas.patch_shape()] == g.KIND_MESH
     total = np.zeros((atlas.count, 3))
     step = max(1, _CHUNK_POINTS // per_patch)
     for start in range(0, atlas.count, step):
