@@ -69,6 +69,9 @@ _SHAPE_KINDS = {
 # Relative tolerance for the similarity checks of analytic transforms.
 _SIMILARITY_TOLERANCE = 1e-4
 
+# Rows of the per-shape affine maps in PatchAtlas._frames.
+_TO_WORLD, _NORMAL, _TO_LOCAL, _FRAME_ROWS = 0, 3, 6, 9
+
 # A layer's share of the area that may turn out black before the resolution
 # is recomputed for the layers that remain.
 _REBUDGET_FRACTION = 0.05
@@ -289,7 +292,8 @@ class PatchAtlas:
         n_v = np.ones(n_shapes, np.uint32)
         to_world = np.zeros((n_shapes, 3, 4))
         to_local = np.zeros((n_shapes, 3, 4))
-        normal_m = np.zeros((n_shapes, 3, 3))
+        normal_m = np.zeros((n_shapes, 3, 4))
+        flipped = np.zeros(n_shapes, np.uint32)
         tri_n, tri_first, tri_normal, tri_p = [], [], [], []
         p_shape, p_elem, p_code, p_area = [], [], [], []
         records = []
@@ -320,7 +324,8 @@ class PatchAtlas:
             else:
                 nu, nv = e.grid
                 n_u[i], n_v[i] = nu, nv
-                to_world[i], normal_m[i], to_local[i] = e.local_frame
+                to_world[i], normal_m[i, :, :3], to_local[i] = e.local_frame
+                flipped[i] = e.shape.has_flipped_normals()
                 count = nu * nv
                 cells = np.arange(count, dtype=np.int64)
                 elem = np.zeros(count, np.int64)
@@ -363,7 +368,8 @@ class PatchAtlas:
         self._shape_kind_np = kind
         self._shape_table = mi.UInt32(np.stack(
             [kind, tri_offset, front_base, back_base], 1).ravel())
-        self._grid_table = mi.UInt32(np.stack([n_u, n_v], 1).ravel())
+        self._grid_table = mi.UInt32(np.stack(
+            [n_u, n_v, flipped, np.zeros_like(n_u)], 1).ravel())
         self._tri_table = mi.UInt32(np.stack(
             [cat(tri_n, np.uint32), cat(tri_first, np.uint32)], 1).ravel())
         self._tri_normal = _vector(cat(tri_normal, np.float64, (0, 3)))
@@ -371,9 +377,10 @@ class PatchAtlas:
         self._tri_p0 = _vector(tp[:, 0])
         self._tri_e1 = _vector(tp[:, 1])
         self._tri_e2 = _vector(tp[:, 2])
-        self._to_world = [_vector(to_world[:, :, c]) for c in range(4)]
-        self._to_local = [_vector(to_local[:, :, c]) for c in range(4)]
-        self._normal_m = [_vector(normal_m[:, :, c]) for c in range(3)]
+        # Rows of the analytic shapes' affine maps, _FRAME_ROWS per shape:
+        # to_world (3 rows), normal matrix (3, w = 0), to_local (3).
+        self._frames = mi.Float(np.concatenate(
+            [to_world, normal_m, to_local], axis=1).astype(np.float32).ravel())
         kinds = set(int(e.kind) for e in entries)
         self._has_mesh = g.KIND_MESH in kinds
         self._has_analytic = bool(kinds - {g.KIND_MESH})
@@ -382,7 +389,7 @@ class PatchAtlas:
                        self._patch_code, self._shape_table, self._grid_table,
                        self._tri_table, self._tri_normal,
                        self._tri_p0, self._tri_e1, self._tri_e2,
-                       *self._to_world, *self._to_local, *self._normal_m)
+                       self._frames)
 
     def _grid(self, e: _Entry, target_area):
         if e.kind == g.KIND_MESH:
@@ -520,7 +527,7 @@ class PatchAtlas:
             prim_index[m] = tri - record.y
         if self._has_analytic:
             m = active & (kind != g.KIND_MESH)
-            grid = dr.gather(mi.Vector2u, self._grid_table, shape, m)
+            grid = dr.gather(mi.Vector4u, self._grid_table, shape, m)
             nu, nv = grid.x, grid.y
             gu = (mi.Float(code & g.CELL_MAX) + s) / mi.Float(nu)
             gv = (mi.Float((code >> g.CELL_BITS) & g.CELL_MAX) + t) / \
@@ -537,24 +544,24 @@ class PatchAtlas:
             n_local = mi.Vector3f(
                 dr.select(disk, 0.0, local.x), dr.select(disk, 0.0, local.y),
                 dr.select(sphere, z, dr.select(disk, 1.0, 0.0)))
-            p[m] = self._affine(self._to_world, shape, local, m)
-            n[m] = dr.normalize(self._linear(self._normal_m, shape, n_local,
-                                             m))
+            p[m] = mi.Point3f(self._affine(shape, _TO_WORLD, local, m))
+            n[m] = dr.normalize(self._affine(shape, _NORMAL, n_local, m))
             prim_uv[m] = mi.Point2f(local.x, local.y)
         back = (code & g.BACK_BIT) != 0
         n = dr.select(back, -n, n)
         return p, mi.Normal3f(n), prim_uv, prim_index
 
-    @staticmethod
-    def _linear(columns, shape, v, active):
-        c0 = dr.gather(mi.Vector3f, columns[0], shape, active)
-        c1 = dr.gather(mi.Vector3f, columns[1], shape, active)
-        c2 = dr.gather(mi.Vector3f, columns[2], shape, active)
-        return c0 * v.x + c1 * v.y + c2 * v.z
+    def _rows(self, shape, which, active):
+        """The three rows (mi.Vector4f) of one of a shape's affine maps."""
+        base = shape * _FRAME_ROWS + which
+        return [dr.gather(mi.Vector4f, self._frames, base + r, active)
+                for r in range(3)]
 
-    def _affine(self, columns, shape, p, active):
-        t = dr.gather(mi.Vector3f, columns[3], shape, active)
-        return mi.Point3f(self._linear(columns, shape, p, active) + t)
+    def _affine(self, shape, which, p, active, rows=None, w=1.0):
+        """Map p by one of the shape's maps (w = 0: its linear part)."""
+        rows = rows or self._rows(shape, which, active)
+        return mi.Vector3f(*[dr.fma(r.x, p.x, dr.fma(r.y, p.y, dr.fma(
+            r.z, p.z, r.w * w))) for r in rows])
 
     def sample(self, patch: mi.UInt32, u: mi.Point2f, active=True):
         """A uniform point on each patch and the normal of its side.
@@ -619,20 +626,24 @@ class PatchAtlas:
             sphere = kind == g.KIND_SPHERE
             # Local coordinates from the hit point: spheres and cylinders
             # leave pi.prim_uv empty, disks do on some backends.
-            q = self._affine(self._to_local, shape, o + d * pi.t, m)
+            rows = self._rows(shape, _TO_LOCAL, m)
+            q = self._affine(shape, _TO_LOCAL, o + d * pi.t, m, rows)
             qx, qy = q.x, q.y
             su = g.azimuth_fraction(qx, qy)
             sv = dr.select(sphere, 0.5 * (dr.clip(q.z, -1.0, 1.0) + 1.0),
                            dr.select(disk, qx * qx + qy * qy, q.z))
-            grid = dr.gather(mi.Vector2u, self._grid_table, shape, m)
-            nu, nv = grid.x, grid.y
+            grid = dr.gather(mi.Vector4u, self._grid_table, shape, m)
             n_local = mi.Vector3f(dr.select(disk, 0.0, qx),
                                   dr.select(disk, 0.0, qy),
                                   dr.select(sphere, q.z,
                                             dr.select(disk, 1.0, 0.0)))
-            normal = self._linear(self._normal_m, shape, n_local, m)
-            local = dr.select(m, g.grid_cell(su, sv, nu, nv), local)
-            front = dr.select(m, dr.dot(normal, d) < 0, front)
+            # dot(n_world, d) has the sign of dot(n_local, to_local d)
+            # (the normal matrix is to_local transposed), times the flip.
+            d_local = self._affine(shape, _TO_LOCAL, d, m, rows, w=0.0)
+            facing = dr.dot(n_local, d_local)
+            facing = dr.select(grid.z != 0, -facing, facing)
+            local = dr.select(m, g.grid_cell(su, sv, grid.x, grid.y), local)
+            front = dr.select(m, facing < 0, front)
         base = dr.select(front, record.z, record.w)
         valid = active & (base != INVALID)
         return dr.select(valid, base + local, 0), valid
