@@ -234,6 +234,10 @@ def run(out: Path, full: bool) -> list:
                     f"z = {c['z']:+.2f}" for a in A_VALUES if (c := summary[str(a)]["rand_check"]))
         + "."
         + ("\n\n" + " ".join(notes) + "." if notes else "")
+        + "\n\nEvery generator's values lie on a grid (rand: j/32767; pcg32: 2^-23, Mitsuba's next_float32; "
+          "mt19937, mother, truerandom: 2^-32; drand48: 2^-48), so the model realises the contraction "
+          "P(r < a) rather than a. Only rand's grid is coarse enough to matter at these a; near a = 1 the "
+          "grids decide: at a = 1 - 1e-7 pcg32's values (at most 1 - 2^-23) never restart the iteration."
         + "\n\ntruerandom reads os.urandom (not reproducible between runs, not a physical source)."
           " Wall time is the lane batch's time divided by the trials (deterministic sequences run one lane),"
           " measured on 2 shared cores and including the first kernel compilation."

@@ -221,3 +221,22 @@ def test_pi_powers_past_its_length():
     assert limit is not None
     with pytest.raises(ValueError, match="pi_powers"):
         scalar.run("pi_powers", 0.9, limit + 1)
+
+
+def test_study_writes_and_resumes(tmp_path, monkeypatch):
+    # the Figs. 1-3 study at a tiny scale: one file per (a, generator), reused when re-run
+    from experiments import scalar_model as study
+
+    monkeypatch.setattr(study, "A_VALUES", (0.9,))
+    monkeypatch.setattr(study, "SCALES", {False: dict(iterations=2000, trials=8, per_decade=4)})
+    sections = study.run(tmp_path, full=False)
+    files = sorted((tmp_path / "data" / "a0.9").glob("*.json"))
+    assert [f.stem for f in files] == sorted(G.names())
+    stamps = {f: f.stat().st_mtime_ns for f in files}
+    rows = {r[1]: r for r in sections[0].tables[0].rows}
+    # hammersley's first coordinate i/m < 0.9 for all 2000 steps: no restart, estimate (M+3)/2
+    assert rows["hammersley"][4] == pytest.approx((2000 + 3) / 2 / 10.0)
+    assert rows["hammersley"][-1] == "bias"
+    assert (tmp_path / "scalar_error_a0.9.png").stat().st_size > 10_000
+    study.run(tmp_path, full=False)
+    assert {f: f.stat().st_mtime_ns for f in files} == stamps
