@@ -235,7 +235,8 @@ def aim(scene, atlas, patch, u, side, dist=1e-3):
     pi = scene.ray_intersect_preliminary(ray)
     got, valid = atlas.lookup(pi, ray, True)
     si = scene.ray_intersect(ray)
-    return np.asarray(got), np.asarray(valid), p, n, si
+    sides = [np.asarray(x) for x in atlas.lookup_sides(pi, ray, True)]
+    return np.asarray(got), np.asarray(valid), p, n, si, sides
 
 
 @pytest.mark.parametrize("optimize", [False, True])
@@ -258,7 +259,7 @@ def test_lookup_finds_the_patch_of_rays_aimed_at_it_on_every_shape(
             patch = np.arange(rec.first + k * rec.count,
                               rec.first + (k + 1) * rec.count)
             u = rng.uniform(0.05, 0.95, (patch.size, 2))
-            got, valid, p, n, si = aim(scene, atlas, patch, u, +1)
+            got, valid, p, n, si, sides = aim(scene, atlas, patch, u, +1)
             assert valid.all(), (rec.name, layer)
             assert np.array_equal(got, patch), (rec.name, layer)
             # The sample lies on the surface (Mitsuba's hit) and its normal
@@ -269,7 +270,12 @@ def test_lookup_finds_the_patch_of_rays_aimed_at_it_on_every_shape(
             cos = np.asarray(dr.dot(si.n, n)) * sign
             assert np.all(cos > 0.999), (rec.name, layer)
             # From the other side: the other layer, or nothing if one-sided.
-            got2, valid2, _, _, _ = aim(scene, atlas, patch, u, -1)
+            got2, valid2, _, _, _, _ = aim(scene, atlas, patch, u, -1)
+            # lookup_sides gives both at once.
+            assert np.array_equal(sides[0], got)
+            assert np.array_equal(sides[1], valid)
+            assert np.array_equal(sides[3], valid2)
+            assert np.array_equal(sides[2][valid2], got2[valid2])
             if len(rec.layers) == 2:
                 assert valid2.all()
                 other = patch + (rec.count if k == 0 else -rec.count)

@@ -589,11 +589,25 @@ class PatchAtlas:
 
         ``ray`` is the ``mi.Ray3f`` that gave ``pi`` (or only its direction,
         a ``mi.Vector3f``, when all shapes with patches are meshes: the
-        analytic shapes' patches need the hit point). The layer is the side the ray arrives on:
-        front where ``dot(n, d) < 0`` with Mitsuba's geometric normal.
-        ``valid`` is False where the surface has no patch on that side.
-        Usable inside a symbolic ``dr.while_loop``.
+        analytic shapes' patches need the hit point). The layer is the side
+        the ray arrives on: front where ``dot(n, d) < 0`` with Mitsuba's
+        geometric normal. ``valid`` is False where the surface has no patch
+        on that side. Usable inside a symbolic ``dr.while_loop``.
         """
+        record, local, front, active = self._hit(pi, ray, active)
+        return _on_side(record, local, front, active)
+
+    def lookup_sides(self, pi: mi.PreliminaryIntersection3f, ray,
+                     active=True):
+        """Both sides of a hit in one lookup: ``(patch, valid)`` of the side
+        the ray arrives on (as :meth:`lookup`), then of the opposite side
+        (the patch that faces the segment beyond the hit)."""
+        record, local, front, active = self._hit(pi, ray, active)
+        return (*_on_side(record, local, front, active),
+                *_on_side(record, local, ~front, active))
+
+    def _hit(self, pi, ray, active):
+        """Shape record, patch within the layer, side and mask of hits."""
         if isinstance(ray, mi.Ray3f):
             d, o = ray.d, ray.o
         else:
@@ -644,9 +658,7 @@ class PatchAtlas:
             facing = dr.select(grid.z != 0, -facing, facing)
             local = dr.select(m, g.grid_cell(su, sv, grid.x, grid.y), local)
             front = dr.select(m, facing < 0, front)
-        base = dr.select(front, record.z, record.w)
-        valid = active & (base != INVALID)
-        return dr.select(valid, base + local, 0), valid
+        return record, local, front, active
 
     # ------------------------------------------------------------------
     # Export
@@ -666,6 +678,13 @@ class PatchAtlas:
     def __repr__(self):
         return (f"PatchAtlas[count={self.count}, shapes={len(self.shapes)}, "
                 f"skipped_zero_area={self.skipped_zero_area}]")
+
+
+def _on_side(record, local, front, active):
+    """(patch, valid) of a hit's layer on the given side."""
+    base = dr.select(front, record.z, record.w)
+    valid = active & (base != INVALID)
+    return dr.select(valid, base + local, 0), valid
 
 
 def _vector(a: np.ndarray) -> mi.Float:
