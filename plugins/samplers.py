@@ -33,7 +33,8 @@ the study compares.
 
  * - path
    - |string|
-   - ``truerandom`` only: a file of true random bytes; without it the bytes
+   - ``truerandom`` only: a file of true random bytes (found like Mitsuba's
+     other file names); without it the bytes
      come from ``os.urandom`` and a render is not reproducible. Lane
      seeded ``q`` reads the file's values ``[q*block, (q+1)*block)`` (4
      bytes each), so the file must hold ``(seed + (s+1)*W) * block * 4``
@@ -52,7 +53,11 @@ samples per pixel in one pass); every lane of the wavefront is one sample.
   generator's consecutive tuples). ``advance()`` leaves the streams where they
   are: they continue. A seed past the generator's range (``2^32``;
   ``pcg32``: ``2^64``) is an error. With ``seed = 0`` and ``s = 0``,
-  ``pcg32`` is exactly Mitsuba's ``independent`` seeded 0.
+  ``pcg32`` is exactly Mitsuba's ``independent`` seeded 0 (bitwise the same
+  images, multi-pass renders included). For the LCGs (``rand``,
+  ``drand48``) neighbouring seeds are offsets on one cycle, so neighbouring
+  lanes (the samples of one pixel, and neighbouring pixels) are correlated:
+  faithful to how a C program seeds them, not a bug.
 * ``halton`` and ``hammersley``: lane ``j`` is the point of number
   ``p = seed + (s + k)*W + j``, ``k`` the number of ``advance()`` calls since
   seeding (Halton index ``p + 1``, as Halton points start at 1; Hammersley
@@ -65,8 +70,10 @@ samples per pixel in one pass); every lane of the wavefront is one sample.
   blocks: the lane of point number ``p`` (as for Halton) reads the values
   ``p*block .. p*block + block - 1`` (``n = p*block + 1, ...``) in order. The
   stream is exact only up to :data:`si_mitsuba.generators.PI_POWERS_MAX`
-  values, so ``(seed + (s+k+1)*W) * block`` must stay below it: a small
-  image (e.g. 16 x 16 at 4 samples per pixel with ``block`` 64).
+  values (50000 now), so ``(seed + (s+k+1)*W) * block`` must stay below it:
+  a small image (8 x 8 pixels at 4 samples per pixel with ``block`` 64 need
+  16384 values). The values are computed exactly on first use (seconds for
+  10^4, minutes beyond 3 x 10^4) and cached on disk by the generators.
 
 Values are float32: the float64 value of the stream rounded to nearest,
 never rounded up to 1 from below (:func:`si_mitsuba.generators.to_float32`);
@@ -81,16 +88,25 @@ deterministic ones. ``mt19937`` (624 words of state), ``truerandom`` and
 ``pi_powers`` read a block of values per lane, made on the host before the
 render: ``W * block * 4`` bytes. A lane that draws more than ``block`` values
 in one pass (or more coordinates than a point has) cannot be stopped inside
-the compiled loop; its values past the end are wrong, and the error, naming
-the sampler, the limit and the parameter to raise, comes at the sampler's
-next ``seed`` (``mi.render`` reseeds the sensor's sampler after every
-render, so ``mi.render`` itself raises) or at the next ``advance()``, or at
-once when the draw is eager. :meth:`GeneratorSampler.check` raises it on
-demand. Between passes of a multi-pass render, ``advance()`` refills the
-blocks where the streams stand. Bad parameters (a negative seed, a string
+the compiled loop: past it the lane gets filler values (Mitsuba's
+``sample_tea_float32`` of its lane and draw count), only so that the loop
+stays finite, as a repeated value could keep a path alive for ever. The
+error, a :class:`SamplerError` naming the sampler, the limit and the
+parameter to raise, comes at the sampler's next ``seed`` or ``advance()``
+(``mi.render`` reseeds the sensor's sampler after every render, so
+``mi.render`` itself fails: a RuntimeError of Dr.Jit's custom-operation
+wrapper whose cause is the SamplerError), or at once when the draw is eager.
+:meth:`GeneratorSampler.check` raises it on demand. The guard costs one
+masked atomic per draw, no second evaluation of the render. Between passes of
+a multi-pass render (``samples_per_pass``), ``advance()`` refills the blocks
+where the streams stand. Bad parameters (a negative seed, a string
 where an integer belongs, an unknown parameter, ``sample_count < 1``,
 ``block < 1``, a missing or too short ``truerandom`` file) are errors when the
 sampler is made or seeded.
+
+``clone()`` copies the sampler with its state (the copy continues the same
+streams, independently of the original: the ``mi.ad`` integrators render
+with a clone); ``fork()`` makes an unseeded sampler of the same parameters.
 
 What it leaves out: scalar variants (the samplers are vectorised over the
 wavefront); the ``stratified``-style sample splitting of Mitsuba's
@@ -156,7 +172,7 @@ def _all_active(active) -> bool:
 
 def _integer(props, key: str, default, lo: int, who: str):
     """Integer parameter ``key`` of ``props`` (``default`` if absent), at least ``lo``."""
-    if not key in props:
+    if key not in props:
         return default
     try:
         return check_int(props.get(key), key, lo)
@@ -213,8 +229,9 @@ class GeneratorSampler(mi.Sampler):
     protocol, masking, the limit guard, ``clone`` and ``fork``.
 
     A subclass implements ``_start(first, W)`` (state for the lanes whose
-    streams or points are numbered ``first .. first+W-1``), ``_values(n)`` (the
-    next ``n`` values of every lane as mi.Float, advancing the state),
+    streams or points are numbered ``first .. first+W-1``), ``_values(n,
+    uniform)`` (the next ``n`` values of every lane as mi.Float, advancing the
+    state; ``uniform``: no mask, every lane draws),
     ``_state()`` / ``_set_state()`` (the Dr.Jit state, one PyTree: what a
     masked draw keeps), and, where a lane can run out, ``_count()`` (per-lane
     draws against ``self._guard``) and ``_over_text(count)``.
@@ -298,14 +315,19 @@ class GeneratorSampler(mi.Sampler):
         if guard is not None:
             count = self._count()            # per-lane draws before this one
             self._before_draw(guard, count, n, active)
-        if _all_active(active):
-            values = self._values(n)
+        uniform = _all_active(active)
+        if uniform:
+            values = self._values(n, uniform)
         else:
             before = dr.copy(self._state())
-            values = self._values(n)
+            values = self._values(n, uniform)
             self._set_state(dr.select(active, self._state(), before))
         if guard is not None:
             values = self._guarded(guard, count, n, active, values)
+        if not dr.flag(dr.JitFlag.SymbolicScope):
+            # evaluate the new state with the next kernel, so that repeated eager
+            # draws reuse one compiled kernel instead of growing the lazy graph
+            dr.schedule(self._state())
         return values
 
     def _before_draw(self, guard: _Guard, count, n: int, active) -> None:
@@ -392,7 +414,7 @@ class StreamSampler(GeneratorSampler):
                 f"{self.generator} sampler: lane seeds seed + s*W + j = {first} .. {first + W - 1} "
                 f"(seed={self.base_seed}, s={self._render_seed}, W={W}): {e}") from e
 
-    def _values(self, n: int) -> list:
+    def _values(self, n: int, uniform: bool) -> list:
         return [self._lanes.next_float32() for _ in range(n)]
 
     def _state(self):
@@ -420,9 +442,9 @@ class BufferedStreamSampler(StreamSampler):
         self._drawn = dr.zeros(mi.UInt32, self._lanes.width)     # values drawn from this block
         self._guard = _Guard(self._lanes.capacity)               # known on the host here
 
-    def _values(self, n: int) -> list:
+    def _values(self, n: int, uniform: bool) -> list:
         self._drawn = self._drawn + n
-        return super()._values(n)
+        return super()._values(n, uniform)
 
     def _count(self):
         return self._drawn
@@ -508,6 +530,7 @@ class PointSampler(GeneratorSampler):
         self._reserve(first + self._width - 1)
         self._point = dr.opaque(mi.UInt32, first) + dr.arange(mi.UInt32, self._width)
         self._dim = dr.opaque(mi.UInt32, 0)
+        self._host_dim = 0                   # the lanes' common coordinate while known on the host
         self._guard = _Guard(self.dimensions)
 
     def _reserve(self, last: int) -> None:
@@ -518,13 +541,24 @@ class PointSampler(GeneratorSampler):
                 f"s={self._render_seed}, k={self._advances}, W={self._width}) is past the uint32 indices "
                 f"of the sequence; use a smaller seed or render seed")
 
-    def _values(self, n: int) -> list:
+    def _values(self, n: int, uniform: bool) -> list:
         dim = self._dim
-        values = [self._coordinate(self._point, dim + i) for i in range(n)]
+        if dr.flag(dr.JitFlag.SymbolicScope) or not uniform:
+            self._host_dim = None            # from here on the lanes' coordinates may differ
+        if self._host_dim is None:
+            values = [self._coordinate(self._point, dim + i) for i in range(n)]
+        else:                                # every lane at the same coordinate, known here
+            values = [self._coordinate_at(self._point, self._host_dim + i) for i in range(n)]
+            self._host_dim += n
         self._dim = dim + n
         return values
 
     def _coordinate(self, point, dim):
+        """Coordinate ``dim`` (a per-lane UInt32) of the lanes' points."""
+        return dr.switch(dr.minimum(dim, self.dimensions - 1), self._targets, point)
+
+    def _coordinate_at(self, point, dim: int):
+        """Coordinate ``dim`` (a Python int, below ``dimensions``) of the lanes' points."""
         raise NotImplementedError
 
     def _count(self):
@@ -543,6 +577,7 @@ class PointSampler(GeneratorSampler):
         self._first, self._width = other._first, other._width
         self._point = mi.UInt32(other._point)
         self._dim = mi.UInt32(other._dim)
+        self._host_dim = other._host_dim
 
     def _over_text(self, most: int) -> str:
         return (f"{self.generator} sampler: a lane used {most} {self.coordinate}s of its point, but a point "
@@ -557,14 +592,17 @@ def _by_dimension(coordinate, dims: int):
     return [lambda point, d=d: coordinate(point, d) for d in range(dims)]
 
 
+def _halton(point, dim: int):
+    return G.halton_value_f32(point + 1, dim)      # Halton indices start at 1: point p is index p + 1
+
+
 class HaltonSampler(PointSampler):
     generator = "halton"
     dimensions = MAX_DIM
-    _targets = _by_dimension(G.halton_value_f32, MAX_DIM)
+    _targets = _by_dimension(_halton, MAX_DIM)
 
-    def _coordinate(self, point, dim):
-        # Halton indices start at 1: point number p is index p + 1
-        return dr.switch(dr.minimum(dim, self.dimensions - 1), self._targets, point + 1)
+    def _coordinate_at(self, point, dim: int):
+        return _halton(point, dim)
 
 
 class HammersleySampler(PointSampler):
@@ -575,11 +613,10 @@ class HammersleySampler(PointSampler):
         self.m = _integer(props, "m", 10000, 1, "hammersley")
         if self.m > MAX_INDEX:
             raise SamplerError(f"hammersley sampler: parameter m must be at most {MAX_INDEX}, got {self.m}")
-        self._targets = _by_dimension(lambda point, d: G.hammersley_value_f32(point, d, self.m),
-                                      self.dimensions)
+        self._targets = _by_dimension(self._coordinate_at, self.dimensions)
 
-    def _coordinate(self, point, dim):
-        return dr.switch(dr.minimum(dim, self.dimensions - 1), self._targets, point)
+    def _coordinate_at(self, point, dim: int):
+        return G.hammersley_value_f32(point, dim, self.m)
 
 
 class PiPowersSampler(PointSampler):
@@ -605,6 +642,9 @@ class PiPowersSampler(PointSampler):
     def _coordinate(self, point, dim):
         index = point * self.dimensions + dr.minimum(dim, self.dimensions - 1)
         return dr.gather(mi.Float, self._table.values, index)
+
+    def _coordinate_at(self, point, dim: int):
+        return self._coordinate(point, dr.opaque(mi.UInt32, dim))
 
     def _over_text(self, most: int) -> str:
         return (f"pi_powers sampler: a lane drew {most} values, more than its block of {self.dimensions}; "
