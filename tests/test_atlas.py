@@ -526,6 +526,32 @@ def test_textured_reflectance_and_emission_are_evaluated_per_patch():
                                                                     abs=0.03)
 
 
+def test_vertex_colour_reflectance_is_exact_on_average(tmp_path):
+    # A linear function (vertex colours) has the exact triangle average at
+    # the centroid, so the area mean of the patches' rho is the mean over
+    # triangles of their vertices' mean colour.
+    colours = np.array([[0.9, 0, 0], [0, 0.9, 0], [0, 0, 0.9], [0.5, 0.5, 0.5]])
+    xyz = np.array([[0, 0, 0], [1, 0, 0], [1, 2, 0], [0, 1, 0]])
+    (tmp_path / "vc.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\n"
+        "property float y\nproperty float z\nproperty float r\n"
+        "property float g\nproperty float b\nelement face 2\n"
+        "property list uchar int vertex_indices\nend_header\n" +
+        "".join(" ".join(map(str, [*v, *c])) + "\n"
+                for v, c in zip(xyz, colours)) + "3 0 1 2\n3 0 2 3\n")
+    scene = load(m={"type": "ply", "filename": str(tmp_path / "vc.ply"),
+                    "bsdf": {"type": "diffuse", "reflectance": {
+                        "type": "mesh_attribute", "name": "vertex_color"}}})
+    atlas = build_atlas(scene, patches=300)
+    rho = atlas.to_numpy(atlas.rho).astype(np.float64)
+    assert len(np.unique(rho[:, 0])) > 20                  # varies per patch
+    area = np.array([1.0, 0.5])                   # the two faces' areas
+    mean = (area[0] * colours[[0, 1, 2]].mean(0) +
+            area[1] * colours[[0, 2, 3]].mean(0)) / area.sum()
+    got = (rho * atlas.area64[:, None]).sum(0) / atlas.area64.sum()
+    assert np.allclose(got, mean, atol=1e-6)
+
+
 def test_twosided_layers_get_each_sides_bsdf_and_one_sided_emitters():
     scene = load(r={"type": "rectangle",
                     "bsdf": {"type": "twosided",

@@ -27,15 +27,17 @@ see :mod:`si_mitsuba.transport.first_shot`).
 
 What it leaves out: non-diffuse BSDFs (refused unless
 ``diffuse_approximation``), instances, curves, SDF grids and ellipsoids
-(refused when they reflect or emit), mesh vertex attributes used as
-textures (evaluated at the patch centre through ``uv`` only), spectral
-variants (RGB only).
+(refused when they reflect or emit), spectral variants (RGB only).
+Textures, vertex-colour attributes and area emitters are evaluated once, at
+the patch centre (the midpoint rule: exact on average for linear data).
 
 Usage::
 
     atlas = build_atlas(scene, patches=16384)
     pi = scene.ray_intersect_preliminary(ray, coherent=True)
     patch, valid = atlas.lookup(pi, ray, pi.is_valid())
+    # a line walk: the patch the ray arrives on and the one facing beyond
+    arrive, arrive_ok, beyond, beyond_ok = atlas.lookup_sides(pi, ray, True)
 """
 
 from __future__ import annotations
