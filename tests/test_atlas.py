@@ -381,6 +381,67 @@ def test_lookup_works_in_a_symbolic_loop_through_all_hits():
         assert np.array_equal(np.asarray(total), expect)
 
 
+def test_lookup_sides_in_a_symbolic_loop_matches_an_eager_walk():
+    # Nested spheres (twosided and one-sided), a disk and a cylinder across
+    # the lines: the compiled loop gives what a step-by-step walk gives.
+    scene = load(
+        optimize=False,
+        a={"type": "sphere", "radius": 0.5, "bsdf": TWOSIDED},
+        b={"type": "sphere", "radius": 1.0},
+        c={"type": "sphere", "radius": 2.0, "bsdf": TWOSIDED},
+        d={"type": "disk", "to_world": T().translate([0, 0, 0.75]).scale(2.0),
+           "bsdf": TWOSIDED},
+        e={"type": "cylinder", "p0": [0, -3, 0], "p1": [0, 3, 0],
+           "radius": 1.5})
+    atlas = build_atlas(scene, patches=3000)
+
+    @dr.syntax
+    def walk(scene, atlas, ray):
+        count = mi.UInt32(0)        # valid patch hits, both sides
+        total = mi.UInt32(0)        # sum of their patch indices
+        active = mi.Bool(True)      # the line has not left the scene
+        while active:
+            pi = scene.ray_intersect_preliminary(ray, coherent=True,
+                                                 active=active)
+            active &= pi.is_valid()
+            p1, ok1, p2, ok2 = atlas.lookup_sides(pi, ray, active)
+            count += dr.select(ok1, 1, 0) + dr.select(ok2, 1, 0)
+            total += dr.select(ok1, p1, 0) + dr.select(ok2, 7 * p2, 0)
+            ray.o = dr.select(active, ray(pi.t) + ray.d * 1e-4, ray.o)
+        return count, total
+
+    rng = np.random.default_rng(4)
+    n = 2000
+    o = rng.normal(size=(n, 3))
+    o = 4 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = -o + rng.uniform(-1.5, 1.5, (n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)),
+                   mi.Vector3f(*d.T.astype(np.float32)))
+    count, total = walk(scene, atlas, mi.Ray3f(ray))
+    # Eager walk: one preliminary intersection and lookup per Python step.
+    e_count, e_total = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    eager = mi.Ray3f(ray)
+    alive = np.ones(n, bool)
+    for _ in range(20):
+        pi = scene.ray_intersect_preliminary(eager)
+        hit = np.asarray(pi.is_valid()) & alive
+        p1, ok1 = (np.asarray(x) for x in atlas.lookup(pi, eager, True))
+        back = mi.Ray3f(eager(pi.t), -eager.d)
+        pi_back = mi.PreliminaryIntersection3f(pi)      # the same hit,
+        pi_back.t = mi.Float(0.0)                        # reached backwards
+        p2, ok2 = (np.asarray(x) for x in atlas.lookup(pi_back, back, True))
+        e_count += hit * (ok1.astype(int) + ok2)
+        e_total += hit * (np.where(ok1, p1, 0) + 7 * np.where(ok2, p2, 0))
+        alive = hit
+        eager.o = mi.Point3f(dr.select(mi.Bool(hit), eager(pi.t) +
+                                       eager.d * 1e-4, eager.o))
+    assert not alive.any()
+    assert np.array_equal(np.asarray(count), e_count)
+    assert np.array_equal(np.asarray(total), e_total)
+    assert e_count.max() >= 8
+
+
 def test_lookup_with_a_bare_direction_needs_the_ray_for_analytic_shapes():
     scene = load(sph={"type": "sphere"})
     atlas = build_atlas(scene, patches=100)
