@@ -258,6 +258,9 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
     trials = _check_int("trials", trials, 1)
     seed = _check_int("seed", seed, 0)
     Le = _check_real("Le", Le)
+    if not math.isfinite(abs(Le) / (1.0 - a)) or not math.isfinite(abs(Le) * ((iterations + 3) / 2)):
+        raise ValueError(f"scalar.run: `Le` = {Le} is too large: the solution Le/(1-a) or an iterate "
+                         f"Le*k_m (k_m <= iterations + 1) would overflow float64")
     cps = _check_checkpoints(checkpoints, iterations)
     params = dict(params or {})
     deterministic = G.is_deterministic(name)

@@ -201,6 +201,8 @@ def test_default_checkpoints():
     (dict(seed=2 ** 32), ["seed"]),
     (dict(seed=2 ** 32 - 1, trials=2), ["seed", "trials"]),
     (dict(Le=float("inf")), ["Le"]),
+    (dict(Le=1e307), ["Le", "overflow"]),
+    (dict(Le="1"), ["Le"]),
     (dict(checkpoints=[5, 3]), ["checkpoints", "increasing"]),
     (dict(checkpoints=[0, 3]), ["checkpoints"]),
     (dict(checkpoints=[5, 200]), ["checkpoints", "iterations"]),
