@@ -73,7 +73,11 @@ samples per pixel in one pass); every lane of the wavefront is one sample.
   values (50000 now), so ``(seed + (s+k+1)*W) * block`` must stay below it:
   a small image (8 x 8 pixels at 4 samples per pixel with ``block`` 64 need
   16384 values). The values are computed exactly on first use (seconds for
-  10^4, minutes beyond 3 x 10^4) and cached on disk by the generators.
+  10^4, minutes beyond 3 x 10^4) and cached on disk by the generators. A
+  one-lane consumer that calls ``advance()`` every step (as the
+  ``stochastic_iteration`` integrator does) should set ``block`` to the values
+  a step draws: with ``block`` 1, step ``k`` takes value ``k + 1`` of the
+  stream, so the steps read the stream itself.
 
 Values are float32: the float64 value of the stream rounded to nearest,
 never rounded up to 1 from below (:func:`si_mitsuba.generators.to_float32`);

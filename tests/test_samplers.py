@@ -322,7 +322,8 @@ def test_path_image_mean_within_noise_of_independent(name, reference):
 
 
 def test_pcg32_is_independent_bitwise():
-    for integrator in ("path", "prb"):
+    # volpath masks most of its draws: masked-off lanes must not move, as in independent
+    for integrator in ("path", "prb", "volpath"):
         a = np.array(mi.render(cornell({"type": "pcg32"}, res=32, integrator=integrator)))
         b = np.array(mi.render(cornell({"type": "independent"}, res=32, integrator=integrator)))
         np.testing.assert_array_equal(a, b)
@@ -332,6 +333,9 @@ def test_multi_pass_render_refills_blocks(reference):
     # 4 passes of one sample: each lane draws up to 4 x 50 values, its block holds 64
     scene = cornell({"type": "mt19937", "block": 64}, samples_per_pass=1)
     within_noise(image_mean(scene), reference)
+    sensor = scene.sensors()[0]
+    scene.integrator().render(scene, sensor, seed=1)       # Mitsuba advances after each of the 4 passes
+    assert sensor.sampler()._advances == 4 and sensor.sampler().wavefront_size() == 64 * 64
     a = np.array(mi.render(cornell({"type": "pcg32"}, res=16, samples_per_pass=1)))
     b = np.array(mi.render(cornell({"type": "independent"}, res=16, samples_per_pass=1)))
     np.testing.assert_array_equal(a, b)             # streams continue across passes, as independent's
