@@ -99,7 +99,8 @@ error, a :class:`SamplerError` naming the sampler, the limit and the
 parameter to raise, comes at the sampler's next ``seed`` or ``advance()``
 (``mi.render`` reseeds the sensor's sampler after every render, so
 ``mi.render`` itself fails: a RuntimeError of Dr.Jit's custom-operation
-wrapper whose cause is the SamplerError), or at once when the draw is eager.
+wrapper whose cause is the SamplerError), or at once when the draw is eager
+(eager masked draws from a block count for every lane).
 :meth:`GeneratorSampler.check` raises it on demand. The guard costs one
 masked atomic per draw, no second evaluation of the render. Between passes of
 a multi-pass render (``samples_per_pass``), ``advance()`` refills the blocks
@@ -278,7 +279,11 @@ class GeneratorSampler(mi.Sampler):
         self._base("seed", seed, wavefront_size)
         s, W = _host_int(seed, "seed (the render seed s)"), self.wavefront_size()
         self._render_seed, self._advances = s, 0
-        self._start(self.base_seed + s * W, W)
+        try:
+            self._start(self.base_seed + s * W, W)
+        except Exception:
+            self._render_seed = None         # no half-seeded state to draw from
+            raise
 
     def advance(self) -> None:
         if self._in_base:
@@ -448,7 +453,13 @@ class BufferedStreamSampler(StreamSampler):
 
     def _values(self, n: int, uniform: bool) -> list:
         self._drawn = self._drawn + n
-        return super()._values(n, uniform)
+        try:
+            return super()._values(n, uniform)
+        except G.GeneratorError as e:
+            # the lanes count eager draws on the host, masked-off lanes included
+            raise SamplerError(f"{self.generator} sampler: the lanes' block of {self._guard.limit} values is "
+                               f"used up by eager draws (masked ones count for every lane); raise the "
+                               f"sampler's block parameter ({e})") from e
 
     def _count(self):
         return self._drawn

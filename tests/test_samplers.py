@@ -273,9 +273,12 @@ def test_too_short_truerandom_file(tmp_path):
 
 
 def test_seeds_past_the_generator_range():
+    smp = seeded("rand", 0, 2, seed=2**32 - 3)
     with pytest.raises(S.SamplerError, match="seed") as e:
-        seeded("rand", 1, 2, seed=2**32 - 3)      # lane seeds 2**32 - 1 and 2**32
+        smp.seed(1, 2)                              # lane seeds 2**32 - 1 and 2**32
     assert "4294967296" in str(e.value)
+    with pytest.raises(S.SamplerError, match="not seeded"):
+        smp.next_1d()                               # nothing left half-seeded
     seeded("pcg32", 1, 2, seed=2**32 - 3)           # 64-bit seeds
     with pytest.raises(S.SamplerError, match="PI_POWERS_MAX"):
         seeded("pi_powers", 0, G.PI_POWERS_MAX // 64 + 1)
