@@ -344,6 +344,37 @@ def test_multi_pass_render_refills_blocks(reference):
     np.testing.assert_array_equal(a, b)             # streams continue across passes, as independent's
 
 
+FURNACE = """<scene version="3.0.0">
+    <integrator type="path"><integer name="max_depth" value="{max_depth}"/></integrator>
+    <sensor type="perspective">
+        <film type="hdrfilm"><integer name="width" value="{res}"/><integer name="height" value="{res}"/>
+            <rfilter type="box"/></film>
+        <sampler type="{name}"><integer name="seed" value="3"/><integer name="sample_count" value="{spp}"/></sampler>
+    </sensor>
+    <shape type="sphere"><boolean name="flip_normals" value="true"/>
+        <bsdf type="diffuse"><rgb name="reflectance" value="{albedo}"/></bsdf>
+        <emitter type="area"><rgb name="radiance" value="1"/></emitter>
+    </shape>
+</scene>"""
+
+
+@pytest.mark.parametrize("name", G.names())
+def test_closed_furnace_in_xml_gives_the_exact_radiance(name):
+    # inside a closed sphere of emission 1 and albedo a, path tracing to max_depth d
+    # sees sum_{k<d} a^k everywhere; the sampler sits in the XML sensor
+    res, spp = (8, 2) if name == "pi_powers" else (16, 4)
+    a, d = 0.5, MAX_DEPTH
+    exact = sum(a**k for k in range(d))
+
+    def furnace(sampler):
+        return mi.load_string(FURNACE.format(name=sampler, res=res, spp=spp, albedo=a, max_depth=d))
+
+    ref = furnace("independent")
+    sigma = np.std([image_mean(ref, seed) for seed in range(NOISE_SEEDS)], ddof=1)
+    mean = image_mean(furnace(name))
+    assert abs(mean - exact) < TOLERANCE * sigma, f"{name}: {mean} vs exact {exact} (sigma {sigma})"
+
+
 def test_pi_powers_in_path_on_a_small_image():
     # W = 8 x 8 x 2 = 128 lanes of 64 values: 8192 values of the exact stream
     means = [image_mean(cornell({"type": "independent"}, res=8, spp=2), seed) for seed in range(NOISE_SEEDS)]
