@@ -104,7 +104,8 @@ wrapper whose cause is the SamplerError), or at once when the draw is eager
 :meth:`GeneratorSampler.check` raises it on demand. The guard costs one
 masked atomic per draw, no second evaluation of the render. Between passes of
 a multi-pass render (``samples_per_pass``), ``advance()`` refills the blocks
-where the streams stand. Bad parameters (a negative seed, a string
+where the streams stand, once more than half of a block is used or less than
+twice the last pass's use is left. Bad parameters (a negative seed, a string
 where an integer belongs, an unknown parameter, ``sample_count < 1``,
 ``block < 1``, a missing or too short ``truerandom`` file) are errors when the
 sampler is made or seeded.
@@ -284,6 +285,9 @@ class GeneratorSampler(mi.Sampler):
         except Exception:
             self._render_seed = None         # no half-seeded state to draw from
             raise
+        # in memory, not literals: a literal state (one lane) would be folded
+        # into each kernel, and every draw would compile a kernel of its own
+        dr.make_opaque(self._state())
 
     def advance(self) -> None:
         if self._in_base:
@@ -448,8 +452,9 @@ class BufferedStreamSampler(StreamSampler):
         self._fresh_block()
 
     def _fresh_block(self) -> None:
-        self._drawn = dr.zeros(mi.UInt32, self._lanes.width)     # values drawn from this block
+        self._drawn = dr.opaque(mi.UInt32, 0, self._lanes.width)  # values drawn from this block
         self._guard = _Guard(self._lanes.capacity)               # known on the host here
+        self._used_before = 0        # most values a lane had drawn at the last advance()
 
     def _values(self, n: int, uniform: bool) -> list:
         self._drawn = self._drawn + n
@@ -481,9 +486,18 @@ class BufferedStreamSampler(StreamSampler):
         # shared: a refill of one would move the other's block
         self._lanes = copy.deepcopy(other._lanes)
         self._drawn = mi.UInt32(other._drawn)
+        self._used_before = other._used_before
 
     def _advanced(self) -> None:
-        # between passes: a fresh block, starting where each lane's stream stands
+        # Between passes (or steps): a fresh block, starting where each lane's
+        # stream stands, once more than half of this one is used or less than
+        # twice the last pass's use is left. Refilling costs a host generation
+        # of W x block values, too much for a one-lane consumer at every step.
+        guard = self._guard
+        used = guard.bound if guard.bound is not None else int(dr.max(self._drawn)[0])
+        last, self._used_before = used - self._used_before, used
+        if used <= guard.limit // 2 and guard.limit - used >= 2 * last:
+            return
         try:
             self._lanes.refill()
         except G.GeneratorError as e:

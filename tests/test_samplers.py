@@ -147,6 +147,19 @@ def test_advance_continues_a_seeded_stream(name):
     np.testing.assert_array_equal(np.concatenate([first, after], axis=1), want)
 
 
+def test_one_lane_stream_continues_across_refills():
+    # a one-lane consumer stepping with advance() (the integrator's use): 600 values
+    # through blocks of 64, refilled where the stream stands
+    smp = seeded("mt19937", 0, 1, seed=11, block=64)
+    got = []
+    for _ in range(300):
+        p = smp.next_2d()
+        dr.eval(p)
+        got += [p.x[0], p.y[0]]
+        smp.advance()
+    np.testing.assert_array_equal(np.array(got, dtype=np.float32), as_float32(G.create("mt19937", 11).uniform(600)))
+
+
 @pytest.mark.parametrize("name", ["rand", "pcg32", "mt19937", "halton", "pi_powers"])
 def test_masked_draws_leave_lanes_where_they_were(name):
     W = 6
