@@ -50,7 +50,15 @@ class BitSource:
 
 
 def as_seed_array(seeds, bits: int) -> np.ndarray:
-    """Validated seeds as a uint64 array (``check_seed`` on each)."""
+    """Validated seeds as a uint64 array (``check_seed`` on each).
+
+    An unsigned numpy integer array is checked in one vectorised step: a
+    sampler seeds a whole wavefront (10^6 lanes) on every render, and a
+    Python check per lane would cost more than the render itself."""
     from .errors import check_seed
 
+    if isinstance(seeds, np.ndarray) and seeds.dtype.kind == "u" and seeds.ndim == 1:
+        if seeds.size and bits < 64 and int(seeds.max()) >= (1 << bits):
+            check_seed(int(seeds.max()), bits)               # raises with the usual message
+        return seeds.astype(np.uint64)
     return np.array([check_seed(s, bits) for s in seeds], dtype=np.uint64)

@@ -23,8 +23,10 @@ SEED_LOW = 0x330E
 SEED_BITS = 32
 
 
-def seed_state(seed: int) -> int:
-    """``srand48(seed)``: the initial 48-bit state."""
+def seed_state(seed):
+    """``srand48(seed)``: the initial 48-bit state (an int, or elementwise on a uint64 array)."""
+    if isinstance(seed, np.ndarray):
+        return ((seed.astype(np.uint64) & np.uint64(0xFFFFFFFF)) << np.uint64(16)) | np.uint64(SEED_LOW)
     return ((seed & 0xFFFFFFFF) << 16) | SEED_LOW
 
 

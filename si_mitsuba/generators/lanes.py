@@ -324,14 +324,15 @@ class BufferedLanes(Lanes):
 
 
 # ===================================================================== construction
-def _check_seeds(seeds, bits: int) -> list[int]:
+def _check_seeds(seeds, bits: int) -> np.ndarray:
+    """The lanes' seeds, validated, as a uint64 array."""
     try:
-        seeds = list(np.asarray(seeds).reshape(-1)) if isinstance(seeds, np.ndarray) else list(seeds)
+        seeds = np.asarray(seeds).reshape(-1) if isinstance(seeds, np.ndarray) else list(seeds)
     except TypeError:
         raise GeneratorError(f"seeds must be a sequence of integers, got {type(seeds).__name__}") from None
-    if not seeds:
+    if len(seeds) == 0:
         raise GeneratorError("seeds must hold at least one seed (one per lane)")
-    return [int(s) for s in as_seed_array(seeds, bits)]
+    return as_seed_array(seeds, bits)
 
 
 def make_lanes(name: str, seeds, spec, block: int | None, params: dict) -> Lanes:
@@ -348,15 +349,15 @@ def make_lanes(name: str, seeds, spec, block: int | None, params: dict) -> Lanes
         return obj
 
     if name == "rand":
-        return new(RandLanes, x=m.UInt32(seeds))
+        return new(RandLanes, x=m.UInt32(seeds.astype(np.uint32)))
     if name == "drand48":
-        return new(Drand48Lanes, x=m.UInt64([_drand48.seed_state(s) for s in seeds]))
+        return new(Drand48Lanes, x=m.UInt64(_drand48.seed_state(seeds)))
     if name == "mother":
         state = np.array(MotherBits(seeds).words, dtype=np.uint32)     # seeded, 19 steps discarded
         cols = [m.UInt32(state[:, k]) for k in range(5)]
         return new(MotherLanes, x1=cols[0], x2=cols[1], x3=cols[2], x4=cols[3], carry=cols[4])
     if name == "pcg32":
-        state, inc = pcg32_state(np.array(seeds, dtype=np.uint64))      # TEA + PCG32.seed, as independent
+        state, inc = pcg32_state(seeds)      # TEA + PCG32.seed, as independent
         rng = m.PCG32()
         rng.state, rng.inc = m.UInt64(state), m.UInt64(inc)
         return new(PCG32Lanes, rng=rng)

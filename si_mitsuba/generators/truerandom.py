@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .bitsource import BitSource
-from .errors import GeneratorError, check_int, check_seed
+from .bitsource import BitSource, as_seed_array
+from .errors import GeneratorError, check_int
 
 BYTES_PER_VALUE = 4
 SEED_BITS = 32
@@ -36,7 +36,7 @@ class TrueRandomBits(BitSource):
     name = "truerandom"
 
     def __init__(self, seeds, path: str | os.PathLike | None = None, segment: int | None = None):
-        seeds = [check_seed(s, SEED_BITS) for s in seeds]
+        seeds = as_seed_array(seeds, SEED_BITS).tolist()
         super().__init__(len(seeds))
         self.path = None if path is None else Path(path)
         if self.path is None:
