@@ -14,7 +14,7 @@ STRATEGIES = ("directions",)
 PLANNED_STRATEGIES = ("shooting", "combined")
 
 # Chosen by measurement on the stiff closed furnace (benchmarks/bench_integrator.py).
-DEFAULT_DIRECTIONS = 3
+DEFAULT_DIRECTIONS = 6
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):
@@ -74,7 +74,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - |int|
        - ``D`` bundles per step: 1 takes a uniform direction from two sampler
          values (the paper); ``D > 1`` rotates a fixed well-spread set of
-         ``D`` axes by one random rotation (three values). (Default: 3)
+         ``D`` axes by one random rotation (three values). (Default: 6, chosen by measurement on the stiff furnace)
      * - burn_in
        - |int|
        - Iterates left out of the mean. (Default: 0, as the paper)
@@ -143,15 +143,18 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self.gather = bool(props.get("gather", False))
         self.diffuse_approximation = bool(props.get("diffuse_approximation", False))
 
-        samplers = [props[k] for k in props.keys() if isinstance(props[k], mi.Sampler)]
-        if len(samplers) > 1:
-            raise ValueError("stochastic_iteration: at most one nested <sampler> (the transport's)")
+        # The nested sampler arrives under a generated name (e.g. _arg_0).
+        objects = [k for k in props.unqueried() if props.type(k) == mi.Properties.Type.Object]
+        unknown = [k for k in props.unqueried() if k not in objects]
+        if unknown:
+            raise ValueError(f"stochastic_iteration: unknown parameter(s) {', '.join(map(repr, unknown))} "
+                             "(see the plugin's parameter table)")
+        samplers = [props[k] for k in objects if isinstance(props[k], mi.Sampler)]
+        if len(samplers) != len(objects) or len(samplers) > 1:
+            raise ValueError("stochastic_iteration: the only nested object allowed is one <sampler> "
+                             "(the transport's)")
         self.transport_sampler = samplers[0] if samplers else _default_sampler()
         self.transport_sampler.seed(0, 1)
-
-        unknown = [k for k in props.unqueried() if not isinstance(props[k], mi.Sampler)]
-        if unknown:
-            raise ValueError(f"stochastic_iteration: unknown parameter(s) {', '.join(unknown)}")
 
         self._scene = None
         self.atlas = None

@@ -5,7 +5,7 @@
      defaults, its transport driven by the sampler named by $transport.
      mi.load_file("scenes/cornell_box.xml", transport="halton"). -->
 <scene version="3.0.0">
-    <default name="transport" value="independent"/>
+    <default name="transport" value="pcg32"/>
     <default name="spp" value="64"/>
     <default name="resx" value="256"/>
     <default name="resy" value="256"/>

@@ -36,9 +36,9 @@
     </shape>
 
     <sensor type="perspective">
-        <float name="fov" value="60"/>
+        <float name="fov" value="100"/>
         <transform name="to_world">
-            <lookat origin="2.2, 0, 0.5" target="0, 0, 0.5" up="0, 0, 1"/>
+            <lookat origin="0.45, 0, 0.5" target="-1, 0, 0.5" up="0, 0, 1"/>
         </transform>
         <sampler type="independent">
             <integer name="sample_count" value="4"/>

@@ -112,6 +112,21 @@ def uniform_rotation(u: mi.Point2f, u3: mi.Float) -> mi.Matrix3f:
     return dr.quat_to_matrix(mi.Matrix3f, q)
 
 
+def bundle_sphere(scene: mi.Scene):
+    """``(center, radius, eps)``: the sphere the bundles cover (the scene's
+    bounding sphere, enlarged slightly so tangent lines are kept) and the
+    distance along a line within which hits count as one (``2^-16`` times
+    the scene's size: about 250 float32 ulps of the coordinates, far below
+    any gap a patch solution resolves)."""
+    sphere = scene.bbox().bounding_sphere()
+    center = np.array(sphere.center, dtype=np.float64).reshape(3)
+    radius = float(sphere.radius)
+    scale = radius + float(np.abs(center).max())
+    if not np.isfinite(scale) or scale <= 0:
+        raise ValueError("scene: the bounding box is empty or not finite: nothing for the lines to meet")
+    return mi.ScalarPoint3f(*center), radius * (1 + 1e-4) + 1e-6 * scale, _EPS_SCALE * scale
+
+
 def values_per_step(directions: int, offset: str) -> int:
     """How many sampler values one step takes (table in the module docstring)."""
     return (2 if directions == 1 else 3) + (2 if offset == "jitter" else 0)
@@ -135,14 +150,7 @@ class RandomDirections:
         self.scene, self.atlas = scene, atlas
         self.lines, self.directions, self.offset = int(lines), int(directions), offset
 
-        sphere = scene.bbox().bounding_sphere()
-        center = np.array(sphere.center, dtype=np.float64).reshape(3)
-        radius = float(sphere.radius)
-        scale = max(radius, 1e-30) + float(np.abs(center).max())
-        # Slightly larger than the bounding sphere: tangent lines are kept.
-        self.radius = radius * (1 + 1e-4) + 1e-6 * scale
-        self.center = mi.ScalarPoint3f(*center)
-        self.eps = _EPS_SCALE * scale
+        self.center, self.radius, self.eps = bundle_sphere(scene)
         self.cell_area = (2 * self.radius / self.lines) ** 2
         self.axes = mi.Vector3f(*[axis_set(self.directions)[:, k].astype(np.float32) for k in range(3)])
         self.environment = scene.environment()
@@ -221,18 +229,13 @@ class RandomDirections:
         def visit(ray, pi, hit, state):
             first, prev, prev_ok, prev_L = state
             # The side the line arrives on faces the segment behind the hit,
-            # the other side the segment ahead. Both lookups start at the hit
-            # point itself (analytic shapes locate patches by the point).
-            at_hit = mi.PreliminaryIntersection3f(pi)
-            at_hit.t = dr.select(hit, 0.0, pi.t)
-            p = dr.fma(ray.d, pi.t, ray.o)
-            arrive, arrive_ok = atlas.lookup(at_hit, mi.Ray3f(p, w), hit)
-            ahead, ahead_ok = atlas.lookup(at_hit, mi.Ray3f(p, -w), hit)
+            # the other side the segment ahead.
+            arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, hit)
             arrive_ok &= hit
             ahead_ok &= hit
 
             # --------------- exchange across the segment behind -----------
-            pair = arrive_ok & prev_ok & ~first
+            pair = arrive_ok & prev_ok
             L_arrive = dr.gather(mi.Color3f, L, arrive, pair)
             dr.scatter_reduce(dr.ReduceOp.Add, phi, L_arrive * dA, prev, pair)
             dr.scatter_reduce(dr.ReduceOp.Add, phi, prev_L * dA, arrive, pair)
@@ -283,7 +286,10 @@ def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, 
         pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
         hit = active & pi.is_valid()
         state = visit(ray, pi, hit, state)
-        t = dr.select(hit, t + pi.t + eps, t)
+        # Resume past the hit; never by less than 8 ulps of the distance, so
+        # the walk ends whatever eps is.
+        t_hit = t + pi.t
+        t = dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0 ** -20), t)
         active = hit
     return state
 

@@ -1,0 +1,270 @@
+"""Benchmark of the stochastic_iteration integrator. Every figure is a ratio
+measured in one run (the machine is shared and noisy), printed as it comes:
+
+  walk      a step's time against a bare walk of the same bundle through all
+            its hits (no patches, no transport); ACCEPTANCE: at most 2x at
+            the default patch budget (Cornell box)
+  rays      line hits per second against Mitsuba's coherent
+            ray_intersect_preliminary rays per second on the same bundle
+  patches   a step's time and the integrator's memory against patches
+            = 10^3 .. 10^6
+  lines     a step's time against lines = 64 .. 1024
+  display   the image of the mean (plain and with final gather) against a
+            1-spp `path` render of the same sensor
+  furnace   steps and seconds (also in units of one step's time) until the
+            closed furnace at rho = 0.5 / 0.9 / 0.99 reaches 1 % / 3 % / 10 %
+            with the defaults
+  directions  the choice of the default `directions`: error on the stiff
+            furnace against cost (step time measured interleaved)
+  offset    the bias of the fixed grid offset on the two-plate form factor
+
+    .venv/bin/python benchmarks/bench_integrator.py [--only walk rays ...] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import si_mitsuba  # noqa: F401
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.directions import RandomDirections
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+FORM_FACTOR_PLATES = 0.199825
+
+
+def timed(fn, reps):
+    """Seconds per call of ``fn`` (which evaluates its result), synchronised."""
+    fn()
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    dr.sync_thread()
+    return (time.perf_counter() - t0) / reps
+
+
+def interleaved(fns: dict, reps: int, rounds: int = 5) -> dict:
+    """Median over rounds of each function's time, the functions alternating
+    so that load on the machine hits them alike."""
+    out = {k: [] for k in fns}
+    for f in fns.values():
+        f()
+    for _ in range(rounds):
+        for k, f in fns.items():
+            out[k].append(timed(f, reps))
+    return {k: float(np.median(v)) for k, v in out.items()}
+
+
+def sampler(seed=0):
+    s = mi.load_dict({"type": "independent", "seed": seed})
+    s.seed(0, 1)
+    return s
+
+
+def cornell(**kw):
+    return mi.load_file(str(SCENES / "cornell_box.xml"), **{k: str(v) for k, v in kw.items()})
+
+
+def furnace(rho):
+    return mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
+
+
+def fixed_bundle(scene, patches=16384, lines=256, directions=3):
+    atlas = build_atlas(scene, patches)
+    op = RandomDirections(scene, atlas, lines, directions)
+    o, w, active = op.bundle(*op.draw(sampler()))
+    dr.eval(o, w, active)
+    return op, atlas, (o, w, active)
+
+
+def step_fn(op, atlas, bundle):
+    L = mi.Color3f(atlas.emission)
+
+    def step():
+        r = atlas.emission + op.gain * op.flux(L, *bundle)
+        dr.eval(r)
+    return step
+
+
+# ------------------------------------------------------------------ sections
+def bench_walk(quick):
+    op, atlas, bundle = fixed_bundle(cornell())
+    t = interleaved({"step": step_fn(op, atlas, bundle),
+                     "bare": lambda: dr.eval(op.hit_counts(*bundle))}, reps=5 if quick else 20)
+    ratio = t["step"] / t["bare"]
+    print(f"[walk] Cornell box, {atlas.count} patches, 3 x 256^2 lines: step {t['step']*1e3:.2f} ms, "
+          f"bare walk {t['bare']*1e3:.2f} ms: step / bare = {ratio:.2f} "
+          f"({'PASS' if ratio <= 2 else 'FAIL'}: acceptance <= 2)")
+
+
+def bench_rays(quick):
+    scene = cornell()
+    op, atlas, (o, w, active) = fixed_bundle(scene)
+    hits = int(dr.sum(op.hit_counts(o, w, active))[0])
+    ray = mi.Ray3f(o, w)
+    t = interleaved({"step": step_fn(op, atlas, (o, w, active)),
+                     "rays": lambda: dr.eval(scene.ray_intersect_preliminary(ray, coherent=True, active=active).t)},
+                    reps=5 if quick else 20)
+    n_rays = int(dr.count(active)[0])
+    hits_s, rays_s = hits / t["step"], n_rays / t["rays"]
+    print(f"[rays] {hits} line hits per step: {hits_s/1e6:.1f} M hits/s in a step; coherent "
+          f"ray_intersect_preliminary on the bundle's {n_rays} first segments: {rays_s/1e6:.1f} M rays/s; "
+          f"ratio {hits_s/rays_s:.3f}")
+
+
+def integrator_bytes(integ):
+    """Bytes of the integrator's per-patch Dr.Jit arrays (atlas tables
+    excluded, which the atlas benchmark covers) and the atlas's."""
+    P = integ.atlas.count
+    # iterate L (3 x f32), float64 sum (3 x f64), emission (3 x f32), gain
+    # (3 x f32), display mean (3 x f32), per-step Phi (3 x f32)
+    own = P * (12 + 24 + 12 + 12 + 12 + 12)
+    atlas = 0
+    for v in vars(integ.atlas).values():
+        if isinstance(v, dr.ArrayBase) or (isinstance(v, list) and v and isinstance(v[0], dr.ArrayBase)):
+            for a in (v if isinstance(v, list) else [v]):
+                atlas += dr.width(a) * 4 * (len(a) if dr.depth(a) > 1 else 1)
+    return own, atlas
+
+
+def bench_patches(quick):
+    scene = cornell()
+    rows = []
+    for P in (10 ** 3, 10 ** 4, 10 ** 5) + (() if quick else (10 ** 6,)):
+        integ = mi.load_dict({"type": "stochastic_iteration", "patches": P})
+        integ.step(scene, 2)
+        t = timed(lambda: integ.step(scene, 1) or dr.eval(integ._iteration.current), 3 if quick else 10)
+        own, atlas = integrator_bytes(integ)
+        rows.append((P, integ.atlas.count, t, own, atlas))
+    t0, m0 = rows[0][2], rows[0][3]
+    for P, count, t, own, atlas in rows:
+        print(f"[patches] budget {P:>8}: {count:>8} patches, step {t*1e3:7.2f} ms (x{t/t0:.2f} of 10^3), "
+              f"integrator arrays {own/2**20:7.2f} MiB (x{own/m0:.0f}), atlas tables {atlas/2**20:7.2f} MiB")
+
+
+def bench_lines(quick):
+    scene = cornell()
+    rows = []
+    for n in (64, 128, 256, 512) + (() if quick else (1024,)):
+        integ = mi.load_dict({"type": "stochastic_iteration", "lines": n})
+        integ.step(scene, 2)
+        rows.append((n, timed(lambda: integ.step(scene, 1) or dr.eval(integ._iteration.current), 3 if quick else 10)))
+    t256 = dict(rows)[256]
+    for n, t in rows:
+        print(f"[lines] lines {n:>5}: step {t*1e3:8.2f} ms = x{t/t256:.2f} of lines=256; "
+              f"per line x{(t/n**2)/(t256/256**2):.2f}")
+
+
+def bench_display(quick):
+    scene = cornell()
+    sensor = scene.sensors()[0]
+    plain = mi.load_dict({"type": "stochastic_iteration"})
+    gather = mi.load_dict({"type": "stochastic_iteration", "gather": True})
+    path = mi.load_dict({"type": "path", "max_depth": -1})
+    plain.step(scene, 5)
+    gather.step(scene, 5)
+    t = interleaved({"plain": lambda: dr.eval(plain.render_mean(scene, sensor, spp=1)),
+                     "gather": lambda: dr.eval(gather.render_mean(scene, sensor, spp=1)),
+                     "path": lambda: dr.eval(mi.render(scene, sensor=sensor, integrator=path, spp=1)),
+                     "step": lambda: plain.step(scene, 1) or dr.eval(plain._iteration.current)},
+                    reps=3 if quick else 10)
+    print(f"[display] 256x256 at 1 spp: image of the mean {t['plain']*1e3:.2f} ms = x{t['plain']/t['path']:.2f} "
+          f"of a 1-spp path render ({t['path']*1e3:.2f} ms); with final gather x{t['gather']/t['path']:.2f}; "
+          f"one step = x{t['step']/t['path']:.2f}")
+
+
+def relative_l1(integ, exact):
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    return float(np.sum(A[:, None] * np.abs(L - exact)) / (3 * np.sum(A) * exact))
+
+
+def bench_furnace(quick):
+    for rho, tol, cap in ((0.5, 0.01, 1000), (0.9, 0.03, 3000), (0.99, 0.10, 8000)):
+        scene = furnace(rho)
+        integ = scene.integrator()
+        integ.step(scene, 2)
+        t_step = timed(lambda: integ.step(scene, 1) or dr.eval(integ._iteration.current), 5)
+        integ.reset()
+        exact, m, chunk, elapsed, err = 1 / (1 - rho), 0, 10, 0.0, 1.0
+        while m < cap:
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            integ.step(scene, chunk)
+            dr.sync_thread()
+            elapsed += time.perf_counter() - t0
+            m += chunk
+            err = relative_l1(integ, exact)
+            if err < tol:
+                break
+        status = f"reached {err:.4f} < {tol}" if err < tol else f"NOT reached ({err:.4f}) within {cap} steps"
+        print(f"[furnace] rho {rho}: {status} after {m} steps, {elapsed:.1f} s "
+              f"(= {elapsed / t_step:.0f} times one step's {t_step*1e3:.1f} ms)")
+
+
+def bench_directions(quick):
+    """Error on the stiff cube furnace after equal cost, for D per step: the
+    step times are measured interleaved, the error after the number of
+    steps that this cost buys."""
+    D_set = (1, 3, 4, 6)
+    for rho, budget_steps_of_D3 in ((0.9, 400), (0.99, 800 if quick else 2000)):
+        scene = furnace(rho)
+        integs = {D: mi.load_dict({"type": "stochastic_iteration", "directions": D}) for D in D_set}
+        for i in integs.values():
+            i.step(scene, 2)
+        t = interleaved({D: (lambda i=i: i.step(scene, 1) or dr.eval(i._iteration.current)) for D, i in integs.items()},
+                        reps=3, rounds=3)
+        line = []
+        for D, integ in integs.items():
+            errs = []
+            for seed in (1, 2):
+                integ = mi.load_dict({"type": "stochastic_iteration", "directions": D,
+                                      "sampler": {"type": "independent", "seed": seed}})
+                steps = max(int(budget_steps_of_D3 * t[3] / t[D]), 1)
+                integ.step(scene, steps)
+                errs.append(relative_l1(integ, 1 / (1 - rho)))
+            line.append(f"D={D}: cost x{t[D]/t[3]:.2f}, {steps} steps, L1 error {errs[0]:.3f} / {errs[1]:.3f}")
+        print(f"[directions] rho {rho}, equal cost of {budget_steps_of_D3} steps of D=3: " + "; ".join(line), flush=True)
+
+
+def bench_offset(quick):
+    for lines in (8, 16, 64):
+        out = []
+        for offset in ("jitter", "fixed"):
+            scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
+            integ = mi.load_dict({"type": "stochastic_iteration", "lines": lines, "offset": offset, "directions": 16})
+            integ.step(scene, 300 if quick else 1500)
+            L, A = integ.patch_radiance(), integ.patch_areas()
+            recv = integ.atlas.patch_shape() == [s.id() for s in scene.shapes()].index("receiver")
+            F = np.sum(L[recv, 0] * A[recv]) / np.sum(A[recv]) / 0.5
+            out.append(f"{offset} {F/FORM_FACTOR_PLATES - 1:+.4f}")
+        print(f"[offset] two plates, lines {lines}: form factor relative error " + ", ".join(out), flush=True)
+
+
+SECTIONS = {"walk": bench_walk, "rays": bench_rays, "patches": bench_patches, "lines": bench_lines,
+            "display": bench_display, "furnace": bench_furnace, "directions": bench_directions,
+            "offset": bench_offset}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", nargs="*", choices=list(SECTIONS), help="run only these sections")
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions, smaller sizes")
+    args = ap.parse_args(argv)
+    print(f"variant {mi.variant()}, mitsuba {mi.__version__}, drjit {dr.__version__}", flush=True)
+    for name, fn in SECTIONS.items():
+        if args.only and name not in args.only:
+            continue
+        t0 = time.perf_counter()
+        fn(args.quick)
+        print(f"   ({name}: {time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,280 @@
+"""The stochastic_iteration integrator: the closed furnace with its default
+settings, the Cornell box against Mitsuba's path tracer, the display, the
+iteration's float64 mean and burn-in, the Python API and bad parameters."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+import drjit as dr
+import mitsuba as mi
+
+from si_mitsuba.transport.iteration import StochasticIteration
+from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+
+
+def _furnace(rho, **kw):
+    return mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho), **kw)
+
+
+def _relative_l1(integ, exact):
+    """Area-weighted relative L1 error of the patch solution, all channels."""
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    return float(np.sum(A[:, None] * np.abs(L - exact)) / (3 * np.sum(A) * exact))
+
+
+def _registered(name):
+    try:
+        mi.load_dict({"type": name})
+        return True
+    except RuntimeError:
+        return False
+
+
+# ------------------------------------------------------------ closed furnace
+# Uniform Le = 1 and albedo rho inside a closed cube: L = 1 / (1 - rho)
+# everywhere. The integrator's defaults (the XML names no parameter), a fixed
+# number of steps; the mean starts low (L_0 = Le) and its start-up bias is
+# about rho / (M (1 - rho)) after M steps, which sets the step counts.
+@pytest.mark.parametrize("rho,steps,tolerance", [(0.5, 200, 0.01), (0.9, 500, 0.03), (0.99, 1500, 0.10)])
+def test_closed_furnace_with_default_settings(rho, steps, tolerance):
+    scene = _furnace(rho)
+    integ = scene.integrator()
+    integ.step(scene, steps - 1)
+    image = np.asarray(mi.render(scene, spp=1))                  # the last step, and the image
+    assert integ.iterations == steps
+    exact = 1 / (1 - rho)
+    assert _relative_l1(integ, exact) < tolerance
+    # Every pixel sees a patch of the solution.
+    assert np.all(np.isfinite(image))
+    assert abs(image.mean() / exact - 1) < tolerance
+
+
+def test_final_gather_of_a_uniform_solution_is_the_solution():
+    # In the furnace, Le + rho * (mean radiance gathered) equals the mean
+    # radiance of a patch once the solution is uniform: the gathered image
+    # matches the plain one to the solution's own non-uniformity.
+    scene = _furnace(0.5)
+    plain = scene.integrator()
+    plain.step(scene, 100)
+    gathered = mi.load_dict({"type": "stochastic_iteration", "gather": True})
+    gathered.step(scene, 100)
+    a = np.asarray(plain.render_mean(scene, spp=4))
+    b = np.asarray(gathered.render_mean(scene, spp=4))
+    assert np.all(np.isfinite(b))
+    assert b.mean() == pytest.approx(a.mean(), rel=0.01)
+    assert b.mean() == pytest.approx(2.0, rel=0.01)
+
+
+# --------------------------------------------------------------- Cornell box
+def _path_reference(scene):
+    return np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=256))
+
+
+@pytest.fixture(scope="module")
+def cornell_reference():
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx="64", resy="64", spp="16")
+    return _path_reference(scene)
+
+
+# Channel means of the image against Mitsuba's path tracer (256 spp, full
+# depth) on the same XML. The patch solution is piecewise constant (16384
+# patches), so its image differs from the path tracer's in the shading within
+# each patch, which averages out in the mean (measured: within 0.6 % after
+# 600 steps, and not drifting with the patch budget, 1024 to 65536). What
+# remains is noise: of 200 iterates (1-2 %), of the reference, and of the
+# small bright light's pixel coverage (+1.3 % at 16 spp, hence 64 spp): 3 %.
+@pytest.mark.parametrize("transport", ["independent", "pcg32", "rand", "mt19937"])
+def test_cornell_box_xml_renders_close_to_path(transport, cornell_reference):
+    if not _registered(transport):
+        pytest.skip(f"sampler {transport!r} is not registered yet")
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"), transport=transport, resx="64", resy="64", spp="16")
+    integ = scene.integrator()
+    assert isinstance(integ, StochasticIterationIntegrator)
+    integ.step(scene, 199)
+    image = np.asarray(mi.render(scene, spp=64))
+    assert integ.iterations == 200
+    assert np.all(np.isfinite(image))
+    ref_mean = cornell_reference.mean(axis=(0, 1))
+    assert image.mean(axis=(0, 1)) == pytest.approx(ref_mean, rel=0.03)
+
+
+def test_cornell_box_with_final_gather(cornell_reference):
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx="64", resy="64", spp="16")
+    integ = mi.load_dict({"type": "stochastic_iteration", "gather": True})
+    integ.step(scene, 199)
+    image = np.asarray(mi.render(scene, integrator=integ, spp=64))
+    assert np.all(np.isfinite(image))
+    assert image.mean(axis=(0, 1)) == pytest.approx(cornell_reference.mean(axis=(0, 1)), rel=0.03)
+
+
+# ------------------------------------------------------------------- display
+def test_emitters_seen_directly_show_their_emission():
+    # The source plate is black and emits 1: pixels entirely on it show 1,
+    # the receiver rho * F = 0.0999, the void 0. Box filter: pixels are exact.
+    scene = mi.load_file(str(SCENES / "two_plates.xml"))
+    integ = scene.integrator()
+    integ.step(scene, 200)
+    image = np.asarray(integ.render_mean(scene))[..., 0]
+    emission_only = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": 1})))[..., 0]
+    on_source = emission_only == 1.0
+    assert on_source.sum() > 500
+    assert np.all(image[on_source] == pytest.approx(1.0, abs=1e-6))
+    # Elsewhere the image shows the receiver's patches (mixed within pixels)
+    # or nothing: between 0 and the brightest receiver patch.
+    receiver = integ.atlas.patch_shape() == [s.id() for s in scene.shapes()].index("receiver")
+    brightest = integ.patch_radiance()[receiver, 0].max()
+    others = image[emission_only == 0]
+    assert others.min() >= 0 and others.max() <= brightest * (1 + 1e-5)
+    assert (others > 0).sum() > 500
+
+
+# --------------------------------------------------------------- Python API
+def test_one_render_is_one_step_and_reset_repeats_the_run():
+    scene = mi.load_file(str(SCENES / "two_plates.xml"))
+    integ = scene.integrator()
+    assert integ.iterations == 0
+    mi.render(scene)
+    assert integ.iterations == 1
+    mi.render(scene)
+    integ.step(scene, count=5)
+    assert integ.iterations == 7
+    integ.render_mean(scene)
+    assert integ.iterations == 7
+    first = integ.patch_radiance()
+    assert first.shape == (integ.atlas.count, 3) and integ.patch_areas().shape == (integ.atlas.count,)
+    assert integ.patch_areas().sum() == pytest.approx(2.0, rel=1e-6)   # two unit squares
+
+    integ.reset()
+    assert integ.iterations == 0
+    assert np.array_equal(integ.patch_radiance(), integ.atlas.to_numpy(integ.atlas.emission).astype(np.float64))
+    mi.render(scene)
+    mi.render(scene)
+    integ.step(scene, count=5)
+    assert np.array_equal(integ.patch_radiance(), first)     # the same sequence again
+
+
+def test_a_different_scene_rebuilds_the_atlas():
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 512})
+    plates = mi.load_file(str(SCENES / "two_plates.xml"))
+    furnace = _furnace(0.5)
+    mi.render(plates, integrator=integ, spp=1)
+    mi.render(plates, integrator=integ, spp=1)
+    n_plates = integ.atlas.count
+    mi.render(furnace, integrator=integ, spp=1)
+    assert integ.iterations == 1
+    assert integ.atlas.count != n_plates
+    assert integ.patch_areas().sum() == pytest.approx(24.0, rel=1e-6)  # the cube's six faces
+
+
+def test_api_before_a_scene_raises():
+    integ = mi.load_dict({"type": "stochastic_iteration"})
+    with pytest.raises(RuntimeError, match="patch_radiance"):
+        integ.patch_radiance()
+
+
+def test_nested_sampler_is_found_seeded_once_and_advanced():
+    integ = mi.load_dict({"type": "stochastic_iteration",
+                          "sampler": {"type": "independent", "seed": 11}})
+    assert "Independent" in str(integ.transport_sampler)
+    scene = mi.load_file(str(SCENES / "two_plates.xml"))
+    integ.step(scene, 3)
+    # Three steps took values_per_step values each and advanced after each:
+    # the sampler now continues the same stream (independent: one PCG32).
+    ref = mi.load_dict({"type": "independent", "seed": 11})
+    ref.seed(0, 1)
+    for _ in range(3 * integ.values_per_step):
+        ref.next_1d()
+    assert float(integ.transport_sampler.next_1d()[0]) == float(ref.next_1d()[0])
+
+
+# ------------------------------------------------------- iteration and mean
+class _Scale:
+    """A deterministic operator T* L = a L: L_m = Le (1 + a + ... + a^m)."""
+
+    def __init__(self, a):
+        self.a = a
+
+    def __call__(self, L, sampler):
+        return self.a * L
+
+
+class _NoSampler:
+    def advance(self):
+        pass
+
+
+@pytest.mark.parametrize("burn_in", [0, 3, 50])
+def test_mean_of_kept_iterates_in_float64(burn_in):
+    a, M = 0.75, 200
+    it = StochasticIteration(mi.Color3f(1.0, 2.0, 4.0), burn_in=burn_in)
+    it.step(_Scale(a), _NoSampler(), M)
+    m = np.arange(burn_in + 1, M + 1)
+    iterates = (1 - a ** (m + 1)) / (1 - a)           # L_m / Le
+    expected = iterates.astype(np.float32).mean()     # the iterates are float32, the mean is not
+    got = it.mean_numpy()
+    assert got.shape == (1, 3)
+    assert got[0] == pytest.approx(np.array([1, 2, 4]) * expected, rel=1e-6)
+    assert isinstance(it.mean(), mi.Array3f64)
+
+
+def test_float64_mean_does_not_stagnate():
+    # 2^25 + 1 in float32 is 2^25: a float32 running sum of ones would stop
+    # growing there. The float64 sum does not.
+    it = StochasticIteration(mi.Color3f(1.0))
+    it.total = mi.Array3f64(2.0 ** 25)
+    it.iterations = 2 ** 25
+    it.step(_Scale(0.0), _NoSampler(), 1)
+    assert it.mean_numpy()[0, 0] * it.kept == 2.0 ** 25 + 1
+
+
+# ------------------------------------------------------------- extreme cases
+def test_tiny_patches_and_a_small_bright_emitter_stay_finite():
+    T = mi.ScalarTransform4f
+    diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.8}}
+    scene = mi.load_dict({
+        "type": "scene",
+        "floor": {"type": "rectangle", "to_world": T().scale(10), "bsdf": diffuse},
+        "speck": {"type": "rectangle", "to_world": T().translate([0.3, 0.2, 1e-3]).scale(1e-5), "bsdf": diffuse},
+        "lamp": {"type": "rectangle", "to_world": T().translate([0, 0, 1]).rotate([1, 0, 0], 180).scale(1e-3),
+                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1e7}}},
+        "wall": {"type": "cube", "to_world": T().translate([2, 0, 1]).scale([0.1, 3, 1]), "bsdf": diffuse},
+    })
+    integ = mi.load_dict({"type": "stochastic_iteration"})
+    integ.step(scene, 30)
+    L = integ.patch_radiance()
+    areas = integ.patch_areas()
+    assert areas.min() < 1e-7 * areas.max()               # the speck's patches are tiny indeed
+    assert np.all(np.isfinite(L)) and np.all(L >= 0)
+    assert np.all(np.isfinite(np.asarray(integ._iteration.current)))
+
+
+# ------------------------------------------------------------ bad parameters
+@pytest.mark.parametrize("props,name", [
+    ({"lines": 0}, "lines"), ({"patches": 0}, "patches"), ({"directions": 0}, "directions"),
+    ({"lines": 2.5}, "lines"), ({"burn_in": -1}, "burn_in"),
+    ({"offset": "random"}, "offset"), ({"strategy": "photon"}, "strategy"), ({"line": 16}, "line"),
+])
+def test_bad_parameters_name_themselves(props, name):
+    with pytest.raises(RuntimeError, match=f"'?{name}'?"):
+        mi.load_dict({"type": "stochastic_iteration", **props})
+    p = mi.Properties("stochastic_iteration")
+    for k, v in props.items():
+        p[k] = v
+    with pytest.raises(ValueError, match=name):
+        StochasticIterationIntegrator(p)
+
+
+@pytest.mark.parametrize("strategy", ["shooting", "combined"])
+def test_later_strategies_say_not_implemented(strategy):
+    with pytest.raises(RuntimeError, match="strategy 'shooting|combined' is not implemented yet"):
+        mi.load_dict({"type": "stochastic_iteration", "strategy": strategy})
+
+
+def test_unknown_strategy_lists_the_valid_ones():
+    with pytest.raises(RuntimeError, match="valid: directions, shooting, combined"):
+        mi.load_dict({"type": "stochastic_iteration", "strategy": "photon"})
