@@ -22,6 +22,7 @@ STUDIES = [
     # (module, folder): added as studies land, in report order
     ("scalar_model", "scalar_model"),
     ("uniformity", "uniformity"),
+    ("cornell_box_render", "cornell_box_render"),
 ]
 
 
