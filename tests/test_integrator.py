@@ -40,7 +40,7 @@ def _registered(name):
 # everywhere. The integrator's defaults (the XML names no parameter), a fixed
 # number of steps; the mean starts low (L_0 = Le) and its start-up bias is
 # about rho / (M (1 - rho)) after M steps, which sets the step counts.
-@pytest.mark.parametrize("rho,steps,tolerance", [(0.5, 200, 0.01), (0.9, 500, 0.03), (0.99, 1500, 0.10)])
+@pytest.mark.parametrize("rho,steps,tolerance", [(0.5, 200, 0.01), (0.9, 500, 0.03), (0.99, 2500, 0.10)])
 def test_closed_furnace_with_default_settings(rho, steps, tolerance):
     scene = _furnace(rho)
     integ = scene.integrator()
