@@ -153,8 +153,11 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         if len(samplers) != len(objects) or len(samplers) > 1:
             raise ValueError("stochastic_iteration: the only nested object allowed is one <sampler> "
                              "(the transport's)")
-        self.transport_sampler = samplers[0] if samplers else _default_sampler()
-        self.transport_sampler.seed(0, 1)
+        # Without a nested sampler the default is made on first use: loading
+        # a plugin here, inside the scene parser, corrupts the parse.
+        self._sampler = samplers[0] if samplers else None
+        if self._sampler is not None:
+            self._sampler.seed(0, 1)
 
         self._scene = None
         self.atlas = None
@@ -163,6 +166,14 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self._rendering = False
 
     # ------------------------------------------------------------ Python API
+    @property
+    def transport_sampler(self) -> mi.Sampler:
+        """The transport's sampler (seeded once, with one lane)."""
+        if self._sampler is None:
+            self._sampler = _default_sampler()
+            self._sampler.seed(0, 1)
+        return self._sampler
+
     @property
     def iterations(self) -> int:
         return 0 if self._iteration is None else self._iteration.iterations

@@ -220,3 +220,30 @@ def test_bundles_count_coincident_and_touching_faces_once():
     # A line may clip a corner by less than the merge distance (one hit) or
     # slip through a crack between triangles: rare.
     assert hist[1] < 1e-4 * hist[1:].sum()
+
+
+def test_environment_map_is_gathered_from_the_right_direction(tmp_path):
+    # An environment map bright (1) above the horizon and black below (Mitsuba's
+    # envmap: +y up, row 0 at the zenith). A plate facing up sees the bright
+    # hemisphere: L = rho; one facing down sees black: L = 0, up to the
+    # bilinear band at the horizon (64 rows: under 0.5 % of rho either way).
+    rows = np.zeros((64, 128, 3), dtype=np.float32)
+    rows[:32] = 1.0
+    env_file = tmp_path / "half.exr"
+    mi.Bitmap(rows).write(str(env_file))
+    T = mi.ScalarTransform4f
+    diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}
+    scene = mi.load_dict({
+        "type": "scene",
+        "env": {"type": "envmap", "filename": str(env_file)},
+        "up": {"type": "rectangle", "to_world": T().translate([-2, 0, 0]).rotate([1, 0, 0], -90), "bsdf": diffuse},
+        "down": {"type": "rectangle", "to_world": T().translate([2, 0, 0]).rotate([1, 0, 0], 90), "bsdf": diffuse},
+    }, optimize=False)
+    integ = mi.load_dict({"type": "stochastic_iteration", "directions": 16, "lines": 32})
+    integ.step(scene, 300)
+    L, A = integ.patch_radiance()[:, 0], integ.patch_areas()
+    shape = integ.atlas.patch_shape()
+    names = [s.id() for s in scene.shapes()]
+    mean = {n: np.sum((L * A)[shape == names.index(n)]) / np.sum(A[shape == names.index(n)]) for n in ("up", "down")}
+    assert mean["up"] == pytest.approx(0.5, rel=0.02)
+    assert mean["down"] < 0.005

@@ -112,15 +112,35 @@ def uniform_rotation(u: mi.Point2f, u3: mi.Float) -> mi.Matrix3f:
     return dr.quat_to_matrix(mi.Matrix3f, q)
 
 
+def scene_bounds(scene: mi.Scene):
+    """``(lo, hi)`` corners of the scene's bounding box, float64. Mitsuba
+    3.9's box of a merged flat mesh can come out invalid (seen: two facing
+    rectangles merged by an optimised load); then the vertices decide."""
+    box = scene.bbox()
+    if box.valid():
+        return np.array(box.min, dtype=np.float64), np.array(box.max, dtype=np.float64)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for shape in scene.shapes():
+        if shape.is_mesh():
+            v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
+            if len(v):
+                lo, hi = np.minimum(lo, v.min(axis=0)), np.maximum(hi, v.max(axis=0))
+        elif shape.bbox().valid():
+            b = shape.bbox()
+            lo = np.minimum(lo, np.array(b.min, dtype=np.float64))
+            hi = np.maximum(hi, np.array(b.max, dtype=np.float64))
+    return lo, hi
+
+
 def bundle_sphere(scene: mi.Scene):
     """``(center, radius, eps)``: the sphere the bundles cover (the scene's
     bounding sphere, enlarged slightly so tangent lines are kept) and the
     distance along a line within which hits count as one (``2^-16`` times
     the scene's size: about 250 float32 ulps of the coordinates, far below
     any gap a patch solution resolves)."""
-    sphere = scene.bbox().bounding_sphere()
-    center = np.array(sphere.center, dtype=np.float64).reshape(3)
-    radius = float(sphere.radius)
+    lo, hi = scene_bounds(scene)
+    center = 0.5 * (lo + hi)
+    radius = 0.5 * float(np.linalg.norm(hi - lo))
     scale = radius + float(np.abs(center).max())
     if not np.isfinite(scale) or scale <= 0:
         raise ValueError("scene: the bounding box is empty or not finite: nothing for the lines to meet")
