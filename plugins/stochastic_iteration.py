@@ -6,15 +6,12 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from si_mitsuba.transport.directions import OFFSETS, RandomDirections, values_per_step
+from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, OFFSETS, RandomDirections, values_per_step
 from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
 
 STRATEGIES = ("directions",)
 PLANNED_STRATEGIES = ("shooting", "combined")
-
-# Chosen by measurement on the stiff closed furnace (benchmarks/bench_integrator.py).
-DEFAULT_DIRECTIONS = 6
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):
@@ -92,7 +89,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          or Mitsuba's ``independent`` where that is absent)
 
     Sampler values per step: 4 (``directions`` 1, ``jitter``), 2 (1,
-    ``fixed``), 5 (``D > 1``, ``jitter``), 3 (``D > 1``, ``fixed``).
+    ``fixed``), 5 (``D > 1``, ``jitter``: the default), 3 (``D > 1``,
+    ``fixed``); ``values_per_step`` on the object says it.
 
     Python API on the integrator object: ``iterations`` (steps taken),
     ``patch_radiance()`` (numpy ``P x 3``, the mean), ``patch_areas()``

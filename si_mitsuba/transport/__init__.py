@@ -3,3 +3,5 @@ emission of delta emitters (first_shot.py), the random transport operators
 and the iteration."""
 
 from .atlas import AtlasError, PatchAtlas, build_atlas  # noqa: F401
+from .directions import RandomDirections  # noqa: F401,E402
+from .iteration import StochasticIteration  # noqa: F401,E402

@@ -27,14 +27,14 @@ on the two-plate form factor.
 
 Sampler values taken per step (``values_per_step``):
 
-=============  ==========  ======================================================
+==============  ==========  ======================================================
 ``directions``  ``offset``  values
-=============  ==========  ======================================================
-1              jitter      4: ``next_2d`` direction, ``next_2d`` grid offset
-1              fixed       2: ``next_2d`` direction (the paper's 2D point)
-D > 1          jitter      5: ``next_2d`` + ``next_1d`` rotation, ``next_2d`` offset
-D > 1          fixed       3: ``next_2d`` + ``next_1d`` rotation
-=============  ==========  ======================================================
+==============  ==========  ======================================================
+1               jitter      4: ``next_2d`` direction, ``next_2d`` grid offset
+1               fixed       2: ``next_2d`` direction (the paper's 2D point)
+D > 1           jitter      5: ``next_2d`` + ``next_1d`` rotation, ``next_2d`` offset
+D > 1           fixed       3: ``next_2d`` + ``next_1d`` rotation
+==============  ==========  ======================================================
 
 ``D > 1`` rotates a fixed set of ``D`` well-spread axes (``axis_set``) by one
 uniformly random rotation, so every direction of the set is uniform on the
@@ -42,6 +42,17 @@ sphere (unbiased) while the set stays stratified; all ``D`` bundles share the
 grid offset. ``fixed`` puts the lines at the cell centres of a grid tied to
 ``w``'s frame: the estimate is then biased by the grid (the count of lines
 meeting a patch is not its projected area on average).
+
+Stiffness and the default ``D = 6``. With uniform radiance, one step
+multiplies a patch's reflected light by ``(2/D) sum_k |n . w_k|``: mean 1,
+but for one direction it ranges over [0, 2] (std 0.58) and the product over
+the ``1/(1-rho)`` steps a closed scene remembers makes the iterates swing by
+large factors. Three orthogonal axes give std 0.10, the six axes of the
+icosahedron 0.04 (for a cube's total projected area: 0.076 against 0.015),
+at 1.6-1.75 times the step cost of three. Measured on the closed cube
+furnace at rho = 0.99 (``benchmarks/bench_integrator.py``): D = 6 reached
+6.6 % / 8.5 % (two seeds) where D = 3 was at 17 % / 12 % for the same time;
+at rho = 0.9 the two are alike. Hence ``DEFAULT_DIRECTIONS = 6``.
 
 Lines whose offset misses the disc of the bounding sphere are never traced.
 Hits closer than ``eps`` along a line (``eps = 2^-16`` times the scene's
@@ -58,6 +69,9 @@ import mitsuba as mi
 import numpy as np
 
 OFFSETS = ("jitter", "fixed")
+
+# Bundles per step: the icosahedron's six axes (see "Stiffness" above).
+DEFAULT_DIRECTIONS = 6
 
 # Largest float32 below 1: a sequence such as rand() can return exactly 1.
 _ONE_MINUS_EPS = float(np.nextafter(np.float32(1), np.float32(0)))
@@ -159,7 +173,7 @@ class RandomDirections:
     not advance it) and returns ``T* L`` as ``mi.Color3f`` over the patches.
     """
 
-    def __init__(self, scene: mi.Scene, atlas, lines: int = 256, directions: int = 3,
+    def __init__(self, scene: mi.Scene, atlas, lines: int = 256, directions: int = DEFAULT_DIRECTIONS,
                  offset: str = "jitter"):
         if int(lines) < 1:
             raise ValueError(f"lines must be >= 1 (the bundle is lines x lines), got {lines}")
