@@ -33,7 +33,7 @@ import mitsuba as mi
 import numpy as np
 
 from si_mitsuba.transport.atlas import build_atlas
-from si_mitsuba.transport.directions import RandomDirections
+from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, RandomDirections
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 FORM_FACTOR_PLATES = 0.199825
@@ -76,7 +76,7 @@ def furnace(rho):
     return mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
 
 
-def fixed_bundle(scene, patches=16384, lines=256, directions=3):
+def fixed_bundle(scene, patches=16384, lines=256, directions=DEFAULT_DIRECTIONS):
     atlas = build_atlas(scene, patches)
     op = RandomDirections(scene, atlas, lines, directions)
     o, w, active = op.bundle(*op.draw(sampler()))
@@ -99,7 +99,7 @@ def bench_walk(quick):
     t = interleaved({"step": step_fn(op, atlas, bundle),
                      "bare": lambda: dr.eval(op.hit_counts(*bundle))}, reps=5 if quick else 20)
     ratio = t["step"] / t["bare"]
-    print(f"[walk] Cornell box, {atlas.count} patches, 3 x 256^2 lines: step {t['step']*1e3:.2f} ms, "
+    print(f"[walk] Cornell box, {atlas.count} patches, {op.directions} x 256^2 lines: step {t['step']*1e3:.2f} ms, "
           f"bare walk {t['bare']*1e3:.2f} ms: step / bare = {ratio:.2f} "
           f"({'PASS' if ratio <= 2 else 'FAIL'}: acceptance <= 2)")
 
@@ -110,13 +110,15 @@ def bench_rays(quick):
     hits = int(dr.sum(op.hit_counts(o, w, active))[0])
     ray = mi.Ray3f(o, w)
     t = interleaved({"step": step_fn(op, atlas, (o, w, active)),
+                     "bare": lambda: dr.eval(op.hit_counts(o, w, active)),
                      "rays": lambda: dr.eval(scene.ray_intersect_preliminary(ray, coherent=True, active=active).t)},
                     reps=5 if quick else 20)
     n_rays = int(dr.count(active)[0])
-    hits_s, rays_s = hits / t["step"], n_rays / t["rays"]
-    print(f"[rays] {hits} line hits per step: {hits_s/1e6:.1f} M hits/s in a step; coherent "
-          f"ray_intersect_preliminary on the bundle's {n_rays} first segments: {rays_s/1e6:.1f} M rays/s; "
-          f"ratio {hits_s/rays_s:.3f}")
+    hits_s, bare_s, rays_s = hits / t["step"], hits / t["bare"], n_rays / t["rays"]
+    print(f"[rays] {hits} line hits per step: {hits_s/1e6:.1f} M hits/s in a step, {bare_s/1e6:.1f} M in the "
+          f"bare walk; coherent ray_intersect_preliminary on the bundle's {n_rays} first segments: "
+          f"{rays_s/1e6:.1f} M rays/s; step hits / rays = {hits_s/rays_s:.3f}, bare walk hits / rays = "
+          f"{bare_s/rays_s:.3f}")
 
 
 def integrator_bytes(integ):
@@ -130,7 +132,7 @@ def integrator_bytes(integ):
     for v in vars(integ.atlas).values():
         if isinstance(v, dr.ArrayBase) or (isinstance(v, list) and v and isinstance(v[0], dr.ArrayBase)):
             for a in (v if isinstance(v, list) else [v]):
-                atlas += dr.width(a) * 4 * (len(a) if dr.depth(a) > 1 else 1)
+                atlas += np.asarray(a).nbytes
     return own, atlas
 
 

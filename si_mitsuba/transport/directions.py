@@ -41,7 +41,10 @@ uniformly random rotation, so every direction of the set is uniform on the
 sphere (unbiased) while the set stays stratified; all ``D`` bundles share the
 grid offset. ``fixed`` puts the lines at the cell centres of a grid tied to
 ``w``'s frame: the estimate is then biased by the grid (the count of lines
-meeting a patch is not its projected area on average).
+meeting a patch is not its projected area on average). Measured on the two
+plates (form factor 0.199825, 16 directions, 1500 steps): fixed -3.0 % at
+8 lines, -0.8 % at 16, -0.03 % at 64 (noise level); jitter +0.3-0.4 % at
+all three (noise).
 
 Stiffness and the default ``D = 6``. With uniform radiance, one step
 multiplies a patch's reflected light by ``(2/D) sum_k |n . w_k|``: mean 1,
@@ -50,9 +53,13 @@ the ``1/(1-rho)`` steps a closed scene remembers makes the iterates swing by
 large factors. Three orthogonal axes give std 0.10, the six axes of the
 icosahedron 0.04 (for a cube's total projected area: 0.076 against 0.015),
 at 1.6-1.75 times the step cost of three. Measured on the closed cube
-furnace at rho = 0.99 (``benchmarks/bench_integrator.py``): D = 6 reached
-6.6 % / 8.5 % (two seeds) where D = 3 was at 17 % / 12 % for the same time;
-at rho = 0.9 the two are alike. Hence ``DEFAULT_DIRECTIONS = 6``.
+furnace at rho = 0.99 (``benchmarks/bench_integrator.py``, two seeds, equal
+cost): D = 6 reached 6.6 % / 8.5 % where D = 3 was at 17 % / 12 %; in a
+second run at the cost of 2000 steps of D = 3: D = 1 44 % / 33 %, D = 3
+13 % / 16 %, D = 4 5.5 % / 7.9 %, D = 6 8.8 % / 11.7 %. At rho = 0.9 and the
+cost of 400 steps of D = 3 all but D = 1 are within 3-4 % (D = 3 best).
+The lowest per-step variance at a cost that still buys enough steps to
+wear off the start-up bias: ``DEFAULT_DIRECTIONS = 6``.
 
 Lines whose offset misses the disc of the bounding sphere are never traced.
 Hits closer than ``eps`` along a line (``eps = 2^-16`` times the scene's
