@@ -278,3 +278,37 @@ def test_later_strategies_say_not_implemented(strategy):
 def test_unknown_strategy_lists_the_valid_ones():
     with pytest.raises(RuntimeError, match="valid: directions, shooting, combined"):
         mi.load_dict({"type": "stochastic_iteration", "strategy": "photon"})
+
+
+def test_scene_errors_surface_at_the_first_render():
+    # The atlas refuses a non-diffuse BSDF, naming the shape; the integrator
+    # builds the atlas on the first render, so the error comes from mi.render.
+    scene = mi.load_dict({"type": "scene", "mirror": {"type": "rectangle", "bsdf": {"type": "conductor"}},
+                          "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}},
+                          "integrator": {"type": "stochastic_iteration"}})
+    with pytest.raises(Exception) as info:
+        mi.render(scene)
+    chain, e = [], info.value
+    while e is not None:                    # mi.render wraps it in a Dr.Jit custom-op error
+        chain.append(e)
+        e = e.__cause__ or e.__context__
+    atlas_errors = [e for e in chain if isinstance(e, ValueError)]
+    assert atlas_errors and "mirror" in str(atlas_errors[0]) and "Conductor" in str(atlas_errors[0])
+    # Without mi.render's wrapper the atlas's error arrives as it is.
+    with pytest.raises(ValueError, match="mirror"):
+        scene.integrator().step(scene)
+    # ... unless the diffuse approximation is asked for.
+    integ = mi.load_dict({"type": "stochastic_iteration", "diffuse_approximation": True})
+    with pytest.warns(UserWarning):
+        mi.render(scene, integrator=integ)
+    assert integ.iterations == 1
+
+
+def test_scene_without_emitters_gives_the_zero_solution():
+    scene = mi.load_dict({"type": "scene", "plate": {"type": "rectangle"},
+                          "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}}})
+    integ = mi.load_dict({"type": "stochastic_iteration"})
+    with pytest.warns(UserWarning, match="no emitter"):
+        image = np.asarray(mi.render(scene, integrator=integ))
+    assert integ.iterations == 1
+    assert np.all(integ.patch_radiance() == 0) and np.all(image == 0)

@@ -264,6 +264,8 @@ class RandomDirections:
         times the cell area."""
         atlas, dA = self.atlas, self.cell_area
         phi = dr.zeros(mi.Color3f, atlas.count)
+        if atlas.count == 0:           # nothing reflects or emits: nothing to carry
+            return phi
         env = self.environment is not None
         env_behind = self.environment_radiance(-w, active) * dA if env else None
 

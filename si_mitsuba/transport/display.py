@@ -35,6 +35,8 @@ def surface_radiance(scene: mi.Scene, atlas, radiance: mi.Color3f, ray: mi.Ray3f
     (``mi.Color3f`` over the atlas's patches); returns ``(L, hit)``."""
     pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
     hit = active & pi.is_valid()
+    if atlas.count == 0:               # no patch anywhere: surfaces are black
+        return environment_radiance(scene, ray, active & ~hit), hit
     si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
     patch, has_patch = atlas.lookup(pi, ray, hit)
     has_patch &= hit

@@ -57,7 +57,7 @@ class StochasticIteration:
     def mean(self) -> mi.Array3f64:
         """The mean of the kept iterates; before any iterate is kept (no step
         yet, or within the burn-in) the latest iterate stands in for it."""
-        if self.kept == 0:
+        if self.kept == 0 or dr.width(self.total) == 0:     # (no patches: nothing to divide)
             return mi.Array3f64(self.current)
         return self.total / self.kept
 
