@@ -312,3 +312,26 @@ def test_scene_without_emitters_gives_the_zero_solution():
         image = np.asarray(mi.render(scene, integrator=integ))
     assert integ.iterations == 1
     assert np.all(integ.patch_radiance() == 0) and np.all(image == 0)
+
+
+@pytest.mark.parametrize("directions", [1, 6])
+def test_steps_reuse_their_compiled_kernels(directions):
+    # Each step's random values are opaque and the sampler's state is
+    # evaluated with them: after the first steps no kernel is compiled again
+    # (a literal per step would compile every step, about 10x slower).
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"), transport="independent", resx="16", resy="16", spp="1")
+    integ = mi.load_dict({"type": "stochastic_iteration", "directions": directions, "lines": 32,
+                          "sampler": {"type": "independent"}})
+    for _ in range(3):
+        mi.render(scene, integrator=integ)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        for _ in range(4):
+            mi.render(scene, integrator=integ)
+        integ.step(scene, 4)
+        kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert len(kernels) >= 8
+    assert [k for k in kernels if not k["cache_hit"]] == []
