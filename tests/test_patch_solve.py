@@ -29,6 +29,7 @@ def test_closed_furnace_exact(rho):
     assert np.allclose(L, 1.0 / (1.0 - rho32), rtol=1e-9, atol=0)
     assert info["escape_mean"] == 0.0 and info["method"] == "dense"
     assert info["relative_error_bound"] < 1e-6          # every ray sees the same L
+    assert info["relative_error_estimate"] < 1e-9
 
 
 def test_two_plates_form_factor():
@@ -54,6 +55,20 @@ def test_two_plates_form_factor():
     L16, _ = solve_patch_system(F16, rho, atlas.to_numpy(atlas.emission).reshape(-1, 3))
     bound = info["stderr_bound"][r]
     assert (bound > 0).all() and (np.abs(L[r] - L16[r]) <= 2 * bound).all()
+
+
+def test_replica_error_estimate_against_many_rays():
+    # The pooled solution of 2 x 64 rays per patch on the Cornell box, its
+    # replica-based estimate of its relative L1 error against the actual
+    # error measured with 2 x 4096 rays (whose own error is 8x smaller).
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"))
+    atlas = build_atlas(scene, patches=200)
+    A = np.asarray(atlas.area64)
+    L, info = converged_patch_solution(scene, atlas, 64, 3)
+    Lr, _ = converged_patch_solution(scene, atlas, 4096, 4)
+    actual = float(A @ np.abs(L - Lr).sum(axis=1) / (A @ Lr.sum(axis=1)))
+    assert 0.5 * actual < info["relative_error_estimate"] < 2.0 * actual
+    assert info["relative_error_bound"] > actual
 
 
 def test_jacobi_equals_dense_and_cache(tmp_path):

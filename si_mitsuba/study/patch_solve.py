@@ -20,16 +20,24 @@ escape). Then it solves the system: numpy's dense solve up to
 a-posteriori stopping rule ``q / (1 - q) |L_k+1 - L_k| <= tol |L|``,
 ``q = max_i rho_i sum_j F_ij`` (< 1 required).
 
-``F``'s Monte Carlo error: an entry's standard error is at most
-``sqrt(F_ij (1 - F_ij) / N)`` (binomial; stratification only lowers it).
-The error this leaves in ``L`` is bounded by propagating the per-patch
-standard error of ``(F L)_i`` — at most ``sqrt(var_i / N)``, ``var_i`` the
-spread of the radiance the rays of i see (:meth:`FormFactors.spread`) —
-through the solve:
-``info["stderr_bound"]`` (P x 3), and its area-weighted relative L1
-``info["relative_error_bound"]``. A closed scene of uniform radiance (the
-furnace: rows sum to one, every ray sees the same L) has bound zero and the
-solve is exact, ``Le / (1 - rho)``, whatever F's noise.
+``F``'s Monte Carlo error, stated two ways. :func:`converged_patch_solution`
+traces two independent replicas of ``rays_per_patch`` rays per patch,
+solves with their pooled ``F`` (``2 rays_per_patch`` rays) and with each
+alone: half their difference, ``info["error_estimate"]`` (P x 3), estimates
+the pooled solution's error, and ``info["relative_error_estimate"]`` its
+area-weighted relative L1 error. A conservative figure,
+``info["stderr_bound"]`` / ``info["relative_error_bound"]``, propagates the
+per-patch standard error of ``(F L)_i`` through the solve — at most
+``sqrt(var_i / N)``, ``var_i`` the spread of the radiance the rays of i see
+(:meth:`FormFactors.spread`), as for independent rays (stratification
+only lowers it); an entry's own standard error is at most
+``sqrt(F_ij (1 - F_ij) / N)`` (``info["binomial_stderr_max"]``). Measured
+on the Cornell box at 1090 patches the bound is about 4x the actual error;
+the error falls like ``1 / sqrt(N)`` (about 4 % relative L1 at 1024 rays
+per patch, 1 % at 16384: the light source's edges are what the strata do
+not smooth). A closed scene of uniform radiance (the furnace: rows sum to
+one, every ray sees the same L) has both zero and the solve is exact,
+``Le / (1 - rho)``, whatever F's noise.
 
 What it leaves out: the grid bias of the paper's fixed offset (this is the
 expectation of the unbiased, jittered operator), and the variation within
@@ -57,6 +65,8 @@ from .output import atomic_write
 
 # Rays traced per Dr.Jit launch: bounds memory whatever the patch count.
 _CHUNK_RAYS = 1 << 20
+# Per-patch arrays of a solution's info (stored beside L in the cache).
+_ARRAYS = ("stderr_bound", "error_estimate")
 
 
 class PatchSolveError(ValueError):
@@ -73,6 +83,17 @@ class FormFactors:
     escape: np.ndarray          # float64 (P,) fraction of rays that leave the scene
     environment: np.ndarray     # float64 (P, 3) mean environment radiance over all rays of i
     rays_per_patch: int
+
+    @classmethod
+    def pooled(cls, a: "FormFactors", b: "FormFactors") -> "FormFactors":
+        """The estimate from both ray sets (equal counts): the mean of a and b."""
+        if a.count != b.count or a.rays_per_patch != b.rays_per_patch:
+            raise PatchSolveError("pooled: form factors of different atlases or ray counts")
+        keys = np.concatenate([a.rows * a.count + a.cols, b.rows * b.count + b.cols])
+        uniq, inverse = np.unique(keys, return_inverse=True)
+        vals = np.bincount(inverse, weights=np.concatenate([a.values, b.values])) / 2.0
+        return cls(a.count, uniq // a.count, uniq % a.count, vals, (a.escape + b.escape) / 2.0,
+                   (a.environment + b.environment) / 2.0, 2 * a.rays_per_patch)
 
     def row_sums(self) -> np.ndarray:
         return np.bincount(self.rows, weights=self.values, minlength=self.count)
@@ -115,8 +136,10 @@ def _check_rays(rays_per_patch) -> int:
     return k
 
 
-def form_factors(scene, atlas, rays_per_patch: int = 256, seed: int = 0) -> FormFactors:
-    """Estimate ``F`` of ``atlas`` (see the module docstring)."""
+def form_factors(scene, atlas, rays_per_patch: int = 256, seed=0) -> FormFactors:
+    """Estimate ``F`` of ``atlas`` (see the module docstring) from
+    ``rays_per_patch`` rays per patch; ``seed``: an int or a tuple of ints
+    (numpy's ``default_rng`` seeds the jitter and the pairing)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -183,10 +206,11 @@ def _rgb(atlas, values) -> np.ndarray:
 
 def solve_patch_system(F: FormFactors, rho: np.ndarray, emission: np.ndarray, *,
                        dense_limit: int = 4096, tol: float = 1e-10,
-                       max_iterations: int = 100000) -> tuple[np.ndarray, dict]:
+                       max_iterations: int = 100000, bound: bool = True) -> tuple[np.ndarray, dict]:
     """Solve ``(I - diag(rho) F) L = emission + rho * F.environment`` per
     channel. ``rho``, ``emission``: (P, 3). Returns ``(L, info)``, with the
-    propagated Monte Carlo bound (see the module docstring) in ``info``."""
+    propagated Monte Carlo bound (see the module docstring) in ``info``
+    unless ``bound`` is False."""
     P = F.count
     rho = np.asarray(rho, dtype=np.float64)
     emission = np.asarray(emission, dtype=np.float64)
@@ -238,10 +262,10 @@ def solve_patch_system(F: FormFactors, rho: np.ndarray, emission: np.ndarray, *,
         raise PatchSolveError("the patch solution is not finite")
     residual = b - (L - rho * F.matvec(L))
     info["residual_max"] = float(np.max(np.abs(residual)))
-    # Monte Carlo bound: the per-patch spread of what the rays see.
-    var = F.spread(L)
-    se = np.abs(solve(rho * np.sqrt(var / F.rays_per_patch)))
-    info["stderr_bound"] = se
+    if bound:
+        # Monte Carlo bound: the per-patch spread of what the rays see.
+        var = F.spread(L)
+        info["stderr_bound"] = np.abs(solve(rho * np.sqrt(var / F.rays_per_patch)))
     return L, info
 
 
@@ -280,29 +304,34 @@ def converged_patch_solution(scene, atlas, rays_per_patch: int = 256, seed: int 
             with np.load(cache_file, allow_pickle=False) as z:
                 if str(z["key"]) == key:
                     info = json.loads(str(z["info"]))
-                    info["stderr_bound"] = z["stderr_bound"]
+                    for k in _ARRAYS:
+                        info[k] = z[k].copy()
                     info["cached"] = True
                     return z["L"].copy(), info
 
     t0 = time.perf_counter()
-    F = form_factors(scene, atlas, rays_per_patch, seed)
+    replicas = [form_factors(scene, atlas, rays_per_patch, (int(seed), r)) for r in range(2)]
     t1 = time.perf_counter()
-    L, info = solve_patch_system(F, rho, emission, dense_limit=dense_limit, tol=tol,
-                                 max_iterations=max_iterations)
+    settings = dict(dense_limit=dense_limit, tol=tol, max_iterations=max_iterations)
+    L, info = solve_patch_system(FormFactors.pooled(*replicas), rho, emission, **settings)
+    La, Lb = (solve_patch_system(F, rho, emission, bound=False, **settings)[0] for F in replicas)
     info["form_factor_seconds"] = t1 - t0
     info["solve_seconds"] = time.perf_counter() - t1
     info["seed"] = int(seed)
+    # The pooled solution's error is about half the replicas' difference
+    # (two independent estimates of equal variance).
+    info["error_estimate"] = np.abs(La - Lb) / 2.0
     den = float(areas @ np.abs(L).sum(axis=1))
-    info["relative_error_bound"] = (float(areas @ info["stderr_bound"].sum(axis=1)) / den
-                                    if den > 0 else 0.0)
+    for k, name in (("stderr_bound", "relative_error_bound"), ("error_estimate", "relative_error_estimate")):
+        info[name] = float(areas @ info[k].sum(axis=1)) / den if den > 0 else 0.0
     info["cached"] = False
     if cache_file is not None:
-        meta = {k: v for k, v in info.items() if k != "stderr_bound"}
+        meta = {k: v for k, v in info.items() if k not in _ARRAYS}
 
         def write(tmp: Path) -> None:
             with open(tmp, "wb") as f:
-                np.savez(f, L=L, stderr_bound=info["stderr_bound"], areas=areas,
-                         key=np.array(key), info=np.array(json.dumps(meta)))
+                np.savez(f, L=L, areas=areas, key=np.array(key), info=np.array(json.dumps(meta)),
+                         **{k: info[k] for k in _ARRAYS})
 
         atomic_write(cache_file, write)
     return L, info
