@@ -6,6 +6,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from si_mitsuba.transport.atlas import build_atlas
 from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, OFFSETS, RandomDirections, values_per_step
 from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
@@ -152,10 +153,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             raise ValueError("stochastic_iteration: the only nested object allowed is one <sampler> "
                              "(the transport's)")
         # Without a nested sampler the default is made on first use: loading
-        # a plugin here, inside the scene parser, corrupts the parse.
+        # a plugin here, inside the scene parser, corrupts the parse. Seeding
+        # waits for first use too.
         self._sampler = samplers[0] if samplers else None
-        if self._sampler is not None:
-            self._sampler.seed(0, 1)
+        self._seeded = False
 
         self._scene = None
         self.atlas = None
@@ -169,7 +170,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         """The transport's sampler (seeded once, with one lane)."""
         if self._sampler is None:
             self._sampler = _default_sampler()
+        if not self._seeded:
             self._sampler.seed(0, 1)
+            self._seeded = True
         return self._sampler
 
     @property
@@ -240,8 +243,6 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         belong to it already."""
         if self._scene is scene:
             return
-        from si_mitsuba.transport.atlas import build_atlas
-
         self.atlas = build_atlas(scene, patches=self.patches,
                                  diffuse_approximation=self.diffuse_approximation, first_shot=True)
         self._operator = RandomDirections(scene, self.atlas, self.lines, self.directions, self.offset)
