@@ -43,6 +43,8 @@ from .output import read_json, write_json
 PASS_SPP = 64
 # A pass's seed is seed * SEED_STRIDE + pass index, so seeds never share passes.
 SEED_STRIDE = 1 << 16
+# Base seed of path_error_curve's warm-up render (no caller seed may equal it).
+_WARM_UP_SEED = 2 ** 32 // SEED_STRIDE - 1
 # Reference renders longer than this many passes show a progress bar.
 _PROGRESS_PASSES = 4
 # Header attributes of a reference (prefix keeps them apart from others).
@@ -101,13 +103,20 @@ def _check_int(name, value, minimum):
     return int(value)
 
 
+def _check_seed(name, value):
+    # The largest base seed is kept for the warm-up render of path_error_curve.
+    value = _check_int(name, value, 0)
+    if value >= _WARM_UP_SEED:
+        raise PathReferenceError(f"{name} must be below {_WARM_UP_SEED} "
+                                 f"(passes use seed * {SEED_STRIDE} + pass), got {value}")
+    return value
+
+
 def _settings(scene_file, spp, seed, params, max_depth, sensor) -> dict:
     import mitsuba as mi
 
     spp = _check_int("spp", spp, 1)
-    seed = _check_int("seed", seed, 0)
-    if seed >= 2 ** 32 // SEED_STRIDE:
-        raise PathReferenceError(f"seed must be below {2 ** 32 // SEED_STRIDE}, got {seed}")
+    seed = _check_seed("seed", seed)
     if -(-spp // PASS_SPP) > SEED_STRIDE:
         raise PathReferenceError(f"spp {spp} needs more than {SEED_STRIDE} passes")
     if isinstance(max_depth, bool) or not isinstance(max_depth, (int, np.integer)) or max_depth < -1:
@@ -154,7 +163,8 @@ def render_path(scene, integrator, spp: int, seed: int = 0, sensor: int = 0,
     import mitsuba as mi
 
     spp = _check_int("spp", spp, 1)
-    seed = _check_int("seed", seed, 0)
+    if seed != _WARM_UP_SEED:
+        seed = _check_seed("seed", seed)
     sensors = scene.sensors()
     if not 0 <= sensor < len(sensors):
         raise PathReferenceError(f"sensor {sensor} out of range: the scene has {len(sensors)} sensors")
@@ -251,7 +261,7 @@ def path_error_curve(scene_file: Path | str, spps=tuple(2 ** k for k in range(11
         raise PathReferenceError("reference must be given (a Reference or an H x W x 3 array)")
     ref_image = reference.image if isinstance(reference, Reference) else np.asarray(reference)
     spps = [_check_int("spps entry", s, 1) for s in spps]
-    seeds = [_check_int("seeds entry", s, 0) for s in seeds]
+    seeds = [_check_seed("seeds entry", s) for s in seeds]
     if not spps or not seeds:
         raise PathReferenceError("spps and seeds must not be empty")
     if isinstance(reference, Reference) and reference.header.get(_PREFIX + "seed") in map(str, seeds):
@@ -270,20 +280,23 @@ def path_error_curve(scene_file: Path | str, spps=tuple(2 ** k for k in range(11
 
     scene = load_scene(scene_file, params)
     integrator = path_integrator(max_depth)
-    _, compile_seconds = render_path(scene, integrator, 1, seed=SEED_STRIDE - 1,
+    _, compile_seconds = render_path(scene, integrator, 1, seed=_WARM_UP_SEED,
                                      sensor=sensor, progress=False)
-    shape = None
     error = [[0.0] * len(seeds) for _ in spps]
     seconds = [[0.0] * len(seeds) for _ in spps]
-    for i, spp in enumerate(spps):
-        for j, seed in enumerate(seeds):
-            image, t = render_path(scene, integrator, spp, seed, sensor, progress=False)
-            if shape is None and image.shape != ref_image.shape:
-                raise PathReferenceError(f"reference shape {ref_image.shape} differs from "
-                                     f"the rendered image's {image.shape}")
-            shape = image.shape
-            error[i][j] = relative_l1(image, ref_image)
-            seconds[i][j] = t
+    total = sum(spps) * len(seeds)
+    from tqdm import tqdm
+    with tqdm(total=total, unit="spp", desc="path error curve", leave=False,
+              disable=total <= _PROGRESS_PASSES * PASS_SPP) as bar:
+        for i, spp in enumerate(spps):
+            for j, seed in enumerate(seeds):
+                image, t = render_path(scene, integrator, spp, seed, sensor, progress=False)
+                if image.shape != ref_image.shape:
+                    raise PathReferenceError(f"reference shape {ref_image.shape} differs from "
+                                             f"the rendered image's {image.shape}")
+                error[i][j] = relative_l1(image, ref_image)
+                seconds[i][j] = t
+                bar.update(spp)
     result = {"spp": spps, "seeds": seeds, "error": error, "seconds": seconds,
               "median_error": [float(np.median(e)) for e in error],
               "median_seconds": [float(np.median(s)) for s in seconds],
