@@ -103,7 +103,7 @@ def tone_map(image, exposure: float = 0.0) -> np.ndarray:
 
 def write_png(path: Path | str, image, exposure: float = 0.0) -> Path:
     """Write the tone-mapped ``image`` (see :func:`tone_map`) as an 8-bit PNG."""
-    import matplotlib.pyplot as plt
+    import matplotlib.image as mpimg
 
     rgb8 = np.round(tone_map(image, exposure) * 255.0).astype(np.uint8)
-    return atomic_write(path, lambda tmp: plt.imsave(tmp, rgb8, format="png"))
+    return atomic_write(path, lambda tmp: mpimg.imsave(tmp, rgb8, format="png"))
