@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -221,7 +220,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         return self._image(scene, sensor, seed, spp, develop, evaluate)
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        L, hit = surface_radiance(scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active),
+        L, _ = surface_radiance(scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active),
                                   self.gather, sampler)
         return mi.Spectrum(L), mi.Bool(active), []
 

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
 import mitsuba as mi
 
 from si_mitsuba.transport.atlas import build_atlas
