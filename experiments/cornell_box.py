@@ -1,0 +1,307 @@
+"""Study: the paper's Figs. 4 and 5 on the Cornell box (scenes/cornell_box.xml),
+and stochastic iteration's error against wall time beside Mitsuba's ``path``.
+
+Fig. 5: the relative L1 error of the mean against the number of steps for
+every generator, (a) against the converged patch solution (the direct solve
+of :mod:`si_mitsuba.study.patch_solve`, area-weighted over patches) and
+(b) against the path-traced image (:func:`references.path_reference`), in
+two settings: the paper's (one direction per step, fixed grid offset) and
+the integrator's defaults. Seeded generators run several seeds (a band:
+min..max, line: median); every curve also shows the error the run
+estimates for itself from batch means of its iterates (dashed), so that a
+true error far above the self-estimate marks a bias, and one that follows
+it a variance. Fig. 4: the image after 100 steps with ``rand`` (paper
+setting) and the converged one (pcg32, defaults, the longest run).
+
+Each (setting, generator, seed) curve is one resumable piece
+(:mod:`si_mitsuba.study.runner`): its JSON is written when it is done.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from si_mitsuba.study.output import read_json, save_figure, write_json
+from si_mitsuba.study.report import Figure, Section, Table
+
+SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
+
+SEEDED = ("rand", "drand48", "mt19937", "mother", "pcg32", "truerandom")
+DETERMINISTIC = ("halton", "hammersley", "pi_powers")
+STUDIED = ("rand", "drand48", "halton", "hammersley", "pi_powers")   # the paper's Fig. 5
+GENERATORS = STUDIED + ("mt19937", "mother", "pcg32", "truerandom")
+SETTINGS = {"paper": {"directions": 1, "offset": "fixed"},
+            "defaults": {}}
+COLORS = {"rand": "tab:red", "drand48": "tab:orange", "halton": "tab:purple", "hammersley": "tab:brown",
+          "pi_powers": "tab:pink", "mt19937": "tab:green", "mother": "tab:olive", "pcg32": "tab:blue",
+          "truerandom": "tab:cyan"}
+# A final error more than BIAS_FACTOR times what the run's own batch means
+# (and the reference's error) explain is called a bias.
+BIAS_FACTOR = 3.0
+BATCHES = 16
+
+
+def scale(full: bool) -> dict:
+    if full:
+        return dict(lines=256, patches=16384, steps=10000, seeds=8, res=128, display_spp=16,
+                    solve_rays=65536, path_ref_spp=16384, path_spps=[2 ** k for k in range(11)], path_seeds=4)
+    return dict(lines=64, patches=1024, steps=1000, seeds=4, res=64, display_spp=8,
+                solve_rays=16384, path_ref_spp=4096, path_spps=[2 ** k for k in range(11)], path_seeds=2)
+
+
+def checkpoints(steps: int) -> list[int]:
+    at = {1, steps}
+    k = 0
+    while 10 ** (k / 4) <= steps:
+        at.add(int(round(10 ** (k / 4))))
+        k += 1
+    return sorted(a for a in at if a >= 1)
+
+
+def make_integrator(gen: str, seed: int, setting: str, sc: dict):
+    import mitsuba as mi
+    from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, values_per_step
+
+    opts = dict(SETTINGS[setting])
+    sampler = {"type": gen}
+    if gen in SEEDED:
+        sampler["seed"] = int(seed)
+    if gen == "pi_powers":   # one lane: a step's values are one block of the stream
+        sampler["block"] = values_per_step(opts.get("directions", DEFAULT_DIRECTIONS), opts.get("offset", "jitter"))
+    if gen == "hammersley":
+        sampler["m"] = 10000
+    return mi.load_dict({"type": "stochastic_iteration", "lines": sc["lines"], "patches": sc["patches"],
+                         "sampler": sampler, **opts})
+
+
+def _curve_piece(scene, sc, gen, seed, setting, solution, path_image, out):
+    import drjit as dr
+    from si_mitsuba.study.images import write_exr, write_png
+    from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1, relative_l1
+    from si_mitsuba.study.runner import iteration_curve
+    import time
+
+    def compute(key, ckpt):
+        integ = make_integrator(gen, seed, setting, sc)
+
+        def measure(it, bm):
+            L, A = it.patch_radiance(), it.patch_areas()
+            t0 = time.perf_counter()
+            img = it.render_mean(scene, seed=0, spp=sc["display_spp"])
+            dr.eval(img)
+            dr.sync_thread()
+            render_seconds = time.perf_counter() - t0
+            img = np.asarray(img)
+            rec = {"patch_error": patch_relative_l1(L, solution, A), "image_error": relative_l1(img, path_image),
+                   "render_seconds": render_seconds, "self_error": None}
+            if bm.complete >= bm.batches:
+                rec["self_error"] = expected_relative_l1(bm.mean(), bm.stderr(), A)
+            m = it.iterations
+            if (gen, setting, seed, m) == ("rand", "paper", 1, 100) or \
+                    (gen, setting, seed, m) == ("pcg32", "defaults", 1, sc["steps"]):
+                name = f"fig4_{gen}_{setting}_{m}"
+                write_exr(out / f"{name}.exr", img, {"si_mitsuba.generator": gen, "si_mitsuba.steps": m,
+                                                     "si_mitsuba.setting": setting})
+                write_png(out / f"{name}.png", img)
+            return rec
+
+        rec = iteration_curve(integ, scene, sc["steps"], checkpoints(sc["steps"]), measure, checkpoint=ckpt,
+                              checkpoint_seconds=30.0, batches=BATCHES)
+        rec.update(generator=gen, seed=seed, setting=setting, patches=int(integ.atlas.count),
+                   integrator=str(integ), radiance=integ.patch_radiance().astype(np.float32))
+        return rec
+
+    return compute
+
+
+def _series(runs, field):
+    """(at, matrix seeds x checkpoints) of ``field`` (None -> nan)."""
+    at = runs[0]["at"]
+    m = np.array([[np.nan if r[field] is None else r[field] for r in run["records"]] for run in runs], float)
+    return np.asarray(at), m
+
+
+def _plot_fig5(curves, setting, field, ylabel, title, path, sc):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5), sharey=True)
+    for ax, group in zip(axes, (STUDIED, ("mt19937", "mother", "pcg32", "truerandom"))):
+        for gen in group:
+            runs = curves[(setting, gen)]
+            at, m = _series(runs, field)
+            c = COLORS[gen]
+            ax.loglog(at, np.median(m, axis=0), color=c, label=f"{gen} ({len(runs)} run{'s' * (len(runs) > 1)})")
+            if len(runs) > 1:
+                ax.fill_between(at, m.min(axis=0), m.max(axis=0), color=c, alpha=0.2)
+            if field == "patch_error":
+                _, s = _series(runs, "self_error")
+                with warnings.catch_warnings():      # checkpoints before enough batches: nan
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    ax.loglog(at, np.nanmedian(s, axis=0), color=c, ls="--", lw=1)
+        ax.set_xlabel("iterations (steps)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel(ylabel)
+    axes[0].set_title("the paper's generators")
+    axes[1].set_title("beside them")
+    fig.suptitle(title)
+    return save_figure(fig, path)
+
+
+def _time_plot(curves, path_curve, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for (setting, gen), ls in ((("defaults", "pcg32"), "-"), (("paper", "pcg32"), "--"),
+                               (("defaults", "rand"), "-"), (("paper", "rand"), "--"),
+                               (("defaults", "halton"), "-")):
+        runs = curves[(setting, gen)]
+        at, m = _series(runs, "image_error")
+        t = np.median([np.asarray(r["seconds"]) + np.asarray([x["render_seconds"] for x in r["records"]])
+                       for r in runs], axis=0)
+        ax.loglog(t, np.median(m, axis=0), ls=ls, color=COLORS[gen], marker=".", label=f"SI {gen}, {setting}")
+    ax.loglog(path_curve["median_seconds"], path_curve["median_error"], "k-o", label="Mitsuba path (median)")
+    ax.set_xlabel("wall time, s (steps + one display render; JIT compile excluded)")
+    ax.set_ylabel("relative L1 error of the image vs path reference")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def _at_time(t_query, times, errors):
+    """Log-log interpolation of an error curve at time t_query (nan outside)."""
+    t, e = np.asarray(times, float), np.asarray(errors, float)
+    order = np.argsort(t)
+    t, e = t[order], e[order]
+    if t_query < t[0] or t_query > t[-1]:
+        return float("nan")
+    return float(np.exp(np.interp(np.log(t_query), np.log(t), np.log(e))))
+
+
+def run(out: Path, full: bool) -> list[Section]:
+    import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.metrics import patch_relative_l1
+    from si_mitsuba.study.patch_solve import converged_patch_solution
+    from si_mitsuba.study.references import load_scene, path_error_curve, path_reference
+    from si_mitsuba.study.runner import run_pieces
+    from si_mitsuba.study.state import export_textures
+
+    sc = scale(full)
+    out = Path(out)
+    params = {"resx": sc["res"], "resy": sc["res"], "spp": sc["display_spp"]}
+    scene = load_scene(SCENE, params)
+
+    # ---- references: the patch solution (for the atlas of these settings) and path
+    probe = make_integrator("pcg32", 1, "defaults", sc)
+    probe.step(scene, 1)
+    solution, sinfo = converged_patch_solution(scene, probe.atlas, rays_per_patch=sc["solve_rays"],
+                                               cache_dir=out, scene_file=SCENE, params=params)
+    ref = path_reference(SCENE, spp=sc["path_ref_spp"], seed=0, params=params, cache_dir=out)
+    path_curve = path_error_curve(SCENE, spps=sc["path_spps"], seeds=range(1, 1 + sc["path_seeds"]),
+                                  reference=ref, params=params, out=out / "path_curve.json")
+
+    # ---- Fig. 5 pieces
+    pieces, index = {}, {}
+    for setting in SETTINGS:
+        for gen in GENERATORS:
+            seeds = range(1, 1 + sc["seeds"]) if gen in SEEDED else [0]
+            for seed in seeds:
+                key = f"{setting}_{gen}_s{seed}"
+                pieces[key] = _curve_piece(scene, sc, gen, seed, setting, solution, ref.image, out)
+                index.setdefault((setting, gen), []).append(key)
+    results = run_pieces(out / "curves", pieces, desc="Cornell box curves")
+    curves = {k: [results[key] for key in keys] for k, keys in index.items()}
+
+    # ---- the converged solution exported as textures (pcg32, defaults, seed 1)
+    tex = out / "textures"
+    if not (tex / "solution.npz").is_file():
+        integ = make_integrator("pcg32", 1, "defaults", sc)
+        integ.step(scene, min(sc["steps"], 200))
+        export_textures(integ, scene, tex)
+
+    # ---- figures
+    scale_note = ("quick scale" if not full else "the paper's scale") + \
+        (f": {sc['steps']} steps, {sc['lines']}x{sc['lines']} lines, {probe.atlas.count} patches, "
+         f"{sc['seeds']} seeds per seeded generator" + (" (the paper: 10^4 steps, >= 8 seeds)" if not full else ""))
+    figs = []
+    for setting, what in (("paper", "the paper's setting (1 direction per step, fixed offset)"),
+                          ("defaults", "the integrator's defaults")):
+        f = _plot_fig5(curves, setting, "patch_error", "relative L1 error (area-weighted patches)",
+                       f"Fig. 5, {what}: against the patch solution", out / f"fig5_{setting}_patch.png", sc)
+        figs.append(Figure(f, f"Fig. 5 in {what}, {scale_note}: the mean's error against the converged patch "
+                              f"solution (direct solve, {sc['solve_rays']} rays per patch, its own error about "
+                              f"{sinfo['relative_error_estimate']:.2%}); solid: median over seeds, band: min..max, "
+                              "dashed: the run's own batch-means estimate of its error."))
+        f = _plot_fig5(curves, setting, "image_error", "relative L1 error of the image vs path",
+                       f"Fig. 5, {what}: against the path-traced image", out / f"fig5_{setting}_path.png", sc)
+        figs.append(Figure(f, f"Fig. 5 in {what}, {scale_note}: the displayed mean's error against Mitsuba's path "
+                              f"tracer at {sc['path_ref_spp']} spp; it levels off where the piecewise-constant "
+                              "patches and the display's pixel noise dominate."))
+    f4 = [Figure(out / "fig4_rand_paper_100.png", "Fig. 4 (left): the image after 100 steps with rand, paper "
+                 "setting (one direction per step, fixed offset), seed 1."),
+          Figure(out / f"fig4_pcg32_defaults_{sc['steps']}.png",
+                 f"Fig. 4 (right): the converged image, pcg32 with the defaults after {sc['steps']} steps.")]
+    ft = _time_plot(curves, path_curve, out / "error_vs_time.png")
+    figs_time = [Figure(ft, "Error of the image against wall time: stochastic iteration (median over seeds; "
+                        "step time plus one display render, JIT compile excluded) beside Mitsuba's path at "
+                        f"{sc['path_spps'][0]}..{sc['path_spps'][-1]} spp (median over {sc['path_seeds']} seeds), "
+                        "both against the same path reference.")]
+
+    # ---- tables: final errors, bias vs variance
+    ref_err = float(sinfo["relative_error_estimate"])
+    rows = []
+    for setting in SETTINGS:
+        for gen in GENERATORS:
+            runs = curves[(setting, gen)]
+            final = [r["records"][-1] for r in runs]
+            err = np.array([x["patch_error"] for x in final])
+            self_e = np.array([x["self_error"] for x in final], float)
+            explained = math.sqrt(float(np.median(self_e)) ** 2 + ref_err ** 2)
+            A = probe.patch_areas()
+            seed_mean = float("nan")
+            if len(runs) > 1:
+                mean_L = np.mean([np.asarray(r["radiance"], float) for r in runs], axis=0)
+                seed_mean = patch_relative_l1(mean_L, solution, A)
+            verdict = "bias" if np.median(err) > BIAS_FACTOR * explained else "variance"
+            rows.append((setting, gen, len(runs), float(np.median(err)), float(err.min()), float(err.max()),
+                         float(np.median(self_e)), float(np.median(err)) / explained, seed_mean,
+                         float(np.median([x["image_error"] for x in final])), verdict))
+    t_rows = []
+    for setting, gen in (("defaults", "pcg32"), ("paper", "pcg32"), ("defaults", "rand"), ("paper", "rand")):
+        runs = curves[(setting, gen)]
+        t = float(np.median([r["seconds"][-1] + r["records"][-1]["render_seconds"] for r in runs]))
+        e = float(np.median([r["records"][-1]["image_error"] for r in runs]))
+        pe = _at_time(t, path_curve["median_seconds"], path_curve["median_error"])
+        t_rows.append((f"{gen}, {setting}", t, e, pe, "SI" if e < pe else ("path" if pe < e else "-")))
+    first = float(np.median([r["first_step_seconds"] for rs in curves.values() for r in rs]))
+    write_json(out / "summary.json", {"final": rows, "equal_time": t_rows, "scale": sc,
+                                      "patch_solution": {k: v for k, v in sinfo.items() if not isinstance(v, np.ndarray)},
+                                      "first_step_seconds_median": first,
+                                      "path_compile_seconds": path_curve["compile_seconds"]})
+
+    text = (f"The Cornell box ({SCENE.name}, {sc['res']}x{sc['res']}, display {sc['display_spp']} spp), "
+            f"{scale_note}. Reference 1: the converged patch solution of the same atlas (a direct solve, "
+            f"{sc['solve_rays']} rays per patch; estimated error {ref_err:.2%}); it is the expectation of the "
+            "jittered operator, so the paper's fixed grid offset shows its grid bias against it too. "
+            f"Reference 2: Mitsuba's path at {sc['path_ref_spp']} spp, full depth. "
+            f"Verdict rule: a final error more than {BIAS_FACTOR:g}x sqrt(self-estimate^2 + reference error^2) "
+            "is a bias; seed-mean error: the error of the mean over seeds (a variance shrinks like "
+            "1/sqrt(seeds), a bias does not). The first step (atlas build, JIT compile) takes "
+            f"{first:.2f} s (median), reported apart from the time axis; path's warm-up render "
+            f"{path_curve['compile_seconds']:.2f} s. Patch solution exported as per-shape EXR textures in textures/.")
+    tables = [Table("Final errors per generator (area-weighted patch L1 vs the patch solution; image L1 vs path)",
+                    ("setting", "generator", "runs", "median error", "min", "max", "self-estimate",
+                     "error / explained", "seed-mean error", "image error vs path", "verdict"), rows),
+              Table("Equal time: stochastic iteration's final image error against path's at the same wall time "
+                    "(log-log interpolation of path's median curve; nan: outside its time range)",
+                    ("SI run", "seconds", "SI image error", "path error at that time", "wins"), t_rows)]
+    return [Section("Cornell box: Figs. 4 and 5, and error against time (issue 4)", text,
+                    f4 + figs + figs_time, tables)]

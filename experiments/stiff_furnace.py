@@ -1,0 +1,179 @@
+"""Study: the stiff closed furnace (scenes/furnace_cube.xml) at rho = 0.9,
+0.99 and 0.999, where the exact radiance is ``Le / (1 - rho)`` everywhere.
+
+Stochastic iteration's area-weighted relative L1 error of the patch mean
+against the exact answer, against wall time, in the paper's setting (one
+direction per step, fixed offset), with the integrator's defaults, and with
+the defaults plus a burn-in (the first iterates, low because ``L_0 = Le``,
+left out of the mean), beside Mitsuba's ``path`` on the same scene (its
+image's relative L1 error at 1 .. 4096 spp, 1 .. 1024 at quick scale,
+against its render time). ``path``'s Russian roulette caps the survival
+probability at 0.95, so above an albedo of about 0.975 its estimator has
+infinite variance: every comparison uses MEDIANS over seeds.
+
+Each (rho, setting, seed) curve is one resumable piece
+(:mod:`si_mitsuba.study.runner`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from si_mitsuba.study.output import save_figure, write_json
+from si_mitsuba.study.report import Figure, Section, Table
+
+SCENE = Path(__file__).resolve().parents[1] / "scenes" / "furnace_cube.xml"
+RHOS = (0.9, 0.99, 0.999)
+BATCHES = 16
+
+
+def scale(full: bool) -> dict:
+    if full:
+        return dict(lines=128, patches=1536, steps=30000, seeds=8, path_spps=[2 ** k for k in range(13)],
+                    path_seeds=8)
+    return dict(lines=64, patches=600, steps=3000, seeds=3, path_spps=[2 ** k for k in range(11)], path_seeds=4)
+
+
+def settings(rho: float, steps: int) -> dict:
+    # The burn-in: a few time constants 1/(1-rho) of the start-up, at most a
+    # third of the run.
+    burn = int(min(steps // 3, round(3.0 / (1.0 - rho))))
+    return {"paper (D=1, fixed)": {"directions": 1, "offset": "fixed"},
+            "D=1, jitter": {"directions": 1},
+            "defaults": {},
+            f"defaults + burn_in {burn}": {"burn_in": burn}}
+
+
+def checkpoints(steps: int) -> list[int]:
+    at, k = {1, steps}, 0
+    while 10 ** (k / 5) <= steps:
+        at.add(int(round(10 ** (k / 5))))
+        k += 1
+    return sorted(at)
+
+
+def _piece(scene, sc, rho, opts, seed):
+    import mitsuba as mi
+    from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
+    from si_mitsuba.study.runner import iteration_curve
+
+    exact = 1.0 / (1.0 - rho)
+
+    def compute(key, ckpt):
+        integ = mi.load_dict({"type": "stochastic_iteration", "lines": sc["lines"], "patches": sc["patches"],
+                              "sampler": {"type": "pcg32", "seed": int(seed)}, **opts})
+
+        def measure(it, bm):
+            L, A = it.patch_radiance(), it.patch_areas()
+            rec = {"error": patch_relative_l1(L, np.full_like(L, exact), A), "self_error": None,
+                   "mean": float(A @ L.mean(axis=1) / A.sum())}
+            if bm.complete >= bm.batches:
+                rec["self_error"] = expected_relative_l1(bm.mean(), bm.stderr(), A)
+            return rec
+
+        rec = iteration_curve(integ, scene, sc["steps"], checkpoints(sc["steps"]), measure, checkpoint=ckpt,
+                              checkpoint_seconds=30.0, batches=BATCHES)
+        rec.update(rho=rho, seed=seed, options=opts, integrator=str(integ), patches=int(integ.atlas.count))
+        return rec
+
+    return compute
+
+
+def _at_time(t_query, times, errors):
+    t, e = np.asarray(times, float), np.asarray(errors, float)
+    order = np.argsort(t)
+    t, e = t[order], e[order]
+    if t_query < t[0] or t_query > t[-1]:
+        return float("nan")
+    return float(np.exp(np.interp(np.log(t_query), np.log(t), np.log(np.maximum(e, 1e-300)))))
+
+
+def run(out: Path, full: bool) -> list[Section]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.references import load_scene, path_error_curve
+    from si_mitsuba.study.runner import run_pieces
+
+    sc = scale(full)
+    out = Path(out)
+    figures, rows, text_bits = [], [], []
+    summary = {"scale": sc, "rho": {}}
+    for rho in RHOS:
+        exact = 1.0 / (1.0 - rho)
+        scene = load_scene(SCENE, {"rho": rho})
+        sets = settings(rho, sc["steps"])
+        pieces, index = {}, {}
+        for name, opts in sets.items():
+            for seed in range(1, 1 + sc["seeds"]):
+                key = f"rho{rho}_{'_'.join(f'{k}{v}' for k, v in sorted(opts.items())) or 'defaults'}_s{seed}"
+                pieces[key] = _piece(scene, sc, rho, opts, seed)
+                index.setdefault(name, []).append(key)
+        res = run_pieces(out / "curves", pieces, desc=f"furnace rho={rho}")
+        # path: its image against the constant exact image (32 x 32 film)
+        ref = np.full((32, 32, 3), exact, np.float32)
+        path = path_error_curve(SCENE, spps=sc["path_spps"], seeds=range(1, 1 + sc["path_seeds"]), reference=ref,
+                                params={"rho": rho}, out=out / f"path_rho{rho}.json")
+
+        fig, ax = plt.subplots(figsize=(7, 5))
+        per = {}
+        for (name, keys), color in zip(index.items(), ("tab:red", "tab:orange", "tab:blue", "tab:green")):
+            runs = [res[k] for k in keys]
+            t = np.median([r["seconds"] for r in runs], axis=0)
+            e = np.array([[x["error"] for x in r["records"]] for r in runs])
+            med = np.median(e, axis=0)
+            ok = t > 0
+            ax.loglog(t[ok], med[ok], color=color, marker=".", label=f"SI {name} (median of {len(runs)})")
+            ax.fill_between(t[ok], e.min(axis=0)[ok], e.max(axis=0)[ok], color=color, alpha=0.15)
+            s = np.array([[np.nan if x["self_error"] is None else x["self_error"] for x in r["records"]]
+                          for r in runs])
+            final_self = float(np.median(s[:, -1]))
+            per[name] = {"seconds": float(t[-1]), "median_error": float(med[-1]), "min": float(e[:, -1].min()),
+                         "max": float(e[:, -1].max()), "self_error": final_self, "steps": sc["steps"],
+                         "mean_final": float(np.median([r["records"][-1]["mean"] for r in runs]))}
+        pe = np.asarray(path["error"])
+        ax.loglog(path["median_seconds"], path["median_error"], "k-o", label=f"path (median of {pe.shape[1]})")
+        ax.fill_between(path["median_seconds"], pe.min(axis=1), pe.max(axis=1), color="k", alpha=0.1)
+        ax.set_xlabel("wall time, s (JIT compile and first step excluded)")
+        ax.set_ylabel("relative L1 error vs exact Le/(1-rho)")
+        ax.set_title(f"closed furnace, rho = {rho} (exact {exact:g})")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        f = save_figure(fig, out / f"furnace_rho{rho}.png")
+        figures.append(Figure(f, f"Closed furnace at rho = {rho}: median error over seeds (band: min..max) "
+                                 "against wall time for stochastic iteration's settings and Mitsuba's path "
+                                 f"({sc['path_spps'][0]}..{sc['path_spps'][-1]} spp); exact answer {exact:g}."))
+        best_si = min(per, key=lambda n: per[n]["median_error"])
+        for name, p in per.items():
+            pe_t = _at_time(p["seconds"], path["median_seconds"], path["median_error"])
+            rows.append((rho, name, p["steps"], p["seconds"], p["median_error"], p["min"], p["max"], p["self_error"],
+                         p["mean_final"], pe_t, "SI" if p["median_error"] < pe_t else ("path" if pe_t < p["median_error"]
+                                                                                        else "-")))
+        i_last = len(path["spp"]) - 1
+        rows.append((rho, f"path {path['spp'][i_last]} spp", path["spp"][i_last], path["median_seconds"][i_last],
+                     path["median_error"][i_last], float(pe[i_last].min()), float(pe[i_last].max()), None,
+                     None, path["median_error"][i_last], ""))
+        summary["rho"][str(rho)] = {"si": per, "path": {k: path[k] for k in ("spp", "median_error", "median_seconds",
+                                                                           "compile_seconds")}}
+        text_bits.append(f"rho = {rho}: best SI setting {best_si} ({per[best_si]['median_error']:.3g} after "
+                         f"{per[best_si]['seconds']:.2f} s); path {path['median_error'][i_last]:.3g} after "
+                         f"{path['median_seconds'][i_last]:.2f} s at {path['spp'][i_last]} spp.")
+    write_json(out / "summary.json", summary)
+    text = ("The closed furnace (inside of a cube, Le = 1, reflectance rho; exact L = 1/(1-rho) everywhere), "
+            f"{'the full scale' if full else 'quick scale'}: {sc['steps']} steps of stochastic iteration with "
+            f"{sc['lines']}x{sc['lines']} lines, {sc['patches']} patches budget, pcg32, {sc['seeds']} seeds per "
+            f"setting; path at {sc['path_spps'][0]}..{sc['path_spps'][-1]} spp over {sc['path_seeds']} seeds "
+            "(32x32 image, box filter). Errors: SI area-weighted patch L1, path image L1, both relative to the "
+            "exact answer. Mitsuba's path caps its Russian-roulette survival at 0.95, so above an albedo of about "
+            "0.975 its variance is infinite and its mean swings by large factors: all comparisons are MEDIANS over "
+            "seeds. 'path at SI's time' interpolates path's median curve log-log at SI's wall time "
+            "(nan: outside path's range). " + " ".join(text_bits))
+    table = Table("Which wins where: final median errors (SI after all steps; path at its spp) and path's "
+                  "median error at SI's wall time",
+                  ("rho", "method", "steps / spp", "seconds", "median error", "min", "max", "SI self-estimate",
+                   "SI median patch mean", "path at SI's time", "wins at equal time"), rows)
+    return [Section("Stiff furnace: stochastic iteration against path at equal time (issue 4)", text, figures,
+                    [table])]

@@ -1,0 +1,187 @@
+"""The study machinery: the integrator's state saved and loaded (bit-identical
+continuation), export of the patch solution, resumable pieces and
+checkpointed curves (si_mitsuba.study.state, si_mitsuba.study.runner)."""
+
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401
+from si_mitsuba.study.images import read_exr
+from si_mitsuba.study.references import load_scene
+from si_mitsuba.study.runner import iteration_curve, piece_file, run_pieces
+from si_mitsuba.study.state import StateError, export_textures, load_solution, load_state, save_state
+
+ROOT = Path(__file__).resolve().parents[1]
+CORNELL = ROOT / "scenes" / "cornell_box.xml"
+FURNACE = ROOT / "scenes" / "furnace_cube.xml"
+
+
+@pytest.fixture(scope="module")
+def cornell():
+    return load_scene(CORNELL, {"resx": 16, "resy": 16, "spp": 1})
+
+
+@pytest.fixture()
+def one_thread():
+    # Dr.Jit's parallel scatter-add sums in a varying order, so two runs of
+    # the same steps differ in the last bits; with one thread they do not.
+    before = dr.thread_count()
+    dr.set_thread_count(1)
+    yield
+    dr.set_thread_count(before)
+
+
+def integrator(gen="pcg32", seed=3, **opts):
+    return mi.load_dict({"type": "stochastic_iteration", "lines": 24, "patches": 200,
+                         "sampler": {"type": gen, "seed": seed}, **opts})
+
+
+@pytest.mark.parametrize("gen,opts", [("pcg32", {}), ("rand", {}), ("rand", {"directions": 1, "offset": "fixed"})])
+def test_save_load_continues_bit_identically(cornell, one_thread, tmp_path, gen, opts):
+    k = 12
+    straight = integrator(gen, **opts)
+    straight.step(cornell, 2 * k)
+
+    first = integrator(gen, **opts)
+    first.step(cornell, k)
+    save_state(first, cornell, tmp_path / "s.npz")
+    second = integrator(gen, **opts)                 # a fresh process would start like this
+    info = load_state(second, cornell, tmp_path / "s.npz")
+    assert info["iterations"] == k and info["exact"]
+    np.testing.assert_array_equal(second.patch_radiance(), first.patch_radiance())
+    second.step(cornell, k)
+    assert second.iterations == 2 * k
+    np.testing.assert_array_equal(second.patch_radiance(), straight.patch_radiance())
+    # without the sampler's fast-forward the continuation would differ
+    unwound = integrator(gen, **opts)
+    load_state(unwound, cornell, tmp_path / "s.npz")
+    unwound.transport_sampler.seed(0, 1)
+    unwound.step(cornell, k)
+    assert not np.array_equal(unwound.patch_radiance(), straight.patch_radiance())
+
+
+def test_save_load_keeps_extra_and_burn_in(cornell, tmp_path):
+    a = integrator(burn_in=5)
+    a.step(cornell, 8)
+    save_state(a, cornell, tmp_path / "s.npz", extra={"json": {"errors": [0.5, 0.25]}, "bm": np.arange(6.0)})
+    b = integrator(burn_in=5)
+    info = load_state(b, cornell, tmp_path / "s.npz")
+    assert info["extra"]["json"] == {"errors": [0.5, 0.25]}
+    np.testing.assert_array_equal(info["extra"]["bm"], np.arange(6.0))
+    np.testing.assert_array_equal(b.patch_radiance(), a.patch_radiance())   # mean of 3 kept iterates
+
+
+def test_load_refuses_another_scene_or_settings(cornell, tmp_path):
+    a = integrator()
+    a.step(cornell, 2)
+    save_state(a, cornell, tmp_path / "s.npz")
+    with pytest.raises(StateError, match="settings"):
+        load_state(integrator(lines=32), cornell, tmp_path / "s.npz")
+    with pytest.raises(StateError, match="settings"):
+        load_state(integrator(seed=4), cornell, tmp_path / "s.npz")
+    furnace = load_scene(FURNACE, {"rho": 0.5})
+    with pytest.raises(StateError, match="patches|another scene"):
+        load_state(integrator(), furnace, tmp_path / "s.npz")
+    (tmp_path / "bad.npz").write_bytes(b"not a state")
+    with pytest.raises(StateError, match="not a readable state file"):
+        load_state(integrator(), cornell, tmp_path / "bad.npz")
+    with pytest.raises(StateError, match="no state file"):
+        load_state(integrator(), cornell, tmp_path / "missing.npz")
+    with pytest.raises(StateError, match="another scene"):
+        save_state(a, furnace, tmp_path / "t.npz")
+
+
+def test_export_textures_shapes_and_patch_count(cornell, tmp_path):
+    a = integrator()
+    a.step(cornell, 5)
+    files = export_textures(a, cornell, tmp_path / "tex")
+    L = a.patch_radiance()
+    exrs = [f for f in files if f.suffix == ".exr"]
+    assert len(exrs) == sum(len(r.layers) for r in a.atlas.shapes)
+    total_patches = 0
+    for f in exrs:
+        img, header = read_exr(f)
+        first, count = int(header["si_mitsuba.first_patch"]), int(header["si_mitsuba.patches"])
+        total_patches += count
+        # every patch of the layer appears once (padding is zero), in float32
+        np.testing.assert_allclose(img.sum(axis=(0, 1)), L[first:first + count].astype(np.float32).sum(axis=0),
+                                   rtol=1e-5)
+        assert img.shape[0] * img.shape[1] >= count
+    assert total_patches == a.atlas.count
+    np.testing.assert_array_equal(load_solution(tmp_path / "tex" / "solution.npz", a), L)
+    other = integrator(patches=400)
+    other.step(cornell, 1)
+    with pytest.raises(StateError, match="patches"):
+        load_solution(tmp_path / "tex" / "solution.npz", other)
+
+
+def test_export_analytic_grid(tmp_path):
+    scene = mi.load_dict({"type": "scene", "s": {"type": "sphere", "flip_normals": True,
+                                                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
+                                                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}}})
+    a = integrator(patches=64)
+    a.step(scene, 3)
+    files = export_textures(a, scene, tmp_path)
+    img, header = read_exr(files[0])
+    nu, nv = a.atlas.shapes[0].resolution
+    assert img.shape == (nv, nu, 3) and nu * nv == a.atlas.count
+    np.testing.assert_array_equal(img.reshape(-1, 3), a.patch_radiance().astype(np.float32))
+
+
+def test_run_pieces_resumes_from_finished_pieces(tmp_path):
+    calls = []
+
+    def piece(value, fail=False):
+        def compute(key, ckpt):
+            calls.append(key)
+            if fail:
+                raise KeyboardInterrupt      # the study is killed inside this piece
+            return {"value": value}
+        return compute
+
+    with pytest.raises(KeyboardInterrupt):
+        run_pieces(tmp_path, {"a": piece(1), "b": piece(2, fail=True), "c": piece(3)}, progress=False)
+    assert calls == ["a", "b"] and piece_file(tmp_path, "a").is_file() and not piece_file(tmp_path, "b").exists()
+    res = run_pieces(tmp_path, {"a": piece(1), "b": piece(2), "c": piece(3)}, progress=False)
+    assert calls == ["a", "b", "b", "c"]                          # a was reused, not recomputed
+    assert [res[k]["value"] for k in "abc"] == [1, 2, 3]
+    assert res["a"]["reused"] and not res["b"]["reused"]
+    assert not list(tmp_path.glob(".*"))                          # no temporary file left behind
+    with pytest.raises(ValueError, match="piece key"):
+        piece_file(tmp_path, "a/b")
+
+
+def test_checkpointed_curve_resumes_exactly(one_thread, tmp_path):
+    # A closed furnace: the error is measured against the exact Le / (1 - rho).
+    rho, steps = 0.5, 40
+    scene = load_scene(FURNACE, {"rho": rho})
+
+    def measure(it, bm):
+        L = it.patch_radiance()
+        return {"error": float(np.abs(L - 1.0 / (1.0 - rho)).mean() * (1.0 - rho)), "batches": bm.complete}
+
+    full = iteration_curve(integrator(), scene, steps, [1, 10, 20, 30, 40], measure, batches=4)
+
+    class Killed(Exception):
+        pass
+
+    def killing(it, bm):
+        if it.iterations == 30:
+            raise Killed
+        return measure(it, bm)
+
+    ckpt = tmp_path / "c.state.npz"
+    with pytest.raises(Killed):
+        iteration_curve(integrator(), scene, steps, [1, 10, 20, 30, 40], killing, checkpoint=ckpt,
+                        checkpoint_seconds=0.0, batches=4)
+    assert ckpt.is_file()
+    resumed = iteration_curve(integrator(), scene, steps, [1, 10, 20, 30, 40], measure, checkpoint=ckpt,
+                              batches=4)
+    assert resumed["at"] == full["at"] == [1, 10, 20, 30, 40]
+    assert resumed["records"] == full["records"]
+    # the mean converges toward the exact 2 (L_1 is about 1.5: 25 % low; start-up bias ~ 1/(M (1 - rho)))
+    assert full["records"][-1]["error"] < 0.1 < full["records"][0]["error"]
