@@ -1,0 +1,227 @@
+"""How the cost of a step grows (issue 5, item 5): time and memory per step
+of each transport strategy on the Sierpinski scene (scenes/sierpinski.xml)
+as the patch count goes 10^3 .. 10^6 (Sierpinski levels 4 .. 9, patch
+budget 4^L, so the mesh's 4^(L+1) triangles get one patch each and the room
+the rest) and as the line count goes 64 .. 1024 (at one level), with the
+growth exponents fitted as log-log slopes.
+
+  time        seconds per step, the mean of ``--reps`` steps after two
+              warm-up steps (which take the JIT compilation); synchronised
+  memory      Dr.Jit's allocation watermark: ``held`` the arrays alive
+              between steps that the strategy adds (operator and iterate,
+              the atlas and scene excluded: ``atlas`` is given apart),
+              ``step`` the peak extra memory a step allocates
+  depth       hits per line of the directions bundle (its mean over one
+              bundle of the active lines): a line's walk costs its depth
+
+Strategies: ``directions`` always; ``shooting`` and ``combined`` through
+``si_mitsuba.transport.strategies.make_operator`` where that module is there
+(the output says when it is not). Shooting does not use lines, so the line
+sweep runs directions and combined only. Times are noisy on a shared
+machine: the slopes are what to read, not the absolute times.
+
+    .venv/bin/python benchmarks/bench_cost.py --out out/bench_cost.json           # 10^3..10^6, 64..1024
+    .venv/bin/python benchmarks/bench_cost.py --quick --out out/bench_cost.json   # 10^3..10^5, 64..256
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import si_mitsuba  # noqa: E402,F401
+import drjit as dr  # noqa: E402
+import mitsuba as mi  # noqa: E402
+import numpy as np  # noqa: E402
+
+from scenes.sierpinski import ensure_ply  # noqa: E402
+from si_mitsuba.study.output import write_json  # noqa: E402
+from si_mitsuba.transport.atlas import build_atlas  # noqa: E402
+from si_mitsuba.transport.directions import RandomDirections  # noqa: E402
+from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
+
+try:
+    from si_mitsuba.transport.strategies import make_operator
+    MISSING = None
+except ImportError as e:          # the shooting/combined operators are not in this checkout
+    make_operator = None
+    MISSING = f"si_mitsuba.transport.strategies not importable ({e}): shooting and combined left out"
+
+SCENE = ROOT / "scenes" / "sierpinski.xml"
+QUICK = {"levels": (4, 5, 6, 7), "lines": (64, 128, 256), "line_level": 5}
+FULL = {"levels": (4, 5, 6, 7, 8, 9), "lines": (64, 128, 256, 512, 1024), "line_level": 6}
+PATCH_SWEEP_LINES = 256
+
+
+def strategies() -> tuple[str, ...]:
+    return ("directions",) if make_operator is None else ("directions", "shooting", "combined")
+
+
+def operator(strategy, scene, atlas, lines):
+    if make_operator is None:
+        return RandomDirections(scene, atlas, lines)
+    return make_operator(strategy, scene, atlas, lines=lines)
+
+
+def transport_sampler(seed=0):
+    s = mi.load_dict({"type": "independent", "seed": seed})
+    s.seed(0, 1)
+    return s
+
+
+def held_bytes() -> int:
+    """Dr.Jit memory in use now (the watermark right after clearing it)."""
+    gc.collect()
+    dr.sync_thread()
+    dr.flush_malloc_cache()
+    dr.detail.malloc_clear_statistics()
+    return int(dr.detail.malloc_watermark(dr.backend_v(mi.Float)))
+
+
+def bundle_depth(scene, atlas, lines) -> float:
+    """Mean hits per active line of one directions bundle."""
+    op = RandomDirections(scene, atlas, lines)
+    o, w, active = op.bundle(*op.draw(transport_sampler(1)))
+    hits = np.asarray(op.hit_counts(o, w, active), dtype=np.int64)
+    return float(hits.sum()) / max(int(np.asarray(active).sum()), 1)
+
+
+def measure(scene, atlas, strategy, lines, reps) -> dict:
+    before = held_bytes()
+    op = operator(strategy, scene, atlas, lines)
+    it = StochasticIteration(atlas.emission)
+    s = transport_sampler()
+    t0 = time.perf_counter()
+    it.step(op, s, 2)                           # the JIT compilation, and energy for shooting
+    dr.sync_thread()
+    warm = time.perf_counter() - t0
+    held = held_bytes()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        it.step(op, s, 1)
+        dr.sync_thread()
+        times.append(time.perf_counter() - t0)
+    peak = int(dr.detail.malloc_watermark(dr.backend_v(mi.Float)))
+    finite = bool(np.isfinite(it.mean_numpy()).all())
+    del op, it
+    return {"strategy": strategy, "lines": lines, "seconds_per_step": float(np.mean(times)),
+            "seconds_min": float(np.min(times)), "seconds_first_two": warm,
+            "held_bytes": held - before, "step_bytes": peak - held, "finite": finite}
+
+
+def load(level, mesh_dir, budget):
+    mesh = ensure_ply(level, mesh_dir)
+    scene = mi.load_file(str(SCENE), mesh=str(mesh.resolve()), transport="independent")
+    before = held_bytes()
+    with warnings.catch_warnings():
+        # The budget is below the triangle count on purpose: one patch each.
+        warnings.filterwarnings("ignore", message=".*more triangles than the budget")
+        atlas = build_atlas(scene, patches=budget, first_shot=True)
+    return scene, atlas, held_bytes() - before
+
+
+def slope(x, y) -> float | None:
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = (x > 0) & (y > 0)
+    if ok.sum() < 2:
+        return None
+    return float(np.polyfit(np.log(x[ok]), np.log(y[ok]), 1)[0])
+
+
+def fits(rows) -> dict:
+    """Log-log slopes over the whole sweep, and over its top three points
+    (``upper``: where fixed per-step overheads matter least)."""
+    out = {}
+
+    def fit(name, x, y):
+        out[name] = slope(x, y)
+        if len(x) > 3:
+            out[name + " (upper)"] = slope(x[-3:], y[-3:])
+
+    for s in strategies():
+        p = [r for r in rows if r["sweep"] == "patches" and r["strategy"] == s]
+        if p:
+            fit(f"{s}: time ~ patches^k", [r["patches"] for r in p], [r["seconds_per_step"] for r in p])
+            fit(f"{s}: held memory ~ patches^k", [r["patches"] for r in p], [r["held_bytes"] for r in p])
+        ln = [r for r in rows if r["sweep"] == "lines" and r["strategy"] == s]
+        if ln:
+            fit(f"{s}: time ~ lines^k", [r["lines"] for r in ln], [r["seconds_per_step"] for r in ln])
+            fit(f"{s}: step memory ~ lines^k", [r["lines"] for r in ln], [r["step_bytes"] for r in ln])
+    # Over the line sweep (one level): the bundle's work, lines^2 walks of
+    # ``depth`` hits each. The depth itself does not change with the level:
+    # by Cauchy's formula the mean hits per line is proportional to the
+    # total surface area, which every level keeps.
+    d = [r for r in rows if r["strategy"] == "directions" and r["sweep"] == "lines"]
+    if d:
+        fit("directions: time ~ (lines^2 x depth)^k", [r["lines"] ** 2 * r["depth"] for r in d],
+            [r["seconds_per_step"] for r in d])
+    return out
+
+
+def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, log=print) -> dict:
+    cfg = QUICK if quick else FULL
+    rows = []
+    levels = sorted(set(cfg["levels"]) | {cfg["line_level"]})
+    for level in levels:
+        budget = 4 ** level
+        scene, atlas, atlas_bytes = load(level, mesh_dir, budget)
+        depth = bundle_depth(scene, atlas, PATCH_SWEEP_LINES)
+        sweeps = []
+        if level in cfg["levels"]:
+            sweeps += [("patches", s, PATCH_SWEEP_LINES) for s in strategies()]
+        if level == cfg["line_level"]:
+            sweeps += [("lines", s, n) for s in strategies() if s != "shooting" for n in cfg["lines"]]
+        for sweep, s, n in sweeps:
+            r = measure(scene, atlas, s, n, reps)
+            r.update(sweep=sweep, level=level, triangles=4 ** (level + 1), budget=budget,
+                     patches=atlas.count, atlas_bytes=atlas_bytes, depth=depth)
+            rows.append(r)
+            log(f"[{sweep:7s}] level {level} {atlas.count:>9,} patches  {s:10s} lines {n:>5}  "
+                f"step {r['seconds_per_step']*1e3:9.2f} ms  held {r['held_bytes']/2**20:8.2f} MiB  "
+                f"step peak +{r['step_bytes']/2**20:8.2f} MiB  atlas {atlas_bytes/2**20:7.2f} MiB  "
+                f"depth {depth:5.2f}{'' if r['finite'] else '  NON-FINITE MEAN'}")
+            if out is not None:
+                write_json(out, result(rows, quick, reps))
+        del scene, atlas
+    res = result(rows, quick, reps)
+    for k, v in res["fits"].items():
+        log(f"[fit] {k:50s} k = {'n/a' if v is None else f'{v:.2f}'}")
+    if MISSING:
+        log(f"[note] {MISSING}")
+    if out is not None:
+        write_json(out, res)
+    return res
+
+
+def result(rows, quick, reps) -> dict:
+    return {"scale": "quick" if quick else "full", "reps": reps, "strategies": list(strategies()),
+            "missing": MISSING, "patch_sweep_lines": PATCH_SWEEP_LINES, "rows": rows, "fits": fits(rows),
+            "variant": mi.variant(), "mitsuba": mi.__version__, "drjit": dr.__version__,
+            "machine": platform.node()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="10^3..10^5 patches, 64..256 lines")
+    ap.add_argument("--out", type=Path, help="JSON file for the table and the fits")
+    ap.add_argument("--mesh-dir", type=Path, default=ROOT / "out" / "sierpinski_meshes",
+                    help="where the Sierpinski PLY files are generated (default out/sierpinski_meshes)")
+    ap.add_argument("--reps", type=int, default=4, help="timed steps per configuration (default 4)")
+    args = ap.parse_args(argv)
+    if args.reps < 1:
+        ap.error(f"--reps must be >= 1, got {args.reps}")
+    run(args.quick, args.out, args.mesh_dir, args.reps)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
