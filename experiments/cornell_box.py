@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from si_mitsuba.study.runner import error_at_time
 from si_mitsuba.study.output import read_json, save_figure, write_json
 from si_mitsuba.study.report import Figure, Section, Table
 
@@ -176,16 +177,6 @@ def _time_plot(curves, path_curve, path):
     return save_figure(fig, path)
 
 
-def _at_time(t_query, times, errors):
-    """Log-log interpolation of an error curve at time t_query (nan outside)."""
-    t, e = np.asarray(times, float), np.asarray(errors, float)
-    order = np.argsort(t)
-    t, e = t[order], e[order]
-    if t_query < t[0] or t_query > t[-1]:
-        return float("nan")
-    return float(np.exp(np.interp(np.log(t_query), np.log(t), np.log(e))))
-
-
 def run(out: Path, full: bool) -> list[Section]:
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.metrics import patch_relative_l1
@@ -275,12 +266,17 @@ def run(out: Path, full: bool) -> list[Section]:
                          float(np.median(self_e)), float(np.median(err)) / explained, seed_mean,
                          float(np.median([x["image_error"] for x in final])), verdict))
     t_rows = []
-    for setting, gen in (("defaults", "pcg32"), ("paper", "pcg32"), ("defaults", "rand"), ("paper", "rand")):
+    path_t_max = path_curve["median_seconds"][-1]
+    for setting, gen in (("defaults", "pcg32"), ("paper", "pcg32"), ("defaults", "rand"), ("paper", "rand"),
+                         ("defaults", "halton")):
         runs = curves[(setting, gen)]
-        t = float(np.median([r["seconds"][-1] + r["records"][-1]["render_seconds"] for r in runs]))
-        e = float(np.median([r["records"][-1]["image_error"] for r in runs]))
-        pe = _at_time(t, path_curve["median_seconds"], path_curve["median_error"])
-        t_rows.append((f"{gen}, {setting}", t, e, pe, "SI" if e < pe else ("path" if pe < e else "-")))
+        t = np.median([np.asarray(r["seconds"]) + [x["render_seconds"] for x in r["records"]] for r in runs], axis=0)
+        e = np.median([[x["image_error"] for x in r["records"]] for r in runs], axis=0)
+        T = float(min(t[-1], path_t_max))                  # the longest common wall time
+        si_T = error_at_time(T, t, e)
+        path_T = error_at_time(T, path_curve["median_seconds"], path_curve["median_error"])
+        t_rows.append((f"{gen}, {setting}", float(t[-1]), float(e[-1]), T, si_T, path_T,
+                       "SI" if si_T < path_T else ("path" if path_T < si_T else "-")))
     first = float(np.median([r["first_step_seconds"] for rs in curves.values() for r in rs]))
     write_json(out / "summary.json", {"final": rows, "equal_time": t_rows, "scale": sc,
                                       "patch_solution": {k: v for k, v in sinfo.items() if not isinstance(v, np.ndarray)},
@@ -300,8 +296,9 @@ def run(out: Path, full: bool) -> list[Section]:
     tables = [Table("Final errors per generator (area-weighted patch L1 vs the patch solution; image L1 vs path)",
                     ("setting", "generator", "runs", "median error", "min", "max", "self-estimate",
                      "error / explained", "seed-mean error", "image error vs path", "verdict"), rows),
-              Table("Equal time: stochastic iteration's final image error against path's at the same wall time "
-                    "(log-log interpolation of path's median curve; nan: outside its time range)",
-                    ("SI run", "seconds", "SI image error", "path error at that time", "wins"), t_rows)]
+              Table("Equal time: image error (median over seeds) of stochastic iteration and path at the equal "
+                    "time T (the shorter run's wall time; curves interpolated log-log)",
+                    ("SI run", "SI seconds", "SI final image error", "T (s)", "SI at T", "path at T", "wins at T"),
+                    t_rows)]
     return [Section("Cornell box: Figs. 4 and 5, and error against time (issue 4)", text,
                     f4 + figs + figs_time, tables)]

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from si_mitsuba.study.runner import error_at_time
 from si_mitsuba.study.output import save_figure, write_json
 from si_mitsuba.study.report import Figure, Section, Table
 
@@ -33,7 +34,7 @@ def scale(full: bool) -> dict:
     if full:
         return dict(lines=128, patches=1536, steps=30000, seeds=8, path_spps=[2 ** k for k in range(13)],
                     path_seeds=8)
-    return dict(lines=64, patches=600, steps=3000, seeds=3, path_spps=[2 ** k for k in range(11)], path_seeds=4)
+    return dict(lines=64, patches=600, steps=2000, seeds=2, path_spps=[2 ** k for k in range(9)], path_seeds=4)
 
 
 def settings(rho: float, steps: int) -> dict:
@@ -81,15 +82,6 @@ def _piece(scene, sc, rho, opts, seed):
     return compute
 
 
-def _at_time(t_query, times, errors):
-    t, e = np.asarray(times, float), np.asarray(errors, float)
-    order = np.argsort(t)
-    t, e = t[order], e[order]
-    if t_query < t[0] or t_query > t[-1]:
-        return float("nan")
-    return float(np.exp(np.interp(np.log(t_query), np.log(t), np.log(np.maximum(e, 1e-300)))))
-
-
 def run(out: Path, full: bool) -> list[Section]:
     import matplotlib
     matplotlib.use("Agg")
@@ -131,7 +123,7 @@ def run(out: Path, full: bool) -> list[Section]:
             s = np.array([[np.nan if x["self_error"] is None else x["self_error"] for x in r["records"]]
                           for r in runs])
             final_self = float(np.median(s[:, -1]))
-            per[name] = {"seconds": float(t[-1]), "median_error": float(med[-1]), "min": float(e[:, -1].min()),
+            per[name] = {"curve_seconds": t.tolist(), "curve_error": med.tolist(), "seconds": float(t[-1]), "median_error": float(med[-1]), "min": float(e[:, -1].min()),
                          "max": float(e[:, -1].max()), "self_error": final_self, "steps": sc["steps"],
                          "mean_final": float(np.median([r["records"][-1]["mean"] for r in runs]))}
         pe = np.asarray(path["error"])
@@ -147,15 +139,18 @@ def run(out: Path, full: bool) -> list[Section]:
                                  "against wall time for stochastic iteration's settings and Mitsuba's path "
                                  f"({sc['path_spps'][0]}..{sc['path_spps'][-1]} spp); exact answer {exact:g}."))
         best_si = min(per, key=lambda n: per[n]["median_error"])
-        for name, p in per.items():
-            pe_t = _at_time(p["seconds"], path["median_seconds"], path["median_error"])
-            rows.append((rho, name, p["steps"], p["seconds"], p["median_error"], p["min"], p["max"], p["self_error"],
-                         p["mean_final"], pe_t, "SI" if p["median_error"] < pe_t else ("path" if pe_t < p["median_error"]
-                                                                                        else "-")))
         i_last = len(path["spp"]) - 1
+        for name, p in per.items():
+            T = min(p["seconds"], path["median_seconds"][i_last])        # the longest common time
+            si_T = error_at_time(T, p["curve_seconds"], p["curve_error"])
+            path_T = error_at_time(T, path["median_seconds"], path["median_error"])
+            p.update(equal_time=T, si_at_T=si_T, path_at_T=path_T)
+            rows.append((rho, name, p["steps"], p["seconds"], p["median_error"], p["min"], p["max"], p["self_error"],
+                         p["mean_final"], T, si_T, path_T,
+                         "SI" if si_T < path_T else ("path" if path_T < si_T else "-")))
         rows.append((rho, f"path {path['spp'][i_last]} spp", path["spp"][i_last], path["median_seconds"][i_last],
                      path["median_error"][i_last], float(pe[i_last].min()), float(pe[i_last].max()), None,
-                     None, path["median_error"][i_last], ""))
+                     None, None, None, None, ""))
         summary["rho"][str(rho)] = {"si": per, "path": {k: path[k] for k in ("spp", "median_error", "median_seconds",
                                                                            "compile_seconds")}}
         text_bits.append(f"rho = {rho}: best SI setting {best_si} ({per[best_si]['median_error']:.3g} after "
@@ -169,11 +164,11 @@ def run(out: Path, full: bool) -> list[Section]:
             "(32x32 image, box filter). Errors: SI area-weighted patch L1, path image L1, both relative to the "
             "exact answer. Mitsuba's path caps its Russian-roulette survival at 0.95, so above an albedo of about "
             "0.975 its variance is infinite and its mean swings by large factors: all comparisons are MEDIANS over "
-            "seeds. 'path at SI's time' interpolates path's median curve log-log at SI's wall time "
-            "(nan: outside path's range). " + " ".join(text_bits))
-    table = Table("Which wins where: final median errors (SI after all steps; path at its spp) and path's "
-                  "median error at SI's wall time",
+            "seeds. Equal time T: the longer of the two runs cut to the shorter one's wall time; each median "
+            "curve is interpolated log-log at T. " + " ".join(text_bits))
+    table = Table("Which wins where: final median errors (SI after all steps; path at its largest spp) and both "
+                  "median errors at the equal time T",
                   ("rho", "method", "steps / spp", "seconds", "median error", "min", "max", "SI self-estimate",
-                   "SI median patch mean", "path at SI's time", "wins at equal time"), rows)
+                   "SI median patch mean", "T (s)", "SI at T", "path at T", "wins at T"), rows)
     return [Section("Stiff furnace: stochastic iteration against path at equal time (issue 4)", text, figures,
                     [table])]

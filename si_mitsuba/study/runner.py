@@ -144,3 +144,17 @@ def iteration_curve(integrator, scene, steps: int, at, measure: Callable, *, che
                            extra={"json": rec, **{f"bm_{k}": v for k, v in state.items()}})
                 last_save = time.perf_counter()
     return rec
+
+
+def error_at_time(t_query: float, times, errors) -> float:
+    """An error curve (``errors`` against ``times``) interpolated log-log at
+    ``t_query``; nan outside the curve's time range (no extrapolation). The
+    studies compare methods at equal time with it."""
+    t, e = np.asarray(times, float), np.asarray(errors, float)
+    keep = (t > 0) & (e > 0)
+    t, e = t[keep], e[keep]
+    order = np.argsort(t)
+    t, e = t[order], e[order]
+    if t.size == 0 or t_query < t[0] or t_query > t[-1]:
+        return float("nan")
+    return float(np.exp(np.interp(np.log(t_query), np.log(t), np.log(e))))
