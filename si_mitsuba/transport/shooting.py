@@ -1,0 +1,173 @@
+"""The radiance-proportional shooting operator (the paper's second
+randomization; DESIGN.md section 5).
+
+One step picks a *shooter* patch ``j`` with probability proportional to
+``w_j = lum(L_j) A_j`` of the current iterate ``L`` (``mi.luminance`` of
+the RGB radiance; every layer of a twosided shape is a patch of its own), a
+uniform point ``y`` on it (``atlas.sample``, whose normal is that of the
+shooter's side), and for every patch ``i`` a uniform point ``x_i``; one shadow
+ray per patch decides ``V(x_i, y)``, and
+
+    (T* L)_i = rho_i / pi * W * L_j / lum(L_j) * G(x_i, y) V(x_i, y),
+    W = sum_k w_k,   G = cos_i^+ cos_y^+ / max(r^2, r_min^2).
+
+With the unbounded ``G`` its mean is ``rho_i sum_j F_ij L_j``:
+``P(j) = w_j / W`` and the density ``1 / A_j`` of ``y`` cancel against
+``W / lum(L_j)`` and leave ``L_j`` times the point-to-patch integral of
+``G V / pi``, which the uniform ``x_i`` averages over patch ``i``. The
+operator depends on ``L``, so successive operators are not independent.
+Patches that face away (``cos <= 0`` on either end) receive nothing; so does
+the shooter itself (``i == j``: a flat patch does not see itself).
+
+The bound of ``G``. ``G`` is singular as ``r = |x_i - y| -> 0`` (patches
+meeting at an edge or a corner); the form factor stays finite but the
+estimator's variance does not (near an edge ``G^2`` is not integrable). The
+distance is therefore clamped, ``r^2 >= r_min^2 = c (A_i + A_j) / 2`` with
+``c = bound`` (default ``DEFAULT_BOUND``): ``G`` only shrinks, and only for
+pairs closer than about a patch size, so the bias is an energy *loss* that
+shrinks with the patch size, O(h / size of the face) per bounce, amplified
+by ``1 / (1 - rho)`` in a closed scene. Measured in the closed cube furnace
+(``scenes/furnace_cube.xml``, see ``tests/test_shooting.py``), the relative
+bias of the converged mean against ``Le / (1 - rho)``: see ``BOUND_BIAS``
+below.
+
+Sampler values per step (``values_per_step = 4``): ``next_1d`` the shooter
+(inverse CDF over the prefix sum of ``w``, by ``dr.binary_search`` on the
+device: no host sync), ``next_2d`` the point ``y`` on it, ``next_1d`` a seed
+``s`` for the points ``x_i``: patch ``i`` takes its ``x_i`` (and, with an
+environment emitter, its gather direction) from Dr.Jit's PCG32 with state
+``floor(s 2^32)`` on stream ``i``. The randomization point of the studied
+sequence thus stays four-dimensional; a generator with fewer than 32 bits
+per value (``rand``: 15) gives correspondingly fewer distinct seeds.
+
+The environment. Lines of the directions operator gather an environment
+emitter where they leave the scene; a shooter cannot be at infinity, so a
+shooting step gathers it instead, unbiasedly: one cosine-distributed
+direction per patch from ``x_i`` (PCG32 stream ``i``, two more values) and a
+shadow ray to infinity, adding ``rho_i L_env(w) V`` (the cosine density
+``cos / pi`` cancels). Point, spot and directional emitters are in
+``atlas.emission`` (first shot), the same in every strategy.
+
+A step whose iterate carries no energy (``W = 0``: all black, or an atlas
+without emission) returns zero transport (plus the environment) without
+dividing by zero.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .directions import bundle_sphere, clamp_unit
+
+# c of r_min^2 = c (A_i + A_j) / 2 (see "The bound of G" above).
+DEFAULT_BOUND = 0.25
+
+# Shadow rays start and stop this many times the scene's ``eps`` off the
+# surfaces, along their normals.
+_OFFSET_SCALE = 16.0
+
+
+def environment_radiance(environment, toward: mi.Vector3f, active: mi.Bool) -> mi.Color3f:
+    """Radiance of ``environment`` arriving from direction ``toward``."""
+    si = dr.zeros(mi.SurfaceInteraction3f)
+    si.wi = -toward
+    return mi.Color3f(environment.eval(si, active))
+
+
+class Shooting:
+    """The radiance-proportional shooting operator ``T*`` of one scene and
+    patch atlas.
+
+    ``op(L, sampler)`` takes ``values_per_step`` values from ``sampler`` (it
+    does not advance it) and returns ``T* L`` as ``mi.Color3f``.
+    ``bound``: the ``c`` of the distance clamp (``> 0``; see the module
+    docstring).
+    """
+
+    values_per_step = 4
+
+    def __init__(self, scene: mi.Scene, atlas, bound: float = DEFAULT_BOUND):
+        bound = float(bound)
+        if not np.isfinite(bound) or bound <= 0:
+            raise ValueError(f"bound must be a finite number > 0 (the G clamp r^2 >= bound * area), got {bound}")
+        self.scene, self.atlas, self.bound = scene, atlas, bound
+        _, _, eps = bundle_sphere(scene)
+        self.offset = _OFFSET_SCALE * eps
+        self.environment = scene.environment()
+        self.index = dr.arange(mi.UInt32, atlas.count)
+        self.half_area = 0.5 * bound * atlas.area
+        dr.eval(self.index, self.half_area)
+
+    # ------------------------------------------------------------------
+    def draw(self, sampler: mi.Sampler):
+        """One step's values: the shooter's value, y's point, the seed of
+        the x_i, made opaque so the compiled kernels are reused."""
+        u0 = mi.Float(sampler.next_1d())
+        uy = mi.Point2f(sampler.next_2d())
+        us = mi.Float(sampler.next_1d())
+        sampler.schedule_state()
+        dr.make_opaque(u0, uy, us)
+        return clamp_unit(u0), clamp_unit(uy), us
+
+    def choose(self, L: mi.Color3f, u0: mi.Float):
+        """The shooter ``j`` (inverse CDF over ``w = lum(L) A``) and the total
+        weight ``W``."""
+        w = mi.Float64(dr.maximum(mi.luminance(L), 0.0) * self.atlas.area)
+        cdf = dr.prefix_sum(w) + w                       # inclusive, float64
+        total = dr.gather(mi.Float64, cdf, mi.UInt32(self.atlas.count - 1))
+        target = mi.Float64(u0) * total
+        # First j with cdf[j] > target: w_j > 0 there whenever W > 0.
+        j = dr.binary_search(0, self.atlas.count - 1,
+                             lambda k: dr.gather(mi.Float64, cdf, k) <= target)
+        return mi.UInt32(j), total
+
+    def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+        atlas = self.atlas
+        u0, uy, us = self.draw(sampler)
+        if atlas.count == 0:            # nothing reflects or emits: nothing to carry
+            return dr.zeros(mi.Color3f, 0)
+        j, total = self.choose(L, u0)
+
+        # --------------- the shooter and its point y ---------------------
+        y, n_y = atlas.sample(j, uy)
+        L_j = dr.gather(mi.Color3f, L, j)
+        lum_j = mi.luminance(L_j)
+        ok = (total > 0) & (lum_j > 0)
+        power = dr.select(ok, mi.Float(total) / dr.select(ok, lum_j, 1.0), 0.0) * L_j
+        A_j = dr.gather(mi.Float, atlas.area, j)
+
+        # --------------- a point x_i on every patch ----------------------
+        seed = mi.UInt64(mi.UInt32(dr.clip(mi.Float64(us) * 2.0 ** 32, 0, 2.0 ** 32 - 1)))
+        rng = mi.PCG32(atlas.count, seed)
+        ux = mi.Point2f(rng.next_float32(), rng.next_float32())
+        x, n_x = atlas.sample(self.index, ux)
+
+        # --------------- bounded G and visibility ------------------------
+        d = y - x
+        r2 = dr.squared_norm(d)
+        inv_r = dr.rsqrt(dr.maximum(r2, 1e-30))
+        cos_x = dr.maximum(dr.dot(n_x, d) * inv_r, 0.0)
+        cos_y = dr.maximum(-dr.dot(n_y, d) * inv_r, 0.0)
+        r2_min = self.half_area + 0.5 * self.bound * A_j
+        G = cos_x * cos_y / dr.maximum(r2, r2_min)
+        sees = (G > 0) & (self.index != j)
+        o = x + n_x * self.offset
+        to = (y + n_y * self.offset) - o
+        dist = dr.norm(to)
+        ray = mi.Ray3f(o, to / dr.maximum(dist, 1e-30))
+        ray.maxt = dr.maximum(dist - self.offset, 0.0)
+        sees &= ~self.scene.ray_test(ray, sees)
+        result = dr.select(sees, atlas.rho * (dr.inv_pi * G) * power, 0.0)
+
+        if self.environment is not None:
+            result += self.gather_environment(x, n_x, mi.Point2f(rng.next_float32(), rng.next_float32()))
+        return mi.Color3f(result)
+
+    def gather_environment(self, x: mi.Point3f, n_x: mi.Vector3f, u: mi.Point2f) -> mi.Color3f:
+        """``rho_i L_env(w) V``: one cosine-distributed direction per patch."""
+        w = mi.Frame3f(n_x).to_world(mi.warp.square_to_cosine_hemisphere(clamp_unit(u)))
+        ray = mi.Ray3f(x + n_x * self.offset, w)
+        free = ~self.scene.ray_test(ray)
+        return dr.select(free, self.atlas.rho * environment_radiance(self.environment, w, free), 0.0)
