@@ -110,7 +110,11 @@ def _curve_piece(scene, sc, gen, seed, setting, solution, path_image, out):
                 write_png(out / f"{name}.png", img)
             return rec
 
-        rec = iteration_curve(integ, scene, sc["steps"], checkpoints(sc["steps"]), measure, checkpoint=ckpt,
+        steps = sc["steps"]
+        if gen == "pi_powers":   # the exact stream is PI_POWERS_MAX values long: the study's limit
+            from si_mitsuba.generators import PI_POWERS_MAX
+            steps = min(steps, PI_POWERS_MAX // integ.values_per_step - 2)
+        rec = iteration_curve(integ, scene, steps, checkpoints(sc["steps"]), measure, checkpoint=ckpt,
                               checkpoint_seconds=30.0, batches=BATCHES)
         rec.update(generator=gen, seed=seed, setting=setting, patches=int(integ.atlas.count),
                    integrator=str(integ), radiance=integ.patch_radiance().astype(np.float32))
@@ -292,7 +296,9 @@ def run(out: Path, full: bool) -> list[Section]:
             "is a bias; seed-mean error: the error of the mean over seeds (a variance shrinks like "
             "1/sqrt(seeds), a bias does not). The first step (atlas build, JIT compile) takes "
             f"{first:.2f} s (median), reported apart from the time axis; path's warm-up render "
-            f"{path_curve['compile_seconds']:.2f} s. Patch solution exported as per-shape EXR textures in textures/.")
+            f"{path_curve['compile_seconds']:.2f} s. pi_powers is exact only for its first 50000 values "
+            "(PI_POWERS_MAX), so its run stops at 50000 / (values per step) steps where that is shorter. "
+            "Self-estimates are shown for the patch error only (batch means of patch iterates). Patch solution exported as per-shape EXR textures in textures/.")
     tables = [Table("Final errors per generator (area-weighted patch L1 vs the patch solution; image L1 vs path)",
                     ("setting", "generator", "runs", "median error", "min", "max", "self-estimate",
                      "error / explained", "seed-mean error", "image error vs path", "verdict"), rows),

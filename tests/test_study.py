@@ -185,3 +185,12 @@ def test_checkpointed_curve_resumes_exactly(one_thread, tmp_path):
     assert resumed["records"] == full["records"]
     # the mean converges toward the exact 2 (L_1 is about 1.5: 25 % low; start-up bias ~ 1/(M (1 - rho)))
     assert full["records"][-1]["error"] < 0.1 < full["records"][0]["error"]
+
+
+def test_error_at_time_interpolates_power_laws_exactly():
+    from si_mitsuba.study.runner import error_at_time
+
+    t = [0.0, 0.5, 2.0, 8.0]                       # a zero time (the first step) is left out
+    e = [1.0, 0.5 ** -0.5, 2.0 ** -0.5, 8.0 ** -0.5]
+    assert error_at_time(4.0, t, e) == pytest.approx(0.5, rel=1e-12)    # e = t^-1/2 between the samples
+    assert np.isnan(error_at_time(16.0, t, e)) and np.isnan(error_at_time(0.1, t, e))
