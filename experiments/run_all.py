@@ -23,6 +23,7 @@ STUDIES = [
     ("scalar_model", "scalar_model"),
     ("uniformity", "uniformity"),
     ("cornell_box_render", "cornell_box_render"),
+    ("sierpinski", "sierpinski"),
     ("cornell_box", "cornell_box"),
     ("stiff_furnace", "stiff_furnace"),
 ]
