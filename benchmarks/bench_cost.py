@@ -5,8 +5,10 @@ budget 4^L, so the mesh's 4^(L+1) triangles get one patch each and the room
 the rest) and as the line count goes 64 .. 1024 (at one level), with the
 growth exponents fitted as log-log slopes.
 
-  time        seconds per step, the mean of ``--reps`` steps after two
-              warm-up steps (which take the JIT compilation); synchronised
+  time        seconds per step: the median over ``--rounds`` interleaved
+              rounds of the mean of ``--reps`` steps, after two warm-up
+              steps (which take the JIT compilation); synchronised. Rows of
+              one level are interleaved; levels run one after another
   memory      Dr.Jit's allocation watermark: ``held`` the arrays alive
               between steps that the strategy adds (operator and iterate,
               the atlas and scene excluded: ``atlas`` is given apart),
@@ -94,28 +96,42 @@ def bundle_depth(scene, atlas, lines) -> float:
     return float(hits.sum()) / max(int(np.asarray(active).sum()), 1)
 
 
-def measure(scene, atlas, strategy, lines, reps) -> dict:
-    before = held_bytes()
-    op = operator(strategy, scene, atlas, lines)
-    it = StochasticIteration(atlas.emission)
-    s = transport_sampler()
-    t0 = time.perf_counter()
-    it.step(op, s, 2)                           # the JIT compilation, and energy for shooting
-    dr.sync_thread()
-    warm = time.perf_counter() - t0
-    held = held_bytes()
-    times = []
-    for _ in range(reps):
+def measure(scene, atlas, configs, reps, rounds) -> list[dict]:
+    """Time and memory of each ``(strategy, lines)`` of ``configs`` on one
+    scene. All operators are built first; then ``rounds`` rounds step each
+    of them ``reps`` times in turn, so that load on the shared machine hits
+    them alike; a configuration's time is the median over rounds of its
+    mean step time (the mean: a combined step is one operator or the other)."""
+    entries = []
+    for strategy, lines in configs:
+        before = held_bytes()
+        op = operator(strategy, scene, atlas, lines)
+        it = StochasticIteration(atlas.emission)
+        s = transport_sampler()
         t0 = time.perf_counter()
-        it.step(op, s, 1)
+        it.step(op, s, 2)                       # the JIT compilation, and energy for shooting
         dr.sync_thread()
-        times.append(time.perf_counter() - t0)
-    peak = int(dr.detail.malloc_watermark(dr.backend_v(mi.Float)))
-    finite = bool(np.isfinite(it.mean_numpy()).all())
-    del op, it
-    return {"strategy": strategy, "lines": lines, "seconds_per_step": float(np.mean(times)),
-            "seconds_min": float(np.min(times)), "seconds_first_two": warm,
-            "held_bytes": held - before, "step_bytes": peak - held, "finite": finite}
+        entries.append({"op": op, "it": it, "sampler": s, "warm": time.perf_counter() - t0,
+                        "held": held_bytes() - before, "step": 0, "means": []})
+    for _ in range(rounds):
+        for e in entries:
+            base = held_bytes()
+            times = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                e["it"].step(e["op"], e["sampler"], 1)
+                dr.sync_thread()
+                times.append(time.perf_counter() - t0)
+            e["step"] = max(e["step"], int(dr.detail.malloc_watermark(dr.backend_v(mi.Float))) - base)
+            e["means"].append(float(np.mean(times)))
+    rows = []
+    for (strategy, lines), e in zip(configs, entries):
+        rows.append({"strategy": strategy, "lines": lines, "seconds_per_step": float(np.median(e["means"])),
+                     "seconds_rounds": e["means"], "seconds_first_two": e["warm"],
+                     "held_bytes": e["held"], "step_bytes": e["step"],
+                     "finite": bool(np.isfinite(e["it"].mean_numpy()).all())})
+    entries.clear()
+    return rows
 
 
 def load(level, mesh_dir, budget):
@@ -167,7 +183,7 @@ def fits(rows) -> dict:
     return out
 
 
-def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, log=print) -> dict:
+def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, rounds: int = 3, log=print) -> dict:
     cfg = QUICK if quick else FULL
     rows = []
     levels = sorted(set(cfg["levels"]) | {cfg["line_level"]})
@@ -180,8 +196,8 @@ def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, log=print) -> 
             sweeps += [("patches", s, PATCH_SWEEP_LINES) for s in strategies()]
         if level == cfg["line_level"]:
             sweeps += [("lines", s, n) for s in strategies() if s != "shooting" for n in cfg["lines"]]
-        for sweep, s, n in sweeps:
-            r = measure(scene, atlas, s, n, reps)
+        measured = measure(scene, atlas, [(s, n) for _, s, n in sweeps], reps, rounds)
+        for (sweep, s, n), r in zip(sweeps, measured):
             r.update(sweep=sweep, level=level, triangles=4 ** (level + 1), budget=budget,
                      patches=atlas.count, atlas_bytes=atlas_bytes, depth=depth)
             rows.append(r)
@@ -189,10 +205,10 @@ def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, log=print) -> 
                 f"step {r['seconds_per_step']*1e3:9.2f} ms  held {r['held_bytes']/2**20:8.2f} MiB  "
                 f"step peak +{r['step_bytes']/2**20:8.2f} MiB  atlas {atlas_bytes/2**20:7.2f} MiB  "
                 f"depth {depth:5.2f}{'' if r['finite'] else '  NON-FINITE MEAN'}")
-            if out is not None:
-                write_json(out, result(rows, quick, reps))
+        if out is not None:
+            write_json(out, result(rows, quick, reps, rounds))
         del scene, atlas
-    res = result(rows, quick, reps)
+    res = result(rows, quick, reps, rounds)
     for k, v in res["fits"].items():
         log(f"[fit] {k:50s} k = {'n/a' if v is None else f'{v:.2f}'}")
     if MISSING:
@@ -202,8 +218,8 @@ def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, log=print) -> 
     return res
 
 
-def result(rows, quick, reps) -> dict:
-    return {"scale": "quick" if quick else "full", "reps": reps, "strategies": list(strategies()),
+def result(rows, quick, reps, rounds) -> dict:
+    return {"scale": "quick" if quick else "full", "reps": reps, "rounds": rounds, "strategies": list(strategies()),
             "missing": MISSING, "patch_sweep_lines": PATCH_SWEEP_LINES, "rows": rows, "fits": fits(rows),
             "variant": mi.variant(), "mitsuba": mi.__version__, "drjit": dr.__version__,
             "machine": platform.node()}
@@ -215,11 +231,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, help="JSON file for the table and the fits")
     ap.add_argument("--mesh-dir", type=Path, default=ROOT / "out" / "sierpinski_meshes",
                     help="where the Sierpinski PLY files are generated (default out/sierpinski_meshes)")
-    ap.add_argument("--reps", type=int, default=4, help="timed steps per configuration (default 4)")
+    ap.add_argument("--reps", type=int, default=3, help="timed steps per configuration and round (default 3)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds, median taken (default 3)")
     args = ap.parse_args(argv)
-    if args.reps < 1:
-        ap.error(f"--reps must be >= 1, got {args.reps}")
-    run(args.quick, args.out, args.mesh_dir, args.reps)
+    if args.reps < 1 or args.rounds < 1:
+        ap.error(f"--reps and --rounds must be >= 1, got {args.reps} and {args.rounds}")
+    run(args.quick, args.out, args.mesh_dir, args.reps, args.rounds)
     return 0
 
 

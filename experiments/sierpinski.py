@@ -127,7 +127,9 @@ def _cost_figure(cost: dict, out: Path) -> Path:
     b.set_ylabel("MiB held by operator and iterate")
     c.set_xlabel("lines (bundle = lines x lines)")
     c.set_ylabel("ms per step")
+    from matplotlib.ticker import NullFormatter
     for ax in (a, b, c):
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     return save_figure(fig, out / "cost.png")

@@ -174,11 +174,13 @@ def test_levels_make_1e3_to_1e6_patches_and_step(level, tmp_path_factory):
 
 
 def test_image_brightness_against_path():
-    """The integrator's mean image after 40 steps against Mitsuba's path
-    tracer: total brightness within 5 %, per channel."""
+    """The integrator's mean image after 100 steps against Mitsuba's path
+    tracer: total brightness within 5 %, per channel (measured: 1 to 3 %
+    high with pcg32, rand and mt19937, the patch solution's bias and the
+    mean's noise together)."""
     scene = _scene(transport="pcg32", resx=64, resy=64, spp=16)
     integ = scene.integrator()
-    integ.step(scene, 40)
+    integ.step(scene, 100)
     si = np.asarray(integ.render_mean(scene), dtype=np.float64)
     ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=256),
                      dtype=np.float64)
