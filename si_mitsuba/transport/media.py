@@ -1,0 +1,402 @@
+"""Participating media: volume elements and the volume transfer operator
+(DESIGN.md section 5, the paper's Fig. 7).
+
+**Volume elements.** The one medium of a scene (``homogeneous``, or
+``heterogeneous`` with any volume, e.g. a ``gridvolume`` density) is
+discretised on a regular grid of ``res^3`` voxels (``resolution`` per axis,
+cubic cells of the longest axis' size ``h``) over the bounding box of the
+shape(s) carrying it (as ``interior`` or ``exterior``). Each voxel holds
+``sigma_t`` and the single-scattering ``albedo`` (RGB), read from Mitsuba by
+``Medium.get_scattering_coefficients`` at the voxel centre (a resampling of
+a gridvolume: the midpoint rule), and the isotropic radiance ``S_v`` it
+scatters. The medium's region is what the surfaces delimit: a voxel cut by
+the boundary only scatters on the part of the lines inside.
+
+**The coupled state.** Patches and voxels are one array ``[L_patches,
+S_voxels]`` (``P + V`` entries), emission ``[Le, 0]``, so that
+``StochasticIteration`` runs it unchanged: ``L_m = Le + T* L_{m-1}``.
+
+**The operator** (``MediaTransport``) replaces the surface operator in a
+scene with a medium: it carries light between patches, between patches and
+voxels and between voxels. Per step it draws ``D = media_directions`` axes
+(``axis_set(D)`` under one random rotation, and one grid offset, from the
+nested sampler, by ``RandomDirections.draw``) and casts for each axis ``w``
+two bundles, along ``w`` and ``-w``, of ``N x N`` jittered parallel lines
+over the scene's bounding sphere (``N`` so that the line spacing is at most
+the voxel size). A line carries the radiance ``I`` it picked up from the
+patch (or environment) behind it. On a segment inside the medium it steps
+uniformly with ``ds = h / 2`` (the last step shorter; the voxel is the one
+at the step's midpoint: exact for a homogeneous medium, and for a grid it
+blurs the voxel boundaries by at most ``ds / 2`` along the line). On a step
+of length ``l`` in voxel ``v``, with ``tau = sigma_t l`` and ``a = 1 -
+exp(-tau)``, the radiance along the step is ``I(s) = I e^{-sigma s} +
+S_v (1 - e^{-sigma s})``, so the light the step collides with is
+
+    C = int sigma_t I(s) ds = I a + S_v (tau - a),
+
+and ``I <- I (1 - a) + S_v a`` leaves the step (``S_v a``: the voxel's
+emission into the line). At a hit the line delivers ``I dA`` to the patch it
+arrives on and restarts with that patch's radiance on the side ahead.
+
+**Normalisation.** Isotropic scattering: the source of the transport
+equation is ``sigma_t S(x)`` with ``S(x) = albedo / (4 pi) int L(x, w) dw``;
+averaged over the voxel with weight ``sigma_t`` (the collisions),
+``S_v = albedo int_V int_4pi sigma_t L dw dx / (4 pi int_V sigma_t dx)``.
+Jittered parallel lines of cell area ``dA`` integrate any ``f``:
+``E[sum_lines dA int f ds] = int f dx``; the ``2D`` line directions are each
+uniform on the sphere, so ``(4 pi / 2D) sum_dirs`` estimates
+``int_4pi dw``. The same lines also estimate the denominator:
+``4 pi int_V sigma_t dx ~ (4 pi / 2D) sum_dirs sum_lines dA tau``. Hence
+
+    (T* S)_v = albedo_v * sum C dA / sum tau dA     (over the step's lines)
+
+(a ratio estimator: its denominator needs no voxel volume, so voxels cut by
+curved boundaries are right, and a uniform field ``L = S = c`` gives exactly
+``albedo c``; the price is a bias of order 1 / (lines per voxel and step),
+which the tests bound). A voxel no line met this step, or with
+``sigma_t = 0``, scatters nothing in it. Patches: ``(T* L)_i = 2 rho_i Phi_i
+/ (D A_i)``, exactly as the surface operator (``Phi_i`` summed over both
+senses of the ``D`` axes).
+
+What it leaves out: more than one medium, a medium around the sensor
+(``<sensor>``'s medium) or enclosing the whole scene, phase functions other
+than isotropic (Henyey-Greenstein needs directional state per voxel:
+refused), spectrally varying media in RGB (refused by Mitsuba's own
+checks), null-BSDF medium boundaries (refused by the atlas), and volume
+emission.
+"""
+
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .directions import RandomDirections, walk_lines
+
+DEFAULT_MEDIA_DIRECTIONS = 128
+DEFAULT_RESOLUTION = 16
+
+# Bytes per voxel: sigma_t, albedo, the two per-step accumulators (float32)
+# and the iterate, the running float64 sum and the float32 mean.
+_BYTES_PER_VOXEL = 4 * (1 + 3 + 4 + 3 + 3) + 8 * 3
+DEFAULT_MAX_BYTES = 2 ** 31
+
+# Below this optical thickness 1 - exp(-tau) is taken from its series:
+# float32 cancellation would otherwise lose the collisions of thin steps.
+_SERIES_TAU = 1e-3
+
+
+class MediaError(ValueError):
+    """A medium, or a parameter of the volume elements, that cannot be used."""
+
+
+def scene_media(scene: mi.Scene):
+    """``(medium, carriers)``: the scene's one medium and the indices (into
+    ``scene.shapes()``) of the shapes it is attached to; ``(None, [])`` for a
+    scene without a medium."""
+    found, carriers = {}, []
+    for index, shape in enumerate(scene.shapes()):
+        for m in (shape.interior_medium(), shape.exterior_medium()):
+            if m is not None:
+                found[m.ptr] = m
+                carriers.append(index)
+    if len(found) > 1:
+        raise MediaError(f"the scene has {len(found)} media ({', '.join(m.id() or m.class_name() for m in found.values())});"
+                         f" the volume elements support one")
+    if not found:
+        return None, []
+    return next(iter(found.values())), sorted(set(carriers))
+
+
+def _grid_bytes(res) -> int:
+    return int(np.prod(res, dtype=np.int64)) * _BYTES_PER_VOXEL
+
+
+class VolumeElements:
+    """The voxels of the scene's medium (module docstring): ``count``,
+    ``resolution`` (3 ints), ``lo``/``hi`` corners, ``cell`` (3 floats),
+    ``sigma_t`` (``mi.Float``), ``albedo`` (``mi.Color3f``)."""
+
+    def __init__(self, scene: mi.Scene, resolution: int = DEFAULT_RESOLUTION,
+                 max_bytes: int = DEFAULT_MAX_BYTES):
+        if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
+            raise MediaError(f"parameter media_resolution must be an integer >= 1, got {resolution!r}")
+        medium, carriers = scene_media(scene)
+        if medium is None:
+            raise MediaError("scene: no medium (attach one to a shape as interior or exterior)")
+        self.medium, self.carriers = medium, carriers
+        name = medium.id() or medium.class_name()
+        self.name = name
+        phase = medium.phase_function().class_name()
+        if phase != "IsotropicPhaseFunction":
+            raise MediaError(f"medium '{name}': phase function {phase} is not supported (only isotropic: "
+                             f"Henyey-Greenstein needs directional state per volume element)")
+
+        # --------------- grid over the carriers' bounding box ------------
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for i in carriers:
+            b = scene.shapes()[i].bbox()
+            lo = np.minimum(lo, np.array(b.min, dtype=np.float64))
+            hi = np.maximum(hi, np.array(b.max, dtype=np.float64))
+        extent = hi - lo
+        if not (np.all(np.isfinite(extent)) and extent.max() > 0):
+            raise MediaError(f"medium '{name}': the shapes carrying it have an empty or infinite bounding box")
+        h = float(extent.max()) / int(resolution)
+        res = np.maximum(np.ceil(extent / h - 1e-9).astype(np.int64), 1)
+        size = _grid_bytes(res)
+        if size > int(max_bytes):
+            raise MediaError(f"medium '{name}': a {res[0]} x {res[1]} x {res[2]} grid needs about "
+                             f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
+                             f"{int(max_bytes) / 2**20:.0f} MiB; lower media_resolution")
+        self.lo, self.resolution = lo, res
+        self.cell = np.full(3, h)
+        self.hi = lo + res * h
+        self.count = int(np.prod(res))
+
+        # --------------- sigma_t and albedo at the voxel centres ---------
+        ix, iy, iz = np.meshgrid(*[np.arange(n) for n in res], indexing="ij")
+        centres = np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1)   # x fastest
+        centres = lo + (centres + 0.5) * h
+        mei = dr.zeros(mi.MediumInteraction3f, self.count)
+        mei.p = mi.Point3f(*[centres[:, k].astype(np.float32) for k in range(3)])
+        mei.t = mi.Float(0)
+        sigma_s, _, sigma_t = medium.get_scattering_coefficients(mei, True)
+        st = np.stack([np.asarray(sigma_t[k], dtype=np.float64) for k in range(3)], axis=1)
+        ss = np.stack([np.asarray(sigma_s[k], dtype=np.float64) for k in range(3)], axis=1)
+        self._validate(st, ss)
+        if np.ptp(st, axis=1).max(initial=0.0) > 1e-6 * max(st.max(initial=0.0), 1e-30):
+            raise MediaError(f"medium '{name}': sigma_t varies between colour channels; the volume elements "
+                             f"need one extinction per voxel (a grey sigma_t)")
+        sig = st[:, 0]
+        alb = np.divide(ss, st, out=np.zeros_like(ss), where=st > 0)
+        self.sigma_t = mi.Float(sig.astype(np.float32))
+        self.albedo = mi.Color3f(np.clip(alb, 0, 1).T.astype(np.float32))
+        self.sigma_t_numpy, self.albedo_numpy = sig, alb
+        dr.make_opaque(self.sigma_t, self.albedo)
+
+    def _validate(self, st, ss):
+        name = self.name
+        for what, a in (("sigma_t (density x scale)", st), ("sigma_s (albedo x sigma_t)", ss)):
+            if not np.all(np.isfinite(a)):
+                raise MediaError(f"medium '{name}': {what} is NaN or infinite at "
+                                 f"{int((~np.isfinite(a)).any(axis=1).sum())} voxel centres")
+            if (a < 0).any():
+                raise MediaError(f"medium '{name}': {what} is negative at {int((a < 0).any(axis=1).sum())} "
+                                 f"voxel centres (minimum {a.min():g})")
+        alb = np.divide(ss, st, out=np.zeros_like(ss), where=st > 0)
+        if (alb > 1 + 1e-5).any():
+            raise MediaError(f"medium '{name}': albedo above 1 (maximum {alb.max():g}) at "
+                             f"{int((alb > 1 + 1e-5).any(axis=1).sum())} voxel centres")
+
+    def voxel(self, p: mi.Point3f) -> mi.UInt32:
+        """Flat index (x fastest) of the voxel holding ``p`` (clamped to the grid)."""
+        res = self.resolution
+        q = (p - mi.ScalarPoint3f(*self.lo)) * (1.0 / float(self.cell[0]))
+        i = [dr.clip(mi.Int32(dr.floor(q[k])), 0, int(res[k]) - 1) for k in range(3)]
+        return mi.UInt32(i[0] + int(res[0]) * (i[1] + int(res[1]) * i[2]))
+
+    def __repr__(self):
+        r = self.resolution
+        return f"VolumeElements[medium='{self.name}', grid={r[0]}x{r[1]}x{r[2]}, cell={self.cell[0]:g}]"
+
+
+class MediaTransport:
+    """The coupled patch and volume operator (module docstring):
+    ``op(L, sampler) -> T* L`` over ``P + V`` entries (patches, then voxels)."""
+
+    def __init__(self, scene: mi.Scene, atlas, volume: VolumeElements, lines: int | None = None,
+                 directions: int = DEFAULT_MEDIA_DIRECTIONS):
+        if isinstance(directions, bool) or not isinstance(directions, (int, np.integer)) or directions < 1:
+            raise MediaError(f"parameter media_directions must be an integer >= 1, got {directions!r}")
+        self.scene, self.atlas, self.volume = scene, atlas, volume
+        self.directions = int(directions)
+        # The surface operator's draw, sphere and gain, for the same D axes.
+        probe = RandomDirections(scene, atlas, 1, self.directions, "jitter")
+        if lines is None:
+            lines = int(math.ceil(2 * probe.radius / float(volume.cell[0])))
+        self.surface = RandomDirections(scene, atlas, int(lines), self.directions, "jitter")
+        self.lines = self.surface.lines
+        self.cell_area = self.surface.cell_area
+        self.step_length = 0.5 * float(volume.cell[0])
+        self.patches = atlas.count
+
+        # Which side of each shape lies in the medium (interior / exterior).
+        table = np.zeros((len(scene.shapes()), 2), dtype=np.uint32)
+        for i, shape in enumerate(scene.shapes()):
+            table[i] = (shape.interior_medium() is not None, shape.exterior_medium() is not None)
+        self._inside_table = mi.Vector2u(table[:, 0], table[:, 1])
+
+    @property
+    def lines_per_step(self) -> int:
+        return 2 * self.directions * self.lines * self.lines
+
+    @property
+    def values_per_step(self) -> int:
+        return self.surface.values_per_step
+
+    def emission(self) -> mi.Color3f:
+        """``[Le of the patches, 0 for the voxels]``: the coupled state's emission."""
+        le = self.atlas.emission
+        out = dr.zeros(mi.Color3f, self.patches + self.volume.count)
+        if self.patches:
+            dr.scatter(out, le, dr.arange(mi.UInt32, self.patches))
+        dr.eval(out)
+        return out
+
+    def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+        dirs, jitter = self.surface.draw(sampler)
+        return self.apply(L, dirs, jitter)
+
+    # ------------------------------------------------------------------
+    def bundle(self, dirs: mi.Vector3f, jitter: mi.Point2f):
+        """The ``2 D N^2`` lines: the surface operator's bundles along ``w``,
+        then along ``-w``."""
+        o, w, active = self.surface.bundle(dirs, jitter)
+        o2, w2, _ = self.surface.bundle(-dirs, jitter)
+        cat = lambda a, b, t: t(*[dr.concat([a[k], b[k]]) for k in range(3)])  # noqa: E731
+        return cat(o, o2, mi.Point3f), cat(w, w2, mi.Vector3f), dr.concat([active, active])
+
+    def apply(self, L: mi.Color3f, dirs: mi.Vector3f, jitter: mi.Point2f) -> mi.Color3f:
+        P, V = self.patches, self.volume.count
+        o, w, active = self.bundle(dirs, jitter)
+        phi, collided, depth = self.flux(L, o, w, active)
+        out = dr.zeros(mi.Color3f, P + V)
+        if P:
+            dr.scatter(out, self.surface.gain * phi, dr.arange(mi.UInt32, P))
+        # Ratio estimator; voxels no line met (or with sigma_t = 0) get 0.
+        met = depth > 0
+        S = dr.select(met, self.volume.albedo * collided / dr.select(met, depth, 1.0), 0.0)
+        dr.scatter(out, S, P + dr.arange(mi.UInt32, V))
+        return out
+
+    def flux(self, L, o, w, active):
+        """``Phi`` per patch, and per voxel the collided light ``sum C dA``
+        and the optical depth ``sum tau dA`` along the lines."""
+        atlas, vol, dA = self.atlas, self.volume, self.cell_area
+        P = self.patches
+        phi = dr.zeros(mi.Color3f, max(P, 1))
+        collided = dr.zeros(mi.Color3f, vol.count)
+        depth = dr.zeros(mi.Float, vol.count)
+        env = self.surface.environment
+        ds = self.step_length
+
+        def march(o, w, t0, t1, I, active):
+            return _march(vol, L, P, o, w, t0, t1, I, active, ds, dA, collided, depth)
+
+        def visit(ray, pi, hit, state):
+            t_prev, inside, I = state
+            t_hit = dr.dot(ray.o - o, w) + pi.t
+            # --------------- the segment behind: through the medium? ------
+            I = march(o, w, t_prev, t_hit, I, hit & inside)
+            # --------------- deliver to the patch arrived on --------------
+            arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, hit) if P else (
+                mi.UInt32(0), mi.Bool(False), mi.UInt32(0), mi.Bool(False))
+            arrive_ok &= hit
+            ahead_ok &= hit
+            if P:
+                dr.scatter_reduce(dr.ReduceOp.Add, phi, I * dA, arrive, arrive_ok)
+            # --------------- restart from the side ahead -----------------
+            I_ahead = dr.gather(mi.Color3f, L, ahead, ahead_ok) if P else mi.Color3f(0)
+            I = dr.select(hit, dr.select(ahead_ok, I_ahead, 0.0), I)
+            si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
+            sides = dr.gather(mi.Vector2u, self._inside_table, dr.select(hit, pi.shape_index, 0), hit)
+            # The ray goes on to the normal's side: the shape's exterior.
+            inside = dr.select(hit, dr.select(dr.dot(si.n, w) > 0, sides.y, sides.x) != 0, inside)
+            t_prev = dr.select(hit, t_hit, t_prev)
+            return t_prev, inside, I
+
+        if env is not None:
+            I0 = self.surface.environment_radiance(-w, active)
+        else:
+            I0 = dr.zeros(mi.Color3f, dr.width(w))
+        state = (mi.Float(0),            # distance of the last hit along the line
+                 mi.Bool(False),         # whether the segment ahead of it is in the medium
+                 mi.Color3f(I0))         # the radiance the line carries
+        walk_lines(self.scene, o, w, active, self.surface.eps, visit, state)
+        return phi, collided, depth
+
+
+@dr.syntax
+def _march(vol, L, P, o, w, t0, t1, I, active, ds, dA, collided, depth):
+    """Step the lines ``o + t w`` from ``t0`` to ``t1`` through the voxels,
+    attenuating and adding to the carried radiance ``I`` and accumulating
+    each voxel's collided light and optical depth; returns ``I``."""
+    # --------------------------- loop state ---------------------------
+    t = mi.Float(t0)                   # start of the current step
+    I = mi.Color3f(I)                  # radiance carried along the line
+    active = mi.Bool(active) & (t < t1)
+
+    while active:
+        te = dr.minimum(t + ds, t1)
+        l = te - t
+        v = vol.voxel(dr.fma(w, 0.5 * (t + te), o))
+        sigma = dr.gather(mi.Float, vol.sigma_t, v, active)
+        S = dr.gather(mi.Color3f, L, P + v, active)
+        tau = sigma * l
+        # 1 - exp(-tau), without cancellation for thin steps.
+        a = dr.select(tau < _SERIES_TAU, tau * (1 - 0.5 * tau), 1 - dr.exp(-tau))
+        dr.scatter_reduce(dr.ReduceOp.Add, collided, (I * a + S * (tau - a)) * dA, v, active)
+        dr.scatter_reduce(dr.ReduceOp.Add, depth, tau * dA, v, active)
+        I = dr.fma(S - I, a, I)
+        t = te
+        active = t < t1
+    return I
+
+
+def _marched_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True):
+    """The radiance a ray sees through the solution ``L`` (``P + V``):
+    the voxels' scattered light along its first segment, attenuated, plus
+    what lies behind it (the patch it hits, or the environment)."""
+    scene, atlas, vol = op.scene, op.atlas, op.volume
+    P = op.patches
+    active = mi.Bool(active)
+    pi = scene.ray_intersect_preliminary(ray, coherent=False, active=active)
+    hit = active & pi.is_valid()
+    si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
+    sides = dr.gather(mi.Vector2u, op._inside_table, dr.select(hit, pi.shape_index, 0), hit)
+    # The segment in front of the hit lies on the side the ray arrives from.
+    inside = hit & (dr.select(dr.dot(si.n, ray.d) < 0, sides.y, sides.x) != 0)
+    t1 = dr.select(hit, pi.t, 0.0)
+    o = mi.Point3f(ray.o)
+    w = mi.Vector3f(ray.d)
+    return _march_view(vol, L, P, o, w, t1, inside, op.step_length), pi, hit
+
+
+@dr.syntax
+def _march_view(vol, L, P, o, w, t1, active, ds):
+    """``(radiance scattered towards the eye, transmittance)`` of the segment
+    ``o + t w``, ``t`` in [0, t1]."""
+    # --------------------------- loop state ---------------------------
+    t = mi.Float(0)                    # start of the current step
+    radiance = dr.zeros(mi.Color3f)    # in-scattered light seen so far
+    tr = mi.Float(1)                   # transmittance from the eye to t
+    active = mi.Bool(active) & (t < t1)
+
+    while active:
+        te = dr.minimum(t + ds, t1)
+        v = vol.voxel(dr.fma(w, 0.5 * (t + te), o))
+        tau = dr.gather(mi.Float, vol.sigma_t, v, active) * (te - t)
+        a = dr.select(tau < _SERIES_TAU, tau * (1 - 0.5 * tau), 1 - dr.exp(-tau))
+        radiance += tr * a * dr.gather(mi.Color3f, L, P + v, active)
+        tr *= 1 - a
+        t = te
+        active = t < t1
+    return radiance, tr
+
+
+def view_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True) -> mi.Color3f:
+    """The radiance along camera rays from the coupled solution ``L``
+    (``P + V`` entries, e.g. the iteration's mean as float32): the medium
+    in front of the first hit, then the hit patch's radiance (black where
+    the side hit has no patch), or the environment where the ray leaves."""
+    (scattered, tr), pi, hit = _marched_radiance(op, L, ray, active)
+    behind = dr.zeros(mi.Color3f)
+    if op.patches:
+        patch, ok = op.atlas.lookup(pi, ray, hit)
+        behind = dr.select(ok, dr.gather(mi.Color3f, L, patch, ok), behind)
+    if op.surface.environment is not None:
+        behind = dr.select(hit, behind, op.surface.environment_radiance(ray.d, mi.Bool(active) & ~hit))
+    return scattered + tr * behind
