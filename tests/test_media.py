@@ -1,0 +1,223 @@
+"""Participating media: the volume elements' validation, the exact checks of
+the coupled patch/voxel operator (a non-absorbing medium in a black-walled
+emitting sphere keeps the radiance Le everywhere; the furnace Le / (1 - rho)
+with reflecting walls), the comparison with Mitsuba's volpath, and the
+.vol writer read back by Mitsuba."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+import drjit as dr
+import mitsuba as mi
+
+from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.iteration import StochasticIteration
+from si_mitsuba.transport.media import MediaError, MediaTransport, VolumeElements, view_radiance
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+sys.path.insert(0, str(SCENES))
+from cloud import cloud_density, write_vol  # noqa: E402
+
+
+def _sphere(**params):
+    return mi.load_file(str(SCENES / "media_sphere.xml"), **{k: float(v) for k, v in params.items()})
+
+
+def _solve(scene, resolution, directions, steps, burn_in, seed=1, patches=512):
+    atlas = build_atlas(scene, patches=patches)
+    vol = VolumeElements(scene, resolution=resolution)
+    op = MediaTransport(scene, atlas, vol, directions=directions)
+    it = StochasticIteration(op.emission(), burn_in=burn_in)
+    sampler = mi.load_dict({"type": "independent", "seed": seed})
+    sampler.seed(0, 1)
+    it.step(op, sampler, steps)
+    return op, it
+
+
+def _voxel_centres(vol):
+    ix, iy, iz = np.meshgrid(*[np.arange(n) for n in vol.resolution], indexing="ij")
+    c = np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1)
+    return vol.lo + (c + 0.5) * vol.cell
+
+
+def _camera_image(scene, op, L, per_pixel=32, seed=0):
+    """The view of the solution through the scene's sensor, box-filtered
+    like the film (``per_pixel`` uniform positions per pixel)."""
+    sensor = scene.sensors()[0]
+    W, H = sensor.film().size()
+    rng = np.random.default_rng(seed)
+    pix = np.repeat(np.arange(W * H), per_pixel)
+    px = (pix % W + rng.random(pix.size)) / W
+    py = (pix // W + rng.random(pix.size)) / H
+    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(px.astype(np.float32), py.astype(np.float32)),
+                               mi.Point2f(0.5, 0.5))
+    img = np.asarray(view_radiance(op, L, mi.Ray3f(ray))).T
+    return img.reshape(H * W, per_pixel, 3).mean(axis=1).reshape(H, W, 3)
+
+
+# --------------------------------------------------------------- exact checks
+@pytest.mark.parametrize("optical_radius", [0.5, 1.0, 2.0, 4.0])
+def test_non_absorbing_medium_in_black_emitting_sphere_keeps_le(optical_radius):
+    # Sphere of radius 1: sigma_t equals the optical radius.
+    Le = 1.5
+    scene = _sphere(sigma_t=optical_radius, albedo=1.0, rho=0.0, Le=Le)
+    op, it = _solve(scene, resolution=8, directions=16, steps=120, burn_in=30)
+    m = it.mean_numpy()
+    P = op.patches
+    inside = np.linalg.norm(_voxel_centres(op.volume), axis=1) < 0.9
+    voxels = m[P:][inside]
+    assert np.abs(voxels / Le - 1).max() < 0.02
+    # What the camera sees: medium and walls together.
+    img = _camera_image(scene, op, it.mean32(), per_pixel=4)
+    assert np.abs(img / Le - 1).max() < 0.02
+    # The ratio estimator is exact for a uniform field: one step from the
+    # converged state keeps Le up to float32 rounding.
+    state = mi.Color3f(np.full((3, P + op.volume.count), Le, dtype=np.float32))
+    sampler = mi.load_dict({"type": "independent", "seed": 3})
+    sampler.seed(0, 1)
+    out = np.asarray(op(state, sampler)).T[P:][inside]
+    assert np.allclose(out, Le, rtol=1e-4)
+
+
+def test_furnace_with_reflecting_walls_and_non_absorbing_medium():
+    rho, Le = 0.5, 1.0
+    scene = _sphere(sigma_t=1.0, albedo=1.0, rho=rho, Le=Le)
+    op, it = _solve(scene, resolution=8, directions=16, steps=240, burn_in=40)
+    m = it.mean_numpy()
+    P = op.patches
+    exact = Le / (1 - rho)
+    areas = np.asarray(op.atlas.area64)
+    wall = (m[:P, 0] * areas).sum() / areas.sum()
+    assert abs(wall / exact - 1) < 0.02
+    inside = np.linalg.norm(_voxel_centres(op.volume), axis=1) < 0.9
+    assert np.abs(m[P:][inside] / exact - 1).max() < 0.03
+    assert abs(m[P:][inside].mean() / exact - 1) < 0.02
+
+
+def test_absorbing_medium_matches_volpath_and_the_error_shrinks_with_the_voxels():
+    # Albedo 0.5, optical radius 2, camera off centre: the image through the
+    # volume elements against Mitsuba's volpath (8192 spp, box filter).
+    scene = _sphere(sigma_t=2.0, albedo=0.5, rho=0.0, Le=1.0)
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}),
+                               spp=8192, seed=11))
+    errors = {}
+    for res in (8, 16):
+        op, it = _solve(scene, resolution=res, directions=32, steps=150, burn_in=30)
+        img = _camera_image(scene, op, it.mean32())
+        errors[res] = np.abs(img - ref).sum() / np.abs(ref).sum()
+    # Measured: 4.1 % at 8^3 voxels, 1.0 % at 16^3 (roughly h^2).
+    assert errors[16] < 0.03
+    assert errors[8] > errors[16]
+
+
+def test_homogeneous_grid_holds_sigma_t_and_albedo():
+    scene = _sphere(sigma_t=3.0, albedo=0.25, rho=0.0)
+    vol = VolumeElements(scene, resolution=4)
+    assert tuple(vol.resolution) == (4, 4, 4) and vol.count == 64
+    assert np.allclose(vol.sigma_t_numpy, 3.0)
+    assert np.allclose(vol.albedo_numpy, 0.25)
+    assert np.allclose(vol.lo, -1, atol=1e-5) and np.allclose(vol.cell, 0.5, atol=1e-6)
+
+
+# --------------------------------------------------------------- the .vol file
+def test_vol_writer_is_read_back_by_mitsuba(tmp_path):
+    data = np.arange(24, dtype=np.float64).reshape(2, 3, 4) / 24     # [z, y, x]
+    path = write_vol(tmp_path / "a.vol", data, ((0, 0, 0), (4, 3, 2)))
+    grid = mi.VolumeGrid(str(path))
+    assert list(grid.size()) == [4, 3, 2]
+    assert np.array_equal(np.asarray(grid, dtype=np.float64).reshape(2, 3, 4), data.astype(np.float32))
+    # Its box: a nearest-filtered gridvolume at voxel (x=3, y=1, z=0).
+    medium = _grid_medium(path)
+    mei = dr.zeros(mi.MediumInteraction3f, 1)
+    mei.p = mi.Point3f(3.5, 1.5, 0.5)
+    _, _, sigma_t = medium.get_scattering_coefficients(mei, True)
+    assert np.isclose(float(sigma_t[0][0]), data[0, 1, 3], rtol=1e-6)
+
+
+def test_cloud_density_is_reproducible_and_in_unit_range():
+    a, b = cloud_density(16, seed=3), cloud_density(16, seed=3)
+    assert a.shape == (16, 16, 16) and np.array_equal(a, b)
+    assert a.min() >= 0 and a.max() <= 1 and a.max() > 0.5
+    with pytest.raises(ValueError, match="resolution"):
+        cloud_density(1)
+    with pytest.raises(ValueError, match="NaN"):
+        write_vol("/nonexistent/x.vol", np.full((2, 2, 2), np.nan))
+
+
+def _grid_medium(path_or_grid, albedo=0.8, phase=None):
+    sigma = ({"type": "gridvolume", "filename": str(path_or_grid), "filter_type": "nearest",
+              "use_grid_bbox": True}
+             if not isinstance(path_or_grid, mi.VolumeGrid) else
+             {"type": "gridvolume", "grid": path_or_grid, "filter_type": "nearest"})
+    d = {"type": "heterogeneous", "sigma_t": sigma, "albedo": {"type": "rgb", "value": albedo}}
+    if phase:
+        d["phase"] = phase
+    return mi.load_dict(d)
+
+
+def _medium_scene(medium):
+    return mi.load_dict({"type": "scene", "box": {
+        "type": "cube", "bsdf": {"type": "diffuse"}, "interior": medium}})
+
+
+def test_heterogeneous_grid_is_resampled_at_voxel_centres(tmp_path):
+    # A 2^3 density over the cube [-1, 1]^3 resampled on 4^3 voxels.
+    data = np.arange(8, dtype=np.float64).reshape(2, 2, 2) + 1
+    path = write_vol(tmp_path / "d.vol", data, ((-1, -1, -1), (1, 1, 1)))
+    medium = _grid_medium(path)
+    vol = VolumeElements(_medium_scene(medium), resolution=4)
+    c = _voxel_centres(vol)
+    idx = np.floor((c + 1) / 1.0).astype(int)
+    expected = data[idx[:, 2], idx[:, 1], idx[:, 0]]
+    assert np.allclose(vol.sigma_t_numpy, expected, rtol=1e-5)
+    assert np.allclose(vol.albedo_numpy, 0.8, atol=1e-6)
+
+
+# --------------------------------------------------------------- bad input
+def test_bad_density_is_refused_naming_it():
+    nan = np.ones((2, 2, 2, 1), dtype=np.float32)
+    nan[0, 1, 0, 0] = np.nan
+    with pytest.raises(MediaError, match="sigma_t.*NaN"):
+        VolumeElements(_medium_scene(_grid_medium(mi.VolumeGrid(nan))), resolution=4)
+    neg = np.ones((2, 2, 2, 1), dtype=np.float32)
+    neg[1, 1, 1, 0] = -0.5
+    with pytest.raises(MediaError, match="sigma_t.*negative"):
+        VolumeElements(_medium_scene(_grid_medium(mi.VolumeGrid(neg))), resolution=4)
+
+
+def test_albedo_above_one_is_refused():
+    # Mitsuba refuses a constant RGB albedo above 1 itself; a grid it takes.
+    alb = np.full((2, 2, 2, 1), 0.5, dtype=np.float32)
+    alb[1, 0, 1, 0] = 1.5
+    medium = mi.load_dict({"type": "heterogeneous", "sigma_t": 1.0,
+                           "albedo": {"type": "gridvolume", "grid": mi.VolumeGrid(alb), "filter_type": "nearest"}})
+    with pytest.raises(MediaError, match="albedo above 1 \\(maximum 1.5\\)"):
+        VolumeElements(_medium_scene(medium), resolution=4)
+
+
+def test_henyey_greenstein_is_refused_naming_the_phase_function():
+    medium = mi.load_dict({"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.5,
+                           "phase": {"type": "hg", "g": 0.7}})
+    with pytest.raises(MediaError, match="HGPhaseFunction"):
+        VolumeElements(_medium_scene(medium), resolution=4)
+
+
+def test_too_large_grid_is_refused_before_allocating():
+    scene = _sphere(sigma_t=1.0)
+    with pytest.raises(MediaError, match=r"4096 x 4096 x 4096 grid needs about \d+ MiB"):
+        VolumeElements(scene, resolution=4096)
+    with pytest.raises(MediaError, match="media_resolution"):
+        VolumeElements(scene, resolution=0)
+    atlas = build_atlas(scene, patches=64)
+    with pytest.raises(MediaError, match="media_directions"):
+        MediaTransport(scene, atlas, VolumeElements(scene, resolution=2), directions=0)
+
+
+def test_scene_without_medium_is_refused():
+    scene = mi.load_dict({"type": "scene", "box": {"type": "cube"}})
+    with pytest.raises(MediaError, match="no medium"):
+        VolumeElements(scene)
