@@ -196,6 +196,9 @@ class PatchAtlas:
             if emitter is not None and not mi.has_flag(
                     emitter.flags(), mi.EmitterFlags.Surface):
                 emitter = None
+            from .media import is_medium_boundary
+            if is_medium_boundary(shape) and emitter is None:
+                continue            # an index-matched medium boundary: lines pass it
             kind = _SHAPE_KINDS.get(shape.shape_type())
             if kind is None:
                 if bsdf is not None or emitter is not None:

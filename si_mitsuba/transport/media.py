@@ -93,6 +93,16 @@ class MediaError(ValueError):
     """A medium, or a parameter of the volume elements, that cannot be used."""
 
 
+def is_medium_boundary(shape) -> bool:
+    """Whether ``shape`` is an index-matched boundary of a medium (a ``null``
+    BSDF and a medium on a side): light crosses it unchanged."""
+    bsdf = shape.bsdf()
+    if bsdf is None or (shape.interior_medium() is None and shape.exterior_medium() is None):
+        return False
+    sides = int(mi.BSDFFlags.FrontSide) | int(mi.BSDFFlags.BackSide)
+    return int(bsdf.flags()) & ~sides == int(mi.BSDFFlags.Null)
+
+
 def scene_media(scene: mi.Scene):
     """``(medium, carriers)``: the scene's one medium and the indices (into
     ``scene.shapes()``) of the shapes it is attached to; ``(None, [])`` for a
@@ -224,10 +234,12 @@ class MediaTransport:
         self.patches = atlas.count
 
         # Which side of each shape lies in the medium (interior / exterior).
-        table = np.zeros((len(scene.shapes()), 2), dtype=np.uint32)
+        # and whether lines pass it (an index-matched boundary).
+        table = np.zeros((len(scene.shapes()), 3), dtype=np.uint32)
         for i, shape in enumerate(scene.shapes()):
-            table[i] = (shape.interior_medium() is not None, shape.exterior_medium() is not None)
-        self._inside_table = mi.Vector2u(table[:, 0], table[:, 1])
+            table[i] = (shape.interior_medium() is not None, shape.exterior_medium() is not None,
+                        is_medium_boundary(shape))
+        self._inside_table = mi.Vector3u(table[:, 0], table[:, 1], table[:, 2])
 
     @property
     def lines_per_step(self) -> int:
@@ -292,17 +304,18 @@ class MediaTransport:
             # --------------- the segment behind: through the medium? ------
             I = march(o, w, t_prev, t_hit, I, hit & inside)
             # --------------- deliver to the patch arrived on --------------
-            arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, hit) if P else (
+            sides = dr.gather(mi.Vector3u, self._inside_table, dr.select(hit, pi.shape_index, 0), hit)
+            opaque = hit & (sides.z == 0)
+            arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, opaque) if P else (
                 mi.UInt32(0), mi.Bool(False), mi.UInt32(0), mi.Bool(False))
-            arrive_ok &= hit
-            ahead_ok &= hit
+            arrive_ok &= opaque
+            ahead_ok &= opaque
             if P:
                 dr.scatter_reduce(dr.ReduceOp.Add, phi, I * dA, arrive, arrive_ok)
             # --------------- restart from the side ahead -----------------
             I_ahead = dr.gather(mi.Color3f, L, ahead, ahead_ok) if P else mi.Color3f(0)
-            I = dr.select(hit, dr.select(ahead_ok, I_ahead, 0.0), I)
+            I = dr.select(opaque, dr.select(ahead_ok, I_ahead, 0.0), I)
             si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
-            sides = dr.gather(mi.Vector2u, self._inside_table, dr.select(hit, pi.shape_index, 0), hit)
             # The ray goes on to the normal's side: the shape's exterior.
             inside = dr.select(hit, dr.select(dr.dot(si.n, w) > 0, sides.y, sides.x) != 0, inside)
             t_prev = dr.select(hit, t_hit, t_prev)
@@ -346,31 +359,12 @@ def _march(vol, L, P, o, w, t0, t1, I, active, ds, dA, collided, depth):
     return I
 
 
-def _marched_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True):
-    """The radiance a ray sees through the solution ``L`` (``P + V``):
-    the voxels' scattered light along its first segment, attenuated, plus
-    what lies behind it (the patch it hits, or the environment)."""
-    scene, atlas, vol = op.scene, op.atlas, op.volume
-    P = op.patches
-    active = mi.Bool(active)
-    pi = scene.ray_intersect_preliminary(ray, coherent=False, active=active)
-    hit = active & pi.is_valid()
-    si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
-    sides = dr.gather(mi.Vector2u, op._inside_table, dr.select(hit, pi.shape_index, 0), hit)
-    # The segment in front of the hit lies on the side the ray arrives from.
-    inside = hit & (dr.select(dr.dot(si.n, ray.d) < 0, sides.y, sides.x) != 0)
-    t1 = dr.select(hit, pi.t, 0.0)
-    o = mi.Point3f(ray.o)
-    w = mi.Vector3f(ray.d)
-    return _march_view(vol, L, P, o, w, t1, inside, op.step_length), pi, hit
-
-
 @dr.syntax
-def _march_view(vol, L, P, o, w, t1, active, ds):
+def _march_view(vol, L, P, o, w, t0, t1, active, ds):
     """``(radiance scattered towards the eye, transmittance)`` of the segment
-    ``o + t w``, ``t`` in [0, t1]."""
+    ``o + t w``, ``t`` in [t0, t1]."""
     # --------------------------- loop state ---------------------------
-    t = mi.Float(0)                    # start of the current step
+    t = mi.Float(t0)                   # start of the current step
     radiance = dr.zeros(mi.Color3f)    # in-scattered light seen so far
     tr = mi.Float(1)                   # transmittance from the eye to t
     active = mi.Bool(active) & (t < t1)
@@ -389,14 +383,47 @@ def _march_view(vol, L, P, o, w, t1, active, ds):
 
 def view_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True) -> mi.Color3f:
     """The radiance along camera rays from the coupled solution ``L``
-    (``P + V`` entries, e.g. the iteration's mean as float32): the medium
-    in front of the first hit, then the hit patch's radiance (black where
-    the side hit has no patch), or the environment where the ray leaves."""
-    (scattered, tr), pi, hit = _marched_radiance(op, L, ray, active)
-    behind = dr.zeros(mi.Color3f)
-    if op.patches:
-        patch, ok = op.atlas.lookup(pi, ray, hit)
-        behind = dr.select(ok, dr.gather(mi.Color3f, L, patch, ok), behind)
-    if op.surface.environment is not None:
-        behind = dr.select(hit, behind, op.surface.environment_radiance(ray.d, mi.Bool(active) & ~hit))
-    return scattered + tr * behind
+    (``P + V`` entries, e.g. the iteration's mean as float32): the medium's
+    scattered light along the segments in front of the first opaque hit
+    (index-matched boundaries are crossed), attenuated, then that hit's
+    patch radiance (black where the side hit has no patch), or the
+    environment where the ray leaves the scene."""
+    atlas, vol, P = op.atlas, op.volume, op.patches
+    o, w = mi.Point3f(ray.o), mi.Vector3f(ray.d)
+    active = mi.Bool(active)
+
+    # Whether the eye is in the medium: the first hit's side it arrives on.
+    pi0 = op.scene.ray_intersect_preliminary(mi.Ray3f(o, w), coherent=False, active=active)
+    hit0 = active & pi0.is_valid()
+    si0 = pi0.compute_surface_interaction(mi.Ray3f(o, w), mi.RayFlags.Minimal, hit0)
+    sides0 = dr.gather(mi.Vector3u, op._inside_table, dr.select(hit0, pi0.shape_index, 0), hit0)
+    inside0 = hit0 & (dr.select(dr.dot(si0.n, w) < 0, sides0.y, sides0.x) != 0)
+
+    def visit(r, pi, hit, state):
+        t_prev, inside, alive, radiance, tr = state
+        t_hit = dr.dot(r.o - o, w) + pi.t
+        seen, t_seg = _march_view(vol, L, P, o, w, t_prev, t_hit, hit & alive & inside, op.step_length)
+        radiance += tr * seen
+        tr *= t_seg
+        sides = dr.gather(mi.Vector3u, op._inside_table, dr.select(hit, pi.shape_index, 0), hit)
+        opaque = hit & alive & (sides.z == 0)
+        if P:
+            patch, ok = atlas.lookup(pi, r, opaque)
+            radiance += dr.select(ok, tr * dr.gather(mi.Color3f, L, patch, ok), 0.0)
+        si = pi.compute_surface_interaction(r, mi.RayFlags.Minimal, hit)
+        inside = dr.select(hit, dr.select(dr.dot(si.n, w) > 0, sides.y, sides.x) != 0, inside)
+        escaped = alive & ~hit
+        if op.surface.environment is not None:
+            radiance += dr.select(escaped, tr * op.surface.environment_radiance(w, escaped), 0.0)
+        alive &= hit & ~opaque
+        return dr.select(hit, t_hit, t_prev), inside, alive, radiance, tr
+
+    state = (mi.Float(0),              # distance of the last hit along the ray
+             mi.Bool(inside0),         # whether the segment ahead of it is in the medium
+             mi.Bool(active),          # no opaque surface met yet
+             dr.zeros(mi.Color3f),     # radiance gathered so far
+             mi.Float(1))              # transmittance from the eye
+    # The walk visits once more after a ray's last hit (hit False): there
+    # the environment is added. Hits past the first opaque one are masked.
+    _, _, _, radiance, _ = walk_lines(op.scene, o, w, active, op.surface.eps, visit, state)
+    return radiance
