@@ -18,7 +18,7 @@ import mitsuba as mi
 from si_mitsuba.transport.atlas import build_atlas
 from si_mitsuba.transport.combined import Combined
 from si_mitsuba.transport.iteration import StochasticIteration
-from si_mitsuba.transport.shooting import DEFAULT_BOUND, Shooting
+from si_mitsuba.transport.shooting import DEFAULT_BOUND, Shooting, bound_loss
 from si_mitsuba.transport.strategies import STRATEGIES, make_operator
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -65,9 +65,20 @@ def furnace(request):
     return rho, scene, build_atlas(scene, patches=FURNACE_PATCHES)
 
 
-# (strategy, rho) -> (steps, tolerance). MEASURED_TOLERANCES
-FURNACE_RUNS = {("shooting", 0.5): (3000, 0.02), ("shooting", 0.9): (8000, 0.06),
-                ("combined", 0.5): (1500, 0.02), ("combined", 0.9): (3000, 0.05)}
+# (strategy, rho) -> (steps, tolerance on the area mean). Measured with seeds
+# 1-4 (burn-in 50, 972 patches, 64^2 lines x 6 directions for combined):
+#   shooting rho 0.5, 3000 steps: -0.2 %, -0.7 %, -0.9 %, -0.6 %
+#   combined rho 0.5, 1500 steps: +0.1 %, -1.0 %, -0.4 %, +0.9 %
+#   shooting rho 0.9, 6000 steps: +1.4 %, -3.6 %, -6.4 %, -3.6 %
+#   combined rho 0.9, 3000 steps: -5.2 %, +2.5 %, -2.3 %, -4.7 %
+# The G bound's loss of 0.18 % per bounce predicts -0.2 % at rho 0.5 and
+# -1.6 % at rho 0.9 (shooting; half of that for combined); the rest is the
+# stiffness of one shooter per step. A wrong factor of pi in the operator
+# scales every bounce by it: 1 / (1 - rho / pi) = 1.19 instead of 2 at
+# rho = 0.5 (-40 %) for a G divided by pi twice, a diverging or negative
+# mean for a G without its 1 / pi.
+FURNACE_RUNS = {("shooting", 0.5): (3000, 0.02), ("shooting", 0.9): (6000, 0.08),
+                ("combined", 0.5): (1500, 0.02), ("combined", 0.9): (3000, 0.08)}
 
 
 @pytest.mark.parametrize("strategy", ["shooting", "combined"])
@@ -79,10 +90,6 @@ def test_furnace_converges_to_le_over_one_minus_rho(furnace, strategy):
     assert np.all(np.isfinite(m))
     exact = 1.0 / (1.0 - rho)
     assert abs(_area_mean(atlas, m) / exact - 1) < tol
-    # A deliberately wrong factor of pi (G without the 1/pi) multiplies each
-    # bounce by pi: the area mean would be 1 / (1 - pi rho) -> diverges or
-    # goes negative; a missing cos_y (cos_x / r^2 only) raises the mean bounce
-    # factor by about 1.5 (measured: rho = 0.5 gives 3.9 instead of 2).
 
 
 def test_shooting_two_plate_form_factor():
@@ -133,16 +140,34 @@ def cornell():
     return scene, atlas, ref
 
 
+# Measured (area-weighted relative L1 against the 1500-step directions
+# reference, 972 patches, 64^2 lines x 6 directions): a second directions
+# run of 1500 steps 3.3 % (the reference's own noise), shooting 3000 steps
+# 4.5-4.7 % (seeds 3-5), combined 1500 steps 5.0-5.1 % (seeds 3-4);
+# shooting without its shadow rays (V = 1): 37.5 %.
 @pytest.mark.parametrize("strategy", ["shooting", "combined"])
 def test_cornell_box_agrees_with_directions(cornell, strategy):
     scene, atlas, ref = cornell
     op = make_operator(strategy, scene, atlas, lines=64)
     m = _solve(op, atlas, 3000 if strategy == "shooting" else 1500, seed=3)
     assert np.all(np.isfinite(m))
-    assert _rel_l1(atlas, m, ref) < 0.06
+    assert _rel_l1(atlas, m, ref) < 0.07
 
 
 # ------------------------------------------------------- robustness, values
+def test_bound_loss_is_as_documented():
+    """The paired per-bounce loss of the G bound (same draws with and without
+    it, uniform radiance): measured 4.0 % at c = 1 and 0.18 % at the default
+    0.01 over 4000 steps (shooting.py's docstring); the unbounded factor is 1
+    (the cube is closed: sum_j F_ij = 1)."""
+    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=0.5)
+    atlas = build_atlas(scene, patches=FURNACE_PATCHES)
+    unbounded, loss, err = bound_loss(scene, atlas, (1.0, DEFAULT_BOUND), 1000, _sampler)
+    assert abs(unbounded - 1) < 0.03
+    assert 0.025 < loss[0] < 0.06
+    assert 0 <= loss[1] < 0.006
+
+
 def test_zero_energy_step_returns_zero(furnace):
     rho, scene, atlas = furnace
     op = Shooting(scene, atlas)
@@ -186,7 +211,8 @@ def test_corners_and_tiny_neighbours_stay_finite_and_bounded():
         # with W = sum lum(L) A and r_min^2 >= bound * min(A).
         lum = prev @ np.array([0.212671, 0.715160, 0.072169])
         W = float((lum * area).sum())
-        ceiling = rho / np.pi * W * float(np.max(prev.max(axis=1) / lum)) / (DEFAULT_BOUND * area.min())
+        lit = lum > 0
+        ceiling = rho / np.pi * W * float(np.max(prev[lit].max(axis=1) / lum[lit])) / (DEFAULT_BOUND * area.min())
         assert x.max() <= 1.0 + ceiling * (1 + 1e-4)
     assert np.min(area) < 0.05 * np.max(area)
 

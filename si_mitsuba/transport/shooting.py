@@ -26,10 +26,22 @@ distance is therefore clamped, ``r^2 >= r_min^2 = c (A_i + A_j) / 2`` with
 ``c = bound`` (default ``DEFAULT_BOUND``): ``G`` only shrinks, and only for
 pairs closer than about a patch size, so the bias is an energy *loss* that
 shrinks with the patch size, O(h / size of the face) per bounce, amplified
-by ``1 / (1 - rho)`` in a closed scene. Measured in the closed cube furnace
-(``scenes/furnace_cube.xml``, see ``tests/test_shooting.py``), the relative
-bias of the converged mean against ``Le / (1 - rho)``: see ``BOUND_BIAS``
-below.
+by ``1 / (1 - rho)`` in a closed scene (a loss ``d`` per bounce makes the
+furnace's ``Le / (1 - rho)`` into ``Le / (1 - rho (1 - d))``). Measured
+(``benchmarks/bench_shooting.py --only bound`` and the paired measurement of
+``tests/test_shooting.py``): in the closed cube furnace at 972 patches the
+loss per bounce (same draws with and without the bound, uniform radiance,
+4000 steps) is 4.0 % at c = 1, 2.0 % at 0.25, 0.85 % at 0.05, 0.18 % at
+0.01 (each +- 0.1-0.5 %); the converged furnace at rho = 0.5 (20000 steps,
+two seeds) came out -3.8 % / -3.8 % at c = 1, -2.0 % / -2.2 % at 0.25,
+-1.0 % / -1.0 % at 0.05, -0.5 % / -0.6 % at 0.01 and -0.4 % at 0.001, the
+last two within the skew of a heavy-tailed mean; at 3888 patches and
+c = 0.01: -0.26 % / -0.36 %. The loss shrinks like ``sqrt(c) h`` (``h`` the
+patch size). The default ``c = 0.01`` keeps the bias below the noise of
+practical runs at rho <= 0.9; larger ``c`` trades bias for variance (the
+per-step variance of the furnace's area mean at rho = 0.5 was about 0.014
+at c = 0.25, 0.03 at 0.05, 0.02-0.14 at 0.01 between halves of a run:
+finite, but heavy-tailed: single patches reached 10^4 times their mean).
 
 Sampler values per step (``values_per_step = 4``): ``next_1d`` the shooter
 (inverse CDF over the prefix sum of ``w``, by ``dr.binary_search`` on the
@@ -62,7 +74,7 @@ import numpy as np
 from .directions import bundle_sphere, clamp_unit
 
 # c of r_min^2 = c (A_i + A_j) / 2 (see "The bound of G" above).
-DEFAULT_BOUND = 0.25
+DEFAULT_BOUND = 0.01
 
 # Shadow rays start and stop this many times the scene's ``eps`` off the
 # surfaces, along their normals.
@@ -171,3 +183,26 @@ class Shooting:
         ray = mi.Ray3f(x + n_x * self.offset, w)
         free = ~self.scene.ray_test(ray)
         return dr.select(free, self.atlas.rho * environment_radiance(self.environment, w, free), 0.0)
+
+
+def bound_loss(scene, atlas, bounds, steps: int, make_sampler):
+    """Per-bounce loss of each G bound against the (practically) unbounded
+    G on the same draws: uniform radiance L = 1, so the unbounded operator's
+    area mean is rho times a factor of mean 1 in a closed scene.
+    ``make_sampler()`` gives a freshly seeded transport sampler (the same
+    sequence for every bound). Returns the unbounded mean factor and, per
+    bound, the mean loss and its standard error."""
+    rho = np.asarray(atlas.rho[0], dtype=np.float64)
+    if np.any(rho <= 0):
+        raise ValueError("atlas: bound_loss needs every patch to reflect (rho > 0)")
+    L = mi.Color3f(dr.full(mi.Float, 1.0, atlas.count))
+    dr.eval(L)
+    a = atlas.area64
+    factors = np.zeros((steps, 1 + len(bounds)))
+    for n, c in enumerate((1e-12, *bounds)):
+        op, s = Shooting(scene, atlas, bound=c), make_sampler()
+        for k in range(steps):
+            factors[k, n] = (np.asarray(op(L, s)[0]) / rho * a).sum() / a.sum()
+            s.advance()
+    loss = factors[:, :1] - factors[:, 1:]
+    return factors[:, 0].mean(), loss.mean(axis=0), loss.std(axis=0) / np.sqrt(steps)
