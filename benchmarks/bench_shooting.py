@@ -56,10 +56,11 @@ def bench_step(quick):
             it.step(op, s)
             dr.sync_thread()                     # LLVM kernels run asynchronously
             times.append(time.perf_counter() - t)
-    base = np.median(runs["directions"][3])
-    print(f"step  Cornell box, {atlas.count} patches, 256^2 lines x 6 directions, {steps} steps each (median):")
+    base = np.mean(runs["directions"][3])
+    print(f"step  Cornell box, {atlas.count} patches, 256^2 lines x 6 directions, {steps} steps each "
+          f"(mean; a combined step is one or the other, so its median means little):")
     for strategy, (_, _, _, times) in runs.items():
-        t = np.median(times)
+        t = np.mean(times)
         print(f"  {strategy:10s} {1e3 * t:8.2f} ms/step   {t / base:6.3f} x directions")
 
 
