@@ -221,3 +221,47 @@ def test_scene_without_medium_is_refused():
     scene = mi.load_dict({"type": "scene", "box": {"type": "cube"}})
     with pytest.raises(MediaError, match="no medium"):
         VolumeElements(scene)
+
+
+# --------------------------------------------------------------- the cloud
+def _cloud_in_sky(sky):
+    cloud = {"type": "heterogeneous", "scale": 12.0, "albedo": {"type": "rgb", "value": 1.0},
+             "sigma_t": {"type": "gridvolume", "filename": str(SCENES / "cloud.vol"), "use_grid_bbox": True,
+                         "filter_type": "nearest"}}
+    return mi.load_dict({
+        "type": "scene",
+        "sky": {"type": "constant", "radiance": {"type": "rgb", "value": sky}},
+        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": cloud},
+        "sensor": {"type": "perspective", "fov": 40,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0.6, -3.4], target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}}}})
+
+
+def test_non_absorbing_cloud_under_a_constant_sky_is_the_sky_everywhere():
+    # Heterogeneous density behind an index-matched boundary, no patches at
+    # all: radiance = the sky's in every voxel and every pixel.
+    sky = 0.3
+    scene = _cloud_in_sky(sky)
+    op, it = _solve(scene, resolution=16, directions=16, steps=100, burn_in=30, patches=64)
+    assert op.patches == 0
+    m = it.mean_numpy()[op.patches:]
+    dense = op.volume.sigma_t_numpy > 0
+    assert dense.sum() > 100 and op.volume.sigma_t_numpy.max() * op.volume.cell[0] > 1   # optically thick voxels
+    assert np.abs(m[dense] / sky - 1).max() < 0.02
+    img = _camera_image(scene, op, it.mean32(), per_pixel=4)
+    assert np.abs(img / sky - 1).max() < 0.02
+
+
+def test_cloud_scene_matches_volpath():
+    # scenes/cloud.xml (albedo 0.9, sky and area light), the file's own
+    # voxels: the pixels that see the cloud against volpath at 4096 spp.
+    # Measured: 1.7 % with 32^3 voxels, 4.5 % with 16^3 (resampled).
+    scene = mi.load_file(str(SCENES / "cloud.xml"), albedo=0.9, light=4.0, width=32)
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}),
+                               spp=4096, seed=5))
+    op, it = _solve(scene, resolution=32, directions=16, steps=120, burn_in=24, patches=64)
+    img = _camera_image(scene, op, it.mean32(), per_pixel=8)
+    # Pixels where either image sees the cloud (not the bare sky, 0.3).
+    cloud = np.maximum(np.abs(ref - 0.3), np.abs(img - 0.3)).max(axis=-1) > 2e-3
+    assert cloud.sum() > 150
+    assert np.abs(img - ref)[cloud].sum() / np.abs(ref)[cloud].sum() < 0.03
