@@ -265,3 +265,29 @@ def test_cloud_scene_matches_volpath():
     cloud = np.maximum(np.abs(ref - 0.3), np.abs(img - 0.3)).max(axis=-1) > 2e-3
     assert cloud.sum() > 150
     assert np.abs(img - ref)[cloud].sum() / np.abs(ref)[cloud].sum() < 0.03
+
+
+def test_spectrally_varying_extinction_is_refused_naming_the_medium():
+    medium = mi.load_dict({"type": "homogeneous", "id": "tinted", "albedo": 0.5,
+                           "scale": 4.0, "sigma_t": {"type": "rgb", "value": [0.2, 0.5, 0.9]}})
+    with pytest.raises(MediaError, match="medium 'tinted'.*sigma_t varies between colour channels"):
+        VolumeElements(_medium_scene(medium), resolution=4)
+
+
+def test_too_many_lines_are_refused_before_tracing():
+    scene = _sphere(sigma_t=1.0)
+    atlas = build_atlas(scene, patches=64)
+    vol = VolumeElements(scene, resolution=64)
+    with pytest.raises(MediaError, match=r"lines per step .*media_directions 4096.* need about \d+ MiB"):
+        MediaTransport(scene, atlas, vol, directions=4096)
+
+
+def test_default_step_takes_128_axes_and_the_surface_operators_values():
+    scene = _sphere(sigma_t=1.0)
+    atlas = build_atlas(scene, patches=64)
+    op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=4))
+    assert op.directions == 128
+    # Line spacing at most the voxel size over the bounding sphere.
+    assert 2 * op.surface.radius / op.lines <= op.volume.cell[0] * (1 + 1e-6)
+    assert op.lines_per_step == 2 * 128 * op.lines ** 2
+    assert op.values_per_step == 5        # rotation (3) and grid offset (2)

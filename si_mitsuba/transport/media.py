@@ -25,9 +25,11 @@ two bundles, along ``w`` and ``-w``, of ``N x N`` jittered parallel lines
 over the scene's bounding sphere (``N`` so that the line spacing is at most
 the voxel size). A line carries the radiance ``I`` it picked up from the
 patch (or environment) behind it. On a segment inside the medium it steps
-uniformly with ``ds = h / 2`` (the last step shorter; the voxel is the one
-at the step's midpoint: exact for a homogeneous medium, and for a grid it
-blurs the voxel boundaries by at most ``ds / 2`` along the line). On a step
+uniformly with ``ds = h / 2`` (uniform steps, not a 3D DDA; the last step of
+a segment is shorter; the voxel is the one at the step's midpoint: exact
+for a homogeneous medium, and for a grid a step that straddles a voxel face
+is charged to one voxel, which blurs the faces by at most ``ds / 2`` along
+the line). On a step
 of length ``l`` in voxel ``v``, with ``tau = sigma_t l`` and ``a = 1 -
 exp(-tau)``, the radiance along the step is ``I(s) = I e^{-sigma s} +
 S_v (1 - e^{-sigma s})``, so the light the step collides with is
@@ -58,12 +60,38 @@ which the tests bound). A voxel no line met this step, or with
 / (D A_i)``, exactly as the surface operator (``Phi_i`` summed over both
 senses of the ``D`` axes).
 
-What it leaves out: more than one medium, a medium around the sensor
-(``<sensor>``'s medium) or enclosing the whole scene, phase functions other
-than isotropic (Henyey-Greenstein needs directional state per voxel:
-refused), spectrally varying media in RGB (refused by Mitsuba's own
-checks), null-BSDF medium boundaries (refused by the atlas), and volume
-emission.
+Where the medium is: a line segment between two consecutive hits is in the
+medium when the side of the first hit facing it carries the medium
+(``interior`` behind the normal, ``exterior`` on its side, as Mitsuba's
+``target_medium``). A shape with a ``null`` BSDF and a medium is an
+index-matched boundary: lines cross it unchanged (the atlas gives it no
+patches). A shape inside a medium must therefore name the medium on its
+outer side, as in Mitsuba.
+
+Measured (``tests/test_media.py``): a non-absorbing medium in a black
+emitting sphere keeps ``Le`` within 2 % for optical radii 0.5 to 4
+(8^3 voxels, 16 axes, 120 steps); the furnace ``Le / (1 - rho)`` within
+2 %; against ``volpath`` (albedo 0.5, optical radius 2, 16 x 16 image) the
+relative L1 error is 4.1 % with 8^3 voxels and 1.0 % with 16^3 (about
+``h^2``), on the cloud (albedo 0.9) 4.5 % with 16^3 voxels (resampled) and
+1.7 % with the file's own 32^3.
+
+Usage::
+
+    atlas = build_atlas(scene, patches=4096)
+    volume = VolumeElements(scene, resolution=32)
+    op = MediaTransport(scene, atlas, volume, directions=128)
+    it = StochasticIteration(op.emission())
+    it.step(op, sampler, 90)
+    image_values = view_radiance(op, it.mean32(), camera_rays)
+
+What it leaves out: more than one medium, a medium around the sensor or
+the whole scene, phase functions other than isotropic (Henyey-Greenstein
+needs directional state per voxel: refused), spectrally varying
+extinction (refused), volume emission, and the sun: delta emitters enter
+the patches as first-shot light (atlas) but not the voxels. The lines
+cover the scene's bounding sphere at the voxel spacing, so a small cloud
+in a large scene pays for many empty lines.
 """
 
 from __future__ import annotations
@@ -83,6 +111,9 @@ DEFAULT_RESOLUTION = 16
 # and the iterate, the running float64 sum and the float32 mean.
 _BYTES_PER_VOXEL = 4 * (1 + 3 + 4 + 3 + 3) + 8 * 3
 DEFAULT_MAX_BYTES = 2 ** 31
+# Bytes per line of a step's bundle: origin, direction, mask, carried
+# radiance, distance, walk state (float32 words, rounded up).
+_BYTES_PER_LINE = 4 * 16
 
 # Below this optical thickness 1 - exp(-tau) is taken from its series:
 # float32 cancellation would otherwise lose the collisions of thin steps.
@@ -218,7 +249,7 @@ class MediaTransport:
     ``op(L, sampler) -> T* L`` over ``P + V`` entries (patches, then voxels)."""
 
     def __init__(self, scene: mi.Scene, atlas, volume: VolumeElements, lines: int | None = None,
-                 directions: int = DEFAULT_MEDIA_DIRECTIONS):
+                 directions: int = DEFAULT_MEDIA_DIRECTIONS, max_bytes: int = DEFAULT_MAX_BYTES):
         if isinstance(directions, bool) or not isinstance(directions, (int, np.integer)) or directions < 1:
             raise MediaError(f"parameter media_directions must be an integer >= 1, got {directions!r}")
         self.scene, self.atlas, self.volume = scene, atlas, volume
@@ -229,6 +260,12 @@ class MediaTransport:
             lines = int(math.ceil(2 * probe.radius / float(volume.cell[0])))
         self.surface = RandomDirections(scene, atlas, int(lines), self.directions, "jitter")
         self.lines = self.surface.lines
+        size = self.lines_per_step * _BYTES_PER_LINE + _grid_bytes(volume.resolution)
+        if size > int(max_bytes):
+            raise MediaError(f"medium '{volume.name}': {self.lines_per_step} lines per step "
+                             f"(2 x media_directions {self.directions} x {self.lines}^2) need about "
+                             f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
+                             f"{int(max_bytes) / 2**20:.0f} MiB; lower media_directions or lines")
         self.cell_area = self.surface.cell_area
         self.step_length = 0.5 * float(volume.cell[0])
         self.patches = atlas.count
