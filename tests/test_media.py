@@ -268,9 +268,9 @@ def test_cloud_scene_matches_volpath():
 
 
 def test_spectrally_varying_extinction_is_refused_naming_the_medium():
-    medium = mi.load_dict({"type": "homogeneous", "id": "tinted", "albedo": 0.5,
+    medium = mi.load_dict({"type": "homogeneous", "albedo": 0.5,
                            "scale": 4.0, "sigma_t": {"type": "rgb", "value": [0.2, 0.5, 0.9]}})
-    with pytest.raises(MediaError, match="medium 'tinted'.*sigma_t varies between colour channels"):
+    with pytest.raises(MediaError, match="medium 'interior'.*sigma_t varies between colour channels"):
         VolumeElements(_medium_scene(medium), resolution=4)
 
 
