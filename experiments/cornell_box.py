@@ -114,7 +114,7 @@ def _curve_piece(scene, sc, gen, seed, setting, solution, path_image, out):
         if gen == "pi_powers":   # the exact stream is PI_POWERS_MAX values long: the study's limit
             from si_mitsuba.generators import PI_POWERS_MAX
             steps = min(steps, PI_POWERS_MAX // integ.values_per_step - 2)
-        rec = iteration_curve(integ, scene, steps, checkpoints(sc["steps"]), measure, checkpoint=ckpt,
+        rec = iteration_curve(integ, scene, steps, checkpoints(steps), measure, checkpoint=ckpt,
                               checkpoint_seconds=30.0, batches=BATCHES)
         rec.update(generator=gen, seed=seed, setting=setting, patches=int(integ.atlas.count),
                    integrator=str(integ), radiance=integ.patch_radiance().astype(np.float32))
