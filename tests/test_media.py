@@ -291,3 +291,11 @@ def test_default_step_takes_128_axes_and_the_surface_operators_values():
     assert 2 * op.surface.radius / op.lines <= op.volume.cell[0] * (1 + 1e-6)
     assert op.lines_per_step == 2 * 128 * op.lines ** 2
     assert op.values_per_step == 5        # rotation (3) and grid offset (2)
+
+
+def test_null_bsdf_without_a_medium_is_still_refused_by_the_atlas():
+    from si_mitsuba.transport.atlas import AtlasError
+    scene = mi.load_dict({"type": "scene", "box": {"type": "cube", "bsdf": {"type": "null"}},
+                          "sky": {"type": "constant"}})
+    with pytest.raises(AtlasError, match="not diffuse"):
+        build_atlas(scene, patches=64)

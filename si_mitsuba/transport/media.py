@@ -102,7 +102,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .directions import RandomDirections, walk_lines
+from .directions import RandomDirections, bundle_sphere, walk_lines
 
 DEFAULT_MEDIA_DIRECTIONS = 128
 DEFAULT_RESOLUTION = 16
@@ -254,10 +254,10 @@ class MediaTransport:
             raise MediaError(f"parameter media_directions must be an integer >= 1, got {directions!r}")
         self.scene, self.atlas, self.volume = scene, atlas, volume
         self.directions = int(directions)
-        # The surface operator's draw, sphere and gain, for the same D axes.
-        probe = RandomDirections(scene, atlas, 1, self.directions, "jitter")
+        # The surface operator's draw, sphere and gain, for the same D axes;
+        # by default the line spacing is at most the voxel size.
         if lines is None:
-            lines = int(math.ceil(2 * probe.radius / float(volume.cell[0])))
+            lines = int(math.ceil(2 * bundle_sphere(scene)[1] / float(volume.cell[0])))
         self.surface = RandomDirections(scene, atlas, int(lines), self.directions, "jitter")
         self.lines = self.surface.lines
         size = self.lines_per_step * _BYTES_PER_LINE + _grid_bytes(volume.resolution)
@@ -270,7 +270,7 @@ class MediaTransport:
         self.step_length = 0.5 * float(volume.cell[0])
         self.patches = atlas.count
 
-        # Which side of each shape lies in the medium (interior / exterior).
+        # Which side of each shape lies in the medium (interior, exterior)
         # and whether lines pass it (an index-matched boundary).
         table = np.zeros((len(scene.shapes()), 3), dtype=np.uint32)
         for i, shape in enumerate(scene.shapes()):
@@ -386,9 +386,12 @@ def _march(vol, L, P, o, w, t0, t1, I, active, ds, dA, collided, depth):
         sigma = dr.gather(mi.Float, vol.sigma_t, v, active)
         S = dr.gather(mi.Color3f, L, P + v, active)
         tau = sigma * l
-        # 1 - exp(-tau), without cancellation for thin steps.
-        a = dr.select(tau < _SERIES_TAU, tau * (1 - 0.5 * tau), 1 - dr.exp(-tau))
-        dr.scatter_reduce(dr.ReduceOp.Add, collided, (I * a + S * (tau - a)) * dA, v, active)
+        # a = 1 - exp(-tau) and the voxel's self-collision term tau - a,
+        # from their series for thin steps (float32 cancellation).
+        thin = tau < _SERIES_TAU
+        a = dr.select(thin, tau * (1 - 0.5 * tau), 1 - dr.exp(-tau))
+        b = dr.select(thin, 0.5 * tau * tau, tau - a)
+        dr.scatter_reduce(dr.ReduceOp.Add, collided, (I * a + S * b) * dA, v, active)
         dr.scatter_reduce(dr.ReduceOp.Add, depth, tau * dA, v, active)
         I = dr.fma(S - I, a, I)
         t = te
