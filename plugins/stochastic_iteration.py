@@ -6,12 +6,12 @@ import mitsuba as mi
 import numpy as np
 
 from si_mitsuba.transport.atlas import build_atlas
-from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, OFFSETS, RandomDirections, values_per_step
+from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, OFFSETS, values_per_step
+from si_mitsuba.transport.shooting import DEFAULT_BOUND, Shooting
+from si_mitsuba.transport.strategies import STRATEGIES, make_operator
 from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
 
-STRATEGIES = ("directions",)
-PLANNED_STRATEGIES = ("shooting", "combined")
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):
@@ -52,8 +52,25 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
      * - strategy
        - |string|
        - The random transport operator: ``directions`` (random parallel
-         line bundles). ``shooting`` and ``combined`` are not implemented
-         yet. (Default: ``directions``)
+         line bundles; independent between steps), ``shooting``
+         (radiance-proportional shooting from one point of one patch, chosen
+         from the current iterate, so successive operators are *not*
+         independent: ``si_mitsuba.transport.shooting``) or ``combined`` (a
+         step shoots with probability ``shooting_probability``, else casts
+         bundles: ``si_mitsuba.transport.combined``). All three have the same
+         expected operator and converge to the same solution.
+         (Default: ``directions``)
+     * - shooting_probability
+       - |float|
+       - ``combined`` only: the chance that a step shoots, in [0, 1].
+         (Default: 0.5)
+     * - bound
+       - |float|
+       - ``shooting`` and ``combined``: the clamp of the point-to-point
+         form factor's singularity, ``r^2 >= bound * (A_i + A_j) / 2``. It
+         only removes energy; measured loss per bounce 0.18 % at the
+         default on a 972-patch box, 0.85 % at 0.05, 4 % at 1.
+         (Default: 0.01)
      * - lines
        - |int|
        - ``N``: each bundle is ``N x N`` lines over the scene's bounding
@@ -88,9 +105,12 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          and advanced after each step. (Default: ``pcg32`` of si-mitsuba,
          or Mitsuba's ``independent`` where that is absent)
 
-    Sampler values per step: 4 (``directions`` 1, ``jitter``), 2 (1,
-    ``fixed``), 5 (``D > 1``, ``jitter``: the default), 3 (``D > 1``,
-    ``fixed``); ``values_per_step`` on the object says it.
+    Sampler values per step, strategy ``directions``: 4 (``directions`` 1,
+    ``jitter``), 2 (1, ``fixed``), 5 (``D > 1``, ``jitter``: the default), 3
+    (``D > 1``, ``fixed``); ``shooting``: 4 (the shooter patch, the point on
+    it, a seed for the receivers' points); ``combined``: one more for the
+    choice, then the chosen operator's. ``values_per_step`` on the object
+    says it.
 
     Python API on the integrator object: ``iterations`` (steps taken),
     ``patch_radiance()`` (numpy ``P x 3``, the mean), ``patch_areas()``
@@ -126,11 +146,13 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         super().__init__(props)
         self.strategy = props.get("strategy", "directions")
         if self.strategy not in STRATEGIES:
-            if self.strategy in PLANNED_STRATEGIES:
-                raise ValueError(f"stochastic_iteration: strategy {self.strategy!r} is not implemented yet "
-                                 f"(available: {', '.join(STRATEGIES)})")
             raise ValueError(f"stochastic_iteration: unknown strategy {self.strategy!r} "
-                             f"(valid: {', '.join(STRATEGIES + PLANNED_STRATEGIES)})")
+                             f"(valid: {', '.join(STRATEGIES)})")
+        self.shooting_probability = _unit_float(props, "shooting_probability", 0.5)
+        self.bound = float(props.get("bound", DEFAULT_BOUND))
+        if not (np.isfinite(self.bound) and self.bound > 0):
+            raise ValueError(f"stochastic_iteration: parameter 'bound' must be a finite number > 0, "
+                             f"got {self.bound!r}")
         self.lines = _positive_int(props, "lines", 256)
         self.patches = _positive_int(props, "patches", 16384)
         self.directions = _positive_int(props, "directions", DEFAULT_DIRECTIONS)
@@ -179,9 +201,15 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         return 0 if self._iteration is None else self._iteration.iterations
 
     @property
-    def values_per_step(self) -> int:
-        """Sampler values one step takes from the transport's sampler."""
-        return values_per_step(self.directions, self.offset)
+    def values_per_step(self):
+        """Sampler values one step takes from the transport's sampler: an
+        int, or for ``combined`` the pair (directions step, shooting step)."""
+        bundles = values_per_step(self.directions, self.offset)
+        if self.strategy == "directions":
+            return bundles
+        if self.strategy == "shooting":
+            return Shooting.values_per_step
+        return 1 + bundles, 1 + Shooting.values_per_step
 
     def step(self, scene: mi.Scene, count: int = 1) -> None:
         """Take ``count`` steps of the iteration on ``scene`` without an image."""
@@ -227,6 +255,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     def to_string(self):
         return (f"StochasticIterationIntegrator[strategy={self.strategy}, lines={self.lines}, "
                 f"patches={self.patches}, offset={self.offset}, directions={self.directions}, "
+                f"shooting_probability={self.shooting_probability}, bound={self.bound}, "
                 f"burn_in={self.burn_in}, gather={self.gather}, iterations={self.iterations}]")
 
     # ------------------------------------------------------------ internals
@@ -244,7 +273,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             return
         self.atlas = build_atlas(scene, patches=self.patches,
                                  diffuse_approximation=self.diffuse_approximation, first_shot=True)
-        self._operator = RandomDirections(scene, self.atlas, self.lines, self.directions, self.offset)
+        self._operator = make_operator(self.strategy, scene, self.atlas, lines=self.lines,
+                                       directions=self.directions, offset=self.offset,
+                                       shooting_probability=self.shooting_probability, bound=self.bound)
         self._iteration = StochasticIteration(self.atlas.emission, self.burn_in)
         self.transport_sampler.seed(0, 1)
         self._scene = scene
@@ -260,6 +291,13 @@ def _positive_int(props: mi.Properties, name: str, default: int, minimum: int = 
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"stochastic_iteration: parameter {name!r} must be an integer >= {minimum}, got {value!r}")
     return int(value)
+
+
+def _unit_float(props: mi.Properties, name: str, default: float) -> float:
+    value = props.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"stochastic_iteration: parameter {name!r} must be a number in [0, 1], got {value!r}")
+    return float(value)
 
 
 def _default_sampler() -> mi.Sampler:

@@ -258,6 +258,8 @@ def test_tiny_patches_and_a_small_bright_emitter_stay_finite():
     ({"lines": 0}, "lines"), ({"patches": 0}, "patches"), ({"directions": 0}, "directions"),
     ({"lines": 2.5}, "lines"), ({"burn_in": -1}, "burn_in"),
     ({"offset": "random"}, "offset"), ({"strategy": "photon"}, "strategy"), ({"line": 16}, "line"),
+    ({"shooting_probability": 1.5}, "shooting_probability"), ({"shooting_probability": -0.1}, "shooting_probability"),
+    ({"bound": 0.0}, "bound"),
 ])
 def test_bad_parameters_name_themselves(props, name):
     with pytest.raises(RuntimeError, match=f"'?{name}'?"):
@@ -269,10 +271,22 @@ def test_bad_parameters_name_themselves(props, name):
         StochasticIterationIntegrator(p)
 
 
+# Every strategy through the plugin: the box furnace at rho = 0.5, where
+# L = 2 exactly. Shooting's G bound removes 0.2-0.5 % (measured in
+# tests/test_shooting.py). Measured after 1500 steps (972 patches): the area
+# mean +1.4 % (shooting) and -0.6 % (combined) off, the per-patch L1 5.9 %
+# and 2.9 % (one shooter per step leaves single patches noisy); a wrong
+# factor of pi would be off by 40 %.
 @pytest.mark.parametrize("strategy", ["shooting", "combined"])
-def test_later_strategies_say_not_implemented(strategy):
-    with pytest.raises(RuntimeError, match="strategy 'shooting|combined' is not implemented yet"):
-        mi.load_dict({"type": "stochastic_iteration", "strategy": strategy})
+def test_other_strategies_converge_in_the_box_furnace(strategy):
+    scene = _furnace(0.5)
+    integ = mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "patches": 1024,
+                          "sampler": {"type": "independent"}})
+    integ.step(scene, 1500)
+    assert integ.iterations == 1500
+    assert _relative_l1(integ, 2.0) < 0.08
+    assert abs(np.sum(integ.patch_areas()[:, None] * integ.patch_radiance()) /
+               (3 * np.sum(integ.patch_areas())) / 2.0 - 1) < 0.02
 
 
 def test_unknown_strategy_lists_the_valid_ones():

@@ -78,6 +78,7 @@ def _settings(integrator) -> dict:
     return {"strategy": integrator.strategy, "lines": int(integrator.lines), "patches": int(integrator.patches),
             "directions": int(integrator.directions), "offset": integrator.offset,
             "burn_in": int(integrator.burn_in), "gather": bool(integrator.gather),
+            "shooting_probability": float(integrator.shooting_probability), "bound": float(integrator.bound),
             "sampler": _sampler_text(integrator.transport_sampler)}
 
 
@@ -112,6 +113,13 @@ def _next_values(sampler, n: int) -> np.ndarray:
     return np.array([float(np.asarray(other.next_1d())[0]) for _ in range(n)], dtype=np.float64)
 
 
+def _check_count(values_per_step) -> int:
+    """How many next values to check after a replay: what every step takes
+    at least (``combined`` reports a pair: a directions and a shooting step),
+    so the check never reads past a one-step block of the sampler."""
+    return int(min(values_per_step)) if isinstance(values_per_step, tuple) else int(values_per_step)
+
+
 def _color_numpy(c) -> np.ndarray:
     return np.stack([np.asarray(c[k]) for k in range(3)], axis=0)
 
@@ -133,10 +141,10 @@ def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -
     meta = {"format": FORMAT, "settings": _settings(integrator), "atlas_hash": atlas_hash(integrator.atlas),
             "patches": int(integrator.atlas.count), "iterations": int(it.iterations),
             "generator": _generator(sampler), "replayable": _replayable(sampler),
-            "values_per_step": int(integrator.values_per_step)}
+            "values_per_step": _check_count(integrator.values_per_step)}
     arrays = {"current": _color_numpy(it.current).astype(np.float32),
               "total": _color_numpy(it.total).astype(np.float64),
-              "next_values": _next_values(sampler, integrator.values_per_step)}
+              "next_values": _next_values(sampler, meta["values_per_step"])}
     extra = dict(extra or {})
     extra_json = extra.pop("json", None)
     for k, v in extra.items():

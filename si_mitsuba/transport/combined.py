@@ -38,10 +38,19 @@ class Combined:
         """(values of a directions step, values of a shooting step)."""
         return 1 + self.directions.values_per_step, 1 + self.shooting.values_per_step
 
-    def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+    def choose(self, sampler: mi.Sampler):
+        """Take the step's first value and return the operator it picks."""
         u = mi.Float(sampler.next_1d())
         dr.eval(u)
         shoot = float(dr.slice(u, 0)) < self.shooting_probability
         self.steps += 1
         self.shots += int(shoot)
-        return (self.shooting if shoot else self.directions)(L, sampler)
+        return self.shooting if shoot else self.directions
+
+    def draw(self, sampler: mi.Sampler):
+        """Take exactly the values one step takes, without transporting
+        (what a replay of the sampler's position needs)."""
+        return self.choose(sampler).draw(sampler)
+
+    def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+        return self.choose(sampler)(L, sampler)
