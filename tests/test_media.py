@@ -299,3 +299,13 @@ def test_null_bsdf_without_a_medium_is_still_refused_by_the_atlas():
                           "sky": {"type": "constant"}})
     with pytest.raises(AtlasError, match="not diffuse"):
         build_atlas(scene, patches=64)
+
+
+def test_default_resolution_is_the_grid_files_own():
+    scene = mi.load_file(str(SCENES / "cloud.xml"))
+    vol = VolumeElements(scene)
+    assert tuple(vol.resolution) == (32, 32, 32)
+    # The file's voxels exactly (nearest filter, same box as the cube).
+    data = np.asarray(mi.VolumeGrid(str(SCENES / "cloud.vol")), dtype=np.float64).reshape(32, 32, 32)
+    assert np.allclose(vol.sigma_t_numpy, 12.0 * data.ravel(), rtol=1e-5, atol=1e-6)   # x fastest = [z, y, x] order
+    assert tuple(VolumeElements(_sphere(sigma_t=1.0)).resolution) == (16, 16, 16)

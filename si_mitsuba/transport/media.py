@@ -3,8 +3,10 @@
 
 **Volume elements.** The one medium of a scene (``homogeneous``, or
 ``heterogeneous`` with any volume, e.g. a ``gridvolume`` density) is
-discretised on a regular grid of ``res^3`` voxels (``resolution`` per axis,
-cubic cells of the longest axis' size ``h``) over the bounding box of the
+discretised on a regular grid of cubic voxels, ``resolution`` along the
+longest axis (cell size ``h``; by default the ``gridvolume``'s own
+resolution, else 16: a grid whose box is the carrier's box then gets
+exactly its own voxels) over the bounding box of the
 shape(s) carrying it (as ``interior`` or ``exterior``). Each voxel holds
 ``sigma_t`` and the single-scattering ``albedo`` (RGB), read from Mitsuba by
 ``Medium.get_scattering_coefficients`` at the voxel centre (a resampling of
@@ -152,6 +154,16 @@ def scene_media(scene: mi.Scene):
     return next(iter(found.values())), sorted(set(carriers))
 
 
+def grid_resolution(medium) -> int | None:
+    """The longest axis of the medium's ``sigma_t`` grid (a ``gridvolume``),
+    or None when its extinction is not a grid."""
+    params = mi.traverse(medium)
+    if "sigma_t.data" not in params.keys():
+        return None
+    shape = params["sigma_t.data"].shape
+    return int(max(shape[:3])) if len(shape) == 4 else None
+
+
 def _grid_bytes(res) -> int:
     return int(np.prod(res, dtype=np.int64)) * _BYTES_PER_VOXEL
 
@@ -161,13 +173,15 @@ class VolumeElements:
     ``resolution`` (3 ints), ``lo``/``hi`` corners, ``cell`` (3 floats),
     ``sigma_t`` (``mi.Float``), ``albedo`` (``mi.Color3f``)."""
 
-    def __init__(self, scene: mi.Scene, resolution: int = DEFAULT_RESOLUTION,
+    def __init__(self, scene: mi.Scene, resolution: int | None = None,
                  max_bytes: int = DEFAULT_MAX_BYTES):
-        if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
-            raise MediaError(f"parameter media_resolution must be an integer >= 1, got {resolution!r}")
         medium, carriers = scene_media(scene)
         if medium is None:
             raise MediaError("scene: no medium (attach one to a shape as interior or exterior)")
+        if resolution is None:
+            resolution = grid_resolution(medium) or DEFAULT_RESOLUTION
+        if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
+            raise MediaError(f"parameter media_resolution must be an integer >= 1, got {resolution!r}")
         self.medium, self.carriers = medium, carriers
         name = medium.id() or medium.class_name()
         self.name = name
