@@ -11,6 +11,8 @@ from si_mitsuba.transport.shooting import DEFAULT_BOUND, Shooting
 from si_mitsuba.transport.strategies import STRATEGIES, make_operator
 from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
+from si_mitsuba.transport.media import (DEFAULT_MEDIA_DIRECTIONS, MediaTransport, VolumeElements,
+                                        scene_media, view_radiance)
 
 
 
@@ -89,6 +91,15 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - ``D`` bundles per step: 1 takes a uniform direction from two sampler
          values (the paper); ``D > 1`` rotates a fixed well-spread set of
          ``D`` axes by one random rotation (three values). (Default: 6, chosen by measurement on the stiff furnace)
+     * - media_directions
+       - |int|
+       - Scenes with a medium: ``D`` axes per step along which light moves
+         between the volume elements (voxels) and the patches (the paper
+         uses 128; ``si_mitsuba.transport.media``). (Default: 128)
+     * - media_resolution
+       - |int|
+       - Scenes with a medium: voxels along the longest axis of the
+         medium's box. (Default: the ``gridvolume``'s own resolution, else 16)
      * - burn_in
        - |int|
        - Iterates left out of the mean. (Default: 0, as the paper)
@@ -160,6 +171,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self.offset = props.get("offset", "jitter")
         if self.offset not in OFFSETS:
             raise ValueError(f"stochastic_iteration: unknown offset {self.offset!r} (valid: {', '.join(OFFSETS)})")
+        self.media_directions = _positive_int(props, "media_directions", DEFAULT_MEDIA_DIRECTIONS)
+        self.media_resolution = (_positive_int(props, "media_resolution", 16)
+                                 if "media_resolution" in props else None)
         self.gather = bool(props.get("gather", False))
         self.diffuse_approximation = bool(props.get("diffuse_approximation", False))
 
@@ -181,6 +195,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
         self._scene = None
         self.atlas = None
+        self.volume = None
         self._operator = None
         self._iteration = None
         self._rendering = False
@@ -204,6 +219,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     def values_per_step(self):
         """Sampler values one step takes from the transport's sampler: an
         int, or for ``combined`` the pair (directions step, shooting step)."""
+        if self._operator is not None:           # the scene decides (a medium's operator)
+            return self._operator.values_per_step
         bundles = values_per_step(self.directions, self.offset)
         if self.strategy == "directions":
             return bundles
@@ -227,7 +244,13 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         """The mean radiance of every patch, numpy ``(P, 3)`` float64 (before
         any kept iterate: the latest iterate, ``Le`` before the first step)."""
         self._require_atlas("patch_radiance()")
-        return self._iteration.mean_numpy()
+        return self._iteration.mean_numpy()[: self.atlas.count]
+
+    def voxel_radiance(self) -> np.ndarray:
+        """The mean radiance each volume element scatters, numpy ``(V, 3)``
+        float64 (empty for a scene without a medium)."""
+        self._require_atlas("voxel_radiance()")
+        return self._iteration.mean_numpy()[self.atlas.count:]
 
     def patch_areas(self) -> np.ndarray:
         """The area of every patch, numpy ``(P,)`` float64."""
@@ -248,6 +271,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         return self._image(scene, sensor, seed, spp, develop, evaluate)
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
+        if self.volume is not None:
+            return mi.Spectrum(view_radiance(self._operator, self._iteration.mean32(), ray, active)), \
+                mi.Bool(active), []
         L, _ = surface_radiance(scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active),
                                   self.gather, sampler)
         return mi.Spectrum(L), mi.Bool(active), []
@@ -273,10 +299,22 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             return
         self.atlas = build_atlas(scene, patches=self.patches,
                                  diffuse_approximation=self.diffuse_approximation, first_shot=True)
-        self._operator = make_operator(self.strategy, scene, self.atlas, lines=self.lines,
-                                       directions=self.directions, offset=self.offset,
-                                       shooting_probability=self.shooting_probability, bound=self.bound)
-        self._iteration = StochasticIteration(self.atlas.emission, self.burn_in)
+        medium, _ = scene_media(scene)
+        if medium is None:
+            # A scene without a medium runs no volume code and allocates nothing for it.
+            self.volume = None
+            self._operator = make_operator(self.strategy, scene, self.atlas, lines=self.lines,
+                                           directions=self.directions, offset=self.offset,
+                                           shooting_probability=self.shooting_probability, bound=self.bound)
+            emission = self.atlas.emission
+        else:
+            if self.strategy != "directions":
+                raise ValueError(f"stochastic_iteration: strategy {self.strategy!r} does not handle "
+                                 "participating media; a scene with a medium needs strategy 'directions'")
+            self.volume = VolumeElements(scene, resolution=self.media_resolution)
+            self._operator = MediaTransport(scene, self.atlas, self.volume, directions=self.media_directions)
+            emission = self._operator.emission()
+        self._iteration = StochasticIteration(emission, self.burn_in)
         self.transport_sampler.seed(0, 1)
         self._scene = scene
 

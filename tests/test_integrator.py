@@ -349,3 +349,33 @@ def test_steps_reuse_their_compiled_kernels(directions):
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert len(kernels) >= 8
     assert [k for k in kernels if not k["cache_hit"]] == []
+
+
+# ------------------------------------------------------------ participating media
+# Through the plugin: a closed sphere emitting Le = 1 with black walls holds a
+# non-absorbing medium (albedo 1, optical radius 2): the radiance is Le in
+# every voxel and on every pixel. The operator-level checks (optical radii
+# 0.5 to 4, the furnace, volpath) are in tests/test_media.py.
+def test_medium_through_the_plugin_keeps_le():
+    scene = mi.load_file(str(SCENES / "media_sphere.xml"))
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 512, "media_resolution": 8,
+                          "media_directions": 16, "burn_in": 30, "sampler": {"type": "independent"}})
+    integ.step(scene, 120)
+    voxels, vol = integ.voxel_radiance(), integ.volume
+    assert voxels.shape[0] == vol.count and integ.values_per_step == 5
+    # Voxels whose centre lies well inside the sphere (the box's corners are
+    # outside the medium and scatter nothing).
+    ix, iy, iz = np.meshgrid(*[np.arange(n) for n in vol.resolution], indexing="ij")
+    centres = vol.lo + (np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1) + 0.5) * vol.cell
+    inside = np.linalg.norm(centres, axis=1) < 0.8
+    assert inside.sum() > 100
+    assert np.max(np.abs(voxels[inside] - 1.0)) < 0.03 and abs(voxels[inside].mean() - 1.0) < 0.02
+    image = np.asarray(integ.render_mean(scene, spp=4))
+    assert np.all(np.isfinite(image)) and abs(image.mean() - 1.0) < 0.02
+
+
+def test_medium_refuses_shooting():
+    scene = mi.load_file(str(SCENES / "media_sphere.xml"))
+    integ = mi.load_dict({"type": "stochastic_iteration", "strategy": "shooting"})
+    with pytest.raises(ValueError, match="participating media"):
+        integ.step(scene, 1)
