@@ -1,0 +1,338 @@
+"""Study: the cloud of the paper's Fig. 7 (scenes/cloud.xml), stochastic
+iteration in a participating medium against Mitsuba's ``volpath``.
+
+Fig. 7: the cloud after 10, 50 and 90 iterations and the converged image,
+for a good generator (``pcg32``) and for the paper's ``rand`` and
+``halton``. Beside it, the relative L1 error of the displayed mean against
+a ``volpath`` reference (full depth, cached as EXR with its settings in the
+header) against the number of iterations and against wall time, with
+``volpath``'s own error against its render time on the same axes.
+
+The transport is :class:`~si_mitsuba.transport.media.MediaTransport` (voxels
+of the cloud's density grid coupled with the light's patches) iterated by
+:class:`~si_mitsuba.transport.iteration.StochasticIteration` with the
+generator as its nested sampler (one lane, ``advance()`` per step), and
+shown through the sensor by :func:`~si_mitsuba.transport.media.view_radiance`
+(box-filtered over ``per_pixel`` uniform positions per pixel, as the film).
+The mean keeps every iterate (no burn-in), as in the paper, so the early
+images are darker than the converged one: the light has not yet been
+scattered often enough.
+
+Each generator's run is one resumable piece (:func:`runner.run_pieces`):
+its JSON (errors, times) and its images are written when it is done and
+reused when the study runs again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+
+import numpy as np
+
+from si_mitsuba.study.output import read_json, save_figure, write_json
+from si_mitsuba.study.report import Figure, Section, Table
+
+SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cloud.xml"
+GENERATORS = ("pcg32", "rand", "halton")
+SEEDED = ("pcg32", "rand")
+COLORS = {"pcg32": "tab:blue", "rand": "tab:red", "halton": "tab:purple"}
+FIG7_STEPS = (10, 50, 90)
+# Display rays per pixel: the view's own noise stays well below the errors
+# studied (measured on the cloud: 4 rays per pixel move the error by < 0.2 %).
+PER_PIXEL = 4
+
+
+def scale(full: bool) -> dict:
+    """The study's settings. Quick: 32^3 voxels (the file's own) but 16
+    directions per step (the paper: 128) and a 32 x 32 image."""
+    if full:
+        return dict(resolution=32, directions=128, steps=1000, width=64, patches=64,
+                    ref_spp=16384, volpath_spps=[2 ** k for k in range(11)], volpath_seeds=4)
+    return dict(resolution=32, directions=16, steps=300, width=32, patches=64,
+                ref_spp=4096, volpath_spps=[2 ** k for k in range(9)], volpath_seeds=2)
+
+
+def checkpoints(steps: int) -> list[int]:
+    at = {1, 2, 5, 20, 200, 500, steps, *FIG7_STEPS}
+    return sorted(a for a in at if a <= steps)
+
+
+def scene_params(sc: dict) -> dict:
+    return {"width": sc["width"]}
+
+
+def check_scale(sc: dict) -> dict:
+    need = ("resolution", "directions", "steps", "width", "patches", "ref_spp", "volpath_spps", "volpath_seeds")
+    missing = [k for k in need if k not in sc]
+    if missing:
+        raise ValueError(f"cloud study scale: missing {', '.join(missing)}")
+    if int(sc["steps"]) < max(FIG7_STEPS):
+        raise ValueError(f"cloud study scale: steps must be >= {max(FIG7_STEPS)} (Fig. 7), got {sc['steps']}")
+    return sc
+
+
+# ---------------------------------------------------------------- references
+def volpath_integrator():
+    import mitsuba as mi
+    return mi.load_dict({"type": "volpath", "max_depth": -1})
+
+
+def volpath_reference(sc: dict, out: Path) -> tuple[np.ndarray, float]:
+    """``(image, seconds)``: ``volpath`` at ``ref_spp``, cached in ``out`` as
+    EXR; reused only when the header's scene hash, parameters, spp and
+    Mitsuba version all match."""
+    import mitsuba as mi
+    from si_mitsuba.study.images import read_exr, write_exr
+    from si_mitsuba.study.references import load_scene, params_text, render_path, scene_hash
+
+    params = scene_params(sc)
+    header = {"si_mitsuba.integrator": "volpath", "si_mitsuba.max_depth": "-1",
+              "si_mitsuba.spp": str(sc["ref_spp"]), "si_mitsuba.seed": "0",
+              "si_mitsuba.variant": mi.variant(), "si_mitsuba.mitsuba_version": mi.__version__,
+              "si_mitsuba.scene_hash": scene_hash(SCENE), "si_mitsuba.params": params_text(params)}
+    key = hashlib.sha256(repr(sorted(header.items())).encode()).hexdigest()[:12]
+    path = out / f"cloud_volpath_spp{sc['ref_spp']}_{key}.exr"
+    if path.is_file():
+        image, got = read_exr(path)
+        if all(got.get(k) == v for k, v in header.items()):
+            return image, float(got["si_mitsuba.seconds"])
+    scene = load_scene(SCENE, params)
+    image, seconds = render_path(scene, volpath_integrator(), sc["ref_spp"], seed=0)
+    write_exr(path, image, {**header, "si_mitsuba.seconds": repr(seconds)})
+    return image, seconds
+
+
+def volpath_curve(sc: dict, reference: np.ndarray, out: Path) -> dict:
+    """``volpath``'s relative L1 error against ``reference`` and its render
+    time at each of ``volpath_spps``, median over seeds 1.. (the reference
+    is seed 0); a warm-up render takes the JIT compilation apart."""
+    from si_mitsuba.study.metrics import relative_l1
+    from si_mitsuba.study.references import load_scene, render_path
+
+    file = out / "volpath_curve.json"
+    settings = {"spps": list(sc["volpath_spps"]), "seeds": int(sc["volpath_seeds"]),
+                "reference_sha256": hashlib.sha256(np.ascontiguousarray(reference, np.float32).tobytes()).hexdigest()}
+    if file.is_file():
+        cached = read_json(file)
+        if cached.get("settings") == settings:
+            return cached
+    scene = load_scene(SCENE, scene_params(sc))
+    integ = volpath_integrator()
+    _, compile_seconds = render_path(scene, integ, 1, seed=9999, progress=False)
+    err, sec = [], []
+    for spp in settings["spps"]:
+        runs = [render_path(scene, integ, spp, seed=s, progress=False) for s in range(1, 1 + settings["seeds"])]
+        err.append(float(np.median([relative_l1(img, reference) for img, _ in runs])))
+        sec.append(float(np.median([t for _, t in runs])))
+    result = {"settings": settings, "median_error": err, "median_seconds": sec, "compile_seconds": compile_seconds}
+    write_json(file, result)
+    return result
+
+
+# ---------------------------------------------------------------- one run
+def camera_rays(scene, per_pixel: int = PER_PIXEL, seed: int = 0):
+    """Rays through uniform positions in each pixel (``per_pixel`` each)."""
+    import mitsuba as mi
+
+    sensor = scene.sensors()[0]
+    W, H = sensor.film().size()
+    rng = np.random.default_rng(seed)
+    pix = np.repeat(np.arange(W * H), per_pixel)
+    px = (pix % W + rng.random(pix.size)) / W
+    py = (pix // W + rng.random(pix.size)) / H
+    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(px.astype(np.float32), py.astype(np.float32)),
+                               mi.Point2f(0.5, 0.5))
+    return mi.Ray3f(ray), (H, W)
+
+
+def display(op, it, rays, shape, per_pixel: int = PER_PIXEL) -> np.ndarray:
+    """The iteration's mean seen through the sensor, H x W x 3."""
+    from si_mitsuba.transport.media import view_radiance
+
+    H, W = shape
+    img = np.asarray(view_radiance(op, it.mean32(), rays)).T
+    return img.reshape(H * W, per_pixel, 3).mean(axis=1).reshape(H, W, 3)
+
+
+def make_sampler(gen: str, seed: int = 1):
+    import mitsuba as mi
+
+    d = {"type": gen}
+    if gen in SEEDED:
+        d["seed"] = int(seed)
+    s = mi.load_dict(d)
+    s.seed(0, 1)
+    return s
+
+
+def run_piece(sc: dict, gen: str, reference: np.ndarray, out: Path):
+    """The piece of one generator: ``steps`` steps, the error of the
+    displayed mean at :func:`checkpoints`, the Fig. 7 images."""
+
+    def compute(key, checkpoint):
+        import drjit as dr
+        from si_mitsuba.study.images import write_exr, write_png
+        from si_mitsuba.study.metrics import relative_l1
+        from si_mitsuba.study.references import load_scene
+        from si_mitsuba.transport.atlas import build_atlas
+        from si_mitsuba.transport.iteration import StochasticIteration
+        from si_mitsuba.transport.media import MediaTransport, VolumeElements
+
+        scene = load_scene(SCENE, scene_params(sc))
+        t0 = time.perf_counter()
+        atlas = build_atlas(scene, patches=sc["patches"])
+        op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=sc["resolution"]),
+                            directions=sc["directions"])
+        it = StochasticIteration(op.emission())
+        setup = time.perf_counter() - t0
+        sampler = make_sampler(gen)
+        rays, shape = camera_rays(scene)
+        steps = int(sc["steps"])
+        at = checkpoints(steps)
+        rec = {"generator": gen, "at": [], "seconds": [], "error": [], "view_seconds": [],
+               "setup_seconds": setup, "first_step_seconds": None, "voxels": op.volume.count,
+               "patches": op.patches, "lines": op.lines, "directions": op.directions}
+        total = 0.0
+        for m in range(1, steps + 1):
+            t0 = time.perf_counter()
+            it.step(op, sampler, 1)
+            dr.sync_thread()
+            dt = time.perf_counter() - t0
+            if m == 1:
+                rec["first_step_seconds"] = dt      # JIT compilation: kept apart
+            else:
+                total += dt
+            if m in at:
+                t0 = time.perf_counter()
+                img = display(op, it, rays, shape)
+                rec["view_seconds"].append(time.perf_counter() - t0)
+                rec["at"].append(m)
+                rec["seconds"].append(total)
+                rec["error"].append(relative_l1(img, reference))
+                if m in FIG7_STEPS or m == steps:
+                    name = f"{gen}_{m}"
+                    write_exr(out / f"{name}.exr", img, {"si_mitsuba.generator": gen, "si_mitsuba.steps": m,
+                                                         "si_mitsuba.directions": op.directions,
+                                                         "si_mitsuba.voxels": op.volume.count})
+                    write_png(out / f"{name}.png", img)
+        return rec
+
+    return compute
+
+
+def run_curves(out: Path, sc: dict, progress: bool = True) -> tuple[dict, np.ndarray, float, dict]:
+    """Every generator's piece, the reference and ``volpath``'s curve."""
+    import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.runner import run_pieces
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sc = check_scale(sc)
+    reference, ref_seconds = volpath_reference(sc, out)
+    vcurve = volpath_curve(sc, reference, out)
+    pieces = {gen: run_piece(sc, gen, reference, out / "images") for gen in GENERATORS}
+    (out / "images").mkdir(exist_ok=True)
+    results = run_pieces(out / "curves", pieces, desc="cloud", progress=progress)
+    return results, reference, ref_seconds, vcurve
+
+
+# ---------------------------------------------------------------- figures
+def _fig7(out: Path, sc: dict, reference: np.ndarray) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from si_mitsuba.study.images import read_exr, tone_map
+
+    cols = [*FIG7_STEPS, sc["steps"]]
+    fig, axes = plt.subplots(len(GENERATORS), len(cols) + 1, figsize=(2.4 * (len(cols) + 1), 2.5 * len(GENERATORS)))
+    for r, gen in enumerate(GENERATORS):
+        for c, m in enumerate(cols):
+            img, _ = read_exr(out / "images" / f"{gen}_{m}.exr")
+            axes[r, c].imshow(tone_map(img))
+            axes[r, c].set_title(f"{gen}, {m} it." + (" (converged)" if m == sc["steps"] else ""), fontsize=8)
+        axes[r, -1].imshow(tone_map(reference))
+        axes[r, -1].set_title(f"volpath {sc['ref_spp']} spp", fontsize=8)
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    fig.tight_layout()
+    return save_figure(fig, out / "fig7.png")
+
+
+def _curves_plot(out: Path, results: dict, vcurve: dict) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for gen in GENERATORS:
+        r = results[gen]
+        a.loglog(r["at"], r["error"], "-o", ms=3, color=COLORS[gen], label=gen)
+        b.loglog(_wall(r), r["error"], "-o", ms=3, color=COLORS[gen], label=f"SI {gen}")
+    b.loglog(vcurve["median_seconds"], vcurve["median_error"], "k-s", ms=3, label="volpath (median)")
+    a.set_xlabel("iterations")
+    b.set_xlabel("wall time, s (steps + one display; JIT compile excluded)")
+    a.set_ylabel("relative L1 error vs volpath reference")
+    for ax in (a, b):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, out / "cloud_error.png")
+
+
+def _wall(rec: dict) -> np.ndarray:
+    return np.asarray(rec["seconds"]) + np.asarray(rec["view_seconds"])
+
+
+def error_at(rec: dict, step: int) -> float:
+    return float(rec["error"][rec["at"].index(step)])
+
+
+def run(out: Path, full: bool) -> list[Section]:
+    from si_mitsuba.study.runner import error_at_time
+
+    sc = scale(full)
+    out = Path(out)
+    results, reference, ref_seconds, vcurve = run_curves(out, sc)
+    f7 = _fig7(out, sc, reference)
+    fc = _curves_plot(out, results, vcurve)
+
+    rows, t_rows = [], []
+    for gen in GENERATORS:
+        r = results[gen]
+        rows.append((gen, *[error_at(r, m) for m in FIG7_STEPS], error_at(r, sc["steps"]),
+                     float(np.median(np.diff([0.0, *r["seconds"]]) / np.diff([1, *r["at"]]))),
+                     float(r["first_step_seconds"])))
+        w = _wall(r)
+        T = float(min(w[-1], vcurve["median_seconds"][-1]))
+        si_T = error_at_time(T, w, r["error"])
+        vp_T = error_at_time(T, vcurve["median_seconds"], vcurve["median_error"])
+        t_rows.append((gen, T, si_T, vp_T, vp_T / si_T if si_T > 0 else float("nan"),
+                       "SI" if si_T < vp_T else ("volpath" if vp_T < si_T else "-")))
+    write_json(out / "summary.json", {"scale": sc, "fig7": rows, "equal_time": t_rows,
+                                      "reference_seconds": ref_seconds,
+                                      "volpath_compile_seconds": vcurve["compile_seconds"]})
+    r0 = results[GENERATORS[0]]
+    scale_note = (f"{'the paper' if full else 'quick'} scale: {r0['voxels']} voxels (the cloud file's own 32^3 grid), "
+                  f"{sc['directions']} directions per iteration" + ("" if full else " (the paper: 128)") +
+                  f", {r0['lines']}x{r0['lines']} lines per direction and sense, {r0['patches']} light patches, "
+                  f"{sc['width']}x{sc['width']} image, display {PER_PIXEL} rays per pixel")
+    text = (f"The procedural cloud ({SCENE.name}: albedo 0.9, density scale 12, constant sky 0.3 and an area light "
+            f"above), {scale_note}. Reference: Mitsuba's volpath, full depth, {sc['ref_spp']} spp "
+            f"({ref_seconds:.1f} s). The mean keeps every iterate from the first (as in the paper), so after 10 "
+            "iterations it still lacks the light of the later scattering orders and looks darker. The error "
+            "levels off where the voxels' discretization (and the reference's noise) dominate; "
+            "tests/test_media.py measured 1.7 % for the 32^3 voxels against volpath. Wall time: step times "
+            "after the first (JIT) plus one display of the mean; volpath's time is its render time.")
+    tables = [Table("Fig. 7: relative L1 error of the displayed mean vs volpath",
+                    ("generator", *[f"after {m}" for m in FIG7_STEPS], f"after {sc['steps']} (converged)",
+                     "s per step", "first step (s)"), rows),
+              Table("Equal time: error at the common time T (the shorter run; curves interpolated log-log)",
+                    ("generator", "T (s)", "SI at T", "volpath at T", "volpath / SI", "wins at T"), t_rows)]
+    figs = [Figure(f7, f"Fig. 7, {scale_note}: the cloud after 10, 50 and 90 iterations and after "
+                       f"{sc['steps']} (converged), per generator, beside the volpath reference."),
+            Figure(fc, "The error of the displayed mean against the volpath reference against iterations (left) "
+                       "and wall time (right), with volpath's own error against its render time (median over "
+                       f"{sc['volpath_seeds']} seeds).")]
+    return [Section("Cloud: stochastic iteration in a participating medium (Fig. 7, issue 6)", text, figs, tables)]
