@@ -26,6 +26,7 @@ STUDIES = [
     ("sierpinski", "sierpinski"),
     ("cornell_box", "cornell_box"),
     ("stiff_furnace", "stiff_furnace"),
+    ("cloud", "cloud"),
 ]
 
 
