@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from si_mitsuba.study.runner import error_at_time
-from si_mitsuba.study.output import read_json, save_figure, write_json
+from si_mitsuba.study.output import save_figure, write_json
 from si_mitsuba.study.report import Figure, Section, Table
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"

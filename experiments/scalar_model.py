@@ -57,15 +57,11 @@ def _run_one(path: Path, settings: dict) -> dict:
     """The data of one (a, generator) pair: read back if ``path`` holds the
     same settings, else computed and written."""
     from si_mitsuba import scalar
-    from si_mitsuba.study.output import read_json, write_json
+    from si_mitsuba.study.output import read_json_if, write_json
 
-    if path.exists():
-        try:
-            old = read_json(path)
-            if old.get("settings") == settings:
-                return old
-        except (ValueError, OSError):
-            pass   # unreadable: recompute
+    old = read_json_if(path, settings)
+    if old is not None:
+        return old
     s = settings
     cps = scalar.default_checkpoints(s["iterations"], s["per_decade"])
     t0 = time.perf_counter()

@@ -47,17 +47,13 @@ def _compute(settings: dict) -> dict:
 
 
 def _load_or_compute(out: Path, full: bool) -> dict:
-    from si_mitsuba.study.output import read_json, write_json
+    from si_mitsuba.study.output import read_json_if, write_json
 
     settings = _settings(full)
     path = out / "uniformity.json"
-    if path.exists():
-        try:
-            old = read_json(path)
-            if old.get("settings") == settings:
-                return old
-        except (ValueError, OSError):
-            pass    # unreadable: recompute
+    old = read_json_if(path, settings)
+    if old is not None:
+        return old
     data = dict(settings=settings, results=_compute(settings))
     write_json(path, data)
     return data

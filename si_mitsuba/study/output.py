@@ -53,6 +53,22 @@ def read_json(path: Path | str) -> Any:
     return json.loads(Path(path).read_text())
 
 
+def read_json_if(path: Path | str, settings: Any) -> Any | None:
+    """The JSON at ``path`` if it exists, is readable and was written for
+    ``settings`` (its ``"settings"`` entry, compared after a JSON round trip),
+    else ``None``: how a study tells a result it may reuse from one it must
+    recompute."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        data = read_json(path)
+    except (ValueError, OSError):
+        return None                      # unreadable: recompute
+    same = json.loads(json.dumps(_jsonable(settings)))
+    return data if isinstance(data, dict) and data.get("settings") == same else None
+
+
 def save_figure(fig, path: Path | str, dpi: int = 110) -> Path:
     """Atomically save a matplotlib figure as PNG and close it."""
     import matplotlib.pyplot as plt

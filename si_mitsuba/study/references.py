@@ -37,7 +37,7 @@ import numpy as np
 
 from .images import read_exr, write_exr
 from .metrics import relative_l1
-from .output import read_json, write_json
+from .output import read_json_if, write_json
 
 # Samples per pixel of one mi.render call: bounds the wavefront (and memory).
 PASS_SPP = 64
@@ -273,10 +273,9 @@ def path_error_curve(scene_file: Path | str, spps=tuple(2 ** k for k in range(11
     settings["spps"], settings["seeds"] = spps, seeds
     settings["reference_sha256"] = hashlib.sha256(
         np.ascontiguousarray(ref_image, dtype=np.float32).tobytes()).hexdigest()
-    if out is not None and Path(out).is_file():
-        cached = read_json(out)
-        if cached.get("settings") == settings:
-            return cached
+    cached = read_json_if(out, settings) if out is not None else None
+    if cached is not None:
+        return cached
 
     scene = load_scene(scene_file, params)
     integrator = path_integrator(max_depth)
