@@ -49,9 +49,9 @@ def scale(full: bool) -> dict:
     directions per step (the paper: 128) and a 32 x 32 image."""
     if full:
         return dict(resolution=32, directions=128, steps=1000, width=64, patches=64,
-                    ref_spp=16384, volpath_spps=[2 ** k for k in range(11)], volpath_seeds=4)
+                    ref_spp=65536, volpath_spps=[2 ** k for k in range(15)], volpath_seeds=4)
     return dict(resolution=32, directions=16, steps=300, width=32, patches=64,
-                ref_spp=4096, volpath_spps=[2 ** k for k in range(9)], volpath_seeds=2)
+                ref_spp=16384, volpath_spps=[2 ** k for k in range(13)], volpath_seeds=2)
 
 
 def checkpoints(steps: int) -> list[int]:
@@ -232,9 +232,12 @@ def run_curves(out: Path, sc: dict, progress: bool = True) -> tuple[dict, np.nda
     sc = check_scale(sc)
     reference, ref_seconds = volpath_reference(sc, out)
     vcurve = volpath_curve(sc, reference, out)
+    # The pieces' folder is named by the settings and the reference, so a
+    # changed scale never reuses curves measured against another reference.
+    key = hashlib.sha256((repr(sorted(sc.items())) + vcurve["settings"]["reference_sha256"]).encode()).hexdigest()[:12]
     pieces = {gen: run_piece(sc, gen, reference, out / "images") for gen in GENERATORS}
     (out / "images").mkdir(exist_ok=True)
-    results = run_pieces(out / "curves", pieces, desc="cloud", progress=progress)
+    results = run_pieces(out / f"curves_{key}", pieces, desc="cloud", progress=progress)
     return results, reference, ref_seconds, vcurve
 
 
@@ -302,14 +305,18 @@ def run(out: Path, full: bool) -> list[Section]:
     for gen in GENERATORS:
         r = results[gen]
         rows.append((gen, *[error_at(r, m) for m in FIG7_STEPS], error_at(r, sc["steps"]),
-                     float(np.median(np.diff([0.0, *r["seconds"]]) / np.diff([1, *r["at"]]))),
+                     r["seconds"][-1] / max(r["at"][-1] - 1, 1),
                      float(r["first_step_seconds"])))
+        # At the wall time of each Fig. 7 checkpoint and of the last step
+        # (where volpath's curve reaches that far: no extrapolation).
         w = _wall(r)
-        T = float(min(w[-1], vcurve["median_seconds"][-1]))
-        si_T = error_at_time(T, w, r["error"])
-        vp_T = error_at_time(T, vcurve["median_seconds"], vcurve["median_error"])
-        t_rows.append((gen, T, si_T, vp_T, vp_T / si_T if si_T > 0 else float("nan"),
-                       "SI" if si_T < vp_T else ("volpath" if vp_T < si_T else "-")))
+        for m in (*FIG7_STEPS, sc["steps"]):
+            T = float(w[r["at"].index(m)])
+            si_T = error_at(r, m)
+            vp_T = error_at_time(T, vcurve["median_seconds"], vcurve["median_error"])
+            if np.isfinite(vp_T):
+                t_rows.append((gen, m, T, si_T, vp_T, vp_T / si_T,
+                               "SI" if si_T < vp_T else ("volpath" if vp_T < si_T else "-")))
     write_json(out / "summary.json", {"scale": sc, "fig7": rows, "equal_time": t_rows,
                                       "reference_seconds": ref_seconds,
                                       "volpath_compile_seconds": vcurve["compile_seconds"]})
@@ -328,8 +335,9 @@ def run(out: Path, full: bool) -> list[Section]:
     tables = [Table("Fig. 7: relative L1 error of the displayed mean vs volpath",
                     ("generator", *[f"after {m}" for m in FIG7_STEPS], f"after {sc['steps']} (converged)",
                      "s per step", "first step (s)"), rows),
-              Table("Equal time: error at the common time T (the shorter run; curves interpolated log-log)",
-                    ("generator", "T (s)", "SI at T", "volpath at T", "volpath / SI", "wins at T"), t_rows)]
+              Table("Equal time: SI's error after m iterations (wall time T) and volpath's at the same T "
+                    "(its curve interpolated log-log; rows only where volpath's curve reaches T)",
+                    ("generator", "m", "T (s)", "SI at T", "volpath at T", "volpath / SI", "wins at T"), t_rows)]
     figs = [Figure(f7, f"Fig. 7, {scale_note}: the cloud after 10, 50 and 90 iterations and after "
                        f"{sc['steps']} (converged), per generator, beside the volpath reference."),
             Figure(fc, "The error of the displayed mean against the volpath reference against iterations (left) "
