@@ -25,6 +25,7 @@ STUDIES = [
     ("cornell_box_render", "cornell_box_render"),
     ("sierpinski", "sierpinski"),
     ("cornell_box", "cornell_box"),
+    ("strategies", "strategies"),
     ("stiff_furnace", "stiff_furnace"),
     ("cloud", "cloud"),
 ]
