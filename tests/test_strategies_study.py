@@ -4,7 +4,6 @@ are real: finite errors against the patch solve, and the shooting curve
 converging toward that solution."""
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
