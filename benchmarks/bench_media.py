@@ -59,7 +59,7 @@ QUICK = {"voxel_sweep": (8, 16, 32), "voxel_directions": 16, "direction_sweep": 
                                                    volpath_seeds=2)}
 FULL = {"voxel_sweep": (8, 16, 32), "voxel_directions": 128, "direction_sweep": (16, 32, 64, 128),
         "direction_resolution": 32, "equal": dict(resolution=32, directions=128, steps=500, width=64, patches=64,
-                                                  ref_spp=16384, volpath_spps=[2 ** k for k in range(11)],
+                                                  ref_spp=65536, volpath_spps=[2 ** k for k in range(15)],
                                                   volpath_seeds=4)}
 
 

@@ -332,6 +332,17 @@ def run(out: Path, full: bool) -> list[Section]:
             "levels off where the voxels' discretization (and the reference's noise) dominate; "
             "tests/test_media.py measured 1.7 % for the 32^3 voxels against volpath. Wall time: step times "
             "after the first (JIT) plus one display of the mean; volpath's time is its render time.")
+    ratios = [row[5] for row in t_rows]
+    if ratios:
+        lead = "volpath" if max(ratios) < 1 else ("stochastic iteration" if min(ratios) > 1 else "neither method")
+        text += (f"\n\nReading: at equal wall time volpath's error is {min(ratios):.2f} to {max(ratios):.2f} times "
+                 f"stochastic iteration's over these checkpoints ({lead} ahead throughout). A step's cost grows "
+                 "with the lines times the voxels they cross, not with the image (only the display does), so larger "
+                 "images should move the balance towards stochastic iteration (not measured here) and finer "
+                 "voxels away from it (benchmarks/bench_media.py measures the step cost). After 10 iterations the generators differ "
+                 + ", ".join(f"{g}: {error_at(results[g], 10):.2%}" for g in GENERATORS)
+                 + f"; after {sc['steps']}: " + ", ".join(f"{g}: {error_at(results[g], sc['steps']):.2%}"
+                                                       for g in GENERATORS) + ".")
     tables = [Table("Fig. 7: relative L1 error of the displayed mean vs volpath",
                     ("generator", *[f"after {m}" for m in FIG7_STEPS], f"after {sc['steps']} (converged)",
                      "s per step", "first step (s)"), rows),

@@ -29,7 +29,7 @@ def test_pieces_and_images_are_written(tiny):
     out, (results, reference, _, vcurve) = tiny
     assert set(results) == set(cloud.GENERATORS)
     for gen in cloud.GENERATORS:
-        assert (out / "curves" / f"{gen}.json").is_file()
+        assert len(list(out.glob(f"curves_*/{gen}.json"))) == 1
         for m in cloud.FIG7_STEPS:
             img, header = read_exr(out / "images" / f"{gen}_{m}.exr")
             assert img.shape == (16, 16, 3) and header["si_mitsuba.steps"] == str(m)
