@@ -275,7 +275,7 @@ def _curves_plot(out: Path, results: dict, vcurve: dict) -> Path:
         b.loglog(_wall(r), r["error"], "-o", ms=3, color=COLORS[gen], label=f"SI {gen}")
     b.loglog(vcurve["median_seconds"], vcurve["median_error"], "k-s", ms=3, label="volpath (median)")
     a.set_xlabel("iterations")
-    b.set_xlabel("wall time, s (steps + one display; JIT compile excluded)")
+    b.set_xlabel("wall time, s (steps after the first + one display; JIT compile excluded)")
     a.set_ylabel("relative L1 error vs volpath reference")
     for ax in (a, b):
         ax.grid(True, which="both", alpha=0.3)
@@ -285,7 +285,10 @@ def _curves_plot(out: Path, results: dict, vcurve: dict) -> Path:
 
 
 def _wall(rec: dict) -> np.ndarray:
-    return np.asarray(rec["seconds"]) + np.asarray(rec["view_seconds"])
+    """Wall time at each checkpoint: the steps after the first, plus one
+    display (the median display time after the first, which compiles)."""
+    views = rec["view_seconds"][1:] or rec["view_seconds"]
+    return np.asarray(rec["seconds"]) + float(np.median(views))
 
 
 def error_at(rec: dict, step: int) -> float:
