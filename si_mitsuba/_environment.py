@@ -33,7 +33,7 @@ LLVM_HELP = (
 ).format(min=MIN_LLVM)
 
 
-class EnvironmentError_(RuntimeError):
+class SetupError(RuntimeError):
     """The machine lacks something si_mitsuba needs; the message says what."""
 
 
@@ -62,7 +62,7 @@ def configure_libllvm() -> str | None:
     chosen = os.environ.get("DRJIT_LIBLLVM_PATH")
     if chosen:
         if not os.path.exists(chosen):
-            raise EnvironmentError_(
+            raise SetupError(
                 f"DRJIT_LIBLLVM_PATH={chosen!r} does not exist. " + LLVM_HELP
             )
         return chosen
@@ -80,20 +80,20 @@ def choose_variant(llvm_path: str | None) -> str:
     wanted = os.environ.get("SI_MITSUBA_VARIANT")
     if wanted:
         if wanted not in mi.variants():
-            raise EnvironmentError_(
+            raise SetupError(
                 f"SI_MITSUBA_VARIANT={wanted!r} is not a Mitsuba variant of this "
                 f"installation; choose one of {mi.variants()}"
             )
         if wanted.startswith("scalar_"):
-            raise EnvironmentError_(
+            raise SetupError(
                 f"SI_MITSUBA_VARIANT={wanted!r}: scalar variants are not supported; "
                 "use llvm_ad_rgb or cuda_ad_rgb"
             )
         if wanted.startswith("llvm_") and llvm_path is None:
-            raise EnvironmentError_(LLVM_HELP)
+            raise SetupError(LLVM_HELP)
         return wanted
     if dr.has_backend(dr.JitBackend.CUDA):
         return "cuda_ad_rgb"
     if llvm_path is None or not dr.has_backend(dr.JitBackend.LLVM):
-        raise EnvironmentError_(LLVM_HELP)
+        raise SetupError(LLVM_HELP)
     return "llvm_ad_rgb"
