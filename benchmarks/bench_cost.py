@@ -96,20 +96,23 @@ def bundle_depth(scene, atlas, lines) -> float:
     return float(hits.sum()) / max(int(np.asarray(active).sum()), 1)
 
 
-def measure(scene, atlas, configs, reps, rounds) -> list[dict]:
-    """Time and memory of each ``(strategy, lines)`` of ``configs`` on one
-    scene. All operators are built first; then ``rounds`` rounds step each
-    of them ``reps`` times in turn, so that load on the shared machine hits
-    them alike; a configuration's time is the median over rounds of its
-    mean step time (the mean: a combined step is one operator or the other)."""
+def time_steps(builders, reps: int, rounds: int) -> list[dict]:
+    """Time and memory of the configurations that ``builders`` make, each a
+    function returning ``(operator, iteration, sampler)``. All are built
+    (and stepped twice: the JIT compilation, and energy for shooting) first;
+    then ``rounds`` rounds step each of them ``reps`` times in turn, so that
+    load on the shared machine hits them alike. A configuration's time is
+    the median over rounds of its mean step time (the mean: a combined step
+    is one operator or the other). One entry per builder: ``op``, ``it``,
+    ``seconds_per_step``, ``seconds_rounds``, ``seconds_first_two``,
+    ``held_bytes`` (kept by the configuration), ``step_bytes`` (the peak a
+    step adds), ``finite``."""
     entries = []
-    for strategy, lines in configs:
+    for build in builders:
         before = held_bytes()
-        op = operator(strategy, scene, atlas, lines)
-        it = StochasticIteration(atlas.emission)
-        s = transport_sampler()
+        op, it, s = build()
         t0 = time.perf_counter()
-        it.step(op, s, 2)                       # the JIT compilation, and energy for shooting
+        it.step(op, s, 2)
         dr.sync_thread()
         entries.append({"op": op, "it": it, "sampler": s, "warm": time.perf_counter() - t0,
                         "held": held_bytes() - before, "step": 0, "means": []})
@@ -124,13 +127,24 @@ def measure(scene, atlas, configs, reps, rounds) -> list[dict]:
                 times.append(time.perf_counter() - t0)
             e["step"] = max(e["step"], int(dr.detail.malloc_watermark(dr.backend_v(mi.Float))) - base)
             e["means"].append(float(np.mean(times)))
+    return [{"op": e["op"], "it": e["it"], "seconds_per_step": float(np.median(e["means"])),
+             "seconds_rounds": e["means"], "seconds_first_two": e["warm"], "held_bytes": e["held"],
+             "step_bytes": e["step"], "finite": bool(np.isfinite(e["it"].mean_numpy()).all())}
+            for e in entries]
+
+
+def measure(scene, atlas, configs, reps, rounds) -> list[dict]:
+    """Time and memory of each ``(strategy, lines)`` of ``configs`` on one
+    scene (:func:`time_steps`)."""
+    def builder(strategy, lines):
+        return lambda: (operator(strategy, scene, atlas, lines), StochasticIteration(atlas.emission),
+                        transport_sampler())
+
+    timed = time_steps([builder(*c) for c in configs], reps, rounds)
     rows = []
-    for (strategy, lines), e in zip(configs, entries):
-        rows.append({"strategy": strategy, "lines": lines, "seconds_per_step": float(np.median(e["means"])),
-                     "seconds_rounds": e["means"], "seconds_first_two": e["warm"],
-                     "held_bytes": e["held"], "step_bytes": e["step"],
-                     "finite": bool(np.isfinite(e["it"].mean_numpy()).all())})
-    entries.clear()
+    for (strategy, lines), t in zip(configs, timed):
+        t.pop("op"), t.pop("it")
+        rows.append({"strategy": strategy, "lines": lines, **t})
     return rows
 
 

@@ -33,7 +33,6 @@ import argparse
 import platform
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,7 +43,7 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.bench_cost import held_bytes, slope  # noqa: E402
+from benchmarks.bench_cost import slope, time_steps  # noqa: E402
 from experiments import cloud  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
 from si_mitsuba.study.references import load_scene  # noqa: E402
@@ -68,35 +67,20 @@ def measure(configs, reps: int, rounds: int) -> list[dict]:
     configurations are built first and stepped in interleaved rounds."""
     scene = load_scene(cloud.SCENE, {"width": 16})
     atlas = build_atlas(scene, patches=64)
-    entries = []
-    for res, D in configs:
-        before = held_bytes()
-        op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=res), directions=D)
-        it = StochasticIteration(op.emission())
-        s = cloud.make_sampler("pcg32")
-        t0 = time.perf_counter()
-        it.step(op, s, 2)
-        dr.sync_thread()
-        entries.append({"op": op, "it": it, "sampler": s, "warm": time.perf_counter() - t0,
-                        "held": held_bytes() - before, "step": 0, "means": []})
-    for _ in range(rounds):
-        for e in entries:
-            base = held_bytes()
-            times = []
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                e["it"].step(e["op"], e["sampler"], 1)
-                dr.sync_thread()
-                times.append(time.perf_counter() - t0)
-            e["step"] = max(e["step"], int(dr.detail.malloc_watermark(dr.backend_v(mi.Float))) - base)
-            e["means"].append(float(np.mean(times)))
+
+    def builder(res, D):
+        def build():
+            op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=res), directions=D)
+            return op, StochasticIteration(op.emission()), cloud.make_sampler("pcg32")
+        return build
+
+    timed = time_steps([builder(*c) for c in configs], reps, rounds)
     rows = []
-    for (res, D), e in zip(configs, entries):
-        rows.append({"resolution": res, "voxels": e["op"].volume.count, "directions": D,
-                     "lines_per_step": e["op"].lines_per_step, "seconds_per_step": float(np.median(e["means"])),
-                     "seconds_first_two": e["warm"], "held_bytes": e["held"], "step_bytes": e["step"],
-                     "finite": bool(np.isfinite(e["it"].mean_numpy()).all())})
-    entries.clear()
+    for (res, D), t in zip(configs, timed):
+        op = t.pop("op")
+        t.pop("it")
+        rows.append({"resolution": res, "voxels": op.volume.count, "directions": D,
+                     "lines_per_step": op.lines_per_step, **t})
     return rows
 
 
