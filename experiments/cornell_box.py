@@ -50,7 +50,7 @@ def scale(full: bool) -> dict:
     if full:
         return dict(lines=256, patches=16384, steps=10000, seeds=8, res=128, display_spp=16,
                     solve_rays=65536, path_ref_spp=16384, path_spps=[2 ** k for k in range(11)], path_seeds=4)
-    return dict(lines=64, patches=1024, steps=1000, seeds=4, res=64, display_spp=8,
+    return dict(lines=64, patches=1024, steps=1000, seeds=8, res=64, display_spp=8,
                 solve_rays=16384, path_ref_spp=4096, path_spps=[2 ** k for k in range(11)], path_seeds=2)
 
 
