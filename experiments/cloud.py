@@ -132,21 +132,6 @@ def volpath_curve(sc: dict, reference: np.ndarray, out: Path) -> dict:
 
 
 # ---------------------------------------------------------------- one run
-def camera_rays(scene, per_pixel: int = PER_PIXEL, seed: int = 0):
-    """Rays through uniform positions in each pixel (``per_pixel`` each)."""
-    import mitsuba as mi
-
-    sensor = scene.sensors()[0]
-    W, H = sensor.film().size()
-    rng = np.random.default_rng(seed)
-    pix = np.repeat(np.arange(W * H), per_pixel)
-    px = (pix % W + rng.random(pix.size)) / W
-    py = (pix // W + rng.random(pix.size)) / H
-    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(px.astype(np.float32), py.astype(np.float32)),
-                               mi.Point2f(0.5, 0.5))
-    return mi.Ray3f(ray), (H, W)
-
-
 def display(op, it, rays, shape, per_pixel: int = PER_PIXEL) -> np.ndarray:
     """The iteration's mean seen through the sensor, H x W x 3."""
     from si_mitsuba.transport.media import view_radiance
@@ -177,6 +162,7 @@ def run_piece(sc: dict, gen: str, reference: np.ndarray, out: Path):
         from si_mitsuba.study.metrics import relative_l1
         from si_mitsuba.study.references import load_scene
         from si_mitsuba.transport.atlas import build_atlas
+        from si_mitsuba.transport.display import camera_rays
         from si_mitsuba.transport.iteration import StochasticIteration
         from si_mitsuba.transport.media import MediaTransport, VolumeElements
 
@@ -188,7 +174,7 @@ def run_piece(sc: dict, gen: str, reference: np.ndarray, out: Path):
         it = StochasticIteration(op.emission())
         setup = time.perf_counter() - t0
         sampler = make_sampler(gen)
-        rays, shape = camera_rays(scene)
+        rays, shape = camera_rays(scene, PER_PIXEL)
         steps = int(sc["steps"])
         at = checkpoints(steps)
         rec = {"generator": gen, "at": [], "seconds": [], "error": [], "view_seconds": [],

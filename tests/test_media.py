@@ -15,6 +15,7 @@ import drjit as dr
 import mitsuba as mi
 
 from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.display import camera_rays
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.media import MediaError, MediaTransport, VolumeElements, view_radiance
 
@@ -47,15 +48,8 @@ def _voxel_centres(vol):
 def _camera_image(scene, op, L, per_pixel=32, seed=0):
     """The view of the solution through the scene's sensor, box-filtered
     like the film (``per_pixel`` uniform positions per pixel)."""
-    sensor = scene.sensors()[0]
-    W, H = sensor.film().size()
-    rng = np.random.default_rng(seed)
-    pix = np.repeat(np.arange(W * H), per_pixel)
-    px = (pix % W + rng.random(pix.size)) / W
-    py = (pix // W + rng.random(pix.size)) / H
-    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(px.astype(np.float32), py.astype(np.float32)),
-                               mi.Point2f(0.5, 0.5))
-    img = np.asarray(view_radiance(op, L, mi.Ray3f(ray))).T
+    rays, (H, W) = camera_rays(scene, per_pixel, seed)
+    img = np.asarray(view_radiance(op, L, rays)).T
     return img.reshape(H * W, per_pixel, 3).mean(axis=1).reshape(H, W, 3)
 
 

@@ -16,6 +16,23 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
+
+
+def camera_rays(scene: mi.Scene, per_pixel: int, seed: int = 0):
+    """``(rays, (H, W))``: rays of the scene's first sensor through
+    ``per_pixel`` uniform positions in each pixel (pixel-major order), for
+    views that do not go through ``mi.render`` (averaging a pixel's rays
+    gives the box-filtered image)."""
+    sensor = scene.sensors()[0]
+    W, H = sensor.film().size()
+    rng = np.random.default_rng(seed)
+    pix = np.repeat(np.arange(W * H), per_pixel)
+    px = (pix % W + rng.random(pix.size)) / W
+    py = (pix // W + rng.random(pix.size)) / H
+    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(px.astype(np.float32), py.astype(np.float32)),
+                               mi.Point2f(0.5, 0.5))
+    return mi.Ray3f(ray), (H, W)
 
 
 def environment_radiance(scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool) -> mi.Color3f:
