@@ -138,8 +138,10 @@ def _cost_figure(cost: dict, out: Path) -> Path:
 def _cost(full: bool, out: Path) -> dict:
     cost_file = out / "cost.json"
     scale = "full" if full else "quick"
-    if cost_file.is_file() and read_json(cost_file).get("scale") == scale and "fits" in read_json(cost_file):
-        return read_json(cost_file)
+    if cost_file.is_file():
+        cached = read_json(cost_file)
+        if cached.get("scale") == scale and "fits" in cached:
+            return cached
     cmd = [sys.executable, str(BENCH), "--out", str(cost_file), "--mesh-dir", str(out / "meshes")]
     if not full:
         cmd.insert(2, "--quick")
