@@ -13,6 +13,7 @@ from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.media import (DEFAULT_MEDIA_DIRECTIONS, MediaTransport, VolumeElements,
                                         scene_media, view_radiance)
+from si_mitsuba.transport.phase import DEFAULT_PHASE_BINS
 
 
 
@@ -100,6 +101,12 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - |int|
        - Scenes with a medium: voxels along the longest axis of the
          medium's box. (Default: the ``gridvolume``'s own resolution, else 16)
+     * - media_phase_bins
+       - |int|
+       - Scenes with a Henyey-Greenstein medium: ``n``, each voxel keeps the
+         light it scatters in ``6 n^2`` direction bins (a cube map;
+         ``si_mitsuba.transport.phase``). Memory grows as ``n^2``, time as
+         ``n^4``. (Default: 4, 96 bins)
      * - burn_in
        - |int|
        - Iterates left out of the mean. (Default: 0, as the paper)
@@ -174,6 +181,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self.media_directions = _positive_int(props, "media_directions", DEFAULT_MEDIA_DIRECTIONS)
         self.media_resolution = (_positive_int(props, "media_resolution", 16)
                                  if "media_resolution" in props else None)
+        self.media_phase_bins = _positive_int(props, "media_phase_bins", DEFAULT_PHASE_BINS)
         self.gather = bool(props.get("gather", False))
         self.diffuse_approximation = bool(props.get("diffuse_approximation", False))
 
@@ -246,11 +254,20 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self._require_atlas("patch_radiance()")
         return self._iteration.mean_numpy()[: self.atlas.count]
 
-    def voxel_radiance(self) -> np.ndarray:
-        """The mean radiance each volume element scatters, numpy ``(V, 3)``
-        float64 (empty for a scene without a medium)."""
+    def voxel_radiance(self, per_bin: bool = False) -> np.ndarray:
+        """The mean radiance each volume element scatters, numpy float64:
+        ``(V, 3)``, averaged over directions (by solid angle), or with
+        ``per_bin`` ``(V, K, 3)`` per direction bin (``K = 1`` for isotropic
+        media); empty for a scene without a medium."""
         self._require_atlas("voxel_radiance()")
-        return self._iteration.mean_numpy()[self.atlas.count:]
+        values = self._iteration.mean_numpy()[self.atlas.count:]
+        if self.volume is None:
+            return values.reshape(0, 1, 3) if per_bin else values
+        phase = self.volume.phase
+        values = values.reshape(self.volume.count, phase.count, 3)
+        if per_bin:
+            return values
+        return np.einsum("vkc,k->vc", values, phase.solid_angle / (4 * np.pi))
 
     def patch_areas(self) -> np.ndarray:
         """The area of every patch, numpy ``(P,)`` float64."""
@@ -297,9 +314,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         belong to it already."""
         if self._scene is scene:
             return
-        self.atlas = build_atlas(scene, patches=self.patches,
-                                 diffuse_approximation=self.diffuse_approximation, first_shot=True)
         medium, _ = scene_media(scene)
+        # With a medium, the first shot goes through it (MediaTransport.emission).
+        self.atlas = build_atlas(scene, patches=self.patches,
+                                 diffuse_approximation=self.diffuse_approximation, first_shot=medium is None)
         if medium is None:
             # A scene without a medium runs no volume code and allocates nothing for it.
             self.volume = None
@@ -311,7 +329,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             if self.strategy != "directions":
                 raise ValueError(f"stochastic_iteration: strategy {self.strategy!r} does not handle "
                                  "participating media; a scene with a medium needs strategy 'directions'")
-            self.volume = VolumeElements(scene, resolution=self.media_resolution)
+            self.volume = VolumeElements(scene, resolution=self.media_resolution,
+                                         phase_bins=self.media_phase_bins)
             self._operator = MediaTransport(scene, self.atlas, self.volume, directions=self.media_directions)
             emission = self._operator.emission()
         self._iteration = StochasticIteration(emission, self.burn_in)

@@ -348,7 +348,8 @@ def test_steps_reuse_their_compiled_kernels(directions):
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert len(kernels) >= 8
-    assert [k for k in kernels if not k["cache_hit"]] == []
+    misses = [(k.get("hash"), k.get("size")) for k in kernels if not k["cache_hit"]]
+    assert misses == [], f"{len(misses)} of {len(kernels)} kernels compiled again (hash, size): {misses}"
 
 
 # ------------------------------------------------------------ participating media

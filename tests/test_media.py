@@ -193,10 +193,10 @@ def test_albedo_above_one_is_refused():
         VolumeElements(_medium_scene(medium), resolution=4)
 
 
-def test_henyey_greenstein_is_refused_naming_the_phase_function():
+def test_other_phase_functions_are_refused_naming_them():
     medium = mi.load_dict({"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.5,
-                           "phase": {"type": "hg", "g": 0.7}})
-    with pytest.raises(MediaError, match="HGPhaseFunction"):
+                           "phase": {"type": "rayleigh"}})
+    with pytest.raises(MediaError, match="medium 'interior': phase function RayleighPhaseFunction is not supported"):
         VolumeElements(_medium_scene(medium), resolution=4)
 
 

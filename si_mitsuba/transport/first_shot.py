@@ -19,6 +19,20 @@ relative error of a patch's E is 1.9e-3 with m = 1 and 1.2e-4 with the
 default m = 4 (16 shadow rays per patch and emitter), falling as 1 / m^2;
 the area of a box's shadow comes out 0.7 % off at 16384 patches.
 
+**Through a medium** (``transmittance``: ``MediaTransport.transmittance``)
+the shadow rays cross index-matched boundaries and weigh the light by the
+transmittance of the voxels on the way, and the voxels get their own first
+shot: the light of the delta emitters scattered once,
+
+    S_v[j] = albedo_v * mean over the voxel of (E(x) T(x)) * pbar_j(w_e),
+
+``E`` the emitter's irradiance at ``x`` (``intensity / r^2`` for point and
+spot lights, ``irradiance`` for the sun), ``T`` the transmittance to it,
+``pbar_j(w_e)`` the phase function averaged over bin ``j`` for light
+travelling along ``w_e`` (``1 / (4 pi)`` when isotropic; for point lights
+``w_e`` of the voxel's centre), the mean taken over ``m^3`` stratified points
+of the voxel that lie in the medium (default ``m = 2``).
+
 Area and environment emitters are not handled here (lines hit them).
 """
 
@@ -57,9 +71,22 @@ def stratified_parameters(m: int):
     return tri, grid
 
 
-def first_shot_irradiance(scene: mi.Scene, atlas, m: int = 4):
+def _visibility(scene: mi.Scene):
+    """The transmittance of an empty scene: 1 unless a surface is in the way."""
+    def transmittance(o, w, t_max, active):
+        ray = mi.Ray3f(o, w)
+        ray.maxt = t_max
+        blocked = scene.ray_test(ray, active)
+        return dr.select(blocked, 0.0, 1.0), mi.Bool(False)
+    return transmittance
+
+
+def first_shot_irradiance(scene: mi.Scene, atlas, m: int = 4, transmittance=None):
     """numpy (P, 3): mean irradiance from delta emitters on every patch's
-    side, or None when the scene has none."""
+    side, or None when the scene has none. ``transmittance(o, w, t_max,
+    active) -> (T, in_medium)`` weighs each shadow ray (default: 1 or 0 by
+    ``scene.ray_test``)."""
+    transmittance = transmittance or _visibility(scene)
     emitters = delta_emitters(scene)
     if not emitters or atlas.count == 0:
         return None
@@ -83,14 +110,63 @@ def first_shot_irradiance(scene: mi.Scene, atlas, m: int = 4):
         it.sh_frame = mi.Frame3f(n)
         irradiance = mi.Color3f(0.0)
         for emitter in emitters:
-            # Delta emitters ignore the sample; V by a shadow ray that
+            # Delta emitters ignore the sample; T by a shadow ray that
             # stops short of the light.
             ds, weight = emitter.sample_direction(it, mi.Point2f(0.5))
             cos = dr.dot(n, ds.d)
             lit = (cos > 0) & (ds.pdf > 0)
             ray = it.spawn_ray_to(ds.p)
-            lit &= ~scene.ray_test(ray, lit)
-            irradiance += dr.select(lit, weight * cos, 0.0)
+            length = dr.norm(ray.d)
+            T, _ = transmittance(ray.o, ray.d / length, length * ray.maxt, lit)
+            irradiance += dr.select(lit, weight * cos * T, 0.0)
         e = np.asarray(irradiance, dtype=np.float64).T
         total[start:stop] = e.reshape(count, per_patch, 3).mean(axis=1)
     return total
+
+
+def first_shot_voxels(scene: mi.Scene, volume, transmittance, m: int = 2):
+    """``(binned, lights)``: numpy ``(V, K, 3)``, the first-shot radiance every
+    voxel scatters into each of its ``K`` direction bins (module docstring),
+    and per delta emitter ``(strength, direction)``, numpy ``(V, 3)`` each:
+    ``albedo_v * mean(E T)`` and the unit direction the light travels in at
+    the voxel (so that ``strength * p(direction . w)`` is the exact first
+    shot scattered into ``w``); ``(None, [])`` when the scene has no delta
+    emitter."""
+    emitters = delta_emitters(scene)
+    if not emitters:
+        return None, []
+    V, K = volume.count, volume.phase.count
+    res, lo, h = volume.resolution, volume.lo, float(volume.cell[0])
+    sub = (np.stack(np.meshgrid(*[np.arange(m)] * 3, indexing="ij"), axis=-1).reshape(-1, 3) + 0.5) / m
+    ix, iy, iz = np.meshgrid(*[np.arange(n) for n in res], indexing="ij")
+    corner = lo + np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1) * h   # x fastest
+    centre = corner + 0.5 * h
+    out = np.zeros((V, K, 3))
+    lights = [(np.zeros((V, 3)), np.zeros((V, 3))) for _ in emitters]
+    step = max(1, _CHUNK_POINTS // len(sub))
+    for start in range(0, V, step):
+        stop = min(V, start + step)
+        p = (corner[start:stop, None, :] + sub[None, :, :] * h).reshape(-1, 3)
+        it = dr.zeros(mi.Interaction3f, len(p))
+        it.p = mi.Point3f(p.T.astype(np.float32))
+        for emitter, (strength, direction) in zip(emitters, lights):
+            ds, weight = emitter.sample_direction(it, mi.Point2f(0.5))
+            ok = ds.pdf > 0
+            T, inside = transmittance(it.p, ds.d, ds.dist, ok)
+            lit = np.asarray(weight * T, dtype=np.float64).T.reshape(stop - start, len(sub), 3)
+            inside = np.asarray(inside & ok).reshape(stop - start, len(sub))
+            # The mean over the voxel's points in the medium.
+            count = inside.sum(axis=1)
+            mean = (lit * inside[..., None]).sum(axis=1) / np.maximum(count, 1)[:, None]
+            # The light travels from the emitter: along -ds.d.
+            if mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection):
+                w_e = np.broadcast_to(-np.asarray(ds.d, dtype=np.float64).T[:1], (stop - start, 3))
+                rows = np.broadcast_to(volume.phase.rows(w_e[:1]), (stop - start, K))
+            else:
+                w_e = centre[start:stop] - np.asarray(ds.p, dtype=np.float64).T[:1]
+                w_e = w_e / np.maximum(np.linalg.norm(w_e, axis=1, keepdims=True), 1e-30)
+                rows = volume.phase.rows(w_e)
+            strength[start:stop] = mean * volume.albedo_numpy[start:stop]
+            direction[start:stop] = w_e
+            out[start:stop] += rows[:, :, None] * strength[start:stop, None, :]
+    return out, lights

@@ -105,13 +105,16 @@ import mitsuba as mi
 import numpy as np
 
 from .directions import RandomDirections, bundle_sphere, walk_lines
+from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase, hg
 
 DEFAULT_MEDIA_DIRECTIONS = 128
 DEFAULT_RESOLUTION = 16
 
-# Bytes per voxel: sigma_t, albedo, the two per-step accumulators (float32)
-# and the iterate, the running float64 sum and the float32 mean.
-_BYTES_PER_VOXEL = 4 * (1 + 3 + 4 + 3 + 3) + 8 * 3
+# Bytes per voxel and bin: the collided light, the iterate, the operator's
+# output and the contraction's sum (float32 RGB), the running float64 sum
+# and the float32 mean; and per voxel sigma_t, albedo and the optical depth.
+_BYTES_PER_BIN = 4 * 3 * 5 + 8 * 3
+_BYTES_PER_VOXEL = 4 * (1 + 3 + 1)
 DEFAULT_MAX_BYTES = 2 ** 31
 # Bytes per line of a step's bundle: origin, direction, mask, carried
 # radiance, distance, walk state (float32 words, rounded up).
@@ -164,17 +167,18 @@ def grid_resolution(medium) -> int | None:
     return int(max(shape[:3])) if len(shape) == 4 else None
 
 
-def _grid_bytes(res) -> int:
-    return int(np.prod(res, dtype=np.int64)) * _BYTES_PER_VOXEL
+def _grid_bytes(res, bins: int = 1) -> int:
+    return int(np.prod(res, dtype=np.int64)) * (_BYTES_PER_VOXEL + int(bins) * _BYTES_PER_BIN)
 
 
 class VolumeElements:
     """The voxels of the scene's medium (module docstring): ``count``,
     ``resolution`` (3 ints), ``lo``/``hi`` corners, ``cell`` (3 floats),
-    ``sigma_t`` (``mi.Float``), ``albedo`` (``mi.Color3f``)."""
+    ``sigma_t`` (``mi.Float``), ``albedo`` (``mi.Color3f``) and ``phase``
+    (the ``PhaseKernel``: ``phase.count`` direction bins per voxel)."""
 
     def __init__(self, scene: mi.Scene, resolution: int | None = None,
-                 max_bytes: int = DEFAULT_MAX_BYTES):
+                 max_bytes: int = DEFAULT_MAX_BYTES, phase_bins: int = DEFAULT_PHASE_BINS):
         medium, carriers = scene_media(scene)
         if medium is None:
             raise MediaError("scene: no medium (attach one to a shape as interior or exterior)")
@@ -185,10 +189,7 @@ class VolumeElements:
         self.medium, self.carriers = medium, carriers
         name = medium.id() or medium.class_name()
         self.name = name
-        phase = medium.phase_function().class_name()
-        if phase != "IsotropicPhaseFunction":
-            raise MediaError(f"medium '{name}': phase function {phase} is not supported (only isotropic: "
-                             f"Henyey-Greenstein needs directional state per volume element)")
+        g, isotropic, bins = describe_phase(medium, phase_bins)
 
         # --------------- grid over the carriers' bounding box ------------
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
@@ -201,11 +202,15 @@ class VolumeElements:
             raise MediaError(f"medium '{name}': the shapes carrying it have an empty or infinite bounding box")
         h = float(extent.max()) / int(resolution)
         res = np.maximum(np.ceil(extent / h - 1e-9).astype(np.int64), 1)
-        size = _grid_bytes(res)
+        size = _grid_bytes(res, bins)
         if size > int(max_bytes):
-            raise MediaError(f"medium '{name}': a {res[0]} x {res[1]} x {res[2]} grid needs about "
+            state = "" if isotropic else (f" with Henyey-Greenstein (g = {g:g}) state in {bins} direction "
+                                          f"bins per voxel (media_phase_bins {phase_bins})")
+            advice = "lower media_resolution" + ("" if isotropic else " or media_phase_bins")
+            raise MediaError(f"medium '{name}': a {res[0]} x {res[1]} x {res[2]} grid{state} needs about "
                              f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
-                             f"{int(max_bytes) / 2**20:.0f} MiB; lower media_resolution")
+                             f"{int(max_bytes) / 2**20:.0f} MiB; {advice}")
+        self.phase = PhaseKernel() if isotropic else PhaseKernel(g, phase_bins, isotropic=False)
         self.lo, self.resolution = lo, res
         self.cell = np.full(3, h)
         self.hi = lo + res * h
@@ -255,18 +260,21 @@ class VolumeElements:
 
     def __repr__(self):
         r = self.resolution
-        return f"VolumeElements[medium='{self.name}', grid={r[0]}x{r[1]}x{r[2]}, cell={self.cell[0]:g}]"
+        return (f"VolumeElements[medium='{self.name}', grid={r[0]}x{r[1]}x{r[2]}, cell={self.cell[0]:g}, "
+                f"phase={self.phase!r}]")
 
 
 class MediaTransport:
     """The coupled patch and volume operator (module docstring):
-    ``op(L, sampler) -> T* L`` over ``P + V`` entries (patches, then voxels)."""
+    ``op(L, sampler) -> T* L`` over ``P + V K`` entries (patches, then every
+    voxel's ``K`` direction bins, bin fastest; ``K = 1`` when isotropic)."""
 
     def __init__(self, scene: mi.Scene, atlas, volume: VolumeElements, lines: int | None = None,
                  directions: int = DEFAULT_MEDIA_DIRECTIONS, max_bytes: int = DEFAULT_MAX_BYTES):
         if isinstance(directions, bool) or not isinstance(directions, (int, np.integer)) or directions < 1:
             raise MediaError(f"parameter media_directions must be an integer >= 1, got {directions!r}")
         self.scene, self.atlas, self.volume = scene, atlas, volume
+        self.phase = volume.phase
         self.directions = int(directions)
         # The surface operator's draw, sphere and gain, for the same D axes;
         # by default the line spacing is at most the voxel size.
@@ -274,7 +282,7 @@ class MediaTransport:
             lines = int(math.ceil(2 * bundle_sphere(scene)[1] / float(volume.cell[0])))
         self.surface = RandomDirections(scene, atlas, int(lines), self.directions, "jitter")
         self.lines = self.surface.lines
-        size = self.lines_per_step * _BYTES_PER_LINE + _grid_bytes(volume.resolution)
+        size = self.lines_per_step * _BYTES_PER_LINE + _grid_bytes(volume.resolution, self.phase.count)
         if size > int(max_bytes):
             raise MediaError(f"medium '{volume.name}': {self.lines_per_step} lines per step "
                              f"(2 x media_directions {self.directions} x {self.lines}^2) need about "
@@ -283,6 +291,8 @@ class MediaTransport:
         self.cell_area = self.surface.cell_area
         self.step_length = 0.5 * float(volume.cell[0])
         self.patches = atlas.count
+        self._emission = None
+        self._lights = []
 
         # Which side of each shape lies in the medium (interior, exterior)
         # and whether lines pass it (an index-matched boundary).
@@ -300,14 +310,50 @@ class MediaTransport:
     def values_per_step(self) -> int:
         return self.surface.values_per_step
 
+    @property
+    def state_size(self) -> int:
+        """Entries of the coupled state: ``P + V K``."""
+        return self.patches + self.volume.count * self.phase.count
+
     def emission(self) -> mi.Color3f:
-        """``[Le of the patches, 0 for the voxels]``: the coupled state's emission."""
-        le = self.atlas.emission
-        out = dr.zeros(mi.Color3f, self.patches + self.volume.count)
-        if self.patches:
-            dr.scatter(out, le, dr.arange(mi.UInt32, self.patches))
-        dr.eval(out)
-        return out
+        """The coupled state's emission: the patches' ``Le`` plus the
+        first-shot light of delta emitters reflected by them, and the
+        first-shot light the voxels scatter, both through the medium's
+        transmittance (``si_mitsuba.transport.first_shot``). Computed once."""
+        if self._emission is None:
+            from .first_shot import first_shot_irradiance, first_shot_voxels
+            le = np.asarray(self.atlas.emission_area, dtype=np.float64).T.reshape(-1, 3)[: self.patches]
+            e_fs = first_shot_irradiance(self.scene, self.atlas, transmittance=self.transmittance)
+            if e_fs is not None:
+                rho = np.asarray(self.atlas.rho, dtype=np.float64).T.reshape(-1, 3)[: self.patches]
+                le = le + rho / math.pi * e_fs
+            s_fs, lights = first_shot_voxels(self.scene, self.volume, self.transmittance)
+            if s_fs is None:
+                s_fs = np.zeros((self.volume.count * self.phase.count, 3))
+            full = np.concatenate([le, s_fs.reshape(-1, 3)]).astype(np.float32)
+            self._emission = mi.Color3f(full.T)
+            if not self.phase.isotropic:
+                # The view evaluates the first shot in the exact direction.
+                self._lights = [(mi.Color3f(a.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
+                                for a, d in lights]
+            dr.eval(self._emission, self._lights)
+        return self._emission
+
+    def scattered_towards(self, L: mi.Color3f, v: mi.UInt32, w: mi.Vector3f, active) -> mi.Color3f:
+        """The radiance voxel ``v`` scatters along ``w`` in the solution ``L``:
+        its bin of ``w``; for a Henyey-Greenstein medium lit by delta emitters
+        the first shot's share of that bin is replaced by its exact value in
+        the direction ``w`` (a lobe narrower than a bin stays sharp in the
+        image)."""
+        K = self.phase.count
+        S = dr.gather(mi.Color3f, L, self.patches + v * K + self.phase.index(w), active)
+        if self._lights:
+            index = self.patches + v * K + self.phase.index(w)
+            S -= dr.gather(mi.Color3f, self._emission, index, active)
+            for strength, direction in self._lights:
+                cos = dr.dot(dr.gather(mi.Vector3f, direction, v, active), w)
+                S += dr.gather(mi.Color3f, strength, v, active) * hg(self.phase.g, cos)
+        return S
 
     def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         dirs, jitter = self.surface.draw(sampler)
@@ -323,31 +369,33 @@ class MediaTransport:
         return cat(o, o2, mi.Point3f), cat(w, w2, mi.Vector3f), dr.concat([active, active])
 
     def apply(self, L: mi.Color3f, dirs: mi.Vector3f, jitter: mi.Point2f) -> mi.Color3f:
-        P, V = self.patches, self.volume.count
+        P = self.patches
         o, w, active = self.bundle(dirs, jitter)
         phi, collided, depth = self.flux(L, o, w, active)
-        out = dr.zeros(mi.Color3f, P + V)
+        out = dr.zeros(mi.Color3f, self.state_size)
         if P:
             dr.scatter(out, self.surface.gain * phi, dr.arange(mi.UInt32, P))
-        # Ratio estimator; voxels no line met (or with sigma_t = 0) get 0.
-        met = depth > 0
-        S = dr.select(met, self.volume.albedo * collided / dr.select(met, depth, 1.0), 0.0)
-        dr.scatter(out, S, P + dr.arange(mi.UInt32, V))
+        S = self.phase.contract(collided, depth, self.volume.albedo)
+        dr.scatter(out, S, P + dr.arange(mi.UInt32, self.volume.count * self.phase.count))
         return out
 
     def flux(self, L, o, w, active):
-        """``Phi`` per patch, and per voxel the collided light ``sum C dA``
-        and the optical depth ``sum tau dA`` along the lines."""
+        """``Phi`` per patch, and the voxels' collided light ``sum C dA`` per
+        bin of incidence (``V K`` entries) and optical depth ``sum tau dA``
+        (``V``) along the lines."""
         atlas, vol, dA = self.atlas, self.volume, self.cell_area
-        P = self.patches
+        P, K = self.patches, self.phase.count
         phi = dr.zeros(mi.Color3f, max(P, 1))
-        collided = dr.zeros(mi.Color3f, vol.count)
+        collided = dr.zeros(mi.Color3f, vol.count * K)
         depth = dr.zeros(mi.Float, vol.count)
         env = self.surface.environment
         ds = self.step_length
+        # The bin of each line's direction: where it reads the voxels' light
+        # and charges what it collides with.
+        bin_ = self.phase.index(w)
 
         def march(o, w, t0, t1, I, active):
-            return _march(vol, L, P, o, w, t0, t1, I, active, ds, dA, collided, depth)
+            return _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, ds, dA, collided, depth)
 
         def visit(ray, pi, hit, state):
             t_prev, inside, I = state
@@ -382,12 +430,21 @@ class MediaTransport:
         walk_lines(self.scene, o, w, active, self.surface.eps, visit, state)
         return phi, collided, depth
 
+    def transmittance(self, o: mi.Point3f, w: mi.Vector3f, t_max: mi.Float, active=True):
+        """``(T, in_medium)``: the transmittance of the medium (its voxels)
+        along ``o + t w`` for ``t`` in [0, t_max] (0 where an opaque surface
+        is in the way; index-matched boundaries are crossed), and whether
+        ``o`` lies in the medium. The shadow rays of the first shot."""
+        _, tr, inside0 = _trace(self, None, o, w, t_max, active)
+        return tr, inside0
+
 
 @dr.syntax
-def _march(vol, L, P, o, w, t0, t1, I, active, ds, dA, collided, depth):
+def _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, ds, dA, collided, depth):
     """Step the lines ``o + t w`` from ``t0`` to ``t1`` through the voxels,
     attenuating and adding to the carried radiance ``I`` and accumulating
-    each voxel's collided light and optical depth; returns ``I``."""
+    each voxel's collided light (in the line's bin ``bin_``) and optical
+    depth; returns ``I``."""
     # --------------------------- loop state ---------------------------
     t = mi.Float(t0)                   # start of the current step
     I = mi.Color3f(I)                  # radiance carried along the line
@@ -398,14 +455,14 @@ def _march(vol, L, P, o, w, t0, t1, I, active, ds, dA, collided, depth):
         l = te - t
         v = vol.voxel(dr.fma(w, 0.5 * (t + te), o))
         sigma = dr.gather(mi.Float, vol.sigma_t, v, active)
-        S = dr.gather(mi.Color3f, L, P + v, active)
+        S = dr.gather(mi.Color3f, L, P + v * K + bin_, active)
         tau = sigma * l
         # a = 1 - exp(-tau) and the voxel's self-collision term tau - a,
         # from their series for thin steps (float32 cancellation).
         thin = tau < _SERIES_TAU
         a = dr.select(thin, tau * (1 - 0.5 * tau), 1 - dr.exp(-tau))
         b = dr.select(thin, 0.5 * tau * tau, tau - a)
-        dr.scatter_reduce(dr.ReduceOp.Add, collided, (I * a + S * b) * dA, v, active)
+        dr.scatter_reduce(dr.ReduceOp.Add, collided, (I * a + S * b) * dA, v * K + bin_, active)
         dr.scatter_reduce(dr.ReduceOp.Add, depth, tau * dA, v, active)
         I = dr.fma(S - I, a, I)
         t = te
@@ -414,9 +471,11 @@ def _march(vol, L, P, o, w, t0, t1, I, active, ds, dA, collided, depth):
 
 
 @dr.syntax
-def _march_view(vol, L, P, o, w, t0, t1, active, ds):
+def _march_view(vol, source, o, w, t0, t1, active, ds):
     """``(radiance scattered towards the eye, transmittance)`` of the segment
-    ``o + t w``, ``t`` in [t0, t1]."""
+    ``o + t w``, ``t`` in [t0, t1]; ``source(v, active)``: the radiance voxel
+    ``v`` scatters towards the eye. Without a source (None) the radiance
+    stays 0: transmittance alone."""
     # --------------------------- loop state ---------------------------
     t = mi.Float(t0)                   # start of the current step
     radiance = dr.zeros(mi.Color3f)    # in-scattered light seen so far
@@ -428,25 +487,30 @@ def _march_view(vol, L, P, o, w, t0, t1, active, ds):
         v = vol.voxel(dr.fma(w, 0.5 * (t + te), o))
         tau = dr.gather(mi.Float, vol.sigma_t, v, active) * (te - t)
         a = dr.select(tau < _SERIES_TAU, tau * (1 - 0.5 * tau), 1 - dr.exp(-tau))
-        radiance += tr * a * dr.gather(mi.Color3f, L, P + v, active)
+        if source is not None:
+            radiance += tr * a * source(v, active)
         tr *= 1 - a
         t = te
         active = t < t1
     return radiance, tr
 
 
-def view_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True) -> mi.Color3f:
-    """The radiance along camera rays from the coupled solution ``L``
-    (``P + V`` entries, e.g. the iteration's mean as float32): the medium's
-    scattered light along the segments in front of the first opaque hit
-    (index-matched boundaries are crossed), attenuated, then that hit's
-    patch radiance (black where the side hit has no patch), or the
-    environment where the ray leaves the scene."""
+def _trace(op: MediaTransport, L, o, w, t_max, active):
+    """Walk ``o + t w`` for ``t`` in [0, t_max] through the scene:
+    ``(radiance, transmittance, in_medium)``. The radiance (only with the
+    solution ``L``) is the medium's scattered light along the segments in
+    front of the first opaque hit, attenuated, plus that hit's patch
+    radiance, or the environment where the ray leaves the scene; the
+    transmittance is 0 behind an opaque hit; ``in_medium``: whether ``o``
+    lies in the medium."""
     atlas, vol, P = op.atlas, op.volume, op.patches
-    o, w = mi.Point3f(ray.o), mi.Vector3f(ray.d)
+    o, w = mi.Point3f(o), mi.Vector3f(w)
     active = mi.Bool(active)
+    t_max = mi.Float(t_max)
+    # The light reaching the eye travels along -w.
+    source = None if L is None else (lambda v, on: op.scattered_towards(L, v, -w, on))  # noqa: E731
 
-    # Whether the eye is in the medium: the first hit's side it arrives on.
+    # Whether o is in the medium: the first hit's side it arrives on.
     pi0 = op.scene.ray_intersect_preliminary(mi.Ray3f(o, w), coherent=False, active=active)
     hit0 = active & pi0.is_valid()
     si0 = pi0.compute_surface_interaction(mi.Ray3f(o, w), mi.RayFlags.Minimal, hit0)
@@ -456,19 +520,26 @@ def view_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True)
     def visit(r, pi, hit, state):
         t_prev, inside, alive, radiance, tr = state
         t_hit = dr.dot(r.o - o, w) + pi.t
-        seen, t_seg = _march_view(vol, L, P, o, w, t_prev, t_hit, hit & alive & inside, op.step_length)
+        # --------------- the segment behind, up to t_max ----------------
+        # (past the last hit the segment is only finite for a finite t_max)
+        t_end = dr.select(hit, dr.minimum(t_hit, t_max), t_max)
+        along = alive & inside & (t_end > t_prev) & dr.isfinite(t_end)
+        seen, t_seg = _march_view(vol, source, o, w, t_prev, t_end, along, op.step_length)
         radiance += tr * seen
         tr *= t_seg
+        # --------------- the surface hit: opaque or a boundary ----------
+        hit &= t_hit < t_max
         sides = dr.gather(mi.Vector3u, op._inside_table, dr.select(hit, pi.shape_index, 0), hit)
         opaque = hit & alive & (sides.z == 0)
-        if P:
+        if L is not None and P:
             patch, ok = atlas.lookup(pi, r, opaque)
             radiance += dr.select(ok, tr * dr.gather(mi.Color3f, L, patch, ok), 0.0)
         si = pi.compute_surface_interaction(r, mi.RayFlags.Minimal, hit)
         inside = dr.select(hit, dr.select(dr.dot(si.n, w) > 0, sides.y, sides.x) != 0, inside)
-        escaped = alive & ~hit
-        if op.surface.environment is not None:
+        escaped = alive & ~hit & ~dr.isfinite(t_max)
+        if L is not None and op.surface.environment is not None:
             radiance += dr.select(escaped, tr * op.surface.environment_radiance(w, escaped), 0.0)
+        tr = dr.select(opaque, 0.0, tr)
         alive &= hit & ~opaque
         return dr.select(hit, t_hit, t_prev), inside, alive, radiance, tr
 
@@ -476,8 +547,19 @@ def view_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True)
              mi.Bool(inside0),         # whether the segment ahead of it is in the medium
              mi.Bool(active),          # no opaque surface met yet
              dr.zeros(mi.Color3f),     # radiance gathered so far
-             mi.Float(1))              # transmittance from the eye
+             mi.Float(1))              # transmittance from o
     # The walk visits once more after a ray's last hit (hit False): there
     # the environment is added. Hits past the first opaque one are masked.
-    _, _, _, radiance, _ = walk_lines(op.scene, o, w, active, op.surface.eps, visit, state)
+    _, _, _, radiance, tr = walk_lines(op.scene, o, w, active, op.surface.eps, visit, state)
+    return radiance, tr, inside0
+
+
+def view_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True) -> mi.Color3f:
+    """The radiance along camera rays from the coupled solution ``L``
+    (``P + V K`` entries, e.g. the iteration's mean as float32): the medium's
+    scattered light along the segments in front of the first opaque hit
+    (index-matched boundaries are crossed), attenuated, then that hit's
+    patch radiance (black where the side hit has no patch), or the
+    environment where the ray leaves the scene."""
+    radiance, _, _ = _trace(op, L, ray.o, ray.d, dr.inf, active)
     return radiance
