@@ -1,9 +1,10 @@
 """The cost of stochastic iteration in a medium (issue 6, item 5), on the
 cloud (scenes/cloud.xml): time and memory per step against the number of
 volume elements (8^3 .. 32^3 voxels, resampled from the cloud's grid) and
-against ``media_directions`` (16 .. 128), and the error at equal time
-against Mitsuba's ``volpath``; everything measured in one run and read as
-ratios (the machine is shared: absolute times are noise).
+against ``media_directions`` (16 .. 128), against the phase function's
+direction bins per voxel (isotropic, then Henyey-Greenstein), and the error
+at equal time against Mitsuba's ``volpath``; everything measured in one run
+and read as ratios (the machine is shared: absolute times are noise).
 
   time     seconds per step: median over ``--rounds`` interleaved rounds of
            the mean of ``--reps`` steps, after two warm-up steps (the JIT
@@ -16,6 +17,22 @@ ratios (the machine is shared: absolute times are noise).
            a voxel): the cost is the lines times their voxel steps, so time
            grows like ``voxels^(2/3 + 1/3) = voxels`` at fixed ``D``, and
            like ``D`` at fixed voxels
+  phase    the phase sweep: the cloud with its isotropic phase function, and
+  sweep    with Henyey-Greenstein g = 0.6 on ``n x n`` bins per cube face
+           (``phase_bins`` n = 2, 3, 4, full also 6), at one grid (16^3
+           voxels quick, 32^3 full) and one ``D`` (16 quick, 128 full).
+           Columns: ``K`` the direction bins per voxel (``6 n^2``, 1 when
+           isotropic); ``s/step``, ``held MiB``, ``step MiB`` as above;
+           ``t/iso``, ``held/iso``, ``step/iso`` the ratios to the isotropic
+           row. Fits over the HG rows: time and held memory against ``K``,
+           and the same of the excess over the isotropic row, which leaves
+           out the line walks (they do not grow with ``K``). The contraction
+           costs ``V K^2`` and the state is ``V K``, so the exponents would
+           be 2 and 1 where those dominate; the time's reads lower while the
+           ``V K`` work (the iterate's updates, the bins' gathers) still
+           weighs. Dr.Jit rounds every allocation up to a power of two, so
+           the memory moves in factors of 2: K = 24, 54, 96, 216 hold about
+           1 : 2 : 4 : 8, not 1 : 2.25 : 4 : 9
   equal    the cloud study's settings (32^3 voxels, ``--directions``): the
   time     error of the displayed mean (pcg32) against a volpath reference
            at each checkpoint's wall time (steps after the first plus one
@@ -25,6 +42,7 @@ ratios (the machine is shared: absolute times are noise).
 
     .venv/bin/python benchmarks/bench_media.py --out out/bench_media.json
     .venv/bin/python benchmarks/bench_media.py --quick
+    .venv/bin/python benchmarks/bench_media.py --quick --only phase   # just the phase sweep
 """
 
 from __future__ import annotations
@@ -51,15 +69,32 @@ from si_mitsuba.study.runner import error_at_time  # noqa: E402
 from si_mitsuba.transport.atlas import build_atlas  # noqa: E402
 from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
 from si_mitsuba.transport.media import MediaTransport, VolumeElements  # noqa: E402
+from si_mitsuba.transport.phase import DEFAULT_PHASE_BINS  # noqa: E402
 
-QUICK = {"voxel_sweep": (8, 16, 32), "voxel_directions": 16, "direction_sweep": (16, 32, 64, 128),
+# The phase sweep's Henyey-Greenstein asymmetry: forward scattering, as in
+# clouds, with a lobe (1 - g = 0.4) wider than the bins of every n swept.
+PHASE_G = 0.6
+QUICK = {"phase_bins": (2, 3, 4), "phase_resolution": 16, "phase_directions": 16,
+         "voxel_sweep": (8, 16, 32), "voxel_directions": 16, "direction_sweep": (16, 32, 64, 128),
          "direction_resolution": 16, "equal": dict(resolution=32, directions=16, steps=200, width=32, patches=64,
                                                    ref_spp=16384, volpath_spps=[2 ** k for k in range(13)],
                                                    volpath_seeds=2)}
-FULL = {"voxel_sweep": (8, 16, 32), "voxel_directions": 128, "direction_sweep": (16, 32, 64, 128),
+FULL = {"phase_bins": (2, 3, 4, 6), "phase_resolution": 32, "phase_directions": 128,
+        "voxel_sweep": (8, 16, 32), "voxel_directions": 128, "direction_sweep": (16, 32, 64, 128),
         "direction_resolution": 32, "equal": dict(resolution=32, directions=128, steps=500, width=64, patches=64,
                                                   ref_spp=65536, volpath_spps=[2 ** k for k in range(15)],
                                                   volpath_seeds=4)}
+SECTIONS = ("cost", "phase", "equal")
+
+
+def builder(scene, atlas, resolution: int, directions: int, phase_bins: int = DEFAULT_PHASE_BINS):
+    """A :func:`bench_cost.time_steps` builder: one media operator, its
+    iteration and the pcg32 sampler."""
+    def build():
+        volume = VolumeElements(scene, resolution=resolution, phase_bins=phase_bins)
+        op = MediaTransport(scene, atlas, volume, directions=directions)
+        return op, StochasticIteration(op.emission()), cloud.make_sampler("pcg32")
+    return build
 
 
 def measure(configs, reps: int, rounds: int) -> list[dict]:
@@ -67,14 +102,7 @@ def measure(configs, reps: int, rounds: int) -> list[dict]:
     configurations are built first and stepped in interleaved rounds."""
     scene = load_scene(cloud.SCENE, {"width": 16})
     atlas = build_atlas(scene, patches=64)
-
-    def builder(res, D):
-        def build():
-            op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=res), directions=D)
-            return op, StochasticIteration(op.emission()), cloud.make_sampler("pcg32")
-        return build
-
-    timed = time_steps([builder(*c) for c in configs], reps, rounds)
+    timed = time_steps([builder(scene, atlas, *c) for c in configs], reps, rounds)
     rows = []
     for (res, D), t in zip(configs, timed):
         op = t.pop("op")
@@ -82,6 +110,68 @@ def measure(configs, reps: int, rounds: int) -> list[dict]:
         rows.append({"resolution": res, "voxels": op.volume.count, "directions": D,
                      "lines_per_step": op.lines_per_step, **t})
     return rows
+
+
+def cloud_with_phase(phase_xml: str):
+    """The cloud scene (as :func:`measure` loads it) with its medium's phase
+    element replaced by ``phase_xml``. cloud.xml hard-codes the phase type
+    and no XML parameter reaches it, so the text is edited; the grid file is
+    made absolute because ``load_string`` has no scene folder to resolve it
+    against. Both edits must match exactly once, so a changed cloud.xml
+    fails here rather than benchmarking something else."""
+    text = cloud.SCENE.read_text()
+    for old, new in (('<phase type="isotropic"/>', phase_xml),
+                     ('value="cloud.vol"', f'value="{cloud.SCENE.parent / "cloud.vol"}"')):
+        if text.count(old) != 1:
+            raise RuntimeError(f"{cloud.SCENE}: expected {old!r} exactly once, found {text.count(old)}")
+        text = text.replace(old, new)
+    return mi.load_string(text, width="16")
+
+
+def measure_phase(cfg: dict, reps: int, rounds: int) -> dict:
+    """The phase sweep: the isotropic cloud and the HG cloud on
+    ``cfg["phase_bins"]``, all interleaved in one :func:`time_steps` (the
+    isotropic row loads through the same path, so only the phase differs)."""
+    res, D = cfg["phase_resolution"], cfg["phase_directions"]
+    isotropic = cloud_with_phase('<phase type="isotropic"/>')
+    hg = cloud_with_phase(f'<phase type="hg"><float name="g" value="{PHASE_G}"/></phase>')
+    iso_atlas, hg_atlas = build_atlas(isotropic, patches=64), build_atlas(hg, patches=64)
+    configs = [("isotropic", None)] + [("hg", n) for n in cfg["phase_bins"]]
+    builders = [builder(isotropic, iso_atlas, res, D) if phase == "isotropic"
+                else builder(hg, hg_atlas, res, D, phase_bins=n) for phase, n in configs]
+    rows = []
+    for (phase, n), t in zip(configs, time_steps(builders, reps, rounds)):
+        op = t.pop("op")
+        t.pop("it")
+        rows.append({"phase": phase, "g": 0.0 if phase == "isotropic" else PHASE_G, "phase_bins": n,
+                     "bins_per_voxel": op.phase.count, "resolution": res, "voxels": op.volume.count,
+                     "directions": D, "lines_per_step": op.lines_per_step, **t})
+    iso = rows[0]
+
+    def to_isotropic(r, key):     # a watermark can read 0 bytes: no ratio then
+        return r[key] / iso[key] if iso[key] > 0 else None
+
+    for r in rows:
+        r["time_ratio"] = to_isotropic(r, "seconds_per_step")
+        r["held_ratio"] = to_isotropic(r, "held_bytes")
+        r["step_ratio"] = to_isotropic(r, "step_bytes")
+    hg_rows = rows[1:]
+    K = [r["bins_per_voxel"] for r in hg_rows]
+
+    def excess(key):          # noise can put a row at or below isotropic: slope() then drops it
+        return [r[key] - iso[key] for r in hg_rows]
+
+    fits = {"time ~ K^k (HG rows)": slope(K, [r["seconds_per_step"] for r in hg_rows]),
+            "held memory ~ K^k (HG rows)": slope(K, [r["held_bytes"] for r in hg_rows]),
+            "time above isotropic ~ K^k (HG rows)": slope(K, excess("seconds_per_step")),
+            "held memory above isotropic ~ K^k (HG rows)": slope(K, excess("held_bytes"))}
+    return {"settings": {"resolution": res, "directions": D, "g": PHASE_G, "phase_bins": list(cfg["phase_bins"])},
+            "rows": rows, "fits": fits}
+
+
+def log_fits(fits: dict, log) -> None:
+    for k, v in fits.items():
+        log(f"  {k}: k = {v:.2f}" if v is not None else f"  {k}: no fit")
 
 
 def equal_time(sc: dict, folder: Path) -> dict:
@@ -99,14 +189,31 @@ def equal_time(sc: dict, folder: Path) -> dict:
             "volpath": {k: vcurve[k] for k in ("median_seconds", "median_error")}}
 
 
-def run(quick: bool, out: Path | None, reps: int, rounds: int, log=print) -> dict:
+def run(quick: bool, out: Path | None, reps: int, rounds: int, log=print,
+        sections=SECTIONS) -> dict:
     cfg = QUICK if quick else FULL
+    scale = "quick" if quick else "full"
+    result = {"scale": scale, "reps": reps, "rounds": rounds, "sections": list(sections)}
+    if "cost" in sections:
+        result.update(cost_sweeps(cfg, scale, reps, rounds, log))
+    if "phase" in sections:
+        result["phase_sweep"] = phase_sweep(cfg, scale, reps, rounds, log)
+    if "equal" in sections:
+        result["equal_time"] = equal_time_table(cfg, log)
+    result.update(variant=mi.variant(), mitsuba=mi.__version__, drjit=dr.__version__, machine=platform.node())
+    if out is not None:
+        write_json(out, result)
+    return result
+
+
+def cost_sweeps(cfg: dict, scale: str, reps: int, rounds: int, log) -> dict:
+    """The voxel and ``D`` sweeps: ``rows`` and ``fits`` of the JSON."""
     vox = [(r, cfg["voxel_directions"]) for r in cfg["voxel_sweep"]]
     dirs = [(cfg["direction_resolution"], D) for D in cfg["direction_sweep"]]
     configs = vox + [c for c in dirs if c not in vox]
     rows = measure(configs, reps, rounds)
     by = {(r["resolution"], r["directions"]): r for r in rows}
-    log(f"time and memory per step ({'quick' if quick else 'full'}; {reps} steps x {rounds} rounds, median)")
+    log(f"time and memory per step ({scale}; {reps} steps x {rounds} rounds, median)")
     log(f"{'voxels':>8} {'D':>4} {'lines':>9} {'s/step':>8} {'ratio':>6} {'held MiB':>9} {'step MiB':>9}")
     for sweep in (vox, dirs):
         base = by[sweep[0]]["seconds_per_step"]
@@ -120,9 +227,29 @@ def run(quick: bool, out: Path | None, reps: int, rounds: int, log=print) -> dic
             "step memory ~ voxels^k (fixed D)": slope([by[c]["voxels"] for c in vox], [by[c]["step_bytes"] for c in vox]),
             "time ~ D^k (fixed voxels)": slope([c[1] for c in dirs], [by[c]["seconds_per_step"] for c in dirs]),
             "step memory ~ D^k (fixed voxels)": slope([c[1] for c in dirs], [by[c]["step_bytes"] for c in dirs])}
-    for k, v in fits.items():
-        log(f"  {k}: k = {v:.2f}" if v is not None else f"  {k}: no fit")
+    log_fits(fits, log)
+    return {"rows": rows, "fits": fits}
 
+
+def phase_sweep(cfg: dict, scale: str, reps: int, rounds: int, log) -> dict:
+    sweep = measure_phase(cfg, reps, rounds)
+    st = sweep["settings"]
+    log(f"\nphase sweep ({scale}; {st['resolution']}^3 voxels, D = {st['directions']}, HG g = {st['g']:g}; "
+        f"{reps} steps x {rounds} rounds, median)")
+    log(f"{'phase':>9} {'n':>3} {'K':>4} {'s/step':>8} {'t/iso':>6} {'held MiB':>9} {'held/iso':>8} "
+        f"{'step MiB':>9} {'step/iso':>8}")
+    def ratio(v, width):
+        return f"{'-' if v is None else f'{v:.2f}':>{width}}"
+
+    for r in sweep["rows"]:
+        log(f"{r['phase']:>9} {r['phase_bins'] or '-':>3} {r['bins_per_voxel']:>4} {r['seconds_per_step']:8.4f} "
+            f"{ratio(r['time_ratio'], 6)} {r['held_bytes'] / 2**20:9.2f} {ratio(r['held_ratio'], 8)} "
+            f"{r['step_bytes'] / 2**20:9.2f} {ratio(r['step_ratio'], 8)}")
+    log_fits(sweep["fits"], log)
+    return sweep
+
+
+def equal_time_table(cfg: dict, log) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         eq = equal_time(dict(cfg["equal"]), Path(tmp))
     log(f"\nequal time, cloud ({eq['settings']['resolution']}^3 voxels, D = {eq['settings']['directions']}, "
@@ -132,24 +259,23 @@ def run(quick: bool, out: Path | None, reps: int, rounds: int, log=print) -> dic
         ratio = "-" if r["volpath_over_si"] is None else f"{r['volpath_over_si']:.2f}"
         vp = "-" if not np.isfinite(r["volpath_error"]) else f"{r['volpath_error']:.4f}"
         log(f"{r['steps']:>6} {r['seconds']:8.3f} {r['si_error']:8.4f} {vp:>12} {ratio:>11}")
-    result = {"scale": "quick" if quick else "full", "reps": reps, "rounds": rounds, "rows": rows, "fits": fits,
-              "equal_time": eq, "variant": mi.variant(), "mitsuba": mi.__version__, "drjit": dr.__version__,
-              "machine": platform.node()}
-    if out is not None:
-        write_json(out, result)
-    return result
+    return eq
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="D = 16 in the voxel sweep and the equal-time run")
+    ap.add_argument("--quick", action="store_true",
+                    help="D = 16 in the voxel sweep, the phase sweep (16^3 voxels, n <= 4) and the equal-time run")
     ap.add_argument("--out", type=Path, help="JSON file for the tables and the fits")
     ap.add_argument("--reps", type=int, default=3, help="timed steps per configuration and round (default 3)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds, median taken (default 3)")
+    ap.add_argument("--only", choices=SECTIONS,
+                    help="run one section: cost (voxel and D sweeps), phase (the phase sweep) or equal "
+                         "(equal time against volpath); default all")
     args = ap.parse_args(argv)
     if args.reps < 1 or args.rounds < 1:
         ap.error(f"--reps and --rounds must be >= 1, got {args.reps} and {args.rounds}")
-    run(args.quick, args.out, args.reps, args.rounds)
+    run(args.quick, args.out, args.reps, args.rounds, sections=(args.only,) if args.only else SECTIONS)
     return 0
 
 
