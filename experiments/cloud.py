@@ -1,5 +1,7 @@
 """Study: the cloud of the paper's Fig. 7 (scenes/cloud.xml), stochastic
-iteration in a participating medium against Mitsuba's ``volpath``.
+iteration in a participating medium against Mitsuba's ``volpath``; and the
+same cloud in the sun (scenes/cloud_sun.xml: Henyey-Greenstein scattering
+on direction bins, a directional sun entering as first-shot light).
 
 Fig. 7: the cloud after 10, 50 and 90 iterations and the converged image,
 for a good generator (``pcg32``) and for the paper's ``rand`` and
@@ -18,7 +20,9 @@ The mean keeps every iterate (no burn-in), as in the paper, so the early
 images are darker than the converged one: the light has not yet been
 scattered often enough.
 
-Each generator's run is one resumable piece (:func:`runner.run_pieces`):
+The two scenes are two runs of the same study (``SKY`` and ``SUN``, their
+settings in :func:`scale`), the sun's in the subfolder ``sun/``. Each
+generator's run is one resumable piece (:func:`runner.run_pieces`):
 its JSON (errors, times) and its images are written when it is done and
 reused when the study runs again.
 """
@@ -34,7 +38,10 @@ import numpy as np
 from si_mitsuba.study.output import read_json, save_figure, write_json
 from si_mitsuba.study.report import Figure, Section, Table
 
-SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cloud.xml"
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+SCENE = SCENES / "cloud.xml"
+SUN_SCENE = SCENES / "cloud_sun.xml"
+SKY, SUN = "sky", "sun"
 GENERATORS = ("pcg32", "rand", "halton")
 SEEDED = ("pcg32", "rand")
 COLORS = {"pcg32": "tab:blue", "rand": "tab:red", "halton": "tab:purple"}
@@ -44,14 +51,28 @@ FIG7_STEPS = (10, 50, 90)
 PER_PIXEL = 4
 
 
-def scale(full: bool) -> dict:
+def scale(full: bool, lighting: str = SKY) -> dict:
     """The study's settings. Quick: 32^3 voxels (the file's own) but 16
-    directions per step (the paper: 128) and a 32 x 32 image."""
+    directions per step (the paper: 128) and a 32 x 32 image. The sun's
+    Henyey-Greenstein cloud keeps 96 direction bins per voxel, so a step
+    costs about 7x the isotropic one at 16^3 voxels (measured 0.07 s at
+    D = 16) and 0.5 s at 32^3: its quick run resamples the grid to 16^3."""
+    if lighting == SUN:
+        if full:
+            return dict(scene=SUN_SCENE.name, resolution=32, directions=64, steps=500, width=64, patches=64,
+                        ref_spp=65536, volpath_spps=[2 ** k for k in range(15)], volpath_seeds=4)
+        return dict(scene=SUN_SCENE.name, resolution=16, directions=16, steps=300, width=32, patches=64,
+                    ref_spp=16384, volpath_spps=[2 ** k for k in range(13)], volpath_seeds=2)
     if full:
         return dict(resolution=32, directions=128, steps=1000, width=64, patches=64,
                     ref_spp=65536, volpath_spps=[2 ** k for k in range(15)], volpath_seeds=4)
     return dict(resolution=32, directions=16, steps=300, width=32, patches=64,
                 ref_spp=16384, volpath_spps=[2 ** k for k in range(13)], volpath_seeds=2)
+
+
+def scene_file(sc: dict) -> Path:
+    """The scene of a run: ``sc["scene"]`` in scenes/, by default cloud.xml."""
+    return SCENES / sc.get("scene", SCENE.name)
 
 
 def checkpoints(steps: int) -> list[int]:
@@ -68,6 +89,8 @@ def check_scale(sc: dict) -> dict:
     missing = [k for k in need if k not in sc]
     if missing:
         raise ValueError(f"cloud study scale: missing {', '.join(missing)}")
+    if not scene_file(sc).is_file():
+        raise ValueError(f"cloud study scale: scene {scene_file(sc)} does not exist")
     if int(sc["steps"]) < max(FIG7_STEPS):
         raise ValueError(f"cloud study scale: steps must be >= {max(FIG7_STEPS)} (Fig. 7), got {sc['steps']}")
     return sc
@@ -91,14 +114,14 @@ def volpath_reference(sc: dict, out: Path) -> tuple[np.ndarray, float]:
     header = {"si_mitsuba.integrator": "volpath", "si_mitsuba.max_depth": "-1",
               "si_mitsuba.spp": str(sc["ref_spp"]), "si_mitsuba.seed": "0",
               "si_mitsuba.variant": mi.variant(), "si_mitsuba.mitsuba_version": mi.__version__,
-              "si_mitsuba.scene_hash": scene_hash(SCENE), "si_mitsuba.params": params_text(params)}
+              "si_mitsuba.scene_hash": scene_hash(scene_file(sc)), "si_mitsuba.params": params_text(params)}
     key = hashlib.sha256(repr(sorted(header.items())).encode()).hexdigest()[:12]
     path = out / f"cloud_volpath_spp{sc['ref_spp']}_{key}.exr"
     if path.is_file():
         image, got = read_exr(path)
         if all(got.get(k) == v for k, v in header.items()):
             return image, float(got["si_mitsuba.seconds"])
-    scene = load_scene(SCENE, params)
+    scene = load_scene(scene_file(sc), params)
     image, seconds = render_path(scene, volpath_integrator(), sc["ref_spp"], seed=0)
     write_exr(path, image, {**header, "si_mitsuba.seconds": repr(seconds)})
     return image, seconds
@@ -118,7 +141,7 @@ def volpath_curve(sc: dict, reference: np.ndarray, out: Path) -> dict:
         cached = read_json(file)
         if cached.get("settings") == settings:
             return cached
-    scene = load_scene(SCENE, scene_params(sc))
+    scene = load_scene(scene_file(sc), scene_params(sc))
     integ = volpath_integrator()
     _, compile_seconds = render_path(scene, integ, 1, seed=9999, progress=False)
     err, sec = [], []
@@ -166,9 +189,9 @@ def run_piece(sc: dict, gen: str, reference: np.ndarray, out: Path):
         from si_mitsuba.transport.iteration import StochasticIteration
         from si_mitsuba.transport.media import MediaTransport, VolumeElements
 
-        scene = load_scene(SCENE, scene_params(sc))
+        scene = load_scene(scene_file(sc), scene_params(sc))
         t0 = time.perf_counter()
-        atlas = build_atlas(scene, patches=sc["patches"])
+        atlas = build_atlas(scene, patches=sc["patches"], first_shot=False)   # the medium takes the first shot
         op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=sc["resolution"]),
                             directions=sc["directions"])
         it = StochasticIteration(op.emission())
@@ -282,10 +305,29 @@ def error_at(rec: dict, step: int) -> float:
 
 
 def run(out: Path, full: bool) -> list[Section]:
+    out = Path(out)
+    return [_section(out, full, SKY), _section(out / "sun", full, SUN)]
+
+
+_LIGHTING = {
+    SKY: (f"The procedural cloud ({SCENE.name}: albedo 0.9, isotropic scattering, density scale 12, constant sky "
+          "0.3 and an area light above)",
+          "tests/test_media.py measured 1.7 % for the 32^3 voxels against volpath."),
+    SUN: (f"The same cloud in the sun ({SUN_SCENE.name}: albedo 0.9, Henyey-Greenstein g = 0.6 on 96 direction "
+          "bins per voxel, a directional sun of irradiance 3 shining from behind the cloud towards the camera, "
+          "constant sky 0.1). The sun is a delta emitter that no line can hit: it enters as first-shot light, "
+          "scattered once into every voxel's bins by shadow rays through the voxels' transmittance, and the "
+          "display takes that first shot in the exact view direction (a forward lobe narrower than a bin stays "
+          "sharp)",
+          "tests/test_media_phase.py measured 5.8 % with 4 bins on a sun-lit HG ball (g = 0.6, against the sun), "
+          "3.4 % with 8: the bins' angular resolution is the floor here."),
+}
+
+
+def _section(out: Path, full: bool, lighting: str) -> Section:
     from si_mitsuba.study.runner import error_at_time
 
-    sc = scale(full)
-    out = Path(out)
+    sc = scale(full, lighting)
     results, reference, ref_seconds, vcurve = run_curves(out, sc)
     f7 = _fig7(out, sc, reference)
     fc = _curves_plot(out, results, vcurve)
@@ -310,16 +352,18 @@ def run(out: Path, full: bool) -> list[Section]:
                                       "reference_seconds": ref_seconds,
                                       "volpath_compile_seconds": vcurve["compile_seconds"]})
     r0 = results[GENERATORS[0]]
-    scale_note = (f"{'the paper' if full else 'quick'} scale: {r0['voxels']} voxels (the cloud file's own 32^3 grid), "
+    own = r0["voxels"] == 32 ** 3
+    grid = "the cloud file's own 32^3 grid" if own else "resampled from the file's 32^3 grid"
+    scale_note = (f"{'the paper' if full else 'quick'} scale: {r0['voxels']} voxels ({grid}), "
                   f"{sc['directions']} directions per iteration" + ("" if full else " (the paper: 128)") +
                   f", {r0['lines']}x{r0['lines']} lines per direction and sense, {r0['patches']} light patches, "
                   f"{sc['width']}x{sc['width']} image, display {PER_PIXEL} rays per pixel")
-    text = (f"The procedural cloud ({SCENE.name}: albedo 0.9, density scale 12, constant sky 0.3 and an area light "
-            f"above), {scale_note}. Reference: Mitsuba's volpath, full depth, {sc['ref_spp']} spp "
+    scene_text, measured = _LIGHTING[lighting]
+    text = (f"{scene_text}, {scale_note}. Reference: Mitsuba's volpath, full depth, {sc['ref_spp']} spp "
             f"({ref_seconds:.1f} s). The mean keeps every iterate from the first (as in the paper), so after 10 "
             "iterations it still lacks the light of the later scattering orders and looks darker. The error "
             "levels off where the voxels' discretization (and the reference's noise) dominate; "
-            "tests/test_media.py measured 1.7 % for the 32^3 voxels against volpath. Wall time: step times "
+            f"{measured} Wall time: step times "
             "after the first (JIT) plus one display of the mean; volpath's time is its render time.")
     ratios = [row[5] for row in t_rows]
     if ratios:
@@ -343,4 +387,6 @@ def run(out: Path, full: bool) -> list[Section]:
             Figure(fc, "The error of the displayed mean against the volpath reference against iterations (left) "
                        "and wall time (right), with volpath's own error against its render time (median over "
                        f"{sc['volpath_seeds']} seeds).")]
-    return [Section("Cloud: stochastic iteration in a participating medium (Fig. 7, issue 6)", text, figs, tables)]
+    title = ("Cloud: stochastic iteration in a participating medium (Fig. 7, issue 6)" if lighting == SKY else
+             "Cloud in the sun: Henyey-Greenstein scattering and first-shot sunlight in the medium (issue 6)")
+    return Section(title, text, figs, tables)

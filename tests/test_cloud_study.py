@@ -66,3 +66,21 @@ def test_bad_scale_is_refused(tmp_path):
         cloud.run_curves(tmp_path, dict(TINY, steps=50), progress=False)
     with pytest.raises(ValueError, match="missing directions"):
         cloud.run_curves(tmp_path, {k: v for k, v in TINY.items() if k != "directions"}, progress=False)
+
+
+def test_the_sun_lit_hg_cloud_runs_and_converges(tmp_path):
+    # scenes/cloud_sun.xml: Henyey-Greenstein on 96 bins per voxel, the sun as
+    # first-shot light. Tiny scale (8^3 voxels, 8 directions): the 8^3
+    # voxels' discretization is the floor (measured: 17-20 % after 1
+    # iteration, 10-11 % after 10, 8.8-9.2 % after 90).
+    sc = dict(TINY, scene=cloud.SUN_SCENE.name, resolution=8)
+    results, reference, _, _ = cloud.run_curves(tmp_path, sc, progress=False)
+    assert reference.shape == (16, 16, 3) and np.isfinite(reference).all()
+    for gen in cloud.GENERATORS:
+        e = results[gen]
+        assert np.all(np.isfinite(e["error"])), gen
+        assert cloud.error_at(e, 90) < 0.6 * cloud.error_at(e, 1), gen
+        assert cloud.error_at(e, 90) < cloud.error_at(e, 10), gen
+        assert cloud.error_at(e, 90) < 0.12, gen
+    with pytest.raises(ValueError, match="scene .*nothing.xml does not exist"):
+        cloud.run_curves(tmp_path, dict(TINY, scene="nothing.xml"), progress=False)
