@@ -375,6 +375,34 @@ def test_medium_through_the_plugin_keeps_le():
     assert np.all(np.isfinite(image)) and abs(image.mean() - 1.0) < 0.02
 
 
+def test_hg_medium_through_the_plugin_keeps_le_in_every_direction_bin():
+    # The same sphere with a Henyey-Greenstein medium (g = 0.5) and
+    # media_phase_bins 2 (24 bins per voxel): Le in every bin.
+    medium = {"type": "homogeneous", "sigma_t": 2.0, "albedo": 1.0, "phase": {"type": "hg", "g": 0.5}}
+    scene = mi.load_dict({"type": "scene", "walls": {
+        "type": "sphere", "flip_normals": True, "bsdf": {"type": "diffuse", "reflectance": 0.0},
+        "emitter": {"type": "area", "radiance": 1.0}, "exterior": medium},
+        "sensor": {"type": "perspective", "fov": 90, "medium": medium,
+                   "film": {"type": "hdrfilm", "width": 8, "height": 8}}})
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "media_resolution": 6,
+                          "media_directions": 16, "media_phase_bins": 2, "burn_in": 30,
+                          "sampler": {"type": "independent"}})
+    integ.step(scene, 200)
+    vol = integ.volume
+    per_bin = integ.voxel_radiance(per_bin=True)
+    assert per_bin.shape == (vol.count, 24, 3) and integ.voxel_radiance().shape == (vol.count, 3)
+    ix, iy, iz = np.meshgrid(*[np.arange(n) for n in vol.resolution], indexing="ij")
+    centres = vol.lo + (np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1) + 0.5) * vol.cell
+    inside = np.linalg.norm(centres, axis=1) < 0.8
+    assert np.max(np.abs(per_bin[inside] - 1.0)) < 0.04
+    assert np.max(np.abs(integ.voxel_radiance()[inside] - 1.0)) < 0.01
+    image = np.asarray(integ.render_mean(scene, spp=4))
+    assert np.all(np.isfinite(image)) and abs(image.mean() - 1.0) < 0.02
+    # Mitsuba's parser wraps the plugin's ValueError in a RuntimeError.
+    with pytest.raises(RuntimeError, match="parameter 'media_phase_bins' must be an integer >= 1, got 0"):
+        mi.load_dict({"type": "stochastic_iteration", "media_phase_bins": 0})
+
+
 def test_medium_refuses_shooting():
     scene = mi.load_file(str(SCENES / "media_sphere.xml"))
     integ = mi.load_dict({"type": "stochastic_iteration", "strategy": "shooting"})
