@@ -41,11 +41,14 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
     What it leaves out: non-diffuse reflection (refused by the atlas, or
     replaced by the BSDF's diffuse reflectance with
-    ``diffuse_approximation``), participating media, and variation of
+    ``diffuse_approximation``), media other than one homogeneous or
+    heterogeneous medium with an isotropic or Henyey-Greenstein phase
+    function (``si_mitsuba.transport.media``), and variation of
     radiance within a patch (the solution is piecewise constant). Point,
     spot and directional emitters enter as first-shot emission of the
-    patches (the atlas computes their direct light once). The iterates of a
-    stiff scene (albedo near 1, closed) swing by large factors and the mean
+    patches (the atlas computes their direct light once) and, in a scene
+    with a medium, of the voxels, by shadow rays through the medium. The
+    iterates of a stiff scene (albedo near 1, closed) swing by large factors and the mean
     starts low (``L_0 = Le``): its start-up bias decays like
     ``1 / (M (1 - rho))`` after ``M`` steps; ``burn_in`` leaves the first
     iterates out.
@@ -136,7 +139,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     ``render_mean(scene, sensor=0, seed=0, spp=0)`` (the image of the current
     mean, no step), ``reset()`` (back to ``L_0 = Le``, the transport sampler
     reseeded), ``atlas`` (the patch atlas, built on the first step for a
-    scene and rebuilt when another scene comes).
+    scene and rebuilt when another scene comes); in a scene with a medium
+    also ``voxel_radiance(per_bin=False)`` (numpy ``V x 3``, or ``V x K x
+    3`` per direction bin) and ``volume`` (the voxels: ``resolution``,
+    ``lo``, ``cell``, ``phase``).
 
     .. tabs::
 

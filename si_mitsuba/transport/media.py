@@ -10,13 +10,17 @@ exactly its own voxels) over the bounding box of the
 shape(s) carrying it (as ``interior`` or ``exterior``). Each voxel holds
 ``sigma_t`` and the single-scattering ``albedo`` (RGB), read from Mitsuba by
 ``Medium.get_scattering_coefficients`` at the voxel centre (a resampling of
-a gridvolume: the midpoint rule), and the isotropic radiance ``S_v`` it
-scatters. The medium's region is what the surfaces delimit: a voxel cut by
-the boundary only scatters on the part of the lines inside.
+a gridvolume: the midpoint rule), and the radiance ``S_v`` it scatters: one
+value for an isotropic phase function, ``K = 6 n^2`` direction bins for a
+Henyey-Greenstein one (``si_mitsuba.transport.phase``; ``S_v[k]`` is what it
+scatters into the directions of bin ``k``). The medium's region is what the
+surfaces delimit: a voxel cut by the boundary only scatters on the part of
+the lines inside.
 
 **The coupled state.** Patches and voxels are one array ``[L_patches,
-S_voxels]`` (``P + V`` entries), emission ``[Le, 0]``, so that
-``StochasticIteration`` runs it unchanged: ``L_m = Le + T* L_{m-1}``.
+S_voxels]`` (``P + V K`` entries, a voxel's bins together), emission
+``[Le + first shot, first shot]`` (below), so that ``StochasticIteration``
+runs it unchanged: ``L_m = Le + T* L_{m-1}``.
 
 **The operator** (``MediaTransport``) replaces the surface operator in a
 scene with a medium: it carries light between patches, between patches and
@@ -39,7 +43,8 @@ S_v (1 - e^{-sigma s})``, so the light the step collides with is
     C = int sigma_t I(s) ds = I a + S_v (tau - a),
 
 and ``I <- I (1 - a) + S_v a`` leaves the step (``S_v a``: the voxel's
-emission into the line). At a hit the line delivers ``I dA`` to the patch it
+emission into the line; with bins, ``S_v`` is the voxel's bin holding the
+line's direction, and ``C`` is charged to that bin of incidence). At a hit the line delivers ``I dA`` to the patch it
 arrives on and restarts with that patch's radiance on the side ahead.
 
 **Normalisation.** Isotropic scattering: the source of the transport
@@ -54,9 +59,14 @@ uniform on the sphere, so ``(4 pi / 2D) sum_dirs`` estimates
 
     (T* S)_v = albedo_v * sum C dA / sum tau dA     (over the step's lines)
 
+and with Henyey-Greenstein bins ``(T* S)_v[j] = albedo_v 4 pi sum_k C_k
+Q[k, j] / sum tau dA``, ``C_k`` the collided light of the lines in bin
+``k`` and ``Q`` the bin-averaged phase function (isotropic: ``Q = 1 /
+(4 pi)``, the formula above)
 (a ratio estimator: its denominator needs no voxel volume, so voxels cut by
 curved boundaries are right, and a uniform field ``L = S = c`` gives exactly
-``albedo c``; the price is a bias of order 1 / (lines per voxel and step),
+``albedo c`` when isotropic, and in expectation over the rotation with
+bins; the price is a bias of order 1 / (lines per voxel and step),
 which the tests bound). A voxel no line met this step, or with
 ``sigma_t = 0``, scatters nothing in it. Patches: ``(T* L)_i = 2 rho_i Phi_i
 / (D A_i)``, exactly as the surface operator (``Phi_i`` summed over both
@@ -70,13 +80,28 @@ index-matched boundary: lines cross it unchanged (the atlas gives it no
 patches). A shape inside a medium must therefore name the medium on its
 outer side, as in Mitsuba.
 
+**Delta emitters** (point, spot, the directional sun) no line can hit
+enter as first-shot emission (``si_mitsuba.transport.first_shot``): their
+light reflected once by the patches and scattered once by the voxels, each
+by shadow rays through the voxels' transmittance (``MediaTransport.
+transmittance``: index-matched boundaries are crossed, opaque surfaces
+block). The view (``view_radiance``) takes a Henyey-Greenstein voxel's first
+shot in the exact view direction rather than its bin's average, so a lobe
+narrower than a bin (the sun seen through a thin cloud) keeps its peak.
+
 Measured (``tests/test_media.py``): a non-absorbing medium in a black
 emitting sphere keeps ``Le`` within 2 % for optical radii 0.5 to 4
 (8^3 voxels, 16 axes, 120 steps); the furnace ``Le / (1 - rho)`` within
 2 %; against ``volpath`` (albedo 0.5, optical radius 2, 16 x 16 image) the
 relative L1 error is 4.1 % with 8^3 voxels and 1.0 % with 16^3 (about
 ``h^2``), on the cloud (albedo 0.9) 4.5 % with 16^3 voxels (resampled) and
-1.7 % with the file's own 32^3.
+1.7 % with the file's own 32^3. ``tests/test_media_phase.py``: a
+non-absorbing Henyey-Greenstein medium (g = 0.6 and -0.4, 96 bins) keeps
+``Le`` within 1 % per voxel and 4.5 % per bin; the sun through an absorbing
+slab and a point light in an absorbing sphere follow Beer-Lambert to
+1e-4 and 2e-3; a sun-lit ball against ``volpath``: 2.2 % isotropic, 5.8 %
+with g = 0.6 and 4 bins (3.4 % with 8 bins, 300 steps), where assuming
+isotropic scattering is 66 % off.
 
 Usage::
 
@@ -88,12 +113,11 @@ Usage::
     image_values = view_radiance(op, it.mean32(), camera_rays)
 
 What it leaves out: more than one medium, a medium around the sensor or
-the whole scene, phase functions other than isotropic (Henyey-Greenstein
-needs directional state per voxel: refused), spectrally varying
-extinction (refused), volume emission, and the sun: delta emitters enter
-the patches as first-shot light (atlas) but not the voxels. The lines
-cover the scene's bounding sphere at the voxel spacing, so a small cloud
-in a large scene pays for many empty lines.
+the whole scene, phase functions other than isotropic and
+Henyey-Greenstein (refused by name), angular detail finer than a bin in
+the multiply scattered light, spectrally varying extinction (refused) and
+volume emission. The lines cover the scene's bounding sphere at the voxel
+spacing, so a small cloud in a large scene pays for many empty lines.
 """
 
 from __future__ import annotations
