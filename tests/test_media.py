@@ -28,9 +28,10 @@ def _sphere(**params):
     return mi.load_file(str(SCENES / "media_sphere.xml"), **{k: float(v) for k, v in params.items()})
 
 
-def _solve(scene, resolution, directions, steps, burn_in, seed=1, patches=512):
-    atlas = build_atlas(scene, patches=patches)
-    vol = VolumeElements(scene, resolution=resolution)
+def _solve(scene, resolution, directions, steps, burn_in, seed=1, patches=512, bins=4):
+    # The medium's operator takes the delta emitters' first shot itself.
+    atlas = build_atlas(scene, patches=patches, first_shot=False)
+    vol = VolumeElements(scene, resolution=resolution, phase_bins=bins)
     op = MediaTransport(scene, atlas, vol, directions=directions)
     it = StochasticIteration(op.emission(), burn_in=burn_in)
     sampler = mi.load_dict({"type": "independent", "seed": seed})

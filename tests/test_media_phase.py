@@ -16,32 +16,19 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
 import mitsuba as mi
 
 from si_mitsuba.transport.atlas import build_atlas
-from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.media import MediaError, MediaTransport, VolumeElements
 from si_mitsuba.transport.phase import CubeBins, PhaseKernel
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_media import _camera_image, _sphere, _voxel_centres  # noqa: E402
+from test_media import _camera_image, _solve, _voxel_centres  # noqa: E402
 
 
 def _unit(n, seed=1):
     w = np.random.default_rng(seed).normal(size=(n, 3))
     return w / np.linalg.norm(w, axis=1, keepdims=True)
-
-
-def _solve(scene, resolution, directions, steps, burn_in, bins=4, seed=1, patches=256):
-    atlas = build_atlas(scene, patches=patches, first_shot=False)
-    vol = VolumeElements(scene, resolution=resolution, phase_bins=bins)
-    op = MediaTransport(scene, atlas, vol, directions=directions)
-    it = StochasticIteration(op.emission(), burn_in=burn_in)
-    sampler = mi.load_dict({"type": "independent", "seed": seed})
-    sampler.seed(0, 1)
-    it.step(op, sampler, steps)
-    return op, it
 
 
 def _error(img, ref, mask):
@@ -123,7 +110,7 @@ def _hg_sphere(g, sigma_t=2.0, albedo=1.0, rho=0.0, Le=1.0):
 def test_non_absorbing_hg_medium_in_black_emitting_sphere_keeps_le(g):
     Le = 1.5
     scene = _hg_sphere(g, sigma_t=2.0, Le=Le)
-    op, it = _solve(scene, resolution=8, directions=16, steps=300, burn_in=30)
+    op, it = _solve(scene, resolution=8, directions=16, steps=300, burn_in=30, patches=256)
     K = op.phase.count
     assert K == 96
     m = it.mean_numpy()[op.patches:].reshape(op.volume.count, K, 3)

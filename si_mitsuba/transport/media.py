@@ -369,10 +369,9 @@ class MediaTransport:
         the first shot's share of that bin is replaced by its exact value in
         the direction ``w`` (a lobe narrower than a bin stays sharp in the
         image)."""
-        K = self.phase.count
-        S = dr.gather(mi.Color3f, L, self.patches + v * K + self.phase.index(w), active)
+        index = self.patches + v * self.phase.count + self.phase.index(w)
+        S = dr.gather(mi.Color3f, L, index, active)
         if self._lights:
-            index = self.patches + v * K + self.phase.index(w)
             S -= dr.gather(mi.Color3f, self._emission, index, active)
             for strength, direction in self._lights:
                 cos = dr.dot(dr.gather(mi.Vector3f, direction, v, active), w)

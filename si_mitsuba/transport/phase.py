@@ -263,7 +263,7 @@ def describe_phase(medium, bins: int = DEFAULT_PHASE_BINS) -> tuple[float, bool,
     voxel), without building the kernel; a ``MediaError`` naming the medium
     and the phase function when it is neither isotropic nor
     Henyey-Greenstein, or naming ``media_phase_bins`` when that is bad."""
-    from .media import MediaError
+    from .media import MediaError     # media imports this module
     name = medium.id() or medium.class_name()
     phase = medium.phase_function()
     kind = phase.class_name()
