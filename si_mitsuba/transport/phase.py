@@ -120,12 +120,12 @@ class CubeBins:
         return (face * self.n + cell(u)) * self.n + cell(v)
 
     def subdivide(self, s: int):
-        """``s x s`` sub-bins of every bin: unit centres ``(K s^2, 3)``, solid
-        angles, and membership (one-hot ``(K s^2, K)``: the bin of each)."""
+        """``s x s`` sub-bins of every bin, grouped by bin (bin ``k`` owns
+        rows ``k s^2 .. (k + 1) s^2 - 1``): unit centres ``(K s^2, 3)`` and
+        solid angles ``(K s^2,)``."""
         fine = CubeBins(self.n * s)
-        member = np.zeros((fine.count, self.count))
-        member[np.arange(fine.count), self.index_numpy(fine.centres)] = 1.0
-        return fine.centres, fine.solid_angle, member
+        order = np.argsort(self.index_numpy(fine.centres), kind="stable")
+        return fine.centres[order], fine.solid_angle[order]
 
 
 def hg(g: float, cos_theta):
@@ -172,23 +172,28 @@ class PhaseKernel:
         """``(M, K)``: for each unit ``w`` (travel direction of the incident
         light), the mean of ``p`` over every bin, normalised so that
         ``sum_j row_j Omega_j = 1`` exactly."""
-        dirs, omega, member = self._fine
-        out = np.zeros((len(w), self.count))
+        dirs, omega = self._fine
+        K, s2 = self.count, self.sub ** 2
+        out = np.zeros((len(w), K))
         for start in range(0, len(w), _BLOCK):
             chunk = w[start:start + _BLOCK]
             p = hg(self.g, np.clip(chunk @ dirs.T, -1.0, 1.0)) * omega        # energy per sub-bin
             p /= p.sum(axis=1, keepdims=True)
-            out[start:start + len(chunk)] = (p @ member) / self.solid_angle
+            out[start:start + len(chunk)] = p.reshape(len(chunk), K, s2).sum(axis=2) / self.solid_angle
         return out
 
     def _kernel(self) -> np.ndarray:
-        dirs, omega, member = self._fine
-        # Energy into each bin from every sub-bin of incidence, summed per bin.
-        coupling = np.zeros((self.count, self.count))
-        for start in range(0, len(dirs), _BLOCK):
-            block = slice(start, start + _BLOCK)
+        dirs, omega = self._fine
+        K, s2 = self.count, self.sub ** 2
+        # Energy into each bin from every sub-bin of incidence, summed per
+        # bin of incidence (whole bins per block).
+        coupling = np.zeros((K, K))
+        per_block = max(1, _BLOCK // s2)
+        for first in range(0, K, per_block):
+            last = min(K, first + per_block)
+            block = slice(first * s2, last * s2)
             energy = self._averages(dirs[block]) * self.solid_angle * omega[block, None]
-            coupling += member[block].T @ energy
+            coupling[first:last] = energy.reshape(last - first, s2, K).sum(axis=1)
         # coupling[k, j] = Omega_k Q[k, j] Omega_j: symmetric in exact
         # arithmetic; make it so, then scale symmetrically until every row
         # sums to Omega_k (energy conservation), a few Sinkhorn sweeps.
