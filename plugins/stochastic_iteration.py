@@ -305,7 +305,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         return (f"StochasticIterationIntegrator[strategy={self.strategy}, lines={self.lines}, "
                 f"patches={self.patches}, offset={self.offset}, directions={self.directions}, "
                 f"shooting_probability={self.shooting_probability}, bound={self.bound}, "
-                f"burn_in={self.burn_in}, gather={self.gather}, iterations={self.iterations}]")
+                f"burn_in={self.burn_in}, gather={self.gather}, media_directions={self.media_directions}, "
+                f"media_resolution={self.media_resolution}, media_phase_bins={self.media_phase_bins}, "
+                f"iterations={self.iterations}]")
 
     # ------------------------------------------------------------ internals
     def _image(self, scene, sensor, seed, spp, develop, evaluate):
