@@ -17,8 +17,9 @@ and read as ratios (the machine is shared: absolute times are noise).
            a voxel): the cost is the lines times their voxel steps, so time
            grows like ``voxels^(2/3 + 1/3) = voxels`` at fixed ``D``, and
            like ``D`` at fixed voxels
-  phase    the phase sweep: the cloud with its isotropic phase function, and
-  sweep    with Henyey-Greenstein g = 0.6 on ``n x n`` bins per cube face
+  phase    the phase sweep: the cloud in the sun (scenes/cloud_sun.xml) with
+  sweep    g = 0 (isotropic: one value per voxel), and with
+           Henyey-Greenstein g = 0.6 on ``n x n`` bins per cube face
            (``phase_bins`` n = 2, 3, 4, full also 6), at one grid (16^3
            voxels quick, 32^3 full) and one ``D`` (16 quick, 128 full).
            Columns: ``K`` the direction bins per voxel (``6 n^2``, 1 when
@@ -112,29 +113,16 @@ def measure(configs, reps: int, rounds: int) -> list[dict]:
     return rows
 
 
-def cloud_with_phase(phase_xml: str):
-    """The cloud scene (as :func:`measure` loads it) with its medium's phase
-    element replaced by ``phase_xml``. cloud.xml hard-codes the phase type
-    and no XML parameter reaches it, so the text is edited; the grid file is
-    made absolute because ``load_string`` has no scene folder to resolve it
-    against. Both edits must match exactly once, so a changed cloud.xml
-    fails here rather than benchmarking something else."""
-    text = cloud.SCENE.read_text()
-    for old, new in (('<phase type="isotropic"/>', phase_xml),
-                     ('value="cloud.vol"', f'value="{cloud.SCENE.parent / "cloud.vol"}"')):
-        if text.count(old) != 1:
-            raise RuntimeError(f"{cloud.SCENE}: expected {old!r} exactly once, found {text.count(old)}")
-        text = text.replace(old, new)
-    return mi.load_string(text, width="16")
-
-
 def measure_phase(cfg: dict, reps: int, rounds: int) -> dict:
     """The phase sweep: the isotropic cloud and the HG cloud on
     ``cfg["phase_bins"]``, all interleaved in one :func:`time_steps` (the
-    isotropic row loads through the same path, so only the phase differs)."""
+    isotropic row is the same scene with g = 0, so only the phase differs).
+    The scene is the cloud in the sun (scenes/cloud_sun.xml), whose phase
+    function is a parameter; the sun costs a first shot when an operator is
+    built, not in a step."""
     res, D = cfg["phase_resolution"], cfg["phase_directions"]
-    isotropic = cloud_with_phase('<phase type="isotropic"/>')
-    hg = cloud_with_phase(f'<phase type="hg"><float name="g" value="{PHASE_G}"/></phase>')
+    isotropic = load_scene(cloud.SUN_SCENE, {"width": 16, "g": 0.0})
+    hg = load_scene(cloud.SUN_SCENE, {"width": 16, "g": PHASE_G})
     iso_atlas, hg_atlas = build_atlas(isotropic, patches=64), build_atlas(hg, patches=64)
     configs = [("isotropic", None)] + [("hg", n) for n in cfg["phase_bins"]]
     builders = [builder(isotropic, iso_atlas, res, D) if phase == "isotropic"
