@@ -95,6 +95,30 @@ def test_load_refuses_another_scene_or_settings(cornell, tmp_path):
         save_state(a, furnace, tmp_path / "t.npz")
 
 
+def test_save_load_of_a_hg_medium_continues_bit_identically(one_thread, tmp_path):
+    # The cloud in the sun: patches none, 6^3 voxels x 24 direction bins.
+    sun = ROOT / "scenes" / "cloud_sun.xml"
+    scene = load_scene(sun, {"width": 8})
+    opts = {"media_resolution": 6, "media_phase_bins": 2, "media_directions": 4}
+    k = 5
+    straight = integrator("halton", **opts)
+    straight.step(scene, 2 * k)
+    first = integrator("halton", **opts)
+    first.step(scene, k)
+    save_state(first, scene, tmp_path / "s.npz")
+    second = integrator("halton", **opts)
+    assert load_state(second, scene, tmp_path / "s.npz")["exact"]
+    second.step(scene, k)
+    assert second.voxel_radiance(per_bin=True).shape == (216, 24, 3)
+    np.testing.assert_array_equal(second.voxel_radiance(per_bin=True), straight.voxel_radiance(per_bin=True))
+    with pytest.raises(StateError, match="settings"):
+        load_state(integrator("halton", **{**opts, "media_phase_bins": 3}), scene, tmp_path / "s.npz")
+    # The same settings on the isotropic cloud: one value per voxel, not 24.
+    isotropic = load_scene(sun, {"width": 8, "g": 0.0})
+    with pytest.raises(StateError, match="holds 5184 values per channel, .* has 216: another medium"):
+        load_state(integrator("halton", **opts), isotropic, tmp_path / "s.npz")
+
+
 def test_export_textures_shapes_and_patch_count(cornell, tmp_path):
     a = integrator()
     a.step(cornell, 5)

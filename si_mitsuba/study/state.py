@@ -79,6 +79,8 @@ def _settings(integrator) -> dict:
             "directions": int(integrator.directions), "offset": integrator.offset,
             "burn_in": int(integrator.burn_in), "gather": bool(integrator.gather),
             "shooting_probability": float(integrator.shooting_probability), "bound": float(integrator.bound),
+            "media_directions": int(integrator.media_directions), "media_resolution": integrator.media_resolution,
+            "media_phase_bins": int(integrator.media_phase_bins),
             "sampler": _sampler_text(integrator.transport_sampler)}
 
 
@@ -194,6 +196,11 @@ def load_state(integrator, scene, path: Path | str) -> dict:
     it = _internal(integrator, "_iteration")
     operator = _internal(integrator, "_operator")
     steps = int(meta["iterations"])
+    # Patches, then (in a scene with a medium) every voxel's direction bins.
+    size = dr.width(it.current)
+    if data["current"].shape[-1] != size or data["total"].shape[-1] != size:
+        raise StateError(f"load_state: {path} holds {data['current'].shape[-1]} values per channel, the "
+                         f"integrator's state for this scene has {size}: another medium discretisation")
 
     # ---- the sampler: seeded as the integrator does, then replayed
     sampler = integrator.transport_sampler

@@ -378,9 +378,13 @@ class MediaTransport:
                 S += dr.gather(mi.Color3f, strength, v, active) * hg(self.phase.g, cos)
         return S
 
+    def draw(self, sampler: mi.Sampler):
+        """A step's randomization point: the rotated axes and the grid offset
+        (the surface operator's draw; what a saved state replays)."""
+        return self.surface.draw(sampler)
+
     def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
-        dirs, jitter = self.surface.draw(sampler)
-        return self.apply(L, dirs, jitter)
+        return self.apply(L, *self.draw(sampler))
 
     # ------------------------------------------------------------------
     def bundle(self, dirs: mi.Vector3f, jitter: mi.Point2f):
