@@ -104,7 +104,7 @@ def test_absorbing_medium_matches_volpath_and_the_error_shrinks_with_the_voxels(
         op, it = _solve(scene, resolution=res, directions=32, steps=150, burn_in=30)
         img = _camera_image(scene, op, it.mean32())
         errors[res] = np.abs(img - ref).sum() / np.abs(ref).sum()
-    # Measured: 4.1 % at 8^3 voxels, 1.0 % at 16^3 (roughly h^2).
+    # Measured: 3.9 % at 8^3 voxels, 1.3 % at 16^3 (about h^1.6).
     assert errors[16] < 0.03
     assert errors[8] > errors[16]
 

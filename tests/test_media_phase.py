@@ -244,7 +244,7 @@ def test_hg_sun_lit_ball_matches_volpath_and_the_phase_function_matters():
     # HG g = 0.6 seen against the sun: forward scattering brightens the ball
     # about threefold over isotropic. Measured: 5.8 % with 4 bins and 100
     # steps (two volpath images at 8192 spp differ by 2.8 %); against 16384
-    # spp after 300 steps 4.7 % with 4 bins, 3.4 % with 8. The isotropic
+    # spp after 300 steps 4.9 % with 4 bins, 3.4 % with 8. The isotropic
     # solve is 66 % off.
     scene = _sun_ball(0.6)
     ref = _volpath(scene)

@@ -31,11 +31,13 @@ two bundles, along ``w`` and ``-w``, of ``N x N`` jittered parallel lines
 over the scene's bounding sphere (``N`` so that the line spacing is at most
 the voxel size). A line carries the radiance ``I`` it picked up from the
 patch (or environment) behind it. On a segment inside the medium it steps
-uniformly with ``ds = h / 2`` (uniform steps, not a 3D DDA; the last step of
-a segment is shorter; the voxel is the one at the step's midpoint: exact
-for a homogeneous medium, and for a grid a step that straddles a voxel face
-is charged to one voxel, which blurs the faces by at most ``ds / 2`` along
-the line). On a step
+from voxel face to voxel face (a 3D DDA, Amanatides and Woo:
+``VolumeElements.cells`` and ``advance``), so every step lies in one voxel
+and its optical depth is exact for the voxels' piecewise-constant
+``sigma_t``. (Uniform half-voxel steps, the first version, charged a step
+that straddles a face to one voxel; the DDA measured 3.9 % against 4.2 %
+on the absorbing sphere at 8^3 voxels, 1.74 % against 1.77 % on the cloud
+at 32^3, at the same or lower cost per step.) On a step
 of length ``l`` in voxel ``v``, with ``tau = sigma_t l`` and ``a = 1 -
 exp(-tau)``, the radiance along the step is ``I(s) = I e^{-sigma s} +
 S_v (1 - e^{-sigma s})``, so the light the step collides with is
@@ -93,8 +95,8 @@ Measured (``tests/test_media.py``): a non-absorbing medium in a black
 emitting sphere keeps ``Le`` within 2 % for optical radii 0.5 to 4
 (8^3 voxels, 16 axes, 120 steps); the furnace ``Le / (1 - rho)`` within
 2 %; against ``volpath`` (albedo 0.5, optical radius 2, 16 x 16 image) the
-relative L1 error is 4.1 % with 8^3 voxels and 1.0 % with 16^3 (about
-``h^2``), on the cloud (albedo 0.9) 4.5 % with 16^3 voxels (resampled) and
+relative L1 error is 3.9 % with 8^3 voxels and 1.3 % with 16^3 (about
+``h^1.6``; 150 steps of 32 axes, so part of it is noise), on the cloud (albedo 0.9) 4.5 % with 16^3 voxels (resampled) and
 1.7 % with the file's own 32^3. ``tests/test_media_phase.py``: a
 non-absorbing Henyey-Greenstein medium (g = 0.6 and -0.4, 96 bins) keeps
 ``Le`` within 1 % per voxel and 4.5 % per bin; the sun through an absorbing
@@ -275,6 +277,56 @@ class VolumeElements:
             raise MediaError(f"medium '{name}': albedo above 1 (maximum {alb.max():g}) at "
                              f"{int((alb > 1 + 1e-5).any(axis=1).sum())} voxel centres")
 
+    def cells(self, o: mi.Point3f, w: mi.Vector3f, t0, t1, active):
+        """The start of a 3D DDA (Amanatides and Woo) of the segments ``o + t
+        w``, ``t`` in [t0, t1], through the voxels: ``(t, t_end, cell,
+        t_next, t_delta, step, active)``. The segment is clipped to the grid
+        (outside it nothing scatters); ``cell`` (``Vector3i``) is the voxel
+        at the clipped start, ``t_next`` where the line crosses each axis'
+        next face, ``t_delta`` the distance between faces along each axis,
+        ``step`` the direction (+1 or -1) of each axis. See :meth:`advance`."""
+        h = float(self.cell[0])
+        res = [int(n) for n in self.resolution]
+        # A zero component would give 0 * inf = NaN at a face: a tiny one
+        # never reaches the next face instead.
+        w = mi.Vector3f(*[dr.select(dr.abs(w[k]) < 1e-30, 1e-30, w[k]) for k in range(3)])
+        inv = dr.rcp(w)
+        a = (mi.ScalarPoint3f(*self.lo) - o) * inv
+        b = (mi.ScalarPoint3f(*self.hi) - o) * inv
+        near, far = dr.minimum(a, b), dr.maximum(a, b)
+        t = dr.maximum(mi.Float(t0), dr.maximum(near.x, dr.maximum(near.y, near.z)))
+        t_end = dr.minimum(mi.Float(t1), dr.minimum(far.x, dr.minimum(far.y, far.z)))
+        active = mi.Bool(active) & (t < t_end)
+        # The voxel just past the start (a start on a face belongs ahead).
+        probe = dr.fma(w, t + dr.minimum(1e-4 * h, 0.5 * (t_end - t)), o)
+        q = (probe - mi.ScalarPoint3f(*self.lo)) * (1.0 / h)
+        cell = mi.Vector3i(*[dr.clip(mi.Int32(dr.floor(q[k])), 0, res[k] - 1) for k in range(3)])
+        up = [w[k] > 0 for k in range(3)]
+        t_next = mi.Vector3f(*[(float(self.lo[k]) + mi.Float(cell[k] + dr.select(up[k], 1, 0)) * h - o[k]) * inv[k]
+                               for k in range(3)])
+        t_delta = mi.Vector3f(*[h * dr.abs(inv[k]) for k in range(3)])
+        step = mi.Vector3i(*[dr.select(up[k], 1, -1) for k in range(3)])
+        return t, t_end, cell, t_next, t_delta, step, active
+
+    def advance(self, t, t_end, cell, t_next, t_delta, step):
+        """One DDA step: ``(te, v, cell, t_next, inside)``, the line leaves
+        voxel ``v`` (flat index of ``cell``) at ``te`` (at most ``t_end``)
+        and moves to the next voxel across the nearest face; ``inside``
+        whether that one is still in the grid."""
+        res = [int(n) for n in self.resolution]
+        te = dr.clip(dr.minimum(t_next.x, dr.minimum(t_next.y, t_next.z)), t, t_end)
+        v = mi.UInt32(cell.x + res[0] * (cell.y + res[1] * cell.z))
+        x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z)
+        y = ~x & (t_next.y <= t_next.z)
+        z = ~x & ~y
+        cell = mi.Vector3i(cell.x + dr.select(x, step.x, 0), cell.y + dr.select(y, step.y, 0),
+                           cell.z + dr.select(z, step.z, 0))
+        t_next = mi.Vector3f(t_next.x + dr.select(x, t_delta.x, 0.0), t_next.y + dr.select(y, t_delta.y, 0.0),
+                             t_next.z + dr.select(z, t_delta.z, 0.0))
+        inside = ((cell.x >= 0) & (cell.x < res[0]) & (cell.y >= 0) & (cell.y < res[1]) &
+                  (cell.z >= 0) & (cell.z < res[2]))
+        return te, v, cell, t_next, inside
+
     def voxel(self, p: mi.Point3f) -> mi.UInt32:
         """Flat index (x fastest) of the voxel holding ``p`` (clamped to the grid)."""
         res = self.resolution
@@ -313,7 +365,6 @@ class MediaTransport:
                              f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
                              f"{int(max_bytes) / 2**20:.0f} MiB; lower media_directions or lines")
         self.cell_area = self.surface.cell_area
-        self.step_length = 0.5 * float(volume.cell[0])
         self.patches = atlas.count
         self._emission = None
         self._lights = []
@@ -416,13 +467,12 @@ class MediaTransport:
         collided = dr.zeros(mi.Color3f, vol.count * K)
         depth = dr.zeros(mi.Float, vol.count)
         env = self.surface.environment
-        ds = self.step_length
         # The bin of each line's direction: where it reads the voxels' light
         # and charges what it collides with.
         bin_ = self.phase.index(w)
 
         def march(o, w, t0, t1, I, active):
-            return _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, ds, dA, collided, depth)
+            return _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, dA, collided, depth)
 
         def visit(ray, pi, hit, state):
             t_prev, inside, I = state
@@ -467,20 +517,23 @@ class MediaTransport:
 
 
 @dr.syntax
-def _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, ds, dA, collided, depth):
+def _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, dA, collided, depth):
     """Step the lines ``o + t w`` from ``t0`` to ``t1`` through the voxels,
-    attenuating and adding to the carried radiance ``I`` and accumulating
-    each voxel's collided light (in the line's bin ``bin_``) and optical
-    depth; returns ``I``."""
+    one voxel per step (:meth:`VolumeElements.cells`), attenuating and
+    adding to the carried radiance ``I`` and accumulating each voxel's
+    collided light (in the line's bin ``bin_``) and optical depth; returns
+    ``I``."""
+    t, t_end, cell, t_next, t_delta, step, active = vol.cells(o, w, t0, t1, active)
     # --------------------------- loop state ---------------------------
-    t = mi.Float(t0)                   # start of the current step
+    t = mi.Float(t)                    # where the line enters the current voxel
+    cell = mi.Vector3i(cell)           # the current voxel
+    t_next = mi.Vector3f(t_next)       # where it crosses each axis' next face
     I = mi.Color3f(I)                  # radiance carried along the line
-    active = mi.Bool(active) & (t < t1)
+    active = mi.Bool(active)
 
     while active:
-        te = dr.minimum(t + ds, t1)
+        te, v, cell, t_next, inside = vol.advance(t, t_end, cell, t_next, t_delta, step)
         l = te - t
-        v = vol.voxel(dr.fma(w, 0.5 * (t + te), o))
         sigma = dr.gather(mi.Float, vol.sigma_t, v, active)
         S = dr.gather(mi.Color3f, L, P + v * K + bin_, active)
         tau = sigma * l
@@ -493,32 +546,34 @@ def _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, ds, dA, collided, depth)
         dr.scatter_reduce(dr.ReduceOp.Add, depth, tau * dA, v, active)
         I = dr.fma(S - I, a, I)
         t = te
-        active = t < t1
+        active = (t < t_end) & inside
     return I
 
 
 @dr.syntax
-def _march_view(vol, source, o, w, t0, t1, active, ds):
+def _march_view(vol, source, o, w, t0, t1, active):
     """``(radiance scattered towards the eye, transmittance)`` of the segment
-    ``o + t w``, ``t`` in [t0, t1]; ``source(v, active)``: the radiance voxel
-    ``v`` scatters towards the eye. Without a source (None) the radiance
-    stays 0: transmittance alone."""
+    ``o + t w``, ``t`` in [t0, t1], one voxel per step; ``source(v,
+    active)``: the radiance voxel ``v`` scatters towards the eye. Without a
+    source (None) the radiance stays 0: transmittance alone."""
+    t, t_end, cell, t_next, t_delta, step, active = vol.cells(o, w, t0, t1, active)
     # --------------------------- loop state ---------------------------
-    t = mi.Float(t0)                   # start of the current step
+    t = mi.Float(t)                    # where the ray enters the current voxel
+    cell = mi.Vector3i(cell)           # the current voxel
+    t_next = mi.Vector3f(t_next)       # where it crosses each axis' next face
     radiance = dr.zeros(mi.Color3f)    # in-scattered light seen so far
     tr = mi.Float(1)                   # transmittance from the eye to t
-    active = mi.Bool(active) & (t < t1)
+    active = mi.Bool(active)
 
     while active:
-        te = dr.minimum(t + ds, t1)
-        v = vol.voxel(dr.fma(w, 0.5 * (t + te), o))
+        te, v, cell, t_next, inside = vol.advance(t, t_end, cell, t_next, t_delta, step)
         tau = dr.gather(mi.Float, vol.sigma_t, v, active) * (te - t)
         a = dr.select(tau < _SERIES_TAU, tau * (1 - 0.5 * tau), 1 - dr.exp(-tau))
         if source is not None:
             radiance += tr * a * source(v, active)
         tr *= 1 - a
         t = te
-        active = t < t1
+        active = (t < t_end) & inside
     return radiance, tr
 
 
@@ -551,7 +606,7 @@ def _trace(op: MediaTransport, L, o, w, t_max, active):
         # (past the last hit the segment is only finite for a finite t_max)
         t_end = dr.select(hit, dr.minimum(t_hit, t_max), t_max)
         along = alive & inside & (t_end > t_prev) & dr.isfinite(t_end)
-        seen, t_seg = _march_view(vol, source, o, w, t_prev, t_end, along, op.step_length)
+        seen, t_seg = _march_view(vol, source, o, w, t_prev, t_end, along)
         radiance += tr * seen
         tr *= t_seg
         # --------------- the surface hit: opaque or a boundary ----------
