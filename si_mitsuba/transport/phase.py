@@ -32,13 +32,25 @@ incidence (``C[v, k]``) and contracts it with ``Q``::
 (``depth_v``: the lines' optical depth in the voxel, as for isotropic
 scattering, where this is ``albedo_v sum_k C[v, k] / depth_v``). The
 contraction costs ``V K^2`` multiply-adds per step and the state ``V K``
-values per channel: memory and time grow as ``n^2`` and ``n^4``; the
-volume elements refuse a grid whose state does not fit, with the size.
+values per channel: memory grows as ``n^2`` and time, where the
+contraction dominates, as ``n^4``; the volume elements refuse a grid whose
+state does not fit, with the size.
+
+Measured: the kernel conserves energy to 1e-13 and its asymmetry over the
+bin centres is 0.293, 0.586, 0.882, -0.488 for g = 0.3, 0.6, 0.9, -0.5 with
+4 bins per face (tests/test_media_phase.py). Per step on the cloud
+(``benchmarks/bench_media.py --only phase``, ratios to isotropic in one
+run): 16^3 voxels and D = 16, 1.9x / 3.8x / 7.8x for K = 24 / 54 / 96;
+32^3 and D = 128, K = 216 costs 14.7x. Time grew about as ``K^1.0`` over
+these rows: the ``V K`` work (gathers of the bins, the iterate) still
+outweighs the ``V K^2`` contraction.
 
 What it leaves out: phase functions other than isotropic and
 Henyey-Greenstein (Rayleigh, SGGX, tabulated, blends: refused by name), a
 phase function that varies in space, and resolution finer than a bin (a lobe
-narrower than a bin, ``g`` near 1, is smeared over it).
+narrower than a bin, ``g`` near 1, is smeared over it; only the first shot
+of delta emitters is shown in the exact view direction, by
+``MediaTransport.scattered_towards``).
 """
 
 from __future__ import annotations
