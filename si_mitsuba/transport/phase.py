@@ -63,8 +63,11 @@ import numpy as np
 
 DEFAULT_PHASE_BINS = 4
 
-# Sub-directions per block of the kernel's quadrature (bounds its memory).
-_BLOCK = 1024
+# The kernel's quadrature: at most this many sub-bins along a cube face's
+# edge (6 x 48^2 = 13824 sub-directions, about 2e8 pairs: seconds), and
+# about this many pair values per block (128 MiB of float64).
+_MAX_FINE_EDGE = 48
+_BLOCK_PAIRS = 1 << 24
 
 
 def _face_solid_angle(x0, x1, y0, y1):
@@ -168,7 +171,11 @@ class PhaseKernel:
         self.count = self.bins.count
         self.solid_angle = self.bins.solid_angle
         bin_width = 0.5 * math.pi / self.bins.n
-        self.sub = max(4, int(math.ceil(bin_width / (0.5 * max(1.0 - abs(self.g), 1e-3)))))
+        # Sub-bins of at most a quarter bin and half the lobe width, within
+        # the quadrature's budget (a narrower lobe still conserves energy:
+        # every row is normalised; its shape within a sub-bin is lost).
+        wanted = int(math.ceil(bin_width / (0.5 * (1.0 - abs(self.g)))))
+        self.sub = max(4, min(wanted, _MAX_FINE_EDGE // self.bins.n))
         self._fine = self.bins.subdivide(self.sub)
         self.matrix = self._kernel()
         self._matrix = mi.Float(self.matrix.ravel().astype(np.float32))
@@ -187,8 +194,9 @@ class PhaseKernel:
         dirs, omega = self._fine
         K, s2 = self.count, self.sub ** 2
         out = np.zeros((len(w), K))
-        for start in range(0, len(w), _BLOCK):
-            chunk = w[start:start + _BLOCK]
+        rows = max(1, _BLOCK_PAIRS // len(dirs))
+        for start in range(0, len(w), rows):
+            chunk = w[start:start + rows]
             p = hg(self.g, np.clip(chunk @ dirs.T, -1.0, 1.0)) * omega        # energy per sub-bin
             p /= p.sum(axis=1, keepdims=True)
             out[start:start + len(chunk)] = p.reshape(len(chunk), K, s2).sum(axis=2) / self.solid_angle
@@ -200,7 +208,7 @@ class PhaseKernel:
         # Energy into each bin from every sub-bin of incidence, summed per
         # bin of incidence (whole bins per block).
         coupling = np.zeros((K, K))
-        per_block = max(1, _BLOCK // s2)
+        per_block = max(1, _BLOCK_PAIRS // len(dirs) // s2)
         for first in range(0, K, per_block):
             last = min(K, first + per_block)
             block = slice(first * s2, last * s2)
