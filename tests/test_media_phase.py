@@ -49,7 +49,7 @@ def test_cube_bins_cover_the_sphere_and_index_consistently():
         assert (np.einsum("ij,ij->i", w, bins.centres[jit]) > 0.5).all()
 
 
-@pytest.mark.parametrize("g", [0.3, 0.6, 0.9, -0.5])
+@pytest.mark.parametrize("g", [0.3, 0.6, 0.9, 0.99, -0.5])
 def test_bin_averaged_kernel_is_symmetric_and_conserves_energy(g):
     k = PhaseKernel(g, 4, isotropic=False)
     Q, omega = k.matrix, k.solid_angle
@@ -106,11 +106,18 @@ def _hg_sphere(g, sigma_t=2.0, albedo=1.0, rho=0.0, Le=1.0):
                    "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}}})
 
 
-@pytest.mark.parametrize("g", [0.6, -0.4])
-def test_non_absorbing_hg_medium_in_black_emitting_sphere_keeps_le(g):
+# A lobe narrower than a bin (g = 0.95) scatters a line's light almost only
+# into its own bin, so a bin is updated only in the steps where some line
+# direction falls in it: it needs more line directions (2 D) than bins (96).
+# Measured after 300 steps, g = 0.95: with D = 16 bins within 51 % (rms
+# 12 %), the voxels' mean 1.8 % low, the image within 28 %; with D = 64 bins
+# within 10 % (rms 2.7 %), voxels within 0.4 %, the image within 6.7 %.
+@pytest.mark.parametrize("g,directions,bin_tol,image_tol", [(0.6, 16, 0.045, 0.025), (-0.4, 16, 0.045, 0.025),
+                                                            (0.95, 64, 0.15, 0.1)])
+def test_non_absorbing_hg_medium_in_black_emitting_sphere_keeps_le(g, directions, bin_tol, image_tol):
     Le = 1.5
     scene = _hg_sphere(g, sigma_t=2.0, Le=Le)
-    op, it = _solve(scene, resolution=8, directions=16, steps=300, burn_in=30, patches=256)
+    op, it = _solve(scene, resolution=8, directions=directions, steps=300, burn_in=30, patches=256)
     K = op.phase.count
     assert K == 96
     m = it.mean_numpy()[op.patches:].reshape(op.volume.count, K, 3)
@@ -119,11 +126,11 @@ def test_non_absorbing_hg_medium_in_black_emitting_sphere_keeps_le(g):
     # its mean is noisier than the voxel's (measured with g = 0.6 after 120
     # and 400 steps: bins within 5.3 % and 3.1 %, voxels within 0.6 % and
     # 0.3 %, the image within 2.3 % and 1.7 %).
-    assert np.abs(m[inside] / Le - 1).max() < 0.045
+    assert np.abs(m[inside] / Le - 1).max() < bin_tol
     voxel = np.einsum("vkc,k->vc", m, op.phase.solid_angle / (4 * math.pi))
     assert np.abs(voxel[inside] / Le - 1).max() < 0.01
     img = _camera_image(scene, op, it.mean32(), per_pixel=4)
-    assert np.abs(img / Le - 1).max() < 0.025
+    assert np.abs(img / Le - 1).max() < image_tol
 
 
 def test_hg_state_too_large_is_refused_with_its_size():

@@ -45,6 +45,12 @@ run): 16^3 voxels and D = 16, 1.9x / 3.8x / 7.8x for K = 24 / 54 / 96;
 these rows: the ``V K`` work (gathers of the bins, the iterate) still
 outweighs the ``V K^2`` contraction.
 
+Noise: a bin's light changes only in the steps where a line direction
+falls in or near it, so a sharp lobe wants more line directions per step
+(``2 D``) than bins: with g = 0.95 in a non-absorbing sphere, D = 16 left
+bins 12 % rms off (and the mean 1.8 % low) after 300 steps, D = 64 2.7 %
+and unbiased. The paper's D = 128 gives 256 directions for 96 bins.
+
 What it leaves out: phase functions other than isotropic and
 Henyey-Greenstein (Rayleigh, SGGX, tabulated, blends: refused by name), a
 phase function that varies in space, and resolution finer than a bin (a lobe
