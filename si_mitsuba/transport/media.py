@@ -327,13 +327,6 @@ class VolumeElements:
                   (cell.z >= 0) & (cell.z < res[2]))
         return te, v, cell, t_next, inside
 
-    def voxel(self, p: mi.Point3f) -> mi.UInt32:
-        """Flat index (x fastest) of the voxel holding ``p`` (clamped to the grid)."""
-        res = self.resolution
-        q = (p - mi.ScalarPoint3f(*self.lo)) * (1.0 / float(self.cell[0]))
-        i = [dr.clip(mi.Int32(dr.floor(q[k])), 0, int(res[k]) - 1) for k in range(3)]
-        return mi.UInt32(i[0] + int(res[0]) * (i[1] + int(res[1]) * i[2]))
-
     def __repr__(self):
         r = self.resolution
         return (f"VolumeElements[medium='{self.name}', grid={r[0]}x{r[1]}x{r[2]}, cell={self.cell[0]:g}, "
