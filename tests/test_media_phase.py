@@ -184,7 +184,7 @@ def _patch_centres(atlas):
     return np.asarray(p, dtype=np.float64).T
 
 
-def test_point_light_inside_an_absorbing_sphere_lights_the_walls_by_beer_lambert():
+def test_point_and_spot_lights_inside_an_absorbing_sphere_light_the_walls_by_beer_lambert():
     sigma, I = 1.3, 5.0
     medium = {"type": "homogeneous", "sigma_t": sigma, "albedo": {"type": "rgb", "value": 0.0}}
     scene = mi.load_dict({"type": "scene",
@@ -196,6 +196,21 @@ def test_point_light_inside_an_absorbing_sphere_lights_the_walls_by_beer_lambert
     le = np.asarray(op.emission()).T[: op.patches]
     # The radius is 1; the shadow ray stops at the light, inside the medium.
     assert np.allclose(le, 0.4 / math.pi * I * math.exp(-sigma), rtol=2e-3)
+    # A spot light (full intensity within 20 degrees of +x, none beyond 30)
+    # in the same place: the same on the walls inside its beam, 0 outside.
+    spot = mi.load_dict({"type": "scene",
+        "lamp": {"type": "spot", "intensity": {"type": "rgb", "value": I}, "beam_width": 20.0,
+                 "cutoff_angle": 30.0, "to_world": mi.ScalarTransform4f().look_at([0, 0, 0], [1, 0, 0], [0, 0, 1])},
+        "walls": {"type": "sphere", "flip_normals": True, "exterior": medium,
+                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.4}}}})
+    atlas = build_atlas(spot, patches=1024, first_shot=False)
+    op = MediaTransport(spot, atlas, VolumeElements(spot, resolution=8), directions=4)
+    le = np.asarray(op.emission()).T[: op.patches, 0]
+    cos = _patch_centres(atlas)[:, 0]
+    beam, dark = cos > math.cos(math.radians(15)), cos < math.cos(math.radians(35))
+    assert beam.sum() > 10 and dark.sum() > 500
+    assert np.allclose(le[beam], 0.4 / math.pi * I * math.exp(-sigma), rtol=5e-3)
+    assert np.all(le[dark] == 0)
 
 
 def test_sun_scattered_once_by_the_voxels_is_albedo_e_t_over_four_pi():
