@@ -320,10 +320,10 @@ _LIGHTING = {
           "display takes that first shot in the exact view direction (a forward lobe narrower than a bin stays "
           "sharp)",
           "at the quick scale's 16^3 voxels the voxels are the floor, not the bins: after 120-150 steps "
-          "(D = 16, 16384-spp reference) 5.3 % with 16^3 voxels and 4 bins per cube face, 5.2 % with 6 bins "
-          "(216), 6.5 % with 2 (24), and 2.5 % with the file's own 32^3 voxels and 4 bins; "
-          "tests/test_media_phase.py measured 5.8 % with 4 bins and 3.4 % with 8 on a sun-lit HG ball "
-          "(g = 0.6, against the sun), 2.2 % for the same ball isotropic."),
+          "(D = 16, 16384-spp reference) 5.0 % with 16^3 voxels and 4 bins per cube face, 4.9 % with 6 bins "
+          "(216), 5.5 % with 2 (24), and 2.0 % with the file's own 32^3 voxels and 4 bins; "
+          "tests/test_media_phase.py measured 5.5 % with 4 bins and 3.4 % with 8 (300 steps) on a sun-lit "
+          "HG ball (g = 0.6, against the sun), 2.2 % for the same ball isotropic."),
 }
 
 

@@ -264,9 +264,9 @@ def test_sun_lit_ball_matches_volpath():
 
 def test_hg_sun_lit_ball_matches_volpath_and_the_phase_function_matters():
     # HG g = 0.6 seen against the sun: forward scattering brightens the ball
-    # about threefold over isotropic. Measured: 5.8 % with 4 bins and 100
+    # about threefold over isotropic. Measured: 6.3 % with 4 bins and 100
     # steps (two volpath images at 8192 spp differ by 2.8 %); against 16384
-    # spp after 300 steps 4.9 % with 4 bins, 3.4 % with 8. The isotropic
+    # spp after 300 steps 5.5 % with 4 bins, 3.4 % with 8. The isotropic
     # solve is 66 % off.
     scene = _sun_ball(0.6)
     ref = _volpath(scene)
@@ -276,3 +276,24 @@ def test_hg_sun_lit_ball_matches_volpath_and_the_phase_function_matters():
     assert _error(img, ref, ball) < 0.08
     iso, it_iso = _solve(_sun_ball(0.0), resolution=12, directions=32, steps=60, burn_in=10, patches=64)
     assert _error(_camera_image(scene, iso, it_iso.mean32(), per_pixel=4), ref, ball) > 0.4
+
+
+def test_view_interpolates_the_bins_bilinearly():
+    # The weights of the four bins sum to 1 everywhere, and interpolating a
+    # smooth field given at the bin centres (f = c . e) errs about 3.4x less
+    # than the nearest bin (measured: 0.021 against 0.073 mean error).
+    bins = CubeBins(4)
+    w = _unit(5000, seed=2)
+    corners = bins.corners(mi.Vector3f(w.T.astype(np.float32)))
+    assert len(corners) == 4
+    weights = sum(np.asarray(c[1]) for c in corners)
+    assert np.abs(weights - 1).max() < 1e-6 and min(np.asarray(c[1]).min() for c in corners) >= 0
+    e = np.array([0.3, -0.5, 0.8])
+    f = bins.centres @ e
+    interpolated = sum(np.asarray(c[1]) * f[np.asarray(c[0])] for c in corners)
+    nearest = f[bins.index_numpy(w)]
+    assert np.abs(interpolated - w @ e).mean() < 0.4 * np.abs(nearest - w @ e).mean()
+    # At a bin centre the interpolation is that bin's value.
+    at_centres = bins.corners(mi.Vector3f(bins.centres.T.astype(np.float32)))
+    values = sum(np.asarray(c[1]) * f[np.asarray(c[0])] for c in at_centres)
+    assert np.allclose(values, f, atol=1e-6)

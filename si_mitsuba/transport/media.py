@@ -101,9 +101,9 @@ relative L1 error is 3.9 % with 8^3 voxels and 1.3 % with 16^3 (about
 non-absorbing Henyey-Greenstein medium (g = 0.6 and -0.4, 96 bins) keeps
 ``Le`` within 1 % per voxel and 4.5 % per bin; the sun through an absorbing
 slab and a point light in an absorbing sphere follow Beer-Lambert to
-1e-4 and 2e-3; a sun-lit ball against ``volpath``: 2.2 % isotropic, 5.8 %
-with g = 0.6 and 4 bins (3.4 % with 8 bins, 300 steps), where assuming
-isotropic scattering is 66 % off.
+1e-4 and 2e-3; a sun-lit ball against ``volpath``: 2.2 % isotropic, 6.3 %
+with g = 0.6 and 4 bins (after 300 steps 5.5 %, and 3.4 % with 8 bins),
+where assuming isotropic scattering is 66 % off.
 
 Usage::
 
@@ -408,15 +408,22 @@ class MediaTransport:
         return self._emission
 
     def scattered_towards(self, L: mi.Color3f, v: mi.UInt32, w: mi.Vector3f, active) -> mi.Color3f:
-        """The radiance voxel ``v`` scatters along ``w`` in the solution ``L``:
-        its bin of ``w``; for a Henyey-Greenstein medium lit by delta emitters
-        the first shot's share of that bin is replaced by its exact value in
-        the direction ``w`` (a lobe narrower than a bin stays sharp in the
-        image)."""
-        index = self.patches + v * self.phase.count + self.phase.index(w)
-        S = dr.gather(mi.Color3f, L, index, active)
+        """The radiance voxel ``v`` scatters along ``w`` in the solution ``L``,
+        as the view shows it: with direction bins, the bins' values
+        interpolated bilinearly between the centres of the four around ``w``
+        (``PhaseKernel.corners``: no seams at the bins' edges in the image;
+        the transport itself keeps them piecewise constant); for a
+        Henyey-Greenstein medium lit by delta emitters the first shot's share
+        is replaced by its exact value in the direction ``w`` (a lobe
+        narrower than a bin stays sharp in the image)."""
+        S = dr.zeros(mi.Color3f, dr.width(v))
+        base = self.patches + v * self.phase.count
+        for bin_, weight in self.phase.corners(w):
+            value = dr.gather(mi.Color3f, L, base + bin_, active)
+            if self._lights:
+                value -= dr.gather(mi.Color3f, self._emission, base + bin_, active)
+            S += weight * value
         if self._lights:
-            S -= dr.gather(mi.Color3f, self._emission, index, active)
             for strength, direction in self._lights:
                 cos = dr.dot(dr.gather(mi.Vector3f, direction, v, active), w)
                 S += dr.gather(mi.Color3f, strength, v, active) * hg(self.phase.g, cos)

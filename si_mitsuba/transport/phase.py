@@ -116,17 +116,40 @@ class CubeBins:
         self.count = 6 * self.n * self.n
         self.centres, self.solid_angle = _cube_directions(self.n)
 
-    def index(self, w: mi.Vector3f) -> mi.UInt32:
-        n = self.n
+    def _face(self, w: mi.Vector3f):
+        """``(face, a, b)``: the cube face of ``w`` and its coordinates on
+        it in units of bins, in [0, n]."""
         ax, ay, az = dr.abs(w.x), dr.abs(w.y), dr.abs(w.z)
         axis = dr.select((ax >= ay) & (ax >= az), 0, dr.select(ay >= az, 1, 2))
         major = dr.select(axis == 0, w.x, dr.select(axis == 1, w.y, w.z))
         u = dr.select(axis == 0, w.y, dr.select(axis == 1, w.z, w.x))
         v = dr.select(axis == 0, w.z, dr.select(axis == 1, w.x, w.y))
-        inv = dr.rcp(dr.maximum(dr.abs(major), 1e-30))
-        cell = lambda c: dr.clip(mi.Int32(dr.floor((c * inv + 1.0) * (0.5 * n))), 0, n - 1)  # noqa: E731
+        scale = dr.rcp(dr.maximum(dr.abs(major), 1e-30)) * (0.5 * self.n)
         face = 2 * axis + dr.select(major < 0, 1, 0)
-        return mi.UInt32((face * n + cell(u)) * n + cell(v))
+        return face, dr.fma(u, scale, 0.5 * self.n), dr.fma(v, scale, 0.5 * self.n)
+
+    def index(self, w: mi.Vector3f) -> mi.UInt32:
+        n = self.n
+        face, a, b = self._face(w)
+        cell = lambda c: dr.clip(mi.Int32(dr.floor(c)), 0, n - 1)  # noqa: E731
+        return mi.UInt32((face * n + cell(a)) * n + cell(b))
+
+    def corners(self, w: mi.Vector3f):
+        """Bilinear interpolation between the centres of the four bins of
+        ``w``'s face around it: ``[(bin, weight)] * 4``, the weights summing
+        to 1 (clamped at the face's edges: there the nearest centres of the
+        same face). With one bin per face: that bin, weight 1."""
+        n = self.n
+        face, a, b = self._face(w)
+        if n == 1:
+            return [(mi.UInt32(face), mi.Float(1.0))]
+        out = []
+        ia, ib = [dr.clip(mi.Int32(dr.floor(c - 0.5)), 0, n - 2) for c in (a, b)]
+        fa, fb = [dr.clip(c - 0.5 - mi.Float(i), 0.0, 1.0) for c, i in ((a, ia), (b, ib))]
+        for da, wa in ((0, 1.0 - fa), (1, fa)):
+            for db, wb in ((0, 1.0 - fb), (1, fb)):
+                out.append((mi.UInt32((face * n + ia + da) * n + ib + db), wa * wb))
+        return out
 
     def index_numpy(self, w: np.ndarray) -> np.ndarray:
         w = np.asarray(w, dtype=np.float64).reshape(-1, 3)
@@ -239,6 +262,14 @@ class PhaseKernel:
         if self.isotropic:
             return dr.zeros(mi.UInt32, dr.width(w))
         return self.bins.index(w)
+
+    def corners(self, w: mi.Vector3f):
+        """``[(bin, weight)]``: the bins (and weights summing to 1) that
+        interpolate the state bilinearly in the direction ``w``
+        (:meth:`CubeBins.corners`; the one bin 0 when isotropic)."""
+        if self.isotropic:
+            return [(dr.zeros(mi.UInt32, dr.width(w)), mi.Float(1.0))]
+        return self.bins.corners(w)
 
     def rows(self, w: np.ndarray) -> np.ndarray:
         """``(M, K)``: the light scattered into each bin per unit of light
