@@ -136,11 +136,10 @@ def first_shot_voxels(scene: mi.Scene, volume, transmittance, m: int = 2):
     if not emitters:
         return None, []
     V, K = volume.count, volume.phase.count
-    res, lo, h = volume.resolution, volume.lo, float(volume.cell[0])
+    h = float(volume.cell[0])
     sub = (np.stack(np.meshgrid(*[np.arange(m)] * 3, indexing="ij"), axis=-1).reshape(-1, 3) + 0.5) / m
-    ix, iy, iz = np.meshgrid(*[np.arange(n) for n in res], indexing="ij")
-    corner = lo + np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1) * h   # x fastest
-    centre = corner + 0.5 * h
+    centre = volume.centres
+    corner = centre - 0.5 * h
     out = np.zeros((V, K, 3))
     lights = [(np.zeros((V, 3)), np.zeros((V, 3))) for _ in emitters]
     step = max(1, _CHUNK_POINTS // len(sub))

@@ -200,8 +200,9 @@ def _grid_bytes(res, bins: int = 1) -> int:
 class VolumeElements:
     """The voxels of the scene's medium (module docstring): ``count``,
     ``resolution`` (3 ints), ``lo``/``hi`` corners, ``cell`` (3 floats),
-    ``sigma_t`` (``mi.Float``), ``albedo`` (``mi.Color3f``) and ``phase``
-    (the ``PhaseKernel``: ``phase.count`` direction bins per voxel)."""
+    ``sigma_t`` (``mi.Float``), ``albedo`` (``mi.Color3f``), ``centres``
+    (numpy ``(V, 3)``, x fastest) and ``phase`` (the ``PhaseKernel``:
+    ``phase.count`` direction bins per voxel)."""
 
     def __init__(self, scene: mi.Scene, resolution: int | None = None,
                  max_bytes: int = DEFAULT_MAX_BYTES, phase_bins: int = DEFAULT_PHASE_BINS):
@@ -246,6 +247,7 @@ class VolumeElements:
         ix, iy, iz = np.meshgrid(*[np.arange(n) for n in res], indexing="ij")
         centres = np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1)   # x fastest
         centres = lo + (centres + 0.5) * h
+        self.centres = centres
         mei = dr.zeros(mi.MediumInteraction3f, self.count)
         mei.p = mi.Point3f(*[centres[:, k].astype(np.float32) for k in range(3)])
         mei.t = mi.Float(0)
@@ -390,11 +392,10 @@ class MediaTransport:
         transmittance (``si_mitsuba.transport.first_shot``). Computed once."""
         if self._emission is None:
             from .first_shot import first_shot_irradiance, first_shot_voxels
-            le = np.asarray(self.atlas.emission_area, dtype=np.float64).T.reshape(-1, 3)[: self.patches]
+            le = self.atlas.to_numpy(self.atlas.emission_area).reshape(-1, 3)[: self.patches]
             e_fs = first_shot_irradiance(self.scene, self.atlas, transmittance=self.transmittance)
             if e_fs is not None:
-                rho = np.asarray(self.atlas.rho, dtype=np.float64).T.reshape(-1, 3)[: self.patches]
-                le = le + rho / math.pi * e_fs
+                le = le + self.atlas.to_numpy(self.atlas.rho) / math.pi * e_fs
             s_fs, lights = first_shot_voxels(self.scene, self.volume, self.transmittance)
             if s_fs is None:
                 s_fs = np.zeros((self.volume.count * self.phase.count, 3))

@@ -152,16 +152,10 @@ class CubeBins:
         return out
 
     def index_numpy(self, w: np.ndarray) -> np.ndarray:
-        w = np.asarray(w, dtype=np.float64).reshape(-1, 3)
-        a = np.abs(w)
-        axis = np.where((a[:, 0] >= a[:, 1]) & (a[:, 0] >= a[:, 2]), 0, np.where(a[:, 1] >= a[:, 2], 1, 2))
-        rows = np.arange(len(w))
-        major = w[rows, axis]
-        u, v = w[rows, (axis + 1) % 3], w[rows, (axis + 2) % 3]
-        inv = 1.0 / np.maximum(np.abs(major), 1e-300)
-        cell = lambda c: np.clip(np.floor((c * inv + 1.0) * 0.5 * self.n).astype(np.int64), 0, self.n - 1)  # noqa: E731
-        face = 2 * axis + (major < 0)
-        return (face * self.n + cell(u)) * self.n + cell(v)
+        """:meth:`index` for numpy directions ``(M, 3)`` (in float32, as the
+        transport sees them)."""
+        w = np.asarray(w, dtype=np.float32).reshape(-1, 3)
+        return np.asarray(self.index(mi.Vector3f(w.T)), dtype=np.int64)
 
     def subdivide(self, s: int):
         """``s x s`` sub-bins of every bin, grouped by bin (bin ``k`` owns
