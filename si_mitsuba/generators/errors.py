@@ -1,26 +1,18 @@
-"""The one error type of the generators package and the argument checks that
-raise it, so every generator reports a bad argument in the same words."""
+"""The generators' error type and the argument checks that raise it, so
+every generator reports a bad argument in the same words (the checks are
+the package's own, :mod:`si_mitsuba.checks`, raising :class:`GeneratorError`)."""
 
 from __future__ import annotations
 
-import numbers
+from ..checks import check_int as _check_int
+from ..errors import GeneratorError
 
-import numpy as np
-
-
-class GeneratorError(ValueError):
-    """A bad argument to a generator: the message names the argument and why."""
+__all__ = ["GeneratorError", "check_int", "check_seed", "check_count"]
 
 
 def check_int(value, name: str, lo: int, hi: int | None = None) -> int:
     """``value`` as a Python int in ``[lo, hi)`` (``hi=None``: no upper bound)."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-        raise GeneratorError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
-    value = int(value)
-    if value < lo or (hi is not None and value >= hi):
-        bound = f"[{lo}, {hi})" if hi is not None else f">= {lo}"
-        raise GeneratorError(f"{name} must be an integer in {bound}, got {value}")
-    return value
+    return _check_int(value, name, lo, hi, error=GeneratorError)
 
 
 def check_seed(seed, bits: int) -> int:
