@@ -49,3 +49,24 @@ def affine_states(x0: np.ndarray, c: np.ndarray | int, a: int, n: int, mask: int
         x = block[:, -1:]
         done += m
     return out
+
+
+def jump(a: int, n: int) -> tuple[int, int]:
+    """``(A_n, G_n)`` (mod 2**64) for any ``n >= 0``, by squaring: with
+    ``(A_k, G_k)`` known, ``A_2k = A_k**2`` and ``G_2k = G_k (1 + A_k)``, and
+    one more step is ``A_{k+1} = a A_k``, ``G_{k+1} = a G_k + 1``; ``n`` steps
+    from ``x`` are then ``A_n x + c G_n`` (Brown's jump-ahead)."""
+    A, G = 1, 0
+    for bit in bin(n)[2:] if n else "":
+        A, G = (A * A) & MASK64, (G * (1 + A)) & MASK64
+        if bit == "1":
+            A, G = (a * A) & MASK64, (a * G + 1) & MASK64
+    return A, G
+
+
+def affine_jump(x: np.ndarray, c: np.ndarray | int, a: int, n: int, mask: int = MASK64) -> np.ndarray:
+    """The states ``n`` steps after ``x`` (uint64 array), for ``x <- (a x + c) mod (mask + 1)``."""
+    A, G = jump(a, n)
+    x = np.asarray(x, dtype=np.uint64)
+    c = np.asarray(c, dtype=np.uint64)
+    return (np.uint64(A) * x + c * np.uint64(G)) & np.uint64(mask)

@@ -6,13 +6,25 @@ and :mod:`.lanes` (Dr.Jit) consume it. A bit source holds ``K`` independent
 states side by side (one per seed, vectorised over the first axis), so a
 block of values for many lanes is one numpy computation; a host stream is
 the case ``K = 1``.
+
+Like numpy's bit generators, every bit source has a ``state`` (getter and
+setter, a dict: see :mod:`._state`) and ``advance(n)``, which jumps ``n``
+values ahead in every state: in closed form where the recurrence allows it
+(the affine LCGs, the index of a sequence, the position in a file), else by
+generating the values and discarding them (``mt19937``, ``mother``: cost
+linear in ``n``).
 """
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
+from . import _state
 from .errors import GeneratorError, check_count
+
+_ADVANCE_VALUES = 1 << 22      # values generated at a time by the default advance(), over all states
 
 
 class BitSource:
@@ -23,6 +35,9 @@ class BitSource:
     name = "?"
     deterministic = False   # one stream; the seed is ignored
     has_raw = True          # an integer output exists (next_uint32 in lanes)
+    reproducible = True     # a restored state gives the same values again
+    STATE: tuple[str, ...] = ()   # the attributes that hold the position (arrays, ints, lists)
+    STATE_BYTES = 16        # host bytes of one state (for the memory estimate of lanes)
 
     def __init__(self, width: int):
         self.width = width
@@ -47,6 +62,50 @@ class BitSource:
         """Points that are ``dim``-dimensional by construction (Halton,
         Hammersley), or ``None``: the consumer then takes consecutive tuples."""
         return None
+
+    # ------------------------------------------------------------ state
+    def params(self) -> dict:
+        """The construction parameters (a state made with others is foreign)."""
+        return {}
+
+    def _identity(self) -> dict:
+        return {"generator": self.name, "params": self.params(), "width": self.width}
+
+    @property
+    def state(self) -> dict:
+        """The position of every state: ``generator``, ``params``, ``width``,
+        ``reproducible`` and one entry per attribute of ``STATE``."""
+        out = {**self._identity(), "reproducible": self.reproducible}
+        for key in self.STATE:
+            value = getattr(self, key)
+            out[key] = value.copy() if isinstance(value, np.ndarray) else copy.deepcopy(value)
+        return out
+
+    @state.setter
+    def state(self, state: dict) -> None:
+        who = f"{self.name} bit source"
+        _state.check_match(self._identity(), state, ("generator", "params", "width"), who)
+        restored = {}
+        for key in self.STATE:
+            value = getattr(self, key)
+            if isinstance(value, np.ndarray):
+                restored[key] = _state.array(state, key, value, who)
+            elif isinstance(value, int):
+                restored[key] = _state.integer(state, key, who)
+            else:               # a list of lists of words
+                restored[key] = _state.array(state, key, np.array(value, dtype=np.uint64), who).tolist()
+        self.__dict__.update(restored)          # all or nothing
+
+    def advance(self, n: int) -> BitSource:
+        """Jump ``n`` values ahead in every state. Here by generating and
+        discarding them, in blocks; sources with a closed-form jump override it."""
+        n = check_count(n)
+        step = max(1, _ADVANCE_VALUES // self.width)
+        while n:
+            m = min(n, step)
+            self.raw(m) if self.has_raw else self.values(m)
+            n -= m
+        return self
 
 
 def as_seed_array(seeds, bits: int) -> np.ndarray:

@@ -7,14 +7,20 @@ are offsets on one cycle (correlated neighbours, as in C).
 
 Raw output: the 48-bit state (host); as a 32-bit integer (lanes'
 ``next_uint32``) its high 32 bits ``x >> 16``, the bits of ``mrand48``.
+
+The recurrence is affine, so ``advance(n)`` jumps in closed form
+(:func:`._affine.jump`). :class:`Drand48Lanes` is the same recurrence in Dr.Jit.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ._affine import affine_states
+from ._affine import affine_jump, affine_states
+from ._jit import backend
 from .bitsource import BitSource, as_seed_array
+from .errors import check_count
+from .lanes import Lanes
 
 MULTIPLIER = 0x5DEECE66D
 INCREMENT = 0xB
@@ -32,18 +38,42 @@ def seed_state(seed):
 
 class Drand48Bits(BitSource):
     name = "drand48"
+    STATE = ("x",)
 
     def __init__(self, seeds):
         seeds = as_seed_array(seeds, SEED_BITS)
-        self.state = np.array([seed_state(int(s)) for s in seeds], dtype=np.uint64)
-        super().__init__(len(self.state))
+        self.x = np.array([seed_state(int(s)) for s in seeds], dtype=np.uint64)   # the 48-bit states
+        super().__init__(len(self.x))
 
     def raw(self, n: int) -> np.ndarray:
         """The next ``n`` 48-bit states (uint64)."""
-        states = affine_states(self.state, INCREMENT, MULTIPLIER, n, mask=MASK48)
+        states = affine_states(self.x, INCREMENT, MULTIPLIER, n, mask=MASK48)
         if n:
-            self.state = states[:, -1].copy()
+            self.x = states[:, -1].copy()
         return states
 
     def to_unit(self, raw: np.ndarray) -> np.ndarray:
         return raw.astype(np.float64) * 2.0**-48      # exact: 48 bits fit a double
+
+    def advance(self, n: int) -> Drand48Bits:
+        self.x = affine_jump(self.x, INCREMENT, MULTIPLIER, check_count(n), mask=MASK48)
+        return self
+
+
+class Drand48Lanes(Lanes):
+    DRJIT_STRUCT = {"x": object, "meta": object}     # x: UInt64 holding the 48-bit state
+
+    @classmethod
+    def from_source(cls, source: Drand48Bits) -> dict:
+        return {"x": backend().UInt64(source.x)}
+
+    def _step(self):
+        self.x = (self.x * MULTIPLIER + INCREMENT) & MASK48
+        self._settle()
+        return self.x
+
+    def next_uint32(self):
+        return backend().UInt32(self._step() >> 16)          # mrand48's 32 bits
+
+    def next_float64(self):
+        return backend().Float64(self._step()) * 2.0**-48

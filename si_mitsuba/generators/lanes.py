@@ -10,14 +10,17 @@ plain Python object (``meta``) that Dr.Jit passes through untouched. The
 field types are declared as ``object`` because the backend (LLVM or CUDA)
 is the Mitsuba variant's, chosen at run time; Dr.Jit traverses the values.
 
-Three kinds:
+This module holds the machinery every lanes class shares; each generator's
+own class lives beside its bit source and is named by its registry entry
+(:mod:`.registry`). Three kinds:
 
-* in-register (``rand``, ``drand48``, ``mother``, ``pcg32``): the whole
-  state is a few Dr.Jit words per lane; ``capacity`` is ``math.inf``.
-* points (``halton``, ``hammersley``): a uint32 index per lane; the values
-  come from :mod:`.points_jit`. The sequences are deterministic, so every
-  lane is the one stream (the seeds are ignored, as in ``create``).
-* host-buffered (``mt19937``: 624 words per lane are too much state;
+* in-register (``rand``, ``drand48``, ``mother``, ``pcg32``, in their
+  modules): the whole state is a few Dr.Jit words per lane, read from the
+  host bit source at construction; ``capacity`` is ``math.inf``.
+* points (``halton``, ``hammersley``, in :mod:`.points_jit`): a uint32 index
+  per lane. The sequences are deterministic, so every lane is the one stream
+  (the seeds are ignored, as in ``create``).
+* host-buffered (:class:`BufferedLanes`, here (``mt19937``: 624 words per lane are too much state;
   ``truerandom`` and ``pi_powers``: made on the host): each lane reads a
   block of its own host stream (``pi_powers``: one shared block, read at
   each lane's own position); ``capacity`` values remain before ``refill()``
@@ -25,6 +28,11 @@ Three kinds:
   (eagerly at once; inside a symbolic loop, where no exception can be
   raised, the read is clamped and the error comes at the next eager use,
   ``capacity`` or ``refill``).
+
+Every lanes object has a ``state`` (getter and setter, see :mod:`._state`):
+the words of each lane, or for the host-buffered ones the read positions,
+the device block, the host values not yet on the device and the bit
+source's own state, so a restored object continues bit for bit.
 """
 
 from __future__ import annotations
@@ -34,14 +42,10 @@ import math
 import drjit as dr
 import numpy as np
 
-from ._jit import backend
+from . import _state
+from ._jit import backend, to_float32
 from .bitsource import as_seed_array
 from .errors import GeneratorError, check_int
-from .points_jit import divide_exactly, halton_value, hammersley_value, radical_inverse, to_float32
-from .radical_inverse import MAX_DIM, MAX_INDEX
-from . import drand48 as _drand48, mother as _mother, rand as _rand
-from .mother import MotherBits
-from .pcg32 import seed_state as pcg32_state
 
 DEFAULT_DEVICE_ENTRIES = 1 << 24      # default block: at most this many buffered values in all
 
@@ -49,9 +53,10 @@ DEFAULT_DEVICE_ENTRIES = 1 << 24      # default block: at most this many buffere
 class Meta:
     """The constant part of a Lanes object (passed through by Dr.Jit)."""
 
-    def __init__(self, name: str, width: int, **extra):
+    def __init__(self, name: str, width: int, params: dict, **extra):
         self.name = name
         self.width = width
+        self.params = params           # the generator's parameters, defaults filled in
         self.__dict__.update(extra)
 
 
@@ -60,9 +65,65 @@ class Lanes:
     ``next_uint32``, ``next_points``, ``capacity``, ``refill``."""
 
     DRJIT_STRUCT = {"meta": object}
+    LANE_BYTES = 8           # device bytes of one lane's state (for the memory estimate)
 
     def __init__(self):
         self.meta = None
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def create(cls, spec, seeds: np.ndarray, block: int | None, params: dict) -> Lanes:
+        """Lanes for the validated ``seeds`` (in-register kinds: the words of
+        the host bit source, so a lane starts where ``create`` starts)."""
+        return cls._new(spec, len(seeds), params, **cls.from_source(spec.build(seeds, params)))
+
+    @classmethod
+    def _new(cls, spec, width: int, params: dict, **fields) -> Lanes:
+        obj = cls()
+        for k, v in fields.items():
+            setattr(obj, k, v)
+        obj.meta = Meta(spec.name, width, params)
+        return obj
+
+    @classmethod
+    def from_source(cls, source) -> dict:
+        """The Dr.Jit fields of lanes starting where ``source`` stands."""
+        raise NotImplementedError
+
+    @classmethod
+    def nbytes(cls, spec, width: int, block: int | None) -> int:
+        """An estimate of the bytes ``width`` lanes take while being made:
+        the seeds, the host bit source and the device words."""
+        return width * (8 + spec.source.STATE_BYTES + cls.LANE_BYTES)
+
+    # ------------------------------------------------------------ state
+    def _words(self) -> dict:
+        """The Dr.Jit arrays that hold the lanes' position, by state key."""
+        return {k: getattr(self, k) for k in self.DRJIT_STRUCT if k != "meta"}
+
+    def _set_words(self, words: dict) -> None:
+        for k, v in words.items():
+            setattr(self, k, v)
+
+    def _identity(self) -> dict:
+        return {"generator": self.name, "params": self.meta.params, "width": self.width}
+
+    @property
+    def state(self) -> dict:
+        """``generator``, ``params``, ``width``, ``reproducible`` and the words
+        of every lane (numpy arrays)."""
+        dr.eval(self)
+        out = {**self._identity(), "reproducible": True}
+        out.update({k: v.numpy().copy() for k, v in self._words().items()})
+        return out
+
+    @state.setter
+    def state(self, state: dict) -> None:
+        who = f"{self.name} lanes"
+        _state.check_match(self._identity(), state, ("generator", "params", "width"), who)
+        words = self._words()
+        self._set_words({k: type(v)(_state.array(state, k, v.numpy(), who)) for k, v in words.items()})
+        self._settle()
 
     @property
     def name(self) -> str:
@@ -106,111 +167,7 @@ class Lanes:
         return f"{type(self).__name__}({self.name!r}, width={self.width})"
 
 
-# ===================================================================== in-register
-class RandLanes(Lanes):
-    DRJIT_STRUCT = {"x": object, "meta": object}     # x: UInt32 LCG state per lane
-
-    def _step(self):
-        self.x = self.x * _rand.MULTIPLIER + _rand.INCREMENT          # wraps mod 2**32
-        self._settle()
-        return (self.x >> 16) & _rand.RAND_MAX
-
-    def next_uint32(self):
-        return self._step()
-
-    def next_float64(self):
-        return divide_exactly(backend().Float64(self._step()), float(_rand.RAND_MAX))
-
-
-class Drand48Lanes(Lanes):
-    DRJIT_STRUCT = {"x": object, "meta": object}     # x: UInt64 holding the 48-bit state
-
-    def _step(self):
-        self.x = (self.x * _drand48.MULTIPLIER + _drand48.INCREMENT) & _drand48.MASK48
-        self._settle()
-        return self.x
-
-    def next_uint32(self):
-        return backend().UInt32(self._step() >> 16)          # mrand48's 32 bits
-
-    def next_float64(self):
-        return backend().Float64(self._step()) * 2.0**-48
-
-
-class MotherLanes(Lanes):
-    # x1 (newest) .. x4: UInt32 history; carry: UInt32
-    DRJIT_STRUCT = {"x1": object, "x2": object, "x3": object, "x4": object, "carry": object, "meta": object}
-
-    def next_uint32(self):
-        m = backend()
-        a1, a2, a3, a4 = _mother.COEFFICIENTS
-        s = (m.UInt64(self.x4) * a4 + m.UInt64(self.x3) * a3 + m.UInt64(self.x2) * a2
-             + m.UInt64(self.x1) * a1 + m.UInt64(self.carry))                 # < 2**63
-        self.x4, self.x3, self.x2 = self.x3, self.x2, self.x1
-        self.x1 = m.UInt32(s & 0xFFFFFFFF)
-        self.carry = m.UInt32(s >> 32)
-        self._settle()
-        return self.x1
-
-    def next_float64(self):
-        return backend().Float64(self.next_uint32()) * 2.0**-32
-
-
-class PCG32Lanes(Lanes):
-    DRJIT_STRUCT = {"rng": object, "meta": object}   # rng: Dr.Jit's PCG32, one state per lane
-
-    def next_uint32(self):
-        u = self.rng.next_uint32()
-        self._settle()
-        return u
-
-    def next_float64(self):
-        return backend().Float64(self.next_uint32() >> 9) * 2.0**-23      # = next_float32, exactly
-
-    def next_float32(self):
-        f = self.rng.next_float32()
-        self._settle()
-        return f
-
-
-
-# ===================================================================== points
-class PointsLanes(Lanes):
-    """Halton / Hammersley: lane ``j`` holds the index of its next point."""
-
-    DRJIT_STRUCT = {"index": object, "meta": object}  # index: UInt32 of the next point
-
-    def _advance(self):
-        if self.meta.name == "hammersley":
-            nxt = self.index + 1
-            self.index = dr.select(nxt >= self.meta.m, 0, nxt)     # the set of m points repeats
-        else:
-            self.index = self.index + 1
-        self._settle()
-
-    def next_float64(self):
-        value = (radical_inverse(2, self.index) if self.meta.name == "halton"
-                 else hammersley_value(self.index, 0, self.meta.m))
-        self._advance()
-        return value
-
-    def next_points(self, dim: int) -> list:
-        dim = check_int(dim, "dim", 1, MAX_DIM + 1)
-        if self.meta.name == "halton":
-            point = [halton_value(self.index, d) for d in range(dim)]
-        else:
-            point = [hammersley_value(self.index, d, self.meta.m) for d in range(dim)]
-        self._advance()
-        return point
-
-    @property
-    def capacity(self):
-        if self.meta.name == "hammersley":
-            return math.inf
-        return MAX_INDEX - int(dr.max(self.index)[0]) + 1       # uint32 indices end at 2**32 - 1
-
-
-# ===================================================================== host-buffered
+# ------------------------------------------------------------ host-buffered
 class _Feed:
     """Host side of buffered lanes: the bit source, the host values not yet
     on the device, and the device block.
@@ -261,9 +218,57 @@ class _Feed:
         self.max_pos = int(offset.max())
         return offset
 
+    def state(self, max_pos: int) -> dict:
+        """The host buffer, the device block and the source's state (nested)."""
+        block = self.device.numpy().copy() if self.device is not None else np.zeros(0, self.host.dtype)
+        return {"host": self.host.copy(), "h0": self.h0, "base": self.base.copy(), "stride": self.stride,
+                "block": block, "max_pos": max_pos, **_state.nest("source", self.source.state)}
+
+    def restored(self, state: dict, who: str) -> dict:
+        """The attributes a ``state`` of :meth:`state` gives back (checked, not yet set)."""
+        host = np.asarray(state.get("host", np.zeros(0)))
+        if host.ndim != 2 or host.shape[0] != self.host.shape[0]:
+            raise GeneratorError(f"{who}: state entry 'host' must have {self.host.shape[0]} rows, "
+                                 f"got shape {host.shape}")
+        stride = _state.integer(state, "stride", who)
+        block = np.asarray(state.get("block", np.zeros(0)))
+        if block.shape != (self.host.shape[0] * stride,):
+            raise GeneratorError(f"{who}: state entry 'block' must hold rows x stride = "
+                                 f"{self.host.shape[0] * stride} values, got shape {block.shape}")
+        m = backend()
+        return {"host": host.astype(self.host.dtype), "h0": _state.integer(state, "h0", who),
+                "base": _state.array(state, "base", self.base, who), "stride": stride,
+                "device": (m.UInt32 if self.raw else m.Float64)(block.astype(self.host.dtype)),
+                "max_pos": _state.integer(state, "max_pos", who)}
+
 
 class BufferedLanes(Lanes):
+    """Lanes reading blocks of host streams (``mt19937``, ``truerandom``;
+    ``pi_powers``, deterministic: one row that every lane reads)."""
+
     DRJIT_STRUCT = {"pos": object, "meta": object}   # pos: UInt32 read position of each lane in its row
+    LANE_BYTES = 4
+
+    @classmethod
+    def create(cls, spec, seeds: np.ndarray, block: int | None, params: dict) -> Lanes:
+        width = len(seeds)
+        block = check_int(default_block(width) if block is None else block, "block", 1)
+        if spec.deterministic:      # one stream: one row, read by every lane at its own position
+            source, rows, lane_row = spec.build(seeds[:1], params), 1, np.zeros(width, dtype=np.int64)
+        else:
+            source, rows, lane_row = spec.build(seeds, params), width, np.arange(width, dtype=np.int64)
+        lanes = cls._new(spec, width, params, pos=dr.zeros(backend().UInt32, width))
+        lanes.meta.feed = _Feed(source, rows, lane_row, block, source.has_raw)
+        lanes.meta.row_start = None
+        lanes.refill()
+        return lanes
+
+    @classmethod
+    def nbytes(cls, spec, width: int, block: int | None) -> int:
+        # the host buffer, its gathered copy and the device block, 8 bytes a value at most
+        block = check_int(default_block(width) if block is None else block, "block", 1)
+        rows = 1 if spec.deterministic else width
+        return super().nbytes(spec, rows, block) + 8 * 3 * width * block
 
     def _read(self):
         feed = self.meta.feed
@@ -322,9 +327,31 @@ class BufferedLanes(Lanes):
         self.pos = backend().UInt32(feed.load(pos))
         self.meta.row_start = backend().UInt32(feed.lane_row * feed.stride)
 
+    @property
+    def state(self) -> dict:
+        out = super().state
+        out["reproducible"] = self.meta.feed.source.reproducible
+        out.update(self.meta.feed.state(self._max_pos()))
+        return out
 
-# ===================================================================== construction
-def _check_seeds(seeds, bits: int) -> np.ndarray:
+    @state.setter
+    def state(self, state: dict) -> None:
+        who, feed = f"{self.name} lanes", self.meta.feed
+        _state.check_match(self._identity(), state, ("generator", "params", "width"), who)
+        restored = feed.restored(state, who)          # checked before anything changes
+        Lanes.state.fset(self, state)
+        feed.source.state = _state.unnest("source", state)
+        feed.__dict__.update(restored)
+        self.meta.row_start = backend().UInt32(feed.lane_row * feed.stride)
+
+
+# ------------------------------------------------------------ construction
+def default_block(width: int) -> int:
+    """Values per lane a host-buffered generator loads at a time by default."""
+    return max(64, min(4096, DEFAULT_DEVICE_ENTRIES // width))
+
+
+def check_seeds(seeds, bits: int) -> np.ndarray:
     """The lanes' seeds, validated, as a uint64 array."""
     try:
         seeds = np.asarray(seeds).reshape(-1) if isinstance(seeds, np.ndarray) else list(seeds)
@@ -333,55 +360,3 @@ def _check_seeds(seeds, bits: int) -> np.ndarray:
     if len(seeds) == 0:
         raise GeneratorError("seeds must hold at least one seed (one per lane)")
     return as_seed_array(seeds, bits)
-
-
-def make_lanes(name: str, seeds, spec, block: int | None, params: dict) -> Lanes:
-    m = backend()
-    seeds = _check_seeds(seeds, spec.seed_bits)
-    width = len(seeds)
-    meta = Meta(name, width)
-
-    def new(cls, **fields):
-        obj = cls()
-        for k, v in fields.items():
-            setattr(obj, k, v)
-        obj.meta = meta
-        return obj
-
-    if name == "rand":
-        return new(RandLanes, x=m.UInt32(seeds.astype(np.uint32)))
-    if name == "drand48":
-        return new(Drand48Lanes, x=m.UInt64(_drand48.seed_state(seeds)))
-    if name == "mother":
-        state = np.array(MotherBits(seeds).words, dtype=np.uint32)     # seeded, 19 steps discarded
-        cols = [m.UInt32(state[:, k]) for k in range(5)]
-        return new(MotherLanes, x1=cols[0], x2=cols[1], x3=cols[2], x4=cols[3], carry=cols[4])
-    if name == "pcg32":
-        state, inc = pcg32_state(seeds)      # TEA + PCG32.seed, as independent
-        rng = m.PCG32()
-        rng.state, rng.inc = m.UInt64(state), m.UInt64(inc)
-        return new(PCG32Lanes, rng=rng)
-    if name in ("halton", "hammersley"):
-        if name == "hammersley":
-            meta.m = check_int(params.get("m", 10000), "m", 1, MAX_INDEX + 1)
-        start = 1 if name == "halton" else 0
-        return new(PointsLanes, index=dr.full(m.UInt32, start, width))
-
-    # host-buffered
-    from .registry import build
-
-    if block is None:
-        block = max(64, min(4096, DEFAULT_DEVICE_ENTRIES // width))
-    block = check_int(block, "block", 1)
-    if name == "pi_powers":
-        source, rows, lane_row, raw = build(name, seeds[:1], params), 1, np.zeros(width, dtype=np.int64), False
-    else:
-        if name == "truerandom" and params.get("path") is not None and params.get("segment") is None and width > 1:
-            raise GeneratorError("segment: truerandom lanes reading a file need segment= (values per seed), "
-                                 "so that each lane reads its own part of the file")
-        source, rows, lane_row, raw = build(name, seeds, params), width, np.arange(width, dtype=np.int64), True
-    meta.feed = _Feed(source, rows, lane_row, block, raw)
-    lanes = new(BufferedLanes, pos=dr.zeros(m.UInt32, width))
-    meta.row_start = None
-    lanes.refill()
-    return lanes

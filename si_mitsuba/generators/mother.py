@@ -11,14 +11,18 @@ then five times ``s = (s * 29943829 - 1) mod 2**32``, giving ``x1, x2, x3,
 x4, carry`` in that order; then 19 steps are discarded.
 
 The step is not affine (the carry), so there is no jump table: a few streams
-step in plain Python integers, many streams step together in numpy.
+step in plain Python integers, many streams step together in numpy, and
+``advance(n)`` generates the ``n`` values and discards them (cost linear in
+``n``). :class:`MotherLanes` is the same step in Dr.Jit.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ._jit import backend
 from .bitsource import BitSource, as_seed_array
+from .lanes import Lanes
 
 COEFFICIENTS = (5115, 1776, 1492, 2111111111)   # multipliers of x1, x2, x3, x4
 SEED_MULTIPLIER = 29943829
@@ -67,6 +71,7 @@ def _steps_numpy(state: np.ndarray, n: int) -> np.ndarray:
 
 class MotherBits(BitSource):
     name = "mother"
+    STATE = ("words",)
 
     def __init__(self, seeds):
         seeds = as_seed_array(seeds, SEED_BITS)
@@ -90,3 +95,28 @@ class MotherBits(BitSource):
 
     def to_unit(self, raw: np.ndarray) -> np.ndarray:
         return raw * 2.0**-32
+
+
+class MotherLanes(Lanes):
+    # x1 (newest) .. x4: UInt32 history; carry: UInt32
+    DRJIT_STRUCT = {"x1": object, "x2": object, "x3": object, "x4": object, "carry": object, "meta": object}
+    LANE_BYTES = 20
+
+    @classmethod
+    def from_source(cls, source: MotherBits) -> dict:
+        state = np.array(source.words, dtype=np.uint32)          # seeded, 19 steps discarded
+        return {k: backend().UInt32(state[:, i]) for i, k in enumerate(("x1", "x2", "x3", "x4", "carry"))}
+
+    def next_uint32(self):
+        m = backend()
+        a1, a2, a3, a4 = COEFFICIENTS
+        s = (m.UInt64(self.x4) * a4 + m.UInt64(self.x3) * a3 + m.UInt64(self.x2) * a2
+             + m.UInt64(self.x1) * a1 + m.UInt64(self.carry))                 # < 2**63
+        self.x4, self.x3, self.x2 = self.x3, self.x2, self.x1
+        self.x1 = m.UInt32(s & 0xFFFFFFFF)
+        self.carry = m.UInt32(s >> 32)
+        self._settle()
+        return self.x1
+
+    def next_float64(self):
+        return backend().Float64(self.next_uint32()) * 2.0**-32

@@ -10,6 +10,11 @@ The twist is vectorised: the 624 new words fall into four runs whose inputs
 are all known when the run starts (words ``i+1`` and ``i+397`` are old for
 ``i < 227``, and the new words computed by the previous run after that), so
 each run is one numpy expression over all ``K`` states at once.
+
+There is no cheap jump (it would take a polynomial in GF(2) of degree
+19937), so ``advance(n)`` generates the ``n`` values and discards them (cost
+linear in ``n``). The 624 words of a state are too many for Dr.Jit
+registers: its lanes are :class:`~.lanes.BufferedLanes`, fed from here.
 """
 
 from __future__ import annotations
@@ -62,6 +67,8 @@ def temper(y: np.ndarray) -> np.ndarray:
 
 class MT19937Bits(BitSource):
     name = "mt19937"
+    STATE = ("mt", "index")
+    STATE_BYTES = 2 * N * 4      # the words, and as much again for the twist's temporaries
 
     def __init__(self, seeds):
         self.mt = init_genrand(as_seed_array(seeds, SEED_BITS))   # (K, 624) state words

@@ -21,14 +21,20 @@ one ``independent`` wavefront (decorrelated by TEA, unlike the LCGs).
 Each value uses one 32-bit output ``u``: value ``(u >> 9) * 2**-23``,
 exactly Dr.Jit's ``next_float32`` (23 random bits; the float32 that
 ``independent.next_1d`` returns, here as a float64).
+
+The recurrence is affine, so ``advance(n)`` jumps in closed form
+(:func:`._affine.jump`). :class:`PCG32Lanes` holds one Dr.Jit ``PCG32`` per lane.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ._affine import affine_states
+from ._affine import affine_jump, affine_states
+from ._jit import backend
 from .bitsource import BitSource, as_seed_array
+from .errors import check_count, check_int
+from .lanes import Lanes
 
 MULTIPLIER = 0x5851F42D4C957F2D
 SEED_BITS = 64
@@ -37,8 +43,6 @@ TEA_ROUNDS = 4
 
 def pcg32_seed(sampler_seed: int, lane: int) -> int:
     """The ``pcg32`` seed of lane ``lane`` of ``independent`` seeded ``sampler_seed``."""
-    from .errors import check_int
-
     return (check_int(sampler_seed, "sampler_seed", 0, 1 << 32) << 32) | check_int(lane, "lane", 0, 1 << 32)
 
 
@@ -73,18 +77,54 @@ def seed_state(seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class PCG32Bits(BitSource):
     name = "pcg32"
+    STATE = ("x", "inc")
 
     def __init__(self, seeds):
-        self.state, self.inc = seed_state(as_seed_array(seeds, SEED_BITS))
-        super().__init__(len(self.state))
+        self.x, self.inc = seed_state(as_seed_array(seeds, SEED_BITS))   # state and increment per stream
+        super().__init__(len(self.x))
 
     def raw(self, n: int) -> np.ndarray:
         # the output of step k uses the state before it: x_0 .. x_{n-1}
-        states = affine_states(self.state, self.inc, MULTIPLIER, n)
-        old = np.concatenate([self.state[:, None], states[:, :-1]], axis=1)
+        states = affine_states(self.x, self.inc, MULTIPLIER, n)
+        old = np.concatenate([self.x[:, None], states[:, :-1]], axis=1)
         if n:
-            self.state = states[:, -1].copy()
+            self.x = states[:, -1].copy()
         return output(old)
 
     def to_unit(self, raw: np.ndarray) -> np.ndarray:
         return (raw >> np.uint32(9)) * 2.0**-23
+
+    def advance(self, n: int) -> PCG32Bits:
+        self.x = affine_jump(self.x, self.inc, MULTIPLIER, check_count(n))
+        return self
+
+
+class PCG32Lanes(Lanes):
+    DRJIT_STRUCT = {"rng": object, "meta": object}   # rng: Dr.Jit's PCG32, one state per lane
+    LANE_BYTES = 16
+
+    @classmethod
+    def from_source(cls, source: PCG32Bits) -> dict:
+        m = backend()
+        rng = m.PCG32()
+        rng.state, rng.inc = m.UInt64(source.x), m.UInt64(source.inc)
+        return {"rng": rng}
+
+    def _words(self) -> dict:
+        return {"x": self.rng.state, "inc": self.rng.inc}
+
+    def _set_words(self, words: dict) -> None:
+        self.rng.state, self.rng.inc = words["x"], words["inc"]
+
+    def next_uint32(self):
+        u = self.rng.next_uint32()
+        self._settle()
+        return u
+
+    def next_float64(self):
+        return backend().Float64(self.next_uint32() >> 9) * 2.0**-23      # = next_float32, exactly
+
+    def next_float32(self):
+        f = self.rng.next_float32()
+        self._settle()
+        return f

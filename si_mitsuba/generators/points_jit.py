@@ -1,5 +1,5 @@
-"""Radical inverse, Halton and Hammersley coordinates as Dr.Jit functions, for
-the sampler plugins (the host versions are in :mod:`.radical_inverse`).
+"""Radical inverse, Halton and Hammersley coordinates as Dr.Jit functions, and
+the Halton and Hammersley lanes (the host versions are in :mod:`.radical_inverse`).
 
 ``radical_inverse(base, index)`` is exact in float64: the mirrored digits
 are accumulated as integers ``N / base**K`` in uint64 (both below 2**53 for
@@ -10,6 +10,10 @@ otherwise round up to 1.0).
 
 ``base``, ``dim`` and ``m`` are Python integers (they shape the kernel);
 ``index`` is a UInt32 array (or anything it converts from).
+
+:class:`HaltonLanes` and :class:`HammersleyLanes` hold the index of each
+lane's next point; their :meth:`~PointsLanes.value` is also what the point
+samplers of the plugins evaluate.
 """
 
 from __future__ import annotations
@@ -17,33 +21,16 @@ from __future__ import annotations
 import math
 
 import drjit as dr
+import numpy as np
 
-from ._jit import backend
+from ._jit import backend, divide_exactly, to_float32  # noqa: F401  (to_float32: re-exported)
 from .errors import check_int
-from .radical_inverse import MAX_DIM, MAX_INDEX, PRIMES
-
-ONE_MINUS_EPS32 = 1.0 - 2.0**-24     # the largest float32 below 1
-
+from .lanes import Lanes
+from .radical_inverse import HAMMERSLEY_M, MAX_DIM, MAX_INDEX, PRIMES
 
 def _index(index):
     m = backend()
     return index if isinstance(index, m.UInt32) else m.UInt32(index)
-
-
-def to_float32(x64):
-    """A float64 array in [0, 1] as float32, rounded to nearest but never
-    rounded up to 1.0 from a value below 1 (a value that is exactly 1, as
-    ``rand`` can give, stays 1)."""
-    m = backend()
-    f = m.Float32(x64)
-    return dr.select(x64 < 1.0, dr.minimum(f, ONE_MINUS_EPS32), f)
-
-
-def divide_exactly(x, constant: float):
-    """``x / constant``, correctly rounded. Dr.Jit turns a division by a
-    literal into a multiplication by its reciprocal (off by an ulp for some
-    ``x``); an opaque divisor keeps the IEEE division."""
-    return x / dr.opaque(type(x), constant)
 
 
 def _reverse_bits(i):
@@ -79,7 +66,7 @@ def halton_value(index, dim: int):
     return radical_inverse(PRIMES[check_int(dim, "dim", 0, MAX_DIM)], index)
 
 
-def hammersley_value(index, dim: int, m: int = 10000):
+def hammersley_value(index, dim: int, m: int = HAMMERSLEY_M):
     """Coordinate ``dim`` of Hammersley point ``index mod m`` of ``m``: ``i/m``
     for ``dim = 0``, ``phi_{prime(dim-1)}(i)`` after."""
     mod = backend()
@@ -99,5 +86,68 @@ def halton_value_f32(index, dim: int):
     return to_float32(halton_value(index, dim))
 
 
-def hammersley_value_f32(index, dim: int, m: int = 10000):
+def hammersley_value_f32(index, dim: int, m: int = HAMMERSLEY_M):
     return to_float32(hammersley_value(index, dim, m))
+
+
+# ------------------------------------------------------------ lanes
+class PointsLanes(Lanes):
+    """Lane ``j`` holds the index of its next point; ``next_float64`` takes
+    the point's first coordinate, ``next_points`` the whole point."""
+
+    DRJIT_STRUCT = {"index": object, "meta": object}  # index: UInt32 of the next point
+    LANE_BYTES = 4
+    FIRST_INDEX = 0              # the index of point number 0
+    DIMENSIONS = MAX_DIM         # coordinates a point offers
+
+    @classmethod
+    def create(cls, spec, seeds: np.ndarray, block: int | None, params: dict) -> Lanes:
+        spec.build(seeds, params)                    # the parameters are checked as for a host stream
+        return cls._new(spec, len(seeds), params, index=dr.full(backend().UInt32, cls.FIRST_INDEX, len(seeds)))
+
+    @staticmethod
+    def value(index, dim: int, params: dict):
+        """Coordinate ``dim`` (a Python int) of the points of ``index`` (Float64)."""
+        raise NotImplementedError
+
+    def _next_index(self):
+        return self.index + 1
+
+    def _advance(self):
+        self.index = self._next_index()
+        self._settle()
+
+    def next_float64(self):
+        value = self.value(self.index, 0, self.meta.params)
+        self._advance()
+        return value
+
+    def next_points(self, dim: int) -> list:
+        dim = check_int(dim, "dim", 1, MAX_DIM + 1)
+        point = [self.value(self.index, d, self.meta.params) for d in range(dim)]
+        self._advance()
+        return point
+
+
+class HaltonLanes(PointsLanes):
+    FIRST_INDEX = 1              # Halton indices start at 1
+
+    @staticmethod
+    def value(index, dim: int, params: dict):
+        return halton_value(index, dim)
+
+    @property
+    def capacity(self):
+        return MAX_INDEX - int(dr.max(self.index)[0]) + 1       # uint32 indices end at 2**32 - 1
+
+
+class HammersleyLanes(PointsLanes):
+    DIMENSIONS = MAX_DIM + 1     # p/m, then one radical inverse per prime
+
+    @staticmethod
+    def value(index, dim: int, params: dict):
+        return hammersley_value(index, dim, params["m"])
+
+    def _next_index(self):
+        nxt = self.index + 1
+        return dr.select(nxt >= self.meta.params["m"], 0, nxt)     # the set of m points repeats

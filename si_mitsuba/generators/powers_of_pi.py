@@ -30,6 +30,8 @@ multiplications of ``~2F``-bit by ``F``-bit integers, ``F ~ 1.65 n``); see
 Results are cached on disk (``$SI_MITSUBA_CACHE`` or
 ``~/.cache/si_mitsuba``, file ``pi_powers_<N>.npy``, written atomically), so
 only the first run pays. The sequence is deterministic: the seed is ignored.
+Its state is the number of values consumed, so ``advance(n)`` adds ``n`` to
+it. Its lanes are :class:`~.lanes.BufferedLanes` (one block every lane reads).
 """
 
 from __future__ import annotations
@@ -44,14 +46,14 @@ import numpy as np
 from .bitsource import BitSource
 from .errors import GeneratorError, check_count
 
-MAX_LENGTH = 50_000      # measured once: 10^4 values 5.8 s, 5*10^4 281 s (2 cores, load ~6); then cached
+MAX_LENGTH = 50_000      # the longest stream offered (the cost grows faster than quadratically; then cached)
 GUARD_BITS = 40
 SEGMENT = 1000           # values computed at one precision
 _FIRST_CHUNK = 10_000    # a stream computes at least this many values at once (cheap, cached)
 _CACHE_RE = re.compile(r"pi_powers_(\d+)\.npy$")
 
 
-# --------------------------------------------------------------------- pi in fixed point
+# ------------------------------------------------------------ pi in fixed point
 def _atan_inverse(x: int, scale_bits: int) -> int:
     """``atan(1/x) * 2**scale_bits`` by its Taylor series, truncating each
     term (error below 2 per term)."""
@@ -72,7 +74,7 @@ def pi_fixed(bits: int) -> int:
     return pi_work >> 32
 
 
-# --------------------------------------------------------------------- the powers
+# ------------------------------------------------------------ the powers
 def frac_bits_for(last: int) -> int:
     """Fractional bits that decide the values up to ``n = last`` (almost always)."""
     return math.ceil(last * math.log2(math.pi)) + 2 * math.ceil(math.log2(last + 1)) + 53 + GUARD_BITS
@@ -140,7 +142,7 @@ def compute_pi_powers(count: int) -> np.ndarray:
     return out
 
 
-# --------------------------------------------------------------------- the cache
+# ------------------------------------------------------------ the cache
 def cache_dir() -> Path:
     return Path(os.environ.get("SI_MITSUBA_CACHE") or Path.home() / ".cache" / "si_mitsuba")
 
@@ -181,21 +183,30 @@ class PiPowersSource(BitSource):
     name = "pi_powers"
     deterministic = True
     has_raw = False
+    STATE = ("position",)
 
     def __init__(self):
         super().__init__(1)
         self.position = 0                      # values consumed
         self.computed = np.empty(0)            # the prefix known so far
 
+    def _check_end(self, n: int) -> int:
+        end = self.position + n
+        if end > MAX_LENGTH:
+            raise GeneratorError(f"pi_powers: the stream would pass MAX_LENGTH = {MAX_LENGTH} values "
+                                 f"({self.position} used, {n} more asked)")
+        return end
+
+    def advance(self, n: int) -> PiPowersSource:
+        self.position = self._check_end(check_count(n))
+        return self
+
     def available(self) -> int:
         return MAX_LENGTH - self.position
 
     def values(self, n: int) -> np.ndarray:
         n = check_count(n)
-        end = self.position + n
-        if end > MAX_LENGTH:
-            raise GeneratorError(f"pi_powers: the stream would pass MAX_LENGTH = {MAX_LENGTH} values "
-                                 f"({self.position} used, {n} more asked)")
+        end = self._check_end(n)
         if end > len(self.computed):
             # a cheap first chunk, then straight to the whole length (cached once, so never paid twice)
             self.computed = pi_powers(min(MAX_LENGTH, _FIRST_CHUNK) if end <= _FIRST_CHUNK else MAX_LENGTH)

@@ -11,7 +11,9 @@ Halton point ``i`` = ``(phi_2(i), phi_3(i), phi_5(i), ...)``, ``i = 1, 2, ...``
 point ``i`` of ``m`` = ``(i/m, phi_2(i), phi_3(i), ...)``, ``i = 0 .. m-1``,
 then the set repeats. Their 1D streams are the first coordinates:
 ``phi_2(1), phi_2(2), ...`` and ``0, 1/m, 2/m, ...``. Both are deterministic:
-the seed is ignored.
+the seed is ignored. Their state is the index of the next point, so
+``advance(n)`` jumps by adding ``n`` to it. The Dr.Jit versions and the
+lanes are in :mod:`.points_jit`.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from .errors import GeneratorError, check_count, check_int
 
 MAX_DIM = 64                 # dimensions offered (bases up to the 64th prime, 311)
 MAX_INDEX = (1 << 32) - 1    # indices are uint32, as in the Dr.Jit version
+HAMMERSLEY_M = 10000         # the default size of the Hammersley point set
 
 
 def _first_primes(count: int) -> tuple[int, ...]:
@@ -86,17 +89,28 @@ class HaltonSource(BitSource):
     deterministic = True
     has_raw = False
 
+    STATE = ("next_index",)
+
     def __init__(self):
         super().__init__(1)
         self.next_index = 1      # Halton indices start at 1
+
+    def _reserve(self, n: int) -> None:
+        if self.next_index + n - 1 > MAX_INDEX:
+            raise GeneratorError(f"halton: index would pass {MAX_INDEX} (uint32 indices)")
+
+    def advance(self, n: int) -> HaltonSource:
+        n = check_count(n)
+        self._reserve(n)
+        self.next_index += n
+        return self
 
     def values(self, n: int) -> np.ndarray:
         return self.native_points(n, 1).reshape(1, -1)
 
     def native_points(self, n: int, dim: int) -> np.ndarray:
         n, dim = check_count(n), _check_dim(dim)
-        if self.next_index + n - 1 > MAX_INDEX:
-            raise GeneratorError(f"halton: index would pass {MAX_INDEX} (uint32 indices)")
+        self._reserve(n)
         pts = halton_points(self.next_index, n, dim)
         self.next_index += n
         return pts
@@ -107,10 +121,19 @@ class HammersleySource(BitSource):
     deterministic = True
     has_raw = False
 
-    def __init__(self, m: int = 10000):
+    STATE = ("position",)
+
+    def __init__(self, m: int = HAMMERSLEY_M):
         super().__init__(1)
         self.m = check_int(m, "m", 1, MAX_INDEX + 1)
         self.position = 0        # position in the repeating sequence of m points
+
+    def params(self) -> dict:
+        return {"m": self.m}
+
+    def advance(self, n: int) -> HammersleySource:
+        self.position = (self.position + check_count(n)) % self.m
+        return self
 
     def values(self, n: int) -> np.ndarray:
         return self.native_points(n, 1).reshape(1, -1)

@@ -5,6 +5,10 @@ points of DESIGN.md section 4: a ``dim``-dimensional consumer takes
 consecutive ``dim``-tuples of the 1D stream (the paper's point: stochastic
 iteration uses consecutive tuples), except Halton and Hammersley, whose
 points are ``dim``-dimensional by construction.
+
+``state`` and ``advance(n)`` are those of the bit source (numpy's
+``PCG64.state`` and ``advance``): setting a state taken earlier makes the
+stream give the same values again, bit for bit.
 """
 
 from __future__ import annotations
@@ -38,6 +42,20 @@ class Stream:
     def raw(self, n: int) -> np.ndarray:
         """The next ``n`` raw integer outputs (GeneratorError if the generator has none)."""
         return self.source.raw(check_count(n))[0]
+
+    @property
+    def state(self) -> dict:
+        """The bit source's state (a dict; see :attr:`.bitsource.BitSource.state`)."""
+        return self.source.state
+
+    @state.setter
+    def state(self, state: dict) -> None:
+        self.source.state = state
+
+    def advance(self, n: int) -> Stream:
+        """Jump ``n`` values ahead, as if ``uniform(n)`` had been drawn."""
+        self.source.advance(check_count(n))
+        return self
 
     def __repr__(self) -> str:
         return f"Stream({self.name!r}, seed={self.seed})"

@@ -16,6 +16,11 @@ different seeds never share a byte.
 
 Either way four bytes, little-endian, make one ``uint32`` ``u``, and the value
 is ``u / 2**32``.
+
+The state of a file stream is its position in the file, and ``advance(n)``
+moves it (past the end: a GeneratorError). The state of ``os.urandom`` has
+no position and says ``reproducible: False``; ``advance(n)`` does nothing,
+because its future values do not depend on how many were drawn.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .bitsource import BitSource, as_seed_array
-from .errors import GeneratorError, check_int
+from .errors import GeneratorError, check_count, check_int
 
 BYTES_PER_VALUE = 4
 SEED_BITS = 32
@@ -39,10 +44,16 @@ class TrueRandomBits(BitSource):
         seeds = as_seed_array(seeds, SEED_BITS).tolist()
         super().__init__(len(seeds))
         self.path = None if path is None else Path(path)
+        self.segment = segment
         if self.path is None:
             if segment is not None:
                 raise GeneratorError("segment applies only to a file: give path= as well")
+            self.reproducible = False
             return
+        if segment is None and self.width > 1:
+            raise GeneratorError("segment: truerandom lanes reading a file need segment= (values per seed), "
+                                 "so that each lane reads its own part of the file")
+        self.STATE = ("position",)
         if not self.path.is_file():
             raise GeneratorError(f"path: no such file {str(self.path)!r}")
         self.total = self.path.stat().st_size // BYTES_PER_VALUE     # whole values in the file
@@ -60,10 +71,18 @@ class TrueRandomBits(BitSource):
             return None
         return max(0, int(np.min(np.minimum(self.end, self.total) - self.position)))
 
-    def raw(self, n: int) -> np.ndarray:
-        if self.path is None:
-            return np.frombuffer(os.urandom(BYTES_PER_VALUE * n * self.width), dtype="<u4").reshape(self.width, n).astype(np.uint32)
-        want = self.position + n
+    def params(self) -> dict:
+        return {"path": None if self.path is None else str(self.path), "segment": self.segment}
+
+    def advance(self, n: int) -> TrueRandomBits:
+        n = check_count(n)
+        if self.path is not None:
+            self._check_held(self.position + n)
+            self.position = self.position + n
+        return self
+
+    def _check_held(self, want: np.ndarray) -> None:
+        """Raise unless every stream holds values up to ``want`` (exclusive)."""
         short = want > np.minimum(self.end, self.total)
         if short.any():
             j = int(np.argmax(short))
@@ -72,6 +91,13 @@ class TrueRandomBits(BitSource):
                 f"path: {str(self.path)!r} holds {held} values (4 bytes each) for this stream "
                 f"(file: {self.total} values, stream from value {int(self.start[j])}); "
                 f"{int(want[j] - self.start[j])} were asked")
+
+    def raw(self, n: int) -> np.ndarray:
+        if self.path is None:
+            raw = np.frombuffer(os.urandom(BYTES_PER_VALUE * n * self.width), dtype="<u4")
+            return raw.reshape(self.width, n).astype(np.uint32)
+        want = self.position + n
+        self._check_held(want)
         out = np.empty((self.width, n), dtype=np.uint32)
         with open(self.path, "rb") as f:
             for j in range(self.width):
