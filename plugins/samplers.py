@@ -70,10 +70,11 @@ samples per pixel in one pass); every lane of the wavefront is one sample.
   blocks: the lane of point number ``p`` (as for Halton) reads the values
   ``p*block .. p*block + block - 1`` (``n = p*block + 1, ...``) in order. The
   stream is exact only up to :data:`si_mitsuba.generators.PI_POWERS_MAX`
-  values (50000 now), so ``(seed + (s+k+1)*W) * block`` must stay below it:
+  values, so ``(seed + (s+k+1)*W) * block`` must stay below it:
   a small image (8 x 8 pixels at 4 samples per pixel with ``block`` 64 need
-  16384 values). The values are computed exactly on first use (seconds for
-  10^4, minutes beyond 3 x 10^4) and cached on disk by the generators. A
+  16384 values). The values are computed exactly on first use (the cost
+  grows faster than quadratically in the length) and cached on disk by the
+  generators. A
   one-lane consumer that calls ``advance()`` every step (as the
   ``stochastic_iteration`` integrator does) should set ``block`` to the values
   a step draws: with ``block`` 1, step ``k`` takes value ``k + 1`` of the
@@ -110,6 +111,22 @@ where an integer belongs, an unknown parameter, ``sample_count < 1``,
 ``block < 1``, a missing or too short ``truerandom`` file) are errors when the
 sampler is made or seeded.
 
+**State.** ``sampler.state`` is the sampler's position as a dict, in the
+manner of numpy's bit generators: ``generator``, ``params`` (``seed``,
+``sample_count`` and the generator's own: ``block``, ``m``, ``path``),
+``seeded``, ``reproducible`` and, once seeded, ``render_seed``,
+``wavefront_size``, ``advances`` and the lanes' position (``lanes.*``: the
+words of each lane, or the read positions, blocks and host buffers and the
+bit source's state; ``point``, ``dim``: the point numbers and coordinate
+counters; ``guard``: the limit and what went past it). Values are JSON-able,
+or numpy arrays at the top level. ``sampler.state = s`` on a sampler of the
+same generator and parameters restores that position exactly: the next
+values are those the sampler that gave ``s`` would have given, bit for bit.
+A state of another generator or other parameters is refused (a
+GeneratorError naming what differs). ``truerandom`` from ``os.urandom``
+restores its position (the values of the block already drawn) but not its
+later values: its state says ``reproducible: False``.
+
 ``clone()`` copies the sampler with its state (the copy continues the same
 streams, independently of the original: the ``mi.ad`` integrators render
 with a clone); ``fork()`` makes an unseeded sampler of the same parameters.
@@ -144,8 +161,9 @@ import mitsuba as mi
 import numpy as np
 
 from si_mitsuba import generators as G
+from si_mitsuba.generators import _state
 from si_mitsuba.generators.errors import check_int
-from si_mitsuba.generators.radical_inverse import MAX_DIM, MAX_INDEX
+from si_mitsuba.generators.radical_inverse import MAX_INDEX
 
 _KEEP_WAVEFRONT = 2**32 - 1   # Mitsuba's "wavefront size not given": seed() keeps the last one
 _BLOCK = 256                  # mt19937, truerandom: default values per lane and pass (path uses
@@ -158,7 +176,7 @@ class SamplerError(G.GeneratorError):
     """A bad parameter or a limit of a generator sampler (a ValueError)."""
 
 
-# ---------------------------------------------------------------------- helpers
+# ------------------------------------------------------------ helpers
 def _host_int(value, what: str) -> int:
     """A Python int from an int or a width-1 Dr.Jit integer array."""
     if dr.is_array_v(value):
@@ -206,6 +224,16 @@ class _Guard:
     def copy(self) -> _Guard:
         return _Guard(self.limit, self.over, self.bound)
 
+    @property
+    def state(self) -> dict:
+        return {"limit": self.limit, "over": int(self.over[0]), "bound": self.bound}
+
+    @staticmethod
+    def restored(state: dict, who: str) -> _Guard:
+        bound = state.get("bound")
+        return _Guard(_state.integer(state, "limit", who), [_state.integer(state, "over", who)],
+                      None if bound is None else _state.integer(state, "bound", who))
+
 
 class _Family:
     """Deferred limit checks shared by a sampler and its clones and forks.
@@ -229,7 +257,7 @@ class _Family:
             s._check_limits()
 
 
-# ======================================================================
+# ------------------------------------------------------------ the shared sampler
 class GeneratorSampler(mi.Sampler):
     """What every generator sampler shares: parameters, Mitsuba's seeding
     protocol, masking, the limit guard, ``clone`` and ``fork``.
@@ -239,14 +267,17 @@ class GeneratorSampler(mi.Sampler):
     uniform)`` (the next ``n`` values of every lane as mi.Float, advancing the
     state; ``uniform``: no mask, every lane draws),
     ``_state()`` / ``_set_state()`` (the Dr.Jit state, one PyTree: what a
-    masked draw keeps), and, where a lane can run out, ``_count()`` (per-lane
-    draws against ``self._guard``) and ``_over_text(count)``.
+    masked draw keeps), ``_params()`` / ``_position()`` / ``_restore()`` (the
+    public :attr:`state`), and, where a lane can run out, ``_count()``
+    (per-lane draws against ``self._guard``) and ``_over_text(count)``.
     """
 
-    generator = "?"      # the generator's name (set on each registered class)
+    generator = "?"      # the generator's name (set on each named class, else given to the constructor)
 
-    def __init__(self, props: mi.Properties):
+    def __init__(self, props: mi.Properties, generator: str | None = None):
         super().__init__(props)              # seed and sample_count: uint32, checked by Mitsuba
+        if generator is not None:
+            self.generator = generator
         self._props = mi.Properties(props)   # for clone() and fork()
         self.base_seed = props.get("seed", 0)
         if self.sample_count() < 1:
@@ -261,6 +292,51 @@ class GeneratorSampler(mi.Sampler):
 
     def _read_params(self, props) -> None:
         """The generator's own parameters (none by default)."""
+
+    def _params(self) -> dict:
+        """The generator's own parameters, for :attr:`state` (none by default)."""
+        return {}
+
+    # ------------------------------------------------------------ state
+    def _identity(self) -> dict:
+        return {"generator": self.generator,
+                "params": {"seed": self.base_seed, "sample_count": self.sample_count(), **self._params()}}
+
+    @property
+    def state(self) -> dict:
+        """The sampler's position (see the module docstring, **State**)."""
+        out = {**self._identity(), "seeded": self._render_seed is not None, "reproducible": True}
+        if self._render_seed is not None:
+            out.update(render_seed=self._render_seed, wavefront_size=self.wavefront_size(),
+                       advances=self._advances, **self._position())
+        return out
+
+    @state.setter
+    def state(self, state: dict) -> None:
+        who = f"{self.generator} sampler"
+        _state.check_match(self._identity(), state, ("generator", "params"), who)
+        if not state.get("seeded", False):
+            self._render_seed = None
+            return
+        s = _state.integer(state, "render_seed", who)
+        W = _state.integer(state, "wavefront_size", who, 1)
+        k = _state.integer(state, "advances", who)
+        self._base("seed", 0, W)                         # the wavefront size only
+        self._render_seed, self._advances = s, k
+        try:
+            self._restore(state, self.base_seed + s * W, W)
+        except Exception:
+            self._render_seed = None                     # no half-restored state to draw from
+            raise
+        dr.make_opaque(self._state())
+
+    def _position(self) -> dict:
+        """The family's part of :attr:`state`."""
+        raise NotImplementedError
+
+    def _restore(self, state: dict, first: int, W: int) -> None:
+        """Set the position of :meth:`_position` for the lanes ``first .. first+W-1``."""
+        raise NotImplementedError
 
     # ------------------------------------------------------------ Mitsuba protocol
     def _base(self, method: str, *args) -> None:
@@ -381,7 +457,7 @@ class GeneratorSampler(mi.Sampler):
     # ------------------------------------------------------------ copies
     def _sibling(self) -> GeneratorSampler:
         """An unseeded sampler of the same class and parameters, in the same family."""
-        other = type(self)(mi.Properties(self._props))
+        other = type(self)(mi.Properties(self._props), self.generator)
         other.set_sample_count(self.sample_count())
         other._family = self._family
         return other
@@ -408,7 +484,7 @@ class GeneratorSampler(mi.Sampler):
                 f"sample_count={self.sample_count()}, {seeded}]")
 
 
-# ======================================================================
+# ------------------------------------------------------------ sampler families
 class StreamSampler(GeneratorSampler):
     """Seeded generators: lane ``j`` draws the stream seeded ``seed + s*W + j``
     (:func:`si_mitsuba.generators.lanes`)."""
@@ -436,6 +512,14 @@ class StreamSampler(GeneratorSampler):
     def _set_state(self, state) -> None:
         self._lanes = state
 
+    def _position(self) -> dict:
+        lanes = self._lanes.state
+        return {"reproducible": lanes["reproducible"], **_state.nest("lanes", lanes)}
+
+    def _restore(self, state: dict, first: int, W: int) -> None:
+        self._start(first, W)
+        self._lanes.state = _state.unnest("lanes", state)
+
 
 class BufferedStreamSampler(StreamSampler):
     """``mt19937`` and ``truerandom``: each lane reads a block of its stream,
@@ -446,6 +530,20 @@ class BufferedStreamSampler(StreamSampler):
 
     def _lane_params(self) -> dict:
         return {"block": self.block}
+
+    def _params(self) -> dict:
+        return {"block": self.block}
+
+    def _position(self) -> dict:
+        return {**super()._position(), "drawn": self._drawn.numpy().copy(), "used_before": self._used_before,
+                "guard": self._guard.state}
+
+    def _restore(self, state: dict, first: int, W: int) -> None:
+        who = f"{self.generator} sampler"
+        super()._restore(state, first, W)
+        self._drawn = mi.UInt32(np.asarray(state["drawn"], dtype=np.uint32))
+        self._used_before = _state.integer(state, "used_before", who)
+        self._guard = _Guard.restored(state["guard"], who)
 
     def _start(self, first: int, W: int) -> None:
         super()._start(first, W)
@@ -505,9 +603,9 @@ class BufferedStreamSampler(StreamSampler):
         self._fresh_block()
 
 
-class TrueRandomSampler(BufferedStreamSampler):
-    """``truerandom``: ``os.urandom``, or the bytes of the file ``path`` (lane
-    seeded ``q`` reads its values ``[q*block, (q+1)*block)``)."""
+class FileStreamSampler(BufferedStreamSampler):
+    """Blocks of a file of bytes ``path``, or of ``os.urandom`` (lane seeded
+    ``q`` reads the file's values ``[q*block, (q+1)*block)``)."""
 
     def _read_params(self, props) -> None:
         super()._read_params(props)
@@ -515,11 +613,14 @@ class TrueRandomSampler(BufferedStreamSampler):
         if "path" in props:
             path = props.get("path")
             if not isinstance(path, str):
-                raise SamplerError(f"truerandom sampler: parameter path must be a string (a file name), "
+                raise SamplerError(f"{self.generator} sampler: parameter path must be a string (a file name), "
                                    f"got {path!r}")
             self.path = str(mi.file_resolver().resolve(path))
             if not os.path.isfile(self.path):
-                raise SamplerError(f"truerandom sampler: parameter path: no such file {path!r}")
+                raise SamplerError(f"{self.generator} sampler: parameter path: no such file {path!r}")
+
+    def _params(self) -> dict:
+        return {**super()._params(), "path": self.path}
 
     def _lane_params(self) -> dict:
         params = super()._lane_params()
@@ -532,19 +633,33 @@ class TrueRandomSampler(BufferedStreamSampler):
         if self._guard.limit < self.block:       # the lanes got what the file has: too little
             held = os.path.getsize(self.path) // 4
             raise SamplerError(
-                f"truerandom sampler: parameter path: {self.path!r} is too short: lanes seeded {first} .. "
+                f"{self.generator} sampler: parameter path: {self.path!r} is too short: lanes seeded {first} .. "
                 f"{first + W - 1} (seed={self.base_seed} + s={self._render_seed} x W={W} + j) read its values "
                 f"[seed x block, (seed+1) x block) with block={self.block}, up to value {(first + W) * self.block}, "
                 f"but the file holds {held} values (4 bytes each); it is never read twice")
 
 
-# ======================================================================
 class PointSampler(GeneratorSampler):
     """Deterministic sequences: lane ``j`` is point ``p = seed + (s+k)*W + j``,
-    and ``next_1d`` / ``next_2d`` walk its coordinates."""
+    and ``next_1d`` / ``next_2d`` walk its coordinates, those of the
+    generator's lanes class (``value``, ``DIMENSIONS``, ``FIRST_INDEX``)."""
 
     dimensions = 0               # coordinates a point offers
     coordinate = "coordinate"
+
+    def _read_params(self, props) -> None:
+        spec = G.spec(self.generator)
+        self.params = {k: _integer(props, k, v, 1, self.generator) for k, v in spec.params.items()}
+        try:
+            G.create(self.generator, **self.params)            # checked as for a host stream
+        except G.GeneratorError as e:
+            raise SamplerError(f"{self.generator} sampler: parameter {e}") from None
+        self._points = spec.lanes
+        self.dimensions = spec.lanes.DIMENSIONS
+        self._targets = _by_dimension(self._coordinate_at, self.dimensions)
+
+    def _params(self) -> dict:
+        return dict(self.params)
 
     def _start(self, first: int, W: int) -> None:
         self._first, self._width = first, W
@@ -588,7 +703,8 @@ class PointSampler(GeneratorSampler):
 
     def _coordinate_at(self, point, dim: int):
         """Coordinate ``dim`` (a Python int, below ``dimensions``) of the lanes' points."""
-        raise NotImplementedError
+        first = self._points.FIRST_INDEX          # Halton: point p is index p + 1
+        return G.to_float32(self._points.value(point + first if first else point, dim, self.params))
 
     def _count(self):
         return self._dim
@@ -601,6 +717,22 @@ class PointSampler(GeneratorSampler):
 
     def _set_state(self, state) -> None:
         self._dim = state
+
+    def _position(self) -> dict:
+        return {"point": self._point.numpy().copy(), "dim": self._dim.numpy().copy(),
+                "host_dim": self._host_dim, "guard": self._guard.state}
+
+    def _restore(self, state: dict, first: int, W: int) -> None:
+        who = f"{self.generator} sampler"
+        self._start(first, W)                     # the points of k advances, checked against the sequence
+        point = _state.array(state, "point", self._point.numpy(), who)
+        if not np.array_equal(point, self._point.numpy()):
+            raise G.GeneratorError(f"{who}: state entry 'point' does not match render_seed, "
+                                   f"wavefront_size and advances")
+        self._dim = mi.UInt32(np.asarray(state["dim"], dtype=np.uint32).reshape(-1))
+        host_dim = state.get("host_dim")
+        self._host_dim = None if host_dim is None else _state.integer(state, "host_dim", who)
+        self._guard = _Guard.restored(state["guard"], who)
 
     def _copy_from(self, other) -> None:
         self._first, self._width = other._first, other._width
@@ -621,42 +753,17 @@ def _by_dimension(coordinate, dims: int):
     return [lambda point, d=d: coordinate(point, d) for d in range(dims)]
 
 
-def _halton(point, dim: int):
-    return G.halton_value_f32(point + 1, dim)      # Halton indices start at 1: point p is index p + 1
-
-
-class HaltonSampler(PointSampler):
-    generator = "halton"
-    dimensions = MAX_DIM
-    _targets = _by_dimension(_halton, MAX_DIM)
-
-    def _coordinate_at(self, point, dim: int):
-        return _halton(point, dim)
-
-
-class HammersleySampler(PointSampler):
-    generator = "hammersley"
-    dimensions = MAX_DIM + 1            # p/m, then one radical inverse per prime
-
-    def _read_params(self, props) -> None:
-        self.m = _integer(props, "m", 10000, 1, "hammersley")
-        if self.m > MAX_INDEX:
-            raise SamplerError(f"hammersley sampler: parameter m must be at most {MAX_INDEX}, got {self.m}")
-        self._targets = _by_dimension(self._coordinate_at, self.dimensions)
-
-    def _coordinate_at(self, point, dim: int):
-        return G.hammersley_value_f32(point, dim, self.m)
-
-
-class PiPowersSampler(PointSampler):
+class BlockSampler(PointSampler):
     """``pi_powers``: point number ``p`` reads values ``p*block ..`` of the one stream."""
 
-    generator = "pi_powers"
     coordinate = "value"
 
     def _read_params(self, props) -> None:
-        self.dimensions = _integer(props, "block", _PI_POWERS_BLOCK, 1, "pi_powers")
+        self.dimensions = _integer(props, "block", _PI_POWERS_BLOCK, 1, self.generator)
         self._table = _PiTable()
+
+    def _params(self) -> dict:
+        return {"block": self.dimensions}
 
     def _reserve(self, last: int) -> None:
         need = (last + 1) * self.dimensions
@@ -704,18 +811,66 @@ class _PiTable:
             self.length = length
 
 
-# ======================================================================
-def _stream_class(name: str):
-    base = {"mt19937": BufferedStreamSampler, "truerandom": TrueRandomSampler}.get(name, StreamSampler)
-    title = {"rand": "Rand", "drand48": "Drand48", "mt19937": "MT19937", "mother": "Mother",
-             "truerandom": "TrueRandom", "pcg32": "PCG32"}.get(name, name.capitalize())
-    return type(f"{title}Sampler", (base,), {"generator": name, "__doc__": base.__doc__})
+# ------------------------------------------------------------ the samplers by name
+_FAMILIES = {"stream": StreamSampler, "buffered": BufferedStreamSampler, "file": FileStreamSampler,
+             "points": PointSampler, "blocks": BlockSampler}
+
+
+def _family(name: str) -> type[GeneratorSampler]:
+    """The sampler family of generator ``name``, as its registry entry names it."""
+    return _FAMILIES[G.spec(name).sampler]
+
+
+class RandSampler(_family("rand")):
+    generator = "rand"
+
+
+class Drand48Sampler(_family("drand48")):
+    generator = "drand48"
+
+
+class MT19937Sampler(_family("mt19937")):
+    generator = "mt19937"
+
+
+class MotherSampler(_family("mother")):
+    generator = "mother"
+
+
+class TrueRandomSampler(_family("truerandom")):
+    generator = "truerandom"
+
+
+class HaltonSampler(_family("halton")):
+    generator = "halton"
+
+
+class HammersleySampler(_family("hammersley")):
+    generator = "hammersley"
+
+
+class PiPowersSampler(_family("pi_powers")):
+    generator = "pi_powers"
+
+
+class PCG32Sampler(_family("pcg32")):
+    generator = "pcg32"
+
+
+def _sampler_class(name: str) -> type[GeneratorSampler]:
+    """The named class of generator ``name`` above, else its family class
+    (a generator added by its module and registry line alone)."""
+    todo, found = [GeneratorSampler], []
+    while todo:
+        cls = todo.pop()
+        todo += cls.__subclasses__()
+        if cls.__dict__.get("generator") == name:
+            found.append(cls)
+    return found[0] if found else _family(name)
 
 
 #: The sampler class of each generator name
-SAMPLERS = {name: {"halton": HaltonSampler, "hammersley": HammersleySampler,
-                   "pi_powers": PiPowersSampler}.get(name) or _stream_class(name)
-            for name in G.names()}
+SAMPLERS = {name: _sampler_class(name) for name in G.names()}
 
 for _name, _cls in SAMPLERS.items():
-    mi.register_sampler(_name, lambda props, _cls=_cls: _cls(props))
+    mi.register_sampler(_name, lambda props, _cls=_cls, _name=_name: _cls(props, _name))
