@@ -20,6 +20,7 @@ if mi.variant() != variant:
     mi.set_variant(variant)
 
 from . import generators  # noqa: E402,F401
+from . import scalar  # noqa: E402,F401
 from . import plugins  # noqa: E402,F401  (registers the Mitsuba plugins)
 
 __version__ = "0.1.0"

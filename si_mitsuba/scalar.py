@@ -37,6 +37,11 @@ What is computed, and how
   Hammersley repeats after ``m`` values; pi_powers ends at its maximal
   length (:func:`sequence_length`; asking for more is a GeneratorError
   raised before anything runs).
+* The memory of a run (the lanes' state and blocks, the per-trial sums at
+  every checkpoint) is estimated from ``trials`` and the checkpoints and
+  checked before anything is allocated
+  (:func:`si_mitsuba.checks.check_allocation`: a ResourceError naming
+  ``trials`` or ``checkpoints``).
 
 What it leaves out
 ------------------
@@ -70,6 +75,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import generators as G
+from .checks import check_allocation
 
 #: The longest run whose integer sums cannot overflow a UInt64:
 #: the largest M with M (M + 3) / 2 <= 2^64 - 1.
@@ -111,9 +117,7 @@ class ScalarResult:
         return diff / abs(self.exact)
 
 
-# ----------------------------------------------------------------------------
-# Argument checks (each error names the argument and says why)
-# ----------------------------------------------------------------------------
+# ------------------------------------------------------------ argument checks
 
 def _check_int(name: str, value: Any, lo: int, hi: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
@@ -192,9 +196,7 @@ def _check_checkpoints(checkpoints: Any, iterations: int) -> np.ndarray:
     return c
 
 
-# ----------------------------------------------------------------------------
-# The compiled step loop
-# ----------------------------------------------------------------------------
+# ------------------------------------------------------------ the compiled step loop
 
 @dr.syntax
 def _steps_lanes(lanes, k: mi.UInt64, S: mi.UInt64, count: mi.UInt32, a: mi.Float64):
@@ -225,9 +227,7 @@ def _mean(sums: np.ndarray, M: int, Le: float) -> np.ndarray:
     return np.array([float(le * int(s) / M) for s in sums.tolist()], dtype=np.float64)
 
 
-# ----------------------------------------------------------------------------
-# The public entry point
-# ----------------------------------------------------------------------------
+# ------------------------------------------------------------ the public entry point
 
 def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int = 1,
         Le: float = 1.0, checkpoints: Sequence[int] | None = None, progress: bool = False,
@@ -273,7 +273,14 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
     if limit is not None and iterations > limit:
         raise G.GeneratorError(f"scalar.run: `iterations` = {iterations} exceeds the length of "
                                f"the {name} sequence ({limit} values)")
-    seeds = [seed + t for t in range(trials)]
+    # the lanes, and per trial k, S (device), the sums and estimates at every checkpoint (host)
+    nbytes = G.lanes_nbytes(name, trials, params.get("block")) + trials * (16 + 16 * len(cps) + 16)
+    check_allocation(nbytes, f"scalar.run of {name} with {trials} trials and {len(cps)} checkpoints",
+                     "trials (or the number of checkpoints)")
+    if seed + trials <= 2**64:
+        seeds = np.arange(trials, dtype=np.uint64) + np.uint64(seed)
+    else:                                  # past uint64: the seed check refuses it in its own words
+        seeds = [seed + t for t in range(trials)]
     try:
         lanes = G.lanes(name, seeds, **params)
     except G.GeneratorError as e:
@@ -336,9 +343,8 @@ def sequence_length(generator: str) -> int | None:
     return None
 
 
-# ----------------------------------------------------------------------------
-# The ideal generator: exact moments of the estimate for i.i.d. uniform r
-# ----------------------------------------------------------------------------
+# ------------------------------------------------------------ the ideal generator
+# exact moments of the estimate for i.i.d. uniform r
 
 def ideal_moments(a: float, checkpoints: Sequence[int], Le: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Exact mean and variance of the estimate ``Lbar_M`` at each ``M`` in

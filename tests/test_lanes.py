@@ -207,3 +207,25 @@ def test_lanes_bad_arguments(true_bytes):
         G.lanes("halton", [0]).next_uint32()
     with pytest.raises(G.GeneratorError, match="dim"):
         G.halton_value(mi.UInt32(1), 64)
+
+
+def test_lanes_memory_is_checked_before_allocating(monkeypatch):
+    from si_mitsuba.errors import ResourceError
+
+    monkeypatch.setenv("SI_MITSUBA_MEMORY_LIMIT", "1M")
+    with pytest.raises(ResourceError, match="block"):
+        G.lanes("mt19937", np.arange(1000, dtype=np.uint64), block=4096)
+    with pytest.raises(ResourceError, match="lanes"):
+        G.lanes("rand", np.arange(10**6, dtype=np.uint64))
+    assert G.lanes("rand", [1, 2]).width == 2
+    assert G.lanes_nbytes("mt19937", 1000, 4096) > G.lanes_nbytes("mt19937", 1000, 64)
+
+
+def test_registry_entries_name_every_piece():
+    for name in G.names():
+        s = G.spec(name)
+        assert s.name == name and issubclass(s.lanes, G.Lanes) and s.sampler
+        assert s.source.name == name
+    assert G.spec("hammersley").params["m"] == G.HAMMERSLEY_M
+    assert G.seeded_names() == [n for n in G.names() if not G.is_deterministic(n)]
+    assert "halton" not in G.seeded_names() and "truerandom" in G.seeded_names()

@@ -242,3 +242,28 @@ def test_study_writes_and_resumes(tmp_path, monkeypatch):
     assert (tmp_path / "scalar_error_a0.9.png").stat().st_size > 10_000
     study.run(tmp_path, full=False)
     assert {f: f.stat().st_mtime_ns for f in files} == stamps
+
+
+# ------------------------------------------------------------ package and memory guard
+def test_plain_import_exposes_scalar():
+    import si_mitsuba as pkg
+
+    assert pkg.scalar is scalar and callable(pkg.scalar.run)
+
+
+def test_huge_trials_are_refused_before_allocating():
+    from si_mitsuba.errors import ResourceError
+
+    with pytest.raises(ResourceError) as e:
+        scalar.run("mt19937", 0.9, 10, trials=10**12)     # petabytes: refused, nothing allocated
+    text = str(e.value)
+    assert "trials" in text and "limit" in text and "mt19937" in text
+
+
+def test_memory_limit_from_the_environment(monkeypatch):
+    from si_mitsuba.errors import ResourceError
+
+    monkeypatch.setenv("SI_MITSUBA_MEMORY_LIMIT", "64K")
+    with pytest.raises(ResourceError, match="64.0 KiB"):
+        scalar.run("mt19937", 0.9, 10, trials=100)
+    assert scalar.run("rand", 0.9, 10, trials=2).trials == 2             # a small run still fits
