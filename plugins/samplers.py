@@ -29,7 +29,7 @@ the study compares.
 
  * - m
    - |int|
-   - ``hammersley`` only: the size of the point set (Default: 10000)
+   - ``hammersley`` only: the size of the point set (Default: :data:`si_mitsuba.generators.HAMMERSLEY_M`)
 
  * - path
    - |string|

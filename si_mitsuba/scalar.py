@@ -201,7 +201,7 @@ def _check_checkpoints(checkpoints: Any, iterations: int) -> np.ndarray:
 @dr.syntax
 def _steps_lanes(lanes, k: mi.UInt64, S: mi.UInt64, count: mi.UInt32, a: mi.Float64):
     """``count`` steps of every lane, drawing from the generators' lane object."""
-    # --------------------- Configure loop state ----------------------
+    # ------------------------------------------------------------ loop state
     k = mi.UInt64(k)                  # run length k_m of each trial: L_m = Le * k_m
     S = mi.UInt64(S)                  # exact sum k_1 + ... + k_m of each trial
     i = dr.zeros(mi.UInt32, dr.width(k))   # steps taken in this launch
@@ -251,7 +251,7 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
     params: extra keyword parameters of the generator (``{"m": 1000}`` for
         hammersley, ``{"path": ...}`` for truerandom, ...).
     """
-    # --------------------- Check the arguments ----------------------
+    # ------------------------------------------------------------ check the arguments
     name = _check_generator(generator)
     a = _check_contraction(a)
     iterations = _check_int("iterations", iterations, 1, MAX_ITERATIONS)
@@ -268,7 +268,7 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
         raise G.GeneratorError(f"scalar.run: `trials` = {trials}, but {name} is a deterministic "
                                "sequence with a single stream (its seed is ignored): use trials=1")
 
-    # --------------------- Set up the streams ----------------------
+    # ------------------------------------------------------------ set up the streams
     limit = sequence_length(name)
     if limit is not None and iterations > limit:
         raise G.GeneratorError(f"scalar.run: `iterations` = {iterations} exceeds the length of "
@@ -300,7 +300,7 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
     done = 0
     t0 = time.perf_counter()
 
-    # --------------------- Step from checkpoint to checkpoint ----------------------
+    # ------------------------------------------------------------ step from checkpoint to checkpoint
     for j, target in enumerate(cps.tolist()):
         while done < target:
             capacity = lanes.capacity      # math.inf for in-register generators

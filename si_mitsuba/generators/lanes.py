@@ -303,8 +303,8 @@ class BufferedLanes(Lanes):
             raise GeneratorError(f"lanes of {self.name!r} read past their block ({self._limit_text()}) inside a "
                                  f"symbolic loop: those values were wrong; call refill() before, or use a larger block")
         if self._max_pos() + need > feed.stride:
-            raise GeneratorError(f"lanes of {self.name!r} are empty ({self._limit_text()}): call refill()"
-                                 + (" (no more values: the stream is exhausted)" if feed.source.available() == 0 else ""))
+            exhausted = " (no more values: the stream is exhausted)" if feed.source.available() == 0 else ""
+            raise GeneratorError(f"lanes of {self.name!r} are empty ({self._limit_text()}): call refill(){exhausted}")
 
     def next_uint32(self):
         if not self.meta.feed.raw:
