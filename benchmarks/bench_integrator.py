@@ -93,7 +93,7 @@ def step_fn(op, atlas, bundle):
     return step
 
 
-# ------------------------------------------------------------------ sections
+# ------------------------------------------------------------ sections
 def bench_walk(quick):
     op, atlas, bundle = fixed_bundle(cornell())
     t = interleaved({"step": step_fn(op, atlas, bundle),
@@ -142,7 +142,7 @@ def bench_patches(quick):
     for P in (10 ** 3, 10 ** 4, 10 ** 5) + (() if quick else (10 ** 6,)):
         integ = mi.load_dict({"type": "stochastic_iteration", "patches": P})
         integ.step(scene, 2)
-        t = timed(lambda: integ.step(scene, 1) or dr.eval(integ._iteration.current), 3 if quick else 10)
+        t = timed(lambda: integ.step(scene, 1) or dr.eval(integ.iteration.current), 3 if quick else 10)
         own, atlas = integrator_bytes(integ)
         rows.append((P, integ.atlas.count, t, own, atlas))
     t0, m0 = rows[0][2], rows[0][3]
@@ -157,7 +157,7 @@ def bench_lines(quick):
     for n in (64, 128, 256, 512) + (() if quick else (1024,)):
         integ = mi.load_dict({"type": "stochastic_iteration", "lines": n})
         integ.step(scene, 2)
-        rows.append((n, timed(lambda: integ.step(scene, 1) or dr.eval(integ._iteration.current), 3 if quick else 10)))
+        rows.append((n, timed(lambda: integ.step(scene, 1) or dr.eval(integ.iteration.current), 3 if quick else 10)))
     t256 = dict(rows)[256]
     for n, t in rows:
         print(f"[lines] lines {n:>5}: step {t*1e3:8.2f} ms = x{t/t256:.2f} of lines=256; "
@@ -175,7 +175,7 @@ def bench_display(quick):
     t = interleaved({"plain": lambda: dr.eval(plain.render_mean(scene, sensor, spp=1)),
                      "gather": lambda: dr.eval(gather.render_mean(scene, sensor, spp=1)),
                      "path": lambda: dr.eval(mi.render(scene, sensor=sensor, integrator=path, spp=1)),
-                     "step": lambda: plain.step(scene, 1) or dr.eval(plain._iteration.current)},
+                     "step": lambda: plain.step(scene, 1) or dr.eval(plain.iteration.current)},
                     reps=3 if quick else 10)
     print(f"[display] 256x256 at 1 spp: image of the mean {t['plain']*1e3:.2f} ms = x{t['plain']/t['path']:.2f} "
           f"of a 1-spp path render ({t['path']*1e3:.2f} ms); with final gather x{t['gather']/t['path']:.2f}; "
@@ -192,7 +192,7 @@ def bench_furnace(quick):
         scene = furnace(rho)
         integ = scene.integrator()
         integ.step(scene, 2)
-        t_step = timed(lambda: integ.step(scene, 1) or dr.eval(integ._iteration.current), 5)
+        t_step = timed(lambda: integ.step(scene, 1) or dr.eval(integ.iteration.current), 5)
         integ.reset()
         exact, m, chunk, elapsed, err = 1 / (1 - rho), 0, 10, 0.0, 1.0
         while m < cap:
@@ -220,7 +220,7 @@ def bench_directions(quick):
         integs = {D: mi.load_dict({"type": "stochastic_iteration", "directions": D}) for D in D_set}
         for i in integs.values():
             i.step(scene, 2)
-        t = interleaved({D: (lambda i=i: i.step(scene, 1) or dr.eval(i._iteration.current)) for D, i in integs.items()},
+        t = interleaved({D: (lambda i=i: i.step(scene, 1) or dr.eval(i.iteration.current)) for D, i in integs.items()},
                         reps=3, rounds=3)
         line = []
         for D, integ in integs.items():

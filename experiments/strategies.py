@@ -128,7 +128,7 @@ def _curve_piece(scene, sc, strategy, gen, seed, solution, out):
         rec.update(strategy=strategy, generator=gen, seed=seed, patches=int(integ.atlas.count),
                    integrator=str(integ), radiance=integ.patch_radiance().astype(np.float32))
         if strategy == "combined":
-            rec["shots"] = int(integ._operator.shots)
+            rec["shots"] = int(integ.operator.shots)
         return rec
 
     return compute

@@ -1,20 +1,20 @@
-"""The ``stochastic_iteration`` integrator plugin (DESIGN.md section 5)."""
+"""The ``stochastic_iteration`` integrator plugin (docs/design.md section 5)."""
 
 from __future__ import annotations
 
 import mitsuba as mi
 import numpy as np
 
+from si_mitsuba.checks import check_int
+from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.transport.atlas import build_atlas
-from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, OFFSETS, values_per_step
-from si_mitsuba.transport.shooting import DEFAULT_BOUND, Shooting
-from si_mitsuba.transport.strategies import STRATEGIES, make_operator
+from si_mitsuba.transport.directions import values_per_step
+from si_mitsuba.transport.shooting import Shooting
+from si_mitsuba.transport.strategies import make_operator
 from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
-from si_mitsuba.transport.media import (DEFAULT_MEDIA_DIRECTIONS, MediaTransport, VolumeElements,
-                                        scene_media, view_radiance)
-from si_mitsuba.transport.phase import DEFAULT_PHASE_BINS
-
+from si_mitsuba.transport.media import MediaTransport, VolumeElements, scene_media, view_radiance
+from si_mitsuba.transport.settings import FIELDS, IntegratorSettings
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):
@@ -73,10 +73,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
      * - bound
        - |float|
        - ``shooting`` and ``combined``: the clamp of the point-to-point
-         form factor's singularity, ``r^2 >= bound * (A_i + A_j) / 2``. It
-         only removes energy; measured loss per bounce 0.18 % at the
-         default on a 972-patch box, 0.85 % at 0.05, 4 % at 1.
-         (Default: 0.01)
+         form factor's singularity, ``r^2 >= bound * (A_i + A_j) / 2``, a
+         number > 0. It only removes energy, more the larger it is
+         (``si_mitsuba.transport.shooting``). (Default: 0.01)
      * - lines
        - |int|
        - ``N``: each bundle is ``N x N`` lines over the scene's bounding
@@ -94,7 +93,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - |int|
        - ``D`` bundles per step: 1 takes a uniform direction from two sampler
          values (the paper); ``D > 1`` rotates a fixed well-spread set of
-         ``D`` axes by one random rotation (three values). (Default: 6, chosen by measurement on the stiff furnace)
+         ``D`` axes by one random rotation (three values). (Default: 6,
+         ``si_mitsuba.transport.directions`` says why)
      * - media_directions
        - |int|
        - Scenes with a medium: ``D`` axes per step along which light moves
@@ -133,16 +133,34 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     choice, then the chosen operator's. ``values_per_step`` on the object
     says it.
 
-    Python API on the integrator object: ``iterations`` (steps taken),
-    ``patch_radiance()`` (numpy ``P x 3``, the mean), ``patch_areas()``
-    (numpy ``P``), ``step(scene, count=1)`` (steps without an image),
-    ``render_mean(scene, sensor=0, seed=0, spp=0)`` (the image of the current
-    mean, no step), ``reset()`` (back to ``L_0 = Le``, the transport sampler
-    reseeded), ``atlas`` (the patch atlas, built on the first step for a
-    scene and rebuilt when another scene comes); in a scene with a medium
-    also ``voxel_radiance(per_bin=False)`` (numpy ``V x 3``, or ``V x K x
-    3`` per direction bin) and ``volume`` (the voxels: ``resolution``,
-    ``lo``, ``cell``, ``phase``).
+    The parameters are parsed and validated once, into the frozen
+    ``settings`` (``si_mitsuba.transport.settings.IntegratorSettings``):
+    integers are ``<integer>`` values (a float or boolean is refused),
+    a boolean is a ``<boolean>`` or the string ``true`` or ``false``
+    exactly (anything else is refused, naming the parameter), a string is
+    one of its listed values. Sizes that would not fit in memory (a step's
+    ``lines^2 x directions`` lines, the patch budget, and with the scene its
+    triangles) are refused before anything is allocated. The settings are
+    fixed from the first step on (also ``render_mean`` or ``prepare``):
+    ``integrator.lines = 64`` changes them before it and raises after it;
+    make a new integrator instead. ``mi.traverse`` lists them read-only.
+
+    Python API on the integrator object: ``settings`` (the frozen
+    settings; each also as an attribute, ``integrator.lines``),
+    ``iterations`` (steps taken), ``patch_radiance()`` (numpy ``P x 3``,
+    the mean), ``patch_areas()`` (numpy ``P``), ``step(scene, count=1)``
+    (``count`` steps, an integer >= 0, without an image),
+    ``render_mean(scene, sensor=0, seed=0, spp=0)`` (the image of the
+    current mean, no step), ``reset()`` (back to ``L_0 = Le``, the
+    transport sampler reseeded), ``prepare(scene)`` (build for ``scene``
+    unless built for it already; the steps do it), ``scene`` (the scene it
+    is prepared for, or None), ``atlas`` (the patch atlas), ``operator``
+    (the random transport operator), ``iteration`` (the
+    ``StochasticIteration``: iterate, float64 sum, ``state()`` and
+    ``set_state()``), ``transport_sampler``; in a scene with a medium also
+    ``voxel_radiance(per_bin=False)`` (numpy ``V x 3``, or ``V x K x 3``
+    per direction bin) and ``volume`` (the voxels: ``resolution``, ``lo``,
+    ``cell``, ``phase``).
 
     .. tabs::
 
@@ -168,39 +186,18 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)
-        self.strategy = props.get("strategy", "directions")
-        if self.strategy not in STRATEGIES:
-            raise ValueError(f"stochastic_iteration: unknown strategy {self.strategy!r} "
-                             f"(valid: {', '.join(STRATEGIES)})")
-        self.shooting_probability = _unit_float(props, "shooting_probability", 0.5)
-        self.bound = float(props.get("bound", DEFAULT_BOUND))
-        if not (np.isfinite(self.bound) and self.bound > 0):
-            raise ValueError(f"stochastic_iteration: parameter 'bound' must be a finite number > 0, "
-                             f"got {self.bound!r}")
-        self.lines = _positive_int(props, "lines", 256)
-        self.patches = _positive_int(props, "patches", 16384)
-        self.directions = _positive_int(props, "directions", DEFAULT_DIRECTIONS)
-        self.burn_in = _positive_int(props, "burn_in", 0, minimum=0)
-        self.offset = props.get("offset", "jitter")
-        if self.offset not in OFFSETS:
-            raise ValueError(f"stochastic_iteration: unknown offset {self.offset!r} (valid: {', '.join(OFFSETS)})")
-        self.media_directions = _positive_int(props, "media_directions", DEFAULT_MEDIA_DIRECTIONS)
-        self.media_resolution = (_positive_int(props, "media_resolution", 16)
-                                 if "media_resolution" in props else None)
-        self.media_phase_bins = _positive_int(props, "media_phase_bins", DEFAULT_PHASE_BINS)
-        self.gather = bool(props.get("gather", False))
-        self.diffuse_approximation = bool(props.get("diffuse_approximation", False))
+        self._settings = IntegratorSettings.from_properties(props)
 
         # The nested sampler arrives under a generated name (e.g. _arg_0).
         objects = [k for k in props.unqueried() if props.type(k) == mi.Properties.Type.Object]
         unknown = [k for k in props.unqueried() if k not in objects]
         if unknown:
-            raise ValueError(f"stochastic_iteration: unknown parameter(s) {', '.join(map(repr, unknown))} "
-                             "(see the plugin's parameter table)")
+            raise ParameterError(f"stochastic_iteration: unknown parameter(s) {', '.join(map(repr, unknown))} "
+                                 "(see the plugin's parameter table)")
         samplers = [props[k] for k in objects if isinstance(props[k], mi.Sampler)]
         if len(samplers) != len(objects) or len(samplers) > 1:
-            raise ValueError("stochastic_iteration: the only nested object allowed is one <sampler> "
-                             "(the transport's)")
+            raise ParameterError("stochastic_iteration: the only nested object allowed is one <sampler> "
+                                 "(the transport's)")
         # Without a nested sampler the default is made on first use: loading
         # a plugin here, inside the scene parser, corrupts the parse. Seeding
         # waits for first use too.
@@ -214,6 +211,40 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self._iteration = None
         self._rendering = False
 
+    # ------------------------------------------------------------ settings
+    @property
+    def settings(self) -> IntegratorSettings:
+        """The integrator's settings (frozen); each setting is also an
+        attribute (``integrator.lines``)."""
+        return self._settings
+
+    @settings.setter
+    def settings(self, settings: IntegratorSettings) -> None:
+        if not isinstance(settings, IntegratorSettings):
+            raise ParameterError(f"stochastic_iteration: settings must be an IntegratorSettings, "
+                                 f"got {type(settings).__name__}")
+        self._change_settings(settings)
+
+    def _change_setting(self, name: str, value) -> None:
+        self._change_settings(self._settings.replace(**{name: value}))
+
+    def _change_settings(self, settings: IntegratorSettings) -> None:
+        """Settings may change until the integrator is prepared for a scene
+        (its first step); after that the atlas, operator and iterate are
+        built with them, so a change is refused."""
+        changed = [f for f in FIELDS if getattr(settings, f) != getattr(self._settings, f)]
+        if changed and self._scene is not None:
+            self._refuse_change(changed, settings)
+        self._settings = settings
+
+    def _refuse_change(self, names, settings=None) -> None:
+        name = names[0]
+        now = getattr(self._settings, name)
+        wanted = f" with {name}={getattr(settings, name)!r}" if settings is not None else ""
+        raise ParameterError(f"stochastic_iteration: setting {name!r} cannot change after the first step "
+                             f"(the atlas, operator and iterate are built with {name}={now!r}); "
+                             f"make a new integrator{wanted} instead")
+
     # ------------------------------------------------------------ Python API
     @property
     def transport_sampler(self) -> mi.Sampler:
@@ -226,6 +257,21 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         return self._sampler
 
     @property
+    def scene(self):
+        """The scene the integrator is prepared for, or None."""
+        return self._scene
+
+    @property
+    def iteration(self) -> StochasticIteration | None:
+        """The iteration (iterate, float64 sum, step count) for :attr:`scene`, or None."""
+        return self._iteration
+
+    @property
+    def operator(self):
+        """The random transport operator for :attr:`scene`, or None."""
+        return self._operator
+
+    @property
     def iterations(self) -> int:
         return 0 if self._iteration is None else self._iteration.iterations
 
@@ -235,16 +281,18 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         int, or for ``combined`` the pair (directions step, shooting step)."""
         if self._operator is not None:           # the scene decides (a medium's operator)
             return self._operator.values_per_step
-        bundles = values_per_step(self.directions, self.offset)
-        if self.strategy == "directions":
+        s = self._settings
+        bundles = values_per_step(s.directions, s.offset)
+        if s.strategy == "directions":
             return bundles
-        if self.strategy == "shooting":
+        if s.strategy == "shooting":
             return Shooting.values_per_step
         return 1 + bundles, 1 + Shooting.values_per_step
 
     def step(self, scene: mi.Scene, count: int = 1) -> None:
-        """Take ``count`` steps of the iteration on ``scene`` without an image."""
-        self._prepare(scene)
+        """Take ``count`` steps (an integer >= 0) of the iteration on ``scene`` without an image."""
+        count = check_int(count, "stochastic_iteration: step count", 0)
+        self.prepare(scene)
         self._iteration.step(self._operator, self.transport_sampler, count)
 
     def reset(self) -> None:
@@ -282,8 +330,39 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
     def render_mean(self, scene: mi.Scene, sensor=0, seed: int = 0, spp: int = 0) -> mi.TensorXf:
         """The image of the current mean through ``sensor``, without a step."""
-        self._prepare(scene)
+        self.prepare(scene)
         return self._image(scene, sensor, seed, spp, True, True)
+
+    def prepare(self, scene: mi.Scene) -> None:
+        """Build the atlas, operator and iteration for ``scene`` unless they
+        belong to it already (the transport sampler is reseeded); from then
+        on the settings are fixed."""
+        if self._scene is scene:
+            return
+        s = self._settings
+        s.check_scene(scene)                     # the atlas's size, before building it
+        medium, _ = scene_media(scene)
+        # With a medium, the first shot goes through it (MediaTransport.emission).
+        self.atlas = build_atlas(scene, patches=s.patches,
+                                 diffuse_approximation=s.diffuse_approximation, first_shot=medium is None)
+        if medium is None:
+            # A scene without a medium runs no volume code and allocates nothing for it.
+            self.volume = None
+            self._operator = make_operator(s.strategy, scene, self.atlas, lines=s.lines,
+                                           directions=s.directions, offset=s.offset,
+                                           shooting_probability=s.shooting_probability, bound=s.bound)
+            emission = self.atlas.emission
+        else:
+            if s.strategy != "directions":
+                raise TransportError(f"stochastic_iteration: strategy {s.strategy!r} does not handle "
+                                     "participating media; a scene with a medium needs strategy 'directions'")
+            self.volume = VolumeElements(scene, resolution=s.media_resolution,
+                                         phase_bins=s.media_phase_bins)
+            self._operator = MediaTransport(scene, self.atlas, self.volume, directions=s.media_directions)
+            emission = self._operator.emission()
+        self._iteration = StochasticIteration(emission, s.burn_in)
+        self.transport_sampler.seed(0, 1)
+        self._scene = scene
 
     # ------------------------------------------------------------ Mitsuba API
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
@@ -298,16 +377,21 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             return mi.Spectrum(view_radiance(self._operator, self._iteration.mean32(), ray, active)), \
                 mi.Bool(active), []
         L, _ = surface_radiance(scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active),
-                                  self.gather, sampler)
+                                  self._settings.gather, sampler)
         return mi.Spectrum(L), mi.Bool(active), []
 
+    def traverse(self, callback) -> None:
+        # The settings, read-only: they are fixed once the integrator is built for a scene.
+        for name in FIELDS:
+            callback.put(name, getattr(self._settings, name), mi.ParamFlags.NonDifferentiable | mi.ParamFlags.ReadOnly)
+
+    def parameters_changed(self, keys=[]) -> None:
+        settings = [k for k in keys if k in FIELDS]
+        if settings and self._scene is not None:
+            self._refuse_change(settings)
+
     def to_string(self):
-        return (f"StochasticIterationIntegrator[strategy={self.strategy}, lines={self.lines}, "
-                f"patches={self.patches}, offset={self.offset}, directions={self.directions}, "
-                f"shooting_probability={self.shooting_probability}, bound={self.bound}, "
-                f"burn_in={self.burn_in}, gather={self.gather}, media_directions={self.media_directions}, "
-                f"media_resolution={self.media_resolution}, media_phase_bins={self.media_phase_bins}, "
-                f"iterations={self.iterations}]")
+        return f"StochasticIterationIntegrator[{self._settings.describe()}, iterations={self.iterations}]"
 
     # ------------------------------------------------------------ internals
     def _image(self, scene, sensor, seed, spp, develop, evaluate):
@@ -317,52 +401,27 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         finally:
             self._rendering = False
 
-    def _prepare(self, scene: mi.Scene) -> None:
-        """Build the atlas, operator and iteration for ``scene`` unless they
-        belong to it already."""
-        if self._scene is scene:
-            return
-        medium, _ = scene_media(scene)
-        # With a medium, the first shot goes through it (MediaTransport.emission).
-        self.atlas = build_atlas(scene, patches=self.patches,
-                                 diffuse_approximation=self.diffuse_approximation, first_shot=medium is None)
-        if medium is None:
-            # A scene without a medium runs no volume code and allocates nothing for it.
-            self.volume = None
-            self._operator = make_operator(self.strategy, scene, self.atlas, lines=self.lines,
-                                           directions=self.directions, offset=self.offset,
-                                           shooting_probability=self.shooting_probability, bound=self.bound)
-            emission = self.atlas.emission
-        else:
-            if self.strategy != "directions":
-                raise ValueError(f"stochastic_iteration: strategy {self.strategy!r} does not handle "
-                                 "participating media; a scene with a medium needs strategy 'directions'")
-            self.volume = VolumeElements(scene, resolution=self.media_resolution,
-                                         phase_bins=self.media_phase_bins)
-            self._operator = MediaTransport(scene, self.atlas, self.volume, directions=self.media_directions)
-            emission = self._operator.emission()
-        self._iteration = StochasticIteration(emission, self.burn_in)
-        self.transport_sampler.seed(0, 1)
-        self._scene = scene
-
     def _require_atlas(self, what: str) -> None:
         if self._iteration is None:
             raise RuntimeError(f"stochastic_iteration: {what} needs a scene first "
-                               "(call mi.render, step(scene) or render_mean(scene))")
+                               "(call mi.render, step(scene), render_mean(scene) or prepare(scene))")
 
 
-def _positive_int(props: mi.Properties, name: str, default: int, minimum: int = 1) -> int:
-    value = props.get(name, default)
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"stochastic_iteration: parameter {name!r} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+def _setting(name: str) -> property:
+    """The attribute ``integrator.<name>``: the setting's value; assigning
+    replaces the settings (validated) before the first step, and is refused after."""
+    def get(self):
+        return getattr(self._settings, name)
+
+    def set(self, value):
+        self._change_setting(name, value)
+
+    return property(get, set, doc=f"The setting {name!r} (see the parameter table).")
 
 
-def _unit_float(props: mi.Properties, name: str, default: float) -> float:
-    value = props.get(name, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
-        raise ValueError(f"stochastic_iteration: parameter {name!r} must be a number in [0, 1], got {value!r}")
-    return float(value)
+for _name in FIELDS:
+    setattr(StochasticIterationIntegrator, _name, _setting(_name))
+del _name
 
 
 def _default_sampler() -> mi.Sampler:

@@ -134,3 +134,19 @@ def _size(nbytes: float) -> str:
         if nbytes >= scale:
             return f"{nbytes / scale:.1f} {unit}"
     return f"{int(nbytes)} bytes"
+
+
+# ----------------------------------------------------------------------------- array size guard
+
+MAX_ENTRIES = 2 ** 32
+"""Dr.Jit's limit: an array holds fewer than 2^32 entries."""
+
+
+def check_entries(count: int, what: str, parameter: str, limit: int = MAX_ENTRIES) -> None:
+    """Refuse an array of ``count`` entries that Dr.Jit cannot make (at
+    least ``limit``, default :data:`MAX_ENTRIES`), before making it: the
+    error says ``what`` it would hold, the count, the limit and the
+    ``parameter`` to lower."""
+    if count >= limit:
+        raise ResourceError(f"{what} would need an array of {count} entries, more than Dr.Jit's limit of "
+                            f"{limit - 1}; lower {parameter}")

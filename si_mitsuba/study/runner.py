@@ -82,8 +82,7 @@ def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]
 
 def _iterate_numpy(integrator) -> np.ndarray:
     """The latest iterate L_m as numpy (P, 3) float64."""
-    cur = getattr(integrator, "_iteration").current
-    return np.stack([np.asarray(cur[k], dtype=np.float64) for k in range(3)], axis=1)
+    return integrator.iteration.current_numpy()
 
 
 def iteration_curve(integrator, scene, steps: int, at, measure: Callable, *, checkpoint: Path | None = None,

@@ -1,31 +1,33 @@
 """Save and load the state of a ``stochastic_iteration`` integrator, and
 export its patch solution (issue 4, part 3).
 
-:func:`save_state` writes one ``.npz`` (atomically): the iterate ``L_m``
-(float32), the float64 sum of the kept iterates, the step count, the
-integrator's settings, a hash of the patch atlas (patch count, areas,
-reflectances, emission) and the transport sampler's position. The
-sampler's position is kept as its description (``to_string``) and the
-number of steps it has served; :func:`load_state` prepares the integrator
-for the scene (its sampler seeded ``seed(0, 1)``, as the integrator does),
-then fast-forwards the sampler by replaying each step's draws
-(``operator.draw`` then ``advance()``, exactly what a step takes, without
-the line walk), and checks the next ``values_per_step`` values of a clone
-of the sampler against those saved: a continuation after loading is
+:func:`save_state` writes one ``.npz`` (atomically) from the integrator's
+public API: the iteration's state (``integrator.iteration.state()``: the
+iterate ``L_m`` in float32, the float64 sum of the kept iterates, the step
+count), the integrator's settings (``integrator.settings``) with the
+transport sampler's identity, a hash of the patch atlas (patch count,
+areas, reflectances, emission) and the transport sampler's position.
+
+The sampler's position: a sampler with a public ``state`` (si-mitsuba's
+samplers: a tagged dict ``{"generator", "params", ...}``) is saved as that
+state (its top-level numpy arrays as ``.npz`` entries ``sampler.<key>``,
+the rest as JSON) and restored by ``sampler.state = saved``; its identity
+is its type, sample count, generator and parameters. A sampler without
+one (Mitsuba's ``independent``) is identified by its type name and sample
+count, and :func:`load_state` fast-forwards it by replaying each step's
+draws (``operator.draw`` then ``advance()``, exactly what a step takes,
+without the line walk) from ``seed(0, 1)``, as the integrator seeds it.
+Either way the next ``values_per_step`` values of a clone of the sampler
+are checked against those saved: a continuation after loading is
 bit-identical to one that never stopped. A ``truerandom`` sampler reading
-the operating system's entropy cannot be replayed; it is loaded without
-the fast-forward and the result says ``exact: False``.
+the operating system's entropy cannot be restored; it is loaded without
+either and the result says ``exact: False``.
 
 :func:`export_textures` writes the patch solution per shape and layer as
 EXR images (analytic shapes: their ``n_v x n_u`` grid; meshes: one row per
 triangle, its sub-triangles along the row in the atlas's order, padded
 with zeros where a triangle has fewer), and the whole solution as
 ``solution.npz`` (radiance, areas, the patch's shape, the atlas hash).
-
-The integrator does not (yet) offer public accessors for its iterate or
-its transport operator; this module reads ``_iteration`` (``current``,
-``total``, ``iterations``), ``_operator`` (``draw``) and ``_prepare`` by
-``getattr``, and fails with a clear error if they change.
 
 Usage::
 
@@ -42,60 +44,97 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import StateError
 from .images import write_exr
 from .output import atomic_write
 
-FORMAT = "si_mitsuba.integrator_state/1"
+__all__ = ["FORMAT", "StateError", "atlas_hash", "export_textures", "load_solution", "load_state", "save_state"]
+
+FORMAT = "si_mitsuba.integrator_state/2"
 
 # Generators whose stream cannot be replayed (os.urandom without a file).
 _UNREPLAYABLE = ("truerandom",)
 
-
-class StateError(ValueError):
-    """A state file that does not fit the integrator or scene, or is damaged."""
-
-
-# ----------------------------------------------------------------------
-# Internals of the integrator, in one place
-# ----------------------------------------------------------------------
-
-def _internal(integrator, name: str):
-    value = getattr(integrator, name, None)
-    if value is None:
-        raise StateError(f"the integrator has no {name!r} (not a stochastic_iteration integrator, "
-                         "or no scene yet: call step(scene) first)")
-    return value
+# The .npz entries of the sampler's numpy state: "sampler.<key>".
+_SAMPLER_PREFIX = "sampler."
 
 
-def _prepare(integrator, scene) -> None:
-    prepare = getattr(integrator, "_prepare", None)
-    if prepare is None:
-        raise StateError("the integrator has no _prepare(scene): not a stochastic_iteration integrator")
-    prepare(scene)
+# ------------------------------------------------------------ the integrator and its sampler
+def _iteration(integrator, scene, who: str):
+    """The integrator's iteration for ``scene``, or a StateError."""
+    if not hasattr(integrator, "settings") or not hasattr(integrator, "iteration"):
+        raise StateError(f"{who}: not a stochastic_iteration integrator ({type(integrator).__name__})")
+    if integrator.iteration is None or integrator.scene is not scene:
+        raise StateError(f"{who}: the integrator's state belongs to another scene or to none "
+                         "(step it on this scene first)")
+    return integrator.iteration
+
+
+def _sampler_type(sampler) -> str:
+    """The sampler's type: its Python class, or Mitsuba's class name for a built-in plugin."""
+    import mitsuba as mi
+    return sampler.class_name() if type(sampler) is mi.Sampler else type(sampler).__name__
+
+
+def _has_state(sampler) -> bool:
+    return hasattr(sampler, "state")
+
+
+def _sampler_identity(sampler) -> dict:
+    """What must match for a saved sampler position to apply: its type and
+    sample count, and with a public ``state`` its generator and parameters."""
+    identity = {"type": _sampler_type(sampler), "sample_count": int(sampler.sample_count())}
+    if _has_state(sampler):
+        state = sampler.state
+        identity["generator"] = state.get("generator")
+        identity["params"] = _jsonable(state.get("params"))
+    return identity
 
 
 def _settings(integrator) -> dict:
-    return {"strategy": integrator.strategy, "lines": int(integrator.lines), "patches": int(integrator.patches),
-            "directions": int(integrator.directions), "offset": integrator.offset,
-            "burn_in": int(integrator.burn_in), "gather": bool(integrator.gather),
-            "shooting_probability": float(integrator.shooting_probability), "bound": float(integrator.bound),
-            "media_directions": int(integrator.media_directions), "media_resolution": integrator.media_resolution,
-            "media_phase_bins": int(integrator.media_phase_bins),
-            "sampler": _sampler_text(integrator.transport_sampler)}
-
-
-def _sampler_text(sampler) -> str:
-    # The description without the seeding state (s, W) that changes with use.
-    text = str(sampler).splitlines()[0]
-    return text.split(", s=")[0].split(", not seeded")[0]
+    if not hasattr(integrator, "settings"):
+        raise StateError(f"not a stochastic_iteration integrator ({type(integrator).__name__})")
+    return {"integrator": integrator.settings.as_dict(), "sampler": _sampler_identity(integrator.transport_sampler)}
 
 
 def _generator(sampler) -> str:
-    return getattr(sampler, "generator", type(sampler).__name__)
+    return getattr(sampler, "generator", _sampler_type(sampler))
 
 
 def _replayable(sampler) -> bool:
     return not (_generator(sampler) in _UNREPLAYABLE and getattr(sampler, "path", None) is None)
+
+
+def _jsonable(value):
+    """``value`` with numpy scalars and arrays below the top level as Python values."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _split_sampler_state(state: dict) -> tuple[dict, dict]:
+    """A sampler state as (JSON part, {npz entry: array}) for its top-level numpy arrays."""
+    plain, arrays = {}, {}
+    for k, v in state.items():
+        if isinstance(v, np.ndarray):
+            arrays[_SAMPLER_PREFIX + str(k)] = v
+        else:
+            plain[str(k)] = _jsonable(v)
+    return plain, arrays
+
+
+def _join_sampler_state(plain: dict, data: dict) -> dict:
+    state = dict(plain)
+    for k in data:
+        if k.startswith(_SAMPLER_PREFIX):
+            state[k[len(_SAMPLER_PREFIX):]] = data[k]
+    return state
 
 
 def atlas_hash(atlas) -> str:
@@ -116,41 +155,34 @@ def _next_values(sampler, n: int) -> np.ndarray:
 
 
 def _check_count(values_per_step) -> int:
-    """How many next values to check after a replay: what every step takes
+    """How many next values to check after a restore: what every step takes
     at least (``combined`` reports a pair: a directions and a shooting step),
     so the check never reads past a one-step block of the sampler."""
     return int(min(values_per_step)) if isinstance(values_per_step, tuple) else int(values_per_step)
 
 
-def _color_numpy(c) -> np.ndarray:
-    return np.stack([np.asarray(c[k]) for k in range(3)], axis=0)
-
-
-# ----------------------------------------------------------------------
-# Save and load
-# ----------------------------------------------------------------------
-
+# ------------------------------------------------------------ save and load
 def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -> Path:
     """Write the integrator's state for ``scene`` to ``path`` (.npz,
     atomically). ``extra``: the caller's own data to keep with it (a dict
     of JSON-able values under ``"json"`` and numpy arrays under any other
     key), returned by :func:`load_state`."""
-    it = _internal(integrator, "_iteration")
-    if getattr(integrator, "_scene", None) is not scene:
-        raise StateError("save_state: the integrator's state belongs to another scene "
-                         "(step it on this scene first)")
+    it = _iteration(integrator, scene, "save_state")
     sampler = integrator.transport_sampler
+    state = it.state()
     meta = {"format": FORMAT, "settings": _settings(integrator), "atlas_hash": atlas_hash(integrator.atlas),
-            "patches": int(integrator.atlas.count), "iterations": int(it.iterations),
+            "patches": int(integrator.atlas.count), "iterations": state["iterations"],
             "generator": _generator(sampler), "replayable": _replayable(sampler),
-            "values_per_step": _check_count(integrator.values_per_step)}
-    arrays = {"current": _color_numpy(it.current).astype(np.float32),
-              "total": _color_numpy(it.total).astype(np.float64),
+            "values_per_step": _check_count(integrator.values_per_step), "sampler_state": None}
+    arrays = {"current": state["current"], "total": state["total"],
               "next_values": _next_values(sampler, meta["values_per_step"])}
+    if meta["replayable"] and _has_state(sampler):
+        meta["sampler_state"], sampler_arrays = _split_sampler_state(sampler.state)
+        arrays.update(sampler_arrays)
     extra = dict(extra or {})
     extra_json = extra.pop("json", None)
     for k, v in extra.items():
-        if k in arrays or k in ("meta", "extra_json"):
+        if k in arrays or k in ("meta", "extra_json") or k.startswith(_SAMPLER_PREFIX):
             raise StateError(f"save_state: extra key {k!r} is reserved")
         arrays[k] = np.asarray(v)
     meta["extra_keys"] = sorted(extra)
@@ -167,9 +199,6 @@ def load_state(integrator, scene, path: Path | str) -> dict:
     (the same settings and transport sampler) for ``scene`` (the same
     patches). Returns ``{"iterations", "exact", "extra"}``; raises
     :class:`StateError` when the file, settings or scene do not match."""
-    import drjit as dr
-    import mitsuba as mi
-
     path = Path(path)
     if not path.is_file():
         raise StateError(f"load_state: no state file {path}")
@@ -181,11 +210,12 @@ def load_state(integrator, scene, path: Path | str) -> dict:
         raise StateError(f"load_state: {path} is not a readable state file ({e})") from e
     if meta.get("format") != FORMAT:
         raise StateError(f"load_state: {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
-    if meta["settings"] != _settings(integrator):
+    settings = _settings(integrator)
+    if meta["settings"] != settings:
         raise StateError(f"load_state: {path} was saved by an integrator with settings {meta['settings']}, "
-                         f"this one has {_settings(integrator)}")
+                         f"this one has {settings}")
 
-    _prepare(integrator, scene)
+    integrator.prepare(scene)
     atlas = integrator.atlas
     if int(atlas.count) != meta["patches"]:
         raise StateError(f"load_state: {path} holds {meta['patches']} patches, the scene's atlas has "
@@ -193,44 +223,43 @@ def load_state(integrator, scene, path: Path | str) -> dict:
     if atlas_hash(atlas) != meta["atlas_hash"]:
         raise StateError(f"load_state: {path} was saved for another scene (the atlas hash differs: "
                          "areas, reflectances or emission)")
-    it = _internal(integrator, "_iteration")
-    operator = _internal(integrator, "_operator")
+    it = integrator.iteration
     steps = int(meta["iterations"])
     # Patches, then (in a scene with a medium) every voxel's direction bins.
-    size = dr.width(it.current)
-    if data["current"].shape[-1] != size or data["total"].shape[-1] != size:
+    if data["current"].shape[-1] != it.size or data["total"].shape[-1] != it.size:
         raise StateError(f"load_state: {path} holds {data['current'].shape[-1]} values per channel, the "
-                         f"integrator's state for this scene has {size}: another medium discretisation")
+                         f"integrator's state for this scene has {it.size}: another medium discretisation")
 
-    # ---- the sampler: seeded as the integrator does, then replayed
+    # ---- the sampler: its saved state, else seeded as the integrator does and replayed
     sampler = integrator.transport_sampler
     sampler.seed(0, 1)
     exact = bool(meta["replayable"])
     if exact:
-        for _ in range(steps):
-            operator.draw(sampler)
-            sampler.advance()
+        if meta["sampler_state"] is not None:
+            try:
+                sampler.state = _join_sampler_state(meta["sampler_state"], data)
+            except (ValueError, TypeError, KeyError) as e:
+                raise StateError(f"load_state: the transport sampler refused the state saved in {path} ({e}): "
+                                 "another sampler or settings") from e
+        else:
+            operator = integrator.operator
+            for _ in range(steps):
+                operator.draw(sampler)
+                sampler.advance()
         got = _next_values(sampler, int(meta["values_per_step"]))
         if not np.array_equal(got, data["next_values"]):
-            raise StateError(f"load_state: the transport sampler replayed {steps} steps but its next values "
-                             f"{got.tolist()} differ from the saved {data['next_values'].tolist()}: "
-                             "another sampler, seed or version")
+            raise StateError(f"load_state: after {steps} steps the transport sampler's next values "
+                             f"{got.tolist()} differ from the saved {data['next_values'].tolist()}: its settings "
+                             "(seed) differ, or another version")
 
     # ---- the iterate and the float64 sum
-    cur, tot = data["current"], data["total"]
-    it.current = mi.Color3f(*(mi.Float(cur[k]) for k in range(3)))
-    it.total = mi.Array3f64(*(mi.Float64(tot[k]) for k in range(3)))
-    it.iterations = steps
-    it._mean32 = None
-    dr.eval(it.current, it.total)
+    it.set_state({"iterations": steps, "current": data["current"], "total": data["total"]})
     extra = {k: data[k] for k in meta["extra_keys"]}
     extra["json"] = json.loads(str(data["extra_json"]))
     return {"iterations": steps, "exact": exact, "extra": extra}
 
 
-# ----------------------------------------------------------------------
-# Export of the patch solution
-# ----------------------------------------------------------------------
+# ------------------------------------------------------------ export of the patch solution
 
 def _mesh_strip(values: np.ndarray, elem: np.ndarray) -> np.ndarray:
     """(triangles x max sub-triangles x 3): row t holds triangle t's patches."""
@@ -252,12 +281,13 @@ def _safe(name: str) -> str:
 def export_textures(integrator, scene, folder: Path | str) -> list[Path]:
     """Write the integrator's patch solution (its mean) as per-shape EXR
     textures and ``solution.npz`` into ``folder``; returns the files."""
-    if getattr(integrator, "_scene", None) is not scene:
+    if getattr(integrator, "scene", None) is not scene or integrator.iteration is None:
         raise StateError("export_textures: the integrator has no solution for this scene (step it first)")
     folder = Path(folder)
     atlas = integrator.atlas
     L = integrator.patch_radiance()
-    elem_all = np.asarray(getattr(atlas, "_patch_elem"))
+    # TODO(merge): the transport branch exposes the patches' element publicly; use its name here.
+    elem_all = np.asarray(atlas.patch_element() if hasattr(atlas, "patch_element") else atlas._patch_elem)
     files = []
     for rec in atlas.shapes:
         for k, layer in enumerate(rec.layers):
@@ -296,7 +326,9 @@ def load_solution(path: Path | str, integrator=None) -> np.ndarray:
     with np.load(path, allow_pickle=False) as z:
         L, meta = z["radiance"].copy(), json.loads(str(z["meta"]))
     if integrator is not None:
-        atlas = _internal(integrator, "atlas")
+        atlas = getattr(integrator, "atlas", None)
+        if atlas is None:
+            raise StateError("load_solution: the integrator has no atlas (no scene yet: call step(scene) first)")
         if L.shape[0] != int(atlas.count):
             raise StateError(f"load_solution: {path} holds {L.shape[0]} patches, the atlas has {int(atlas.count)}")
         if meta["atlas_hash"] != atlas_hash(atlas):

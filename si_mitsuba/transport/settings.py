@@ -1,0 +1,193 @@
+"""The settings of the ``stochastic_iteration`` integrator: one frozen,
+validated object (docs/design.md section 5).
+
+:class:`IntegratorSettings` holds the plugin's XML parameters in their
+canonical Python types. It is validated once, when it is made, with the
+package's shared checks (:mod:`si_mitsuba.checks`), whether it is parsed
+from Mitsuba's properties (:meth:`IntegratorSettings.from_properties`, what
+the plugin does) or built from keywords (``IntegratorSettings(lines=64)``,
+what tests and studies do). It cannot change afterwards; :meth:`replace`
+makes a new, validated one. The integrator's ``to_string``, its
+``traverse`` and the study's state files all derive from :data:`FIELDS`.
+
+The sizes a user sets are checked against the memory they would take
+before anything is allocated (:func:`si_mitsuba.checks.check_allocation`):
+a step's line bundles and the patch budget when the settings are made,
+the scene's triangles (each gets at least one patch) when the integrator is
+prepared for a scene (:meth:`IntegratorSettings.check_scene`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
+from ..errors import ParameterError
+from .directions import DEFAULT_DIRECTIONS, OFFSETS
+from .media import DEFAULT_MEDIA_DIRECTIONS
+from .phase import DEFAULT_PHASE_BINS
+from .shooting import DEFAULT_BOUND
+from .strategies import STRATEGIES
+
+PLUGIN = "stochastic_iteration"
+
+# Strategies that cast line bundles each step (``shooting`` casts none).
+_BUNDLE_STRATEGIES = ("directions", "combined")
+
+BYTES_PER_LINE = 16
+"""Estimated bytes of one line's state in a step (the walk's outputs per lane:
+patch index, side flag, mask and what Dr.Jit keeps of the origin when it
+evaluates them). An upper estimate: the walk is one fused kernel."""
+
+BYTES_PER_PATCH = 600
+"""Estimated bytes per patch: the atlas's tables (area, reflectance,
+emission, shape, element and code), their numpy twins during the build, the
+first shot's shadow rays, and the iteration's state (iterate, float64 sum,
+emission, gain, display mean, per-step flux)."""
+
+
+def _name(field: str) -> str:
+    return f"{PLUGIN}: parameter {field!r}"
+
+
+@dataclasses.dataclass(frozen=True)
+class IntegratorSettings:
+    """The ``stochastic_iteration`` integrator's parameters, validated (see
+    the plugin's parameter table for their meaning and defaults).
+
+    ``IntegratorSettings(**keywords)`` validates as the XML parser does:
+    an integer is an ``int`` (not a float or a bool), a boolean is a
+    ``bool`` or the string ``"true"`` / ``"false"`` exactly, a choice is one
+    of its strings. Raises :class:`~si_mitsuba.errors.ParameterError`
+    naming the parameter, or :class:`~si_mitsuba.errors.ResourceError` when
+    a step or the patch budget would not fit in memory."""
+
+    strategy: str = "directions"
+    shooting_probability: float = 0.5
+    bound: float = DEFAULT_BOUND
+    lines: int = 256
+    patches: int = 16384
+    offset: str = "jitter"
+    directions: int = DEFAULT_DIRECTIONS
+    media_directions: int = DEFAULT_MEDIA_DIRECTIONS
+    media_resolution: int | None = None
+    media_phase_bins: int = DEFAULT_PHASE_BINS
+    burn_in: int = 0
+    gather: bool = False
+    diffuse_approximation: bool = False
+
+    def __post_init__(self):
+        values = {
+            "strategy": check_choice(self.strategy, _name("strategy"), STRATEGIES),
+            "shooting_probability": check_float(self.shooting_probability, _name("shooting_probability"), 0.0, 1.0),
+            "bound": check_float(self.bound, _name("bound"), 0.0, None, lo_open=True),
+            "lines": check_int(self.lines, _name("lines"), 1),
+            "patches": check_int(self.patches, _name("patches"), 1),
+            "offset": check_choice(self.offset, _name("offset"), OFFSETS),
+            "directions": check_int(self.directions, _name("directions"), 1),
+            "media_directions": check_int(self.media_directions, _name("media_directions"), 1),
+            "media_resolution": (None if self.media_resolution is None
+                                 else check_int(self.media_resolution, _name("media_resolution"), 1)),
+            "media_phase_bins": check_int(self.media_phase_bins, _name("media_phase_bins"), 1),
+            "burn_in": check_int(self.burn_in, _name("burn_in"), 0),
+            "gather": check_bool(self.gather, _name("gather")),
+            "diffuse_approximation": check_bool(self.diffuse_approximation, _name("diffuse_approximation")),
+        }
+        for key, value in values.items():
+            object.__setattr__(self, key, value)
+        self.check_sizes()
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def from_properties(cls, props) -> IntegratorSettings:
+        """The settings of Mitsuba ``Properties`` (the parameters present;
+        the others keep their defaults). Each parameter read is marked as
+        queried, so the caller can refuse the unknown ones."""
+        given = {}
+        for field in FIELDS:
+            if field in props:
+                given[field] = props[field]
+        return cls(**given)
+
+    def replace(self, **changes) -> IntegratorSettings:
+        """New settings with ``changes``, validated; this object is unchanged."""
+        unknown = sorted(set(changes) - set(FIELDS))
+        if unknown:
+            raise ParameterError(f"{PLUGIN}: unknown setting(s) {', '.join(map(repr, unknown))} "
+                                   f"(valid: {', '.join(FIELDS)})")
+        return dataclasses.replace(self, **changes)
+
+    # ------------------------------------------------------------ views
+    def as_dict(self) -> dict:
+        """``{name: value}`` in :data:`FIELDS` order; JSON-able."""
+        return {field: getattr(self, field) for field in FIELDS}
+
+    def describe(self) -> str:
+        """``name=value, ...`` in :data:`FIELDS` order (the integrator's ``to_string``)."""
+        return ", ".join(f"{field}={getattr(self, field)}" for field in FIELDS)
+
+    @property
+    def casts_bundles(self) -> bool:
+        """Whether a step casts line bundles (``directions``, ``combined``)."""
+        return self.strategy in _BUNDLE_STRATEGIES
+
+    @property
+    def lines_per_step(self) -> int:
+        """Lines one surface step casts: ``lines^2 x directions`` (0 for ``shooting``)."""
+        return self.lines * self.lines * self.directions if self.casts_bundles else 0
+
+    # ------------------------------------------------------------ size guards
+    def step_bytes(self) -> float:
+        """Estimated bytes of one step's line state."""
+        return _float(self.lines) ** 2 * self.directions * BYTES_PER_LINE if self.casts_bundles else 0.0
+
+    @staticmethod
+    def patch_bytes(patches: int) -> float:
+        """Estimated bytes of an atlas and iteration of ``patches`` patches."""
+        return _float(patches) * BYTES_PER_PATCH
+
+    def check_sizes(self, triangles: int = 0) -> None:
+        """Refuse settings whose step or atlas would not fit (raises
+        :class:`~si_mitsuba.errors.ResourceError` naming the parameter);
+        ``triangles``: the scene's mesh triangles, each of which gets a
+        patch of its own (0 when no scene is known yet)."""
+        if self.casts_bundles:
+            lines = f"parameter 'lines' ({self.lines}) or 'directions' ({self.directions})"
+            check_allocation(self.step_bytes(), f"{PLUGIN}: a step's {self.lines}^2 x {self.directions} lines",
+                             lines)
+            check_entries(self.lines_per_step, f"{PLUGIN}: a step's {self.lines}^2 x {self.directions} lines",
+                          lines)
+        count = self.patches + int(triangles)
+        what = (f"{PLUGIN}: the patch atlas of {self.patches} patches" if not triangles else
+                f"{PLUGIN}: the patch atlas of {self.patches} patches and {int(triangles)} triangles "
+                "(each gets a patch)")
+        check_allocation(self.patch_bytes(count), what, f"parameter 'patches' ({self.patches})")
+        check_entries(count, what, f"parameter 'patches' ({self.patches})")
+
+    def check_scene(self, scene) -> None:
+        """:meth:`check_sizes` with ``scene``'s triangles, before the atlas is built."""
+        self.check_sizes(scene_triangles(scene))
+
+
+FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(IntegratorSettings))
+"""The settings' names, in order: the one list that ``to_string``,
+``traverse`` and the state files derive from."""
+
+
+def scene_triangles(scene) -> int:
+    """The triangles of ``scene``'s meshes."""
+    total = 0
+    for shape in scene.shapes():
+        if shape.is_mesh():
+            total += int(shape.face_count())
+    return total
+
+
+def _float(n: int) -> float:
+    """``n`` as a float, ``inf`` beyond the float range (a huge size is refused, not an OverflowError)."""
+    try:
+        return float(n)
+    except OverflowError:
+        return math.inf
+
