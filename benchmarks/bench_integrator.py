@@ -220,8 +220,8 @@ def bench_directions(quick):
         integs = {D: mi.load_dict({"type": "stochastic_iteration", "directions": D}) for D in D_set}
         for i in integs.values():
             i.step(scene, 2)
-        t = interleaved({D: (lambda i=i: i.step(scene, 1) or dr.eval(i.iteration.current)) for D, i in integs.items()},
-                        reps=3, rounds=3)
+        t = interleaved({D: (lambda i=i: i.step(scene, 1) or dr.eval(i.iteration.current))
+                         for D, i in integs.items()}, reps=3, rounds=3)
         line = []
         for D, integ in integs.items():
             errs = []

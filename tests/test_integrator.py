@@ -250,7 +250,7 @@ def test_tiny_patches_and_a_small_bright_emitter_stay_finite():
     areas = integ.patch_areas()
     assert areas.min() < 1e-7 * areas.max()               # the speck's patches are tiny indeed
     assert np.all(np.isfinite(L)) and np.all(L >= 0)
-    assert np.all(np.isfinite(np.asarray(integ._iteration.current)))
+    assert np.all(np.isfinite(integ.iteration.current_numpy()))
 
 
 # ------------------------------------------------------------ bad parameters
@@ -290,7 +290,7 @@ def test_other_strategies_converge_in_the_box_furnace(strategy):
 
 
 def test_unknown_strategy_lists_the_valid_ones():
-    with pytest.raises(RuntimeError, match="valid: directions, shooting, combined"):
+    with pytest.raises(RuntimeError, match="parameter 'strategy' must be one of 'directions', 'shooting', 'combined'"):
         mi.load_dict({"type": "stochastic_iteration", "strategy": "photon"})
 
 

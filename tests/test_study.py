@@ -2,6 +2,7 @@
 continuation), export of the patch solution, resumable pieces and
 checkpointed curves (si_mitsuba.study.state, si_mitsuba.study.runner)."""
 
+import json
 from pathlib import Path
 
 import drjit as dr
@@ -218,3 +219,49 @@ def test_error_at_time_interpolates_power_laws_exactly():
     e = [1.0, 0.5 ** -0.5, 2.0 ** -0.5, 8.0 ** -0.5]
     assert error_at_time(4.0, t, e) == pytest.approx(0.5, rel=1e-12)    # e = t^-1/2 between the samples
     assert np.isnan(error_at_time(16.0, t, e)) and np.isnan(error_at_time(0.1, t, e))
+
+
+def test_state_file_of_a_sampler_without_state_is_replayed(cornell, one_thread, tmp_path):
+    # Mitsuba's independent has no public state: identified by its type name
+    # and sample count, fast-forwarded by replaying the steps' draws.
+    def make(sample_count=4, **opts):
+        return mi.load_dict({"type": "stochastic_iteration", "lines": 24, "patches": 200, **opts,
+                             "sampler": {"type": "independent", "seed": 5, "sample_count": sample_count}})
+
+    k = 6
+    straight = make()
+    straight.step(cornell, 2 * k)
+    first = make()
+    first.step(cornell, k)
+    save_state(first, cornell, tmp_path / "s.npz")
+    with np.load(tmp_path / "s.npz") as z:
+        meta = json.loads(str(z["meta"]))
+        assert not [f for f in z.files if f.startswith("sampler.")]
+    assert meta["settings"] == {"integrator": first.settings.as_dict(),
+                                "sampler": {"type": "IndependentSampler", "sample_count": 4}}
+    assert meta["sampler_state"] is None and meta["iterations"] == k
+    second = make()
+    assert load_state(second, cornell, tmp_path / "s.npz")["exact"]
+    assert second.iterations == k and second.scene is cornell
+    for key, value in first.iteration.state().items():          # iterate, sum and count, restored
+        np.testing.assert_array_equal(second.iteration.state()[key], value)
+    second.step(cornell, k)
+    np.testing.assert_array_equal(second.patch_radiance(), straight.patch_radiance())
+    with pytest.raises(StateError, match="settings"):
+        load_state(make(sample_count=8), cornell, tmp_path / "s.npz")
+    with pytest.raises(StateError, match="settings"):
+        load_state(make(gather=True), cornell, tmp_path / "s.npz")
+
+
+def test_state_of_another_format_is_refused(cornell, tmp_path):
+    a = integrator()
+    a.step(cornell, 1)
+    save_state(a, cornell, tmp_path / "s.npz")
+    with np.load(tmp_path / "s.npz") as z:
+        data = {k: z[k] for k in z.files}
+    meta = json.loads(str(data["meta"]))
+    meta["format"] = "si_mitsuba.integrator_state/1"
+    data["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "old.npz", **data)
+    with pytest.raises(StateError, match="has format 'si_mitsuba.integrator_state/1'"):
+        load_state(integrator(), cornell, tmp_path / "old.npz")
