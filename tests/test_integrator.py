@@ -232,6 +232,25 @@ def test_float64_mean_does_not_stagnate():
     assert it.mean_numpy()[0, 0] * it.kept == 2.0 ** 25 + 1
 
 
+def test_mean_compiles_one_kernel_whatever_the_number_of_kept_iterates():
+    # The count of kept iterates changes every step: baked into the mean's
+    # kernel as a literal, each render compiled a kernel of its own (a miss
+    # on a cold kernel cache). Same kernel hash for every count, whatever
+    # the cache holds. (An emission held in memory: literal sums fold away.)
+    it = StochasticIteration(mi.Color3f(dr.arange(mi.Float, 1, 9)))
+    hashes = []
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        for _ in range(3):
+            it.step(_Scale(0.5), _NoSampler())
+            dr.kernel_history()
+            it.mean32()
+            hashes.append(sorted(k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT))
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert hashes[0] and hashes[0] == hashes[1] == hashes[2], hashes
+
+
 # ------------------------------------------------------------- extreme cases
 def test_tiny_patches_and_a_small_bright_emitter_stay_finite():
     T = mi.ScalarTransform4f
@@ -348,7 +367,10 @@ def test_steps_reuse_their_compiled_kernels(directions):
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert len(kernels) >= 8
-    misses = [(k.get("hash"), k.get("size")) for k in kernels if not k["cache_hit"]]
+    # A kernel loaded from the on-disk cache (~/.drjit) is new to this
+    # process too: counting it keeps the check from passing on a warm cache
+    # what fails on a cold one.
+    misses = [(k.get("hash"), k.get("size")) for k in kernels if not k["cache_hit"] or k.get("cache_disk")]
     assert misses == [], f"{len(misses)} of {len(kernels)} kernels compiled again (hash, size): {misses}"
 
 

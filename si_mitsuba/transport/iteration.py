@@ -59,7 +59,10 @@ class StochasticIteration:
         yet, or within the burn-in) the latest iterate stands in for it."""
         if self.kept == 0 or dr.width(self.total) == 0:     # (no patches: nothing to divide)
             return mi.Array3f64(self.current)
-        return self.total / self.kept
+        # kept as an opaque value, not a literal: a literal is baked into the
+        # kernel, so every render (a new kept) compiled a kernel of its own, a
+        # miss on a cold kernel cache (test_steps_reuse_their_compiled_kernels).
+        return self.total / dr.opaque(mi.Float64, self.kept)
 
     def mean32(self) -> mi.Color3f:
         """The mean as float32 for display, cached until the next step."""
