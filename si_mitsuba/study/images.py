@@ -3,7 +3,12 @@ tone-mapped PNG, both written atomically (:func:`output.atomic_write`), so a
 crash never leaves a half-written image that looks complete.
 
 EXR files hold one ``RGB`` layer in float32 (ZIP compression, lossless) and
-any number of string attributes in the header (the study's settings).
+any number of string attributes in the header (the study's settings), among
+them :data:`CHECKSUM_ATTRIBUTE`, the SHA-256 of the pixels as written.
+:func:`read_exr` checks it: EXR's ZIP compression stores a chunk that does
+not shrink as it is, without a checksum of its own, so damaged bytes there
+would otherwise read back as a valid image. A file without the attribute
+(written by another program) is read unchecked.
 PNGs are for looking at: exposure ``2^exposure``, the sRGB transfer curve,
 clipped to [0, 1], 8 bits (matplotlib's ``imsave``).
 
@@ -19,9 +24,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping
 
+import hashlib
+
 import numpy as np
 
+from ..errors import StudyError
 from .output import atomic_write
+
+CHECKSUM_ATTRIBUTE = "si_mitsuba.pixels_sha256"
+"""The header attribute holding the SHA-256 of the float32 pixels (H x W x 3,
+C order); :func:`read_exr` checks it and leaves it out of the header."""
 
 # Header attributes OpenEXR itself writes; read_exr leaves them out of the
 # metadata it returns.
@@ -30,8 +42,13 @@ _STANDARD_ATTRIBUTES = frozenset((
     "pixelAspectRatio", "screenWindowCenter", "screenWindowWidth", "type"))
 
 
-class ImageError(ValueError):
+class ImageError(StudyError):
     """Bad image, header or file (names the argument or file and why)."""
+
+
+def pixels_digest(pixels: np.ndarray) -> str:
+    """SHA-256 of an image's float32 pixels in C order."""
+    return hashlib.sha256(np.ascontiguousarray(pixels, dtype=np.float32).tobytes()).hexdigest()
 
 
 def as_rgb(image, name: str = "image") -> np.ndarray:
@@ -54,10 +71,11 @@ def write_exr(path: Path | str, image, header: Mapping[str, object] | None = Non
     pixels = as_rgb(image)
     meta = {}
     for key, value in (header or {}).items():
-        if not isinstance(key, str) or not key or key in _STANDARD_ATTRIBUTES:
+        if not isinstance(key, str) or not key or key in _STANDARD_ATTRIBUTES or key == CHECKSUM_ATTRIBUTE:
             raise ImageError(f"header key {key!r} must be a non-empty string "
                              f"other than OpenEXR's own attributes")
         meta[key] = str(value)
+    meta[CHECKSUM_ATTRIBUTE] = pixels_digest(pixels)
     exr_header = {"compression": OpenEXR.ZIP_COMPRESSION,
                   "type": OpenEXR.scanlineimage, **meta}
 
@@ -71,7 +89,9 @@ def write_exr(path: Path | str, image, header: Mapping[str, object] | None = Non
 def read_exr(path: Path | str) -> tuple[np.ndarray, dict]:
     """``(image H x W x 3 float32, header)`` of an RGB EXR; ``header`` holds
     the file's own attributes (those :func:`write_exr` was given), not
-    OpenEXR's standard ones."""
+    OpenEXR's standard ones nor the checksum, which is checked: a file that
+    is missing, cannot be decoded (truncated) or fails its checksum raises
+    :class:`ImageError` naming it."""
     import OpenEXR
 
     path = Path(path)
@@ -88,7 +108,10 @@ def read_exr(path: Path | str) -> tuple[np.ndarray, dict]:
         raise
     except Exception as e:  # OpenEXR raises RuntimeError/OSError on bad files
         raise ImageError(f"EXR file {path} cannot be read: {e}") from e
-    meta = {k: v for k, v in header.items() if k not in _STANDARD_ATTRIBUTES}
+    recorded = header.get(CHECKSUM_ATTRIBUTE)
+    if recorded is not None and recorded != pixels_digest(pixels):
+        raise ImageError(f"EXR file {path} fails its pixel checksum: its data were damaged")
+    meta = {k: v for k, v in header.items() if k not in _STANDARD_ATTRIBUTES and k != CHECKSUM_ATTRIBUTE}
     return pixels, meta
 
 

@@ -1,4 +1,4 @@
-"""Path-traced references and Mitsuba ``path``'s error curve (DESIGN.md
+"""Path-traced references and Mitsuba ``path``'s error curve (docs/design.md
 section 6).
 
 :func:`path_reference` renders a scene file with Mitsuba's ``path``
@@ -7,7 +7,9 @@ its settings in the header: spp, seed, variant, max_depth, sensor, render
 time, the Mitsuba version, a SHA-256 of the scene file (and of the files it
 names by ``filename``) and of the XML parameters given to ``load_file``. A
 cached file is reused only when every one of these matches; otherwise the
-image is rendered again. High spp is rendered in passes of at most
+image is rendered again; so is a cached file that is damaged or truncated
+(its pixel checksum, :data:`images.CHECKSUM_ATTRIBUTE`, fails or it cannot be
+decoded), with a warning naming it. High spp is rendered in passes of at most
 ``PASS_SPP`` samples per pixel (one ``mi.render`` each, seeds
 ``seed * 2^16 + pass``), averaged in float64, so memory stays bounded; a
 tqdm bar shows long ones.
@@ -53,7 +55,10 @@ _KEYS = ("spp", "seed", "variant", "max_depth", "sensor", "mitsuba_version",
          "scene_hash", "params_hash", "params")
 
 
-class PathReferenceError(ValueError):
+from ..errors import StudyError as _StudyError  # noqa: E402  (apart from the imports above)
+
+
+class PathReferenceError(_StudyError):
     """Bad argument or scene file for a reference (names it and why)."""
 
 
@@ -66,9 +71,7 @@ class Reference:
     header: dict           # the EXR's settings (strings)
 
 
-# ----------------------------------------------------------------------
-# Hashing of what determines an image
-# ----------------------------------------------------------------------
+# ------------------------------------------------------------ hashing of what determines an image
 
 def scene_hash(scene_file: Path | str) -> str:
     """SHA-256 of the scene file's bytes and of every file it names with a
@@ -129,9 +132,7 @@ def _settings(scene_file, spp, seed, params, max_depth, sensor) -> dict:
             "params_hash": hashlib.sha256(ptext.encode()).hexdigest(), "params": ptext}
 
 
-# ----------------------------------------------------------------------
-# Rendering
-# ----------------------------------------------------------------------
+# ------------------------------------------------------------ rendering
 
 def load_scene(scene_file: Path | str, params=None):
     """``mi.load_file`` with the XML parameters ``params`` (a dict)."""
@@ -216,17 +217,15 @@ def path_reference(scene_file: Path | str, *, spp: int, seed: int = 0, params=No
     scene_file = Path(scene_file)
     settings = _settings(scene_file, spp, seed, params, max_depth, sensor)
     cache_file = _cache_file(Path(cache_dir), scene_file, settings)
-    if cache_file.is_file():
-        try:
-            image, header = read_exr(cache_file)
-        except ValueError:
-            header = None
-        if header is not None and all(header.get(_PREFIX + k) == v for k, v in settings.items()):
-            return Reference(image, float(header[_PREFIX + "seconds"]), cache_file, header)
+    wanted = {_PREFIX + k: v for k, v in settings.items()}
+    cached = read_cached_image(cache_file, wanted)
+    if cached is not None:
+        image, header = cached
+        return Reference(image, float(header[_PREFIX + "seconds"]), cache_file, header)
 
     scene = load_scene(scene_file, params)
     image, seconds = render_path(scene, path_integrator(max_depth), spp, seed, sensor, progress)
-    header = {_PREFIX + k: v for k, v in settings.items()}
+    header = dict(wanted)
     header[_PREFIX + "seconds"] = repr(seconds)
     header[_PREFIX + "integrator"] = "path"
     header[_PREFIX + "scene_file"] = str(scene_file)
@@ -234,9 +233,28 @@ def path_reference(scene_file: Path | str, *, spp: int, seed: int = 0, params=No
     return Reference(image, seconds, cache_file, header)
 
 
-# ----------------------------------------------------------------------
-# Error against spp and time
-# ----------------------------------------------------------------------
+def read_cached_image(path: Path, wanted: dict) -> tuple[np.ndarray, dict] | None:
+    """``(image, header)`` of the cached EXR ``path`` when it is there, reads
+    back whole with its pixel checksum, and its header holds every entry of
+    ``wanted`` and a render time; else ``None`` (the caller renders again).
+    A file that is there but damaged or truncated is named in a warning."""
+    from .images import ImageError
+    from .output import warn
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        image, header = read_exr(path)
+    except ImageError as e:
+        warn(f"cached image unusable, rendering it again: {e}")
+        return None
+    if any(header.get(k) != v for k, v in wanted.items()) or _PREFIX + "seconds" not in header:
+        return None
+    return image, header
+
+
+# ------------------------------------------------------------ error against spp and time
 
 def path_error_curve(scene_file: Path | str, spps=tuple(2 ** k for k in range(11)),
                      seeds=range(4), reference=None, *, params=None, max_depth: int = -1,

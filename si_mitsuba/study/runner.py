@@ -1,17 +1,26 @@
-"""Running a study in resumable pieces, with progress (issue 4, part 3).
+"""Running a study in resumable pieces, with progress.
 
 A study is a set of *pieces* (one curve: a generator, a seed, a setting),
 each computed by a function and written as its own JSON file when done
-(atomically, :func:`output.write_json`). :func:`run_pieces` shows a tqdm
-bar over the pieces and computes only those whose file is missing, so a
-study interrupted anywhere resumes from what it had written.
+(atomically, :func:`output.write_json`, with a checksum). :func:`run_pieces`
+shows a tqdm bar over the pieces and computes only those it cannot reuse, so
+a study interrupted anywhere resumes from what it had written.
+
+A piece is reused only when it matches. Each piece has a *signature*
+(:func:`signature`): the SHA-256 of the canonical JSON of the study's frozen
+scale and the piece's own settings. It is stored in the piece's file under
+:data:`SIGNATURE_KEY`; a file whose recorded signature differs (another
+scale, another setting: ``--full`` after a quick run into the same folder),
+or that is damaged (not JSON, or its checksum fails), is recomputed, with a
+warning naming the file.
 
 A long single piece checkpoints itself: :func:`iteration_curve` (the step
 loop every stochastic-iteration curve uses) saves the integrator's state
 (:mod:`si_mitsuba.study.state`) and its own partial record every
 ``checkpoint_seconds``; run again after an interruption it loads the
 checkpoint and continues, bit-for-bit where Dr.Jit's parallel scatter is
-(one thread), statistically the same otherwise.
+(one thread), statistically the same otherwise. The checkpoint's name holds
+the piece's signature, so a checkpoint of other settings is never resumed.
 
 Usage::
 
@@ -19,23 +28,30 @@ Usage::
         ...
         return {"errors": [...]}          # JSON-able
 
-    results = run_pieces(out / "curves", {"rand_s1": piece, ...}, desc="Fig. 5")
+    results = run_pieces(out / "curves", {"rand_s1": piece, ...}, desc="Fig. 5",
+                         scale=SCALE, settings={"rand_s1": {"generator": "rand", "seed": 1}, ...})
 """
 
 from __future__ import annotations
 
+import dataclasses
+import re
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from ..errors import StudyError
 from .metrics import BatchMeans, MetricError
-from .output import read_json, write_json
+from .output import digest, read_json_or_none, warn, write_json
 from .state import StateError, load_state, save_state
 
+SIGNATURE_KEY = "_signature"
+"""The entry of a piece's JSON that records its :func:`signature`."""
 
-class RunnerError(ValueError):
+
+class RunnerError(StudyError):
     """A bad piece key or argument of the runner."""
 
 
@@ -50,27 +66,76 @@ def piece_file(folder: Path | str, key: str) -> Path:
     return Path(folder) / f"{_check_key(key)}.json"
 
 
+def scale_dict(scale: Any) -> Any:
+    """A study's scale as plain JSON data: a dataclass (the studies' frozen
+    scales) as its fields, a mapping as a dict, ``None`` as ``None``."""
+    if scale is None:
+        return None
+    if dataclasses.is_dataclass(scale) and not isinstance(scale, type):
+        return dataclasses.asdict(scale)
+    if isinstance(scale, Mapping):
+        return dict(scale)
+    raise RunnerError(f"scale must be a dataclass, a mapping or None, got {type(scale).__name__}")
+
+
+def signature(scale: Any = None, settings: Any = None) -> str:
+    """The signature of a piece: SHA-256 of the canonical JSON (sorted keys)
+    of ``{"scale": scale_dict(scale), "settings": settings}``. Stable across
+    processes and Python versions: it depends on the values only."""
+    return digest({"scale": scale_dict(scale), "settings": settings})
+
+
+def _checkpoint(folder: Path, key: str, sig: str) -> Path:
+    return folder / f"{key}.{sig[:12]}.state.npz"
+
+
+def _stale_checkpoints(folder: Path, key: str, keep: Path) -> list[Path]:
+    pattern = re.compile(re.escape(key) + r"(\.[0-9a-f]{12})?\.state\.npz")
+    return [p for p in folder.glob(f"{key}*.state.npz") if pattern.fullmatch(p.name) and p != keep]
+
+
 def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]], desc: str = "pieces",
-               progress: bool = True) -> dict[str, dict]:
-    """Compute each piece ``pieces[key](key, checkpoint_path)`` whose file
-    ``folder/key.json`` does not exist yet, write its result there, and
-    return every piece's result (read back from the files that were there).
-    ``checkpoint_path`` (``folder/key.state.npz``) is for the piece's own
-    checkpoints; it is removed when the piece is done."""
+               progress: bool = True, *, scale: Any = None,
+               settings: Mapping[str, Any] | None = None) -> dict[str, dict]:
+    """Compute each piece ``pieces[key](key, checkpoint_path)`` that has no
+    usable file ``folder/key.json``, write its result there with its
+    signature (``signature(scale, settings[key])``), and return every
+    piece's result, ``result["reused"]`` telling which were read back.
+
+    A file is used only when it reads back whole (JSON, checksum) and its
+    recorded signature equals the piece's; otherwise the piece is computed
+    again, with a warning naming the file. ``checkpoint_path``
+    (``folder/key.<signature>.state.npz``) is for the piece's own
+    checkpoints; it is removed when the piece is done, and checkpoints of
+    the same key with another signature are removed before it starts."""
     from tqdm import tqdm
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    settings = dict(settings or {})
+    unknown = sorted(set(settings) - set(pieces))
+    if unknown:
+        raise RunnerError(f"settings given for pieces that do not exist: {', '.join(unknown)}")
     results = {}
     with tqdm(total=len(pieces), desc=desc, unit="curve", disable=not progress, leave=False) as bar:
         for key, compute in pieces.items():
             path = piece_file(folder, key)
-            if path.is_file():
-                results[key] = read_json(path)
-                results[key]["reused"] = True
+            sig = signature(scale, settings.get(key))
+            data = read_json_or_none(path)
+            if isinstance(data, dict) and data.get(SIGNATURE_KEY) == sig:
+                data["reused"] = True
+                results[key] = data
             else:
-                ckpt = folder / f"{key}.state.npz"
+                if data is not None:
+                    warn(f"{path} was written for other settings (signature "
+                         f"{str(data.get(SIGNATURE_KEY, 'none'))[:12]}, this run's {sig[:12]}); recomputing it")
+                ckpt = _checkpoint(folder, key, sig)
+                for stale in _stale_checkpoints(folder, key, ckpt):
+                    stale.unlink()
                 result = compute(key, ckpt)
+                if not isinstance(result, dict):
+                    raise RunnerError(f"piece {key!r} returned {type(result).__name__}, not a dict")
+                result[SIGNATURE_KEY] = sig
                 write_json(path, result)
                 if ckpt.exists():
                     ckpt.unlink()
