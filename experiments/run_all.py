@@ -1,10 +1,17 @@
 """The main job: run every study at a quick scale (``--full``: the paper's
-scale) and write ``out/report.html`` with every figure and table.
+scale) and write ``out/report.html`` with every figure and table, opening
+with the findings (each claim, what the run measured, the verdict).
 
 Each study module in :data:`STUDIES` exposes ``run(out, full) -> list[Section]``;
 ``out`` is its own folder under the output folder. A study writes its data
 as it goes and resumes from them when run again, so an interrupted main job
-loses nothing; ``--fresh`` starts every study from scratch.
+loses nothing; ``--fresh`` starts every study from scratch. Saved results
+are reused only when they were computed at the same scale and settings, so
+``--full`` after a quick run into the same folder recomputes.
+
+A run in which a study raises writes ``out/report.failed.html`` (with the
+error, and where the last good report is) and keeps ``out/report.html`` as
+it was; the exit status is 1.
 """
 
 from __future__ import annotations
@@ -63,17 +70,19 @@ def main(argv=None) -> int:
             failed.append(module)
             tb = traceback.format_exc()
             print(tb, file=sys.stderr)
-            sections.append(Section(f"{module}: FAILED", "This study raised an error; the report is incomplete.\n\n" + tb))
+            sections.append(Section(f"{module}: FAILED",
+                                    "This study raised an error; the report is incomplete.\n\n" + tb))
         print(f"   {module}: {time.perf_counter() - t0:.1f} s", flush=True)
 
     meta = (f"scale: {'full (paper)' if args.full else 'quick'}; variant {si_mitsuba.variant}; "
             f"mitsuba {mi.__version__}, drjit {dr.__version__}; python {platform.python_version()}; "
             f"{platform.node()}, {time.strftime('%Y-%m-%d %H:%M:%S')}")
     report = write_report(args.out / "report.html", "si-mitsuba: stochastic iteration and its random numbers",
-                          sections, meta)
+                          sections, meta, failed=failed)
     print(f"report: {report.resolve()}")
     if failed:
-        print(f"FAILED studies: {', '.join(failed)}", file=sys.stderr)
+        print(f"FAILED studies: {', '.join(failed)}; the last good report, if any, is kept as "
+              f"{(args.out / 'report.html').resolve()}", file=sys.stderr)
         return 1
     return 0
 

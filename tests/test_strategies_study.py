@@ -12,6 +12,7 @@ import pytest
 import si_mitsuba  # noqa: F401
 from experiments import strategies
 from experiments.run_all import STUDIES
+from si_mitsuba.study.scaffold import seeded
 
 TINY = dict(lines=16, patches=256, steps=240, seeds=1, res=16, display_spp=2, solve_rays=1024,
             generators=("pcg32", "rand", "halton"))
@@ -27,7 +28,7 @@ def tiny_run(tmp_path_factory):
 def test_writes_pieces_figures_and_reuses_them(tiny_run):
     out, sections = tiny_run
     curves = sorted(p.name for p in (out / "curves").glob("*.json"))
-    assert curves == sorted(f"{s}_{g}_s{1 if g in strategies.SEEDED else 0}.json"
+    assert curves == sorted(f"{s}_{g}_s{1 if seeded(g) else 0}.json"
                             for s in strategies.STRATEGIES for g in TINY["generators"])
     assert not list((out / "curves").glob("*.state.npz"))          # checkpoints removed when done
     # Fig. 8 (shooting, rand after 100 steps; pcg32 at the end) and the two-panel figure
