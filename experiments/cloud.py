@@ -31,68 +31,91 @@ from __future__ import annotations
 
 import hashlib
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from si_mitsuba.study.output import read_json, save_figure, write_json
-from si_mitsuba.study.report import Figure, Section, Table
+from si_mitsuba.study import scaffold
+from si_mitsuba.study.output import digest, read_json_or_none, save_figure, write_json
+from si_mitsuba.study.report import Figure, Finding, Section, Table
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 SCENE = SCENES / "cloud.xml"
 SUN_SCENE = SCENES / "cloud_sun.xml"
 SKY, SUN = "sky", "sun"
 GENERATORS = ("pcg32", "rand", "halton")
-SEEDED = ("pcg32", "rand")
-COLORS = {"pcg32": "tab:blue", "rand": "tab:red", "halton": "tab:purple"}
+COLORS = scaffold.COLORS
 FIG7_STEPS = (10, 50, 90)
+# The step counts at which a curve is measured, besides 1 and the last step.
+CHECKPOINTS = (2, 5, 20, 200, 500, *FIG7_STEPS)
 # Display rays per pixel: the view's own noise stays well below the errors
 # studied (measured on the cloud: 4 rays per pixel move the error by < 0.2 %).
 PER_PIXEL = 4
 
 
-def scale(full: bool, lighting: str = SKY) -> dict:
+@dataclass(frozen=True)
+class CloudScale(scaffold.Scale):
+    """The study's scale: the voxel grid's resolution, directions per step,
+    steps, image width, light patches, the volpath reference's spp and
+    volpath's curve (spp, seeds), and the scene file in scenes/."""
+    resolution: int
+    directions: int
+    steps: int
+    width: int
+    patches: int
+    ref_spp: int
+    volpath_spps: tuple
+    volpath_seeds: int
+    scene: str = SCENE.name
+
+
+SCALES = {
+    (SKY, False): CloudScale(resolution=32, directions=16, steps=300, width=32, patches=64, ref_spp=16384,
+                             volpath_spps=tuple(2 ** k for k in range(13)), volpath_seeds=2),
+    (SKY, True): CloudScale(resolution=32, directions=128, steps=1000, width=64, patches=64, ref_spp=65536,
+                            volpath_spps=tuple(2 ** k for k in range(15)), volpath_seeds=4),
+    (SUN, False): CloudScale(scene=SUN_SCENE.name, resolution=16, directions=16, steps=300, width=32, patches=64,
+                             ref_spp=16384, volpath_spps=tuple(2 ** k for k in range(13)), volpath_seeds=2),
+    (SUN, True): CloudScale(scene=SUN_SCENE.name, resolution=32, directions=64, steps=500, width=64, patches=64,
+                            ref_spp=65536, volpath_spps=tuple(2 ** k for k in range(15)), volpath_seeds=4),
+}
+
+
+def scale(full: bool, lighting: str = SKY) -> CloudScale:
     """The study's settings. Quick: 32^3 voxels (the file's own) but 16
     directions per step (the paper: 128) and a 32 x 32 image. The sun's
     Henyey-Greenstein cloud keeps 96 direction bins per voxel, so a step
-    costs about 7x the isotropic one at 16^3 voxels (measured 0.07 s at
-    D = 16) and 0.5 s at 32^3: its quick run resamples the grid to 16^3."""
-    if lighting == SUN:
-        if full:
-            return dict(scene=SUN_SCENE.name, resolution=32, directions=64, steps=500, width=64, patches=64,
-                        ref_spp=65536, volpath_spps=[2 ** k for k in range(15)], volpath_seeds=4)
-        return dict(scene=SUN_SCENE.name, resolution=16, directions=16, steps=300, width=32, patches=64,
-                    ref_spp=16384, volpath_spps=[2 ** k for k in range(13)], volpath_seeds=2)
-    if full:
-        return dict(resolution=32, directions=128, steps=1000, width=64, patches=64,
-                    ref_spp=65536, volpath_spps=[2 ** k for k in range(15)], volpath_seeds=4)
-    return dict(resolution=32, directions=16, steps=300, width=32, patches=64,
-                ref_spp=16384, volpath_spps=[2 ** k for k in range(13)], volpath_seeds=2)
+    costs several times the isotropic one, and more so at 32^3: its quick
+    run resamples the grid to 16^3."""
+    return SCALES[(lighting, bool(full))]
 
 
-def scene_file(sc: dict) -> Path:
-    """The scene of a run: ``sc["scene"]`` in scenes/, by default cloud.xml."""
-    return SCENES / sc.get("scene", SCENE.name)
+def scene_file(sc: CloudScale) -> Path:
+    """The scene of a run: ``sc.scene`` in scenes/, by default cloud.xml."""
+    return SCENES / sc.scene
 
 
 def checkpoints(steps: int) -> list[int]:
-    at = {1, 2, 5, 20, 200, 500, steps, *FIG7_STEPS}
-    return sorted(a for a in at if a <= steps)
+    """The study's checkpoints (:func:`scaffold.checkpoints` of :data:`CHECKPOINTS`)."""
+    return scaffold.checkpoints(steps, None, CHECKPOINTS)
 
 
 def scene_params(sc: dict) -> dict:
-    return {"width": sc["width"]}
+    return {"width": sc.width}
 
 
-def check_scale(sc: dict) -> dict:
-    need = ("resolution", "directions", "steps", "width", "patches", "ref_spp", "volpath_spps", "volpath_seeds")
-    missing = [k for k in need if k not in sc]
-    if missing:
-        raise ValueError(f"cloud study scale: missing {', '.join(missing)}")
+def check_scale(sc) -> CloudScale:
+    """``sc`` (a :class:`CloudScale` or a mapping) checked: every entry
+    there, the scene file there, enough steps for Fig. 7."""
+    try:
+        sc = CloudScale.of(sc)
+    except ValueError as e:
+        raise ValueError(f"cloud study scale: {e}") from None
     if not scene_file(sc).is_file():
         raise ValueError(f"cloud study scale: scene {scene_file(sc)} does not exist")
-    if int(sc["steps"]) < max(FIG7_STEPS):
-        raise ValueError(f"cloud study scale: steps must be >= {max(FIG7_STEPS)} (Fig. 7), got {sc['steps']}")
+    if int(sc.steps) < max(FIG7_STEPS):
+        raise ValueError(f"cloud study scale: steps must be >= {max(FIG7_STEPS)} (Fig. 7), got {sc.steps}")
     return sc
 
 
@@ -107,22 +130,21 @@ def volpath_reference(sc: dict, out: Path) -> tuple[np.ndarray, float]:
     EXR; reused only when the header's scene hash, parameters, spp and
     Mitsuba version all match."""
     import mitsuba as mi
-    from si_mitsuba.study.images import read_exr, write_exr
-    from si_mitsuba.study.references import load_scene, params_text, render_path, scene_hash
+    from si_mitsuba.study.images import write_exr
+    from si_mitsuba.study.references import load_scene, params_text, read_cached_image, render_path, scene_hash
 
     params = scene_params(sc)
     header = {"si_mitsuba.integrator": "volpath", "si_mitsuba.max_depth": "-1",
-              "si_mitsuba.spp": str(sc["ref_spp"]), "si_mitsuba.seed": "0",
+              "si_mitsuba.spp": str(sc.ref_spp), "si_mitsuba.seed": "0",
               "si_mitsuba.variant": mi.variant(), "si_mitsuba.mitsuba_version": mi.__version__,
               "si_mitsuba.scene_hash": scene_hash(scene_file(sc)), "si_mitsuba.params": params_text(params)}
     key = hashlib.sha256(repr(sorted(header.items())).encode()).hexdigest()[:12]
-    path = out / f"cloud_volpath_spp{sc['ref_spp']}_{key}.exr"
-    if path.is_file():
-        image, got = read_exr(path)
-        if all(got.get(k) == v for k, v in header.items()):
-            return image, float(got["si_mitsuba.seconds"])
+    path = out / f"cloud_volpath_spp{sc.ref_spp}_{key}.exr"
+    cached = read_cached_image(path, header)
+    if cached is not None:
+        return cached[0], float(cached[1]["si_mitsuba.seconds"])
     scene = load_scene(scene_file(sc), params)
-    image, seconds = render_path(scene, volpath_integrator(), sc["ref_spp"], seed=0)
+    image, seconds = render_path(scene, volpath_integrator(), sc.ref_spp, seed=0)
     write_exr(path, image, {**header, "si_mitsuba.seconds": repr(seconds)})
     return image, seconds
 
@@ -135,12 +157,11 @@ def volpath_curve(sc: dict, reference: np.ndarray, out: Path) -> dict:
     from si_mitsuba.study.references import load_scene, render_path
 
     file = out / "volpath_curve.json"
-    settings = {"spps": list(sc["volpath_spps"]), "seeds": int(sc["volpath_seeds"]),
+    settings = {"spps": list(sc.volpath_spps), "seeds": int(sc.volpath_seeds),
                 "reference_sha256": hashlib.sha256(np.ascontiguousarray(reference, np.float32).tobytes()).hexdigest()}
-    if file.is_file():
-        cached = read_json(file)
-        if cached.get("settings") == settings:
-            return cached
+    cached = read_json_or_none(file)
+    if isinstance(cached, dict) and cached.get("settings") == settings:
+        return cached
     scene = load_scene(scene_file(sc), scene_params(sc))
     integ = volpath_integrator()
     _, compile_seconds = render_path(scene, integ, 1, seed=9999, progress=False)
@@ -167,15 +188,12 @@ def display(op, it, rays, shape, per_pixel: int = PER_PIXEL) -> np.ndarray:
 def make_sampler(gen: str, seed: int = 1):
     import mitsuba as mi
 
-    d = {"type": gen}
-    if gen in SEEDED:
-        d["seed"] = int(seed)
-    s = mi.load_dict(d)
+    s = mi.load_dict(scaffold.sampler(gen, seed))
     s.seed(0, 1)
     return s
 
 
-def run_piece(sc: dict, gen: str, reference: np.ndarray, out: Path):
+def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
     """The piece of one generator: ``steps`` steps, the error of the
     displayed mean at :func:`checkpoints`, the Fig. 7 images."""
 
@@ -191,14 +209,14 @@ def run_piece(sc: dict, gen: str, reference: np.ndarray, out: Path):
 
         scene = load_scene(scene_file(sc), scene_params(sc))
         t0 = time.perf_counter()
-        atlas = build_atlas(scene, patches=sc["patches"], first_shot=False)   # the medium takes the first shot
-        op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=sc["resolution"]),
-                            directions=sc["directions"])
+        atlas = build_atlas(scene, patches=sc.patches, first_shot=False)   # the medium takes the first shot
+        op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=sc.resolution),
+                            directions=sc.directions)
         it = StochasticIteration(op.emission())
         setup = time.perf_counter() - t0
         sampler = make_sampler(gen)
         rays, shape = camera_rays(scene, PER_PIXEL)
-        steps = int(sc["steps"])
+        steps = int(sc.steps)
         at = checkpoints(steps)
         rec = {"generator": gen, "at": [], "seconds": [], "error": [], "view_seconds": [],
                "setup_seconds": setup, "first_step_seconds": None, "voxels": op.volume.count,
@@ -231,7 +249,7 @@ def run_piece(sc: dict, gen: str, reference: np.ndarray, out: Path):
     return compute
 
 
-def run_curves(out: Path, sc: dict, progress: bool = True) -> tuple[dict, np.ndarray, float, dict]:
+def run_curves(out: Path, sc: CloudScale | dict, progress: bool = True) -> tuple[dict, np.ndarray, float, dict]:
     """Every generator's piece, the reference and ``volpath``'s curve."""
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.runner import run_pieces
@@ -243,10 +261,13 @@ def run_curves(out: Path, sc: dict, progress: bool = True) -> tuple[dict, np.nda
     vcurve = volpath_curve(sc, reference, out)
     # The pieces' folder is named by the settings and the reference, so a
     # changed scale never reuses curves measured against another reference.
-    key = hashlib.sha256((repr(sorted(sc.items())) + vcurve["settings"]["reference_sha256"]).encode()).hexdigest()[:12]
+    reference_sha = vcurve["settings"]["reference_sha256"]
+    key = digest({"scale": sc.as_dict(), "reference_sha256": reference_sha})[:12]
     pieces = {gen: run_piece(sc, gen, reference, out / "images") for gen in GENERATORS}
     (out / "images").mkdir(exist_ok=True)
-    results = run_pieces(out / f"curves_{key}", pieces, desc="cloud", progress=progress)
+    settings = {gen: {"generator": gen, "seed": 1, "reference_sha256": reference_sha} for gen in GENERATORS}
+    results = run_pieces(out / f"curves_{key}", pieces, desc="cloud", progress=progress, scale=sc,
+                         settings=settings)
     return results, reference, ref_seconds, vcurve
 
 
@@ -257,15 +278,15 @@ def _fig7(out: Path, sc: dict, reference: np.ndarray) -> Path:
     import matplotlib.pyplot as plt
     from si_mitsuba.study.images import read_exr, tone_map
 
-    cols = [*FIG7_STEPS, sc["steps"]]
+    cols = [*FIG7_STEPS, sc.steps]
     fig, axes = plt.subplots(len(GENERATORS), len(cols) + 1, figsize=(2.4 * (len(cols) + 1), 2.5 * len(GENERATORS)))
     for r, gen in enumerate(GENERATORS):
         for c, m in enumerate(cols):
             img, _ = read_exr(out / "images" / f"{gen}_{m}.exr")
             axes[r, c].imshow(tone_map(img))
-            axes[r, c].set_title(f"{gen}, {m} it." + (" (converged)" if m == sc["steps"] else ""), fontsize=8)
+            axes[r, c].set_title(f"{gen}, {m} it." + (" (converged)" if m == sc.steps else ""), fontsize=8)
         axes[r, -1].imshow(tone_map(reference))
-        axes[r, -1].set_title(f"volpath {sc['ref_spp']} spp", fontsize=8)
+        axes[r, -1].set_title(f"volpath {sc.ref_spp} spp", fontsize=8)
     for ax in axes.ravel():
         ax.set_axis_off()
     fig.tight_layout()
@@ -338,31 +359,31 @@ def _section(out: Path, full: bool, lighting: str) -> Section:
     rows, t_rows = [], []
     for gen in GENERATORS:
         r = results[gen]
-        rows.append((gen, *[error_at(r, m) for m in FIG7_STEPS], error_at(r, sc["steps"]),
+        rows.append((gen, *[error_at(r, m) for m in FIG7_STEPS], error_at(r, sc.steps),
                      r["seconds"][-1] / max(r["at"][-1] - 1, 1),
                      float(r["first_step_seconds"])))
         # At the wall time of each Fig. 7 checkpoint and of the last step
         # (where volpath's curve reaches that far: no extrapolation).
         w = _wall(r)
-        for m in (*FIG7_STEPS, sc["steps"]):
+        for m in (*FIG7_STEPS, sc.steps):
             T = float(w[r["at"].index(m)])
             si_T = error_at(r, m)
             vp_T = error_at_time(T, vcurve["median_seconds"], vcurve["median_error"])
             if np.isfinite(vp_T):
                 t_rows.append((gen, m, T, si_T, vp_T, vp_T / si_T,
                                "SI" if si_T < vp_T else ("volpath" if vp_T < si_T else "-")))
-    write_json(out / "summary.json", {"scale": sc, "fig7": rows, "equal_time": t_rows,
+    write_json(out / "summary.json", {"scale": sc.as_dict(), "fig7": rows, "equal_time": t_rows,
                                       "reference_seconds": ref_seconds,
                                       "volpath_compile_seconds": vcurve["compile_seconds"]})
     r0 = results[GENERATORS[0]]
     own = r0["voxels"] == 32 ** 3
     grid = "the cloud file's own 32^3 grid" if own else "resampled from the file's 32^3 grid"
     scale_note = (f"{'the paper' if full else 'quick'} scale: {r0['voxels']} voxels ({grid}), "
-                  f"{sc['directions']} directions per iteration" + ("" if full else " (the paper: 128)") +
+                  f"{sc.directions} directions per iteration" + ("" if full else " (the paper: 128)") +
                   f", {r0['lines']}x{r0['lines']} lines per direction and sense, {r0['patches']} light patches, "
-                  f"{sc['width']}x{sc['width']} image, display {PER_PIXEL} rays per pixel")
+                  f"{sc.width}x{sc.width} image, display {PER_PIXEL} rays per pixel")
     scene_text, measured = _LIGHTING[lighting]
-    text = (f"{scene_text}, {scale_note}. Reference: Mitsuba's volpath, full depth, {sc['ref_spp']} spp "
+    text = (f"{scene_text}, {scale_note}. Reference: Mitsuba's volpath, full depth, {sc.ref_spp} spp "
             f"({ref_seconds:.1f} s). The mean keeps every iterate from the first (as in the paper), so after 10 "
             "iterations it still lacks the light of the later scattering orders and looks darker. The error "
             "levels off where the voxels' discretization (and the reference's noise) dominate; "
@@ -377,19 +398,38 @@ def _section(out: Path, full: bool, lighting: str) -> Section:
                  "images should move the balance towards stochastic iteration (not measured here) and finer "
                  "voxels away from it (benchmarks/bench_media.py measures the step cost). After 10 iterations the generators differ "
                  + ", ".join(f"{g}: {error_at(results[g], 10):.2%}" for g in GENERATORS)
-                 + f"; after {sc['steps']}: " + ", ".join(f"{g}: {error_at(results[g], sc['steps']):.2%}"
+                 + f"; after {sc.steps}: " + ", ".join(f"{g}: {error_at(results[g], sc.steps):.2%}"
                                                        for g in GENERATORS) + ".")
     tables = [Table("Fig. 7: relative L1 error of the displayed mean vs volpath",
-                    ("generator", *[f"after {m}" for m in FIG7_STEPS], f"after {sc['steps']} (converged)",
+                    ("generator", *[f"after {m}" for m in FIG7_STEPS], f"after {sc.steps} (converged)",
                      "s per step", "first step (s)"), rows),
               Table("Equal time: SI's error after m iterations (wall time T) and volpath's at the same T "
                     "(its curve interpolated log-log; rows only where volpath's curve reaches T)",
                     ("generator", "m", "T (s)", "SI at T", "volpath at T", "volpath / SI", "wins at T"), t_rows)]
     figs = [Figure(f7, f"Fig. 7, {scale_note}: the cloud after 10, 50 and 90 iterations and after "
-                       f"{sc['steps']} (converged), per generator, beside the volpath reference."),
+                       f"{sc.steps} (converged), per generator, beside the volpath reference."),
             Figure(fc, "The error of the displayed mean against the volpath reference against iterations (left) "
                        "and wall time (right), with volpath's own error against its render time (median over "
-                       f"{sc['volpath_seeds']} seeds).")]
-    title = ("Cloud: stochastic iteration in a participating medium (Fig. 7, issue 6)" if lighting == SKY else
-             "Cloud in the sun: Henyey-Greenstein scattering and first-shot sunlight in the medium (issue 6)")
-    return Section(title, text, figs, tables)
+                       f"{sc.volpath_seeds} seeds).")]
+    title = ("Cloud: stochastic iteration in a participating medium (Fig. 7)" if lighting == SKY else
+             "Cloud in the sun: Henyey-Greenstein scattering and first-shot sunlight in the medium")
+    return Section(title, text, figs, tables, findings=findings(lighting, results, sc.steps, t_rows))
+
+
+def findings(lighting: str, results: dict, steps: int, t_rows) -> list[Finding]:
+    """The cloud's claims: every generator converges alike in the medium,
+    and who wins at equal time (from the pieces and the equal-time rows)."""
+    final = {g: error_at(results[g], steps) for g in GENERATORS}
+    spread = max(final.values()) / min(final.values())
+    where = "the cloud" if lighting == SKY else "the cloud in the sun"
+    out = [Finding(f"Fig. 7: stochastic iteration converges in {where} with a good generator, rand and Halton "
+                   "alike",
+                   f"after {steps} iterations: " + ", ".join(f"{g} {e:.2%}" for g, e in final.items()),
+                   "confirmed" if spread < 1.5 else "not confirmed")]
+    ratios = [row[5] for row in t_rows]
+    if ratios:
+        lead = ("volpath ahead" if max(ratios) < 1 else "SI ahead" if min(ratios) > 1 else "mixed")
+        out.append(Finding(f"At equal time in {where}, which method has the lower error?",
+                           f"volpath's error is {min(ratios):.2f}-{max(ratios):.2f}x stochastic iteration's",
+                           lead))
+    return out

@@ -17,24 +17,41 @@ Each (rho, setting, seed) curve is one resumable piece
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from si_mitsuba.study.runner import error_at_time
 from si_mitsuba.study.output import save_figure, write_json
-from si_mitsuba.study.report import Figure, Section, Table
+from si_mitsuba.study.report import Figure, Finding, Section, Table
+from si_mitsuba.study.runner import error_at_time
+from si_mitsuba.study.scaffold import BATCHES, Scale, checkpoints
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "furnace_cube.xml"
 RHOS = (0.9, 0.99, 0.999)
-BATCHES = 16
+PER_DECADE = 5           # checkpoints per decade of steps
 
 
-def scale(full: bool) -> dict:
-    if full:
-        return dict(lines=128, patches=1536, steps=30000, seeds=8, path_spps=[2 ** k for k in range(13)],
+@dataclass(frozen=True)
+class FurnaceScale(Scale):
+    """The study's scale: lines, patch budget, steps and seeds of
+    stochastic iteration; path's spp and seeds."""
+    lines: int
+    patches: int
+    steps: int
+    seeds: int
+    path_spps: tuple
+    path_seeds: int
+
+
+QUICK = FurnaceScale(lines=64, patches=600, steps=2000, seeds=2, path_spps=tuple(2 ** k for k in range(9)),
+                     path_seeds=4)
+FULL = FurnaceScale(lines=128, patches=1536, steps=30000, seeds=8, path_spps=tuple(2 ** k for k in range(13)),
                     path_seeds=8)
-    return dict(lines=64, patches=600, steps=2000, seeds=2, path_spps=[2 ** k for k in range(9)], path_seeds=4)
+
+
+def scale(full: bool) -> FurnaceScale:
+    return FULL if full else QUICK
 
 
 def settings(rho: float, steps: int) -> dict:
@@ -47,14 +64,6 @@ def settings(rho: float, steps: int) -> dict:
             f"defaults + burn_in {burn}": {"burn_in": burn}}
 
 
-def checkpoints(steps: int) -> list[int]:
-    at, k = {1, steps}, 0
-    while 10 ** (k / 5) <= steps:
-        at.add(int(round(10 ** (k / 5))))
-        k += 1
-    return sorted(at)
-
-
 def _piece(scene, sc, rho, opts, seed):
     import mitsuba as mi
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
@@ -63,7 +72,7 @@ def _piece(scene, sc, rho, opts, seed):
     exact = 1.0 / (1.0 - rho)
 
     def compute(key, ckpt):
-        integ = mi.load_dict({"type": "stochastic_iteration", "lines": sc["lines"], "patches": sc["patches"],
+        integ = mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches,
                               "sampler": {"type": "pcg32", "seed": int(seed)}, **opts})
 
         def measure(it, bm):
@@ -74,7 +83,7 @@ def _piece(scene, sc, rho, opts, seed):
                 rec["self_error"] = expected_relative_l1(bm.mean(), bm.stderr(), A)
             return rec
 
-        rec = iteration_curve(integ, scene, sc["steps"], checkpoints(sc["steps"]), measure, checkpoint=ckpt,
+        rec = iteration_curve(integ, scene, sc.steps, checkpoints(sc.steps, PER_DECADE), measure, checkpoint=ckpt,
                               checkpoint_seconds=30.0, batches=BATCHES)
         rec.update(rho=rho, seed=seed, options=opts, integrator=str(integ), patches=int(integ.atlas.count))
         return rec
@@ -93,21 +102,22 @@ def run(out: Path, full: bool) -> list[Section]:
     sc = scale(full)
     out = Path(out)
     figures, rows, text_bits = [], [], []
-    summary = {"scale": sc, "rho": {}}
+    summary = {"scale": sc.as_dict(), "rho": {}}
     for rho in RHOS:
         exact = 1.0 / (1.0 - rho)
         scene = load_scene(SCENE, {"rho": rho})
-        sets = settings(rho, sc["steps"])
-        pieces, index = {}, {}
+        sets = settings(rho, sc.steps)
+        pieces, index, piece_settings = {}, {}, {}
         for name, opts in sets.items():
-            for seed in range(1, 1 + sc["seeds"]):
+            for seed in range(1, 1 + sc.seeds):
                 key = f"rho{rho}_{'_'.join(f'{k}{v}' for k, v in sorted(opts.items())) or 'defaults'}_s{seed}"
                 pieces[key] = _piece(scene, sc, rho, opts, seed)
+                piece_settings[key] = {"rho": rho, "options": opts, "generator": "pcg32", "seed": seed}
                 index.setdefault(name, []).append(key)
-        res = run_pieces(out / "curves", pieces, desc=f"furnace rho={rho}")
+        res = run_pieces(out / "curves", pieces, desc=f"furnace rho={rho}", scale=sc, settings=piece_settings)
         # path: its image against the constant exact image (32 x 32 film)
         ref = np.full((32, 32, 3), exact, np.float32)
-        path = path_error_curve(SCENE, spps=sc["path_spps"], seeds=range(1, 1 + sc["path_seeds"]), reference=ref,
+        path = path_error_curve(SCENE, spps=sc.path_spps, seeds=range(1, 1 + sc.path_seeds), reference=ref,
                                 params={"rho": rho}, out=out / f"path_rho{rho}.json")
 
         fig, ax = plt.subplots(figsize=(7, 5))
@@ -123,8 +133,8 @@ def run(out: Path, full: bool) -> list[Section]:
             s = np.array([[np.nan if x["self_error"] is None else x["self_error"] for x in r["records"]]
                           for r in runs])
             final_self = float(np.median(s[:, -1]))
-            per[name] = {"curve_seconds": t.tolist(), "curve_error": med.tolist(), "seconds": float(t[-1]), "median_error": float(med[-1]), "min": float(e[:, -1].min()),
-                         "max": float(e[:, -1].max()), "self_error": final_self, "steps": sc["steps"],
+            per[name] = {"curve_seconds": t.tolist(), "curve_error": med.tolist(), "seconds": float(t[-1]),
+                         "median_error": float(med[-1]), "min": float(e[:, -1].min()), "max": float(e[:, -1].max()), "self_error": final_self, "steps": sc.steps,
                          "mean_final": float(np.median([r["records"][-1]["mean"] for r in runs]))}
         pe = np.asarray(path["error"])
         ax.loglog(path["median_seconds"], path["median_error"], "k-o", label=f"path (median of {pe.shape[1]})")
@@ -137,7 +147,7 @@ def run(out: Path, full: bool) -> list[Section]:
         f = save_figure(fig, out / f"furnace_rho{rho}.png")
         figures.append(Figure(f, f"Closed furnace at rho = {rho}: median error over seeds (band: min..max) "
                                  "against wall time for stochastic iteration's settings and Mitsuba's path "
-                                 f"({sc['path_spps'][0]}..{sc['path_spps'][-1]} spp); exact answer {exact:g}."))
+                                 f"({sc.path_spps[0]}..{sc.path_spps[-1]} spp); exact answer {exact:g}."))
         best_si = min(per, key=lambda n: per[n]["median_error"])
         i_last = len(path["spp"]) - 1
         for name, p in per.items():
@@ -145,22 +155,22 @@ def run(out: Path, full: bool) -> list[Section]:
             si_T = error_at_time(T, p["curve_seconds"], p["curve_error"])
             path_T = error_at_time(T, path["median_seconds"], path["median_error"])
             p.update(equal_time=T, si_at_T=si_T, path_at_T=path_T)
-            rows.append((rho, name, p["steps"], p["seconds"], p["median_error"], p["min"], p["max"], p["self_error"],
-                         p["mean_final"], T, si_T, path_T,
+            rows.append((rho, name, p["steps"], p["seconds"], p["median_error"], p["min"], p["max"],
+                         p["self_error"], p["mean_final"], T, si_T, path_T,
                          "SI" if si_T < path_T else ("path" if path_T < si_T else "-")))
         rows.append((rho, f"path {path['spp'][i_last]} spp", path["spp"][i_last], path["median_seconds"][i_last],
                      path["median_error"][i_last], float(pe[i_last].min()), float(pe[i_last].max()), None,
                      None, None, None, None, ""))
-        summary["rho"][str(rho)] = {"si": per, "path": {k: path[k] for k in ("spp", "median_error", "median_seconds",
-                                                                           "compile_seconds")}}
+        summary["rho"][str(rho)] = {"si": per, "path": {k: path[k] for k in ("spp", "median_error",
+                                                                           "median_seconds", "compile_seconds")}}
         text_bits.append(f"rho = {rho}: best SI setting {best_si} ({per[best_si]['median_error']:.3g} after "
                          f"{per[best_si]['seconds']:.2f} s); path {path['median_error'][i_last]:.3g} after "
                          f"{path['median_seconds'][i_last]:.2f} s at {path['spp'][i_last]} spp.")
     write_json(out / "summary.json", summary)
     text = ("The closed furnace (inside of a cube, Le = 1, reflectance rho; exact L = 1/(1-rho) everywhere), "
-            f"{'the full scale' if full else 'quick scale'}: {sc['steps']} steps of stochastic iteration with "
-            f"{sc['lines']}x{sc['lines']} lines, {sc['patches']} patches budget, pcg32, {sc['seeds']} seeds per "
-            f"setting; path at {sc['path_spps'][0]}..{sc['path_spps'][-1]} spp over {sc['path_seeds']} seeds "
+            f"{'the full scale' if full else 'quick scale'}: {sc.steps} steps of stochastic iteration with "
+            f"{sc.lines}x{sc.lines} lines, {sc.patches} patches budget, pcg32, {sc.seeds} seeds per "
+            f"setting; path at {sc.path_spps[0]}..{sc.path_spps[-1]} spp over {sc.path_seeds} seeds "
             "(32x32 image, box filter). Errors: SI area-weighted patch L1, path image L1, both relative to the "
             "exact answer. Mitsuba's path caps its Russian-roulette survival at 0.95, so above an albedo of about "
             "0.975 its variance is infinite and its mean swings by large factors: all comparisons are MEDIANS over "
@@ -170,5 +180,20 @@ def run(out: Path, full: bool) -> list[Section]:
                   "median errors at the equal time T",
                   ("rho", "method", "steps / spp", "seconds", "median error", "min", "max", "SI self-estimate",
                    "SI median patch mean", "T (s)", "SI at T", "path at T", "wins at T"), rows)
-    return [Section("Stiff furnace: stochastic iteration against path at equal time (issue 4)", text, figures,
-                    [table])]
+    return [Section("Stiff furnace: stochastic iteration against path at equal time", text, figures,
+                    [table], findings=findings(rows))]
+
+
+def findings(rows) -> list[Finding]:
+    """At equal time in the closed furnace, with the defaults: who wins at
+    each albedo (from the table's ``rows``)."""
+    picked = [r for r in rows if r[1] == "defaults" and r[10] is not None]
+    if not picked:
+        return []
+    wins = [r for r in picked if r[12] == "SI"]
+    measured = "; ".join(f"rho = {r[0]:g}: SI {r[10]:.1%}, path {r[11]:.1%} at {r[9]:.1f} s" for r in picked)
+    verdict = ("SI ahead at every albedo" if len(wins) == len(picked) else
+               "path ahead at every albedo" if not wins else
+               f"SI ahead at rho = {', '.join(f'{r[0]:g}' for r in wins)}")
+    return [Finding("At equal time in the closed stiff furnace, with the integrator's defaults, which method "
+                    "has the lower error?", measured, verdict)]
