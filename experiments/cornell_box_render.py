@@ -5,28 +5,58 @@ after many).
 
 Writes ``si_<steps>.exr/.png`` per checkpoint, ``path.exr/.png`` and
 ``result.json`` (settings, times, relative L1 error of each image against
-the path image); a second run reuses what is there.
+the path image); a second run at the same scale reuses what is there.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from si_mitsuba.study.output import atomic_write, read_json, write_json
+from si_mitsuba.study.output import atomic_write, read_json_or_none, write_json
 from si_mitsuba.study.report import Figure, Section, Table
+from si_mitsuba.study.runner import signature
+from si_mitsuba.study.scaffold import Scale
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 
 
+@dataclass(frozen=True)
+class RenderScale(Scale):
+    """The study's scale: the step counts whose images are kept, path's spp."""
+    checkpoints: tuple
+    path_spp: int
+
+
+QUICK = RenderScale(checkpoints=(100, 400), path_spp=512)
+FULL = RenderScale(checkpoints=(100, 1000), path_spp=4096)
+
+
 def _save(image, path: Path) -> None:
     import mitsuba as mi
+    from si_mitsuba.study.images import write_exr
 
-    atomic_write(path.with_suffix(".exr"), lambda tmp: mi.Bitmap(image).write(str(tmp)))
+    write_exr(path.with_suffix(".exr"), np.asarray(image))
     # Tone mapping: sRGB curve, clamped to [0, 1].
     atomic_write(path.with_suffix(".png"), lambda tmp: mi.util.write_bitmap(str(tmp), image, write_async=False))
+
+
+def _path_image(out: Path):
+    """The saved path image, or None when it is missing or damaged (warned)."""
+    from si_mitsuba.study.images import ImageError, read_exr
+    from si_mitsuba.study.output import warn
+
+    file = out / "path.exr"
+    if not file.is_file():
+        return None
+    try:
+        return read_exr(file)[0]
+    except ImageError as e:
+        warn(f"{e}; rendering it again")
+        return None
 
 
 def run(out: Path, full: bool) -> list[Section]:
@@ -34,24 +64,29 @@ def run(out: Path, full: bool) -> list[Section]:
     import mitsuba as mi
     import si_mitsuba  # noqa: F401
 
-    checkpoints = (100, 1000) if full else (100, 400)
-    path_spp = 4096 if full else 512
+    sc = FULL if full else QUICK
+    checkpoints = sc.checkpoints
     result_file = out / "result.json"
-    result = read_json(result_file) if result_file.exists() else {}
+    # Reused only when written at this scale (signature) and readable.
+    sig = signature(sc, {"scene": SCENE.name})
+    result = read_json_or_none(result_file) or {}
+    if result.get("signature") != sig:
+        result = {"signature": sig}
 
     scene = mi.load_file(str(SCENE))
     integ = scene.integrator()
     spp = scene.sensors()[0].sampler().sample_count()
 
-    if "path" not in result:
+    ref = _path_image(out) if "path" in result else None
+    if ref is None:
         t0 = time.perf_counter()
-        ref = mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=path_spp)
-        dr.eval(ref)
+        image = mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=sc.path_spp)
+        dr.eval(image)
         dr.sync_thread()
-        _save(ref, out / "path")
-        result["path"] = {"spp": path_spp, "max_depth": -1, "seconds": time.perf_counter() - t0}
+        _save(image, out / "path")
+        result["path"] = {"spp": sc.path_spp, "max_depth": -1, "seconds": time.perf_counter() - t0}
         write_json(result_file, result)
-    ref = np.asarray(mi.Bitmap(str(out / "path.exr")))
+        ref = _path_image(out)
 
     runs = result.setdefault("stochastic_iteration", {})
     if any(str(c) not in runs for c in checkpoints):

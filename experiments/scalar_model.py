@@ -21,18 +21,32 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from si_mitsuba.study.scaffold import Scale
 
 A_VALUES = (0.9, 0.99, 0.99969)
 SEED = 1                     # trial t uses seed SEED + t
 Z_BIAS = 3.0                 # |bias| > Z_BIAS standard errors: the generator is biased
 
+
+
+@dataclass(frozen=True)
+class ScalarScale(Scale):
+    """The study's scale: steps, trials per seeded generator, checkpoints
+    per decade (:func:`si_mitsuba.scalar.default_checkpoints`)."""
+    iterations: int
+    trials: int
+    per_decade: int
+
+
 # quick: the whole study in about a minute on 2 cores; full: the paper's 10^7 steps
 SCALES = {
-    False: dict(iterations=10 ** 6, trials=100, per_decade=8),
-    True: dict(iterations=10 ** 7, trials=200, per_decade=12),
+    False: ScalarScale(iterations=10 ** 6, trials=100, per_decade=8),
+    True: ScalarScale(iterations=10 ** 7, trials=200, per_decade=12),
 }
 
 
@@ -42,15 +56,15 @@ def _settings(name: str, a: float, full: bool) -> dict:
 
     sc = SCALES[full]
     deterministic = G.is_deterministic(name)
-    iterations = sc["iterations"]
+    iterations = sc.iterations
     note = ""
     if deterministic:
         limit = scalar.sequence_length(name)
         if limit is not None and limit < iterations:
             iterations = limit
             note = f"{name} has {limit} values: run to its end"
-    return dict(generator=name, a=a, iterations=iterations, trials=1 if deterministic else sc["trials"],
-                seed=SEED, Le=1.0, per_decade=sc["per_decade"], note=note)
+    return dict(generator=name, a=a, iterations=iterations, trials=1 if deterministic else sc.trials,
+                seed=SEED, Le=1.0, per_decade=sc.per_decade, note=note)
 
 
 def _run_one(path: Path, settings: dict) -> dict:
@@ -214,8 +228,8 @@ def run(out: Path, full: bool) -> list:
     text = (
         f"The scalar model of section III: L = Le + a L solved by stochastic iteration, a*_m = 1 if r_m < a, "
         f"L_m = Le + a*_m L_(m-1), estimate = mean of L_1..L_M, exact solution Le/(1-a); Le = 1. Seeded "
-        f"generators run {sc['trials']} trials (seeds {SEED}..{SEED + sc['trials'] - 1}) for "
-        f"{sc['iterations']:.0e} steps as lanes of one compiled Dr.Jit loop; sums are exact integers."
+        f"generators run {sc.trials} trials (seeds {SEED}..{SEED + sc.trials - 1}) for "
+        f"{sc.iterations:.0e} steps as lanes of one compiled Dr.Jit loop; sums are exact integers."
         f"\n\nLimit table rule: 'bias' when the mean final estimate over trials differs from what an ideal "
         f"generator gives after the same M steps (its exact expectation, which includes the start-up bias "
         f"-a^2 (1-a^M) / (M (1-a)) of L_0 = Le) by more than {Z_BIAS:g} standard errors of that mean; "
@@ -240,7 +254,42 @@ def run(out: Path, full: bool) -> list:
     )
     table = Table("Where each generator converges: final estimate over trials (relative to the exact solution), "
                   "its standard error, relative bias, z-score against an ideal generator, verdict", header, rows)
-    return [Section("Scalar model: error curves of the paper's Figs. 1-3", text, figures, [table])]
+    return [Section("Scalar model: error curves of the paper's Figs. 1-3", text, figures, [table],
+                    findings=findings(rows))]
+
+
+# Generators the paper calls good enough for the scalar model.
+GOOD = ("drand48", "mt19937", "mother", "truerandom", "pcg32")
+
+
+def findings(rows) -> list:
+    """The scalar model's claims, judged from the limit table's ``rows``
+    (a, generator, trials, M, mean/exact, se/exact, se from, bias, z,
+    median error, verdict)."""
+    from si_mitsuba.study.report import Finding
+
+    by = {(r[0], r[1]): r for r in rows}
+    out = []
+    a_max = f"{max(A_VALUES):g}"
+    if (a_max, "rand") in by:
+        r = by[(a_max, "rand")]
+        out.append(Finding(f"Scalar model at a = {a_max}: rand converges to a wrong value (a bias)",
+                           f"mean / exact {r[4]:.4f}, z = {r[8]:+.1f} after {r[3]:.0e} steps ({r[2]} trials)",
+                           "confirmed" if r[10] == "bias" else "not confirmed"))
+    good = [by[(a_max, g)] for g in GOOD if (a_max, g) in by]
+    if good:
+        biased = [r[1] for r in good if r[10] == "bias"]
+        out.append(Finding(f"Scalar model at a = {a_max}: the good generators show only variance",
+                           f"median errors {min(r[9] for r in good):.3g}-{max(r[9] for r in good):.3g}"
+                           + (f"; bias: {', '.join(biased)}" if biased else ""),
+                           "confirmed" if not biased else "not confirmed"))
+    ld = [r for r in rows if r[1] in ("halton", "hammersley")]
+    if ld:
+        wrong = [r for r in ld if r[10] == "bias"]
+        out.append(Finding("Scalar model: Halton and Hammersley converge to wrong values at every a",
+                           "; ".join(f"{r[1]} a = {r[0]}: {r[4]:.3g} x exact" for r in ld),
+                           "confirmed" if len(wrong) == len(ld) else ("not confirmed" if not wrong else "partly")))
+    return out
 
 
 def main(argv=None) -> int:

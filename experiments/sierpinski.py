@@ -1,5 +1,5 @@
 """Study: the Sierpinski tetrahedron in a lit room (the paper's Fig. 6) and how
-the cost of a step grows (issue 5, items 4 and 5).
+the cost of a step grows.
 
 Part 1 renders scenes/sierpinski.xml (level 4 quick, level 6 full; the PLY
 generated into this study's folder when it is not the committed level 4)
@@ -25,12 +25,14 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from si_mitsuba.study.output import read_json, save_figure, write_json
-from si_mitsuba.study.report import Figure, Section, Table
+from si_mitsuba.study.output import digest, read_json, read_json_or_none, save_figure, write_json
+from si_mitsuba.study.report import Figure, Finding, Section, Table
+from si_mitsuba.study.scaffold import Scale
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT / "scenes" / "sierpinski.xml"
@@ -38,12 +40,27 @@ BENCH = ROOT / "benchmarks" / "bench_cost.py"
 GENERATORS = ("rand", "pcg32")
 
 
-def _config(full: bool) -> dict:
-    if full:
-        return {"level": 6, "patches": 65536, "checkpoints": [1, 3, 10, 30, 100, 300, 1000, 3000],
-                "path_spp": 16384, "path_curve_spp": [1, 4, 16, 64, 256, 1024], "images": [100, 3000]}
-    return {"level": 4, "patches": 16384, "checkpoints": [1, 3, 10, 30, 100, 300],
-            "path_spp": 512, "path_curve_spp": [1, 4, 16, 64], "images": [100, 300]}
+@dataclass(frozen=True)
+class SierpinskiScale(Scale):
+    """The study's scale: the set's level, the patch budget, the step counts
+    measured, the path reference's spp, path's curve (spp) and the step
+    counts whose images are kept."""
+    level: int
+    patches: int
+    checkpoints: tuple
+    path_spp: int
+    path_curve_spp: tuple
+    images: tuple
+
+
+QUICK = SierpinskiScale(level=4, patches=16384, checkpoints=(1, 3, 10, 30, 100, 300), path_spp=512,
+                        path_curve_spp=(1, 4, 16, 64), images=(100, 300))
+FULL = SierpinskiScale(level=6, patches=65536, checkpoints=(1, 3, 10, 30, 100, 300, 1000, 3000), path_spp=16384,
+                       path_curve_spp=(1, 4, 16, 64, 256, 1024), images=(100, 3000))
+
+
+def _config(full: bool) -> SierpinskiScale:
+    return FULL if full else QUICK
 
 
 def _mesh(level: int, out: Path) -> Path:
@@ -55,7 +72,7 @@ def _mesh(level: int, out: Path) -> Path:
     return ensure_ply(level, out)
 
 
-def _curve(gen: str, params: dict, cfg: dict, reference: np.ndarray, out: Path) -> dict:
+def _curve(gen: str, params: dict, cfg: SierpinskiScale, reference: np.ndarray, out: Path) -> dict:
     """One continuous run with ``gen`` as transport sampler: error against
     the path reference at each checkpoint, step seconds, images."""
     import drjit as dr
@@ -66,7 +83,7 @@ def _curve(gen: str, params: dict, cfg: dict, reference: np.ndarray, out: Path) 
     scene = load_scene(SCENE, {**params, "transport": gen})
     integ = scene.integrator()
     rows, done, elapsed = [], 0, 0.0
-    for c in cfg["checkpoints"]:
+    for c in cfg.checkpoints:
         dr.sync_thread()
         t0 = time.perf_counter()
         integ.step(scene, c - done)
@@ -75,7 +92,7 @@ def _curve(gen: str, params: dict, cfg: dict, reference: np.ndarray, out: Path) 
         done = c
         image = np.asarray(integ.render_mean(scene))
         rows.append({"steps": c, "seconds": elapsed, "relative_l1_vs_path": relative_l1(image, reference)})
-        if c in cfg["images"]:
+        if c in cfg.images:
             write_exr(out / f"si_{gen}_{c}.exr", image)
             write_png(out / f"si_{gen}_{c}.png", image)
         print(f"   sierpinski {gen}: {c} steps, {elapsed:.1f} s, L1 vs path {rows[-1]['relative_l1_vs_path']:.4f}",
@@ -138,10 +155,9 @@ def _cost_figure(cost: dict, out: Path) -> Path:
 def _cost(full: bool, out: Path) -> dict:
     cost_file = out / "cost.json"
     scale = "full" if full else "quick"
-    if cost_file.is_file():
-        cached = read_json(cost_file)
-        if cached.get("scale") == scale and "fits" in cached:
-            return cached
+    cached = read_json_or_none(cost_file)
+    if isinstance(cached, dict) and cached.get("scale") == scale and "fits" in cached:
+        return cached
     cmd = [sys.executable, str(BENCH), "--out", str(cost_file), "--mesh-dir", str(out / "meshes")]
     if not full:
         cmd.insert(2, "--quick")
@@ -193,26 +209,26 @@ def run(out: Path, full: bool) -> list[Section]:
     from si_mitsuba.study.images import write_png
 
     cfg = _config(full)
-    mesh = _mesh(cfg["level"], out)
-    params = {"mesh": str(mesh.resolve()), "patches": cfg["patches"]}
+    mesh = _mesh(cfg.level, out)
+    params = {"mesh": str(mesh.resolve()), "patches": cfg.patches}
 
     # ------------------------------------------------------------ Fig. 6
-    ref = path_reference(SCENE, spp=cfg["path_spp"], seed=0, params=params, cache_dir=out)
+    ref = path_reference(SCENE, spp=cfg.path_spp, seed=0, params=params, cache_dir=out)
     write_png(out / "path.png", ref.image)
     result_file = out / "result.json"
-    settings = {**cfg, "mesh": mesh.name, "path_spp": cfg["path_spp"]}
-    result = read_json(result_file) if result_file.is_file() else {}
-    if result.get("settings") != settings:
+    settings = {**cfg.as_dict(), "mesh": mesh.name}
+    result = read_json_or_none(result_file) or {}
+    if digest(result.get("settings")) != digest(settings):
         result = {"settings": settings, "runs": {}}
     for gen in GENERATORS:
         if gen not in result["runs"]:
             result["runs"][gen] = _curve(gen, params, cfg, ref.image, out)
             write_json(result_file, result)
-    path_curve = path_error_curve(SCENE, spps=cfg["path_curve_spp"], seeds=(1, 2) if full else (1,), reference=ref,
+    path_curve = path_error_curve(SCENE, spps=cfg.path_curve_spp, seeds=(1, 2) if full else (1,), reference=ref,
                                   params=params, out=out / "path_curve.json")
     error_png = _error_figure(result, path_curve, out)
 
-    last = cfg["checkpoints"][-1]
+    last = cfg.checkpoints[-1]
     runs = result["runs"]
     err = {g: runs[g]["rows"][-1]["relative_l1_vs_path"] for g in runs}
     sec = {g: runs[g]["rows"][-1]["seconds"] for g in runs}
@@ -220,19 +236,19 @@ def run(out: Path, full: bool) -> list[Section]:
             for g in runs for r in runs[g]["rows"]]
     rows += [("path", f"{s} spp", f"{t:.2f}", f"{e:.4f}")
              for s, t, e in zip(path_curve["spp"], path_curve["median_seconds"], path_curve["median_error"])]
-    level = cfg["level"]
+    level = cfg.level
     text = (f"The Sierpinski tetrahedron of level {level} ({4 ** (level + 1):,} triangles, generated by "
             f"scenes/sierpinski.py) on the floor of the Cornell box's room (scenes/sierpinski.xml), "
             f"{runs['rand']['patches']:,} patches, rendered by stochastic iteration with the transport driven by "
-            f"rand (the paper's Fig. 6) and by pcg32, against Mitsuba's path tracer at {cfg['path_spp']} spp. "
+            f"rand (the paper's Fig. 6) and by pcg32, against Mitsuba's path tracer at {cfg.path_spp} spp. "
             f"After {last} steps the image's relative L1 error against path is {err['rand']:.3f} with rand and "
             f"{err['pcg32']:.3f} with pcg32 ({sec['rand']:.0f} s and {sec['pcg32']:.0f} s of steps). "
             + _reading(runs, path_curve))
     figures = [Figure(out / f"si_rand_{c}.png", f"Stochastic iteration with rand after {c} steps "
-                      f"(sRGB, clamped).") for c in cfg["images"]]
-    figures.append(Figure(out / f"si_pcg32_{cfg['images'][-1]}.png",
-                          f"The same with pcg32 after {cfg['images'][-1]} steps."))
-    figures.append(Figure(out / "path.png", f"Mitsuba's path tracer, {cfg['path_spp']} spp, full depth "
+                      f"(sRGB, clamped).") for c in cfg.images]
+    figures.append(Figure(out / f"si_pcg32_{cfg.images[-1]}.png",
+                          f"The same with pcg32 after {cfg.images[-1]} steps."))
+    figures.append(Figure(out / "path.png", f"Mitsuba's path tracer, {cfg.path_spp} spp, full depth "
                           "(the reference)."))
     figures.append(Figure(error_png, "Relative L1 error of the image against the path reference, against "
                           "steps (left) and wall time (right, with Mitsuba path at low spp)."))
@@ -277,4 +293,13 @@ def run(out: Path, full: bool) -> list[Section]:
                             Table("Per configuration", ("sweep", "level", "patches", "strategy", "lines",
                                                         "ms/step", "held MiB", "step MiB", "atlas MiB",
                                                         "hits/line"), table)])
+    fig6.findings = findings(err)
     return [fig6, cost_section]
+
+
+def findings(err: dict) -> list[Finding]:
+    """Fig. 6's claim from the final image errors ``err[generator]``."""
+    ratio = err["rand"] / err["pcg32"]
+    return [Finding("Fig. 6: on the Sierpinski scene rand's 15-bit LCG shows no bias (its error is a good "
+                    "generator's)", f"image error vs path: rand {err['rand']:.2%}, pcg32 {err['pcg32']:.2%} "
+                    f"(ratio {ratio:.2f})", "confirmed" if abs(ratio - 1) < 0.2 else "not confirmed")]

@@ -17,14 +17,28 @@ Run alone: ``python -m experiments.uniformity [--full] [--out DIR]``.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
+
+from si_mitsuba.study.scaffold import Scale
 
 
 SEED = 1
 KS = (1, 2, 3, 4)
+
+
+@dataclass(frozen=True)
+class UniformityScale(Scale):
+    """The study's scale: values per generator, pi_powers' values (None: its
+    whole exact length), points in the pair scatter plots."""
+    n: int
+    pi_n: int | None
+    scatter: int
+
+
 # quick: well under a minute on 2 cores; full: ten times the values (pi_powers: its whole length)
-SCALES = {False: dict(n=200_000, pi_n=10_000, scatter=3000),
-          True: dict(n=2_000_000, pi_n=None, scatter=5000)}
+SCALES = {False: UniformityScale(n=200_000, pi_n=10_000, scatter=3000),
+          True: UniformityScale(n=2_000_000, pi_n=None, scatter=5000)}
 SCATTER_NAMES = ("rand", "mt19937", "pcg32", "halton", "hammersley", "pi_powers")
 
 
@@ -32,7 +46,7 @@ def _settings(full: bool) -> dict:
     from si_mitsuba import generators as G
 
     sc = SCALES[full]
-    return dict(n=sc["n"], pi_n=sc["pi_n"] or G.PI_POWERS_MAX, seed=SEED, ks=list(KS), scatter=sc["scatter"],
+    return dict(n=sc.n, pi_n=sc.pi_n or G.PI_POWERS_MAX, seed=SEED, ks=list(KS), scatter=sc.scatter,
                 names=G.names(), hammersley_m=10000)
 
 
