@@ -51,6 +51,22 @@ def test_exr_bad_input(tmp_path):
     assert not (tmp_path / "a.exr").exists()
 
 
+def test_exr_damaged_inside_an_uncompressed_chunk_fails_its_checksum(tmp_path):
+    # Noise does not shrink under ZIP, so OpenEXR stores its chunks as they
+    # are: damaged bytes there decode to another image without any error.
+    import OpenEXR
+
+    image = np.random.default_rng(5).random((16, 16, 3)).astype(np.float32)
+    path = write_exr(tmp_path / "a.exr", image, {"si_mitsuba.spp": 4})
+    data = bytearray(path.read_bytes())
+    data[-100] ^= 0x40                                   # inside the last chunk's pixels
+    path.write_bytes(bytes(data))
+    with OpenEXR.File(str(path)) as f:                   # OpenEXR itself reads it back as valid
+        assert not np.array_equal(np.array(f.channels()["RGB"].pixels, np.float32), image)
+    with pytest.raises(ImageError, match="a.exr fails its pixel checksum"):
+        read_exr(path)
+
+
 def test_png_tone_mapping_by_hand(tmp_path):
     import matplotlib.image as mpimg
 
@@ -175,6 +191,29 @@ def test_path_reference_cache_hit_and_miss(tmp_path, monkeypatch):
     scene.write_text((SCENES / "cornell_box.xml").read_text())
     refs.path_reference(scene, spp=4, seed=1, params=TINY, cache_dir=cache)
     assert renders[-1] == 4 and len(renders) == 6
+
+
+def test_path_reference_rerenders_a_damaged_or_truncated_cache(tmp_path, monkeypatch):
+    from si_mitsuba.study.output import StudyWarning
+
+    a = refs.path_reference(SCENES / "furnace_cube.xml", spp=4, params={"rho": 0.5}, cache_dir=tmp_path)
+    renders = []
+    real = refs.render_path
+    monkeypatch.setattr(refs, "render_path", lambda *x, **k: renders.append(x[2]) or real(*x, **k))
+    good = a.path.read_bytes()
+    damaged = bytearray(good)
+    damaged[-40] ^= 0x01
+    a.path.write_bytes(bytes(damaged))
+    with pytest.warns(StudyWarning, match=f"{a.path.name}"):
+        b = refs.path_reference(SCENES / "furnace_cube.xml", spp=4, params={"rho": 0.5}, cache_dir=tmp_path)
+    assert renders == [4] and b.path == a.path and np.array_equal(b.image, a.image)
+    a.path.write_bytes(good[: len(good) // 2])               # truncated
+    with pytest.warns(StudyWarning, match="cannot be read"):
+        c = refs.path_reference(SCENES / "furnace_cube.xml", spp=4, params={"rho": 0.5}, cache_dir=tmp_path)
+    assert renders == [4, 4] and np.array_equal(c.image, a.image)
+    assert np.array_equal(read_exr(a.path)[0], a.image)        # the cache is whole again
+    refs.path_reference(SCENES / "furnace_cube.xml", spp=4, params={"rho": 0.5}, cache_dir=tmp_path)
+    assert renders == [4, 4]
 
 
 def test_path_reference_furnace_exact(tmp_path):

@@ -218,3 +218,186 @@ def test_error_at_time_interpolates_power_laws_exactly():
     e = [1.0, 0.5 ** -0.5, 2.0 ** -0.5, 8.0 ** -0.5]
     assert error_at_time(4.0, t, e) == pytest.approx(0.5, rel=1e-12)    # e = t^-1/2 between the samples
     assert np.isnan(error_at_time(16.0, t, e)) and np.isnan(error_at_time(0.1, t, e))
+
+
+# ------------------------------------------------------------ results reused only when they match
+
+def _tiny_study(out, scale, calls):
+    """A study in the scaffold's form: one piece per seed, its result a
+    function of the scale, run through run_pieces with the scale's signature."""
+    def piece(seed):
+        def compute(key, ckpt):
+            calls.append(key)
+            return {"steps": scale.steps, "value": scale.steps * 10 + seed}
+        return compute
+
+    keys = {f"rand_s{seed}": seed for seed in range(1, 1 + scale.seeds)}
+    return run_pieces(out / "curves", {k: piece(s) for k, s in keys.items()}, progress=False, scale=scale,
+                      settings={k: {"generator": "rand", "seed": s} for k, s in keys.items()})
+
+
+def test_full_after_quick_recomputes_and_an_unchanged_rerun_reuses(tmp_path):
+    from dataclasses import dataclass
+
+    from si_mitsuba.study.output import StudyWarning, read_json
+    from si_mitsuba.study.scaffold import Scale
+
+    @dataclass(frozen=True)
+    class TinyScale(Scale):
+        steps: int
+        seeds: int
+
+    quick, full = TinyScale(steps=10, seeds=2), TinyScale(steps=1000, seeds=2)
+    calls = []
+    res = _tiny_study(tmp_path, quick, calls)
+    assert [r["value"] for r in res.values()] == [101, 102] and calls == ["rand_s1", "rand_s2"]
+    # --full into the same folder: the quick pieces have the same keys but another signature
+    with pytest.warns(StudyWarning, match="rand_s1.json was written for other settings"):
+        res = _tiny_study(tmp_path, full, calls)
+    assert calls == ["rand_s1", "rand_s2"] * 2
+    assert [r["value"] for r in res.values()] == [10001, 10002] and not any(r["reused"] for r in res.values())
+    assert read_json(piece_file(tmp_path / "curves", "rand_s1"))["steps"] == 1000
+    # an unchanged rerun reuses every piece, and its files are not touched
+    stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "curves").glob("*.json")}
+    res = _tiny_study(tmp_path, full, calls)
+    assert len(calls) == 4 and all(r["reused"] for r in res.values())
+    assert [r["value"] for r in res.values()] == [10001, 10002]
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "curves").glob("*.json")} == stamps
+    # the signature depends on the values only, and on every entry of the scale
+    from si_mitsuba.study.runner import signature
+    assert signature(full, {"seed": 1}) == signature({"seeds": 2, "steps": 1000}, {"seed": 1})
+    assert signature(full, {"seed": 1}) != signature(full.replace(seeds=3), {"seed": 1})
+
+
+def test_a_checkpoint_of_other_settings_is_not_resumed(tmp_path):
+    from si_mitsuba.study.runner import signature
+
+    seen = []
+
+    def compute(key, ckpt):
+        seen.append(ckpt)
+        return {"v": 1}
+
+    stale = tmp_path / f"a.{signature({'steps': 1})[:12]}.state.npz"
+    stale.write_bytes(b"a checkpoint of another scale")
+    (tmp_path / "a.state.npz").write_bytes(b"an old unsigned checkpoint")
+    run_pieces(tmp_path, {"a": compute}, progress=False, scale={"steps": 2})
+    assert seen[0].name == f"a.{signature({'steps': 2})[:12]}.state.npz"
+    assert not list(tmp_path.glob("*.state.npz"))
+
+
+# ------------------------------------------------------------ damaged results
+
+def test_a_truncated_or_altered_piece_is_recomputed_with_a_warning_naming_it(tmp_path):
+    from si_mitsuba.study.output import StudyWarning
+
+    calls = []
+
+    def compute(key, ckpt):
+        calls.append(key)
+        return {"value": 0.25}
+
+    key = "rho0.99_defaults_s1"
+    run_pieces(tmp_path, {key: compute}, progress=False)
+    path = piece_file(tmp_path, key)
+    text = path.read_text()
+    path.write_text(text[: len(text) // 2])                        # a crash of the disk, a full disk
+    with pytest.warns(StudyWarning, match=f"{key}.json is not valid JSON"):
+        res = run_pieces(tmp_path, {key: compute}, progress=False)
+    assert calls == [key, key] and res[key]["value"] == 0.25 and not res[key]["reused"]
+    path.write_text(path.read_text().replace("0.25", "0.5"))       # valid JSON, wrong content
+    with pytest.warns(StudyWarning, match=f"{key}.json fails its checksum"):
+        res = run_pieces(tmp_path, {key: compute}, progress=False)
+    assert calls == [key] * 3 and res[key]["value"] == 0.25
+    assert run_pieces(tmp_path, {key: compute}, progress=False)[key]["reused"]
+
+
+def test_a_damaged_result_json_names_its_file(tmp_path):
+    from si_mitsuba.errors import StudyError
+    from si_mitsuba.study.output import StudyWarning, read_json, read_json_if, read_json_or_none, write_json
+
+    path = write_json(tmp_path / "result.json", {"settings": {"a": 1}, "runs": {"rand": [1.5, 2.5]}})
+    assert read_json(path) == {"settings": {"a": 1}, "runs": {"rand": [1.5, 2.5]}}   # checksum left out
+    path.write_text(path.read_text()[:20])
+    with pytest.raises(StudyError, match="result.json is not valid JSON"):
+        read_json(path)
+    with pytest.warns(StudyWarning, match="result.json"):
+        assert read_json_or_none(path) is None
+    with pytest.warns(StudyWarning, match="result.json"):
+        assert read_json_if(path, {"a": 1}) is None
+    assert read_json_or_none(tmp_path / "missing.json") is None
+
+
+# ------------------------------------------------------------ file modes
+
+def test_output_files_get_the_umask_mode(tmp_path):
+    import os
+
+    from si_mitsuba.study.images import write_exr
+    from si_mitsuba.study.output import write_json
+    from si_mitsuba.study.report import Section, write_report
+
+    old = os.umask(0o027)
+    try:
+        files = [write_json(tmp_path / "a.json", {"x": 1}),
+                 write_exr(tmp_path / "a.exr", np.ones((2, 2, 3), np.float32)),
+                 write_report(tmp_path / "report.html", "t", [Section("s")])]
+    finally:
+        os.umask(old)
+    for f in files:
+        assert (f.stat().st_mode & 0o777) == 0o640, (f, oct(f.stat().st_mode))
+
+
+# ------------------------------------------------------------ the report
+
+def test_report_opens_with_the_findings(tmp_path):
+    from si_mitsuba.study.report import Finding, Section, Table, write_report
+
+    sections = [Section("Scalar model", "text", tables=[Table("t", ("a",), [(1,)])],
+                        findings=[Finding("rand is biased", "mean / exact 0.925", "confirmed")]),
+                Section("Cornell box", findings=[Finding("halton stalls", "13 %", "confirmed")])]
+    text = write_report(tmp_path / "report.html", "title", sections).read_text()
+    assert text.index("<h2 id='findings'>") < text.index("<h2 id='s0'>")
+    for claim in ("rand is biased", "mean / exact 0.925", "halton stalls"):
+        assert text.index(claim) < text.index("<h2 id='s0'>")
+
+
+def test_a_failed_rerun_keeps_the_last_good_report(tmp_path, monkeypatch):
+    import sys
+    import types
+
+    from experiments import run_all
+
+    def study(fail):
+        def run(out, full):
+            from si_mitsuba.study.report import Section
+            if fail:
+                raise RuntimeError("this study broke")
+            return [Section("a good study", "all fine")]
+        mod = types.ModuleType("experiments.tiny_study")
+        mod.run = run
+        return mod
+
+    monkeypatch.setattr(run_all, "STUDIES", [("tiny_study", "tiny_study")])
+    monkeypatch.setitem(sys.modules, "experiments.tiny_study", study(False))
+    assert run_all.main(["--out", str(tmp_path)]) == 0
+    good = (tmp_path / "report.html").read_text()
+    assert "a good study" in good and not (tmp_path / "report.failed.html").exists()
+    monkeypatch.setitem(sys.modules, "experiments.tiny_study", study(True))
+    assert run_all.main(["--out", str(tmp_path)]) == 1
+    assert (tmp_path / "report.html").read_text() == good                 # kept
+    failed = (tmp_path / "report.failed.html").read_text()
+    assert "tiny_study: FAILED" in failed and "this study broke" in failed
+    assert "The last good report is kept: report.html" in failed
+    monkeypatch.setitem(sys.modules, "experiments.tiny_study", study(False))
+    assert run_all.main(["--out", str(tmp_path)]) == 0
+    assert not (tmp_path / "report.failed.html").exists()
+
+
+def test_study_titles_carry_no_tracker_numbers():
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    for f in sorted((root / "experiments").glob("*.py")):
+        for title in re.findall(r'Section\(\s*\(?\s*f?"([^"]*)"', f.read_text()):
+            assert not re.search(r"issue \d", title), (f.name, title)
