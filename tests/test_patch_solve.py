@@ -101,3 +101,20 @@ def test_bad_input():
     F = form_factors(scene, atlas, rays_per_patch=16)
     with pytest.raises(PatchSolveError, match=r"rho must be a finite"):
         solve_patch_system(F, np.ones((3, 3)), np.zeros((atlas.count, 3)))
+
+
+def test_a_damaged_or_truncated_cache_is_solved_again(tmp_path):
+    from si_mitsuba.study.output import StudyWarning
+
+    scene_file = SCENES / "cornell_box.xml"
+    scene = mi.load_file(str(scene_file))
+    atlas = build_atlas(scene, patches=200)
+    L, info = converged_patch_solution(scene, atlas, 16, 1, cache_dir=tmp_path, scene_file=scene_file)
+    (cache,) = tmp_path.glob("*.npz")
+    good = cache.read_bytes()
+    for bad in (good[: len(good) // 2], good[:200] + bytes([good[200] ^ 0xFF]) + good[201:]):
+        cache.write_bytes(bad)
+        with pytest.warns(StudyWarning, match=cache.name):
+            again, info2 = converged_patch_solution(scene, atlas, 16, 1, cache_dir=tmp_path, scene_file=scene_file)
+        assert not info2["cached"] and np.array_equal(again, L)
+    assert converged_patch_solution(scene, atlas, 16, 1, cache_dir=tmp_path, scene_file=scene_file)[1]["cached"]

@@ -269,6 +269,31 @@ def solve_patch_system(F: FormFactors, rho: np.ndarray, emission: np.ndarray, *,
     return L, info
 
 
+def _read_cache(cache_file: Path, key: str) -> tuple[np.ndarray, dict] | None:
+    """The cached ``(L, info)`` of ``key``, or None when the file is missing,
+    of another key, or damaged: the archive's CRC-32 per array catches
+    damaged bytes, and a damaged or truncated file is named in a warning
+    and solved again."""
+    import zipfile
+
+    from .output import warn
+
+    if not cache_file.is_file():
+        return None
+    try:
+        with np.load(cache_file, allow_pickle=False) as z:
+            if str(z["key"]) != key:
+                return None
+            info = json.loads(str(z["info"]))
+            for k in _ARRAYS:
+                info[k] = z[k].copy()
+            info["cached"] = True
+            return z["L"].copy(), info
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        warn(f"cached patch solution {cache_file} cannot be read ({e}); solving again")
+        return None
+
+
 def converged_patch_solution(scene, atlas, rays_per_patch: int = 256, seed: int = 0, *,
                              cache_dir: Path | str | None = None, scene_file: Path | str | None = None,
                              params=None, dense_limit: int = 4096, tol: float = 1e-10,
@@ -300,14 +325,9 @@ def converged_patch_solution(scene, atlas, rays_per_patch: int = 256, seed: int 
             h.update(np.ascontiguousarray(a).tobytes())
         key = h.hexdigest()
         cache_file = Path(cache_dir) / f"{Path(scene_file).stem}_patch_solution_{key[:16]}.npz"
-        if cache_file.is_file():
-            with np.load(cache_file, allow_pickle=False) as z:
-                if str(z["key"]) == key:
-                    info = json.loads(str(z["info"]))
-                    for k in _ARRAYS:
-                        info[k] = z[k].copy()
-                    info["cached"] = True
-                    return z["L"].copy(), info
+        cached = _read_cache(cache_file, key)
+        if cached is not None:
+            return cached
 
     t0 = time.perf_counter()
     replicas = [form_factors(scene, atlas, rays_per_patch, (int(seed), r)) for r in range(2)]
