@@ -396,7 +396,8 @@ def _section(out: Path, full: bool, lighting: str) -> Section:
                  f"stochastic iteration's over these checkpoints ({lead} ahead throughout). A step's cost grows "
                  "with the lines times the voxels they cross, not with the image (only the display does), so larger "
                  "images should move the balance towards stochastic iteration (not measured here) and finer "
-                 "voxels away from it (benchmarks/bench_media.py measures the step cost). After 10 iterations the generators differ "
+                 "voxels away from it (benchmarks/bench_media.py measures the step cost). "
+                 "After 10 iterations the generators differ "
                  + ", ".join(f"{g}: {error_at(results[g], 10):.2%}" for g in GENERATORS)
                  + f"; after {sc.steps}: " + ", ".join(f"{g}: {error_at(results[g], sc.steps):.2%}"
                                                        for g in GENERATORS) + ".")

@@ -278,7 +278,8 @@ def run(out: Path, full: bool) -> list[Section]:
             f"(the patch arrays' scatter), and with the line count by {k('directions: time ~ lines^k')} over the "
             "sweep" + (f" ({k('directions: time ~ lines^k (upper)')} at its top)"
                        if "directions: time ~ lines^k (upper)" in f else "")
-            + ", below the lines^2 of the bundle where a fixed per-step cost still weighs; the depth (hits per line) is the same at every level, as Cauchy's "
+            + ", below the lines^2 of the bundle where a fixed per-step cost still weighs; the depth (hits per "
+            "line) is the same at every level, as Cauchy's "
             "formula says for a set whose total area every level keeps, so lines^2 x depth is lines^2 here. "
             f"Shooting: time grows with the patch count by {k('shooting: time ~ patches^k')} "
             f"({k('shooting: time ~ patches^k (upper)')} at the top: one shadow ray per patch) and does not use "

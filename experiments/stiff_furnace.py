@@ -134,7 +134,8 @@ def run(out: Path, full: bool) -> list[Section]:
                           for r in runs])
             final_self = float(np.median(s[:, -1]))
             per[name] = {"curve_seconds": t.tolist(), "curve_error": med.tolist(), "seconds": float(t[-1]),
-                         "median_error": float(med[-1]), "min": float(e[:, -1].min()), "max": float(e[:, -1].max()), "self_error": final_self, "steps": sc.steps,
+                         "median_error": float(med[-1]), "min": float(e[:, -1].min()),
+                         "max": float(e[:, -1].max()), "self_error": final_self, "steps": sc.steps,
                          "mean_final": float(np.median([r["records"][-1]["mean"] for r in runs]))}
         pe = np.asarray(path["error"])
         ax.loglog(path["median_seconds"], path["median_error"], "k-o", label=f"path (median of {pe.shape[1]})")

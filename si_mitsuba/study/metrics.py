@@ -1,4 +1,4 @@
-"""Error metrics of the studies (DESIGN.md section 6).
+"""Error metrics of the studies (docs/design.md section 6).
 
 * :func:`relative_l1` — images: ``sum |I - R| / sum |R|`` over pixels and
   channels, in float64.
@@ -20,12 +20,14 @@ import math
 
 import numpy as np
 
+from ..errors import StudyError
+
 # E|X| = sqrt(2/pi) sigma for a centred normal X: turns standard errors into
 # an expected L1 error.
 _MEAN_ABS_NORMAL = math.sqrt(2.0 / math.pi)
 
 
-class MetricError(ValueError):
+class MetricError(StudyError):
     """Bad input to a metric (names the argument and why)."""
 
 
@@ -118,9 +120,7 @@ def area_weighted_luminance(radiance, areas) -> float:
     return float(a @ lum) / total
 
 
-# ----------------------------------------------------------------------
-# Batch means
-# ----------------------------------------------------------------------
+# ------------------------------------------------------------ batch means
 
 def _check_batches(batches) -> int:
     if isinstance(batches, bool) or not isinstance(batches, (int, np.integer)) or batches < 2:

@@ -31,11 +31,10 @@ per-patch standard error of ``(F L)_i`` through the solve — at most
 ``sqrt(var_i / N)``, ``var_i`` the spread of the radiance the rays of i see
 (:meth:`FormFactors.spread`), as for independent rays (stratification
 only lowers it); an entry's own standard error is at most
-``sqrt(F_ij (1 - F_ij) / N)`` (``info["binomial_stderr_max"]``). Measured
-on the Cornell box at 1090 patches the bound is about 4x the actual error;
-the error falls like ``1 / sqrt(N)`` (about 4 % relative L1 at 1024 rays
-per patch, 1 % at 16384: the light source's edges are what the strata do
-not smooth). A closed scene of uniform radiance (the furnace: rows sum to
+``sqrt(F_ij (1 - F_ij) / N)`` (``info["binomial_stderr_max"]``). The bound
+is conservative, several times the actual error; the error itself falls
+like ``1 / sqrt(N)`` (the light source's edges are what the strata do not
+smooth). A closed scene of uniform radiance (the furnace: rows sum to
 one, every ray sees the same L) has both zero and the solve is exact,
 ``Le / (1 - rho)``, whatever F's noise.
 
