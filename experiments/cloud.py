@@ -96,11 +96,6 @@ def scene_file(sc: CloudScale) -> Path:
     return SCENES / sc.scene
 
 
-def checkpoints(steps: int) -> list[int]:
-    """The study's checkpoints (:func:`scaffold.checkpoints` of :data:`CHECKPOINTS`)."""
-    return scaffold.checkpoints(steps, None, CHECKPOINTS)
-
-
 def scene_params(sc: dict) -> dict:
     return {"width": sc.width}
 
@@ -195,7 +190,7 @@ def make_sampler(gen: str, seed: int = 1):
 
 def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
     """The piece of one generator: ``steps`` steps, the error of the
-    displayed mean at :func:`checkpoints`, the Fig. 7 images."""
+    displayed mean at the :data:`CHECKPOINTS`, the Fig. 7 images."""
 
     def compute(key, checkpoint):
         import drjit as dr
@@ -217,7 +212,7 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
         sampler = make_sampler(gen)
         rays, shape = camera_rays(scene, PER_PIXEL)
         steps = int(sc.steps)
-        at = checkpoints(steps)
+        at = scaffold.checkpoints(steps, None, CHECKPOINTS)
         rec = {"generator": gen, "at": [], "seconds": [], "error": [], "view_seconds": [],
                "setup_seconds": setup, "first_step_seconds": None, "voxels": op.volume.count,
                "patches": op.patches, "lines": op.lines, "directions": op.directions}

@@ -13,6 +13,7 @@ import si_mitsuba  # noqa: F401
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from experiments import cloud  # noqa: E402
 from si_mitsuba.study.images import read_exr  # noqa: E402
+from si_mitsuba.study.scaffold import checkpoints  # noqa: E402
 
 TINY = dict(resolution=16, directions=8, steps=90, width=16, patches=64, ref_spp=1024,
             volpath_spps=[1, 4, 16], volpath_seeds=1)
@@ -33,7 +34,7 @@ def test_pieces_and_images_are_written(tiny):
         for m in cloud.FIG7_STEPS:
             img, header = read_exr(out / "images" / f"{gen}_{m}.exr")
             assert img.shape == (16, 16, 3) and header["si_mitsuba.steps"] == str(m)
-        assert results[gen]["at"] == cloud.checkpoints(TINY["steps"])
+        assert results[gen]["at"] == checkpoints(TINY["steps"], None, cloud.CHECKPOINTS)
     assert reference.shape == (16, 16, 3)
     assert len(vcurve["median_error"]) == len(TINY["volpath_spps"])
 

@@ -71,3 +71,13 @@ def test_bad_scale_names_the_entry(tmp_path):
 def test_registered_in_main_job():
     assert ("strategies", "strategies") in STUDIES
     assert STUDIES.index(("strategies", "strategies")) == STUDIES.index(("cornell_box", "cornell_box")) + 1
+
+
+def test_findings_come_from_the_run(tiny_run):
+    out, sections = tiny_run
+    (finding,) = sections[0].findings
+    rows = {(r[0], r[1]): r for r in sections[0].tables[0].rows}
+    assert finding.verdict in ("confirmed", "partly", "not confirmed")
+    assert f"halton {rows[('shooting', 'halton')][3]:.1%}" in finding.measured
+    assert f"pcg32 {rows[('shooting', 'pcg32')][3]:.1%}" in finding.measured
+    assert "issue" not in sections[0].title
