@@ -12,6 +12,7 @@ import pytest
 import si_mitsuba  # noqa: F401
 from experiments import strategies
 from experiments.run_all import STUDIES
+from si_mitsuba.study.scaffold import seeded
 
 TINY = dict(lines=16, patches=256, steps=240, seeds=1, res=16, display_spp=2, solve_rays=1024,
             generators=("pcg32", "rand", "halton"))
@@ -27,7 +28,7 @@ def tiny_run(tmp_path_factory):
 def test_writes_pieces_figures_and_reuses_them(tiny_run):
     out, sections = tiny_run
     curves = sorted(p.name for p in (out / "curves").glob("*.json"))
-    assert curves == sorted(f"{s}_{g}_s{1 if g in strategies.SEEDED else 0}.json"
+    assert curves == sorted(f"{s}_{g}_s{1 if seeded(g) else 0}.json"
                             for s in strategies.STRATEGIES for g in TINY["generators"])
     assert not list((out / "curves").glob("*.state.npz"))          # checkpoints removed when done
     # Fig. 8 (shooting, rand after 100 steps; pcg32 at the end) and the two-panel figure
@@ -70,3 +71,13 @@ def test_bad_scale_names_the_entry(tmp_path):
 def test_registered_in_main_job():
     assert ("strategies", "strategies") in STUDIES
     assert STUDIES.index(("strategies", "strategies")) == STUDIES.index(("cornell_box", "cornell_box")) + 1
+
+
+def test_findings_come_from_the_run(tiny_run):
+    out, sections = tiny_run
+    (finding,) = sections[0].findings
+    rows = {(r[0], r[1]): r for r in sections[0].tables[0].rows}
+    assert finding.verdict in ("confirmed", "partly", "not confirmed")
+    assert f"halton {rows[('shooting', 'halton')][3]:.1%}" in finding.measured
+    assert f"pcg32 {rows[('shooting', 'pcg32')][3]:.1%}" in finding.measured
+    assert "issue" not in sections[0].title
