@@ -1,5 +1,6 @@
 """The random-directions transport operator (the paper's first randomization;
-DESIGN.md section 5).
+docs/design.md section 5), a
+:class:`~si_mitsuba.transport.operator.TransportOperator`.
 
 One step of the operator takes a few values from the transport's sampler,
 turns them into ``D`` directions that are each uniform on the sphere, and
@@ -41,10 +42,8 @@ uniformly random rotation, so every direction of the set is uniform on the
 sphere (unbiased) while the set stays stratified; all ``D`` bundles share the
 grid offset. ``fixed`` puts the lines at the cell centres of a grid tied to
 ``w``'s frame: the estimate is then biased by the grid (the count of lines
-meeting a patch is not its projected area on average). Measured on the two
-plates (form factor 0.199825, 16 directions, 1500 steps): fixed -3.0 % at
-8 lines, -0.8 % at 16, -0.03 % at 64 (noise level); jitter +0.3-0.4 % at
-all three (noise).
+meeting a patch is not its projected area on average); the bias shrinks as
+the lines get denser than the patches.
 
 Stiffness and the default ``D = 6``. With uniform radiance, one step
 multiplies a patch's reflected light by ``(2/D) sum_k |n . w_k|``: mean 1,
@@ -52,14 +51,10 @@ but for one direction it ranges over [0, 2] (std 0.58) and the product over
 the ``1/(1-rho)`` steps a closed scene remembers makes the iterates swing by
 large factors. Three orthogonal axes give std 0.10, the six axes of the
 icosahedron 0.04 (for a cube's total projected area: 0.076 against 0.015),
-at 1.6-1.75 times the step cost of three. Measured on the closed cube
-furnace at rho = 0.99 (``benchmarks/bench_integrator.py``, two seeds, equal
-cost): D = 6 reached 6.6 % / 8.5 % where D = 3 was at 17 % / 12 %; in a
-second run at the cost of 2000 steps of D = 3: D = 1 44 % / 33 %, D = 3
-13 % / 16 %, D = 4 5.5 % / 7.9 %, D = 6 8.8 % / 11.7 %. At rho = 0.9 and the
-cost of 400 steps of D = 3 all but D = 1 are within 3-4 % (D = 3 best).
-The lowest per-step variance at a cost that still buys enough steps to
-wear off the start-up bias: ``DEFAULT_DIRECTIONS = 6``.
+at less than twice the step cost of three (``benchmarks/bench_integrator.py``
+compares them at equal cost on the closed cube furnace). The lowest
+per-step variance at a cost that still buys enough steps to wear off the
+start-up bias: ``DEFAULT_DIRECTIONS = 6``.
 
 Lines whose offset misses the disc of the bounding sphere are never traced.
 Hits closer than ``eps`` along a line (``eps = 2^-16`` times the scene's
@@ -74,6 +69,10 @@ import math
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+
+from ..checks import check_choice, check_int
+from ..errors import TransportError
+from .environment import environment_radiance
 
 OFFSETS = ("jitter", "fixed")
 
@@ -102,8 +101,7 @@ def axis_set(count: int) -> np.ndarray:
     ``(count, 3)`` array: the z axis for 1, the coordinate axes for 3, the cube
     diagonals for 4, the icosahedron's vertex axes for 6, else a spherical
     Fibonacci set on the upper hemisphere."""
-    if count < 1:
-        raise ValueError(f"directions must be >= 1, got {count}")
+    count = check_int(count, "axis_set: parameter count (directions)", 1)
     if count == 1:
         a = np.array([[0.0, 0.0, 1.0]])
     elif count == 3:
@@ -164,7 +162,7 @@ def bundle_sphere(scene: mi.Scene):
     radius = 0.5 * float(np.linalg.norm(hi - lo))
     scale = radius + float(np.abs(center).max())
     if not np.isfinite(scale) or scale <= 0:
-        raise ValueError("scene: the bounding box is empty or not finite: nothing for the lines to meet")
+        raise TransportError("scene: the bounding box is empty or not finite: nothing for the lines to meet")
     return mi.ScalarPoint3f(*center), radius * (1 + 1e-4) + 1e-6 * scale, _EPS_SCALE * scale
 
 
@@ -174,22 +172,18 @@ def values_per_step(directions: int, offset: str) -> int:
 
 
 class RandomDirections:
-    """The random-directions operator ``T*`` of one scene and patch atlas.
-
-    ``op(L, sampler)`` draws one step's directions from ``sampler`` (it does
-    not advance it) and returns ``T* L`` as ``mi.Color3f`` over the patches.
-    """
+    """The random-directions operator ``T*`` of one scene and patch atlas
+    (the protocol: :class:`~si_mitsuba.transport.operator.TransportOperator`;
+    its state is the patches). ``lines``: ``N`` of the ``N x N`` bundles;
+    ``directions``: ``D`` bundles per step; ``offset``: ``jitter`` or
+    ``fixed`` (module docstring)."""
 
     def __init__(self, scene: mi.Scene, atlas, lines: int = 256, directions: int = DEFAULT_DIRECTIONS,
                  offset: str = "jitter"):
-        if int(lines) < 1:
-            raise ValueError(f"lines must be >= 1 (the bundle is lines x lines), got {lines}")
-        if int(directions) < 1:
-            raise ValueError(f"directions must be >= 1 (directions per step), got {directions}")
-        if offset not in OFFSETS:
-            raise ValueError(f"offset must be one of {', '.join(OFFSETS)}, got {offset!r}")
+        self.lines = check_int(lines, "parameter lines (the bundle is lines x lines)", 1)
+        self.directions = check_int(directions, "parameter directions (bundles per step)", 1)
+        self.offset = check_choice(offset, "parameter offset", OFFSETS)
         self.scene, self.atlas = scene, atlas
-        self.lines, self.directions, self.offset = int(lines), int(directions), offset
 
         self.center, self.radius, self.eps = bundle_sphere(scene)
         self.cell_area = (2 * self.radius / self.lines) ** 2
@@ -208,11 +202,14 @@ class RandomDirections:
     def values_per_step(self) -> int:
         return values_per_step(self.directions, self.offset)
 
+    def emission(self) -> mi.Color3f:
+        return self.atlas.emission
+
     @property
     def lines_per_step(self) -> int:
         return self.lines * self.lines * self.directions
 
-    # ------------------------------------------------------------------
+    # ------------------------------------------------------------ the step
     def draw(self, sampler: mi.Sampler):
         """One step's random values: the ``D`` directions and the grid offset,
         made opaque so that the compiled kernels are reused every step."""
@@ -248,16 +245,11 @@ class RandomDirections:
         o = self.center + x * e1 + y * e2 - w * (1.01 * self.radius)
         return mi.Point3f(o), w, active
 
-    def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+    def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         dirs, jitter = self.draw(sampler)
         return self.gain * self.flux(L, *self.bundle(dirs, jitter))
 
-    # ------------------------------------------------------------------
-    def environment_radiance(self, toward: mi.Vector3f, active: mi.Bool) -> mi.Color3f:
-        """Radiance of the environment emitter arriving from direction ``toward``."""
-        si = dr.zeros(mi.SurfaceInteraction3f)
-        si.wi = -toward
-        return mi.Color3f(self.environment.eval(si, active))
+    # ------------------------------------------------------------ the line walk
 
     def flux(self, L: mi.Color3f, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.Color3f:
         """``Phi`` per patch: the radiance each patch receives along the lines,
@@ -267,7 +259,7 @@ class RandomDirections:
         if atlas.count == 0:           # nothing reflects or emits: nothing to carry
             return phi
         env = self.environment is not None
-        env_behind = self.environment_radiance(-w, active) * dA if env else None
+        env_behind = environment_radiance(self.environment, -w, active) * dA if env else None
 
         def visit(ray, pi, hit, state):
             first, prev, prev_ok, prev_L = state
@@ -277,7 +269,7 @@ class RandomDirections:
             arrive_ok &= hit
             ahead_ok &= hit
 
-            # --------------- exchange across the segment behind -----------
+            # ------------------------------------------------------------ exchange across the segment behind
             pair = arrive_ok & prev_ok
             L_arrive = dr.gather(mi.Color3f, L, arrive, pair)
             dr.scatter_reduce(dr.ReduceOp.Add, phi, L_arrive * dA, prev, pair)
@@ -285,7 +277,7 @@ class RandomDirections:
             if env:
                 dr.scatter_reduce(dr.ReduceOp.Add, phi, env_behind, arrive, arrive_ok & first)
 
-            # --------------- the hit becomes the segment's start ----------
+            # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(hit, ahead, prev)
             prev_ok = dr.select(hit, ahead_ok, prev_ok)
             prev_L = dr.select(hit, dr.gather(mi.Color3f, L, ahead, ahead_ok), prev_L)
@@ -301,7 +293,7 @@ class RandomDirections:
         if env:
             # The side facing +w at a line's last hit sees the environment.
             _, prev, prev_ok, _ = state
-            L_ahead = self.environment_radiance(w, prev_ok) * dA
+            L_ahead = environment_radiance(self.environment, w, prev_ok) * dA
             dr.scatter_reduce(dr.ReduceOp.Add, phi, L_ahead, prev, prev_ok)
         return phi
 
@@ -319,7 +311,7 @@ def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, 
     ``mint``: each lane restarts at ``o + (t_hit + eps) w`` measured from its
     fixed origin, so hits within ``eps`` of the previous one are skipped and
     rounding does not accumulate along the line."""
-    # --------------------------- loop state ---------------------------
+    # ------------------------------------------------------------ loop state
     t = mi.Float(0)               # distance along the line where the search resumes
     active = mi.Bool(active)      # lines that may have further hits
     state = state                 # the visitor's state

@@ -1,5 +1,6 @@
 """The radiance-proportional shooting operator (the paper's second
-randomization; DESIGN.md section 5).
+randomization; docs/design.md section 5), a
+:class:`~si_mitsuba.transport.operator.TransportOperator`.
 
 One step picks a *shooter* patch ``j`` with probability proportional to
 ``w_j = lum(L_j) A_j`` of the current iterate ``L`` (``mi.luminance`` of
@@ -27,21 +28,14 @@ distance is therefore clamped, ``r^2 >= r_min^2 = c (A_i + A_j) / 2`` with
 pairs closer than about a patch size, so the bias is an energy *loss* that
 shrinks with the patch size, O(h / size of the face) per bounce, amplified
 by ``1 / (1 - rho)`` in a closed scene (a loss ``d`` per bounce makes the
-furnace's ``Le / (1 - rho)`` into ``Le / (1 - rho (1 - d))``). Measured
-(``benchmarks/bench_shooting.py --only bound`` and the paired measurement of
-``tests/test_shooting.py``): in the closed cube furnace at 972 patches the
-loss per bounce (same draws with and without the bound, uniform radiance,
-4000 steps) is 4.0 % at c = 1, 2.0 % at 0.25, 0.85 % at 0.05, 0.18 % at
-0.01 (each +- 0.1-0.5 %); the converged furnace at rho = 0.5 (20000 steps,
-two seeds) came out -3.8 % / -3.8 % at c = 1, -2.0 % / -2.2 % at 0.25,
--1.0 % / -1.0 % at 0.05, -0.5 % / -0.6 % at 0.01 and -0.4 % at 0.001, the
-last two within the skew of a heavy-tailed mean; at 3888 patches and
-c = 0.01: -0.26 % / -0.36 %. The loss shrinks like ``sqrt(c) h`` (``h`` the
-patch size). The default ``c = 0.01`` keeps the bias below the noise of
-practical runs at rho <= 0.9; larger ``c`` trades bias for variance (the
-per-step variance of the furnace's area mean at rho = 0.5 was about 0.014
-at c = 0.25, 0.03 at 0.05, 0.02-0.14 at 0.01 between halves of a run:
-finite, but heavy-tailed: single patches reached 10^4 times their mean).
+furnace's ``Le / (1 - rho)`` into ``Le / (1 - rho (1 - d))``). The loss
+shrinks like ``sqrt(c) h`` (``h`` the patch size); :func:`bound_loss`
+measures it per bounce on the same draws with and without the bound
+(``benchmarks/bench_shooting.py --only bound``). The default
+``DEFAULT_BOUND`` keeps the bias below the noise of practical runs at
+rho <= 0.9; larger ``c`` trades bias for variance (the variance stays
+finite but heavy-tailed: single patches can reach many thousand times their
+mean in one step).
 
 Sampler values per step (``values_per_step = 4``): ``next_1d`` the shooter
 (inverse CDF over the prefix sum of ``w``, by ``dr.binary_search`` on the
@@ -71,7 +65,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..checks import check_float
+from ..errors import TransportError
 from .directions import bundle_sphere, clamp_unit
+from .environment import environment_radiance
 
 # c of r_min^2 = c (A_i + A_j) / 2 (see "The bound of G" above).
 DEFAULT_BOUND = 0.01
@@ -81,29 +78,17 @@ DEFAULT_BOUND = 0.01
 _OFFSET_SCALE = 16.0
 
 
-def environment_radiance(environment, toward: mi.Vector3f, active: mi.Bool) -> mi.Color3f:
-    """Radiance of ``environment`` arriving from direction ``toward``."""
-    si = dr.zeros(mi.SurfaceInteraction3f)
-    si.wi = -toward
-    return mi.Color3f(environment.eval(si, active))
-
-
 class Shooting:
     """The radiance-proportional shooting operator ``T*`` of one scene and
-    patch atlas.
-
-    ``op(L, sampler)`` takes ``values_per_step`` values from ``sampler`` (it
-    does not advance it) and returns ``T* L`` as ``mi.Color3f``.
-    ``bound``: the ``c`` of the distance clamp (``> 0``; see the module
-    docstring).
-    """
+    patch atlas (the protocol:
+    :class:`~si_mitsuba.transport.operator.TransportOperator`; its state is
+    the patches). ``bound``: the ``c`` of the distance clamp (``> 0``; see
+    the module docstring)."""
 
     values_per_step = 4
 
     def __init__(self, scene: mi.Scene, atlas, bound: float = DEFAULT_BOUND):
-        bound = float(bound)
-        if not np.isfinite(bound) or bound <= 0:
-            raise ValueError(f"bound must be a finite number > 0 (the G clamp r^2 >= bound * area), got {bound}")
+        bound = check_float(bound, "parameter bound (the G clamp r^2 >= bound * area)", 0.0, lo_open=True)
         self.scene, self.atlas, self.bound = scene, atlas, bound
         _, _, eps = bundle_sphere(scene)
         self.offset = _OFFSET_SCALE * eps
@@ -112,7 +97,10 @@ class Shooting:
         self.half_area = 0.5 * bound * atlas.area
         dr.eval(self.index, self.half_area)
 
-    # ------------------------------------------------------------------
+    def emission(self) -> mi.Color3f:
+        return self.atlas.emission
+
+    # ------------------------------------------------------------ the step
     def draw(self, sampler: mi.Sampler):
         """One step's values: the shooter's value, y's point, the seed of
         the x_i, made opaque so the compiled kernels are reused."""
@@ -135,14 +123,14 @@ class Shooting:
                              lambda k: dr.gather(mi.Float64, cdf, k) <= target)
         return mi.UInt32(j), total
 
-    def __call__(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+    def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         atlas = self.atlas
         u0, uy, us = self.draw(sampler)
         if atlas.count == 0:            # nothing reflects or emits: nothing to carry
             return dr.zeros(mi.Color3f, 0)
         j, total = self.choose(L, u0)
 
-        # --------------- the shooter and its point y ---------------------
+        # ------------------------------------------------------------ the shooter and its point y
         y, n_y = atlas.sample(j, uy)
         L_j = dr.gather(mi.Color3f, L, j)
         lum_j = mi.luminance(L_j)
@@ -150,13 +138,13 @@ class Shooting:
         power = dr.select(ok, mi.Float(total) / dr.select(ok, lum_j, 1.0), 0.0) * L_j
         A_j = dr.gather(mi.Float, atlas.area, j)
 
-        # --------------- a point x_i on every patch ----------------------
+        # ------------------------------------------------------------ a point x_i on every patch
         seed = mi.UInt64(mi.UInt32(dr.clip(mi.Float64(us) * 2.0 ** 32, 0, 2.0 ** 32 - 1)))
         rng = mi.PCG32(atlas.count, seed)
         ux = mi.Point2f(rng.next_float32(), rng.next_float32())
         x, n_x = atlas.sample(self.index, ux)
 
-        # --------------- bounded G and visibility ------------------------
+        # ------------------------------------------------------------ bounded G and visibility
         d = y - x
         r2 = dr.squared_norm(d)
         inv_r = dr.rsqrt(dr.maximum(r2, 1e-30))
@@ -194,7 +182,7 @@ def bound_loss(scene, atlas, bounds, steps: int, make_sampler):
     bound, the mean loss and its standard error."""
     rho = np.asarray(atlas.rho[0], dtype=np.float64)
     if np.any(rho <= 0):
-        raise ValueError("atlas: bound_loss needs every patch to reflect (rho > 0)")
+        raise TransportError("atlas: bound_loss needs every patch to reflect (rho > 0)")
     L = mi.Color3f(dr.full(mi.Float, 1.0, atlas.count))
     dr.eval(L)
     a = atlas.area64
@@ -202,7 +190,7 @@ def bound_loss(scene, atlas, bounds, steps: int, make_sampler):
     for n, c in enumerate((1e-12, *bounds)):
         op, s = Shooting(scene, atlas, bound=c), make_sampler()
         for k in range(steps):
-            factors[k, n] = (np.asarray(op(L, s)[0]) / rho * a).sum() / a.sum()
+            factors[k, n] = (np.asarray(op.apply(L, s)[0]) / rho * a).sum() / a.sum()
             s.advance()
     loss = factors[:, :1] - factors[:, 1:]
     return factors[:, 0].mean(), loss.mean(axis=0), loss.std(axis=0) / np.sqrt(steps)

@@ -1,0 +1,72 @@
+"""The transport operator protocol: what every random operator ``T*`` of
+stochastic iteration offers (docs/design.md section 5).
+
+Stochastic iteration solves ``L = Le + T L`` by ``L_m = Le + T*_m L_{m-1}``
+(:class:`~si_mitsuba.transport.iteration.StochasticIteration`). Each step's
+operator ``T*_m`` is made from a few uniform values of the transport's
+sampler, its *randomization point*; the operators differ in how they turn
+those values into light transport, not in this interface:
+
+=======================  ====================================================
+``directions``           :class:`~si_mitsuba.transport.directions.RandomDirections`
+``shooting``             :class:`~si_mitsuba.transport.shooting.Shooting`
+``combined``             :class:`~si_mitsuba.transport.combined.Combined`
+a scene with a medium    :class:`~si_mitsuba.transport.media.MediaTransport`
+=======================  ====================================================
+
+:func:`~si_mitsuba.transport.strategies.make_operator` builds any of them.
+Every operator is unbiased for the same expected operator, ``E[T* L | L] =
+T L``, so the mean of the iterates converges to the same solution whichever
+is used.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import mitsuba as mi
+
+
+@runtime_checkable
+class TransportOperator(Protocol):
+    """One random transport operator over a state vector ``L`` (``mi.Color3f``).
+
+    The state is the patches' radiance (``atlas.count`` entries) for the
+    surface operators, the patches then every voxel's direction bins for the
+    media operator; ``emission()`` and ``apply`` have that width.
+
+    The sampler is the transport's alone. An operator takes its values with
+    ``next_1d`` / ``next_2d`` and never calls ``advance()``: the iteration
+    advances it after each step, so each step starts a fresh sample of the
+    studied sequence and step ``m`` takes the ``m``-th tuple of it.
+    """
+
+    @property
+    def values_per_step(self) -> int:
+        """How many sampler values one step takes: exactly that many for
+        every operator whose steps all take the same count; for ``combined``,
+        whose step takes one value for the choice and then the chosen
+        operator's, the most a step can take (a bound, e.g. for the block
+        size of a block sampler or the length of a finite sequence)."""
+        ...
+
+    def draw(self, sampler: mi.Sampler):
+        """Take exactly the values one step takes, without transporting, and
+        return the step's randomization point in the operator's own form.
+        What a replay of the sampler's position needs (a saved state is
+        resumed by ``draw`` then ``advance`` per step taken)."""
+        ...
+
+    def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+        """``T* L``: draw one step's values from ``sampler`` (as ``draw``)
+        and transport the state ``L`` once. The result has the width of
+        ``L``; the iteration adds ``emission()`` to it."""
+        ...
+
+    def emission(self) -> mi.Color3f:
+        """``Le`` of the whole state vector: the atlas's emission (area
+        emitters plus the first shot of delta emitters) for the surface
+        operators; for the media operator the patches' and the voxels'
+        emission, both with the first shot through the medium. Computed at
+        most once."""
+        ...
