@@ -24,7 +24,7 @@ import si_mitsuba  # noqa: F401  (libLLVM, variant)
 import drjit as dr
 import mitsuba as mi
 
-from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.atlas_build import build_atlas
 
 
 @dr.syntax

@@ -46,7 +46,7 @@ import numpy as np  # noqa: E402
 
 from scenes.sierpinski import ensure_ply  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
-from si_mitsuba.transport.atlas import build_atlas  # noqa: E402
+from si_mitsuba.transport.atlas_build import build_atlas  # noqa: E402
 from si_mitsuba.transport.directions import RandomDirections  # noqa: E402
 from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
 

@@ -32,7 +32,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, RandomDirections
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"

@@ -24,7 +24,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.shooting import Shooting, bound_loss
 from si_mitsuba.transport.strategies import make_operator

@@ -184,10 +184,11 @@ def run_piece(sc: dict, gen: str, reference: np.ndarray, out: Path):
         from si_mitsuba.study.images import write_exr, write_png
         from si_mitsuba.study.metrics import relative_l1
         from si_mitsuba.study.references import load_scene
-        from si_mitsuba.transport.atlas import build_atlas
+        from si_mitsuba.transport.atlas_build import build_atlas
         from si_mitsuba.transport.display import camera_rays
         from si_mitsuba.transport.iteration import StochasticIteration
-        from si_mitsuba.transport.media import MediaTransport, VolumeElements
+        from si_mitsuba.transport.media import MediaTransport
+        from si_mitsuba.transport.volume import VolumeElements
 
         scene = load_scene(scene_file(sc), scene_params(sc))
         t0 = time.perf_counter()

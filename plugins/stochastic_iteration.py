@@ -5,14 +5,12 @@ from __future__ import annotations
 import mitsuba as mi
 import numpy as np
 
-from si_mitsuba.transport.atlas import build_atlas
 from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, OFFSETS, values_per_step
 from si_mitsuba.transport.shooting import DEFAULT_BOUND, Shooting
-from si_mitsuba.transport.strategies import STRATEGIES, make_operator
+from si_mitsuba.transport.strategies import STRATEGIES, make_transport
 from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
-from si_mitsuba.transport.media import (DEFAULT_MEDIA_DIRECTIONS, MediaTransport, VolumeElements,
-                                        scene_media, view_radiance)
+from si_mitsuba.transport.media import DEFAULT_MEDIA_DIRECTIONS, view_radiance
 from si_mitsuba.transport.phase import DEFAULT_PHASE_BINS
 
 
@@ -322,26 +320,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         belong to it already."""
         if self._scene is scene:
             return
-        medium, _ = scene_media(scene)
-        # With a medium, the first shot goes through it (MediaTransport.emission).
-        self.atlas = build_atlas(scene, patches=self.patches,
-                                 diffuse_approximation=self.diffuse_approximation, first_shot=medium is None)
-        if medium is None:
-            # A scene without a medium runs no volume code and allocates nothing for it.
-            self.volume = None
-            self._operator = make_operator(self.strategy, scene, self.atlas, lines=self.lines,
-                                           directions=self.directions, offset=self.offset,
-                                           shooting_probability=self.shooting_probability, bound=self.bound)
-            emission = self.atlas.emission
-        else:
-            if self.strategy != "directions":
-                raise ValueError(f"stochastic_iteration: strategy {self.strategy!r} does not handle "
-                                 "participating media; a scene with a medium needs strategy 'directions'")
-            self.volume = VolumeElements(scene, resolution=self.media_resolution,
-                                         phase_bins=self.media_phase_bins)
-            self._operator = MediaTransport(scene, self.atlas, self.volume, directions=self.media_directions)
-            emission = self._operator.emission()
-        self._iteration = StochasticIteration(emission, self.burn_in)
+        transport = make_transport(scene, self)
+        self.atlas, self.volume, self._operator = transport.atlas, transport.volume, transport.operator
+        self._iteration = StochasticIteration(self._operator.emission(), self.burn_in)
         self.transport_sampler.seed(0, 1)
         self._scene = scene
 

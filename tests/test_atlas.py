@@ -18,7 +18,8 @@ import mitsuba as mi
 import drjit as dr
 
 from si_mitsuba.transport import geometry
-from si_mitsuba.transport.atlas import AtlasError, build_atlas
+from si_mitsuba.transport.atlas import AtlasError
+from si_mitsuba.transport.atlas_build import build_atlas
 
 T = mi.ScalarTransform4f
 LAMP = {"type": "point", "position": [0.0, 0.0, 5.0]}
@@ -558,7 +559,7 @@ def test_textured_reflectance_and_emission_are_evaluated_per_patch():
         patch = np.arange(rec.first, rec.first + rec.count)
         # Mitsuba's own hit and texture lookup at the patch centres.
         s = 1 / 3 if name == "floor" else 0.5
-        p, n, _, _ = atlas._locate(mi.UInt32(patch), mi.Float(s), mi.Float(s))
+        p, n, _, _ = atlas.locate(mi.UInt32(patch), mi.Float(s), mi.Float(s))
         ray = mi.Ray3f(p + n * 1e-2, -n)
         si = scene.ray_intersect(ray)
         bsdf = scene.shapes()[rec.index].bsdf()

@@ -11,7 +11,7 @@ import pytest
 import si_mitsuba  # noqa: F401  (variant, plugins)
 import mitsuba as mi
 
-from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.directions import (RandomDirections, axis_set, bare_walk, bundle_sphere,
                                              uniform_direction, uniform_rotation, values_per_step)
 

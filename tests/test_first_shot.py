@@ -17,7 +17,7 @@ import si_mitsuba  # noqa: F401
 import mitsuba as mi
 import drjit as dr
 
-from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.atlas_build import build_atlas
 
 T = mi.ScalarTransform4f
 INTENSITY = [5.0, 4.0, 3.0]

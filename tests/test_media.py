@@ -14,10 +14,11 @@ import si_mitsuba  # noqa: F401  (variant, plugins)
 import drjit as dr
 import mitsuba as mi
 
-from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.display import camera_rays
 from si_mitsuba.transport.iteration import StochasticIteration
-from si_mitsuba.transport.media import MediaError, MediaTransport, VolumeElements, view_radiance
+from si_mitsuba.transport.media import MediaError, MediaTransport, view_radiance
+from si_mitsuba.transport.volume import VolumeElements
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 sys.path.insert(0, str(SCENES))
@@ -74,7 +75,7 @@ def test_non_absorbing_medium_in_black_emitting_sphere_keeps_le(optical_radius):
     state = mi.Color3f(np.full((3, P + op.volume.count), Le, dtype=np.float32))
     sampler = mi.load_dict({"type": "independent", "seed": 3})
     sampler.seed(0, 1)
-    out = np.asarray(op(state, sampler)).T[P:][inside]
+    out = np.asarray(op.apply(state, sampler)).T[P:][inside]
     assert np.allclose(out, Le, rtol=1e-4)
 
 

@@ -18,8 +18,9 @@ import pytest
 import si_mitsuba  # noqa: F401  (variant, plugins)
 import mitsuba as mi
 
-from si_mitsuba.transport.atlas import build_atlas
-from si_mitsuba.transport.media import MediaError, MediaTransport, VolumeElements
+from si_mitsuba.transport.atlas_build import build_atlas
+from si_mitsuba.transport.media import MediaError, MediaTransport
+from si_mitsuba.transport.volume import VolumeElements
 from si_mitsuba.transport.phase import CubeBins, PhaseKernel
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -177,10 +178,10 @@ def _patch_centres(atlas):
     from si_mitsuba.transport import geometry
     from si_mitsuba.transport.first_shot import stratified_parameters
     tri, grid = stratified_parameters(1)
-    mesh = atlas._shape_kind_np[atlas.patch_shape()] == geometry.KIND_MESH
+    mesh = atlas.patch_kind() == geometry.KIND_MESH
     st = np.where(mesh[:, None], tri[0], grid[0]).astype(np.float32)
-    p, _, _, _ = atlas._locate(mi.UInt32(np.arange(atlas.count, dtype=np.uint32)), mi.Float(st[:, 0]),
-                               mi.Float(st[:, 1]))
+    p, _, _, _ = atlas.locate(mi.UInt32(np.arange(atlas.count, dtype=np.uint32)), mi.Float(st[:, 0]),
+                              mi.Float(st[:, 1]))
     return np.asarray(p, dtype=np.float64).T
 
 

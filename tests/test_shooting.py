@@ -15,7 +15,7 @@ import si_mitsuba  # noqa: F401  (variant, plugins)
 import drjit as dr
 import mitsuba as mi
 
-from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.combined import Combined
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.shooting import DEFAULT_BOUND, Shooting, bound_loss
@@ -171,7 +171,7 @@ def test_bound_loss_is_as_documented():
 def test_zero_energy_step_returns_zero(furnace):
     rho, scene, atlas = furnace
     op = Shooting(scene, atlas)
-    out = _np3(op(dr.zeros(mi.Color3f, atlas.count), _sampler()))
+    out = _np3(op.apply(dr.zeros(mi.Color3f, atlas.count), _sampler()))
     assert out.shape == (atlas.count, 3) and np.all(out == 0)
 
 
@@ -179,7 +179,7 @@ def test_a_step_takes_four_values():
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"))
     atlas = build_atlas(scene, patches=100)
     s, fresh = _sampler(5), _sampler(5)
-    Shooting(scene, atlas)(atlas.emission, s)
+    Shooting(scene, atlas).apply(atlas.emission, s)
     expected = [float(dr.slice(fresh.next_1d(), 0)) for _ in range(5)][-1]
     assert float(dr.slice(s.next_1d(), 0)) == expected
     assert Shooting.values_per_step == 4
@@ -203,7 +203,7 @@ def test_corners_and_tiny_neighbours_stay_finite_and_bounded():
     L, s = atlas.emission, _sampler(2)
     for _ in range(300):
         prev = _np3(L)
-        L = atlas.emission + op(L, s)
+        L = atlas.emission + op.apply(L, s)
         s.advance()
         x = _np3(L)
         assert np.all(np.isfinite(x))

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from scenes import sierpinski as sp  # noqa: E402
-from si_mitsuba.transport.atlas import build_atlas  # noqa: E402
+from si_mitsuba.transport.atlas_build import build_atlas  # noqa: E402
 from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
 from si_mitsuba.transport.strategies import make_operator  # noqa: E402
 

@@ -18,6 +18,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .environment import environment_radiance
+
 
 def camera_rays(scene: mi.Scene, per_pixel: int, seed: int = 0):
     """``(rays, (H, W))``: rays of the scene's first sensor through
@@ -35,15 +37,9 @@ def camera_rays(scene: mi.Scene, per_pixel: int, seed: int = 0):
     return mi.Ray3f(ray), (H, W)
 
 
-def environment_radiance(scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool) -> mi.Color3f:
-    """The environment emitter's radiance along ``ray`` (zero without one)."""
-    env = scene.environment()
-    if env is None:
-        return mi.Color3f(0)
-    si = dr.zeros(mi.SurfaceInteraction3f)
-    si.wi = -ray.d
-    si.wavelengths = ray.wavelengths
-    return mi.Color3f(env.eval(si, active))
+def _sky(scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool) -> mi.Color3f:
+    """The environment's radiance along ``ray`` (zero without one)."""
+    return environment_radiance(scene.environment(), ray.d, active, ray.wavelengths)
 
 
 def surface_radiance(scene: mi.Scene, atlas, radiance: mi.Color3f, ray: mi.Ray3f,
@@ -53,7 +49,7 @@ def surface_radiance(scene: mi.Scene, atlas, radiance: mi.Color3f, ray: mi.Ray3f
     pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
     hit = active & pi.is_valid()
     if atlas.count == 0:               # no patch anywhere: surfaces are black
-        return environment_radiance(scene, ray, active & ~hit), hit
+        return _sky(scene, ray, active & ~hit), hit
     si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
     patch, has_patch = atlas.lookup(pi, ray, hit)
     has_patch &= hit
@@ -74,10 +70,10 @@ def surface_radiance(scene: mi.Scene, atlas, radiance: mi.Color3f, ray: mi.Ray3f
         hit2 = has_patch & pi2.is_valid()
         patch2, ok2 = atlas.lookup(pi2, ray2, hit2)
         incoming = dr.gather(mi.Color3f, radiance, patch2, ok2 & hit2)
-        incoming += environment_radiance(scene, ray2, has_patch & ~hit2)
+        incoming += _sky(scene, ray2, has_patch & ~hit2)
         first_shot = atlas.emission - atlas.emission_area
         L += dr.gather(mi.Color3f, first_shot, patch, has_patch)
         L += dr.gather(mi.Color3f, atlas.rho, patch, has_patch) * incoming
 
-    L += environment_radiance(scene, ray, active & ~hit)
+    L += _sky(scene, ray, active & ~hit)
     return L, hit

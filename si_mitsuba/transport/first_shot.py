@@ -13,11 +13,9 @@ centroids of the patch's own ``m x m`` barycentric subdivision on triangles,
 the midpoints of an ``m x m`` grid of equal-area cells on spheres, disks and
 cylinders): a midpoint rule, so the error of a smooth, unshadowed patch is
 O((h / m)^2 |f''| / f) with h the patch size, and a shadow edge through a
-patch is resolved to 1 / m^2 of its area. Measured (tests/test_first_shot.py:
-a point light 1 above a floor of patches about 0.1 wide): the largest
-relative error of a patch's E is 1.9e-3 with m = 1 and 1.2e-4 with the
-default m = 4 (16 shadow rays per patch and emitter), falling as 1 / m^2;
-the area of a box's shadow comes out 0.7 % off at 16384 patches.
+patch is resolved to 1 / m^2 of its area (the default m = 4: 16 shadow rays
+per patch and emitter; ``tests/test_first_shot.py`` bounds both errors).
+The patch reflects ``rho / pi * E`` (:func:`reflected_first_shot`).
 
 **Through a medium** (``transmittance``: ``MediaTransport.transmittance``)
 the shadow rays cross index-matched boundaries and weigh the light by the
@@ -38,6 +36,8 @@ Area and environment emitters are not handled here (lines hit them).
 
 from __future__ import annotations
 
+import math
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -55,6 +55,12 @@ def delta_emitters(scene: mi.Scene) -> list:
     return [e for e in scene.emitters()
             if int(e.flags()) & delta and
             not mi.has_flag(e.flags(), mi.EmitterFlags.Surface)]
+
+
+def reflected_first_shot(rho: np.ndarray, irradiance: np.ndarray) -> np.ndarray:
+    """``rho / pi * E``: the radiance a diffuse patch of reflectance ``rho``
+    reflects from the mean irradiance ``E`` (numpy ``(P, 3)`` each)."""
+    return rho / math.pi * irradiance
 
 
 def stratified_parameters(m: int):
@@ -92,7 +98,7 @@ def first_shot_irradiance(scene: mi.Scene, atlas, m: int = 4, transmittance=None
         return None
     tri_st, grid_st = stratified_parameters(m)
     per_patch = m * m
-    is_mesh = atlas._shape_kind_np[atlas.patch_shape()] == g.KIND_MESH
+    is_mesh = atlas.patch_kind() == g.KIND_MESH
     total = np.zeros((atlas.count, 3))
     step = max(1, _CHUNK_POINTS // per_patch)
     for start in range(0, atlas.count, step):
@@ -102,9 +108,9 @@ def first_shot_irradiance(scene: mi.Scene, atlas, m: int = 4, transmittance=None
         mesh = np.repeat(is_mesh[start:stop], per_patch)
         st = np.where(mesh[:, None], np.tile(tri_st, (count, 1)),
                       np.tile(grid_st, (count, 1)))
-        p, n, _, _ = atlas._locate(mi.UInt32(patch),
-                                   mi.Float(st[:, 0].astype(np.float32)),
-                                   mi.Float(st[:, 1].astype(np.float32)))
+        p, n, _, _ = atlas.locate(mi.UInt32(patch),
+                                  mi.Float(st[:, 0].astype(np.float32)),
+                                  mi.Float(st[:, 1].astype(np.float32)))
         it = dr.zeros(mi.SurfaceInteraction3f, patch.size)
         it.p, it.n = p, n
         it.sh_frame = mi.Frame3f(n)

@@ -46,7 +46,7 @@ class StochasticIteration:
 
     def step(self, operator, sampler: mi.Sampler, count: int = 1) -> None:
         for _ in range(int(count)):
-            self.current = self.emission + operator(self.current, sampler)
+            self.current = self.emission + operator.apply(self.current, sampler)
             sampler.advance()
             self.iterations += 1
             if self.iterations > self.burn_in:

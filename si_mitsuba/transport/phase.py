@@ -1,5 +1,6 @@
 """Directional state of the volume elements: the phase function on direction
-bins (DESIGN.md section 5; used by :mod:`si_mitsuba.transport.media`).
+bins (docs/design.md section 5; used by :mod:`si_mitsuba.transport.volume`
+and :mod:`si_mitsuba.transport.media`).
 
 **Isotropic** scattering needs one value per voxel: ``PhaseKernel`` then
 has ``count = 1`` bin, every direction falls in bin 0 and the kernel is
@@ -36,20 +37,16 @@ values per channel: memory grows as ``n^2`` and time, where the
 contraction dominates, as ``n^4``; the volume elements refuse a grid whose
 state does not fit, with the size.
 
-Measured: the kernel conserves energy to 1e-13 and its asymmetry over the
-bin centres is 0.293, 0.586, 0.882, -0.488 for g = 0.3, 0.6, 0.9, -0.5 with
-4 bins per face (tests/test_media_phase.py). Per step on the cloud
-(``benchmarks/bench_media.py --only phase``, ratios to isotropic in one
-run): 16^3 voxels and D = 16, 1.9x / 3.8x / 7.8x for K = 24 / 54 / 96;
-32^3 and D = 128, K = 216 costs 14.7x. Time grew about as ``K^1.0`` over
-these rows: the ``V K`` work (gathers of the bins, the iterate) still
-outweighs the ``V K^2`` contraction.
+``tests/test_media_phase.py`` checks the kernel's energy conservation and
+its asymmetry over the bin centres against ``g``; ``benchmarks/bench_media.py
+--only phase`` measures the cost of the bins against isotropic scattering
+(there the ``V K`` work, gathers of the bins and the iterate, has outweighed
+the ``V K^2`` contraction).
 
 Noise: a bin's light changes only in the steps where a line direction
 falls in or near it, so a sharp lobe wants more line directions per step
-(``2 D``) than bins: with g = 0.95 in a non-absorbing sphere, D = 16 left
-bins 12 % rms off (and the mean 1.8 % low) after 300 steps, D = 64 2.7 %
-and unbiased. The paper's D = 128 gives 256 directions for 96 bins.
+(``2 D``) than bins: with too few, the bins of a sharp lobe stay noisy and
+their mean low. The paper's D = 128 gives 256 directions for 96 bins.
 
 What it leaves out: phase functions other than isotropic and
 Henyey-Greenstein (Rayleigh, SGGX, tabulated, blends: refused by name), a
@@ -66,6 +63,9 @@ import math
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+
+from ..checks import check_int
+from ..errors import MediaError
 
 DEFAULT_PHASE_BINS = 4
 
@@ -302,7 +302,7 @@ def _contract(Q, collided, depth, albedo, V, K):
     index = dr.arange(mi.UInt32, V * K)
     v = index // K
     j = index - v * K
-    # --------------------------- loop state ---------------------------
+    # ------------------------------------------------------------ loop state
     k = mi.UInt32(0)                     # bin of incidence
     acc = dr.zeros(mi.Color3f, V * K)    # sum_k C[v, k] Q[k, j]
 
@@ -319,7 +319,6 @@ def describe_phase(medium, bins: int = DEFAULT_PHASE_BINS) -> tuple[float, bool,
     voxel), without building the kernel; a ``MediaError`` naming the medium
     and the phase function when it is neither isotropic nor
     Henyey-Greenstein, or naming ``media_phase_bins`` when that is bad."""
-    from .media import MediaError     # media imports this module
     name = medium.id() or medium.class_name()
     phase = medium.phase_function()
     kind = phase.class_name()
@@ -328,8 +327,7 @@ def describe_phase(medium, bins: int = DEFAULT_PHASE_BINS) -> tuple[float, bool,
     if kind != "HGPhaseFunction":
         raise MediaError(f"medium '{name}': phase function {kind} is not supported "
                          f"(isotropic and Henyey-Greenstein are)")
-    if isinstance(bins, bool) or not isinstance(bins, (int, np.integer)) or bins < 1:
-        raise MediaError(f"parameter media_phase_bins must be an integer >= 1, got {bins!r}")
+    bins = check_int(bins, "parameter media_phase_bins", 1, error=MediaError)
     g = float(np.asarray(mi.traverse(phase)["g"]).ravel()[0])
     if not -1.0 < g < 1.0:
         raise MediaError(f"medium '{name}': Henyey-Greenstein g = {g:g} is outside (-1, 1)")

@@ -1,37 +1,95 @@
-"""The transport operator of a strategy: ``directions``, ``shooting`` or
-``combined`` (DESIGN.md section 5), built with its parameters checked."""
+"""Building the transport: the operator of a strategy (``directions``,
+``shooting`` or ``combined``; docs/design.md section 5), or in a scene with a
+medium the coupled media operator, and the atlas and volume elements it
+works on (:func:`make_transport`, what the integrator runs).
+
+Every operator follows :class:`~si_mitsuba.transport.operator.TransportOperator`.
+"""
 
 from __future__ import annotations
 
-import math
+from dataclasses import dataclass
 
+import mitsuba as mi
+
+from ..checks import check_choice
+from ..errors import MediaError
+from .atlas import PatchAtlas
+from .atlas_build import build_atlas
 from .combined import Combined
 from .directions import DEFAULT_DIRECTIONS, RandomDirections
+from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
+from .operator import TransportOperator
 from .shooting import DEFAULT_BOUND, Shooting
+from .volume import VolumeElements, scene_media
 
 STRATEGIES = ("directions", "shooting", "combined")
 
 
-def make_operator(strategy: str, scene, atlas, *, lines: int = 256, directions: int = DEFAULT_DIRECTIONS,
-                  offset: str = "jitter", shooting_probability: float = 0.5, bound: float = DEFAULT_BOUND):
-    """The operator ``op(L, sampler) -> T* L`` of ``strategy``.
+def make_operator(strategy: str, scene: mi.Scene, atlas: PatchAtlas, *, lines: int = 256,
+                  directions: int = DEFAULT_DIRECTIONS, offset: str = "jitter", shooting_probability: float = 0.5,
+                  bound: float = DEFAULT_BOUND, volume: VolumeElements | None = None,
+                  media_directions: int = DEFAULT_MEDIA_DIRECTIONS) -> TransportOperator:
+    """The operator of ``strategy`` on ``atlas``, or with ``volume`` (the
+    scene's voxels) the media operator, which needs ``directions``.
 
     ``lines``, ``directions``, ``offset``: the random-directions operator's
     (used by ``directions`` and ``combined``); ``shooting_probability``: the
     chance that a ``combined`` step shoots (in [0, 1]); ``bound``: the
-    shooting operator's G clamp. Bad values raise ``ValueError`` naming the
-    parameter.
+    shooting operator's G clamp; ``media_directions``: the media operator's
+    axes per step (its lines follow the voxel size). Bad values raise a
+    ``ValueError`` naming the parameter.
     """
-    if strategy not in STRATEGIES:
-        raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)}, got {strategy!r}")
-    try:
-        p = float(shooting_probability)
-    except (TypeError, ValueError):
-        raise ValueError(f"shooting_probability must be a number in [0, 1], got {shooting_probability!r}") from None
-    if not (math.isfinite(p) and 0.0 <= p <= 1.0):
-        raise ValueError(f"shooting_probability must be in [0, 1], got {shooting_probability!r}")
+    check_choice(strategy, "parameter strategy", STRATEGIES)
+    if volume is not None:
+        _refuse_in_media(strategy)
+        return MediaTransport(scene, atlas, volume, directions=media_directions)
     if strategy == "directions":
         return RandomDirections(scene, atlas, lines, directions, offset)
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
-    return Combined(RandomDirections(scene, atlas, lines, directions, offset), Shooting(scene, atlas, bound), p)
+    return Combined(RandomDirections(scene, atlas, lines, directions, offset), Shooting(scene, atlas, bound),
+                    shooting_probability)
+
+
+@dataclass(frozen=True)
+class Transport:
+    """What stochastic iteration runs on a scene: the patch ``atlas``, the
+    ``volume`` elements (None without a medium) and the ``operator``, whose
+    ``emission()`` is the iteration's ``Le``."""
+    atlas: PatchAtlas
+    volume: VolumeElements | None
+    operator: TransportOperator
+
+
+def make_transport(scene: mi.Scene, settings) -> Transport:
+    """The atlas, volume elements and operator of ``scene`` for the
+    integrator's ``settings``: any object with the attributes ``strategy``,
+    ``lines``, ``patches``, ``directions``, ``offset``,
+    ``shooting_probability``, ``bound``, ``diffuse_approximation``,
+    ``media_directions``, ``media_resolution`` (None: the grid's own) and
+    ``media_phase_bins``, already checked.
+
+    Without a medium the atlas takes the first shot of delta emitters and
+    no volume code runs; with one the first shot goes through the medium
+    (:meth:`MediaTransport.emission`) and the strategy must be
+    ``directions``.
+    """
+    medium, _ = scene_media(scene)
+    atlas = build_atlas(scene, patches=settings.patches, diffuse_approximation=settings.diffuse_approximation,
+                        first_shot=medium is None)
+    volume = None
+    if medium is not None:
+        _refuse_in_media(settings.strategy)      # before the voxels are built
+        volume = VolumeElements(scene, resolution=settings.media_resolution, phase_bins=settings.media_phase_bins)
+    operator = make_operator(settings.strategy, scene, atlas, lines=settings.lines, directions=settings.directions,
+                             offset=settings.offset, shooting_probability=settings.shooting_probability,
+                             bound=settings.bound, volume=volume, media_directions=settings.media_directions)
+    return Transport(atlas, volume, operator)
+
+
+def _refuse_in_media(strategy: str) -> None:
+    """Only the random directions carry light through the volume elements."""
+    if strategy != "directions":
+        raise MediaError(f"strategy {strategy!r} does not handle participating media; "
+                         "a scene with a medium needs strategy 'directions'")

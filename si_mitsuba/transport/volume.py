@@ -1,0 +1,242 @@
+"""Volume elements: the voxel grid of a scene's participating medium, how
+the medium is found, and the 3D DDA that steps lines through the voxels
+(docs/design.md section 5, the paper's Fig. 7; the operator that carries
+light through them is :mod:`si_mitsuba.transport.media`).
+
+**The medium.** A scene may hold one medium (``homogeneous``, or
+``heterogeneous`` with any volume, e.g. a ``gridvolume`` density), attached
+to one or more shapes, its *carriers*, as ``interior`` or ``exterior``
+(:func:`scene_media`). Where it is: the side of a shape that names it
+(``interior`` behind the normal, ``exterior`` on its side, as Mitsuba's
+``target_medium``). A shape with a ``null`` BSDF and a medium is an
+index-matched boundary (:func:`is_medium_boundary`): lines cross it
+unchanged and the atlas gives it no patches. A shape inside a medium must
+therefore name the medium on its outer side, as in Mitsuba.
+
+**The voxels.** The medium is discretised on a regular grid of cubic voxels,
+``resolution`` along the longest axis (cell size ``h``; by default the
+``gridvolume``'s own resolution, else ``DEFAULT_RESOLUTION``: a grid whose
+box is the carrier's box then gets exactly its own voxels) over the
+bounding box of the carriers. Each voxel holds ``sigma_t`` and the
+single-scattering ``albedo`` (RGB), read from Mitsuba by
+``Medium.get_scattering_coefficients`` at the voxel centre (a resampling of
+a gridvolume: the midpoint rule), and the phase function's direction bins
+(:class:`~si_mitsuba.transport.phase.PhaseKernel`: one bin when isotropic,
+``K = 6 n^2`` for Henyey-Greenstein). The medium's region is what the
+surfaces delimit: a voxel cut by the boundary only scatters on the part of
+the lines inside. A grid whose state would not fit in ``max_bytes`` is
+refused before anything is allocated, with its size.
+
+**The DDA** (Amanatides and Woo: :meth:`VolumeElements.cells` and
+:meth:`VolumeElements.advance`) steps a line from voxel face to voxel face,
+so every step lies in one voxel and its optical depth is exact for the
+voxels' piecewise-constant ``sigma_t``.
+
+What it leaves out: more than one medium, spectrally varying extinction
+(refused) and phase functions other than isotropic and Henyey-Greenstein
+(refused by name, :func:`~si_mitsuba.transport.phase.describe_phase`).
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..checks import check_int
+from ..errors import MediaError
+from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
+
+__all__ = ["DEFAULT_MAX_BYTES", "DEFAULT_RESOLUTION", "MediaError", "VolumeElements", "grid_resolution",
+           "is_medium_boundary", "scene_media", "state_bytes"]
+
+DEFAULT_RESOLUTION = 16
+
+# Bytes per voxel and bin: the collided light, the iterate, the operator's
+# output and the contraction's sum (float32 RGB), the running float64 sum
+# and the float32 mean; and per voxel sigma_t, albedo and the optical depth.
+_BYTES_PER_BIN = 4 * 3 * 5 + 8 * 3
+_BYTES_PER_VOXEL = 4 * (1 + 3 + 1)
+DEFAULT_MAX_BYTES = 2 ** 31
+
+
+def is_medium_boundary(shape) -> bool:
+    """Whether ``shape`` is an index-matched boundary of a medium (a ``null``
+    BSDF and a medium on a side): light crosses it unchanged."""
+    bsdf = shape.bsdf()
+    if bsdf is None or (shape.interior_medium() is None and shape.exterior_medium() is None):
+        return False
+    sides = int(mi.BSDFFlags.FrontSide) | int(mi.BSDFFlags.BackSide)
+    return int(bsdf.flags()) & ~sides == int(mi.BSDFFlags.Null)
+
+
+def scene_media(scene: mi.Scene):
+    """``(medium, carriers)``: the scene's one medium and the indices (into
+    ``scene.shapes()``) of the shapes it is attached to; ``(None, [])`` for a
+    scene without a medium."""
+    found, carriers = {}, []
+    for index, shape in enumerate(scene.shapes()):
+        for m in (shape.interior_medium(), shape.exterior_medium()):
+            if m is not None:
+                found[m.ptr] = m
+                carriers.append(index)
+    if len(found) > 1:
+        raise MediaError(f"the scene has {len(found)} media ({', '.join(m.id() or m.class_name() for m in found.values())});"
+                         f" the volume elements support one")
+    if not found:
+        return None, []
+    return next(iter(found.values())), sorted(set(carriers))
+
+
+def grid_resolution(medium) -> int | None:
+    """The longest axis of the medium's ``sigma_t`` grid (a ``gridvolume``),
+    or None when its extinction is not a grid."""
+    params = mi.traverse(medium)
+    if "sigma_t.data" not in params.keys():
+        return None
+    shape = params["sigma_t.data"].shape
+    return int(max(shape[:3])) if len(shape) == 4 else None
+
+
+def state_bytes(res, bins: int = 1) -> int:
+    """Bytes the volume state of a grid of ``res`` voxels with ``bins``
+    direction bins each takes (voxel tables, iterate, sums, mean)."""
+    return int(np.prod(res, dtype=np.int64)) * (_BYTES_PER_VOXEL + int(bins) * _BYTES_PER_BIN)
+
+
+class VolumeElements:
+    """The voxels of the scene's medium (module docstring): ``count``,
+    ``resolution`` (3 ints), ``lo``/``hi`` corners, ``cell`` (3 floats),
+    ``sigma_t`` (``mi.Float``), ``albedo`` (``mi.Color3f``), ``centres``
+    (numpy ``(V, 3)``, x fastest) and ``phase`` (the ``PhaseKernel``:
+    ``phase.count`` direction bins per voxel)."""
+
+    def __init__(self, scene: mi.Scene, resolution: int | None = None,
+                 max_bytes: int = DEFAULT_MAX_BYTES, phase_bins: int = DEFAULT_PHASE_BINS):
+        medium, carriers = scene_media(scene)
+        if medium is None:
+            raise MediaError("scene: no medium (attach one to a shape as interior or exterior)")
+        if resolution is None:
+            resolution = grid_resolution(medium) or DEFAULT_RESOLUTION
+        resolution = check_int(resolution, "parameter media_resolution", 1, error=MediaError)
+        self.medium, self.carriers = medium, carriers
+        name = medium.id() or medium.class_name()
+        self.name = name
+        g, isotropic, bins = describe_phase(medium, phase_bins)
+
+        # ------------------------------------------------------------ grid over the carriers' bounding box
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for i in carriers:
+            b = scene.shapes()[i].bbox()
+            lo = np.minimum(lo, np.array(b.min, dtype=np.float64))
+            hi = np.maximum(hi, np.array(b.max, dtype=np.float64))
+        extent = hi - lo
+        if not (np.all(np.isfinite(extent)) and extent.max() > 0):
+            raise MediaError(f"medium '{name}': the shapes carrying it have an empty or infinite bounding box")
+        h = float(extent.max()) / int(resolution)
+        res = np.maximum(np.ceil(extent / h - 1e-9).astype(np.int64), 1)
+        size = state_bytes(res, bins)
+        if size > int(max_bytes):
+            state = "" if isotropic else (f" with Henyey-Greenstein (g = {g:g}) state in {bins} direction "
+                                          f"bins per voxel (media_phase_bins {phase_bins})")
+            advice = "lower media_resolution" + ("" if isotropic else " or media_phase_bins")
+            raise MediaError(f"medium '{name}': a {res[0]} x {res[1]} x {res[2]} grid{state} needs about "
+                             f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
+                             f"{int(max_bytes) / 2**20:.0f} MiB; {advice}")
+        self.phase = PhaseKernel() if isotropic else PhaseKernel(g, phase_bins, isotropic=False)
+        self.lo, self.resolution = lo, res
+        self.cell = np.full(3, h)
+        self.hi = lo + res * h
+        self.count = int(np.prod(res))
+
+        # ------------------------------------------------------------ sigma_t and albedo at the voxel centres
+        ix, iy, iz = np.meshgrid(*[np.arange(n) for n in res], indexing="ij")
+        centres = np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1)   # x fastest
+        centres = lo + (centres + 0.5) * h
+        self.centres = centres
+        mei = dr.zeros(mi.MediumInteraction3f, self.count)
+        mei.p = mi.Point3f(*[centres[:, k].astype(np.float32) for k in range(3)])
+        mei.t = mi.Float(0)
+        sigma_s, _, sigma_t = medium.get_scattering_coefficients(mei, True)
+        st = np.stack([np.asarray(sigma_t[k], dtype=np.float64) for k in range(3)], axis=1)
+        ss = np.stack([np.asarray(sigma_s[k], dtype=np.float64) for k in range(3)], axis=1)
+        self._validate(st, ss)
+        if np.ptp(st, axis=1).max(initial=0.0) > 1e-6 * max(st.max(initial=0.0), 1e-30):
+            raise MediaError(f"medium '{name}': sigma_t varies between colour channels; the volume elements "
+                             f"need one extinction per voxel (a grey sigma_t)")
+        sig = st[:, 0]
+        alb = np.divide(ss, st, out=np.zeros_like(ss), where=st > 0)
+        self.sigma_t = mi.Float(sig.astype(np.float32))
+        self.albedo = mi.Color3f(np.clip(alb, 0, 1).T.astype(np.float32))
+        self.sigma_t_numpy, self.albedo_numpy = sig, alb
+        dr.make_opaque(self.sigma_t, self.albedo)
+
+    def _validate(self, st, ss):
+        name = self.name
+        for what, a in (("sigma_t (density x scale)", st), ("sigma_s (albedo x sigma_t)", ss)):
+            if not np.all(np.isfinite(a)):
+                raise MediaError(f"medium '{name}': {what} is NaN or infinite at "
+                                 f"{int((~np.isfinite(a)).any(axis=1).sum())} voxel centres")
+            if (a < 0).any():
+                raise MediaError(f"medium '{name}': {what} is negative at {int((a < 0).any(axis=1).sum())} "
+                                 f"voxel centres (minimum {a.min():g})")
+        alb = np.divide(ss, st, out=np.zeros_like(ss), where=st > 0)
+        if (alb > 1 + 1e-5).any():
+            raise MediaError(f"medium '{name}': albedo above 1 (maximum {alb.max():g}) at "
+                             f"{int((alb > 1 + 1e-5).any(axis=1).sum())} voxel centres")
+
+    # ------------------------------------------------------------ the 3D DDA
+    def cells(self, o: mi.Point3f, w: mi.Vector3f, t0, t1, active):
+        """The start of a 3D DDA (Amanatides and Woo) of the segments ``o + t
+        w``, ``t`` in [t0, t1], through the voxels: ``(t, t_end, cell,
+        t_next, t_delta, step, active)``. The segment is clipped to the grid
+        (outside it nothing scatters); ``cell`` (``Vector3i``) is the voxel
+        at the clipped start, ``t_next`` where the line crosses each axis'
+        next face, ``t_delta`` the distance between faces along each axis,
+        ``step`` the direction (+1 or -1) of each axis. See :meth:`advance`."""
+        h = float(self.cell[0])
+        res = [int(n) for n in self.resolution]
+        # A zero component would give 0 * inf = NaN at a face: a tiny one
+        # never reaches the next face instead.
+        w = mi.Vector3f(*[dr.select(dr.abs(w[k]) < 1e-30, 1e-30, w[k]) for k in range(3)])
+        inv = dr.rcp(w)
+        a = (mi.ScalarPoint3f(*self.lo) - o) * inv
+        b = (mi.ScalarPoint3f(*self.hi) - o) * inv
+        near, far = dr.minimum(a, b), dr.maximum(a, b)
+        t = dr.maximum(mi.Float(t0), dr.maximum(near.x, dr.maximum(near.y, near.z)))
+        t_end = dr.minimum(mi.Float(t1), dr.minimum(far.x, dr.minimum(far.y, far.z)))
+        active = mi.Bool(active) & (t < t_end)
+        # The voxel just past the start (a start on a face belongs ahead).
+        probe = dr.fma(w, t + dr.minimum(1e-4 * h, 0.5 * (t_end - t)), o)
+        q = (probe - mi.ScalarPoint3f(*self.lo)) * (1.0 / h)
+        cell = mi.Vector3i(*[dr.clip(mi.Int32(dr.floor(q[k])), 0, res[k] - 1) for k in range(3)])
+        up = [w[k] > 0 for k in range(3)]
+        t_next = mi.Vector3f(*[(float(self.lo[k]) + mi.Float(cell[k] + dr.select(up[k], 1, 0)) * h - o[k]) * inv[k]
+                               for k in range(3)])
+        t_delta = mi.Vector3f(*[h * dr.abs(inv[k]) for k in range(3)])
+        step = mi.Vector3i(*[dr.select(up[k], 1, -1) for k in range(3)])
+        return t, t_end, cell, t_next, t_delta, step, active
+
+    def advance(self, t, t_end, cell, t_next, t_delta, step):
+        """One DDA step: ``(te, v, cell, t_next, inside)``, the line leaves
+        voxel ``v`` (flat index of ``cell``) at ``te`` (at most ``t_end``)
+        and moves to the next voxel across the nearest face; ``inside``
+        whether that one is still in the grid."""
+        res = [int(n) for n in self.resolution]
+        te = dr.clip(dr.minimum(t_next.x, dr.minimum(t_next.y, t_next.z)), t, t_end)
+        v = mi.UInt32(cell.x + res[0] * (cell.y + res[1] * cell.z))
+        x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z)
+        y = ~x & (t_next.y <= t_next.z)
+        z = ~x & ~y
+        cell = mi.Vector3i(cell.x + dr.select(x, step.x, 0), cell.y + dr.select(y, step.y, 0),
+                           cell.z + dr.select(z, step.z, 0))
+        t_next = mi.Vector3f(t_next.x + dr.select(x, t_delta.x, 0.0), t_next.y + dr.select(y, t_delta.y, 0.0),
+                             t_next.z + dr.select(z, t_delta.z, 0.0))
+        inside = ((cell.x >= 0) & (cell.x < res[0]) & (cell.y >= 0) & (cell.y < res[1]) &
+                  (cell.z >= 0) & (cell.z < res[2]))
+        return te, v, cell, t_next, inside
+
+    def __repr__(self):
+        r = self.resolution
+        return (f"VolumeElements[medium='{self.name}', grid={r[0]}x{r[1]}x{r[2]}, cell={self.cell[0]:g}, "
+                f"phase={self.phase!r}]")
