@@ -249,6 +249,7 @@ def _prepare_geometry(e: _Entry):
     e.local_frame = (m[:3, :], normal, np.linalg.inv(m)[:3, :])
 
 
+# ------------------------------------------------------------ the patch numbering
 def _target_area(entries, budget):
     total = sum(e.area * len(e.layers) for e in entries)
     return total / budget if total > 0 else 1.0
@@ -362,6 +363,7 @@ def _grid(e: _Entry, target_area):
     return g.grid_resolution(k, aspect)
 
 
+# ------------------------------------------------------------ materials
 def _evaluate_materials(atlas: PatchAtlas, entries):
     """rho and Le (numpy (P, 3) float64) at every patch centre."""
     rho = np.zeros((atlas.count, 3))

@@ -65,10 +65,7 @@ BACK_BIT = 1 << 31
 DEGENERATE_RELATIVE_AREA = 1e-12
 
 
-# ---------------------------------------------------------------------------
-# Build time (numpy, float64)
-# ---------------------------------------------------------------------------
-
+# ------------------------------------------------------------ build time (numpy, float64)
 @dataclass
 class TriangleGrid:
     """Subdivision of a triangle mesh (numpy, one entry per triangle/patch)."""
@@ -161,10 +158,7 @@ def grid_resolution(patches: float, aspect: float) -> tuple[int, int]:
     return n_u, n_v
 
 
-# ---------------------------------------------------------------------------
-# Dr.Jit closed forms (usable in symbolic loops)
-# ---------------------------------------------------------------------------
-
+# ------------------------------------------------------------ Dr.Jit closed forms (usable in symbolic loops)
 def subtriangle_index(b1: mi.Float, b2: mi.Float, n: mi.UInt32) -> mi.UInt32:
     """Index of the sub-triangle holding barycentric (b1, b2) at resolution n.
 

@@ -27,16 +27,18 @@ patch (or environment) behind it. On a segment inside the medium it steps
 from voxel face to voxel face (the 3D DDA of
 :class:`~si_mitsuba.transport.volume.VolumeElements`), so every step lies in
 one voxel and its optical depth is exact for the voxels'
-piecewise-constant ``sigma_t``. On a step of length ``l`` in voxel ``v``, with ``tau = sigma_t l`` and ``a = 1 -
-exp(-tau)``, the radiance along the step is ``I(s) = I e^{-sigma s} +
-S_v (1 - e^{-sigma s})``, so the light the step collides with is
+piecewise-constant ``sigma_t``. On a step of length ``l`` in voxel ``v``,
+with ``tau = sigma_t l`` and ``a = 1 - exp(-tau)``, the radiance along the
+step is ``I(s) = I e^{-sigma s} + S_v (1 - e^{-sigma s})``, so the light the
+step collides with is
 
     C = int sigma_t I(s) ds = I a + S_v (tau - a),
 
 and ``I <- I (1 - a) + S_v a`` leaves the step (``S_v a``: the voxel's
 emission into the line; with bins, ``S_v`` is the voxel's bin holding the
-line's direction, and ``C`` is charged to that bin of incidence). At a hit the line delivers ``I dA`` to the patch it
-arrives on and restarts with that patch's radiance on the side ahead.
+line's direction, and ``C`` is charged to that bin of incidence). At a hit
+the line delivers ``I dA`` to the patch it arrives on and restarts with that
+patch's radiance on the side ahead.
 
 **Normalisation.** Isotropic scattering: the source of the transport
 equation is ``sigma_t S(x)`` with ``S(x) = albedo / (4 pi) int L(x, w) dw``;
@@ -91,8 +93,9 @@ Usage::
 
 What it leaves out (beside what the volume elements leave out): a medium
 around the sensor or the whole scene, angular detail finer than a bin in
-the multiply scattered light and volume emission. The lines cover the scene's bounding sphere at the voxel
-spacing, so a small cloud in a large scene pays for many empty lines.
+the multiply scattered light and volume emission. The lines cover the
+scene's bounding sphere at the voxel spacing, so a small cloud in a large
+scene pays for many empty lines.
 """
 
 from __future__ import annotations

@@ -81,8 +81,8 @@ def scene_media(scene: mi.Scene):
                 found[m.ptr] = m
                 carriers.append(index)
     if len(found) > 1:
-        raise MediaError(f"the scene has {len(found)} media ({', '.join(m.id() or m.class_name() for m in found.values())});"
-                         f" the volume elements support one")
+        names = ", ".join(m.id() or m.class_name() for m in found.values())
+        raise MediaError(f"the scene has {len(found)} media ({names}); the volume elements support one")
     if not found:
         return None, []
     return next(iter(found.values())), sorted(set(carriers))
