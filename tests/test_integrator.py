@@ -199,7 +199,7 @@ class _Scale:
     def __init__(self, a):
         self.a = a
 
-    def __call__(self, L, sampler):
+    def apply(self, L, sampler):
         return self.a * L
 
 
