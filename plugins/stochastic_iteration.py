@@ -6,15 +6,14 @@ import mitsuba as mi
 import numpy as np
 
 from si_mitsuba.checks import check_int
-from si_mitsuba.errors import ParameterError, TransportError
-from si_mitsuba.transport.atlas import build_atlas
+from si_mitsuba.errors import ParameterError
 from si_mitsuba.transport.directions import values_per_step
-from si_mitsuba.transport.shooting import Shooting
-from si_mitsuba.transport.strategies import make_operator
 from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
-from si_mitsuba.transport.media import MediaTransport, VolumeElements, scene_media, view_radiance
+from si_mitsuba.transport.media import view_radiance
 from si_mitsuba.transport.settings import FIELDS, IntegratorSettings
+from si_mitsuba.transport.shooting import Shooting
+from si_mitsuba.transport.strategies import make_transport
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):
@@ -277,8 +276,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
     @property
     def values_per_step(self):
-        """Sampler values one step takes from the transport's sampler: an
-        int, or for ``combined`` the pair (directions step, shooting step)."""
+        """Sampler values one step takes from the transport's sampler (the
+        operator protocol's ``values_per_step``: for ``combined`` the most a
+        step can take)."""
         if self._operator is not None:           # the scene decides (a medium's operator)
             return self._operator.values_per_step
         s = self._settings
@@ -287,7 +287,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             return bundles
         if s.strategy == "shooting":
             return Shooting.values_per_step
-        return 1 + bundles, 1 + Shooting.values_per_step
+        return 1 + max(bundles, Shooting.values_per_step)
 
     def step(self, scene: mi.Scene, count: int = 1) -> None:
         """Take ``count`` steps (an integer >= 0) of the iteration on ``scene`` without an image."""
@@ -341,25 +341,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             return
         s = self._settings
         s.check_scene(scene)                     # the atlas's size, before building it
-        medium, _ = scene_media(scene)
-        # With a medium, the first shot goes through it (MediaTransport.emission).
-        self.atlas = build_atlas(scene, patches=s.patches,
-                                 diffuse_approximation=s.diffuse_approximation, first_shot=medium is None)
-        if medium is None:
-            # A scene without a medium runs no volume code and allocates nothing for it.
-            self.volume = None
-            self._operator = make_operator(s.strategy, scene, self.atlas, lines=s.lines,
-                                           directions=s.directions, offset=s.offset,
-                                           shooting_probability=s.shooting_probability, bound=s.bound)
-            emission = self.atlas.emission
-        else:
-            if s.strategy != "directions":
-                raise TransportError(f"stochastic_iteration: strategy {s.strategy!r} does not handle "
-                                     "participating media; a scene with a medium needs strategy 'directions'")
-            self.volume = VolumeElements(scene, resolution=s.media_resolution,
-                                         phase_bins=s.media_phase_bins)
-            self._operator = MediaTransport(scene, self.atlas, self.volume, directions=s.media_directions)
-            emission = self._operator.emission()
+        transport = make_transport(scene, s)
+        self.atlas, self.volume, self._operator = transport.atlas, transport.volume, transport.operator
+        emission = self._operator.emission()
         self._iteration = StochasticIteration(emission, s.burn_in)
         self.transport_sampler.seed(0, 1)
         self._scene = scene

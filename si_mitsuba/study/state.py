@@ -154,11 +154,12 @@ def _next_values(sampler, n: int) -> np.ndarray:
     return np.array([float(np.asarray(other.next_1d())[0]) for _ in range(n)], dtype=np.float64)
 
 
-def _check_count(values_per_step) -> int:
+def _check_count(values_per_step: int) -> int:
     """How many next values to check after a restore: what every step takes
-    at least (``combined`` reports a pair: a directions and a shooting step),
-    so the check never reads past a one-step block of the sampler."""
-    return int(min(values_per_step)) if isinstance(values_per_step, tuple) else int(values_per_step)
+    at least (two: a direction of the paper's one-direction step; ``combined``
+    reports the most a step can take), so the check never reads past a
+    one-step block of the sampler."""
+    return min(int(values_per_step), 2)
 
 
 # ------------------------------------------------------------ save and load
@@ -286,8 +287,7 @@ def export_textures(integrator, scene, folder: Path | str) -> list[Path]:
     folder = Path(folder)
     atlas = integrator.atlas
     L = integrator.patch_radiance()
-    # TODO(merge): the transport branch exposes the patches' element publicly; use its name here.
-    elem_all = np.asarray(atlas.patch_element() if hasattr(atlas, "patch_element") else atlas._patch_elem)
+    elem_all = np.asarray(atlas.patch_element())
     files = []
     for rec in atlas.shapes:
         for k, layer in enumerate(rec.layers):

@@ -21,7 +21,7 @@ from ..errors import ParameterError
 class StochasticIteration:
     """The iterate ``L_m`` and the float64 running sum of the kept iterates.
 
-    ``step(operator, sampler)`` applies ``operator(L, sampler) -> T* L`` once
+    ``step(operator, sampler)`` applies ``operator.apply(L, sampler) -> T* L`` once
     and calls ``sampler.advance()`` after it, so each step starts a fresh
     sample of the transport's sequence. ``state()`` and ``set_state()``
     save and restore the iterate, the sum and the step count.
@@ -55,7 +55,7 @@ class StochasticIteration:
         """Take ``count`` steps (an integer >= 0)."""
         count = check_int(count, "StochasticIteration.step: count", 0)
         for _ in range(count):
-            self.current = self.emission + operator(self.current, sampler)
+            self.current = self.emission + operator.apply(self.current, sampler)
             sampler.advance()
             self.iterations += 1
             if self.iterations > self.burn_in:

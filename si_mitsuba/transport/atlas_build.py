@@ -1,0 +1,449 @@
+"""The build of the patch atlas (:class:`~si_mitsuba.transport.atlas.PatchAtlas`),
+on the host: how the shapes of a scene are cut into exact-area patches.
+
+Every shape that reflects (non-black diffuse reflectance) or emits (an area
+emitter) gets patches (see :mod:`si_mitsuba.transport.geometry` for the
+parametrisations): meshes of every kind Mitsuba loads (``rectangle`` and
+``cube`` are meshes; so are ``obj``, ``ply``, ``serialized`` and the merged
+meshes of an optimised load) are split per triangle into ``n^2``
+sub-triangles, ``n`` from the triangle's area and the budget; ``sphere``,
+``disk`` and ``cylinder`` get equal-area (u, v) grids. The budget
+``patches`` is for the whole scene, over all layers: the resolution is set
+so that patches have roughly equal area ``a = (sum of layer areas) /
+patches``. Rectangles therefore get two triangles each split regularly,
+not square texels.
+
+A shape with a twosided BSDF gets a second layer for its back side; a
+one-sided shape has none (Mitsuba's one-sided diffuse is black from the
+back, although ``eval_diffuse_reflectance`` returns the albedo there). A
+layer that is black and emits nothing is left out; a shape without any
+layer gets no patches but still blocks lines.
+
+Per patch: area (exact, float64 on the numpy side), reflectance ``rho``
+(the BSDF's diffuse reflectance at the patch centre, on the patch's side,
+so textures work), emission ``Le`` (the area emitter's radiance at the
+patch centre, for that side), plus — with ``first_shot`` — the light of
+point, spot and directional emitters reflected once (``rho / pi * E``,
+see :mod:`si_mitsuba.transport.first_shot`).
+
+What it leaves out: non-diffuse BSDFs (refused unless
+``diffuse_approximation``), instances, curves, SDF grids and ellipsoids
+(refused when they reflect or emit), spectral variants (RGB only).
+Textures, vertex-colour attributes and area emitters are evaluated once, at
+the patch centre (the midpoint rule: exact on average for linear data).
+
+Usage::
+
+    atlas = build_atlas(scene, patches=16384)
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..checks import check_int
+from ..errors import AtlasError
+from . import geometry as g
+from .atlas import INVALID, PatchAtlas, PatchLayout, ShapeRecord
+from .first_shot import first_shot_irradiance
+from .volume import is_medium_boundary
+
+# BSDF lobes other than diffuse reflection: any of them makes a BSDF
+# non-diffuse for the atlas.
+_NON_DIFFUSE_LOBES = (int(mi.BSDFFlags.All)
+                      & ~int(mi.BSDFFlags.DiffuseReflection))
+
+# Shape types the atlas parametrises.
+_SHAPE_KINDS = {
+    mi.ShapeType.Mesh: g.KIND_MESH,
+    mi.ShapeType.Rectangle: g.KIND_MESH,
+    mi.ShapeType.Sphere: g.KIND_SPHERE,
+    mi.ShapeType.Disk: g.KIND_DISK,
+    mi.ShapeType.Cylinder: g.KIND_CYLINDER,
+}
+
+# Relative tolerance for the similarity checks of analytic transforms.
+_SIMILARITY_TOLERANCE = 1e-4
+
+# A layer's share of the area that may turn out black before the resolution
+# is recomputed for the layers that remain.
+_REBUDGET_FRACTION = 0.05
+
+
+def build_atlas(scene: mi.Scene, patches: int = 16384,
+                diffuse_approximation: bool = False, first_shot: bool = True,
+                first_shot_points: int = 4) -> PatchAtlas:
+    """The patch atlas of ``scene`` (module docstring).
+
+    ``patches``: the budget for the whole scene (all layers);
+    ``diffuse_approximation``: accept non-diffuse BSDFs through their diffuse
+    reflectance (with a warning) instead of refusing them;
+    ``first_shot``: add the once-reflected light of point, spot and
+    directional emitters to ``emission``; ``first_shot_points``: m, the
+    shadow-ray points per patch are m^2 (stratified).
+    """
+    patches = check_int(patches, "parameter patches", 1, error=AtlasError)
+    first_shot_points = check_int(first_shot_points, "parameter first_shot_points", 1, error=AtlasError)
+    entries = _classify(scene, diffuse_approximation)
+    if len(scene.emitters()) == 0:
+        warnings.warn("build_atlas: the scene has no emitter; the "
+                      "solution is zero everywhere", stacklevel=2)
+
+    # Resolution from the budget; layers found black are dropped, and
+    # the budget is spread again if they held a noticeable share.
+    for attempt in range(2):
+        atlas = PatchAtlas(scene, _assemble(scene, entries, _target_area(entries, patches)), patches)
+        rho, le = _evaluate_materials(atlas, entries)
+        kept, dropped_area = _drop_black_layers(atlas, entries, rho, le)
+        total_area = sum(e.area * len(e.layers) for e in entries)
+        if dropped_area <= _REBUDGET_FRACTION * (total_area + dropped_area) \
+                or attempt == 1:
+            break
+        entries = [e for e in entries if e.layers]
+    entries = [e for e in entries if e.layers]
+    rho, le = rho[kept], le[kept]
+    atlas = PatchAtlas(scene, _assemble(scene, entries, None), patches)
+    _validate(atlas, rho, le)
+    irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
+    atlas.set_materials(rho, le, irradiance)
+    if atlas.count > 2 * patches:
+        # Every triangle gets at least one patch.
+        warnings.warn(f"build_atlas: {atlas.count} patches for a budget "
+                      f"(parameter patches) of {patches}: the scene "
+                      f"has more triangles than the budget", stacklevel=2)
+    if atlas.skipped_zero_area:
+        mi.Log(mi.LogLevel.Warn, f"build_atlas: skipped "
+               f"{atlas.skipped_zero_area} zero-area triangles")
+    return atlas
+
+
+# ------------------------------------------------------------ shapes and layers
+@dataclass
+class _Entry:
+    """Build-time state of one shape (before the patch numbering exists)."""
+    index: int
+    shape: object
+    name: str
+    kind: int
+    layers: list
+    area: float
+    grid: object = None                  # TriangleGrid or (n_u, n_v)
+    local_frame: tuple = None            # mesh: (vertices, faces); analytic:
+                                         #   (to_world, normal matrix, to_local)
+
+
+def shape_name(shape) -> str:
+    """The shape's id; for a merged mesh (no id) its BSDF's id."""
+    name = shape.id()
+    if not name:
+        bsdf = shape.bsdf()
+        name = bsdf.id() if bsdf is not None and bsdf.id() else ""
+        name = f"merged mesh of BSDF '{name}'" if name else "unnamed shape"
+    return name
+
+
+def _numpy(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
+
+
+def _classify(scene, diffuse_approximation):
+    """One entry per shape that reflects or emits, with its layers."""
+    entries = []
+    for index, shape in enumerate(scene.shapes()):
+        name = shape_name(shape)
+        bsdf = shape.bsdf()
+        emitter = shape.emitter()
+        if emitter is not None and not mi.has_flag(
+                emitter.flags(), mi.EmitterFlags.Surface):
+            emitter = None
+        if is_medium_boundary(shape) and emitter is None:
+            continue            # an index-matched medium boundary: lines pass it
+        kind = _SHAPE_KINDS.get(shape.shape_type())
+        if kind is None:
+            if bsdf is not None or emitter is not None:
+                raise AtlasError(
+                    f"shape '{name}': {shape.class_name()} shapes are "
+                    f"not supported by the patch atlas (meshes, sphere, "
+                    f"disk and cylinder are)")
+            continue
+        flags = int(bsdf.flags()) if bsdf is not None else 0
+        if bsdf is not None and flags & _NON_DIFFUSE_LOBES:
+            bsdf_name = bsdf.id() or "(no id)"
+            lobes = [k for k, v in mi.BSDFFlags.__members__.items()
+                     if k in ("Null", "DiffuseTransmission",
+                              "GlossyReflection", "GlossyTransmission",
+                              "DeltaReflection", "DeltaTransmission")
+                     and flags & int(v)]
+            message = (f"shape '{name}': BSDF '{bsdf_name}' of type "
+                       f"{bsdf.class_name()} is not diffuse (lobes: "
+                       f"{', '.join(lobes)}); parameter "
+                       f"diffuse_approximation=True uses its diffuse "
+                       f"reflectance instead")
+            if not diffuse_approximation:
+                raise AtlasError(message)
+            warnings.warn(message.replace("parameter diffuse_approximation"
+                                          "=True uses", "using"),
+                          stacklevel=3)
+        layers = ["front"]
+        if bsdf is not None and mi.has_flag(bsdf.flags(),
+                                            mi.BSDFFlags.BackSide):
+            layers.append("back")
+        entry = _Entry(index=index, shape=shape, name=name, kind=kind,
+                       layers=layers, area=0.0)
+        _prepare_geometry(entry)
+        entries.append(entry)
+    return entries
+
+
+def _prepare_geometry(e: _Entry):
+    """Exact area (float64) and, for analytic shapes, the local frame."""
+    shape = e.shape
+    if e.kind == g.KIND_MESH:
+        v = _numpy(shape.vertex_positions_buffer()).reshape(-1, 3)
+        f = np.asarray(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
+        e.local_frame = (v, f)
+        a, _ = g.triangle_areas(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
+        e.area = float(a.sum())
+        return
+    m = _numpy(mi.traverse(shape)["to_world"].matrix).reshape(4, 4)
+    lin = m[:3, :3]
+    cols = [lin[:, 0], lin[:, 1], lin[:, 2]]
+    lens = [float(np.linalg.norm(c)) for c in cols]
+    tol = _SIMILARITY_TOLERANCE
+
+    def orthogonal(a, b):
+        return abs(float(np.dot(a, b))) <= tol * np.linalg.norm(a) * \
+            np.linalg.norm(b)
+
+    if e.kind == g.KIND_SPHERE:
+        if not (np.allclose(lens, lens[0], rtol=tol) and orthogonal(
+                cols[0], cols[1]) and orthogonal(cols[1], cols[2])
+                and orthogonal(cols[0], cols[2])):
+            raise AtlasError(f"shape '{e.name}': to_world of a sphere "
+                             f"must be a similarity (no non-uniform "
+                             f"scale or shear)")
+        e.area = 4.0 * math.pi * lens[0] ** 2
+    elif e.kind == g.KIND_DISK:
+        e.area = math.pi * float(np.linalg.norm(np.cross(cols[0],
+                                                         cols[1])))
+    else:
+        if not (math.isclose(lens[0], lens[1], rel_tol=tol) and
+                orthogonal(cols[0], cols[1]) and
+                orthogonal(cols[0], cols[2]) and
+                orthogonal(cols[1], cols[2])):
+            raise AtlasError(f"shape '{e.name}': to_world of a cylinder "
+                             f"must keep its cross-section circular")
+        e.area = 2.0 * math.pi * lens[0] * lens[2]
+    if not (e.area > 0 and math.isfinite(e.area)):
+        raise AtlasError(f"shape '{e.name}': to_world gives area "
+                         f"{e.area}")
+    normal = np.linalg.inv(lin).T
+    if shape.has_flipped_normals():
+        normal = -normal
+    e.local_frame = (m[:3, :], normal, np.linalg.inv(m)[:3, :])
+
+
+# ------------------------------------------------------------ the patch numbering
+def _target_area(entries, budget):
+    total = sum(e.area * len(e.layers) for e in entries)
+    return total / budget if total > 0 else 1.0
+
+
+def _assemble(scene, entries, target_area) -> PatchLayout:
+    """Per-shape grids (when target_area is given; else the entries' own) and
+    the tables of the patch numbering."""
+    n_shapes = len(scene.shapes())
+    kind = np.zeros(n_shapes, np.uint32)
+    front_base = np.full(n_shapes, INVALID, np.uint32)
+    back_base = np.full(n_shapes, INVALID, np.uint32)
+    tri_offset = np.zeros(n_shapes, np.uint32)
+    n_u = np.ones(n_shapes, np.uint32)
+    n_v = np.ones(n_shapes, np.uint32)
+    to_world = np.zeros((n_shapes, 3, 4))
+    to_local = np.zeros((n_shapes, 3, 4))
+    normal_m = np.zeros((n_shapes, 3, 4))
+    flipped = np.zeros(n_shapes, np.uint32)
+    tri_n, tri_first, tri_normal, tri_p = [], [], [], []
+    p_shape, p_elem, p_code, p_area = [], [], [], []
+    records = []
+    first, tri_count, skipped = 0, 0, 0
+    for e in entries:
+        if target_area is not None:
+            e.grid = _grid(e, target_area)
+        i = e.index
+        kind[i] = e.kind
+        if e.kind == g.KIND_MESH:
+            grid = e.grid
+            v, f = e.local_frame
+            skipped += grid.skipped
+            tri_offset[i] = tri_count
+            tri_n.append(grid.n)
+            tri_first.append(grid.first)
+            tri_normal.append(grid.normal)
+            tri_p.append(np.stack([v[f[:, 0]], v[f[:, 1]] - v[f[:, 0]],
+                                   v[f[:, 2]] - v[f[:, 0]]], axis=1))
+            count = grid.count
+            elem = grid.patch_tri.astype(np.int64) + tri_count
+            code = grid.patch_code
+            area = grid.patch_area
+            used = grid.n[grid.n > 0]
+            resolution = (int(used.min()), int(used.max())) if used.size \
+                else (0, 0)
+            tri_count += grid.n.size
+        else:
+            nu, nv = e.grid
+            n_u[i], n_v[i] = nu, nv
+            to_world[i], normal_m[i, :, :3], to_local[i] = e.local_frame
+            flipped[i] = e.shape.has_flipped_normals()
+            count = nu * nv
+            cells = np.arange(count, dtype=np.int64)
+            elem = np.zeros(count, np.int64)
+            code = ((cells % nu) | ((cells // nu) << g.CELL_BITS)
+                    ).astype(np.uint32)
+            area = np.full(count, e.area / count)
+            resolution = (nu, nv)
+        base = first
+        for layer in e.layers:
+            if layer == "front":
+                front_base[i] = first
+                layer_code = code
+            else:
+                back_base[i] = first
+                layer_code = code | np.uint32(g.BACK_BIT)
+            p_shape.append(np.full(count, i, np.uint32))
+            p_elem.append(elem.astype(np.uint32))
+            p_code.append(layer_code.astype(np.uint32))
+            p_area.append(area)
+            first += count
+        records.append(ShapeRecord(
+            index=i, name=e.name, type=g.KIND_NAMES[e.kind], first=base,
+            count=count, layers=tuple(e.layers), resolution=resolution,
+            area=e.area))
+
+    def cat(parts, dtype, shape=(0,)):
+        return np.concatenate(parts).astype(dtype) if parts else \
+            np.zeros(shape, dtype)
+
+    tp = cat(tri_p, np.float64, (0, 3, 3))
+    return PatchLayout(
+        shapes=records, skipped_zero_area=skipped, area64=cat(p_area, np.float64),
+        patch_shape=cat(p_shape, np.uint32), patch_elem=cat(p_elem, np.uint32), patch_code=cat(p_code, np.uint32),
+        shape_table=np.stack([kind, tri_offset, front_base, back_base], 1),
+        grid_table=np.stack([n_u, n_v, flipped, np.zeros_like(n_u)], 1),
+        tri_table=np.stack([cat(tri_n, np.uint32), cat(tri_first, np.uint32)], 1),
+        tri_normal=cat(tri_normal, np.float64, (0, 3)), tri_p=tp,
+        frames=np.concatenate([to_world, normal_m, to_local], axis=1),
+        kinds=frozenset(int(e.kind) for e in entries))
+
+
+def _grid(e: _Entry, target_area):
+    if e.kind == g.KIND_MESH:
+        v, f = e.local_frame
+        return g.triangle_grid(v, f, e.shape.has_flipped_normals(),
+                               target_area)
+    k = e.area / target_area
+    tw = e.local_frame[0]
+    if e.kind == g.KIND_SPHERE:
+        # Equal-height zones: the equator's cells are square for n_u = pi n_v.
+        aspect = math.pi
+    elif e.kind == g.KIND_DISK:
+        # Equal-area annuli: the outer ring's cells are square for
+        # n_u = 4 pi n_v.
+        aspect = 4.0 * math.pi
+    else:
+        r = np.linalg.norm(tw[:, 0])
+        h = np.linalg.norm(tw[:, 2])
+        aspect = 2.0 * math.pi * r / h
+    return g.grid_resolution(k, aspect)
+
+
+# ------------------------------------------------------------ materials
+def _evaluate_materials(atlas: PatchAtlas, entries):
+    """rho and Le (numpy (P, 3) float64) at every patch centre."""
+    rho = np.zeros((atlas.count, 3))
+    le = np.zeros((atlas.count, 3))
+    for rec, e in zip(atlas.shapes, entries):
+        bsdf, emitter = e.shape.bsdf(), e.shape.emitter()
+        if emitter is not None and not mi.has_flag(
+                emitter.flags(), mi.EmitterFlags.Surface):
+            emitter = None
+        if rec.count == 0:       # a mesh of zero-area triangles only
+            continue
+        for k, layer in enumerate(rec.layers):
+            start = rec.first + k * rec.count
+            patch = dr.arange(mi.UInt32, start, start + rec.count)
+            si = _centre_interaction(atlas, patch, e)
+            sl = slice(start, start + rec.count)
+            if bsdf is not None:
+                rho[sl] = _numpy(bsdf.eval_diffuse_reflectance(si)).T
+            if emitter is not None:
+                le[sl] = _numpy(emitter.eval(si)).T
+    return rho, le
+
+
+def _centre_interaction(atlas: PatchAtlas, patch, e: _Entry):
+    """A SurfaceInteraction at the patch centres, seen from its side."""
+    is_tri = e.kind == g.KIND_MESH
+    s = mi.Float(1.0 / 3.0 if is_tri else 0.5)
+    p, n, prim_uv, prim_index = atlas.locate(patch, s, s)
+    # A ray arriving along -n (the side's normal) at distance delta.
+    delta = dr.maximum(dr.sqrt(dr.gather(mi.Float, atlas.area, patch)),
+                       1e-4) * 1e-2
+    ray = mi.Ray3f(p + n * delta, -n)
+    pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(patch))
+    pi.t = delta
+    pi.prim_uv = prim_uv
+    pi.prim_index = prim_index
+    pi.shape_index = mi.UInt32(e.index)
+    pi.shape = mi.ShapePtr(e.shape)
+    # The shape's own routine (the preliminary intersection's one needs
+    # fields only a traced ray sets); it leaves wi to the caller.
+    si = e.shape.compute_surface_interaction(ray, pi, mi.RayFlags.All)
+    si.t = pi.t
+    si.shape = pi.shape
+    si.prim_index = pi.prim_index
+    si.wi = si.to_local(-ray.d)
+    return si
+
+
+def _drop_black_layers(atlas: PatchAtlas, entries, rho, le):
+    """Leave out layers that are black and emit nothing."""
+    keep = np.zeros(atlas.count, bool)
+    dropped_area = 0.0
+    for rec, e in zip(atlas.shapes, entries):
+        layers = []
+        for k, layer in enumerate(rec.layers):
+            sl = slice(rec.first + k * rec.count,
+                       rec.first + (k + 1) * rec.count)
+            # NaN counts as not black, so validation reports it.
+            live = not ((rho[sl] == 0).all() and (le[sl] == 0).all())
+            if live:
+                layers.append(layer)
+                keep[sl] = True
+            else:
+                dropped_area += e.area
+        e.layers = layers
+    return keep, dropped_area
+
+
+def _validate(atlas: PatchAtlas, rho, le):
+    for rec in atlas.shapes:
+        sl = slice(rec.first, rec.first + rec.total)
+        for what, values in (("reflectance", rho[sl]),
+                             ("radiance", le[sl])):
+            if not np.isfinite(values).all():
+                raise AtlasError(f"shape '{rec.name}': {what} is NaN "
+                                 f"or Inf on some patches")
+            if (values < 0).any():
+                raise AtlasError(f"shape '{rec.name}': negative {what} "
+                                 f"({values.min():g})")
+        if (rho[sl] > 1).any():
+            raise AtlasError(
+                f"shape '{rec.name}': reflectance above 1 ("
+                f"{rho[sl].max():g}) makes the transport no contraction")
