@@ -77,7 +77,7 @@ def test_mother_check_values():
 
 
 def test_mother_against_a_direct_transcription():
-    """The step and seeding of DESIGN.md section 4 written out with Python ints."""
+    """The step and seeding of docs/design.md section 4 written out with Python ints."""
     def reference(seed, n):
         s, w = seed, []
         for _ in range(5):

@@ -7,7 +7,7 @@ integer steps, one small module each: :mod:`.rand`, :mod:`.drand48`,
 consumers: :class:`~.stream.Stream` on the host (numpy) and the lanes in
 Dr.Jit (:mod:`.lanes`, each generator's class beside its bit source). One
 entry of :mod:`.registry` per generator names all its pieces. Definitions
-and check values: ``generators.md`` and DESIGN.md section 4.
+and check values: ``docs/generators.md`` and ``docs/design.md`` section 4.
 
 >>> from si_mitsuba import generators as G
 >>> s = G.create("rand", seed=1)
@@ -50,7 +50,7 @@ __all__ = ["names", "is_deterministic", "seeded_names", "spec", "Spec", "create"
 
 
 def names() -> list[str]:
-    """The generator names, in the order of DESIGN.md section 4."""
+    """The generator names, in the order of docs/design.md section 4."""
     return list(_SPECS)
 
 

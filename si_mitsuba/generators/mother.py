@@ -1,5 +1,5 @@
 """``mother``: Marsaglia's mother-of-all multiply-with-carry generator, in the
-lag-4 form of Agner Fog's randomc library (DESIGN.md section 4).
+lag-4 form of Agner Fog's randomc library (docs/design.md section 4).
 
 State ``x1..x4`` (``x1`` newest) and ``carry``. One step::
 

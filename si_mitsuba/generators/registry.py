@@ -72,7 +72,7 @@ _ENTRIES = (
     Spec("pcg32", PCG32Bits, PCG32Lanes, "stream", seed_bits=64),
 )
 
-#: The entries by name, in the order of DESIGN.md section 4
+#: The entries by name, in the order of docs/design.md section 4
 SPECS: dict[str, Spec] = {s.name: s for s in _ENTRIES}
 
 

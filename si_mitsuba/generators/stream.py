@@ -1,7 +1,7 @@
 """The consumer layer on the host: one stream of one generator.
 
 A :class:`Stream` turns its bit source's outputs into the uniform values and
-points of DESIGN.md section 4: a ``dim``-dimensional consumer takes
+points of docs/design.md section 4: a ``dim``-dimensional consumer takes
 consecutive ``dim``-tuples of the 1D stream (the paper's point: stochastic
 iteration uses consecutive tuples), except Halton and Hammersley, whose
 points are ``dim``-dimensional by construction.

@@ -1,5 +1,5 @@
 """Save and load the state of a ``stochastic_iteration`` integrator, and
-export its patch solution (issue 4, part 3).
+export its patch solution.
 
 :func:`save_state` writes one ``.npz`` (atomically) from the integrator's
 public API: the iteration's state (``integrator.iteration.state()``: the
