@@ -54,7 +54,7 @@ def _settings(name: str, a: float, full: bool) -> dict:
     from si_mitsuba import generators as G
     from si_mitsuba import scalar
 
-    sc = SCALES[full]
+    sc = ScalarScale.of(SCALES[full])
     deterministic = G.is_deterministic(name)
     iterations = sc.iterations
     note = ""
@@ -222,7 +222,7 @@ def run(out: Path, full: bool) -> list:
               "SE from", "relative bias", "z vs ideal", "median error", "verdict"]
     write_json(out / "limits.json", dict(header=header, rows=rows, summary=summary, full=full))
 
-    sc = SCALES[full]
+    sc = ScalarScale.of(SCALES[full])
     rq_text = "; ".join(f"a = {a}: {100 * (summary[str(a)]['rand_quantized_limit_ratio'] - 1):+.3g} %"
                         for a in A_VALUES)
     text = (
