@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -15,6 +16,7 @@ from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.media import MediaTransport, VolumeElements, scene_media, view_radiance
 from si_mitsuba.transport.settings import FIELDS, IntegratorSettings
+from si_mitsuba.transport.start import start_radiance
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):
@@ -360,9 +362,22 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
                                          phase_bins=s.media_phase_bins)
             self._operator = MediaTransport(scene, self.atlas, self.volume, directions=s.media_directions)
             emission = self._operator.emission()
-        self._iteration = StochasticIteration(emission, s.burn_in)
+        self._iteration = self._make_iteration(scene, emission, medium is None)
         self.transport_sampler.seed(0, 1)
         self._scene = scene
+
+    def _make_iteration(self, scene, emission, surfaces_only: bool) -> StochasticIteration:
+        """The iteration from the start and burn-in settings: the ambient
+        start on the patches of a scene without a medium (with a medium,
+        ``L_0 = Le``: the ambient model has no medium term); the auto rule
+        weighs the patches by area and leaves the voxels out."""
+        s, count = self._settings, int(self.atlas.count)
+        start = start_radiance(s.start if surfaces_only else "emission", scene, self.atlas, emission)
+        weights = None
+        if s.burn_in == "auto":
+            weights = np.zeros(dr.width(emission))
+            weights[:count] = np.asarray(self.atlas.area64, np.float64)
+        return StochasticIteration(emission, s.burn_in, start=start, weights=weights)
 
     # ------------------------------------------------------------ Mitsuba API
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):

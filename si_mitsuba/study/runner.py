@@ -172,7 +172,10 @@ def iteration_curve(integrator, scene, steps: int, at, measure: Callable, *, che
     if steps < 1 or not at:
         raise RunnerError(f"iteration_curve: steps must be >= 1 and at must hold step counts in 1..{steps}, "
                           f"got steps={steps}, at={at}")
-    burn_in = int(getattr(integrator, "burn_in", 0))
+    # burn_in "auto": the batch means start again when the rule restarts the mean
+    burn_in = getattr(integrator, "burn_in", 0)
+    burn_in = burn_in if isinstance(burn_in, int) else 0
+    restarted = None
     bm = BatchMeans(batches)
     rec = {"at": [], "seconds": [], "records": [], "first_step_seconds": None, "step_seconds": 0.0}
     if checkpoint is not None and Path(checkpoint).is_file():
@@ -195,6 +198,11 @@ def iteration_curve(integrator, scene, steps: int, at, measure: Callable, *, che
                 rec["first_step_seconds"] = dt
             else:
                 rec["step_seconds"] += dt
+            point = integrator.iteration.burn_point
+            if restarted is None:
+                restarted = point
+            if point != restarted:
+                bm, restarted = BatchMeans(batches), point
             if done > burn_in:
                 bm.add(_iterate_numpy(integrator))
             if done in at:

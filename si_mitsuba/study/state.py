@@ -176,13 +176,16 @@ def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -
             "values_per_step": _check_count(integrator.values_per_step), "sampler_state": None}
     arrays = {"current": state["current"], "total": state["total"],
               "next_values": _next_values(sampler, meta["values_per_step"])}
+    if "auto" in state:            # burn_in = "auto": the rule's own state (a resumed run decides alike)
+        meta["auto"] = state["auto"]
+        arrays["auto_snapshot"] = state["auto_snapshot"]
     if meta["replayable"] and _has_state(sampler):
         meta["sampler_state"], sampler_arrays = _split_sampler_state(sampler.state)
         arrays.update(sampler_arrays)
     extra = dict(extra or {})
     extra_json = extra.pop("json", None)
     for k, v in extra.items():
-        if k in arrays or k in ("meta", "extra_json") or k.startswith(_SAMPLER_PREFIX):
+        if k in arrays or k in ("meta", "extra_json", "auto_snapshot") or k.startswith(_SAMPLER_PREFIX):
             raise StateError(f"save_state: extra key {k!r} is reserved")
         arrays[k] = np.asarray(v)
     meta["extra_keys"] = sorted(extra)
@@ -253,7 +256,10 @@ def load_state(integrator, scene, path: Path | str) -> dict:
                              "(seed) differ, or another version")
 
     # ---- the iterate and the float64 sum
-    it.set_state({"iterations": steps, "current": data["current"], "total": data["total"]})
+    restored = {"iterations": steps, "current": data["current"], "total": data["total"]}
+    if "auto" in meta:
+        restored.update(auto=meta["auto"], auto_snapshot=data["auto_snapshot"])
+    it.set_state(restored)
     extra = {k: data[k] for k in meta["extra_keys"]}
     extra["json"] = json.loads(str(data["extra_json"]))
     return {"iterations": steps, "exact": exact, "extra": extra}

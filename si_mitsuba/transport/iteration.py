@@ -1,8 +1,11 @@
 """Stochastic iteration on the patches and the mean of its iterates.
 
-``L_0 = Le``, ``L_m = Le + T*_m L_{m-1}``; the estimate after ``M`` steps is
-the mean of ``L_{k+1} .. L_M`` (``k = burn_in``, default 0: every iterate,
-as in the paper). The sum runs in float64 on the Dr.Jit side
+``L_0 = Le`` (or another ``start``, e.g. the ambient start of
+:mod:`~si_mitsuba.transport.start`), ``L_m = Le + T*_m L_{m-1}``; the
+estimate after ``M`` steps is the mean of ``L_{k+1} .. L_M`` (``k =
+burn_in``, default 0: every iterate, as in the paper; ``burn_in = "auto"``:
+``k`` is 0 until the rule of :mod:`~si_mitsuba.transport.burn_in` restarts
+the mean, at most once). The fixed point does not depend on the start. The sum runs in float64 on the Dr.Jit side
 (``mi.Array3f64``), so long runs do not stagnate; the iterate itself is
 float32. Every array that persists between steps is evaluated each step, so
 the lazy graph never grows.
@@ -16,6 +19,7 @@ import numpy as np
 
 from ..checks import check_int
 from ..errors import ParameterError
+from . import burn_in as auto_rule
 
 
 class StochasticIteration:
@@ -24,27 +28,48 @@ class StochasticIteration:
     ``step(operator, sampler)`` applies ``operator(L, sampler) -> T* L`` once
     and calls ``sampler.advance()`` after it, so each step starts a fresh
     sample of the transport's sequence. ``state()`` and ``set_state()``
-    save and restore the iterate, the sum and the step count.
+    save and restore the iterate, the sum, the step count and the auto
+    burn-in's own state.
+
+    ``start``: ``L_0`` (default ``emission``). ``burn_in``: an integer >= 0,
+    or ``"auto"``; ``weights``: the entries' weights in the auto rule's
+    per-step scalar (the patch areas; default: equal).
     """
 
-    def __init__(self, emission: mi.Color3f, burn_in: int = 0):
-        self.burn_in = check_int(burn_in, "StochasticIteration: burn_in (iterates left out of the mean)", 0)
+    def __init__(self, emission: mi.Color3f, burn_in: int | str = 0, start: mi.Color3f | None = None,
+                 weights=None):
+        self.auto = isinstance(burn_in, str) and burn_in == "auto"
+        self.burn_in = "auto" if self.auto else check_int(
+            burn_in, "StochasticIteration: burn_in (iterates left out of the mean, or 'auto')", 0)
         self.emission = mi.Color3f(emission)
-        dr.eval(self.emission)
+        self.start = mi.Color3f(self.emission if start is None else start)
+        if dr.width(self.start) != dr.width(self.emission):
+            raise ParameterError(f"StochasticIteration: start has {dr.width(self.start)} entries, the emission "
+                                 f"{dr.width(self.emission)}")
+        self._weights = _weights(weights, dr.width(self.emission)) if self.auto else None
+        dr.eval(self.emission, self.start)
         self.reset()
 
     def reset(self) -> None:
-        """Back to ``L_0 = Le`` with an empty mean."""
+        """Back to ``L_0`` (the start) with an empty mean (and, with ``burn_in
+        = "auto"``, an undecided rule)."""
         self.iterations = 0
-        self.current = mi.Color3f(self.emission)
+        self.current = mi.Color3f(self.start)
         self.total = dr.zeros(mi.Array3f64, dr.width(self.emission))
         self._mean32 = None
+        self._reset_auto()
         dr.eval(self.current, self.total)
+
+    @property
+    def burn_point(self) -> int:
+        """The iterates left out of the mean: ``burn_in``, or with ``"auto"``
+        0 until the rule restarts the mean, then the restart step."""
+        return (self._auto["restart"] or 0) if self.auto else self.burn_in
 
     @property
     def kept(self) -> int:
         """The number of iterates in the mean."""
-        return max(self.iterations - self.burn_in, 0)
+        return max(self.iterations - self.burn_point, 0)
 
     @property
     def size(self) -> int:
@@ -58,9 +83,11 @@ class StochasticIteration:
             self.current = self.emission + operator(self.current, sampler)
             sampler.advance()
             self.iterations += 1
-            if self.iterations > self.burn_in:
+            if self.iterations > self.burn_point:
                 self.total += mi.Array3f64(self.current)
             dr.eval(self.current, self.total)
+            if self._watching:
+                self._auto_step()
         self._mean32 = None
 
     def mean(self) -> mi.Array3f64:
@@ -88,13 +115,77 @@ class StochasticIteration:
         """The latest iterate ``L_m`` as a numpy ``(P, 3)`` float64 array."""
         return _rows(self.current)
 
+    # ------------------------------------------------------------ auto burn-in
+    @property
+    def auto_state(self) -> dict | None:
+        """With ``burn_in = "auto"``: ``{"decision": None | "keep" |
+        "restart", "restart": step or None, "decided_at": step or None}``."""
+        if not self.auto:
+            return None
+        return {k: self._auto[k] for k in ("decision", "restart", "decided_at")}
+
+    @property
+    def _watching(self) -> bool:
+        return self.auto and self._auto["decision"] is None
+
+    def _reset_auto(self) -> None:
+        self._auto = {"decision": None, "restart": None, "decided_at": None, "series": [],
+                      "snapshot": None, "snapshot_at": None}
+        self._pending = []
+        if self.auto and self.size == 0:                   # nothing to watch
+            self._auto.update(decision=auto_rule.KEEP, decided_at=0)
+
+    def _auto_step(self) -> None:
+        """After a step: the per-step scalar (one reduction, left on the
+        device), then at the checks the rule; the host reads the scalars
+        only at the checks, so there is no sync per step."""
+        c = self.current
+        s = dr.sum(self._weights * (c[0] + c[1] + c[2]))
+        dr.eval(s)
+        self._pending.append(s)
+        m = self.iterations
+        if auto_rule.is_check_step(m):
+            self._flush()
+            decision, _ = auto_rule.decide(self._auto["series"])
+            if decision != auto_rule.WAIT:
+                if decision == auto_rule.RESTART:
+                    h = self._auto["snapshot_at"]
+                    self.total = self.total - self._auto["snapshot"]
+                    self._auto["restart"] = h
+                    dr.eval(self.total)
+                self._auto.update(decision=decision, decided_at=m, series=[], snapshot=None, snapshot_at=None)
+                self._pending = []
+                return
+        if auto_rule.is_snapshot_step(m):
+            self._auto["snapshot"] = mi.Array3f64(self.total)
+            self._auto["snapshot_at"] = m
+            dr.eval(self._auto["snapshot"])
+
+    def _flush(self) -> None:
+        """The pending per-step scalars onto the host series."""
+        if self._pending:
+            self._auto["series"].extend(float(x[0]) / 3.0 for x in self._pending)
+            self._pending = []
+
     # ------------------------------------------------------------ state
     def state(self) -> dict:
         """``{"iterations": int, "current": (3, P) float32, "total": (3, P)
-        float64}`` as numpy copies: what :meth:`set_state` restores."""
-        return {"iterations": int(self.iterations),
-                "current": _channels(self.current, np.float32),
-                "total": _channels(self.total, np.float64)}
+        float64}`` as numpy copies, and with ``burn_in = "auto"`` the rule's
+        state, ``"auto"``: a JSON-able dict (decision, restart step, the
+        per-step series while undecided) and ``"auto_snapshot"``: (3, P)
+        float64 (the sum at the latest restart candidate, or empty): what
+        :meth:`set_state` restores."""
+        state = {"iterations": int(self.iterations),
+                 "current": _channels(self.current, np.float32),
+                 "total": _channels(self.total, np.float64)}
+        if self.auto:
+            self._flush()
+            a = self._auto
+            state["auto"] = {"decision": a["decision"], "restart": a["restart"], "decided_at": a["decided_at"],
+                             "series": list(a["series"]), "snapshot_at": a["snapshot_at"]}
+            state["auto_snapshot"] = (np.zeros((3, 0)) if a["snapshot"] is None
+                                      else _channels(a["snapshot"], np.float64))
+        return state
 
     def set_state(self, state: dict) -> None:
         """Restore a :meth:`state` of an iteration of the same size (the
@@ -117,7 +208,36 @@ class StochasticIteration:
         self.total = mi.Array3f64(*(mi.Float64(tot[k]) for k in range(3)))
         self.iterations = iterations
         self._mean32 = None
+        if self.auto:
+            self._set_auto_state(state)
         dr.eval(self.current, self.total)
+
+    def _set_auto_state(self, state: dict) -> None:
+        """The auto rule's part of :meth:`set_state`; a state without it (saved
+        by another burn-in setting) is refused, not guessed."""
+        if "auto" not in state:
+            raise ParameterError("StochasticIteration.set_state: burn_in is 'auto' but the state has no "
+                                 "'auto' part (saved with another burn_in)")
+        a = state["auto"]
+        self._reset_auto()
+        self._auto.update(decision=a["decision"], restart=a["restart"], decided_at=a["decided_at"],
+                          series=[float(x) for x in a["series"]], snapshot_at=a["snapshot_at"])
+        snap = np.asarray(state.get("auto_snapshot", np.zeros((3, 0))), np.float64)
+        if a["snapshot_at"] is not None:
+            if snap.shape != (3, self.size):
+                raise ParameterError(f"StochasticIteration.set_state: auto_snapshot has shape {snap.shape}, "
+                                     f"this iteration needs (3, {self.size})")
+            self._auto["snapshot"] = mi.Array3f64(*(mi.Float64(snap[k]) for k in range(3)))
+            dr.eval(self._auto["snapshot"])
+
+
+def _weights(weights, size: int) -> mi.Float:
+    """The auto rule's weights, normalised to sum 1 (equal when None)."""
+    w = np.ones(size) if weights is None else np.asarray(weights, np.float64).ravel()
+    if w.shape != (size,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ParameterError(f"StochasticIteration: weights must be {size} finite numbers >= 0")
+    total = w.sum()
+    return mi.Float((w / total if total > 0 else np.full(size, 1.0 / max(size, 1))).astype(np.float32))
 
 
 def _rows(c) -> np.ndarray:

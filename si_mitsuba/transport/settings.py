@@ -28,6 +28,7 @@ from .directions import DEFAULT_DIRECTIONS, OFFSETS
 from .media import DEFAULT_MEDIA_DIRECTIONS
 from .phase import DEFAULT_PHASE_BINS
 from .shooting import DEFAULT_BOUND
+from .start import STARTS
 from .strategies import STRATEGIES
 
 PLUGIN = "stochastic_iteration"
@@ -73,7 +74,8 @@ class IntegratorSettings:
     media_directions: int = DEFAULT_MEDIA_DIRECTIONS
     media_resolution: int | None = None
     media_phase_bins: int = DEFAULT_PHASE_BINS
-    burn_in: int = 0
+    start: str = "ambient"
+    burn_in: int | str = "auto"
     gather: bool = False
     diffuse_approximation: bool = False
 
@@ -90,7 +92,8 @@ class IntegratorSettings:
             "media_resolution": (None if self.media_resolution is None
                                  else check_int(self.media_resolution, _name("media_resolution"), 1)),
             "media_phase_bins": check_int(self.media_phase_bins, _name("media_phase_bins"), 1),
-            "burn_in": check_int(self.burn_in, _name("burn_in"), 0),
+            "start": check_choice(self.start, _name("start"), STARTS),
+            "burn_in": check_burn_in(self.burn_in, _name("burn_in")),
             "gather": check_bool(self.gather, _name("gather")),
             "diffuse_approximation": check_bool(self.diffuse_approximation, _name("diffuse_approximation")),
         }
@@ -126,6 +129,12 @@ class IntegratorSettings:
     def describe(self) -> str:
         """``name=value, ...`` in :data:`FIELDS` order (the integrator's ``to_string``)."""
         return ", ".join(f"{field}={getattr(self, field)}" for field in FIELDS)
+
+    @property
+    def paper(self) -> bool:
+        """Whether the iteration is the paper's: ``L_0 = Le`` and a plain mean
+        from the first step (``start = "emission"``, ``burn_in = 0``)."""
+        return self.start == "emission" and self.burn_in == 0
 
     @property
     def casts_bundles(self) -> bool:
@@ -173,6 +182,21 @@ class IntegratorSettings:
 FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(IntegratorSettings))
 """The settings' names, in order: the one list that ``to_string``,
 ``traverse`` and the state files derive from."""
+
+
+PAPER = {"start": "emission", "burn_in": 0}
+"""The settings of the paper's iteration (``L_0 = Le``, every iterate in the
+mean); the studies that reproduce the paper's figures pin them."""
+
+
+def check_burn_in(value, name: str) -> int | str:
+    """``burn_in``: an integer >= 0 (iterates left out of the mean) or the
+    string ``"auto"`` exactly (the run decides: :mod:`~si_mitsuba.transport.burn_in`)."""
+    if isinstance(value, str):
+        if value == "auto":
+            return value
+        raise ParameterError(f"{name} must be an integer >= 0 or 'auto', got {value!r}")
+    return check_int(value, name, 0)
 
 
 def scene_triangles(scene) -> int:
