@@ -2,8 +2,8 @@
 <!-- A closed bright interior: a room (the inside of a cube, normals flipped
      inward, one sided) with walls of reflectance $rho (default 0.85), a small
      area light just below the ceiling facing down (4 % of the ceiling's
-     width squared, radiance $le) and a box standing on the floor as an
-     occluder. No opening: no light leaves, so the light stays for about
+     width squared, radiance $le) and a box (reflectance 0.8) standing on the floor as
+     an occluder. No opening: no light leaves, so the light stays for about
      1 / (1 - rho) bounces and the answer is far from L_0 = Le; the ambient
      start is near it but not exact (the walls are not uniformly lit). No
      closed form: the reference is a long run.
@@ -16,6 +16,12 @@
 
     <bsdf type="diffuse" id="wall">
         <rgb name="reflectance" value="$rho"/>
+    </bsdf>
+    <!-- The box has a reflectance of its own: with the walls' BSDF Mitsuba
+         would merge the two cubes into one mesh and refuse (one has flipped
+         normals). -->
+    <bsdf type="diffuse" id="box">
+        <rgb name="reflectance" value="0.8"/>
     </bsdf>
     <bsdf type="diffuse" id="black">
         <rgb name="reflectance" value="0"/>
@@ -41,9 +47,9 @@
     <shape type="cube" id="occluder">
         <transform name="to_world">
             <scale x="0.3" y="0.45" z="0.3"/>
-            <translate x="0.35" y="-0.55" z="-0.2"/>
+            <translate x="0.35" y="-0.54" z="-0.2"/>
         </transform>
-        <ref id="wall"/>
+        <ref id="box"/>
     </shape>
 
     <sensor type="perspective">
