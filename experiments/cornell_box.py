@@ -30,13 +30,16 @@ from si_mitsuba.study.output import read_json_or_none, save_figure, write_json
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.runner import error_at_time, signature
 from si_mitsuba.study.scaffold import (BATCHES, BIAS_FACTOR, COLORS, Scale, bias_or_variance, checkpoints,
+from si_mitsuba.transport.settings import PAPER
                                        final_values, sampler, seed_mean_error, seeds, series)
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 
 STUDIED = ("rand", "drand48", "halton", "hammersley", "pi_powers")   # the paper's Fig. 5
 GENERATORS = STUDIED + ("mt19937", "mother", "pcg32", "truerandom")
-SETTINGS = {"paper": {"directions": 1, "offset": "fixed"},
+# "paper" pins the paper's iteration (L_0 = Le, every iterate in the mean);
+# "defaults" follows the integrator's (the ambient start, burn_in auto).
+SETTINGS = {"paper": {"directions": 1, "offset": "fixed", **PAPER},
             "defaults": {}}
 
 

@@ -3,9 +3,11 @@
 
 Stochastic iteration's area-weighted relative L1 error of the patch mean
 against the exact answer, against wall time, in the paper's setting (one
-direction per step, fixed offset), with the integrator's defaults, and with
-the defaults plus a burn-in (the first iterates, low because ``L_0 = Le``,
-left out of the mean), beside Mitsuba's ``path`` on the same scene (its
+direction per step, fixed offset, ``L_0 = Le``, a plain mean), with the
+integrator's defaults but the paper's start (``L_0 = Le``), the same with a
+fixed burn-in (the first iterates, low because ``L_0 = Le``, left out of
+the mean), and with the integrator's defaults (the ambient start and
+``burn_in = auto``), beside Mitsuba's ``path`` on the same scene (its
 image's relative L1 error at 1 .. 4096 spp, 1 .. 1024 at quick scale,
 against its render time). ``path``'s Russian roulette caps the survival
 probability at 0.95, so above an albedo of about 0.975 its estimator has
@@ -26,6 +28,7 @@ from si_mitsuba.study.output import save_figure, write_json
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.runner import error_at_time
 from si_mitsuba.study.scaffold import BATCHES, Scale, checkpoints
+from si_mitsuba.transport.settings import PAPER
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "furnace_cube.xml"
 RHOS = (0.9, 0.99, 0.999)
@@ -55,13 +58,17 @@ def scale(full: bool) -> FurnaceScale:
 
 
 def settings(rho: float, steps: int) -> dict:
-    # The burn-in: a few time constants 1/(1-rho) of the start-up, at most a
-    # third of the run.
+    """The curves: the paper's setting (D = 1, fixed offset, ``L_0 = Le``, a
+    plain mean), the defaults with the paper's iteration (``L_0 = Le``,
+    burn_in 0), with a fixed burn-in, and the integrator's defaults (the
+    ambient start, burn_in auto)."""
+    # The fixed burn-in: a few time constants 1/(1-rho) of the start-up, at
+    # most a third of the run.
     burn = int(min(steps // 3, round(3.0 / (1.0 - rho))))
-    return {"paper (D=1, fixed)": {"directions": 1, "offset": "fixed"},
-            "D=1, jitter": {"directions": 1},
-            "defaults": {},
-            f"defaults + burn_in {burn}": {"burn_in": burn}}
+    return {"paper (D=1, fixed)": {"directions": 1, "offset": "fixed", **PAPER},
+            "D=6, L_0 = Le": dict(PAPER),
+            f"D=6, L_0 = Le, burn_in {burn}": {"start": "emission", "burn_in": burn},
+            "defaults": {}}
 
 
 def _piece(scene, sc, rho, opts, seed):

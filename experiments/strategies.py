@@ -41,6 +41,7 @@ from si_mitsuba.study.output import read_json_or_none, save_figure, warn, write_
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.runner import error_at_time
 from si_mitsuba.study.scaffold import (BATCHES, BIAS_FACTOR, COLORS, Scale, bias_or_variance, checkpoints,
+from si_mitsuba.transport.settings import PAPER
                                        final_values, sampler, seed_mean_error, seeds, series)
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
@@ -49,7 +50,8 @@ STRATEGIES = ("directions", "shooting", "combined")
 GENERATORS = ("pcg32", "rand", "halton", "hammersley")
 # One direction per step as in the paper, jittered so that every strategy
 # estimates the same solution without the fixed grid's bias.
-STRATEGY_OPTIONS = {"directions": 1, "offset": "jitter"}
+# The paper's iteration (L_0 = Le, a plain mean from step 1), pinned: this study reproduces its figures.
+STRATEGY_OPTIONS = {"directions": 1, "offset": "jitter", **PAPER}
 STRATEGY_COLORS = {"directions": "tab:blue", "shooting": "tab:red", "combined": "tab:green"}
 GENERATOR_STYLES = {"pcg32": "-", "rand": "--", "halton": ":", "hammersley": "-."}
 FIG8_STEPS = 100

@@ -1,0 +1,174 @@
+"""Issue 16: the ambient start and ``burn_in = "auto"`` (docs/design.md
+section 5.8). Fixed step counts and seeds throughout: every assertion is
+deterministic, and the tolerances leave large margins over the noise the
+runs are known to have."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+import mitsuba as mi
+
+from si_mitsuba.errors import ParameterError
+from si_mitsuba.transport import burn_in as rule
+from si_mitsuba.transport.settings import FIELDS, PAPER, IntegratorSettings
+from si_mitsuba.transport.start import ambient_start
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+
+
+def _furnace(rho):
+    return mi.load_file(str(SCENES / "furnace_cube.xml"), rho=rho)
+
+
+def _sphere_furnace(rho):
+    return mi.load_dict({"type": "scene", "s": {
+        "type": "sphere", "flip_normals": True,
+        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": rho}},
+        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}}})
+
+
+def _integrator(lines=16, patches=96, seed=1, **opts):
+    return mi.load_dict({"type": "stochastic_iteration", "lines": lines, "patches": patches,
+                         "sampler": {"type": "pcg32", "seed": seed}, **opts})
+
+
+def _area_mean(integ):
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    return float(A @ L.mean(axis=1) / A.sum())
+
+
+# ------------------------------------------------------------ settings
+def test_defaults_and_paper_setting():
+    s = IntegratorSettings()
+    assert (s.start, s.burn_in) == ("ambient", "auto") and not s.paper
+    assert IntegratorSettings(**PAPER).paper
+    assert "start" in FIELDS and "burn_in" in FIELDS
+    d = IntegratorSettings(burn_in=30, start="emission").as_dict()
+    assert IntegratorSettings(**json.loads(json.dumps(d))) == IntegratorSettings(burn_in=30, start="emission")
+
+
+@pytest.mark.parametrize("bad", [-1, "30", "Auto", 2.0, True, None])
+def test_burn_in_refused(bad):
+    with pytest.raises(ParameterError, match="burn_in"):
+        IntegratorSettings(burn_in=bad)
+
+
+def test_start_refused():
+    with pytest.raises(ParameterError, match="start"):
+        IntegratorSettings(start="le")
+
+
+def test_xml_string_auto():
+    integ = mi.load_string('<integrator version="3.0.0" type="stochastic_iteration">'
+                           '<string name="burn_in" value="auto"/><string name="start" value="emission"/>'
+                           '</integrator>')
+    assert integ.burn_in == "auto" and integ.start == "emission"
+
+
+# ------------------------------------------------------------ the ambient start
+@pytest.mark.parametrize("make", [_furnace, _sphere_furnace], ids=["cube", "sphere"])
+@pytest.mark.parametrize("rho", [0.5, 0.99])
+def test_ambient_start_exact_for_closed_furnace(make, rho):
+    integ = _integrator()
+    integ.prepare(make(rho))
+    exact = 1.0 / (1.0 - float(np.float32(rho)))     # the atlas holds rho in float32
+    L0 = integ.iteration.current_numpy()
+    np.testing.assert_allclose(L0, exact, rtol=2e-5)
+    assert integ.iterations == 0
+
+
+def test_ambient_start_falls_back_where_light_escapes():
+    A, rho, E = np.ones(3), np.full((3, 3), 0.9), np.array([[1.0] * 3, [0.0] * 3, [0.0] * 3])
+    L0, a = ambient_start(A, rho, E, escape=np.ones(3))
+    np.testing.assert_array_equal(L0, E)
+    L0, a = ambient_start(A, rho, E, escape=np.zeros(3))      # closed: the classical ambient
+    np.testing.assert_allclose(a, 1.0 / 3.0 / (1.0 - 0.9))
+
+
+def test_emission_start_is_the_paper():
+    integ = _integrator(**PAPER)
+    integ.prepare(_furnace(0.9))
+    np.testing.assert_array_equal(integ.iteration.current_numpy(), 1.0)
+
+
+# ------------------------------------------------------------ convergence with every start
+@pytest.mark.parametrize("start", ["ambient", "emission"])
+@pytest.mark.parametrize("burn", [0, "auto"])
+def test_mean_converges_furnace(start, burn):
+    # rho 0.5: the mean of 400 steps is within about 1 % (16^2 lines); 5 % is the margin.
+    integ = _integrator(start=start, burn_in=burn)
+    integ.step(_furnace(0.5), 400)
+    assert abs(_area_mean(integ) / 2.0 - 1.0) < 0.05
+
+
+@pytest.mark.parametrize("start", ["ambient", "emission"])
+@pytest.mark.parametrize("burn", [0, "auto"])
+def test_mean_converges_two_plates(start, burn):
+    rho, F = 0.5, 0.199825
+    scene = mi.load_file(str(SCENES / "two_plates.xml"), rho=rho)
+    integ = _integrator(lines=32, patches=64, start=start, burn_in=burn)
+    integ.step(scene, 300)
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    receiver = np.asarray(integ.atlas.emission[0]) == 0        # the black-bodied source emits
+    got = float(A[receiver] @ L[receiver, 0] / A[receiver].sum())
+    assert abs(got / (rho * F) - 1.0) < 0.08
+
+
+# ------------------------------------------------------------ burn_in = auto
+def test_auto_restarts_once_on_stiff_furnace():
+    integ = _integrator(start="emission", burn_in="auto")
+    scene = _furnace(0.99)
+    integ.step(scene, 1100)
+    auto = integ.iteration.auto_state
+    assert auto["decision"] == "restart" and auto["restart"] == 512 and auto["decided_at"] == 1024
+    assert integ.iteration.kept == 1100 - 512
+    integ.step(scene, 1000)                              # decided for good: no second restart
+    assert integ.iteration.auto_state == auto
+    # the restart removes the start-up bias (about 100 / 1100 of the answer from L_0 = Le)
+    paper = _integrator(**PAPER)
+    paper.step(scene, 2100)
+    assert abs(_area_mean(integ) / 100.0 - 1) < abs(_area_mean(paper) / 100.0 - 1)
+
+
+@pytest.mark.parametrize("rho", [0.9, 0.99])
+def test_auto_never_restarts_when_started_at_the_answer(rho):
+    integ = _integrator(start="ambient", burn_in="auto")
+    integ.step(_furnace(rho), 1100)
+    auto = integ.iteration.auto_state
+    assert auto["decision"] == "keep" and auto["restart"] is None
+    assert integ.iteration.kept == 1100
+
+
+def test_rule_on_synthetic_series():
+    rng = np.random.default_rng(3)
+    n, phi = 1024, 0.95
+    x = np.empty(n)
+    x[0] = 0.0
+    for m in range(1, n):
+        x[m] = phi * x[m - 1] + 0.01 * rng.standard_normal()
+    assert rule.decide(10.0 + x)[0] == rule.KEEP
+    assert rule.decide(10.0 + x - 10.0 * phi ** np.arange(n))[0] == rule.RESTART
+    assert rule.decide(np.arange(64.0))[0] == rule.WAIT            # a ramp: not stationary yet
+    assert rule.decide(np.full(64, 3.0))[0] == rule.KEEP
+
+
+def test_auto_state_round_trips_through_state_files(tmp_path):
+    from si_mitsuba.study.state import load_state, save_state
+
+    scene = _furnace(0.99)
+    whole = _integrator(start="emission", burn_in="auto")
+    whole.step(scene, 1100)
+    first = _integrator(start="emission", burn_in="auto")
+    first.step(scene, 700)                  # undecided, holding the series and the copy at 512
+    save_state(first, scene, tmp_path / "s.npz")
+    resumed = _integrator(start="emission", burn_in="auto")
+    load_state(resumed, scene, tmp_path / "s.npz")
+    resumed.step(scene, 400)
+    assert resumed.iteration.auto_state == whole.iteration.auto_state
+    np.testing.assert_allclose(resumed.patch_radiance(), whole.patch_radiance(), rtol=1e-6)
