@@ -50,10 +50,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     spot and directional emitters enter as first-shot emission of the
     patches (the atlas computes their direct light once) and, in a scene
     with a medium, of the voxels, by shadow rays through the medium. The
-    iterates of a stiff scene (albedo near 1, closed) swing by large factors and the mean
-    starts low (``L_0 = Le``): its start-up bias decays like
-    ``1 / (M (1 - rho))`` after ``M`` steps; ``burn_in`` leaves the first
-    iterates out.
+    iterates of a stiff scene (albedo near 1, closed) swing by large factors, and
+    the mean's start-up bias decays only like ``|L_0 - L| / (M (1 - rho))``
+    after ``M`` steps: the default ``start`` (``ambient``) begins near the
+    answer, and ``burn_in = auto`` leaves a transient out when the run sees one.
 
     .. pluginparameters::
 
@@ -112,9 +112,36 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          light it scatters in ``6 n^2`` direction bins (a cube map;
          ``si_mitsuba.transport.phase``). Memory grows as ``n^2``, time as
          ``n^4``. (Default: 4, 96 bins)
+     * - start
+       - |string|
+       - ``L_0``: ``ambient`` (each patch ``Le + rho (1 - e) a``: ``e`` its
+         fraction of cosine-distributed rays that hit no patch, estimated at
+         prepare time with 16 rays per patch from a PCG32 of a fixed
+         internal seed, never the transport's sampler; ``a`` the mean-field
+         ambient radiance ``sum A (1-e) Le / sum A (1-e) (1 - rho (1-e))``,
+         per channel: the classical radiosity ambient term in a closed scene,
+         exact for a closed furnace, about 0 where most light escapes;
+         ``si_mitsuba.transport.start``) or ``emission`` (``L_0 = Le``, the
+         paper). The fixed point is the same; a start nearer it shrinks the
+         start-up bias. A scene with a medium starts from ``Le``.
+         (Default: ``ambient``)
      * - burn_in
-       - |int|
-       - Iterates left out of the mean. (Default: 0, as the paper)
+       - |int| or |string|
+       - Iterates left out of the mean: an integer >= 0, or ``auto``
+         (``<string name="burn_in" value="auto"/>``): the run decides from
+         the area-weighted mean of each iterate (one reduction per step,
+         read on the host only at steps 64, 128, 256, ...). At each such
+         step ``n`` it fits ``s_m = c + phi s_(m-1)`` to that series by least
+         squares; it waits while ``phi`` is not in (-1, 1) or ``n/2 < 4 / (1 -
+         phi)``; then, once for good, it keeps every iterate when the first
+         one lies within 4 stationary standard deviations of the fitted
+         answer ``c / (1 - phi)``, else restarts the mean at ``n/2`` (keeping
+         the iterates after it) when the predicted mean squared error
+         (start-up bias squared plus variance) of the second half is lower
+         than that of all ``n``. At most one restart; a run started at its
+         answer never restarts (``si_mitsuba.transport.burn_in``).
+         ``start="emission"`` with ``burn_in=0`` is the paper's iteration.
+         (Default: ``auto``)
      * - gather
        - |bool|
        - Display with one bounce of final gather. (Default: |false|)
@@ -153,7 +180,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     the mean), ``patch_areas()`` (numpy ``P``), ``step(scene, count=1)``
     (``count`` steps, an integer >= 0, without an image),
     ``render_mean(scene, sensor=0, seed=0, spp=0)`` (the image of the
-    current mean, no step), ``reset()`` (back to ``L_0 = Le``, the
+    current mean, no step), ``reset()`` (back to ``L_0``, the
     transport sampler reseeded), ``prepare(scene)`` (build for ``scene``
     unless built for it already; the steps do it), ``scene`` (the scene it
     is prepared for, or None), ``atlas`` (the patch atlas), ``operator``
