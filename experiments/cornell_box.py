@@ -30,8 +30,8 @@ from si_mitsuba.study.output import read_json_or_none, save_figure, write_json
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.runner import error_at_time, signature
 from si_mitsuba.study.scaffold import (BATCHES, BIAS_FACTOR, COLORS, Scale, bias_or_variance, checkpoints,
-from si_mitsuba.transport.settings import PAPER
                                        final_values, sampler, seed_mean_error, seeds, series)
+from si_mitsuba.transport.settings import PAPER
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 

@@ -32,11 +32,12 @@ def _xml(params: str):
 def test_defaults_and_one_list_of_fields():
     s = IntegratorSettings()
     assert FIELDS == ("strategy", "shooting_probability", "bound", "lines", "patches", "offset", "directions",
-                      "media_directions", "media_resolution", "media_phase_bins", "burn_in", "gather",
+                      "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in", "gather",
                       "diffuse_approximation")
     assert s.as_dict() == {"strategy": "directions", "shooting_probability": 0.5, "bound": 0.01, "lines": 256,
                            "patches": 16384, "offset": "jitter", "directions": 6, "media_directions": 128,
-                           "media_resolution": None, "media_phase_bins": 4, "burn_in": 0, "gather": False,
+                           "media_resolution": None, "media_phase_bins": 4, "start": "ambient", "burn_in": "auto",
+                           "gather": False,
                            "diffuse_approximation": False}
     integ = mi.load_dict({"type": "stochastic_iteration", "lines": 64, "gather": True})
     assert integ.settings == IntegratorSettings(lines=64, gather=True)
