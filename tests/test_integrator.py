@@ -12,6 +12,7 @@ import drjit as dr
 import mitsuba as mi
 
 from si_mitsuba.transport.iteration import StochasticIteration
+from si_mitsuba.transport.settings import PAPER
 from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -151,7 +152,8 @@ def test_one_render_is_one_step_and_reset_repeats_the_run():
 
     integ.reset()
     assert integ.iterations == 0
-    assert np.array_equal(integ.patch_radiance(), integ.atlas.to_numpy(integ.atlas.emission).astype(np.float64))
+    # back to L_0: the start (Le plus the ambient estimate by default), not yet a mean
+    assert np.array_equal(integ.patch_radiance(), integ.atlas.to_numpy(integ.iteration.start).astype(np.float64))
     mi.render(scene)
     mi.render(scene)
     integ.step(scene, count=5)
@@ -299,7 +301,8 @@ def test_bad_parameters_name_themselves(props, name):
 @pytest.mark.parametrize("strategy", ["shooting", "combined"])
 def test_other_strategies_converge_in_the_box_furnace(strategy):
     scene = _furnace(0.5)
-    integ = mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "patches": 1024,
+    # The paper's start and plain mean, as measured above: this checks the operators, not the start.
+    integ = mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "patches": 1024, **PAPER,
                           "sampler": {"type": "independent"}})
     integ.step(scene, 1500)
     assert integ.iterations == 1500

@@ -14,6 +14,7 @@ import si_mitsuba  # noqa: F401
 from si_mitsuba.study.images import read_exr
 from si_mitsuba.study.references import load_scene
 from si_mitsuba.study.runner import iteration_curve, piece_file, run_pieces
+from si_mitsuba.transport.settings import PAPER
 from si_mitsuba.study.state import StateError, export_textures, load_solution, load_state, save_state
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -182,6 +183,7 @@ def test_run_pieces_resumes_from_finished_pieces(tmp_path):
 
 def test_checkpointed_curve_resumes_exactly(one_thread, tmp_path):
     # A closed furnace: the error is measured against the exact Le / (1 - rho).
+    # The paper's start (L_0 = Le), whose start-up bias the last assertion sees decay.
     rho, steps = 0.5, 40
     scene = load_scene(FURNACE, {"rho": rho})
 
@@ -189,7 +191,7 @@ def test_checkpointed_curve_resumes_exactly(one_thread, tmp_path):
         L = it.patch_radiance()
         return {"error": float(np.abs(L - 1.0 / (1.0 - rho)).mean() * (1.0 - rho)), "batches": bm.complete}
 
-    full = iteration_curve(integrator(), scene, steps, [1, 10, 20, 30, 40], measure, batches=4)
+    full = iteration_curve(integrator(**PAPER), scene, steps, [1, 10, 20, 30, 40], measure, batches=4)
 
     class Killed(Exception):
         pass
@@ -201,10 +203,10 @@ def test_checkpointed_curve_resumes_exactly(one_thread, tmp_path):
 
     ckpt = tmp_path / "c.state.npz"
     with pytest.raises(Killed):
-        iteration_curve(integrator(), scene, steps, [1, 10, 20, 30, 40], killing, checkpoint=ckpt,
+        iteration_curve(integrator(**PAPER), scene, steps, [1, 10, 20, 30, 40], killing, checkpoint=ckpt,
                         checkpoint_seconds=0.0, batches=4)
     assert ckpt.is_file()
-    resumed = iteration_curve(integrator(), scene, steps, [1, 10, 20, 30, 40], measure, checkpoint=ckpt,
+    resumed = iteration_curve(integrator(**PAPER), scene, steps, [1, 10, 20, 30, 40], measure, checkpoint=ckpt,
                               batches=4)
     assert resumed["at"] == full["at"] == [1, 10, 20, 30, 40]
     assert resumed["records"] == full["records"]
