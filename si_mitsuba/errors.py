@@ -51,3 +51,10 @@ class StudyError(SiMitsubaError, ValueError):
 
 class StateError(StudyError):
     """A state file that does not fit the integrator or scene, or is damaged."""
+
+
+class StiffnessWarning(SiMitsubaError, UserWarning):
+    """A scene and strategy whose estimates are known to be heavy-tailed
+    (shooting in a nearly closed, highly reflective scene): the run goes
+    on, but its mean may be far off without looking noisy. The message
+    gives the measured contraction and the strategy to use instead."""

@@ -191,7 +191,7 @@ def test_albedo_above_one_is_refused():
     alb[1, 0, 1, 0] = 1.5
     medium = mi.load_dict({"type": "heterogeneous", "sigma_t": 1.0,
                            "albedo": {"type": "gridvolume", "grid": mi.VolumeGrid(alb), "filter_type": "nearest"}})
-    with pytest.raises(MediaError, match="albedo above 1 \\(maximum 1.5\\)"):
+    with pytest.raises(MediaError, match="albedo.*above 1 \\(maximum 1.5"):
         VolumeElements(_medium_scene(medium), resolution=4)
 
 

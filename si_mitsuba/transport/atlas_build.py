@@ -52,6 +52,7 @@ from ..errors import AtlasError
 from . import geometry as g
 from .atlas import INVALID, PatchAtlas, PatchLayout, ShapeRecord
 from .first_shot import first_shot_irradiance
+from .textures import check_data, data_parameters, is_spatially_varying, texel_count
 from .volume import is_medium_boundary
 
 # BSDF lobes other than diffuse reflection: any of them makes a BSDF
@@ -365,7 +366,9 @@ def _grid(e: _Entry, target_area):
 
 # ------------------------------------------------------------ materials
 def _evaluate_materials(atlas: PatchAtlas, entries):
-    """rho and Le (numpy (P, 3) float64) at every patch centre."""
+    """rho and Le (numpy (P, 3) float64) per patch: at the patch centre for
+    uniform materials, the patch's average of the texture otherwise
+    (:func:`patch_samples`)."""
     rho = np.zeros((atlas.count, 3))
     le = np.zeros((atlas.count, 3))
     for rec, e in zip(atlas.shapes, entries):
@@ -373,25 +376,94 @@ def _evaluate_materials(atlas: PatchAtlas, entries):
         if emitter is not None and not mi.has_flag(
                 emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None
+        _check_textures(e, bsdf, emitter)
         if rec.count == 0:       # a mesh of zero-area triangles only
             continue
         for k, layer in enumerate(rec.layers):
             start = rec.first + k * rec.count
-            patch = dr.arange(mi.UInt32, start, start + rec.count)
-            si = _centre_interaction(atlas, patch, e)
             sl = slice(start, start + rec.count)
             if bsdf is not None:
-                rho[sl] = _numpy(bsdf.eval_diffuse_reflectance(si)).T
+                rho[sl] = _patch_means(atlas, e, start, rec.count, bsdf, bsdf.eval_diffuse_reflectance)
             if emitter is not None:
-                le[sl] = _numpy(emitter.eval(si)).T
+                le[sl] = _patch_means(atlas, e, start, rec.count, emitter, emitter.eval)
     return rho, le
 
 
-def _centre_interaction(atlas: PatchAtlas, patch, e: _Entry):
-    """A SurfaceInteraction at the patch centres, seen from its side."""
-    is_tri = e.kind == g.KIND_MESH
-    s = mi.Float(1.0 / 3.0 if is_tri else 0.5)
-    p, n, prim_uv, prim_index = atlas.locate(patch, s, s)
+# A textured material's samples per patch side: at least this many per texel
+# side the patch covers (four per texel: stratified, they average a texel's
+# value instead of point-sampling it), and at most _SAMPLES_MAX per side.
+_SAMPLES_PER_TEXEL_SIDE = 2
+_SAMPLES_MAX = 64
+# The most samples of one layer (its SurfaceInteractions are built in chunks
+# of _SAMPLES_CHUNK): a finer layer gets fewer per patch.
+_SAMPLES_LAYER = 1 << 24
+_SAMPLES_CHUNK = 1 << 20
+# The fixed seed of the samples' jitter: the atlas never draws from the transport's sampler.
+_SAMPLES_SEED = 0x5EED
+
+
+def patch_samples(texels: int, count: int) -> int:
+    """``m``: a textured layer of ``count`` patches is averaged over ``m x m``
+    stratified samples per patch. A texture of ``texels`` texels over the uv
+    square puts about ``texels / count`` of them on a patch, so ``m =
+    ceil(2 sqrt(texels / count))`` (two samples per texel side), clipped to
+    [2, 64] and to at most 2^24 samples per layer (at least 1: the centre)."""
+    m = math.ceil(_SAMPLES_PER_TEXEL_SIDE * math.sqrt(max(texels, 1) / max(count, 1)))
+    m = min(max(m, 2), _SAMPLES_MAX)
+    return max(1, min(m, math.isqrt(_SAMPLES_LAYER // max(count, 1))))
+
+
+def _patch_means(atlas: PatchAtlas, e: _Entry, start: int, count: int, material, evaluate) -> np.ndarray:
+    """numpy (count, 3): ``evaluate`` (a BSDF's diffuse reflectance or an
+    emitter's radiance) at the centres of the patches ``start ..
+    start + count``, or for a spatially varying ``material`` its mean over
+    ``m x m`` jittered strata of each patch (:func:`patch_samples`; a patch's
+    (s, t) are area-uniform, so the mean is the patch's area average)."""
+    if not is_spatially_varying(material):
+        patch = dr.arange(mi.UInt32, start, start + count)
+        centre = mi.Float(1.0 / 3.0 if e.kind == g.KIND_MESH else 0.5)
+        return _numpy(evaluate(_interaction(atlas, patch, e, centre, centre))).T
+    m = patch_samples(texel_count(material) or _SAMPLES_MAX ** 2, count)
+    per_patch = m * m
+    sums = np.zeros((count, 3))
+    chunk = max(1, _SAMPLES_CHUNK // per_patch)
+    for first in range(0, count, chunk):
+        n = min(chunk, count - first)
+        index = dr.arange(mi.UInt32, n * per_patch)
+        patch = start + first + index // per_patch
+        stratum = index % per_patch
+        # Per-lane jitter from a counter-based stream: deterministic for the layer.
+        rng = mi.PCG32(size=n * per_patch, initstate=_SAMPLES_SEED, initseq=mi.UInt64(start + first) * per_patch
+                       + mi.UInt64(index))
+        u = mi.Point2f((mi.Float(stratum % m) + rng.next_float32()) / m,
+                       (mi.Float(stratum // m) + rng.next_float32()) / m)
+        if e.kind == g.KIND_MESH:
+            u = mi.warp.square_to_uniform_triangle(u)
+        values = _numpy(evaluate(_interaction(atlas, patch, e, u.x, u.y))).T
+        sums[first: first + n] = values.reshape(n, per_patch, 3).sum(axis=1)
+    return sums / per_patch
+
+
+def _check_textures(e: _Entry, bsdf, emitter):
+    """Every texel of the shape's textures (bitmaps and grids of its BSDF and
+    emitter): finite; a reflectance texture's in [0, 1], a radiance's >= 0.
+    Patch averages would dilute a bad texel and centres could miss it."""
+    for material, role in ((bsdf, "BSDF"), (emitter, "emitter")):
+        for parameter, source, data in data_parameters(material):
+            if role == "emitter":
+                lo, hi = 0.0, None
+            elif "reflectance" in parameter.split(".")[-1]:
+                lo, hi = 0.0, 1.0
+            else:                # roughness, index of refraction: only finite
+                lo, hi = None, None
+            owner = f"{role} '{material.id() or material.class_name()}'"
+            check_data(data, f"shape '{e.name}': texture '{parameter}' ({source}) of {owner}", AtlasError, lo, hi)
+
+
+def _interaction(atlas: PatchAtlas, patch, e: _Entry, s, t):
+    """A SurfaceInteraction at the patch points (s, t) (``PatchAtlas.locate``),
+    seen from the patch's side."""
+    p, n, prim_uv, prim_index = atlas.locate(patch, s, t)
     # A ray arriving along -n (the side's normal) at distance delta.
     delta = dr.maximum(dr.sqrt(dr.gather(mi.Float, atlas.area, patch)),
                        1e-4) * 1e-2

@@ -46,6 +46,7 @@ import numpy as np
 from ..checks import check_int
 from ..errors import MediaError
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
+from .textures import check_data, data_parameters
 
 __all__ = ["DEFAULT_MAX_BYTES", "DEFAULT_RESOLUTION", "MediaError", "VolumeElements", "grid_resolution",
            "is_medium_boundary", "scene_media", "state_bytes"]
@@ -104,6 +105,18 @@ def state_bytes(res, bins: int = 1) -> int:
     return int(np.prod(res, dtype=np.int64)) * (_BYTES_PER_VOXEL + int(bins) * _BYTES_PER_BIN)
 
 
+def _check_grids(medium, name: str) -> None:
+    """Every voxel of the medium's grids (``gridvolume`` data, before
+    resampling and before ``scale``): finite, ``sigma_t`` >= 0 and ``albedo``
+    in [0, 1]. The voxel centres of a coarser grid would miss a bad value
+    between them."""
+    bounds = {"sigma_t": (0.0, None), "albedo": (0.0, 1.0)}
+    for parameter, source, data in data_parameters(medium):
+        lo, hi = bounds.get(parameter.split(".")[0], (None, None))
+        check_data(data, f"medium '{name}': parameter '{parameter}' (volume {source}, before resampling)",
+                   MediaError, lo, hi)
+
+
 class VolumeElements:
     """The voxels of the scene's medium (module docstring): ``count``,
     ``resolution`` (3 ints), ``lo``/``hi`` corners, ``cell`` (3 floats),
@@ -123,6 +136,7 @@ class VolumeElements:
         name = medium.id() or medium.class_name()
         self.name = name
         g, isotropic, bins = describe_phase(medium, phase_bins)
+        _check_grids(medium, name)
 
         # ------------------------------------------------------------ grid over the carriers' bounding box
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)

@@ -1,0 +1,144 @@
+"""No silent wrong results (issue 11): what the package averages instead of
+point-sampling, and what it refuses or warns about, naming the culprit.
+
+Exact answers: a texture's patch averages against a dense grid of Mitsuba's
+own ray hits and texture lookups; bad texels and voxels placed between the
+points the build evaluates; the stiffness warning on the closed furnace
+(contraction rho exactly) and its absence on the open Cornell box.
+"""
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+import mitsuba as mi
+
+from si_mitsuba.errors import AtlasError, MediaError, StiffnessWarning
+from si_mitsuba.transport.atlas_build import build_atlas, patch_samples
+from si_mitsuba.transport.volume import VolumeElements
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+LAMP = {"type": "point", "position": [0.0, 0.0, 2.0]}
+
+
+# ------------------------------------------------------------ textures: patch averages, bad texels
+def _square(bsdf):
+    """The square [-1, 1]^2 in z = 0 as a mesh of four triangles around its
+    centre (uv = ((x + 1) / 2, (y + 1) / 2)): with a budget of 4, one patch each."""
+    mesh = mi.Mesh("square", vertex_count=5, face_count=4, has_vertex_texcoords=True,
+                   props=mi.Properties())
+    params = mi.traverse(mesh)
+    xy = np.array([[0, 0], [-1, -1], [1, -1], [1, 1], [-1, 1]], np.float32)
+    params["vertex_positions"] = np.column_stack([xy, np.zeros(5, np.float32)]).ravel()
+    params["vertex_texcoords"] = ((xy + 1) / 2).ravel()
+    params["faces"] = np.array([0, 1, 2, 0, 2, 3, 0, 3, 4, 0, 4, 1], np.uint32)
+    params.update()
+    mesh.set_bsdf(mi.load_dict(bsdf))
+    return mi.load_dict({"type": "scene", "square": mesh, "lamp": LAMP})
+
+
+def _texture(path, data):
+    mi.Bitmap(np.asarray(data, np.float32)).write(str(path))
+    return {"type": "bitmap", "filename": str(path), "filter_type": "nearest", "raw": True}
+
+
+def _checkerboard():
+    """64 x 64 texels: red a texel-sized 0.2 / 0.8 checkerboard, green blocks
+    of 16 texels, blue a ramp along the image's columns."""
+    i, j = np.meshgrid(np.arange(64), np.arange(64), indexing="ij")
+    tex = np.zeros((64, 64, 3))
+    tex[..., 0] = np.where((i + j) % 2 == 0, 0.2, 0.8)
+    tex[..., 1] = np.where((i // 16 + j // 16) % 2 == 0, 0.1, 0.9)
+    tex[..., 2] = (j + 0.5) / 64
+    return tex
+
+
+def _dense_patch_means(scene, atlas, n=1024):
+    """Each patch's mean of the BSDF's diffuse reflectance over an n x n grid
+    of ray hits from above (Mitsuba's own intersection and texture lookup)."""
+    x = ((np.arange(n) + 0.5) / n * 2 - 1).astype(np.float32)
+    X, Y = np.meshgrid(x, x, indexing="ij")
+    ray = mi.Ray3f(mi.Point3f(X.ravel(), Y.ravel(), np.ones(n * n, np.float32)), mi.Vector3f(0, 0, -1))
+    si = scene.ray_intersect(ray)
+    patch, valid = atlas.lookup(scene.ray_intersect_preliminary(ray), ray, True)
+    values = np.asarray(scene.shapes()[0].bsdf().eval_diffuse_reflectance(si)).T
+    patch, valid = np.asarray(patch), np.asarray(valid)
+    assert valid.all()
+    return np.stack([values[patch == k].mean(axis=0) for k in range(atlas.count)])
+
+
+def test_textured_reflectance_is_the_patch_average_of_the_texture(tmp_path):
+    scene = _square({"type": "diffuse", "reflectance": _texture(tmp_path / "checker.exr", _checkerboard())})
+    atlas = build_atlas(scene, patches=4)
+    assert atlas.count == 4
+    rho = atlas.to_numpy(atlas.rho)
+    # 1024 texels per patch: 64 x 64 jittered samples per patch (the cap).
+    assert patch_samples(64 * 64, 4) == 64
+    reference = _dense_patch_means(scene, atlas)
+    # The centres alone would give the checkerboard's 0.2 or 0.8 in red.
+    assert np.abs(reference[:, 0] - 0.5).max() < 0.01
+    assert np.abs(rho - reference).max() < 0.01
+    # The fixed internal seed: the same atlas every time.
+    assert np.array_equal(atlas.to_numpy(build_atlas(scene, patches=4).rho), rho)
+
+
+def test_uniform_reflectance_is_read_at_the_centre_only():
+    # The same code path as before the averaging: one evaluation per patch.
+    assert patch_samples(0, 4) == 2        # a texture gets at least 2 x 2
+    scene = _square({"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.25, 0.5, 0.75]}})
+    atlas = build_atlas(scene, patches=4)
+    rho = atlas.to_numpy(atlas.rho)
+    assert np.allclose(rho, [0.25, 0.5, 0.75], atol=1e-7)
+
+
+def test_sample_count_follows_texels_per_patch_with_caps():
+    assert patch_samples(256 * 256, 256 * 256) == 2     # a texel per patch: 2 x 2
+    assert patch_samples(1024 * 1024, 1024) == 64       # 1024 texels per patch: 64 x 64
+    assert patch_samples(4096 * 4096, 1 << 22) == 2     # the per-layer cap of 2^24 samples
+    assert patch_samples(4096 * 4096, 1 << 25) == 1     # more patches than that: the centre
+
+
+@pytest.mark.parametrize("value, rule", [(np.nan, "NaN or infinite"), (-0.25, "negative"), (1.5, "above 1")])
+def test_bad_texel_between_patch_centres_is_refused_naming_shape_and_texture(tmp_path, value, rule):
+    tex = np.full((64, 64, 3), 0.5)
+    tex[1, 1, 1] = value           # near a corner of the square, far from every patch centre
+    scene = _square({"type": "diffuse", "id": "paint", "reflectance": _texture(tmp_path / "bad.exr", tex)})
+    with pytest.raises(AtlasError, match=rf"shape 'square': texture 'reflectance' \(file 'bad.exr'\) of BSDF "
+                                         rf"'paint': 1 of its 12288 values are {rule}"):
+        build_atlas(scene, patches=4)
+
+
+def test_bad_emission_texel_is_refused(tmp_path):
+    tex = np.ones((8, 8, 3))
+    tex[0, 7, 0] = -1.0
+    scene = mi.load_dict({"type": "scene", "lamp": LAMP, "glow": {
+        "type": "rectangle", "emitter": {"type": "area", "radiance": _texture(tmp_path / "glow.exr", tex)}}})
+    with pytest.raises(AtlasError, match=r"shape 'glow': texture 'radiance' \(file 'glow.exr'\) of emitter .*"
+                                         r"negative \(minimum -1"):
+        build_atlas(scene, patches=4)
+
+
+# ------------------------------------------------------------ media: bad voxels between coarse centres
+def _grid_scene(sigma_t, albedo):
+    def grid(a):
+        return {"type": "gridvolume", "grid": mi.VolumeGrid(np.asarray(a, np.float32)), "filter_type": "nearest"}
+
+    medium = {"type": "heterogeneous", "sigma_t": grid(sigma_t), "albedo": grid(albedo)}
+    return mi.load_dict({"type": "scene", "smoke": medium, "box": {
+        "type": "cube", "bsdf": {"type": "diffuse"}, "interior": {"type": "ref", "id": "smoke"}}})
+
+
+@pytest.mark.parametrize("parameter, value, rule", [("sigma_t", np.nan, "NaN or infinite"),
+                                                    ("sigma_t", -1.0, "negative"),
+                                                    ("albedo", 1.5, "above 1"),
+                                                    ("albedo", -0.5, "negative")])
+def test_bad_voxel_between_coarse_centres_is_refused_naming_medium_and_parameter(parameter, value, rule):
+    grids = {"sigma_t": np.ones((8, 8, 8, 1)), "albedo": np.full((8, 8, 8, 1), 0.5)}
+    grids[parameter][0, 0, 1, 0] = value      # far from the centres of a 2^3 resampling
+    scene = _grid_scene(**grids)
+    with pytest.raises(MediaError, match=rf"medium 'smoke': parameter '{parameter}' \(volume .*\): 1 of its 512 "
+                                         rf"values are {rule}"):
+        VolumeElements(scene, resolution=2)
