@@ -537,10 +537,12 @@ def test_cornell_box_optimised_load_gets_the_known_colours():
     assert np.array_equal(atlas.to_numpy(atlas.emission), le)
 
 
-def test_textured_reflectance_and_emission_are_evaluated_per_patch():
+def test_textured_reflectance_and_emission_are_patch_averages():
+    c0, c1 = np.array([0.1, 0.2, 0.3]), np.array([0.8, 0.7, 0.6])
+    e0, e1 = np.array([0.2, 0.4, 0.6]), np.array([0.9, 0.5, 0.1])
     checker = {"type": "checkerboard",
-               "color0": {"type": "rgb", "value": [0.1, 0.2, 0.3]},
-               "color1": {"type": "rgb", "value": [0.8, 0.7, 0.6]},
+               "color0": {"type": "rgb", "value": c0.tolist()},
+               "color1": {"type": "rgb", "value": c1.tolist()},
                "to_uv": T().scale([3, 3, 1])}
     scene = load(
         floor={"type": "rectangle", "to_world": T().scale(2.0),
@@ -549,8 +551,8 @@ def test_textured_reflectance_and_emission_are_evaluated_per_patch():
               "bsdf": {"type": "diffuse", "reflectance": checker},
               "emitter": {"type": "area", "radiance": {
                   "type": "checkerboard",
-                  "color0": {"type": "rgb", "value": [0.2, 0.4, 0.6]},
-                  "color1": {"type": "rgb", "value": [0.9, 0.5, 0.1]}}}})
+                  "color0": {"type": "rgb", "value": e0.tolist()},
+                  "color1": {"type": "rgb", "value": e1.tolist()}}}})
     atlas = build_atlas(scene, patches=5000, first_shot=False)
     rho = atlas.to_numpy(atlas.rho)
     le = atlas.to_numpy(atlas.emission)
@@ -562,30 +564,26 @@ def test_textured_reflectance_and_emission_are_evaluated_per_patch():
         p, n, _, _ = atlas.locate(mi.UInt32(patch), mi.Float(s), mi.Float(s))
         ray = mi.Ray3f(p + n * 1e-2, -n)
         si = scene.ray_intersect(ray)
-        bsdf = scene.shapes()[rec.index].bsdf()
-        ref = np.asarray(bsdf.eval_diffuse_reflectance(si)).T
-        # Centres that fall on a check border (uv = k / 6) within rounding
-        # may differ; no other.
-        same = np.all(np.abs(rho[patch] - ref) < 1e-6, axis=1)
-        uv6 = np.asarray(si.uv).T * 6
-        border = np.any(np.abs(uv6 - np.rint(uv6)) < 1e-4, axis=1)
-        assert np.all(same | border), name
-        assert same.mean() > 0.95, name
-        values = {tuple(np.round(v.astype(float), 4).tolist()) for v in rho[patch]}
-        assert values == {(0.1, 0.2, 0.3), (0.8, 0.7, 0.6)}, name
+        shape = scene.shapes()[rec.index]
+        checks = [(rho, c0, c1, np.asarray(shape.bsdf().eval_diffuse_reflectance(si)).T)]
         if name == "ball":
-            ref_le = np.asarray(scene.shapes()[rec.index].emitter().eval(si)).T
-            same = np.all(np.abs(le[patch] - ref_le) < 1e-6, axis=1)
-            assert same.mean() > 0.99
-            assert {tuple(v) for v in np.round(le[patch].astype(float), 4).tolist()} == \
-                {(0.2, 0.4, 0.6), (0.9, 0.5, 0.1)}
+            checks.append((le, e0, e1, np.asarray(shape.emitter().eval(si)).T))
+        # Each patch holds its average: a mix w of the two colours, the same
+        # w in every channel; a patch inside one check holds its colour
+        # exactly (the centre's value), and most patches lie inside one.
+        for values, lo, hi, centre in checks:
+            w = (values[patch] - lo) / (hi - lo)
+            assert np.all(np.ptp(w, axis=1) < 1e-5) and w.min() > -1e-6 and w.max() < 1 + 1e-6, name
+            inside = (w[:, 0] < 1e-6) | (w[:, 0] > 1 - 1e-6)
+            assert np.all(np.abs(values[patch][inside] - centre[inside]) < 1e-6), name
+            assert inside.mean() > 0.75, name
     # The checkerboard (3 x 3 repeats of 2 x 2 checks) covers half the
-    # floor's area with each colour, up to the patches on check borders.
+    # floor's area with each colour: the patch averages keep that, up to
+    # their sampling.
     rec = record(atlas, "floor")
     sl = slice(rec.first, rec.first + rec.count)
-    dark = np.isclose(rho[sl, 0], 0.1)
-    assert atlas.area64[sl][dark].sum() / rec.area == pytest.approx(0.5,
-                                                                    abs=0.03)
+    w = (rho[sl, 0] - c0[0]) / (c1[0] - c0[0])
+    assert (atlas.area64[sl] * w).sum() / rec.area == pytest.approx(0.5, abs=0.005)
 
 
 def test_vertex_colour_reflectance_is_exact_on_average(tmp_path):

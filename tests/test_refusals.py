@@ -142,3 +142,63 @@ def test_bad_voxel_between_coarse_centres_is_refused_naming_medium_and_parameter
     with pytest.raises(MediaError, match=rf"medium 'smoke': parameter '{parameter}' \(volume .*\): 1 of its 512 "
                                          rf"values are {rule}"):
         VolumeElements(scene, resolution=2)
+
+
+# ------------------------------------------------------------ the diffuse approximation is not a reflectance
+def test_diffuse_approximation_above_one_names_the_bsdf_and_the_way_out():
+    scene = mi.load_dict({"type": "scene", "lamp": LAMP, "mirror": {
+        "type": "rectangle", "bsdf": {"type": "roughconductor", "id": "brushed"}}})
+    with pytest.warns(UserWarning, match="not diffuse"):
+        with pytest.raises(AtlasError, match=r"shape 'mirror': the diffuse approximation of BSDF 'brushed' of "
+                                             r"type RoughConductor gives .* which is not a reflectance.*use a "
+                                             r"diffuse BSDF, or a BSDF whose diffuse reflectance is at most 1"):
+            build_atlas(scene, patches=4, diffuse_approximation=True)
+
+
+# ------------------------------------------------------------ shooting in a stiff closed scene
+def _prepare(scene, **settings):
+    integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 96, "lines": 16, **settings})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        integrator.prepare(scene)
+    return [w for w in caught if issubclass(w.category, StiffnessWarning)]
+
+
+@pytest.mark.parametrize("strategy", ["shooting", "combined"])
+def test_shooting_in_a_stiff_closed_box_warns_with_the_measured_contraction(strategy):
+    # The closed furnace: every cosine ray returns, so the contraction is rho exactly.
+    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.999")
+    caught = _prepare(scene, strategy=strategy)
+    assert len(caught) == 1
+    message = str(caught[0].message)
+    assert f"strategy '{strategy}'" in message and "contraction 0.999 > 0.95" in message
+    assert "use strategy 'directions'" in message
+
+
+def test_no_stiffness_warning_on_the_open_cornell_box_or_with_directions():
+    assert _prepare(mi.load_file(str(SCENES / "cornell_box.xml")), strategy="shooting") == []
+    assert _prepare(mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.999"), strategy="directions") == []
+
+
+# ------------------------------------------------------------ a sensor in a medium no shape carries
+def _fog_sphere(carried):
+    # A closed black sphere emitting 1, filled with fog; the sensor names the fog.
+    walls = {"type": "sphere", "flip_normals": True, "bsdf": {"type": "diffuse", "reflectance": 0.0},
+             "emitter": {"type": "area", "radiance": 1.0}}
+    if carried:
+        walls["exterior"] = {"type": "ref", "id": "fog"}
+    return mi.load_dict({
+        "type": "scene", "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5}, "walls": walls,
+        "cam": {"type": "perspective", "medium": {"type": "ref", "id": "fog"},
+                "to_world": mi.ScalarTransform4f().look_at([0, 0, -0.6], [0, 0, 1], [0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": 4, "height": 4}}})
+
+
+def test_sensor_in_a_medium_no_shape_carries_is_refused_naming_both():
+    integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 64})
+    with pytest.raises(MediaError, match=r"sensor 'cam': it sits in medium 'fog', which no shape carries; .*"
+                                         r"not supported yet"):
+        integrator.prepare(_fog_sphere(carried=False))
+    # Carried by the walls, the view marches from the camera through it (test_media checks it against volpath).
+    mi.load_dict({"type": "stochastic_iteration", "patches": 64, "media_directions": 4,
+                  "media_resolution": 4}).prepare(_fog_sphere(carried=True))

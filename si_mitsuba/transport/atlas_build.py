@@ -110,7 +110,7 @@ def build_atlas(scene: mi.Scene, patches: int = 16384,
     entries = [e for e in entries if e.layers]
     rho, le = rho[kept], le[kept]
     atlas = PatchAtlas(scene, _assemble(scene, entries, None), patches)
-    _validate(atlas, rho, le)
+    _validate(atlas, rho, le, {e.name: e.approximated for e in entries if e.approximated})
     irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
     atlas.set_materials(rho, le, irradiance)
     if atlas.count > 2 * patches:
@@ -137,6 +137,7 @@ class _Entry:
     grid: object = None                  # TriangleGrid or (n_u, n_v)
     local_frame: tuple = None            # mesh: (vertices, faces); analytic:
                                          #   (to_world, normal matrix, to_local)
+    approximated: str = None             # a non-diffuse BSDF taken by diffuse_approximation: which
 
 
 def shape_name(shape) -> str:
@@ -191,12 +192,14 @@ def _classify(scene, diffuse_approximation):
             warnings.warn(message.replace("parameter diffuse_approximation"
                                           "=True uses", "using"),
                           stacklevel=3)
+        approximated = (f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"
+                        if bsdf is not None and flags & _NON_DIFFUSE_LOBES else None)
         layers = ["front"]
         if bsdf is not None and mi.has_flag(bsdf.flags(),
                                             mi.BSDFFlags.BackSide):
             layers.append("back")
         entry = _Entry(index=index, shape=shape, name=name, kind=kind,
-                       layers=layers, area=0.0)
+                       layers=layers, area=0.0, approximated=approximated)
         _prepare_geometry(entry)
         entries.append(entry)
     return entries
@@ -504,10 +507,16 @@ def _drop_black_layers(atlas: PatchAtlas, entries, rho, le):
     return keep, dropped_area
 
 
-def _validate(atlas: PatchAtlas, rho, le):
+def _validate(atlas: PatchAtlas, rho, le, approximated):
+    """Refuse NaN, negative and (for rho) above-1 values per shape;
+    ``approximated``: ``{shape name: BSDF}`` of the shapes whose rho is a
+    non-diffuse BSDF's diffuse approximation, which need not be a
+    reflectance at all: the message says so and what to use instead."""
     for rec in atlas.shapes:
         sl = slice(rec.first, rec.first + rec.total)
-        for what, values in (("reflectance", rho[sl]),
+        bsdf = approximated.get(rec.name)
+        source = f" (the diffuse approximation of {bsdf})" if bsdf else ""
+        for what, values in (("reflectance" + source, rho[sl]),
                              ("radiance", le[sl])):
             if not np.isfinite(values).all():
                 raise AtlasError(f"shape '{rec.name}': {what} is NaN "
@@ -515,6 +524,12 @@ def _validate(atlas: PatchAtlas, rho, le):
             if (values < 0).any():
                 raise AtlasError(f"shape '{rec.name}': negative {what} "
                                  f"({values.min():g})")
+        if (rho[sl] > 1).any() and bsdf:
+            raise AtlasError(
+                f"shape '{rec.name}': the diffuse approximation of {bsdf} gives {rho[sl].max():g} on some "
+                f"patches, which is not a reflectance (a non-diffuse BSDF's diffuse reflectance need not be "
+                f"at most 1) and makes the transport no contraction; use a diffuse BSDF, or a BSDF whose "
+                f"diffuse reflectance is at most 1")
         if (rho[sl] > 1).any():
             raise AtlasError(
                 f"shape '{rec.name}': reflectance above 1 ("

@@ -194,3 +194,37 @@ def bound_loss(scene, atlas, bounds, steps: int, make_sampler):
             s.advance()
     loss = factors[:, :1] - factors[:, 1:]
     return factors[:, 0].mean(), loss.mean(axis=0), loss.std(axis=0) / np.sqrt(steps)
+
+
+# ------------------------------------------------------------ stiffness
+# Rays of the contraction estimate, and their fixed seed (never the transport's sampler).
+CONTRACTION_RAYS = 4096
+_CONTRACTION_SEED = 0x57
+# Above this contraction shooting is warned against (StiffnessWarning): light then survives more than
+# 1 / (1 - 0.95) = 20 bounces on average, and the shooter's radiance-proportional choice compounds its
+# random gains over that many steps of the iterate.
+STIFF_CONTRACTION = 0.95
+
+
+def contraction(scene: mi.Scene, atlas, rays: int = CONTRACTION_RAYS) -> float:
+    """An estimate of the transport's contraction ``|T 1|`` per unit area:
+    the area-weighted mean over the patches of ``rho_i`` (the largest
+    channel) times the share of cosine-distributed rays from patch ``i`` that
+    arrive on a patch. ``rays`` rays, their origins stratified by area and
+    their points and directions from a fixed internal seed, so the estimate
+    is deterministic. A closed furnace of reflectance rho gives rho; an open
+    scene less, by the light it lets out."""
+    if atlas.count == 0:
+        return 0.0
+    rho = atlas.to_numpy(atlas.rho).max(axis=1)
+    cdf = np.cumsum(atlas.area64) / atlas.area64.sum()
+    patch = np.minimum(np.searchsorted(cdf, (np.arange(rays) + 0.5) / rays, side="right"), atlas.count - 1)
+    rng = mi.PCG32(size=rays, initstate=_CONTRACTION_SEED)
+    p, n = atlas.sample(mi.UInt32(patch.astype(np.uint32)), mi.Point2f(rng.next_float32(), rng.next_float32()))
+    d = mi.Frame3f(n).to_world(mi.warp.square_to_cosine_hemisphere(mi.Point2f(rng.next_float32(),
+                                                                               rng.next_float32())))
+    _, _, eps = bundle_sphere(scene)
+    ray = mi.Ray3f(p + n * (_OFFSET_SCALE * eps), d)
+    pi = scene.ray_intersect_preliminary(ray)
+    _, arrives = atlas.lookup(pi, ray, pi.is_valid())
+    return float(np.mean(rho[patch] * np.asarray(arrives, dtype=np.float64)))

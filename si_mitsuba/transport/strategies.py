@@ -8,20 +8,21 @@ Every operator follows :class:`~si_mitsuba.transport.operator.TransportOperator`
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import mitsuba as mi
 
 from ..checks import check_choice
-from ..errors import MediaError
+from ..errors import MediaError, StiffnessWarning
 from .atlas import PatchAtlas
 from .atlas_build import build_atlas
 from .combined import Combined
 from .directions import DEFAULT_DIRECTIONS, RandomDirections
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .operator import TransportOperator
-from .shooting import DEFAULT_BOUND, Shooting
-from .volume import VolumeElements, scene_media
+from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
+from .volume import VolumeElements, check_sensor_media, scene_media
 
 STRATEGIES = ("directions", "shooting", "combined")
 
@@ -44,6 +45,8 @@ def make_operator(strategy: str, scene: mi.Scene, atlas: PatchAtlas, *, lines: i
     if volume is not None:
         _refuse_in_media(strategy)
         return MediaTransport(scene, atlas, volume, directions=media_directions)
+    if strategy != "directions":
+        warn_if_stiff(strategy, scene, atlas)
     if strategy == "directions":
         return RandomDirections(scene, atlas, lines, directions, offset)
     if strategy == "shooting":
@@ -70,12 +73,16 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
     ``media_directions``, ``media_resolution`` (None: the grid's own) and
     ``media_phase_bins``, already checked.
 
+    A sensor in a medium that no shape carries is refused
+    (:func:`~si_mitsuba.transport.volume.check_sensor_media`); ``shooting``
+    and ``combined`` warn on a stiff scene (:func:`warn_if_stiff`).
     Without a medium the atlas takes the first shot of delta emitters and
     no volume code runs; with one the first shot goes through the medium
     (:meth:`MediaTransport.emission`) and the strategy must be
     ``directions``.
     """
     medium, _ = scene_media(scene)
+    check_sensor_media(scene, medium)
     atlas = build_atlas(scene, patches=settings.patches, diffuse_approximation=settings.diffuse_approximation,
                         first_shot=medium is None)
     volume = None
@@ -86,6 +93,22 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
                              offset=settings.offset, shooting_probability=settings.shooting_probability,
                              bound=settings.bound, volume=volume, media_directions=settings.media_directions)
     return Transport(atlas, volume, operator)
+
+
+def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:
+    """Warn (:class:`~si_mitsuba.errors.StiffnessWarning`) where shooting's
+    variance is known to be heavy-tailed: a scene whose contraction
+    (:func:`~si_mitsuba.transport.shooting.contraction`) exceeds
+    ``STIFF_CONTRACTION``. The iterates then spike by large factors and seeds
+    disagree by several times, with no sign of it in the noise of one run;
+    ``directions`` has no such tail."""
+    c = contraction(scene, atlas)
+    if c > STIFF_CONTRACTION:
+        warnings.warn(f"strategy {strategy!r}: the scene is stiff (contraction {c:.3f} > {STIFF_CONTRACTION}: "
+                      f"area-weighted reflectance x the share of {CONTRACTION_RAYS} cosine rays from the patches "
+                      f"that arrive on a patch), where shooting's estimates are heavy-tailed and the mean can be "
+                      f"off by large factors without looking noisy; use strategy 'directions'",
+                      StiffnessWarning, stacklevel=3)
 
 
 def _refuse_in_media(strategy: str) -> None:

@@ -48,8 +48,8 @@ from ..errors import MediaError
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
 from .textures import check_data, data_parameters
 
-__all__ = ["DEFAULT_MAX_BYTES", "DEFAULT_RESOLUTION", "MediaError", "VolumeElements", "grid_resolution",
-           "is_medium_boundary", "scene_media", "state_bytes"]
+__all__ = ["DEFAULT_MAX_BYTES", "DEFAULT_RESOLUTION", "MediaError", "VolumeElements", "check_sensor_media",
+           "grid_resolution", "is_medium_boundary", "scene_media", "state_bytes"]
 
 DEFAULT_RESOLUTION = 16
 
@@ -87,6 +87,26 @@ def scene_media(scene: mi.Scene):
     if not found:
         return None, []
     return next(iter(found.values())), sorted(set(carriers))
+
+
+def check_sensor_media(scene: mi.Scene, medium) -> None:
+    """Refuse a sensor placed in a medium (its ``medium`` parameter) other
+    than ``medium``, the one the shapes carry (None: no shape carries one).
+    The view marches through the medium the shapes delimit, so a medium
+    named by the sensor alone would be ignored: the image would show the
+    surfaces as if the camera sat in vacuum."""
+    for index, sensor in enumerate(scene.sensors()):
+        own = sensor.get_medium()
+        if own is None or (medium is not None and own.ptr == medium.ptr):
+            continue
+        sensor_name = sensor.id() or f"{sensor.class_name()} {index}"
+        own_name = own.id() or own.class_name()
+        carried = (f"which is not the medium the shapes carry ('{medium.id() or medium.class_name()}')"
+                   if medium is not None else "which no shape carries")
+        raise MediaError(f"sensor '{sensor_name}': it sits in medium '{own_name}', {carried}; a sensor in a medium "
+                         f"that no shape delimits is not supported yet (the view would ignore the medium around "
+                         f"the camera): attach '{own_name}' to the shape enclosing the sensor as its interior or "
+                         f"exterior")
 
 
 def grid_resolution(medium) -> int | None:
