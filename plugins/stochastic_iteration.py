@@ -42,7 +42,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     replaced by the BSDF's diffuse reflectance with
     ``diffuse_approximation``), media other than one homogeneous or
     heterogeneous medium with an isotropic or Henyey-Greenstein phase
-    function (``si_mitsuba.transport.media``), and variation of
+    function (``si_mitsuba.transport.media``), a sensor in a medium that
+    no shape carries (refused: the view would ignore it), and variation of
     radiance within a patch (the solution is piecewise constant). Point,
     spot and directional emitters enter as first-shot emission of the
     patches (the atlas computes their direct light once) and, in a scene
@@ -63,7 +64,11 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          independent: ``si_mitsuba.transport.shooting``) or ``combined`` (a
          step shoots with probability ``shooting_probability``, else casts
          bundles: ``si_mitsuba.transport.combined``). All three have the same
-         expected operator and converge to the same solution.
+         expected operator and converge to the same solution. Use
+         ``directions``: in a stiff closed scene shooting's estimates are
+         heavy-tailed (the mean can be off by large factors between seeds),
+         and ``shooting`` and ``combined`` warn (``StiffnessWarning``) when
+         the scene's estimated contraction exceeds 0.95.
          (Default: ``directions``)
      * - shooting_probability
        - |float|

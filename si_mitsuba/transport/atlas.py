@@ -5,8 +5,11 @@ Patches are numbered shape by shape and layer by layer (a shape's front
 layer, then its back layer: :class:`ShapeRecord`). Per patch the atlas holds
 the area (exact, float64 on the numpy side: ``area64``), the reflectance
 ``rho``, the area emission ``emission_area`` and the emission ``emission``
-(area emission plus the first shot of delta emitters), all evaluated at the
-patch centre on the patch's side. The lookups map a ray hit to its patch
+(area emission plus the first shot of delta emitters), on the patch's side:
+at the patch centre for uniform materials, the patch's average for
+textured ones (``m x m`` stratified samples, ``m = ceil(2 sqrt(texels /
+patches of the layer))`` in [2, 64], at most 2^24 samples per layer:
+:func:`~si_mitsuba.transport.atlas_build.patch_samples`). The lookups map a ray hit to its patch
 (:meth:`PatchAtlas.lookup`, :meth:`PatchAtlas.lookup_sides`) and a patch
 parameter to a point (:meth:`PatchAtlas.locate`, :meth:`PatchAtlas.sample`),
 by the closed forms of :mod:`si_mitsuba.transport.geometry`; they are

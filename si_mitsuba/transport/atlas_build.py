@@ -20,17 +20,24 @@ layer that is black and emits nothing is left out; a shape without any
 layer gets no patches but still blocks lines.
 
 Per patch: area (exact, float64 on the numpy side), reflectance ``rho``
-(the BSDF's diffuse reflectance at the patch centre, on the patch's side,
-so textures work), emission ``Le`` (the area emitter's radiance at the
-patch centre, for that side), plus — with ``first_shot`` — the light of
+(the BSDF's diffuse reflectance on the patch's side), emission ``Le`` (the
+area emitter's radiance, for that side), plus — with ``first_shot`` — the light of
 point, spot and directional emitters reflected once (``rho / pi * E``,
 see :mod:`si_mitsuba.transport.first_shot`).
 
 What it leaves out: non-diffuse BSDFs (refused unless
 ``diffuse_approximation``), instances, curves, SDF grids and ellipsoids
 (refused when they reflect or emit), spectral variants (RGB only).
-Textures, vertex-colour attributes and area emitters are evaluated once, at
-the patch centre (the midpoint rule: exact on average for linear data).
+A uniform material (an ``rgb`` value; also vertex colours, linear per
+triangle, whose centroid value is the exact average) is evaluated once, at
+the patch centre. A spatially varying one (a bitmap or any texture with a
+uv transform, of the BSDF or of the area emitter) is averaged over each
+patch: ``m x m`` jittered strata of the patch's area-uniform (s, t), ``m =
+ceil(2 sqrt(texels / patches of the layer))`` clipped to [2, 64] and to
+2^24 samples per layer (:func:`patch_samples`; a procedural texture counts
+as 64^2 texels), from a fixed seed. Every texel of the textures is checked
+first (finite; a reflectance in [0, 1], a radiance >= 0), naming the shape
+and the texture: an average would dilute a bad texel, a centre miss it.
 
 Usage::
 

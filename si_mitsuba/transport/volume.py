@@ -32,7 +32,12 @@ refused before anything is allocated, with its size.
 so every step lies in one voxel and its optical depth is exact for the
 voxels' piecewise-constant ``sigma_t``.
 
-What it leaves out: more than one medium, spectrally varying extinction
+Every voxel of the medium's grids is checked before resampling (finite,
+``sigma_t >= 0``, ``albedo`` in [0, 1]), so a bad value between the coarse
+voxel centres is refused too, naming the medium and the parameter.
+
+What it leaves out: more than one medium, a sensor in a medium that no
+shape carries (:func:`check_sensor_media`), spectrally varying extinction
 (refused) and phase functions other than isotropic and Henyey-Greenstein
 (refused by name, :func:`~si_mitsuba.transport.phase.describe_phase`).
 """
