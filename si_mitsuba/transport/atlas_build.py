@@ -389,7 +389,7 @@ def _evaluate_materials(atlas: PatchAtlas, entries):
         _check_textures(e, bsdf, emitter)
         if rec.count == 0:       # a mesh of zero-area triangles only
             continue
-        for k, layer in enumerate(rec.layers):
+        for k in range(len(rec.layers)):
             start = rec.first + k * rec.count
             sl = slice(start, start + rec.count)
             if bsdf is not None:
