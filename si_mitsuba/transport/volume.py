@@ -32,7 +32,12 @@ refused before anything is allocated, with its size.
 so every step lies in one voxel and its optical depth is exact for the
 voxels' piecewise-constant ``sigma_t``.
 
-What it leaves out: more than one medium, spectrally varying extinction
+Every voxel of the medium's grids is checked before resampling (finite,
+``sigma_t >= 0``, ``albedo`` in [0, 1]), so a bad value between the coarse
+voxel centres is refused too, naming the medium and the parameter.
+
+What it leaves out: more than one medium, a sensor in a medium that no
+shape carries (:func:`check_sensor_media`), spectrally varying extinction
 (refused) and phase functions other than isotropic and Henyey-Greenstein
 (refused by name, :func:`~si_mitsuba.transport.phase.describe_phase`).
 """
@@ -46,9 +51,10 @@ import numpy as np
 from ..checks import check_int
 from ..errors import MediaError
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
+from .textures import check_data, data_parameters
 
-__all__ = ["DEFAULT_MAX_BYTES", "DEFAULT_RESOLUTION", "MediaError", "VolumeElements", "grid_resolution",
-           "is_medium_boundary", "scene_media", "state_bytes"]
+__all__ = ["DEFAULT_MAX_BYTES", "DEFAULT_RESOLUTION", "MediaError", "VolumeElements", "check_sensor_media",
+           "grid_resolution", "is_medium_boundary", "scene_media", "state_bytes"]
 
 DEFAULT_RESOLUTION = 16
 
@@ -88,6 +94,26 @@ def scene_media(scene: mi.Scene):
     return next(iter(found.values())), sorted(set(carriers))
 
 
+def check_sensor_media(scene: mi.Scene, medium) -> None:
+    """Refuse a sensor placed in a medium (its ``medium`` parameter) other
+    than ``medium``, the one the shapes carry (None: no shape carries one).
+    The view marches through the medium the shapes delimit, so a medium
+    named by the sensor alone would be ignored: the image would show the
+    surfaces as if the camera sat in vacuum."""
+    for index, sensor in enumerate(scene.sensors()):
+        own = sensor.get_medium()
+        if own is None or (medium is not None and own.ptr == medium.ptr):
+            continue
+        sensor_name = sensor.id() or f"{sensor.class_name()} {index}"
+        own_name = own.id() or own.class_name()
+        carried = (f"which is not the medium the shapes carry ('{medium.id() or medium.class_name()}')"
+                   if medium is not None else "which no shape carries")
+        raise MediaError(f"sensor '{sensor_name}': it sits in medium '{own_name}', {carried}; a sensor in a medium "
+                         f"that no shape delimits is not supported yet (the view would ignore the medium around "
+                         f"the camera): attach '{own_name}' to the shape enclosing the sensor as its interior or "
+                         f"exterior")
+
+
 def grid_resolution(medium) -> int | None:
     """The longest axis of the medium's ``sigma_t`` grid (a ``gridvolume``),
     or None when its extinction is not a grid."""
@@ -102,6 +128,18 @@ def state_bytes(res, bins: int = 1) -> int:
     """Bytes the volume state of a grid of ``res`` voxels with ``bins``
     direction bins each takes (voxel tables, iterate, sums, mean)."""
     return int(np.prod(res, dtype=np.int64)) * (_BYTES_PER_VOXEL + int(bins) * _BYTES_PER_BIN)
+
+
+def _check_grids(medium, name: str) -> None:
+    """Every voxel of the medium's grids (``gridvolume`` data, before
+    resampling and before ``scale``): finite, ``sigma_t`` >= 0 and ``albedo``
+    in [0, 1]. The voxel centres of a coarser grid would miss a bad value
+    between them."""
+    bounds = {"sigma_t": (0.0, None), "albedo": (0.0, 1.0)}
+    for parameter, source, data in data_parameters(medium):
+        lo, hi = bounds.get(parameter.split(".")[0], (None, None))
+        check_data(data, f"medium '{name}': parameter '{parameter}' (volume {source}, before resampling)",
+                   MediaError, lo, hi)
 
 
 class VolumeElements:
@@ -123,6 +161,7 @@ class VolumeElements:
         name = medium.id() or medium.class_name()
         self.name = name
         g, isotropic, bins = describe_phase(medium, phase_bins)
+        _check_grids(medium, name)
 
         # ------------------------------------------------------------ grid over the carriers' bounding box
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
