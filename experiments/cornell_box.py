@@ -79,7 +79,7 @@ def make_integrator(gen: str, seed: int, setting: str, sc: dict):
                          "sampler": sampler, **opts})
 
 
-def _curve_piece(scene, sc, gen, seed, setting, solution, path_image, out):
+def _curve_piece(scene_ref, sc, gen, seed, setting, solution, path_image, out):
     import drjit as dr
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1, relative_l1
@@ -87,6 +87,7 @@ def _curve_piece(scene, sc, gen, seed, setting, solution, path_image, out):
     import time
 
     def compute(key, ckpt):
+        scene = scene_ref.get()      # a piece carries the scene by reference (it may run on a Dask worker)
         integ = make_integrator(gen, seed, setting, sc)
 
         def measure(it, bm):
@@ -186,6 +187,7 @@ def run(out: Path, full: bool) -> list[Section]:
     from si_mitsuba.study.metrics import patch_relative_l1
     from si_mitsuba.study.patch_solve import converged_patch_solution
     from si_mitsuba.study.references import load_scene, path_error_curve, path_reference
+    from si_mitsuba.study.cluster import SceneRef
     from si_mitsuba.study.runner import run_pieces
     from si_mitsuba.study.state import export_textures
 
@@ -205,12 +207,13 @@ def run(out: Path, full: bool) -> list[Section]:
 
     # ---- Fig. 5 pieces
     pieces, index = {}, {}
+    scene_ref = SceneRef(SCENE, params, scene)
     for setting in SETTINGS:
         for gen in GENERATORS:
             seeds = range(1, 1 + sc["seeds"]) if gen in SEEDED else [0]
             for seed in seeds:
                 key = f"{setting}_{gen}_s{seed}"
-                pieces[key] = _curve_piece(scene, sc, gen, seed, setting, solution, ref.image, out)
+                pieces[key] = _curve_piece(scene_ref, sc, gen, seed, setting, solution, ref.image, out)
                 index.setdefault((setting, gen), []).append(key)
     results = run_pieces(out / "curves", pieces, desc="Cornell box curves")
     curves = {k: [results[key] for key in keys] for k, keys in index.items()}

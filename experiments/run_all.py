@@ -5,11 +5,16 @@ Each study module in :data:`STUDIES` exposes ``run(out, full) -> list[Section]``
 ``out`` is its own folder under the output folder. A study writes its data
 as it goes and resumes from them when run again, so an interrupted main job
 loses nothing; ``--fresh`` starts every study from scratch.
+
+``--workers N`` computes the studies' pieces on a local Dask cluster of N
+worker processes, ``--scheduler ADDRESS`` on a running one (see
+:mod:`si_mitsuba.study.cluster`); the rest of each study runs here.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import platform
 import shutil
@@ -37,16 +42,34 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
     ap.add_argument("--only", nargs="*", help="run only these studies (module names)")
     ap.add_argument("--fresh", action="store_true", help="discard saved results and recompute")
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, metavar="N",
+                       help="run the studies' pieces on a local Dask cluster of N single-threaded worker processes")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run the studies' pieces on a running Dask cluster: its address (tcp://host:8786) "
+                            "or scheduler file")
     args = ap.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        ap.error(f"--workers must be >= 1, got {args.workers}")
 
     import si_mitsuba
     import mitsuba as mi
     import drjit as dr
+    from si_mitsuba.study.cluster import ClusterError, client_context
     from si_mitsuba.study.report import Section, write_report
 
     args.out.mkdir(parents=True, exist_ok=True)
     sections: list[Section] = []
     failed = []
+    pieces_on = contextlib.ExitStack()    # closed after the studies (a killed run's workers die with it)
+    try:
+        client = pieces_on.enter_context(client_context(args.workers, args.scheduler))
+    except ClusterError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if client is not None:
+        print(f"pieces on Dask: {client.scheduler.address}, {len(client.scheduler_info()['workers'])} workers",
+              flush=True)
     for module, folder in STUDIES:
         if args.only and module not in args.only:
             continue
@@ -65,6 +88,7 @@ def main(argv=None) -> int:
             print(tb, file=sys.stderr)
             sections.append(Section(f"{module}: FAILED", "This study raised an error; the report is incomplete.\n\n" + tb))
         print(f"   {module}: {time.perf_counter() - t0:.1f} s", flush=True)
+    pieces_on.close()
 
     meta = (f"scale: {'full (paper)' if args.full else 'quick'}; variant {si_mitsuba.variant}; "
             f"mitsuba {mi.__version__}, drjit {dr.__version__}; python {platform.python_version()}; "

@@ -55,7 +55,7 @@ def checkpoints(steps: int) -> list[int]:
     return sorted(at)
 
 
-def _piece(scene, sc, rho, opts, seed):
+def _piece(scene_ref, sc, rho, opts, seed):
     import mitsuba as mi
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
     from si_mitsuba.study.runner import iteration_curve
@@ -63,6 +63,7 @@ def _piece(scene, sc, rho, opts, seed):
     exact = 1.0 / (1.0 - rho)
 
     def compute(key, ckpt):
+        scene = scene_ref.get()      # a piece carries the scene by reference (it may run on a Dask worker)
         integ = mi.load_dict({"type": "stochastic_iteration", "lines": sc["lines"], "patches": sc["patches"],
                               "sampler": {"type": "pcg32", "seed": int(seed)}, **opts})
 
@@ -87,6 +88,7 @@ def run(out: Path, full: bool) -> list[Section]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.cluster import SceneRef
     from si_mitsuba.study.references import load_scene, path_error_curve
     from si_mitsuba.study.runner import run_pieces
 
@@ -99,10 +101,11 @@ def run(out: Path, full: bool) -> list[Section]:
         scene = load_scene(SCENE, {"rho": rho})
         sets = settings(rho, sc["steps"])
         pieces, index = {}, {}
+        scene_ref = SceneRef(SCENE, {"rho": rho}, scene)
         for name, opts in sets.items():
             for seed in range(1, 1 + sc["seeds"]):
                 key = f"rho{rho}_{'_'.join(f'{k}{v}' for k, v in sorted(opts.items())) or 'defaults'}_s{seed}"
-                pieces[key] = _piece(scene, sc, rho, opts, seed)
+                pieces[key] = _piece(scene_ref, sc, rho, opts, seed)
                 index.setdefault(name, []).append(key)
         res = run_pieces(out / "curves", pieces, desc=f"furnace rho={rho}")
         # path: its image against the constant exact image (32 x 32 film)

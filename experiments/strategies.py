@@ -94,7 +94,7 @@ def _fig8_name(gen: str, steps: int) -> str:
     return f"fig8_shooting_{gen}_{steps}"
 
 
-def _curve_piece(scene, sc, strategy, gen, seed, solution, out):
+def _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out):
     import drjit as dr
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
@@ -104,6 +104,7 @@ def _curve_piece(scene, sc, strategy, gen, seed, solution, out):
     fig8 = {("rand", 1, min(FIG8_STEPS, steps)), ("pcg32", 1, steps)} if strategy == "shooting" else set()
 
     def compute(key, ckpt):
+        scene = scene_ref.get()      # a piece carries the scene by reference (it may run on a Dask worker)
         integ = make_integrator(strategy, gen, seed, sc)
 
         def measure(it, bm):
@@ -223,6 +224,7 @@ def _reference(out: Path, scene, atlas, sc: dict, params: dict):
 def study(out: Path, sc: dict, progress: bool = True) -> list[Section]:
     """The study at the scale ``sc`` (see :func:`scale`), writing into ``out``."""
     import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.cluster import SceneRef
     from si_mitsuba.study.references import load_scene
     from si_mitsuba.study.runner import run_pieces
 
@@ -241,12 +243,13 @@ def study(out: Path, sc: dict, progress: bool = True) -> list[Section]:
 
     # ---- the curves
     pieces, index = {}, {}
+    scene_ref = SceneRef(SCENE, params, scene)
     for strategy in STRATEGIES:
         for gen in sc["generators"]:
             seeds = range(1, 1 + sc["seeds"]) if gen in SEEDED else [0]
             for seed in seeds:
                 key = f"{strategy}_{gen}_s{seed}"
-                pieces[key] = _curve_piece(scene, sc, strategy, gen, seed, solution, out)
+                pieces[key] = _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out)
                 index.setdefault((strategy, gen), []).append(key)
     t0 = time.perf_counter()
     results = run_pieces(out / "curves", pieces, desc="strategies curves", progress=progress)

@@ -30,6 +30,7 @@ from typing import Callable
 
 import numpy as np
 
+from . import cluster
 from .metrics import BatchMeans, MetricError
 from .output import read_json, write_json
 from .state import StateError, load_state, save_state
@@ -56,18 +57,25 @@ def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]
     ``folder/key.json`` does not exist yet, write its result there, and
     return every piece's result (read back from the files that were there).
     ``checkpoint_path`` (``folder/key.state.npz``) is for the piece's own
-    checkpoints; it is removed when the piece is done."""
+    checkpoints; it is removed when the piece is done. Inside
+    :func:`cluster.using_cluster` the missing pieces are computed as tasks
+    of that Dask cluster, and their results written here as they arrive."""
     from tqdm import tqdm
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     results = {}
+    client = cluster.active_client()
+    todo = {}
     with tqdm(total=len(pieces), desc=desc, unit="curve", disable=not progress, leave=False) as bar:
         for key, compute in pieces.items():
             path = piece_file(folder, key)
             if path.is_file():
                 results[key] = read_json(path)
                 results[key]["reused"] = True
+            elif client is not None:
+                todo[key] = compute            # computed below, on the cluster
+                continue
             else:
                 ckpt = folder / f"{key}.state.npz"
                 result = compute(key, ckpt)
@@ -77,7 +85,16 @@ def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]
                 result["reused"] = False
                 results[key] = result
             bar.update(1)
-    return results
+        if todo:                               # written here, by the client, as each arrives
+            for key, result in cluster.compute_pieces(client, todo, {k: folder / f"{k}.state.npz" for k in todo}):
+                write_json(piece_file(folder, key), result)
+                ckpt = folder / f"{key}.state.npz"
+                if ckpt.exists():
+                    ckpt.unlink()
+                result["reused"] = False
+                results[key] = result
+                bar.update(1)
+    return {key: results[key] for key in pieces}
 
 
 def _iterate_numpy(integrator) -> np.ndarray:

@@ -1,0 +1,312 @@
+"""A study's pieces as tasks of a Dask cluster (issue 14).
+
+The pieces of :func:`si_mitsuba.study.runner.run_pieces` are independent
+and resumable, so a task scheduler can run them anywhere; this module hands
+them to Dask's ``distributed`` scheduler and writes nothing itself.
+
+The model:
+
+* :func:`open_client` makes the client: an embedded ``LocalCluster`` of
+  ``workers`` single-threaded worker processes on this machine, or a
+  connection to an existing scheduler (an address or a scheduler file),
+  refused within ``timeout`` seconds with a :class:`ClusterError` that
+  names the address when nothing answers there.
+* :func:`worker_setup` (registered by :func:`open_client` with
+  ``register_worker_callbacks``, so run on every worker, also on one that
+  joins or restarts later) gives each worker what the client's process has: the
+  Mitsuba variant, a libLLVM (``DRJIT_LIBLLVM_PATH``, the client's where
+  that file exists on the worker), the generators' disk cache (the powers of
+  pi, shipped by value into the worker's own cache folder) and Dr.Jit's
+  thread count (:func:`drjit_threads`).
+* :func:`using_cluster` makes a client the *active* one; ``run_pieces``
+  asks :func:`active_client` and, when there is one, computes the missing
+  pieces with :func:`compute_pieces` (one task each, yielded as they finish)
+  and writes each result itself, atomically, as it does in-process. A
+  worker never writes a piece's result, so a worker killed mid-piece leaves
+  no file that counts as done: the scheduler runs the piece again on another
+  worker (from the piece's own checkpoint, when it had written one).
+* :class:`SceneRef` ships a Mitsuba scene by its file and parameters (a
+  scene cannot be pickled): each process loads it once and keeps it; the
+  process that made the reference from a loaded scene uses that one.
+
+A piece's function is pickled with cloudpickle, so it must close only over
+values (settings, numpy arrays, paths, :class:`SceneRef`), never over a
+scene or a Dr.Jit array; the modules it names must be importable on the
+workers (the checkout on a shared file system). A piece's ``checkpoint``
+path and the files it writes itself (images) are written by the worker:
+on a cluster the output folder must be on a file system every worker sees.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+from ..checks import check_float, check_int
+from ..errors import StudyError
+
+CONNECT_TIMEOUT = 5.0    # seconds: the default wait for a scheduler to answer
+
+
+class ClusterError(StudyError):
+    """A Dask cluster that cannot be made, reached or used."""
+
+
+# ------------------------------------------------------------ Dr.Jit's threads
+def usable_cpus() -> int:
+    """The cores this process may run on (its affinity, e.g. a SLURM job's
+    cgroup), else ``os.cpu_count()``."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def drjit_threads(workers: int, cpus: int | None = None) -> int:
+    """Dr.Jit's thread count for each of ``workers`` worker processes that
+    share ``cpus`` cores: ``cpus // workers``, at least 1. With one worker
+    per core that is 1, which also makes Dr.Jit's parallel scatter
+    deterministic, so a piece's numbers do not depend on where it ran."""
+    workers = check_int(workers, "drjit_threads: workers", 1, error=ClusterError)
+    cpus = usable_cpus() if cpus is None else check_int(cpus, "drjit_threads: cpus", 1, error=ClusterError)
+    return max(1, cpus // workers)
+
+
+# ------------------------------------------------------------ worker set-up
+def _cache_files(limit_bytes: int = 64 << 20) -> dict[str, bytes]:
+    """The longest powers-of-pi file of this process's cache, by value
+    (empty if none, or larger than ``limit_bytes``)."""
+    from ..generators.powers_of_pi import _cached_lengths, cache_dir
+
+    folder = cache_dir()
+    lengths = _cached_lengths(folder)
+    if not lengths:
+        return {}
+    path = folder / f"pi_powers_{lengths[-1]}.npy"
+    try:
+        if path.stat().st_size > limit_bytes:
+            return {}
+        return {path.name: path.read_bytes()}
+    except OSError:
+        return {}
+
+
+def worker_setup(threads: int, variant: str, llvm_path: str | None, cache: dict[str, bytes]) -> Callable:
+    """The set-up of one worker process, as a function for
+    ``client.register_worker_callbacks``: the environment (variant, libLLVM),
+    then ``import si_mitsuba``, the powers-of-pi cache written into the
+    worker's own cache folder where it has a shorter one, and
+    ``dr.set_thread_count(threads)``. Safe to run more than once.
+
+    It is a closure over values and imports only inside, so cloudpickle ships
+    it by value: unpickling it on a worker imports nothing of si_mitsuba,
+    whose import (which picks the variant and the libLLVM) comes after the
+    environment is set."""
+    threads = check_int(threads, "worker_setup: threads", 1, error=ClusterError)
+    cache = dict(cache)
+
+    def setup(dask_worker=None):
+        import os
+
+        env = os.environ
+        env["SI_MITSUBA_VARIANT"] = variant               # the same variant, so the same numbers
+        mine = env.get("DRJIT_LIBLLVM_PATH")
+        if not (mine and os.path.exists(mine)):
+            if llvm_path and os.path.exists(llvm_path):
+                env["DRJIT_LIBLLVM_PATH"] = llvm_path
+            else:
+                env.pop("DRJIT_LIBLLVM_PATH", None)       # si_mitsuba finds this machine's own
+        import drjit as dr
+        import si_mitsuba
+        from si_mitsuba.errors import StudyError
+        from si_mitsuba.generators.powers_of_pi import _cached_lengths, cache_dir
+        from si_mitsuba.study.output import atomic_write
+
+        if si_mitsuba.variant != variant:
+            raise StudyError(f"worker {os.getpid()}: si_mitsuba was imported before the set-up, with variant "
+                             f"{si_mitsuba.variant}, not the client's {variant}")
+        folder = cache_dir()
+        have = max(_cached_lengths(folder), default=0)
+        for name, data in cache.items():
+            if int(name[len("pi_powers_"):-len(".npy")]) > have:
+                try:
+                    atomic_write(folder / name, lambda tmp: tmp.write_bytes(data))
+                except OSError:
+                    pass                                   # a read-only home: the worker computes them
+        dr.set_thread_count(threads)
+        return {"pid": os.getpid(), "variant": si_mitsuba.variant, "threads": dr.thread_count()}
+
+    return setup
+
+
+def client_setup(threads: int) -> Callable:
+    """:func:`worker_setup` with this (the client's) process's variant,
+    libLLVM and powers-of-pi cache."""
+    import si_mitsuba
+
+    return worker_setup(threads, si_mitsuba.variant, os.environ.get("DRJIT_LIBLLVM_PATH"), _cache_files())
+
+
+# ------------------------------------------------------------ the client
+def open_client(workers: int | None = None, scheduler: str | None = None, *,
+                timeout: float = CONNECT_TIMEOUT, threads: int | None = None):
+    """A ``distributed.Client`` with :func:`worker_setup` registered:
+    ``workers`` = N starts a ``LocalCluster`` of N single-threaded worker
+    processes here (Dr.Jit: :func:`drjit_threads`\\ (N) threads each);
+    ``scheduler`` (an address such as ``tcp://host:8786``, or the path of a
+    scheduler file) connects to a running cluster (Dr.Jit: ``threads``
+    threads per worker, default 1: run one worker process per core). The
+    caller closes it (:func:`client_context` does)."""
+    if (workers is None) == (scheduler is None):
+        raise ClusterError("open_client: give either workers (a local cluster) or scheduler (an address or a "
+                           "scheduler file), not both or neither")
+    timeout = check_float(timeout, "open_client: timeout", 0.0, lo_open=True, error=ClusterError)
+    import dask
+    from distributed import Client, LocalCluster
+
+    if workers is not None:
+        workers = check_int(workers, "--workers", 1, error=ClusterError)
+        threads = drjit_threads(workers) if threads is None else threads
+        # silence the scheduler's and workers' INFO lines; keep their warnings
+        with dask.config.set({"distributed.scheduler.work-stealing": True, "logging.distributed": "warning"}):
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=30)
+            try:
+                client = Client(cluster, timeout=timeout)
+            except BaseException:
+                cluster.close()
+                raise
+    else:
+        threads = 1 if threads is None else threads
+        path = Path(scheduler)
+        where = {"scheduler_file": str(path)} if path.is_file() else {"address": scheduler}
+        if "address" in where and "://" not in scheduler and ":" not in scheduler:
+            raise ClusterError(f"--scheduler {scheduler!r} is neither a scheduler file nor an address "
+                               "such as tcp://host:8786")
+        try:
+            with dask.config.set({"distributed.comm.timeouts.connect": f"{timeout}s"}):
+                client = Client(**where, timeout=timeout)
+        except (OSError, TimeoutError, ValueError) as e:
+            raise ClusterError(f"no Dask scheduler answered at {scheduler} within {timeout:g} s "
+                               f"({type(e).__name__}: {e})") from e
+    try:
+        client.register_worker_callbacks(setup=client_setup(threads))
+    except BaseException:
+        close_client(client)
+        raise
+    return client
+
+
+def close_client(client) -> None:
+    """Close ``client`` and the ``LocalCluster`` :func:`open_client` made for it."""
+    cluster = getattr(client, "cluster", None)      # the LocalCluster open_client made, else None
+    client.close()
+    if cluster is not None:
+        cluster.close()
+
+
+@contextlib.contextmanager
+def client_context(workers: int | None = None, scheduler: str | None = None, **kw):
+    """:func:`open_client`, active (:func:`using_cluster`) and closed on exit;
+    ``None`` for both: nothing, the pieces run in-process."""
+    if workers is None and scheduler is None:
+        yield None
+        return
+    client = open_client(workers, scheduler, **kw)
+    try:
+        with using_cluster(client):
+            yield client
+    finally:
+        close_client(client)
+
+
+# ------------------------------------------------------------ the active client
+_ACTIVE: list = []
+
+
+@contextlib.contextmanager
+def using_cluster(client):
+    """Make ``client`` the one ``run_pieces`` submits to, inside the block."""
+    _ACTIVE.append(client)
+    try:
+        yield client
+    finally:
+        _ACTIVE.remove(client)
+
+
+def active_client():
+    """The client of the innermost :func:`using_cluster`, or ``None``."""
+    return _ACTIVE[-1] if _ACTIVE else None
+
+
+# ------------------------------------------------------------ pieces as tasks
+def _run_piece(compute: Callable[[str, Path], dict], key: str, checkpoint: str) -> dict:
+    """On a worker: one piece, timed (``piece_seconds``, ``piece_worker``)."""
+    import socket
+
+    t0 = time.perf_counter()
+    result = compute(key, Path(checkpoint))
+    if not isinstance(result, dict):
+        raise ClusterError(f"piece {key!r} returned {type(result).__name__}, not a dict")
+    result["piece_seconds"] = time.perf_counter() - t0
+    result["piece_worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    return result
+
+
+def compute_pieces(client, pieces: dict[str, Callable[[str, Path], dict]],
+                   checkpoints: dict[str, Path]) -> Iterator[tuple[str, dict]]:
+    """Submit ``pieces[key](key, checkpoints[key])`` as one task each and
+    yield ``(key, result)`` as each finishes, in the order they finish. A
+    piece whose worker dies is rerun by the scheduler; a piece that raises
+    raises here, and the tasks not yet finished are cancelled (also when the
+    caller stops early)."""
+    from distributed import as_completed
+
+    token = f"{os.getpid()}-{time.time_ns()}"
+    futures = {}
+    try:
+        for key, compute in pieces.items():
+            fut = client.submit(_run_piece, compute, key, str(checkpoints[key]), key=f"si-piece-{key}-{token}",
+                                pure=False)
+            futures[fut] = key
+        for fut in as_completed(futures):
+            yield futures[fut], fut.result()
+            fut.release()
+    finally:
+        pending = [f for f in futures if not f.done()]
+        if pending:
+            client.cancel(pending)
+
+
+# ------------------------------------------------------------ scenes by reference
+_SCENES: dict = {}
+
+
+class SceneRef:
+    """A Mitsuba scene named by its file and XML parameters, so a piece can
+    carry it to a worker: :meth:`get` loads it once per process (with
+    :func:`si_mitsuba.study.references.load_scene`) and keeps it; made with
+    ``scene=`` (the one already loaded), this process uses that one."""
+
+    def __init__(self, file: Path | str, params: dict | None = None, scene=None):
+        self.file = str(Path(file).resolve())
+        self.params = dict(params or {})
+        if scene is not None:
+            _SCENES[self._key()] = scene
+
+    def _key(self):
+        return (self.file, tuple(sorted((str(k), repr(v)) for k, v in self.params.items())))
+
+    def get(self):
+        key = self._key()
+        if key not in _SCENES:
+            from .references import load_scene
+
+            _SCENES[key] = load_scene(self.file, self.params)
+        return _SCENES[key]
+
+    def __repr__(self):
+        return f"SceneRef({self.file!r}, {self.params!r})"

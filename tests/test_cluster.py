@@ -1,0 +1,160 @@
+"""A study's pieces on Dask (si_mitsuba/study/cluster.py), with a
+LocalCluster of 2 single-threaded workers on this machine: the same results
+as in-process (bit for bit at one Dr.Jit thread), a worker killed by its
+process id in the middle of a piece and the study still complete and
+correct, and a clear error for a scheduler address that does not answer."""
+
+import json
+import os
+import shutil
+import signal
+import threading
+import time
+
+import pytest
+
+import si_mitsuba  # noqa: F401
+import drjit as dr
+from experiments import strategies
+from experiments.run_all import main as run_all
+from si_mitsuba.errors import StudyError
+from si_mitsuba.study import cluster
+from si_mitsuba.study.runner import run_pieces
+
+# the strategies study, smaller still than its own test's scale: 6 pieces of well under a second
+TINY = dict(lines=16, patches=256, steps=100, seeds=1, res=16, display_spp=2, solve_rays=1024,
+            generators=("pcg32", "halton"))
+# what a piece records of where and how fast it ran: not part of its numbers
+TIMING = {"seconds", "first_step_seconds", "step_seconds", "piece_seconds", "piece_worker", "reused"}
+
+
+@pytest.fixture(scope="module")
+def client():
+    c = cluster.open_client(workers=2, threads=1)
+    yield c
+    cluster.close_client(c)
+
+
+def _worker_pids(client) -> set:
+    """The process ids of the workers the scheduler lists now."""
+    workers = list(client.scheduler_info()["workers"])
+    return set(client.run(os.getpid, workers=workers).values())
+
+
+# ------------------------------------------------------------ the same numbers
+def test_workers_set_up_like_the_client(client):
+    got = client.run(lambda: (__import__("si_mitsuba").variant, __import__("drjit").thread_count(),
+                              os.environ.get("DRJIT_LIBLLVM_PATH")))
+    assert len(got) == 2
+    assert set(got.values()) == {(si_mitsuba.variant, 1, os.environ.get("DRJIT_LIBLLVM_PATH"))}
+
+
+def test_same_results_as_in_process(client, tmp_path):
+    threads = dr.thread_count()
+    dr.set_thread_count(1)         # the workers' count: Dr.Jit's parallel scatter is then deterministic
+    try:
+        here = tmp_path / "here"
+        strategies.study(here, TINY, progress=False)
+        # the reference patch solve (client side, not a piece) is not bit-stable between scene loads:
+        # the cluster run judges its pieces against the same one
+        (tmp_path / "dask").mkdir()
+        for name in ("reference.npz", "reference.json"):
+            shutil.copy(here / name, tmp_path / "dask" / name)
+        with cluster.using_cluster(client):
+            strategies.study(tmp_path / "dask", TINY, progress=False)
+    finally:
+        dr.set_thread_count(threads)
+    files = sorted(p.name for p in (here / "curves").glob("*.json"))
+    assert len(files) == 3 * len(TINY["generators"])
+    assert sorted(p.name for p in (tmp_path / "dask" / "curves").glob("*.json")) == files
+    assert not list((tmp_path / "dask" / "curves").glob("*.state.npz"))
+    pids = _worker_pids(client)
+    for name in files:
+        a = json.loads((here / "curves" / name).read_text())
+        b = json.loads((tmp_path / "dask" / "curves" / name).read_text())
+        assert int(b["piece_worker"].rsplit(":", 1)[1]) in pids, name      # computed by a worker
+        assert b["piece_seconds"] > 0
+        assert {k: v for k, v in a.items() if k not in TIMING} == {k: v for k, v in b.items() if k not in TIMING}
+    # the figures the pieces write themselves (Fig. 8), written by the workers into the shared folder
+    for name in ("fig8_shooting_pcg32_100.png", "strategies_error.png"):
+        assert (tmp_path / "dask" / name).stat().st_size > 0
+
+
+# ------------------------------------------------------------ faults
+def _piece(i: int, marks: str):
+    """A piece worth ``i * i``; piece 0, on its first try, marks its process
+    id and waits (up to two minutes) to be killed."""
+
+    def compute(key, checkpoint):
+        import os
+        import time
+        from pathlib import Path
+
+        started = Path(marks) / f"{key}.started"
+        if i == 0 and not started.exists():
+            tmp = started.with_suffix(".tmp")
+            tmp.write_text(str(os.getpid()))
+            os.replace(tmp, started)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and not (Path(marks) / "released").exists():
+                time.sleep(0.05)
+        else:
+            time.sleep(0.2)
+        return {"value": i * i, "pid": os.getpid()}
+
+    return compute
+
+
+def test_worker_killed_mid_piece_reruns_elsewhere(client, tmp_path):
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    pieces = {f"p{i}": _piece(i, str(marks)) for i in range(6)}
+    killed, seen, done = [], [], threading.Event()
+
+    def killer():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not done.is_set() and not (marks / "p0.started").exists():
+            time.sleep(0.05)
+        if (marks / "p0.started").exists():
+            pid = int((marks / "p0.started").read_text())
+            seen.append(_worker_pids(client))
+            if pid in seen[0]:
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+        (marks / "released").touch()          # never leave the piece waiting
+
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    try:
+        with cluster.using_cluster(client):
+            results = run_pieces(tmp_path / "curves", pieces, progress=False)
+    finally:
+        done.set()
+        (marks / "released").touch()
+        thread.join(timeout=130)
+    assert killed, f"the piece's process was not one of the workers {seen}"
+    assert list(results) == list(pieces)
+    assert {k: r["value"] for k, r in results.items()} == {f"p{i}": i * i for i in range(6)}
+    assert results["p0"]["pid"] != killed[0]                       # rerun by another process
+    for key in pieces:                                             # and every piece written, by the client
+        assert json.loads((tmp_path / "curves" / f"{key}.json").read_text())["value"] == results[key]["value"]
+    # a second run reuses every piece and computes none
+    again = run_pieces(tmp_path / "curves", pieces, progress=False)
+    assert all(r["reused"] for r in again.values())
+
+
+def test_unreachable_scheduler_is_named(tmp_path, capsys):
+    with pytest.raises(cluster.ClusterError, match="tcp://127.0.0.1:1") as info:
+        cluster.open_client(scheduler="tcp://127.0.0.1:1", timeout=2)
+    assert isinstance(info.value, StudyError)
+    assert run_all(["--scheduler", "tcp://127.0.0.1:1", "--out", str(tmp_path), "--only", "none"]) == 2
+    assert "tcp://127.0.0.1:1" in capsys.readouterr().err
+
+
+def test_thread_count_shares_the_cores():
+    assert cluster.drjit_threads(2, cpus=2) == 1
+    assert cluster.drjit_threads(1, cpus=2) == 2
+    assert cluster.drjit_threads(4, cpus=2) == 1
+    assert cluster.drjit_threads(4, cpus=16) == 4
+    with pytest.raises(cluster.ClusterError, match="workers"):
+        cluster.drjit_threads(0)
