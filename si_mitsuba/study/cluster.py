@@ -40,6 +40,7 @@ on a cluster the output folder must be on a file system every worker sees.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import time
 from pathlib import Path
@@ -170,15 +171,14 @@ def open_client(workers: int | None = None, scheduler: str | None = None, *,
     if workers is not None:
         workers = check_int(workers, "--workers", 1, error=ClusterError)
         threads = drjit_threads(workers) if threads is None else threads
-        # silence the scheduler's and workers' INFO lines; keep their warnings
-        with dask.config.set({"distributed.scheduler.work-stealing": True, "logging.distributed": "warning"}):
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=30)
-            try:
-                client = Client(cluster, timeout=timeout)
-            except BaseException:
-                cluster.close()
-                raise
+        # one task at a time per process; the scheduler's and workers' INFO lines silenced, warnings kept
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.WARNING)
+        try:
+            client = Client(cluster, timeout=timeout)
+        except BaseException:
+            cluster.close()
+            raise
     else:
         threads = 1 if threads is None else threads
         path = Path(scheduler)
