@@ -243,17 +243,33 @@ def active_client():
 
 
 # ------------------------------------------------------------ pieces as tasks
-def _run_piece(compute: Callable[[str, Path], dict], key: str, checkpoint: str) -> dict:
-    """On a worker: one piece, timed (``piece_seconds``, ``piece_worker``)."""
-    import socket
+def piece_task() -> Callable[[bytes], dict]:
+    """The task that runs one piece on a worker: ``task(blob)`` unpickles
+    ``(compute, key, checkpoint)`` from ``blob`` (cloudpickle), runs
+    ``compute(key, checkpoint)`` and returns its dict with ``piece_seconds``
+    (its wall time there) and ``piece_worker`` (``host:pid``) added.
 
-    t0 = time.perf_counter()
-    result = compute(key, Path(checkpoint))
-    if not isinstance(result, dict):
-        raise ClusterError(f"piece {key!r} returned {type(result).__name__}, not a dict")
-    result["piece_seconds"] = time.perf_counter() - t0
-    result["piece_worker"] = f"{socket.gethostname()}:{os.getpid()}"
-    return result
+    A closure that imports only inside, so it travels by value and the piece
+    by bytes: the scheduler, which unpickles a task graph, needs neither
+    si_mitsuba nor the studies' modules; the workers do."""
+
+    def task(blob: bytes) -> dict:
+        import os
+        import socket
+        import time
+
+        import cloudpickle
+
+        compute, key, checkpoint = cloudpickle.loads(blob)
+        t0 = time.perf_counter()
+        result = compute(key, checkpoint)
+        if not isinstance(result, dict):
+            raise TypeError(f"piece {key!r} returned {type(result).__name__}, not a dict")
+        result["piece_seconds"] = time.perf_counter() - t0
+        result["piece_worker"] = f"{socket.gethostname()}:{os.getpid()}"
+        return result
+
+    return task
 
 
 def compute_pieces(client, pieces: dict[str, Callable[[str, Path], dict]],
@@ -263,15 +279,20 @@ def compute_pieces(client, pieces: dict[str, Callable[[str, Path], dict]],
     piece whose worker dies is rerun by the scheduler; a piece that raises
     raises here, and the tasks not yet finished are cancelled (also when the
     caller stops early)."""
+    import cloudpickle
     from distributed import as_completed
 
     token = f"{os.getpid()}-{time.time_ns()}"
+    task = piece_task()
     futures = {}
     try:
         for key, compute in pieces.items():
-            fut = client.submit(_run_piece, compute, key, str(checkpoints[key]), key=f"si-piece-{key}-{token}",
-                                pure=False)
-            futures[fut] = key
+            try:
+                blob = cloudpickle.dumps((compute, key, Path(checkpoints[key])))
+            except Exception as e:
+                raise ClusterError(f"piece {key!r} cannot be sent to a worker: {type(e).__name__}: {e} (a piece "
+                                   "must close over values, paths and SceneRef, not a scene or a Dr.Jit array)") from e
+            futures[client.submit(task, blob, key=f"si-piece-{key}-{token}", pure=False)] = key
         for fut in as_completed(futures):
             yield futures[fut], fut.result()
             fut.release()
