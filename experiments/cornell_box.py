@@ -84,13 +84,14 @@ def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
                          "sampler": sampler(gen, seed, **params), **opts})
 
 
-def _curve_piece(scene, sc, gen, seed, setting, solution, path_image, out):
+def _curve_piece(scene_ref, sc, gen, seed, setting, solution, path_image, out):
     import drjit as dr
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1, relative_l1
     from si_mitsuba.study.runner import iteration_curve
 
     def compute(key, ckpt):
+        scene = scene_ref.get()      # a piece carries the scene by reference (it may run on a Dask worker)
         integ = make_integrator(gen, seed, setting, sc)
 
         def measure(it, bm):
@@ -182,6 +183,7 @@ def run(out: Path, full: bool) -> list[Section]:
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.patch_solve import converged_patch_solution
     from si_mitsuba.study.references import load_scene, path_error_curve, path_reference
+    from si_mitsuba.study.cluster import SceneRef
     from si_mitsuba.study.runner import run_pieces
     from si_mitsuba.study.state import export_textures
 
@@ -201,11 +203,12 @@ def run(out: Path, full: bool) -> list[Section]:
 
     # ---- Fig. 5 pieces
     pieces, index, piece_settings = {}, {}, {}
+    scene_ref = SceneRef(SCENE, params, scene)
     for setting in SETTINGS:
         for gen in GENERATORS:
             for seed in seeds(gen, sc.seeds):
                 key = f"{setting}_{gen}_s{seed}"
-                pieces[key] = _curve_piece(scene, sc, gen, seed, setting, solution, ref.image, out)
+                pieces[key] = _curve_piece(scene_ref, sc, gen, seed, setting, solution, ref.image, out)
                 piece_settings[key] = {"setting": setting, "options": SETTINGS[setting], "generator": gen,
                                        "seed": seed}
                 index.setdefault((setting, gen), []).append(key)

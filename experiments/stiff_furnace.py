@@ -71,7 +71,7 @@ def settings(rho: float, steps: int) -> dict:
             "defaults": {}}
 
 
-def _piece(scene, sc, rho, opts, seed):
+def _piece(scene_ref, sc, rho, opts, seed):
     import mitsuba as mi
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
     from si_mitsuba.study.runner import iteration_curve
@@ -79,6 +79,7 @@ def _piece(scene, sc, rho, opts, seed):
     exact = 1.0 / (1.0 - rho)
 
     def compute(key, ckpt):
+        scene = scene_ref.get()      # a piece carries the scene by reference (it may run on a Dask worker)
         integ = mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches,
                               "sampler": {"type": "pcg32", "seed": int(seed)}, **opts})
 
@@ -103,6 +104,7 @@ def run(out: Path, full: bool) -> list[Section]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.cluster import SceneRef
     from si_mitsuba.study.references import load_scene, path_error_curve
     from si_mitsuba.study.runner import run_pieces
 
@@ -115,10 +117,11 @@ def run(out: Path, full: bool) -> list[Section]:
         scene = load_scene(SCENE, {"rho": rho})
         sets = settings(rho, sc.steps)
         pieces, index, piece_settings = {}, {}, {}
+        scene_ref = SceneRef(SCENE, {"rho": rho}, scene)
         for name, opts in sets.items():
             for seed in range(1, 1 + sc.seeds):
                 key = f"rho{rho}_{'_'.join(f'{k}{v}' for k, v in sorted(opts.items())) or 'defaults'}_s{seed}"
-                pieces[key] = _piece(scene, sc, rho, opts, seed)
+                pieces[key] = _piece(scene_ref, sc, rho, opts, seed)
                 piece_settings[key] = {"rho": rho, "options": opts, "generator": "pcg32", "seed": seed}
                 index.setdefault(name, []).append(key)
         res = run_pieces(out / "curves", pieces, desc=f"furnace rho={rho}", scale=sc, settings=piece_settings)

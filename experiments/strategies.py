@@ -115,7 +115,7 @@ def _fig8_name(gen: str, steps: int) -> str:
     return f"fig8_shooting_{gen}_{steps}"
 
 
-def _curve_piece(scene, sc, strategy, gen, seed, solution, out):
+def _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out):
     import drjit as dr
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
@@ -125,6 +125,7 @@ def _curve_piece(scene, sc, strategy, gen, seed, solution, out):
     fig8 = {("rand", 1, min(FIG8_STEPS, steps)), ("pcg32", 1, steps)} if strategy == "shooting" else set()
 
     def compute(key, ckpt):
+        scene = scene_ref.get()      # a piece carries the scene by reference (it may run on a Dask worker)
         integ = make_integrator(strategy, gen, seed, sc)
 
         def measure(it, bm):
@@ -238,6 +239,7 @@ def _reference(out: Path, scene, atlas, sc: dict, params: dict):
 def study(out: Path, sc: StrategiesScale | dict, progress: bool = True) -> list[Section]:
     """The study at the scale ``sc`` (see :func:`scale`), writing into ``out``."""
     import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.cluster import SceneRef
     from si_mitsuba.study.references import load_scene
     from si_mitsuba.study.runner import run_pieces
 
@@ -256,11 +258,12 @@ def study(out: Path, sc: StrategiesScale | dict, progress: bool = True) -> list[
 
     # ---- the curves
     pieces, index, piece_settings = {}, {}, {}
+    scene_ref = SceneRef(SCENE, params, scene)
     for strategy in STRATEGIES:
         for gen in sc.generators:
             for seed in seeds(gen, sc.seeds):
                 key = f"{strategy}_{gen}_s{seed}"
-                pieces[key] = _curve_piece(scene, sc, strategy, gen, seed, solution, out)
+                pieces[key] = _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out)
                 piece_settings[key] = {"strategy": strategy, "options": STRATEGY_OPTIONS, "generator": gen,
                                        "seed": seed}
                 index.setdefault((strategy, gen), []).append(key)

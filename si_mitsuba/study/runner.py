@@ -43,6 +43,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ..errors import StudyError
+from . import cluster
 from .metrics import BatchMeans, MetricError
 from .output import digest, read_json_or_none, warn, write_json
 from .state import StateError, load_state, save_state
@@ -107,7 +108,10 @@ def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]
     again, with a warning naming the file. ``checkpoint_path``
     (``folder/key.<signature>.state.npz``) is for the piece's own
     checkpoints; it is removed when the piece is done, and checkpoints of
-    the same key with another signature are removed before it starts."""
+    the same key with another signature are removed before it starts.
+    Inside :func:`cluster.using_cluster` the pieces to compute run as tasks
+    of that Dask cluster; their results are written here, by this process,
+    as they arrive."""
     from tqdm import tqdm
 
     folder = Path(folder)
@@ -116,7 +120,7 @@ def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]
     unknown = sorted(set(settings) - set(pieces))
     if unknown:
         raise RunnerError(f"settings given for pieces that do not exist: {', '.join(unknown)}")
-    results = {}
+    results, todo, checkpoints, signatures = {}, {}, {}, {}
     with tqdm(total=len(pieces), desc=desc, unit="curve", disable=not progress, leave=False) as bar:
         for key, compute in pieces.items():
             path = piece_file(folder, key)
@@ -125,24 +129,37 @@ def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]
             if isinstance(data, dict) and data.get(SIGNATURE_KEY) == sig:
                 data["reused"] = True
                 results[key] = data
-            else:
-                if data is not None:
-                    warn(f"{path} was written for other settings (signature "
-                         f"{str(data.get(SIGNATURE_KEY, 'none'))[:12]}, this run's {sig[:12]}); recomputing it")
-                ckpt = _checkpoint(folder, key, sig)
-                for stale in _stale_checkpoints(folder, key, ckpt):
-                    stale.unlink()
-                result = compute(key, ckpt)
-                if not isinstance(result, dict):
-                    raise RunnerError(f"piece {key!r} returned {type(result).__name__}, not a dict")
-                result[SIGNATURE_KEY] = sig
-                write_json(path, result)
-                if ckpt.exists():
-                    ckpt.unlink()
-                result["reused"] = False
-                results[key] = result
+                bar.update(1)
+                continue
+            if data is not None:
+                warn(f"{path} was written for other settings (signature "
+                     f"{str(data.get(SIGNATURE_KEY, 'none'))[:12]}, this run's {sig[:12]}); recomputing it")
+            ckpt = _checkpoint(folder, key, sig)
+            for stale in _stale_checkpoints(folder, key, ckpt):
+                stale.unlink()
+            todo[key], checkpoints[key], signatures[key] = compute, ckpt, sig
+        client = cluster.active_client()
+        if client is not None and todo:
+            computed = cluster.compute_pieces(client, todo, checkpoints)
+        else:
+            computed = ((key, compute(key, checkpoints[key])) for key, compute in todo.items())
+        for key, result in computed:
+            results[key] = _finish(folder, key, result, signatures[key], checkpoints[key])
             bar.update(1)
-    return results
+    return {key: results[key] for key in pieces}
+
+
+def _finish(folder: Path, key: str, result, sig: str, ckpt: Path) -> dict:
+    """Write a computed piece with its signature (atomically, by this
+    process) and remove its checkpoint."""
+    if not isinstance(result, dict):
+        raise RunnerError(f"piece {key!r} returned {type(result).__name__}, not a dict")
+    result[SIGNATURE_KEY] = sig
+    write_json(piece_file(folder, key), result)
+    if ckpt.exists():
+        ckpt.unlink()
+    result["reused"] = False
+    return result
 
 
 def _iterate_numpy(integrator) -> np.ndarray:
