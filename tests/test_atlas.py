@@ -741,3 +741,26 @@ def test_elliptic_cylinder_is_refused():
                     "to_world": T().scale([1.0, 2.0, 1.0])})
     with pytest.raises(AtlasError, match="'s'.*circular"):
         build_atlas(scene, patches=100)
+
+
+def test_the_atlas_does_not_depend_on_the_order_the_shapes_were_loaded_in():
+    # Mitsuba loads shapes in parallel: scene.shapes() of one file can come in
+    # another order on the next load. The same shapes in two orders must give
+    # the same patches, in the same order.
+    from si_mitsuba.study.state import atlas_hash
+
+    shapes = {
+        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
+        "wall": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, 2]),
+                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.3}}},
+        "ball": {"type": "sphere", "radius": 0.5, "bsdf": {"type": "diffuse"}},
+        "lamp": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale(0.2),
+                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 4.0}}},
+    }
+    hashes = set()
+    for order in (["floor", "wall", "ball", "lamp"], ["lamp", "ball", "wall", "floor"], ["ball", "floor", "lamp", "wall"]):
+        scene = mi.load_dict({"type": "scene", **{k: shapes[k] for k in order}})
+        atlas = build_atlas(scene, patches=400)
+        hashes.add(atlas_hash(atlas))
+        assert [r.name for r in atlas.shapes] == ["ball", "floor", "lamp", "wall"]
+    assert len(hashes) == 1

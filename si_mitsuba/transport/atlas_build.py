@@ -209,7 +209,21 @@ def _classify(scene, diffuse_approximation):
                        layers=layers, area=0.0, approximated=approximated)
         _prepare_geometry(entry)
         entries.append(entry)
+    # Mitsuba loads a scene's shapes in parallel, so scene.shapes() comes in
+    # an order that can change from one load of the same file to the next;
+    # patches are laid out in an order of the shapes' own, so that the same
+    # scene always gets the same atlas (state files, cached references and
+    # pieces computed in other processes depend on it).
+    entries.sort(key=_load_order_free_key)
     return entries
+
+
+def _load_order_free_key(e: _Entry):
+    """A key of a shape that does not depend on the order of loading: its
+    id, its kind, its size and where it is."""
+    box = e.shape.bbox()
+    return (e.shape.id(), e.kind, int(e.shape.primitive_count()), round(e.area, 9),
+            tuple(round(float(c), 9) for c in (*box.min, *box.max)), e.name)
 
 
 def _prepare_geometry(e: _Entry):
