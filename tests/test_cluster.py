@@ -81,9 +81,8 @@ def test_same_results_as_in_process(client, tmp_path):
         ea = [r["patch_error"] for r in a["records"]]
         eb = [r["patch_error"] for r in b["records"]]
         assert len(ea) == len(eb) and all(math.isfinite(e) and e > 0 for e in ea + eb), name
-        # The numbers agree bit for bit only when the worker's own load of the scene gives the client's atlas,
-        # which loading the Cornell box does not always do (the patch solve is not stable between loads
-        # either, see strategies._reference): until that is fixed the curves' values are not compared here.
+        assert ea == eb, name               # bit for bit: one Dr.Jit thread, the same atlas in every process
+        assert a["records"] == b["records"], name
     # the figures the pieces write themselves (Fig. 8), written by the workers into the shared folder
     for name in ("fig8_shooting_pcg32_100.png", "strategies_error.png"):
         assert (tmp_path / "dask" / name).stat().st_size > 0
