@@ -1,4 +1,4 @@
-"""A study's pieces as tasks of a Dask cluster (issue 14).
+"""A study's pieces as tasks of a Dask cluster.
 
 The pieces of :func:`si_mitsuba.study.runner.run_pieces` are independent
 and resumable, so a task scheduler can run them anywhere; this module hands
