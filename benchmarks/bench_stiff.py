@@ -1,5 +1,5 @@
 """Equal-time errors of the iteration's starts and burn-ins on stiff and
-open scenes (issue 16; docs/design.md section 5.8), in one run.
+open scenes (docs/design.md section 5.8), in one run.
 
 Per (scene, setting): steps of ``stochastic_iteration`` (``lines`` 64, the
 default patch budget unless ``--patches``, pcg32 seed 1) until ``seconds`` of
@@ -11,7 +11,7 @@ room, the open Cornell box). Beside it, Mitsuba's ``path`` (max_depth -1) on
 the furnace for the same time: its image-mean and median-pixel relative
 errors. One seed per cell: the numbers carry their noise.
 
-    .venv/bin/python benchmarks/bench_stiff.py [--seconds 10] [--long 60] [--patches 16384]
+    .venv/bin/python benchmarks/bench_stiff.py [--seconds 10] [--long 60] [--patches 16384] [--only room cornell]
 """
 
 from __future__ import annotations
@@ -88,6 +88,8 @@ def main() -> None:
     ap.add_argument("--long", type=float, default=60.0, help="seconds for the furnace at rho 0.999")
     ap.add_argument("--patches", type=int, default=16384)
     ap.add_argument("--lines", type=int, default=64)
+    ap.add_argument("--only", nargs="*", choices=("furnace", "room", "cornell"),
+                    help="run only these scenes (default: all)")
     a = ap.parse_args()
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.references import load_scene
@@ -99,7 +101,10 @@ def main() -> None:
              ("open Cornell box", cornell, {}, a.seconds, SETTINGS)]
     print(f"lines {a.lines}, patches {a.patches}, pcg32 seed 1, one run per cell")
     print(f"{'scene':24s} {'setting':32s} {'s':>5s} {'steps':>7s} {'error':>9s}  auto")
+    keys = {"furnace": "furnace", "closed": "room", "open": "cornell"}
     for name, xml, params, seconds, sets in cases:
+        if a.only and keys[name.split()[0]] not in a.only:
+            continue
         scene = load_scene(xml, params)
         if "furnace" in name:
             reference = float(1.0 / (1.0 - np.float32(params["rho"])))

@@ -78,8 +78,6 @@ def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
     params = {}
     if gen == "pi_powers":   # one lane: a step's values are one block of the stream
         params["block"] = values_per_step(opts.get("directions", DEFAULT_DIRECTIONS), opts.get("offset", "jitter"))
-    if gen == "hammersley":
-        params["m"] = 10000
     return mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches,
                          "sampler": sampler(gen, seed, **params), **opts})
 

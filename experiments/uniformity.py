@@ -47,7 +47,7 @@ def _settings(full: bool) -> dict:
 
     sc = SCALES[full]
     return dict(n=sc.n, pi_n=sc.pi_n or G.PI_POWERS_MAX, seed=SEED, ks=list(KS), scatter=sc.scatter,
-                names=G.names(), hammersley_m=10000)
+                names=G.names(), hammersley_m=G.HAMMERSLEY_M)
 
 
 def _compute(settings: dict) -> dict:
@@ -140,8 +140,8 @@ def run(out: Path, full: bool = False) -> list:
         "the p-value is not tiny. Halton and Hammersley are far too even in 1D (chi2/dof near 0: "
         "low discrepancy) and fail from k = 2 on, as the paper says; pi_powers is tested over its exact "
         f"length ({s['pi_n']} values here). The fine-bin column shows rand's lattice: its values are "
-        "k/32767, so at most half of 2^16 bins can be hit. Hammersley with m = 10000 repeats after 10000 "
-        "values, which the fine-bin column also shows.")
+        f"k/32767, so at most half of 2^16 bins can be hit. Hammersley with m = {s['hammersley_m']} repeats "
+        f"after {s['hammersley_m']} values, which the fine-bin column also shows.")
     return [Section(
         "Generators: k-uniformity of consecutive tuples",
         text,
