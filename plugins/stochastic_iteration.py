@@ -10,11 +10,13 @@ from si_mitsuba.checks import check_int
 from si_mitsuba.errors import ParameterError
 from si_mitsuba.transport.directions import values_per_step
 from si_mitsuba.transport.display import surface_radiance
+from si_mitsuba.transport.atlas_build import layers_unchanged, refresh_materials
 from si_mitsuba.transport.iteration import StochasticIteration
+from si_mitsuba.transport.live import DELTA, GEOMETRY, MEDIA, SceneWatch
 from si_mitsuba.transport.media import view_radiance
 from si_mitsuba.transport.settings import FIELDS, IntegratorSettings
 from si_mitsuba.transport.shooting import Shooting
-from si_mitsuba.transport.strategies import make_transport
+from si_mitsuba.transport.strategies import make_transport, operator_for
 from si_mitsuba.transport.start import start_radiance
 
 
@@ -242,6 +244,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self.volume = None
         self._operator = None
         self._iteration = None
+        self._watch = None
         self._rendering = False
 
     # ------------------------------------------------------------ settings
@@ -330,11 +333,15 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self._iteration.step(self._operator, self.transport_sampler, count)
 
     def reset(self) -> None:
-        """Back to ``L_0 = Le`` and no iterations; the transport sampler is
+        """Back to ``L_0`` (the ``start`` setting's, of the scene's parameters
+        as they are now) and no iterations; the transport sampler is
         reseeded, so the same steps follow again."""
         self.transport_sampler.seed(0, 1)
         if self._iteration is not None:
-            self._iteration.reset()
+            # The scene as it is now, from its own start (not a warm start's).
+            self._follow_changes(self._scene)
+            self._iteration = self._make_iteration(self._scene, self._operator.emission(), self.volume is None)
+            self.transport_sampler.seed(0, 1)
 
     def patch_radiance(self) -> np.ndarray:
         """The mean radiance of every patch, numpy ``(P, 3)`` float64 (before
@@ -372,6 +379,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         belong to it already (the transport sampler is reseeded); from then
         on the settings are fixed."""
         if self._scene is scene:
+            self._follow_changes(scene)
             return
         s = self._settings
         s.check_scene(scene)                     # the atlas's size, before building it
@@ -379,15 +387,36 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self.atlas, self.volume, self._operator = transport.atlas, transport.volume, transport.operator
         self._iteration = self._make_iteration(scene, self._operator.emission(), transport.volume is None)
         self.transport_sampler.seed(0, 1)
+        self._watch = SceneWatch(scene)
         self._scene = scene
 
-    def _make_iteration(self, scene, emission, surfaces_only: bool) -> StochasticIteration:
+    def _follow_changes(self, scene) -> None:
+        """Live parameters (``si_mitsuba.transport.live``): a change of
+        reflectance or emission re-evaluates them on the same patches and
+        restarts the mean from the current iterate (a warm start); any other
+        change (geometry, a medium, a layer that was left out as black)
+        rebuilds the transport as for a new scene."""
+        changes = self._watch.changes()
+        if not changes:
+            return
+        if self.volume is not None or changes & {GEOMETRY, MEDIA} or not layers_unchanged(scene, self.atlas):
+            self._scene = None
+            self.prepare(scene)
+            return
+        refresh_materials(scene, self.atlas, first_shot=True, delta_changed=DELTA in changes)
+        self._operator = operator_for(scene, self.atlas, self._settings)
+        self._iteration = self._make_iteration(scene, self._operator.emission(), True, self._iteration.current)
+        self._watch.mark()
+
+    def _make_iteration(self, scene, emission, surfaces_only: bool, start=None) -> StochasticIteration:
         """The iteration from the start and burn-in settings: the ambient
         start on the patches of a scene without a medium (with a medium,
         ``L_0 = Le``: the ambient model has no medium term); the auto rule
-        weighs the patches by area and leaves the voxels out."""
+        weighs the patches by area and leaves the voxels out. ``start``: a
+        given ``L_0`` instead (the warm start of a change of materials)."""
         s, count = self._settings, int(self.atlas.count)
-        start = start_radiance(s.start if surfaces_only else "emission", scene, self.atlas, emission)
+        if start is None:
+            start = start_radiance(s.start if surfaces_only else "emission", scene, self.atlas, emission)
         weights = None
         if s.burn_in == "auto":
             weights = np.zeros(dr.width(emission))

@@ -388,6 +388,75 @@ def _grid(e: _Entry, target_area):
     return g.grid_resolution(k, aspect)
 
 
+# ------------------------------------------------------------ live materials
+def atlas_entries(scene: mi.Scene, atlas: PatchAtlas) -> list:
+    """The build-time entries of ``atlas``'s shapes, taken from ``scene``
+    (the scene the atlas was built for, whose shapes' order it records): what
+    re-evaluating the materials on the same patches needs."""
+    shapes = scene.shapes()
+    kinds = {name: kind for kind, name in g.KIND_NAMES.items()}
+    return [_Entry(index=rec.index, shape=shapes[rec.index], name=rec.name, kind=kinds[rec.type],
+                   layers=list(rec.layers), area=rec.area) for rec in atlas.shapes]
+
+
+def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
+    """Whether every shape that now reflects or emits has the layers its BSDF
+    asks for in ``atlas``: False where a layer was left out as black at the
+    build (or a BSDF became two-sided), which new materials can only bring
+    back by a rebuild."""
+    have = {rec.index: len(rec.layers) for rec in atlas.shapes}
+    for index, shape in enumerate(scene.shapes()):
+        bsdf, emitter = shape.bsdf(), shape.emitter()
+        if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
+            emitter = None
+        if (bsdf is None and emitter is None) or shape.shape_type() not in _SHAPE_KINDS:
+            continue
+        if is_medium_boundary(shape) and emitter is None:
+            continue
+        wanted = 2 if bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.BackSide) else 1
+        if have.get(index, 0) < wanted:
+            return False
+    return True
+
+
+def refresh_materials(scene: mi.Scene, atlas: PatchAtlas, first_shot: bool, delta_changed: bool,
+                      first_shot_points: int = 4) -> None:
+    """Evaluate ``rho`` and ``Le`` again on the same patches (the scene's
+    materials changed, not its geometry: check :func:`layers_unchanged`
+    first), with the build's checks, and set them on ``atlas``; the first
+    shot's irradiance is computed again when a delta emitter changed
+    (``delta_changed``), else kept (it does not depend on ``rho``)."""
+    with dr.suspend_grad():
+        rho, le = _evaluate_materials(atlas, atlas_entries(scene, atlas))
+        _validate(atlas, rho, le, {})
+        irradiance = atlas.first_shot_irradiance
+        if first_shot and delta_changed:
+            irradiance = first_shot_irradiance(scene, atlas, first_shot_points)
+    atlas.set_materials(rho, le, irradiance)
+
+
+def material_arrays(scene: mi.Scene, atlas: PatchAtlas) -> tuple[mi.Color3f, mi.Color3f]:
+    """``(rho, Le)`` of every patch as Dr.Jit ``mi.Color3f``, evaluated at the
+    same points as the build's (:func:`_patch_points`) but kept on the
+    device, so that gradients of the scene's parameters flow through the
+    patch means (a bitmap's texels receive theirs through each patch's
+    average)."""
+    rho, le = dr.zeros(mi.Color3f, atlas.count), dr.zeros(mi.Color3f, atlas.count)
+    for rec, e in zip(atlas.shapes, atlas_entries(scene, atlas)):
+        bsdf, emitter = e.shape.bsdf(), e.shape.emitter()
+        if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
+            emitter = None
+        for k in range(len(rec.layers)):
+            start = rec.first + k * rec.count
+            index = dr.arange(mi.UInt32, start, start + rec.count)
+            if bsdf is not None and rec.count:
+                dr.scatter(rho, _patch_means_dr(atlas, e, start, rec.count, bsdf, bsdf.eval_diffuse_reflectance),
+                           index)
+            if emitter is not None and rec.count:
+                dr.scatter(le, _patch_means_dr(atlas, e, start, rec.count, emitter, emitter.eval), index)
+    return rho, le
+
+
 # ------------------------------------------------------------ materials
 def _evaluate_materials(atlas: PatchAtlas, entries):
     """rho and Le (numpy (P, 3) float64) per patch: at the patch centre for
@@ -442,14 +511,39 @@ def _patch_means(atlas: PatchAtlas, e: _Entry, start: int, count: int, material,
     emitter's radiance) at the centres of the patches ``start ..
     start + count``, or for a spatially varying ``material`` its mean over
     ``m x m`` jittered strata of each patch (:func:`patch_samples`; a patch's
-    (s, t) are area-uniform, so the mean is the patch's area average)."""
+    (s, t) are area-uniform, so the mean is the patch's area average); summed
+    in float64 on the host."""
+    sums, per_patch = np.zeros((count, 3)), 1
+    for first, n, per_patch, si in _patch_points(atlas, e, start, count, material):
+        # (a uniform value may come back as one entry for all points)
+        values = np.broadcast_to(_numpy(evaluate(si)).T, (n * per_patch, 3))
+        sums[first: first + n] = values.reshape(n, per_patch, 3).sum(axis=1)
+    return sums / per_patch
+
+
+def _patch_means_dr(atlas: PatchAtlas, e: _Entry, start: int, count: int, material, evaluate) -> mi.Color3f:
+    """:func:`_patch_means` as a Dr.Jit ``mi.Color3f`` of ``count`` entries,
+    the same points summed on the device in float32, so that Dr.Jit's AD
+    follows the material's parameters into the patch means."""
+    out = dr.zeros(mi.Color3f, count)
+    for first, n, per_patch, si in _patch_points(atlas, e, start, count, material):
+        index = dr.arange(mi.UInt32, n * per_patch)
+        dr.scatter_reduce(dr.ReduceOp.Add, out, mi.Color3f(evaluate(si)) / per_patch, first + index // per_patch)
+    return out
+
+
+def _patch_points(atlas: PatchAtlas, e: _Entry, start: int, count: int, material):
+    """The points a material is averaged over: ``(first, n, per_patch, si)``
+    per chunk, ``si`` the SurfaceInteractions of patches ``start + first ..
+    start + first + n``, ``per_patch`` consecutive points each (the centre
+    of a uniform material; ``m x m`` strata of a spatially varying one)."""
     if not is_spatially_varying(material):
         patch = dr.arange(mi.UInt32, start, start + count)
         centre = mi.Float(1.0 / 3.0 if e.kind == g.KIND_MESH else 0.5)
-        return _numpy(evaluate(_interaction(atlas, patch, e, centre, centre))).T
+        yield 0, count, 1, _interaction(atlas, patch, e, centre, centre)
+        return
     m = patch_samples(texel_count(material) or _SAMPLES_MAX ** 2, count)
     per_patch = m * m
-    sums = np.zeros((count, 3))
     chunk = max(1, _SAMPLES_CHUNK // per_patch)
     for first in range(0, count, chunk):
         n = min(chunk, count - first)
@@ -463,9 +557,7 @@ def _patch_means(atlas: PatchAtlas, e: _Entry, start: int, count: int, material,
                        (mi.Float(stratum // m) + rng.next_float32()) / m)
         if e.kind == g.KIND_MESH:
             u = mi.warp.square_to_uniform_triangle(u)
-        values = _numpy(evaluate(_interaction(atlas, patch, e, u.x, u.y))).T
-        sums[first: first + n] = values.reshape(n, per_patch, 3).sum(axis=1)
-    return sums / per_patch
+        yield first, n, per_patch, _interaction(atlas, patch, e, u.x, u.y)
 
 
 def _check_textures(e: _Entry, bsdf, emitter):

@@ -89,10 +89,16 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
     if medium is not None:
         _refuse_in_media(settings.strategy)      # before the voxels are built
         volume = VolumeElements(scene, resolution=settings.media_resolution, phase_bins=settings.media_phase_bins)
-    operator = make_operator(settings.strategy, scene, atlas, lines=settings.lines, directions=settings.directions,
-                             offset=settings.offset, shooting_probability=settings.shooting_probability,
-                             bound=settings.bound, volume=volume, media_directions=settings.media_directions)
-    return Transport(atlas, volume, operator)
+    return Transport(atlas, volume, operator_for(scene, atlas, settings, volume))
+
+
+def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeElements | None = None):
+    """The operator of the integrator's ``settings`` (as :func:`make_transport`)
+    on ``atlas`` and ``volume``: also what a change of the materials makes
+    anew on the same patches (the operator keeps ``rho``)."""
+    return make_operator(settings.strategy, scene, atlas, lines=settings.lines, directions=settings.directions,
+                         offset=settings.offset, shooting_probability=settings.shooting_probability,
+                         bound=settings.bound, volume=volume, media_directions=settings.media_directions)
 
 
 def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:

@@ -1,0 +1,119 @@
+"""Live scene parameters: what the transport read from the scene follows
+``params.update()`` (docs/design.md section 5.10).
+
+The atlas, the operator and the iteration are built from the scene's values
+at one moment: the reflectance and emission of every patch, the first shot
+of delta emitters, the geometry, a medium's voxels. A change made later
+through ``mi.traverse(scene)`` must reach them before the next step, or the
+iteration converges to the old scene's solution without a sign of it.
+
+:class:`SceneWatch` keeps a fingerprint of the scene's parameters: for
+each key of ``mi.traverse(scene)`` the Dr.Jit variable ids of its value
+(``dr.detail.collect_indices``, JIT and AD ids both: assigning a value, a
+scatter into it, or enabling its gradient makes new ones), or the value
+itself when it is no Dr.Jit array. No value is read from the device, so a
+check costs one traversal of the scene graph, on the host. A key's class
+is the first object above it in the parameter hierarchy that the transport
+knows: a BSDF (``material``), an emitter (``emission``, or ``delta`` for
+point, spot and directional emitters, whose light enters as the first
+shot), a shape (``geometry``), a medium, volume or phase function
+(``media``). The sensor (the display reads it at every render), the
+integrator (its settings refuse changes on their own) and the scene's own
+flags are not watched.
+
+The fingerprint is conservative: an assignment of an equal value (a new
+variable) counts as a change and costs a refresh, never a stale result.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+MATERIAL, EMISSION, DELTA, GEOMETRY, MEDIA = "material", "emission", "delta", "geometry", "media"
+"""The classes of a change (module docstring)."""
+
+CLASSES = (MATERIAL, EMISSION, DELTA, GEOMETRY, MEDIA)
+
+
+def classify(node, hierarchy: dict) -> str | None:
+    """The class of a parameter held by ``node`` (a Mitsuba object), from the
+    first object above it (itself included) that the transport reads; None
+    for what it does not (the sensor, the integrator, the scene)."""
+    while node is not None:
+        if isinstance(node, (mi.Sensor, mi.Film, mi.Sampler, mi.ReconstructionFilter, mi.Integrator, mi.Scene)):
+            return None
+        if isinstance(node, mi.BSDF):
+            return MATERIAL
+        if isinstance(node, mi.Emitter):
+            return EMISSION if mi.has_flag(node.flags(), mi.EmitterFlags.Surface) or \
+                mi.has_flag(node.flags(), mi.EmitterFlags.Infinite) else DELTA
+        if isinstance(node, mi.Shape):
+            return GEOMETRY
+        if isinstance(node, (mi.Medium, mi.PhaseFunction, mi.Volume)):
+            return MEDIA
+        node = hierarchy.get(node, (None, 0))[0]
+    return None
+
+
+def fingerprint(params: mi.SceneParameters, keys) -> dict:
+    """``{key: ids}`` of ``keys`` of ``params`` (module docstring): the
+    Dr.Jit variable ids of each value, or the value where it has none."""
+    out = {}
+    for key in keys:
+        value, value_type, node, _ = params.properties[key]
+        if value_type is not None:
+            value = params.get_property(value, value_type, node)
+        out[key] = tuple(dr.detail.collect_indices(value)) if _is_jit(value) else _plain(value)
+    return out
+
+
+class SceneWatch:
+    """The fingerprint of one scene's watched parameters (module docstring),
+    taken when the transport was built or refreshed. ``changes()``
+    compares the scene now against it and returns the classes of what
+    changed (an empty set: nothing); ``mark()`` takes the fingerprint
+    anew."""
+
+    def __init__(self, scene: mi.Scene):
+        self.scene = scene
+        self.mark()
+
+    def changes(self) -> set:
+        """The classes of the watched parameters that differ from the
+        fingerprint (keys that appeared or vanished count as ``geometry``)."""
+        params = mi.traverse(self.scene)
+        keys = [k for k in params.properties if k in self.classes]
+        now = fingerprint(params, keys)
+        changed = {self.classes[k] for k in keys if now[k] != self._print.get(k)}
+        if len(keys) != len(self._print):
+            changed.add(GEOMETRY)
+        return changed
+
+    def changed_keys(self, kinds) -> list:
+        """The watched keys of the classes ``kinds`` whose values differ now."""
+        params = mi.traverse(self.scene)
+        keys = [k for k in params.properties if self.classes.get(k) in kinds]
+        now = fingerprint(params, keys)
+        return [k for k in keys if now[k] != self._print.get(k)]
+
+    def mark(self) -> None:
+        """Take the fingerprint (and the classes of the keys) of the scene as it is now."""
+        params = mi.traverse(self.scene)
+        self.classes = {}
+        for key, (_, _, node, _) in params.properties.items():
+            kind = classify(node, params.hierarchy)
+            if kind is not None:
+                self.classes[key] = kind
+        self._print = fingerprint(params, self.classes)
+
+
+def _is_jit(value) -> bool:
+    return dr.is_array_v(value) or dr.is_struct_v(value) or isinstance(value, (list, tuple))
+
+
+def _plain(value):
+    """A host value as a comparable key (Mitsuba objects by identity)."""
+    if isinstance(value, (bool, int, float, str, type(None))):
+        return value
+    return id(value)

@@ -1,0 +1,165 @@
+"""Live scene parameters (si_mitsuba.transport.live): after params.update()
+the next step uses the scene's new reflectance, emission and geometry."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+import drjit as dr
+import mitsuba as mi
+
+from si_mitsuba.transport.live import EMISSION, GEOMETRY, MATERIAL, SceneWatch
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+STEPS = 200
+
+
+def _cornell():
+    return mi.load_file(str(SCENES / "cornell_box.xml"), resx=32, resy=32)
+
+
+def _integrator():
+    return mi.load_dict({"type": "stochastic_iteration", "patches": 1024, "lines": 64})
+
+
+def _path(scene):
+    return np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=256))
+
+
+def _channel_error(image, reference):
+    """The largest relative error of a channel's mean over the image."""
+    return float(np.max(np.abs(image.mean(axis=(0, 1)) / reference.mean(axis=(0, 1)) - 1)))
+
+
+# ------------------------------------------------------------ change detection
+def test_watch_classifies_changes():
+    scene = _cornell()
+    watch = SceneWatch(scene)
+    assert watch.changes() == set()
+    params = mi.traverse(scene)
+    params["red.reflectance.value"] = mi.Color3f(0.1, 0.2, 0.3)
+    params.update()
+    assert watch.changes() == {MATERIAL}
+    params["light.emitter.radiance.value"] = mi.Color3f(1.0, 1.0, 1.0)
+    params["light.to_world"] = mi.Transform4f().translate([0, -0.1, 0]) @ params["light.to_world"]
+    params.update()
+    assert watch.changes() == {MATERIAL, EMISSION, GEOMETRY}
+    watch.mark()
+    assert watch.changes() == set()
+    # The sensor is read by the display at every render: not watched.
+    params["PerspectiveCamera.to_world" if "PerspectiveCamera.to_world" in params else
+           [k for k in params.keys() if k.endswith(".to_world") and "Camera" in type(
+               params.properties[k][2]).__name__][0]] = mi.Transform4f().translate([0, 0, 4])
+    params.update()
+    assert watch.changes() == set()
+
+
+# ------------------------------------------------------------ reflectance
+def test_blue_wall_follows_params_update():
+    # The issue's case: 200 steps, the red wall turned blue, 200 more. The
+    # image's channel means must meet path's within the error the unchanged
+    # scene has against path at the same settings (patch discretisation),
+    # with a margin for the warm start's bias.
+    unchanged_scene, scene = _cornell(), _cornell()
+    base, integ = _integrator(), _integrator()
+    base.step(unchanged_scene, 2 * STEPS)
+    base_error = _channel_error(np.asarray(base.render_mean(unchanged_scene, spp=16)), _path(unchanged_scene))
+
+    integ.step(scene, STEPS)
+    stale = np.asarray(integ.render_mean(scene, spp=16))
+    params = mi.traverse(scene)
+    params["red.reflectance.value"] = mi.Color3f(0.05, 0.05, 0.9)
+    params.update()
+    integ.step(scene, STEPS)
+    image = np.asarray(integ.render_mean(scene, spp=16))
+    reference = _path(scene)
+    assert integ.iteration.iterations == STEPS          # the mean restarted at the change
+    tolerance = 1.5 * base_error + 0.01
+    assert _channel_error(image, reference) < tolerance
+    # The image the stale reflectance gave is far off the new scene's.
+    assert _channel_error(stale, reference) > 3 * tolerance
+
+
+def test_doubled_emission_doubles_the_solution():
+    # The operator is linear and the sampler reseeded by reset(): the same
+    # lines carry twice the light, so the mean doubles to float rounding.
+    scene = _cornell()
+    integ = _integrator()
+    integ.step(scene, 50)
+    once = integ.patch_radiance()
+    params = mi.traverse(scene)
+    for key in [k for k in params.keys() if k.endswith("emitter.radiance.value")]:
+        params[key] = params[key] * 2
+    params.update()
+    integ.reset()
+    integ.step(scene, 50)
+    twice = integ.patch_radiance()
+    assert np.allclose(twice, 2 * once, rtol=1e-5, atol=1e-6 * np.abs(once).max())
+
+
+def _textured_plate():
+    """A plate with a 4 x 4 bitmap reflectance of 0.25, lit by a facing lamp."""
+    return mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "stochastic_iteration", "patches": 64, "lines": 16},
+        "plate": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {
+            "type": "bitmap", "bitmap": mi.Bitmap(np.full((4, 4, 3), 0.25, np.float32)), "raw": True}}},
+        "light": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).rotate([1, 0, 0], 180),
+                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}},
+    })
+
+
+def test_textured_reflectance_follows_params_update():
+    # A bitmap's texels changed through params: the patches' averages follow.
+    scene = _textured_plate()
+    integ = scene.integrator()
+    integ.step(scene, 1)
+    rho0 = np.asarray(integ.atlas.rho).T.copy()
+    params = mi.traverse(scene)
+    key = [k for k in params.keys() if k.endswith("reflectance.data")][0]
+    params[key] = mi.TensorXf(np.full((4, 4, 3), 0.5, np.float32))
+    params.update()
+    integ.step(scene, 1)
+    rho1 = np.asarray(integ.atlas.rho).T
+    rec = [r for r in integ.atlas.shapes if r.name == "plate"][0]
+    plate = slice(rec.first, rec.first + rec.total)
+    assert np.allclose(rho0[plate], 0.25, atol=1e-6)
+    assert np.allclose(rho1[plate], 0.5, atol=1e-6)
+
+
+# ------------------------------------------------------------ geometry
+def test_moved_light_rebuilds_as_a_fresh_scene():
+    # A moved shape rebuilds the transport as for a new scene (the sampler
+    # reseeded): the same patches and the same mean (to the rounding of the
+    # device sums, whose order varies between runs) as an
+    # integrator that first sees the scene moved; and path agrees on it.
+    def move(scene):
+        params = mi.traverse(scene)
+        params["light.to_world"] = mi.Transform4f().translate([0, -0.3, 0]) @ params["light.to_world"]
+        params.update()
+
+    live_scene, fresh_scene = _cornell(), _cornell()
+    live, fresh = _integrator(), _integrator()
+    live.step(live_scene, 20)
+    move(live_scene)
+    live.step(live_scene, STEPS)
+    move(fresh_scene)
+    fresh.step(fresh_scene, STEPS)
+    a, b = live.patch_radiance(), fresh.patch_radiance()
+    print("max relative difference", float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-12))))
+    assert np.allclose(a, b, rtol=1e-4, atol=0)
+    image = np.asarray(live.render_mean(live_scene, spp=16))
+    assert _channel_error(image, _path(live_scene)) < 0.05
+
+
+def test_unchanged_scene_keeps_its_iteration():
+    scene = _cornell()
+    integ = _integrator()
+    integ.step(scene, 3)
+    iteration = integ.iteration
+    mi.traverse(scene).update()
+    integ.step(scene, 2)
+    assert integ.iteration is iteration and integ.iterations == 5
+    dr.eval()
