@@ -7,7 +7,8 @@ import mitsuba as mi
 import numpy as np
 
 from si_mitsuba.checks import check_int
-from si_mitsuba.errors import ParameterError
+from si_mitsuba.errors import ParameterError, TransportError
+from si_mitsuba.transport.adjoint import Gradients, check_gradients
 from si_mitsuba.transport.directions import values_per_step
 from si_mitsuba.transport.display import surface_radiance
 from si_mitsuba.transport.atlas_build import layers_unchanged, refresh_materials
@@ -36,8 +37,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     pixel sampling of the image, so the display never consumes the studied
     sequence.
 
-    **One** ``mi.render`` call takes **one** step, then returns the image of
-    the current mean through the sensor: each camera ray's hit shows its
+    **One** ``mi.render`` call takes **one** step (``render_steps``), then
+    returns the image of the current mean through the sensor: each camera ray's hit shows its
     patch's mean radiance (area emitters seen directly show their exact
     emission; the environment shows where rays leave), or with ``gather``
     one bounce of final gather from the patch solution.
@@ -155,6 +156,16 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - |bool|
        - Treat non-diffuse BSDFs by their diffuse reflectance instead of
          refusing them. (Default: |false|)
+     * - render_steps
+       - |int|
+       - Steps one ``mi.render`` call takes before its image, an integer
+         >= 0 (0: the image of the current mean). (Default: 1)
+     * - adjoint_steps
+       - |int|
+       - Gradients (``mi.render`` with ``params``, ``dr.backward`` or
+         ``dr.forward``): steps of the adjoint (reverse mode) or tangent
+         (forward mode) iteration per derivative pass, an integer >= 1
+         (``si_mitsuba.transport.adjoint``). (Default: 16)
      * - (nested sampler)
        - |sampler|
        - The transport's sequence; seeded once (``seed(0, 1)``, one lane)
@@ -167,6 +178,31 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     it, a seed for the receivers' points); ``combined``: one more for the
     choice, then the chosen operator's. ``values_per_step`` on the object
     says it.
+
+    Live scene parameters (``si_mitsuba.transport.live``): before each step
+    the integrator compares a fingerprint of ``mi.traverse(scene)`` with the
+    one its transport was built from. A change of reflectance or emission
+    (uniform or textured; a point, spot or directional emitter's intensity
+    enters again through the first shot) is evaluated on the same patches,
+    and the mean restarts from the current iterate (a warm start: the new
+    mean's start-up bias is that of a start at the old solution,
+    ``|L_old - L_new| / (M (1 - rho))`` after ``M`` steps, small for a small
+    change); a change of geometry or of a medium rebuilds the transport as
+    for a new scene (the transport sampler reseeded). ``reset()`` starts
+    from the ``start`` setting's ``L_0`` of the scene as it is.
+
+    Gradients (``si_mitsuba.transport.adjoint``): ``mi.render(scene, params)``
+    differentiates the image with respect to diffuse reflectance (uniform,
+    and bitmap texels through each patch's average) and area-emitter
+    radiance, in reverse (``render_backward``) and forward
+    (``render_forward``) mode: the derivative of the fixed point ``L = Le +
+    T(rho) L``, its adjoint ``mu = g + T^T mu`` solved by ``adjoint_steps``
+    steps of stochastic iteration along the transposed line bundles, on the
+    transport's sampler, warm-started from the previous call's iterate. A
+    parameter it cannot differentiate with gradients enabled (geometry, a
+    non-diffuse BSDF's, a delta emitter's, a medium's, the sensor's) raises
+    ``ParameterError`` naming it; strategies ``shooting`` and ``combined``
+    and scenes with a medium raise ``TransportError``.
 
     The parameters are parsed and validated once, into the frozen
     ``settings`` (``si_mitsuba.transport.settings.IntegratorSettings``):
@@ -245,6 +281,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self._operator = None
         self._iteration = None
         self._watch = None
+        self._grad = None
         self._rendering = False
 
     # ------------------------------------------------------------ settings
@@ -301,6 +338,12 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     def iteration(self) -> StochasticIteration | None:
         """The iteration (iterate, float64 sum, step count) for :attr:`scene`, or None."""
         return self._iteration
+
+    @property
+    def gradients(self) -> Gradients | None:
+        """The adjoint and tangent iterations (``si_mitsuba.transport.adjoint.Gradients``)
+        once a derivative pass ran, or None."""
+        return self._grad
 
     @property
     def operator(self):
@@ -428,8 +471,14 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         # The base class's render dispatches back to this override once.
         if self._rendering:
             return super().render(scene, sensor, seed, spp, develop, evaluate)
-        self.step(scene)
+        self.step(scene, self._settings.render_steps)
         return self._image(scene, sensor, seed, spp, develop, evaluate)
+
+    def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0) -> None:
+        self._gradients(scene).backward(scene, grad_in, sensor, seed, spp)
+
+    def render_forward(self, scene, params, sensor=0, seed=0, spp=0):
+        return self._gradients(scene).forward(scene, sensor, seed, spp)
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         if self.volume is not None:
@@ -441,8 +490,12 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
     def traverse(self, callback) -> None:
         # The settings, read-only: they are fixed once the integrator is built for a scene.
+        # A setting of None (its default) is listed as "default": mi.render(scene, params) turns the
+        # parameters into a Dr.Jit tree, which cannot hold None.
         for name in FIELDS:
-            callback.put(name, getattr(self._settings, name), mi.ParamFlags.NonDifferentiable | mi.ParamFlags.ReadOnly)
+            value = getattr(self._settings, name)
+            callback.put(name, "default" if value is None else value,
+                         mi.ParamFlags.NonDifferentiable | mi.ParamFlags.ReadOnly)
 
     def parameters_changed(self, keys=[]) -> None:
         settings = [k for k in keys if k in FIELDS]
@@ -453,6 +506,19 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         return f"StochasticIterationIntegrator[{self._settings.describe()}, iterations={self.iterations}]"
 
     # ------------------------------------------------------------ internals
+    def _gradients(self, scene) -> Gradients:
+        """The adjoint and tangent iterations for the scene as it is now
+        (made anew when the transport was rebuilt), after the checks of what
+        can be differentiated."""
+        with dr.suspend_grad():
+            self.prepare(scene)
+        check_gradients(scene, self._settings)
+        if self.volume is not None:
+            raise TransportError("stochastic_iteration: gradients of a scene with a medium are not supported")
+        if self._grad is None or self._grad.atlas is not self.atlas:
+            self._grad = Gradients(self)
+        return self._grad
+
     def _image(self, scene, sensor, seed, spp, develop, evaluate):
         self._rendering = True
         try:

@@ -38,7 +38,7 @@ def test_defaults_and_one_list_of_fields():
                            "patches": 16384, "offset": "jitter", "directions": 6, "media_directions": 128,
                            "media_resolution": None, "media_phase_bins": 4, "start": "ambient", "burn_in": "auto",
                            "gather": False,
-                           "diffuse_approximation": False}
+                           "diffuse_approximation": False, "render_steps": 1, "adjoint_steps": 16}
     integ = mi.load_dict({"type": "stochastic_iteration", "lines": 64, "gather": True})
     assert integ.settings == IntegratorSettings(lines=64, gather=True)
     assert str(integ) == f"StochasticIterationIntegrator[{integ.settings.describe()}, iterations=0]"

@@ -64,7 +64,7 @@ from .volume import is_medium_boundary
 
 # BSDF lobes other than diffuse reflection: any of them makes a BSDF
 # non-diffuse for the atlas.
-_NON_DIFFUSE_LOBES = (int(mi.BSDFFlags.All)
+NON_DIFFUSE_LOBES = (int(mi.BSDFFlags.All)
                       & ~int(mi.BSDFFlags.DiffuseReflection))
 
 # Shape types the atlas parametrises.
@@ -182,7 +182,7 @@ def _classify(scene, diffuse_approximation):
                     f"disk and cylinder are)")
             continue
         flags = int(bsdf.flags()) if bsdf is not None else 0
-        if bsdf is not None and flags & _NON_DIFFUSE_LOBES:
+        if bsdf is not None and flags & NON_DIFFUSE_LOBES:
             bsdf_name = bsdf.id() or "(no id)"
             lobes = [k for k, v in mi.BSDFFlags.__members__.items()
                      if k in ("Null", "DiffuseTransmission",
@@ -200,7 +200,7 @@ def _classify(scene, diffuse_approximation):
                                           "=True uses", "using"),
                           stacklevel=3)
         approximated = (f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"
-                        if bsdf is not None and flags & _NON_DIFFUSE_LOBES else None)
+                        if bsdf is not None and flags & NON_DIFFUSE_LOBES else None)
         layers = ["front"]
         if bsdf is not None and mi.has_flag(bsdf.flags(),
                                             mi.BSDFFlags.BackSide):

@@ -78,6 +78,8 @@ class IntegratorSettings:
     burn_in: int | str = "auto"
     gather: bool = False
     diffuse_approximation: bool = False
+    render_steps: int = 1
+    adjoint_steps: int = 16
 
     def __post_init__(self):
         values = {
@@ -96,6 +98,8 @@ class IntegratorSettings:
             "burn_in": check_burn_in(self.burn_in, _name("burn_in")),
             "gather": check_bool(self.gather, _name("gather")),
             "diffuse_approximation": check_bool(self.diffuse_approximation, _name("diffuse_approximation")),
+            "render_steps": check_int(self.render_steps, _name("render_steps"), 0),
+            "adjoint_steps": check_int(self.adjoint_steps, _name("adjoint_steps"), 1),
         }
         for key, value in values.items():
             object.__setattr__(self, key, value)

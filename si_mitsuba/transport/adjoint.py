@@ -1,0 +1,361 @@
+"""Gradients of the patch solution: the adjoint (and tangent) system of the
+fixed point, solved by stochastic iteration (docs/design.md section 5.13).
+
+**What is differentiated.** The iteration converges to the fixed point of
+the expected operator ``T = diag(rho) F`` (``F`` the form factors):
+
+    L = b + T L,        b = Le + rho E_env + rho E_fs / pi,
+
+``Le`` the patches' area emission, ``E_env`` the environment's irradiance
+and ``E_fs`` the first shot's (both per unit ``rho``). The derivative is
+that of the fixed point, not of the history of iterates: for a loss ``l(L)``
+with ``g = dl/dL`` (per patch and channel; the display's part, by Dr.Jit's
+AD through the image), the adjoint ``mu`` solves
+
+    mu = g + T^T mu,
+
+and then, ``theta`` a parameter, ``dl/dtheta = mu^T (db/dtheta + dT/dtheta L)``.
+``T`` depends on ``rho_i`` (channel by channel) only through row ``i``:
+``dT/drho_i L = e_i (F L)_i``, so
+
+    dl/dLe_i   = mu_i,
+    dl/drho_i  = mu_i (E_i + E_fs_i / pi),   E_i = (F L)_i + E_env_i = (L_i - b_i + rho_i E_i) / rho_i,
+
+the irradiance-like term ``E_i``: the radiance patch ``i`` gathers (what it
+reflects, ``(T L)_i + rho_i E_env_i = L_i - Le_i - rho_i E_fs_i / pi``, over
+``rho_i``). With the mean ``Lbar`` for ``L`` it is ``(Lbar_i - emission_i) /
+rho_i``, free from the primal iteration; where ``rho_i = 0`` the primal
+steps see nothing of it and the adjoint steps gather it on their own lines
+(``2 Phi_i(Lbar) / (D A_i)``). A parameter ``theta`` of the materials then
+gets ``dl/dtheta`` by Dr.Jit's AD from ``sum_i mu_i . (rho_i(theta) w_i +
+Le_i(theta))``, ``w_i = E_i + E_fs_i / pi`` held fixed: a bitmap's texels
+through the patches' averages of the texture.
+
+**The transposed operator.** One step of the random-directions operator
+is ``(T* L)_i = k_i Phi_i(L)``, ``k_i = 2 rho_i / (D A_i)``, where the line
+walk's ``Phi(L) = dA S L`` (plus the environment's light) and ``S_ij`` counts
+the free segments between the side of patch ``i`` and that of patch ``j``
+on the step's lines. Every segment carries light both ways (``L_j`` to
+``i``, ``L_i`` to ``j``), so ``S`` is symmetric and
+
+    (T*)^T mu = dA S diag(k) mu = Phi(k mu):
+
+the transpose is the same walk along the same lines, carrying ``k mu``, with
+``rho`` (and ``1 / A``) applied at the source end instead of the receiving
+end, and no environment term (the environment is part of ``b``, not of the
+linear map: on a scene with one, ``Phi(k mu) - Phi(0)`` on the same lines).
+``E[(T*)^T] = (E[T*])^T = T^T``, so ``mu_m = g + (T*_m)^T mu_{m-1}``
+converges in mean to ``mu`` as the primal does to ``L``, at the same rate
+(``T`` and ``T^T`` have the same spectrum). Only ``directions`` has it:
+shooting's operator picks its shooter from the current iterate, so its
+steps are not linear maps of a fixed distribution, and gradients refuse
+``shooting`` and ``combined``; media are refused too.
+
+**The tangent (forward mode).** ``dL = (I - T)^{-1} (dLe + drho w)``, solved
+by ``x_m = s + T*_m x_{m-1}`` with the primal operator itself.
+
+Both iterations draw from the transport's sampler (the studied sequence
+goes on through them) and keep their iterate between calls: each call
+warm-starts from it and averages its ``steps`` iterates afresh (the
+source changes between an optimiser's steps). The mean after ``M`` steps
+from a start ``x_0`` has the start-up bias ``|x_0 - x| / (M (1 - rho))``:
+small when the source has changed little since the last call.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..checks import check_int
+from ..errors import ParameterError, TransportError
+from .atlas_build import NON_DIFFUSE_LOBES
+from .directions import RandomDirections
+from .live import EMISSION, MATERIAL, classify
+
+__all__ = ["LinearIteration", "check_gradients", "gathered_irradiance", "reflected_weight", "transposed_apply"]
+
+
+# ------------------------------------------------------------ the transposed operator
+def transposed_apply(operator: RandomDirections, mu: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+    """``(T*)^T mu`` for one step of ``operator`` (module docstring): the
+    step's lines from ``sampler``, carrying ``k mu``; without the
+    environment's light."""
+    lines = operator.bundle(*operator.draw(sampler))
+    out = operator.flux(operator.gain * mu, *lines)
+    if operator.environment is not None:
+        out -= operator.flux(dr.zeros(mi.Color3f, dr.width(mu)), *lines)
+    return out
+
+
+def _gather_factor(operator: RandomDirections) -> mi.Float:
+    """``2 / (D A_i)`` per patch: ``Phi_i`` to the radiance gathered (the
+    random-directions operator's gain without ``rho``; see its module)."""
+    area = np.asarray(operator.atlas.area64, np.float64)
+    inv = np.divide(2.0 / operator.directions, area, out=np.zeros_like(area), where=area > 0)
+    return mi.Float(np.minimum(inv, np.finfo(np.float32).max).astype(np.float32))
+
+
+def gathered_irradiance(operator: RandomDirections, radiance: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+    """One step's estimate of ``E = F L + E_env``: the radiance each patch
+    gathers along the step's lines (``2 Phi_i / (D A_i)``), ``rho`` left out."""
+    return _gather_factor(operator) * operator.flux(radiance, *operator.bundle(*operator.draw(sampler)))
+
+
+def reflected_weight(mean: mi.Color3f, emission: mi.Color3f, rho: mi.Color3f, first_shot) -> tuple:
+    """``(w, missing)``: ``w = E + E_fs / pi`` per patch (module docstring)
+    from the primal mean, ``E = (Lbar - emission) / rho``, and the mask of
+    the entries where ``rho = 0`` (there ``E`` must come from
+    :func:`gathered_irradiance`; ``w`` holds only ``E_fs / pi``)."""
+    missing = rho <= 0
+    w = dr.select(missing, 0.0, (mean - emission) / dr.select(missing, 1.0, rho))
+    if first_shot is not None:
+        w += first_shot
+    return w, missing
+
+
+# ------------------------------------------------------------ the iterations
+class LinearIteration:
+    """``x_m = s + A_m x_{m-1}`` for a random linear map ``A_m`` (``apply(x,
+    sampler)``): the adjoint (``A = (T*)^T``) or the tangent (``A = T*``)
+    iteration. The iterate persists between :meth:`solve` calls (a warm
+    start); each call's mean is of its own iterates."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.current = None
+        self.steps = 0
+
+    def solve(self, apply, source: mi.Color3f, sampler: mi.Sampler, steps: int, extra=None) -> mi.Color3f:
+        """``steps`` steps from the kept iterate (``source`` at the first
+        call), then their mean (float64 sum). ``extra(sampler)``, if given,
+        is called after each step on the same sequence (the lines of the
+        next draw); the mean of its values is returned too."""
+        steps = check_int(steps, "LinearIteration.solve: steps", 1)
+        source = mi.Color3f(source)
+        x = source if self.current is None else self.current
+        total = dr.zeros(mi.Array3f64, self.size)
+        extra_total = dr.zeros(mi.Array3f64, self.size) if extra is not None else None
+        for _ in range(steps):
+            x = source + apply(x, sampler)
+            sampler.advance()
+            total += mi.Array3f64(x)
+            if extra is not None:
+                extra_total += mi.Array3f64(extra(sampler))
+                sampler.advance()
+            dr.eval(x, total, extra_total)
+        self.current, self.steps = x, self.steps + steps
+        mean = mi.Color3f(total / steps)
+        return mean if extra is None else (mean, mi.Color3f(extra_total / steps))
+
+    def reset(self) -> None:
+        self.current, self.steps = None, 0
+
+
+# ------------------------------------------------------------ what can be differentiated
+def check_gradients(scene: mi.Scene, settings) -> list:
+    """The keys of ``mi.traverse(scene)`` whose values have gradients
+    enabled; raises :class:`~si_mitsuba.errors.ParameterError` naming the
+    first one the integrator cannot differentiate (anything but a diffuse
+    BSDF's reflectance and an area emitter's radiance: geometry, a
+    non-diffuse BSDF's parameters, a delta emitter, a medium, the sensor),
+    and :class:`~si_mitsuba.errors.TransportError` for a strategy or scene
+    without the adjoint (module docstring)."""
+    if settings.strategy != "directions":
+        raise TransportError(f"stochastic_iteration: gradients need strategy 'directions' (its line bundles are "
+                             f"their own transpose); strategy {settings.strategy!r} has no adjoint")
+    params = mi.traverse(scene)
+    enabled = []
+    for key, (value, value_type, node, _) in params.properties.items():
+        if isinstance(node, mi.Integrator):
+            continue
+        if value_type is not None:
+            value = params.get_property(value, value_type, node)
+        if not (dr.is_array_v(value) or dr.is_struct_v(value)) or not dr.grad_enabled(value):
+            continue
+        why = _not_differentiable(key, node, params.hierarchy)
+        if why:
+            raise ParameterError(f"stochastic_iteration: parameter {key!r} has gradients enabled, but {why}; "
+                                 f"it differentiates only diffuse reflectance and area-emitter radiance "
+                                 f"(disable its gradient: dr.disable_grad)")
+        enabled.append(key)
+    return enabled
+
+
+def _not_differentiable(key: str, node, hierarchy) -> str | None:
+    """Why ``key`` cannot be differentiated, or None when it can."""
+    kind = classify(node, hierarchy)
+    parts = key.split(".")
+    owner = node
+    while owner is not None and not isinstance(owner, (mi.BSDF, mi.Emitter, mi.Shape, mi.Medium, mi.Sensor)):
+        owner = hierarchy.get(owner, (None, 0))[0]
+    if kind == MATERIAL:
+        if int(owner.flags()) & NON_DIFFUSE_LOBES:
+            return f"it belongs to the non-diffuse BSDF {owner.class_name()} (the patches keep its diffuse part only)"
+        return None if "reflectance" in parts else "it is no reflectance of the diffuse BSDF"
+    if kind == EMISSION and isinstance(owner, mi.Emitter) and mi.has_flag(owner.flags(), mi.EmitterFlags.Surface):
+        return None if "radiance" in parts else "it is no radiance of the area emitter"
+    if kind is None:
+        return "the integrator does not differentiate the sensor, the film or its own settings"
+    return {"emission": "the environment's light enters as a constant, not a differentiated source",
+            "delta": "a point, spot or directional emitter's light enters through the first shot, which is "
+                     "not differentiated",
+            "geometry": "geometry moves the patches (the transport is rebuilt, not differentiated)",
+            "media": "media are not differentiated"}[kind]
+
+
+# ------------------------------------------------------------ the differentiable image
+class _MaterialView:
+    """The atlas as the display reads it, with ``rho``, ``emission`` and
+    ``emission_area`` replaced by arrays that carry the scene parameters'
+    gradients (the lookups stay the atlas's)."""
+
+    def __init__(self, atlas, rho, emission, emission_area):
+        self._atlas = atlas
+        self.rho, self.emission, self.emission_area = rho, emission, emission_area
+
+    def __getattr__(self, name):
+        return getattr(self._atlas, name)
+
+
+def _image(integrator, scene: mi.Scene, sensor, seed, spp: int, radiance) -> mi.TensorXf:
+    """The image through ``sensor`` with Dr.Jit's AD recording what
+    ``radiance(ray, sampler, active) -> mi.Color3f`` depends on (Mitsuba's
+    ``ADIntegrator`` steps: the sensor's sampler, its rays, the film's
+    block and development)."""
+    from mitsuba.ad.integrators.common import ADIntegrator
+
+    if isinstance(sensor, int):
+        sensor = scene.sensors()[sensor]
+    film = sensor.film()
+    with dr.suspend_grad():
+        sampler, spp = ADIntegrator.prepare(integrator, sensor, seed, spp, [])
+        ray, weight, pos = ADIntegrator.sample_rays(integrator, scene, sensor, sampler)
+        with dr.resume_grad():
+            L = mi.Color3f(radiance(ray, sampler, mi.Bool(True))) * weight
+            block = film.create_block()
+            block.set_coalesce(block.coalesce() and spp >= 4)
+            channels = [L.x, L.y, L.z] + ([mi.Float(1.0)] if mi.has_flag(film.flags(), mi.FilmFlags.Alpha) else [])
+            block.put(pos, channels + [mi.Float(1.0)])
+            film.put_block(block)
+            return film.develop()
+
+
+# ------------------------------------------------------------ gradients of the integrator
+class Gradients:
+    """The adjoint and tangent iterations of one integrator's transport
+    (module docstring), and the two derivative passes ``mi.render`` asks
+    for: :meth:`backward` (``render_backward``) and :meth:`forward`
+    (``render_forward``). ``integrator``: the ``stochastic_iteration``
+    plugin, already prepared for the scene (its public ``atlas``,
+    ``operator``, ``iteration``, ``settings`` and ``transport_sampler``)."""
+
+    def __init__(self, integrator):
+        self.integrator = integrator
+        self.atlas = integrator.atlas
+        self.adjoint = LinearIteration(integrator.atlas.count)
+        self.tangent = LinearIteration(integrator.atlas.count)
+        self.last_adjoint = None        # the latest call's mean of mu (a diagnostic)
+        self.last_gradient_source = None
+
+    # ------------------------------------------------------------ shared pieces
+    def _first_shot(self):
+        """``E_fs / pi`` per patch as ``mi.Color3f``, or None."""
+        irradiance = self.atlas.first_shot_irradiance
+        if irradiance is None:
+            return None
+        return mi.Color3f((irradiance / np.pi).T.astype(np.float32))
+
+    def _weight(self, sampler) -> mi.Color3f:
+        """``w = E + E_fs / pi`` (module docstring) from the primal mean; on
+        channels of ``rho = 0`` ``E`` from ``adjoint_steps`` steps of lines."""
+        atlas, op = self.atlas, self.integrator.operator
+        mean = self.integrator.iteration.mean32()
+        w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
+        if dr.any(missing[0] | missing[1] | missing[2], axis=None):
+            total = dr.zeros(mi.Array3f64, atlas.count)
+            steps = self.integrator.settings.adjoint_steps
+            for _ in range(steps):
+                total += mi.Array3f64(gathered_irradiance(op, mean, sampler))
+                sampler.advance()
+                dr.eval(total)
+            w = dr.select(missing, w + mi.Color3f(total / steps), w)
+        dr.eval(w)
+        return w
+
+    def _materials(self, scene):
+        """``(rho, emission, emission_area)`` of the patches with the scene
+        parameters' gradients (:func:`~si_mitsuba.transport.atlas_build.material_arrays`)."""
+        from .atlas_build import material_arrays
+
+        rho, le = material_arrays(scene, self.atlas)
+        fs = self._first_shot()
+        return rho, (le if fs is None else le + rho * fs), le
+
+    def _display(self, scene, sensor, seed, spp, L):
+        """The image of the patch solution ``L`` (a Dr.Jit leaf) through the
+        display (:func:`~si_mitsuba.transport.display.surface_radiance`), its
+        materials carrying gradients."""
+        from .display import surface_radiance
+
+        rho, emission, le = self._materials(scene)
+        view = _MaterialView(self.atlas, rho, emission, le)
+        gather = self.integrator.settings.gather
+
+        def radiance(ray, sampler, active):
+            return surface_radiance(scene, view, L, mi.Ray3f(ray), active, gather, sampler)[0]
+
+        return _image(self.integrator, scene, sensor, seed, spp, radiance)
+
+    # ------------------------------------------------------------ reverse mode
+    def backward(self, scene, grad_in, sensor, seed, spp) -> None:
+        """Accumulate ``dl/dtheta`` into the scene parameters' gradients for
+        the image's adjoint ``grad_in`` (module docstring)."""
+        it, op, sampler = self.integrator, self.integrator.operator, self.integrator.transport_sampler
+        L = mi.Color3f(dr.detach(it.iteration.mean32()))
+        dr.enable_grad(L)
+        image = self._display(scene, sensor, seed, spp, L)
+        # The display's own dependence on the parameters reaches them here;
+        # the solution's, g = dl/dL, stays on L.
+        dr.set_grad(image, grad_in)
+        dr.enqueue(dr.ADMode.Backward, image)
+        dr.traverse(dr.ADMode.Backward)
+        g = mi.Color3f(dr.grad(L))
+        dr.eval(g)
+        # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
+        # traced into the AD scope and compiled anew).
+        with dr.suspend_grad():
+            mu = self.adjoint.solve(lambda x, s: transposed_apply(op, x, s), g, sampler, it.settings.adjoint_steps)
+            w = self._weight(sampler)
+        self.last_adjoint, self.last_gradient_source = mu, g
+        # rho's part of the emission (the first shot) is in w already.
+        rho, _, le = self._materials(scene)
+        dr.backward(dr.sum(mu * (rho * w + le), axis=None))
+
+    # ------------------------------------------------------------ forward mode
+    def forward(self, scene, sensor, seed, spp) -> mi.TensorXf:
+        """The image's derivative along the parameters' gradients (set by
+        the caller with ``dr.set_grad``)."""
+        it, op, sampler = self.integrator, self.integrator.operator, self.integrator.transport_sampler
+        rho, _, le = self._materials(scene)
+        d_rho, d_le = _tangent(rho), _tangent(le)
+        with dr.suspend_grad():
+            w = self._weight(sampler)
+            source = mi.Color3f(d_le + d_rho * w)
+            dr.eval(source)
+            dL = self.tangent.solve(op.apply, source, sampler, it.settings.adjoint_steps)
+        L = mi.Color3f(dr.detach(it.iteration.mean32()))
+        dr.enable_grad(L)
+        dr.set_grad(L, dL)
+        image = self._display(scene, sensor, seed, spp, L)
+        dr.forward_to(image)
+        return dr.grad(image)
+
+
+def _tangent(x: mi.Color3f) -> mi.Color3f:
+    """The forward derivative of ``x`` along the parameters' gradients (zero
+    where ``x`` depends on no parameter with gradients)."""
+    if not dr.grad_enabled(x):
+        return dr.zeros(mi.Color3f, dr.width(x))
+    return mi.Color3f(dr.forward_to(x))

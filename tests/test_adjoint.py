@@ -1,0 +1,160 @@
+"""Gradients by the adjoint iteration (si_mitsuba.transport.adjoint) against
+the exact derivative of the discrete patch system (si_mitsuba.study.patch_adjoint),
+that derivative against finite differences, forward against reverse mode,
+the closed furnace's closed form, and the refusals."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+import drjit as dr
+import mitsuba as mi
+
+from si_mitsuba.errors import ParameterError, TransportError
+from si_mitsuba.study.patch_adjoint import adjoint_solution, finite_difference, patch_derivatives
+from si_mitsuba.study.patch_solve import FormFactors, form_factors, solve_patch_system
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+KEYS = {"red.reflectance.value": "red-wall", "green.reflectance.value": "green-wall",
+        "white.reflectance.value": "white", "light.emitter.radiance.value": "light"}
+STEPS = 2000            # primal steps, and adjoint steps of the one backward pass
+RAYS = 65536            # form-factor rays per patch and replica (two replicas pooled)
+
+
+def _cornell():
+    return mi.load_file(str(SCENES / "cornell_box.xml"), resx=16, resy=16)
+
+
+def _integrator(**kw):
+    return mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 64, **kw})
+
+
+def _mask(atlas, name):
+    """The patches of the shapes whose name contains ``name``."""
+    m = np.zeros(atlas.count, bool)
+    for rec in atlas.shapes:
+        if name in rec.name:
+            m[rec.first: rec.first + rec.total] = True
+    return m
+
+
+def _rows(c):
+    return np.asarray(c, np.float64).T.copy()
+
+
+@pytest.fixture(scope="module")
+def cornell():
+    """One reverse pass on the Cornell box (every key of KEYS with gradients,
+    loss: the image's mean) and the exact derivative for the same g."""
+    scene = _cornell()
+    integ = _integrator(adjoint_steps=STEPS)
+    params = mi.traverse(scene)
+    for key in KEYS:
+        dr.enable_grad(params[key])
+    params.update()
+    integ.step(scene, STEPS - 1)
+    image = mi.render(scene, params, integrator=integ, spp=4)         # the last primal step
+    dr.backward(dr.mean(image, axis=None))
+    grads = {key: np.asarray(dr.grad(params[key]), np.float64).ravel() for key in KEYS}
+    atlas = integ.atlas
+    g = _rows(integ.gradients.last_gradient_source)
+    rho, emission = _rows(atlas.rho), _rows(atlas.emission)
+    F = FormFactors.pooled(*(form_factors(scene, atlas, RAYS, seed=(7, r)) for r in range(2)))
+    L, _ = solve_patch_system(F, rho, emission, bound=False)
+    d_rho, d_le = patch_derivatives(F, rho, L, g)
+    return dict(integ=integ, atlas=atlas, grads=grads, g=g, F=F, rho=rho, emission=emission, L=L,
+                d_rho=d_rho, d_le=d_le, mu=_rows(integ.gradients.last_adjoint))
+
+
+# ------------------------------------------------------------ against the exact derivative
+@pytest.mark.parametrize("key", list(KEYS))
+def test_stochastic_adjoint_matches_the_exact_derivative(cornell, key):
+    exact = (cornell["d_le"] if "emitter" in key else cornell["d_rho"])[_mask(cornell["atlas"], KEYS[key])]
+    exact = exact.sum(axis=0)
+    assert np.all(np.abs(cornell["grads"][key] / exact - 1) < 0.02), (cornell["grads"][key], exact)
+
+
+def test_adjoint_iterate_matches_the_exact_adjoint(cornell):
+    # mu itself, area-weighted relative L1 over the patches.
+    mu, exact = cornell["mu"], adjoint_solution(cornell["F"], cornell["rho"], cornell["g"])
+    A = cornell["atlas"].area64[:, None]
+    assert float(np.sum(A * np.abs(mu - exact)) / np.sum(A * np.abs(exact))) < 0.02
+
+
+def test_exact_derivative_matches_finite_differences(cornell):
+    F, rho, emission, g, atlas = cornell["F"], cornell["rho"], cornell["emission"], cornell["g"], cornell["atlas"]
+    L, _ = solve_patch_system(F, rho, emission, bound=False)
+    d_rho, d_le = patch_derivatives(F, rho, L, g)
+    for name in ("red-wall", "white"):
+        m = _mask(atlas, name)
+        fd = finite_difference(F, rho, emission, g, m, h=1e-4, which="rho")
+        assert np.allclose(d_rho[m].sum(axis=0), fd, rtol=1e-4, atol=0)
+    m = _mask(atlas, "light")
+    fd = finite_difference(F, rho, emission, g, m, h=1e-3, which="le")
+    assert np.allclose(d_le[m].sum(axis=0), fd, rtol=1e-4, atol=0)
+
+
+# ------------------------------------------------------------ forward against reverse
+def test_forward_mode_agrees_with_reverse_mode():
+    # The dot-product test: <w, dI(v)> (forward, tangent iteration) equals
+    # <v, dl/dtheta> (reverse, adjoint iteration) for l = <w, I>.
+    scene = _cornell()
+    integ = _integrator(adjoint_steps=STEPS)
+    params = mi.traverse(scene)
+    key = "red.reflectance.value"
+    dr.enable_grad(params[key])
+    params.update()
+    integ.step(scene, STEPS)
+    v = mi.Color3f(0.3, -0.5, 0.8)
+    dr.set_grad(params[key], v)
+    tangent = np.asarray(integ.render_forward(scene, params, spp=4))
+    weights = np.linspace(0.5, 1.5, tangent.size).reshape(tangent.shape)
+    forward = float(np.sum(weights * tangent))
+    dr.set_grad(params[key], 0.0)
+    integ.render_backward(scene, params, mi.TensorXf(weights.astype(np.float32)), spp=4)
+    reverse = float(np.dot(np.asarray(dr.grad(params[key])).ravel(), np.array([0.3, -0.5, 0.8])))
+    assert forward == pytest.approx(reverse, rel=0.02)
+
+
+# ------------------------------------------------------------ the closed furnace
+@pytest.mark.parametrize("rho", [0.5, 0.8])
+def test_closed_furnace_gradient(rho):
+    # L = Le / (1 - rho) everywhere, and the image's mean is L: dl/drho = Le / (1 - rho)^2,
+    # a third of it per channel of the reflectance (the mean is over channels too).
+    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 96, "lines": 32, "adjoint_steps": 400})
+    params = mi.traverse(scene)
+    key = [k for k in params.keys() if k.endswith("reflectance.value")][0]
+    dr.enable_grad(params[key])
+    params.update()
+    integ.step(scene, 99)
+    image = mi.render(scene, params, integrator=integ, spp=4)
+    dr.backward(dr.mean(image, axis=None))
+    grad = np.asarray(dr.grad(params[key])).ravel()
+    print("furnace", rho, grad * 3 * (1 - rho) ** 2 - 1)
+    assert np.allclose(grad, 1.0 / (1 - rho) ** 2 / 3, rtol=0.02)
+
+
+# ------------------------------------------------------------ refusals
+def test_gradients_of_geometry_are_refused():
+    scene = _cornell()
+    integ = _integrator()
+    params = mi.traverse(scene)
+    dr.enable_grad(params["light.to_world"])
+    params.update()
+    image = mi.render(scene, params, integrator=integ, spp=1)
+    with pytest.raises(ParameterError, match="light.to_world"):
+        dr.backward(dr.mean(image, axis=None))
+
+
+def test_gradients_refuse_shooting():
+    scene = _cornell()
+    integ = _integrator(strategy="shooting")
+    params = mi.traverse(scene)
+    dr.enable_grad(params["red.reflectance.value"])
+    params.update()
+    image = mi.render(scene, params, integrator=integ, spp=1)
+    with pytest.raises(TransportError, match="shooting"):
+        dr.backward(dr.mean(image, axis=None))
