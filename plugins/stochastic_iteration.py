@@ -9,16 +9,16 @@ import numpy as np
 from si_mitsuba.checks import check_int
 from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.transport.adjoint import Gradients, check_gradients
+from si_mitsuba.transport.atlas_build import layers_unchanged, refresh_materials
 from si_mitsuba.transport.directions import values_per_step
 from si_mitsuba.transport.display import surface_radiance
-from si_mitsuba.transport.atlas_build import layers_unchanged, refresh_materials
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.live import DELTA, GEOMETRY, MEDIA, SceneWatch
 from si_mitsuba.transport.media import view_radiance
 from si_mitsuba.transport.settings import FIELDS, IntegratorSettings
 from si_mitsuba.transport.shooting import Shooting
-from si_mitsuba.transport.strategies import make_transport, operator_for
 from si_mitsuba.transport.start import start_radiance
+from si_mitsuba.transport.strategies import make_transport, operator_for
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):

@@ -28,7 +28,9 @@ def _cornell():
 
 
 def _integrator(**kw):
-    return mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 64, **kw})
+    # Every setting the measured tolerances depend on is pinned (not left to the defaults).
+    return mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 64, "directions": 6,
+                         "offset": "jitter", "start": "ambient", "burn_in": "auto", **kw})
 
 
 def _mask(atlas, name):
@@ -119,12 +121,15 @@ def test_forward_mode_agrees_with_reverse_mode():
 
 
 # ------------------------------------------------------------ the closed furnace
-@pytest.mark.parametrize("rho", [0.5, 0.8])
-def test_closed_furnace_gradient(rho):
+@pytest.mark.parametrize("rho,gather", [(0.5, False), (0.8, False), (0.8, True)])
+def test_closed_furnace_gradient(rho, gather):
     # L = Le / (1 - rho) everywhere, and the image's mean is L: dl/drho = Le / (1 - rho)^2,
-    # a third of it per channel of the reflectance (the mean is over channels too).
+    # a third of it per channel of the reflectance (the mean is over channels too). With
+    # gather the image is Le + rho L(gathered): d/drho = L + rho dL/drho, the same number,
+    # part of it now through the display's own AD.
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 96, "lines": 32, "adjoint_steps": 400})
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 96, "lines": 32, "adjoint_steps": 400,
+                          "directions": 6, "gather": gather})
     params = mi.traverse(scene)
     key = [k for k in params.keys() if k.endswith("reflectance.value")][0]
     dr.enable_grad(params[key])
@@ -133,7 +138,6 @@ def test_closed_furnace_gradient(rho):
     image = mi.render(scene, params, integrator=integ, spp=4)
     dr.backward(dr.mean(image, axis=None))
     grad = np.asarray(dr.grad(params[key])).ravel()
-    print("furnace", rho, grad * 3 * (1 - rho) ** 2 - 1)
     assert np.allclose(grad, 1.0 / (1 - rho) ** 2 / 3, rtol=0.02)
 
 
@@ -158,3 +162,39 @@ def test_gradients_refuse_shooting():
     image = mi.render(scene, params, integrator=integ, spp=1)
     with pytest.raises(TransportError, match="shooting"):
         dr.backward(dr.mean(image, axis=None))
+
+
+# ------------------------------------------------------------ textures
+def _plate(reflectance):
+    return mi.load_dict({
+        "type": "scene",
+        "plate": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": reflectance}},
+        "back": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, 1.5]).rotate([1, 0, 0], 180),
+                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
+                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}},
+        "sensor": {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at([0, 0, 1.2], [0, 0, 0], [0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 8, "height": 8}},
+    })
+
+
+def test_bitmap_texels_receive_the_patch_average_gradient():
+    # A bitmap of one value and the uniform rgb of that value give the same
+    # patches and the same iterations (same seeds): the texels' gradients,
+    # each weighted by its share of the patches' averages, sum to the
+    # uniform reflectance's gradient.
+    grads = []
+    for reflectance in ({"type": "bitmap", "bitmap": mi.Bitmap(np.full((4, 4, 3), 0.25, np.float32)), "raw": True},
+                        {"type": "rgb", "value": 0.25}):
+        scene = _plate(reflectance)
+        integ = _integrator(patches=64, lines=32, adjoint_steps=64)
+        params = mi.traverse(scene)
+        key = "plate.bsdf.reflectance." + ("data" if reflectance["type"] == "bitmap" else "value")
+        dr.enable_grad(params[key])
+        params.update()
+        integ.step(scene, 49)
+        image = mi.render(scene, params, integrator=integ, spp=4)
+        dr.backward(dr.mean(image, axis=None))
+        grads.append(np.asarray(dr.grad(params[key]), np.float64).reshape(-1, 3))
+    texels, uniform = grads
+    assert texels.shape == (16, 3) and np.all(texels > 0)
+    assert np.allclose(texels.sum(axis=0), uniform.ravel(), rtol=1e-3)

@@ -4,7 +4,6 @@ the next step uses the scene's new reflectance, emission and geometry."""
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 import drjit as dr
@@ -163,3 +162,26 @@ def test_unchanged_scene_keeps_its_iteration():
     integ.step(scene, 2)
     assert integ.iteration is iteration and integ.iterations == 5
     dr.eval()
+
+
+def test_point_light_intensity_follows_params_update():
+    # A delta emitter enters through the first shot: doubling its intensity
+    # recomputes it, and the reset iteration doubles (the operator is linear).
+    scene = mi.load_dict({
+        "type": "scene",
+        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
+        "wall": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 1, 1]).rotate([1, 0, 0], 90),
+                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
+        "lamp": {"type": "point", "position": [0, 0, 1], "intensity": {"type": "rgb", "value": 1.0}},
+    })
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 16})
+    integ.step(scene, 20)
+    once = integ.patch_radiance()
+    params = mi.traverse(scene)
+    key = [k for k in params.keys() if k.startswith("lamp") and "intensity" in k][0]
+    params[key] = params[key] * 2
+    params.update()
+    integ.reset()
+    integ.step(scene, 20)
+    assert once.max() > 0
+    assert np.allclose(integ.patch_radiance(), 2 * once, rtol=1e-5, atol=1e-6 * once.max())

@@ -1,5 +1,5 @@
 """Live scene parameters: what the transport read from the scene follows
-``params.update()`` (docs/design.md section 5.10).
+``params.update()`` (docs/design.md section 5.12).
 
 The atlas, the operator and the iteration are built from the scene's values
 at one moment: the reflectance and emission of every patch, the first shot
