@@ -228,7 +228,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     is prepared for, or None), ``atlas`` (the patch atlas), ``operator``
     (the random transport operator), ``iteration`` (the
     ``StochasticIteration``: iterate, float64 sum, ``state()`` and
-    ``set_state()``), ``transport_sampler``; in a scene with a medium also
+    ``set_state()``), ``transport_sampler``, ``gradients`` (the adjoint and
+    tangent iterations once a derivative pass ran, or None); in a scene with a medium also
     ``voxel_radiance(per_bin=False)`` (numpy ``V x 3``, or ``V x K x 3``
     per direction bin) and ``volume`` (the voxels: ``resolution``, ``lo``,
     ``cell``, ``phase``).

@@ -19,7 +19,11 @@ from si_mitsuba.study.patch_solve import FormFactors, form_factors, solve_patch_
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 KEYS = {"red.reflectance.value": "red-wall", "green.reflectance.value": "green-wall",
         "white.reflectance.value": "white", "light.emitter.radiance.value": "light"}
-STEPS = 2000            # primal steps, and adjoint steps of the one backward pass
+# Primal steps, and adjoint steps of the one backward pass. Measured (transport seeds 0-3, form-factor
+# seeds apart): the largest error of a key's gradient against the exact derivative is about 1 % at 4000
+# steps (1.9 % at 2000): the noise of both means and of the reference's form factors, and about half a
+# percent on the white mesh from the line operator's transport against the ray-cast form factors.
+STEPS = 4000
 RAYS = 65536            # form-factor rays per patch and replica (two replicas pooled)
 
 
@@ -102,13 +106,15 @@ def test_exact_derivative_matches_finite_differences(cornell):
 def test_forward_mode_agrees_with_reverse_mode():
     # The dot-product test: <w, dI(v)> (forward, tangent iteration) equals
     # <v, dl/dtheta> (reverse, adjoint iteration) for l = <w, I>.
+    # Both passes share the primal mean (and so w); they differ by the noise of
+    # the tangent and adjoint means: measured 0.03-0.15 % (seeds 0-2) at 1000 steps.
     scene = _cornell()
-    integ = _integrator(adjoint_steps=STEPS)
+    integ = _integrator(adjoint_steps=1000)
     params = mi.traverse(scene)
     key = "red.reflectance.value"
     dr.enable_grad(params[key])
     params.update()
-    integ.step(scene, STEPS)
+    integ.step(scene, 200)
     v = mi.Color3f(0.3, -0.5, 0.8)
     dr.set_grad(params[key], v)
     tangent = np.asarray(integ.render_forward(scene, params, spp=4))
@@ -117,7 +123,7 @@ def test_forward_mode_agrees_with_reverse_mode():
     dr.set_grad(params[key], 0.0)
     integ.render_backward(scene, params, mi.TensorXf(weights.astype(np.float32)), spp=4)
     reverse = float(np.dot(np.asarray(dr.grad(params[key])).ravel(), np.array([0.3, -0.5, 0.8])))
-    assert forward == pytest.approx(reverse, rel=0.02)
+    assert forward == pytest.approx(reverse, rel=0.01)
 
 
 # ------------------------------------------------------------ the closed furnace

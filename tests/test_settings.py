@@ -33,7 +33,7 @@ def test_defaults_and_one_list_of_fields():
     s = IntegratorSettings()
     assert FIELDS == ("strategy", "shooting_probability", "bound", "lines", "patches", "offset", "directions",
                       "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in", "gather",
-                      "diffuse_approximation")
+                      "diffuse_approximation", "render_steps", "adjoint_steps")
     assert s.as_dict() == {"strategy": "directions", "shooting_probability": 0.5, "bound": 0.01, "lines": 256,
                            "patches": 16384, "offset": "jitter", "directions": 6, "media_directions": 128,
                            "media_resolution": None, "media_phase_bins": 4, "start": "ambient", "burn_in": "auto",
