@@ -37,6 +37,7 @@ def best(fn, repeat: int, count: int = 1) -> float:
         for _ in range(count):
             fn()
         dr.eval()
+        dr.sync_thread()          # the LLVM backend's kernels run asynchronously
         times.append((time.perf_counter() - t) / count)
     return min(times)
 
