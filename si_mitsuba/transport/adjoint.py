@@ -54,6 +54,11 @@ steps are not linear maps of a fixed distribution, and gradients refuse
 **The tangent (forward mode).** ``dL = (I - T)^{-1} (dLe + drho w)``, solved
 by ``x_m = s + T*_m x_{m-1}`` with the primal operator itself.
 
+The derivative pass uses the primal mean ``Lbar`` both for the display
+(hence ``g``) and for ``w``: for a loss nonlinear in the image, ``g`` and
+``w`` then share ``Lbar``'s noise and their product is biased by its
+covariance (docs/design.md section 5.13); a linear loss has no such bias.
+
 Both iterations draw from the transport's sampler (the studied sequence
 goes on through them) and keep their iterate between calls: each call
 warm-starts from it and averages its ``steps`` iterates afresh (the
