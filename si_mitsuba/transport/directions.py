@@ -255,9 +255,14 @@ class RandomDirections:
         """``Phi`` per patch: the radiance each patch receives along the lines,
         times the cell area."""
         atlas, dA = self.atlas, self.cell_area
-        phi = dr.zeros(mi.Color3f, atlas.count)
         if atlas.count == 0:           # nothing reflects or emits: nothing to carry
-            return phi
+            return dr.zeros(mi.Color3f, 0)
+        # Inside the walk the radiance (times dA) and Phi are kept packed, four
+        # floats per patch: each gather and scatter-add of a hit is then one
+        # packet access of a patch's colour instead of three separate ones
+        # (the scatter-adds are what a step spends beyond the bare walk).
+        L4 = pack_rgb(L * dA)
+        phi = dr.zeros(mi.Float, 4 * atlas.count)
         env = self.environment is not None
         env_behind = environment_radiance(self.environment, -w, active) * dA if env else None
 
@@ -271,31 +276,31 @@ class RandomDirections:
 
             # ------------------------------------------------------------ exchange across the segment behind
             pair = arrive_ok & prev_ok
-            L_arrive = dr.gather(mi.Color3f, L, arrive, pair)
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, L_arrive * dA, prev, pair)
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, prev_L * dA, arrive, pair)
+            L_arrive = dr.gather(mi.Vector4f, L4, arrive, pair)
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, L_arrive, prev, pair)
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, prev_L, arrive, pair)
             if env:
-                dr.scatter_reduce(dr.ReduceOp.Add, phi, env_behind, arrive, arrive_ok & first)
+                dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(env_behind), arrive, arrive_ok & first)
 
             # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(hit, ahead, prev)
             prev_ok = dr.select(hit, ahead_ok, prev_ok)
-            prev_L = dr.select(hit, dr.gather(mi.Color3f, L, ahead, ahead_ok), prev_L)
+            prev_L = dr.select(hit, dr.gather(mi.Vector4f, L4, ahead, ahead_ok), prev_L)
             first = first & ~hit
             return first, prev, prev_ok, prev_L
 
         state = (mi.Bool(True),                 # no hit yet on this line
                  mi.UInt32(0),                  # patch facing the segment ahead of the last hit
                  mi.Bool(False),                # ... and whether that side has a patch
-                 dr.zeros(mi.Color3f))          # ... and its radiance
+                 dr.zeros(mi.Vector4f))         # ... and its radiance times dA, packed
         state = walk_lines(self.scene, o, w, active, self.eps, visit, state)
 
         if env:
             # The side facing +w at a line's last hit sees the environment.
             _, prev, prev_ok, _ = state
             L_ahead = environment_radiance(self.environment, w, prev_ok) * dA
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, L_ahead, prev, prev_ok)
-        return phi
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(L_ahead), prev, prev_ok)
+        return unpack_rgb(phi, atlas.count)
 
     def hit_counts(self, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.UInt32:
         """The bare walk: the number of hits of each line (no patches, no transport)."""
@@ -334,3 +339,23 @@ def bare_walk(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, e
     def count(ray, pi, hit, n):
         return n + dr.select(hit, 1, 0)
     return walk_lines(scene, o, w, active, eps, count, mi.UInt32(0))
+
+
+# ------------------------------------------------------------ packed colours
+def _rgb0(c) -> mi.Vector4f:
+    return mi.Vector4f(c[0], c[1], c[2], 0.0)
+
+
+def pack_rgb(c: mi.Color3f) -> mi.Float:
+    """``c`` as one flat array of four floats per entry (r, g, b, 0), the
+    layout of a packet gather or scatter of ``mi.Vector4f``."""
+    n = dr.width(c)
+    flat = dr.zeros(mi.Float, 4 * n)
+    dr.scatter(flat, _rgb0(c), dr.arange(mi.UInt32, n))
+    return flat
+
+
+def unpack_rgb(flat: mi.Float, n: int) -> mi.Color3f:
+    """The ``n`` colours of a :func:`pack_rgb` layout."""
+    v = dr.gather(mi.Vector4f, flat, dr.arange(mi.UInt32, n))
+    return mi.Color3f(v.x, v.y, v.z)
