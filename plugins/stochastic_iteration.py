@@ -85,7 +85,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
      * - lines
        - |int|
        - ``N``: each bundle is ``N x N`` lines over the scene's bounding
-         sphere. (Default: 256)
+         sphere. (Default: the pace rule, ``si_mitsuba.transport.directions.pace``:
+         ``ceil(1.3 d / h)`` in [16, 1024], ``d`` the bounding sphere's
+         diameter, ``h`` the square root of the median patch area, so a patch
+         is crossed by a few lines of each bundle)
      * - patches
        - |int|
        - The patch budget for the whole scene (the atlas spreads it by area).
@@ -99,8 +102,12 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - |int|
        - ``D`` bundles per step: 1 takes a uniform direction from two sampler
          values (the paper); ``D > 1`` rotates a fixed well-spread set of
-         ``D`` axes by one random rotation (three values). (Default: 6,
-         ``si_mitsuba.transport.directions`` says why)
+         ``D`` axes by one random rotation (three values). (Default: the
+         pace rule, ``max(1, round(line_budget / lines^2))``)
+     * - line_budget
+       - |int|
+       - The lines per step that the pace rule fills with bundles where
+         ``directions`` is not given. (Default: 393216 = 6 x 256^2)
      * - media_directions
        - |int|
        - Scenes with a medium: ``D`` axes per step along which light moves
@@ -316,7 +323,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         if self._operator is not None:           # the scene decides (a medium's operator)
             return self._operator.values_per_step
         s = self._settings
-        bundles = values_per_step(s.directions, s.offset)
+        # Before the scene, directions chosen by the rule are not known: the most (D > 1).
+        bundles = values_per_step(2 if s.directions is None else s.directions, s.offset)
         if s.strategy == "directions":
             return bundles
         if s.strategy == "shooting":
@@ -420,8 +428,21 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         if settings and self._scene is not None:
             self._refuse_change(settings)
 
+    @property
+    def pace(self) -> dict | None:
+        """``{"lines": N, "directions": D}`` of the bundles a step casts, as
+        the settings or the pace rule fixed them for :attr:`scene`; None
+        before a scene or for an operator that casts no bundles."""
+        op = self._operator
+        op = getattr(op, "directions", None) if not hasattr(op, "cell_area") else op
+        if op is None or not hasattr(op, "cell_area"):
+            return None
+        return {"lines": int(op.lines), "directions": int(op.directions)}
+
     def to_string(self):
-        return f"StochasticIterationIntegrator[{self._settings.describe()}, iterations={self.iterations}]"
+        pace = self.pace
+        pace = "" if pace is None else f", pace={pace['lines']}^2 x {pace['directions']}"
+        return f"StochasticIterationIntegrator[{self._settings.describe()}{pace}, iterations={self.iterations}]"
 
     # ------------------------------------------------------------ internals
     def _image(self, scene, sensor, seed, spp, develop, evaluate):

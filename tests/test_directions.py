@@ -246,3 +246,57 @@ def test_environment_map_is_gathered_from_the_right_direction(tmp_path):
     mean = {n: np.sum((L * A)[shape == names.index(n)]) / np.sum(A[shape == names.index(n)]) for n in ("up", "down")}
     assert mean["up"] == pytest.approx(0.5, rel=0.02)
     assert mean["down"] < 0.005
+
+
+# --------------------------------------------------------------- the pace rule (issue 15)
+def test_the_pace_rule_follows_the_patch_edge_and_fills_the_budget():
+    from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, LINES_PER_EDGE, pace
+    # lines = ceil(LINES_PER_EDGE d / h); directions = round(budget / lines^2), at least 1.
+    for h, d, budget in ((0.0744, 3.47, DEFAULT_LINE_BUDGET), (0.1, 2.0, 100000), (0.01, 1.0, 10 ** 6)):
+        n = int(np.ceil(LINES_PER_EDGE * d / h))
+        assert pace(h, d, budget) == (n, max(1, round(budget / n ** 2)))
+    # Halving the patch edge doubles the lines and quarters the directions.
+    n1, d1 = pace(0.2, 4.0, 1 << 22)
+    n2, d2 = pace(0.1, 4.0, 1 << 22)
+    assert n2 in (2 * n1 - 1, 2 * n1) and abs(d2 * 4 - d1) <= 4
+    # The clamp; no patches at all: the smallest bundle.
+    from si_mitsuba.transport.directions import LINES_MAX, LINES_MIN
+    assert pace(1.0, 1e-3, 1000)[0] == LINES_MIN and pace(1e-9, 1.0, 1000)[0] == LINES_MAX
+    assert pace(0.0, 1.0, 1000) == (LINES_MIN, round(1000 / LINES_MIN ** 2))
+    assert pace(float("nan"), 1.0, 1000)[0] == LINES_MIN
+
+
+def test_explicit_lines_and_directions_override_the_rule():
+    from si_mitsuba.transport.directions import LINES_PER_EDGE, pace
+    assert pace(0.0744, 3.47, 393216, lines=256) == (256, 6)
+    assert pace(0.0744, 3.47, 393216, directions=3) == (int(np.ceil(LINES_PER_EDGE * 3.47 / 0.0744)), 3)
+    assert pace(0.0744, 3.47, 393216, lines=256, directions=1) == (256, 1)
+    assert pace(0.0744, 3.47, 1000, lines=256) == (256, 1)        # a bundle beyond the budget: one direction
+    with pytest.raises(ValueError, match="parameter lines"):
+        pace(0.1, 1.0, 1000, lines=0)
+    with pytest.raises(ValueError, match="line_budget"):
+        pace(0.1, 1.0, 0)
+
+
+def test_typical_patch_edge_is_the_root_of_the_median_area():
+    from si_mitsuba.transport.directions import typical_patch_edge
+    assert typical_patch_edge([4.0, 1.0, 0.0, 9.0]) == 2.0        # the zero area left out: median 4
+    assert typical_patch_edge([1.0, 4.0, 9.0]) == 2.0
+    assert typical_patch_edge([]) == 0.0 and typical_patch_edge([0.0]) == 0.0
+
+
+def test_the_integrator_casts_what_the_rule_picks_for_its_atlas():
+    from si_mitsuba.transport.directions import pace, typical_patch_edge
+    scene = mi.load_file(str(SCENES / "two_plates.xml"))
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "line_budget": 20000})
+    assert integ.pace is None
+    integ.prepare(scene)
+    op = integ.operator
+    want = pace(typical_patch_edge(integ.patch_areas()), 2 * bundle_sphere(scene)[1], 20000)
+    assert (op.lines, op.directions) == want and integ.pace == {"lines": want[0], "directions": want[1]}
+    assert op.lines_per_step == want[0] ** 2 * want[1]
+    assert integ.settings.lines is None and integ.settings.directions is None
+    assert f"pace={want[0]}^2 x {want[1]}" in str(integ)
+    fixed = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "lines": 24, "line_budget": 20000})
+    fixed.prepare(scene)
+    assert fixed.pace == {"lines": 24, "directions": round(20000 / 24 ** 2)}

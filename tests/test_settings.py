@@ -32,10 +32,11 @@ def _xml(params: str):
 def test_defaults_and_one_list_of_fields():
     s = IntegratorSettings()
     assert FIELDS == ("strategy", "shooting_probability", "bound", "lines", "patches", "offset", "directions",
-                      "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in", "gather",
+                      "line_budget", "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in", "gather",
                       "diffuse_approximation")
-    assert s.as_dict() == {"strategy": "directions", "shooting_probability": 0.5, "bound": 0.01, "lines": 256,
-                           "patches": 16384, "offset": "jitter", "directions": 6, "media_directions": 128,
+    assert s.as_dict() == {"strategy": "directions", "shooting_probability": 0.5, "bound": 0.01, "lines": None,
+                           "patches": 16384, "offset": "jitter", "directions": None, "line_budget": 6 * 256 ** 2,
+                           "media_directions": 128,
                            "media_resolution": None, "media_phase_bins": 4, "start": "ambient", "burn_in": "auto",
                            "gather": False,
                            "diffuse_approximation": False}
@@ -131,7 +132,10 @@ def test_step_counts_zero_and_numpy_integers():
 
 # ------------------------------------------------------------ issue 11 (d): sizes refused up front
 @pytest.mark.parametrize("kw,match", [
-    ({"lines": 100000}, r"a step's 100000\^2 x 6 lines would need about .* lower parameter 'lines' \(100000\)"),
+    ({"lines": 100000}, r"a step's 100000\^2 x D lines \(at most 10000000000\) would need about .* "
+                        r"lower parameter 'lines' \(100000\)"),
+    ({"lines": 100000, "directions": 6}, r"a step's 100000\^2 x 6 lines would need about .* lower parameter "
+                                         r"'lines' \(100000\)"),
     ({"lines": 2 ** 40}, r"lower parameter 'lines' \(1099511627776\)"),
     ({"lines": 10 ** 400}, "an unbounded amount"),
     ({"patches": 10 ** 9}, r"patch atlas of 1000000000 patches would need about .* lower parameter 'patches'"),
@@ -141,6 +145,19 @@ def test_huge_sizes_are_refused_before_allocating(kw, match):
         IntegratorSettings(**kw)
     with pytest.raises(RuntimeError, match=list(kw)[0]):
         mi.load_dict({"type": "stochastic_iteration", **kw})
+
+
+def test_the_pace_rule_s_step_is_bounded_before_the_scene():
+    # lines and directions from the rule: at most LINES_MAX^2 lines a bundle, the budget plus half a bundle.
+    assert IntegratorSettings().lines_per_step == max(1024 ** 2, 6 * 256 ** 2 + 1024 ** 2 // 2)
+    assert IntegratorSettings(lines=64).lines_per_step == 6 * 256 ** 2 + 64 ** 2 // 2
+    assert IntegratorSettings(lines=2048).lines_per_step == 2048 ** 2
+    assert IntegratorSettings(directions=3).lines_per_step == 3 * 1024 ** 2
+    assert IntegratorSettings(lines=64, directions=3).lines_per_step == 3 * 64 ** 2
+    with pytest.raises(ResourceError, match="parameter 'lines' .* or 'line_budget' \\(10000000000000\\)"):
+        IntegratorSettings(line_budget=10 ** 13)
+    with pytest.raises(ParameterError, match="parameter 'line_budget' must be an integer >= 1, got 0"):
+        IntegratorSettings(line_budget=0)
 
 
 def test_shooting_casts_no_lines():

@@ -174,7 +174,8 @@ def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -
     meta = {"format": FORMAT, "settings": _settings(integrator), "atlas_hash": atlas_hash(integrator.atlas),
             "patches": int(integrator.atlas.count), "iterations": state["iterations"],
             "generator": _generator(sampler), "replayable": _replayable(sampler),
-            "values_per_step": _check_count(integrator.values_per_step), "sampler_state": None}
+            "values_per_step": _check_count(integrator.values_per_step), "sampler_state": None,
+            "pace": getattr(integrator, "pace", None)}
     arrays = {"current": state["current"], "total": state["total"],
               "next_values": _next_values(sampler, meta["values_per_step"])}
     if "auto" in state:            # burn_in = "auto": the rule's own state (a resumed run decides alike)

@@ -76,8 +76,16 @@ from .environment import environment_radiance
 
 OFFSETS = ("jitter", "fixed")
 
-# Bundles per step: the icosahedron's six axes (see "Stiffness" above).
+# Bundles per step: the icosahedron's six axes (see "Stiffness" above); what
+# RandomDirections takes when it is given no count (the integrator's default
+# is the pace rule).
 DEFAULT_DIRECTIONS = 6
+
+# The pace rule (``pace``): lines across a typical patch edge, the clamp of
+# the bundle resolution, and the lines per step the directions fill.
+LINES_PER_EDGE = 1.3
+LINES_MIN, LINES_MAX = 16, 1024
+DEFAULT_LINE_BUDGET = 6 * 256 * 256
 
 # Largest float32 below 1: a sequence such as rand() can return exactly 1.
 _ONE_MINUS_EPS = float(np.nextafter(np.float32(1), np.float32(0)))
@@ -164,6 +172,61 @@ def bundle_sphere(scene: mi.Scene):
     if not np.isfinite(scale) or scale <= 0:
         raise TransportError("scene: the bounding box is empty or not finite: nothing for the lines to meet")
     return mi.ScalarPoint3f(*center), radius * (1 + 1e-4) + 1e-6 * scale, _EPS_SCALE * scale
+
+
+# ------------------------------------------------------------ the pace rule
+def typical_patch_edge(areas) -> float:
+    """``h``: the square root of the median area of the patches of nonzero
+    area (a triangle's or cell's side up to a shape factor near 1). The
+    median, not the mean: a few large cells of a sparse shape or many tiny
+    triangles of a fine mesh do not move it."""
+    a = np.asarray(areas, dtype=np.float64).ravel()
+    a = a[np.isfinite(a) & (a > 0)]
+    return math.sqrt(float(np.median(a))) if a.size else 0.0
+
+
+def pace(patch_edge: float, diameter: float, budget: int = DEFAULT_LINE_BUDGET, *,
+         lines: int | None = None, directions: int | None = None) -> tuple[int, int]:
+    """``(lines, directions)`` of a step: each given one as it is, the others
+    by the rule.
+
+    ``lines = ceil(LINES_PER_EDGE * diameter / patch_edge)``, clamped to
+    ``[LINES_MIN, LINES_MAX]``: a bundle covers the bounding sphere's
+    diameter with ``lines`` lines, so their spacing is ``patch_edge /
+    LINES_PER_EDGE`` and a patch of edge ``h`` facing the bundle is crossed
+    by about ``LINES_PER_EDGE^2`` lines of each bundle. Fewer lines per
+    patch and whether a patch is reached in a step becomes a coin toss;
+    more and the lines of one bundle repeat what their neighbours saw while
+    the step has room for fewer directions, whose noise is what the
+    patches' error is made of.
+
+    ``directions = max(1, round(budget / lines^2))``: the bundles fill the
+    budget of lines per step. The budget fixes the step's cost, so the
+    rule trades bundle resolution against directions at equal time.
+
+    A ``patch_edge`` or ``diameter`` that is not a positive finite number
+    (no patches) gives ``LINES_MIN``."""
+    budget = check_int(budget, "parameter line_budget (lines per step)", 1)
+    if lines is None:
+        ratio = diameter / patch_edge if patch_edge > 0 and math.isfinite(patch_edge) else math.nan
+        if not (math.isfinite(ratio) and ratio > 0):
+            lines = LINES_MIN
+        else:
+            lines = int(min(max(math.ceil(LINES_PER_EDGE * ratio - 1e-9), LINES_MIN), LINES_MAX))
+    lines = check_int(lines, "parameter lines (the bundle is lines x lines)", 1)
+    if directions is None:
+        directions = max(1, int(round(budget / (lines * lines))))
+    return lines, check_int(directions, "parameter directions (bundles per step)", 1)
+
+
+def scene_pace(scene: mi.Scene, atlas, budget: int = DEFAULT_LINE_BUDGET, *, lines: int | None = None,
+               directions: int | None = None) -> tuple[int, int]:
+    """:func:`pace` with the patch edge of ``atlas`` and the diameter of the
+    sphere the bundles of ``scene`` cover."""
+    if lines is not None and directions is not None:
+        return pace(1.0, 1.0, budget, lines=lines, directions=directions)
+    _, radius, _ = bundle_sphere(scene)
+    return pace(typical_patch_edge(atlas.area64), 2 * radius, budget, lines=lines, directions=directions)
 
 
 def values_per_step(directions: int, offset: str) -> int:

@@ -24,7 +24,7 @@ import math
 
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
-from .directions import DEFAULT_DIRECTIONS, OFFSETS
+from .directions import DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
 from .media import DEFAULT_MEDIA_DIRECTIONS
 from .phase import DEFAULT_PHASE_BINS
 from .shooting import DEFAULT_BOUND
@@ -67,10 +67,11 @@ class IntegratorSettings:
     strategy: str = "directions"
     shooting_probability: float = 0.5
     bound: float = DEFAULT_BOUND
-    lines: int = 256
+    lines: int | None = None
     patches: int = 16384
     offset: str = "jitter"
-    directions: int = DEFAULT_DIRECTIONS
+    directions: int | None = None
+    line_budget: int = DEFAULT_LINE_BUDGET
     media_directions: int = DEFAULT_MEDIA_DIRECTIONS
     media_resolution: int | None = None
     media_phase_bins: int = DEFAULT_PHASE_BINS
@@ -84,10 +85,11 @@ class IntegratorSettings:
             "strategy": check_choice(self.strategy, _name("strategy"), STRATEGIES),
             "shooting_probability": check_float(self.shooting_probability, _name("shooting_probability"), 0.0, 1.0),
             "bound": check_float(self.bound, _name("bound"), 0.0, None, lo_open=True),
-            "lines": check_int(self.lines, _name("lines"), 1),
+            "lines": None if self.lines is None else check_int(self.lines, _name("lines"), 1),
             "patches": check_int(self.patches, _name("patches"), 1),
             "offset": check_choice(self.offset, _name("offset"), OFFSETS),
-            "directions": check_int(self.directions, _name("directions"), 1),
+            "directions": None if self.directions is None else check_int(self.directions, _name("directions"), 1),
+            "line_budget": check_int(self.line_budget, _name("line_budget"), 1),
             "media_directions": check_int(self.media_directions, _name("media_directions"), 1),
             "media_resolution": (None if self.media_resolution is None
                                  else check_int(self.media_resolution, _name("media_resolution"), 1)),
@@ -143,13 +145,22 @@ class IntegratorSettings:
 
     @property
     def lines_per_step(self) -> int:
-        """Lines one surface step casts: ``lines^2 x directions`` (0 for ``shooting``)."""
-        return self.lines * self.lines * self.directions if self.casts_bundles else 0
+        """The most lines one surface step casts (0 for ``shooting``):
+        ``lines^2 x directions`` when both are set; where the pace rule picks
+        (:func:`~si_mitsuba.transport.directions.pace`), the most it can pick:
+        ``lines`` up to ``LINES_MAX``, and ``directions`` fills at most
+        ``line_budget + lines^2 / 2`` lines (a rounding), at least one bundle."""
+        if not self.casts_bundles:
+            return 0
+        n2 = (LINES_MAX if self.lines is None else self.lines) ** 2
+        if self.directions is not None:
+            return n2 * self.directions
+        return max(n2, self.line_budget + n2 // 2)
 
     # ------------------------------------------------------------ size guards
     def step_bytes(self) -> float:
-        """Estimated bytes of one step's line state."""
-        return _float(self.lines) ** 2 * self.directions * BYTES_PER_LINE if self.casts_bundles else 0.0
+        """Estimated bytes of one step's line state (of the most lines a step casts)."""
+        return _float(self.lines_per_step) * BYTES_PER_LINE if self.casts_bundles else 0.0
 
     @staticmethod
     def patch_bytes(patches: int) -> float:
@@ -163,10 +174,15 @@ class IntegratorSettings:
         patch of its own (0 when no scene is known yet)."""
         if self.casts_bundles:
             lines = f"parameter 'lines' ({self.lines}) or 'directions' ({self.directions})"
-            check_allocation(self.step_bytes(), f"{PLUGIN}: a step's {self.lines}^2 x {self.directions} lines",
-                             lines)
-            check_entries(self.lines_per_step, f"{PLUGIN}: a step's {self.lines}^2 x {self.directions} lines",
-                          lines)
+            if self.lines is None or self.directions is None:
+                lines += f" or 'line_budget' ({self.line_budget})"
+            n = "N" if self.lines is None else self.lines
+            d = "D" if self.directions is None else self.directions
+            step = f"{PLUGIN}: a step's {n}^2 x {d} lines"
+            if self.lines is None or self.directions is None:
+                step += f" (at most {self.lines_per_step})"
+            check_allocation(self.step_bytes(), step, lines)
+            check_entries(self.lines_per_step, step, lines)
         count = self.patches + int(triangles)
         what = (f"{PLUGIN}: the patch atlas of {self.patches} patches" if not triangles else
                 f"{PLUGIN}: the patch atlas of {self.patches} patches and {int(triangles)} triangles "

@@ -18,7 +18,7 @@ from ..errors import MediaError, StiffnessWarning
 from .atlas import PatchAtlas
 from .atlas_build import build_atlas
 from .combined import Combined
-from .directions import DEFAULT_DIRECTIONS, RandomDirections
+from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .operator import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
@@ -27,16 +27,23 @@ from .volume import VolumeElements, check_sensor_media, scene_media
 STRATEGIES = ("directions", "shooting", "combined")
 
 
-def make_operator(strategy: str, scene: mi.Scene, atlas: PatchAtlas, *, lines: int = 256,
-                  directions: int = DEFAULT_DIRECTIONS, offset: str = "jitter", shooting_probability: float = 0.5,
+def make_operator(strategy: str, scene: mi.Scene, atlas: PatchAtlas, *, lines: int | None = 256,
+                  directions: int | None = DEFAULT_DIRECTIONS, offset: str = "jitter",
+                  shooting_probability: float = 0.5,
                   bound: float = DEFAULT_BOUND, volume: VolumeElements | None = None,
-                  media_directions: int = DEFAULT_MEDIA_DIRECTIONS) -> TransportOperator:
+                  media_directions: int = DEFAULT_MEDIA_DIRECTIONS,
+                  line_budget: int = DEFAULT_LINE_BUDGET) -> TransportOperator:
     """The operator of ``strategy`` on ``atlas``, or with ``volume`` (the
     scene's voxels) the media operator, which needs ``directions``.
 
     ``lines``, ``directions``, ``offset``: the random-directions operator's
-    (used by ``directions`` and ``combined``); ``shooting_probability``: the
-    chance that a ``combined`` step shoots (in [0, 1]); ``bound``: the
+    (used by ``directions`` and ``combined``); ``lines`` or ``directions``
+    None (what the integrator passes by default): the pace rule picks it
+    from the atlas's patch size and ``line_budget``
+    (:func:`~si_mitsuba.transport.directions.scene_pace`; the operator's
+    ``lines`` and ``directions`` say what it picked);
+    ``shooting_probability``: the chance that a ``combined`` step shoots
+    (in [0, 1]); ``bound``: the
     shooting operator's G clamp; ``media_directions``: the media operator's
     axes per step (its lines follow the voxel size). Bad values raise a
     ``ValueError`` naming the parameter.
@@ -47,6 +54,8 @@ def make_operator(strategy: str, scene: mi.Scene, atlas: PatchAtlas, *, lines: i
         return MediaTransport(scene, atlas, volume, directions=media_directions)
     if strategy != "directions":
         warn_if_stiff(strategy, scene, atlas)
+    if strategy != "shooting":
+        lines, directions = scene_pace(scene, atlas, line_budget, lines=lines, directions=directions)
     if strategy == "directions":
         return RandomDirections(scene, atlas, lines, directions, offset)
     if strategy == "shooting":
@@ -68,7 +77,7 @@ class Transport:
 def make_transport(scene: mi.Scene, settings) -> Transport:
     """The atlas, volume elements and operator of ``scene`` for the
     integrator's ``settings``: any object with the attributes ``strategy``,
-    ``lines``, ``patches``, ``directions``, ``offset``,
+    ``lines``, ``patches``, ``directions``, ``line_budget``, ``offset``,
     ``shooting_probability``, ``bound``, ``diffuse_approximation``,
     ``media_directions``, ``media_resolution`` (None: the grid's own) and
     ``media_phase_bins``, already checked.
@@ -91,7 +100,8 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
         volume = VolumeElements(scene, resolution=settings.media_resolution, phase_bins=settings.media_phase_bins)
     operator = make_operator(settings.strategy, scene, atlas, lines=settings.lines, directions=settings.directions,
                              offset=settings.offset, shooting_probability=settings.shooting_probability,
-                             bound=settings.bound, volume=volume, media_directions=settings.media_directions)
+                             bound=settings.bound, volume=volume, media_directions=settings.media_directions,
+                             line_budget=settings.line_budget)
     return Transport(atlas, volume, operator)
 
 

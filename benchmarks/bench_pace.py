@@ -1,0 +1,204 @@
+"""The solver's pace (issue 15): per-patch error at equal wall time over a
+grid of bundle resolutions ``lines`` and ``directions`` per step, on a few
+scenes, and the pick of the pace rule (``si_mitsuba.transport.directions.pace``).
+
+Every cell of a scene casts about the same lines per step (``directions =
+round(budget / lines^2)``), so a cell's steps cost about the same; what
+differs is how the lines are spent. For each scene the direct patch solve
+(``si_mitsuba.study.patch_solve.converged_patch_solution``, cached under
+``--out``) is the reference, except for the closed furnace, whose answer
+``Le / (1 - rho)`` is exact. Each cell is an integrator with the defaults
+but ``lines`` and ``directions`` (the transport sampler ``pcg32``, its seed
+the run's); the rule's own pick runs as one more cell with neither set.
+The cells of one scene and seed run INTERLEAVED in slices of wall time
+(``--slice`` seconds), so load on the shared machine hits them alike; each
+step is timed between ``dr.sync_thread()`` calls and only the steps count
+(preparing, JIT warm-up and error evaluation do not). The error is the
+area-weighted relative L1 (``si_mitsuba.study.metrics.patch_relative_l1``)
+over the patches that do not emit, read when a cell's step time first
+passes each checkpoint.
+
+    .venv/bin/python benchmarks/bench_pace.py --seconds 4 --out out/bench_pace
+    .venv/bin/python benchmarks/bench_pace.py --scenes cornell --lines 32 64 128 --seconds 12 --seeds 1 2 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import si_mitsuba  # noqa: E402,F401
+import drjit as dr  # noqa: E402
+import mitsuba as mi  # noqa: E402
+import numpy as np  # noqa: E402
+
+from si_mitsuba.study.metrics import patch_relative_l1  # noqa: E402
+from si_mitsuba.study.output import write_json  # noqa: E402
+from si_mitsuba.study.patch_solve import converged_patch_solution  # noqa: E402
+from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET  # noqa: E402
+
+SCENES = ROOT / "scenes"
+
+# name: (scene file, load parameters, patch budget, exact uniform answer or None)
+SCENE_TABLE = {
+    "cornell": ("cornell_box.xml", {}, 4608, None),
+    "sierpinski": ("sierpinski.xml", {"transport": "pcg32"}, 4096, None),
+    "closed_room": ("closed_room.xml", {}, 4096, None),
+    "furnace99": ("furnace_cube.xml", {"rho": "0.99"}, 1536, 100.0),
+}
+LINES = (32, 48, 64, 96, 128, 256)
+CHECKPOINTS = (0.25, 0.5, 1.0)          # fractions of --seconds
+
+
+def load(name: str):
+    file, params, budget, exact = SCENE_TABLE[name]
+    return SCENES / file, params, mi.load_file(str(SCENES / file), **params), budget, exact
+
+
+def reference(name, scene, integ, out: Path | None, rays: int):
+    """The per-patch reference of ``name`` and the patches it counts (those
+    that do not emit)."""
+    file, params, _, exact = SCENE_TABLE[name]
+    atlas = integ.atlas
+    emission = np.asarray(atlas.to_numpy(atlas.emission), dtype=np.float64).reshape(atlas.count, 3)
+    keep = ~(emission > 0).any(axis=1)
+    if exact is not None:
+        return np.full((atlas.count, 3), exact), np.ones(atlas.count, bool), {"exact": exact}
+    t0 = time.perf_counter()
+    L, info = converged_patch_solution(scene, atlas, rays_per_patch=rays, cache_dir=out,
+                                       scene_file=SCENES / file, params=params)
+    return L, keep, {"relative_error_estimate": info.get("relative_error_estimate"),
+                     "seconds": time.perf_counter() - t0, "cached": info.get("cached")}
+
+
+def make(scene, budget, lines, directions, seed):
+    props = {"type": "stochastic_iteration", "patches": budget,
+             "sampler": {"type": "pcg32", "seed": seed}}
+    if lines is not None:
+        props["lines"] = lines
+    if directions is not None:
+        props["directions"] = directions
+    integ = mi.load_dict(props)
+    integ.step(scene, 2)               # the JIT compilation, outside the clock
+    integ.reset()
+    dr.sync_thread()
+    return integ
+
+
+def run_cells(scene, cells, seconds, slice_s, error, log):
+    """Step ``cells`` (dicts with ``integ``) in turn, ``slice_s`` seconds of
+    step time each, until each has ``seconds``; the error at each checkpoint."""
+    marks = [f * seconds for f in CHECKPOINTS]
+    for c in cells:
+        c.update(elapsed=0.0, steps=0, errors=[], at=[])
+    while any(c["elapsed"] < seconds for c in cells):
+        for c in cells:
+            if c["elapsed"] >= seconds:
+                continue
+            stop = min(c["elapsed"] + slice_s, seconds)
+            while c["elapsed"] < stop:
+                dr.sync_thread()
+                t0 = time.perf_counter()
+                c["integ"].step(scene, 1)
+                dr.sync_thread()
+                c["elapsed"] += time.perf_counter() - t0
+                c["steps"] += 1
+                while len(c["errors"]) < len(marks) and c["elapsed"] >= marks[len(c["errors"])]:
+                    c["errors"].append(error(c["integ"]))
+                    c["at"].append(c["steps"])
+    return marks
+
+
+def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, rays, log):
+    file, params, scene, budget, _ = load(name)
+    rule = make(scene, budget, None, None, seeds[0])
+    ref, keep, ref_info = reference(name, scene, rule, out, rays)
+    A = rule.patch_areas()
+    op = rule.operator
+    from si_mitsuba.transport.directions import typical_patch_edge
+    h, d = typical_patch_edge(rule.atlas.area64), 2 * op.radius
+    log(f"[scene] {name}: {rule.atlas.count} patches, edge h {h:.4f}, diameter d {d:.3f} (d/h {d/h:.1f}); "
+        f"rule: lines {op.lines} x directions {op.directions}; reference {ref_info}")
+
+    def error(integ):
+        return patch_relative_l1(integ.patch_radiance()[keep], ref[keep], A[keep])
+
+    configs = [(n, max(1, round(budget_lines / n ** 2))) for n in lines_set]
+    rows = []
+    for seed in seeds:
+        cells = [{"lines": n, "directions": D, "rule": False, "integ": make(scene, budget, n, D, seed)}
+                 for n, D in configs]
+        cells.append({"lines": op.lines, "directions": op.directions, "rule": True,
+                      "integ": make(scene, budget, None, None, seed)})
+        marks = run_cells(scene, cells, seconds, slice_s, error, log)
+        for c in cells:
+            rows.append({"scene": name, "seed": seed, "lines": c["lines"], "directions": c["directions"],
+                         "rule": c["rule"], "k": c["lines"] * h / d, "seconds": marks, "errors": c["errors"],
+                         "steps": c["at"], "ms_per_step": 1e3 * c["elapsed"] / c["steps"]})
+            del c["integ"]
+    table(name, rows, marks, log)
+    return {"scene": name, "patches": int(rule.atlas.count), "edge": h, "diameter": d,
+            "rule": [op.lines, op.directions], "reference": ref_info, "rows": rows}
+
+
+def table(name, rows, marks, log):
+    """Per cell the median error over seeds at each checkpoint; the best
+    grid cell at the last checkpoint, and the rule's ratio to it."""
+    keys = sorted({(r["lines"], r["directions"], r["rule"]) for r in rows})
+    med = {}
+    for k in keys:
+        rs = [r for r in rows if (r["lines"], r["directions"], r["rule"]) == k]
+        med[k] = np.median(np.array([r["errors"] for r in rs]), axis=0)
+        ms = np.median([r["ms_per_step"] for r in rs])
+        errs = " ".join(f"{100 * e:6.2f}%" for e in med[k])
+        log(f"[grid] {name:11s} lines {k[0]:4d} x D {k[1]:4d}{' (rule)' if k[2] else '       '} "
+            f"k {rs[0]['k']:.2f}  {ms:7.2f} ms/step  error at {', '.join(f'{m:.1f}' for m in marks)} s: {errs}")
+    grid = [k for k in keys if not k[2]]
+    best = min(grid, key=lambda k: med[k][-1])
+    rule = [k for k in keys if k[2]][0]
+    log(f"[best] {name}: grid best lines {best[0]} x D {best[1]} at {100 * med[best][-1]:.2f}%; rule "
+        f"{rule[0]} x {rule[1]} at {100 * med[rule][-1]:.2f}% = x{med[rule][-1] / med[best][-1]:.2f} of the best "
+        f"(aim <= 1.15)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", nargs="*", default=list(SCENE_TABLE), choices=list(SCENE_TABLE))
+    ap.add_argument("--lines", nargs="*", type=int, default=list(LINES), help="the grid's bundle resolutions")
+    ap.add_argument("--budget", type=int, default=DEFAULT_LINE_BUDGET, help="lines per step of the grid cells")
+    ap.add_argument("--seconds", type=float, default=4.0, help="step time per cell (default 4)")
+    ap.add_argument("--slice", type=float, default=0.25, help="interleaving slice in seconds (default 0.25)")
+    ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2])
+    ap.add_argument("--rays", type=int, default=256, help="rays per patch of the reference's form factors")
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_pace")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    load_avg = os.getloadavg()
+
+    def log(msg):
+        print(msg, flush=True)
+
+    log(f"variant {mi.variant()}, mitsuba {mi.__version__}, drjit {dr.__version__}, {os.cpu_count()} cores, "
+        f"load {load_avg[0]:.2f} {load_avg[1]:.2f} {load_avg[2]:.2f}; {args.seconds} s per cell, seeds {args.seeds}")
+    results = []
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*more triangles than the budget")
+        for name in args.scenes:
+            results.append(bench_scene(name, args.lines, args.seeds, args.seconds, args.slice, args.budget,
+                                       args.out, args.rays, log))
+            write_json(args.out / "bench_pace.json", {"results": results, "args": vars(args) | {"out": str(args.out)},
+                                                      "load": load_avg, "machine": platform.node()})
+    log(f"load at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
