@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 from si_mitsuba.study.metrics import patch_relative_l1  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
 from si_mitsuba.study.patch_solve import converged_patch_solution  # noqa: E402
-from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET  # noqa: E402
+from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, RandomDirections, clamp_unit  # noqa: E402
 
 SCENES = ROOT / "scenes"
 
@@ -79,14 +79,37 @@ def reference(name, scene, integ, out: Path | None, rays: int):
                      "seconds": time.perf_counter() - t0, "cached": info.get("cached")}
 
 
-def make(scene, budget, lines, directions, seed):
-    props = {"type": "stochastic_iteration", "patches": budget,
-             "sampler": {"type": "pcg32", "seed": seed}}
+class IndependentDirections(RandomDirections):
+    """The rule's operator with ``D`` INDEPENDENT uniform directions a step
+    instead of the rotated well-spread set (part 2's comparison; benchmark
+    only): the step's three rotation values seed a PCG32 of ``D`` lanes."""
+
+    def draw(self, sampler):
+        u = mi.Point2f(sampler.next_2d())
+        u3 = mi.Float(sampler.next_1d())
+        jitter = mi.Point2f(sampler.next_2d()) if self.offset == "jitter" else mi.Point2f(0.5, 0.5)
+        sampler.schedule_state()
+        dr.make_opaque(u, u3, jitter)
+        seed = mi.UInt64(mi.UInt32(u.x * 2.0 ** 32)) << 32 | mi.UInt64(mi.UInt32(u3 * 2.0 ** 32))
+        rng = mi.PCG32(self.directions, seed + mi.UInt64(mi.UInt32(u.y * 2.0 ** 32)))
+        dirs = mi.warp.square_to_uniform_sphere(mi.Point2f(rng.next_float32(), rng.next_float32()))
+        dirs, jitter = mi.Vector3f(dirs), clamp_unit(jitter)
+        dr.eval(dirs, jitter)
+        return dirs, jitter
+
+
+def make(scene, budget, lines, directions, seed, variant="rule"):
+    sampler = {"type": "halton" if variant == "halton" else "pcg32", "seed": seed}
+    props = {"type": "stochastic_iteration", "patches": budget, "sampler": sampler}
     if lines is not None:
         props["lines"] = lines
     if directions is not None:
         props["directions"] = directions
     integ = mi.load_dict(props)
+    if variant == "independent":
+        integ.prepare(scene)
+        op = integ.operator
+        integ._operator = IndependentDirections(scene, integ.atlas, op.lines, op.directions, op.offset)
     integ.step(scene, 2)               # the JIT compilation, outside the clock
     integ.reset()
     dr.sync_thread()
@@ -117,7 +140,7 @@ def run_cells(scene, cells, seconds, slice_s, error, log):
     return marks
 
 
-def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, rays, log):
+def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, rays, log, variants=()):
     file, params, scene, budget, _ = load(name)
     rule = make(scene, budget, None, None, seeds[0])
     ref, keep, ref_info = reference(name, scene, rule, out, rays)
@@ -138,6 +161,9 @@ def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, ray
                  for n, D in configs]
         cells.append({"lines": op.lines, "directions": op.directions, "rule": True,
                       "integ": make(scene, budget, None, None, seed)})
+        for v in variants:
+            cells.append({"lines": op.lines, "directions": op.directions, "rule": v,
+                          "integ": make(scene, budget, None, None, seed, v)})
         marks = run_cells(scene, cells, seconds, slice_s, error, log)
         for c in cells:
             rows.append({"scene": name, "seed": seed, "lines": c["lines"], "directions": c["directions"],
@@ -152,18 +178,21 @@ def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, ray
 def table(name, rows, marks, log):
     """Per cell the median error over seeds at each checkpoint; the best
     grid cell at the last checkpoint, and the rule's ratio to it."""
-    keys = sorted({(r["lines"], r["directions"], r["rule"]) for r in rows})
+    keys = sorted({(r["lines"], r["directions"], r["rule"]) for r in rows}, key=str)
     med = {}
     for k in keys:
         rs = [r for r in rows if (r["lines"], r["directions"], r["rule"]) == k]
         med[k] = np.median(np.array([r["errors"] for r in rs]), axis=0)
         ms = np.median([r["ms_per_step"] for r in rs])
         errs = " ".join(f"{100 * e:6.2f}%" for e in med[k])
-        log(f"[grid] {name:11s} lines {k[0]:4d} x D {k[1]:4d}{' (rule)' if k[2] else '       '} "
+        tag = {False: "", True: " (rule)"}.get(k[2], f" ({k[2]})")
+        log(f"[grid] {name:11s} lines {k[0]:4d} x D {k[1]:4d}{tag:14s} "
             f"k {rs[0]['k']:.2f}  {ms:7.2f} ms/step  error at {', '.join(f'{m:.1f}' for m in marks)} s: {errs}")
     grid = [k for k in keys if not k[2]]
     best = min(grid, key=lambda k: med[k][-1])
-    rule = [k for k in keys if k[2]][0]
+    rule = [k for k in keys if k[2] is True][0]
+    for v in [k for k in keys if isinstance(k[2], str)]:
+        log(f"[variant] {name}: {v[2]} / rule at {marks[-1]:.1f} s: x{med[v][-1] / med[rule][-1]:.2f}")
     log(f"[best] {name}: grid best lines {best[0]} x D {best[1]} at {100 * med[best][-1]:.2f}%; rule "
         f"{rule[0]} x {rule[1]} at {100 * med[rule][-1]:.2f}% = x{med[rule][-1] / med[best][-1]:.2f} of the best "
         f"(aim <= 1.15)")
@@ -179,6 +208,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2])
     ap.add_argument("--rays", type=int, default=256, help="rays per patch of the reference's form factors")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_pace")
+    ap.add_argument("--variants", nargs="*", default=[], choices=["independent", "halton"],
+                    help="the rule's cell also with independent directions / the halton transport sampler")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     load_avg = os.getloadavg()
@@ -193,7 +224,7 @@ def main(argv=None) -> int:
         warnings.filterwarnings("ignore", message=".*more triangles than the budget")
         for name in args.scenes:
             results.append(bench_scene(name, args.lines, args.seeds, args.seconds, args.slice, args.budget,
-                                       args.out, args.rays, log))
+                                       args.out, args.rays, log, args.variants))
             write_json(args.out / "bench_pace.json", {"results": results, "args": vars(args) | {"out": str(args.out)},
                                                       "load": load_avg, "machine": platform.node()})
     log(f"load at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")

@@ -102,8 +102,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - |int|
        - ``D`` bundles per step: 1 takes a uniform direction from two sampler
          values (the paper); ``D > 1`` rotates a fixed well-spread set of
-         ``D`` axes by one random rotation (three values). (Default: the
-         pace rule, ``max(1, round(line_budget / lines^2))``)
+         ``D`` axes by one random rotation (three values). (Default: with
+         ``lines`` from the pace rule, ``max(1, round(line_budget /
+         lines^2))``; with ``lines`` given, 6)
      * - line_budget
        - |int|
        - The lines per step that the pace rule fills with bundles where

@@ -268,10 +268,11 @@ def test_the_pace_rule_follows_the_patch_edge_and_fills_the_budget():
 
 def test_explicit_lines_and_directions_override_the_rule():
     from si_mitsuba.transport.directions import LINES_PER_EDGE, pace
-    assert pace(0.0744, 3.47, 393216, lines=256) == (256, 6)
+    assert pace(0.0744, 3.47, 393216, lines=256) == (256, 6)        # pinned lines: the default 6 directions
+    assert pace(0.0744, 3.47, 393216, lines=64) == (64, 6)
     assert pace(0.0744, 3.47, 393216, directions=3) == (int(np.ceil(LINES_PER_EDGE * 3.47 / 0.0744)), 3)
     assert pace(0.0744, 3.47, 393216, lines=256, directions=1) == (256, 1)
-    assert pace(0.0744, 3.47, 1000, lines=256) == (256, 1)        # a bundle beyond the budget: one direction
+    assert pace(1.0, 30.0, 1000) == (39, 1)           # a bundle beyond the budget: one direction
     with pytest.raises(ValueError, match="parameter lines"):
         pace(0.1, 1.0, 1000, lines=0)
     with pytest.raises(ValueError, match="line_budget"):
@@ -299,4 +300,4 @@ def test_the_integrator_casts_what_the_rule_picks_for_its_atlas():
     assert f"pace={want[0]}^2 x {want[1]}" in str(integ)
     fixed = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "lines": 24, "line_budget": 20000})
     fixed.prepare(scene)
-    assert fixed.pace == {"lines": 24, "directions": round(20000 / 24 ** 2)}
+    assert fixed.pace == {"lines": 24, "directions": 6}

@@ -132,10 +132,9 @@ def test_step_counts_zero_and_numpy_integers():
 
 # ------------------------------------------------------------ issue 11 (d): sizes refused up front
 @pytest.mark.parametrize("kw,match", [
-    ({"lines": 100000}, r"a step's 100000\^2 x D lines \(at most 10000000000\) would need about .* "
-                        r"lower parameter 'lines' \(100000\)"),
-    ({"lines": 100000, "directions": 6}, r"a step's 100000\^2 x 6 lines would need about .* lower parameter "
-                                         r"'lines' \(100000\)"),
+    ({"lines": 100000}, r"a step's 100000\^2 x 6 lines would need about .* lower parameter 'lines' \(100000\)"),
+    ({"directions": 10 ** 6}, r"a step's N\^2 x 1000000 lines \(at most 1048576000000\) would need about .* "
+                              r"lower parameter 'lines' \(None\) or 'directions' \(1000000\)"),
     ({"lines": 2 ** 40}, r"lower parameter 'lines' \(1099511627776\)"),
     ({"lines": 10 ** 400}, "an unbounded amount"),
     ({"patches": 10 ** 9}, r"patch atlas of 1000000000 patches would need about .* lower parameter 'patches'"),
@@ -150,8 +149,7 @@ def test_huge_sizes_are_refused_before_allocating(kw, match):
 def test_the_pace_rule_s_step_is_bounded_before_the_scene():
     # lines and directions from the rule: at most LINES_MAX^2 lines a bundle, the budget plus half a bundle.
     assert IntegratorSettings().lines_per_step == max(1024 ** 2, 6 * 256 ** 2 + 1024 ** 2 // 2)
-    assert IntegratorSettings(lines=64).lines_per_step == 6 * 256 ** 2 + 64 ** 2 // 2
-    assert IntegratorSettings(lines=2048).lines_per_step == 2048 ** 2
+    assert IntegratorSettings(lines=64).lines_per_step == 6 * 64 ** 2          # pinned lines: 6 directions
     assert IntegratorSettings(directions=3).lines_per_step == 3 * 1024 ** 2
     assert IntegratorSettings(lines=64, directions=3).lines_per_step == 3 * 64 ** 2
     with pytest.raises(ResourceError, match="parameter 'lines' .* or 'line_budget' \\(10000000000000\\)"):

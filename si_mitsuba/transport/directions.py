@@ -200,14 +200,17 @@ def pace(patch_edge: float, diameter: float, budget: int = DEFAULT_LINE_BUDGET, 
     the step has room for fewer directions, whose noise is what the
     patches' error is made of.
 
-    ``directions = max(1, round(budget / lines^2))``: the bundles fill the
-    budget of lines per step. The budget fixes the step's cost, so the
-    rule trades bundle resolution against directions at equal time.
+    ``directions``: with the rule's ``lines``, ``max(1, round(budget /
+    lines^2))``, the bundles fill the budget of lines per step (the budget
+    fixes the step's cost, so the rule trades bundle resolution against
+    directions at equal time); with ``lines`` given, ``DEFAULT_DIRECTIONS``
+    as before the rule, so a pinned bundle keeps its cost per step.
 
     A ``patch_edge`` or ``diameter`` that is not a positive finite number
     (no patches) gives ``LINES_MIN``."""
     budget = check_int(budget, "parameter line_budget (lines per step)", 1)
-    if lines is None:
+    ruled = lines is None
+    if ruled:
         ratio = diameter / patch_edge if patch_edge > 0 and math.isfinite(patch_edge) else math.nan
         if not (math.isfinite(ratio) and ratio > 0):
             lines = LINES_MIN
@@ -215,7 +218,7 @@ def pace(patch_edge: float, diameter: float, budget: int = DEFAULT_LINE_BUDGET, 
             lines = int(min(max(math.ceil(LINES_PER_EDGE * ratio - 1e-9), LINES_MIN), LINES_MAX))
     lines = check_int(lines, "parameter lines (the bundle is lines x lines)", 1)
     if directions is None:
-        directions = max(1, int(round(budget / (lines * lines))))
+        directions = max(1, int(round(budget / (lines * lines)))) if ruled else DEFAULT_DIRECTIONS
     return lines, check_int(directions, "parameter directions (bundles per step)", 1)
 
 

@@ -24,7 +24,7 @@ import math
 
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
-from .directions import DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
+from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
 from .media import DEFAULT_MEDIA_DIRECTIONS
 from .phase import DEFAULT_PHASE_BINS
 from .shooting import DEFAULT_BOUND
@@ -146,13 +146,17 @@ class IntegratorSettings:
     @property
     def lines_per_step(self) -> int:
         """The most lines one surface step casts (0 for ``shooting``):
-        ``lines^2 x directions`` when both are set; where the pace rule picks
-        (:func:`~si_mitsuba.transport.directions.pace`), the most it can pick:
-        ``lines`` up to ``LINES_MAX``, and ``directions`` fills at most
-        ``line_budget + lines^2 / 2`` lines (a rounding), at least one bundle."""
+        ``lines^2 x directions`` where both are known before the scene
+        (``directions`` unset with ``lines`` set is ``DEFAULT_DIRECTIONS``);
+        where the pace rule picks ``lines``
+        (:func:`~si_mitsuba.transport.directions.pace`), the most it can:
+        ``lines`` up to ``LINES_MAX``, and ``directions`` unset fills at most
+        ``line_budget + lines^2 / 2`` lines (a rounding), one bundle at least."""
         if not self.casts_bundles:
             return 0
-        n2 = (LINES_MAX if self.lines is None else self.lines) ** 2
+        if self.lines is not None:
+            return self.lines * self.lines * (DEFAULT_DIRECTIONS if self.directions is None else self.directions)
+        n2 = LINES_MAX * LINES_MAX
         if self.directions is not None:
             return n2 * self.directions
         return max(n2, self.line_budget + n2 // 2)
@@ -174,13 +178,12 @@ class IntegratorSettings:
         patch of its own (0 when no scene is known yet)."""
         if self.casts_bundles:
             lines = f"parameter 'lines' ({self.lines}) or 'directions' ({self.directions})"
-            if self.lines is None or self.directions is None:
+            ruled = self.lines is None
+            if ruled and self.directions is None:
                 lines += f" or 'line_budget' ({self.line_budget})"
-            n = "N" if self.lines is None else self.lines
-            d = "D" if self.directions is None else self.directions
-            step = f"{PLUGIN}: a step's {n}^2 x {d} lines"
-            if self.lines is None or self.directions is None:
-                step += f" (at most {self.lines_per_step})"
+            n = "N" if ruled else self.lines
+            d = self.directions or ("D" if ruled else DEFAULT_DIRECTIONS)
+            step = f"{PLUGIN}: a step's {n}^2 x {d} lines" + (f" (at most {self.lines_per_step})" if ruled else "")
             check_allocation(self.step_bytes(), step, lines)
             check_entries(self.lines_per_step, step, lines)
         count = self.patches + int(triangles)
