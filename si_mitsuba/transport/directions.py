@@ -326,14 +326,16 @@ class RandomDirections:
         # Inside the walk the radiance (times dA) and Phi are kept packed, four
         # floats per patch: each gather and scatter-add of a hit is then one
         # packet access of a patch's colour instead of three separate ones
-        # (the scatter-adds are what a step spends beyond the bare walk).
+        # (the scatter-adds are what a step spends beyond the bare walk). The
+        # loop carries the patch behind, not its radiance: a gather from the
+        # small table is cheaper than four more floats of loop state.
         L4 = pack_rgb(L * dA)
         phi = dr.zeros(mi.Float, 4 * atlas.count)
         env = self.environment is not None
         env_behind = environment_radiance(self.environment, -w, active) * dA if env else None
 
         def visit(ray, pi, hit, state):
-            first, prev, prev_ok, prev_L = state
+            first, prev, prev_ok = state
             # The side the line arrives on faces the segment behind the hit,
             # the other side the segment ahead.
             arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, hit)
@@ -342,28 +344,25 @@ class RandomDirections:
 
             # ------------------------------------------------------------ exchange across the segment behind
             pair = arrive_ok & prev_ok
-            L_arrive = dr.gather(mi.Vector4f, L4, arrive, pair)
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, L_arrive, prev, pair)
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, prev_L, arrive, pair)
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, arrive, pair), prev, pair)
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, prev, pair), arrive, pair)
             if env:
                 dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(env_behind), arrive, arrive_ok & first)
 
             # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(hit, ahead, prev)
             prev_ok = dr.select(hit, ahead_ok, prev_ok)
-            prev_L = dr.select(hit, dr.gather(mi.Vector4f, L4, ahead, ahead_ok), prev_L)
             first = first & ~hit
-            return first, prev, prev_ok, prev_L
+            return first, prev, prev_ok
 
         state = (mi.Bool(True),                 # no hit yet on this line
                  mi.UInt32(0),                  # patch facing the segment ahead of the last hit
-                 mi.Bool(False),                # ... and whether that side has a patch
-                 dr.zeros(mi.Vector4f))         # ... and its radiance times dA, packed
+                 mi.Bool(False))                # ... and whether that side has a patch
         state = walk_lines(self.scene, o, w, active, self.eps, visit, state)
 
         if env:
             # The side facing +w at a line's last hit sees the environment.
-            _, prev, prev_ok, _ = state
+            _, prev, prev_ok = state
             L_ahead = environment_radiance(self.environment, w, prev_ok) * dA
             dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(L_ahead), prev, prev_ok)
         return unpack_rgb(phi, atlas.count)
