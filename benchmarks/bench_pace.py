@@ -42,8 +42,10 @@ import numpy as np  # noqa: E402
 
 from si_mitsuba.study.metrics import patch_relative_l1  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
+from si_mitsuba.study.equal_time import run_interleaved, warm_integrator  # noqa: E402
 from si_mitsuba.study.patch_solve import converged_patch_solution  # noqa: E402
-from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, RandomDirections, clamp_unit  # noqa: E402
+from si_mitsuba.transport.directions import (DEFAULT_LINE_BUDGET, RandomDirections, clamp_unit,  # noqa: E402
+                                             typical_patch_edge)
 
 SCENES = ROOT / "scenes"
 
@@ -99,45 +101,22 @@ class IndependentDirections(RandomDirections):
 
 
 def make(scene, budget, lines, directions, seed, variant="rule"):
-    sampler = {"type": "halton" if variant == "halton" else "pcg32", "seed": seed}
-    props = {"type": "stochastic_iteration", "patches": budget, "sampler": sampler}
+    """A warm integrator of the defaults but ``lines``, ``directions`` (None:
+    the rule's) and the variant: ``independent`` directions, or the
+    ``halton`` transport sampler instead of ``pcg32``."""
+    props = {"type": "stochastic_iteration", "patches": budget,
+             "sampler": {"type": "halton" if variant == "halton" else "pcg32", "seed": seed}}
     if lines is not None:
         props["lines"] = lines
     if directions is not None:
         props["directions"] = directions
-    integ = mi.load_dict(props)
-    if variant == "independent":
-        integ.prepare(scene)
-        op = integ.operator
-        integ._operator = IndependentDirections(scene, integ.atlas, op.lines, op.directions, op.offset)
-    integ.step(scene, 2)               # the JIT compilation, outside the clock
-    integ.reset()
-    dr.sync_thread()
-    return integ
 
+    def swap(integ):
+        if variant == "independent":
+            op = integ.operator
+            integ._operator = IndependentDirections(scene, integ.atlas, op.lines, op.directions, op.offset)
 
-def run_cells(scene, cells, seconds, slice_s, error, log):
-    """Step ``cells`` (dicts with ``integ``) in turn, ``slice_s`` seconds of
-    step time each, until each has ``seconds``; the error at each checkpoint."""
-    marks = [f * seconds for f in CHECKPOINTS]
-    for c in cells:
-        c.update(elapsed=0.0, steps=0, errors=[], at=[])
-    while any(c["elapsed"] < seconds for c in cells):
-        for c in cells:
-            if c["elapsed"] >= seconds:
-                continue
-            stop = min(c["elapsed"] + slice_s, seconds)
-            while c["elapsed"] < stop:
-                dr.sync_thread()
-                t0 = time.perf_counter()
-                c["integ"].step(scene, 1)
-                dr.sync_thread()
-                c["elapsed"] += time.perf_counter() - t0
-                c["steps"] += 1
-                while len(c["errors"]) < len(marks) and c["elapsed"] >= marks[len(c["errors"])]:
-                    c["errors"].append(error(c["integ"]))
-                    c["at"].append(c["steps"])
-    return marks
+    return warm_integrator(props, scene, swap)
 
 
 def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, rays, log, variants=()):
@@ -146,7 +125,6 @@ def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, ray
     ref, keep, ref_info = reference(name, scene, rule, out, rays)
     A = rule.patch_areas()
     op = rule.operator
-    from si_mitsuba.transport.directions import typical_patch_edge
     h, d = typical_patch_edge(rule.atlas.area64), 2 * op.radius
     log(f"[scene] {name}: {rule.atlas.count} patches, edge h {h:.4f}, diameter d {d:.3f} (d/h {d/h:.1f}); "
         f"rule: lines {op.lines} x directions {op.directions}; reference {ref_info}")
@@ -164,11 +142,12 @@ def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, ray
         for v in variants:
             cells.append({"lines": op.lines, "directions": op.directions, "rule": v,
                           "integ": make(scene, budget, None, None, seed, v)})
-        marks = run_cells(scene, cells, seconds, slice_s, error, log)
-        for c in cells:
+        marks = [f * seconds for f in CHECKPOINTS]
+        runs = run_interleaved(scene, [c["integ"] for c in cells], seconds, marks, error, slice_s)
+        for c, r in zip(cells, runs):
             rows.append({"scene": name, "seed": seed, "lines": c["lines"], "directions": c["directions"],
-                         "rule": c["rule"], "k": c["lines"] * h / d, "seconds": marks, "errors": c["errors"],
-                         "steps": c["at"], "ms_per_step": 1e3 * c["elapsed"] / c["steps"]})
+                         "rule": c["rule"], "k": c["lines"] * h / d, "seconds": marks, "errors": r["values"],
+                         "steps": r["at_steps"], "ms_per_step": 1e3 * r["seconds"] / r["steps"]})
             del c["integ"]
     table(name, rows, marks, log)
     return {"scene": name, "patches": int(rule.atlas.count), "edge": h, "diameter": d,

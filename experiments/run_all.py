@@ -39,6 +39,7 @@ STUDIES = [
     ("cornell_box", "cornell_box"),
     ("strategies", "strategies"),
     ("stiff_furnace", "stiff_furnace"),
+    ("pace", "pace"),
     ("cloud", "cloud"),
 ]
 
