@@ -49,26 +49,28 @@ from si_mitsuba.transport.directions import (DEFAULT_LINE_BUDGET, RandomDirectio
 
 SCENES = ROOT / "scenes"
 
-# name: (scene file, load parameters, patch budget, exact uniform answer or None)
+# name: (scene file, load parameters, patch budget, exact uniform answer or None, reference rays or None)
 SCENE_TABLE = {
-    "cornell": ("cornell_box.xml", {}, 4608, None),
-    "sierpinski": ("sierpinski.xml", {"transport": "pcg32"}, 4096, None),
-    "closed_room": ("closed_room.xml", {}, 4096, None),
-    "furnace99": ("furnace_cube.xml", {"rho": "0.99"}, 1536, 100.0),
+    "cornell": ("cornell_box.xml", {}, 4608, None, None),
+    "sierpinski": ("sierpinski.xml", {"transport": "pcg32"}, 4096, None, None),
+    "closed_room": ("closed_room.xml", {}, 4096, None, None),
+    "furnace99": ("furnace_cube.xml", {"rho": "0.99"}, 1536, 100.0, None),
+    "cornell16k": ("cornell_box.xml", {}, 16384, None, 4096),
 }
 LINES = (32, 48, 64, 96, 128, 256)
 CHECKPOINTS = (0.25, 0.5, 1.0)          # fractions of --seconds
 
 
 def load(name: str):
-    file, params, budget, exact = SCENE_TABLE[name]
+    file, params, budget, exact, _ = SCENE_TABLE[name]
     return SCENES / file, params, mi.load_file(str(SCENES / file), **params), budget, exact
 
 
 def reference(name, scene, integ, out: Path | None, rays: int):
     """The per-patch reference of ``name`` and the patches it counts (those
     that do not emit)."""
-    file, params, _, exact = SCENE_TABLE[name]
+    file, params, _, exact, own_rays = SCENE_TABLE[name]
+    rays = own_rays or rays
     atlas = integ.atlas
     emission = np.asarray(atlas.to_numpy(atlas.emission), dtype=np.float64).reshape(atlas.count, 3)
     keep = ~(emission > 0).any(axis=1)
@@ -179,7 +181,7 @@ def table(name, rows, marks, log):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", nargs="*", default=list(SCENE_TABLE), choices=list(SCENE_TABLE))
+    ap.add_argument("--scenes", nargs="*", default=list(SCENE_TABLE)[:4], choices=list(SCENE_TABLE))
     ap.add_argument("--lines", nargs="*", type=int, default=list(LINES), help="the grid's bundle resolutions")
     ap.add_argument("--budget", type=int, default=DEFAULT_LINE_BUDGET, help="lines per step of the grid cells")
     ap.add_argument("--seconds", type=float, default=4.0, help="step time per cell (default 4)")

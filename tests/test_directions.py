@@ -250,31 +250,31 @@ def test_environment_map_is_gathered_from_the_right_direction(tmp_path):
 
 # --------------------------------------------------------------- the pace rule (issue 15)
 def test_the_pace_rule_follows_the_patch_edge_and_fills_the_budget():
-    from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, LINES_PER_EDGE, pace
-    # lines = ceil(LINES_PER_EDGE d / h); directions = round(budget / lines^2), at least 1.
-    for h, d, budget in ((0.0744, 3.47, DEFAULT_LINE_BUDGET), (0.1, 2.0, 100000), (0.01, 1.0, 10 ** 6)):
-        n = int(np.ceil(LINES_PER_EDGE * d / h))
-        assert pace(h, d, budget) == (n, max(1, round(budget / n ** 2)))
-    # Halving the patch edge doubles the lines and quarters the directions.
-    n1, d1 = pace(0.2, 4.0, 1 << 22)
-    n2, d2 = pace(0.1, 4.0, 1 << 22)
-    assert n2 in (2 * n1 - 1, 2 * n1) and abs(d2 * 4 - d1) <= 4
-    # The clamp; no patches at all: the smallest bundle.
-    from si_mitsuba.transport.directions import LINES_MAX, LINES_MIN
-    assert pace(1.0, 1e-3, 1000)[0] == LINES_MIN and pace(1e-9, 1.0, 1000)[0] == LINES_MAX
-    assert pace(0.0, 1.0, 1000) == (LINES_MIN, round(1000 / LINES_MIN ** 2))
-    assert pace(float("nan"), 1.0, 1000)[0] == LINES_MIN
+    from si_mitsuba.transport.directions import (DEFAULT_LINE_BUDGET, LINES_MAX, LINES_MIN, LINES_PER_EDGE,
+                                                 pace)
+    assert (LINES_PER_EDGE, LINES_MIN, LINES_MAX, DEFAULT_LINE_BUDGET) == (1.0, 48, 1024, 6 * 256 ** 2)
+    # lines = ceil(d / h) in [48, 1024]; directions = round(budget / lines^2), at least 1.
+    assert pace(0.0744, 3.47) == (48, 171)                  # Cornell box, ~4600 patches: d/h = 46.6, clamped
+    assert pace(0.0372, 3.47) == (94, 45)                   # the patch edge halved (~18000 patches)
+    assert pace(0.01, 1.0, 10 ** 6) == (100, 100)
+    assert pace(0.02, 4.0, 1 << 22) == (200, 105)
+    assert pace(0.01, 4.0, 1 << 22) == (400, 26)           # edge halved: lines doubled, directions / 4
+    assert pace(1e-9, 1.0, 10 ** 7) == (1024, 10)           # the upper clamp
+    assert pace(1.0, 30.0, 1000) == (48, 1)                 # a bundle beyond the budget: one direction
+    # No patches (edge 0, or not a number): the smallest bundle.
+    assert pace(0.0, 1.0, 10 ** 6) == (48, 434) and pace(float("nan"), 1.0, 10 ** 6) == (48, 434)
 
 
 def test_explicit_lines_and_directions_override_the_rule():
-    from si_mitsuba.transport.directions import LINES_PER_EDGE, pace
+    from si_mitsuba.transport.directions import pace
     assert pace(0.0744, 3.47, 393216, lines=256) == (256, 6)        # pinned lines: the default 6 directions
     assert pace(0.0744, 3.47, 393216, lines=64) == (64, 6)
-    assert pace(0.0744, 3.47, 393216, directions=3) == (int(np.ceil(LINES_PER_EDGE * 3.47 / 0.0744)), 3)
+    assert pace(0.0372, 3.47, 393216, directions=3) == (94, 3)       # pinned directions: the rule's lines
     assert pace(0.0744, 3.47, 393216, lines=256, directions=1) == (256, 1)
-    assert pace(1.0, 30.0, 1000) == (39, 1)           # a bundle beyond the budget: one direction
     with pytest.raises(ValueError, match="parameter lines"):
         pace(0.1, 1.0, 1000, lines=0)
+    with pytest.raises(ValueError, match="parameter directions"):
+        pace(0.1, 1.0, 1000, directions=0)
     with pytest.raises(ValueError, match="line_budget"):
         pace(0.1, 1.0, 0)
 

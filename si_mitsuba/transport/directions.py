@@ -82,9 +82,11 @@ OFFSETS = ("jitter", "fixed")
 DEFAULT_DIRECTIONS = 6
 
 # The pace rule (``pace``): lines across a typical patch edge, the clamp of
-# the bundle resolution, and the lines per step the directions fill.
-LINES_PER_EDGE = 1.3
-LINES_MIN, LINES_MAX = 16, 1024
+# the bundle resolution, and the lines per step the directions fill. Below
+# LINES_MIN lines a bundle's neighbouring lines (neighbouring SIMD lanes) lie
+# so far apart that the walk loses its coherence and each line costs more.
+LINES_PER_EDGE = 1.0
+LINES_MIN, LINES_MAX = 48, 1024
 DEFAULT_LINE_BUDGET = 6 * 256 * 256
 
 # Largest float32 below 1: a sequence such as rand() can return exactly 1.
@@ -194,8 +196,9 @@ def pace(patch_edge: float, diameter: float, budget: int = DEFAULT_LINE_BUDGET, 
     ``[LINES_MIN, LINES_MAX]``: a bundle covers the bounding sphere's
     diameter with ``lines`` lines, so their spacing is ``patch_edge /
     LINES_PER_EDGE`` and a patch of edge ``h`` facing the bundle is crossed
-    by about ``LINES_PER_EDGE^2`` lines of each bundle. Fewer lines per
-    patch and whether a patch is reached in a step becomes a coin toss;
+    by about ``LINES_PER_EDGE^2 cos`` lines of each bundle (about one). Fewer
+    lines per patch and whether a patch is reached in a step becomes a coin
+    toss;
     more and the lines of one bundle repeat what their neighbours saw while
     the step has room for fewer directions, whose noise is what the
     patches' error is made of.
