@@ -179,6 +179,37 @@ def table(name, rows, marks, log):
         f"(aim <= 1.15)")
 
 
+# The peer (issue 15): RenderPark's non-hierarchical stochastic Jacobi radiosity, one core, Cornell box of
+# 4608 patches: per-patch error after each wall time; and our aims at two of those times.
+PEER = ((3.4, 0.054), (12.0, 0.019), (57.0, 0.006))
+AIMS = ((3.4, 0.03), (12.0, 0.01))
+
+
+def bench_peer(seeds, out, rays, log, seconds=12.0):
+    """The defaults only on the Cornell box at the peer's patch count: the
+    seeds' integrators interleaved, the error at the aims' times."""
+    file, params, scene, budget, _ = load("cornell")
+    integs = [make(scene, budget, None, None, seed) for seed in seeds]
+    ref, keep, ref_info = reference("cornell", scene, integs[0], out, rays)
+    A = integs[0].patch_areas()
+    marks = [t for t, _ in AIMS if t <= seconds]
+    runs = run_interleaved(scene, integs, seconds, marks,
+                           lambda i: patch_relative_l1(i.patch_radiance()[keep], ref[keep], A[keep]))
+    errors = np.array([r["values"] for r in runs])
+    log(f"[peer] Cornell box, {integs[0].atlas.count} patches, defaults ({integs[0].pace}), seeds {list(seeds)}, "
+        f"interleaved; reference error estimate {100 * (ref_info.get('relative_error_estimate') or 0):.2f} %")
+    for j, (t, aim) in enumerate(AIMS[:len(marks)]):
+        med = float(np.median(errors[:, j]))
+        peer = dict(PEER).get(t)
+        per_seed = ", ".join(f"{100 * e:.2f}" for e in errors[:, j])
+        steps = np.median([r["at_steps"][j] for r in runs])
+        log(f"[peer] after {t:5.1f} s: median {100 * med:.2f} % (seeds {per_seed}; {steps:.0f} steps); "
+            f"aim <= {100 * aim:.1f} %: "
+            f"{'MET' if med <= aim else 'NOT met'}; peer {100 * peer:.1f} %")
+    return {"seeds": list(seeds), "seconds": marks, "errors": errors.tolist(), "aims": AIMS, "peer": PEER,
+            "pace": integs[0].pace, "reference": ref_info}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", nargs="*", default=list(SCENE_TABLE)[:4], choices=list(SCENE_TABLE))
@@ -189,6 +220,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2])
     ap.add_argument("--rays", type=int, default=256, help="rays per patch of the reference's form factors")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_pace")
+    ap.add_argument("--peer", action="store_true",
+                    help="only the defaults on the Cornell box against the peer's times (12 s per seed)")
     ap.add_argument("--variants", nargs="*", default=[], choices=["independent", "halton"],
                     help="the rule's cell also with independent directions / the halton transport sampler")
     args = ap.parse_args(argv)
@@ -201,6 +234,9 @@ def main(argv=None) -> int:
     log(f"variant {mi.variant()}, mitsuba {mi.__version__}, drjit {dr.__version__}, {os.cpu_count()} cores, "
         f"load {load_avg[0]:.2f} {load_avg[1]:.2f} {load_avg[2]:.2f}; {args.seconds} s per cell, seeds {args.seeds}")
     results = []
+    if args.peer:
+        write_json(args.out / "bench_peer.json", bench_peer(args.seeds, args.out, args.rays, log))
+        return 0
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*more triangles than the budget")
         for name in args.scenes:

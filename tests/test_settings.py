@@ -32,8 +32,8 @@ def _xml(params: str):
 def test_defaults_and_one_list_of_fields():
     s = IntegratorSettings()
     assert FIELDS == ("strategy", "shooting_probability", "bound", "lines", "patches", "offset", "directions",
-                      "line_budget", "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in", "gather",
-                      "diffuse_approximation")
+                      "line_budget", "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in",
+                      "gather", "diffuse_approximation")
     assert s.as_dict() == {"strategy": "directions", "shooting_probability": 0.5, "bound": 0.01, "lines": None,
                            "patches": 16384, "offset": "jitter", "directions": None, "line_budget": 6 * 256 ** 2,
                            "media_directions": 128,
