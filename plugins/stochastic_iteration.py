@@ -86,9 +86,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - |int|
        - ``N``: each bundle is ``N x N`` lines over the scene's bounding
          sphere. (Default: the pace rule, ``si_mitsuba.transport.directions.pace``:
-         ``ceil(1.3 d / h)`` in [16, 1024], ``d`` the bounding sphere's
-         diameter, ``h`` the square root of the median patch area, so a patch
-         is crossed by a few lines of each bundle)
+         ``ceil(d / h)`` in [48, 1024], ``d`` the bounding sphere's
+         diameter, ``h`` the square root of the median patch area: the line
+         spacing is about a patch edge; the resolved value is
+         ``integrator.pace``)
      * - patches
        - |int|
        - The patch budget for the whole scene (the atlas spreads it by area).
