@@ -54,7 +54,14 @@ icosahedron 0.04 (for a cube's total projected area: 0.076 against 0.015),
 at less than twice the step cost of three (``benchmarks/bench_integrator.py``
 compares them at equal cost on the closed cube furnace). The lowest
 per-step variance at a cost that still buys enough steps to wear off the
-start-up bias: ``DEFAULT_DIRECTIONS = 6``.
+start-up bias: ``DEFAULT_DIRECTIONS = 6``, what a pinned ``lines`` gets.
+
+The pace rule (:func:`pace`). The integrator's default picks ``N`` from
+the patch size and fills a budget of lines per step with directions: at a
+fixed cost per step, which patches a step reaches is decided by ``D``
+draws, so many small bundles spread the step's noise over directions where
+a few fine ones make it directional; ``N`` stays fine enough that a bundle
+still crosses every patch facing it about once.
 
 Lines whose offset misses the disc of the bounding sphere are never traced.
 Hits closer than ``eps`` along a line (``eps = 2^-16`` times the scene's
