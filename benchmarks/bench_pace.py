@@ -121,7 +121,7 @@ def make(scene, budget, lines, directions, seed, variant="rule"):
     return warm_integrator(props, scene, swap)
 
 
-def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, rays, log, variants=()):
+def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, rays, log, variants=(), budgets=()):
     file, params, scene, budget, _ = load(name)
     rule = make(scene, budget, None, None, seeds[0])
     ref, keep, ref_info = reference(name, scene, rule, out, rays)
@@ -135,6 +135,7 @@ def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, ray
         return patch_relative_l1(integ.patch_radiance()[keep], ref[keep], A[keep])
 
     configs = [(n, max(1, round(budget_lines / n ** 2))) for n in lines_set]
+    configs += [(op.lines, max(1, round(b / op.lines ** 2))) for b in budgets]
     rows = []
     for seed in seeds:
         cells = [{"lines": n, "directions": D, "rule": False, "integ": make(scene, budget, n, D, seed)}
@@ -215,6 +216,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", nargs="*", default=list(SCENE_TABLE)[:4], choices=list(SCENE_TABLE))
     ap.add_argument("--lines", nargs="*", type=int, default=list(LINES), help="the grid's bundle resolutions")
     ap.add_argument("--budget", type=int, default=DEFAULT_LINE_BUDGET, help="lines per step of the grid cells")
+    ap.add_argument("--budgets", nargs="*", type=int, default=[],
+                    help="more cells: the rule's lines with directions filling each of these budgets")
     ap.add_argument("--seconds", type=float, default=4.0, help="step time per cell (default 4)")
     ap.add_argument("--slice", type=float, default=0.25, help="interleaving slice in seconds (default 0.25)")
     ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2])
@@ -241,7 +244,7 @@ def main(argv=None) -> int:
         warnings.filterwarnings("ignore", message=".*more triangles than the budget")
         for name in args.scenes:
             results.append(bench_scene(name, args.lines, args.seeds, args.seconds, args.slice, args.budget,
-                                       args.out, args.rays, log, args.variants))
+                                       args.out, args.rays, log, args.variants, args.budgets))
             write_json(args.out / "bench_pace.json", {"results": results, "args": vars(args) | {"out": str(args.out)},
                                                       "load": load_avg, "machine": platform.node()})
     log(f"load at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
