@@ -246,3 +246,58 @@ def test_environment_map_is_gathered_from_the_right_direction(tmp_path):
     mean = {n: np.sum((L * A)[shape == names.index(n)]) / np.sum(A[shape == names.index(n)]) for n in ("up", "down")}
     assert mean["up"] == pytest.approx(0.5, rel=0.02)
     assert mean["down"] < 0.005
+
+
+# --------------------------------------------------------------- the pace rule (issue 15)
+def test_the_pace_rule_follows_the_patch_edge_and_fills_the_budget():
+    from si_mitsuba.transport.directions import (DEFAULT_LINE_BUDGET, LINES_MAX, LINES_MIN, LINES_PER_EDGE,
+                                                 pace)
+    assert (LINES_PER_EDGE, LINES_MIN, LINES_MAX, DEFAULT_LINE_BUDGET) == (1.0, 48, 1024, 6 * 256 ** 2)
+    # lines = ceil(d / h) in [48, 1024]; directions = round(budget / lines^2), at least 1.
+    assert pace(0.0744, 3.47) == (48, 171)                  # Cornell box, ~4600 patches: d/h = 46.6, clamped
+    assert pace(0.0372, 3.47) == (94, 45)                   # the patch edge halved (~18000 patches)
+    assert pace(0.01, 1.0, 10 ** 6) == (100, 100)
+    assert pace(0.02, 4.0, 1 << 22) == (200, 105)
+    assert pace(0.01, 4.0, 1 << 22) == (400, 26)           # edge halved: lines doubled, directions / 4
+    assert pace(1e-9, 1.0, 10 ** 7) == (1024, 10)           # the upper clamp
+    assert pace(1.0, 30.0, 1000) == (48, 1)                 # a bundle beyond the budget: one direction
+    # No patches (edge 0, or not a number): the smallest bundle.
+    assert pace(0.0, 1.0, 10 ** 6) == (48, 434) and pace(float("nan"), 1.0, 10 ** 6) == (48, 434)
+
+
+def test_explicit_lines_and_directions_override_the_rule():
+    from si_mitsuba.transport.directions import pace
+    assert pace(0.0744, 3.47, 393216, lines=256) == (256, 6)        # pinned lines: the default 6 directions
+    assert pace(0.0744, 3.47, 393216, lines=64) == (64, 6)
+    assert pace(0.0372, 3.47, 393216, directions=3) == (94, 3)       # pinned directions: the rule's lines
+    assert pace(0.0744, 3.47, 393216, lines=256, directions=1) == (256, 1)
+    with pytest.raises(ValueError, match="parameter lines"):
+        pace(0.1, 1.0, 1000, lines=0)
+    with pytest.raises(ValueError, match="parameter directions"):
+        pace(0.1, 1.0, 1000, directions=0)
+    with pytest.raises(ValueError, match="line_budget"):
+        pace(0.1, 1.0, 0)
+
+
+def test_typical_patch_edge_is_the_root_of_the_median_area():
+    from si_mitsuba.transport.directions import typical_patch_edge
+    assert typical_patch_edge([4.0, 1.0, 0.0, 9.0]) == 2.0        # the zero area left out: median 4
+    assert typical_patch_edge([1.0, 4.0, 9.0]) == 2.0
+    assert typical_patch_edge([]) == 0.0 and typical_patch_edge([0.0]) == 0.0
+
+
+def test_the_integrator_casts_what_the_rule_picks_for_its_atlas():
+    from si_mitsuba.transport.directions import pace, typical_patch_edge
+    scene = mi.load_file(str(SCENES / "two_plates.xml"))
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "line_budget": 20000})
+    assert integ.pace is None
+    integ.prepare(scene)
+    op = integ.operator
+    want = pace(typical_patch_edge(integ.patch_areas()), 2 * bundle_sphere(scene)[1], 20000)
+    assert (op.lines, op.directions) == want and integ.pace == {"lines": want[0], "directions": want[1]}
+    assert op.lines_per_step == want[0] ** 2 * want[1]
+    assert integ.settings.lines is None and integ.settings.directions is None
+    assert f"pace={want[0]}^2 x {want[1]}" in str(integ)
+    fixed = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "lines": 24, "line_budget": 20000})
+    fixed.prepare(scene)
+    assert fixed.pace == {"lines": 24, "directions": 6}

@@ -54,7 +54,14 @@ icosahedron 0.04 (for a cube's total projected area: 0.076 against 0.015),
 at less than twice the step cost of three (``benchmarks/bench_integrator.py``
 compares them at equal cost on the closed cube furnace). The lowest
 per-step variance at a cost that still buys enough steps to wear off the
-start-up bias: ``DEFAULT_DIRECTIONS = 6``.
+start-up bias: ``DEFAULT_DIRECTIONS = 6``, what a pinned ``lines`` gets.
+
+The pace rule (:func:`pace`). The integrator's default picks ``N`` from
+the patch size and fills a budget of lines per step with directions: at a
+fixed cost per step, which patches a step reaches is decided by ``D``
+draws, so many small bundles spread the step's noise over directions where
+a few fine ones make it directional; ``N`` stays fine enough that a bundle
+still crosses every patch facing it about once.
 
 Lines whose offset misses the disc of the bounding sphere are never traced.
 Hits closer than ``eps`` along a line (``eps = 2^-16`` times the scene's
@@ -76,8 +83,18 @@ from .environment import environment_radiance
 
 OFFSETS = ("jitter", "fixed")
 
-# Bundles per step: the icosahedron's six axes (see "Stiffness" above).
+# Bundles per step: the icosahedron's six axes (see "Stiffness" above); what
+# RandomDirections takes when it is given no count (the integrator's default
+# is the pace rule).
 DEFAULT_DIRECTIONS = 6
+
+# The pace rule (``pace``): lines across a typical patch edge, the clamp of
+# the bundle resolution, and the lines per step the directions fill. Below
+# LINES_MIN lines a bundle's neighbouring lines (neighbouring SIMD lanes) lie
+# so far apart that the walk loses its coherence and each line costs more.
+LINES_PER_EDGE = 1.0
+LINES_MIN, LINES_MAX = 48, 1024
+DEFAULT_LINE_BUDGET = 6 * 256 * 256
 
 # Largest float32 below 1: a sequence such as rand() can return exactly 1.
 _ONE_MINUS_EPS = float(np.nextafter(np.float32(1), np.float32(0)))
@@ -164,6 +181,65 @@ def bundle_sphere(scene: mi.Scene):
     if not np.isfinite(scale) or scale <= 0:
         raise TransportError("scene: the bounding box is empty or not finite: nothing for the lines to meet")
     return mi.ScalarPoint3f(*center), radius * (1 + 1e-4) + 1e-6 * scale, _EPS_SCALE * scale
+
+
+# ------------------------------------------------------------ the pace rule
+def typical_patch_edge(areas) -> float:
+    """``h``: the square root of the median area of the patches of nonzero
+    area (a triangle's or cell's side up to a shape factor near 1). The
+    median, not the mean: a few large cells of a sparse shape or many tiny
+    triangles of a fine mesh do not move it."""
+    a = np.asarray(areas, dtype=np.float64).ravel()
+    a = a[np.isfinite(a) & (a > 0)]
+    return math.sqrt(float(np.median(a))) if a.size else 0.0
+
+
+def pace(patch_edge: float, diameter: float, budget: int = DEFAULT_LINE_BUDGET, *,
+         lines: int | None = None, directions: int | None = None) -> tuple[int, int]:
+    """``(lines, directions)`` of a step: each given one as it is, the others
+    by the rule.
+
+    ``lines = ceil(LINES_PER_EDGE * diameter / patch_edge)``, clamped to
+    ``[LINES_MIN, LINES_MAX]``: a bundle covers the bounding sphere's
+    diameter with ``lines`` lines, so their spacing is ``patch_edge /
+    LINES_PER_EDGE`` and a patch of edge ``h`` facing the bundle is crossed
+    by about ``LINES_PER_EDGE^2 cos`` lines of each bundle (about one). Fewer
+    lines per patch and whether a patch is reached in a step becomes a coin
+    toss;
+    more and the lines of one bundle repeat what their neighbours saw while
+    the step has room for fewer directions, whose noise is what the
+    patches' error is made of.
+
+    ``directions``: with the rule's ``lines``, ``max(1, round(budget /
+    lines^2))``, the bundles fill the budget of lines per step (the budget
+    fixes the step's cost, so the rule trades bundle resolution against
+    directions at equal time); with ``lines`` given, ``DEFAULT_DIRECTIONS``
+    as before the rule, so a pinned bundle keeps its cost per step.
+
+    A ``patch_edge`` or ``diameter`` that is not a positive finite number
+    (no patches) gives ``LINES_MIN``."""
+    budget = check_int(budget, "parameter line_budget (lines per step)", 1)
+    ruled = lines is None
+    if ruled:
+        ratio = diameter / patch_edge if patch_edge > 0 and math.isfinite(patch_edge) else math.nan
+        if not (math.isfinite(ratio) and ratio > 0):
+            lines = LINES_MIN
+        else:
+            lines = int(min(max(math.ceil(LINES_PER_EDGE * ratio - 1e-9), LINES_MIN), LINES_MAX))
+    lines = check_int(lines, "parameter lines (the bundle is lines x lines)", 1)
+    if directions is None:
+        directions = max(1, int(round(budget / (lines * lines)))) if ruled else DEFAULT_DIRECTIONS
+    return lines, check_int(directions, "parameter directions (bundles per step)", 1)
+
+
+def scene_pace(scene: mi.Scene, atlas, budget: int = DEFAULT_LINE_BUDGET, *, lines: int | None = None,
+               directions: int | None = None) -> tuple[int, int]:
+    """:func:`pace` with the patch edge of ``atlas`` and the diameter of the
+    sphere the bundles of ``scene`` cover."""
+    if lines is not None and directions is not None:
+        return pace(1.0, 1.0, budget, lines=lines, directions=directions)
+    _, radius, _ = bundle_sphere(scene)
+    return pace(typical_patch_edge(atlas.area64), 2 * radius, budget, lines=lines, directions=directions)
 
 
 def values_per_step(directions: int, offset: str) -> int:
@@ -255,14 +331,21 @@ class RandomDirections:
         """``Phi`` per patch: the radiance each patch receives along the lines,
         times the cell area."""
         atlas, dA = self.atlas, self.cell_area
-        phi = dr.zeros(mi.Color3f, atlas.count)
         if atlas.count == 0:           # nothing reflects or emits: nothing to carry
-            return phi
+            return dr.zeros(mi.Color3f, 0)
+        # Inside the walk the radiance (times dA) and Phi are kept packed, four
+        # floats per patch: each gather and scatter-add of a hit is then one
+        # packet access of a patch's colour instead of three separate ones
+        # (the scatter-adds are what a step spends beyond the bare walk). The
+        # loop carries the patch behind, not its radiance: a gather from the
+        # small table is cheaper than four more floats of loop state.
+        L4 = pack_rgb(L * dA)
+        phi = dr.zeros(mi.Float, 4 * atlas.count)
         env = self.environment is not None
         env_behind = environment_radiance(self.environment, -w, active) * dA if env else None
 
         def visit(ray, pi, hit, state):
-            first, prev, prev_ok, prev_L = state
+            first, prev, prev_ok = state
             # The side the line arrives on faces the segment behind the hit,
             # the other side the segment ahead.
             arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, hit)
@@ -271,31 +354,28 @@ class RandomDirections:
 
             # ------------------------------------------------------------ exchange across the segment behind
             pair = arrive_ok & prev_ok
-            L_arrive = dr.gather(mi.Color3f, L, arrive, pair)
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, L_arrive * dA, prev, pair)
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, prev_L * dA, arrive, pair)
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, arrive, pair), prev, pair)
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, prev, pair), arrive, pair)
             if env:
-                dr.scatter_reduce(dr.ReduceOp.Add, phi, env_behind, arrive, arrive_ok & first)
+                dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(env_behind), arrive, arrive_ok & first)
 
             # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(hit, ahead, prev)
             prev_ok = dr.select(hit, ahead_ok, prev_ok)
-            prev_L = dr.select(hit, dr.gather(mi.Color3f, L, ahead, ahead_ok), prev_L)
             first = first & ~hit
-            return first, prev, prev_ok, prev_L
+            return first, prev, prev_ok
 
         state = (mi.Bool(True),                 # no hit yet on this line
                  mi.UInt32(0),                  # patch facing the segment ahead of the last hit
-                 mi.Bool(False),                # ... and whether that side has a patch
-                 dr.zeros(mi.Color3f))          # ... and its radiance
+                 mi.Bool(False))                # ... and whether that side has a patch
         state = walk_lines(self.scene, o, w, active, self.eps, visit, state)
 
         if env:
             # The side facing +w at a line's last hit sees the environment.
-            _, prev, prev_ok, _ = state
+            _, prev, prev_ok = state
             L_ahead = environment_radiance(self.environment, w, prev_ok) * dA
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, L_ahead, prev, prev_ok)
-        return phi
+            dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(L_ahead), prev, prev_ok)
+        return unpack_rgb(phi, atlas.count)
 
     def hit_counts(self, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.UInt32:
         """The bare walk: the number of hits of each line (no patches, no transport)."""
@@ -334,3 +414,23 @@ def bare_walk(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, e
     def count(ray, pi, hit, n):
         return n + dr.select(hit, 1, 0)
     return walk_lines(scene, o, w, active, eps, count, mi.UInt32(0))
+
+
+# ------------------------------------------------------------ packed colours
+def _rgb0(c) -> mi.Vector4f:
+    return mi.Vector4f(c[0], c[1], c[2], 0.0)
+
+
+def pack_rgb(c: mi.Color3f) -> mi.Float:
+    """``c`` as one flat array of four floats per entry (r, g, b, 0), the
+    layout of a packet gather or scatter of ``mi.Vector4f``."""
+    n = dr.width(c)
+    flat = dr.zeros(mi.Float, 4 * n)
+    dr.scatter(flat, _rgb0(c), dr.arange(mi.UInt32, n))
+    return flat
+
+
+def unpack_rgb(flat: mi.Float, n: int) -> mi.Color3f:
+    """The ``n`` colours of a :func:`pack_rgb` layout."""
+    v = dr.gather(mi.Vector4f, flat, dr.arange(mi.UInt32, n))
+    return mi.Color3f(v.x, v.y, v.z)

@@ -24,7 +24,7 @@ import math
 
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
-from .directions import DEFAULT_DIRECTIONS, OFFSETS
+from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
 from .media import DEFAULT_MEDIA_DIRECTIONS
 from .phase import DEFAULT_PHASE_BINS
 from .shooting import DEFAULT_BOUND
@@ -67,10 +67,11 @@ class IntegratorSettings:
     strategy: str = "directions"
     shooting_probability: float = 0.5
     bound: float = DEFAULT_BOUND
-    lines: int = 256
+    lines: int | None = None
     patches: int = 16384
     offset: str = "jitter"
-    directions: int = DEFAULT_DIRECTIONS
+    directions: int | None = None
+    line_budget: int = DEFAULT_LINE_BUDGET
     media_directions: int = DEFAULT_MEDIA_DIRECTIONS
     media_resolution: int | None = None
     media_phase_bins: int = DEFAULT_PHASE_BINS
@@ -86,10 +87,11 @@ class IntegratorSettings:
             "strategy": check_choice(self.strategy, _name("strategy"), STRATEGIES),
             "shooting_probability": check_float(self.shooting_probability, _name("shooting_probability"), 0.0, 1.0),
             "bound": check_float(self.bound, _name("bound"), 0.0, None, lo_open=True),
-            "lines": check_int(self.lines, _name("lines"), 1),
+            "lines": None if self.lines is None else check_int(self.lines, _name("lines"), 1),
             "patches": check_int(self.patches, _name("patches"), 1),
             "offset": check_choice(self.offset, _name("offset"), OFFSETS),
-            "directions": check_int(self.directions, _name("directions"), 1),
+            "directions": None if self.directions is None else check_int(self.directions, _name("directions"), 1),
+            "line_budget": check_int(self.line_budget, _name("line_budget"), 1),
             "media_directions": check_int(self.media_directions, _name("media_directions"), 1),
             "media_resolution": (None if self.media_resolution is None
                                  else check_int(self.media_resolution, _name("media_resolution"), 1)),
@@ -147,13 +149,26 @@ class IntegratorSettings:
 
     @property
     def lines_per_step(self) -> int:
-        """Lines one surface step casts: ``lines^2 x directions`` (0 for ``shooting``)."""
-        return self.lines * self.lines * self.directions if self.casts_bundles else 0
+        """The most lines one surface step casts (0 for ``shooting``):
+        ``lines^2 x directions`` where both are known before the scene
+        (``directions`` unset with ``lines`` set is ``DEFAULT_DIRECTIONS``);
+        where the pace rule picks ``lines``
+        (:func:`~si_mitsuba.transport.directions.pace`), the most it can:
+        ``lines`` up to ``LINES_MAX``, and ``directions`` unset fills at most
+        ``line_budget + lines^2 / 2`` lines (a rounding), one bundle at least."""
+        if not self.casts_bundles:
+            return 0
+        if self.lines is not None:
+            return self.lines * self.lines * (DEFAULT_DIRECTIONS if self.directions is None else self.directions)
+        n2 = LINES_MAX * LINES_MAX
+        if self.directions is not None:
+            return n2 * self.directions
+        return max(n2, self.line_budget + n2 // 2)
 
     # ------------------------------------------------------------ size guards
     def step_bytes(self) -> float:
-        """Estimated bytes of one step's line state."""
-        return _float(self.lines) ** 2 * self.directions * BYTES_PER_LINE if self.casts_bundles else 0.0
+        """Estimated bytes of one step's line state (of the most lines a step casts)."""
+        return _float(self.lines_per_step) * BYTES_PER_LINE if self.casts_bundles else 0.0
 
     @staticmethod
     def patch_bytes(patches: int) -> float:
@@ -167,10 +182,14 @@ class IntegratorSettings:
         patch of its own (0 when no scene is known yet)."""
         if self.casts_bundles:
             lines = f"parameter 'lines' ({self.lines}) or 'directions' ({self.directions})"
-            check_allocation(self.step_bytes(), f"{PLUGIN}: a step's {self.lines}^2 x {self.directions} lines",
-                             lines)
-            check_entries(self.lines_per_step, f"{PLUGIN}: a step's {self.lines}^2 x {self.directions} lines",
-                          lines)
+            ruled = self.lines is None
+            if ruled and self.directions is None:
+                lines += f" or 'line_budget' ({self.line_budget})"
+            n = "N" if ruled else self.lines
+            d = self.directions or ("D" if ruled else DEFAULT_DIRECTIONS)
+            step = f"{PLUGIN}: a step's {n}^2 x {d} lines" + (f" (at most {self.lines_per_step})" if ruled else "")
+            check_allocation(self.step_bytes(), step, lines)
+            check_entries(self.lines_per_step, step, lines)
         count = self.patches + int(triangles)
         what = (f"{PLUGIN}: the patch atlas of {self.patches} patches" if not triangles else
                 f"{PLUGIN}: the patch atlas of {self.patches} patches and {int(triangles)} triangles "
