@@ -1,4 +1,4 @@
-"""How the cost of a step grows (issue 5, item 5): time and memory per step
+"""How the cost of a step grows: time and memory per step
 of each transport strategy on the Sierpinski scene (scenes/sierpinski.xml)
 as the patch count goes 10^3 .. 10^6 (Sierpinski levels 4 .. 9, patch
 budget 4^L, so the mesh's 4^(L+1) triangles get one patch each and the room

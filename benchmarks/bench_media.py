@@ -1,4 +1,4 @@
-"""The cost of stochastic iteration in a medium (issue 6, item 5), on the
+"""The cost of stochastic iteration in a medium, on the
 cloud (scenes/cloud.xml): time and memory per step against the number of
 volume elements (8^3 .. 32^3 voxels, resampled from the cloud's grid) and
 against ``media_directions`` (16 .. 128), against the phase function's

@@ -1,4 +1,4 @@
-"""The solver's pace (issue 15): per-patch error at equal wall time over a
+"""The solver's pace: per-patch error at equal wall time over a
 grid of bundle resolutions ``lines`` and ``directions`` per step, on a few
 scenes, and the pick of the pace rule (``si_mitsuba.transport.directions.pace``).
 
@@ -180,7 +180,7 @@ def table(name, rows, marks, log):
         f"(aim <= 1.15)")
 
 
-# The peer (issue 15): RenderPark's non-hierarchical stochastic Jacobi radiosity, one core, Cornell box of
+# The peer: RenderPark's non-hierarchical stochastic Jacobi radiosity, one core, Cornell box of
 # 4608 patches: per-patch error after each wall time; and our aims at two of those times.
 PEER = ((3.4, 0.054), (12.0, 0.019), (57.0, 0.006))
 AIMS = ((3.4, 0.03), (12.0, 0.01))

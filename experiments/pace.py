@@ -1,4 +1,4 @@
-"""Study: the solver's pace (issue 15). Per-patch error at equal wall time
+"""Study: the solver's pace. Per-patch error at equal wall time
 on the Cornell box over a grid of bundle resolutions ``lines`` (multiples of
 the pace rule's pick, so the grid follows the patch size) with
 ``directions = round(budget / lines^2)`` filling the same budget of lines
