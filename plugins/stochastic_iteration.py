@@ -38,10 +38,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     sequence.
 
     **One** ``mi.render`` call takes **one** step (``render_steps``), then
-    returns the image of the current mean through the sensor: each camera ray's hit shows its
-    patch's mean radiance (area emitters seen directly show their exact
-    emission; the environment shows where rays leave), or with ``gather``
-    one bounce of final gather from the patch solution.
+    returns the image of the current mean through the sensor (``display``):
+    by default direct light at each camera hit by next-event estimation and
+    indirect light from one BSDF sample that reads the patch solution.
 
     What it leaves out: non-diffuse reflection (refused by the atlas, or
     replaced by the BSDF's diffuse reflectance with
@@ -149,9 +148,21 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          answer never restarts (``si_mitsuba.transport.burn_in``).
          ``start="emission"`` with ``burn_in=0`` is the paper's iteration.
          (Default: ``auto``)
+     * - display
+       - |string|
+       - The image of the solution (``si_mitsuba.transport.display``): ``nee``
+         (the first vertex of a path tracer: direct light from every
+         emitter by next-event estimation with multiple importance sampling
+         against BSDF sampling, as ``path`` does, and indirect light from
+         one BSDF sample reading the solution less the emission of the patch
+         it meets), ``patch`` (each hit shows its patch's mean) or
+         ``gather`` (one cosine bounce of final gather reading the solution).
+         ``nee`` and ``gather`` draw from the sensor's sampler.
+         (Default: ``nee``)
      * - gather
        - |bool|
-       - Display with one bounce of final gather. (Default: |false|)
+       - The old display switch, an alias: |true| is ``display="gather"``,
+         |false| ``display="patch"``; refused beside a different ``display``.
      * - diffuse_approximation
        - |bool|
        - Treat non-diffuse BSDFs by their diffuse reflectance instead of
@@ -486,7 +497,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             return mi.Spectrum(view_radiance(self._operator, self._iteration.mean32(), ray, active)), \
                 mi.Bool(active), []
         L, _ = surface_radiance(scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active),
-                                  self._settings.gather, sampler)
+                                self._settings.display, sampler)
         return mi.Spectrum(L), mi.Bool(active), []
 
     def traverse(self, callback) -> None:

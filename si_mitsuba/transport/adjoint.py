@@ -306,10 +306,10 @@ class Gradients:
 
         rho, emission, le = self._materials(scene)
         view = _MaterialView(self.atlas, rho, emission, le)
-        gather = self.integrator.settings.gather
+        display = self.integrator.settings.display
 
         def radiance(ray, sampler, active):
-            return surface_radiance(scene, view, L, mi.Ray3f(ray), active, gather, sampler)[0]
+            return surface_radiance(scene, view, L, mi.Ray3f(ray), active, display, sampler)[0]
 
         return _image(self.integrator, scene, sensor, seed, spp, radiance)
 

@@ -1,15 +1,42 @@
-"""The camera image of a patch solution.
+"""The camera image of a patch solution: three displays (docs/design.md section 5.10).
 
-Each camera ray's first hit shows the radiance of its patch: the area
-emission evaluated exactly at the hit (so emitters seen directly show their
-own emission, textures included) plus the patch's solution less its area
-emission (what the patch reflects, and first-shot light). Rays that leave the
-scene show the environment emitter. With ``gather``, one bounce of final
-gather replaces the visible patch's reflected light: a cosine-distributed
-direction from the hit (drawn from the *sensor's* sampler, never the
-transport's) picks up the solution of the patch it meets, times the
-reflectance of the patch seen: this hides the patch grid at one extra ray
-per sample.
+``patch``: each camera ray's first hit shows the radiance of its patch: the
+area emission evaluated exactly at the hit (so emitters seen directly show
+their own emission, textures included) plus the patch's solution less its
+area emission (what the patch reflects, and first-shot light).
+
+``gather``: one bounce of final gather replaces the visible patch's
+reflected light: a cosine-distributed direction from the hit picks up the
+solution of the patch it meets, times the reflectance of the patch seen
+(plus the visible patch's first shot).
+
+``nee`` (the default): the first vertex of a path tracer whose second vertex
+reads the patch solution. At the visible point ``x`` (BSDF ``f``, the scene's
+own, textures included)
+
+    L(x, wo) = Le(x, wo)
+             + w_e f cos Le(y_e) / p_e                 one emitter sample (next-event estimation)
+             + f cos / p_b [w_b Le(y_b) + R(y_b)]      one BSDF sample, meeting y_b
+
+with ``R = L_patch - Le_area`` the radiance the patch met reflects (its
+solution less its own area emission: light it reflects, first shot
+included), ``Le(y_b)`` the emission met exactly (an area emitter, or the
+environment where the sample leaves the scene) and ``w_e``, ``w_b`` the
+power-heuristic weights of the two strategies, exactly as Mitsuba's
+``path`` at its first vertex (``w_e = 1`` for point, spot and directional
+emitters, which BSDF sampling cannot meet). Emission enters only through
+the first two lines, and the solution only through ``R``, which holds no
+emission of the patch met: light from an emitter reaches ``x`` once,
+directly, and everything that reached ``y_b`` by reflection (including the
+delta emitters' first shot at ``y_b``) once, through ``R``. With ``R = 0``
+(a solution equal to its area emission) the estimator *is* ``path`` with
+``max_depth = 2``; with the exact ``R`` its expectation is the exact
+radiance at ``x`` under the patch model's indirect light.
+
+Rays that leave the scene show the environment emitter. ``gather`` and
+``nee`` draw their directions from the *sensor's* sampler, never the
+transport's: ``gather`` two values per sample, ``nee`` five (an emitter
+sample, then a BSDF sample, in ``path``'s order).
 """
 
 from __future__ import annotations
@@ -19,6 +46,9 @@ import mitsuba as mi
 import numpy as np
 
 from .environment import environment_radiance
+
+DISPLAYS = ("nee", "patch", "gather")
+"""The displays: ``nee`` (the default), ``patch`` and ``gather`` (module docstring)."""
 
 
 def camera_rays(scene: mi.Scene, per_pixel: int, seed: int = 0):
@@ -42,38 +72,102 @@ def _sky(scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool) -> mi.Color3f:
     return environment_radiance(scene.environment(), ray.d, active, ray.wavelengths)
 
 
+def mis_weight(pdf_a, pdf_b):
+    """The power heuristic ``pdf_a^2 / (pdf_a^2 + pdf_b^2)`` (zero where it is
+    not finite), detached as in Mitsuba's integrators."""
+    a2, b2 = dr.square(pdf_a), dr.square(pdf_b)
+    w = a2 / (a2 + b2)
+    return dr.detach(dr.select(dr.isfinite(w), w, 0))
+
+
+# ------------------------------------------------------------ the display
 def surface_radiance(scene: mi.Scene, atlas, radiance: mi.Color3f, ray: mi.Ray3f,
-                     active: mi.Bool, gather: bool = False, sampler: mi.Sampler = None):
+                     active: mi.Bool, display: str = "patch", sampler: mi.Sampler = None):
     """Radiance arriving along ``ray`` from the patch solution ``radiance``
-    (``mi.Color3f`` over the atlas's patches); returns ``(L, hit)``."""
+    (``mi.Color3f`` over the atlas's patches) through the display
+    ``display`` (one of :data:`DISPLAYS`; ``sampler``: the sensor's, for
+    ``gather`` and ``nee``); returns ``(L, hit)``. Differentiable in
+    ``radiance`` and in the atlas's materials (Dr.Jit's AD)."""
+    if display not in DISPLAYS:                      # the settings validate it; a direct caller may not
+        raise ValueError(f"surface_radiance: display must be one of {DISPLAYS}, got {display!r}")
     pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
     hit = active & pi.is_valid()
-    if atlas.count == 0:               # no patch anywhere: surfaces are black
+    if atlas.count == 0 and display != "nee":        # no patch anywhere: surfaces are black
         return _sky(scene, ray, active & ~hit), hit
     si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
-    patch, has_patch = atlas.lookup(pi, ray, hit)
-    has_patch &= hit
 
     # Area emission at the hit itself (the patch holds its average); a null
-    # emitter pointer evaluates to zero.
-    L = mi.Color3f(si.emitter(scene, hit).eval(si, hit))
-
-    if not gather:
-        L += dr.gather(mi.Color3f, radiance - atlas.emission_area, patch, has_patch)
+    # emitter pointer evaluates to zero. Where the ray leaves, si.emitter is
+    # the environment, whose eval ignores the mask: _sky below shows it once.
+    L = dr.select(hit, mi.Color3f(si.emitter(scene, hit).eval(si, hit)), 0.0)
+    if display == "nee":
+        L += _first_vertex(scene, atlas, radiance, si, hit, sampler)
     else:
-        # One bounce of final gather from the side the camera sees.
-        n = dr.select(dr.dot(si.n, ray.d) < 0, si.n, -si.n)
-        local = mi.warp.square_to_cosine_hemisphere(sampler.next_2d(has_patch))
-        d = mi.Frame3f(n).to_world(local)
-        ray2 = si.spawn_ray(d)
-        pi2 = scene.ray_intersect_preliminary(ray2, coherent=False, active=has_patch)
-        hit2 = has_patch & pi2.is_valid()
-        patch2, ok2 = atlas.lookup(pi2, ray2, hit2)
-        incoming = dr.gather(mi.Color3f, radiance, patch2, ok2 & hit2)
-        incoming += _sky(scene, ray2, has_patch & ~hit2)
-        first_shot = atlas.emission - atlas.emission_area
-        L += dr.gather(mi.Color3f, first_shot, patch, has_patch)
-        L += dr.gather(mi.Color3f, atlas.rho, patch, has_patch) * incoming
-
+        patch, has_patch = atlas.lookup(pi, ray, hit)
+        has_patch &= hit
+        if display == "patch":
+            L += dr.gather(mi.Color3f, radiance - atlas.emission_area, patch, has_patch)
+        else:
+            L += _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler)
     L += _sky(scene, ray, active & ~hit)
     return L, hit
+
+
+def _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler) -> mi.Color3f:
+    """``gather``: the visible patch's first shot plus its reflectance times
+    the solution met by one cosine-distributed direction from the side the
+    camera sees."""
+    n = dr.select(dr.dot(si.n, ray.d) < 0, si.n, -si.n)
+    local = mi.warp.square_to_cosine_hemisphere(sampler.next_2d(has_patch))
+    ray2 = si.spawn_ray(mi.Frame3f(n).to_world(local))
+    pi2 = scene.ray_intersect_preliminary(ray2, coherent=False, active=has_patch)
+    hit2 = has_patch & pi2.is_valid()
+    incoming = _patch_value(atlas, radiance, pi2, ray2, hit2)
+    incoming += _sky(scene, ray2, has_patch & ~hit2)
+    first_shot = atlas.emission - atlas.emission_area
+    return (dr.gather(mi.Color3f, first_shot, patch, has_patch)
+            + dr.gather(mi.Color3f, atlas.rho, patch, has_patch) * incoming)
+
+
+def _patch_value(atlas, values: mi.Color3f, pi, ray, active) -> mi.Color3f:
+    """``values`` of the patch ``pi`` lies on, on the side ``ray`` arrives at (zero without one)."""
+    if atlas.count == 0:
+        return mi.Color3f(0)
+    patch, ok = atlas.lookup(pi, ray, active)
+    return dr.gather(mi.Color3f, values, patch, ok & active)
+
+
+def _first_vertex(scene, atlas, radiance, si, active, sampler) -> mi.Color3f:
+    """``nee``: the light the visible point ``si`` reflects toward the camera
+    (module docstring): one emitter sample and one BSDF sample, weighed by
+    the power heuristic, the BSDF sample reading the solution less the
+    emission of the patch it meets. The sampler's values are taken in the
+    order of Mitsuba's ``path`` (2 for the emitter, then 1 + 2 for the BSDF)."""
+    ctx = mi.BSDFContext()
+    bsdf = si.bsdf()
+    L = mi.Color3f(0)
+
+    # Next-event estimation: every emitter of the scene (delta ones too).
+    active_em = active & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+    ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(active), True, active_em)
+    active_em &= ds.pdf != 0
+    wo = si.to_local(ds.d)
+    bsdf_value, bsdf_pdf = bsdf.eval_pdf(ctx, si, wo, active_em)
+    w_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))
+    L += dr.select(active_em, w_em * bsdf_value * em_weight, 0.0)
+
+    # BSDF sampling: the emission it meets, MIS-weighed, and the solution's reflected light.
+    bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active), active)
+    active_b = active & dr.any(mi.unpolarized_spectrum(bsdf_weight) != 0)
+    ray2 = si.spawn_ray(si.to_world(bs.wo))
+    pi2 = scene.ray_intersect_preliminary(ray2, coherent=False, active=active_b)
+    si2 = pi2.compute_surface_interaction(ray2, mi.RayFlags.All, active_b)
+    hit2 = active_b & si2.is_valid()
+    emitted = si2.emitter(scene, active_b).eval(si2, active_b)    # the environment where it leaves
+    ds2 = mi.DirectionSample3f(scene, si2, si)
+    delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+    em_pdf = scene.pdf_emitter_direction(si, ds2, active_b & ~delta)
+    w_bsdf = dr.select(delta, 1.0, mis_weight(bs.pdf, em_pdf))
+    incoming = w_bsdf * emitted + _patch_value(atlas, radiance - atlas.emission_area, pi2, ray2, hit2)
+    L += dr.select(active_b, bsdf_weight * incoming, 0.0)
+    return L

@@ -25,6 +25,7 @@ import math
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
 from .directions import DEFAULT_DIRECTIONS, OFFSETS
+from .display import DISPLAYS
 from .media import DEFAULT_MEDIA_DIRECTIONS
 from .phase import DEFAULT_PHASE_BINS
 from .shooting import DEFAULT_BOUND
@@ -76,12 +77,13 @@ class IntegratorSettings:
     media_phase_bins: int = DEFAULT_PHASE_BINS
     start: str = "ambient"
     burn_in: int | str = "auto"
-    gather: bool = False
+    display: str | None = None
     diffuse_approximation: bool = False
     render_steps: int = 1
     adjoint_steps: int = 16
+    gather: dataclasses.InitVar[bool | str | None] = None
 
-    def __post_init__(self):
+    def __post_init__(self, gather):
         values = {
             "strategy": check_choice(self.strategy, _name("strategy"), STRATEGIES),
             "shooting_probability": check_float(self.shooting_probability, _name("shooting_probability"), 0.0, 1.0),
@@ -96,7 +98,7 @@ class IntegratorSettings:
             "media_phase_bins": check_int(self.media_phase_bins, _name("media_phase_bins"), 1),
             "start": check_choice(self.start, _name("start"), STARTS),
             "burn_in": check_burn_in(self.burn_in, _name("burn_in")),
-            "gather": check_bool(self.gather, _name("gather")),
+            "display": check_display(self.display, gather),
             "diffuse_approximation": check_bool(self.diffuse_approximation, _name("diffuse_approximation")),
             "render_steps": check_int(self.render_steps, _name("render_steps"), 0),
             "adjoint_steps": check_int(self.adjoint_steps, _name("adjoint_steps"), 1),
@@ -112,6 +114,8 @@ class IntegratorSettings:
         the others keep their defaults). Each parameter read is marked as
         queried, so the caller can refuse the unknown ones."""
         given = {}
+        if "gather" in props:                    # the old boolean: an alias of display (check_display)
+            given["gather"] = props["gather"]
         for field in FIELDS:
             if field in props:
                 given[field] = props[field]
@@ -119,10 +123,12 @@ class IntegratorSettings:
 
     def replace(self, **changes) -> IntegratorSettings:
         """New settings with ``changes``, validated; this object is unchanged."""
-        unknown = sorted(set(changes) - set(FIELDS))
+        unknown = sorted(set(changes) - set(FIELDS) - {"gather"})
         if unknown:
             raise ParameterError(f"{PLUGIN}: unknown setting(s) {', '.join(map(repr, unknown))} "
                                    f"(valid: {', '.join(FIELDS)})")
+        if "gather" in changes and "display" not in changes:
+            changes["display"] = None            # the alias decides, not this object's display
         return dataclasses.replace(self, **changes)
 
     # ------------------------------------------------------------ views
@@ -191,6 +197,20 @@ FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(IntegratorSet
 PAPER = {"start": "emission", "burn_in": 0}
 """The settings of the paper's iteration (``L_0 = Le``, every iterate in the
 mean); the studies that reproduce the paper's figures pin them."""
+
+
+def check_display(display, gather=None) -> str:
+    """``display``: one of :data:`~si_mitsuba.transport.display.DISPLAYS`,
+    ``nee`` when not given. ``gather``: the old boolean parameter, kept as an
+    alias (``true`` is ``display="gather"``, ``false`` the old plain display
+    ``display="patch"``); given with a different ``display`` it is refused."""
+    if gather is not None:
+        alias = "gather" if check_bool(gather, _name("gather")) else "patch"
+        if display is not None and check_choice(display, _name("display"), DISPLAYS) != alias:
+            raise ParameterError(f"{PLUGIN}: parameter 'gather' ({gather!r}) is an alias of display={alias!r} "
+                                 f"and contradicts display={display!r}: give display alone")
+        return alias
+    return "nee" if display is None else check_choice(display, _name("display"), DISPLAYS)
 
 
 def check_burn_in(value, name: str) -> int | str:
