@@ -78,7 +78,8 @@ def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
     params = {}
     if gen == "pi_powers":   # one lane: a step's values are one block of the stream
         params["block"] = values_per_step(opts.get("directions", DEFAULT_DIRECTIONS), opts.get("offset", "jitter"))
-    return mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches,
+    # display: the paper's (each hit shows its patch's mean), which its Fig. 4 images show.
+    return mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches, "display": "patch",
                          "sampler": sampler(gen, seed, **params), **opts})
 
 

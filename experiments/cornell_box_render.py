@@ -75,6 +75,7 @@ def run(out: Path, full: bool) -> list[Section]:
 
     scene = mi.load_file(str(SCENE))
     integ = scene.integrator()
+    integ.display = "patch"           # the paper's display (Fig. 4: each hit shows its patch's mean)
     spp = scene.sensors()[0].sampler().sample_count()
 
     ref = _path_image(out) if "path" in result else None

@@ -35,6 +35,7 @@ STUDIES = [
     ("scalar_model", "scalar_model"),
     ("uniformity", "uniformity"),
     ("cornell_box_render", "cornell_box_render"),
+    ("display", "display"),
     ("sierpinski", "sierpinski"),
     ("cornell_box", "cornell_box"),
     ("strategies", "strategies"),

@@ -82,6 +82,7 @@ def _curve(gen: str, params: dict, cfg: SierpinskiScale, reference: np.ndarray, 
 
     scene = load_scene(SCENE, {**params, "transport": gen})
     integ = scene.integrator()
+    integ.display = "patch"           # the paper's display (each hit shows its patch's mean)
     rows, done, elapsed = [], 0, 0.0
     for c in cfg.checkpoints:
         dr.sync_thread()

@@ -107,7 +107,8 @@ def make_integrator(strategy: str, gen: str, seed: int, sc: StrategiesScale):
     import mitsuba as mi
 
     params = {"m": int(sc.steps)} if gen == "hammersley" else {}
-    return mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "lines": sc.lines,
+    # display: the paper's (each hit shows its patch's mean), which its Fig. 8 images show.
+    return mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "lines": sc.lines, "display": "patch",
                          "patches": sc.patches, "sampler": sampler(gen, seed, **params), **STRATEGY_OPTIONS})
 
 

@@ -114,17 +114,21 @@ def test_cornell_box_with_final_gather(cornell_reference):
 
 
 # ------------------------------------------------------------------- display
-def test_emitters_seen_directly_show_their_emission():
+@pytest.mark.parametrize("display", ["patch", "nee", "gather"])
+def test_emitters_seen_directly_show_their_emission(display):
     # The source plate is black and emits 1: pixels entirely on it show 1,
     # the receiver rho * F = 0.0999, the void 0. Box filter: pixels are exact.
     scene = mi.load_file(str(SCENES / "two_plates.xml"))
     integ = scene.integrator()
+    integ.display = display
     integ.step(scene, 200)
     image = np.asarray(integ.render_mean(scene))[..., 0]
     emission_only = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": 1})))[..., 0]
     on_source = emission_only == 1.0
     assert on_source.sum() > 500
     assert np.all(image[on_source] == pytest.approx(1.0, abs=1e-6))
+    if display != "patch":               # the others estimate within a patch: no bound by its mean
+        return
     # Elsewhere the image shows the receiver's patches (mixed within pixels)
     # or nothing: between 0 and the brightest receiver patch.
     receiver = integ.atlas.patch_shape() == [s.id() for s in scene.shapes()].index("receiver")

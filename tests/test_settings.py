@@ -32,15 +32,15 @@ def _xml(params: str):
 def test_defaults_and_one_list_of_fields():
     s = IntegratorSettings()
     assert FIELDS == ("strategy", "shooting_probability", "bound", "lines", "patches", "offset", "directions",
-                      "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in", "gather",
+                      "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in", "display",
                       "diffuse_approximation", "render_steps", "adjoint_steps")
     assert s.as_dict() == {"strategy": "directions", "shooting_probability": 0.5, "bound": 0.01, "lines": 256,
                            "patches": 16384, "offset": "jitter", "directions": 6, "media_directions": 128,
                            "media_resolution": None, "media_phase_bins": 4, "start": "ambient", "burn_in": "auto",
-                           "gather": False,
+                           "display": "nee",
                            "diffuse_approximation": False, "render_steps": 1, "adjoint_steps": 16}
     integ = mi.load_dict({"type": "stochastic_iteration", "lines": 64, "gather": True})
-    assert integ.settings == IntegratorSettings(lines=64, gather=True)
+    assert integ.settings == IntegratorSettings(lines=64, gather=True) == IntegratorSettings(lines=64, display="gather")
     assert str(integ) == f"StochasticIterationIntegrator[{integ.settings.describe()}, iterations=0]"
     assert list(mi.traverse(integ).keys()) == list(FIELDS)
     assert all(getattr(integ, f) == getattr(integ.settings, f) for f in FIELDS)
@@ -64,6 +64,8 @@ def test_settings_are_frozen_and_replace_validates():
     ({"bound": float("nan")}, "parameter 'bound' must be a finite number"),
     ({"strategy": "photon"}, "parameter 'strategy' must be one of 'directions', 'shooting', 'combined'"),
     ({"gather": 1}, "parameter 'gather' must be a boolean"),
+    ({"display": "path"}, "parameter 'display' must be one of 'nee', 'patch', 'gather'"),
+    ({"display": "nee", "gather": True}, "parameter 'gather' .* is an alias of display='gather'"),
 ])
 def test_keywords_are_validated_as_xml_is(kw, match):
     with pytest.raises(ParameterError, match=match):
@@ -71,7 +73,19 @@ def test_keywords_are_validated_as_xml_is(kw, match):
 
 
 # ------------------------------------------------------------ issue 11 (a): booleans
-@pytest.mark.parametrize("name", ["gather", "diffuse_approximation"])
+def test_gather_is_an_alias_of_display():
+    # The old boolean: true is the cosine gather, false the plain patch display (what it meant then).
+    assert _xml('<boolean name="gather" value="true"/>').settings.display == "gather"
+    assert _xml('<string name="gather" value="false"/>').settings.display == "patch"
+    assert _xml('<string name="display" value="patch"/><boolean name="gather" value="false"/>').display == "patch"
+    with pytest.raises(RuntimeError, match="parameter 'gather' must be a boolean"):
+        _xml('<string name="gather" value="yes"/>')
+    assert IntegratorSettings(display="patch").replace(gather=True).display == "gather"
+    assert IntegratorSettings(gather=True).replace(lines=16).display == "gather"
+    assert IntegratorSettings().display == "nee"
+
+
+@pytest.mark.parametrize("name", ["diffuse_approximation"])
 def test_a_boolean_string_false_is_false(name):
     # bool("false") is True: the string "false" used to turn the option on.
     assert getattr(_xml(f'<string name="{name}" value="false"/>'), name) is False
@@ -98,7 +112,7 @@ def test_settings_change_before_the_first_step_and_are_refused_after():
     with pytest.raises(ParameterError, match="setting 'lines' cannot change after the first step .*"
                                              "make a new integrator with lines=16"):
         integ.lines = 16
-    with pytest.raises(ParameterError, match="setting 'gather' cannot change"):
+    with pytest.raises(ParameterError, match="setting 'display' cannot change"):
         integ.settings = integ.settings.replace(gather=True)
     with pytest.raises(Exception, match="Read-Only"):
         mi.traverse(integ)["lines"] = 16

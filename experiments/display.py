@@ -1,0 +1,213 @@
+"""Study: the image of the patch solution against path tracing at equal
+total time (issue 13).
+
+For each scene (the Cornell box, the Sierpinski scene, a closed bright
+interior) one run of the ``stochastic_iteration`` integrator with the
+default display ``nee`` (direct light by next-event estimation with MIS,
+indirect light from the solution: ``si_mitsuba.transport.display``) and,
+beside it, the paper's plain ``patch`` display of the same run. At each
+checkpoint of steps the mean is shown at a few display spp; a point's time
+is the synchronised wall time of the steps so far plus that of its display
+(the first step and a warm-up display, which hold the JIT compilation, are
+timed apart, as path's warm-up render is). Mitsuba's ``path`` (full depth)
+gives the error-against-time curve at powers of two spp (median over
+seeds), and the reference is ``path`` at high spp
+(``si_mitsuba.study.references``). The crossing time is the first point of
+the lower envelope of the stochastic-iteration points below path's curve at
+the same time (``error_at_time``, log-log interpolation, no extrapolation).
+
+Writes one piece per scene (``si_<scene>.json``), the references and path
+curves, ``error_time.png`` and the images of the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from si_mitsuba.study.report import Figure, Finding, Section, Table
+from si_mitsuba.study.scaffold import Scale, checkpoints
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+DISPLAYS = ("nee", "patch")
+
+
+@dataclass(frozen=True)
+class DisplayScale(Scale):
+    """The study's scale: per scene ``(name, file, XML parameters)``; the
+    integrator's ``lines`` and ``patches``; the run's ``steps`` (checkpoints
+    at ``per_decade`` per decade); the display spp at each checkpoint; the
+    reference's spp; path's spp and seeds."""
+    scenes: tuple
+    lines: int
+    patches: int
+    steps: int
+    per_decade: int
+    display_spps: tuple
+    ref_spp: int
+    path_spps: tuple
+    path_seeds: int
+
+
+def _scenes(res: int, patches: int, lines: int) -> tuple:
+    size = {"resx": res, "resy": res, "spp": 4}
+    return (("cornell_box", "cornell_box.xml", size),
+            ("sierpinski", "sierpinski.xml", {**size, "transport": "pcg32", "patches": patches, "lines": lines}),
+            ("closed_room", "closed_room.xml", {}))       # its film is 64^2 at both scales
+
+
+QUICK = DisplayScale(scenes=_scenes(64, 4096, 128), lines=128, patches=4096, steps=100, per_decade=2,
+                     display_spps=(4, 16, 64), ref_spp=1024, path_spps=tuple(2 ** k for k in range(9)),
+                     path_seeds=1)
+FULL = DisplayScale(scenes=_scenes(256, 16384, 256), lines=256, patches=16384, steps=3000, per_decade=4,
+                    display_spps=(4, 16, 64, 256), ref_spp=16384, path_spps=tuple(2 ** k for k in range(13)),
+                    path_seeds=2)
+
+
+def scale(full: bool) -> DisplayScale:
+    return FULL if full else QUICK
+
+
+# ------------------------------------------------------------ one scene's run
+def _timed(fn):
+    """``(value, seconds)`` of ``fn()``, the clock read after ``dr.sync_thread()`` on both sides."""
+    import drjit as dr
+
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    value = fn()
+    if value is not None:
+        dr.eval(value)
+    dr.sync_thread()
+    return value, time.perf_counter() - t0
+
+
+def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.ndarray, out: Path) -> dict:
+    """One run on ``scene_file``: at each checkpoint, the relative L1 error
+    of every display at every spp of ``sc.display_spps``, with the steps'
+    cumulative seconds and the display's seconds."""
+    import mitsuba as mi
+    from si_mitsuba.study.images import write_exr, write_png
+    from si_mitsuba.study.metrics import relative_l1
+    from si_mitsuba.study.references import load_scene
+
+    scene = load_scene(scene_file, params)
+    integs = {d: mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches,
+                               "display": d}) for d in DISPLAYS}
+    main, other = integs["nee"], integs["patch"]
+    _, first = _timed(lambda: main.step(scene, 1))              # atlas build and JIT compilation
+    other.prepare(scene)
+    for integ in integs.values():                               # the display kernels' compilation
+        _timed(lambda: integ.render_mean(scene, spp=1, seed=1))
+    rows, done, elapsed = [], 1, 0.0
+    for c in checkpoints(sc.steps, sc.per_decade):
+        if c > done:
+            _, t = _timed(lambda: main.step(scene, c - done))
+            elapsed += t
+            done = c
+        # The patch display shows the same mean: a copy of the iteration's state (public API).
+        other.iteration.set_state(main.iteration.state())
+        for d in DISPLAYS:
+            for spp in sc.display_spps:
+                image, t = _timed(lambda: integs[d].render_mean(scene, spp=spp, seed=c))
+                image = np.asarray(image)
+                rows.append({"display": d, "steps": c, "spp": spp, "step_seconds": elapsed, "display_seconds": t,
+                             "seconds": elapsed + t, "error": relative_l1(image, reference)})
+                if c == done == sc.steps and spp == sc.display_spps[-1]:
+                    write_exr(out / f"{scene_file.stem}_{d}.exr", image)
+                    write_png(out / f"{scene_file.stem}_{d}.png", image)
+    return {"rows": rows, "first_step_seconds": first, "patches": main.atlas.count, "integrator": str(main)}
+
+
+def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
+    """The first time at which a point of ``display`` lies below path's
+    median curve at the same time, and the errors at the run's last time."""
+    from si_mitsuba.study.runner import error_at_time
+
+    t_path, e_path = path_curve["median_seconds"], path_curve["median_error"]
+    pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == display)
+    below = [(t, e, error_at_time(t, t_path, e_path)) for t, e in pts]
+    cross = next((t for t, e, p in below if np.isfinite(p) and e < p), None)
+    best = min(pts, key=lambda p: p[1])
+    return {"crossing_seconds": cross, "best_error": best[1], "best_seconds": best[0],
+            "path_at_best": error_at_time(best[0], t_path, e_path)}
+
+
+# ------------------------------------------------------------ the study
+def run(out: Path, full: bool) -> list[Section]:
+    import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.references import path_error_curve, path_reference
+    from si_mitsuba.study.runner import run_pieces
+
+    sc = scale(full)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    refs, curves = {}, {}
+    for name, file, params in sc.scenes:
+        refs[name] = path_reference(SCENES / file, spp=sc.ref_spp, seed=0, params=params, cache_dir=out)
+        curves[name] = path_error_curve(SCENES / file, spps=sc.path_spps, seeds=range(1, 1 + sc.path_seeds),
+                                        reference=refs[name], params=params, out=out / f"path_{name}.json")
+
+    def piece(name, file, params):
+        return lambda key, ckpt: si_curve(SCENES / file, params, sc, refs[name].image, out)
+
+    pieces = {f"si_{name}": piece(name, file, params) for name, file, params in sc.scenes}
+    settings = {f"si_{name}": {"scene": file, "params": params, "displays": list(DISPLAYS)}
+                for name, file, params in sc.scenes}
+    runs = run_pieces(out, pieces, desc="display", scale=sc, settings=settings)
+
+    figure = _plot(sc, runs, curves, out)
+    rows, findings = [], []
+    for name, _, _ in sc.scenes:
+        r = runs[f"si_{name}"]["rows"]
+        for d in DISPLAYS:
+            c = crossing(r, curves[name], d)
+            cross = "none in range" if c["crossing_seconds"] is None else f"{c['crossing_seconds']:.2f}"
+            rows.append((name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", f"{c['path_at_best']:.4f}",
+                         cross))
+            if d == "nee":
+                verdict = ("below path from %.2f s" % c["crossing_seconds"] if c["crossing_seconds"] is not None
+                           else "not below path in the measured range")
+                findings.append(Finding(
+                    f"{name}: the nee display of stochastic iteration beats path at equal total time",
+                    f"best {c['best_error']:.4f} at {c['best_seconds']:.2f} s; path {c['path_at_best']:.4f} "
+                    "at that time", verdict))
+    text = ("Relative L1 error of the image against path at high spp, against total wall time: the "
+            "steps so far plus the display (the first step and a warm-up display, with the JIT "
+            "compilation, apart), beside path (full depth) at powers of two spp. 'nee' is the default "
+            "display (direct light by next-event estimation with MIS, indirect light from the solution); "
+            "'patch' the paper's (each hit shows its patch's mean). Both see the same mean. The "
+            "crossing is the first point below path's curve at the same time; the reference's own "
+            "noise is an error floor common to both.")
+    return [Section("The display: stochastic iteration against path at equal time", text, [figure],
+                    [Table("Best error of each display, path at that time, and the crossing time",
+                           ("scene", "display", "best error", "seconds", "path at that time",
+                            "crossing (s)"), rows)], findings)]
+
+
+def _plot(sc, runs, curves, out: Path) -> Figure:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from si_mitsuba.study.output import save_figure
+
+    fig, axes = plt.subplots(1, len(sc.scenes), figsize=(5 * len(sc.scenes), 4))
+    for ax, (name, _, _) in zip(np.atleast_1d(axes), sc.scenes):
+        c = curves[name]
+        ax.loglog(c["median_seconds"], c["median_error"], "k-o", ms=3, label="path")
+        rows = runs[f"si_{name}"]["rows"]
+        for d, style in zip(DISPLAYS, ("tab:blue", "tab:orange")):
+            for spp, marker in zip(sc.display_spps, "os^vD"):
+                pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == d and r["spp"] == spp)
+                ax.loglog(*zip(*pts), marker=marker, color=style, ms=3, lw=0.8, label=f"{d}, {spp} spp")
+        ax.set_title(name)
+        ax.set_xlabel("total wall time (s)")
+        ax.set_ylabel("relative L1 vs path reference")
+        ax.legend(fontsize=6)
+    path = save_figure(fig, out / "error_time.png")
+    return Figure(path, "Image error against total wall time: stochastic iteration (steps plus display; nee "
+                        "and patch displays at several spp) beside path.")
