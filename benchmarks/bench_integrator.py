@@ -167,8 +167,8 @@ def bench_lines(quick):
 def bench_display(quick):
     scene = cornell()
     sensor = scene.sensors()[0]
-    plain = mi.load_dict({"type": "stochastic_iteration"})
-    gather = mi.load_dict({"type": "stochastic_iteration", "gather": True})
+    plain = mi.load_dict({"type": "stochastic_iteration", "display": "patch"})
+    gather = mi.load_dict({"type": "stochastic_iteration", "display": "gather"})
     path = mi.load_dict({"type": "path", "max_depth": -1})
     plain.step(scene, 5)
     gather.step(scene, 5)

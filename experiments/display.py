@@ -60,7 +60,7 @@ def _scenes(res: int, patches: int, lines: int) -> tuple:
 
 
 QUICK = DisplayScale(scenes=_scenes(64, 4096, 128), lines=128, patches=4096, steps=100, per_decade=2,
-                     display_spps=(4, 16, 64), ref_spp=1024, path_spps=tuple(2 ** k for k in range(9)),
+                     display_spps=(4, 16, 64), ref_spp=2048, path_spps=tuple(2 ** k for k in range(11)),
                      path_seeds=1)
 FULL = DisplayScale(scenes=_scenes(256, 16384, 256), lines=256, patches=16384, steps=3000, per_decade=4,
                     display_spps=(4, 16, 64, 256), ref_spp=16384, path_spps=tuple(2 ** k for k in range(13)),
@@ -90,6 +90,7 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
     of every display at every spp of ``sc.display_spps``, with the steps'
     cumulative seconds and the display's seconds."""
     import mitsuba as mi
+
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import relative_l1
     from si_mitsuba.study.references import load_scene
@@ -101,18 +102,18 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
     _, first = _timed(lambda: main.step(scene, 1))              # atlas build and JIT compilation
     other.prepare(scene)
     for integ in integs.values():                               # the display kernels' compilation
-        _timed(lambda: integ.render_mean(scene, spp=1, seed=1))
+        _timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))
     rows, done, elapsed = [], 1, 0.0
     for c in checkpoints(sc.steps, sc.per_decade):
         if c > done:
-            _, t = _timed(lambda: main.step(scene, c - done))
+            _, t = _timed(lambda n=c - done: main.step(scene, n))
             elapsed += t
             done = c
         # The patch display shows the same mean: a copy of the iteration's state (public API).
         other.iteration.set_state(main.iteration.state())
         for d in DISPLAYS:
             for spp in sc.display_spps:
-                image, t = _timed(lambda: integs[d].render_mean(scene, spp=spp, seed=c))
+                image, t = _timed(lambda i=integs[d], n=spp, s=c: i.render_mean(scene, spp=n, seed=s))
                 image = np.asarray(image)
                 rows.append({"display": d, "steps": c, "spp": spp, "step_seconds": elapsed, "display_seconds": t,
                              "seconds": elapsed + t, "error": relative_l1(image, reference)})
@@ -123,14 +124,23 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
 
 
 def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
-    """The first time at which a point of ``display`` lies below path's
-    median curve at the same time, and the errors at the run's last time."""
+    """Where the lower envelope of ``display``'s points (the least error
+    reached by that time, over steps and display spp) lies below path's
+    median curve at the same time: ``crossing_seconds``, the earliest time
+    from which it stays below at every later point within path's range
+    (None when the last such point is not below), and the best point."""
     from si_mitsuba.study.runner import error_at_time
 
     t_path, e_path = path_curve["median_seconds"], path_curve["median_error"]
     pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == display)
-    below = [(t, e, error_at_time(t, t_path, e_path)) for t, e in pts]
-    cross = next((t for t, e, p in below if np.isfinite(p) and e < p), None)
+    envelope = np.minimum.accumulate([e for _, e in pts])
+    compared = [(t, e < p) for (t, _), e in zip(pts, envelope, strict=True)
+                if np.isfinite(p := error_at_time(t, t_path, e_path))]
+    cross = None
+    for t, below in reversed(compared):
+        if not below:
+            break
+        cross = t
     best = min(pts, key=lambda p: p[1])
     return {"crossing_seconds": cross, "best_error": best[1], "best_seconds": best[0],
             "path_at_best": error_at_time(best[0], t_path, e_path)}
@@ -169,7 +179,7 @@ def run(out: Path, full: bool) -> list[Section]:
             rows.append((name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", f"{c['path_at_best']:.4f}",
                          cross))
             if d == "nee":
-                verdict = ("below path from %.2f s" % c["crossing_seconds"] if c["crossing_seconds"] is not None
+                verdict = (f"below path from {c['crossing_seconds']:.2f} s" if c["crossing_seconds"] is not None
                            else "not below path in the measured range")
                 findings.append(Finding(
                     f"{name}: the nee display of stochastic iteration beats path at equal total time",
@@ -193,17 +203,18 @@ def _plot(sc, runs, curves, out: Path) -> Figure:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from si_mitsuba.study.output import save_figure
 
     fig, axes = plt.subplots(1, len(sc.scenes), figsize=(5 * len(sc.scenes), 4))
-    for ax, (name, _, _) in zip(np.atleast_1d(axes), sc.scenes):
+    for ax, (name, _, _) in zip(np.atleast_1d(axes), sc.scenes, strict=True):
         c = curves[name]
         ax.loglog(c["median_seconds"], c["median_error"], "k-o", ms=3, label="path")
         rows = runs[f"si_{name}"]["rows"]
-        for d, style in zip(DISPLAYS, ("tab:blue", "tab:orange")):
-            for spp, marker in zip(sc.display_spps, "os^vD"):
+        for d, style in zip(DISPLAYS, ("tab:blue", "tab:orange"), strict=True):
+            for spp, marker in zip(sc.display_spps, "os^vD"[: len(sc.display_spps)], strict=True):
                 pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == d and r["spp"] == spp)
-                ax.loglog(*zip(*pts), marker=marker, color=style, ms=3, lw=0.8, label=f"{d}, {spp} spp")
+                ax.loglog(*zip(*pts, strict=True), marker=marker, color=style, ms=3, lw=0.8, label=f"{d}, {spp} spp")
         ax.set_title(name)
         ax.set_xlabel("total wall time (s)")
         ax.set_ylabel("relative L1 vs path reference")

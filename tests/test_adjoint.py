@@ -55,7 +55,10 @@ def cornell():
     """One reverse pass on the Cornell box (every key of KEYS with gradients,
     loss: the image's mean) and the exact derivative for the same g."""
     scene = _cornell()
-    integ = _integrator(adjoint_steps=STEPS)
+    # The exact reference differentiates through the solution alone (g = dl/dL): the patch display, whose
+    # own dependence on the parameters cancels (exact emission at the hit less the patch's), not nee's
+    # (the visible point's BSDF and the emitters' direct light, by AD: test_display checks it).
+    integ = _integrator(adjoint_steps=STEPS, display="patch")
     params = mi.traverse(scene)
     for key in KEYS:
         dr.enable_grad(params[key])

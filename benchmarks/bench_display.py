@@ -1,0 +1,81 @@
+"""Benchmark of the displays (si_mitsuba.transport.display). Every figure is
+a ratio measured in one run (the machine is shared and noisy), the timings
+interleaved and each clock read after ``dr.sync_thread()``:
+
+  per spp   the image of the mean per sample per pixel, for each display
+            (``nee``, the default; ``patch``; ``gather``), against Mitsuba's
+            ``path`` (full depth) and ``path`` with ``max_depth = 2`` (direct
+            light only) per spp, on the same sensor
+  step      one step of the transport against one spp of each display
+
+The ``nee`` display keeps no accumulator of its own (it reads the mean the
+iteration keeps already), so a step costs the same under every display.
+
+    .venv/bin/python benchmarks/bench_display.py [--res 256] [--spp 16] [--reps 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import si_mitsuba  # noqa: F401
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+
+
+def _seconds(fn) -> float:
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    dr.eval(fn())
+    dr.sync_thread()
+    return time.perf_counter() - t0
+
+
+def interleaved(jobs: dict, reps: int) -> dict:
+    """Median seconds of each job, the jobs run in turn ``reps`` times (after one warm-up each)."""
+    for fn in jobs.values():
+        _seconds(fn)
+    times = {k: [] for k in jobs}
+    for _ in range(reps):
+        for k, fn in jobs.items():
+            times[k].append(_seconds(fn))
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--reps", type=int, default=5)
+    args = ap.parse_args(argv)
+
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx=str(args.res), resy=str(args.res))
+    integs = {d: mi.load_dict({"type": "stochastic_iteration", "display": d}) for d in ("nee", "patch", "gather")}
+    for integ in integs.values():
+        integ.step(scene, 5)
+    path = mi.load_dict({"type": "path", "max_depth": -1})
+    direct = mi.load_dict({"type": "path", "max_depth": 2})
+    spp = args.spp
+    jobs = {d: (lambda i=i: i.render_mean(scene, spp=spp)) for d, i in integs.items()}
+    jobs["path"] = lambda: mi.render(scene, integrator=path, spp=spp)
+    jobs["path2"] = lambda: mi.render(scene, integrator=direct, spp=spp)
+    nee = integs["nee"]
+    jobs["step"] = lambda: nee.step(scene, 1) or nee.iteration.current
+    t = interleaved(jobs, args.reps)
+    per = {k: v / spp for k, v in t.items() if k != "step"}
+    print(f"Cornell box {args.res}^2, {spp} spp per render, median of {args.reps}:")
+    for d in ("nee", "patch", "gather"):
+        print(f"[per spp] {d:>6}: {per[d] * 1e3:8.3f} ms/spp = x{per[d] / per['path']:.2f} of path "
+              f"({per['path'] * 1e3:.3f} ms/spp), x{per[d] / per['path2']:.2f} of path max_depth 2 "
+              f"({per['path2'] * 1e3:.3f} ms/spp)")
+    print(f"[step] one step {t['step'] * 1e3:.2f} ms = x{t['step'] / per['nee']:.2f} of one nee spp, "
+          f"x{t['step'] / per['path']:.2f} of one path spp; direct-part accumulator: none (x1.00 per step)")
+
+
+if __name__ == "__main__":
+    main()
