@@ -325,7 +325,9 @@ class Gradients:
         # the solution's, g = dl/dL, stays on L.
         dr.set_grad(image, grad_in)
         dr.enqueue(dr.ADMode.Backward, image)
-        dr.traverse(dr.ADMode.Backward)
+        # Keep the edges (the default flags clear them): a texture's own interior nodes (a bitmap's) also
+        # carry the second pass below, which would otherwise lose its gradient to the texels.
+        dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
         g = mi.Color3f(dr.grad(L))
         dr.eval(g)
         # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
@@ -336,7 +338,12 @@ class Gradients:
         self.last_adjoint, self.last_gradient_source = mu, g
         # rho's part of the emission (the first shot) is in w already.
         rho, _, le = self._materials(scene)
-        dr.backward(dr.sum(mu * (rho * w + le), axis=None))
+        second = dr.sum(mu * (rho * w + le), axis=None)
+        dr.set_grad(second, 1.0)
+        # One traversal from both: the second pass, and the image's graph (its gradient spent, zero now) so
+        # that the edges the first traversal kept are cleared with the default flags.
+        dr.enqueue(dr.ADMode.Backward, second, image)
+        dr.traverse(dr.ADMode.Backward)
 
     # ------------------------------------------------------------ forward mode
     def forward(self, scene, sensor, seed, spp) -> mi.TensorXf:
@@ -363,4 +370,6 @@ def _tangent(x: mi.Color3f) -> mi.Color3f:
     where ``x`` depends on no parameter with gradients)."""
     if not dr.grad_enabled(x):
         return dr.zeros(mi.Color3f, dr.width(x))
-    return mi.Color3f(dr.forward_to(x))
+    # Keep the parameters' gradients (the default flags clear them): the display's own dependence on
+    # the parameters (nee's BSDF and emitters, gather's rho) takes its tangent from them afterwards.
+    return mi.Color3f(dr.forward_to(x, flags=dr.ADFlag.ClearEdges | dr.ADFlag.ClearInterior))
