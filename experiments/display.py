@@ -60,7 +60,7 @@ def _scenes(res: int, patches: int, lines: int) -> tuple:
 
 
 QUICK = DisplayScale(scenes=_scenes(64, 4096, 128), lines=128, patches=4096, steps=100, per_decade=2,
-                     display_spps=(4, 16, 64), ref_spp=2048, path_spps=tuple(2 ** k for k in range(11)),
+                     display_spps=(4, 16, 64, 256), ref_spp=2048, path_spps=tuple(2 ** k for k in range(11)),
                      path_seeds=1)
 FULL = DisplayScale(scenes=_scenes(256, 16384, 256), lines=256, patches=16384, steps=3000, per_decade=4,
                     display_spps=(4, 16, 64, 256), ref_spp=16384, path_spps=tuple(2 ** k for k in range(13)),

@@ -131,8 +131,6 @@ def _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler) -
 
 def _patch_value(atlas, values: mi.Color3f, pi, ray, active) -> mi.Color3f:
     """``values`` of the patch ``pi`` lies on, on the side ``ray`` arrives at (zero without one)."""
-    if atlas.count == 0:
-        return mi.Color3f(0)
     patch, ok = atlas.lookup(pi, ray, active)
     return dr.gather(mi.Color3f, values, patch, ok & active)
 
@@ -168,6 +166,8 @@ def _first_vertex(scene, atlas, radiance, si, active, sampler) -> mi.Color3f:
     delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
     em_pdf = scene.pdf_emitter_direction(si, ds2, active_b & ~delta)
     w_bsdf = dr.select(delta, 1.0, mis_weight(bs.pdf, em_pdf))
-    incoming = w_bsdf * emitted + _patch_value(atlas, radiance - atlas.emission_area, pi2, ray2, hit2)
+    incoming = w_bsdf * emitted
+    if atlas.count:                                  # a scene without patches reflects nothing
+        incoming += _patch_value(atlas, radiance - atlas.emission_area, pi2, ray2, hit2)
     L += dr.select(active_b, bsdf_weight * incoming, 0.0)
     return L
