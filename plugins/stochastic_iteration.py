@@ -48,7 +48,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     heterogeneous medium with an isotropic or Henyey-Greenstein phase
     function (``si_mitsuba.transport.media``), a sensor in a medium that
     no shape carries (refused: the view would ignore it), and variation of
-    radiance within a patch (the solution is piecewise constant). Point,
+    radiance within a patch (the solution is piecewise constant; the ``nee``
+    display computes direct light per visible point and reads the patches
+    for indirect light only). Point,
     spot and directional emitters enter as first-shot emission of the
     patches (the atlas computes their direct light once) and, in a scene
     with a medium, of the voxels, by shadow rays through the medium. The
