@@ -31,7 +31,10 @@ directly, and everything that reached ``y_b`` by reflection (including the
 delta emitters' first shot at ``y_b``) once, through ``R``. With ``R = 0``
 (a solution equal to its area emission) the estimator *is* ``path`` with
 ``max_depth = 2``; with the exact ``R`` its expectation is the exact
-radiance at ``x`` under the patch model's indirect light.
+radiance at ``x`` under the patch model's indirect light. The first vertex
+uses the scene's own BSDF: under ``diffuse_approximation`` a non-diffuse
+BSDF reflects the direct light and the solution with its own lobes there,
+while the patches keep its diffuse part.
 
 Rays that leave the scene show the environment emitter. ``gather`` and
 ``nee`` draw their directions from the *sensor's* sampler, never the
