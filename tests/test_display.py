@@ -87,7 +87,7 @@ def _direct_only(scene, spp, seed):
 
 # ------------------------------------------------------------ no reflected light: path at max_depth 2
 # nee takes the sensor sampler's values in path's order, so with the same seed the two images are the same
-# estimate: measured relative L1 below 1e-7 (float rounding), on the Cornell box and on every emitter below.
+# estimate: measured relative L1 at most 2.2e-8 (float rounding), on the Cornell box and every emitter below.
 @pytest.mark.parametrize("name", ["cornell"] + list(EMITTERS))
 def test_nee_without_reflected_light_is_path_with_max_depth_2(name):
     scene = _cornell() if name == "cornell" else _small_scene(EMITTERS[name])
@@ -109,8 +109,8 @@ def test_nee_without_reflected_light_is_within_the_noise_of_path_with_max_depth_
 
 # ------------------------------------------------------------ converged solutions against path
 # The Cornell box at 64^2: 100 steps of the defaults, nee at 256 spp against path (full depth) at 1024 spp.
-# Measured: 0.020 (path's own 256 spp image: 0.023; two 2048 spp path images differ by 0.010); the plain
-# patch display of the same solution: 0.075 at 64 spp. Bound: 0.035.
+# Measured: 0.022 (path's own 256 spp image: 0.022; two 2048 spp path images differ by 0.010); the plain
+# patch display of the same number of steps: 0.104 at 64 spp. Bounds: 0.035, and 0.6 x the patch display's.
 def test_nee_of_a_converged_cornell_box_is_close_to_path():
     scene = _cornell(64)
     integ = mi.load_dict({"type": "stochastic_iteration"})
