@@ -198,7 +198,11 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     (``render_forward``) mode: the derivative of the fixed point ``L = Le +
     T(rho) L``, its adjoint ``mu = g + T^T mu`` solved by ``adjoint_steps``
     steps of stochastic iteration along the transposed line bundles, on the
-    transport's sampler, warm-started from the previous call's iterate. A
+    transport's sampler, warm-started from the previous call's iterate. The
+    derivative pass reads a second primal chain, independent of the one
+    that made the image (its own sampler, stepped as many steps as the
+    primal before each pass), so that a loss nonlinear in the image gets no
+    bias from the two sharing one mean's noise. A
     parameter it cannot differentiate with gradients enabled (geometry, a
     non-diffuse BSDF's, a delta emitter's, a medium's, the sensor's) raises
     ``ParameterError`` naming it; strategies ``shooting`` and ``combined``
@@ -228,7 +232,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     is prepared for, or None), ``atlas`` (the patch atlas), ``operator``
     (the random transport operator), ``iteration`` (the
     ``StochasticIteration``: iterate, float64 sum, ``state()`` and
-    ``set_state()``), ``transport_sampler``, ``gradients`` (the adjoint and
+    ``set_state()``), ``make_iteration(start=None)`` (a new one of the
+    settings, from ``start`` if given), ``transport_sampler``, ``gradients`` (the adjoint and
     tangent iterations once a derivative pass ran, or None); in a scene with a medium also
     ``voxel_radiance(per_bin=False)`` (numpy ``V x 3``, or ``V x K x 3``
     per direction bin) and ``volume`` (the voxels: ``resolution``, ``lo``,
@@ -381,11 +386,21 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         as they are now) and no iterations; the transport sampler is
         reseeded, so the same steps follow again."""
         self.transport_sampler.seed(0, 1)
+        if self._grad is not None:
+            self._grad.reset()
         if self._iteration is not None:
             # The scene as it is now, from its own start (not a warm start's).
             self._follow_changes(self._scene)
             self._iteration = self._make_iteration(self._scene, self._operator.emission(), self.volume is None)
             self.transport_sampler.seed(0, 1)
+
+    def make_iteration(self, start=None) -> StochasticIteration:
+        """A new iteration of the prepared scene (without a medium) with the
+        ``start`` and ``burn_in`` settings, from ``start`` (``mi.Color3f``
+        over the patches) when given: the derivative passes' gradient chain
+        (``si_mitsuba.transport.adjoint``)."""
+        self._require_atlas("make_iteration()")
+        return self._make_iteration(self._scene, self._operator.emission(), True, start)
 
     def patch_radiance(self) -> np.ndarray:
         """The mean radiance of every patch, numpy ``(P, 3)`` float64 (before

@@ -54,10 +54,35 @@ steps are not linear maps of a fixed distribution, and gradients refuse
 **The tangent (forward mode).** ``dL = (I - T)^{-1} (dLe + drho w)``, solved
 by ``x_m = s + T*_m x_{m-1}`` with the primal operator itself.
 
-The derivative pass uses the primal mean ``Lbar`` both for the display
-(hence ``g``) and for ``w``: for a loss nonlinear in the image, ``g`` and
-``w`` then share ``Lbar``'s noise and their product is biased by its
-covariance (docs/design.md section 5.13); a linear loss has no such bias.
+**The gradient chain (why the estimate is unbiased).** With one mean
+``Lbar`` for the image (hence ``g``) and for ``w`` a loss nonlinear in the
+image (an MSE) makes ``g`` and ``w`` share ``Lbar``'s noise, and ``E[mu_i
+w_i]`` carries their covariance. So the derivative pass reads a second,
+independent primal chain ``L'`` (``prb``'s gradient pass renders with
+another seed for the same reason): the same operator, iterated from the
+same start on its own sampler (the transport sampler's ``fork``, seeded at
+the stream offset :data:`GRADIENT_STREAM`), stepped lazily before each pass
+as many steps as the primal iteration has taken, and warm-started afresh
+whenever the primal mean restarts (a change of materials). The image the
+loss sees (and so ``grad_in``) comes from ``Lbar``; the pass displays
+``Lbar'`` (the display is affine in ``L``, so ``g = J^T grad_in`` does not
+depend on which mean it is taken at, and the display's own dependence on
+the parameters meets ``grad_in`` through ``Lbar'``), and ``w`` is that of
+``Lbar'``. Per parameter the estimate is ``sum_i mu_i(g) w_i(Lbar') +
+(dI/dtheta)(Lbar')^T grad_in``, with ``mu`` linear in ``g``, ``g`` affine in
+``Lbar`` (for an MSE: ``grad_in = 2 (I(Lbar) - target) / N``), ``w`` and
+``dI/dtheta`` affine in ``Lbar'``, and the adjoint's lines independent of
+both chains' (its own draws of the transport sampler). The factors are
+independent, so the expectation is the product of expectations: that of
+the exact derivative of the discrete system at ``E[Lbar] = E[Lbar'] = L``,
+for any loss whose gradient is affine in the image (linear losses, MSE).
+What is left is each mean's start-up bias (that of the warm start,
+``|x_0 - x| / (M (1 - rho))``, shared with the primal itself) and, for a
+loss whose gradient is not affine, the curvature's ``E[g(I)] - g(E[I])``,
+which ``prb`` has too. Variance: for independent factors ``Var(mu w) =
+Var(mu) Var(w) + Var(mu) E[w]^2 + E[mu]^2 Var(w)``, the same terms as with
+one shared mean less the covariance ones; the cost is one step of the
+second chain per primal step.
 
 Both iterations draw from the transport's sampler (the studied sequence
 goes on through them) and keep their iterate between calls: each call
@@ -79,7 +104,13 @@ from .atlas_build import NON_DIFFUSE_LOBES
 from .directions import RandomDirections
 from .live import EMISSION, MATERIAL, classify
 
-__all__ = ["LinearIteration", "check_gradients", "gathered_irradiance", "reflected_weight", "transposed_apply"]
+GRADIENT_STREAM = 1 << 20
+"""The seed ``s`` of the gradient chain's sampler (``fork().seed(s, 1)``):
+for a seeded generator the stream ``seed + s``, for a deterministic
+sequence the points from number ``seed + s`` on, far from the primal's."""
+
+__all__ = ["GRADIENT_STREAM", "LinearIteration", "check_gradients", "gathered_irradiance", "reflected_weight",
+           "transposed_apply"]
 
 
 # ------------------------------------------------------------ the transposed operator
@@ -263,6 +294,36 @@ class Gradients:
         self.tangent = LinearIteration(integrator.atlas.count)
         self.last_adjoint = None        # the latest call's mean of mu (a diagnostic)
         self.last_gradient_source = None
+        self.chain = None               # the gradient chain (module docstring): a StochasticIteration
+        self.chain_sampler = None
+        self._follows = None            # the primal iteration the chain is in step with
+
+    def reset(self) -> None:
+        """Forget the iterates: the adjoint's, the tangent's and the gradient
+        chain's (its sampler seeded again), as the integrator's ``reset``."""
+        self.adjoint.reset()
+        self.tangent.reset()
+        self.chain = self.chain_sampler = self._follows = None
+
+    # ------------------------------------------------------------ the gradient chain
+    def chain_mean(self) -> mi.Color3f:
+        """The gradient chain's mean ``Lbar'`` (module docstring), first
+        stepped until it has taken as many steps as the primal iteration
+        (made anew, warm-started from its own iterate, when the primal one
+        was: a change of materials)."""
+        it = self.integrator
+        primal = it.iteration
+        if self.chain_sampler is None:
+            self.chain_sampler = it.transport_sampler.fork()
+            self.chain_sampler.seed(GRADIENT_STREAM, 1)
+        if self._follows is not primal:
+            self.chain = it.make_iteration(None if self.chain is None else self.chain.current)
+            self._follows = primal
+        missing = primal.iterations - self.chain.iterations
+        if missing > 0:
+            with dr.suspend_grad():
+                self.chain.step(it.operator, self.chain_sampler, missing)
+        return self.chain.mean32()
 
     # ------------------------------------------------------------ shared pieces
     def _first_shot(self):
@@ -273,10 +334,10 @@ class Gradients:
         return mi.Color3f((irradiance / np.pi).T.astype(np.float32))
 
     def _weight(self, sampler) -> mi.Color3f:
-        """``w = E + E_fs / pi`` (module docstring) from the primal mean; on
-        channels of ``rho = 0`` ``E`` from ``adjoint_steps`` steps of lines."""
+        """``w = E + E_fs / pi`` (module docstring) from the gradient chain's
+        mean; on channels of ``rho = 0`` ``E`` from ``adjoint_steps`` steps of lines."""
         atlas, op = self.atlas, self.integrator.operator
-        mean = self.integrator.iteration.mean32()
+        mean = self.chain_mean()
         w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
         if dr.any(missing[0] | missing[1] | missing[2], axis=None):
             total = dr.zeros(mi.Array3f64, atlas.count)
@@ -318,7 +379,8 @@ class Gradients:
         """Accumulate ``dl/dtheta`` into the scene parameters' gradients for
         the image's adjoint ``grad_in`` (module docstring)."""
         it, op, sampler = self.integrator, self.integrator.operator, self.integrator.transport_sampler
-        L = mi.Color3f(dr.detach(it.iteration.mean32()))
+        # The gradient chain's mean, not the primal one that made the image (module docstring).
+        L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
         image = self._display(scene, sensor, seed, spp, L)
         # The display's own dependence on the parameters reaches them here;
@@ -350,7 +412,7 @@ class Gradients:
             source = mi.Color3f(d_le + d_rho * w)
             dr.eval(source)
             dL = self.tangent.solve(op.apply, source, sampler, it.settings.adjoint_steps)
-        L = mi.Color3f(dr.detach(it.iteration.mean32()))
+        L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
         dr.set_grad(L, dL)
         image = self._display(scene, sensor, seed, spp, L)
