@@ -40,6 +40,7 @@ STUDIES = [
     ("strategies", "strategies"),
     ("stiff_furnace", "stiff_furnace"),
     ("cloud", "cloud"),
+    ("inverse", "inverse"),
 ]
 
 

@@ -1,0 +1,292 @@
+"""Study: inverse rendering of the Cornell box (scenes/cornell_box.xml):
+recover its three wall colours (the diffuse reflectances of the BSDFs
+``red``, ``green`` and ``white``; ``white`` is also the light's, the floor's,
+the ceiling's, the back wall's and the boxes') from a ``path``-traced target
+image, with ``mi.ad.Adam``, once through ``stochastic_iteration``'s
+gradients (the adjoint iteration, :mod:`si_mitsuba.transport.adjoint`) and
+once through Mitsuba's ``prb``, from the same starting guess (every colour
+grey 0.5), with the same loss (the image MSE), learning-rate schedule,
+image size and samples per pixel.
+
+Measured, per run and optimiser step: the parameter error (relative L1 of
+the nine recovered numbers against the scene's own), the image loss, and
+the wall time (each step closed by ``dr.sync_thread()`` before the clock
+is read; the first step, JIT compilation and the atlas build, is timed
+apart). The time each run first reaches :data:`THRESHOLD` parameter error
+gives the ratio of the finding. Stochastic iteration runs with its display
+gathering one bounce (``gather``) at each scale's patch budgets, and once
+without, at the first budget: the piecewise-constant display of the patch
+solution differs from the path-traced image by more than the target's
+noise, and that difference sets a floor under the parameter error; the
+report shows it.
+
+Each optimisation run is one resumable piece (:mod:`si_mitsuba.study.runner`),
+as is the target image; every piece's signature holds the whole scale.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from si_mitsuba.study.report import Figure, Finding, Section, Table
+from si_mitsuba.study.scaffold import Scale
+
+SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
+KEYS = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")
+START = 0.5                 # the starting guess of every colour and channel
+THRESHOLD = 0.02            # the parameter error whose first reach is timed
+TARGET_SEED = 1 << 16       # the target's render seed, apart from the optimisers' 0, 1, ...
+GRAD_SEED = 1 << 20         # seed_grad offset: each step's gradient pass on its own samples
+
+
+@dataclass(frozen=True)
+class InverseScale(Scale):
+    """The study's scale: image size, samples per pixel of each step's image
+    (both methods), Adam steps, learning rate (decayed by ``lr_decay`` over
+    the run), the target's spp, stochastic iteration's patch budgets (the
+    first is also run without ``gather``), its lines and adjoint steps."""
+    res: int
+    spp: int
+    iterations: int
+    lr: float
+    lr_decay: float
+    target_spp: int
+    patches: tuple
+    lines: int
+    adjoint_steps: int
+
+
+QUICK = InverseScale(res=64, spp=4, iterations=150, lr=0.05, lr_decay=0.1, target_spp=1024, patches=(1024,),
+                     lines=32, adjoint_steps=2)
+FULL = InverseScale(res=128, spp=4, iterations=400, lr=0.05, lr_decay=0.1, target_spp=4096,
+                    patches=(1024, 256, 4096), lines=32, adjoint_steps=2)
+
+
+def scale(full: bool) -> InverseScale:
+    return FULL if full else QUICK
+
+
+# ------------------------------------------------------------ the runs
+def _scene(sc):
+    from si_mitsuba.study.references import load_scene
+
+    return load_scene(SCENE, {"resx": sc.res, "resy": sc.res})
+
+
+def _truth(scene) -> np.ndarray:
+    import mitsuba as mi
+
+    params = mi.traverse(scene)
+    return np.array([np.asarray(params[k], np.float64).ravel() for k in KEYS])
+
+
+def _target_piece(sc):
+    def compute(key, ckpt):
+        import drjit as dr
+        import mitsuba as mi
+
+        scene = _scene(sc)
+        t0 = time.perf_counter()
+        image = mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=sc.target_spp,
+                          seed=TARGET_SEED)
+        dr.eval(image)
+        dr.sync_thread()
+        return {"image": np.asarray(image, np.float32).tolist(), "seconds": time.perf_counter() - t0,
+                "truth": _truth(scene).tolist()}
+
+    return compute
+
+
+def integrator_dict(method: str, sc, patches: int | None = None, gather: bool = True) -> dict:
+    """The integrator of a run: ``prb`` (unbounded depth, Mitsuba's Russian
+    roulette) or ``stochastic_iteration`` with ``patches``."""
+    if method == "prb":
+        return {"type": "prb", "max_depth": -1}
+    return {"type": "stochastic_iteration", "patches": int(patches), "lines": sc.lines, "gather": bool(gather),
+            "adjoint_steps": sc.adjoint_steps, "render_steps": 1, "sampler": {"type": "pcg32", "seed": 0}}
+
+
+def _run_piece(sc, target, method, patches=None, gather=True):
+    def compute(key, ckpt):
+        import drjit as dr
+        import mitsuba as mi
+
+        scene = _scene(sc)
+        truth = _truth(scene)
+        params = mi.traverse(scene)
+        integrator = mi.load_dict(integrator_dict(method, sc, patches, gather))
+        ref = mi.TensorXf(np.asarray(target, np.float32))
+        opt = mi.ad.Adam(lr=sc.lr)
+        for k in KEYS:
+            opt[k] = mi.Color3f(START)
+        params.update(opt)
+        seconds, errors, losses = [], [], []
+        for i in range(sc.iterations):
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            image = mi.render(scene, params, integrator=integrator, spp=sc.spp, seed=i, seed_grad=GRAD_SEED + i)
+            loss = dr.mean(dr.square(image - ref), axis=None)
+            dr.backward(loss)
+            opt.set_learning_rate(sc.lr * sc.lr_decay ** (i / sc.iterations))
+            opt.step()
+            for k in KEYS:
+                opt[k] = dr.clip(opt[k], 1e-3, 0.999)
+            params.update(opt)
+            dr.eval(loss, [params[k] for k in KEYS])
+            dr.sync_thread()
+            seconds.append(time.perf_counter() - t0)
+            x = np.array([np.asarray(params[k], np.float64).ravel() for k in KEYS])
+            errors.append(float(np.abs(x - truth).sum() / np.abs(truth).sum()))
+            losses.append(float(np.asarray(loss).ravel()[0]))
+        rec = {"method": method, "patches": patches, "gather": gather, "step_seconds": seconds,
+               "param_error": errors, "loss": losses, "final": x.tolist()}
+        if method != "prb":
+            rec["patch_count"] = int(integrator.atlas.count)
+        return rec
+
+    return compute
+
+
+def time_to(threshold: float, run: dict, first: bool = False) -> tuple[float, int | None]:
+    """``(seconds, step)`` when ``run``'s parameter error first reaches
+    ``threshold``: the step times summed from the second step on (with
+    ``first``, from the first: JIT compilation and the atlas build
+    included); ``(nan, None)`` when it never does."""
+    t = np.cumsum(run["step_seconds"]) - (0.0 if first else run["step_seconds"][0])
+    hit = np.flatnonzero(np.asarray(run["param_error"]) <= threshold)
+    if hit.size == 0:
+        return float("nan"), None
+    return float(t[hit[0]]), int(hit[0]) + 1
+
+
+def _label(key: str, run: dict) -> str:
+    if run["method"] == "prb":
+        return "prb"
+    return f"SI {run['patch_count']} patches" + ("" if run["gather"] else ", no gather")
+
+
+# ------------------------------------------------------------ the study
+def study(out: Path, sc, progress: bool = True) -> list[Section]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.output import save_figure, write_json
+    from si_mitsuba.study.runner import run_pieces
+
+    sc = InverseScale.of(sc)
+    out = Path(out)
+    target = run_pieces(out / "pieces", {"target": _target_piece(sc)}, desc="inverse: target", progress=progress,
+                        scale=sc, settings={"target": {"integrator": "path", "seed": TARGET_SEED}})["target"]
+    pieces, settings = {"prb": _run_piece(sc, target["image"], "prb")}, {"prb": integrator_dict("prb", sc)}
+    for i, p in enumerate(sc.patches):
+        for gather in ((True, False) if i == 0 else (True,)):
+            key = f"si_p{p}" + ("" if gather else "_nogather")
+            pieces[key] = _run_piece(sc, target["image"], "si", p, gather)
+            settings[key] = integrator_dict("si", sc, p, gather)
+    runs = run_pieces(out / "pieces", pieces, desc="inverse: runs", progress=progress, scale=sc, settings=settings)
+
+    # ------------------------------------------------------------ figure
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    colors = ["k", "tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
+    for (key, run), color in zip(runs.items(), colors):
+        t = np.cumsum(run["step_seconds"]) - run["step_seconds"][0]
+        style = "--" if run["method"] != "prb" and not run["gather"] else "-"
+        ax1.semilogy(t, run["param_error"], style, color=color, label=_label(key, run))
+        ax2.semilogy(t, run["loss"], style, color=color, label=_label(key, run))
+    ax1.axhline(THRESHOLD, color="grey", lw=0.8, ls=":")
+    ax1.set_ylabel("parameter error (relative L1 of the 9 reflectances)")
+    ax2.set_ylabel("image loss (MSE against the path target)")
+    for ax in (ax1, ax2):
+        ax.set_xlabel("wall time, s (first step excluded)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    figure = save_figure(fig, out / "inverse_error.png")
+
+    # ------------------------------------------------------------ table and findings
+    rows, summary = [], {"scale": sc.as_dict(), "runs": {}}
+    for key, run in runs.items():
+        t2, n2 = time_to(THRESHOLD, run)
+        t2_first, _ = time_to(THRESHOLD, run, first=True)
+        per_step = float(np.mean(run["step_seconds"][1:])) if len(run["step_seconds"]) > 1 else float("nan")
+        tail = run["param_error"][-max(1, len(run["param_error"]) // 10):]
+        rows.append((_label(key, run), per_step, run["step_seconds"][0], t2, n2 if n2 else "not reached",
+                     t2_first, run["param_error"][-1], float(np.mean(tail)), run["loss"][-1]))
+        summary["runs"][key] = {"label": _label(key, run), "time_to_threshold": t2, "step_to_threshold": n2,
+                                "time_to_threshold_with_first": t2_first, "seconds_per_step": per_step,
+                                "final_error": run["param_error"][-1], "tail_error": float(np.mean(tail)),
+                                "final": run["final"]}
+    found = findings(runs)
+    summary["findings"] = [f.__dict__ for f in found]
+    write_json(out / "summary.json", summary)
+    table = Table(f"Each run: seconds per optimiser step, the first step (JIT compilation, atlas build), the time "
+                  f"and step at which the parameter error first reaches {THRESHOLD:.0%} (first step excluded, "
+                  f"and included), the final error, the mean error over the last tenth of the steps, the final "
+                  f"loss", ("run", "s / step", "first step s", f"s to {THRESHOLD:.0%}", f"step to {THRESHOLD:.0%}",
+                            f"s to {THRESHOLD:.0%} (with first)", "final error", "last-tenth error", "final loss"),
+                  rows)
+    text = (f"Inverse rendering of the Cornell box's three diffuse colours (red, green, white: 9 numbers) from a "
+            f"path-traced target ({sc.res}x{sc.res}, {sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
+            f"(lr {sc.lr}, decayed by {sc.lr_decay} over {sc.iterations} steps, colours clipped to [0.001, 0.999]) "
+            f"on the image MSE at {sc.spp} spp per step, from every colour at {START}. Stochastic iteration: "
+            f"{sc.lines}x{sc.lines} lines x 6 directions, one primal step per optimiser step (the mean warm-starts "
+            f"from the current iterate), {sc.adjoint_steps} adjoint steps, final-gather display; prb: max_depth -1. "
+            f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
+            f"process, so their ratio is of one run on one machine. Without gather the display shows each "
+            f"patch's mean radiance as a constant: its image differs from the path-traced one, and the colours "
+            f"that fit it best are off the scene's by the floor the dashed curve shows.")
+    return [Section("Inverse rendering: the Cornell box's reflectances, stochastic iteration against prb", text,
+                    [Figure(figure, f"Parameter error (left) and image loss (right) against wall time for each run; "
+                                    f"dotted: the {THRESHOLD:.0%} threshold; dashed: stochastic iteration without "
+                                    f"final gather.")], [table], findings=found)]
+
+
+def findings(runs: dict) -> list[Finding]:
+    """The speed-up to :data:`THRESHOLD` of the best stochastic-iteration run
+    over prb, and the floor without gather."""
+    out = []
+    t_prb, n_prb = time_to(THRESHOLD, runs["prb"])
+    si = {k: r for k, r in runs.items() if r["method"] != "prb" and r["gather"]}
+    times = {k: time_to(THRESHOLD, r) for k, r in si.items()}
+    reached = {k: v for k, v in times.items() if v[1] is not None}
+    if reached:
+        best = min(reached, key=lambda k: reached[k][0])
+        t_si, n_si = reached[best]
+        ratio = t_prb / t_si if t_si > 0 else float("nan")
+        prb_text = f"prb {t_prb:.2f} s (step {n_prb})" if n_prb else "prb did not reach it"
+        measured = (f"time to {THRESHOLD:.0%} parameter error: {_label(best, runs[best])} {t_si:.2f} s (step {n_si}), "
+                    f"{prb_text}; ratio prb / SI {ratio:.2f}")
+        if not n_prb:
+            verdict = "confirmed (prb did not reach the threshold)"
+        elif ratio >= 5:
+            verdict = f"confirmed: {ratio:.1f}x faster (aim: 5x)"
+        elif ratio > 1:
+            verdict = f"partly: {ratio:.1f}x faster, short of the 5x aim"
+        else:
+            verdict = f"not confirmed: prb {1 / ratio:.1f}x faster"
+    else:
+        measured = (f"no stochastic-iteration run reached {THRESHOLD:.0%} (final errors "
+                    + ", ".join(f"{runs[k]['param_error'][-1]:.3f}" for k in si) + ")"
+                    + (f"; prb reached it at {t_prb:.2f} s" if n_prb else "; nor did prb"))
+        verdict = "not confirmed"
+    out.append(Finding("Stochastic iteration's gradients recover the Cornell box's reflectances faster than prb",
+                       measured, verdict))
+    plain = [r for r in runs.values() if r["method"] != "prb" and not r["gather"]]
+    if plain:
+        r = plain[0]
+        tail = float(np.mean(r["param_error"][-max(1, len(r["param_error"]) // 10):]))
+        with_gather = [x for x in si.values() if x["patch_count"] == r["patch_count"]]
+        other = (f"; with gather {np.mean(with_gather[0]['param_error'][-max(1, len(r['param_error']) // 10):]):.3f}"
+                 if with_gather else "")
+        out.append(Finding("The piecewise-constant display (no gather) sets a floor under the parameter error",
+                           f"{r['patch_count']} patches, no gather: last-tenth error {tail:.3f}{other}",
+                           "floor above the threshold" if tail > THRESHOLD else "no floor above the threshold"))
+    return out
+
+
+def run(out: Path, full: bool) -> list[Section]:
+    return study(out, scale(full))
