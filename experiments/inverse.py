@@ -12,8 +12,8 @@ Measured, per run and optimiser step: the parameter error (relative L1 of
 the nine recovered numbers against the scene's own), the image loss, and
 the wall time (each step closed by ``dr.sync_thread()`` before the clock
 is read; the first step, JIT compilation and the atlas build, is timed
-apart). The time each run first reaches :data:`THRESHOLD` parameter error
-gives the ratio of the finding. Stochastic iteration runs with its display
+apart). The time from which each run's parameter error reaches :data:`THRESHOLD`
+and stays below it to the run's end gives the ratio of the finding. Stochastic iteration runs with its display
 gathering one bounce (``gather``) at each scale's patch budgets, and once
 without, at the first budget: the piecewise-constant display of the patch
 solution differs from the path-traced image by more than the target's
@@ -48,7 +48,8 @@ class InverseScale(Scale):
     """The study's scale: image size, samples per pixel of each step's image
     (both methods), Adam steps, learning rate (decayed by ``lr_decay`` over
     the run), the target's spp, stochastic iteration's patch budgets (the
-    first is also run without ``gather``), its lines and adjoint steps."""
+    first is also run without ``gather``), its lines, adjoint steps and
+    primal steps per optimiser step."""
     res: int
     spp: int
     iterations: int
@@ -58,12 +59,13 @@ class InverseScale(Scale):
     patches: tuple
     lines: int
     adjoint_steps: int
+    render_steps: int = 1
 
 
 QUICK = InverseScale(res=64, spp=4, iterations=150, lr=0.05, lr_decay=0.1, target_spp=1024, patches=(1024,),
-                     lines=32, adjoint_steps=2)
+                     lines=32, adjoint_steps=2, render_steps=4)
 FULL = InverseScale(res=128, spp=4, iterations=400, lr=0.05, lr_decay=0.1, target_spp=4096,
-                    patches=(1024, 256, 4096), lines=32, adjoint_steps=2)
+                    patches=(1024, 256, 4096), lines=32, adjoint_steps=2, render_steps=4)
 
 
 def scale(full: bool) -> InverseScale:
@@ -107,7 +109,7 @@ def integrator_dict(method: str, sc, patches: int | None = None, gather: bool = 
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
     return {"type": "stochastic_iteration", "patches": int(patches), "lines": sc.lines, "gather": bool(gather),
-            "adjoint_steps": sc.adjoint_steps, "render_steps": 1, "sampler": {"type": "pcg32", "seed": 0}}
+            "adjoint_steps": sc.adjoint_steps, "render_steps": sc.render_steps, "sampler": {"type": "pcg32", "seed": 0}}
 
 
 def _run_piece(sc, target, method, patches=None, gather=True):
@@ -151,13 +153,21 @@ def _run_piece(sc, target, method, patches=None, gather=True):
     return compute
 
 
-def time_to(threshold: float, run: dict, first: bool = False) -> tuple[float, int | None]:
-    """``(seconds, step)`` when ``run``'s parameter error first reaches
-    ``threshold``: the step times summed from the second step on (with
-    ``first``, from the first: JIT compilation and the atlas build
-    included); ``(nan, None)`` when it never does."""
+def time_to(threshold: float, run: dict, first: bool = False, stay: bool = True) -> tuple[float, int | None]:
+    """``(seconds, step)`` when ``run``'s parameter error reaches
+    ``threshold`` and, with ``stay``, stays at or below it to the run's end
+    (without: its first touch, which a noisy curve may leave again): the
+    step times summed from the second step on (with ``first``, from the
+    first: JIT compilation and the atlas build included); ``(nan, None)``
+    when it never does."""
     t = np.cumsum(run["step_seconds"]) - (0.0 if first else run["step_seconds"][0])
-    hit = np.flatnonzero(np.asarray(run["param_error"]) <= threshold)
+    below = np.asarray(run["param_error"]) <= threshold
+    if stay:
+        above = np.flatnonzero(~below)
+        start = 0 if above.size == 0 else int(above[-1]) + 1
+        hit = np.arange(start, below.size)
+    else:
+        hit = np.flatnonzero(below)
     if hit.size == 0:
         return float("nan"), None
     return float(t[hit[0]]), int(hit[0]) + 1
@@ -174,6 +184,7 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.output import save_figure, write_json
     from si_mitsuba.study.runner import run_pieces
@@ -193,7 +204,7 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
     # ------------------------------------------------------------ figure
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
     colors = ["k", "tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
-    for (key, run), color in zip(runs.items(), colors):
+    for (key, run), color in zip(runs.items(), colors, strict=False):
         t = np.cumsum(run["step_seconds"]) - run["step_seconds"][0]
         style = "--" if run["method"] != "prb" and not run["gather"] else "-"
         ax1.semilogy(t, run["param_error"], style, color=color, label=_label(key, run))
@@ -212,29 +223,34 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
     for key, run in runs.items():
         t2, n2 = time_to(THRESHOLD, run)
         t2_first, _ = time_to(THRESHOLD, run, first=True)
+        _, touch = time_to(THRESHOLD, run, stay=False)
         per_step = float(np.mean(run["step_seconds"][1:])) if len(run["step_seconds"]) > 1 else float("nan")
         tail = run["param_error"][-max(1, len(run["param_error"]) // 10):]
         rows.append((_label(key, run), per_step, run["step_seconds"][0], t2, n2 if n2 else "not reached",
-                     t2_first, run["param_error"][-1], float(np.mean(tail)), run["loss"][-1]))
+                     t2_first, touch if touch else "never", run["param_error"][-1], float(np.mean(tail)),
+                     run["loss"][-1]))
         summary["runs"][key] = {"label": _label(key, run), "time_to_threshold": t2, "step_to_threshold": n2,
-                                "time_to_threshold_with_first": t2_first, "seconds_per_step": per_step,
+                                "time_to_threshold_with_first": t2_first, "first_touch_step": touch,
+                                "seconds_per_step": per_step,
                                 "final_error": run["param_error"][-1], "tail_error": float(np.mean(tail)),
                                 "final": run["final"]}
     found = findings(runs)
     summary["findings"] = [f.__dict__ for f in found]
     write_json(out / "summary.json", summary)
     table = Table(f"Each run: seconds per optimiser step, the first step (JIT compilation, atlas build), the time "
-                  f"and step at which the parameter error first reaches {THRESHOLD:.0%} (first step excluded, "
-                  f"and included), the final error, the mean error over the last tenth of the steps, the final "
-                  f"loss", ("run", "s / step", "first step s", f"s to {THRESHOLD:.0%}", f"step to {THRESHOLD:.0%}",
-                            f"s to {THRESHOLD:.0%} (with first)", "final error", "last-tenth error", "final loss"),
-                  rows)
+                  f"and step from which the parameter error stays at or below {THRESHOLD:.0%} to the end (first "
+                  f"step excluded, and included), the step it first touches it, the final error, the mean error "
+                  f"over the last tenth of the steps, the final loss",
+                  ("run", "s / step", "first step s", f"s to {THRESHOLD:.0%}", f"step to {THRESHOLD:.0%}",
+                   f"s to {THRESHOLD:.0%} (with first)", "first touch", "final error", "last-tenth error",
+                   "final loss"), rows)
     text = (f"Inverse rendering of the Cornell box's three diffuse colours (red, green, white: 9 numbers) from a "
             f"path-traced target ({sc.res}x{sc.res}, {sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
             f"(lr {sc.lr}, decayed by {sc.lr_decay} over {sc.iterations} steps, colours clipped to [0.001, 0.999]) "
             f"on the image MSE at {sc.spp} spp per step, from every colour at {START}. Stochastic iteration: "
-            f"{sc.lines}x{sc.lines} lines x 6 directions, one primal step per optimiser step (the mean warm-starts "
-            f"from the current iterate), {sc.adjoint_steps} adjoint steps, final-gather display; prb: max_depth -1. "
+            f"{sc.lines}x{sc.lines} lines x 6 directions, {sc.render_steps} primal step(s) per optimiser step "
+            f"(the mean warm-starts from the current iterate), {sc.adjoint_steps} adjoint steps, final-gather "
+            f"display; prb: max_depth -1. "
             f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
             f"process, so their ratio is of one run on one machine. Without gather the display shows each "
             f"patch's mean radiance as a constant: its image differs from the path-traced one, and the colours "
@@ -258,8 +274,8 @@ def findings(runs: dict) -> list[Finding]:
         t_si, n_si = reached[best]
         ratio = t_prb / t_si if t_si > 0 else float("nan")
         prb_text = f"prb {t_prb:.2f} s (step {n_prb})" if n_prb else "prb did not reach it"
-        measured = (f"time to {THRESHOLD:.0%} parameter error: {_label(best, runs[best])} {t_si:.2f} s (step {n_si}), "
-                    f"{prb_text}; ratio prb / SI {ratio:.2f}")
+        measured = (f"time to {THRESHOLD:.0%} parameter error (and below it to the end): "
+                    f"{_label(best, runs[best])} {t_si:.2f} s (step {n_si}), {prb_text}; ratio prb / SI {ratio:.2f}")
         if not n_prb:
             verdict = "confirmed (prb did not reach the threshold)"
         elif ratio >= 5:
@@ -269,9 +285,9 @@ def findings(runs: dict) -> list[Finding]:
         else:
             verdict = f"not confirmed: prb {1 / ratio:.1f}x faster"
     else:
-        measured = (f"no stochastic-iteration run reached {THRESHOLD:.0%} (final errors "
+        measured = (f"no stochastic-iteration run stayed at or below {THRESHOLD:.0%} (final errors "
                     + ", ".join(f"{runs[k]['param_error'][-1]:.3f}" for k in si) + ")"
-                    + (f"; prb reached it at {t_prb:.2f} s" if n_prb else "; nor did prb"))
+                    + (f"; prb from {t_prb:.2f} s on" if n_prb else "; nor did prb"))
         verdict = "not confirmed"
     out.append(Finding("Stochastic iteration's gradients recover the Cornell box's reflectances faster than prb",
                        measured, verdict))

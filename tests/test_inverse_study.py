@@ -34,7 +34,7 @@ def test_writes_pieces_figure_table_and_findings(tiny_run):
     labels = [r[0] for r in rows]
     assert len(rows) == 3 and labels[0] == "prb" and labels[1].startswith("SI ") and labels[2].endswith("no gather")
     for r in rows:
-        assert r[1] > 0 and r[2] > 0 and 0 <= r[6] < 1 and math.isfinite(r[8]), r
+        assert r[1] > 0 and r[2] > 0 and 0 <= r[7] < 1 and math.isfinite(r[9]), r
     claims = [f.claim for f in section.findings]
     assert claims[0] == "Stochastic iteration's gradients recover the Cornell box's reflectances faster than prb"
     assert all(f.measured and f.verdict for f in section.findings)
@@ -60,11 +60,14 @@ def test_pieces_are_reused(tiny_run):
 
 
 def test_time_to_threshold():
-    run = {"step_seconds": [5.0, 1.0, 1.0, 1.0], "param_error": [0.5, 0.1, 0.01, 0.03]}
-    assert inverse.time_to(0.02, run) == (2.0, 3)
-    assert inverse.time_to(0.02, run, first=True) == (7.0, 3)
+    run = {"step_seconds": [5.0, 1.0, 1.0, 1.0, 1.0], "param_error": [0.5, 0.01, 0.03, 0.01, 0.015]}
+    assert inverse.time_to(0.02, run) == (3.0, 4)                      # below from step 4 on
+    assert inverse.time_to(0.02, run, first=True) == (8.0, 4)
+    assert inverse.time_to(0.02, run, stay=False) == (1.0, 2)          # its first touch
     t, n = inverse.time_to(0.001, run)
     assert math.isnan(t) and n is None
+    t, n = inverse.time_to(0.02, {"step_seconds": [1.0, 1.0], "param_error": [0.01, 0.03]})
+    assert math.isnan(t) and n is None                                 # touched, then left
 
 
 def test_listed_after_cloud():
