@@ -42,6 +42,7 @@ STUDIES = [
     ("stiff_furnace", "stiff_furnace"),
     ("pace", "pace"),
     ("cloud", "cloud"),
+    ("inverse", "inverse"),
 ]
 
 
