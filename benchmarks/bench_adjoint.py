@@ -18,10 +18,10 @@ import resource
 import time
 from pathlib import Path
 
-import si_mitsuba  # noqa: F401  (libLLVM, variant)
 import drjit as dr
 import mitsuba as mi
 
+import si_mitsuba  # noqa: F401  (libLLVM, variant)
 from si_mitsuba.transport.adjoint import LinearIteration, transposed_apply
 from si_mitsuba.transport.live import SceneWatch
 
@@ -37,7 +37,7 @@ def best(fn, repeat: int, count: int = 1) -> float:
         for _ in range(count):
             fn()
         dr.eval()
-        dr.sync_thread()          # the LLVM backend's kernels run asynchronously
+        dr.sync_thread()  # the LLVM backend's kernels run asynchronously
         times.append((time.perf_counter() - t) / count)
     return min(times)
 
@@ -56,8 +56,9 @@ def main() -> None:
     args = ap.parse_args()
 
     scene = mi.load_file(str(SCENE), resx=args.res, resy=args.res)
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines,
-                          "adjoint_steps": 1})
+    integ = mi.load_dict(
+        {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "adjoint_steps": 1}
+    )
     integ.step(scene, 5)
     results = {}
 
@@ -71,8 +72,9 @@ def main() -> None:
     it, op, sampler = LinearIteration(integ.atlas.count), integ.operator, integ.transport_sampler
     source = integ.iteration.mean32()
     it.solve(lambda x, s: transposed_apply(op, x, s), source, sampler, 2)
-    results["adjoint step"] = best(lambda: it.solve(lambda x, s: transposed_apply(op, x, s), source, sampler, 1),
-                                   args.repeat, 20)
+    results["adjoint step"] = best(
+        lambda: it.solve(lambda x, s: transposed_apply(op, x, s), source, sampler, 1), args.repeat, 20
+    )
     memory = {"after primal and adjoint steps": rss_mib()}
 
     # ------------------------------------------------------------ an optimiser step
@@ -90,8 +92,7 @@ def main() -> None:
         params.update()
 
     optimiser_step(integ)
-    results["optimiser step (1 primal + 1 adjoint step, refresh)"] = best(lambda: optimiser_step(integ),
-                                                                          args.repeat, 5)
+    results["optimiser step (1 primal + 1 adjoint step, refresh)"] = best(lambda: optimiser_step(integ), args.repeat, 5)
     memory["after stochastic_iteration optimiser steps"] = rss_mib()
     prb = mi.load_dict({"type": "prb", "max_depth": 8})
     optimiser_step(prb)
@@ -99,8 +100,10 @@ def main() -> None:
     memory["after prb"] = rss_mib()
 
     ref = results["prb forward + backward"]
-    print(f"Cornell box {args.res}^2 spp {args.spp}, patches {integ.atlas.count}, lines {args.lines}^2 x "
-          f"{integ.directions}")
+    print(
+        f"Cornell box {args.res}^2 spp {args.spp}, patches {integ.atlas.count}, lines {args.lines}^2 x "
+        f"{integ.directions}"
+    )
     for name, seconds in results.items():
         print(f"  {name:55s} {seconds * 1e3:9.3f} ms   {seconds / ref:7.3f} x prb")
     print(f"  change check / primal step: {results['change check'] / results['primal step']:.4f}")

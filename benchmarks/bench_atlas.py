@@ -18,31 +18,28 @@ from __future__ import annotations
 import argparse
 import time
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
-import drjit as dr
-import mitsuba as mi
-
 from si_mitsuba.transport.atlas_build import build_atlas
 
 
 @dr.syntax
 def walk(scene, atlas, ray, mode: int):
-    hits = mi.UInt32(0)        # hits along the line (valid patches)
-    acc = mi.UInt32(0)         # a use of each hit's result
-    active = mi.Bool(True)     # the line is still inside the scene
+    hits = mi.UInt32(0)  # hits along the line (valid patches)
+    acc = mi.UInt32(0)  # a use of each hit's result
+    active = mi.Bool(True)  # the line is still inside the scene
     while active:
-        pi = scene.ray_intersect_preliminary(ray, coherent=True,
-                                             active=active)
+        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
         active &= pi.is_valid()
         if dr.hint(mode == 1, mode="scalar"):
             patch, valid = atlas.lookup(pi, ray, active)
             hits += dr.select(valid, 1, 0)
             acc += dr.select(valid, patch, 0)
         elif dr.hint(mode == 2, mode="scalar"):
-            si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal,
-                                                active)
+            si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, active)
             hits += dr.select(active, 1, 0)
             acc += dr.select(active, mi.UInt32(si.uv.x * 1e3 + si.uv.y), 0)
         else:
@@ -65,35 +62,35 @@ def _bundle(scene, n, u):
 def _time_walk(scene, atlas, mode, lines, steps, rng):
     best = float("inf")
     for k in range(steps + 1):
-        u = mi.Point2f(mi.Float(float(rng.uniform())),
-                       mi.Float(float(rng.uniform())))
+        u = mi.Point2f(mi.Float(float(rng.uniform())), mi.Float(float(rng.uniform())))
         dr.make_opaque(u)
         t0 = time.perf_counter()
         hits, acc = walk(scene, atlas, _bundle(scene, lines, u), mode)
         dr.eval(hits, acc)
         dr.sync_thread()
-        if k:                                  # the first compiles
+        if k:  # the first compiles
             best = min(best, time.perf_counter() - t0)
     return best
 
 
 def _scenes():
     T = mi.ScalarTransform4f
-    spheres = {f"s{i}": {"type": "sphere", "center": [i % 4, i // 4, 0],
-                         "radius": 0.4} for i in range(16)}
+    spheres = {f"s{i}": {"type": "sphere", "center": [i % 4, i // 4, 0], "radius": 0.4} for i in range(16)}
     return {
         "cornell box (meshes)": mi.load_dict(mi.cornell_box()),
-        "16 spheres + floor": mi.load_dict({
-            "type": "scene", **spheres,
-            "floor": {"type": "rectangle",
-                      "to_world": T().translate([1.5, 1.5, -0.5]).scale(3)},
-            "lamp": {"type": "point", "position": [1.5, 1.5, 3]}}),
+        "16 spheres + floor": mi.load_dict(
+            {
+                "type": "scene",
+                **spheres,
+                "floor": {"type": "rectangle", "to_world": T().translate([1.5, 1.5, -0.5]).scale(3)},
+                "lamp": {"type": "point", "position": [1.5, 1.5, 3]},
+            }
+        ),
     }
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--lines", type=int, default=256, help="N of the N x N bundle")
     ap.add_argument("--steps", type=int, default=15, help="bundles per round")
     ap.add_argument("--repeat", type=int, default=6, help="interleaved rounds")
@@ -101,33 +98,30 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     rng = np.random.default_rng(0)
-    print(f"walk of a {args.lines}^2 bundle through all hits, "
-          f"{args.patches} patches, variant {mi.variant()}")
+    print(f"walk of a {args.lines}^2 bundle through all hits, {args.patches} patches, variant {mi.variant()}")
     for name, scene in _scenes().items():
         atlas = build_atlas(scene, patches=args.patches)
         best = {0: float("inf"), 1: float("inf"), 2: float("inf")}
         for _ in range(args.repeat):
             for mode in best:
-                best[mode] = min(best[mode], _time_walk(
-                    scene, atlas, mode, args.lines, args.steps, rng))
+                best[mode] = min(best[mode], _time_walk(scene, atlas, mode, args.lines, args.steps, rng))
         bare = best[0]
-        print(f"  {name}: bare {1e3 * bare:.2f} ms; lookup x{best[1] / bare:.2f}; "
-              f"compute_surface_interaction x{best[2] / bare:.2f}")
+        print(
+            f"  {name}: bare {1e3 * bare:.2f} ms; lookup x{best[1] / bare:.2f}; "
+            f"compute_surface_interaction x{best[2] / bare:.2f}"
+        )
 
-    print("build_atlas seconds (Cornell box; with a point light: first shot, "
-          "16 shadow rays per patch)")
+    print("build_atlas seconds (Cornell box; with a point light: first shot, 16 shadow rays per patch)")
     plain = mi.load_dict(mi.cornell_box())
-    lit = mi.load_dict({**mi.cornell_box(),
-                        "lamp": {"type": "point", "position": [0, 0.5, 0]}})
-    build_atlas(lit, patches=1024)             # compile once
-    for patches in (10 ** 3, 10 ** 4, 10 ** 5, 10 ** 6):
+    lit = mi.load_dict({**mi.cornell_box(), "lamp": {"type": "point", "position": [0, 0.5, 0]}})
+    build_atlas(lit, patches=1024)  # compile once
+    for patches in (10**3, 10**4, 10**5, 10**6):
         t0 = time.perf_counter()
         a = build_atlas(plain, patches=patches)
         t1 = time.perf_counter()
         build_atlas(lit, patches=patches)
         t2 = time.perf_counter()
-        print(f"  {patches:>8} budget, {a.count:>8} patches: "
-              f"{t1 - t0:.2f} s, with first shot {t2 - t1:.2f} s")
+        print(f"  {patches:>8} budget, {a.count:>8} patches: {t1 - t0:.2f} s, with first shot {t2 - t1:.2f} s")
     return 0
 
 

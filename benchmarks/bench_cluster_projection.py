@@ -53,7 +53,9 @@ def project(out: Path, step: dict) -> list[tuple[str, float]]:
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from experiments import cornell_box as cb, stiff_furnace as sf, strategies as st
+    from experiments import cornell_box as cb
+    from experiments import stiff_furnace as sf
+    from experiments import strategies as st
 
     pieces = []
     q, f = cb.scale(False), cb.scale(True)
@@ -66,7 +68,7 @@ def project(out: Path, step: dict) -> list[tuple[str, float]]:
             pieces += [(f"cornell {setting} {gen}", sec * steps * ratio)] * n
     q, f = st.scale(False), st.scale(True)
     if (out / "strategies" / "curves").is_dir():
-        ratio = step["cornell_defaults_full"] / step["cornell_defaults_quick"]      # the same lines and patches
+        ratio = step["cornell_defaults_full"] / step["cornell_defaults_quick"]  # the same lines and patches
         kinds = _kinds(out / "strategies" / "curves", lambda r: (r["strategy"], r["generator"]))
         for (strategy, gen), sec in kinds.items():
             n = f["seeds"] if gen in st.SEEDED else 1
@@ -96,8 +98,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     pieces = project(args.out, json.loads(args.step_costs.read_text()))
     costs = [c for _, c in pieces]
-    print(f"{len(pieces)} full-scale pieces, {sum(costs) / 3600:.1f} h of one core in all, "
-          f"the longest {max(costs) / 3600:.2f} h ({max(pieces, key=lambda p: p[1])[0]})")
+    print(
+        f"{len(pieces)} full-scale pieces, {sum(costs) / 3600:.1f} h of one core in all, "
+        f"the longest {max(costs) / 3600:.2f} h ({max(pieces, key=lambda p: p[1])[0]})"
+    )
     for w in args.workers:
         print(f"  {w:4d} workers: {makespan(costs, w) / 3600:7.2f} h")
     return 0

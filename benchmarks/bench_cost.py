@@ -39,11 +39,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import si_mitsuba  # noqa: E402,F401
 import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
+import si_mitsuba  # noqa: E402,F401
 from scenes.sierpinski import ensure_ply  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
 from si_mitsuba.transport.atlas_build import build_atlas  # noqa: E402
@@ -52,8 +52,9 @@ from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
 
 try:
     from si_mitsuba.transport.strategies import make_operator
+
     MISSING = None
-except ImportError as e:          # the shooting/combined operators are not in this checkout
+except ImportError as e:  # the shooting/combined operators are not in this checkout
     make_operator = None
     MISSING = f"si_mitsuba.transport.strategies not importable ({e}): shooting and combined left out"
 
@@ -114,8 +115,17 @@ def time_steps(builders, reps: int, rounds: int) -> list[dict]:
         t0 = time.perf_counter()
         it.step(op, s, 2)
         dr.sync_thread()
-        entries.append({"op": op, "it": it, "sampler": s, "warm": time.perf_counter() - t0,
-                        "held": held_bytes() - before, "step": 0, "means": []})
+        entries.append(
+            {
+                "op": op,
+                "it": it,
+                "sampler": s,
+                "warm": time.perf_counter() - t0,
+                "held": held_bytes() - before,
+                "step": 0,
+                "means": [],
+            }
+        )
     for _ in range(rounds):
         for e in entries:
             base = held_bytes()
@@ -127,18 +137,31 @@ def time_steps(builders, reps: int, rounds: int) -> list[dict]:
                 times.append(time.perf_counter() - t0)
             e["step"] = max(e["step"], int(dr.detail.malloc_watermark(dr.backend_v(mi.Float))) - base)
             e["means"].append(float(np.mean(times)))
-    return [{"op": e["op"], "it": e["it"], "seconds_per_step": float(np.median(e["means"])),
-             "seconds_rounds": e["means"], "seconds_first_two": e["warm"], "held_bytes": e["held"],
-             "step_bytes": e["step"], "finite": bool(np.isfinite(e["it"].mean_numpy()).all())}
-            for e in entries]
+    return [
+        {
+            "op": e["op"],
+            "it": e["it"],
+            "seconds_per_step": float(np.median(e["means"])),
+            "seconds_rounds": e["means"],
+            "seconds_first_two": e["warm"],
+            "held_bytes": e["held"],
+            "step_bytes": e["step"],
+            "finite": bool(np.isfinite(e["it"].mean_numpy()).all()),
+        }
+        for e in entries
+    ]
 
 
 def measure(scene, atlas, configs, reps, rounds) -> list[dict]:
     """Time and memory of each ``(strategy, lines)`` of ``configs`` on one
     scene (:func:`time_steps`)."""
+
     def builder(strategy, lines):
-        return lambda: (operator(strategy, scene, atlas, lines), StochasticIteration(atlas.emission),
-                        transport_sampler())
+        return lambda: (
+            operator(strategy, scene, atlas, lines),
+            StochasticIteration(atlas.emission),
+            transport_sampler(),
+        )
 
     timed = time_steps([builder(*c) for c in configs], reps, rounds)
     rows = []
@@ -192,8 +215,11 @@ def fits(rows) -> dict:
     # total surface area, which every level keeps.
     d = [r for r in rows if r["strategy"] == "directions" and r["sweep"] == "lines"]
     if d:
-        fit("directions: time ~ (lines^2 x depth)^k", [r["lines"] ** 2 * r["depth"] for r in d],
-            [r["seconds_per_step"] for r in d])
+        fit(
+            "directions: time ~ (lines^2 x depth)^k",
+            [r["lines"] ** 2 * r["depth"] for r in d],
+            [r["seconds_per_step"] for r in d],
+        )
     return out
 
 
@@ -202,7 +228,7 @@ def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, rounds: int = 
     rows = []
     levels = sorted(set(cfg["levels"]) | {cfg["line_level"]})
     for level in levels:
-        budget = 4 ** level
+        budget = 4**level
         scene, atlas, atlas_bytes = load(level, mesh_dir, budget)
         depth = bundle_depth(scene, atlas, PATCH_SWEEP_LINES)
         sweeps = []
@@ -212,13 +238,22 @@ def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, rounds: int = 
             sweeps += [("lines", s, n) for s in strategies() if s != "shooting" for n in cfg["lines"]]
         measured = measure(scene, atlas, [(s, n) for _, s, n in sweeps], reps, rounds)
         for (sweep, s, n), r in zip(sweeps, measured):
-            r.update(sweep=sweep, level=level, triangles=4 ** (level + 1), budget=budget,
-                     patches=atlas.count, atlas_bytes=atlas_bytes, depth=depth)
+            r.update(
+                sweep=sweep,
+                level=level,
+                triangles=4 ** (level + 1),
+                budget=budget,
+                patches=atlas.count,
+                atlas_bytes=atlas_bytes,
+                depth=depth,
+            )
             rows.append(r)
-            log(f"[{sweep:7s}] level {level} {atlas.count:>9,} patches  {s:10s} lines {n:>5}  "
-                f"step {r['seconds_per_step']*1e3:9.2f} ms  held {r['held_bytes']/2**20:8.2f} MiB  "
-                f"step peak +{r['step_bytes']/2**20:8.2f} MiB  atlas {atlas_bytes/2**20:7.2f} MiB  "
-                f"depth {depth:5.2f}{'' if r['finite'] else '  NON-FINITE MEAN'}")
+            log(
+                f"[{sweep:7s}] level {level} {atlas.count:>9,} patches  {s:10s} lines {n:>5}  "
+                f"step {r['seconds_per_step'] * 1e3:9.2f} ms  held {r['held_bytes'] / 2**20:8.2f} MiB  "
+                f"step peak +{r['step_bytes'] / 2**20:8.2f} MiB  atlas {atlas_bytes / 2**20:7.2f} MiB  "
+                f"depth {depth:5.2f}{'' if r['finite'] else '  NON-FINITE MEAN'}"
+            )
         if out is not None:
             write_json(out, result(rows, quick, reps, rounds))
         del scene, atlas
@@ -233,18 +268,32 @@ def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, rounds: int = 
 
 
 def result(rows, quick, reps, rounds) -> dict:
-    return {"scale": "quick" if quick else "full", "reps": reps, "rounds": rounds, "strategies": list(strategies()),
-            "missing": MISSING, "patch_sweep_lines": PATCH_SWEEP_LINES, "rows": rows, "fits": fits(rows),
-            "variant": mi.variant(), "mitsuba": mi.__version__, "drjit": dr.__version__,
-            "machine": platform.node()}
+    return {
+        "scale": "quick" if quick else "full",
+        "reps": reps,
+        "rounds": rounds,
+        "strategies": list(strategies()),
+        "missing": MISSING,
+        "patch_sweep_lines": PATCH_SWEEP_LINES,
+        "rows": rows,
+        "fits": fits(rows),
+        "variant": mi.variant(),
+        "mitsuba": mi.__version__,
+        "drjit": dr.__version__,
+        "machine": platform.node(),
+    }
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="10^3..10^5 patches, 64..256 lines")
     ap.add_argument("--out", type=Path, help="JSON file for the table and the fits")
-    ap.add_argument("--mesh-dir", type=Path, default=ROOT / "out" / "sierpinski_meshes",
-                    help="where the Sierpinski PLY files are generated (default out/sierpinski_meshes)")
+    ap.add_argument(
+        "--mesh-dir",
+        type=Path,
+        default=ROOT / "out" / "sierpinski_meshes",
+        help="where the Sierpinski PLY files are generated (default out/sierpinski_meshes)",
+    )
     ap.add_argument("--reps", type=int, default=3, help="timed steps per configuration and round (default 3)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds, median taken (default 3)")
     args = ap.parse_args(argv)

@@ -20,10 +20,11 @@ import argparse
 import time
 from pathlib import Path
 
-import si_mitsuba  # noqa: F401
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+
+import si_mitsuba  # noqa: F401
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -70,11 +71,15 @@ def main(argv=None) -> None:
     per = {k: v / spp for k, v in t.items() if k != "step"}
     print(f"Cornell box {args.res}^2, {spp} spp per render, median of {args.reps}:")
     for d in ("nee", "patch", "gather"):
-        print(f"[per spp] {d:>6}: {per[d] * 1e3:8.3f} ms/spp = x{per[d] / per['path']:.2f} of path "
-              f"({per['path'] * 1e3:.3f} ms/spp), x{per[d] / per['path2']:.2f} of path max_depth 2 "
-              f"({per['path2'] * 1e3:.3f} ms/spp)")
-    print(f"[step] one step {t['step'] * 1e3:.2f} ms = x{t['step'] / per['nee']:.2f} of one nee spp, "
-          f"x{t['step'] / per['path']:.2f} of one path spp; direct-part accumulator: none (x1.00 per step)")
+        print(
+            f"[per spp] {d:>6}: {per[d] * 1e3:8.3f} ms/spp = x{per[d] / per['path']:.2f} of path "
+            f"({per['path'] * 1e3:.3f} ms/spp), x{per[d] / per['path2']:.2f} of path max_depth 2 "
+            f"({per['path2'] * 1e3:.3f} ms/spp)"
+        )
+    print(
+        f"[step] one step {t['step'] * 1e3:.2f} ms = x{t['step'] / per['nee']:.2f} of one nee spp, "
+        f"x{t['step'] / per['path']:.2f} of one path spp; direct-part accumulator: none (x1.00 per step)"
+    )
 
 
 if __name__ == "__main__":

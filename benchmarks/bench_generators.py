@@ -30,8 +30,8 @@ from si_mitsuba.generators._jit import backend
 def draw(lanes, steps):
     """Sum of ``steps`` values per lane, drawn in one symbolic loop."""
     m = backend()
-    i = m.UInt32(0)          # steps taken
-    acc = m.Float64(0)       # per-lane sum, so every draw is used
+    i = m.UInt32(0)  # steps taken
+    acc = m.Float64(0)  # per-lane sum, so every draw is used
     while i < steps:
         acc += lanes.next_float64()
         i += 1
@@ -39,7 +39,7 @@ def draw(lanes, steps):
 
 
 def _best(fn, repeat: int) -> float:
-    fn()                                        # warm-up: compilation, caches
+    fn()  # warm-up: compilation, caches
     best = float("inf")
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -50,7 +50,7 @@ def _best(fn, repeat: int) -> float:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=10 ** 6, help="host values per timing (default 10^6)")
+    ap.add_argument("--n", type=int, default=10**6, help="host values per timing (default 10^6)")
     ap.add_argument("--width", type=int, default=1 << 14, help="lanes (default 16384)")
     ap.add_argument("--steps", type=int, default=256, help="values per lane per timing (default 256)")
     ap.add_argument("--repeat", type=int, default=3)
@@ -63,8 +63,10 @@ def main(argv=None) -> int:
     numpy_mt = np.random.Generator(np.random.MT19937(1))
     t_np = _best(lambda: numpy_mt.random(n), args.repeat)
     base = n / t_np
-    print(f"numpy MT19937 .random: {base / 1e6:.1f} M values/s (host, n = {n}); "
-          f"lanes: {W} lanes x {S} steps; {dr.__name__} backend {m.__name__}")
+    print(
+        f"numpy MT19937 .random: {base / 1e6:.1f} M values/s (host, n = {n}); "
+        f"lanes: {W} lanes x {S} steps; {dr.__name__} backend {m.__name__}"
+    )
     print(f"{'generator':<12}{'host Mval/s':>12}{'host ratio':>12}{'lanes Mval/s':>14}{'lanes ratio':>13}")
     for name in G.names():
         host_n = min(n, G.PI_POWERS_MAX) if name == "pi_powers" else n
@@ -77,21 +79,23 @@ def main(argv=None) -> int:
         def run_lanes():
             nonlocal lanes
             if lanes.capacity < S:
-                if name == "pi_powers":                  # one finite stream: start it again
+                if name == "pi_powers":  # one finite stream: start it again
                     lanes = G.lanes(name, seeds, block=S)
                 else:
                     lanes.refill()
             dr.eval(draw(lanes, steps), lanes)
-            dr.sync_thread()                             # eval is asynchronous: wait for the kernel
+            dr.sync_thread()  # eval is asynchronous: wait for the kernel
 
         lanes_rate = W * S / _best(run_lanes, args.repeat)
-        print(f"{name:<12}{host_rate / 1e6:>12.2f}{host_rate / base:>12.3f}"
-              f"{lanes_rate / 1e6:>14.1f}{lanes_rate / base:>13.3f}")
+        print(
+            f"{name:<12}{host_rate / 1e6:>12.2f}{host_rate / base:>12.3f}"
+            f"{lanes_rate / 1e6:>14.1f}{lanes_rate / base:>13.3f}"
+        )
 
     if args.pi:
         from si_mitsuba.generators.powers_of_pi import compute_pi_powers
 
-        sizes = [10 ** 3, 10 ** 4] + ([G.PI_POWERS_MAX] if args.pi_max else [])
+        sizes = [10**3, 10**4] + ([G.PI_POWERS_MAX] if args.pi_max else [])
         for size in sizes:
             t0 = time.perf_counter()
             compute_pi_powers(size)

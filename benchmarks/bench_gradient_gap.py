@@ -21,10 +21,11 @@ import argparse
 import time
 from pathlib import Path
 
-import si_mitsuba  # noqa: F401  (libLLVM, variant)
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+
+import si_mitsuba  # noqa: F401  (libLLVM, variant)
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEYS = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")
@@ -57,8 +58,9 @@ def main() -> None:
     args = ap.parse_args()
 
     scene = mi.load_file(str(SCENE), resx=args.res, resy=args.res)
-    target = mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=args.target_spp,
-                       seed=1 << 16)
+    target = mi.render(
+        scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=args.target_spp, seed=1 << 16
+    )
     params = mi.traverse(scene)
     for k in KEYS:
         params[k] = mi.Color3f(0.5)
@@ -72,16 +74,25 @@ def main() -> None:
     g_prb = np.mean(passes, axis=0)
     noise = gap(np.mean(passes[0::2], axis=0), np.mean(passes[1::2], axis=0)) / 2
     print(f"Cornell box {args.res}^2, MSE against path {args.target_spp} spp, colours at grey 0.5")
-    print(f"prb: {args.prb_seeds} x {args.prb_spp} spp ({time.perf_counter() - t:.1f} s); its own noise "
-          f"(even/odd halves, halved) {noise:.4f}")
+    print(
+        f"prb: {args.prb_seeds} x {args.prb_spp} spp ({time.perf_counter() - t:.1f} s); its own noise "
+        f"(even/odd halves, halved) {noise:.4f}"
+    )
     print(f"  prb gradient {np.round(g_prb, 6).tolist()}")
     print(f"{'patches':>8} {'count':>6} {'gap (gather)':>13} {'gap (no gather)':>16} {'seconds':>8}")
     for budget in args.patches:
         row = []
         t = time.perf_counter()
         for gather in (True, False):
-            integ = mi.load_dict({"type": "stochastic_iteration", "patches": budget, "lines": args.lines,
-                                  "adjoint_steps": args.steps, "gather": gather})
+            integ = mi.load_dict(
+                {
+                    "type": "stochastic_iteration",
+                    "patches": budget,
+                    "lines": args.lines,
+                    "adjoint_steps": args.steps,
+                    "gather": gather,
+                }
+            )
             integ.step(scene, args.steps - 1)
             row.append(gap(gradient(scene, params, integ, target, args.spp, 0), g_prb))
         dr.sync_thread()

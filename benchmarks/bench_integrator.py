@@ -27,11 +27,11 @@ import argparse
 import time
 from pathlib import Path
 
-import si_mitsuba  # noqa: F401
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+import si_mitsuba  # noqa: F401
 from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, RandomDirections
 
@@ -90,18 +90,22 @@ def step_fn(op, atlas, bundle):
     def step():
         r = atlas.emission + op.gain * op.flux(L, *bundle)
         dr.eval(r)
+
     return step
 
 
 # ------------------------------------------------------------ sections
 def bench_walk(quick):
     op, atlas, bundle = fixed_bundle(cornell())
-    t = interleaved({"step": step_fn(op, atlas, bundle),
-                     "bare": lambda: dr.eval(op.hit_counts(*bundle))}, reps=5 if quick else 20)
+    t = interleaved(
+        {"step": step_fn(op, atlas, bundle), "bare": lambda: dr.eval(op.hit_counts(*bundle))}, reps=5 if quick else 20
+    )
     ratio = t["step"] / t["bare"]
-    print(f"[walk] Cornell box, {atlas.count} patches, {op.directions} x 256^2 lines: step {t['step']*1e3:.2f} ms, "
-          f"bare walk {t['bare']*1e3:.2f} ms: step / bare = {ratio:.2f} "
-          f"({'PASS' if ratio <= 2 else 'FAIL'}: acceptance <= 2)")
+    print(
+        f"[walk] Cornell box, {atlas.count} patches, {op.directions} x 256^2 lines: step {t['step'] * 1e3:.2f} ms, "
+        f"bare walk {t['bare'] * 1e3:.2f} ms: step / bare = {ratio:.2f} "
+        f"({'PASS' if ratio <= 2 else 'FAIL'}: acceptance <= 2)"
+    )
 
 
 def bench_rays(quick):
@@ -109,16 +113,22 @@ def bench_rays(quick):
     op, atlas, (o, w, active) = fixed_bundle(scene)
     hits = int(dr.sum(op.hit_counts(o, w, active))[0])
     ray = mi.Ray3f(o, w)
-    t = interleaved({"step": step_fn(op, atlas, (o, w, active)),
-                     "bare": lambda: dr.eval(op.hit_counts(o, w, active)),
-                     "rays": lambda: dr.eval(scene.ray_intersect_preliminary(ray, coherent=True, active=active).t)},
-                    reps=5 if quick else 20)
+    t = interleaved(
+        {
+            "step": step_fn(op, atlas, (o, w, active)),
+            "bare": lambda: dr.eval(op.hit_counts(o, w, active)),
+            "rays": lambda: dr.eval(scene.ray_intersect_preliminary(ray, coherent=True, active=active).t),
+        },
+        reps=5 if quick else 20,
+    )
     n_rays = int(dr.count(active)[0])
     hits_s, bare_s, rays_s = hits / t["step"], hits / t["bare"], n_rays / t["rays"]
-    print(f"[rays] {hits} line hits per step: {hits_s/1e6:.1f} M hits/s in a step, {bare_s/1e6:.1f} M in the "
-          f"bare walk; coherent ray_intersect_preliminary on the bundle's {n_rays} first segments: "
-          f"{rays_s/1e6:.1f} M rays/s; step hits / rays = {hits_s/rays_s:.3f}, bare walk hits / rays = "
-          f"{bare_s/rays_s:.3f}")
+    print(
+        f"[rays] {hits} line hits per step: {hits_s / 1e6:.1f} M hits/s in a step, {bare_s / 1e6:.1f} M in the "
+        f"bare walk; coherent ray_intersect_preliminary on the bundle's {n_rays} first segments: "
+        f"{rays_s / 1e6:.1f} M rays/s; step hits / rays = {hits_s / rays_s:.3f}, bare walk hits / rays = "
+        f"{bare_s / rays_s:.3f}"
+    )
 
 
 def integrator_bytes(integ):
@@ -131,7 +141,7 @@ def integrator_bytes(integ):
     atlas = 0
     for v in vars(integ.atlas).values():
         if isinstance(v, dr.ArrayBase) or (isinstance(v, list) and v and isinstance(v[0], dr.ArrayBase)):
-            for a in (v if isinstance(v, list) else [v]):
+            for a in v if isinstance(v, list) else [v]:
                 atlas += np.asarray(a).nbytes
     return own, atlas
 
@@ -139,7 +149,7 @@ def integrator_bytes(integ):
 def bench_patches(quick):
     scene = cornell()
     rows = []
-    for P in (10 ** 3, 10 ** 4, 10 ** 5) + (() if quick else (10 ** 6,)):
+    for P in (10**3, 10**4, 10**5) + (() if quick else (10**6,)):
         integ = mi.load_dict({"type": "stochastic_iteration", "patches": P})
         integ.step(scene, 2)
         t = timed(lambda: integ.step(scene, 1) or dr.eval(integ.iteration.current), 3 if quick else 10)
@@ -147,8 +157,10 @@ def bench_patches(quick):
         rows.append((P, integ.atlas.count, t, own, atlas))
     t0, m0 = rows[0][2], rows[0][3]
     for P, count, t, own, atlas in rows:
-        print(f"[patches] budget {P:>8}: {count:>8} patches, step {t*1e3:7.2f} ms (x{t/t0:.2f} of 10^3), "
-              f"integrator arrays {own/2**20:7.2f} MiB (x{own/m0:.0f}), atlas tables {atlas/2**20:7.2f} MiB")
+        print(
+            f"[patches] budget {P:>8}: {count:>8} patches, step {t * 1e3:7.2f} ms (x{t / t0:.2f} of 10^3), "
+            f"integrator arrays {own / 2**20:7.2f} MiB (x{own / m0:.0f}), atlas tables {atlas / 2**20:7.2f} MiB"
+        )
 
 
 def bench_lines(quick):
@@ -160,8 +172,10 @@ def bench_lines(quick):
         rows.append((n, timed(lambda: integ.step(scene, 1) or dr.eval(integ.iteration.current), 3 if quick else 10)))
     t256 = dict(rows)[256]
     for n, t in rows:
-        print(f"[lines] lines {n:>5}: step {t*1e3:8.2f} ms = x{t/t256:.2f} of lines=256; "
-              f"per line x{(t/n**2)/(t256/256**2):.2f}")
+        print(
+            f"[lines] lines {n:>5}: step {t * 1e3:8.2f} ms = x{t / t256:.2f} of lines=256; "
+            f"per line x{(t / n**2) / (t256 / 256**2):.2f}"
+        )
 
 
 def bench_display(quick):
@@ -172,14 +186,20 @@ def bench_display(quick):
     path = mi.load_dict({"type": "path", "max_depth": -1})
     plain.step(scene, 5)
     gather.step(scene, 5)
-    t = interleaved({"plain": lambda: dr.eval(plain.render_mean(scene, sensor, spp=1)),
-                     "gather": lambda: dr.eval(gather.render_mean(scene, sensor, spp=1)),
-                     "path": lambda: dr.eval(mi.render(scene, sensor=sensor, integrator=path, spp=1)),
-                     "step": lambda: plain.step(scene, 1) or dr.eval(plain.iteration.current)},
-                    reps=3 if quick else 10)
-    print(f"[display] 256x256 at 1 spp: image of the mean {t['plain']*1e3:.2f} ms = x{t['plain']/t['path']:.2f} "
-          f"of a 1-spp path render ({t['path']*1e3:.2f} ms); with final gather x{t['gather']/t['path']:.2f}; "
-          f"one step = x{t['step']/t['path']:.2f}")
+    t = interleaved(
+        {
+            "plain": lambda: dr.eval(plain.render_mean(scene, sensor, spp=1)),
+            "gather": lambda: dr.eval(gather.render_mean(scene, sensor, spp=1)),
+            "path": lambda: dr.eval(mi.render(scene, sensor=sensor, integrator=path, spp=1)),
+            "step": lambda: plain.step(scene, 1) or dr.eval(plain.iteration.current),
+        },
+        reps=3 if quick else 10,
+    )
+    print(
+        f"[display] 256x256 at 1 spp: image of the mean {t['plain'] * 1e3:.2f} ms = x{t['plain'] / t['path']:.2f} "
+        f"of a 1-spp path render ({t['path'] * 1e3:.2f} ms); with final gather x{t['gather'] / t['path']:.2f}; "
+        f"one step = x{t['step'] / t['path']:.2f}"
+    )
 
 
 def relative_l1(integ, exact):
@@ -206,8 +226,10 @@ def bench_furnace(quick):
             if err < tol:
                 break
         status = f"reached {err:.4f} < {tol}" if err < tol else f"NOT reached ({err:.4f}) within {cap} steps"
-        print(f"[furnace] rho {rho}: {status} after {m} steps, {elapsed:.1f} s "
-              f"(= {elapsed / t_step:.0f} times one step's {t_step*1e3:.1f} ms)")
+        print(
+            f"[furnace] rho {rho}: {status} after {m} steps, {elapsed:.1f} s "
+            f"(= {elapsed / t_step:.0f} times one step's {t_step * 1e3:.1f} ms)"
+        )
 
 
 def bench_directions(quick):
@@ -220,19 +242,25 @@ def bench_directions(quick):
         integs = {D: mi.load_dict({"type": "stochastic_iteration", "directions": D}) for D in D_set}
         for i in integs.values():
             i.step(scene, 2)
-        t = interleaved({D: (lambda i=i: i.step(scene, 1) or dr.eval(i.iteration.current))
-                         for D, i in integs.items()}, reps=3, rounds=3)
+        t = interleaved(
+            {D: (lambda i=i: i.step(scene, 1) or dr.eval(i.iteration.current)) for D, i in integs.items()},
+            reps=3,
+            rounds=3,
+        )
         line = []
         for D, integ in integs.items():
             errs = []
             for seed in (1, 2):
-                integ = mi.load_dict({"type": "stochastic_iteration", "directions": D,
-                                      "sampler": {"type": "independent", "seed": seed}})
+                integ = mi.load_dict(
+                    {"type": "stochastic_iteration", "directions": D, "sampler": {"type": "independent", "seed": seed}}
+                )
                 steps = max(int(budget_steps_of_D3 * t[3] / t[D]), 1)
                 integ.step(scene, steps)
                 errs.append(relative_l1(integ, 1 / (1 - rho)))
-            line.append(f"D={D}: cost x{t[D]/t[3]:.2f}, {steps} steps, L1 error {errs[0]:.3f} / {errs[1]:.3f}")
-        print(f"[directions] rho {rho}, equal cost of {budget_steps_of_D3} steps of D=3: " + "; ".join(line), flush=True)
+            line.append(f"D={D}: cost x{t[D] / t[3]:.2f}, {steps} steps, L1 error {errs[0]:.3f} / {errs[1]:.3f}")
+        print(
+            f"[directions] rho {rho}, equal cost of {budget_steps_of_D3} steps of D=3: " + "; ".join(line), flush=True
+        )
 
 
 def bench_offset(quick):
@@ -245,13 +273,20 @@ def bench_offset(quick):
             L, A = integ.patch_radiance(), integ.patch_areas()
             recv = integ.atlas.patch_shape() == [s.id() for s in scene.shapes()].index("receiver")
             F = np.sum(L[recv, 0] * A[recv]) / np.sum(A[recv]) / 0.5
-            out.append(f"{offset} {F/FORM_FACTOR_PLATES - 1:+.4f}")
+            out.append(f"{offset} {F / FORM_FACTOR_PLATES - 1:+.4f}")
         print(f"[offset] two plates, lines {lines}: form factor relative error " + ", ".join(out), flush=True)
 
 
-SECTIONS = {"walk": bench_walk, "rays": bench_rays, "patches": bench_patches, "lines": bench_lines,
-            "display": bench_display, "furnace": bench_furnace, "directions": bench_directions,
-            "offset": bench_offset}
+SECTIONS = {
+    "walk": bench_walk,
+    "rays": bench_rays,
+    "patches": bench_patches,
+    "lines": bench_lines,
+    "display": bench_display,
+    "furnace": bench_furnace,
+    "directions": bench_directions,
+    "offset": bench_offset,
+}
 
 
 def main(argv=None):

@@ -57,11 +57,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import si_mitsuba  # noqa: E402,F401
 import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
+import si_mitsuba  # noqa: E402,F401
 from benchmarks.bench_cost import slope, time_steps  # noqa: E402
 from experiments import cloud  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
@@ -70,32 +70,62 @@ from si_mitsuba.study.runner import error_at_time  # noqa: E402
 from si_mitsuba.transport.atlas_build import build_atlas  # noqa: E402
 from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
 from si_mitsuba.transport.media import MediaTransport  # noqa: E402
-from si_mitsuba.transport.volume import VolumeElements  # noqa: E402
 from si_mitsuba.transport.phase import DEFAULT_PHASE_BINS  # noqa: E402
+from si_mitsuba.transport.volume import VolumeElements  # noqa: E402
 
 # The phase sweep's Henyey-Greenstein asymmetry: forward scattering, as in
 # clouds, with a lobe (1 - g = 0.4) wider than the bins of every n swept.
 PHASE_G = 0.6
-QUICK = {"phase_bins": (2, 3, 4), "phase_resolution": 16, "phase_directions": 16,
-         "voxel_sweep": (8, 16, 32), "voxel_directions": 16, "direction_sweep": (16, 32, 64, 128),
-         "direction_resolution": 16, "equal": dict(resolution=32, directions=16, steps=200, width=32, patches=64,
-                                                   ref_spp=16384, volpath_spps=[2 ** k for k in range(13)],
-                                                   volpath_seeds=2)}
-FULL = {"phase_bins": (2, 3, 4, 6), "phase_resolution": 32, "phase_directions": 128,
-        "voxel_sweep": (8, 16, 32), "voxel_directions": 128, "direction_sweep": (16, 32, 64, 128),
-        "direction_resolution": 32, "equal": dict(resolution=32, directions=128, steps=500, width=64, patches=64,
-                                                  ref_spp=65536, volpath_spps=[2 ** k for k in range(15)],
-                                                  volpath_seeds=4)}
+QUICK = {
+    "phase_bins": (2, 3, 4),
+    "phase_resolution": 16,
+    "phase_directions": 16,
+    "voxel_sweep": (8, 16, 32),
+    "voxel_directions": 16,
+    "direction_sweep": (16, 32, 64, 128),
+    "direction_resolution": 16,
+    "equal": dict(
+        resolution=32,
+        directions=16,
+        steps=200,
+        width=32,
+        patches=64,
+        ref_spp=16384,
+        volpath_spps=[2**k for k in range(13)],
+        volpath_seeds=2,
+    ),
+}
+FULL = {
+    "phase_bins": (2, 3, 4, 6),
+    "phase_resolution": 32,
+    "phase_directions": 128,
+    "voxel_sweep": (8, 16, 32),
+    "voxel_directions": 128,
+    "direction_sweep": (16, 32, 64, 128),
+    "direction_resolution": 32,
+    "equal": dict(
+        resolution=32,
+        directions=128,
+        steps=500,
+        width=64,
+        patches=64,
+        ref_spp=65536,
+        volpath_spps=[2**k for k in range(15)],
+        volpath_seeds=4,
+    ),
+}
 SECTIONS = ("cost", "phase", "equal")
 
 
 def builder(scene, atlas, resolution: int, directions: int, phase_bins: int = DEFAULT_PHASE_BINS):
     """A :func:`bench_cost.time_steps` builder: one media operator, its
     iteration and the pcg32 sampler."""
+
     def build():
         volume = VolumeElements(scene, resolution=resolution, phase_bins=phase_bins)
         op = MediaTransport(scene, atlas, volume, directions=directions)
         return op, StochasticIteration(op.emission()), cloud.make_sampler("pcg32")
+
     return build
 
 
@@ -109,8 +139,9 @@ def measure(configs, reps: int, rounds: int) -> list[dict]:
     for (res, D), t in zip(configs, timed):
         op = t.pop("op")
         t.pop("it")
-        rows.append({"resolution": res, "voxels": op.volume.count, "directions": D,
-                     "lines_per_step": op.lines_per_step, **t})
+        rows.append(
+            {"resolution": res, "voxels": op.volume.count, "directions": D, "lines_per_step": op.lines_per_step, **t}
+        )
     return rows
 
 
@@ -126,18 +157,30 @@ def measure_phase(cfg: dict, reps: int, rounds: int) -> dict:
     hg = load_scene(cloud.SUN_SCENE, {"width": 16, "g": PHASE_G})
     iso_atlas, hg_atlas = build_atlas(isotropic, patches=64), build_atlas(hg, patches=64)
     configs = [("isotropic", None)] + [("hg", n) for n in cfg["phase_bins"]]
-    builders = [builder(isotropic, iso_atlas, res, D) if phase == "isotropic"
-                else builder(hg, hg_atlas, res, D, phase_bins=n) for phase, n in configs]
+    builders = [
+        builder(isotropic, iso_atlas, res, D) if phase == "isotropic" else builder(hg, hg_atlas, res, D, phase_bins=n)
+        for phase, n in configs
+    ]
     rows = []
     for (phase, n), t in zip(configs, time_steps(builders, reps, rounds)):
         op = t.pop("op")
         t.pop("it")
-        rows.append({"phase": phase, "g": 0.0 if phase == "isotropic" else PHASE_G, "phase_bins": n,
-                     "bins_per_voxel": op.phase.count, "resolution": res, "voxels": op.volume.count,
-                     "directions": D, "lines_per_step": op.lines_per_step, **t})
+        rows.append(
+            {
+                "phase": phase,
+                "g": 0.0 if phase == "isotropic" else PHASE_G,
+                "phase_bins": n,
+                "bins_per_voxel": op.phase.count,
+                "resolution": res,
+                "voxels": op.volume.count,
+                "directions": D,
+                "lines_per_step": op.lines_per_step,
+                **t,
+            }
+        )
     iso = rows[0]
 
-    def to_isotropic(r, key):     # a watermark can read 0 bytes: no ratio then
+    def to_isotropic(r, key):  # a watermark can read 0 bytes: no ratio then
         return r[key] / iso[key] if iso[key] > 0 else None
 
     for r in rows:
@@ -147,15 +190,20 @@ def measure_phase(cfg: dict, reps: int, rounds: int) -> dict:
     hg_rows = rows[1:]
     K = [r["bins_per_voxel"] for r in hg_rows]
 
-    def excess(key):          # noise can put a row at or below isotropic: slope() then drops it
+    def excess(key):  # noise can put a row at or below isotropic: slope() then drops it
         return [r[key] - iso[key] for r in hg_rows]
 
-    fits = {"time ~ K^k (HG rows)": slope(K, [r["seconds_per_step"] for r in hg_rows]),
-            "held memory ~ K^k (HG rows)": slope(K, [r["held_bytes"] for r in hg_rows]),
-            "time above isotropic ~ K^k (HG rows)": slope(K, excess("seconds_per_step")),
-            "held memory above isotropic ~ K^k (HG rows)": slope(K, excess("held_bytes"))}
-    return {"settings": {"resolution": res, "directions": D, "g": PHASE_G, "phase_bins": list(cfg["phase_bins"])},
-            "rows": rows, "fits": fits}
+    fits = {
+        "time ~ K^k (HG rows)": slope(K, [r["seconds_per_step"] for r in hg_rows]),
+        "held memory ~ K^k (HG rows)": slope(K, [r["held_bytes"] for r in hg_rows]),
+        "time above isotropic ~ K^k (HG rows)": slope(K, excess("seconds_per_step")),
+        "held memory above isotropic ~ K^k (HG rows)": slope(K, excess("held_bytes")),
+    }
+    return {
+        "settings": {"resolution": res, "directions": D, "g": PHASE_G, "phase_bins": list(cfg["phase_bins"])},
+        "rows": rows,
+        "fits": fits,
+    }
 
 
 def log_fits(fits: dict, log) -> None:
@@ -172,14 +220,24 @@ def equal_time(sc: dict, folder: Path) -> dict:
     rows = []
     for m, t, e in zip(rec["at"], wall, rec["error"]):
         vp = error_at_time(float(t), vcurve["median_seconds"], vcurve["median_error"])
-        rows.append({"steps": m, "seconds": float(t), "si_error": float(e), "volpath_error": vp,
-                     "volpath_over_si": vp / e if e > 0 and np.isfinite(vp) else None})
-    return {"settings": sc, "reference_seconds": ref_seconds, "rows": rows,
-            "volpath": {k: vcurve[k] for k in ("median_seconds", "median_error")}}
+        rows.append(
+            {
+                "steps": m,
+                "seconds": float(t),
+                "si_error": float(e),
+                "volpath_error": vp,
+                "volpath_over_si": vp / e if e > 0 and np.isfinite(vp) else None,
+            }
+        )
+    return {
+        "settings": sc,
+        "reference_seconds": ref_seconds,
+        "rows": rows,
+        "volpath": {k: vcurve[k] for k in ("median_seconds", "median_error")},
+    }
 
 
-def run(quick: bool, out: Path | None, reps: int, rounds: int, log=print,
-        sections=SECTIONS) -> dict:
+def run(quick: bool, out: Path | None, reps: int, rounds: int, log=print, sections=SECTIONS) -> dict:
     cfg = QUICK if quick else FULL
     scale = "quick" if quick else "full"
     result = {"scale": scale, "reps": reps, "rounds": rounds, "sections": list(sections)}
@@ -209,13 +267,17 @@ def cost_sweeps(cfg: dict, scale: str, reps: int, rounds: int, log) -> dict:
         for c in sweep:
             r = by[c]
             r.setdefault("time_ratio", {})[f"{sweep[0]}"] = r["seconds_per_step"] / base
-            log(f"{r['voxels']:>8} {r['directions']:>4} {r['lines_per_step']:>9} {r['seconds_per_step']:8.4f} "
-                f"{r['seconds_per_step'] / base:6.2f} {r['held_bytes'] / 2**20:9.2f} {r['step_bytes'] / 2**20:9.2f}")
+            log(
+                f"{r['voxels']:>8} {r['directions']:>4} {r['lines_per_step']:>9} {r['seconds_per_step']:8.4f} "
+                f"{r['seconds_per_step'] / base:6.2f} {r['held_bytes'] / 2**20:9.2f} {r['step_bytes'] / 2**20:9.2f}"
+            )
         log("")
-    fits = {"time ~ voxels^k (fixed D)": slope([by[c]["voxels"] for c in vox], [by[c]["seconds_per_step"] for c in vox]),
-            "step memory ~ voxels^k (fixed D)": slope([by[c]["voxels"] for c in vox], [by[c]["step_bytes"] for c in vox]),
-            "time ~ D^k (fixed voxels)": slope([c[1] for c in dirs], [by[c]["seconds_per_step"] for c in dirs]),
-            "step memory ~ D^k (fixed voxels)": slope([c[1] for c in dirs], [by[c]["step_bytes"] for c in dirs])}
+    fits = {
+        "time ~ voxels^k (fixed D)": slope([by[c]["voxels"] for c in vox], [by[c]["seconds_per_step"] for c in vox]),
+        "step memory ~ voxels^k (fixed D)": slope([by[c]["voxels"] for c in vox], [by[c]["step_bytes"] for c in vox]),
+        "time ~ D^k (fixed voxels)": slope([c[1] for c in dirs], [by[c]["seconds_per_step"] for c in dirs]),
+        "step memory ~ D^k (fixed voxels)": slope([c[1] for c in dirs], [by[c]["step_bytes"] for c in dirs]),
+    }
     log_fits(fits, log)
     return {"rows": rows, "fits": fits}
 
@@ -223,17 +285,24 @@ def cost_sweeps(cfg: dict, scale: str, reps: int, rounds: int, log) -> dict:
 def phase_sweep(cfg: dict, scale: str, reps: int, rounds: int, log) -> dict:
     sweep = measure_phase(cfg, reps, rounds)
     st = sweep["settings"]
-    log(f"\nphase sweep ({scale}; {st['resolution']}^3 voxels, D = {st['directions']}, HG g = {st['g']:g}; "
-        f"{reps} steps x {rounds} rounds, median)")
-    log(f"{'phase':>9} {'n':>3} {'K':>4} {'s/step':>8} {'t/iso':>6} {'held MiB':>9} {'held/iso':>8} "
-        f"{'step MiB':>9} {'step/iso':>8}")
+    log(
+        f"\nphase sweep ({scale}; {st['resolution']}^3 voxels, D = {st['directions']}, HG g = {st['g']:g}; "
+        f"{reps} steps x {rounds} rounds, median)"
+    )
+    log(
+        f"{'phase':>9} {'n':>3} {'K':>4} {'s/step':>8} {'t/iso':>6} {'held MiB':>9} {'held/iso':>8} "
+        f"{'step MiB':>9} {'step/iso':>8}"
+    )
+
     def ratio(v, width):
         return f"{'-' if v is None else f'{v:.2f}':>{width}}"
 
     for r in sweep["rows"]:
-        log(f"{r['phase']:>9} {r['phase_bins'] or '-':>3} {r['bins_per_voxel']:>4} {r['seconds_per_step']:8.4f} "
+        log(
+            f"{r['phase']:>9} {r['phase_bins'] or '-':>3} {r['bins_per_voxel']:>4} {r['seconds_per_step']:8.4f} "
             f"{ratio(r['time_ratio'], 6)} {r['held_bytes'] / 2**20:9.2f} {ratio(r['held_ratio'], 8)} "
-            f"{r['step_bytes'] / 2**20:9.2f} {ratio(r['step_ratio'], 8)}")
+            f"{r['step_bytes'] / 2**20:9.2f} {ratio(r['step_ratio'], 8)}"
+        )
     log_fits(sweep["fits"], log)
     return sweep
 
@@ -241,8 +310,10 @@ def phase_sweep(cfg: dict, scale: str, reps: int, rounds: int, log) -> dict:
 def equal_time_table(cfg: dict, log) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         eq = equal_time(dict(cfg["equal"]), Path(tmp))
-    log(f"\nequal time, cloud ({eq['settings']['resolution']}^3 voxels, D = {eq['settings']['directions']}, "
-        f"pcg32) against volpath {eq['settings']['ref_spp']} spp:")
+    log(
+        f"\nequal time, cloud ({eq['settings']['resolution']}^3 voxels, D = {eq['settings']['directions']}, "
+        f"pcg32) against volpath {eq['settings']['ref_spp']} spp:"
+    )
     log(f"{'steps':>6} {'wall s':>8} {'SI err':>8} {'volpath err':>12} {'volpath/SI':>11}")
     for r in eq["rows"]:
         ratio = "-" if r["volpath_over_si"] is None else f"{r['volpath_over_si']:.2f}"
@@ -253,14 +324,20 @@ def equal_time_table(cfg: dict, log) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true",
-                    help="D = 16 in the voxel sweep, the phase sweep (16^3 voxels, n <= 4) and the equal-time run")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="D = 16 in the voxel sweep, the phase sweep (16^3 voxels, n <= 4) and the equal-time run",
+    )
     ap.add_argument("--out", type=Path, help="JSON file for the tables and the fits")
     ap.add_argument("--reps", type=int, default=3, help="timed steps per configuration and round (default 3)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds, median taken (default 3)")
-    ap.add_argument("--only", choices=SECTIONS,
-                    help="run one section: cost (voxel and D sweeps), phase (the phase sweep) or equal "
-                         "(equal time against volpath); default all")
+    ap.add_argument(
+        "--only",
+        choices=SECTIONS,
+        help="run one section: cost (voxel and D sweeps), phase (the phase sweep) or equal "
+        "(equal time against volpath); default all",
+    )
     args = ap.parse_args(argv)
     if args.reps < 1 or args.rounds < 1:
         ap.error(f"--reps and --rounds must be >= 1, got {args.reps} and {args.rounds}")

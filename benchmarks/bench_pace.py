@@ -35,17 +35,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import si_mitsuba  # noqa: E402,F401
 import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
+import si_mitsuba  # noqa: E402,F401
+from si_mitsuba.study.equal_time import run_interleaved, warm_integrator  # noqa: E402
 from si_mitsuba.study.metrics import patch_relative_l1  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
-from si_mitsuba.study.equal_time import run_interleaved, warm_integrator  # noqa: E402
 from si_mitsuba.study.patch_solve import converged_patch_solution  # noqa: E402
-from si_mitsuba.transport.directions import (DEFAULT_LINE_BUDGET, RandomDirections, clamp_unit,  # noqa: E402
-                                             typical_patch_edge)
+from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, RandomDirections, clamp_unit, typical_patch_edge  # noqa: E402
 
 SCENES = ROOT / "scenes"
 
@@ -58,7 +57,7 @@ SCENE_TABLE = {
     "cornell16k": ("cornell_box.xml", {}, 16384, None, 4096),
 }
 LINES = (32, 48, 64, 96, 128, 256)
-CHECKPOINTS = (0.25, 0.5, 1.0)          # fractions of --seconds
+CHECKPOINTS = (0.25, 0.5, 1.0)  # fractions of --seconds
 
 
 def load(name: str):
@@ -77,10 +76,18 @@ def reference(name, scene, integ, out: Path | None, rays: int):
     if exact is not None:
         return np.full((atlas.count, 3), exact), np.ones(atlas.count, bool), {"exact": exact}
     t0 = time.perf_counter()
-    L, info = converged_patch_solution(scene, atlas, rays_per_patch=rays, cache_dir=out,
-                                       scene_file=SCENES / file, params=params)
-    return L, keep, {"relative_error_estimate": info.get("relative_error_estimate"),
-                     "seconds": time.perf_counter() - t0, "cached": info.get("cached")}
+    L, info = converged_patch_solution(
+        scene, atlas, rays_per_patch=rays, cache_dir=out, scene_file=SCENES / file, params=params
+    )
+    return (
+        L,
+        keep,
+        {
+            "relative_error_estimate": info.get("relative_error_estimate"),
+            "seconds": time.perf_counter() - t0,
+            "cached": info.get("cached"),
+        },
+    )
 
 
 class IndependentDirections(RandomDirections):
@@ -94,8 +101,8 @@ class IndependentDirections(RandomDirections):
         jitter = mi.Point2f(sampler.next_2d()) if self.offset == "jitter" else mi.Point2f(0.5, 0.5)
         sampler.schedule_state()
         dr.make_opaque(u, u3, jitter)
-        seed = mi.UInt64(mi.UInt32(u.x * 2.0 ** 32)) << 32 | mi.UInt64(mi.UInt32(u3 * 2.0 ** 32))
-        rng = mi.PCG32(self.directions, seed + mi.UInt64(mi.UInt32(u.y * 2.0 ** 32)))
+        seed = mi.UInt64(mi.UInt32(u.x * 2.0**32)) << 32 | mi.UInt64(mi.UInt32(u3 * 2.0**32))
+        rng = mi.PCG32(self.directions, seed + mi.UInt64(mi.UInt32(u.y * 2.0**32)))
         dirs = mi.warp.square_to_uniform_sphere(mi.Point2f(rng.next_float32(), rng.next_float32()))
         dirs, jitter = mi.Vector3f(dirs), clamp_unit(jitter)
         dr.eval(dirs, jitter)
@@ -106,8 +113,11 @@ def make(scene, budget, lines, directions, seed, variant="rule"):
     """A warm integrator of the defaults but ``lines``, ``directions`` (None:
     the rule's) and the variant: ``independent`` directions, or the
     ``halton`` transport sampler instead of ``pcg32``."""
-    props = {"type": "stochastic_iteration", "patches": budget,
-             "sampler": {"type": "halton" if variant == "halton" else "pcg32", "seed": seed}}
+    props = {
+        "type": "stochastic_iteration",
+        "patches": budget,
+        "sampler": {"type": "halton" if variant == "halton" else "pcg32", "seed": seed},
+    }
     if lines is not None:
         props["lines"] = lines
     if directions is not None:
@@ -128,33 +138,66 @@ def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, ray
     A = rule.patch_areas()
     op = rule.operator
     h, d = typical_patch_edge(rule.atlas.area64), 2 * op.radius
-    log(f"[scene] {name}: {rule.atlas.count} patches, edge h {h:.4f}, diameter d {d:.3f} (d/h {d/h:.1f}); "
-        f"rule: lines {op.lines} x directions {op.directions}; reference {ref_info}")
+    log(
+        f"[scene] {name}: {rule.atlas.count} patches, edge h {h:.4f}, diameter d {d:.3f} (d/h {d / h:.1f}); "
+        f"rule: lines {op.lines} x directions {op.directions}; reference {ref_info}"
+    )
 
     def error(integ):
         return patch_relative_l1(integ.patch_radiance()[keep], ref[keep], A[keep])
 
-    configs = [(n, max(1, round(budget_lines / n ** 2))) for n in lines_set]
-    configs += [(op.lines, max(1, round(b / op.lines ** 2))) for b in budgets]
+    configs = [(n, max(1, round(budget_lines / n**2))) for n in lines_set]
+    configs += [(op.lines, max(1, round(b / op.lines**2))) for b in budgets]
     rows = []
     for seed in seeds:
-        cells = [{"lines": n, "directions": D, "rule": False, "integ": make(scene, budget, n, D, seed)}
-                 for n, D in configs]
-        cells.append({"lines": op.lines, "directions": op.directions, "rule": True,
-                      "integ": make(scene, budget, None, None, seed)})
+        cells = [
+            {"lines": n, "directions": D, "rule": False, "integ": make(scene, budget, n, D, seed)} for n, D in configs
+        ]
+        cells.append(
+            {
+                "lines": op.lines,
+                "directions": op.directions,
+                "rule": True,
+                "integ": make(scene, budget, None, None, seed),
+            }
+        )
         for v in variants:
-            cells.append({"lines": op.lines, "directions": op.directions, "rule": v,
-                          "integ": make(scene, budget, None, None, seed, v)})
+            cells.append(
+                {
+                    "lines": op.lines,
+                    "directions": op.directions,
+                    "rule": v,
+                    "integ": make(scene, budget, None, None, seed, v),
+                }
+            )
         marks = [f * seconds for f in CHECKPOINTS]
         runs = run_interleaved(scene, [c["integ"] for c in cells], seconds, marks, error, slice_s)
         for c, r in zip(cells, runs):
-            rows.append({"scene": name, "seed": seed, "lines": c["lines"], "directions": c["directions"],
-                         "rule": c["rule"], "k": c["lines"] * h / d, "seconds": marks, "errors": r["values"],
-                         "steps": r["at_steps"], "ms_per_step": 1e3 * r["seconds"] / r["steps"]})
+            rows.append(
+                {
+                    "scene": name,
+                    "seed": seed,
+                    "lines": c["lines"],
+                    "directions": c["directions"],
+                    "rule": c["rule"],
+                    "k": c["lines"] * h / d,
+                    "seconds": marks,
+                    "errors": r["values"],
+                    "steps": r["at_steps"],
+                    "ms_per_step": 1e3 * r["seconds"] / r["steps"],
+                }
+            )
             del c["integ"]
     table(name, rows, marks, log)
-    return {"scene": name, "patches": int(rule.atlas.count), "edge": h, "diameter": d,
-            "rule": [op.lines, op.directions], "reference": ref_info, "rows": rows}
+    return {
+        "scene": name,
+        "patches": int(rule.atlas.count),
+        "edge": h,
+        "diameter": d,
+        "rule": [op.lines, op.directions],
+        "reference": ref_info,
+        "rows": rows,
+    }
 
 
 def table(name, rows, marks, log):
@@ -168,16 +211,20 @@ def table(name, rows, marks, log):
         ms = np.median([r["ms_per_step"] for r in rs])
         errs = " ".join(f"{100 * e:6.2f}%" for e in med[k])
         tag = {False: "", True: " (rule)"}.get(k[2], f" ({k[2]})")
-        log(f"[grid] {name:11s} lines {k[0]:4d} x D {k[1]:4d}{tag:14s} "
-            f"k {rs[0]['k']:.2f}  {ms:7.2f} ms/step  error at {', '.join(f'{m:.1f}' for m in marks)} s: {errs}")
+        log(
+            f"[grid] {name:11s} lines {k[0]:4d} x D {k[1]:4d}{tag:14s} "
+            f"k {rs[0]['k']:.2f}  {ms:7.2f} ms/step  error at {', '.join(f'{m:.1f}' for m in marks)} s: {errs}"
+        )
     grid = [k for k in keys if not k[2]]
     best = min(grid, key=lambda k: med[k][-1])
     rule = [k for k in keys if k[2] is True][0]
     for v in [k for k in keys if isinstance(k[2], str)]:
         log(f"[variant] {name}: {v[2]} / rule at {marks[-1]:.1f} s: x{med[v][-1] / med[rule][-1]:.2f}")
-    log(f"[best] {name}: grid best lines {best[0]} x D {best[1]} at {100 * med[best][-1]:.2f}%; rule "
+    log(
+        f"[best] {name}: grid best lines {best[0]} x D {best[1]} at {100 * med[best][-1]:.2f}%; rule "
         f"{rule[0]} x {rule[1]} at {100 * med[rule][-1]:.2f}% = x{med[rule][-1] / med[best][-1]:.2f} of the best "
-        f"(aim <= 1.15)")
+        f"(aim <= 1.15)"
+    )
 
 
 # The peer: RenderPark's non-hierarchical stochastic Jacobi radiosity, one core, Cornell box of
@@ -194,21 +241,33 @@ def bench_peer(seeds, out, rays, log, seconds=12.0):
     ref, keep, ref_info = reference("cornell", scene, integs[0], out, rays)
     A = integs[0].patch_areas()
     marks = [t for t, _ in AIMS if t <= seconds]
-    runs = run_interleaved(scene, integs, seconds, marks,
-                           lambda i: patch_relative_l1(i.patch_radiance()[keep], ref[keep], A[keep]))
+    runs = run_interleaved(
+        scene, integs, seconds, marks, lambda i: patch_relative_l1(i.patch_radiance()[keep], ref[keep], A[keep])
+    )
     errors = np.array([r["values"] for r in runs])
-    log(f"[peer] Cornell box, {integs[0].atlas.count} patches, defaults ({integs[0].pace}), seeds {list(seeds)}, "
-        f"interleaved; reference error estimate {100 * (ref_info.get('relative_error_estimate') or 0):.2f} %")
-    for j, (t, aim) in enumerate(AIMS[:len(marks)]):
+    log(
+        f"[peer] Cornell box, {integs[0].atlas.count} patches, defaults ({integs[0].pace}), seeds {list(seeds)}, "
+        f"interleaved; reference error estimate {100 * (ref_info.get('relative_error_estimate') or 0):.2f} %"
+    )
+    for j, (t, aim) in enumerate(AIMS[: len(marks)]):
         med = float(np.median(errors[:, j]))
         peer = dict(PEER).get(t)
         per_seed = ", ".join(f"{100 * e:.2f}" for e in errors[:, j])
         steps = np.median([r["at_steps"][j] for r in runs])
-        log(f"[peer] after {t:5.1f} s: median {100 * med:.2f} % (seeds {per_seed}; {steps:.0f} steps); "
+        log(
+            f"[peer] after {t:5.1f} s: median {100 * med:.2f} % (seeds {per_seed}; {steps:.0f} steps); "
             f"aim <= {100 * aim:.1f} %: "
-            f"{'MET' if med <= aim else 'NOT met'}; peer {100 * peer:.1f} %")
-    return {"seeds": list(seeds), "seconds": marks, "errors": errors.tolist(), "aims": AIMS, "peer": PEER,
-            "pace": integs[0].pace, "reference": ref_info}
+            f"{'MET' if med <= aim else 'NOT met'}; peer {100 * peer:.1f} %"
+        )
+    return {
+        "seeds": list(seeds),
+        "seconds": marks,
+        "errors": errors.tolist(),
+        "aims": AIMS,
+        "peer": PEER,
+        "pace": integs[0].pace,
+        "reference": ref_info,
+    }
 
 
 def main(argv=None) -> int:
@@ -216,17 +275,30 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", nargs="*", default=list(SCENE_TABLE)[:4], choices=list(SCENE_TABLE))
     ap.add_argument("--lines", nargs="*", type=int, default=list(LINES), help="the grid's bundle resolutions")
     ap.add_argument("--budget", type=int, default=DEFAULT_LINE_BUDGET, help="lines per step of the grid cells")
-    ap.add_argument("--budgets", nargs="*", type=int, default=[],
-                    help="more cells: the rule's lines with directions filling each of these budgets")
+    ap.add_argument(
+        "--budgets",
+        nargs="*",
+        type=int,
+        default=[],
+        help="more cells: the rule's lines with directions filling each of these budgets",
+    )
     ap.add_argument("--seconds", type=float, default=4.0, help="step time per cell (default 4)")
     ap.add_argument("--slice", type=float, default=0.25, help="interleaving slice in seconds (default 0.25)")
     ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2])
     ap.add_argument("--rays", type=int, default=256, help="rays per patch of the reference's form factors")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_pace")
-    ap.add_argument("--peer", action="store_true",
-                    help="only the defaults on the Cornell box against the peer's times (12 s per seed)")
-    ap.add_argument("--variants", nargs="*", default=[], choices=["independent", "halton"],
-                    help="the rule's cell also with independent directions / the halton transport sampler")
+    ap.add_argument(
+        "--peer",
+        action="store_true",
+        help="only the defaults on the Cornell box against the peer's times (12 s per seed)",
+    )
+    ap.add_argument(
+        "--variants",
+        nargs="*",
+        default=[],
+        choices=["independent", "halton"],
+        help="the rule's cell also with independent directions / the halton transport sampler",
+    )
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     load_avg = os.getloadavg()
@@ -234,8 +306,10 @@ def main(argv=None) -> int:
     def log(msg):
         print(msg, flush=True)
 
-    log(f"variant {mi.variant()}, mitsuba {mi.__version__}, drjit {dr.__version__}, {os.cpu_count()} cores, "
-        f"load {load_avg[0]:.2f} {load_avg[1]:.2f} {load_avg[2]:.2f}; {args.seconds} s per cell, seeds {args.seeds}")
+    log(
+        f"variant {mi.variant()}, mitsuba {mi.__version__}, drjit {dr.__version__}, {os.cpu_count()} cores, "
+        f"load {load_avg[0]:.2f} {load_avg[1]:.2f} {load_avg[2]:.2f}; {args.seconds} s per cell, seeds {args.seeds}"
+    )
     results = []
     if args.peer:
         write_json(args.out / "bench_peer.json", bench_peer(args.seeds, args.out, args.rays, log))
@@ -243,10 +317,30 @@ def main(argv=None) -> int:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*more triangles than the budget")
         for name in args.scenes:
-            results.append(bench_scene(name, args.lines, args.seeds, args.seconds, args.slice, args.budget,
-                                       args.out, args.rays, log, args.variants, args.budgets))
-            write_json(args.out / "bench_pace.json", {"results": results, "args": vars(args) | {"out": str(args.out)},
-                                                      "load": load_avg, "machine": platform.node()})
+            results.append(
+                bench_scene(
+                    name,
+                    args.lines,
+                    args.seeds,
+                    args.seconds,
+                    args.slice,
+                    args.budget,
+                    args.out,
+                    args.rays,
+                    log,
+                    args.variants,
+                    args.budgets,
+                )
+            )
+            write_json(
+                args.out / "bench_pace.json",
+                {
+                    "results": results,
+                    "args": vars(args) | {"out": str(args.out)},
+                    "load": load_avg,
+                    "machine": platform.node(),
+                },
+            )
     log(f"load at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0
 

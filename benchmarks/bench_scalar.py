@@ -35,7 +35,7 @@ def _run(name, a, steps, trials):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=10 ** 6, help="steps per trial (default 10^6)")
+    ap.add_argument("--steps", type=int, default=10**6, help="steps per trial (default 10^6)")
     ap.add_argument("--trials", type=int, default=256, help="lanes of the seeded generators (default 256)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--a", type=float, default=0.99)
@@ -44,13 +44,15 @@ def main(argv=None) -> int:
     import si_mitsuba
     from si_mitsuba import generators as G
 
-    print(f"scalar model, a = {args.a}, {args.steps} steps per trial (pi_powers: up to its length); "
-          f"variant {si_mitsuba.variant}; best of {args.repeat}, configurations interleaved")
+    print(
+        f"scalar model, a = {args.a}, {args.steps} steps per trial (pi_powers: up to its length); "
+        f"variant {si_mitsuba.variant}; best of {args.repeat}, configurations interleaved"
+    )
     configs = _configs(G.names(), args.trials)
-    for name, width in configs:                       # warm-up: compile the kernels, fill caches
+    for name, width in configs:  # warm-up: compile the kernels, fill caches
         _run(name, args.a, 1000, width)
     best = {c: (0, float("inf")) for c in configs}
-    for _ in range(args.repeat):                      # round robin, so load changes hit all alike
+    for _ in range(args.repeat):  # round robin, so load changes hit all alike
         for c in configs:
             n, sec = _run(c[0], args.a, args.steps, c[1])
             if sec < best[c][1]:

@@ -19,11 +19,11 @@ import argparse
 import time
 from pathlib import Path
 
-import si_mitsuba  # noqa: F401
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+import si_mitsuba  # noqa: F401
 from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.shooting import Shooting, bound_loss
@@ -46,19 +46,21 @@ def bench_step(quick):
         op = make_operator(strategy, scene, atlas, lines=256)
         it = StochasticIteration(atlas.emission)
         s = _sampler()
-        it.step(op, s, 5)                         # compile (both kernels of combined)
+        it.step(op, s, 5)  # compile (both kernels of combined)
         dr.sync_thread()
         runs[strategy] = (op, it, s, [])
     steps = 10 if quick else 40
-    for _ in range(steps):                       # interleaved: the same machine load for all
-        for strategy, (op, it, s, times) in runs.items():
+    for _ in range(steps):  # interleaved: the same machine load for all
+        for op, it, s, times in runs.values():
             t = time.perf_counter()
             it.step(op, s)
-            dr.sync_thread()                     # LLVM kernels run asynchronously
+            dr.sync_thread()  # LLVM kernels run asynchronously
             times.append(time.perf_counter() - t)
     base = np.mean(runs["directions"][3])
-    print(f"step  Cornell box, {atlas.count} patches, 256^2 lines x 6 directions, {steps} steps each "
-          f"(mean; a combined step is one or the other, so its median means little):")
+    print(
+        f"step  Cornell box, {atlas.count} patches, 256^2 lines x 6 directions, {steps} steps each "
+        f"(mean; a combined step is one or the other, so its median means little):"
+    )
     for strategy, (_, _, _, times) in runs.items():
         t = np.mean(times)
         print(f"  {strategy:10s} {1e3 * t:8.2f} ms/step   {t / base:6.3f} x directions")
@@ -91,8 +93,10 @@ def bench_choose(quick):
         jj = mi.UInt32(jh)
         dr.eval(jj)
     host = (time.perf_counter() - t) / n
-    print(f"choose  {atlas.count} patches: device {1e6 * device:.0f} us, host searchsorted {1e6 * host:.0f} us"
-          f" ({host / device:.2f} x device)")
+    print(
+        f"choose  {atlas.count} patches: device {1e6 * device:.0f} us, host searchsorted {1e6 * host:.0f} us"
+        f" ({host / device:.2f} x device)"
+    )
 
 
 def bench_bound(quick):
@@ -103,8 +107,9 @@ def bench_bound(quick):
     bounds = (1.0, 0.25, 0.05, 0.01, 0.001)
     steps = 500 if quick else 4000
     unbounded, loss, err = bound_loss(scene, atlas, bounds, steps, _sampler)
-    print(f"bound  furnace cube, {atlas.count} patches, uniform L, {steps} paired steps: unbounded factor "
-          f"{unbounded:.4f}")
+    print(
+        f"bound  furnace cube, {atlas.count} patches, uniform L, {steps} paired steps: unbounded factor {unbounded:.4f}"
+    )
     for c, d, e in zip(bounds, loss, err):
         print(f"  c = {c:6.3f}: loss per bounce {100 * d:.3f} +- {100 * e:.3f} %")
     steps = 3000 if quick else 20000

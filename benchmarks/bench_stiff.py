@@ -40,10 +40,18 @@ def fixed(rho: float) -> dict:
 def si_error(scene, reference, opts, seconds, lines, patches):
     import drjit as dr
     import mitsuba as mi
+
     from si_mitsuba.study.metrics import patch_relative_l1
 
-    integ = mi.load_dict({"type": "stochastic_iteration", "lines": lines, "patches": patches,
-                          "sampler": {"type": "pcg32", "seed": 1}, **opts})
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "lines": lines,
+            "patches": patches,
+            "sampler": {"type": "pcg32", "seed": 1},
+            **opts,
+        }
+    )
     integ.step(scene, 1)
     dr.sync_thread()
     t0 = time.perf_counter()
@@ -57,10 +65,11 @@ def si_error(scene, reference, opts, seconds, lines, patches):
 
 def path_errors(scene, exact, seconds):
     import mitsuba as mi
+
     from si_mitsuba.study.references import path_integrator
 
     integ, images, t0, spp = path_integrator(-1), [], time.perf_counter(), 0
-    mi.render(scene, integrator=integ, spp=1, seed=0)               # JIT
+    mi.render(scene, integrator=integ, spp=1, seed=0)  # JIT
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         images.append(np.asarray(mi.render(scene, integrator=integ, spp=16, seed=1 + len(images))))
@@ -72,13 +81,16 @@ def path_errors(scene, exact, seconds):
 def patch_reference(scene, xml, params):
     """A callable: the converged patch solution for an integrator's atlas."""
     from si_mitsuba.study.patch_solve import converged_patch_solution
+
     cache = {}
 
     def ref(integ):
         if "L" not in cache:
-            cache["L"], _ = converged_patch_solution(scene, integ.atlas, rays_per_patch=1024, scene_file=xml,
-                                                     params=params)
+            cache["L"], _ = converged_patch_solution(
+                scene, integ.atlas, rays_per_patch=1024, scene_file=xml, params=params
+            )
         return cache["L"]
+
     return ref
 
 
@@ -88,17 +100,20 @@ def main() -> None:
     ap.add_argument("--long", type=float, default=60.0, help="seconds for the furnace at rho 0.999")
     ap.add_argument("--patches", type=int, default=16384)
     ap.add_argument("--lines", type=int, default=64)
-    ap.add_argument("--only", nargs="*", choices=("furnace", "room", "cornell"),
-                    help="run only these scenes (default: all)")
+    ap.add_argument(
+        "--only", nargs="*", choices=("furnace", "room", "cornell"), help="run only these scenes (default: all)"
+    )
     a = ap.parse_args()
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.references import load_scene
 
     furnace, room, cornell = (ROOT / "scenes" / f for f in ("furnace_cube.xml", "closed_room.xml", "cornell_box.xml"))
-    cases = [("furnace rho 0.99", furnace, {"rho": 0.99}, a.seconds, {**SETTINGS, **fixed(0.99)}),
-             ("furnace rho 0.999", furnace, {"rho": 0.999}, a.long, {**SETTINGS, **fixed(0.999)}),
-             ("closed room rho 0.85", room, {"rho": 0.85}, a.seconds, {**SETTINGS, **fixed(0.85)}),
-             ("open Cornell box", cornell, {}, a.seconds, SETTINGS)]
+    cases = [
+        ("furnace rho 0.99", furnace, {"rho": 0.99}, a.seconds, {**SETTINGS, **fixed(0.99)}),
+        ("furnace rho 0.999", furnace, {"rho": 0.999}, a.long, {**SETTINGS, **fixed(0.999)}),
+        ("closed room rho 0.85", room, {"rho": 0.85}, a.seconds, {**SETTINGS, **fixed(0.85)}),
+        ("open Cornell box", cornell, {}, a.seconds, SETTINGS),
+    ]
     print(f"lines {a.lines}, patches {a.patches}, pcg32 seed 1, one run per cell")
     print(f"{'scene':24s} {'setting':32s} {'s':>5s} {'steps':>7s} {'error':>9s}  auto")
     keys = {"furnace": "furnace", "closed": "room", "open": "cornell"}
@@ -116,8 +131,11 @@ def main() -> None:
             print(f"{name:24s} {label:32s} {seconds:5.0f} {steps:7d} {err:9.3%}  {rule}", flush=True)
         if "furnace" in name:
             mean_err, median_err, spp = path_errors(scene, 1.0 / (1.0 - params["rho"]), a.seconds)
-            print(f"{name:24s} {'path (max_depth -1)':32s} {a.seconds:5.0f} {spp:7d} {mean_err:9.3%}  "
-                  f"image mean; median pixel {median_err:.3%}", flush=True)
+            print(
+                f"{name:24s} {'path (max_depth -1)':32s} {a.seconds:5.0f} {spp:7d} {mean_err:9.3%}  "
+                f"image mean; median pixel {median_err:.3%}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

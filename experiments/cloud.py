@@ -59,6 +59,7 @@ class CloudScale(scaffold.Scale):
     """The study's scale: the voxel grid's resolution, directions per step,
     steps, image width, light patches, the volpath reference's spp and
     volpath's curve (spp, seeds), and the scene file in scenes/."""
+
     resolution: int
     directions: int
     steps: int
@@ -71,14 +72,48 @@ class CloudScale(scaffold.Scale):
 
 
 SCALES = {
-    (SKY, False): CloudScale(resolution=32, directions=16, steps=300, width=32, patches=64, ref_spp=16384,
-                             volpath_spps=tuple(2 ** k for k in range(13)), volpath_seeds=2),
-    (SKY, True): CloudScale(resolution=32, directions=128, steps=1000, width=64, patches=64, ref_spp=65536,
-                            volpath_spps=tuple(2 ** k for k in range(15)), volpath_seeds=4),
-    (SUN, False): CloudScale(scene=SUN_SCENE.name, resolution=16, directions=16, steps=300, width=32, patches=64,
-                             ref_spp=16384, volpath_spps=tuple(2 ** k for k in range(13)), volpath_seeds=2),
-    (SUN, True): CloudScale(scene=SUN_SCENE.name, resolution=32, directions=64, steps=500, width=64, patches=64,
-                            ref_spp=65536, volpath_spps=tuple(2 ** k for k in range(15)), volpath_seeds=4),
+    (SKY, False): CloudScale(
+        resolution=32,
+        directions=16,
+        steps=300,
+        width=32,
+        patches=64,
+        ref_spp=16384,
+        volpath_spps=tuple(2**k for k in range(13)),
+        volpath_seeds=2,
+    ),
+    (SKY, True): CloudScale(
+        resolution=32,
+        directions=128,
+        steps=1000,
+        width=64,
+        patches=64,
+        ref_spp=65536,
+        volpath_spps=tuple(2**k for k in range(15)),
+        volpath_seeds=4,
+    ),
+    (SUN, False): CloudScale(
+        scene=SUN_SCENE.name,
+        resolution=16,
+        directions=16,
+        steps=300,
+        width=32,
+        patches=64,
+        ref_spp=16384,
+        volpath_spps=tuple(2**k for k in range(13)),
+        volpath_seeds=2,
+    ),
+    (SUN, True): CloudScale(
+        scene=SUN_SCENE.name,
+        resolution=32,
+        directions=64,
+        steps=500,
+        width=64,
+        patches=64,
+        ref_spp=65536,
+        volpath_spps=tuple(2**k for k in range(15)),
+        volpath_seeds=4,
+    ),
 }
 
 
@@ -114,9 +149,10 @@ def check_scale(sc) -> CloudScale:
     return sc
 
 
-# ---------------------------------------------------------------- references
+# ------------------------------------------------------------ references
 def volpath_integrator():
     import mitsuba as mi
+
     return mi.load_dict({"type": "volpath", "max_depth": -1})
 
 
@@ -125,14 +161,21 @@ def volpath_reference(sc: dict, out: Path) -> tuple[np.ndarray, float]:
     EXR; reused only when the header's scene hash, parameters, spp and
     Mitsuba version all match."""
     import mitsuba as mi
+
     from si_mitsuba.study.images import write_exr
     from si_mitsuba.study.references import load_scene, params_text, read_cached_image, render_path, scene_hash
 
     params = scene_params(sc)
-    header = {"si_mitsuba.integrator": "volpath", "si_mitsuba.max_depth": "-1",
-              "si_mitsuba.spp": str(sc.ref_spp), "si_mitsuba.seed": "0",
-              "si_mitsuba.variant": mi.variant(), "si_mitsuba.mitsuba_version": mi.__version__,
-              "si_mitsuba.scene_hash": scene_hash(scene_file(sc)), "si_mitsuba.params": params_text(params)}
+    header = {
+        "si_mitsuba.integrator": "volpath",
+        "si_mitsuba.max_depth": "-1",
+        "si_mitsuba.spp": str(sc.ref_spp),
+        "si_mitsuba.seed": "0",
+        "si_mitsuba.variant": mi.variant(),
+        "si_mitsuba.mitsuba_version": mi.__version__,
+        "si_mitsuba.scene_hash": scene_hash(scene_file(sc)),
+        "si_mitsuba.params": params_text(params),
+    }
     key = hashlib.sha256(repr(sorted(header.items())).encode()).hexdigest()[:12]
     path = out / f"cloud_volpath_spp{sc.ref_spp}_{key}.exr"
     cached = read_cached_image(path, header)
@@ -152,8 +195,11 @@ def volpath_curve(sc: dict, reference: np.ndarray, out: Path) -> dict:
     from si_mitsuba.study.references import load_scene, render_path
 
     file = out / "volpath_curve.json"
-    settings = {"spps": list(sc.volpath_spps), "seeds": int(sc.volpath_seeds),
-                "reference_sha256": hashlib.sha256(np.ascontiguousarray(reference, np.float32).tobytes()).hexdigest()}
+    settings = {
+        "spps": list(sc.volpath_spps),
+        "seeds": int(sc.volpath_seeds),
+        "reference_sha256": hashlib.sha256(np.ascontiguousarray(reference, np.float32).tobytes()).hexdigest(),
+    }
     cached = read_json_or_none(file)
     if isinstance(cached, dict) and cached.get("settings") == settings:
         return cached
@@ -170,7 +216,7 @@ def volpath_curve(sc: dict, reference: np.ndarray, out: Path) -> dict:
     return result
 
 
-# ---------------------------------------------------------------- one run
+# ------------------------------------------------------------ one run
 def display(op, it, rays, shape, per_pixel: int = PER_PIXEL) -> np.ndarray:
     """The iteration's mean seen through the sensor, H x W x 3."""
     from si_mitsuba.transport.media import view_radiance
@@ -194,6 +240,7 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
 
     def compute(key, checkpoint):
         import drjit as dr
+
         from si_mitsuba.study.images import write_exr, write_png
         from si_mitsuba.study.metrics import relative_l1
         from si_mitsuba.study.references import load_scene
@@ -205,18 +252,27 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
 
         scene = load_scene(scene_file(sc), scene_params(sc))
         t0 = time.perf_counter()
-        atlas = build_atlas(scene, patches=sc.patches, first_shot=False)   # the medium takes the first shot
-        op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=sc.resolution),
-                            directions=sc.directions)
+        atlas = build_atlas(scene, patches=sc.patches, first_shot=False)  # the medium takes the first shot
+        op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=sc.resolution), directions=sc.directions)
         it = StochasticIteration(op.emission())
         setup = time.perf_counter() - t0
         sampler = make_sampler(gen)
         rays, shape = camera_rays(scene, PER_PIXEL)
         steps = int(sc.steps)
         at = scaffold.checkpoints(steps, None, CHECKPOINTS)
-        rec = {"generator": gen, "at": [], "seconds": [], "error": [], "view_seconds": [],
-               "setup_seconds": setup, "first_step_seconds": None, "voxels": op.volume.count,
-               "patches": op.patches, "lines": op.lines, "directions": op.directions}
+        rec = {
+            "generator": gen,
+            "at": [],
+            "seconds": [],
+            "error": [],
+            "view_seconds": [],
+            "setup_seconds": setup,
+            "first_step_seconds": None,
+            "voxels": op.volume.count,
+            "patches": op.patches,
+            "lines": op.lines,
+            "directions": op.directions,
+        }
         total = 0.0
         for m in range(1, steps + 1):
             t0 = time.perf_counter()
@@ -224,7 +280,7 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
             dr.sync_thread()
             dt = time.perf_counter() - t0
             if m == 1:
-                rec["first_step_seconds"] = dt      # JIT compilation: kept apart
+                rec["first_step_seconds"] = dt  # JIT compilation: kept apart
             else:
                 total += dt
             if m in at:
@@ -236,9 +292,16 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
                 rec["error"].append(relative_l1(img, reference))
                 if m in FIG7_STEPS or m == steps:
                     name = f"{gen}_{m}"
-                    write_exr(out / f"{name}.exr", img, {"si_mitsuba.generator": gen, "si_mitsuba.steps": m,
-                                                         "si_mitsuba.directions": op.directions,
-                                                         "si_mitsuba.voxels": op.volume.count})
+                    write_exr(
+                        out / f"{name}.exr",
+                        img,
+                        {
+                            "si_mitsuba.generator": gen,
+                            "si_mitsuba.steps": m,
+                            "si_mitsuba.directions": op.directions,
+                            "si_mitsuba.voxels": op.volume.count,
+                        },
+                    )
                     write_png(out / f"{name}.png", img)
         return rec
 
@@ -262,16 +325,17 @@ def run_curves(out: Path, sc: CloudScale | dict, progress: bool = True) -> tuple
     pieces = {gen: run_piece(sc, gen, reference, out / "images") for gen in GENERATORS}
     (out / "images").mkdir(exist_ok=True)
     settings = {gen: {"generator": gen, "seed": 1, "reference_sha256": reference_sha} for gen in GENERATORS}
-    results = run_pieces(out / f"curves_{key}", pieces, desc="cloud", progress=progress, scale=sc,
-                         settings=settings)
+    results = run_pieces(out / f"curves_{key}", pieces, desc="cloud", progress=progress, scale=sc, settings=settings)
     return results, reference, ref_seconds, vcurve
 
 
-# ---------------------------------------------------------------- figures
+# ------------------------------------------------------------ figures
 def _fig7(out: Path, sc: dict, reference: np.ndarray) -> Path:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from si_mitsuba.study.images import read_exr, tone_map
 
     cols = [*FIG7_STEPS, sc.steps]
@@ -291,6 +355,7 @@ def _fig7(out: Path, sc: dict, reference: np.ndarray) -> Path:
 
 def _curves_plot(out: Path, results: dict, vcurve: dict) -> Path:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -327,20 +392,24 @@ def run(out: Path, full: bool) -> list[Section]:
 
 
 _LIGHTING = {
-    SKY: (f"The procedural cloud ({SCENE.name}: albedo 0.9, isotropic scattering, density scale 12, constant sky "
-          "0.3 and an area light above)",
-          "tests/test_media.py measured 1.7 % for the 32^3 voxels against volpath."),
-    SUN: (f"The same cloud in the sun ({SUN_SCENE.name}: albedo 0.9, Henyey-Greenstein g = 0.6 on 96 direction "
-          "bins per voxel, a directional sun of irradiance 3 shining from behind the cloud towards the camera, "
-          "constant sky 0.1). The sun is a delta emitter that no line can hit: it enters as first-shot light, "
-          "scattered once into every voxel's bins by shadow rays through the voxels' transmittance, and the "
-          "display takes that first shot in the exact view direction (a forward lobe narrower than a bin stays "
-          "sharp)",
-          "at the quick scale's 16^3 voxels the voxels are the floor, not the bins: after 120-150 steps "
-          "(D = 16, 16384-spp reference) 5.0 % with 16^3 voxels and 4 bins per cube face, 4.9 % with 6 bins "
-          "(216), 5.5 % with 2 (24), and 2.0 % with the file's own 32^3 voxels and 4 bins; "
-          "tests/test_media_phase.py measured 5.5 % with 4 bins and 3.4 % with 8 (300 steps) on a sun-lit "
-          "HG ball (g = 0.6, against the sun), 2.2 % for the same ball isotropic."),
+    SKY: (
+        f"The procedural cloud ({SCENE.name}: albedo 0.9, isotropic scattering, density scale 12, constant sky "
+        "0.3 and an area light above)",
+        "tests/test_media.py measured 1.7 % for the 32^3 voxels against volpath.",
+    ),
+    SUN: (
+        f"The same cloud in the sun ({SUN_SCENE.name}: albedo 0.9, Henyey-Greenstein g = 0.6 on 96 direction "
+        "bins per voxel, a directional sun of irradiance 3 shining from behind the cloud towards the camera, "
+        "constant sky 0.1). The sun is a delta emitter that no line can hit: it enters as first-shot light, "
+        "scattered once into every voxel's bins by shadow rays through the voxels' transmittance, and the "
+        "display takes that first shot in the exact view direction (a forward lobe narrower than a bin stays "
+        "sharp)",
+        "at the quick scale's 16^3 voxels the voxels are the floor, not the bins: after 120-150 steps "
+        "(D = 16, 16384-spp reference) 5.0 % with 16^3 voxels and 4 bins per cube face, 4.9 % with 6 bins "
+        "(216), 5.5 % with 2 (24), and 2.0 % with the file's own 32^3 voxels and 4 bins; "
+        "tests/test_media_phase.py measured 5.5 % with 4 bins and 3.4 % with 8 (300 steps) on a sun-lit "
+        "HG ball (g = 0.6, against the sun), 2.2 % for the same ball isotropic.",
+    ),
 }
 
 
@@ -355,9 +424,15 @@ def _section(out: Path, full: bool, lighting: str) -> Section:
     rows, t_rows = [], []
     for gen in GENERATORS:
         r = results[gen]
-        rows.append((gen, *[error_at(r, m) for m in FIG7_STEPS], error_at(r, sc.steps),
-                     r["seconds"][-1] / max(r["at"][-1] - 1, 1),
-                     float(r["first_step_seconds"])))
+        rows.append(
+            (
+                gen,
+                *[error_at(r, m) for m in FIG7_STEPS],
+                error_at(r, sc.steps),
+                r["seconds"][-1] / max(r["at"][-1] - 1, 1),
+                float(r["first_step_seconds"]),
+            )
+        )
         # At the wall time of each Fig. 7 checkpoint and of the last step
         # (where volpath's curve reaches that far: no extrapolation).
         w = _wall(r)
@@ -366,50 +441,90 @@ def _section(out: Path, full: bool, lighting: str) -> Section:
             si_T = error_at(r, m)
             vp_T = error_at_time(T, vcurve["median_seconds"], vcurve["median_error"])
             if np.isfinite(vp_T):
-                t_rows.append((gen, m, T, si_T, vp_T, vp_T / si_T,
-                               "SI" if si_T < vp_T else ("volpath" if vp_T < si_T else "-")))
-    write_json(out / "summary.json", {"scale": sc.as_dict(), "fig7": rows, "equal_time": t_rows,
-                                      "reference_seconds": ref_seconds,
-                                      "volpath_compile_seconds": vcurve["compile_seconds"]})
+                t_rows.append(
+                    (gen, m, T, si_T, vp_T, vp_T / si_T, "SI" if si_T < vp_T else ("volpath" if vp_T < si_T else "-"))
+                )
+    write_json(
+        out / "summary.json",
+        {
+            "scale": sc.as_dict(),
+            "fig7": rows,
+            "equal_time": t_rows,
+            "reference_seconds": ref_seconds,
+            "volpath_compile_seconds": vcurve["compile_seconds"],
+        },
+    )
     r0 = results[GENERATORS[0]]
-    own = r0["voxels"] == 32 ** 3
+    own = r0["voxels"] == 32**3
     grid = "the cloud file's own 32^3 grid" if own else "resampled from the file's 32^3 grid"
-    scale_note = (f"{'the paper' if full else 'quick'} scale: {r0['voxels']} voxels ({grid}), "
-                  f"{sc.directions} directions per iteration" + ("" if full else " (the paper: 128)") +
-                  f", {r0['lines']}x{r0['lines']} lines per direction and sense, {r0['patches']} light patches, "
-                  f"{sc.width}x{sc.width} image, display {PER_PIXEL} rays per pixel")
+    scale_note = (
+        f"{'the paper' if full else 'quick'} scale: {r0['voxels']} voxels ({grid}), "
+        f"{sc.directions} directions per iteration"
+        + ("" if full else " (the paper: 128)")
+        + f", {r0['lines']}x{r0['lines']} lines per direction and sense, {r0['patches']} light patches, "
+        f"{sc.width}x{sc.width} image, display {PER_PIXEL} rays per pixel"
+    )
     scene_text, measured = _LIGHTING[lighting]
-    text = (f"{scene_text}, {scale_note}. Reference: Mitsuba's volpath, full depth, {sc.ref_spp} spp "
-            f"({ref_seconds:.1f} s). The mean keeps every iterate from the first (as in the paper), so after 10 "
-            "iterations it still lacks the light of the later scattering orders and looks darker. The error "
-            "levels off where the voxels' discretization (and the reference's noise) dominate; "
-            f"{measured} Wall time: step times "
-            "after the first (JIT) plus one display of the mean; volpath's time is its render time.")
+    text = (
+        f"{scene_text}, {scale_note}. Reference: Mitsuba's volpath, full depth, {sc.ref_spp} spp "
+        f"({ref_seconds:.1f} s). The mean keeps every iterate from the first (as in the paper), so after 10 "
+        "iterations it still lacks the light of the later scattering orders and looks darker. The error "
+        "levels off where the voxels' discretization (and the reference's noise) dominate; "
+        f"{measured} Wall time: step times "
+        "after the first (JIT) plus one display of the mean; volpath's time is its render time."
+    )
     ratios = [row[5] for row in t_rows]
     if ratios:
         lead = "volpath" if max(ratios) < 1 else ("stochastic iteration" if min(ratios) > 1 else "neither method")
-        text += (f"\n\nReading: at equal wall time volpath's error is {min(ratios):.2f} to {max(ratios):.2f} times "
-                 f"stochastic iteration's over these checkpoints ({lead} ahead throughout). A step's cost grows "
-                 "with the lines times the voxels they cross, not with the image (only the display does), so larger "
-                 "images should move the balance towards stochastic iteration (not measured here) and finer "
-                 "voxels away from it (benchmarks/bench_media.py measures the step cost). "
-                 "After 10 iterations the generators differ "
-                 + ", ".join(f"{g}: {error_at(results[g], 10):.2%}" for g in GENERATORS)
-                 + f"; after {sc.steps}: " + ", ".join(f"{g}: {error_at(results[g], sc.steps):.2%}"
-                                                       for g in GENERATORS) + ".")
-    tables = [Table("Fig. 7: relative L1 error of the displayed mean vs volpath",
-                    ("generator", *[f"after {m}" for m in FIG7_STEPS], f"after {sc.steps} (converged)",
-                     "s per step", "first step (s)"), rows),
-              Table("Equal time: SI's error after m iterations (wall time T) and volpath's at the same T "
-                    "(its curve interpolated log-log; rows only where volpath's curve reaches T)",
-                    ("generator", "m", "T (s)", "SI at T", "volpath at T", "volpath / SI", "wins at T"), t_rows)]
-    figs = [Figure(f7, f"Fig. 7, {scale_note}: the cloud after 10, 50 and 90 iterations and after "
-                       f"{sc.steps} (converged), per generator, beside the volpath reference."),
-            Figure(fc, "The error of the displayed mean against the volpath reference against iterations (left) "
-                       "and wall time (right), with volpath's own error against its render time (median over "
-                       f"{sc.volpath_seeds} seeds).")]
-    title = ("Cloud: stochastic iteration in a participating medium (Fig. 7)" if lighting == SKY else
-             "Cloud in the sun: Henyey-Greenstein scattering and first-shot sunlight in the medium")
+        text += (
+            f"\n\nReading: at equal wall time volpath's error is {min(ratios):.2f} to {max(ratios):.2f} times "
+            f"stochastic iteration's over these checkpoints ({lead} ahead throughout). A step's cost grows "
+            "with the lines times the voxels they cross, not with the image (only the display does), so larger "
+            "images should move the balance towards stochastic iteration (not measured here) and finer "
+            "voxels away from it (benchmarks/bench_media.py measures the step cost). "
+            "After 10 iterations the generators differ "
+            + ", ".join(f"{g}: {error_at(results[g], 10):.2%}" for g in GENERATORS)
+            + f"; after {sc.steps}: "
+            + ", ".join(f"{g}: {error_at(results[g], sc.steps):.2%}" for g in GENERATORS)
+            + "."
+        )
+    tables = [
+        Table(
+            "Fig. 7: relative L1 error of the displayed mean vs volpath",
+            (
+                "generator",
+                *[f"after {m}" for m in FIG7_STEPS],
+                f"after {sc.steps} (converged)",
+                "s per step",
+                "first step (s)",
+            ),
+            rows,
+        ),
+        Table(
+            "Equal time: SI's error after m iterations (wall time T) and volpath's at the same T "
+            "(its curve interpolated log-log; rows only where volpath's curve reaches T)",
+            ("generator", "m", "T (s)", "SI at T", "volpath at T", "volpath / SI", "wins at T"),
+            t_rows,
+        ),
+    ]
+    figs = [
+        Figure(
+            f7,
+            f"Fig. 7, {scale_note}: the cloud after 10, 50 and 90 iterations and after "
+            f"{sc.steps} (converged), per generator, beside the volpath reference.",
+        ),
+        Figure(
+            fc,
+            "The error of the displayed mean against the volpath reference against iterations (left) "
+            "and wall time (right), with volpath's own error against its render time (median over "
+            f"{sc.volpath_seeds} seeds).",
+        ),
+    ]
+    title = (
+        "Cloud: stochastic iteration in a participating medium (Fig. 7)"
+        if lighting == SKY
+        else "Cloud in the sun: Henyey-Greenstein scattering and first-shot sunlight in the medium"
+    )
     return Section(title, text, figs, tables, findings=findings(lighting, results, sc.steps, t_rows))
 
 
@@ -419,14 +534,21 @@ def findings(lighting: str, results: dict, steps: int, t_rows) -> list[Finding]:
     final = {g: error_at(results[g], steps) for g in GENERATORS}
     spread = max(final.values()) / min(final.values())
     where = "the cloud" if lighting == SKY else "the cloud in the sun"
-    out = [Finding(f"Fig. 7: stochastic iteration converges in {where} with a good generator, rand and Halton "
-                   "alike",
-                   f"after {steps} iterations: " + ", ".join(f"{g} {e:.2%}" for g, e in final.items()),
-                   "confirmed" if spread < 1.5 else "not confirmed")]
+    out = [
+        Finding(
+            f"Fig. 7: stochastic iteration converges in {where} with a good generator, rand and Halton alike",
+            f"after {steps} iterations: " + ", ".join(f"{g} {e:.2%}" for g, e in final.items()),
+            "confirmed" if spread < 1.5 else "not confirmed",
+        )
+    ]
     ratios = [row[5] for row in t_rows]
     if ratios:
-        lead = ("volpath ahead" if max(ratios) < 1 else "SI ahead" if min(ratios) > 1 else "mixed")
-        out.append(Finding(f"At equal time in {where}, which method has the lower error?",
-                           f"volpath's error is {min(ratios):.2f}-{max(ratios):.2f}x stochastic iteration's",
-                           lead))
+        lead = "volpath ahead" if max(ratios) < 1 else "SI ahead" if min(ratios) > 1 else "mixed"
+        out.append(
+            Finding(
+                f"At equal time in {where}, which method has the lower error?",
+                f"volpath's error is {min(ratios):.2f}-{max(ratios):.2f}x stochastic iteration's",
+                lead,
+            )
+        )
     return out

@@ -27,6 +27,7 @@ SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 @dataclass(frozen=True)
 class RenderScale(Scale):
     """The study's scale: the step counts whose images are kept, path's spp."""
+
     checkpoints: tuple
     path_spp: int
 
@@ -37,6 +38,7 @@ FULL = RenderScale(checkpoints=(100, 1000), path_spp=4096)
 
 def _save(image, path: Path) -> None:
     import mitsuba as mi
+
     from si_mitsuba.study.images import write_exr
 
     write_exr(path.with_suffix(".exr"), np.asarray(image))
@@ -62,6 +64,7 @@ def _path_image(out: Path):
 def run(out: Path, full: bool) -> list[Section]:
     import drjit as dr
     import mitsuba as mi
+
     import si_mitsuba  # noqa: F401
 
     sc = FULL if full else QUICK
@@ -75,7 +78,7 @@ def run(out: Path, full: bool) -> list[Section]:
 
     scene = mi.load_file(str(SCENE))
     integ = scene.integrator()
-    integ.display = "patch"           # the paper's display (Fig. 4: each hit shows its patch's mean)
+    integ.display = "patch"  # the paper's display (Fig. 4: each hit shows its patch's mean)
     spp = scene.sensors()[0].sampler().sample_count()
 
     ref = _path_image(out) if "path" in result else None
@@ -98,7 +101,7 @@ def run(out: Path, full: bool) -> list[Section]:
         for c in checkpoints:
             t0 = time.perf_counter()
             integ.step(scene, c - 1 - done)
-            image = mi.render(scene)                     # the c-th step and its image
+            image = mi.render(scene)  # the c-th step and its image
             dr.eval(image)
             dr.sync_thread()
             elapsed += time.perf_counter() - t0
@@ -107,24 +110,49 @@ def run(out: Path, full: bool) -> list[Section]:
             err = float(np.abs(np.asarray(image) - ref).sum() / np.abs(ref).sum())
             runs[str(c)] = {"steps": c, "seconds": elapsed, "relative_l1_vs_path": err}
             write_json(result_file, result)
-        result["settings"] = {"integrator": str(integ), "transport_sampler": str(integ.transport_sampler),
-                              "patches": integ.atlas.count, "display_spp": spp,
-                              "sampler_values_per_step": integ.values_per_step}
+        result["settings"] = {
+            "integrator": str(integ),
+            "transport_sampler": str(integ.transport_sampler),
+            "patches": integ.atlas.count,
+            "display_spp": spp,
+            "sampler_values_per_step": integ.values_per_step,
+        }
         write_json(result_file, result)
 
-    rows = [(f"stochastic iteration, {r['steps']} steps", f"{r['seconds']:.1f}", f"{r['relative_l1_vs_path']:.4f}")
-            for r in runs.values()]
+    rows = [
+        (f"stochastic iteration, {r['steps']} steps", f"{r['seconds']:.1f}", f"{r['relative_l1_vs_path']:.4f}")
+        for r in runs.values()
+    ]
     rows.append((f"path, {result['path']['spp']} spp (reference)", f"{result['path']['seconds']:.1f}", "0"))
-    figures = [Figure(out / f"si_{c}.png", f"Stochastic iteration with the default settings after {c} steps "
-                      f"(one mi.render call per step; sRGB, clamped).") for c in checkpoints]
+    figures = [
+        Figure(
+            out / f"si_{c}.png",
+            f"Stochastic iteration with the default settings after {c} steps "
+            f"(one mi.render call per step; sRGB, clamped).",
+        )
+        for c in checkpoints
+    ]
     figures.append(Figure(out / "path.png", f"Mitsuba's path tracer, {result['path']['spp']} spp, full depth."))
     settings = result.get("settings", {})
-    text = ("The Cornell box of mi.cornell_box() as XML, rendered by <integrator type=\"stochastic_iteration\"> "
-            f"with its defaults ({settings.get('integrator', '')}; transport sampler "
-            f"{settings.get('transport_sampler', '').splitlines()[0] if settings else ''}; "
-            f"{settings.get('patches', '?')} patches). The image shows each visible patch's mean radiance: "
-            "the blotches are the noise of the iterates' mean, which fades as steps accumulate. "
-            "Times include the one-off JIT compilation of the first step.")
-    return [Section("Cornell box: stochastic iteration against path tracing", text, figures,
-                    [Table("Images and their relative L1 error against the path image",
-                           ("image", "seconds", "relative L1 vs path"), rows)])]
+    text = (
+        'The Cornell box of mi.cornell_box() as XML, rendered by <integrator type="stochastic_iteration"> '
+        f"with its defaults ({settings.get('integrator', '')}; transport sampler "
+        f"{settings.get('transport_sampler', '').splitlines()[0] if settings else ''}; "
+        f"{settings.get('patches', '?')} patches). The image shows each visible patch's mean radiance: "
+        "the blotches are the noise of the iterates' mean, which fades as steps accumulate. "
+        "Times include the one-off JIT compilation of the first step."
+    )
+    return [
+        Section(
+            "Cornell box: stochastic iteration against path tracing",
+            text,
+            figures,
+            [
+                Table(
+                    "Images and their relative L1 error against the path image",
+                    ("image", "seconds", "relative L1 vs path"),
+                    rows,
+                )
+            ],
+        )
+    ]

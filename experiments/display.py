@@ -41,6 +41,7 @@ class DisplayScale(Scale):
     integrator's ``lines`` and ``patches``; the run's ``steps`` (checkpoints
     at ``per_decade`` per decade); the display spp at each checkpoint; the
     reference's spp; path's spp and seeds."""
+
     scenes: tuple
     lines: int
     patches: int
@@ -54,17 +55,35 @@ class DisplayScale(Scale):
 
 def _scenes(res: int, patches: int, lines: int) -> tuple:
     size = {"resx": res, "resy": res, "spp": 4}
-    return (("cornell_box", "cornell_box.xml", size),
-            ("sierpinski", "sierpinski.xml", {**size, "transport": "pcg32", "patches": patches, "lines": lines}),
-            ("closed_room", "closed_room.xml", {}))       # its film is 64^2 at both scales
+    return (
+        ("cornell_box", "cornell_box.xml", size),
+        ("sierpinski", "sierpinski.xml", {**size, "transport": "pcg32", "patches": patches, "lines": lines}),
+        ("closed_room", "closed_room.xml", {}),
+    )  # its film is 64^2 at both scales
 
 
-QUICK = DisplayScale(scenes=_scenes(64, 4096, 128), lines=128, patches=4096, steps=100, per_decade=2,
-                     display_spps=(4, 16, 64, 256), ref_spp=2048, path_spps=tuple(2 ** k for k in range(11)),
-                     path_seeds=1)
-FULL = DisplayScale(scenes=_scenes(256, 16384, 256), lines=256, patches=16384, steps=3000, per_decade=4,
-                    display_spps=(4, 16, 64, 256), ref_spp=16384, path_spps=tuple(2 ** k for k in range(13)),
-                    path_seeds=2)
+QUICK = DisplayScale(
+    scenes=_scenes(64, 4096, 128),
+    lines=128,
+    patches=4096,
+    steps=100,
+    per_decade=2,
+    display_spps=(4, 16, 64, 256),
+    ref_spp=2048,
+    path_spps=tuple(2**k for k in range(11)),
+    path_seeds=1,
+)
+FULL = DisplayScale(
+    scenes=_scenes(256, 16384, 256),
+    lines=256,
+    patches=16384,
+    steps=3000,
+    per_decade=4,
+    display_spps=(4, 16, 64, 256),
+    ref_spp=16384,
+    path_spps=tuple(2**k for k in range(13)),
+    path_seeds=2,
+)
 
 
 def scale(full: bool) -> DisplayScale:
@@ -96,12 +115,14 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
     from si_mitsuba.study.references import load_scene
 
     scene = load_scene(scene_file, params)
-    integs = {d: mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches,
-                               "display": d}) for d in DISPLAYS}
+    integs = {
+        d: mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches, "display": d})
+        for d in DISPLAYS
+    }
     main, other = integs["nee"], integs["patch"]
-    _, first = _timed(lambda: main.step(scene, 1))              # atlas build and JIT compilation
+    _, first = _timed(lambda: main.step(scene, 1))  # atlas build and JIT compilation
     other.prepare(scene)
-    for integ in integs.values():                               # the display kernels' compilation
+    for integ in integs.values():  # the display kernels' compilation
         _timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))
     rows, done, elapsed = [], 1, 0.0
     for c in checkpoints(sc.steps, sc.per_decade):
@@ -115,8 +136,17 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
             for spp in sc.display_spps:
                 image, t = _timed(lambda i=integs[d], n=spp, s=c: i.render_mean(scene, spp=n, seed=s))
                 image = np.asarray(image)
-                rows.append({"display": d, "steps": c, "spp": spp, "step_seconds": elapsed, "display_seconds": t,
-                             "seconds": elapsed + t, "error": relative_l1(image, reference)})
+                rows.append(
+                    {
+                        "display": d,
+                        "steps": c,
+                        "spp": spp,
+                        "step_seconds": elapsed,
+                        "display_seconds": t,
+                        "seconds": elapsed + t,
+                        "error": relative_l1(image, reference),
+                    }
+                )
                 if c == done == sc.steps and spp == sc.display_spps[-1]:
                     write_exr(out / f"{scene_file.stem}_{d}.exr", image)
                     write_png(out / f"{scene_file.stem}_{d}.png", image)
@@ -134,16 +164,23 @@ def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
     t_path, e_path = path_curve["median_seconds"], path_curve["median_error"]
     pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == display)
     envelope = np.minimum.accumulate([e for _, e in pts])
-    compared = [(t, e < p) for (t, _), e in zip(pts, envelope, strict=True)
-                if np.isfinite(p := error_at_time(t, t_path, e_path))]
+    compared = [
+        (t, e < p)
+        for (t, _), e in zip(pts, envelope, strict=True)
+        if np.isfinite(p := error_at_time(t, t_path, e_path))
+    ]
     cross = None
     for t, below in reversed(compared):
         if not below:
             break
         cross = t
     best = min(pts, key=lambda p: p[1])
-    return {"crossing_seconds": cross, "best_error": best[1], "best_seconds": best[0],
-            "path_at_best": error_at_time(best[0], t_path, e_path)}
+    return {
+        "crossing_seconds": cross,
+        "best_error": best[1],
+        "best_seconds": best[0],
+        "path_at_best": error_at_time(best[0], t_path, e_path),
+    }
 
 
 # ------------------------------------------------------------ the study
@@ -158,15 +195,22 @@ def run(out: Path, full: bool) -> list[Section]:
     refs, curves = {}, {}
     for name, file, params in sc.scenes:
         refs[name] = path_reference(SCENES / file, spp=sc.ref_spp, seed=0, params=params, cache_dir=out)
-        curves[name] = path_error_curve(SCENES / file, spps=sc.path_spps, seeds=range(1, 1 + sc.path_seeds),
-                                        reference=refs[name], params=params, out=out / f"path_{name}.json")
+        curves[name] = path_error_curve(
+            SCENES / file,
+            spps=sc.path_spps,
+            seeds=range(1, 1 + sc.path_seeds),
+            reference=refs[name],
+            params=params,
+            out=out / f"path_{name}.json",
+        )
 
     def piece(name, file, params):
         return lambda key, ckpt: si_curve(SCENES / file, params, sc, refs[name].image, out)
 
     pieces = {f"si_{name}": piece(name, file, params) for name, file, params in sc.scenes}
-    settings = {f"si_{name}": {"scene": file, "params": params, "displays": list(DISPLAYS)}
-                for name, file, params in sc.scenes}
+    settings = {
+        f"si_{name}": {"scene": file, "params": params, "displays": list(DISPLAYS)} for name, file, params in sc.scenes
+    }
     runs = run_pieces(out, pieces, desc="display", scale=sc, settings=settings)
 
     figure = _plot(sc, runs, curves, out)
@@ -176,26 +220,47 @@ def run(out: Path, full: bool) -> list[Section]:
         for d in DISPLAYS:
             c = crossing(r, curves[name], d)
             cross = "none in range" if c["crossing_seconds"] is None else f"{c['crossing_seconds']:.2f}"
-            rows.append((name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", f"{c['path_at_best']:.4f}",
-                         cross))
+            rows.append(
+                (name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", f"{c['path_at_best']:.4f}", cross)
+            )
             if d == "nee":
-                verdict = (f"below path from {c['crossing_seconds']:.2f} s" if c["crossing_seconds"] is not None
-                           else "not below path in the measured range")
-                findings.append(Finding(
-                    f"{name}: the nee display of stochastic iteration beats path at equal total time",
-                    f"best {c['best_error']:.4f} at {c['best_seconds']:.2f} s; path {c['path_at_best']:.4f} "
-                    "at that time", verdict))
-    text = ("Relative L1 error of the image against path at high spp, against total wall time: the "
-            "steps so far plus the display (the first step and a warm-up display, with the JIT "
-            "compilation, apart), beside path (full depth) at powers of two spp. 'nee' is the default "
-            "display (direct light by next-event estimation with MIS, indirect light from the solution); "
-            "'patch' the paper's (each hit shows its patch's mean). Both see the same mean. The "
-            "crossing is the first point below path's curve at the same time; the reference's own "
-            "noise is an error floor common to both.")
-    return [Section("The display: stochastic iteration against path at equal time", text, [figure],
-                    [Table("Best error of each display, path at that time, and the crossing time",
-                           ("scene", "display", "best error", "seconds", "path at that time",
-                            "crossing (s)"), rows)], findings)]
+                verdict = (
+                    f"below path from {c['crossing_seconds']:.2f} s"
+                    if c["crossing_seconds"] is not None
+                    else "not below path in the measured range"
+                )
+                findings.append(
+                    Finding(
+                        f"{name}: the nee display of stochastic iteration beats path at equal total time",
+                        f"best {c['best_error']:.4f} at {c['best_seconds']:.2f} s; path {c['path_at_best']:.4f} "
+                        "at that time",
+                        verdict,
+                    )
+                )
+    text = (
+        "Relative L1 error of the image against path at high spp, against total wall time: the "
+        "steps so far plus the display (the first step and a warm-up display, with the JIT "
+        "compilation, apart), beside path (full depth) at powers of two spp. 'nee' is the default "
+        "display (direct light by next-event estimation with MIS, indirect light from the solution); "
+        "'patch' the paper's (each hit shows its patch's mean). Both see the same mean. The "
+        "crossing is the first point below path's curve at the same time; the reference's own "
+        "noise is an error floor common to both."
+    )
+    return [
+        Section(
+            "The display: stochastic iteration against path at equal time",
+            text,
+            [figure],
+            [
+                Table(
+                    "Best error of each display, path at that time, and the crossing time",
+                    ("scene", "display", "best error", "seconds", "path at that time", "crossing (s)"),
+                    rows,
+                )
+            ],
+            findings,
+        )
+    ]
 
 
 def _plot(sc, runs, curves, out: Path) -> Figure:
@@ -220,5 +285,8 @@ def _plot(sc, runs, curves, out: Path) -> Figure:
         ax.set_ylabel("relative L1 vs path reference")
         ax.legend(fontsize=6)
     path = save_figure(fig, out / "error_time.png")
-    return Figure(path, "Image error against total wall time: stochastic iteration (steps plus display; nee "
-                        "and patch displays at several spp) beside path.")
+    return Figure(
+        path,
+        "Image error against total wall time: stochastic iteration (steps plus display; nee "
+        "and patch displays at several spp) beside path.",
+    )

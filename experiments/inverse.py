@@ -37,10 +37,10 @@ from si_mitsuba.study.scaffold import Scale
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEYS = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")
-START = 0.5                 # the starting guess of every colour and channel
-THRESHOLD = 0.02            # the parameter error whose first reach is timed
-TARGET_SEED = 1 << 16       # the target's render seed, apart from the optimisers' 0, 1, ...
-GRAD_SEED = 1 << 20         # seed_grad offset: each step's gradient pass on its own samples
+START = 0.5  # the starting guess of every colour and channel
+THRESHOLD = 0.02  # the parameter error whose first reach is timed
+TARGET_SEED = 1 << 16  # the target's render seed, apart from the optimisers' 0, 1, ...
+GRAD_SEED = 1 << 20  # seed_grad offset: each step's gradient pass on its own samples
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,7 @@ class InverseScale(Scale):
     the run), the target's spp, stochastic iteration's patch budgets (the
     first is also run without ``gather``), its lines, adjoint steps and
     primal steps per optimiser step."""
+
     res: int
     spp: int
     iterations: int
@@ -62,10 +63,30 @@ class InverseScale(Scale):
     render_steps: int = 1
 
 
-QUICK = InverseScale(res=64, spp=4, iterations=150, lr=0.05, lr_decay=0.1, target_spp=1024, patches=(1024,),
-                     lines=32, adjoint_steps=2, render_steps=4)
-FULL = InverseScale(res=128, spp=4, iterations=400, lr=0.05, lr_decay=0.1, target_spp=4096,
-                    patches=(1024, 256, 4096), lines=32, adjoint_steps=2, render_steps=4)
+QUICK = InverseScale(
+    res=64,
+    spp=4,
+    iterations=150,
+    lr=0.05,
+    lr_decay=0.1,
+    target_spp=1024,
+    patches=(1024,),
+    lines=32,
+    adjoint_steps=2,
+    render_steps=4,
+)
+FULL = InverseScale(
+    res=128,
+    spp=4,
+    iterations=400,
+    lr=0.05,
+    lr_decay=0.1,
+    target_spp=4096,
+    patches=(1024, 256, 4096),
+    lines=32,
+    adjoint_steps=2,
+    render_steps=4,
+)
 
 
 def scale(full: bool) -> InverseScale:
@@ -93,12 +114,16 @@ def _target_piece(sc):
 
         scene = _scene(sc)
         t0 = time.perf_counter()
-        image = mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=sc.target_spp,
-                          seed=TARGET_SEED)
+        image = mi.render(
+            scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=sc.target_spp, seed=TARGET_SEED
+        )
         dr.eval(image)
         dr.sync_thread()
-        return {"image": np.asarray(image, np.float32).tolist(), "seconds": time.perf_counter() - t0,
-                "truth": _truth(scene).tolist()}
+        return {
+            "image": np.asarray(image, np.float32).tolist(),
+            "seconds": time.perf_counter() - t0,
+            "truth": _truth(scene).tolist(),
+        }
 
     return compute
 
@@ -108,8 +133,15 @@ def integrator_dict(method: str, sc, patches: int | None = None, gather: bool = 
     roulette) or ``stochastic_iteration`` with ``patches``."""
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
-    return {"type": "stochastic_iteration", "patches": int(patches), "lines": sc.lines, "gather": bool(gather),
-            "adjoint_steps": sc.adjoint_steps, "render_steps": sc.render_steps, "sampler": {"type": "pcg32", "seed": 0}}
+    return {
+        "type": "stochastic_iteration",
+        "patches": int(patches),
+        "lines": sc.lines,
+        "gather": bool(gather),
+        "adjoint_steps": sc.adjoint_steps,
+        "render_steps": sc.render_steps,
+        "sampler": {"type": "pcg32", "seed": 0},
+    }
 
 
 def _run_piece(sc, target, method, patches=None, gather=True):
@@ -144,8 +176,15 @@ def _run_piece(sc, target, method, patches=None, gather=True):
             x = np.array([np.asarray(params[k], np.float64).ravel() for k in KEYS])
             errors.append(float(np.abs(x - truth).sum() / np.abs(truth).sum()))
             losses.append(float(np.asarray(loss).ravel()[0]))
-        rec = {"method": method, "patches": patches, "gather": gather, "step_seconds": seconds,
-               "param_error": errors, "loss": losses, "final": x.tolist()}
+        rec = {
+            "method": method,
+            "patches": patches,
+            "gather": gather,
+            "step_seconds": seconds,
+            "param_error": errors,
+            "loss": losses,
+            "final": x.tolist(),
+        }
         if method != "prb":
             rec["patch_count"] = int(integrator.atlas.count)
         return rec
@@ -182,6 +221,7 @@ def _label(key: str, run: dict) -> str:
 # ------------------------------------------------------------ the study
 def study(out: Path, sc, progress: bool = True) -> list[Section]:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -191,11 +231,17 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
 
     sc = InverseScale.of(sc)
     out = Path(out)
-    target = run_pieces(out / "pieces", {"target": _target_piece(sc)}, desc="inverse: target", progress=progress,
-                        scale=sc, settings={"target": {"integrator": "path", "seed": TARGET_SEED}})["target"]
+    target = run_pieces(
+        out / "pieces",
+        {"target": _target_piece(sc)},
+        desc="inverse: target",
+        progress=progress,
+        scale=sc,
+        settings={"target": {"integrator": "path", "seed": TARGET_SEED}},
+    )["target"]
     pieces, settings = {"prb": _run_piece(sc, target["image"], "prb")}, {"prb": integrator_dict("prb", sc)}
     for i, p in enumerate(sc.patches):
-        for gather in ((True, False) if i == 0 else (True,)):
+        for gather in (True, False) if i == 0 else (True,):
             key = f"si_p{p}" + ("" if gather else "_nogather")
             pieces[key] = _run_piece(sc, target["image"], "si", p, gather)
             settings[key] = integrator_dict("si", sc, p, gather)
@@ -225,40 +271,83 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
         t2_first, _ = time_to(THRESHOLD, run, first=True)
         _, touch = time_to(THRESHOLD, run, stay=False)
         per_step = float(np.mean(run["step_seconds"][1:])) if len(run["step_seconds"]) > 1 else float("nan")
-        tail = run["param_error"][-max(1, len(run["param_error"]) // 10):]
-        rows.append((_label(key, run), per_step, run["step_seconds"][0], t2, n2 if n2 else "not reached",
-                     t2_first, touch if touch else "never", run["param_error"][-1], float(np.mean(tail)),
-                     run["loss"][-1]))
-        summary["runs"][key] = {"label": _label(key, run), "time_to_threshold": t2, "step_to_threshold": n2,
-                                "time_to_threshold_with_first": t2_first, "first_touch_step": touch,
-                                "seconds_per_step": per_step,
-                                "final_error": run["param_error"][-1], "tail_error": float(np.mean(tail)),
-                                "final": run["final"]}
+        tail = run["param_error"][-max(1, len(run["param_error"]) // 10) :]
+        rows.append(
+            (
+                _label(key, run),
+                per_step,
+                run["step_seconds"][0],
+                t2,
+                n2 if n2 else "not reached",
+                t2_first,
+                touch if touch else "never",
+                run["param_error"][-1],
+                float(np.mean(tail)),
+                run["loss"][-1],
+            )
+        )
+        summary["runs"][key] = {
+            "label": _label(key, run),
+            "time_to_threshold": t2,
+            "step_to_threshold": n2,
+            "time_to_threshold_with_first": t2_first,
+            "first_touch_step": touch,
+            "seconds_per_step": per_step,
+            "final_error": run["param_error"][-1],
+            "tail_error": float(np.mean(tail)),
+            "final": run["final"],
+        }
     found = findings(runs)
     summary["findings"] = [f.__dict__ for f in found]
     write_json(out / "summary.json", summary)
-    table = Table(f"Each run: seconds per optimiser step, the first step (JIT compilation, atlas build), the time "
-                  f"and step from which the parameter error stays at or below {THRESHOLD:.0%} to the end (first "
-                  f"step excluded, and included), the step it first touches it, the final error, the mean error "
-                  f"over the last tenth of the steps, the final loss",
-                  ("run", "s / step", "first step s", f"s to {THRESHOLD:.0%}", f"step to {THRESHOLD:.0%}",
-                   f"s to {THRESHOLD:.0%} (with first)", "first touch", "final error", "last-tenth error",
-                   "final loss"), rows)
-    text = (f"Inverse rendering of the Cornell box's three diffuse colours (red, green, white: 9 numbers) from a "
-            f"path-traced target ({sc.res}x{sc.res}, {sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
-            f"(lr {sc.lr}, decayed by {sc.lr_decay} over {sc.iterations} steps, colours clipped to [0.001, 0.999]) "
-            f"on the image MSE at {sc.spp} spp per step, from every colour at {START}. Stochastic iteration: "
-            f"{sc.lines}x{sc.lines} lines x 6 directions, {sc.render_steps} primal step(s) per optimiser step "
-            f"(the mean warm-starts from the current iterate), {sc.adjoint_steps} adjoint steps, final-gather "
-            f"display; prb: max_depth -1. "
-            f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
-            f"process, so their ratio is of one run on one machine. Without gather the display shows each "
-            f"patch's mean radiance as a constant: its image differs from the path-traced one, and the colours "
-            f"that fit it best are off the scene's by the floor the dashed curve shows.")
-    return [Section("Inverse rendering: the Cornell box's reflectances, stochastic iteration against prb", text,
-                    [Figure(figure, f"Parameter error (left) and image loss (right) against wall time for each run; "
-                                    f"dotted: the {THRESHOLD:.0%} threshold; dashed: stochastic iteration without "
-                                    f"final gather.")], [table], findings=found)]
+    table = Table(
+        f"Each run: seconds per optimiser step, the first step (JIT compilation, atlas build), the time "
+        f"and step from which the parameter error stays at or below {THRESHOLD:.0%} to the end (first "
+        f"step excluded, and included), the step it first touches it, the final error, the mean error "
+        f"over the last tenth of the steps, the final loss",
+        (
+            "run",
+            "s / step",
+            "first step s",
+            f"s to {THRESHOLD:.0%}",
+            f"step to {THRESHOLD:.0%}",
+            f"s to {THRESHOLD:.0%} (with first)",
+            "first touch",
+            "final error",
+            "last-tenth error",
+            "final loss",
+        ),
+        rows,
+    )
+    text = (
+        f"Inverse rendering of the Cornell box's three diffuse colours (red, green, white: 9 numbers) from a "
+        f"path-traced target ({sc.res}x{sc.res}, {sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
+        f"(lr {sc.lr}, decayed by {sc.lr_decay} over {sc.iterations} steps, colours clipped to [0.001, 0.999]) "
+        f"on the image MSE at {sc.spp} spp per step, from every colour at {START}. Stochastic iteration: "
+        f"{sc.lines}x{sc.lines} lines x 6 directions, {sc.render_steps} primal step(s) per optimiser step "
+        f"(the mean warm-starts from the current iterate), {sc.adjoint_steps} adjoint steps, final-gather "
+        f"display; prb: max_depth -1. "
+        f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
+        f"process, so their ratio is of one run on one machine. Without gather the display shows each "
+        f"patch's mean radiance as a constant: its image differs from the path-traced one, and the colours "
+        f"that fit it best are off the scene's by the floor the dashed curve shows."
+    )
+    return [
+        Section(
+            "Inverse rendering: the Cornell box's reflectances, stochastic iteration against prb",
+            text,
+            [
+                Figure(
+                    figure,
+                    f"Parameter error (left) and image loss (right) against wall time for each run; "
+                    f"dotted: the {THRESHOLD:.0%} threshold; dashed: stochastic iteration without "
+                    f"final gather.",
+                )
+            ],
+            [table],
+            findings=found,
+        )
+    ]
 
 
 def findings(runs: dict) -> list[Finding]:
@@ -274,8 +363,10 @@ def findings(runs: dict) -> list[Finding]:
         t_si, n_si = reached[best]
         ratio = t_prb / t_si if t_si > 0 else float("nan")
         prb_text = f"prb {t_prb:.2f} s (step {n_prb})" if n_prb else "prb did not reach it"
-        measured = (f"time to {THRESHOLD:.0%} parameter error (and below it to the end): "
-                    f"{_label(best, runs[best])} {t_si:.2f} s (step {n_si}), {prb_text}; ratio prb / SI {ratio:.2f}")
+        measured = (
+            f"time to {THRESHOLD:.0%} parameter error (and below it to the end): "
+            f"{_label(best, runs[best])} {t_si:.2f} s (step {n_si}), {prb_text}; ratio prb / SI {ratio:.2f}"
+        )
         if not n_prb:
             verdict = "confirmed (prb did not reach the threshold)"
         elif ratio >= 5:
@@ -285,22 +376,35 @@ def findings(runs: dict) -> list[Finding]:
         else:
             verdict = f"not confirmed: prb {1 / ratio:.1f}x faster"
     else:
-        measured = (f"no stochastic-iteration run stayed at or below {THRESHOLD:.0%} (final errors "
-                    + ", ".join(f"{runs[k]['param_error'][-1]:.3f}" for k in si) + ")"
-                    + (f"; prb from {t_prb:.2f} s on" if n_prb else "; nor did prb"))
+        measured = (
+            f"no stochastic-iteration run stayed at or below {THRESHOLD:.0%} (final errors "
+            + ", ".join(f"{runs[k]['param_error'][-1]:.3f}" for k in si)
+            + ")"
+            + (f"; prb from {t_prb:.2f} s on" if n_prb else "; nor did prb")
+        )
         verdict = "not confirmed"
-    out.append(Finding("Stochastic iteration's gradients recover the Cornell box's reflectances faster than prb",
-                       measured, verdict))
+    out.append(
+        Finding(
+            "Stochastic iteration's gradients recover the Cornell box's reflectances faster than prb", measured, verdict
+        )
+    )
     plain = [r for r in runs.values() if r["method"] != "prb" and not r["gather"]]
     if plain:
         r = plain[0]
-        tail = float(np.mean(r["param_error"][-max(1, len(r["param_error"]) // 10):]))
+        tail = float(np.mean(r["param_error"][-max(1, len(r["param_error"]) // 10) :]))
         with_gather = [x for x in si.values() if x["patch_count"] == r["patch_count"]]
-        other = (f"; with gather {np.mean(with_gather[0]['param_error'][-max(1, len(r['param_error']) // 10):]):.3f}"
-                 if with_gather else "")
-        out.append(Finding("The piecewise-constant display (no gather) sets a floor under the parameter error",
-                           f"{r['patch_count']} patches, no gather: last-tenth error {tail:.3f}{other}",
-                           "floor above the threshold" if tail > THRESHOLD else "no floor above the threshold"))
+        other = (
+            f"; with gather {np.mean(with_gather[0]['param_error'][-max(1, len(r['param_error']) // 10) :]):.3f}"
+            if with_gather
+            else ""
+        )
+        out.append(
+            Finding(
+                "The piecewise-constant display (no gather) sets a floor under the parameter error",
+                f"{r['patch_count']} patches, no gather: last-tenth error {tail:.3f}{other}",
+                "floor above the threshold" if tail > THRESHOLD else "no floor above the threshold",
+            )
+        )
     return out
 
 

@@ -34,6 +34,7 @@ FACTORS = (0.5, 0.75, 1.5, 2.0, 4.0)
 class PaceScale(Scale):
     """The study's scale: patch budget, step time per cell and checkpoints
     (fractions of it), seeds, and the reference's rays per patch."""
+
     patches: int
     seconds: float
     fractions: tuple
@@ -47,11 +48,10 @@ FULL = PaceScale(patches=4608, seconds=12.0, fractions=(1 / 12, 0.283, 0.5, 1.0)
 
 def _grid(rule_lines: int, budget: int) -> list[tuple[int, int]]:
     cells = {max(4, int(round(f * rule_lines))) for f in FACTORS} - {rule_lines}
-    return [(n, max(1, round(budget / n ** 2))) for n in sorted(cells)]
+    return [(n, max(1, round(budget / n**2))) for n in sorted(cells)]
 
 
 def _piece(scene_ref, sc, seed, out: Path):
-    import mitsuba as mi
     from si_mitsuba.study.equal_time import run_interleaved, warm_integrator
     from si_mitsuba.study.metrics import patch_relative_l1
     from si_mitsuba.study.patch_solve import converged_patch_solution
@@ -61,35 +61,60 @@ def _piece(scene_ref, sc, seed, out: Path):
         scene = scene_ref.get()
 
         def props(**kw):
-            return {"type": "stochastic_iteration", "patches": sc.patches,
-                    "sampler": {"type": "pcg32", "seed": int(seed)}, **kw}
+            return {
+                "type": "stochastic_iteration",
+                "patches": sc.patches,
+                "sampler": {"type": "pcg32", "seed": int(seed)},
+                **kw,
+            }
 
         rule = warm_integrator(props(), scene)
         atlas, op = rule.atlas, rule.operator
-        ref, info = converged_patch_solution(scene, atlas, rays_per_patch=sc.solve_rays, cache_dir=out,
-                                             scene_file=SCENE)
+        ref, info = converged_patch_solution(
+            scene, atlas, rays_per_patch=sc.solve_rays, cache_dir=out, scene_file=SCENE
+        )
         emission = np.asarray(atlas.to_numpy(atlas.emission), np.float64).reshape(atlas.count, 3)
         keep = ~(emission > 0).any(axis=1)
         A = rule.patch_areas()
         cells = _grid(op.lines, op.lines_per_step)
         integs = [warm_integrator(props(lines=n, directions=d), scene) for n, d in cells] + [rule]
         marks = [f * sc.seconds for f in sc.fractions]
-        runs = run_interleaved(scene, integs, sc.seconds, marks,
-                               lambda i: patch_relative_l1(i.patch_radiance()[keep], ref[keep], A[keep]))
+        runs = run_interleaved(
+            scene, integs, sc.seconds, marks, lambda i: patch_relative_l1(i.patch_radiance()[keep], ref[keep], A[keep])
+        )
         h, d = typical_patch_edge(atlas.area64), 2 * op.radius
-        rows = [{"lines": n, "directions": dd, "rule": i == len(cells), "k": n * h / d,
-                 "ms_per_step": 1e3 * r["seconds"] / r["steps"], "errors": r["values"], "steps": r["at_steps"]}
-                for i, ((n, dd), r) in enumerate(zip(cells + [(op.lines, op.directions)], runs))]
-        return {"rows": rows, "seconds": marks, "patches": int(atlas.count), "edge": h, "diameter": d,
-                "reference_error": info.get("relative_error_estimate"), "integrator": str(rule), "seed": seed}
+        rows = [
+            {
+                "lines": n,
+                "directions": dd,
+                "rule": i == len(cells),
+                "k": n * h / d,
+                "ms_per_step": 1e3 * r["seconds"] / r["steps"],
+                "errors": r["values"],
+                "steps": r["at_steps"],
+            }
+            for i, ((n, dd), r) in enumerate(zip(cells + [(op.lines, op.directions)], runs))
+        ]
+        return {
+            "rows": rows,
+            "seconds": marks,
+            "patches": int(atlas.count),
+            "edge": h,
+            "diameter": d,
+            "reference_error": info.get("relative_error_estimate"),
+            "integrator": str(rule),
+            "seed": seed,
+        }
 
     return compute
 
 
 def run(out: Path, full: bool) -> list[Section]:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.cluster import SceneRef
     from si_mitsuba.study.references import load_scene
@@ -100,8 +125,7 @@ def run(out: Path, full: bool) -> list[Section]:
     scene = load_scene(SCENE, {})
     scene_ref = SceneRef(SCENE, {}, scene)
     pieces = {f"grid_s{s}": _piece(scene_ref, sc, s, out) for s in range(1, 1 + sc.seeds)}
-    res = run_pieces(out / "grids", pieces, desc="pace grid", scale=sc,
-                     settings={k: {"seed": k} for k in pieces})
+    res = run_pieces(out / "grids", pieces, desc="pace grid", scale=sc, settings={k: {"seed": k} for k in pieces})
     first = res["grid_s1"]
     marks = first["seconds"]
     keys = [(r["lines"], r["directions"], r["rule"]) for r in first["rows"]]
@@ -111,10 +135,18 @@ def run(out: Path, full: bool) -> list[Section]:
     rule = [k for k in keys if k[2]][0]
     best = min((k for k in keys if not k[2]), key=lambda k: med[k][-1])
     rows = []
-    for i, k in enumerate(sorted(keys)):
+    for k in sorted(keys):
         r = next(x for x in first["rows"] if (x["lines"], x["directions"], x["rule"]) == k)
-        rows.append((k[0], k[1], "rule" if k[2] else "", round(r["k"], 2), round(r["ms_per_step"], 2),
-                     *[float(e) for e in med[k]]))
+        rows.append(
+            (
+                k[0],
+                k[1],
+                "rule" if k[2] else "",
+                round(r["k"], 2),
+                round(r["ms_per_step"], 2),
+                *[float(e) for e in med[k]],
+            )
+        )
     fig, ax = plt.subplots(figsize=(6, 4))
     ks = sorted(keys, key=lambda k: k[0])
     kx = {k: next(x["k"] for x in first["rows"] if (x["lines"], x["directions"], x["rule"]) == k) for k in keys}
@@ -126,18 +158,40 @@ def run(out: Path, full: bool) -> list[Section]:
     ax.legend()
     f = save_figure(fig, out / "pace_grid.png")
     ratio = float(med[rule][-1] / med[best][-1])
-    write_json(out / "summary.json", {"scale": sc.as_dict(), "rule": list(rule[:2]), "best": list(best[:2]),
-                                      "ratio": ratio, "rows": rows, "seconds": marks})
-    text = (f"Cornell box, {first['patches']} patches (budget {sc.patches}), {sc.seeds} seed(s), "
-            f"{sc.seconds:g} s of step time per cell, the cells interleaved; median over seeds. Reference: the "
-            f"direct patch solve with {sc.solve_rays} rays per patch (its own estimated error "
-            f"{100 * (first['reference_error'] or 0):.2f} %). Every cell casts about the same lines per step.")
-    table = Table("Error at equal time over the grid (lines x directions) and the rule's pick",
-                  ("lines", "directions", "", "k", "ms/step", *[f"error at {m:.2f} s" for m in marks]), rows)
-    finding = Finding("Is the pace rule's default within 15 % of the best grid point's error at equal time?",
-                      f"rule {rule[0]} x {rule[1]}: {med[rule][-1]:.2%}; best grid {best[0]} x {best[1]}: "
-                      f"{med[best][-1]:.2%} after {marks[-1]:.1f} s",
-                      f"x{ratio:.2f} of the best ({'within' if ratio <= 1.15 else 'NOT within'} 15 %)")
-    return [Section("Pace: bundle resolution and directions at equal time", text,
-                    [Figure(f, "Error after the last checkpoint against lines per patch edge; the star: the rule.")],
-                    [table], findings=[finding])]
+    write_json(
+        out / "summary.json",
+        {
+            "scale": sc.as_dict(),
+            "rule": list(rule[:2]),
+            "best": list(best[:2]),
+            "ratio": ratio,
+            "rows": rows,
+            "seconds": marks,
+        },
+    )
+    text = (
+        f"Cornell box, {first['patches']} patches (budget {sc.patches}), {sc.seeds} seed(s), "
+        f"{sc.seconds:g} s of step time per cell, the cells interleaved; median over seeds. Reference: the "
+        f"direct patch solve with {sc.solve_rays} rays per patch (its own estimated error "
+        f"{100 * (first['reference_error'] or 0):.2f} %). Every cell casts about the same lines per step."
+    )
+    table = Table(
+        "Error at equal time over the grid (lines x directions) and the rule's pick",
+        ("lines", "directions", "", "k", "ms/step", *[f"error at {m:.2f} s" for m in marks]),
+        rows,
+    )
+    finding = Finding(
+        "Is the pace rule's default within 15 % of the best grid point's error at equal time?",
+        f"rule {rule[0]} x {rule[1]}: {med[rule][-1]:.2%}; best grid {best[0]} x {best[1]}: "
+        f"{med[best][-1]:.2%} after {marks[-1]:.1f} s",
+        f"x{ratio:.2f} of the best ({'within' if ratio <= 1.15 else 'NOT within'} 15 %)",
+    )
+    return [
+        Section(
+            "Pace: bundle resolution and directions at equal time",
+            text,
+            [Figure(f, "Error after the last checkpoint against lines per patch edge; the star: the rule.")],
+            [table],
+            findings=[finding],
+        )
+    ]

@@ -53,33 +53,41 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="*", help="run only these studies (module names)")
     ap.add_argument("--fresh", action="store_true", help="discard saved results and recompute")
     where = ap.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, metavar="N",
-                       help="run the studies' pieces on a local Dask cluster of N single-threaded worker processes")
-    where.add_argument("--scheduler", metavar="ADDRESS",
-                       help="run the studies' pieces on a running Dask cluster: its address (tcp://host:8786) "
-                            "or scheduler file")
+    where.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="run the studies' pieces on a local Dask cluster of N single-threaded worker processes",
+    )
+    where.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the studies' pieces on a running Dask cluster: its address (tcp://host:8786) or scheduler file",
+    )
     args = ap.parse_args(argv)
     if args.workers is not None and args.workers < 1:
         ap.error(f"--workers must be >= 1, got {args.workers}")
 
-    import si_mitsuba
-    import mitsuba as mi
     import drjit as dr
+    import mitsuba as mi
+
+    import si_mitsuba
     from si_mitsuba.study.cluster import ClusterError, client_context
     from si_mitsuba.study.report import Section, write_report
 
     args.out.mkdir(parents=True, exist_ok=True)
     sections: list[Section] = []
     failed = []
-    pieces_on = contextlib.ExitStack()    # closed after the studies (a killed run's workers die with it)
+    pieces_on = contextlib.ExitStack()  # closed after the studies (a killed run's workers die with it)
     try:
         client = pieces_on.enter_context(client_context(args.workers, args.scheduler))
     except ClusterError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if client is not None:
-        print(f"pieces on Dask: {client.scheduler.address}, {len(client.scheduler_info()['workers'])} workers",
-              flush=True)
+        print(
+            f"pieces on Dask: {client.scheduler.address}, {len(client.scheduler_info()['workers'])} workers", flush=True
+        )
     for module, folder in STUDIES:
         if args.only and module not in args.only:
             continue
@@ -96,20 +104,31 @@ def main(argv=None) -> int:
             failed.append(module)
             tb = traceback.format_exc()
             print(tb, file=sys.stderr)
-            sections.append(Section(f"{module}: FAILED",
-                                    "This study raised an error; the report is incomplete.\n\n" + tb))
+            sections.append(
+                Section(f"{module}: FAILED", "This study raised an error; the report is incomplete.\n\n" + tb)
+            )
         print(f"   {module}: {time.perf_counter() - t0:.1f} s", flush=True)
     pieces_on.close()
 
-    meta = (f"scale: {'full (paper)' if args.full else 'quick'}; variant {si_mitsuba.variant}; "
-            f"mitsuba {mi.__version__}, drjit {dr.__version__}; python {platform.python_version()}; "
-            f"{platform.node()}, {time.strftime('%Y-%m-%d %H:%M:%S')}")
-    report = write_report(args.out / "report.html", "si-mitsuba: stochastic iteration and its random numbers",
-                          sections, meta, failed=failed)
+    meta = (
+        f"scale: {'full (paper)' if args.full else 'quick'}; variant {si_mitsuba.variant}; "
+        f"mitsuba {mi.__version__}, drjit {dr.__version__}; python {platform.python_version()}; "
+        f"{platform.node()}, {time.strftime('%Y-%m-%d %H:%M:%S')}"
+    )
+    report = write_report(
+        args.out / "report.html",
+        "si-mitsuba: stochastic iteration and its random numbers",
+        sections,
+        meta,
+        failed=failed,
+    )
     print(f"report: {report.resolve()}")
     if failed:
-        print(f"FAILED studies: {', '.join(failed)}; the last good report, if any, is kept as "
-              f"{(args.out / 'report.html').resolve()}", file=sys.stderr)
+        print(
+            f"FAILED studies: {', '.join(failed)}; the last good report, if any, is kept as "
+            f"{(args.out / 'report.html').resolve()}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

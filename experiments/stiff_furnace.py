@@ -32,13 +32,14 @@ from si_mitsuba.transport.settings import PAPER
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "furnace_cube.xml"
 RHOS = (0.9, 0.99, 0.999)
-PER_DECADE = 5           # checkpoints per decade of steps
+PER_DECADE = 5  # checkpoints per decade of steps
 
 
 @dataclass(frozen=True)
 class FurnaceScale(Scale):
     """The study's scale: lines, patch budget, steps and seeds of
     stochastic iteration; path's spp and seeds."""
+
     lines: int
     patches: int
     steps: int
@@ -47,10 +48,10 @@ class FurnaceScale(Scale):
     path_seeds: int
 
 
-QUICK = FurnaceScale(lines=64, patches=600, steps=2000, seeds=2, path_spps=tuple(2 ** k for k in range(9)),
-                     path_seeds=4)
-FULL = FurnaceScale(lines=128, patches=1536, steps=30000, seeds=8, path_spps=tuple(2 ** k for k in range(13)),
-                    path_seeds=8)
+QUICK = FurnaceScale(lines=64, patches=600, steps=2000, seeds=2, path_spps=tuple(2**k for k in range(9)), path_seeds=4)
+FULL = FurnaceScale(
+    lines=128, patches=1536, steps=30000, seeds=8, path_spps=tuple(2**k for k in range(13)), path_seeds=8
+)
 
 
 def scale(full: bool) -> FurnaceScale:
@@ -65,34 +66,55 @@ def settings(rho: float, steps: int) -> dict:
     # The fixed burn-in: a few time constants 1/(1-rho) of the start-up, at
     # most a third of the run.
     burn = int(min(steps // 3, round(3.0 / (1.0 - rho))))
-    return {"paper (D=1, fixed)": {"directions": 1, "offset": "fixed", **PAPER},
-            "D=6, L_0 = Le": dict(PAPER),
-            f"D=6, L_0 = Le, burn_in {burn}": {"start": "emission", "burn_in": burn},
-            "defaults": {}}
+    return {
+        "paper (D=1, fixed)": {"directions": 1, "offset": "fixed", **PAPER},
+        "D=6, L_0 = Le": dict(PAPER),
+        f"D=6, L_0 = Le, burn_in {burn}": {"start": "emission", "burn_in": burn},
+        "defaults": {},
+    }
 
 
 def _piece(scene_ref, sc, rho, opts, seed):
     import mitsuba as mi
+
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
     from si_mitsuba.study.runner import iteration_curve
 
     exact = 1.0 / (1.0 - rho)
 
     def compute(key, ckpt):
-        scene = scene_ref.get()      # a piece carries the scene by reference (it may run on a Dask worker)
-        integ = mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches,
-                              "sampler": {"type": "pcg32", "seed": int(seed)}, **opts})
+        scene = scene_ref.get()  # a piece carries the scene by reference (it may run on a Dask worker)
+        integ = mi.load_dict(
+            {
+                "type": "stochastic_iteration",
+                "lines": sc.lines,
+                "patches": sc.patches,
+                "sampler": {"type": "pcg32", "seed": int(seed)},
+                **opts,
+            }
+        )
 
         def measure(it, bm):
             L, A = it.patch_radiance(), it.patch_areas()
-            rec = {"error": patch_relative_l1(L, np.full_like(L, exact), A), "self_error": None,
-                   "mean": float(A @ L.mean(axis=1) / A.sum())}
+            rec = {
+                "error": patch_relative_l1(L, np.full_like(L, exact), A),
+                "self_error": None,
+                "mean": float(A @ L.mean(axis=1) / A.sum()),
+            }
             if bm.complete >= bm.batches:
                 rec["self_error"] = expected_relative_l1(bm.mean(), bm.stderr(), A)
             return rec
 
-        rec = iteration_curve(integ, scene, sc.steps, checkpoints(sc.steps, PER_DECADE), measure, checkpoint=ckpt,
-                              checkpoint_seconds=30.0, batches=BATCHES)
+        rec = iteration_curve(
+            integ,
+            scene,
+            sc.steps,
+            checkpoints(sc.steps, PER_DECADE),
+            measure,
+            checkpoint=ckpt,
+            checkpoint_seconds=30.0,
+            batches=BATCHES,
+        )
         rec.update(rho=rho, seed=seed, options=opts, integrator=str(integ), patches=int(integ.atlas.count))
         return rec
 
@@ -101,8 +123,10 @@ def _piece(scene_ref, sc, rho, opts, seed):
 
 def run(out: Path, full: bool) -> list[Section]:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.cluster import SceneRef
     from si_mitsuba.study.references import load_scene, path_error_curve
@@ -127,8 +151,14 @@ def run(out: Path, full: bool) -> list[Section]:
         res = run_pieces(out / "curves", pieces, desc=f"furnace rho={rho}", scale=sc, settings=piece_settings)
         # path: its image against the constant exact image (32 x 32 film)
         ref = np.full((32, 32, 3), exact, np.float32)
-        path = path_error_curve(SCENE, spps=sc.path_spps, seeds=range(1, 1 + sc.path_seeds), reference=ref,
-                                params={"rho": rho}, out=out / f"path_rho{rho}.json")
+        path = path_error_curve(
+            SCENE,
+            spps=sc.path_spps,
+            seeds=range(1, 1 + sc.path_seeds),
+            reference=ref,
+            params={"rho": rho},
+            out=out / f"path_rho{rho}.json",
+        )
 
         fig, ax = plt.subplots(figsize=(7, 5))
         per = {}
@@ -140,13 +170,19 @@ def run(out: Path, full: bool) -> list[Section]:
             ok = t > 0
             ax.loglog(t[ok], med[ok], color=color, marker=".", label=f"SI {name} (median of {len(runs)})")
             ax.fill_between(t[ok], e.min(axis=0)[ok], e.max(axis=0)[ok], color=color, alpha=0.15)
-            s = np.array([[np.nan if x["self_error"] is None else x["self_error"] for x in r["records"]]
-                          for r in runs])
+            s = np.array([[np.nan if x["self_error"] is None else x["self_error"] for x in r["records"]] for r in runs])
             final_self = float(np.median(s[:, -1]))
-            per[name] = {"curve_seconds": t.tolist(), "curve_error": med.tolist(), "seconds": float(t[-1]),
-                         "median_error": float(med[-1]), "min": float(e[:, -1].min()),
-                         "max": float(e[:, -1].max()), "self_error": final_self, "steps": sc.steps,
-                         "mean_final": float(np.median([r["records"][-1]["mean"] for r in runs]))}
+            per[name] = {
+                "curve_seconds": t.tolist(),
+                "curve_error": med.tolist(),
+                "seconds": float(t[-1]),
+                "median_error": float(med[-1]),
+                "min": float(e[:, -1].min()),
+                "max": float(e[:, -1].max()),
+                "self_error": final_self,
+                "steps": sc.steps,
+                "mean_final": float(np.median([r["records"][-1]["mean"] for r in runs])),
+            }
         pe = np.asarray(path["error"])
         ax.loglog(path["median_seconds"], path["median_error"], "k-o", label=f"path (median of {pe.shape[1]})")
         ax.fill_between(path["median_seconds"], pe.min(axis=1), pe.max(axis=1), color="k", alpha=0.1)
@@ -156,43 +192,105 @@ def run(out: Path, full: bool) -> list[Section]:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
         f = save_figure(fig, out / f"furnace_rho{rho}.png")
-        figures.append(Figure(f, f"Closed furnace at rho = {rho}: median error over seeds (band: min..max) "
-                                 "against wall time for stochastic iteration's settings and Mitsuba's path "
-                                 f"({sc.path_spps[0]}..{sc.path_spps[-1]} spp); exact answer {exact:g}."))
+        figures.append(
+            Figure(
+                f,
+                f"Closed furnace at rho = {rho}: median error over seeds (band: min..max) "
+                "against wall time for stochastic iteration's settings and Mitsuba's path "
+                f"({sc.path_spps[0]}..{sc.path_spps[-1]} spp); exact answer {exact:g}.",
+            )
+        )
         best_si = min(per, key=lambda n: per[n]["median_error"])
         i_last = len(path["spp"]) - 1
         for name, p in per.items():
-            T = min(p["seconds"], path["median_seconds"][i_last])        # the longest common time
+            T = min(p["seconds"], path["median_seconds"][i_last])  # the longest common time
             si_T = error_at_time(T, p["curve_seconds"], p["curve_error"])
             path_T = error_at_time(T, path["median_seconds"], path["median_error"])
             p.update(equal_time=T, si_at_T=si_T, path_at_T=path_T)
-            rows.append((rho, name, p["steps"], p["seconds"], p["median_error"], p["min"], p["max"],
-                         p["self_error"], p["mean_final"], T, si_T, path_T,
-                         "SI" if si_T < path_T else ("path" if path_T < si_T else "-")))
-        rows.append((rho, f"path {path['spp'][i_last]} spp", path["spp"][i_last], path["median_seconds"][i_last],
-                     path["median_error"][i_last], float(pe[i_last].min()), float(pe[i_last].max()), None,
-                     None, None, None, None, ""))
-        summary["rho"][str(rho)] = {"si": per, "path": {k: path[k] for k in ("spp", "median_error",
-                                                                           "median_seconds", "compile_seconds")}}
-        text_bits.append(f"rho = {rho}: best SI setting {best_si} ({per[best_si]['median_error']:.3g} after "
-                         f"{per[best_si]['seconds']:.2f} s); path {path['median_error'][i_last]:.3g} after "
-                         f"{path['median_seconds'][i_last]:.2f} s at {path['spp'][i_last]} spp.")
+            rows.append(
+                (
+                    rho,
+                    name,
+                    p["steps"],
+                    p["seconds"],
+                    p["median_error"],
+                    p["min"],
+                    p["max"],
+                    p["self_error"],
+                    p["mean_final"],
+                    T,
+                    si_T,
+                    path_T,
+                    "SI" if si_T < path_T else ("path" if path_T < si_T else "-"),
+                )
+            )
+        rows.append(
+            (
+                rho,
+                f"path {path['spp'][i_last]} spp",
+                path["spp"][i_last],
+                path["median_seconds"][i_last],
+                path["median_error"][i_last],
+                float(pe[i_last].min()),
+                float(pe[i_last].max()),
+                None,
+                None,
+                None,
+                None,
+                None,
+                "",
+            )
+        )
+        summary["rho"][str(rho)] = {
+            "si": per,
+            "path": {k: path[k] for k in ("spp", "median_error", "median_seconds", "compile_seconds")},
+        }
+        text_bits.append(
+            f"rho = {rho}: best SI setting {best_si} ({per[best_si]['median_error']:.3g} after "
+            f"{per[best_si]['seconds']:.2f} s); path {path['median_error'][i_last]:.3g} after "
+            f"{path['median_seconds'][i_last]:.2f} s at {path['spp'][i_last]} spp."
+        )
     write_json(out / "summary.json", summary)
-    text = ("The closed furnace (inside of a cube, Le = 1, reflectance rho; exact L = 1/(1-rho) everywhere), "
-            f"{'the full scale' if full else 'quick scale'}: {sc.steps} steps of stochastic iteration with "
-            f"{sc.lines}x{sc.lines} lines, {sc.patches} patches budget, pcg32, {sc.seeds} seeds per "
-            f"setting; path at {sc.path_spps[0]}..{sc.path_spps[-1]} spp over {sc.path_seeds} seeds "
-            "(32x32 image, box filter). Errors: SI area-weighted patch L1, path image L1, both relative to the "
-            "exact answer. Mitsuba's path caps its Russian-roulette survival at 0.95, so above an albedo of about "
-            "0.975 its variance is infinite and its mean swings by large factors: all comparisons are MEDIANS over "
-            "seeds. Equal time T: the longer of the two runs cut to the shorter one's wall time; each median "
-            "curve is interpolated log-log at T. " + " ".join(text_bits))
-    table = Table("Which wins where: final median errors (SI after all steps; path at its largest spp) and both "
-                  "median errors at the equal time T",
-                  ("rho", "method", "steps / spp", "seconds", "median error", "min", "max", "SI self-estimate",
-                   "SI median patch mean", "T (s)", "SI at T", "path at T", "wins at T"), rows)
-    return [Section("Stiff furnace: stochastic iteration against path at equal time", text, figures,
-                    [table], findings=findings(rows))]
+    text = (
+        "The closed furnace (inside of a cube, Le = 1, reflectance rho; exact L = 1/(1-rho) everywhere), "
+        f"{'the full scale' if full else 'quick scale'}: {sc.steps} steps of stochastic iteration with "
+        f"{sc.lines}x{sc.lines} lines, {sc.patches} patches budget, pcg32, {sc.seeds} seeds per "
+        f"setting; path at {sc.path_spps[0]}..{sc.path_spps[-1]} spp over {sc.path_seeds} seeds "
+        "(32x32 image, box filter). Errors: SI area-weighted patch L1, path image L1, both relative to the "
+        "exact answer. Mitsuba's path caps its Russian-roulette survival at 0.95, so above an albedo of about "
+        "0.975 its variance is infinite and its mean swings by large factors: all comparisons are MEDIANS over "
+        "seeds. Equal time T: the longer of the two runs cut to the shorter one's wall time; each median "
+        "curve is interpolated log-log at T. " + " ".join(text_bits)
+    )
+    table = Table(
+        "Which wins where: final median errors (SI after all steps; path at its largest spp) and both "
+        "median errors at the equal time T",
+        (
+            "rho",
+            "method",
+            "steps / spp",
+            "seconds",
+            "median error",
+            "min",
+            "max",
+            "SI self-estimate",
+            "SI median patch mean",
+            "T (s)",
+            "SI at T",
+            "path at T",
+            "wins at T",
+        ),
+        rows,
+    )
+    return [
+        Section(
+            "Stiff furnace: stochastic iteration against path at equal time",
+            text,
+            figures,
+            [table],
+            findings=findings(rows),
+        )
+    ]
 
 
 def findings(rows) -> list[Finding]:
@@ -203,8 +301,18 @@ def findings(rows) -> list[Finding]:
         return []
     wins = [r for r in picked if r[12] == "SI"]
     measured = "; ".join(f"rho = {r[0]:g}: SI {r[10]:.1%}, path {r[11]:.1%} at {r[9]:.1f} s" for r in picked)
-    verdict = ("SI ahead at every albedo" if len(wins) == len(picked) else
-               "path ahead at every albedo" if not wins else
-               f"SI ahead at rho = {', '.join(f'{r[0]:g}' for r in wins)}")
-    return [Finding("At equal time in the closed stiff furnace, with the integrator's defaults, which method "
-                    "has the lower error?", measured, verdict)]
+    verdict = (
+        "SI ahead at every albedo"
+        if len(wins) == len(picked)
+        else "path ahead at every albedo"
+        if not wins
+        else f"SI ahead at rho = {', '.join(f'{r[0]:g}' for r in wins)}"
+    )
+    return [
+        Finding(
+            "At equal time in the closed stiff furnace, with the integrator's defaults, which method "
+            "has the lower error?",
+            measured,
+            verdict,
+        )
+    ]

@@ -40,8 +40,19 @@ from si_mitsuba.errors import StudyError
 from si_mitsuba.study.output import read_json_or_none, save_figure, warn, write_json
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.runner import error_at_time
-from si_mitsuba.study.scaffold import (BATCHES, BIAS_FACTOR, COLORS, Scale, bias_or_variance, checkpoints,
-                                       final_values, sampler, seed_mean_error, seeds, series)
+from si_mitsuba.study.scaffold import (
+    BATCHES,
+    BIAS_FACTOR,
+    COLORS,
+    Scale,
+    bias_or_variance,
+    checkpoints,
+    final_values,
+    sampler,
+    seed_mean_error,
+    seeds,
+    series,
+)
 from si_mitsuba.transport.settings import PAPER
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
@@ -66,6 +77,7 @@ class StrategiesScale(Scale):
     """The study's scale: lines, patch budget, steps, seeds per seeded
     generator, image side, display spp, the patch solve's rays per patch and
     the generators run."""
+
     lines: int
     patches: int
     steps: int
@@ -94,12 +106,14 @@ def _check_scale(sc) -> StrategiesScale:
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise StrategiesStudyError(f"scale entry {k!r} must be an integer >= 1, got {v!r}")
     if sc.steps < 2 * BATCHES:
-        raise StrategiesStudyError(f"scale entry 'steps' must be >= {2 * BATCHES} (two per batch of the "
-                                   f"self-estimate), got {sc.steps}")
+        raise StrategiesStudyError(
+            f"scale entry 'steps' must be >= {2 * BATCHES} (two per batch of the self-estimate), got {sc.steps}"
+        )
     bad = [g for g in sc.generators if g not in COLORS]
     if bad or not sc.generators:
-        raise StrategiesStudyError(f"scale entry 'generators' must name some of {', '.join(COLORS)}, "
-                                   f"got {sc.generators!r}")
+        raise StrategiesStudyError(
+            f"scale entry 'generators' must name some of {', '.join(COLORS)}, got {sc.generators!r}"
+        )
     return sc
 
 
@@ -108,8 +122,17 @@ def make_integrator(strategy: str, gen: str, seed: int, sc: StrategiesScale):
 
     params = {"m": int(sc.steps)} if gen == "hammersley" else {}
     # display: the paper's (each hit shows its patch's mean), which its Fig. 8 images show.
-    return mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "lines": sc.lines, "display": "patch",
-                         "patches": sc.patches, "sampler": sampler(gen, seed, **params), **STRATEGY_OPTIONS})
+    return mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "strategy": strategy,
+            "lines": sc.lines,
+            "display": "patch",
+            "patches": sc.patches,
+            "sampler": sampler(gen, seed, **params),
+            **STRATEGY_OPTIONS,
+        }
+    )
 
 
 def _fig8_name(gen: str, steps: int) -> str:
@@ -118,6 +141,7 @@ def _fig8_name(gen: str, steps: int) -> str:
 
 def _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out):
     import drjit as dr
+
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
     from si_mitsuba.study.runner import iteration_curve
@@ -126,7 +150,7 @@ def _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out):
     fig8 = {("rand", 1, min(FIG8_STEPS, steps)), ("pcg32", 1, steps)} if strategy == "shooting" else set()
 
     def compute(key, ckpt):
-        scene = scene_ref.get()      # a piece carries the scene by reference (it may run on a Dask worker)
+        scene = scene_ref.get()  # a piece carries the scene by reference (it may run on a Dask worker)
         integ = make_integrator(strategy, gen, seed, sc)
 
         def measure(it, bm):
@@ -140,16 +164,26 @@ def _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out):
                 dr.eval(img)
                 img = np.asarray(img)
                 name = _fig8_name(gen, m)
-                write_exr(out / f"{name}.exr", img, {"si_mitsuba.generator": gen, "si_mitsuba.steps": m,
-                                                     "si_mitsuba.strategy": strategy})
+                write_exr(
+                    out / f"{name}.exr",
+                    img,
+                    {"si_mitsuba.generator": gen, "si_mitsuba.steps": m, "si_mitsuba.strategy": strategy},
+                )
                 write_png(out / f"{name}.png", img)
             return rec
 
         at = checkpoints(steps, extra=[a for _, _, a in fig8])
-        rec = iteration_curve(integ, scene, steps, at, measure, checkpoint=ckpt, checkpoint_seconds=30.0,
-                              batches=BATCHES)
-        rec.update(strategy=strategy, generator=gen, seed=seed, patches=int(integ.atlas.count),
-                   integrator=str(integ), radiance=integ.patch_radiance().astype(np.float32))
+        rec = iteration_curve(
+            integ, scene, steps, at, measure, checkpoint=ckpt, checkpoint_seconds=30.0, batches=BATCHES
+        )
+        rec.update(
+            strategy=strategy,
+            generator=gen,
+            seed=seed,
+            patches=int(integ.atlas.count),
+            integrator=str(integ),
+            radiance=integ.patch_radiance().astype(np.float32),
+        )
         if strategy == "combined":
             rec["shots"] = int(integ.operator.shots)
         return rec
@@ -159,6 +193,7 @@ def _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out):
 
 def _plot(curves, sc, path, caption_scale):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -174,9 +209,9 @@ def _plot(curves, sc, path, caption_scale):
             axes[0].loglog(at, med, color=c, ls=ls, label=label)
             if len(runs) > 1:
                 axes[0].fill_between(at, m.min(axis=0), m.max(axis=0), color=c, alpha=0.12)
-            keep = t > 0                       # step 1 (compile) is off the time axis
+            keep = t > 0  # step 1 (compile) is off the time axis
             axes[1].loglog(t[keep], med[keep], color=c, ls=ls, marker=".", ms=3)
-            if gen == "pcg32":                 # the self-estimate of the good generator only, to stay legible
+            if gen == "pcg32":  # the self-estimate of the good generator only, to stay legible
                 _, s = series(runs, "self_error")
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)
@@ -205,11 +240,31 @@ def _verdicts(curves, sc, solution, areas, ref_err):
             seed_mean = seed_mean_error(runs, solution, areas)
             seconds = float(np.median([r["seconds"][-1] for r in runs]))
             # err(M) / err(M/10): about 10^-1/2 = 0.32 where the error is noise, near 1 where it stalls
-            decay = float(np.median([error_at_time(r["at"][-1], r["at"], [x["patch_error"] for x in r["records"]])
-                                     / error_at_time(r["at"][-1] / 10, r["at"],
-                                                     [x["patch_error"] for x in r["records"]]) for r in runs]))
-            rows.append((strategy, gen, len(runs), float(np.median(err)), float(err.min()), float(err.max()),
-                         self_e, ratio, seed_mean, decay, seconds, verdict))
+            decay = float(
+                np.median(
+                    [
+                        error_at_time(r["at"][-1], r["at"], [x["patch_error"] for x in r["records"]])
+                        / error_at_time(r["at"][-1] / 10, r["at"], [x["patch_error"] for x in r["records"]])
+                        for r in runs
+                    ]
+                )
+            )
+            rows.append(
+                (
+                    strategy,
+                    gen,
+                    len(runs),
+                    float(np.median(err)),
+                    float(err.min()),
+                    float(err.max()),
+                    self_e,
+                    ratio,
+                    seed_mean,
+                    decay,
+                    seconds,
+                    verdict,
+                )
+            )
     return rows
 
 
@@ -227,10 +282,11 @@ def _reference(out: Path, scene, atlas, sc: dict, params: dict):
         try:
             with np.load(path, allow_pickle=False) as z:
                 return z["L"].copy(), meta["info"]
-        except (OSError, ValueError, KeyError) as e:       # a damaged archive: solve again
+        except (OSError, ValueError, KeyError) as e:  # a damaged archive: solve again
             warn(f"{path} cannot be read ({e}); solving the patch system again")
-    solution, sinfo = converged_patch_solution(scene, atlas, rays_per_patch=sc.solve_rays,
-                                               cache_dir=out, scene_file=SCENE, params=params)
+    solution, sinfo = converged_patch_solution(
+        scene, atlas, rays_per_patch=sc.solve_rays, cache_dir=out, scene_file=SCENE, params=params
+    )
     info = {k: v for k, v in sinfo.items() if not isinstance(v, np.ndarray)}
     atomic_write(path, lambda tmp: np.savez(tmp, L=solution))
     write_json(meta_path, {"patches": int(atlas.count), "solve_rays": sc.solve_rays, "info": info})
@@ -250,14 +306,14 @@ def study(out: Path, sc: StrategiesScale | dict, progress: bool = True) -> list[
     params = {"resx": sc.res, "resy": sc.res, "spp": sc.display_spp}
     scene = load_scene(SCENE, params)
 
-    # ---- the one reference: the patch solve of this atlas
+    # ------------------------------------------------------------ the one reference: the patch solve of this atlas
     probe = make_integrator("directions", "pcg32", 1, sc)
     probe.step(scene, 1)
     areas = probe.patch_areas()
     solution, sinfo = _reference(out, scene, probe.atlas, sc, params)
     ref_err = float(sinfo["relative_error_estimate"])
 
-    # ---- the curves
+    # ------------------------------------------------------------ the curves
     pieces, index, piece_settings = {}, {}, {}
     scene_ref = SceneRef(SCENE, params, scene)
     for strategy in STRATEGIES:
@@ -265,79 +321,129 @@ def study(out: Path, sc: StrategiesScale | dict, progress: bool = True) -> list[
             for seed in seeds(gen, sc.seeds):
                 key = f"{strategy}_{gen}_s{seed}"
                 pieces[key] = _curve_piece(scene_ref, sc, strategy, gen, seed, solution, out)
-                piece_settings[key] = {"strategy": strategy, "options": STRATEGY_OPTIONS, "generator": gen,
-                                       "seed": seed}
+                piece_settings[key] = {
+                    "strategy": strategy,
+                    "options": STRATEGY_OPTIONS,
+                    "generator": gen,
+                    "seed": seed,
+                }
                 index.setdefault((strategy, gen), []).append(key)
     t0 = time.perf_counter()
-    results = run_pieces(out / "curves", pieces, desc="strategies curves", progress=progress, scale=sc,
-                         settings=piece_settings)
+    results = run_pieces(
+        out / "curves", pieces, desc="strategies curves", progress=progress, scale=sc, settings=piece_settings
+    )
     curves = {k: [results[key] for key in keys] for k, keys in index.items()}
     for rs in curves.values():
         for r in rs:
             if r["patches"] != int(probe.atlas.count):
-                raise StrategiesStudyError(f"a saved curve has {r['patches']} patches, the atlas "
-                                           f"{probe.atlas.count}: delete {out / 'curves'} (other settings)")
+                raise StrategiesStudyError(
+                    f"a saved curve has {r['patches']} patches, the atlas "
+                    f"{probe.atlas.count}: delete {out / 'curves'} (other settings)"
+                )
 
-    # ---- figures
+    # ------------------------------------------------------------ figures
     quick = "quick scale: " if sc.steps < 10000 else "the paper's scale: "
-    scale_note = (f"{quick}{sc.steps} steps, {sc.lines}x{sc.lines} lines, {probe.atlas.count} patches, "
-                  f"{sc.seeds} seeds per seeded generator"
-                  + (" (the paper: 10^4 steps)" if sc.steps < 10000 else ""))
+    scale_note = (
+        f"{quick}{sc.steps} steps, {sc.lines}x{sc.lines} lines, {probe.atlas.count} patches, "
+        f"{sc.seeds} seeds per seeded generator" + (" (the paper: 10^4 steps)" if sc.steps < 10000 else "")
+    )
     fig = _plot(curves, sc, out / "strategies_error.png", scale_note)
     figures = []
     left, right = _fig8_name("rand", min(FIG8_STEPS, sc.steps)), _fig8_name("pcg32", sc.steps)
     if "rand" in sc.generators:
-        figures.append(Figure(out / f"{left}.png", f"Fig. 8 (left): the Cornell box after "
-                              f"{min(FIG8_STEPS, sc.steps)} shooting steps with rand (seed 1), {scale_note}; "
-                              "the patches that no shooter has lit yet are still dark or blotchy."))
+        figures.append(
+            Figure(
+                out / f"{left}.png",
+                f"Fig. 8 (left): the Cornell box after "
+                f"{min(FIG8_STEPS, sc.steps)} shooting steps with rand (seed 1), {scale_note}; "
+                "the patches that no shooter has lit yet are still dark or blotchy.",
+            )
+        )
     if "pcg32" in sc.generators:
-        figures.append(Figure(out / f"{right}.png", f"Fig. 8 (right): the converged image, shooting with pcg32 "
-                              f"after {sc.steps} steps ({scale_note}), displayed through render_mean."))
+        figures.append(
+            Figure(
+                out / f"{right}.png",
+                f"Fig. 8 (right): the converged image, shooting with pcg32 "
+                f"after {sc.steps} steps ({scale_note}), displayed through render_mean.",
+            )
+        )
     rows = _verdicts(curves, sc, solution, areas, ref_err)
     by = {(r[0], r[1]): r for r in rows}
     good = [s for s in STRATEGIES if (s, "pcg32") in by]
-    fig_caption = (f"Error of the mean against the patch solve (direct solve, {sc.solve_rays} rays per patch, "
-                   f"its own error about {ref_err:.2%}) for the three strategies (colour) and four generators "
-                   f"(line style), against iterations (left; band: min..max over seeds; dotted: pcg32's own "
-                   f"batch-means error estimate) and against the steps' wall time (right), {scale_note}.")
+    fig_caption = (
+        f"Error of the mean against the patch solve (direct solve, {sc.solve_rays} rays per patch, "
+        f"its own error about {ref_err:.2%}) for the three strategies (colour) and four generators "
+        f"(line style), against iterations (left; band: min..max over seeds; dotted: pcg32's own "
+        f"batch-means error estimate) and against the steps' wall time (right), {scale_note}."
+    )
     if good:
-        fig_caption += " Final median errors with pcg32: " + ", ".join(
-            f"{s} {by[(s, 'pcg32')][3]:.2%}" for s in good) + "."
+        fig_caption += (
+            " Final median errors with pcg32: " + ", ".join(f"{s} {by[(s, 'pcg32')][3]:.2%}" for s in good) + "."
+        )
     figures.append(Figure(fig, fig_caption))
 
-    # ---- does the low-discrepancy failure carry over to shooting?
+    # ------------------------------------------------------------ low discrepancy under shooting
     def describe(s, gen):
         r = by[(s, gen)]
         good = f", pcg32 {by[(s, 'pcg32')][3]:.2%}" if (s, "pcg32") in by else ""
-        return (f"{s} {r[3]:.2%} ({r[11]}, {r[7]:.1f}x explained, last-decade decay {r[9]:.2f}{good})")
+        return f"{s} {r[3]:.2%} ({r[11]}, {r[7]:.1f}x explained, last-decade decay {r[9]:.2f}{good})"
 
-    verdict_lines = [f"{gen}: " + ", ".join(describe(s, gen) for s in STRATEGIES)
-                     for gen in ("halton", "hammersley") if gen in sc.generators]
-    write_json(out / "summary.json", {"final": rows, "scale": sc.as_dict(), "strategy_options": STRATEGY_OPTIONS,
-                                      "patch_solution": {k: v for k, v in sinfo.items()
-                                                         if not isinstance(v, np.ndarray)},
-                                      "curves_seconds": time.perf_counter() - t0,
-                                      "first_step_seconds_median": float(np.median(
-                                          [r["first_step_seconds"] for rs in curves.values() for r in rs])),
-                                      "combined_shots": {f"{g}": [r.get("shots") for r in curves[("combined", g)]]
-                                                         for g in sc.generators}})
-    text = (f"The Cornell box ({SCENE.name}, {sc.res}x{sc.res}), {scale_note}. Every strategy takes one "
-            "bundle direction per step with a jittered offset (combined: shooting with probability 0.5), so all "
-            "three have the same expected operator; the shooting operator's bound of G (bound 0.01) costs a "
-            "few tenths of a percent of energy. Reference: the patch solve of the same atlas "
-            f"({sc.solve_rays} rays per patch, estimated error {ref_err:.2%}). hammersley's m is the step count "
-            f"({sc.steps}). Verdict rule (as in the Fig. 5 study): a final error more than {BIAS_FACTOR:g}x "
-            "sqrt(self-estimate^2 + reference error^2) is a bias; the batch-means self-estimate assumes a "
-            "stationary sequence, which halton and hammersley (whose first coordinate i/m sweeps once) are not, "
-            "so for them the last-decade decay err(M)/err(M/10) is the better witness (0.32 for noise, 1 for a "
-            "stalled error). Low-discrepancy sequences by strategy: "
-            + ("; ".join(verdict_lines) if verdict_lines else "not run") + ".")
-    table = Table("Final errors (area-weighted patch L1 vs the patch solve) per strategy and generator",
-                  ("strategy", "generator", "runs", "median error", "min", "max", "self-estimate",
-                   "error / explained", "seed-mean error", "err(M) / err(M/10)", "step seconds (median)",
-                   "verdict"), rows)
-    return [Section("Strategies: Fig. 8, and shooting vs directions vs combined", text, figures, [table],
-                    findings=findings(by))]
+    verdict_lines = [
+        f"{gen}: " + ", ".join(describe(s, gen) for s in STRATEGIES)
+        for gen in ("halton", "hammersley")
+        if gen in sc.generators
+    ]
+    write_json(
+        out / "summary.json",
+        {
+            "final": rows,
+            "scale": sc.as_dict(),
+            "strategy_options": STRATEGY_OPTIONS,
+            "patch_solution": {k: v for k, v in sinfo.items() if not isinstance(v, np.ndarray)},
+            "curves_seconds": time.perf_counter() - t0,
+            "first_step_seconds_median": float(
+                np.median([r["first_step_seconds"] for rs in curves.values() for r in rs])
+            ),
+            "combined_shots": {f"{g}": [r.get("shots") for r in curves[("combined", g)]] for g in sc.generators},
+        },
+    )
+    text = (
+        f"The Cornell box ({SCENE.name}, {sc.res}x{sc.res}), {scale_note}. Every strategy takes one "
+        "bundle direction per step with a jittered offset (combined: shooting with probability 0.5), so all "
+        "three have the same expected operator; the shooting operator's bound of G (bound 0.01) costs a "
+        "few tenths of a percent of energy. Reference: the patch solve of the same atlas "
+        f"({sc.solve_rays} rays per patch, estimated error {ref_err:.2%}). hammersley's m is the step count "
+        f"({sc.steps}). Verdict rule (as in the Fig. 5 study): a final error more than {BIAS_FACTOR:g}x "
+        "sqrt(self-estimate^2 + reference error^2) is a bias; the batch-means self-estimate assumes a "
+        "stationary sequence, which halton and hammersley (whose first coordinate i/m sweeps once) are not, "
+        "so for them the last-decade decay err(M)/err(M/10) is the better witness (0.32 for noise, 1 for a "
+        "stalled error). Low-discrepancy sequences by strategy: "
+        + ("; ".join(verdict_lines) if verdict_lines else "not run")
+        + "."
+    )
+    table = Table(
+        "Final errors (area-weighted patch L1 vs the patch solve) per strategy and generator",
+        (
+            "strategy",
+            "generator",
+            "runs",
+            "median error",
+            "min",
+            "max",
+            "self-estimate",
+            "error / explained",
+            "seed-mean error",
+            "err(M) / err(M/10)",
+            "step seconds (median)",
+            "verdict",
+        ),
+        rows,
+    )
+    return [
+        Section(
+            "Strategies: Fig. 8, and shooting vs directions vs combined", text, figures, [table], findings=findings(by)
+        )
+    ]
 
 
 def findings(by: dict) -> list[Finding]:
@@ -350,11 +456,20 @@ def findings(by: dict) -> list[Finding]:
         return []
     # A stalled error: flagged a bias, or its last decade did not fall (noise falls to 0.32).
     stalled = [g for g in lds if by[("shooting", g)][11] == "bias" or by[("shooting", g)][9] > 0.6]
-    measured = ", ".join(f"{g} {by[('shooting', g)][3]:.1%} (decay {by[('shooting', g)][9]:.2f})"
-                         for g in lds + ["pcg32"] if ("shooting", g) in by)
+    measured = ", ".join(
+        f"{g} {by[('shooting', g)][3]:.1%} (decay {by[('shooting', g)][9]:.2f})"
+        for g in lds + ["pcg32"]
+        if ("shooting", g) in by
+    )
     verdict = "confirmed" if len(stalled) == len(lds) else ("not confirmed" if not stalled else "partly")
-    return [Finding("Shooting inherits the low-discrepancy failure of the directions operator "
-                    "(Halton and Hammersley stall; a good generator keeps falling)", measured, verdict)]
+    return [
+        Finding(
+            "Shooting inherits the low-discrepancy failure of the directions operator "
+            "(Halton and Hammersley stall; a good generator keeps falling)",
+            measured,
+            verdict,
+        )
+    ]
 
 
 def run(out: Path, full: bool) -> list[Section]:

@@ -22,7 +22,6 @@ from pathlib import Path
 
 from si_mitsuba.study.scaffold import Scale
 
-
 SEED = 1
 KS = (1, 2, 3, 4)
 
@@ -31,14 +30,17 @@ KS = (1, 2, 3, 4)
 class UniformityScale(Scale):
     """The study's scale: values per generator, pi_powers' values (None: its
     whole exact length), points in the pair scatter plots."""
+
     n: int
     pi_n: int | None
     scatter: int
 
 
 # quick: well under a minute on 2 cores; full: ten times the values (pi_powers: its whole length)
-SCALES = {False: UniformityScale(n=200_000, pi_n=10_000, scatter=3000),
-          True: UniformityScale(n=2_000_000, pi_n=None, scatter=5000)}
+SCALES = {
+    False: UniformityScale(n=200_000, pi_n=10_000, scatter=3000),
+    True: UniformityScale(n=2_000_000, pi_n=None, scatter=5000),
+}
 SCATTER_NAMES = ("rand", "mt19937", "pcg32", "halton", "hammersley", "pi_powers")
 
 
@@ -46,8 +48,15 @@ def _settings(full: bool) -> dict:
     from si_mitsuba import generators as G
 
     sc = SCALES[full]
-    return dict(n=sc.n, pi_n=sc.pi_n or G.PI_POWERS_MAX, seed=SEED, ks=list(KS), scatter=sc.scatter,
-                names=G.names(), hammersley_m=G.HAMMERSLEY_M)
+    return dict(
+        n=sc.n,
+        pi_n=sc.pi_n or G.PI_POWERS_MAX,
+        seed=SEED,
+        ks=list(KS),
+        scatter=sc.scatter,
+        names=G.names(),
+        hammersley_m=G.HAMMERSLEY_M,
+    )
 
 
 def _compute(settings: dict) -> dict:
@@ -75,8 +84,10 @@ def _load_or_compute(out: Path, full: bool) -> dict:
 
 def _scatter_figure(out: Path, count: int) -> Path:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from si_mitsuba import generators as G
     from si_mitsuba.study.output import save_figure
 
@@ -95,8 +106,10 @@ def _scatter_figure(out: Path, count: int) -> Path:
 
 def _chi_figure(out: Path, results: dict) -> Path:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from si_mitsuba.study.output import save_figure
 
     fig, ax = plt.subplots(figsize=(8, 5))
@@ -124,14 +137,24 @@ def run(out: Path, full: bool = False) -> list:
     pairs = _scatter_figure(out, s["scatter"])
     chi = _chi_figure(out, results)
 
-    header = ["generator", "values"] + [f"k={k}: chi2/dof (p)" for k in s["ks"]] + \
-             ["pairs near diagonal (expected)", "fine bins hit (expected)"]
+    header = (
+        ["generator", "values"]
+        + [f"k={k}: chi2/dof (p)" for k in s["ks"]]
+        + ["pairs near diagonal (expected)", "fine bins hit (expected)"]
+    )
     rows = []
     for name, r in results.items():
         cells = [f"{c['ratio']:.3g} ({c['p_value']:.2g}) b={c['bins']}" for c in r["chi_square"]]
         d, h = r["diagonal"], r["bins_hit"]
-        rows.append([name, r["n"], *cells, f"{d['measured']:.4f} ({d['expected']:.4f})",
-                     f"{h['measured']:.4f} ({h['expected']:.4f})"])
+        rows.append(
+            [
+                name,
+                r["n"],
+                *cells,
+                f"{d['measured']:.4f} ({d['expected']:.4f})",
+                f"{h['measured']:.4f} ({h['expected']:.4f})",
+            ]
+        )
     text = (
         "Stochastic iteration uses consecutive values of one stream in consecutive steps, so the k-th "
         "order term needs consecutive k-tuples to be uniform in [0,1]^k (k-uniformity). Each generator's "
@@ -141,22 +164,36 @@ def run(out: Path, full: bool = False) -> list:
         "low discrepancy) and fail from k = 2 on, as the paper says; pi_powers is tested over its exact "
         f"length ({s['pi_n']} values here). The fine-bin column shows rand's lattice: its values are "
         f"k/32767, so at most half of 2^16 bins can be hit. Hammersley with m = {s['hammersley_m']} repeats "
-        f"after {s['hammersley_m']} values, which the fine-bin column also shows.")
-    return [Section(
-        "Generators: k-uniformity of consecutive tuples",
-        text,
-        figures=[
-            Figure(pairs, "Consecutive pairs of each 1D stream: the random generators fill the square; "
-                          "Halton's pairs lie on a few lines that leave a band around the diagonal empty, and "
-                          "Hammersley's lie on the diagonal itself (its 1D stream i/m increases by 1/m)."),
-            Figure(chi, "Chi-square of non-overlapping k-tuples divided by its degrees of freedom, per "
-                        "generator and k: about 1 means uniform; Halton and Hammersley are far below 1 at "
-                        "k = 1 and thousands of times above it from k = 2 on (ratios below 1e-4, "
-                        "Halton's exact 0 at k = 1, are drawn at 1e-4)."),
-        ],
-        tables=[Table(f"k-uniformity diagnostics (seed {s['seed']}); p: upper-tail p-value, b: cells per axis",
-                      header, rows)],
-    )]
+        f"after {s['hammersley_m']} values, which the fine-bin column also shows."
+    )
+    return [
+        Section(
+            "Generators: k-uniformity of consecutive tuples",
+            text,
+            figures=[
+                Figure(
+                    pairs,
+                    "Consecutive pairs of each 1D stream: the random generators fill the square; "
+                    "Halton's pairs lie on a few lines that leave a band around the diagonal empty, and "
+                    "Hammersley's lie on the diagonal itself (its 1D stream i/m increases by 1/m).",
+                ),
+                Figure(
+                    chi,
+                    "Chi-square of non-overlapping k-tuples divided by its degrees of freedom, per "
+                    "generator and k: about 1 means uniform; Halton and Hammersley are far below 1 at "
+                    "k = 1 and thousands of times above it from k = 2 on (ratios below 1e-4, "
+                    "Halton's exact 0 at k = 1, are drawn at 1e-4).",
+                ),
+            ],
+            tables=[
+                Table(
+                    f"k-uniformity diagnostics (seed {s['seed']}); p: upper-tail p-value, b: cells per axis",
+                    header,
+                    rows,
+                )
+            ],
+        )
+    ]
 
 
 def main(argv=None) -> int:

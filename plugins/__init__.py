@@ -6,5 +6,7 @@ si_mitsuba`` registers them all: ``samplers`` (one sampler per generator of
 integrator). Each module registers its plugins on its last line.
 """
 
-from . import samplers  # noqa: F401
-from . import stochastic_iteration  # noqa: F401
+from . import (
+    samplers,  # noqa: F401
+    stochastic_iteration,  # noqa: F401
+)

@@ -1,8 +1,8 @@
 r"""
 .. _sampler-generators:
 
-Generator samplers (:monosp:`rand`, :monosp:`drand48`, :monosp:`mt19937`, :monosp:`mother`, :monosp:`truerandom`, :monosp:`halton`, :monosp:`hammersley`, :monosp:`pi_powers`, :monosp:`pcg32`)
------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------------
+Generator samplers (one per generator: :monosp:`rand`, :monosp:`pcg32`, ...)
+----------------------------------------------------------------------------
 
 Every generator of :func:`si_mitsuba.generators.names` as a Mitsuba sampler of
 the same name, so Mitsuba's own integrators (``path``, ``volpath``, ``prb``,
@@ -165,11 +165,11 @@ from si_mitsuba.generators import _state
 from si_mitsuba.generators.errors import check_int
 from si_mitsuba.generators.radical_inverse import MAX_INDEX
 
-_KEEP_WAVEFRONT = 2**32 - 1   # Mitsuba's "wavefront size not given": seed() keeps the last one
-_BLOCK = 256                  # mt19937, truerandom: default values per lane and pass (path uses
-                              # 2 + 6 per bounce; a fixed default keeps a file's layout image-independent)
-_PI_POWERS_BLOCK = 64         # pi_powers: default values per point
-_PI_CHUNK = 4096              # pi_powers values are fetched in whole chunks of this many
+_KEEP_WAVEFRONT = 2**32 - 1  # Mitsuba's "wavefront size not given": seed() keeps the last one
+_BLOCK = 256  # mt19937, truerandom: default values per lane and pass (path uses
+# 2 + 6 per bounce; a fixed default keeps a file's layout image-independent)
+_PI_POWERS_BLOCK = 64  # pi_powers: default values per point
+_PI_CHUNK = 4096  # pi_powers values are fetched in whole chunks of this many
 
 
 class SamplerError(G.GeneratorError):
@@ -190,8 +190,7 @@ def _all_active(active) -> bool:
     """True when the mask is a plain or literal ``True`` (no select needed)."""
     if isinstance(active, bool):
         return active
-    return (dr.is_array_v(active) and active.state == dr.VarState.Literal
-            and dr.width(active) == 1 and bool(active[0]))
+    return dr.is_array_v(active) and active.state == dr.VarState.Literal and dr.width(active) == 1 and bool(active[0])
 
 
 def _integer(props, key: str, default, lo: int, who: str):
@@ -217,9 +216,9 @@ class _Guard:
     def __init__(self, limit: int, over=None, bound=0):
         self.limit = limit
         self.over = dr.zeros(mi.UInt32, 1) if over is None else mi.UInt32(over)
-        dr.make_opaque(self.over)      # largest per-lane count past the limit (0: none)
-        self.bound = bound             # upper bound of every lane's count from eager draws;
-                                       # None once a draw was traced inside a loop
+        dr.make_opaque(self.over)  # largest per-lane count past the limit (0: none)
+        self.bound = bound  # upper bound of every lane's count from eager draws;
+        # None once a draw was traced inside a loop
 
     def copy(self) -> _Guard:
         return _Guard(self.limit, self.over, self.bound)
@@ -231,8 +230,11 @@ class _Guard:
     @staticmethod
     def restored(state: dict, who: str) -> _Guard:
         bound = state.get("bound")
-        return _Guard(_state.integer(state, "limit", who), [_state.integer(state, "over", who)],
-                      None if bound is None else _state.integer(state, "bound", who))
+        return _Guard(
+            _state.integer(state, "limit", who),
+            [_state.integer(state, "over", who)],
+            None if bound is None else _state.integer(state, "bound", who),
+        )
 
 
 class _Family:
@@ -245,7 +247,7 @@ class _Family:
     """
 
     def __init__(self):
-        self.pending = []        # samplers that drew under a limit since their last check
+        self.pending = []  # samplers that drew under a limit since their last check
 
     def note(self, sampler) -> None:
         if not any(s is sampler for s in self.pending):
@@ -272,23 +274,22 @@ class GeneratorSampler(mi.Sampler):
     (per-lane draws against ``self._guard``) and ``_over_text(count)``.
     """
 
-    generator = "?"      # the generator's name (set on each named class, else given to the constructor)
+    generator = "?"  # the generator's name (set on each named class, else given to the constructor)
 
     def __init__(self, props: mi.Properties, generator: str | None = None):
-        super().__init__(props)              # seed and sample_count: uint32, checked by Mitsuba
+        super().__init__(props)  # seed and sample_count: uint32, checked by Mitsuba
         if generator is not None:
             self.generator = generator
-        self._props = mi.Properties(props)   # for clone() and fork()
+        self._props = mi.Properties(props)  # for clone() and fork()
         self.base_seed = props.get("seed", 0)
         if self.sample_count() < 1:
-            raise SamplerError(f"{self.generator} sampler: sample_count must be at least 1, "
-                               f"got {self.sample_count()}")
+            raise SamplerError(f"{self.generator} sampler: sample_count must be at least 1, got {self.sample_count()}")
         self._read_params(props)
         self._family = _Family()
-        self._guard = None           # _Guard where a lane can run out, else None
-        self._in_base = False        # inside _base(): an override re-entered from Mitsuba's base class
-        self._render_seed = None     # s of the last seed(s, W); None: not seeded
-        self._advances = 0           # k: advance() calls since seeding
+        self._guard = None  # _Guard where a lane can run out, else None
+        self._in_base = False  # inside _base(): an override re-entered from Mitsuba's base class
+        self._render_seed = None  # s of the last seed(s, W); None: not seeded
+        self._advances = 0  # k: advance() calls since seeding
 
     def _read_params(self, props) -> None:
         """The generator's own parameters (none by default)."""
@@ -299,16 +300,22 @@ class GeneratorSampler(mi.Sampler):
 
     # ------------------------------------------------------------ state
     def _identity(self) -> dict:
-        return {"generator": self.generator,
-                "params": {"seed": self.base_seed, "sample_count": self.sample_count(), **self._params()}}
+        return {
+            "generator": self.generator,
+            "params": {"seed": self.base_seed, "sample_count": self.sample_count(), **self._params()},
+        }
 
     @property
     def state(self) -> dict:
         """The sampler's position (see the module docstring, **State**)."""
         out = {**self._identity(), "seeded": self._render_seed is not None, "reproducible": True}
         if self._render_seed is not None:
-            out.update(render_seed=self._render_seed, wavefront_size=self.wavefront_size(),
-                       advances=self._advances, **self._position())
+            out.update(
+                render_seed=self._render_seed,
+                wavefront_size=self.wavefront_size(),
+                advances=self._advances,
+                **self._position(),
+            )
         return out
 
     @state.setter
@@ -321,12 +328,12 @@ class GeneratorSampler(mi.Sampler):
         s = _state.integer(state, "render_seed", who)
         W = _state.integer(state, "wavefront_size", who, 1)
         k = _state.integer(state, "advances", who)
-        self._base("seed", 0, W)                         # the wavefront size only
+        self._base("seed", 0, W)  # the wavefront size only
         self._render_seed, self._advances = s, k
         try:
             self._restore(state, self.base_seed + s * W, W)
         except Exception:
-            self._render_seed = None                     # no half-restored state to draw from
+            self._render_seed = None  # no half-restored state to draw from
             raise
         dr.make_opaque(self._state())
 
@@ -352,14 +359,14 @@ class GeneratorSampler(mi.Sampler):
     def seed(self, seed, wavefront_size: int = _KEEP_WAVEFRONT) -> None:
         if self._in_base:
             return super().seed(seed, wavefront_size)
-        self._family.check()                 # errors of earlier draws come first
+        self._family.check()  # errors of earlier draws come first
         self._base("seed", seed, wavefront_size)
         s, W = _host_int(seed, "seed (the render seed s)"), self.wavefront_size()
         self._render_seed, self._advances = s, 0
         try:
             self._start(self.base_seed + s * W, W)
         except Exception:
-            self._render_seed = None         # no half-seeded state to draw from
+            self._render_seed = None  # no half-seeded state to draw from
             raise
         # in memory, not literals: a literal state (one lane) would be folded
         # into each kernel, and every draw would compile a kernel of its own
@@ -370,7 +377,7 @@ class GeneratorSampler(mi.Sampler):
             return super().advance()
         self._base("advance")
         if self._render_seed is not None:
-            self._family.check()             # a new pass starts from a sound state
+            self._family.check()  # a new pass starts from a sound state
             self._advances += 1
             self._advanced()
 
@@ -402,7 +409,7 @@ class GeneratorSampler(mi.Sampler):
             raise SamplerError(f"{self.generator} sampler: not seeded; call seed(seed, wavefront_size) first")
         guard = self._guard
         if guard is not None:
-            count = self._count()            # per-lane draws before this one
+            count = self._count()  # per-lane draws before this one
             self._before_draw(guard, count, n, active)
         uniform = _all_active(active)
         if uniform:
@@ -428,7 +435,7 @@ class GeneratorSampler(mi.Sampler):
         if guard.bound is not None:
             guard.bound += n
             if guard.bound <= guard.limit:
-                return                       # no lane can be past it: no read-back
+                return  # no lane can be past it: no read-back
         self._check_limits()
         most = int(dr.max(dr.select(active, count + n, 0))[0])
         if most > guard.limit:
@@ -439,8 +446,9 @@ class GeneratorSampler(mi.Sampler):
         integrator's loop stays finite (a repeated value could keep a path
         alive for ever); the guard records it, and the error follows."""
         ids = self._lane_ids()
-        out = [dr.select(count + i < guard.limit, v, mi.sample_tea_float32(ids, count + i))
-               for i, v in enumerate(values)]
+        out = [
+            dr.select(count + i < guard.limit, v, mi.sample_tea_float32(ids, count + i)) for i, v in enumerate(values)
+        ]
         past = mi.Bool(active) & (count + n > guard.limit)
         dr.scatter_reduce(dr.ReduceOp.Max, guard.over, count + n, 0, past)
         return out
@@ -468,7 +476,7 @@ class GeneratorSampler(mi.Sampler):
     def clone(self) -> GeneratorSampler:
         other = self._sibling()
         if self._render_seed is not None:
-            other._base("seed", 0, self.wavefront_size())      # the wavefront size only
+            other._base("seed", 0, self.wavefront_size())  # the wavefront size only
             other._render_seed, other._advances = self._render_seed, self._advances
             other._guard = None if self._guard is None else self._guard.copy()
             other._copy_from(self)
@@ -478,10 +486,11 @@ class GeneratorSampler(mi.Sampler):
         self._set_state(dr.copy(other._state()))
 
     def to_string(self) -> str:
-        seeded = (f"s={self._render_seed}, W={self.wavefront_size()}"
-                  if self._render_seed is not None else "not seeded")
-        return (f"{type(self).__name__}[generator={self.generator!r}, seed={self.base_seed}, "
-                f"sample_count={self.sample_count()}, {seeded}]")
+        seeded = f"s={self._render_seed}, W={self.wavefront_size()}" if self._render_seed is not None else "not seeded"
+        return (
+            f"{type(self).__name__}[generator={self.generator!r}, seed={self.base_seed}, "
+            f"sample_count={self.sample_count()}, {seeded}]"
+        )
 
 
 # ------------------------------------------------------------ sampler families
@@ -501,7 +510,8 @@ class StreamSampler(GeneratorSampler):
         except G.GeneratorError as e:
             raise SamplerError(
                 f"{self.generator} sampler: lane seeds seed + s*W + j = {first} .. {first + W - 1} "
-                f"(seed={self.base_seed}, s={self._render_seed}, W={W}): {e}") from e
+                f"(seed={self.base_seed}, s={self._render_seed}, W={W}): {e}"
+            ) from e
 
     def _values(self, n: int, uniform: bool) -> list:
         return [self._lanes.next_float32() for _ in range(n)]
@@ -535,8 +545,12 @@ class BufferedStreamSampler(StreamSampler):
         return {"block": self.block}
 
     def _position(self) -> dict:
-        return {**super()._position(), "drawn": self._drawn.numpy().copy(), "used_before": self._used_before,
-                "guard": self._guard.state}
+        return {
+            **super()._position(),
+            "drawn": self._drawn.numpy().copy(),
+            "used_before": self._used_before,
+            "guard": self._guard.state,
+        }
 
     def _restore(self, state: dict, first: int, W: int) -> None:
         who = f"{self.generator} sampler"
@@ -551,8 +565,8 @@ class BufferedStreamSampler(StreamSampler):
 
     def _fresh_block(self) -> None:
         self._drawn = dr.opaque(mi.UInt32, 0, self._lanes.width)  # values drawn from this block
-        self._guard = _Guard(self._lanes.capacity)               # known on the host here
-        self._used_before = 0        # most values a lane had drawn at the last advance()
+        self._guard = _Guard(self._lanes.capacity)  # known on the host here
+        self._used_before = 0  # most values a lane had drawn at the last advance()
 
     def _values(self, n: int, uniform: bool) -> list:
         self._drawn = self._drawn + n
@@ -560,9 +574,11 @@ class BufferedStreamSampler(StreamSampler):
             return super()._values(n, uniform)
         except G.GeneratorError as e:
             # the lanes count eager draws on the host, masked-off lanes included
-            raise SamplerError(f"{self.generator} sampler: the lanes' block of {self._guard.limit} values is "
-                               f"used up by eager draws (masked ones count for every lane); raise the "
-                               f"sampler's block parameter ({e})") from e
+            raise SamplerError(
+                f"{self.generator} sampler: the lanes' block of {self._guard.limit} values is "
+                f"used up by eager draws (masked ones count for every lane); raise the "
+                f"sampler's block parameter ({e})"
+            ) from e
 
     def _count(self):
         return self._drawn
@@ -574,10 +590,12 @@ class BufferedStreamSampler(StreamSampler):
         self._lanes, self._drawn = state
 
     def _over_text(self, most: int) -> str:
-        return (f"{self.generator} sampler: a lane drew {most} values in one pass, more than its block of "
-                f"{self._guard.limit} (W={self._lanes.width} lanes); raise the sampler's block parameter, e.g. "
-                f"<integer name=\"block\" value=\"{max(2 * self._guard.limit, most)}\"/> (memory: W x block x 4 "
-                f"bytes), or render fewer bounces or fewer samples per pass")
+        return (
+            f"{self.generator} sampler: a lane drew {most} values in one pass, more than its block of "
+            f"{self._guard.limit} (W={self._lanes.width} lanes); raise the sampler's block parameter, e.g. "
+            f'<integer name="block" value="{max(2 * self._guard.limit, most)}"/> (memory: W x block x 4 '
+            f"bytes), or render fewer bounces or fewer samples per pass"
+        )
 
     def _copy_from(self, other) -> None:
         # the host side of the lanes (the bit source, the block) must not be
@@ -613,8 +631,9 @@ class FileStreamSampler(BufferedStreamSampler):
         if "path" in props:
             path = props.get("path")
             if not isinstance(path, str):
-                raise SamplerError(f"{self.generator} sampler: parameter path must be a string (a file name), "
-                                   f"got {path!r}")
+                raise SamplerError(
+                    f"{self.generator} sampler: parameter path must be a string (a file name), got {path!r}"
+                )
             self.path = str(mi.file_resolver().resolve(path))
             if not os.path.isfile(self.path):
                 raise SamplerError(f"{self.generator} sampler: parameter path: no such file {path!r}")
@@ -630,13 +649,14 @@ class FileStreamSampler(BufferedStreamSampler):
 
     def _start(self, first: int, W: int) -> None:
         super()._start(first, W)
-        if self._guard.limit < self.block:       # the lanes got what the file has: too little
+        if self._guard.limit < self.block:  # the lanes got what the file has: too little
             held = os.path.getsize(self.path) // 4
             raise SamplerError(
                 f"{self.generator} sampler: parameter path: {self.path!r} is too short: lanes seeded {first} .. "
                 f"{first + W - 1} (seed={self.base_seed} + s={self._render_seed} x W={W} + j) read its values "
                 f"[seed x block, (seed+1) x block) with block={self.block}, up to value {(first + W) * self.block}, "
-                f"but the file holds {held} values (4 bytes each); it is never read twice")
+                f"but the file holds {held} values (4 bytes each); it is never read twice"
+            )
 
 
 class PointSampler(GeneratorSampler):
@@ -644,14 +664,14 @@ class PointSampler(GeneratorSampler):
     and ``next_1d`` / ``next_2d`` walk its coordinates, those of the
     generator's lanes class (``value``, ``DIMENSIONS``, ``FIRST_INDEX``)."""
 
-    dimensions = 0               # coordinates a point offers
+    dimensions = 0  # coordinates a point offers
     coordinate = "coordinate"
 
     def _read_params(self, props) -> None:
         spec = G.spec(self.generator)
         self.params = {k: _integer(props, k, v, 1, self.generator) for k, v in spec.params.items()}
         try:
-            G.create(self.generator, **self.params)            # checked as for a host stream
+            G.create(self.generator, **self.params)  # checked as for a host stream
         except G.GeneratorError as e:
             raise SamplerError(f"{self.generator} sampler: parameter {e}") from None
         self._points = spec.lanes
@@ -674,7 +694,7 @@ class PointSampler(GeneratorSampler):
         self._reserve(first + self._width - 1)
         self._point = dr.opaque(mi.UInt32, first) + dr.arange(mi.UInt32, self._width)
         self._dim = dr.opaque(mi.UInt32, 0)
-        self._host_dim = 0                   # the lanes' common coordinate while known on the host
+        self._host_dim = 0  # the lanes' common coordinate while known on the host
         self._guard = _Guard(self.dimensions)
 
     def _reserve(self, last: int) -> None:
@@ -683,15 +703,16 @@ class PointSampler(GeneratorSampler):
             raise SamplerError(
                 f"{self.generator} sampler: point number {last} = seed + (s + k)*W + j (seed={self.base_seed}, "
                 f"s={self._render_seed}, k={self._advances}, W={self._width}) is past the uint32 indices "
-                f"of the sequence; use a smaller seed or render seed")
+                f"of the sequence; use a smaller seed or render seed"
+            )
 
     def _values(self, n: int, uniform: bool) -> list:
         dim = self._dim
         if dr.flag(dr.JitFlag.SymbolicScope) or not uniform:
-            self._host_dim = None            # from here on the lanes' coordinates may differ
+            self._host_dim = None  # from here on the lanes' coordinates may differ
         if self._host_dim is None:
             values = [self._coordinate(self._point, dim + i) for i in range(n)]
-        else:                                # every lane at the same coordinate, known here
+        else:  # every lane at the same coordinate, known here
             values = [self._coordinate_at(self._point, self._host_dim + i) for i in range(n)]
             self._host_dim += n
         self._dim = dim + n
@@ -703,7 +724,7 @@ class PointSampler(GeneratorSampler):
 
     def _coordinate_at(self, point, dim: int):
         """Coordinate ``dim`` (a Python int, below ``dimensions``) of the lanes' points."""
-        first = self._points.FIRST_INDEX          # Halton: point p is index p + 1
+        first = self._points.FIRST_INDEX  # Halton: point p is index p + 1
         return G.to_float32(self._points.value(point + first if first else point, dim, self.params))
 
     def _count(self):
@@ -719,16 +740,21 @@ class PointSampler(GeneratorSampler):
         self._dim = state
 
     def _position(self) -> dict:
-        return {"point": self._point.numpy().copy(), "dim": self._dim.numpy().copy(),
-                "host_dim": self._host_dim, "guard": self._guard.state}
+        return {
+            "point": self._point.numpy().copy(),
+            "dim": self._dim.numpy().copy(),
+            "host_dim": self._host_dim,
+            "guard": self._guard.state,
+        }
 
     def _restore(self, state: dict, first: int, W: int) -> None:
         who = f"{self.generator} sampler"
-        self._start(first, W)                     # the points of k advances, checked against the sequence
+        self._start(first, W)  # the points of k advances, checked against the sequence
         point = _state.array(state, "point", self._point.numpy(), who)
         if not np.array_equal(point, self._point.numpy()):
-            raise G.GeneratorError(f"{who}: state entry 'point' does not match render_seed, "
-                                   f"wavefront_size and advances")
+            raise G.GeneratorError(
+                f"{who}: state entry 'point' does not match render_seed, wavefront_size and advances"
+            )
         self._dim = mi.UInt32(np.asarray(state["dim"], dtype=np.uint32).reshape(-1))
         host_dim = state.get("host_dim")
         self._host_dim = None if host_dim is None else _state.integer(state, "host_dim", who)
@@ -741,9 +767,11 @@ class PointSampler(GeneratorSampler):
         self._host_dim = other._host_dim
 
     def _over_text(self, most: int) -> str:
-        return (f"{self.generator} sampler: a lane used {most} {self.coordinate}s of its point, but a point "
-                f"offers {self.dimensions}; Mitsuba's path uses 2 + 6 per bounce: set the integrator's "
-                f"max_depth to at most {max((self.dimensions - 2) // 6, 1)}")
+        return (
+            f"{self.generator} sampler: a lane used {most} {self.coordinate}s of its point, but a point "
+            f"offers {self.dimensions}; Mitsuba's path uses 2 + 6 per bounce: set the integrator's "
+            f"max_depth to at most {max((self.dimensions - 2) // 6, 1)}"
+        )
 
 
 def _by_dimension(coordinate, dims: int):
@@ -772,7 +800,8 @@ class BlockSampler(PointSampler):
                 f"pi_powers sampler: points up to number {last} = seed + (s + k)*W + j (seed={self.base_seed}, "
                 f"s={self._render_seed}, k={self._advances}, W={self._width}) with block={self.dimensions} need "
                 f"{need} values of the stream, but it is exact only up to PI_POWERS_MAX = {G.PI_POWERS_MAX}; "
-                f"use a smaller image, fewer samples per pixel, a smaller block or a smaller seed")
+                f"use a smaller image, fewer samples per pixel, a smaller block or a smaller seed"
+            )
         self._table.extend(need)
 
     def _coordinate(self, point, dim):
@@ -783,13 +812,15 @@ class BlockSampler(PointSampler):
         return self._coordinate(point, dr.opaque(mi.UInt32, dim))
 
     def _over_text(self, most: int) -> str:
-        return (f"pi_powers sampler: a lane drew {most} values, more than its block of {self.dimensions}; "
-                f"raise the sampler's block parameter (<integer name=\"block\" value=\"{most}\"/>; the stream "
-                f"then needs W x block values per render) or render fewer bounces")
+        return (
+            f"pi_powers sampler: a lane drew {most} values, more than its block of {self.dimensions}; "
+            f'raise the sampler\'s block parameter (<integer name="block" value="{most}"/>; the stream '
+            f"then needs W x block values per render) or render fewer bounces"
+        )
 
     def _sibling(self):
         other = super()._sibling()
-        other._table = self._table           # one stream: share the values fetched so far
+        other._table = self._table  # one stream: share the values fetched so far
         return other
 
 
@@ -812,8 +843,13 @@ class _PiTable:
 
 
 # ------------------------------------------------------------ the samplers by name
-_FAMILIES = {"stream": StreamSampler, "buffered": BufferedStreamSampler, "file": FileStreamSampler,
-             "points": PointSampler, "blocks": BlockSampler}
+_FAMILIES = {
+    "stream": StreamSampler,
+    "buffered": BufferedStreamSampler,
+    "file": FileStreamSampler,
+    "points": PointSampler,
+    "blocks": BlockSampler,
+}
 
 
 def _family(name: str) -> type[GeneratorSampler]:

@@ -291,12 +291,15 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         objects = [k for k in props.unqueried() if props.type(k) == mi.Properties.Type.Object]
         unknown = [k for k in props.unqueried() if k not in objects]
         if unknown:
-            raise ParameterError(f"stochastic_iteration: unknown parameter(s) {', '.join(map(repr, unknown))} "
-                                 "(see the plugin's parameter table)")
+            raise ParameterError(
+                f"stochastic_iteration: unknown parameter(s) {', '.join(map(repr, unknown))} "
+                "(see the plugin's parameter table)"
+            )
         samplers = [props[k] for k in objects if isinstance(props[k], mi.Sampler)]
         if len(samplers) != len(objects) or len(samplers) > 1:
-            raise ParameterError("stochastic_iteration: the only nested object allowed is one <sampler> "
-                                 "(the transport's)")
+            raise ParameterError(
+                "stochastic_iteration: the only nested object allowed is one <sampler> (the transport's)"
+            )
         # Without a nested sampler the default is made on first use: loading
         # a plugin here, inside the scene parser, corrupts the parse. Seeding
         # waits for first use too.
@@ -322,8 +325,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     @settings.setter
     def settings(self, settings: IntegratorSettings) -> None:
         if not isinstance(settings, IntegratorSettings):
-            raise ParameterError(f"stochastic_iteration: settings must be an IntegratorSettings, "
-                                 f"got {type(settings).__name__}")
+            raise ParameterError(
+                f"stochastic_iteration: settings must be an IntegratorSettings, got {type(settings).__name__}"
+            )
         self._change_settings(settings)
 
     def _change_setting(self, name: str, value) -> None:
@@ -342,9 +346,11 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         name = names[0]
         now = getattr(self._settings, name)
         wanted = f" with {name}={getattr(settings, name)!r}" if settings is not None else ""
-        raise ParameterError(f"stochastic_iteration: setting {name!r} cannot change after the first step "
-                             f"(the atlas, operator and iterate are built with {name}={now!r}); "
-                             f"make a new integrator{wanted} instead")
+        raise ParameterError(
+            f"stochastic_iteration: setting {name!r} cannot change after the first step "
+            f"(the atlas, operator and iterate are built with {name}={now!r}); "
+            f"make a new integrator{wanted} instead"
+        )
 
     # ------------------------------------------------------------ Python API
     @property
@@ -387,7 +393,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         """Sampler values one step takes from the transport's sampler (the
         operator protocol's ``values_per_step``: for ``combined`` the most a
         step can take)."""
-        if self._operator is not None:           # the scene decides (a medium's operator)
+        if self._operator is not None:  # the scene decides (a medium's operator)
             return self._operator.values_per_step
         s = self._settings
         # Before the scene, directions chosen by the rule are not known: the most (D > 1).
@@ -437,7 +443,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         ``per_bin`` ``(V, K, 3)`` per direction bin (``K = 1`` for isotropic
         media); empty for a scene without a medium."""
         self._require_atlas("voxel_radiance()")
-        values = self._iteration.mean_numpy()[self.atlas.count:]
+        values = self._iteration.mean_numpy()[self.atlas.count :]
         if self.volume is None:
             return values.reshape(0, 1, 3) if per_bin else values
         phase = self.volume.phase
@@ -464,7 +470,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             self._follow_changes(scene)
             return
         s = self._settings
-        s.check_scene(scene)                     # the atlas's size, before building it
+        s.check_scene(scene)  # the atlas's size, before building it
         transport = make_transport(scene, s)
         self.atlas, self.volume, self._operator = transport.atlas, transport.volume, transport.operator
         self._iteration = self._make_iteration(scene, self._operator.emission(), transport.volume is None)
@@ -521,10 +527,14 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         if self.volume is not None:
-            return mi.Spectrum(view_radiance(self._operator, self._iteration.mean32(), ray, active)), \
-                mi.Bool(active), []
-        L, _ = surface_radiance(scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active),
-                                self._settings.display, sampler)
+            return (
+                mi.Spectrum(view_radiance(self._operator, self._iteration.mean32(), ray, active)),
+                mi.Bool(active),
+                [],
+            )
+        L, _ = surface_radiance(
+            scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active), self._settings.display, sampler
+        )
         return mi.Spectrum(L), mi.Bool(active), []
 
     def traverse(self, callback) -> None:
@@ -533,10 +543,11 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         # parameters into a Dr.Jit tree, which cannot hold None.
         for name in FIELDS:
             value = getattr(self._settings, name)
-            callback.put(name, "default" if value is None else value,
-                         mi.ParamFlags.NonDifferentiable | mi.ParamFlags.ReadOnly)
+            callback.put(
+                name, "default" if value is None else value, mi.ParamFlags.NonDifferentiable | mi.ParamFlags.ReadOnly
+            )
 
-    def parameters_changed(self, keys=[]) -> None:
+    def parameters_changed(self, keys=()) -> None:
         settings = [k for k in keys if k in FIELDS]
         if settings and self._scene is not None:
             self._refuse_change(settings)
@@ -580,13 +591,16 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
     def _require_atlas(self, what: str) -> None:
         if self._iteration is None:
-            raise RuntimeError(f"stochastic_iteration: {what} needs a scene first "
-                               "(call mi.render, step(scene), render_mean(scene) or prepare(scene))")
+            raise RuntimeError(
+                f"stochastic_iteration: {what} needs a scene first "
+                "(call mi.render, step(scene), render_mean(scene) or prepare(scene))"
+            )
 
 
 def _setting(name: str) -> property:
     """The attribute ``integrator.<name>``: the setting's value; assigning
     replaces the settings (validated) before the first step, and is refused after."""
+
     def get(self):
         return getattr(self._settings, name)
 

@@ -25,7 +25,7 @@ import numpy as np
 # Bytes per voxel of the written file (float32, one channel).
 _BYTES_PER_VALUE = 4
 # Largest grid this script writes (about 512 MiB).
-MAX_VOXELS = 2 ** 27
+MAX_VOXELS = 2**27
 
 
 def write_vol(path, data: np.ndarray, bbox=((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))) -> Path:
@@ -42,8 +42,7 @@ def write_vol(path, data: np.ndarray, bbox=((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))) -
     if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
         raise ValueError(f"bbox must be two 3D corners with max > min, got {bbox!r}")
     zres, yres, xres, channels = a.shape
-    header = b"VOL" + bytes([3]) + struct.pack("<5i", 1, xres, yres, zres, channels) \
-        + struct.pack("<6f", *lo, *hi)
+    header = b"VOL" + bytes([3]) + struct.pack("<5i", 1, xres, yres, zres, channels) + struct.pack("<6f", *lo, *hi)
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
@@ -57,14 +56,21 @@ def cloud_density(resolution: int = 32, seed: int = 7) -> np.ndarray:
     """The cloud's density in [0, 1] on a ``resolution^3`` grid, ``[z, y, x]``."""
     if resolution < 2:
         raise ValueError(f"resolution must be >= 2, got {resolution}")
-    if resolution ** 3 > MAX_VOXELS:
-        raise ValueError(f"resolution {resolution}: {resolution ** 3 * _BYTES_PER_VALUE / 2**20:.0f} MiB, "
-                         f"more than the {MAX_VOXELS * _BYTES_PER_VALUE / 2**20:.0f} MiB this script writes")
+    if resolution**3 > MAX_VOXELS:
+        raise ValueError(
+            f"resolution {resolution}: {resolution**3 * _BYTES_PER_VALUE / 2**20:.0f} MiB, "
+            f"more than the {MAX_VOXELS * _BYTES_PER_VALUE / 2**20:.0f} MiB this script writes"
+        )
     rng = np.random.default_rng(seed)
     c = (np.arange(resolution) + 0.5) / resolution
     z, y, x = np.meshgrid(c, c, c, indexing="ij")
-    blobs = [((0.5, 0.45, 0.5), 0.30), ((0.32, 0.40, 0.45), 0.20), ((0.68, 0.42, 0.55), 0.22),
-             ((0.5, 0.60, 0.45), 0.20), ((0.42, 0.35, 0.65), 0.16)]
+    blobs = [
+        ((0.5, 0.45, 0.5), 0.30),
+        ((0.32, 0.40, 0.45), 0.20),
+        ((0.68, 0.42, 0.55), 0.22),
+        ((0.5, 0.60, 0.45), 0.20),
+        ((0.42, 0.35, 0.65), 0.16),
+    ]
     d = np.zeros_like(x)
     for (bx, by, bz), r in blobs:
         q = np.sqrt((x - bx) ** 2 + (y - by) ** 2 + (z - bz) ** 2) / r
@@ -80,8 +86,11 @@ def cloud_density(resolution: int = 32, seed: int = 7) -> np.ndarray:
     for dz in (0, 1):
         for dy in (0, 1):
             for dx in (0, 1):
-                w = (np.where(dz, f, 1 - f)[:, None, None] * np.where(dy, f, 1 - f)[None, :, None]
-                     * np.where(dx, f, 1 - f)[None, None, :])
+                w = (
+                    np.where(dz, f, 1 - f)[:, None, None]
+                    * np.where(dy, f, 1 - f)[None, :, None]
+                    * np.where(dx, f, 1 - f)[None, None, :]
+                )
                 noise += w * lattice[np.ix_(i0 + dz, i0 + dy, i0 + dx)]
     return np.clip(d * (0.55 + 0.9 * noise), 0, 1)
 

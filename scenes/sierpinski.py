@@ -57,14 +57,16 @@ class SierpinskiSize:
     tetrahedra: int
     triangles: int
     vertices: int
-    ply_bytes: int        # the binary PLY file
-    memory_bytes: int     # the generator's peak (numpy arrays and the file's bytes)
-    patches: int          # patches the mesh implies at least (one per triangle, one-sided)
+    ply_bytes: int  # the binary PLY file
+    memory_bytes: int  # the generator's peak (numpy arrays and the file's bytes)
+    patches: int  # patches the mesh implies at least (one per triangle, one-sided)
 
     def describe(self) -> str:
-        return (f"level {self.level}: {self.triangles:,} triangles, {self.vertices:,} vertices, "
-                f"PLY {_human(self.ply_bytes)}, generator memory about {_human(self.memory_bytes)}, "
-                f">= {self.patches:,} patches")
+        return (
+            f"level {self.level}: {self.triangles:,} triangles, {self.vertices:,} vertices, "
+            f"PLY {_human(self.ply_bytes)}, generator memory about {_human(self.memory_bytes)}, "
+            f">= {self.patches:,} patches"
+        )
 
 
 def _human(n: float) -> str:
@@ -82,16 +84,18 @@ def _check_level(level) -> int:
 
 
 def _header(vertices: int, faces: int) -> bytes:
-    return ("ply\nformat binary_little_endian 1.0\n"
-            "comment Sierpinski tetrahedron (si-mitsuba scenes/sierpinski.py)\n"
-            f"element vertex {vertices}\nproperty float x\nproperty float y\nproperty float z\n"
-            f"element face {faces}\nproperty list uchar int vertex_indices\nend_header\n").encode("ascii")
+    return (
+        "ply\nformat binary_little_endian 1.0\n"
+        "comment Sierpinski tetrahedron (si-mitsuba scenes/sierpinski.py)\n"
+        f"element vertex {vertices}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {faces}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode("ascii")
 
 
 def estimate_size(level: int) -> SierpinskiSize:
     """Counts and sizes of a level, computed from the formulas alone."""
     level = _check_level(level)
-    tets = 4 ** level
+    tets = 4**level
     tris = verts = 4 * tets
     ply = len(_header(verts, tris)) + 12 * verts + 13 * tris
     # Peak: the last subdivision's float64 corners, old and new (2 x 4 x 3 x
@@ -119,17 +123,20 @@ def check_size(level: int, max_bytes: int | None = None) -> SierpinskiSize:
     :func:`available_bytes`) or more vertices than int32 indices address."""
     size = estimate_size(level)
     if size.level > MAX_INDEX_LEVEL:
-        raise SierpinskiSizeError(f"Sierpinski level {size.level} is too large: {size.describe()}; "
-                                  f"the PLY's int32 indices reach level {MAX_INDEX_LEVEL} at most")
+        raise SierpinskiSizeError(
+            f"Sierpinski level {size.level} is too large: {size.describe()}; "
+            f"the PLY's int32 indices reach level {MAX_INDEX_LEVEL} at most"
+        )
     limit = available_bytes() // 2 if max_bytes is None else int(max_bytes)
     if size.memory_bytes > limit:
-        fits = max((L for L in range(MAX_INDEX_LEVEL + 1)
-                    if estimate_size(L).memory_bytes <= limit), default=None)
+        fits = max((L for L in range(MAX_INDEX_LEVEL + 1) if estimate_size(L).memory_bytes <= limit), default=None)
         hint = f"levels up to {fits} fit" if fits is not None else "no level fits"
-        raise SierpinskiSizeError(f"Sierpinski level {size.level} is too large for memory: {size.describe()}, "
-                                  f"over the limit of {_human(limit)} "
-                                  f"({'max_bytes' if max_bytes is not None else 'half the available memory'}); "
-                                  f"{hint}")
+        raise SierpinskiSizeError(
+            f"Sierpinski level {size.level} is too large for memory: {size.describe()}, "
+            f"over the limit of {_human(limit)} "
+            f"({'max_bytes' if max_bytes is not None else 'half the available memory'}); "
+            f"{hint}"
+        )
     return size
 
 
@@ -146,7 +153,7 @@ def _outward_faces(corners: np.ndarray) -> np.ndarray:
 
 def base_tetrahedron(edge: float = 1.0) -> np.ndarray:
     """The level-0 corners (4 x 3 float64): base on y = 0, apex above."""
-    r = edge / math.sqrt(3.0)                    # circumradius of the base
+    r = edge / math.sqrt(3.0)  # circumradius of the base
     angles = np.deg2rad([90.0, 210.0, 330.0])
     base = np.stack([r * np.cos(angles), np.zeros(3), r * np.sin(angles)], axis=1)
     apex = np.array([[0.0, edge * math.sqrt(2.0 / 3.0), 0.0]])
@@ -162,7 +169,7 @@ def generate(level: int, edge: float = 1.0, max_bytes: int | None = None) -> tup
     size = check_size(level, max_bytes)
     first = base_tetrahedron(float(edge))
     faces = _outward_faces(first)
-    corners = first[None]                        # (tetrahedra, 4 corners, 3)
+    corners = first[None]  # (tetrahedra, 4 corners, 3)
     for _ in range(size.level):
         # Sub-tetrahedron k of a tetrahedron: the midpoints of corner k with
         # every corner j (j = k gives corner k itself).
@@ -213,8 +220,12 @@ def main(argv=None) -> int:
     ap.add_argument("--level", type=int, required=True, help="subdivision level L (4^(L+1) triangles)")
     ap.add_argument("--out", type=Path, help="PLY file to write (default: sierpinski_<L>.ply here)")
     ap.add_argument("--edge", type=float, default=1.0, help="edge of the level-0 tetrahedron (default 1)")
-    ap.add_argument("--max-bytes", type=float, default=None,
-                    help="refuse levels whose generator needs more memory (default: half the available)")
+    ap.add_argument(
+        "--max-bytes",
+        type=float,
+        default=None,
+        help="refuse levels whose generator needs more memory (default: half the available)",
+    )
     ap.add_argument("--estimate", action="store_true", help="print the sizes only, write nothing")
     args = ap.parse_args(argv)
     max_bytes = None if args.max_bytes is None else int(args.max_bytes)

@@ -19,8 +19,10 @@ variant = _choose_variant(_llvm_path)
 if mi.variant() != variant:
     mi.set_variant(variant)
 
-from . import generators  # noqa: E402,F401
-from . import scalar  # noqa: E402,F401
-from . import plugins  # noqa: E402,F401  (registers the Mitsuba plugins)
+from . import (
+    generators,  # noqa: E402,F401
+    plugins,  # noqa: E402,F401  (registers the Mitsuba plugins)
+    scalar,  # noqa: E402,F401
+)
 
 __version__ = "0.1.0"

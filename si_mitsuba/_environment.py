@@ -25,12 +25,12 @@ _SEARCH_DIRS = (
 )
 
 LLVM_HELP = (
-    "si_mitsuba needs libLLVM {min} or newer for Dr.Jit's LLVM (CPU) backend "
+    f"si_mitsuba needs libLLVM {MIN_LLVM} or newer for Dr.Jit's LLVM (CPU) backend "
     "(LLVM 15 aborts with 'Cannot select ... fminimum'). Install one, e.g. "
     "on Debian/Ubuntu `apt-get install libllvm19` (scripts/setup.sh does this "
     "when run as root), or point DRJIT_LIBLLVM_PATH at a libLLVM.so of "
-    "version {min} or newer."
-).format(min=MIN_LLVM)
+    f"version {MIN_LLVM} or newer."
+)
 
 
 class SetupError(RuntimeError):
@@ -48,9 +48,7 @@ def find_libllvm() -> str | None:
     """The newest libLLVM of version >= MIN_LLVM on this machine, or None."""
     found = []
     for d in _SEARCH_DIRS + tuple(glob.glob("/usr/lib/llvm-*/lib")):
-        for path in glob.glob(os.path.join(d, "libLLVM*.so*")) + glob.glob(
-            os.path.join(d, "libLLVM*.dylib")
-        ):
+        for path in glob.glob(os.path.join(d, "libLLVM*.so*")) + glob.glob(os.path.join(d, "libLLVM*.dylib")):
             v = _llvm_version(path)
             if v is not None and v >= MIN_LLVM:
                 found.append((v, path))
@@ -62,9 +60,7 @@ def configure_libllvm() -> str | None:
     chosen = os.environ.get("DRJIT_LIBLLVM_PATH")
     if chosen:
         if not os.path.exists(chosen):
-            raise SetupError(
-                f"DRJIT_LIBLLVM_PATH={chosen!r} does not exist. " + LLVM_HELP
-            )
+            raise SetupError(f"DRJIT_LIBLLVM_PATH={chosen!r} does not exist. " + LLVM_HELP)
         return chosen
     path = find_libllvm()
     if path is not None:
@@ -86,8 +82,7 @@ def choose_variant(llvm_path: str | None) -> str:
             )
         if wanted.startswith("scalar_"):
             raise SetupError(
-                f"SI_MITSUBA_VARIANT={wanted!r}: scalar variants are not supported; "
-                "use llvm_ad_rgb or cuda_ad_rgb"
+                f"SI_MITSUBA_VARIANT={wanted!r}: scalar variants are not supported; use llvm_ad_rgb or cuda_ad_rgb"
             )
         if wanted.startswith("llvm_") and llvm_path is None:
             raise SetupError(LLVM_HELP)

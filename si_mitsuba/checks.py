@@ -22,8 +22,9 @@ import numpy as np
 from .errors import ParameterError, ResourceError
 
 
-def check_int(value, name: str, lo: int | None = None, hi: int | None = None, *,
-              error: type[Exception] = ParameterError) -> int:
+def check_int(
+    value, name: str, lo: int | None = None, hi: int | None = None, *, error: type[Exception] = ParameterError
+) -> int:
     """``value`` as a Python int in ``[lo, hi)`` (``None``: no bound).
     Booleans and floats are refused, also ``2.0``: a count is an integer."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
@@ -40,9 +41,16 @@ def check_int(value, name: str, lo: int | None = None, hi: int | None = None, *,
     return value
 
 
-def check_float(value, name: str, lo: float | None = None, hi: float | None = None, *,
-                lo_open: bool = False, hi_open: bool = False,
-                error: type[Exception] = ParameterError) -> float:
+def check_float(
+    value,
+    name: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    error: type[Exception] = ParameterError,
+) -> float:
     """``value`` as a finite Python float in the interval ``lo .. hi``
     (closed unless ``lo_open`` / ``hi_open``; ``None``: no bound)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
@@ -79,7 +87,7 @@ def check_choice(value, name: str, choices, *, error: type[Exception] = Paramete
     return value
 
 
-# ----------------------------------------------------------------------------- memory guard
+# ------------------------------------------------------------ memory guard
 
 MEMORY_LIMIT_ENV = "SI_MITSUBA_MEMORY_LIMIT"
 """Environment variable: the byte limit of :func:`check_allocation` (an
@@ -97,8 +105,9 @@ def memory_limit() -> int:
         try:
             return int(float(digits) * scale)
         except ValueError:
-            raise ParameterError(f"{MEMORY_LIMIT_ENV}={text!r} is not a byte count "
-                                 "(an integer, optionally with K, M or G)") from None
+            raise ParameterError(
+                f"{MEMORY_LIMIT_ENV}={text!r} is not a byte count (an integer, optionally with K, M or G)"
+            ) from None
     available = None
     try:
         with open("/proc/meminfo") as f:
@@ -123,8 +132,10 @@ def check_allocation(nbytes: float, what: str, parameter: str, limit: int | None
     ``parameter`` to lower."""
     limit = memory_limit() if limit is None else int(limit)
     if not math.isfinite(nbytes) or nbytes > limit:
-        raise ResourceError(f"{what} would need about {_size(nbytes)}, more than the limit of {_size(limit)} "
-                            f"(half the available memory, or ${MEMORY_LIMIT_ENV}); lower {parameter}")
+        raise ResourceError(
+            f"{what} would need about {_size(nbytes)}, more than the limit of {_size(limit)} "
+            f"(half the available memory, or ${MEMORY_LIMIT_ENV}); lower {parameter}"
+        )
 
 
 def _size(nbytes: float) -> str:
@@ -136,9 +147,9 @@ def _size(nbytes: float) -> str:
     return f"{int(nbytes)} bytes"
 
 
-# ----------------------------------------------------------------------------- array size guard
+# ------------------------------------------------------------ array size guard
 
-MAX_ENTRIES = 2 ** 32
+MAX_ENTRIES = 2**32
 """Dr.Jit's limit: an array holds fewer than 2^32 entries."""
 
 
@@ -148,5 +159,6 @@ def check_entries(count: int, what: str, parameter: str, limit: int = MAX_ENTRIE
     error says ``what`` it would hold, the count, the limit and the
     ``parameter`` to lower."""
     if count >= limit:
-        raise ResourceError(f"{what} would need an array of {count} entries, more than Dr.Jit's limit of "
-                            f"{limit - 1}; lower {parameter}")
+        raise ResourceError(
+            f"{what} would need an array of {count} entries, more than Dr.Jit's limit of {limit - 1}; lower {parameter}"
+        )

@@ -66,9 +66,10 @@ import math
 import numbers
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
-from typing import Any, Sequence
+from typing import Any
 
 import drjit as dr
 import mitsuba as mi
@@ -83,7 +84,7 @@ MAX_ITERATIONS = 6_074_000_998
 
 # Steps per compiled loop launch: keeps the UInt32 step counter far from wrapping.
 _MAX_CHUNK = 1 << 30
-_HOST_BLOCK = 1 << 20     # values per numpy block in ideal_moments
+_HOST_BLOCK = 1 << 20  # values per numpy block in ideal_moments
 
 
 @dataclass
@@ -97,11 +98,11 @@ class ScalarResult:
     iterations: int
     trials: int
     seed: int
-    checkpoints: np.ndarray   # int64 (C,): the step counts M that were recorded
-    sums: np.ndarray          # uint64 (C, trials): exact S_M = sum of run lengths k_1..k_M
-    estimate: np.ndarray      # float64 (C, trials): Le * S_M / M (correctly rounded), the mean of L_1..L_M
-    exact: float              # Le / (1 - a)
-    seconds: np.ndarray       # float64 (C,): wall time from the start of the run to each checkpoint
+    checkpoints: np.ndarray  # int64 (C,): the step counts M that were recorded
+    sums: np.ndarray  # uint64 (C, trials): exact S_M = sum of run lengths k_1..k_M
+    estimate: np.ndarray  # float64 (C, trials): Le * S_M / M (correctly rounded), the mean of L_1..L_M
+    exact: float  # Le / (1 - a)
+    seconds: np.ndarray  # float64 (C,): wall time from the start of the run to each checkpoint
     error_kind: str = field(init=False)  # "relative", or "absolute" where exact == 0 (Le == 0)
 
     def __post_init__(self):
@@ -118,6 +119,7 @@ class ScalarResult:
 
 
 # ------------------------------------------------------------ argument checks
+
 
 def _check_int(name: str, value: Any, lo: int, hi: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
@@ -143,19 +145,21 @@ def _check_contraction(a: Any) -> float:
         raise ValueError(f"scalar.run: `a` must be a real number in [0, 1), got {a!r}")
     a = float(a)
     if a >= 1.0:
-        raise ValueError(f"scalar.run: `a` = {a} is not a contraction (need 0 <= a < 1): "
-                         "for a >= 1 the iteration L = Le + a L diverges and has no finite solution")
+        raise ValueError(
+            f"scalar.run: `a` = {a} is not a contraction (need 0 <= a < 1): "
+            "for a >= 1 the iteration L = Le + a L diverges and has no finite solution"
+        )
     if a < 0.0:
-        raise ValueError(f"scalar.run: `a` = {a} is a probability in the model (a* = 1 with "
-                         "probability a): need 0 <= a < 1")
+        raise ValueError(
+            f"scalar.run: `a` = {a} is a probability in the model (a* = 1 with probability a): need 0 <= a < 1"
+        )
     return a
 
 
 def _check_generator(generator: Any) -> str:
     names = G.names()
     if not isinstance(generator, str) or generator not in names:
-        raise G.GeneratorError(f"scalar.run: unknown `generator` {generator!r}; "
-                               f"valid names: {', '.join(names)}")
+        raise G.GeneratorError(f"scalar.run: unknown `generator` {generator!r}; valid names: {', '.join(names)}")
     return generator
 
 
@@ -189,25 +193,27 @@ def _check_checkpoints(checkpoints: Any, iterations: int) -> np.ndarray:
     if np.any(np.diff(c) <= 0):
         raise ValueError(f"scalar.run: `checkpoints` must be strictly increasing, got {c.tolist()}")
     if c[-1] > iterations:
-        raise ValueError(f"scalar.run: `checkpoints` go beyond `iterations` = {iterations} "
-                         f"(last checkpoint {int(c[-1])})")
+        raise ValueError(
+            f"scalar.run: `checkpoints` go beyond `iterations` = {iterations} (last checkpoint {int(c[-1])})"
+        )
     if c[-1] != iterations:
-        c = np.append(c, iterations)   # the final estimate is always recorded
+        c = np.append(c, iterations)  # the final estimate is always recorded
     return c
 
 
 # ------------------------------------------------------------ the compiled step loop
 
+
 @dr.syntax
 def _steps_lanes(lanes, k: mi.UInt64, S: mi.UInt64, count: mi.UInt32, a: mi.Float64):
     """``count`` steps of every lane, drawing from the generators' lane object."""
     # ------------------------------------------------------------ loop state
-    k = mi.UInt64(k)                  # run length k_m of each trial: L_m = Le * k_m
-    S = mi.UInt64(S)                  # exact sum k_1 + ... + k_m of each trial
-    i = dr.zeros(mi.UInt32, dr.width(k))   # steps taken in this launch
+    k = mi.UInt64(k)  # run length k_m of each trial: L_m = Le * k_m
+    S = mi.UInt64(S)  # exact sum k_1 + ... + k_m of each trial
+    i = dr.zeros(mi.UInt32, dr.width(k))  # steps taken in this launch
 
     while i < count:
-        r = lanes.next_float64()      # the trial's next value, double precision
+        r = lanes.next_float64()  # the trial's next value, double precision
         # a*_m = 1 continues the run (L_m = Le + L_{m-1}), a*_m = 0 restarts it at Le
         k = dr.select(r < a, k + 1, mi.UInt64(1))
         S += k
@@ -220,7 +226,7 @@ def _mean(sums: np.ndarray, M: int, Le: float) -> np.ndarray:
     to float64 (so it equals a double-precision reference sum wherever that
     sum is exact)."""
     power_of_two = Le == 0.0 or math.frexp(Le)[0] in (0.5, -0.5)
-    if power_of_two and (sums.size == 0 or int(sums.max()) < 2 ** 53):
+    if power_of_two and (sums.size == 0 or int(sums.max()) < 2**53):
         # exact operands, one correct rounding in the division, exact scaling by 2^e
         return Le * (sums.astype(np.float64) / float(M))
     le = Fraction(Le)
@@ -229,9 +235,19 @@ def _mean(sums: np.ndarray, M: int, Le: float) -> np.ndarray:
 
 # ------------------------------------------------------------ the public entry point
 
-def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int = 1,
-        Le: float = 1.0, checkpoints: Sequence[int] | None = None, progress: bool = False,
-        params: dict | None = None) -> ScalarResult:
+
+def run(
+    generator: str,
+    a: float,
+    iterations: int,
+    *,
+    trials: int = 1,
+    seed: int = 1,
+    Le: float = 1.0,
+    checkpoints: Sequence[int] | None = None,
+    progress: bool = False,
+    params: dict | None = None,
+) -> ScalarResult:
     """Solve ``L = Le + a L`` by stochastic iteration with the named generator.
 
     Parameters
@@ -259,39 +275,49 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
     seed = _check_int("seed", seed, 0)
     Le = _check_real("Le", Le)
     if not math.isfinite(abs(Le) / (1.0 - a)) or not math.isfinite(abs(Le) * ((iterations + 3) / 2)):
-        raise ValueError(f"scalar.run: `Le` = {Le} is too large: the solution Le/(1-a) or an iterate "
-                         f"Le*k_m (k_m <= iterations + 1) would overflow float64")
+        raise ValueError(
+            f"scalar.run: `Le` = {Le} is too large: the solution Le/(1-a) or an iterate "
+            f"Le*k_m (k_m <= iterations + 1) would overflow float64"
+        )
     cps = _check_checkpoints(checkpoints, iterations)
     params = dict(params or {})
     deterministic = G.is_deterministic(name)
     if deterministic and trials != 1:
-        raise G.GeneratorError(f"scalar.run: `trials` = {trials}, but {name} is a deterministic "
-                               "sequence with a single stream (its seed is ignored): use trials=1")
+        raise G.GeneratorError(
+            f"scalar.run: `trials` = {trials}, but {name} is a deterministic "
+            "sequence with a single stream (its seed is ignored): use trials=1"
+        )
 
     # ------------------------------------------------------------ set up the streams
     limit = sequence_length(name)
     if limit is not None and iterations > limit:
-        raise G.GeneratorError(f"scalar.run: `iterations` = {iterations} exceeds the length of "
-                               f"the {name} sequence ({limit} values)")
+        raise G.GeneratorError(
+            f"scalar.run: `iterations` = {iterations} exceeds the length of the {name} sequence ({limit} values)"
+        )
     # the lanes, and per trial k, S (device), the sums and estimates at every checkpoint (host)
     nbytes = G.lanes_nbytes(name, trials, params.get("block")) + trials * (16 + 16 * len(cps) + 16)
-    check_allocation(nbytes, f"scalar.run of {name} with {trials} trials and {len(cps)} checkpoints",
-                     "trials (or the number of checkpoints)")
+    check_allocation(
+        nbytes,
+        f"scalar.run of {name} with {trials} trials and {len(cps)} checkpoints",
+        "trials (or the number of checkpoints)",
+    )
     if seed + trials <= 2**64:
         seeds = np.arange(trials, dtype=np.uint64) + np.uint64(seed)
-    else:                                  # past uint64: the seed check refuses it in its own words
+    else:  # past uint64: the seed check refuses it in its own words
         seeds = [seed + t for t in range(trials)]
     try:
         lanes = G.lanes(name, seeds, **params)
     except G.GeneratorError as e:
         if trials > 1 and "seed" in str(e):
-            raise G.GeneratorError(f"scalar.run: `seed` = {seed} with `trials` = {trials} uses the "
-                                   f"seeds {seed} .. {seed + trials - 1}: {e}") from e
+            raise G.GeneratorError(
+                f"scalar.run: `seed` = {seed} with `trials` = {trials} uses the "
+                f"seeds {seed} .. {seed + trials - 1}: {e}"
+            ) from e
         raise
     width = lanes.width
 
     a_opaque = dr.opaque(mi.Float64, a)
-    k = dr.full(mi.UInt64, 1, width)      # k_0 = 1: L_0 = Le
+    k = dr.full(mi.UInt64, 1, width)  # k_0 = 1: L_0 = Le
     S = dr.zeros(mi.UInt64, width)
     dr.eval(k, S)
 
@@ -303,27 +329,38 @@ def run(generator: str, a: float, iterations: int, *, trials: int = 1, seed: int
     # ------------------------------------------------------------ step from checkpoint to checkpoint
     for j, target in enumerate(cps.tolist()):
         while done < target:
-            capacity = lanes.capacity      # math.inf for in-register generators
+            capacity = lanes.capacity  # math.inf for in-register generators
             if capacity < 1:
-                lanes.refill()             # host-buffered: load each lane's next block
+                lanes.refill()  # host-buffered: load each lane's next block
                 capacity = lanes.capacity
                 if capacity < 1:
-                    raise G.GeneratorError(f"scalar.run: the {name} stream ended after {done} values "
-                                           f"(`iterations` = {iterations})")
+                    raise G.GeneratorError(
+                        f"scalar.run: the {name} stream ended after {done} values (`iterations` = {iterations})"
+                    )
             chunk = int(min(target - done, _MAX_CHUNK, capacity))
             k, S = _steps_lanes(lanes, k, S, dr.opaque(mi.UInt32, chunk), a_opaque)
-            dr.eval(k, S, lanes)           # the generator state too: keep the lazy graph flat
+            dr.eval(k, S, lanes)  # the generator state too: keep the lazy graph flat
             done += chunk
         sums[j] = S.numpy().astype(np.uint64)
         seconds[j] = time.perf_counter() - t0
         if progress:
-            print(f"scalar {name} a={a}: {target}/{iterations} steps, {seconds[j]:.2f} s",
-                  file=sys.stderr, flush=True)
+            print(f"scalar {name} a={a}: {target}/{iterations} steps, {seconds[j]:.2f} s", file=sys.stderr, flush=True)
 
     estimate = np.stack([_mean(sums[j], int(M), Le) for j, M in enumerate(cps.tolist())])
-    return ScalarResult(generator=name, params=params, a=a, Le=Le, iterations=iterations,
-                        trials=trials, seed=seed, checkpoints=cps, sums=sums, estimate=estimate,
-                        exact=Le / (1.0 - a), seconds=seconds)
+    return ScalarResult(
+        generator=name,
+        params=params,
+        a=a,
+        Le=Le,
+        iterations=iterations,
+        trials=trials,
+        seed=seed,
+        checkpoints=cps,
+        sums=sums,
+        estimate=estimate,
+        exact=Le / (1.0 - a),
+        seconds=seconds,
+    )
 
 
 def sequence_length(generator: str) -> int | None:
@@ -346,6 +383,7 @@ def sequence_length(generator: str) -> int | None:
 # ------------------------------------------------------------ the ideal generator
 # exact moments of the estimate for i.i.d. uniform r
 
+
 def ideal_moments(a: float, checkpoints: Sequence[int], Le: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Exact mean and variance of the estimate ``Lbar_M`` at each ``M`` in
     ``checkpoints`` when ``r_m`` are i.i.d. uniform (an ideal generator).
@@ -360,12 +398,12 @@ def ideal_moments(a: float, checkpoints: Sequence[int], Le: float = 1.0) -> tupl
     """
     a = _check_contraction(a)
     cps = np.asarray(_check_checkpoints(checkpoints, int(np.max(checkpoints))), dtype=np.int64)
-    om = 1.0 - a                  # exact in float64 for a >= 0.5 (Sterbenz)
+    om = 1.0 - a  # exact in float64 for a >= 0.5 (Sterbenz)
     A = (1.0 + a) / om
     B = 2.0 * a / om
     log_a = math.log1p(-om) if a > 0.0 else -math.inf
-    cumV = 0.0      # sum_{m<=M} V_m
-    geoV = 0.0      # sum_{m<=M} a^(M-m) V_m
+    cumV = 0.0  # sum_{m<=M} V_m
+    geoV = 0.0  # sum_{m<=M} a^(M-m) V_m
     done = 0
     mean = np.empty(len(cps))
     var = np.empty(len(cps))
@@ -408,8 +446,10 @@ def _abs_normal_quantile(b: float, s: float, q: float) -> float:
     """x with P(|N(b, s^2)| <= x) = q, by bisection."""
     if s <= 0.0:
         return abs(b)
+
     def cdf(x):
         return 0.5 * (math.erf((x - b) / (s * math.sqrt(2))) - math.erf((-x - b) / (s * math.sqrt(2))))
+
     lo, hi = 0.0, abs(b) + 10.0 * s
     for _ in range(200):
         mid = 0.5 * (lo + hi)

@@ -5,26 +5,29 @@ the closed furnace's closed form, and the refusals."""
 
 from pathlib import Path
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
-import mitsuba as mi
-
 from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.study.patch_adjoint import adjoint_solution, finite_difference, patch_derivatives
 from si_mitsuba.study.patch_solve import FormFactors, form_factors, solve_patch_system
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
-KEYS = {"red.reflectance.value": "red-wall", "green.reflectance.value": "green-wall",
-        "white.reflectance.value": "white", "light.emitter.radiance.value": "light"}
+KEYS = {
+    "red.reflectance.value": "red-wall",
+    "green.reflectance.value": "green-wall",
+    "white.reflectance.value": "white",
+    "light.emitter.radiance.value": "light",
+}
 # Primal steps, and adjoint steps of the one backward pass. Measured (transport seeds 0-3, form-factor
 # seeds apart): the largest error of a key's gradient against the exact derivative is about 1 % at 4000
 # steps (1.9 % at 2000): the noise of both means and of the reference's form factors, and about half a
 # percent on the white mesh from the line operator's transport against the ray-cast form factors.
 STEPS = 4000
-RAYS = 65536            # form-factor rays per patch and replica (two replicas pooled)
+RAYS = 65536  # form-factor rays per patch and replica (two replicas pooled)
 
 
 def _cornell():
@@ -33,8 +36,18 @@ def _cornell():
 
 def _integrator(**kw):
     # Every setting the measured tolerances depend on is pinned (not left to the defaults).
-    return mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 64, "directions": 6,
-                         "offset": "jitter", "start": "ambient", "burn_in": "auto", **kw})
+    return mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 128,
+            "lines": 64,
+            "directions": 6,
+            "offset": "jitter",
+            "start": "ambient",
+            "burn_in": "auto",
+            **kw,
+        }
+    )
 
 
 def _mask(atlas, name):
@@ -42,7 +55,7 @@ def _mask(atlas, name):
     m = np.zeros(atlas.count, bool)
     for rec in atlas.shapes:
         if name in rec.name:
-            m[rec.first: rec.first + rec.total] = True
+            m[rec.first : rec.first + rec.total] = True
     return m
 
 
@@ -64,7 +77,7 @@ def cornell():
         dr.enable_grad(params[key])
     params.update()
     integ.step(scene, STEPS - 1)
-    image = mi.render(scene, params, integrator=integ, spp=4)         # the last primal step
+    image = mi.render(scene, params, integrator=integ, spp=4)  # the last primal step
     dr.backward(dr.mean(image, axis=None))
     grads = {key: np.asarray(dr.grad(params[key]), np.float64).ravel() for key in KEYS}
     atlas = integ.atlas
@@ -73,8 +86,19 @@ def cornell():
     F = FormFactors.pooled(*(form_factors(scene, atlas, RAYS, seed=(7, r)) for r in range(2)))
     L, _ = solve_patch_system(F, rho, emission, bound=False)
     d_rho, d_le = patch_derivatives(F, rho, L, g)
-    return dict(integ=integ, atlas=atlas, grads=grads, g=g, F=F, rho=rho, emission=emission, L=L,
-                d_rho=d_rho, d_le=d_le, mu=_rows(integ.gradients.last_adjoint))
+    return dict(
+        integ=integ,
+        atlas=atlas,
+        grads=grads,
+        g=g,
+        F=F,
+        rho=rho,
+        emission=emission,
+        L=L,
+        d_rho=d_rho,
+        d_le=d_le,
+        mu=_rows(integ.gradients.last_adjoint),
+    )
 
 
 # ------------------------------------------------------------ against the exact derivative
@@ -137,8 +161,16 @@ def test_closed_furnace_gradient(rho, gather):
     # gather the image is Le + rho L(gathered): d/drho = L + rho dL/drho, the same number,
     # part of it now through the display's own AD.
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 96, "lines": 32, "adjoint_steps": 400,
-                          "directions": 6, "gather": gather})
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 96,
+            "lines": 32,
+            "adjoint_steps": 400,
+            "directions": 6,
+            "gather": gather,
+        }
+    )
     params = mi.traverse(scene)
     key = [k for k in params.keys() if k.endswith("reflectance.value")][0]
     dr.enable_grad(params[key])
@@ -175,15 +207,23 @@ def test_gradients_refuse_shooting():
 
 # ------------------------------------------------------------ textures
 def _plate(reflectance):
-    return mi.load_dict({
-        "type": "scene",
-        "plate": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": reflectance}},
-        "back": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, 1.5]).rotate([1, 0, 0], 180),
-                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
-                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}},
-        "sensor": {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at([0, 0, 1.2], [0, 0, 0], [0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 8, "height": 8}},
-    })
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "plate": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": reflectance}},
+            "back": {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f().translate([0, 0, 1.5]).rotate([1, 0, 0], 180),
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+            },
+            "sensor": {
+                "type": "perspective",
+                "to_world": mi.ScalarTransform4f().look_at([0, 0, 1.2], [0, 0, 0], [0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": 8, "height": 8},
+            },
+        }
+    )
 
 
 def test_bitmap_texels_receive_the_patch_average_gradient():
@@ -192,8 +232,10 @@ def test_bitmap_texels_receive_the_patch_average_gradient():
     # each weighted by its share of the patches' averages, sum to the
     # uniform reflectance's gradient.
     grads = []
-    for reflectance in ({"type": "bitmap", "bitmap": mi.Bitmap(np.full((4, 4, 3), 0.25, np.float32)), "raw": True},
-                        {"type": "rgb", "value": 0.25}):
+    for reflectance in (
+        {"type": "bitmap", "bitmap": mi.Bitmap(np.full((4, 4, 3), 0.25, np.float32)), "raw": True},
+        {"type": "rgb", "value": 0.25},
+    ):
         scene = _plate(reflectance)
         integ = _integrator(patches=64, lines=32, adjoint_steps=64)
         params = mi.traverse(scene)

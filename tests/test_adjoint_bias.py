@@ -8,12 +8,11 @@ covariance of ``g`` and ``w``; the new one is not."""
 
 from pathlib import Path
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
-import mitsuba as mi
-
 from si_mitsuba.study.patch_adjoint import patch_derivatives
 from si_mitsuba.study.patch_solve import FormFactors, form_factors, solve_patch_system
 from si_mitsuba.transport.adjoint import reflected_weight
@@ -31,23 +30,39 @@ def _rows(c):
 
 def _key_sums(atlas, per_patch):
     """Per key (the BSDF whose patches it owns), the patches' sum: ``(3 keys, 3 channels)``."""
-    names = {"red.reflectance.value": ("red-wall",), "green.reflectance.value": ("green-wall",),
-             "white.reflectance.value": ("'white'", "light")}
+    names = {
+        "red.reflectance.value": ("red-wall",),
+        "green.reflectance.value": ("green-wall",),
+        "white.reflectance.value": ("'white'", "light"),
+    }
     out = []
     for key in KEYS:
         m = np.zeros(atlas.count, bool)
         for rec in atlas.shapes:
             if any(n in rec.name for n in names[key]):
-                m[rec.first: rec.first + rec.total] = True
+                m[rec.first : rec.first + rec.total] = True
         out.append(per_patch[m].sum(axis=0))
     return np.array(out)
 
 
 def test_mse_gradient_has_no_covariance_bias():
     scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx=16, resy=16)
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": PATCHES, "lines": LINES, "directions": 6,
-                          "offset": "jitter", "start": "ambient", "burn_in": "auto",
-                          "adjoint_steps": ADJOINT_STEPS, "sampler": {"type": "pcg32", "seed": 0}})
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": PATCHES,
+            "lines": LINES,
+            "directions": 6,
+            "offset": "jitter",
+            "start": "ambient",
+            "burn_in": "auto",
+            "adjoint_steps": ADJOINT_STEPS,
+            # The image is the solution itself (the piecewise-constant display), so the exact derivative of
+            # the discrete system is the whole derivative; nee adds its own term by AD (tests/test_display.py).
+            "display": "patch",
+            "sampler": {"type": "pcg32", "seed": 0},
+        }
+    )
     params = mi.traverse(scene)
     integ.step(scene, 1000)
     # The target: the image of the (nearly converged) mean, so the loss is at its optimum and the exact
@@ -80,7 +95,7 @@ def test_mse_gradient_has_no_covariance_bias():
         return np.asarray(estimates).reshape(CALLS, -1).sum(axis=1)
 
     new, old = totals(new), totals(old)
-    se_new = new.std() / np.sqrt(CALLS)            # the standard error of the new estimator's mean
+    se_new = new.std() / np.sqrt(CALLS)  # the standard error of the new estimator's mean
     tolerance = 2.5 * se_new
     # Measured (seed 0, 600 calls), in units of se_new: new -0.27 off the exact derivative, old +4.46
     # (its covariance, old - new per call, +4.73: paired, it is 4.46 of its own standard errors).

@@ -10,13 +10,12 @@ import math
 import struct
 import zlib
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import mitsuba as mi
-import drjit as dr
-
 from si_mitsuba.transport import geometry
 from si_mitsuba.transport.atlas import AtlasError
 from si_mitsuba.transport.atlas_build import build_atlas
@@ -27,8 +26,7 @@ TWOSIDED = {"type": "twosided", "bsdf": {"type": "diffuse"}}
 
 
 def load(optimize=True, **shapes):
-    return mi.load_dict({"type": "scene", "lamp": LAMP, **shapes},
-                        optimize=optimize)
+    return mi.load_dict({"type": "scene", "lamp": LAMP, **shapes}, optimize=optimize)
 
 
 def record(atlas, name):
@@ -43,8 +41,7 @@ def layer_area(atlas, rec, k=0):
 def write_obj(path):
     """A unit right tetrahedron: 3 right triangles of area 1/2 and one
     equilateral of side sqrt(2) (area sqrt(3)/2), plus a degenerate face."""
-    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nv 2 0 0\n"
-                    "f 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\nf 1 2 5\n")
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nv 2 0 0\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\nf 1 2 5\n")
     return 1.5 + math.sqrt(3) / 2
 
 
@@ -54,7 +51,8 @@ def write_ply(path, sx, sy):
         "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\n"
         "property float y\nproperty float z\nelement face 2\n"
         "property list uchar int vertex_indices\nend_header\n"
-        f"0 0 0\n{sx} 0 0\n{sx} {sy} 0\n0 {sy} 0\n3 0 1 2\n3 0 2 3\n")
+        f"0 0 0\n{sx} 0 0\n{sx} {sy} 0\n0 {sy} 0\n3 0 1 2\n3 0 2 3\n"
+    )
     return sx * sy
 
 
@@ -63,47 +61,40 @@ def write_serialized(path, sx, sy):
     sx by sy in z = 0."""
     v = np.array([[0, 0, 0], [sx, 0, 0], [sx, sy, 0], [0, sy, 0]], "<f4")
     f = np.array([[0, 1, 2], [0, 2, 3]], "<u4")
-    body = struct.pack("<I", 0x1000) + b"quad\0" + \
-        struct.pack("<QQ", len(v), len(f)) + v.tobytes() + f.tobytes()
-    path.write_bytes(struct.pack("<HH", 0x041C, 4) + zlib.compress(body) +
-                     struct.pack("<QI", 0, 1))
+    body = struct.pack("<I", 0x1000) + b"quad\0" + struct.pack("<QQ", len(v), len(f)) + v.tobytes() + f.tobytes()
+    path.write_bytes(struct.pack("<HH", 0x041C, 4) + zlib.compress(body) + struct.pack("<QI", 0, 1))
     return sx * sy
 
 
-# ---------------------------------------------------------------------------
-# Areas
-# ---------------------------------------------------------------------------
+# ------------------------------------------------------------ Areas
+
 
 def test_patch_areas_sum_to_exact_surface_areas(tmp_path):
     obj_area = write_obj(tmp_path / "tet.obj")
     ply_area = write_ply(tmp_path / "quad.ply", 1.5, 0.5)
     ser_area = write_serialized(tmp_path / "quad.serialized", 0.75, 2.0)
     scene = load(
-        rect={"type": "rectangle",
-              "to_world": T().translate([0, 0, -3]).rotate([0, 1, 0], 20)
-              .scale([2.0, 0.5, 1.0])},
-        cube={"type": "cube", "to_world": T().translate([4, 0, 0])
-              .scale([0.5, 1.0, 2.0])},
-        tet={"type": "obj", "filename": str(tmp_path / "tet.obj"),
-             "to_world": T().translate([-4, 0, 0]).scale(2.0)},
+        rect={"type": "rectangle", "to_world": T().translate([0, 0, -3]).rotate([0, 1, 0], 20).scale([2.0, 0.5, 1.0])},
+        cube={"type": "cube", "to_world": T().translate([4, 0, 0]).scale([0.5, 1.0, 2.0])},
+        tet={"type": "obj", "filename": str(tmp_path / "tet.obj"), "to_world": T().translate([-4, 0, 0]).scale(2.0)},
         quad={"type": "ply", "filename": str(tmp_path / "quad.ply")},
-        ser={"type": "serialized",
-             "filename": str(tmp_path / "quad.serialized"),
-             "to_world": T().translate([0, 0, 6]).scale([2.0, 1.0, 1.0])},
+        ser={
+            "type": "serialized",
+            "filename": str(tmp_path / "quad.serialized"),
+            "to_world": T().translate([0, 0, 6]).scale([2.0, 1.0, 1.0]),
+        },
         sph={"type": "sphere", "center": [0, 4, 0], "radius": 0.7},
-        disk={"type": "disk", "to_world": T().translate([0, -4, 0])
-              .rotate([1, 0, 0], 40).scale([1.5, 0.5, 1.0])},
-        cyl={"type": "cylinder", "p0": [3, 3, 0], "p1": [4, 5, 1],
-             "radius": 0.3},
+        disk={"type": "disk", "to_world": T().translate([0, -4, 0]).rotate([1, 0, 0], 40).scale([1.5, 0.5, 1.0])},
+        cyl={"type": "cylinder", "p0": [3, 3, 0], "p1": [4, 5, 1], "radius": 0.3},
     )
     atlas = build_atlas(scene, patches=20000)
     exact = {
         "rect": 4 * 2.0 * 0.5,
-        "cube": 2 * (1 * 2 + 1 * 4 + 2 * 4),   # faces of 1 x 2 x 4
+        "cube": 2 * (1 * 2 + 1 * 4 + 2 * 4),  # faces of 1 x 2 x 4
         "tet": 4 * obj_area,
         "quad": ply_area,
         "ser": 2.0 * ser_area,
-        "sph": 4 * math.pi * 0.7 ** 2,
+        "sph": 4 * math.pi * 0.7**2,
         "disk": math.pi * 1.5 * 0.5,
         "cyl": 2 * math.pi * 0.3 * math.sqrt(1 + 4 + 1),
     }
@@ -111,7 +102,7 @@ def test_patch_areas_sum_to_exact_surface_areas(tmp_path):
         rec = record(atlas, name)
         assert layer_area(atlas, rec) == pytest.approx(area, rel=2e-6), name
         assert rec.area == pytest.approx(area, rel=2e-6), name
-    assert atlas.skipped_zero_area == 1      # the tetrahedron's flat face
+    assert atlas.skipped_zero_area == 1  # the tetrahedron's flat face
     assert atlas.area64.sum() == pytest.approx(sum(exact.values()), rel=2e-6)
     assert np.allclose(np.asarray(atlas.area), atlas.area64, rtol=1e-6)
 
@@ -119,11 +110,11 @@ def test_patch_areas_sum_to_exact_surface_areas(tmp_path):
 def test_patch_areas_are_near_uniform_at_a_budget():
     scene = load(
         big={"type": "rectangle", "to_world": T().scale([3.0, 1.0, 1.0])},
-        small={"type": "rectangle", "to_world": T().translate([0, 0, 2])
-               .scale(0.2)},
+        small={"type": "rectangle", "to_world": T().translate([0, 0, 2]).scale(0.2)},
         sph={"type": "sphere", "center": [0, 0, -3]},
         disk={"type": "disk", "to_world": T().translate([0, 4, 0])},
-        cyl={"type": "cylinder", "p0": [0, -4, 0], "p1": [0, -4, 2]})
+        cyl={"type": "cylinder", "p0": [0, -4, 0], "p1": [0, -4, 2]},
+    )
     budget = 8000
     atlas = build_atlas(scene, patches=budget)
     target = atlas.area64.sum() / budget
@@ -135,8 +126,8 @@ def test_patch_areas_are_near_uniform_at_a_budget():
     assert np.all(np.abs(atlas.area64[sl] / target - 1) < 0.1)
     for name in ("sph", "disk", "cyl"):
         rec = record(atlas, name)
-        a = atlas.area64[rec.first:rec.first + rec.count]
-        assert np.ptp(a) <= 1e-12 * a.max()            # equal by construction
+        a = atlas.area64[rec.first : rec.first + rec.count]
+        assert np.ptp(a) <= 1e-12 * a.max()  # equal by construction
         assert 0.8 < a[0] / target < 1.25, name
 
 
@@ -144,34 +135,35 @@ def test_budget_goes_to_the_shapes_that_get_patches():
     # A large black floor gets no patches; the small white square gets the
     # whole budget, not a share in proportion to its area.
     scene = load(
-        black={"type": "rectangle", "to_world": T().scale(10.0),
-               "bsdf": {"type": "diffuse", "reflectance":
-                        {"type": "rgb", "value": [0, 0, 0]}}},
-        white={"type": "rectangle", "to_world": T().translate([0, 0, 1])})
+        black={
+            "type": "rectangle",
+            "to_world": T().scale(10.0),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0, 0, 0]}},
+        },
+        white={"type": "rectangle", "to_world": T().translate([0, 0, 1])},
+    )
     atlas = build_atlas(scene, patches=2000)
     assert [r.name for r in atlas.shapes] == ["white"]
     assert abs(atlas.count - 2000) < 100
 
 
 def test_more_triangles_than_the_budget_warns(tmp_path):
-    rows = ["v %d %d 0" % (x, y) for y in range(11) for x in range(11)]
+    rows = [f"v {x} {y} 0" for y in range(11) for x in range(11)]
     faces = []
     for y in range(10):
         for x in range(10):
             a = 1 + x + 11 * y
-            faces += ["f %d %d %d" % (a, a + 1, a + 12),
-                      "f %d %d %d" % (a, a + 12, a + 11)]
+            faces += [f"f {a} {a + 1} {a + 12}", f"f {a} {a + 12} {a + 11}"]
     (tmp_path / "grid.obj").write_text("\n".join(rows + faces) + "\n")
     scene = load(g={"type": "obj", "filename": str(tmp_path / "grid.obj")})
     with pytest.warns(UserWarning, match="patches"):
         atlas = build_atlas(scene, patches=20)
-    assert atlas.count == 200                 # one patch per triangle
+    assert atlas.count == 200  # one patch per triangle
     assert atlas.area64.sum() == pytest.approx(100.0, rel=1e-9)
 
 
-# ---------------------------------------------------------------------------
-# Sub-triangle numbering
-# ---------------------------------------------------------------------------
+# ------------------------------------------------------------ Sub-triangle numbering
+
 
 def test_subtriangle_index_and_decode_are_inverse_and_contain_the_point():
     rng = np.random.default_rng(3)
@@ -183,14 +175,12 @@ def test_subtriangle_index_and_decode_are_inverse_and_contain_the_point():
         b1 = (i + np.where(down, 2, 1) / 3) / n
         b2 = (j + np.where(down, 2, 1) / 3) / n
         assert np.array_equal(geometry.subtriangle_index_numpy(b1, b2, n), k)
-        got = geometry.subtriangle_index(mi.Float(b1), mi.Float(b2),
-                                         mi.UInt32(np.full(k.size, n)))
+        got = geometry.subtriangle_index(mi.Float(b1), mi.Float(b2), mi.UInt32(np.full(k.size, n)))
         assert np.array_equal(np.asarray(got), k)
         # Random points: the returned cell contains them.
         b = rng.uniform(0, 1, (4000, 2))
         b = np.where(b.sum(1, keepdims=True) > 1, 1 - b, b)
-        idx = np.asarray(geometry.subtriangle_index(
-            mi.Float(b[:, 0]), mi.Float(b[:, 1]), mi.UInt32(n)))
+        idx = np.asarray(geometry.subtriangle_index(mi.Float(b[:, 0]), mi.Float(b[:, 1]), mi.UInt32(n)))
         i, j, down = geometry.decode_subtriangle_numpy(idx, n)
         x, y = b[:, 0] * n - i, b[:, 1] * n - j
         eps = 1e-4
@@ -199,31 +189,26 @@ def test_subtriangle_index_and_decode_are_inverse_and_contain_the_point():
         assert np.all(np.where(down, inside_down, inside_up))
 
 
-# ---------------------------------------------------------------------------
-# Lookup
-# ---------------------------------------------------------------------------
+# ------------------------------------------------------------ Lookup
+
 
 def lookup_scene(tmp_path, optimize):
     write_obj(tmp_path / "tet.obj")
     # Shapes far apart so rays aimed along the normal meet nothing else.
     return load(
         optimize=optimize,
-        rect={"type": "rectangle", "bsdf": TWOSIDED,
-              "to_world": T().translate([0, 0, 0]).rotate([1, 0, 0], 30)},
+        rect={"type": "rectangle", "bsdf": TWOSIDED, "to_world": T().translate([0, 0, 0]).rotate([1, 0, 0], 30)},
         rect1={"type": "rectangle", "to_world": T().translate([0, 0, 10])},
-        cube={"type": "cube", "bsdf": TWOSIDED,
-              "to_world": T().translate([10, 0, 0]).scale(0.5)},
-        tet={"type": "obj", "filename": str(tmp_path / "tet.obj"),
-             "to_world": T().translate([-10, 0, 0])},
-        sph={"type": "sphere", "center": [0, 10, 0], "radius": 0.8,
-             "bsdf": TWOSIDED},
-        sph1={"type": "sphere", "center": [0, -10, 0], "radius": 0.8,
-              "flip_normals": True},
-        disk={"type": "disk", "bsdf": TWOSIDED,
-              "to_world": T().translate([10, 10, 0]).rotate([0, 1, 0], 50)
-              .scale([1.0, 0.6, 1.0])},
-        cyl={"type": "cylinder", "p0": [-10, 10, 0], "p1": [-10, 10, 1.5],
-             "radius": 0.5, "bsdf": TWOSIDED},
+        cube={"type": "cube", "bsdf": TWOSIDED, "to_world": T().translate([10, 0, 0]).scale(0.5)},
+        tet={"type": "obj", "filename": str(tmp_path / "tet.obj"), "to_world": T().translate([-10, 0, 0])},
+        sph={"type": "sphere", "center": [0, 10, 0], "radius": 0.8, "bsdf": TWOSIDED},
+        sph1={"type": "sphere", "center": [0, -10, 0], "radius": 0.8, "flip_normals": True},
+        disk={
+            "type": "disk",
+            "bsdf": TWOSIDED,
+            "to_world": T().translate([10, 10, 0]).rotate([0, 1, 0], 50).scale([1.0, 0.6, 1.0]),
+        },
+        cyl={"type": "cylinder", "p0": [-10, 10, 0], "p1": [-10, 10, 1.5], "radius": 0.5, "bsdf": TWOSIDED},
         cyl1={"type": "cylinder", "p0": [-10, -10, 0], "p1": [-9, -10, 1]},
     )
 
@@ -241,13 +226,12 @@ def aim(scene, atlas, patch, u, side, dist=1e-3):
 
 
 @pytest.mark.parametrize("optimize", [False, True])
-def test_lookup_finds_the_patch_of_rays_aimed_at_it_on_every_shape(
-        tmp_path, optimize):
+def test_lookup_finds_the_patch_of_rays_aimed_at_it_on_every_shape(tmp_path, optimize):
     scene = lookup_scene(tmp_path, optimize)
     atlas = build_atlas(scene, patches=6000)
     rng = np.random.default_rng(5)
     names = {r.name: r for r in atlas.shapes}
-    if optimize:     # the twosided rectangle and cube are merged
+    if optimize:  # the twosided rectangle and cube are merged
         assert len(atlas.shapes) == 8
         assert names["merged mesh of BSDF 'bsdf'"].layers == ("front", "back")
     else:
@@ -257,8 +241,7 @@ def test_lookup_finds_the_patch_of_rays_aimed_at_it_on_every_shape(
     assert names["sph1"].layers == ("front",)
     for rec in atlas.shapes:
         for k, layer in enumerate(rec.layers):
-            patch = np.arange(rec.first + k * rec.count,
-                              rec.first + (k + 1) * rec.count)
+            patch = np.arange(rec.first + k * rec.count, rec.first + (k + 1) * rec.count)
             u = rng.uniform(0.05, 0.95, (patch.size, 2))
             got, valid, p, n, si, sides = aim(scene, atlas, patch, u, +1)
             assert valid.all(), (rec.name, layer)
@@ -286,9 +269,10 @@ def test_lookup_finds_the_patch_of_rays_aimed_at_it_on_every_shape(
 
 
 def test_lookup_independent_geometry_of_sphere_zones_and_disk_annuli():
-    scene = load(sph={"type": "sphere", "center": [1, 2, 3], "radius": 2.0},
-                 disk={"type": "disk",
-                       "to_world": T().translate([10, 0, 0]).scale(3.0)})
+    scene = load(
+        sph={"type": "sphere", "center": [1, 2, 3], "radius": 2.0},
+        disk={"type": "disk", "to_world": T().translate([10, 0, 0]).scale(3.0)},
+    )
     atlas = build_atlas(scene, patches=3000)
     rng = np.random.default_rng(2)
     sph, disk = record(atlas, "sph"), record(atlas, "disk")
@@ -296,12 +280,10 @@ def test_lookup_independent_geometry_of_sphere_zones_and_disk_annuli():
     # sector iu holds phi in [2 pi iu / n_u, 2 pi (iu + 1) / n_u].
     z = rng.uniform(-1, 1, 5000)
     phi = rng.uniform(0, 2 * math.pi, 5000)
-    q = np.stack([np.sqrt(1 - z * z) * np.cos(phi),
-                  np.sqrt(1 - z * z) * np.sin(phi), z], 1)
+    q = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], 1)
     target = np.array([1, 2, 3]) + 2.0 * q
     o = target + 0.5 * q
-    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)),
-                   mi.Vector3f(*(-q.T).astype(np.float32)))
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*(-q.T).astype(np.float32)))
     got, valid = atlas.lookup(scene.ray_intersect_preliminary(ray), ray, True)
     nu, nv = sph.resolution
     iu = np.floor(phi / (2 * math.pi) * nu).astype(int)
@@ -309,9 +291,9 @@ def test_lookup_independent_geometry_of_sphere_zones_and_disk_annuli():
     expect = sph.first + iv * nu + iu
     got = np.asarray(got)
     # Rounding of the hit point can move points within 1e-5 of a border.
-    far = (np.abs(phi / (2 * math.pi) * nu - np.rint(phi / (2 * math.pi) * nu))
-           > 1e-3) & (np.abs((z + 1) / 2 * nv - np.rint((z + 1) / 2 * nv))
-                      > 1e-3)
+    far = (np.abs(phi / (2 * math.pi) * nu - np.rint(phi / (2 * math.pi) * nu)) > 1e-3) & (
+        np.abs((z + 1) / 2 * nv - np.rint((z + 1) / 2 * nv)) > 1e-3
+    )
     assert np.asarray(valid).all()
     assert np.array_equal(got[far], expect[far])
     assert far.mean() > 0.9
@@ -319,13 +301,11 @@ def test_lookup_independent_geometry_of_sphere_zones_and_disk_annuli():
     r2 = rng.uniform(0, 1, 5000)
     phi = rng.uniform(0, 2 * math.pi, 5000)
     x, y = 3 * np.sqrt(r2) * np.cos(phi), 3 * np.sqrt(r2) * np.sin(phi)
-    ray = mi.Ray3f(mi.Point3f(mi.Float(10 + x), mi.Float(y), 1.0),
-                   mi.Vector3f(0, 0, -1))
+    ray = mi.Ray3f(mi.Point3f(mi.Float(10 + x), mi.Float(y), 1.0), mi.Vector3f(0, 0, -1))
     got, valid = atlas.lookup(scene.ray_intersect_preliminary(ray), ray, True)
     nu, nv = disk.resolution
     su, sv = phi / (2 * math.pi) * nu, r2 * nv
-    expect = disk.first + np.floor(sv).astype(int) * nu + \
-        np.floor(su).astype(int)
+    expect = disk.first + np.floor(sv).astype(int) * nu + np.floor(su).astype(int)
     far = (np.abs(su - np.rint(su)) > 1e-3) & (np.abs(sv - np.rint(sv)) > 1e-3)
     assert np.asarray(valid).all()
     assert np.array_equal(np.asarray(got)[far], expect[far])
@@ -335,21 +315,21 @@ def test_lookup_works_in_a_symbolic_loop_through_all_hits():
     # Ten parallel twosided squares along z, one-sided ones in between.
     shapes = {}
     for k in range(10):
-        shapes[f"s{k}"] = {"type": "rectangle",
-                           "bsdf": TWOSIDED if k % 2 == 0 else
-                           {"type": "diffuse"},
-                           "to_world": T().translate([0, 0, k])}
+        shapes[f"s{k}"] = {
+            "type": "rectangle",
+            "bsdf": TWOSIDED if k % 2 == 0 else {"type": "diffuse"},
+            "to_world": T().translate([0, 0, k]),
+        }
     scene = load(optimize=False, **shapes)
     atlas = build_atlas(scene, patches=2000)
 
     @dr.syntax
     def walk(scene, atlas, ray):
-        count = mi.UInt32(0)        # valid patch hits along the line
-        total = mi.UInt32(0)        # sum of patch indices hit
-        active = mi.Bool(True)      # the line has not left the scene
+        count = mi.UInt32(0)  # valid patch hits along the line
+        total = mi.UInt32(0)  # sum of patch indices hit
+        active = mi.Bool(True)  # the line has not left the scene
         while active:
-            pi = scene.ray_intersect_preliminary(ray, coherent=True,
-                                                 active=active)
+            pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
             active &= pi.is_valid()
             patch, valid = atlas.lookup(pi, ray, active)
             count += dr.select(valid, 1, 0)
@@ -360,8 +340,7 @@ def test_lookup_works_in_a_symbolic_loop_through_all_hits():
     rng = np.random.default_rng(0)
     xy = rng.uniform(-0.95, 0.95, (512, 2))
     for dz, start in ((1.0, -1.0), (-1.0, 11.0)):
-        ray = mi.Ray3f(mi.Point3f(mi.Float(xy[:, 0]), mi.Float(xy[:, 1]),
-                                  start), mi.Vector3f(0, 0, dz))
+        ray = mi.Ray3f(mi.Point3f(mi.Float(xy[:, 0]), mi.Float(xy[:, 1]), start), mi.Vector3f(0, 0, dz))
         count, total = walk(scene, atlas, mi.Ray3f(ray))
         # Upward lines see the back of every square (normal +z): only the
         # five twosided ones count; downward lines see all ten fronts.
@@ -372,11 +351,8 @@ def test_lookup_works_in_a_symbolic_loop_through_all_hits():
             rec = record(atlas, f"s{k}")
             if dz > 0 and len(rec.layers) == 1:
                 continue
-            single = mi.Ray3f(mi.Point3f(mi.Float(xy[:, 0]),
-                                         mi.Float(xy[:, 1]), k - dz * 0.5),
-                              ray.d)
-            got, valid = atlas.lookup(scene.ray_intersect_preliminary(single),
-                                      single, True)
+            single = mi.Ray3f(mi.Point3f(mi.Float(xy[:, 0]), mi.Float(xy[:, 1]), k - dz * 0.5), ray.d)
+            got, valid = atlas.lookup(scene.ray_intersect_preliminary(single), single, True)
             assert np.asarray(valid).all()
             expect += np.asarray(got)
         assert np.array_equal(np.asarray(total), expect)
@@ -390,20 +366,18 @@ def test_lookup_sides_in_a_symbolic_loop_matches_an_eager_walk():
         a={"type": "sphere", "radius": 0.5, "bsdf": TWOSIDED},
         b={"type": "sphere", "radius": 1.0},
         c={"type": "sphere", "radius": 2.0, "bsdf": TWOSIDED},
-        d={"type": "disk", "to_world": T().translate([0, 0, 0.75]).scale(2.0),
-           "bsdf": TWOSIDED},
-        e={"type": "cylinder", "p0": [0, -3, 0], "p1": [0, 3, 0],
-           "radius": 1.5})
+        d={"type": "disk", "to_world": T().translate([0, 0, 0.75]).scale(2.0), "bsdf": TWOSIDED},
+        e={"type": "cylinder", "p0": [0, -3, 0], "p1": [0, 3, 0], "radius": 1.5},
+    )
     atlas = build_atlas(scene, patches=3000)
 
     @dr.syntax
     def walk(scene, atlas, ray):
-        count = mi.UInt32(0)        # valid patch hits, both sides
-        total = mi.UInt32(0)        # sum of their patch indices
-        active = mi.Bool(True)      # the line has not left the scene
+        count = mi.UInt32(0)  # valid patch hits, both sides
+        total = mi.UInt32(0)  # sum of their patch indices
+        active = mi.Bool(True)  # the line has not left the scene
         while active:
-            pi = scene.ray_intersect_preliminary(ray, coherent=True,
-                                                 active=active)
+            pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
             active &= pi.is_valid()
             p1, ok1, p2, ok2 = atlas.lookup_sides(pi, ray, active)
             count += dr.select(ok1, 1, 0) + dr.select(ok2, 1, 0)
@@ -417,8 +391,7 @@ def test_lookup_sides_in_a_symbolic_loop_matches_an_eager_walk():
     o = 4 * o / np.linalg.norm(o, axis=1, keepdims=True)
     d = -o + rng.uniform(-1.5, 1.5, (n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)),
-                   mi.Vector3f(*d.T.astype(np.float32)))
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
     count, total = walk(scene, atlas, mi.Ray3f(ray))
     # Eager walk: one preliminary intersection and lookup per Python step.
     e_count, e_total = np.zeros(n, np.int64), np.zeros(n, np.int64)
@@ -429,14 +402,13 @@ def test_lookup_sides_in_a_symbolic_loop_matches_an_eager_walk():
         hit = np.asarray(pi.is_valid()) & alive
         p1, ok1 = (np.asarray(x) for x in atlas.lookup(pi, eager, True))
         back = mi.Ray3f(eager(pi.t), -eager.d)
-        pi_back = mi.PreliminaryIntersection3f(pi)      # the same hit,
-        pi_back.t = mi.Float(0.0)                        # reached backwards
+        pi_back = mi.PreliminaryIntersection3f(pi)  # the same hit,
+        pi_back.t = mi.Float(0.0)  # reached backwards
         p2, ok2 = (np.asarray(x) for x in atlas.lookup(pi_back, back, True))
         e_count += hit * (ok1.astype(int) + ok2)
         e_total += hit * (np.where(ok1, p1, 0) + 7 * np.where(ok2, p2, 0))
         alive = hit
-        eager.o = mi.Point3f(dr.select(mi.Bool(hit), eager(pi.t) +
-                                       eager.d * 1e-4, eager.o))
+        eager.o = mi.Point3f(dr.select(mi.Bool(hit), eager(pi.t) + eager.d * 1e-4, eager.o))
     assert not alive.any()
     assert np.array_equal(np.asarray(count), e_count)
     assert np.array_equal(np.asarray(total), e_total)
@@ -456,13 +428,11 @@ def test_lookup_with_a_bare_direction_needs_the_ray_for_analytic_shapes():
     assert np.asarray(atlas.lookup(pi, ray.d, True)[1]).all()
 
 
-# ---------------------------------------------------------------------------
-# Sampling
-# ---------------------------------------------------------------------------
+# ------------------------------------------------------------ Sampling
+
 
 def test_sample_is_uniform_on_the_patch():
-    scene = load(r={"type": "rectangle"},
-                 s={"type": "sphere", "center": [0, 0, 4]})
+    scene = load(r={"type": "rectangle"}, s={"type": "sphere", "center": [0, 0, 4]})
     atlas = build_atlas(scene, patches=8)
     rng = np.random.default_rng(1)
     count = 100000
@@ -479,8 +449,7 @@ def test_sample_is_uniform_on_the_patch():
     tri = v[f[0]].astype(np.float64)
     p, n = atlas.sample(mi.UInt32(np.full(count, rec.first)), u2)
     x = np.asarray(p).T.astype(np.float64)
-    b = np.linalg.lstsq(np.stack([tri[1] - tri[0], tri[2] - tri[0]], 1),
-                        (x - tri[0]).T, rcond=None)[0]
+    b = np.linalg.lstsq(np.stack([tri[1] - tri[0], tri[2] - tri[0]], 1), (x - tri[0]).T, rcond=None)[0]
     assert np.all(b > -1e-6) and np.all(b.sum(0) < 1 + 1e-6)
     sigma = np.sqrt(np.var(x, 0).max() / count)
     assert np.allclose(x.mean(0), tri.mean(0), atol=4 * sigma)
@@ -496,8 +465,7 @@ def test_sample_is_uniform_on_the_patch():
     assert np.allclose(np.linalg.norm(q, axis=1), 1, atol=1e-5)
     assert np.allclose(np.asarray(n).T, q, atol=1e-5)
     zs = np.sort((q[:, 2] + 1) / 2 * nv)
-    phis = np.sort(np.mod(np.arctan2(q[:, 1], q[:, 0]), 2 * math.pi)
-                   / (2 * math.pi) * nu)
+    phis = np.sort(np.mod(np.arctan2(q[:, 1], q[:, 0]), 2 * math.pi) / (2 * math.pi) * nu)
     grid = (np.arange(count) + 0.5) / count
     # Kolmogorov-Smirnov distance against uniform on [0, 1] (p = 1e-4: 1.9).
     ks = 1.95 / math.sqrt(count)
@@ -506,18 +474,16 @@ def test_sample_is_uniform_on_the_patch():
     assert abs(np.corrcoef(q[:, 2], np.arctan2(q[:, 1], q[:, 0]))[0, 1]) < 0.02
 
 
-# ---------------------------------------------------------------------------
-# Materials
-# ---------------------------------------------------------------------------
+# ------------------------------------------------------------ Materials
+
 
 def test_cornell_box_optimised_load_gets_the_known_colours():
     cb = mi.cornell_box()
-    scene = mi.load_dict(cb)                   # optimize=True by default
+    scene = mi.load_dict(cb)  # optimize=True by default
     assert len(scene.shapes()) == 4
     atlas = build_atlas(scene, patches=16384)
     assert len(atlas.shapes) == 4
-    colour = {"red-wall": "red", "green-wall": "green", "light": "white",
-              "merged mesh of BSDF 'white'": "white"}
+    colour = {"red-wall": "red", "green-wall": "green", "light": "white", "merged mesh of BSDF 'white'": "white"}
     rho = atlas.to_numpy(atlas.rho)
     le = atlas.to_numpy(atlas.emission_area)
     for rec in atlas.shapes:
@@ -525,14 +491,16 @@ def test_cornell_box_optimised_load_gets_the_known_colours():
         expect = cb[colour[rec.name]]["reflectance"]["value"]
         assert rec.layers == ("front",)
         assert np.allclose(rho[sl], expect, atol=1e-6), rec.name
-        radiance = cb["light"]["emitter"]["radiance"]["value"] \
-            if rec.name == "light" else [0, 0, 0]
+        radiance = cb["light"]["emitter"]["radiance"]["value"] if rec.name == "light" else [0, 0, 0]
         assert np.allclose(le[sl], radiance, rtol=1e-6), rec.name
-    areas = {"red-wall": 4.0, "green-wall": 4.0, "light": 0.46 * 0.38,
-             "merged mesh of BSDF 'white'": 12 + 6 * 0.36 + 0.72 + 4 * 0.732}
+    areas = {
+        "red-wall": 4.0,
+        "green-wall": 4.0,
+        "light": 0.46 * 0.38,
+        "merged mesh of BSDF 'white'": 12 + 6 * 0.36 + 0.72 + 4 * 0.732,
+    }
     for rec in atlas.shapes:
-        assert layer_area(atlas, rec) == pytest.approx(areas[rec.name],
-                                                       rel=1e-5)
+        assert layer_area(atlas, rec) == pytest.approx(areas[rec.name], rel=1e-5)
     # No area emitter outside the light; no delta emitters: emission = Le.
     assert np.array_equal(atlas.to_numpy(atlas.emission), le)
 
@@ -540,19 +508,29 @@ def test_cornell_box_optimised_load_gets_the_known_colours():
 def test_textured_reflectance_and_emission_are_patch_averages():
     c0, c1 = np.array([0.1, 0.2, 0.3]), np.array([0.8, 0.7, 0.6])
     e0, e1 = np.array([0.2, 0.4, 0.6]), np.array([0.9, 0.5, 0.1])
-    checker = {"type": "checkerboard",
-               "color0": {"type": "rgb", "value": c0.tolist()},
-               "color1": {"type": "rgb", "value": c1.tolist()},
-               "to_uv": T().scale([3, 3, 1])}
+    checker = {
+        "type": "checkerboard",
+        "color0": {"type": "rgb", "value": c0.tolist()},
+        "color1": {"type": "rgb", "value": c1.tolist()},
+        "to_uv": T().scale([3, 3, 1]),
+    }
     scene = load(
-        floor={"type": "rectangle", "to_world": T().scale(2.0),
-               "bsdf": {"type": "diffuse", "reflectance": checker}},
-        ball={"type": "sphere", "center": [0, 0, 3], "radius": 0.5,
-              "bsdf": {"type": "diffuse", "reflectance": checker},
-              "emitter": {"type": "area", "radiance": {
-                  "type": "checkerboard",
-                  "color0": {"type": "rgb", "value": e0.tolist()},
-                  "color1": {"type": "rgb", "value": e1.tolist()}}}})
+        floor={"type": "rectangle", "to_world": T().scale(2.0), "bsdf": {"type": "diffuse", "reflectance": checker}},
+        ball={
+            "type": "sphere",
+            "center": [0, 0, 3],
+            "radius": 0.5,
+            "bsdf": {"type": "diffuse", "reflectance": checker},
+            "emitter": {
+                "type": "area",
+                "radiance": {
+                    "type": "checkerboard",
+                    "color0": {"type": "rgb", "value": e0.tolist()},
+                    "color1": {"type": "rgb", "value": e1.tolist()},
+                },
+            },
+        },
+    )
     atlas = build_atlas(scene, patches=5000, first_shot=False)
     rho = atlas.to_numpy(atlas.rho)
     le = atlas.to_numpy(atlas.emission)
@@ -596,36 +574,46 @@ def test_vertex_colour_reflectance_is_exact_on_average(tmp_path):
         "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\n"
         "property float y\nproperty float z\nproperty float r\n"
         "property float g\nproperty float b\nelement face 2\n"
-        "property list uchar int vertex_indices\nend_header\n" +
-        "".join(" ".join(map(str, [*v, *c])) + "\n"
-                for v, c in zip(xyz, colours)) + "3 0 1 2\n3 0 2 3\n")
-    scene = load(m={"type": "ply", "filename": str(tmp_path / "vc.ply"),
-                    "bsdf": {"type": "diffuse", "reflectance": {
-                        "type": "mesh_attribute", "name": "vertex_color"}}})
+        "property list uchar int vertex_indices\nend_header\n"
+        + "".join(" ".join(map(str, [*v, *c])) + "\n" for v, c in zip(xyz, colours))
+        + "3 0 1 2\n3 0 2 3\n"
+    )
+    scene = load(
+        m={
+            "type": "ply",
+            "filename": str(tmp_path / "vc.ply"),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}},
+        }
+    )
     atlas = build_atlas(scene, patches=300)
     rho = atlas.to_numpy(atlas.rho).astype(np.float64)
-    assert len(np.unique(rho[:, 0])) > 20                  # varies per patch
-    area = np.array([1.0, 0.5])                   # the two faces' areas
-    mean = (area[0] * colours[[0, 1, 2]].mean(0) +
-            area[1] * colours[[0, 2, 3]].mean(0)) / area.sum()
+    assert len(np.unique(rho[:, 0])) > 20  # varies per patch
+    area = np.array([1.0, 0.5])  # the two faces' areas
+    mean = (area[0] * colours[[0, 1, 2]].mean(0) + area[1] * colours[[0, 2, 3]].mean(0)) / area.sum()
     got = (rho * atlas.area64[:, None]).sum(0) / atlas.area64.sum()
     assert np.allclose(got, mean, atol=1e-6)
 
 
 def test_twosided_layers_get_each_sides_bsdf_and_one_sided_emitters():
-    scene = load(r={"type": "rectangle",
-                    "bsdf": {"type": "twosided",
-                             "a": {"type": "diffuse", "reflectance":
-                                   {"type": "rgb", "value": [0.1, 0.2, 0.3]}},
-                             "b": {"type": "diffuse", "reflectance":
-                                   {"type": "rgb", "value": [0.7, 0.6, 0.5]}}},
-                    "emitter": {"type": "area", "radiance":
-                                {"type": "rgb", "value": [2, 3, 4]}}},
-                 black={"type": "rectangle",
-                        "to_world": T().translate([0, 0, 3]),
-                        "bsdf": {"type": "twosided", "bsdf": {
-                            "type": "diffuse", "reflectance":
-                            {"type": "rgb", "value": [0, 0, 0]}}}})
+    scene = load(
+        r={
+            "type": "rectangle",
+            "bsdf": {
+                "type": "twosided",
+                "a": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.1, 0.2, 0.3]}},
+                "b": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.7, 0.6, 0.5]}},
+            },
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [2, 3, 4]}},
+        },
+        black={
+            "type": "rectangle",
+            "to_world": T().translate([0, 0, 3]),
+            "bsdf": {
+                "type": "twosided",
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0, 0, 0]}},
+            },
+        },
+    )
     atlas = build_atlas(scene, patches=200, first_shot=False)
     rec = record(atlas, "r")
     rho, le = atlas.to_numpy(atlas.rho), atlas.to_numpy(atlas.emission)
@@ -634,7 +622,7 @@ def test_twosided_layers_get_each_sides_bsdf_and_one_sided_emitters():
     assert np.allclose(rho[front], [0.1, 0.2, 0.3])
     assert np.allclose(rho[back], [0.7, 0.6, 0.5])
     assert np.allclose(le[front], [2, 3, 4])
-    assert np.all(le[back] == 0)                     # area lights are one-sided
+    assert np.all(le[back] == 0)  # area lights are one-sided
     # A black, non-emitting shape gets nothing, but blocks lines.
     assert [r.name for r in atlas.shapes] == ["r"]
     ray = mi.Ray3f(mi.Point3f(0.1, 0.1, 5), mi.Vector3f(0, 0, -1))
@@ -643,17 +631,19 @@ def test_twosided_layers_get_each_sides_bsdf_and_one_sided_emitters():
     assert not np.asarray(atlas.lookup(pi, ray, True)[1]).any()
 
 
-# ---------------------------------------------------------------------------
-# Bad input
-# ---------------------------------------------------------------------------
+# ------------------------------------------------------------ Bad input
 
-@pytest.mark.parametrize("bsdf, kind", [
-    ({"type": "conductor"}, "SmoothConductor"),
-    ({"type": "roughconductor"}, "RoughConductor"),
-    ({"type": "dielectric"}, "SmoothDielectric"),
-    ({"type": "plastic"}, "SmoothPlastic"),
-    ({"type": "twosided", "bsdf": {"type": "roughplastic"}}, "TwoSided"),
-])
+
+@pytest.mark.parametrize(
+    "bsdf, kind",
+    [
+        ({"type": "conductor"}, "SmoothConductor"),
+        ({"type": "roughconductor"}, "RoughConductor"),
+        ({"type": "dielectric"}, "SmoothDielectric"),
+        ({"type": "plastic"}, "SmoothPlastic"),
+        ({"type": "twosided", "bsdf": {"type": "roughplastic"}}, "TwoSided"),
+    ],
+)
 def test_non_diffuse_bsdf_is_refused_with_shape_and_type(bsdf, kind):
     scene = load(mirror={"type": "rectangle", "bsdf": bsdf})
     with pytest.raises(AtlasError, match=rf"'mirror'.*{kind}"):
@@ -662,22 +652,32 @@ def test_non_diffuse_bsdf_is_refused_with_shape_and_type(bsdf, kind):
 
 def test_non_diffuse_bsdf_of_a_merged_mesh_is_named_by_its_bsdf():
     # Unnamed shapes with a shared BSDF are merged (checked, then tested).
-    scene = mi.load_dict({
-        "type": "scene", "lamp": LAMP,
-        "metal": {"type": "conductor", "id": "metal"},
-        "a": {"type": "rectangle", "id": "",
-              "bsdf": {"type": "ref", "id": "metal"}},
-        "b": {"type": "cube", "id": "", "to_world": T().translate([3, 0, 0]),
-              "bsdf": {"type": "ref", "id": "metal"}}})
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "lamp": LAMP,
+            "metal": {"type": "conductor", "id": "metal"},
+            "a": {"type": "rectangle", "id": "", "bsdf": {"type": "ref", "id": "metal"}},
+            "b": {
+                "type": "cube",
+                "id": "",
+                "to_world": T().translate([3, 0, 0]),
+                "bsdf": {"type": "ref", "id": "metal"},
+            },
+        }
+    )
     assert len(scene.shapes()) == 1 and scene.shapes()[0].id() == ""
     with pytest.raises(AtlasError, match=r"BSDF 'metal'.*SmoothConductor"):
         build_atlas(scene, patches=100)
 
 
 def test_diffuse_approximation_accepts_with_a_warning():
-    scene = load(p={"type": "rectangle", "bsdf": {
-        "type": "plastic", "diffuse_reflectance": {"type": "rgb",
-                                                   "value": [0.3, 0.4, 0.5]}}})
+    scene = load(
+        p={
+            "type": "rectangle",
+            "bsdf": {"type": "plastic", "diffuse_reflectance": {"type": "rgb", "value": [0.3, 0.4, 0.5]}},
+        }
+    )
     with pytest.warns(UserWarning, match="'p'.*SmoothPlastic"):
         atlas = build_atlas(scene, patches=100, diffuse_approximation=True)
     bsdf = scene.shapes()[0].bsdf()
@@ -694,15 +694,18 @@ def set_param(scene, key, value):
     params.update()
 
 
-@pytest.mark.parametrize("key, value, message", [
-    ("r.bsdf.reflectance.value", float("nan"), "reflectance is NaN"),
-    ("r.bsdf.reflectance.value", float("inf"), "reflectance is NaN or Inf"),
-    ("r.bsdf.reflectance.value", -0.25, "negative reflectance"),
-    ("r.bsdf.reflectance.value", 1.25, "reflectance above 1"),
-    ("r.emitter.radiance.value", float("nan"), "radiance is NaN"),
-    ("r.emitter.radiance.value", -1.0, "negative radiance"),
-    ("r.emitter.radiance.value", float("inf"), "radiance is NaN or Inf"),
-])
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("r.bsdf.reflectance.value", float("nan"), "reflectance is NaN"),
+        ("r.bsdf.reflectance.value", float("inf"), "reflectance is NaN or Inf"),
+        ("r.bsdf.reflectance.value", -0.25, "negative reflectance"),
+        ("r.bsdf.reflectance.value", 1.25, "reflectance above 1"),
+        ("r.emitter.radiance.value", float("nan"), "radiance is NaN"),
+        ("r.emitter.radiance.value", -1.0, "negative radiance"),
+        ("r.emitter.radiance.value", float("inf"), "radiance is NaN or Inf"),
+    ],
+)
 def test_bad_reflectance_or_radiance_names_the_shape(key, value, message):
     scene = load(r={"type": "rectangle", "emitter": {"type": "area"}})
     set_param(scene, key, value)
@@ -720,9 +723,7 @@ def test_scene_without_emitters_warns_and_builds():
 
 def test_zero_area_triangles_are_skipped_and_counted(tmp_path):
     # Two good triangles, two degenerate ones (collinear and repeated vertex).
-    (tmp_path / "m.obj").write_text(
-        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 0 0\n"
-        "f 1 2 3\nf 2 4 3\nf 1 2 5\nf 1 1 3\n")
+    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 0 0\nf 1 2 3\nf 2 4 3\nf 1 2 5\nf 1 1 3\n")
     scene = load(m={"type": "obj", "filename": str(tmp_path / "m.obj")})
     atlas = build_atlas(scene, patches=50)
     assert atlas.skipped_zero_area == 2
@@ -737,8 +738,7 @@ def test_patches_below_one_or_not_an_integer_is_refused(value):
 
 
 def test_elliptic_cylinder_is_refused():
-    scene = load(s={"type": "cylinder",
-                    "to_world": T().scale([1.0, 2.0, 1.0])})
+    scene = load(s={"type": "cylinder", "to_world": T().scale([1.0, 2.0, 1.0])})
     with pytest.raises(AtlasError, match="'s'.*circular"):
         build_atlas(scene, patches=100)
 
@@ -751,14 +751,24 @@ def test_the_atlas_does_not_depend_on_the_order_the_shapes_were_loaded_in():
 
     shapes = {
         "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
-        "wall": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, 2]),
-                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.3}}},
+        "wall": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f().translate([0, 0, 2]),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.3}},
+        },
         "ball": {"type": "sphere", "radius": 0.5, "bsdf": {"type": "diffuse"}},
-        "lamp": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale(0.2),
-                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 4.0}}},
+        "lamp": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).scale(0.2),
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 4.0}},
+        },
     }
     hashes = set()
-    for order in (["floor", "wall", "ball", "lamp"], ["lamp", "ball", "wall", "floor"], ["ball", "floor", "lamp", "wall"]):
+    for order in (
+        ["floor", "wall", "ball", "lamp"],
+        ["lamp", "ball", "wall", "floor"],
+        ["ball", "floor", "lamp", "wall"],
+    ):
         scene = mi.load_dict({"type": "scene", **{k: shapes[k] for k in order}})
         atlas = build_atlas(scene, patches=400)
         hashes.add(atlas_hash(atlas))

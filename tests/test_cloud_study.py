@@ -11,12 +11,13 @@ import pytest
 import si_mitsuba  # noqa: F401
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments import cloud  # noqa: E402
-from si_mitsuba.study.images import read_exr  # noqa: E402
-from si_mitsuba.study.scaffold import checkpoints  # noqa: E402
+from experiments import cloud
+from si_mitsuba.study.images import read_exr
+from si_mitsuba.study.scaffold import checkpoints
 
-TINY = dict(resolution=16, directions=8, steps=90, width=16, patches=64, ref_spp=1024,
-            volpath_spps=[1, 4, 16], volpath_seeds=1)
+TINY = dict(
+    resolution=16, directions=8, steps=90, width=16, patches=64, ref_spp=1024, volpath_spps=[1, 4, 16], volpath_seeds=1
+)
 
 
 @pytest.fixture(scope="module")

@@ -12,10 +12,10 @@ import signal
 import threading
 import time
 
+import drjit as dr
 import pytest
 
-import si_mitsuba  # noqa: F401
-import drjit as dr
+import si_mitsuba
 from experiments import strategies
 from experiments.run_all import main as run_all
 from si_mitsuba.errors import StudyError
@@ -23,8 +23,9 @@ from si_mitsuba.study import cluster
 from si_mitsuba.study.runner import run_pieces
 
 # the strategies study, smaller still than its own test's scale: 6 pieces of well under a second
-TINY = dict(lines=16, patches=256, steps=100, seeds=1, res=16, display_spp=2, solve_rays=1024,
-            generators=("pcg32", "rand"))
+TINY = dict(
+    lines=16, patches=256, steps=100, seeds=1, res=16, display_spp=2, solve_rays=1024, generators=("pcg32", "rand")
+)
 # what a piece records of where and how fast it ran: not part of its numbers
 SETTINGS = ("at", "strategy", "generator", "seed", "patches", "integrator")
 TIMING = {"seconds", "first_step_seconds", "step_seconds", "piece_seconds", "piece_worker", "reused"}
@@ -45,15 +46,20 @@ def _worker_pids(client) -> set:
 
 # ------------------------------------------------------------ the same numbers
 def test_workers_set_up_like_the_client(client):
-    got = client.run(lambda: (__import__("si_mitsuba").variant, __import__("drjit").thread_count(),
-                              os.environ.get("DRJIT_LIBLLVM_PATH")))
+    got = client.run(
+        lambda: (
+            __import__("si_mitsuba").variant,
+            __import__("drjit").thread_count(),
+            os.environ.get("DRJIT_LIBLLVM_PATH"),
+        )
+    )
     assert len(got) == 2
     assert set(got.values()) == {(si_mitsuba.variant, 1, os.environ.get("DRJIT_LIBLLVM_PATH"))}
 
 
 def test_same_results_as_in_process(client, tmp_path):
     threads = dr.thread_count()
-    dr.set_thread_count(1)         # the workers' count: Dr.Jit's parallel scatter is then deterministic
+    dr.set_thread_count(1)  # the workers' count: Dr.Jit's parallel scatter is then deterministic
     try:
         here = tmp_path / "here"
         strategies.study(here, TINY, progress=False)
@@ -74,14 +80,14 @@ def test_same_results_as_in_process(client, tmp_path):
     for name in files:
         a = json.loads((here / "curves" / name).read_text())
         b = json.loads((tmp_path / "dask" / "curves" / name).read_text())
-        assert int(b["piece_worker"].rsplit(":", 1)[1]) in pids, name      # computed by a worker
+        assert int(b["piece_worker"].rsplit(":", 1)[1]) in pids, name  # computed by a worker
         assert b["piece_seconds"] > 0
         assert set(a) - TIMING == set(b) - TIMING, name
         assert {k: a[k] for k in SETTINGS} == {k: b[k] for k in SETTINGS}, name
         ea = [r["patch_error"] for r in a["records"]]
         eb = [r["patch_error"] for r in b["records"]]
         assert len(ea) == len(eb) and all(math.isfinite(e) and e > 0 for e in ea + eb), name
-        assert ea == eb, name               # bit for bit: one Dr.Jit thread, the same atlas in every process
+        assert ea == eb, name  # bit for bit: one Dr.Jit thread, the same atlas in every process
         assert a["records"] == b["records"], name
     # the figures the pieces write themselves (Fig. 8), written by the workers into the shared folder
     for name in ("fig8_shooting_pcg32_100.png", "strategies_error.png"):
@@ -129,7 +135,7 @@ def test_worker_killed_mid_piece_reruns_elsewhere(client, tmp_path):
             if pid in seen[0]:
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
-        (marks / "released").touch()          # never leave the piece waiting
+        (marks / "released").touch()  # never leave the piece waiting
 
     thread = threading.Thread(target=killer, daemon=True)
     thread.start()
@@ -143,8 +149,8 @@ def test_worker_killed_mid_piece_reruns_elsewhere(client, tmp_path):
     assert killed, f"the piece's process was not one of the workers {seen}"
     assert list(results) == list(pieces)
     assert {k: r["value"] for k, r in results.items()} == {f"p{i}": i * i for i in range(6)}
-    assert results["p0"]["pid"] != killed[0]                       # rerun by another process
-    for key in pieces:                                             # and every piece written, by the client
+    assert results["p0"]["pid"] != killed[0]  # rerun by another process
+    for key in pieces:  # and every piece written, by the client
         assert json.loads((tmp_path / "curves" / f"{key}.json").read_text())["value"] == results[key]["value"]
     # a second run reuses every piece and computes none
     again = run_pieces(tmp_path / "curves", pieces, progress=False)

@@ -5,15 +5,21 @@ the values it takes from the sampler."""
 
 from pathlib import Path
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import mitsuba as mi
-
 from si_mitsuba.transport.atlas_build import build_atlas
-from si_mitsuba.transport.directions import (RandomDirections, axis_set, bare_walk, bundle_sphere,
-                                             uniform_direction, uniform_rotation, values_per_step)
+from si_mitsuba.transport.directions import (
+    RandomDirections,
+    axis_set,
+    bare_walk,
+    bundle_sphere,
+    uniform_direction,
+    uniform_rotation,
+    values_per_step,
+)
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -31,7 +37,7 @@ def _sampler(seed=0):
     return s
 
 
-# --------------------------------------------------------------- directions
+# ------------------------------------------------------------ directions
 def test_uniform_direction_accepts_exact_one_and_is_unit():
     u = mi.Point2f([0.0, 1.0, 1.0, 0.5], [0.0, 1.0, 0.0, 1.0])
     d = _np3(uniform_direction(u))
@@ -57,7 +63,7 @@ def test_uniform_rotation_is_a_rotation_with_uniform_axes():
     n = 200_000
     u = mi.Point2f(rng.random(n), rng.random(n))
     m = uniform_rotation(u, mi.Float(rng.random(n)))
-    rows = np.stack([_np3(m[i]) for i in range(3)], axis=1)          # (n, 3, 3)
+    rows = np.stack([_np3(m[i]) for i in range(3)], axis=1)  # (n, 3, 3)
     assert np.allclose(np.einsum("nij,nkj->nik", rows, rows), np.eye(3), atol=1e-5)
     assert np.allclose(np.linalg.det(rows), 1, atol=1e-5)
     # Every rotated axis is uniform on the sphere: mean 0, second moments I/3
@@ -91,7 +97,7 @@ def test_bad_operator_arguments():
         RandomDirections(scene, atlas, offset="random")
 
 
-# ---------------------------------------------------------------- line walk
+# ------------------------------------------------------------ line walk
 def _walk(scene, points, w):
     """Hit counts of lines along ``w`` through the given points."""
     w = np.asarray(w, dtype=np.float64)
@@ -110,19 +116,24 @@ def _cube(**transform):
 def test_lines_through_edges_and_vertices_hit_a_closed_cube_twice():
     scene = mi.load_dict({"type": "scene", "box": _cube()})
     w = [0.3, 0.2, 1.0]
-    points = [[0, 0, 1],          # the top face's diagonal (shared edge of its two triangles)
-              [0.25, 0.25, 1],    # the same diagonal off centre
-              [1, 0, 1],          # the edge of the top and the x = 1 face
-              [1, 1, 1],          # a vertex shared by three faces
-              [-1, -1, -1],       # the opposite vertex: the line enters there
-              [0, -1, 0.3]]       # the y = -1 face's diagonal
+    points = [
+        [0, 0, 1],  # the top face's diagonal (shared edge of its two triangles)
+        [0.25, 0.25, 1],  # the same diagonal off centre
+        [1, 0, 1],  # the edge of the top and the x = 1 face
+        [1, 1, 1],  # a vertex shared by three faces
+        [-1, -1, -1],  # the opposite vertex: the line enters there
+        [0, -1, 0.3],
+    ]  # the y = -1 face's diagonal
     counts = _walk(scene, points, w)
     assert counts.tolist() == [2, 2, 2, 2, 2, 2]
 
 
 def test_coincident_faces_count_once_and_close_faces_twice():
-    rect = lambda z, flip=False: {"type": "rectangle", "flip_normals": flip,  # noqa: E731
-                                  "to_world": mi.ScalarTransform4f().translate([0, 0, z])}
+    rect = lambda z, flip=False: {
+        "type": "rectangle",
+        "flip_normals": flip,
+        "to_world": mi.ScalarTransform4f().translate([0, 0, z]),
+    }
     points = [[0.1, 0.2, 0], [-0.5, 0.4, 0], [0, 0, 0]]
     coincident = mi.load_dict({"type": "scene", "a": rect(0), "b": rect(0, flip=True), "c": rect(0)})
     assert _walk(coincident, points, [0.2, -0.1, 1]).tolist() == [1, 1, 1]
@@ -139,7 +150,7 @@ def test_touching_cubes_share_one_hit():
     assert counts.tolist() == [3, 3, 3]
 
 
-# ----------------------------------------------------- transport and factor
+# ------------------------------------------------------------ transport and factor
 def _receiver_radiance(integrator_props, steps, rho=0.5):
     scene = mi.load_file(str(SCENES / "two_plates.xml"), rho=str(rho))
     integ = mi.load_dict({"type": "stochastic_iteration", **integrator_props})
@@ -170,13 +181,19 @@ def test_jittered_coarse_grid_is_unbiased():
 def test_environment_is_gathered_on_both_sides():
     # A twosided plate under a constant environment of radiance 2 sees it
     # over each full hemisphere: L = rho * 2 on both sides, exactly in the mean.
-    scene = mi.load_dict({
-        "type": "scene",
-        "env": {"type": "constant", "radiance": {"type": "rgb", "value": 2.0}},
-        "plate": {"type": "rectangle",
-                  "bsdf": {"type": "twosided", "material": {"type": "diffuse",
-                                                            "reflectance": {"type": "rgb", "value": 0.25}}}},
-    })
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "env": {"type": "constant", "radiance": {"type": "rgb", "value": 2.0}},
+            "plate": {
+                "type": "rectangle",
+                "bsdf": {
+                    "type": "twosided",
+                    "material": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.25}},
+                },
+            },
+        }
+    )
     integ = mi.load_dict({"type": "stochastic_iteration", "directions": 16, "lines": 16})
     integ.step(scene, 300)
     L, A = integ.patch_radiance(), integ.patch_areas()
@@ -207,13 +224,16 @@ def test_bundles_count_coincident_and_touching_faces_once():
     # merge distance of a few float32 ulps instead (4e-6 here): about 100
     # lines counted coincident faces twice and 100 touching faces twice.
     tilt = mi.ScalarTransform4f().translate([0.3, 0.2, 0]).rotate([1, 1, 0], 30)
-    rect = lambda flip: {"type": "rectangle", "flip_normals": flip, "to_world": tilt}  # noqa: E731
+    rect = lambda flip: {"type": "rectangle", "flip_normals": flip, "to_world": tilt}
     hist = _bundle_hit_histogram(mi.load_dict({"type": "scene", "a": rect(False), "b": rect(True), "c": rect(False)}))
     assert hist[1] > 100_000 and hist[2:].sum() == 0
 
     turn = mi.ScalarTransform4f().rotate([1, 2, 0], 20)
-    cubes = {"type": "scene", "a": {"type": "cube", "to_world": turn},
-             "b": {"type": "cube", "to_world": turn.translate([0, 0, 2])}}
+    cubes = {
+        "type": "scene",
+        "a": {"type": "cube", "to_world": turn},
+        "b": {"type": "cube", "to_world": turn.translate([0, 0, 2])},
+    }
     hist = _bundle_hit_histogram(mi.load_dict(cubes))
     assert hist[3] > 50_000 and hist[4:].sum() == 0
     # A line may clip a corner by less than the merge distance (one hit) or
@@ -232,12 +252,15 @@ def test_environment_map_is_gathered_from_the_right_direction(tmp_path):
     mi.Bitmap(rows).write(str(env_file))
     T = mi.ScalarTransform4f
     diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}
-    scene = mi.load_dict({
-        "type": "scene",
-        "env": {"type": "envmap", "filename": str(env_file)},
-        "up": {"type": "rectangle", "to_world": T().translate([-2, 0, 0]).rotate([1, 0, 0], -90), "bsdf": diffuse},
-        "down": {"type": "rectangle", "to_world": T().translate([2, 0, 0]).rotate([1, 0, 0], 90), "bsdf": diffuse},
-    }, optimize=False)
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "env": {"type": "envmap", "filename": str(env_file)},
+            "up": {"type": "rectangle", "to_world": T().translate([-2, 0, 0]).rotate([1, 0, 0], -90), "bsdf": diffuse},
+            "down": {"type": "rectangle", "to_world": T().translate([2, 0, 0]).rotate([1, 0, 0], 90), "bsdf": diffuse},
+        },
+        optimize=False,
+    )
     integ = mi.load_dict({"type": "stochastic_iteration", "directions": 16, "lines": 32})
     integ.step(scene, 300)
     L, A = integ.patch_radiance()[:, 0], integ.patch_areas()
@@ -248,28 +271,29 @@ def test_environment_map_is_gathered_from_the_right_direction(tmp_path):
     assert mean["down"] < 0.005
 
 
-# --------------------------------------------------------------- the pace rule (issue 15)
+# ------------------------------------------------------------ the pace rule (issue 15)
 def test_the_pace_rule_follows_the_patch_edge_and_fills_the_budget():
-    from si_mitsuba.transport.directions import (DEFAULT_LINE_BUDGET, LINES_MAX, LINES_MIN, LINES_PER_EDGE,
-                                                 pace)
-    assert (LINES_PER_EDGE, LINES_MIN, LINES_MAX, DEFAULT_LINE_BUDGET) == (1.0, 48, 1024, 6 * 256 ** 2)
+    from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, LINES_MAX, LINES_MIN, LINES_PER_EDGE, pace
+
+    assert (LINES_PER_EDGE, LINES_MIN, LINES_MAX, DEFAULT_LINE_BUDGET) == (1.0, 48, 1024, 6 * 256**2)
     # lines = ceil(d / h) in [48, 1024]; directions = round(budget / lines^2), at least 1.
-    assert pace(0.0744, 3.47) == (48, 171)                  # Cornell box, ~4600 patches: d/h = 46.6, clamped
-    assert pace(0.0372, 3.47) == (94, 45)                   # the patch edge halved (~18000 patches)
-    assert pace(0.01, 1.0, 10 ** 6) == (100, 100)
+    assert pace(0.0744, 3.47) == (48, 171)  # Cornell box, ~4600 patches: d/h = 46.6, clamped
+    assert pace(0.0372, 3.47) == (94, 45)  # the patch edge halved (~18000 patches)
+    assert pace(0.01, 1.0, 10**6) == (100, 100)
     assert pace(0.02, 4.0, 1 << 22) == (200, 105)
-    assert pace(0.01, 4.0, 1 << 22) == (400, 26)           # edge halved: lines doubled, directions / 4
-    assert pace(1e-9, 1.0, 10 ** 7) == (1024, 10)           # the upper clamp
-    assert pace(1.0, 30.0, 1000) == (48, 1)                 # a bundle beyond the budget: one direction
+    assert pace(0.01, 4.0, 1 << 22) == (400, 26)  # edge halved: lines doubled, directions / 4
+    assert pace(1e-9, 1.0, 10**7) == (1024, 10)  # the upper clamp
+    assert pace(1.0, 30.0, 1000) == (48, 1)  # a bundle beyond the budget: one direction
     # No patches (edge 0, or not a number): the smallest bundle.
-    assert pace(0.0, 1.0, 10 ** 6) == (48, 434) and pace(float("nan"), 1.0, 10 ** 6) == (48, 434)
+    assert pace(0.0, 1.0, 10**6) == (48, 434) and pace(float("nan"), 1.0, 10**6) == (48, 434)
 
 
 def test_explicit_lines_and_directions_override_the_rule():
     from si_mitsuba.transport.directions import pace
-    assert pace(0.0744, 3.47, 393216, lines=256) == (256, 6)        # pinned lines: the default 6 directions
+
+    assert pace(0.0744, 3.47, 393216, lines=256) == (256, 6)  # pinned lines: the default 6 directions
     assert pace(0.0744, 3.47, 393216, lines=64) == (64, 6)
-    assert pace(0.0372, 3.47, 393216, directions=3) == (94, 3)       # pinned directions: the rule's lines
+    assert pace(0.0372, 3.47, 393216, directions=3) == (94, 3)  # pinned directions: the rule's lines
     assert pace(0.0744, 3.47, 393216, lines=256, directions=1) == (256, 1)
     with pytest.raises(ValueError, match="parameter lines"):
         pace(0.1, 1.0, 1000, lines=0)
@@ -281,13 +305,15 @@ def test_explicit_lines_and_directions_override_the_rule():
 
 def test_typical_patch_edge_is_the_root_of_the_median_area():
     from si_mitsuba.transport.directions import typical_patch_edge
-    assert typical_patch_edge([4.0, 1.0, 0.0, 9.0]) == 2.0        # the zero area left out: median 4
+
+    assert typical_patch_edge([4.0, 1.0, 0.0, 9.0]) == 2.0  # the zero area left out: median 4
     assert typical_patch_edge([1.0, 4.0, 9.0]) == 2.0
     assert typical_patch_edge([]) == 0.0 and typical_patch_edge([0.0]) == 0.0
 
 
 def test_the_integrator_casts_what_the_rule_picks_for_its_atlas():
     from si_mitsuba.transport.directions import pace, typical_patch_edge
+
     scene = mi.load_file(str(SCENES / "two_plates.xml"))
     integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "line_budget": 20000})
     assert integ.pace is None

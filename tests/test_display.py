@@ -5,13 +5,12 @@ light only), sample for sample; with a converged solution it is close to
 
 from pathlib import Path
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
-import mitsuba as mi
-
 from si_mitsuba.transport.display import surface_radiance
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -36,34 +35,57 @@ class _Fixed(mi.SamplingIntegrator):
 
 def _small_scene(emitter: dict) -> mi.Scene:
     """A floor, a back wall and a cube, open to the sky, lit by ``emitter``."""
+
     def diffuse(rgb):
         return {"type": "diffuse", "reflectance": {"type": "rgb", "value": rgb}}
 
     scene = {
         "type": "scene",
-        "sensor": {"type": "perspective", "fov": 45,
-                   "to_world": T().look_at(origin=[0, 2.5, 4.5], target=[0, 0.3, 0], up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}},
-                   "sampler": {"type": "independent"}},
-        "floor": {"type": "rectangle", "to_world": T().rotate([1, 0, 0], -90).scale(2),
-                  "bsdf": diffuse([0.7, 0.6, 0.5])},
-        "wall": {"type": "rectangle", "to_world": T().translate([0, 1, -2]).scale([2, 1, 1]),
-                 "bsdf": diffuse([0.3, 0.6, 0.8])},
-        "box": {"type": "cube", "to_world": T().translate([0.3, 0.4, 0]).rotate([0, 1, 0], 30).scale(0.4),
-                "bsdf": diffuse([0.8, 0.8, 0.8])},
+        "sensor": {
+            "type": "perspective",
+            "fov": 45,
+            "to_world": T().look_at(origin=[0, 2.5, 4.5], target=[0, 0.3, 0], up=[0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent"},
+        },
+        "floor": {
+            "type": "rectangle",
+            "to_world": T().rotate([1, 0, 0], -90).scale(2),
+            "bsdf": diffuse([0.7, 0.6, 0.5]),
+        },
+        "wall": {
+            "type": "rectangle",
+            "to_world": T().translate([0, 1, -2]).scale([2, 1, 1]),
+            "bsdf": diffuse([0.3, 0.6, 0.8]),
+        },
+        "box": {
+            "type": "cube",
+            "to_world": T().translate([0.3, 0.4, 0]).rotate([0, 1, 0], 30).scale(0.4),
+            "bsdf": diffuse([0.8, 0.8, 0.8]),
+        },
         "light": emitter,
     }
     return mi.load_dict(scene)
 
 
 EMITTERS = {
-    "area": {"type": "rectangle", "to_world": T().translate([0, 2.2, 0.5]).rotate([1, 0, 0], 90).scale(0.4),
-             "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [8, 8, 8]}}},
+    "area": {
+        "type": "rectangle",
+        "to_world": T().translate([0, 2.2, 0.5]).rotate([1, 0, 0], 90).scale(0.4),
+        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [8, 8, 8]}},
+    },
     "point": {"type": "point", "position": [-0.5, 1.8, 1.0], "intensity": {"type": "rgb", "value": [4, 4, 4]}},
-    "spot": {"type": "spot", "to_world": T().look_at(origin=[-1, 2, 1.5], target=[0, 0, 0], up=[0, 1, 0]),
-             "cutoff_angle": 30, "intensity": {"type": "rgb", "value": [10, 10, 10]}},
-    "directional": {"type": "directional", "direction": [0.4, -1, -0.5],
-                    "irradiance": {"type": "rgb", "value": [2, 2, 2]}},
+    "spot": {
+        "type": "spot",
+        "to_world": T().look_at(origin=[-1, 2, 1.5], target=[0, 0, 0], up=[0, 1, 0]),
+        "cutoff_angle": 30,
+        "intensity": {"type": "rgb", "value": [10, 10, 10]},
+    },
+    "directional": {
+        "type": "directional",
+        "direction": [0.4, -1, -0.5],
+        "irradiance": {"type": "rgb", "value": [2, 2, 2]},
+    },
     "environment": {"type": "constant", "radiance": {"type": "rgb", "value": [1, 1, 1]}},
 }
 
@@ -73,16 +95,16 @@ def _cornell(res=32):
 
 
 def _path(scene, spp, seed, max_depth=-1):
-    return np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": max_depth}),
-                                spp=spp, seed=seed))
+    return np.asarray(
+        mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": max_depth}), spp=spp, seed=seed)
+    )
 
 
 def _direct_only(scene, spp, seed):
     """``nee`` of a solution that reflects nothing (each patch its area emission)."""
     integ = mi.load_dict({"type": "stochastic_iteration", "patches": 1024, "lines": 32})
     integ.prepare(scene)
-    return np.asarray(mi.render(scene, integrator=_Fixed(integ.atlas, integ.atlas.emission_area), spp=spp,
-                                seed=seed))
+    return np.asarray(mi.render(scene, integrator=_Fixed(integ.atlas, integ.atlas.emission_area), spp=spp, seed=seed))
 
 
 # ------------------------------------------------------------ no reflected light: path at max_depth 2
@@ -153,8 +175,9 @@ def test_closed_furnace_gradient_through_nee(rho):
     # L = Le / (1 - rho) everywhere; nee shows Le + rho Le (direct, by AD through the BSDF) + rho (L - Le)
     # (indirect): = L, so d(mean)/drho = Le / (1 - rho)^2 as for the other displays, a third per channel.
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 96, "lines": 32, "adjoint_steps": 400,
-                          "directions": 6})
+    integ = mi.load_dict(
+        {"type": "stochastic_iteration", "patches": 96, "lines": 32, "adjoint_steps": 400, "directions": 6}
+    )
     assert integ.display == "nee"
     params = mi.traverse(scene)
     key = [k for k in params.keys() if k.endswith("reflectance.value")][0]

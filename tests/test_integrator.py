@@ -4,16 +4,15 @@ iteration's float64 mean and burn-in, the Python API and bad parameters."""
 
 from pathlib import Path
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
-import mitsuba as mi
-
+from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.settings import PAPER
-from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -46,7 +45,7 @@ def test_closed_furnace_with_default_settings(rho, steps, tolerance):
     scene = _furnace(rho)
     integ = scene.integrator()
     integ.step(scene, steps - 1)
-    image = np.asarray(mi.render(scene, spp=1))                  # the last step, and the image
+    image = np.asarray(mi.render(scene, spp=1))  # the last step, and the image
     assert integ.iterations == steps
     exact = 1 / (1 - rho)
     assert _relative_l1(integ, exact) < tolerance
@@ -71,7 +70,7 @@ def test_final_gather_of_a_uniform_solution_is_the_solution():
     assert b.mean() == pytest.approx(2.0, rel=0.01)
 
 
-# --------------------------------------------------------------- Cornell box
+# ------------------------------------------------------------ Cornell box
 def _path_reference(scene):
     return np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=256))
 
@@ -113,7 +112,7 @@ def test_cornell_box_with_final_gather(cornell_reference):
     assert image.mean(axis=(0, 1)) == pytest.approx(cornell_reference.mean(axis=(0, 1)), rel=0.03)
 
 
-# ------------------------------------------------------------------- display
+# ------------------------------------------------------------ display
 @pytest.mark.parametrize("display", ["patch", "nee", "gather"])
 def test_emitters_seen_directly_show_their_emission(display):
     # The source plate is black and emits 1: pixels entirely on it show 1,
@@ -127,7 +126,7 @@ def test_emitters_seen_directly_show_their_emission(display):
     on_source = emission_only == 1.0
     assert on_source.sum() > 500
     assert np.all(image[on_source] == pytest.approx(1.0, abs=1e-6))
-    if display != "patch":               # the others estimate within a patch: no bound by its mean
+    if display != "patch":  # the others estimate within a patch: no bound by its mean
         return
     # Elsewhere the image shows the receiver's patches (mixed within pixels)
     # or nothing: between 0 and the brightest receiver patch.
@@ -138,7 +137,7 @@ def test_emitters_seen_directly_show_their_emission(display):
     assert (others > 0).sum() > 500
 
 
-# --------------------------------------------------------------- Python API
+# ------------------------------------------------------------ Python API
 def test_one_render_is_one_step_and_reset_repeats_the_run():
     scene = mi.load_file(str(SCENES / "two_plates.xml"))
     integ = scene.integrator()
@@ -152,7 +151,7 @@ def test_one_render_is_one_step_and_reset_repeats_the_run():
     assert integ.iterations == 7
     first = integ.patch_radiance()
     assert first.shape == (integ.atlas.count, 3) and integ.patch_areas().shape == (integ.atlas.count,)
-    assert integ.patch_areas().sum() == pytest.approx(2.0, rel=1e-6)   # two unit squares
+    assert integ.patch_areas().sum() == pytest.approx(2.0, rel=1e-6)  # two unit squares
 
     integ.reset()
     assert integ.iterations == 0
@@ -161,7 +160,7 @@ def test_one_render_is_one_step_and_reset_repeats_the_run():
     mi.render(scene)
     mi.render(scene)
     integ.step(scene, count=5)
-    assert np.array_equal(integ.patch_radiance(), first)     # the same sequence again
+    assert np.array_equal(integ.patch_radiance(), first)  # the same sequence again
 
 
 def test_a_different_scene_rebuilds_the_atlas():
@@ -184,8 +183,7 @@ def test_api_before_a_scene_raises():
 
 
 def test_nested_sampler_is_found_seeded_once_and_advanced():
-    integ = mi.load_dict({"type": "stochastic_iteration",
-                          "sampler": {"type": "independent", "seed": 11}})
+    integ = mi.load_dict({"type": "stochastic_iteration", "sampler": {"type": "independent", "seed": 11}})
     assert "Independent" in str(integ.transport_sampler)
     scene = mi.load_file(str(SCENES / "two_plates.xml"))
     integ.step(scene, 3)
@@ -198,7 +196,7 @@ def test_nested_sampler_is_found_seeded_once_and_advanced():
     assert float(integ.transport_sampler.next_1d()[0]) == float(ref.next_1d()[0])
 
 
-# ------------------------------------------------------- iteration and mean
+# ------------------------------------------------------------ iteration and mean
 class _Scale:
     """A deterministic operator T* L = a L: L_m = Le (1 + a + ... + a^m)."""
 
@@ -220,8 +218,8 @@ def test_mean_of_kept_iterates_in_float64(burn_in):
     it = StochasticIteration(mi.Color3f(1.0, 2.0, 4.0), burn_in=burn_in)
     it.step(_Scale(a), _NoSampler(), M)
     m = np.arange(burn_in + 1, M + 1)
-    iterates = (1 - a ** (m + 1)) / (1 - a)           # L_m / Le
-    expected = iterates.astype(np.float32).mean()     # the iterates are float32, the mean is not
+    iterates = (1 - a ** (m + 1)) / (1 - a)  # L_m / Le
+    expected = iterates.astype(np.float32).mean()  # the iterates are float32, the mean is not
     got = it.mean_numpy()
     assert got.shape == (1, 3)
     assert got[0] == pytest.approx(np.array([1, 2, 4]) * expected, rel=1e-6)
@@ -232,10 +230,10 @@ def test_float64_mean_does_not_stagnate():
     # 2^25 + 1 in float32 is 2^25: a float32 running sum of ones would stop
     # growing there. The float64 sum does not.
     it = StochasticIteration(mi.Color3f(1.0))
-    it.total = mi.Array3f64(2.0 ** 25)
-    it.iterations = 2 ** 25
+    it.total = mi.Array3f64(2.0**25)
+    it.iterations = 2**25
     it.step(_Scale(0.0), _NoSampler(), 1)
-    assert it.mean_numpy()[0, 0] * it.kept == 2.0 ** 25 + 1
+    assert it.mean_numpy()[0, 0] * it.kept == 2.0**25 + 1
 
 
 def test_mean_compiles_one_kernel_whatever_the_number_of_kept_iterates():
@@ -257,35 +255,49 @@ def test_mean_compiles_one_kernel_whatever_the_number_of_kept_iterates():
     assert hashes[0] and hashes[0] == hashes[1] == hashes[2], hashes
 
 
-# ------------------------------------------------------------- extreme cases
+# ------------------------------------------------------------ extreme cases
 def test_tiny_patches_and_a_small_bright_emitter_stay_finite():
     T = mi.ScalarTransform4f
     diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.8}}
-    scene = mi.load_dict({
-        "type": "scene",
-        "floor": {"type": "rectangle", "to_world": T().scale(10), "bsdf": diffuse},
-        "speck": {"type": "rectangle", "to_world": T().translate([0.3, 0.2, 1e-3]).scale(1e-5), "bsdf": diffuse},
-        "lamp": {"type": "rectangle", "to_world": T().translate([0, 0, 1]).rotate([1, 0, 0], 180).scale(1e-3),
-                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1e7}}},
-        "wall": {"type": "cube", "to_world": T().translate([2, 0, 1]).scale([0.1, 3, 1]), "bsdf": diffuse},
-    })
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "floor": {"type": "rectangle", "to_world": T().scale(10), "bsdf": diffuse},
+            "speck": {"type": "rectangle", "to_world": T().translate([0.3, 0.2, 1e-3]).scale(1e-5), "bsdf": diffuse},
+            "lamp": {
+                "type": "rectangle",
+                "to_world": T().translate([0, 0, 1]).rotate([1, 0, 0], 180).scale(1e-3),
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1e7}},
+            },
+            "wall": {"type": "cube", "to_world": T().translate([2, 0, 1]).scale([0.1, 3, 1]), "bsdf": diffuse},
+        }
+    )
     integ = mi.load_dict({"type": "stochastic_iteration"})
     integ.step(scene, 30)
     L = integ.patch_radiance()
     areas = integ.patch_areas()
-    assert areas.min() < 1e-7 * areas.max()               # the speck's patches are tiny indeed
+    assert areas.min() < 1e-7 * areas.max()  # the speck's patches are tiny indeed
     assert np.all(np.isfinite(L)) and np.all(L >= 0)
     assert np.all(np.isfinite(integ.iteration.current_numpy()))
 
 
 # ------------------------------------------------------------ bad parameters
-@pytest.mark.parametrize("props,name", [
-    ({"lines": 0}, "lines"), ({"patches": 0}, "patches"), ({"directions": 0}, "directions"),
-    ({"lines": 2.5}, "lines"), ({"burn_in": -1}, "burn_in"),
-    ({"offset": "random"}, "offset"), ({"strategy": "photon"}, "strategy"), ({"line": 16}, "line"),
-    ({"shooting_probability": 1.5}, "shooting_probability"), ({"shooting_probability": -0.1}, "shooting_probability"),
-    ({"bound": 0.0}, "bound"),
-])
+@pytest.mark.parametrize(
+    "props,name",
+    [
+        ({"lines": 0}, "lines"),
+        ({"patches": 0}, "patches"),
+        ({"directions": 0}, "directions"),
+        ({"lines": 2.5}, "lines"),
+        ({"burn_in": -1}, "burn_in"),
+        ({"offset": "random"}, "offset"),
+        ({"strategy": "photon"}, "strategy"),
+        ({"line": 16}, "line"),
+        ({"shooting_probability": 1.5}, "shooting_probability"),
+        ({"shooting_probability": -0.1}, "shooting_probability"),
+        ({"bound": 0.0}, "bound"),
+    ],
+)
 def test_bad_parameters_name_themselves(props, name):
     with pytest.raises(RuntimeError, match=f"'?{name}'?"):
         mi.load_dict({"type": "stochastic_iteration", **props})
@@ -306,13 +318,22 @@ def test_bad_parameters_name_themselves(props, name):
 def test_other_strategies_converge_in_the_box_furnace(strategy):
     scene = _furnace(0.5)
     # The paper's start and plain mean, as measured above: this checks the operators, not the start.
-    integ = mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "patches": 1024, **PAPER,
-                          "sampler": {"type": "independent"}})
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "strategy": strategy,
+            "patches": 1024,
+            **PAPER,
+            "sampler": {"type": "independent"},
+        }
+    )
     integ.step(scene, 1500)
     assert integ.iterations == 1500
     assert _relative_l1(integ, 2.0) < 0.08
-    assert abs(np.sum(integ.patch_areas()[:, None] * integ.patch_radiance()) /
-               (3 * np.sum(integ.patch_areas())) / 2.0 - 1) < 0.02
+    assert (
+        abs(np.sum(integ.patch_areas()[:, None] * integ.patch_radiance()) / (3 * np.sum(integ.patch_areas())) / 2.0 - 1)
+        < 0.02
+    )
 
 
 def test_unknown_strategy_lists_the_valid_ones():
@@ -323,13 +344,18 @@ def test_unknown_strategy_lists_the_valid_ones():
 def test_scene_errors_surface_at_the_first_render():
     # The atlas refuses a non-diffuse BSDF, naming the shape; the integrator
     # builds the atlas on the first render, so the error comes from mi.render.
-    scene = mi.load_dict({"type": "scene", "mirror": {"type": "rectangle", "bsdf": {"type": "conductor"}},
-                          "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}},
-                          "integrator": {"type": "stochastic_iteration"}})
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "mirror": {"type": "rectangle", "bsdf": {"type": "conductor"}},
+            "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}},
+            "integrator": {"type": "stochastic_iteration"},
+        }
+    )
     with pytest.raises(Exception) as info:
         mi.render(scene)
     chain, e = [], info.value
-    while e is not None:                    # mi.render wraps it in a Dr.Jit custom-op error
+    while e is not None:  # mi.render wraps it in a Dr.Jit custom-op error
         chain.append(e)
         e = e.__cause__ or e.__context__
     atlas_errors = [e for e in chain if isinstance(e, ValueError)]
@@ -345,8 +371,13 @@ def test_scene_errors_surface_at_the_first_render():
 
 
 def test_scene_without_emitters_gives_the_zero_solution():
-    scene = mi.load_dict({"type": "scene", "plate": {"type": "rectangle"},
-                          "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}}})
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "plate": {"type": "rectangle"},
+            "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}},
+        }
+    )
     integ = mi.load_dict({"type": "stochastic_iteration"})
     with pytest.warns(UserWarning, match="no emitter"):
         image = np.asarray(mi.render(scene, integrator=integ))
@@ -360,8 +391,9 @@ def test_steps_reuse_their_compiled_kernels(directions):
     # evaluated with them: after the first steps no kernel is compiled again
     # (a literal per step would compile every step, about 10x slower).
     scene = mi.load_file(str(SCENES / "cornell_box.xml"), transport="independent", resx="16", resy="16", spp="1")
-    integ = mi.load_dict({"type": "stochastic_iteration", "directions": directions, "lines": 32,
-                          "sampler": {"type": "independent"}})
+    integ = mi.load_dict(
+        {"type": "stochastic_iteration", "directions": directions, "lines": 32, "sampler": {"type": "independent"}}
+    )
     for _ in range(3):
         mi.render(scene, integrator=integ)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
@@ -388,8 +420,16 @@ def test_steps_reuse_their_compiled_kernels(directions):
 # 0.5 to 4, the furnace, volpath) are in tests/test_media.py.
 def test_medium_through_the_plugin_keeps_le():
     scene = mi.load_file(str(SCENES / "media_sphere.xml"))
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 512, "media_resolution": 8,
-                          "media_directions": 16, "burn_in": 30, "sampler": {"type": "independent"}})
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 512,
+            "media_resolution": 8,
+            "media_directions": 16,
+            "burn_in": 30,
+            "sampler": {"type": "independent"},
+        }
+    )
     integ.step(scene, 120)
     voxels, vol = integ.voxel_radiance(), integ.volume
     assert voxels.shape[0] == vol.count and integ.values_per_step == 5
@@ -408,14 +448,35 @@ def test_hg_medium_through_the_plugin_keeps_le_in_every_direction_bin():
     # The same sphere with a Henyey-Greenstein medium (g = 0.5) and
     # media_phase_bins 2 (24 bins per voxel): Le in every bin.
     medium = {"type": "homogeneous", "sigma_t": 2.0, "albedo": 1.0, "phase": {"type": "hg", "g": 0.5}}
-    scene = mi.load_dict({"type": "scene", "walls": {
-        "type": "sphere", "flip_normals": True, "bsdf": {"type": "diffuse", "reflectance": 0.0},
-        "emitter": {"type": "area", "radiance": 1.0}, "exterior": medium},
-        "sensor": {"type": "perspective", "fov": 90, "medium": medium,
-                   "film": {"type": "hdrfilm", "width": 8, "height": 8}}})
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "media_resolution": 6,
-                          "media_directions": 16, "media_phase_bins": 2, "burn_in": 30,
-                          "sampler": {"type": "independent"}})
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "walls": {
+                "type": "sphere",
+                "flip_normals": True,
+                "bsdf": {"type": "diffuse", "reflectance": 0.0},
+                "emitter": {"type": "area", "radiance": 1.0},
+                "exterior": medium,
+            },
+            "sensor": {
+                "type": "perspective",
+                "fov": 90,
+                "medium": medium,
+                "film": {"type": "hdrfilm", "width": 8, "height": 8},
+            },
+        }
+    )
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 256,
+            "media_resolution": 6,
+            "media_directions": 16,
+            "media_phase_bins": 2,
+            "burn_in": 30,
+            "sampler": {"type": "independent"},
+        }
+    )
     integ.step(scene, 200)
     vol = integ.volume
     per_bin = integ.voxel_radiance(per_bin=True)

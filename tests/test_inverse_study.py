@@ -12,8 +12,9 @@ import si_mitsuba  # noqa: F401
 from experiments import inverse
 from experiments.run_all import STUDIES
 
-TINY = dict(res=16, spp=2, iterations=6, lr=0.05, lr_decay=0.5, target_spp=16, patches=(128,), lines=16,
-            adjoint_steps=2)
+TINY = dict(
+    res=16, spp=2, iterations=6, lr=0.05, lr_decay=0.5, target_spp=16, patches=(128,), lines=16, adjoint_steps=2
+)
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +44,7 @@ def test_writes_pieces_figure_table_and_findings(tiny_run):
 def test_the_runs_move_toward_the_truth(tiny_run):
     out, _ = tiny_run
     from si_mitsuba.study.output import read_json
+
     for name in ("prb", "si_p128"):
         run = read_json(out / "pieces" / f"{name}.json")
         assert len(run["param_error"]) == TINY["iterations"] and len(run["step_seconds"]) == TINY["iterations"]
@@ -61,13 +63,13 @@ def test_pieces_are_reused(tiny_run):
 
 def test_time_to_threshold():
     run = {"step_seconds": [5.0, 1.0, 1.0, 1.0, 1.0], "param_error": [0.5, 0.01, 0.03, 0.01, 0.015]}
-    assert inverse.time_to(0.02, run) == (3.0, 4)                      # below from step 4 on
+    assert inverse.time_to(0.02, run) == (3.0, 4)  # below from step 4 on
     assert inverse.time_to(0.02, run, first=True) == (8.0, 4)
-    assert inverse.time_to(0.02, run, stay=False) == (1.0, 2)          # its first touch
+    assert inverse.time_to(0.02, run, stay=False) == (1.0, 2)  # its first touch
     t, n = inverse.time_to(0.001, run)
     assert math.isnan(t) and n is None
     t, n = inverse.time_to(0.02, {"step_seconds": [1.0, 1.0], "param_error": [0.01, 0.03]})
-    assert math.isnan(t) and n is None                                 # touched, then left
+    assert math.isnan(t) and n is None  # touched, then left
 
 
 def test_listed_after_cloud():

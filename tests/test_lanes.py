@@ -22,8 +22,8 @@ UInt32, Float64 = backend().UInt32, backend().Float64
 @dr.syntax
 def sum_steps(L, n):
     """Sum of ``n`` (per lane) values drawn from ``L`` in a symbolic loop."""
-    i = UInt32(0)                # steps taken
-    acc = Float64(0)             # sum of the values drawn, in draw order
+    i = UInt32(0)  # steps taken
+    acc = Float64(0)  # sum of the values drawn, in draw order
     while i < n:
         acc += L.next_float64()
         i += 1
@@ -55,7 +55,7 @@ def host(name, seeds, params, n):
 @pytest.mark.parametrize("name", G.names())
 def test_lanes_equal_host_streams(name, true_bytes):
     seeds, params = setup(name, true_bytes)
-    L = G.lanes(name, seeds, block=37, **params)       # a block smaller than the run: refills on the way
+    L = G.lanes(name, seeds, block=37, **params)  # a block smaller than the run: refills on the way
     assert L.width == WIDTH
     got = []
     for _ in range(STEPS):
@@ -70,13 +70,13 @@ def test_lanes_in_symbolic_while_loop(name, true_bytes):
     """Lanes run different step counts (masking); sums equal the host sums in
     the same order, and the state written back continues the streams."""
     seeds, params = setup(name, true_bytes)
-    steps = 30 + np.arange(WIDTH) % 17                 # 30 .. 46 steps per lane
+    steps = 30 + np.arange(WIDTH) % 17  # 30 .. 46 steps per lane
     L = G.lanes(name, seeds, block=64, **params)
     assert dr.flag(dr.JitFlag.SymbolicLoops)
     total = sum_steps(L, UInt32(steps)).numpy()
     ref_values = host(name, seeds, params, int(steps.max()) + 1)
     for j in range(WIDTH):
-        assert total[j] == np.cumsum(ref_values[j, :steps[j]])[-1]
+        assert total[j] == np.cumsum(ref_values[j, : steps[j]])[-1]
     if L.capacity == 0:
         L.refill()
     nxt = L.next_float64().numpy()
@@ -93,7 +93,7 @@ def test_uint32_and_float32(name, true_bytes):
     assert type(f32) is mi.Float
     raw = np.array([G.create(name, s, **params).raw(1)[0] for s in seeds])
     if name == "drand48":
-        raw = raw >> 16                                # mrand48's 32 bits
+        raw = raw >> 16  # mrand48's 32 bits
     np.testing.assert_array_equal(u, raw.astype(np.uint32))
     values = host(name, seeds, params, 1)[:, 0]
     np.testing.assert_array_equal(f32.numpy(), np.minimum(values.astype(np.float32), np.float32(1 - 2**-24)))
@@ -119,24 +119,26 @@ def test_pcg32_equals_mitsuba_independent_sampler():
 
 def test_point_functions_match_host():
     from si_mitsuba.generators.radical_inverse import PRIMES, halton_points, hammersley_points, radical_inverse
+
     m = backend()
     rng = np.random.default_rng(3)
     idx = np.concatenate([np.arange(1, 3000), rng.integers(0, 2**32, 3000), [2**32 - 1]]).astype(np.uint32)
     for base in (2, 3, 5, PRIMES[-1], 65521):
-        np.testing.assert_array_equal(G.radical_inverse(base, m.UInt32(idx)).numpy(),
-                                      radical_inverse(base, idx.astype(np.int64)))
+        np.testing.assert_array_equal(
+            G.radical_inverse(base, m.UInt32(idx)).numpy(), radical_inverse(base, idx.astype(np.int64))
+        )
     h = halton_points(1, 500, 4)
     for d in range(4):
         np.testing.assert_array_equal(G.halton_value(m.UInt32(np.arange(1, 501)), d).numpy(), h[:, d])
-    hm = hammersley_points(0, 700, 3, 300)                 # past m = 300: repeats
+    hm = hammersley_points(0, 700, 3, 300)  # past m = 300: repeats
     for d in range(3):
         np.testing.assert_array_equal(G.hammersley_value(m.UInt32(np.arange(700)), d, 300).numpy(), hm[:, d])
     f32 = G.radical_inverse_f32(2, m.UInt32([2**32 - 1])).numpy()
-    assert f32[0] == np.float32(1 - 2**-24)            # 1 - 2**-32 would round up to 1.0
+    assert f32[0] == np.float32(1 - 2**-24)  # 1 - 2**-32 would round up to 1.0
 
 
 def test_points_view_of_low_discrepancy_lanes():
-    m = backend()
+    backend()
     L = G.lanes("halton", [0, 0, 0])
     p1, p2 = L.next_points(3), L.next_points(3)
     host = G.create("halton").points(2, 3)
@@ -160,13 +162,14 @@ def test_buffered_lanes_refuse_to_read_past_their_block():
     np.testing.assert_array_equal(L.next_float64().numpy(), [G.create("mt19937", s).uniform(6)[5] for s in (1, 2)])
 
     L = G.lanes("mt19937", [1, 2], block=5)
-    dr.eval(sum_steps(L, UInt32(8)))                   # 8 > block: clamped, reported afterwards
+    dr.eval(sum_steps(L, UInt32(8)))  # 8 > block: clamped, reported afterwards
     with pytest.raises(G.GeneratorError, match="inside a symbolic loop"):
         L.capacity
 
 
 def test_pi_powers_lanes_stop_at_max(monkeypatch):
     from si_mitsuba.generators import powers_of_pi as pp
+
     monkeypatch.setattr(pp, "MAX_LENGTH", 50)
     L = G.lanes("pi_powers", [0, 0], block=40)
     for _ in range(40):
@@ -184,7 +187,7 @@ def test_truerandom_lanes_from_the_os():
     L = G.lanes("truerandom", [0, 1, 2], block=10)
     v = np.array([L.next_float64().numpy() for _ in range(10)])
     assert v.shape == (10, 3) and v.min() >= 0.0 and v.max() < 1.0
-    assert len(np.unique(v)) == 30                     # 30 distinct 32-bit draws (collision odds ~1e-7)
+    assert len(np.unique(v)) == 30  # 30 distinct 32-bit draws (collision odds ~1e-7)
     assert L.capacity == 0
 
 

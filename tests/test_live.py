@@ -3,12 +3,11 @@ the next step uses the scene's new reflectance, emission and geometry."""
 
 from pathlib import Path
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
-import mitsuba as mi
-
 from si_mitsuba.transport.live import EMISSION, GEOMETRY, MATERIAL, SceneWatch
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -48,9 +47,13 @@ def test_watch_classifies_changes():
     watch.mark()
     assert watch.changes() == set()
     # The sensor is read by the display at every render: not watched.
-    params["PerspectiveCamera.to_world" if "PerspectiveCamera.to_world" in params else
-           [k for k in params.keys() if k.endswith(".to_world") and "Camera" in type(
-               params.properties[k][2]).__name__][0]] = mi.Transform4f().translate([0, 0, 4])
+    params[
+        "PerspectiveCamera.to_world"
+        if "PerspectiveCamera.to_world" in params
+        else [
+            k for k in params.keys() if k.endswith(".to_world") and "Camera" in type(params.properties[k][2]).__name__
+        ][0]
+    ] = mi.Transform4f().translate([0, 0, 4])
     params.update()
     assert watch.changes() == set()
 
@@ -74,7 +77,7 @@ def test_blue_wall_follows_params_update():
     integ.step(scene, STEPS)
     image = np.asarray(integ.render_mean(scene, spp=16))
     reference = _path(scene)
-    assert integ.iteration.iterations == STEPS          # the mean restarted at the change
+    assert integ.iteration.iterations == STEPS  # the mean restarted at the change
     tolerance = 1.5 * base_error + 0.01
     assert _channel_error(image, reference) < tolerance
     # The image the stale reflectance gave is far off the new scene's.
@@ -100,14 +103,28 @@ def test_doubled_emission_doubles_the_solution():
 
 def _textured_plate():
     """A plate with a 4 x 4 bitmap reflectance of 0.25, lit by a facing lamp."""
-    return mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": "stochastic_iteration", "patches": 64, "lines": 16},
-        "plate": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {
-            "type": "bitmap", "bitmap": mi.Bitmap(np.full((4, 4, 3), 0.25, np.float32)), "raw": True}}},
-        "light": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).rotate([1, 0, 0], 180),
-                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}},
-    })
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "stochastic_iteration", "patches": 64, "lines": 16},
+            "plate": {
+                "type": "rectangle",
+                "bsdf": {
+                    "type": "diffuse",
+                    "reflectance": {
+                        "type": "bitmap",
+                        "bitmap": mi.Bitmap(np.full((4, 4, 3), 0.25, np.float32)),
+                        "raw": True,
+                    },
+                },
+            },
+            "light": {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).rotate([1, 0, 0], 180),
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+            },
+        }
+    )
 
 
 def test_textured_reflectance_follows_params_update():
@@ -167,13 +184,18 @@ def test_unchanged_scene_keeps_its_iteration():
 def test_point_light_intensity_follows_params_update():
     # A delta emitter enters through the first shot: doubling its intensity
     # recomputes it, and the reset iteration doubles (the operator is linear).
-    scene = mi.load_dict({
-        "type": "scene",
-        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
-        "wall": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 1, 1]).rotate([1, 0, 0], 90),
-                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
-        "lamp": {"type": "point", "position": [0, 0, 1], "intensity": {"type": "rgb", "value": 1.0}},
-    })
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
+            "wall": {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f().translate([0, 1, 1]).rotate([1, 0, 0], 90),
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
+            },
+            "lamp": {"type": "point", "position": [0, 0, 1], "intensity": {"type": "rgb", "value": 1.0}},
+        }
+    )
     integ = mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 16})
     integ.step(scene, 20)
     once = integ.patch_radiance()

@@ -7,13 +7,12 @@ with reflecting walls), the comparison with Mitsuba's volpath, and the
 import sys
 from pathlib import Path
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
-import mitsuba as mi
-
 from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.display import camera_rays
 from si_mitsuba.transport.iteration import StochasticIteration
@@ -55,7 +54,7 @@ def _camera_image(scene, op, L, per_pixel=32, seed=0):
     return img.reshape(H * W, per_pixel, 3).mean(axis=1).reshape(H, W, 3)
 
 
-# --------------------------------------------------------------- exact checks
+# ------------------------------------------------------------ exact checks
 @pytest.mark.parametrize("optical_radius", [0.5, 1.0, 2.0, 4.0])
 def test_non_absorbing_medium_in_black_emitting_sphere_keeps_le(optical_radius):
     # Sphere of radius 1: sigma_t equals the optical radius.
@@ -98,8 +97,7 @@ def test_absorbing_medium_matches_volpath_and_the_error_shrinks_with_the_voxels(
     # Albedo 0.5, optical radius 2, camera off centre: the image through the
     # volume elements against Mitsuba's volpath (8192 spp, box filter).
     scene = _sphere(sigma_t=2.0, albedo=0.5, rho=0.0, Le=1.0)
-    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}),
-                               spp=8192, seed=11))
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}), spp=8192, seed=11))
     errors = {}
     for res in (8, 16):
         op, it = _solve(scene, resolution=res, directions=32, steps=150, burn_in=30)
@@ -119,9 +117,9 @@ def test_homogeneous_grid_holds_sigma_t_and_albedo():
     assert np.allclose(vol.lo, -1, atol=1e-5) and np.allclose(vol.cell, 0.5, atol=1e-6)
 
 
-# --------------------------------------------------------------- the .vol file
+# ------------------------------------------------------------ the .vol file
 def test_vol_writer_is_read_back_by_mitsuba(tmp_path):
-    data = np.arange(24, dtype=np.float64).reshape(2, 3, 4) / 24     # [z, y, x]
+    data = np.arange(24, dtype=np.float64).reshape(2, 3, 4) / 24  # [z, y, x]
     path = write_vol(tmp_path / "a.vol", data, ((0, 0, 0), (4, 3, 2)))
     grid = mi.VolumeGrid(str(path))
     assert list(grid.size()) == [4, 3, 2]
@@ -145,10 +143,11 @@ def test_cloud_density_is_reproducible_and_in_unit_range():
 
 
 def _grid_medium(path_or_grid, albedo=0.8, phase=None):
-    sigma = ({"type": "gridvolume", "filename": str(path_or_grid), "filter_type": "nearest",
-              "use_grid_bbox": True}
-             if not isinstance(path_or_grid, mi.VolumeGrid) else
-             {"type": "gridvolume", "grid": path_or_grid, "filter_type": "nearest"})
+    sigma = (
+        {"type": "gridvolume", "filename": str(path_or_grid), "filter_type": "nearest", "use_grid_bbox": True}
+        if not isinstance(path_or_grid, mi.VolumeGrid)
+        else {"type": "gridvolume", "grid": path_or_grid, "filter_type": "nearest"}
+    )
     d = {"type": "heterogeneous", "sigma_t": sigma, "albedo": {"type": "rgb", "value": albedo}}
     if phase:
         d["phase"] = phase
@@ -156,8 +155,7 @@ def _grid_medium(path_or_grid, albedo=0.8, phase=None):
 
 
 def _medium_scene(medium):
-    return mi.load_dict({"type": "scene", "box": {
-        "type": "cube", "bsdf": {"type": "diffuse"}, "interior": medium}})
+    return mi.load_dict({"type": "scene", "box": {"type": "cube", "bsdf": {"type": "diffuse"}, "interior": medium}})
 
 
 def test_heterogeneous_grid_is_resampled_at_voxel_centres(tmp_path):
@@ -173,7 +171,7 @@ def test_heterogeneous_grid_is_resampled_at_voxel_centres(tmp_path):
     assert np.allclose(vol.albedo_numpy, 0.8, atol=1e-6)
 
 
-# --------------------------------------------------------------- bad input
+# ------------------------------------------------------------ bad input
 def test_bad_density_is_refused_naming_it():
     nan = np.ones((2, 2, 2, 1), dtype=np.float32)
     nan[0, 1, 0, 0] = np.nan
@@ -189,15 +187,19 @@ def test_albedo_above_one_is_refused():
     # Mitsuba refuses a constant RGB albedo above 1 itself; a grid it takes.
     alb = np.full((2, 2, 2, 1), 0.5, dtype=np.float32)
     alb[1, 0, 1, 0] = 1.5
-    medium = mi.load_dict({"type": "heterogeneous", "sigma_t": 1.0,
-                           "albedo": {"type": "gridvolume", "grid": mi.VolumeGrid(alb), "filter_type": "nearest"}})
+    medium = mi.load_dict(
+        {
+            "type": "heterogeneous",
+            "sigma_t": 1.0,
+            "albedo": {"type": "gridvolume", "grid": mi.VolumeGrid(alb), "filter_type": "nearest"},
+        }
+    )
     with pytest.raises(MediaError, match="albedo.*above 1 \\(maximum 1.5"):
         VolumeElements(_medium_scene(medium), resolution=4)
 
 
 def test_other_phase_functions_are_refused_naming_them():
-    medium = mi.load_dict({"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.5,
-                           "phase": {"type": "rayleigh"}})
+    medium = mi.load_dict({"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.5, "phase": {"type": "rayleigh"}})
     with pytest.raises(MediaError, match="medium 'interior': phase function RayleighPhaseFunction is not supported"):
         VolumeElements(_medium_scene(medium), resolution=4)
 
@@ -219,18 +221,32 @@ def test_scene_without_medium_is_refused():
         VolumeElements(scene)
 
 
-# --------------------------------------------------------------- the cloud
+# ------------------------------------------------------------ the cloud
 def _cloud_in_sky(sky):
-    cloud = {"type": "heterogeneous", "scale": 12.0, "albedo": {"type": "rgb", "value": 1.0},
-             "sigma_t": {"type": "gridvolume", "filename": str(SCENES / "cloud.vol"), "use_grid_bbox": True,
-                         "filter_type": "nearest"}}
-    return mi.load_dict({
-        "type": "scene",
-        "sky": {"type": "constant", "radiance": {"type": "rgb", "value": sky}},
-        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": cloud},
-        "sensor": {"type": "perspective", "fov": 40,
-                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0.6, -3.4], target=[0, 0, 0], up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}}}})
+    cloud = {
+        "type": "heterogeneous",
+        "scale": 12.0,
+        "albedo": {"type": "rgb", "value": 1.0},
+        "sigma_t": {
+            "type": "gridvolume",
+            "filename": str(SCENES / "cloud.vol"),
+            "use_grid_bbox": True,
+            "filter_type": "nearest",
+        },
+    }
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "sky": {"type": "constant", "radiance": {"type": "rgb", "value": sky}},
+            "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": cloud},
+            "sensor": {
+                "type": "perspective",
+                "fov": 40,
+                "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0.6, -3.4], target=[0, 0, 0], up=[0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+            },
+        }
+    )
 
 
 def test_non_absorbing_cloud_under_a_constant_sky_is_the_sky_everywhere():
@@ -240,9 +256,9 @@ def test_non_absorbing_cloud_under_a_constant_sky_is_the_sky_everywhere():
     scene = _cloud_in_sky(sky)
     op, it = _solve(scene, resolution=16, directions=16, steps=100, burn_in=30, patches=64)
     assert op.patches == 0
-    m = it.mean_numpy()[op.patches:]
+    m = it.mean_numpy()[op.patches :]
     dense = op.volume.sigma_t_numpy > 0
-    assert dense.sum() > 100 and op.volume.sigma_t_numpy.max() * op.volume.cell[0] > 1   # optically thick voxels
+    assert dense.sum() > 100 and op.volume.sigma_t_numpy.max() * op.volume.cell[0] > 1  # optically thick voxels
     assert np.abs(m[dense] / sky - 1).max() < 0.02
     img = _camera_image(scene, op, it.mean32(), per_pixel=4)
     assert np.abs(img / sky - 1).max() < 0.02
@@ -253,8 +269,7 @@ def test_cloud_scene_matches_volpath():
     # voxels: the pixels that see the cloud against volpath at 4096 spp.
     # Measured: 1.7 % with 32^3 voxels, 4.5 % with 16^3 (resampled).
     scene = mi.load_file(str(SCENES / "cloud.xml"), albedo=0.9, light=4.0, width=32)
-    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}),
-                               spp=4096, seed=5))
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}), spp=4096, seed=5))
     op, it = _solve(scene, resolution=32, directions=16, steps=120, burn_in=24, patches=64)
     img = _camera_image(scene, op, it.mean32(), per_pixel=8)
     # Pixels where either image sees the cloud (not the bare sky, 0.3).
@@ -264,8 +279,9 @@ def test_cloud_scene_matches_volpath():
 
 
 def test_spectrally_varying_extinction_is_refused_naming_the_medium():
-    medium = mi.load_dict({"type": "homogeneous", "albedo": 0.5,
-                           "scale": 4.0, "sigma_t": {"type": "rgb", "value": [0.2, 0.5, 0.9]}})
+    medium = mi.load_dict(
+        {"type": "homogeneous", "albedo": 0.5, "scale": 4.0, "sigma_t": {"type": "rgb", "value": [0.2, 0.5, 0.9]}}
+    )
     with pytest.raises(MediaError, match="medium 'interior'.*sigma_t varies between colour channels"):
         VolumeElements(_medium_scene(medium), resolution=4)
 
@@ -285,14 +301,16 @@ def test_default_step_takes_128_axes_and_the_surface_operators_values():
     assert op.directions == 128
     # Line spacing at most the voxel size over the bounding sphere.
     assert 2 * op.surface.radius / op.lines <= op.volume.cell[0] * (1 + 1e-6)
-    assert op.lines_per_step == 2 * 128 * op.lines ** 2
-    assert op.values_per_step == 5        # rotation (3) and grid offset (2)
+    assert op.lines_per_step == 2 * 128 * op.lines**2
+    assert op.values_per_step == 5  # rotation (3) and grid offset (2)
 
 
 def test_null_bsdf_without_a_medium_is_still_refused_by_the_atlas():
     from si_mitsuba.transport.atlas import AtlasError
-    scene = mi.load_dict({"type": "scene", "box": {"type": "cube", "bsdf": {"type": "null"}},
-                          "sky": {"type": "constant"}})
+
+    scene = mi.load_dict(
+        {"type": "scene", "box": {"type": "cube", "bsdf": {"type": "null"}}, "sky": {"type": "constant"}}
+    )
     with pytest.raises(AtlasError, match="not diffuse"):
         build_atlas(scene, patches=64)
 
@@ -303,5 +321,5 @@ def test_default_resolution_is_the_grid_files_own():
     assert tuple(vol.resolution) == (32, 32, 32)
     # The file's voxels exactly (nearest filter, same box as the cube).
     data = np.asarray(mi.VolumeGrid(str(SCENES / "cloud.vol")), dtype=np.float64).reshape(32, 32, 32)
-    assert np.allclose(vol.sigma_t_numpy, 12.0 * data.ravel(), rtol=1e-5, atol=1e-6)   # x fastest = [z, y, x] order
+    assert np.allclose(vol.sigma_t_numpy, 12.0 * data.ravel(), rtol=1e-5, atol=1e-6)  # x fastest = [z, y, x] order
     assert tuple(VolumeElements(_sphere(sigma_t=1.0)).resolution) == (16, 16, 16)

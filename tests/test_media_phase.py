@@ -12,19 +12,18 @@ import math
 import sys
 from pathlib import Path
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import mitsuba as mi
-
 from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.media import MediaError, MediaTransport
-from si_mitsuba.transport.volume import VolumeElements
 from si_mitsuba.transport.phase import CubeBins, PhaseKernel
+from si_mitsuba.transport.volume import VolumeElements
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_media import _camera_image, _solve, _voxel_centres  # noqa: E402
+from test_media import _camera_image, _solve, _voxel_centres
 
 
 def _unit(n, seed=1):
@@ -36,7 +35,7 @@ def _error(img, ref, mask):
     return float(np.abs(img - ref)[mask].sum() / np.abs(ref)[mask].sum())
 
 
-# --------------------------------------------------------------- the bins
+# ------------------------------------------------------------ the bins
 def test_cube_bins_cover_the_sphere_and_index_consistently():
     for n in (1, 3, 4):
         bins = CubeBins(n)
@@ -56,7 +55,7 @@ def test_bin_averaged_kernel_is_symmetric_and_conserves_energy(g):
     Q, omega = k.matrix, k.solid_angle
     assert k.count == 96 and Q.shape == (96, 96) and (Q > 0).all()
     assert np.abs(Q - Q.T).max() <= 1e-12 * Q.max()
-    assert np.abs(Q @ omega - 1).max() < 1e-10          # albedo 1 loses nothing
+    assert np.abs(Q @ omega - 1).max() < 1e-10  # albedo 1 loses nothing
     # Light arriving in a bin keeps its direction's sense: the kernel's
     # asymmetry over the bin centres is g, less the bins' spread (measured:
     # 0.293, 0.586, 0.882 and -0.488 for g = 0.3, 0.6, 0.9, -0.5).
@@ -88,23 +87,45 @@ def test_hg_contraction_matches_numpy():
     C = rng.random((V * K, 3))
     depth = np.array([1.0, 2.0, 0.0, 0.5, 3.0])
     albedo = rng.random((V, 3))
-    S = np.asarray(k.contract(mi.Color3f(C.T.astype(np.float32)), mi.Float(depth.astype(np.float32)),
-                              mi.Color3f(albedo.T.astype(np.float32)))).T.reshape(V, K, 3)
+    S = np.asarray(
+        k.contract(
+            mi.Color3f(C.T.astype(np.float32)),
+            mi.Float(depth.astype(np.float32)),
+            mi.Color3f(albedo.T.astype(np.float32)),
+        )
+    ).T.reshape(V, K, 3)
     expect = 4 * math.pi * np.einsum("vkc,kj->vjc", C.reshape(V, K, 3), k.matrix)
     expect *= np.where(depth > 0, 1 / np.where(depth > 0, depth, 1), 0)[:, None, None] * albedo[:, None, :]
     assert np.allclose(S, expect, rtol=2e-5, atol=1e-7)
 
 
-# --------------------------------------------------------------- exact checks with HG
+# ------------------------------------------------------------ exact checks with HG
 def _hg_sphere(g, sigma_t=2.0, albedo=1.0, rho=0.0, Le=1.0):
-    medium = {"type": "homogeneous", "sigma_t": sigma_t, "albedo": {"type": "rgb", "value": albedo},
-              "phase": {"type": "hg", "g": g}}
-    return mi.load_dict({"type": "scene", "walls": {
-        "type": "sphere", "flip_normals": True, "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": rho}},
-        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": Le}}, "exterior": medium},
-        "sensor": {"type": "perspective", "fov": 90, "medium": medium,
-                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, -0.6], target=[0, 0, 1], up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}}})
+    medium = {
+        "type": "homogeneous",
+        "sigma_t": sigma_t,
+        "albedo": {"type": "rgb", "value": albedo},
+        "phase": {"type": "hg", "g": g},
+    }
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "walls": {
+                "type": "sphere",
+                "flip_normals": True,
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": rho}},
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": Le}},
+                "exterior": medium,
+            },
+            "sensor": {
+                "type": "perspective",
+                "fov": 90,
+                "medium": medium,
+                "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, -0.6], target=[0, 0, 1], up=[0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}},
+            },
+        }
+    )
 
 
 # A lobe narrower than a bin (g = 0.95) scatters a line's light almost only
@@ -113,15 +134,16 @@ def _hg_sphere(g, sigma_t=2.0, albedo=1.0, rho=0.0, Le=1.0):
 # Measured after 300 steps, g = 0.95: with D = 16 bins within 51 % (rms
 # 12 %), the voxels' mean 1.8 % low, the image within 28 %; with D = 64 bins
 # within 10 % (rms 2.7 %), voxels within 0.4 %, the image within 6.7 %.
-@pytest.mark.parametrize("g,directions,bin_tol,image_tol", [(0.6, 16, 0.045, 0.025), (-0.4, 16, 0.045, 0.025),
-                                                            (0.95, 64, 0.15, 0.1)])
+@pytest.mark.parametrize(
+    "g,directions,bin_tol,image_tol", [(0.6, 16, 0.045, 0.025), (-0.4, 16, 0.045, 0.025), (0.95, 64, 0.15, 0.1)]
+)
 def test_non_absorbing_hg_medium_in_black_emitting_sphere_keeps_le(g, directions, bin_tol, image_tol):
     Le = 1.5
     scene = _hg_sphere(g, sigma_t=2.0, Le=Le)
     op, it = _solve(scene, resolution=8, directions=directions, steps=300, burn_in=30, patches=256)
     K = op.phase.count
     assert K == 96
-    m = it.mean_numpy()[op.patches:].reshape(op.volume.count, K, 3)
+    m = it.mean_numpy()[op.patches :].reshape(op.volume.count, K, 3)
     inside = np.linalg.norm(_voxel_centres(op.volume), axis=1) < 0.9
     # Every voxel, every direction bin: a bin sees few lines per step, so
     # its mean is noisier than the voxel's (measured with g = 0.6 after 120
@@ -136,24 +158,34 @@ def test_non_absorbing_hg_medium_in_black_emitting_sphere_keeps_le(g, directions
 
 def test_hg_state_too_large_is_refused_with_its_size():
     scene = _hg_sphere(0.6)
-    with pytest.raises(MediaError, match=r"a 64 x 64 x 64 grid with Henyey-Greenstein \(g = 0.6\) state in 1536 "
-                                         r"direction bins per voxel \(media_phase_bins 16\) needs about \d+ MiB.*"
-                                         r"lower media_resolution or media_phase_bins"):
+    with pytest.raises(
+        MediaError,
+        match=r"a 64 x 64 x 64 grid with Henyey-Greenstein \(g = 0.6\) state in 1536 "
+        r"direction bins per voxel \(media_phase_bins 16\) needs about \d+ MiB.*"
+        r"lower media_resolution or media_phase_bins",
+    ):
         VolumeElements(scene, resolution=64, phase_bins=16)
     with pytest.raises(MediaError, match="media_phase_bins must be an integer >= 1, got 0"):
         VolumeElements(scene, resolution=4, phase_bins=0)
 
 
-# --------------------------------------------------------------- delta emitters through a medium
+# ------------------------------------------------------------ delta emitters through a medium
 def _slab_under_sun(sigma_t, albedo, sun=(0.0, -1.0, 0.0), resolution=8):
     # A floor y = -1 (reflectance 0.5) under an absorbing cube [-1, 1]^3 with
     # an index-matched boundary, the sun above.
     medium = {"type": "homogeneous", "sigma_t": sigma_t, "albedo": {"type": "rgb", "value": albedo}}
-    return mi.load_dict({"type": "scene",
-        "sun": {"type": "directional", "direction": list(sun), "irradiance": {"type": "rgb", "value": 2.0}},
-        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": medium},
-        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
-                  "to_world": mi.ScalarTransform4f().translate([0, -1.001, 0]).rotate([1, 0, 0], -90).scale(3.0)}})
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "sun": {"type": "directional", "direction": list(sun), "irradiance": {"type": "rgb", "value": 2.0}},
+            "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": medium},
+            "floor": {
+                "type": "rectangle",
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
+                "to_world": mi.ScalarTransform4f().translate([0, -1.001, 0]).rotate([1, 0, 0], -90).scale(3.0),
+            },
+        }
+    )
 
 
 def test_sun_through_an_absorbing_slab_lights_the_floor_by_beer_lambert():
@@ -177,21 +209,31 @@ def _patch_centres(atlas):
     """The centre of every patch (its one stratified point), numpy (P, 3)."""
     from si_mitsuba.transport import geometry
     from si_mitsuba.transport.first_shot import stratified_parameters
+
     tri, grid = stratified_parameters(1)
     mesh = atlas.patch_kind() == geometry.KIND_MESH
     st = np.where(mesh[:, None], tri[0], grid[0]).astype(np.float32)
-    p, _, _, _ = atlas.locate(mi.UInt32(np.arange(atlas.count, dtype=np.uint32)), mi.Float(st[:, 0]),
-                              mi.Float(st[:, 1]))
+    p, _, _, _ = atlas.locate(
+        mi.UInt32(np.arange(atlas.count, dtype=np.uint32)), mi.Float(st[:, 0]), mi.Float(st[:, 1])
+    )
     return np.asarray(p, dtype=np.float64).T
 
 
 def test_point_and_spot_lights_inside_an_absorbing_sphere_light_the_walls_by_beer_lambert():
     sigma, I = 1.3, 5.0
     medium = {"type": "homogeneous", "sigma_t": sigma, "albedo": {"type": "rgb", "value": 0.0}}
-    scene = mi.load_dict({"type": "scene",
-        "lamp": {"type": "point", "position": [0, 0, 0], "intensity": {"type": "rgb", "value": I}},
-        "walls": {"type": "sphere", "flip_normals": True, "exterior": medium,
-                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.4}}}})
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "lamp": {"type": "point", "position": [0, 0, 0], "intensity": {"type": "rgb", "value": I}},
+            "walls": {
+                "type": "sphere",
+                "flip_normals": True,
+                "exterior": medium,
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.4}},
+            },
+        }
+    )
     atlas = build_atlas(scene, patches=256, first_shot=False)
     op = MediaTransport(scene, atlas, VolumeElements(scene, resolution=8), directions=4)
     le = np.asarray(op.emission()).T[: op.patches]
@@ -199,11 +241,24 @@ def test_point_and_spot_lights_inside_an_absorbing_sphere_light_the_walls_by_bee
     assert np.allclose(le, 0.4 / math.pi * I * math.exp(-sigma), rtol=2e-3)
     # A spot light (full intensity within 20 degrees of +x, none beyond 30)
     # in the same place: the same on the walls inside its beam, 0 outside.
-    spot = mi.load_dict({"type": "scene",
-        "lamp": {"type": "spot", "intensity": {"type": "rgb", "value": I}, "beam_width": 20.0,
-                 "cutoff_angle": 30.0, "to_world": mi.ScalarTransform4f().look_at([0, 0, 0], [1, 0, 0], [0, 0, 1])},
-        "walls": {"type": "sphere", "flip_normals": True, "exterior": medium,
-                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.4}}}})
+    spot = mi.load_dict(
+        {
+            "type": "scene",
+            "lamp": {
+                "type": "spot",
+                "intensity": {"type": "rgb", "value": I},
+                "beam_width": 20.0,
+                "cutoff_angle": 30.0,
+                "to_world": mi.ScalarTransform4f().look_at([0, 0, 0], [1, 0, 0], [0, 0, 1]),
+            },
+            "walls": {
+                "type": "sphere",
+                "flip_normals": True,
+                "exterior": medium,
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.4}},
+            },
+        }
+    )
     atlas = build_atlas(spot, patches=1024, first_shot=False)
     op = MediaTransport(spot, atlas, VolumeElements(spot, resolution=8), directions=4)
     le = np.asarray(op.emission()).T[: op.patches, 0]
@@ -220,7 +275,7 @@ def test_sun_scattered_once_by_the_voxels_is_albedo_e_t_over_four_pi():
     atlas = build_atlas(scene, patches=64, first_shot=False)
     vol = VolumeElements(scene, resolution=res)
     op = MediaTransport(scene, atlas, vol, directions=4)
-    s1 = np.asarray(op.emission()).T[op.patches:]
+    s1 = np.asarray(op.emission()).T[op.patches :]
     # The sun comes from +y; a voxel's stratified points (2 per axis) sit at
     # depths 1 - y below the top face.
     y = _voxel_centres(vol)[:, 1]
@@ -236,18 +291,26 @@ def test_sun_scattered_once_by_the_voxels_is_albedo_e_t_over_four_pi():
 def _sun_ball(g, albedo=0.8, sigma_t=2.0, sun=(1.0, -1.0, 0.3), width=16):
     phase = {"type": "hg", "g": g} if g else {"type": "isotropic"}
     medium = {"type": "homogeneous", "sigma_t": sigma_t, "albedo": {"type": "rgb", "value": albedo}, "phase": phase}
-    return mi.load_dict({"type": "scene",
-        "sun": {"type": "directional", "direction": list(sun), "irradiance": {"type": "rgb", "value": 3.0}},
-        "sky": {"type": "constant", "radiance": {"type": "rgb", "value": 0.1}},
-        "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": medium},
-        "sensor": {"type": "perspective", "fov": 45,
-                   "to_world": mi.ScalarTransform4f().look_at(origin=[2.6, -2.6, 0.8], target=[0, 0, 0], up=[0, 0, 1]),
-                   "film": {"type": "hdrfilm", "width": width, "height": width, "rfilter": {"type": "box"}}}})
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "sun": {"type": "directional", "direction": list(sun), "irradiance": {"type": "rgb", "value": 3.0}},
+            "sky": {"type": "constant", "radiance": {"type": "rgb", "value": 0.1}},
+            "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": medium},
+            "sensor": {
+                "type": "perspective",
+                "fov": 45,
+                "to_world": mi.ScalarTransform4f().look_at(origin=[2.6, -2.6, 0.8], target=[0, 0, 0], up=[0, 0, 1]),
+                "film": {"type": "hdrfilm", "width": width, "height": width, "rfilter": {"type": "box"}},
+            },
+        }
+    )
 
 
 def _volpath(scene, spp=8192, seed=3):
-    return np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}),
-                                spp=spp, seed=seed))
+    return np.asarray(
+        mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}), spp=spp, seed=seed)
+    )
 
 
 def test_sun_lit_ball_matches_volpath():

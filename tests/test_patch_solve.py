@@ -5,15 +5,13 @@ solve against the dense one on the Cornell box, the .npz cache, bad input."""
 
 from pathlib import Path
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import mitsuba as mi
-
+from si_mitsuba.study.patch_solve import PatchSolveError, converged_patch_solution, form_factors, solve_patch_system
 from si_mitsuba.transport.atlas_build import build_atlas
-from si_mitsuba.study.patch_solve import (PatchSolveError, converged_patch_solution,
-                                          form_factors, solve_patch_system)
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 PLATES_F = 0.199825
@@ -24,11 +22,11 @@ def test_closed_furnace_exact(rho):
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
     atlas = build_atlas(scene, patches=300)
     L, info = converged_patch_solution(scene, atlas, rays_per_patch=64, seed=2)
-    rho32 = float(np.float32(rho))                      # the atlas holds rho in float32
+    rho32 = float(np.float32(rho))  # the atlas holds rho in float32
     assert L.shape == (atlas.count, 3)
     assert np.allclose(L, 1.0 / (1.0 - rho32), rtol=1e-9, atol=0)
     assert info["escape_mean"] == 0.0 and info["method"] == "dense"
-    assert info["relative_error_bound"] < 1e-6          # every ray sees the same L
+    assert info["relative_error_bound"] < 1e-6  # every ray sees the same L
     assert info["relative_error_estimate"] < 1e-9
 
 

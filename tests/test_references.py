@@ -12,18 +12,24 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-
 from si_mitsuba.study import references as refs
 from si_mitsuba.study.images import ImageError, read_exr, tone_map, write_exr, write_png
-from si_mitsuba.study.metrics import (BatchMeans, MetricError, ZeroReferenceError,
-                                      area_weighted_luminance, batch_means_stderr,
-                                      expected_relative_l1, patch_relative_l1, relative_l1)
+from si_mitsuba.study.metrics import (
+    BatchMeans,
+    MetricError,
+    ZeroReferenceError,
+    area_weighted_luminance,
+    batch_means_stderr,
+    expected_relative_l1,
+    patch_relative_l1,
+    relative_l1,
+)
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
-TINY = {"resx": 16, "resy": 16}        # the Cornell box at 16 x 16 px
+TINY = {"resx": 16, "resy": 16}  # the Cornell box at 16 x 16 px
 
 
-# ------------------------------------------------------------------ images
+# ------------------------------------------------------------ images
 def test_exr_round_trip_with_header(tmp_path):
     rng = np.random.default_rng(3)
     image = (rng.random((5, 7, 3)) * 100).astype(np.float32)
@@ -31,7 +37,7 @@ def test_exr_round_trip_with_header(tmp_path):
     path = write_exr(tmp_path / "a.exr", image, {"si_mitsuba.spp": 1024, "note": "a b"})
     back, header = read_exr(path)
     assert back.dtype == np.float32 and back.shape == (5, 7, 3)
-    assert np.array_equal(back, image)                       # lossless float32
+    assert np.array_equal(back, image)  # lossless float32
     assert header == {"si_mitsuba.spp": "1024", "note": "a b"}
     assert [p.name for p in tmp_path.iterdir()] == ["a.exr"]  # no temporary left
 
@@ -59,9 +65,9 @@ def test_exr_damaged_inside_an_uncompressed_chunk_fails_its_checksum(tmp_path):
     image = np.random.default_rng(5).random((16, 16, 3)).astype(np.float32)
     path = write_exr(tmp_path / "a.exr", image, {"si_mitsuba.spp": 4})
     data = bytearray(path.read_bytes())
-    data[-100] ^= 0x40                                   # inside the last chunk's pixels
+    data[-100] ^= 0x40  # inside the last chunk's pixels
     path.write_bytes(bytes(data))
-    with OpenEXR.File(str(path)) as f:                   # OpenEXR itself reads it back as valid
+    with OpenEXR.File(str(path)) as f:  # OpenEXR itself reads it back as valid
         assert not np.array_equal(np.array(f.channels()["RGB"].pixels, np.float32), image)
     with pytest.raises(ImageError, match="a.exr fails its pixel checksum"):
         read_exr(path)
@@ -79,7 +85,7 @@ def test_png_tone_mapping_by_hand(tmp_path):
     assert np.allclose(png[..., :3], np.round(expected * 255) / 255, atol=1e-6)
 
 
-# ------------------------------------------------------------------ metrics
+# ------------------------------------------------------------ metrics
 def test_relative_l1_by_hand():
     i = np.array([1.0, 2.0, 3.0]).reshape(1, 1, 3)
     r = np.full((1, 1, 3), 2.0)
@@ -118,7 +124,7 @@ def test_batch_means_iid_and_ar1():
     # sqrt((1 + phi) / (1 - phi)) = 4.4 and batch means must not be.
     phi, e = 0.9, rng.normal(0.0, 1.0, n)
     y = np.empty(n)
-    y[0] = e[0] / np.sqrt(1 - phi ** 2)
+    y[0] = e[0] / np.sqrt(1 - phi**2)
     for k in range(1, n):
         y[k] = phi * y[k - 1] + e[k]
     truth = 1.0 / ((1.0 - phi) * np.sqrt(n))
@@ -140,7 +146,7 @@ def test_batch_means_streaming_matches_batch_formula():
     for k, v in enumerate(x):
         bm.add(v)
         if k == 2999:
-            bm = BatchMeans.from_state(bm.state())       # resumption loses nothing
+            bm = BatchMeans.from_state(bm.state())  # resumption loses nothing
     assert 16 <= bm.complete < 32 and bm.count == 5000
     used = bm.complete * bm.length
     first = x[:used]
@@ -148,13 +154,12 @@ def test_batch_means_streaming_matches_batch_formula():
     assert np.allclose(bm.stderr(), expect, rtol=1e-12)
     assert np.allclose(bm.mean(), first.mean(axis=0), rtol=1e-12)
     # the predicted L1 error of a normal mean: sqrt(2/pi) se / |mean|
-    assert expected_relative_l1(np.array([2.0]), np.array([0.1])) == pytest.approx(
-        np.sqrt(2 / np.pi) * 0.05, rel=1e-12)
+    assert expected_relative_l1(np.array([2.0]), np.array([0.1])) == pytest.approx(np.sqrt(2 / np.pi) * 0.05, rel=1e-12)
     with pytest.raises(MetricError, match="shape"):
         bm.add(np.zeros(3))
 
 
-# ------------------------------------------------------------------ references
+# ------------------------------------------------------------ references
 def test_path_reference_cache_hit_and_miss(tmp_path, monkeypatch):
     scene = tmp_path / "box.xml"
     shutil.copy(SCENES / "cornell_box.xml", scene)
@@ -175,13 +180,13 @@ def test_path_reference_cache_hit_and_miss(tmp_path, monkeypatch):
     b = refs.path_reference(scene, spp=4, seed=1, params=TINY, cache_dir=cache)
     assert renders == [] and b.path == a.path and np.array_equal(b.image, a.image)
 
-    c = refs.path_reference(scene, spp=8, seed=1, params=TINY, cache_dir=cache)     # spp
-    d = refs.path_reference(scene, spp=4, seed=2, params=TINY, cache_dir=cache)     # seed
+    c = refs.path_reference(scene, spp=8, seed=1, params=TINY, cache_dir=cache)  # spp
+    d = refs.path_reference(scene, spp=4, seed=2, params=TINY, cache_dir=cache)  # seed
     e = refs.path_reference(scene, spp=4, seed=1, params=TINY, cache_dir=cache, max_depth=2)
     f = refs.path_reference(scene, spp=4, seed=1, params={**TINY, "resx": 8}, cache_dir=cache)
     assert renders == [8, 4, 4, 4]
     assert f.image.shape == (16, 8, 3)
-    assert e.image.mean() < a.image.mean()                    # fewer bounces, less light
+    assert e.image.mean() < a.image.mean()  # fewer bounces, less light
     scene.write_text(scene.read_text().replace('value="pcg32"', 'value="mt19937"'))  # the file changes
     g = refs.path_reference(scene, spp=4, seed=1, params=TINY, cache_dir=cache)
     assert renders == [8, 4, 4, 4, 4] and g.path != a.path
@@ -207,11 +212,11 @@ def test_path_reference_rerenders_a_damaged_or_truncated_cache(tmp_path, monkeyp
     with pytest.warns(StudyWarning, match=f"{a.path.name}"):
         b = refs.path_reference(SCENES / "furnace_cube.xml", spp=4, params={"rho": 0.5}, cache_dir=tmp_path)
     assert renders == [4] and b.path == a.path and np.array_equal(b.image, a.image)
-    a.path.write_bytes(good[: len(good) // 2])               # truncated
+    a.path.write_bytes(good[: len(good) // 2])  # truncated
     with pytest.warns(StudyWarning, match="cannot be read"):
         c = refs.path_reference(SCENES / "furnace_cube.xml", spp=4, params={"rho": 0.5}, cache_dir=tmp_path)
     assert renders == [4, 4] and np.array_equal(c.image, a.image)
-    assert np.array_equal(read_exr(a.path)[0], a.image)        # the cache is whole again
+    assert np.array_equal(read_exr(a.path)[0], a.image)  # the cache is whole again
     refs.path_reference(SCENES / "furnace_cube.xml", spp=4, params={"rho": 0.5}, cache_dir=tmp_path)
     assert renders == [4, 4]
 
@@ -219,11 +224,9 @@ def test_path_reference_rerenders_a_damaged_or_truncated_cache(tmp_path, monkeyp
 def test_path_reference_furnace_exact(tmp_path):
     # rho = 0.5 closed furnace: L = 1 / (1 - 0.5) = 2 everywhere; 80 spp is
     # two passes (64 + 16) weighted by their spp.
-    ref = refs.path_reference(SCENES / "furnace_cube.xml", spp=80, params={"rho": 0.5},
-                              cache_dir=tmp_path)
+    ref = refs.path_reference(SCENES / "furnace_cube.xml", spp=80, params={"rho": 0.5}, cache_dir=tmp_path)
     assert ref.image.mean() == pytest.approx(2.0, rel=0.01)
-    one = refs.path_reference(SCENES / "furnace_cube.xml", spp=16, params={"rho": 0.5},
-                              cache_dir=tmp_path)
+    one = refs.path_reference(SCENES / "furnace_cube.xml", spp=16, params={"rho": 0.5}, cache_dir=tmp_path)
     assert one.image.std() > ref.image.std()
 
 
@@ -231,8 +234,7 @@ def test_path_error_curve_decreases(tmp_path):
     scene = SCENES / "cornell_box.xml"
     ref = refs.path_reference(scene, spp=1024, seed=0, params=TINY, cache_dir=tmp_path)
     out = tmp_path / "curve.json"
-    curve = refs.path_error_curve(scene, spps=(1, 4, 16, 64), seeds=(1, 2, 3, 4), reference=ref,
-                                  params=TINY, out=out)
+    curve = refs.path_error_curve(scene, spps=(1, 4, 16, 64), seeds=(1, 2, 3, 4), reference=ref, params=TINY, out=out)
     err = curve["median_error"]
     # Noise falls like 1/sqrt(spp): each 4x halves it (the reference's own
     # noise at 1024 spp adds at most 25 % at 64 spp).
@@ -240,9 +242,8 @@ def test_path_error_curve_decreases(tmp_path):
         assert lo < 0.75 * hi
     assert err[-1] < 0.2 * err[0]
     assert curve["compile_seconds"] > 0 and all(t > 0 for row in curve["seconds"] for t in row)
-    again = refs.path_error_curve(scene, spps=(1, 4, 16, 64), seeds=(1, 2, 3, 4), reference=ref,
-                                  params=TINY, out=out)
-    assert again == curve                                      # read back, not re-rendered
+    again = refs.path_error_curve(scene, spps=(1, 4, 16, 64), seeds=(1, 2, 3, 4), reference=ref, params=TINY, out=out)
+    assert again == curve  # read back, not re-rendered
     with pytest.raises(refs.PathReferenceError, match="reference's seed"):
         refs.path_error_curve(scene, spps=(1,), seeds=(0,), reference=ref, params=TINY)
 

@@ -10,12 +10,11 @@ points the build evaluates; the stiffness warning on the closed furnace
 import warnings
 from pathlib import Path
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import mitsuba as mi
-
 from si_mitsuba.errors import AtlasError, MediaError, StiffnessWarning
 from si_mitsuba.transport.atlas_build import build_atlas, patch_samples
 from si_mitsuba.transport.volume import VolumeElements
@@ -28,8 +27,7 @@ LAMP = {"type": "point", "position": [0.0, 0.0, 2.0]}
 def _square(bsdf):
     """The square [-1, 1]^2 in z = 0 as a mesh of four triangles around its
     centre (uv = ((x + 1) / 2, (y + 1) / 2)): with a budget of 4, one patch each."""
-    mesh = mi.Mesh("square", vertex_count=5, face_count=4, has_vertex_texcoords=True,
-                   props=mi.Properties())
+    mesh = mi.Mesh("square", vertex_count=5, face_count=4, has_vertex_texcoords=True, props=mi.Properties())
     params = mi.traverse(mesh)
     xy = np.array([[0, 0], [-1, -1], [1, -1], [1, 1], [-1, 1]], np.float32)
     params["vertex_positions"] = np.column_stack([xy, np.zeros(5, np.float32)]).ravel()
@@ -87,7 +85,7 @@ def test_textured_reflectance_is_the_patch_average_of_the_texture(tmp_path):
 
 def test_uniform_reflectance_is_read_at_the_centre_only():
     # The same code path as before the averaging: one evaluation per patch.
-    assert patch_samples(0, 4) == 2        # a texture gets at least 2 x 2
+    assert patch_samples(0, 4) == 2  # a texture gets at least 2 x 2
     scene = _square({"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.25, 0.5, 0.75]}})
     atlas = build_atlas(scene, patches=4)
     rho = atlas.to_numpy(atlas.rho)
@@ -95,29 +93,43 @@ def test_uniform_reflectance_is_read_at_the_centre_only():
 
 
 def test_sample_count_follows_texels_per_patch_with_caps():
-    assert patch_samples(256 * 256, 256 * 256) == 2     # a texel per patch: 2 x 2
-    assert patch_samples(1024 * 1024, 1024) == 64       # 1024 texels per patch: 64 x 64
-    assert patch_samples(4096 * 4096, 1 << 22) == 2     # the per-layer cap of 2^24 samples
-    assert patch_samples(4096 * 4096, 1 << 25) == 1     # more patches than that: the centre
+    assert patch_samples(256 * 256, 256 * 256) == 2  # a texel per patch: 2 x 2
+    assert patch_samples(1024 * 1024, 1024) == 64  # 1024 texels per patch: 64 x 64
+    assert patch_samples(4096 * 4096, 1 << 22) == 2  # the per-layer cap of 2^24 samples
+    assert patch_samples(4096 * 4096, 1 << 25) == 1  # more patches than that: the centre
 
 
 @pytest.mark.parametrize("value, rule", [(np.nan, "NaN or infinite"), (-0.25, "negative"), (1.5, "above 1")])
 def test_bad_texel_between_patch_centres_is_refused_naming_shape_and_texture(tmp_path, value, rule):
     tex = np.full((64, 64, 3), 0.5)
-    tex[1, 1, 1] = value           # near a corner of the square, far from every patch centre
+    tex[1, 1, 1] = value  # near a corner of the square, far from every patch centre
     scene = _square({"type": "diffuse", "id": "paint", "reflectance": _texture(tmp_path / "bad.exr", tex)})
-    with pytest.raises(AtlasError, match=rf"shape 'square': texture 'reflectance' \(file 'bad.exr'\) of BSDF "
-                                         rf"'paint': 1 of its 12288 values are {rule}"):
+    with pytest.raises(
+        AtlasError,
+        match=rf"shape 'square': texture 'reflectance' \(file 'bad.exr'\) of BSDF "
+        rf"'paint': 1 of its 12288 values are {rule}",
+    ):
         build_atlas(scene, patches=4)
 
 
 def test_bad_emission_texel_is_refused(tmp_path):
     tex = np.ones((8, 8, 3))
     tex[0, 7, 0] = -1.0
-    scene = mi.load_dict({"type": "scene", "lamp": LAMP, "glow": {
-        "type": "rectangle", "emitter": {"type": "area", "radiance": _texture(tmp_path / "glow.exr", tex)}}})
-    with pytest.raises(AtlasError, match=r"shape 'glow': texture 'radiance' \(file 'glow.exr'\) of emitter .*"
-                                         r"negative \(minimum -1"):
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "lamp": LAMP,
+            "glow": {
+                "type": "rectangle",
+                "emitter": {"type": "area", "radiance": _texture(tmp_path / "glow.exr", tex)},
+            },
+        }
+    )
+    with pytest.raises(
+        AtlasError,
+        match=r"shape 'glow': texture 'radiance' \(file 'glow.exr'\) of emitter .*"
+        r"negative \(minimum -1",
+    ):
         build_atlas(scene, patches=4)
 
 
@@ -127,31 +139,52 @@ def _grid_scene(sigma_t, albedo):
         return {"type": "gridvolume", "grid": mi.VolumeGrid(np.asarray(a, np.float32)), "filter_type": "nearest"}
 
     medium = {"type": "heterogeneous", "sigma_t": grid(sigma_t), "albedo": grid(albedo)}
-    return mi.load_dict({"type": "scene", "smoke": medium, "box": {
-        "type": "cube", "bsdf": {"type": "diffuse"}, "interior": {"type": "ref", "id": "smoke"}}})
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "smoke": medium,
+            "box": {"type": "cube", "bsdf": {"type": "diffuse"}, "interior": {"type": "ref", "id": "smoke"}},
+        }
+    )
 
 
-@pytest.mark.parametrize("parameter, value, rule", [("sigma_t", np.nan, "NaN or infinite"),
-                                                    ("sigma_t", -1.0, "negative"),
-                                                    ("albedo", 1.5, "above 1"),
-                                                    ("albedo", -0.5, "negative")])
+@pytest.mark.parametrize(
+    "parameter, value, rule",
+    [
+        ("sigma_t", np.nan, "NaN or infinite"),
+        ("sigma_t", -1.0, "negative"),
+        ("albedo", 1.5, "above 1"),
+        ("albedo", -0.5, "negative"),
+    ],
+)
 def test_bad_voxel_between_coarse_centres_is_refused_naming_medium_and_parameter(parameter, value, rule):
     grids = {"sigma_t": np.ones((8, 8, 8, 1)), "albedo": np.full((8, 8, 8, 1), 0.5)}
-    grids[parameter][0, 0, 1, 0] = value      # far from the centres of a 2^3 resampling
+    grids[parameter][0, 0, 1, 0] = value  # far from the centres of a 2^3 resampling
     scene = _grid_scene(**grids)
-    with pytest.raises(MediaError, match=rf"medium 'smoke': parameter '{parameter}' \(volume .*\): 1 of its 512 "
-                                         rf"values are {rule}"):
+    with pytest.raises(
+        MediaError,
+        match=rf"medium 'smoke': parameter '{parameter}' \(volume .*\): 1 of its 512 "
+        rf"values are {rule}",
+    ):
         VolumeElements(scene, resolution=2)
 
 
 # ------------------------------------------------------------ the diffuse approximation is not a reflectance
 def test_diffuse_approximation_above_one_names_the_bsdf_and_the_way_out():
-    scene = mi.load_dict({"type": "scene", "lamp": LAMP, "mirror": {
-        "type": "rectangle", "bsdf": {"type": "roughconductor", "id": "brushed"}}})
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "lamp": LAMP,
+            "mirror": {"type": "rectangle", "bsdf": {"type": "roughconductor", "id": "brushed"}},
+        }
+    )
     with pytest.warns(UserWarning, match="not diffuse"):
-        with pytest.raises(AtlasError, match=r"shape 'mirror': the diffuse approximation of BSDF 'brushed' of "
-                                             r"type RoughConductor gives .* which is not a reflectance.*use a "
-                                             r"diffuse BSDF, or a BSDF whose diffuse reflectance is at most 1"):
+        with pytest.raises(
+            AtlasError,
+            match=r"shape 'mirror': the diffuse approximation of BSDF 'brushed' of "
+            r"type RoughConductor gives .* which is not a reflectance.*use a "
+            r"diffuse BSDF, or a BSDF whose diffuse reflectance is at most 1",
+        ):
             build_atlas(scene, patches=4, diffuse_approximation=True)
 
 
@@ -183,22 +216,38 @@ def test_no_stiffness_warning_on_the_open_cornell_box_or_with_directions():
 # ------------------------------------------------------------ a sensor in a medium no shape carries
 def _fog_sphere(carried):
     # A closed black sphere emitting 1, filled with fog; the sensor names the fog.
-    walls = {"type": "sphere", "flip_normals": True, "bsdf": {"type": "diffuse", "reflectance": 0.0},
-             "emitter": {"type": "area", "radiance": 1.0}}
+    walls = {
+        "type": "sphere",
+        "flip_normals": True,
+        "bsdf": {"type": "diffuse", "reflectance": 0.0},
+        "emitter": {"type": "area", "radiance": 1.0},
+    }
     if carried:
         walls["exterior"] = {"type": "ref", "id": "fog"}
-    return mi.load_dict({
-        "type": "scene", "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5}, "walls": walls,
-        "cam": {"type": "perspective", "medium": {"type": "ref", "id": "fog"},
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5},
+            "walls": walls,
+            "cam": {
+                "type": "perspective",
+                "medium": {"type": "ref", "id": "fog"},
                 "to_world": mi.ScalarTransform4f().look_at([0, 0, -0.6], [0, 0, 1], [0, 1, 0]),
-                "film": {"type": "hdrfilm", "width": 4, "height": 4}}})
+                "film": {"type": "hdrfilm", "width": 4, "height": 4},
+            },
+        }
+    )
 
 
 def test_sensor_in_a_medium_no_shape_carries_is_refused_naming_both():
     integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 64})
-    with pytest.raises(MediaError, match=r"sensor 'cam': it sits in medium 'fog', which no shape carries; .*"
-                                         r"not supported yet"):
+    with pytest.raises(
+        MediaError,
+        match=r"sensor 'cam': it sits in medium 'fog', which no shape carries; .*"
+        r"not supported yet",
+    ):
         integrator.prepare(_fog_sphere(carried=False))
     # Carried by the walls, the view marches from the camera through it (test_media checks it against volpath).
-    mi.load_dict({"type": "stochastic_iteration", "patches": 64, "media_directions": 4,
-                  "media_resolution": 4}).prepare(_fog_sphere(carried=True))
+    mi.load_dict({"type": "stochastic_iteration", "patches": 64, "media_directions": 4, "media_resolution": 4}).prepare(
+        _fog_sphere(carried=True)
+    )

@@ -8,16 +8,15 @@ from __future__ import annotations
 
 import json
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import mitsuba as mi
-
 from si_mitsuba import generators as G
 
 REPRODUCIBLE = [n for n in G.names() if n != "truerandom"]
-BLOCKED = {"mt19937": {"block": 4}, "pi_powers": {"block": 4}}     # small blocks: refills happen
+BLOCKED = {"mt19937": {"block": 4}, "pi_powers": {"block": 4}}  # small blocks: refills happen
 
 
 @pytest.fixture()
@@ -46,7 +45,7 @@ def test_stream_state_round_trip(name):
     s.state = state
     np.testing.assert_array_equal(s.uniform(11), want)
     other = G.create(name, seed=5)
-    other.state = state                       # onto a fresh stream of the same generator
+    other.state = state  # onto a fresh stream of the same generator
     np.testing.assert_array_equal(other.uniform(11), want)
 
 
@@ -86,13 +85,16 @@ def test_truerandom_file_state_and_advance(random_file):
 def test_truerandom_os_state_is_not_reproducible():
     s = G.create("truerandom")
     assert s.state["reproducible"] is False
-    s.advance(10).uniform(2)                  # advance does nothing harmful
+    s.advance(10).uniform(2)  # advance does nothing harmful
 
 
-@pytest.mark.parametrize("own, other, word", [
-    (("rand", {}), ("drand48", {}), "generator"),
-    (("hammersley", {"m": 7}), ("hammersley", {"m": 8}), "m=7"),
-])
+@pytest.mark.parametrize(
+    "own, other, word",
+    [
+        (("rand", {}), ("drand48", {}), "generator"),
+        (("hammersley", {"m": 7}), ("hammersley", {"m": 8}), "m=7"),
+    ],
+)
 def test_foreign_stream_state_is_refused(own, other, word):
     s = G.create(own[0], **own[1])
     with pytest.raises(G.GeneratorError, match=word):
@@ -152,7 +154,7 @@ def sampler(name, **params):
 def test_sampler_state_round_trip(name, W, random_file):
     params = {"path": str(random_file)} if name == "truerandom" else {}
     a = sampler(name, seed=2, **params)
-    a.seed(0, W)                              # the transport sampler: seed(0, 1), advance() per step
+    a.seed(0, W)  # the transport sampler: seed(0, 1), advance() per step
     steps(a, 3)
     state = a.state
     json_part(state)
@@ -160,9 +162,9 @@ def test_sampler_state_round_trip(name, W, random_file):
     assert state["reproducible"] is True
     want = steps(a, 5)
     b = sampler(name, seed=2, **params)
-    b.state = state                           # an unseeded sampler of the same parameters
+    b.state = state  # an unseeded sampler of the same parameters
     np.testing.assert_array_equal(steps(b, 5), want)
-    a.state = state                           # and the sampler itself, back in time
+    a.state = state  # and the sampler itself, back in time
     np.testing.assert_array_equal(steps(a, 5), want)
 
 
@@ -186,7 +188,7 @@ def test_truerandom_os_sampler_state_says_not_reproducible():
     steps(a, 2)
     state = a.state
     assert state["reproducible"] is False
-    want = steps(a, 1)                         # still inside the restored block: the same values
+    want = steps(a, 1)  # still inside the restored block: the same values
     b = sampler("truerandom")
     b.state = state
     np.testing.assert_array_equal(steps(b, 1), want)
@@ -201,12 +203,15 @@ def test_unseeded_sampler_state():
         b.next_1d()
 
 
-@pytest.mark.parametrize("own, other, words", [
-    (("rand", {}), ("mother", {}), ["generator", "rand", "mother"]),
-    (("rand", {"seed": 1}), ("rand", {"seed": 2}), ["seed=1", "seed=2"]),
-    (("mt19937", {"block": 4}), ("mt19937", {"block": 8}), ["block=4", "block=8"]),
-    (("hammersley", {"m": 7}), ("hammersley", {"m": 9}), ["m=7", "m=9"]),
-])
+@pytest.mark.parametrize(
+    "own, other, words",
+    [
+        (("rand", {}), ("mother", {}), ["generator", "rand", "mother"]),
+        (("rand", {"seed": 1}), ("rand", {"seed": 2}), ["seed=1", "seed=2"]),
+        (("mt19937", {"block": 4}), ("mt19937", {"block": 8}), ["block=4", "block=8"]),
+        (("hammersley", {"m": 7}), ("hammersley", {"m": 9}), ["m=7", "m=9"]),
+    ],
+)
 def test_foreign_sampler_state_is_refused(own, other, words):
     a = mi.load_dict({"type": own[0], **own[1]})
     a.seed(0, 1)
@@ -221,7 +226,7 @@ def test_sampler_state_of_a_wavefront_restores_masked_draws():
     a = sampler("halton", seed=1)
     a.seed(2, 8)
     mask = mi.Bool([True, False] * 4)
-    a.next_1d(mask)                            # the lanes' coordinates differ from here on
+    a.next_1d(mask)  # the lanes' coordinates differ from here on
     state = a.state
     want = np.array(a.next_2d().x)
     b = sampler("halton", seed=1)

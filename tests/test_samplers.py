@@ -6,13 +6,12 @@ image mean measured from independent seeds of ``independent``)."""
 
 from __future__ import annotations
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
-import mitsuba as mi
-
 from si_mitsuba import generators as G
 from si_mitsuba.plugins import samplers as S
 
@@ -61,18 +60,20 @@ def random_file(tmp_path):
     return path
 
 
-# ------------------------------------------------------------------ loading
+# ------------------------------------------------------------ loading
 @pytest.mark.parametrize("name", G.names())
 def test_loads_from_xml_and_dict(name):
-    xml = (f'<sampler version="3.0.0" type="{name}"><integer name="seed" value="3"/>'
-           f'<integer name="sample_count" value="5"/></sampler>')
+    xml = (
+        f'<sampler version="3.0.0" type="{name}"><integer name="seed" value="3"/>'
+        f'<integer name="sample_count" value="5"/></sampler>'
+    )
     for smp in (mi.load_string(xml), mi.load_dict({"type": name, "seed": 3, "sample_count": 5})):
         assert isinstance(smp, S.SAMPLERS[name]) and smp.generator == name
         assert smp.sample_count() == 5 and smp.base_seed == 3
-    assert mi.load_dict({"type": name}).base_seed == 0            # Mitsuba's default seed
+    assert mi.load_dict({"type": name}).base_seed == 0  # Mitsuba's default seed
 
 
-# ------------------------------------------------------------------ values per lane
+# ------------------------------------------------------------ values per lane
 @pytest.mark.parametrize("name", SEEDED)
 def test_lanes_draw_the_host_streams(name):
     seed, s, W = 3, 2, 8
@@ -85,7 +86,7 @@ def test_truerandom_file_lanes_read_their_segments(random_file):
     seed, s, W, block = 1, 1, 4, 16
     got = draw(seeded("truerandom", s, W, seed=seed, path=str(random_file), block=block), 3, 1)
     raw = np.frombuffer(random_file.read_bytes(), dtype="<u4")
-    want = np.stack([raw[(seed + s * W + j) * block:][:5] * 2.0**-32 for j in range(W)])
+    want = np.stack([raw[(seed + s * W + j) * block :][:5] * 2.0**-32 for j in range(W)])
     np.testing.assert_array_equal(got, as_float32(want))
 
 
@@ -108,8 +109,8 @@ def test_points_walk_their_coordinates(name, m):
     seed, s, W, dims = 5, 3, 4, 6
     params = {} if m is None else {"m": m}
     smp = seeded(name, s, W, seed=seed, **params)
-    host = G.create(name, **params).points(seed + (s + 2) * W + W, dims)   # row p: point number p
-    for k in range(3):                                # advance(): the next W points
+    host = G.create(name, **params).points(seed + (s + 2) * W + W, dims)  # row p: point number p
+    for k in range(3):  # advance(): the next W points
         got = draw(smp, 2, 2)
         p = seed + (s + k) * W + np.arange(W)
         np.testing.assert_array_equal(got, as_float32(host[p]))
@@ -131,7 +132,7 @@ def test_pi_powers_lanes_read_their_blocks():
     for k in range(2):
         got = draw(smp, 4, 2)
         p = seed + (s + k) * W + np.arange(W)
-        want = np.stack([values[q * block:q * block + 8] for q in p])
+        want = np.stack([values[q * block : q * block + 8] for q in p])
         np.testing.assert_array_equal(got, as_float32(want))
         smp.advance()
 
@@ -171,18 +172,21 @@ def test_masked_draws_leave_lanes_where_they_were(name):
     r1, r2 = np.array(ref.next_1d()), np.array(ref.next_1d())
     on = np.array(mask)
     np.testing.assert_array_equal(a[on], r1[on])
-    np.testing.assert_array_equal(b[on], r2[on])          # active lanes moved on
-    np.testing.assert_array_equal(b[~on], r1[~on])        # the others did not
+    np.testing.assert_array_equal(b[on], r2[on])  # active lanes moved on
+    np.testing.assert_array_equal(b[~on], r1[~on])  # the others did not
 
 
-# ------------------------------------------------------------------ loops, clone, fork
+# ------------------------------------------------------------ loops, clone, fork
 def loop_draws(sampler, W, trips):
     """Lane j draws trips[j] values inside a symbolic loop with the sampler in
     its state (as Mitsuba's integrators hold it); returns the last value."""
+
     def body(sampler, i, last):
         return sampler, i + 1, sampler.next_1d()
-    _, _, last = dr.while_loop(state=(sampler, mi.UInt32(0), mi.Float(0)),
-                               cond=lambda sampler, i, last: i < trips, body=body)
+
+    _, _, last = dr.while_loop(
+        state=(sampler, mi.UInt32(0), mi.Float(0)), cond=lambda sampler, i, last: i < trips, body=body
+    )
     return last
 
 
@@ -193,7 +197,7 @@ def test_symbolic_loop_carries_the_sampler(name):
     smp = seeded(name, 1, W, **params)
     trips = np.arange(W) % 3 + 1
     last = np.array(loop_draws(smp, W, mi.UInt32(trips)))
-    after = np.array(smp.next_1d())            # eager, after the loop
+    after = np.array(smp.next_1d())  # eager, after the loop
     ref = draw(seeded(name, 1, W, **params), 4)
     np.testing.assert_array_equal(last, ref[np.arange(W), trips - 1])
     np.testing.assert_array_equal(after, ref[np.arange(W), trips])
@@ -206,9 +210,9 @@ def test_clone_continues_and_fork_starts_afresh(name):
     draw(smp, 3)
     twin = smp.clone()
     assert type(twin) is type(smp) and twin.sample_count() == 3 and twin.wavefront_size() == 4
-    np.testing.assert_array_equal(draw(twin, 2, 1), draw(smp, 2, 1))   # same state, copied
+    np.testing.assert_array_equal(draw(twin, 2, 1), draw(smp, 2, 1))  # same state, copied
     twin_more = draw(twin, 1)
-    np.testing.assert_array_equal(draw(smp, 1), twin_more)              # drawing one left the other alone
+    np.testing.assert_array_equal(draw(smp, 1), twin_more)  # drawing one left the other alone
     child = smp.fork()
     assert type(child) is type(smp) and child.sample_count() == 3 and child.base_seed == 7
     with pytest.raises(S.SamplerError, match="not seeded"):
@@ -217,9 +221,11 @@ def test_clone_continues_and_fork_starts_afresh(name):
     np.testing.assert_array_equal(draw(child, 3), draw(seeded(name, 2, 4, seed=7, **params), 3))
 
 
-# ------------------------------------------------------------------ limits
-@pytest.mark.parametrize("name, limit, params", [("mt19937", 4, {"block": 4}), ("pi_powers", 3, {"block": 3}),
-                                                 ("halton", 64, {}), ("hammersley", 65, {})])
+# ------------------------------------------------------------ limits
+@pytest.mark.parametrize(
+    "name, limit, params",
+    [("mt19937", 4, {"block": 4}), ("pi_powers", 3, {"block": 3}), ("halton", 64, {}), ("hammersley", 65, {})],
+)
 def test_eager_draw_past_the_limit_raises(name, limit, params):
     smp = seeded(name, 0, 3, **params)
     draw(smp, limit)
@@ -237,24 +243,27 @@ def test_loop_past_the_limit_raises_at_the_next_seed(name, params):
         trips = dr.full(mi.UInt32, 70, W)
         return loop_draws(sampler, W, trips)
 
-    assert np.all(np.isfinite(np.array(many(smp))))   # no error inside the loop
+    assert np.all(np.isfinite(np.array(many(smp))))  # no error inside the loop
     with pytest.raises(S.SamplerError, match="70"):
         smp.check()
     smp2 = seeded(name, 0, W, **params)
     many(smp2)
     with pytest.raises(S.SamplerError, match=name):
-        smp2.seed(1, W)                         # the deferred error comes first
-    smp2.seed(1, W)                             # and only once: the sampler works again
+        smp2.seed(1, W)  # the deferred error comes first
+    smp2.seed(1, W)  # and only once: the sampler works again
     draw(smp2, 1)
 
 
-# ------------------------------------------------------------------ bad parameters
-@pytest.mark.parametrize("xml, words", [
-    ('<integer name="seed" value="-3"/>', ["seed", "out of bounds"]),
-    ('<string name="seed" value="x"/>', ["seed", "wrong type"]),
-    ('<integer name="sede" value="3"/>', ["unreferenced", "sede"]),
-    ('<integer name="sample_count" value="0"/>', ["sample_count must be at least 1"]),
-])
+# ------------------------------------------------------------ bad parameters
+@pytest.mark.parametrize(
+    "xml, words",
+    [
+        ('<integer name="seed" value="-3"/>', ["seed", "out of bounds"]),
+        ('<string name="seed" value="x"/>', ["seed", "wrong type"]),
+        ('<integer name="sede" value="3"/>', ["unreferenced", "sede"]),
+        ('<integer name="sample_count" value="0"/>', ["sample_count must be at least 1"]),
+    ],
+)
 def test_bad_common_parameters(xml, words):
     with pytest.raises(Exception) as e:
         mi.load_string(f'<sampler version="3.0.0" type="mother">{xml}</sampler>')
@@ -262,14 +271,17 @@ def test_bad_common_parameters(xml, words):
         assert w in str(e.value)
 
 
-@pytest.mark.parametrize("name, params, words", [
-    ("mt19937", {"block": 0}, ["block", ">= 1"]),
-    ("pi_powers", {"block": "x"}, ["block", "integer"]),
-    ("hammersley", {"m": 0}, ["m", ">= 1"]),
-    ("truerandom", {"path": 3}, ["path", "string"]),
-    ("truerandom", {"path": "/no/such/file.bin"}, ["path", "no such file"]),
-    ("rand", {"block": 8}, ["unreferenced", "block"]),
-])
+@pytest.mark.parametrize(
+    "name, params, words",
+    [
+        ("mt19937", {"block": 0}, ["block", ">= 1"]),
+        ("pi_powers", {"block": "x"}, ["block", "integer"]),
+        ("hammersley", {"m": 0}, ["m", ">= 1"]),
+        ("truerandom", {"path": 3}, ["path", "string"]),
+        ("truerandom", {"path": "/no/such/file.bin"}, ["path", "no such file"]),
+        ("rand", {"block": 8}, ["unreferenced", "block"]),
+    ],
+)
 def test_bad_generator_parameters(name, params, words):
     with pytest.raises(Exception) as e:
         seeded(name, 0, 4, **params)
@@ -279,7 +291,7 @@ def test_bad_generator_parameters(name, params, words):
 
 def test_too_short_truerandom_file(tmp_path):
     path = tmp_path / "short.bin"
-    path.write_bytes(bytes(4 * 30))                 # 30 values; 4 lanes of block 8 need 32
+    path.write_bytes(bytes(4 * 30))  # 30 values; 4 lanes of block 8 need 32
     with pytest.raises(S.SamplerError, match="too short") as e:
         seeded("truerandom", 0, 4, path=str(path), block=8)
     assert "short.bin" in str(e.value)
@@ -288,21 +300,21 @@ def test_too_short_truerandom_file(tmp_path):
 def test_seeds_past_the_generator_range():
     smp = seeded("rand", 0, 2, seed=2**32 - 3)
     with pytest.raises(S.SamplerError, match="seed") as e:
-        smp.seed(1, 2)                              # lane seeds 2**32 - 1 and 2**32
+        smp.seed(1, 2)  # lane seeds 2**32 - 1 and 2**32
     assert "4294967296" in str(e.value)
     with pytest.raises(S.SamplerError, match="not seeded"):
-        smp.next_1d()                               # nothing left half-seeded
-    seeded("pcg32", 1, 2, seed=2**32 - 3)           # 64-bit seeds
+        smp.next_1d()  # nothing left half-seeded
+    seeded("pcg32", 1, 2, seed=2**32 - 3)  # 64-bit seeds
     with pytest.raises(S.SamplerError, match="PI_POWERS_MAX"):
         seeded("pi_powers", 0, G.PI_POWERS_MAX // 64 + 1)
     with pytest.raises(S.SamplerError, match="one value"):
         seeded("mother", mi.UInt32([1, 2]), 4)
 
 
-# ------------------------------------------------------------------ inside Mitsuba's integrators
-MAX_DEPTH = 8          # path uses 2 + 6 * 8 = 50 values: within every sampler's limits
+# ------------------------------------------------------------ inside Mitsuba's integrators
+MAX_DEPTH = 8  # path uses 2 + 6 * 8 = 50 values: within every sampler's limits
 NOISE_SEEDS = 8
-TOLERANCE = 5.0        # sigmas of the difference of two image means
+TOLERANCE = 5.0  # sigmas of the difference of two image means
 
 
 def cornell(sampler: dict, res=64, spp=4, integrator="path", **extra):
@@ -350,11 +362,11 @@ def test_multi_pass_render_refills_blocks(reference):
     scene = cornell({"type": "mt19937", "block": 64}, samples_per_pass=1)
     within_noise(image_mean(scene), reference)
     sensor = scene.sensors()[0]
-    scene.integrator().render(scene, sensor, seed=1)       # Mitsuba advances after each of the 4 passes
+    scene.integrator().render(scene, sensor, seed=1)  # Mitsuba advances after each of the 4 passes
     assert sensor.sampler()._advances == 4 and sensor.sampler().wavefront_size() == 64 * 64
     a = np.array(mi.render(cornell({"type": "pcg32"}, res=16, samples_per_pass=1)))
     b = np.array(mi.render(cornell({"type": "independent"}, res=16, samples_per_pass=1)))
-    np.testing.assert_array_equal(a, b)             # streams continue across passes, as independent's
+    np.testing.assert_array_equal(a, b)  # streams continue across passes, as independent's
 
 
 FURNACE = """<scene version="3.0.0">

@@ -27,7 +27,7 @@ def reference_means(values, a, Le, checkpoints):
     return np.array(out)
 
 
-def reference_sums_numpy(stream, a, M, block=10 ** 7):
+def reference_sums_numpy(stream, a, M, block=10**7):
     """An independent vectorised count: k_m = m - (last restart index <= m) + 1
     (index 0 standing for L_0 = Le), summed in uint64 block by block."""
     last, total, done = 0, 0, 0
@@ -73,7 +73,7 @@ def test_strict_comparison_at_a_level_of_rand():
     # a = 16384/32767 is one of rand's values: r == a must restart (a*_m = 1 only if r < a)
     a, M = 16384 / 32767, 100_000
     values = G.create("rand", seed=2).uniform(M)
-    assert np.count_nonzero(values == a) > 0          # the case occurs in this stream
+    assert np.count_nonzero(values == a) > 0  # the case occurs in this stream
     res = scalar.run("rand", a, M, seed=2)
     np.testing.assert_array_equal(res.estimate[:, 0], reference_means(values, a, 1.0, res.checkpoints))
 
@@ -117,6 +117,7 @@ def test_emission_scales_exactly(Le):
             np.testing.assert_allclose(res.estimate[:, t], ref, rtol=1e-12)
             S = res.sums[:, t].astype(object)
             from fractions import Fraction
+
             exact_means = [float(Fraction(Le) * int(s) / int(m)) for s, m in zip(S, res.checkpoints)]
             assert res.estimate[:, t].tolist() == exact_means
 
@@ -127,17 +128,17 @@ def test_run_lengths_exact_past_float64_integers():
     # integers would already round; the UInt64 sums must be exact.
     a = math.nextafter(1.0, 0.0)
     M = 150_000_000
-    res = scalar.run("pcg32", a, M, checkpoints=[1, 2, 10 ** 8, M])
-    expected = [m * (m + 3) // 2 for m in (1, 2, 10 ** 8, M)]
+    res = scalar.run("pcg32", a, M, checkpoints=[1, 2, 10**8, M])
+    expected = [m * (m + 3) // 2 for m in (1, 2, 10**8, M)]
     assert [int(s) for s in res.sums[:, 0]] == expected
-    assert expected[-1] > 2 ** 53
-    assert res.estimate[:, 0].tolist() == [(m + 3) / 2 for m in (1, 2, 10 ** 8, M)]
+    assert expected[-1] > 2**53
+    assert res.estimate[:, 0].tolist() == [(m + 3) / 2 for m in (1, 2, 10**8, M)]
 
 
 def test_hundred_million_steps_stiff_zero_emission():
     # a = 1 - 1e-7, Le = 0, 10^8 steps of rand (cheap in register): exact zero with an
     # absolute error, and the same integer sums as an independent numpy count
-    a, M = 1.0 - 1e-7, 10 ** 8
+    a, M = 1.0 - 1e-7, 10**8
     res = scalar.run("rand", a, M, trials=1, seed=7, Le=0.0)
     assert res.exact == 0.0 and res.error_kind == "absolute"
     assert np.all(res.estimate == 0.0) and np.all(res.error() == 0.0)
@@ -159,7 +160,7 @@ def test_ideal_moments_match_exact_enumeration():
                 second += p * (S / M) ** 2
             m, v = scalar.ideal_moments(a, [M])
             assert m[0] == pytest.approx(mean, rel=1e-12)
-            assert v[0] == pytest.approx(second - mean ** 2, rel=1e-8, abs=1e-14)
+            assert v[0] == pytest.approx(second - mean**2, rel=1e-8, abs=1e-14)
 
 
 def test_pcg32_spread_matches_ideal_generator():
@@ -175,40 +176,43 @@ def test_pcg32_spread_matches_ideal_generator():
 
 
 def test_default_checkpoints():
-    c = scalar.default_checkpoints(10 ** 6)
-    assert c[0] == 1 and c[-1] == 10 ** 6 and np.all(np.diff(c) > 0)
+    c = scalar.default_checkpoints(10**6)
+    assert c[0] == 1 and c[-1] == 10**6 and np.all(np.diff(c) > 0)
     assert 50 <= len(c) <= 70
     assert scalar.default_checkpoints(1).tolist() == [1]
     res = scalar.run("rand", 0.9, 100, checkpoints=[10, 50])
-    assert res.checkpoints.tolist() == [10, 50, 100]   # the final step is always recorded
+    assert res.checkpoints.tolist() == [10, 50, 100]  # the final step is always recorded
     assert res.seconds.shape == (3,) and np.all(np.diff(res.seconds) >= 0)
 
 
-@pytest.mark.parametrize("kwargs, words", [
-    (dict(generator="randu"), ["generator", "pcg32", "mt19937"]),
-    (dict(generator=None), ["generator"]),
-    (dict(a=1.0), ["a", "diverges"]),
-    (dict(a=1.5), ["a", "contraction"]),
-    (dict(a=-0.1), ["a"]),
-    (dict(a=float("nan")), ["a"]),
-    (dict(iterations=0), ["iterations"]),
-    (dict(iterations=2.5), ["iterations"]),
-    (dict(iterations=scalar.MAX_ITERATIONS + 1), ["iterations"]),
-    (dict(trials=0), ["trials"]),
-    (dict(seed=-1), ["seed"]),
-    (dict(seed=1.5), ["seed"]),
-    (dict(seed=True), ["seed"]),
-    (dict(seed=2 ** 32), ["seed"]),
-    (dict(seed=2 ** 32 - 1, trials=2), ["seed", "trials"]),
-    (dict(Le=float("inf")), ["Le"]),
-    (dict(Le=1e307), ["Le", "overflow"]),
-    (dict(Le="1"), ["Le"]),
-    (dict(checkpoints=[5, 3]), ["checkpoints", "increasing"]),
-    (dict(checkpoints=[0, 3]), ["checkpoints"]),
-    (dict(checkpoints=[5, 200]), ["checkpoints", "iterations"]),
-    (dict(generator="halton", trials=2), ["trials", "deterministic"]),
-    (dict(generator="rand", params={"m": 5}), ["m"]),
-])
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        (dict(generator="randu"), ["generator", "pcg32", "mt19937"]),
+        (dict(generator=None), ["generator"]),
+        (dict(a=1.0), ["a", "diverges"]),
+        (dict(a=1.5), ["a", "contraction"]),
+        (dict(a=-0.1), ["a"]),
+        (dict(a=float("nan")), ["a"]),
+        (dict(iterations=0), ["iterations"]),
+        (dict(iterations=2.5), ["iterations"]),
+        (dict(iterations=scalar.MAX_ITERATIONS + 1), ["iterations"]),
+        (dict(trials=0), ["trials"]),
+        (dict(seed=-1), ["seed"]),
+        (dict(seed=1.5), ["seed"]),
+        (dict(seed=True), ["seed"]),
+        (dict(seed=2**32), ["seed"]),
+        (dict(seed=2**32 - 1, trials=2), ["seed", "trials"]),
+        (dict(Le=float("inf")), ["Le"]),
+        (dict(Le=1e307), ["Le", "overflow"]),
+        (dict(Le="1"), ["Le"]),
+        (dict(checkpoints=[5, 3]), ["checkpoints", "increasing"]),
+        (dict(checkpoints=[0, 3]), ["checkpoints"]),
+        (dict(checkpoints=[5, 200]), ["checkpoints", "iterations"]),
+        (dict(generator="halton", trials=2), ["trials", "deterministic"]),
+        (dict(generator="rand", params={"m": 5}), ["m"]),
+    ],
+)
 def test_bad_input(kwargs, words):
     args = dict(generator="rand", a=0.9, iterations=100)
     args.update(kwargs)
@@ -255,7 +259,7 @@ def test_huge_trials_are_refused_before_allocating():
     from si_mitsuba.errors import ResourceError
 
     with pytest.raises(ResourceError) as e:
-        scalar.run("mt19937", 0.9, 10, trials=10**12)     # petabytes: refused, nothing allocated
+        scalar.run("mt19937", 0.9, 10, trials=10**12)  # petabytes: refused, nothing allocated
     text = str(e.value)
     assert "trials" in text and "limit" in text and "mt19937" in text
 
@@ -266,4 +270,4 @@ def test_memory_limit_from_the_environment(monkeypatch):
     monkeypatch.setenv("SI_MITSUBA_MEMORY_LIMIT", "64K")
     with pytest.raises(ResourceError, match="64.0 KiB"):
         scalar.run("mt19937", 0.9, 10, trials=100)
-    assert scalar.run("rand", 0.9, 10, trials=2).trials == 2             # a small run still fits
+    assert scalar.run("rand", 0.9, 10, trials=2).trials == 2  # a small run still fits

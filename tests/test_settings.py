@@ -5,12 +5,11 @@ integrator cases)."""
 
 from pathlib import Path
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import mitsuba as mi
-
 from si_mitsuba.checks import MEMORY_LIMIT_ENV
 from si_mitsuba.errors import ParameterError, ResourceError
 from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
@@ -31,15 +30,44 @@ def _xml(params: str):
 # ------------------------------------------------------------ one object, one list of fields
 def test_defaults_and_one_list_of_fields():
     s = IntegratorSettings()
-    assert FIELDS == ("strategy", "shooting_probability", "bound", "lines", "patches", "offset", "directions",
-                      "line_budget", "media_directions", "media_resolution", "media_phase_bins", "start", "burn_in",
-                      "display", "diffuse_approximation", "render_steps", "adjoint_steps")
-    assert s.as_dict() == {"strategy": "directions", "shooting_probability": 0.5, "bound": 0.01, "lines": None,
-                           "patches": 16384, "offset": "jitter", "directions": None, "line_budget": 6 * 256 ** 2,
-                           "media_directions": 128,
-                           "media_resolution": None, "media_phase_bins": 4, "start": "ambient", "burn_in": "auto",
-                           "display": "nee",
-                           "diffuse_approximation": False, "render_steps": 1, "adjoint_steps": 16}
+    assert FIELDS == (
+        "strategy",
+        "shooting_probability",
+        "bound",
+        "lines",
+        "patches",
+        "offset",
+        "directions",
+        "line_budget",
+        "media_directions",
+        "media_resolution",
+        "media_phase_bins",
+        "start",
+        "burn_in",
+        "display",
+        "diffuse_approximation",
+        "render_steps",
+        "adjoint_steps",
+    )
+    assert s.as_dict() == {
+        "strategy": "directions",
+        "shooting_probability": 0.5,
+        "bound": 0.01,
+        "lines": None,
+        "patches": 16384,
+        "offset": "jitter",
+        "directions": None,
+        "line_budget": 6 * 256**2,
+        "media_directions": 128,
+        "media_resolution": None,
+        "media_phase_bins": 4,
+        "start": "ambient",
+        "burn_in": "auto",
+        "display": "nee",
+        "diffuse_approximation": False,
+        "render_steps": 1,
+        "adjoint_steps": 16,
+    }
     integ = mi.load_dict({"type": "stochastic_iteration", "lines": 64, "gather": True})
     assert integ.settings == IntegratorSettings(lines=64, gather=True) == IntegratorSettings(lines=64, display="gather")
     assert str(integ) == f"StochasticIterationIntegrator[{integ.settings.describe()}, iterations=0]"
@@ -58,16 +86,19 @@ def test_settings_are_frozen_and_replace_validates():
         s.replace(line=16)
 
 
-@pytest.mark.parametrize("kw,match", [
-    ({"lines": 2.0}, "parameter 'lines' must be an integer, got 2.0"),
-    ({"lines": True}, "parameter 'lines' must be an integer, got True"),
-    ({"media_resolution": 0}, "parameter 'media_resolution' must be an integer >= 1"),
-    ({"bound": float("nan")}, "parameter 'bound' must be a finite number"),
-    ({"strategy": "photon"}, "parameter 'strategy' must be one of 'directions', 'shooting', 'combined'"),
-    ({"gather": 1}, "parameter 'gather' must be a boolean"),
-    ({"display": "path"}, "parameter 'display' must be one of 'nee', 'patch', 'gather'"),
-    ({"display": "nee", "gather": True}, "parameter 'gather' .* is an alias of display='gather'"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"lines": 2.0}, "parameter 'lines' must be an integer, got 2.0"),
+        ({"lines": True}, "parameter 'lines' must be an integer, got True"),
+        ({"media_resolution": 0}, "parameter 'media_resolution' must be an integer >= 1"),
+        ({"bound": float("nan")}, "parameter 'bound' must be a finite number"),
+        ({"strategy": "photon"}, "parameter 'strategy' must be one of 'directions', 'shooting', 'combined'"),
+        ({"gather": 1}, "parameter 'gather' must be a boolean"),
+        ({"display": "path"}, "parameter 'display' must be one of 'nee', 'patch', 'gather'"),
+        ({"display": "nee", "gather": True}, "parameter 'gather' .* is an alias of display='gather'"),
+    ],
+)
 def test_keywords_are_validated_as_xml_is(kw, match):
     with pytest.raises(ParameterError, match=match):
         IntegratorSettings(**kw)
@@ -101,23 +132,25 @@ def test_a_boolean_string_false_is_false(name):
 
 # ------------------------------------------------------------ issue 11 (b): fixed after the first step
 def test_settings_change_before_the_first_step_and_are_refused_after():
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "lines": 32,
-                          "sampler": {"type": "independent"}})
-    integ.lines = 24                                     # before the first step: validated, and it takes effect
+    integ = mi.load_dict(
+        {"type": "stochastic_iteration", "patches": 256, "lines": 32, "sampler": {"type": "independent"}}
+    )
+    integ.lines = 24  # before the first step: validated, and it takes effect
     assert integ.settings.lines == 24 and "lines=24" in str(integ)
     with pytest.raises(ParameterError, match="parameter 'lines' must be an integer >= 1"):
         integ.lines = 0
     scene = _plates()
     integ.step(scene, 1)
     assert integ.operator.lines == 24
-    with pytest.raises(ParameterError, match="setting 'lines' cannot change after the first step .*"
-                                             "make a new integrator with lines=16"):
+    with pytest.raises(
+        ParameterError, match="setting 'lines' cannot change after the first step .*make a new integrator with lines=16"
+    ):
         integ.lines = 16
     with pytest.raises(ParameterError, match="setting 'display' cannot change"):
         integ.settings = integ.settings.replace(gather=True)
     with pytest.raises(Exception, match="Read-Only"):
         mi.traverse(integ)["lines"] = 16
-    integ.lines = 24                                     # no change: nothing to refuse
+    integ.lines = 24  # no change: nothing to refuse
     integ.reset()
     with pytest.raises(ParameterError, match="cannot change after the first step"):
         integ.burn_in = 3
@@ -130,7 +163,7 @@ def test_step_count_must_be_an_integer_at_least_zero(count):
     integ = mi.load_dict({"type": "stochastic_iteration"})
     with pytest.raises(ParameterError, match="step count must be an integer"):
         integ.step(_plates(), count)
-    assert integ.scene is None and integ.iterations == 0          # refused before anything was built
+    assert integ.scene is None and integ.iterations == 0  # refused before anything was built
     with pytest.raises(ParameterError, match="count must be an integer"):
         StochasticIteration(mi.Color3f(1.0)).step(None, None, count)
 
@@ -145,14 +178,20 @@ def test_step_counts_zero_and_numpy_integers():
 
 
 # ------------------------------------------------------------ issue 11 (d): sizes refused up front
-@pytest.mark.parametrize("kw,match", [
-    ({"lines": 100000}, r"a step's 100000\^2 x 6 lines would need about .* lower parameter 'lines' \(100000\)"),
-    ({"directions": 10 ** 6}, r"a step's N\^2 x 1000000 lines \(at most 1048576000000\) would need about .* "
-                              r"lower parameter 'lines' \(None\) or 'directions' \(1000000\)"),
-    ({"lines": 2 ** 40}, r"lower parameter 'lines' \(1099511627776\)"),
-    ({"lines": 10 ** 400}, "an unbounded amount"),
-    ({"patches": 10 ** 9}, r"patch atlas of 1000000000 patches would need about .* lower parameter 'patches'"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"lines": 100000}, r"a step's 100000\^2 x 6 lines would need about .* lower parameter 'lines' \(100000\)"),
+        (
+            {"directions": 10**6},
+            r"a step's N\^2 x 1000000 lines \(at most 1048576000000\) would need about .* "
+            r"lower parameter 'lines' \(None\) or 'directions' \(1000000\)",
+        ),
+        ({"lines": 2**40}, r"lower parameter 'lines' \(1099511627776\)"),
+        ({"lines": 10**400}, "an unbounded amount"),
+        ({"patches": 10**9}, r"patch atlas of 1000000000 patches would need about .* lower parameter 'patches'"),
+    ],
+)
 def test_huge_sizes_are_refused_before_allocating(kw, match):
     with pytest.raises(ResourceError, match=match):
         IntegratorSettings(**kw)
@@ -162,12 +201,12 @@ def test_huge_sizes_are_refused_before_allocating(kw, match):
 
 def test_the_pace_rule_s_step_is_bounded_before_the_scene():
     # lines and directions from the rule: at most LINES_MAX^2 lines a bundle, the budget plus half a bundle.
-    assert IntegratorSettings().lines_per_step == max(1024 ** 2, 6 * 256 ** 2 + 1024 ** 2 // 2)
-    assert IntegratorSettings(lines=64).lines_per_step == 6 * 64 ** 2          # pinned lines: 6 directions
-    assert IntegratorSettings(directions=3).lines_per_step == 3 * 1024 ** 2
-    assert IntegratorSettings(lines=64, directions=3).lines_per_step == 3 * 64 ** 2
+    assert IntegratorSettings().lines_per_step == max(1024**2, 6 * 256**2 + 1024**2 // 2)
+    assert IntegratorSettings(lines=64).lines_per_step == 6 * 64**2  # pinned lines: 6 directions
+    assert IntegratorSettings(directions=3).lines_per_step == 3 * 1024**2
+    assert IntegratorSettings(lines=64, directions=3).lines_per_step == 3 * 64**2
     with pytest.raises(ResourceError, match="parameter 'lines' .* or 'line_budget' \\(10000000000000\\)"):
-        IntegratorSettings(line_budget=10 ** 13)
+        IntegratorSettings(line_budget=10**13)
     with pytest.raises(ParameterError, match="parameter 'line_budget' must be an integer >= 1, got 0"):
         IntegratorSettings(line_budget=0)
 
@@ -185,11 +224,12 @@ def test_a_step_beyond_drjits_array_limit_is_refused(monkeypatch):
 
 def test_the_scene_s_triangles_are_counted_when_preparing(monkeypatch):
     # A cube mesh: 12 triangles, each with a patch of its own, on a budget of 1.
-    scene = mi.load_dict({"type": "scene", "box": {"type": "cube"},
-                          "lamp": {"type": "sphere", "emitter": {"type": "area"}}})
+    scene = mi.load_dict(
+        {"type": "scene", "box": {"type": "cube"}, "lamp": {"type": "sphere", "emitter": {"type": "area"}}}
+    )
     integ = mi.load_dict({"type": "stochastic_iteration", "patches": 1, "lines": 1, "directions": 1})
     monkeypatch.setenv(MEMORY_LIMIT_ENV, str(5 * BYTES_PER_PATCH))
-    IntegratorSettings(patches=1, lines=1, directions=1)          # the budget alone fits
+    IntegratorSettings(patches=1, lines=1, directions=1)  # the budget alone fits
     with pytest.raises(ResourceError, match="1 patches and 12 triangles .* lower parameter 'patches'"):
         integ.prepare(scene)
     assert integ.scene is None and integ.atlas is None
@@ -204,7 +244,7 @@ def test_prepare_and_the_iteration_state():
     it = integ.iteration
     assert integ.scene is scene and integ.iterations == 0 and integ.operator is not None
     integ.prepare(scene)
-    assert integ.iteration is it                                  # built for it already
+    assert integ.iteration is it  # built for it already
     integ.step(scene, 3)
     state = it.state()
     assert state["iterations"] == 3 and state["current"].shape == (3, it.size) and state["current"].dtype == np.float32
@@ -212,7 +252,7 @@ def test_prepare_and_the_iteration_state():
     np.testing.assert_array_equal(it.current_numpy(), state["current"].T.astype(np.float64))
     mean = it.mean32()
     it.set_state({**state, "total": 2 * state["total"]})
-    assert it.mean32() is not mean                                # the display cache was cleared
+    assert it.mean32() is not mean  # the display cache was cleared
     np.testing.assert_allclose(integ.patch_radiance(), 2 * (state["total"].T / 3), rtol=1e-12)
     with pytest.raises(ParameterError, match=r"shape \(3, 5\), this iteration needs \(3, "):
         it.set_state({**state, "current": np.zeros((3, 5), np.float32)})

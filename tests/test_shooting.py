@@ -8,13 +8,12 @@ corners, the values a step takes, and bad parameters."""
 
 from pathlib import Path
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import drjit as dr
-import mitsuba as mi
-
 from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.combined import Combined
 from si_mitsuba.transport.iteration import StochasticIteration
@@ -54,7 +53,7 @@ def _rel_l1(atlas, a, b):
     return float((np.abs(a - b).sum(axis=1) * w).sum() / (np.abs(b).sum(axis=1) * w).sum())
 
 
-# ------------------------------------------------------------------ furnace
+# ------------------------------------------------------------ furnace
 FURNACE_PATCHES = 1000
 
 
@@ -77,8 +76,12 @@ def furnace(request):
 # scales every bounce by it: 1 / (1 - rho / pi) = 1.19 instead of 2 at
 # rho = 0.5 (-40 %) for a G divided by pi twice, a diverging or negative
 # mean for a G without its 1 / pi.
-FURNACE_RUNS = {("shooting", 0.5): (3000, 0.02), ("shooting", 0.9): (6000, 0.08),
-                ("combined", 0.5): (1500, 0.02), ("combined", 0.9): (3000, 0.08)}
+FURNACE_RUNS = {
+    ("shooting", 0.5): (3000, 0.02),
+    ("shooting", 0.9): (6000, 0.08),
+    ("combined", 0.5): (1500, 0.02),
+    ("combined", 0.9): (3000, 0.08),
+}
 
 
 @pytest.mark.parametrize("strategy", ["shooting", "combined"])
@@ -131,7 +134,7 @@ def test_constant_environment_is_the_same_in_every_strategy(strategy):
     assert abs(got / exact - 1) < 0.02
 
 
-# ------------------------------------------------------------- Cornell box
+# ------------------------------------------------------------ Cornell box
 @pytest.fixture(scope="module")
 def cornell():
     scene = mi.load_file(str(SCENES / "cornell_box.xml"))
@@ -154,7 +157,7 @@ def test_cornell_box_agrees_with_directions(cornell, strategy):
     assert _rel_l1(atlas, m, ref) < 0.07
 
 
-# ------------------------------------------------------- robustness, values
+# ------------------------------------------------------------ robustness, values
 def test_bound_loss_is_as_documented():
     """The paired per-bounce loss of the G bound (same draws with and without
     it, uniform radiance): measured 4.0 % at c = 1 and 0.18 % at the default
@@ -193,8 +196,11 @@ def test_corners_and_tiny_neighbours_stay_finite_and_bounded():
     d = {"type": "scene"}
     for s in big.shapes():
         d["furnace"] = s
-    d["tiny"] = {"type": "cube", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.9}},
-                 "to_world": mi.ScalarTransform4f().translate([0, -0.99, 0]).scale(0.01)}
+    d["tiny"] = {
+        "type": "cube",
+        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.9}},
+        "to_world": mi.ScalarTransform4f().translate([0, -0.99, 0]).scale(0.01),
+    }
     scene = mi.load_dict(d)
     atlas = build_atlas(scene, patches=4000)
     op = Shooting(scene, atlas)

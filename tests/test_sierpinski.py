@@ -14,12 +14,12 @@ import tracemalloc
 import warnings
 from pathlib import Path
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401
-import drjit as dr
-import mitsuba as mi
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -48,14 +48,14 @@ def test_counts_area_and_volume_against_the_formulas(level):
     assert f.shape == (4 ** (level + 1), 3) and v.shape == (4 ** (level + 1), 3)
     a, b, c = _triangles(v, f)
     areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    small = edge / 2 ** level
-    np.testing.assert_allclose(areas, math.sqrt(3) / 4 * small ** 2, rtol=1e-5)
-    assert areas.sum() == pytest.approx(math.sqrt(3) * edge ** 2, rel=1e-5)   # preserved
+    small = edge / 2**level
+    np.testing.assert_allclose(areas, math.sqrt(3) / 4 * small**2, rtol=1e-5)
+    assert areas.sum() == pytest.approx(math.sqrt(3) * edge**2, rel=1e-5)  # preserved
     # Signed volume per tetrahedron (divergence theorem over its 4 faces):
     # positive for outward faces, equal to a regular tetrahedron's.
     signed = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
     vol = signed.reshape(-1, 4).sum(axis=1)
-    np.testing.assert_allclose(vol, small ** 3 / (6 * math.sqrt(2)), rtol=1e-4)
+    np.testing.assert_allclose(vol, small**3 / (6 * math.sqrt(2)), rtol=1e-4)
     # The set stays inside the first tetrahedron and keeps its 4 corners.
     first = sp.base_tetrahedron(edge)
     for corner in first:
@@ -69,7 +69,7 @@ def test_estimate_size_matches_what_is_written(tmp_path):
         size = sp.estimate_size(level)
         path = sp.write_ply(level, tmp_path / f"s{level}.ply")
         assert path.stat().st_size == size.ply_bytes
-        assert (size.triangles, size.vertices, size.tetrahedra) == (4 ** (level + 1), 4 ** (level + 1), 4 ** level)
+        assert (size.triangles, size.vertices, size.tetrahedra) == (4 ** (level + 1), 4 ** (level + 1), 4**level)
         assert size.patches == size.triangles
     assert sp.estimate_size(9).triangles == 1_048_576
 
@@ -80,7 +80,7 @@ def test_ply_loads_in_mitsuba_with_the_right_faces(tmp_path):
     mesh = mi.load_dict({"type": "ply", "filename": str(path), "face_normals": True})
     assert mesh.face_count() == 4 ** (level + 1)
     assert mesh.vertex_count() == 4 ** (level + 1)
-    assert mesh.surface_area()[0] == pytest.approx(math.sqrt(3) * 1.5 ** 2, rel=1e-5)
+    assert mesh.surface_area()[0] == pytest.approx(math.sqrt(3) * 1.5**2, rel=1e-5)
     v, f = sp.generate(level, edge=1.5)
     params = mi.traverse(mesh)
     np.testing.assert_array_equal(np.asarray(params["faces"]).reshape(-1, 3), f)
@@ -90,19 +90,21 @@ def test_ply_loads_in_mitsuba_with_the_right_faces(tmp_path):
 def test_too_large_level_refused_before_allocating(monkeypatch):
     tracemalloc.start()
     try:
-        with pytest.raises(sp.SierpinskiSizeError, match=r"Sierpinski level 12 is too large for memory: level 12: 67,108,864 triangles"):
-            sp.generate(12, max_bytes=10 ** 6)
+        with pytest.raises(
+            sp.SierpinskiSizeError, match=r"Sierpinski level 12 is too large for memory: level 12: 67,108,864 triangles"
+        ):
+            sp.generate(12, max_bytes=10**6)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert peak < 10 ** 6          # the refusal came before the arrays
+    assert peak < 10**6  # the refusal came before the arrays
     with pytest.raises(sp.SierpinskiSizeError, match=r"level 12 .*GiB.*max_bytes.*levels up to 5 fit"):
-        sp.check_size(12, max_bytes=10 ** 6)
+        sp.check_size(12, max_bytes=10**6)
     with pytest.raises(sp.SierpinskiSizeError, match=r"level 15 .*int32"):
-        sp.check_size(15, max_bytes=10 ** 15)
+        sp.check_size(15, max_bytes=10**15)
     # Default limit: half the available memory.
-    monkeypatch.setattr(sp, "available_bytes", lambda: 10 ** 9)
-    sp.check_size(10)                                   # 392 MiB < 476 MiB
+    monkeypatch.setattr(sp, "available_bytes", lambda: 10**9)
+    sp.check_size(10)  # 392 MiB < 476 MiB
     with pytest.raises(sp.SierpinskiSizeError, match=r"level 11 .*half the available memory"):
         sp.check_size(11)
 
@@ -120,12 +122,27 @@ def test_bad_edge():
 
 def test_command_line(tmp_path):
     out = tmp_path / "s2.ply"
-    ok = subprocess.run([sys.executable, str(ROOT / "scenes" / "sierpinski.py"), "--level", "2", "--out", str(out)],
-                        capture_output=True, text=True)
+    ok = subprocess.run(
+        [sys.executable, str(ROOT / "scenes" / "sierpinski.py"), "--level", "2", "--out", str(out)],
+        capture_output=True,
+        text=True,
+    )
     assert ok.returncode == 0, ok.stderr
     assert out.stat().st_size == sp.estimate_size(2).ply_bytes
-    bad = subprocess.run([sys.executable, str(ROOT / "scenes" / "sierpinski.py"), "--level", "11",
-                          "--max-bytes", "1e6", "--out", str(tmp_path / "big.ply")], capture_output=True, text=True)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "scenes" / "sierpinski.py"),
+            "--level",
+            "11",
+            "--max-bytes",
+            "1e6",
+            "--out",
+            str(tmp_path / "big.ply"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2 and "level 11" in bad.stderr and "too large" in bad.stderr
     assert not (tmp_path / "big.ply").exists()
 
@@ -146,7 +163,7 @@ def _scene(mesh: Path | None = None, **kw):
 def test_scene_default_loads_with_exact_areas():
     scene = _scene()
     atlas = build_atlas(scene, patches=16384, first_shot=True)
-    assert atlas.area64.sum() == pytest.approx(ROOM_AREA + math.sqrt(3) * EDGE ** 2, rel=1e-5)
+    assert atlas.area64.sum() == pytest.approx(ROOM_AREA + math.sqrt(3) * EDGE**2, rel=1e-5)
 
 
 @pytest.mark.parametrize("level", [4, 6, 9])
@@ -155,10 +172,10 @@ def test_levels_make_1e3_to_1e6_patches_and_step(level, tmp_path_factory):
     scene = _scene(mesh, transport="independent")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*more triangles than the budget")
-        atlas = build_atlas(scene, patches=4 ** level, first_shot=True)
+        atlas = build_atlas(scene, patches=4**level, first_shot=True)
     # One patch per triangle of the set, the room the rest of the budget.
     assert 4 ** (level + 1) < atlas.count < 1.5 * 4 ** (level + 1)
-    assert atlas.area64.sum() == pytest.approx(ROOM_AREA + math.sqrt(3) * EDGE ** 2, rel=1e-4)
+    assert atlas.area64.sum() == pytest.approx(ROOM_AREA + math.sqrt(3) * EDGE**2, rel=1e-4)
     sampler = mi.load_dict({"type": "independent"})
     sampler.seed(0, 1)
     strategies = ("directions", "shooting") if level < 9 else ("directions",)
@@ -182,8 +199,9 @@ def test_image_brightness_against_path():
     integ = scene.integrator()
     integ.step(scene, 100)
     si = np.asarray(integ.render_mean(scene), dtype=np.float64)
-    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=256),
-                     dtype=np.float64)
+    ref = np.asarray(
+        mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=256), dtype=np.float64
+    )
     dr.sync_thread()
     ratio = si.sum(axis=(0, 1)) / ref.sum(axis=(0, 1))
     np.testing.assert_allclose(ratio, 1.0, atol=0.05)

@@ -8,12 +8,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-import mitsuba as mi
-
 from si_mitsuba.errors import ParameterError
 from si_mitsuba.transport import burn_in as rule
 from si_mitsuba.transport.settings import FIELDS, PAPER, IntegratorSettings
@@ -27,15 +26,29 @@ def _furnace(rho):
 
 
 def _sphere_furnace(rho):
-    return mi.load_dict({"type": "scene", "s": {
-        "type": "sphere", "flip_normals": True,
-        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": rho}},
-        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}}})
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "s": {
+                "type": "sphere",
+                "flip_normals": True,
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": rho}},
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+            },
+        }
+    )
 
 
 def _integrator(lines=16, patches=96, seed=1, **opts):
-    return mi.load_dict({"type": "stochastic_iteration", "lines": lines, "patches": patches,
-                         "sampler": {"type": "pcg32", "seed": seed}, **opts})
+    return mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "lines": lines,
+            "patches": patches,
+            "sampler": {"type": "pcg32", "seed": seed},
+            **opts,
+        }
+    )
 
 
 def _area_mean(integ):
@@ -65,9 +78,11 @@ def test_start_refused():
 
 
 def test_xml_string_auto():
-    integ = mi.load_string('<integrator version="3.0.0" type="stochastic_iteration">'
-                           '<string name="burn_in" value="auto"/><string name="start" value="emission"/>'
-                           '</integrator>')
+    integ = mi.load_string(
+        '<integrator version="3.0.0" type="stochastic_iteration">'
+        '<string name="burn_in" value="auto"/><string name="start" value="emission"/>'
+        "</integrator>"
+    )
     assert integ.burn_in == "auto" and integ.start == "emission"
 
 
@@ -77,7 +92,7 @@ def test_xml_string_auto():
 def test_ambient_start_exact_for_closed_furnace(make, rho):
     integ = _integrator()
     integ.prepare(make(rho))
-    exact = 1.0 / (1.0 - float(np.float32(rho)))     # the atlas holds rho in float32
+    exact = 1.0 / (1.0 - float(np.float32(rho)))  # the atlas holds rho in float32
     L0 = integ.iteration.current_numpy()
     np.testing.assert_allclose(L0, exact, rtol=2e-5)
     assert integ.iterations == 0
@@ -87,7 +102,7 @@ def test_ambient_start_falls_back_where_light_escapes():
     A, rho, E = np.ones(3), np.full((3, 3), 0.9), np.array([[1.0] * 3, [0.0] * 3, [0.0] * 3])
     L0, a = ambient_start(A, rho, E, escape=np.ones(3))
     np.testing.assert_array_equal(L0, E)
-    L0, a = ambient_start(A, rho, E, escape=np.zeros(3))      # closed: the classical ambient
+    L0, a = ambient_start(A, rho, E, escape=np.zeros(3))  # closed: the classical ambient
     np.testing.assert_allclose(a, 1.0 / 3.0 / (1.0 - 0.9))
 
 
@@ -115,7 +130,7 @@ def test_mean_converges_two_plates(start, burn):
     integ = _integrator(lines=32, patches=64, start=start, burn_in=burn)
     integ.step(scene, 300)
     L, A = integ.patch_radiance(), integ.patch_areas()
-    receiver = np.asarray(integ.atlas.emission[0]) == 0        # the black-bodied source emits
+    receiver = np.asarray(integ.atlas.emission[0]) == 0  # the black-bodied source emits
     got = float(A[receiver] @ L[receiver, 0] / A[receiver].sum())
     assert abs(got / (rho * F) - 1.0) < 0.08
 
@@ -128,7 +143,7 @@ def test_auto_restarts_once_on_stiff_furnace():
     auto = integ.iteration.auto_state
     assert auto["decision"] == "restart" and auto["restart"] == 512 and auto["decided_at"] == 1024
     assert integ.iteration.kept == 1100 - 512
-    integ.step(scene, 1000)                              # decided for good: no second restart
+    integ.step(scene, 1000)  # decided for good: no second restart
     assert integ.iteration.auto_state == auto
     # the restart removes the start-up bias (about 100 / 1100 of the answer from L_0 = Le)
     paper = _integrator(**PAPER)
@@ -154,7 +169,7 @@ def test_rule_on_synthetic_series():
         x[m] = phi * x[m - 1] + 0.01 * rng.standard_normal()
     assert rule.decide(10.0 + x)[0] == rule.KEEP
     assert rule.decide(10.0 + x - 10.0 * phi ** np.arange(n))[0] == rule.RESTART
-    assert rule.decide(np.arange(64.0))[0] == rule.WAIT            # a ramp: not stationary yet
+    assert rule.decide(np.arange(64.0))[0] == rule.WAIT  # a ramp: not stationary yet
     assert rule.decide(np.full(64, 3.0))[0] == rule.KEEP
 
 
@@ -165,7 +180,7 @@ def test_auto_state_round_trips_through_state_files(tmp_path):
     whole = _integrator(start="emission", burn_in="auto")
     whole.step(scene, 1100)
     first = _integrator(start="emission", burn_in="auto")
-    first.step(scene, 700)                  # undecided, holding the series and the copy at 512
+    first.step(scene, 700)  # undecided, holding the series and the copy at 512
     save_state(first, scene, tmp_path / "s.npz")
     resumed = _integrator(start="emission", burn_in="auto")
     load_state(resumed, scene, tmp_path / "s.npz")

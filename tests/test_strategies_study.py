@@ -14,8 +14,16 @@ from experiments import strategies
 from experiments.run_all import STUDIES
 from si_mitsuba.study.scaffold import seeded
 
-TINY = dict(lines=16, patches=256, steps=240, seeds=1, res=16, display_spp=2, solve_rays=1024,
-            generators=("pcg32", "rand", "halton"))
+TINY = dict(
+    lines=16,
+    patches=256,
+    steps=240,
+    seeds=1,
+    res=16,
+    display_spp=2,
+    solve_rays=1024,
+    generators=("pcg32", "rand", "halton"),
+)
 
 
 @pytest.fixture(scope="module")
@@ -28,19 +36,19 @@ def tiny_run(tmp_path_factory):
 def test_writes_pieces_figures_and_reuses_them(tiny_run):
     out, sections = tiny_run
     curves = sorted(p.name for p in (out / "curves").glob("*.json"))
-    assert curves == sorted(f"{s}_{g}_s{1 if seeded(g) else 0}.json"
-                            for s in strategies.STRATEGIES for g in TINY["generators"])
-    assert not list((out / "curves").glob("*.state.npz"))          # checkpoints removed when done
+    assert curves == sorted(
+        f"{s}_{g}_s{1 if seeded(g) else 0}.json" for s in strategies.STRATEGIES for g in TINY["generators"]
+    )
+    assert not list((out / "curves").glob("*.state.npz"))  # checkpoints removed when done
     # Fig. 8 (shooting, rand after 100 steps; pcg32 at the end) and the two-panel figure
-    for name in ("fig8_shooting_rand_100.png", "fig8_shooting_pcg32_240.png", "strategies_error.png",
-                 "summary.json"):
+    for name in ("fig8_shooting_rand_100.png", "fig8_shooting_pcg32_240.png", "strategies_error.png", "summary.json"):
         assert (out / name).stat().st_size > 0, name
     for f in sections[0].figures:
         assert Path(f.path).is_file() and f.caption
     stamps = {p: p.stat().st_mtime_ns for p in (out / "curves").glob("*.json")}
     again = strategies.study(out, TINY, progress=False)
     assert {p: p.stat().st_mtime_ns for p in (out / "curves").glob("*.json")} == stamps
-    np.testing.assert_equal(again[0].tables[0].rows, sections[0].tables[0].rows)   # nan == nan here
+    np.testing.assert_equal(again[0].tables[0].rows, sections[0].tables[0].rows)  # nan == nan here
 
 
 def test_errors_finite_and_shooting_converges(tiny_run):
@@ -51,6 +59,7 @@ def test_errors_finite_and_shooting_converges(tiny_run):
         assert all(math.isfinite(x) for x in r[3:8] + r[9:11]), key
         assert 0.0 < r[3] < 1.0, key
     from si_mitsuba.study.output import read_json
+
     rec = read_json(out / "curves" / "shooting_pcg32_s1.json")
     err = np.array([x["patch_error"] for x in rec["records"]])
     assert rec["at"][0] == 1 and rec["at"][-1] == TINY["steps"]

@@ -14,8 +14,8 @@ import si_mitsuba  # noqa: F401
 from si_mitsuba.study.images import read_exr
 from si_mitsuba.study.references import load_scene
 from si_mitsuba.study.runner import iteration_curve, piece_file, run_pieces
-from si_mitsuba.transport.settings import PAPER
 from si_mitsuba.study.state import StateError, export_textures, load_solution, load_state, save_state
+from si_mitsuba.transport.settings import PAPER
 
 ROOT = Path(__file__).resolve().parents[1]
 CORNELL = ROOT / "scenes" / "cornell_box.xml"
@@ -38,8 +38,9 @@ def one_thread():
 
 
 def integrator(gen="pcg32", seed=3, **opts):
-    return mi.load_dict({"type": "stochastic_iteration", "lines": 24, "patches": 200,
-                         "sampler": {"type": gen, "seed": seed}, **opts})
+    return mi.load_dict(
+        {"type": "stochastic_iteration", "lines": 24, "patches": 200, "sampler": {"type": gen, "seed": seed}, **opts}
+    )
 
 
 @pytest.mark.parametrize("gen,opts", [("pcg32", {}), ("rand", {}), ("rand", {"directions": 1, "offset": "fixed"})])
@@ -51,7 +52,7 @@ def test_save_load_continues_bit_identically(cornell, one_thread, tmp_path, gen,
     first = integrator(gen, **opts)
     first.step(cornell, k)
     save_state(first, cornell, tmp_path / "s.npz")
-    second = integrator(gen, **opts)                 # a fresh process would start like this
+    second = integrator(gen, **opts)  # a fresh process would start like this
     info = load_state(second, cornell, tmp_path / "s.npz")
     assert info["iterations"] == k and info["exact"]
     np.testing.assert_array_equal(second.patch_radiance(), first.patch_radiance())
@@ -74,7 +75,7 @@ def test_save_load_keeps_extra_and_burn_in(cornell, tmp_path):
     info = load_state(b, cornell, tmp_path / "s.npz")
     assert info["extra"]["json"] == {"errors": [0.5, 0.25]}
     np.testing.assert_array_equal(info["extra"]["bm"], np.arange(6.0))
-    np.testing.assert_array_equal(b.patch_radiance(), a.patch_radiance())   # mean of 3 kept iterates
+    np.testing.assert_array_equal(b.patch_radiance(), a.patch_radiance())  # mean of 3 kept iterates
 
 
 def test_load_refuses_another_scene_or_settings(cornell, tmp_path):
@@ -134,8 +135,9 @@ def test_export_textures_shapes_and_patch_count(cornell, tmp_path):
         first, count = int(header["si_mitsuba.first_patch"]), int(header["si_mitsuba.patches"])
         total_patches += count
         # every patch of the layer appears once (padding is zero), in float32
-        np.testing.assert_allclose(img.sum(axis=(0, 1)), L[first:first + count].astype(np.float32).sum(axis=0),
-                                   rtol=1e-5)
+        np.testing.assert_allclose(
+            img.sum(axis=(0, 1)), L[first : first + count].astype(np.float32).sum(axis=0), rtol=1e-5
+        )
         assert img.shape[0] * img.shape[1] >= count
     assert total_patches == a.atlas.count
     np.testing.assert_array_equal(load_solution(tmp_path / "tex" / "solution.npz", a), L)
@@ -146,9 +148,17 @@ def test_export_textures_shapes_and_patch_count(cornell, tmp_path):
 
 
 def test_export_analytic_grid(tmp_path):
-    scene = mi.load_dict({"type": "scene", "s": {"type": "sphere", "flip_normals": True,
-                                                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
-                                                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}}})
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "s": {
+                "type": "sphere",
+                "flip_normals": True,
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+            },
+        }
+    )
     a = integrator(patches=64)
     a.step(scene, 3)
     files = export_textures(a, scene, tmp_path)
@@ -165,18 +175,19 @@ def test_run_pieces_resumes_from_finished_pieces(tmp_path):
         def compute(key, ckpt):
             calls.append(key)
             if fail:
-                raise KeyboardInterrupt      # the study is killed inside this piece
+                raise KeyboardInterrupt  # the study is killed inside this piece
             return {"value": value}
+
         return compute
 
     with pytest.raises(KeyboardInterrupt):
         run_pieces(tmp_path, {"a": piece(1), "b": piece(2, fail=True), "c": piece(3)}, progress=False)
     assert calls == ["a", "b"] and piece_file(tmp_path, "a").is_file() and not piece_file(tmp_path, "b").exists()
     res = run_pieces(tmp_path, {"a": piece(1), "b": piece(2), "c": piece(3)}, progress=False)
-    assert calls == ["a", "b", "b", "c"]                          # a was reused, not recomputed
+    assert calls == ["a", "b", "b", "c"]  # a was reused, not recomputed
     assert [res[k]["value"] for k in "abc"] == [1, 2, 3]
     assert res["a"]["reused"] and not res["b"]["reused"]
-    assert not list(tmp_path.glob(".*"))                          # no temporary file left behind
+    assert not list(tmp_path.glob(".*"))  # no temporary file left behind
     with pytest.raises(ValueError, match="piece key"):
         piece_file(tmp_path, "a/b")
 
@@ -203,11 +214,20 @@ def test_checkpointed_curve_resumes_exactly(one_thread, tmp_path):
 
     ckpt = tmp_path / "c.state.npz"
     with pytest.raises(Killed):
-        iteration_curve(integrator(**PAPER), scene, steps, [1, 10, 20, 30, 40], killing, checkpoint=ckpt,
-                        checkpoint_seconds=0.0, batches=4)
+        iteration_curve(
+            integrator(**PAPER),
+            scene,
+            steps,
+            [1, 10, 20, 30, 40],
+            killing,
+            checkpoint=ckpt,
+            checkpoint_seconds=0.0,
+            batches=4,
+        )
     assert ckpt.is_file()
-    resumed = iteration_curve(integrator(**PAPER), scene, steps, [1, 10, 20, 30, 40], measure, checkpoint=ckpt,
-                              batches=4)
+    resumed = iteration_curve(
+        integrator(**PAPER), scene, steps, [1, 10, 20, 30, 40], measure, checkpoint=ckpt, batches=4
+    )
     assert resumed["at"] == full["at"] == [1, 10, 20, 30, 40]
     assert resumed["records"] == full["records"]
     # the mean converges toward the exact 2 (L_1 is about 1.5: 25 % low; start-up bias ~ 1/(M (1 - rho)))
@@ -217,9 +237,9 @@ def test_checkpointed_curve_resumes_exactly(one_thread, tmp_path):
 def test_error_at_time_interpolates_power_laws_exactly():
     from si_mitsuba.study.runner import error_at_time
 
-    t = [0.0, 0.5, 2.0, 8.0]                       # a zero time (the first step) is left out
-    e = [1.0, 0.5 ** -0.5, 2.0 ** -0.5, 8.0 ** -0.5]
-    assert error_at_time(4.0, t, e) == pytest.approx(0.5, rel=1e-12)    # e = t^-1/2 between the samples
+    t = [0.0, 0.5, 2.0, 8.0]  # a zero time (the first step) is left out
+    e = [1.0, 0.5**-0.5, 2.0**-0.5, 8.0**-0.5]
+    assert error_at_time(4.0, t, e) == pytest.approx(0.5, rel=1e-12)  # e = t^-1/2 between the samples
     assert np.isnan(error_at_time(16.0, t, e)) and np.isnan(error_at_time(0.1, t, e))
 
 
@@ -227,8 +247,15 @@ def test_state_file_of_a_sampler_without_state_is_replayed(cornell, one_thread, 
     # Mitsuba's independent has no public state: identified by its type name
     # and sample count, fast-forwarded by replaying the steps' draws.
     def make(sample_count=4, **opts):
-        return mi.load_dict({"type": "stochastic_iteration", "lines": 24, "patches": 200, **opts,
-                             "sampler": {"type": "independent", "seed": 5, "sample_count": sample_count}})
+        return mi.load_dict(
+            {
+                "type": "stochastic_iteration",
+                "lines": 24,
+                "patches": 200,
+                **opts,
+                "sampler": {"type": "independent", "seed": 5, "sample_count": sample_count},
+            }
+        )
 
     k = 6
     straight = make()
@@ -239,13 +266,15 @@ def test_state_file_of_a_sampler_without_state_is_replayed(cornell, one_thread, 
     with np.load(tmp_path / "s.npz") as z:
         meta = json.loads(str(z["meta"]))
         assert not [f for f in z.files if f.startswith("sampler.")]
-    assert meta["settings"] == {"integrator": first.settings.as_dict(),
-                                "sampler": {"type": "IndependentSampler", "sample_count": 4}}
+    assert meta["settings"] == {
+        "integrator": first.settings.as_dict(),
+        "sampler": {"type": "IndependentSampler", "sample_count": 4},
+    }
     assert meta["sampler_state"] is None and meta["iterations"] == k
     second = make()
     assert load_state(second, cornell, tmp_path / "s.npz")["exact"]
     assert second.iterations == k and second.scene is cornell
-    for key, value in first.iteration.state().items():          # iterate, sum and count, restored
+    for key, value in first.iteration.state().items():  # iterate, sum and count, restored
         np.testing.assert_array_equal(second.iteration.state()[key], value)
     second.step(cornell, k)
     np.testing.assert_array_equal(second.patch_radiance(), straight.patch_radiance())
@@ -271,18 +300,26 @@ def test_state_of_another_format_is_refused(cornell, tmp_path):
 
 # ------------------------------------------------------------ results reused only when they match
 
+
 def _tiny_study(out, scale, calls):
     """A study in the scaffold's form: one piece per seed, its result a
     function of the scale, run through run_pieces with the scale's signature."""
+
     def piece(seed):
         def compute(key, ckpt):
             calls.append(key)
             return {"steps": scale.steps, "value": scale.steps * 10 + seed}
+
         return compute
 
     keys = {f"rand_s{seed}": seed for seed in range(1, 1 + scale.seeds)}
-    return run_pieces(out / "curves", {k: piece(s) for k, s in keys.items()}, progress=False, scale=scale,
-                      settings={k: {"generator": "rand", "seed": s} for k, s in keys.items()})
+    return run_pieces(
+        out / "curves",
+        {k: piece(s) for k, s in keys.items()},
+        progress=False,
+        scale=scale,
+        settings={k: {"generator": "rand", "seed": s} for k, s in keys.items()},
+    )
 
 
 def test_full_after_quick_recomputes_and_an_unchanged_rerun_reuses(tmp_path):
@@ -314,6 +351,7 @@ def test_full_after_quick_recomputes_and_an_unchanged_rerun_reuses(tmp_path):
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "curves").glob("*.json")} == stamps
     # the signature depends on the values only, and on every entry of the scale
     from si_mitsuba.study.runner import signature
+
     assert signature(full, {"seed": 1}) == signature({"seeds": 2, "steps": 1000}, {"seed": 1})
     assert signature(full, {"seed": 1}) != signature(full.replace(seeds=3), {"seed": 1})
 
@@ -337,6 +375,7 @@ def test_a_checkpoint_of_other_settings_is_not_resumed(tmp_path):
 
 # ------------------------------------------------------------ damaged results
 
+
 def test_a_truncated_or_altered_piece_is_recomputed_with_a_warning_naming_it(tmp_path):
     from si_mitsuba.study.output import StudyWarning
 
@@ -350,11 +389,11 @@ def test_a_truncated_or_altered_piece_is_recomputed_with_a_warning_naming_it(tmp
     run_pieces(tmp_path, {key: compute}, progress=False)
     path = piece_file(tmp_path, key)
     text = path.read_text()
-    path.write_text(text[: len(text) // 2])                        # a crash of the disk, a full disk
+    path.write_text(text[: len(text) // 2])  # a crash of the disk, a full disk
     with pytest.warns(StudyWarning, match=f"{key}.json is not valid JSON"):
         res = run_pieces(tmp_path, {key: compute}, progress=False)
     assert calls == [key, key] and res[key]["value"] == 0.25 and not res[key]["reused"]
-    path.write_text(path.read_text().replace("0.25", "0.5"))       # valid JSON, wrong content
+    path.write_text(path.read_text().replace("0.25", "0.5"))  # valid JSON, wrong content
     with pytest.warns(StudyWarning, match=f"{key}.json fails its checksum"):
         res = run_pieces(tmp_path, {key: compute}, progress=False)
     assert calls == [key] * 3 and res[key]["value"] == 0.25
@@ -366,7 +405,7 @@ def test_a_damaged_result_json_names_its_file(tmp_path):
     from si_mitsuba.study.output import StudyWarning, read_json, read_json_if, read_json_or_none, write_json
 
     path = write_json(tmp_path / "result.json", {"settings": {"a": 1}, "runs": {"rand": [1.5, 2.5]}})
-    assert read_json(path) == {"settings": {"a": 1}, "runs": {"rand": [1.5, 2.5]}}   # checksum left out
+    assert read_json(path) == {"settings": {"a": 1}, "runs": {"rand": [1.5, 2.5]}}  # checksum left out
     path.write_text(path.read_text()[:20])
     with pytest.raises(StudyError, match="result.json is not valid JSON"):
         read_json(path)
@@ -379,6 +418,7 @@ def test_a_damaged_result_json_names_its_file(tmp_path):
 
 # ------------------------------------------------------------ file modes
 
+
 def test_output_files_get_the_umask_mode(tmp_path):
     import os
 
@@ -388,9 +428,11 @@ def test_output_files_get_the_umask_mode(tmp_path):
 
     old = os.umask(0o027)
     try:
-        files = [write_json(tmp_path / "a.json", {"x": 1}),
-                 write_exr(tmp_path / "a.exr", np.ones((2, 2, 3), np.float32)),
-                 write_report(tmp_path / "report.html", "t", [Section("s")])]
+        files = [
+            write_json(tmp_path / "a.json", {"x": 1}),
+            write_exr(tmp_path / "a.exr", np.ones((2, 2, 3), np.float32)),
+            write_report(tmp_path / "report.html", "t", [Section("s")]),
+        ]
     finally:
         os.umask(old)
     for f in files:
@@ -399,12 +441,19 @@ def test_output_files_get_the_umask_mode(tmp_path):
 
 # ------------------------------------------------------------ the report
 
+
 def test_report_opens_with_the_findings(tmp_path):
     from si_mitsuba.study.report import Finding, Section, Table, write_report
 
-    sections = [Section("Scalar model", "text", tables=[Table("t", ("a",), [(1,)])],
-                        findings=[Finding("rand is biased", "mean / exact 0.925", "confirmed")]),
-                Section("Cornell box", findings=[Finding("halton stalls", "13 %", "confirmed")])]
+    sections = [
+        Section(
+            "Scalar model",
+            "text",
+            tables=[Table("t", ("a",), [(1,)])],
+            findings=[Finding("rand is biased", "mean / exact 0.925", "confirmed")],
+        ),
+        Section("Cornell box", findings=[Finding("halton stalls", "13 %", "confirmed")]),
+    ]
     text = write_report(tmp_path / "report.html", "title", sections).read_text()
     assert text.index("<h2 id='findings'>") < text.index("<h2 id='s0'>")
     for claim in ("rand is biased", "mean / exact 0.925", "halton stalls"):
@@ -420,9 +469,11 @@ def test_a_failed_rerun_keeps_the_last_good_report(tmp_path, monkeypatch):
     def study(fail):
         def run(out, full):
             from si_mitsuba.study.report import Section
+
             if fail:
                 raise RuntimeError("this study broke")
             return [Section("a good study", "all fine")]
+
         mod = types.ModuleType("experiments.tiny_study")
         mod.run = run
         return mod
@@ -434,7 +485,7 @@ def test_a_failed_rerun_keeps_the_last_good_report(tmp_path, monkeypatch):
     assert "a good study" in good and not (tmp_path / "report.failed.html").exists()
     monkeypatch.setitem(sys.modules, "experiments.tiny_study", study(True))
     assert run_all.main(["--out", str(tmp_path)]) == 1
-    assert (tmp_path / "report.html").read_text() == good                 # kept
+    assert (tmp_path / "report.html").read_text() == good  # kept
     failed = (tmp_path / "report.failed.html").read_text()
     assert "tiny_study: FAILED" in failed and "this study broke" in failed
     assert "The last good report is kept: report.html" in failed

@@ -33,20 +33,50 @@ from __future__ import annotations
 
 from ..checks import check_allocation as _check_allocation
 from .errors import GeneratorError
-from .lanes import BufferedLanes, Lanes, check_seeds as _check_seeds
+from .lanes import BufferedLanes, Lanes
+from .lanes import check_seeds as _check_seeds
 from .pcg32 import pcg32_seed
-from .powers_of_pi import MAX_LENGTH as PI_POWERS_MAX, pi_powers
-from .points_jit import (halton_value, halton_value_f32, hammersley_value, hammersley_value_f32,
-                         radical_inverse, radical_inverse_f32, to_float32)
+from .points_jit import (
+    halton_value,
+    halton_value_f32,
+    hammersley_value,
+    hammersley_value_f32,
+    radical_inverse,
+    radical_inverse_f32,
+    to_float32,
+)
+from .powers_of_pi import MAX_LENGTH as PI_POWERS_MAX
+from .powers_of_pi import pi_powers
 from .radical_inverse import HAMMERSLEY_M
-from .registry import SPECS as _SPECS, Spec, spec
+from .registry import SPECS as _SPECS
+from .registry import Spec, spec
 from .stream import Stream
 
-__all__ = ["names", "is_deterministic", "seeded_names", "spec", "Spec", "create", "lanes", "lanes_nbytes",
-           "GeneratorError", "Stream", "Lanes", "BufferedLanes", "HAMMERSLEY_M",
-           "radical_inverse", "halton_value", "hammersley_value", "radical_inverse_f32",
-           "halton_value_f32", "hammersley_value_f32", "to_float32", "pcg32_seed", "pi_powers",
-           "PI_POWERS_MAX"]
+__all__ = [
+    "names",
+    "is_deterministic",
+    "seeded_names",
+    "spec",
+    "Spec",
+    "create",
+    "lanes",
+    "lanes_nbytes",
+    "GeneratorError",
+    "Stream",
+    "Lanes",
+    "BufferedLanes",
+    "HAMMERSLEY_M",
+    "radical_inverse",
+    "halton_value",
+    "hammersley_value",
+    "radical_inverse_f32",
+    "halton_value_f32",
+    "hammersley_value_f32",
+    "to_float32",
+    "pcg32_seed",
+    "pi_powers",
+    "PI_POWERS_MAX",
+]
 
 
 def names() -> list[str]:
@@ -92,8 +122,11 @@ def lanes(name: str, seeds, block: int | None = None, **params) -> Lanes:
     s = spec(name)
     params = s.with_defaults(params)
     seeds = _check_seeds(seeds, s.seed_bits)
-    _check_allocation(s.lanes.nbytes(s, len(seeds), block), f"{len(seeds)} lanes of {name}",
-                      "the number of lanes (seeds)" + (" or block" if issubclass(s.lanes, BufferedLanes) else ""))
+    _check_allocation(
+        s.lanes.nbytes(s, len(seeds), block),
+        f"{len(seeds)} lanes of {name}",
+        "the number of lanes (seeds)" + (" or block" if issubclass(s.lanes, BufferedLanes) else ""),
+    )
     return s.lanes.create(s, seeds, block, params)
 
 

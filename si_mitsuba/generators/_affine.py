@@ -10,15 +10,15 @@ multiply-adds instead of ``B`` dependent steps; a modulus ``2**m`` with
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
 MASK64 = (1 << 64) - 1
-BLOCK = 4096            # states computed per vector step
+BLOCK = 4096  # states computed per vector step
 
 
-@lru_cache(maxsize=None)
+@cache
 def jump_tables(a: int, block: int = BLOCK) -> tuple[np.ndarray, np.ndarray]:
     """``(A, G)``, uint64 arrays of length ``block + 1`` with ``A[k] = a**k``
     and ``G[k] = sum_{i<k} a**i`` (mod 2**64), ``k = 0 .. block``."""
@@ -44,8 +44,8 @@ def affine_states(x0: np.ndarray, c: np.ndarray | int, a: int, n: int, mask: int
     done = 0
     while done < n:
         m = min(BLOCK, n - done)
-        block = (A[1:m + 1] * x + c * G[1:m + 1]) & np.uint64(mask)
-        out[:, done:done + m] = block
+        block = (A[1 : m + 1] * x + c * G[1 : m + 1]) & np.uint64(mask)
+        out[:, done : done + m] = block
         x = block[:, -1:]
         done += m
     return out

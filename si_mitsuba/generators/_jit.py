@@ -11,7 +11,7 @@ from types import ModuleType
 
 import drjit as dr
 
-ONE_MINUS_EPS32 = 1.0 - 2.0**-24     # the largest float32 below 1
+ONE_MINUS_EPS32 = 1.0 - 2.0**-24  # the largest float32 below 1
 
 
 def backend() -> ModuleType:
@@ -20,7 +20,7 @@ def backend() -> ModuleType:
     if mi is not None:
         try:
             variant = mi.variant()
-        except Exception:        # no variant chosen yet
+        except Exception:  # no variant chosen yet
             variant = None
     if variant and variant.startswith("cuda"):
         import drjit.cuda.ad as m

@@ -26,7 +26,7 @@ def nest(prefix: str, inner: dict) -> dict:
 def unnest(prefix: str, state: dict) -> dict:
     """The entries of ``state`` under ``prefix.``, without the prefix."""
     head = prefix + "."
-    return {k[len(head):]: v for k, v in state.items() if k.startswith(head)}
+    return {k[len(head) :]: v for k, v in state.items() if k.startswith(head)}
 
 
 def plain(value):
@@ -54,11 +54,15 @@ def check_match(own: dict, given, keys, who: str) -> None:
         if isinstance(mine, dict) and isinstance(theirs, dict):
             for k in sorted(set(mine) | set(theirs)):
                 if mine.get(k) != theirs.get(k):
-                    raise GeneratorError(f"{who}: the state is of {key} {k}={theirs.get(k)!r}, but this one "
-                                         f"has {k}={mine.get(k)!r}: a state of another {who} is refused")
+                    raise GeneratorError(
+                        f"{who}: the state is of {key} {k}={theirs.get(k)!r}, but this one "
+                        f"has {k}={mine.get(k)!r}: a state of another {who} is refused"
+                    )
         elif mine != theirs:
-            raise GeneratorError(f"{who}: the state is of {key} {theirs!r}, but this one has {key} {mine!r}: "
-                                 f"a state of another {who} is refused")
+            raise GeneratorError(
+                f"{who}: the state is of {key} {theirs!r}, but this one has {key} {mine!r}: "
+                f"a state of another {who} is refused"
+            )
 
 
 def array(given: dict, key: str, like: np.ndarray, who: str) -> np.ndarray:

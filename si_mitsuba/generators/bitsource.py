@@ -24,7 +24,7 @@ import numpy as np
 from . import _state
 from .errors import GeneratorError, check_count
 
-_ADVANCE_VALUES = 1 << 22      # values generated at a time by the default advance(), over all states
+_ADVANCE_VALUES = 1 << 22  # values generated at a time by the default advance(), over all states
 
 
 class BitSource:
@@ -33,11 +33,11 @@ class BitSource:
     (the deterministic sequences, which have no integer output)."""
 
     name = "?"
-    deterministic = False   # one stream; the seed is ignored
-    has_raw = True          # an integer output exists (next_uint32 in lanes)
-    reproducible = True     # a restored state gives the same values again
-    STATE: tuple[str, ...] = ()   # the attributes that hold the position (arrays, ints, lists)
-    STATE_BYTES = 16        # host bytes of one state (for the memory estimate of lanes)
+    deterministic = False  # one stream; the seed is ignored
+    has_raw = True  # an integer output exists (next_uint32 in lanes)
+    reproducible = True  # a restored state gives the same values again
+    STATE: tuple[str, ...] = ()  # the attributes that hold the position (arrays, ints, lists)
+    STATE_BYTES = 16  # host bytes of one state (for the memory estimate of lanes)
 
     def __init__(self, width: int):
         self.width = width
@@ -92,9 +92,9 @@ class BitSource:
                 restored[key] = _state.array(state, key, value, who)
             elif isinstance(value, int):
                 restored[key] = _state.integer(state, key, who)
-            else:               # a list of lists of words
+            else:  # a list of lists of words
                 restored[key] = _state.array(state, key, np.array(value, dtype=np.uint64), who).tolist()
-        self.__dict__.update(restored)          # all or nothing
+        self.__dict__.update(restored)  # all or nothing
 
     def advance(self, n: int) -> BitSource:
         """Jump ``n`` values ahead in every state. Here by generating and
@@ -118,6 +118,6 @@ def as_seed_array(seeds, bits: int) -> np.ndarray:
 
     if isinstance(seeds, np.ndarray) and seeds.dtype.kind == "u" and seeds.ndim == 1:
         if seeds.size and bits < 64 and int(seeds.max()) >= (1 << bits):
-            check_seed(int(seeds.max()), bits)               # raises with the usual message
+            check_seed(int(seeds.max()), bits)  # raises with the usual message
         return seeds.astype(np.uint64)
     return np.array([check_seed(s, bits) for s in seeds], dtype=np.uint64)

@@ -42,7 +42,7 @@ class Drand48Bits(BitSource):
 
     def __init__(self, seeds):
         seeds = as_seed_array(seeds, SEED_BITS)
-        self.x = np.array([seed_state(int(s)) for s in seeds], dtype=np.uint64)   # the 48-bit states
+        self.x = np.array([seed_state(int(s)) for s in seeds], dtype=np.uint64)  # the 48-bit states
         super().__init__(len(self.x))
 
     def raw(self, n: int) -> np.ndarray:
@@ -53,7 +53,7 @@ class Drand48Bits(BitSource):
         return states
 
     def to_unit(self, raw: np.ndarray) -> np.ndarray:
-        return raw.astype(np.float64) * 2.0**-48      # exact: 48 bits fit a double
+        return raw.astype(np.float64) * 2.0**-48  # exact: 48 bits fit a double
 
     def advance(self, n: int) -> Drand48Bits:
         self.x = affine_jump(self.x, INCREMENT, MULTIPLIER, check_count(n), mask=MASK48)
@@ -61,7 +61,7 @@ class Drand48Bits(BitSource):
 
 
 class Drand48Lanes(Lanes):
-    DRJIT_STRUCT = {"x": object, "meta": object}     # x: UInt64 holding the 48-bit state
+    DRJIT_STRUCT = {"x": object, "meta": object}  # x: UInt64 holding the 48-bit state
 
     @classmethod
     def from_source(cls, source: Drand48Bits) -> dict:
@@ -73,7 +73,7 @@ class Drand48Lanes(Lanes):
         return self.x
 
     def next_uint32(self):
-        return backend().UInt32(self._step() >> 16)          # mrand48's 32 bits
+        return backend().UInt32(self._step() >> 16)  # mrand48's 32 bits
 
     def next_float64(self):
         return backend().Float64(self._step()) * 2.0**-48

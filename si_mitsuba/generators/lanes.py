@@ -47,7 +47,7 @@ from ._jit import backend, to_float32
 from .bitsource import as_seed_array
 from .errors import GeneratorError, check_int
 
-DEFAULT_DEVICE_ENTRIES = 1 << 24      # default block: at most this many buffered values in all
+DEFAULT_DEVICE_ENTRIES = 1 << 24  # default block: at most this many buffered values in all
 
 
 class Meta:
@@ -56,7 +56,7 @@ class Meta:
     def __init__(self, name: str, width: int, params: dict, **extra):
         self.name = name
         self.width = width
-        self.params = params           # the generator's parameters, defaults filled in
+        self.params = params  # the generator's parameters, defaults filled in
         self.__dict__.update(extra)
 
 
@@ -65,7 +65,7 @@ class Lanes:
     ``next_uint32``, ``next_points``, ``capacity``, ``refill``."""
 
     DRJIT_STRUCT = {"meta": object}
-    LANE_BYTES = 8           # device bytes of one lane's state (for the memory estimate)
+    LANE_BYTES = 8  # device bytes of one lane's state (for the memory estimate)
 
     def __init__(self):
         self.meta = None
@@ -178,28 +178,28 @@ class _Feed:
     """
 
     def __init__(self, source, rows: int, lane_row: np.ndarray, block: int, raw: bool):
-        self.source = source           # BitSource of width `rows`
-        self.raw = raw                 # the block holds uint32 outputs (else float64 values)
+        self.source = source  # BitSource of width `rows`
+        self.raw = raw  # the block holds uint32 outputs (else float64 values)
         self.block = block
-        self.lane_row = lane_row       # (W,) row of each lane
+        self.lane_row = lane_row  # (W,) row of each lane
         self.host = np.empty((rows, 0), dtype=np.uint32 if raw else np.float64)
-        self.h0 = 0                    # host position of column 0 of self.host
+        self.h0 = 0  # host position of column 0 of self.host
         self.base = np.zeros(rows, dtype=np.int64)
-        self.stride = 0                # values per row on the device
-        self.device = None             # flat UInt32 / Float64 array, rows * stride
-        self.max_pos = 0               # largest lane pos, when known on the host (None: unknown)
+        self.stride = 0  # values per row on the device
+        self.device = None  # flat UInt32 / Float64 array, rows * stride
+        self.max_pos = 0  # largest lane pos, when known on the host (None: unknown)
 
     def load(self, pos: np.ndarray):
         """Move the block to the lanes' positions ``base[row] + pos`` and
         return the new per-lane pos."""
-        p = self.base[self.lane_row] + pos                      # host position of each lane
+        p = self.base[self.lane_row] + pos  # host position of each lane
         rows = self.host.shape[0]
         base = np.full(rows, np.iinfo(np.int64).max, dtype=np.int64)
         np.minimum.at(base, self.lane_row, p)
         offset = p - base[self.lane_row]
         # keep host columns from min(base) on, and draw up to max(p) + block
         lo = int(base.min())
-        self.host = self.host[:, lo - self.h0:]
+        self.host = self.host[:, lo - self.h0 :]
         self.h0 = lo
         want = int(offset.max()) + self.block + int((base - lo).max())
         more = want - self.host.shape[1]
@@ -221,39 +221,53 @@ class _Feed:
     def state(self, max_pos: int) -> dict:
         """The host buffer, the device block and the source's state (nested)."""
         block = self.device.numpy().copy() if self.device is not None else np.zeros(0, self.host.dtype)
-        return {"host": self.host.copy(), "h0": self.h0, "base": self.base.copy(), "stride": self.stride,
-                "block": block, "max_pos": max_pos, **_state.nest("source", self.source.state)}
+        return {
+            "host": self.host.copy(),
+            "h0": self.h0,
+            "base": self.base.copy(),
+            "stride": self.stride,
+            "block": block,
+            "max_pos": max_pos,
+            **_state.nest("source", self.source.state),
+        }
 
     def restored(self, state: dict, who: str) -> dict:
         """The attributes a ``state`` of :meth:`state` gives back (checked, not yet set)."""
         host = np.asarray(state.get("host", np.zeros(0)))
         if host.ndim != 2 or host.shape[0] != self.host.shape[0]:
-            raise GeneratorError(f"{who}: state entry 'host' must have {self.host.shape[0]} rows, "
-                                 f"got shape {host.shape}")
+            raise GeneratorError(
+                f"{who}: state entry 'host' must have {self.host.shape[0]} rows, got shape {host.shape}"
+            )
         stride = _state.integer(state, "stride", who)
         block = np.asarray(state.get("block", np.zeros(0)))
         if block.shape != (self.host.shape[0] * stride,):
-            raise GeneratorError(f"{who}: state entry 'block' must hold rows x stride = "
-                                 f"{self.host.shape[0] * stride} values, got shape {block.shape}")
+            raise GeneratorError(
+                f"{who}: state entry 'block' must hold rows x stride = "
+                f"{self.host.shape[0] * stride} values, got shape {block.shape}"
+            )
         m = backend()
-        return {"host": host.astype(self.host.dtype), "h0": _state.integer(state, "h0", who),
-                "base": _state.array(state, "base", self.base, who), "stride": stride,
-                "device": (m.UInt32 if self.raw else m.Float64)(block.astype(self.host.dtype)),
-                "max_pos": _state.integer(state, "max_pos", who)}
+        return {
+            "host": host.astype(self.host.dtype),
+            "h0": _state.integer(state, "h0", who),
+            "base": _state.array(state, "base", self.base, who),
+            "stride": stride,
+            "device": (m.UInt32 if self.raw else m.Float64)(block.astype(self.host.dtype)),
+            "max_pos": _state.integer(state, "max_pos", who),
+        }
 
 
 class BufferedLanes(Lanes):
     """Lanes reading blocks of host streams (``mt19937``, ``truerandom``;
     ``pi_powers``, deterministic: one row that every lane reads)."""
 
-    DRJIT_STRUCT = {"pos": object, "meta": object}   # pos: UInt32 read position of each lane in its row
+    DRJIT_STRUCT = {"pos": object, "meta": object}  # pos: UInt32 read position of each lane in its row
     LANE_BYTES = 4
 
     @classmethod
     def create(cls, spec, seeds: np.ndarray, block: int | None, params: dict) -> Lanes:
         width = len(seeds)
         block = check_int(default_block(width) if block is None else block, "block", 1)
-        if spec.deterministic:      # one stream: one row, read by every lane at its own position
+        if spec.deterministic:  # one stream: one row, read by every lane at its own position
             source, rows, lane_row = spec.build(seeds[:1], params), 1, np.zeros(width, dtype=np.int64)
         else:
             source, rows, lane_row = spec.build(seeds, params), width, np.arange(width, dtype=np.int64)
@@ -273,13 +287,13 @@ class BufferedLanes(Lanes):
     def _read(self):
         feed = self.meta.feed
         if dr.flag(dr.JitFlag.SymbolicScope):
-            feed.max_pos = None                       # unknown until read back
+            feed.max_pos = None  # unknown until read back
         else:
             self._check(need=1)
             feed.max_pos += 1
         m = backend()
         last = max(feed.stride - 1, 0)
-        index = self.meta.row_start + dr.minimum(self.pos, last)   # clamped: see the module docstring
+        index = self.meta.row_start + dr.minimum(self.pos, last)  # clamped: see the module docstring
         value = dr.gather(m.UInt32 if feed.raw else m.Float64, feed.device, index)
         self.pos = self.pos + 1
         self._settle()
@@ -300,8 +314,10 @@ class BufferedLanes(Lanes):
     def _check(self, need: int = 0) -> None:
         feed = self.meta.feed
         if self._max_pos() > feed.stride:
-            raise GeneratorError(f"lanes of {self.name!r} read past their block ({self._limit_text()}) inside a "
-                                 f"symbolic loop: those values were wrong; call refill() before, or use a larger block")
+            raise GeneratorError(
+                f"lanes of {self.name!r} read past their block ({self._limit_text()}) inside a "
+                f"symbolic loop: those values were wrong; call refill() before, or use a larger block"
+            )
         if self._max_pos() + need > feed.stride:
             exhausted = " (no more values: the stream is exhausted)" if feed.source.available() == 0 else ""
             raise GeneratorError(f"lanes of {self.name!r} are empty ({self._limit_text()}): call refill(){exhausted}")
@@ -338,7 +354,7 @@ class BufferedLanes(Lanes):
     def state(self, state: dict) -> None:
         who, feed = f"{self.name} lanes", self.meta.feed
         _state.check_match(self._identity(), state, ("generator", "params", "width"), who)
-        restored = feed.restored(state, who)          # checked before anything changes
+        restored = feed.restored(state, who)  # checked before anything changes
         Lanes.state.fset(self, state)
         feed.source.state = _state.unnest("source", state)
         feed.__dict__.update(restored)

@@ -24,11 +24,11 @@ from ._jit import backend
 from .bitsource import BitSource, as_seed_array
 from .lanes import Lanes
 
-COEFFICIENTS = (5115, 1776, 1492, 2111111111)   # multipliers of x1, x2, x3, x4
+COEFFICIENTS = (5115, 1776, 1492, 2111111111)  # multipliers of x1, x2, x3, x4
 SEED_MULTIPLIER = 29943829
 DISCARD = 19
 SEED_BITS = 32
-_NUMPY_FROM = 16            # this many streams or more: step them in numpy
+_NUMPY_FROM = 16  # this many streams or more: step them in numpy
 
 
 def seed_state(seeds: np.ndarray) -> np.ndarray:
@@ -77,7 +77,7 @@ class MotherBits(BitSource):
         seeds = as_seed_array(seeds, SEED_BITS)
         state = seed_state(seeds)
         _steps_numpy(state, DISCARD)
-        self.words = state.tolist()                          # per stream [x1, x2, x3, x4, carry]
+        self.words = state.tolist()  # per stream [x1, x2, x3, x4, carry]
         super().__init__(len(self.words))
 
     def raw(self, n: int) -> np.ndarray:
@@ -104,14 +104,19 @@ class MotherLanes(Lanes):
 
     @classmethod
     def from_source(cls, source: MotherBits) -> dict:
-        state = np.array(source.words, dtype=np.uint32)          # seeded, 19 steps discarded
+        state = np.array(source.words, dtype=np.uint32)  # seeded, 19 steps discarded
         return {k: backend().UInt32(state[:, i]) for i, k in enumerate(("x1", "x2", "x3", "x4", "carry"))}
 
     def next_uint32(self):
         m = backend()
         a1, a2, a3, a4 = COEFFICIENTS
-        s = (m.UInt64(self.x4) * a4 + m.UInt64(self.x3) * a3 + m.UInt64(self.x2) * a2
-             + m.UInt64(self.x1) * a1 + m.UInt64(self.carry))                 # < 2**63
+        s = (
+            m.UInt64(self.x4) * a4
+            + m.UInt64(self.x3) * a3
+            + m.UInt64(self.x2) * a2
+            + m.UInt64(self.x1) * a1
+            + m.UInt64(self.carry)
+        )  # < 2**63
         self.x4, self.x3, self.x2 = self.x3, self.x2, self.x1
         self.x1 = m.UInt32(s & 0xFFFFFFFF)
         self.carry = m.UInt32(s >> 32)

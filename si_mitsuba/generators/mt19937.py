@@ -44,16 +44,16 @@ def init_genrand(seeds: np.ndarray) -> np.ndarray:
 
 def _mix(upper_from: np.ndarray, lower_from: np.ndarray, far: np.ndarray) -> np.ndarray:
     y = (upper_from & UPPER) | (lower_from & LOWER)
-    return far ^ (y >> ONE) ^ ((y & ONE) * MATRIX_A)        # MATRIX_A where y is odd
+    return far ^ (y >> ONE) ^ ((y & ONE) * MATRIX_A)  # MATRIX_A where y is odd
 
 
 def twist(mt: np.ndarray) -> None:
     """Generate the next 624 words of every state in place."""
     # i = 0 .. 226: words i, i+1 and i+397 are all still old
-    mt[:, 0:N - M] = _mix(mt[:, 0:N - M], mt[:, 1:N - M + 1], mt[:, M:N])
+    mt[:, 0 : N - M] = _mix(mt[:, 0 : N - M], mt[:, 1 : N - M + 1], mt[:, M:N])
     # i = 227 .. 453 and 454 .. 622: word i+397-624 = i-227 is new (from the run before)
     for lo, hi in ((N - M, 2 * (N - M)), (2 * (N - M), N - 1)):
-        mt[:, lo:hi] = _mix(mt[:, lo:hi], mt[:, lo + 1:hi + 1], mt[:, lo - (N - M):hi - (N - M)])
+        mt[:, lo:hi] = _mix(mt[:, lo:hi], mt[:, lo + 1 : hi + 1], mt[:, lo - (N - M) : hi - (N - M)])
     # i = 623: its neighbour is the new word 0
     mt[:, N - 1] = _mix(mt[:, N - 1], mt[:, 0], mt[:, M - 1])
 
@@ -68,11 +68,11 @@ def temper(y: np.ndarray) -> np.ndarray:
 class MT19937Bits(BitSource):
     name = "mt19937"
     STATE = ("mt", "index")
-    STATE_BYTES = 2 * N * 4      # the words, and as much again for the twist's temporaries
+    STATE_BYTES = 2 * N * 4  # the words, and as much again for the twist's temporaries
 
     def __init__(self, seeds):
-        self.mt = init_genrand(as_seed_array(seeds, SEED_BITS))   # (K, 624) state words
-        self.index = N                                            # next word to output; N: twist first
+        self.mt = init_genrand(as_seed_array(seeds, SEED_BITS))  # (K, 624) state words
+        self.index = N  # next word to output; N: twist first
         super().__init__(self.mt.shape[0])
 
     def raw(self, n: int) -> np.ndarray:
@@ -83,7 +83,7 @@ class MT19937Bits(BitSource):
                 twist(self.mt)
                 self.index = 0
             m = min(N - self.index, n - done)
-            out[:, done:done + m] = temper(self.mt[:, self.index:self.index + m])
+            out[:, done : done + m] = temper(self.mt[:, self.index : self.index + m])
             self.index += m
             done += m
         return out

@@ -52,10 +52,16 @@ def tea(v0: np.ndarray, v1: np.ndarray, rounds: int = TEA_ROUNDS) -> tuple[np.nd
     total = np.uint32(0)
     for _ in range(rounds):
         total = np.uint32((int(total) + 0x9E3779B9) & 0xFFFFFFFF)
-        v0 = v0 + (((v1 << np.uint32(4)) + np.uint32(0xA341316C)) ^ (v1 + total)
-                   ^ ((v1 >> np.uint32(5)) + np.uint32(0xC8013EA4)))
-        v1 = v1 + (((v0 << np.uint32(4)) + np.uint32(0xAD90777D)) ^ (v0 + total)
-                   ^ ((v0 >> np.uint32(5)) + np.uint32(0x7E95761E)))
+        v0 = v0 + (
+            ((v1 << np.uint32(4)) + np.uint32(0xA341316C))
+            ^ (v1 + total)
+            ^ ((v1 >> np.uint32(5)) + np.uint32(0xC8013EA4))
+        )
+        v1 = v1 + (
+            ((v0 << np.uint32(4)) + np.uint32(0xAD90777D))
+            ^ (v0 + total)
+            ^ ((v0 >> np.uint32(5)) + np.uint32(0x7E95761E))
+        )
     return v0, v1
 
 
@@ -80,7 +86,7 @@ class PCG32Bits(BitSource):
     STATE = ("x", "inc")
 
     def __init__(self, seeds):
-        self.x, self.inc = seed_state(as_seed_array(seeds, SEED_BITS))   # state and increment per stream
+        self.x, self.inc = seed_state(as_seed_array(seeds, SEED_BITS))  # state and increment per stream
         super().__init__(len(self.x))
 
     def raw(self, n: int) -> np.ndarray:
@@ -100,7 +106,7 @@ class PCG32Bits(BitSource):
 
 
 class PCG32Lanes(Lanes):
-    DRJIT_STRUCT = {"rng": object, "meta": object}   # rng: Dr.Jit's PCG32, one state per lane
+    DRJIT_STRUCT = {"rng": object, "meta": object}  # rng: Dr.Jit's PCG32, one state per lane
     LANE_BYTES = 16
 
     @classmethod
@@ -122,7 +128,7 @@ class PCG32Lanes(Lanes):
         return u
 
     def next_float64(self):
-        return backend().Float64(self.next_uint32() >> 9) * 2.0**-23      # = next_float32, exactly
+        return backend().Float64(self.next_uint32() >> 9) * 2.0**-23  # = next_float32, exactly
 
     def next_float32(self):
         f = self.rng.next_float32()

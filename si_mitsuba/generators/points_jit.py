@@ -23,10 +23,11 @@ import math
 import drjit as dr
 import numpy as np
 
-from ._jit import backend, divide_exactly, to_float32  # noqa: F401  (to_float32: re-exported)
+from ._jit import backend, divide_exactly, to_float32
 from .errors import check_int
 from .lanes import Lanes
 from .radical_inverse import HAMMERSLEY_M, MAX_DIM, MAX_INDEX, PRIMES
+
 
 def _index(index):
     m = backend()
@@ -50,11 +51,11 @@ def radical_inverse(base: int, index):
     if base == 2:
         # the mirrored bits of a uint32 over 2**32: exact in float64
         return m.Float64(_reverse_bits(i)) * 2.0**-32
-    digits = math.ceil(32 / math.log2(base))         # base-b digits of the largest uint32
+    digits = math.ceil(32 / math.log2(base))  # base-b digits of the largest uint32
     num = m.UInt64(0)
     den = m.UInt64(1)
     for _ in range(digits):
-        live = i > 0                                 # digits beyond the leading one add nothing
+        live = i > 0  # digits beyond the leading one add nothing
         num = dr.select(live, num * base + m.UInt64(i % base), num)
         den = dr.select(live, den * base, den)
         i = i // base
@@ -97,12 +98,12 @@ class PointsLanes(Lanes):
 
     DRJIT_STRUCT = {"index": object, "meta": object}  # index: UInt32 of the next point
     LANE_BYTES = 4
-    FIRST_INDEX = 0              # the index of point number 0
-    DIMENSIONS = MAX_DIM         # coordinates a point offers
+    FIRST_INDEX = 0  # the index of point number 0
+    DIMENSIONS = MAX_DIM  # coordinates a point offers
 
     @classmethod
     def create(cls, spec, seeds: np.ndarray, block: int | None, params: dict) -> Lanes:
-        spec.build(seeds, params)                    # the parameters are checked as for a host stream
+        spec.build(seeds, params)  # the parameters are checked as for a host stream
         return cls._new(spec, len(seeds), params, index=dr.full(backend().UInt32, cls.FIRST_INDEX, len(seeds)))
 
     @staticmethod
@@ -130,7 +131,7 @@ class PointsLanes(Lanes):
 
 
 class HaltonLanes(PointsLanes):
-    FIRST_INDEX = 1              # Halton indices start at 1
+    FIRST_INDEX = 1  # Halton indices start at 1
 
     @staticmethod
     def value(index, dim: int, params: dict):
@@ -138,11 +139,11 @@ class HaltonLanes(PointsLanes):
 
     @property
     def capacity(self):
-        return MAX_INDEX - int(dr.max(self.index)[0]) + 1       # uint32 indices end at 2**32 - 1
+        return MAX_INDEX - int(dr.max(self.index)[0]) + 1  # uint32 indices end at 2**32 - 1
 
 
 class HammersleyLanes(PointsLanes):
-    DIMENSIONS = MAX_DIM + 1     # p/m, then one radical inverse per prime
+    DIMENSIONS = MAX_DIM + 1  # p/m, then one radical inverse per prime
 
     @staticmethod
     def value(index, dim: int, params: dict):
@@ -150,4 +151,4 @@ class HammersleyLanes(PointsLanes):
 
     def _next_index(self):
         nxt = self.index + 1
-        return dr.select(nxt >= self.meta.params["m"], 0, nxt)     # the set of m points repeats
+        return dr.select(nxt >= self.meta.params["m"], 0, nxt)  # the set of m points repeats

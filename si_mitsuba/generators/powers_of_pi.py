@@ -46,10 +46,10 @@ import numpy as np
 from .bitsource import BitSource
 from .errors import GeneratorError, check_count
 
-MAX_LENGTH = 50_000      # the longest stream offered (the cost grows faster than quadratically; then cached)
+MAX_LENGTH = 50_000  # the longest stream offered (the cost grows faster than quadratically; then cached)
 GUARD_BITS = 40
-SEGMENT = 1000           # values computed at one precision
-_FIRST_CHUNK = 10_000    # a stream computes at least this many values at once (cheap, cached)
+SEGMENT = 1000  # values computed at one precision
+_FIRST_CHUNK = 10_000  # a stream computes at least this many values at once (cheap, cached)
 _CACHE_RE = re.compile(r"pi_powers_(\d+)\.npy$")
 
 
@@ -101,14 +101,14 @@ def _segment(first: int, count: int, frac_bits: int, P: int) -> np.ndarray | Non
     one = 1 << frac_bits
     out = np.empty(count, dtype=np.float64)
     lo, hi = _power_bounds(P, first, frac_bits)
-    Q, E = lo, hi - lo                # pi**first and its error bound, in units of 2**-frac_bits
+    Q, E = lo, hi - lo  # pi**first and its error bound, in units of 2**-frac_bits
     for k in range(count):
         lo, hi = Q - E, Q + E
         if lo >> frac_bits != hi >> frac_bits:
-            return None               # an integer lies inside the error interval
-        value = (lo & mask) / one     # int / int: correctly rounded in CPython
+            return None  # an integer lies inside the error interval
+        value = (lo & mask) / one  # int / int: correctly rounded in CPython
         if value != (hi & mask) / one:
-            return None               # the interval straddles a rounding boundary
+            return None  # the interval straddles a rounding boundary
         out[k] = value
         E = (E * 355 + 112) // 113 + 2 * ((Q + E) >> frac_bits) + 3
         Q = (Q * P) >> frac_bits
@@ -130,7 +130,7 @@ def compute_pi_powers(count: int) -> np.ndarray:
         size = min(SEGMENT, count - first + 1)
         frac_bits = frac_bits_for(first + size - 1)
         while True:
-            if frac_bits > pi_bits:   # pi once to the most bits needed, shifted down per segment
+            if frac_bits > pi_bits:  # pi once to the most bits needed, shifted down per segment
                 pi_bits = max(frac_bits, frac_bits_for(count)) + 64
                 P_top = pi_fixed(pi_bits)
             # floor of the shifted P is still within 2 of pi 2**frac_bits
@@ -138,7 +138,7 @@ def compute_pi_powers(count: int) -> np.ndarray:
             if values is not None:
                 break
             frac_bits += 64
-        out[first - 1:first - 1 + size] = values
+        out[first - 1 : first - 1 + size] = values
     return out
 
 
@@ -158,15 +158,17 @@ def pi_powers(count: int) -> np.ndarray:
     cache where a long enough file exists, else computed and cached."""
     count = check_count(count, "count")
     if count > MAX_LENGTH:
-        raise GeneratorError(f"pi_powers: {count} values asked, but at most MAX_LENGTH = {MAX_LENGTH} "
-                             f"are offered (exact integer arithmetic; the cost grows ~quadratically)")
+        raise GeneratorError(
+            f"pi_powers: {count} values asked, but at most MAX_LENGTH = {MAX_LENGTH} "
+            f"are offered (exact integer arithmetic; the cost grows ~quadratically)"
+        )
     folder = cache_dir()
     for length in _cached_lengths(folder):
         if length >= count:
             try:
                 values = np.load(folder / f"pi_powers_{length}.npy")
             except (OSError, ValueError):
-                continue                      # unreadable: ignore it and recompute
+                continue  # unreadable: ignore it and recompute
             if values.shape == (length,):
                 return values[:count].copy()
     values = compute_pi_powers(count)
@@ -175,7 +177,7 @@ def pi_powers(count: int) -> np.ndarray:
 
         atomic_write(folder / f"pi_powers_{count}.npy", lambda tmp: np.save(tmp, values))
     except OSError:
-        pass                                  # a read-only home: compute again next time
+        pass  # a read-only home: compute again next time
     return values
 
 
@@ -187,14 +189,16 @@ class PiPowersSource(BitSource):
 
     def __init__(self):
         super().__init__(1)
-        self.position = 0                      # values consumed
-        self.computed = np.empty(0)            # the prefix known so far
+        self.position = 0  # values consumed
+        self.computed = np.empty(0)  # the prefix known so far
 
     def _check_end(self, n: int) -> int:
         end = self.position + n
         if end > MAX_LENGTH:
-            raise GeneratorError(f"pi_powers: the stream would pass MAX_LENGTH = {MAX_LENGTH} values "
-                                 f"({self.position} used, {n} more asked)")
+            raise GeneratorError(
+                f"pi_powers: the stream would pass MAX_LENGTH = {MAX_LENGTH} values "
+                f"({self.position} used, {n} more asked)"
+            )
         return end
 
     def advance(self, n: int) -> PiPowersSource:
@@ -210,6 +214,6 @@ class PiPowersSource(BitSource):
         if end > len(self.computed):
             # a cheap first chunk, then straight to the whole length (cached once, so never paid twice)
             self.computed = pi_powers(min(MAX_LENGTH, _FIRST_CHUNK) if end <= _FIRST_CHUNK else MAX_LENGTH)
-        out = self.computed[self.position:end].reshape(1, n)
+        out = self.computed[self.position : end].reshape(1, n)
         self.position = end
         return out.copy()

@@ -23,9 +23,9 @@ import numpy as np
 from .bitsource import BitSource
 from .errors import GeneratorError, check_count, check_int
 
-MAX_DIM = 64                 # dimensions offered (bases up to the 64th prime, 311)
-MAX_INDEX = (1 << 32) - 1    # indices are uint32, as in the Dr.Jit version
-HAMMERSLEY_M = 10000         # the default size of the Hammersley point set
+MAX_DIM = 64  # dimensions offered (bases up to the 64th prime, 311)
+MAX_INDEX = (1 << 32) - 1  # indices are uint32, as in the Dr.Jit version
+HAMMERSLEY_M = 10000  # the default size of the Hammersley point set
 
 
 def _first_primes(count: int) -> tuple[int, ...]:
@@ -93,7 +93,7 @@ class HaltonSource(BitSource):
 
     def __init__(self):
         super().__init__(1)
-        self.next_index = 1      # Halton indices start at 1
+        self.next_index = 1  # Halton indices start at 1
 
     def _reserve(self, n: int) -> None:
         if self.next_index + n - 1 > MAX_INDEX:
@@ -126,7 +126,7 @@ class HammersleySource(BitSource):
     def __init__(self, m: int = HAMMERSLEY_M):
         super().__init__(1)
         self.m = check_int(m, "m", 1, MAX_INDEX + 1)
-        self.position = 0        # position in the repeating sequence of m points
+        self.position = 0  # position in the repeating sequence of m points
 
     def params(self) -> dict:
         return {"m": self.m}

@@ -41,7 +41,7 @@ class RandBits(BitSource):
     STATE = ("x",)
 
     def __init__(self, seeds):
-        self.x = as_seed_array(seeds, SEED_BITS)     # the LCG state, one per stream (uint64)
+        self.x = as_seed_array(seeds, SEED_BITS)  # the LCG state, one per stream (uint64)
         super().__init__(len(self.x))
 
     def raw(self, n: int) -> np.ndarray:
@@ -59,7 +59,7 @@ class RandBits(BitSource):
 
 
 class RandLanes(Lanes):
-    DRJIT_STRUCT = {"x": object, "meta": object}     # x: UInt32 LCG state per lane
+    DRJIT_STRUCT = {"x": object, "meta": object}  # x: UInt32 LCG state per lane
     LANE_BYTES = 4
 
     @classmethod
@@ -67,7 +67,7 @@ class RandLanes(Lanes):
         return {"x": backend().UInt32(source.x.astype(np.uint32))}
 
     def _step(self):
-        self.x = self.x * MULTIPLIER + INCREMENT          # wraps mod 2**32
+        self.x = self.x * MULTIPLIER + INCREMENT  # wraps mod 2**32
         self._settle()
         return (self.x >> 16) & RAND_MAX
 

@@ -14,9 +14,9 @@ source and lanes class) and one line here.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping
 
 from .bitsource import BitSource, as_seed_array
 from .drand48 import Drand48Bits, Drand48Lanes
@@ -35,12 +35,12 @@ from .truerandom import TrueRandomBits
 @dataclass(frozen=True)
 class Spec:
     name: str
-    source: type[BitSource]            # seeds (list), **params -> source; deterministic: **params only
+    source: type[BitSource]  # seeds (list), **params -> source; deterministic: **params only
     lanes: type[Lanes]
-    sampler: str                       # the sampler family of plugins/samplers.py
+    sampler: str  # the sampler family of plugins/samplers.py
     deterministic: bool = False
     seed_bits: int = 32
-    params: Mapping[str, object] = field(default_factory=dict)    # keyword parameters and defaults
+    params: Mapping[str, object] = field(default_factory=dict)  # keyword parameters and defaults
 
     def __post_init__(self):
         object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
@@ -54,7 +54,7 @@ class Spec:
         """The bit source for ``seeds`` (checked, though ignored by the deterministic sequences)."""
         params = self.with_defaults(params)
         if self.deterministic:
-            as_seed_array(seeds, self.seed_bits)     # still a bad seed is an error, though it is unused
+            as_seed_array(seeds, self.seed_bits)  # still a bad seed is an error, though it is unused
             return self.source(**params)
         return self.source(seeds, **params)
 
@@ -66,8 +66,7 @@ _ENTRIES = (
     Spec("mother", MotherBits, MotherLanes, "stream"),
     Spec("truerandom", TrueRandomBits, BufferedLanes, "file", params={"path": None, "segment": None}),
     Spec("halton", HaltonSource, HaltonLanes, "points", deterministic=True),
-    Spec("hammersley", HammersleySource, HammersleyLanes, "points", deterministic=True,
-         params={"m": HAMMERSLEY_M}),
+    Spec("hammersley", HammersleySource, HammersleyLanes, "points", deterministic=True, params={"m": HAMMERSLEY_M}),
     Spec("pi_powers", PiPowersSource, BufferedLanes, "blocks", deterministic=True),
     Spec("pcg32", PCG32Bits, PCG32Lanes, "stream", seed_bits=64),
 )
@@ -86,8 +85,10 @@ def check_params(name: str, params: dict, extra: tuple[str, ...] = ()) -> None:
     allowed = tuple(spec(name).params) + extra
     unknown = sorted(set(params) - set(allowed))
     if unknown:
-        raise GeneratorError(f"{', '.join(unknown)}: not a parameter of generator {name!r} "
-                             f"(it takes {', '.join(allowed) if allowed else 'no parameters'})")
+        raise GeneratorError(
+            f"{', '.join(unknown)}: not a parameter of generator {name!r} "
+            f"(it takes {', '.join(allowed) if allowed else 'no parameters'})"
+        )
 
 
 def build(name: str, seeds: list, params: dict) -> BitSource:

@@ -24,8 +24,8 @@ class Stream:
 
     def __init__(self, name: str, source: BitSource, seed: int | None):
         self.name = name
-        self.seed = seed          # None for the deterministic sequences
-        self.source = source      # one state (width 1)
+        self.seed = seed  # None for the deterministic sequences
+        self.source = source  # one state (width 1)
 
     def uniform(self, n: int) -> np.ndarray:
         """The next ``n`` values of the stream, float64 of shape ``(n,)``."""

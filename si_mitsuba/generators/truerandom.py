@@ -51,12 +51,14 @@ class TrueRandomBits(BitSource):
             self.reproducible = False
             return
         if segment is None and self.width > 1:
-            raise GeneratorError("segment: truerandom lanes reading a file need segment= (values per seed), "
-                                 "so that each lane reads its own part of the file")
+            raise GeneratorError(
+                "segment: truerandom lanes reading a file need segment= (values per seed), "
+                "so that each lane reads its own part of the file"
+            )
         self.STATE = ("position",)
         if not self.path.is_file():
             raise GeneratorError(f"path: no such file {str(self.path)!r}")
-        self.total = self.path.stat().st_size // BYTES_PER_VALUE     # whole values in the file
+        self.total = self.path.stat().st_size // BYTES_PER_VALUE  # whole values in the file
         if segment is None:
             self.start = np.zeros(self.width, dtype=np.int64)
             self.end = np.full(self.width, self.total, dtype=np.int64)
@@ -64,7 +66,7 @@ class TrueRandomBits(BitSource):
             segment = check_int(segment, "segment", 1)
             self.start = np.array(seeds, dtype=np.int64) * segment
             self.end = self.start + segment
-        self.position = self.start.copy()        # next value index in the file, per stream
+        self.position = self.start.copy()  # next value index in the file, per stream
 
     def available(self) -> int | None:
         if self.path is None:
@@ -90,7 +92,8 @@ class TrueRandomBits(BitSource):
             raise GeneratorError(
                 f"path: {str(self.path)!r} holds {held} values (4 bytes each) for this stream "
                 f"(file: {self.total} values, stream from value {int(self.start[j])}); "
-                f"{int(want[j] - self.start[j])} were asked")
+                f"{int(want[j] - self.start[j])} were asked"
+            )
 
     def raw(self, n: int) -> np.ndarray:
         if self.path is None:

@@ -32,7 +32,7 @@ import numpy as np
 from .errors import GeneratorError, check_int
 
 
-# --------------------------------------------------------------------- chi-square tail
+# ------------------------------------------------------------ chi-square tail
 def chi2_sf(x: float, dof: int) -> float:
     """``P(X >= x)`` for ``X ~ chi-square(dof)``: the regularized upper
     incomplete gamma function ``Q(dof/2, x/2)`` (series below ``a + 1``,
@@ -71,16 +71,16 @@ def chi2_sf(x: float, dof: int) -> float:
     return math.exp(log_pre) * h
 
 
-# --------------------------------------------------------------------- diagnostics
+# ------------------------------------------------------------ diagnostics
 @dataclass
 class ChiSquare:
-    k: int               # tuple dimension
-    bins: int            # cells per axis (b); b**k cells
-    tuples: int          # number of k-tuples counted
+    k: int  # tuple dimension
+    bins: int  # cells per axis (b); b**k cells
+    tuples: int  # number of k-tuples counted
     statistic: float
     dof: int
-    ratio: float         # statistic / dof (about 1 for a uniform stream)
-    p_value: float       # upper tail
+    ratio: float  # statistic / dof (about 1 for a uniform stream)
+    p_value: float  # upper tail
 
 
 def bins_for(tuples: int, k: int, per_cell: float = 20.0, max_bins: int = 64) -> int:
@@ -97,9 +97,9 @@ def chi_square_tuples(values: np.ndarray, k: int, bins: int | None = None) -> Ch
     if tuples < 2:
         raise GeneratorError(f"values: {len(x)} values give fewer than 2 tuples of k = {k}")
     b = bins_for(tuples, k) if bins is None else check_int(bins, "bins", 2)
-    cells = b ** k
-    t = x[:tuples * k].reshape(tuples, k)
-    coords = np.minimum((t * b).astype(np.int64), b - 1)       # a value of exactly 1 goes to the last cell
+    cells = b**k
+    t = x[: tuples * k].reshape(tuples, k)
+    coords = np.minimum((t * b).astype(np.int64), b - 1)  # a value of exactly 1 goes to the last cell
     flat = np.zeros(tuples, dtype=np.int64)
     for d in range(k):
         flat = flat * b + coords[:, d]
@@ -147,7 +147,8 @@ def diagnose(name: str, n: int, ks=(1, 2, 3, 4), seed: int = 1, **params) -> dic
     diag, diag_expected = diagonal_fraction(x)
     hit, hit_expected = distinct_fraction(x)
     return {
-        "name": name, "n": len(x),
+        "name": name,
+        "n": len(x),
         "chi_square": [c.__dict__ for c in chi],
         "diagonal": {"delta": 0.01, "measured": diag, "expected": diag_expected},
         "bins_hit": {"bins": 1 << 16, "measured": hit, "expected": hit_expected},

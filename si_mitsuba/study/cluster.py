@@ -43,13 +43,13 @@ import contextlib
 import logging
 import os
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator
 
 from ..checks import check_float, check_int
 from ..errors import StudyError
 
-CONNECT_TIMEOUT = 5.0    # seconds: the default wait for a scheduler to answer
+CONNECT_TIMEOUT = 5.0  # seconds: the default wait for a scheduler to answer
 
 
 class ClusterError(StudyError):
@@ -113,30 +113,33 @@ def worker_setup(threads: int, variant: str, llvm_path: str | None, cache: dict[
         import os
 
         env = os.environ
-        env["SI_MITSUBA_VARIANT"] = variant               # the same variant, so the same numbers
+        env["SI_MITSUBA_VARIANT"] = variant  # the same variant, so the same numbers
         mine = env.get("DRJIT_LIBLLVM_PATH")
         if not (mine and os.path.exists(mine)):
             if llvm_path and os.path.exists(llvm_path):
                 env["DRJIT_LIBLLVM_PATH"] = llvm_path
             else:
-                env.pop("DRJIT_LIBLLVM_PATH", None)       # si_mitsuba finds this machine's own
+                env.pop("DRJIT_LIBLLVM_PATH", None)  # si_mitsuba finds this machine's own
         import drjit as dr
+
         import si_mitsuba
         from si_mitsuba.errors import StudyError
         from si_mitsuba.generators.powers_of_pi import _cached_lengths, cache_dir
         from si_mitsuba.study.output import atomic_write
 
         if si_mitsuba.variant != variant:
-            raise StudyError(f"worker {os.getpid()}: si_mitsuba was imported before the set-up, with variant "
-                             f"{si_mitsuba.variant}, not the client's {variant}")
+            raise StudyError(
+                f"worker {os.getpid()}: si_mitsuba was imported before the set-up, with variant "
+                f"{si_mitsuba.variant}, not the client's {variant}"
+            )
         folder = cache_dir()
         have = max(_cached_lengths(folder), default=0)
         for name, data in cache.items():
-            if int(name[len("pi_powers_"):-len(".npy")]) > have:
+            if int(name[len("pi_powers_") : -len(".npy")]) > have:
                 try:
-                    atomic_write(folder / name, lambda tmp: tmp.write_bytes(data))
+                    atomic_write(folder / name, lambda tmp, data=data: tmp.write_bytes(data))
                 except OSError:
-                    pass                                   # a read-only home: the worker computes them
+                    pass  # a read-only home: the worker computes them
         dr.set_thread_count(threads)
         return {"pid": os.getpid(), "variant": si_mitsuba.variant, "threads": dr.thread_count()}
 
@@ -152,8 +155,13 @@ def client_setup(threads: int) -> Callable:
 
 
 # ------------------------------------------------------------ the client
-def open_client(workers: int | None = None, scheduler: str | None = None, *,
-                timeout: float = CONNECT_TIMEOUT, threads: int | None = None):
+def open_client(
+    workers: int | None = None,
+    scheduler: str | None = None,
+    *,
+    timeout: float = CONNECT_TIMEOUT,
+    threads: int | None = None,
+):
     """A ``distributed.Client`` with :func:`worker_setup` registered:
     ``workers`` = N starts a ``LocalCluster`` of N single-threaded worker
     processes here (Dr.Jit: :func:`drjit_threads`\\ (N) threads each);
@@ -162,8 +170,10 @@ def open_client(workers: int | None = None, scheduler: str | None = None, *,
     threads per worker, default 1: run one worker process per core). The
     caller closes it (:func:`client_context` does)."""
     if (workers is None) == (scheduler is None):
-        raise ClusterError("open_client: give either workers (a local cluster) or scheduler (an address or a "
-                           "scheduler file), not both or neither")
+        raise ClusterError(
+            "open_client: give either workers (a local cluster) or scheduler (an address or a "
+            "scheduler file), not both or neither"
+        )
     timeout = check_float(timeout, "open_client: timeout", 0.0, lo_open=True, error=ClusterError)
     import dask
     from distributed import Client, LocalCluster
@@ -172,8 +182,13 @@ def open_client(workers: int | None = None, scheduler: str | None = None, *,
         workers = check_int(workers, "--workers", 1, error=ClusterError)
         threads = drjit_threads(workers) if threads is None else threads
         # one task at a time per process; the scheduler's and workers' INFO lines silenced, warnings kept
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.WARNING)
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.WARNING,
+        )
         try:
             client = Client(cluster, timeout=timeout)
         except BaseException:
@@ -184,14 +199,16 @@ def open_client(workers: int | None = None, scheduler: str | None = None, *,
         path = Path(scheduler)
         where = {"scheduler_file": str(path)} if path.is_file() else {"address": scheduler}
         if "address" in where and "://" not in scheduler and ":" not in scheduler:
-            raise ClusterError(f"--scheduler {scheduler!r} is neither a scheduler file nor an address "
-                               "such as tcp://host:8786")
+            raise ClusterError(
+                f"--scheduler {scheduler!r} is neither a scheduler file nor an address such as tcp://host:8786"
+            )
         try:
             with dask.config.set({"distributed.comm.timeouts.connect": f"{timeout}s"}):
                 client = Client(**where, timeout=timeout)
         except (OSError, TimeoutError, ValueError) as e:
-            raise ClusterError(f"no Dask scheduler answered at {scheduler} within {timeout:g} s "
-                               f"({type(e).__name__}: {e})") from e
+            raise ClusterError(
+                f"no Dask scheduler answered at {scheduler} within {timeout:g} s ({type(e).__name__}: {e})"
+            ) from e
     try:
         client.register_worker_callbacks(setup=client_setup(threads))
     except BaseException:
@@ -202,7 +219,7 @@ def open_client(workers: int | None = None, scheduler: str | None = None, *,
 
 def close_client(client) -> None:
     """Close ``client`` and the ``LocalCluster`` :func:`open_client` made for it."""
-    cluster = getattr(client, "cluster", None)      # the LocalCluster open_client made, else None
+    cluster = getattr(client, "cluster", None)  # the LocalCluster open_client made, else None
     client.close()
     if cluster is not None:
         cluster.close()
@@ -272,8 +289,9 @@ def piece_task() -> Callable[[bytes], dict]:
     return task
 
 
-def compute_pieces(client, pieces: dict[str, Callable[[str, Path], dict]],
-                   checkpoints: dict[str, Path]) -> Iterator[tuple[str, dict]]:
+def compute_pieces(
+    client, pieces: dict[str, Callable[[str, Path], dict]], checkpoints: dict[str, Path]
+) -> Iterator[tuple[str, dict]]:
     """Submit ``pieces[key](key, checkpoints[key])`` as one task each and
     yield ``(key, result)`` as each finishes, in the order they finish. A
     piece whose worker dies is rerun by the scheduler; a piece that raises
@@ -290,8 +308,10 @@ def compute_pieces(client, pieces: dict[str, Callable[[str, Path], dict]],
             try:
                 blob = cloudpickle.dumps((compute, key, Path(checkpoints[key])))
             except Exception as e:
-                raise ClusterError(f"piece {key!r} cannot be sent to a worker: {type(e).__name__}: {e} (a piece "
-                                   "must close over values, paths and SceneRef, not a scene or a Dr.Jit array)") from e
+                raise ClusterError(
+                    f"piece {key!r} cannot be sent to a worker: {type(e).__name__}: {e} (a piece "
+                    "must close over values, paths and SceneRef, not a scene or a Dr.Jit array)"
+                ) from e
             futures[client.submit(task, blob, key=f"si-piece-{key}-{token}", pure=False)] = key
         for fut in as_completed(futures):
             yield futures[fut], fut.result()

@@ -11,7 +11,7 @@ building the integrator, its JIT warm-up and the error evaluation do not.
 from __future__ import annotations
 
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from ..checks import check_float
 
@@ -34,8 +34,14 @@ def warm_integrator(props: dict, scene, prepare: Callable | None = None):
     return integ
 
 
-def run_interleaved(scene, integrators: Sequence, seconds: float, checkpoints: Sequence[float],
-                    measure: Callable, slice_seconds: float = 0.25) -> list[dict]:
+def run_interleaved(
+    scene,
+    integrators: Sequence,
+    seconds: float,
+    checkpoints: Sequence[float],
+    measure: Callable,
+    slice_seconds: float = 0.25,
+) -> list[dict]:
     """Step each of ``integrators`` in turn, ``slice_seconds`` of step time
     each, until each has ``seconds``; ``measure(integrator)`` when its step
     time first passes each of ``checkpoints`` (seconds, increasing, at most

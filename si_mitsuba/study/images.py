@@ -21,10 +21,9 @@ Usage::
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Mapping
-
 import hashlib
+from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 
@@ -37,9 +36,19 @@ C order); :func:`read_exr` checks it and leaves it out of the header."""
 
 # Header attributes OpenEXR itself writes; read_exr leaves them out of the
 # metadata it returns.
-_STANDARD_ATTRIBUTES = frozenset((
-    "channels", "compression", "dataWindow", "displayWindow", "lineOrder",
-    "pixelAspectRatio", "screenWindowCenter", "screenWindowWidth", "type"))
+_STANDARD_ATTRIBUTES = frozenset(
+    (
+        "channels",
+        "compression",
+        "dataWindow",
+        "displayWindow",
+        "lineOrder",
+        "pixelAspectRatio",
+        "screenWindowCenter",
+        "screenWindowWidth",
+        "type",
+    )
+)
 
 
 class ImageError(StudyError):
@@ -72,12 +81,10 @@ def write_exr(path: Path | str, image, header: Mapping[str, object] | None = Non
     meta = {}
     for key, value in (header or {}).items():
         if not isinstance(key, str) or not key or key in _STANDARD_ATTRIBUTES or key == CHECKSUM_ATTRIBUTE:
-            raise ImageError(f"header key {key!r} must be a non-empty string "
-                             f"other than OpenEXR's own attributes")
+            raise ImageError(f"header key {key!r} must be a non-empty string other than OpenEXR's own attributes")
         meta[key] = str(value)
     meta[CHECKSUM_ATTRIBUTE] = pixels_digest(pixels)
-    exr_header = {"compression": OpenEXR.ZIP_COMPRESSION,
-                  "type": OpenEXR.scanlineimage, **meta}
+    exr_header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **meta}
 
     def write(tmp: Path) -> None:
         with OpenEXR.File(exr_header, {"RGB": pixels}) as f:
@@ -119,9 +126,8 @@ def tone_map(image, exposure: float = 0.0) -> np.ndarray:
     """H x W x 3 in [0, 1]: ``image * 2^exposure``, sRGB curve, clipped."""
     if not np.isfinite(exposure):
         raise ImageError(f"exposure must be finite, got {exposure}")
-    linear = np.clip(as_rgb(image).astype(np.float64) * 2.0 ** exposure, 0.0, 1.0)
-    return np.where(linear <= 0.0031308, 12.92 * linear,
-                    1.055 * np.power(linear, 1.0 / 2.4) - 0.055)
+    linear = np.clip(as_rgb(image).astype(np.float64) * 2.0**exposure, 0.0, 1.0)
+    return np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * np.power(linear, 1.0 / 2.4) - 0.055)
 
 
 def write_png(path: Path | str, image, exposure: float = 0.0) -> Path:

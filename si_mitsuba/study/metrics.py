@@ -38,8 +38,7 @@ class ZeroReferenceError(MetricError):
 def _finite(name, a) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     if not np.isfinite(a).all():
-        raise MetricError(f"{name} has {int(np.count_nonzero(~np.isfinite(a)))} "
-                          f"non-finite values (NaN or Inf)")
+        raise MetricError(f"{name} has {int(np.count_nonzero(~np.isfinite(a)))} non-finite values (NaN or Inf)")
     return a
 
 
@@ -57,9 +56,11 @@ def relative_l1(image, reference, absolute_if_zero: bool = False) -> float:
     if den == 0.0:
         if absolute_if_zero:
             return num
-        raise ZeroReferenceError("relative_l1: the reference image is zero "
-                                 "everywhere (sum |R| = 0); pass "
-                                 "absolute_if_zero=True for the absolute error")
+        raise ZeroReferenceError(
+            "relative_l1: the reference image is zero "
+            "everywhere (sum |R| = 0); pass "
+            "absolute_if_zero=True for the absolute error"
+        )
     return num / den
 
 
@@ -96,9 +97,11 @@ def patch_relative_l1(radiance, reference, areas, absolute_if_zero: bool = False
     if den == 0.0:
         if absolute_if_zero:
             return num
-        raise ZeroReferenceError("patch_relative_l1: the area-weighted "
-                                 "reference is zero (sum A |R| = 0); pass "
-                                 "absolute_if_zero=True for the absolute error")
+        raise ZeroReferenceError(
+            "patch_relative_l1: the area-weighted "
+            "reference is zero (sum A |R| = 0); pass "
+            "absolute_if_zero=True for the absolute error"
+        )
     return num / den
 
 
@@ -122,6 +125,7 @@ def area_weighted_luminance(radiance, areas) -> float:
 
 # ------------------------------------------------------------ batch means
 
+
 def _check_batches(batches) -> int:
     if isinstance(batches, bool) or not isinstance(batches, (int, np.integer)) or batches < 2:
         raise MetricError(f"batches must be an integer >= 2, got {batches!r}")
@@ -142,10 +146,11 @@ def batch_means_stderr(samples, batches: int = 32) -> np.ndarray:
     b = _check_batches(batches)
     x = _finite("samples", samples)
     if x.ndim == 0 or x.shape[0] < 2 * b:
-        raise MetricError(f"samples needs at least 2 * batches = {2 * b} "
-                          f"iterates along its first axis, got shape {x.shape}")
+        raise MetricError(
+            f"samples needs at least 2 * batches = {2 * b} iterates along its first axis, got shape {x.shape}"
+        )
     m = x.shape[0] // b
-    used = x[x.shape[0] - b * m:]
+    used = x[x.shape[0] - b * m :]
     means = used.reshape((b, m) + x.shape[1:]).mean(axis=1)
     return means.std(axis=0, ddof=1) / math.sqrt(b)
 
@@ -192,10 +197,10 @@ class BatchMeans:
 
     def __init__(self, batches: int = 32):
         self.batches = _check_batches(batches)
-        self.length = 1            # iterates per complete batch
-        self.count = 0             # iterates added
-        self._sums = []            # sums of complete batches (float64)
-        self._partial = None       # sum of the batch being filled
+        self.length = 1  # iterates per complete batch
+        self.count = 0  # iterates added
+        self._sums = []  # sums of complete batches (float64)
+        self._partial = None  # sum of the batch being filled
         self._partial_count = 0
         self._shape = None
 
@@ -212,8 +217,7 @@ class BatchMeans:
             self._sums.append(self._partial)
             self._partial, self._partial_count = None, 0
             if len(self._sums) == 2 * self.batches:
-                self._sums = [self._sums[k] + self._sums[k + 1]
-                              for k in range(0, len(self._sums), 2)]
+                self._sums = [self._sums[k] + self._sums[k + 1] for k in range(0, len(self._sums), 2)]
                 self.length *= 2
 
     @property
@@ -231,20 +235,25 @@ class BatchMeans:
         """Batch-means standard error of :meth:`mean` (needs ``batches``
         complete batches: at least ``batches`` iterates)."""
         if len(self._sums) < self.batches:
-            raise MetricError(f"BatchMeans.stderr: {len(self._sums)} complete "
-                              f"batches, needs {self.batches} (add more iterates)")
+            raise MetricError(
+                f"BatchMeans.stderr: {len(self._sums)} complete batches, needs {self.batches} (add more iterates)"
+            )
         means = np.asarray(self._sums) / self.length
         return means.std(axis=0, ddof=1) / math.sqrt(len(self._sums))
 
     def state(self) -> dict:
         """The accumulator as plain arrays (to save with a study's state)."""
-        return {"batches": self.batches, "length": self.length, "count": self.count,
-                "sums": np.asarray(self._sums) if self._sums else np.zeros((0,) + (self._shape or ())),
-                "partial": self._partial if self._partial is not None else np.zeros(self._shape or ()),
-                "partial_count": self._partial_count}
+        return {
+            "batches": self.batches,
+            "length": self.length,
+            "count": self.count,
+            "sums": np.asarray(self._sums) if self._sums else np.zeros((0,) + (self._shape or ())),
+            "partial": self._partial if self._partial is not None else np.zeros(self._shape or ()),
+            "partial_count": self._partial_count,
+        }
 
     @classmethod
-    def from_state(cls, state: dict) -> "BatchMeans":
+    def from_state(cls, state: dict) -> BatchMeans:
         """Inverse of :meth:`state`."""
         bm = cls(int(state["batches"]))
         bm.length, bm.count = int(state["length"]), int(state["count"])

@@ -27,8 +27,9 @@ import os
 import tempfile
 import threading
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -81,6 +82,7 @@ def atomic_write(path: Path | str, write: Callable[[Path], None]) -> Path:
 
 
 # ------------------------------------------------------------ JSON with a checksum
+
 
 def _jsonable(x: Any) -> Any:
     if isinstance(x, np.ndarray):

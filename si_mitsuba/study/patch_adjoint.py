@@ -42,8 +42,9 @@ def adjoint_solution(F: FormFactors, rho: np.ndarray, g: np.ndarray) -> np.ndarr
     return np.stack([np.linalg.solve((eye - rho[:, c, None] * Fd).T, g[:, c]) for c in range(3)], axis=1)
 
 
-def patch_derivatives(F: FormFactors, rho: np.ndarray, L: np.ndarray, g: np.ndarray,
-                      first_shot: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def patch_derivatives(
+    F: FormFactors, rho: np.ndarray, L: np.ndarray, g: np.ndarray, first_shot: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``(dl/drho, dl/dLe)`` per patch and channel (module docstring), from
     the solution ``L`` of the system and the loss's gradient ``g``;
     ``first_shot``: ``E_fs / pi`` per patch (``P x 3``), or None."""
@@ -54,8 +55,9 @@ def patch_derivatives(F: FormFactors, rho: np.ndarray, L: np.ndarray, g: np.ndar
     return mu * gathered, mu
 
 
-def finite_difference(F: FormFactors, rho: np.ndarray, emission: np.ndarray, g: np.ndarray, patches,
-                      h: float = 1e-4, which: str = "rho") -> np.ndarray:
+def finite_difference(
+    F: FormFactors, rho: np.ndarray, emission: np.ndarray, g: np.ndarray, patches, h: float = 1e-4, which: str = "rho"
+) -> np.ndarray:
     """Central differences of ``l = g . L`` (the direct solve) per channel,
     moving ``rho`` (``which="rho"``) or the emission (``"le"``) of
     ``patches`` (an index or mask) by ``+-h`` together: ``(3,)``. The

@@ -75,24 +75,32 @@ class PatchSolveError(ValueError):
 @dataclass
 class FormFactors:
     """Monte Carlo form factors of an atlas, as a sparse matrix (COO)."""
-    count: int                  # P
-    rows: np.ndarray            # int64 (nnz,) patch i
-    cols: np.ndarray            # int64 (nnz,) patch j
-    values: np.ndarray          # float64 (nnz,) F_ij
-    escape: np.ndarray          # float64 (P,) fraction of rays that leave the scene
-    environment: np.ndarray     # float64 (P, 3) mean environment radiance over all rays of i
+
+    count: int  # P
+    rows: np.ndarray  # int64 (nnz,) patch i
+    cols: np.ndarray  # int64 (nnz,) patch j
+    values: np.ndarray  # float64 (nnz,) F_ij
+    escape: np.ndarray  # float64 (P,) fraction of rays that leave the scene
+    environment: np.ndarray  # float64 (P, 3) mean environment radiance over all rays of i
     rays_per_patch: int
 
     @classmethod
-    def pooled(cls, a: "FormFactors", b: "FormFactors") -> "FormFactors":
+    def pooled(cls, a: FormFactors, b: FormFactors) -> FormFactors:
         """The estimate from both ray sets (equal counts): the mean of a and b."""
         if a.count != b.count or a.rays_per_patch != b.rays_per_patch:
             raise PatchSolveError("pooled: form factors of different atlases or ray counts")
         keys = np.concatenate([a.rows * a.count + a.cols, b.rows * b.count + b.cols])
         uniq, inverse = np.unique(keys, return_inverse=True)
         vals = np.bincount(inverse, weights=np.concatenate([a.values, b.values])) / 2.0
-        return cls(a.count, uniq // a.count, uniq % a.count, vals, (a.escape + b.escape) / 2.0,
-                   (a.environment + b.environment) / 2.0, 2 * a.rays_per_patch)
+        return cls(
+            a.count,
+            uniq // a.count,
+            uniq % a.count,
+            vals,
+            (a.escape + b.escape) / 2.0,
+            (a.environment + b.environment) / 2.0,
+            2 * a.rays_per_patch,
+        )
 
     def row_sums(self) -> np.ndarray:
         return np.bincount(self.rows, weights=self.values, minlength=self.count)
@@ -110,9 +118,11 @@ class FormFactors:
         (a miss or an absorbing hit sees zero); centred, so no cancellation."""
         m = self.matvec(x)
         dev = (x[self.cols] - m[self.rows]) ** 2
-        var = np.stack([np.bincount(self.rows, weights=self.values * dev[:, c], minlength=self.count)
-                        for c in range(x.shape[1])], axis=1)
-        return var + np.maximum(1.0 - self.row_sums(), 0.0)[:, None] * m ** 2
+        var = np.stack(
+            [np.bincount(self.rows, weights=self.values * dev[:, c], minlength=self.count) for c in range(x.shape[1])],
+            axis=1,
+        )
+        return var + np.maximum(1.0 - self.row_sums(), 0.0)[:, None] * m**2
 
     def dense(self) -> np.ndarray:
         F = np.zeros((self.count, self.count))
@@ -130,8 +140,7 @@ def _check_rays(rays_per_patch) -> int:
         raise PatchSolveError(f"rays_per_patch must be an integer, got {rays_per_patch!r}")
     k = math.isqrt(int(max(rays_per_patch, 0)))
     if rays_per_patch < 1 or k * k != rays_per_patch:
-        raise PatchSolveError(f"rays_per_patch must be a positive perfect square "
-                              f"(k x k strata), got {rays_per_patch}")
+        raise PatchSolveError(f"rays_per_patch must be a positive perfect square (k x k strata), got {rays_per_patch}")
     return k
 
 
@@ -163,13 +172,13 @@ def form_factors(scene, atlas, rays_per_patch: int = 256, seed=0) -> FormFactors
         d_idx = np.tile(stratum, m)
         p_idx = np.argsort(rng.random((m, n)), axis=1).ravel()
         jit = rng.random((4, m * n))
-        u_dir = mi.Point2f(((d_idx % k + jit[0]) / k).astype(np.float32),
-                           ((d_idx // k + jit[1]) / k).astype(np.float32))
-        u_pt = mi.Point2f(((p_idx % k + jit[2]) / k).astype(np.float32),
-                          ((p_idx // k + jit[3]) / k).astype(np.float32))
+        u_dir = mi.Point2f(
+            ((d_idx % k + jit[0]) / k).astype(np.float32), ((d_idx // k + jit[1]) / k).astype(np.float32)
+        )
+        u_pt = mi.Point2f(((p_idx % k + jit[2]) / k).astype(np.float32), ((p_idx // k + jit[3]) / k).astype(np.float32))
         # rand-like edge values: keep strictly inside [0, 1)
-        u_dir = dr.minimum(u_dir, 1.0 - 2.0 ** -24)
-        u_pt = dr.minimum(u_pt, 1.0 - 2.0 ** -24)
+        u_dir = dr.minimum(u_dir, 1.0 - 2.0**-24)
+        u_pt = dr.minimum(u_pt, 1.0 - 2.0**-24)
 
         p, normal = atlas.sample(mi.UInt32(patch), u_pt)
         d = mi.Frame3f(normal).to_world(mi.warp.square_to_cosine_hemisphere(u_dir))
@@ -194,8 +203,9 @@ def form_factors(scene, atlas, rays_per_patch: int = 256, seed=0) -> FormFactors
         rows.append(uniq // P)
         cols.append(uniq % P)
         vals.append(counts / n)
-    return FormFactors(P, np.concatenate(rows), np.concatenate(cols),
-                       np.concatenate(vals).astype(np.float64), escape, environment, n)
+    return FormFactors(
+        P, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals).astype(np.float64), escape, environment, n
+    )
 
 
 def _rgb(atlas, values) -> np.ndarray:
@@ -203,9 +213,16 @@ def _rgb(atlas, values) -> np.ndarray:
     return a.reshape(atlas.count, 3)
 
 
-def solve_patch_system(F: FormFactors, rho: np.ndarray, emission: np.ndarray, *,
-                       dense_limit: int = 4096, tol: float = 1e-10,
-                       max_iterations: int = 100000, bound: bool = True) -> tuple[np.ndarray, dict]:
+def solve_patch_system(
+    F: FormFactors,
+    rho: np.ndarray,
+    emission: np.ndarray,
+    *,
+    dense_limit: int = 4096,
+    tol: float = 1e-10,
+    max_iterations: int = 100000,
+    bound: bool = True,
+) -> tuple[np.ndarray, dict]:
     """Solve ``(I - diag(rho) F) L = emission + rho * F.environment`` per
     channel. ``rho``, ``emission``: (P, 3). Returns ``(L, info)``, with the
     propagated Monte Carlo bound (see the module docstring) in ``info``
@@ -221,9 +238,14 @@ def solve_patch_system(F: FormFactors, rho: np.ndarray, emission: np.ndarray, *,
     b = emission + rho * F.environment
     row = F.row_sums()
     q = float(np.max(rho * row[:, None]))
-    info = {"patches": P, "rays_per_patch": F.rays_per_patch, "contraction": q,
-            "escape_mean": float(F.escape.mean()), "nonzeros": int(F.values.size),
-            "binomial_stderr_max": F.binomial_stderr_max()}
+    info = {
+        "patches": P,
+        "rays_per_patch": F.rays_per_patch,
+        "contraction": q,
+        "escape_mean": float(F.escape.mean()),
+        "nonzeros": int(F.values.size),
+        "binomial_stderr_max": F.binomial_stderr_max(),
+    }
     if P <= dense_limit:
         Fd = F.dense()
         L = np.empty((P, 3))
@@ -232,15 +254,18 @@ def solve_patch_system(F: FormFactors, rho: np.ndarray, emission: np.ndarray, *,
             try:
                 L[:, c] = np.linalg.solve(A, b[:, c])
             except np.linalg.LinAlgError as e:
-                raise PatchSolveError(f"the patch system is singular in channel {c} "
-                                      f"(contraction {q}: albedo 1 in a closed scene?)") from e
+                raise PatchSolveError(
+                    f"the patch system is singular in channel {c} (contraction {q}: albedo 1 in a closed scene?)"
+                ) from e
         info.update(method="dense", iterations=0)
-        solve = lambda rhs: np.stack([np.linalg.solve(np.eye(P) - rho[:, c, None] * Fd, rhs[:, c])
-                                      for c in range(3)], axis=1)
+        solve = lambda rhs: np.stack(
+            [np.linalg.solve(np.eye(P) - rho[:, c, None] * Fd, rhs[:, c]) for c in range(3)], axis=1
+        )
     else:
         if q >= 1.0:
-            raise PatchSolveError(f"Jacobi iteration needs max_i rho_i sum_j F_ij < 1, got {q} "
-                                  f"(use dense_limit >= {P} for a dense solve)")
+            raise PatchSolveError(
+                f"Jacobi iteration needs max_i rho_i sum_j F_ij < 1, got {q} (use dense_limit >= {P} for a dense solve)"
+            )
 
         def solve(rhs):
             x = rhs.copy()
@@ -250,8 +275,9 @@ def solve_patch_system(F: FormFactors, rho: np.ndarray, emission: np.ndarray, *,
                 x = x_new
                 if q / (1.0 - q) * diff <= tol * max(float(np.max(np.abs(x))), 1e-300):
                     return x, it
-            raise PatchSolveError(f"Jacobi iteration did not converge in max_iterations="
-                                  f"{max_iterations} (contraction {q})")
+            raise PatchSolveError(
+                f"Jacobi iteration did not converge in max_iterations={max_iterations} (contraction {q})"
+            )
 
         L, iterations = solve(b)
         info.update(method="jacobi", iterations=iterations)
@@ -293,17 +319,27 @@ def _read_cache(cache_file: Path, key: str) -> tuple[np.ndarray, dict] | None:
         return None
 
 
-def converged_patch_solution(scene, atlas, rays_per_patch: int = 256, seed: int = 0, *,
-                             cache_dir: Path | str | None = None, scene_file: Path | str | None = None,
-                             params=None, dense_limit: int = 4096, tol: float = 1e-10,
-                             max_iterations: int = 100000) -> tuple[np.ndarray, dict]:
+def converged_patch_solution(
+    scene,
+    atlas,
+    rays_per_patch: int = 256,
+    seed: int = 0,
+    *,
+    cache_dir: Path | str | None = None,
+    scene_file: Path | str | None = None,
+    params=None,
+    dense_limit: int = 4096,
+    tol: float = 1e-10,
+    max_iterations: int = 100000,
+) -> tuple[np.ndarray, dict]:
     """``(L (P x 3 float64), info)``: the patch solution of ``atlas`` (see the
     module docstring). With ``cache_dir`` (and ``scene_file``, the XML the
     scene was loaded from, and its ``params``) the result is cached as .npz
     keyed by the scene file's hash, the atlas's patch data and the settings;
     a cached file is used only when the key matches."""
-    from .references import params_text, scene_hash
     import mitsuba as mi
+
+    from .references import params_text, scene_hash
 
     if int(atlas.count) == 0:
         raise PatchSolveError("atlas has no patches (no shape reflects or emits)")
@@ -318,8 +354,11 @@ def converged_patch_solution(scene, atlas, rays_per_patch: int = 256, seed: int 
         h = hashlib.sha256()
         h.update(scene_hash(scene_file).encode())
         h.update(params_text(params).encode())
-        h.update(json.dumps([int(rays_per_patch), int(seed), int(dense_limit), float(tol),
-                             mi.variant(), mi.__version__]).encode())
+        h.update(
+            json.dumps(
+                [int(rays_per_patch), int(seed), int(dense_limit), float(tol), mi.variant(), mi.__version__]
+            ).encode()
+        )
         for a in (rho, emission, areas):
             h.update(np.ascontiguousarray(a).tobytes())
         key = h.hexdigest()
@@ -349,8 +388,14 @@ def converged_patch_solution(scene, atlas, rays_per_patch: int = 256, seed: int 
 
         def write(tmp: Path) -> None:
             with open(tmp, "wb") as f:
-                np.savez(f, L=L, areas=areas, key=np.array(key), info=np.array(json.dumps(meta)),
-                         **{k: info[k] for k in _ARRAYS})
+                np.savez(
+                    f,
+                    L=L,
+                    areas=areas,
+                    key=np.array(key),
+                    info=np.array(json.dumps(meta)),
+                    **{k: info[k] for k in _ARRAYS},
+                )
 
         atomic_write(cache_file, write)
     return L, info

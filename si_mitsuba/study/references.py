@@ -46,13 +46,12 @@ PASS_SPP = 64
 # A pass's seed is seed * SEED_STRIDE + pass index, so seeds never share passes.
 SEED_STRIDE = 1 << 16
 # Base seed of path_error_curve's warm-up render (no caller seed may equal it).
-_WARM_UP_SEED = 2 ** 32 // SEED_STRIDE - 1
+_WARM_UP_SEED = 2**32 // SEED_STRIDE - 1
 # Reference renders longer than this many passes show a progress bar.
 _PROGRESS_PASSES = 4
 # Header attributes of a reference (prefix keeps them apart from others).
 _PREFIX = "si_mitsuba."
-_KEYS = ("spp", "seed", "variant", "max_depth", "sensor", "mitsuba_version",
-         "scene_hash", "params_hash", "params")
+_KEYS = ("spp", "seed", "variant", "max_depth", "sensor", "mitsuba_version", "scene_hash", "params_hash", "params")
 
 
 from ..errors import StudyError as _StudyError  # noqa: E402  (apart from the imports above)
@@ -65,13 +64,15 @@ class PathReferenceError(_StudyError):
 @dataclass
 class Reference:
     """A path-traced reference image and where it came from."""
-    image: np.ndarray      # H x W x 3 float32
-    seconds: float         # render time when it was made (not load time)
-    path: Path             # the cached EXR
-    header: dict           # the EXR's settings (strings)
+
+    image: np.ndarray  # H x W x 3 float32
+    seconds: float  # render time when it was made (not load time)
+    path: Path  # the cached EXR
+    header: dict  # the EXR's settings (strings)
 
 
 # ------------------------------------------------------------ hashing of what determines an image
+
 
 def scene_hash(scene_file: Path | str) -> str:
     """SHA-256 of the scene file's bytes and of every file it names with a
@@ -110,8 +111,9 @@ def _check_seed(name, value):
     # The largest base seed is kept for the warm-up render of path_error_curve.
     value = _check_int(name, value, 0)
     if value >= _WARM_UP_SEED:
-        raise PathReferenceError(f"{name} must be below {_WARM_UP_SEED} "
-                                 f"(passes use seed * {SEED_STRIDE} + pass), got {value}")
+        raise PathReferenceError(
+            f"{name} must be below {_WARM_UP_SEED} (passes use seed * {SEED_STRIDE} + pass), got {value}"
+        )
     return value
 
 
@@ -126,25 +128,36 @@ def _settings(scene_file, spp, seed, params, max_depth, sensor) -> dict:
         raise PathReferenceError(f"max_depth must be an integer >= -1, got {max_depth!r}")
     sensor = _check_int("sensor", sensor, 0)
     ptext = params_text(params)
-    return {"spp": str(spp), "seed": str(seed), "variant": mi.variant(),
-            "max_depth": str(int(max_depth)), "sensor": str(sensor),
-            "mitsuba_version": mi.__version__, "scene_hash": scene_hash(scene_file),
-            "params_hash": hashlib.sha256(ptext.encode()).hexdigest(), "params": ptext}
+    return {
+        "spp": str(spp),
+        "seed": str(seed),
+        "variant": mi.variant(),
+        "max_depth": str(int(max_depth)),
+        "sensor": str(sensor),
+        "mitsuba_version": mi.__version__,
+        "scene_hash": scene_hash(scene_file),
+        "params_hash": hashlib.sha256(ptext.encode()).hexdigest(),
+        "params": ptext,
+    }
 
 
 # ------------------------------------------------------------ rendering
 
+
 def load_scene(scene_file: Path | str, params=None):
     """``mi.load_file`` with the XML parameters ``params`` (a dict)."""
     import mitsuba as mi
+
     import si_mitsuba  # noqa: F401  (registers the plugins the XML may name)
 
     scene_file = Path(scene_file)
     if not scene_file.is_file():
         raise PathReferenceError(f"scene_file {scene_file} does not exist")
     params_text(params)
+
     def xml(v):
         return ("true" if v else "false") if isinstance(v, bool) else str(v)
+
     return mi.load_file(str(scene_file), **{k: xml(v) for k, v in (params or {}).items()})
 
 
@@ -154,8 +167,9 @@ def path_integrator(max_depth: int = -1):
     return mi.load_dict({"type": "path", "max_depth": int(max_depth)})
 
 
-def render_path(scene, integrator, spp: int, seed: int = 0, sensor: int = 0,
-                progress: bool | None = None) -> tuple[np.ndarray, float]:
+def render_path(
+    scene, integrator, spp: int, seed: int = 0, sensor: int = 0, progress: bool | None = None
+) -> tuple[np.ndarray, float]:
     """``(image H x W x 3 float32, seconds)``: ``spp`` samples per pixel of
     ``integrator`` in passes of at most :data:`PASS_SPP`, averaged in
     float64 with weights by the pass's spp. ``seconds`` is the rendering
@@ -175,14 +189,14 @@ def render_path(scene, integrator, spp: int, seed: int = 0, sensor: int = 0,
     bar = None
     if progress:
         from tqdm import tqdm
+
         bar = tqdm(total=spp, unit="spp", desc="path reference", leave=False)
     total = None
     seconds = 0.0
     try:
         for k, n in enumerate(passes):
             t0 = time.perf_counter()
-            img = mi.render(scene, sensor=sensors[sensor], integrator=integrator,
-                            seed=seed * SEED_STRIDE + k, spp=n)
+            img = mi.render(scene, sensor=sensors[sensor], integrator=integrator, seed=seed * SEED_STRIDE + k, spp=n)
             dr.eval(img)
             dr.sync_thread()
             seconds += time.perf_counter() - t0
@@ -195,8 +209,10 @@ def render_path(scene, integrator, spp: int, seed: int = 0, sensor: int = 0,
             bar.close()
     image = (total / spp).astype(np.float32)
     if image.ndim != 3 or image.shape[2] != 3:
-        raise PathReferenceError(f"the sensor's film gives shape {image.shape}, "
-                             f"expected (H, W, 3) RGB (use an hdrfilm with rgb pixel format)")
+        raise PathReferenceError(
+            f"the sensor's film gives shape {image.shape}, "
+            f"expected (H, W, 3) RGB (use an hdrfilm with rgb pixel format)"
+        )
     if not np.isfinite(image).all():
         raise PathReferenceError("the path-traced image has non-finite values")
     return image, seconds
@@ -204,13 +220,20 @@ def render_path(scene, integrator, spp: int, seed: int = 0, sensor: int = 0,
 
 def _cache_file(cache_dir: Path, scene_file: Path, settings: dict) -> Path:
     key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-    return cache_dir / (f"{scene_file.stem}_path_spp{settings['spp']}_seed"
-                        f"{settings['seed']}_{key}.exr")
+    return cache_dir / (f"{scene_file.stem}_path_spp{settings['spp']}_seed{settings['seed']}_{key}.exr")
 
 
-def path_reference(scene_file: Path | str, *, spp: int, seed: int = 0, params=None,
-                   cache_dir: Path | str, max_depth: int = -1, sensor: int = 0,
-                   progress: bool | None = None) -> Reference:
+def path_reference(
+    scene_file: Path | str,
+    *,
+    spp: int,
+    seed: int = 0,
+    params=None,
+    cache_dir: Path | str,
+    max_depth: int = -1,
+    sensor: int = 0,
+    progress: bool | None = None,
+) -> Reference:
     """Mitsuba ``path``'s image of ``scene_file`` at ``spp``, from the cache
     in ``cache_dir`` when a file with all the same settings is there (see the
     module docstring), else rendered and cached (atomically)."""
@@ -256,9 +279,18 @@ def read_cached_image(path: Path, wanted: dict) -> tuple[np.ndarray, dict] | Non
 
 # ------------------------------------------------------------ error against spp and time
 
-def path_error_curve(scene_file: Path | str, spps=tuple(2 ** k for k in range(11)),
-                     seeds=range(4), reference=None, *, params=None, max_depth: int = -1,
-                     sensor: int = 0, out: Path | str | None = None) -> dict:
+
+def path_error_curve(
+    scene_file: Path | str,
+    spps=tuple(2**k for k in range(11)),
+    seeds=range(4),
+    reference=None,
+    *,
+    params=None,
+    max_depth: int = -1,
+    sensor: int = 0,
+    out: Path | str | None = None,
+) -> dict:
     """Mitsuba ``path``'s relative L1 error against ``reference`` (a
     :class:`Reference` or an H x W x 3 array) at each spp of ``spps``, per
     seed of ``seeds``, with its render time.
@@ -283,41 +315,52 @@ def path_error_curve(scene_file: Path | str, spps=tuple(2 ** k for k in range(11
     if not spps or not seeds:
         raise PathReferenceError("spps and seeds must not be empty")
     if isinstance(reference, Reference) and reference.header.get(_PREFIX + "seed") in map(str, seeds):
-        raise PathReferenceError(f"seeds {seeds} include the reference's seed "
-                                 f"{reference.header[_PREFIX + 'seed']}: its passes would be reused")
+        raise PathReferenceError(
+            f"seeds {seeds} include the reference's seed "
+            f"{reference.header[_PREFIX + 'seed']}: its passes would be reused"
+        )
     settings = _settings(scene_file, 1, 0, params, max_depth, sensor)
     for k in ("spp", "seed"):
         settings.pop(k)
     settings["spps"], settings["seeds"] = spps, seeds
     settings["reference_sha256"] = hashlib.sha256(
-        np.ascontiguousarray(ref_image, dtype=np.float32).tobytes()).hexdigest()
+        np.ascontiguousarray(ref_image, dtype=np.float32).tobytes()
+    ).hexdigest()
     cached = read_json_if(out, settings) if out is not None else None
     if cached is not None:
         return cached
 
     scene = load_scene(scene_file, params)
     integrator = path_integrator(max_depth)
-    _, compile_seconds = render_path(scene, integrator, 1, seed=_WARM_UP_SEED,
-                                     sensor=sensor, progress=False)
+    _, compile_seconds = render_path(scene, integrator, 1, seed=_WARM_UP_SEED, sensor=sensor, progress=False)
     error = [[0.0] * len(seeds) for _ in spps]
     seconds = [[0.0] * len(seeds) for _ in spps]
     total = sum(spps) * len(seeds)
     from tqdm import tqdm
-    with tqdm(total=total, unit="spp", desc="path error curve", leave=False,
-              disable=total <= _PROGRESS_PASSES * PASS_SPP) as bar:
+
+    with tqdm(
+        total=total, unit="spp", desc="path error curve", leave=False, disable=total <= _PROGRESS_PASSES * PASS_SPP
+    ) as bar:
         for i, spp in enumerate(spps):
             for j, seed in enumerate(seeds):
                 image, t = render_path(scene, integrator, spp, seed, sensor, progress=False)
                 if image.shape != ref_image.shape:
-                    raise PathReferenceError(f"reference shape {ref_image.shape} differs from "
-                                             f"the rendered image's {image.shape}")
+                    raise PathReferenceError(
+                        f"reference shape {ref_image.shape} differs from the rendered image's {image.shape}"
+                    )
                 error[i][j] = relative_l1(image, ref_image)
                 seconds[i][j] = t
                 bar.update(spp)
-    result = {"spp": spps, "seeds": seeds, "error": error, "seconds": seconds,
-              "median_error": [float(np.median(e)) for e in error],
-              "median_seconds": [float(np.median(s)) for s in seconds],
-              "compile_seconds": compile_seconds, "settings": settings}
+    result = {
+        "spp": spps,
+        "seeds": seeds,
+        "error": error,
+        "seconds": seconds,
+        "median_error": [float(np.median(e)) for e in error],
+        "median_seconds": [float(np.median(s)) for s in seconds],
+        "compile_seconds": compile_seconds,
+        "settings": settings,
+    }
     if out is not None:
         write_json(out, result)
     return result

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import html
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 FAILED_NAME = "report.failed.html"
 """The report of a run in which a study failed, beside the good ``report.html``."""
@@ -28,8 +28,8 @@ FAILED_NAME = "report.failed.html"
 
 @dataclass
 class Figure:
-    path: Path          # PNG file, inside the report's folder
-    caption: str        # one sentence: what the figure shows
+    path: Path  # PNG file, inside the report's folder
+    caption: str  # one sentence: what the figure shows
 
 
 @dataclass
@@ -44,6 +44,7 @@ class Finding:
     """One line of the report's opening table: a claim (of the paper, or a
     question the study answers), what this run measured, and the verdict
     (``confirmed``, ``not confirmed``, ``partly``, or the answer)."""
+
     claim: str
     measured: str
     verdict: str
@@ -52,7 +53,7 @@ class Finding:
 @dataclass
 class Section:
     title: str
-    text: str = ""                                  # paragraph(s) of plain text
+    text: str = ""  # paragraph(s) of plain text
     figures: list[Figure] = field(default_factory=list)
     tables: list[Table] = field(default_factory=list)
     findings: list[Finding] = field(default_factory=list)
@@ -83,12 +84,16 @@ def _findings_table(sections: Sequence[Section]) -> str:
     rows = [(i, f) for i, s in enumerate(sections) for f in s.findings]
     if not rows:
         return ""
-    body = "".join(f"<tr><td>{html.escape(f.claim)}</td><td>{html.escape(f.measured)}</td>"
-                   f"<td><b>{html.escape(f.verdict)}</b></td><td><a href='#s{i}'>how</a></td></tr>"
-                   for i, f in rows)
-    return ("<h2 id='findings'>Findings</h2><table class='findings'><caption>Each claim, what this run measured, "
-            "and the verdict (the sections below show how)</caption><tr><th>claim</th><th>measured</th>"
-            f"<th>verdict</th><th>section</th></tr>{body}</table>")
+    body = "".join(
+        f"<tr><td>{html.escape(f.claim)}</td><td>{html.escape(f.measured)}</td>"
+        f"<td><b>{html.escape(f.verdict)}</b></td><td><a href='#s{i}'>how</a></td></tr>"
+        for i, f in rows
+    )
+    return (
+        "<h2 id='findings'>Findings</h2><table class='findings'><caption>Each claim, what this run measured, "
+        "and the verdict (the sections below show how)</caption><tr><th>claim</th><th>measured</th>"
+        f"<th>verdict</th><th>section</th></tr>{body}</table>"
+    )
 
 
 def render_html(title: str, sections: Sequence[Section], meta: str, root: Path, notice: str = "") -> str:
@@ -100,8 +105,11 @@ def render_html(title: str, sections: Sequence[Section], meta: str, root: Path, 
     if notice:
         parts.append(f"<p class='failed'>{html.escape(notice)}</p>")
     parts.append(_findings_table(sections))
-    parts.append("<ul>" + "".join(f"<li><a href='#s{i}'>{html.escape(s.title)}</a></li>"
-                                  for i, s in enumerate(sections)) + "</ul>")
+    parts.append(
+        "<ul>"
+        + "".join(f"<li><a href='#s{i}'>{html.escape(s.title)}</a></li>" for i, s in enumerate(sections))
+        + "</ul>"
+    )
     for i, s in enumerate(sections):
         parts.append(f"<h2 id='s{i}'>{html.escape(s.title)}</h2>")
         for para in filter(None, (p.strip() for p in s.text.split("\n\n"))):
@@ -112,8 +120,10 @@ def render_html(title: str, sections: Sequence[Section], meta: str, root: Path, 
             parts.append(f"<table><caption>{html.escape(t.caption)}</caption><tr>{head}</tr>{body}</table>")
         for f in s.figures:
             rel = Path(f.path).resolve().relative_to(root.resolve())
-            parts.append(f"<figure><a href='{rel.as_posix()}'><img src='{rel.as_posix()}'></a>"
-                         f"<figcaption>{html.escape(f.caption)}</figcaption></figure>")
+            parts.append(
+                f"<figure><a href='{rel.as_posix()}'><img src='{rel.as_posix()}'></a>"
+                f"<figcaption>{html.escape(f.caption)}</figcaption></figure>"
+            )
     parts.append("</body></html>")
     return "\n".join(parts)
 
@@ -124,8 +134,9 @@ def report_paths(path: Path) -> tuple[Path, Path]:
     return path, path.with_name(FAILED_NAME)
 
 
-def write_report(path: Path, title: str, sections: Sequence[Section], meta: str = "",
-                 failed: Sequence[str] = ()) -> Path:
+def write_report(
+    path: Path, title: str, sections: Sequence[Section], meta: str = "", failed: Sequence[str] = ()
+) -> Path:
     """Write the report and return where it went. Without ``failed`` (the
     names of the studies that raised) it is ``path``, and a failed page
     left by an earlier run is removed. With ``failed`` it is the failed page

@@ -37,8 +37,9 @@ from __future__ import annotations
 import dataclasses
 import re
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -58,8 +59,9 @@ class RunnerError(StudyError):
 
 def _check_key(key: str) -> str:
     if not isinstance(key, str) or not key or any(not (c.isalnum() or c in "-_.=") for c in key):
-        raise RunnerError(f"piece key {key!r} must be a non-empty string of letters, digits and -_.= "
-                          "(it names the piece's file)")
+        raise RunnerError(
+            f"piece key {key!r} must be a non-empty string of letters, digits and -_.= (it names the piece's file)"
+        )
     return key
 
 
@@ -95,9 +97,15 @@ def _stale_checkpoints(folder: Path, key: str, keep: Path) -> list[Path]:
     return [p for p in folder.glob(f"{key}*.state.npz") if pattern.fullmatch(p.name) and p != keep]
 
 
-def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]], desc: str = "pieces",
-               progress: bool = True, *, scale: Any = None,
-               settings: Mapping[str, Any] | None = None) -> dict[str, dict]:
+def run_pieces(
+    folder: Path | str,
+    pieces: dict[str, Callable[[str, Path], dict]],
+    desc: str = "pieces",
+    progress: bool = True,
+    *,
+    scale: Any = None,
+    settings: Mapping[str, Any] | None = None,
+) -> dict[str, dict]:
     """Compute each piece ``pieces[key](key, checkpoint_path)`` that has no
     usable file ``folder/key.json``, write its result there with its
     signature (``signature(scale, settings[key])``), and return every
@@ -132,8 +140,10 @@ def run_pieces(folder: Path | str, pieces: dict[str, Callable[[str, Path], dict]
                 bar.update(1)
                 continue
             if data is not None:
-                warn(f"{path} was written for other settings (signature "
-                     f"{str(data.get(SIGNATURE_KEY, 'none'))[:12]}, this run's {sig[:12]}); recomputing it")
+                warn(
+                    f"{path} was written for other settings (signature "
+                    f"{str(data.get(SIGNATURE_KEY, 'none'))[:12]}, this run's {sig[:12]}); recomputing it"
+                )
             ckpt = _checkpoint(folder, key, sig)
             for stale in _stale_checkpoints(folder, key, ckpt):
                 stale.unlink()
@@ -167,9 +177,19 @@ def _iterate_numpy(integrator) -> np.ndarray:
     return integrator.iteration.current_numpy()
 
 
-def iteration_curve(integrator, scene, steps: int, at, measure: Callable, *, checkpoint: Path | None = None,
-                    checkpoint_seconds: float = 60.0, batches: int = 32, progress: bool = False,
-                    desc: str = "steps") -> dict:
+def iteration_curve(
+    integrator,
+    scene,
+    steps: int,
+    at,
+    measure: Callable,
+    *,
+    checkpoint: Path | None = None,
+    checkpoint_seconds: float = 60.0,
+    batches: int = 32,
+    progress: bool = False,
+    desc: str = "steps",
+) -> dict:
     """Take ``steps`` steps of ``integrator`` on ``scene`` and record, at each
     step count in ``at``, ``measure(integrator, batch_means) -> dict``
     (``batch_means``: :class:`BatchMeans` of the kept iterates, so that the
@@ -187,8 +207,10 @@ def iteration_curve(integrator, scene, steps: int, at, measure: Callable, *, che
     steps = int(steps)
     at = sorted({int(a) for a in at if 1 <= int(a) <= steps})
     if steps < 1 or not at:
-        raise RunnerError(f"iteration_curve: steps must be >= 1 and at must hold step counts in 1..{steps}, "
-                          f"got steps={steps}, at={at}")
+        raise RunnerError(
+            f"iteration_curve: steps must be >= 1 and at must hold step counts in 1..{steps}, "
+            f"got steps={steps}, at={at}"
+        )
     # burn_in "auto": the batch means start again when the rule restarts the mean
     burn_in = getattr(integrator, "burn_in", 0)
     burn_in = burn_in if isinstance(burn_in, int) else 0
@@ -201,7 +223,7 @@ def iteration_curve(integrator, scene, steps: int, at, measure: Callable, *, che
             rec = info["extra"]["json"]
             bm = BatchMeans.from_state({k[3:]: info["extra"][k] for k in info["extra"] if k.startswith("bm_")})
         except (StateError, MetricError, KeyError):
-            integrator.reset()        # an unusable checkpoint: start again
+            integrator.reset()  # an unusable checkpoint: start again
     done = integrator.iterations
     last_save = time.perf_counter()
     with tqdm(total=steps, initial=done, desc=desc, unit="step", disable=not progress, leave=False) as bar:
@@ -229,8 +251,9 @@ def iteration_curve(integrator, scene, steps: int, at, measure: Callable, *, che
             bar.update(1)
             if checkpoint is not None and done < steps and time.perf_counter() - last_save > checkpoint_seconds:
                 state = bm.state()
-                save_state(integrator, scene, checkpoint,
-                           extra={"json": rec, **{f"bm_{k}": v for k, v in state.items()}})
+                save_state(
+                    integrator, scene, checkpoint, extra={"json": rec, **{f"bm_{k}": v for k, v in state.items()}}
+                )
                 last_save = time.perf_counter()
     return rec
 

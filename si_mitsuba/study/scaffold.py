@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -38,31 +39,44 @@ and the reference's error explain is called a bias."""
 BATCHES = 16
 """Batch count of the curves' batch-means self-estimate."""
 
-COLORS = {"rand": "tab:red", "drand48": "tab:orange", "halton": "tab:purple", "hammersley": "tab:brown",
-          "pi_powers": "tab:pink", "mt19937": "tab:green", "mother": "tab:olive", "pcg32": "tab:blue",
-          "truerandom": "tab:cyan"}
+COLORS = {
+    "rand": "tab:red",
+    "drand48": "tab:orange",
+    "halton": "tab:purple",
+    "hammersley": "tab:brown",
+    "pi_powers": "tab:pink",
+    "mt19937": "tab:green",
+    "mother": "tab:olive",
+    "pcg32": "tab:blue",
+    "truerandom": "tab:cyan",
+}
 """One colour per generator, the same in every study's figures."""
 
 
 # ------------------------------------------------------------ scales
+
 
 class Scale:
     """Base of the studies' frozen scale dataclasses
     (``@dataclass(frozen=True) class CornellScale(Scale): ...``)."""
 
     @classmethod
-    def of(cls, value: "Scale | Mapping[str, Any]"):
+    def of(cls, value: Scale | Mapping[str, Any]):
         """``value`` as this class: an instance as it is, a mapping by its
         entries (a missing or unknown entry raises :class:`StudyError`
         naming it)."""
         if isinstance(value, cls):
             return value
         if not isinstance(value, Mapping):
-            raise StudyError(f"{cls.__name__}: a scale must be a {cls.__name__} or a mapping, "
-                             f"got {type(value).__name__}")
+            raise StudyError(
+                f"{cls.__name__}: a scale must be a {cls.__name__} or a mapping, got {type(value).__name__}"
+            )
         fields = {f.name: f for f in dataclasses.fields(cls)}
-        required = [n for n, f in fields.items()
-                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+        required = [
+            n
+            for n, f in fields.items()
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        ]
         missing = [n for n in required if n not in value]
         unknown = sorted(set(value) - set(fields))
         if missing:
@@ -81,6 +95,7 @@ class Scale:
 
 
 # ------------------------------------------------------------ checkpoints and seeds
+
 
 def checkpoints(steps: int, per_decade: int | None = 4, extra: Iterable[int] = ()) -> list[int]:
     """Sorted step counts in ``1 .. steps``: 1, ``steps``, every
@@ -123,6 +138,7 @@ def sampler(generator: str, seed: int, **params) -> dict:
 
 
 # ------------------------------------------------------------ series and verdicts
+
 
 def series(runs: Sequence[dict], field: str) -> tuple[np.ndarray, np.ndarray]:
     """``(at, matrix runs x checkpoints)`` of the records' ``field`` across

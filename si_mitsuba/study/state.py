@@ -65,14 +65,16 @@ def _iteration(integrator, scene, who: str):
     if not hasattr(integrator, "settings") or not hasattr(integrator, "iteration"):
         raise StateError(f"{who}: not a stochastic_iteration integrator ({type(integrator).__name__})")
     if integrator.iteration is None or integrator.scene is not scene:
-        raise StateError(f"{who}: the integrator's state belongs to another scene or to none "
-                         "(step it on this scene first)")
+        raise StateError(
+            f"{who}: the integrator's state belongs to another scene or to none (step it on this scene first)"
+        )
     return integrator.iteration
 
 
 def _sampler_type(sampler) -> str:
     """The sampler's type: its Python class, or Mitsuba's class name for a built-in plugin."""
     import mitsuba as mi
+
     return sampler.class_name() if type(sampler) is mi.Sampler else type(sampler).__name__
 
 
@@ -133,7 +135,7 @@ def _join_sampler_state(plain: dict, data: dict) -> dict:
     state = dict(plain)
     for k in data:
         if k.startswith(_SAMPLER_PREFIX):
-            state[k[len(_SAMPLER_PREFIX):]] = data[k]
+            state[k[len(_SAMPLER_PREFIX) :]] = data[k]
     return state
 
 
@@ -171,14 +173,24 @@ def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -
     it = _iteration(integrator, scene, "save_state")
     sampler = integrator.transport_sampler
     state = it.state()
-    meta = {"format": FORMAT, "settings": _settings(integrator), "atlas_hash": atlas_hash(integrator.atlas),
-            "patches": int(integrator.atlas.count), "iterations": state["iterations"],
-            "generator": _generator(sampler), "replayable": _replayable(sampler),
-            "values_per_step": _check_count(integrator.values_per_step), "sampler_state": None,
-            "pace": getattr(integrator, "pace", None)}
-    arrays = {"current": state["current"], "total": state["total"],
-              "next_values": _next_values(sampler, meta["values_per_step"])}
-    if "auto" in state:            # burn_in = "auto": the rule's own state (a resumed run decides alike)
+    meta = {
+        "format": FORMAT,
+        "settings": _settings(integrator),
+        "atlas_hash": atlas_hash(integrator.atlas),
+        "patches": int(integrator.atlas.count),
+        "iterations": state["iterations"],
+        "generator": _generator(sampler),
+        "replayable": _replayable(sampler),
+        "values_per_step": _check_count(integrator.values_per_step),
+        "sampler_state": None,
+        "pace": getattr(integrator, "pace", None),
+    }
+    arrays = {
+        "current": state["current"],
+        "total": state["total"],
+        "next_values": _next_values(sampler, meta["values_per_step"]),
+    }
+    if "auto" in state:  # burn_in = "auto": the rule's own state (a resumed run decides alike)
         meta["auto"] = state["auto"]
         arrays["auto_snapshot"] = state["auto_snapshot"]
     if meta["replayable"] and _has_state(sampler):
@@ -217,25 +229,31 @@ def load_state(integrator, scene, path: Path | str) -> dict:
         raise StateError(f"load_state: {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
     settings = _settings(integrator)
     if meta["settings"] != settings:
-        raise StateError(f"load_state: {path} was saved by an integrator with settings {meta['settings']}, "
-                         f"this one has {settings}")
+        raise StateError(
+            f"load_state: {path} was saved by an integrator with settings {meta['settings']}, this one has {settings}"
+        )
 
     integrator.prepare(scene)
     atlas = integrator.atlas
     if int(atlas.count) != meta["patches"]:
-        raise StateError(f"load_state: {path} holds {meta['patches']} patches, the scene's atlas has "
-                         f"{int(atlas.count)}: another scene or patch budget")
+        raise StateError(
+            f"load_state: {path} holds {meta['patches']} patches, the scene's atlas has "
+            f"{int(atlas.count)}: another scene or patch budget"
+        )
     if atlas_hash(atlas) != meta["atlas_hash"]:
-        raise StateError(f"load_state: {path} was saved for another scene (the atlas hash differs: "
-                         "areas, reflectances or emission)")
+        raise StateError(
+            f"load_state: {path} was saved for another scene (the atlas hash differs: areas, reflectances or emission)"
+        )
     it = integrator.iteration
     steps = int(meta["iterations"])
     # Patches, then (in a scene with a medium) every voxel's direction bins.
     if data["current"].shape[-1] != it.size or data["total"].shape[-1] != it.size:
-        raise StateError(f"load_state: {path} holds {data['current'].shape[-1]} values per channel, the "
-                         f"integrator's state for this scene has {it.size}: another medium discretisation")
+        raise StateError(
+            f"load_state: {path} holds {data['current'].shape[-1]} values per channel, the "
+            f"integrator's state for this scene has {it.size}: another medium discretisation"
+        )
 
-    # ---- the sampler: its saved state, else seeded as the integrator does and replayed
+    # ------------------------------------------------------------ the sampler: its state, or a replay
     sampler = integrator.transport_sampler
     sampler.seed(0, 1)
     exact = bool(meta["replayable"])
@@ -244,8 +262,10 @@ def load_state(integrator, scene, path: Path | str) -> dict:
             try:
                 sampler.state = _join_sampler_state(meta["sampler_state"], data)
             except (ValueError, TypeError, KeyError) as e:
-                raise StateError(f"load_state: the transport sampler refused the state saved in {path} ({e}): "
-                                 "another sampler or settings") from e
+                raise StateError(
+                    f"load_state: the transport sampler refused the state saved in {path} ({e}): "
+                    "another sampler or settings"
+                ) from e
         else:
             operator = integrator.operator
             for _ in range(steps):
@@ -253,11 +273,13 @@ def load_state(integrator, scene, path: Path | str) -> dict:
                 sampler.advance()
         got = _next_values(sampler, int(meta["values_per_step"]))
         if not np.array_equal(got, data["next_values"]):
-            raise StateError(f"load_state: after {steps} steps the transport sampler's next values "
-                             f"{got.tolist()} differ from the saved {data['next_values'].tolist()}: its settings "
-                             "(seed) differ, or another version")
+            raise StateError(
+                f"load_state: after {steps} steps the transport sampler's next values "
+                f"{got.tolist()} differ from the saved {data['next_values'].tolist()}: its settings "
+                "(seed) differ, or another version"
+            )
 
-    # ---- the iterate and the float64 sum
+    # ------------------------------------------------------------ the iterate and the float64 sum
     restored = {"iterations": steps, "current": data["current"], "total": data["total"]}
     if "auto" in meta:
         restored.update(auto=meta["auto"], auto_snapshot=data["auto_snapshot"])
@@ -269,6 +291,7 @@ def load_state(integrator, scene, path: Path | str) -> dict:
 
 # ------------------------------------------------------------ export of the patch solution
 
+
 def _mesh_strip(values: np.ndarray, elem: np.ndarray) -> np.ndarray:
     """(triangles x max sub-triangles x 3): row t holds triangle t's patches."""
     tris, first = np.unique(elem, return_index=True)
@@ -278,7 +301,7 @@ def _mesh_strip(values: np.ndarray, elem: np.ndarray) -> np.ndarray:
     width = max(len(r) for r in rows)
     img = np.zeros((len(rows), width, 3), np.float32)
     for k, r in enumerate(rows):
-        img[k, :len(r)] = r
+        img[k, : len(r)] = r
     return img
 
 
@@ -299,26 +322,45 @@ def export_textures(integrator, scene, folder: Path | str) -> list[Path]:
     for rec in atlas.shapes:
         for k, layer in enumerate(rec.layers):
             lo = rec.first + k * rec.count
-            values = L[lo:lo + rec.count].astype(np.float32)
+            values = L[lo : lo + rec.count].astype(np.float32)
             if rec.type == "mesh":
-                img = _mesh_strip(values, elem_all[lo:lo + rec.count])
+                img = _mesh_strip(values, elem_all[lo : lo + rec.count])
                 layout = "triangle rows x sub-triangle columns (zero padded)"
             else:
                 nu, nv = rec.resolution
                 img = values.reshape(nv, nu, 3)
                 layout = "v rows x u columns"
             name = f"{rec.index:03d}_{_safe(rec.name)}_{layer}.exr"
-            files.append(write_exr(folder / name, img, {
-                "si_mitsuba.shape": rec.name, "si_mitsuba.shape_index": rec.index, "si_mitsuba.layer": layer,
-                "si_mitsuba.first_patch": lo, "si_mitsuba.patches": rec.count, "si_mitsuba.layout": layout,
-                "si_mitsuba.iterations": integrator.iterations}))
-    meta = {"atlas_hash": atlas_hash(atlas), "iterations": int(integrator.iterations),
-            "settings": _settings(integrator)}
+            files.append(
+                write_exr(
+                    folder / name,
+                    img,
+                    {
+                        "si_mitsuba.shape": rec.name,
+                        "si_mitsuba.shape_index": rec.index,
+                        "si_mitsuba.layer": layer,
+                        "si_mitsuba.first_patch": lo,
+                        "si_mitsuba.patches": rec.count,
+                        "si_mitsuba.layout": layout,
+                        "si_mitsuba.iterations": integrator.iterations,
+                    },
+                )
+            )
+    meta = {
+        "atlas_hash": atlas_hash(atlas),
+        "iterations": int(integrator.iterations),
+        "settings": _settings(integrator),
+    }
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
-            np.savez(f, radiance=L, areas=integrator.patch_areas(), shape=atlas.patch_shape(),
-                     meta=np.array(json.dumps(meta)))
+            np.savez(
+                f,
+                radiance=L,
+                areas=integrator.patch_areas(),
+                shape=atlas.patch_shape(),
+                meta=np.array(json.dumps(meta)),
+            )
 
     files.append(atomic_write(folder / "solution.npz", write))
     return files

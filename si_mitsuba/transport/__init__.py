@@ -8,9 +8,9 @@ combined.py, media.py), how they are built (strategies.py), the iteration
 from ..errors import AtlasError, MediaError, TransportError  # noqa: F401
 from .atlas import PatchAtlas  # noqa: F401
 from .atlas_build import build_atlas  # noqa: F401
+from .combined import Combined  # noqa: F401
 from .directions import RandomDirections  # noqa: F401
 from .iteration import StochasticIteration  # noqa: F401
-from .shooting import Shooting  # noqa: F401
-from .combined import Combined  # noqa: F401
 from .operator import TransportOperator  # noqa: F401
+from .shooting import Shooting  # noqa: F401
 from .strategies import STRATEGIES, Transport, make_operator, make_transport  # noqa: F401

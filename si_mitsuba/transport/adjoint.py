@@ -109,8 +109,14 @@ GRADIENT_STREAM = 1 << 20
 for a seeded generator the stream ``seed + s``, for a deterministic
 sequence the points from number ``seed + s`` on, far from the primal's."""
 
-__all__ = ["GRADIENT_STREAM", "LinearIteration", "check_gradients", "gathered_irradiance", "reflected_weight",
-           "transposed_apply"]
+__all__ = [
+    "GRADIENT_STREAM",
+    "LinearIteration",
+    "check_gradients",
+    "gathered_irradiance",
+    "reflected_weight",
+    "transposed_apply",
+]
 
 
 # ------------------------------------------------------------ the transposed operator
@@ -199,8 +205,10 @@ def check_gradients(scene: mi.Scene, settings) -> list:
     and :class:`~si_mitsuba.errors.TransportError` for a strategy or scene
     without the adjoint (module docstring)."""
     if settings.strategy != "directions":
-        raise TransportError(f"stochastic_iteration: gradients need strategy 'directions' (its line bundles are "
-                             f"their own transpose); strategy {settings.strategy!r} has no adjoint")
+        raise TransportError(
+            f"stochastic_iteration: gradients need strategy 'directions' (its line bundles are "
+            f"their own transpose); strategy {settings.strategy!r} has no adjoint"
+        )
     params = mi.traverse(scene)
     enabled = []
     for key, (value, value_type, node, _) in params.properties.items():
@@ -212,9 +220,11 @@ def check_gradients(scene: mi.Scene, settings) -> list:
             continue
         why = _not_differentiable(key, node, params.hierarchy)
         if why:
-            raise ParameterError(f"stochastic_iteration: parameter {key!r} has gradients enabled, but {why}; "
-                                 f"it differentiates only diffuse reflectance and area-emitter radiance "
-                                 f"(disable its gradient: dr.disable_grad)")
+            raise ParameterError(
+                f"stochastic_iteration: parameter {key!r} has gradients enabled, but {why}; "
+                f"it differentiates only diffuse reflectance and area-emitter radiance "
+                f"(disable its gradient: dr.disable_grad)"
+            )
         enabled.append(key)
     return enabled
 
@@ -234,11 +244,13 @@ def _not_differentiable(key: str, node, hierarchy) -> str | None:
         return None if "radiance" in parts else "it is no radiance of the area emitter"
     if kind is None:
         return "the integrator does not differentiate the sensor, the film or its own settings"
-    return {"emission": "the environment's light enters as a constant, not a differentiated source",
-            "delta": "a point, spot or directional emitter's light enters through the first shot, which is "
-                     "not differentiated",
-            "geometry": "geometry moves the patches (the transport is rebuilt, not differentiated)",
-            "media": "media are not differentiated"}[kind]
+    return {
+        "emission": "the environment's light enters as a constant, not a differentiated source",
+        "delta": "a point, spot or directional emitter's light enters through the first shot, which is "
+        "not differentiated",
+        "geometry": "geometry moves the patches (the transport is rebuilt, not differentiated)",
+        "media": "media are not differentiated",
+    }[kind]
 
 
 # ------------------------------------------------------------ the differentiable image
@@ -292,11 +304,11 @@ class Gradients:
         self.atlas = integrator.atlas
         self.adjoint = LinearIteration(integrator.atlas.count)
         self.tangent = LinearIteration(integrator.atlas.count)
-        self.last_adjoint = None        # the latest call's mean of mu (a diagnostic)
+        self.last_adjoint = None  # the latest call's mean of mu (a diagnostic)
         self.last_gradient_source = None
-        self.chain = None               # the gradient chain (module docstring): a StochasticIteration
+        self.chain = None  # the gradient chain (module docstring): a StochasticIteration
         self.chain_sampler = None
-        self._follows = None            # the primal iteration the chain is in step with
+        self._follows = None  # the primal iteration the chain is in step with
 
     def reset(self) -> None:
         """Forget the iterates: the adjoint's, the tangent's and the gradient

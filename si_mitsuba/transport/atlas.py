@@ -47,14 +47,15 @@ _TO_WORLD, _NORMAL, _TO_LOCAL, _FRAME_ROWS = 0, 3, 6, 9
 @dataclass
 class ShapeRecord:
     """Patches of one scene shape."""
-    index: int            # index into scene.shapes() (= pi.shape_index)
-    name: str             # the shape's id; for a merged mesh, its BSDF's id
-    type: str             # mesh | sphere | disk | cylinder
-    first: int            # first patch (front layer, else the back layer)
-    count: int            # patches per layer
-    layers: tuple         # ('front',), ('back',) or ('front', 'back')
-    resolution: object    # meshes: (min n, max n) over triangles; grids: (n_u, n_v)
-    area: float           # exact surface area of one layer (float64)
+
+    index: int  # index into scene.shapes() (= pi.shape_index)
+    name: str  # the shape's id; for a merged mesh, its BSDF's id
+    type: str  # mesh | sphere | disk | cylinder
+    first: int  # first patch (front layer, else the back layer)
+    count: int  # patches per layer
+    layers: tuple  # ('front',), ('back',) or ('front', 'back')
+    resolution: object  # meshes: (min n, max n) over triangles; grids: (n_u, n_v)
+    area: float  # exact surface area of one layer (float64)
 
     @property
     def total(self) -> int:
@@ -66,19 +67,20 @@ class PatchLayout:
     """The numpy tables of one patch numbering, as the build assembles them
     (``S`` shapes of the scene, ``T`` triangles of all meshes with patches,
     ``P`` patches)."""
-    shapes: list              # ShapeRecord per shape with patches
-    skipped_zero_area: int    # zero-area triangles left without patches
-    area64: np.ndarray        # (P,) exact patch areas
-    patch_shape: np.ndarray   # (P,) index into scene.shapes()
-    patch_elem: np.ndarray    # (P,) triangle (over all meshes) of a mesh patch, else 0
-    patch_code: np.ndarray    # (P,) sub-triangle or grid cell, with geometry.BACK_BIT
-    shape_table: np.ndarray   # (S, 4) kind, first triangle, front and back layer's first patch
-    grid_table: np.ndarray    # (S, 4) n_u, n_v, flipped normals, 0
-    tri_table: np.ndarray     # (T, 2) resolution n, first patch within the layer
-    tri_normal: np.ndarray    # (T, 3) unit normal of the front side
-    tri_p: np.ndarray         # (T, 3, 3) p0, p1 - p0, p2 - p0
-    frames: np.ndarray        # (S, 9, 4) to_world, normal matrix, to_local
-    kinds: frozenset          # the geometry.KIND_* present
+
+    shapes: list  # ShapeRecord per shape with patches
+    skipped_zero_area: int  # zero-area triangles left without patches
+    area64: np.ndarray  # (P,) exact patch areas
+    patch_shape: np.ndarray  # (P,) index into scene.shapes()
+    patch_elem: np.ndarray  # (P,) triangle (over all meshes) of a mesh patch, else 0
+    patch_code: np.ndarray  # (P,) sub-triangle or grid cell, with geometry.BACK_BIT
+    shape_table: np.ndarray  # (S, 4) kind, first triangle, front and back layer's first patch
+    grid_table: np.ndarray  # (S, 4) n_u, n_v, flipped normals, 0
+    tri_table: np.ndarray  # (T, 2) resolution n, first patch within the layer
+    tri_normal: np.ndarray  # (T, 3) unit normal of the front side
+    tri_p: np.ndarray  # (T, 3, 3) p0, p1 - p0, p2 - p0
+    frames: np.ndarray  # (S, 9, 4) to_world, normal matrix, to_local
+    kinds: frozenset  # the geometry.KIND_* present
 
     @property
     def count(self) -> int:
@@ -119,11 +121,20 @@ class PatchAtlas:
         self._has_mesh = g.KIND_MESH in layout.kinds
         self._has_analytic = bool(layout.kinds - {g.KIND_MESH})
         self._needs_point = self._has_analytic
-        dr.make_opaque(self.area, self._patch_shape, self._patch_elem,
-                       self._patch_code, self._shape_table, self._grid_table,
-                       self._tri_table, self._tri_normal,
-                       self._tri_p0, self._tri_e1, self._tri_e2,
-                       self._frames)
+        dr.make_opaque(
+            self.area,
+            self._patch_shape,
+            self._patch_elem,
+            self._patch_code,
+            self._shape_table,
+            self._grid_table,
+            self._tri_table,
+            self._tri_normal,
+            self._tri_p0,
+            self._tri_e1,
+            self._tri_e2,
+            self._frames,
+        )
         self.rho = self.emission_area = self.emission = None
         self.first_shot_irradiance = None
 
@@ -141,8 +152,7 @@ class PatchAtlas:
         dr.make_opaque(self.rho, self.emission_area, self.emission)
 
     # ------------------------------------------------------------ points on patches
-    def locate(self, patch: mi.UInt32, s: mi.Float, t: mi.Float,
-                active=True):
+    def locate(self, patch: mi.UInt32, s: mi.Float, t: mi.Float, active=True):
         """Point of patch parameter (s, t), the side's normal, and for the
         shape's intersection routine prim_uv and prim_index.
 
@@ -175,17 +185,13 @@ class PatchAtlas:
             grid = dr.gather(mi.Vector4u, self._grid_table, shape, m)
             nu, nv = grid.x, grid.y
             gu = (mi.Float(code & g.CELL_MAX) + s) / mi.Float(nu)
-            gv = (mi.Float((code >> g.CELL_BITS) & g.CELL_MAX) + t) / \
-                mi.Float(nv)
+            gv = (mi.Float((code >> g.CELL_BITS) & g.CELL_MAX) + t) / mi.Float(nv)
             sin_phi, cos_phi = dr.sincos(dr.two_pi * gu)
             sphere = kind == g.KIND_SPHERE
             disk = kind == g.KIND_DISK
             z = dr.clip(2.0 * gv - 1.0, -1.0, 1.0)
-            radial = dr.select(sphere, dr.safe_sqrt(1.0 - z * z),
-                               dr.select(disk, dr.safe_sqrt(gv), 1.0))
-            local = mi.Point3f(radial * cos_phi, radial * sin_phi,
-                               dr.select(sphere, z,
-                                         dr.select(disk, 0.0, gv)))
+            radial = dr.select(sphere, dr.safe_sqrt(1.0 - z * z), dr.select(disk, dr.safe_sqrt(gv), 1.0))
+            local = mi.Point3f(radial * cos_phi, radial * sin_phi, dr.select(sphere, z, dr.select(disk, 0.0, gv)))
             n_local = _analytic_normal(local, sphere, disk)
             p[m] = mi.Point3f(self._affine(shape, _TO_WORLD, local, m))
             n[m] = dr.normalize(self._affine(shape, _NORMAL, n_local, m))
@@ -197,14 +203,12 @@ class PatchAtlas:
     def _rows(self, shape, which, active):
         """The three rows (mi.Vector4f) of one of a shape's affine maps."""
         base = shape * _FRAME_ROWS + which
-        return [dr.gather(mi.Vector4f, self._frames, base + r, active)
-                for r in range(3)]
+        return [dr.gather(mi.Vector4f, self._frames, base + r, active) for r in range(3)]
 
     def _affine(self, shape, which, p, active, rows=None, w=1.0):
         """Map p by one of the shape's maps (w = 0: its linear part)."""
         rows = rows or self._rows(shape, which, active)
-        return mi.Vector3f(*[dr.fma(r.x, p.x, dr.fma(r.y, p.y, dr.fma(
-            r.z, p.z, r.w * w))) for r in rows])
+        return mi.Vector3f(*[dr.fma(r.x, p.x, dr.fma(r.y, p.y, dr.fma(r.z, p.z, r.w * w))) for r in rows])
 
     def sample(self, patch: mi.UInt32, u: mi.Point2f, active=True):
         """A uniform point on each patch and the normal of its side.
@@ -212,8 +216,7 @@ class PatchAtlas:
         The normal points into the half-space the patch's side sees.
         """
         if self.count == 0:
-            raise AtlasError("sample: the atlas has no patches (no shape "
-                             "reflects or emits)")
+            raise AtlasError("sample: the atlas has no patches (no shape reflects or emits)")
         st = mi.Point2f(u)
         if self._has_mesh:
             shape = dr.gather(mi.UInt32, self._patch_shape, patch, active)
@@ -238,14 +241,12 @@ class PatchAtlas:
         record, local, front, active = self._hit(pi, ray, active)
         return _on_side(record, local, front, active)
 
-    def lookup_sides(self, pi: mi.PreliminaryIntersection3f, ray,
-                     active=True):
+    def lookup_sides(self, pi: mi.PreliminaryIntersection3f, ray, active=True):
         """Both sides of a hit in one lookup: ``(patch, valid)`` of the side
         the ray arrives on (as :meth:`lookup`), then of the opposite side
         (the patch that faces the segment beyond the hit)."""
         record, local, front, active = self._hit(pi, ray, active)
-        return (*_on_side(record, local, front, active),
-                *_on_side(record, local, ~front, active))
+        return (*_on_side(record, local, front, active), *_on_side(record, local, ~front, active))
 
     def _hit(self, pi, ray, active):
         """Shape record, patch within the layer, side and mask of hits."""
@@ -254,10 +255,12 @@ class PatchAtlas:
         else:
             d, o = mi.Vector3f(ray), None
             if self._needs_point:
-                raise AtlasError("lookup: parameter ray must be the mi.Ray3f "
-                                 "(not only its direction) when the scene "
-                                 "has a sphere, disk or cylinder with "
-                                 "patches")
+                raise AtlasError(
+                    "lookup: parameter ray must be the mi.Ray3f "
+                    "(not only its direction) when the scene "
+                    "has a sphere, disk or cylinder with "
+                    "patches"
+                )
         active = mi.Bool(active) & pi.is_valid()
         shape = dr.select(active, pi.shape_index, 0)
         record = dr.gather(mi.Vector4u, self._shape_table, shape, active)
@@ -285,8 +288,7 @@ class PatchAtlas:
             q = self._affine(shape, _TO_LOCAL, o + d * pi.t, m, rows)
             qx, qy = q.x, q.y
             su = g.azimuth_fraction(qx, qy)
-            sv = dr.select(sphere, 0.5 * (dr.clip(q.z, -1.0, 1.0) + 1.0),
-                           dr.select(disk, qx * qx + qy * qy, q.z))
+            sv = dr.select(sphere, 0.5 * (dr.clip(q.z, -1.0, 1.0) + 1.0), dr.select(disk, qx * qx + qy * qy, q.z))
             grid = dr.gather(mi.Vector4u, self._grid_table, shape, m)
             n_local = _analytic_normal(q, sphere, disk)
             # dot(n_world, d) has the sign of dot(n_local, to_local d)
@@ -324,8 +326,7 @@ class PatchAtlas:
         return np.asarray(self._patch_elem)
 
     def __repr__(self):
-        return (f"PatchAtlas[count={self.count}, shapes={len(self.shapes)}, "
-                f"skipped_zero_area={self.skipped_zero_area}]")
+        return f"PatchAtlas[count={self.count}, shapes={len(self.shapes)}, skipped_zero_area={self.skipped_zero_area}]"
 
 
 def _on_side(record, local, front, active):
@@ -335,12 +336,14 @@ def _on_side(record, local, front, active):
     return dr.select(valid, base + local, 0), valid
 
 
-
 def _analytic_normal(local, sphere, disk) -> mi.Vector3f:
     """The normal of an analytic shape at the local point ``local`` (the
     unit sphere, the unit disk in z = 0, the unit cylinder along z)."""
-    return mi.Vector3f(dr.select(disk, 0.0, local.x), dr.select(disk, 0.0, local.y),
-                       dr.select(sphere, local.z, dr.select(disk, 1.0, 0.0)))
+    return mi.Vector3f(
+        dr.select(disk, 0.0, local.x),
+        dr.select(disk, 0.0, local.y),
+        dr.select(sphere, local.z, dr.select(disk, 1.0, 0.0)),
+    )
 
 
 def _vector(a: np.ndarray) -> mi.Float:

@@ -64,8 +64,7 @@ from .volume import is_medium_boundary
 
 # BSDF lobes other than diffuse reflection: any of them makes a BSDF
 # non-diffuse for the atlas.
-NON_DIFFUSE_LOBES = (int(mi.BSDFFlags.All)
-                      & ~int(mi.BSDFFlags.DiffuseReflection))
+NON_DIFFUSE_LOBES = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.DiffuseReflection)
 
 # Shape types the atlas parametrises.
 _SHAPE_KINDS = {
@@ -84,9 +83,13 @@ _SIMILARITY_TOLERANCE = 1e-4
 _REBUDGET_FRACTION = 0.05
 
 
-def build_atlas(scene: mi.Scene, patches: int = 16384,
-                diffuse_approximation: bool = False, first_shot: bool = True,
-                first_shot_points: int = 4) -> PatchAtlas:
+def build_atlas(
+    scene: mi.Scene,
+    patches: int = 16384,
+    diffuse_approximation: bool = False,
+    first_shot: bool = True,
+    first_shot_points: int = 4,
+) -> PatchAtlas:
     """The patch atlas of ``scene`` (module docstring).
 
     ``patches``: the budget for the whole scene (all layers);
@@ -100,8 +103,7 @@ def build_atlas(scene: mi.Scene, patches: int = 16384,
     first_shot_points = check_int(first_shot_points, "parameter first_shot_points", 1, error=AtlasError)
     entries = _classify(scene, diffuse_approximation)
     if len(scene.emitters()) == 0:
-        warnings.warn("build_atlas: the scene has no emitter; the "
-                      "solution is zero everywhere", stacklevel=2)
+        warnings.warn("build_atlas: the scene has no emitter; the solution is zero everywhere", stacklevel=2)
 
     # Resolution from the budget; layers found black are dropped, and
     # the budget is spread again if they held a noticeable share.
@@ -110,8 +112,7 @@ def build_atlas(scene: mi.Scene, patches: int = 16384,
         rho, le = _evaluate_materials(atlas, entries)
         kept, dropped_area = _drop_black_layers(atlas, entries, rho, le)
         total_area = sum(e.area * len(e.layers) for e in entries)
-        if dropped_area <= _REBUDGET_FRACTION * (total_area + dropped_area) \
-                or attempt == 1:
+        if dropped_area <= _REBUDGET_FRACTION * (total_area + dropped_area) or attempt == 1:
             break
         entries = [e for e in entries if e.layers]
     entries = [e for e in entries if e.layers]
@@ -122,12 +123,14 @@ def build_atlas(scene: mi.Scene, patches: int = 16384,
     atlas.set_materials(rho, le, irradiance)
     if atlas.count > 2 * patches:
         # Every triangle gets at least one patch.
-        warnings.warn(f"build_atlas: {atlas.count} patches for a budget "
-                      f"(parameter patches) of {patches}: the scene "
-                      f"has more triangles than the budget", stacklevel=2)
+        warnings.warn(
+            f"build_atlas: {atlas.count} patches for a budget "
+            f"(parameter patches) of {patches}: the scene "
+            f"has more triangles than the budget",
+            stacklevel=2,
+        )
     if atlas.skipped_zero_area:
-        mi.Log(mi.LogLevel.Warn, f"build_atlas: skipped "
-               f"{atlas.skipped_zero_area} zero-area triangles")
+        mi.Log(mi.LogLevel.Warn, f"build_atlas: skipped {atlas.skipped_zero_area} zero-area triangles")
     return atlas
 
 
@@ -135,16 +138,17 @@ def build_atlas(scene: mi.Scene, patches: int = 16384,
 @dataclass
 class _Entry:
     """Build-time state of one shape (before the patch numbering exists)."""
+
     index: int
     shape: object
     name: str
     kind: int
     layers: list
     area: float
-    grid: object = None                  # TriangleGrid or (n_u, n_v)
-    local_frame: tuple = None            # mesh: (vertices, faces); analytic:
-                                         #   (to_world, normal matrix, to_local)
-    approximated: str = None             # a non-diffuse BSDF taken by diffuse_approximation: which
+    grid: object = None  # TriangleGrid or (n_u, n_v)
+    local_frame: tuple = None  # mesh: (vertices, faces); analytic:
+    #   (to_world, normal matrix, to_local)
+    approximated: str = None  # a non-diffuse BSDF taken by diffuse_approximation: which
 
 
 def shape_name(shape) -> str:
@@ -168,45 +172,57 @@ def _classify(scene, diffuse_approximation):
         name = shape_name(shape)
         bsdf = shape.bsdf()
         emitter = shape.emitter()
-        if emitter is not None and not mi.has_flag(
-                emitter.flags(), mi.EmitterFlags.Surface):
+        if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None
         if is_medium_boundary(shape) and emitter is None:
-            continue            # an index-matched medium boundary: lines pass it
+            continue  # an index-matched medium boundary: lines pass it
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
                 raise AtlasError(
                     f"shape '{name}': {shape.class_name()} shapes are "
                     f"not supported by the patch atlas (meshes, sphere, "
-                    f"disk and cylinder are)")
+                    f"disk and cylinder are)"
+                )
             continue
         flags = int(bsdf.flags()) if bsdf is not None else 0
         if bsdf is not None and flags & NON_DIFFUSE_LOBES:
             bsdf_name = bsdf.id() or "(no id)"
-            lobes = [k for k, v in mi.BSDFFlags.__members__.items()
-                     if k in ("Null", "DiffuseTransmission",
-                              "GlossyReflection", "GlossyTransmission",
-                              "DeltaReflection", "DeltaTransmission")
-                     and flags & int(v)]
-            message = (f"shape '{name}': BSDF '{bsdf_name}' of type "
-                       f"{bsdf.class_name()} is not diffuse (lobes: "
-                       f"{', '.join(lobes)}); parameter "
-                       f"diffuse_approximation=True uses its diffuse "
-                       f"reflectance instead")
+            lobes = [
+                k
+                for k, v in mi.BSDFFlags.__members__.items()
+                if k
+                in (
+                    "Null",
+                    "DiffuseTransmission",
+                    "GlossyReflection",
+                    "GlossyTransmission",
+                    "DeltaReflection",
+                    "DeltaTransmission",
+                )
+                and flags & int(v)
+            ]
+            message = (
+                f"shape '{name}': BSDF '{bsdf_name}' of type "
+                f"{bsdf.class_name()} is not diffuse (lobes: "
+                f"{', '.join(lobes)}); parameter "
+                f"diffuse_approximation=True uses its diffuse "
+                f"reflectance instead"
+            )
             if not diffuse_approximation:
                 raise AtlasError(message)
-            warnings.warn(message.replace("parameter diffuse_approximation"
-                                          "=True uses", "using"),
-                          stacklevel=3)
-        approximated = (f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"
-                        if bsdf is not None and flags & NON_DIFFUSE_LOBES else None)
+            warnings.warn(message.replace("parameter diffuse_approximation=True uses", "using"), stacklevel=3)
+        approximated = (
+            f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"
+            if bsdf is not None and flags & NON_DIFFUSE_LOBES
+            else None
+        )
         layers = ["front"]
-        if bsdf is not None and mi.has_flag(bsdf.flags(),
-                                            mi.BSDFFlags.BackSide):
+        if bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.BackSide):
             layers.append("back")
-        entry = _Entry(index=index, shape=shape, name=name, kind=kind,
-                       layers=layers, area=0.0, approximated=approximated)
+        entry = _Entry(
+            index=index, shape=shape, name=name, kind=kind, layers=layers, area=0.0, approximated=approximated
+        )
         _prepare_geometry(entry)
         entries.append(entry)
     # Mitsuba loads a scene's shapes in parallel, so scene.shapes() comes in
@@ -222,8 +238,14 @@ def _load_order_free_key(e: _Entry):
     """A key of a shape that does not depend on the order of loading: its
     id, its kind, its size and where it is."""
     box = e.shape.bbox()
-    return (e.shape.id(), e.kind, int(e.shape.primitive_count()), round(e.area, 9),
-            tuple(round(float(c), 9) for c in (*box.min, *box.max)), e.name)
+    return (
+        e.shape.id(),
+        e.kind,
+        int(e.shape.primitive_count()),
+        round(e.area, 9),
+        tuple(round(float(c), 9) for c in (*box.min, *box.max)),
+        e.name,
+    )
 
 
 def _prepare_geometry(e: _Entry):
@@ -243,31 +265,32 @@ def _prepare_geometry(e: _Entry):
     tol = _SIMILARITY_TOLERANCE
 
     def orthogonal(a, b):
-        return abs(float(np.dot(a, b))) <= tol * np.linalg.norm(a) * \
-            np.linalg.norm(b)
+        return abs(float(np.dot(a, b))) <= tol * np.linalg.norm(a) * np.linalg.norm(b)
 
     if e.kind == g.KIND_SPHERE:
-        if not (np.allclose(lens, lens[0], rtol=tol) and orthogonal(
-                cols[0], cols[1]) and orthogonal(cols[1], cols[2])
-                and orthogonal(cols[0], cols[2])):
-            raise AtlasError(f"shape '{e.name}': to_world of a sphere "
-                             f"must be a similarity (no non-uniform "
-                             f"scale or shear)")
+        if not (
+            np.allclose(lens, lens[0], rtol=tol)
+            and orthogonal(cols[0], cols[1])
+            and orthogonal(cols[1], cols[2])
+            and orthogonal(cols[0], cols[2])
+        ):
+            raise AtlasError(
+                f"shape '{e.name}': to_world of a sphere must be a similarity (no non-uniform scale or shear)"
+            )
         e.area = 4.0 * math.pi * lens[0] ** 2
     elif e.kind == g.KIND_DISK:
-        e.area = math.pi * float(np.linalg.norm(np.cross(cols[0],
-                                                         cols[1])))
+        e.area = math.pi * float(np.linalg.norm(np.cross(cols[0], cols[1])))
     else:
-        if not (math.isclose(lens[0], lens[1], rel_tol=tol) and
-                orthogonal(cols[0], cols[1]) and
-                orthogonal(cols[0], cols[2]) and
-                orthogonal(cols[1], cols[2])):
-            raise AtlasError(f"shape '{e.name}': to_world of a cylinder "
-                             f"must keep its cross-section circular")
+        if not (
+            math.isclose(lens[0], lens[1], rel_tol=tol)
+            and orthogonal(cols[0], cols[1])
+            and orthogonal(cols[0], cols[2])
+            and orthogonal(cols[1], cols[2])
+        ):
+            raise AtlasError(f"shape '{e.name}': to_world of a cylinder must keep its cross-section circular")
         e.area = 2.0 * math.pi * lens[0] * lens[2]
     if not (e.area > 0 and math.isfinite(e.area)):
-        raise AtlasError(f"shape '{e.name}': to_world gives area "
-                         f"{e.area}")
+        raise AtlasError(f"shape '{e.name}': to_world gives area {e.area}")
     normal = np.linalg.inv(lin).T
     if shape.has_flipped_normals():
         normal = -normal
@@ -311,15 +334,13 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             tri_n.append(grid.n)
             tri_first.append(grid.first)
             tri_normal.append(grid.normal)
-            tri_p.append(np.stack([v[f[:, 0]], v[f[:, 1]] - v[f[:, 0]],
-                                   v[f[:, 2]] - v[f[:, 0]]], axis=1))
+            tri_p.append(np.stack([v[f[:, 0]], v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]], axis=1))
             count = grid.count
             elem = grid.patch_tri.astype(np.int64) + tri_count
             code = grid.patch_code
             area = grid.patch_area
             used = grid.n[grid.n > 0]
-            resolution = (int(used.min()), int(used.max())) if used.size \
-                else (0, 0)
+            resolution = (int(used.min()), int(used.max())) if used.size else (0, 0)
             tri_count += grid.n.size
         else:
             nu, nv = e.grid
@@ -329,8 +350,7 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             count = nu * nv
             cells = np.arange(count, dtype=np.int64)
             elem = np.zeros(count, np.int64)
-            code = ((cells % nu) | ((cells // nu) << g.CELL_BITS)
-                    ).astype(np.uint32)
+            code = ((cells % nu) | ((cells // nu) << g.CELL_BITS)).astype(np.uint32)
             area = np.full(count, e.area / count)
             resolution = (nu, nv)
         base = first
@@ -346,32 +366,44 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             p_code.append(layer_code.astype(np.uint32))
             p_area.append(area)
             first += count
-        records.append(ShapeRecord(
-            index=i, name=e.name, type=g.KIND_NAMES[e.kind], first=base,
-            count=count, layers=tuple(e.layers), resolution=resolution,
-            area=e.area))
+        records.append(
+            ShapeRecord(
+                index=i,
+                name=e.name,
+                type=g.KIND_NAMES[e.kind],
+                first=base,
+                count=count,
+                layers=tuple(e.layers),
+                resolution=resolution,
+                area=e.area,
+            )
+        )
 
     def cat(parts, dtype, shape=(0,)):
-        return np.concatenate(parts).astype(dtype) if parts else \
-            np.zeros(shape, dtype)
+        return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
 
     tp = cat(tri_p, np.float64, (0, 3, 3))
     return PatchLayout(
-        shapes=records, skipped_zero_area=skipped, area64=cat(p_area, np.float64),
-        patch_shape=cat(p_shape, np.uint32), patch_elem=cat(p_elem, np.uint32), patch_code=cat(p_code, np.uint32),
+        shapes=records,
+        skipped_zero_area=skipped,
+        area64=cat(p_area, np.float64),
+        patch_shape=cat(p_shape, np.uint32),
+        patch_elem=cat(p_elem, np.uint32),
+        patch_code=cat(p_code, np.uint32),
         shape_table=np.stack([kind, tri_offset, front_base, back_base], 1),
         grid_table=np.stack([n_u, n_v, flipped, np.zeros_like(n_u)], 1),
         tri_table=np.stack([cat(tri_n, np.uint32), cat(tri_first, np.uint32)], 1),
-        tri_normal=cat(tri_normal, np.float64, (0, 3)), tri_p=tp,
+        tri_normal=cat(tri_normal, np.float64, (0, 3)),
+        tri_p=tp,
         frames=np.concatenate([to_world, normal_m, to_local], axis=1),
-        kinds=frozenset(int(e.kind) for e in entries))
+        kinds=frozenset(int(e.kind) for e in entries),
+    )
 
 
 def _grid(e: _Entry, target_area):
     if e.kind == g.KIND_MESH:
         v, f = e.local_frame
-        return g.triangle_grid(v, f, e.shape.has_flipped_normals(),
-                               target_area)
+        return g.triangle_grid(v, f, e.shape.has_flipped_normals(), target_area)
     k = e.area / target_area
     tw = e.local_frame[0]
     if e.kind == g.KIND_SPHERE:
@@ -395,8 +427,17 @@ def atlas_entries(scene: mi.Scene, atlas: PatchAtlas) -> list:
     re-evaluating the materials on the same patches needs."""
     shapes = scene.shapes()
     kinds = {name: kind for kind, name in g.KIND_NAMES.items()}
-    return [_Entry(index=rec.index, shape=shapes[rec.index], name=rec.name, kind=kinds[rec.type],
-                   layers=list(rec.layers), area=rec.area) for rec in atlas.shapes]
+    return [
+        _Entry(
+            index=rec.index,
+            shape=shapes[rec.index],
+            name=rec.name,
+            kind=kinds[rec.type],
+            layers=list(rec.layers),
+            area=rec.area,
+        )
+        for rec in atlas.shapes
+    ]
 
 
 def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
@@ -419,8 +460,9 @@ def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
     return True
 
 
-def refresh_materials(scene: mi.Scene, atlas: PatchAtlas, first_shot: bool, delta_changed: bool,
-                      first_shot_points: int = 4) -> None:
+def refresh_materials(
+    scene: mi.Scene, atlas: PatchAtlas, first_shot: bool, delta_changed: bool, first_shot_points: int = 4
+) -> None:
     """Evaluate ``rho`` and ``Le`` again on the same patches (the scene's
     materials changed, not its geometry: check :func:`layers_unchanged`
     first), with the build's checks, and set them on ``atlas``; the first
@@ -450,8 +492,7 @@ def material_arrays(scene: mi.Scene, atlas: PatchAtlas) -> tuple[mi.Color3f, mi.
             start = rec.first + k * rec.count
             index = dr.arange(mi.UInt32, start, start + rec.count)
             if bsdf is not None and rec.count:
-                dr.scatter(rho, _patch_means_dr(atlas, e, start, rec.count, bsdf, bsdf.eval_diffuse_reflectance),
-                           index)
+                dr.scatter(rho, _patch_means_dr(atlas, e, start, rec.count, bsdf, bsdf.eval_diffuse_reflectance), index)
             if emitter is not None and rec.count:
                 dr.scatter(le, _patch_means_dr(atlas, e, start, rec.count, emitter, emitter.eval), index)
     return rho, le
@@ -466,11 +507,10 @@ def _evaluate_materials(atlas: PatchAtlas, entries):
     le = np.zeros((atlas.count, 3))
     for rec, e in zip(atlas.shapes, entries):
         bsdf, emitter = e.shape.bsdf(), e.shape.emitter()
-        if emitter is not None and not mi.has_flag(
-                emitter.flags(), mi.EmitterFlags.Surface):
+        if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None
         _check_textures(e, bsdf, emitter)
-        if rec.count == 0:       # a mesh of zero-area triangles only
+        if rec.count == 0:  # a mesh of zero-area triangles only
             continue
         for k in range(len(rec.layers)):
             start = rec.first + k * rec.count
@@ -517,7 +557,7 @@ def _patch_means(atlas: PatchAtlas, e: _Entry, start: int, count: int, material,
     for first, n, per_patch, si in _patch_points(atlas, e, start, count, material):
         # (a uniform value may come back as one entry for all points)
         values = np.broadcast_to(_numpy(evaluate(si)).T, (n * per_patch, 3))
-        sums[first: first + n] = values.reshape(n, per_patch, 3).sum(axis=1)
+        sums[first : first + n] = values.reshape(n, per_patch, 3).sum(axis=1)
     return sums / per_patch
 
 
@@ -542,7 +582,7 @@ def _patch_points(atlas: PatchAtlas, e: _Entry, start: int, count: int, material
         centre = mi.Float(1.0 / 3.0 if e.kind == g.KIND_MESH else 0.5)
         yield 0, count, 1, _interaction(atlas, patch, e, centre, centre)
         return
-    m = patch_samples(texel_count(material) or _SAMPLES_MAX ** 2, count)
+    m = patch_samples(texel_count(material) or _SAMPLES_MAX**2, count)
     per_patch = m * m
     chunk = max(1, _SAMPLES_CHUNK // per_patch)
     for first in range(0, count, chunk):
@@ -551,10 +591,12 @@ def _patch_points(atlas: PatchAtlas, e: _Entry, start: int, count: int, material
         patch = start + first + index // per_patch
         stratum = index % per_patch
         # Per-lane jitter from a counter-based stream: deterministic for the layer.
-        rng = mi.PCG32(size=n * per_patch, initstate=_SAMPLES_SEED, initseq=mi.UInt64(start + first) * per_patch
-                       + mi.UInt64(index))
-        u = mi.Point2f((mi.Float(stratum % m) + rng.next_float32()) / m,
-                       (mi.Float(stratum // m) + rng.next_float32()) / m)
+        rng = mi.PCG32(
+            size=n * per_patch, initstate=_SAMPLES_SEED, initseq=mi.UInt64(start + first) * per_patch + mi.UInt64(index)
+        )
+        u = mi.Point2f(
+            (mi.Float(stratum % m) + rng.next_float32()) / m, (mi.Float(stratum // m) + rng.next_float32()) / m
+        )
         if e.kind == g.KIND_MESH:
             u = mi.warp.square_to_uniform_triangle(u)
         yield first, n, per_patch, _interaction(atlas, patch, e, u.x, u.y)
@@ -570,7 +612,7 @@ def _check_textures(e: _Entry, bsdf, emitter):
                 lo, hi = 0.0, None
             elif "reflectance" in parameter.split(".")[-1]:
                 lo, hi = 0.0, 1.0
-            else:                # roughness, index of refraction: only finite
+            else:  # roughness, index of refraction: only finite
                 lo, hi = None, None
             owner = f"{role} '{material.id() or material.class_name()}'"
             check_data(data, f"shape '{e.name}': texture '{parameter}' ({source}) of {owner}", AtlasError, lo, hi)
@@ -581,8 +623,7 @@ def _interaction(atlas: PatchAtlas, patch, e: _Entry, s, t):
     seen from the patch's side."""
     p, n, prim_uv, prim_index = atlas.locate(patch, s, t)
     # A ray arriving along -n (the side's normal) at distance delta.
-    delta = dr.maximum(dr.sqrt(dr.gather(mi.Float, atlas.area, patch)),
-                       1e-4) * 1e-2
+    delta = dr.maximum(dr.sqrt(dr.gather(mi.Float, atlas.area, patch)), 1e-4) * 1e-2
     ray = mi.Ray3f(p + n * delta, -n)
     pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(patch))
     pi.t = delta
@@ -607,8 +648,7 @@ def _drop_black_layers(atlas: PatchAtlas, entries, rho, le):
     for rec, e in zip(atlas.shapes, entries):
         layers = []
         for k, layer in enumerate(rec.layers):
-            sl = slice(rec.first + k * rec.count,
-                       rec.first + (k + 1) * rec.count)
+            sl = slice(rec.first + k * rec.count, rec.first + (k + 1) * rec.count)
             # NaN counts as not black, so validation reports it.
             live = not ((rho[sl] == 0).all() and (le[sl] == 0).all())
             if live:
@@ -629,21 +669,19 @@ def _validate(atlas: PatchAtlas, rho, le, approximated):
         sl = slice(rec.first, rec.first + rec.total)
         bsdf = approximated.get(rec.name)
         source = f" (the diffuse approximation of {bsdf})" if bsdf else ""
-        for what, values in (("reflectance" + source, rho[sl]),
-                             ("radiance", le[sl])):
+        for what, values in (("reflectance" + source, rho[sl]), ("radiance", le[sl])):
             if not np.isfinite(values).all():
-                raise AtlasError(f"shape '{rec.name}': {what} is NaN "
-                                 f"or Inf on some patches")
+                raise AtlasError(f"shape '{rec.name}': {what} is NaN or Inf on some patches")
             if (values < 0).any():
-                raise AtlasError(f"shape '{rec.name}': negative {what} "
-                                 f"({values.min():g})")
+                raise AtlasError(f"shape '{rec.name}': negative {what} ({values.min():g})")
         if (rho[sl] > 1).any() and bsdf:
             raise AtlasError(
                 f"shape '{rec.name}': the diffuse approximation of {bsdf} gives {rho[sl].max():g} on some "
                 f"patches, which is not a reflectance (a non-diffuse BSDF's diffuse reflectance need not be "
                 f"at most 1) and makes the transport no contraction; use a diffuse BSDF, or a BSDF whose "
-                f"diffuse reflectance is at most 1")
+                f"diffuse reflectance is at most 1"
+            )
         if (rho[sl] > 1).any():
             raise AtlasError(
-                f"shape '{rec.name}': reflectance above 1 ("
-                f"{rho[sl].max():g}) makes the transport no contraction")
+                f"shape '{rec.name}': reflectance above 1 ({rho[sl].max():g}) makes the transport no contraction"
+            )

@@ -84,7 +84,7 @@ def fit_ar1(s: np.ndarray) -> dict | None:
     c = float(y.mean() - phi * x.mean())
     resid = y - c - phi * x
     target = c / (1.0 - phi) if phi != 1.0 else math.inf
-    return {"phi": phi, "target": target, "sigma_eta2": float(np.mean(resid ** 2))}
+    return {"phi": phi, "target": target, "sigma_eta2": float(np.mean(resid**2))}
 
 
 def decide(s) -> tuple[str, dict]:
@@ -95,7 +95,7 @@ def decide(s) -> tuple[str, dict]:
     if n < 3 or not np.all(np.isfinite(s)):
         return WAIT, {"n": n}
     fit = fit_ar1(s)
-    if fit is None:                      # constant: stationary from the first step
+    if fit is None:  # constant: stationary from the first step
         return KEEP, {"n": n, "reason": "constant"}
     phi = fit["phi"]
     if not -1.0 < phi < 1.0:
@@ -103,15 +103,15 @@ def decide(s) -> tuple[str, dict]:
     tau = 1.0 / (1.0 - max(phi, 0.0))
     if h < DECAYS * tau:
         return WAIT, {"n": n, "tau": tau, **fit}
-    long_run = fit["sigma_eta2"] / (1.0 - phi) ** 2          # n x the variance of a mean of n steps
+    long_run = fit["sigma_eta2"] / (1.0 - phi) ** 2  # n x the variance of a mean of n steps
     spread = fit["sigma_eta2"] / (1.0 - phi * phi) + long_run / n
     delta = float(s[0] - fit["target"])
     info = {"n": n, "tau": tau, "delta": delta, "spread": math.sqrt(spread), **fit}
     if abs(delta) <= SIGNIFICANCE * math.sqrt(spread):
         return KEEP, info
-    bias_all = delta * (1.0 - phi ** n) / ((1.0 - phi) * n)
-    bias_half = delta * phi ** h * (1.0 - phi ** (n - h)) / ((1.0 - phi) * (n - h))
-    mse_all = bias_all ** 2 + long_run / n
-    mse_half = bias_half ** 2 + long_run / (n - h)
+    bias_all = delta * (1.0 - phi**n) / ((1.0 - phi) * n)
+    bias_half = delta * phi**h * (1.0 - phi ** (n - h)) / ((1.0 - phi) * (n - h))
+    mse_all = bias_all**2 + long_run / n
+    mse_half = bias_half**2 + long_run / (n - h)
     info.update(mse_all=mse_all, mse_half=mse_half)
     return (RESTART if mse_half < mse_all else KEEP), info

@@ -100,7 +100,7 @@ DEFAULT_LINE_BUDGET = 6 * 256 * 256
 _ONE_MINUS_EPS = float(np.nextafter(np.float32(1), np.float32(0)))
 
 # Hits closer than this fraction of the scene's size along a line are one hit.
-_EPS_SCALE = 2.0 ** -16
+_EPS_SCALE = 2.0**-16
 
 
 def clamp_unit(u):
@@ -126,12 +126,12 @@ def axis_set(count: int) -> np.ndarray:
     elif count == 4:
         a = np.array([[1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]], dtype=float)
     elif count == 6:
-        g = (1 + 5 ** 0.5) / 2
+        g = (1 + 5**0.5) / 2
         a = np.array([[0, 1, g], [0, 1, -g], [1, g, 0], [1, -g, 0], [g, 0, 1], [-g, 0, 1]], dtype=float)
     else:
         k = np.arange(count) + 0.5
         z = 1 - k / count
-        phi = k * math.pi * (3 - 5 ** 0.5)
+        phi = k * math.pi * (3 - 5**0.5)
         r = np.sqrt(1 - z * z)
         a = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
     return a / np.linalg.norm(a, axis=1, keepdims=True)
@@ -194,8 +194,14 @@ def typical_patch_edge(areas) -> float:
     return math.sqrt(float(np.median(a))) if a.size else 0.0
 
 
-def pace(patch_edge: float, diameter: float, budget: int = DEFAULT_LINE_BUDGET, *,
-         lines: int | None = None, directions: int | None = None) -> tuple[int, int]:
+def pace(
+    patch_edge: float,
+    diameter: float,
+    budget: int = DEFAULT_LINE_BUDGET,
+    *,
+    lines: int | None = None,
+    directions: int | None = None,
+) -> tuple[int, int]:
     """``(lines, directions)`` of a step: each given one as it is, the others
     by the rule.
 
@@ -232,8 +238,14 @@ def pace(patch_edge: float, diameter: float, budget: int = DEFAULT_LINE_BUDGET, 
     return lines, check_int(directions, "parameter directions (bundles per step)", 1)
 
 
-def scene_pace(scene: mi.Scene, atlas, budget: int = DEFAULT_LINE_BUDGET, *, lines: int | None = None,
-               directions: int | None = None) -> tuple[int, int]:
+def scene_pace(
+    scene: mi.Scene,
+    atlas,
+    budget: int = DEFAULT_LINE_BUDGET,
+    *,
+    lines: int | None = None,
+    directions: int | None = None,
+) -> tuple[int, int]:
     """:func:`pace` with the patch edge of ``atlas`` and the diameter of the
     sphere the bundles of ``scene`` cover."""
     if lines is not None and directions is not None:
@@ -254,8 +266,9 @@ class RandomDirections:
     ``directions``: ``D`` bundles per step; ``offset``: ``jitter`` or
     ``fixed`` (module docstring)."""
 
-    def __init__(self, scene: mi.Scene, atlas, lines: int = 256, directions: int = DEFAULT_DIRECTIONS,
-                 offset: str = "jitter"):
+    def __init__(
+        self, scene: mi.Scene, atlas, lines: int = 256, directions: int = DEFAULT_DIRECTIONS, offset: str = "jitter"
+    ):
         self.lines = check_int(lines, "parameter lines (the bundle is lines x lines)", 1)
         self.directions = check_int(directions, "parameter directions (bundles per step)", 1)
         self.offset = check_choice(offset, "parameter offset", OFFSETS)
@@ -331,7 +344,7 @@ class RandomDirections:
         """``Phi`` per patch: the radiance each patch receives along the lines,
         times the cell area."""
         atlas, dA = self.atlas, self.cell_area
-        if atlas.count == 0:           # nothing reflects or emits: nothing to carry
+        if atlas.count == 0:  # nothing reflects or emits: nothing to carry
             return dr.zeros(mi.Color3f, 0)
         # Inside the walk the radiance (times dA) and Phi are kept packed, four
         # floats per patch: each gather and scatter-add of a hit is then one
@@ -365,9 +378,11 @@ class RandomDirections:
             first = first & ~hit
             return first, prev, prev_ok
 
-        state = (mi.Bool(True),                 # no hit yet on this line
-                 mi.UInt32(0),                  # patch facing the segment ahead of the last hit
-                 mi.Bool(False))                # ... and whether that side has a patch
+        state = (
+            mi.Bool(True),  # no hit yet on this line
+            mi.UInt32(0),  # patch facing the segment ahead of the last hit
+            mi.Bool(False),
+        )  # ... and whether that side has a patch
         state = walk_lines(self.scene, o, w, active, self.eps, visit, state)
 
         if env:
@@ -383,8 +398,7 @@ class RandomDirections:
 
 
 @dr.syntax
-def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float,
-               visit, state):
+def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float, visit, state):
     """Follow the lines ``o + t w`` through all their hits in one symbolic
     loop, calling ``state = visit(ray, pi, hit, state)`` at every hit (``hit``
     is the lane mask; ``pi`` the preliminary intersection of ``ray``). ``Ray3f`` has no
@@ -392,9 +406,9 @@ def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, 
     fixed origin, so hits within ``eps`` of the previous one are skipped and
     rounding does not accumulate along the line."""
     # ------------------------------------------------------------ loop state
-    t = mi.Float(0)               # distance along the line where the search resumes
-    active = mi.Bool(active)      # lines that may have further hits
-    state = state                 # the visitor's state
+    t = mi.Float(0)  # distance along the line where the search resumes
+    active = mi.Bool(active)  # lines that may have further hits
+    state = state  # the visitor's state
 
     while active:
         ray = mi.Ray3f(dr.fma(w, t, o), w)
@@ -404,15 +418,17 @@ def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, 
         # Resume past the hit; never by less than 8 ulps of the distance, so
         # the walk ends whatever eps is.
         t_hit = t + pi.t
-        t = dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0 ** -20), t)
+        t = dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0**-20), t)
         active = hit
     return state
 
 
 def bare_walk(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float) -> mi.UInt32:
     """The number of hits of each line, by the same walk the operator uses."""
+
     def count(ray, pi, hit, n):
         return n + dr.select(hit, 1, 0)
+
     return walk_lines(scene, o, w, active, eps, count, mi.UInt32(0))
 
 

@@ -65,8 +65,7 @@ def camera_rays(scene: mi.Scene, per_pixel: int, seed: int = 0):
     pix = np.repeat(np.arange(W * H), per_pixel)
     px = (pix % W + rng.random(pix.size)) / W
     py = (pix // W + rng.random(pix.size)) / H
-    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(px.astype(np.float32), py.astype(np.float32)),
-                               mi.Point2f(0.5, 0.5))
+    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(px.astype(np.float32), py.astype(np.float32)), mi.Point2f(0.5, 0.5))
     return mi.Ray3f(ray), (H, W)
 
 
@@ -84,18 +83,25 @@ def mis_weight(pdf_a, pdf_b):
 
 
 # ------------------------------------------------------------ the display
-def surface_radiance(scene: mi.Scene, atlas, radiance: mi.Color3f, ray: mi.Ray3f,
-                     active: mi.Bool, display: str = "patch", sampler: mi.Sampler = None):
+def surface_radiance(
+    scene: mi.Scene,
+    atlas,
+    radiance: mi.Color3f,
+    ray: mi.Ray3f,
+    active: mi.Bool,
+    display: str = "patch",
+    sampler: mi.Sampler = None,
+):
     """Radiance arriving along ``ray`` from the patch solution ``radiance``
     (``mi.Color3f`` over the atlas's patches) through the display
     ``display`` (one of :data:`DISPLAYS`; ``sampler``: the sensor's, for
     ``gather`` and ``nee``); returns ``(L, hit)``. Differentiable in
     ``radiance`` and in the atlas's materials (Dr.Jit's AD)."""
-    if display not in DISPLAYS:                      # the settings validate it; a direct caller may not
+    if display not in DISPLAYS:  # the settings validate it; a direct caller may not
         raise ValueError(f"surface_radiance: display must be one of {DISPLAYS}, got {display!r}")
     pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
     hit = active & pi.is_valid()
-    if atlas.count == 0 and display != "nee":        # no patch anywhere: surfaces are black
+    if atlas.count == 0 and display != "nee":  # no patch anywhere: surfaces are black
         return _sky(scene, ray, active & ~hit), hit
     si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
 
@@ -128,8 +134,10 @@ def _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler) -
     incoming = _patch_value(atlas, radiance, pi2, ray2, hit2)
     incoming += _sky(scene, ray2, has_patch & ~hit2)
     first_shot = atlas.emission - atlas.emission_area
-    return (dr.gather(mi.Color3f, first_shot, patch, has_patch)
-            + dr.gather(mi.Color3f, atlas.rho, patch, has_patch) * incoming)
+    return (
+        dr.gather(mi.Color3f, first_shot, patch, has_patch)
+        + dr.gather(mi.Color3f, atlas.rho, patch, has_patch) * incoming
+    )
 
 
 def _patch_value(atlas, values: mi.Color3f, pi, ray, active) -> mi.Color3f:
@@ -164,13 +172,13 @@ def _first_vertex(scene, atlas, radiance, si, active, sampler) -> mi.Color3f:
     pi2 = scene.ray_intersect_preliminary(ray2, coherent=False, active=active_b)
     si2 = pi2.compute_surface_interaction(ray2, mi.RayFlags.All, active_b)
     hit2 = active_b & si2.is_valid()
-    emitted = si2.emitter(scene, active_b).eval(si2, active_b)    # the environment where it leaves
+    emitted = si2.emitter(scene, active_b).eval(si2, active_b)  # the environment where it leaves
     ds2 = mi.DirectionSample3f(scene, si2, si)
     delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
     em_pdf = scene.pdf_emitter_direction(si, ds2, active_b & ~delta)
     w_bsdf = dr.select(delta, 1.0, mis_weight(bs.pdf, em_pdf))
     incoming = w_bsdf * emitted
-    if atlas.count:                                  # a scene without patches reflects nothing
+    if atlas.count:  # a scene without patches reflects nothing
         incoming += _patch_value(atlas, radiance - atlas.emission_area, pi2, ray2, hit2)
     L += dr.select(active_b, bsdf_weight * incoming, 0.0)
     return L

@@ -7,8 +7,7 @@ import drjit as dr
 import mitsuba as mi
 
 
-def environment_radiance(environment, toward: mi.Vector3f, active: mi.Bool = True,
-                         wavelengths=None) -> mi.Color3f:
+def environment_radiance(environment, toward: mi.Vector3f, active: mi.Bool = True, wavelengths=None) -> mi.Color3f:
     """Radiance of the environment emitter ``environment`` (``scene.environment()``)
     arriving from direction ``toward``, i.e. seen along a ray leaving the
     scene in direction ``toward``; zero (one lane) without an environment.

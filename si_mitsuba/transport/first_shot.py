@@ -50,11 +50,10 @@ _CHUNK_POINTS = 1 << 21
 
 def delta_emitters(scene: mi.Scene) -> list:
     """Point, spot and directional emitters of the scene."""
-    delta = int(mi.EmitterFlags.DeltaPosition) | \
-        int(mi.EmitterFlags.DeltaDirection)
-    return [e for e in scene.emitters()
-            if int(e.flags()) & delta and
-            not mi.has_flag(e.flags(), mi.EmitterFlags.Surface)]
+    delta = int(mi.EmitterFlags.DeltaPosition) | int(mi.EmitterFlags.DeltaDirection)
+    return [
+        e for e in scene.emitters() if int(e.flags()) & delta and not mi.has_flag(e.flags(), mi.EmitterFlags.Surface)
+    ]
 
 
 def reflected_first_shot(rho: np.ndarray, irradiance: np.ndarray) -> np.ndarray:
@@ -70,8 +69,7 @@ def stratified_parameters(m: int):
     grids: midpoints of the m x m cells. Both have equal-area strata.
     """
     i, j, down = g.decode_subtriangle_numpy(np.arange(m * m), m)
-    tri = np.stack([(i + np.where(down, 2, 1) / 3) / m,
-                    (j + np.where(down, 2, 1) / 3) / m], axis=1)
+    tri = np.stack([(i + np.where(down, 2, 1) / 3) / m, (j + np.where(down, 2, 1) / 3) / m], axis=1)
     a, b = np.meshgrid(np.arange(m), np.arange(m), indexing="ij")
     grid = np.stack([(a.ravel() + 0.5) / m, (b.ravel() + 0.5) / m], axis=1)
     return tri, grid
@@ -79,11 +77,13 @@ def stratified_parameters(m: int):
 
 def _visibility(scene: mi.Scene):
     """The transmittance of an empty scene: 1 unless a surface is in the way."""
+
     def transmittance(o, w, t_max, active):
         ray = mi.Ray3f(o, w)
         ray.maxt = t_max
         blocked = scene.ray_test(ray, active)
         return dr.select(blocked, 0.0, 1.0), mi.Bool(False)
+
     return transmittance
 
 
@@ -106,11 +106,10 @@ def first_shot_irradiance(scene: mi.Scene, atlas, m: int = 4, transmittance=None
         count = stop - start
         patch = np.repeat(np.arange(start, stop, dtype=np.uint32), per_patch)
         mesh = np.repeat(is_mesh[start:stop], per_patch)
-        st = np.where(mesh[:, None], np.tile(tri_st, (count, 1)),
-                      np.tile(grid_st, (count, 1)))
-        p, n, _, _ = atlas.locate(mi.UInt32(patch),
-                                  mi.Float(st[:, 0].astype(np.float32)),
-                                  mi.Float(st[:, 1].astype(np.float32)))
+        st = np.where(mesh[:, None], np.tile(tri_st, (count, 1)), np.tile(grid_st, (count, 1)))
+        p, n, _, _ = atlas.locate(
+            mi.UInt32(patch), mi.Float(st[:, 0].astype(np.float32)), mi.Float(st[:, 1].astype(np.float32))
+        )
         it = dr.zeros(mi.SurfaceInteraction3f, patch.size)
         it.p, it.n = p, n
         it.sh_frame = mi.Frame3f(n)

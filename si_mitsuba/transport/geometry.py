@@ -50,8 +50,7 @@ KIND_SPHERE = 2
 KIND_DISK = 3
 KIND_CYLINDER = 4
 
-KIND_NAMES = {KIND_MESH: "mesh", KIND_SPHERE: "sphere", KIND_DISK: "disk",
-              KIND_CYLINDER: "cylinder"}
+KIND_NAMES = {KIND_MESH: "mesh", KIND_SPHERE: "sphere", KIND_DISK: "disk", KIND_CYLINDER: "cylinder"}
 
 # Cell codes pack two 15-bit cell coordinates and a flag (the downward
 # sub-triangle); bit 31 marks the back layer in per-patch codes.
@@ -69,14 +68,15 @@ DEGENERATE_RELATIVE_AREA = 1e-12
 @dataclass
 class TriangleGrid:
     """Subdivision of a triangle mesh (numpy, one entry per triangle/patch)."""
-    n: np.ndarray            # (T,) uint32 resolution per triangle (0: skipped)
-    first: np.ndarray        # (T,) uint32 first sub-triangle (within the layer)
-    area: np.ndarray         # (T,) float64 triangle areas
-    normal: np.ndarray       # (T, 3) float64 unit normals (Mitsuba orientation)
-    patch_tri: np.ndarray    # (P,) uint32 triangle of each patch
-    patch_code: np.ndarray   # (P,) uint32 packed (i, j, down)
-    patch_area: np.ndarray   # (P,) float64
-    skipped: int             # zero-area triangles
+
+    n: np.ndarray  # (T,) uint32 resolution per triangle (0: skipped)
+    first: np.ndarray  # (T,) uint32 first sub-triangle (within the layer)
+    area: np.ndarray  # (T,) float64 triangle areas
+    normal: np.ndarray  # (T, 3) float64 unit normals (Mitsuba orientation)
+    patch_tri: np.ndarray  # (P,) uint32 triangle of each patch
+    patch_code: np.ndarray  # (P,) uint32 packed (i, j, down)
+    patch_area: np.ndarray  # (P,) float64
+    skipped: int  # zero-area triangles
 
     @property
     def count(self) -> int:
@@ -89,34 +89,34 @@ def triangle_areas(v0, v1, v2):
     return 0.5 * np.linalg.norm(c, axis=1), c
 
 
-def triangle_grid(vertices: np.ndarray, faces: np.ndarray, flipped: bool,
-                  target_area: float) -> TriangleGrid:
+def triangle_grid(vertices: np.ndarray, faces: np.ndarray, flipped: bool, target_area: float) -> TriangleGrid:
     """Split every triangle into n^2 sub-triangles, n = round(sqrt(A / a))."""
     v = vertices.astype(np.float64)
     f = faces.astype(np.int64)
     v0, v1, v2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     area, c = triangle_areas(v0, v1, v2)
-    edge2 = np.max(np.stack([np.sum((v1 - v0) ** 2, 1),
-                             np.sum((v2 - v1) ** 2, 1),
-                             np.sum((v0 - v2) ** 2, 1)]), axis=0)
+    edge2 = np.max(np.stack([np.sum((v1 - v0) ** 2, 1), np.sum((v2 - v1) ** 2, 1), np.sum((v0 - v2) ** 2, 1)]), axis=0)
     good = (area > DEGENERATE_RELATIVE_AREA * edge2) & np.isfinite(area)
     safe = np.where(good, 2.0 * area, 1.0)
     normal = c / safe[:, None] * (-1.0 if flipped else 1.0)
-    n = np.where(good, np.clip(np.rint(np.sqrt(area / target_area)), 1,
-                               CELL_MAX), 0).astype(np.int64)
+    n = np.where(good, np.clip(np.rint(np.sqrt(area / target_area)), 1, CELL_MAX), 0).astype(np.int64)
     counts = n * n
     first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     total = int(counts.sum())
     patch_tri = np.repeat(np.arange(f.shape[0], dtype=np.int64), counts)
     k = np.arange(total, dtype=np.int64) - np.repeat(first, counts)
     i, j, down = decode_subtriangle_numpy(k, n[patch_tri])
-    code = (i | (j << CELL_BITS) | (down.astype(np.int64) << 30))
+    code = i | (j << CELL_BITS) | (down.astype(np.int64) << 30)
     return TriangleGrid(
-        n=n.astype(np.uint32), first=first.astype(np.uint32), area=area,
-        normal=normal, patch_tri=patch_tri.astype(np.uint32),
+        n=n.astype(np.uint32),
+        first=first.astype(np.uint32),
+        area=area,
+        normal=normal,
+        patch_tri=patch_tri.astype(np.uint32),
         patch_code=code.astype(np.uint32),
         patch_area=(area[patch_tri] / counts[patch_tri]),
-        skipped=int((~good).sum()))
+        skipped=int((~good).sum()),
+    )
 
 
 def decode_subtriangle_numpy(k, n):
@@ -152,8 +152,7 @@ def subtriangle_index_numpy(b1, b2, n):
 def grid_resolution(patches: float, aspect: float) -> tuple[int, int]:
     """(n_u, n_v) with n_u n_v ~ patches and n_u / n_v ~ aspect."""
     patches = max(1.0, patches)
-    n_v = int(np.clip(round(math.sqrt(patches / max(aspect, 1e-9))), 1,
-                      CELL_MAX))
+    n_v = int(np.clip(round(math.sqrt(patches / max(aspect, 1e-9))), 1, CELL_MAX))
     n_u = int(np.clip(round(patches / n_v), 1, CELL_MAX))
     return n_u, n_v
 
@@ -172,8 +171,7 @@ def subtriangle_index(b1: mi.Float, b2: mi.Float, n: mi.UInt32) -> mi.UInt32:
     j = dr.clip(mi.Int32(dr.floor(y)), 0, nm1)
     over = (i + j) > nm1
     i = dr.select(over, nm1 - j, i)
-    down = ~over & ((x - mi.Float(i)) + (y - mi.Float(j)) >= 1) & \
-        ((i + j) < nm1)
+    down = ~over & ((x - mi.Float(i)) + (y - mi.Float(j)) >= 1) & ((i + j) < nm1)
     row = j * (2 * mi.Int32(n) - j)
     return mi.UInt32(row + 2 * i + dr.select(down, 1, 0))
 

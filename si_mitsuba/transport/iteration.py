@@ -36,16 +36,19 @@ class StochasticIteration:
     per-step scalar (the patch areas; default: equal).
     """
 
-    def __init__(self, emission: mi.Color3f, burn_in: int | str = 0, start: mi.Color3f | None = None,
-                 weights=None):
+    def __init__(self, emission: mi.Color3f, burn_in: int | str = 0, start: mi.Color3f | None = None, weights=None):
         self.auto = isinstance(burn_in, str) and burn_in == "auto"
-        self.burn_in = "auto" if self.auto else check_int(
-            burn_in, "StochasticIteration: burn_in (iterates left out of the mean, or 'auto')", 0)
+        self.burn_in = (
+            "auto"
+            if self.auto
+            else check_int(burn_in, "StochasticIteration: burn_in (iterates left out of the mean, or 'auto')", 0)
+        )
         self.emission = mi.Color3f(emission)
         self.start = mi.Color3f(self.emission if start is None else start)
         if dr.width(self.start) != dr.width(self.emission):
-            raise ParameterError(f"StochasticIteration: start has {dr.width(self.start)} entries, the emission "
-                                 f"{dr.width(self.emission)}")
+            raise ParameterError(
+                f"StochasticIteration: start has {dr.width(self.start)} entries, the emission {dr.width(self.emission)}"
+            )
         self._weights = _weights(weights, dr.width(self.emission)) if self.auto else None
         dr.eval(self.emission, self.start)
         self.reset()
@@ -93,7 +96,7 @@ class StochasticIteration:
     def mean(self) -> mi.Array3f64:
         """The mean of the kept iterates; before any iterate is kept (no step
         yet, or within the burn-in) the latest iterate stands in for it."""
-        if self.kept == 0 or dr.width(self.total) == 0:     # (no patches: nothing to divide)
+        if self.kept == 0 or dr.width(self.total) == 0:  # (no patches: nothing to divide)
             return mi.Array3f64(self.current)
         # kept as an opaque value, not a literal: a literal is baked into the
         # kernel, so every render (a new kept) compiled a kernel of its own, a
@@ -129,10 +132,16 @@ class StochasticIteration:
         return self.auto and self._auto["decision"] is None
 
     def _reset_auto(self) -> None:
-        self._auto = {"decision": None, "restart": None, "decided_at": None, "series": [],
-                      "snapshot": None, "snapshot_at": None}
+        self._auto = {
+            "decision": None,
+            "restart": None,
+            "decided_at": None,
+            "series": [],
+            "snapshot": None,
+            "snapshot_at": None,
+        }
         self._pending = []
-        if self.auto and self.size == 0:                   # nothing to watch
+        if self.auto and self.size == 0:  # nothing to watch
             self._auto.update(decision=auto_rule.KEEP, decided_at=0)
 
     def _auto_step(self) -> None:
@@ -175,16 +184,22 @@ class StochasticIteration:
         per-step series while undecided) and ``"auto_snapshot"``: (3, P)
         float64 (the sum at the latest restart candidate, or empty): what
         :meth:`set_state` restores."""
-        state = {"iterations": int(self.iterations),
-                 "current": _channels(self.current, np.float32),
-                 "total": _channels(self.total, np.float64)}
+        state = {
+            "iterations": int(self.iterations),
+            "current": _channels(self.current, np.float32),
+            "total": _channels(self.total, np.float64),
+        }
         if self.auto:
             self._flush()
             a = self._auto
-            state["auto"] = {"decision": a["decision"], "restart": a["restart"], "decided_at": a["decided_at"],
-                             "series": list(a["series"]), "snapshot_at": a["snapshot_at"]}
-            state["auto_snapshot"] = (np.zeros((3, 0)) if a["snapshot"] is None
-                                      else _channels(a["snapshot"], np.float64))
+            state["auto"] = {
+                "decision": a["decision"],
+                "restart": a["restart"],
+                "decided_at": a["decided_at"],
+                "series": list(a["series"]),
+                "snapshot_at": a["snapshot_at"],
+            }
+            state["auto_snapshot"] = np.zeros((3, 0)) if a["snapshot"] is None else _channels(a["snapshot"], np.float64)
         return state
 
     def set_state(self, state: dict) -> None:
@@ -200,8 +215,9 @@ class StochasticIteration:
         for key in ("current", "total"):
             a = np.asarray(state[key])
             if a.shape != (3, self.size):
-                raise ParameterError(f"StochasticIteration.set_state: {key} has shape {a.shape}, this iteration "
-                                     f"needs (3, {self.size})")
+                raise ParameterError(
+                    f"StochasticIteration.set_state: {key} has shape {a.shape}, this iteration needs (3, {self.size})"
+                )
             arrays[key] = a
         cur, tot = arrays["current"].astype(np.float32), arrays["total"].astype(np.float64)
         self.current = mi.Color3f(*(mi.Float(cur[k]) for k in range(3)))
@@ -216,17 +232,26 @@ class StochasticIteration:
         """The auto rule's part of :meth:`set_state`; a state without it (saved
         by another burn-in setting) is refused, not guessed."""
         if "auto" not in state:
-            raise ParameterError("StochasticIteration.set_state: burn_in is 'auto' but the state has no "
-                                 "'auto' part (saved with another burn_in)")
+            raise ParameterError(
+                "StochasticIteration.set_state: burn_in is 'auto' but the state has no "
+                "'auto' part (saved with another burn_in)"
+            )
         a = state["auto"]
         self._reset_auto()
-        self._auto.update(decision=a["decision"], restart=a["restart"], decided_at=a["decided_at"],
-                          series=[float(x) for x in a["series"]], snapshot_at=a["snapshot_at"])
+        self._auto.update(
+            decision=a["decision"],
+            restart=a["restart"],
+            decided_at=a["decided_at"],
+            series=[float(x) for x in a["series"]],
+            snapshot_at=a["snapshot_at"],
+        )
         snap = np.asarray(state.get("auto_snapshot", np.zeros((3, 0))), np.float64)
         if a["snapshot_at"] is not None:
             if snap.shape != (3, self.size):
-                raise ParameterError(f"StochasticIteration.set_state: auto_snapshot has shape {snap.shape}, "
-                                     f"this iteration needs (3, {self.size})")
+                raise ParameterError(
+                    f"StochasticIteration.set_state: auto_snapshot has shape {snap.shape}, "
+                    f"this iteration needs (3, {self.size})"
+                )
             self._auto["snapshot"] = mi.Array3f64(*(mi.Float64(snap[k]) for k in range(3)))
             dr.eval(self._auto["snapshot"])
 

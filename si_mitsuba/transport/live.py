@@ -46,8 +46,12 @@ def classify(node, hierarchy: dict) -> str | None:
         if isinstance(node, mi.BSDF):
             return MATERIAL
         if isinstance(node, mi.Emitter):
-            return EMISSION if mi.has_flag(node.flags(), mi.EmitterFlags.Surface) or \
-                mi.has_flag(node.flags(), mi.EmitterFlags.Infinite) else DELTA
+            return (
+                EMISSION
+                if mi.has_flag(node.flags(), mi.EmitterFlags.Surface)
+                or mi.has_flag(node.flags(), mi.EmitterFlags.Infinite)
+                else DELTA
+            )
         if isinstance(node, mi.Shape):
             return GEOMETRY
         if isinstance(node, (mi.Medium, mi.PhaseFunction, mi.Volume)):

@@ -136,8 +136,15 @@ class MediaTransport:
     ``directions``: ``D`` axes per step; a step whose lines would not fit in
     ``max_bytes`` is refused before tracing."""
 
-    def __init__(self, scene: mi.Scene, atlas, volume: VolumeElements, lines: int | None = None,
-                 directions: int = DEFAULT_MEDIA_DIRECTIONS, max_bytes: int = DEFAULT_MAX_BYTES):
+    def __init__(
+        self,
+        scene: mi.Scene,
+        atlas,
+        volume: VolumeElements,
+        lines: int | None = None,
+        directions: int = DEFAULT_MEDIA_DIRECTIONS,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+    ):
         self.directions = check_int(directions, "parameter media_directions", 1, error=MediaError)
         self.scene, self.atlas, self.volume = scene, atlas, volume
         self.phase = volume.phase
@@ -149,10 +156,12 @@ class MediaTransport:
         self.lines = self.surface.lines
         size = self.lines_per_step * _BYTES_PER_LINE + state_bytes(volume.resolution, self.phase.count)
         if size > int(max_bytes):
-            raise MediaError(f"medium '{volume.name}': {self.lines_per_step} lines per step "
-                             f"(2 x media_directions {self.directions} x {self.lines}^2) need about "
-                             f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
-                             f"{int(max_bytes) / 2**20:.0f} MiB; lower media_directions or lines")
+            raise MediaError(
+                f"medium '{volume.name}': {self.lines_per_step} lines per step "
+                f"(2 x media_directions {self.directions} x {self.lines}^2) need about "
+                f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
+                f"{int(max_bytes) / 2**20:.0f} MiB; lower media_directions or lines"
+            )
         self.cell_area = self.surface.cell_area
         self.patches = atlas.count
         self._emission = None
@@ -162,8 +171,11 @@ class MediaTransport:
         # and whether lines pass it (an index-matched boundary).
         table = np.zeros((len(scene.shapes()), 3), dtype=np.uint32)
         for i, shape in enumerate(scene.shapes()):
-            table[i] = (shape.interior_medium() is not None, shape.exterior_medium() is not None,
-                        is_medium_boundary(shape))
+            table[i] = (
+                shape.interior_medium() is not None,
+                shape.exterior_medium() is not None,
+                is_medium_boundary(shape),
+            )
         self._inside_table = mi.Vector3u(table[:, 0], table[:, 1], table[:, 2])
 
     # ------------------------------------------------------------ the protocol
@@ -196,8 +208,9 @@ class MediaTransport:
             self._emission = mi.Color3f(full.T)
             if not self.phase.isotropic:
                 # The view evaluates the first shot in the exact direction.
-                self._lights = [(mi.Color3f(a.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
-                                for a, d in lights]
+                self._lights = [
+                    (mi.Color3f(a.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32))) for a, d in lights
+                ]
             dr.eval(self._emission, self._lights)
         return self._emission
 
@@ -237,7 +250,7 @@ class MediaTransport:
         then along ``-w``."""
         o, w, active = self.surface.bundle(dirs, jitter)
         o2, w2, _ = self.surface.bundle(-dirs, jitter)
-        cat = lambda a, b, t: t(*[dr.concat([a[k], b[k]]) for k in range(3)])  # noqa: E731
+        cat = lambda a, b, t: t(*[dr.concat([a[k], b[k]]) for k in range(3)])
         return cat(o, o2, mi.Point3f), cat(w, w2, mi.Vector3f), dr.concat([active, active])
 
     def transport(self, L: mi.Color3f, dirs: mi.Vector3f, jitter: mi.Point2f) -> mi.Color3f:
@@ -276,8 +289,11 @@ class MediaTransport:
             I = march(o, w, t_prev, t_hit, I, hit & inside)
             # ------------------------------------------------------------ deliver to the patch arrived on
             opaque, inside_ahead = self.crossing(pi, ray, hit, inside)
-            arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, opaque) if P else (
-                mi.UInt32(0), mi.Bool(False), mi.UInt32(0), mi.Bool(False))
+            arrive, arrive_ok, ahead, ahead_ok = (
+                atlas.lookup_sides(pi, ray, opaque)
+                if P
+                else (mi.UInt32(0), mi.Bool(False), mi.UInt32(0), mi.Bool(False))
+            )
             arrive_ok &= opaque
             ahead_ok &= opaque
             if P:
@@ -292,9 +308,11 @@ class MediaTransport:
             I0 = environment_radiance(env, -w, active)
         else:
             I0 = dr.zeros(mi.Color3f, dr.width(w))
-        state = (mi.Float(0),            # distance of the last hit along the line
-                 mi.Bool(False),         # whether the segment ahead of it is in the medium
-                 mi.Color3f(I0))         # the radiance the line carries
+        state = (
+            mi.Float(0),  # distance of the last hit along the line
+            mi.Bool(False),  # whether the segment ahead of it is in the medium
+            mi.Color3f(I0),
+        )  # the radiance the line carries
         walk_lines(self.scene, o, w, active, self.surface.eps, visit, state)
         return phi, collided, depth
 
@@ -345,13 +363,14 @@ class MediaTransport:
             alive &= hit & ~opaque
             return dr.select(hit, t_hit, t_prev), inside, alive, tr
 
-        state = (mi.Float(0),              # distance of the last hit along the ray
-                 mi.Bool(inside0),         # whether the segment ahead of it is in the medium
-                 mi.Bool(active),          # no opaque surface met yet
-                 mi.Float(1))              # transmittance from o
+        state = (
+            mi.Float(0),  # distance of the last hit along the ray
+            mi.Bool(inside0),  # whether the segment ahead of it is in the medium
+            mi.Bool(active),  # no opaque surface met yet
+            mi.Float(1),
+        )  # transmittance from o
         _, _, _, tr = walk_lines(self.scene, o, w, active, self.surface.eps, visit, state)
         return tr, inside0
-
 
 
 @dr.syntax
@@ -363,10 +382,10 @@ def _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, dA, collided, depth):
     ``I``."""
     t, t_end, cell, t_next, t_delta, step, active = vol.cells(o, w, t0, t1, active)
     # ------------------------------------------------------------ loop state
-    t = mi.Float(t)                    # where the line enters the current voxel
-    cell = mi.Vector3i(cell)           # the current voxel
-    t_next = mi.Vector3f(t_next)       # where it crosses each axis' next face
-    I = mi.Color3f(I)                  # radiance carried along the line
+    t = mi.Float(t)  # where the line enters the current voxel
+    cell = mi.Vector3i(cell)  # the current voxel
+    t_next = mi.Vector3f(t_next)  # where it crosses each axis' next face
+    I = mi.Color3f(I)  # radiance carried along the line
     active = mi.Bool(active)
 
     while active:
@@ -387,7 +406,6 @@ def _march(vol, L, P, K, bin_, o, w, t0, t1, I, active, dA, collided, depth):
     return I
 
 
-
 def _collision(tau):
     """``1 - exp(-tau)``: the share of a step's light that collides; from
     its series below ``_SERIES_TAU`` (float32 cancellation would lose the
@@ -401,10 +419,10 @@ def _march_transmittance(vol, o, w, t0, t1, active):
     through the voxels, one voxel per step."""
     t, t_end, cell, t_next, t_delta, step, active = vol.cells(o, w, t0, t1, active)
     # ------------------------------------------------------------ loop state
-    t = mi.Float(t)                    # where the ray enters the current voxel
-    cell = mi.Vector3i(cell)           # the current voxel
-    t_next = mi.Vector3f(t_next)       # where it crosses each axis' next face
-    tr = mi.Float(1)                   # transmittance from t0 to t
+    t = mi.Float(t)  # where the ray enters the current voxel
+    cell = mi.Vector3i(cell)  # the current voxel
+    t_next = mi.Vector3f(t_next)  # where it crosses each axis' next face
+    tr = mi.Float(1)  # transmittance from t0 to t
     active = mi.Bool(active)
 
     while active:
@@ -422,11 +440,11 @@ def _march_in_scattered(vol, source, o, w, t0, t1, active):
     active)``: the radiance voxel ``v`` scatters towards the eye."""
     t, t_end, cell, t_next, t_delta, step, active = vol.cells(o, w, t0, t1, active)
     # ------------------------------------------------------------ loop state
-    t = mi.Float(t)                    # where the ray enters the current voxel
-    cell = mi.Vector3i(cell)           # the current voxel
-    t_next = mi.Vector3f(t_next)       # where it crosses each axis' next face
-    radiance = dr.zeros(mi.Color3f)    # in-scattered light seen so far
-    tr = mi.Float(1)                   # transmittance from the eye to t
+    t = mi.Float(t)  # where the ray enters the current voxel
+    cell = mi.Vector3i(cell)  # the current voxel
+    t_next = mi.Vector3f(t_next)  # where it crosses each axis' next face
+    radiance = dr.zeros(mi.Color3f)  # in-scattered light seen so far
+    tr = mi.Float(1)  # transmittance from the eye to t
     active = mi.Bool(active)
 
     while active:
@@ -475,11 +493,13 @@ def view_radiance(op: MediaTransport, L: mi.Color3f, ray: mi.Ray3f, active=True)
         alive &= hit & ~opaque
         return dr.select(hit, t_hit, t_prev), inside, alive, radiance, tr
 
-    state = (mi.Float(0),                            # distance of the last hit along the ray
-             mi.Bool(op.starts_inside(o, w, active)),  # whether the segment ahead of it is in the medium
-             mi.Bool(active),                        # no opaque surface met yet
-             dr.zeros(mi.Color3f),                   # radiance gathered so far
-             mi.Float(1))                            # transmittance from the eye
+    state = (
+        mi.Float(0),  # distance of the last hit along the ray
+        mi.Bool(op.starts_inside(o, w, active)),  # whether the segment ahead of it is in the medium
+        mi.Bool(active),  # no opaque surface met yet
+        dr.zeros(mi.Color3f),  # radiance gathered so far
+        mi.Float(1),
+    )  # transmittance from the eye
     # The walk visits once more after a ray's last hit (hit False): there
     # the environment is added. Hits past the first opaque one are masked.
     _, _, _, radiance, _ = walk_lines(op.scene, o, w, active, op.surface.eps, visit, state)

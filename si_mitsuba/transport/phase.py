@@ -79,8 +79,10 @@ _BLOCK_PAIRS = 1 << 24
 def _face_solid_angle(x0, x1, y0, y1):
     """Solid angle of the cube-face rectangle [x0, x1] x [y0, y1] at distance
     1 from the centre (the standard cube-map texel formula)."""
+
     def A(x, y):
         return np.arctan2(x * y, np.sqrt(x * x + y * y + 1.0))
+
     return A(x1, y1) - A(x0, y1) - A(x1, y0) + A(x0, y0)
 
 
@@ -89,7 +91,7 @@ def _cube_directions(n: int):
     of every cube face, in the order of :meth:`CubeBins.index`."""
     edges = np.linspace(-1.0, 1.0, n + 1)
     mid = 0.5 * (edges[:-1] + edges[1:])
-    a, b = np.meshgrid(mid, mid, indexing="ij")            # a: slow, b: fast
+    a, b = np.meshgrid(mid, mid, indexing="ij")  # a: slow, b: fast
     a0, b0 = np.meshgrid(edges[:-1], edges[:-1], indexing="ij")
     a1, b1 = np.meshgrid(edges[1:], edges[1:], indexing="ij")
     omega = _face_solid_angle(a0, a1, b0, b1).ravel()
@@ -131,7 +133,7 @@ class CubeBins:
     def index(self, w: mi.Vector3f) -> mi.UInt32:
         n = self.n
         face, a, b = self._face(w)
-        cell = lambda c: dr.clip(mi.Int32(dr.floor(c)), 0, n - 1)  # noqa: E731
+        cell = lambda c: dr.clip(mi.Int32(dr.floor(c)), 0, n - 1)
         return mi.UInt32((face * n + cell(a)) * n + cell(b))
 
     def corners(self, w: mi.Vector3f):
@@ -172,7 +174,7 @@ def hg(g: float, cos_theta):
     ``g > 0`` scatters forward); it integrates to 1 over the sphere. numpy
     or Dr.Jit arrays."""
     denom = 1.0 + g * g - 2.0 * g * cos_theta
-    return (1.0 - g * g) / (4.0 * math.pi) * denom ** -1.5
+    return (1.0 - g * g) / (4.0 * math.pi) * denom**-1.5
 
 
 class PhaseKernel:
@@ -215,19 +217,19 @@ class PhaseKernel:
         light), the mean of ``p`` over every bin, normalised so that
         ``sum_j row_j Omega_j = 1`` exactly."""
         dirs, omega = self._fine
-        K, s2 = self.count, self.sub ** 2
+        K, s2 = self.count, self.sub**2
         out = np.zeros((len(w), K))
         rows = max(1, _BLOCK_PAIRS // len(dirs))
         for start in range(0, len(w), rows):
-            chunk = w[start:start + rows]
-            p = hg(self.g, np.clip(chunk @ dirs.T, -1.0, 1.0)) * omega        # energy per sub-bin
+            chunk = w[start : start + rows]
+            p = hg(self.g, np.clip(chunk @ dirs.T, -1.0, 1.0)) * omega  # energy per sub-bin
             p /= p.sum(axis=1, keepdims=True)
-            out[start:start + len(chunk)] = p.reshape(len(chunk), K, s2).sum(axis=2) / self.solid_angle
+            out[start : start + len(chunk)] = p.reshape(len(chunk), K, s2).sum(axis=2) / self.solid_angle
         return out
 
     def _kernel(self) -> np.ndarray:
         dirs, omega = self._fine
-        K, s2 = self.count, self.sub ** 2
+        K, s2 = self.count, self.sub**2
         # Energy into each bin from every sub-bin of incidence, summed per
         # bin of incidence (whole bins per block).
         coupling = np.zeros((K, K))
@@ -303,8 +305,8 @@ def _contract(Q, collided, depth, albedo, V, K):
     v = index // K
     j = index - v * K
     # ------------------------------------------------------------ loop state
-    k = mi.UInt32(0)                     # bin of incidence
-    acc = dr.zeros(mi.Color3f, V * K)    # sum_k C[v, k] Q[k, j]
+    k = mi.UInt32(0)  # bin of incidence
+    acc = dr.zeros(mi.Color3f, V * K)  # sum_k C[v, k] Q[k, j]
 
     while k < K:
         acc += dr.gather(mi.Color3f, collided, v * K + k) * dr.gather(mi.Float, Q, k * K + j)
@@ -325,8 +327,9 @@ def describe_phase(medium, bins: int = DEFAULT_PHASE_BINS) -> tuple[float, bool,
     if kind == "IsotropicPhaseFunction":
         return 0.0, True, 1
     if kind != "HGPhaseFunction":
-        raise MediaError(f"medium '{name}': phase function {kind} is not supported "
-                         f"(isotropic and Henyey-Greenstein are)")
+        raise MediaError(
+            f"medium '{name}': phase function {kind} is not supported (isotropic and Henyey-Greenstein are)"
+        )
     bins = check_int(bins, "parameter media_phase_bins", 1, error=MediaError)
     g = float(np.asarray(mi.traverse(phase)["g"]).ravel()[0])
     if not -1.0 < g < 1.0:

@@ -95,8 +95,11 @@ class IntegratorSettings:
             "directions": None if self.directions is None else check_int(self.directions, _name("directions"), 1),
             "line_budget": check_int(self.line_budget, _name("line_budget"), 1),
             "media_directions": check_int(self.media_directions, _name("media_directions"), 1),
-            "media_resolution": (None if self.media_resolution is None
-                                 else check_int(self.media_resolution, _name("media_resolution"), 1)),
+            "media_resolution": (
+                None
+                if self.media_resolution is None
+                else check_int(self.media_resolution, _name("media_resolution"), 1)
+            ),
             "media_phase_bins": check_int(self.media_phase_bins, _name("media_phase_bins"), 1),
             "start": check_choice(self.start, _name("start"), STARTS),
             "burn_in": check_burn_in(self.burn_in, _name("burn_in")),
@@ -116,7 +119,7 @@ class IntegratorSettings:
         the others keep their defaults). Each parameter read is marked as
         queried, so the caller can refuse the unknown ones."""
         given = {}
-        if "gather" in props:                    # the old boolean: an alias of display (check_display)
+        if "gather" in props:  # the old boolean: an alias of display (check_display)
             given["gather"] = props["gather"]
         for field in FIELDS:
             if field in props:
@@ -127,10 +130,11 @@ class IntegratorSettings:
         """New settings with ``changes``, validated; this object is unchanged."""
         unknown = sorted(set(changes) - set(FIELDS) - {"gather"})
         if unknown:
-            raise ParameterError(f"{PLUGIN}: unknown setting(s) {', '.join(map(repr, unknown))} "
-                                   f"(valid: {', '.join(FIELDS)})")
+            raise ParameterError(
+                f"{PLUGIN}: unknown setting(s) {', '.join(map(repr, unknown))} (valid: {', '.join(FIELDS)})"
+            )
         if "gather" in changes and "display" not in changes:
-            changes["display"] = None            # the alias decides, not this object's display
+            changes["display"] = None  # the alias decides, not this object's display
         return dataclasses.replace(self, **changes)
 
     # ------------------------------------------------------------ views
@@ -197,9 +201,12 @@ class IntegratorSettings:
             check_allocation(self.step_bytes(), step, lines)
             check_entries(self.lines_per_step, step, lines)
         count = self.patches + int(triangles)
-        what = (f"{PLUGIN}: the patch atlas of {self.patches} patches" if not triangles else
-                f"{PLUGIN}: the patch atlas of {self.patches} patches and {int(triangles)} triangles "
-                "(each gets a patch)")
+        what = (
+            f"{PLUGIN}: the patch atlas of {self.patches} patches"
+            if not triangles
+            else f"{PLUGIN}: the patch atlas of {self.patches} patches and {int(triangles)} triangles "
+            "(each gets a patch)"
+        )
         check_allocation(self.patch_bytes(count), what, f"parameter 'patches' ({self.patches})")
         check_entries(count, what, f"parameter 'patches' ({self.patches})")
 
@@ -226,8 +233,10 @@ def check_display(display, gather=None) -> str:
     if gather is not None:
         alias = "gather" if check_bool(gather, _name("gather")) else "patch"
         if display is not None and check_choice(display, _name("display"), DISPLAYS) != alias:
-            raise ParameterError(f"{PLUGIN}: parameter 'gather' ({gather!r}) is an alias of display={alias!r} "
-                                 f"and contradicts display={display!r}: give display alone")
+            raise ParameterError(
+                f"{PLUGIN}: parameter 'gather' ({gather!r}) is an alias of display={alias!r} "
+                f"and contradicts display={display!r}: give display alone"
+            )
         return alias
     return "nee" if display is None else check_choice(display, _name("display"), DISPLAYS)
 
@@ -257,4 +266,3 @@ def _float(n: int) -> float:
         return float(n)
     except OverflowError:
         return math.inf
-

@@ -115,18 +115,17 @@ class Shooting:
         """The shooter ``j`` (inverse CDF over ``w = lum(L) A``) and the total
         weight ``W``."""
         w = mi.Float64(dr.maximum(mi.luminance(L), 0.0) * self.atlas.area)
-        cdf = dr.prefix_sum(w) + w                       # inclusive, float64
+        cdf = dr.prefix_sum(w) + w  # inclusive, float64
         total = dr.gather(mi.Float64, cdf, mi.UInt32(self.atlas.count - 1))
         target = mi.Float64(u0) * total
         # First j with cdf[j] > target: w_j > 0 there whenever W > 0.
-        j = dr.binary_search(0, self.atlas.count - 1,
-                             lambda k: dr.gather(mi.Float64, cdf, k) <= target)
+        j = dr.binary_search(0, self.atlas.count - 1, lambda k: dr.gather(mi.Float64, cdf, k) <= target)
         return mi.UInt32(j), total
 
     def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         atlas = self.atlas
         u0, uy, us = self.draw(sampler)
-        if atlas.count == 0:            # nothing reflects or emits: nothing to carry
+        if atlas.count == 0:  # nothing reflects or emits: nothing to carry
             return dr.zeros(mi.Color3f, 0)
         j, total = self.choose(L, u0)
 
@@ -139,7 +138,7 @@ class Shooting:
         A_j = dr.gather(mi.Float, atlas.area, j)
 
         # ------------------------------------------------------------ a point x_i on every patch
-        seed = mi.UInt64(mi.UInt32(dr.clip(mi.Float64(us) * 2.0 ** 32, 0, 2.0 ** 32 - 1)))
+        seed = mi.UInt64(mi.UInt32(dr.clip(mi.Float64(us) * 2.0**32, 0, 2.0**32 - 1)))
         rng = mi.PCG32(atlas.count, seed)
         ux = mi.Point2f(rng.next_float32(), rng.next_float32())
         x, n_x = atlas.sample(self.index, ux)
@@ -221,8 +220,7 @@ def contraction(scene: mi.Scene, atlas, rays: int = CONTRACTION_RAYS) -> float:
     patch = np.minimum(np.searchsorted(cdf, (np.arange(rays) + 0.5) / rays, side="right"), atlas.count - 1)
     rng = mi.PCG32(size=rays, initstate=_CONTRACTION_SEED)
     p, n = atlas.sample(mi.UInt32(patch.astype(np.uint32)), mi.Point2f(rng.next_float32(), rng.next_float32()))
-    d = mi.Frame3f(n).to_world(mi.warp.square_to_cosine_hemisphere(mi.Point2f(rng.next_float32(),
-                                                                               rng.next_float32())))
+    d = mi.Frame3f(n).to_world(mi.warp.square_to_cosine_hemisphere(mi.Point2f(rng.next_float32(), rng.next_float32())))
     _, _, eps = bundle_sphere(scene)
     ray = mi.Ray3f(p + n * (_OFFSET_SCALE * eps), d)
     pi = scene.ray_intersect_preliminary(ray)

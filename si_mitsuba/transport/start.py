@@ -97,8 +97,9 @@ def escape_fractions(scene: mi.Scene, atlas, rays_per_patch: int = RAYS_PER_PATC
 
 
 # ------------------------------------------------------------ the ambient start
-def ambient_start(areas: np.ndarray, reflectance: np.ndarray, emission: np.ndarray,
-                  escape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ambient_start(
+    areas: np.ndarray, reflectance: np.ndarray, emission: np.ndarray, escape: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``(L_0, a)``: the ambient start ``E + rho (1 - e) a`` (numpy ``(P, 3)``)
     and the ambient radiance ``a`` per channel (``(3,)``), from the patches'
     ``areas`` ``(P,)``, ``reflectance`` and ``emission`` ``(P, 3)`` and
@@ -126,8 +127,7 @@ def start_radiance(start: str, scene: mi.Scene, atlas, emission: mi.Color3f) -> 
     count = int(atlas.count)
     E = np.stack([np.asarray(emission[k], np.float64) for k in range(3)], axis=1)
     rho = np.stack([np.asarray(atlas.rho[k], np.float64) for k in range(3)], axis=1)
-    L0, _ = ambient_start(np.asarray(atlas.area64, np.float64), rho, E[:count],
-                          escape_fractions(scene, atlas))
+    L0, _ = ambient_start(np.asarray(atlas.area64, np.float64), rho, E[:count], escape_fractions(scene, atlas))
     full = E.copy()
     full[:count] = L0
     return mi.Color3f(*(mi.Float(full[:, k].astype(np.float32)) for k in range(3)))

@@ -27,12 +27,20 @@ from .volume import VolumeElements, check_sensor_media, scene_media
 STRATEGIES = ("directions", "shooting", "combined")
 
 
-def make_operator(strategy: str, scene: mi.Scene, atlas: PatchAtlas, *, lines: int | None = 256,
-                  directions: int | None = DEFAULT_DIRECTIONS, offset: str = "jitter",
-                  shooting_probability: float = 0.5,
-                  bound: float = DEFAULT_BOUND, volume: VolumeElements | None = None,
-                  media_directions: int = DEFAULT_MEDIA_DIRECTIONS,
-                  line_budget: int = DEFAULT_LINE_BUDGET) -> TransportOperator:
+def make_operator(
+    strategy: str,
+    scene: mi.Scene,
+    atlas: PatchAtlas,
+    *,
+    lines: int | None = 256,
+    directions: int | None = DEFAULT_DIRECTIONS,
+    offset: str = "jitter",
+    shooting_probability: float = 0.5,
+    bound: float = DEFAULT_BOUND,
+    volume: VolumeElements | None = None,
+    media_directions: int = DEFAULT_MEDIA_DIRECTIONS,
+    line_budget: int = DEFAULT_LINE_BUDGET,
+) -> TransportOperator:
     """The operator of ``strategy`` on ``atlas``, or with ``volume`` (the
     scene's voxels) the media operator, which needs ``directions``.
 
@@ -60,8 +68,9 @@ def make_operator(strategy: str, scene: mi.Scene, atlas: PatchAtlas, *, lines: i
         return RandomDirections(scene, atlas, lines, directions, offset)
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
-    return Combined(RandomDirections(scene, atlas, lines, directions, offset), Shooting(scene, atlas, bound),
-                    shooting_probability)
+    return Combined(
+        RandomDirections(scene, atlas, lines, directions, offset), Shooting(scene, atlas, bound), shooting_probability
+    )
 
 
 @dataclass(frozen=True)
@@ -69,6 +78,7 @@ class Transport:
     """What stochastic iteration runs on a scene: the patch ``atlas``, the
     ``volume`` elements (None without a medium) and the ``operator``, whose
     ``emission()`` is the iteration's ``Le``."""
+
     atlas: PatchAtlas
     volume: VolumeElements | None
     operator: TransportOperator
@@ -92,11 +102,12 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
     """
     medium, _ = scene_media(scene)
     check_sensor_media(scene, medium)
-    atlas = build_atlas(scene, patches=settings.patches, diffuse_approximation=settings.diffuse_approximation,
-                        first_shot=medium is None)
+    atlas = build_atlas(
+        scene, patches=settings.patches, diffuse_approximation=settings.diffuse_approximation, first_shot=medium is None
+    )
     volume = None
     if medium is not None:
-        _refuse_in_media(settings.strategy)      # before the voxels are built
+        _refuse_in_media(settings.strategy)  # before the voxels are built
         volume = VolumeElements(scene, resolution=settings.media_resolution, phase_bins=settings.media_phase_bins)
     return Transport(atlas, volume, operator_for(scene, atlas, settings, volume))
 
@@ -105,10 +116,19 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
     """The operator of the integrator's ``settings`` (as :func:`make_transport`)
     on ``atlas`` and ``volume``: also what a change of the materials makes
     anew on the same patches (the operator keeps ``rho``)."""
-    return make_operator(settings.strategy, scene, atlas, lines=settings.lines, directions=settings.directions,
-                         offset=settings.offset, shooting_probability=settings.shooting_probability,
-                         bound=settings.bound, volume=volume, media_directions=settings.media_directions,
-                         line_budget=settings.line_budget)
+    return make_operator(
+        settings.strategy,
+        scene,
+        atlas,
+        lines=settings.lines,
+        directions=settings.directions,
+        offset=settings.offset,
+        shooting_probability=settings.shooting_probability,
+        bound=settings.bound,
+        volume=volume,
+        media_directions=settings.media_directions,
+        line_budget=settings.line_budget,
+    )
 
 
 def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:
@@ -120,15 +140,20 @@ def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:
     ``directions`` has no such tail."""
     c = contraction(scene, atlas)
     if c > STIFF_CONTRACTION:
-        warnings.warn(f"strategy {strategy!r}: the scene is stiff (contraction {c:.3f} > {STIFF_CONTRACTION}: "
-                      f"area-weighted reflectance x the share of {CONTRACTION_RAYS} cosine rays from the patches "
-                      f"that arrive on a patch), where shooting's estimates are heavy-tailed and the mean can be "
-                      f"off by large factors without looking noisy; use strategy 'directions'",
-                      StiffnessWarning, stacklevel=3)
+        warnings.warn(
+            f"strategy {strategy!r}: the scene is stiff (contraction {c:.3f} > {STIFF_CONTRACTION}: "
+            f"area-weighted reflectance x the share of {CONTRACTION_RAYS} cosine rays from the patches "
+            f"that arrive on a patch), where shooting's estimates are heavy-tailed and the mean can be "
+            f"off by large factors without looking noisy; use strategy 'directions'",
+            StiffnessWarning,
+            stacklevel=3,
+        )
 
 
 def _refuse_in_media(strategy: str) -> None:
     """Only the random directions carry light through the volume elements."""
     if strategy != "directions":
-        raise MediaError(f"strategy {strategy!r} does not handle participating media; "
-                         "a scene with a medium needs strategy 'directions'")
+        raise MediaError(
+            f"strategy {strategy!r} does not handle participating media; "
+            "a scene with a medium needs strategy 'directions'"
+        )

@@ -60,8 +60,9 @@ def texel_count(obj) -> int:
     return max(counts, default=0)
 
 
-def check_data(data: np.ndarray, what: str, error: type[Exception], lo: float | None = None,
-               hi: float | None = None) -> None:
+def check_data(
+    data: np.ndarray, what: str, error: type[Exception], lo: float | None = None, hi: float | None = None
+) -> None:
     """Refuse ``data`` unless every entry is finite and in ``[lo, hi]``
     (``None``: unbounded); the message starts with ``what`` and says how
     many entries are bad, where the first is and its value."""
@@ -77,8 +78,10 @@ def check_data(data: np.ndarray, what: str, error: type[Exception], lo: float | 
         if bad.any():
             first = tuple(int(i) for i in np.argwhere(bad)[0])
             extreme = f"{extreme}; " if extreme else ""
-            raise error(f"{what}: {int(bad.sum())} of its {data.size} values are {rule} ({extreme}the first at "
-                        f"index {first}); every value is used, so fix the data")
+            raise error(
+                f"{what}: {int(bad.sum())} of its {data.size} values are {rule} ({extreme}the first at "
+                f"index {first}); every value is used, so fix the data"
+            )
 
 
 def _describe(node) -> str:

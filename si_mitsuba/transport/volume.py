@@ -53,8 +53,17 @@ from ..errors import MediaError
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
 from .textures import check_data, data_parameters
 
-__all__ = ["DEFAULT_MAX_BYTES", "DEFAULT_RESOLUTION", "MediaError", "VolumeElements", "check_sensor_media",
-           "grid_resolution", "is_medium_boundary", "scene_media", "state_bytes"]
+__all__ = [
+    "DEFAULT_MAX_BYTES",
+    "DEFAULT_RESOLUTION",
+    "MediaError",
+    "VolumeElements",
+    "check_sensor_media",
+    "grid_resolution",
+    "is_medium_boundary",
+    "scene_media",
+    "state_bytes",
+]
 
 DEFAULT_RESOLUTION = 16
 
@@ -63,7 +72,7 @@ DEFAULT_RESOLUTION = 16
 # and the float32 mean; and per voxel sigma_t, albedo and the optical depth.
 _BYTES_PER_BIN = 4 * 3 * 5 + 8 * 3
 _BYTES_PER_VOXEL = 4 * (1 + 3 + 1)
-DEFAULT_MAX_BYTES = 2 ** 31
+DEFAULT_MAX_BYTES = 2**31
 
 
 def is_medium_boundary(shape) -> bool:
@@ -106,12 +115,17 @@ def check_sensor_media(scene: mi.Scene, medium) -> None:
             continue
         sensor_name = sensor.id() or f"{sensor.class_name()} {index}"
         own_name = own.id() or own.class_name()
-        carried = (f"which is not the medium the shapes carry ('{medium.id() or medium.class_name()}')"
-                   if medium is not None else "which no shape carries")
-        raise MediaError(f"sensor '{sensor_name}': it sits in medium '{own_name}', {carried}; a sensor in a medium "
-                         f"that no shape delimits is not supported yet (the view would ignore the medium around "
-                         f"the camera): attach '{own_name}' to the shape enclosing the sensor as its interior or "
-                         f"exterior")
+        carried = (
+            f"which is not the medium the shapes carry ('{medium.id() or medium.class_name()}')"
+            if medium is not None
+            else "which no shape carries"
+        )
+        raise MediaError(
+            f"sensor '{sensor_name}': it sits in medium '{own_name}', {carried}; a sensor in a medium "
+            f"that no shape delimits is not supported yet (the view would ignore the medium around "
+            f"the camera): attach '{own_name}' to the shape enclosing the sensor as its interior or "
+            f"exterior"
+        )
 
 
 def grid_resolution(medium) -> int | None:
@@ -138,8 +152,9 @@ def _check_grids(medium, name: str) -> None:
     bounds = {"sigma_t": (0.0, None), "albedo": (0.0, 1.0)}
     for parameter, source, data in data_parameters(medium):
         lo, hi = bounds.get(parameter.split(".")[0], (None, None))
-        check_data(data, f"medium '{name}': parameter '{parameter}' (volume {source}, before resampling)",
-                   MediaError, lo, hi)
+        check_data(
+            data, f"medium '{name}': parameter '{parameter}' (volume {source}, before resampling)", MediaError, lo, hi
+        )
 
 
 class VolumeElements:
@@ -149,8 +164,13 @@ class VolumeElements:
     (numpy ``(V, 3)``, x fastest) and ``phase`` (the ``PhaseKernel``:
     ``phase.count`` direction bins per voxel)."""
 
-    def __init__(self, scene: mi.Scene, resolution: int | None = None,
-                 max_bytes: int = DEFAULT_MAX_BYTES, phase_bins: int = DEFAULT_PHASE_BINS):
+    def __init__(
+        self,
+        scene: mi.Scene,
+        resolution: int | None = None,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+        phase_bins: int = DEFAULT_PHASE_BINS,
+    ):
         medium, carriers = scene_media(scene)
         if medium is None:
             raise MediaError("scene: no medium (attach one to a shape as interior or exterior)")
@@ -176,12 +196,20 @@ class VolumeElements:
         res = np.maximum(np.ceil(extent / h - 1e-9).astype(np.int64), 1)
         size = state_bytes(res, bins)
         if size > int(max_bytes):
-            state = "" if isotropic else (f" with Henyey-Greenstein (g = {g:g}) state in {bins} direction "
-                                          f"bins per voxel (media_phase_bins {phase_bins})")
+            state = (
+                ""
+                if isotropic
+                else (
+                    f" with Henyey-Greenstein (g = {g:g}) state in {bins} direction "
+                    f"bins per voxel (media_phase_bins {phase_bins})"
+                )
+            )
             advice = "lower media_resolution" + ("" if isotropic else " or media_phase_bins")
-            raise MediaError(f"medium '{name}': a {res[0]} x {res[1]} x {res[2]} grid{state} needs about "
-                             f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
-                             f"{int(max_bytes) / 2**20:.0f} MiB; {advice}")
+            raise MediaError(
+                f"medium '{name}': a {res[0]} x {res[1]} x {res[2]} grid{state} needs about "
+                f"{size / 2**20:.0f} MiB, more than the limit (max_bytes) of "
+                f"{int(max_bytes) / 2**20:.0f} MiB; {advice}"
+            )
         self.phase = PhaseKernel() if isotropic else PhaseKernel(g, phase_bins, isotropic=False)
         self.lo, self.resolution = lo, res
         self.cell = np.full(3, h)
@@ -190,7 +218,7 @@ class VolumeElements:
 
         # ------------------------------------------------------------ sigma_t and albedo at the voxel centres
         ix, iy, iz = np.meshgrid(*[np.arange(n) for n in res], indexing="ij")
-        centres = np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1)   # x fastest
+        centres = np.stack([a.ravel(order="F") for a in (ix, iy, iz)], axis=1)  # x fastest
         centres = lo + (centres + 0.5) * h
         self.centres = centres
         mei = dr.zeros(mi.MediumInteraction3f, self.count)
@@ -201,8 +229,10 @@ class VolumeElements:
         ss = np.stack([np.asarray(sigma_s[k], dtype=np.float64) for k in range(3)], axis=1)
         self._validate(st, ss)
         if np.ptp(st, axis=1).max(initial=0.0) > 1e-6 * max(st.max(initial=0.0), 1e-30):
-            raise MediaError(f"medium '{name}': sigma_t varies between colour channels; the volume elements "
-                             f"need one extinction per voxel (a grey sigma_t)")
+            raise MediaError(
+                f"medium '{name}': sigma_t varies between colour channels; the volume elements "
+                f"need one extinction per voxel (a grey sigma_t)"
+            )
         sig = st[:, 0]
         alb = np.divide(ss, st, out=np.zeros_like(ss), where=st > 0)
         self.sigma_t = mi.Float(sig.astype(np.float32))
@@ -214,15 +244,21 @@ class VolumeElements:
         name = self.name
         for what, a in (("sigma_t (density x scale)", st), ("sigma_s (albedo x sigma_t)", ss)):
             if not np.all(np.isfinite(a)):
-                raise MediaError(f"medium '{name}': {what} is NaN or infinite at "
-                                 f"{int((~np.isfinite(a)).any(axis=1).sum())} voxel centres")
+                raise MediaError(
+                    f"medium '{name}': {what} is NaN or infinite at "
+                    f"{int((~np.isfinite(a)).any(axis=1).sum())} voxel centres"
+                )
             if (a < 0).any():
-                raise MediaError(f"medium '{name}': {what} is negative at {int((a < 0).any(axis=1).sum())} "
-                                 f"voxel centres (minimum {a.min():g})")
+                raise MediaError(
+                    f"medium '{name}': {what} is negative at {int((a < 0).any(axis=1).sum())} "
+                    f"voxel centres (minimum {a.min():g})"
+                )
         alb = np.divide(ss, st, out=np.zeros_like(ss), where=st > 0)
         if (alb > 1 + 1e-5).any():
-            raise MediaError(f"medium '{name}': albedo above 1 (maximum {alb.max():g}) at "
-                             f"{int((alb > 1 + 1e-5).any(axis=1).sum())} voxel centres")
+            raise MediaError(
+                f"medium '{name}': albedo above 1 (maximum {alb.max():g}) at "
+                f"{int((alb > 1 + 1e-5).any(axis=1).sum())} voxel centres"
+            )
 
     # ------------------------------------------------------------ the 3D DDA
     def cells(self, o: mi.Point3f, w: mi.Vector3f, t0, t1, active):
@@ -250,8 +286,9 @@ class VolumeElements:
         q = (probe - mi.ScalarPoint3f(*self.lo)) * (1.0 / h)
         cell = mi.Vector3i(*[dr.clip(mi.Int32(dr.floor(q[k])), 0, res[k] - 1) for k in range(3)])
         up = [w[k] > 0 for k in range(3)]
-        t_next = mi.Vector3f(*[(float(self.lo[k]) + mi.Float(cell[k] + dr.select(up[k], 1, 0)) * h - o[k]) * inv[k]
-                               for k in range(3)])
+        t_next = mi.Vector3f(
+            *[(float(self.lo[k]) + mi.Float(cell[k] + dr.select(up[k], 1, 0)) * h - o[k]) * inv[k] for k in range(3)]
+        )
         t_delta = mi.Vector3f(*[h * dr.abs(inv[k]) for k in range(3)])
         step = mi.Vector3i(*[dr.select(up[k], 1, -1) for k in range(3)])
         return t, t_end, cell, t_next, t_delta, step, active
@@ -267,15 +304,22 @@ class VolumeElements:
         x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z)
         y = ~x & (t_next.y <= t_next.z)
         z = ~x & ~y
-        cell = mi.Vector3i(cell.x + dr.select(x, step.x, 0), cell.y + dr.select(y, step.y, 0),
-                           cell.z + dr.select(z, step.z, 0))
-        t_next = mi.Vector3f(t_next.x + dr.select(x, t_delta.x, 0.0), t_next.y + dr.select(y, t_delta.y, 0.0),
-                             t_next.z + dr.select(z, t_delta.z, 0.0))
-        inside = ((cell.x >= 0) & (cell.x < res[0]) & (cell.y >= 0) & (cell.y < res[1]) &
-                  (cell.z >= 0) & (cell.z < res[2]))
+        cell = mi.Vector3i(
+            cell.x + dr.select(x, step.x, 0), cell.y + dr.select(y, step.y, 0), cell.z + dr.select(z, step.z, 0)
+        )
+        t_next = mi.Vector3f(
+            t_next.x + dr.select(x, t_delta.x, 0.0),
+            t_next.y + dr.select(y, t_delta.y, 0.0),
+            t_next.z + dr.select(z, t_delta.z, 0.0),
+        )
+        inside = (
+            (cell.x >= 0) & (cell.x < res[0]) & (cell.y >= 0) & (cell.y < res[1]) & (cell.z >= 0) & (cell.z < res[2])
+        )
         return te, v, cell, t_next, inside
 
     def __repr__(self):
         r = self.resolution
-        return (f"VolumeElements[medium='{self.name}', grid={r[0]}x{r[1]}x{r[2]}, cell={self.cell[0]:g}, "
-                f"phase={self.phase!r}]")
+        return (
+            f"VolumeElements[medium='{self.name}', grid={r[0]}x{r[1]}x{r[2]}, cell={self.cell[0]:g}, "
+            f"phase={self.phase!r}]"
+        )
