@@ -13,9 +13,10 @@ the nine recovered numbers against the scene's own), the image loss, and
 the wall time (each step closed by ``dr.sync_thread()`` before the clock
 is read; the first step, JIT compilation and the atlas build, is timed
 apart). The time from which each run's parameter error reaches :data:`THRESHOLD`
-and stays below it to the run's end gives the ratio of the finding. Stochastic iteration runs with its display
-gathering one bounce (``gather``) at each scale's patch budgets, and once
-without, at the first budget: the piecewise-constant display of the patch
+and stays below it to the run's end gives the ratio of the finding. Stochastic iteration runs with its default display
+(``nee``: direct light by next-event estimation, indirect light from the
+patches) at each scale's patch budgets, and once with the piecewise-constant
+display (``patch``), at the first budget: the piecewise-constant display of the patch
 solution differs from the path-traced image by more than the target's
 noise, and that difference sets a floor under the parameter error; the
 report shows it.
@@ -48,7 +49,7 @@ class InverseScale(Scale):
     """The study's scale: image size, samples per pixel of each step's image
     (both methods), Adam steps, learning rate (decayed by ``lr_decay`` over
     the run), the target's spp, stochastic iteration's patch budgets (the
-    first is also run without ``gather``), its lines, adjoint steps and
+    first is also run with the ``patch`` display), its lines, adjoint steps and
     primal steps per optimiser step."""
 
     res: int
@@ -137,7 +138,8 @@ def integrator_dict(method: str, sc, patches: int | None = None, gather: bool = 
         "type": "stochastic_iteration",
         "patches": int(patches),
         "lines": sc.lines,
-        "gather": bool(gather),
+        # ``gather`` selects the default display (nee) or the piecewise-constant one (patch)
+        "display": "nee" if gather else "patch",
         "adjoint_steps": sc.adjoint_steps,
         "render_steps": sc.render_steps,
         "sampler": {"type": "pcg32", "seed": 0},
@@ -215,7 +217,7 @@ def time_to(threshold: float, run: dict, first: bool = False, stay: bool = True)
 def _label(key: str, run: dict) -> str:
     if run["method"] == "prb":
         return "prb"
-    return f"SI {run['patch_count']} patches" + ("" if run["gather"] else ", no gather")
+    return f"SI {run['patch_count']} patches" + ("" if run["gather"] else ", patch display")
 
 
 # ------------------------------------------------------------ the study
@@ -325,10 +327,10 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
         f"(lr {sc.lr}, decayed by {sc.lr_decay} over {sc.iterations} steps, colours clipped to [0.001, 0.999]) "
         f"on the image MSE at {sc.spp} spp per step, from every colour at {START}. Stochastic iteration: "
         f"{sc.lines}x{sc.lines} lines x 6 directions, {sc.render_steps} primal step(s) per optimiser step "
-        f"(the mean warm-starts from the current iterate), {sc.adjoint_steps} adjoint steps, final-gather "
-        f"display; prb: max_depth -1. "
+        f"(the mean warm-starts from the current iterate), {sc.adjoint_steps} adjoint steps, the default "
+        f"display (nee); prb: max_depth -1. "
         f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
-        f"process, so their ratio is of one run on one machine. Without gather the display shows each "
+        f"process, so their ratio is of one run on one machine. The patch display shows each "
         f"patch's mean radiance as a constant: its image differs from the path-traced one, and the colours "
         f"that fit it best are off the scene's by the floor the dashed curve shows."
     )
@@ -340,8 +342,8 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
                 Figure(
                     figure,
                     f"Parameter error (left) and image loss (right) against wall time for each run; "
-                    f"dotted: the {THRESHOLD:.0%} threshold; dashed: stochastic iteration without "
-                    f"final gather.",
+                    f"dotted: the {THRESHOLD:.0%} threshold; dashed: stochastic iteration with "
+                    f"the piecewise-constant (patch) display.",
                 )
             ],
             [table],
@@ -352,7 +354,7 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
 
 def findings(runs: dict) -> list[Finding]:
     """The speed-up to :data:`THRESHOLD` of the best stochastic-iteration run
-    over prb, and the floor without gather."""
+    over prb, and the floor of the patch display."""
     out = []
     t_prb, n_prb = time_to(THRESHOLD, runs["prb"])
     si = {k: r for k, r in runs.items() if r["method"] != "prb" and r["gather"]}
@@ -394,14 +396,14 @@ def findings(runs: dict) -> list[Finding]:
         tail = float(np.mean(r["param_error"][-max(1, len(r["param_error"]) // 10) :]))
         with_gather = [x for x in si.values() if x["patch_count"] == r["patch_count"]]
         other = (
-            f"; with gather {np.mean(with_gather[0]['param_error'][-max(1, len(r['param_error']) // 10) :]):.3f}"
+            f"; with nee {np.mean(with_gather[0]['param_error'][-max(1, len(r['param_error']) // 10) :]):.3f}"
             if with_gather
             else ""
         )
         out.append(
             Finding(
-                "The piecewise-constant display (no gather) sets a floor under the parameter error",
-                f"{r['patch_count']} patches, no gather: last-tenth error {tail:.3f}{other}",
+                "The piecewise-constant display (patch) sets a floor under the parameter error",
+                f"{r['patch_count']} patches, patch display: last-tenth error {tail:.3f}{other}",
                 "floor above the threshold" if tail > THRESHOLD else "no floor above the threshold",
             )
         )

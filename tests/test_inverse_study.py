@@ -33,7 +33,7 @@ def test_writes_pieces_figure_table_and_findings(tiny_run):
     assert section.figures and all(Path(f.path).is_file() and f.caption for f in section.figures)
     rows = section.tables[0].rows
     labels = [r[0] for r in rows]
-    assert len(rows) == 3 and labels[0] == "prb" and labels[1].startswith("SI ") and labels[2].endswith("no gather")
+    assert len(rows) == 3 and labels[0] == "prb" and labels[1].startswith("SI ") and labels[2].endswith("patch display")
     for r in rows:
         assert r[1] > 0 and r[2] > 0 and 0 <= r[7] < 1 and math.isfinite(r[9]), r
     claims = [f.claim for f in section.findings]
