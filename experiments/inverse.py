@@ -250,7 +250,7 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
     runs = run_pieces(out / "pieces", pieces, desc="inverse: runs", progress=progress, scale=sc, settings=settings)
 
     # ------------------------------------------------------------ figure
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5), layout="constrained")
     colors = ["k", "tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
     for (key, run), color in zip(runs.items(), colors, strict=False):
         t = np.cumsum(run["step_seconds"]) - run["step_seconds"][0]
