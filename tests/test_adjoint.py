@@ -154,12 +154,13 @@ def test_forward_mode_agrees_with_reverse_mode():
 
 
 # ------------------------------------------------------------ the closed furnace
-@pytest.mark.parametrize("rho,gather", [(0.5, False), (0.8, False), (0.8, True)])
-def test_closed_furnace_gradient(rho, gather):
+@pytest.mark.parametrize("rho,display", [(0.5, "patch"), (0.8, "patch"), (0.8, "gather"), (0.5, "nee"), (0.8, "nee")])
+def test_closed_furnace_gradient(rho, display):
     # L = Le / (1 - rho) everywhere, and the image's mean is L: dl/drho = Le / (1 - rho)^2,
     # a third of it per channel of the reflectance (the mean is over channels too). With
     # gather the image is Le + rho L(gathered): d/drho = L + rho dL/drho, the same number,
-    # part of it now through the display's own AD.
+    # part of it now through the display's own AD. nee shows Le + rho Le (direct, by AD
+    # through the BSDF) + rho (L - Le) (indirect) = L: the same number again.
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
     integ = mi.load_dict(
         {
@@ -168,9 +169,10 @@ def test_closed_furnace_gradient(rho, gather):
             "lines": 32,
             "adjoint_steps": 400,
             "directions": 6,
-            "gather": gather,
+            "display": display,
         }
     )
+    assert integ.display == display
     params = mi.traverse(scene)
     key = [k for k in params.keys() if k.endswith("reflectance.value")][0]
     dr.enable_grad(params[key])

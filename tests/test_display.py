@@ -167,24 +167,3 @@ def test_the_display_draws_from_the_sensor_sampler_only():
     integ.render_mean(scene, spp=4)
     dr.eval()
     assert float(integ.transport_sampler.clone().next_1d()[0]) == before
-
-
-# ------------------------------------------------------------ gradients through nee
-@pytest.mark.parametrize("rho", [0.5, 0.8])
-def test_closed_furnace_gradient_through_nee(rho):
-    # L = Le / (1 - rho) everywhere; nee shows Le + rho Le (direct, by AD through the BSDF) + rho (L - Le)
-    # (indirect): = L, so d(mean)/drho = Le / (1 - rho)^2 as for the other displays, a third per channel.
-    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
-    integ = mi.load_dict(
-        {"type": "stochastic_iteration", "patches": 96, "lines": 32, "adjoint_steps": 400, "directions": 6}
-    )
-    assert integ.display == "nee"
-    params = mi.traverse(scene)
-    key = [k for k in params.keys() if k.endswith("reflectance.value")][0]
-    dr.enable_grad(params[key])
-    params.update()
-    integ.step(scene, 99)
-    image = mi.render(scene, params, integrator=integ, spp=4)
-    dr.backward(dr.mean(image, axis=None))
-    grad = np.asarray(dr.grad(params[key])).ravel()
-    assert np.allclose(grad, 1.0 / (1 - rho) ** 2 / 3, rtol=0.02)
