@@ -76,7 +76,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import generators as G
-from .checks import check_allocation
+from .checks import check_allocation, check_float, check_int
 
 #: The longest run whose integer sums cannot overflow a UInt64:
 #: the largest M with M (M + 3) / 2 <= 2^64 - 1.
@@ -122,22 +122,13 @@ class ScalarResult:
 
 
 def _check_int(name: str, value: Any, lo: int, hi: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"scalar.run: `{name}` must be an integer, got {value!r}")
-    value = int(value)
-    if value < lo or (hi is not None and value > hi):
-        bound = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-        raise ValueError(f"scalar.run: `{name}` must be {bound}, got {value}")
-    return value
+    """An integer argument of :func:`run` in ``[lo, hi]`` (the package's check)."""
+    return check_int(value, f"scalar.run: `{name}`", lo, None if hi is None else hi + 1)
 
 
 def _check_real(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"scalar.run: `{name}` must be a real number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"scalar.run: `{name}` must be finite, got {value}")
-    return value
+    """A finite real argument of :func:`run` (the package's check)."""
+    return check_float(value, f"scalar.run: `{name}`")
 
 
 def _check_contraction(a: Any) -> float:

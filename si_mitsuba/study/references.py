@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import check_int
+from ..errors import StudyError
 from .images import read_exr, write_exr
 from .metrics import relative_l1
 from .output import read_json_if, write_json
@@ -54,10 +56,7 @@ _PREFIX = "si_mitsuba."
 _KEYS = ("spp", "seed", "variant", "max_depth", "sensor", "mitsuba_version", "scene_hash", "params_hash", "params")
 
 
-from ..errors import StudyError as _StudyError  # noqa: E402  (apart from the imports above)
-
-
-class PathReferenceError(_StudyError):
+class PathReferenceError(StudyError):
     """Bad argument or scene file for a reference (names it and why)."""
 
 
@@ -102,9 +101,7 @@ def params_text(params) -> str:
 
 
 def _check_int(name, value, minimum):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise PathReferenceError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+    return check_int(value, name, minimum, error=PathReferenceError)
 
 
 def _check_seed(name, value):
