@@ -183,6 +183,46 @@ def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
     }
 
 
+AIMS = (
+    # (scene, seconds, bound, kind): issue 13's aims at equal total time, set for the full scale (256^2)
+    ("cornell_box", 2.0, 0.059, "error"),  # below the peer's best full image (RenderPark's Galerkin: 5.9 %)
+    ("cornell_box", 5.0, 1.0, "ratio"),  # at most path's error from 5 s on
+    ("cornell_box", 60.0, 0.5, "ratio"),  # at most half of path's at 60 s
+    ("closed_room", 30.0, 0.25, "ratio"),  # at most a quarter of path's in the closed interior at 30 s
+)
+
+
+def envelope_at(seconds: float, rows, display: str = "nee") -> float:
+    """The least error of ``display``'s points reached by ``seconds`` of
+    total time (any steps, any display spp); nan before the first point."""
+    errors = [r["error"] for r in rows if r["display"] == display and r["seconds"] <= seconds]
+    return min(errors) if errors else float("nan")
+
+
+def aim_rows(runs: dict, curves: dict, full: bool) -> list[tuple]:
+    """One row per aim of :data:`AIMS`: the nee display's error by that
+    time, path's at that time, their ratio, and the verdict (at the quick
+    scale only indicative: the aims are set for 256^2)."""
+    from si_mitsuba.study.runner import error_at_time
+
+    out = []
+    for name, seconds, bound, kind in AIMS:
+        if f"si_{name}" not in runs:
+            continue
+        ours = envelope_at(seconds, runs[f"si_{name}"]["rows"])
+        curve = curves[name]
+        theirs = error_at_time(seconds, curve["median_seconds"], curve["median_error"])
+        ratio = ours / theirs if theirs > 0 else float("nan")
+        value = ours if kind == "error" else ratio
+        aim = f"error <= {bound:.3f}" if kind == "error" else f"ratio <= {bound:g}"
+        if not np.isfinite(value):
+            verdict = "out of this run's range"
+        else:
+            verdict = ("met" if value <= bound else "missed") + ("" if full else " (indicative: quick scale)")
+        out.append((name, f"{seconds:g}", aim, f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}", verdict))
+    return out
+
+
 # ------------------------------------------------------------ the study
 def run(out: Path, full: bool) -> list[Section]:
     import si_mitsuba  # noqa: F401
@@ -237,6 +277,15 @@ def run(out: Path, full: bool) -> list[Section]:
                         verdict,
                     )
                 )
+    aims = aim_rows(runs, curves, full)
+    for name, seconds, aim, ours, theirs, ratio, verdict in aims:
+        findings.append(
+            Finding(
+                f"{name}: the nee display's equal-time aim at {seconds} s ({aim})",
+                f"nee {ours} by {seconds} s, path {theirs} at {seconds} s, ratio {ratio}",
+                verdict,
+            )
+        )
     text = (
         "Relative L1 error of the image against path at high spp, against total wall time: the "
         "steps so far plus the display (the first step and a warm-up display, with the JIT "
@@ -256,7 +305,13 @@ def run(out: Path, full: bool) -> list[Section]:
                     "Best error of each display, path at that time, and the crossing time",
                     ("scene", "display", "best error", "seconds", "path at that time", "crossing (s)"),
                     rows,
-                )
+                ),
+                Table(
+                    "Issue 13's aims at equal total time (set for 256^2): nee's least error by that time, "
+                    "path's at that time, their ratio",
+                    ("scene", "seconds", "aim", "nee", "path", "ratio", "verdict"),
+                    aims,
+                ),
             ],
             findings,
         )

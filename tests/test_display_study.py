@@ -1,0 +1,60 @@
+"""The display study's equal-time arithmetic (experiments/display.py) on
+curves whose answers are known: the lower envelope, the crossing below
+path, and the aims' verdicts."""
+
+import math
+
+import pytest
+
+from experiments import display
+
+# path: error 0.1 at 1 s falling as 1 / sqrt(t) (a power law is a line log-log, so
+# the study's log-log interpolation is exact on it)
+PATH = {"median_seconds": [1.0, 4.0, 16.0, 64.0], "median_error": [0.1, 0.05, 0.025, 0.0125]}
+
+
+def rows(points, d="nee"):
+    return [{"display": d, "seconds": t, "error": e} for t, e in points]
+
+
+def test_envelope_is_the_least_error_reached_by_that_time():
+    r = rows([(1.0, 0.2), (2.0, 0.05), (3.0, 0.08)]) + rows([(0.5, 0.001)], "patch")
+    assert math.isnan(display.envelope_at(0.9, r))
+    assert display.envelope_at(1.5, r) == 0.2
+    assert display.envelope_at(2.5, r) == 0.05
+    assert display.envelope_at(10.0, r) == 0.05  # a later, worse point does not raise it
+
+
+def test_crossing_is_where_the_envelope_stays_below_path():
+    # path at 2 s: 0.1 / sqrt 2 = 0.0707; at 4 s 0.05; at 9 s 0.0333
+    r = rows([(2.0, 0.09), (4.0, 0.04), (9.0, 0.03)])
+    c = display.crossing(r, PATH)
+    assert c["crossing_seconds"] == 4.0
+    assert c["best_error"] == 0.03 and c["best_seconds"] == 9.0
+    assert c["path_at_best"] == pytest.approx(0.1 / 3)
+    # below path at 2 s (0.06 < 0.0707), but path falls below the envelope by 16 s: no crossing
+    assert display.crossing(rows([(2.0, 0.06), (16.0, 0.07)]), PATH)["crossing_seconds"] is None
+
+
+def test_aims_are_judged_against_path_at_the_same_time():
+    runs = {
+        "si_cornell_box": {"rows": rows([(1.5, 0.05), (4.0, 0.05), (50.0, 0.006)])},
+        "si_closed_room": {"rows": rows([(1.0, 0.02)])},
+    }
+    curves = {"cornell_box": PATH, "closed_room": PATH}
+    got = {(r[0], r[1]): r for r in display.aim_rows(runs, curves, full=True)}
+    # 2 s: 0.05 <= 0.059
+    assert got[("cornell_box", "2")][3] == "0.0500" and got[("cornell_box", "2")][-1] == "met"
+    # 5 s: 0.05 against path's 0.1 / sqrt 5 = 0.0447: ratio 1.118 > 1
+    assert got[("cornell_box", "5")][5] == f"{0.05 / (0.1 / math.sqrt(5)):.2f}"
+    assert got[("cornell_box", "5")][-1] == "missed"
+    # 60 s: 0.006 against 0.1 / sqrt 60 = 0.0129: ratio 0.46 <= 0.5
+    assert got[("cornell_box", "60")][-1] == "met"
+    # 30 s: 0.02 against 0.1 / sqrt 30 = 0.0183: ratio 1.10 > 0.25
+    assert got[("closed_room", "30")][-1] == "missed"
+    quick = display.aim_rows(runs, curves, full=False)
+    assert all(r[-1].endswith("(indicative: quick scale)") for r in quick)
+    # a time outside path's curve is not judged
+    short = {"cornell_box": {"median_seconds": [0.1, 1.0], "median_error": [0.3, 0.1]}}
+    (row,) = [r for r in display.aim_rows({"si_cornell_box": runs["si_cornell_box"]}, short, True) if r[1] == "60"]
+    assert row[-1] == "out of this run's range"
