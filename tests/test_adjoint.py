@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.errors import ParameterError, TransportError
+from si_mitsuba.errors import GeneratorError, ParameterError, TransportError
 from si_mitsuba.study.patch_adjoint import adjoint_solution, finite_difference, patch_derivatives
 from si_mitsuba.study.patch_solve import FormFactors, form_factors, solve_patch_system
 
@@ -204,6 +204,18 @@ def test_gradients_refuse_shooting():
     params.update()
     image = mi.render(scene, params, integrator=integ, spp=1)
     with pytest.raises(TransportError, match="shooting"):
+        dr.backward(dr.mean(image, axis=None))
+
+
+def test_a_finite_sequence_as_transport_sampler_is_refused_for_gradients_saying_why():
+    # pi_powers has 50000 exact values; the gradient chain starts at GRADIENT_STREAM = 2^20
+    scene = _cornell()
+    integ = _integrator(sampler={"type": "pi_powers"})
+    params = mi.traverse(scene)
+    dr.enable_grad(params["red.reflectance.value"])
+    params.update()
+    image = mi.render(scene, params, integrator=integ, spp=1)
+    with pytest.raises(GeneratorError, match="independent primal chain.*1048576.*PI_POWERS_MAX = 50000"):
         dr.backward(dr.mean(image, axis=None))
 
 

@@ -99,7 +99,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..checks import check_int
-from ..errors import ParameterError, TransportError
+from ..errors import GeneratorError, ParameterError, TransportError
 from .atlas_build import NON_DIFFUSE_LOBES
 from .directions import RandomDirections
 from .live import EMISSION, MATERIAL, classify
@@ -325,16 +325,26 @@ class Gradients:
         was: a change of materials)."""
         it = self.integrator
         primal = it.iteration
-        if self.chain_sampler is None:
-            self.chain_sampler = it.transport_sampler.fork()
-            self.chain_sampler.seed(GRADIENT_STREAM, 1)
-        if self._follows is not primal:
-            self.chain = it.make_iteration(None if self.chain is None else self.chain.current)
-            self._follows = primal
-        missing = primal.iterations - self.chain.iterations
-        if missing > 0:
-            with dr.suspend_grad():
-                self.chain.step(it.operator, self.chain_sampler, missing)
+        try:
+            if self.chain_sampler is None:
+                self.chain_sampler = it.transport_sampler.fork()
+                self.chain_sampler.seed(GRADIENT_STREAM, 1)
+            if self._follows is not primal:
+                self.chain = it.make_iteration(None if self.chain is None else self.chain.current)
+                self._follows = primal
+            missing = primal.iterations - self.chain.iterations
+            if missing > 0:
+                with dr.suspend_grad():
+                    self.chain.step(it.operator, self.chain_sampler, missing)
+        except GeneratorError as e:
+            # A finite sequence (pi_powers) cannot reach the chain's offset: say why it is needed.
+            self.chain_sampler = None
+            raise GeneratorError(
+                f"stochastic_iteration gradients: the gradient pass runs a second, independent primal chain on the "
+                f"transport sampler's values from number {GRADIENT_STREAM} on (so that an MSE's gradient carries no "
+                f"covariance bias), and this sampler cannot give them ({e}); use a seeded generator (pcg32, "
+                f"mt19937, drand48, ...) as the transport sampler for gradients"
+            ) from e
         return self.chain.mean32()
 
     # ------------------------------------------------------------ shared pieces
