@@ -39,7 +39,8 @@ DISPLAYS = ("nee", "patch")
 class DisplayScale(Scale):
     """The study's scale: per scene ``(name, file, XML parameters)``; the
     integrator's ``lines`` and ``patches``; the run's ``steps`` (checkpoints
-    at ``per_decade`` per decade); the display spp at each checkpoint; the
+    at ``per_decade`` per decade); the display spp at each checkpoint, and
+    the most spp of a balanced point (:func:`balanced_spp`); the
     reference's spp; path's spp and seeds."""
 
     scenes: tuple
@@ -48,6 +49,7 @@ class DisplayScale(Scale):
     steps: int
     per_decade: int
     display_spps: tuple
+    balanced_max_spp: int
     ref_spp: int
     path_spps: tuple
     path_seeds: int
@@ -69,6 +71,7 @@ QUICK = DisplayScale(
     steps=100,
     per_decade=2,
     display_spps=(4, 16, 64, 256),
+    balanced_max_spp=4096,
     ref_spp=2048,
     path_spps=tuple(2**k for k in range(11)),
     path_seeds=1,
@@ -80,6 +83,7 @@ FULL = DisplayScale(
     steps=3000,
     per_decade=4,
     display_spps=(4, 16, 64, 256),
+    balanced_max_spp=16384,
     ref_spp=16384,
     path_spps=tuple(2**k for k in range(13)),
     path_seeds=2,
@@ -102,6 +106,18 @@ def _timed(fn):
         dr.eval(value)
     dr.sync_thread()
     return value, time.perf_counter() - t0
+
+
+def balanced_spp(step_seconds: float, seconds_per_spp: float, above: int, most: int) -> int | None:
+    """The spp (a power of two) whose display takes about as long as the
+    steps so far (``step_seconds``), the time split a user would make once
+    the display's noise, not the solution's, is what is left (measured by
+    ``benchmarks/bench_display_limits.py``); None unless it lies in
+    ``(above, most]``."""
+    if not (step_seconds > 0 and seconds_per_spp > 0):
+        return None
+    spp = 2 ** int(round(np.log2(step_seconds / seconds_per_spp)))
+    return spp if above < spp <= most else None
 
 
 def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.ndarray, out: Path) -> dict:
@@ -133,7 +149,8 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
         # The patch display shows the same mean: a copy of the iteration's state (public API).
         other.iteration.set_state(main.iteration.state())
         for d in DISPLAYS:
-            for spp in sc.display_spps:
+            spps = list(sc.display_spps)
+            for spp in spps:
                 image, t = _timed(lambda i=integs[d], n=spp, s=c: i.render_mean(scene, spp=n, seed=s))
                 image = np.asarray(image)
                 rows.append(
@@ -141,13 +158,20 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
                         "display": d,
                         "steps": c,
                         "spp": spp,
+                        "balanced": spp not in sc.display_spps,
                         "step_seconds": elapsed,
                         "display_seconds": t,
                         "seconds": elapsed + t,
                         "error": relative_l1(image, reference),
                     }
                 )
-                if c == done == sc.steps and spp == sc.display_spps[-1]:
+                # After the fixed spps, one balanced point (the display as long as the steps) where the
+                # piecewise-constant display's floor does not make more spp pointless.
+                if spp == sc.display_spps[-1] and d != "patch":
+                    extra = balanced_spp(elapsed, t / spp, spp, sc.balanced_max_spp)
+                    if extra:
+                        spps.append(extra)
+                if c == done == sc.steps and spp == spps[-1]:
                     write_exr(out / f"{scene_file.stem}_{d}.exr", image)
                     write_png(out / f"{scene_file.stem}_{d}.png", image)
     return {"rows": rows, "first_step_seconds": first, "patches": main.atlas.count, "integrator": str(main)}
@@ -335,6 +359,9 @@ def _plot(sc, runs, curves, out: Path) -> Figure:
             for spp, marker in zip(sc.display_spps, "os^vD"[: len(sc.display_spps)], strict=True):
                 pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == d and r["spp"] == spp)
                 ax.loglog(*zip(*pts, strict=True), marker=marker, color=style, ms=3, lw=0.8, label=f"{d}, {spp} spp")
+            pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == d and r.get("balanced"))
+            if pts:
+                ax.loglog(*zip(*pts, strict=True), "*-", color=style, ms=6, lw=1.5, label=f"{d}, display time = steps")
         ax.set_title(name)
         ax.set_xlabel("total wall time (s)")
         ax.set_ylabel("relative L1 vs path reference")

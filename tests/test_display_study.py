@@ -58,3 +58,12 @@ def test_aims_are_judged_against_path_at_the_same_time():
     short = {"cornell_box": {"median_seconds": [0.1, 1.0], "median_error": [0.3, 0.1]}}
     (row,) = [r for r in display.aim_rows({"si_cornell_box": runs["si_cornell_box"]}, short, True) if r[1] == "60"]
     assert row[-1] == "out of this run's range"
+
+
+def test_balanced_spp_gives_the_display_the_steps_time_as_a_power_of_two():
+    # 10 s of steps at 5 ms per spp: 2000 spp, rounded to 2^11 (log2 2000 = 10.97)
+    assert display.balanced_spp(10.0, 0.005, 256, 16384) == 2048
+    assert display.balanced_spp(10.0, 0.005, 256, 1024) is None  # above the cap
+    assert display.balanced_spp(0.5, 0.005, 256, 16384) is None  # 128: not above the fixed spps
+    assert display.balanced_spp(0.0, 0.005, 256, 16384) is None
+    assert display.balanced_spp(1.0, 0.0, 256, 16384) is None
