@@ -210,7 +210,7 @@ def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
 AIMS = (
     # (scene, seconds, bound, kind): issue 13's aims at equal total time, set for the full scale (256^2)
     ("cornell_box", 2.0, 0.059, "error"),  # below the peer's best full image (RenderPark's Galerkin: 5.9 %)
-    ("cornell_box", 5.0, 1.0, "ratio"),  # at most path's error from 5 s on
+    ("cornell_box", 5.0, 1.0, "from"),  # at most path's error from 5 s on (the crossing by 5 s)
     ("cornell_box", 60.0, 0.5, "ratio"),  # at most half of path's at 60 s
     ("closed_room", 30.0, 0.25, "ratio"),  # at most a quarter of path's in the closed interior at 30 s
 )
@@ -226,7 +226,9 @@ def envelope_at(seconds: float, rows, display: str = "nee") -> float:
 def aim_rows(runs: dict, curves: dict, full: bool) -> list[tuple]:
     """One row per aim of :data:`AIMS`: the nee display's error by that
     time, path's at that time, their ratio, and the verdict (at the quick
-    scale only indicative: the aims are set for 256^2)."""
+    scale only indicative: the aims are set for 256^2). A ``from`` aim is
+    met when the nee display stays below path from that time on
+    (:func:`crossing` at or before it)."""
     from si_mitsuba.study.runner import error_at_time
 
     out = []
@@ -238,11 +240,18 @@ def aim_rows(runs: dict, curves: dict, full: bool) -> list[tuple]:
         theirs = error_at_time(seconds, curve["median_seconds"], curve["median_error"])
         ratio = ours / theirs if theirs > 0 else float("nan")
         value = ours if kind == "error" else ratio
-        aim = f"error <= {bound:.3f}" if kind == "error" else f"ratio <= {bound:g}"
+        aim = {"error": f"error <= {bound:.3f}", "ratio": f"ratio <= {bound:g}", "from": "below path from then on"}[
+            kind
+        ]
         if not np.isfinite(value):
             verdict = "out of this run's range"
         else:
-            verdict = ("met" if value <= bound else "missed") + ("" if full else " (indicative: quick scale)")
+            if kind == "from":
+                cross = crossing(runs[f"si_{name}"]["rows"], curve)["crossing_seconds"]
+                met = cross is not None and cross <= seconds
+            else:
+                met = value <= bound
+            verdict = ("met" if met else "missed") + ("" if full else " (indicative: quick scale)")
         out.append((name, f"{seconds:g}", aim, f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}", verdict))
     return out
 

@@ -38,16 +38,20 @@ def test_crossing_is_where_the_envelope_stays_below_path():
 
 def test_aims_are_judged_against_path_at_the_same_time():
     runs = {
-        "si_cornell_box": {"rows": rows([(1.5, 0.05), (4.0, 0.05), (50.0, 0.006)])},
+        "si_cornell_box": {"rows": rows([(1.5, 0.07), (4.0, 0.06), (50.0, 0.006)])},
         "si_closed_room": {"rows": rows([(1.0, 0.02)])},
     }
     curves = {"cornell_box": PATH, "closed_room": PATH}
     got = {(r[0], r[1]): r for r in display.aim_rows(runs, curves, full=True)}
-    # 2 s: 0.05 <= 0.059
-    assert got[("cornell_box", "2")][3] == "0.0500" and got[("cornell_box", "2")][-1] == "met"
-    # 5 s: 0.05 against path's 0.1 / sqrt 5 = 0.0447: ratio 1.118 > 1
-    assert got[("cornell_box", "5")][5] == f"{0.05 / (0.1 / math.sqrt(5)):.2f}"
+    # 2 s: 0.07 > 0.059
+    assert got[("cornell_box", "2")][3] == "0.0700" and got[("cornell_box", "2")][-1] == "missed"
+    # 5 s: 0.06 against path's 0.1 / sqrt 5 = 0.0447 (ratio 1.34); below path only from 50 s on
+    assert got[("cornell_box", "5")][5] == f"{0.06 / (0.1 / math.sqrt(5)):.2f}"
     assert got[("cornell_box", "5")][-1] == "missed"
+    early = {"si_cornell_box": {"rows": rows([(1.5, 0.05), (4.0, 0.03), (50.0, 0.006)])}}
+    (row,) = [r for r in display.aim_rows(early, curves, True) if r[1] == "5"]
+    assert row[-1] == "met"  # below path from 4 s on (0.03 < 0.05)
+    assert display.aim_rows(early, curves, True)[0][-1] == "met"  # 0.05 by 2 s <= 0.059
     # 60 s: 0.006 against 0.1 / sqrt 60 = 0.0129: ratio 0.46 <= 0.5
     assert got[("cornell_box", "60")][-1] == "met"
     # 30 s: 0.02 against 0.1 / sqrt 30 = 0.0183: ratio 1.10 > 0.25
