@@ -1,32 +1,45 @@
-"""Study: inverse rendering of the Cornell box (scenes/cornell_box.xml):
-recover its three wall colours (the diffuse reflectances of the BSDFs
-``red``, ``green`` and ``white``; ``white`` is also the light's, the floor's,
-the ceiling's, the back wall's and the boxes') from a ``path``-traced target
-image, with ``mi.ad.Adam``, once through ``stochastic_iteration``'s
-gradients (the adjoint iteration, :mod:`si_mitsuba.transport.adjoint`) and
-once through Mitsuba's ``prb``, from the same starting guess (every colour
-grey 0.5), with the same loss (the image MSE), learning-rate schedule,
-image size and samples per pixel.
+"""Study: inverse rendering of the Cornell box (scenes/cornell_box.xml) in
+two cases, each from a ``path``-traced target image, with ``mi.ad.Adam``,
+once through ``stochastic_iteration``'s gradients (the adjoint iteration,
+:mod:`si_mitsuba.transport.adjoint`) and once through Mitsuba's ``prb``,
+from the same starting guess (every unknown grey 0.5), with the same loss
+(the image MSE), learning-rate schedule, image size and samples per pixel:
+
+* ``walls``: the three wall colours, the diffuse reflectances of the BSDFs
+  ``red``, ``green`` and ``white`` (``white`` is also the light's, the
+  floor's, the ceiling's, the back wall's and the boxes'): 9 numbers;
+* ``texture``: the back wall (shape ``back``) given its own diffuse BSDF
+  with a 4 x 4 ``bitmap`` reflectance of 16 distinct colours
+  (:data:`TEXTURE`, nearest filtering: each texel one unknown colour), the
+  two boxes left out (they hide parts of five texels), the rest of the
+  scene as in the file and known: 48 numbers. The scene is built here
+  (:func:`textured_scene`); the file stays as it is. Its patch budgets are
+  chosen so that the back wall's sub-triangles tile the texel grid (each
+  patch inside one texel, :func:`back_wall_cells`), so that every patch's
+  average of the texture is one texel's colour.
 
 Measured, per run and optimiser step: the parameter error (relative L1 of
-the nine recovered numbers against the scene's own), the image loss, and
-the wall time (each step closed by ``dr.sync_thread()`` before the clock
-is read; the first step, JIT compilation and the atlas build, is timed
-apart). The time from which each run's parameter error reaches :data:`THRESHOLD`
-and stays below it to the run's end gives the ratio of the finding. Stochastic iteration runs with its default display
-(``nee``: direct light by next-event estimation, indirect light from the
-patches) at each scale's patch budgets, and once with the piecewise-constant
-display (``patch``), at the first budget: the piecewise-constant display of the patch
-solution differs from the path-traced image by more than the target's
-noise, and that difference sets a floor under the parameter error; the
-report shows it.
+the recovered numbers against the scene's own), the image loss, and the
+wall time (each step closed by ``dr.sync_thread()`` before the clock is
+read; the first step, JIT compilation and the atlas build, is timed apart).
+The time from which each run's parameter error reaches :data:`THRESHOLD`
+and stays below it to the run's end gives the ratio of the finding.
+Stochastic iteration runs with its default display (``nee``: direct light
+by next-event estimation, indirect light from the patches) at each scale's
+patch budgets, and in the ``walls`` case once with the piecewise-constant
+display (``patch``), at the first budget: the piecewise-constant display of
+the patch solution differs from the path-traced image by more than the
+target's noise, and that difference sets a floor under the parameter
+error; the report shows it.
 
 Each optimisation run is one resumable piece (:mod:`si_mitsuba.study.runner`),
-as is the target image; every piece's signature holds the whole scale.
+as is each case's target image; every piece's signature holds the whole
+scale.
 """
 
 from __future__ import annotations
 
+import colorsys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,20 +50,41 @@ from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.scaffold import Scale
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
-KEYS = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")
-START = 0.5  # the starting guess of every colour and channel
+START = 0.5  # the starting guess of every unknown number
 THRESHOLD = 0.02  # the parameter error whose first reach is timed
 TARGET_SEED = 1 << 16  # the target's render seed, apart from the optimisers' 0, 1, ...
 GRAD_SEED = 1 << 20  # seed_grad offset: each step's gradient pass on its own samples
+BACK = "back"  # the textured case's wall (shape id in the scene file)
+BOXES = ("small-box", "large-box")  # left out of the textured case: they hide parts of five texels
+TEXELS = 4  # the texture is TEXELS x TEXELS
+
+
+def _texture() -> np.ndarray:
+    """``(4, 4, 3)`` float32: sixteen distinct hues (one per texel, in order)
+    at saturation 0.55, their value 0.8 and 0.45 in a checkerboard, so that
+    neighbours differ in brightness as well as hue; every channel in [0.2,
+    0.8], as plausible paints are."""
+    out = np.zeros((TEXELS, TEXELS, 3), np.float32)
+    for row in range(TEXELS):
+        for col in range(TEXELS):
+            value = 0.8 if (row + col) % 2 == 0 else 0.45
+            out[row, col] = colorsys.hsv_to_rgb((row * TEXELS + col) / TEXELS**2, 0.55, value)
+    return out
+
+
+TEXTURE = _texture()
+"""The back wall's reflectance in the ``texture`` case (rows of the bitmap)."""
 
 
 @dataclass(frozen=True)
 class InverseScale(Scale):
     """The study's scale: image size, samples per pixel of each step's image
-    (both methods), Adam steps, learning rate (decayed by ``lr_decay`` over
-    the run), the target's spp, stochastic iteration's patch budgets (the
-    first is also run with the ``patch`` display), its lines, adjoint steps and
-    primal steps per optimiser step."""
+    (both methods), learning rate (decayed by ``lr_decay`` over each run),
+    the targets' spp, stochastic iteration's lines, adjoint steps and
+    primal steps per optimiser step; per case the Adam steps and the patch
+    budgets (``walls``: ``iterations``, ``patches``, the first also run with
+    the ``patch`` display; ``texture``: ``texture_iterations``,
+    ``texture_patches``)."""
 
     res: int
     spp: int
@@ -61,6 +95,8 @@ class InverseScale(Scale):
     patches: tuple
     lines: int
     adjoint_steps: int
+    texture_iterations: int
+    texture_patches: tuple
     render_steps: int = 1
 
 
@@ -75,6 +111,8 @@ QUICK = InverseScale(
     lines=32,
     adjoint_steps=2,
     render_steps=4,
+    texture_iterations=150,
+    texture_patches=(800,),
 )
 FULL = InverseScale(
     res=128,
@@ -87,6 +125,8 @@ FULL = InverseScale(
     lines=32,
     adjoint_steps=2,
     render_steps=4,
+    texture_iterations=400,
+    texture_patches=(800, 3300),
 )
 
 
@@ -94,26 +134,122 @@ def scale(full: bool) -> InverseScale:
     return FULL if full else QUICK
 
 
-# ------------------------------------------------------------ the runs
-def _scene(sc):
-    from si_mitsuba.study.references import load_scene
+# ------------------------------------------------------------ the cases
+@dataclass(frozen=True)
+class Case:
+    """One inverse problem: the scene, the parameters recovered (``keys`` of
+    ``mi.traverse``), and which of the scale's budgets it runs at."""
 
-    return load_scene(SCENE, {"resx": sc.res, "resy": sc.res})
+    name: str  # prefix of its pieces' keys and files ("" for walls: their names from before the second case)
+    title: str  # what is recovered, in words
+    unknowns: str  # the recovered numbers, in words (axis label, findings)
+    keys: tuple
+    textured: bool  # the back wall with the bitmap TEXTURE (else the scene file as it is)
+    patch_display: bool  # also a run with the patch display at the first budget (its floor)
+
+    def key(self, base: str) -> str:
+        return f"{self.name}_{base}" if self.name else base
+
+    def patches(self, sc) -> tuple:
+        return sc.texture_patches if self.textured else sc.patches
+
+    def iterations(self, sc) -> int:
+        return sc.texture_iterations if self.textured else sc.iterations
+
+    def scene(self, sc):
+        from si_mitsuba.study.references import load_scene
+
+        return textured_scene(sc.res) if self.textured else load_scene(SCENE, {"resx": sc.res, "resy": sc.res})
 
 
-def _truth(scene) -> np.ndarray:
+WALLS = Case(
+    "",
+    "the Cornell box's reflectances",
+    "the 9 reflectances",
+    ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value"),
+    textured=False,
+    patch_display=True,
+)
+BACK_TEXTURE = Case(
+    "texture",
+    "the back wall's 4x4 texture",
+    f"the {TEXELS * TEXELS * 3} texel values",
+    (f"{BACK}.bsdf.reflectance.data",),  # a nested BSDF is named after its shape
+    textured=True,
+    patch_display=False,
+)
+CASES = (WALLS, BACK_TEXTURE)
+
+
+def textured_scene(res: int):
+    """The Cornell box of :data:`SCENE` at ``res`` x ``res`` with the back
+    wall's ``<ref id="white"/>`` replaced by its own diffuse BSDF
+    (``back.bsdf`` in ``mi.traverse``) whose reflectance is the bitmap :data:`TEXTURE`
+    (``raw``, nearest filtering: piecewise constant, 16 unknown colours),
+    and without the two boxes (:data:`BOXES`): with them in place parts of
+    five texels are hidden from the camera and seen only through indirect
+    light, and from the grey start ``prb`` stalls at 10 % parameter error
+    (the hidden texels at 10-55 %), above any threshold either method could
+    be timed to. The XML is edited in memory (the file is shared with other
+    studies), and the texture written to a temporary EXR for the loader,
+    which reads it at load."""
+    import tempfile
+    import xml.etree.ElementTree as ET
+
     import mitsuba as mi
 
-    params = mi.traverse(scene)
-    return np.array([np.asarray(params[k], np.float64).ravel() for k in KEYS])
+    import si_mitsuba  # noqa: F401  (registers the plugins the XML names)
+    from si_mitsuba.errors import StudyError
+
+    root = ET.parse(SCENE).getroot()
+    for box in BOXES:
+        shape = root.find(f"shape[@id='{box}']")
+        if shape is None:
+            raise StudyError(f"textured_scene: {SCENE} has no shape {box!r} to leave out")
+        root.remove(shape)
+    back = root.find(f"shape[@id='{BACK}']")
+    ref = None if back is None else back.find("ref")
+    if ref is None:
+        raise StudyError(f"textured_scene: {SCENE} has no shape {BACK!r} with a <ref> BSDF to replace")
+    back.remove(ref)
+    bsdf = ET.SubElement(back, "bsdf", type="diffuse")
+    texture = ET.SubElement(bsdf, "texture", type="bitmap", name="reflectance")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "back.exr"
+        mi.Bitmap(TEXTURE).write(str(path))
+        ET.SubElement(texture, "string", name="filename", value=str(path))
+        ET.SubElement(texture, "string", name="filter_type", value="nearest")
+        ET.SubElement(texture, "boolean", name="raw", value="true")
+        return mi.load_string(ET.tostring(root, encoding="unicode"), resx=str(res), resy=str(res))
 
 
-def _target_piece(sc):
+def back_wall_cells(integrator) -> int:
+    """``n``: the back wall's two triangles are each cut into ``n^2``
+    sub-triangles, whose edges lie on the lines ``u, v, u - v = k / n`` of
+    the wall's uv square; a multiple of :data:`TEXELS` puts every texel
+    edge on them, so each patch lies inside one texel."""
+    (rec,) = [r for r in integrator.atlas.shapes if r.name == BACK]
+    return int(round(np.sqrt(rec.total / 2)))
+
+
+# ------------------------------------------------------------ the runs
+def _values(params, keys) -> np.ndarray:
+    """The numbers of ``keys`` in ``params``, flat, float64."""
+    return np.concatenate([np.asarray(params[k], np.float64).ravel() for k in keys])
+
+
+def _truth(scene, case: Case) -> np.ndarray:
+    import mitsuba as mi
+
+    return _values(mi.traverse(scene), case.keys)
+
+
+def _target_piece(sc, case: Case):
     def compute(key, ckpt):
         import drjit as dr
         import mitsuba as mi
 
-        scene = _scene(sc)
+        scene = case.scene(sc)
         t0 = time.perf_counter()
         image = mi.render(
             scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=sc.target_spp, seed=TARGET_SEED
@@ -123,7 +259,7 @@ def _target_piece(sc):
         return {
             "image": np.asarray(image, np.float32).tolist(),
             "seconds": time.perf_counter() - t0,
-            "truth": _truth(scene).tolist(),
+            "truth": _truth(scene, case).tolist(),
         }
 
     return compute
@@ -146,36 +282,46 @@ def integrator_dict(method: str, sc, patches: int | None = None, gather: bool = 
     }
 
 
-def _run_piece(sc, target, method, patches=None, gather=True):
+def _start(value):
+    """``value``'s type and shape, every number :data:`START`."""
+    import mitsuba as mi
+
+    if isinstance(value, mi.TensorXf):
+        return mi.TensorXf(np.full(value.shape, START, np.float32))
+    return type(value)(START)
+
+
+def _run_piece(sc, case: Case, target, method, patches=None, gather=True):
     def compute(key, ckpt):
         import drjit as dr
         import mitsuba as mi
 
-        scene = _scene(sc)
-        truth = _truth(scene)
+        scene = case.scene(sc)
+        truth = _truth(scene, case)
         params = mi.traverse(scene)
         integrator = mi.load_dict(integrator_dict(method, sc, patches, gather))
         ref = mi.TensorXf(np.asarray(target, np.float32))
         opt = mi.ad.Adam(lr=sc.lr)
-        for k in KEYS:
-            opt[k] = mi.Color3f(START)
+        for k in case.keys:
+            opt[k] = _start(params[k])
         params.update(opt)
+        iterations = case.iterations(sc)
         seconds, errors, losses = [], [], []
-        for i in range(sc.iterations):
+        for i in range(iterations):
             dr.sync_thread()
             t0 = time.perf_counter()
             image = mi.render(scene, params, integrator=integrator, spp=sc.spp, seed=i, seed_grad=GRAD_SEED + i)
             loss = dr.mean(dr.square(image - ref), axis=None)
             dr.backward(loss)
-            opt.set_learning_rate(sc.lr * sc.lr_decay ** (i / sc.iterations))
+            opt.set_learning_rate(sc.lr * sc.lr_decay ** (i / iterations))
             opt.step()
-            for k in KEYS:
+            for k in case.keys:
                 opt[k] = dr.clip(opt[k], 1e-3, 0.999)
             params.update(opt)
-            dr.eval(loss, [params[k] for k in KEYS])
+            dr.eval(loss, [params[k] for k in case.keys])
             dr.sync_thread()
             seconds.append(time.perf_counter() - t0)
-            x = np.array([np.asarray(params[k], np.float64).ravel() for k in KEYS])
+            x = _values(params, case.keys)
             errors.append(float(np.abs(x - truth).sum() / np.abs(truth).sum()))
             losses.append(float(np.asarray(loss).ravel()[0]))
         rec = {
@@ -189,6 +335,8 @@ def _run_piece(sc, target, method, patches=None, gather=True):
         }
         if method != "prb":
             rec["patch_count"] = int(integrator.atlas.count)
+            if case.textured:
+                rec["back_cells"] = back_wall_cells(integrator)
         return rec
 
     return compute
@@ -222,32 +370,51 @@ def _label(key: str, run: dict) -> str:
 
 # ------------------------------------------------------------ the study
 def study(out: Path, sc, progress: bool = True) -> list[Section]:
+    """One section per case (:data:`CASES`): its target, its runs, a figure,
+    a table and findings; both cases' summaries in ``summary.json``."""
+    import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.output import write_json
+
+    sc = InverseScale.of(sc)
+    out = Path(out)
+    sections, summary = [], {"scale": sc.as_dict(), "cases": {}}
+    for case in CASES:
+        section, summary["cases"][case.name or "walls"] = _case_study(out, sc, case, progress)
+        sections.append(section)
+    write_json(out / "summary.json", summary)
+    return sections
+
+
+def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tuple[Section, dict]:
+    """``(section, summary)`` of one case."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import si_mitsuba  # noqa: F401
-    from si_mitsuba.study.output import save_figure, write_json
+    from si_mitsuba.study.output import save_figure
     from si_mitsuba.study.runner import run_pieces
 
-    sc = InverseScale.of(sc)
-    out = Path(out)
+    name = case.name or "walls"
     target = run_pieces(
         out / "pieces",
-        {"target": _target_piece(sc)},
-        desc="inverse: target",
+        {case.key("target"): _target_piece(sc, case)},
+        desc=f"inverse ({name}): target",
         progress=progress,
         scale=sc,
-        settings={"target": {"integrator": "path", "seed": TARGET_SEED}},
-    )["target"]
-    pieces, settings = {"prb": _run_piece(sc, target["image"], "prb")}, {"prb": integrator_dict("prb", sc)}
-    for i, p in enumerate(sc.patches):
-        for gather in (True, False) if i == 0 else (True,):
-            key = f"si_p{p}" + ("" if gather else "_nogather")
-            pieces[key] = _run_piece(sc, target["image"], "si", p, gather)
+        settings={case.key("target"): {"integrator": "path", "seed": TARGET_SEED, "case": name}},
+    )[case.key("target")]
+    pieces = {case.key("prb"): _run_piece(sc, case, target["image"], "prb")}
+    settings = {case.key("prb"): integrator_dict("prb", sc)}
+    for i, p in enumerate(case.patches(sc)):
+        for gather in (True, False) if i == 0 and case.patch_display else (True,):
+            key = case.key(f"si_p{p}" + ("" if gather else "_nogather"))
+            pieces[key] = _run_piece(sc, case, target["image"], "si", p, gather)
             settings[key] = integrator_dict("si", sc, p, gather)
-    runs = run_pieces(out / "pieces", pieces, desc="inverse: runs", progress=progress, scale=sc, settings=settings)
+    runs = run_pieces(
+        out / "pieces", pieces, desc=f"inverse ({name}): runs", progress=progress, scale=sc, settings=settings
+    )
+    runs = {k[len(case.key("")) :]: r for k, r in runs.items()}  # keys without the case's prefix
 
     # ------------------------------------------------------------ figure
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5), layout="constrained")
@@ -258,16 +425,16 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
         ax1.semilogy(t, run["param_error"], style, color=color, label=_label(key, run))
         ax2.semilogy(t, run["loss"], style, color=color, label=_label(key, run))
     ax1.axhline(THRESHOLD, color="grey", lw=0.8, ls=":")
-    ax1.set_ylabel("parameter error (relative L1 of the 9 reflectances)")
+    ax1.set_ylabel(f"parameter error (relative L1 of {case.unknowns})")
     ax2.set_ylabel("image loss (MSE against the path target)")
     for ax in (ax1, ax2):
         ax.set_xlabel("wall time, s (first step excluded)")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    figure = save_figure(fig, out / "inverse_error.png")
+    figure = save_figure(fig, out / ("inverse_error.png" if not case.name else f"inverse_{case.name}_error.png"))
 
     # ------------------------------------------------------------ table and findings
-    rows, summary = [], {"scale": sc.as_dict(), "runs": {}}
+    rows, summary = [], {"runs": {}}
     for key, run in runs.items():
         t2, n2 = time_to(THRESHOLD, run)
         t2_first, _ = time_to(THRESHOLD, run, first=True)
@@ -299,9 +466,8 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
             "tail_error": float(np.mean(tail)),
             "final": run["final"],
         }
-    found = findings(runs)
+    found = findings(runs, case)
     summary["findings"] = [f.__dict__ for f in found]
-    write_json(out / "summary.json", summary)
     table = Table(
         f"Each run: seconds per optimiser step, the first step (JIT compilation, atlas build), the time "
         f"and step from which the parameter error stays at or below {THRESHOLD:.0%} to the end (first "
@@ -321,40 +487,63 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
         ),
         rows,
     )
+    iterations = case.iterations(sc)
+    if case.textured:
+        cells = sorted({r["back_cells"] for r in runs.values() if "back_cells" in r})
+        aligned = all(n % TEXELS == 0 for n in cells)
+        what = (
+            f"Inverse rendering of the back wall's {TEXELS}x{TEXELS} bitmap reflectance (16 distinct colours, "
+            f"nearest filtering: {case.unknowns}; the boxes left out, since they hide parts of five texels "
+            f"from the camera; the rest of the scene as in the file and known) "
+        )
+        patches_text = (
+            f" The back wall's triangles are cut into {' and '.join(f'{n}x{n}' for n in cells)} sub-triangles, "
+            + (
+                "a multiple of the texel grid: every patch lies inside one texel, so each patch's average of the "
+                "texture is one texel's colour and each texel's gradient comes from its own patches."
+                if aligned
+                else "not a multiple of the texel grid: patches straddle texel edges, and their averages mix "
+                "neighbouring texels (a blur the display's indirect light carries)."
+            )
+        )
+    else:
+        what = f"Inverse rendering of the Cornell box's three diffuse colours (red, green, white: {case.unknowns[4:]}) "
+        patches_text = (
+            " The patch display shows each patch's mean radiance as a constant: its image differs from the "
+            "path-traced one, and the colours that fit it best are off the scene's by the floor the dashed "
+            "curve shows."
+        )
     text = (
-        f"Inverse rendering of the Cornell box's three diffuse colours (red, green, white: 9 numbers) from a "
-        f"path-traced target ({sc.res}x{sc.res}, {sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
-        f"(lr {sc.lr}, decayed by {sc.lr_decay} over {sc.iterations} steps, colours clipped to [0.001, 0.999]) "
-        f"on the image MSE at {sc.spp} spp per step, from every colour at {START}. Stochastic iteration: "
+        what + f"from a path-traced target ({sc.res}x{sc.res}, {sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
+        f"(lr {sc.lr}, decayed by {sc.lr_decay} over {iterations} steps, values clipped to [0.001, 0.999]) "
+        f"on the image MSE at {sc.spp} spp per step, from every unknown at {START}. Stochastic iteration: "
         f"{sc.lines}x{sc.lines} lines x 6 directions, {sc.render_steps} primal step(s) per optimiser step "
         f"(the mean warm-starts from the current iterate), {sc.adjoint_steps} adjoint steps, the default "
         f"display (nee); prb: max_depth -1. "
         f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
-        f"process, so their ratio is of one run on one machine. The patch display shows each "
-        f"patch's mean radiance as a constant: its image differs from the path-traced one, and the colours "
-        f"that fit it best are off the scene's by the floor the dashed curve shows."
+        f"process, so their ratio is of one run on one machine." + patches_text
     )
-    return [
-        Section(
-            "Inverse rendering: the Cornell box's reflectances, stochastic iteration against prb",
-            text,
-            [
-                Figure(
-                    figure,
-                    f"Parameter error (left) and image loss (right) against wall time for each run; "
-                    f"dotted: the {THRESHOLD:.0%} threshold; dashed: stochastic iteration with "
-                    f"the piecewise-constant (patch) display.",
-                )
-            ],
-            [table],
-            findings=found,
-        )
-    ]
+    caption = (
+        f"Parameter error (left) and image loss (right) against wall time for each run; dotted: the "
+        f"{THRESHOLD:.0%} threshold"
+    )
+    caption += (
+        "; dashed: stochastic iteration with the piecewise-constant (patch) display." if case.patch_display else "."
+    )
+    section = Section(
+        f"Inverse rendering: {case.title}, stochastic iteration against prb",
+        text,
+        [Figure(figure, caption)],
+        [table],
+        findings=found,
+    )
+    return section, summary
 
 
-def findings(runs: dict) -> list[Finding]:
+def findings(runs: dict, case: Case = WALLS) -> list[Finding]:
     """The speed-up to :data:`THRESHOLD` of the best stochastic-iteration run
-    over prb, and the floor of the patch display."""
+    over prb (``runs`` keyed without the case's prefix), and the floor of the
+    patch display."""
     out = []
     t_prb, n_prb = time_to(THRESHOLD, runs["prb"])
     si = {k: r for k, r in runs.items() if r["method"] != "prb" and r["gather"]}
@@ -385,11 +574,7 @@ def findings(runs: dict) -> list[Finding]:
             + (f"; prb from {t_prb:.2f} s on" if n_prb else "; nor did prb")
         )
         verdict = "not confirmed"
-    out.append(
-        Finding(
-            "Stochastic iteration's gradients recover the Cornell box's reflectances faster than prb", measured, verdict
-        )
-    )
+    out.append(Finding(f"Stochastic iteration's gradients recover {case.title} faster than prb", measured, verdict))
     plain = [r for r in runs.values() if r["method"] != "prb" and not r["gather"]]
     if plain:
         r = plain[0]

@@ -1,6 +1,7 @@
-"""The inverse-rendering study (experiments/inverse.py) at a tiny scale: it
-writes its pieces, figure and summary, its table and findings, and reuses
-its pieces when run again."""
+"""The inverse-rendering study (experiments/inverse.py) at a tiny scale, both
+cases (the walls' colours, the back wall's texture): it writes its pieces,
+figures and summary, its tables and findings, and reuses its pieces when run
+again."""
 
 import math
 from pathlib import Path
@@ -13,7 +14,17 @@ from experiments import inverse
 from experiments.run_all import STUDIES
 
 TINY = dict(
-    res=16, spp=2, iterations=6, lr=0.05, lr_decay=0.5, target_spp=16, patches=(128,), lines=16, adjoint_steps=2
+    res=16,
+    spp=2,
+    iterations=6,
+    lr=0.05,
+    lr_decay=0.5,
+    target_spp=16,
+    patches=(128,),
+    lines=16,
+    adjoint_steps=2,
+    texture_iterations=6,
+    texture_patches=(128,),
 )
 
 
@@ -26,10 +37,11 @@ def tiny_run(tmp_path_factory):
 def test_writes_pieces_figure_table_and_findings(tiny_run):
     out, sections = tiny_run
     pieces = sorted(p.name for p in (out / "pieces").glob("*.json"))
-    assert pieces == sorted(["target.json", "prb.json", "si_p128.json", "si_p128_nogather.json"])
-    for name in ("inverse_error.png", "summary.json"):
+    walls = ["target.json", "prb.json", "si_p128.json", "si_p128_nogather.json"]
+    assert pieces == sorted(walls + ["texture_target.json", "texture_prb.json", "texture_si_p128.json"])
+    for name in ("inverse_error.png", "inverse_texture_error.png", "summary.json"):
         assert (out / name).stat().st_size > 0, name
-    (section,) = sections
+    section, texture = sections
     assert section.figures and all(Path(f.path).is_file() and f.caption for f in section.figures)
     rows = section.tables[0].rows
     labels = [r[0] for r in rows]
@@ -39,6 +51,18 @@ def test_writes_pieces_figure_table_and_findings(tiny_run):
     claims = [f.claim for f in section.findings]
     assert claims[0] == "Stochastic iteration's gradients recover the Cornell box's reflectances faster than prb"
     assert all(f.measured and f.verdict for f in section.findings)
+
+    # The second case: prb and one SI run (no patch-display run), its own claim.
+    assert texture.figures and all(Path(f.path).is_file() and f.caption for f in texture.figures)
+    rows = texture.tables[0].rows
+    assert [r[0] for r in rows] == ["prb", "SI 162 patches"]
+    for r in rows:
+        assert r[1] > 0 and r[2] > 0 and 0 <= r[7] < 1 and math.isfinite(r[9]), r
+    assert [f.claim for f in texture.findings] == [
+        "Stochastic iteration's gradients recover the back wall's 4x4 texture faster than prb"
+    ]
+    assert texture.findings[0].measured and texture.findings[0].verdict
+    assert "every patch lies inside one texel" in texture.text
 
 
 def test_the_runs_move_toward_the_truth(tiny_run):
@@ -53,12 +77,54 @@ def test_the_runs_move_toward_the_truth(tiny_run):
         assert run["param_error"][-1] < run["param_error"][0] < 0.77, run["param_error"]
 
 
+def test_the_texture_runs_move_toward_the_truth(tiny_run):
+    out, _ = tiny_run
+    from si_mitsuba.study.output import read_json
+
+    target = read_json(out / "pieces" / "texture_target.json")
+    np.testing.assert_allclose(target["truth"], inverse.TEXTURE.ravel(), rtol=1e-6)
+    start = np.abs(inverse.START - inverse.TEXTURE).sum() / inverse.TEXTURE.sum()  # 0.336
+    for name in ("texture_prb", "texture_si_p128"):
+        run = read_json(out / "pieces" / f"{name}.json")
+        assert len(run["param_error"]) == TINY["texture_iterations"], name
+        assert len(run["final"]) == 48, name
+        # Every texel is seen by the camera (the boxes are left out), so each of the 48 numbers has a
+        # gradient of a clear sign at grey, and Adam's first steps move them toward the texture.
+        assert run["param_error"][-1] < run["param_error"][0] < start, (name, run["param_error"])
+    # 128 patches: the back wall's triangles cut 4 x 4, on the texel grid.
+    assert read_json(out / "pieces" / "texture_si_p128.json")["back_cells"] == 4
+
+
+def test_textured_scene():
+    import mitsuba as mi
+
+    scene = inverse.textured_scene(8)
+    params = mi.traverse(scene)
+    (key,) = inverse.BACK_TEXTURE.keys
+    np.testing.assert_array_equal(np.asarray(params[key]), inverse.TEXTURE)
+    assert len(np.unique(inverse.TEXTURE.reshape(-1, 3), axis=0)) == 16
+    assert 0.2 <= inverse.TEXTURE.min() and inverse.TEXTURE.max() <= 0.8
+    # The file's own colours stay, the boxes go (they would hide parts of five texels).
+    base_scene = inverse.WALLS.scene(inverse.scale(False))
+    base = mi.traverse(base_scene)
+    for k in inverse.WALLS.keys:
+        np.testing.assert_array_equal(np.asarray(params[k]), np.asarray(base[k]))
+
+    # (the loader merges shapes of one BSDF, so the boxes are missed by their area, not their ids)
+    def area(s):
+        return sum(float(np.asarray(shape.surface_area()).sum()) for shape in s.shapes())
+
+    boxes = 6 * 0.6**2 + 2 * (0.6 * 0.6 + 2 * 0.6 * 1.22)  # the small box 0.6^3, the large 0.6 x 1.22 x 0.6
+    assert area(base_scene) - area(scene) == pytest.approx(boxes, rel=1e-5)
+
+
 def test_pieces_are_reused(tiny_run):
     out, sections = tiny_run
     stamps = {p: p.stat().st_mtime_ns for p in (out / "pieces").glob("*.json")}
     again = inverse.study(out, TINY, progress=False)
     assert {p: p.stat().st_mtime_ns for p in (out / "pieces").glob("*.json")} == stamps
-    np.testing.assert_equal(again[0].tables[0].rows, sections[0].tables[0].rows)
+    for a, b in zip(again, sections, strict=True):
+        np.testing.assert_equal(a.tables[0].rows, b.tables[0].rows)
 
 
 def test_time_to_threshold():
