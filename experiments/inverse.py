@@ -81,9 +81,10 @@ class InverseScale(Scale):
     """The study's scale: image size, samples per pixel of each step's image
     (both methods), learning rate (decayed by ``lr_decay`` over each run),
     the targets' spp, stochastic iteration's lines, adjoint steps and
-    primal steps per optimiser step; per case the Adam steps and the patch
-    budgets (``walls``: ``iterations``, ``patches``, the first also run with
-    the ``patch`` display; ``texture``: ``texture_iterations``,
+    primal steps per optimiser step; per case the Adam steps, the decay of
+    the learning rate and the patch budgets (``walls``: ``iterations``,
+    ``lr_decay``, ``patches``, the first also run with the ``patch``
+    display; ``texture``: ``texture_iterations``, ``texture_lr_decay``,
     ``texture_patches``)."""
 
     res: int
@@ -96,6 +97,7 @@ class InverseScale(Scale):
     lines: int
     adjoint_steps: int
     texture_iterations: int
+    texture_lr_decay: float
     texture_patches: tuple
     render_steps: int = 1
 
@@ -112,7 +114,11 @@ QUICK = InverseScale(
     adjoint_steps=2,
     render_steps=4,
     texture_iterations=150,
-    texture_patches=(800,),
+    # The texture's error levels off near 2 % for stochastic iteration (prb's near 0.5 %), so its
+    # runs end at a tenth of the walls' last rate: at 0.1 stochastic iteration's noise keeps it at 3 %.
+    texture_lr_decay=0.01,
+    # 648 patches: the back wall's triangles cut 8 x 8, on the texel grid (back_wall_cells)
+    texture_patches=(700,),
 )
 FULL = InverseScale(
     res=128,
@@ -126,7 +132,8 @@ FULL = InverseScale(
     adjoint_steps=2,
     render_steps=4,
     texture_iterations=400,
-    texture_patches=(800, 3300),
+    texture_lr_decay=0.01,
+    texture_patches=(700, 2600),  # 648 and 2578 patches: 8 x 8 and 16 x 16, on the texel grid
 )
 
 
@@ -155,6 +162,9 @@ class Case:
 
     def iterations(self, sc) -> int:
         return sc.texture_iterations if self.textured else sc.iterations
+
+    def lr_decay(self, sc) -> float:
+        return sc.texture_lr_decay if self.textured else sc.lr_decay
 
     def scene(self, sc):
         from si_mitsuba.study.references import load_scene
@@ -313,7 +323,7 @@ def _run_piece(sc, case: Case, target, method, patches=None, gather=True):
             image = mi.render(scene, params, integrator=integrator, spp=sc.spp, seed=i, seed_grad=GRAD_SEED + i)
             loss = dr.mean(dr.square(image - ref), axis=None)
             dr.backward(loss)
-            opt.set_learning_rate(sc.lr * sc.lr_decay ** (i / iterations))
+            opt.set_learning_rate(sc.lr * case.lr_decay(sc) ** (i / iterations))
             opt.step()
             for k in case.keys:
                 opt[k] = dr.clip(opt[k], 1e-3, 0.999)
@@ -515,7 +525,7 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         )
     text = (
         what + f"from a path-traced target ({sc.res}x{sc.res}, {sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
-        f"(lr {sc.lr}, decayed by {sc.lr_decay} over {iterations} steps, values clipped to [0.001, 0.999]) "
+        f"(lr {sc.lr}, decayed by {case.lr_decay(sc)} over {iterations} steps, values clipped to [0.001, 0.999]) "
         f"on the image MSE at {sc.spp} spp per step, from every unknown at {START}. Stochastic iteration: "
         f"{sc.lines}x{sc.lines} lines x 6 directions, {sc.render_steps} primal step(s) per optimiser step "
         f"(the mean warm-starts from the current iterate), {sc.adjoint_steps} adjoint steps, the default "

@@ -24,6 +24,7 @@ TINY = dict(
     lines=16,
     adjoint_steps=2,
     texture_iterations=6,
+    texture_lr_decay=0.5,
     texture_patches=(128,),
 )
 
