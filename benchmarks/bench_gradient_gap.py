@@ -1,5 +1,7 @@
 """The gap between stochastic iteration's gradient of an image loss and
-``prb``'s on the same loss, against the patch count, on the Cornell box.
+``prb``'s on the same loss, against the patch count, on the Cornell box,
+for each display (``nee``, the default; ``patch``; ``gather``), beside
+the noise of both gradients.
 
 The loss: the image MSE against a ``path``-traced target (the scene's own
 colours, ``--target-spp``), at the reflectances of the BSDFs ``red``,
@@ -7,12 +9,18 @@ colours, ``--target-spp``), at the reflectances of the BSDFs ``red``,
 ``prb``'s gradient: the mean over ``--prb-seeds`` passes at ``--prb-spp``;
 its own noise is shown by the gap between the means of its even and odd
 passes (halved: the standard error of the full mean is about half of it).
-Stochastic iteration's: one pass after ``--steps`` primal steps with
-``--steps`` adjoint steps, with and without the final-gather display. The
-gap: the relative L1 ``sum |g_SI - g_prb| / sum |g_prb|`` over the nine
-numbers.
+Stochastic iteration's: ``--si-seeds`` independent passes per patch budget
+and display (the transport sampler seeded ``0, 1, ...``, the display's
+pixel samples too), each after ``--steps`` primal steps with ``--steps``
+adjoint steps. The gap: the relative L1 ``sum |a - b| / sum |b|`` over the
+nine numbers. Per budget and display it prints the mean gap of one pass to
+``prb``, one pass's own noise (the mean gap of a pass to the passes' mean,
+times ``sqrt(n / (n - 1))``), the gap of the passes' mean to ``prb``, and
+the noise that mean still has (one pass's over ``sqrt(n)``): a gap of the
+mean well above its noise and ``prb``'s is a bias; one that falls with the
+passes as ``1 / sqrt(n)`` was noise.
 
-    python benchmarks/bench_gradient_gap.py [--patches 256 1024 4096] [--res 32] [--steps 1000]
+    python benchmarks/bench_gradient_gap.py [--patches 256 1024 4096] [--res 32] [--steps 1000] [--si-seeds 4]
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ import si_mitsuba  # noqa: F401  (libLLVM, variant)
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEYS = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")
+DISPLAYS = ("nee", "patch", "gather")
 
 
 def gradient(scene, params, integrator, target, spp: int, seed: int) -> np.ndarray:
@@ -45,17 +54,42 @@ def gap(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).sum() / np.abs(b).sum())
 
 
+def spread(passes: list, reference: np.ndarray) -> dict:
+    """Of ``passes`` (independent gradients, at least two) against
+    ``reference``: the mean gap of one pass, one pass's own noise (its gap
+    to the passes' mean, corrected by ``sqrt(n / (n - 1))`` for the mean
+    sharing it), the gap of the mean, and the mean's noise (one pass's over
+    ``sqrt(n)``)."""
+    n = len(passes)
+    if n < 2:
+        raise ValueError(f"spread: needs at least two passes to measure their noise, got {n}")
+    mean = np.mean(passes, axis=0)
+    one = float(np.mean([gap(p, mean) for p in passes])) * np.sqrt(n / (n - 1))
+    return {
+        "pass_gap": float(np.mean([gap(p, reference) for p in passes])),
+        "pass_noise": one,
+        "mean_gap": gap(mean, reference),
+        "mean_noise": one / np.sqrt(n),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--patches", type=int, nargs="+", default=[256, 1024, 4096])
+    ap.add_argument("--displays", nargs="+", default=list(DISPLAYS), choices=DISPLAYS)
     ap.add_argument("--res", type=int, default=32)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--lines", type=int, default=128)
     ap.add_argument("--spp", type=int, default=64, help="stochastic iteration's display spp")
+    ap.add_argument("--si-seeds", type=int, default=4, help="independent stochastic-iteration passes (>= 2)")
     ap.add_argument("--prb-spp", type=int, default=256)
     ap.add_argument("--prb-seeds", type=int, default=8)
     ap.add_argument("--target-spp", type=int, default=4096)
     args = ap.parse_args()
+    if args.si_seeds < 2:
+        ap.error(f"--si-seeds must be >= 2 (their spread is SI's noise), got {args.si_seeds}")
+    if args.prb_seeds < 2:
+        ap.error(f"--prb-seeds must be >= 2 (its even and odd halves are prb's noise), got {args.prb_seeds}")
 
     scene = mi.load_file(str(SCENE), resx=args.res, resy=args.res)
     target = mi.render(
@@ -79,24 +113,36 @@ def main() -> None:
         f"(even/odd halves, halved) {noise:.4f}"
     )
     print(f"  prb gradient {np.round(g_prb, 6).tolist()}")
-    print(f"{'patches':>8} {'count':>6} {'gap (gather)':>13} {'gap (no gather)':>16} {'seconds':>8}")
+    print(
+        f"SI: {args.si_seeds} passes per row, {args.steps} primal and adjoint steps, {args.lines}^2 lines, "
+        f"display {args.spp} spp; gaps relative L1 to prb's mean"
+    )
+    header = ("patches", "count", "display", "pass gap", "pass noise", "mean gap", "mean noise", "seconds")
+    print(f"{header[0]:>8} {header[1]:>6} {header[2]:>8} " + " ".join(f"{h:>10}" for h in header[3:]))
     for budget in args.patches:
-        row = []
-        t = time.perf_counter()
-        for gather in (True, False):
-            integ = mi.load_dict(
-                {
-                    "type": "stochastic_iteration",
-                    "patches": budget,
-                    "lines": args.lines,
-                    "adjoint_steps": args.steps,
-                    "gather": gather,
-                }
+        for display in args.displays:
+            t = time.perf_counter()
+            grads = []
+            for seed in range(args.si_seeds):
+                integ = mi.load_dict(
+                    {
+                        "type": "stochastic_iteration",
+                        "patches": budget,
+                        "lines": args.lines,
+                        "adjoint_steps": args.steps,
+                        "display": display,
+                        "sampler": {"type": "pcg32", "seed": seed},
+                    }
+                )
+                integ.step(scene, args.steps - 1)
+                grads.append(gradient(scene, params, integ, target, args.spp, seed))
+            dr.sync_thread()
+            s = spread(grads, g_prb)
+            print(
+                f"{budget:8d} {integ.atlas.count:6d} {display:>8} {s['pass_gap']:10.4f} {s['pass_noise']:10.4f} "
+                f"{s['mean_gap']:10.4f} {s['mean_noise']:10.4f} {time.perf_counter() - t:10.1f}",
+                flush=True,
             )
-            integ.step(scene, args.steps - 1)
-            row.append(gap(gradient(scene, params, integ, target, args.spp, 0), g_prb))
-        dr.sync_thread()
-        print(f"{budget:8d} {integ.atlas.count:6d} {row[0]:13.4f} {row[1]:16.4f} {time.perf_counter() - t:8.1f}")
 
 
 if __name__ == "__main__":
