@@ -11,7 +11,7 @@ from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.transport.adjoint import Gradients, check_gradients
 from si_mitsuba.transport.atlas_build import layers_unchanged, refresh_materials
 from si_mitsuba.transport.directions import values_per_step
-from si_mitsuba.transport.display import surface_radiance
+from si_mitsuba.transport.display import SEPARATE_DIRECT, surface_radiance
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.live import DELTA, GEOMETRY, MEDIA, SceneWatch
 from si_mitsuba.transport.media import view_radiance
@@ -19,6 +19,7 @@ from si_mitsuba.transport.settings import FIELDS, IntegratorSettings
 from si_mitsuba.transport.shooting import Shooting
 from si_mitsuba.transport.start import start_radiance
 from si_mitsuba.transport.strategies import make_transport, operator_for
+from si_mitsuba.transport.volume import scene_media
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):
@@ -167,8 +168,14 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          against BSDF sampling, as ``path`` does, and indirect light from
          one BSDF sample reading the solution less the emission of the patch
          it meets), ``patch`` (each hit shows its patch's mean) or
-         ``gather`` (one cosine bounce of final gather reading the solution).
-         ``nee`` and ``gather`` draw from the sensor's sampler.
+         ``gather`` (one cosine bounce of final gather reading the solution)
+         or ``smooth`` (direct light by next-event estimation without MIS,
+         and the patches' own indirect light interpolated smoothly between
+         neighbouring patches, as radiosity systems show a solution; the
+         iteration then keeps the direct part of the mean apart, one more
+         float64 accumulator carried along the same lines; strategy
+         ``directions`` only, no medium, no gradients).
+         ``nee``, ``gather`` and ``smooth`` draw from the sensor's sampler.
          (Default: ``nee``)
      * - gather
        - |bool|
@@ -429,7 +436,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         over the patches) when given: the derivative passes' gradient chain
         (``si_mitsuba.transport.adjoint``)."""
         self._require_atlas("make_iteration()")
-        return self._make_iteration(self._scene, self._operator.emission(), True, start)
+        return self._make_iteration(self._scene, self._operator.emission(), True, start, direct=False)
 
     def patch_radiance(self) -> np.ndarray:
         """The mean radiance of every patch, numpy ``(P, 3)`` float64 (before
@@ -471,6 +478,12 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
             return
         s = self._settings
         s.check_scene(scene)  # the atlas's size, before building it
+        if s.display in SEPARATE_DIRECT and scene_media(scene)[0] is not None:
+            raise ParameterError(
+                f"stochastic_iteration: parameter 'display' ({s.display!r}) needs the direct part of the "
+                "surface transport, which the media operator does not keep apart; use display 'nee' in a "
+                "scene with a medium"
+            )
         transport = make_transport(scene, s)
         self.atlas, self.volume, self._operator = transport.atlas, transport.volume, transport.operator
         self._iteration = self._make_iteration(scene, self._operator.emission(), transport.volume is None)
@@ -496,12 +509,15 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         self._iteration = self._make_iteration(scene, self._operator.emission(), True, self._iteration.current)
         self._watch.mark()
 
-    def _make_iteration(self, scene, emission, surfaces_only: bool, start=None) -> StochasticIteration:
+    def _make_iteration(self, scene, emission, surfaces_only: bool, start=None, direct=True) -> StochasticIteration:
         """The iteration from the start and burn-in settings: the ambient
         start on the patches of a scene without a medium (with a medium,
         ``L_0 = Le``: the ambient model has no medium term); the auto rule
         weighs the patches by area and leaves the voxels out. ``start``: a
-        given ``L_0`` instead (the warm start of a change of materials)."""
+        given ``L_0`` instead (the warm start of a change of materials).
+        With a display that reads it (``smooth``) the iteration keeps the
+        direct part apart, unless ``direct`` is False (the gradient chain,
+        whose mean no display reads)."""
         s, count = self._settings, int(self.atlas.count)
         if start is None:
             start = start_radiance(s.start if surfaces_only else "emission", scene, self.atlas, emission)
@@ -509,7 +525,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         if s.burn_in == "auto":
             weights = np.zeros(dr.width(emission))
             weights[:count] = np.asarray(self.atlas.area64, np.float64)
-        return StochasticIteration(emission, s.burn_in, start=start, weights=weights)
+        # The direct part only where the display reads it (the integrator pays only for what it uses).
+        direct = self.atlas.emission_area if direct and s.display in SEPARATE_DIRECT and surfaces_only else None
+        return StochasticIteration(emission, s.burn_in, start=start, weights=weights, direct=direct)
 
     # ------------------------------------------------------------ Mitsuba API
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
@@ -532,9 +550,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
                 mi.Bool(active),
                 [],
             )
-        L, _ = surface_radiance(
-            scene, self.atlas, self._iteration.mean32(), ray, mi.Bool(active), self._settings.display, sampler
-        )
+        display = self._settings.display
+        # smooth reads the mean's indirect part (the display adds the direct light itself).
+        values = self._iteration.indirect32() if display in SEPARATE_DIRECT else self._iteration.mean32()
+        L, _ = surface_radiance(scene, self.atlas, values, ray, mi.Bool(active), display, sampler)
         return mi.Spectrum(L), mi.Bool(active), []
 
     def traverse(self, callback) -> None:
@@ -575,6 +594,11 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         can be differentiated."""
         with dr.suspend_grad():
             self.prepare(scene)
+        if self._settings.display in SEPARATE_DIRECT:
+            raise ParameterError(
+                f"stochastic_iteration: parameter 'display' ({self._settings.display!r}) is not differentiable "
+                "(its interpolation and the direct part have no adjoint); use display 'nee' for gradients"
+            )
         check_gradients(scene, self._settings)
         if self.volume is not None:
             raise TransportError("stochastic_iteration: gradients of a scene with a medium are not supported")

@@ -241,6 +241,32 @@ class PatchAtlas:
         record, local, front, active = self._hit(pi, ray, active)
         return _on_side(record, local, front, active)
 
+    def lookup_point(self, pi: mi.PreliminaryIntersection3f, ray: mi.Ray3f, active=True):
+        """:meth:`lookup` and where in its patch the hit lies: ``(patch,
+        valid, s, t)`` with ``(s, t)`` the patch parameters of
+        :meth:`locate` (barycentric in the sub-triangle for meshes, the
+        cell's grid parameters in [0, 1]^2 otherwise), clamped to the patch:
+        what interpolating between patches needs."""
+        record, local, front, active, x, y = self._hit(pi, ray, active, lattice=True)
+        patch, valid = _on_side(record, local, front, active)
+        code = dr.gather(mi.UInt32, self._patch_code, patch, valid)
+        kind = record.x
+        # Grid cells: the distance from the cell's lower corner (iu, iv).
+        s = x - mi.Float(code & g.CELL_MAX)
+        t = y - mi.Float((code >> g.CELL_BITS) & g.CELL_MAX)
+        if self._has_mesh:
+            # The sub-triangle's corners in lattice units; b - a and c - a are
+            # (+-1, 0) and (0, +-1), so each parameter is one signed distance.
+            a, b, c = g.subtriangle_corners(code)
+            mesh = kind == g.KIND_MESH
+            s = dr.select(mesh, (x - a.x) * (b.x - a.x), s)
+            t = dr.select(mesh, (y - a.y) * (c.y - a.y), t)
+            s, t = dr.clip(s, 0.0, 1.0), dr.clip(t, 0.0, 1.0)
+            over = mesh & (s + t > 1)
+            total = dr.maximum(s + t, 1e-12)  # (s + t > 1 here: the guard never acts)
+            s, t = dr.select(over, s / total, s), dr.select(over, t / total, t)
+        return patch, valid, dr.clip(s, 0.0, 1.0), dr.clip(t, 0.0, 1.0)
+
     def lookup_sides(self, pi: mi.PreliminaryIntersection3f, ray, active=True):
         """Both sides of a hit in one lookup: ``(patch, valid)`` of the side
         the ray arrives on (as :meth:`lookup`), then of the opposite side
@@ -248,8 +274,11 @@ class PatchAtlas:
         record, local, front, active = self._hit(pi, ray, active)
         return (*_on_side(record, local, front, active), *_on_side(record, local, ~front, active))
 
-    def _hit(self, pi, ray, active):
-        """Shape record, patch within the layer, side and mask of hits."""
+    def _hit(self, pi, ray, active, lattice: bool = False):
+        """Shape record, patch within the layer, side and mask of hits; with
+        ``lattice`` also the hit's lattice coordinates (meshes: barycentric
+        times the resolution; grids: grid parameters times the cell counts,
+        clamped into the cell found)."""
         if isinstance(ray, mi.Ray3f):
             d, o = ray.d, ray.o
         else:
@@ -268,6 +297,7 @@ class PatchAtlas:
         active &= kind != g.KIND_NONE
         local = mi.UInt32(0)
         front = mi.Bool(True)
+        x, y = mi.Float(0), mi.Float(0)
         if self._has_mesh:
             m = active & (kind == g.KIND_MESH)
             tri = tri_offset + pi.prim_index
@@ -278,6 +308,9 @@ class PatchAtlas:
             local = dr.select(m, first + k, local)
             front = dr.select(m, dr.dot(normal, d) < 0, front)
             active &= ~m | (res > 0)
+            if lattice:
+                x = dr.select(m, pi.prim_uv.x * mi.Float(res), x)
+                y = dr.select(m, pi.prim_uv.y * mi.Float(res), y)
         if self._has_analytic:
             m = active & (kind != g.KIND_MESH)
             disk = kind == g.KIND_DISK
@@ -296,8 +329,16 @@ class PatchAtlas:
             d_local = self._affine(shape, _TO_LOCAL, d, m, rows, w=0.0)
             facing = dr.dot(n_local, d_local)
             facing = dr.select(grid.z != 0, -facing, facing)
-            local = dr.select(m, g.grid_cell(su, sv, grid.x, grid.y), local)
+            cell = g.grid_cell(su, sv, grid.x, grid.y)
+            local = dr.select(m, cell, local)
             front = dr.select(m, facing < 0, front)
+            if lattice:
+                # Clamped into the cell found (rounding at a cell's edge, or su = 1).
+                iu, iv = mi.Float(cell % grid.x), mi.Float(cell // grid.x)
+                x = dr.select(m, dr.clip(su * mi.Float(grid.x), iu, iu + 1.0), x)
+                y = dr.select(m, dr.clip(sv * mi.Float(grid.y), iv, iv + 1.0), y)
+        if lattice:
+            return record, local, front, active, x, y
         return record, local, front, active
 
     # ------------------------------------------------------------ export

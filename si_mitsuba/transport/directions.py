@@ -338,24 +338,53 @@ class RandomDirections:
         dirs, jitter = self.draw(sampler)
         return self.gain * self.flux(L, *self.bundle(dirs, jitter))
 
+    def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
+        """``(T* L, T* direct)``: one step's operator applied to ``L`` and to
+        ``direct`` (the area emission: what the step's lines carry of it is the
+        direct light each patch reflects) along the same lines, in one walk.
+        ``T*`` is linear, so the mean of ``T*_m Le_area`` over the steps is the
+        direct part of the solution's mean (the ``smooth`` display's
+        accumulator); the environment's light, direct too, enters both."""
+        dirs, jitter = self.draw(sampler)
+        phi, phi_direct = self.flux(L, *self.bundle(dirs, jitter), direct=direct)
+        return self.gain * phi, self.gain * phi_direct
+
     # ------------------------------------------------------------ the line walk
 
-    def flux(self, L: mi.Color3f, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.Color3f:
+    def flux(self, L: mi.Color3f, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, direct: mi.Color3f | None = None):
         """``Phi`` per patch: the radiance each patch receives along the lines,
-        times the cell area."""
+        times the cell area. With ``direct`` (a second radiance over the
+        patches), ``(Phi, Phi_direct)``: the same lines carry both, in one
+        walk (:meth:`apply_pair`)."""
         atlas, dA = self.atlas, self.cell_area
         if atlas.count == 0:  # nothing reflects or emits: nothing to carry
-            return dr.zeros(mi.Color3f, 0)
+            empty = dr.zeros(mi.Color3f, 0)
+            return empty if direct is None else (empty, dr.zeros(mi.Color3f, 0))
         # Inside the walk the radiance (times dA) and Phi are kept packed, four
         # floats per patch: each gather and scatter-add of a hit is then one
         # packet access of a patch's colour instead of three separate ones
         # (the scatter-adds are what a step spends beyond the bare walk). The
         # loop carries the patch behind, not its radiance: a gather from the
-        # small table is cheaper than four more floats of loop state.
-        L4 = pack_rgb(L * dA)
-        phi = dr.zeros(mi.Float, 4 * atlas.count)
+        # small table is cheaper than four more floats of loop state. With a
+        # second radiance the two are interleaved (row 2p: L, row 2p + 1:
+        # direct), so a hit's two packets lie side by side in memory.
+        rows = 1 if direct is None else 2
+        L4 = pack_rgb(L * dA) if direct is None else pack_rgb_pair(L * dA, direct * dA)
+        phi = dr.zeros(mi.Float, 4 * rows * atlas.count)
         env = self.environment is not None
         env_behind = environment_radiance(self.environment, -w, active) * dA if env else None
+
+        def exchange(into, source, ok):
+            # Phi[into] += (the table's rows of) L[source], for every row.
+            for r in range(rows):
+                dr.scatter_reduce(
+                    dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, source * rows + r, ok), into * rows + r, ok
+                )
+
+        def receive(into, radiance, ok):
+            # Phi[into] += radiance in every row: light from the environment is direct in both.
+            for r in range(rows):
+                dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(radiance), into * rows + r, ok)
 
         def visit(ray, pi, hit, state):
             first, prev, prev_ok = state
@@ -367,10 +396,10 @@ class RandomDirections:
 
             # ------------------------------------------------------------ exchange across the segment behind
             pair = arrive_ok & prev_ok
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, arrive, pair), prev, pair)
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, prev, pair), arrive, pair)
+            exchange(prev, arrive, pair)
+            exchange(arrive, prev, pair)
             if env:
-                dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(env_behind), arrive, arrive_ok & first)
+                receive(arrive, env_behind, arrive_ok & first)
 
             # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(hit, ahead, prev)
@@ -389,8 +418,10 @@ class RandomDirections:
             # The side facing +w at a line's last hit sees the environment.
             _, prev, prev_ok = state
             L_ahead = environment_radiance(self.environment, w, prev_ok) * dA
-            dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(L_ahead), prev, prev_ok)
-        return unpack_rgb(phi, atlas.count)
+            receive(prev, L_ahead, prev_ok)
+        if direct is None:
+            return unpack_rgb(phi, atlas.count)
+        return unpack_rgb(phi, atlas.count, rows=2, row=0), unpack_rgb(phi, atlas.count, rows=2, row=1)
 
     def hit_counts(self, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.UInt32:
         """The bare walk: the number of hits of each line (no patches, no transport)."""
@@ -446,7 +477,19 @@ def pack_rgb(c: mi.Color3f) -> mi.Float:
     return flat
 
 
-def unpack_rgb(flat: mi.Float, n: int) -> mi.Color3f:
-    """The ``n`` colours of a :func:`pack_rgb` layout."""
-    v = dr.gather(mi.Vector4f, flat, dr.arange(mi.UInt32, n))
+def pack_rgb_pair(a: mi.Color3f, b: mi.Color3f) -> mi.Float:
+    """``a`` and ``b`` interleaved in the :func:`pack_rgb` layout: entry ``i``
+    of ``a`` in packet ``2 i``, of ``b`` in packet ``2 i + 1``."""
+    n = dr.width(a)
+    flat = dr.zeros(mi.Float, 8 * n)
+    index = dr.arange(mi.UInt32, n)
+    dr.scatter(flat, _rgb0(a), 2 * index)
+    dr.scatter(flat, _rgb0(b), 2 * index + 1)
+    return flat
+
+
+def unpack_rgb(flat: mi.Float, n: int, rows: int = 1, row: int = 0) -> mi.Color3f:
+    """The ``n`` colours of a :func:`pack_rgb` layout (``rows`` > 1: row
+    ``row`` of an interleaved one, :func:`pack_rgb_pair`)."""
+    v = dr.gather(mi.Vector4f, flat, dr.arange(mi.UInt32, n) * rows + row)
     return mi.Color3f(v.x, v.y, v.z)

@@ -1,4 +1,4 @@
-"""The camera image of a patch solution: three displays (docs/design.md section 5.10).
+"""The camera image of a patch solution: four displays (docs/design.md section 5.10).
 
 ``patch``: each camera ray's first hit shows the radiance of its patch: the
 area emission evaluated exactly at the hit (so emitters seen directly show
@@ -36,10 +36,39 @@ uses the scene's own BSDF: under ``diffuse_approximation`` a non-diffuse
 BSDF reflects the direct light and the solution with its own lobes there,
 while the patches keep its diffuse part.
 
-Rays that leave the scene show the environment emitter. ``gather`` and
-``nee`` draw their directions from the *sensor's* sampler, never the
-transport's: ``gather`` two values per sample, ``nee`` five (an emitter
-sample, then a BSDF sample, in ``path``'s order).
+``smooth``: the patch's own indirect light, interpolated smoothly between
+neighbouring patches as radiosity systems show their solutions, under
+direct light computed at the visible point:
+
+    L(x, wo) = Le(x, wo)
+             + f cos Le(y_e) / p_e                     one emitter sample (next-event estimation)
+             + I(x)                                    the indirect part, interpolated
+
+with ``I = mean(L) - Le - mean(D)`` per patch: the solution less its
+emission (area emission and the delta emitters' first shot) and less its
+direct part ``mean(D)``, ``D_m = T*_m Le_area`` the light of the area
+emitters and the environment that step ``m``'s lines carried to the patch
+(the iteration keeps it, :mod:`~si_mitsuba.transport.iteration`). ``I(x)``
+is ``I`` at the patch corners (area-weighted averages of the patches sharing
+each corner) interpolated at ``x``: barycentrically in a mesh's
+sub-triangle, bilinearly in an analytic shape's grid cell
+(:mod:`~si_mitsuba.transport.smooth`). Direct light is one emitter sample
+without MIS: unbiased for every emitter (BSDF sampling cannot meet a delta
+emitter; for area emitters and the environment the emitter sample alone
+covers every direction they send), but noisier than ``nee`` where the BSDF
+would find an emitter better than emitter sampling (a large or close
+emitter seen by a narrow lobe), and blind to direct light through a delta
+lobe of the visible BSDF (only a BSDF sample finds that). The indirect part
+is diffuse at the patch (its reflectance is the patch's, not the texture at
+``x``, and a non-diffuse BSDF under ``diffuse_approximation`` shows its
+diffuse part there). Needs strategy ``directions`` (the direct part is
+carried along its lines); not differentiable (refused by name).
+
+Rays that leave the scene show the environment emitter. ``gather``,
+``nee`` and ``smooth`` draw their directions from the *sensor's* sampler,
+never the transport's: ``gather`` two values per sample, ``nee`` five (an
+emitter sample, then a BSDF sample, in ``path``'s order), ``smooth`` two
+(the emitter sample).
 """
 
 from __future__ import annotations
@@ -49,9 +78,13 @@ import mitsuba as mi
 import numpy as np
 
 from .environment import environment_radiance
+from .smooth import vertex_shading
 
-DISPLAYS = ("nee", "patch", "gather")
-"""The displays: ``nee`` (the default), ``patch`` and ``gather`` (module docstring)."""
+DISPLAYS = ("nee", "patch", "gather", "smooth")
+"""The displays: ``nee`` (the default), ``patch``, ``gather`` and ``smooth`` (module docstring)."""
+
+SEPARATE_DIRECT = ("smooth",)
+"""The displays that need the iteration's direct part (``StochasticIteration(direct=...)``)."""
 
 
 def camera_rays(scene: mi.Scene, per_pixel: int, seed: int = 0):
@@ -93,15 +126,17 @@ def surface_radiance(
     sampler: mi.Sampler = None,
 ):
     """Radiance arriving along ``ray`` from the patch solution ``radiance``
-    (``mi.Color3f`` over the atlas's patches) through the display
-    ``display`` (one of :data:`DISPLAYS`; ``sampler``: the sensor's, for
-    ``gather`` and ``nee``); returns ``(L, hit)``. Differentiable in
-    ``radiance`` and in the atlas's materials (Dr.Jit's AD)."""
+    (``mi.Color3f`` over the atlas's patches; for ``smooth`` the solution's
+    indirect part ``I``, :meth:`StochasticIteration.indirect32`) through the
+    display ``display`` (one of :data:`DISPLAYS`; ``sampler``: the sensor's,
+    for ``gather``, ``nee`` and ``smooth``); returns ``(L, hit)``.
+    Differentiable in ``radiance`` and in the atlas's materials (Dr.Jit's
+    AD), ``smooth`` apart (the integrator refuses its gradients)."""
     if display not in DISPLAYS:  # the settings validate it; a direct caller may not
         raise ValueError(f"surface_radiance: display must be one of {DISPLAYS}, got {display!r}")
     pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
     hit = active & pi.is_valid()
-    if atlas.count == 0 and display != "nee":  # no patch anywhere: surfaces are black
+    if atlas.count == 0 and display not in ("nee", "smooth"):  # no patch anywhere: surfaces are black
         return _sky(scene, ray, active & ~hit), hit
     si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
 
@@ -111,6 +146,12 @@ def surface_radiance(
     L = dr.select(hit, mi.Color3f(si.emitter(scene, hit).eval(si, hit)), 0.0)
     if display == "nee":
         L += _first_vertex(scene, atlas, radiance, si, hit, sampler)
+    elif display == "smooth":
+        L += _emitter_sample(scene, si, si.bsdf(), hit, sampler, mis=False)
+        if atlas.count:  # a scene without patches reflects nothing
+            shading = vertex_shading(atlas)
+            patch, has_patch, s, t = atlas.lookup_point(pi, ray, hit)
+            L += shading.interpolate(shading.corner_values(radiance), patch, s, t, has_patch & hit)
     else:
         patch, has_patch = atlas.lookup(pi, ray, hit)
         has_patch &= hit
@@ -140,6 +181,21 @@ def _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler) -
     )
 
 
+def _emitter_sample(scene, si, bsdf, active, sampler, mis: bool) -> mi.Color3f:
+    """Next-event estimation at ``si``: one sample of every emitter of the
+    scene (delta ones too; two sampler values, as ``path`` takes them), the
+    BSDF's reflection of the light it finds, weighed by the power heuristic
+    against BSDF sampling with ``mis`` (``nee``, which also samples the
+    BSDF), else alone (``smooth``: the whole direct light)."""
+    active_em = active & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+    ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(active), True, active_em)
+    active_em &= ds.pdf != 0
+    wo = si.to_local(ds.d)
+    bsdf_value, bsdf_pdf = bsdf.eval_pdf(mi.BSDFContext(), si, wo, active_em)
+    w_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf)) if mis else 1.0
+    return dr.select(active_em, w_em * bsdf_value * em_weight, 0.0)
+
+
 def _patch_value(atlas, values: mi.Color3f, pi, ray, active) -> mi.Color3f:
     """``values`` of the patch ``pi`` lies on, on the side ``ray`` arrives at (zero without one)."""
     patch, ok = atlas.lookup(pi, ray, active)
@@ -154,16 +210,7 @@ def _first_vertex(scene, atlas, radiance, si, active, sampler) -> mi.Color3f:
     order of Mitsuba's ``path`` (2 for the emitter, then 1 + 2 for the BSDF)."""
     ctx = mi.BSDFContext()
     bsdf = si.bsdf()
-    L = mi.Color3f(0)
-
-    # Next-event estimation: every emitter of the scene (delta ones too).
-    active_em = active & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-    ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(active), True, active_em)
-    active_em &= ds.pdf != 0
-    wo = si.to_local(ds.d)
-    bsdf_value, bsdf_pdf = bsdf.eval_pdf(ctx, si, wo, active_em)
-    w_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))
-    L += dr.select(active_em, w_em * bsdf_value * em_weight, 0.0)
+    L = _emitter_sample(scene, si, bsdf, active, sampler, mis=True)
 
     # BSDF sampling: the emission it meets, MIS-weighed, and the solution's reflected light.
     bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active), active)

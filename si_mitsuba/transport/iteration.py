@@ -9,6 +9,16 @@ the mean, at most once). The fixed point does not depend on the start. The sum r
 (``mi.Array3f64``), so long runs do not stagnate; the iterate itself is
 float32. Every array that persists between steps is evaluated each step, so
 the lazy graph never grows.
+
+With ``direct`` (the area emission ``Le_area``, for the ``smooth`` display)
+each step also applies its own random operator to ``direct`` along the same
+lines (the operator's ``apply_pair``): ``D_m = T*_m Le_area``, the direct
+light each patch reflects from the area emitters (and the environment), and
+keeps the float64 sum of the kept ``D_m`` under the same rules as the mean's
+(burn-in, the auto rule's restart, reset, state). ``T*_m`` is linear, so
+``mean(L) - Le - mean(D)`` is the indirect part of the mean, and its noise
+holds none of the direct part's (the same lines carried both). Without
+``direct`` nothing of this runs.
 """
 
 from __future__ import annotations
@@ -33,10 +43,19 @@ class StochasticIteration:
 
     ``start``: ``L_0`` (default ``emission``). ``burn_in``: an integer >= 0,
     or ``"auto"``; ``weights``: the entries' weights in the auto rule's
-    per-step scalar (the patch areas; default: equal).
+    per-step scalar (the patch areas; default: equal). ``direct``: the area
+    emission, whose transport the iteration then keeps apart (module
+    docstring; the operator must offer ``apply_pair``).
     """
 
-    def __init__(self, emission: mi.Color3f, burn_in: int | str = 0, start: mi.Color3f | None = None, weights=None):
+    def __init__(
+        self,
+        emission: mi.Color3f,
+        burn_in: int | str = 0,
+        start: mi.Color3f | None = None,
+        weights=None,
+        direct: mi.Color3f | None = None,
+    ):
         self.auto = isinstance(burn_in, str) and burn_in == "auto"
         self.burn_in = (
             "auto"
@@ -50,7 +69,13 @@ class StochasticIteration:
                 f"StochasticIteration: start has {dr.width(self.start)} entries, the emission {dr.width(self.emission)}"
             )
         self._weights = _weights(weights, dr.width(self.emission)) if self.auto else None
-        dr.eval(self.emission, self.start)
+        self.direct = None if direct is None else mi.Color3f(direct)
+        if self.direct is not None and dr.width(self.direct) != dr.width(self.emission):
+            raise ParameterError(
+                f"StochasticIteration: direct has {dr.width(self.direct)} entries, "
+                f"the emission {dr.width(self.emission)}"
+            )
+        dr.eval(self.emission, self.start, self.direct)
         self.reset()
 
     def reset(self) -> None:
@@ -59,9 +84,13 @@ class StochasticIteration:
         self.iterations = 0
         self.current = mi.Color3f(self.start)
         self.total = dr.zeros(mi.Array3f64, dr.width(self.emission))
-        self._mean32 = None
+        if self.direct is not None:
+            # D_0: no step has carried the area emission yet.
+            self.direct_current = dr.zeros(mi.Color3f, dr.width(self.emission))
+            self.direct_total = dr.zeros(mi.Array3f64, dr.width(self.emission))
+        self._mean32 = self._indirect32 = None
         self._reset_auto()
-        dr.eval(self.current, self.total)
+        dr.eval(self.current, self.total, *self._direct_arrays())
 
     @property
     def burn_point(self) -> int:
@@ -82,16 +111,31 @@ class StochasticIteration:
     def step(self, operator, sampler: mi.Sampler, count: int = 1) -> None:
         """Take ``count`` steps (an integer >= 0)."""
         count = check_int(count, "StochasticIteration.step: count", 0)
+        if self.direct is not None and not hasattr(operator, "apply_pair"):
+            raise ParameterError(
+                f"StochasticIteration.step: the direct part needs an operator with apply_pair "
+                f"(strategy 'directions'), got {type(operator).__name__}"
+            )
         for _ in range(count):
-            self.current = self.emission + operator.apply(self.current, sampler)
+            if self.direct is None:
+                self.current = self.emission + operator.apply(self.current, sampler)
+            else:
+                reflected, self.direct_current = operator.apply_pair(self.current, self.direct, sampler)
+                self.current = self.emission + reflected
             sampler.advance()
             self.iterations += 1
             if self.iterations > self.burn_point:
                 self.total += mi.Array3f64(self.current)
-            dr.eval(self.current, self.total)
+                if self.direct is not None:
+                    self.direct_total += mi.Array3f64(self.direct_current)
+            dr.eval(self.current, self.total, *self._direct_arrays())
             if self._watching:
                 self._auto_step()
-        self._mean32 = None
+        self._mean32 = self._indirect32 = None
+
+    def _direct_arrays(self) -> tuple:
+        """The direct part's iterate and sum (empty without ``direct``)."""
+        return () if self.direct is None else (self.direct_current, self.direct_total)
 
     def mean(self) -> mi.Array3f64:
         """The mean of the kept iterates; before any iterate is kept (no step
@@ -102,6 +146,32 @@ class StochasticIteration:
         # kernel, so every render (a new kept) compiled a kernel of its own, a
         # miss on a cold kernel cache (test_steps_reuse_their_compiled_kernels).
         return self.total / dr.opaque(mi.Float64, self.kept)
+
+    def mean_direct(self) -> mi.Array3f64:
+        """The mean of the kept ``D_m = T*_m Le_area`` (module docstring);
+        before any iterate is kept the latest ``D_m`` stands in for it (zero
+        before the first step). Needs ``direct``."""
+        if self.direct is None:
+            raise ParameterError(
+                "StochasticIteration.mean_direct: this iteration keeps no direct part (made without direct)"
+            )
+        if self.kept == 0 or dr.width(self.direct_total) == 0:
+            return mi.Array3f64(self.direct_current)
+        return self.direct_total / dr.opaque(mi.Float64, self.kept)  # opaque: as in mean()
+
+    def indirect32(self) -> mi.Color3f:
+        """The indirect part of the mean, ``mean(L) - Le - mean(D)``, as
+        float32 for display (cached until the next step). The difference is
+        taken in float64: the mean of a bright patch is mostly its direct
+        part. Needs ``direct``."""
+        if self._indirect32 is None:
+            self._indirect32 = mi.Color3f(self.mean() - mi.Array3f64(self.emission) - self.mean_direct())
+            dr.eval(self._indirect32)
+        return self._indirect32
+
+    def mean_direct_numpy(self) -> np.ndarray:
+        """:meth:`mean_direct` as a numpy ``(P, 3)`` float64 array."""
+        return _rows(self.mean_direct())
 
     def mean32(self) -> mi.Color3f:
         """The mean as float32 for display, cached until the next step."""
@@ -139,6 +209,7 @@ class StochasticIteration:
             "series": [],
             "snapshot": None,
             "snapshot_at": None,
+            "direct_snapshot": None,
         }
         self._pending = []
         if self.auto and self.size == 0:  # nothing to watch
@@ -160,14 +231,22 @@ class StochasticIteration:
                 if decision == auto_rule.RESTART:
                     h = self._auto["snapshot_at"]
                     self.total = self.total - self._auto["snapshot"]
+                    if self.direct is not None:  # the direct part restarts with the mean
+                        self.direct_total = self.direct_total - self._auto["direct_snapshot"]
                     self._auto["restart"] = h
-                    dr.eval(self.total)
-                self._auto.update(decision=decision, decided_at=m, series=[], snapshot=None, snapshot_at=None)
+                    self._mean32 = self._indirect32 = None
+                    dr.eval(self.total, *self._direct_arrays())
+                self._auto.update(
+                    decision=decision, decided_at=m, series=[], snapshot=None, snapshot_at=None, direct_snapshot=None
+                )
                 self._pending = []
                 return
         if auto_rule.is_snapshot_step(m):
             self._auto["snapshot"] = mi.Array3f64(self.total)
             self._auto["snapshot_at"] = m
+            if self.direct is not None:
+                self._auto["direct_snapshot"] = mi.Array3f64(self.direct_total)
+                dr.eval(self._auto["direct_snapshot"])
             dr.eval(self._auto["snapshot"])
 
     def _flush(self) -> None:
@@ -189,6 +268,9 @@ class StochasticIteration:
             "current": _channels(self.current, np.float32),
             "total": _channels(self.total, np.float64),
         }
+        if self.direct is not None:  # the direct part (module docstring)
+            state["direct_current"] = _channels(self.direct_current, np.float32)
+            state["direct_total"] = _channels(self.direct_total, np.float64)
         if self.auto:
             self._flush()
             a = self._auto
@@ -200,6 +282,9 @@ class StochasticIteration:
                 "snapshot_at": a["snapshot_at"],
             }
             state["auto_snapshot"] = np.zeros((3, 0)) if a["snapshot"] is None else _channels(a["snapshot"], np.float64)
+            if self.direct is not None:
+                snap = a["direct_snapshot"]
+                state["auto_direct_snapshot"] = np.zeros((3, 0)) if snap is None else _channels(snap, np.float64)
         return state
 
     def set_state(self, state: dict) -> None:
@@ -207,12 +292,17 @@ class StochasticIteration:
         emission and burn-in stay this object's own). Raises
         :class:`~si_mitsuba.errors.ParameterError` when a key is missing or
         an array has another shape."""
-        missing = sorted({"iterations", "current", "total"} - set(state))
+        keys = ("current", "total") + (() if self.direct is None else ("direct_current", "direct_total"))
+        missing = sorted({"iterations", *keys} - set(state))
         if missing:
-            raise ParameterError(f"StochasticIteration.set_state: the state lacks {', '.join(missing)}")
+            why = " (this iteration keeps a direct part: a state saved without one cannot give it)"
+            raise ParameterError(
+                f"StochasticIteration.set_state: the state lacks {', '.join(missing)}"
+                + (why if set(missing) <= {"direct_current", "direct_total"} else "")
+            )
         iterations = check_int(state["iterations"], "StochasticIteration.set_state: iterations", 0)
         arrays = {}
-        for key in ("current", "total"):
+        for key in keys:
             a = np.asarray(state[key])
             if a.shape != (3, self.size):
                 raise ParameterError(
@@ -222,11 +312,15 @@ class StochasticIteration:
         cur, tot = arrays["current"].astype(np.float32), arrays["total"].astype(np.float64)
         self.current = mi.Color3f(*(mi.Float(cur[k]) for k in range(3)))
         self.total = mi.Array3f64(*(mi.Float64(tot[k]) for k in range(3)))
+        if self.direct is not None:
+            cur, tot = arrays["direct_current"].astype(np.float32), arrays["direct_total"].astype(np.float64)
+            self.direct_current = mi.Color3f(*(mi.Float(cur[k]) for k in range(3)))
+            self.direct_total = mi.Array3f64(*(mi.Float64(tot[k]) for k in range(3)))
         self.iterations = iterations
-        self._mean32 = None
+        self._mean32 = self._indirect32 = None
         if self.auto:
             self._set_auto_state(state)
-        dr.eval(self.current, self.total)
+        dr.eval(self.current, self.total, *self._direct_arrays())
 
     def _set_auto_state(self, state: dict) -> None:
         """The auto rule's part of :meth:`set_state`; a state without it (saved
@@ -245,15 +339,18 @@ class StochasticIteration:
             series=[float(x) for x in a["series"]],
             snapshot_at=a["snapshot_at"],
         )
-        snap = np.asarray(state.get("auto_snapshot", np.zeros((3, 0))), np.float64)
         if a["snapshot_at"] is not None:
-            if snap.shape != (3, self.size):
-                raise ParameterError(
-                    f"StochasticIteration.set_state: auto_snapshot has shape {snap.shape}, "
-                    f"this iteration needs (3, {self.size})"
-                )
-            self._auto["snapshot"] = mi.Array3f64(*(mi.Float64(snap[k]) for k in range(3)))
-            dr.eval(self._auto["snapshot"])
+            names = ("snapshot",) + (() if self.direct is None else ("direct_snapshot",))
+            for name in names:
+                key = f"auto_{name}"
+                snap = np.asarray(state.get(key, np.zeros((3, 0))), np.float64)
+                if snap.shape != (3, self.size):
+                    raise ParameterError(
+                        f"StochasticIteration.set_state: {key} has shape {snap.shape}, "
+                        f"this iteration needs (3, {self.size})"
+                    )
+                self._auto[name] = mi.Array3f64(*(mi.Float64(snap[k]) for k in range(3)))
+                dr.eval(self._auto[name])
 
 
 def _weights(weights, size: int) -> mi.Float:

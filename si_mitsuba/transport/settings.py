@@ -25,7 +25,7 @@ import math
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
 from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
-from .display import DISPLAYS
+from .display import DISPLAYS, SEPARATE_DIRECT
 from .media import DEFAULT_MEDIA_DIRECTIONS
 from .phase import DEFAULT_PHASE_BINS
 from .shooting import DEFAULT_BOUND
@@ -108,6 +108,11 @@ class IntegratorSettings:
             "render_steps": check_int(self.render_steps, _name("render_steps"), 0),
             "adjoint_steps": check_int(self.adjoint_steps, _name("adjoint_steps"), 1),
         }
+        if values["display"] in SEPARATE_DIRECT and values["strategy"] != "directions":
+            raise ParameterError(
+                f"{_name('display')} {values['display']!r} needs strategy 'directions' (its lines carry the "
+                f"direct part of the solution apart), got strategy {values['strategy']!r}"
+            )
         for key, value in values.items():
             object.__setattr__(self, key, value)
         self.check_sizes()
