@@ -5,7 +5,11 @@ For each scene (the Cornell box, the Sierpinski scene, a closed bright
 interior) one run of the ``stochastic_iteration`` integrator with the
 default display ``nee`` (direct light by next-event estimation with MIS,
 indirect light from the solution: ``si_mitsuba.transport.display``) and,
-beside it, the paper's plain ``patch`` display of the same run. At each
+beside it, the paper's plain ``patch`` display of the same run, and a twin
+run with display ``smooth`` (direct light by next-event estimation, the
+patches' own indirect light interpolated between neighbouring patches): the
+same transport sampler and seed, so the same iterates, whose steps also
+carry the direct part apart, which the twin's step times include. At each
 checkpoint of steps the mean is shown at a few display spp; a point's time
 is the synchronised wall time of the steps so far plus that of its display
 (the first step and a warm-up display, which hold the JIT compilation, are
@@ -32,7 +36,9 @@ from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.scaffold import Scale, checkpoints
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
-DISPLAYS = ("nee", "patch")
+DISPLAYS = ("nee", "smooth", "patch")
+# The run each display shows: patch shows nee's mean; smooth its own twin's (module docstring).
+_RUN_OF = {"nee": "nee", "patch": "nee", "smooth": "smooth"}
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,21 @@ FULL = DisplayScale(
 )
 
 
+# The measurement behind the choice of issue 13 (python -m experiments.display --choice OUT): the
+# integrator's defaults (16384 patches, the pace rule) on the Cornell box at 128^2 and the closed room.
+CHOICE = DisplayScale(
+    scenes=(("cornell_box", "cornell_box.xml", {"resx": 128, "resy": 128, "spp": 4}), _scenes(64, 0, 0)[2]),
+    lines=None,
+    patches=16384,
+    steps=300,
+    per_decade=2,
+    display_spps=(4, 16, 64),
+    ref_spp=4096,
+    path_spps=tuple(2**k for k in range(11)),
+    path_seeds=1,
+)
+
+
 def scale(full: bool) -> DisplayScale:
     return FULL if full else QUICK
 
@@ -115,24 +136,31 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
     from si_mitsuba.study.references import load_scene
 
     scene = load_scene(scene_file, params)
+    # lines None: the integrator's pace rule (its default).
+    lines = {} if sc.lines is None else {"lines": sc.lines}
     integs = {
-        d: mi.load_dict({"type": "stochastic_iteration", "lines": sc.lines, "patches": sc.patches, "display": d})
+        d: mi.load_dict({"type": "stochastic_iteration", **lines, "patches": sc.patches, "display": d})
         for d in DISPLAYS
     }
     main, other = integs["nee"], integs["patch"]
-    _, first = _timed(lambda: main.step(scene, 1))  # atlas build and JIT compilation
+    runs = {r: integs[r] for r in set(_RUN_OF.values())}
+    first = {}
+    for r, integ in runs.items():
+        _, first[r] = _timed(lambda i=integ: i.step(scene, 1))  # atlas build and JIT compilation
     other.prepare(scene)
     for integ in integs.values():  # the display kernels' compilation
         _timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))
-    rows, done, elapsed = [], 1, 0.0
+    rows, done, elapsed = [], 1, dict.fromkeys(runs, 0.0)
     for c in checkpoints(sc.steps, sc.per_decade):
         if c > done:
-            _, t = _timed(lambda n=c - done: main.step(scene, n))
-            elapsed += t
+            for r, integ in runs.items():
+                _, t = _timed(lambda i=integ, n=c - done: i.step(scene, n))
+                elapsed[r] += t
             done = c
         # The patch display shows the same mean: a copy of the iteration's state (public API).
         other.iteration.set_state(main.iteration.state())
         for d in DISPLAYS:
+            steps_seconds = elapsed[_RUN_OF[d]]
             for spp in sc.display_spps:
                 image, t = _timed(lambda i=integs[d], n=spp, s=c: i.render_mean(scene, spp=n, seed=s))
                 image = np.asarray(image)
@@ -141,16 +169,22 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
                         "display": d,
                         "steps": c,
                         "spp": spp,
-                        "step_seconds": elapsed,
+                        "step_seconds": steps_seconds,
                         "display_seconds": t,
-                        "seconds": elapsed + t,
+                        "seconds": steps_seconds + t,
                         "error": relative_l1(image, reference),
                     }
                 )
                 if c == done == sc.steps and spp == sc.display_spps[-1]:
                     write_exr(out / f"{scene_file.stem}_{d}.exr", image)
                     write_png(out / f"{scene_file.stem}_{d}.png", image)
-    return {"rows": rows, "first_step_seconds": first, "patches": main.atlas.count, "integrator": str(main)}
+    return {
+        "rows": rows,
+        "first_step_seconds": first["nee"],
+        "first_step_seconds_smooth": first["smooth"],
+        "patches": main.atlas.count,
+        "integrator": str(main),
+    }
 
 
 def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
@@ -223,7 +257,7 @@ def run(out: Path, full: bool) -> list[Section]:
             rows.append(
                 (name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", f"{c['path_at_best']:.4f}", cross)
             )
-            if d == "nee":
+            if d in ("nee", "smooth"):
                 verdict = (
                     f"below path from {c['crossing_seconds']:.2f} s"
                     if c["crossing_seconds"] is not None
@@ -231,7 +265,7 @@ def run(out: Path, full: bool) -> list[Section]:
                 )
                 findings.append(
                     Finding(
-                        f"{name}: the nee display of stochastic iteration beats path at equal total time",
+                        f"{name}: the {d} display of stochastic iteration beats path at equal total time",
                         f"best {c['best_error']:.4f} at {c['best_seconds']:.2f} s; path {c['path_at_best']:.4f} "
                         "at that time",
                         verdict,
@@ -242,7 +276,10 @@ def run(out: Path, full: bool) -> list[Section]:
         "steps so far plus the display (the first step and a warm-up display, with the JIT "
         "compilation, apart), beside path (full depth) at powers of two spp. 'nee' is the default "
         "display (direct light by next-event estimation with MIS, indirect light from the solution); "
-        "'patch' the paper's (each hit shows its patch's mean). Both see the same mean. The "
+        "'patch' the paper's (each hit shows its patch's mean), of the same mean; 'smooth' (direct "
+        "light by next-event estimation, the patches' own indirect part interpolated between "
+        "neighbouring patches) of a twin run with the same iterates whose steps also keep the "
+        "direct part apart (its time included). The "
         "crossing is the first point below path's curve at the same time; the reference's own "
         "noise is an error floor common to both."
     )
@@ -276,7 +313,7 @@ def _plot(sc, runs, curves, out: Path) -> Figure:
         c = curves[name]
         ax.loglog(c["median_seconds"], c["median_error"], "k-o", ms=3, label="path")
         rows = runs[f"si_{name}"]["rows"]
-        for d, style in zip(DISPLAYS, ("tab:blue", "tab:orange"), strict=True):
+        for d, style in zip(DISPLAYS, ("tab:blue", "tab:green", "tab:orange"), strict=True):
             for spp, marker in zip(sc.display_spps, "os^vD"[: len(sc.display_spps)], strict=True):
                 pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == d and r["spp"] == spp)
                 ax.loglog(*zip(*pts, strict=True), marker=marker, color=style, ms=3, lw=0.8, label=f"{d}, {spp} spp")
@@ -287,6 +324,63 @@ def _plot(sc, runs, curves, out: Path) -> Figure:
     path = save_figure(fig, out / "error_time.png")
     return Figure(
         path,
-        "Image error against total wall time: stochastic iteration (steps plus display; nee "
-        "and patch displays at several spp) beside path.",
+        "Image error against total wall time: stochastic iteration (steps plus display; nee, "
+        "smooth and patch displays at several spp) beside path.",
     )
+
+
+# ------------------------------------------------------------ the choice (issue 13)
+def choice(out: Path, sc: DisplayScale = CHOICE) -> dict:
+    """Every display's error against total time, its display time per spp
+    and path's error at the same time, on ``sc``'s scenes, printed as a
+    table; returns ``{scene: si_curve's result}``."""
+    import os
+
+    import si_mitsuba  # noqa: F401
+    from si_mitsuba.study.references import path_error_curve, path_reference
+    from si_mitsuba.study.runner import error_at_time
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name, file, params in sc.scenes:
+        ref = path_reference(SCENES / file, spp=sc.ref_spp, seed=0, params=params, cache_dir=out)
+        curve = path_error_curve(
+            SCENES / file,
+            spps=sc.path_spps,
+            seeds=range(1, 1 + sc.path_seeds),
+            reference=ref,
+            params=params,
+            out=out / f"path_{name}.json",
+        )
+        load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+        r = results[name] = si_curve(SCENES / file, params, sc, ref.image, out)
+        print(f"\n{name} ({r['patches']} patches; {r['integrator']}); load average {load} before the run")
+        print(
+            f"{'display':>8} {'steps':>5} {'spp':>4} {'steps s':>8} {'display s':>9} {'total s':>8} "
+            f"{'error':>7} {'path then':>9} {'ms/spp':>7}"
+        )
+        for row in r["rows"]:
+            p = error_at_time(row["seconds"], curve["median_seconds"], curve["median_error"])
+            print(
+                f"{row['display']:>8} {row['steps']:>5} {row['spp']:>4} {row['step_seconds']:8.2f} "
+                f"{row['display_seconds']:9.3f} {row['seconds']:8.2f} {row['error']:7.4f} {p:9.4f} "
+                f"{1e3 * row['display_seconds'] / row['spp']:7.2f}"
+            )
+        for spp, e, t in zip(curve["spp"], curve["median_error"], curve["median_seconds"], strict=True):
+            print(f"{'path':>8} {'':>5} {spp:>4} {'':>8} {'':>9} {t:8.2f} {e:7.4f}")
+        for d in DISPLAYS:
+            c = crossing(r["rows"], curve, d)
+            print(
+                f"{d}: best {c['best_error']:.4f} at {c['best_seconds']:.2f} s (path then {c['path_at_best']:.4f}); "
+                f"below path from {c['crossing_seconds']} s"
+            )
+    return results
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="The display study's choice measurement (issue 13).")
+    ap.add_argument("--choice", metavar="OUT", required=True, help="folder for references and images")
+    choice(Path(ap.parse_args().choice))

@@ -385,14 +385,21 @@ def test_scene_without_emitters_gives_the_zero_solution():
     assert np.all(integ.patch_radiance() == 0) and np.all(image == 0)
 
 
-@pytest.mark.parametrize("directions", [1, 6])
-def test_steps_reuse_their_compiled_kernels(directions):
+@pytest.mark.parametrize("directions,display", [(1, "nee"), (6, "nee"), (6, "smooth")])
+def test_steps_reuse_their_compiled_kernels(directions, display):
     # Each step's random values are opaque and the sampler's state is
     # evaluated with them: after the first steps no kernel is compiled again
-    # (a literal per step would compile every step, about 10x slower).
+    # (a literal per step would compile every step, about 10x slower); the
+    # smooth display's direct part and its image too.
     scene = mi.load_file(str(SCENES / "cornell_box.xml"), transport="independent", resx="16", resy="16", spp="1")
     integ = mi.load_dict(
-        {"type": "stochastic_iteration", "directions": directions, "lines": 32, "sampler": {"type": "independent"}}
+        {
+            "type": "stochastic_iteration",
+            "directions": directions,
+            "lines": 32,
+            "display": display,
+            "sampler": {"type": "independent"},
+        }
     )
     for _ in range(3):
         mi.render(scene, integrator=integ)

@@ -165,6 +165,10 @@ def _check_count(values_per_step: int) -> int:
 
 
 # ------------------------------------------------------------ save and load
+# The iteration's direct part (StochasticIteration with direct: the smooth display).
+_DIRECT_KEYS = ("direct_current", "direct_total", "auto_direct_snapshot")
+
+
 def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -> Path:
     """Write the integrator's state for ``scene`` to ``path`` (.npz,
     atomically). ``extra``: the caller's own data to keep with it (a dict
@@ -193,13 +197,16 @@ def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -
     if "auto" in state:  # burn_in = "auto": the rule's own state (a resumed run decides alike)
         meta["auto"] = state["auto"]
         arrays["auto_snapshot"] = state["auto_snapshot"]
+    for key in _DIRECT_KEYS:  # the direct part (display smooth), where the iteration keeps one
+        if key in state:
+            arrays[key] = state[key]
     if meta["replayable"] and _has_state(sampler):
         meta["sampler_state"], sampler_arrays = _split_sampler_state(sampler.state)
         arrays.update(sampler_arrays)
     extra = dict(extra or {})
     extra_json = extra.pop("json", None)
     for k, v in extra.items():
-        if k in arrays or k in ("meta", "extra_json", "auto_snapshot") or k.startswith(_SAMPLER_PREFIX):
+        if k in arrays or k in ("meta", "extra_json", "auto_snapshot", *_DIRECT_KEYS) or k.startswith(_SAMPLER_PREFIX):
             raise StateError(f"save_state: extra key {k!r} is reserved")
         arrays[k] = np.asarray(v)
     meta["extra_keys"] = sorted(extra)
@@ -283,6 +290,7 @@ def load_state(integrator, scene, path: Path | str) -> dict:
     restored = {"iterations": steps, "current": data["current"], "total": data["total"]}
     if "auto" in meta:
         restored.update(auto=meta["auto"], auto_snapshot=data["auto_snapshot"])
+    restored.update({key: data[key] for key in _DIRECT_KEYS if key in data})
     it.set_state(restored)
     extra = {k: data[k] for k in meta["extra_keys"]}
     extra["json"] = json.loads(str(data["extra_json"]))

@@ -334,7 +334,9 @@ class PatchAtlas:
             front = dr.select(m, facing < 0, front)
             if lattice:
                 # Clamped into the cell found (rounding at a cell's edge, or su = 1).
-                iu, iv = mi.Float(cell % grid.x), mi.Float(cell // grid.x)
+                # (lanes the mask leaves out gathered n_u = 0: an integer division by it traps)
+                nu = dr.maximum(grid.x, 1)
+                iu, iv = mi.Float(cell % nu), mi.Float(cell // nu)
                 x = dr.select(m, dr.clip(su * mi.Float(grid.x), iu, iu + 1.0), x)
                 y = dr.select(m, dr.clip(sv * mi.Float(grid.y), iv, iv + 1.0), y)
         if lattice:
