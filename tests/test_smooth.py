@@ -10,6 +10,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
+from test_display import EMITTERS, _small_scene
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import ParameterError
@@ -252,6 +253,21 @@ def test_smooth_of_a_converged_cornell_box_is_close_to_path():
     nee.iteration.set_state(integ.iteration.state())
     assert smooth < 0.025
     assert smooth < relative_l1(np.asarray(nee.render_mean(scene, spp=256, seed=5)), reference)
+
+
+# Every emitter kind at 32^2 (tests/test_display.py's scene): 200 steps (1024 patches, 64 lines), smooth
+# at 1024 spp against path (full depth) at 4096 spp. Measured: area 0.019, point 0.009, spot 0.022,
+# directional 0.009 (nee of the same mean: 0.016, 0.008, 0.018, 0.008). The environment without MIS
+# is noisier (0.024 at 1024 spp, nee 0.006; 0.013 at 4096 spp, so noise): it is shown at 4096 spp.
+# Bound: 0.03.
+@pytest.mark.parametrize("name", list(EMITTERS))
+def test_smooth_of_a_converged_solution_under_each_emitter_is_close_to_path(name):
+    scene = _small_scene(EMITTERS[name])
+    integ = _smooth(patches=1024, lines=64)
+    integ.step(scene, 200)
+    spp = 4096 if name == "environment" else 1024
+    image = np.asarray(integ.render_mean(scene, spp=spp, seed=3))
+    assert relative_l1(image, _path(scene, 4096, seed=1)) < 0.03
 
 
 # ------------------------------------------------------------ refusals
