@@ -373,10 +373,15 @@ class RandomDirections:
         phi = dr.zeros(mi.Float, 4 * rows * atlas.count)
         env = self.environment is not None
         env_behind = environment_radiance(self.environment, -w, active) * dA if env else None
+        # The direct row moves only what emitting patches send (few of them): its gather and
+        # scatter-add are masked to those, so the second row costs little beyond a lookup.
+        emits = None if direct is None else (direct[0] > 0) | (direct[1] > 0) | (direct[2] > 0)
 
         def exchange(into, source, ok):
             # Phi[into] += (the table's rows of) L[source], for every row.
             for r in range(rows):
+                if r == 1:
+                    ok = ok & dr.gather(mi.Bool, emits, source, ok)
                 dr.scatter_reduce(
                     dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, source * rows + r, ok), into * rows + r, ok
                 )
