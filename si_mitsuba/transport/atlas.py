@@ -368,6 +368,26 @@ class PatchAtlas:
         patches of analytic shapes): a mesh patch's sub-triangle lies in it."""
         return np.asarray(self._patch_elem)
 
+    def patch_code(self) -> np.ndarray:
+        """numpy (P,) the packed cell of every patch (``geometry``: the
+        sub-triangle's ``(i, j, down)`` or the grid cell's ``(iu, iv)``, with
+        ``geometry.BACK_BIT`` on the back layer)."""
+        return np.asarray(self._patch_code)
+
+    def triangles(self) -> tuple[np.ndarray, ...]:
+        """numpy ``(n, p0, e1, e2)`` of every triangle of the meshes with
+        patches (numbered as :meth:`patch_element`): its resolution ``(T,)``
+        and its corner and edges ``(T, 3)`` as the device holds them (float32
+        values, as float64)."""
+        n = np.asarray(self._tri_table).reshape(-1, 2)[:, 0]
+        p0, e1, e2 = (np.asarray(v, np.float64).reshape(-1, 3) for v in (self._tri_p0, self._tri_e1, self._tri_e2))
+        return n, p0, e1, e2
+
+    def grid_sizes(self) -> np.ndarray:
+        """numpy (S, 2) ``(n_u, n_v)`` of the grid of every shape of the
+        scene (indexed as ``scene.shapes()``; 1 x 1 for shapes without a grid)."""
+        return np.asarray(self._grid_table).reshape(-1, 4)[:, :2].copy()
+
     def __repr__(self):
         return f"PatchAtlas[count={self.count}, shapes={len(self.shapes)}, skipped_zero_area={self.skipped_zero_area}]"
 

@@ -115,7 +115,7 @@ def _corner_weights(atlas):
     P = int(atlas.count)
     kind = atlas.patch_kind()
     shape = atlas.patch_shape().astype(np.int64)
-    code = np.asarray(atlas._patch_code).astype(np.int64)
+    code = atlas.patch_code().astype(np.int64)
     layer = (code >> 31) & 1
     mesh = kind == g.KIND_MESH
     area = np.asarray(atlas.area64, np.float64)
@@ -167,8 +167,8 @@ def _mesh_corner_points(atlas, patches, code):
     """The quantised positions (P_mesh, 3, 3) of the corners of mesh patches,
     in the order of :func:`geometry.subtriangle_corners` (a, b, c)."""
     tri = atlas.patch_element()[patches].astype(np.int64)
-    res = np.asarray(atlas._tri_table).reshape(-1, 2)[tri, 0].astype(np.float64)
-    p0, e1, e2 = (np.asarray(v, np.float64).reshape(-1, 3)[tri] for v in (atlas._tri_p0, atlas._tri_e1, atlas._tri_e2))
+    n, p0, e1, e2 = atlas.triangles()
+    res, p0, e1, e2 = n[tri].astype(np.float64), p0[tri], e1[tri], e2[tri]
     i = (code & g.CELL_MAX).astype(np.float64)
     j = ((code >> g.CELL_BITS) & g.CELL_MAX).astype(np.float64)
     down = (code & g.DOWN_BIT) != 0
@@ -191,7 +191,7 @@ def _grid_corner_points(atlas, kind, shape, code):
     """The names (P_grid, 4, 3) of the corners of grid cells: the grid point
     ``(u mod n_u, v)``, one point at each pole of a sphere and at a disk's
     centre; corners ``(iu, iv), (iu+1, iv), (iu, iv+1), (iu+1, iv+1)``."""
-    table = np.asarray(atlas._grid_table).reshape(-1, 4).astype(np.int64)
+    table = atlas.grid_sizes().astype(np.int64)
     nu, nv = table[shape, 0], table[shape, 1]
     iu = code & g.CELL_MAX
     iv = (code >> g.CELL_BITS) & g.CELL_MAX
@@ -210,4 +210,4 @@ def _patch_normals(atlas) -> np.ndarray:
     patch = dr.arange(mi.UInt32, P)
     centre = mi.Float(np.where(atlas.patch_kind() == g.KIND_MESH, 1.0 / 3.0, 0.5).astype(np.float32))
     _, n, _, _ = atlas.locate(patch, centre, centre)
-    return np.asarray(n, np.float64).T.reshape(P, 3) if np.asarray(n).shape[0] == 3 else np.asarray(n, np.float64)
+    return np.asarray(n, np.float64).reshape(3, P).T  # Dr.Jit's arrays come as (3, P)
