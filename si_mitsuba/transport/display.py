@@ -191,8 +191,10 @@ def _emitter_sample(scene, si, bsdf, active, sampler, mis: bool) -> mi.Color3f:
     ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(active), True, active_em)
     active_em &= ds.pdf != 0
     wo = si.to_local(ds.d)
+    if not mis:  # (no BSDF pdf needed)
+        return dr.select(active_em, bsdf.eval(mi.BSDFContext(), si, wo, active_em) * em_weight, 0.0)
     bsdf_value, bsdf_pdf = bsdf.eval_pdf(mi.BSDFContext(), si, wo, active_em)
-    w_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf)) if mis else 1.0
+    w_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))
     return dr.select(active_em, w_em * bsdf_value * em_weight, 0.0)
 
 
