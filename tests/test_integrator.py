@@ -2,6 +2,7 @@
 settings, the Cornell box against Mitsuba's path tracer, the display, the
 iteration's float64 mean and burn-in, the Python API and bad parameters."""
 
+import gc
 from pathlib import Path
 
 import drjit as dr
@@ -403,6 +404,11 @@ def test_steps_reuse_their_compiled_kernels(directions, display):
     )
     for _ in range(3):
         mi.render(scene, integrator=integ)
+    # What earlier tests left behind (garbage in reference cycles, queued work) is
+    # collected and evaluated first, so that only this integrator's kernels are counted.
+    gc.collect()
+    dr.eval()
+    dr.sync_thread()
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         dr.kernel_history()
@@ -416,8 +422,14 @@ def test_steps_reuse_their_compiled_kernels(directions, display):
     # A kernel loaded from the on-disk cache (~/.drjit) is new to this
     # process too: counting it keeps the check from passing on a warm cache
     # what fails on a cold one.
-    misses = [(k.get("hash"), k.get("size")) for k in kernels if not k["cache_hit"] or k.get("cache_disk")]
-    assert misses == [], f"{len(misses)} of {len(kernels)} kernels compiled again (hash, size): {misses}"
+    shape = ("hash", "size", "input_count", "output_count", "operation_count")
+    misses = [tuple(k.get(f) for f in shape) for k in kernels if not k["cache_hit"] or k.get("cache_disk")]
+    sizes = {m[1] for m in misses}
+    hits = [tuple(k.get(f) for f in shape) for k in kernels if k["cache_hit"] and k.get("size") in sizes]
+    assert misses == [], (
+        f"{len(misses)} of {len(kernels)} kernels compiled again {shape}: {misses}; "
+        f"the kernels of those sizes that were reused: {hits}"
+    )
 
 
 # ------------------------------------------------------------ participating media
