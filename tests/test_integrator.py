@@ -392,6 +392,21 @@ def test_steps_reuse_their_compiled_kernels(directions, display):
     # evaluated with them: after the first steps no kernel is compiled again
     # (a literal per step would compile every step, about 10x slower); the
     # smooth display's direct part and its image too.
+    # Dr.Jit specialises a kernel's virtual calls (BSDFs, emitters, shapes) on
+    # the instances alive in the process: when an earlier test's scene is
+    # freed, the next render compiles its kernel once more (measured: one
+    # 256-wide image kernel, same code, after another scene is collected).
+    # So earlier tests' garbage is collected first and the collector is held
+    # off while the kernels are counted.
+    gc.collect()
+    gc.disable()
+    try:
+        _count_recompiled_kernels(directions, display)
+    finally:
+        gc.enable()
+
+
+def _count_recompiled_kernels(directions, display):
     scene = mi.load_file(str(SCENES / "cornell_box.xml"), transport="independent", resx="16", resy="16", spp="1")
     integ = mi.load_dict(
         {
@@ -404,11 +419,6 @@ def test_steps_reuse_their_compiled_kernels(directions, display):
     )
     for _ in range(3):
         mi.render(scene, integrator=integ)
-    # What earlier tests left behind (garbage in reference cycles, queued work) is
-    # collected and evaluated first, so that only this integrator's kernels are counted.
-    gc.collect()
-    dr.eval()
-    dr.sync_thread()
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         dr.kernel_history()
