@@ -92,7 +92,7 @@ FULL = DisplayScale(
     balanced_max_spp=16384,
     ref_spp=16384,
     path_spps=tuple(2**k for k in range(13)),
-    path_seeds=2,
+    path_seeds=1,
 )
 
 
@@ -128,6 +128,18 @@ def _timed(fn):
         dr.eval(value)
     dr.sync_thread()
     return value, time.perf_counter() - t0
+
+
+def path_spps(spps, pixels: int, most: int) -> tuple:
+    """``spps`` and, for a film of ``pixels`` smaller than the study's
+    largest (``most``), doublings of its last spp up to the same samples in
+    all: path's curve then spans about the same time on every scene (the
+    closed room's 64^2 film beside 256^2 ones)."""
+    spps = list(spps)
+    samples = most * spps[-1]
+    while 2 * spps[-1] * pixels <= samples:
+        spps.append(2 * spps[-1])
+    return tuple(spps)
 
 
 def balanced_spp(step_seconds: float, seconds_per_spp: float, above: int, most: int) -> int | None:
@@ -303,9 +315,11 @@ def run(out: Path, full: bool) -> list[Section]:
     refs, curves = {}, {}
     for name, file, params in sc.scenes:
         refs[name] = path_reference(SCENES / file, spp=sc.ref_spp, seed=0, params=params, cache_dir=out)
+    most = max(r.image.shape[0] * r.image.shape[1] for r in refs.values())
+    for name, file, params in sc.scenes:
         curves[name] = path_error_curve(
             SCENES / file,
-            spps=sc.path_spps,
+            spps=path_spps(sc.path_spps, refs[name].image.shape[0] * refs[name].image.shape[1], most),
             seeds=range(1, 1 + sc.path_seeds),
             reference=refs[name],
             params=params,

@@ -71,3 +71,10 @@ def test_balanced_spp_gives_the_display_the_steps_time_as_a_power_of_two():
     assert display.balanced_spp(0.5, 0.005, 256, 16384) is None  # 128: not above the fixed spps
     assert display.balanced_spp(0.0, 0.005, 256, 16384) is None
     assert display.balanced_spp(1.0, 0.0, 256, 16384) is None
+
+
+def test_path_spps_give_a_smaller_film_the_same_samples():
+    assert display.path_spps((1, 2, 4), 256 * 256, 256 * 256) == (1, 2, 4)
+    # a 64^2 film beside 256^2: 16x the spp, so 4 more doublings
+    assert display.path_spps((1, 2, 4), 64 * 64, 256 * 256) == (1, 2, 4, 8, 16, 32, 64)
+    assert display.path_spps((1, 2, 4), 100 * 100, 256 * 256) == (1, 2, 4, 8, 16)  # 6.5x: two doublings
