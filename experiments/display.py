@@ -413,22 +413,26 @@ def _plot(sc, runs, curves, out: Path) -> Figure:
 
     from si_mitsuba.study.output import save_figure
 
-    fig, axes = plt.subplots(1, len(sc.scenes), figsize=(5 * len(sc.scenes), 4))
+    fig, axes = plt.subplots(1, len(sc.scenes), figsize=(5 * len(sc.scenes), 5), layout="constrained")
     for ax, (name, _, _) in zip(np.atleast_1d(axes), sc.scenes, strict=True):
         c = curves[name]
-        ax.loglog(c["median_seconds"], c["median_error"], "k-o", ms=3, label="path")
+        ax.loglog(c["median_seconds"], c["median_error"], "k-o", ms=3, lw=1.8, label="path", zorder=5)
         rows = runs[f"si_{name}"]["rows"]
         for d, style in zip(DISPLAYS, ("tab:blue", "tab:green", "tab:orange"), strict=True):
             for spp, marker in zip(sc.display_spps, "os^vD"[: len(sc.display_spps)], strict=True):
                 pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == d and r["spp"] == spp)
-                ax.loglog(*zip(*pts, strict=True), marker=marker, color=style, ms=3, lw=0.8, label=f"{d}, {spp} spp")
+                faint = {"ms": 3, "lw": 0.7, "alpha": 0.45}  # the fixed spps: context for the balanced points
+                ax.loglog(*zip(*pts, strict=True), marker=marker, color=style, label=f"{d}, {spp} spp", **faint)
             pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == d and r.get("balanced"))
             if pts:
-                ax.loglog(*zip(*pts, strict=True), "*-", color=style, ms=6, lw=1.5, label=f"{d}, display time = steps")
+                ax.loglog(*zip(*pts, strict=True), "*-", color=style, ms=7, lw=2, label=f"{d}, display time = steps")
         ax.set_title(name)
         ax.set_xlabel("total wall time (s)")
         ax.set_ylabel("relative L1 vs path reference")
-        ax.legend(fontsize=6)
+        ax.grid(True, which="both", alpha=0.25)
+    # One legend for the three panels, below them, so that it hides no curve.
+    handles, labels = np.atleast_1d(axes)[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=5, fontsize=8)
     path = save_figure(fig, out / "error_time.png")
     return Figure(
         path,
