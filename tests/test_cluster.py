@@ -12,7 +12,6 @@ import signal
 import threading
 import time
 
-import drjit as dr
 import pytest
 
 import si_mitsuba
@@ -57,21 +56,17 @@ def test_workers_set_up_like_the_client(client):
     assert set(got.values()) == {(si_mitsuba.variant, 1, os.environ.get("DRJIT_LIBLLVM_PATH"))}
 
 
-def test_same_results_as_in_process(client, tmp_path):
-    threads = dr.thread_count()
-    dr.set_thread_count(1)  # the workers' count: Dr.Jit's parallel scatter is then deterministic
-    try:
-        here = tmp_path / "here"
-        strategies.study(here, TINY, progress=False)
-        # the reference patch solve (client side, not a piece) is not bit-stable between scene loads:
-        # the cluster run judges its pieces against the same one
-        (tmp_path / "dask").mkdir()
-        for name in ("reference.npz", "reference.json"):
-            shutil.copy(here / name, tmp_path / "dask" / name)
-        with cluster.using_cluster(client):
-            strategies.study(tmp_path / "dask", TINY, progress=False)
-    finally:
-        dr.set_thread_count(threads)
+def test_same_results_as_in_process(client, one_thread, tmp_path):
+    # one thread, the workers' count: Dr.Jit's parallel scatter is then deterministic
+    here = tmp_path / "here"
+    strategies.study(here, TINY, progress=False)
+    # the reference patch solve (client side, not a piece) is not bit-stable between scene loads:
+    # the cluster run judges its pieces against the same one
+    (tmp_path / "dask").mkdir()
+    for name in ("reference.npz", "reference.json"):
+        shutil.copy(here / name, tmp_path / "dask" / name)
+    with cluster.using_cluster(client):
+        strategies.study(tmp_path / "dask", TINY, progress=False)
     files = sorted(p.name for p in (here / "curves").glob("*.json"))
     assert len(files) == 3 * len(TINY["generators"])
     assert sorted(p.name for p in (tmp_path / "dask" / "curves").glob("*.json")) == files

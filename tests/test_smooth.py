@@ -97,25 +97,20 @@ def test_only_the_smooth_display_keeps_a_direct_part():
     assert integ.iteration.iterations == 0 and np.all(integ.iteration.mean_direct_numpy() == 0)
 
 
-def test_the_direct_part_is_saved_and_continues_bit_identically(tmp_path):
+def test_the_direct_part_is_saved_and_continues_bit_identically(one_thread, tmp_path):
     # With one thread the scatter-adds sum in a fixed order: a run saved and resumed is the run straight
     # through, its direct part included.
     from si_mitsuba.study.state import load_state, save_state
 
     scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx="8", resy="8", spp="1")
-    before = dr.thread_count()
-    dr.set_thread_count(1)
-    try:
-        straight = _smooth(patches=200, lines=24)
-        straight.step(scene, 16)
-        first = _smooth(patches=200, lines=24)
-        first.step(scene, 8)
-        save_state(first, scene, tmp_path / "s.npz")
-        second = _smooth(patches=200, lines=24)
-        load_state(second, scene, tmp_path / "s.npz")
-        second.step(scene, 8)
-    finally:
-        dr.set_thread_count(before)
+    straight = _smooth(patches=200, lines=24)
+    straight.step(scene, 16)
+    first = _smooth(patches=200, lines=24)
+    first.step(scene, 8)
+    save_state(first, scene, tmp_path / "s.npz")
+    second = _smooth(patches=200, lines=24)
+    load_state(second, scene, tmp_path / "s.npz")
+    second.step(scene, 8)
     D = second.iteration.mean_direct_numpy()
     assert D.max() > 0
     np.testing.assert_array_equal(D, straight.iteration.mean_direct_numpy())

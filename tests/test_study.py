@@ -5,7 +5,6 @@ checkpointed curves (si_mitsuba.study.state, si_mitsuba.study.runner)."""
 import json
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -25,16 +24,6 @@ FURNACE = ROOT / "scenes" / "furnace_cube.xml"
 @pytest.fixture(scope="module")
 def cornell():
     return load_scene(CORNELL, {"resx": 16, "resy": 16, "spp": 1})
-
-
-@pytest.fixture()
-def one_thread():
-    # Dr.Jit's parallel scatter-add sums in a varying order, so two runs of
-    # the same steps differ in the last bits; with one thread they do not.
-    before = dr.thread_count()
-    dr.set_thread_count(1)
-    yield
-    dr.set_thread_count(before)
 
 
 def integrator(gen="pcg32", seed=3, **opts):

@@ -140,6 +140,7 @@ def worker_setup(threads: int, variant: str, llvm_path: str | None, cache: dict[
                     atomic_write(folder / name, lambda tmp, data=data: tmp.write_bytes(data))
                 except OSError:
                     pass  # a read-only home: the worker computes them
+        dr.sync_thread()  # the pool is not resized under a running kernel
         dr.set_thread_count(threads)
         return {"pid": os.getpid(), "variant": si_mitsuba.variant, "threads": dr.thread_count()}
 
