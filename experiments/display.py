@@ -363,6 +363,8 @@ def run(out: Path, full: bool) -> list[Section]:
     for d in (d for d in DISPLAYS if d != "patch"):
         for name, seconds, aim, ours, theirs, ratio, verdict in aim_rows(runs, curves, full, d):
             aims.append((name, d, seconds, aim, ours, theirs, ratio, verdict))
+            if verdict == "out of this run's range":
+                continue  # in the table, not among the findings: this run says nothing about it
             findings.append(
                 Finding(
                     f"{name}: the {d} display's equal-time aim at {seconds} s ({aim})",
