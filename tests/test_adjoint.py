@@ -185,37 +185,31 @@ def test_closed_furnace_gradient(rho, display):
 
 
 # ------------------------------------------------------------ refusals
-def test_gradients_of_geometry_are_refused():
+@pytest.mark.parametrize(
+    "key,settings,error,match",
+    [
+        # geometry has no adjoint: refused by the parameter's name
+        ("light.to_world", {}, ParameterError, "light.to_world"),
+        # shooting's transpose is not the same walk: refused by the strategy's name
+        ("red.reflectance.value", {"strategy": "shooting"}, TransportError, "shooting"),
+        # pi_powers has 50000 exact values; the gradient chain starts at GRADIENT_STREAM = 2^20
+        (
+            "red.reflectance.value",
+            {"sampler": {"type": "pi_powers"}},
+            GeneratorError,
+            "independent primal chain.*1048576.*PI_POWERS_MAX = 50000",
+        ),
+    ],
+    ids=["geometry", "shooting", "finite_sequence"],
+)
+def test_gradients_are_refused_saying_why(key, settings, error, match):
     scene = _cornell()
-    integ = _integrator()
+    integ = _integrator(**settings)
     params = mi.traverse(scene)
-    dr.enable_grad(params["light.to_world"])
+    dr.enable_grad(params[key])
     params.update()
     image = mi.render(scene, params, integrator=integ, spp=1)
-    with pytest.raises(ParameterError, match="light.to_world"):
-        dr.backward(dr.mean(image, axis=None))
-
-
-def test_gradients_refuse_shooting():
-    scene = _cornell()
-    integ = _integrator(strategy="shooting")
-    params = mi.traverse(scene)
-    dr.enable_grad(params["red.reflectance.value"])
-    params.update()
-    image = mi.render(scene, params, integrator=integ, spp=1)
-    with pytest.raises(TransportError, match="shooting"):
-        dr.backward(dr.mean(image, axis=None))
-
-
-def test_a_finite_sequence_as_transport_sampler_is_refused_for_gradients_saying_why():
-    # pi_powers has 50000 exact values; the gradient chain starts at GRADIENT_STREAM = 2^20
-    scene = _cornell()
-    integ = _integrator(sampler={"type": "pi_powers"})
-    params = mi.traverse(scene)
-    dr.enable_grad(params["red.reflectance.value"])
-    params.update()
-    image = mi.render(scene, params, integrator=integ, spp=1)
-    with pytest.raises(GeneratorError, match="independent primal chain.*1048576.*PI_POWERS_MAX = 50000"):
+    with pytest.raises(error, match=match):
         dr.backward(dr.mean(image, axis=None))
 
 
