@@ -304,13 +304,13 @@ def aim_rows(runs: dict, curves: dict, full: bool, display: str = "nee") -> list
 
 
 # ------------------------------------------------------------ the study
-def run(out: Path, full: bool) -> list[Section]:
+def path_baselines(sc: DisplayScale, out: Path) -> tuple[dict, dict]:
+    """``(references, curves)`` per scene of ``sc``: path's high-spp
+    reference and its error curve against it (:func:`path_spps`), both
+    cached in ``out``."""
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.references import path_error_curve, path_reference
-    from si_mitsuba.study.runner import run_pieces
 
-    sc = scale(full)
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     refs, curves = {}, {}
     for name, file, params in sc.scenes:
@@ -325,6 +325,15 @@ def run(out: Path, full: bool) -> list[Section]:
             params=params,
             out=out / f"path_{name}.json",
         )
+    return refs, curves
+
+
+def run(out: Path, full: bool) -> list[Section]:
+    from si_mitsuba.study.runner import run_pieces
+
+    sc = scale(full)
+    out = Path(out)
+    refs, curves = path_baselines(sc, out)
 
     def piece(name, file, params):
         return lambda key, ckpt: si_curve(SCENES / file, params, sc, refs[name].image, out)
@@ -450,25 +459,15 @@ def choice(out: Path, sc: DisplayScale = CHOICE) -> dict:
     table; returns ``{scene: si_curve's result}``."""
     import os
 
-    import si_mitsuba  # noqa: F401
-    from si_mitsuba.study.references import path_error_curve, path_reference
     from si_mitsuba.study.runner import error_at_time
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    refs, curves = path_baselines(sc, out)
     results = {}
     for name, file, params in sc.scenes:
-        ref = path_reference(SCENES / file, spp=sc.ref_spp, seed=0, params=params, cache_dir=out)
-        curve = path_error_curve(
-            SCENES / file,
-            spps=sc.path_spps,
-            seeds=range(1, 1 + sc.path_seeds),
-            reference=ref,
-            params=params,
-            out=out / f"path_{name}.json",
-        )
+        curve = curves[name]
         load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-        r = results[name] = si_curve(SCENES / file, params, sc, ref.image, out)
+        r = results[name] = si_curve(SCENES / file, params, sc, refs[name].image, out)
         print(f"\n{name} ({r['patches']} patches; {r['integrator']}); load average {load} before the run")
         print(
             f"{'display':>8} {'steps':>5} {'spp':>4} {'steps s':>8} {'display s':>9} {'total s':>8} "
