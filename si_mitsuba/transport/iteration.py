@@ -140,12 +140,16 @@ class StochasticIteration:
     def mean(self) -> mi.Array3f64:
         """The mean of the kept iterates; before any iterate is kept (no step
         yet, or within the burn-in) the latest iterate stands in for it."""
-        if self.kept == 0 or dr.width(self.total) == 0:  # (no patches: nothing to divide)
-            return mi.Array3f64(self.current)
+        return self._kept_mean(self.total, self.current)
+
+    def _kept_mean(self, total: mi.Array3f64, latest: mi.Color3f) -> mi.Array3f64:
+        """``total`` over the kept iterates, or ``latest`` while none is kept."""
+        if self.kept == 0 or dr.width(total) == 0:  # (no patches: nothing to divide)
+            return mi.Array3f64(latest)
         # kept as an opaque value, not a literal: a literal is baked into the
         # kernel, so every render (a new kept) compiled a kernel of its own, a
         # miss on a cold kernel cache (test_steps_reuse_their_compiled_kernels).
-        return self.total / dr.opaque(mi.Float64, self.kept)
+        return total / dr.opaque(mi.Float64, self.kept)
 
     def mean_direct(self) -> mi.Array3f64:
         """The mean of the kept ``D_m = T*_m Le_area`` (module docstring);
@@ -155,9 +159,7 @@ class StochasticIteration:
             raise ParameterError(
                 "StochasticIteration.mean_direct: this iteration keeps no direct part (made without direct)"
             )
-        if self.kept == 0 or dr.width(self.direct_total) == 0:
-            return mi.Array3f64(self.direct_current)
-        return self.direct_total / dr.opaque(mi.Float64, self.kept)  # opaque: as in mean()
+        return self._kept_mean(self.direct_total, self.direct_current)
 
     def indirect32(self) -> mi.Color3f:
         """The indirect part of the mean, ``mean(L) - Le - mean(D)``, as
@@ -309,13 +311,10 @@ class StochasticIteration:
                     f"StochasticIteration.set_state: {key} has shape {a.shape}, this iteration needs (3, {self.size})"
                 )
             arrays[key] = a
-        cur, tot = arrays["current"].astype(np.float32), arrays["total"].astype(np.float64)
-        self.current = mi.Color3f(*(mi.Float(cur[k]) for k in range(3)))
-        self.total = mi.Array3f64(*(mi.Float64(tot[k]) for k in range(3)))
+        self.current, self.total = _color3f(arrays["current"]), _array3f64(arrays["total"])
         if self.direct is not None:
-            cur, tot = arrays["direct_current"].astype(np.float32), arrays["direct_total"].astype(np.float64)
-            self.direct_current = mi.Color3f(*(mi.Float(cur[k]) for k in range(3)))
-            self.direct_total = mi.Array3f64(*(mi.Float64(tot[k]) for k in range(3)))
+            self.direct_current = _color3f(arrays["direct_current"])
+            self.direct_total = _array3f64(arrays["direct_total"])
         self.iterations = iterations
         self._mean32 = self._indirect32 = None
         if self.auto:
@@ -349,7 +348,7 @@ class StochasticIteration:
                         f"StochasticIteration.set_state: {key} has shape {snap.shape}, "
                         f"this iteration needs (3, {self.size})"
                     )
-                self._auto[name] = mi.Array3f64(*(mi.Float64(snap[k]) for k in range(3)))
+                self._auto[name] = _array3f64(snap)
                 dr.eval(self._auto[name])
 
 
@@ -365,6 +364,18 @@ def _weights(weights, size: int) -> mi.Float:
 def _rows(c) -> np.ndarray:
     """A 3-channel Dr.Jit array as numpy ``(P, 3)`` float64."""
     return np.stack([np.asarray(c[k], dtype=np.float64) for k in range(3)], axis=1)
+
+
+def _color3f(a: np.ndarray) -> mi.Color3f:
+    """A numpy ``(3, P)`` array (the layout of :func:`_channels`) as float32 colours."""
+    a = np.asarray(a, np.float32)
+    return mi.Color3f(*(mi.Float(a[k]) for k in range(3)))
+
+
+def _array3f64(a: np.ndarray) -> mi.Array3f64:
+    """A numpy ``(3, P)`` array (the layout of :func:`_channels`) as float64 triples."""
+    a = np.asarray(a, np.float64)
+    return mi.Array3f64(*(mi.Float64(a[k]) for k in range(3)))
 
 
 def _channels(c, dtype) -> np.ndarray:
