@@ -1,13 +1,16 @@
 """Live scene parameters (si_mitsuba.transport.live): after params.update()
 the next step uses the scene's new reflectance, emission and geometry."""
 
+import re
 from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
+from si_mitsuba.errors import AtlasError
 from si_mitsuba.transport.live import EMISSION, GEOMETRY, MATERIAL, SceneWatch
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -56,6 +59,77 @@ def test_watch_classifies_changes():
     ] = mi.Transform4f().translate([0, 0, 4])
     params.update()
     assert watch.changes() == set()
+
+
+# ------------------------------------------------------------ never a missed change
+PLATES_F = 0.199825  # two facing unit squares at unit distance (Howell, C-11)
+
+
+def _plates_receiver(integ):
+    """The receiver plate's area-mean radiance (red channel)."""
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    rec = next(s for s in integ.atlas.shapes if s.name == "receiver")
+    part = slice(rec.first, rec.first + rec.total)
+    return float(A[part] @ L[part, 0] / A[part].sum())
+
+
+def test_reflectance_sweep_is_never_missed():
+    # The issue's sweep: Dr.Jit gives the new reflectance the freed ids of the
+    # old one, and a watch comparing ids alone read rho = 0.2's answer (0.040)
+    # four times. The receiver's exact radiance is rho * F; the noise of 80
+    # steps is about 1 %, a stale answer is off by 25 % at least.
+    scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.2")
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 64})
+    params = mi.traverse(scene)
+    integ.step(scene, 5)
+    for rho in (0.2, 0.4, 0.6, 0.8):
+        params["grey.reflectance.value"] = mi.Color3f(rho)
+        params.update()
+        integ.step(scene, 80)
+        assert integ.iterations == 80  # the mean restarted at the change
+        assert _plates_receiver(integ) == pytest.approx(rho * PLATES_F, rel=0.08)
+
+
+def test_a_change_at_every_step_is_seen_every_time():
+    # 200 steps, a new colour before each: every one reaches the patches.
+    scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 16, "lines": 8})
+    params = mi.traverse(scene)
+    integ.step(scene, 1)
+    rec = next(s for s in integ.atlas.shapes if s.name == "receiver")
+    seen = 0
+    for k in range(200):
+        rho = 0.1 + 0.8 * ((37 * k) % 200) / 200
+        params["grey.reflectance.value"] = mi.Color3f(rho, 0.5, 0.25)
+        params.update()
+        integ.step(scene, 1)
+        red = np.asarray(integ.atlas.rho)[0, rec.first : rec.first + rec.total]
+        seen += integ.iterations == 1 and bool(np.allclose(red, rho, rtol=1e-6))
+    assert seen == 200
+
+
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("grey.reflectance.value", float("nan"), "shape 'receiver': reflectance is NaN"),
+        ("grey.reflectance.value", -0.1, "shape 'receiver': negative reflectance"),
+        ("grey.reflectance.value", 1.5, "shape 'receiver': reflectance above 1"),
+        ("source.emitter.radiance.value", float("inf"), "shape 'source': radiance is NaN or Inf"),
+    ],
+)
+def test_bad_values_set_after_a_change_are_refused(key, value, words):
+    # A missed change let these through: a NaN or infinite mean, or the old answer.
+    scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 16, "lines": 8})
+    params = mi.traverse(scene)
+    integ.step(scene, 2)
+    params["grey.reflectance.value"] = mi.Color3f(0.3)  # a change first, as in a sweep
+    params.update()
+    integ.step(scene, 1)
+    params[key] = mi.Color3f(value)
+    params.update()
+    with pytest.raises(AtlasError, match=re.escape(words)):
+        integ.step(scene, 1)
 
 
 # ------------------------------------------------------------ reflectance
