@@ -12,7 +12,19 @@ each key of ``mi.traverse(scene)`` the Dr.Jit variable ids of its value
 (``dr.detail.collect_indices``, JIT and AD ids both: assigning a value, a
 scatter into it, or enabling its gradient makes new ones), or the value
 itself when it is no Dr.Jit array. No value is read from the device, so a
-check costs one traversal of the scene graph, on the host. A key's class
+check costs one traversal of the scene graph, on the host.
+
+Dr.Jit reuses the id of a freed variable: ``params[key] = new; params.update()``
+frees the old value, and the new one often gets its very id, so comparing ids
+alone misses the change (a sweep over four reflectances read the first one's
+answer four times; Mitsuba assigns into the member in place, so even a
+reference to the value's Python object follows the new variables). The
+fingerprint therefore holds its own references to the variables it took the
+ids of (``dr.detail.update_indices``: a copy of the value that borrows the same
+variables): while it lives, no other variable can get those ids, and a scatter
+into a watched value copies (its reference count is above one), so an equal id
+is the same variable, never a new one. The cost is the old variables' memory
+until the next ``mark()``, and only for values that changed. A key's class
 is the first object above it in the parameter hierarchy that the transport
 knows: a BSDF (``material``), an emitter (``emission``, or ``delta`` for
 point, spot and directional emitters, whose light enters as the first
@@ -60,16 +72,23 @@ def classify(node, hierarchy: dict) -> str | None:
     return None
 
 
-def fingerprint(params: mi.SceneParameters, keys) -> dict:
-    """``{key: ids}`` of ``keys`` of ``params`` (module docstring): the
-    Dr.Jit variable ids of each value, or the value where it has none."""
-    out = {}
+def fingerprint(params: mi.SceneParameters, keys) -> tuple[dict, list]:
+    """``({key: ids}, held)`` of ``keys`` of ``params`` (module docstring):
+    the Dr.Jit variable ids of each value, or the value where it has none;
+    ``held`` holds references to those variables, which keeps their ids
+    from being reused while the fingerprint is kept."""
+    out, held = {}, []
     for key in keys:
         value, value_type, node, _ = params.properties[key]
         if value_type is not None:
             value = params.get_property(value, value_type, node)
-        out[key] = tuple(dr.detail.collect_indices(value)) if _is_jit(value) else _plain(value)
-    return out
+        if _is_jit(value):
+            ids = dr.detail.collect_indices(value)
+            out[key] = tuple(ids)
+            held.append(dr.detail.update_indices(value, ids))
+        else:
+            out[key] = _plain(value)
+    return out, held
 
 
 class SceneWatch:
@@ -88,7 +107,7 @@ class SceneWatch:
         fingerprint (keys that appeared or vanished count as ``geometry``)."""
         params = mi.traverse(self.scene)
         keys = [k for k in params.properties if k in self.classes]
-        now = fingerprint(params, keys)
+        now, _ = fingerprint(params, keys)
         changed = {self.classes[k] for k in keys if now[k] != self._print.get(k)}
         if len(keys) != len(self._print):
             changed.add(GEOMETRY)
@@ -98,7 +117,7 @@ class SceneWatch:
         """The watched keys of the classes ``kinds`` whose values differ now."""
         params = mi.traverse(self.scene)
         keys = [k for k in params.properties if self.classes.get(k) in kinds]
-        now = fingerprint(params, keys)
+        now, _ = fingerprint(params, keys)
         return [k for k in keys if now[k] != self._print.get(k)]
 
     def mark(self) -> None:
@@ -109,7 +128,7 @@ class SceneWatch:
             kind = classify(node, params.hierarchy)
             if kind is not None:
                 self.classes[key] = kind
-        self._print = fingerprint(params, self.classes)
+        self._print, self._held = fingerprint(params, self.classes)
 
 
 def _is_jit(value) -> bool:
