@@ -257,3 +257,56 @@ def test_bitmap_texels_receive_the_patch_average_gradient():
     texels, uniform = grads
     assert texels.shape == (16, 3) and np.all(texels > 0)
     assert np.allclose(texels.sum(axis=0), uniform.ravel(), rtol=1e-3)
+
+
+# ------------------------------------------------------------ a black reflectance
+def _plates_with(key, value):
+    """The two plates with ``key`` set to the grey ``value``, and their parameters."""
+    scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
+    params = mi.traverse(scene)
+    params[key] = mi.Color3f(value)
+    params.update()
+    return scene, params
+
+
+@pytest.mark.parametrize(
+    "key,display",
+    [
+        # the receiver black: its layer (black, emitting nothing) was left out of the atlas
+        ("grey.reflectance.value", "nee"),
+        ("grey.reflectance.value", "patch"),
+        # the source black (it emits, so it has patches): nee's BSDF sample of zero weight was skipped
+        ("black.reflectance.value", "nee"),
+    ],
+)
+def test_gradient_at_a_black_reflectance(key, display):
+    # d(image mean)/d(rho) at rho = 0 against central differences of path (max_depth -1) around
+    # rho = h, same seeds (the image is nearly linear in either plate's rho: the other plate is
+    # black or grey 0.5 at form factor 0.2). Measured over seeds 0-3: ours within 5 % (nee) and
+    # 6 % (patch) of the difference, which varies by 0.1 % between path's seeds; before the fix
+    # the gradient was 11x too small (source, nee) or zero (receiver, patch).
+    h = 0.02
+    reference = []
+    for value in (2 * h, 0.0):
+        scene, _ = _plates_with(key, value)
+        image = mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=1024, seed=1)
+        reference.append(float(np.asarray(image).mean()))
+    expected = (reference[0] - reference[1]) / (2 * h)
+    scene, params = _plates_with(key, 0.0)
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 256,
+            "lines": 64,
+            "adjoint_steps": 32,
+            "render_steps": 64,
+            "display": display,
+            "sampler": {"type": "pcg32", "seed": 1},
+        }
+    )
+    dr.enable_grad(params[key])
+    params.update()
+    image = mi.render(scene, params, integrator=integ, spp=16, seed=1)
+    dr.backward(dr.mean(image, axis=None))
+    # (the mean is over the three channels too: the derivative of an equal change of all three is the sum)
+    assert float(np.sum(dr.grad(params[key]))) == pytest.approx(expected, rel=0.1)

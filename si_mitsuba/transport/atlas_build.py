@@ -641,16 +641,30 @@ def _interaction(atlas: PatchAtlas, patch, e: _Entry, s, t):
     return si
 
 
+def has_gradients(obj) -> bool:
+    """Whether any parameter of ``obj`` (a BSDF or an emitter, or None) has
+    gradients enabled (asked with gradients resumed: ``mi.render`` builds the
+    transport inside ``dr.suspend_grad``, where every answer is no)."""
+    if obj is None:
+        return False
+    params = mi.traverse(obj)
+    with dr.resume_grad():
+        return any(dr.is_array_v(params[k]) and dr.grad_enabled(params[k]) for k in params.keys())
+
+
 def _drop_black_layers(atlas: PatchAtlas, entries, rho, le):
-    """Leave out layers that are black and emit nothing."""
+    """Leave out layers that are black and emit nothing, unless their BSDF or
+    emitter has gradients enabled: a black wall's reflectance still has a
+    derivative, which needs the wall's patches (the transport's term)."""
     keep = np.zeros(atlas.count, bool)
     dropped_area = 0.0
     for rec, e in zip(atlas.shapes, entries):
         layers = []
+        differentiable = has_gradients(e.shape.bsdf()) or has_gradients(e.shape.emitter())
         for k, layer in enumerate(rec.layers):
             sl = slice(rec.first + k * rec.count, rec.first + (k + 1) * rec.count)
             # NaN counts as not black, so validation reports it.
-            live = not ((rho[sl] == 0).all() and (le[sl] == 0).all())
+            live = differentiable or not ((rho[sl] == 0).all() and (le[sl] == 0).all())
             if live:
                 layers.append(layer)
                 keep[sl] = True

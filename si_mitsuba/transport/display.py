@@ -216,7 +216,11 @@ def _first_vertex(scene, atlas, radiance, si, active, sampler) -> mi.Color3f:
 
     # BSDF sampling: the emission it meets, MIS-weighed, and the solution's reflected light.
     bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active), active)
-    active_b = active & dr.any(mi.unpolarized_spectrum(bsdf_weight) != 0)
+    # A zero weight contributes nothing, but its derivative does (a black
+    # reflectance with gradients enabled): only the primal skips its ray.
+    active_b = active & (bs.pdf > 0)
+    if not dr.grad_enabled(bsdf_weight):
+        active_b &= dr.any(mi.unpolarized_spectrum(bsdf_weight) != 0)
     ray2 = si.spawn_ray(si.to_world(bs.wo))
     pi2 = scene.ray_intersect_preliminary(ray2, coherent=False, active=active_b)
     si2 = pi2.compute_surface_interaction(ray2, mi.RayFlags.All, active_b)
