@@ -14,12 +14,11 @@ from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.directions import (
     RandomDirections,
     axis_set,
-    bare_walk,
-    bundle_sphere,
     uniform_direction,
     uniform_rotation,
     values_per_step,
 )
+from si_mitsuba.transport.lines import bare_walk, bundle_sphere
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

@@ -35,6 +35,7 @@ import numpy as np
 from ..errors import AtlasError
 from . import geometry as g
 from .first_shot import reflected_first_shot
+from .lines import SceneExtent, SceneLink
 
 __all__ = ["AtlasError", "INVALID", "PatchAtlas", "PatchLayout", "ShapeRecord"]
 
@@ -94,8 +95,10 @@ class PatchAtlas:
     ``first_shot_irradiance`` (numpy ``(P, 3)`` or None). Use
     :func:`~si_mitsuba.transport.atlas_build.build_atlas`."""
 
-    def __init__(self, scene: mi.Scene, layout: PatchLayout, budget: int):
-        self.scene = scene
+    def __init__(self, scene: mi.Scene | SceneLink, layout: PatchLayout, budget: int):
+        # The scene through a link (lines.SceneLink), and its extent, computed once.
+        self.link = SceneLink.of(scene)
+        self.extent = SceneExtent.of(self.link.scene)
         self.budget = budget
         self.count = layout.count
         self.shapes = layout.shapes
@@ -137,6 +140,11 @@ class PatchAtlas:
         )
         self.rho = self.emission_area = self.emission = None
         self.first_shot_irradiance = None
+
+    @property
+    def scene(self) -> mi.Scene:
+        """The scene (through :attr:`link`)."""
+        return self.link.scene
 
     def set_materials(self, rho: np.ndarray, le: np.ndarray, first_shot_irradiance=None) -> None:
         """Set ``rho`` and the area emission ``le`` (numpy ``(P, 3)``

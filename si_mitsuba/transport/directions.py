@@ -78,8 +78,8 @@ import mitsuba as mi
 import numpy as np
 
 from ..checks import check_choice, check_int
-from ..errors import TransportError
 from .environment import environment_radiance
+from .lines import SceneExtent, SceneLink, bare_walk, walk_lines
 
 OFFSETS = ("jitter", "fixed")
 
@@ -98,10 +98,6 @@ DEFAULT_LINE_BUDGET = 6 * 256 * 256
 
 # Largest float32 below 1: a sequence such as rand() can return exactly 1.
 _ONE_MINUS_EPS = float(np.nextafter(np.float32(1), np.float32(0)))
-
-# Hits closer than this fraction of the scene's size along a line are one hit.
-_EPS_SCALE = 2.0**-16
-
 
 def clamp_unit(u):
     """Clamp sampler values to [0, 1): generators such as ``rand`` return 1."""
@@ -146,41 +142,6 @@ def uniform_rotation(u: mi.Point2f, u3: mi.Float) -> mi.Matrix3f:
     s2, c2 = dr.sincos(dr.two_pi * u3)
     q = mi.Quaternion4f(r1 * s1, r1 * c1, r2 * s2, r2 * c2)
     return dr.quat_to_matrix(mi.Matrix3f, q)
-
-
-def scene_bounds(scene: mi.Scene):
-    """``(lo, hi)`` corners of the scene's bounding box, float64. Mitsuba
-    3.9's box of a merged flat mesh can come out invalid (seen: two facing
-    rectangles merged by an optimised load); then the vertices decide."""
-    box = scene.bbox()
-    if box.valid():
-        return np.array(box.min, dtype=np.float64), np.array(box.max, dtype=np.float64)
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for shape in scene.shapes():
-        if shape.is_mesh():
-            v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
-            if len(v):
-                lo, hi = np.minimum(lo, v.min(axis=0)), np.maximum(hi, v.max(axis=0))
-        elif shape.bbox().valid():
-            b = shape.bbox()
-            lo = np.minimum(lo, np.array(b.min, dtype=np.float64))
-            hi = np.maximum(hi, np.array(b.max, dtype=np.float64))
-    return lo, hi
-
-
-def bundle_sphere(scene: mi.Scene):
-    """``(center, radius, eps)``: the sphere the bundles cover (the scene's
-    bounding sphere, enlarged slightly so tangent lines are kept) and the
-    distance along a line within which hits count as one (``2^-16`` times
-    the scene's size: about 250 float32 ulps of the coordinates, far below
-    any gap a patch solution resolves)."""
-    lo, hi = scene_bounds(scene)
-    center = 0.5 * (lo + hi)
-    radius = 0.5 * float(np.linalg.norm(hi - lo))
-    scale = radius + float(np.abs(center).max())
-    if not np.isfinite(scale) or scale <= 0:
-        raise TransportError("scene: the bounding box is empty or not finite: nothing for the lines to meet")
-    return mi.ScalarPoint3f(*center), radius * (1 + 1e-4) + 1e-6 * scale, _EPS_SCALE * scale
 
 
 # ------------------------------------------------------------ the pace rule
@@ -247,11 +208,10 @@ def scene_pace(
     directions: int | None = None,
 ) -> tuple[int, int]:
     """:func:`pace` with the patch edge of ``atlas`` and the diameter of the
-    sphere the bundles of ``scene`` cover."""
+    sphere the bundles of its scene cover (``scene``: unused, kept for callers)."""
     if lines is not None and directions is not None:
         return pace(1.0, 1.0, budget, lines=lines, directions=directions)
-    _, radius, _ = bundle_sphere(scene)
-    return pace(typical_patch_edge(atlas.area64), 2 * radius, budget, lines=lines, directions=directions)
+    return pace(typical_patch_edge(atlas.area64), 2 * atlas.extent.radius, budget, lines=lines, directions=directions)
 
 
 def values_per_step(directions: int, offset: str) -> int:
@@ -272,12 +232,14 @@ class RandomDirections:
         self.lines = check_int(lines, "parameter lines (the bundle is lines x lines)", 1)
         self.directions = check_int(directions, "parameter directions (bundles per step)", 1)
         self.offset = check_choice(offset, "parameter offset", OFFSETS)
-        self.scene, self.atlas = scene, atlas
-
-        self.center, self.radius, self.eps = bundle_sphere(scene)
+        # The scene through the atlas's link (lines.SceneLink), its extent the atlas's.
+        self.link: SceneLink = atlas.link
+        self.atlas = atlas
+        extent: SceneExtent = atlas.extent
+        self.center, self.radius, self.eps = extent.center, extent.radius, extent.eps
         self.cell_area = (2 * self.radius / self.lines) ** 2
         self.axes = mi.Vector3f(*[axis_set(self.directions)[:, k].astype(np.float32) for k in range(3)])
-        self.environment = scene.environment()
+        self.environment = self.link.scene.environment()
 
         # 2 rho / (D A) per patch; a patch of zero area (never produced by
         # the atlas, guarded all the same) receives nothing.
@@ -286,6 +248,10 @@ class RandomDirections:
         inv = np.minimum(inv, np.finfo(np.float32).max)
         self.gain = atlas.rho * mi.Float(inv.astype(np.float32))
         dr.eval(self.gain)
+
+    @property
+    def scene(self) -> mi.Scene:
+        return self.link.scene
 
     @property
     def values_per_step(self) -> int:
@@ -431,41 +397,6 @@ class RandomDirections:
     def hit_counts(self, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.UInt32:
         """The bare walk: the number of hits of each line (no patches, no transport)."""
         return bare_walk(self.scene, o, w, active, self.eps)
-
-
-@dr.syntax
-def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float, visit, state):
-    """Follow the lines ``o + t w`` through all their hits in one symbolic
-    loop, calling ``state = visit(ray, pi, hit, state)`` at every hit (``hit``
-    is the lane mask; ``pi`` the preliminary intersection of ``ray``). ``Ray3f`` has no
-    ``mint``: each lane restarts at ``o + (t_hit + eps) w`` measured from its
-    fixed origin, so hits within ``eps`` of the previous one are skipped and
-    rounding does not accumulate along the line."""
-    # ------------------------------------------------------------ loop state
-    t = mi.Float(0)  # distance along the line where the search resumes
-    active = mi.Bool(active)  # lines that may have further hits
-    state = state  # the visitor's state
-
-    while active:
-        ray = mi.Ray3f(dr.fma(w, t, o), w)
-        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
-        hit = active & pi.is_valid()
-        state = visit(ray, pi, hit, state)
-        # Resume past the hit; never by less than 8 ulps of the distance, so
-        # the walk ends whatever eps is.
-        t_hit = t + pi.t
-        t = dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0**-20), t)
-        active = hit
-    return state
-
-
-def bare_walk(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float) -> mi.UInt32:
-    """The number of hits of each line, by the same walk the operator uses."""
-
-    def count(ray, pi, hit, n):
-        return n + dr.select(hit, 1, 0)
-
-    return walk_lines(scene, o, w, active, eps, count, mi.UInt32(0))
 
 
 # ------------------------------------------------------------ packed colours

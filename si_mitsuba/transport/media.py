@@ -108,9 +108,10 @@ import numpy as np
 
 from ..checks import check_int
 from ..errors import MediaError
-from .directions import RandomDirections, bundle_sphere, walk_lines
+from .directions import RandomDirections
 from .environment import environment_radiance
 from .first_shot import first_shot_irradiance, first_shot_voxels, reflected_first_shot
+from .lines import walk_lines
 from .phase import hg
 from .volume import DEFAULT_MAX_BYTES, VolumeElements, is_medium_boundary, state_bytes
 
@@ -146,12 +147,13 @@ class MediaTransport:
         max_bytes: int = DEFAULT_MAX_BYTES,
     ):
         self.directions = check_int(directions, "parameter media_directions", 1, error=MediaError)
-        self.scene, self.atlas, self.volume = scene, atlas, volume
+        # The scene through the atlas's link (lines.SceneLink).
+        self.link, self.atlas, self.volume = atlas.link, atlas, volume
         self.phase = volume.phase
         # The surface operator's draw, sphere and gain, for the same D axes;
         # by default the line spacing is at most the voxel size.
         if lines is None:
-            lines = int(math.ceil(2 * bundle_sphere(scene)[1] / float(volume.cell[0])))
+            lines = int(math.ceil(2 * atlas.extent.radius / float(volume.cell[0])))
         self.surface = RandomDirections(scene, atlas, lines, self.directions, "jitter")
         self.lines = self.surface.lines
         size = self.lines_per_step * _BYTES_PER_LINE + state_bytes(volume.resolution, self.phase.count)
@@ -179,6 +181,10 @@ class MediaTransport:
         self._inside_table = mi.Vector3u(table[:, 0], table[:, 1], table[:, 2])
 
     # ------------------------------------------------------------ the protocol
+    @property
+    def scene(self) -> mi.Scene:
+        return self.link.scene
+
     @property
     def lines_per_step(self) -> int:
         return 2 * self.directions * self.lines * self.lines

@@ -67,7 +67,7 @@ import numpy as np
 
 from ..checks import check_float
 from ..errors import TransportError
-from .directions import bundle_sphere, clamp_unit
+from .directions import clamp_unit
 from .environment import environment_radiance
 
 # c of r_min^2 = c (A_i + A_j) / 2 (see "The bound of G" above).
@@ -89,13 +89,17 @@ class Shooting:
 
     def __init__(self, scene: mi.Scene, atlas, bound: float = DEFAULT_BOUND):
         bound = check_float(bound, "parameter bound (the G clamp r^2 >= bound * area)", 0.0, lo_open=True)
-        self.scene, self.atlas, self.bound = scene, atlas, bound
-        _, _, eps = bundle_sphere(scene)
-        self.offset = _OFFSET_SCALE * eps
-        self.environment = scene.environment()
+        # The scene through the atlas's link (lines.SceneLink), its extent the atlas's.
+        self.link, self.atlas, self.bound = atlas.link, atlas, bound
+        self.offset = _OFFSET_SCALE * atlas.extent.eps
+        self.environment = self.link.scene.environment()
         self.index = dr.arange(mi.UInt32, atlas.count)
         self.half_area = 0.5 * bound * atlas.area
         dr.eval(self.index, self.half_area)
+
+    @property
+    def scene(self) -> mi.Scene:
+        return self.link.scene
 
     def emission(self) -> mi.Color3f:
         return self.atlas.emission
@@ -221,8 +225,7 @@ def contraction(scene: mi.Scene, atlas, rays: int = CONTRACTION_RAYS) -> float:
     rng = mi.PCG32(size=rays, initstate=_CONTRACTION_SEED)
     p, n = atlas.sample(mi.UInt32(patch.astype(np.uint32)), mi.Point2f(rng.next_float32(), rng.next_float32()))
     d = mi.Frame3f(n).to_world(mi.warp.square_to_cosine_hemisphere(mi.Point2f(rng.next_float32(), rng.next_float32())))
-    _, _, eps = bundle_sphere(scene)
-    ray = mi.Ray3f(p + n * (_OFFSET_SCALE * eps), d)
+    ray = mi.Ray3f(p + n * (_OFFSET_SCALE * atlas.extent.eps), d)
     pi = scene.ray_intersect_preliminary(ray)
     _, arrives = atlas.lookup(pi, ray, pi.is_valid())
     return float(np.mean(rho[patch] * np.asarray(arrives, dtype=np.float64)))

@@ -41,7 +41,6 @@ import mitsuba as mi
 import numpy as np
 
 from . import geometry as g
-from .directions import scene_bounds
 
 CORNERS = 4
 """Corner slots per patch (a sub-triangle uses the first three)."""
@@ -178,7 +177,7 @@ def _mesh_corner_points(atlas, patches, code):
         (np.where(down, i, i + 1), np.where(down, j + 1, j)),
         (np.where(down, i + 1, i), np.where(down, j, j + 1)),
     ]
-    lo, hi = scene_bounds(atlas.scene)
+    lo, hi = atlas.extent.lo, atlas.extent.hi
     quantum = _QUANTUM * max(float(np.linalg.norm(hi - lo)), 1e-30)
     out = np.empty((patches.size, 3, 3), np.int64)
     for k, (a, b) in enumerate(corners):

@@ -48,7 +48,6 @@ import mitsuba as mi
 import numpy as np
 
 from ..checks import check_int
-from .directions import bundle_sphere
 
 STARTS = ("ambient", "emission")
 """``ambient``: ``L_0 = E + rho (1 - e) a`` (this module); ``emission``: ``L_0 = E`` (the paper)."""
@@ -88,8 +87,7 @@ def escape_fractions(scene: mi.Scene, atlas, rays_per_patch: int = RAYS_PER_PATC
     u_dir = mi.Point2f(rng.next_float32(), rng.next_float32())
     p, normal = atlas.sample(patch, u_point)
     w = mi.Frame3f(normal).to_world(mi.warp.square_to_cosine_hemisphere(u_dir))
-    _, _, eps = bundle_sphere(scene)
-    ray = mi.Ray3f(p + normal * (_OFFSET_SCALE * eps), w)
+    ray = mi.Ray3f(p + normal * (_OFFSET_SCALE * atlas.extent.eps), w)
     pi = scene.ray_intersect_preliminary(ray)
     _, valid = atlas.lookup(pi, ray)
     stays = np.asarray(dr.select(valid, 1.0, 0.0), dtype=np.float64).reshape(count, n)

@@ -1,0 +1,174 @@
+"""The lowest layer of the transport: the scene a transport works on, its
+extent, and the line walk every operator, the start and the displays use
+(docs/design.md section 2).
+
+:class:`SceneLink` is how a transport holds its scene. A scene loaded with
+its own ``<integrator type="stochastic_iteration">`` holds the integrator,
+and the integrator holds the transport: if the transport held the scene too,
+the cycle would run through Mitsuba's C++ objects, which Python's collector
+cannot see, and no such scene would ever be freed (a process loading many
+scenes kept them all). For such a scene the link holds it only during a
+call (:meth:`SceneLink.bound`); for any other it holds it as a plain
+reference.
+
+:class:`SceneExtent` is the scene's bounding box, the sphere the line
+bundles cover and ``eps``, the distance along a line within which hits are
+one: computed once, when the atlas is built, and held by it.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..errors import TransportError
+
+# Hits closer than this fraction of the scene's size along a line are one hit.
+_EPS_SCALE = 2.0**-16
+
+
+# ------------------------------------------------------------ the scene
+class SceneLink:
+    """The scene of one transport (module docstring): held by a plain
+    reference until :meth:`release`, then only inside :meth:`bound`."""
+
+    def __init__(self, scene: mi.Scene):
+        self._scene = scene
+        self._held = True
+        # What tells the scene apart once it is no longer held: its address
+        # and its shapes and sensors (held: a new scene at a freed scene's
+        # address has shapes of its own).
+        self._id = id(scene)
+        self._parts = (tuple(scene.shapes()), tuple(scene.sensors()))
+
+    @staticmethod
+    def of(scene) -> SceneLink:
+        """``scene`` if it is a link already, else a link that holds it."""
+        return scene if isinstance(scene, SceneLink) else SceneLink(scene)
+
+    @property
+    def scene(self) -> mi.Scene:
+        """The scene; outside :meth:`bound` a released link has none."""
+        if self._scene is None:
+            raise TransportError(
+                "stochastic_iteration: this transport belongs to a scene that holds its integrator (its own "
+                "<integrator>), which it holds only during a call (a reference would keep the scene alive "
+                "forever); call it inside `with integrator.bound(scene):`"
+            )
+        return self._scene
+
+    def release(self) -> None:
+        """Hold the scene only during calls from now on."""
+        self._held = False
+        self._scene = None
+
+    def is_for(self, scene: mi.Scene) -> bool:
+        """Whether ``scene`` is this link's scene."""
+        if self._held:
+            return scene is self._scene
+        return id(scene) == self._id and self._parts == (tuple(scene.shapes()), tuple(scene.sensors()))
+
+    @contextmanager
+    def bound(self, scene: mi.Scene):
+        """The scene held for the duration of a call (a no-op while held)."""
+        if self._held:
+            yield self
+            return
+        before, self._scene = self._scene, scene
+        try:
+            yield self
+        finally:
+            self._scene = before
+
+
+# ------------------------------------------------------------ its extent
+def scene_bounds(scene: mi.Scene):
+    """``(lo, hi)`` corners of the scene's bounding box, float64. Mitsuba
+    3.9's box of a merged flat mesh can come out invalid (seen: two facing
+    rectangles merged by an optimised load); then the vertices decide."""
+    box = scene.bbox()
+    if box.valid():
+        return np.array(box.min, dtype=np.float64), np.array(box.max, dtype=np.float64)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for shape in scene.shapes():
+        if shape.is_mesh():
+            v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
+            if len(v):
+                lo, hi = np.minimum(lo, v.min(axis=0)), np.maximum(hi, v.max(axis=0))
+        elif shape.bbox().valid():
+            b = shape.bbox()
+            lo = np.minimum(lo, np.array(b.min, dtype=np.float64))
+            hi = np.maximum(hi, np.array(b.max, dtype=np.float64))
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class SceneExtent:
+    """The scene's box (``lo``, ``hi``, float64), the sphere the bundles cover
+    (``center``, ``radius``: the bounding sphere, enlarged slightly so
+    tangent lines are kept) and ``eps``, the distance along a line within
+    which hits count as one (``2^-16`` times the scene's size: about 250
+    float32 ulps of the coordinates, far below any gap a patch solution
+    resolves)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    center: mi.ScalarPoint3f
+    radius: float
+    eps: float
+
+    @staticmethod
+    def of(scene: mi.Scene) -> SceneExtent:
+        lo, hi = scene_bounds(scene)
+        center = 0.5 * (lo + hi)
+        radius = 0.5 * float(np.linalg.norm(hi - lo))
+        scale = radius + float(np.abs(center).max())
+        if not np.isfinite(scale) or scale <= 0:
+            raise TransportError("scene: the bounding box is empty or not finite: nothing for the lines to meet")
+        return SceneExtent(lo, hi, mi.ScalarPoint3f(*center), radius * (1 + 1e-4) + 1e-6 * scale, _EPS_SCALE * scale)
+
+
+def bundle_sphere(scene: mi.Scene):
+    """``(center, radius, eps)`` of :class:`SceneExtent` (for a scene without an atlas)."""
+    e = SceneExtent.of(scene)
+    return e.center, e.radius, e.eps
+
+
+# ------------------------------------------------------------ the line walk
+@dr.syntax
+def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float, visit, state):
+    """Follow the lines ``o + t w`` through all their hits in one symbolic
+    loop, calling ``state = visit(ray, pi, hit, state)`` at every hit (``hit``
+    is the lane mask; ``pi`` the preliminary intersection of ``ray``). ``Ray3f`` has no
+    ``mint``: each lane restarts at ``o + (t_hit + eps) w`` measured from its
+    fixed origin, so hits within ``eps`` of the previous one are skipped and
+    rounding does not accumulate along the line."""
+    # ------------------------------------------------------------ loop state
+    t = mi.Float(0)  # distance along the line where the search resumes
+    active = mi.Bool(active)  # lines that may have further hits
+    state = state  # the visitor's state
+
+    while active:
+        ray = mi.Ray3f(dr.fma(w, t, o), w)
+        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
+        hit = active & pi.is_valid()
+        state = visit(ray, pi, hit, state)
+        # Resume past the hit; never by less than 8 ulps of the distance, so
+        # the walk ends whatever eps is.
+        t_hit = t + pi.t
+        t = dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0**-20), t)
+        active = hit
+    return state
+
+
+def bare_walk(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float) -> mi.UInt32:
+    """The number of hits of each line, by the same walk the operator uses."""
+
+    def count(ray, pi, hit, n):
+        return n + dr.select(hit, 1, 0)
+
+    return walk_lines(scene, o, w, active, eps, count, mi.UInt32(0))
