@@ -3,6 +3,7 @@ settings, the Cornell box against Mitsuba's path tracer, the display, the
 iteration's float64 mean and burn-in, the Python API and bad parameters."""
 
 import gc
+import weakref
 from pathlib import Path
 
 import drjit as dr
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
+from si_mitsuba.errors import TransportError
 from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
 from si_mitsuba.transport.iteration import StochasticIteration
 from si_mitsuba.transport.settings import PAPER
@@ -527,3 +529,34 @@ def test_medium_refuses_shooting():
     integ = mi.load_dict({"type": "stochastic_iteration", "strategy": "shooting"})
     with pytest.raises(ValueError, match="participating media"):
         integ.step(scene, 1)
+
+
+# ------------------------------------------------------------ no reference cycle
+def test_a_collected_scene_frees_its_integrator():
+    # A scene loaded with its own <integrator type="stochastic_iteration"> holds the
+    # integrator; the solve holds the scene only during calls, so dropping the scene
+    # frees both (before, they held each other through Mitsuba's C++ objects, which
+    # Python's collector cannot see: every scene a process loaded stayed).
+    scene = mi.load_file(str(SCENES / "two_plates.xml"))
+    integrator = scene.integrator()
+    assert isinstance(integrator, StochasticIterationIntegrator)
+    first = np.asarray(mi.render(scene, spp=1))
+    second = np.asarray(mi.render(scene, spp=1))  # the same solve, a second step
+    assert integrator.iterations == 2 and first.shape == second.shape
+    alive = weakref.ref(integrator)
+    del integrator, scene
+    gc.collect()
+    assert alive() is None
+
+
+def test_a_scene_own_integrator_lends_its_operator_inside_in_scene():
+    scene = mi.load_file(str(SCENES / "two_plates.xml"))
+    integrator = scene.integrator()
+    integrator.step(scene, 1)
+    sampler = integrator.transport_sampler
+    with pytest.raises(TransportError, match=r"in_scene\(scene\)"):
+        integrator.operator.apply(integrator.iteration.current, sampler)
+    with integrator.in_scene(scene):
+        out = integrator.operator.apply(integrator.iteration.current, sampler)
+    assert dr.width(out) == integrator.atlas.count
+    assert integrator.prepared_for(scene) and integrator.scene is None  # held during calls only

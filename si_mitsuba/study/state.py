@@ -64,7 +64,7 @@ def _iteration(integrator, scene, who: str):
     """The integrator's iteration for ``scene``, or a StateError."""
     if not hasattr(integrator, "settings") or not hasattr(integrator, "iteration"):
         raise StateError(f"{who}: not a stochastic_iteration integrator ({type(integrator).__name__})")
-    if integrator.iteration is None or integrator.scene is not scene:
+    if integrator.iteration is None or not integrator.prepared_for(scene):
         raise StateError(
             f"{who}: the integrator's state belongs to another scene or to none (step it on this scene first)"
         )

@@ -101,8 +101,8 @@ import numpy as np
 from ..checks import check_int
 from ..errors import GeneratorError, ParameterError, TransportError
 from .atlas_build import NON_DIFFUSE_LOBES
-from .directions import RandomDirections
 from .live import EMISSION, MATERIAL, classify
+from .operator import BundleOperator
 
 GRADIENT_STREAM = 1 << 20
 """The seed ``s`` of the gradient chain's sampler (``fork().seed(s, 1)``):
@@ -120,7 +120,7 @@ __all__ = [
 
 
 # ------------------------------------------------------------ the transposed operator
-def transposed_apply(operator: RandomDirections, mu: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+def transposed_apply(operator: BundleOperator, mu: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
     """``(T*)^T mu`` for one step of ``operator`` (module docstring): the
     step's lines from ``sampler``, carrying ``k mu``; without the
     environment's light."""
@@ -131,7 +131,7 @@ def transposed_apply(operator: RandomDirections, mu: mi.Color3f, sampler: mi.Sam
     return out
 
 
-def _gather_factor(operator: RandomDirections) -> mi.Float:
+def _gather_factor(operator: BundleOperator) -> mi.Float:
     """``2 / (D A_i)`` per patch: ``Phi_i`` to the radiance gathered (the
     random-directions operator's gain without ``rho``; see its module)."""
     area = np.asarray(operator.atlas.area64, np.float64)
@@ -139,7 +139,7 @@ def _gather_factor(operator: RandomDirections) -> mi.Float:
     return mi.Float(np.minimum(inv, np.finfo(np.float32).max).astype(np.float32))
 
 
-def gathered_irradiance(operator: RandomDirections, radiance: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+def gathered_irradiance(operator: BundleOperator, radiance: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
     """One step's estimate of ``E = F L + E_env``: the radiance each patch
     gathers along the step's lines (``2 Phi_i / (D A_i)``), ``rho`` left out."""
     return _gather_factor(operator) * operator.flux(radiance, *operator.bundle(*operator.draw(sampler)))
@@ -292,18 +292,20 @@ def _image(integrator, scene: mi.Scene, sensor, seed, spp: int, radiance) -> mi.
 
 # ------------------------------------------------------------ gradients of the integrator
 class Gradients:
-    """The adjoint and tangent iterations of one integrator's transport
-    (module docstring), and the two derivative passes ``mi.render`` asks
-    for: :meth:`backward` (``render_backward``) and :meth:`forward`
-    (``render_forward``). ``integrator``: the ``stochastic_iteration``
-    plugin, already prepared for the scene (its public ``atlas``,
-    ``operator``, ``iteration``, ``settings`` and ``transport_sampler``)."""
+    """The adjoint and tangent iterations of one solve's transport (module
+    docstring), and the two derivative passes ``mi.render`` asks for:
+    :meth:`backward` (``render_backward``) and :meth:`forward`
+    (``render_forward``). ``solve``: the
+    :class:`~si_mitsuba.transport.solve.Solve` (its ``atlas``,
+    ``operator``, ``iteration``, ``display``, ``settings`` and ``sampler``);
+    the passes take the Mitsuba integrator that renders, for its image
+    set-up (``ADIntegrator``'s)."""
 
-    def __init__(self, integrator):
-        self.integrator = integrator
-        self.atlas = integrator.atlas
-        self.adjoint = LinearIteration(integrator.atlas.count)
-        self.tangent = LinearIteration(integrator.atlas.count)
+    def __init__(self, solve):
+        self.solve = solve
+        self.atlas = solve.atlas
+        self.adjoint = LinearIteration(solve.atlas.count)
+        self.tangent = LinearIteration(solve.atlas.count)
         self.last_adjoint = None  # the latest call's mean of mu (a diagnostic)
         self.last_gradient_source = None
         self.chain = None  # the gradient chain (module docstring): a StochasticIteration
@@ -323,11 +325,11 @@ class Gradients:
         stepped until it has taken as many steps as the primal iteration
         (made anew, warm-started from its own iterate, when the primal one
         was: a change of materials)."""
-        it = self.integrator
+        it = self.solve
         primal = it.iteration
         try:
             if self.chain_sampler is None:
-                self.chain_sampler = it.transport_sampler.fork()
+                self.chain_sampler = it.sampler.fork()
                 self.chain_sampler.seed(GRADIENT_STREAM, 1)
             if self._follows is not primal:
                 self.chain = it.make_iteration(None if self.chain is None else self.chain.current)
@@ -358,12 +360,12 @@ class Gradients:
     def _weight(self, sampler) -> mi.Color3f:
         """``w = E + E_fs / pi`` (module docstring) from the gradient chain's
         mean; on channels of ``rho = 0`` ``E`` from ``adjoint_steps`` steps of lines."""
-        atlas, op = self.atlas, self.integrator.operator
+        atlas, op = self.atlas, self.solve.operator
         mean = self.chain_mean()
         w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
         if dr.any(missing[0] | missing[1] | missing[2], axis=None):
             total = dr.zeros(mi.Array3f64, atlas.count)
-            steps = self.integrator.settings.adjoint_steps
+            steps = self.solve.settings.adjoint_steps
             for _ in range(steps):
                 total += mi.Array3f64(gathered_irradiance(op, mean, sampler))
                 sampler.advance()
@@ -381,30 +383,27 @@ class Gradients:
         fs = self._first_shot()
         return rho, (le if fs is None else le + rho * fs), le
 
-    def _display(self, scene, sensor, seed, spp, L):
+    def _display(self, integrator, scene, sensor, seed, spp, L):
         """The image of the patch solution ``L`` (a Dr.Jit leaf) through the
-        display (:func:`~si_mitsuba.transport.display.surface_radiance`), its
-        materials carrying gradients."""
-        from .display import surface_radiance
-
+        solve's display, its materials carrying gradients."""
         rho, emission, le = self._materials(scene)
         view = _MaterialView(self.atlas, rho, emission, le)
-        display = self.integrator.settings.display
+        display = self.solve.display
 
         def radiance(ray, sampler, active):
-            return surface_radiance(scene, view, L, mi.Ray3f(ray), active, display, sampler)[0]
+            return display.radiance(scene, view, L, mi.Ray3f(ray), active, sampler)[0]
 
-        return _image(self.integrator, scene, sensor, seed, spp, radiance)
+        return _image(integrator, scene, sensor, seed, spp, radiance)
 
     # ------------------------------------------------------------ reverse mode
-    def backward(self, scene, grad_in, sensor, seed, spp) -> None:
+    def backward(self, integrator, scene, grad_in, sensor, seed, spp) -> None:
         """Accumulate ``dl/dtheta`` into the scene parameters' gradients for
         the image's adjoint ``grad_in`` (module docstring)."""
-        it, op, sampler = self.integrator, self.integrator.operator, self.integrator.transport_sampler
+        it, op, sampler = self.solve, self.solve.operator, self.solve.sampler
         # The gradient chain's mean, not the primal one that made the image (module docstring).
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
-        image = self._display(scene, sensor, seed, spp, L)
+        image = self._display(integrator, scene, sensor, seed, spp, L)
         # The display's own dependence on the parameters reaches them here;
         # the solution's, g = dl/dL, stays on L.
         dr.set_grad(image, grad_in)
@@ -430,10 +429,10 @@ class Gradients:
         dr.traverse(dr.ADMode.Backward)
 
     # ------------------------------------------------------------ forward mode
-    def forward(self, scene, sensor, seed, spp) -> mi.TensorXf:
+    def forward(self, integrator, scene, sensor, seed, spp) -> mi.TensorXf:
         """The image's derivative along the parameters' gradients (set by
         the caller with ``dr.set_grad``)."""
-        it, op, sampler = self.integrator, self.integrator.operator, self.integrator.transport_sampler
+        it, op, sampler = self.solve, self.solve.operator, self.solve.sampler
         rho, _, le = self._materials(scene)
         d_rho, d_le = _tangent(rho), _tangent(le)
         with dr.suspend_grad():
@@ -444,7 +443,7 @@ class Gradients:
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
         dr.set_grad(L, dL)
-        image = self._display(scene, sensor, seed, spp, L)
+        image = self._display(integrator, scene, sensor, seed, spp, L)
         dr.forward_to(image)
         return dr.grad(image)
 

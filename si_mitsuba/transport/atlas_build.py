@@ -89,6 +89,7 @@ def build_atlas(
     diffuse_approximation: bool = False,
     first_shot: bool = True,
     first_shot_points: int = 4,
+    link=None,
 ) -> PatchAtlas:
     """The patch atlas of ``scene`` (module docstring).
 
@@ -97,7 +98,9 @@ def build_atlas(
     reflectance (with a warning) instead of refusing them;
     ``first_shot``: add the once-reflected light of point, spot and
     directional emitters to ``emission``; ``first_shot_points``: m, the
-    shadow-ray points per patch are m^2 (stratified).
+    shadow-ray points per patch are m^2 (stratified); ``link``: the
+    :class:`~si_mitsuba.transport.lines.SceneLink` the atlas holds the scene
+    by (default: a plain reference).
     """
     patches = check_int(patches, "parameter patches", 1, error=AtlasError)
     first_shot_points = check_int(first_shot_points, "parameter first_shot_points", 1, error=AtlasError)
@@ -108,7 +111,7 @@ def build_atlas(
     # Resolution from the budget; layers found black are dropped, and
     # the budget is spread again if they held a noticeable share.
     for attempt in range(2):
-        atlas = PatchAtlas(scene, _assemble(scene, entries, _target_area(entries, patches)), patches)
+        atlas = PatchAtlas(link or scene, _assemble(scene, entries, _target_area(entries, patches)), patches)
         rho, le = _evaluate_materials(atlas, entries)
         kept, dropped_area = _drop_black_layers(atlas, entries, rho, le)
         total_area = sum(e.area * len(e.layers) for e in entries)
@@ -117,7 +120,7 @@ def build_atlas(
         entries = [e for e in entries if e.layers]
     entries = [e for e in entries if e.layers]
     rho, le = rho[kept], le[kept]
-    atlas = PatchAtlas(scene, _assemble(scene, entries, None), patches)
+    atlas = PatchAtlas(link or scene, _assemble(scene, entries, None), patches)
     _validate(atlas, rho, le, {e.name: e.approximated for e in entries if e.approximated})
     irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
     atlas.set_materials(rho, le, irradiance)

@@ -38,6 +38,13 @@ class Combined:
         self.directions, self.shooting = directions, shooting
         self.steps = self.shots = 0
 
+    pairs = False
+
+    @property
+    def bundles(self):
+        """The random-directions half's bundles (the protocol's ``bundles``)."""
+        return self.directions
+
     @property
     def values_per_step(self) -> int:
         """The most values a step takes: the choice and the larger operator's."""

@@ -99,6 +99,7 @@ DEFAULT_LINE_BUDGET = 6 * 256 * 256
 # Largest float32 below 1: a sequence such as rand() can return exactly 1.
 _ONE_MINUS_EPS = float(np.nextafter(np.float32(1), np.float32(0)))
 
+
 def clamp_unit(u):
     """Clamp sampler values to [0, 1): generators such as ``rand`` return 1."""
     return dr.clip(u, 0.0, _ONE_MINUS_EPS)
@@ -248,6 +249,12 @@ class RandomDirections:
         inv = np.minimum(inv, np.finfo(np.float32).max)
         self.gain = atlas.rho * mi.Float(inv.astype(np.float32))
         dr.eval(self.gain)
+
+    pairs = True  # apply_pair
+
+    @property
+    def bundles(self) -> RandomDirections:
+        return self
 
     @property
     def scene(self) -> mi.Scene:

@@ -80,12 +80,6 @@ import numpy as np
 from .environment import environment_radiance
 from .smooth import vertex_shading
 
-DISPLAYS = ("nee", "patch", "gather", "smooth")
-"""The displays: ``nee`` (the default), ``patch``, ``gather`` and ``smooth`` (module docstring)."""
-
-SEPARATE_DIRECT = ("smooth",)
-"""The displays that need the iteration's direct part (``StochasticIteration(direct=...)``)."""
-
 
 def camera_rays(scene: mi.Scene, per_pixel: int, seed: int = 0):
     """``(rays, (H, W))``: rays of the scene's first sensor through
@@ -115,52 +109,136 @@ def mis_weight(pdf_a, pdf_b):
     return dr.detach(dr.select(dr.isfinite(w), w, 0))
 
 
-# ------------------------------------------------------------ the display
-def surface_radiance(
-    scene: mi.Scene,
-    atlas,
-    radiance: mi.Color3f,
-    ray: mi.Ray3f,
-    active: mi.Bool,
-    display: str = "patch",
-    sampler: mi.Sampler = None,
-):
-    """Radiance arriving along ``ray`` from the patch solution ``radiance``
-    (``mi.Color3f`` over the atlas's patches; for ``smooth`` the solution's
-    indirect part ``I``, :meth:`StochasticIteration.indirect32`) through the
-    display ``display`` (one of :data:`DISPLAYS`; ``sampler``: the sensor's,
-    for ``gather``, ``nee`` and ``smooth``); returns ``(L, hit)``.
-    Differentiable in ``radiance`` and in the atlas's materials (Dr.Jit's
-    AD), ``smooth`` apart (the integrator refuses its gradients)."""
-    if display not in DISPLAYS:  # the settings validate it; a direct caller may not
-        raise ValueError(f"surface_radiance: display must be one of {DISPLAYS}, got {display!r}")
-    pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
-    hit = active & pi.is_valid()
-    if atlas.count == 0 and display not in ("nee", "smooth"):  # no patch anywhere: surfaces are black
-        return _sky(scene, ray, active & ~hit), hit
-    si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
+# ------------------------------------------------------------ the displays
+class Display:
+    """One display (module docstring): what it is called, what it reads,
+    what it needs, and the radiance along camera rays. Subclasses set the
+    class attributes and :meth:`shade` (what the hit point ``si`` of a
+    camera ray reflects, emission and the environment apart)."""
 
-    # Area emission at the hit itself (the patch holds its average); a null
-    # emitter pointer evaluates to zero. Where the ray leaves, si.emitter is
-    # the environment, whose eval ignores the mask: _sky below shows it once.
-    L = dr.select(hit, mi.Color3f(si.emitter(scene, hit).eval(si, hit)), 0.0)
-    if display == "nee":
-        L += _first_vertex(scene, atlas, radiance, si, hit, sampler)
-    elif display == "smooth":
-        L += _emitter_sample(scene, si, si.bsdf(), hit, sampler, mis=False)
+    name: str = ""
+    reads: str = "mean"
+    """Which estimate of the iteration it shows: ``"mean"`` (the mean of the
+    iterates) or ``"indirect"`` (the mean less its emission and direct part)."""
+    needs_direct: bool = False
+    """Whether the iteration must keep the direct part apart (its lines carry
+    it: strategy ``directions`` only)."""
+    differentiable: bool = True
+    """Whether the gradients' adjoint covers it."""
+    media: bool = True
+    """Whether it can show a scene with a medium (there the media view shows it)."""
+
+    def radiance(self, scene: mi.Scene, atlas, values: mi.Color3f, ray: mi.Ray3f, active, sampler=None):
+        """``(L, hit)``: radiance arriving along ``ray`` from the patch
+        solution ``values`` (``mi.Color3f`` over the atlas's patches, the
+        estimate :attr:`reads` names), ``sampler`` the sensor's.
+        Differentiable in ``values`` and in the atlas's materials (Dr.Jit's
+        AD) where :attr:`differentiable`."""
+        active = mi.Bool(active)
+        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
+        hit = active & pi.is_valid()
+        L = _sky(scene, ray, active & ~hit)
+        if atlas.count == 0 and not self.shows_without_patches:  # no patch anywhere: surfaces are black
+            return L, hit
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
+        # Area emission at the hit itself (the patch holds its average); a null
+        # emitter pointer evaluates to zero. Where the ray leaves, si.emitter is
+        # the environment, whose eval ignores the mask: _sky shows it once.
+        L += dr.select(hit, mi.Color3f(si.emitter(scene, hit).eval(si, hit)), 0.0)
+        return L + self.shade(scene, atlas, values, pi, si, ray, hit, sampler), hit
+
+    shows_without_patches = False
+    """Whether the display shows light (direct light) on a scene without patches."""
+
+    def shade(self, scene, atlas, values, pi, si, ray, hit, sampler) -> mi.Color3f:
+        raise NotImplementedError
+
+
+class PatchDisplay(Display):
+    """``patch``: each hit shows its patch's solution less its area emission."""
+
+    name = "patch"
+
+    def shade(self, scene, atlas, values, pi, si, ray, hit, sampler):
+        patch, has_patch = atlas.lookup(pi, ray, hit)
+        return dr.gather(mi.Color3f, values - atlas.emission_area, patch, has_patch & hit)
+
+
+class GatherDisplay(Display):
+    """``gather``: one cosine bounce reads the solution of the patch it meets."""
+
+    name = "gather"
+
+    def shade(self, scene, atlas, values, pi, si, ray, hit, sampler):
+        patch, has_patch = atlas.lookup(pi, ray, hit)
+        return _cosine_gather(scene, atlas, values, si, ray, patch, has_patch & hit, sampler)
+
+
+class NeeDisplay(Display):
+    """``nee`` (the default): next-event estimation and one BSDF sample at the
+    visible point, the sample reading the solution."""
+
+    name = "nee"
+    shows_without_patches = True
+
+    def shade(self, scene, atlas, values, pi, si, ray, hit, sampler):
+        return _first_vertex(scene, atlas, values, si, hit, sampler)
+
+
+class SmoothDisplay(Display):
+    """``smooth``: direct light at the visible point, the patches' indirect
+    light interpolated between neighbours."""
+
+    name = "smooth"
+    reads = "indirect"
+    needs_direct = True
+    differentiable = False
+    media = False
+    shows_without_patches = True
+
+    def shade(self, scene, atlas, values, pi, si, ray, hit, sampler):
+        L = _emitter_sample(scene, si, si.bsdf(), hit, sampler, mis=False)
         if atlas.count:  # a scene without patches reflects nothing
             shading = vertex_shading(atlas)
             patch, has_patch, s, t = atlas.lookup_point(pi, ray, hit)
-            L += shading.interpolate(shading.corner_values(radiance), patch, s, t, has_patch & hit)
-    else:
-        patch, has_patch = atlas.lookup(pi, ray, hit)
-        has_patch &= hit
-        if display == "patch":
-            L += dr.gather(mi.Color3f, radiance - atlas.emission_area, patch, has_patch)
-        else:
-            L += _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler)
-    L += _sky(scene, ray, active & ~hit)
-    return L, hit
+            L += shading.interpolate(shading.corner_values(values), patch, s, t, has_patch & hit)
+        return L
+
+
+class MediaView(Display):
+    """The view of a scene with a medium, whatever display was asked for:
+    each camera ray marches the medium and meets the patches
+    (:func:`~si_mitsuba.transport.media.view_radiance`); built with the
+    media operator, whose voxels it reads."""
+
+    name = "media view"
+    differentiable = False
+
+    def __init__(self, operator):
+        self.operator = operator
+
+    def radiance(self, scene, atlas, values, ray, active, sampler=None):
+        from .media import view_radiance
+
+        return view_radiance(self.operator, values, ray, active), mi.Bool(active)
+
+
+DISPLAYS = {d.name: d for d in (NeeDisplay(), PatchDisplay(), GatherDisplay(), SmoothDisplay())}
+"""The displays a user can name, ``nee`` first (the default)."""
+
+DISPLAY_NAMES = tuple(DISPLAYS)
+
+
+def display_named(name: str) -> Display:
+    """The display called ``name`` (one of :data:`DISPLAY_NAMES`)."""
+    if name not in DISPLAYS:  # the settings validate it; a direct caller may not
+        raise ValueError(f"display must be one of {DISPLAY_NAMES}, got {name!r}")
+    return DISPLAYS[name]
+
+
+def surface_radiance(scene, atlas, radiance, ray, active, display: str = "patch", sampler=None):
+    """``(L, hit)`` through the display called ``display`` (:meth:`Display.radiance`)."""
+    return display_named(display).radiance(scene, atlas, radiance, ray, active, sampler)
 
 
 def _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler) -> mi.Color3f:

@@ -32,6 +32,81 @@ from ..errors import ParameterError
 from . import burn_in as auto_rule
 
 
+class Accumulator:
+    """One running estimate of the iteration: its latest iterate ``current``
+    (float32), the float64 sum ``total`` of its kept iterates, and the auto
+    rule's snapshot of that sum. The mean's accumulator iterates ``L_m = Le +
+    T*_m L_{m-1}`` (``source`` None: it transports its own iterate); the
+    direct part's ``D_m = T*_m Le_area`` (``source``: the area emission,
+    ``offset`` None). ``prefix`` names its arrays in a state (``""``:
+    ``current``, ``total``; ``"direct_"``: ``direct_current``, ...)."""
+
+    def __init__(self, prefix: str, size: int, offset: mi.Color3f | None, source: mi.Color3f | None = None):
+        self.prefix, self.size, self.offset, self.source = prefix, size, offset, source
+        self.current = self.total = self.snapshot = None
+
+    def reset(self, first: mi.Color3f) -> None:
+        self.current = mi.Color3f(first)
+        self.total = dr.zeros(mi.Array3f64, self.size)
+        self.snapshot = None
+
+    def transported(self) -> mi.Color3f:
+        """What a step transports: the iterate itself, or the fixed source."""
+        return self.current if self.source is None else self.source
+
+    def advance(self, transported: mi.Color3f, keep: bool) -> None:
+        """The step's iterate from what its operator returned; added to the sum when kept."""
+        self.current = transported if self.offset is None else self.offset + transported
+        if keep:
+            self.total += mi.Array3f64(self.current)
+
+    def kept_mean(self, kept: int) -> mi.Array3f64:
+        """``total`` over the ``kept`` iterates, or the latest iterate while none is kept."""
+        if kept == 0 or dr.width(self.total) == 0:  # (no patches: nothing to divide)
+            return mi.Array3f64(self.current)
+        # kept as an opaque value, not a literal: a literal is baked into the
+        # kernel, so every render (a new kept) compiled a kernel of its own, a
+        # miss on a cold kernel cache (test_steps_reuse_their_compiled_kernels).
+        return self.total / dr.opaque(mi.Float64, kept)
+
+    def arrays(self) -> tuple:
+        return self.current, self.total
+
+    def take_snapshot(self) -> None:
+        self.snapshot = mi.Array3f64(self.total)
+        dr.eval(self.snapshot)
+
+    def restart(self) -> None:
+        """The sum less its snapshot: the mean restarts at the snapshot's step."""
+        self.total = self.total - self.snapshot
+
+    # ------------------------------------------------------------ state
+    def state(self, out: dict) -> None:
+        out[f"{self.prefix}current"] = _channels(self.current, np.float32)
+        out[f"{self.prefix}total"] = _channels(self.total, np.float64)
+
+    def snapshot_state(self, out: dict) -> None:
+        key = f"auto_{self.prefix}snapshot"
+        out[key] = np.zeros((3, 0)) if self.snapshot is None else _channels(self.snapshot, np.float64)
+
+    def keys(self) -> tuple:
+        return f"{self.prefix}current", f"{self.prefix}total"
+
+    def set_state(self, arrays: dict) -> None:
+        self.current = _color3f(arrays[f"{self.prefix}current"])
+        self.total = _array3f64(arrays[f"{self.prefix}total"])
+
+    def set_snapshot_state(self, state: dict) -> None:
+        key = f"auto_{self.prefix}snapshot"
+        snap = np.asarray(state.get(key, np.zeros((3, 0))), np.float64)
+        if snap.shape != (3, self.size):
+            raise ParameterError(
+                f"StochasticIteration.set_state: {key} has shape {snap.shape}, this iteration needs (3, {self.size})"
+            )
+        self.snapshot = _array3f64(snap)
+        dr.eval(self.snapshot)
+
+
 class StochasticIteration:
     """The iterate ``L_m`` and the float64 running sum of the kept iterates.
 
@@ -44,8 +119,9 @@ class StochasticIteration:
     ``start``: ``L_0`` (default ``emission``). ``burn_in``: an integer >= 0,
     or ``"auto"``; ``weights``: the entries' weights in the auto rule's
     per-step scalar (the patch areas; default: equal). ``direct``: the area
-    emission, whose transport the iteration then keeps apart (module
-    docstring; the operator must offer ``apply_pair``).
+    emission, whose transport the iteration then keeps apart in a second
+    :class:`Accumulator` (module docstring; the operator must carry two
+    radiances along one step's lines, ``pairs``).
     """
 
     def __init__(
@@ -64,17 +140,22 @@ class StochasticIteration:
         )
         self.emission = mi.Color3f(emission)
         self.start = mi.Color3f(self.emission if start is None else start)
-        if dr.width(self.start) != dr.width(self.emission):
-            raise ParameterError(
-                f"StochasticIteration: start has {dr.width(self.start)} entries, the emission {dr.width(self.emission)}"
-            )
-        self._weights = _weights(weights, dr.width(self.emission)) if self.auto else None
+        size = dr.width(self.emission)
+        if dr.width(self.start) != size:
+            raise ParameterError(f"StochasticIteration: start has {dr.width(self.start)} entries, the emission {size}")
+        self._weights = _weights(weights, size) if self.auto else None
         self.direct = None if direct is None else mi.Color3f(direct)
-        if self.direct is not None and dr.width(self.direct) != dr.width(self.emission):
+        if self.direct is not None and dr.width(self.direct) != size:
             raise ParameterError(
-                f"StochasticIteration: direct has {dr.width(self.direct)} entries, "
-                f"the emission {dr.width(self.emission)}"
+                f"StochasticIteration: direct has {dr.width(self.direct)} entries, the emission {size}"
             )
+        # ------------------------------------------------------------ the accumulators
+        self._mean = Accumulator("", size, self.emission)
+        self.accumulators = [self._mean]
+        self._direct = None
+        if self.direct is not None:
+            self._direct = Accumulator("direct_", size, None, source=self.direct)
+            self.accumulators.append(self._direct)
         dr.eval(self.emission, self.start, self.direct)
         self.reset()
 
@@ -82,15 +163,20 @@ class StochasticIteration:
         """Back to ``L_0`` (the start) with an empty mean (and, with ``burn_in
         = "auto"``, an undecided rule)."""
         self.iterations = 0
-        self.current = mi.Color3f(self.start)
-        self.total = dr.zeros(mi.Array3f64, dr.width(self.emission))
-        if self.direct is not None:
-            # D_0: no step has carried the area emission yet.
-            self.direct_current = dr.zeros(mi.Color3f, dr.width(self.emission))
-            self.direct_total = dr.zeros(mi.Array3f64, dr.width(self.emission))
+        self._mean.reset(self.start)
+        if self._direct is not None:  # D_0: no step has carried the area emission yet
+            self._direct.reset(dr.zeros(mi.Color3f, self.size))
         self._mean32 = self._indirect32 = None
         self._reset_auto()
-        dr.eval(self.current, self.total, *self._direct_arrays())
+        dr.eval(*self._arrays())
+
+    # The mean's iterate and sum, as attributes (what callers and tests read and set).
+    current = property(lambda self: self._mean.current, lambda self, v: setattr(self._mean, "current", v))
+    total = property(lambda self: self._mean.total, lambda self, v: setattr(self._mean, "total", v))
+
+    def _arrays(self) -> list:
+        """Every accumulator's iterate and sum (what is evaluated each step)."""
+        return [x for acc in self.accumulators for x in acc.arrays()]
 
     @property
     def burn_point(self) -> int:
@@ -111,55 +197,40 @@ class StochasticIteration:
     def step(self, operator, sampler: mi.Sampler, count: int = 1) -> None:
         """Take ``count`` steps (an integer >= 0)."""
         count = check_int(count, "StochasticIteration.step: count", 0)
-        if self.direct is not None and not hasattr(operator, "apply_pair"):
+        if len(self.accumulators) > 1 and not operator.pairs:
             raise ParameterError(
-                f"StochasticIteration.step: the direct part needs an operator with apply_pair "
-                f"(strategy 'directions'), got {type(operator).__name__}"
+                f"StochasticIteration.step: the direct part needs an operator that carries two radiances "
+                f"along one step's lines (strategy 'directions'), got {type(operator).__name__}"
             )
         for _ in range(count):
-            if self.direct is None:
-                self.current = self.emission + operator.apply(self.current, sampler)
+            if len(self.accumulators) == 1:
+                transported = [operator.apply(self._mean.transported(), sampler)]
             else:
-                reflected, self.direct_current = operator.apply_pair(self.current, self.direct, sampler)
-                self.current = self.emission + reflected
+                transported = operator.apply_pair(*(acc.transported() for acc in self.accumulators), sampler)
             sampler.advance()
             self.iterations += 1
-            if self.iterations > self.burn_point:
-                self.total += mi.Array3f64(self.current)
-                if self.direct is not None:
-                    self.direct_total += mi.Array3f64(self.direct_current)
-            dr.eval(self.current, self.total, *self._direct_arrays())
+            keep = self.iterations > self.burn_point
+            for acc, t in zip(self.accumulators, transported, strict=True):
+                acc.advance(t, keep)
+            dr.eval(*self._arrays())
             if self._watching:
                 self._auto_step()
         self._mean32 = self._indirect32 = None
 
-    def _direct_arrays(self) -> tuple:
-        """The direct part's iterate and sum (empty without ``direct``)."""
-        return () if self.direct is None else (self.direct_current, self.direct_total)
-
     def mean(self) -> mi.Array3f64:
         """The mean of the kept iterates; before any iterate is kept (no step
         yet, or within the burn-in) the latest iterate stands in for it."""
-        return self._kept_mean(self.total, self.current)
-
-    def _kept_mean(self, total: mi.Array3f64, latest: mi.Color3f) -> mi.Array3f64:
-        """``total`` over the kept iterates, or ``latest`` while none is kept."""
-        if self.kept == 0 or dr.width(total) == 0:  # (no patches: nothing to divide)
-            return mi.Array3f64(latest)
-        # kept as an opaque value, not a literal: a literal is baked into the
-        # kernel, so every render (a new kept) compiled a kernel of its own, a
-        # miss on a cold kernel cache (test_steps_reuse_their_compiled_kernels).
-        return total / dr.opaque(mi.Float64, self.kept)
+        return self._mean.kept_mean(self.kept)
 
     def mean_direct(self) -> mi.Array3f64:
         """The mean of the kept ``D_m = T*_m Le_area`` (module docstring);
         before any iterate is kept the latest ``D_m`` stands in for it (zero
         before the first step). Needs ``direct``."""
-        if self.direct is None:
+        if self._direct is None:
             raise ParameterError(
                 "StochasticIteration.mean_direct: this iteration keeps no direct part (made without direct)"
             )
-        return self._kept_mean(self.direct_total, self.direct_current)
+        return self._direct.kept_mean(self.kept)
 
     def indirect32(self) -> mi.Color3f:
         """The indirect part of the mean, ``mean(L) - Le - mean(D)``, as
@@ -170,6 +241,10 @@ class StochasticIteration:
             self._indirect32 = mi.Color3f(self.mean() - mi.Array3f64(self.emission) - self.mean_direct())
             dr.eval(self._indirect32)
         return self._indirect32
+
+    def estimate32(self, reads: str) -> mi.Color3f:
+        """The estimate a display reads (its ``reads``): ``"mean"`` or ``"indirect"``."""
+        return self.indirect32() if reads == "indirect" else self.mean32()
 
     def mean_direct_numpy(self) -> np.ndarray:
         """:meth:`mean_direct` as a numpy ``(P, 3)`` float64 array."""
@@ -204,15 +279,9 @@ class StochasticIteration:
         return self.auto and self._auto["decision"] is None
 
     def _reset_auto(self) -> None:
-        self._auto = {
-            "decision": None,
-            "restart": None,
-            "decided_at": None,
-            "series": [],
-            "snapshot": None,
-            "snapshot_at": None,
-            "direct_snapshot": None,
-        }
+        self._auto = {"decision": None, "restart": None, "decided_at": None, "series": [], "snapshot_at": None}
+        for acc in self.accumulators:
+            acc.snapshot = None
         self._pending = []
         if self.auto and self.size == 0:  # nothing to watch
             self._auto.update(decision=auto_rule.KEEP, decided_at=0)
@@ -231,25 +300,20 @@ class StochasticIteration:
             decision, _ = auto_rule.decide(self._auto["series"])
             if decision != auto_rule.WAIT:
                 if decision == auto_rule.RESTART:
-                    h = self._auto["snapshot_at"]
-                    self.total = self.total - self._auto["snapshot"]
-                    if self.direct is not None:  # the direct part restarts with the mean
-                        self.direct_total = self.direct_total - self._auto["direct_snapshot"]
-                    self._auto["restart"] = h
+                    for acc in self.accumulators:  # the direct part restarts with the mean
+                        acc.restart()
+                    self._auto["restart"] = self._auto["snapshot_at"]
                     self._mean32 = self._indirect32 = None
-                    dr.eval(self.total, *self._direct_arrays())
-                self._auto.update(
-                    decision=decision, decided_at=m, series=[], snapshot=None, snapshot_at=None, direct_snapshot=None
-                )
+                    dr.eval(*self._arrays())
+                self._auto.update(decision=decision, decided_at=m, series=[], snapshot_at=None)
+                for acc in self.accumulators:
+                    acc.snapshot = None
                 self._pending = []
                 return
         if auto_rule.is_snapshot_step(m):
-            self._auto["snapshot"] = mi.Array3f64(self.total)
+            for acc in self.accumulators:
+                acc.take_snapshot()
             self._auto["snapshot_at"] = m
-            if self.direct is not None:
-                self._auto["direct_snapshot"] = mi.Array3f64(self.direct_total)
-                dr.eval(self._auto["direct_snapshot"])
-            dr.eval(self._auto["snapshot"])
 
     def _flush(self) -> None:
         """The pending per-step scalars onto the host series."""
@@ -260,19 +324,15 @@ class StochasticIteration:
     # ------------------------------------------------------------ state
     def state(self) -> dict:
         """``{"iterations": int, "current": (3, P) float32, "total": (3, P)
-        float64}`` as numpy copies, and with ``burn_in = "auto"`` the rule's
+        float64}`` as numpy copies (and ``direct_current``, ``direct_total``
+        with the direct part), and with ``burn_in = "auto"`` the rule's
         state, ``"auto"``: a JSON-able dict (decision, restart step, the
         per-step series while undecided) and ``"auto_snapshot"``: (3, P)
         float64 (the sum at the latest restart candidate, or empty): what
         :meth:`set_state` restores."""
-        state = {
-            "iterations": int(self.iterations),
-            "current": _channels(self.current, np.float32),
-            "total": _channels(self.total, np.float64),
-        }
-        if self.direct is not None:  # the direct part (module docstring)
-            state["direct_current"] = _channels(self.direct_current, np.float32)
-            state["direct_total"] = _channels(self.direct_total, np.float64)
+        state = {"iterations": int(self.iterations)}
+        for acc in self.accumulators:
+            acc.state(state)
         if self.auto:
             self._flush()
             a = self._auto
@@ -283,10 +343,8 @@ class StochasticIteration:
                 "series": list(a["series"]),
                 "snapshot_at": a["snapshot_at"],
             }
-            state["auto_snapshot"] = np.zeros((3, 0)) if a["snapshot"] is None else _channels(a["snapshot"], np.float64)
-            if self.direct is not None:
-                snap = a["direct_snapshot"]
-                state["auto_direct_snapshot"] = np.zeros((3, 0)) if snap is None else _channels(snap, np.float64)
+            for acc in self.accumulators:
+                acc.snapshot_state(state)
         return state
 
     def set_state(self, state: dict) -> None:
@@ -294,7 +352,7 @@ class StochasticIteration:
         emission and burn-in stay this object's own). Raises
         :class:`~si_mitsuba.errors.ParameterError` when a key is missing or
         an array has another shape."""
-        keys = ("current", "total") + (() if self.direct is None else ("direct_current", "direct_total"))
+        keys = tuple(k for acc in self.accumulators for k in acc.keys())
         missing = sorted({"iterations", *keys} - set(state))
         if missing:
             why = " (this iteration keeps a direct part: a state saved without one cannot give it)"
@@ -311,15 +369,13 @@ class StochasticIteration:
                     f"StochasticIteration.set_state: {key} has shape {a.shape}, this iteration needs (3, {self.size})"
                 )
             arrays[key] = a
-        self.current, self.total = _color3f(arrays["current"]), _array3f64(arrays["total"])
-        if self.direct is not None:
-            self.direct_current = _color3f(arrays["direct_current"])
-            self.direct_total = _array3f64(arrays["direct_total"])
+        for acc in self.accumulators:
+            acc.set_state(arrays)
         self.iterations = iterations
         self._mean32 = self._indirect32 = None
         if self.auto:
             self._set_auto_state(state)
-        dr.eval(self.current, self.total, *self._direct_arrays())
+        dr.eval(*self._arrays())
 
     def _set_auto_state(self, state: dict) -> None:
         """The auto rule's part of :meth:`set_state`; a state without it (saved
@@ -339,17 +395,8 @@ class StochasticIteration:
             snapshot_at=a["snapshot_at"],
         )
         if a["snapshot_at"] is not None:
-            names = ("snapshot",) + (() if self.direct is None else ("direct_snapshot",))
-            for name in names:
-                key = f"auto_{name}"
-                snap = np.asarray(state.get(key, np.zeros((3, 0))), np.float64)
-                if snap.shape != (3, self.size):
-                    raise ParameterError(
-                        f"StochasticIteration.set_state: {key} has shape {snap.shape}, "
-                        f"this iteration needs (3, {self.size})"
-                    )
-                self._auto[name] = _array3f64(snap)
-                dr.eval(self._auto[name])
+            for acc in self.accumulators:
+                acc.set_snapshot_state(state)
 
 
 def _weights(weights, size: int) -> mi.Float:

@@ -57,9 +57,14 @@ class SceneLink:
             raise TransportError(
                 "stochastic_iteration: this transport belongs to a scene that holds its integrator (its own "
                 "<integrator>), which it holds only during a call (a reference would keep the scene alive "
-                "forever); call it inside `with integrator.bound(scene):`"
+                "forever); call it inside `with integrator.in_scene(scene):`"
             )
         return self._scene
+
+    @property
+    def held_scene(self) -> mi.Scene | None:
+        """The scene while it is held by a plain reference, else None."""
+        return self._scene if self._held else None
 
     def release(self) -> None:
         """Hold the scene only during calls from now on."""

@@ -42,6 +42,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from .lines import SceneLink
+
 MATERIAL, EMISSION, DELTA, GEOMETRY, MEDIA = "material", "emission", "delta", "geometry", "media"
 """The classes of a change (module docstring)."""
 
@@ -98,14 +100,14 @@ class SceneWatch:
     changed (an empty set: nothing); ``mark()`` takes the fingerprint
     anew."""
 
-    def __init__(self, scene: mi.Scene):
-        self.scene = scene
+    def __init__(self, scene):
+        self.link = SceneLink.of(scene)  # the scene, or a transport's link to it
         self.mark()
 
     def changes(self) -> set:
         """The classes of the watched parameters that differ from the
         fingerprint (keys that appeared or vanished count as ``geometry``)."""
-        params = mi.traverse(self.scene)
+        params = mi.traverse(self.link.scene)
         keys = [k for k in params.properties if k in self.classes]
         now, _ = fingerprint(params, keys)
         changed = {self.classes[k] for k in keys if now[k] != self._print.get(k)}
@@ -113,16 +115,9 @@ class SceneWatch:
             changed.add(GEOMETRY)
         return changed
 
-    def changed_keys(self, kinds) -> list:
-        """The watched keys of the classes ``kinds`` whose values differ now."""
-        params = mi.traverse(self.scene)
-        keys = [k for k in params.properties if self.classes.get(k) in kinds]
-        now, _ = fingerprint(params, keys)
-        return [k for k in keys if now[k] != self._print.get(k)]
-
     def mark(self) -> None:
         """Take the fingerprint (and the classes of the keys) of the scene as it is now."""
-        params = mi.traverse(self.scene)
+        params = mi.traverse(self.link.scene)
         self.classes = {}
         for key, (_, _, node, _) in params.properties.items():
             kind = classify(node, params.hierarchy)

@@ -181,6 +181,9 @@ class MediaTransport:
         self._inside_table = mi.Vector3u(table[:, 0], table[:, 1], table[:, 2])
 
     # ------------------------------------------------------------ the protocol
+    pairs = False
+    bundles = None  # its lines follow the voxel size, not the pace rule
+
     @property
     def scene(self) -> mi.Scene:
         return self.link.scene

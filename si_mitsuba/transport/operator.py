@@ -15,6 +15,9 @@ a scene with a medium    :class:`~si_mitsuba.transport.media.MediaTransport`
 =======================  ====================================================
 
 :func:`~si_mitsuba.transport.strategies.make_operator` builds any of them.
+Those that cast line bundles offer them as ``bundles``, a
+:class:`BundleOperator`: nothing outside the operators asks an operator
+what it is (no ``hasattr``), it asks for its ``bundles`` and ``pairs``.
 Every operator is unbiased for the same expected operator, ``E[T* L | L] =
 T L``, so the mean of the iterates converges to the same solution whichever
 is used.
@@ -63,10 +66,51 @@ class TransportOperator(Protocol):
         ``L``; the iteration adds ``emission()`` to it."""
         ...
 
+    pairs: bool
+    """Whether the operator offers ``apply_pair(L, direct, sampler) -> (T* L,
+    T* direct)``: one step's operator applied to two radiances along the
+    same lines (what the iteration's direct part needs; ``directions`` only)."""
+
+    bundles: object
+    """The random-directions operator whose line bundles a step casts (the
+    operator itself, the ``directions`` half of ``combined``), or None where
+    the steps cast no bundles of the pace rule (``shooting``, the media
+    operator): what the integrator's ``pace`` reports and the gradients'
+    transposed walk runs on."""
+
     def emission(self) -> mi.Color3f:
         """``Le`` of the whole state vector: the atlas's emission (area
         emitters plus the first shot of delta emitters) for the surface
         operators; for the media operator the patches' and the voxels'
         emission, both with the first shot through the medium. Computed at
         most once."""
+        ...
+
+
+@runtime_checkable
+class BundleOperator(TransportOperator, Protocol):
+    """An operator that casts line bundles (the ``bundles`` of every operator
+    that has them: :class:`~si_mitsuba.transport.directions.RandomDirections`):
+    what the pace report, the gradients' transposed walk and the direct part
+    use of it, beyond :class:`TransportOperator`."""
+
+    lines: int
+    """``N`` of the ``N x N`` bundles."""
+    directions: int
+    """``D``: bundles per step."""
+    cell_area: float
+    """``dA = (2R / N)^2``: the cross-section of one line."""
+    gain: mi.Color3f
+    """``2 rho / (D A)`` per patch: ``T* L = gain * flux(L, ...)``."""
+
+    def bundle(self, dirs, jitter):
+        """Origins, directions and mask of the lines of one step's draw."""
+        ...
+
+    def flux(self, L: mi.Color3f, o, w, active, direct=None):
+        """``Phi`` per patch along the lines (with ``direct``: ``(Phi, Phi_direct)``)."""
+        ...
+
+    def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
+        """``(T* L, T* direct)`` along one step's lines."""
         ...

@@ -25,7 +25,7 @@ import math
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
 from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
-from .display import DISPLAYS, SEPARATE_DIRECT
+from .display import DISPLAY_NAMES, display_named
 from .media import DEFAULT_MEDIA_DIRECTIONS
 from .phase import DEFAULT_PHASE_BINS
 from .shooting import DEFAULT_BOUND
@@ -108,7 +108,7 @@ class IntegratorSettings:
             "render_steps": check_int(self.render_steps, _name("render_steps"), 0),
             "adjoint_steps": check_int(self.adjoint_steps, _name("adjoint_steps"), 1),
         }
-        if values["display"] in SEPARATE_DIRECT and values["strategy"] != "directions":
+        if display_named(values["display"]).needs_direct and values["strategy"] != "directions":
             raise ParameterError(
                 f"{_name('display')} {values['display']!r} needs strategy 'directions' (its lines carry the "
                 f"direct part of the solution apart), got strategy {values['strategy']!r}"
@@ -231,19 +231,19 @@ mean); the studies that reproduce the paper's figures pin them."""
 
 
 def check_display(display, gather=None) -> str:
-    """``display``: one of :data:`~si_mitsuba.transport.display.DISPLAYS`,
+    """``display``: one of :data:`~si_mitsuba.transport.display.DISPLAY_NAMES`,
     ``nee`` when not given. ``gather``: the old boolean parameter, kept as an
     alias (``true`` is ``display="gather"``, ``false`` the old plain display
     ``display="patch"``); given with a different ``display`` it is refused."""
     if gather is not None:
         alias = "gather" if check_bool(gather, _name("gather")) else "patch"
-        if display is not None and check_choice(display, _name("display"), DISPLAYS) != alias:
+        if display is not None and check_choice(display, _name("display"), DISPLAY_NAMES) != alias:
             raise ParameterError(
                 f"{PLUGIN}: parameter 'gather' ({gather!r}) is an alias of display={alias!r} "
                 f"and contradicts display={display!r}: give display alone"
             )
         return alias
-    return "nee" if display is None else check_choice(display, _name("display"), DISPLAYS)
+    return "nee" if display is None else check_choice(display, _name("display"), DISPLAY_NAMES)
 
 
 def check_burn_in(value, name: str) -> int | str:

@@ -86,6 +86,8 @@ class Shooting:
     the module docstring)."""
 
     values_per_step = 4
+    pairs = False
+    bundles = None
 
     def __init__(self, scene: mi.Scene, atlas, bound: float = DEFAULT_BOUND):
         bound = check_float(bound, "parameter bound (the G clamp r^2 >= bound * area)", 0.0, lo_open=True)

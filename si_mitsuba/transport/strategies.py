@@ -19,6 +19,7 @@ from .atlas import PatchAtlas
 from .atlas_build import build_atlas
 from .combined import Combined
 from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
+from .directions import values_per_step as bundle_values
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .operator import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
@@ -84,13 +85,15 @@ class Transport:
     operator: TransportOperator
 
 
-def make_transport(scene: mi.Scene, settings) -> Transport:
+def make_transport(scene: mi.Scene, settings, link=None) -> Transport:
     """The atlas, volume elements and operator of ``scene`` for the
     integrator's ``settings``: any object with the attributes ``strategy``,
     ``lines``, ``patches``, ``directions``, ``line_budget``, ``offset``,
     ``shooting_probability``, ``bound``, ``diffuse_approximation``,
     ``media_directions``, ``media_resolution`` (None: the grid's own) and
-    ``media_phase_bins``, already checked.
+    ``media_phase_bins``, already checked. ``link``: the
+    :class:`~si_mitsuba.transport.lines.SceneLink` the atlas and operator
+    hold the scene by (default: a plain reference).
 
     A sensor in a medium that no shape carries is refused
     (:func:`~si_mitsuba.transport.volume.check_sensor_media`); ``shooting``
@@ -103,7 +106,11 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
     medium, _ = scene_media(scene)
     check_sensor_media(scene, medium)
     atlas = build_atlas(
-        scene, patches=settings.patches, diffuse_approximation=settings.diffuse_approximation, first_shot=medium is None
+        scene,
+        patches=settings.patches,
+        diffuse_approximation=settings.diffuse_approximation,
+        first_shot=medium is None,
+        link=link,
     )
     volume = None
     if medium is not None:
@@ -129,6 +136,19 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         media_directions=settings.media_directions,
         line_budget=settings.line_budget,
     )
+
+
+def values_per_step(settings) -> int:
+    """Sampler values one step of the ``settings``' operator takes, before a
+    scene decides (directions the pace rule picks count as ``D > 1``, the
+    most); ``combined``: the most a step can take. An operator says it
+    exactly once built (``values_per_step``)."""
+    bundles = bundle_values(2 if settings.directions is None else settings.directions, settings.offset)
+    if settings.strategy == "directions":
+        return bundles
+    if settings.strategy == "shooting":
+        return Shooting.values_per_step
+    return 1 + max(bundles, Shooting.values_per_step)
 
 
 def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:

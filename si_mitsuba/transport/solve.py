@@ -1,0 +1,202 @@
+"""The solve: everything stochastic iteration keeps for one scene, and its
+life cycle (docs/design.md section 5.11).
+
+A :class:`Solve` is built for one scene from the integrator's settings and
+its transport sampler. It holds the scene through a
+:class:`~si_mitsuba.transport.lines.SceneLink` (only during calls for a scene
+that holds its integrator, so that no reference cycle keeps the scene
+alive), the patch atlas, a medium's volume elements, the operator, the
+iteration, the display, the change watch and, once a derivative pass asked
+for them, the gradients. It offers what the plugin delegates to it: follow
+the scene's changes, step, reset, a new iteration from a given start, the
+radiance a display reads, and the pace.
+
+Every public method that touches the scene takes it and runs inside
+:meth:`bound`; the plugin calls nothing else.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..errors import ParameterError, TransportError
+from .atlas_build import layers_unchanged, refresh_materials
+from .display import Display, MediaView, display_named
+from .iteration import StochasticIteration
+from .lines import SceneLink
+from .live import DELTA, GEOMETRY, MEDIA, SceneWatch
+from .start import start_radiance
+from .strategies import make_transport, operator_for
+from .volume import scene_media
+
+
+class Solve:
+    """The stochastic-iteration solve of ``scene`` (module docstring) for
+    ``settings`` (``IntegratorSettings``, checked) with the transport
+    ``sampler``; ``owned``: the scene holds the integrator this solve
+    belongs to (the link then holds the scene only during calls)."""
+
+    def __init__(self, settings, sampler: mi.Sampler, scene: mi.Scene, owned: bool = False):
+        self.settings, self.sampler = settings, sampler
+        self.gradients = None  # made by the first derivative pass (gradients_for())
+        # Whether the iteration began at a warm start (a change of materials), and whether a
+        # reset without the scene left the start setting's L_0 to the next call (reset()).
+        self._warm = self._start_pending = False
+        settings.check_scene(scene)  # the atlas's size, before building it
+        display = display_named(settings.display)
+        if not display.media and scene_media(scene)[0] is not None:
+            raise ParameterError(
+                f"stochastic_iteration: parameter 'display' ({settings.display!r}) needs the direct part of the "
+                "surface transport, which the media operator does not keep apart; use display 'nee' in a "
+                "scene with a medium"
+            )
+        self.link = SceneLink(scene)
+        self._build(scene)
+        if owned:
+            self.link.release()
+
+    def _build(self, scene: mi.Scene) -> None:
+        """The atlas, the volume, the operator, the iteration and the watch,
+        as for a new scene (the transport sampler reseeded)."""
+        transport = make_transport(scene, self.settings, link=self.link)
+        self.atlas, self.volume, self.operator = transport.atlas, transport.volume, transport.operator
+        self.display: Display = (
+            display_named(self.settings.display) if self.volume is None else MediaView(self.operator)
+        )
+        self.iteration = self._new_iteration(scene)
+        self._warm = self._start_pending = False
+        self.sampler.seed(0, 1)
+        self.watch = SceneWatch(self.link)
+        self.gradients = None  # (its iterates belonged to the old atlas)
+
+    # ------------------------------------------------------------ the scene
+    def is_for(self, scene: mi.Scene) -> bool:
+        """Whether this solve belongs to ``scene``."""
+        return self.link.is_for(scene)
+
+    @contextmanager
+    def bound(self, scene: mi.Scene):
+        """The scene held for one call (:class:`~si_mitsuba.transport.lines.SceneLink`)."""
+        with self.link.bound(scene):
+            yield self
+
+    def follow_changes(self, scene: mi.Scene) -> None:
+        """Live parameters (``si_mitsuba.transport.live``): a change of
+        reflectance or emission re-evaluates them on the same patches and
+        restarts the mean from the current iterate (a warm start); any other
+        change (geometry, a medium, a layer that was left out as black)
+        rebuilds the transport as for a new scene."""
+        changes = self.watch.changes()
+        if not changes:
+            if self._start_pending:
+                self.iteration, self._warm, self._start_pending = self._new_iteration(scene), False, False
+            return
+        if self.volume is not None or changes & {GEOMETRY, MEDIA} or not layers_unchanged(scene, self.atlas):
+            self._build(scene)
+            return
+        refresh_materials(scene, self.atlas, first_shot=True, delta_changed=DELTA in changes)
+        self.operator = operator_for(scene, self.atlas, self.settings)
+        # A warm start from the current iterate, unless a reset asked for the start setting's.
+        self._warm, self._start_pending = not self._start_pending, False
+        self.iteration = self._new_iteration(scene, self.iteration.current if self._warm else None)
+        self.watch.mark()
+
+    # ------------------------------------------------------------ the iteration
+    def step(self, count: int) -> None:
+        """``count`` steps of the iteration (the scene bound by the caller)."""
+        self.iteration.step(self.operator, self.sampler, count)
+
+    def reset(self, scene: mi.Scene | None) -> None:
+        """Back to ``L_0`` of the scene as it is now, the sampler reseeded.
+        Without the scene (a scene's own integrator between calls) the
+        iteration goes back to its own start now, and where that was a warm
+        start the next call makes the start setting's ``L_0`` of the scene
+        as it is then."""
+        self.sampler.seed(0, 1)
+        if self.gradients is not None:
+            self.gradients.reset()
+        if scene is None:
+            self.iteration.reset()
+            self._start_pending = self._warm
+        else:
+            self.follow_changes(scene)
+            self.iteration, self._warm = self._new_iteration(scene), False
+        self.sampler.seed(0, 1)
+
+    def make_iteration(self, start=None) -> StochasticIteration:
+        """A new iteration of the surfaces (no direct part) with the ``start``
+        and ``burn_in`` settings, from ``start`` (``mi.Color3f`` over the
+        patches) when given: the gradient chain's."""
+        return self._new_iteration(self.link.scene, start, direct=False)
+
+    def _new_iteration(self, scene, start=None, direct=True) -> StochasticIteration:
+        """The iteration from the start and burn-in settings: the ambient
+        start on the patches of a scene without a medium (with a medium,
+        ``L_0 = Le``: the ambient model has no medium term); the auto rule
+        weighs the patches by area and leaves the voxels out. ``start``: a
+        given ``L_0`` instead (the warm start of a change of materials).
+        The direct part is kept where the display reads it, unless
+        ``direct`` is False (the gradient chain, whose mean no display reads)."""
+        s, count = self.settings, int(self.atlas.count)
+        emission = self.operator.emission()
+        surfaces_only = self.volume is None
+        if start is None:
+            start = start_radiance(s.start if surfaces_only else "emission", scene, self.atlas, emission)
+        weights = None
+        if s.burn_in == "auto":
+            weights = np.zeros(dr.width(emission))
+            weights[:count] = np.asarray(self.atlas.area64, np.float64)
+        # The direct part only where the display reads it (the integrator pays only for what it uses).
+        keep_direct = direct and surfaces_only and display_named(s.display).needs_direct
+        return StochasticIteration(
+            emission, s.burn_in, start=start, weights=weights, direct=self.atlas.emission_area if keep_direct else None
+        )
+
+    # ------------------------------------------------------------ what is read
+    def radiance(self, scene, ray, sampler, active) -> mi.Color3f:
+        """The display's radiance along camera rays from the current estimate."""
+        values = self.iteration.estimate32(self.display.reads)
+        L, _ = self.display.radiance(scene, self.atlas, values, ray, active, sampler)
+        return L
+
+    @property
+    def pace(self) -> dict | None:
+        """``{"lines": N, "directions": D}`` of the bundles a step casts, or
+        None for an operator that casts none of the pace rule's."""
+        bundles = self.operator.bundles
+        return None if bundles is None else {"lines": int(bundles.lines), "directions": int(bundles.directions)}
+
+    def patch_radiance(self) -> np.ndarray:
+        return self.iteration.mean_numpy()[: self.atlas.count]
+
+    def voxel_radiance(self, per_bin: bool = False) -> np.ndarray:
+        values = self.iteration.mean_numpy()[self.atlas.count :]
+        if self.volume is None:
+            return values.reshape(0, 1, 3) if per_bin else values
+        phase = self.volume.phase
+        values = values.reshape(self.volume.count, phase.count, 3)
+        if per_bin:
+            return values
+        return np.einsum("vkc,k->vc", values, phase.solid_angle / (4 * np.pi))
+
+    # ------------------------------------------------------------ gradients
+    def gradients_for(self, scene: mi.Scene):
+        """The adjoint and tangent iterations (``si_mitsuba.transport.adjoint``)
+        after the checks of what can be differentiated; made once per atlas."""
+        from .adjoint import Gradients, check_gradients
+
+        if not display_named(self.settings.display).differentiable:
+            raise ParameterError(
+                f"stochastic_iteration: parameter 'display' ({self.settings.display!r}) is not differentiable "
+                "(its interpolation and the direct part have no adjoint); use display 'nee' for gradients"
+            )
+        check_gradients(scene, self.settings)
+        if self.volume is not None:
+            raise TransportError("stochastic_iteration: gradients of a scene with a medium are not supported")
+        if self.gradients is None:
+            self.gradients = Gradients(self)
+        return self.gradients
