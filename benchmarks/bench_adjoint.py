@@ -22,7 +22,7 @@ import drjit as dr
 import mitsuba as mi
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
-from si_mitsuba.transport.adjoint import LinearIteration, transposed_apply
+from si_mitsuba.transport.gradients.adjoint import LinearIteration, transposed_apply
 from si_mitsuba.transport.live import SceneWatch
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"

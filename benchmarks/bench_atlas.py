@@ -23,7 +23,7 @@ import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
-from si_mitsuba.transport.atlas_build import build_atlas
+from si_mitsuba.transport.atlas.build import build_atlas
 
 
 @dr.syntax

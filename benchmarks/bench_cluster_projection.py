@@ -40,7 +40,7 @@ def _steps(gen: str, setting: str, steps: int) -> int:
     """The Cornell box piece's steps: pi_powers's are capped by its exact stream."""
     from experiments import cornell_box as cb
     from si_mitsuba.generators import PI_POWERS_MAX
-    from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, values_per_step
+    from si_mitsuba.transport.operators.directions import DEFAULT_DIRECTIONS, values_per_step
 
     if gen != "pi_powers":
         return steps

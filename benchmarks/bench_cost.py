@@ -17,7 +17,7 @@ growth exponents fitted as log-log slopes.
               bundle of the active lines): a line's walk costs its depth
 
 Strategies: ``directions`` always; ``shooting`` and ``combined`` through
-``si_mitsuba.transport.strategies.make_operator`` where that module is there
+``si_mitsuba.transport.operators.build.make_operator`` where that module is there
 (the output says when it is not). Shooting does not use lines, so the line
 sweep runs directions and combined only. Times are noisy on a shared
 machine: the slopes are what to read, not the absolute times.
@@ -46,17 +46,17 @@ import numpy as np  # noqa: E402
 import si_mitsuba  # noqa: E402,F401
 from scenes.sierpinski import ensure_ply  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
-from si_mitsuba.transport.atlas_build import build_atlas  # noqa: E402
-from si_mitsuba.transport.directions import RandomDirections  # noqa: E402
-from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
+from si_mitsuba.transport.atlas.build import build_atlas  # noqa: E402
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration  # noqa: E402
+from si_mitsuba.transport.operators.directions import RandomDirections  # noqa: E402
 
 try:
-    from si_mitsuba.transport.strategies import make_operator
+    from si_mitsuba.transport.operators.build import make_operator
 
     MISSING = None
 except ImportError as e:  # the shooting/combined operators are not in this checkout
     make_operator = None
-    MISSING = f"si_mitsuba.transport.strategies not importable ({e}): shooting and combined left out"
+    MISSING = f"si_mitsuba.transport.operators.build not importable ({e}): shooting and combined left out"
 
 SCENE = ROOT / "scenes" / "sierpinski.xml"
 QUICK = {"levels": (4, 5, 6, 7), "lines": (64, 128, 256), "line_level": 5}

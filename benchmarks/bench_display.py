@@ -1,4 +1,4 @@
-"""Benchmark of the displays (si_mitsuba.transport.display). Every figure is
+"""Benchmark of the displays (si_mitsuba.transport.display.displays). Every figure is
 a ratio measured in one run (the machine is shared and noisy), the timings
 interleaved and each clock read after ``dr.sync_thread()``:
 

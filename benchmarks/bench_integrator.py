@@ -32,8 +32,8 @@ import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401
-from si_mitsuba.transport.atlas_build import build_atlas
-from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, RandomDirections
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.operators.directions import DEFAULT_DIRECTIONS, RandomDirections
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 FORM_FACTOR_PLATES = 0.199825

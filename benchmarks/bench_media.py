@@ -67,11 +67,11 @@ from experiments import cloud  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
 from si_mitsuba.study.references import load_scene  # noqa: E402
 from si_mitsuba.study.runner import error_at_time  # noqa: E402
-from si_mitsuba.transport.atlas_build import build_atlas  # noqa: E402
-from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
-from si_mitsuba.transport.media import MediaTransport  # noqa: E402
-from si_mitsuba.transport.phase import DEFAULT_PHASE_BINS  # noqa: E402
-from si_mitsuba.transport.volume import VolumeElements  # noqa: E402
+from si_mitsuba.transport.atlas.build import build_atlas  # noqa: E402
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration  # noqa: E402
+from si_mitsuba.transport.media.phase import DEFAULT_PHASE_BINS  # noqa: E402
+from si_mitsuba.transport.media.volume import VolumeElements  # noqa: E402
+from si_mitsuba.transport.operators.media import MediaTransport  # noqa: E402
 
 # The phase sweep's Henyey-Greenstein asymmetry: forward scattering, as in
 # clouds, with a lobe (1 - g = 0.4) wider than the bins of every n swept.

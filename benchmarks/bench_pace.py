@@ -1,6 +1,6 @@
 """The solver's pace: per-patch error at equal wall time over a
 grid of bundle resolutions ``lines`` and ``directions`` per step, on a few
-scenes, and the pick of the pace rule (``si_mitsuba.transport.directions.pace``).
+scenes, and the pick of the pace rule (``si_mitsuba.transport.operators.directions.pace``).
 
 Every cell of a scene casts about the same lines per step (``directions =
 round(budget / lines^2)``), so a cell's steps cost about the same; what
@@ -44,7 +44,12 @@ from si_mitsuba.study.equal_time import run_interleaved, warm_integrator  # noqa
 from si_mitsuba.study.metrics import patch_relative_l1  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
 from si_mitsuba.study.patch_solve import converged_patch_solution  # noqa: E402
-from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, RandomDirections, clamp_unit, typical_patch_edge  # noqa: E402
+from si_mitsuba.transport.operators.directions import (  # noqa: E402
+    DEFAULT_LINE_BUDGET,
+    RandomDirections,
+    clamp_unit,
+    typical_patch_edge,
+)
 
 SCENES = ROOT / "scenes"
 

@@ -24,10 +24,10 @@ import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401
-from si_mitsuba.transport.atlas_build import build_atlas
-from si_mitsuba.transport.iteration import StochasticIteration
-from si_mitsuba.transport.shooting import Shooting, bound_loss
-from si_mitsuba.transport.strategies import make_operator
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration
+from si_mitsuba.transport.operators.build import make_operator
+from si_mitsuba.transport.operators.shooting import Shooting, bound_loss
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

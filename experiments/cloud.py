@@ -10,11 +10,11 @@ a ``volpath`` reference (full depth, cached as EXR with its settings in the
 header) against the number of iterations and against wall time, with
 ``volpath``'s own error against its render time on the same axes.
 
-The transport is :class:`~si_mitsuba.transport.media.MediaTransport` (voxels
+The transport is :class:`~si_mitsuba.transport.operators.media.MediaTransport` (voxels
 of the cloud's density grid coupled with the light's patches) iterated by
-:class:`~si_mitsuba.transport.iteration.StochasticIteration` with the
+:class:`~si_mitsuba.transport.iteration.stochastic.StochasticIteration` with the
 generator as its nested sampler (one lane, ``advance()`` per step), and
-shown through the sensor by :func:`~si_mitsuba.transport.media.view_radiance`
+shown through the sensor by :func:`~si_mitsuba.transport.operators.media.view_radiance`
 (box-filtered over ``per_pixel`` uniform positions per pixel, as the film).
 The mean keeps every iterate (no burn-in), as in the paper, so the early
 images are darker than the converged one: the light has not yet been
@@ -219,7 +219,7 @@ def volpath_curve(sc: dict, reference: np.ndarray, out: Path) -> dict:
 # ------------------------------------------------------------ one run
 def display(op, it, rays, shape, per_pixel: int = PER_PIXEL) -> np.ndarray:
     """The iteration's mean seen through the sensor, H x W x 3."""
-    from si_mitsuba.transport.media import view_radiance
+    from si_mitsuba.transport.operators.media import view_radiance
 
     H, W = shape
     img = np.asarray(view_radiance(op, it.mean32(), rays)).T
@@ -244,11 +244,11 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
         from si_mitsuba.study.images import write_exr, write_png
         from si_mitsuba.study.metrics import relative_l1
         from si_mitsuba.study.references import load_scene
-        from si_mitsuba.transport.atlas_build import build_atlas
-        from si_mitsuba.transport.display import camera_rays
-        from si_mitsuba.transport.iteration import StochasticIteration
-        from si_mitsuba.transport.media import MediaTransport
-        from si_mitsuba.transport.volume import VolumeElements
+        from si_mitsuba.transport.atlas.build import build_atlas
+        from si_mitsuba.transport.display.displays import camera_rays
+        from si_mitsuba.transport.iteration.stochastic import StochasticIteration
+        from si_mitsuba.transport.media.volume import VolumeElements
+        from si_mitsuba.transport.operators.media import MediaTransport
 
         scene = load_scene(scene_file(sc), scene_params(sc))
         t0 = time.perf_counter()

@@ -104,7 +104,7 @@ def scale(full: bool) -> CornellScale:
 def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
     import mitsuba as mi
 
-    from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, values_per_step
+    from si_mitsuba.transport.operators.directions import DEFAULT_DIRECTIONS, values_per_step
 
     opts = dict(SETTINGS[setting])
     params = {}

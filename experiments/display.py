@@ -4,7 +4,7 @@ total time (issue 13).
 For each scene (the Cornell box, the Sierpinski scene, a closed bright
 interior) one run of the ``stochastic_iteration`` integrator with the
 default display ``nee`` (direct light by next-event estimation with MIS,
-indirect light from the solution: ``si_mitsuba.transport.display``) and,
+indirect light from the solution: ``si_mitsuba.transport.display.displays``) and,
 beside it, the paper's plain ``patch`` display of the same run, and a twin
 run with display ``smooth`` (direct light by next-event estimation, the
 patches' own indirect light interpolated between neighbouring patches): the

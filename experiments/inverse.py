@@ -1,7 +1,7 @@
 """Study: inverse rendering of the Cornell box (scenes/cornell_box.xml) in
 two cases, each from a ``path``-traced target image, with ``mi.ad.Adam``,
 once through ``stochastic_iteration``'s gradients (the adjoint iteration,
-:mod:`si_mitsuba.transport.adjoint`) and once through Mitsuba's ``prb``,
+:mod:`si_mitsuba.transport.gradients.adjoint`) and once through Mitsuba's ``prb``,
 from the same starting guess (every unknown grey 0.5), with the same loss
 (the image MSE), learning-rate schedule, image size and samples per pixel:
 

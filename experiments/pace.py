@@ -3,7 +3,7 @@ on the Cornell box over a grid of bundle resolutions ``lines`` (multiples of
 the pace rule's pick, so the grid follows the patch size) with
 ``directions = round(budget / lines^2)`` filling the same budget of lines
 per step, beside the rule's own pick (``lines`` and ``directions`` unset:
-``si_mitsuba.transport.directions.pace``).
+``si_mitsuba.transport.operators.directions.pace``).
 
 The cells run interleaved in slices of wall time
 (:mod:`si_mitsuba.study.equal_time`), each with the integrator's defaults
@@ -55,7 +55,7 @@ def _piece(scene_ref, sc, seed, out: Path):
     from si_mitsuba.study.equal_time import run_interleaved, warm_integrator
     from si_mitsuba.study.metrics import patch_relative_l1
     from si_mitsuba.study.patch_solve import converged_patch_solution
-    from si_mitsuba.transport.directions import typical_patch_edge
+    from si_mitsuba.transport.operators.directions import typical_patch_edge
 
     def compute(key, ckpt):
         scene = scene_ref.get()

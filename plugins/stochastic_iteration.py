@@ -9,10 +9,10 @@ import numpy as np
 
 from si_mitsuba.checks import check_int
 from si_mitsuba.errors import ParameterError
-from si_mitsuba.transport.iteration import StochasticIteration
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration
+from si_mitsuba.transport.operators.build import values_per_step
 from si_mitsuba.transport.settings import FIELDS, IntegratorSettings
 from si_mitsuba.transport.solve import Solve
-from si_mitsuba.transport.strategies import values_per_step
 
 
 class StochasticIterationIntegrator(mi.SamplingIntegrator):

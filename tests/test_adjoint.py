@@ -1,4 +1,4 @@
-"""Gradients by the adjoint iteration (si_mitsuba.transport.adjoint) against
+"""Gradients by the adjoint iteration (si_mitsuba.transport.gradients.adjoint) against
 the exact derivative of the discrete patch system (si_mitsuba.study.patch_adjoint),
 that derivative against finite differences, forward against reverse mode,
 the closed furnace's closed form, and the refusals."""

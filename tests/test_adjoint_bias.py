@@ -1,6 +1,6 @@
 """The gradient of a loss nonlinear in the image (an MSE) is unbiased: the
 derivative pass reads the gradient chain, independent of the mean that made
-the image (si_mitsuba.transport.adjoint, module docstring). At the loss's
+the image (si_mitsuba.transport.gradients.adjoint, module docstring). At the loss's
 optimum, with one primal iterate per call (an optimiser's setting: every
 call warm-starts the mean), the old estimator (``w`` from the image's own
 mean) is off the exact derivative of the discrete system by the
@@ -15,7 +15,7 @@ import numpy as np
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.study.patch_adjoint import patch_derivatives
 from si_mitsuba.study.patch_solve import FormFactors, form_factors, solve_patch_system
-from si_mitsuba.transport.adjoint import reflected_weight
+from si_mitsuba.transport.gradients.adjoint import reflected_weight
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 KEYS = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")

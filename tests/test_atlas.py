@@ -17,8 +17,8 @@ import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.transport import geometry
-from si_mitsuba.transport.atlas import AtlasError
-from si_mitsuba.transport.atlas_build import build_atlas
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.atlas.patches import AtlasError
 
 T = mi.ScalarTransform4f
 LAMP = {"type": "point", "position": [0.0, 0.0, 5.0]}

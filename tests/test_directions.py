@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.transport.atlas_build import build_atlas
-from si_mitsuba.transport.directions import (
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.lines import bare_walk, bundle_sphere
+from si_mitsuba.transport.operators.directions import (
     RandomDirections,
     axis_set,
     uniform_direction,
     uniform_rotation,
     values_per_step,
 )
-from si_mitsuba.transport.lines import bare_walk, bundle_sphere
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -272,7 +272,13 @@ def test_environment_map_is_gathered_from_the_right_direction(tmp_path):
 
 # ------------------------------------------------------------ the pace rule (issue 15)
 def test_the_pace_rule_follows_the_patch_edge_and_fills_the_budget():
-    from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, LINES_MAX, LINES_MIN, LINES_PER_EDGE, pace
+    from si_mitsuba.transport.operators.directions import (
+        DEFAULT_LINE_BUDGET,
+        LINES_MAX,
+        LINES_MIN,
+        LINES_PER_EDGE,
+        pace,
+    )
 
     assert (LINES_PER_EDGE, LINES_MIN, LINES_MAX, DEFAULT_LINE_BUDGET) == (1.0, 48, 1024, 6 * 256**2)
     # lines = ceil(d / h) in [48, 1024]; directions = round(budget / lines^2), at least 1.
@@ -288,7 +294,7 @@ def test_the_pace_rule_follows_the_patch_edge_and_fills_the_budget():
 
 
 def test_explicit_lines_and_directions_override_the_rule():
-    from si_mitsuba.transport.directions import pace
+    from si_mitsuba.transport.operators.directions import pace
 
     assert pace(0.0744, 3.47, 393216, lines=256) == (256, 6)  # pinned lines: the default 6 directions
     assert pace(0.0744, 3.47, 393216, lines=64) == (64, 6)
@@ -303,7 +309,7 @@ def test_explicit_lines_and_directions_override_the_rule():
 
 
 def test_typical_patch_edge_is_the_root_of_the_median_area():
-    from si_mitsuba.transport.directions import typical_patch_edge
+    from si_mitsuba.transport.operators.directions import typical_patch_edge
 
     assert typical_patch_edge([4.0, 1.0, 0.0, 9.0]) == 2.0  # the zero area left out: median 4
     assert typical_patch_edge([1.0, 4.0, 9.0]) == 2.0
@@ -311,7 +317,7 @@ def test_typical_patch_edge_is_the_root_of_the_median_area():
 
 
 def test_the_integrator_casts_what_the_rule_picks_for_its_atlas():
-    from si_mitsuba.transport.directions import pace, typical_patch_edge
+    from si_mitsuba.transport.operators.directions import pace, typical_patch_edge
 
     scene = mi.load_file(str(SCENES / "two_plates.xml"))
     integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "line_budget": 20000})

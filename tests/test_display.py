@@ -1,4 +1,4 @@
-"""The display ``nee`` (si_mitsuba.transport.display): with no reflected light
+"""The display ``nee`` (si_mitsuba.transport.display.displays): with no reflected light
 in the patch solution it is Mitsuba's ``path`` with ``max_depth = 2`` (direct
 light only), sample for sample; with a converged solution it is close to
 ``path`` at full depth, on the Cornell box and under every kind of emitter."""
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.transport.display import surface_radiance
+from si_mitsuba.transport.display.displays import surface_radiance
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 T = mi.ScalarTransform4f

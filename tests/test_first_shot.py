@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401
-from si_mitsuba.transport.atlas_build import build_atlas
+from si_mitsuba.transport.atlas.build import build_atlas
 
 T = mi.ScalarTransform4f
 INTENSITY = [5.0, 4.0, 3.0]

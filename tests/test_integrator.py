@@ -14,7 +14,7 @@ import pytest
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import TransportError
 from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
-from si_mitsuba.transport.iteration import StochasticIteration
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration
 from si_mitsuba.transport.settings import PAPER
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"

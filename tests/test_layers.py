@@ -1,6 +1,8 @@
 """The package's layers (docs/design.md section 2): no module imports one of a
 higher layer, read from the source (its AST, as test_lint reads it with ruff),
-lazy imports inside functions included."""
+lazy imports inside functions included. ``import si_mitsuba`` itself, the
+entry point that picks the variant and registers the plugins, is allowed
+anywhere."""
 
 import ast
 from pathlib import Path
@@ -67,11 +69,17 @@ def imports(path: Path, module: str):
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module
-            if node.module is None:  # from . import a, b: each a module of its own
-                for alias in node.names:
-                    yield node.lineno, f"{target}.{alias.name}"
-            else:
-                yield node.lineno, target
+            for alias in node.names:  # from p import m: the module p.m where there is one
+                sub = f"{target}.{alias.name}"
+                yield node.lineno, sub if is_module(sub) else target
+
+
+def is_module(name: str) -> bool:
+    parts = name.split(".")
+    if parts[:2] == ["si_mitsuba", "plugins"]:
+        parts = ["plugins", *parts[2:]]
+    path = ROOT.joinpath(*parts)
+    return path.with_suffix(".py").exists() or (path / "__init__.py").exists()
 
 
 def sources():
@@ -86,7 +94,8 @@ def test_no_module_imports_a_higher_layer():
         own = layer(module)
         assert own is not None, f"{module} has no layer: add it to LAYERS"
         for line, target in imports(path, module):
-            theirs = layer(target) if target.startswith("si_mitsuba") else None
+            # The root package itself (the variant, the plugins registered) may be imported anywhere.
+            theirs = layer(target) if target.startswith("si_mitsuba.") else None
             # A package's __init__ may gather what is below it (its map); nothing else imports up.
             gathers = path.name == "__init__.py" and target.startswith(module)
             if theirs is not None and theirs > own and not gathers:

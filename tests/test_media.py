@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.transport.atlas_build import build_atlas
-from si_mitsuba.transport.display import camera_rays
-from si_mitsuba.transport.iteration import StochasticIteration
-from si_mitsuba.transport.media import MediaError, MediaTransport, view_radiance
-from si_mitsuba.transport.volume import VolumeElements
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.display.displays import camera_rays
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration
+from si_mitsuba.transport.media.volume import VolumeElements
+from si_mitsuba.transport.operators.media import MediaError, MediaTransport, view_radiance
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 sys.path.insert(0, str(SCENES))
@@ -306,7 +306,7 @@ def test_default_step_takes_128_axes_and_the_surface_operators_values():
 
 
 def test_null_bsdf_without_a_medium_is_still_refused_by_the_atlas():
-    from si_mitsuba.transport.atlas import AtlasError
+    from si_mitsuba.transport.atlas.patches import AtlasError
 
     scene = mi.load_dict(
         {"type": "scene", "box": {"type": "cube", "bsdf": {"type": "null"}}, "sky": {"type": "constant"}}

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.transport.atlas_build import build_atlas
-from si_mitsuba.transport.media import MediaError, MediaTransport
-from si_mitsuba.transport.phase import CubeBins, PhaseKernel
-from si_mitsuba.transport.volume import VolumeElements
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.media.phase import CubeBins, PhaseKernel
+from si_mitsuba.transport.media.volume import VolumeElements
+from si_mitsuba.transport.operators.media import MediaError, MediaTransport
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_media import _camera_image, _solve, _voxel_centres
@@ -208,7 +208,7 @@ def test_sun_through_an_absorbing_slab_lights_the_floor_by_beer_lambert():
 def _patch_centres(atlas):
     """The centre of every patch (its one stratified point), numpy (P, 3)."""
     from si_mitsuba.transport import geometry
-    from si_mitsuba.transport.first_shot import stratified_parameters
+    from si_mitsuba.transport.atlas.first_shot import stratified_parameters
 
     tri, grid = stratified_parameters(1)
     mesh = atlas.patch_kind() == geometry.KIND_MESH

@@ -11,7 +11,7 @@ import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.study.patch_solve import PatchSolveError, converged_patch_solution, form_factors, solve_patch_system
-from si_mitsuba.transport.atlas_build import build_atlas
+from si_mitsuba.transport.atlas.build import build_atlas
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 PLATES_F = 0.199825

@@ -16,8 +16,8 @@ import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import AtlasError, MediaError, StiffnessWarning
-from si_mitsuba.transport.atlas_build import build_atlas, patch_samples
-from si_mitsuba.transport.volume import VolumeElements
+from si_mitsuba.transport.atlas.build import build_atlas, patch_samples
+from si_mitsuba.transport.media.volume import VolumeElements
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 LAMP = {"type": "point", "position": [0.0, 0.0, 2.0]}

@@ -13,7 +13,7 @@ import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.checks import MEMORY_LIMIT_ENV
 from si_mitsuba.errors import ParameterError, ResourceError
 from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
-from si_mitsuba.transport.iteration import StochasticIteration
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration
 from si_mitsuba.transport.settings import BYTES_PER_PATCH, FIELDS, IntegratorSettings
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"

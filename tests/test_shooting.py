@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.transport.atlas_build import build_atlas
-from si_mitsuba.transport.combined import Combined
-from si_mitsuba.transport.iteration import StochasticIteration
-from si_mitsuba.transport.shooting import DEFAULT_BOUND, Shooting, bound_loss
-from si_mitsuba.transport.strategies import STRATEGIES, make_operator
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration
+from si_mitsuba.transport.operators.build import STRATEGIES, make_operator
+from si_mitsuba.transport.operators.combined import Combined
+from si_mitsuba.transport.operators.shooting import DEFAULT_BOUND, Shooting, bound_loss
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

@@ -25,9 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from scenes import sierpinski as sp  # noqa: E402
-from si_mitsuba.transport.atlas_build import build_atlas  # noqa: E402
-from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
-from si_mitsuba.transport.strategies import make_operator  # noqa: E402
+from si_mitsuba.transport.atlas.build import build_atlas  # noqa: E402
+from si_mitsuba.transport.iteration.stochastic import StochasticIteration  # noqa: E402
+from si_mitsuba.transport.operators.build import make_operator  # noqa: E402
 
 SCENE = ROOT / "scenes" / "sierpinski.xml"
 # The XML's placement: edge 1.3; the room's five 2 x 2 walls and the light

@@ -1,4 +1,4 @@
-"""The display ``smooth`` (si_mitsuba.transport.display, .smooth): the
+"""The display ``smooth`` (si_mitsuba.transport.display.displays, .smooth): the
 direct-part accumulator against the exact patch system, the smooth
 interpolation against exact values, the display without indirect light
 against ``path`` with ``max_depth = 2``, a converged Cornell box against
@@ -16,8 +16,8 @@ import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import ParameterError
 from si_mitsuba.study.metrics import patch_relative_l1, relative_l1
 from si_mitsuba.study.patch_solve import FormFactors, form_factors
-from si_mitsuba.transport.display import surface_radiance
-from si_mitsuba.transport.smooth import vertex_shading
+from si_mitsuba.transport.display.displays import surface_radiance
+from si_mitsuba.transport.display.smooth import vertex_shading
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 T = mi.ScalarTransform4f
@@ -158,7 +158,7 @@ def test_interpolation_is_exact_for_a_linear_function_inside_a_plane():
     # the sharing patches lie symmetric about the vertex: everywhere inside a uniform lattice, across
     # the rectangle's diagonal too (its two triangles' lattice points are matched). So inside (one patch
     # from the border) the image of the interpolation is the linear function itself.
-    from si_mitsuba.transport.atlas_build import build_atlas
+    from si_mitsuba.transport.atlas.build import build_atlas
 
     scene = _plane_scene()
     atlas = build_atlas(scene, patches=2048)
@@ -184,7 +184,7 @@ def test_interpolation_is_exact_for_a_linear_function_inside_a_plane():
 def test_interpolation_keeps_a_constant(shape):
     # Weights of the corners and of the sharing patches sum to one: a constant stays that constant on
     # meshes and on the analytic grids (the sphere's poles and the cylinder's seam included).
-    from si_mitsuba.transport.atlas_build import build_atlas
+    from si_mitsuba.transport.atlas.build import build_atlas
 
     scene = _plane_scene()
     atlas = build_atlas(scene, patches=2048)

@@ -15,8 +15,8 @@ import pytest
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import ParameterError
 from si_mitsuba.transport import burn_in as rule
+from si_mitsuba.transport.iteration.start import ambient_start
 from si_mitsuba.transport.settings import FIELDS, PAPER, IntegratorSettings
-from si_mitsuba.transport.start import ambient_start
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

@@ -1,6 +1,6 @@
 """The exact derivative of the discrete patch system, by one adjoint linear
 solve (the reference of the stochastic adjoint:
-:mod:`si_mitsuba.transport.adjoint`; docs/design.md section 5.13).
+:mod:`si_mitsuba.transport.gradients.adjoint`; docs/design.md section 5.13).
 
 The patch system of :mod:`si_mitsuba.study.patch_solve`, per RGB channel,
 

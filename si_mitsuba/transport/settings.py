@@ -24,13 +24,13 @@ import math
 
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
-from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
-from .display import DISPLAY_NAMES, display_named
-from .media import DEFAULT_MEDIA_DIRECTIONS
-from .phase import DEFAULT_PHASE_BINS
-from .shooting import DEFAULT_BOUND
-from .start import STARTS
-from .strategies import STRATEGIES
+from .display.displays import DISPLAY_NAMES, display_named
+from .iteration.start import STARTS
+from .media.phase import DEFAULT_PHASE_BINS
+from .operators.build import STRATEGIES
+from .operators.directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
+from .operators.media import DEFAULT_MEDIA_DIRECTIONS
+from .operators.shooting import DEFAULT_BOUND
 
 PLUGIN = "stochastic_iteration"
 
@@ -168,7 +168,7 @@ class IntegratorSettings:
         ``lines^2 x directions`` where both are known before the scene
         (``directions`` unset with ``lines`` set is ``DEFAULT_DIRECTIONS``);
         where the pace rule picks ``lines``
-        (:func:`~si_mitsuba.transport.directions.pace`), the most it can:
+        (:func:`~si_mitsuba.transport.operators.directions.pace`), the most it can:
         ``lines`` up to ``LINES_MAX``, and ``directions`` unset fills at most
         ``line_budget + lines^2 / 2`` lines (a rounding), one bundle at least."""
         if not self.casts_bundles:
@@ -231,7 +231,7 @@ mean); the studies that reproduce the paper's figures pin them."""
 
 
 def check_display(display, gather=None) -> str:
-    """``display``: one of :data:`~si_mitsuba.transport.display.DISPLAY_NAMES`,
+    """``display``: one of :data:`~si_mitsuba.transport.display.displays.DISPLAY_NAMES`,
     ``nee`` when not given. ``gather``: the old boolean parameter, kept as an
     alias (``true`` is ``display="gather"``, ``false`` the old plain display
     ``display="patch"``); given with a different ``display`` it is refused."""
@@ -248,7 +248,7 @@ def check_display(display, gather=None) -> str:
 
 def check_burn_in(value, name: str) -> int | str:
     """``burn_in``: an integer >= 0 (iterates left out of the mean) or the
-    string ``"auto"`` exactly (the run decides: :mod:`~si_mitsuba.transport.burn_in`)."""
+    string ``"auto"`` exactly (the run decides: :mod:`~si_mitsuba.transport.iteration.burn_in`)."""
     if isinstance(value, str):
         if value == "auto":
             return value

@@ -24,14 +24,14 @@ import mitsuba as mi
 import numpy as np
 
 from ..errors import ParameterError, TransportError
-from .atlas_build import layers_unchanged, refresh_materials
-from .display import Display, MediaView, display_named
-from .iteration import StochasticIteration
+from .atlas.build import layers_unchanged, refresh_materials
+from .display.displays import Display, MediaView, display_named
+from .iteration.start import start_radiance
+from .iteration.stochastic import StochasticIteration
 from .lines import SceneLink
 from .live import DELTA, GEOMETRY, MEDIA, SceneWatch
-from .start import start_radiance
-from .strategies import make_transport, operator_for
-from .volume import scene_media
+from .media.volume import scene_media
+from .operators.build import make_transport, operator_for
 
 
 class Solve:
@@ -185,9 +185,9 @@ class Solve:
 
     # ------------------------------------------------------------ gradients
     def gradients_for(self, scene: mi.Scene):
-        """The adjoint and tangent iterations (``si_mitsuba.transport.adjoint``)
+        """The adjoint and tangent iterations (``si_mitsuba.transport.gradients.adjoint``)
         after the checks of what can be differentiated; made once per atlas."""
-        from .adjoint import Gradients, check_gradients
+        from .gradients.adjoint import Gradients, check_gradients
 
         if not display_named(self.settings.display).differentiable:
             raise ParameterError(

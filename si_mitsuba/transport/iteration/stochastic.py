@@ -1,10 +1,10 @@
 """Stochastic iteration on the patches and the mean of its iterates.
 
 ``L_0 = Le`` (or another ``start``, e.g. the ambient start of
-:mod:`~si_mitsuba.transport.start`), ``L_m = Le + T*_m L_{m-1}``; the
+:mod:`~si_mitsuba.transport.iteration.start`), ``L_m = Le + T*_m L_{m-1}``; the
 estimate after ``M`` steps is the mean of ``L_{k+1} .. L_M`` (``k =
 burn_in``, default 0: every iterate, as in the paper; ``burn_in = "auto"``:
-``k`` is 0 until the rule of :mod:`~si_mitsuba.transport.burn_in` restarts
+``k`` is 0 until the rule of :mod:`~si_mitsuba.transport.iteration.burn_in` restarts
 the mean, at most once). The fixed point does not depend on the start. The sum runs in float64 on the Dr.Jit side
 (``mi.Array3f64``), so long runs do not stagnate; the iterate itself is
 float32. Every array that persists between steps is evaluated each step, so
@@ -27,8 +27,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
-from ..errors import ParameterError
+from ...checks import check_int
+from ...errors import ParameterError
 from . import burn_in as auto_rule
 
 

@@ -1,6 +1,6 @@
 """The radiance-proportional shooting operator (the paper's second
 randomization; docs/design.md section 5), a
-:class:`~si_mitsuba.transport.operator.TransportOperator`.
+:class:`~si_mitsuba.transport.operators.protocol.TransportOperator`.
 
 One step picks a *shooter* patch ``j`` with probability proportional to
 ``w_j = lum(L_j) A_j`` of the current iterate ``L`` (``mi.luminance`` of
@@ -65,10 +65,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_float
-from ..errors import TransportError
+from ...checks import check_float
+from ...errors import TransportError
+from ..environment import environment_radiance
 from .directions import clamp_unit
-from .environment import environment_radiance
 
 # c of r_min^2 = c (A_i + A_j) / 2 (see "The bound of G" above).
 DEFAULT_BOUND = 0.01
@@ -81,7 +81,7 @@ _OFFSET_SCALE = 16.0
 class Shooting:
     """The radiance-proportional shooting operator ``T*`` of one scene and
     patch atlas (the protocol:
-    :class:`~si_mitsuba.transport.operator.TransportOperator`; its state is
+    :class:`~si_mitsuba.transport.operators.protocol.TransportOperator`; its state is
     the patches). ``bound``: the ``c`` of the distance clamp (``> 0``; see
     the module docstring)."""
 

@@ -1,7 +1,7 @@
 """Volume elements: the voxel grid of a scene's participating medium, how
 the medium is found, and the 3D DDA that steps lines through the voxels
 (docs/design.md section 5, the paper's Fig. 7; the operator that carries
-light through them is :mod:`si_mitsuba.transport.media`).
+light through them is :mod:`si_mitsuba.transport.operators.media`).
 
 **The medium.** A scene may hold one medium (``homogeneous``, or
 ``heterogeneous`` with any volume, e.g. a ``gridvolume`` density), attached
@@ -21,7 +21,7 @@ bounding box of the carriers. Each voxel holds ``sigma_t`` and the
 single-scattering ``albedo`` (RGB), read from Mitsuba by
 ``Medium.get_scattering_coefficients`` at the voxel centre (a resampling of
 a gridvolume: the midpoint rule), and the phase function's direction bins
-(:class:`~si_mitsuba.transport.phase.PhaseKernel`: one bin when isotropic,
+(:class:`~si_mitsuba.transport.media.phase.PhaseKernel`: one bin when isotropic,
 ``K = 6 n^2`` for Henyey-Greenstein). The medium's region is what the
 surfaces delimit: a voxel cut by the boundary only scatters on the part of
 the lines inside. A grid whose state would not fit in ``max_bytes`` is
@@ -39,7 +39,7 @@ voxel centres is refused too, naming the medium and the parameter.
 What it leaves out: more than one medium, a sensor in a medium that no
 shape carries (:func:`check_sensor_media`), spectrally varying extinction
 (refused) and phase functions other than isotropic and Henyey-Greenstein
-(refused by name, :func:`~si_mitsuba.transport.phase.describe_phase`).
+(refused by name, :func:`~si_mitsuba.transport.media.phase.describe_phase`).
 """
 
 from __future__ import annotations
@@ -48,10 +48,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
-from ..errors import MediaError
+from ...checks import check_int
+from ...errors import MediaError
+from ..textures import check_data, data_parameters
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
-from .textures import check_data, data_parameters
 
 __all__ = [
     "DEFAULT_MAX_BYTES",

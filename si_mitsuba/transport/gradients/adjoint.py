@@ -98,11 +98,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
-from ..errors import GeneratorError, ParameterError, TransportError
-from .atlas_build import NON_DIFFUSE_LOBES
-from .live import EMISSION, MATERIAL, classify
-from .operator import BundleOperator
+from ...checks import check_int
+from ...errors import GeneratorError, ParameterError, TransportError
+from ..atlas.build import NON_DIFFUSE_LOBES
+from ..live import EMISSION, MATERIAL, classify
+from ..operators.protocol import BundleOperator
 
 GRADIENT_STREAM = 1 << 20
 """The seed ``s`` of the gradient chain's sampler (``fork().seed(s, 1)``):
@@ -376,8 +376,8 @@ class Gradients:
 
     def _materials(self, scene):
         """``(rho, emission, emission_area)`` of the patches with the scene
-        parameters' gradients (:func:`~si_mitsuba.transport.atlas_build.material_arrays`)."""
-        from .atlas_build import material_arrays
+        parameters' gradients (:func:`~si_mitsuba.transport.atlas.build.material_arrays`)."""
+        from ..atlas.build import material_arrays
 
         rho, le = material_arrays(scene, self.atlas)
         fs = self._first_shot()

@@ -1,6 +1,6 @@
 """The random-directions transport operator (the paper's first randomization;
 docs/design.md section 5), a
-:class:`~si_mitsuba.transport.operator.TransportOperator`.
+:class:`~si_mitsuba.transport.operators.protocol.TransportOperator`.
 
 One step of the operator takes a few values from the transport's sampler,
 turns them into ``D`` directions that are each uniform on the sphere, and
@@ -77,9 +77,9 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_choice, check_int
-from .environment import environment_radiance
-from .lines import SceneExtent, SceneLink, bare_walk, walk_lines
+from ...checks import check_choice, check_int
+from ..environment import environment_radiance
+from ..lines import SceneExtent, SceneLink, bare_walk, walk_lines
 
 OFFSETS = ("jitter", "fixed")
 
@@ -222,7 +222,7 @@ def values_per_step(directions: int, offset: str) -> int:
 
 class RandomDirections:
     """The random-directions operator ``T*`` of one scene and patch atlas
-    (the protocol: :class:`~si_mitsuba.transport.operator.TransportOperator`;
+    (the protocol: :class:`~si_mitsuba.transport.operators.protocol.TransportOperator`;
     its state is the patches). ``lines``: ``N`` of the ``N x N`` bundles;
     ``directions``: ``D`` bundles per step; ``offset``: ``jitter`` or
     ``fixed`` (module docstring)."""

@@ -48,11 +48,11 @@ with ``I = mean(L) - Le - mean(D)`` per patch: the solution less its
 emission (area emission and the delta emitters' first shot) and less its
 direct part ``mean(D)``, ``D_m = T*_m Le_area`` the light of the area
 emitters and the environment that step ``m``'s lines carried to the patch
-(the iteration keeps it, :mod:`~si_mitsuba.transport.iteration`). ``I(x)``
+(the iteration keeps it, :mod:`~si_mitsuba.transport.iteration.stochastic`). ``I(x)``
 is ``I`` at the patch corners (area-weighted averages of the patches sharing
 each corner) interpolated at ``x``: barycentrically in a mesh's
 sub-triangle, bilinearly in an analytic shape's grid cell
-(:mod:`~si_mitsuba.transport.smooth`). Direct light is one emitter sample
+(:mod:`~si_mitsuba.transport.display.smooth`). Direct light is one emitter sample
 without MIS: unbiased for every emitter (BSDF sampling cannot meet a delta
 emitter; for area emitters and the environment the emitter sample alone
 covers every direction they send), but noisier than ``nee`` where the BSDF
@@ -77,7 +77,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .environment import environment_radiance
+from ..environment import environment_radiance
 from .smooth import vertex_shading
 
 
@@ -208,7 +208,7 @@ class SmoothDisplay(Display):
 class MediaView(Display):
     """The view of a scene with a medium, whatever display was asked for:
     each camera ray marches the medium and meets the patches
-    (:func:`~si_mitsuba.transport.media.view_radiance`); built with the
+    (:func:`~si_mitsuba.transport.operators.media.view_radiance`); built with the
     media operator, whose voxels it reads."""
 
     name = "media view"
@@ -218,7 +218,7 @@ class MediaView(Display):
         self.operator = operator
 
     def radiance(self, scene, atlas, values, ray, active, sampler=None):
-        from .media import view_radiance
+        from ..operators.media import view_radiance
 
         return view_radiance(self.operator, values, ray, active), mi.Bool(active)
 

@@ -1,13 +1,13 @@
 """Participating media: the volume transfer operator, coupled with the
 patches (docs/design.md section 5, the paper's Fig. 7), a
-:class:`~si_mitsuba.transport.operator.TransportOperator`, and the view and
+:class:`~si_mitsuba.transport.operators.protocol.TransportOperator`, and the view and
 the transmittance of its solution.
 
-**Volume elements** (:mod:`si_mitsuba.transport.volume`): the one medium
+**Volume elements** (:mod:`si_mitsuba.transport.media.volume`): the one medium
 of the scene on a grid of cubic voxels of size ``h``, each with
 ``sigma_t``, ``albedo`` and the radiance ``S_v`` it scatters: one value for
 an isotropic phase function, ``K = 6 n^2`` direction bins for a
-Henyey-Greenstein one (:mod:`si_mitsuba.transport.phase`; ``S_v[k]`` is what
+Henyey-Greenstein one (:mod:`si_mitsuba.transport.media.phase`; ``S_v[k]`` is what
 it scatters into the directions of bin ``k``).
 
 **The coupled state.** Patches and voxels are one array ``[L_patches,
@@ -25,7 +25,7 @@ over the scene's bounding sphere (``N`` so that the line spacing is at most
 the voxel size). A line carries the radiance ``I`` it picked up from the
 patch (or environment) behind it. On a segment inside the medium it steps
 from voxel face to voxel face (the 3D DDA of
-:class:`~si_mitsuba.transport.volume.VolumeElements`), so every step lies in
+:class:`~si_mitsuba.transport.media.volume.VolumeElements`), so every step lies in
 one voxel and its optical depth is exact for the voxels'
 piecewise-constant ``sigma_t``. On a step of length ``l`` in voxel ``v``,
 with ``tau = sigma_t l`` and ``a = 1 - exp(-tau)``, the radiance along the
@@ -65,13 +65,13 @@ which the tests bound). A voxel no line met this step, or with
 / (D A_i)``, exactly as the surface operator (``Phi_i`` summed over both
 senses of the ``D`` axes).
 
-Where the medium is (:mod:`si_mitsuba.transport.volume`): a line segment
+Where the medium is (:mod:`si_mitsuba.transport.media.volume`): a line segment
 between two consecutive hits is in the medium when the side of the first
 hit facing it carries the medium; lines cross index-matched boundaries
 unchanged (:meth:`MediaTransport.crossing`).
 
 **Delta emitters** (point, spot, the directional sun) no line can hit
-enter as first-shot emission (``si_mitsuba.transport.first_shot``): their
+enter as first-shot emission (``si_mitsuba.transport.atlas.first_shot``): their
 light reflected once by the patches and scattered once by the voxels, each
 by shadow rays through the voxels' transmittance (``MediaTransport.
 transmittance``: index-matched boundaries are crossed, opaque surfaces
@@ -89,7 +89,7 @@ Usage::
     image_values = view_radiance(op, it.mean32(), camera_rays)
 
 (or all of it from the integrator's settings:
-:func:`~si_mitsuba.transport.strategies.make_transport`).
+:func:`~si_mitsuba.transport.operators.build.make_transport`).
 
 What it leaves out (beside what the volume elements leave out): a medium
 around the sensor or the whole scene, angular detail finer than a bin in
@@ -106,14 +106,14 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
-from ..errors import MediaError
+from ...checks import check_int
+from ...errors import MediaError
+from ..atlas.first_shot import first_shot_irradiance, first_shot_voxels, reflected_first_shot
+from ..environment import environment_radiance
+from ..lines import walk_lines
+from ..media.phase import hg
+from ..media.volume import DEFAULT_MAX_BYTES, VolumeElements, is_medium_boundary, state_bytes
 from .directions import RandomDirections
-from .environment import environment_radiance
-from .first_shot import first_shot_irradiance, first_shot_voxels, reflected_first_shot
-from .lines import walk_lines
-from .phase import hg
-from .volume import DEFAULT_MAX_BYTES, VolumeElements, is_medium_boundary, state_bytes
 
 __all__ = ["DEFAULT_MEDIA_DIRECTIONS", "MediaError", "MediaTransport", "view_radiance"]
 
@@ -130,7 +130,7 @@ _SERIES_TAU = 1e-3
 
 class MediaTransport:
     """The coupled patch and volume operator (module docstring; the protocol:
-    :class:`~si_mitsuba.transport.operator.TransportOperator`). Its state has
+    :class:`~si_mitsuba.transport.operators.protocol.TransportOperator`). Its state has
     ``P + V K`` entries: the patches, then every voxel's ``K`` direction
     bins, bin fastest (``K = 1`` when isotropic). ``lines``: ``N`` of the
     bundles (default: the line spacing at most the voxel size);
@@ -204,7 +204,7 @@ class MediaTransport:
     def emission(self) -> mi.Color3f:
         """The patches' ``Le`` plus the first-shot light of delta emitters
         reflected by them, then the first-shot light the voxels scatter, both
-        through the medium's transmittance (:mod:`si_mitsuba.transport.first_shot`)."""
+        through the medium's transmittance (:mod:`si_mitsuba.transport.atlas.first_shot`)."""
         if self._emission is None:
             le = self.atlas.to_numpy(self.atlas.emission_area).reshape(-1, 3)[: self.patches]
             e_fs = first_shot_irradiance(self.scene, self.atlas, transmittance=self.transmittance)

@@ -6,7 +6,7 @@ average of the patches that share the corner, interpolated inside each patch
 Which patches share a corner:
 
 * **Meshes**: a patch is a sub-triangle of its triangle's ``n x n`` lattice
-  (:mod:`~si_mitsuba.transport.geometry`); its three corners are lattice
+  (:mod:`~si_mitsuba.transport.atlas.geometry`); its three corners are lattice
   points. Corners are matched by position (float64, quantised to ``2^-20``
   of the scene's size), so the lattice points of neighbouring triangles
   of one mesh with the same resolution coincide: the shading is
@@ -40,7 +40,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import geometry as g
+from ..atlas import geometry as g
 
 CORNERS = 4
 """Corner slots per patch (a sub-triangle uses the first three)."""

@@ -3,7 +3,7 @@
 medium the coupled media operator, and the atlas and volume elements it
 works on (:func:`make_transport`, what the integrator runs).
 
-Every operator follows :class:`~si_mitsuba.transport.operator.TransportOperator`.
+Every operator follows :class:`~si_mitsuba.transport.operators.protocol.TransportOperator`.
 """
 
 from __future__ import annotations
@@ -13,17 +13,17 @@ from dataclasses import dataclass
 
 import mitsuba as mi
 
-from ..checks import check_choice
-from ..errors import MediaError, StiffnessWarning
-from .atlas import PatchAtlas
-from .atlas_build import build_atlas
+from ...checks import check_choice
+from ...errors import MediaError, StiffnessWarning
+from ..atlas.build import build_atlas
+from ..atlas.patches import PatchAtlas
+from ..media.volume import VolumeElements, check_sensor_media, scene_media
 from .combined import Combined
 from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
 from .directions import values_per_step as bundle_values
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
-from .operator import TransportOperator
+from .protocol import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
-from .volume import VolumeElements, check_sensor_media, scene_media
 
 STRATEGIES = ("directions", "shooting", "combined")
 
@@ -49,7 +49,7 @@ def make_operator(
     (used by ``directions`` and ``combined``); ``lines`` or ``directions``
     None (what the integrator passes by default): the pace rule picks it
     from the atlas's patch size and ``line_budget``
-    (:func:`~si_mitsuba.transport.directions.scene_pace`; the operator's
+    (:func:`~si_mitsuba.transport.operators.directions.scene_pace`; the operator's
     ``lines`` and ``directions`` say what it picked);
     ``shooting_probability``: the chance that a ``combined`` step shoots
     (in [0, 1]); ``bound``: the
@@ -96,7 +96,7 @@ def make_transport(scene: mi.Scene, settings, link=None) -> Transport:
     hold the scene by (default: a plain reference).
 
     A sensor in a medium that no shape carries is refused
-    (:func:`~si_mitsuba.transport.volume.check_sensor_media`); ``shooting``
+    (:func:`~si_mitsuba.transport.media.volume.check_sensor_media`); ``shooting``
     and ``combined`` warn on a stiff scene (:func:`warn_if_stiff`).
     Without a medium the atlas takes the first shot of delta emitters and
     no volume code runs; with one the first shot goes through the medium
@@ -154,7 +154,7 @@ def values_per_step(settings) -> int:
 def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:
     """Warn (:class:`~si_mitsuba.errors.StiffnessWarning`) where shooting's
     variance is known to be heavy-tailed: a scene whose contraction
-    (:func:`~si_mitsuba.transport.shooting.contraction`) exceeds
+    (:func:`~si_mitsuba.transport.operators.shooting.contraction`) exceeds
     ``STIFF_CONTRACTION``. The iterates then spike by large factors and seeds
     disagree by several times, with no sign of it in the noise of one run;
     ``directions`` has no such tail."""

@@ -1,5 +1,5 @@
 """The patch atlas: a radiance texture of exact-area patches over a scene,
-and its Dr.Jit lookups (built by :func:`si_mitsuba.transport.atlas_build.build_atlas`).
+and its Dr.Jit lookups (built by :func:`si_mitsuba.transport.atlas.build.build_atlas`).
 
 Patches are numbered shape by shape and layer by layer (a shape's front
 layer, then its back layer: :class:`ShapeRecord`). Per patch the atlas holds
@@ -9,10 +9,10 @@ the area (exact, float64 on the numpy side: ``area64``), the reflectance
 at the patch centre for uniform materials, the patch's average for
 textured ones (``m x m`` stratified samples, ``m = ceil(2 sqrt(texels /
 patches of the layer))`` in [2, 64], at most 2^24 samples per layer:
-:func:`~si_mitsuba.transport.atlas_build.patch_samples`). The lookups map a ray hit to its patch
+:func:`~si_mitsuba.transport.atlas.build.patch_samples`). The lookups map a ray hit to its patch
 (:meth:`PatchAtlas.lookup`, :meth:`PatchAtlas.lookup_sides`) and a patch
 parameter to a point (:meth:`PatchAtlas.locate`, :meth:`PatchAtlas.sample`),
-by the closed forms of :mod:`si_mitsuba.transport.geometry`; they are
+by the closed forms of :mod:`si_mitsuba.transport.atlas.geometry`; they are
 usable inside symbolic loops.
 
 Usage::
@@ -32,10 +32,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..errors import AtlasError
+from ...errors import AtlasError
+from ..lines import SceneExtent, SceneLink
 from . import geometry as g
 from .first_shot import reflected_first_shot
-from .lines import SceneExtent, SceneLink
 
 __all__ = ["AtlasError", "INVALID", "PatchAtlas", "PatchLayout", "ShapeRecord"]
 
@@ -93,7 +93,7 @@ class PatchAtlas:
     :class:`PatchLayout` and, once the build sets them
     (:meth:`set_materials`), ``rho``, ``emission_area``, ``emission`` and
     ``first_shot_irradiance`` (numpy ``(P, 3)`` or None). Use
-    :func:`~si_mitsuba.transport.atlas_build.build_atlas`."""
+    :func:`~si_mitsuba.transport.atlas.build.build_atlas`."""
 
     def __init__(self, scene: mi.Scene | SceneLink, layout: PatchLayout, budget: int):
         # The scene through a link (lines.SceneLink), and its extent, computed once.

@@ -1,8 +1,8 @@
-"""The build of the patch atlas (:class:`~si_mitsuba.transport.atlas.PatchAtlas`),
+"""The build of the patch atlas (:class:`~si_mitsuba.transport.atlas.patches.PatchAtlas`),
 on the host: how the shapes of a scene are cut into exact-area patches.
 
 Every shape that reflects (non-black diffuse reflectance) or emits (an area
-emitter) gets patches (see :mod:`si_mitsuba.transport.geometry` for the
+emitter) gets patches (see :mod:`si_mitsuba.transport.atlas.geometry` for the
 parametrisations): meshes of every kind Mitsuba loads (``rectangle`` and
 ``cube`` are meshes; so are ``obj``, ``ply``, ``serialized`` and the merged
 meshes of an optimised load) are split per triangle into ``n^2``
@@ -23,7 +23,7 @@ Per patch: area (exact, float64 on the numpy side), reflectance ``rho``
 (the BSDF's diffuse reflectance on the patch's side), emission ``Le`` (the
 area emitter's radiance, for that side), plus — with ``first_shot`` — the light of
 point, spot and directional emitters reflected once (``rho / pi * E``,
-see :mod:`si_mitsuba.transport.first_shot`).
+see :mod:`si_mitsuba.transport.atlas.first_shot`).
 
 What it leaves out: non-diffuse BSDFs (refused unless
 ``diffuse_approximation``), instances, curves, SDF grids and ellipsoids
@@ -54,13 +54,13 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
-from ..errors import AtlasError
+from ...checks import check_int
+from ...errors import AtlasError
+from ..media.volume import is_medium_boundary
+from ..textures import check_data, data_parameters, is_spatially_varying, texel_count
 from . import geometry as g
-from .atlas import INVALID, PatchAtlas, PatchLayout, ShapeRecord
 from .first_shot import first_shot_irradiance
-from .textures import check_data, data_parameters, is_spatially_varying, texel_count
-from .volume import is_medium_boundary
+from .patches import INVALID, PatchAtlas, PatchLayout, ShapeRecord
 
 # BSDF lobes other than diffuse reflection: any of them makes a BSDF
 # non-diffuse for the atlas.

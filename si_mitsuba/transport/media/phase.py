@@ -1,6 +1,6 @@
 """Directional state of the volume elements: the phase function on direction
-bins (docs/design.md section 5; used by :mod:`si_mitsuba.transport.volume`
-and :mod:`si_mitsuba.transport.media`).
+bins (docs/design.md section 5; used by :mod:`si_mitsuba.transport.media.volume`
+and :mod:`si_mitsuba.transport.operators.media`).
 
 **Isotropic** scattering needs one value per voxel: ``PhaseKernel`` then
 has ``count = 1`` bin, every direction falls in bin 0 and the kernel is
@@ -64,8 +64,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
-from ..errors import MediaError
+from ...checks import check_int
+from ...errors import MediaError
 
 DEFAULT_PHASE_BINS = 4
 

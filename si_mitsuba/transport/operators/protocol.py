@@ -2,19 +2,19 @@
 stochastic iteration offers (docs/design.md section 5).
 
 Stochastic iteration solves ``L = Le + T L`` by ``L_m = Le + T*_m L_{m-1}``
-(:class:`~si_mitsuba.transport.iteration.StochasticIteration`). Each step's
+(:class:`~si_mitsuba.transport.iteration.stochastic.StochasticIteration`). Each step's
 operator ``T*_m`` is made from a few uniform values of the transport's
 sampler, its *randomization point*; the operators differ in how they turn
 those values into light transport, not in this interface:
 
 =======================  ====================================================
-``directions``           :class:`~si_mitsuba.transport.directions.RandomDirections`
-``shooting``             :class:`~si_mitsuba.transport.shooting.Shooting`
-``combined``             :class:`~si_mitsuba.transport.combined.Combined`
-a scene with a medium    :class:`~si_mitsuba.transport.media.MediaTransport`
+``directions``           :class:`~si_mitsuba.transport.operators.directions.RandomDirections`
+``shooting``             :class:`~si_mitsuba.transport.operators.shooting.Shooting`
+``combined``             :class:`~si_mitsuba.transport.operators.combined.Combined`
+a scene with a medium    :class:`~si_mitsuba.transport.operators.media.MediaTransport`
 =======================  ====================================================
 
-:func:`~si_mitsuba.transport.strategies.make_operator` builds any of them.
+:func:`~si_mitsuba.transport.operators.build.make_operator` builds any of them.
 Those that cast line bundles offer them as ``bundles``, a
 :class:`BundleOperator`: nothing outside the operators asks an operator
 what it is (no ``hasattr``), it asks for its ``bundles`` and ``pairs``.
@@ -90,7 +90,7 @@ class TransportOperator(Protocol):
 @runtime_checkable
 class BundleOperator(TransportOperator, Protocol):
     """An operator that casts line bundles (the ``bundles`` of every operator
-    that has them: :class:`~si_mitsuba.transport.directions.RandomDirections`):
+    that has them: :class:`~si_mitsuba.transport.operators.directions.RandomDirections`):
     what the pace report, the gradients' transposed walk and the direct part
     use of it, beyond :class:`TransportOperator`."""
 

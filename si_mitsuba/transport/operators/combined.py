@@ -1,6 +1,6 @@
 """The combined strategy: each step applies either the random-directions
 operator or the shooting operator (docs/design.md section 5), a
-:class:`~si_mitsuba.transport.operator.TransportOperator`.
+:class:`~si_mitsuba.transport.operators.protocol.TransportOperator`.
 
 The rule: a step takes one value ``u`` from the transport's sampler
 (``next_1d``) and shoots when ``u < shooting_probability``, else casts its
@@ -23,13 +23,13 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from ..checks import check_float
+from ...checks import check_float
 
 
 class Combined:
     """Shooting with probability ``shooting_probability``, else random
     directions (the protocol:
-    :class:`~si_mitsuba.transport.operator.TransportOperator`; the two
+    :class:`~si_mitsuba.transport.operators.protocol.TransportOperator`; the two
     operators share one atlas and state). ``shots`` counts the shooting
     steps taken, ``steps`` all steps."""
 

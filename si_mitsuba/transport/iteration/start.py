@@ -47,7 +47,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
+from ...checks import check_int
 
 STARTS = ("ambient", "emission")
 """``ambient``: ``L_0 = E + rho (1 - e) a`` (this module); ``emission``: ``L_0 = E`` (the paper)."""

@@ -1,0 +1,6 @@
+"""Gradients of the patch solution (docs/design.md section 5.13).
+
+``adjoint.py``  the adjoint and tangent iterations of the fixed point, the
+                transposed line walk, what can be differentiated, and the two
+                derivative passes of ``mi.render`` (``Gradients``)
+"""

@@ -1,0 +1,11 @@
+"""The random transport operators ``T*`` (docs/design.md sections 5.3-5.6,
+5.9), one protocol for all.
+
+``protocol.py``    ``TransportOperator`` (what the iteration uses) and
+                   ``BundleOperator`` (what the pace report and the gradients use)
+``directions.py``  ``RandomDirections``: random parallel line bundles, the pace rule
+``shooting.py``    ``Shooting``: radiance-proportional shooting
+``combined.py``    ``Combined``: a random choice between the two
+``media.py``       ``MediaTransport``: the bundles through a medium's voxels, and the view
+``build.py``       the one builder: the operator and transport of the settings
+"""
