@@ -27,6 +27,7 @@ Usage::
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import drjit as dr
 import mitsuba as mi
@@ -86,6 +87,33 @@ class PatchLayout:
     @property
     def count(self) -> int:
         return int(self.area64.size)
+
+
+class PatchPoint(NamedTuple):
+    """A point on a patch (:meth:`PatchAtlas.locate`)."""
+
+    p: mi.Point3f
+    n: mi.Normal3f  # the side's normal
+    prim_uv: mi.Point2f  # for the shape's own intersection routine
+    prim_index: mi.UInt32
+
+
+class PointLookup(NamedTuple):
+    """A hit's patch and where in it the hit lies (:meth:`PatchAtlas.lookup_point`)."""
+
+    patch: mi.UInt32
+    valid: mi.Bool
+    s: mi.Float
+    t: mi.Float
+
+
+class SideLookup(NamedTuple):
+    """Both sides of a hit (:meth:`PatchAtlas.lookup_sides`)."""
+
+    arrive: mi.UInt32  # the patch on the side the ray arrives on
+    arrive_ok: mi.Bool
+    ahead: mi.UInt32  # the patch on the opposite side, facing the segment beyond the hit
+    ahead_ok: mi.Bool
 
 
 class PatchAtlas:
@@ -206,7 +234,7 @@ class PatchAtlas:
             prim_uv[m] = mi.Point2f(local.x, local.y)
         back = (code & g.BACK_BIT) != 0
         n = dr.select(back, -n, n)
-        return p, mi.Normal3f(n), prim_uv, prim_index
+        return PatchPoint(p, mi.Normal3f(n), prim_uv, prim_index)
 
     def _rows(self, shape, which, active):
         """The three rows (mi.Vector4f) of one of a shape's affine maps."""
@@ -273,14 +301,14 @@ class PatchAtlas:
             over = mesh & (s + t > 1)
             total = dr.maximum(s + t, 1e-12)  # (s + t > 1 here: the guard never acts)
             s, t = dr.select(over, s / total, s), dr.select(over, t / total, t)
-        return patch, valid, dr.clip(s, 0.0, 1.0), dr.clip(t, 0.0, 1.0)
+        return PointLookup(patch, valid, dr.clip(s, 0.0, 1.0), dr.clip(t, 0.0, 1.0))
 
     def lookup_sides(self, pi: mi.PreliminaryIntersection3f, ray, active=True):
         """Both sides of a hit in one lookup: ``(patch, valid)`` of the side
         the ray arrives on (as :meth:`lookup`), then of the opposite side
         (the patch that faces the segment beyond the hit)."""
         record, local, front, active = self._hit(pi, ray, active)
-        return (*_on_side(record, local, front, active), *_on_side(record, local, ~front, active))
+        return SideLookup(*_on_side(record, local, front, active), *_on_side(record, local, ~front, active))
 
     def _hit(self, pi, ray, active, lattice: bool = False):
         """Shape record, patch within the layer, side and mask of hits; with

@@ -44,6 +44,8 @@ shape carries (:func:`check_sensor_media`), spectrally varying extinction
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -155,6 +157,28 @@ def _check_grids(medium, name: str) -> None:
         check_data(
             data, f"medium '{name}': parameter '{parameter}' (volume {source}, before resampling)", MediaError, lo, hi
         )
+
+
+class CellWalk(NamedTuple):
+    """The start of a 3D DDA through the voxels (:meth:`VolumeElements.cells`)."""
+
+    t: mi.Float  # where the segment enters the grid (clipped)
+    t_end: mi.Float  # where it leaves it
+    cell: mi.Vector3i  # the voxel at the start
+    t_next: mi.Vector3f  # where the line crosses each axis' next face
+    t_delta: mi.Vector3f  # the distance between faces along each axis
+    step: mi.Vector3i  # +1 or -1 per axis
+    active: mi.Bool  # the segments that cross the grid
+
+
+class CellStep(NamedTuple):
+    """One DDA step (:meth:`VolumeElements.advance`)."""
+
+    exit: mi.Float  # where the line leaves voxel ``voxel``
+    voxel: mi.UInt32  # the flat index of the voxel left
+    cell: mi.Vector3i  # the next voxel
+    t_next: mi.Vector3f
+    inside: mi.Bool  # whether the next voxel is in the grid
 
 
 class VolumeElements:
@@ -291,7 +315,7 @@ class VolumeElements:
         )
         t_delta = mi.Vector3f(*[h * dr.abs(inv[k]) for k in range(3)])
         step = mi.Vector3i(*[dr.select(up[k], 1, -1) for k in range(3)])
-        return t, t_end, cell, t_next, t_delta, step, active
+        return CellWalk(t, t_end, cell, t_next, t_delta, step, active)
 
     def advance(self, t, t_end, cell, t_next, t_delta, step):
         """One DDA step: ``(te, v, cell, t_next, inside)``, the line leaves
@@ -315,7 +339,7 @@ class VolumeElements:
         inside = (
             (cell.x >= 0) & (cell.x < res[0]) & (cell.y >= 0) & (cell.y < res[1]) & (cell.z >= 0) & (cell.z < res[2])
         )
-        return te, v, cell, t_next, inside
+        return CellStep(te, v, cell, t_next, inside)
 
     def __repr__(self):
         r = self.resolution

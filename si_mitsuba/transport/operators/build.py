@@ -19,7 +19,7 @@ from ..atlas.build import build_atlas
 from ..atlas.patches import PatchAtlas
 from ..media.volume import VolumeElements, check_sensor_media, scene_media
 from .combined import Combined
-from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
+from .directions import DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
 from .directions import values_per_step as bundle_values
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .protocol import TransportOperator
@@ -33,8 +33,8 @@ def make_operator(
     scene: mi.Scene,
     atlas: PatchAtlas,
     *,
-    lines: int | None = 256,
-    directions: int | None = DEFAULT_DIRECTIONS,
+    lines: int | None = None,
+    directions: int | None = None,
     offset: str = "jitter",
     shooting_probability: float = 0.5,
     bound: float = DEFAULT_BOUND,

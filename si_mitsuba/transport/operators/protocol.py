@@ -17,7 +17,7 @@ a scene with a medium    :class:`~si_mitsuba.transport.operators.media.MediaTran
 :func:`~si_mitsuba.transport.operators.build.make_operator` builds any of them.
 Those that cast line bundles offer them as ``bundles``, a
 :class:`BundleOperator`: nothing outside the operators asks an operator
-what it is (no ``hasattr``), it asks for its ``bundles`` and ``pairs``.
+what it is by probing its attributes; it asks for its ``bundles`` and ``pairs``.
 Every operator is unbiased for the same expected operator, ``E[T* L | L] =
 T L``, so the mean of the iterates converges to the same solution whichever
 is used.
