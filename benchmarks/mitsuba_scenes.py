@@ -1,0 +1,193 @@
+"""Mitsuba's own scene collection as an acceptance benchmark: every scene of
+``mitsuba-renderer/mitsuba-data`` (``scenes/``, ``tests/scenes/``,
+``docs/scenes/``; fragments and includes aside) loaded with its integrator
+replaced by ``stochastic_iteration`` at its defaults, the film at most
+``--res`` pixels on a side, classified as
+
+* ``renders``: a finite image; then its error against a path-traced
+  reference (``path``, or ``volpath`` for a scene with a medium, both at
+  ``max_depth`` -1, ``--ref-spp`` samples) after ``--seconds`` of steps: the
+  mean's bias, the relative RMSE, the reference's own noise (from its two
+  halves) and the equal-time ratio (our RMSE over ``path``'s at the spp that
+  takes the same time);
+* ``refused``: a ``SiMitsubaError`` (its message, which must name the culprit);
+* ``crash``: any other exception (a defect);
+* ``not loaded``: Mitsuba itself cannot load it in this variant (a spectral
+  or polarized scene, a missing file of the collection).
+
+Get the collection (the repository on GitHub; a few of its large files are
+stored as absent blobs) and run:
+
+    python benchmarks/mitsuba_scenes.py DATA_ROOT [--only cbox] [--seconds 6] [--res 64] [--ref-spp 1024] [--spp 64]
+
+The table is printed and, with ``--out FILE``, written as Markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import time
+import traceback
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+import si_mitsuba  # noqa: F401  (libLLVM, variant, plugins)
+from si_mitsuba.errors import SiMitsubaError
+from si_mitsuba.transport.media.volume import scene_media
+
+FOLDERS = ("scenes", "tests/scenes", "docs/scenes")
+SKIP = ("fragments", "include")
+
+
+def scene_files(root: Path, only: str | None):
+    for folder in FOLDERS:
+        for path in sorted((root / folder).rglob("*.xml")):
+            if any(part in SKIP for part in path.relative_to(root).parts):
+                continue
+            if only is None or only in str(path.relative_to(root)):
+                yield path
+
+
+def small_film(text: str, res: int) -> str:
+    """The scene's XML with its film at most ``res`` pixels on a side (the
+    aspect kept) and its integrator left to the caller."""
+    w = re.search(r'<integer\s+name="width"\s+value="(\d+)"', text)
+    h = re.search(r'<integer\s+name="height"\s+value="(\d+)"', text)
+    if not (w and h):
+        return text
+    W, H = int(w.group(1)), int(h.group(1))
+    scale = min(1.0, res / max(W, H))
+    nw, nh = max(1, round(W * scale)), max(1, round(H * scale))
+    text = text[: w.start(1)] + str(nw) + text[w.end(1) :]
+    h = re.search(r'<integer\s+name="height"\s+value="(\d+)"', text)
+    return text[: h.start(1)] + str(nh) + text[h.end(1) :]
+
+
+def load(path: Path, res: int):
+    """The scene with a small film (a copy of the XML beside it, so that its
+    relative paths resolve), or raises what Mitsuba raised."""
+    probe = path.with_name(f".si_probe_{path.name}")
+    probe.write_text(small_film(path.read_text(), res))
+    try:
+        return mi.load_file(str(probe))
+    finally:
+        probe.unlink()
+
+
+def timed(fn):
+    dr.sync_thread()
+    t = time.perf_counter()
+    out = fn()
+    dr.eval(out)
+    dr.sync_thread()
+    return out, time.perf_counter() - t
+
+
+def has_medium(scene) -> bool:
+    return scene_media(scene)[0] is not None
+
+
+def rmse(a, b, scale):
+    return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)) / scale) if scale > 0 else float("nan")
+
+
+def measure(scene, seconds: float, ref_spp: int, spp: int) -> dict:
+    integ = mi.load_dict({"type": "stochastic_iteration"})
+    start = time.perf_counter()
+    steps = 0
+    while time.perf_counter() - start < seconds or steps < 4:
+        integ.step(scene, 1)
+        dr.sync_thread()
+        steps += 1
+    ours, _ = timed(lambda: integ.render_mean(scene, spp=spp))
+    spent = time.perf_counter() - start
+    ours = np.asarray(ours)[..., :3]
+    if not np.isfinite(ours).all():
+        return {"class": "silent wrong", "note": "non-finite pixels"}
+    peer = mi.load_dict({"type": "volpath" if has_medium(scene) else "path", "max_depth": -1})
+    half = max(ref_spp // 2, 1)
+    a = np.asarray(mi.render(scene, integrator=peer, spp=half, seed=11))[..., :3]
+    b = np.asarray(mi.render(scene, integrator=peer, spp=half, seed=12))[..., :3]
+    ref = 0.5 * (a + b)
+    scale = float(ref.mean())
+    # path at equal time: spp from the time one sample per pixel takes
+    _, t1 = timed(lambda: mi.render(scene, integrator=peer, spp=4, seed=13))
+    spp = max(1, int(round(4 * spent / max(t1, 1e-9))))
+    equal, _ = timed(lambda: mi.render(scene, integrator=peer, spp=min(spp, ref_spp), seed=14))
+    ours_err = rmse(ours, ref, scale)
+    path_err = rmse(np.asarray(equal)[..., :3], ref, scale)
+    return {
+        "class": "renders",
+        "patches": int(integ.atlas.count),
+        "steps": steps,
+        "seconds": spent,
+        "bias": float(ours.mean()) / scale - 1 if scale > 0 else float("nan"),
+        "rmse": ours_err,
+        "ref_noise": rmse(a, b, scale) / 2,
+        "path_spp": spp,
+        "ratio": ours_err / path_err if path_err > 0 else float("nan"),
+    }
+
+
+def classify(path: Path, args) -> dict:
+    try:
+        scene = load(path, args.res)
+    except Exception as e:  # Mitsuba's own refusal: another variant, a missing file
+        return {"class": "not loaded", "note": str(e).splitlines()[0][:160]}
+    try:
+        return measure(scene, args.seconds, args.ref_spp, args.spp)
+    except SiMitsubaError as e:
+        return {"class": "refused", "note": str(e).splitlines()[0][:200]}
+    except Exception as e:
+        return {
+            "class": "crash",
+            "note": f"{type(e).__name__}: {str(e).splitlines()[0][:160]}",
+            "tb": traceback.format_exc(),
+        }
+
+
+def row(name: str, r: dict) -> str:
+    if r["class"] == "renders":
+        return (
+            f"| {name} | renders | {r['patches']} | {r['bias']:+.1%} | {r['rmse']:.1%} | {r['ref_noise']:.1%} "
+            f"| {r['ratio']:.2f} ({r['path_spp']} spp) | |"
+        )
+    return f"| {name} | {r['class']} | | | | | | {r.get('note', '').replace('|', '/')} |"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("root", type=Path, help="a checkout of mitsuba-data")
+    ap.add_argument("--only", help="scenes whose path contains this")
+    ap.add_argument("--seconds", type=float, default=6.0, help="our steps' wall time per scene")
+    ap.add_argument("--res", type=int, default=64)
+    ap.add_argument("--ref-spp", type=int, default=1024)
+    ap.add_argument("--spp", type=int, default=64, help="our display's samples per pixel (its own noise)")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+
+    lines = [
+        "| scene | class | patches | mean bias | rel. RMSE | reference noise | equal-time RMSE ratio | note |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    counts = {}
+    for path in scene_files(args.root, args.only):
+        name = str(path.relative_to(args.root))
+        r = classify(path, args)
+        counts[r["class"]] = counts.get(r["class"], 0) + 1
+        lines.append(row(name, r))
+        print(lines[-1], flush=True)
+        if r["class"] == "crash":
+            print(r["tb"], flush=True)
+    summary = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
+    print(summary)
+    if args.out:
+        args.out.write_text("\n".join(lines + ["", summary, ""]))
+
+
+if __name__ == "__main__":
+    main()
