@@ -34,13 +34,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - ``directions`` (random parallel line bundles), ``shooting``
          (radiance-proportional shooting) or ``combined`` (a step shoots with
          probability ``shooting_probability``); design 5.4-5.6. (Default: ``directions``)
-     * - shooting_probability
+     * - shooting_probability, bound
        - |float|
-       - ``combined``: the chance that a step shoots, in [0, 1]. (Default: 0.5)
-     * - bound
-       - |float|
-       - ``shooting``: the clamp ``r^2 >= bound (A_i + A_j) / 2`` of the
-         point-to-point form factor, > 0. (Default: 0.01)
+       - ``combined``: the chance that a step shoots (0.5); ``shooting``: the
+         clamp ``r^2 >= bound (A_i + A_j) / 2`` of the form factor (0.01).
      * - lines
        - |int|
        - ``N``: each bundle is ``N x N`` lines over the bounding sphere.
@@ -56,7 +53,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - ``D`` bundles per step. (Default: the pace rule fills ``line_budget``; 6 with ``lines`` given)
      * - line_budget
        - |int|
-       - Lines per step the pace rule fills. (Default: 393216 = 6 x 256^2)
+       - Lines per step the pace rule fills. (Default: 6 x 256^2)
      * - media_directions, media_resolution, media_phase_bins
        - |int|
        - A medium's axes per step (128), voxels along its longest axis (the
@@ -73,7 +70,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - The image: ``nee``, ``patch``, ``gather`` or ``smooth``; design 5.10. (Default: ``nee``)
      * - gather
        - |bool|
-       - The old display switch: |true| is ``display="gather"``, |false| ``display="patch"``.
+       - The old switch: |true| is ``display="gather"``, |false| ``"patch"``.
      * - diffuse_approximation
        - |bool|
        - Take non-diffuse BSDFs by their diffuse reflectance instead of refusing them. (Default: |false|)
@@ -95,23 +92,9 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)
-        self._settings = IntegratorSettings.from_properties(props)
-        # The nested sampler arrives under a generated name (e.g. _arg_0).
-        objects = [k for k in props.unqueried() if props.type(k) == mi.Properties.Type.Object]
-        unknown = [k for k in props.unqueried() if k not in objects]
-        if unknown:
-            raise ParameterError(
-                f"stochastic_iteration: unknown parameter(s) {', '.join(map(repr, unknown))} "
-                "(see the plugin's parameter table)"
-            )
-        samplers = [props[k] for k in objects if isinstance(props[k], mi.Sampler)]
-        if len(samplers) != len(objects) or len(samplers) > 1:
-            raise ParameterError(
-                "stochastic_iteration: the only nested object allowed is one <sampler> (the transport's)"
-            )
         # Without a nested sampler the default is made on first use (loading a plugin
         # inside the scene parser corrupts the parse); seeding waits for first use too.
-        self._sampler = samplers[0] if samplers else None
+        self._settings, self._sampler = IntegratorSettings.parse(props)
         self._seeded = False
         self._solve: Solve | None = None
         self._rendering = False

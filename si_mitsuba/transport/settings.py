@@ -22,6 +22,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import mitsuba as mi
+
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
 from .display.displays import DISPLAY_NAMES, display_named
@@ -130,6 +132,25 @@ class IntegratorSettings:
             if field in props:
                 given[field] = props[field]
         return cls(**given)
+
+    @classmethod
+    def parse(cls, props):
+        """``(settings, sampler)`` of the plugin's ``Properties``: the
+        settings (:meth:`from_properties`) and the one nested ``<sampler>``
+        (None without one); an unknown parameter or any other nested object
+        is refused by name."""
+        settings = cls.from_properties(props)
+        # The nested sampler arrives under a generated name (e.g. _arg_0).
+        objects = [k for k in props.unqueried() if props.type(k) == mi.Properties.Type.Object]
+        unknown = [k for k in props.unqueried() if k not in objects]
+        if unknown:
+            raise ParameterError(
+                f"{PLUGIN}: unknown parameter(s) {', '.join(map(repr, unknown))} (see the plugin's parameter table)"
+            )
+        samplers = [props[k] for k in objects if isinstance(props[k], mi.Sampler)]
+        if len(samplers) != len(objects) or len(samplers) > 1:
+            raise ParameterError(f"{PLUGIN}: the only nested object allowed is one <sampler> (the transport's)")
+        return settings, (samplers[0] if samplers else None)
 
     def replace(self, **changes) -> IntegratorSettings:
         """New settings with ``changes``, validated; this object is unchanged."""
