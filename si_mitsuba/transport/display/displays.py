@@ -1,4 +1,8 @@
-"""The camera image of a patch solution: four displays (docs/design.md section 5.10).
+"""The camera image of a patch solution: four displays a user names and the
+media view, one :class:`Display` object each in one registry
+(:data:`DISPLAYS`; docs/design.md section 5.10). Nothing outside this module
+compares a display's name: the solve, the settings and the gradients ask the
+object what it reads, needs and supports.
 
 ``patch``: each camera ray's first hit shows the radiance of its patch: the
 area emission evaluated exactly at the hit (so emitters seen directly show
