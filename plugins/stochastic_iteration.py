@@ -80,6 +80,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
      * - adjoint_steps
        - |int|
        - Steps of the adjoint or tangent iteration per derivative pass; design 5.13. (Default: 16)
+     * - control
+       - |string|
+       - ``mean``: a control variate for ``directions`` (the area-mean radiance; unbiased), or ``none``;
+         design 5.4.1. (Default: ``none``)
      * - (nested sampler)
        - |sampler|
        - The transport's sequence, seeded once. (Default: ``pcg32``, else ``independent``)

@@ -29,7 +29,7 @@ from ..errors import ParameterError
 from .display.displays import DISPLAY_NAMES, display_named
 from .iteration.start import STARTS
 from .media.phase import DEFAULT_PHASE_BINS
-from .operators.build import STRATEGIES
+from .operators.build import CONTROLS, STRATEGIES
 from .operators.directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
 from .operators.media import DEFAULT_MEDIA_DIRECTIONS
 from .operators.shooting import DEFAULT_BOUND
@@ -84,6 +84,7 @@ class IntegratorSettings:
     diffuse_approximation: bool = False
     render_steps: int = 1
     adjoint_steps: int = 16
+    control: str = "none"
     gather: dataclasses.InitVar[bool | str | None] = None
 
     def __post_init__(self, gather):
@@ -109,7 +110,13 @@ class IntegratorSettings:
             "diffuse_approximation": check_bool(self.diffuse_approximation, _name("diffuse_approximation")),
             "render_steps": check_int(self.render_steps, _name("render_steps"), 0),
             "adjoint_steps": check_int(self.adjoint_steps, _name("adjoint_steps"), 1),
+            "control": check_choice(self.control, _name("control"), CONTROLS),
         }
+        if values["control"] != "none" and values["strategy"] != "directions":
+            raise ParameterError(
+                f"{_name('control')} {values['control']!r} needs strategy 'directions' (the control variate is "
+                f"the random-directions operator's), got strategy {values['strategy']!r}"
+            )
         if display_named(values["display"]).needs_direct and values["strategy"] != "directions":
             raise ParameterError(
                 f"{_name('display')} {values['display']!r} needs strategy 'directions' (its lines carry the "
@@ -246,7 +253,7 @@ FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(IntegratorSet
 ``traverse`` and the state files derive from."""
 
 
-PAPER = {"start": "emission", "burn_in": 0}
+PAPER = {"start": "emission", "burn_in": 0, "control": "none"}
 """The settings of the paper's iteration (``L_0 = Le``, every iterate in the
 mean); the studies that reproduce the paper's figures pin them."""
 

@@ -125,6 +125,8 @@ class Solve:
         else:
             self.follow_changes(scene)
             self.iteration, self._warm = self._new_iteration(scene), False
+        if self.settings.control != "none":  # its escape rays' stream restarts with the sequence
+            self.operator = operator_for(self.link.scene, self.atlas, self.settings)
         self.sampler.seed(0, 1)
 
     def make_iteration(self, start=None) -> StochasticIteration:

@@ -360,7 +360,7 @@ class Gradients:
     def _weight(self, sampler) -> mi.Color3f:
         """``w = E + E_fs / pi`` (module docstring) from the gradient chain's
         mean; on channels of ``rho = 0`` ``E`` from ``adjoint_steps`` steps of lines."""
-        atlas, op = self.atlas, self.solve.operator
+        atlas, op = self.atlas, self.solve.operator.bundles
         mean = self.chain_mean()
         w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
         if dr.any(missing[0] | missing[1] | missing[2], axis=None):
@@ -399,7 +399,7 @@ class Gradients:
     def backward(self, integrator, scene, grad_in, sensor, seed, spp) -> None:
         """Accumulate ``dl/dtheta`` into the scene parameters' gradients for
         the image's adjoint ``grad_in`` (module docstring)."""
-        it, op, sampler = self.solve, self.solve.operator, self.solve.sampler
+        it, op, sampler = self.solve, self.solve.operator.bundles, self.solve.sampler
         # The gradient chain's mean, not the primal one that made the image (module docstring).
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)

@@ -19,6 +19,7 @@ from ..atlas.build import build_atlas
 from ..atlas.patches import PatchAtlas
 from ..media.volume import VolumeElements, check_sensor_media, scene_media
 from .combined import Combined
+from .control import ControlVariate
 from .directions import DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
 from .directions import values_per_step as bundle_values
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
@@ -26,6 +27,8 @@ from .protocol import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
 
 STRATEGIES = ("directions", "shooting", "combined")
+CONTROLS = ("none", "mean")
+"""The control variates of ``directions``: none, or the area-mean control (:mod:`.control`)."""
 
 
 def make_operator(
@@ -41,6 +44,7 @@ def make_operator(
     volume: VolumeElements | None = None,
     media_directions: int = DEFAULT_MEDIA_DIRECTIONS,
     line_budget: int = DEFAULT_LINE_BUDGET,
+    control: str = "none",
 ) -> TransportOperator:
     """The operator of ``strategy`` on ``atlas``, or with ``volume`` (the
     scene's voxels) the media operator, which needs ``directions``.
@@ -54,19 +58,25 @@ def make_operator(
     ``shooting_probability``: the chance that a ``combined`` step shoots
     (in [0, 1]); ``bound``: the
     shooting operator's G clamp; ``media_directions``: the media operator's
-    axes per step (its lines follow the voxel size). Bad values raise a
-    ``ValueError`` naming the parameter.
+    axes per step (its lines follow the voxel size); ``control``: ``mean``
+    wraps ``directions`` in the control variate
+    (:class:`~si_mitsuba.transport.operators.control.ControlVariate`). Bad
+    values raise a ``ValueError`` naming the parameter.
     """
     check_choice(strategy, "parameter strategy", STRATEGIES)
+    check_choice(control, "parameter control", CONTROLS)
     if volume is not None:
         _refuse_in_media(strategy)
+        if control != "none":
+            raise MediaError(f"control {control!r} does not handle participating media; use control 'none'")
         return MediaTransport(scene, atlas, volume, directions=media_directions)
     if strategy != "directions":
         warn_if_stiff(strategy, scene, atlas)
     if strategy != "shooting":
         lines, directions = scene_pace(scene, atlas, line_budget, lines=lines, directions=directions)
     if strategy == "directions":
-        return RandomDirections(scene, atlas, lines, directions, offset)
+        op = RandomDirections(scene, atlas, lines, directions, offset)
+        return op if control == "none" else ControlVariate(op)
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
     return Combined(
@@ -135,6 +145,7 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         volume=volume,
         media_directions=settings.media_directions,
         line_budget=settings.line_budget,
+        control=settings.control,
     )
 
 

@@ -1,0 +1,123 @@
+"""The control variate of the random-directions operator
+(si_mitsuba.transport.operators.control): zero spread in a uniform closed
+furnace, unbiased steps on an open and a closed scene, an escape estimate
+independent of the transport's sequence, and the setting's refusals."""
+
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+from si_mitsuba.errors import ParameterError
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.operators.control import ControlVariate
+from si_mitsuba.transport.operators.directions import RandomDirections
+from si_mitsuba.transport.settings import IntegratorSettings
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+PLATES_F = 0.199825  # two facing unit squares at unit distance (Howell, C-11)
+
+
+def _sampler(seed=0):
+    s = mi.load_dict({"type": "independent", "seed": seed})
+    s.seed(0, 1)
+    return s
+
+
+def _operators(scene, patches, lines):
+    atlas = build_atlas(scene, patches)
+    return atlas, RandomDirections(scene, atlas, lines, 6), ControlVariate(RandomDirections(scene, atlas, lines, 6))
+
+
+def _steps(op, L, count, seed=0):
+    """``count`` steps of ``op`` applied to the fixed ``L``: numpy ``(count, P)`` (red)."""
+    s = _sampler(seed)
+    out = []
+    for _ in range(count):
+        out.append(np.asarray(op.apply(L, s)[0], np.float64))
+        s.advance()
+    return np.array(out)
+
+
+def test_uniform_closed_furnace_steps_have_no_spread():
+    # L uniform in a closed furnace: L - c = 0 and every escape ray meets a patch (e = 0),
+    # so each step is rho * L exactly, whatever the lines; the plain step swings by percents.
+    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9")
+    atlas, plain, cv = _operators(scene, 256, 32)
+    L = mi.Color3f(dr.full(mi.Float, 10.0, atlas.count), dr.full(mi.Float, 10.0, atlas.count), 0.0)
+    rho = float(np.float32(0.9))
+    with_cv, without = _steps(cv, L, 20), _steps(plain, L, 20)
+    assert np.allclose(with_cv, rho * 10.0, rtol=1e-5, atol=0)
+    assert np.std(without) / np.mean(without) > 0.05
+
+
+@pytest.mark.parametrize("scene_name", ["two_plates", "furnace"])
+def test_steps_are_unbiased(scene_name):
+    # The mean of 400 steps on a fixed L against the exact expected step: on the two plates
+    # (open: the receiver's area mean is rho F L_source) and in the furnace with a
+    # non-uniform L (closed: the area mean of T L is rho times the area mean of L, since the
+    # form factors are symmetric in area and every row sums to one). Both operators meet it
+    # within 4 standard errors of their own steps (the means are over independent steps).
+    if scene_name == "two_plates":
+        scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
+        atlas, plain, cv = _operators(scene, 64, 32)
+        rec = next(s for s in atlas.shapes if s.name == "receiver")
+        part = np.zeros(atlas.count, bool)
+        part[rec.first : rec.first + rec.total] = True
+        L = mi.Color3f(atlas.emission)
+        exact = 0.5 * PLATES_F
+    else:
+        scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9")
+        atlas, plain, cv = _operators(scene, 96, 24)
+        part = np.ones(atlas.count, bool)
+        ramp = mi.Float(np.linspace(1.0, 3.0, atlas.count).astype(np.float32))
+        L = mi.Color3f(ramp, ramp, ramp)
+        A = np.asarray(atlas.area64)
+        exact = float(np.float32(0.9)) * float(A @ np.linspace(1.0, 3.0, atlas.count) / A.sum())
+    A = np.asarray(atlas.area64)[part]
+    for op in (plain, cv):
+        per_step = _steps(op, L, 400)[:, part] @ A / A.sum()
+        stderr = per_step.std(ddof=1) / np.sqrt(len(per_step))
+        assert abs(per_step.mean() - exact) < 4 * stderr + 1e-6 * exact
+
+
+def test_escape_estimate_is_independent_of_the_transport_sequence():
+    # The escape rays come from the control's own PCG32 (stream: the step's number): the same
+    # for two transport samplers of different seeds, and the sampler takes the same values
+    # with the control as without (it is advanced exactly as the plain operator's).
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"))
+    atlas, plain, cv = _operators(scene, 256, 32)
+    a, b = np.asarray(cv.stay_fractions(3)), np.asarray(cv.stay_fractions(3))
+    assert np.array_equal(a, b) and not np.array_equal(a, np.asarray(cv.stay_fractions(4)))
+    assert 0.5 < float(np.asarray(atlas.area64) @ a / atlas.area64.sum()) < 1.0  # the open box lets light out
+    L = mi.Color3f(atlas.emission)
+    s1, s2 = _sampler(1), _sampler(1)
+    cv.apply(L, s1)
+    plain.apply(L, s2)
+    assert float(mi.Float(s1.next_1d())[0]) == float(mi.Float(s2.next_1d())[0])
+    assert cv.values_per_step == plain.values_per_step and cv.bundles is cv.directions
+
+
+def test_integrator_with_the_control_converges_in_the_closed_furnace():
+    # Le / (1 - rho) = 10 at rho 0.9: with the control the mean sits on it within 0.1 % after
+    # 50 steps from the ambient start (exact in a furnace), the plain operator's swings more.
+    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9")
+    exact = 1.0 / (1.0 - float(np.float32(0.9)))
+    errors = {}
+    for control in ("mean", "none"):
+        integ = mi.load_dict({"type": "stochastic_iteration", "patches": 96, "lines": 24, "control": control})
+        integ.step(scene, 50)
+        L = integ.patch_radiance()[:, 0]
+        errors[control] = float(np.max(np.abs(L / exact - 1)))
+    assert errors["mean"] < 1e-3 < errors["none"]
+
+
+@pytest.mark.parametrize("strategy", ["shooting", "combined"])
+def test_control_needs_the_directions_strategy(strategy):
+    with pytest.raises(ParameterError, match="parameter 'control' 'mean' needs strategy 'directions'"):
+        IntegratorSettings(strategy=strategy, control="mean")
+    with pytest.raises(RuntimeError, match="parameter 'control' 'mean' needs strategy 'directions'"):
+        mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "control": "mean"})
