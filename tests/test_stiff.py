@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.errors import ParameterError
+from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.transport import burn_in as rule
 from si_mitsuba.transport.settings import FIELDS, PAPER, IntegratorSettings
 from si_mitsuba.transport.start import ambient_start
@@ -187,3 +187,56 @@ def test_auto_state_round_trips_through_state_files(tmp_path):
     resumed.step(scene, 400)
     assert resumed.iteration.auto_state == whole.iteration.auto_state
     np.testing.assert_allclose(resumed.patch_radiance(), whole.patch_radiance(), rtol=1e-6)
+
+
+# ------------------------------------------------------------ reflectance 1: no finite solution where no light leaves
+@pytest.mark.parametrize(
+    "make,rho,culprit,channels",
+    [
+        (_furnace, "1", "shape 'furnace' (BSDF 'wall') has", "channels red, green and blue"),
+        (_furnace, "1, 0.5, 0.5", "shape 'furnace' (BSDF 'wall') has", "channel red"),
+        (_sphere_furnace, [1.0, 0.5, 0.5], "shape 's' (BSDF 'bsdf') has", "channel red"),
+    ],
+    ids=["cube", "cube-red", "sphere-red"],
+)
+@pytest.mark.parametrize("settings", [{}, PAPER], ids=["default", "paper"])
+def test_closed_scene_of_reflectance_one_is_refused(make, rho, culprit, channels, settings):
+    # L = Le + T L with T 1 = 1 and Le > 0 has no solution: the mean would grow without bound.
+    integ = _integrator(**settings)
+    with pytest.raises(TransportError) as refused:
+        integ.prepare(make(rho))
+    message = str(refused.value)
+    assert f"{culprit} no finite solution in {channels}:" in message
+    assert "contraction 1" in message and "lower the reflectance below 1" in message
+
+
+def test_closed_media_furnace_of_reflectance_one_is_refused_unless_the_medium_absorbs():
+    settings = {"patches": 64, "media_directions": 4, "media_resolution": 4}
+    with pytest.raises(TransportError, match=r"shape 'walls' has no finite solution in channels red, green and blue"):
+        _integrator(**settings).prepare(mi.load_file(str(SCENES / "media_sphere.xml"), rho=1.0, albedo=1.0))
+    _integrator(**settings).prepare(mi.load_file(str(SCENES / "media_sphere.xml"), rho=1.0, albedo=0.5))
+
+
+def test_reflectance_one_where_light_leaves_or_none_is_emitted_is_solved():
+    # The two plates at rho = 1 (open: receiver = F exactly) beside a closed cube of
+    # reflectance 1 that emits nothing: it holds no light (L = 0), whatever the start.
+    # Measured over 8 seeds at 300 steps: the receiver 0.5 % low, spread 1.5 %; 8 % is the margin.
+    F = 0.199825
+    shapes = {s.id(): s for s in mi.load_file(str(SCENES / "two_plates.xml"), rho=1.0).shapes()}
+    cage = {
+        "type": "cube",
+        "flip_normals": True,
+        "to_world": mi.ScalarTransform4f().translate([4.0, 0.0, 0.0]).scale(0.5),
+        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 1.0}},
+    }
+    scene = mi.load_dict({"type": "scene", **shapes, "cage": cage})
+    ids = [s.id() for s in scene.shapes()]
+    integ = _integrator(lines=32, patches=64)
+    integ.prepare(scene)
+    owner = np.array(ids)[integ.atlas.patch_shape()]
+    np.testing.assert_array_equal(integ.iteration.current_numpy()[owner == "cage"], 0.0)
+    integ.step(scene, 300)
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    np.testing.assert_array_equal(L[owner == "cage"], 0.0)
+    receiver = owner == "receiver"
+    assert abs(float(A[receiver] @ L[receiver, 0] / A[receiver].sum()) / F - 1.0) < 0.08

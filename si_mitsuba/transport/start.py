@@ -39,6 +39,13 @@ term (Cohen et al. 1988), generalised to scenes that let light escape:
   from a PCG32 of a fixed internal seed, never from the transport's
   sampler, so the studied sequence is untouched and a scene always gets the
   same start.
+
+Reflectance 1 (:func:`check_solvable`): patches of reflectance 1 in a
+channel whose rays all land on such patches again keep all their light
+(contraction 1). If they emit there, ``L = Le + T L`` has no finite
+solution and the scene is refused; if not, their fixed point is not unique
+and the ambient start leaves them at their emission (0), so light never
+emitted is never held there.
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..checks import check_int
+from ..errors import TransportError
 from .directions import bundle_sphere
 
 STARTS = ("ambient", "emission")
@@ -65,24 +73,28 @@ at least one each)."""
 SEED = 0x5171A
 """The fixed seed of the escape rays' own PCG32."""
 
+CHANNELS = ("red", "green", "blue")
+
 # Rays start this many times the scene's ``eps`` off the surface, along its
 # normal (as the shooting operator's shadow rays).
 _OFFSET_SCALE = 16.0
 
 
 # ------------------------------------------------------------ escape fractions
-def escape_fractions(scene: mi.Scene, atlas, rays_per_patch: int = RAYS_PER_PATCH) -> np.ndarray:
-    """numpy ``(P,)``: the fraction of cosine-distributed rays from every
-    patch (a uniform point on it, its side's hemisphere) that hit no patch.
-    One ray-cast kernel of ``P x rays_per_patch`` rays (capped at
-    :data:`MAX_RAYS`), drawn from a PCG32 of the fixed :data:`SEED`."""
-    rays_per_patch = check_int(rays_per_patch, "escape_fractions: rays_per_patch", 1)
-    count = int(atlas.count)
+def landing_patches(scene: mi.Scene, atlas, patches: np.ndarray, rays_per_patch: int) -> np.ndarray:
+    """numpy ``(len(patches), n)``: the patch each of ``n`` cosine-distributed
+    rays from each of ``patches`` (a uniform point on it, its side's
+    hemisphere) lands on, -1 where it hits no patch. One ray-cast kernel of
+    ``len(patches) x n`` rays, ``n = rays_per_patch`` capped so that they
+    number at most :data:`MAX_RAYS` (at least one each), drawn from a PCG32
+    of the fixed :data:`SEED`."""
+    patches = np.asarray(patches, np.uint32)
+    count = len(patches)
+    n = max(1, min(rays_per_patch, MAX_RAYS // max(count, 1)))
     if count == 0:
-        return np.zeros(0)
-    n = max(1, min(rays_per_patch, MAX_RAYS // count))
+        return np.zeros((0, n), np.int64)
     index = dr.arange(mi.UInt32, count * n)
-    patch = index // n
+    patch = dr.gather(mi.UInt32, mi.UInt32(patches), index // n)
     rng = mi.PCG32(size=count * n, initstate=mi.UInt64(SEED))
     u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
     u_dir = mi.Point2f(rng.next_float32(), rng.next_float32())
@@ -91,9 +103,19 @@ def escape_fractions(scene: mi.Scene, atlas, rays_per_patch: int = RAYS_PER_PATC
     _, _, eps = bundle_sphere(scene)
     ray = mi.Ray3f(p + normal * (_OFFSET_SCALE * eps), w)
     pi = scene.ray_intersect_preliminary(ray)
-    _, valid = atlas.lookup(pi, ray)
-    stays = np.asarray(dr.select(valid, 1.0, 0.0), dtype=np.float64).reshape(count, n)
-    return 1.0 - stays.mean(axis=1)
+    hit, valid = atlas.lookup(pi, ray)
+    return np.where(np.asarray(valid), np.asarray(hit, np.int64), -1).reshape(count, n)
+
+
+def escape_fractions(scene: mi.Scene, atlas, rays_per_patch: int = RAYS_PER_PATCH) -> np.ndarray:
+    """numpy ``(P,)``: the fraction of cosine-distributed rays from every
+    patch that hit no patch (:func:`landing_patches`, ``rays_per_patch``
+    rays from each)."""
+    rays_per_patch = check_int(rays_per_patch, "escape_fractions: rays_per_patch", 1)
+    count = int(atlas.count)
+    if count == 0:
+        return np.zeros(0)
+    return (landing_patches(scene, atlas, np.arange(count), rays_per_patch) < 0).mean(axis=1)
 
 
 # ------------------------------------------------------------ the ambient start
@@ -121,13 +143,91 @@ def start_radiance(start: str, scene: mi.Scene, atlas, emission: mi.Color3f) -> 
     ``emission`` itself, or for ``ambient`` the ambient start on the
     patches (the first ``atlas.count`` entries of ``emission``; any entries
     beyond them, a medium's voxels, keep their emission: the model has no
-    medium term)."""
+    medium term). Patches that keep all their light in a channel
+    (:func:`lossless_enclosures`) start there at their emission: light put
+    there would stay for ever (:func:`check_solvable` refuses them where
+    they emit)."""
     if start == "emission" or int(atlas.count) == 0:
         return mi.Color3f(emission)
     count = int(atlas.count)
     E = np.stack([np.asarray(emission[k], np.float64) for k in range(3)], axis=1)
     rho = np.stack([np.asarray(atlas.rho[k], np.float64) for k in range(3)], axis=1)
-    L0, _ = ambient_start(np.asarray(atlas.area64, np.float64), rho, E[:count], escape_fractions(scene, atlas))
+    landing = landing_patches(scene, atlas, np.arange(count), RAYS_PER_PATCH)
+    L0, _ = ambient_start(np.asarray(atlas.area64, np.float64), rho, E[:count], (landing < 0).mean(axis=1))
+    for c in range(3):
+        keep = lossless_enclosures(landing, rho[:, c] >= 1.0)
+        L0[keep, c] = E[:count][keep, c]
     full = E.copy()
     full[:count] = L0
     return mi.Color3f(*(mi.Float(full[:, k].astype(np.float32)) for k in range(3)))
+
+
+# ------------------------------------------------------------ scenes without a solution
+def lossless_enclosures(landing: np.ndarray, lossless: np.ndarray) -> np.ndarray:
+    """numpy ``(P,)`` bool: the largest set of patches, among those marked
+    ``lossless`` (``(P,)`` bool), whose rays all land in the set, from the
+    ``landing`` patch of each ray (``(P, n)``, -1: none; rows of patches
+    not marked are never read). Patches whose rays leave the set are
+    dropped until none does."""
+    keep = np.asarray(lossless, bool).copy()
+    while keep.any():
+        sub = np.flatnonzero(keep)
+        hit = landing[sub]
+        stays = ((hit >= 0) & keep[np.maximum(hit, 0)]).all(axis=1)
+        if stays.all():
+            break
+        keep[sub[~stays]] = False
+    return keep
+
+
+def check_solvable(scene: mi.Scene, atlas, emission: mi.Color3f, volume=None) -> None:
+    """Refuse (:class:`~si_mitsuba.errors.TransportError`) a scene whose
+    transport has no finite solution in some channel: patches of
+    reflectance 1 there (float32, as the transport holds it) that keep all
+    their light, every one of :data:`RAYS_PER_PATCH` cosine rays from each
+    landing on them again (:func:`lossless_enclosures`: the contraction is
+    1), and emit in that channel (``emission``, the iteration's ``Le``; its
+    first ``atlas.count`` entries). ``L = Le + T L`` then has no solution and
+    the mean grows without bound. A set that emits nothing keeps ``L = 0``
+    and passes. With a ``volume`` (the scene's voxels) a channel is checked
+    only where the medium absorbs nothing in it (albedo 1 wherever
+    ``sigma_t > 0``). The rays are cast only when some patch has
+    reflectance 1; an opening too small for them to find counts as closed."""
+    count = int(atlas.count)
+    if count == 0:
+        return
+    lossless = atlas.to_numpy(atlas.rho).reshape(count, 3) >= 1.0
+    if volume is not None:
+        dense = np.asarray(volume.sigma_t_numpy) > 0
+        if dense.any():
+            lossless[:, np.asarray(volume.albedo_numpy)[dense].min(axis=0) < 1.0] = False
+    if not lossless.any():
+        return
+    candidates = np.flatnonzero(lossless.any(axis=1))
+    rays = landing_patches(scene, atlas, candidates, RAYS_PER_PATCH)
+    landing = np.full((count, rays.shape[1]), -1, np.int64)
+    landing[candidates] = rays
+    E = atlas.to_numpy(emission).reshape(-1, 3)[:count]
+    closed = {c: lossless_enclosures(landing, lossless[:, c]) for c in range(3)}
+    bad = [c for c, keep in closed.items() if keep.any() and E[keep, c].sum() > 0]
+    if not bad:
+        return
+    keep = closed[bad[0]]
+    shapes = scene.shapes()
+    names = []
+    for index in np.unique(atlas.patch_shape()[keep]):
+        shape = shapes[int(index)]
+        bsdf = shape.bsdf()
+        names.append(f"'{shape.id()}' (BSDF '{bsdf.id()}')" if bsdf is not None and bsdf.id() else f"'{shape.id()}'")
+    channels = ", ".join(CHANNELS[c] for c in bad[:-1]) + (" and " if len(bad) > 1 else "") + CHANNELS[bad[-1]]
+    one = len(names) == 1
+    its, patches = ("its" if one else "their"), int(keep.sum())
+    emits = "it emits" if one else "they emit"
+    raise TransportError(
+        f"shape{'' if one else 's'} {', '.join(names)} {'has' if one else 'have'} no finite solution in "
+        f"channel{'s' if len(bad) > 1 else ''} {channels}: {its} reflectance there is 1 (in float32, as the "
+        f"transport holds it) and every one of the {patches * landing.shape[1]} cosine rays cast from {its} "
+        f"{patches} patches lands on patches of reflectance 1 again, so the light {emits} never leaves "
+        f"(contraction 1) and the mean would grow without bound; lower the reflectance below 1 (at 1 - d "
+        f"the answer is about 1 / d times the emission) or open the enclosure"
+    )

@@ -22,6 +22,7 @@ from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, RandomDirection
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .operator import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
+from .start import check_solvable
 from .volume import VolumeElements, check_sensor_media, scene_media
 
 STRATEGIES = ("directions", "shooting", "combined")
@@ -115,8 +116,11 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
 def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeElements | None = None):
     """The operator of the integrator's ``settings`` (as :func:`make_transport`)
     on ``atlas`` and ``volume``: also what a change of the materials makes
-    anew on the same patches (the operator keeps ``rho``)."""
-    return make_operator(
+    anew on the same patches (the operator keeps ``rho``). A scene without a
+    finite solution is refused (:func:`~si_mitsuba.transport.start.check_solvable`)."""
+    if volume is None:
+        check_solvable(scene, atlas, atlas.emission)
+    operator = make_operator(
         settings.strategy,
         scene,
         atlas,
@@ -129,6 +133,9 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         media_directions=settings.media_directions,
         line_budget=settings.line_budget,
     )
+    if volume is not None:  # the first shot through the medium is the operator's
+        check_solvable(scene, atlas, operator.emission(), volume)
+    return operator
 
 
 def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:
