@@ -214,8 +214,9 @@ def test_no_stiffness_warning_on_the_open_cornell_box_or_with_directions():
 
 
 # ------------------------------------------------------------ a sensor in a medium no shape carries
-def _fog_sphere(carried):
-    # A closed black sphere emitting 1, filled with fog; the sensor names the fog.
+def _fog_sphere(carried, side="exterior", sensor_in_fog=True):
+    # A closed black sphere emitting 1 inward (flip_normals), the fog on its ``side``
+    # (exterior: the side the normals face, inside); the sensor inside names the fog.
     walls = {
         "type": "sphere",
         "flip_normals": True,
@@ -223,19 +224,16 @@ def _fog_sphere(carried):
         "emitter": {"type": "area", "radiance": 1.0},
     }
     if carried:
-        walls["exterior"] = {"type": "ref", "id": "fog"}
+        walls[side] = {"type": "ref", "id": "fog"}
+    cam = {
+        "type": "perspective",
+        "to_world": mi.ScalarTransform4f().look_at([0, 0, -0.6], [0, 0, 1], [0, 1, 0]),
+        "film": {"type": "hdrfilm", "width": 4, "height": 4},
+    }
+    if sensor_in_fog:
+        cam["medium"] = {"type": "ref", "id": "fog"}
     return mi.load_dict(
-        {
-            "type": "scene",
-            "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5},
-            "walls": walls,
-            "cam": {
-                "type": "perspective",
-                "medium": {"type": "ref", "id": "fog"},
-                "to_world": mi.ScalarTransform4f().look_at([0, 0, -0.6], [0, 0, 1], [0, 1, 0]),
-                "film": {"type": "hdrfilm", "width": 4, "height": 4},
-            },
-        }
+        {"type": "scene", "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5}, "walls": walls, "cam": cam}
     )
 
 
@@ -251,3 +249,30 @@ def test_sensor_in_a_medium_no_shape_carries_is_refused_naming_both():
     mi.load_dict({"type": "stochastic_iteration", "patches": 64, "media_directions": 4, "media_resolution": 4}).prepare(
         _fog_sphere(carried=True)
     )
+
+
+# ------------------------------------------------------------ a sensor's medium the shapes do not put at the camera
+def test_sensor_in_the_fog_that_the_shapes_put_outside_is_refused_as_ambiguous():
+    # The fog as the walls' interior: behind their flipped normals, outside the sphere. volpath starts the
+    # camera rays in the sensor's fog (0.199 at 1024 spp), the view where the shapes put it (vacuum: 1.000).
+    integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 64})
+    with pytest.raises(
+        MediaError,
+        match=r"sensor 'cam' sits in medium 'fog' \(its 'medium' parameter\), but the shapes put the camera "
+        r"outside it: its rays first meet shape 'walls' on its exterior \(the side its normals face\), which "
+        r"carries no medium \('fog' is its interior\)\. .*ambiguous: if the camera sits in 'fog', make 'fog' "
+        r"the exterior of 'walls'; if not, drop the sensor's medium",
+    ):
+        integrator.prepare(_fog_sphere(carried=True, side="interior"))
+
+
+def test_sensor_without_the_fog_the_shapes_put_around_it_is_refused_as_ambiguous():
+    # volpath: the first segment in vacuum (1.000); the view marches through the fog (0.2).
+    integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 64})
+    with pytest.raises(
+        MediaError,
+        match=r"sensor 'cam' names no medium, but the shapes put the camera in 'fog': its rays first meet shape "
+        r"'walls' on its exterior \(the side its normals face\), which carries 'fog'\. .*ambiguous: give the "
+        r"sensor the medium 'fog' \(<ref name=\"medium\" id=\"fog\"/>\), or take 'fog' off the exterior of 'walls'",
+    ):
+        integrator.prepare(_fog_sphere(carried=True, sensor_in_fog=False))

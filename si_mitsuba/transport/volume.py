@@ -37,7 +37,8 @@ Every voxel of the medium's grids is checked before resampling (finite,
 voxel centres is refused too, naming the medium and the parameter.
 
 What it leaves out: more than one medium, a sensor in a medium that no
-shape carries (:func:`check_sensor_media`), spectrally varying extinction
+shape carries, or whose ``medium`` is not the one the shapes put at the
+camera (:func:`check_sensor_media`), spectrally varying extinction
 (refused) and phase functions other than isotropic and Henyey-Greenstein
 (refused by name, :func:`~si_mitsuba.transport.phase.describe_phase`).
 """
@@ -108,7 +109,11 @@ def check_sensor_media(scene: mi.Scene, medium) -> None:
     than ``medium``, the one the shapes carry (None: no shape carries one).
     The view marches through the medium the shapes delimit, so a medium
     named by the sensor alone would be ignored: the image would show the
-    surfaces as if the camera sat in vacuum."""
+    surfaces as if the camera sat in vacuum. With a medium, refuse too a
+    sensor whose ``medium`` (the one, or none) differs from where the
+    shapes put the camera (:func:`_check_camera_side`): Mitsuba's
+    ``volpath`` follows the sensor's, the view the shapes', so the scene
+    is ambiguous."""
     for index, sensor in enumerate(scene.sensors()):
         own = sensor.get_medium()
         if own is None or (medium is not None and own.ptr == medium.ptr):
@@ -126,6 +131,66 @@ def check_sensor_media(scene: mi.Scene, medium) -> None:
             f"the camera): attach '{own_name}' to the shape enclosing the sensor as its interior or "
             f"exterior"
         )
+    if medium is not None:
+        for index, sensor in enumerate(scene.sensors()):
+            _check_camera_side(scene, sensor, index, medium)
+
+
+# Camera rays per side of the film that the sensor's medium is checked on.
+_CAMERA_GRID = 8
+
+
+def _check_camera_side(scene: mi.Scene, sensor, index: int, medium) -> None:
+    """Refuse a sensor whose ``medium`` (the fog, or none) is not the one the
+    shapes put at the camera: the side of the first surface each camera ray
+    meets (:data:`_CAMERA_GRID` squared rays over the film), as the view
+    judges it. Mitsuba's ``volpath`` starts the camera's rays in the
+    sensor's medium, the transport in the shapes', so such a scene has two
+    answers."""
+    n = _CAMERA_GRID
+    u = ((np.arange(n * n) % n + 0.5) / n).astype(np.float32)
+    v = ((np.arange(n * n) // n + 0.5) / n).astype(np.float32)
+    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(u, v), mi.Point2f(0.5, 0.5))
+    ray = mi.Ray3f(ray)
+    pi = scene.ray_intersect_preliminary(ray)
+    hit = pi.is_valid()
+    si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
+    hit = np.asarray(hit)
+    shape = np.where(hit, np.asarray(pi.shape_index), 0)
+    front = np.asarray(dr.dot(si.n, ray.d)) < 0  # the ray arrives on the side the normal faces
+    shapes = scene.shapes()
+    carries = np.array(
+        [[s.interior_medium() is not None, s.exterior_medium() is not None] for s in shapes], bool
+    ).reshape(-1, 2)
+    inside = hit & carries[shape, front.astype(int)] if len(shapes) else np.zeros(n * n, bool)
+    named = sensor.get_medium() is not None
+    wrong = np.flatnonzero(inside != named)
+    if wrong.size == 0:
+        return
+    sensor_name = sensor.id() or f"{sensor.class_name()} {index}"
+    fog = medium.id() or medium.class_name()
+    first = wrong[0]
+    if not hit[first]:
+        where = "its rays leave the scene without meeting a shape"
+        fix = f"if the camera sits in '{fog}', enclose it in a shape carrying '{fog}' on the side facing it"
+    else:
+        culprit = shapes[int(shape[first])].id()
+        side, other = ("exterior", "interior") if front[first] else ("interior", "exterior")
+        facing = "the side its normals face" if side == "exterior" else "behind its normals"
+        held = f"carries '{fog}'" if inside[first] else f"carries no medium ('{fog}' is its {other})"
+        where = f"its rays first meet shape '{culprit}' on its {side} ({facing}), which {held}"
+        fix = f"if the camera sits in '{fog}', make '{fog}' the {side} of '{culprit}'"
+    if named:
+        said = f"sits in medium '{fog}' (its 'medium' parameter), but the shapes put the camera outside it: {where}"
+        fix += "; if not, drop the sensor's medium"
+    else:
+        said = f"names no medium, but the shapes put the camera in '{fog}': {where}"
+        ref = f'<ref name="medium" id="{fog}"/>'
+        fix = f"give the sensor the medium '{fog}' ({ref}), or take '{fog}' off the {side} of '{culprit}'"
+    raise MediaError(
+        f"sensor '{sensor_name}' {said}. Mitsuba's volpath starts camera rays in the sensor's medium and the "
+        f"transport where the shapes put it, so the scene is ambiguous: {fix}"
+    )
 
 
 def grid_resolution(medium) -> int | None:
