@@ -15,8 +15,10 @@ import pytest
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.transport import burn_in as rule
+from si_mitsuba.transport.atlas_build import refresh_materials
 from si_mitsuba.transport.settings import FIELDS, PAPER, IntegratorSettings
 from si_mitsuba.transport.start import ambient_start
+from si_mitsuba.transport.strategies import operator_for
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -240,3 +242,23 @@ def test_reflectance_one_where_light_leaves_or_none_is_emitted_is_solved():
     np.testing.assert_array_equal(L[owner == "cage"], 0.0)
     receiver = owner == "receiver"
     assert abs(float(A[receiver] @ L[receiver, 0] / A[receiver].sum()) / F - 1.0) < 0.08
+
+
+def test_change_of_materials_to_reflectance_one_in_a_closed_scene_is_refused():
+    # What the integrator runs on a live change of the materials (refresh, then a new operator), without
+    # its change watch: the new operator is refused, and made again once the change is undone.
+    scene = _furnace(0.5)
+    integ = _integrator()
+    integ.prepare(scene)
+    params = mi.traverse(scene)
+    for rho, refused in ((mi.Color3f(0.5, 1.0, 0.5), True), (mi.Color3f(0.5), False)):
+        params["furnace.bsdf.reflectance.value"] = rho
+        params.update()
+        refresh_materials(scene, integ.atlas, first_shot=True, delta_changed=False)
+        if refused:
+            with pytest.raises(
+                TransportError, match=r"'furnace' \(BSDF 'wall'\) has no finite solution in channel green:"
+            ):
+                operator_for(scene, integ.atlas, integ.settings)
+        else:
+            operator_for(scene, integ.atlas, integ.settings)

@@ -219,6 +219,8 @@ def check_solvable(scene: mi.Scene, atlas, emission: mi.Color3f, volume=None) ->
         shape = shapes[int(index)]
         bsdf = shape.bsdf()
         names.append(f"'{shape.id()}' (BSDF '{bsdf.id()}')" if bsdf is not None and bsdf.id() else f"'{shape.id()}'")
+    if len(names) > 6:
+        names = names[:5] + [f"{len(names) - 5} more"]
     channels = ", ".join(CHANNELS[c] for c in bad[:-1]) + (" and " if len(bad) > 1 else "") + CHANNELS[bad[-1]]
     one = len(names) == 1
     its, patches = ("its" if one else "their"), int(keep.sum())
