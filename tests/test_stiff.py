@@ -262,3 +262,20 @@ def test_change_of_materials_to_reflectance_one_in_a_closed_scene_is_refused():
                 operator_for(scene, integ.atlas, integ.settings)
         else:
             operator_for(scene, integ.atlas, integ.settings)
+
+
+def test_live_change_to_reflectance_one_in_a_closed_scene_is_refused_by_the_integrator():
+    # Through the change watch: refused at every step until undone, then the furnace's answer Le / (1 - rho).
+    scene = _furnace(0.5)
+    integ = _integrator()
+    integ.step(scene, 2)
+    params = mi.traverse(scene)
+    params["furnace.bsdf.reflectance.value"] = mi.Color3f(0.5, 1.0, 0.5)
+    params.update()
+    for _ in range(2):
+        with pytest.raises(TransportError, match=r"'furnace' \(BSDF 'wall'\) has no finite solution in channel green:"):
+            integ.step(scene, 1)
+    params["furnace.bsdf.reflectance.value"] = mi.Color3f(0.5)
+    params.update()
+    integ.step(scene, 400)
+    assert abs(_area_mean(integ) / 2.0 - 1.0) < 0.05
