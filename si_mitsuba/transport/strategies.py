@@ -93,8 +93,10 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
     ``media_directions``, ``media_resolution`` (None: the grid's own) and
     ``media_phase_bins``, already checked.
 
-    A sensor in a medium that no shape carries is refused
-    (:func:`~si_mitsuba.transport.volume.check_sensor_media`); ``shooting``
+    A sensor in a medium that no shape carries, or whose medium is not the
+    one the shapes put at the camera, is refused
+    (:func:`~si_mitsuba.transport.volume.check_sensor_media`), and so is a
+    scene without a finite solution (:func:`operator_for`); ``shooting``
     and ``combined`` warn on a stiff scene (:func:`warn_if_stiff`).
     Without a medium the atlas takes the first shot of delta emitters and
     no volume code runs; with one the first shot goes through the medium
