@@ -191,8 +191,9 @@ def check_solvable(scene: mi.Scene, atlas, emission: mi.Color3f, volume=None) ->
     the mean grows without bound. A set that emits nothing keeps ``L = 0``
     and passes. With a ``volume`` (the scene's voxels) a channel is checked
     only where the medium absorbs nothing in it (albedo 1 wherever
-    ``sigma_t > 0``). The rays are cast only when some patch has
-    reflectance 1; an opening too small for them to find counts as closed."""
+    ``sigma_t > 0``). The rays are cast only from patches of reflectance 1
+    in a channel where such patches emit; an opening too small for them to
+    find counts as closed."""
     count = int(atlas.count)
     if count == 0:
         return
@@ -203,11 +204,15 @@ def check_solvable(scene: mi.Scene, atlas, emission: mi.Color3f, volume=None) ->
             lossless[:, np.asarray(volume.albedo_numpy)[dense].min(axis=0) < 1.0] = False
     if not lossless.any():
         return
+    E = atlas.to_numpy(emission).reshape(-1, 3)[:count]
+    # A channel whose reflectance-1 patches emit nothing in it has nothing to refuse.
+    lossless[:, (E * lossless).sum(axis=0) <= 0] = False
+    if not lossless.any():
+        return
     candidates = np.flatnonzero(lossless.any(axis=1))
     rays = landing_patches(scene, atlas, candidates, RAYS_PER_PATCH)
     landing = np.full((count, rays.shape[1]), -1, np.int64)
     landing[candidates] = rays
-    E = atlas.to_numpy(emission).reshape(-1, 3)[:count]
     closed = {c: lossless_enclosures(landing, lossless[:, c]) for c in range(3)}
     bad = [c for c, keep in closed.items() if keep.any() and E[keep, c].sum() > 0]
     if not bad:
