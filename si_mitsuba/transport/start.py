@@ -54,7 +54,6 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
 from ..errors import TransportError
 from .directions import bundle_sphere
 
@@ -105,17 +104,6 @@ def landing_patches(scene: mi.Scene, atlas, patches: np.ndarray, rays_per_patch:
     pi = scene.ray_intersect_preliminary(ray)
     hit, valid = atlas.lookup(pi, ray)
     return np.where(np.asarray(valid), np.asarray(hit, np.int64), -1).reshape(count, n)
-
-
-def escape_fractions(scene: mi.Scene, atlas, rays_per_patch: int = RAYS_PER_PATCH) -> np.ndarray:
-    """numpy ``(P,)``: the fraction of cosine-distributed rays from every
-    patch that hit no patch (:func:`landing_patches`, ``rays_per_patch``
-    rays from each)."""
-    rays_per_patch = check_int(rays_per_patch, "escape_fractions: rays_per_patch", 1)
-    count = int(atlas.count)
-    if count == 0:
-        return np.zeros(0)
-    return (landing_patches(scene, atlas, np.arange(count), rays_per_patch) < 0).mean(axis=1)
 
 
 # ------------------------------------------------------------ the ambient start
