@@ -14,11 +14,11 @@ import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import ParameterError, TransportError
-from si_mitsuba.transport import burn_in as rule
-from si_mitsuba.transport.atlas_build import refresh_materials
+from si_mitsuba.transport.atlas.build import refresh_materials
+from si_mitsuba.transport.iteration import burn_in as rule
+from si_mitsuba.transport.iteration.start import ambient_start
+from si_mitsuba.transport.operators.build import operator_for
 from si_mitsuba.transport.settings import FIELDS, PAPER, IntegratorSettings
-from si_mitsuba.transport.start import ambient_start
-from si_mitsuba.transport.strategies import operator_for
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

@@ -3,7 +3,7 @@
 medium the coupled media operator, and the atlas and volume elements it
 works on (:func:`make_transport`, what the integrator runs).
 
-Every operator follows :class:`~si_mitsuba.transport.operator.TransportOperator`.
+Every operator follows :class:`~si_mitsuba.transport.operators.protocol.TransportOperator`.
 """
 
 from __future__ import annotations
@@ -13,17 +13,18 @@ from dataclasses import dataclass
 
 import mitsuba as mi
 
-from ..checks import check_choice
-from ..errors import MediaError, StiffnessWarning
-from .atlas import PatchAtlas
-from .atlas_build import build_atlas
+from ...checks import check_choice
+from ...errors import MediaError, StiffnessWarning
+from ..atlas.build import build_atlas
+from ..atlas.patches import PatchAtlas
+from ..iteration.start import check_solvable
+from ..media.volume import VolumeElements, check_sensor_media, scene_media
 from .combined import Combined
-from .directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
+from .directions import DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
+from .directions import values_per_step as bundle_values
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
-from .operator import TransportOperator
+from .protocol import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
-from .start import check_solvable
-from .volume import VolumeElements, check_sensor_media, scene_media
 
 STRATEGIES = ("directions", "shooting", "combined")
 
@@ -33,8 +34,8 @@ def make_operator(
     scene: mi.Scene,
     atlas: PatchAtlas,
     *,
-    lines: int | None = 256,
-    directions: int | None = DEFAULT_DIRECTIONS,
+    lines: int | None = None,
+    directions: int | None = None,
     offset: str = "jitter",
     shooting_probability: float = 0.5,
     bound: float = DEFAULT_BOUND,
@@ -49,7 +50,7 @@ def make_operator(
     (used by ``directions`` and ``combined``); ``lines`` or ``directions``
     None (what the integrator passes by default): the pace rule picks it
     from the atlas's patch size and ``line_budget``
-    (:func:`~si_mitsuba.transport.directions.scene_pace`; the operator's
+    (:func:`~si_mitsuba.transport.operators.directions.scene_pace`; the operator's
     ``lines`` and ``directions`` say what it picked);
     ``shooting_probability``: the chance that a ``combined`` step shoots
     (in [0, 1]); ``bound``: the
@@ -85,17 +86,19 @@ class Transport:
     operator: TransportOperator
 
 
-def make_transport(scene: mi.Scene, settings) -> Transport:
+def make_transport(scene: mi.Scene, settings, link=None) -> Transport:
     """The atlas, volume elements and operator of ``scene`` for the
     integrator's ``settings``: any object with the attributes ``strategy``,
     ``lines``, ``patches``, ``directions``, ``line_budget``, ``offset``,
     ``shooting_probability``, ``bound``, ``diffuse_approximation``,
     ``media_directions``, ``media_resolution`` (None: the grid's own) and
-    ``media_phase_bins``, already checked.
+    ``media_phase_bins``, already checked. ``link``: the
+    :class:`~si_mitsuba.transport.lines.SceneLink` the atlas and operator
+    hold the scene by (default: a plain reference).
 
     A sensor in a medium that no shape carries, or whose medium is not the
     one the shapes put at the camera, is refused
-    (:func:`~si_mitsuba.transport.volume.check_sensor_media`), and so is a
+    (:func:`~si_mitsuba.transport.media.volume.check_sensor_media`), and so is a
     scene without a finite solution (:func:`operator_for`); ``shooting``
     and ``combined`` warn on a stiff scene (:func:`warn_if_stiff`).
     Without a medium the atlas takes the first shot of delta emitters and
@@ -106,7 +109,11 @@ def make_transport(scene: mi.Scene, settings) -> Transport:
     medium, _ = scene_media(scene)
     check_sensor_media(scene, medium)
     atlas = build_atlas(
-        scene, patches=settings.patches, diffuse_approximation=settings.diffuse_approximation, first_shot=medium is None
+        scene,
+        patches=settings.patches,
+        diffuse_approximation=settings.diffuse_approximation,
+        first_shot=medium is None,
+        link=link,
     )
     volume = None
     if medium is not None:
@@ -119,7 +126,7 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
     """The operator of the integrator's ``settings`` (as :func:`make_transport`)
     on ``atlas`` and ``volume``: also what a change of the materials makes
     anew on the same patches (the operator keeps ``rho``). A scene without a
-    finite solution is refused (:func:`~si_mitsuba.transport.start.check_solvable`)."""
+    finite solution is refused (:func:`~si_mitsuba.transport.iteration.start.check_solvable`)."""
     if volume is None:
         check_solvable(scene, atlas, atlas.emission)
     operator = make_operator(
@@ -140,10 +147,23 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
     return operator
 
 
+def values_per_step(settings) -> int:
+    """Sampler values one step of the ``settings``' operator takes, before a
+    scene decides (directions the pace rule picks count as ``D > 1``, the
+    most); ``combined``: the most a step can take. An operator says it
+    exactly once built (``values_per_step``)."""
+    bundles = bundle_values(2 if settings.directions is None else settings.directions, settings.offset)
+    if settings.strategy == "directions":
+        return bundles
+    if settings.strategy == "shooting":
+        return Shooting.values_per_step
+    return 1 + max(bundles, Shooting.values_per_step)
+
+
 def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:
     """Warn (:class:`~si_mitsuba.errors.StiffnessWarning`) where shooting's
     variance is known to be heavy-tailed: a scene whose contraction
-    (:func:`~si_mitsuba.transport.shooting.contraction`) exceeds
+    (:func:`~si_mitsuba.transport.operators.shooting.contraction`) exceeds
     ``STIFF_CONTRACTION``. The iterates then spike by large factors and seeds
     disagree by several times, with no sign of it in the noise of one run;
     ``directions`` has no such tail."""

@@ -6,7 +6,7 @@ average of the patches that share the corner, interpolated inside each patch
 Which patches share a corner:
 
 * **Meshes**: a patch is a sub-triangle of its triangle's ``n x n`` lattice
-  (:mod:`~si_mitsuba.transport.geometry`); its three corners are lattice
+  (:mod:`~si_mitsuba.transport.atlas.geometry`); its three corners are lattice
   points. Corners are matched by position (float64, quantised to ``2^-20``
   of the scene's size), so the lattice points of neighbouring triangles
   of one mesh with the same resolution coincide: the shading is
@@ -40,8 +40,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import geometry as g
-from .directions import scene_bounds
+from ..atlas import geometry as g
 
 CORNERS = 4
 """Corner slots per patch (a sub-triangle uses the first three)."""
@@ -178,7 +177,7 @@ def _mesh_corner_points(atlas, patches, code):
         (np.where(down, i, i + 1), np.where(down, j + 1, j)),
         (np.where(down, i + 1, i), np.where(down, j, j + 1)),
     ]
-    lo, hi = scene_bounds(atlas.scene)
+    lo, hi = atlas.extent.lo, atlas.extent.hi
     quantum = _QUANTUM * max(float(np.linalg.norm(hi - lo)), 1e-30)
     out = np.empty((patches.size, 3, 3), np.int64)
     for k, (a, b) in enumerate(corners):

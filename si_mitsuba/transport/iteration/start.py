@@ -54,8 +54,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..errors import TransportError
-from .directions import bundle_sphere
+from ...errors import TransportError
 
 STARTS = ("ambient", "emission")
 """``ambient``: ``L_0 = E + rho (1 - e) a`` (this module); ``emission``: ``L_0 = E`` (the paper)."""
@@ -99,8 +98,7 @@ def landing_patches(scene: mi.Scene, atlas, patches: np.ndarray, rays_per_patch:
     u_dir = mi.Point2f(rng.next_float32(), rng.next_float32())
     p, normal = atlas.sample(patch, u_point)
     w = mi.Frame3f(normal).to_world(mi.warp.square_to_cosine_hemisphere(u_dir))
-    _, _, eps = bundle_sphere(scene)
-    ray = mi.Ray3f(p + normal * (_OFFSET_SCALE * eps), w)
+    ray = mi.Ray3f(p + normal * (_OFFSET_SCALE * atlas.extent.eps), w)
     pi = scene.ray_intersect_preliminary(ray)
     hit, valid = atlas.lookup(pi, ray)
     return np.where(np.asarray(valid), np.asarray(hit, np.int64), -1).reshape(count, n)
