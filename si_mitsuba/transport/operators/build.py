@@ -17,6 +17,7 @@ from ...checks import check_choice
 from ...errors import MediaError, StiffnessWarning
 from ..atlas.build import build_atlas
 from ..atlas.patches import PatchAtlas
+from ..iteration.start import check_solvable
 from ..media.volume import VolumeElements, check_sensor_media, scene_media
 from .combined import Combined
 from .control import ControlVariate
@@ -105,8 +106,10 @@ def make_transport(scene: mi.Scene, settings, link=None) -> Transport:
     :class:`~si_mitsuba.transport.lines.SceneLink` the atlas and operator
     hold the scene by (default: a plain reference).
 
-    A sensor in a medium that no shape carries is refused
-    (:func:`~si_mitsuba.transport.media.volume.check_sensor_media`); ``shooting``
+    A sensor in a medium that no shape carries, or whose medium is not the
+    one the shapes put at the camera, is refused
+    (:func:`~si_mitsuba.transport.media.volume.check_sensor_media`), and so is a
+    scene without a finite solution (:func:`operator_for`); ``shooting``
     and ``combined`` warn on a stiff scene (:func:`warn_if_stiff`).
     Without a medium the atlas takes the first shot of delta emitters and
     no volume code runs; with one the first shot goes through the medium
@@ -132,8 +135,11 @@ def make_transport(scene: mi.Scene, settings, link=None) -> Transport:
 def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeElements | None = None):
     """The operator of the integrator's ``settings`` (as :func:`make_transport`)
     on ``atlas`` and ``volume``: also what a change of the materials makes
-    anew on the same patches (the operator keeps ``rho``)."""
-    return make_operator(
+    anew on the same patches (the operator keeps ``rho``). A scene without a
+    finite solution is refused (:func:`~si_mitsuba.transport.iteration.start.check_solvable`)."""
+    if volume is None:
+        check_solvable(scene, atlas, atlas.emission)
+    operator = make_operator(
         settings.strategy,
         scene,
         atlas,
@@ -147,6 +153,9 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         line_budget=settings.line_budget,
         control=settings.control,
     )
+    if volume is not None:  # the first shot through the medium is the operator's
+        check_solvable(scene, atlas, operator.emission(), volume)
+    return operator
 
 
 def values_per_step(settings) -> int:
