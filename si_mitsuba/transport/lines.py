@@ -126,6 +126,12 @@ class SceneExtent:
     radius: float
     eps: float
 
+    @property
+    def offset(self) -> float:
+        """How far off a surface, along its normal, the rays that leave it
+        start (shadow, escape and contraction rays): ``16 eps``."""
+        return 16.0 * self.eps
+
     @staticmethod
     def of(scene: mi.Scene) -> SceneExtent:
         lo, hi = scene_bounds(scene)

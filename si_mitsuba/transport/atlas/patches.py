@@ -246,6 +246,17 @@ class PatchAtlas:
         rows = rows or self._rows(shape, which, active)
         return mi.Vector3f(*[dr.fma(r.x, p.x, dr.fma(r.y, p.y, dr.fma(r.z, p.z, r.w * w))) for r in rows])
 
+    def cosine_landing(self, patch: mi.UInt32, u_point: mi.Point2f, u_dir: mi.Point2f, active=True):
+        """``(patch, valid)`` where a cosine-distributed ray from a uniform
+        point of each ``patch`` (its side's hemisphere; ``u_point`` and
+        ``u_dir`` in [0, 1)^2) lands: the escape rays of the ambient start
+        and of the control variate, and the contraction's. The rays start
+        ``extent.offset`` off the surface."""
+        p, n = self.sample(patch, u_point, active)
+        w = mi.Frame3f(n).to_world(mi.warp.square_to_cosine_hemisphere(u_dir))
+        ray = mi.Ray3f(p + n * self.extent.offset, w)
+        return self.lookup(self.scene.ray_intersect_preliminary(ray, active=active), ray, active)
+
     def sample(self, patch: mi.UInt32, u: mi.Point2f, active=True):
         """A uniform point on each patch and the normal of its side.
 

@@ -73,10 +73,6 @@ SEED = 0x5171A
 
 CHANNELS = ("red", "green", "blue")
 
-# Rays start this many times the scene's ``eps`` off the surface, along its
-# normal (as the shooting operator's shadow rays).
-_OFFSET_SCALE = 16.0
-
 
 # ------------------------------------------------------------ escape fractions
 def landing_patches(scene: mi.Scene, atlas, patches: np.ndarray, rays_per_patch: int) -> np.ndarray:
@@ -95,12 +91,7 @@ def landing_patches(scene: mi.Scene, atlas, patches: np.ndarray, rays_per_patch:
     patch = dr.gather(mi.UInt32, mi.UInt32(patches), index // n)
     rng = mi.PCG32(size=count * n, initstate=mi.UInt64(SEED))
     u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
-    u_dir = mi.Point2f(rng.next_float32(), rng.next_float32())
-    p, normal = atlas.sample(patch, u_point)
-    w = mi.Frame3f(normal).to_world(mi.warp.square_to_cosine_hemisphere(u_dir))
-    ray = mi.Ray3f(p + normal * (_OFFSET_SCALE * atlas.extent.eps), w)
-    pi = scene.ray_intersect_preliminary(ray)
-    hit, valid = atlas.lookup(pi, ray)
+    hit, valid = atlas.cosine_landing(patch, u_point, mi.Point2f(rng.next_float32(), rng.next_float32()))
     return np.where(np.asarray(valid), np.asarray(hit, np.int64), -1).reshape(count, n)
 
 

@@ -42,9 +42,6 @@ ESCAPE_RAYS = 1
 SEED = 0xC0E7
 """The seed of the escape rays' own PCG32 (its stream is the step's number)."""
 
-# Rays start this many times the scene's ``eps`` off the surface (as the start's escape rays).
-_OFFSET_SCALE = 16.0
-
 
 class ControlVariate:
     """``T*_m (L - c) + rho (1 - ehat_m) c`` (module docstring) around the
@@ -97,12 +94,8 @@ class ControlVariate:
         index = dr.arange(mi.UInt32, count * n)
         rng = mi.PCG32(size=count * n, initstate=mi.UInt64(SEED), initseq=mi.UInt64(step) * (count * n) + index)
         u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
-        u_dir = mi.Point2f(rng.next_float32(), rng.next_float32())
         patch = index // n
-        p, normal = atlas.sample(patch, u_point)
-        w = mi.Frame3f(normal).to_world(mi.warp.square_to_cosine_hemisphere(u_dir))
-        ray = mi.Ray3f(p + normal * (_OFFSET_SCALE * atlas.extent.eps), w)
-        _, valid = atlas.lookup(self.directions.scene.ray_intersect_preliminary(ray), ray)
+        _, valid = atlas.cosine_landing(patch, u_point, mi.Point2f(rng.next_float32(), rng.next_float32()))
         stays = dr.zeros(mi.Float, count)
         dr.scatter_reduce(dr.ReduceOp.Add, stays, dr.select(valid, 1.0 / n, 0.0), patch)
         return stays

@@ -73,10 +73,6 @@ from .directions import clamp_unit
 # c of r_min^2 = c (A_i + A_j) / 2 (see "The bound of G" above).
 DEFAULT_BOUND = 0.01
 
-# Shadow rays start and stop this many times the scene's ``eps`` off the
-# surfaces, along their normals.
-_OFFSET_SCALE = 16.0
-
 
 class Shooting:
     """The radiance-proportional shooting operator ``T*`` of one scene and
@@ -93,7 +89,7 @@ class Shooting:
         bound = check_float(bound, "parameter bound (the G clamp r^2 >= bound * area)", 0.0, lo_open=True)
         # The scene through the atlas's link (lines.SceneLink), its extent the atlas's.
         self.link, self.atlas, self.bound = atlas.link, atlas, bound
-        self.offset = _OFFSET_SCALE * atlas.extent.eps
+        self.offset = atlas.extent.offset
         self.environment = self.link.scene.environment()
         self.index = dr.arange(mi.UInt32, atlas.count)
         self.half_area = 0.5 * bound * atlas.area
@@ -225,9 +221,8 @@ def contraction(scene: mi.Scene, atlas, rays: int = CONTRACTION_RAYS) -> float:
     cdf = np.cumsum(atlas.area64) / atlas.area64.sum()
     patch = np.minimum(np.searchsorted(cdf, (np.arange(rays) + 0.5) / rays, side="right"), atlas.count - 1)
     rng = mi.PCG32(size=rays, initstate=_CONTRACTION_SEED)
-    p, n = atlas.sample(mi.UInt32(patch.astype(np.uint32)), mi.Point2f(rng.next_float32(), rng.next_float32()))
-    d = mi.Frame3f(n).to_world(mi.warp.square_to_cosine_hemisphere(mi.Point2f(rng.next_float32(), rng.next_float32())))
-    ray = mi.Ray3f(p + n * (_OFFSET_SCALE * atlas.extent.eps), d)
-    pi = scene.ray_intersect_preliminary(ray)
-    _, arrives = atlas.lookup(pi, ray, pi.is_valid())
+    u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
+    _, arrives = atlas.cosine_landing(
+        mi.UInt32(patch.astype(np.uint32)), u_point, mi.Point2f(rng.next_float32(), rng.next_float32())
+    )
     return float(np.mean(rho[patch] * np.asarray(arrives, dtype=np.float64)))
