@@ -92,7 +92,9 @@ class ControlVariate:
         atlas, n = self.atlas, self.rays
         count = int(atlas.count)
         index = dr.arange(mi.UInt32, count * n)
-        rng = mi.PCG32(size=count * n, initstate=mi.UInt64(SEED), initseq=mi.UInt64(step) * (count * n) + index)
+        # The step's number as an opaque value: a literal would compile a kernel of its own every step.
+        stream = dr.opaque(mi.UInt64, step) * (count * n) + mi.UInt64(index)
+        rng = mi.PCG32(size=count * n, initstate=mi.UInt64(SEED), initseq=stream)
         u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
         patch = index // n
         _, valid = atlas.cosine_landing(patch, u_point, mi.Point2f(rng.next_float32(), rng.next_float32()))

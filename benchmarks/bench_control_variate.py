@@ -1,0 +1,113 @@
+"""The control variate of the random-directions operator
+(si_mitsuba.transport.operators.control) against the plain operator, one
+table, every ratio measured in one run:
+
+* per-step variance at a fixed radiance ``L`` (the mean of a plain run of
+  ``--burn`` steps): of each patch's step value (area-weighted over the
+  patches) and of the area mean (what drives the iterate's AR(1) swing in a
+  stiff scene), over ``--steps`` steps of each operator;
+* the cost of a step, the two operators interleaved.
+
+Scenes: the closed furnace at rho 0.9, 0.99, 0.999, the closed room, the
+Cornell box (open at the front), the Sierpinski scene and the two plates
+(open: the control should do little there, or harm).
+
+    python benchmarks/bench_control_variate.py [--patches 1024] [--lines 64] [--steps 100] [--tiny]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+import si_mitsuba  # noqa: F401  (libLLVM, variant)
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.operators.control import ControlVariate
+from si_mitsuba.transport.operators.directions import RandomDirections
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+CASES = [
+    ("furnace rho 0.9", "furnace_cube.xml", {"rho": "0.9"}),
+    ("furnace rho 0.99", "furnace_cube.xml", {"rho": "0.99"}),
+    ("furnace rho 0.999", "furnace_cube.xml", {"rho": "0.999"}),
+    ("closed room", "closed_room.xml", {}),
+    ("Cornell box", "cornell_box.xml", {}),
+    ("Sierpinski", "sierpinski.xml", {}),
+    ("two plates (open)", "two_plates.xml", {}),
+]
+
+
+def sampler():
+    s = mi.load_dict({"type": "independent"})
+    s.seed(0, 1)
+    return s
+
+
+def step_values(op, L, steps):
+    """numpy ``(steps, P)``: the red channel of ``op`` applied to ``L``, one draw a step."""
+    s, out = sampler(), []
+    for _ in range(steps):
+        out.append(np.asarray(op.apply(L, s)[0], np.float64))
+        s.advance()
+    return np.array(out)
+
+
+def step_seconds(op, L, steps):
+    s = sampler()
+    dr.sync_thread()
+    t = time.perf_counter()
+    for _ in range(steps):
+        dr.eval(op.apply(L, s))
+        s.advance()
+    dr.sync_thread()
+    return (time.perf_counter() - t) / steps
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--patches", type=int, default=1024)
+    ap.add_argument("--lines", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--burn", type=int, default=200)
+    ap.add_argument("--tiny", action="store_true", help="two scenes, a few steps (the test suite's run)")
+    args = ap.parse_args()
+    cases = CASES[:1] + CASES[-1:] if args.tiny else CASES
+    if args.tiny:
+        args.patches, args.lines, args.steps, args.burn = 64, 16, 8, 8
+
+    print(f"{'scene':<20} {'patch var ratio':>16} {'mean var ratio':>15} {'cost ratio':>11}")
+    for name, file, params in cases:
+        scene = mi.load_file(str(SCENES / file), **params)
+        atlas = build_atlas(scene, args.patches)
+        plain = RandomDirections(scene, atlas, args.lines, 6)
+        control = ControlVariate(RandomDirections(scene, atlas, args.lines, 6))
+        integ = mi.load_dict(
+            {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}
+        )
+        integ.step(scene, args.burn)
+        Lnp = integ.patch_radiance().astype(np.float32)
+        L = mi.Color3f(*(mi.Float(Lnp[:, k]) for k in range(3)))
+        A = np.asarray(atlas.area64)
+        var, mean_var = {}, {}
+        for key, op in (("plain", plain), ("control", control)):
+            values = step_values(op, L, args.steps)
+            var[key] = float(A @ values.var(axis=0) / A.sum())
+            mean_var[key] = float((values @ A / A.sum()).var())
+        cost = {}
+        for _ in range(3):  # interleaved rounds, the best of each
+            for key, op in (("plain", plain), ("control", control)):
+                cost[key] = min(cost.get(key, np.inf), step_seconds(op, L, max(2, args.steps // 10)))
+
+        def ratio(d):
+            return d["control"] / d["plain"] if d["plain"] > 0 else float("nan")
+
+        print(f"{name:<20} {ratio(var):>16.3g} {ratio(mean_var):>15.3g} {ratio(cost):>11.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
