@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from si_mitsuba.study.output import atomic_write, read_json_or_none, write_json
+from si_mitsuba.files import atomic_write
+from si_mitsuba.study.output import read_json_or_none, write_json
 from si_mitsuba.study.report import Figure, Section, Table
 from si_mitsuba.study.runner import signature
 from si_mitsuba.study.scaffold import Scale

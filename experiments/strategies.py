@@ -273,7 +273,7 @@ def _reference(out: Path, scene, atlas, sc: dict, params: dict):
     ``out/reference.npz``: a resumed study must judge its saved curves by
     the solution they were measured against, and the patch solve's own
     cache key (the atlas's bits) is not stable between scene loads."""
-    from si_mitsuba.study.output import atomic_write
+    from si_mitsuba.files import atomic_write
     from si_mitsuba.study.patch_solve import converged_patch_solution
 
     path, meta_path = out / "reference.npz", out / "reference.json"

@@ -28,7 +28,8 @@ The cost grows a little faster than quadratically in ``N`` (``N``
 multiplications of ``~2F``-bit by ``F``-bit integers, ``F ~ 1.65 n``); see
 :data:`MAX_LENGTH`.
 Results are cached on disk (``$SI_MITSUBA_CACHE`` or
-``~/.cache/si_mitsuba``, file ``pi_powers_<N>.npy``, written atomically), so
+``~/.cache/si_mitsuba``, file ``pi_powers_<N>.npy``, written atomically:
+:mod:`si_mitsuba.files`), so
 only the first run pays. The sequence is deterministic: the seed is ignored.
 Its state is the number of values consumed, so ``advance(n)`` adds ``n`` to
 it. Its lanes are :class:`~.lanes.BufferedLanes` (one block every lane reads).
@@ -37,12 +38,10 @@ it. Its lanes are :class:`~.lanes.BufferedLanes` (one block every lane reads).
 from __future__ import annotations
 
 import math
-import os
-import re
-from pathlib import Path
 
 import numpy as np
 
+from ..files import load_cached, store_cached
 from .bitsource import BitSource
 from .errors import GeneratorError, check_count
 
@@ -50,7 +49,6 @@ MAX_LENGTH = 50_000  # the longest stream offered (the cost grows faster than qu
 GUARD_BITS = 40
 SEGMENT = 1000  # values computed at one precision
 _FIRST_CHUNK = 10_000  # a stream computes at least this many values at once (cheap, cached)
-_CACHE_RE = re.compile(r"pi_powers_(\d+)\.npy$")
 
 
 # ------------------------------------------------------------ pi in fixed point
@@ -143,14 +141,8 @@ def compute_pi_powers(count: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------ the cache
-def cache_dir() -> Path:
-    return Path(os.environ.get("SI_MITSUBA_CACHE") or Path.home() / ".cache" / "si_mitsuba")
-
-
-def _cached_lengths(folder: Path) -> list[int]:
-    if not folder.is_dir():
-        return []
-    return sorted(int(m.group(1)) for p in folder.iterdir() if (m := _CACHE_RE.match(p.name)))
+CACHE_STEM = "pi_powers"
+"""The cache's name of the values (:mod:`si_mitsuba.files`: ``pi_powers_<N>.npy``)."""
 
 
 def pi_powers(count: int) -> np.ndarray:
@@ -162,22 +154,10 @@ def pi_powers(count: int) -> np.ndarray:
             f"pi_powers: {count} values asked, but at most MAX_LENGTH = {MAX_LENGTH} "
             f"are offered (exact integer arithmetic; the cost grows ~quadratically)"
         )
-    folder = cache_dir()
-    for length in _cached_lengths(folder):
-        if length >= count:
-            try:
-                values = np.load(folder / f"pi_powers_{length}.npy")
-            except (OSError, ValueError):
-                continue  # unreadable: ignore it and recompute
-            if values.shape == (length,):
-                return values[:count].copy()
-    values = compute_pi_powers(count)
-    try:
-        from ..study.output import atomic_write
-
-        atomic_write(folder / f"pi_powers_{count}.npy", lambda tmp: np.save(tmp, values))
-    except OSError:
-        pass  # a read-only home: compute again next time
+    values = load_cached(CACHE_STEM, count)
+    if values is None:
+        values = compute_pi_powers(count)
+        store_cached(CACHE_STEM, values)
     return values
 
 

@@ -77,25 +77,17 @@ def drjit_threads(workers: int, cpus: int | None = None) -> int:
 
 
 # ------------------------------------------------------------ worker set-up
-def _cache_files(limit_bytes: int = 64 << 20) -> dict[str, bytes]:
-    """The longest powers-of-pi file of this process's cache, by value
-    (empty if none, or larger than ``limit_bytes``)."""
-    from ..generators.powers_of_pi import _cached_lengths, cache_dir
+def _cache_files(limit_bytes: int = 64 << 20) -> dict[str, tuple[int, bytes]]:
+    """The longest powers-of-pi file of this process's cache, by value:
+    ``{stem: (length, bytes)}`` (empty if none, or larger than ``limit_bytes``)."""
+    from ..files import longest_cached
+    from ..generators.powers_of_pi import CACHE_STEM
 
-    folder = cache_dir()
-    lengths = _cached_lengths(folder)
-    if not lengths:
-        return {}
-    path = folder / f"pi_powers_{lengths[-1]}.npy"
-    try:
-        if path.stat().st_size > limit_bytes:
-            return {}
-        return {path.name: path.read_bytes()}
-    except OSError:
-        return {}
+    found = longest_cached(CACHE_STEM, limit_bytes)
+    return {} if found is None else {CACHE_STEM: found}
 
 
-def worker_setup(threads: int, variant: str, llvm_path: str | None, cache: dict[str, bytes]) -> Callable:
+def worker_setup(threads: int, variant: str, llvm_path: str | None, cache: dict[str, tuple[int, bytes]]) -> Callable:
     """The set-up of one worker process, as a function for
     ``client.register_worker_callbacks``: the environment (variant, libLLVM),
     then ``import si_mitsuba``, the powers-of-pi cache written into the
@@ -124,20 +116,17 @@ def worker_setup(threads: int, variant: str, llvm_path: str | None, cache: dict[
 
         import si_mitsuba
         from si_mitsuba.errors import StudyError
-        from si_mitsuba.generators.powers_of_pi import _cached_lengths, cache_dir
-        from si_mitsuba.study.output import atomic_write
+        from si_mitsuba.files import atomic_write, cache_file, cached_lengths
 
         if si_mitsuba.variant != variant:
             raise StudyError(
                 f"worker {os.getpid()}: si_mitsuba was imported before the set-up, with variant "
                 f"{si_mitsuba.variant}, not the client's {variant}"
             )
-        folder = cache_dir()
-        have = max(_cached_lengths(folder), default=0)
-        for name, data in cache.items():
-            if int(name[len("pi_powers_") : -len(".npy")]) > have:
+        for stem, (length, data) in cache.items():
+            if length > max(cached_lengths(stem), default=0):
                 try:
-                    atomic_write(folder / name, lambda tmp, data=data: tmp.write_bytes(data))
+                    atomic_write(cache_file(stem, length), lambda tmp, data=data: tmp.write_bytes(data))
                 except OSError:
                     pass  # a read-only home: the worker computes them
         dr.sync_thread()  # the pool is not resized under a running kernel

@@ -1,5 +1,5 @@
 """Images of a study: EXR with metadata (through the ``OpenEXR`` package) and
-tone-mapped PNG, both written atomically (:func:`output.atomic_write`), so a
+tone-mapped PNG, both written atomically (:func:`si_mitsuba.files.atomic_write`), so a
 crash never leaves a half-written image that looks complete.
 
 EXR files hold one ``RGB`` layer in float32 (ZIP compression, lossless) and
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import StudyError
-from .output import atomic_write
+from ..files import atomic_write
 
 CHECKSUM_ATTRIBUTE = "si_mitsuba.pixels_sha256"
 """The header attribute holding the SHA-256 of the float32 pixels (H x W x 3,

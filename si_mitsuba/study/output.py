@@ -2,12 +2,9 @@
 looks complete, and reading them back so that a damaged file is never taken
 for a result.
 
-Writing: every file is written to a temporary name in the same folder and
-renamed into place (an atomic step on POSIX file systems). The temporary
-file is created by :func:`tempfile.mkstemp` with mode 0600; before the
-rename it is given the mode an ordinary ``open`` would give it (0666 less
-the process's umask), so results are as readable as any other file the user
-writes.
+Writing: every file is written atomically (:func:`si_mitsuba.files.atomic_write`:
+a temporary name in the same folder, renamed into place), with the mode an
+ordinary ``open`` would give it.
 
 Reading: a JSON object written by :func:`write_json` carries a SHA-256 of
 its content under :data:`CHECKSUM_KEY` (a canonical dump: sorted keys, no
@@ -23,17 +20,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
-import threading
 import warnings
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..errors import StudyError
+from ..files import atomic_write
 
 CHECKSUM_KEY = "_sha256"
 """The entry of a JSON object that holds the SHA-256 of the rest of it."""
@@ -47,38 +41,6 @@ class StudyWarning(UserWarning):
 def warn(message: str) -> None:
     """Issue a :class:`StudyWarning` (shown once per message by default)."""
     warnings.warn(message, StudyWarning, stacklevel=3)
-
-
-# ------------------------------------------------------------ atomic files
-
-_UMASK_LOCK = threading.Lock()
-
-
-def file_mode() -> int:
-    """The mode ``open`` gives a new file: 0666 less the process's umask
-    (read and restored at once: the umask can only be read by setting it)."""
-    with _UMASK_LOCK:
-        umask = os.umask(0o022)
-        os.umask(umask)
-    return 0o666 & ~umask
-
-
-def atomic_write(path: Path | str, write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp)`` on a temporary path beside ``path``, give it the
-    umask's mode (:func:`file_mode`), then rename it onto ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
-        write(tmp)
-        os.chmod(tmp, file_mode())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 # ------------------------------------------------------------ JSON with a checksum

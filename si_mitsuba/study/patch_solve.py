@@ -60,7 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .output import atomic_write
+from ..files import atomic_write
 
 # Rays traced per Dr.Jit launch: bounds memory whatever the patch count.
 _CHUNK_RAYS = 1 << 20

@@ -142,7 +142,7 @@ def write_report(
     left by an earlier run is removed. With ``failed`` it is the failed page
     beside ``path`` (:data:`FAILED_NAME`), which says where the last good
     report is; ``path`` itself is left as it was."""
-    from .output import atomic_write
+    from ..files import atomic_write
 
     path = Path(path)
     good, bad = report_paths(path)

@@ -45,8 +45,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import StateError
+from ..files import atomic_write
 from .images import write_exr
-from .output import atomic_write
 
 __all__ = ["FORMAT", "StateError", "atlas_hash", "export_textures", "load_solution", "load_state", "save_state"]
 
