@@ -37,6 +37,7 @@ from si_mitsuba.study.scaffold import (
     bias_or_variance,
     checkpoints,
     final_values,
+    load_integrator,
     sampler,
     seed_mean_error,
     seeds,
@@ -102,8 +103,6 @@ def scale(full: bool) -> CornellScale:
 
 
 def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
-    import mitsuba as mi
-
     from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, values_per_step
 
     opts = dict(SETTINGS[setting])
@@ -111,15 +110,8 @@ def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
     if gen == "pi_powers":  # one lane: a step's values are one block of the stream
         params["block"] = values_per_step(opts.get("directions", DEFAULT_DIRECTIONS), opts.get("offset", "jitter"))
     # display: the paper's (each hit shows its patch's mean), which its Fig. 4 images show.
-    return mi.load_dict(
-        {
-            "type": "stochastic_iteration",
-            "lines": sc.lines,
-            "patches": sc.patches,
-            "display": "patch",
-            "sampler": sampler(gen, seed, **params),
-            **opts,
-        }
+    return load_integrator(
+        lines=sc.lines, patches=sc.patches, display="patch", sampler=sampler(gen, seed, **params), **opts
     )
 
 

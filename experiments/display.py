@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from si_mitsuba.study.report import Figure, Finding, Section, Table
-from si_mitsuba.study.scaffold import Scale, checkpoints
+from si_mitsuba.study.scaffold import Scale, checkpoints, load_integrator
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 DISPLAYS = ("nee", "smooth", "patch")
@@ -158,7 +158,6 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
     """One run on ``scene_file``: at each checkpoint, the relative L1 error
     of every display at every spp of ``sc.display_spps``, with the steps'
     cumulative seconds and the display's seconds."""
-    import mitsuba as mi
 
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import relative_l1
@@ -166,11 +165,7 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
 
     scene = load_scene(scene_file, params)
     # lines None: the integrator's pace rule (its default).
-    lines = {} if sc.lines is None else {"lines": sc.lines}
-    integs = {
-        d: mi.load_dict({"type": "stochastic_iteration", **lines, "patches": sc.patches, "display": d})
-        for d in DISPLAYS
-    }
+    integs = {d: load_integrator(lines=sc.lines, patches=sc.patches, display=d) for d in DISPLAYS}
     main, other = integs["nee"], integs["patch"]
     runs = {r: integs[r] for r in set(_RUN_OF.values())}
     first = {}

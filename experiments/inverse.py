@@ -40,14 +40,15 @@ scale.
 from __future__ import annotations
 
 import colorsys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from si_mitsuba.study.report import Figure, Finding, Section, Table
-from si_mitsuba.study.scaffold import Scale
+from si_mitsuba.study.scaffold import Scale, sampler
+from si_mitsuba.study.scaffold import integrator_dict as si_integrator_dict
+from si_mitsuba.study.timing import timed
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 START = 0.5  # the starting guess of every unknown number
@@ -256,40 +257,42 @@ def _truth(scene, case: Case) -> np.ndarray:
 
 def _target_piece(sc, case: Case):
     def compute(key, ckpt):
-        import drjit as dr
         import mitsuba as mi
 
         scene = case.scene(sc)
-        t0 = time.perf_counter()
-        image = mi.render(
-            scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=sc.target_spp, seed=TARGET_SEED
-        )
-        dr.eval(image)
-        dr.sync_thread()
+        path = mi.load_dict({"type": "path", "max_depth": -1})
+        image, seconds = timed(lambda: mi.render(scene, integrator=path, spp=sc.target_spp, seed=TARGET_SEED))
         return {
             "image": np.asarray(image, np.float32).tolist(),
-            "seconds": time.perf_counter() - t0,
+            "seconds": seconds,
             "truth": _truth(scene, case).tolist(),
         }
 
     return compute
 
 
-def integrator_dict(method: str, sc, patches: int | None = None, gather: bool = True) -> dict:
+def integrator_dict(method: str, sc, patches: int | None = None, display: str | None = None) -> dict:
     """The integrator of a run: ``prb`` (unbounded depth, Mitsuba's Russian
-    roulette) or ``stochastic_iteration`` with ``patches``."""
+    roulette) or ``stochastic_iteration`` with ``patches`` and ``display``
+    (``nee``, the default, or the piecewise-constant ``patch``)."""
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
-    return {
-        "type": "stochastic_iteration",
-        "patches": int(patches),
-        "lines": sc.lines,
-        # ``gather`` selects the default display (nee) or the piecewise-constant one (patch)
-        "display": "nee" if gather else "patch",
-        "adjoint_steps": sc.adjoint_steps,
-        "render_steps": sc.render_steps,
-        "sampler": {"type": "pcg32", "seed": 0},
-    }
+    return si_integrator_dict(
+        patches=int(patches),
+        lines=sc.lines,
+        display=display or "nee",
+        adjoint_steps=sc.adjoint_steps,
+        render_steps=sc.render_steps,
+        sampler=sampler("pcg32", 0),
+    )
+
+
+def run_settings(method: str, sc, patches: int | None = None, display: str | None = None) -> dict:
+    """A run piece's settings (its signature, :func:`si_mitsuba.study.runner.signature`):
+    the method, the display its record names (``None`` for prb) and the
+    integrator. Pieces stored before the record named its display (a
+    boolean ``gather``) have another signature, so they are recomputed."""
+    return {"method": method, "display": display, "integrator": integrator_dict(method, sc, patches, display)}
 
 
 def _start(value):
@@ -301,7 +304,7 @@ def _start(value):
     return type(value)(START)
 
 
-def _run_piece(sc, case: Case, target, method, patches=None, gather=True):
+def _run_piece(sc, case: Case, target, method, patches=None, display=None):
     def compute(key, ckpt):
         import drjit as dr
         import mitsuba as mi
@@ -309,7 +312,7 @@ def _run_piece(sc, case: Case, target, method, patches=None, gather=True):
         scene = case.scene(sc)
         truth = _truth(scene, case)
         params = mi.traverse(scene)
-        integrator = mi.load_dict(integrator_dict(method, sc, patches, gather))
+        integrator = mi.load_dict(integrator_dict(method, sc, patches, display))
         ref = mi.TensorXf(np.asarray(target, np.float32))
         opt = mi.ad.Adam(lr=sc.lr)
         for k in case.keys:
@@ -317,9 +320,8 @@ def _run_piece(sc, case: Case, target, method, patches=None, gather=True):
         params.update(opt)
         iterations = case.iterations(sc)
         seconds, errors, losses = [], [], []
-        for i in range(iterations):
-            dr.sync_thread()
-            t0 = time.perf_counter()
+
+        def optimiser_step(i):
             image = mi.render(scene, params, integrator=integrator, spp=sc.spp, seed=i, seed_grad=GRAD_SEED + i)
             loss = dr.mean(dr.square(image - ref), axis=None)
             dr.backward(loss)
@@ -329,15 +331,18 @@ def _run_piece(sc, case: Case, target, method, patches=None, gather=True):
                 opt[k] = dr.clip(opt[k], 1e-3, 0.999)
             params.update(opt)
             dr.eval(loss, [params[k] for k in case.keys])
-            dr.sync_thread()
-            seconds.append(time.perf_counter() - t0)
+            return loss
+
+        for i in range(iterations):
+            loss, dt = timed(lambda i=i: optimiser_step(i))
+            seconds.append(dt)
             x = _values(params, case.keys)
             errors.append(float(np.abs(x - truth).sum() / np.abs(truth).sum()))
             losses.append(float(np.asarray(loss).ravel()[0]))
         rec = {
             "method": method,
             "patches": patches,
-            "gather": gather,
+            "display": display,
             "step_seconds": seconds,
             "param_error": errors,
             "loss": losses,
@@ -375,7 +380,7 @@ def time_to(threshold: float, run: dict, first: bool = False, stay: bool = True)
 def _label(key: str, run: dict) -> str:
     if run["method"] == "prb":
         return "prb"
-    return f"SI {run['patch_count']} patches" + ("" if run["gather"] else ", patch display")
+    return f"SI {run['patch_count']} patches" + ("" if run["display"] == "nee" else f", {run['display']} display")
 
 
 # ------------------------------------------------------------ the study
@@ -415,12 +420,13 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         settings={case.key("target"): {"integrator": "path", "seed": TARGET_SEED, "case": name}},
     )[case.key("target")]
     pieces = {case.key("prb"): _run_piece(sc, case, target["image"], "prb")}
-    settings = {case.key("prb"): integrator_dict("prb", sc)}
+    settings = {case.key("prb"): run_settings("prb", sc)}
     for i, p in enumerate(case.patches(sc)):
-        for gather in (True, False) if i == 0 and case.patch_display else (True,):
-            key = case.key(f"si_p{p}" + ("" if gather else "_nogather"))
-            pieces[key] = _run_piece(sc, case, target["image"], "si", p, gather)
-            settings[key] = integrator_dict("si", sc, p, gather)
+        for display in ("nee", "patch") if i == 0 and case.patch_display else ("nee",):
+            # (the patch display's file keeps the name of the old records, which a rerun recomputes)
+            key = case.key(f"si_p{p}" + ("" if display == "nee" else "_nogather"))
+            pieces[key] = _run_piece(sc, case, target["image"], "si", p, display)
+            settings[key] = run_settings("si", sc, p, display)
     runs = run_pieces(
         out / "pieces", pieces, desc=f"inverse ({name}): runs", progress=progress, scale=sc, settings=settings
     )
@@ -431,7 +437,7 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
     colors = ["k", "tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
     for (key, run), color in zip(runs.items(), colors, strict=False):
         t = np.cumsum(run["step_seconds"]) - run["step_seconds"][0]
-        style = "--" if run["method"] != "prb" and not run["gather"] else "-"
+        style = "--" if run["display"] == "patch" else "-"
         ax1.semilogy(t, run["param_error"], style, color=color, label=_label(key, run))
         ax2.semilogy(t, run["loss"], style, color=color, label=_label(key, run))
     ax1.axhline(THRESHOLD, color="grey", lw=0.8, ls=":")
@@ -556,7 +562,7 @@ def findings(runs: dict, case: Case = WALLS) -> list[Finding]:
     patch display."""
     out = []
     t_prb, n_prb = time_to(THRESHOLD, runs["prb"])
-    si = {k: r for k, r in runs.items() if r["method"] != "prb" and r["gather"]}
+    si = {k: r for k, r in runs.items() if r["display"] == "nee"}
     times = {k: time_to(THRESHOLD, r) for k, r in si.items()}
     reached = {k: v for k, v in times.items() if v[1] is not None}
     if reached:
@@ -585,14 +591,14 @@ def findings(runs: dict, case: Case = WALLS) -> list[Finding]:
         )
         verdict = "not confirmed"
     out.append(Finding(f"Stochastic iteration's gradients recover {case.title} faster than prb", measured, verdict))
-    plain = [r for r in runs.values() if r["method"] != "prb" and not r["gather"]]
+    plain = [r for r in runs.values() if r["display"] == "patch"]
     if plain:
         r = plain[0]
         tail = float(np.mean(r["param_error"][-max(1, len(r["param_error"]) // 10) :]))
-        with_gather = [x for x in si.values() if x["patch_count"] == r["patch_count"]]
+        with_nee = [x for x in si.values() if x["patch_count"] == r["patch_count"]]
         other = (
-            f"; with nee {np.mean(with_gather[0]['param_error'][-max(1, len(r['param_error']) // 10) :]):.3f}"
-            if with_gather
+            f"; with nee {np.mean(with_nee[0]['param_error'][-max(1, len(r['param_error']) // 10) :]):.3f}"
+            if with_nee
             else ""
         )
         out.append(

@@ -23,7 +23,7 @@ import numpy as np
 
 from si_mitsuba.study.output import save_figure, write_json
 from si_mitsuba.study.report import Figure, Finding, Section, Table
-from si_mitsuba.study.scaffold import Scale
+from si_mitsuba.study.scaffold import Scale, integrator_dict, sampler
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 # The grid's bundle resolutions, as multiples of the rule's.
@@ -61,12 +61,7 @@ def _piece(scene_ref, sc, seed, out: Path):
         scene = scene_ref.get()
 
         def props(**kw):
-            return {
-                "type": "stochastic_iteration",
-                "patches": sc.patches,
-                "sampler": {"type": "pcg32", "seed": int(seed)},
-                **kw,
-            }
+            return integrator_dict(patches=sc.patches, sampler=sampler("pcg32", seed), **kw)
 
         rule = warm_integrator(props(), scene)
         atlas, op = rule.atlas, rule.operator

@@ -27,7 +27,7 @@ import numpy as np
 from si_mitsuba.study.output import save_figure, write_json
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.runner import error_at_time
-from si_mitsuba.study.scaffold import BATCHES, Scale, checkpoints
+from si_mitsuba.study.scaffold import BATCHES, Scale, checkpoints, load_integrator, sampler
 from si_mitsuba.transport.settings import PAPER
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "furnace_cube.xml"
@@ -75,7 +75,6 @@ def settings(rho: float, steps: int) -> dict:
 
 
 def _piece(scene_ref, sc, rho, opts, seed):
-    import mitsuba as mi
 
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
     from si_mitsuba.study.runner import iteration_curve
@@ -84,15 +83,7 @@ def _piece(scene_ref, sc, rho, opts, seed):
 
     def compute(key, ckpt):
         scene = scene_ref.get()  # a piece carries the scene by reference (it may run on a Dask worker)
-        integ = mi.load_dict(
-            {
-                "type": "stochastic_iteration",
-                "lines": sc.lines,
-                "patches": sc.patches,
-                "sampler": {"type": "pcg32", "seed": int(seed)},
-                **opts,
-            }
-        )
+        integ = load_integrator(lines=sc.lines, patches=sc.patches, sampler=sampler("pcg32", seed), **opts)
 
         def measure(it, bm):
             L, A = it.patch_radiance(), it.patch_areas()

@@ -48,6 +48,7 @@ from si_mitsuba.study.scaffold import (
     bias_or_variance,
     checkpoints,
     final_values,
+    load_integrator,
     sampler,
     seed_mean_error,
     seeds,
@@ -118,20 +119,15 @@ def _check_scale(sc) -> StrategiesScale:
 
 
 def make_integrator(strategy: str, gen: str, seed: int, sc: StrategiesScale):
-    import mitsuba as mi
-
     params = {"m": int(sc.steps)} if gen == "hammersley" else {}
     # display: the paper's (each hit shows its patch's mean), which its Fig. 8 images show.
-    return mi.load_dict(
-        {
-            "type": "stochastic_iteration",
-            "strategy": strategy,
-            "lines": sc.lines,
-            "display": "patch",
-            "patches": sc.patches,
-            "sampler": sampler(gen, seed, **params),
-            **STRATEGY_OPTIONS,
-        }
+    return load_integrator(
+        strategy=strategy,
+        lines=sc.lines,
+        display="patch",
+        patches=sc.patches,
+        sampler=sampler(gen, seed, **params),
+        **STRATEGY_OPTIONS,
     )
 
 

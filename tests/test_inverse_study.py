@@ -142,3 +142,30 @@ def test_time_to_threshold():
 def test_listed_after_cloud():
     names = [m for m, _ in STUDIES]
     assert names.index("inverse") == names.index("cloud") + 1
+
+
+def test_pieces_of_the_old_gather_records_are_recomputed(tiny_run, tmp_path):
+    import shutil
+
+    from si_mitsuba.study.output import StudyWarning, read_json, write_json
+    from si_mitsuba.study.runner import SIGNATURE_KEY, signature
+
+    out = tmp_path / "old"
+    shutil.copytree(tiny_run[0], out)
+    sc = inverse.InverseScale.of(TINY)
+    old = read_json(out / "pieces" / "si_p128_nogather.json")
+    old["gather"] = old.pop("display") == "nee"  # the record as it was stored before the rename
+    before = {  # the piece's settings then: the integrator's dict as it was built by hand
+        "type": "stochastic_iteration",
+        "patches": 128,
+        "lines": sc.lines,
+        "display": "patch",
+        "adjoint_steps": sc.adjoint_steps,
+        "render_steps": sc.render_steps,
+        "sampler": {"type": "pcg32", "seed": 0},
+    }
+    old[SIGNATURE_KEY] = signature(sc, before)
+    write_json(out / "pieces" / "si_p128_nogather.json", old)
+    with pytest.warns(StudyWarning, match="si_p128_nogather.json was written for other settings"):
+        inverse.study(out, TINY, progress=False)
+    assert read_json(out / "pieces" / "si_p128_nogather.json")["display"] == "patch"

@@ -1,5 +1,11 @@
 """The pieces every curve study shares: its frozen scale, its checkpoints,
-its seeds, its colours, its series and its bias-or-variance rule.
+its seeds, its samplers and integrators, its colours, its series and its
+bias-or-variance rule.
+
+Every study and benchmark builds its ``stochastic_iteration`` integrator
+with :func:`integrator_dict` (or :func:`load_integrator`) from
+:class:`~si_mitsuba.transport.settings.IntegratorSettings`, so a setting is
+validated before the scene is loaded and named once.
 
 A study's scale is a frozen dataclass deriving from :class:`Scale`; the
 quick and the paper's scale are two instances of it, and the whole scale is
@@ -135,6 +141,31 @@ def sampler(generator: str, seed: int, **params) -> dict:
         d["seed"] = int(seed)
     d.update(params)
     return d
+
+
+def integrator_dict(settings=None, *, sampler: dict | None = None, **changes) -> dict:
+    """The Mitsuba dict of the ``stochastic_iteration`` integrator of
+    ``settings`` (an :class:`~si_mitsuba.transport.settings.IntegratorSettings`,
+    the defaults when ``None``) with ``changes`` (validated:
+    :meth:`~si_mitsuba.transport.settings.IntegratorSettings.replace`) and
+    the transport ``sampler`` (a dict, e.g. of :func:`sampler`). Only the
+    values other than the defaults are written, so the plugin parses back
+    the same settings."""
+    from ..transport.settings import PLUGIN, IntegratorSettings
+
+    defaults = IntegratorSettings().as_dict()
+    settings = (IntegratorSettings() if settings is None else settings).replace(**changes)
+    props = {"type": PLUGIN, **{k: v for k, v in settings.as_dict().items() if v != defaults[k]}}
+    if sampler is not None:
+        props["sampler"] = dict(sampler)
+    return props
+
+
+def load_integrator(settings=None, *, sampler: dict | None = None, **changes):
+    """The integrator of :func:`integrator_dict`, loaded."""
+    import mitsuba as mi
+
+    return mi.load_dict(integrator_dict(settings, sampler=sampler, **changes))
 
 
 # ------------------------------------------------------------ series and verdicts

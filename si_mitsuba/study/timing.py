@@ -1,0 +1,64 @@
+"""Synchronised timing for the studies and benchmarks: the LLVM backend's
+kernels run asynchronously, so every clock read comes after
+``dr.sync_thread()``; and interleaved comparisons, the callables timed in
+turn, round after round, so that the load of a shared machine hits them
+alike."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Hashable, Mapping
+from typing import Any
+
+
+def timed(fn: Callable[[], Any]) -> tuple[Any, float]:
+    """``(value, seconds)`` of ``fn()``: the thread synchronised before the
+    first clock read, and the value evaluated (``dr.eval``, when not
+    ``None``) and the thread synchronised before the second."""
+    import drjit as dr
+
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    value = _evaluated(fn())
+    dr.sync_thread()
+    return value, time.perf_counter() - t0
+
+
+def seconds(fn: Callable[[], Any], reps: int = 1) -> float:
+    """Seconds per call of ``reps`` calls of ``fn`` in a row, timed as one (:func:`timed`)."""
+
+    def calls():
+        for _ in range(reps):
+            _evaluated(fn())
+
+    return timed(calls)[1] / reps
+
+
+def interleaved(
+    fns: Mapping[Hashable, Callable[[], Any]],
+    rounds: int,
+    reps: int = 1,
+    reduce: Callable | None = None,
+    warm: bool = True,
+) -> dict:
+    """Time each of ``fns`` in turn, ``rounds`` rounds of :func:`seconds`
+    (``reps`` calls) each, after one warm-up call each (``warm``: the JIT
+    compilation). ``{key: [seconds per call, one per round]}``, or
+    ``{key: reduce(those)}`` (e.g. ``np.median``)."""
+    if warm:
+        for fn in fns.values():
+            timed(fn)
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            times[k].append(seconds(fn, reps))
+    return times if reduce is None else {k: float(reduce(v)) for k, v in times.items()}
+
+
+def _evaluated(value):
+    """``value``, evaluated (``dr.eval``) when it is not ``None``."""
+    if value is not None:
+        import drjit as dr
+
+        dr.eval(value)
+    return value
