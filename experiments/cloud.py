@@ -39,6 +39,7 @@ import numpy as np
 from si_mitsuba.study import scaffold
 from si_mitsuba.study.output import digest, read_json_or_none, save_figure, write_json
 from si_mitsuba.study.report import Figure, Finding, Section, Table
+from si_mitsuba.study.timing import timed
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 SCENE = SCENES / "cloud.xml"
@@ -239,7 +240,6 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
     displayed mean at the :data:`CHECKPOINTS`, the Fig. 7 images."""
 
     def compute(key, checkpoint):
-        import drjit as dr
 
         from si_mitsuba.study.images import write_exr, write_png
         from si_mitsuba.study.metrics import relative_l1
@@ -275,18 +275,14 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
         }
         total = 0.0
         for m in range(1, steps + 1):
-            t0 = time.perf_counter()
-            it.step(op, sampler, 1)
-            dr.sync_thread()
-            dt = time.perf_counter() - t0
+            _, dt = timed(lambda: it.step(op, sampler, 1))
             if m == 1:
                 rec["first_step_seconds"] = dt  # JIT compilation: kept apart
             else:
                 total += dt
             if m in at:
-                t0 = time.perf_counter()
-                img = display(op, it, rays, shape)
-                rec["view_seconds"].append(time.perf_counter() - t0)
+                img, view = timed(lambda: display(op, it, rays, shape))
+                rec["view_seconds"].append(view)
                 rec["at"].append(m)
                 rec["seconds"].append(total)
                 rec["error"].append(relative_l1(img, reference))

@@ -19,7 +19,6 @@ Each (setting, generator, seed) curve is one resumable piece
 
 from __future__ import annotations
 
-import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +42,7 @@ from si_mitsuba.study.scaffold import (
     seeds,
     series,
 )
+from si_mitsuba.study.timing import timed
 from si_mitsuba.transport.settings import PAPER
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
@@ -116,7 +116,6 @@ def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
 
 
 def _curve_piece(scene_ref, sc, gen, seed, setting, solution, path_image, out):
-    import drjit as dr
 
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1, relative_l1
@@ -128,11 +127,7 @@ def _curve_piece(scene_ref, sc, gen, seed, setting, solution, path_image, out):
 
         def measure(it, bm):
             L, A = it.patch_radiance(), it.patch_areas()
-            t0 = time.perf_counter()
-            img = it.render_mean(scene, seed=0, spp=sc.display_spp)
-            dr.eval(img)
-            dr.sync_thread()
-            render_seconds = time.perf_counter() - t0
+            img, render_seconds = timed(lambda: it.render_mean(scene, seed=0, spp=sc.display_spp))
             img = np.asarray(img)
             rec = {
                 "patch_error": patch_relative_l1(L, solution, A),

@@ -10,7 +10,6 @@ the path image); a second run at the same scale reuses what is there.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from si_mitsuba.study.output import read_json_or_none, write_json
 from si_mitsuba.study.report import Figure, Section, Table
 from si_mitsuba.study.runner import signature
 from si_mitsuba.study.scaffold import Scale
+from si_mitsuba.study.timing import timed
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 
@@ -63,7 +63,6 @@ def _path_image(out: Path):
 
 
 def run(out: Path, full: bool) -> list[Section]:
-    import drjit as dr
     import mitsuba as mi
 
     import si_mitsuba  # noqa: F401
@@ -84,12 +83,10 @@ def run(out: Path, full: bool) -> list[Section]:
 
     ref = _path_image(out) if "path" in result else None
     if ref is None:
-        t0 = time.perf_counter()
-        image = mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=sc.path_spp)
-        dr.eval(image)
-        dr.sync_thread()
+        path = mi.load_dict({"type": "path", "max_depth": -1})
+        image, seconds = timed(lambda: mi.render(scene, integrator=path, spp=sc.path_spp))
         _save(image, out / "path")
-        result["path"] = {"spp": sc.path_spp, "max_depth": -1, "seconds": time.perf_counter() - t0}
+        result["path"] = {"spp": sc.path_spp, "max_depth": -1, "seconds": seconds}
         write_json(result_file, result)
         ref = _path_image(out)
 
@@ -100,12 +97,8 @@ def run(out: Path, full: bool) -> list[Section]:
         runs.clear()
         elapsed, done = 0.0, 0
         for c in checkpoints:
-            t0 = time.perf_counter()
-            integ.step(scene, c - 1 - done)
-            image = mi.render(scene)  # the c-th step and its image
-            dr.eval(image)
-            dr.sync_thread()
-            elapsed += time.perf_counter() - t0
+            image, seconds = timed(lambda n=c - 1 - done: integ.step(scene, n) or mi.render(scene))  # the c-th step
+            elapsed += seconds
             done = c
             _save(image, out / f"si_{c}")
             err = float(np.abs(np.asarray(image) - ref).sum() / np.abs(ref).sum())

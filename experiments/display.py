@@ -26,7 +26,6 @@ curves, ``error_time.png`` and the images of the last checkpoint.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import numpy as np
 
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.scaffold import Scale, checkpoints, load_integrator
+from si_mitsuba.study.timing import timed
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 DISPLAYS = ("nee", "smooth", "patch")
@@ -117,19 +117,6 @@ def scale(full: bool) -> DisplayScale:
 
 
 # ------------------------------------------------------------ one scene's run
-def _timed(fn):
-    """``(value, seconds)`` of ``fn()``, the clock read after ``dr.sync_thread()`` on both sides."""
-    import drjit as dr
-
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    value = fn()
-    if value is not None:
-        dr.eval(value)
-    dr.sync_thread()
-    return value, time.perf_counter() - t0
-
-
 def path_spps(spps, pixels: int, most: int) -> tuple:
     """``spps`` and, for a film of ``pixels`` smaller than the study's
     largest (``most``), doublings of its last spp up to the same samples in
@@ -170,15 +157,15 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
     runs = {r: integs[r] for r in set(_RUN_OF.values())}
     first = {}
     for r, integ in runs.items():
-        _, first[r] = _timed(lambda i=integ: i.step(scene, 1))  # atlas build and JIT compilation
+        _, first[r] = timed(lambda i=integ: i.step(scene, 1))  # atlas build and JIT compilation
     other.prepare(scene)
     for integ in integs.values():  # the display kernels' compilation
-        _timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))
+        timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))
     rows, done, elapsed = [], 1, dict.fromkeys(runs, 0.0)
     for c in checkpoints(sc.steps, sc.per_decade):
         if c > done:
             for r, integ in runs.items():
-                _, t = _timed(lambda i=integ, n=c - done: i.step(scene, n))
+                _, t = timed(lambda i=integ, n=c - done: i.step(scene, n))
                 elapsed[r] += t
             done = c
         # The patch display shows the same mean: a copy of the iteration's state (public API).
@@ -187,7 +174,7 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
             steps_seconds = elapsed[_RUN_OF[d]]
             spps = list(sc.display_spps)
             for spp in spps:
-                image, t = _timed(lambda i=integs[d], n=spp, s=c: i.render_mean(scene, spp=n, seed=s))
+                image, t = timed(lambda i=integs[d], n=spp, s=c: i.render_mean(scene, spp=n, seed=s))
                 image = np.asarray(image)
                 rows.append(
                     {

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +32,7 @@ import numpy as np
 from si_mitsuba.study.output import digest, read_json, read_json_or_none, save_figure, write_json
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.scaffold import Scale
+from si_mitsuba.study.timing import timed
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT / "scenes" / "sierpinski.xml"
@@ -89,7 +89,6 @@ def _mesh(level: int, out: Path) -> Path:
 def _curve(gen: str, params: dict, cfg: SierpinskiScale, reference: np.ndarray, out: Path) -> dict:
     """One continuous run with ``gen`` as transport sampler: error against
     the path reference at each checkpoint, step seconds, images."""
-    import drjit as dr
 
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import relative_l1
@@ -100,11 +99,7 @@ def _curve(gen: str, params: dict, cfg: SierpinskiScale, reference: np.ndarray, 
     integ.display = "patch"  # the paper's display (each hit shows its patch's mean)
     rows, done, elapsed = [], 0, 0.0
     for c in cfg.checkpoints:
-        dr.sync_thread()
-        t0 = time.perf_counter()
-        integ.step(scene, c - done)
-        dr.sync_thread()
-        elapsed += time.perf_counter() - t0
+        elapsed += timed(lambda n=c - done: integ.step(scene, n))[1]
         done = c
         image = np.asarray(integ.render_mean(scene))
         rows.append({"steps": c, "seconds": elapsed, "relative_l1_vs_path": relative_l1(image, reference)})

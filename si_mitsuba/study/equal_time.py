@@ -10,10 +10,10 @@ building the integrator, its JIT warm-up and the error evaluation do not.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 
 from ..checks import check_float
+from .timing import timed
 
 
 def warm_integrator(props: dict, scene, prepare: Callable | None = None):
@@ -48,7 +48,6 @@ def run_interleaved(
     ``seconds``). One dict per integrator: ``seconds`` (its step time),
     ``steps``, ``values`` (the measures), ``at_steps`` (the step count of
     each)."""
-    import drjit as dr
 
     seconds = check_float(seconds, "run_interleaved: seconds", 0.0, None, lo_open=True)
     slice_seconds = check_float(slice_seconds, "run_interleaved: slice_seconds", 0.0, None, lo_open=True)
@@ -58,11 +57,7 @@ def run_interleaved(
         for integ, r in zip(integrators, runs):
             stop = min(r["seconds"] + slice_seconds, seconds)
             while r["seconds"] < stop:
-                dr.sync_thread()
-                t0 = time.perf_counter()
-                integ.step(scene, 1)
-                dr.sync_thread()
-                r["seconds"] += time.perf_counter() - t0
+                r["seconds"] += timed(lambda integ=integ: integ.step(scene, 1))[1]
                 r["steps"] += 1
                 while len(r["values"]) < len(marks) and r["seconds"] >= marks[len(r["values"])]:
                     r["values"].append(measure(integ))

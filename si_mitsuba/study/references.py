@@ -31,7 +31,6 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +41,7 @@ from ..errors import StudyError
 from .images import read_exr, write_exr
 from .metrics import relative_l1
 from .output import read_json_if, write_json
+from .timing import timed
 
 # Samples per pixel of one mi.render call: bounds the wavefront (and memory).
 PASS_SPP = 64
@@ -171,7 +171,6 @@ def render_path(
     ``integrator`` in passes of at most :data:`PASS_SPP`, averaged in
     float64 with weights by the pass's spp. ``seconds`` is the rendering
     time (each pass evaluated and synchronised)."""
-    import drjit as dr
     import mitsuba as mi
 
     spp = _check_int("spp", spp, 1)
@@ -192,11 +191,12 @@ def render_path(
     seconds = 0.0
     try:
         for k, n in enumerate(passes):
-            t0 = time.perf_counter()
-            img = mi.render(scene, sensor=sensors[sensor], integrator=integrator, seed=seed * SEED_STRIDE + k, spp=n)
-            dr.eval(img)
-            dr.sync_thread()
-            seconds += time.perf_counter() - t0
+            img, dt = timed(
+                lambda k=k, n=n: mi.render(
+                    scene, sensor=sensors[sensor], integrator=integrator, seed=seed * SEED_STRIDE + k, spp=n
+                )
+            )
+            seconds += dt
             a = np.asarray(img, dtype=np.float64)
             total = a * n if total is None else total + a * n
             if bar is not None:

@@ -48,6 +48,7 @@ from . import cluster
 from .metrics import BatchMeans, MetricError
 from .output import digest, read_json_or_none, warn, write_json
 from .state import StateError, load_state, save_state
+from .timing import timed
 
 SIGNATURE_KEY = "_signature"
 """The entry of a piece's JSON that records its :func:`signature`."""
@@ -201,7 +202,6 @@ def iteration_curve(
     Returns ``{"at", "seconds", "first_step_seconds", "records"}``; resumes
     from ``checkpoint`` when that file is there (and writes it every
     ``checkpoint_seconds``)."""
-    import drjit as dr
     from tqdm import tqdm
 
     steps = int(steps)
@@ -228,10 +228,7 @@ def iteration_curve(
     last_save = time.perf_counter()
     with tqdm(total=steps, initial=done, desc=desc, unit="step", disable=not progress, leave=False) as bar:
         while done < steps:
-            t0 = time.perf_counter()
-            integrator.step(scene, 1)
-            dr.sync_thread()
-            dt = time.perf_counter() - t0
+            _, dt = timed(lambda: integrator.step(scene, 1))
             done += 1
             if done == 1:
                 rec["first_step_seconds"] = dt
