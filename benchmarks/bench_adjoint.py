@@ -8,57 +8,47 @@ noisy, only ratios mean much) and the peak resident memory each phase
 reached (``ru_maxrss``, a high-water mark of the process, so each phase only
 shows what it added to the earlier ones').
 
-    python benchmarks/bench_adjoint.py [--patches 4096] [--lines 128] [--res 64] [--spp 4] [--repeat 3]
+    python benchmarks/bench_adjoint.py [--patches 4096] [--lines 128] [--res 64] [--spp 4] [--repeat 3] [--tiny]
 """
 
 from __future__ import annotations
 
 import argparse
 import resource
-import time
 from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
+from si_mitsuba.study.scaffold import load_integrator
+from si_mitsuba.study.timing import best
 from si_mitsuba.transport.adjoint import LinearIteration, transposed_apply
 from si_mitsuba.transport.live import SceneWatch
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEYS = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")
-
-
-def best(fn, repeat: int, count: int = 1) -> float:
-    """The best of ``repeat`` rounds of ``count`` calls, per call."""
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        for _ in range(count):
-            fn()
-        dr.eval()
-        dr.sync_thread()  # the LLVM backend's kernels run asynchronously
-        times.append((time.perf_counter() - t) / count)
-    return min(times)
+TINY = {"patches": 256, "lines": 16, "res": 8, "spp": 1, "repeat": 1}  # --tiny: a check that it runs
 
 
 def rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--patches", type=int, default=4096)
     ap.add_argument("--lines", type=int, default=128)
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=3)
-    args = ap.parse_args()
+    ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
+    args = ap.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
 
     scene = mi.load_file(str(SCENE), resx=args.res, resy=args.res)
-    integ = mi.load_dict(
-        {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "adjoint_steps": 1}
-    )
+    integ = load_integrator(patches=args.patches, lines=args.lines, adjoint_steps=1)
     integ.step(scene, 5)
     results = {}
 
@@ -102,7 +92,7 @@ def main() -> None:
     ref = results["prb forward + backward"]
     print(
         f"Cornell box {args.res}^2 spp {args.spp}, patches {integ.atlas.count}, lines {args.lines}^2 x "
-        f"{integ.directions}"
+        f"{integ.operator.directions}"
     )
     for name, seconds in results.items():
         print(f"  {name:55s} {seconds * 1e3:9.3f} ms   {seconds / ref:7.3f} x prb")

@@ -10,20 +10,22 @@ the best of ``--repeat`` rounds of ``--steps`` bundles (the machines are
 shared and noisy: only ratios mean much). Build: seconds of ``build_atlas``
 for growing budgets, with and without a point light (first-shot rays).
 
-    python benchmarks/bench_atlas.py [--lines 256] [--steps 15] [--repeat 6]
+    python benchmarks/bench_atlas.py [--lines 256] [--steps 15] [--repeat 6] [--tiny]
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
+from si_mitsuba.study.timing import timed
 from si_mitsuba.transport.atlas_build import build_atlas
+
+TINY = {"lines": 16, "steps": 1, "repeat": 1, "patches": 256, "budgets": [100, 1000]}  # --tiny: a check that it runs
 
 
 @dr.syntax
@@ -60,17 +62,12 @@ def _bundle(scene, n, u):
 
 
 def _time_walk(scene, atlas, mode, lines, steps, rng):
-    best = float("inf")
-    for k in range(steps + 1):
+    times = []
+    for _ in range(steps + 1):
         u = mi.Point2f(mi.Float(float(rng.uniform())), mi.Float(float(rng.uniform())))
         dr.make_opaque(u)
-        t0 = time.perf_counter()
-        hits, acc = walk(scene, atlas, _bundle(scene, lines, u), mode)
-        dr.eval(hits, acc)
-        dr.sync_thread()
-        if k:  # the first compiles
-            best = min(best, time.perf_counter() - t0)
-    return best
+        times.append(timed(lambda u=u: walk(scene, atlas, _bundle(scene, lines, u), mode))[1])
+    return min(times[1:])  # the first compiles
 
 
 def _scenes():
@@ -95,7 +92,11 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=15, help="bundles per round")
     ap.add_argument("--repeat", type=int, default=6, help="interleaved rounds")
     ap.add_argument("--patches", type=int, default=16384)
+    ap.add_argument("--budgets", type=int, nargs="+", default=[10**3, 10**4, 10**5, 10**6], help="build budgets")
+    ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
 
     rng = np.random.default_rng(0)
     print(f"walk of a {args.lines}^2 bundle through all hits, {args.patches} patches, variant {mi.variant()}")
@@ -115,13 +116,10 @@ def main(argv=None) -> int:
     plain = mi.load_dict(mi.cornell_box())
     lit = mi.load_dict({**mi.cornell_box(), "lamp": {"type": "point", "position": [0, 0.5, 0]}})
     build_atlas(lit, patches=1024)  # compile once
-    for patches in (10**3, 10**4, 10**5, 10**6):
-        t0 = time.perf_counter()
-        a = build_atlas(plain, patches=patches)
-        t1 = time.perf_counter()
-        build_atlas(lit, patches=patches)
-        t2 = time.perf_counter()
-        print(f"  {patches:>8} budget, {a.count:>8} patches: {t1 - t0:.2f} s, with first shot {t2 - t1:.2f} s")
+    for patches in args.budgets:
+        a, t_plain = timed(lambda n=patches: build_atlas(plain, patches=n))
+        _, t_lit = timed(lambda n=patches: build_atlas(lit, patches=n))
+        print(f"  {patches:>8} budget, {a.count:>8} patches: {t_plain:.2f} s, with first shot {t_lit:.2f} s")
     return 0
 
 

@@ -16,6 +16,7 @@ optimum). The work of the client (references, figures) is not included.
 Usage::
 
     python benchmarks/bench_cluster_projection.py OUT --step-costs costs.json --workers 64
+    python benchmarks/bench_cluster_projection.py --tiny   # a made-up input of one piece per kind (a check)
 """
 
 from __future__ import annotations
@@ -23,7 +24,11 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
+import sys
+import tempfile
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _kinds(folder: Path, kind_of) -> dict:
@@ -50,12 +55,10 @@ def _steps(gen: str, setting: str, steps: int) -> int:
 
 
 def project(out: Path, step: dict) -> list[tuple[str, float]]:
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from experiments import cornell_box as cb
     from experiments import stiff_furnace as sf
     from experiments import strategies as st
+    from si_mitsuba.study.scaffold import seeds
 
     pieces = []
     q, f = cb.scale(False), cb.scale(True)
@@ -63,22 +66,22 @@ def project(out: Path, step: dict) -> list[tuple[str, float]]:
         kinds = _kinds(out / "cornell_box" / "curves", lambda r: (r["setting"], r["generator"]))
         for (setting, gen), sec in kinds.items():
             ratio = step[f"cornell_{setting}_full"] / step[f"cornell_{setting}_quick"]
-            steps = _steps(gen, setting, f["steps"]) / _steps(gen, setting, q["steps"])
-            n = f["seeds"] if gen in cb.SEEDED else 1
+            steps = _steps(gen, setting, f.steps) / _steps(gen, setting, q.steps)
+            n = len(seeds(gen, f.seeds))
             pieces += [(f"cornell {setting} {gen}", sec * steps * ratio)] * n
     q, f = st.scale(False), st.scale(True)
     if (out / "strategies" / "curves").is_dir():
         ratio = step["cornell_defaults_full"] / step["cornell_defaults_quick"]  # the same lines and patches
         kinds = _kinds(out / "strategies" / "curves", lambda r: (r["strategy"], r["generator"]))
         for (strategy, gen), sec in kinds.items():
-            n = f["seeds"] if gen in st.SEEDED else 1
-            pieces += [(f"strategies {strategy} {gen}", sec * f["steps"] / q["steps"] * ratio)] * n
+            n = len(seeds(gen, f.seeds))
+            pieces += [(f"strategies {strategy} {gen}", sec * f.steps / q.steps * ratio)] * n
     q, f = sf.scale(False), sf.scale(True)
     if (out / "stiff_furnace" / "curves").is_dir():
         ratio = step["furnace_defaults_full"] / step["furnace_defaults_quick"]
         kinds = _kinds(out / "stiff_furnace" / "curves", lambda r: (r["rho"], json.dumps(r["options"], sort_keys=True)))
         for (rho, opts), sec in kinds.items():
-            pieces += [(f"furnace {rho} {opts}", sec * f["steps"] / q["steps"] * ratio)] * f["seeds"]
+            pieces += [(f"furnace {rho} {opts}", sec * f.steps / q.steps * ratio)] * f.seeds
     return pieces
 
 
@@ -90,13 +93,38 @@ def makespan(costs: list[float], workers: int) -> float:
     return max(load)
 
 
+def tiny_input(folder: Path) -> tuple[Path, dict]:
+    """A made-up quick run (one piece of each kind, a second each) and
+    step costs (twice as much a full step), to check the projection runs."""
+    from experiments import cornell_box as cb
+
+    pieces = {
+        "cornell_box": [{"setting": s, "generator": g} for s in cb.SETTINGS for g in ("rand", "pi_powers")],
+        "strategies": [{"strategy": s, "generator": "rand"} for s in ("directions", "shooting")],
+        "stiff_furnace": [{"rho": 0.9, "options": {}}],
+    }
+    for study, records in pieces.items():
+        (folder / study / "curves").mkdir(parents=True)
+        for i, r in enumerate(records):
+            (folder / study / "curves" / f"{i}.json").write_text(json.dumps({**r, "piece_seconds": 1.0}))
+    names = [f"cornell_{s}" for s in cb.SETTINGS] + ["furnace_defaults"]
+    return folder, {f"{n}_{scale}": cost for n in names for scale, cost in (("quick", 1.0), ("full", 2.0))}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("out", type=Path)
-    ap.add_argument("--step-costs", type=Path, required=True)
+    ap.add_argument("out", type=Path, nargs="?")
+    ap.add_argument("--step-costs", type=Path)
     ap.add_argument("--workers", type=int, nargs="*", default=[1, 2, 64])
+    ap.add_argument("--tiny", action="store_true", help="project a made-up input instead (a check that it runs)")
     args = ap.parse_args(argv)
-    pieces = project(args.out, json.loads(args.step_costs.read_text()))
+    if args.tiny:
+        with tempfile.TemporaryDirectory() as tmp:
+            pieces = project(*tiny_input(Path(tmp)))
+    elif args.out is None or args.step_costs is None:
+        ap.error("OUT and --step-costs are needed (or --tiny)")
+    else:
+        pieces = project(args.out, json.loads(args.step_costs.read_text()))
     costs = [c for _, c in pieces]
     print(
         f"{len(pieces)} full-scale pieces, {sum(costs) / 3600:.1f} h of one core in all, "

@@ -24,6 +24,7 @@ machine: the slopes are what to read, not the absolute times.
 
     .venv/bin/python benchmarks/bench_cost.py --out out/bench_cost.json           # 10^3..10^6, 64..1024
     .venv/bin/python benchmarks/bench_cost.py --quick --out out/bench_cost.json   # 10^3..10^5, 64..256
+    .venv/bin/python benchmarks/bench_cost.py --tiny    # levels 2, 3, lines 16, 32: a check that it runs
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import argparse
 import gc
 import platform
 import sys
-import time
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -46,6 +47,7 @@ import numpy as np  # noqa: E402
 import si_mitsuba  # noqa: E402,F401
 from scenes.sierpinski import ensure_ply  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
+from si_mitsuba.study.timing import timed  # noqa: E402
 from si_mitsuba.transport.atlas_build import build_atlas  # noqa: E402
 from si_mitsuba.transport.directions import RandomDirections  # noqa: E402
 from si_mitsuba.transport.iteration import StochasticIteration  # noqa: E402
@@ -59,8 +61,11 @@ except ImportError as e:  # the shooting/combined operators are not in this chec
     MISSING = f"si_mitsuba.transport.strategies not importable ({e}): shooting and combined left out"
 
 SCENE = ROOT / "scenes" / "sierpinski.xml"
-QUICK = {"levels": (4, 5, 6, 7), "lines": (64, 128, 256), "line_level": 5}
-FULL = {"levels": (4, 5, 6, 7, 8, 9), "lines": (64, 128, 256, 512, 1024), "line_level": 6}
+SCALES = {
+    "tiny": {"levels": (2, 3), "lines": (16, 32), "line_level": 2},
+    "quick": {"levels": (4, 5, 6, 7), "lines": (64, 128, 256), "line_level": 5},
+    "full": {"levels": (4, 5, 6, 7, 8, 9), "lines": (64, 128, 256, 512, 1024), "line_level": 6},
+}
 PATCH_SWEEP_LINES = 256
 
 
@@ -112,15 +117,13 @@ def time_steps(builders, reps: int, rounds: int) -> list[dict]:
     for build in builders:
         before = held_bytes()
         op, it, s = build()
-        t0 = time.perf_counter()
-        it.step(op, s, 2)
-        dr.sync_thread()
+        _, warm = timed(lambda: it.step(op, s, 2))
         entries.append(
             {
                 "op": op,
                 "it": it,
                 "sampler": s,
-                "warm": time.perf_counter() - t0,
+                "warm": warm,
                 "held": held_bytes() - before,
                 "step": 0,
                 "means": [],
@@ -129,12 +132,7 @@ def time_steps(builders, reps: int, rounds: int) -> list[dict]:
     for _ in range(rounds):
         for e in entries:
             base = held_bytes()
-            times = []
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                e["it"].step(e["op"], e["sampler"], 1)
-                dr.sync_thread()
-                times.append(time.perf_counter() - t0)
+            times = [timed(lambda e=e: e["it"].step(e["op"], e["sampler"], 1))[1] for _ in range(reps)]
             e["step"] = max(e["step"], int(dr.detail.malloc_watermark(dr.backend_v(mi.Float))) - base)
             e["means"].append(float(np.mean(times)))
     return [
@@ -223,8 +221,8 @@ def fits(rows) -> dict:
     return out
 
 
-def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, rounds: int = 3, log=print) -> dict:
-    cfg = QUICK if quick else FULL
+def run(scale: str, out: Path | None, mesh_dir: Path, reps: int, rounds: int = 3, log=print) -> dict:
+    cfg = SCALES[scale]
     rows = []
     levels = sorted(set(cfg["levels"]) | {cfg["line_level"]})
     for level in levels:
@@ -255,9 +253,9 @@ def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, rounds: int = 
                 f"depth {depth:5.2f}{'' if r['finite'] else '  NON-FINITE MEAN'}"
             )
         if out is not None:
-            write_json(out, result(rows, quick, reps, rounds))
+            write_json(out, result(rows, scale, reps, rounds))
         del scene, atlas
-    res = result(rows, quick, reps, rounds)
+    res = result(rows, scale, reps, rounds)
     for k, v in res["fits"].items():
         log(f"[fit] {k:50s} k = {'n/a' if v is None else f'{v:.2f}'}")
     if MISSING:
@@ -267,9 +265,9 @@ def run(quick: bool, out: Path | None, mesh_dir: Path, reps: int, rounds: int = 
     return res
 
 
-def result(rows, quick, reps, rounds) -> dict:
+def result(rows, scale, reps, rounds) -> dict:
     return {
-        "scale": "quick" if quick else "full",
+        "scale": scale,
         "reps": reps,
         "rounds": rounds,
         "strategies": list(strategies()),
@@ -287,19 +285,24 @@ def result(rows, quick, reps, rounds) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="10^3..10^5 patches, 64..256 lines")
+    ap.add_argument("--tiny", action="store_true", help="levels 2, 3, lines 16, 32, one rep (a check that it runs)")
     ap.add_argument("--out", type=Path, help="JSON file for the table and the fits")
     ap.add_argument(
         "--mesh-dir",
         type=Path,
-        default=ROOT / "out" / "sierpinski_meshes",
-        help="where the Sierpinski PLY files are generated (default out/sierpinski_meshes)",
+        help="where the Sierpinski PLY files are generated (default out/sierpinski_meshes; --tiny: a temporary one)",
     )
     ap.add_argument("--reps", type=int, default=3, help="timed steps per configuration and round (default 3)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds, median taken (default 3)")
     args = ap.parse_args(argv)
     if args.reps < 1 or args.rounds < 1:
         ap.error(f"--reps and --rounds must be >= 1, got {args.reps} and {args.rounds}")
-    run(args.quick, args.out, args.mesh_dir, args.reps, args.rounds)
+    scale = "tiny" if args.tiny else "quick" if args.quick else "full"
+    if args.tiny:
+        args.reps = args.rounds = 1
+    with tempfile.TemporaryDirectory() as tmp:
+        mesh_dir = args.mesh_dir or (Path(tmp) if args.tiny else ROOT / "out" / "sierpinski_meshes")
+        run(scale, args.out, mesh_dir, args.reps, args.rounds)
     return 0
 
 

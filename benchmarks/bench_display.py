@@ -15,42 +15,24 @@ interleaved and each clock read after ``dr.sync_thread()``:
 read the mean the iteration keeps already); ``smooth`` makes the iteration
 keep its direct part too, which is the step ratio printed.
 
-    .venv/bin/python benchmarks/bench_display.py [--res 256] [--spp 16] [--reps 5]
+    .venv/bin/python benchmarks/bench_display.py [--res 256] [--spp 16] [--reps 5] [--tiny]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import time
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401
+from si_mitsuba.study.scaffold import load_integrator
+from si_mitsuba.study.timing import interleaved
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
-
-
-def _seconds(fn) -> float:
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    dr.eval(fn())
-    dr.sync_thread()
-    return time.perf_counter() - t0
-
-
-def interleaved(jobs: dict, reps: int) -> dict:
-    """Median seconds of each job, the jobs run in turn ``reps`` times (after one warm-up each)."""
-    for fn in jobs.values():
-        _seconds(fn)
-    times = {k: [] for k in jobs}
-    for _ in range(reps):
-        for k, fn in jobs.items():
-            times[k].append(_seconds(fn))
-    return {k: float(np.median(v)) for k, v in times.items()}
+TINY = {"res": 16, "spp": 1, "reps": 1, "patches": 256, "lines": 16}  # --tiny: a check that it runs
 
 
 def main(argv=None) -> None:
@@ -58,11 +40,16 @@ def main(argv=None) -> None:
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
     args = ap.parse_args(argv)
+    size = {}  # the integrators' defaults
+    if args.tiny:
+        vars(args).update(TINY)
+        size = {"patches": args.patches, "lines": args.lines}
 
     scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx=str(args.res), resy=str(args.res))
     displays = ("nee", "patch", "gather", "smooth")
-    integs = {d: mi.load_dict({"type": "stochastic_iteration", "display": d}) for d in displays}
+    integs = {d: load_integrator(display=d, **size) for d in displays}
     for integ in integs.values():
         integ.step(scene, 5)
     path = mi.load_dict({"type": "path", "max_depth": -1})
@@ -74,7 +61,7 @@ def main(argv=None) -> None:
     nee, smooth = integs["nee"], integs["smooth"]
     jobs["step"] = lambda: nee.step(scene, 1) or nee.iteration.current
     jobs["step_direct"] = lambda: smooth.step(scene, 1) or smooth.iteration.current
-    t = interleaved(jobs, args.reps)
+    t = interleaved(jobs, args.reps, reduce=np.median)
     per = {k: v / spp for k, v in t.items() if not k.startswith("step")}
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"Cornell box {args.res}^2, {spp} spp per render, median of {args.reps} (load average {load}):")

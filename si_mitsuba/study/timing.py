@@ -34,6 +34,11 @@ def seconds(fn: Callable[[], Any], reps: int = 1) -> float:
     return timed(calls)[1] / reps
 
 
+def best(fn: Callable[[], Any], repeat: int, reps: int = 1) -> float:
+    """The least of ``repeat`` rounds of :func:`seconds` (``reps`` calls), per call."""
+    return min(seconds(fn, reps) for _ in range(repeat))
+
+
 def interleaved(
     fns: Mapping[Hashable, Callable[[], Any]],
     rounds: int,
