@@ -23,7 +23,7 @@ display's is (two seeds at a lower spp, scaled by ``sqrt(spp / ref_spp)``).
 Errors of independent parts add roughly in quadrature (pixel errors, not
 their L1, add so exactly). Times are wall seconds after ``dr.sync_thread()``.
 
-    python benchmarks/bench_display_limits.py [--res 128] [--patches 4096 16384 65536] [--steps 1000]
+    python benchmarks/bench_display_limits.py [--res 128] [--patches 4096 16384 65536] [--steps 1000] [--tiny]
 """
 
 from __future__ import annotations
@@ -31,19 +31,20 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import time
+import tempfile
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
 from si_mitsuba.study.metrics import relative_l1
 from si_mitsuba.study.references import load_scene, path_integrator, path_reference
-from si_mitsuba.study.scaffold import checkpoints
+from si_mitsuba.study.scaffold import checkpoints, load_integrator, sampler
+from si_mitsuba.study.timing import timed
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
+TINY = {"res": 8, "patches": [128], "lines": 8, "steps": 10, "spp": 1, "hi_spp": 4, "ref_spp": 16}  # --tiny
 
 
 def image(integrator, scene, spp: int, seed: int) -> np.ndarray:
@@ -65,12 +66,22 @@ def main(argv=None) -> None:
     ap.add_argument("--spp", type=int, default=16, help="the display's spp a user would take")
     ap.add_argument("--hi-spp", type=int, default=1024, help="the display's spp that removes most of its noise")
     ap.add_argument("--ref-spp", type=int, default=8192)
-    ap.add_argument("--cache", type=Path, default=Path("out/bench_display_limits"))
+    ap.add_argument("--cache", type=Path, help="the reference's folder (default out/bench_display_limits)")
+    ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = args.cache or (Path(tmp) if args.tiny else Path("out/bench_display_limits"))
+        table(args, cache)
+
+
+def table(args, cache: Path) -> None:
+    """Print the table of ``args`` (the reference's path image cached in ``cache``)."""
 
     params = {"resx": args.res, "resy": args.res}
     scene = load_scene(SCENE, params)
-    ref = path_reference(SCENE, spp=args.ref_spp, seed=0, params=params, cache_dir=args.cache).image
+    ref = path_reference(SCENE, spp=args.ref_spp, seed=0, params=params, cache_dir=cache).image
     path = path_integrator()
     probe = 256
     a, b = (np.asarray(mi.render(scene, integrator=path, spp=probe, seed=s), np.float64) for s in (11, 12))
@@ -84,27 +95,13 @@ def main(argv=None) -> None:
         f"{'floor':>7} {'hi-spp':>7}   (errors at {args.spp} spp; display's noise at {args.hi_spp} spp in 'hi-spp')"
     )
     for patches in args.patches:
-        chains = [
-            mi.load_dict(
-                {
-                    "type": "stochastic_iteration",
-                    "patches": patches,
-                    "lines": args.lines,
-                    "sampler": {"type": "pcg32", "seed": seed},
-                }
-            )
-            for seed in (0, 1)
-        ]
+        chains = [load_integrator(patches=patches, lines=args.lines, sampler=sampler("pcg32", s)) for s in (0, 1)]
         done, seconds = 0, 0.0
         for c in checkpoints(args.steps, args.per_decade):
             for chain in chains:
-                dr.sync_thread()
-                t0 = time.perf_counter()
-                chain.step(scene, c - done)
-                dr.eval(chain.iteration.current)
-                dr.sync_thread()
+                _, dt = timed(lambda ch=chain, n=c - done: ch.step(scene, n) or ch.iteration.current)
                 if chain is chains[0]:
-                    seconds += time.perf_counter() - t0
+                    seconds += dt
             done = c
             A = chains[0]
             low1, low2 = image(A, scene, args.spp, 1), image(A, scene, args.spp, 2)

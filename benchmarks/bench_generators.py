@@ -11,12 +11,12 @@ mt19937 and truerandom lanes are bound by the host (their refills); the
 in-register generators are not.
 
     python benchmarks/bench_generators.py [--n 1000000] [--width 16384] [--steps 256] [--repeat 3] [--pi] [--pi-max]
+    python benchmarks/bench_generators.py --tiny   # 1000 values, 64 lanes x 16 steps: a check that it runs
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 import drjit as dr
 import numpy as np
@@ -24,6 +24,9 @@ import numpy as np
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
 from si_mitsuba import generators as G
 from si_mitsuba.generators._jit import backend
+from si_mitsuba.study.timing import best, timed
+
+TINY = {"n": 1000, "width": 64, "steps": 16, "repeat": 1}  # --tiny: a check that it runs
 
 
 @dr.syntax
@@ -38,16 +41,6 @@ def draw(lanes, steps):
     return acc
 
 
-def _best(fn, repeat: int) -> float:
-    fn()  # warm-up: compilation, caches
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=10**6, help="host values per timing (default 10^6)")
@@ -56,12 +49,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--pi", action="store_true", help="time the exact pi_powers computation (10^3, 10^4)")
     ap.add_argument("--pi-max", action="store_true", help="with --pi: also for PI_POWERS_MAX (minutes)")
+    ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
 
     m = backend()
     n, W, S = args.n, args.width, args.steps
     numpy_mt = np.random.Generator(np.random.MT19937(1))
-    t_np = _best(lambda: numpy_mt.random(n), args.repeat)
+    t_np = best(lambda: numpy_mt.random(n), args.repeat, warm=True)
     base = n / t_np
     print(
         f"numpy MT19937 .random: {base / 1e6:.1f} M values/s (host, n = {n}); "
@@ -70,7 +66,7 @@ def main(argv=None) -> int:
     print(f"{'generator':<12}{'host Mval/s':>12}{'host ratio':>12}{'lanes Mval/s':>14}{'lanes ratio':>13}")
     for name in G.names():
         host_n = min(n, G.PI_POWERS_MAX) if name == "pi_powers" else n
-        t_host = _best(lambda: G.create(name, 1).uniform(host_n), args.repeat)
+        t_host = best(lambda: G.create(name, 1).uniform(host_n), args.repeat, warm=True)
         host_rate = host_n / t_host
         seeds = [0] * W if G.is_deterministic(name) else list(range(1, W + 1))
         lanes = G.lanes(name, seeds, block=S)
@@ -83,10 +79,9 @@ def main(argv=None) -> int:
                     lanes = G.lanes(name, seeds, block=S)
                 else:
                     lanes.refill()
-            dr.eval(draw(lanes, steps), lanes)
-            dr.sync_thread()  # eval is asynchronous: wait for the kernel
+            return draw(lanes, steps), lanes
 
-        lanes_rate = W * S / _best(run_lanes, args.repeat)
+        lanes_rate = W * S / best(run_lanes, args.repeat, warm=True)
         print(
             f"{name:<12}{host_rate / 1e6:>12.2f}{host_rate / base:>12.3f}"
             f"{lanes_rate / 1e6:>14.1f}{lanes_rate / base:>13.3f}"
@@ -97,9 +92,8 @@ def main(argv=None) -> int:
 
         sizes = [10**3, 10**4] + ([G.PI_POWERS_MAX] if args.pi_max else [])
         for size in sizes:
-            t0 = time.perf_counter()
-            compute_pi_powers(size)
-            print(f"pi_powers exact, {size} values (no cache): {time.perf_counter() - t0:.2f} s")
+            seconds = timed(lambda n=size: compute_pi_powers(n))[1]
+            print(f"pi_powers exact, {size} values (no cache): {seconds:.2f} s")
     return 0
 
 

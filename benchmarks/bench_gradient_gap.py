@@ -20,13 +20,12 @@ the noise that mean still has (one pass's over ``sqrt(n)``): a gap of the
 mean well above its noise and ``prb``'s is a bias; one that falls with the
 passes as ``1 / sqrt(n)`` was noise.
 
-    python benchmarks/bench_gradient_gap.py [--patches 256 1024 4096] [--res 32] [--steps 1000] [--si-seeds 4]
+    python benchmarks/bench_gradient_gap.py [--patches 256 1024 4096] [--res 32] [--steps 1000] [--si-seeds 4] [--tiny]
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import drjit as dr
@@ -34,10 +33,23 @@ import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
+from si_mitsuba.study.scaffold import load_integrator, sampler
+from si_mitsuba.study.timing import timed
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEYS = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")
 DISPLAYS = ("nee", "patch", "gather")
+TINY = {  # --tiny: a check that it runs
+    "patches": [64],
+    "res": 8,
+    "steps": 3,
+    "lines": 8,
+    "spp": 1,
+    "si_seeds": 2,
+    "prb_spp": 1,
+    "prb_seeds": 2,
+    "target_spp": 4,
+}
 
 
 def gradient(scene, params, integrator, target, spp: int, seed: int) -> np.ndarray:
@@ -73,7 +85,7 @@ def spread(passes: list, reference: np.ndarray) -> dict:
     }
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--patches", type=int, nargs="+", default=[256, 1024, 4096])
     ap.add_argument("--displays", nargs="+", default=list(DISPLAYS), choices=DISPLAYS)
@@ -85,7 +97,10 @@ def main() -> None:
     ap.add_argument("--prb-spp", type=int, default=256)
     ap.add_argument("--prb-seeds", type=int, default=8)
     ap.add_argument("--target-spp", type=int, default=4096)
-    args = ap.parse_args()
+    ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
+    args = ap.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
     if args.si_seeds < 2:
         ap.error(f"--si-seeds must be >= 2 (their spread is SI's noise), got {args.si_seeds}")
     if args.prb_seeds < 2:
@@ -101,15 +116,15 @@ def main() -> None:
         dr.enable_grad(params[k])
     params.update()
 
-    t = time.perf_counter()
     prb = mi.load_dict({"type": "prb", "max_depth": -1})
-    passes = [gradient(scene, params, prb, target, args.prb_spp, s) for s in range(args.prb_seeds)]
-    dr.sync_thread()
+    passes, prb_seconds = timed(
+        lambda: [gradient(scene, params, prb, target, args.prb_spp, s) for s in range(args.prb_seeds)]
+    )
     g_prb = np.mean(passes, axis=0)
     noise = gap(np.mean(passes[0::2], axis=0), np.mean(passes[1::2], axis=0)) / 2
     print(f"Cornell box {args.res}^2, MSE against path {args.target_spp} spp, colours at grey 0.5")
     print(
-        f"prb: {args.prb_seeds} x {args.prb_spp} spp ({time.perf_counter() - t:.1f} s); its own noise "
+        f"prb: {args.prb_seeds} x {args.prb_spp} spp ({prb_seconds:.1f} s); its own noise "
         f"(even/odd halves, halved) {noise:.4f}"
     )
     print(f"  prb gradient {np.round(g_prb, 6).tolist()}")
@@ -119,28 +134,22 @@ def main() -> None:
     )
     header = ("patches", "count", "display", "pass gap", "pass noise", "mean gap", "mean noise", "seconds")
     print(f"{header[0]:>8} {header[1]:>6} {header[2]:>8} " + " ".join(f"{h:>10}" for h in header[3:]))
+
+    def si_pass(budget, display, seed):
+        """``(patch count, gradient)`` of one stochastic-iteration pass."""
+        integ = load_integrator(
+            patches=budget, lines=args.lines, adjoint_steps=args.steps, display=display, sampler=sampler("pcg32", seed)
+        )
+        integ.step(scene, args.steps - 1)
+        return int(integ.atlas.count), gradient(scene, params, integ, target, args.spp, seed)
+
     for budget in args.patches:
         for display in args.displays:
-            t = time.perf_counter()
-            grads = []
-            for seed in range(args.si_seeds):
-                integ = mi.load_dict(
-                    {
-                        "type": "stochastic_iteration",
-                        "patches": budget,
-                        "lines": args.lines,
-                        "adjoint_steps": args.steps,
-                        "display": display,
-                        "sampler": {"type": "pcg32", "seed": seed},
-                    }
-                )
-                integ.step(scene, args.steps - 1)
-                grads.append(gradient(scene, params, integ, target, args.spp, seed))
-            dr.sync_thread()
-            s = spread(grads, g_prb)
+            runs, seconds = timed(lambda b=budget, d=display: [si_pass(b, d, s) for s in range(args.si_seeds)])
+            s = spread([g for _, g in runs], g_prb)
             print(
-                f"{budget:8d} {integ.atlas.count:6d} {display:>8} {s['pass_gap']:10.4f} {s['pass_noise']:10.4f} "
-                f"{s['mean_gap']:10.4f} {s['mean_noise']:10.4f} {time.perf_counter() - t:10.1f}",
+                f"{budget:8d} {runs[-1][0]:6d} {display:>8} {s['pass_gap']:10.4f} {s['pass_noise']:10.4f} "
+                f"{s['mean_gap']:10.4f} {s['mean_noise']:10.4f} {seconds:10.1f}",
                 flush=True,
             )
 

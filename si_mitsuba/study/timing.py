@@ -34,8 +34,11 @@ def seconds(fn: Callable[[], Any], reps: int = 1) -> float:
     return timed(calls)[1] / reps
 
 
-def best(fn: Callable[[], Any], repeat: int, reps: int = 1) -> float:
-    """The least of ``repeat`` rounds of :func:`seconds` (``reps`` calls), per call."""
+def best(fn: Callable[[], Any], repeat: int, reps: int = 1, warm: bool = False) -> float:
+    """The least of ``repeat`` rounds of :func:`seconds` (``reps`` calls), per
+    call, after one warm-up call with ``warm`` (the JIT compilation, caches)."""
+    if warm:
+        timed(fn)
     return min(seconds(fn, reps) for _ in range(repeat))
 
 
