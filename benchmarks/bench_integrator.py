@@ -18,13 +18,12 @@ measured in one run (the machine is shared and noisy), printed as it comes:
             furnace against cost (step time measured interleaved)
   offset    the bias of the fixed grid offset on the two-plate form factor
 
-    .venv/bin/python benchmarks/bench_integrator.py [--only walk rays ...] [--quick]
+    .venv/bin/python benchmarks/bench_integrator.py [--only walk rays ...] [--quick | --tiny]
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import drjit as dr
@@ -32,6 +31,8 @@ import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401
+from si_mitsuba.study.scaffold import load_integrator
+from si_mitsuba.study.timing import best, interleaved, timed
 from si_mitsuba.transport.atlas_build import build_atlas
 from si_mitsuba.transport.directions import DEFAULT_DIRECTIONS, RandomDirections
 
@@ -39,30 +40,52 @@ SCENES = Path(__file__).resolve().parents[1] / "scenes"
 FORM_FACTOR_PLATES = 0.199825
 
 
-def timed(fn, reps):
-    """Seconds per call of ``fn`` (which evaluates its result), synchronised."""
-    fn()
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        fn()
-    dr.sync_thread()
-    return (time.perf_counter() - t0) / reps
+SCALES = {
+    # reps: timed calls per round; sweep_reps: per sweep point; size: the sized sections' integrators
+    "tiny": {
+        "reps": 1,
+        "sweep_reps": 1,
+        "bundle": {"patches": 256, "lines": 16},
+        "patch_sweep": (10**2, 10**3),
+        "line_sweep": (8, 16),
+        "line_ref": 16,
+        "size": {"patches": 256, "lines": 16},
+        "furnace_caps": (10, 10, 10),
+        "directions_steps": (5, 5),
+        "offset_lines": (8,),
+        "offset_steps": 5,
+    },
+    "quick": {
+        "reps": 5,
+        "sweep_reps": 3,
+        "bundle": {"patches": 16384, "lines": 256},
+        "patch_sweep": (10**3, 10**4, 10**5),
+        "line_sweep": (64, 128, 256, 512),
+        "line_ref": 256,
+        "size": {},
+        "furnace_caps": (1000, 3000, 8000),
+        "directions_steps": (400, 800),
+        "offset_lines": (8, 16, 64),
+        "offset_steps": 300,
+    },
+}
+SCALES["full"] = {
+    **SCALES["quick"],
+    "reps": 20,
+    "sweep_reps": 10,
+    "patch_sweep": (10**3, 10**4, 10**5, 10**6),
+    "line_sweep": (64, 128, 256, 512, 1024),
+    "directions_steps": (400, 2000),
+    "offset_steps": 1500,
+}
 
 
-def interleaved(fns: dict, reps: int, rounds: int = 5) -> dict:
-    """Median over rounds of each function's time, the functions alternating
-    so that load on the machine hits them alike."""
-    out = {k: [] for k in fns}
-    for f in fns.values():
-        f()
-    for _ in range(rounds):
-        for k, f in fns.items():
-            out[k].append(timed(f, reps))
-    return {k: float(np.median(v)) for k, v in out.items()}
+def step_seconds(integ, scene, reps: int) -> float:
+    """Seconds per step of ``integ`` (stepped once first: the JIT compilation)."""
+    return best(lambda: integ.step(scene, 1) or integ.iteration.current, 1, reps, warm=True)
 
 
-def sampler(seed=0):
+def transport_sampler(seed=0):
     s = mi.load_dict({"type": "independent", "seed": seed})
     s.seed(0, 1)
     return s
@@ -76,10 +99,10 @@ def furnace(rho):
     return mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
 
 
-def fixed_bundle(scene, patches=16384, lines=256, directions=DEFAULT_DIRECTIONS):
+def fixed_bundle(scene, patches, lines, directions=DEFAULT_DIRECTIONS):
     atlas = build_atlas(scene, patches)
     op = RandomDirections(scene, atlas, lines, directions)
-    o, w, active = op.bundle(*op.draw(sampler()))
+    o, w, active = op.bundle(*op.draw(transport_sampler()))
     dr.eval(o, w, active)
     return op, atlas, (o, w, active)
 
@@ -95,31 +118,33 @@ def step_fn(op, atlas, bundle):
 
 
 # ------------------------------------------------------------ sections
-def bench_walk(quick):
-    op, atlas, bundle = fixed_bundle(cornell())
+def bench_walk(sc):
+    op, atlas, bundle = fixed_bundle(cornell(), **sc["bundle"])
     t = interleaved(
-        {"step": step_fn(op, atlas, bundle), "bare": lambda: dr.eval(op.hit_counts(*bundle))}, reps=5 if quick else 20
+        {"step": step_fn(op, atlas, bundle), "bare": lambda: op.hit_counts(*bundle)}, 5, sc["reps"], np.median
     )
     ratio = t["step"] / t["bare"]
     print(
-        f"[walk] Cornell box, {atlas.count} patches, {op.directions} x 256^2 lines: step {t['step'] * 1e3:.2f} ms, "
-        f"bare walk {t['bare'] * 1e3:.2f} ms: step / bare = {ratio:.2f} "
+        f"[walk] Cornell box, {atlas.count} patches, {op.directions} x {op.lines}^2 lines: step "
+        f"{t['step'] * 1e3:.2f} ms, bare walk {t['bare'] * 1e3:.2f} ms: step / bare = {ratio:.2f} "
         f"({'PASS' if ratio <= 2 else 'FAIL'}: acceptance <= 2)"
     )
 
 
-def bench_rays(quick):
+def bench_rays(sc):
     scene = cornell()
-    op, atlas, (o, w, active) = fixed_bundle(scene)
+    op, atlas, (o, w, active) = fixed_bundle(scene, **sc["bundle"])
     hits = int(dr.sum(op.hit_counts(o, w, active))[0])
     ray = mi.Ray3f(o, w)
     t = interleaved(
         {
             "step": step_fn(op, atlas, (o, w, active)),
-            "bare": lambda: dr.eval(op.hit_counts(o, w, active)),
-            "rays": lambda: dr.eval(scene.ray_intersect_preliminary(ray, coherent=True, active=active).t),
+            "bare": lambda: op.hit_counts(o, w, active),
+            "rays": lambda: scene.ray_intersect_preliminary(ray, coherent=True, active=active).t,
         },
-        reps=5 if quick else 20,
+        5,
+        sc["reps"],
+        np.median,
     )
     n_rays = int(dr.count(active)[0])
     hits_s, bare_s, rays_s = hits / t["step"], hits / t["bare"], n_rays / t["rays"]
@@ -146,54 +171,57 @@ def integrator_bytes(integ):
     return own, atlas
 
 
-def bench_patches(quick):
+def bench_patches(sc):
     scene = cornell()
     rows = []
-    for P in (10**3, 10**4, 10**5) + (() if quick else (10**6,)):
-        integ = mi.load_dict({"type": "stochastic_iteration", "patches": P})
-        integ.step(scene, 2)
-        t = timed(lambda: integ.step(scene, 1) or dr.eval(integ.iteration.current), 3 if quick else 10)
+    for P in sc["patch_sweep"]:
+        integ = load_integrator(patches=P)
+        integ.step(scene, 1)
+        t = step_seconds(integ, scene, sc["sweep_reps"])
         own, atlas = integrator_bytes(integ)
         rows.append((P, integ.atlas.count, t, own, atlas))
     t0, m0 = rows[0][2], rows[0][3]
     for P, count, t, own, atlas in rows:
         print(
-            f"[patches] budget {P:>8}: {count:>8} patches, step {t * 1e3:7.2f} ms (x{t / t0:.2f} of 10^3), "
+            f"[patches] budget {P:>8}: {count:>8} patches, step {t * 1e3:7.2f} ms (x{t / t0:.2f} of {rows[0][0]}), "
             f"integrator arrays {own / 2**20:7.2f} MiB (x{own / m0:.0f}), atlas tables {atlas / 2**20:7.2f} MiB"
         )
 
 
-def bench_lines(quick):
+def bench_lines(sc):
     scene = cornell()
     rows = []
-    for n in (64, 128, 256, 512) + (() if quick else (1024,)):
-        integ = mi.load_dict({"type": "stochastic_iteration", "lines": n})
-        integ.step(scene, 2)
-        rows.append((n, timed(lambda: integ.step(scene, 1) or dr.eval(integ.iteration.current), 3 if quick else 10)))
-    t256 = dict(rows)[256]
+    for n in sc["line_sweep"]:
+        integ = load_integrator(lines=n, **{k: v for k, v in sc["size"].items() if k != "lines"})
+        integ.step(scene, 1)
+        rows.append((n, step_seconds(integ, scene, sc["sweep_reps"])))
+    ref = sc["line_ref"]
+    t_ref = dict(rows)[ref]
     for n, t in rows:
         print(
-            f"[lines] lines {n:>5}: step {t * 1e3:8.2f} ms = x{t / t256:.2f} of lines=256; "
-            f"per line x{(t / n**2) / (t256 / 256**2):.2f}"
+            f"[lines] lines {n:>5}: step {t * 1e3:8.2f} ms = x{t / t_ref:.2f} of lines={ref}; "
+            f"per line x{(t / n**2) / (t_ref / ref**2):.2f}"
         )
 
 
-def bench_display(quick):
+def bench_display(sc):
     scene = cornell()
     sensor = scene.sensors()[0]
-    plain = mi.load_dict({"type": "stochastic_iteration", "display": "patch"})
-    gather = mi.load_dict({"type": "stochastic_iteration", "display": "gather"})
+    plain = load_integrator(display="patch", **sc["size"])
+    gather = load_integrator(display="gather", **sc["size"])
     path = mi.load_dict({"type": "path", "max_depth": -1})
     plain.step(scene, 5)
     gather.step(scene, 5)
     t = interleaved(
         {
-            "plain": lambda: dr.eval(plain.render_mean(scene, sensor, spp=1)),
-            "gather": lambda: dr.eval(gather.render_mean(scene, sensor, spp=1)),
-            "path": lambda: dr.eval(mi.render(scene, sensor=sensor, integrator=path, spp=1)),
-            "step": lambda: plain.step(scene, 1) or dr.eval(plain.iteration.current),
+            "plain": lambda: plain.render_mean(scene, sensor, spp=1),
+            "gather": lambda: gather.render_mean(scene, sensor, spp=1),
+            "path": lambda: mi.render(scene, sensor=sensor, integrator=path, spp=1),
+            "step": lambda: plain.step(scene, 1) or plain.iteration.current,
         },
-        reps=3 if quick else 10,
+        5,
+        sc["sweep_reps"],
+        np.median,
     )
     print(
         f"[display] 256x256 at 1 spp: image of the mean {t['plain'] * 1e3:.2f} ms = x{t['plain'] / t['path']:.2f} "
@@ -207,20 +235,16 @@ def relative_l1(integ, exact):
     return float(np.sum(A[:, None] * np.abs(L - exact)) / (3 * np.sum(A) * exact))
 
 
-def bench_furnace(quick):
-    for rho, tol, cap in ((0.5, 0.01, 1000), (0.9, 0.03, 3000), (0.99, 0.10, 8000)):
+def bench_furnace(sc):
+    for (rho, tol), cap in zip(((0.5, 0.01), (0.9, 0.03), (0.99, 0.10)), sc["furnace_caps"]):
         scene = furnace(rho)
         integ = scene.integrator()
-        integ.step(scene, 2)
-        t_step = timed(lambda: integ.step(scene, 1) or dr.eval(integ.iteration.current), 5)
+        integ.step(scene, 1)
+        t_step = step_seconds(integ, scene, 5)
         integ.reset()
-        exact, m, chunk, elapsed, err = 1 / (1 - rho), 0, 10, 0.0, 1.0
+        exact, m, chunk, elapsed, err = 1 / (1 - rho), 0, min(10, cap), 0.0, 1.0
         while m < cap:
-            dr.sync_thread()
-            t0 = time.perf_counter()
-            integ.step(scene, chunk)
-            dr.sync_thread()
-            elapsed += time.perf_counter() - t0
+            elapsed += timed(lambda: integ.step(scene, chunk))[1]
             m += chunk
             err = relative_l1(integ, exact)
             if err < tol:
@@ -232,28 +256,27 @@ def bench_furnace(quick):
         )
 
 
-def bench_directions(quick):
+def bench_directions(sc):
     """Error on the stiff cube furnace after equal cost, for D per step: the
     step times are measured interleaved, the error after the number of
     steps that this cost buys."""
     D_set = (1, 3, 4, 6)
-    for rho, budget_steps_of_D3 in ((0.9, 400), (0.99, 800 if quick else 2000)):
+    for rho, budget_steps_of_D3 in zip((0.9, 0.99), sc["directions_steps"]):
         scene = furnace(rho)
-        integs = {D: mi.load_dict({"type": "stochastic_iteration", "directions": D}) for D in D_set}
+        integs = {D: load_integrator(directions=D, **sc["size"]) for D in D_set}
         for i in integs.values():
-            i.step(scene, 2)
+            i.step(scene, 1)
         t = interleaved(
-            {D: (lambda i=i: i.step(scene, 1) or dr.eval(i.iteration.current)) for D, i in integs.items()},
-            reps=3,
-            rounds=3,
+            {D: (lambda i=i: i.step(scene, 1) or i.iteration.current) for D, i in integs.items()},
+            3,
+            3,
+            np.median,
         )
         line = []
-        for D, integ in integs.items():
+        for D in integs:
             errs = []
             for seed in (1, 2):
-                integ = mi.load_dict(
-                    {"type": "stochastic_iteration", "directions": D, "sampler": {"type": "independent", "seed": seed}}
-                )
+                integ = load_integrator(directions=D, sampler={"type": "independent", "seed": seed}, **sc["size"])
                 steps = max(int(budget_steps_of_D3 * t[3] / t[D]), 1)
                 integ.step(scene, steps)
                 errs.append(relative_l1(integ, 1 / (1 - rho)))
@@ -263,13 +286,13 @@ def bench_directions(quick):
         )
 
 
-def bench_offset(quick):
-    for lines in (8, 16, 64):
+def bench_offset(sc):
+    for lines in sc["offset_lines"]:
         out = []
         for offset in ("jitter", "fixed"):
             scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
-            integ = mi.load_dict({"type": "stochastic_iteration", "lines": lines, "offset": offset, "directions": 16})
-            integ.step(scene, 300 if quick else 1500)
+            integ = load_integrator(lines=lines, offset=offset, directions=16)
+            integ.step(scene, sc["offset_steps"])
             L, A = integ.patch_radiance(), integ.patch_areas()
             recv = integ.atlas.patch_shape() == [s.id() for s in scene.shapes()].index("receiver")
             F = np.sum(L[recv, 0] * A[recv]) / np.sum(A[recv]) / 0.5
@@ -293,14 +316,15 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", nargs="*", choices=list(SECTIONS), help="run only these sections")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions, smaller sizes")
+    ap.add_argument("--tiny", action="store_true", help="one repetition, tiny sizes (a check that it runs)")
     args = ap.parse_args(argv)
+    sc = SCALES["tiny" if args.tiny else "quick" if args.quick else "full"]
     print(f"variant {mi.variant()}, mitsuba {mi.__version__}, drjit {dr.__version__}", flush=True)
     for name, fn in SECTIONS.items():
         if args.only and name not in args.only:
             continue
-        t0 = time.perf_counter()
-        fn(args.quick)
-        print(f"   ({name}: {time.perf_counter() - t0:.0f} s)", flush=True)
+        _, seconds = timed(lambda fn=fn: fn(sc))
+        print(f"   ({name}: {seconds:.0f} s)", flush=True)
 
 
 if __name__ == "__main__":
