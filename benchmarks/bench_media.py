@@ -44,6 +44,7 @@ and read as ratios (the machine is shared: absolute times are noise).
     .venv/bin/python benchmarks/bench_media.py --out out/bench_media.json
     .venv/bin/python benchmarks/bench_media.py --quick
     .venv/bin/python benchmarks/bench_media.py --quick --only phase   # just the phase sweep
+    .venv/bin/python benchmarks/bench_media.py --tiny    # 4^3 and 8^3 voxels, D = 4, 8: a check that it runs
 """
 
 from __future__ import annotations
@@ -76,6 +77,25 @@ from si_mitsuba.transport.volume import VolumeElements  # noqa: E402
 # The phase sweep's Henyey-Greenstein asymmetry: forward scattering, as in
 # clouds, with a lobe (1 - g = 0.4) wider than the bins of every n swept.
 PHASE_G = 0.6
+TINY = {
+    "phase_bins": (2, 3),
+    "phase_resolution": 4,
+    "phase_directions": 4,
+    "voxel_sweep": (4, 8),
+    "voxel_directions": 4,
+    "direction_sweep": (4, 8),
+    "direction_resolution": 4,
+    "equal": dict(
+        resolution=4,
+        directions=4,
+        steps=5,
+        width=8,
+        patches=16,
+        ref_spp=16,
+        volpath_spps=[1, 2],
+        volpath_seeds=2,
+    ),
+}
 QUICK = {
     "phase_bins": (2, 3, 4),
     "phase_resolution": 16,
@@ -114,6 +134,7 @@ FULL = {
         volpath_seeds=4,
     ),
 }
+SCALES = {"tiny": TINY, "quick": QUICK, "full": FULL}
 SECTIONS = ("cost", "phase", "equal")
 
 
@@ -212,10 +233,12 @@ def log_fits(fits: dict, log) -> None:
 
 
 def equal_time(sc: dict, folder: Path) -> dict:
-    """SI (pcg32) and volpath at equal wall time on the cloud study's scene."""
-    reference, ref_seconds = cloud.volpath_reference(sc, folder)
-    vcurve = cloud.volpath_curve(sc, reference, folder)
-    rec = cloud.run_piece(sc, "pcg32", reference, folder)("bench", None)
+    """SI (pcg32) and volpath at equal wall time on the cloud study's scene
+    (``sc``: the entries of its :class:`~experiments.cloud.CloudScale`)."""
+    scale = cloud.CloudScale.of(sc)
+    reference, ref_seconds = cloud.volpath_reference(scale, folder)
+    vcurve = cloud.volpath_curve(scale, reference, folder)
+    rec = cloud.run_piece(scale, "pcg32", reference, folder)("bench", None)
     wall = cloud._wall(rec)
     rows = []
     for m, t, e in zip(rec["at"], wall, rec["error"]):
@@ -237,9 +260,8 @@ def equal_time(sc: dict, folder: Path) -> dict:
     }
 
 
-def run(quick: bool, out: Path | None, reps: int, rounds: int, log=print, sections=SECTIONS) -> dict:
-    cfg = QUICK if quick else FULL
-    scale = "quick" if quick else "full"
+def run(scale: str, out: Path | None, reps: int, rounds: int, log=print, sections=SECTIONS) -> dict:
+    cfg = SCALES[scale]
     result = {"scale": scale, "reps": reps, "rounds": rounds, "sections": list(sections)}
     if "cost" in sections:
         result.update(cost_sweeps(cfg, scale, reps, rounds, log))
@@ -329,6 +351,7 @@ def main(argv=None) -> int:
         action="store_true",
         help="D = 16 in the voxel sweep, the phase sweep (16^3 voxels, n <= 4) and the equal-time run",
     )
+    ap.add_argument("--tiny", action="store_true", help="tiny grids, one rep and round (a check that it runs)")
     ap.add_argument("--out", type=Path, help="JSON file for the tables and the fits")
     ap.add_argument("--reps", type=int, default=3, help="timed steps per configuration and round (default 3)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds, median taken (default 3)")
@@ -341,7 +364,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.reps < 1 or args.rounds < 1:
         ap.error(f"--reps and --rounds must be >= 1, got {args.reps} and {args.rounds}")
-    run(args.quick, args.out, args.reps, args.rounds, sections=(args.only,) if args.only else SECTIONS)
+    if args.tiny:
+        args.reps = args.rounds = 1
+    scale = "tiny" if args.tiny else "quick" if args.quick else "full"
+    run(scale, args.out, args.reps, args.rounds, sections=(args.only,) if args.only else SECTIONS)
     return 0
 
 
