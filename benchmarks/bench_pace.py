@@ -20,6 +20,7 @@ passes each checkpoint.
 
     .venv/bin/python benchmarks/bench_pace.py --seconds 4 --out out/bench_pace
     .venv/bin/python benchmarks/bench_pace.py --scenes cornell --lines 32 64 128 --seconds 12 --seeds 1 2 3
+    .venv/bin/python benchmarks/bench_pace.py --tiny   # the furnace, two cells, 0.2 s: a check that it runs
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import argparse
 import os
 import platform
 import sys
-import time
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -44,6 +45,8 @@ from si_mitsuba.study.equal_time import run_interleaved, warm_integrator  # noqa
 from si_mitsuba.study.metrics import patch_relative_l1  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
 from si_mitsuba.study.patch_solve import converged_patch_solution  # noqa: E402
+from si_mitsuba.study.scaffold import integrator_dict  # noqa: E402
+from si_mitsuba.study.timing import timed  # noqa: E402
 from si_mitsuba.transport.directions import DEFAULT_LINE_BUDGET, RandomDirections, clamp_unit, typical_patch_edge  # noqa: E402
 
 SCENES = ROOT / "scenes"
@@ -58,6 +61,7 @@ SCENE_TABLE = {
 }
 LINES = (32, 48, 64, 96, 128, 256)
 CHECKPOINTS = (0.25, 0.5, 1.0)  # fractions of --seconds
+TINY = {"scenes": ["furnace99"], "lines": [8, 16], "budget": 512, "seconds": 0.2, "slice": 0.05, "seeds": [1]}
 
 
 def load(name: str):
@@ -75,16 +79,17 @@ def reference(name, scene, integ, out: Path | None, rays: int):
     keep = ~(emission > 0).any(axis=1)
     if exact is not None:
         return np.full((atlas.count, 3), exact), np.ones(atlas.count, bool), {"exact": exact}
-    t0 = time.perf_counter()
-    L, info = converged_patch_solution(
-        scene, atlas, rays_per_patch=rays, cache_dir=out, scene_file=SCENES / file, params=params
+    (L, info), seconds = timed(
+        lambda: converged_patch_solution(
+            scene, atlas, rays_per_patch=rays, cache_dir=out, scene_file=SCENES / file, params=params
+        )
     )
     return (
         L,
         keep,
         {
             "relative_error_estimate": info.get("relative_error_estimate"),
-            "seconds": time.perf_counter() - t0,
+            "seconds": seconds,
             "cached": info.get("cached"),
         },
     )
@@ -113,15 +118,8 @@ def make(scene, budget, lines, directions, seed, variant="rule"):
     """A warm integrator of the defaults but ``lines``, ``directions`` (None:
     the rule's) and the variant: ``independent`` directions, or the
     ``halton`` transport sampler instead of ``pcg32``."""
-    props = {
-        "type": "stochastic_iteration",
-        "patches": budget,
-        "sampler": {"type": "halton" if variant == "halton" else "pcg32", "seed": seed},
-    }
-    if lines is not None:
-        props["lines"] = lines
-    if directions is not None:
-        props["directions"] = directions
+    transport = {"type": "halton" if variant == "halton" else "pcg32", "seed": seed}
+    props = integrator_dict(patches=budget, lines=lines, directions=directions, sampler=transport)
 
     def swap(integ):
         if variant == "independent":
@@ -286,7 +284,7 @@ def main(argv=None) -> int:
     ap.add_argument("--slice", type=float, default=0.25, help="interleaving slice in seconds (default 0.25)")
     ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2])
     ap.add_argument("--rays", type=int, default=256, help="rays per patch of the reference's form factors")
-    ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_pace")
+    ap.add_argument("--out", type=Path, help="the references' and the table's folder (default out/bench_pace)")
     ap.add_argument(
         "--peer",
         action="store_true",
@@ -299,7 +297,17 @@ def main(argv=None) -> int:
         choices=["independent", "halton"],
         help="the rule's cell also with independent directions / the halton transport sampler",
     )
+    ap.add_argument("--tiny", action="store_true", help="the furnace, two cells, 0.2 s (a check that it runs)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
+    with tempfile.TemporaryDirectory() as tmp:
+        args.out = args.out or (Path(tmp) if args.tiny else ROOT / "out" / "bench_pace")
+        return run(args)
+
+
+def run(args) -> int:
+    """The benchmark of the parsed ``args``."""
     args.out.mkdir(parents=True, exist_ok=True)
     load_avg = os.getloadavg()
 
