@@ -7,13 +7,14 @@ sequences have one stream, so they are compared with a one-lane pcg32 run.
 Each configuration is run once to warm the kernel cache, then timed as the
 best of ``--repeat`` runs, the configurations interleaved.
 
-    python benchmarks/bench_scalar.py [--steps 1000000] [--trials 256] [--repeat 3]
+    python benchmarks/bench_scalar.py [--steps 1000000] [--trials 256] [--repeat 3] [--tiny]
 """
 
 from __future__ import annotations
 
 import argparse
-import time
+
+TINY = {"steps": 1000, "trials": 4, "repeat": 1}  # --tiny: a check that it runs
 
 
 def _configs(names, trials):
@@ -26,11 +27,10 @@ def _configs(names, trials):
 
 def _run(name, a, steps, trials):
     from si_mitsuba import scalar
+    from si_mitsuba.study.timing import timed
 
     steps = min(steps, scalar.sequence_length(name) or steps)
-    t0 = time.perf_counter()
-    scalar.run(name, a, steps, trials=trials, checkpoints=[steps])
-    return steps * trials, time.perf_counter() - t0
+    return steps * trials, timed(lambda: scalar.run(name, a, steps, trials=trials, checkpoints=[steps]))[1]
 
 
 def main(argv=None) -> int:
@@ -39,7 +39,10 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=256, help="lanes of the seeded generators (default 256)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--a", type=float, default=0.99)
+    ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
 
     import si_mitsuba
     from si_mitsuba import generators as G
