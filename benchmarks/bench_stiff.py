@@ -12,17 +12,18 @@ the furnace for the same time: its image-mean and median-pixel relative
 errors. One seed per cell: the numbers carry their noise.
 
     .venv/bin/python benchmarks/bench_stiff.py [--seconds 10] [--long 60] [--patches 16384] [--only room cornell]
+    .venv/bin/python benchmarks/bench_stiff.py --tiny   # 0.05 s a cell, 256 patches: a check that it runs
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+TINY = {"seconds": 0.05, "long": 0.05, "patches": 256, "lines": 8}  # --tiny: a check that it runs
 SETTINGS = {
     "paper (emission, burn_in 0)": {"start": "emission", "burn_in": 0},
     "emission, burn_in auto": {"start": "emission", "burn_in": "auto"},
@@ -38,26 +39,15 @@ def fixed(rho: float) -> dict:
 
 
 def si_error(scene, reference, opts, seconds, lines, patches):
-    import drjit as dr
-    import mitsuba as mi
-
     from si_mitsuba.study.metrics import patch_relative_l1
+    from si_mitsuba.study.scaffold import load_integrator, sampler
+    from si_mitsuba.study.timing import timed
 
-    integ = mi.load_dict(
-        {
-            "type": "stochastic_iteration",
-            "lines": lines,
-            "patches": patches,
-            "sampler": {"type": "pcg32", "seed": 1},
-            **opts,
-        }
-    )
+    integ = load_integrator(lines=lines, patches=patches, sampler=sampler("pcg32", 1), **opts)
     integ.step(scene, 1)
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        integ.step(scene, 8)
-        dr.sync_thread()
+    spent = 0.0
+    while spent < seconds:
+        spent += timed(lambda: integ.step(scene, 8))[1]
     L, A = integ.patch_radiance(), integ.patch_areas()
     ref = reference(integ) if callable(reference) else np.full_like(L, reference)
     return patch_relative_l1(L, ref, A), integ.iterations, integ.iteration.auto_state
@@ -67,12 +57,14 @@ def path_errors(scene, exact, seconds):
     import mitsuba as mi
 
     from si_mitsuba.study.references import path_integrator
+    from si_mitsuba.study.timing import timed
 
-    integ, images, t0, spp = path_integrator(-1), [], time.perf_counter(), 0
+    integ, images, spent, spp = path_integrator(-1), [], 0.0, 0
     mi.render(scene, integrator=integ, spp=1, seed=0)  # JIT
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        images.append(np.asarray(mi.render(scene, integrator=integ, spp=16, seed=1 + len(images))))
+    while spent < seconds:
+        image, dt = timed(lambda: mi.render(scene, integrator=integ, spp=16, seed=1 + len(images)))
+        images.append(np.asarray(image))
+        spent += dt
         spp += 16
     img = np.mean(images, axis=0)
     return abs(img.mean() / exact - 1), float(np.median(np.abs(img / exact - 1))), spp
@@ -94,7 +86,7 @@ def patch_reference(scene, xml, params):
     return ref
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--long", type=float, default=60.0, help="seconds for the furnace at rho 0.999")
@@ -103,7 +95,10 @@ def main() -> None:
     ap.add_argument(
         "--only", nargs="*", choices=("furnace", "room", "cornell"), help="run only these scenes (default: all)"
     )
-    a = ap.parse_args()
+    ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
+    a = ap.parse_args(argv)
+    if a.tiny:
+        vars(a).update(TINY)
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.references import load_scene
 
