@@ -51,6 +51,8 @@ SCALES = {
         "line_ref": 16,
         "size": {"patches": 256, "lines": 16},
         "furnace_caps": (10, 10, 10),
+        "furnace_reps": 1,
+        "directions_reps": 1,
         "directions_steps": (5, 5),
         "offset_lines": (8,),
         "offset_steps": 5,
@@ -64,6 +66,8 @@ SCALES = {
         "line_ref": 256,
         "size": {},
         "furnace_caps": (1000, 3000, 8000),
+        "furnace_reps": 5,
+        "directions_reps": 3,
         "directions_steps": (400, 800),
         "offset_lines": (8, 16, 64),
         "offset_steps": 300,
@@ -238,9 +242,9 @@ def relative_l1(integ, exact):
 def bench_furnace(sc):
     for (rho, tol), cap in zip(((0.5, 0.01), (0.9, 0.03), (0.99, 0.10)), sc["furnace_caps"]):
         scene = furnace(rho)
-        integ = scene.integrator()
+        integ = load_integrator(**sc["size"])  # the scene's: the defaults
         integ.step(scene, 1)
-        t_step = step_seconds(integ, scene, 5)
+        t_step = step_seconds(integ, scene, sc["furnace_reps"])
         integ.reset()
         exact, m, chunk, elapsed, err = 1 / (1 - rho), 0, min(10, cap), 0.0, 1.0
         while m < cap:
@@ -268,8 +272,8 @@ def bench_directions(sc):
             i.step(scene, 1)
         t = interleaved(
             {D: (lambda i=i: i.step(scene, 1) or i.iteration.current) for D, i in integs.items()},
-            3,
-            3,
+            sc["directions_reps"],
+            sc["directions_reps"],
             np.median,
         )
         line = []

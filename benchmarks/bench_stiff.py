@@ -12,7 +12,7 @@ the furnace for the same time: its image-mean and median-pixel relative
 errors. One seed per cell: the numbers carry their noise.
 
     .venv/bin/python benchmarks/bench_stiff.py [--seconds 10] [--long 60] [--patches 16384] [--only room cornell]
-    .venv/bin/python benchmarks/bench_stiff.py --tiny   # 0.05 s a cell, 256 patches: a check that it runs
+    .venv/bin/python benchmarks/bench_stiff.py --tiny   # 0.01 s a cell, 64 patches: a check that it runs
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = {"seconds": 0.05, "long": 0.05, "patches": 256, "lines": 8}  # --tiny: a check that it runs
+TINY = {"seconds": 0.01, "long": 0.01, "patches": 64, "lines": 8}  # --tiny: a check that it runs
 SETTINGS = {
     "paper (emission, burn_in 0)": {"start": "emission", "burn_in": 0},
     "emission, burn_in auto": {"start": "emission", "burn_in": "auto"},
