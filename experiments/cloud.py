@@ -240,7 +240,6 @@ def run_piece(sc: CloudScale, gen: str, reference: np.ndarray, out: Path):
     displayed mean at the :data:`CHECKPOINTS`, the Fig. 7 images."""
 
     def compute(key, checkpoint):
-
         from si_mitsuba.study.images import write_exr, write_png
         from si_mitsuba.study.metrics import relative_l1
         from si_mitsuba.study.references import load_scene

@@ -116,7 +116,6 @@ def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
 
 
 def _curve_piece(scene_ref, sc, gen, seed, setting, solution, path_image, out):
-
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1, relative_l1
     from si_mitsuba.study.runner import iteration_curve

@@ -75,7 +75,6 @@ def settings(rho: float, steps: int) -> dict:
 
 
 def _piece(scene_ref, sc, rho, opts, seed):
-
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1
     from si_mitsuba.study.runner import iteration_curve
 
