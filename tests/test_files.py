@@ -2,7 +2,9 @@
 written by name and length, and shipped by value into another cache folder
 as the cluster's workers get it."""
 
+import ast
 import os
+from pathlib import Path
 
 import drjit as dr
 import numpy as np
@@ -10,6 +12,28 @@ import numpy as np
 import si_mitsuba
 from si_mitsuba import files
 from si_mitsuba.study import cluster
+
+PACKAGE = Path(si_mitsuba.__file__).parent
+
+
+def _imports(path: Path) -> set[str]:
+    """The modules ``path`` imports (relative imports resolved inside si_mitsuba)."""
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = ".".join(parts[: len(parts) - node.level]) if node.level else ""
+            found.add(".".join(filter(None, [base, node.module])))
+    return found
+
+
+def test_files_is_the_bottom_layer_and_the_generators_do_not_reach_up():
+    assert not {m for m in _imports(PACKAGE / "files.py") if m.startswith("si_mitsuba")}
+    for path in (PACKAGE / "generators").glob("*.py"):
+        up = {m for m in _imports(path) if m.startswith(("si_mitsuba.study", "si_mitsuba.transport"))}
+        assert not up, (path.name, up)
 
 
 def test_cache_serves_shorter_requests_and_skips_damaged_files(tmp_path, monkeypatch):
