@@ -18,9 +18,11 @@ replaced by ``stochastic_iteration`` at its defaults, the film at most
 Get the collection (the repository on GitHub; a few of its large files are
 stored as absent blobs) and run:
 
-    python benchmarks/mitsuba_scenes.py DATA_ROOT [--only cbox] [--seconds 6] [--res 64] [--ref-spp 1024] [--spp 64]
+    python benchmarks/bench_mitsuba_scenes.py DATA_ROOT [--only cbox] [--seconds 6] [--res 64]
+        [--ref-spp 1024] [--spp 64] [--out table.md]
 
 The table is printed and, with ``--out FILE``, written as Markdown.
+``--tiny`` runs this checkout's own two plates instead (the test suite's run).
 """
 
 from __future__ import annotations
@@ -40,11 +42,14 @@ from si_mitsuba.errors import SiMitsubaError
 from si_mitsuba.transport.media.volume import scene_media
 
 FOLDERS = ("scenes", "tests/scenes", "docs/scenes")
+REPO = Path(__file__).resolve().parents[1]
 SKIP = ("fragments", "include")
 
 
 def scene_files(root: Path, only: str | None):
     for folder in FOLDERS:
+        if not (root / folder).is_dir():
+            continue
         for path in sorted((root / folder).rglob("*.xml")):
             if any(part in SKIP for part in path.relative_to(root).parts):
                 continue
@@ -161,14 +166,19 @@ def row(name: str, r: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("root", type=Path, help="a checkout of mitsuba-data")
+    ap.add_argument("root", type=Path, nargs="?", help="a checkout of mitsuba-data")
     ap.add_argument("--only", help="scenes whose path contains this")
     ap.add_argument("--seconds", type=float, default=6.0, help="our steps' wall time per scene")
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--ref-spp", type=int, default=1024)
     ap.add_argument("--spp", type=int, default=64, help="our display's samples per pixel (its own noise)")
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--tiny", action="store_true", help="this checkout's two plates, briefly")
     args = ap.parse_args()
+    if args.tiny:
+        args.root, args.only, args.seconds, args.ref_spp, args.spp, args.res = REPO, "two_plates", 0.2, 8, 2, 16
+    elif args.root is None:
+        ap.error("DATA_ROOT (a checkout of mitsuba-data) is needed without --tiny")
 
     lines = [
         "| scene | class | patches | mean bias | rel. RMSE | reference noise | equal-time RMSE ratio | note |",
