@@ -18,14 +18,14 @@ Cornell box (open at the front), the Sierpinski scene and the two plates
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
+from si_mitsuba.study.scaffold import load_integrator
+from si_mitsuba.study.timing import interleaved
 from si_mitsuba.transport.atlas.build import build_atlas
 from si_mitsuba.transport.operators.control import ControlVariate
 from si_mitsuba.transport.operators.directions import RandomDirections
@@ -57,15 +57,16 @@ def step_values(op, L, steps):
     return np.array(out)
 
 
-def step_seconds(op, L, steps):
+def one_step(op, L):
+    """A step of ``op`` on ``L`` (its sampler advanced), for the timing."""
     s = sampler()
-    dr.sync_thread()
-    t = time.perf_counter()
-    for _ in range(steps):
-        dr.eval(op.apply(L, s))
+
+    def step():
+        out = op.apply(L, s)
         s.advance()
-    dr.sync_thread()
-    return (time.perf_counter() - t) / steps
+        return out
+
+    return step
 
 
 def main() -> None:
@@ -86,9 +87,7 @@ def main() -> None:
         atlas = build_atlas(scene, args.patches)
         plain = RandomDirections(scene, atlas, args.lines, 6)
         control = ControlVariate(RandomDirections(scene, atlas, args.lines, 6))
-        integ = mi.load_dict(
-            {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}
-        )
+        integ = load_integrator(patches=args.patches, lines=args.lines, directions=6)
         integ.step(scene, args.burn)
         Lnp = integ.patch_radiance().astype(np.float32)
         L = mi.Color3f(*(mi.Float(Lnp[:, k]) for k in range(3)))
@@ -98,10 +97,12 @@ def main() -> None:
             values = step_values(op, L, args.steps)
             var[key] = float(A @ values.var(axis=0) / A.sum())
             mean_var[key] = float((values @ A / A.sum()).var())
-        cost = {}
-        for _ in range(3):  # interleaved rounds, the best of each
-            for key, op in (("plain", plain), ("control", control)):
-                cost[key] = min(cost.get(key, np.inf), step_seconds(op, L, max(2, args.steps // 10)))
+        cost = interleaved(
+            {"plain": one_step(plain, L), "control": one_step(control, L)},
+            rounds=3,
+            reps=max(2, args.steps // 10),
+            reduce=min,
+        )
 
         def ratio(d):
             return d["control"] / d["plain"] if d["plain"] > 0 else float("nan")

@@ -39,6 +39,8 @@ import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant, plugins)
 from si_mitsuba.errors import SiMitsubaError
+from si_mitsuba.study.scaffold import load_integrator
+from si_mitsuba.study.timing import timed
 from si_mitsuba.transport.media.volume import scene_media
 
 FOLDERS = ("scenes", "tests/scenes", "docs/scenes")
@@ -83,15 +85,6 @@ def load(path: Path, res: int):
         probe.unlink()
 
 
-def timed(fn):
-    dr.sync_thread()
-    t = time.perf_counter()
-    out = fn()
-    dr.eval(out)
-    dr.sync_thread()
-    return out, time.perf_counter() - t
-
-
 def has_medium(scene) -> bool:
     return scene_media(scene)[0] is not None
 
@@ -101,7 +94,7 @@ def rmse(a, b, scale):
 
 
 def measure(scene, seconds: float, ref_spp: int, spp: int) -> dict:
-    integ = mi.load_dict({"type": "stochastic_iteration"})
+    integ = load_integrator()
     start = time.perf_counter()
     steps = 0
     while time.perf_counter() - start < seconds or steps < 4:

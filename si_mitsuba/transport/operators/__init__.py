@@ -6,6 +6,7 @@
 ``directions.py``  ``RandomDirections``: random parallel line bundles, the pace rule
 ``shooting.py``    ``Shooting``: radiance-proportional shooting
 ``combined.py``    ``Combined``: a random choice between the two
+``control.py``     ``ControlVariate``: random directions with the area-mean control variate
 ``media.py``       ``MediaTransport``: the bundles through a medium's voxels, and the view
 ``build.py``       the one builder: the operator and transport of the settings
 """
