@@ -18,6 +18,7 @@ LAYERS = [
     ["si_mitsuba.scalar"],
     [
         "si_mitsuba.transport.lines",
+        "si_mitsuba.transport.delta",
         "si_mitsuba.transport.environment",
         "si_mitsuba.transport.textures",
         "si_mitsuba.transport.live",

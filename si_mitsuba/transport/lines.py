@@ -90,6 +90,16 @@ class SceneLink:
             self._scene = before
 
 
+def shape_name(shape) -> str:
+    """The shape's id; for a merged mesh (no id) its BSDF's id."""
+    name = shape.id()
+    if not name:
+        bsdf = shape.bsdf()
+        name = bsdf.id() if bsdf is not None and bsdf.id() else ""
+        name = f"merged mesh of BSDF '{name}'" if name else "unnamed shape"
+    return name
+
+
 # ------------------------------------------------------------ its extent
 def scene_bounds(scene: mi.Scene):
     """``(lo, hi)`` corners of the scene's bounding box, float64. Mitsuba

@@ -67,6 +67,12 @@ class Solve:
         self.display: Display = (
             display_named(self.settings.display) if self.volume is None else MediaView(self.operator)
         )
+        if self.atlas.delta is not None and not self.display.delta:
+            raise ParameterError(
+                f"stochastic_iteration: parameter 'display' ({self.settings.display!r}) cannot show the delta "
+                f"surfaces {self.atlas.delta.names()} (its direct light misses what they reflect or transmit); "
+                "use display 'nee'"
+            )
         self.iteration = self._new_iteration(scene)
         self._warm = self._start_pending = False
         self.sampler.seed(0, 1)

@@ -25,7 +25,12 @@ area emitter's radiance, for that side), plus — with ``first_shot`` — the li
 point, spot and directional emitters reflected once (``rho / pi * E``,
 see :mod:`si_mitsuba.transport.atlas.first_shot`).
 
-What it leaves out: non-diffuse BSDFs (refused unless
+A shape whose BSDF is delta (an ideal mirror, a smooth or thin dielectric,
+``null``; :mod:`si_mitsuba.transport.delta`) gets no patches: the lines go
+on through it (``atlas.delta``), unless ``diffuse_approximation`` takes its
+diffuse part as before.
+
+What it leaves out: non-diffuse BSDFs that are not delta (refused unless
 ``diffuse_approximation``), instances, curves, SDF grids and ellipsoids
 (refused when they reflect or emit), spectral variants (RGB only).
 A uniform material (an ``rgb`` value; also vertex colours, linear per
@@ -56,6 +61,8 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import AtlasError
+from ..delta import DeltaShape, DeltaSurfaces, is_delta_bsdf
+from ..lines import shape_name
 from ..media.volume import is_medium_boundary
 from ..textures import check_data, data_parameters, is_spatially_varying, texel_count
 from . import geometry as g
@@ -65,6 +72,9 @@ from .patches import INVALID, PatchAtlas, PatchLayout, ShapeRecord
 # BSDF lobes other than diffuse reflection: any of them makes a BSDF
 # non-diffuse for the atlas.
 NON_DIFFUSE_LOBES = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.DiffuseReflection)
+
+# What a refusal adds for a BSDF that is not delta either.
+_NOT_DELTA = " and not delta (ideal mirrors, smooth and thin dielectrics and null surfaces are carried by the lines)"
 
 # Shape types the atlas parametrises.
 _SHAPE_KINDS = {
@@ -104,7 +114,7 @@ def build_atlas(
     """
     patches = check_int(patches, "parameter patches", 1, error=AtlasError)
     first_shot_points = check_int(first_shot_points, "parameter first_shot_points", 1, error=AtlasError)
-    entries = _classify(scene, diffuse_approximation)
+    entries, delta = _classify(scene, diffuse_approximation)
     if len(scene.emitters()) == 0:
         warnings.warn("build_atlas: the scene has no emitter; the solution is zero everywhere", stacklevel=2)
 
@@ -124,6 +134,7 @@ def build_atlas(
     _validate(atlas, rho, le, {e.name: e.approximated for e in entries if e.approximated})
     irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
     atlas.set_materials(rho, le, irradiance)
+    atlas.delta = DeltaSurfaces(scene, delta) if delta else None
     if atlas.count > 2 * patches:
         # Every triangle gets at least one patch.
         warnings.warn(
@@ -154,23 +165,16 @@ class _Entry:
     approximated: str = None  # a non-diffuse BSDF taken by diffuse_approximation: which
 
 
-def shape_name(shape) -> str:
-    """The shape's id; for a merged mesh (no id) its BSDF's id."""
-    name = shape.id()
-    if not name:
-        bsdf = shape.bsdf()
-        name = bsdf.id() if bsdf is not None and bsdf.id() else ""
-        name = f"merged mesh of BSDF '{name}'" if name else "unnamed shape"
-    return name
-
-
 def _numpy(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
 
 def _classify(scene, diffuse_approximation):
-    """One entry per shape that reflects or emits, with its layers."""
-    entries = []
+    """``(entries, delta)``: one entry per shape that reflects or emits, with
+    its layers, and the shapes whose BSDF is delta (no patches: lines go on
+    through them; without ``diffuse_approximation`` only), as
+    :class:`~si_mitsuba.transport.delta.DeltaShape`."""
+    entries, delta = [], []
     for index, shape in enumerate(scene.shapes()):
         name = shape_name(shape)
         bsdf = shape.bsdf()
@@ -179,6 +183,9 @@ def _classify(scene, diffuse_approximation):
             emitter = None
         if is_medium_boundary(shape) and emitter is None:
             continue  # an index-matched medium boundary: lines pass it
+        if bsdf is not None and not diffuse_approximation and is_delta_bsdf(bsdf):
+            delta.append(DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"))
+            continue
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
@@ -208,7 +215,7 @@ def _classify(scene, diffuse_approximation):
             message = (
                 f"shape '{name}': BSDF '{bsdf_name}' of type "
                 f"{bsdf.class_name()} is not diffuse (lobes: "
-                f"{', '.join(lobes)}); parameter "
+                f"{', '.join(lobes)}){'' if is_delta_bsdf(bsdf) else _NOT_DELTA}; parameter "
                 f"diffuse_approximation=True uses its diffuse "
                 f"reflectance instead"
             )
@@ -234,7 +241,7 @@ def _classify(scene, diffuse_approximation):
     # scene always gets the same atlas (state files, cached references and
     # pieces computed in other processes depend on it).
     entries.sort(key=_load_order_free_key)
-    return entries
+    return entries, delta
 
 
 def _load_order_free_key(e: _Entry):

@@ -168,6 +168,8 @@ class PatchAtlas:
         )
         self.rho = self.emission_area = self.emission = None
         self.first_shot_irradiance = None
+        # The scene's delta surfaces (transport.delta.DeltaSurfaces), None without any: the build sets it.
+        self.delta = None
 
     @property
     def scene(self) -> mi.Scene:

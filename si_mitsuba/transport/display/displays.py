@@ -101,6 +101,25 @@ def _sky(scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool) -> mi.Color3f:
     return environment_radiance(scene.environment(), ray.d, active, ray.wavelengths)
 
 
+def trace(scene: mi.Scene, atlas, ray: mi.Ray3f, active: mi.Bool, sampler, coherent: bool):
+    """``(ray, pi, active, hit, throughput, through)``: the first hit of
+    ``ray``; in a scene with delta surfaces the first hit that is not delta,
+    the path followed through them (:meth:`~si_mitsuba.transport.delta.DeltaSurfaces.follow`;
+    ``throughput`` and ``through`` None without any)."""
+    if atlas.delta is None:
+        pi = scene.ray_intersect_preliminary(ray, coherent=coherent, active=active)
+        return ray, pi, active, active & pi.is_valid(), None, None
+    if sampler is None:  # (a view outside mi.render: the path's choices from a fixed seed)
+        sampler = mi.load_dict({"type": "independent"})
+        sampler.seed(0, dr.width(ray))
+    return atlas.delta.follow(scene, ray, active, sampler, coherent)
+
+
+def _times(throughput, value):
+    """``throughput * value`` (``value`` where the throughput is None: no delta surface)."""
+    return value if throughput is None else throughput * value
+
+
 def mis_weight(pdf_a, pdf_b):
     """The power heuristic ``pdf_a^2 / (pdf_a^2 + pdf_b^2)`` (zero where it is
     not finite), detached as in Mitsuba's integrators."""
@@ -127,6 +146,8 @@ class Display:
     """Whether the gradients' adjoint covers it."""
     media: bool = True
     """Whether it can show a scene with a medium (there the media view shows it)."""
+    delta: bool = True
+    """Whether it can show a scene with delta surfaces (camera paths followed through them)."""
 
     def radiance(self, scene: mi.Scene, atlas, values: mi.Color3f, ray: mi.Ray3f, active, sampler=None):
         """``(L, hit)``: radiance arriving along ``ray`` from the patch
@@ -134,18 +155,16 @@ class Display:
         estimate :attr:`reads` names), ``sampler`` the sensor's.
         Differentiable in ``values`` and in the atlas's materials (Dr.Jit's
         AD) where :attr:`differentiable`."""
-        active = mi.Bool(active)
-        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
-        hit = active & pi.is_valid()
+        ray, pi, active, hit, throughput, _ = trace(scene, atlas, ray, mi.Bool(active), sampler, coherent=True)
         L = _sky(scene, ray, active & ~hit)
         if atlas.count == 0 and not self.shows_without_patches:  # no patch anywhere: surfaces are black
-            return L, hit
+            return _times(throughput, L), hit
         si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
         # Area emission at the hit itself (the patch holds its average); a null
         # emitter pointer evaluates to zero. Where the ray leaves, si.emitter is
         # the environment, whose eval ignores the mask: _sky shows it once.
         L += dr.select(hit, mi.Color3f(si.emitter(scene, hit).eval(si, hit)), 0.0)
-        return L + self.shade(scene, atlas, values, pi, si, ray, hit, sampler), hit
+        return _times(throughput, L + self.shade(scene, atlas, values, pi, si, ray, hit, sampler)), hit
 
     shows_without_patches = False
     """Whether the display shows light (direct light) on a scene without patches."""
@@ -194,6 +213,7 @@ class SmoothDisplay(Display):
     needs_direct = True
     differentiable = False
     media = False
+    delta = False  # (its emitter sample cannot see direct light through a delta chain, which D holds)
     shows_without_patches = True
 
     def shade(self, scene, atlas, values, pi, si, ray, hit, sampler):
@@ -248,10 +268,9 @@ def _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler) -
     n = dr.select(dr.dot(si.n, ray.d) < 0, si.n, -si.n)
     local = mi.warp.square_to_cosine_hemisphere(sampler.next_2d(has_patch))
     ray2 = si.spawn_ray(mi.Frame3f(n).to_world(local))
-    pi2 = scene.ray_intersect_preliminary(ray2, coherent=False, active=has_patch)
-    hit2 = has_patch & pi2.is_valid()
+    ray2, pi2, alive, hit2, throughput, _ = trace(scene, atlas, ray2, has_patch, sampler, coherent=False)
     incoming = _patch_value(atlas, radiance, pi2, ray2, hit2)
-    incoming += _sky(scene, ray2, has_patch & ~hit2)
+    incoming = _times(throughput, incoming + _sky(scene, ray2, alive & ~hit2))
     first_shot = atlas.emission - atlas.emission_area
     return (
         dr.gather(mi.Color3f, first_shot, patch, has_patch)
@@ -299,17 +318,21 @@ def _first_vertex(scene, atlas, radiance, si, active, sampler) -> mi.Color3f:
     active_b = active & (bs.pdf > 0)
     if not dr.grad_enabled(bsdf_weight):
         active_b &= dr.any(mi.unpolarized_spectrum(bsdf_weight) != 0)
+    # Through delta surfaces (a scene with any): to the first vertex that is not delta, whose
+    # emission emitter sampling at si cannot find (MIS weight 1).
     ray2 = si.spawn_ray(si.to_world(bs.wo))
-    pi2 = scene.ray_intersect_preliminary(ray2, coherent=False, active=active_b)
+    ray2, pi2, active_b, _, throughput, through = trace(scene, atlas, ray2, active_b, sampler, coherent=False)
     si2 = pi2.compute_surface_interaction(ray2, mi.RayFlags.All, active_b)
     hit2 = active_b & si2.is_valid()
     emitted = si2.emitter(scene, active_b).eval(si2, active_b)  # the environment where it leaves
     ds2 = mi.DirectionSample3f(scene, si2, si)
     delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+    if through is not None:
+        delta |= through
     em_pdf = scene.pdf_emitter_direction(si, ds2, active_b & ~delta)
     w_bsdf = dr.select(delta, 1.0, mis_weight(bs.pdf, em_pdf))
     incoming = w_bsdf * emitted
     if atlas.count:  # a scene without patches reflects nothing
         incoming += _patch_value(atlas, radiance - atlas.emission_area, pi2, ray2, hit2)
-    L += dr.select(active_b, bsdf_weight * incoming, 0.0)
+    L += dr.select(active_b, bsdf_weight * _times(throughput, incoming), 0.0)
     return L

@@ -101,6 +101,8 @@ import numpy as np
 from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
 from ..atlas.build import NON_DIFFUSE_LOBES
+from ..delta import is_delta_bsdf
+from ..lines import shape_name
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
 
@@ -208,6 +210,14 @@ def check_gradients(scene: mi.Scene, settings) -> list:
         raise TransportError(
             f"stochastic_iteration: gradients need strategy 'directions' (its line bundles are "
             f"their own transpose); strategy {settings.strategy!r} has no adjoint"
+        )
+    delta = [s for s in scene.shapes() if s.bsdf() is not None and is_delta_bsdf(s.bsdf())]
+    delta = [] if settings.diffuse_approximation else delta
+    if delta:
+        raise TransportError(
+            f"stochastic_iteration: gradients of a scene with delta surfaces ('{shape_name(delta[0])}', BSDF of "
+            f"type {delta[0].bsdf().class_name()}) are not supported (the adjoint does not follow the lines' "
+            "chains through them); use diffuse_approximation=True for the paper's diffuse setting"
         )
     params = mi.traverse(scene)
     enabled = []

@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import mitsuba as mi
 
 from ...checks import check_choice
-from ...errors import MediaError, StiffnessWarning
+from ...errors import MediaError, StiffnessWarning, TransportError
 from ..atlas.build import build_atlas
 from ..atlas.patches import PatchAtlas
 from ..media.volume import VolumeElements, check_sensor_media, scene_media
 from .combined import Combined
-from .directions import DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
+from .directions import DEFAULT_LINE_BUDGET, DeltaDirections, RandomDirections, scene_pace
 from .directions import values_per_step as bundle_values
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .protocol import TransportOperator
@@ -58,6 +58,7 @@ def make_operator(
     ``ValueError`` naming the parameter.
     """
     check_choice(strategy, "parameter strategy", STRATEGIES)
+    _refuse_delta(strategy, atlas, volume)
     if volume is not None:
         _refuse_in_media(strategy)
         return MediaTransport(scene, atlas, volume, directions=media_directions)
@@ -66,7 +67,8 @@ def make_operator(
     if strategy != "shooting":
         lines, directions = scene_pace(scene, atlas, line_budget, lines=lines, directions=directions)
     if strategy == "directions":
-        return RandomDirections(scene, atlas, lines, directions, offset)
+        kind = RandomDirections if atlas.delta is None else DeltaDirections
+        return kind(scene, atlas, lines, directions, offset)
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
     return Combined(
@@ -176,4 +178,20 @@ def _refuse_in_media(strategy: str) -> None:
         raise MediaError(
             f"strategy {strategy!r} does not handle participating media; "
             "a scene with a medium needs strategy 'directions'"
+        )
+
+
+def _refuse_delta(strategy: str, atlas: PatchAtlas, volume) -> None:
+    """Only the random directions' lines go on through delta surfaces, and not through a medium's voxels."""
+    if atlas.delta is None:
+        return
+    if volume is not None:
+        raise TransportError(
+            f"stochastic_iteration: delta surfaces {atlas.delta.names()} in a scene with a medium are not "
+            "supported (the media operator's lines do not follow them)"
+        )
+    if strategy != "directions":
+        raise TransportError(
+            f"strategy {strategy!r}: shooting's shadow rays cannot pass the delta surfaces "
+            f"{atlas.delta.names()}; use strategy 'directions', whose lines go on through them"
         )

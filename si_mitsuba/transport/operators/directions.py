@@ -308,8 +308,7 @@ class RandomDirections:
         return mi.Point3f(o), w, active
 
     def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
-        dirs, jitter = self.draw(sampler)
-        return self.gain * self.flux(L, *self.bundle(dirs, jitter))
+        return self.gain * self.flux(L, *self.bundle(*self.draw(sampler)))
 
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)``: one step's operator applied to ``L`` and to
@@ -318,8 +317,7 @@ class RandomDirections:
         ``T*`` is linear, so the mean of ``T*_m Le_area`` over the steps is the
         direct part of the solution's mean (the ``smooth`` display's
         accumulator); the environment's light, direct too, enters both."""
-        dirs, jitter = self.draw(sampler)
-        phi, phi_direct = self.flux(L, *self.bundle(dirs, jitter), direct=direct)
+        phi, phi_direct = self.flux(L, *self.bundle(*self.draw(sampler)), direct=direct)
         return self.gain * phi, self.gain * phi_direct
 
     # ------------------------------------------------------------ the line walk
@@ -329,6 +327,19 @@ class RandomDirections:
         times the cell area. With ``direct`` (a second radiance over the
         patches), ``(Phi, Phi_direct)``: the same lines carry both, in one
         walk (:meth:`apply_pair`)."""
+        return self._flux(L, o, w, active, direct, self._walk)
+
+    def _walk(self, o, w, active, visit, state):
+        """``(state, throughput, w)`` after the straight walk of the lines
+        (``throughput`` None: the lines carry radiance unchanged)."""
+
+        def straight(ray, pi, hit, state):
+            return visit(ray, pi, hit, None, state)
+
+        return walk_lines(self.scene, o, w, active, self.eps, straight, state), None, w
+
+    def _flux(self, L, o, w, active, direct, walk):
+        """:meth:`flux` along the walk ``walk`` (:meth:`_walk`'s signature)."""
         atlas, dA = self.atlas, self.cell_area
         if atlas.count == 0:  # nothing reflects or emits: nothing to carry
             empty = dr.zeros(mi.Color3f, 0)
@@ -350,21 +361,22 @@ class RandomDirections:
         # scatter-add are masked to those, so the second row costs little beyond a lookup.
         emits = None if direct is None else (direct[0] > 0) | (direct[1] > 0) | (direct[2] > 0)
 
-        def exchange(into, source, ok):
-            # Phi[into] += (the table's rows of) L[source], for every row.
+        def exchange(into, source, ok, throughput):
+            # Phi[into] += (the table's rows of) L[source] (times the throughput between), for every row.
             for r in range(rows):
                 if r == 1:
                     ok = ok & dr.gather(mi.Bool, emits, source, ok)
-                dr.scatter_reduce(
-                    dr.ReduceOp.Add, phi, dr.gather(mi.Vector4f, L4, source * rows + r, ok), into * rows + r, ok
-                )
+                sent = dr.gather(mi.Vector4f, L4, source * rows + r, ok)
+                if throughput is not None:
+                    sent *= _rgb0(throughput)
+                dr.scatter_reduce(dr.ReduceOp.Add, phi, sent, into * rows + r, ok)
 
         def receive(into, radiance, ok):
             # Phi[into] += radiance in every row: light from the environment is direct in both.
             for r in range(rows):
                 dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(radiance), into * rows + r, ok)
 
-        def visit(ray, pi, hit, state):
+        def visit(ray, pi, hit, throughput, state):
             first, prev, prev_ok = state
             # The side the line arrives on faces the segment behind the hit,
             # the other side the segment ahead.
@@ -374,10 +386,10 @@ class RandomDirections:
 
             # ------------------------------------------------------------ exchange across the segment behind
             pair = arrive_ok & prev_ok
-            exchange(prev, arrive, pair)
-            exchange(arrive, prev, pair)
+            exchange(prev, arrive, pair, throughput)
+            exchange(arrive, prev, pair, throughput)
             if env:
-                receive(arrive, env_behind, arrive_ok & first)
+                receive(arrive, env_behind if throughput is None else env_behind * throughput, arrive_ok & first)
 
             # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(hit, ahead, prev)
@@ -390,13 +402,13 @@ class RandomDirections:
             mi.UInt32(0),  # patch facing the segment ahead of the last hit
             mi.Bool(False),
         )  # ... and whether that side has a patch
-        state = walk_lines(self.scene, o, w, active, self.eps, visit, state)
+        state, throughput, w_end = walk(o, w, active, visit, state)
 
         if env:
             # The side facing +w at a line's last hit sees the environment.
             _, prev, prev_ok = state
-            L_ahead = environment_radiance(self.environment, w, prev_ok) * dA
-            receive(prev, L_ahead, prev_ok)
+            L_ahead = environment_radiance(self.environment, w_end, prev_ok) * dA
+            receive(prev, L_ahead if throughput is None else L_ahead * throughput, prev_ok)
         if direct is None:
             return unpack_rgb(phi, atlas.count)
         return unpack_rgb(phi, atlas.count, rows=2, row=0), unpack_rgb(phi, atlas.count, rows=2, row=1)
@@ -404,6 +416,38 @@ class RandomDirections:
     def hit_counts(self, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.UInt32:
         """The bare walk: the number of hits of each line (no patches, no transport)."""
         return bare_walk(self.scene, o, w, active, self.eps)
+
+
+class DeltaDirections(RandomDirections):
+    """:class:`RandomDirections` in a scene with delta surfaces
+    (:mod:`~si_mitsuba.transport.delta`): the lines go on through them, and
+    the patches before and after a chain exchange radiance times the chain's
+    throughput, both ways. One more sampler value a step: the seed of the
+    lines' own random numbers (a PCG32 stream a line), which choose the
+    branch at each dielectric."""
+
+    @property
+    def values_per_step(self) -> int:
+        return values_per_step(self.directions, self.offset) + 1
+
+    def draw(self, sampler: mi.Sampler):
+        dirs, jitter = super().draw(sampler)
+        seed = mi.Float(sampler.next_1d())
+        sampler.schedule_state()
+        dr.make_opaque(seed)
+        return dirs, jitter, seed
+
+    def bundle(self, dirs: mi.Vector3f, jitter: mi.Point2f, seed: mi.Float):
+        """Origins, directions, mask and the seed of the lines' random numbers."""
+        return (*super().bundle(dirs, jitter), seed)
+
+    def flux(self, L, o, w, active, seed, direct=None):
+        def walk(o, w, active, visit, state):
+            state64 = mi.UInt64(mi.UInt32(dr.clip(mi.Float64(clamp_unit(seed)) * 2.0**32, 0, 2.0**32 - 1)))
+            rng = mi.PCG32(dr.width(o), state64)
+            return self.atlas.delta.walk(self.scene, o, w, active, self.eps, rng, visit, state)
+
+        return self._flux(L, o, w, active, direct, walk)
 
 
 # ------------------------------------------------------------ packed colours
