@@ -637,14 +637,14 @@ def test_twosided_layers_get_each_sides_bsdf_and_one_sided_emitters():
 @pytest.mark.parametrize(
     "bsdf, kind",
     [
-        ({"type": "conductor"}, "SmoothConductor"),
         ({"type": "roughconductor"}, "RoughConductor"),
-        ({"type": "dielectric"}, "SmoothDielectric"),
+        ({"type": "roughdielectric"}, "RoughDielectric"),
         ({"type": "plastic"}, "SmoothPlastic"),
         ({"type": "twosided", "bsdf": {"type": "roughplastic"}}, "TwoSided"),
     ],
 )
 def test_non_diffuse_bsdf_is_refused_with_shape_and_type(bsdf, kind):
+    # (delta BSDFs are not refused: tests/test_delta.py)
     scene = load(mirror={"type": "rectangle", "bsdf": bsdf})
     with pytest.raises(AtlasError, match=rf"'mirror'.*{kind}"):
         build_atlas(scene, patches=100)
@@ -656,7 +656,7 @@ def test_non_diffuse_bsdf_of_a_merged_mesh_is_named_by_its_bsdf():
         {
             "type": "scene",
             "lamp": LAMP,
-            "metal": {"type": "conductor", "id": "metal"},
+            "metal": {"type": "roughconductor", "id": "metal"},
             "a": {"type": "rectangle", "id": "", "bsdf": {"type": "ref", "id": "metal"}},
             "b": {
                 "type": "cube",
@@ -667,7 +667,7 @@ def test_non_diffuse_bsdf_of_a_merged_mesh_is_named_by_its_bsdf():
         }
     )
     assert len(scene.shapes()) == 1 and scene.shapes()[0].id() == ""
-    with pytest.raises(AtlasError, match=r"BSDF 'metal'.*SmoothConductor"):
+    with pytest.raises(AtlasError, match=r"BSDF 'metal'.*RoughConductor"):
         build_atlas(scene, patches=100)
 
 

@@ -305,14 +305,13 @@ def test_default_step_takes_128_axes_and_the_surface_operators_values():
     assert op.values_per_step == 5  # rotation (3) and grid offset (2)
 
 
-def test_null_bsdf_without_a_medium_is_still_refused_by_the_atlas():
-    from si_mitsuba.transport.atlas.patches import AtlasError
-
+def test_null_bsdf_without_a_medium_is_a_delta_surface():
+    # (no patches: lines go on through it, tests/test_delta.py)
     scene = mi.load_dict(
         {"type": "scene", "box": {"type": "cube", "bsdf": {"type": "null"}}, "sky": {"type": "constant"}}
     )
-    with pytest.raises(AtlasError, match="not diffuse"):
-        build_atlas(scene, patches=64)
+    atlas = build_atlas(scene, patches=64)
+    assert atlas.count == 0 and [s.name for s in atlas.delta.shapes] == ["box"]
 
 
 def test_default_resolution_is_the_grid_files_own():
