@@ -4,6 +4,7 @@ its own (tests/test_layers.py):
 
 ``lines.py``        the scene a transport holds (``SceneLink``), its extent
                     (``SceneExtent``: box, bundle sphere, ``eps``) and the line walk
+``delta.py``        delta surfaces (mirrors, smooth and thin dielectrics, null): the walks through them
 ``environment.py``  the environment emitter's radiance along directions
 ``textures.py``     a material's textures as Mitsuba evaluates them, and their checks
 ``live.py``         the change watch of ``params.update()``

@@ -456,7 +456,10 @@ def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
     build (or a BSDF became two-sided), which new materials can only bring
     back by a rebuild."""
     have = {rec.index: len(rec.layers) for rec in atlas.shapes}
+    delta = set() if atlas.delta is None else {s.index for s in atlas.delta.shapes}
     for index, shape in enumerate(scene.shapes()):
+        if index in delta:
+            continue  # (no patches: the lines sample its BSDF as it is)
         bsdf, emitter = shape.bsdf(), shape.emitter()
         if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None
