@@ -214,6 +214,45 @@ def test_thin_pane_between_two_plates_transmits_the_weighted_form_factor():
     assert L_receiver == pytest.approx(rho * F_T / (1 - rho * F_R), rel=0.02)
 
 
+def test_white_furnace_through_every_delta_surface():
+    # A white plate (rho = 1) under a unit constant sky, with a perfect
+    # mirror sphere above it, a glass sphere and a thin pane beside it and a
+    # null box around all: none of them absorbs, so the plate, which sees
+    # the sky and itself through them, has L = 1 exactly, and so has every
+    # pixel. Measured over seeds 0-2: the mean within 0.6 %, the worst patch
+    # 4-6 %, the image within 0.1 %; tolerances 2 %, 12 % and 1 %.
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "sky": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
+            "plate": {"type": "rectangle", "bsdf": _diffuse(1.0)},
+            "mirror": {"type": "sphere", "center": [0, 0, 1.2], "radius": 0.5, "bsdf": MIRROR},
+            "glass": {"type": "sphere", "center": [1.5, 0, 0.6], "radius": 0.5, "bsdf": {"type": "dielectric"}},
+            "pane": {
+                "type": "rectangle",
+                "to_world": T().translate([-1.2, 0, 0.5]) @ T().rotate([0, 1, 0], 60),
+                "bsdf": {"type": "thindielectric"},
+            },
+            "box": {"type": "cube", "to_world": T().scale(3), "bsdf": {"type": "null"}},
+            "sensor": {
+                "type": "perspective",
+                "fov": 60,
+                "to_world": T().look_at(origin=[0.3, -3, 2.0], target=[0, 0, 0.5], up=[0, 0, 1]),
+                "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+                "sampler": {"type": "independent"},
+            },
+        },
+        optimize=False,
+    )
+    integ = _solve(scene, 300, patches=64, line_budget=6 * 64 * 64)
+    assert sorted(s.name for s in integ.atlas.delta.shapes) == ["box", "glass", "mirror", "pane"]
+    L = integ.patch_radiance()
+    assert L.mean() == pytest.approx(1.0, rel=0.02)
+    assert np.abs(L - 1).max() < 0.12
+    img = np.asarray(integ.render_mean(scene, spp=64, seed=1))
+    assert np.abs(img - 1).max() < 0.01
+
+
 def test_mirror_room_image_matches_path():
     # The camera sees the mirror and the room in it. Measured: the image's
     # mean within 0.1 % of path's, the worst 6 x 6-pixel block 2.9 % (path
