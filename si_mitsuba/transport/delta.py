@@ -109,12 +109,17 @@ class DeltaSurfaces:
             pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
             hit = active & pi.is_valid()
             delta = self.at(pi, hit) & (chain < MAX_DELTA_VERTICES) & (total < MAX_LINE_VERTICES)
-            si = pi.compute_surface_interaction(ray, mi.RayFlags.All, delta)
             u1 = rng.next_float32(delta)
             u2 = mi.Point2f(rng.next_float32(delta), rng.next_float32(delta))
-            bs, weight = si.bsdf(ray).sample(ctx, si, u1, u2, delta)
-            weight = mi.Color3f(mi.unpolarized_spectrum(weight))
-            turn = delta & (bs.pdf > 0) & dr.any(weight > 0)
+            # The sample where a lane meets a delta surface (a symbolic branch: skipped where none does).
+            turn, weight, o_turn, w_turn = mi.Bool(False), mi.Color3f(1), mi.Point3f(o), mi.Vector3f(w)
+            if delta:
+                si = pi.compute_surface_interaction(ray, mi.RayFlags.All, delta)
+                bs, sampled = si.bsdf(ray).sample(ctx, si, u1, u2, delta)
+                weight = mi.Color3f(mi.unpolarized_spectrum(sampled))
+                turn = delta & (bs.pdf > 0) & dr.any(weight > 0)
+                w_turn = si.to_world(bs.wo)
+                o_turn = si.spawn_ray(w_turn).o
             # Anything else is a surface of the walk (a failed delta sample: opaque and black).
             ends = hit & ~turn
             state = visit(ray, pi, ends, throughput, state)
@@ -123,9 +128,8 @@ class DeltaSurfaces:
             total = dr.select(turn, total + 1, total)
             # A turn starts a new segment at the hit; otherwise resume past it, as walk_lines does.
             t_hit = t + pi.t
-            wo = si.to_world(bs.wo)
-            o = dr.select(turn, si.spawn_ray(wo).o, o)
-            w = dr.select(turn, wo, w)
+            o = dr.select(turn, o_turn, o)
+            w = dr.select(turn, w_turn, w)
             t = dr.select(turn, 0.0, dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0**-20), t))
             active = hit
         return state, throughput, w
