@@ -119,6 +119,7 @@ def test_delta_shapes_get_no_patches_and_the_lines_follow_them():
         {"type": "thindielectric"},
         {"type": "null"},
         {"type": "twosided", "bsdf": {"type": "conductor"}},
+        {"type": "mask", "opacity": 0.5, "bsdf": {"type": "conductor"}},
     ],
 )
 def test_every_delta_bsdf_is_accepted(bsdf):
@@ -309,3 +310,16 @@ def test_shooting_smooth_and_gradients_are_refused_with_delta_surfaces():
     with pytest.raises(TransportError, match=r"delta surfaces \('mirror'"):
         integ.prepare(scene)
         integ.solve.gradients_for(scene)
+
+
+def test_a_change_of_materials_keeps_the_atlas_of_a_scene_with_delta_surfaces():
+    # The mirror has no patches, and that is no layer left out: a new wall
+    # colour is a warm start on the same patches, not a rebuild.
+    scene = mirror_room()
+    integ = _solve(scene, 2, patches=40, line_budget=6 * 32 * 32)
+    atlas = integ.atlas
+    params = mi.traverse(scene)
+    params["floor.bsdf.reflectance.value"] = [0.2, 0.2, 0.2]
+    params.update()
+    integ.step(scene, 1)
+    assert integ.atlas is atlas
