@@ -323,3 +323,13 @@ def test_a_change_of_materials_keeps_the_atlas_of_a_scene_with_delta_surfaces():
     params.update()
     integ.step(scene, 1)
     assert integ.atlas is atlas
+
+
+def test_diffuse_approximation_keeps_the_papers_diffuse_setting():
+    # With the option a mirror is its diffuse part again (black: no patches,
+    # it blocks lines) and no delta walk runs.
+    scene = mirror_room()
+    with pytest.warns(UserWarning, match=r"'mirror'.*SmoothConductor"):
+        atlas = build_atlas(scene, patches=60, diffuse_approximation=True)
+    assert atlas.delta is None
+    assert type(make_operator("directions", scene, atlas, lines=16)) is RandomDirections
