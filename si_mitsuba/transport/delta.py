@@ -51,6 +51,11 @@ def is_delta_bsdf(bsdf) -> bool:
     return lobes != 0 and lobes & ~_DELTA == 0
 
 
+def weighted(throughput, value):
+    """``throughput * value``; ``value`` where the throughput is None (no delta surface: nothing to weigh)."""
+    return value if throughput is None else throughput * value
+
+
 class DeltaShape(NamedTuple):
     """A shape whose BSDF is delta."""
 

@@ -77,6 +77,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..delta import weighted
 from ..environment import environment_radiance
 from .smooth import vertex_shading
 
@@ -113,11 +114,6 @@ def trace(scene: mi.Scene, atlas, ray: mi.Ray3f, active: mi.Bool, sampler, coher
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(0, dr.width(ray))
     return atlas.delta.follow(scene, ray, active, sampler, coherent)
-
-
-def _times(throughput, value):
-    """``throughput * value`` (``value`` where the throughput is None: no delta surface)."""
-    return value if throughput is None else throughput * value
 
 
 def mis_weight(pdf_a, pdf_b):
@@ -158,13 +154,13 @@ class Display:
         ray, pi, active, hit, throughput, _ = trace(scene, atlas, ray, mi.Bool(active), sampler, coherent=True)
         L = _sky(scene, ray, active & ~hit)
         if atlas.count == 0 and not self.shows_without_patches:  # no patch anywhere: surfaces are black
-            return _times(throughput, L), hit
+            return weighted(throughput, L), hit
         si = pi.compute_surface_interaction(ray, mi.RayFlags.All, hit)
         # Area emission at the hit itself (the patch holds its average); a null
         # emitter pointer evaluates to zero. Where the ray leaves, si.emitter is
         # the environment, whose eval ignores the mask: _sky shows it once.
         L += dr.select(hit, mi.Color3f(si.emitter(scene, hit).eval(si, hit)), 0.0)
-        return _times(throughput, L + self.shade(scene, atlas, values, pi, si, ray, hit, sampler)), hit
+        return weighted(throughput, L + self.shade(scene, atlas, values, pi, si, ray, hit, sampler)), hit
 
     shows_without_patches = False
     """Whether the display shows light (direct light) on a scene without patches."""
@@ -270,7 +266,7 @@ def _cosine_gather(scene, atlas, radiance, si, ray, patch, has_patch, sampler) -
     ray2 = si.spawn_ray(mi.Frame3f(n).to_world(local))
     ray2, pi2, alive, hit2, throughput, _ = trace(scene, atlas, ray2, has_patch, sampler, coherent=False)
     incoming = _patch_value(atlas, radiance, pi2, ray2, hit2)
-    incoming = _times(throughput, incoming + _sky(scene, ray2, alive & ~hit2))
+    incoming = weighted(throughput, incoming + _sky(scene, ray2, alive & ~hit2))
     first_shot = atlas.emission - atlas.emission_area
     return (
         dr.gather(mi.Color3f, first_shot, patch, has_patch)
@@ -334,5 +330,5 @@ def _first_vertex(scene, atlas, radiance, si, active, sampler) -> mi.Color3f:
     incoming = w_bsdf * emitted
     if atlas.count:  # a scene without patches reflects nothing
         incoming += _patch_value(atlas, radiance - atlas.emission_area, pi2, ray2, hit2)
-    L += dr.select(active_b, bsdf_weight * _times(throughput, incoming), 0.0)
+    L += dr.select(active_b, bsdf_weight * weighted(throughput, incoming), 0.0)
     return L

@@ -78,8 +78,10 @@ import mitsuba as mi
 import numpy as np
 
 from ...checks import check_choice, check_int
+from ..delta import weighted
 from ..environment import environment_radiance
 from ..lines import SceneExtent, SceneLink, bare_walk, walk_lines
+from .protocol import lane_streams
 
 OFFSETS = ("jitter", "fixed")
 
@@ -389,7 +391,7 @@ class RandomDirections:
             exchange(prev, arrive, pair, throughput)
             exchange(arrive, prev, pair, throughput)
             if env:
-                receive(arrive, env_behind if throughput is None else env_behind * throughput, arrive_ok & first)
+                receive(arrive, weighted(throughput, env_behind), arrive_ok & first)
 
             # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(hit, ahead, prev)
@@ -408,7 +410,7 @@ class RandomDirections:
             # The side facing +w at a line's last hit sees the environment.
             _, prev, prev_ok = state
             L_ahead = environment_radiance(self.environment, w_end, prev_ok) * dA
-            receive(prev, L_ahead if throughput is None else L_ahead * throughput, prev_ok)
+            receive(prev, weighted(throughput, L_ahead), prev_ok)
         if direct is None:
             return unpack_rgb(phi, atlas.count)
         return unpack_rgb(phi, atlas.count, rows=2, row=0), unpack_rgb(phi, atlas.count, rows=2, row=1)
@@ -443,8 +445,7 @@ class DeltaDirections(RandomDirections):
 
     def flux(self, L, o, w, active, seed, direct=None):
         def walk(o, w, active, visit, state):
-            state64 = mi.UInt64(mi.UInt32(dr.clip(mi.Float64(clamp_unit(seed)) * 2.0**32, 0, 2.0**32 - 1)))
-            rng = mi.PCG32(dr.width(o), state64)
+            rng = lane_streams(clamp_unit(seed), dr.width(o))
             return self.atlas.delta.walk(self.scene, o, w, active, self.eps, rng, visit, state)
 
         return self._flux(L, o, w, active, direct, walk)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+import drjit as dr
 import mitsuba as mi
 
 
@@ -114,3 +115,10 @@ class BundleOperator(TransportOperator, Protocol):
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)`` along one step's lines."""
         ...
+
+
+def lane_streams(u: mi.Float, count: int) -> mi.PCG32:
+    """``count`` PCG32 streams (stream ``i`` for lane ``i``) whose state is
+    ``floor(u 2^32)``, ``u`` one value of the transport's sampler: per-lane
+    random numbers that keep a step's randomization point one value wide."""
+    return mi.PCG32(count, mi.UInt64(mi.UInt32(dr.clip(mi.Float64(u) * 2.0**32, 0, 2.0**32 - 1))))

@@ -69,6 +69,7 @@ from ...checks import check_float
 from ...errors import TransportError
 from ..environment import environment_radiance
 from .directions import clamp_unit
+from .protocol import lane_streams
 
 # c of r_min^2 = c (A_i + A_j) / 2 (see "The bound of G" above).
 DEFAULT_BOUND = 0.01
@@ -144,8 +145,7 @@ class Shooting:
         A_j = dr.gather(mi.Float, atlas.area, j)
 
         # ------------------------------------------------------------ a point x_i on every patch
-        seed = mi.UInt64(mi.UInt32(dr.clip(mi.Float64(us) * 2.0**32, 0, 2.0**32 - 1)))
-        rng = mi.PCG32(atlas.count, seed)
+        rng = lane_streams(us, atlas.count)
         ux = mi.Point2f(rng.next_float32(), rng.next_float32())
         x, n_x = atlas.sample(self.index, ux)
 
