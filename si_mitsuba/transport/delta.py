@@ -34,8 +34,6 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..errors import AtlasError
-
 # Delta vertices a chain (between two surfaces that are not delta) takes, and a line in all.
 MAX_DELTA_VERTICES = 8
 MAX_LINE_VERTICES = 32
@@ -65,20 +63,13 @@ class DeltaShape(NamedTuple):
 
 
 class DeltaSurfaces:
-    """The delta shapes of a scene (``shapes``, :class:`DeltaShape` each) and
+    """The delta shapes of a scene of ``shape_count`` shapes (``shapes``, :class:`DeltaShape` each) and
     the two walks through them: :meth:`walk` (the transport's lines) and
     :meth:`follow` (a camera path)."""
 
-    def __init__(self, scene: mi.Scene, shapes):
+    def __init__(self, shape_count: int, shapes):
         self.shapes = tuple(shapes)
-        for s in self.shapes:
-            emitter = scene.shapes()[s.index].emitter()
-            if emitter is not None:
-                raise AtlasError(
-                    f"shape '{s.name}': an area emitter on a delta surface ({s.bsdf}) is not supported; "
-                    "put the emitter on a shape of its own"
-                )
-        mask = np.zeros(len(scene.shapes()), dtype=bool)
+        mask = np.zeros(shape_count, dtype=bool)
         mask[[s.index for s in self.shapes]] = True
         self.mask = mi.Bool(mask)
         dr.make_opaque(self.mask)

@@ -134,7 +134,7 @@ def build_atlas(
     _validate(atlas, rho, le, {e.name: e.approximated for e in entries if e.approximated})
     irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
     atlas.set_materials(rho, le, irradiance)
-    atlas.delta = DeltaSurfaces(scene, delta) if delta else None
+    atlas.delta = DeltaSurfaces(len(scene.shapes()), delta) if delta else None
     if atlas.count > 2 * patches:
         # Every triangle gets at least one patch.
         warnings.warn(
@@ -184,7 +184,13 @@ def _classify(scene, diffuse_approximation):
         if is_medium_boundary(shape) and emitter is None:
             continue  # an index-matched medium boundary: lines pass it
         if bsdf is not None and not diffuse_approximation and is_delta_bsdf(bsdf):
-            delta.append(DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"))
+            record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}")
+            if emitter is not None:
+                raise AtlasError(
+                    f"shape '{name}': an area emitter on a delta surface ({record.bsdf}) is not supported; "
+                    "put the emitter on a shape of its own"
+                )
+            delta.append(record)
             continue
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
