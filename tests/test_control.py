@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.errors import ParameterError
+from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.transport.atlas.build import build_atlas
 from si_mitsuba.transport.operators.control import ControlVariate
 from si_mitsuba.transport.operators.directions import RandomDirections
@@ -121,3 +121,23 @@ def test_control_needs_the_directions_strategy(strategy):
         IntegratorSettings(strategy=strategy, control="mean")
     with pytest.raises(RuntimeError, match="parameter 'control' 'mean' needs strategy 'directions'"):
         mi.load_dict({"type": "stochastic_iteration", "strategy": strategy, "control": "mean"})
+
+
+def test_control_is_refused_beside_delta_surfaces():
+    # Its escape rays stop at a mirror, so rho (1 - ehat) c would not be E[T* c] there.
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"}},
+            "mirror": {
+                "type": "sphere",
+                "center": [0, 0, 1],
+                "radius": 0.3,
+                "bsdf": {"type": "conductor", "material": "none"},
+            },
+            "light": {"type": "constant"},
+        }
+    )
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 16, "control": "mean"})
+    with pytest.raises(TransportError, match="control 'mean'.*delta surfaces.*'mirror'"):
+        integ.step(scene, 1)

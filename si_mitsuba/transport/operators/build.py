@@ -14,14 +14,14 @@ from dataclasses import dataclass
 import mitsuba as mi
 
 from ...checks import check_choice
-from ...errors import MediaError, StiffnessWarning
+from ...errors import MediaError, StiffnessWarning, TransportError
 from ..atlas.build import build_atlas
 from ..atlas.patches import PatchAtlas
 from ..iteration.start import check_solvable
 from ..media.volume import VolumeElements, check_sensor_media, scene_media
 from .combined import Combined
 from .control import ControlVariate
-from .directions import DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
+from .directions import DEFAULT_LINE_BUDGET, DeltaDirections, RandomDirections, scene_pace
 from .directions import values_per_step as bundle_values
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .protocol import TransportOperator
@@ -66,6 +66,7 @@ def make_operator(
     """
     check_choice(strategy, "parameter strategy", STRATEGIES)
     check_choice(control, "parameter control", CONTROLS)
+    _refuse_delta(strategy, atlas, volume, control)
     if volume is not None:
         _refuse_in_media(strategy)
         if control != "none":
@@ -76,7 +77,8 @@ def make_operator(
     if strategy != "shooting":
         lines, directions = scene_pace(scene, atlas, line_budget, lines=lines, directions=directions)
     if strategy == "directions":
-        op = RandomDirections(scene, atlas, lines, directions, offset)
+        kind = RandomDirections if atlas.delta is None else DeltaDirections
+        op = kind(scene, atlas, lines, directions, offset)
         return op if control == "none" else ControlVariate(op)
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
@@ -196,4 +198,26 @@ def _refuse_in_media(strategy: str) -> None:
         raise MediaError(
             f"strategy {strategy!r} does not handle participating media; "
             "a scene with a medium needs strategy 'directions'"
+        )
+
+
+def _refuse_delta(strategy: str, atlas: PatchAtlas, volume, control: str = "none") -> None:
+    """Only the random directions' lines go on through delta surfaces, and not through a medium's voxels;
+    the control variate's escape rays stop at them (its expected term would be biased)."""
+    if atlas.delta is None:
+        return
+    if control != "none":
+        raise TransportError(
+            f"control {control!r}: its escape rays do not follow the delta surfaces {atlas.delta.names()} "
+            "(the expected term would be biased); use control 'none' in a scene with mirrors or glass"
+        )
+    if volume is not None:
+        raise TransportError(
+            f"stochastic_iteration: delta surfaces {atlas.delta.names()} in a scene with a medium are not "
+            "supported (the media operator's lines do not follow them)"
+        )
+    if strategy != "directions":
+        raise TransportError(
+            f"strategy {strategy!r}: shooting's shadow rays cannot pass the delta surfaces "
+            f"{atlas.delta.names()}; use strategy 'directions', whose lines go on through them"
         )
