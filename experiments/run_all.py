@@ -50,7 +50,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--full", action="store_true", help="the paper's scale (hours) instead of the quick one")
     ap.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out)")
-    ap.add_argument("--only", nargs="*", help="run only these studies (module names)")
+    names = [module for module, _ in STUDIES]
+    ap.add_argument("--only", nargs="+", metavar="NAME", help=f"run only these studies: {', '.join(names)}")
     ap.add_argument("--fresh", action="store_true", help="discard saved results and recompute")
     where = ap.add_mutually_exclusive_group()
     where.add_argument(
@@ -67,6 +68,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.workers is not None and args.workers < 1:
         ap.error(f"--workers must be >= 1, got {args.workers}")
+    unknown = [n for n in args.only or () if n not in names]
+    if unknown:  # a typo would otherwise run nothing, or drop the name, and exit 0
+        ap.error(f"--only: no study named {', '.join(map(repr, unknown))}; the studies are {', '.join(names)}")
 
     import drjit as dr
     import mitsuba as mi

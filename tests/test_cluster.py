@@ -156,7 +156,7 @@ def test_unreachable_scheduler_is_named(tmp_path, capsys):
     with pytest.raises(cluster.ClusterError, match="tcp://127.0.0.1:1") as info:
         cluster.open_client(scheduler="tcp://127.0.0.1:1", timeout=2)
     assert isinstance(info.value, StudyError)
-    assert run_all(["--scheduler", "tcp://127.0.0.1:1", "--out", str(tmp_path), "--only", "none"]) == 2
+    assert run_all(["--scheduler", "tcp://127.0.0.1:1", "--out", str(tmp_path), "--only", "scalar_model"]) == 2
     assert "tcp://127.0.0.1:1" in capsys.readouterr().err
 
 

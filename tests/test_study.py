@@ -490,3 +490,18 @@ def test_study_titles_carry_no_tracker_numbers():
     for f in sorted((root / "experiments").glob("*.py")):
         for title in re.findall(r'Section\(\s*\(?\s*f?"([^"]*)"', f.read_text()):
             assert not re.search(r"issue \d", title), (f.name, title)
+
+
+@pytest.mark.parametrize("only", [["strategiez"], ["strategies", "strategiez"], []])
+def test_an_unknown_study_name_is_refused_listing_the_studies(tmp_path, capsys, only):
+    from experiments import run_all
+
+    with pytest.raises(SystemExit) as info:
+        run_all.main(["--out", str(tmp_path / "out"), "--only", *only])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    if only:
+        assert "no study named 'strategiez'" in err and "the studies are scalar_model, uniformity," in err
+    else:
+        assert "--only: expected at least one argument" in err
+    assert not (tmp_path / "out").exists()  # nothing run, no report
