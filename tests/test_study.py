@@ -505,3 +505,77 @@ def test_an_unknown_study_name_is_refused_listing_the_studies(tmp_path, capsys, 
     else:
         assert "--only: expected at least one argument" in err
     assert not (tmp_path / "out").exists()  # nothing run, no report
+
+
+def _altered_state(tmp_path, cornell, change, name="bad.npz", make=None):
+    """A state file saved after one step, with ``change(meta, data)`` applied to its fields."""
+    a = (make or integrator)()
+    a.step(cornell, 1)
+    save_state(a, cornell, tmp_path / "s.npz")
+    with np.load(tmp_path / "s.npz") as z:
+        data = {k: z[k] for k in z.files}
+    meta = json.loads(str(data["meta"]))
+    change(meta, data)
+    data["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / name, **data)
+    return tmp_path / name
+
+
+def _set(key, value, where="meta"):
+    def change(meta, data):
+        (meta if where == "meta" else data)[key] = value
+
+    return change
+
+
+def _drop(key):
+    return lambda meta, data: meta.pop(key)
+
+
+@pytest.mark.parametrize(
+    "change,field,words",
+    [
+        (_set("total", np.full((3, 200), np.nan), "data"), "total", "non-finite"),
+        (_set("current", np.full((3, 200), np.inf, np.float32), "data"), "current", "non-finite"),
+        (_set("total", np.zeros((200,)), "data"), "total", "has shape (200,)"),
+        (_set("total", np.array("x" * 10), "data"), "total", "floating-point"),
+        (_set("next_values", np.array([np.nan, 0.5]), "data"), "next_values", "non-finite"),
+        (_set("patches", "1024"), "patches", "must be an integer, got '1024' (str)"),
+        (_set("iterations", -3), "iterations", "must be an integer >= 0, got -3"),
+        (_set("iterations", 2.0), "iterations", "must be an integer, got 2.0"),
+        (_set("replayable", "yes"), "replayable", "must be true or false"),
+        (_set("settings", "pcg32"), "settings", "must be a dict"),
+        (_set("settings", {"integrator": {}}), "settings", "lacks its 'sampler' part"),
+        (_drop("settings"), "settings", "is missing"),
+        (_drop("atlas_hash"), "atlas_hash", "is missing"),
+        (_set("extra_keys", ["ghost"]), "extra_keys", "names 'ghost'"),
+    ],
+)
+def test_a_state_file_field_of_the_wrong_type_shape_or_value_is_refused_by_name(
+    cornell, tmp_path, change, field, words
+):
+    bad = _altered_state(tmp_path, cornell, change)
+    with pytest.raises(StateError) as info:
+        load_state(integrator(), cornell, bad)
+    message = str(info.value)
+    assert str(bad) in message and f"field {field!r}" in message and words in message, message
+
+
+def test_a_long_replay_is_refused_with_its_estimated_time(cornell, tmp_path):
+    def make():
+        return mi.load_dict(
+            {"type": "stochastic_iteration", "lines": 24, "patches": 200, "sampler": {"type": "independent"}}
+        )
+
+    bad = _altered_state(tmp_path, cornell, _set("iterations", 10**9), make=make)
+    with pytest.raises(StateError) as info:
+        load_state(make(), cornell, bad)
+    message = str(info.value)
+    assert str(bad) in message and "1000000000 steps" in message and "IndependentSampler" in message
+    assert "about 4.3 days" in message and "max_replay_steps" in message
+    fresh = make()
+    with pytest.raises(StateError, match="limit of 0 steps"):  # the bound is the caller's to set
+        load_state(
+            fresh, cornell, _altered_state(tmp_path, cornell, lambda m, d: None, "one.npz", make), max_replay_steps=0
+        )
+    assert load_state(make(), cornell, tmp_path / "one.npz", max_replay_steps=1)["iterations"] == 1

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import check_int
 from ..errors import StateError
 from .images import write_exr
 from .output import atomic_write
@@ -51,6 +52,11 @@ from .output import atomic_write
 __all__ = ["FORMAT", "StateError", "atlas_hash", "export_textures", "load_solution", "load_state", "save_state"]
 
 FORMAT = "si_mitsuba.integrator_state/2"
+
+# Replaying a sampler without a public state (load_state) draws each saved step's values again:
+# measured about 2700 steps a second on the Cornell box; a file of more steps than the limit is refused.
+REPLAY_STEPS_PER_SECOND = 2700
+REPLAY_LIMIT = 200_000  # about 74 s
 
 # Generators whose stream cannot be replayed (os.urandom without a file).
 _UNREPLAYABLE = ("truerandom",)
@@ -164,6 +170,79 @@ def _check_count(values_per_step: int) -> int:
     return min(int(values_per_step), 2)
 
 
+# ------------------------------------------------------------ a state file's fields
+def _duration(seconds: float) -> str:
+    for unit, scale in (("days", 86400), ("hours", 3600), ("minutes", 60)):
+        if seconds >= 2 * scale:
+            return f"{seconds / scale:.1f} {unit}"
+    return f"{seconds:.0f} s"
+
+
+def _check_fields(meta: dict, data: dict, path: Path) -> None:
+    """Refuse a state file whose fields do not have the types, shapes and
+    finite values :func:`save_state` writes: a StateError naming the file
+    and the field (the file's format tag alone does not vouch for them)."""
+
+    def bad(field: str, why: str) -> StateError:
+        return StateError(f"load_state: {path}: field {field!r} {why}")
+
+    def need(field, types, what):
+        if field not in meta:
+            raise bad(field, "is missing (a damaged or hand-made file)")
+        value, types = meta[field], types if isinstance(types, tuple) else (types,)
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            raise bad(field, f"must be {what}, got {value!r} ({type(value).__name__})")
+        return value
+
+    settings = need("settings", dict, "a dict of the integrator's and sampler's settings")
+    for part in ("integrator", "sampler"):
+        if not isinstance(settings.get(part), dict):
+            raise bad("settings", f"lacks its {part!r} part (a dict), got {settings.get(part)!r}")
+    need("atlas_hash", str, "a string")
+    for field, lo in (("patches", 0), ("iterations", 0), ("values_per_step", 0)):
+        check_int(need(field, int, "an integer"), f"load_state: {path}: field {field!r}", lo, error=StateError)
+    need("replayable", bool, "true or false")
+    if need("sampler_state", (dict, type(None)), "a dict or null") is not None and not meta["replayable"]:
+        raise bad("sampler_state", "is set, but the file says its sampler is not replayable")
+    extra_keys = need("extra_keys", list, "a list of entry names")
+    if "auto" in meta and not isinstance(meta["auto"], dict):
+        raise bad("auto", f"must be a dict (the burn-in rule's state), got {meta['auto']!r}")
+
+    def array(key, float_kind=True, finite=True):
+        if key not in data:
+            raise bad(key, "is missing (a damaged or hand-made file)")
+        a = data[key]
+        if float_kind and a.dtype.kind != "f":
+            raise bad(key, f"must hold floating-point numbers, got dtype {a.dtype}")
+        if finite and float_kind and not np.all(np.isfinite(a)):
+            n = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+            raise bad(key, f"holds {n} non-finite values (NaN or infinite)")
+        return a
+
+    size = None
+    for key in ("current", "total", *(k for k in _DIRECT_KEYS[:2] if k in data)):
+        a = array(key)
+        if a.ndim != 2 or a.shape[0] != 3 or (size is not None and a.shape[1] != size):
+            want = "(3, P)" if size is None else f"(3, {size})"
+            raise bad(key, f"has shape {a.shape}, expected {want}")
+        size = a.shape[1]
+    nv = array("next_values")
+    if nv.shape != (meta["values_per_step"],) or np.any((nv < 0) | (nv > 1)):
+        raise bad("next_values", f"must hold {meta['values_per_step']} values in [0, 1], got {nv.tolist()!r}")
+    for key in ("auto_snapshot", "auto_direct_snapshot"):
+        if key in data:
+            a = array(key)
+            if a.ndim != 2 or a.shape[0] != 3 or a.shape[1] not in (0, size):
+                raise bad(key, f"has shape {a.shape}, expected (3, 0) or (3, {size})")
+    if "auto" in meta and "auto_snapshot" not in data:
+        raise bad("auto_snapshot", "is missing (the file has a burn-in rule's state)")
+    for key in extra_keys:
+        if not isinstance(key, str) or key not in data:
+            raise bad("extra_keys", f"names {key!r}, which the file does not hold")
+    if "extra_json" not in data:
+        raise bad("extra_json", "is missing (a damaged or hand-made file)")
+
+
 # ------------------------------------------------------------ save and load
 # The iteration's direct part (StochasticIteration with direct: the smooth display).
 _DIRECT_KEYS = ("direct_current", "direct_total", "auto_direct_snapshot")
@@ -218,11 +297,15 @@ def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -
     return atomic_write(path, write)
 
 
-def load_state(integrator, scene, path: Path | str) -> dict:
+def load_state(integrator, scene, path: Path | str, *, max_replay_steps: int = REPLAY_LIMIT) -> dict:
     """Restore a state written by :func:`save_state` into ``integrator``
     (the same settings and transport sampler) for ``scene`` (the same
     patches). Returns ``{"iterations", "exact", "extra"}``; raises
-    :class:`StateError` when the file, settings or scene do not match."""
+    :class:`StateError` when the file, settings or scene do not match, a
+    field has the wrong type, shape or a non-finite value, or a sampler
+    without a public state would be replayed over more than
+    ``max_replay_steps`` steps (the message gives the estimated time)."""
+    max_replay_steps = check_int(max_replay_steps, "load_state: max_replay_steps", 0, error=StateError)
     path = Path(path)
     if not path.is_file():
         raise StateError(f"load_state: no state file {path}")
@@ -232,8 +315,10 @@ def load_state(integrator, scene, path: Path | str) -> dict:
         meta = json.loads(str(data["meta"]))
     except Exception as e:  # a damaged or foreign file
         raise StateError(f"load_state: {path} is not a readable state file ({e})") from e
-    if meta.get("format") != FORMAT:
-        raise StateError(f"load_state: {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else meta
+        raise StateError(f"load_state: {path} has format {found!r}, expected {FORMAT!r}")
+    _check_fields(meta, data, path)
     settings = _settings(integrator)
     if meta["settings"] != settings:
         raise StateError(
@@ -274,6 +359,14 @@ def load_state(integrator, scene, path: Path | str) -> dict:
                     "another sampler or settings"
                 ) from e
         else:
+            if steps > max_replay_steps:
+                raise StateError(
+                    f"load_state: {path} holds {steps} steps of a transport sampler without a public state "
+                    f"({meta['settings']['sampler']['type']}), which is restored by replaying every step's "
+                    f"draws: about {_duration(steps / REPLAY_STEPS_PER_SECOND)} at about "
+                    f"{REPLAY_STEPS_PER_SECOND} steps a second, more than the limit of {max_replay_steps} steps; "
+                    "use one of si-mitsuba's samplers (they save their state), or pass a larger max_replay_steps"
+                )
             operator = integrator.operator
             for _ in range(steps):
                 operator.draw(sampler)
