@@ -167,3 +167,19 @@ def test_thread_count_shares_the_cores():
     assert cluster.drjit_threads(4, cpus=16) == 4
     with pytest.raises(cluster.ClusterError, match="workers"):
         cluster.drjit_threads(0)
+
+
+def test_too_many_local_workers_are_refused_naming_cores_and_memory(tmp_path, capsys, monkeypatch):
+    cpus = cluster.usable_cpus()
+    with pytest.raises(cluster.ClusterError) as info:
+        cluster.open_client(workers=1000)
+    message = str(info.value)
+    assert "--workers 1000: at most" in message and f"({cpus} usable cores)" in message and "195.0 MiB" in message
+    assert run_all(["--workers", "1000", "--out", str(tmp_path), "--only", "scalar_model"]) == 2
+    assert "--workers 1000: at most" in capsys.readouterr().err
+    monkeypatch.setenv("SI_MITSUBA_MEMORY_LIMIT", "100M")  # not one worker's memory
+    with pytest.raises(cluster.ClusterError, match=r"--workers 1: at most 0 .* limit of 100.0 MiB .* allows 0"):
+        cluster.open_client(workers=1)
+    assert cluster.check_local_workers(3, cpus=4, memory=1 << 30) == 3
+    with pytest.raises(cluster.ClusterError, match="at most 5 on this machine"):
+        cluster.check_local_workers(6, cpus=16, memory=5 * cluster.WORKER_BYTES)

@@ -46,10 +46,11 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from ..checks import check_float, check_int
+from ..checks import _size, check_float, check_int, memory_limit
 from ..errors import StudyError
 
 CONNECT_TIMEOUT = 5.0  # seconds: the default wait for a scheduler to answer
+WORKER_BYTES = 195 << 20  # a LocalCluster worker's memory with si_mitsuba imported (measured: about 195 MB)
 
 
 class ClusterError(StudyError):
@@ -74,6 +75,25 @@ def drjit_threads(workers: int, cpus: int | None = None) -> int:
     workers = check_int(workers, "drjit_threads: workers", 1, error=ClusterError)
     cpus = usable_cpus() if cpus is None else check_int(cpus, "drjit_threads: cpus", 1, error=ClusterError)
     return max(1, cpus // workers)
+
+
+def check_local_workers(workers: int, cpus: int | None = None, memory: int | None = None) -> int:
+    """``workers`` for a LocalCluster here, or a :class:`ClusterError` when
+    it exceeds the bound: one single-threaded worker per usable core
+    (:func:`usable_cpus`), each about :data:`WORKER_BYTES` of memory within
+    :func:`~si_mitsuba.checks.memory_limit`. The message names both."""
+    workers = check_int(workers, "--workers", 1, error=ClusterError)
+    cpus = usable_cpus() if cpus is None else cpus
+    memory = memory_limit() if memory is None else memory
+    bound = min(cpus, memory // WORKER_BYTES)
+    if workers > bound:
+        raise ClusterError(
+            f"--workers {workers}: at most {bound} on this machine: one single-threaded worker per "
+            f"core ({cpus} usable cores), each about {_size(WORKER_BYTES)} of memory within the limit of "
+            f"{_size(memory)} (half the available memory, or $SI_MITSUBA_MEMORY_LIMIT), which allows "
+            f"{memory // WORKER_BYTES}"
+        )
+    return workers
 
 
 # ------------------------------------------------------------ worker set-up
@@ -165,7 +185,8 @@ def open_client(
 ):
     """A ``distributed.Client`` with :func:`worker_setup` registered:
     ``workers`` = N starts a ``LocalCluster`` of N single-threaded worker
-    processes here (Dr.Jit: :func:`drjit_threads`\\ (N) threads each);
+    processes here (Dr.Jit: :func:`drjit_threads`\\ (N) threads each; N
+    bounded by the cores and memory, :func:`check_local_workers`);
     ``scheduler`` (an address such as ``tcp://host:8786``, or the path of a
     scheduler file) connects to a running cluster (Dr.Jit: ``threads``
     threads per worker, default 1: run one worker process per core). The
@@ -180,7 +201,7 @@ def open_client(
     from distributed import Client, LocalCluster
 
     if workers is not None:
-        workers = check_int(workers, "--workers", 1, error=ClusterError)
+        workers = check_local_workers(workers)
         threads = drjit_threads(workers) if threads is None else threads
         # one task at a time per process; the scheduler's and workers' INFO lines silenced, warnings kept
         cluster = LocalCluster(
