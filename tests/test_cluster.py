@@ -183,3 +183,86 @@ def test_too_many_local_workers_are_refused_naming_cores_and_memory(tmp_path, ca
     assert cluster.check_local_workers(3, cpus=4, memory=1 << 30) == 3
     with pytest.raises(cluster.ClusterError, match="at most 5 on this machine"):
         cluster.check_local_workers(6, cpus=16, memory=5 * cluster.WORKER_BYTES)
+
+
+class _Listener:
+    """A listener on 127.0.0.1 that is not a Dask scheduler: an HTTP server
+    (waits for a request) or a service that greets with ``greeting`` bytes."""
+
+    def __init__(self, greeting=None):
+        import http.server
+        import socketserver
+
+        if greeting is None:
+            self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+        else:
+
+            class Greet(socketserver.BaseRequestHandler):
+                def handle(self):
+                    self.request.sendall(greeting)
+                    self.request.recv(1024)
+
+            self.server = socketserver.ThreadingTCPServer(("127.0.0.1", 0), Greet)
+        self.server.daemon_threads = True
+        self.address = f"tcp://127.0.0.1:{self.server.server_address[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.server.shutdown()
+        self.server.server_close()
+
+
+@pytest.mark.parametrize(
+    "greeting,words",
+    [
+        (None, "something listens there but sent no Dask greeting"),
+        (b"\xff" * 64, "is not a Dask scheduler: its first bytes"),  # read as a frame length of 2^64 - 1
+        (b"SSH-2.0-OpenSSH_9.2\r\n", "is not a Dask scheduler"),
+    ],
+)
+def test_a_listener_that_is_not_a_dask_scheduler_is_named_within_the_timeout(tmp_path, greeting, words):
+    import subprocess
+    import sys
+
+    with _Listener(greeting) as listener:
+        # a child process, bounded well above the 5 s it must answer in: a hang fails here, never blocks
+        proc = subprocess.run(
+            [sys.executable, "-m", "experiments.run_all", "--scheduler", listener.address, "--out", str(tmp_path)]
+            + ["--only", "scalar_model"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert listener.address in proc.stderr and words in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize(
+    "text,words",
+    [
+        ("", "the scheduler file is empty"),
+        ('{"type": "Scheduler", "address": "tcp://10.0.0', "is not JSON"),
+        ('{"type": "Scheduler"}', "has no scheduler address"),
+        ("[1, 2]", "has no scheduler address"),
+    ],
+)
+def test_an_empty_truncated_or_addressless_scheduler_file_is_named(tmp_path, capsys, text, words):
+    f = tmp_path / "sched.json"
+    f.write_text(text)
+    with pytest.raises(cluster.ClusterError) as info:
+        cluster.open_client(scheduler=str(f), timeout=2)
+    assert f"--scheduler {f}" in str(info.value) and words in str(info.value)
+    assert run_all(["--scheduler", str(f), "--out", str(tmp_path / "out"), "--only", "scalar_model"]) == 2
+    assert str(f) in capsys.readouterr().err
+
+
+def test_a_scheduler_file_whose_scheduler_is_gone_names_file_and_address(tmp_path):
+    f = tmp_path / "sched.json"
+    f.write_text(json.dumps({"type": "Scheduler", "address": "tcp://127.0.0.1:1"}))
+    with pytest.raises(cluster.ClusterError, match=rf"--scheduler {f} \(a scheduler file\): .*tcp://127.0.0.1:1"):
+        cluster.open_client(scheduler=str(f), timeout=2)

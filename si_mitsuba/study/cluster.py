@@ -175,6 +175,100 @@ def client_setup(threads: int) -> Callable:
     return worker_setup(threads, si_mitsuba.variant, os.environ.get("DRJIT_LIBLLVM_PATH"), _cache_files())
 
 
+# ------------------------------------------------------------ the scheduler's address
+def read_scheduler_file(path: Path | str) -> str:
+    """The scheduler address in a Dask scheduler file (JSON with an
+    ``address``), or a :class:`ClusterError` naming the file when it is
+    empty, truncated or holds no address."""
+    import json
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ClusterError(f"--scheduler {path}: the scheduler file cannot be read ({e})") from e
+    try:
+        info = json.loads(text)
+    except ValueError as e:
+        what = "empty" if not text.strip() else f"not JSON ({e}); truncated?"
+        raise ClusterError(
+            f"--scheduler {path}: the scheduler file is {what} (a Dask scheduler writes it with "
+            "`dask scheduler --scheduler-file FILE`)"
+        ) from None
+    address = info.get("address") if isinstance(info, dict) else None
+    if not isinstance(address, str) or "://" not in address:
+        raise ClusterError(
+            f"--scheduler {path}: the scheduler file has no scheduler address (an 'address' such as "
+            f"tcp://host:8786), got {address!r}"
+        )
+    return address
+
+
+def probe_scheduler(address: str, timeout: float = CONNECT_TIMEOUT) -> None:
+    """Refuse, within about ``timeout`` seconds, a ``tcp://`` address where
+    no Dask scheduler answers: nothing listening, a listener that says
+    nothing (an HTTP server waits for a request, where a Dask scheduler
+    greets first), or one whose greeting is not Dask's handshake (which
+    ``distributed`` would read as a frame length: it once tried to allocate
+    3 EiB). Other schemes are left to ``distributed``."""
+    import socket
+    import struct
+
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    try:
+        scheme, location = parse_address(address)
+        if scheme != "tcp":
+            return
+        host, port = parse_host_port(location, default_port=8786)
+    except (ValueError, TypeError) as e:
+        raise ClusterError(f"--scheduler {address!r} is not a scheduler address ({e})") from e
+    deadline = time.monotonic() + timeout
+
+    def receive(sock, n: int) -> bytes:
+        data = b""
+        while len(data) < n:
+            sock.settimeout(max(deadline - time.monotonic(), 1e-3))
+            chunk = sock.recv(n - len(data))
+            if not chunk:
+                break
+            data += chunk
+        return data
+
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout)
+    except OSError as e:
+        raise ClusterError(
+            f"no Dask scheduler answered at {address} within {timeout:g} s ({type(e).__name__}: {e})"
+        ) from e
+    with sock:
+        try:
+            head = receive(sock, 8)
+            size = struct.unpack("<Q", head)[0] if len(head) == 8 else 0
+            body = receive(sock, size) if 0 < size <= 1 << 16 else b""
+        except TimeoutError:
+            raise ClusterError(
+                f"no Dask scheduler answered at {address} within {timeout:g} s: something listens there but "
+                "sent no Dask greeting (a Dask scheduler greets first; an HTTP server or other service waits)"
+            ) from None
+        except OSError as e:
+            raise ClusterError(f"the service at {address} is not a Dask scheduler ({type(e).__name__}: {e})") from e
+    greeting = None
+    if len(body) == size > 0:
+        from distributed.protocol.core import loads
+        from distributed.protocol.utils import unpack_frames
+
+        try:
+            greeting = loads(unpack_frames(body))
+        except Exception:
+            greeting = None
+    if not (isinstance(greeting, dict) and {"python", "pickle-protocol"} <= set(greeting)):
+        raise ClusterError(
+            f"the service at {address} is not a Dask scheduler: its first bytes {(head + body)[:24]!r} are "
+            "not Dask's handshake"
+        )
+
+
 # ------------------------------------------------------------ the client
 def open_client(
     workers: int | None = None,
@@ -219,17 +313,25 @@ def open_client(
     else:
         threads = 1 if threads is None else threads
         path = Path(scheduler)
-        where = {"scheduler_file": str(path)} if path.is_file() else {"address": scheduler}
-        if "address" in where and "://" not in scheduler and ":" not in scheduler:
+        if path.is_file():
+            address = read_scheduler_file(path)
+            try:
+                probe_scheduler(address, timeout)
+            except ClusterError as e:
+                raise ClusterError(f"--scheduler {path} (a scheduler file): {e}") from e
+        elif "://" not in scheduler and ":" not in scheduler:
             raise ClusterError(
                 f"--scheduler {scheduler!r} is neither a scheduler file nor an address such as tcp://host:8786"
             )
+        else:
+            address = scheduler
+            probe_scheduler(address, timeout)
         try:
             with dask.config.set({"distributed.comm.timeouts.connect": f"{timeout}s"}):
-                client = Client(**where, timeout=timeout)
+                client = Client(address=address, timeout=timeout)
         except (OSError, TimeoutError, ValueError) as e:
             raise ClusterError(
-                f"no Dask scheduler answered at {scheduler} within {timeout:g} s ({type(e).__name__}: {e})"
+                f"no Dask scheduler answered at {address} within {timeout:g} s ({type(e).__name__}: {e})"
             ) from e
     try:
         client.register_worker_callbacks(setup=client_setup(threads))
