@@ -23,7 +23,9 @@ find_llvm() {
 }
 
 if [ -n "${DRJIT_LIBLLVM_PATH:-}" ]; then
-    [ -e "$DRJIT_LIBLLVM_PATH" ] || { say "DRJIT_LIBLLVM_PATH=$DRJIT_LIBLLVM_PATH does not exist"; exit 1; }
+    # the library's own version (LLVM 15 would abort at the first kernel), as si_mitsuba checks it at import
+    "${PYTHON:-python3}" "$root/si_mitsuba/_environment.py" "$DRJIT_LIBLLVM_PATH" >/dev/null ||
+        { say "DRJIT_LIBLLVM_PATH=$DRJIT_LIBLLVM_PATH is refused (above); unset it to let the set-up find one"; exit 1; }
 else
     llvm="$(find_llvm)"
     if [ -z "$llvm" ]; then
