@@ -1,5 +1,5 @@
 """Study: the image of the patch solution against path tracing at equal
-total time (issue 13).
+total time.
 
 For each scene (the Cornell box, the Sierpinski scene, a closed bright
 interior) one run of the ``stochastic_iteration`` integrator with the
@@ -96,7 +96,7 @@ FULL = DisplayScale(
 )
 
 
-# The measurement behind the choice of issue 13 (python -m experiments.display --choice OUT): the
+# The measurement behind the choice of display (python -m experiments.display --choice OUT): the
 # integrator's defaults (16384 patches, the pace rule) on the Cornell box at 128^2 and the closed room.
 CHOICE = DisplayScale(
     scenes=(("cornell_box", "cornell_box.xml", {"resx": 128, "resy": 128, "spp": 4}), _scenes(64, 0, 0)[2]),
@@ -230,7 +230,7 @@ def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
     median curve at the same time: ``crossing_seconds``, the earliest time
     from which it stays below at every later point within path's range
     (None when the last such point is not below), and the best point."""
-    from si_mitsuba.study.runner import error_at_time
+    from si_mitsuba.study.runner import error_at_time, error_at_time_text
 
     t_path, e_path = path_curve["median_seconds"], path_curve["median_error"]
     pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == display)
@@ -251,11 +251,12 @@ def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
         "best_error": best[1],
         "best_seconds": best[0],
         "path_at_best": error_at_time(best[0], t_path, e_path),
+        "path_at_best_text": error_at_time_text(best[0], t_path, e_path),
     }
 
 
 AIMS = (
-    # (scene, seconds, bound, kind): issue 13's aims at equal total time, set for the full scale (256^2)
+    # (scene, seconds, bound, kind): the aims at equal total time, set for the full scale (256^2)
     ("cornell_box", 2.0, 0.059, "error"),  # below the peer's best full image (RenderPark's Galerkin: 5.9 %)
     ("cornell_box", 5.0, 1.0, "from"),  # at most path's error from 5 s on (the crossing by 5 s)
     ("cornell_box", 60.0, 0.5, "ratio"),  # at most half of path's at 60 s
@@ -276,22 +277,34 @@ def aim_rows(runs: dict, curves: dict, full: bool, display: str = "nee") -> list
     scale only indicative: the aims are set for 256^2). A ``from`` aim is
     met when ``display`` stays below path from that time on
     (:func:`crossing` at or before it)."""
-    from si_mitsuba.study.runner import error_at_time
+    from si_mitsuba.study.runner import error_at_time, error_at_time_text
 
     out = []
     for name, seconds, bound, kind in AIMS:
         if f"si_{name}" not in runs:
             continue
-        ours = envelope_at(seconds, runs[f"si_{name}"]["rows"], display)
+        rows = runs[f"si_{name}"]["rows"]
+        ours = envelope_at(seconds, rows, display)
         curve = curves[name]
         theirs = error_at_time(seconds, curve["median_seconds"], curve["median_error"])
-        ratio = ours / theirs if theirs > 0 else float("nan")
+        theirs_text = error_at_time_text(seconds, curve["median_seconds"], curve["median_error"])
+        first = min((r["seconds"] for r in rows if r["display"] == display), default=None)
+        ours_text = (
+            f"{ours:.4f}"
+            if np.isfinite(ours)
+            else f"{display}'s first point at {first:.2g} s"
+            if first is not None
+            else f"no {display} point"
+        )
+        ratio = ours / theirs if np.isfinite(ours) and theirs > 0 else float("nan")
+        ratio_text = f"{ratio:.2f}" if np.isfinite(ratio) else "none (no value on one side)"
         value = ours if kind == "error" else ratio
         aim = {"error": f"error <= {bound:.3f}", "ratio": f"ratio <= {bound:g}", "from": "below path from then on"}[
             kind
         ]
         if not np.isfinite(value):
-            verdict = "out of this run's range"
+            why = ours_text if not np.isfinite(ours) else theirs_text
+            verdict = f"out of this run's range: {why}"
         else:
             if kind == "from":
                 cross = crossing(runs[f"si_{name}"]["rows"], curve, display)["crossing_seconds"]
@@ -299,7 +312,7 @@ def aim_rows(runs: dict, curves: dict, full: bool, display: str = "nee") -> list
             else:
                 met = value <= bound
             verdict = ("met" if met else "missed") + ("" if full else " (indicative: quick scale)")
-        out.append((name, f"{seconds:g}", aim, f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}", verdict))
+        out.append((name, f"{seconds:g}", aim, ours_text, theirs_text, ratio_text, verdict))
     return out
 
 
@@ -351,9 +364,7 @@ def run(out: Path, full: bool) -> list[Section]:
         for d in DISPLAYS:
             c = crossing(r, curves[name], d)
             cross = "none in range" if c["crossing_seconds"] is None else f"{c['crossing_seconds']:.2f}"
-            rows.append(
-                (name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", f"{c['path_at_best']:.4f}", cross)
-            )
+            rows.append((name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", c["path_at_best_text"], cross))
             if d in ("nee", "smooth"):
                 verdict = (
                     f"below path from {c['crossing_seconds']:.2f} s"
@@ -363,8 +374,12 @@ def run(out: Path, full: bool) -> list[Section]:
                 findings.append(
                     Finding(
                         f"{name}: the {d} display of stochastic iteration beats path at equal total time",
-                        f"best {c['best_error']:.4f} at {c['best_seconds']:.2f} s; path {c['path_at_best']:.4f} "
-                        "at that time",
+                        f"best {c['best_error']:.4f} at {c['best_seconds']:.2f} s; "
+                        + (
+                            f"path {c['path_at_best_text']} at that time"
+                            if np.isfinite(c["path_at_best"])
+                            else c["path_at_best_text"]
+                        ),
                         verdict,
                     )
                 )
@@ -372,7 +387,7 @@ def run(out: Path, full: bool) -> list[Section]:
     for d in (d for d in DISPLAYS if d != "patch"):
         for name, seconds, aim, ours, theirs, ratio, verdict in aim_rows(runs, curves, full, d):
             aims.append((name, d, seconds, aim, ours, theirs, ratio, verdict))
-            if verdict == "out of this run's range":
+            if verdict.startswith("out of this run's range"):
                 continue  # in the table, not among the findings: this run says nothing about it
             findings.append(
                 Finding(
@@ -405,7 +420,7 @@ def run(out: Path, full: bool) -> list[Section]:
                     rows,
                 ),
                 Table(
-                    "Issue 13's aims at equal total time (set for 256^2): each display's least error by "
+                    "The aims at equal total time (set for 256^2): each display's least error by "
                     "that time, path's at that time, their ratio",
                     ("scene", "display", "seconds", "aim", "error", "path", "ratio", "verdict"),
                     aims,
@@ -452,7 +467,7 @@ def _plot(sc, runs, curves, out: Path) -> Figure:
     )
 
 
-# ------------------------------------------------------------ the choice (issue 13)
+# ------------------------------------------------------------ the choice of display
 def choice(out: Path, sc: DisplayScale = CHOICE) -> dict:
     """Every display's error against total time, its display time per spp
     and path's error at the same time, on ``sc``'s scenes, printed as a
@@ -494,6 +509,8 @@ def choice(out: Path, sc: DisplayScale = CHOICE) -> dict:
 if __name__ == "__main__":
     import argparse
 
-    ap = argparse.ArgumentParser(description="The display study's choice measurement (issue 13).")
+    ap = argparse.ArgumentParser(
+        description="The display study's choice measurement: every display against path at equal time."
+    )
     ap.add_argument("--choice", metavar="OUT", required=True, help="folder for references and images")
     choice(Path(ap.parse_args().choice))

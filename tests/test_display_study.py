@@ -61,7 +61,31 @@ def test_aims_are_judged_against_path_at_the_same_time():
     # a time outside path's curve is not judged
     short = {"cornell_box": {"median_seconds": [0.1, 1.0], "median_error": [0.3, 0.1]}}
     (row,) = [r for r in display.aim_rows({"si_cornell_box": runs["si_cornell_box"]}, short, True) if r[1] == "60"]
-    assert row[-1] == "out of this run's range"
+    assert row[-1] == "out of this run's range: path's curve ends at 1 s"
+    assert row[4:6] == ("path's curve ends at 1 s", "none (no value on one side)")
+    late = {"si_cornell_box": {"rows": rows([(3.0, 0.05)])}}
+    (row,) = [r for r in display.aim_rows(late, curves, True) if r[1] == "2"]  # no point by 2 s
+    assert row[3:6] == ("nee's first point at 3 s", "0.0707", "none (no value on one side)")
+    assert row[-1] == "out of this run's range: nee's first point at 3 s"
+
+
+def test_the_sections_tables_and_findings_say_where_path_ends_instead_of_nan(monkeypatch, tmp_path):
+    import si_mitsuba.study.runner as runner
+    from si_mitsuba.study.report import Figure
+
+    short = {"median_seconds": [0.1, 1.0], "median_error": [0.3, 0.1]}  # path's curve ends at 1 s
+    names = [name for name, _, _ in display.QUICK.scenes]
+    si = {"rows": [r | {"spp": 4} for d in display.DISPLAYS for r in rows([(0.5, 0.2), (4.0, 0.05)], d)]}
+    monkeypatch.setattr(display, "path_baselines", lambda sc, out: ({}, dict.fromkeys(names, short)))
+    monkeypatch.setattr(runner, "run_pieces", lambda out, pieces, **kw: {k: si for k in pieces})
+    monkeypatch.setattr(display, "_plot", lambda *a: Figure(tmp_path / "f.png", "f"))
+    (section,) = display.run(tmp_path, full=False)
+    cells = [str(c) for t in section.tables for r in t.rows for c in r]
+    cells += [f.measured for f in section.findings] + [t.caption for t in section.tables]
+    assert not [c for c in cells if "nan" in c.lower()], cells
+    assert "path's curve ends at 1 s" in cells  # the best point (4 s) lies past path's curve
+    assert any(f.measured == "best 0.0500 at 4.00 s; path's curve ends at 1 s" for f in section.findings)
+    assert not [t.caption for t in section.tables if "Issue" in t.caption or "issue" in t.caption]
 
 
 def test_balanced_spp_gives_the_display_the_steps_time_as_a_power_of_two():

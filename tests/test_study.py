@@ -488,8 +488,8 @@ def test_study_titles_carry_no_tracker_numbers():
 
     root = Path(__file__).resolve().parents[1]
     for f in sorted((root / "experiments").glob("*.py")):
-        for title in re.findall(r'Section\(\s*\(?\s*f?"([^"]*)"', f.read_text()):
-            assert not re.search(r"issue \d", title), (f.name, title)
+        for title in re.findall(r'(?:Section|Table)\(\s*\(?\s*f?"([^"]*)"', f.read_text()):
+            assert not re.search(r"issue \d", title, re.IGNORECASE), (f.name, title)
 
 
 @pytest.mark.parametrize("only", [["strategiez"], ["strategies", "strategiez"], []])

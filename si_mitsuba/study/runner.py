@@ -270,3 +270,19 @@ def error_at_time(t_query: float, times, errors) -> float:
     if t.size == 0 or t_query < t[0] or t_query > t[-1]:
         return float("nan")
     return float(np.exp(np.interp(np.log(t_query), np.log(t), np.log(e))))
+
+
+def error_at_time_text(t_query: float, times, errors, name: str = "path") -> str:
+    """:func:`error_at_time` as report text: the error (4 decimals), or,
+    outside the curve's time range, what is true instead ("path's curve
+    ends at 4.1 s", "... starts at 0.31 s", "path has no curve")."""
+    value = error_at_time(t_query, times, errors)
+    if np.isfinite(value):
+        return f"{value:.4f}"
+    t, e = np.asarray(times, float), np.asarray(errors, float)
+    t = t[(t > 0) & (e > 0)]
+    if t.size == 0:
+        return f"{name} has no curve"
+    if t_query > t.max():
+        return f"{name}'s curve ends at {t.max():.2g} s"
+    return f"{name}'s curve starts at {t.min():.2g} s"
