@@ -52,6 +52,17 @@ if [ ! -x .venv/bin/python ]; then
     say "creating .venv"
     "$py" -m venv .venv
 fi
+# A .venv that is another checkout's environment (a link to it): installing here would silently
+# re-point that checkout's editable install to this one. Refuse, naming both.
+owner="$(.venv/bin/python -I -c 'import importlib.util as u, os
+s = u.find_spec("si_mitsuba")
+print(os.path.dirname(os.path.dirname(s.origin)) if s and s.origin else "")' 2>/dev/null || true)"
+if [ -n "$owner" ] && [ -d "$owner" ] && [ "$(cd "$owner" && pwd -P)" != "$(pwd -P)" ]; then
+    say ".venv ($(readlink -f .venv)) is the environment of another checkout: its editable si_mitsuba is"
+    say "$owner, and this checkout is $root. Installing here would re-point that checkout's environment"
+    say "to this one. Give this checkout its own environment (rm .venv, the link, and run again), or run from $owner."
+    exit 1
+fi
 if [ ! -e "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     say "installing si-mitsuba and its dependencies into .venv"
     .venv/bin/python -m pip install -q --upgrade pip >/dev/null

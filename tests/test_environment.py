@@ -5,6 +5,7 @@ si_mitsuba does not run on, refused by name before Dr.Jit could abort."""
 import _ctypes
 import glob
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -85,3 +86,27 @@ def test_cuda_without_cuda_says_cuda_is_unavailable(monkeypatch):
         env.choose_variant(os.environ["DRJIT_LIBLLVM_PATH"])
     monkeypatch.setenv("SI_MITSUBA_VARIANT", "llvm_ad_rgb")
     assert env.choose_variant(os.environ["DRJIT_LIBLLVM_PATH"]) == "llvm_ad_rgb"
+
+
+@pytest.mark.skipif(sys.prefix == sys.base_prefix, reason="the tests do not run in a virtual environment")
+def test_main_sh_refuses_a_venv_linked_to_another_checkouts_environment(tmp_path):
+    import importlib.util
+
+    owner = Path(importlib.util.find_spec("si_mitsuba").origin).parents[1]
+    other = tmp_path / "second-checkout"  # a second checkout whose .venv links to this one's environment
+    for part in ("scripts", "pyproject.toml", "si_mitsuba/_environment.py", "si_mitsuba/errors.py"):
+        (other / part).parent.mkdir(parents=True, exist_ok=True)
+        (shutil.copytree if (ROOT / part).is_dir() else shutil.copy2)(ROOT / part, other / part)
+    (other / ".venv").symlink_to(sys.prefix)
+    proc = subprocess.run(
+        ["bash", str(other / "scripts" / "main.sh"), "--only", "scalar_model"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "is the environment of another checkout" in proc.stderr and str(owner) in proc.stderr
+    assert str(other) in proc.stderr and "re-point" in proc.stderr
+    where = "import importlib.util as u; print(u.find_spec('si_mitsuba').origin)"
+    after = subprocess.run([sys.executable, "-I", "-c", where], capture_output=True, text=True, timeout=60, cwd="/")
+    assert Path(after.stdout.strip()).parents[1] == owner  # the environment still installs this checkout
