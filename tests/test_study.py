@@ -579,3 +579,16 @@ def test_a_long_replay_is_refused_with_its_estimated_time(cornell, tmp_path):
             fresh, cornell, _altered_state(tmp_path, cornell, lambda m, d: None, "one.npz", make), max_replay_steps=0
         )
     assert load_state(make(), cornell, tmp_path / "one.npz", max_replay_steps=1)["iterations"] == 1
+
+
+def test_figure_file_names_are_escaped_in_href_and_src(tmp_path):
+    from si_mitsuba.study.report import Figure, Section, write_report
+
+    name = 'a\'b <c>&d "e" #1.png'
+    (tmp_path / "figs").mkdir()
+    (tmp_path / "figs" / name).write_bytes(b"")
+    text = write_report(tmp_path / "report.html", "t", [Section("s", figures=[Figure(tmp_path / "figs" / name, "c")])])
+    text = text.read_text()
+    url = "figs/a%27b%20%3Cc%3E%26d%20%22e%22%20%231.png"
+    assert f"<a href='{url}'><img src='{url}'></a>" in text
+    assert name not in text and "<c>" not in text

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import html
 import time
+import urllib.parse
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,8 +121,9 @@ def render_html(title: str, sections: Sequence[Section], meta: str, root: Path, 
             parts.append(f"<table><caption>{html.escape(t.caption)}</caption><tr>{head}</tr>{body}</table>")
         for f in s.figures:
             rel = Path(f.path).resolve().relative_to(root.resolve())
+            url = html.escape(urllib.parse.quote(rel.as_posix()), quote=True)  # a file name is not markup
             parts.append(
-                f"<figure><a href='{rel.as_posix()}'><img src='{rel.as_posix()}'></a>"
+                f"<figure><a href='{url}'><img src='{url}'></a>"
                 f"<figcaption>{html.escape(f.caption)}</figcaption></figure>"
             )
     parts.append("</body></html>")
