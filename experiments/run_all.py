@@ -84,7 +84,9 @@ def main(argv=None) -> int:
     failed = []
     pieces_on = contextlib.ExitStack()  # closed after the studies (a killed run's workers die with it)
     try:
-        client = pieces_on.enter_context(client_context(args.workers, args.scheduler))
+        # a local cluster's scratch space inside --out, beside what it computes
+        scratch = {"local_directory": args.out / "dask-scratch-space"} if args.workers else {}
+        client = pieces_on.enter_context(client_context(args.workers, args.scheduler, **scratch))
     except ClusterError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -31,8 +31,13 @@ TIMING = {"seconds", "first_step_seconds", "step_seconds", "piece_seconds", "pie
 
 
 @pytest.fixture(scope="module")
-def client():
-    c = cluster.open_client(workers=2, threads=1)
+def scratch(tmp_path_factory):
+    return tmp_path_factory.mktemp("scratch")
+
+
+@pytest.fixture(scope="module")
+def client(scratch):
+    c = cluster.open_client(workers=2, threads=1, local_directory=scratch)
     yield c
     cluster.close_client(c)
 
@@ -54,6 +59,11 @@ def test_workers_set_up_like_the_client(client):
     )
     assert len(got) == 2
     assert set(got.values()) == {(si_mitsuba.variant, 1, os.environ.get("DRJIT_LIBLLVM_PATH"))}
+
+
+def test_local_workers_keep_their_scratch_space_where_told(client, scratch):
+    where = client.run(lambda dask_worker: dask_worker.local_directory)
+    assert len(where) == 2 and all(os.path.commonpath([d, scratch]) == str(scratch) for d in where.values()), where
 
 
 def test_same_results_as_in_process(client, one_thread, tmp_path):

@@ -276,6 +276,7 @@ def open_client(
     *,
     timeout: float = CONNECT_TIMEOUT,
     threads: int | None = None,
+    local_directory: Path | str | None = None,
 ):
     """A ``distributed.Client`` with :func:`worker_setup` registered:
     ``workers`` = N starts a ``LocalCluster`` of N single-threaded worker
@@ -283,8 +284,10 @@ def open_client(
     bounded by the cores and memory, :func:`check_local_workers`);
     ``scheduler`` (an address such as ``tcp://host:8786``, or the path of a
     scheduler file) connects to a running cluster (Dr.Jit: ``threads``
-    threads per worker, default 1: run one worker process per core). The
-    caller closes it (:func:`client_context` does)."""
+    threads per worker, default 1: run one worker process per core). A
+    LocalCluster's workers keep their scratch space in ``local_directory``
+    (the main job: inside ``--out``; default: Dask's, in the temporary
+    folder). The caller closes it (:func:`client_context` does)."""
     if (workers is None) == (scheduler is None):
         raise ClusterError(
             "open_client: give either workers (a local cluster) or scheduler (an address or a "
@@ -304,6 +307,7 @@ def open_client(
             processes=True,
             dashboard_address=None,
             silence_logs=logging.WARNING,
+            **({} if local_directory is None else {"local_directory": str(local_directory)}),
         )
         try:
             client = Client(cluster, timeout=timeout)
