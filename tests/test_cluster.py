@@ -180,6 +180,10 @@ def test_thread_count_shares_the_cores():
 
 
 def test_too_many_local_workers_are_refused_naming_cores_and_memory(tmp_path, capsys, monkeypatch):
+    # the bound's arithmetic first: without a bound, open_client(workers=1000) below would start them
+    assert cluster.check_local_workers(3, cpus=4, memory=1 << 30) == 3
+    with pytest.raises(cluster.ClusterError, match="at most 5 on this machine"):
+        cluster.check_local_workers(6, cpus=16, memory=5 * cluster.WORKER_BYTES)
     cpus = cluster.usable_cpus()
     with pytest.raises(cluster.ClusterError) as info:
         cluster.open_client(workers=1000)
@@ -190,9 +194,6 @@ def test_too_many_local_workers_are_refused_naming_cores_and_memory(tmp_path, ca
     monkeypatch.setenv("SI_MITSUBA_MEMORY_LIMIT", "100M")  # not one worker's memory
     with pytest.raises(cluster.ClusterError, match=r"--workers 1: at most 0 .* limit of 100.0 MiB .* allows 0"):
         cluster.open_client(workers=1)
-    assert cluster.check_local_workers(3, cpus=4, memory=1 << 30) == 3
-    with pytest.raises(cluster.ClusterError, match="at most 5 on this machine"):
-        cluster.check_local_workers(6, cpus=16, memory=5 * cluster.WORKER_BYTES)
 
 
 class _Listener:

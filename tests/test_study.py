@@ -493,17 +493,24 @@ def test_study_titles_carry_no_tracker_numbers():
 
 
 @pytest.mark.parametrize("only", [["strategiez"], ["strategies", "strategiez"], []])
-def test_an_unknown_study_name_is_refused_listing_the_studies(tmp_path, capsys, only):
-    from experiments import run_all
+def test_an_unknown_study_name_is_refused_listing_the_studies(tmp_path, only):
+    import subprocess
+    import sys
 
-    with pytest.raises(SystemExit) as info:
-        run_all.main(["--out", str(tmp_path / "out"), "--only", *only])
-    assert info.value.code == 2
-    err = capsys.readouterr().err
+    # a child process, bounded well above its answer (about a second): unrefused, it would run studies for minutes
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.run_all", "--out", str(tmp_path / "out"), "--only", *only],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 2, proc.stderr[-2000:]
     if only:
-        assert "no study named 'strategiez'" in err and "the studies are scalar_model, uniformity," in err
+        assert "no study named 'strategiez'" in proc.stderr
+        assert "the studies are scalar_model, uniformity," in proc.stderr
     else:
-        assert "--only: expected at least one argument" in err
+        assert "--only: expected at least one argument" in proc.stderr
     assert not (tmp_path / "out").exists()  # nothing run, no report
 
 
@@ -561,24 +568,37 @@ def test_a_state_file_field_of_the_wrong_type_shape_or_value_is_refused_by_name(
     assert str(bad) in message and f"field {field!r}" in message and words in message, message
 
 
+_INDEPENDENT = {"type": "stochastic_iteration", "lines": 24, "patches": 200, "sampler": {"type": "independent"}}
+
+
 def test_a_long_replay_is_refused_with_its_estimated_time(cornell, tmp_path):
+    import subprocess
+    import sys
+
     def make():
-        return mi.load_dict(
-            {"type": "stochastic_iteration", "lines": 24, "patches": 200, "sampler": {"type": "independent"}}
-        )
+        return mi.load_dict(_INDEPENDENT)
 
     bad = _altered_state(tmp_path, cornell, _set("iterations", 10**9), make=make)
-    with pytest.raises(StateError) as info:
-        load_state(make(), cornell, bad)
-    message = str(info.value)
-    assert str(bad) in message and "1000000000 steps" in message and "IndependentSampler" in message
+    # load_state in a child process, bounded well above its answer (seconds): a replay of 10^9 steps would take days
+    child = (
+        "import sys, mitsuba as mi, si_mitsuba\n"
+        "from si_mitsuba.study.references import load_scene\n"
+        "from si_mitsuba.study.state import StateError, load_state\n"
+        f"scene = load_scene({str(CORNELL)!r}, {{'resx': 16, 'resy': 16, 'spp': 1}})\n"
+        "try:\n"
+        f"    load_state(mi.load_dict({_INDEPENDENT!r}), scene, sys.argv[1])\n"
+        "except StateError as e:\n"
+        "    print(e)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", child, str(bad)], capture_output=True, text=True, timeout=300)
+    message = proc.stdout
+    assert proc.returncode == 0 and str(bad) in message, proc.stderr[-2000:]
+    assert "1000000000 steps" in message and "IndependentSampler" in message
     assert "about 4.3 days" in message and "max_replay_steps" in message
-    fresh = make()
+    one = _altered_state(tmp_path, cornell, lambda m, d: None, "one.npz", make)
     with pytest.raises(StateError, match="limit of 0 steps"):  # the bound is the caller's to set
-        load_state(
-            fresh, cornell, _altered_state(tmp_path, cornell, lambda m, d: None, "one.npz", make), max_replay_steps=0
-        )
-    assert load_state(make(), cornell, tmp_path / "one.npz", max_replay_steps=1)["iterations"] == 1
+        load_state(make(), cornell, one, max_replay_steps=0)
+    assert load_state(make(), cornell, one, max_replay_steps=1)["iterations"] == 1
 
 
 def test_figure_file_names_are_escaped_in_href_and_src(tmp_path):
