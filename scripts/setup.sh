@@ -23,7 +23,9 @@ find_llvm() {
 }
 
 if [ -n "${DRJIT_LIBLLVM_PATH:-}" ]; then
-    [ -e "$DRJIT_LIBLLVM_PATH" ] || { say "DRJIT_LIBLLVM_PATH=$DRJIT_LIBLLVM_PATH does not exist"; exit 1; }
+    # the library's own version (LLVM 15 would abort at the first kernel), as si_mitsuba checks it at import
+    "${PYTHON:-python3}" "$root/si_mitsuba/_environment.py" "$DRJIT_LIBLLVM_PATH" >/dev/null ||
+        { say "DRJIT_LIBLLVM_PATH=$DRJIT_LIBLLVM_PATH is refused (above); unset it to let the set-up find one"; exit 1; }
 else
     llvm="$(find_llvm)"
     if [ -z "$llvm" ]; then
@@ -49,6 +51,17 @@ stamp=.venv/.si-mitsuba-installed
 if [ ! -x .venv/bin/python ]; then
     say "creating .venv"
     "$py" -m venv .venv
+fi
+# A .venv that is another checkout's environment (a link to it): installing here would silently
+# re-point that checkout's editable install to this one. Refuse, naming both.
+owner="$(.venv/bin/python -I -c 'import importlib.util as u, os
+s = u.find_spec("si_mitsuba")
+print(os.path.dirname(os.path.dirname(s.origin)) if s and s.origin else "")' 2>/dev/null || true)"
+if [ -n "$owner" ] && [ -d "$owner" ] && [ "$(cd "$owner" && pwd -P)" != "$(pwd -P)" ]; then
+    say ".venv ($(readlink -f .venv)) is the environment of another checkout: its editable si_mitsuba is"
+    say "$owner, and this checkout is $root. Installing here would re-point that checkout's environment"
+    say "to this one. Give this checkout its own environment (rm .venv, the link, and run again), or run from $owner."
+    exit 1
 fi
 if [ ! -e "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     say "installing si-mitsuba and its dependencies into .venv"

@@ -31,8 +31,13 @@ TIMING = {"seconds", "first_step_seconds", "step_seconds", "piece_seconds", "pie
 
 
 @pytest.fixture(scope="module")
-def client():
-    c = cluster.open_client(workers=2, threads=1)
+def scratch(tmp_path_factory):
+    return tmp_path_factory.mktemp("scratch")
+
+
+@pytest.fixture(scope="module")
+def client(scratch):
+    c = cluster.open_client(workers=2, threads=1, local_directory=scratch)
     yield c
     cluster.close_client(c)
 
@@ -54,6 +59,11 @@ def test_workers_set_up_like_the_client(client):
     )
     assert len(got) == 2
     assert set(got.values()) == {(si_mitsuba.variant, 1, os.environ.get("DRJIT_LIBLLVM_PATH"))}
+
+
+def test_local_workers_keep_their_scratch_space_where_told(client, scratch):
+    where = client.run(lambda dask_worker: dask_worker.local_directory)
+    assert len(where) == 2 and all(os.path.commonpath([d, scratch]) == str(scratch) for d in where.values()), where
 
 
 def test_same_results_as_in_process(client, one_thread, tmp_path):
@@ -156,7 +166,7 @@ def test_unreachable_scheduler_is_named(tmp_path, capsys):
     with pytest.raises(cluster.ClusterError, match="tcp://127.0.0.1:1") as info:
         cluster.open_client(scheduler="tcp://127.0.0.1:1", timeout=2)
     assert isinstance(info.value, StudyError)
-    assert run_all(["--scheduler", "tcp://127.0.0.1:1", "--out", str(tmp_path), "--only", "none"]) == 2
+    assert run_all(["--scheduler", "tcp://127.0.0.1:1", "--out", str(tmp_path), "--only", "scalar_model"]) == 2
     assert "tcp://127.0.0.1:1" in capsys.readouterr().err
 
 
@@ -167,3 +177,103 @@ def test_thread_count_shares_the_cores():
     assert cluster.drjit_threads(4, cpus=16) == 4
     with pytest.raises(cluster.ClusterError, match="workers"):
         cluster.drjit_threads(0)
+
+
+def test_too_many_local_workers_are_refused_naming_cores_and_memory(tmp_path, capsys, monkeypatch):
+    # the bound's arithmetic first: without a bound, open_client(workers=1000) below would start them
+    assert cluster.check_local_workers(3, cpus=4, memory=1 << 30) == 3
+    with pytest.raises(cluster.ClusterError, match="at most 5 on this machine"):
+        cluster.check_local_workers(6, cpus=16, memory=5 * cluster.WORKER_BYTES)
+    cpus = cluster.usable_cpus()
+    with pytest.raises(cluster.ClusterError) as info:
+        cluster.open_client(workers=1000)
+    message = str(info.value)
+    assert "--workers 1000: at most" in message and f"({cpus} usable cores)" in message and "195.0 MiB" in message
+    assert run_all(["--workers", "1000", "--out", str(tmp_path), "--only", "scalar_model"]) == 2
+    assert "--workers 1000: at most" in capsys.readouterr().err
+    monkeypatch.setenv("SI_MITSUBA_MEMORY_LIMIT", "100M")  # not one worker's memory
+    with pytest.raises(cluster.ClusterError, match=r"--workers 1: at most 0 .* limit of 100.0 MiB .* allows 0"):
+        cluster.open_client(workers=1)
+
+
+class _Listener:
+    """A listener on 127.0.0.1 that is not a Dask scheduler: an HTTP server
+    (waits for a request) or a service that greets with ``greeting`` bytes."""
+
+    def __init__(self, greeting=None):
+        import http.server
+        import socketserver
+
+        if greeting is None:
+            self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+        else:
+
+            class Greet(socketserver.BaseRequestHandler):
+                def handle(self):
+                    self.request.sendall(greeting)
+                    self.request.recv(1024)
+
+            self.server = socketserver.ThreadingTCPServer(("127.0.0.1", 0), Greet)
+        self.server.daemon_threads = True
+        self.address = f"tcp://127.0.0.1:{self.server.server_address[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.server.shutdown()
+        self.server.server_close()
+
+
+@pytest.mark.parametrize(
+    "greeting,words",
+    [
+        (None, "something listens there but sent no Dask greeting"),
+        (b"\xff" * 64, "is not a Dask scheduler: its first bytes"),  # read as a frame length of 2^64 - 1
+        (b"SSH-2.0-OpenSSH_9.2\r\n", "is not a Dask scheduler"),
+    ],
+)
+def test_a_listener_that_is_not_a_dask_scheduler_is_named_within_the_timeout(tmp_path, greeting, words):
+    import subprocess
+    import sys
+
+    with _Listener(greeting) as listener:
+        # a child process, bounded well above the 5 s it must answer in: a hang fails here, never blocks
+        proc = subprocess.run(
+            [sys.executable, "-m", "experiments.run_all", "--scheduler", listener.address, "--out", str(tmp_path)]
+            + ["--only", "scalar_model"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert listener.address in proc.stderr and words in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize(
+    "text,words",
+    [
+        ("", "the scheduler file is empty"),
+        ('{"type": "Scheduler", "address": "tcp://10.0.0', "is not JSON"),
+        ('{"type": "Scheduler"}', "has no scheduler address"),
+        ("[1, 2]", "has no scheduler address"),
+    ],
+)
+def test_an_empty_truncated_or_addressless_scheduler_file_is_named(tmp_path, capsys, text, words):
+    f = tmp_path / "sched.json"
+    f.write_text(text)
+    with pytest.raises(cluster.ClusterError) as info:
+        cluster.open_client(scheduler=str(f), timeout=2)
+    assert f"--scheduler {f}" in str(info.value) and words in str(info.value)
+    assert run_all(["--scheduler", str(f), "--out", str(tmp_path / "out"), "--only", "scalar_model"]) == 2
+    assert str(f) in capsys.readouterr().err
+
+
+def test_a_scheduler_file_whose_scheduler_is_gone_names_file_and_address(tmp_path):
+    f = tmp_path / "sched.json"
+    f.write_text(json.dumps({"type": "Scheduler", "address": "tcp://127.0.0.1:1"}))
+    with pytest.raises(cluster.ClusterError, match=rf"--scheduler {f} \(a scheduler file\): .*tcp://127.0.0.1:1"):
+        cluster.open_client(scheduler=str(f), timeout=2)

@@ -488,5 +488,127 @@ def test_study_titles_carry_no_tracker_numbers():
 
     root = Path(__file__).resolve().parents[1]
     for f in sorted((root / "experiments").glob("*.py")):
-        for title in re.findall(r'Section\(\s*\(?\s*f?"([^"]*)"', f.read_text()):
-            assert not re.search(r"issue \d", title), (f.name, title)
+        for title in re.findall(r'(?:Section|Table)\(\s*\(?\s*f?"([^"]*)"', f.read_text()):
+            assert not re.search(r"issue \d", title, re.IGNORECASE), (f.name, title)
+
+
+@pytest.mark.parametrize("only", [["strategiez"], ["strategies", "strategiez"], []])
+def test_an_unknown_study_name_is_refused_listing_the_studies(tmp_path, only):
+    import subprocess
+    import sys
+
+    # a child process, bounded well above its answer (about a second): unrefused, it would run studies for minutes
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.run_all", "--out", str(tmp_path / "out"), "--only", *only],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    if only:
+        assert "no study named 'strategiez'" in proc.stderr
+        assert "the studies are scalar_model, uniformity," in proc.stderr
+    else:
+        assert "--only: expected at least one argument" in proc.stderr
+    assert not (tmp_path / "out").exists()  # nothing run, no report
+
+
+def _altered_state(tmp_path, cornell, change, name="bad.npz", make=None):
+    """A state file saved after one step, with ``change(meta, data)`` applied to its fields."""
+    a = (make or integrator)()
+    a.step(cornell, 1)
+    save_state(a, cornell, tmp_path / "s.npz")
+    with np.load(tmp_path / "s.npz") as z:
+        data = {k: z[k] for k in z.files}
+    meta = json.loads(str(data["meta"]))
+    change(meta, data)
+    data["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / name, **data)
+    return tmp_path / name
+
+
+def _set(key, value, where="meta"):
+    def change(meta, data):
+        (meta if where == "meta" else data)[key] = value
+
+    return change
+
+
+def _drop(key):
+    return lambda meta, data: meta.pop(key)
+
+
+@pytest.mark.parametrize(
+    "change,field,words",
+    [
+        (_set("total", np.full((3, 200), np.nan), "data"), "total", "non-finite"),
+        (_set("current", np.full((3, 200), np.inf, np.float32), "data"), "current", "non-finite"),
+        (_set("total", np.zeros((200,)), "data"), "total", "has shape (200,)"),
+        (_set("total", np.array("x" * 10), "data"), "total", "floating-point"),
+        (_set("next_values", np.array([np.nan, 0.5]), "data"), "next_values", "non-finite"),
+        (_set("patches", "1024"), "patches", "must be an integer, got '1024' (str)"),
+        (_set("iterations", -3), "iterations", "must be an integer >= 0, got -3"),
+        (_set("iterations", 2.0), "iterations", "must be an integer, got 2.0"),
+        (_set("replayable", "yes"), "replayable", "must be true or false"),
+        (_set("settings", "pcg32"), "settings", "must be a dict"),
+        (_set("settings", {"integrator": {}}), "settings", "lacks its 'sampler' part"),
+        (_drop("settings"), "settings", "is missing"),
+        (_drop("atlas_hash"), "atlas_hash", "is missing"),
+        (_set("extra_keys", ["ghost"]), "extra_keys", "names 'ghost'"),
+    ],
+)
+def test_a_state_file_field_of_the_wrong_type_shape_or_value_is_refused_by_name(
+    cornell, tmp_path, change, field, words
+):
+    bad = _altered_state(tmp_path, cornell, change)
+    with pytest.raises(StateError) as info:
+        load_state(integrator(), cornell, bad)
+    message = str(info.value)
+    assert str(bad) in message and f"field {field!r}" in message and words in message, message
+
+
+_INDEPENDENT = {"type": "stochastic_iteration", "lines": 24, "patches": 200, "sampler": {"type": "independent"}}
+
+
+def test_a_long_replay_is_refused_with_its_estimated_time(cornell, tmp_path):
+    import subprocess
+    import sys
+
+    def make():
+        return mi.load_dict(_INDEPENDENT)
+
+    bad = _altered_state(tmp_path, cornell, _set("iterations", 10**9), make=make)
+    # load_state in a child process, bounded well above its answer (seconds): a replay of 10^9 steps would take days
+    child = (
+        "import sys, mitsuba as mi, si_mitsuba\n"
+        "from si_mitsuba.study.references import load_scene\n"
+        "from si_mitsuba.study.state import StateError, load_state\n"
+        f"scene = load_scene({str(CORNELL)!r}, {{'resx': 16, 'resy': 16, 'spp': 1}})\n"
+        "try:\n"
+        f"    load_state(mi.load_dict({_INDEPENDENT!r}), scene, sys.argv[1])\n"
+        "except StateError as e:\n"
+        "    print(e)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", child, str(bad)], capture_output=True, text=True, timeout=300)
+    message = proc.stdout
+    assert proc.returncode == 0 and str(bad) in message, proc.stderr[-2000:]
+    assert "1000000000 steps" in message and "IndependentSampler" in message
+    assert "about 4.3 days" in message and "max_replay_steps" in message
+    one = _altered_state(tmp_path, cornell, lambda m, d: None, "one.npz", make)
+    with pytest.raises(StateError, match="limit of 0 steps"):  # the bound is the caller's to set
+        load_state(make(), cornell, one, max_replay_steps=0)
+    assert load_state(make(), cornell, one, max_replay_steps=1)["iterations"] == 1
+
+
+def test_figure_file_names_are_escaped_in_href_and_src(tmp_path):
+    from si_mitsuba.study.report import Figure, Section, write_report
+
+    name = 'a\'b <c>&d "e" #1.png'
+    (tmp_path / "figs").mkdir()
+    (tmp_path / "figs" / name).write_bytes(b"")
+    text = write_report(tmp_path / "report.html", "t", [Section("s", figures=[Figure(tmp_path / "figs" / name, "c")])])
+    text = text.read_text()
+    url = "figs/a%27b%20%3Cc%3E%26d%20%22e%22%20%231.png"
+    assert f"<a href='{url}'><img src='{url}'></a>" in text
+    assert name not in text and "<c>" not in text
