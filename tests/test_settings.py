@@ -48,6 +48,7 @@ def test_defaults_and_one_list_of_fields():
         "diffuse_approximation",
         "render_steps",
         "adjoint_steps",
+        "control",
     )
     assert s.as_dict() == {
         "strategy": "directions",
@@ -67,6 +68,7 @@ def test_defaults_and_one_list_of_fields():
         "diffuse_approximation": False,
         "render_steps": 1,
         "adjoint_steps": 16,
+        "control": "none",
     }
     integ = mi.load_dict({"type": "stochastic_iteration", "lines": 64, "gather": True})
     assert integ.settings == IntegratorSettings(lines=64, gather=True) == IntegratorSettings(lines=64, display="gather")
