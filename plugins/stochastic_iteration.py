@@ -226,8 +226,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         if self._rendering:  # the base class's render dispatches back to this override once
             return super().render(scene, sensor, seed, spp, develop, evaluate)
-        with self.in_scene(scene):
-            self._solve.step(self._settings.render_steps)
+        with self.in_scene(scene):  # the views of one round share its steps (Solve.render_steps)
+            self._solve.step(self._solve.render_steps(scene.sensors()[sensor] if isinstance(sensor, int) else sensor))
             return self._image(scene, sensor, seed, spp, develop, evaluate)
 
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0) -> None:

@@ -33,6 +33,7 @@ TABLE = {
     "bench_scene_loads": "one live load holds",
     "bench_shooting": "c =  0.001: relative error",
     "bench_stiff": "open Cornell box",
+    "bench_views": "    2 ",
 }
 
 

@@ -560,3 +560,51 @@ def test_a_scene_own_integrator_lends_its_operator_inside_in_scene():
         out = integrator.operator.apply(integrator.iteration.current, sampler)
     assert dr.width(out) == integrator.atlas.count
     assert integrator.prepared_for(scene) and integrator.scene is None  # held during calls only
+
+
+# ------------------------------------------------------------ views of one round
+def _plates_with_views(views: int):
+    """The two plates seen by ``views`` sensors (from either side of the gap)."""
+    scene = {
+        "type": "scene",
+        "receiver": {
+            "type": "rectangle",
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}},
+        },
+        "source": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f().translate([0, 0, 1]).rotate([1, 0, 0], 180),
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+        },
+    }
+    for k in range(views):
+        scene[f"view{k}"] = {
+            "type": "perspective",
+            "to_world": mi.ScalarTransform4f().look_at(
+                origin=[0.45 * (-1) ** k, 0.1 * k, 0.5], target=[0, 0, 0.5], up=[0, 0, 1]
+            ),
+            "film": {"type": "hdrfilm", "width": 8, "height": 8},
+        }
+    return mi.load_dict(scene)
+
+
+def test_the_views_of_one_round_share_its_step():
+    # K sensors rendered with unchanged parameters take one step between them; a sensor
+    # shown again starts a new round (one render, one step, as for a single view); a change
+    # of the parameters starts one too.
+    scene = _plates_with_views(3)
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 32, "lines": 16})
+    for k in range(3):
+        mi.render(scene, integrator=integ, sensor=k, spp=1)
+    assert integ.iterations == 1
+    mi.render(scene, integrator=integ, sensor=0, spp=1)
+    mi.render(scene, integrator=integ, sensor=scene.sensors()[2], spp=1)  # a Sensor object: the same view as 2
+    assert integ.iterations == 2
+    mi.render(scene, integrator=integ, sensor=2, spp=1)
+    assert integ.iterations == 3
+    params = mi.traverse(scene)
+    key = next(k for k in params.keys() if k.endswith("reflectance.value"))
+    params[key] = type(params[key])(0.25)
+    params.update()
+    mi.render(scene, integrator=integ, sensor=1, spp=1)  # a view of the round, but new parameters
+    assert integ.iterations == 1 and integ.iteration.kept == 1  # the mean restarted, one step taken

@@ -46,6 +46,8 @@ class Solve:
         # Whether the iteration began at a warm start (a change of materials), and whether a
         # reset without the scene left the start setting's L_0 to the next call (reset()).
         self._warm = self._start_pending = False
+        # The sensors rendered since the last render that stepped: the views of one round share its step.
+        self._round = None
         settings.check_scene(scene)  # the atlas's size, before building it
         display = display_named(settings.display)
         if not display.media and scene_media(scene)[0] is not None:
@@ -97,6 +99,8 @@ class Solve:
         change (geometry, a medium, a layer that was left out as black)
         rebuilds the transport as for a new scene."""
         changes = self.watch.changes()
+        if changes:
+            self._round = None  # new parameters: the next render steps, whatever its sensor
         if not changes:
             if self._start_pending:
                 self.iteration, self._warm, self._start_pending = self._new_iteration(scene), False, False
@@ -112,6 +116,22 @@ class Solve:
         self.watch.mark()
 
     # ------------------------------------------------------------ the iteration
+    def render_steps(self, sensor) -> int:
+        """The steps a render through ``sensor`` (a Sensor) takes first: the
+        ``render_steps`` setting, except for a sensor not yet rendered in the
+        current round, which shares that round's steps. A round begins with
+        the first render after a change of the parameters, a reset, or a
+        render of a sensor the round has already shown: so a loop over
+        ``mi.render(scene, params, sensor=k)`` for K views of one optimiser
+        iteration takes one step, and a loop rendering one sensor takes one
+        a render, as before."""
+        key = id(sensor)
+        if self._round is not None and key not in self._round:
+            self._round.add(key)
+            return 0
+        self._round = {key}
+        return self.settings.render_steps
+
     def step(self, count: int) -> None:
         """``count`` steps of the iteration (the scene bound by the caller)."""
         self.iteration.step(self.operator, self.sampler, count)
@@ -123,6 +143,7 @@ class Solve:
         start the next call makes the start setting's ``L_0`` of the scene
         as it is then."""
         self.sampler.seed(0, 1)
+        self._round = None
         if self.gradients is not None:
             self.gradients.reset()
         if scene is None:

@@ -1,0 +1,96 @@
+"""The cost of K views per optimiser iteration: the Cornell box seen by K
+sensors (the scene's own, and K - 1 more around it), one iteration a plain
+loop ``for k: image = mi.render(scene, params, sensor=k)`` then one
+``dr.backward`` of the summed loss, as a Mitsuba user writes it. The views
+of one round share the primal step (``Solve.render_steps``); every view's
+backward pass still runs its own adjoint solve and display.
+
+Reported: seconds per optimiser iteration, forward alone and forward with
+the backward pass, per K, and their ratio to K = 1 (interleaved rounds, the
+best of each: the machines are shared).
+
+    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--tiny]
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+
+import si_mitsuba  # noqa: F401  (libLLVM, variant)
+from si_mitsuba.study.scaffold import load_integrator
+from si_mitsuba.study.timing import interleaved
+
+SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
+KEY = "red.reflectance.value"
+
+
+def scene_with_views(views: int, res: int):
+    """The Cornell box with ``views`` sensors: its own, then copies moved around it."""
+    text = SCENE.read_text()
+    block = re.search(r"<sensor .*?</sensor>", text, re.S).group(0)
+    extra = [
+        block.replace(
+            'origin="0, 0, 3.90"', f'origin="{0.3 * ((k % 3) - 1):.2f}, {0.2 * ((k // 3) % 3 - 1):.2f}, 3.90"'
+        )
+        for k in range(1, views)
+    ]
+    probe = SCENE.with_name(f".views_{views}.xml")
+    probe.write_text(text.replace(block, "\n".join([block, *extra])))
+    try:
+        return mi.load_file(str(probe), resx=res, resy=res, spp=1)
+    finally:
+        probe.unlink()
+
+
+def iteration(scene, params, integrator, views: int, backward: bool):
+    def run():
+        loss = 0
+        for k in range(views):
+            image = mi.render(scene, params, integrator=integrator, sensor=k, spp=1)
+            loss = loss + dr.mean(image, axis=None)
+        if backward:
+            dr.backward(loss)
+        # an optimiser's update: new parameters each iteration
+        params[KEY] = dr.detach(params[KEY]) * 0.999 + 0.0005
+        dr.enable_grad(params[KEY])
+        params.update()
+        return dr.grad(params[KEY]) if backward else loss
+
+    return run
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--views", type=int, nargs="+", default=[1, 4, 8])
+    ap.add_argument("--res", type=int, default=64)
+    ap.add_argument("--patches", type=int, default=4096)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--tiny", action="store_true", help="K = 1 and 2 at 8 px (the test suite's run)")
+    args = ap.parse_args()
+    if args.tiny:
+        args.views, args.res, args.patches, args.rounds = [1, 2], 8, 128, 1
+
+    fns = {}
+    for K in args.views:
+        scene = scene_with_views(K, args.res)
+        params = mi.traverse(scene)
+        dr.enable_grad(params[KEY])
+        params.update()
+        for backward in (False, True):
+            integrator = load_integrator(patches=args.patches, adjoint_steps=4)
+            fns[(K, backward)] = iteration(scene, params, integrator, K, backward)
+    t = interleaved(fns, rounds=args.rounds, reduce=min)
+    base = {b: t[(args.views[0], b)] for b in (False, True)}
+    print(f"{'views':>5} {'forward s':>10} {'x K=1':>6} {'fwd+bwd s':>10} {'x K=1':>6}")
+    for K in args.views:
+        f, b = t[(K, False)], t[(K, True)]
+        print(f"{K:>5} {f:>10.3f} {f / base[False]:>6.2f} {b:>10.3f} {b / base[True]:>6.2f}")
+
+
+if __name__ == "__main__":
+    main()
