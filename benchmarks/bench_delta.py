@@ -8,21 +8,21 @@ measured in one run, the steps interleaved and each clock read after
   spheres   the box with a glass and a mirror sphere instead of its boxes
             (the classic scene; lines that turn at the spheres)
 
-    .venv/bin/python benchmarks/bench_delta.py [--reps 7] [--steps 5]
+    .venv/bin/python benchmarks/bench_delta.py [--reps 7] [--steps 5] [--tiny]
 """
 
 from __future__ import annotations
 
 import argparse
 import re
-import time
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401
+from si_mitsuba.study.scaffold import load_integrator
+from si_mitsuba.study.timing import interleaved
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 NULL_SPHERE = (
@@ -49,25 +49,28 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--tiny", action="store_true", help="256 patches, 32 lines, one round (the test suite's run)")
     args = ap.parse_args(argv)
+    scale = {"patches": 256, "lines": 32} if args.tiny else {}
+    if args.tiny:
+        args.reps, args.steps = 1, 1
     scenes = {"plain": cornell(), "null": cornell(NULL_SPHERE), "spheres": cornell(SPHERES, boxes=False)}
     jobs = {}
     for name, scene in scenes.items():
-        integ = scene.integrator()
+        integ = load_integrator(**scale) if args.tiny else scene.integrator()
         integ.step(scene, 2)  # (compiles)
         jobs[name] = (integ, scene)
-    times = {k: [] for k in jobs}
-    for _ in range(args.reps):
-        for k, (integ, scene) in jobs.items():
-            dr.sync_thread()
-            t0 = time.perf_counter()
-            integ.step(scene, args.steps)
-            dr.sync_thread()
-            times[k].append((time.perf_counter() - t0) / args.steps)
-    med = {k: float(np.median(v)) for k, v in times.items()}
+
+    def steps(integ, scene):
+        return lambda: integ.step(scene, args.steps)
+
+    med = interleaved(
+        {k: steps(integ, scene) for k, (integ, scene) in jobs.items()}, rounds=args.reps, reduce=np.median, warm=False
+    )
     for k, (integ, _) in jobs.items():
         ratio = med[k] / med["plain"]
-        print(f"{k:8s} {med[k] * 1e3:7.1f} ms/step  x{ratio:.2f}  {type(integ.operator).__name__} {integ.pace}")
+        per_step = med[k] / args.steps
+        print(f"{k:8s} {per_step * 1e3:7.1f} ms/step  x{ratio:.2f}  {type(integ.operator).__name__} {integ.pace}")
 
 
 if __name__ == "__main__":
