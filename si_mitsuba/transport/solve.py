@@ -132,6 +132,11 @@ class Solve:
         self._round = {key}
         return self.settings.render_steps
 
+    @property
+    def round_size(self) -> int:
+        """The views rendered in the current round (1 before any render)."""
+        return 1 if self._round is None else len(self._round)
+
     def step(self, count: int) -> None:
         """``count`` steps of the iteration (the scene bound by the caller)."""
         self.iteration.step(self.operator, self.sampler, count)

@@ -314,7 +314,9 @@ class Gradients:
     def __init__(self, solve):
         self.solve = solve
         self.atlas = solve.atlas
-        self.adjoint = LinearIteration(solve.atlas.count)
+        # One adjoint iterate per view (its sensor): each warm-starts from its own source's
+        # last solution, never another view's; the tangent's source is the same for all views.
+        self.adjoint: dict[int, LinearIteration] = {}
         self.tangent = LinearIteration(solve.atlas.count)
         self.last_adjoint = None  # the latest call's mean of mu (a diagnostic)
         self.last_gradient_source = None
@@ -325,7 +327,7 @@ class Gradients:
     def reset(self) -> None:
         """Forget the iterates: the adjoint's, the tangent's and the gradient
         chain's (its sampler seeded again), as the integrator's ``reset``."""
-        self.adjoint.reset()
+        self.adjoint.clear()
         self.tangent.reset()
         self.chain = self.chain_sampler = self._follows = None
 
@@ -409,7 +411,7 @@ class Gradients:
     def backward(self, integrator, scene, grad_in, sensor, seed, spp) -> None:
         """Accumulate ``dl/dtheta`` into the scene parameters' gradients for
         the image's adjoint ``grad_in`` (module docstring)."""
-        it, op, sampler = self.solve, self.solve.operator.bundles, self.solve.sampler
+        op, sampler = self.solve.operator.bundles, self.solve.sampler
         # The gradient chain's mean, not the primal one that made the image (module docstring).
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
@@ -426,7 +428,9 @@ class Gradients:
         # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
         # traced into the AD scope and compiled anew).
         with dr.suspend_grad():
-            mu = self.adjoint.solve(lambda x, s: transposed_apply(op, x, s), g, sampler, it.settings.adjoint_steps)
+            mu = self._view_adjoint(scene, sensor).solve(
+                lambda x, s: transposed_apply(op, x, s), g, sampler, self._view_steps()
+            )
             w = self._weight(sampler)
         self.last_adjoint, self.last_gradient_source = mu, g
         # rho's part of the emission (the first shot) is in w already.
@@ -437,6 +441,23 @@ class Gradients:
         # that the edges the first traversal kept are cleared with the default flags.
         dr.enqueue(dr.ADMode.Backward, second, image)
         dr.traverse(dr.ADMode.Backward)
+
+    def _view_adjoint(self, scene, sensor) -> LinearIteration:
+        """The adjoint iterate of the view ``sensor`` (an index or a Sensor)."""
+        key = id(scene.sensors()[sensor] if isinstance(sensor, int) else sensor)
+        if key not in self.adjoint:
+            self.adjoint[key] = LinearIteration(self.atlas.count)
+        return self.adjoint[key]
+
+    def _view_steps(self) -> int:
+        """``adjoint_steps`` shared by the views of the round (at least one
+        each): K views of one optimiser iteration cost one view's adjoint
+        steps in all. By linearity the sum of the K means has the noise of
+        one solve of the summed source over ``adjoint_steps`` steps (each
+        view's mean over ``S / K`` steps has K times the variance, for a
+        source K times smaller), and each view's warm start is its own."""
+        views = self.solve.round_size
+        return max(1, -(-self.solve.settings.adjoint_steps // views))
 
     # ------------------------------------------------------------ forward mode
     def forward(self, integrator, scene, sensor, seed, spp) -> mi.TensorXf:
