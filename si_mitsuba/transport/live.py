@@ -113,6 +113,9 @@ class SceneWatch:
 
 
 def _is_jit(value) -> bool:
+    # None (a hair BSDF's unset sigma_a) is a plain value: the type checks refuse it.
+    if value is None:
+        return False
     return dr.is_array_v(value) or dr.is_struct_v(value) or isinstance(value, (list, tuple))
 
 
