@@ -58,6 +58,26 @@ def test_watch_classifies_changes():
     assert watch.changes() == set()
 
 
+def test_a_traversed_none_is_a_plain_value():
+    # A hair BSDF traverses sigma_a as None (unset: its pigmentation is used);
+    # Mitsuba keeps an unreferenced top-level BSDF in the scene's parameters
+    # (docs/scenes/bsdf_hair_blonde.xml crashed the watch, issue 21).
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "hair": {"type": "hair"},
+            "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"}},
+            "lamp": {"type": "point", "position": [0.0, 0.0, 2.0]},
+        }
+    )
+    params = mi.traverse(scene)
+    value, value_type, _, _ = params.properties["hair.sigma_a"]
+    assert value is None and value_type is None
+    watch = SceneWatch(scene)
+    assert watch.changes() == set() and watch.classes["hair.sigma_a"] == MATERIAL
+    _integrator().prepare(scene)  # the plugin's own watch
+
+
 # ------------------------------------------------------------ reflectance
 def test_blue_wall_follows_params_update():
     # The issue's case: 200 steps, the red wall turned blue, 200 more. The

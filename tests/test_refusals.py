@@ -10,6 +10,7 @@ points the build evaluates; the stiffness warning on the closed furnace
 import warnings
 from pathlib import Path
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ import pytest
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import AtlasError, MediaError, StiffnessWarning
 from si_mitsuba.transport.atlas_build import build_atlas, patch_samples
+from si_mitsuba.transport.textures import data_parameters
 from si_mitsuba.transport.volume import VolumeElements
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -81,6 +83,89 @@ def test_textured_reflectance_is_the_patch_average_of_the_texture(tmp_path):
     assert np.abs(rho - reference).max() < 0.01
     # The fixed internal seed: the same atlas every time.
     assert np.array_equal(atlas.to_numpy(build_atlas(scene, patches=4).rho), rho)
+
+
+def _bitmap(path, values, depth, raw):
+    """``values`` (in [0, 1]) written as an 8-bit (sRGB unless ``raw``) or
+    16-bit PNG, or a float EXR (``depth`` 8, 16 or 32), as a nearest-texel bitmap texture."""
+    if depth == 32:
+        return _texture(path.with_suffix(".exr"), values)
+    codes = np.round(np.asarray(values) * (2**depth - 1)).astype(np.uint8 if depth == 8 else np.uint16)
+    mi.Bitmap(codes).write(str(path.with_suffix(".png")))
+    return {"type": "bitmap", "filename": str(path.with_suffix(".png")), "filter_type": "nearest", "raw": raw}
+
+
+@pytest.mark.parametrize("depth, raw", [(8, False), (8, True), (16, False), (32, True)])
+def test_bitmap_texels_are_read_as_mitsuba_evaluates_them(tmp_path, depth, raw):
+    # Mitsuba keeps 8-bit bitmaps as codes 0-255 and converts them in eval:
+    # the texels checked are the values eval gives at the texel centres.
+    texture = _bitmap(tmp_path / "tex", _checkerboard()[:16, :8], depth, raw)
+    bsdf = mi.load_dict({"type": "diffuse", "reflectance": texture})
+    ((parameter, source, data),) = data_parameters(bsdf)
+    assert parameter == "reflectance" and source.startswith("file 'tex.")
+    j, i = np.meshgrid((np.arange(8) + 0.5) / 8, (np.arange(16) + 0.5) / 16)
+    si = dr.zeros(mi.SurfaceInteraction3f, 16 * 8)
+    si.uv = mi.Point2f(j.ravel(), i.ravel())
+    evaluated = np.asarray(bsdf.eval_diffuse_reflectance(si)).T.reshape(16, 8, 3)
+    assert data.shape == (16, 8, 3) and data.max() <= 1
+    assert np.abs(data - evaluated).max() < 1e-6
+
+
+@pytest.mark.parametrize("raw", [False, True])
+def test_8bit_texture_is_the_patch_average_of_what_mitsuba_evaluates(tmp_path, raw):
+    # An 8-bit PNG (codes up to 230) was refused as "above 1" (issue 21).
+    texture = _bitmap(tmp_path / "checker", _checkerboard(), 8, raw)
+    scene = _square({"type": "diffuse", "reflectance": texture})
+    atlas = build_atlas(scene, patches=4)
+    rho = atlas.to_numpy(atlas.rho)
+    reference = _dense_patch_means(scene, atlas)
+    # sRGB: red 0.2 / 0.8 decode to 0.033 / 0.604, a mean of 0.318; raw: 0.5.
+    assert np.abs(reference[:, 0] - (0.5 if raw else 0.318)).max() < 0.01
+    assert np.abs(rho - reference).max() < 0.01
+
+
+def _glowing_ceiling(path):
+    """A grey floor under a square lamp whose radiance is an 8-bit sRGB PNG
+    (two colours, a checkerboard of half codes over them), seen from below
+    the lamp (the camera sees only the floor)."""
+    i, j = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
+    codes = np.where((j < 8)[..., None], np.uint8([230, 60, 20]), np.uint8([20, 120, 250]))
+    codes[(i // 4 + j // 4) % 2 == 0] //= 2
+    mi.Bitmap(codes).write(str(path))
+    to_world = mi.ScalarTransform4f()
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
+            "lamp": {
+                "type": "rectangle",
+                "to_world": to_world.translate([0, 0, 0.5]).rotate([1, 0, 0], 180).scale(0.8),
+                "emitter": {"type": "area", "radiance": {"type": "bitmap", "filename": str(path)}},
+            },
+            "camera": {
+                "type": "perspective",
+                "fov": 90,
+                "to_world": to_world.look_at([0, 0, 0.45], [0, 0, 0], [0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}},
+            },
+        }
+    )
+
+
+def test_8bit_textured_emitter_lights_the_floor_as_path_does(tmp_path):
+    # The patch display shows the patch solution itself, so the floor's light
+    # comes from the lamp's patch averages of the texture. Measured (200
+    # steps, render seeds 0-2): channel means within 0.26 % of path (4096
+    # spp), 8 x 8 pixel blocks within 1.9 % (the patches' piecewise-constant
+    # shading); reading codes / 255 without sRGB would be 30-60 % off.
+    scene = _glowing_ceiling(tmp_path / "glow.png")
+    integrator = mi.load_dict({"type": "stochastic_iteration", "display": "patch"})
+    integrator.step(scene, 200)
+    image = np.asarray(mi.render(scene, integrator=integrator, spp=256))
+    reference = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=4096))
+    assert image.mean(axis=(0, 1)) == pytest.approx(reference.mean(axis=(0, 1)), rel=0.01)
+    blocks = [x.reshape(4, 8, 4, 8, 3).mean(axis=(1, 3)) for x in (image, reference)]
+    assert np.abs(blocks[0] / blocks[1] - 1).max() < 0.04
 
 
 def test_uniform_reflectance_is_read_at_the_centre_only():
