@@ -218,6 +218,66 @@ def test_bad_emission_texel_is_refused(tmp_path):
         build_atlas(scene, patches=4)
 
 
+# ------------------------------------------------------------ names a user can find in the XML
+def _triangle_ply(path, z):
+    mesh = mi.Mesh("triangle", vertex_count=3, face_count=1, props=mi.Properties())
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = [0, 0, z, 1, 0, z, 0, 1, z]
+    params["faces"] = [0, 1, 2]
+    params.update()
+    mesh.write_ply(str(path))
+    return path.name
+
+
+_SHAPES = {
+    "lone mesh": '<shape type="ply"><string name="filename" value="a.ply"/><ref id="chrome"/></shape>',
+    "merged meshes": '<shape type="ply"><string name="filename" value="a.ply"/><ref id="chrome"/></shape>'
+    '<shape type="ply" id="kept"><string name="filename" value="b.ply"/><ref id="chrome"/></shape>',
+    "curve": '<shape type="linearcurve"><string name="filename" value="curve.txt"/></shape>',
+    "instance": '<shape type="shapegroup" id="group"><shape type="ply"><string name="filename" value="a.ply"/>'
+    '</shape></shape><shape type="instance"><ref id="group"/></shape>',
+}
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        (
+            "lone mesh",
+            r"ply shape from file 'a.ply' \(no id, BSDF 'chrome', around \(0.5, 0.5, 0\)\): BSDF 'chrome' of "
+            r"type SmoothConductor is not diffuse .*give the shape a diffuse BSDF, or parameter diffuse_approx",
+        ),
+        (
+            # An optimised load merges the meshes that share a BSDF, ids and all.
+            "merged meshes",
+            r"the mesh Mitsuba merged from 2 meshes that share a BSDF \('[ab].ply', '[ab].ply', BSDF 'chrome', "
+            r"around \(0.5, 0.5, 0.5\); the merge drops their ids: mi.load_file\(..., optimize=False\) keeps "
+            r"them apart\): BSDF 'chrome'",
+        ),
+        (
+            "curve",
+            r"linearcurve shape \(no id, BSDF of type SmoothDiffuse, around \(0.5, 0.5, 0\)\): LinearCurve "
+            r"shapes are not supported by the patch atlas .*; replace it by a mesh",
+        ),
+        (
+            "instance",
+            r"instance of shape group 'group' \(no id, around \(0.5, 0.5, 0\)\): the patch atlas does not "
+            r"take instances of shape groups; flatten it: replace the instance by copies of the group's shapes",
+        ),
+    ],
+)
+def test_refusals_name_the_shape_as_the_xml_does(tmp_path, case, message):
+    # Shapes without an id, as Mitsuba's own scenes have them (issue 21):
+    # named by their file, type, BSDF and place, not "unnamed shape".
+    _triangle_ply(tmp_path / "a.ply", 0.0)
+    _triangle_ply(tmp_path / "b.ply", 1.0)
+    (tmp_path / "curve.txt").write_text("0 0 0 0.1\n1 0 0 0.1\n1 1 0 0.1\n")
+    xml = tmp_path / "scene.xml"
+    xml.write_text(f'<scene version="3.0.0"><bsdf type="conductor" id="chrome"/>{_SHAPES[case]}</scene>')
+    with pytest.raises(AtlasError, match=message):
+        build_atlas(mi.load_file(str(xml)))
+
+
 # ------------------------------------------------------------ media: bad voxels between coarse centres
 def _grid_scene(sigma_t, albedo):
     def grid(a):

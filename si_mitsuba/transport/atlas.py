@@ -49,13 +49,14 @@ class ShapeRecord:
     """Patches of one scene shape."""
 
     index: int  # index into scene.shapes() (= pi.shape_index)
-    name: str  # the shape's id; for a merged mesh, its BSDF's id
+    name: str  # shape_name: the shape's id, else its file, else what it is
     type: str  # mesh | sphere | disk | cylinder
     first: int  # first patch (front layer, else the back layer)
     count: int  # patches per layer
     layers: tuple  # ('front',), ('back',) or ('front', 'back')
     resolution: object  # meshes: (min n, max n) over triangles; grids: (n_u, n_v)
     area: float  # exact surface area of one layer (float64)
+    label: str = ""  # how messages name the shape (shape_label: id, file, type, BSDF, place)
 
     @property
     def total(self) -> int:

@@ -47,6 +47,7 @@ Usage::
 from __future__ import annotations
 
 import math
+import re
 import warnings
 from dataclasses import dataclass
 
@@ -149,16 +150,97 @@ class _Entry:
     local_frame: tuple = None  # mesh: (vertices, faces); analytic:
     #   (to_world, normal matrix, to_local)
     approximated: str = None  # a non-diffuse BSDF taken by diffuse_approximation: which
+    label: str = ""  # how messages name the shape (shape_label)
 
 
 def shape_name(shape) -> str:
-    """The shape's id; for a merged mesh (no id) its BSDF's id."""
-    name = shape.id()
-    if not name:
-        bsdf = shape.bsdf()
-        name = bsdf.id() if bsdf is not None and bsdf.id() else ""
-        name = f"merged mesh of BSDF '{name}'" if name else "unnamed shape"
-    return name
+    """A short name of ``shape`` (its record's ``name``): its id; else the
+    file it was loaded from; for a mesh Mitsuba merged from meshes that share
+    a BSDF (an optimised load does so and drops their ids),
+    ``merged mesh of BSDF '...'``; else its type and BSDF. Messages use
+    :func:`shape_label`, which says more."""
+    if shape.id():
+        return shape.id()
+    if _is_instance(shape):
+        return f"instance of shape group '{_plugin_name(shape)}'"
+    bsdf = _bsdf_name(shape)
+    parts = _merged_parts(shape)
+    if parts is not None:
+        return f"merged mesh of BSDF {bsdf}"
+    file = _file_name(shape)
+    return file if file else f"{_kind_name(shape)} of BSDF {bsdf}"
+
+
+def shape_label(shape) -> str:
+    """``shape`` as a message names it, so that the user finds it in the
+    scene's XML: ``shape 'id'``; without an id, the file it came from (for
+    a mesh Mitsuba merged, the files of its parts and how to keep them
+    apart), its type and BSDF, and where it is (its bounding box's centre)."""
+    if shape.id():
+        return f"shape '{shape.id()}'"
+    box = shape.bbox()
+    centre = ", ".join(f"{0.5 * (float(a) + float(b)):.3g}" for a, b in zip(box.min, box.max))
+    around = f", around ({centre})" if box.valid() else ""
+    if _is_instance(shape):
+        return f"instance of shape group '{_plugin_name(shape)}' (no id{around})"
+    bsdf = _bsdf_name(shape)
+    where = f", BSDF {bsdf}{around}"
+    parts = _merged_parts(shape)
+    if parts is not None:
+        named = [f"'{p}'" for p in parts if p]
+        unnamed = len(parts) - len(named)
+        listed = ", ".join(named + ([f"{unnamed} unnamed"] if unnamed else []))
+        return (
+            f"the mesh Mitsuba merged from {len(parts)} meshes that share a BSDF ({listed}{where}; "
+            f"the merge drops their ids: mi.load_file(..., optimize=False) keeps them apart)"
+        )
+    file = _file_name(shape)
+    source = f" from file '{file}'" if file else ""
+    return f"{_kind_name(shape)} shape{source} (no id{where})"
+
+
+def _is_instance(shape) -> bool:
+    return shape.class_name() == "Instance"
+
+
+def _bsdf_name(shape) -> str:
+    """The shape's BSDF as a message names it: its id, else its type."""
+    bsdf = shape.bsdf()
+    if bsdf is None:
+        return "none"
+    return f"'{bsdf.id()}'" if bsdf.id() else f"of type {bsdf.class_name()}"
+
+
+def _plugin_name(shape) -> str:
+    """The ``name`` a shape prints (a mesh's file, a merged mesh's parts' names, a shape group's id), or ''."""
+    # The shape's own fields are indented by two spaces (nested objects by more).
+    match = re.search(r'^ {2,4}name = "(.*)",?$', str(shape), re.MULTILINE)
+    return match.group(1) if match else ""
+
+
+def _file_name(shape) -> str:
+    """The file a mesh was loaded from ('' for a shape of no file)."""
+    if not shape.class_name().endswith("Mesh") or shape.class_name() == "Mesh":
+        return ""
+    return _plugin_name(shape)
+
+
+def _merged_parts(shape):
+    """The names of the parts of a mesh Mitsuba merged (files; '' for a part
+    without one), or None for a shape that is not such a mesh."""
+    if shape.class_name() != "Mesh" or shape.id():
+        return None
+    name = _plugin_name(shape)
+    return [p.strip() for p in name.split(" + ")] if " + " in name else None
+
+
+def _kind_name(shape) -> str:
+    """A shape's plugin type as the XML writes it (``obj``, ``rectangle``, ``bsplinecurve``)."""
+    kind = shape.class_name()
+    for suffix in ("Mesh", "Shape"):
+        if kind.endswith(suffix) and kind != suffix:
+            kind = kind[: -len(suffix)]
+    return kind.lower()
 
 
 def _numpy(x) -> np.ndarray:
@@ -169,7 +251,7 @@ def _classify(scene, diffuse_approximation):
     """One entry per shape that reflects or emits, with its layers."""
     entries = []
     for index, shape in enumerate(scene.shapes()):
-        name = shape_name(shape)
+        name, label = shape_name(shape), shape_label(shape)
         bsdf = shape.bsdf()
         emitter = shape.emitter()
         if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
@@ -179,11 +261,7 @@ def _classify(scene, diffuse_approximation):
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
-                raise AtlasError(
-                    f"shape '{name}': {shape.class_name()} shapes are "
-                    f"not supported by the patch atlas (meshes, sphere, "
-                    f"disk and cylinder are)"
-                )
+                raise AtlasError(f"{label}: {_unsupported(shape)}")
             continue
         flags = int(bsdf.flags()) if bsdf is not None else 0
         if bsdf is not None and flags & NON_DIFFUSE_LOBES:
@@ -203,9 +281,9 @@ def _classify(scene, diffuse_approximation):
                 and flags & int(v)
             ]
             message = (
-                f"shape '{name}': BSDF '{bsdf_name}' of type "
+                f"{label}: BSDF '{bsdf_name}' of type "
                 f"{bsdf.class_name()} is not diffuse (lobes: "
-                f"{', '.join(lobes)}); parameter "
+                f"{', '.join(lobes)}); give the shape a diffuse BSDF, or parameter "
                 f"diffuse_approximation=True uses its diffuse "
                 f"reflectance instead"
             )
@@ -221,7 +299,14 @@ def _classify(scene, diffuse_approximation):
         if bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.BackSide):
             layers.append("back")
         entry = _Entry(
-            index=index, shape=shape, name=name, kind=kind, layers=layers, area=0.0, approximated=approximated
+            index=index,
+            shape=shape,
+            name=name,
+            kind=kind,
+            layers=layers,
+            area=0.0,
+            approximated=approximated,
+            label=label,
         )
         _prepare_geometry(entry)
         entries.append(entry)
@@ -232,6 +317,29 @@ def _classify(scene, diffuse_approximation):
     # pieces computed in other processes depend on it).
     entries.sort(key=_load_order_free_key)
     return entries
+
+
+def _unsupported(shape) -> str:
+    """Why the atlas cannot take ``shape`` (an instance, a curve, an SDF
+    grid, ellipsoids) and what to do instead."""
+    kind = shape.class_name()
+    if _is_instance(shape):
+        return (
+            "the patch atlas does not take instances of shape groups; flatten it: replace the instance by "
+            "copies of the group's shapes, each with to_world = the instance's to_world times the shape's own"
+        )
+    if shape.shape_type() in (mi.ShapeType.BSplineCurve, mi.ShapeType.LinearCurve):
+        todo = "replace it by a mesh (a tube around the curve, e.g. written as a .ply), or remove it"
+    elif shape.shape_type() == mi.ShapeType.SDFGrid:
+        todo = "replace it by a mesh of its zero level set (e.g. marching cubes, written as a .ply)"
+    elif shape.shape_type() in (mi.ShapeType.Ellipsoids, mi.ShapeType.EllipsoidsMesh):
+        todo = "replace them by spheres or a mesh"
+    else:
+        todo = "replace it by a mesh"
+    return (
+        f"{kind} shapes are not supported by the patch atlas (meshes, rectangle, cube, sphere, disk and "
+        f"cylinder are); {todo}"
+    )
 
 
 def _load_order_free_key(e: _Entry):
@@ -274,9 +382,7 @@ def _prepare_geometry(e: _Entry):
             and orthogonal(cols[1], cols[2])
             and orthogonal(cols[0], cols[2])
         ):
-            raise AtlasError(
-                f"shape '{e.name}': to_world of a sphere must be a similarity (no non-uniform scale or shear)"
-            )
+            raise AtlasError(f"{e.label}: to_world of a sphere must be a similarity (no non-uniform scale or shear)")
         e.area = 4.0 * math.pi * lens[0] ** 2
     elif e.kind == g.KIND_DISK:
         e.area = math.pi * float(np.linalg.norm(np.cross(cols[0], cols[1])))
@@ -287,10 +393,10 @@ def _prepare_geometry(e: _Entry):
             and orthogonal(cols[0], cols[2])
             and orthogonal(cols[1], cols[2])
         ):
-            raise AtlasError(f"shape '{e.name}': to_world of a cylinder must keep its cross-section circular")
+            raise AtlasError(f"{e.label}: to_world of a cylinder must keep its cross-section circular")
         e.area = 2.0 * math.pi * lens[0] * lens[2]
     if not (e.area > 0 and math.isfinite(e.area)):
-        raise AtlasError(f"shape '{e.name}': to_world gives area {e.area}")
+        raise AtlasError(f"{e.label}: to_world gives area {e.area}")
     normal = np.linalg.inv(lin).T
     if shape.has_flipped_normals():
         normal = -normal
@@ -370,6 +476,7 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             ShapeRecord(
                 index=i,
                 name=e.name,
+                label=e.label,
                 type=g.KIND_NAMES[e.kind],
                 first=base,
                 count=count,
@@ -432,6 +539,7 @@ def atlas_entries(scene: mi.Scene, atlas: PatchAtlas) -> list:
             index=rec.index,
             shape=shapes[rec.index],
             name=rec.name,
+            label=rec.label,
             kind=kinds[rec.type],
             layers=list(rec.layers),
             area=rec.area,
@@ -615,7 +723,7 @@ def _check_textures(e: _Entry, bsdf, emitter):
             else:  # roughness, index of refraction: only finite
                 lo, hi = None, None
             owner = f"{role} '{material.id() or material.class_name()}'"
-            check_data(data, f"shape '{e.name}': texture '{parameter}' ({source}) of {owner}", AtlasError, lo, hi)
+            check_data(data, f"{e.label}: texture '{parameter}' ({source}) of {owner}", AtlasError, lo, hi)
 
 
 def _interaction(atlas: PatchAtlas, patch, e: _Entry, s, t):
@@ -671,17 +779,15 @@ def _validate(atlas: PatchAtlas, rho, le, approximated):
         source = f" (the diffuse approximation of {bsdf})" if bsdf else ""
         for what, values in (("reflectance" + source, rho[sl]), ("radiance", le[sl])):
             if not np.isfinite(values).all():
-                raise AtlasError(f"shape '{rec.name}': {what} is NaN or Inf on some patches")
+                raise AtlasError(f"{rec.label}: {what} is NaN or Inf on some patches")
             if (values < 0).any():
-                raise AtlasError(f"shape '{rec.name}': negative {what} ({values.min():g})")
+                raise AtlasError(f"{rec.label}: negative {what} ({values.min():g})")
         if (rho[sl] > 1).any() and bsdf:
             raise AtlasError(
-                f"shape '{rec.name}': the diffuse approximation of {bsdf} gives {rho[sl].max():g} on some "
+                f"{rec.label}: the diffuse approximation of {bsdf} gives {rho[sl].max():g} on some "
                 f"patches, which is not a reflectance (a non-diffuse BSDF's diffuse reflectance need not be "
                 f"at most 1) and makes the transport no contraction; use a diffuse BSDF, or a BSDF whose "
                 f"diffuse reflectance is at most 1"
             )
         if (rho[sl] > 1).any():
-            raise AtlasError(
-                f"shape '{rec.name}': reflectance above 1 ({rho[sl].max():g}) makes the transport no contraction"
-            )
+            raise AtlasError(f"{rec.label}: reflectance above 1 ({rho[sl].max():g}) makes the transport no contraction")
