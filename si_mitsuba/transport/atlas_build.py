@@ -196,6 +196,9 @@ def shape_label(shape) -> str:
         )
     file = _file_name(shape)
     source = f" from file '{file}'" if file else ""
+    if shape.class_name() == "SerializedMesh" and "@" in file:  # Mitsuba names it file@shape_index
+        file, index = file.rsplit("@", 1)
+        source = f" from file '{file}' (shape_index {index})"
     return f"{_kind_name(shape)} shape{source} (no id{where})"
 
 
