@@ -236,6 +236,8 @@ _SHAPES = {
     "curve": '<shape type="linearcurve"><string name="filename" value="curve.txt"/></shape>',
     "instance": '<shape type="shapegroup" id="group"><shape type="ply"><string name="filename" value="a.ply"/>'
     '</shape></shape><shape type="instance"><ref id="group"/></shape>',
+    "curve in a group": '<shape type="shapegroup" id="hairs"><shape type="linearcurve" id="strand">'
+    '<string name="filename" value="curve.txt"/></shape></shape><shape type="instance"><ref id="hairs"/></shape>',
 }
 
 
@@ -262,7 +264,13 @@ _SHAPES = {
         (
             "instance",
             r"instance of shape group 'group' \(no id, around \(0.5, 0.5, 0\)\): the patch atlas does not "
-            r"take instances of shape groups; flatten it: replace the instance by copies of the group's shapes",
+            r"take instances of shape groups; flatten it: replace the instance by copies of the group's shapes, "
+            r"each with to_world = the instance's to_world times the shape's own$",
+        ),
+        (
+            "curve in a group",
+            r"instance of shape group 'hairs' .*; even flattened, the group's linearcurve shape 'strand' cannot "
+            r"be cut into patches: replace it by a mesh",
         ),
     ],
 )

@@ -202,6 +202,13 @@ def shape_label(shape) -> str:
     return f"{_kind_name(shape)} shape{source} (no id{where})"
 
 
+def _bsdf_phrase(bsdf) -> str:
+    """``BSDF 'id' of type T``, or ``BSDF of type T (no id)``."""
+    if bsdf.id():
+        return f"BSDF '{bsdf.id()}' of type {bsdf.class_name()}"
+    return f"BSDF of type {bsdf.class_name()} (no id)"
+
+
 def _is_instance(shape) -> bool:
     return shape.class_name() == "Instance"
 
@@ -264,11 +271,11 @@ def _classify(scene, diffuse_approximation):
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
-                raise AtlasError(f"{label}: {_unsupported(shape)}")
+                raise AtlasError(f"{label}: {_unsupported(scene, shape)}")
             continue
         flags = int(bsdf.flags()) if bsdf is not None else 0
         if bsdf is not None and flags & NON_DIFFUSE_LOBES:
-            bsdf_name = bsdf.id() or "(no id)"
+            bsdf_name = _bsdf_phrase(bsdf)
             lobes = [
                 k
                 for k, v in mi.BSDFFlags.__members__.items()
@@ -284,8 +291,7 @@ def _classify(scene, diffuse_approximation):
                 and flags & int(v)
             ]
             message = (
-                f"{label}: BSDF '{bsdf_name}' of type "
-                f"{bsdf.class_name()} is not diffuse (lobes: "
+                f"{label}: {bsdf_name} is not diffuse (lobes: "
                 f"{', '.join(lobes)}); give the shape a diffuse BSDF, or parameter "
                 f"diffuse_approximation=True uses its diffuse "
                 f"reflectance instead"
@@ -293,11 +299,7 @@ def _classify(scene, diffuse_approximation):
             if not diffuse_approximation:
                 raise AtlasError(message)
             warnings.warn(message.replace("parameter diffuse_approximation=True uses", "using"), stacklevel=3)
-        approximated = (
-            f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"
-            if bsdf is not None and flags & NON_DIFFUSE_LOBES
-            else None
-        )
+        approximated = _bsdf_phrase(bsdf) if bsdf is not None and flags & NON_DIFFUSE_LOBES else None
         layers = ["front"]
         if bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.BackSide):
             layers.append("back")
@@ -322,14 +324,22 @@ def _classify(scene, diffuse_approximation):
     return entries
 
 
-def _unsupported(shape) -> str:
+def _unsupported(scene, shape) -> str:
     """Why the atlas cannot take ``shape`` (an instance, a curve, an SDF
-    grid, ellipsoids) and what to do instead."""
+    grid, ellipsoids) and what to do instead; for an instance, also the
+    shapes of its group that the atlas could not cut even flattened."""
     kind = shape.class_name()
     if _is_instance(shape):
+        group = _plugin_name(shape)
+        uncut = [m for m in _group_members(scene, group) if m.shape_type() not in _SHAPE_KINDS]
+        also = "".join(
+            f"; even flattened, the group's {_kind_name(m)} shape{f' {m.id()!r}' if m.id() else ''} cannot be cut "
+            f"into patches: {_unsupported(scene, m).split('; ', 1)[1]}"
+            for m in uncut
+        )
         return (
             "the patch atlas does not take instances of shape groups; flatten it: replace the instance by "
-            "copies of the group's shapes, each with to_world = the instance's to_world times the shape's own"
+            "copies of the group's shapes, each with to_world = the instance's to_world times the shape's own" + also
         )
     if shape.shape_type() in (mi.ShapeType.BSplineCurve, mi.ShapeType.LinearCurve):
         todo = "replace it by a mesh (a tube around the curve, e.g. written as a .ply), or remove it"
@@ -343,6 +353,19 @@ def _unsupported(shape) -> str:
         f"{kind} shapes are not supported by the patch atlas (meshes, rectangle, cube, sphere, disk and "
         f"cylinder are); {todo}"
     )
+
+
+def _group_members(scene, group: str) -> list:
+    """The shapes of the shape group ``group`` (its id) that ``mi.traverse``
+    reaches (the group itself has no accessor for them)."""
+    params = mi.traverse(scene)
+    members = {}
+    for _, _, node, _ in params.properties.values():
+        parent = params.hierarchy.get(node, (None, 0))[0]
+        if isinstance(node, mi.Shape) and parent is not None and parent.class_name().startswith("ShapeGroup"):
+            if parent.id() == group:
+                members[id(node)] = node
+    return list(members.values())
 
 
 def _load_order_free_key(e: _Entry):
