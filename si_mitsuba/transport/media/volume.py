@@ -1,7 +1,7 @@
 """Volume elements: the voxel grid of a scene's participating medium, how
 the medium is found, and the 3D DDA that steps lines through the voxels
 (docs/design.md section 5, the paper's Fig. 7; the operator that carries
-light through them is :mod:`si_mitsuba.transport.media`).
+light through them is :mod:`si_mitsuba.transport.operators.media`).
 
 **The medium.** A scene may hold one medium (``homogeneous``, or
 ``heterogeneous`` with any volume, e.g. a ``gridvolume`` density), attached
@@ -21,7 +21,7 @@ bounding box of the carriers. Each voxel holds ``sigma_t`` and the
 single-scattering ``albedo`` (RGB), read from Mitsuba by
 ``Medium.get_scattering_coefficients`` at the voxel centre (a resampling of
 a gridvolume: the midpoint rule), and the phase function's direction bins
-(:class:`~si_mitsuba.transport.phase.PhaseKernel`: one bin when isotropic,
+(:class:`~si_mitsuba.transport.media.phase.PhaseKernel`: one bin when isotropic,
 ``K = 6 n^2`` for Henyey-Greenstein). The medium's region is what the
 surfaces delimit: a voxel cut by the boundary only scatters on the part of
 the lines inside. A grid whose state would not fit in ``max_bytes`` is
@@ -39,19 +39,21 @@ voxel centres is refused too, naming the medium and the parameter.
 What it leaves out: more than one medium, a sensor in a medium that no
 shape carries (:func:`check_sensor_media`), spectrally varying extinction
 (refused) and phase functions other than isotropic and Henyey-Greenstein
-(refused by name, :func:`~si_mitsuba.transport.phase.describe_phase`).
+(refused by name, :func:`~si_mitsuba.transport.media.phase.describe_phase`).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..checks import check_int
-from ..errors import MediaError
+from ...checks import check_int
+from ...errors import MediaError
+from ..textures import check_data, data_parameters
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
-from .textures import check_data, data_parameters
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
@@ -155,6 +157,28 @@ def _check_grids(medium, name: str) -> None:
         check_data(
             data, f"medium '{name}': parameter '{parameter}' (volume {source}, before resampling)", MediaError, lo, hi
         )
+
+
+class CellWalk(NamedTuple):
+    """The start of a 3D DDA through the voxels (:meth:`VolumeElements.cells`)."""
+
+    t: mi.Float  # where the segment enters the grid (clipped)
+    t_end: mi.Float  # where it leaves it
+    cell: mi.Vector3i  # the voxel at the start
+    t_next: mi.Vector3f  # where the line crosses each axis' next face
+    t_delta: mi.Vector3f  # the distance between faces along each axis
+    step: mi.Vector3i  # +1 or -1 per axis
+    active: mi.Bool  # the segments that cross the grid
+
+
+class CellStep(NamedTuple):
+    """One DDA step (:meth:`VolumeElements.advance`)."""
+
+    exit: mi.Float  # where the line leaves voxel ``voxel``
+    voxel: mi.UInt32  # the flat index of the voxel left
+    cell: mi.Vector3i  # the next voxel
+    t_next: mi.Vector3f
+    inside: mi.Bool  # whether the next voxel is in the grid
 
 
 class VolumeElements:
@@ -291,7 +315,7 @@ class VolumeElements:
         )
         t_delta = mi.Vector3f(*[h * dr.abs(inv[k]) for k in range(3)])
         step = mi.Vector3i(*[dr.select(up[k], 1, -1) for k in range(3)])
-        return t, t_end, cell, t_next, t_delta, step, active
+        return CellWalk(t, t_end, cell, t_next, t_delta, step, active)
 
     def advance(self, t, t_end, cell, t_next, t_delta, step):
         """One DDA step: ``(te, v, cell, t_next, inside)``, the line leaves
@@ -315,7 +339,7 @@ class VolumeElements:
         inside = (
             (cell.x >= 0) & (cell.x < res[0]) & (cell.y >= 0) & (cell.y < res[1]) & (cell.z >= 0) & (cell.z < res[2])
         )
-        return te, v, cell, t_next, inside
+        return CellStep(te, v, cell, t_next, inside)
 
     def __repr__(self):
         r = self.resolution

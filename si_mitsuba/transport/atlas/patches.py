@@ -1,5 +1,5 @@
 """The patch atlas: a radiance texture of exact-area patches over a scene,
-and its Dr.Jit lookups (built by :func:`si_mitsuba.transport.atlas_build.build_atlas`).
+and its Dr.Jit lookups (built by :func:`si_mitsuba.transport.atlas.build.build_atlas`).
 
 Patches are numbered shape by shape and layer by layer (a shape's front
 layer, then its back layer: :class:`ShapeRecord`). Per patch the atlas holds
@@ -9,10 +9,10 @@ the area (exact, float64 on the numpy side: ``area64``), the reflectance
 at the patch centre for uniform materials, the patch's average for
 textured ones (``m x m`` stratified samples, ``m = ceil(2 sqrt(texels /
 patches of the layer))`` in [2, 64], at most 2^24 samples per layer:
-:func:`~si_mitsuba.transport.atlas_build.patch_samples`). The lookups map a ray hit to its patch
+:func:`~si_mitsuba.transport.atlas.build.patch_samples`). The lookups map a ray hit to its patch
 (:meth:`PatchAtlas.lookup`, :meth:`PatchAtlas.lookup_sides`) and a patch
 parameter to a point (:meth:`PatchAtlas.locate`, :meth:`PatchAtlas.sample`),
-by the closed forms of :mod:`si_mitsuba.transport.geometry`; they are
+by the closed forms of :mod:`si_mitsuba.transport.atlas.geometry`; they are
 usable inside symbolic loops.
 
 Usage::
@@ -27,12 +27,14 @@ Usage::
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..errors import AtlasError
+from ...errors import AtlasError
+from ..lines import SceneExtent, SceneLink
 from . import geometry as g
 from .first_shot import reflected_first_shot
 
@@ -88,15 +90,44 @@ class PatchLayout:
         return int(self.area64.size)
 
 
+class PatchPoint(NamedTuple):
+    """A point on a patch (:meth:`PatchAtlas.locate`)."""
+
+    p: mi.Point3f
+    n: mi.Normal3f  # the side's normal
+    prim_uv: mi.Point2f  # for the shape's own intersection routine
+    prim_index: mi.UInt32
+
+
+class PointLookup(NamedTuple):
+    """A hit's patch and where in it the hit lies (:meth:`PatchAtlas.lookup_point`)."""
+
+    patch: mi.UInt32
+    valid: mi.Bool
+    s: mi.Float
+    t: mi.Float
+
+
+class SideLookup(NamedTuple):
+    """Both sides of a hit (:meth:`PatchAtlas.lookup_sides`)."""
+
+    arrive: mi.UInt32  # the patch on the side the ray arrives on
+    arrive_ok: mi.Bool
+    ahead: mi.UInt32  # the patch on the opposite side, facing the segment beyond the hit
+    ahead_ok: mi.Bool
+
+
 class PatchAtlas:
     """Patches of a scene (module docstring): the device tables of a
     :class:`PatchLayout` and, once the build sets them
     (:meth:`set_materials`), ``rho``, ``emission_area``, ``emission`` and
     ``first_shot_irradiance`` (numpy ``(P, 3)`` or None). Use
-    :func:`~si_mitsuba.transport.atlas_build.build_atlas`."""
+    :func:`~si_mitsuba.transport.atlas.build.build_atlas`."""
 
-    def __init__(self, scene: mi.Scene, layout: PatchLayout, budget: int):
-        self.scene = scene
+    def __init__(self, scene: mi.Scene | SceneLink, layout: PatchLayout, budget: int):
+        # The scene through a link (lines.SceneLink), and its extent, computed once.
+        self.link = SceneLink.of(scene)
+        self.extent = SceneExtent.of(self.link.scene)
         self.budget = budget
         self.count = layout.count
         self.shapes = layout.shapes
@@ -138,6 +169,11 @@ class PatchAtlas:
         )
         self.rho = self.emission_area = self.emission = None
         self.first_shot_irradiance = None
+
+    @property
+    def scene(self) -> mi.Scene:
+        """The scene (through :attr:`link`)."""
+        return self.link.scene
 
     def set_materials(self, rho: np.ndarray, le: np.ndarray, first_shot_irradiance=None) -> None:
         """Set ``rho`` and the area emission ``le`` (numpy ``(P, 3)``
@@ -199,7 +235,7 @@ class PatchAtlas:
             prim_uv[m] = mi.Point2f(local.x, local.y)
         back = (code & g.BACK_BIT) != 0
         n = dr.select(back, -n, n)
-        return p, mi.Normal3f(n), prim_uv, prim_index
+        return PatchPoint(p, mi.Normal3f(n), prim_uv, prim_index)
 
     def _rows(self, shape, which, active):
         """The three rows (mi.Vector4f) of one of a shape's affine maps."""
@@ -266,14 +302,14 @@ class PatchAtlas:
             over = mesh & (s + t > 1)
             total = dr.maximum(s + t, 1e-12)  # (s + t > 1 here: the guard never acts)
             s, t = dr.select(over, s / total, s), dr.select(over, t / total, t)
-        return patch, valid, dr.clip(s, 0.0, 1.0), dr.clip(t, 0.0, 1.0)
+        return PointLookup(patch, valid, dr.clip(s, 0.0, 1.0), dr.clip(t, 0.0, 1.0))
 
     def lookup_sides(self, pi: mi.PreliminaryIntersection3f, ray, active=True):
         """Both sides of a hit in one lookup: ``(patch, valid)`` of the side
         the ray arrives on (as :meth:`lookup`), then of the opposite side
         (the patch that faces the segment beyond the hit)."""
         record, local, front, active = self._hit(pi, ray, active)
-        return (*_on_side(record, local, front, active), *_on_side(record, local, ~front, active))
+        return SideLookup(*_on_side(record, local, front, active), *_on_side(record, local, ~front, active))
 
     def _hit(self, pi, ray, active, lattice: bool = False):
         """Shape record, patch within the layer, side and mask of hits; with
