@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.transport import geometry
+from si_mitsuba.transport.atlas import geometry
 from si_mitsuba.transport.atlas.build import build_atlas
 from si_mitsuba.transport.atlas.patches import AtlasError
 

@@ -207,7 +207,7 @@ def test_sun_through_an_absorbing_slab_lights_the_floor_by_beer_lambert():
 
 def _patch_centres(atlas):
     """The centre of every patch (its one stratified point), numpy (P, 3)."""
-    from si_mitsuba.transport import geometry
+    from si_mitsuba.transport.atlas import geometry
     from si_mitsuba.transport.atlas.first_shot import stratified_parameters
 
     tri, grid = stratified_parameters(1)
