@@ -14,7 +14,7 @@ import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import ParameterError
-from si_mitsuba.transport import burn_in as rule
+from si_mitsuba.transport.iteration import burn_in as rule
 from si_mitsuba.transport.iteration.start import ambient_start
 from si_mitsuba.transport.settings import FIELDS, PAPER, IntegratorSettings
 
