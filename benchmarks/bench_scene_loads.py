@@ -44,7 +44,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--loads", type=int, default=30)
     ap.add_argument("--res", type=int, default=32)
+    ap.add_argument("--tiny", action="store_true", help="3 loads at 8 px (the test suite's run)")
     args = ap.parse_args()
+    if args.tiny:
+        args.loads, args.res = 3, 8
 
     held_before = rss_mib()
     kept = one_load(args.res)

@@ -19,7 +19,6 @@ Each (setting, generator, seed) curve is one resumable piece
 
 from __future__ import annotations
 
-import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,11 +36,13 @@ from si_mitsuba.study.scaffold import (
     bias_or_variance,
     checkpoints,
     final_values,
+    load_integrator,
     sampler,
     seed_mean_error,
     seeds,
     series,
 )
+from si_mitsuba.study.timing import timed
 from si_mitsuba.transport.settings import PAPER
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
@@ -102,8 +103,6 @@ def scale(full: bool) -> CornellScale:
 
 
 def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
-    import mitsuba as mi
-
     from si_mitsuba.transport.operators.directions import DEFAULT_DIRECTIONS, values_per_step
 
     opts = dict(SETTINGS[setting])
@@ -111,21 +110,12 @@ def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
     if gen == "pi_powers":  # one lane: a step's values are one block of the stream
         params["block"] = values_per_step(opts.get("directions", DEFAULT_DIRECTIONS), opts.get("offset", "jitter"))
     # display: the paper's (each hit shows its patch's mean), which its Fig. 4 images show.
-    return mi.load_dict(
-        {
-            "type": "stochastic_iteration",
-            "lines": sc.lines,
-            "patches": sc.patches,
-            "display": "patch",
-            "sampler": sampler(gen, seed, **params),
-            **opts,
-        }
+    return load_integrator(
+        lines=sc.lines, patches=sc.patches, display="patch", sampler=sampler(gen, seed, **params), **opts
     )
 
 
 def _curve_piece(scene_ref, sc, gen, seed, setting, solution, path_image, out):
-    import drjit as dr
-
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import expected_relative_l1, patch_relative_l1, relative_l1
     from si_mitsuba.study.runner import iteration_curve
@@ -136,11 +126,7 @@ def _curve_piece(scene_ref, sc, gen, seed, setting, solution, path_image, out):
 
         def measure(it, bm):
             L, A = it.patch_radiance(), it.patch_areas()
-            t0 = time.perf_counter()
-            img = it.render_mean(scene, seed=0, spp=sc.display_spp)
-            dr.eval(img)
-            dr.sync_thread()
-            render_seconds = time.perf_counter() - t0
+            img, render_seconds = timed(lambda: it.render_mean(scene, seed=0, spp=sc.display_spp))
             img = np.asarray(img)
             rec = {
                 "patch_error": patch_relative_l1(L, solution, A),

@@ -1,5 +1,5 @@
 """Study: the image of the patch solution against path tracing at equal
-total time (issue 13).
+total time.
 
 For each scene (the Cornell box, the Sierpinski scene, a closed bright
 interior) one run of the ``stochastic_iteration`` integrator with the
@@ -26,14 +26,14 @@ curves, ``error_time.png`` and the images of the last checkpoint.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from si_mitsuba.study.report import Figure, Finding, Section, Table
-from si_mitsuba.study.scaffold import Scale, checkpoints
+from si_mitsuba.study.scaffold import Scale, checkpoints, load_integrator
+from si_mitsuba.study.timing import timed
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 DISPLAYS = ("nee", "smooth", "patch")
@@ -96,7 +96,7 @@ FULL = DisplayScale(
 )
 
 
-# The measurement behind the choice of issue 13 (python -m experiments.display --choice OUT): the
+# The measurement behind the choice of display (python -m experiments.display --choice OUT): the
 # integrator's defaults (16384 patches, the pace rule) on the Cornell box at 128^2 and the closed room.
 CHOICE = DisplayScale(
     scenes=(("cornell_box", "cornell_box.xml", {"resx": 128, "resy": 128, "spp": 4}), _scenes(64, 0, 0)[2]),
@@ -117,19 +117,6 @@ def scale(full: bool) -> DisplayScale:
 
 
 # ------------------------------------------------------------ one scene's run
-def _timed(fn):
-    """``(value, seconds)`` of ``fn()``, the clock read after ``dr.sync_thread()`` on both sides."""
-    import drjit as dr
-
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    value = fn()
-    if value is not None:
-        dr.eval(value)
-    dr.sync_thread()
-    return value, time.perf_counter() - t0
-
-
 def path_spps(spps, pixels: int, most: int) -> tuple:
     """``spps`` and, for a film of ``pixels`` smaller than the study's
     largest (``most``), doublings of its last spp up to the same samples in
@@ -158,7 +145,6 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
     """One run on ``scene_file``: at each checkpoint, the relative L1 error
     of every display at every spp of ``sc.display_spps``, with the steps'
     cumulative seconds and the display's seconds."""
-    import mitsuba as mi
 
     from si_mitsuba.study.images import write_exr, write_png
     from si_mitsuba.study.metrics import relative_l1
@@ -166,24 +152,20 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
 
     scene = load_scene(scene_file, params)
     # lines None: the integrator's pace rule (its default).
-    lines = {} if sc.lines is None else {"lines": sc.lines}
-    integs = {
-        d: mi.load_dict({"type": "stochastic_iteration", **lines, "patches": sc.patches, "display": d})
-        for d in DISPLAYS
-    }
+    integs = {d: load_integrator(lines=sc.lines, patches=sc.patches, display=d) for d in DISPLAYS}
     main, other = integs["nee"], integs["patch"]
     runs = {r: integs[r] for r in set(_RUN_OF.values())}
     first = {}
     for r, integ in runs.items():
-        _, first[r] = _timed(lambda i=integ: i.step(scene, 1))  # atlas build and JIT compilation
+        _, first[r] = timed(lambda i=integ: i.step(scene, 1))  # atlas build and JIT compilation
     other.prepare(scene)
     for integ in integs.values():  # the display kernels' compilation
-        _timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))
+        timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))
     rows, done, elapsed = [], 1, dict.fromkeys(runs, 0.0)
     for c in checkpoints(sc.steps, sc.per_decade):
         if c > done:
             for r, integ in runs.items():
-                _, t = _timed(lambda i=integ, n=c - done: i.step(scene, n))
+                _, t = timed(lambda i=integ, n=c - done: i.step(scene, n))
                 elapsed[r] += t
             done = c
         # The patch display shows the same mean: a copy of the iteration's state (public API).
@@ -192,7 +174,7 @@ def si_curve(scene_file: Path, params: dict, sc: DisplayScale, reference: np.nda
             steps_seconds = elapsed[_RUN_OF[d]]
             spps = list(sc.display_spps)
             for spp in spps:
-                image, t = _timed(lambda i=integs[d], n=spp, s=c: i.render_mean(scene, spp=n, seed=s))
+                image, t = timed(lambda i=integs[d], n=spp, s=c: i.render_mean(scene, spp=n, seed=s))
                 image = np.asarray(image)
                 rows.append(
                     {
@@ -230,7 +212,7 @@ def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
     median curve at the same time: ``crossing_seconds``, the earliest time
     from which it stays below at every later point within path's range
     (None when the last such point is not below), and the best point."""
-    from si_mitsuba.study.runner import error_at_time
+    from si_mitsuba.study.runner import error_at_time, error_at_time_text
 
     t_path, e_path = path_curve["median_seconds"], path_curve["median_error"]
     pts = sorted((r["seconds"], r["error"]) for r in rows if r["display"] == display)
@@ -251,11 +233,12 @@ def crossing(rows, path_curve: dict, display: str = "nee") -> dict:
         "best_error": best[1],
         "best_seconds": best[0],
         "path_at_best": error_at_time(best[0], t_path, e_path),
+        "path_at_best_text": error_at_time_text(best[0], t_path, e_path),
     }
 
 
 AIMS = (
-    # (scene, seconds, bound, kind): issue 13's aims at equal total time, set for the full scale (256^2)
+    # (scene, seconds, bound, kind): the aims at equal total time, set for the full scale (256^2)
     ("cornell_box", 2.0, 0.059, "error"),  # below the peer's best full image (RenderPark's Galerkin: 5.9 %)
     ("cornell_box", 5.0, 1.0, "from"),  # at most path's error from 5 s on (the crossing by 5 s)
     ("cornell_box", 60.0, 0.5, "ratio"),  # at most half of path's at 60 s
@@ -276,22 +259,34 @@ def aim_rows(runs: dict, curves: dict, full: bool, display: str = "nee") -> list
     scale only indicative: the aims are set for 256^2). A ``from`` aim is
     met when ``display`` stays below path from that time on
     (:func:`crossing` at or before it)."""
-    from si_mitsuba.study.runner import error_at_time
+    from si_mitsuba.study.runner import error_at_time, error_at_time_text
 
     out = []
     for name, seconds, bound, kind in AIMS:
         if f"si_{name}" not in runs:
             continue
-        ours = envelope_at(seconds, runs[f"si_{name}"]["rows"], display)
+        rows = runs[f"si_{name}"]["rows"]
+        ours = envelope_at(seconds, rows, display)
         curve = curves[name]
         theirs = error_at_time(seconds, curve["median_seconds"], curve["median_error"])
-        ratio = ours / theirs if theirs > 0 else float("nan")
+        theirs_text = error_at_time_text(seconds, curve["median_seconds"], curve["median_error"])
+        first = min((r["seconds"] for r in rows if r["display"] == display), default=None)
+        ours_text = (
+            f"{ours:.4f}"
+            if np.isfinite(ours)
+            else f"{display}'s first point at {first:.2g} s"
+            if first is not None
+            else f"no {display} point"
+        )
+        ratio = ours / theirs if np.isfinite(ours) and theirs > 0 else float("nan")
+        ratio_text = f"{ratio:.2f}" if np.isfinite(ratio) else "none (no value on one side)"
         value = ours if kind == "error" else ratio
         aim = {"error": f"error <= {bound:.3f}", "ratio": f"ratio <= {bound:g}", "from": "below path from then on"}[
             kind
         ]
         if not np.isfinite(value):
-            verdict = "out of this run's range"
+            why = ours_text if not np.isfinite(ours) else theirs_text
+            verdict = f"out of this run's range: {why}"
         else:
             if kind == "from":
                 cross = crossing(runs[f"si_{name}"]["rows"], curve, display)["crossing_seconds"]
@@ -299,7 +294,7 @@ def aim_rows(runs: dict, curves: dict, full: bool, display: str = "nee") -> list
             else:
                 met = value <= bound
             verdict = ("met" if met else "missed") + ("" if full else " (indicative: quick scale)")
-        out.append((name, f"{seconds:g}", aim, f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}", verdict))
+        out.append((name, f"{seconds:g}", aim, ours_text, theirs_text, ratio_text, verdict))
     return out
 
 
@@ -351,9 +346,7 @@ def run(out: Path, full: bool) -> list[Section]:
         for d in DISPLAYS:
             c = crossing(r, curves[name], d)
             cross = "none in range" if c["crossing_seconds"] is None else f"{c['crossing_seconds']:.2f}"
-            rows.append(
-                (name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", f"{c['path_at_best']:.4f}", cross)
-            )
+            rows.append((name, d, f"{c['best_error']:.4f}", f"{c['best_seconds']:.2f}", c["path_at_best_text"], cross))
             if d in ("nee", "smooth"):
                 verdict = (
                     f"below path from {c['crossing_seconds']:.2f} s"
@@ -363,8 +356,12 @@ def run(out: Path, full: bool) -> list[Section]:
                 findings.append(
                     Finding(
                         f"{name}: the {d} display of stochastic iteration beats path at equal total time",
-                        f"best {c['best_error']:.4f} at {c['best_seconds']:.2f} s; path {c['path_at_best']:.4f} "
-                        "at that time",
+                        f"best {c['best_error']:.4f} at {c['best_seconds']:.2f} s; "
+                        + (
+                            f"path {c['path_at_best_text']} at that time"
+                            if np.isfinite(c["path_at_best"])
+                            else c["path_at_best_text"]
+                        ),
                         verdict,
                     )
                 )
@@ -372,7 +369,7 @@ def run(out: Path, full: bool) -> list[Section]:
     for d in (d for d in DISPLAYS if d != "patch"):
         for name, seconds, aim, ours, theirs, ratio, verdict in aim_rows(runs, curves, full, d):
             aims.append((name, d, seconds, aim, ours, theirs, ratio, verdict))
-            if verdict == "out of this run's range":
+            if verdict.startswith("out of this run's range"):
                 continue  # in the table, not among the findings: this run says nothing about it
             findings.append(
                 Finding(
@@ -405,7 +402,7 @@ def run(out: Path, full: bool) -> list[Section]:
                     rows,
                 ),
                 Table(
-                    "Issue 13's aims at equal total time (set for 256^2): each display's least error by "
+                    "The aims at equal total time (set for 256^2): each display's least error by "
                     "that time, path's at that time, their ratio",
                     ("scene", "display", "seconds", "aim", "error", "path", "ratio", "verdict"),
                     aims,
@@ -452,7 +449,7 @@ def _plot(sc, runs, curves, out: Path) -> Figure:
     )
 
 
-# ------------------------------------------------------------ the choice (issue 13)
+# ------------------------------------------------------------ the choice of display
 def choice(out: Path, sc: DisplayScale = CHOICE) -> dict:
     """Every display's error against total time, its display time per spp
     and path's error at the same time, on ``sc``'s scenes, printed as a
@@ -494,6 +491,8 @@ def choice(out: Path, sc: DisplayScale = CHOICE) -> dict:
 if __name__ == "__main__":
     import argparse
 
-    ap = argparse.ArgumentParser(description="The display study's choice measurement (issue 13).")
+    ap = argparse.ArgumentParser(
+        description="The display study's choice measurement: every display against path at equal time."
+    )
     ap.add_argument("--choice", metavar="OUT", required=True, help="folder for references and images")
     choice(Path(ap.parse_args().choice))

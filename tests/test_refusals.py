@@ -247,7 +247,7 @@ _SHAPES = {
         (
             "lone mesh",
             r"ply shape from file 'a.ply' \(no id, BSDF 'chrome', around \(0.5, 0.5, 0\)\): BSDF 'chrome' of "
-            r"type SmoothConductor is not diffuse .*give the shape a diffuse BSDF, or parameter diffuse_approx",
+            r"type RoughConductor is not diffuse .*give the shape a diffuse BSDF, or parameter diffuse_approx",
         ),
         (
             # An optimised load merges the meshes that share a BSDF, ids and all.
@@ -281,7 +281,7 @@ def test_refusals_name_the_shape_as_the_xml_does(tmp_path, case, message):
     _triangle_ply(tmp_path / "b.ply", 1.0)
     (tmp_path / "curve.txt").write_text("0 0 0 0.1\n1 0 0 0.1\n1 1 0 0.1\n")
     xml = tmp_path / "scene.xml"
-    xml.write_text(f'<scene version="3.0.0"><bsdf type="conductor" id="chrome"/>{_SHAPES[case]}</scene>')
+    xml.write_text(f'<scene version="3.0.0"><bsdf type="roughconductor" id="chrome"/>{_SHAPES[case]}</scene>')
     with pytest.raises(AtlasError, match=message):
         build_atlas(mi.load_file(str(xml)))
 
@@ -367,8 +367,9 @@ def test_no_stiffness_warning_on_the_open_cornell_box_or_with_directions():
 
 
 # ------------------------------------------------------------ a sensor in a medium no shape carries
-def _fog_sphere(carried):
-    # A closed black sphere emitting 1, filled with fog; the sensor names the fog.
+def _fog_sphere(carried, side="exterior", sensor_in_fog=True):
+    # A closed black sphere emitting 1 inward (flip_normals), the fog on its ``side``
+    # (exterior: the side the normals face, inside); the sensor inside names the fog.
     walls = {
         "type": "sphere",
         "flip_normals": True,
@@ -376,19 +377,16 @@ def _fog_sphere(carried):
         "emitter": {"type": "area", "radiance": 1.0},
     }
     if carried:
-        walls["exterior"] = {"type": "ref", "id": "fog"}
+        walls[side] = {"type": "ref", "id": "fog"}
+    cam = {
+        "type": "perspective",
+        "to_world": mi.ScalarTransform4f().look_at([0, 0, -0.6], [0, 0, 1], [0, 1, 0]),
+        "film": {"type": "hdrfilm", "width": 4, "height": 4},
+    }
+    if sensor_in_fog:
+        cam["medium"] = {"type": "ref", "id": "fog"}
     return mi.load_dict(
-        {
-            "type": "scene",
-            "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5},
-            "walls": walls,
-            "cam": {
-                "type": "perspective",
-                "medium": {"type": "ref", "id": "fog"},
-                "to_world": mi.ScalarTransform4f().look_at([0, 0, -0.6], [0, 0, 1], [0, 1, 0]),
-                "film": {"type": "hdrfilm", "width": 4, "height": 4},
-            },
-        }
+        {"type": "scene", "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5}, "walls": walls, "cam": cam}
     )
 
 
@@ -404,3 +402,30 @@ def test_sensor_in_a_medium_no_shape_carries_is_refused_naming_both():
     mi.load_dict({"type": "stochastic_iteration", "patches": 64, "media_directions": 4, "media_resolution": 4}).prepare(
         _fog_sphere(carried=True)
     )
+
+
+# ------------------------------------------------------------ a sensor's medium the shapes do not put at the camera
+def test_sensor_in_the_fog_that_the_shapes_put_outside_is_refused_as_ambiguous():
+    # The fog as the walls' interior: behind their flipped normals, outside the sphere. volpath starts the
+    # camera rays in the sensor's fog (0.199 at 1024 spp), the view where the shapes put it (vacuum: 1.000).
+    integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 64})
+    with pytest.raises(
+        MediaError,
+        match=r"sensor 'cam' sits in medium 'fog' \(its 'medium' parameter\), but the shapes put the camera "
+        r"outside it: its rays first meet shape 'walls' on its exterior \(the side its normals face\), which "
+        r"carries no medium \('fog' is its interior\)\. .*ambiguous: if the camera sits in 'fog', make 'fog' "
+        r"the exterior of 'walls'; if not, drop the sensor's medium",
+    ):
+        integrator.prepare(_fog_sphere(carried=True, side="interior"))
+
+
+def test_sensor_without_the_fog_the_shapes_put_around_it_is_refused_as_ambiguous():
+    # volpath: the first segment in vacuum (1.000); the view marches through the fog (0.2).
+    integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 64})
+    with pytest.raises(
+        MediaError,
+        match=r"sensor 'cam' names no medium, but the shapes put the camera in 'fog': its rays first meet shape "
+        r"'walls' on its exterior \(the side its normals face\), which carries 'fog'\. .*ambiguous: give the "
+        r"sensor the medium 'fog' \(<ref name=\"medium\" id=\"fog\"/>\), or take 'fog' off the exterior of 'walls'",
+    ):
+        integrator.prepare(_fog_sphere(carried=True, sensor_in_fog=False))

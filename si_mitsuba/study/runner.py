@@ -48,6 +48,7 @@ from . import cluster
 from .metrics import BatchMeans, MetricError
 from .output import digest, read_json_or_none, warn, write_json
 from .state import StateError, load_state, save_state
+from .timing import timed
 
 SIGNATURE_KEY = "_signature"
 """The entry of a piece's JSON that records its :func:`signature`."""
@@ -201,7 +202,6 @@ def iteration_curve(
     Returns ``{"at", "seconds", "first_step_seconds", "records"}``; resumes
     from ``checkpoint`` when that file is there (and writes it every
     ``checkpoint_seconds``)."""
-    import drjit as dr
     from tqdm import tqdm
 
     steps = int(steps)
@@ -228,10 +228,7 @@ def iteration_curve(
     last_save = time.perf_counter()
     with tqdm(total=steps, initial=done, desc=desc, unit="step", disable=not progress, leave=False) as bar:
         while done < steps:
-            t0 = time.perf_counter()
-            integrator.step(scene, 1)
-            dr.sync_thread()
-            dt = time.perf_counter() - t0
+            _, dt = timed(lambda: integrator.step(scene, 1))
             done += 1
             if done == 1:
                 rec["first_step_seconds"] = dt
@@ -270,3 +267,19 @@ def error_at_time(t_query: float, times, errors) -> float:
     if t.size == 0 or t_query < t[0] or t_query > t[-1]:
         return float("nan")
     return float(np.exp(np.interp(np.log(t_query), np.log(t), np.log(e))))
+
+
+def error_at_time_text(t_query: float, times, errors, name: str = "path") -> str:
+    """:func:`error_at_time` as report text: the error (4 decimals), or,
+    outside the curve's time range, what is true instead ("path's curve
+    ends at 4.1 s", "... starts at 0.31 s", "path has no curve")."""
+    value = error_at_time(t_query, times, errors)
+    if np.isfinite(value):
+        return f"{value:.4f}"
+    t, e = np.asarray(times, float), np.asarray(errors, float)
+    t = t[(t > 0) & (e > 0)]
+    if t.size == 0:
+        return f"{name} has no curve"
+    if t_query > t.max():
+        return f"{name}'s curve ends at {t.max():.2g} s"
+    return f"{name}'s curve starts at {t.min():.2g} s"

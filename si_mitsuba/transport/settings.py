@@ -22,12 +22,14 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import mitsuba as mi
+
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
 from .display.displays import DISPLAY_NAMES, display_named
 from .iteration.start import STARTS
 from .media.phase import DEFAULT_PHASE_BINS
-from .operators.build import STRATEGIES
+from .operators.build import CONTROLS, STRATEGIES
 from .operators.directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
 from .operators.media import DEFAULT_MEDIA_DIRECTIONS
 from .operators.shooting import DEFAULT_BOUND
@@ -82,6 +84,7 @@ class IntegratorSettings:
     diffuse_approximation: bool = False
     render_steps: int = 1
     adjoint_steps: int = 16
+    control: str = "none"
     gather: dataclasses.InitVar[bool | str | None] = None
 
     def __post_init__(self, gather):
@@ -107,7 +110,13 @@ class IntegratorSettings:
             "diffuse_approximation": check_bool(self.diffuse_approximation, _name("diffuse_approximation")),
             "render_steps": check_int(self.render_steps, _name("render_steps"), 0),
             "adjoint_steps": check_int(self.adjoint_steps, _name("adjoint_steps"), 1),
+            "control": check_choice(self.control, _name("control"), CONTROLS),
         }
+        if values["control"] != "none" and values["strategy"] != "directions":
+            raise ParameterError(
+                f"{_name('control')} {values['control']!r} needs strategy 'directions' (the control variate is "
+                f"the random-directions operator's), got strategy {values['strategy']!r}"
+            )
         if display_named(values["display"]).needs_direct and values["strategy"] != "directions":
             raise ParameterError(
                 f"{_name('display')} {values['display']!r} needs strategy 'directions' (its lines carry the "
@@ -130,6 +139,25 @@ class IntegratorSettings:
             if field in props:
                 given[field] = props[field]
         return cls(**given)
+
+    @classmethod
+    def parse(cls, props):
+        """``(settings, sampler)`` of the plugin's ``Properties``: the
+        settings (:meth:`from_properties`) and the one nested ``<sampler>``
+        (None without one); an unknown parameter or any other nested object
+        is refused by name."""
+        settings = cls.from_properties(props)
+        # The nested sampler arrives under a generated name (e.g. _arg_0).
+        objects = [k for k in props.unqueried() if props.type(k) == mi.Properties.Type.Object]
+        unknown = [k for k in props.unqueried() if k not in objects]
+        if unknown:
+            raise ParameterError(
+                f"{PLUGIN}: unknown parameter(s) {', '.join(map(repr, unknown))} (see the plugin's parameter table)"
+            )
+        samplers = [props[k] for k in objects if isinstance(props[k], mi.Sampler)]
+        if len(samplers) != len(objects) or len(samplers) > 1:
+            raise ParameterError(f"{PLUGIN}: the only nested object allowed is one <sampler> (the transport's)")
+        return settings, (samplers[0] if samplers else None)
 
     def replace(self, **changes) -> IntegratorSettings:
         """New settings with ``changes``, validated; this object is unchanged."""
@@ -225,7 +253,7 @@ FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(IntegratorSet
 ``traverse`` and the state files derive from."""
 
 
-PAPER = {"start": "emission", "burn_in": 0}
+PAPER = {"start": "emission", "burn_in": 0, "control": "none"}
 """The settings of the paper's iteration (``L_0 = Le``, every iterate in the
 mean); the studies that reproduce the paper's figures pin them."""
 

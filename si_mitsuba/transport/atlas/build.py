@@ -25,7 +25,12 @@ area emitter's radiance, for that side), plus — with ``first_shot`` — the li
 point, spot and directional emitters reflected once (``rho / pi * E``,
 see :mod:`si_mitsuba.transport.atlas.first_shot`).
 
-What it leaves out: non-diffuse BSDFs (refused unless
+A shape whose BSDF is delta (an ideal mirror, a smooth or thin dielectric,
+``null``; :mod:`si_mitsuba.transport.delta`) gets no patches: the lines go
+on through it (``atlas.delta``), unless ``diffuse_approximation`` takes its
+diffuse part as before.
+
+What it leaves out: non-diffuse BSDFs that are not delta (refused unless
 ``diffuse_approximation``), instances, curves, SDF grids and ellipsoids
 (refused when they reflect or emit), spectral variants (RGB only).
 A uniform material (an ``rgb`` value; also vertex colours, linear per
@@ -47,7 +52,6 @@ Usage::
 from __future__ import annotations
 
 import math
-import re
 import warnings
 from dataclasses import dataclass
 
@@ -57,6 +61,8 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import AtlasError
+from ..delta import DeltaShape, DeltaSurfaces, is_delta_bsdf
+from ..lines import is_instance, plugin_name, shape_kind, shape_label, shape_name
 from ..media.volume import is_medium_boundary
 from ..textures import check_data, data_parameters, is_spatially_varying, texel_count
 from . import geometry as g
@@ -66,6 +72,9 @@ from .patches import INVALID, PatchAtlas, PatchLayout, ShapeRecord
 # BSDF lobes other than diffuse reflection: any of them makes a BSDF
 # non-diffuse for the atlas.
 NON_DIFFUSE_LOBES = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.DiffuseReflection)
+
+# What a refusal adds for a BSDF that is not delta either.
+_NOT_DELTA = " and not delta (ideal mirrors, smooth and thin dielectrics and null surfaces are carried by the lines)"
 
 # Shape types the atlas parametrises.
 _SHAPE_KINDS = {
@@ -105,7 +114,7 @@ def build_atlas(
     """
     patches = check_int(patches, "parameter patches", 1, error=AtlasError)
     first_shot_points = check_int(first_shot_points, "parameter first_shot_points", 1, error=AtlasError)
-    entries = _classify(scene, diffuse_approximation)
+    entries, delta = _classify(scene, diffuse_approximation)
     if len(scene.emitters()) == 0:
         warnings.warn("build_atlas: the scene has no emitter; the solution is zero everywhere", stacklevel=2)
 
@@ -125,6 +134,7 @@ def build_atlas(
     _validate(atlas, rho, le, {e.name: e.approximated for e in entries if e.approximated})
     irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
     atlas.set_materials(rho, le, irradiance)
+    atlas.delta = DeltaSurfaces(len(scene.shapes()), delta) if delta else None
     if atlas.count > 2 * patches:
         # Every triangle gets at least one patch.
         warnings.warn(
@@ -156,113 +166,16 @@ class _Entry:
     label: str = ""  # how messages name the shape (shape_label)
 
 
-def shape_name(shape) -> str:
-    """A short name of ``shape`` (its record's ``name``): its id; else the
-    file it was loaded from; for a mesh Mitsuba merged from meshes that share
-    a BSDF (an optimised load does so and drops their ids),
-    ``merged mesh of BSDF '...'``; else its type and BSDF. Messages use
-    :func:`shape_label`, which says more."""
-    if shape.id():
-        return shape.id()
-    if _is_instance(shape):
-        return f"instance of shape group '{_plugin_name(shape)}'"
-    bsdf = _bsdf_name(shape)
-    parts = _merged_parts(shape)
-    if parts is not None:
-        return f"merged mesh of BSDF {bsdf}"
-    file = _file_name(shape)
-    return file if file else f"{_kind_name(shape)} of BSDF {bsdf}"
-
-
-def shape_label(shape) -> str:
-    """``shape`` as a message names it, so that the user finds it in the
-    scene's XML: ``shape 'id'``; without an id, the file it came from (for
-    a mesh Mitsuba merged, the files of its parts and how to keep them
-    apart), its type and BSDF, and where it is (its bounding box's centre)."""
-    if shape.id():
-        return f"shape '{shape.id()}'"
-    box = shape.bbox()
-    centre = ", ".join(f"{0.5 * (float(a) + float(b)):.3g}" for a, b in zip(box.min, box.max))
-    around = f", around ({centre})" if box.valid() else ""
-    if _is_instance(shape):
-        return f"instance of shape group '{_plugin_name(shape)}' (no id{around})"
-    bsdf = _bsdf_name(shape)
-    where = f", BSDF {bsdf}{around}"
-    parts = _merged_parts(shape)
-    if parts is not None:
-        named = [f"'{p}'" for p in parts if p]
-        unnamed = len(parts) - len(named)
-        listed = ", ".join(named + ([f"{unnamed} unnamed"] if unnamed else []))
-        return (
-            f"the mesh Mitsuba merged from {len(parts)} meshes that share a BSDF ({listed}{where}; "
-            f"the merge drops their ids: mi.load_file(..., optimize=False) keeps them apart)"
-        )
-    file = _file_name(shape)
-    source = f" from file '{file}'" if file else ""
-    if shape.class_name() == "SerializedMesh" and "@" in file:  # Mitsuba names it file@shape_index
-        file, index = file.rsplit("@", 1)
-        source = f" from file '{file}' (shape_index {index})"
-    return f"{_kind_name(shape)} shape{source} (no id{where})"
-
-
-def _bsdf_phrase(bsdf) -> str:
-    """``BSDF 'id' of type T``, or ``BSDF of type T (no id)``."""
-    if bsdf.id():
-        return f"BSDF '{bsdf.id()}' of type {bsdf.class_name()}"
-    return f"BSDF of type {bsdf.class_name()} (no id)"
-
-
-def _is_instance(shape) -> bool:
-    return shape.class_name() == "Instance"
-
-
-def _bsdf_name(shape) -> str:
-    """The shape's BSDF as a message names it: its id, else its type."""
-    bsdf = shape.bsdf()
-    if bsdf is None:
-        return "none"
-    return f"'{bsdf.id()}'" if bsdf.id() else f"of type {bsdf.class_name()}"
-
-
-def _plugin_name(shape) -> str:
-    """The ``name`` a shape prints (a mesh's file, a merged mesh's parts' names, a shape group's id), or ''."""
-    # The shape's own fields are indented by two spaces (nested objects by more).
-    match = re.search(r'^ {2,4}name = "(.*)",?$', str(shape), re.MULTILINE)
-    return match.group(1) if match else ""
-
-
-def _file_name(shape) -> str:
-    """The file a mesh was loaded from ('' for a shape of no file)."""
-    if not shape.class_name().endswith("Mesh") or shape.class_name() == "Mesh":
-        return ""
-    return _plugin_name(shape)
-
-
-def _merged_parts(shape):
-    """The names of the parts of a mesh Mitsuba merged (files; '' for a part
-    without one), or None for a shape that is not such a mesh."""
-    if shape.class_name() != "Mesh" or shape.id():
-        return None
-    name = _plugin_name(shape)
-    return [p.strip() for p in name.split(" + ")] if " + " in name else None
-
-
-def _kind_name(shape) -> str:
-    """A shape's plugin type as the XML writes it (``obj``, ``rectangle``, ``bsplinecurve``)."""
-    kind = shape.class_name()
-    for suffix in ("Mesh", "Shape"):
-        if kind.endswith(suffix) and kind != suffix:
-            kind = kind[: -len(suffix)]
-    return kind.lower()
-
-
 def _numpy(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
 
 def _classify(scene, diffuse_approximation):
-    """One entry per shape that reflects or emits, with its layers."""
-    entries = []
+    """``(entries, delta)``: one entry per shape that reflects or emits, with
+    its layers, and the shapes whose BSDF is delta (no patches: lines go on
+    through them; without ``diffuse_approximation`` only), as
+    :class:`~si_mitsuba.transport.delta.DeltaShape`."""
+    entries, delta = [], []
     for index, shape in enumerate(scene.shapes()):
         name, label = shape_name(shape), shape_label(shape)
         bsdf = shape.bsdf()
@@ -271,6 +184,15 @@ def _classify(scene, diffuse_approximation):
             emitter = None
         if is_medium_boundary(shape) and emitter is None:
             continue  # an index-matched medium boundary: lines pass it
+        if bsdf is not None and not diffuse_approximation and is_delta_bsdf(bsdf):
+            record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}")
+            if emitter is not None:
+                raise AtlasError(
+                    f"{label}: an area emitter on a delta surface ({record.bsdf}) is not supported; "
+                    "put the emitter on a shape of its own"
+                )
+            delta.append(record)
+            continue
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
@@ -295,7 +217,8 @@ def _classify(scene, diffuse_approximation):
             ]
             message = (
                 f"{label}: {bsdf_name} is not diffuse (lobes: "
-                f"{', '.join(lobes)}); give the shape a diffuse BSDF, or parameter "
+                f"{', '.join(lobes)}){'' if is_delta_bsdf(bsdf) else _NOT_DELTA}; give the shape a diffuse BSDF, "
+                f"or parameter "
                 f"diffuse_approximation=True uses its diffuse "
                 f"reflectance instead"
             )
@@ -324,7 +247,14 @@ def _classify(scene, diffuse_approximation):
     # scene always gets the same atlas (state files, cached references and
     # pieces computed in other processes depend on it).
     entries.sort(key=_load_order_free_key)
-    return entries
+    return entries, delta
+
+
+def _bsdf_phrase(bsdf) -> str:
+    """``BSDF 'id' of type T``, or ``BSDF of type T (no id)``."""
+    if bsdf.id():
+        return f"BSDF '{bsdf.id()}' of type {bsdf.class_name()}"
+    return f"BSDF of type {bsdf.class_name()} (no id)"
 
 
 def _unsupported(scene, shape) -> str:
@@ -332,11 +262,11 @@ def _unsupported(scene, shape) -> str:
     grid, ellipsoids) and what to do instead; for an instance, also the
     shapes of its group that the atlas could not cut even flattened."""
     kind = shape.class_name()
-    if _is_instance(shape):
-        group = _plugin_name(shape)
+    if is_instance(shape):
+        group = plugin_name(shape)
         uncut = [m for m in _group_members(scene, group) if m.shape_type() not in _SHAPE_KINDS]
         also = "".join(
-            f"; even flattened, the group's {_kind_name(m)} shape{f' {m.id()!r}' if m.id() else ''} cannot be cut "
+            f"; even flattened, the group's {shape_kind(m)} shape{f' {m.id()!r}' if m.id() else ''} cannot be cut "
             f"into patches: {_unsupported(scene, m).split('; ', 1)[1]}"
             for m in uncut
         )
@@ -583,7 +513,10 @@ def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
     build (or a BSDF became two-sided), which new materials can only bring
     back by a rebuild."""
     have = {rec.index: len(rec.layers) for rec in atlas.shapes}
+    delta = set() if atlas.delta is None else {s.index for s in atlas.delta.shapes}
     for index, shape in enumerate(scene.shapes()):
+        if index in delta:
+            continue  # (no patches: the lines sample its BSDF as it is)
         bsdf, emitter = shape.bsdf(), shape.emitter()
         if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None

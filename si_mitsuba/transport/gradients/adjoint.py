@@ -101,6 +101,8 @@ import numpy as np
 from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
 from ..atlas.build import NON_DIFFUSE_LOBES
+from ..delta import is_delta_bsdf
+from ..lines import shape_name
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
 
@@ -208,6 +210,14 @@ def check_gradients(scene: mi.Scene, settings) -> list:
         raise TransportError(
             f"stochastic_iteration: gradients need strategy 'directions' (its line bundles are "
             f"their own transpose); strategy {settings.strategy!r} has no adjoint"
+        )
+    delta = [s for s in scene.shapes() if s.bsdf() is not None and is_delta_bsdf(s.bsdf())]
+    delta = [] if settings.diffuse_approximation else delta
+    if delta:
+        raise TransportError(
+            f"stochastic_iteration: gradients of a scene with delta surfaces ('{shape_name(delta[0])}', BSDF of "
+            f"type {delta[0].bsdf().class_name()}) are not supported (the adjoint does not follow the lines' "
+            "chains through them); use diffuse_approximation=True for the paper's diffuse setting"
         )
     params = mi.traverse(scene)
     enabled = []
@@ -360,7 +370,7 @@ class Gradients:
     def _weight(self, sampler) -> mi.Color3f:
         """``w = E + E_fs / pi`` (module docstring) from the gradient chain's
         mean; on channels of ``rho = 0`` ``E`` from ``adjoint_steps`` steps of lines."""
-        atlas, op = self.atlas, self.solve.operator
+        atlas, op = self.atlas, self.solve.operator.bundles
         mean = self.chain_mean()
         w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
         if dr.any(missing[0] | missing[1] | missing[2], axis=None):
@@ -399,7 +409,7 @@ class Gradients:
     def backward(self, integrator, scene, grad_in, sensor, seed, spp) -> None:
         """Accumulate ``dl/dtheta`` into the scene parameters' gradients for
         the image's adjoint ``grad_in`` (module docstring)."""
-        it, op, sampler = self.solve, self.solve.operator, self.solve.sampler
+        it, op, sampler = self.solve, self.solve.operator.bundles, self.solve.sampler
         # The gradient chain's mean, not the primal one that made the image (module docstring).
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)

@@ -14,18 +14,22 @@ from dataclasses import dataclass
 import mitsuba as mi
 
 from ...checks import check_choice
-from ...errors import MediaError, StiffnessWarning
+from ...errors import MediaError, StiffnessWarning, TransportError
 from ..atlas.build import build_atlas
 from ..atlas.patches import PatchAtlas
+from ..iteration.start import check_solvable
 from ..media.volume import VolumeElements, check_sensor_media, scene_media
 from .combined import Combined
-from .directions import DEFAULT_LINE_BUDGET, RandomDirections, scene_pace
+from .control import ControlVariate
+from .directions import DEFAULT_LINE_BUDGET, DeltaDirections, RandomDirections, scene_pace
 from .directions import values_per_step as bundle_values
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .protocol import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
 
 STRATEGIES = ("directions", "shooting", "combined")
+CONTROLS = ("none", "mean")
+"""The control variates of ``directions``: none, or the area-mean control (:mod:`.control`)."""
 
 
 def make_operator(
@@ -41,6 +45,7 @@ def make_operator(
     volume: VolumeElements | None = None,
     media_directions: int = DEFAULT_MEDIA_DIRECTIONS,
     line_budget: int = DEFAULT_LINE_BUDGET,
+    control: str = "none",
 ) -> TransportOperator:
     """The operator of ``strategy`` on ``atlas``, or with ``volume`` (the
     scene's voxels) the media operator, which needs ``directions``.
@@ -54,19 +59,27 @@ def make_operator(
     ``shooting_probability``: the chance that a ``combined`` step shoots
     (in [0, 1]); ``bound``: the
     shooting operator's G clamp; ``media_directions``: the media operator's
-    axes per step (its lines follow the voxel size). Bad values raise a
-    ``ValueError`` naming the parameter.
+    axes per step (its lines follow the voxel size); ``control``: ``mean``
+    wraps ``directions`` in the control variate
+    (:class:`~si_mitsuba.transport.operators.control.ControlVariate`). Bad
+    values raise a ``ValueError`` naming the parameter.
     """
     check_choice(strategy, "parameter strategy", STRATEGIES)
+    check_choice(control, "parameter control", CONTROLS)
+    _refuse_delta(strategy, atlas, volume, control)
     if volume is not None:
         _refuse_in_media(strategy)
+        if control != "none":
+            raise MediaError(f"control {control!r} does not handle participating media; use control 'none'")
         return MediaTransport(scene, atlas, volume, directions=media_directions)
     if strategy != "directions":
         warn_if_stiff(strategy, scene, atlas)
     if strategy != "shooting":
         lines, directions = scene_pace(scene, atlas, line_budget, lines=lines, directions=directions)
     if strategy == "directions":
-        return RandomDirections(scene, atlas, lines, directions, offset)
+        kind = RandomDirections if atlas.delta is None else DeltaDirections
+        op = kind(scene, atlas, lines, directions, offset)
+        return op if control == "none" else ControlVariate(op)
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
     return Combined(
@@ -95,8 +108,10 @@ def make_transport(scene: mi.Scene, settings, link=None) -> Transport:
     :class:`~si_mitsuba.transport.lines.SceneLink` the atlas and operator
     hold the scene by (default: a plain reference).
 
-    A sensor in a medium that no shape carries is refused
-    (:func:`~si_mitsuba.transport.media.volume.check_sensor_media`); ``shooting``
+    A sensor in a medium that no shape carries, or whose medium is not the
+    one the shapes put at the camera, is refused
+    (:func:`~si_mitsuba.transport.media.volume.check_sensor_media`), and so is a
+    scene without a finite solution (:func:`operator_for`); ``shooting``
     and ``combined`` warn on a stiff scene (:func:`warn_if_stiff`).
     Without a medium the atlas takes the first shot of delta emitters and
     no volume code runs; with one the first shot goes through the medium
@@ -122,8 +137,11 @@ def make_transport(scene: mi.Scene, settings, link=None) -> Transport:
 def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeElements | None = None):
     """The operator of the integrator's ``settings`` (as :func:`make_transport`)
     on ``atlas`` and ``volume``: also what a change of the materials makes
-    anew on the same patches (the operator keeps ``rho``)."""
-    return make_operator(
+    anew on the same patches (the operator keeps ``rho``). A scene without a
+    finite solution is refused (:func:`~si_mitsuba.transport.iteration.start.check_solvable`)."""
+    if volume is None:
+        check_solvable(scene, atlas, atlas.emission)
+    operator = make_operator(
         settings.strategy,
         scene,
         atlas,
@@ -135,7 +153,11 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         volume=volume,
         media_directions=settings.media_directions,
         line_budget=settings.line_budget,
+        control=settings.control,
     )
+    if volume is not None:  # the first shot through the medium is the operator's
+        check_solvable(scene, atlas, operator.emission(), volume)
+    return operator
 
 
 def values_per_step(settings) -> int:
@@ -176,4 +198,26 @@ def _refuse_in_media(strategy: str) -> None:
         raise MediaError(
             f"strategy {strategy!r} does not handle participating media; "
             "a scene with a medium needs strategy 'directions'"
+        )
+
+
+def _refuse_delta(strategy: str, atlas: PatchAtlas, volume, control: str = "none") -> None:
+    """Only the random directions' lines go on through delta surfaces, and not through a medium's voxels;
+    the control variate's escape rays stop at them (its expected term would be biased)."""
+    if atlas.delta is None:
+        return
+    if control != "none":
+        raise TransportError(
+            f"control {control!r}: its escape rays do not follow the delta surfaces {atlas.delta.names()} "
+            "(the expected term would be biased); use control 'none' in a scene with mirrors or glass"
+        )
+    if volume is not None:
+        raise TransportError(
+            f"stochastic_iteration: delta surfaces {atlas.delta.names()} in a scene with a medium are not "
+            "supported (the media operator's lines do not follow them)"
+        )
+    if strategy != "directions":
+        raise TransportError(
+            f"strategy {strategy!r}: shooting's shadow rays cannot pass the delta surfaces "
+            f"{atlas.delta.names()}; use strategy 'directions', whose lines go on through them"
         )
