@@ -10,6 +10,7 @@ points the build evaluates; the stiffness warning on the closed furnace
 import warnings
 from pathlib import Path
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import AtlasError, MediaError, StiffnessWarning
 from si_mitsuba.transport.atlas.build import build_atlas, patch_samples
 from si_mitsuba.transport.media.volume import VolumeElements
+from si_mitsuba.transport.textures import data_parameters
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 LAMP = {"type": "point", "position": [0.0, 0.0, 2.0]}
@@ -83,6 +85,89 @@ def test_textured_reflectance_is_the_patch_average_of_the_texture(tmp_path):
     assert np.array_equal(atlas.to_numpy(build_atlas(scene, patches=4).rho), rho)
 
 
+def _bitmap(path, values, depth, raw):
+    """``values`` (in [0, 1]) written as an 8-bit (sRGB unless ``raw``) or
+    16-bit PNG, or a float EXR (``depth`` 8, 16 or 32), as a nearest-texel bitmap texture."""
+    if depth == 32:
+        return _texture(path.with_suffix(".exr"), values)
+    codes = np.round(np.asarray(values) * (2**depth - 1)).astype(np.uint8 if depth == 8 else np.uint16)
+    mi.Bitmap(codes).write(str(path.with_suffix(".png")))
+    return {"type": "bitmap", "filename": str(path.with_suffix(".png")), "filter_type": "nearest", "raw": raw}
+
+
+@pytest.mark.parametrize("depth, raw", [(8, False), (8, True), (16, False), (32, True)])
+def test_bitmap_texels_are_read_as_mitsuba_evaluates_them(tmp_path, depth, raw):
+    # Mitsuba keeps 8-bit bitmaps as codes 0-255 and converts them in eval:
+    # the texels checked are the values eval gives at the texel centres.
+    texture = _bitmap(tmp_path / "tex", _checkerboard()[:16, :8], depth, raw)
+    bsdf = mi.load_dict({"type": "diffuse", "reflectance": texture})
+    ((parameter, source, data),) = data_parameters(bsdf)
+    assert parameter == "reflectance" and source.startswith("file 'tex.")
+    j, i = np.meshgrid((np.arange(8) + 0.5) / 8, (np.arange(16) + 0.5) / 16)
+    si = dr.zeros(mi.SurfaceInteraction3f, 16 * 8)
+    si.uv = mi.Point2f(j.ravel(), i.ravel())
+    evaluated = np.asarray(bsdf.eval_diffuse_reflectance(si)).T.reshape(16, 8, 3)
+    assert data.shape == (16, 8, 3) and data.max() <= 1
+    assert np.abs(data - evaluated).max() < 1e-6
+
+
+@pytest.mark.parametrize("raw", [False, True])
+def test_8bit_texture_is_the_patch_average_of_what_mitsuba_evaluates(tmp_path, raw):
+    # An 8-bit PNG (codes up to 230) was refused as "above 1" (issue 21).
+    texture = _bitmap(tmp_path / "checker", _checkerboard(), 8, raw)
+    scene = _square({"type": "diffuse", "reflectance": texture})
+    atlas = build_atlas(scene, patches=4)
+    rho = atlas.to_numpy(atlas.rho)
+    reference = _dense_patch_means(scene, atlas)
+    # sRGB: red 0.2 / 0.8 decode to 0.033 / 0.604, a mean of 0.318; raw: 0.5.
+    assert np.abs(reference[:, 0] - (0.5 if raw else 0.318)).max() < 0.01
+    assert np.abs(rho - reference).max() < 0.01
+
+
+def _glowing_ceiling(path):
+    """A grey floor under a square lamp whose radiance is an 8-bit sRGB PNG
+    (two colours, a checkerboard of half codes over them), seen from below
+    the lamp (the camera sees only the floor)."""
+    i, j = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
+    codes = np.where((j < 8)[..., None], np.uint8([230, 60, 20]), np.uint8([20, 120, 250]))
+    codes[(i // 4 + j // 4) % 2 == 0] //= 2
+    mi.Bitmap(codes).write(str(path))
+    to_world = mi.ScalarTransform4f()
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "floor": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}},
+            "lamp": {
+                "type": "rectangle",
+                "to_world": to_world.translate([0, 0, 0.5]).rotate([1, 0, 0], 180).scale(0.8),
+                "emitter": {"type": "area", "radiance": {"type": "bitmap", "filename": str(path)}},
+            },
+            "camera": {
+                "type": "perspective",
+                "fov": 90,
+                "to_world": to_world.look_at([0, 0, 0.45], [0, 0, 0], [0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}},
+            },
+        }
+    )
+
+
+def test_8bit_textured_emitter_lights_the_floor_as_path_does(tmp_path):
+    # The patch display shows the patch solution itself, so the floor's light
+    # comes from the lamp's patch averages of the texture. Measured (200
+    # steps, render seeds 0-2): channel means within 0.26 % of path (4096
+    # spp), 8 x 8 pixel blocks within 1.9 % (the patches' piecewise-constant
+    # shading); reading codes / 255 without sRGB would be 30-60 % off.
+    scene = _glowing_ceiling(tmp_path / "glow.png")
+    integrator = mi.load_dict({"type": "stochastic_iteration", "display": "patch"})
+    integrator.step(scene, 200)
+    image = np.asarray(mi.render(scene, integrator=integrator, spp=256))
+    reference = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=4096))
+    assert image.mean(axis=(0, 1)) == pytest.approx(reference.mean(axis=(0, 1)), rel=0.01)
+    blocks = [x.reshape(4, 8, 4, 8, 3).mean(axis=(1, 3)) for x in (image, reference)]
+    assert np.abs(blocks[0] / blocks[1] - 1).max() < 0.04
+
+
 def test_uniform_reflectance_is_read_at_the_centre_only():
     # The same code path as before the averaging: one evaluation per patch.
     assert patch_samples(0, 4) == 2  # a texture gets at least 2 x 2
@@ -131,6 +216,74 @@ def test_bad_emission_texel_is_refused(tmp_path):
         r"negative \(minimum -1",
     ):
         build_atlas(scene, patches=4)
+
+
+# ------------------------------------------------------------ names a user can find in the XML
+def _triangle_ply(path, z):
+    mesh = mi.Mesh("triangle", vertex_count=3, face_count=1, props=mi.Properties())
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = [0, 0, z, 1, 0, z, 0, 1, z]
+    params["faces"] = [0, 1, 2]
+    params.update()
+    mesh.write_ply(str(path))
+    return path.name
+
+
+_SHAPES = {
+    "lone mesh": '<shape type="ply"><string name="filename" value="a.ply"/><ref id="chrome"/></shape>',
+    "merged meshes": '<shape type="ply"><string name="filename" value="a.ply"/><ref id="chrome"/></shape>'
+    '<shape type="ply" id="kept"><string name="filename" value="b.ply"/><ref id="chrome"/></shape>',
+    "curve": '<shape type="linearcurve"><string name="filename" value="curve.txt"/></shape>',
+    "instance": '<shape type="shapegroup" id="group"><shape type="ply"><string name="filename" value="a.ply"/>'
+    '</shape></shape><shape type="instance"><ref id="group"/></shape>',
+    "curve in a group": '<shape type="shapegroup" id="hairs"><shape type="linearcurve" id="strand">'
+    '<string name="filename" value="curve.txt"/></shape></shape><shape type="instance"><ref id="hairs"/></shape>',
+}
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        (
+            "lone mesh",
+            r"ply shape from file 'a.ply' \(no id, BSDF 'chrome', around \(0.5, 0.5, 0\)\): BSDF 'chrome' of "
+            r"type RoughConductor is not diffuse .*give the shape a diffuse BSDF, or parameter diffuse_approx",
+        ),
+        (
+            # An optimised load merges the meshes that share a BSDF, ids and all.
+            "merged meshes",
+            r"the mesh Mitsuba merged from 2 meshes that share a BSDF \('[ab].ply', '[ab].ply', BSDF 'chrome', "
+            r"around \(0.5, 0.5, 0.5\); the merge drops their ids: mi.load_file\(..., optimize=False\) keeps "
+            r"them apart\): BSDF 'chrome'",
+        ),
+        (
+            "curve",
+            r"linearcurve shape \(no id, BSDF of type SmoothDiffuse, around \(0.5, 0.5, 0\)\): LinearCurve "
+            r"shapes are not supported by the patch atlas .*; replace it by a mesh",
+        ),
+        (
+            "instance",
+            r"instance of shape group 'group' \(no id, around \(0.5, 0.5, 0\)\): the patch atlas does not "
+            r"take instances of shape groups; flatten it: replace the instance by copies of the group's shapes, "
+            r"each with to_world = the instance's to_world times the shape's own$",
+        ),
+        (
+            "curve in a group",
+            r"instance of shape group 'hairs' .*; even flattened, the group's linearcurve shape 'strand' cannot "
+            r"be cut into patches: replace it by a mesh",
+        ),
+    ],
+)
+def test_refusals_name_the_shape_as_the_xml_does(tmp_path, case, message):
+    # Shapes without an id, as Mitsuba's own scenes have them (issue 21):
+    # named by their file, type, BSDF and place, not "unnamed shape".
+    _triangle_ply(tmp_path / "a.ply", 0.0)
+    _triangle_ply(tmp_path / "b.ply", 1.0)
+    (tmp_path / "curve.txt").write_text("0 0 0 0.1\n1 0 0 0.1\n1 1 0 0.1\n")
+    xml = tmp_path / "scene.xml"
+    xml.write_text(f'<scene version="3.0.0"><bsdf type="roughconductor" id="chrome"/>{_SHAPES[case]}</scene>')
+    with pytest.raises(AtlasError, match=message):
+        build_atlas(mi.load_file(str(xml)))
 
 
 # ------------------------------------------------------------ media: bad voxels between coarse centres

@@ -14,10 +14,15 @@ reference.
 :class:`SceneExtent` is the scene's bounding box, the sphere the line
 bundles cover and ``eps``, the distance along a line within which hits are
 one: computed once, when the atlas is built, and held by it.
+
+:func:`shape_name` and :func:`shape_label` name a shape as the user finds
+it in the scene's XML: its id, else its file, type, BSDF and place (a mesh
+Mitsuba merged by its parts' files).
 """
 
 from __future__ import annotations
 
+import re
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -91,13 +96,97 @@ class SceneLink:
 
 
 def shape_name(shape) -> str:
-    """The shape's id; for a merged mesh (no id) its BSDF's id."""
-    name = shape.id()
-    if not name:
-        bsdf = shape.bsdf()
-        name = bsdf.id() if bsdf is not None and bsdf.id() else ""
-        name = f"merged mesh of BSDF '{name}'" if name else "unnamed shape"
-    return name
+    """A short name of ``shape`` (its record's ``name``): its id; else the
+    file it was loaded from; for a mesh Mitsuba merged from meshes that share
+    a BSDF (an optimised load does so and drops their ids),
+    ``merged mesh of BSDF '...'``; else its type and BSDF. Messages use
+    :func:`shape_label`, which says more."""
+    if shape.id():
+        return shape.id()
+    if is_instance(shape):
+        return f"instance of shape group '{plugin_name(shape)}'"
+    bsdf = _bsdf_name(shape)
+    parts = _merged_parts(shape)
+    if parts is not None:
+        return f"merged mesh of BSDF {bsdf}"
+    file = _file_name(shape)
+    return file if file else f"{shape_kind(shape)} of BSDF {bsdf}"
+
+
+def shape_label(shape) -> str:
+    """``shape`` as a message names it, so that the user finds it in the
+    scene's XML: ``shape 'id'``; without an id, the file it came from (for
+    a mesh Mitsuba merged, the files of its parts and how to keep them
+    apart), its type and BSDF, and where it is (its bounding box's centre)."""
+    if shape.id():
+        return f"shape '{shape.id()}'"
+    box = shape.bbox()
+    centre = ", ".join(f"{0.5 * (float(a) + float(b)):.3g}" for a, b in zip(box.min, box.max))
+    around = f", around ({centre})" if box.valid() else ""
+    if is_instance(shape):
+        return f"instance of shape group '{plugin_name(shape)}' (no id{around})"
+    bsdf = _bsdf_name(shape)
+    where = f", BSDF {bsdf}{around}"
+    parts = _merged_parts(shape)
+    if parts is not None:
+        named = [f"'{p}'" for p in parts if p]
+        unnamed = len(parts) - len(named)
+        listed = ", ".join(named + ([f"{unnamed} unnamed"] if unnamed else []))
+        return (
+            f"the mesh Mitsuba merged from {len(parts)} meshes that share a BSDF ({listed}{where}; "
+            f"the merge drops their ids: mi.load_file(..., optimize=False) keeps them apart)"
+        )
+    file = _file_name(shape)
+    source = f" from file '{file}'" if file else ""
+    if shape.class_name() == "SerializedMesh" and "@" in file:  # Mitsuba names it file@shape_index
+        file, index = file.rsplit("@", 1)
+        source = f" from file '{file}' (shape_index {index})"
+    return f"{shape_kind(shape)} shape{source} (no id{where})"
+
+
+def is_instance(shape) -> bool:
+    """Whether ``shape`` is an instance of a shape group."""
+    return shape.class_name() == "Instance"
+
+
+def _bsdf_name(shape) -> str:
+    """The shape's BSDF as a message names it: its id, else its type."""
+    bsdf = shape.bsdf()
+    if bsdf is None:
+        return "none"
+    return f"'{bsdf.id()}'" if bsdf.id() else f"of type {bsdf.class_name()}"
+
+
+def plugin_name(shape) -> str:
+    """The ``name`` a shape prints (a mesh's file, a merged mesh's parts' names, a shape group's id), or ''."""
+    # The shape's own fields are indented by two spaces (nested objects by more).
+    match = re.search(r'^ {2,4}name = "(.*)",?$', str(shape), re.MULTILINE)
+    return match.group(1) if match else ""
+
+
+def _file_name(shape) -> str:
+    """The file a mesh was loaded from ('' for a shape of no file)."""
+    if not shape.class_name().endswith("Mesh") or shape.class_name() == "Mesh":
+        return ""
+    return plugin_name(shape)
+
+
+def _merged_parts(shape):
+    """The names of the parts of a mesh Mitsuba merged (files; '' for a part
+    without one), or None for a shape that is not such a mesh."""
+    if shape.class_name() != "Mesh" or shape.id():
+        return None
+    name = plugin_name(shape)
+    return [p.strip() for p in name.split(" + ")] if " + " in name else None
+
+
+def shape_kind(shape) -> str:
+    """A shape's plugin type as the XML writes it (``obj``, ``rectangle``, ``bsplinecurve``)."""
+    kind = shape.class_name()
+    for suffix in ("Mesh", "Shape"):
+        if kind.endswith(suffix) and kind != suffix:
+            kind = kind[: -len(suffix)]
+    return kind.lower()
 
 
 # ------------------------------------------------------------ its extent

@@ -62,7 +62,7 @@ import numpy as np
 from ...checks import check_int
 from ...errors import AtlasError
 from ..delta import DeltaShape, DeltaSurfaces, is_delta_bsdf
-from ..lines import shape_name
+from ..lines import is_instance, plugin_name, shape_kind, shape_label, shape_name
 from ..media.volume import is_medium_boundary
 from ..textures import check_data, data_parameters, is_spatially_varying, texel_count
 from . import geometry as g
@@ -163,6 +163,7 @@ class _Entry:
     local_frame: tuple = None  # mesh: (vertices, faces); analytic:
     #   (to_world, normal matrix, to_local)
     approximated: str = None  # a non-diffuse BSDF taken by diffuse_approximation: which
+    label: str = ""  # how messages name the shape (shape_label)
 
 
 def _numpy(x) -> np.ndarray:
@@ -176,7 +177,7 @@ def _classify(scene, diffuse_approximation):
     :class:`~si_mitsuba.transport.delta.DeltaShape`."""
     entries, delta = [], []
     for index, shape in enumerate(scene.shapes()):
-        name = shape_name(shape)
+        name, label = shape_name(shape), shape_label(shape)
         bsdf = shape.bsdf()
         emitter = shape.emitter()
         if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
@@ -187,7 +188,7 @@ def _classify(scene, diffuse_approximation):
             record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}")
             if emitter is not None:
                 raise AtlasError(
-                    f"shape '{name}': an area emitter on a delta surface ({record.bsdf}) is not supported; "
+                    f"{label}: an area emitter on a delta surface ({record.bsdf}) is not supported; "
                     "put the emitter on a shape of its own"
                 )
             delta.append(record)
@@ -195,15 +196,11 @@ def _classify(scene, diffuse_approximation):
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
-                raise AtlasError(
-                    f"shape '{name}': {shape.class_name()} shapes are "
-                    f"not supported by the patch atlas (meshes, sphere, "
-                    f"disk and cylinder are)"
-                )
+                raise AtlasError(f"{label}: {_unsupported(scene, shape)}")
             continue
         flags = int(bsdf.flags()) if bsdf is not None else 0
         if bsdf is not None and flags & NON_DIFFUSE_LOBES:
-            bsdf_name = bsdf.id() or "(no id)"
+            bsdf_name = _bsdf_phrase(bsdf)
             lobes = [
                 k
                 for k, v in mi.BSDFFlags.__members__.items()
@@ -219,25 +216,28 @@ def _classify(scene, diffuse_approximation):
                 and flags & int(v)
             ]
             message = (
-                f"shape '{name}': BSDF '{bsdf_name}' of type "
-                f"{bsdf.class_name()} is not diffuse (lobes: "
-                f"{', '.join(lobes)}){'' if is_delta_bsdf(bsdf) else _NOT_DELTA}; parameter "
+                f"{label}: {bsdf_name} is not diffuse (lobes: "
+                f"{', '.join(lobes)}){'' if is_delta_bsdf(bsdf) else _NOT_DELTA}; give the shape a diffuse BSDF, "
+                f"or parameter "
                 f"diffuse_approximation=True uses its diffuse "
                 f"reflectance instead"
             )
             if not diffuse_approximation:
                 raise AtlasError(message)
             warnings.warn(message.replace("parameter diffuse_approximation=True uses", "using"), stacklevel=3)
-        approximated = (
-            f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"
-            if bsdf is not None and flags & NON_DIFFUSE_LOBES
-            else None
-        )
+        approximated = _bsdf_phrase(bsdf) if bsdf is not None and flags & NON_DIFFUSE_LOBES else None
         layers = ["front"]
         if bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.BackSide):
             layers.append("back")
         entry = _Entry(
-            index=index, shape=shape, name=name, kind=kind, layers=layers, area=0.0, approximated=approximated
+            index=index,
+            shape=shape,
+            name=name,
+            kind=kind,
+            layers=layers,
+            area=0.0,
+            approximated=approximated,
+            label=label,
         )
         _prepare_geometry(entry)
         entries.append(entry)
@@ -248,6 +248,57 @@ def _classify(scene, diffuse_approximation):
     # pieces computed in other processes depend on it).
     entries.sort(key=_load_order_free_key)
     return entries, delta
+
+
+def _bsdf_phrase(bsdf) -> str:
+    """``BSDF 'id' of type T``, or ``BSDF of type T (no id)``."""
+    if bsdf.id():
+        return f"BSDF '{bsdf.id()}' of type {bsdf.class_name()}"
+    return f"BSDF of type {bsdf.class_name()} (no id)"
+
+
+def _unsupported(scene, shape) -> str:
+    """Why the atlas cannot take ``shape`` (an instance, a curve, an SDF
+    grid, ellipsoids) and what to do instead; for an instance, also the
+    shapes of its group that the atlas could not cut even flattened."""
+    kind = shape.class_name()
+    if is_instance(shape):
+        group = plugin_name(shape)
+        uncut = [m for m in _group_members(scene, group) if m.shape_type() not in _SHAPE_KINDS]
+        also = "".join(
+            f"; even flattened, the group's {shape_kind(m)} shape{f' {m.id()!r}' if m.id() else ''} cannot be cut "
+            f"into patches: {_unsupported(scene, m).split('; ', 1)[1]}"
+            for m in uncut
+        )
+        return (
+            "the patch atlas does not take instances of shape groups; flatten it: replace the instance by "
+            "copies of the group's shapes, each with to_world = the instance's to_world times the shape's own" + also
+        )
+    if shape.shape_type() in (mi.ShapeType.BSplineCurve, mi.ShapeType.LinearCurve):
+        todo = "replace it by a mesh (a tube around the curve, e.g. written as a .ply), or remove it"
+    elif shape.shape_type() == mi.ShapeType.SDFGrid:
+        todo = "replace it by a mesh of its zero level set (e.g. marching cubes, written as a .ply)"
+    elif shape.shape_type() in (mi.ShapeType.Ellipsoids, mi.ShapeType.EllipsoidsMesh):
+        todo = "replace them by spheres or a mesh"
+    else:
+        todo = "replace it by a mesh"
+    return (
+        f"{kind} shapes are not supported by the patch atlas (meshes, rectangle, cube, sphere, disk and "
+        f"cylinder are); {todo}"
+    )
+
+
+def _group_members(scene, group: str) -> list:
+    """The shapes of the shape group ``group`` (its id) that ``mi.traverse``
+    reaches (the group itself has no accessor for them)."""
+    params = mi.traverse(scene)
+    members = {}
+    for _, _, node, _ in params.properties.values():
+        parent = params.hierarchy.get(node, (None, 0))[0]
+        if isinstance(node, mi.Shape) and parent is not None and parent.class_name().startswith("ShapeGroup"):
+            if parent.id() == group:
+                members[id(node)] = node
+    return list(members.values())
 
 
 def _load_order_free_key(e: _Entry):
@@ -290,9 +341,7 @@ def _prepare_geometry(e: _Entry):
             and orthogonal(cols[1], cols[2])
             and orthogonal(cols[0], cols[2])
         ):
-            raise AtlasError(
-                f"shape '{e.name}': to_world of a sphere must be a similarity (no non-uniform scale or shear)"
-            )
+            raise AtlasError(f"{e.label}: to_world of a sphere must be a similarity (no non-uniform scale or shear)")
         e.area = 4.0 * math.pi * lens[0] ** 2
     elif e.kind == g.KIND_DISK:
         e.area = math.pi * float(np.linalg.norm(np.cross(cols[0], cols[1])))
@@ -303,10 +352,10 @@ def _prepare_geometry(e: _Entry):
             and orthogonal(cols[0], cols[2])
             and orthogonal(cols[1], cols[2])
         ):
-            raise AtlasError(f"shape '{e.name}': to_world of a cylinder must keep its cross-section circular")
+            raise AtlasError(f"{e.label}: to_world of a cylinder must keep its cross-section circular")
         e.area = 2.0 * math.pi * lens[0] * lens[2]
     if not (e.area > 0 and math.isfinite(e.area)):
-        raise AtlasError(f"shape '{e.name}': to_world gives area {e.area}")
+        raise AtlasError(f"{e.label}: to_world gives area {e.area}")
     normal = np.linalg.inv(lin).T
     if shape.has_flipped_normals():
         normal = -normal
@@ -386,6 +435,7 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             ShapeRecord(
                 index=i,
                 name=e.name,
+                label=e.label,
                 type=g.KIND_NAMES[e.kind],
                 first=base,
                 count=count,
@@ -448,6 +498,7 @@ def atlas_entries(scene: mi.Scene, atlas: PatchAtlas) -> list:
             index=rec.index,
             shape=shapes[rec.index],
             name=rec.name,
+            label=rec.label,
             kind=kinds[rec.type],
             layers=list(rec.layers),
             area=rec.area,
@@ -634,7 +685,7 @@ def _check_textures(e: _Entry, bsdf, emitter):
             else:  # roughness, index of refraction: only finite
                 lo, hi = None, None
             owner = f"{role} '{material.id() or material.class_name()}'"
-            check_data(data, f"shape '{e.name}': texture '{parameter}' ({source}) of {owner}", AtlasError, lo, hi)
+            check_data(data, f"{e.label}: texture '{parameter}' ({source}) of {owner}", AtlasError, lo, hi)
 
 
 def _interaction(atlas: PatchAtlas, patch, e: _Entry, s, t):
@@ -704,17 +755,15 @@ def _validate(atlas: PatchAtlas, rho, le, approximated):
         source = f" (the diffuse approximation of {bsdf})" if bsdf else ""
         for what, values in (("reflectance" + source, rho[sl]), ("radiance", le[sl])):
             if not np.isfinite(values).all():
-                raise AtlasError(f"shape '{rec.name}': {what} is NaN or Inf on some patches")
+                raise AtlasError(f"{rec.label}: {what} is NaN or Inf on some patches")
             if (values < 0).any():
-                raise AtlasError(f"shape '{rec.name}': negative {what} ({values.min():g})")
+                raise AtlasError(f"{rec.label}: negative {what} ({values.min():g})")
         if (rho[sl] > 1).any() and bsdf:
             raise AtlasError(
-                f"shape '{rec.name}': the diffuse approximation of {bsdf} gives {rho[sl].max():g} on some "
+                f"{rec.label}: the diffuse approximation of {bsdf} gives {rho[sl].max():g} on some "
                 f"patches, which is not a reflectance (a non-diffuse BSDF's diffuse reflectance need not be "
                 f"at most 1) and makes the transport no contraction; use a diffuse BSDF, or a BSDF whose "
                 f"diffuse reflectance is at most 1"
             )
         if (rho[sl] > 1).any():
-            raise AtlasError(
-                f"shape '{rec.name}': reflectance above 1 ({rho[sl].max():g}) makes the transport no contraction"
-            )
+            raise AtlasError(f"{rec.label}: reflectance above 1 ({rho[sl].max():g}) makes the transport no contraction")
