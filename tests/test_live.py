@@ -301,3 +301,19 @@ def test_point_light_intensity_follows_params_update():
     integ.step(scene, 20)
     assert once.max() > 0
     assert np.allclose(integ.patch_radiance(), 2 * once, rtol=1e-5, atol=1e-6 * once.max())
+
+
+def test_a_change_of_a_value_without_jit_variables_is_seen():
+    # A bitmap's to_uv is a scalar transform (no Dr.Jit variable: no ids to compare): the
+    # watch compares its content. Before, it fingerprinted as () and a change went unseen.
+    scene = _textured_plate()
+    watch = SceneWatch(scene)
+    params = mi.traverse(scene)
+    key = next(k for k in params.keys() if k.endswith("to_uv"))
+    params[key] = mi.ScalarTransform3f().scale(2.0)
+    params.update()
+    assert watch.changes() == {MATERIAL}
+    watch.mark()
+    params[key] = mi.ScalarTransform3f().scale(2.0)  # the same content assigned again
+    params.update()
+    assert watch.changes() == set()

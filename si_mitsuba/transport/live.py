@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from .lines import SceneLink
 
@@ -84,11 +85,11 @@ def fingerprint(params: mi.SceneParameters, keys) -> tuple[dict, list]:
         value, value_type, node, _ = params.properties[key]
         if value_type is not None:
             value = params.get_property(value, value_type, node)
-        if _is_jit(value):
-            ids = dr.detail.collect_indices(value)
+        ids = dr.detail.collect_indices(value) if _is_jit(value) else []
+        if ids:
             out[key] = tuple(ids)
             held.append(dr.detail.update_indices(value, ids))
-        else:
+        else:  # no Dr.Jit variable (a scalar transform, a list of numbers): its content
             out[key] = _plain(value)
     return out, held
 
@@ -134,7 +135,15 @@ def _is_jit(value) -> bool:
 
 
 def _plain(value):
-    """A host value as a comparable key (Mitsuba objects by identity)."""
+    """A host value as a comparable key: numbers and strings themselves, the
+    content of scalar Dr.Jit values and lists of them (a bitmap's ``to_uv``
+    is a ``ScalarTransform3f``: its matrix), Mitsuba objects by identity."""
     if isinstance(value, (bool, int, float, str, type(None))):
         return value
+    if isinstance(value, (list, tuple)):
+        return tuple(_plain(v) for v in value)
+    if dr.is_struct_v(value):  # a transform: its matrix
+        value = value.matrix
+    if dr.is_array_v(value):
+        return ("content", repr(np.asarray(value, dtype=np.float64).tolist()))
     return id(value)
