@@ -253,7 +253,7 @@ FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(IntegratorSet
 ``traverse`` and the state files derive from."""
 
 
-PAPER = {"start": "emission", "burn_in": 0, "control": "none"}
+PAPER = {"start": "emission", "burn_in": 0}
 """The settings of the paper's iteration (``L_0 = Le``, every iterate in the
 mean); the studies that reproduce the paper's figures pin them."""
 
