@@ -332,3 +332,54 @@ def test_the_integrator_casts_what_the_rule_picks_for_its_atlas():
     fixed = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "lines": 24, "line_budget": 20000})
     fixed.prepare(scene)
     assert fixed.pace == {"lines": 24, "directions": 6}
+
+
+def test_a_merged_mesh_is_inside_the_bundles_sphere():
+    # Rectangles that share a BSDF are merged by Mitsuba's optimised load into one mesh, and
+    # Mitsuba 3.9's scene box then held only the other shapes: the bundles covered the light
+    # and missed most of the floor, which came out 24 % dark against the same floor made of
+    # shapes that are not merged (and against the dense form-factor solve). The extent joins
+    # every shape's box.
+    T = mi.ScalarTransform4f
+
+    def floor_and_lamp(merged: bool):
+        halves = {
+            f"half{k}": {
+                "type": "rectangle",
+                "bsdf": {"type": "ref", "id": "white" if merged or k == 0 else "white2"},
+                "to_world": T().translate([2.5 * (2 * k - 1), 0, 0])
+                @ T().rotate([1, 0, 0], -90)
+                @ T().scale([2.5, 3, 1]),
+            }
+            for k in range(2)
+        }
+        return mi.load_dict(
+            {
+                "type": "scene",
+                "white": {"type": "diffuse", "id": "white", "reflectance": {"type": "rgb", "value": 1.0}},
+                "white2": {"type": "diffuse", "id": "white2", "reflectance": {"type": "rgb", "value": 0.99999}},
+                **halves,
+                "lamp": {
+                    "type": "rectangle",
+                    "to_world": T().translate([0, 2, 0]) @ T().rotate([1, 0, 0], 110) @ T().scale([2, 2, 1]),
+                    "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.999}},
+                    "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+                },
+            }
+        )
+
+    means = {}
+    for merged in (True, False):
+        scene = floor_and_lamp(merged)
+        assert any(s.is_mesh() and s.id() == "" for s in scene.shapes()) == merged  # Mitsuba merged the halves
+        integ = mi.load_dict({"type": "stochastic_iteration", "patches": 1024, "sampler": {"type": "pcg32", "seed": 1}})
+        integ.step(scene, 100)
+        L, A = integ.patch_radiance()[:, 0], integ.patch_areas()
+        floor = np.ones(integ.atlas.count, bool)
+        for rec in integ.atlas.shapes:
+            if rec.name == "lamp":
+                floor[rec.first : rec.first + rec.total] = False
+        means[merged] = float(A[floor] @ L[floor] / A[floor].sum())
+        lo, hi = integ.atlas.extent.lo, integ.atlas.extent.hi
+        assert lo[0] <= -5 and hi[0] >= 5 and lo[2] <= -3 and hi[2] >= 3  # the whole floor
+    assert means[True] == pytest.approx(means[False], rel=0.02)
