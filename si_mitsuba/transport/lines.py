@@ -191,22 +191,31 @@ def shape_kind(shape) -> str:
 
 # ------------------------------------------------------------ its extent
 def scene_bounds(scene: mi.Scene):
-    """``(lo, hi)`` corners of the scene's bounding box, float64. Mitsuba
-    3.9's box of a merged flat mesh can come out invalid (seen: two facing
-    rectangles merged by an optimised load); then the vertices decide."""
+    """``(lo, hi)`` corners of the box of every shape of the scene, float64:
+    the scene's own box joined with each shape's (a mesh's from its
+    vertices where its box is invalid). Mitsuba 3.9's scene box can leave
+    out a merged mesh (seen: rectangles sharing a BSDF, merged by an
+    optimised load, whose box came out valid but held only the other
+    shapes), and can come out invalid (two facing rectangles merged): with
+    the scene's box alone the line bundles covered only part of the scene
+    and the patches outside it received nothing (a floor 24 % dark)."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+
+    def join(box_lo, box_hi):
+        nonlocal lo, hi
+        lo, hi = np.minimum(lo, np.asarray(box_lo, np.float64)), np.maximum(hi, np.asarray(box_hi, np.float64))
+
     box = scene.bbox()
     if box.valid():
-        return np.array(box.min, dtype=np.float64), np.array(box.max, dtype=np.float64)
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        join(box.min, box.max)
     for shape in scene.shapes():
-        if shape.is_mesh():
+        b = shape.bbox()
+        if b.valid():
+            join(b.min, b.max)
+        elif shape.is_mesh():
             v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
             if len(v):
-                lo, hi = np.minimum(lo, v.min(axis=0)), np.maximum(hi, v.max(axis=0))
-        elif shape.bbox().valid():
-            b = shape.bbox()
-            lo = np.minimum(lo, np.array(b.min, dtype=np.float64))
-            hi = np.maximum(hi, np.array(b.max, dtype=np.float64))
+                join(v.min(axis=0), v.max(axis=0))
     return lo, hi
 
 
