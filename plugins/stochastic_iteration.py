@@ -10,6 +10,7 @@ import numpy as np
 from si_mitsuba.checks import check_int
 from si_mitsuba.errors import ParameterError
 from si_mitsuba.transport.iteration.stochastic import StochasticIteration
+from si_mitsuba.transport.lines import SceneLink
 from si_mitsuba.transport.operators.build import values_per_step
 from si_mitsuba.transport.settings import FIELDS, IntegratorSettings
 from si_mitsuba.transport.solve import Solve
@@ -227,7 +228,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         if self._rendering:  # the base class's render dispatches back to this override once
             return super().render(scene, sensor, seed, spp, develop, evaluate)
         with self.in_scene(scene):  # the views of one round share its steps (Solve.render_steps)
-            self._solve.step(self._solve.render_steps(scene.sensors()[sensor] if isinstance(sensor, int) else sensor))
+            self._solve.step(self._solve.render_steps(SceneLink.sensor(scene, sensor)))
             return self._image(scene, sensor, seed, spp, develop, evaluate)
 
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0) -> None:

@@ -82,6 +82,12 @@ class SceneLink:
             return scene is self._scene
         return id(scene) == self._id and self._parts == (tuple(scene.shapes()), tuple(scene.sensors()))
 
+    @staticmethod
+    def sensor(scene: mi.Scene, sensor) -> mi.Sensor:
+        """The Sensor ``sensor`` names: one of the scene's by index, or itself
+        (what ``mi.render``'s ``sensor`` argument may be)."""
+        return scene.sensors()[sensor] if isinstance(sensor, int) else sensor
+
     @contextmanager
     def bound(self, scene: mi.Scene):
         """The scene held for the duration of a call (a no-op while held)."""

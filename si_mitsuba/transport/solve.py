@@ -49,8 +49,9 @@ class Solve:
         # The sensors rendered since the last render that stepped: the views of one round share its step.
         self._round = None
         settings.check_scene(scene)  # the atlas's size, before building it
-        display = display_named(settings.display)
-        if not display.media and scene_media(scene)[0] is not None:
+        # The display the settings name, looked up once (a scene with a medium is shown by the media view).
+        self.named_display = display_named(settings.display)
+        if not self.named_display.media and scene_media(scene)[0] is not None:
             raise ParameterError(
                 f"stochastic_iteration: parameter 'display' ({settings.display!r}) needs the direct part of the "
                 "surface transport, which the media operator does not keep apart; use display 'nee' in a "
@@ -66,9 +67,7 @@ class Solve:
         as for a new scene (the transport sampler reseeded)."""
         transport = make_transport(scene, self.settings, link=self.link)
         self.atlas, self.volume, self.operator = transport.atlas, transport.volume, transport.operator
-        self.display: Display = (
-            display_named(self.settings.display) if self.volume is None else MediaView(self.operator)
-        )
+        self.display: Display = self.named_display if self.volume is None else MediaView(self.operator)
         if self.atlas.delta is not None and not self.display.delta:
             raise ParameterError(
                 f"stochastic_iteration: parameter 'display' ({self.settings.display!r}) cannot show the delta "
@@ -185,7 +184,7 @@ class Solve:
             weights = np.zeros(dr.width(emission))
             weights[:count] = np.asarray(self.atlas.area64, np.float64)
         # The direct part only where the display reads it (the integrator pays only for what it uses).
-        keep_direct = direct and surfaces_only and display_named(s.display).needs_direct
+        keep_direct = direct and surfaces_only and self.named_display.needs_direct
         return StochasticIteration(
             emission, s.burn_in, start=start, weights=weights, direct=self.atlas.emission_area if keep_direct else None
         )
@@ -223,7 +222,7 @@ class Solve:
         after the checks of what can be differentiated; made once per atlas."""
         from .gradients.adjoint import Gradients, check_gradients
 
-        if not display_named(self.settings.display).differentiable:
+        if not self.named_display.differentiable:
             raise ParameterError(
                 f"stochastic_iteration: parameter 'display' ({self.settings.display!r}) is not differentiable "
                 "(its interpolation and the direct part have no adjoint); use display 'nee' for gradients"

@@ -102,7 +102,7 @@ from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
 from ..atlas.build import NON_DIFFUSE_LOBES
 from ..delta import is_delta_bsdf
-from ..lines import shape_name
+from ..lines import SceneLink, shape_name
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
 
@@ -284,8 +284,7 @@ def _image(integrator, scene: mi.Scene, sensor, seed, spp: int, radiance) -> mi.
     block and development)."""
     from mitsuba.ad.integrators.common import ADIntegrator
 
-    if isinstance(sensor, int):
-        sensor = scene.sensors()[sensor]
+    sensor = SceneLink.sensor(scene, sensor)
     film = sensor.film()
     with dr.suspend_grad():
         sampler, spp = ADIntegrator.prepare(integrator, sensor, seed, spp, [])
@@ -444,7 +443,7 @@ class Gradients:
 
     def _view_adjoint(self, scene, sensor) -> LinearIteration:
         """The adjoint iterate of the view ``sensor`` (an index or a Sensor)."""
-        key = id(scene.sensors()[sensor] if isinstance(sensor, int) else sensor)
+        key = id(SceneLink.sensor(scene, sensor))
         if key not in self.adjoint:
             self.adjoint[key] = LinearIteration(self.atlas.count)
         return self.adjoint[key]
