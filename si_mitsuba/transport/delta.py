@@ -57,19 +57,21 @@ def weighted(throughput, value):
 class DeltaShape(NamedTuple):
     """A shape whose BSDF is delta."""
 
-    index: int  # into scene.shapes()
+    index: int  # its slot (lines.ShapeSlots): into scene.shapes(), then the shapes of groups per instance
     name: str
     bsdf: str  # the BSDF's id and type, for messages
 
 
 class DeltaSurfaces:
-    """The delta shapes of a scene of ``shape_count`` shapes (``shapes``, :class:`DeltaShape` each) and
-    the two walks through them: :meth:`walk` (the transport's lines) and
-    :meth:`follow` (a camera path)."""
+    """The delta shapes of a scene whose surfaces ``slots`` numbers
+    (:class:`~si_mitsuba.transport.lines.ShapeSlots`; ``shapes``,
+    :class:`DeltaShape` each) and the two walks through them: :meth:`walk`
+    (the transport's lines) and :meth:`follow` (a camera path)."""
 
-    def __init__(self, shape_count: int, shapes):
+    def __init__(self, slots, shapes):
         self.shapes = tuple(shapes)
-        mask = np.zeros(shape_count, dtype=bool)
+        self.slots = slots
+        mask = np.zeros(slots.count, dtype=bool)
         mask[[s.index for s in self.shapes]] = True
         self.mask = mi.Bool(mask)
         dr.make_opaque(self.mask)
@@ -81,7 +83,7 @@ class DeltaSurfaces:
     def at(self, pi: mi.PreliminaryIntersection3f, active) -> mi.Bool:
         """Whether the hit ``pi`` lies on a delta shape."""
         active = mi.Bool(active) & pi.is_valid()
-        return active & dr.gather(mi.Bool, self.mask, dr.select(active, pi.shape_index, 0), active)
+        return active & dr.gather(mi.Bool, self.mask, self.slots.of(pi, active), active)
 
     @dr.syntax
     def walk(self, scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float, rng: mi.PCG32, visit, state):

@@ -195,6 +195,115 @@ def shape_kind(shape) -> str:
     return kind.lower()
 
 
+# ------------------------------------------------------------ instances
+def group_members(scene: mi.Scene) -> dict:
+    """``{group id: its shapes}`` of every shape group of the scene, each in
+    the group's own order (the order Mitsuba gives them in its ray tracing
+    scene, so the ``k``-th is the one a hit on an instance of the group
+    reports as ``pi.shape_index = k``): a group has no accessor for its
+    shapes, and ``mi.traverse`` visits them in that order."""
+    params = mi.traverse(scene)
+    groups = {}
+    for _, _, node, _ in params.properties.values():
+        parent = params.hierarchy.get(node, (None, 0))[0]
+        if isinstance(node, mi.Shape) and parent is not None and parent.class_name().startswith("ShapeGroup"):
+            groups.setdefault(parent.id(), {}).setdefault(id(node), node)
+    return {group: list(members.values()) for group, members in groups.items()}
+
+
+def member_label(instance, member) -> str:
+    """How messages name the shape ``member`` of a shape group as the
+    instance ``instance`` places it: the shape, its group and the instance."""
+    placed = f"instance '{instance.id()}'" if instance.id() else shape_label(instance)
+    return f"{shape_label(member)} in shape group '{plugin_name(instance)}', as placed by {placed}"
+
+
+def registry_id(shape) -> int:
+    """The Dr.Jit registry id of ``shape``: what a ``mi.ShapePtr`` holding it
+    reads as, reinterpreted as an integer (0 is no shape)."""
+    return int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])
+
+
+@dataclass(frozen=True)
+class InstanceSlot:
+    """One shape of a shape group as one instance places it."""
+
+    slot: int  # its slot (ShapeSlots.of)
+    instance: object  # the Instance shape (a shape of the scene)
+    instance_index: int  # the instance's index into scene.shapes()
+    member: object  # the group's shape
+    member_index: int  # its index in the group (a hit's pi.shape_index)
+
+    @property
+    def label(self) -> str:
+        """How messages name it (:func:`member_label`)."""
+        return member_label(self.instance, self.member)
+
+    @property
+    def name(self) -> str:
+        """A short name (a record's ``name``): the instance's and the shape's."""
+        return f"{shape_name(self.instance)} / {shape_name(self.member)}"
+
+
+class ShapeSlots:
+    """The surfaces a hit can be on, numbered: slot ``i < len(scene.shapes())``
+    is the scene's shape ``i``; then every instance's group members follow,
+    instance by instance (:class:`InstanceSlot`), one slot each, so that the
+    same group instanced twice has two sets of slots.
+
+    On Mitsuba 3.9.1 (LLVM, Embree) a hit on an instance reports
+    ``pi.instance`` = the instance, ``pi.shape`` = None and
+    ``pi.shape_index`` = the hit shape's index *within its group* (not into
+    ``scene.shapes()``), ``pi.prim_index`` its triangle within that shape:
+    :meth:`of` maps a hit to its slot through the instance's registry id."""
+
+    def __init__(self, scene: mi.Scene):
+        shapes = scene.shapes()
+        self.shape_count = len(shapes)
+        self.instances = []
+        bases = {}
+        slot = self.shape_count
+        groups = group_members(scene) if any(is_instance(shape) for shape in shapes) else {}
+        for index, shape in enumerate(shapes):
+            if not is_instance(shape):
+                continue
+            group = plugin_name(shape)
+            members = groups.get(group, [])
+            found = sum(int(m.primitive_count()) for m in members)
+            # (the group's count as the instance prints it: its primitive_count() reads 1)
+            counted = re.search(r"prim_count = (\d+)", str(shape))
+            expected = int(counted.group(1)) if counted else found
+            if found != expected:
+                raise TransportError(
+                    f"{shape_label(shape)}: of the {expected} primitives of its shape group "
+                    f"'{group}', only {found} were found among the group's shapes; give the group an id of its own "
+                    '(<shape type="shapegroup" id="...">) or flatten it into plain shapes'
+                )
+            bases[registry_id(shape)] = slot
+            for k, member in enumerate(members):
+                self.instances.append(InstanceSlot(slot + k, shape, index, member, k))
+            slot += len(members)
+        self.count = slot
+        self._base = None
+        if bases:
+            table = np.zeros(max(bases) + 1, np.uint32)
+            for rid, base in bases.items():
+                table[rid] = base
+            self._base = mi.UInt32(table)
+            dr.make_opaque(self._base)
+
+    def of(self, pi: mi.PreliminaryIntersection3f, active) -> mi.UInt32:
+        """The slot of each hit (0 where ``active`` is False)."""
+        active = mi.Bool(active)
+        plain = dr.select(active, pi.shape_index, 0)
+        if self._base is None:
+            return plain
+        rid = dr.reinterpret_array(mi.UInt32, pi.instance)
+        on_instance = active & (rid != 0)
+        base = dr.gather(mi.UInt32, self._base, rid, on_instance)
+        return dr.select(on_instance, base + pi.shape_index, plain)
+
+
 # ------------------------------------------------------------ its extent
 def scene_bounds(scene: mi.Scene):
     """``(lo, hi)`` corners of the box of every shape of the scene, float64:

@@ -62,7 +62,7 @@ import numpy as np
 from ...checks import check_int
 from ...errors import AtlasError
 from ..delta import DeltaShape, DeltaSurfaces, is_delta_bsdf
-from ..lines import is_instance, plugin_name, shape_kind, shape_label, shape_name
+from ..lines import ShapeSlots, is_instance, shape_label, shape_name
 from ..media.volume import is_medium_boundary
 from ..textures import check_data, data_parameters, is_spatially_varying, texel_count
 from . import geometry as g
@@ -134,7 +134,7 @@ def build_atlas(
     _validate(atlas, rho, le, {e.name: e.approximated for e in entries if e.approximated})
     irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
     atlas.set_materials(rho, le, irradiance)
-    atlas.delta = DeltaSurfaces(len(scene.shapes()), delta) if delta else None
+    atlas.delta = DeltaSurfaces(atlas.slots, delta) if delta else None
     if atlas.count > 2 * patches:
         # Every triangle gets at least one patch.
         warnings.warn(
@@ -164,6 +164,25 @@ class _Entry:
     #   (to_world, normal matrix, to_local)
     approximated: str = None  # a non-diffuse BSDF taken by diffuse_approximation: which
     label: str = ""  # how messages name the shape (shape_label)
+    instance: object = None  # lines.InstanceSlot of a shape of a group as an instance places it, else None
+
+    @property
+    def placement(self) -> np.ndarray:
+        """The 4x4 map (float64) from the shape's own space to the world: its
+        instance's ``to_world`` (identity for a shape of the scene)."""
+        if self.instance is None:
+            return np.eye(4)
+        return _numpy(mi.traverse(self.instance.instance)["to_world"].matrix).reshape(4, 4)
+
+    @property
+    def flipped(self) -> bool:
+        """Whether the front side of a mesh is opposite to its world
+        triangles' winding (``cross(p1 - p0, p2 - p0)``): its
+        ``flip_normals``, and under an instance's mirroring ``to_world``
+        (Mitsuba maps the group's normal by the inverse transpose, which does
+        not flip, while the triangles' winding does)."""
+        mirrored = self.instance is not None and np.linalg.det(self.placement[:3, :3]) < 0
+        return bool(self.shape.has_flipped_normals()) != bool(mirrored)
 
 
 def _numpy(x) -> np.ndarray:
@@ -176,13 +195,22 @@ def _classify(scene, diffuse_approximation):
     through them; without ``diffuse_approximation`` only), as
     :class:`~si_mitsuba.transport.delta.DeltaShape`."""
     entries, delta = [], []
-    for index, shape in enumerate(scene.shapes()):
-        name, label = shape_name(shape), shape_label(shape)
+    slots = ShapeSlots(scene)
+    for index, shape, instance in _surfaces(scene, slots):
+        if instance is None:
+            name, label = shape_name(shape), shape_label(shape)
+        else:
+            name, label = instance.name, instance.label
         bsdf = shape.bsdf()
         emitter = shape.emitter()
         if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None
         if is_medium_boundary(shape) and emitter is None:
+            if instance is not None:
+                raise AtlasError(
+                    f"{label}: a medium boundary in a shape group is not supported; flatten the instance "
+                    "(copies of the group's shapes, each with to_world = the instance's to_world times its own)"
+                )
             continue  # an index-matched medium boundary: lines pass it
         if bsdf is not None and not diffuse_approximation and is_delta_bsdf(bsdf):
             record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}")
@@ -196,7 +224,7 @@ def _classify(scene, diffuse_approximation):
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
-                raise AtlasError(f"{label}: {_unsupported(scene, shape)}")
+                raise AtlasError(f"{label}: {_unsupported(shape)}")
             continue
         flags = int(bsdf.flags()) if bsdf is not None else 0
         if bsdf is not None and flags & NON_DIFFUSE_LOBES:
@@ -238,6 +266,7 @@ def _classify(scene, diffuse_approximation):
             area=0.0,
             approximated=approximated,
             label=label,
+            instance=instance,
         )
         _prepare_geometry(entry)
         entries.append(entry)
@@ -250,6 +279,18 @@ def _classify(scene, diffuse_approximation):
     return entries, delta
 
 
+def _surfaces(scene, slots: ShapeSlots):
+    """``(slot, shape, instance)`` of every surface a hit can be on: the
+    scene's shapes (``instance`` None), an instance's by the shapes of its
+    group (:class:`~si_mitsuba.transport.lines.InstanceSlot` each), in slot
+    order (:class:`~si_mitsuba.transport.lines.ShapeSlots`)."""
+    for index, shape in enumerate(scene.shapes()):
+        if not is_instance(shape):
+            yield index, shape, None
+    for member in slots.instances:
+        yield member.slot, member.member, member
+
+
 def _bsdf_phrase(bsdf) -> str:
     """``BSDF 'id' of type T``, or ``BSDF of type T (no id)``."""
     if bsdf.id():
@@ -257,23 +298,10 @@ def _bsdf_phrase(bsdf) -> str:
     return f"BSDF of type {bsdf.class_name()} (no id)"
 
 
-def _unsupported(scene, shape) -> str:
-    """Why the atlas cannot take ``shape`` (an instance, a curve, an SDF
-    grid, ellipsoids) and what to do instead; for an instance, also the
-    shapes of its group that the atlas could not cut even flattened."""
+def _unsupported(shape) -> str:
+    """Why the atlas cannot take ``shape`` (a curve, an SDF grid,
+    ellipsoids) and what to do instead."""
     kind = shape.class_name()
-    if is_instance(shape):
-        group = plugin_name(shape)
-        uncut = [m for m in _group_members(scene, group) if m.shape_type() not in _SHAPE_KINDS]
-        also = "".join(
-            f"; even flattened, the group's {shape_kind(m)} shape{f' {m.id()!r}' if m.id() else ''} cannot be cut "
-            f"into patches: {_unsupported(scene, m).split('; ', 1)[1]}"
-            for m in uncut
-        )
-        return (
-            "the patch atlas does not take instances of shape groups; flatten it: replace the instance by "
-            "copies of the group's shapes, each with to_world = the instance's to_world times the shape's own" + also
-        )
     if shape.shape_type() in (mi.ShapeType.BSplineCurve, mi.ShapeType.LinearCurve):
         todo = "replace it by a mesh (a tube around the curve, e.g. written as a .ply), or remove it"
     elif shape.shape_type() == mi.ShapeType.SDFGrid:
@@ -288,23 +316,15 @@ def _unsupported(scene, shape) -> str:
     )
 
 
-def _group_members(scene, group: str) -> list:
-    """The shapes of the shape group ``group`` (its id) that ``mi.traverse``
-    reaches (the group itself has no accessor for them)."""
-    params = mi.traverse(scene)
-    members = {}
-    for _, _, node, _ in params.properties.values():
-        parent = params.hierarchy.get(node, (None, 0))[0]
-        if isinstance(node, mi.Shape) and parent is not None and parent.class_name().startswith("ShapeGroup"):
-            if parent.id() == group:
-                members[id(node)] = node
-    return list(members.values())
-
-
 def _load_order_free_key(e: _Entry):
     """A key of a shape that does not depend on the order of loading: its
-    id, its kind, its size and where it is."""
+    id, its kind, its size and where it is (a shape of a group: also its
+    instance's id and box)."""
     box = e.shape.bbox()
+    placed = ()
+    if e.instance is not None:
+        inst = e.instance.instance.bbox()
+        placed = (e.instance.instance.id(), tuple(round(float(c), 9) for c in (*inst.min, *inst.max)))
     return (
         e.shape.id(),
         e.kind,
@@ -312,20 +332,22 @@ def _load_order_free_key(e: _Entry):
         round(e.area, 9),
         tuple(round(float(c), 9) for c in (*box.min, *box.max)),
         e.name,
+        placed,
     )
 
 
 def _prepare_geometry(e: _Entry):
     """Exact area (float64) and, for analytic shapes, the local frame."""
     shape = e.shape
+    place = e.placement
     if e.kind == g.KIND_MESH:
-        v = _numpy(shape.vertex_positions_buffer()).reshape(-1, 3)
+        v = _numpy(shape.vertex_positions_buffer()).reshape(-1, 3) @ place[:3, :3].T + place[:3, 3]
         f = np.asarray(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
         e.local_frame = (v, f)
         a, _ = g.triangle_areas(v[f[:, 0]], v[f[:, 1]], v[f[:, 2]])
         e.area = float(a.sum())
         return
-    m = _numpy(mi.traverse(shape)["to_world"].matrix).reshape(4, 4)
+    m = place @ _numpy(mi.traverse(shape)["to_world"].matrix).reshape(4, 4)
     lin = m[:3, :3]
     cols = [lin[:, 0], lin[:, 1], lin[:, 2]]
     lens = [float(np.linalg.norm(c)) for c in cols]
@@ -371,7 +393,8 @@ def _target_area(entries, budget):
 def _assemble(scene, entries, target_area) -> PatchLayout:
     """Per-shape grids (when target_area is given; else the entries' own) and
     the tables of the patch numbering."""
-    n_shapes = len(scene.shapes())
+    slots = ShapeSlots(scene)
+    n_shapes = slots.count
     kind = np.zeros(n_shapes, np.uint32)
     front_base = np.full(n_shapes, INVALID, np.uint32)
     back_base = np.full(n_shapes, INVALID, np.uint32)
@@ -463,13 +486,14 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
         tri_p=tp,
         frames=np.concatenate([to_world, normal_m, to_local], axis=1),
         kinds=frozenset(int(e.kind) for e in entries),
+        slots=slots,
     )
 
 
 def _grid(e: _Entry, target_area):
     if e.kind == g.KIND_MESH:
         v, f = e.local_frame
-        return g.triangle_grid(v, f, e.shape.has_flipped_normals(), target_area)
+        return g.triangle_grid(v, f, e.flipped, target_area)
     k = e.area / target_area
     tw = e.local_frame[0]
     if e.kind == g.KIND_SPHERE:
@@ -492,16 +516,18 @@ def atlas_entries(scene: mi.Scene, atlas: PatchAtlas) -> list:
     (the scene the atlas was built for, whose shapes' order it records): what
     re-evaluating the materials on the same patches needs."""
     shapes = scene.shapes()
+    members = {m.slot: m for m in atlas.slots.instances}
     kinds = {name: kind for kind, name in g.KIND_NAMES.items()}
     return [
         _Entry(
             index=rec.index,
-            shape=shapes[rec.index],
+            shape=members[rec.index].member if rec.index in members else shapes[rec.index],
             name=rec.name,
             label=rec.label,
             kind=kinds[rec.type],
             layers=list(rec.layers),
             area=rec.area,
+            instance=members.get(rec.index),
         )
         for rec in atlas.shapes
     ]
@@ -514,7 +540,7 @@ def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
     back by a rebuild."""
     have = {rec.index: len(rec.layers) for rec in atlas.shapes}
     delta = set() if atlas.delta is None else {s.index for s in atlas.delta.shapes}
-    for index, shape in enumerate(scene.shapes()):
+    for index, shape, _ in _surfaces(scene, atlas.slots):
         if index in delta:
             continue  # (no patches: the lines sample its BSDF as it is)
         bsdf, emitter = shape.bsdf(), shape.emitter()
@@ -699,11 +725,14 @@ def _interaction(atlas: PatchAtlas, patch, e: _Entry, s, t):
     pi.t = delta
     pi.prim_uv = prim_uv
     pi.prim_index = prim_index
-    pi.shape_index = mi.UInt32(e.index)
+    pi.shape_index = mi.UInt32(e.index if e.instance is None else e.instance.member_index)
     pi.shape = mi.ShapePtr(e.shape)
     # The shape's own routine (the preliminary intersection's one needs
-    # fields only a traced ray sets); it leaves wi to the caller.
-    si = e.shape.compute_surface_interaction(ray, pi, mi.RayFlags.All)
+    # fields only a traced ray sets); it leaves wi to the caller. A shape of
+    # a group: its instance's, which maps the ray into the group and finds
+    # the shape by its index there (pi.shape_index), as for a traced hit.
+    owner = e.shape if e.instance is None else e.instance.instance
+    si = owner.compute_surface_interaction(ray, pi, mi.RayFlags.All)
     si.t = pi.t
     si.shape = pi.shape
     si.prim_index = pi.prim_index

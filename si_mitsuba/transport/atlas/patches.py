@@ -50,7 +50,7 @@ _TO_WORLD, _NORMAL, _TO_LOCAL, _FRAME_ROWS = 0, 3, 6, 9
 class ShapeRecord:
     """Patches of one scene shape."""
 
-    index: int  # index into scene.shapes() (= pi.shape_index)
+    index: int  # its slot (lines.ShapeSlots): index into scene.shapes(), then the shapes of groups per instance
     name: str  # shape_name: the shape's id, else its file, else what it is
     type: str  # mesh | sphere | disk | cylinder
     first: int  # first patch (front layer, else the back layer)
@@ -74,7 +74,7 @@ class PatchLayout:
     shapes: list  # ShapeRecord per shape with patches
     skipped_zero_area: int  # zero-area triangles left without patches
     area64: np.ndarray  # (P,) exact patch areas
-    patch_shape: np.ndarray  # (P,) index into scene.shapes()
+    patch_shape: np.ndarray  # (P,) slot (lines.ShapeSlots): index into scene.shapes(), then instances' shapes
     patch_elem: np.ndarray  # (P,) triangle (over all meshes) of a mesh patch, else 0
     patch_code: np.ndarray  # (P,) sub-triangle or grid cell, with geometry.BACK_BIT
     shape_table: np.ndarray  # (S, 4) kind, first triangle, front and back layer's first patch
@@ -84,6 +84,7 @@ class PatchLayout:
     tri_p: np.ndarray  # (T, 3, 3) p0, p1 - p0, p2 - p0
     frames: np.ndarray  # (S, 9, 4) to_world, normal matrix, to_local
     kinds: frozenset  # the geometry.KIND_* present
+    slots: object  # lines.ShapeSlots: how a hit finds its row of shape_table (S rows)
 
     @property
     def count(self) -> int:
@@ -131,6 +132,9 @@ class PatchAtlas:
         self.budget = budget
         self.count = layout.count
         self.shapes = layout.shapes
+        # The surfaces a hit can be on (lines.ShapeSlots): the scene's shapes,
+        # then the shapes of groups as each instance places them.
+        self.slots = layout.slots
         self.skipped_zero_area = layout.skipped_zero_area
         self.area64 = layout.area64
         self.area = mi.Float(self.area64.astype(np.float32))
@@ -341,7 +345,7 @@ class PatchAtlas:
                     "patches"
                 )
         active = mi.Bool(active) & pi.is_valid()
-        shape = dr.select(active, pi.shape_index, 0)
+        shape = self.slots.of(pi, active)
         record = dr.gather(mi.Vector4u, self._shape_table, shape, active)
         kind, tri_offset = record.x, record.y
         active &= kind != g.KIND_NONE
@@ -403,7 +407,8 @@ class PatchAtlas:
         return a.copy()
 
     def patch_shape(self) -> np.ndarray:
-        """numpy (P,) index into ``scene.shapes()`` of every patch."""
+        """numpy (P,) the slot of every patch's shape (:attr:`slots`: an index
+        into ``scene.shapes()``, then the shapes of groups per instance)."""
         return np.asarray(self._patch_shape)
 
     def patch_kind(self) -> np.ndarray:
@@ -435,7 +440,7 @@ class PatchAtlas:
 
     def grid_sizes(self) -> np.ndarray:
         """numpy (S, 2) ``(n_u, n_v)`` of the grid of every shape of the
-        scene (indexed as ``scene.shapes()``; 1 x 1 for shapes without a grid)."""
+        scene (indexed by slot, :attr:`slots`; 1 x 1 for shapes without a grid)."""
         return np.asarray(self._grid_table).reshape(-1, 4)[:, :2].copy()
 
     def __repr__(self):

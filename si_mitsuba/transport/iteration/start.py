@@ -196,9 +196,10 @@ def check_solvable(scene: mi.Scene, atlas, emission: mi.Color3f, volume=None) ->
         return
     keep = closed[bad[0]]
     shapes = scene.shapes()
+    members = {m.slot: m.member for m in atlas.slots.instances}
     names = []
     for index in np.unique(atlas.patch_shape()[keep]):
-        shape = shapes[int(index)]
+        shape = members[int(index)] if int(index) in members else shapes[int(index)]
         bsdf = shape.bsdf()
         names.append(f"'{shape.id()}' (BSDF '{bsdf.id()}')" if bsdf is not None and bsdf.id() else f"'{shape.id()}'")
     if len(names) > 6:
