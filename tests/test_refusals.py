@@ -235,7 +235,7 @@ _SHAPES = {
     '<shape type="ply" id="kept"><string name="filename" value="b.ply"/><ref id="chrome"/></shape>',
     "curve": '<shape type="linearcurve"><string name="filename" value="curve.txt"/></shape>',
     "instance": '<shape type="shapegroup" id="group"><shape type="ply"><string name="filename" value="a.ply"/>'
-    '</shape></shape><shape type="instance"><ref id="group"/></shape>',
+    '<ref id="chrome"/></shape></shape><shape type="instance"><ref id="group"/></shape>',
     "curve in a group": '<shape type="shapegroup" id="hairs"><shape type="linearcurve" id="strand">'
     '<string name="filename" value="curve.txt"/></shape></shape><shape type="instance"><ref id="hairs"/></shape>',
 }
@@ -262,15 +262,17 @@ _SHAPES = {
             r"shapes are not supported by the patch atlas .*; replace it by a mesh",
         ),
         (
+            # A shape of a group: named with its group and the instance that places it.
             "instance",
-            r"instance of shape group 'group' \(no id, around \(0.5, 0.5, 0\)\): the patch atlas does not "
-            r"take instances of shape groups; flatten it: replace the instance by copies of the group's shapes, "
-            r"each with to_world = the instance's to_world times the shape's own$",
+            r"ply shape from file 'a.ply' \(no id, BSDF 'chrome', around \(0.5, 0.5, 0\)\) in shape group "
+            r"'group', as placed by instance of shape group 'group' \(no id, around \(0.5, 0.5, 0\)\): BSDF "
+            r"'chrome' of type RoughConductor is not diffuse .*give the shape a diffuse BSDF",
         ),
         (
             "curve in a group",
-            r"instance of shape group 'hairs' .*; even flattened, the group's linearcurve shape 'strand' cannot "
-            r"be cut into patches: replace it by a mesh",
+            r"^shape 'strand' in shape group 'hairs', as placed by instance of shape group 'hairs' \(no id, "
+            r"around \(.*\)\): LinearCurve shapes are not supported by the patch atlas .*; replace it by a mesh "
+            r"\(a tube around the curve",
         ),
     ],
 )

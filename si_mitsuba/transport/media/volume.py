@@ -53,6 +53,7 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import MediaError
+from ..lines import is_instance, shape_label
 from ..textures import check_data, data_parameters
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
 
@@ -103,7 +104,17 @@ def scene_media(scene: mi.Scene):
         raise MediaError(f"the scene has {len(found)} media ({names}); the volume elements support one")
     if not found:
         return None, []
-    return next(iter(found.values())), sorted(set(carriers))
+    medium = next(iter(found.values()))
+    for shape in scene.shapes():
+        if is_instance(shape):
+            # A hit on an instance reports its shape's index within the group
+            # (lines.ShapeSlots), which the medium's tables do not read.
+            raise MediaError(
+                f"{shape_label(shape)}: instances of shape groups are not supported in a scene with a medium "
+                f"('{medium.id() or medium.class_name()}'); flatten the instance (copies of the group's shapes, "
+                "each with to_world = the instance's to_world times its own)"
+            )
+    return medium, sorted(set(carriers))
 
 
 def check_sensor_media(scene: mi.Scene, medium) -> None:

@@ -1,0 +1,239 @@
+"""Instances of shape groups (issue 21, item 3): each instance gets patches
+of its own, with exact areas under its ``to_world``; a hit on an instance
+finds its patch.
+
+Exact answers: the areas of a scaled cube and sphere; in a closed enclosure
+of uniform reflectance rho the area-weighted mean radiance is
+``sum(A Le) / (A (1 - rho))`` whatever the geometry (every watt leaving a
+surface lands on one: ``Phi = Phi_e + rho Phi``), here for two instances of
+one room with lamps of different power, so that patches shared between the
+instances would mix their answers; the two-plate form factor (Howell's
+catalogue C-11) with the receiver an instance that rotates and scales its
+group's plate; Mitsuba's ``path`` (``max_depth`` -1) on an instanced scene;
+the refusal of a shape the atlas cannot cut inside a group (in
+tests/test_refusals.py too)."""
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+from si_mitsuba.errors import AtlasError, MediaError
+from si_mitsuba.transport.atlas.build import build_atlas
+
+T = mi.ScalarTransform4f
+
+# Howell's catalogue C-11: two parallel, directly opposed unit squares at unit distance.
+FORM_FACTOR_PLATES = 0.199825
+
+
+def _diffuse(rho):
+    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": rho}}
+
+
+def _lamp(at, radiance, rho):
+    return {
+        "type": "sphere",
+        "center": at,
+        "radius": 0.25,
+        "bsdf": _diffuse(rho),
+        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": radiance}},
+    }
+
+
+def _rooms(rho=0.5):
+    """One shape group (a cube seen from inside) instanced twice, the second
+    rotated and scaled by (1.5, 1, 2); a plain emitting sphere inside each."""
+    return {
+        "type": "scene",
+        "room": {"type": "shapegroup", "walls": {"type": "cube", "flip_normals": True, "bsdf": _diffuse(rho)}},
+        "near": {"type": "instance", "shapegroup": {"type": "ref", "id": "room"}},
+        "far": {
+            "type": "instance",
+            "shapegroup": {"type": "ref", "id": "room"},
+            "to_world": T().translate([5, 0, 0]).rotate([0, 0, 1], 30).scale([1.5, 1.0, 2.0]),
+        },
+        "lamp_near": _lamp([0, 0, 0], 1.0, rho),
+        "lamp_far": _lamp([5, 0, 0], 3.0, rho),
+    }
+
+
+def _records(atlas, prefix):
+    return [r for r in atlas.shapes if r.name.startswith(prefix)]
+
+
+def test_instances_get_patches_of_their_own_with_exact_areas():
+    scene = mi.load_dict(_rooms())
+    atlas = build_atlas(scene, patches=4096)
+    (near,), (far,) = _records(atlas, "near /"), _records(atlas, "far /")
+    # The cube [-1, 1]^3: 24; scaled to 3 x 2 x 4: 2 (6 + 12 + 8) = 52 (to
+    # the float32 rounding of the rotated to_world Mitsuba holds).
+    assert near.area == pytest.approx(24.0, rel=1e-12)
+    assert far.area == pytest.approx(52.0, rel=1e-6)
+    assert np.sum(atlas.area64[far.first : far.first + far.total]) == pytest.approx(far.area, rel=1e-12)
+    assert near.first != far.first and near.count > 0 and far.count > 0
+    # A ray from beside each lamp hits the inside of its own room's walls.
+    ray = mi.Ray3f(mi.Point3f([0.5, 5.5], [0, 0], [0, 0]), mi.Vector3f([0.3, 0.3], [0.2, 0.2], [1, 1]))
+    pi = scene.ray_intersect_preliminary(ray)
+    patch, valid = atlas.lookup(pi, ray, pi.is_valid())
+    patch = np.asarray(patch)
+    assert np.asarray(valid).all()
+    assert near.first <= patch[0] < near.first + near.total
+    assert far.first <= patch[1] < far.first + far.total
+    # The patch found holds the hit point.
+    p = np.asarray(ray.o + ray.d * pi.t).T
+    corner = np.asarray(atlas.locate(mi.UInt32(patch), mi.Float(1 / 3), mi.Float(1 / 3)).p).T
+    size = np.sqrt(atlas.area64[patch])
+    assert np.all(np.linalg.norm(p - corner, axis=1) < 2 * size)
+
+
+# Two rooms, 80 steps of the defaults: measured over 3 seeds the area mean
+# is 0.0-0.3 % off (start-up bias and noise, spread 0.05 %); rooms sharing
+# patches would be off by tens of percent.
+def test_closed_rooms_built_from_one_instanced_group_keep_their_own_energy_balance():
+    scene = mi.load_dict(_rooms(rho=0.5))
+    integ = mi.load_dict({"type": "stochastic_iteration", "sampler": {"type": "independent", "seed": 3}})
+    integ.step(scene, 80)
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    for room, lamp, le in (("near /", "lamp_near", 1.0), ("far /", "lamp_far", 3.0)):
+        records = _records(integ.atlas, room) + _records(integ.atlas, lamp)
+        index = np.concatenate([np.arange(r.first, r.first + r.total) for r in records])
+        lamp_area = sum(r.area for r in records if r.name == lamp)
+        total_area = sum(r.area * len(r.layers) for r in records)
+        exact = le * lamp_area / (total_area * (1 - 0.5))
+        mean = np.sum(L[index] * A[index, None], axis=0) / np.sum(A[index])
+        assert mean == pytest.approx(np.full(3, exact), rel=0.01), room
+
+
+def _plates(instanced):
+    source = {
+        "type": "rectangle",
+        "to_world": T().translate([0, 0, 1]).rotate([1, 0, 0], 180).scale(0.5),
+        "bsdf": _diffuse(0.0),
+        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+    }
+    scene = {"type": "scene", "source": source}
+    if instanced:
+        # A 4 x 4 plate in its group, placed on the unit square at z = 0 by a rotation and a scaling.
+        scene["plate"] = {
+            "type": "shapegroup",
+            "board": {"type": "rectangle", "to_world": T().scale(2.0), "bsdf": _diffuse(0.5)},
+        }
+        scene["receiver"] = {
+            "type": "instance",
+            "shapegroup": {"type": "ref", "id": "plate"},
+            "to_world": T().rotate([0, 0, 1], 90).scale(0.25),
+        }
+    else:
+        scene["receiver"] = {"type": "rectangle", "to_world": T().scale(0.5), "bsdf": _diffuse(0.5)}
+    return mi.load_dict(scene)
+
+
+def _receiver_mean(instanced):
+    scene = _plates(instanced)
+    integ = mi.load_dict(
+        {"type": "stochastic_iteration", "directions": 16, "lines": 64, "sampler": {"type": "independent", "seed": 0}}
+    )
+    integ.step(scene, 400)
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    (rec,) = _records(integ.atlas, "receiver")
+    sl = slice(rec.first, rec.first + rec.total)
+    return float(np.sum(L[sl, 0] * A[sl]) / np.sum(A[sl])), rec.area
+
+
+# The receiver (rho = 0.5) sees the unit-radiance source only: L = rho F in
+# the mean. Measured over 4 seeds (400 steps): +0.46 % on average, spread
+# 0.31 %, the same with and without the instance to 1e-5 seed by seed (the
+# same lines meet the same plate).
+def test_instanced_receiver_of_two_plates_gets_the_form_factor():
+    mean, area = _receiver_mean(instanced=True)
+    assert area == pytest.approx(1.0, rel=1e-12)
+    assert mean / 0.5 == pytest.approx(FORM_FACTOR_PLATES, rel=0.02)
+    plain, _ = _receiver_mean(instanced=False)
+    assert mean == pytest.approx(plain, rel=2e-3)
+
+
+def _shelf():
+    """A shape group (a floor tile and a ball on it) instanced twice, one
+    rotated and scaled, under a plain area light, seen by a camera."""
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "thing": {
+                "type": "shapegroup",
+                "tile": {"type": "rectangle", "bsdf": _diffuse(0.6)},
+                "ball": {"type": "sphere", "center": [0, 0, 0.5], "radius": 0.5, "bsdf": _diffuse(0.8)},
+            },
+            "left": {
+                "type": "instance",
+                "shapegroup": {"type": "ref", "id": "thing"},
+                "to_world": T().translate([-1.1, 0, 0]),
+            },
+            "right": {
+                "type": "instance",
+                "shapegroup": {"type": "ref", "id": "thing"},
+                "to_world": T().translate([1.2, 0.2, 0]).rotate([0, 0, 1], 40).scale(0.8),
+            },
+            "light": {
+                "type": "rectangle",
+                "to_world": T().translate([0, 0, 3]).rotate([1, 0, 0], 180).scale(1.5),
+                "bsdf": _diffuse(0.0),
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 4.0}},
+            },
+            "camera": {
+                "type": "perspective",
+                "fov": 60,
+                "to_world": T().look_at(origin=[0, -3.2, 2.2], target=[0, 0, 0.2], up=[0, 0, 1]),
+                "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}},
+                "sampler": {"type": "independent", "sample_count": 16},
+            },
+        }
+    )
+
+
+def _blocks(image, k=8):
+    h, w, c = image.shape
+    return image.reshape(h // k, k, w // k, k, c).mean(axis=(1, 3))
+
+
+# Measured (2048 patches, 60 steps, 3 seeds): the image mean 0.5 % below
+# path's, the worst 8 x 8 block 6.6 % of the image mean off (the same for
+# every seed: the piecewise-constant patches, not noise); two 4096-spp path
+# images differ by 1.6 % at most. Patches shared by the instances, or hits
+# on the wrong instance, put the right-hand ball in the left one's light.
+def test_image_of_an_instanced_scene_matches_path():
+    scene = _shelf()
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=4096))
+    integ = mi.load_dict(
+        {"type": "stochastic_iteration", "patches": 2048, "sampler": {"type": "independent", "seed": 0}}
+    )
+    integ.step(scene, 59)
+    image = np.asarray(mi.render(scene, integrator=integ, spp=64))
+    assert np.all(np.isfinite(image))
+    assert image.mean(axis=(0, 1)) == pytest.approx(ref.mean(axis=(0, 1)), rel=0.02)
+    assert np.abs(_blocks(image) - _blocks(ref)).max() < 0.12 * ref.mean()
+
+
+def test_a_curve_in_a_group_is_refused_by_name(tmp_path):
+    (tmp_path / "curve.txt").write_text("0 0 0 0.1\n1 0 0 0.1\n1 1 0 0.1\n")
+    xml = tmp_path / "scene.xml"
+    xml.write_text(
+        '<scene version="3.0.0"><shape type="shapegroup" id="hairs"><shape type="linearcurve" id="strand">'
+        '<string name="filename" value="curve.txt"/></shape><shape type="sphere" id="ball"/></shape>'
+        '<shape type="instance" id="wig"><ref id="hairs"/></shape></scene>'
+    )
+    with pytest.raises(
+        AtlasError,
+        match=r"^shape 'strand' in shape group 'hairs', as placed by instance 'wig': LinearCurve shapes are not "
+        r"supported by the patch atlas .*; replace it by a mesh \(a tube around the curve",
+    ):
+        build_atlas(mi.load_file(str(xml)))
+
+
+def test_a_medium_scene_with_an_instance_is_refused_by_name():
+    scene = _rooms()
+    scene["smoke"] = {"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.5}
+    scene["lamp_near"]["interior"] = {"type": "ref", "id": "smoke"}
+    integ = mi.load_dict({"type": "stochastic_iteration"})
+    with pytest.raises(MediaError, match=r"shape 'near': instances of shape groups are not supported in a scene with"):
+        integ.step(mi.load_dict(scene), 1)
