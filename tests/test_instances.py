@@ -13,6 +13,7 @@ group's plate; Mitsuba's ``path`` (``max_depth`` -1) on an instanced scene;
 the refusal of a shape the atlas cannot cut inside a group (in
 tests/test_refusals.py too)."""
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -58,6 +59,30 @@ def _rooms(rho=0.5):
     }
 
 
+def _shared_wall(rooms, rho):
+    """``rooms`` with one BSDF ``wall`` of reflectance ``rho`` on the group's
+    walls and on both lamps (a closed room of one reflectance)."""
+    rooms["wall"] = _diffuse(rho)
+    for holder in (rooms["room"]["walls"], rooms["lamp_near"], rooms["lamp_far"]):
+        holder["bsdf"] = {"type": "ref", "id": "wall"}
+    return rooms
+
+
+def _room_means(integ, rho):
+    """Per room, the area mean of the patch radiance over the exact answer
+    ``sum(A Le) / (A (1 - rho))``."""
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    out = []
+    for room, lamp, le in (("near /", "lamp_near", 1.0), ("far /", "lamp_far", 3.0)):
+        records = _records(integ.atlas, room) + _records(integ.atlas, lamp)
+        index = np.concatenate([np.arange(r.first, r.first + r.total) for r in records])
+        lamp_area = sum(r.area for r in records if r.name == lamp)
+        total_area = sum(r.area * len(r.layers) for r in records)
+        exact = le * lamp_area / (total_area * (1 - rho))
+        out.append(np.sum(L[index] * A[index, None], axis=0) / np.sum(A[index]) / exact)
+    return out
+
+
 def _records(atlas, prefix):
     return [r for r in atlas.shapes if r.name.startswith(prefix)]
 
@@ -94,15 +119,68 @@ def test_closed_rooms_built_from_one_instanced_group_keep_their_own_energy_balan
     scene = mi.load_dict(_rooms(rho=0.5))
     integ = mi.load_dict({"type": "stochastic_iteration", "sampler": {"type": "independent", "seed": 3}})
     integ.step(scene, 80)
-    L, A = integ.patch_radiance(), integ.patch_areas()
-    for room, lamp, le in (("near /", "lamp_near", 1.0), ("far /", "lamp_far", 3.0)):
-        records = _records(integ.atlas, room) + _records(integ.atlas, lamp)
-        index = np.concatenate([np.arange(r.first, r.first + r.total) for r in records])
-        lamp_area = sum(r.area for r in records if r.name == lamp)
-        total_area = sum(r.area * len(r.layers) for r in records)
-        exact = le * lamp_area / (total_area * (1 - 0.5))
-        mean = np.sum(L[index] * A[index, None], axis=0) / np.sum(A[index])
-        assert mean == pytest.approx(np.full(3, exact), rel=0.01), room
+    for room, ratio in zip(("near", "far"), _room_means(integ, 0.5)):
+        assert ratio == pytest.approx(np.ones(3), rel=0.01), room
+
+
+# 30 steps at rho = 0.5, the group's BSDF set to 0.8, 150 more: measured
+# 0.2-0.3 % low (start-up bias of the restarted mean); a stale reflectance
+# would leave the rooms at 0.5 / 0.8 ... a factor 2.5 low.
+def test_the_reflectance_of_a_shape_in_a_group_follows_params_update():
+    scene = mi.load_dict(_shared_wall(_rooms(), 0.5))
+    integ = mi.load_dict({"type": "stochastic_iteration", "sampler": {"type": "independent", "seed": 3}})
+    integ.step(scene, 30)
+    params = mi.traverse(scene)
+    params["room.walls.bsdf.reflectance.value"] = mi.Color3f(0.8, 0.8, 0.8)
+    params.update()
+    integ.step(scene, 150)
+    for room, ratio in zip(("near", "far"), _room_means(integ, 0.8)):
+        assert ratio == pytest.approx(np.ones(3), rel=0.01), room
+
+
+def _room_with_camera(rho):
+    scene = _shared_wall(_rooms(), rho)
+    scene["camera"] = {
+        "type": "perspective",
+        "fov": 90,
+        "to_world": T().look_at(origin=[0.5, 0.5, 0.5], target=[-1, -0.3, -0.6], up=[0, 0, 1]),
+        "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+    }
+    return mi.load_dict(scene)
+
+
+# d(image mean)/d(rho) of the group's BSDF (on every wall and lamp) against
+# path's central difference (rho +- 0.02, 1024 spp, one seed for both; its
+# own difference between two seeds 0.1 %): measured at these settings over
+# seeds 0 to 4 +0.6 % on average, spread 1.3 % (the tolerance is 4.9 sigma);
+# with 1024 patches and the default lines +0.6 %, and the same to the last
+# digit as the scene written without instances. Without the walls' share the
+# gradient would be a fraction of it.
+def test_gradient_of_a_shape_in_a_group_matches_central_differences_of_path():
+    scene = _room_with_camera(0.5)
+    params = mi.traverse(scene)
+    key = "room.walls.bsdf.reflectance.value"
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 256,
+            "lines": 32,
+            "directions": 6,
+            "adjoint_steps": 100,
+            "sampler": {"type": "independent", "seed": 0},
+        }
+    )
+    dr.enable_grad(params[key])
+    params.update()
+    integ.step(scene, 59)
+    image = mi.render(scene, params, integrator=integ, spp=4)
+    dr.backward(dr.mean(image, axis=None))
+    gradient = float(np.sum(dr.grad(params[key])))
+    path = mi.load_dict({"type": "path", "max_depth": -1})
+    low, high = (
+        float(np.mean(mi.render(_room_with_camera(rho), integrator=path, spp=1024, seed=5))) for rho in (0.48, 0.52)
+    )
+    assert gradient == pytest.approx((high - low) / 0.04, rel=0.07)
 
 
 def _plates(instanced):

@@ -30,9 +30,16 @@ A shape whose BSDF is delta (an ideal mirror, a smooth or thin dielectric,
 on through it (``atlas.delta``), unless ``diffuse_approximation`` takes its
 diffuse part as before.
 
+The shapes of a shape group get patches per instance (one set each, in
+the slots of :class:`~si_mitsuba.transport.lines.ShapeSlots`): a mesh's
+vertices are mapped by the instance's ``to_world`` before it is cut, an
+analytic shape's frame is the instance's ``to_world`` times its own, and
+its materials are evaluated through the instance.
+
 What it leaves out: non-diffuse BSDFs that are not delta (refused unless
-``diffuse_approximation``), instances, curves, SDF grids and ellipsoids
-(refused when they reflect or emit), spectral variants (RGB only).
+``diffuse_approximation``), curves, SDF grids and ellipsoids (refused when
+they reflect or emit, in a group or not), medium boundaries in a group
+(refused), spectral variants (RGB only).
 A uniform material (an ``rgb`` value; also vertex colours, linear per
 triangle, whose centroid value is the exact average) is evaluated once, at
 the patch centre. A spatially varying one (a bitmap or any texture with a
