@@ -179,16 +179,26 @@ def _plate_integrals(n=1000):
     return k.sum(), (k * (1 - R)).sum(), (k * R).sum()
 
 
-def test_thin_pane_between_two_plates_transmits_the_weighted_form_factor():
+@pytest.mark.parametrize("instanced", [False, True], ids=["plain", "pane in a shape group"])
+def test_thin_pane_between_two_plates_transmits_the_weighted_form_factor(instanced):
     # The receiver (rho) under the black unit-radiance source, a large thin
     # pane halfway: L = rho F_T / (1 - rho F_R) (the pane sends the
     # receiver's own light back from its image at unit distance, F_R; the
     # correction assumes a uniform receiver, its error far below the
     # tolerance). Measured over seeds 0-2: within 0.6 %; tolerance 2 %
-    # (the pane's loss F - F_T is 8 %).
+    # (the pane's loss F - F_T is 8 %). The pane may be a shape group's,
+    # placed by an instance: the lines find it through the instance's slot
+    # (lines.ShapeSlots), not through the group index Mitsuba reports.
     F, F_T, F_R = _plate_integrals()
     assert F == pytest.approx(0.199825, abs=2e-6)  # Howell's catalogue, C-11
     rho = 0.5
+    at = T().translate([0, 0, 0.5]) @ T().scale(2)
+    pane = {"pane": {"type": "rectangle", "to_world": at, "bsdf": {"type": "thindielectric"}}}
+    if instanced:
+        pane = {
+            "glass": {"type": "shapegroup", "sheet": {"type": "rectangle", "bsdf": {"type": "thindielectric"}}},
+            "pane": {"type": "instance", "shapegroup": {"type": "ref", "id": "glass"}, "to_world": at},
+        }
     scene = mi.load_dict(
         {
             "type": "scene",
@@ -199,11 +209,7 @@ def test_thin_pane_between_two_plates_transmits_the_weighted_form_factor():
                 "bsdf": _diffuse(0.0),
                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
             },
-            "pane": {
-                "type": "rectangle",
-                "to_world": T().translate([0, 0, 0.5]) @ T().scale(2),
-                "bsdf": {"type": "thindielectric"},
-            },
+            **pane,
         },
         optimize=False,
     )

@@ -138,6 +138,23 @@ def test_the_reflectance_of_a_shape_in_a_group_follows_params_update():
         assert ratio == pytest.approx(np.ones(3), rel=0.01), room
 
 
+# A moved instance is new geometry: the atlas is built again with the new
+# areas (the far room 4 x 2 x 2: 40) and each room keeps its balance
+# (measured 0.1-0.2 % off after 100 steps).
+def test_a_moved_instance_rebuilds_with_its_new_areas():
+    scene = mi.load_dict(_shared_wall(_rooms(), 0.5))
+    integ = mi.load_dict({"type": "stochastic_iteration", "sampler": {"type": "independent", "seed": 3}})
+    integ.step(scene, 20)
+    params = mi.traverse(scene)
+    params["far.to_world"] = T().translate([5, 0, 0]).scale([2.0, 1.0, 1.0])
+    params.update()
+    integ.step(scene, 100)
+    (far,) = _records(integ.atlas, "far /")
+    assert far.area == pytest.approx(40.0, rel=1e-12)
+    for room, ratio in zip(("near", "far"), _room_means(integ, 0.5)):
+        assert ratio == pytest.approx(np.ones(3), rel=0.01), room
+
+
 def _room_with_camera(rho):
     scene = _shared_wall(_rooms(), rho)
     scene["camera"] = {
