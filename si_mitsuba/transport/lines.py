@@ -17,7 +17,13 @@ one: computed once, when the atlas is built, and held by it.
 
 :func:`shape_name` and :func:`shape_label` name a shape as the user finds
 it in the scene's XML: its id, else its file, type, BSDF and place (a mesh
-Mitsuba merged by its parts' files).
+Mitsuba merged by its parts' files); :func:`member_label` a shape of a
+shape group with its group and the instance that places it.
+
+:class:`ShapeSlots` numbers the surfaces a hit can be on: the scene's
+shapes, then the shapes of every instance's group, instance by instance
+(a hit on an instance reports the shape's index within its group), so that
+tables indexed by shape give each instance entries of its own.
 """
 
 from __future__ import annotations
