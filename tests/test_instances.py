@@ -112,6 +112,34 @@ def test_instances_get_patches_of_their_own_with_exact_areas():
     assert np.all(np.linalg.norm(p - corner, axis=1) < 2 * size)
 
 
+@pytest.mark.parametrize("kind", ["rectangle", "disk"])
+def test_a_mirroring_instance_keeps_mitsubas_front_side(kind):
+    # Mitsuba maps a group shape's normal by the inverse transpose, which a
+    # mirror does not flip; the mirrored triangles' winding does flip.
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "tile": {"type": "shapegroup", "face": {"type": kind, "bsdf": _diffuse(0.5)}},
+            "mirrored": {
+                "type": "instance",
+                "shapegroup": {"type": "ref", "id": "tile"},
+                "to_world": T().scale([-2.0, 1.0, 1.0]),
+            },
+        }
+    )
+    atlas = build_atlas(scene, patches=64)
+    (rec,) = atlas.shapes
+    assert rec.layers == ("front",)
+    assert rec.area == pytest.approx(8.0 if kind == "rectangle" else 2 * np.pi, rel=1e-12)
+    ray = mi.Ray3f(mi.Point3f([0.1, 0.1], [0.2, 0.2], [1, -1]), mi.Vector3f([0, 0], [0, 0], [-1, 1]))
+    pi = scene.ray_intersect_preliminary(ray)
+    si = pi.compute_surface_interaction(ray)
+    front = np.asarray(dr.dot(si.n, ray.d)) < 0  # Mitsuba's side: the ray from above arrives on the front
+    assert front.tolist() == [True, False]
+    _, valid = atlas.lookup(pi, ray, pi.is_valid())
+    assert np.asarray(valid).tolist() == [True, False]
+
+
 # Two rooms, 80 steps of the defaults: measured over 3 seeds the area mean
 # is 0.0-0.3 % off (start-up bias and noise, spread 0.05 %); rooms sharing
 # patches would be off by tens of percent.
