@@ -26,6 +26,7 @@ TABLE = {
     "bench_display_limits": "solution",
     "bench_generators": "pcg32",
     "bench_gradient_gap": "gather",
+    "bench_instances": "RMS per-shape mean difference",
     "bench_integrator": "[offset] two plates",
     "bench_media": "volpath/SI",
     "bench_mitsuba_scenes": "renders: 1",
