@@ -112,6 +112,33 @@ def test_instances_get_patches_of_their_own_with_exact_areas():
     assert np.all(np.linalg.norm(p - corner, axis=1) < 2 * size)
 
 
+def test_slots_read_no_shape_index_as_optix_reports_none():
+    """OptiX (``cuda_*``) reports ``pi.shape_index`` = 0 and ``pi.shape`` =
+    the hit shape (a group's member on an instance): the slots of such hits,
+    emulated on Embree's, equal Embree's own."""
+    from si_mitsuba.transport.lines import ShapeSlots
+
+    scene = mi.load_dict(_rooms())
+    slots = ShapeSlots(scene)
+    n = 64
+    a = 2 * np.pi * (np.arange(n) + 0.5) / n
+    o = np.where(np.arange(n) % 2 == 0, 0.0, 5.0).astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(o + 0.5, 0.05, 0.0), dr.normalize(mi.Vector3f(np.cos(a), np.sin(a), 0.3 * np.cos(3 * a))))
+    pi = scene.ray_intersect_preliminary(ray)
+    hit = pi.is_valid()
+    embree = np.asarray(slots.of(pi, hit))
+    on_instance = np.asarray(dr.reinterpret_array(mi.UInt32, pi.instance)) != 0
+    assert np.asarray(hit).all() and on_instance.any() and (~on_instance).any()
+    # The lamps are the scene's shapes; an instance's hit is on the group's cube.
+    cube = slots.instances[0].member
+    optix = mi.PreliminaryIntersection3f(pi)
+    optix.shape = dr.select(mi.Bool(on_instance), mi.ShapePtr(cube), pi.shape)
+    optix.shape_index = mi.UInt32(0)
+    assert np.array_equal(np.asarray(slots.of(optix, hit)), embree)
+    assert len(set(embree[on_instance].tolist())) == 2  # the two instances' own slots
+    assert len(set(embree[~on_instance].tolist())) == 2  # the two lamps
+
+
 @pytest.mark.parametrize("kind", ["rectangle", "disk"])
 def test_a_mirroring_instance_keeps_mitsubas_front_side(kind):
     # Mitsuba maps a group shape's normal by the inverse transpose, which a

@@ -260,8 +260,12 @@ class ShapeSlots:
     On Mitsuba 3.9.1 (LLVM, Embree) a hit on an instance reports
     ``pi.instance`` = the instance, ``pi.shape`` = None and
     ``pi.shape_index`` = the hit shape's index *within its group* (not into
-    ``scene.shapes()``), ``pi.prim_index`` its triangle within that shape:
-    :meth:`of` maps a hit to its slot through the instance's registry id."""
+    ``scene.shapes()``), ``pi.prim_index`` its triangle within that shape.
+    On OptiX (``cuda_*`` variants) ``pi.shape_index`` is always 0 and
+    ``pi.shape`` is the hit shape (a group's member on an instance): so
+    :meth:`of` reads no index from the hit, only registry ids: the hit
+    shape's (a table to its slot, or to its index within its group) and the
+    instance's (a table to its first slot)."""
 
     def __init__(self, scene: mi.Scene):
         shapes = scene.shapes()
@@ -290,6 +294,16 @@ class ShapeSlots:
                 self.instances.append(InstanceSlot(slot + k, shape, index, member, k))
             slot += len(members)
         self.count = slot
+        # Registry id of a shape -> its slot (the scene's shapes), or its index
+        # within its group (the members of a group).
+        local = {registry_id(shape): index for index, shape in enumerate(shapes)}
+        for member in self.instances:
+            local[registry_id(member.member)] = member.member_index
+        table = np.zeros(max(local, default=0) + 1, np.uint32)
+        for rid, index in local.items():
+            table[rid] = index
+        self._local = mi.UInt32(table)
+        dr.make_opaque(self._local)
         self._base = None
         if bases:
             table = np.zeros(max(bases) + 1, np.uint32)
@@ -301,7 +315,10 @@ class ShapeSlots:
     def of(self, pi: mi.PreliminaryIntersection3f, active) -> mi.UInt32:
         """The slot of each hit (0 where ``active`` is False)."""
         active = mi.Bool(active)
-        plain = dr.select(active, pi.shape_index, 0)
+        rid = dr.reinterpret_array(mi.UInt32, pi.shape)
+        # (Embree reports no shape on an instance's hit, but its index in the group)
+        plain = dr.select(rid != 0, dr.gather(mi.UInt32, self._local, rid, active & (rid != 0)), pi.shape_index)
+        plain = dr.select(active, plain, 0)
         if self._base is None:
             return plain
         rid = dr.reinterpret_array(mi.UInt32, pi.instance)

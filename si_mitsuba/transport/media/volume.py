@@ -53,7 +53,7 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import MediaError
-from ..lines import is_instance, shape_label
+from ..lines import ShapeSlots, is_instance, shape_label
 from ..textures import check_data, data_parameters
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
 
@@ -169,7 +169,7 @@ def _check_camera_side(scene: mi.Scene, sensor, index: int, medium) -> None:
     hit = pi.is_valid()
     si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
     hit = np.asarray(hit)
-    shape = np.where(hit, np.asarray(pi.shape_index), 0)
+    shape = np.where(hit, np.asarray(ShapeSlots(scene).of(pi, hit)), 0)
     front = np.asarray(dr.dot(si.n, ray.d)) < 0  # the ray arrives on the side the normal faces
     shapes = scene.shapes()
     carries = np.array(

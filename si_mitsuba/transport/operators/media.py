@@ -110,7 +110,7 @@ from ...checks import check_int
 from ...errors import MediaError
 from ..atlas.first_shot import first_shot_irradiance, first_shot_voxels, reflected_first_shot
 from ..environment import environment_radiance
-from ..lines import walk_lines
+from ..lines import ShapeSlots, walk_lines
 from ..media.phase import hg
 from ..media.volume import DEFAULT_MAX_BYTES, VolumeElements, is_medium_boundary, state_bytes
 from .directions import RandomDirections
@@ -179,6 +179,7 @@ class MediaTransport:
                 is_medium_boundary(shape),
             )
         self._inside_table = mi.Vector3u(table[:, 0], table[:, 1], table[:, 2])
+        self._slots = ShapeSlots(scene)  # (the table above is indexed by shape, as every hit reads it)
 
     # ------------------------------------------------------------ the protocol
     pairs = False
@@ -331,7 +332,7 @@ class MediaTransport:
         ``ray.d``: whether the surface hit stops the line (not an
         index-matched boundary), and whether the segment beyond it lies in
         the medium (``inside`` where there is no hit)."""
-        sides = dr.gather(mi.Vector3u, self._inside_table, dr.select(hit, pi.shape_index, 0), hit)
+        sides = dr.gather(mi.Vector3u, self._inside_table, self._slots.of(pi, hit), hit)
         si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
         # The ray goes on to the normal's side: the shape's exterior.
         ahead = dr.select(hit, dr.select(dr.dot(si.n, ray.d) > 0, sides.y, sides.x) != 0, inside)
@@ -344,7 +345,7 @@ class MediaTransport:
         pi = self.scene.ray_intersect_preliminary(ray, coherent=False, active=active)
         hit = active & pi.is_valid()
         si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
-        sides = dr.gather(mi.Vector3u, self._inside_table, dr.select(hit, pi.shape_index, 0), hit)
+        sides = dr.gather(mi.Vector3u, self._inside_table, self._slots.of(pi, hit), hit)
         return hit & (dr.select(dr.dot(si.n, w) < 0, sides.y, sides.x) != 0)
 
     def transmittance(self, o: mi.Point3f, w: mi.Vector3f, t_max: mi.Float, active=True):
