@@ -1,7 +1,9 @@
 """Error metrics of the studies (docs/design.md section 6).
 
 * :func:`relative_l1` — images: ``sum |I - R| / sum |R|`` over pixels and
-  channels, in float64.
+  channels, in float64; ``mask=`` (H x W, boolean) restricts it to a region.
+* :func:`relative_rmse` — images: ``sqrt(sum (I - R)^2 / sum R^2)``, the same
+  way (the root-mean-square error relative to the reference's).
 * :func:`patch_relative_l1` — patch radiance: the same, area-weighted,
   ``sum_i A_i sum_c |L_ic - R_ic| / sum_i A_i sum_c |R_ic|``.
 * :func:`batch_means_stderr` and :class:`BatchMeans` — the standard error of
@@ -42,15 +44,30 @@ def _finite(name, a) -> np.ndarray:
     return a
 
 
-def relative_l1(image, reference, absolute_if_zero: bool = False) -> float:
-    """``sum |image - reference| / sum |reference|`` over all pixels and
-    channels (float64). Shapes must match."""
+def _pair(image, reference, mask) -> tuple[np.ndarray, np.ndarray]:
+    """The image's and the reference's values (float64) at the pixels of
+    ``mask`` (an H x W boolean array; None: every pixel), checked."""
     i = _finite("image", image)
     r = _finite("reference", reference)
     if i.shape != r.shape:
         raise MetricError(f"image shape {i.shape} differs from reference shape {r.shape}")
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.dtype != bool or mask.shape != i.shape[:2]:
+            raise MetricError(
+                f"mask must be a boolean array of the image's shape {i.shape[:2]}, got {mask.dtype} {mask.shape}"
+            )
+        i, r = i[mask], r[mask]
     if i.size == 0:
-        raise MetricError("image is empty")
+        raise MetricError("image is empty" if mask is None else "mask selects no pixel")
+    return i, r
+
+
+def relative_l1(image, reference, absolute_if_zero: bool = False, mask=None) -> float:
+    """``sum |image - reference| / sum |reference|`` over all pixels and
+    channels (float64), or over the pixels of ``mask`` (H x W, boolean).
+    Shapes must match."""
+    i, r = _pair(image, reference, mask)
     num = float(np.abs(i - r).sum())
     den = float(np.abs(r).sum())
     if den == 0.0:
@@ -62,6 +79,18 @@ def relative_l1(image, reference, absolute_if_zero: bool = False) -> float:
             "absolute_if_zero=True for the absolute error"
         )
     return num / den
+
+
+def relative_rmse(image, reference, mask=None) -> float:
+    """``sqrt(sum (image - reference)^2 / sum reference^2)`` over all pixels
+    and channels (float64), or over the pixels of ``mask`` (H x W,
+    boolean): the root-mean-square error relative to the reference's own
+    root mean square. A zero reference is a :class:`ZeroReferenceError`."""
+    i, r = _pair(image, reference, mask)
+    den = float(np.square(r).sum())
+    if den == 0.0:
+        raise ZeroReferenceError("relative_rmse: the reference is zero everywhere it is measured (sum R^2 = 0)")
+    return float(np.sqrt(np.square(i - r).sum() / den))
 
 
 def _areas(areas, count: int) -> np.ndarray:
