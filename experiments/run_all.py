@@ -43,6 +43,7 @@ STUDIES = [
     ("pace", "pace"),
     ("cloud", "cloud"),
     ("inverse", "inverse"),
+    ("nondiffuse", "nondiffuse"),
 ]
 
 

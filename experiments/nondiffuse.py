@@ -1,0 +1,594 @@
+"""Study: non-diffuse surfaces (issue 22, item 6): the image of stochastic
+iteration through ideal mirrors and glass against Mitsuba's ``path``, its
+converged error and its error against wall time at equal time, with the
+caustic under the glass sphere measured on its own.
+
+For each scene of the scale (:data:`SCENES`; today the Cornell box with a
+glass and a mirror sphere, ``scenes/cornell_spheres.xml``): one run of the
+``stochastic_iteration`` integrator at its defaults but for the study's
+patch and line counts (display ``nee``; delta surfaces followed in the
+transport and in the image, docs/design.md 5.14). At each checkpoint of
+steps the mean is shown at each display spp of the scale; a point's time
+is the synchronised wall time of the steps so far plus its display's (the
+first step and a warm-up display, with the JIT compilation, apart, as
+path's warm-up render is). After the last step the mean is shown once at
+``converged_spp``: the *converged* image, whose error against the reference
+is the run's converged error. ``path`` (``max_depth`` -1, every bounce, as
+the solution holds) gives the error-against-time curve at the spp of the
+scale, measured by the same metrics on the same pixels.
+
+**Reference and its own noise.** The reference is ``path`` at ``ref_spp``,
+rendered as two independent halves (seeds 0 and 1, ``ref_spp / 2`` each,
+both cached: :func:`si_mitsuba.study.references.path_reference`) and
+averaged. Their difference estimates the reference's own error: for the
+average of two independent halves, ``E|A - B|^2 = 4 E|R - R_inf|^2``, so
+the reference's relative RMSE is ``relative_rmse((A - B) / 2, R)``; a
+measured error near it says the reference, not the method, is what is
+left. Path's curve uses seeds from 2 on, never the reference's passes.
+
+**Metrics.** Relative RMSE, ``sqrt(sum (I - R)^2 / sum R^2)`` over pixels and
+channels (:func:`si_mitsuba.study.metrics.relative_rmse`), the aims'
+metric; relative L1 beside it, as the other image studies report.
+
+**The caustic region** (:func:`caustic_mask`): the pixels whose camera ray
+(through the pixel's centre) first meets the floor under the glass sphere
+inside the disk of the sphere's radius around the point where the line
+from the light's centre through the sphere's centre meets the floor (the
+horizontal plane through the sphere's lowest point, on which it rests).
+The light the sphere focuses lands there: a light-glass-floor path, which
+``path``'s next-event estimation cannot sample (its shadow ray stops at the
+glass) and finds only when a BSDF-sampled path happens to hit the small
+light through the sphere. Floor seen through the glass is not in the
+region (its camera ray first meets the sphere). The study figure shows the
+region over the reference.
+
+**Equal time.** Our error at time ``t`` is the lower envelope of our points
+(the least error reached by ``t`` over steps and display spp); path's is
+its curve interpolated log-log at ``t`` (no extrapolation:
+:func:`si_mitsuba.study.runner.error_at_time`). The aims (:data:`AIMS`):
+the converged whole-image error within 2 % relative RMSE of ``path``, and
+the caustic's error at most half of path's at every compared time from
+30 s on (at the full scale; the quick scale's run ends earlier and reports
+what it sees).
+
+Writes per scene the pieces ``path_<scene>.json`` (path's curve, one EXR per
+spp of its first seed) and ``si_<scene>.json`` (our points), the two
+reference halves, ``images_<scene>.png`` (reference, ours converged, path
+at equal time, the region; the caustic crop below) and
+``error_time.png``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from si_mitsuba.study.report import Figure, Finding, Section, Table
+from si_mitsuba.study.scaffold import Scale, checkpoints, load_integrator
+from si_mitsuba.study.timing import timed
+
+SCENE_DIR = Path(__file__).resolve().parents[1] / "scenes"
+
+CAUSTIC = ("glass-sphere", "light")
+"""The caustic region's shapes (:func:`caustic_mask`): the glass sphere and
+the light, by their XML ids."""
+
+
+def _scenes(res: int) -> tuple:
+    """``(name, scene file, XML parameters, caustic)`` per scene; ``caustic``
+    is :data:`CAUSTIC` or None (no region measured apart)."""
+    return (
+        ("cornell_spheres", "cornell_spheres.xml", {"resx": res, "resy": res, "spp": 4}, CAUSTIC),
+        # Glossy scenes join here, one line each, once the transport keeps glossy light (issue 22, item 2):
+        # the collection's bsdf_spheres-like scenes and Mitsuba's material preview, e.g.
+        # ("matpreview", "/tmp/mitsuba-data/scenes/matpreview/scene.xml", {"resx": res, "resy": res}, None),
+    )
+
+
+@dataclass(frozen=True)
+class NonDiffuseScale(Scale):
+    """The study's scale: the scenes (:func:`_scenes`); the integrator's
+    ``patches`` and ``lines`` (None: the pace rule); the run's ``steps``
+    (checkpoints at ``per_decade`` per decade); the display spp at each
+    checkpoint and the converged image's; the reference's spp (two halves);
+    path's spp and seeds."""
+
+    scenes: tuple
+    patches: int
+    lines: int | None
+    steps: int
+    per_decade: int
+    display_spps: tuple
+    converged_spp: int
+    ref_spp: int
+    path_spps: tuple
+    path_seeds: int
+
+
+QUICK = NonDiffuseScale(
+    scenes=_scenes(96),
+    patches=16384,
+    lines=None,
+    steps=300,
+    per_decade=2,
+    display_spps=(4, 16, 64),
+    converged_spp=256,
+    ref_spp=2048,
+    path_spps=tuple(2**k for k in range(12)),
+    path_seeds=1,
+)
+FULL = NonDiffuseScale(
+    scenes=_scenes(256),
+    patches=65536,
+    lines=None,
+    steps=3000,
+    per_decade=4,
+    display_spps=(4, 16, 64, 256),
+    converged_spp=4096,
+    ref_spp=16384,
+    path_spps=tuple(2**k for k in range(14)),
+    path_seeds=1,
+)
+
+AIMS = (
+    # (region, kind, seconds, bound): set for the full scale
+    ("image", "converged", None, 0.02),  # the converged image within 2 % relative RMSE of path's reference
+    ("caustic", "ratio_from", 30.0, 0.5),  # the caustic at most half of path's error at equal time from 30 s on
+)
+
+
+def scale(full: bool) -> NonDiffuseScale:
+    return FULL if full else QUICK
+
+
+# ------------------------------------------------------------ the caustic region
+def caustic_mask(scene, sphere_id: str, light_id: str) -> np.ndarray:
+    """The caustic region (H x W boolean) of the scene's first sensor: the
+    pixels whose ray through the pixel's centre first meets the floor,
+    the horizontal plane through the lowest point of shape ``sphere_id``,
+    within the sphere's radius (half its box's extent) of the point where
+    the line from the centre of shape ``light_id``'s box through the
+    sphere's centre meets that plane. A missing shape, or a light not above
+    the sphere, is a :class:`~si_mitsuba.errors.StudyError` naming it."""
+    import mitsuba as mi
+
+    from si_mitsuba.errors import StudyError
+
+    shapes = {s.id(): s for s in scene.shapes()}
+    for what, sid in (("sphere", sphere_id), ("light", light_id)):
+        if sid not in shapes:
+            named = ", ".join(sorted(repr(k) for k in shapes if k))
+            raise StudyError(f"caustic_mask: the scene has no shape with id {sid!r} (the {what}); ids: {named}")
+    box = shapes[sphere_id].bbox()
+    centre, radius, floor = np.array(box.center()), 0.5 * float(box.extents()[0]), float(box.min[1])
+    light = np.array(shapes[light_id].bbox().center())
+    drop = light[1] - centre[1]
+    if not drop > 0:
+        raise StudyError(f"caustic_mask: the light {light_id!r} is not above the sphere {sphere_id!r}")
+    spot = light + (centre - light) * (light[1] - floor) / drop  # on the floor
+    sensor = scene.sensors()[0]
+    W, H = (int(v) for v in sensor.film().crop_size())
+    jj, ii = np.meshgrid(np.arange(W), np.arange(H))
+    pos = mi.Point2f(((jj + 0.5) / W).ravel(), ((ii + 0.5) / H).ravel())
+    ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5))
+    si = scene.ray_intersect(ray)
+    p = np.asarray(si.p).reshape(3, -1)
+    hit = np.asarray(si.is_valid()).ravel()
+    on_floor = hit & (np.abs(p[1] - floor) < 1e-4 * max(1.0, abs(floor)))
+    near = np.hypot(p[0] - spot[0], p[2] - spot[2]) < radius
+    return (on_floor & near).reshape(H, W)
+
+
+# ------------------------------------------------------------ references and metrics
+def references(name: str, file: str, params: dict, sc: NonDiffuseScale, out: Path) -> dict:
+    """The reference of a scene (:mod:`module docstring <experiments.nondiffuse>`):
+    ``image`` (the average of the two halves), ``seconds`` (both halves'
+    render time) and ``noise`` (``(A - B) / 2``, whose relative RMSE
+    estimates the reference's own)."""
+    from si_mitsuba.study.references import path_reference
+
+    half = max(1, sc.ref_spp // 2)
+    a, b = (path_reference(SCENE_DIR / file, spp=half, seed=s, params=params, cache_dir=out) for s in (0, 1))
+    image = (0.5 * (a.image.astype(np.float64) + b.image)).astype(np.float32)
+    noise = 0.5 * (a.image.astype(np.float64) - b.image)
+    return {"image": image, "seconds": a.seconds + b.seconds, "noise": noise}
+
+
+def errors(image, reference, mask) -> dict:
+    """The study's metrics of ``image``: ``rmse`` and ``l1`` (relative,
+    whole image), ``caustic_rmse`` and ``caustic_l1`` on ``mask`` (None
+    without one)."""
+    from si_mitsuba.study.metrics import relative_l1, relative_rmse
+
+    image = np.asarray(image, dtype=np.float64)
+    out = {"rmse": relative_rmse(image, reference), "l1": relative_l1(image, reference)}
+    out["caustic_rmse"] = None if mask is None else relative_rmse(image, reference, mask=mask)
+    out["caustic_l1"] = None if mask is None else relative_l1(image, reference, mask=mask)
+    return out
+
+
+def reference_noise(ref: dict, mask) -> dict:
+    """The reference's own relative errors (:func:`errors` of its noise
+    estimate against it)."""
+    return errors(ref["image"] + ref["noise"], ref["image"], mask)
+
+
+# ------------------------------------------------------------ the two curves
+def path_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path) -> dict:
+    """Path's metrics at each spp of ``sc.path_spps`` per seed (2, 3, ...),
+    with the render time (a warm-up render first, apart); the first seed's
+    image at each spp is written as ``<stem>_path_spp<N>.exr``."""
+    from si_mitsuba.study.images import write_exr
+    from si_mitsuba.study.references import load_scene, path_integrator, render_path
+
+    scene = load_scene(scene_file, params)
+    integrator = path_integrator(-1)
+    _, compile_seconds = render_path(scene, integrator, 1, seed=1000, progress=False)
+    rows = []
+    for spp in sc.path_spps:
+        for k, seed in enumerate(range(2, 2 + sc.path_seeds)):
+            image, t = render_path(scene, integrator, spp, seed=seed, progress=False)
+            rows.append({"spp": spp, "seed": seed, "seconds": t, **errors(image, reference, mask)})
+            if k == 0:
+                write_exr(out / f"{scene_file.stem}_path_spp{spp}.exr", image)
+    return {"rows": rows, "compile_seconds": compile_seconds}
+
+
+def median_curve(path: dict, field: str) -> tuple[list, list]:
+    """``(seconds, error)`` of path's curve: the median over seeds at each spp."""
+    t, e = [], []
+    for spp in sorted({r["spp"] for r in path["rows"]}):
+        rows = [r for r in path["rows"] if r["spp"] == spp and r[field] is not None]
+        if rows:
+            t.append(float(np.median([r["seconds"] for r in rows])))
+            e.append(float(np.median([r[field] for r in rows])))
+    return t, e
+
+
+def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path) -> dict:
+    """Our points on ``scene_file``: at each checkpoint and display spp the
+    metrics with the steps' cumulative seconds and the display's, then the
+    converged image (written as ``<stem>_si.exr``) and its metrics."""
+    from si_mitsuba.study.images import write_exr
+    from si_mitsuba.study.references import load_scene
+
+    scene = load_scene(scene_file, params)
+    integ = load_integrator(lines=sc.lines, patches=sc.patches)
+    _, first = timed(lambda: integ.step(scene, 1))  # atlas build and JIT compilation
+    timed(lambda: integ.render_mean(scene, spp=1, seed=1))  # the display's compilation
+    rows, done, elapsed = [], 1, 0.0
+    for c in checkpoints(sc.steps, sc.per_decade):
+        if c > done:
+            _, t = timed(lambda n=c - done: integ.step(scene, n))
+            elapsed, done = elapsed + t, c
+        for spp in sc.display_spps:
+            image, t = timed(lambda n=spp, s=c: integ.render_mean(scene, spp=n, seed=s))
+            rows.append(
+                {
+                    "steps": c,
+                    "spp": spp,
+                    "step_seconds": elapsed,
+                    "display_seconds": t,
+                    "seconds": elapsed + t,
+                    **errors(image, reference, mask),
+                }
+            )
+    image, t = timed(lambda: integ.render_mean(scene, spp=sc.converged_spp, seed=sc.steps + 1))
+    image = np.asarray(image)
+    write_exr(out / f"{scene_file.stem}_si.exr", image)
+    converged = {"steps": done, "spp": sc.converged_spp, "display_seconds": t, "seconds": elapsed + t}
+    return {
+        "rows": rows,
+        "converged": {**converged, **errors(image, reference, mask)},
+        "first_step_seconds": first,
+        "patches": integ.atlas.count,
+        "integrator": str(integ),
+    }
+
+
+# ------------------------------------------------------------ equal time
+def envelope_at(seconds: float, rows, field: str) -> float:
+    """The least ``field`` of ``rows`` reached by ``seconds`` of total time;
+    nan before the first point."""
+    errs = [r[field] for r in rows if r["seconds"] <= seconds and r[field] is not None]
+    return min(errs) if errs else float("nan")
+
+
+def equal_time(rows, path: dict, field: str, since: float = 0.0) -> list[tuple]:
+    """``(t, ours, path's, ratio)`` at each of our points' times ``t >=
+    since`` inside path's curve: our envelope by ``t`` against path's
+    median curve at ``t`` (log-log interpolation)."""
+    from si_mitsuba.study.runner import error_at_time
+
+    t_path, e_path = median_curve(path, field)
+    out = []
+    for t in sorted({r["seconds"] for r in rows if r["seconds"] >= since}):
+        theirs = error_at_time(t, t_path, e_path)
+        ours = envelope_at(t, rows, field)
+        if np.isfinite(theirs) and np.isfinite(ours) and theirs > 0:
+            out.append((t, ours, theirs, ours / theirs))
+    return out
+
+
+def aim_rows(si: dict, path: dict, ref_noise: dict, full: bool) -> list[tuple]:
+    """One row per aim of :data:`AIMS` that the scene has a region for:
+    ``(aim, measured, verdict)``; at the quick scale the verdicts are
+    indicative and a time aim the run does not reach is judged at the
+    times it does reach."""
+    out = []
+    quick = "" if full else " (indicative: quick scale)"
+    for region, kind, seconds, bound in AIMS:
+        field = "rmse" if region == "image" else f"{region}_rmse"
+        if si["converged"].get(field) is None:
+            continue
+        if kind == "converged":
+            e, floor = si["converged"][field], ref_noise[field]
+            beyond = float(np.sqrt(max(e * e - floor * floor, 0.0)))
+            measured = (
+                f"relative RMSE {e:.4f} after {si['converged']['steps']} steps at {si['converged']['spp']} spp; "
+                f"the reference's own {floor:.4f}; beyond it {beyond:.4f}"
+            )
+            verdict = (
+                "met" if e <= bound else "met beyond the reference's noise" if beyond <= bound else "missed"
+            ) + quick
+            out.append((f"{region}: converged relative RMSE <= {bound:g}", measured, verdict))
+        else:
+            pts = equal_time(si["rows"], path, field, since=seconds)
+            aim = f"{region}: relative RMSE <= {bound:g} x path's at equal time from {seconds:g} s on"
+            if not pts:
+                pts = equal_time(si["rows"], path, field)
+                if not pts:
+                    out.append((aim, "no time at which both curves have a value", "out of this run's range"))
+                    continue
+                worst = max(pts, key=lambda p: p[3])
+                measured = (
+                    f"the run ends before {seconds:g} s; over {pts[0][0]:.2g}-{pts[-1][0]:.2g} s the ratio is "
+                    f"{min(p[3] for p in pts):.2f}-{worst[3]:.2f} (at {pts[-1][0]:.2g} s: ours {pts[-1][1]:.4f}, "
+                    f"path {pts[-1][2]:.4f})"
+                )
+                out.append(
+                    (
+                        aim,
+                        measured,
+                        "out of this run's range: " + ("met" if worst[3] <= bound else "missed") + " where measured",
+                    )
+                )
+                continue
+            worst = max(pts, key=lambda p: p[3])
+            measured = (
+                f"ratio at most {worst[3]:.2f} (at {worst[0]:.2g} s: ours {worst[1]:.4f}, path {worst[2]:.4f}) "
+                f"over {pts[0][0]:.2g}-{pts[-1][0]:.2g} s"
+            )
+            out.append((aim, measured, ("met" if worst[3] <= bound else "missed") + quick))
+    return out
+
+
+# ------------------------------------------------------------ the study
+def scene_results(entry, sc: NonDiffuseScale, out: Path) -> dict:
+    """Everything one scene gives: its reference, region, reference noise
+    and the two curves (pieces, resumable)."""
+    from si_mitsuba.study.references import load_scene
+    from si_mitsuba.study.runner import run_pieces
+
+    name, file, params, caustic = entry
+    ref = references(name, file, params, sc, out)
+    mask = None if caustic is None else caustic_mask(load_scene(SCENE_DIR / file, params), *caustic)
+    if mask is not None and not mask.any():
+        from si_mitsuba.errors import StudyError
+
+        raise StudyError(f"{name}: the caustic region of {caustic} holds no pixel at this resolution")
+    pieces = {
+        f"path_{name}": lambda key, ckpt: path_curve(SCENE_DIR / file, params, sc, ref["image"], mask, out),
+        f"si_{name}": lambda key, ckpt: si_curve(SCENE_DIR / file, params, sc, ref["image"], mask, out),
+    }
+    settings = {k: {"scene": file, "params": params, "caustic": caustic} for k in pieces}
+    runs = run_pieces(out, pieces, desc=f"non-diffuse {name}", scale=sc, settings=settings)
+    return {
+        "reference": ref,
+        "mask": mask,
+        "noise": reference_noise(ref, mask),
+        "path": runs[f"path_{name}"],
+        "si": runs[f"si_{name}"],
+    }
+
+
+def run(out: Path, full: bool) -> list[Section]:
+    sc = scale(full)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {entry[0]: scene_results(entry, sc, out) for entry in sc.scenes}
+    figures = [_images(name, file, results[name], out) for name, file, _, _ in sc.scenes]
+    figures.append(_plot(sc, results, out))
+    converged, timing, findings = [], [], []
+    for name, _, _, _ in sc.scenes:
+        r = results[name]
+        c, n = r["si"]["converged"], r["noise"]
+        for region, field in (("image", "rmse"), ("caustic", "caustic_rmse")):
+            if c[field] is None:
+                continue
+            l1 = field.replace("rmse", "l1")
+            converged.append(
+                (
+                    name,
+                    region,
+                    f"{c[field]:.4f}",
+                    f"{c[l1]:.4f}",
+                    f"{n[field]:.4f}",
+                    f"{n[l1]:.4f}",
+                    f"{c['seconds']:.1f}",
+                )
+            )
+            for t, ours, theirs, ratio in _sampled(equal_time(r["si"]["rows"], r["path"], field)):
+                timing.append((name, region, f"{t:.2g}", f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}"))
+        for aim, measured, verdict in aim_rows(r["si"], r["path"], n, full):
+            findings.append(Finding(f"{name}: {aim}", measured, verdict))
+    text = (
+        "Stochastic iteration through ideal mirrors and glass (docs/design.md 5.14: lines continue through "
+        "delta surfaces with the BSDF's weight, the display follows the camera path through them to the first "
+        "diffuse vertex) against Mitsuba's path at max_depth -1. The reference is path at high spp as two "
+        "independent halves; half their difference estimates the reference's own error, the floor under every "
+        "measured error. Errors are relative RMSE, sqrt(sum (I-R)^2 / sum R^2), over the whole image and over "
+        "the caustic region alone: the floor pixels within the glass sphere's radius of where the line from the "
+        "light's centre through the sphere's centre meets the floor (the region is outlined in the figure). "
+        "A point's time is the steps so far plus its display; our curve is the least error reached by that time "
+        "(any steps, any display spp), compared with path's at the same time. Glossy scenes (the collection's "
+        "bsdf_spheres and material preview) are not in the study yet: the transport does not keep glossy light."
+    )
+    return [
+        Section(
+            "Non-diffuse surfaces: mirrors and glass against path",
+            text,
+            figures,
+            [
+                Table(
+                    "Converged error of the last mean at its converged spp, and the reference's own error",
+                    ("scene", "region", "rel. RMSE", "rel. L1", "reference's RMSE", "reference's L1", "seconds"),
+                    converged,
+                ),
+                Table(
+                    "Equal time: our least relative RMSE by that time, path's at that time, their ratio",
+                    ("scene", "region", "seconds", "ours", "path", "ratio"),
+                    timing,
+                ),
+            ],
+            findings,
+        )
+    ]
+
+
+def _sampled(points, most: int = 8) -> list:
+    """At most ``most`` of ``points``, spread over them, the last included."""
+    if len(points) <= most:
+        return list(points)
+    idx = np.unique(np.round(np.linspace(0, len(points) - 1, most)).astype(int))
+    return [points[i] for i in idx]
+
+
+# ------------------------------------------------------------ figures
+def _equal_time_image(name_file: str, path: dict, seconds: float, out: Path) -> tuple[np.ndarray, int]:
+    """Path's image (first seed) whose render time is nearest ``seconds``
+    (log scale), and its spp."""
+    from si_mitsuba.study.images import read_exr
+
+    first = min(r["seed"] for r in path["rows"])
+    rows = [r for r in path["rows"] if r["seed"] == first]
+    best = min(rows, key=lambda r: abs(np.log(max(r["seconds"], 1e-9) / max(seconds, 1e-9))))
+    image, _ = read_exr(out / f"{Path(name_file).stem}_path_spp{best['spp']}.exr")
+    return image, best["spp"]
+
+
+def _crop_box(mask, margin: int = 3) -> tuple[slice, slice]:
+    ii, jj = np.nonzero(mask)
+    H, W = mask.shape
+    return (
+        slice(max(0, ii.min() - margin), min(H, ii.max() + 1 + margin)),
+        slice(max(0, jj.min() - margin), min(W, jj.max() + 1 + margin)),
+    )
+
+
+def _images(name: str, file: str, r: dict, out: Path) -> Figure:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from si_mitsuba.study.images import read_exr, tone_map
+    from si_mitsuba.study.output import save_figure
+
+    ours, _ = read_exr(out / f"{Path(file).stem}_si.exr")
+    c = r["si"]["converged"]
+    theirs, spp = _equal_time_image(file, r["path"], c["seconds"], out)
+    panels = [
+        (r["reference"]["image"], f"path reference ({r['reference']['seconds']:.0f} s)"),
+        (ours, f"ours: {c['steps']} steps, {c['spp']} spp ({c['seconds']:.1f} s)\nrel. RMSE {c['rmse']:.3f}"),
+        (theirs, f"path {spp} spp, equal time\nrel. RMSE {_path_error(r['path'], spp, 'rmse'):.3f}"),
+    ]
+    mask = r["mask"]
+    rows = 2 if mask is not None else 1
+    fig, axes = plt.subplots(
+        rows,
+        4 if mask is not None else 3,
+        figsize=(13 if mask is not None else 10, 3.6 * rows),
+        layout="constrained",
+        squeeze=False,
+    )
+    for ax, (img, title) in zip(axes[0], panels):
+        ax.imshow(tone_map(img))
+        ax.set_title(title, fontsize=9)
+    if mask is not None:
+        ax = axes[0][3]
+        ax.imshow(tone_map(r["reference"]["image"]))
+        ax.contour(mask, levels=[0.5], colors="cyan", linewidths=1.2)
+        ax.set_title(f"caustic region ({int(mask.sum())} pixels)", fontsize=9)
+        rs, cs = _crop_box(mask)
+        crops = [(p[0], t) for p, t in zip(panels, ("reference", "ours", "path, equal time"))]
+        crops[1] = (crops[1][0], f"ours: caustic rel. RMSE {c['caustic_rmse']:.3f}")
+        crops[2] = (crops[2][0], f"path: caustic rel. RMSE {_path_error(r['path'], spp, 'caustic_rmse'):.3f}")
+        for ax, (img, title) in zip(axes[1], crops):
+            ax.imshow(tone_map(img[rs, cs]), interpolation="nearest")
+            ax.contour(mask[rs, cs], levels=[0.5], colors="cyan", linewidths=0.8)
+            ax.set_title(title, fontsize=9)
+        diff = np.abs(np.asarray(ours, float) - r["reference"]["image"]).mean(axis=2)
+        ax = axes[1][3]
+        im = ax.imshow(diff[rs, cs], cmap="magma", interpolation="nearest")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+        ax.set_title("|ours - reference| (caustic crop)", fontsize=9)
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    path = save_figure(fig, out / f"images_{name}.png")
+    return Figure(
+        path,
+        f"{name}: path's reference, our converged image, path at about our time, and the caustic region; "
+        "below, the caustic crop of each and our error there.",
+    )
+
+
+def _path_error(path: dict, spp: int, field: str) -> float:
+    first = min(r["seed"] for r in path["rows"])
+    return next(r[field] for r in path["rows"] if r["spp"] == spp and r["seed"] == first)
+
+
+def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from si_mitsuba.study.output import save_figure
+
+    panels = [
+        (name, region, field)
+        for name, _, _, caustic in sc.scenes
+        for region, field in (("whole image", "rmse"), ("caustic region", "caustic_rmse"))
+        if field == "rmse" or caustic is not None
+    ]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.6), layout="constrained", squeeze=False)
+    for ax, (name, region, field) in zip(axes[0], panels):
+        r = results[name]
+        ax.loglog(*median_curve(r["path"], field), "k-o", ms=3, lw=1.8, label="path")
+        rows = r["si"]["rows"]
+        for spp, marker in zip(sc.display_spps, "os^vD"):
+            pts = sorted((p["seconds"], p[field]) for p in rows if p["spp"] == spp)
+            ax.loglog(*zip(*pts), marker=marker, ms=3, lw=0.7, alpha=0.5, color="tab:blue", label=f"ours, {spp} spp")
+        env = sorted({p["seconds"] for p in rows})
+        ax.loglog(
+            env, [envelope_at(t, rows, field) for t in env], "-", color="tab:blue", lw=2, label="ours, least by then"
+        )
+        c = r["si"]["converged"]
+        ax.loglog([c["seconds"]], [c[field]], "*", color="tab:red", ms=10, label=f"ours converged ({c['spp']} spp)")
+        ax.axhline(r["noise"][field], color="gray", ls=":", label="reference's own error")
+        ax.set_title(f"{name}: {region}")
+        ax.set_xlabel("total wall time (s)")
+        ax.set_ylabel("relative RMSE vs path reference")
+        ax.grid(True, which="both", alpha=0.25)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
+    path = save_figure(fig, out / "error_time.png")
+    return Figure(
+        path,
+        "Relative RMSE against total wall time, whole image and caustic region: ours (steps plus display, "
+        "each display spp, and the least error reached by then) beside path at powers of two spp.",
+    )
