@@ -191,9 +191,16 @@ def references(name: str, file: str, params: dict, sc: NonDiffuseScale, out: Pat
 
     half = max(1, sc.ref_spp // 2)
     a, b = (path_reference(SCENE_DIR / file, spp=half, seed=s, params=params, cache_dir=out) for s in (0, 1))
-    image = (0.5 * (a.image.astype(np.float64) + b.image)).astype(np.float32)
-    noise = 0.5 * (a.image.astype(np.float64) - b.image)
-    return {"image": image, "seconds": a.seconds + b.seconds, "noise": noise}
+    return from_halves(a.image, b.image, a.seconds + b.seconds)
+
+
+def from_halves(a, b, seconds: float) -> dict:
+    """The reference of two independent halves ``a`` and ``b`` (H x W x 3):
+    ``image`` their average (float32), ``noise`` ``(a - b) / 2`` (float64),
+    whose root mean square is that of the average's own error, and
+    ``seconds``."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return {"image": (0.5 * (a + b)).astype(np.float32), "seconds": float(seconds), "noise": 0.5 * (a - b)}
 
 
 def errors(image, reference, mask) -> dict:
@@ -479,9 +486,10 @@ def _equal_time_image(name_file: str, path: dict, seconds: float, out: Path) -> 
     return image, best["spp"]
 
 
-def _crop_box(mask, margin: int = 3) -> tuple[slice, slice]:
+def _crop_box(mask) -> tuple[slice, slice]:
     ii, jj = np.nonzero(mask)
     H, W = mask.shape
+    margin = max(3, (ii.max() - ii.min() + jj.max() - jj.min()) // 4)
     return (
         slice(max(0, ii.min() - margin), min(H, ii.max() + 1 + margin)),
         slice(max(0, jj.min() - margin), min(W, jj.max() + 1 + margin)),

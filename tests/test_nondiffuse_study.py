@@ -1,0 +1,169 @@
+"""The non-diffuse study (experiments/nondiffuse.py): its metrics and
+equal-time arithmetic on answers known in closed form, its caustic region
+against the geometry computed apart, and the study at a tiny scale: it
+writes its pieces and figures, reuses them when run again, and its error
+falls with the steps."""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments import nondiffuse as nd
+from si_mitsuba.study.metrics import MetricError, relative_l1, relative_rmse
+
+
+def test_relative_rmse_and_the_region_mask_are_exact():
+    ref = np.ones((2, 2, 3))
+    img = ref.copy()
+    img[0, 0] = 3.0  # one pixel off by 2 in every channel
+    assert relative_rmse(img, ref) == pytest.approx(math.sqrt(12 / 12))
+    mask = np.array([[True, True], [False, False]])
+    assert relative_rmse(img, ref, mask=mask) == pytest.approx(math.sqrt(12 / 6))
+    assert relative_l1(img, ref, mask=mask) == pytest.approx(6 / 6)
+    assert relative_l1(img, ref, mask=~mask) == 0.0
+    with pytest.raises(MetricError, match="mask selects no pixel"):
+        relative_rmse(img, ref, mask=np.zeros((2, 2), bool))
+    with pytest.raises(MetricError, match="boolean array of the image's shape"):
+        relative_rmse(img, ref, mask=np.ones((3, 2), bool))
+
+
+def test_two_halves_estimate_the_references_own_error():
+    # halves X + n1, X + n2 with independent noise of std s: the average's
+    # error has RMS s / sqrt 2, and so has (A - B) / 2. 3 x 10^5 values: the
+    # RMS estimate's relative spread is 1 / sqrt(2 N) = 0.13 %, so 1 % is > 7 sigma.
+    rng = np.random.default_rng(5)
+    truth = rng.uniform(0.5, 1.5, (200, 500, 3))
+    s = 0.1
+    a, b = truth + rng.normal(0, s, truth.shape), truth + rng.normal(0, s, truth.shape)
+    ref = nd.from_halves(a, b, 2.0)
+    true_rms = np.sqrt(np.mean(np.square(ref["image"] - truth)))
+    assert true_rms == pytest.approx(s / math.sqrt(2), rel=0.01)
+    assert np.sqrt(np.mean(np.square(ref["noise"]))) == pytest.approx(true_rms, rel=0.01)
+    assert ref["seconds"] == 2.0 and ref["image"].dtype == np.float32
+
+
+# path: relative RMSE 0.2 at 1 s falling as 1 / sqrt(t), a line log-log, so the
+# study's log-log interpolation is exact on it
+PATH = {"rows": [{"spp": 4**k, "seed": 2, "seconds": 4.0**k, "rmse": 0.2 / 2**k} for k in range(5)]}
+
+
+def test_equal_time_compares_our_envelope_with_path_at_the_same_time():
+    rows = [{"seconds": t, "rmse": e} for t, e in ((2.0, 0.3), (8.0, 0.02), (30.0, 0.05), (300.0, 1.0))]
+    got = nd.equal_time(rows, PATH, "rmse")  # path's curve spans 1-256 s: the 300 s point is out
+    assert [p[0] for p in got] == [2.0, 8.0, 30.0]
+    assert got[0][2] == pytest.approx(0.2 / math.sqrt(2)) and got[0][3] == pytest.approx(0.3 / (0.2 / math.sqrt(2)))
+    assert got[2][1] == 0.02  # the envelope: a later, worse point does not raise it
+    assert got[2][3] == pytest.approx(0.02 / (0.2 / math.sqrt(30)))
+    assert [p[0] for p in nd.equal_time(rows, PATH, "rmse", since=10.0)] == [30.0]
+
+
+def test_the_aims_are_judged_on_the_converged_error_and_at_equal_time():
+    rows = [{"seconds": t, "rmse": 0.01, "caustic_rmse": e} for t, e in ((1.0, 0.5), (40.0, 0.01), (100.0, 0.02))]
+    path = {"rows": [dict(r, caustic_rmse=r["rmse"] * 2) for r in PATH["rows"]]}
+    si = {"rows": rows, "converged": {"rmse": 0.0249, "caustic_rmse": 0.01, "steps": 9, "spp": 4}}
+    noise = {"rmse": 0.015, "caustic_rmse": 0.001}
+    (conv, caustic) = nd.aim_rows(si, path, noise, full=True)
+    # 0.0249 > 0.02, but sqrt(0.0249^2 - 0.015^2) = 0.0199: within the aim beyond the reference's noise
+    assert conv[2] == "met beyond the reference's noise" and "beyond it 0.0199" in conv[1]
+    # from 30 s: ours 0.01 at 40 s and 100 s (envelope) against path 0.4 / sqrt(t): worst at 100 s, 0.25
+    assert caustic[2] == "met" and "ratio at most 0.25" in caustic[1]
+    short = {"rows": [r for r in path["rows"] if r["seconds"] <= 16]}  # path's curve ends at 16 s
+    (_, caustic) = nd.aim_rows(si, short, noise, full=False)
+    # only the 1 s point is compared: ratio 0.5 / 0.4 = 1.25
+    assert caustic[2] == "out of this run's range: missed where measured" and "1.25" in caustic[1]
+    si["converged"]["rmse"] = 0.05
+    assert nd.aim_rows(si, path, noise, full=False)[0][2] == "missed (indicative: quick scale)"
+
+
+def _pixel_rays(res, fov_deg=39.3077, origin=(0.0, 0.0, 3.9)):
+    """The camera of scenes/cornell_spheres.xml, apart from Mitsuba: origin,
+    unit directions through the pixel centres (looking down -z, y up, x to
+    the right, the fov on both axes of a square film)."""
+    tan = math.tan(math.radians(fov_deg) / 2)
+    c = (np.arange(res) + 0.5) / res
+    x, y = np.meshgrid((2 * c - 1) * tan, (1 - 2 * c) * tan)
+    d = np.stack([x, y, -np.ones_like(x)], axis=-1)
+    return np.array(origin), d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def _sphere_t(o, d, centre, r):
+    oc = o - np.array(centre)
+    b = np.einsum("...k,k->...", d, oc)
+    disc = b * b - (oc @ oc - r * r)
+    t = -b - np.sqrt(np.maximum(disc, 0))
+    return np.where((disc > 0) & (t > 0), t, np.inf)
+
+
+def test_the_caustic_region_is_the_floor_disk_under_the_glass_sphere():
+    from si_mitsuba.study.references import load_scene
+
+    res = 48
+    scene = load_scene(nd.SCENE_DIR / "cornell_spheres.xml", {"resx": res, "resy": res})
+    mask = nd.caustic_mask(scene, *nd.CAUSTIC)
+    # apart: the light's centre (0, 0.99, 0.01) through the glass centre (0.4, -0.65, 0.3) meets y = -1 at
+    light, centre, r = np.array([0.0, 0.99, 0.01]), np.array([0.4, -0.65, 0.3]), 0.35
+    spot = light + (centre - light) * (1.99 / 1.64)
+    o, d = _pixel_rays(res)
+    t_floor = np.where(d[..., 1] < 0, (-1.0 - o[1]) / np.minimum(d[..., 1], -1e-12), np.inf)
+    p = o + t_floor[..., None] * d
+    in_disk = np.hypot(p[..., 0] - spot[0], p[..., 2] - spot[2]) < r
+    blocked = np.minimum(_sphere_t(o, d, centre, r), _sphere_t(o, d, (-0.4, -0.65, -0.35), r)) < t_floor
+    expected = in_disk & ~blocked
+    assert expected.sum() > 20
+    assert np.count_nonzero(mask != expected) <= 1  # a pixel centre on the rim may fall either way in float32
+    with pytest.raises(ValueError, match="no shape with id 'glass'.*'glass-sphere'"):
+        nd.caustic_mask(scene, "glass", "light")
+
+
+TINY = dict(
+    scenes=nd._scenes(32),
+    patches=256,
+    lines=32,
+    steps=10,
+    display_spps=(1, 4),
+    converged_spp=16,
+    ref_spp=128,
+    path_spps=(1, 4, 16),
+)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("nondiffuse")
+    sc = nd.QUICK.replace(**TINY)
+    return out, sc, nd.scene_results(sc.scenes[0], sc, out)
+
+
+def test_the_tiny_study_writes_its_pieces_and_reuses_them(tiny):
+    out, sc, first = tiny
+    assert (out / "si_cornell_spheres.json").is_file() and (out / "path_cornell_spheres.json").is_file()
+    assert {p.name for p in out.glob("cornell_spheres_path_spp*.exr")} >= {
+        f"cornell_spheres_path_spp{s}.exr" for s in sc.path_spps
+    }
+    again = nd.scene_results(sc.scenes[0], sc, out)
+    assert again["si"]["reused"] and again["path"]["reused"]
+    assert again["si"]["converged"] == first["si"]["converged"]
+    assert np.array_equal(again["reference"]["image"], first["reference"]["image"])
+
+
+def test_the_tiny_studys_error_falls_with_the_steps_and_its_section_is_whole(tiny, monkeypatch):
+    out, sc, r = tiny
+    rows = r["si"]["rows"]
+    for field in ("rmse", "caustic_rmse", "l1"):
+        assert all(np.isfinite(x[field]) and x[field] > 0 for x in rows), field
+    one = next(x for x in rows if x["steps"] == 1 and x["spp"] == 1)
+    # 1 step, 1 spp against the converged 10 steps, 16 spp (measured: 0.40 -> 0.12 relative RMSE)
+    assert r["si"]["converged"]["rmse"] < 0.5 * one["rmse"]
+    assert 0 < r["noise"]["rmse"] < r["si"]["converged"]["rmse"]
+    monkeypatch.setattr(nd, "QUICK", sc)
+    (section,) = nd.run(out, full=False)
+    assert all(Path(f.path).is_file() for f in section.figures) and len(section.figures) == 2
+    assert [f.claim.split(": ")[1] for f in section.findings] == ["image", "caustic"]
+    cells = [str(c) for t in section.tables for row in t.rows for c in row] + [f.measured for f in section.findings]
+    assert not [c for c in cells if "nan" in c.lower()], cells
