@@ -71,6 +71,12 @@ from si_mitsuba.study.timing import timed
 
 SCENE_DIR = Path(__file__).resolve().parents[1] / "scenes"
 
+DISPLAYS = ("nee", "patch")
+"""The displays shown of one run: ``nee`` (the default: direct light by
+next-event estimation, indirect from one BSDF sample reading the solution at
+the next diffuse vertex) and ``patch`` (each visible diffuse point shows its
+patch's mean, the caustic the transport carried there included)."""
+
 CAUSTIC = ("glass-sphere", "light")
 """The caustic region's shapes (:func:`caustic_mask`): the glass sphere and
 the light, by their XML ids."""
@@ -113,8 +119,8 @@ QUICK = NonDiffuseScale(
     lines=None,
     steps=300,
     per_decade=2,
-    display_spps=(4, 16, 64),
-    converged_spp=256,
+    display_spps=(4, 16, 64, 256),
+    converged_spp=1024,
     ref_spp=2048,
     path_spps=tuple(2**k for k in range(12)),
     path_seeds=1,
@@ -255,43 +261,47 @@ def median_curve(path: dict, field: str) -> tuple[list, list]:
 
 
 def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path) -> dict:
-    """Our points on ``scene_file``: at each checkpoint and display spp the
-    metrics with the steps' cumulative seconds and the display's, then the
-    converged image (written as ``<stem>_si.exr``) and its metrics."""
+    """Our points on ``scene_file``, per display of :data:`DISPLAYS` (one
+    run; the ``patch`` display shows a copy of its mean): at each
+    checkpoint and display spp the metrics with the steps' cumulative
+    seconds and the display's, then the converged image (written as
+    ``<stem>_si_<display>.exr``) and its metrics."""
     from si_mitsuba.study.images import write_exr
     from si_mitsuba.study.references import load_scene
 
     scene = load_scene(scene_file, params)
-    integ = load_integrator(lines=sc.lines, patches=sc.patches)
-    _, first = timed(lambda: integ.step(scene, 1))  # atlas build and JIT compilation
-    timed(lambda: integ.render_mean(scene, spp=1, seed=1))  # the display's compilation
-    rows, done, elapsed = [], 1, 0.0
+    integs = {d: load_integrator(lines=sc.lines, patches=sc.patches, display=d) for d in DISPLAYS}
+    main = integs[DISPLAYS[0]]
+    _, first = timed(lambda: main.step(scene, 1))  # atlas build and JIT compilation
+    for integ in integs.values():
+        integ.prepare(scene)
+        timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))  # the display's compilation
+    shown = {d: {"rows": []} for d in DISPLAYS}
+    done, elapsed = 1, 0.0
+
+    def show(spp, seed):
+        for d, integ in integs.items():
+            if integ is not main:  # the same mean (public API)
+                integ.iteration.set_state(main.iteration.state())
+            image, t = timed(lambda i=integ: i.render_mean(scene, spp=spp, seed=seed))
+            row = {"steps": done, "spp": spp, "step_seconds": elapsed, "display_seconds": t, "seconds": elapsed + t}
+            yield d, np.asarray(image), {**row, **errors(image, reference, mask)}
+
     for c in checkpoints(sc.steps, sc.per_decade):
         if c > done:
-            _, t = timed(lambda n=c - done: integ.step(scene, n))
+            _, t = timed(lambda n=c - done: main.step(scene, n))
             elapsed, done = elapsed + t, c
         for spp in sc.display_spps:
-            image, t = timed(lambda n=spp, s=c: integ.render_mean(scene, spp=n, seed=s))
-            rows.append(
-                {
-                    "steps": c,
-                    "spp": spp,
-                    "step_seconds": elapsed,
-                    "display_seconds": t,
-                    "seconds": elapsed + t,
-                    **errors(image, reference, mask),
-                }
-            )
-    image, t = timed(lambda: integ.render_mean(scene, spp=sc.converged_spp, seed=sc.steps + 1))
-    image = np.asarray(image)
-    write_exr(out / f"{scene_file.stem}_si.exr", image)
-    converged = {"steps": done, "spp": sc.converged_spp, "display_seconds": t, "seconds": elapsed + t}
+            for d, _, row in show(spp, c):
+                shown[d]["rows"].append(row)
+    for d, image, row in show(sc.converged_spp, sc.steps + 1):
+        write_exr(out / f"{scene_file.stem}_si_{d}.exr", image)
+        shown[d]["converged"] = row
     return {
-        "rows": rows,
-        "converged": {**converged, **errors(image, reference, mask)},
+        "displays": shown,
         "first_step_seconds": first,
-        "patches": integ.atlas.count,
-        "integrator": str(integ),
+        "patches": main.atlas.count,
+        "integrator": str(main),
     }
 
 
@@ -411,26 +421,21 @@ def run(out: Path, full: bool) -> list[Section]:
     converged, timing, findings = [], [], []
     for name, _, _, _ in sc.scenes:
         r = results[name]
-        c, n = r["si"]["converged"], r["noise"]
-        for region, field in (("image", "rmse"), ("caustic", "caustic_rmse")):
-            if c[field] is None:
-                continue
-            l1 = field.replace("rmse", "l1")
-            converged.append(
-                (
-                    name,
-                    region,
-                    f"{c[field]:.4f}",
-                    f"{c[l1]:.4f}",
-                    f"{n[field]:.4f}",
-                    f"{n[l1]:.4f}",
-                    f"{c['seconds']:.1f}",
+        n = r["noise"]
+        for d in DISPLAYS:
+            si = r["si"]["displays"][d]
+            c = si["converged"]
+            for region, field in (("image", "rmse"), ("caustic", "caustic_rmse")):
+                if c[field] is None:
+                    continue
+                l1 = field.replace("rmse", "l1")
+                converged.append(
+                    (name, d, region, f"{c[field]:.4f}", f"{c[l1]:.4f}", f"{n[field]:.4f}", f"{n[l1]:.4f}")
                 )
-            )
-            for t, ours, theirs, ratio in _sampled(equal_time(r["si"]["rows"], r["path"], field)):
-                timing.append((name, region, f"{t:.2g}", f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}"))
-        for aim, measured, verdict in aim_rows(r["si"], r["path"], n, full):
-            findings.append(Finding(f"{name}: {aim}", measured, verdict))
+                for t, ours, theirs, ratio in _sampled(equal_time(si["rows"], r["path"], field)):
+                    timing.append((name, d, region, f"{t:.2g}", f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}"))
+            for aim, measured, verdict in aim_rows(si, r["path"], n, full):
+                findings.append(Finding(f"{name}, {d} display: {aim}", measured, verdict))
     text = (
         "Stochastic iteration through ideal mirrors and glass (docs/design.md 5.14: lines continue through "
         "delta surfaces with the BSDF's weight, the display follows the camera path through them to the first "
@@ -440,8 +445,12 @@ def run(out: Path, full: bool) -> list[Section]:
         "the caustic region alone: the floor pixels within the glass sphere's radius of where the line from the "
         "light's centre through the sphere's centre meets the floor (the region is outlined in the figure). "
         "A point's time is the steps so far plus its display; our curve is the least error reached by that time "
-        "(any steps, any display spp), compared with path's at the same time. Glossy scenes (the collection's "
-        "bsdf_spheres and material preview) are not in the study yet: the transport does not keep glossy light."
+        "(any steps, any display spp), compared with path's at the same time. Two displays of one run: nee "
+        "(the default) reads the solution only at the vertex after the visible point, so on the floor under the "
+        "glass it gathers the caustic itself by its BSDF sample through the sphere, as path does; patch shows "
+        "each visible patch's mean, which holds the caustic the lines carried through the glass. Glossy scenes "
+        "(the collection's bsdf_spheres and material preview) are not in the study yet: the transport does not "
+        "keep glossy light."
     )
     return [
         Section(
@@ -451,12 +460,12 @@ def run(out: Path, full: bool) -> list[Section]:
             [
                 Table(
                     "Converged error of the last mean at its converged spp, and the reference's own error",
-                    ("scene", "region", "rel. RMSE", "rel. L1", "reference's RMSE", "reference's L1", "seconds"),
+                    ("scene", "display", "region", "rel. RMSE", "rel. L1", "reference's RMSE", "reference's L1"),
                     converged,
                 ),
                 Table(
                     "Equal time: our least relative RMSE by that time, path's at that time, their ratio",
-                    ("scene", "region", "seconds", "ours", "path", "ratio"),
+                    ("scene", "display", "region", "seconds", "ours", "path", "ratio"),
                     timing,
                 ),
             ],
@@ -505,52 +514,43 @@ def _images(name: str, file: str, r: dict, out: Path) -> Figure:
     from si_mitsuba.study.images import read_exr, tone_map
     from si_mitsuba.study.output import save_figure
 
-    ours, _ = read_exr(out / f"{Path(file).stem}_si.exr")
-    c = r["si"]["converged"]
-    theirs, spp = _equal_time_image(file, r["path"], c["seconds"], out)
-    panels = [
-        (r["reference"]["image"], f"path reference ({r['reference']['seconds']:.0f} s)"),
-        (ours, f"ours: {c['steps']} steps, {c['spp']} spp ({c['seconds']:.1f} s)\nrel. RMSE {c['rmse']:.3f}"),
-        (theirs, f"path {spp} spp, equal time\nrel. RMSE {_path_error(r['path'], spp, 'rmse'):.3f}"),
-    ]
     mask = r["mask"]
+    shown = r["si"]["displays"]
+    c0 = shown[DISPLAYS[0]]["converged"]
+    theirs, spp = _equal_time_image(file, r["path"], c0["seconds"], out)
+    panels = [(r["reference"]["image"], f"path reference ({r['reference']['seconds']:.0f} s)", None)]
+    for d in DISPLAYS:
+        c = shown[d]["converged"]
+        image, _ = read_exr(out / f"{Path(file).stem}_si_{d}.exr")
+        title = f"ours, {d}: {c['steps']} steps, {c['spp']} spp ({c['seconds']:.1f} s)\nrel. RMSE {c['rmse']:.3f}"
+        panels.append((image, title, c.get("caustic_rmse")))
+    path_title = f"path {spp} spp, about our time\nrel. RMSE {_path_error(r['path'], spp, 'rmse'):.3f}"
+    panels.append((theirs, path_title, _path_error(r["path"], spp, "caustic_rmse")))
+    cols = len(panels) + (mask is not None)
     rows = 2 if mask is not None else 1
-    fig, axes = plt.subplots(
-        rows,
-        4 if mask is not None else 3,
-        figsize=(13 if mask is not None else 10, 3.6 * rows),
-        layout="constrained",
-        squeeze=False,
-    )
-    for ax, (img, title) in zip(axes[0], panels):
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.5 * rows), layout="constrained", squeeze=False)
+    for ax, (img, title, _) in zip(axes[0], panels):
         ax.imshow(tone_map(img))
-        ax.set_title(title, fontsize=9)
+        ax.set_title(title, fontsize=8)
     if mask is not None:
-        ax = axes[0][3]
+        ax = axes[0][-1]
         ax.imshow(tone_map(r["reference"]["image"]))
-        ax.contour(mask, levels=[0.5], colors="cyan", linewidths=1.2)
-        ax.set_title(f"caustic region ({int(mask.sum())} pixels)", fontsize=9)
+        ax.contour(mask, levels=[0.5], colors="cyan", linewidths=1.0)
+        ax.set_title(f"caustic region ({int(mask.sum())} pixels)", fontsize=8)
         rs, cs = _crop_box(mask)
-        crops = [(p[0], t) for p, t in zip(panels, ("reference", "ours", "path, equal time"))]
-        crops[1] = (crops[1][0], f"ours: caustic rel. RMSE {c['caustic_rmse']:.3f}")
-        crops[2] = (crops[2][0], f"path: caustic rel. RMSE {_path_error(r['path'], spp, 'caustic_rmse'):.3f}")
-        for ax, (img, title) in zip(axes[1], crops):
+        for k, (ax, (img, _, e)) in enumerate(zip(axes[1], panels)):
             ax.imshow(tone_map(img[rs, cs]), interpolation="nearest")
             ax.contour(mask[rs, cs], levels=[0.5], colors="cyan", linewidths=0.8)
-            ax.set_title(title, fontsize=9)
-        diff = np.abs(np.asarray(ours, float) - r["reference"]["image"]).mean(axis=2)
-        ax = axes[1][3]
-        im = ax.imshow(diff[rs, cs], cmap="magma", interpolation="nearest")
-        fig.colorbar(im, ax=ax, shrink=0.8)
-        ax.set_title("|ours - reference| (caustic crop)", fontsize=9)
+            ax.set_title("reference, caustic crop" if k == 0 else f"caustic rel. RMSE {e:.3f}", fontsize=8)
+        axes[1][-1].axis("off")
     for ax in axes.ravel():
         ax.set_xticks([])
         ax.set_yticks([])
     path = save_figure(fig, out / f"images_{name}.png")
     return Figure(
         path,
-        f"{name}: path's reference, our converged image, path at about our time, and the caustic region; "
-        "below, the caustic crop of each and our error there.",
+        f"{name}: path's reference, our converged images ({', '.join(DISPLAYS)} displays of one run), path at "
+        "about the nee image's total time, and the caustic region; below, the caustic crop of each.",
     )
 
 
@@ -577,26 +577,28 @@ def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
     for ax, (name, region, field) in zip(axes[0], panels):
         r = results[name]
         ax.loglog(*median_curve(r["path"], field), "k-o", ms=3, lw=1.8, label="path")
-        rows = r["si"]["rows"]
-        for spp, marker in zip(sc.display_spps, "os^vD"):
-            pts = sorted((p["seconds"], p[field]) for p in rows if p["spp"] == spp)
-            ax.loglog(*zip(*pts), marker=marker, ms=3, lw=0.7, alpha=0.5, color="tab:blue", label=f"ours, {spp} spp")
-        env = sorted({p["seconds"] for p in rows})
-        ax.loglog(
-            env, [envelope_at(t, rows, field) for t in env], "-", color="tab:blue", lw=2, label="ours, least by then"
-        )
-        c = r["si"]["converged"]
-        ax.loglog([c["seconds"]], [c[field]], "*", color="tab:red", ms=10, label=f"ours converged ({c['spp']} spp)")
+        for d, colour in zip(DISPLAYS, ("tab:blue", "tab:orange")):
+            rows = r["si"]["displays"][d]["rows"]
+            for spp, marker in zip(sc.display_spps, "os^vD"):
+                pts = sorted((p["seconds"], p[field]) for p in rows if p["spp"] == spp)
+                faint = {"ms": 3, "lw": 0.7, "alpha": 0.45, "color": colour}
+                ax.loglog(*zip(*pts), marker=marker, label=f"{d}, {spp} spp", **faint)
+            env = sorted({p["seconds"] for p in rows})
+            least = [envelope_at(t, rows, field) for t in env]
+            ax.loglog(env, least, "-", color=colour, lw=2, label=f"{d}, least by then")
+            c = r["si"]["displays"][d]["converged"]
+            ax.loglog([c["seconds"]], [c[field]], "*", color=colour, mec="k", ms=11, label=f"{d}, {c['spp']} spp last")
         ax.axhline(r["noise"][field], color="gray", ls=":", label="reference's own error")
         ax.set_title(f"{name}: {region}")
         ax.set_xlabel("total wall time (s)")
         ax.set_ylabel("relative RMSE vs path reference")
         ax.grid(True, which="both", alpha=0.25)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
+    fig.legend(handles, labels, loc="outside lower center", ncol=6, fontsize=8)
     path = save_figure(fig, out / "error_time.png")
     return Figure(
         path,
         "Relative RMSE against total wall time, whole image and caustic region: ours (steps plus display, "
-        "each display spp, and the least error reached by then) beside path at powers of two spp.",
+        "each display and display spp, and the least error reached by then; the star: the last mean at the "
+        "converged spp) beside path at powers of two spp; dotted: the reference's own error.",
     )

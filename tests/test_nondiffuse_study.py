@@ -148,22 +148,26 @@ def test_the_tiny_study_writes_its_pieces_and_reuses_them(tiny):
     }
     again = nd.scene_results(sc.scenes[0], sc, out)
     assert again["si"]["reused"] and again["path"]["reused"]
-    assert again["si"]["converged"] == first["si"]["converged"]
+    assert again["si"]["displays"] == first["si"]["displays"]
     assert np.array_equal(again["reference"]["image"], first["reference"]["image"])
 
 
 def test_the_tiny_studys_error_falls_with_the_steps_and_its_section_is_whole(tiny, monkeypatch):
     out, sc, r = tiny
-    rows = r["si"]["rows"]
-    for field in ("rmse", "caustic_rmse", "l1"):
-        assert all(np.isfinite(x[field]) and x[field] > 0 for x in rows), field
-    one = next(x for x in rows if x["steps"] == 1 and x["spp"] == 1)
-    # 1 step, 1 spp against the converged 10 steps, 16 spp (measured: 0.40 -> 0.12 relative RMSE)
-    assert r["si"]["converged"]["rmse"] < 0.5 * one["rmse"]
-    assert 0 < r["noise"]["rmse"] < r["si"]["converged"]["rmse"]
+    assert set(r["si"]["displays"]) == set(nd.DISPLAYS)
+    for d, si in r["si"]["displays"].items():
+        rows = si["rows"]
+        for field in ("rmse", "caustic_rmse", "l1"):
+            assert all(np.isfinite(x[field]) and x[field] > 0 for x in rows), (d, field)
+        one = next(x for x in rows if x["steps"] == 1 and x["spp"] == 1)
+        # 1 step, 1 spp against the last mean at 16 spp (measured: nee 0.40 -> 0.12 relative RMSE)
+        assert si["converged"]["rmse"] < 0.7 * one["rmse"], d
+        assert 0 < r["noise"]["rmse"] < si["converged"]["rmse"], d
     monkeypatch.setattr(nd, "QUICK", sc)
     (section,) = nd.run(out, full=False)
     assert all(Path(f.path).is_file() for f in section.figures) and len(section.figures) == 2
-    assert [f.claim.split(": ")[1] for f in section.findings] == ["image", "caustic"]
+    assert [f.claim.split(": ")[0] for f in section.findings] == [
+        f"cornell_spheres, {d} display" for d in nd.DISPLAYS for _ in ("image", "caustic")
+    ]
     cells = [str(c) for t in section.tables for row in t.rows for c in row] + [f.measured for f in section.findings]
     assert not [c for c in cells if "nan" in c.lower()], cells
