@@ -117,12 +117,12 @@ QUICK = NonDiffuseScale(
     scenes=_scenes(96),
     patches=16384,
     lines=None,
-    steps=300,
+    steps=100,
     per_decade=2,
     display_spps=(4, 16, 64, 256),
     converged_spp=1024,
     ref_spp=2048,
-    path_spps=tuple(2**k for k in range(12)),
+    path_spps=tuple(2**k for k in range(11)),
     path_seeds=1,
 )
 FULL = NonDiffuseScale(
@@ -306,6 +306,11 @@ def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mas
 
 
 # ------------------------------------------------------------ equal time
+def points(si: dict) -> list:
+    """Every point of one display: its checkpoints' and its converged image's."""
+    return [*si["rows"], si["converged"]]
+
+
 def envelope_at(seconds: float, rows, field: str) -> float:
     """The least ``field`` of ``rows`` reached by ``seconds`` of total time;
     nan before the first point."""
@@ -352,10 +357,10 @@ def aim_rows(si: dict, path: dict, ref_noise: dict, full: bool) -> list[tuple]:
             ) + quick
             out.append((f"{region}: converged relative RMSE <= {bound:g}", measured, verdict))
         else:
-            pts = equal_time(si["rows"], path, field, since=seconds)
+            pts = equal_time(points(si), path, field, since=seconds)
             aim = f"{region}: relative RMSE <= {bound:g} x path's at equal time from {seconds:g} s on"
             if not pts:
-                pts = equal_time(si["rows"], path, field)
+                pts = equal_time(points(si), path, field)
                 if not pts:
                     out.append((aim, "no time at which both curves have a value", "out of this run's range"))
                     continue
@@ -432,7 +437,7 @@ def run(out: Path, full: bool) -> list[Section]:
                 converged.append(
                     (name, d, region, f"{c[field]:.4f}", f"{c[l1]:.4f}", f"{n[field]:.4f}", f"{n[l1]:.4f}")
                 )
-                for t, ours, theirs, ratio in _sampled(equal_time(si["rows"], r["path"], field)):
+                for t, ours, theirs, ratio in _sampled(equal_time(points(si), r["path"], field)):
                     timing.append((name, d, region, f"{t:.2g}", f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}"))
             for aim, measured, verdict in aim_rows(si, r["path"], n, full):
                 findings.append(Finding(f"{name}, {d} display: {aim}", measured, verdict))
@@ -528,7 +533,18 @@ def _images(name: str, file: str, r: dict, out: Path) -> Figure:
     panels.append((theirs, path_title, _path_error(r["path"], spp, "caustic_rmse")))
     cols = len(panels) + (mask is not None)
     rows = 2 if mask is not None else 1
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.5 * rows), layout="constrained", squeeze=False)
+    ratios = [1.0]
+    if mask is not None:
+        rs, cs = _crop_box(mask)
+        ratios.append(max(0.3, (rs.stop - rs.start) / (cs.stop - cs.start)))
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=(3.2 * cols, 3.4 * sum(ratios) + 0.6),
+        layout="constrained",
+        squeeze=False,
+        gridspec_kw={"height_ratios": ratios},
+    )
     for ax, (img, title, _) in zip(axes[0], panels):
         ax.imshow(tone_map(img))
         ax.set_title(title, fontsize=8)
@@ -537,7 +553,6 @@ def _images(name: str, file: str, r: dict, out: Path) -> Figure:
         ax.imshow(tone_map(r["reference"]["image"]))
         ax.contour(mask, levels=[0.5], colors="cyan", linewidths=1.0)
         ax.set_title(f"caustic region ({int(mask.sum())} pixels)", fontsize=8)
-        rs, cs = _crop_box(mask)
         for k, (ax, (img, _, e)) in enumerate(zip(axes[1], panels)):
             ax.imshow(tone_map(img[rs, cs]), interpolation="nearest")
             ax.contour(mask[rs, cs], levels=[0.5], colors="cyan", linewidths=0.8)
@@ -583,8 +598,9 @@ def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
                 pts = sorted((p["seconds"], p[field]) for p in rows if p["spp"] == spp)
                 faint = {"ms": 3, "lw": 0.7, "alpha": 0.45, "color": colour}
                 ax.loglog(*zip(*pts), marker=marker, label=f"{d}, {spp} spp", **faint)
-            env = sorted({p["seconds"] for p in rows})
-            least = [envelope_at(t, rows, field) for t in env]
+            every = points(r["si"]["displays"][d])
+            env = sorted({p["seconds"] for p in every})
+            least = [envelope_at(t, every, field) for t in env]
             ax.loglog(env, least, "-", color=colour, lw=2, label=f"{d}, least by then")
             c = r["si"]["displays"][d]["converged"]
             ax.loglog([c["seconds"]], [c[field]], "*", color=colour, mec="k", ms=11, label=f"{d}, {c['spp']} spp last")

@@ -66,7 +66,7 @@ def test_equal_time_compares_our_envelope_with_path_at_the_same_time():
 def test_the_aims_are_judged_on_the_converged_error_and_at_equal_time():
     rows = [{"seconds": t, "rmse": 0.01, "caustic_rmse": e} for t, e in ((1.0, 0.5), (40.0, 0.01), (100.0, 0.02))]
     path = {"rows": [dict(r, caustic_rmse=r["rmse"] * 2) for r in PATH["rows"]]}
-    si = {"rows": rows, "converged": {"rmse": 0.0249, "caustic_rmse": 0.01, "steps": 9, "spp": 4}}
+    si = {"rows": rows, "converged": {"seconds": 100.0, "rmse": 0.0249, "caustic_rmse": 0.01, "steps": 9, "spp": 4}}
     noise = {"rmse": 0.015, "caustic_rmse": 0.001}
     (conv, caustic) = nd.aim_rows(si, path, noise, full=True)
     # 0.0249 > 0.02, but sqrt(0.0249^2 - 0.015^2) = 0.0199: within the aim beyond the reference's noise
