@@ -87,9 +87,10 @@ def _scenes(res: int) -> tuple:
     is :data:`CAUSTIC` or None (no region measured apart)."""
     return (
         ("cornell_spheres", "cornell_spheres.xml", {"resx": res, "resy": res, "spp": 4}, CAUSTIC),
-        # Glossy scenes join here, one line each, once the transport keeps glossy light (issue 22, item 2):
-        # the collection's bsdf_spheres-like scenes and Mitsuba's material preview, e.g.
-        # ("matpreview", "/tmp/mitsuba-data/scenes/matpreview/scene.xml", {"resx": res, "resy": res}, None),
+        # Glossy scenes join here, one line each, once the transport keeps glossy light (issue 22, item 2; a
+        # file may be an absolute path into Mitsuba's collection, mitsuba-data), e.g.
+        # ("matpreview", f"{DATA}/scenes/matpreview/matpreview.xml", {"width": res, "height": res}, None),
+        # ("roughdielectric", f"{DATA}/tests/scenes/bsdf_spheres/test_roughdielectric_path.xml", {}, None),
     )
 
 
@@ -121,7 +122,7 @@ QUICK = NonDiffuseScale(
     per_decade=2,
     display_spps=(4, 16, 64, 256),
     converged_spp=1024,
-    ref_spp=2048,
+    ref_spp=4096,
     path_spps=tuple(2**k for k in range(11)),
     path_seeds=1,
 )
@@ -479,7 +480,7 @@ def run(out: Path, full: bool) -> list[Section]:
     ]
 
 
-def _sampled(points, most: int = 8) -> list:
+def _sampled(points, most: int = 5) -> list:
     """At most ``most`` of ``points``, spread over them, the last included."""
     if len(points) <= most:
         return list(points)
