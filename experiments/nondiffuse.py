@@ -51,11 +51,15 @@ the caustic's error at most half of path's at every compared time from
 30 s on (at the full scale; the quick scale's run ends earlier and reports
 what it sees).
 
-Writes per scene the pieces ``path_<scene>.json`` (path's curve, one EXR per
-spp of its first seed) and ``si_<scene>.json`` (our points), the two
-reference halves, ``images_<scene>.png`` (reference, ours converged, path
-at equal time, the region; the caustic crop below) and
-``error_time.png``.
+Path's renders and our checkpoints run interleaved, one after the other
+(:func:`interleave`), so that a shared machine's changing load weighs on
+both curves alike.
+
+Writes per scene the piece ``curves_<scene>.json`` (path's curve, with one
+EXR per spp of its first seed, and our points, with the converged image of
+each display as EXR), the two reference halves, ``images_<scene>.png``
+(the reference, our converged images, path at about our time, the region;
+the caustic crops below) and ``error_time.png``.
 """
 
 from __future__ import annotations
@@ -230,10 +234,11 @@ def reference_noise(ref: dict, mask) -> dict:
 
 
 # ------------------------------------------------------------ the two curves
-def path_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path) -> dict:
+def path_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path):
     """Path's metrics at each spp of ``sc.path_spps`` per seed (2, 3, ...),
     with the render time (a warm-up render first, apart); the first seed's
-    image at each spp is written as ``<stem>_path_spp<N>.exr``."""
+    image at each spp is written as ``<stem>_path_spp<N>.exr``. A generator
+    (:func:`interleave`): it yields after each spp and returns its dict."""
     from si_mitsuba.study.images import write_exr
     from si_mitsuba.study.references import load_scene, path_integrator, render_path
 
@@ -247,6 +252,7 @@ def path_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, m
             rows.append({"spp": spp, "seed": seed, "seconds": t, **errors(image, reference, mask)})
             if k == 0:
                 write_exr(out / f"{scene_file.stem}_path_spp{spp}.exr", image)
+        yield
     return {"rows": rows, "compile_seconds": compile_seconds}
 
 
@@ -261,12 +267,14 @@ def median_curve(path: dict, field: str) -> tuple[list, list]:
     return t, e
 
 
-def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path) -> dict:
+def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path):
     """Our points on ``scene_file``, per display of :data:`DISPLAYS` (one
     run; the ``patch`` display shows a copy of its mean): at each
     checkpoint and display spp the metrics with the steps' cumulative
     seconds and the display's, then the converged image (written as
-    ``<stem>_si_<display>.exr``) and its metrics."""
+    ``<stem>_si_<display>.exr``) and its metrics. A generator
+    (:func:`interleave`): it yields after each checkpoint and returns its
+    dict."""
     from si_mitsuba.study.images import write_exr
     from si_mitsuba.study.references import load_scene
 
@@ -295,6 +303,7 @@ def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mas
         for spp in sc.display_spps:
             for d, _, row in show(spp, c):
                 shown[d]["rows"].append(row)
+        yield
     for d, image, row in show(sc.converged_spp, sc.steps + 1):
         write_exr(out / f"{scene_file.stem}_si_{d}.exr", image)
         shown[d]["converged"] = row
@@ -304,6 +313,31 @@ def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mas
         "patches": main.atlas.count,
         "integrator": str(main),
     }
+
+
+def interleave(*runs) -> list:
+    """Advance the generators ``runs`` in turn, one yield each, until all
+    are done; their return values. Path's renders and our steps then share
+    the machine's load alike (a shared machine's load changes within a
+    minute)."""
+    results, live = [None] * len(runs), list(enumerate(runs))
+    while live:
+        for k, run in list(live):
+            try:
+                next(run)
+            except StopIteration as stop:
+                results[k] = stop.value
+                live.remove((k, run))
+    return results
+
+
+def curves(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path) -> dict:
+    """Path's curve and ours on one scene, interleaved (:func:`interleave`):
+    ``{"path": ..., "si": ...}``."""
+    path, si = interleave(
+        path_curve(scene_file, params, sc, reference, mask, out), si_curve(scene_file, params, sc, reference, mask, out)
+    )
+    return {"path": path, "si": si}
 
 
 # ------------------------------------------------------------ equal time
@@ -402,18 +436,17 @@ def scene_results(entry, sc: NonDiffuseScale, out: Path) -> dict:
         from si_mitsuba.errors import StudyError
 
         raise StudyError(f"{name}: the caustic region of {caustic} holds no pixel at this resolution")
-    pieces = {
-        f"path_{name}": lambda key, ckpt: path_curve(SCENE_DIR / file, params, sc, ref["image"], mask, out),
-        f"si_{name}": lambda key, ckpt: si_curve(SCENE_DIR / file, params, sc, ref["image"], mask, out),
-    }
-    settings = {k: {"scene": file, "params": params, "caustic": caustic} for k in pieces}
-    runs = run_pieces(out, pieces, desc=f"non-diffuse {name}", scale=sc, settings=settings)
+    key = f"curves_{name}"
+    pieces = {key: lambda key, ckpt: curves(SCENE_DIR / file, params, sc, ref["image"], mask, out)}
+    settings = {key: {"scene": file, "params": params, "caustic": caustic}}
+    (run,) = run_pieces(out, pieces, desc=f"non-diffuse {name}", scale=sc, settings=settings).values()
     return {
         "reference": ref,
         "mask": mask,
         "noise": reference_noise(ref, mask),
-        "path": runs[f"path_{name}"],
-        "si": runs[f"si_{name}"],
+        "path": run["path"],
+        "si": run["si"],
+        "reused": run["reused"],
     }
 
 

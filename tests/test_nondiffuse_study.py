@@ -81,6 +81,19 @@ def test_the_aims_are_judged_on_the_converged_error_and_at_equal_time():
     assert nd.aim_rows(si, path, noise, full=False)[0][2] == "missed (indicative: quick scale)"
 
 
+def test_interleave_takes_one_yield_of_each_in_turn():
+    log = []
+
+    def run(name, n):
+        for k in range(n):
+            log.append((name, k))
+            yield
+        return name * n
+
+    assert nd.interleave(run("a", 3), run("b", 1)) == ["aaa", "b"]
+    assert log == [("a", 0), ("b", 0), ("a", 1), ("a", 2)]
+
+
 def _pixel_rays(res, fov_deg=39.3077, origin=(0.0, 0.0, 3.9)):
     """The camera of scenes/cornell_spheres.xml, apart from Mitsuba: origin,
     unit directions through the pixel centres (looking down -z, y up, x to
@@ -142,12 +155,12 @@ def tiny(tmp_path_factory):
 
 def test_the_tiny_study_writes_its_pieces_and_reuses_them(tiny):
     out, sc, first = tiny
-    assert (out / "si_cornell_spheres.json").is_file() and (out / "path_cornell_spheres.json").is_file()
+    assert (out / "curves_cornell_spheres.json").is_file() and not first["reused"]
     assert {p.name for p in out.glob("cornell_spheres_path_spp*.exr")} >= {
         f"cornell_spheres_path_spp{s}.exr" for s in sc.path_spps
     }
     again = nd.scene_results(sc.scenes[0], sc, out)
-    assert again["si"]["reused"] and again["path"]["reused"]
+    assert again["reused"]
     assert again["si"]["displays"] == first["si"]["displays"]
     assert np.array_equal(again["reference"]["image"], first["reference"]["image"])
 
