@@ -44,7 +44,8 @@ region over the reference.
 
 **Equal time.** Our error at time ``t`` is the lower envelope of our points
 (the least error reached by ``t`` over steps and display spp); path's is
-its curve interpolated log-log at ``t`` (no extrapolation:
+the least error its renders reached by ``t`` (:func:`path_front`),
+interpolated log-log (no extrapolation:
 :func:`si_mitsuba.study.runner.error_at_time`). The aims (:data:`AIMS`):
 the converged whole-image error within 2 % relative RMSE of ``path``, and
 the caustic's error at most half of path's at every compared time from
@@ -267,6 +268,20 @@ def median_curve(path: dict, field: str) -> tuple[list, list]:
     return t, e
 
 
+def path_front(path: dict, field: str) -> tuple[list, list]:
+    """Path's curve as the study compares it: of :func:`median_curve`'s
+    points in order of time, those below every faster one (the least error
+    reached by that time, as for our points); a render slowed by the
+    machine's load then does not bend the curve up."""
+    t, e = median_curve(path, field)
+    front_t, front_e = [], []
+    for ti, ei in sorted(zip(t, e)):
+        if not front_e or ei < front_e[-1]:
+            front_t.append(ti)
+            front_e.append(ei)
+    return front_t, front_e
+
+
 def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path):
     """Our points on ``scene_file``, per display of :data:`DISPLAYS` (one
     run; the ``patch`` display shows a copy of its mean): at each
@@ -356,10 +371,10 @@ def envelope_at(seconds: float, rows, field: str) -> float:
 def equal_time(rows, path: dict, field: str, since: float = 0.0) -> list[tuple]:
     """``(t, ours, path's, ratio)`` at each of our points' times ``t >=
     since`` inside path's curve: our envelope by ``t`` against path's
-    median curve at ``t`` (log-log interpolation)."""
+    curve (:func:`path_front`) at ``t`` (log-log interpolation)."""
     from si_mitsuba.study.runner import error_at_time
 
-    t_path, e_path = median_curve(path, field)
+    t_path, e_path = path_front(path, field)
     out = []
     for t in sorted({r["seconds"] for r in rows if r["seconds"] >= since}):
         theirs = error_at_time(t, t_path, e_path)
@@ -625,7 +640,8 @@ def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.6), layout="constrained", squeeze=False)
     for ax, (name, region, field) in zip(axes[0], panels):
         r = results[name]
-        ax.loglog(*median_curve(r["path"], field), "k-o", ms=3, lw=1.8, label="path")
+        ax.loglog(*median_curve(r["path"], field), "ko", ms=3, label="path, each spp")
+        ax.loglog(*path_front(r["path"], field), "k-", lw=1.8, label="path, least by then")
         for d, colour in zip(DISPLAYS, ("tab:blue", "tab:orange")):
             rows = r["si"]["displays"][d]["rows"]
             for spp, marker in zip(sc.display_spps, "os^vD"):

@@ -63,6 +63,18 @@ def test_equal_time_compares_our_envelope_with_path_at_the_same_time():
     assert [p[0] for p in nd.equal_time(rows, PATH, "rmse", since=10.0)] == [30.0]
 
 
+def test_paths_curve_is_the_least_error_reached_by_that_time():
+    rows = [
+        {"spp": n, "seed": 2, "seconds": t, "rmse": e} for n, t, e in ((1, 1.0, 0.3), (2, 0.5, 0.4), (4, 2.0, 0.35))
+    ]
+    rows += [
+        {"spp": 8, "seed": s, "seconds": t, "rmse": e} for s, t, e in ((2, 3.0, 0.1), (3, 5.0, 0.2), (4, 4.0, 0.3))
+    ]
+    # spp 8: the median over its three seeds, 4 s and 0.2; spp 4 (slower than spp 1, and worse) is left out
+    assert nd.median_curve({"rows": rows}, "rmse") == ([1.0, 0.5, 2.0, 4.0], [0.3, 0.4, 0.35, 0.2])
+    assert nd.path_front({"rows": rows}, "rmse") == ([0.5, 1.0, 4.0], [0.4, 0.3, 0.2])
+
+
 def test_the_aims_are_judged_on_the_converged_error_and_at_equal_time():
     rows = [{"seconds": t, "rmse": 0.01, "caustic_rmse": e} for t, e in ((1.0, 0.5), (40.0, 0.01), (100.0, 0.02))]
     path = {"rows": [dict(r, caustic_rmse=r["rmse"] * 2) for r in PATH["rows"]]}
