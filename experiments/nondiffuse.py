@@ -596,16 +596,16 @@ def _images(name: str, file: str, r: dict, out: Path) -> Figure:
     )
     for ax, (img, title, _) in zip(axes[0], panels):
         ax.imshow(tone_map(img))
-        ax.set_title(title, fontsize=8)
+        ax.set_title(title, fontsize=9)
     if mask is not None:
         ax = axes[0][-1]
         ax.imshow(tone_map(r["reference"]["image"]))
         ax.contour(mask, levels=[0.5], colors="cyan", linewidths=1.0)
-        ax.set_title(f"caustic region ({int(mask.sum())} pixels)", fontsize=8)
+        ax.set_title(f"caustic region ({int(mask.sum())} pixels)", fontsize=9)
         for k, (ax, (img, _, e)) in enumerate(zip(axes[1], panels)):
             ax.imshow(tone_map(img[rs, cs]), interpolation="nearest")
             ax.contour(mask[rs, cs], levels=[0.5], colors="cyan", linewidths=0.8)
-            ax.set_title("reference, caustic crop" if k == 0 else f"caustic rel. RMSE {e:.3f}", fontsize=8)
+            ax.set_title("reference, caustic crop" if k == 0 else f"caustic rel. RMSE {e:.3f}", fontsize=9)
         axes[1][-1].axis("off")
     for ax in axes.ravel():
         ax.set_xticks([])
@@ -666,5 +666,6 @@ def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
         path,
         "Relative RMSE against total wall time, whole image and caustic region: ours (steps plus display, "
         "each display and display spp, and the least error reached by then; the star: the last mean at the "
-        "converged spp) beside path at powers of two spp; dotted: the reference's own error.",
+        "converged spp) beside path at powers of two spp (each render, and the least error reached by then); "
+        "dotted: the reference's own error.",
     )
