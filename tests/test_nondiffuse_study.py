@@ -1,5 +1,5 @@
-"""The non-diffuse study (experiments/nondiffuse.py): its metrics and
-equal-time arithmetic on answers known in closed form, its caustic region
+"""The non-diffuse study (experiments/nondiffuse.py): its reference noise
+estimate and equal-time arithmetic on answers known in closed form, its caustic region
 against the geometry computed apart, and the study at a tiny scale: it
 writes its pieces and figures, reuses them when run again, and its error
 falls with the steps."""
@@ -15,22 +15,6 @@ import si_mitsuba  # noqa: F401
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from experiments import nondiffuse as nd
-from si_mitsuba.study.metrics import MetricError, relative_l1, relative_rmse
-
-
-def test_relative_rmse_and_the_region_mask_are_exact():
-    ref = np.ones((2, 2, 3))
-    img = ref.copy()
-    img[0, 0] = 3.0  # one pixel off by 2 in every channel
-    assert relative_rmse(img, ref) == pytest.approx(math.sqrt(12 / 12))
-    mask = np.array([[True, True], [False, False]])
-    assert relative_rmse(img, ref, mask=mask) == pytest.approx(math.sqrt(12 / 6))
-    assert relative_l1(img, ref, mask=mask) == pytest.approx(6 / 6)
-    assert relative_l1(img, ref, mask=~mask) == 0.0
-    with pytest.raises(MetricError, match="mask selects no pixel"):
-        relative_rmse(img, ref, mask=np.zeros((2, 2), bool))
-    with pytest.raises(MetricError, match="boolean array of the image's shape"):
-        relative_rmse(img, ref, mask=np.ones((3, 2), bool))
 
 
 def test_two_halves_estimate_the_references_own_error():

@@ -23,6 +23,7 @@ from si_mitsuba.study.metrics import (
     expected_relative_l1,
     patch_relative_l1,
     relative_l1,
+    relative_rmse,
 )
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -97,6 +98,23 @@ def test_relative_l1_by_hand():
         relative_l1(i, np.zeros((1, 2, 3)))
     with pytest.raises(MetricError, match="non-finite"):
         relative_l1(i, np.full((1, 1, 3), np.inf))
+
+
+def test_relative_rmse_and_the_region_mask_are_exact():
+    ref = np.ones((2, 2, 3))
+    img = ref.copy()
+    img[0, 0] = 3.0  # one pixel off by 2 in every channel
+    assert relative_rmse(img, ref) == pytest.approx(1.0)  # sqrt(12 / 12)
+    mask = np.array([[True, True], [False, False]])
+    assert relative_rmse(img, ref, mask=mask) == pytest.approx(np.sqrt(2.0))  # sqrt(12 / 6)
+    assert relative_l1(img, ref, mask=mask) == pytest.approx(6 / 6)
+    assert relative_l1(img, ref, mask=~mask) == 0.0
+    with pytest.raises(MetricError, match="mask selects no pixel"):
+        relative_rmse(img, ref, mask=np.zeros((2, 2), bool))
+    with pytest.raises(MetricError, match="boolean array of the image's shape"):
+        relative_rmse(img, ref, mask=np.ones((3, 2), bool))
+    with pytest.raises(ZeroReferenceError, match="zero everywhere it is measured"):
+        relative_rmse(img, np.zeros_like(ref))
 
 
 def test_patch_relative_l1_by_hand():
