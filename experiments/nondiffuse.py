@@ -3,12 +3,13 @@ iteration through ideal mirrors and glass against Mitsuba's ``path``, its
 converged error and its error against wall time at equal time, with the
 caustic under the glass sphere measured on its own.
 
-For each scene of the scale (:data:`SCENES`; today the Cornell box with a
+For each scene of the scale (:func:`_scenes`; today the Cornell box with a
 glass and a mirror sphere, ``scenes/cornell_spheres.xml``): one run of the
 ``stochastic_iteration`` integrator at its defaults but for the study's
-patch and line counts (display ``nee``; delta surfaces followed in the
-transport and in the image, docs/design.md 5.14). At each checkpoint of
-steps the mean is shown at each display spp of the scale; a point's time
+patch and line counts (delta surfaces followed in the transport and in the
+image, docs/design.md 5.14), shown by each display of :data:`DISPLAYS`. At
+each checkpoint of steps the mean is shown at each display spp of the
+scale; a point's time
 is the synchronised wall time of the steps so far plus its display's (the
 first step and a warm-up display, with the JIT compilation, apart, as
 path's warm-up render is). After the last step the mean is shown once at
