@@ -467,7 +467,12 @@ def scene_results(entry, sc: NonDiffuseScale, out: Path) -> dict:
 
 
 def run(out: Path, full: bool) -> list[Section]:
-    sc = scale(full)
+    return run_scale(out, scale(full), full)
+
+
+def run_scale(out: Path, sc: NonDiffuseScale, full: bool) -> list[Section]:
+    """The study's section at the scale ``sc`` (``full``: whether its
+    verdicts count, or are indicative)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = {entry[0]: scene_results(entry, sc, out) for entry in sc.scenes}
@@ -670,3 +675,33 @@ def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
         "converged spp) beside path at powers of two spp (each render, and the least error reached by then); "
         "dotted: the reference's own error.",
     )
+
+
+def main(argv=None) -> None:
+    """Run the study outside the main job, at the quick (or ``--full``)
+    scale with ``--steps`` and path's largest spp changed, and print its
+    findings and tables."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description="The non-diffuse study at a changed scale; prints findings and tables.")
+    ap.add_argument("out", type=Path, help="output folder (pieces, references, figures)")
+    ap.add_argument("--full", action="store_true", help="start from the full scale instead of the quick one")
+    ap.add_argument("--steps", type=int, help="steps of the run")
+    ap.add_argument("--path-max-spp", type=int, help="path's largest spp (powers of two from 1)")
+    args = ap.parse_args(argv)
+    sc = scale(args.full)
+    if args.steps is not None:
+        sc = sc.replace(steps=args.steps)
+    if args.path_max_spp is not None:
+        sc = sc.replace(path_spps=tuple(2**k for k in range(int(np.log2(args.path_max_spp)) + 1)))
+    for section in run_scale(args.out, sc, args.full):
+        for f in section.findings:
+            print(f"{f.claim}\n    {f.measured}\n    -> {f.verdict}")
+        for t in section.tables:
+            print(f"\n{t.caption}\n  " + " | ".join(t.header))
+            for row in t.rows:
+                print("  " + " | ".join(str(c) for c in row))
+
+
+if __name__ == "__main__":
+    main()
