@@ -180,3 +180,9 @@ def test_the_tiny_studys_error_falls_with_the_steps_and_its_section_is_whole(tin
     ]
     cells = [str(c) for t in section.tables for row in t.rows for c in row] + [f.measured for f in section.findings]
     assert not [c for c in cells if "nan" in c.lower()], cells
+
+
+def test_the_study_is_in_the_main_job():
+    from experiments.run_all import STUDIES
+
+    assert ("nondiffuse", "nondiffuse") in STUDIES
