@@ -9,9 +9,11 @@ glass and a mirror sphere, ``scenes/cornell_spheres.xml``): one run of the
 patch and line counts (delta surfaces followed in the transport and in the
 image, docs/design.md 5.14), shown by each display of :data:`DISPLAYS`. At
 each checkpoint of steps the mean is shown at each display spp of the
-scale; a point's time
-is the synchronised wall time of the steps so far plus its display's (the
-first step and a warm-up display, with the JIT compilation, apart, as
+scale, then at one *balanced* spp whose display takes about as long as the
+steps so far (the display study's rule,
+:func:`experiments.display.balanced_spp`); a point's time is the
+synchronised wall time of the steps so far plus its display's (the first
+step and a warm-up display, with the JIT compilation, apart, as
 path's warm-up render is). After the last step the mean is shown once at
 ``converged_spp``: the *converged* image, whose error against the reference
 is the run's converged error. ``path`` (``max_depth`` -1, every bounce, as
@@ -71,6 +73,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.display import balanced_spp
 from si_mitsuba.study.report import Figure, Finding, Section, Table
 from si_mitsuba.study.scaffold import Scale, checkpoints, load_integrator
 from si_mitsuba.study.timing import timed
@@ -105,7 +108,8 @@ class NonDiffuseScale(Scale):
     """The study's scale: the scenes (:func:`_scenes`); the integrator's
     ``patches`` and ``lines`` (None: the pace rule); the run's ``steps``
     (checkpoints at ``per_decade`` per decade); the display spp at each
-    checkpoint and the converged image's; the reference's spp (two halves);
+    checkpoint, the most spp of its balanced point, and the converged
+    image's; the reference's spp (two halves);
     path's spp and seeds."""
 
     scenes: tuple
@@ -114,6 +118,7 @@ class NonDiffuseScale(Scale):
     steps: int
     per_decade: int
     display_spps: tuple
+    balanced_max_spp: int
     converged_spp: int
     ref_spp: int
     path_spps: tuple
@@ -127,6 +132,7 @@ QUICK = NonDiffuseScale(
     steps=100,
     per_decade=2,
     display_spps=(4, 16, 64, 256),
+    balanced_max_spp=4096,
     converged_spp=1024,
     ref_spp=4096,
     path_spps=tuple(2**k for k in range(11)),
@@ -139,6 +145,7 @@ FULL = NonDiffuseScale(
     steps=3000,
     per_decade=4,
     display_spps=(4, 16, 64, 256),
+    balanced_max_spp=16384,
     converged_spp=4096,
     ref_spp=16384,
     path_spps=tuple(2**k for k in range(14)),
@@ -304,23 +311,33 @@ def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mas
     shown = {d: {"rows": []} for d in DISPLAYS}
     done, elapsed = 1, 0.0
 
-    def show(spp, seed):
+    def show(spps: dict, seed):
         for d, integ in integs.items():
+            if spps.get(d) is None:
+                continue
             if integ is not main:  # the same mean (public API)
                 integ.iteration.set_state(main.iteration.state())
-            image, t = timed(lambda i=integ: i.render_mean(scene, spp=spp, seed=seed))
-            row = {"steps": done, "spp": spp, "step_seconds": elapsed, "display_seconds": t, "seconds": elapsed + t}
-            yield d, np.asarray(image), {**row, **errors(image, reference, mask)}
+            image, t = timed(lambda i=integ, n=spps[d]: i.render_mean(scene, spp=n, seed=seed))
+            row = {"steps": done, "spp": spps[d], "step_seconds": elapsed, "display_seconds": t}
+            yield d, np.asarray(image), {**row, "seconds": elapsed + t, **errors(image, reference, mask)}
 
     for c in checkpoints(sc.steps, sc.per_decade):
         if c > done:
             _, t = timed(lambda n=c - done: main.step(scene, n))
             elapsed, done = elapsed + t, c
         for spp in sc.display_spps:
-            for d, _, row in show(spp, c):
+            for d, _, row in show(dict.fromkeys(DISPLAYS, spp), c):
                 shown[d]["rows"].append(row)
+        # One balanced point: the display about as long as the steps so far (experiments.display's rule),
+        # the split that pays once the display's noise is what is left.
+        extra = {}
+        for d in DISPLAYS:
+            last = shown[d]["rows"][-1]  # the largest fixed spp
+            extra[d] = balanced_spp(elapsed, last["display_seconds"] / last["spp"], last["spp"], sc.balanced_max_spp)
+        for d, _, row in show(extra, c):
+            shown[d]["rows"].append({**row, "balanced": True})
         yield
-    for d, image, row in show(sc.converged_spp, sc.steps + 1):
+    for d, image, row in show(dict.fromkeys(DISPLAYS, sc.converged_spp), sc.steps + 1):
         write_exr(out / f"{scene_file.stem}_si_{d}.exr", image)
         shown[d]["converged"] = row
     return {
@@ -651,9 +668,12 @@ def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
         for d, colour in zip(DISPLAYS, ("tab:blue", "tab:orange")):
             rows = r["si"]["displays"][d]["rows"]
             for spp, marker in zip(sc.display_spps, "os^vD"):
-                pts = sorted((p["seconds"], p[field]) for p in rows if p["spp"] == spp)
+                pts = sorted((p["seconds"], p[field]) for p in rows if p["spp"] == spp and not p.get("balanced"))
                 faint = {"ms": 3, "lw": 0.7, "alpha": 0.45, "color": colour}
                 ax.loglog(*zip(*pts), marker=marker, label=f"{d}, {spp} spp", **faint)
+            pts = sorted((p["seconds"], p[field]) for p in rows if p.get("balanced"))
+            if pts:
+                ax.loglog(*zip(*pts), "D", color=colour, ms=5, label=f"{d}, display time = steps")
             every = points(r["si"]["displays"][d])
             env = sorted({p["seconds"] for p in every})
             least = [envelope_at(t, every, field) for t in env]

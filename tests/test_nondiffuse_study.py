@@ -136,6 +136,7 @@ TINY = dict(
     lines=32,
     steps=10,
     display_spps=(1, 4),
+    balanced_max_spp=64,
     converged_spp=16,
     ref_spp=128,
     path_spps=(1, 4, 16),
