@@ -202,8 +202,8 @@ def caustic_mask(scene, sphere_id: str, light_id: str) -> np.ndarray:
 
 
 # ------------------------------------------------------------ references and metrics
-def references(name: str, file: str, params: dict, sc: NonDiffuseScale, out: Path) -> dict:
-    """The reference of a scene (:mod:`module docstring <experiments.nondiffuse>`):
+def references(file: str, params: dict, sc: NonDiffuseScale, out: Path) -> dict:
+    """The reference of a scene file (the module docstring):
     ``image`` (the average of the two halves), ``seconds`` (both halves'
     render time) and ``noise`` (``(A - B) / 2``, whose relative RMSE
     estimates the reference's own)."""
@@ -463,7 +463,7 @@ def scene_results(entry, sc: NonDiffuseScale, out: Path) -> dict:
     from si_mitsuba.study.runner import run_pieces
 
     name, file, params, caustic = entry
-    ref = references(name, file, params, sc, out)
+    ref = references(file, params, sc, out)
     mask = None if caustic is None else caustic_mask(load_scene(SCENE_DIR / file, params), *caustic)
     if mask is not None and not mask.any():
         from si_mitsuba.errors import StudyError
