@@ -100,6 +100,7 @@ def build_atlas(
     first_shot: bool = True,
     first_shot_points: int = 4,
     link=None,
+    group_triangles: bool = True,
 ) -> PatchAtlas:
     """The patch atlas of ``scene`` (module docstring).
 
@@ -110,7 +111,9 @@ def build_atlas(
     directional emitters to ``emission``; ``first_shot_points``: m, the
     shadow-ray points per patch are m^2 (stratified); ``link``: the
     :class:`~si_mitsuba.transport.lines.SceneLink` the atlas holds the scene
-    by (default: a plain reference).
+    by (default: a plain reference); ``group_triangles``: group a dense
+    mesh's small triangles into patches (False: every triangle is at least
+    one patch, the atlas before grouping, kept for comparisons).
     """
     patches = check_int(patches, "parameter patches", 1, error=AtlasError)
     first_shot_points = check_int(first_shot_points, "parameter first_shot_points", 1, error=AtlasError)
@@ -121,7 +124,9 @@ def build_atlas(
     # Resolution from the budget; layers found black are dropped, and
     # the budget is spread again if they held a noticeable share.
     for attempt in range(2):
-        atlas = PatchAtlas(link or scene, _assemble(scene, entries, _target_area(entries, patches)), patches)
+        atlas = PatchAtlas(
+            link or scene, _assemble(scene, entries, _target_area(entries, patches), group_triangles), patches
+        )
         rho, le = _evaluate_materials(atlas, entries)
         kept, dropped_area = _drop_black_layers(atlas, entries, rho, le)
         total_area = sum(e.area * len(e.layers) for e in entries)
@@ -368,9 +373,9 @@ def _target_area(entries, budget):
     return total / budget if total > 0 else 1.0
 
 
-def _assemble(scene, entries, target_area) -> PatchLayout:
-    """Per-shape grids (when target_area is given; else the entries' own) and
-    the tables of the patch numbering."""
+def _assemble(scene, entries, target_area, group: bool = True) -> PatchLayout:
+    """Per-shape grids (when target_area is given, triangles grouped where
+    ``group``; else the entries' own) and the tables of the patch numbering."""
     n_shapes = len(scene.shapes())
     kind = np.zeros(n_shapes, np.uint32)
     front_base = np.full(n_shapes, INVALID, np.uint32)
@@ -384,11 +389,13 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
     flipped = np.zeros(n_shapes, np.uint32)
     tri_n, tri_first, tri_normal, tri_p = [], [], [], []
     p_shape, p_elem, p_code, p_area = [], [], [], []
+    p_members, member_tri, member_cdf = [], [], []
+    member_count = 0
     records = []
     first, tri_count, skipped = 0, 0, 0
     for e in entries:
         if target_area is not None:
-            e.grid = _grid(e, target_area)
+            e.grid = _grid(e, target_area, group)
         i = e.index
         kind[i] = e.kind
         if e.kind == g.KIND_MESH:
@@ -406,6 +413,11 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             area = grid.patch_area
             used = grid.n[grid.n > 0]
             resolution = (int(used.min()), int(used.max())) if used.size else (0, 0)
+            members = grid.patch_members.astype(np.int64)
+            members[:, 0] += member_count
+            member_tri.append(grid.member_tri.astype(np.int64) + tri_count)
+            member_cdf.append(grid.member_cdf)
+            member_count += grid.member_tri.size
             tri_count += grid.n.size
         else:
             nu, nv = e.grid
@@ -417,6 +429,7 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             elem = np.zeros(count, np.int64)
             code = ((cells % nu) | ((cells // nu) << g.CELL_BITS)).astype(np.uint32)
             area = np.full(count, e.area / count)
+            members = np.zeros((count, 2), np.int64)
             resolution = (nu, nv)
         base = first
         for layer in e.layers:
@@ -430,6 +443,7 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             p_elem.append(elem.astype(np.uint32))
             p_code.append(layer_code.astype(np.uint32))
             p_area.append(area)
+            p_members.append(members)
             first += count
         records.append(
             ShapeRecord(
@@ -463,13 +477,16 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
         tri_p=tp,
         frames=np.concatenate([to_world, normal_m, to_local], axis=1),
         kinds=frozenset(int(e.kind) for e in entries),
+        patch_members=cat(p_members, np.uint32, (0, 2)),
+        member_tri=cat(member_tri, np.uint32),
+        member_cdf=cat(member_cdf, np.float64),
     )
 
 
-def _grid(e: _Entry, target_area):
+def _grid(e: _Entry, target_area, group: bool):
     if e.kind == g.KIND_MESH:
         v, f = e.local_frame
-        return g.triangle_grid(v, f, e.shape.has_flipped_normals(), target_area)
+        return g.triangle_grid(v, f, e.shape.has_flipped_normals(), target_area, group)
     k = e.area / target_area
     tw = e.local_frame[0]
     if e.kind == g.KIND_SPHERE:

@@ -28,6 +28,15 @@ Two kinds of parametrisation, both with patch areas exact in closed form:
   (``a`` is the area scale of the disk's ``to_world``.) Cell ``(iu, iv)``
   has index ``iv n_u + iu``.
 
+* **Groups of triangles** (dense meshes): triangles smaller than
+  ``GROUP_BELOW`` times the target patch area are not patches of their
+  own: :func:`group_triangles` cuts them into groups of near-equal area
+  (a k-d bisection of their centroids by area), then splits each group
+  into its pieces connected through shared edges whose two triangles'
+  normals are within ``GROUP_NORMAL_COSINE``, and joins a piece much
+  smaller than a patch to a neighbouring group. A group is one patch of
+  area the sum of its triangles' (its own triangles at resolution 1).
+
 This module holds the numpy code that builds the per-shape tables at build
 time and the Dr.Jit closed forms that map a hit to its cell and a cell
 parameter to a point (used inside symbolic loops, so no Python branching on
@@ -63,6 +72,21 @@ BACK_BIT = 1 << 31
 # degenerate (zero area in float32 geometry).
 DEGENERATE_RELATIVE_AREA = 1e-12
 
+# Triangles with area below this fraction of the target patch area are
+# grouped (a triangle above it is one patch or more: n = round(sqrt(A / a))).
+GROUP_BELOW = 0.5
+# Two triangles sharing an edge join one group only where their normals are
+# within 30 degrees (so a crease is never inside a patch).
+GROUP_NORMAL_COSINE = math.cos(math.radians(30.0))
+# A connected piece of a group with less than this fraction of the target
+# area joins a neighbouring group (a sliver the bisection cut off: on a mesh
+# of a few triangles per patch, cells cut across thin parts often leave two
+# pieces).
+_FRAGMENT_FRACTION = 0.5
+# Vertex positions are matched (shared edges found) after quantising to this
+# fraction of the mesh's size: meshes split vertices along uv seams.
+_VERTEX_QUANTUM = 2.0**-24
+
 
 # ------------------------------------------------------------ build time (numpy, float64)
 @dataclass
@@ -77,6 +101,12 @@ class TriangleGrid:
     patch_code: np.ndarray  # (P,) uint32 packed (i, j, down)
     patch_area: np.ndarray  # (P,) float64
     skipped: int  # zero-area triangles
+    # Groups (patches of several triangles): per patch the first member and
+    # the member count (0 for a sub-triangle); per member its triangle and
+    # the cumulative area fraction of its group up to and including it.
+    patch_members: np.ndarray = None  # (P, 2) uint32
+    member_tri: np.ndarray = None  # (M,) uint32
+    member_cdf: np.ndarray = None  # (M,) float64, 1 at each group's last member
 
     @property
     def count(self) -> int:
@@ -89,8 +119,13 @@ def triangle_areas(v0, v1, v2):
     return 0.5 * np.linalg.norm(c, axis=1), c
 
 
-def triangle_grid(vertices: np.ndarray, faces: np.ndarray, flipped: bool, target_area: float) -> TriangleGrid:
-    """Split every triangle into n^2 sub-triangles, n = round(sqrt(A / a))."""
+def triangle_grid(
+    vertices: np.ndarray, faces: np.ndarray, flipped: bool, target_area: float, group: bool = True
+) -> TriangleGrid:
+    """Split every triangle into n^2 sub-triangles, n = round(sqrt(A / a));
+    with ``group``, triangles below ``GROUP_BELOW a`` are grouped instead
+    (:func:`group_triangles`). Sub-triangle patches come first (in triangle
+    order), then the groups."""
     v = vertices.astype(np.float64)
     f = faces.astype(np.int64)
     v0, v1, v2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
@@ -100,13 +135,35 @@ def triangle_grid(vertices: np.ndarray, faces: np.ndarray, flipped: bool, target
     safe = np.where(good, 2.0 * area, 1.0)
     normal = c / safe[:, None] * (-1.0 if flipped else 1.0)
     n = np.where(good, np.clip(np.rint(np.sqrt(area / target_area)), 1, CELL_MAX), 0).astype(np.int64)
-    counts = n * n
+    small = good & (area < GROUP_BELOW * target_area) if group else np.zeros(area.size, bool)
+    n_sub = np.where(small, 0, n)
+    counts = n_sub * n_sub
     first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     total = int(counts.sum())
     patch_tri = np.repeat(np.arange(f.shape[0], dtype=np.int64), counts)
     k = np.arange(total, dtype=np.int64) - np.repeat(first, counts)
     i, j, down = decode_subtriangle_numpy(k, n[patch_tri])
     code = i | (j << CELL_BITS) | (down.astype(np.int64) << 30)
+    patch_area = area[patch_tri] / counts[patch_tri]
+    members = np.zeros((total, 2), np.int64)
+    member_tri, member_cdf = np.zeros(0, np.int64), np.zeros(0)
+    if small.any():
+        label = np.full(area.size, -1, np.int64)
+        label[small] = group_triangles(v, f, area, normal, small, target_area)
+        count = int(label.max()) + 1
+        member_tri = np.flatnonzero(small)[np.argsort(label[small], kind="stable")]
+        sizes = np.bincount(label[small], minlength=count)
+        start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        group_area = np.bincount(label[small], weights=area[small], minlength=count)
+        running = np.cumsum(area[member_tri]) - np.repeat(np.cumsum(group_area) - group_area, sizes)
+        member_cdf = running / np.repeat(group_area, sizes)
+        member_cdf[start + sizes - 1] = 1.0
+        n[small] = 1
+        first[small] = total + label[small]
+        patch_tri = np.concatenate([patch_tri, member_tri[start]])
+        code = np.concatenate([code, np.zeros(count, np.int64)])
+        patch_area = np.concatenate([patch_area, group_area])
+        members = np.concatenate([members, np.stack([start, sizes], 1)])
     return TriangleGrid(
         n=n.astype(np.uint32),
         first=first.astype(np.uint32),
@@ -114,9 +171,116 @@ def triangle_grid(vertices: np.ndarray, faces: np.ndarray, flipped: bool, target
         normal=normal,
         patch_tri=patch_tri.astype(np.uint32),
         patch_code=code.astype(np.uint32),
-        patch_area=(area[patch_tri] / counts[patch_tri]),
+        patch_area=patch_area,
         skipped=int((~good).sum()),
+        patch_members=members.astype(np.uint32),
+        member_tri=member_tri.astype(np.uint32),
+        member_cdf=member_cdf,
     )
+
+
+def group_triangles(
+    vertices: np.ndarray, faces: np.ndarray, area: np.ndarray, normal: np.ndarray, small: np.ndarray, target_area: float
+) -> np.ndarray:
+    """The group (0 .. G-1) of each triangle where ``small`` (module
+    docstring). ``K = round(sum of their areas / target_area)`` cells of
+    near-equal area by a k-d bisection of the centroids (each cell of ``k``
+    leaves is cut across its longest side where the area reaches
+    ``floor(k/2) / k`` of its own); each cell's triangles then split into
+    the pieces connected through shared edges (vertices matched by
+    position) whose normals are within ``GROUP_NORMAL_COSINE``; a piece
+    below ``_FRAGMENT_FRACTION`` of the target area joins a neighbouring
+    group across such an edge where one exists. Returns (count(small),)
+    int64 in the order of ``np.flatnonzero(small)``."""
+    idx = np.flatnonzero(small)
+    a = area[idx]
+    centre = (vertices[faces[idx, 0]] + vertices[faces[idx, 1]] + vertices[faces[idx, 2]]) / 3.0
+    leaf = _bisect_by_area(centre, a, max(1, min(idx.size, int(round(a.sum() / target_area)))))
+    # Shared edges between small triangles, by quantised vertex positions.
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    quantum = _VERTEX_QUANTUM * max(float(np.linalg.norm(hi - lo)), 1e-30)
+    _, vid = np.unique(np.rint((vertices - lo) / quantum).astype(np.int64), axis=0, return_inverse=True)
+    vid = vid.ravel()
+    fv = vid[faces[idx]]
+    ends = np.sort(np.stack([fv[:, [0, 1]], fv[:, [1, 2]], fv[:, [2, 0]]], axis=1).reshape(-1, 2), axis=1)
+    key = ends[:, 0] * (int(vid.max()) + 1) + ends[:, 1]
+    tri = np.repeat(np.arange(idx.size), 3)
+    order = np.argsort(key, kind="stable")
+    same = np.flatnonzero(key[order[1:]] == key[order[:-1]])
+    ea, eb = tri[order[same]], tri[order[same + 1]]
+    n = normal[idx]
+    smooth = np.einsum("ij,ij->i", n[ea], n[eb]) > GROUP_NORMAL_COSINE
+    inside = smooth & (leaf[ea] == leaf[eb])
+    piece = _components(idx.size, ea[inside], eb[inside])
+    # Slivers join a neighbouring piece (one that is not a sliver itself).
+    _, piece = np.unique(piece, return_inverse=True)
+    piece_area = np.bincount(piece, weights=a)
+    sliver = piece_area < _FRAGMENT_FRACTION * target_area
+    if sliver.any():
+        across = smooth & (piece[ea] != piece[eb])
+        src = np.concatenate([piece[ea][across], piece[eb][across]])
+        dst = np.concatenate([piece[eb][across], piece[ea][across]])
+        take = sliver[src] & ~sliver[dst]
+        target = np.arange(piece_area.size)
+        src, dst = src[take], dst[take]
+        first = np.unique(src, return_index=True)[1]
+        target[src[first]] = dst[first]
+        piece = target[piece]
+    return np.unique(piece, return_inverse=True)[1].ravel()
+
+
+def _bisect_by_area(points: np.ndarray, weight: np.ndarray, leaves: int) -> np.ndarray:
+    """Leaf (0 .. leaves-1) of each point of a k-d bisection into ``leaves``
+    cells of near-equal total ``weight`` (:func:`group_triangles`), level by
+    level over all cells at once (``leaves`` at most the points)."""
+    count = points.shape[0]
+    order = np.arange(count)
+    seg = np.zeros(1, np.int64)  # where each cell starts in order
+    want = np.array([leaves], np.int64)  # the leaves each cell is still to hold
+    while (want > 1).any():
+        size = np.diff(np.append(seg, count))
+        cell = np.repeat(np.arange(seg.size), size)
+        p = points[order]
+        extent = np.maximum.reduceat(p, seg, axis=0) - np.minimum.reduceat(p, seg, axis=0)
+        coordinate = p[np.arange(count), np.argmax(extent, axis=1)[cell]]
+        order = order[np.lexsort((coordinate, cell))]
+        cum = np.cumsum(weight[order])
+        base = np.concatenate([[0.0], cum])[seg]
+        left = want // 2
+        goal = base + (cum[seg + size - 1] - base) * left / np.maximum(want, 1)
+        # The left part ends where the running weight comes nearest the goal.
+        end = np.minimum(np.searchsorted(cum, goal), count - 1)
+        before = np.maximum(end - 1, 0)
+        end = np.where(np.abs(cum[before] - goal) < np.abs(cum[end] - goal), before, end)
+        left_size = np.clip(end - seg + 1, left, size - (want - left))
+        split = want > 1
+        copies = 1 + split.astype(np.int64)
+        second = np.cumsum(copies) - 1
+        first = second - split
+        new_seg, new_want = np.repeat(seg, copies), np.repeat(want, copies)
+        new_want[first[split]] = left[split]
+        new_want[second[split]] = (want - left)[split]
+        new_seg[second[split]] = (seg + left_size)[split]
+        seg, want = new_seg, new_want
+    label = np.empty(count, np.int64)
+    label[order] = np.repeat(np.arange(seg.size), np.diff(np.append(seg, count)))
+    return label
+
+
+def _components(count: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The connected component of each of ``count`` nodes under the edges
+    ``(a, b)``: the smallest node of each, by min-label propagation with
+    pointer jumping."""
+    label = np.arange(count)
+    while True:
+        low = np.minimum(label[a], label[b])
+        new = label.copy()
+        np.minimum.at(new, a, low)
+        np.minimum.at(new, b, low)
+        new = new[new]
+        if np.array_equal(new, label):
+            return label
+        label = new
 
 
 def decode_subtriangle_numpy(k, n):

@@ -84,6 +84,10 @@ class PatchLayout:
     tri_p: np.ndarray  # (T, 3, 3) p0, p1 - p0, p2 - p0
     frames: np.ndarray  # (S, 9, 4) to_world, normal matrix, to_local
     kinds: frozenset  # the geometry.KIND_* present
+    # Groups of triangles (geometry.group_triangles), M member triangles in all:
+    patch_members: np.ndarray = None  # (P, 2) first member, member count (0: not a group)
+    member_tri: np.ndarray = None  # (M,) triangle (over all meshes) of each member
+    member_cdf: np.ndarray = None  # (M,) cumulative area fraction in its group (1 at the last)
 
     @property
     def count(self) -> int:
@@ -153,6 +157,16 @@ class PatchAtlas:
         self._has_mesh = g.KIND_MESH in layout.kinds
         self._has_analytic = bool(layout.kinds - {g.KIND_MESH})
         self._needs_point = self._has_analytic
+        # Groups: per patch (first member, count), per member its triangle and
+        # the cumulative area fraction (float32, the last of a group exactly 1).
+        members = layout.patch_members if layout.patch_members is not None else np.zeros((self.count, 2), np.uint32)
+        self._has_groups = bool(members.size and members[:, 1].max() > 0)
+        self._group_steps = int(members[:, 1].max()).bit_length() if self._has_groups else 0
+        self._patch_members = mi.UInt32(members.ravel() if self._has_groups else np.zeros(0, np.uint32))
+        self._member_tri = mi.UInt32(layout.member_tri if self._has_groups else np.zeros(0, np.uint32))
+        cdf = layout.member_cdf if self._has_groups else np.zeros(0)
+        self._member_cdf = mi.Float(cdf.astype(np.float32))
+        dr.make_opaque(self._patch_members, self._member_tri, self._member_cdf)
         dr.make_opaque(
             self.area,
             self._patch_shape,
@@ -197,6 +211,14 @@ class PatchAtlas:
 
         (s, t) are barycentric in the sub-triangle (s, t >= 0, s + t <= 1)
         for meshes, and the cell's grid parameters in [0, 1]^2 otherwise.
+        For a group of triangles (a dense mesh's patch) (s, t) are taken as
+        barycentric in the unit triangle too and mapped onto the group by a
+        map that preserves area: ``uniform_triangle_to_square`` gives ``(x,
+        y)`` in the unit square, ``x`` picks the member whose cumulative area
+        fraction interval holds it (and is rescaled to that interval), and
+        ``square_to_uniform_triangle`` gives the point in the member. A
+        uniform (s, t) is therefore a uniform point on the group, and
+        stratified (s, t) are stratified over its area.
         """
         shape = dr.gather(mi.UInt32, self._patch_shape, patch, active)
         code = dr.gather(mi.UInt32, self._patch_code, patch, active)
@@ -209,6 +231,8 @@ class PatchAtlas:
         if self._has_mesh:
             m = active & (kind == g.KIND_MESH)
             tri = dr.gather(mi.UInt32, self._patch_elem, patch, m)
+            if self._has_groups:
+                tri, code, s, t = self._group_member(patch, tri, code, s, t, m)
             res = mi.Float(dr.gather(mi.Vector2u, self._tri_table, tri, m).x)
             a, b, c = g.subtriangle_corners(code)
             bary = (a + (b - a) * s + (c - a) * t) / res
@@ -238,6 +262,32 @@ class PatchAtlas:
         back = (code & g.BACK_BIT) != 0
         n = dr.select(back, -n, n)
         return PatchPoint(p, mi.Normal3f(n), prim_uv, prim_index)
+
+    def _group_member(self, patch, tri, code, s, t, active):
+        """For the patches that are groups of triangles: the member triangle
+        holding the point ``(s, t)`` of :meth:`locate`, its cell code (the
+        whole triangle, resolution 1, the layer's bit kept) and the point's
+        barycentric coordinates in it; other patches pass unchanged. A
+        binary search over the group's cumulative area fractions of
+        ``_group_steps`` fixed steps (usable in symbolic loops)."""
+        members = dr.gather(mi.Vector2u, self._patch_members, patch, active)
+        grouped = active & (members.y > 0)
+        square = mi.warp.uniform_triangle_to_square(mi.Point2f(s, t))
+        lo, hi = mi.UInt32(members.x), members.x + dr.maximum(members.y, 1) - 1
+        for _ in range(self._group_steps):
+            mid = (lo + hi) >> 1
+            right = dr.gather(mi.Float, self._member_cdf, mid, grouped & (lo < hi)) <= square.x
+            lo = dr.select(right & (lo < hi), mid + 1, lo)
+            hi = dr.select(~right & (lo < hi), mid, hi)
+        upper = dr.gather(mi.Float, self._member_cdf, lo, grouped)
+        inner = lo > members.x
+        lower = dr.select(inner, dr.gather(mi.Float, self._member_cdf, lo - 1, grouped & inner), 0.0)
+        # (each member has area > 0, so upper > lower: the guard never acts)
+        x = dr.clip((square.x - lower) / dr.maximum(upper - lower, 1e-30), 0.0, 1.0)
+        bary = mi.warp.square_to_uniform_triangle(mi.Point2f(x, square.y))
+        tri = dr.select(grouped, dr.gather(mi.UInt32, self._member_tri, lo, grouped), tri)
+        code = dr.select(grouped, code & g.BACK_BIT, code)
+        return tri, code, dr.select(grouped, bary.x, s), dr.select(grouped, bary.y, t)
 
     def _rows(self, shape, which, active):
         """The three rows (mi.Vector4f) of one of a shape's affine maps."""
@@ -432,6 +482,41 @@ class PatchAtlas:
         n = np.asarray(self._tri_table).reshape(-1, 2)[:, 0]
         p0, e1, e2 = (np.asarray(v, np.float64).reshape(-1, 3) for v in (self._tri_p0, self._tri_e1, self._tri_e2))
         return n, p0, e1, e2
+
+    def patch_triangles(self) -> tuple[np.ndarray, np.ndarray]:
+        """numpy ``(members (P, 2), member_tri (M,))``: per patch the first
+        member and the member count of a group of triangles (count 0: not a
+        group; a sub-triangle of :meth:`patch_element`), and each member's
+        triangle (numbered as :meth:`patch_element`)."""
+        if not self._has_groups:
+            return np.zeros((self.count, 2), np.int64), np.zeros(0, np.int64)
+        members = np.asarray(self._patch_members).reshape(-1, 2).astype(np.int64)
+        return members, np.asarray(self._member_tri).astype(np.int64)
+
+    def device_bytes(self) -> int:
+        """Bytes of the atlas's device tables (geometry, numbering, groups and
+        materials; not the scene's own meshes)."""
+        arrays = [
+            self.area,
+            self._patch_shape,
+            self._patch_elem,
+            self._patch_code,
+            self._shape_table,
+            self._grid_table,
+            self._tri_table,
+            self._tri_normal,
+            self._tri_p0,
+            self._tri_e1,
+            self._tri_e2,
+            self._frames,
+            self._patch_members,
+            self._member_tri,
+            self._member_cdf,
+        ]
+        total = sum(4 * dr.width(x) for x in arrays)
+        for colour in (self.rho, self.emission_area, self.emission):
+            total += 0 if colour is None else 12 * dr.width(colour)
+        return int(total)
 
     def grid_sizes(self) -> np.ndarray:
         """numpy (S, 2) ``(n_u, n_v)`` of the grid of every shape of the
