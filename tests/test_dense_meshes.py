@@ -10,7 +10,6 @@ ray is aimed at, the area fractions of a group's members, and Mitsuba's
 
 import math
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -32,7 +31,7 @@ def icosphere(level: int):
     for _ in range(level):
         cache, faces = {}, []
 
-        def middle(a, b):
+        def middle(a, b, cache=cache):
             key = (min(a, b), max(a, b))
             if key not in cache:
                 m = verts[a] + verts[b]
@@ -62,7 +61,7 @@ def furnace(obj, rho, patches):
     return mi.load_dict(
         {
             "type": "scene",
-            "integrator": {"type": "stochastic_iteration", "patches": patches},
+            "integrator": {"type": "stochastic_iteration", "patches": patches, "line_budget": 32768},
             "ball": {
                 "type": "obj",
                 "filename": obj,
@@ -101,16 +100,114 @@ def test_patch_count_is_the_budget_and_areas_sum_to_the_mesh(sphere_obj):
         assert atlas.area64.sum() == pytest.approx(mesh_area(fv, ff), rel=1e-12)
         assert atlas.area64.sum() == pytest.approx(4 * math.pi, rel=0.01)  # (inscribed: slightly less)
     # Without grouping (the atlas before): one patch per triangle at least.
-    assert build_atlas(furnace(obj, 0.5, 256), patches=256, group_triangles=False, first_shot=False).count == 5120
+    with pytest.warns(UserWarning, match="more triangles than the budget"):
+        before = build_atlas(furnace(obj, 0.5, 256), patches=256, group_triangles=False, first_shot=False)
+    assert before.count == 5120
 
 
 def test_closed_furnace_inside_a_dense_mesh(sphere_obj):
-    # L = Le / (1 - rho) = 2 on every patch; 200 steps from the ambient start.
+    # L = Le / (1 - rho) = 2 on every patch; 100 steps from the ambient start.
+    # Measured over 5 transport seeds: patch error 0.0036-0.0043, image mean
+    # off by 0.0002-0.0008.
     scene = furnace(sphere_obj[0], 0.5, 512)
     integ = scene.integrator()
-    integ.step(scene, 200)
+    integ.step(scene, 100)
     assert abs(integ.atlas.count / 512 - 1) < 0.10
     L, A = integ.patch_radiance(), integ.patch_areas()
-    assert float(np.sum(A[:, None] * np.abs(L - 2.0)) / (3 * np.sum(A) * 2.0)) < 0.01
+    assert float(np.sum(A[:, None] * np.abs(L - 2.0)) / (3 * np.sum(A) * 2.0)) < 0.006
     image = np.asarray(integ.render_mean(scene, spp=4))
-    assert abs(image.mean() / 2.0 - 1) < 0.01
+    assert abs(image.mean() / 2.0 - 1) < 0.003
+
+
+def outside_scene(obj, patches=1024):
+    """The dense sphere mesh seen from outside, lit by a rectangle light
+    above, on a floor."""
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "stochastic_iteration", "patches": patches},
+            "ball": {
+                "type": "obj",
+                "filename": obj,
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.7, 0.5, 0.3]}},
+            },
+            "floor": {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f().translate([0, 0, -1.5]).scale(4),
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.6}},
+            },
+            "light": {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f().translate([0, 0, 3]).rotate([1, 0, 0], 180),
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 10.0}},
+            },
+            "sensor": {
+                "type": "perspective",
+                "fov": 50,
+                "to_world": mi.ScalarTransform4f().look_at(origin=[0, -5, 2], target=[0, 0, -0.3], up=[0, 0, 1]),
+                "sampler": {"type": "independent", "sample_count": 4},
+                "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}},
+            },
+        }
+    )
+
+
+def test_a_triangle_hit_finds_its_group(sphere_obj):
+    obj, v, f = sphere_obj
+    scene = outside_scene(obj)
+    atlas = build_atlas(scene, patches=1024, first_shot=False)
+    ball = next(r for r in atlas.shapes if r.name == "ball")
+    members, member_tri = atlas.patch_triangles()
+    mesh = scene.shapes()[ball.index]
+    fv = np.asarray(mesh.vertex_positions_buffer(), np.float64).reshape(-1, 3)
+    ff = np.asarray(mesh.faces_buffer(), np.int64).reshape(-1, 3)
+    # A ray at the centroid of every triangle, along its inward normal.
+    centre = fv[ff].mean(axis=1)
+    normal = np.cross(fv[ff[:, 1]] - fv[ff[:, 0]], fv[ff[:, 2]] - fv[ff[:, 0]])
+    normal /= np.linalg.norm(normal, axis=1)[:, None]
+    o = centre + 0.05 * normal
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*(-normal).T.astype(np.float32)))
+    pi = scene.ray_intersect_preliminary(ray)
+    patch, valid = atlas.lookup(pi, ray, pi.is_valid())
+    hit = np.asarray(pi.prim_index)
+    assert np.array_equal(np.asarray(pi.shape_index), np.full(ff.shape[0], ball.index))
+    assert np.array_equal(hit, np.arange(ff.shape[0]))  # each ray meets the triangle it aims at
+    assert np.asarray(valid).all()
+    patch = np.asarray(patch).astype(np.int64)
+    assert ((patch >= ball.first) & (patch < ball.first + ball.count)).all()
+    # The patch found holds the triangle (the atlas numbers triangles over its
+    # meshes, the ball's from its first group's smallest member).
+    groups = [
+        member_tri[members[q, 0] : members[q, 0] + members[q, 1]] for q in range(ball.first, ball.first + ball.count)
+    ]
+    offset = min(int(m.min()) for m in groups)
+    assert sorted(np.concatenate(groups) - offset) == list(range(ff.shape[0]))
+    for k in range(ff.shape[0]):
+        assert hit[k] + offset in groups[patch[k] - ball.first]
+
+
+def test_sampling_a_group_picks_its_triangles_by_area(sphere_obj):
+    obj, _, _ = sphere_obj
+    scene = outside_scene(obj)
+    atlas = build_atlas(scene, patches=1024, first_shot=False)
+    members, member_tri = atlas.patch_triangles()
+    n, p0, e1, e2 = atlas.triangles()
+    patch = int(np.flatnonzero(members[:, 1] >= 4)[0])
+    tris = member_tri[members[patch, 0] : members[patch, 0] + members[patch, 1]]
+    area = 0.5 * np.linalg.norm(np.cross(e1[tris], e2[tris]), axis=1)
+    count = 40000
+    rng = mi.PCG32(size=count, initstate=7)
+    p, _ = atlas.sample(mi.UInt32(np.full(count, patch)), mi.Point2f(rng.next_float32(), rng.next_float32()))
+    p = np.asarray(p, np.float64).T
+    # Which member each point lies in: barycentric coordinates in every member's plane.
+    inside = np.zeros((count, tris.size), bool)
+    for k, t in enumerate(tris):
+        m = np.stack([e1[t], e2[t], np.cross(e1[t], e2[t])], axis=1)
+        b = np.linalg.solve(m, (p - p0[t]).T).T
+        inside[:, k] = (b[:, 0] >= -1e-4) & (b[:, 1] >= -1e-4) & (b[:, 0] + b[:, 1] <= 1 + 1e-4) & (abs(b[:, 2]) < 1e-4)
+    assert inside.any(axis=1).all()  # every point on a member
+    counts = inside.argmax(axis=1)
+    observed = np.bincount(counts, minlength=tris.size)
+    expected = count * area / area.sum()
+    sigma = np.sqrt(expected * (1 - area / area.sum()))
+    assert np.all(np.abs(observed - expected) < 5 * sigma)
