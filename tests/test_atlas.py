@@ -147,7 +147,7 @@ def test_budget_goes_to_the_shapes_that_get_patches():
     assert abs(atlas.count - 2000) < 100
 
 
-def test_more_triangles_than_the_budget_warns(tmp_path):
+def test_more_triangles_than_the_budget_are_grouped(tmp_path):
     rows = [f"v {x} {y} 0" for y in range(11) for x in range(11)]
     faces = []
     for y in range(10):
@@ -156,8 +156,12 @@ def test_more_triangles_than_the_budget_warns(tmp_path):
             faces += [f"f {a} {a + 1} {a + 12}", f"f {a} {a + 12} {a + 11}"]
     (tmp_path / "grid.obj").write_text("\n".join(rows + faces) + "\n")
     scene = load(g={"type": "obj", "filename": str(tmp_path / "grid.obj")})
+    atlas = build_atlas(scene, patches=20)
+    assert abs(atlas.count - 20) <= 2  # groups of about 10 triangles
+    assert atlas.area64.sum() == pytest.approx(100.0, rel=1e-9)
+    # Without grouping every triangle is a patch, and the build says so.
     with pytest.warns(UserWarning, match="patches"):
-        atlas = build_atlas(scene, patches=20)
+        atlas = build_atlas(scene, patches=20, group_triangles=False)
     assert atlas.count == 200  # one patch per triangle
     assert atlas.area64.sum() == pytest.approx(100.0, rel=1e-9)
 
