@@ -211,3 +211,29 @@ def test_sampling_a_group_picks_its_triangles_by_area(sphere_obj):
     expected = count * area / area.sum()
     sigma = np.sqrt(expected * (1 - area / area.sum()))
     assert np.all(np.abs(observed - expected) < 5 * sigma)
+
+
+def test_image_of_a_dense_mesh_matches_path(sphere_obj):
+    # The open scene against Mitsuba's path (max_depth -1, 512 spp), on 6 x 6
+    # blocks of 4 x 4 pixels. Measured over 5 transport seeds (40 steps, 64
+    # spp): channel means off by -1.1 % to +0.7 % (spread 0.6 %), the
+    # blocks' relative L1 0.017-0.021.
+    scene = outside_scene(sphere_obj[0])
+    reference = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=512))
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 1024,
+            "line_budget": 65536,
+            "sampler": {"type": "independent", "seed": 0},
+        }
+    )
+    integ.step(scene, 40)
+    image = np.asarray(integ.render_mean(scene, spp=64))
+    assert abs(integ.atlas.count / 1024 - 1) < 0.10
+    assert image.mean(axis=(0, 1)) == pytest.approx(reference.mean(axis=(0, 1)), rel=0.03)
+
+    def blocks(im):
+        return im.reshape(6, 4, 6, 4, 3).mean(axis=(1, 3))
+
+    assert np.abs(blocks(image) - blocks(reference)).sum() / blocks(reference).sum() < 0.03
