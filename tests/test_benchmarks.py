@@ -22,6 +22,7 @@ TABLE = {
     "bench_control_variate": "two plates (open)",
     "bench_cost": "[fit] directions: time ~ (lines^2 x depth)^k",
     "bench_delta": "spheres ",
+    "bench_dense_meshes": "grouped / per triangle: patches",
     "bench_display": "[direct] one step with the direct-part accumulator",
     "bench_display_limits": "solution",
     "bench_generators": "pcg32",

@@ -16,6 +16,7 @@ import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.display.smooth import CORNERS, VertexShading
 
 
 def icosphere(level: int):
@@ -237,3 +238,15 @@ def test_image_of_a_dense_mesh_matches_path(sphere_obj):
         return im.reshape(6, 4, 6, 4, 3).mean(axis=(1, 3))
 
     assert np.abs(blocks(image) - blocks(reference)).sum() / blocks(reference).sum() < 0.03
+
+
+def test_smooth_display_shows_a_group_flat(sphere_obj):
+    # A group has no lattice corners: its corner values are its own value
+    # (a sub-triangle's average its neighbours').
+    atlas = build_atlas(outside_scene(sphere_obj[0]), patches=1024, first_shot=False)
+    values = np.arange(atlas.count, dtype=np.float32) + 1
+    corners = VertexShading(atlas).corner_values(mi.Color3f(values, values, values))
+    corners = np.asarray(corners)[0].reshape(-1, CORNERS)
+    grouped = atlas.patch_triangles()[0][:, 1] > 0
+    assert grouped.sum() > 100
+    assert np.array_equal(corners[grouped, :3], np.repeat(values[grouped, None], 3, axis=1))

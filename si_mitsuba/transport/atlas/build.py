@@ -6,7 +6,10 @@ emitter) gets patches (see :mod:`si_mitsuba.transport.atlas.geometry` for the
 parametrisations): meshes of every kind Mitsuba loads (``rectangle`` and
 ``cube`` are meshes; so are ``obj``, ``ply``, ``serialized`` and the merged
 meshes of an optimised load) are split per triangle into ``n^2``
-sub-triangles, ``n`` from the triangle's area and the budget; ``sphere``,
+sub-triangles, ``n`` from the triangle's area and the budget, and a dense
+mesh's triangles smaller than half a patch are grouped into patches of
+about a patch's area (:func:`~si_mitsuba.transport.atlas.geometry.group_triangles`),
+so the budget holds however many triangles the scene has; ``sphere``,
 ``disk`` and ``cylinder`` get equal-area (u, v) grids. The budget
 ``patches`` is for the whole scene, over all layers: the resolution is set
 so that patches have roughly equal area ``a = (sum of layer areas) /
@@ -141,7 +144,7 @@ def build_atlas(
     atlas.set_materials(rho, le, irradiance)
     atlas.delta = DeltaSurfaces(len(scene.shapes()), delta) if delta else None
     if atlas.count > 2 * patches:
-        # Every triangle gets at least one patch.
+        # Every triangle gets at least one patch (without grouping).
         warnings.warn(
             f"build_atlas: {atlas.count} patches for a budget "
             f"(parameter patches) of {patches}: the scene "

@@ -2,7 +2,12 @@
 and its Dr.Jit lookups (built by :func:`si_mitsuba.transport.atlas.build.build_atlas`).
 
 Patches are numbered shape by shape and layer by layer (a shape's front
-layer, then its back layer: :class:`ShapeRecord`). Per patch the atlas holds
+layer, then its back layer: :class:`ShapeRecord`). A mesh patch is a
+sub-triangle of one triangle, or on a dense mesh a group of whole triangles
+(:func:`~si_mitsuba.transport.atlas.geometry.group_triangles`): every
+triangle of the group points to the group's patch in the per-triangle
+table, so a hit on any of them finds it, and a point of the group is drawn
+by area over its triangles (:meth:`PatchAtlas.locate`). Per patch the atlas holds
 the area (exact, float64 on the numpy side: ``area64``), the reflectance
 ``rho``, the area emission ``emission_area`` and the emission ``emission``
 (area emission plus the first shot of delta emitters), on the patch's side:
@@ -346,7 +351,9 @@ class PatchAtlas:
         valid, s, t)`` with ``(s, t)`` the patch parameters of
         :meth:`locate` (barycentric in the sub-triangle for meshes, the
         cell's grid parameters in [0, 1]^2 otherwise), clamped to the patch:
-        what interpolating between patches needs."""
+        what interpolating between patches needs. For a group of triangles
+        ``(s, t)`` are the hit's barycentric coordinates in the triangle hit,
+        not :meth:`locate`'s parameter of the group."""
         record, local, front, active, x, y = self._hit(pi, ray, active, lattice=True)
         patch, valid = _on_side(record, local, front, active)
         code = dr.gather(mi.UInt32, self._patch_code, patch, valid)

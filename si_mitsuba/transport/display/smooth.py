@@ -13,7 +13,9 @@ Which patches share a corner:
   continuous across their shared edge. Triangles of different resolution
   share only the points that coincide (their vertices; elsewhere the edge
   shows a step, a T-junction), and different shapes never share corners.
-  Inside a patch the corner values are interpolated barycentrically.
+  Inside a patch the corner values are interpolated barycentrically. A
+  patch that is a group of a dense mesh's triangles shares no corner: it is
+  shown flat.
 * **Analytic shapes** (sphere, disk, cylinder): a patch is a cell of the
   shape's ``n_u x n_v`` grid; its four corners are grid points, matched by
   their indices, with ``u`` (the azimuth) wrapping round and the sphere's
@@ -131,8 +133,12 @@ def _corner_weights(atlas):
     if grid.any():
         key[grid, :, 2:] = _grid_corner_points(atlas, kind[grid], shape[grid], code[grid])
         used[grid, :] = True
-    # Unused slots (a sub-triangle's fourth) get keys of their own, never shared.
-    own = np.flatnonzero(~used.ravel())
+    # Unused slots (a sub-triangle's fourth) get keys of their own, never
+    # shared; so do the corners of a group of triangles (it has no lattice
+    # corners: it is shown flat, its own value at its corners).
+    grouped = np.zeros((P, CORNERS), bool)
+    grouped[atlas.patch_triangles()[0][:, 1] > 0, :3] = True
+    own = np.flatnonzero(~used.ravel() | grouped.ravel())
     flat = key.reshape(-1, 5)
     flat[own, 2] = -2 - own
 
