@@ -133,7 +133,7 @@ def main() -> None:
             peer = mi.load_dict({"type": "path", "max_depth": -1})
             ref = np.asarray(mi.render(scene, integrator=peer, spp=args.ref_spp, seed=11))[..., :3]
             scale = float(ref.mean())
-            print(f"{name}: budget {args.patches} patches, {args.seconds:g} s of steps, reference {args.ref_spp} spp")
+            print(f"{name}: budget {args.patches} patches, {args.seconds:g} s of steps, reference {args.ref_spp} spp", flush=True)
             results = {}
             for way, group in WAYS.items():
                 costs = atlas_costs(scene, args.patches, approximate, group, args.repeat)
