@@ -133,7 +133,7 @@ def main() -> None:
             peer = mi.load_dict({"type": "path", "max_depth": -1})
             ref = np.asarray(mi.render(scene, integrator=peer, spp=args.ref_spp, seed=11))[..., :3]
             scale = float(ref.mean())
-            print(f"{name}: budget {args.patches} patches, {args.seconds:g} s of steps, reference {args.ref_spp} spp", flush=True)
+            print(f"{name}: budget {args.patches} patches, {args.seconds:g} s of steps, reference {args.ref_spp} spp")
             results = {}
             for way, group in WAYS.items():
                 costs = atlas_costs(scene, args.patches, approximate, group, args.repeat)
@@ -150,7 +150,8 @@ def main() -> None:
                 print(
                     f"  {way:12s}: {r['count']:7d} patches ({r['count'] / args.patches:.2f} x budget), "
                     f"atlas {r['bytes'] / 2**20:7.2f} MiB, build {r['build']:6.2f} s, pace {r['pace']}, "
-                    f"{r['steps']} steps in {r['spent']:.1f} s, rel. RMSE {r['rmse']:.2%}"
+                    f"{r['steps']} steps in {r['spent']:.1f} s, rel. RMSE {r['rmse']:.2%}",
+                    flush=True,
                 )
             g, p = results["grouped"], results["per triangle"]
             print(
