@@ -40,7 +40,7 @@ from si_mitsuba.transport.atlas.build import build_atlas
 from si_mitsuba.transport.operators import build as operators_build
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_mitsuba_scenes import load, rmse  # (the collection's loader: a small film)
+from bench_mitsuba_scenes import rmse
 
 SCENES = {"bunny": ("docs/scenes/shape_ply_bunny.xml", False), "matpreview": ("scenes/matpreview/matpreview.xml", True)}
 WAYS = {"grouped": True, "per triangle": False}
@@ -88,6 +88,25 @@ def dense_sphere(folder: Path) -> Path:
     return xml
 
 
+def small_sensor(scene, res: int):
+    """The scene's first camera with a film of at most ``res`` pixels on a
+    side (both scenes' films are set in XML the collection includes, which
+    a rewrite of the scene's own file does not reach)."""
+    sensor = scene.sensors()[0]
+    params = mi.traverse(sensor)
+    w, h = (int(x) for x in sensor.film().size())
+    scale = min(1.0, res / max(w, h))
+    return mi.load_dict(
+        {
+            "type": "perspective",
+            "fov": float(params["x_fov"][0]),
+            "fov_axis": "x",
+            "to_world": mi.ScalarTransform4f(np.asarray(params["to_world"].matrix, np.float64).reshape(4, 4)),
+            "film": {"type": "hdrfilm", "width": max(1, round(w * scale)), "height": max(1, round(h * scale))},
+        }
+    )
+
+
 def atlas_costs(scene, patches: int, approximate: bool, group: bool, repeat: int) -> dict:
     times = []
     for _ in range(repeat):
@@ -98,14 +117,14 @@ def atlas_costs(scene, patches: int, approximate: bool, group: bool, repeat: int
     return {"count": atlas.count, "bytes": atlas.device_bytes(), "build": min(times)}
 
 
-def run_for(scene, integ, seconds: float, spp: int):
+def run_for(scene, sensor, integ, seconds: float, spp: int):
     start = time.perf_counter()
     steps = 0
     while time.perf_counter() - start < seconds or steps < 2:
         integ.step(scene, 1)
         dr.sync_thread()
         steps += 1
-    image, _ = timed(lambda: integ.render_mean(scene, spp=spp))
+    image, _ = timed(lambda: integ.render_mean(scene, sensor=sensor, spp=spp))
     return np.asarray(image)[..., :3], steps, time.perf_counter() - start
 
 
@@ -129,9 +148,10 @@ def main() -> None:
         else:
             scenes = {name: (args.root / path, approx) for name, (path, approx) in SCENES.items()}
         for name, (path, approximate) in scenes.items():
-            scene = load(Path(path), args.res)
+            scene = mi.load_file(str(path))
+            sensor = small_sensor(scene, args.res)
             peer = mi.load_dict({"type": "path", "max_depth": -1})
-            ref = np.asarray(mi.render(scene, integrator=peer, spp=args.ref_spp, seed=11))[..., :3]
+            ref = np.asarray(mi.render(scene, sensor=sensor, integrator=peer, spp=args.ref_spp, seed=11))[..., :3]
             scale = float(ref.mean())
             print(f"{name}: budget {args.patches} patches, {args.seconds:g} s of steps, reference {args.ref_spp} spp")
             results = {}
@@ -139,13 +159,13 @@ def main() -> None:
                 costs = atlas_costs(scene, args.patches, approximate, group, args.repeat)
                 with grouping(group):
                     integ = load_integrator(patches=args.patches, diffuse_approximation=approximate)
-                    image, steps, spent = run_for(scene, integ, args.seconds, args.spp)
+                    image, steps, spent = run_for(scene, sensor, integ, args.seconds, args.spp)
                 results[way] = {**costs, "steps": steps, "spent": spent, "pace": integ.pace}
                 results[way]["rmse"] = rmse(image, ref, scale)
             # path at the same time as the grouped run
-            _, t4 = timed(lambda: mi.render(scene, integrator=peer, spp=4, seed=13))
+            _, t4 = timed(lambda: mi.render(scene, sensor=sensor, integrator=peer, spp=4, seed=13))
             spp = max(1, int(round(4 * results["grouped"]["spent"] / max(t4, 1e-9))))
-            equal = np.asarray(mi.render(scene, integrator=peer, spp=spp, seed=14))[..., :3]
+            equal = np.asarray(mi.render(scene, sensor=sensor, integrator=peer, spp=spp, seed=14))[..., :3]
             for way, r in results.items():
                 print(
                     f"  {way:12s}: {r['count']:7d} patches ({r['count'] / args.patches:.2f} x budget), "
