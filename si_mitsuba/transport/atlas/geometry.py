@@ -33,8 +33,8 @@ Two kinds of parametrisation, both with patch areas exact in closed form:
   own: :func:`group_triangles` cuts them into groups of near-equal area
   (a k-d bisection of their centroids by area), then splits each group
   into its pieces connected through shared edges whose two triangles'
-  normals are within ``GROUP_NORMAL_COSINE``, and joins a piece much
-  smaller than a patch to a neighbouring group. A group is one patch of
+  normals are within ``GROUP_NORMAL_COSINE``, and joins neighbouring pieces
+  (the smallest joins first) until there are as many as cells. A group is one patch of
   area the sum of its triangles' (its own triangles at resolution 1).
 
 This module holds the numpy code that builds the per-shape tables at build
@@ -78,11 +78,12 @@ GROUP_BELOW = 0.5
 # Two triangles sharing an edge join one group only where their normals are
 # within 30 degrees (so a crease is never inside a patch).
 GROUP_NORMAL_COSINE = math.cos(math.radians(30.0))
-# A connected piece of a group with less than this fraction of the target
-# area joins a neighbouring group (a sliver the bisection cut off: on a mesh
-# of a few triangles per patch, cells cut across thin parts often leave two
-# pieces).
-_FRAGMENT_FRACTION = 0.5
+# Neighbouring pieces of groups join while there are more than the cells and
+# the join stays below this many target areas (pieces the bisection cut off:
+# on a mesh of a few triangles per patch, a cell cut across a thin part or a
+# crease often leaves two), in at most this many rounds.
+_MERGED_MAX = 1.5
+_MERGE_ROUNDS = 16
 # Vertex positions are matched (shared edges found) after quantising to this
 # fraction of the mesh's size: meshes split vertices along uv seams.
 _VERTEX_QUANTUM = 2.0**-24
@@ -188,10 +189,11 @@ def group_triangles(
     leaves is cut across its longest side where the area reaches
     ``floor(k/2) / k`` of its own); each cell's triangles then split into
     the pieces connected through shared edges (vertices matched by
-    position) whose normals are within ``GROUP_NORMAL_COSINE``; a piece
-    below ``_FRAGMENT_FRACTION`` of the target area joins a neighbouring
-    group across such an edge where one exists. Returns (count(small),)
-    int64 in the order of ``np.flatnonzero(small)``."""
+    position) whose normals are within ``GROUP_NORMAL_COSINE``; while
+    there are more pieces than cells, neighbouring pieces join across such
+    edges, the smallest joins first, none above ``_MERGED_MAX`` target
+    areas (:func:`_merge_pieces`). Returns (count(small),) int64 in the
+    order of ``np.flatnonzero(small)``."""
     idx = np.flatnonzero(small)
     a = area[idx]
     centre = (vertices[faces[idx, 0]] + vertices[faces[idx, 1]] + vertices[faces[idx, 2]]) / 3.0
@@ -212,21 +214,43 @@ def group_triangles(
     smooth = np.einsum("ij,ij->i", n[ea], n[eb]) > GROUP_NORMAL_COSINE
     inside = smooth & (leaf[ea] == leaf[eb])
     piece = _components(idx.size, ea[inside], eb[inside])
-    # Slivers join a neighbouring piece (one that is not a sliver itself).
-    _, piece = np.unique(piece, return_inverse=True)
-    piece_area = np.bincount(piece, weights=a)
-    sliver = piece_area < _FRAGMENT_FRACTION * target_area
-    if sliver.any():
-        across = smooth & (piece[ea] != piece[eb])
-        src = np.concatenate([piece[ea][across], piece[eb][across]])
-        dst = np.concatenate([piece[eb][across], piece[ea][across]])
-        take = sliver[src] & ~sliver[dst]
-        target = np.arange(piece_area.size)
-        src, dst = src[take], dst[take]
-        first = np.unique(src, return_index=True)[1]
-        target[src[first]] = dst[first]
-        piece = target[piece]
-    return np.unique(piece, return_inverse=True)[1].ravel()
+    ea, eb = ea[smooth], eb[smooth]
+    return _merge_pieces(np.unique(piece, return_inverse=True)[1].ravel(), a, ea, eb, leaf.max() + 1, target_area)
+
+
+def _merge_pieces(piece, area, ea, eb, wanted: int, target_area: float) -> np.ndarray:
+    """Join neighbouring pieces (across the edges ``(ea, eb)`` between
+    triangles) while there are more than ``wanted`` and a join stays within
+    ``_MERGED_MAX`` target areas: in rounds, each piece picks the neighbour
+    that makes the smallest join, pairs that pick each other join (the
+    smallest joins first, no more than the excess). Returns the pieces
+    numbered 0 .. G-1."""
+    for _ in range(_MERGE_ROUNDS):
+        count = int(piece.max()) + 1
+        if count <= wanted:
+            break
+        piece_area = np.bincount(piece, weights=area, minlength=count)
+        pa, pb = piece[ea], piece[eb]
+        src, dst = np.concatenate([pa, pb]), np.concatenate([pb, pa])
+        join = piece_area[src] + piece_area[dst]
+        keep = (src != dst) & (join <= _MERGED_MAX * target_area)
+        if not keep.any():
+            break
+        src, dst, join = src[keep], dst[keep], join[keep]
+        order = np.lexsort((dst, join, src))
+        first = order[np.unique(src[order], return_index=True)[1]]
+        best = np.full(count, -1, np.int64)
+        best[src[first]] = dst[first]
+        p = np.flatnonzero(best >= 0)
+        mutual = p[(best[best[p]] == p) & (p < best[p])]
+        if mutual.size == 0:
+            break
+        size = piece_area[mutual] + piece_area[best[mutual]]
+        mutual = mutual[np.argsort(size, kind="stable")[: count - wanted]]
+        target = np.arange(count)
+        target[best[mutual]] = mutual
+        piece = np.unique(target[piece], return_inverse=True)[1].ravel()
+    return piece
 
 
 def _bisect_by_area(points: np.ndarray, weight: np.ndarray, leaves: int) -> np.ndarray:
