@@ -250,3 +250,46 @@ def test_smooth_display_shows_a_group_flat(sphere_obj):
     grouped = atlas.patch_triangles()[0][:, 1] > 0
     assert grouped.sum() > 100
     assert np.array_equal(corners[grouped, :3], np.repeat(values[grouped, None], 3, axis=1))
+
+
+def test_a_group_averages_its_triangles_texture_by_area(tmp_path):
+    # A flat 40 x 40 grid of 3200 triangles (u = x), a 2 x 1 bitmap (0.2 left
+    # of u = 0.5, 0.8 right, nearest): every triangle is on one side, so a
+    # group on one side has exactly that side's value, and the area-weighted
+    # mean over all groups is 0.5 (half the area on each side) up to the
+    # stratified samples of the groups that straddle u = 0.5.
+    n = 40
+    x, y = np.meshgrid(np.arange(n + 1) / n, np.arange(n + 1) / n)
+    rows = [f"v {a:.6f} {b:.6f} 0" for a, b in zip(x.ravel(), y.ravel())]
+    rows += [f"vt {a:.6f} {b:.6f}" for a, b in zip(x.ravel(), y.ravel())]
+    for j in range(n):
+        for i in range(n):
+            p = 1 + i + (n + 1) * j
+            q, r, s = p + 1, p + n + 2, p + n + 1
+            rows += [f"f {p}/{p} {q}/{q} {r}/{r}", f"f {p}/{p} {r}/{r} {s}/{s}"]
+    (tmp_path / "grid.obj").write_text("\n".join(rows) + "\n")
+    texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.array([[[0.2], [0.8]]], np.float32)), "filter_type": "nearest"}
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "grid": {
+                "type": "obj",
+                "filename": str(tmp_path / "grid.obj"),
+                "bsdf": {"type": "diffuse", "reflectance": texture},
+            },
+            "lamp": {"type": "point", "position": [0.5, 0.5, 1.0]},
+        }
+    )
+    atlas = build_atlas(scene, patches=100, first_shot=False)
+    assert abs(atlas.count / 100 - 1) < 0.10
+    members, member_tri = atlas.patch_triangles()
+    _, p0, e1, e2 = atlas.triangles()
+    u = (p0 + (e1 + e2) / 3)[:, 0]  # the centroids' u (= x)
+    rho = atlas.to_numpy(atlas.rho)[:, 0]
+    left = np.array([(u[member_tri[a : a + c]] < 0.5).all() for a, c in members])
+    right = np.array([(u[member_tri[a : a + c]] > 0.5).all() for a, c in members])
+    assert left.sum() > 30 and right.sum() > 30
+    assert np.allclose(rho[left], 0.2, atol=1e-6) and np.allclose(rho[right], 0.8, atol=1e-6)
+    straddle = ~left & ~right
+    assert np.all((rho[straddle] > 0.2) & (rho[straddle] < 0.8))
+    assert float(np.sum(atlas.area64 * rho) / np.sum(atlas.area64)) == pytest.approx(0.5, abs=0.01)

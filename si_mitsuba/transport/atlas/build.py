@@ -627,7 +627,8 @@ _SAMPLES_SEED = 0x5EED
 
 def patch_samples(texels: int, count: int) -> int:
     """``m``: a textured layer of ``count`` patches is averaged over ``m x m``
-    stratified samples per patch. A texture of ``texels`` texels over the uv
+    stratified samples per patch (on a dense mesh at least
+    ``ceil(sqrt(members))`` for its largest group of triangles). A texture of ``texels`` texels over the uv
     square puts about ``texels / count`` of them on a patch, so ``m =
     ceil(2 sqrt(texels / count))`` (two samples per texel side), clipped to
     [2, 64] and to at most 2^24 samples per layer (at least 1: the centre)."""
@@ -673,6 +674,10 @@ def _patch_points(atlas: PatchAtlas, e: _Entry, start: int, count: int, material
         yield 0, count, 1, _interaction(atlas, patch, e, centre, centre)
         return
     m = patch_samples(texel_count(material) or _SAMPLES_MAX**2, count)
+    if e.kind == g.KIND_MESH:
+        # A group of triangles: at least one sample per member on average.
+        members = int(atlas.patch_triangles()[0][start : start + count, 1].max(initial=1))
+        m = max(m, min(math.isqrt(members - 1) + 1, _SAMPLES_MAX, math.isqrt(_SAMPLES_LAYER // max(count, 1))))
     per_patch = m * m
     chunk = max(1, _SAMPLES_CHUNK // per_patch)
     for first in range(0, count, chunk):
