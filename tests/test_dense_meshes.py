@@ -92,8 +92,9 @@ def test_patch_count_is_the_budget_and_areas_sum_to_the_mesh(sphere_obj):
         assert abs(atlas.count / patches - 1) < 0.10
         members, member_tri = atlas.patch_triangles()
         assert members[:, 1].max() > 1  # groups of several triangles
-        # Every triangle in exactly one patch.
-        assert np.array_equal(np.sort(member_tri), np.arange(f.shape[0]))
+        # Every triangle in exactly one patch (a group's member, or a patch of its own).
+        own = atlas.patch_element()[members[:, 1] == 0]
+        assert np.array_equal(np.sort(np.concatenate([member_tri, own])), np.arange(f.shape[0]))
         # (the mesh's own float32 vertices, as float64)
         mesh = atlas.scene.shapes()[0]
         fv = np.asarray(mesh.vertex_positions_buffer(), np.float64).reshape(-1, 3)
@@ -178,8 +179,10 @@ def test_a_triangle_hit_finds_its_group(sphere_obj):
     assert ((patch >= ball.first) & (patch < ball.first + ball.count)).all()
     # The patch found holds the triangle (the atlas numbers triangles over its
     # meshes, the ball's from its first group's smallest member).
+    element = atlas.patch_element()
     groups = [
-        member_tri[members[q, 0] : members[q, 0] + members[q, 1]] for q in range(ball.first, ball.first + ball.count)
+        member_tri[members[q, 0] : members[q, 0] + members[q, 1]] if members[q, 1] else element[q : q + 1]
+        for q in range(ball.first, ball.first + ball.count)
     ]
     offset = min(int(m.min()) for m in groups)
     assert sorted(np.concatenate(groups) - offset) == list(range(ff.shape[0]))

@@ -137,6 +137,13 @@ def triangle_grid(
     normal = c / safe[:, None] * (-1.0 if flipped else 1.0)
     n = np.where(good, np.clip(np.rint(np.sqrt(area / target_area)), 1, CELL_MAX), 0).astype(np.int64)
     small = good & (area < GROUP_BELOW * target_area) if group else np.zeros(area.size, bool)
+    label = np.full(area.size, -1, np.int64)
+    if small.any():
+        label[small] = group_triangles(v, f, area, normal, small, target_area)
+        # A group of one triangle is that triangle's own patch.
+        alone = np.bincount(label[small])[label] == 1
+        small &= ~alone
+        label[small] = np.unique(label[small], return_inverse=True)[1].ravel()
     n_sub = np.where(small, 0, n)
     counts = n_sub * n_sub
     first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
@@ -149,9 +156,7 @@ def triangle_grid(
     members = np.zeros((total, 2), np.int64)
     member_tri, member_cdf = np.zeros(0, np.int64), np.zeros(0)
     if small.any():
-        label = np.full(area.size, -1, np.int64)
-        label[small] = group_triangles(v, f, area, normal, small, target_area)
-        count = int(label.max()) + 1
+        count = int(label[small].max()) + 1
         member_tri = np.flatnonzero(small)[np.argsort(label[small], kind="stable")]
         sizes = np.bincount(label[small], minlength=count)
         start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
@@ -196,8 +201,6 @@ def group_triangles(
     order of ``np.flatnonzero(small)``."""
     idx = np.flatnonzero(small)
     a = area[idx]
-    centre = (vertices[faces[idx, 0]] + vertices[faces[idx, 1]] + vertices[faces[idx, 2]]) / 3.0
-    leaf = _bisect_by_area(centre, a, max(1, min(idx.size, int(round(a.sum() / target_area)))))
     # Shared edges between small triangles, by quantised vertex positions.
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     quantum = _VERTEX_QUANTUM * max(float(np.linalg.norm(hi - lo)), 1e-30)
@@ -212,10 +215,20 @@ def group_triangles(
     ea, eb = tri[order[same]], tri[order[same + 1]]
     n = normal[idx]
     smooth = np.einsum("ij,ij->i", n[ea], n[eb]) > GROUP_NORMAL_COSINE
-    inside = smooth & (leaf[ea] == leaf[eb])
-    piece = _components(idx.size, ea[inside], eb[inside])
     ea, eb = ea[smooth], eb[smooth]
-    return _merge_pieces(np.unique(piece, return_inverse=True)[1].ravel(), a, ea, eb, leaf.max() + 1, target_area)
+    # A triangle without a neighbour to join stays alone (no bisection for it).
+    joined = np.zeros(idx.size, bool)
+    joined[ea] = joined[eb] = True
+    leaf = np.arange(idx.size) + idx.size  # (the lone triangles: cells of their own)
+    cells = int((~joined).sum())
+    if joined.any():
+        centre = (vertices[faces[idx, 0]] + vertices[faces[idx, 1]] + vertices[faces[idx, 2]]) / 3.0
+        k = max(1, min(int(joined.sum()), int(round(a[joined].sum() / target_area))))
+        leaf[joined] = _bisect_by_area(centre[joined], a[joined], k)
+        cells += k
+    inside = leaf[ea] == leaf[eb]
+    piece = _components(idx.size, ea[inside], eb[inside])
+    return _merge_pieces(np.unique(piece, return_inverse=True)[1].ravel(), a, ea, eb, cells, target_area)
 
 
 def _merge_pieces(piece, area, ea, eb, wanted: int, target_area: float) -> np.ndarray:
