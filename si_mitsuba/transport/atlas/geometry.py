@@ -85,8 +85,9 @@ GROUP_NORMAL_COSINE = math.cos(math.radians(30.0))
 _MERGED_MAX = 1.5
 _MERGE_ROUNDS = 16
 # Vertex positions are matched (shared edges found) after quantising to this
-# fraction of the mesh's size: meshes split vertices along uv seams.
-_VERTEX_QUANTUM = 2.0**-24
+# fraction of the mesh's size (three 21-bit integers, one int64 key): meshes
+# split vertices along uv seams.
+_VERTEX_QUANTUM = 2.0**-20
 
 
 # ------------------------------------------------------------ build time (numpy, float64)
@@ -204,7 +205,8 @@ def group_triangles(
     # Shared edges between small triangles, by quantised vertex positions.
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     quantum = _VERTEX_QUANTUM * max(float(np.linalg.norm(hi - lo)), 1e-30)
-    _, vid = np.unique(np.rint((vertices - lo) / quantum).astype(np.int64), axis=0, return_inverse=True)
+    q = np.clip(np.rint((vertices - lo) / quantum).astype(np.int64), 0, (1 << 21) - 1)
+    _, vid = np.unique((q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2], return_inverse=True)
     vid = vid.ravel()
     fv = vid[faces[idx]]
     ends = np.sort(np.stack([fv[:, [0, 1]], fv[:, [1, 2]], fv[:, [2, 0]]], axis=1).reshape(-1, 2), axis=1)
