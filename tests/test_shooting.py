@@ -199,7 +199,8 @@ def test_corners_and_tiny_neighbours_stay_finite_and_bounded():
     d["tiny"] = {
         "type": "cube",
         "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.9}},
-        "to_world": mi.ScalarTransform4f().translate([0, -0.99, 0]).scale(0.01),
+        # (small enough that a face, its two triangles grouped into one patch, is under 5 % of a patch)
+        "to_world": mi.ScalarTransform4f().translate([0, -0.995, 0]).scale(0.005),
     }
     scene = mi.load_dict(d)
     atlas = build_atlas(scene, patches=4000)
