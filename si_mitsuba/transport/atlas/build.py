@@ -6,7 +6,10 @@ emitter) gets patches (see :mod:`si_mitsuba.transport.atlas.geometry` for the
 parametrisations): meshes of every kind Mitsuba loads (``rectangle`` and
 ``cube`` are meshes; so are ``obj``, ``ply``, ``serialized`` and the merged
 meshes of an optimised load) are split per triangle into ``n^2``
-sub-triangles, ``n`` from the triangle's area and the budget; ``sphere``,
+sub-triangles, ``n`` from the triangle's area and the budget, and a dense
+mesh's triangles smaller than half a patch are grouped into patches of
+about a patch's area (:func:`~si_mitsuba.transport.atlas.geometry.group_triangles`),
+so the budget holds however many triangles the scene has; ``sphere``,
 ``disk`` and ``cylinder`` get equal-area (u, v) grids. The budget
 ``patches`` is for the whole scene, over all layers: the resolution is set
 so that patches have roughly equal area ``a = (sum of layer areas) /
@@ -107,6 +110,7 @@ def build_atlas(
     first_shot: bool = True,
     first_shot_points: int = 4,
     link=None,
+    group_triangles: bool = True,
 ) -> PatchAtlas:
     """The patch atlas of ``scene`` (module docstring).
 
@@ -117,7 +121,9 @@ def build_atlas(
     directional emitters to ``emission``; ``first_shot_points``: m, the
     shadow-ray points per patch are m^2 (stratified); ``link``: the
     :class:`~si_mitsuba.transport.lines.SceneLink` the atlas holds the scene
-    by (default: a plain reference).
+    by (default: a plain reference); ``group_triangles``: group a dense
+    mesh's small triangles into patches (False: every triangle is at least
+    one patch, the atlas before grouping, kept for comparisons).
     """
     patches = check_int(patches, "parameter patches", 1, error=AtlasError)
     first_shot_points = check_int(first_shot_points, "parameter first_shot_points", 1, error=AtlasError)
@@ -128,7 +134,9 @@ def build_atlas(
     # Resolution from the budget; layers found black are dropped, and
     # the budget is spread again if they held a noticeable share.
     for attempt in range(2):
-        atlas = PatchAtlas(link or scene, _assemble(scene, entries, _target_area(entries, patches)), patches)
+        atlas = PatchAtlas(
+            link or scene, _assemble(scene, entries, _target_area(entries, patches), group_triangles), patches
+        )
         rho, le = _evaluate_materials(atlas, entries)
         kept, dropped_area = _drop_black_layers(atlas, entries, rho, le)
         total_area = sum(e.area * len(e.layers) for e in entries)
@@ -143,7 +151,7 @@ def build_atlas(
     atlas.set_materials(rho, le, irradiance)
     atlas.delta = DeltaSurfaces(atlas.slots, delta) if delta else None
     if atlas.count > 2 * patches:
-        # Every triangle gets at least one patch.
+        # Every triangle gets at least one patch (without grouping).
         warnings.warn(
             f"build_atlas: {atlas.count} patches for a budget "
             f"(parameter patches) of {patches}: the scene "
@@ -397,9 +405,9 @@ def _target_area(entries, budget):
     return total / budget if total > 0 else 1.0
 
 
-def _assemble(scene, entries, target_area) -> PatchLayout:
-    """Per-shape grids (when target_area is given; else the entries' own) and
-    the tables of the patch numbering."""
+def _assemble(scene, entries, target_area, group: bool = True) -> PatchLayout:
+    """Per-shape grids (when target_area is given, triangles grouped where
+    ``group``; else the entries' own) and the tables of the patch numbering."""
     slots = ShapeSlots(scene)
     n_shapes = slots.count
     kind = np.zeros(n_shapes, np.uint32)
@@ -414,11 +422,13 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
     flipped = np.zeros(n_shapes, np.uint32)
     tri_n, tri_first, tri_normal, tri_p = [], [], [], []
     p_shape, p_elem, p_code, p_area = [], [], [], []
+    p_members, member_tri, member_cdf = [], [], []
+    member_count = 0
     records = []
     first, tri_count, skipped = 0, 0, 0
     for e in entries:
         if target_area is not None:
-            e.grid = _grid(e, target_area)
+            e.grid = _grid(e, target_area, group)
         i = e.index
         kind[i] = e.kind
         if e.kind == g.KIND_MESH:
@@ -436,6 +446,11 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             area = grid.patch_area
             used = grid.n[grid.n > 0]
             resolution = (int(used.min()), int(used.max())) if used.size else (0, 0)
+            members = grid.patch_members.astype(np.int64)
+            members[:, 0] += member_count
+            member_tri.append(grid.member_tri.astype(np.int64) + tri_count)
+            member_cdf.append(grid.member_cdf)
+            member_count += grid.member_tri.size
             tri_count += grid.n.size
         else:
             nu, nv = e.grid
@@ -447,6 +462,7 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             elem = np.zeros(count, np.int64)
             code = ((cells % nu) | ((cells // nu) << g.CELL_BITS)).astype(np.uint32)
             area = np.full(count, e.area / count)
+            members = np.zeros((count, 2), np.int64)
             resolution = (nu, nv)
         base = first
         for layer in e.layers:
@@ -460,6 +476,7 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
             p_elem.append(elem.astype(np.uint32))
             p_code.append(layer_code.astype(np.uint32))
             p_area.append(area)
+            p_members.append(members)
             first += count
         records.append(
             ShapeRecord(
@@ -494,13 +511,16 @@ def _assemble(scene, entries, target_area) -> PatchLayout:
         frames=np.concatenate([to_world, normal_m, to_local], axis=1),
         kinds=frozenset(int(e.kind) for e in entries),
         slots=slots,
+        patch_members=cat(p_members, np.uint32, (0, 2)),
+        member_tri=cat(member_tri, np.uint32),
+        member_cdf=cat(member_cdf, np.float64),
     )
 
 
-def _grid(e: _Entry, target_area):
+def _grid(e: _Entry, target_area, group: bool):
     if e.kind == g.KIND_MESH:
         v, f = e.local_frame
-        return g.triangle_grid(v, f, e.flipped, target_area)
+        return g.triangle_grid(v, f, e.flipped, target_area, group)
     k = e.area / target_area
     tw = e.local_frame[0]
     if e.kind == g.KIND_SPHERE:
@@ -640,7 +660,8 @@ _SAMPLES_SEED = 0x5EED
 
 def patch_samples(texels: int, count: int) -> int:
     """``m``: a textured layer of ``count`` patches is averaged over ``m x m``
-    stratified samples per patch. A texture of ``texels`` texels over the uv
+    stratified samples per patch (on a dense mesh at least
+    ``ceil(sqrt(members))`` for its largest group of triangles). A texture of ``texels`` texels over the uv
     square puts about ``texels / count`` of them on a patch, so ``m =
     ceil(2 sqrt(texels / count))`` (two samples per texel side), clipped to
     [2, 64] and to at most 2^24 samples per layer (at least 1: the centre)."""
@@ -686,6 +707,10 @@ def _patch_points(atlas: PatchAtlas, e: _Entry, start: int, count: int, material
         yield 0, count, 1, _interaction(atlas, patch, e, centre, centre)
         return
     m = patch_samples(texel_count(material) or _SAMPLES_MAX**2, count)
+    if e.kind == g.KIND_MESH:
+        # A group of triangles: at least one sample per member on average.
+        members = int(atlas.patch_triangles()[0][start : start + count, 1].max(initial=1))
+        m = max(m, min(math.isqrt(members - 1) + 1, _SAMPLES_MAX, math.isqrt(_SAMPLES_LAYER // max(count, 1))))
     per_patch = m * m
     chunk = max(1, _SAMPLES_CHUNK // per_patch)
     for first in range(0, count, chunk):
