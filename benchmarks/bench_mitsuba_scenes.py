@@ -74,11 +74,50 @@ def small_film(text: str, res: int) -> str:
     return text[: h.start(1)] + str(nh) + text[h.end(1) :]
 
 
+INCLUDE = re.compile(r'<include\s+filename="([^"]+)"\s*/>')
+SCENE = re.compile(r"<scene\b[^>]*>")
+DEFAULT = re.compile(r"<default\s[^>]*?name=\"([^\"]+)\"[^>]*/>")
+
+
+def inlined(text: str, folder: Path) -> str:
+    """The XML with its ``<include filename=...>`` elements replaced by the
+    included scenes' children (so that a film set in an included file, as
+    ``docs/scenes`` does, is seen by :func:`small_film`), their
+    ``<default>`` elements moved to the top (a default holds from where it
+    is declared); an include that cannot be read is left to Mitsuba."""
+    defaults = {}
+
+    def body(text: str, folder: Path, depth: int) -> str:
+        def child(match):
+            file = folder / match.group(1)
+            if depth > 8 or not file.is_file():
+                return match.group(0)
+            inner = file.read_text()
+            opening = SCENE.search(inner)
+            if opening is None:
+                return match.group(0)
+            inner = inner[opening.end() : inner.rfind("</scene>")]
+            for d in DEFAULT.finditer(inner):
+                defaults.setdefault(d.group(1), d.group(0))
+            return body(DEFAULT.sub("", inner), file.parent, depth + 1)
+
+        return INCLUDE.sub(child, text)
+
+    text = body(text, folder, 0)
+    opening = SCENE.search(text)
+    own = {d.group(1) for d in DEFAULT.finditer(text)}
+    hoisted = "".join(f"\n    {d}" for name, d in defaults.items() if name not in own)
+    if opening is None or not hoisted:
+        return text
+    return text[: opening.end()] + hoisted + text[opening.end() :]
+
+
 def load(path: Path, res: int):
-    """The scene with a small film (a copy of the XML beside it, so that its
-    relative paths resolve), or raises what Mitsuba raised."""
+    """The scene with a small film (a copy of the XML beside it, its
+    includes inlined, so that its relative paths resolve), or raises what
+    Mitsuba raised."""
     probe = path.with_name(f".si_probe_{path.name}")
-    probe.write_text(small_film(path.read_text(), res))
+    probe.write_text(small_film(inlined(path.read_text(), path.parent), res))
     try:
         return mi.load_file(str(probe))
     finally:
