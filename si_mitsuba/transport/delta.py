@@ -41,6 +41,60 @@ MAX_LINE_VERTICES = 32
 # The lobes of a BSDF (sides and modifiers apart).
 _LOBES = int(mi.BSDFFlags.All)
 _DELTA = int(mi.BSDFFlags.Delta)
+_DIFFUSE = int(mi.BSDFFlags.DiffuseReflection)
+
+# How a surface that is not (only) diffuse meets the lines and camera paths (DeltaShape.kind):
+DELTA = 1  # every lobe delta: no patches; lines turn (both senses)
+GLOSSY = 2  # no diffuse-reflection lobe the patches could keep: no patches; lines gather by BSDF sampling
+MIXED = 3  # a diffuse-reflection lobe (the patches keep it) beside non-diffuse ones (gathered by sampling)
+KIND_NAMES = {DELTA: "delta", GLOSSY: "glossy", MIXED: "diffuse + glossy"}
+
+# Vertices a gathered chain (from a glossy surface, docs/design.md section 5.15) and a camera path take.
+MAX_GLOSSY_VERTICES = 8
+MAX_CAMERA_VERTICES = 8
+
+
+def specular_context(mode=mi.TransportMode.Radiance) -> mi.BSDFContext:
+    """A ``BSDFContext`` of every lobe but diffuse reflection (what a :data:`MIXED` surface's
+    patches leave to sampling)."""
+    ctx = mi.BSDFContext(mode)
+    ctx.type_mask = _LOBES & ~_DIFFUSE
+    return ctx
+
+
+def honours_lobe_mask(bsdf) -> bool:
+    """Whether ``bsdf`` samples only the lobes a context's ``type_mask`` enables: with
+    :func:`specular_context`, no sample of a few fixed incident directions is diffuse
+    reflection with a nonzero weight (``principled`` ignores the mask)."""
+    n = 64
+    k = np.arange(n) + 0.5
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.n = mi.Normal3f(0, 0, 1)
+    si.sh_frame = mi.Frame3f(si.n)
+    si.uv = mi.Point2f(0.5, 0.5)
+    cos = (k % 8 + 0.5) / 8
+    sin = np.sqrt(1 - cos * cos)
+    si.wi = mi.Vector3f(sin.astype(np.float32), np.zeros(n, np.float32), cos.astype(np.float32))
+    u1 = mi.Float(((k * 0.618034) % 1).astype(np.float32))
+    u2 = mi.Point2f(((k * 0.7548777) % 1).astype(np.float32), ((k * 0.5698403) % 1).astype(np.float32))
+    bs, weight = bsdf.sample(specular_context(), si, u1, u2)
+    diffuse = mi.has_flag(bs.sampled_type, mi.BSDFFlags.DiffuseReflection) & (bs.pdf > 0)
+    diffuse &= dr.any(mi.unpolarized_spectrum(weight) > 0)
+    return not bool(dr.any(diffuse))
+
+
+def surface_kind(bsdf) -> int:
+    """0 for a BSDF whose lobes are all diffuse reflection, else :data:`DELTA`, :data:`GLOSSY` or
+    :data:`MIXED` (a diffuse-reflection lobe beside others, which it samples apart:
+    :func:`honours_lobe_mask`; one that cannot is :data:`GLOSSY`, every lobe sampled)."""
+    lobes = int(bsdf.flags()) & _LOBES
+    if lobes & ~_DIFFUSE == 0:
+        return 0
+    if is_delta_bsdf(bsdf):
+        return DELTA
+    if lobes & _DIFFUSE and honours_lobe_mask(bsdf):
+        return MIXED
+    return GLOSSY
 
 
 def is_delta_bsdf(bsdf) -> bool:
@@ -55,11 +109,12 @@ def weighted(throughput, value):
 
 
 class DeltaShape(NamedTuple):
-    """A shape whose BSDF is delta."""
+    """A shape whose BSDF is not only diffuse (``kind``: :data:`DELTA`, :data:`GLOSSY` or :data:`MIXED`)."""
 
     index: int  # into scene.shapes()
     name: str
     bsdf: str  # the BSDF's id and type, for messages
+    kind: int = DELTA
 
 
 class DeltaSurfaces:
@@ -70,21 +125,135 @@ class DeltaSurfaces:
     def __init__(self, shape_count: int, shapes):
         self.shapes = tuple(shapes)
         mask = np.zeros(shape_count, dtype=bool)
-        mask[[s.index for s in self.shapes]] = True
+        mask[[s.index for s in self.shapes if s.kind == DELTA]] = True
+        kinds = np.zeros(shape_count, dtype=np.uint32)
+        kinds[[s.index for s in self.shapes]] = [s.kind for s in self.shapes]
         self.mask = mi.Bool(mask)
-        dr.make_opaque(self.mask)
+        self.kinds = mi.UInt32(kinds)
+        dr.make_opaque(self.mask, self.kinds)
+        self.glossy = any(s.kind != DELTA for s in self.shapes)
+        """Whether any shape is :data:`GLOSSY` or :data:`MIXED` (the gathered walk and camera path)."""
 
-    def names(self) -> str:
-        """The shapes, for messages."""
-        return ", ".join(f"'{s.name}' ({s.bsdf})" for s in self.shapes)
+    def names(self, kinds=(DELTA, GLOSSY, MIXED)) -> str:
+        """The shapes (of ``kinds``), for messages."""
+        return ", ".join(f"'{s.name}' ({s.bsdf})" for s in self.shapes if s.kind in kinds)
+
+    def kind_at(self, pi: mi.PreliminaryIntersection3f, active) -> mi.UInt32:
+        """The kind of the hit ``pi`` (0: diffuse, or no hit)."""
+        active = mi.Bool(active) & pi.is_valid()
+        return dr.gather(mi.UInt32, self.kinds, dr.select(active, pi.shape_index, 0), active)
 
     def at(self, pi: mi.PreliminaryIntersection3f, active) -> mi.Bool:
         """Whether the hit ``pi`` lies on a delta shape."""
         active = mi.Bool(active) & pi.is_valid()
         return active & dr.gather(mi.Bool, self.mask, dr.select(active, pi.shape_index, 0), active)
 
-    @dr.syntax
     def walk(self, scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float, rng: mi.PCG32, visit, state):
+        """The line walk of the scene: :meth:`delta_walk` where every shape is :data:`DELTA`, else
+        :meth:`gathered_walk`."""
+        walk = self.gathered_walk if self.glossy else self.delta_walk
+        return walk(scene, o, w, active, eps, rng, visit, state)
+
+    @dr.syntax
+    def gathered_walk(self, scene, o, w, active, eps: float, rng: mi.PCG32, visit, state):
+        """:meth:`delta_walk` with glossy surfaces (docs/design.md section 5.15).
+
+        The line goes on straight through a :data:`GLOSSY` or :data:`MIXED`
+        hit ``g`` as through any surface (``g``'s patches, a mixed surface's,
+        exchange as usual; a glossy one has none), so the segments of the
+        line keep the uniform measure of lines. Before that, the light ``g``
+        reflects by its non-diffuse lobes toward the patch ``i`` the line
+        left (the visitor's receiver) is *gathered*: a chain from ``g`` by
+        ``bsdf.sample`` (``Radiance`` mode; a mixed surface's diffuse lobe
+        masked out, :func:`specular_context`), through delta and glossy
+        vertices, until a hit that is diffuse: ``i`` receives the chain's
+        weight times the patch radiance met (or the environment where it
+        leaves), and at a mixed vertex on the way its patch radiance as well.
+        This is one sense only (the patch behind ``i`` on the chain receives
+        nothing from ``i``: the chain's end is not uniformly distributed), so
+        the weight is doubled: over the step's uniform direction a patch is
+        the receiver of its lines half the time. Then the line resumes at
+        ``g`` (its search restarts where it left, finds ``g`` again and
+        visits it). The visitor is called as ``visit(ray, pi, hit, t, state,
+        gathered=(on_chain, escaped))``: on lanes ``on_chain`` only the
+        receiver gets ``t`` times the light met (``escaped``: the
+        environment along ``ray``), and the visitor's state stays.
+        Returns ``(state, t, w)`` as :meth:`delta_walk`."""
+        t = mi.Float(0)
+        o, w = mi.Point3f(o), mi.Vector3f(w)
+        active = mi.Bool(active)
+        throughput = mi.Color3f(1)
+        chain, total = mi.UInt32(0), mi.UInt32(0)
+        side = mi.Bool(False)  # on a gathered chain
+        side_t = mi.Color3f(0)  # its weight (times 2: one sense)
+        depth = mi.UInt32(0)  # its vertices
+        mo, mw, mt = mi.Point3f(o), mi.Vector3f(w), mi.Float(0)  # where the line resumes after it
+        skip = mi.Bool(False)  # the line's next hit was gathered already
+        rng = rng
+        state = state
+        ctx_line = mi.BSDFContext(mi.TransportMode.Importance)
+        ctx_all, ctx_spec = mi.BSDFContext(), specular_context()
+
+        while active:
+            ray = mi.Ray3f(dr.fma(w, t, o), w)
+            pi = scene.ray_intersect_preliminary(ray, coherent=False, active=active)
+            hit = active & pi.is_valid()
+            kind = self.kind_at(pi, hit)
+            capped = total < MAX_LINE_VERTICES
+            line = active & ~side
+            turn = line & hit & (kind == DELTA) & (chain < MAX_DELTA_VERTICES) & capped
+            start = line & hit & ((kind == GLOSSY) | (kind == MIXED)) & ~skip & capped
+            read = side & hit & ((kind == 0) | (kind == MIXED))
+            escaped = side & ~hit
+            go_on = side & hit & (kind != 0) & (depth < MAX_GLOSSY_VERTICES) & capped
+            sample = turn | start | go_on
+            u1 = rng.next_float32(sample)
+            u2 = mi.Point2f(rng.next_float32(sample), rng.next_float32(sample))
+            ok, weight, o_new, w_new = mi.Bool(False), mi.Color3f(0), mi.Point3f(o), mi.Vector3f(w)
+            if sample:
+                si = pi.compute_surface_interaction(ray, mi.RayFlags.All, sample)
+                bsdf = si.bsdf(ray)
+                spec = sample & (kind == MIXED)
+                bs_a, v_a = bsdf.sample(ctx_line, si, u1, u2, turn)
+                bs_b, v_b = bsdf.sample(ctx_all, si, u1, u2, sample & ~turn & ~spec)
+                bs_c, v_c = bsdf.sample(ctx_spec, si, u1, u2, spec)
+                pdf = dr.select(turn, bs_a.pdf, dr.select(spec, bs_c.pdf, bs_b.pdf))
+                wo = dr.select(turn, bs_a.wo, dr.select(spec, bs_c.wo, bs_b.wo))
+                value = dr.select(turn, v_a, dr.select(spec, v_c, v_b))
+                weight = mi.Color3f(mi.unpolarized_spectrum(value))
+                ok = sample & (pdf > 0) & dr.any(weight > 0) & dr.all(dr.isfinite(weight))
+                w_new = si.to_world(wo)
+                o_new = si.spawn_ray(w_new).o
+            # The line's surfaces (a failed delta sample: opaque and black; a gathered hit: visited on the
+            # way back), and the chains' diffuse hits.
+            ends = line & hit & ~((turn | start) & ok)
+            state = visit(ray, pi, ends | read, dr.select(side, side_t, throughput), state, gathered=(side, escaped))
+            enter = start & ok
+            moves = (turn | enter | go_on) & ok
+            leave = side & ~(go_on & ok)
+            throughput = dr.select(turn & ok, throughput * weight, dr.select(ends, 1.0, throughput))
+            chain = dr.select(turn & ok, chain + 1, dr.select(ends, 0, chain))
+            total = dr.select(moves, total + 1, total)
+            side_t = dr.select(enter, 2.0 * throughput * weight, dr.select(go_on & ok, side_t * weight, side_t))
+            depth = dr.select(enter, 1, dr.select(go_on & ok, depth + 1, depth))
+            skip = dr.select(enter, True, dr.select(line & hit, False, skip))
+            mo = dr.select(enter, o, mo)
+            mw = dr.select(enter, w, mw)
+            mt = dr.select(enter, t, mt)
+            t_hit = t + pi.t
+            t = dr.select(
+                moves, 0.0, dr.select(leave, mt, dr.select(line & hit, t_hit + dr.maximum(eps, t_hit * 2.0**-20), t))
+            )
+            o = dr.select(moves, o_new, dr.select(leave, mo, o))
+            w = dr.select(moves, w_new, dr.select(leave, mw, w))
+            active = (line & hit) | side
+            side = (side | enter) & ~leave
+        return state, throughput, w
+
+    @dr.syntax
+    def delta_walk(
+        self, scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, eps: float, rng: mi.PCG32, visit, state
+    ):
         """The line walk (:func:`~si_mitsuba.transport.lines.walk_lines`)
         through delta vertices: ``state = visit(ray, pi, hit, t, state)`` at
         every hit that is not a delta vertex, ``t`` the chain's throughput

@@ -61,7 +61,7 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import AtlasError
-from ..delta import DeltaShape, DeltaSurfaces, is_delta_bsdf
+from ..delta import KIND_NAMES, MIXED, DeltaShape, DeltaSurfaces, is_delta_bsdf, surface_kind
 from ..lines import is_instance, plugin_name, shape_kind, shape_label, shape_name
 from ..media.volume import is_medium_boundary
 from ..textures import check_data, data_parameters, is_spatially_varying, texel_count
@@ -184,22 +184,25 @@ def _classify(scene, diffuse_approximation):
             emitter = None
         if is_medium_boundary(shape) and emitter is None:
             continue  # an index-matched medium boundary: lines pass it
-        if bsdf is not None and not diffuse_approximation and is_delta_bsdf(bsdf):
-            record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}")
-            if emitter is not None:
-                raise AtlasError(
-                    f"{label}: an area emitter on a delta surface ({record.bsdf}) is not supported; "
-                    "put the emitter on a shape of its own"
-                )
+        surface = surface_kind(bsdf) if bsdf is not None and not diffuse_approximation else 0
+        if surface:
+            record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}", surface)
             delta.append(record)
-            continue
+            if surface != MIXED:
+                if emitter is not None:
+                    raise AtlasError(
+                        f"{label}: an area emitter on a {KIND_NAMES[surface]} surface ({record.bsdf}, which "
+                        "has no diffuse reflection the patches could hold) is not supported; put the emitter "
+                        "on a shape of its own"
+                    )
+                continue
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
                 raise AtlasError(f"{label}: {_unsupported(scene, shape)}")
             continue
         flags = int(bsdf.flags()) if bsdf is not None else 0
-        if bsdf is not None and flags & NON_DIFFUSE_LOBES:
+        if bsdf is not None and flags & NON_DIFFUSE_LOBES and not surface:
             bsdf_name = _bsdf_phrase(bsdf)
             lobes = [
                 k
@@ -225,7 +228,7 @@ def _classify(scene, diffuse_approximation):
             if not diffuse_approximation:
                 raise AtlasError(message)
             warnings.warn(message.replace("parameter diffuse_approximation=True uses", "using"), stacklevel=3)
-        approximated = _bsdf_phrase(bsdf) if bsdf is not None and flags & NON_DIFFUSE_LOBES else None
+        approximated = _bsdf_phrase(bsdf) if bsdf is not None and flags & NON_DIFFUSE_LOBES and not surface else None
         layers = ["front"]
         if bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.BackSide):
             layers.append("back")
@@ -513,7 +516,7 @@ def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
     build (or a BSDF became two-sided), which new materials can only bring
     back by a rebuild."""
     have = {rec.index: len(rec.layers) for rec in atlas.shapes}
-    delta = set() if atlas.delta is None else {s.index for s in atlas.delta.shapes}
+    delta = set() if atlas.delta is None else {s.index for s in atlas.delta.shapes if s.kind != MIXED}
     for index, shape in enumerate(scene.shapes()):
         if index in delta:
             continue  # (no patches: the lines sample its BSDF as it is)

@@ -378,25 +378,30 @@ class RandomDirections:
             for r in range(rows):
                 dr.scatter_reduce(dr.ReduceOp.Add, phi, _rgb0(radiance), into * rows + r, ok)
 
-        def visit(ray, pi, hit, throughput, state):
+        def visit(ray, pi, hit, throughput, state, gathered=None):
             first, prev, prev_ok = state
             # The side the line arrives on faces the segment behind the hit,
             # the other side the segment ahead.
             arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, hit)
             arrive_ok &= hit
             ahead_ok &= hit
+            # On a gathered chain (DeltaSurfaces.gathered_walk) only the receiver, the patch behind, gets light.
+            line = hit if gathered is None else hit & ~gathered[0]
 
             # ------------------------------------------------------------ exchange across the segment behind
             pair = arrive_ok & prev_ok
             exchange(prev, arrive, pair, throughput)
-            exchange(arrive, prev, pair, throughput)
+            exchange(arrive, prev, pair & line, throughput)
             if env:
-                receive(arrive, weighted(throughput, env_behind), arrive_ok & first)
+                receive(arrive, weighted(throughput, env_behind), arrive_ok & first & line)
+                if gathered is not None:
+                    escaped = gathered[1] & prev_ok
+                    receive(prev, throughput * environment_radiance(self.environment, ray.d, escaped) * dA, escaped)
 
             # ------------------------------------------------------------ the hit becomes the segment's start
-            prev = dr.select(hit, ahead, prev)
-            prev_ok = dr.select(hit, ahead_ok, prev_ok)
-            first = first & ~hit
+            prev = dr.select(line, ahead, prev)
+            prev_ok = dr.select(line, ahead_ok, prev_ok)
+            first = first & ~line
             return first, prev, prev_ok
 
         state = (
