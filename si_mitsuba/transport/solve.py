@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import ParameterError, TransportError
 from .atlas.build import layers_unchanged, refresh_materials
+from .delta import GLOSSY, MIXED
 from .display.displays import Display, MediaView, display_named
 from .iteration.start import start_radiance
 from .iteration.stochastic import StochasticIteration
@@ -73,6 +74,12 @@ class Solve:
                 f"stochastic_iteration: parameter 'display' ({self.settings.display!r}) cannot show the delta "
                 f"surfaces {self.atlas.delta.names()} (its direct light misses what they reflect or transmit); "
                 "use display 'nee'"
+            )
+        if self.atlas.delta is not None and self.atlas.delta.glossy and not self.display.glossy:
+            raise ParameterError(
+                f"stochastic_iteration: parameter 'display' ({self.settings.display!r}) cannot show the glossy "
+                f"surfaces {self.atlas.delta.names(kinds=(GLOSSY, MIXED))} (it reads the patches at the first "
+                "hit, which keep no light by direction); use display 'nee', which samples camera paths through them"
             )
         self.iteration = self._new_iteration(scene)
         self._warm = self._start_pending = False

@@ -81,7 +81,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..delta import weighted
+from ..delta import MAX_CAMERA_VERTICES, MIXED, specular_context, weighted
 from ..environment import environment_radiance
 from .smooth import vertex_shading
 
@@ -148,6 +148,9 @@ class Display:
     """Whether it can show a scene with a medium (there the media view shows it)."""
     delta: bool = True
     """Whether it can show a scene with delta surfaces (camera paths followed through them)."""
+    glossy: bool = False
+    """Whether it can show a scene with glossy surfaces (kinds ``GLOSSY`` and ``MIXED`` of
+    :mod:`~si_mitsuba.transport.delta`: camera paths sampled through them, :func:`camera_path`)."""
 
     def radiance(self, scene: mi.Scene, atlas, values: mi.Color3f, ray: mi.Ray3f, active, sampler=None):
         """``(L, hit)``: radiance arriving along ``ray`` from the patch
@@ -195,10 +198,20 @@ class GatherDisplay(Display):
 
 class NeeDisplay(Display):
     """``nee`` (the default): next-event estimation and one BSDF sample at the
-    visible point, the sample reading the solution."""
+    visible point, the sample reading the solution; in a scene with glossy
+    surfaces the camera path through them (:func:`camera_path`)."""
 
     name = "nee"
     shows_without_patches = True
+    glossy = True
+
+    def radiance(self, scene, atlas, values, ray, active, sampler=None):
+        if atlas.delta is None or not atlas.delta.glossy:
+            return super().radiance(scene, atlas, values, ray, active, sampler)
+        if sampler is None:  # (a view outside mi.render: the path's choices from a fixed seed)
+            sampler = mi.load_dict({"type": "independent"})
+            sampler.seed(0, dr.width(ray))
+        return camera_path(scene, atlas, values, ray, mi.Bool(active), sampler)
 
     def shade(self, scene, atlas, values, pi, si, ray, hit, sampler):
         return _first_vertex(scene, atlas, values, si, hit, sampler)
@@ -336,3 +349,80 @@ def _first_vertex(scene, atlas, radiance, si, active, sampler) -> mi.Color3f:
         incoming += _patch_value(atlas, radiance - atlas.emission_area, pi2, ray2, hit2)
     L += dr.select(active_b, bsdf_weight * weighted(throughput, incoming), 0.0)
     return L
+
+
+@dr.syntax
+def camera_path(scene, atlas, values: mi.Color3f, ray: mi.Ray3f, active: mi.Bool, sampler) -> tuple:
+    """``(L, hit)``: ``nee`` in a scene with glossy surfaces (docs/design.md
+    section 5.15): a path tracer that reads the patch solution where a
+    diffuse lobe was sampled. At each vertex ``x``: the emission met, weighed
+    by the power heuristic against the emitter sample of the vertex before
+    (1 after a delta lobe and at the camera); where the vertex before
+    sampled a diffuse lobe, ``R = L_patch - Le_area`` of the patch met (the
+    light its diffuse lobe reflects), and the path ends there if ``x`` is
+    diffuse; else one emitter sample and one BSDF sample at ``x`` (MIS, the
+    values in ``path``'s order: 2, then 1 + 2), with only the non-diffuse
+    lobes of a ``MIXED`` surface whose diffuse part was just read
+    (:func:`~si_mitsuba.transport.delta.specular_context`). A path ends at
+    ``MAX_CAMERA_VERTICES`` vertices (reading the patch met there). At a
+    diffuse first vertex this is the ``nee`` estimator exactly."""
+    surfaces = atlas.delta
+    patches = atlas.count > 0
+    R = values - atlas.emission_area if patches else None
+    ray = mi.Ray3f(ray)
+    active = mi.Bool(active)
+    L = mi.Color3f(0)
+    beta = mi.Color3f(1)
+    depth = mi.UInt32(0)
+    read = mi.Bool(False)  # the vertex before sampled a diffuse lobe
+    first = mi.Bool(active)  # where the camera's own ray has hit something
+    prev_si = dr.zeros(mi.SurfaceInteraction3f)
+    prev_pdf = mi.Float(0)
+    prev_delta = mi.Bool(True)
+    ctx_all, ctx_spec = mi.BSDFContext(), specular_context()
+
+    while active:
+        pi = scene.ray_intersect_preliminary(ray, coherent=False, active=active)
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
+        hit = active & si.is_valid()
+        first = dr.select(depth == 0, hit, first)
+        # The emission met (the environment where the path leaves), MIS-weighed.
+        ds = mi.DirectionSample3f(scene, si, prev_si)
+        em_pdf = scene.pdf_emitter_direction(prev_si, ds, active & ~prev_delta)
+        w_b = dr.select(prev_delta, 1.0, mis_weight(prev_pdf, em_pdf))
+        L += dr.select(active, beta * w_b * mi.Color3f(si.emitter(scene, active).eval(si, active)), 0.0)
+        kind = surfaces.kind_at(pi, hit)
+        if patches:
+            patch, has_patch = atlas.lookup(pi, ray, hit)
+            L += beta * dr.gather(mi.Color3f, R, patch, read & has_patch & hit)
+        shade = hit & ~(read & (kind == 0)) & (depth < MAX_CAMERA_VERTICES)
+        spec = shade & read & (kind == MIXED)
+        # Next-event estimation.
+        bsdf = si.bsdf(ray)
+        active_em = shade & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+        ds_e, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(shade), True, active_em)
+        active_em &= ds_e.pdf != 0
+        wo = si.to_local(ds_e.d)
+        f_a, p_a = bsdf.eval_pdf(ctx_all, si, wo, active_em & ~spec)
+        f_s, p_s = bsdf.eval_pdf(ctx_spec, si, wo, active_em & spec)
+        f_e, p_e = dr.select(spec, f_s, f_a), dr.select(spec, p_s, p_a)
+        w_e = dr.select(ds_e.delta, 1.0, mis_weight(ds_e.pdf, p_e))
+        L += dr.select(active_em, beta * w_e * mi.Color3f(mi.unpolarized_spectrum(f_e)) * em_weight, 0.0)
+        # One BSDF sample.
+        u1, u2 = sampler.next_1d(shade), sampler.next_2d(shade)
+        bs_a, v_a = bsdf.sample(ctx_all, si, u1, u2, shade & ~spec)
+        bs_s, v_s = bsdf.sample(ctx_spec, si, u1, u2, shade & spec)
+        pdf = dr.select(spec, bs_s.pdf, bs_a.pdf)
+        wo_b = dr.select(spec, bs_s.wo, bs_a.wo)
+        sampled = dr.select(spec, bs_s.sampled_type, bs_a.sampled_type)
+        weight = mi.Color3f(mi.unpolarized_spectrum(dr.select(spec, v_s, v_a)))
+        ok = shade & (pdf > 0) & dr.any(weight > 0) & dr.all(dr.isfinite(weight))
+        beta = beta * weight
+        read = ok & (mi.has_flag(sampled, mi.BSDFFlags.Diffuse) | (depth + 1 >= MAX_CAMERA_VERTICES))
+        prev_si = si
+        prev_pdf = pdf
+        prev_delta = mi.has_flag(sampled, mi.BSDFFlags.Delta)
+        ray = si.spawn_ray(si.to_world(wo_b))
+        depth += 1
+        active = ok
+    return L, first
