@@ -83,6 +83,36 @@ def honours_lobe_mask(bsdf) -> bool:
     return not bool(dr.any(diffuse))
 
 
+# The diffuse lobe's albedo (diffuse_lobe_albedo): ALBEDO_SIDE^2 stratified incident directions.
+ALBEDO_SIDE = 8
+
+
+def diffuse_lobe_albedo(bsdf, si: mi.SurfaceInteraction3f) -> mi.Color3f:
+    """The bihemispherical albedo of the diffuse-reflection lobe of ``bsdf`` at
+    ``si`` (on the side of ``si.wi``), ``(1/pi) int int f_d cos_i cos_o``:
+    the mean over ``ALBEDO_SIDE^2`` stratified cosine-distributed incident
+    directions of the weight of one sample of that lobe alone (a fixed
+    point set: deterministic). What a :data:`MIXED` surface's patches
+    reflect: the patch model keeps the lobe's mean, not its dependence on
+    the angles (plastic's Fresnel factors)."""
+    ctx = mi.BSDFContext()
+    ctx.type_mask = _DIFFUSE
+    m = ALBEDO_SIDE
+    side = dr.sign(si.wi.z)
+    total = dr.zeros(mi.Color3f, dr.width(si))
+    for k in range(m * m):
+        u = mi.Point2f(dr.opaque(mi.Float, (k % m + 0.5) / m), dr.opaque(mi.Float, (k // m + 0.5) / m))
+        wi = mi.warp.square_to_cosine_hemisphere(u)
+        s = mi.SurfaceInteraction3f(si)
+        s.wi = mi.Vector3f(wi.x, wi.y, wi.z * side)
+        u1 = dr.opaque(mi.Float, (k * 0.6180340) % 1.0)
+        u2 = mi.Point2f(dr.opaque(mi.Float, (k * 0.7548777) % 1.0), dr.opaque(mi.Float, (k * 0.5698403) % 1.0))
+        bs, weight = bsdf.sample(ctx, s, u1, u2)
+        total += dr.select(bs.pdf > 0, mi.Color3f(mi.unpolarized_spectrum(weight)), 0.0)
+        dr.eval(total)
+    return total / (m * m)
+
+
 def surface_kind(bsdf) -> int:
     """0 for a BSDF whose lobes are all diffuse reflection, else :data:`DELTA`, :data:`GLOSSY` or
     :data:`MIXED` (a diffuse-reflection lobe beside others, which it samples apart:

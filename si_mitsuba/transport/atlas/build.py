@@ -61,7 +61,7 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import AtlasError
-from ..delta import KIND_NAMES, MIXED, DeltaShape, DeltaSurfaces, is_delta_bsdf, surface_kind
+from ..delta import KIND_NAMES, MIXED, DeltaShape, DeltaSurfaces, diffuse_lobe_albedo, is_delta_bsdf, surface_kind
 from ..lines import is_instance, plugin_name, shape_kind, shape_label, shape_name
 from ..media.volume import is_medium_boundary
 from ..textures import check_data, data_parameters, is_spatially_varying, texel_count
@@ -120,8 +120,10 @@ def build_atlas(
 
     # Resolution from the budget; layers found black are dropped, and
     # the budget is spread again if they held a noticeable share.
+    surfaces = DeltaSurfaces(len(scene.shapes()), delta) if delta else None
     for attempt in range(2):
         atlas = PatchAtlas(link or scene, _assemble(scene, entries, _target_area(entries, patches)), patches)
+        atlas.delta = surfaces
         rho, le = _evaluate_materials(atlas, entries)
         kept, dropped_area = _drop_black_layers(atlas, entries, rho, le)
         total_area = sum(e.area * len(e.layers) for e in entries)
@@ -134,7 +136,7 @@ def build_atlas(
     _validate(atlas, rho, le, {e.name: e.approximated for e in entries if e.approximated})
     irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
     atlas.set_materials(rho, le, irradiance)
-    atlas.delta = DeltaSurfaces(len(scene.shapes()), delta) if delta else None
+    atlas.delta = surfaces
     if atlas.count > 2 * patches:
         # Every triangle gets at least one patch.
         warnings.warn(
@@ -565,13 +567,22 @@ def material_arrays(scene: mi.Scene, atlas: PatchAtlas) -> tuple[mi.Color3f, mi.
             start = rec.first + k * rec.count
             index = dr.arange(mi.UInt32, start, start + rec.count)
             if bsdf is not None and rec.count:
-                dr.scatter(rho, _patch_means_dr(atlas, e, start, rec.count, bsdf, bsdf.eval_diffuse_reflectance), index)
+                dr.scatter(rho, _patch_means_dr(atlas, e, start, rec.count, bsdf, _reflectance(atlas, e, bsdf)), index)
             if emitter is not None and rec.count:
                 dr.scatter(le, _patch_means_dr(atlas, e, start, rec.count, emitter, emitter.eval), index)
     return rho, le
 
 
 # ------------------------------------------------------------ materials
+def _reflectance(atlas: PatchAtlas, e: _Entry, bsdf):
+    """What gives a patch's ``rho`` at a SurfaceInteraction: the albedo of the diffuse lobe alone on a
+    ``MIXED`` surface (:func:`~si_mitsuba.transport.delta.diffuse_lobe_albedo`), else the BSDF's
+    diffuse reflectance."""
+    if atlas.delta is not None and any(s.index == e.index and s.kind == MIXED for s in atlas.delta.shapes):
+        return lambda si: diffuse_lobe_albedo(bsdf, si)
+    return bsdf.eval_diffuse_reflectance
+
+
 def _evaluate_materials(atlas: PatchAtlas, entries):
     """rho and Le (numpy (P, 3) float64) per patch: at the patch centre for
     uniform materials, the patch's average of the texture otherwise
@@ -589,7 +600,7 @@ def _evaluate_materials(atlas: PatchAtlas, entries):
             start = rec.first + k * rec.count
             sl = slice(start, start + rec.count)
             if bsdf is not None:
-                rho[sl] = _patch_means(atlas, e, start, rec.count, bsdf, bsdf.eval_diffuse_reflectance)
+                rho[sl] = _patch_means(atlas, e, start, rec.count, bsdf, _reflectance(atlas, e, bsdf))
             if emitter is not None:
                 le[sl] = _patch_means(atlas, e, start, rec.count, emitter, emitter.eval)
     return rho, le
