@@ -7,6 +7,13 @@ measured in one run, the steps interleaved and each clock read after
             lines, walked by the delta walk (what the machinery itself costs)
   spheres   the box with a glass and a mirror sphere instead of its boxes
             (the classic scene; lines that turn at the spheres)
+  glossy    the box with a rough-conductor and a rough-plastic sphere
+            instead (the gathered walk: a chain by BSDF sampling from each
+            glossy hit, docs/design.md section 5.15)
+
+``plain`` runs the code of a scene without any non-diffuse surface: the
+plain operator and walk, which the delta and glossy machinery leaves as it
+was (the visitor's extra argument is a Python ``None`` there).
 
     .venv/bin/python benchmarks/bench_delta.py [--reps 7] [--steps 5] [--tiny]
 """
@@ -36,6 +43,13 @@ SPHERES = (
     '<float name="radius" value="0.35"/><bsdf type="conductor"/></shape>'
 )
 
+GLOSSY = (
+    '<shape type="sphere" id="brushed"><point name="center" x="0.4" y="-0.65" z="0.3"/>'
+    '<float name="radius" value="0.35"/><bsdf type="roughconductor"><float name="alpha" value="0.2"/></bsdf></shape>'
+    '<shape type="sphere" id="varnish"><point name="center" x="-0.4" y="-0.65" z="-0.35"/>'
+    '<float name="radius" value="0.35"/><bsdf type="roughplastic"/></shape>'
+)
+
 
 def cornell(extra: str = "", boxes: bool = True) -> mi.Scene:
     """The Cornell box of ``scenes/``, with ``extra`` shapes (XML) and with or without its two boxes."""
@@ -54,7 +68,12 @@ def main(argv=None) -> None:
     scale = {"patches": 256, "lines": 32} if args.tiny else {}
     if args.tiny:
         args.reps, args.steps = 1, 1
-    scenes = {"plain": cornell(), "null": cornell(NULL_SPHERE), "spheres": cornell(SPHERES, boxes=False)}
+    scenes = {
+        "plain": cornell(),
+        "null": cornell(NULL_SPHERE),
+        "spheres": cornell(SPHERES, boxes=False),
+        "glossy": cornell(GLOSSY, boxes=False),
+    }
     jobs = {}
     for name, scene in scenes.items():
         integ = load_integrator(**scale) if args.tiny else scene.integrator()

@@ -21,7 +21,7 @@ TABLE = {
     "bench_cluster_projection": "64 workers:",
     "bench_control_variate": "two plates (open)",
     "bench_cost": "[fit] directions: time ~ (lines^2 x depth)^k",
-    "bench_delta": "spheres ",
+    "bench_delta": "glossy ",
     "bench_display": "[direct] one step with the direct-part accumulator",
     "bench_display_limits": "solution",
     "bench_generators": "pcg32",

@@ -274,15 +274,6 @@ def test_mirror_room_image_matches_path():
 
 
 # ------------------------------------------------------------ what stays refused
-def test_glossy_bsdfs_are_still_refused_by_name():
-    scene = mirror_room()
-    scene.shapes()[[s.id() for s in scene.shapes()].index("mirror")].set_bsdf(
-        mi.load_dict({"type": "roughconductor", "id": "brushed"})
-    )
-    with pytest.raises(AtlasError, match=r"'mirror'.*'brushed'.*RoughConductor.*not delta"):
-        build_atlas(scene, patches=60)
-
-
 def test_an_emitter_on_a_delta_surface_is_refused_by_name():
     scene = mi.load_dict(
         {

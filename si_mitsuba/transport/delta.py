@@ -105,8 +105,10 @@ def diffuse_lobe_albedo(bsdf, si: mi.SurfaceInteraction3f) -> mi.Color3f:
         wi = mi.warp.square_to_cosine_hemisphere(u)
         s = mi.SurfaceInteraction3f(si)
         s.wi = mi.Vector3f(wi.x, wi.y, wi.z * side)
-        u1 = dr.opaque(mi.Float, (k * 0.6180340) % 1.0)
-        u2 = mi.Point2f(dr.opaque(mi.Float, (k * 0.7548777) % 1.0), dr.opaque(mi.Float, (k * 0.5698403) % 1.0))
+        u1 = dr.opaque(mi.Float, ((k + 0.5) * 0.6180340) % 1.0)
+        u2 = mi.Point2f(
+            dr.opaque(mi.Float, ((k + 0.5) * 0.7548777) % 1.0), dr.opaque(mi.Float, ((k + 0.5) * 0.5698403) % 1.0)
+        )
         bs, weight = bsdf.sample(ctx, s, u1, u2)
         total += dr.select(bs.pdf > 0, mi.Color3f(mi.unpolarized_spectrum(weight)), 0.0)
         dr.eval(total)

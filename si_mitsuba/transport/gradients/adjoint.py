@@ -101,7 +101,7 @@ import numpy as np
 from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
 from ..atlas.build import NON_DIFFUSE_LOBES
-from ..delta import is_delta_bsdf
+from ..delta import KIND_NAMES, surface_kind
 from ..lines import SceneLink, shape_name
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
@@ -211,13 +211,16 @@ def check_gradients(scene: mi.Scene, settings) -> list:
             f"stochastic_iteration: gradients need strategy 'directions' (its line bundles are "
             f"their own transpose); strategy {settings.strategy!r} has no adjoint"
         )
-    delta = [s for s in scene.shapes() if s.bsdf() is not None and is_delta_bsdf(s.bsdf())]
-    delta = [] if settings.diffuse_approximation else delta
+    shapes = [] if settings.diffuse_approximation else scene.shapes()
+    delta = [(s, surface_kind(s.bsdf())) for s in shapes if s.bsdf() is not None]
+    delta = [(s, kind) for s, kind in delta if kind]
     if delta:
+        shape, kind = delta[0]
         raise TransportError(
-            f"stochastic_iteration: gradients of a scene with delta surfaces ('{shape_name(delta[0])}', BSDF of "
-            f"type {delta[0].bsdf().class_name()}) are not supported (the adjoint does not follow the lines' "
-            "chains through them); use diffuse_approximation=True for the paper's diffuse setting"
+            f"stochastic_iteration: gradients of a scene with {KIND_NAMES[kind]} surfaces ('{shape_name(shape)}', "
+            f"BSDF of type {shape.bsdf().class_name()}) are not supported (the adjoint does not follow the lines' "
+            "chains through them, nor the camera paths); use diffuse_approximation=True for the paper's diffuse "
+            "setting"
         )
     params = mi.traverse(scene)
     enabled = []

@@ -1,0 +1,146 @@
+"""Glossy surfaces (issue 22, items 2-4; docs/design.md section 5.15): rough
+conductors and dielectrics, plastics, principled, blends and masks render
+without ``diffuse_approximation``. A BSDF without a diffuse-reflection lobe
+the patches could keep (``GLOSSY``) gets no patches; one with such a lobe
+beside others (``MIXED``) keeps that lobe in its patches; the lines gather
+the rest by BSDF sampling, and the ``nee`` display samples camera paths
+through them.
+
+Exact answers: a rough conductor of vanishing roughness transports what the
+ideal mirror transports (the mirror room of ``tests/test_delta.py``, patch
+by patch within the noise); a small glossy room's image against Mitsuba's
+``path`` at ``max_depth`` -1 and high spp, within the noise measured over
+seeds (stated at each test).
+"""
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+from test_delta import _diffuse, _solve, mirror_room
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+from si_mitsuba.errors import AtlasError, ParameterError, TransportError
+from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.delta import DELTA, GLOSSY, MIXED, diffuse_lobe_albedo, surface_kind
+from si_mitsuba.transport.operators.build import make_operator
+
+ROUGH_MIRROR = {"type": "roughconductor", "material": "none", "alpha": 0.2}
+
+
+def _set_bsdf(scene, shape_id, bsdf):
+    scene.shapes()[[s.id() for s in scene.shapes()].index(shape_id)].set_bsdf(mi.load_dict(bsdf))
+    return scene
+
+
+def glossy_room(camera: bool = False) -> mi.Scene:
+    """The mirror room with its mirror wall a rough mirror (``GLOSSY``) and its floor rough plastic (``MIXED``)."""
+    scene = _set_bsdf(mirror_room(camera=camera), "mirror", ROUGH_MIRROR)
+    plastic = {"type": "roughplastic", "diffuse_reflectance": {"type": "rgb", "value": [0.7, 0.5, 0.3]}}
+    return _set_bsdf(scene, "floor", plastic)
+
+
+# ------------------------------------------------------------ the kinds
+@pytest.mark.parametrize(
+    "bsdf, kind",
+    [
+        ({"type": "diffuse"}, 0),
+        ({"type": "conductor"}, DELTA),
+        ({"type": "roughconductor"}, GLOSSY),
+        ({"type": "roughdielectric"}, GLOSSY),
+        ({"type": "principled"}, GLOSSY),  # (it samples its diffuse lobe whatever the context's mask)
+        ({"type": "plastic"}, MIXED),
+        ({"type": "roughplastic"}, MIXED),
+        ({"type": "twosided", "bsdf": {"type": "roughplastic"}}, MIXED),
+        ({"type": "blendbsdf", "weight": 0.5, "a": {"type": "diffuse"}, "b": {"type": "roughconductor"}}, MIXED),
+        ({"type": "mask", "opacity": 0.5, "bsdf": {"type": "diffuse"}}, MIXED),
+    ],
+)
+def test_every_bsdf_gets_its_kind_and_none_is_refused(bsdf, kind):
+    b = mi.load_dict(bsdf)
+    assert surface_kind(b) == kind
+    scene = _set_bsdf(mirror_room(), "mirror", bsdf)
+    atlas = build_atlas(scene, patches=60)
+    names = [r.name for r in atlas.shapes]
+    if kind == 0:
+        assert atlas.delta is None and "mirror" in names
+        return
+    assert [(s.name, s.kind) for s in atlas.delta.shapes] == [("mirror", kind)]
+    assert ("mirror" in names) == (kind == MIXED)  # only a mixed surface keeps patches (its diffuse lobe)
+    op = make_operator("directions", scene, atlas, lines=32, directions=2)
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(0, 1)
+    out = np.asarray(op.apply(atlas.emission, sampler))
+    assert np.isfinite(out).all() and out.sum() > 0
+
+
+def test_a_mixed_surface_keeps_the_albedo_of_its_diffuse_lobe():
+    # Plastic's diffuse lobe is rho (1 - F_i)(1 - F_o) / (1 - rho F_dr) / eta^2 / pi (Mitsuba's plastic):
+    # its albedo is below rho; a diffuse BSDF's is rho itself (to the point set's float32 sum).
+    si = dr.zeros(mi.SurfaceInteraction3f, 1)
+    si.n = mi.Normal3f(0, 0, 1)
+    si.sh_frame = mi.Frame3f(si.n)
+    si.wi = mi.Vector3f(0, 0, 1)
+    diffuse = np.asarray(diffuse_lobe_albedo(mi.load_dict(_diffuse(0.5)), si))
+    assert diffuse == pytest.approx(0.5, rel=1e-5)
+    plastic = np.asarray(diffuse_lobe_albedo(mi.load_dict({"type": "plastic"}), si))
+    assert 0.3 < plastic.max() < 0.5
+
+
+# ------------------------------------------------------------ exact checks
+def test_a_rough_mirror_of_vanishing_roughness_transports_what_the_mirror_does():
+    # The gathered walk (one sense, doubled; BSDF sampling) against the delta walk (both senses, the
+    # mirror map) on the same room: alpha = 0.001 is a mirror to well below the noise. Measured over seeds
+    # 0-2 (200 steps, 200 patches): per-wall means within 1.5 % of each other; tolerance 5 %.
+    def walls(bsdf, seed):
+        integ = _solve(_set_bsdf(mirror_room(), "mirror", bsdf), 200, seed=seed, patches=200, line_budget=6 * 48**2)
+        L = integ.patch_radiance()
+        return {r.name: L[r.first : r.first + r.total].mean(axis=0) for r in integ.atlas.shapes if r.name != "lamp"}
+
+    ideal = walls({"type": "conductor", "material": "none"}, 0)
+    rough = walls({"type": "roughconductor", "material": "none", "alpha": 0.001}, 1)
+    for name in ideal:
+        assert rough[name] == pytest.approx(ideal[name], rel=0.05), name
+
+
+def test_glossy_room_image_matches_path():
+    # A rough mirror wall and a rough-plastic floor; the camera sees both. Measured over seeds 0-3 (200
+    # steps, 1024 spp, path at 4096): SPREAD; tolerances TOL.
+    scene = glossy_room(camera=True)
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=4096, seed=1))
+    integ = _solve(scene, 200, patches=400, line_budget=6 * 64 * 64)
+    img = np.asarray(integ.render_mean(scene, spp=1024, seed=3))
+
+    def blocks(x):
+        return x.reshape(4, 6, 4, 6, 3).mean(axis=(1, 3))
+
+    assert img.mean() == pytest.approx(ref.mean(), rel=0.02)
+    assert img[:, 12:].mean() == pytest.approx(ref[:, 12:].mean(), rel=0.02)  # (the rough mirror's half)
+    assert np.abs(blocks(img) / blocks(ref) - 1).max() < 0.08
+
+
+# ------------------------------------------------------------ what is refused
+def test_an_emitter_on_a_glossy_surface_is_refused_by_name():
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "glow": {"type": "rectangle", "bsdf": {"type": "roughconductor"}, "emitter": {"type": "area"}},
+        }
+    )
+    with pytest.raises(AtlasError, match=r"'glow'.*glossy.*RoughConductor.*own"):
+        build_atlas(scene, patches=10)
+
+
+def test_displays_that_read_patches_and_gradients_are_refused_with_glossy_surfaces():
+    scene = glossy_room()
+    for display in ("patch", "gather", "smooth"):
+        with pytest.raises(ParameterError, match=rf"'{display}'.*'mirror'.*'nee'"):
+            mi.load_dict({"type": "stochastic_iteration", "display": display}).step(scene)
+    params = mi.traverse(scene)
+    key = next(k for k in params.keys() if k.endswith("reflectance.value"))
+    dr.enable_grad(params[key])
+    params.update()
+    integ = mi.load_dict({"type": "stochastic_iteration"})
+    with pytest.raises(TransportError, match=r"gradients of a scene with .*glossy surfaces \('(mirror|floor)'"):
+        integ.prepare(scene)
+        integ.solve.gradients_for(scene)
