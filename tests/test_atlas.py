@@ -634,29 +634,14 @@ def test_twosided_layers_get_each_sides_bsdf_and_one_sided_emitters():
 # ------------------------------------------------------------ Bad input
 
 
-@pytest.mark.parametrize(
-    "bsdf, kind",
-    [
-        ({"type": "roughconductor"}, "RoughConductor"),
-        ({"type": "roughdielectric"}, "RoughDielectric"),
-        ({"type": "plastic"}, "SmoothPlastic"),
-        ({"type": "twosided", "bsdf": {"type": "roughplastic"}}, "TwoSided"),
-    ],
-)
-def test_non_diffuse_bsdf_is_refused_with_shape_and_type(bsdf, kind):
-    # (delta BSDFs are not refused: tests/test_delta.py)
-    scene = load(mirror={"type": "rectangle", "bsdf": bsdf})
-    with pytest.raises(AtlasError, match=rf"'mirror'.*{kind}"):
-        build_atlas(scene, patches=100)
-
-
-def test_non_diffuse_bsdf_of_a_merged_mesh_is_named_by_its_bsdf():
-    # Unnamed shapes with a shared BSDF are merged (checked, then tested).
+def test_a_refused_bsdf_of_a_merged_mesh_is_named_by_its_bsdf():
+    # Unnamed shapes with a shared BSDF are merged (checked, then tested). (Non-diffuse BSDFs are not
+    # refused: tests/test_delta.py, tests/test_glossy.py; a reflectance above 1 is.)
     scene = mi.load_dict(
         {
             "type": "scene",
             "lamp": LAMP,
-            "metal": {"type": "roughconductor", "id": "metal"},
+            "metal": {"type": "diffuse", "id": "metal", "reflectance": {"type": "spectrum", "value": 1.5}},
             "a": {"type": "rectangle", "id": "", "bsdf": {"type": "ref", "id": "metal"}},
             "b": {
                 "type": "cube",
@@ -667,7 +652,7 @@ def test_non_diffuse_bsdf_of_a_merged_mesh_is_named_by_its_bsdf():
         }
     )
     assert len(scene.shapes()) == 1 and scene.shapes()[0].id() == ""
-    with pytest.raises(AtlasError, match=r"BSDF 'metal'.*RoughConductor"):
+    with pytest.raises(AtlasError, match=r"BSDF 'metal'.*reflectance above 1"):
         build_atlas(scene, patches=100)
 
 

@@ -345,12 +345,12 @@ def test_unknown_strategy_lists_the_valid_ones():
 
 
 def test_scene_errors_surface_at_the_first_render():
-    # The atlas refuses a non-diffuse BSDF that is not delta, naming the shape; the integrator
-    # builds the atlas on the first render, so the error comes from mi.render.
+    # The atlas refuses an area emitter on a glossy surface (no patches to hold it), naming the shape;
+    # the integrator builds the atlas on the first render, so the error comes from mi.render.
     scene = mi.load_dict(
         {
             "type": "scene",
-            "mirror": {"type": "rectangle", "bsdf": {"type": "plastic"}},
+            "mirror": {"type": "rectangle", "bsdf": {"type": "principled"}, "emitter": {"type": "area"}},
             "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}},
             "integrator": {"type": "stochastic_iteration"},
         }
@@ -362,7 +362,7 @@ def test_scene_errors_surface_at_the_first_render():
         chain.append(e)
         e = e.__cause__ or e.__context__
     atlas_errors = [e for e in chain if isinstance(e, ValueError)]
-    assert atlas_errors and "mirror" in str(atlas_errors[0]) and "Plastic" in str(atlas_errors[0])
+    assert atlas_errors and "mirror" in str(atlas_errors[0]) and "Principled" in str(atlas_errors[0])
     # Without mi.render's wrapper the atlas's error arrives as it is.
     with pytest.raises(ValueError, match="mirror"):
         scene.integrator().step(scene)

@@ -241,20 +241,23 @@ _SHAPES = {
 }
 
 
+# A BSDF the atlas refuses (a reflectance above 1), shared by the meshes of the cases.
+_CHROME = '<bsdf type="diffuse" id="chrome"><spectrum name="reflectance" value="1.5"/></bsdf>'
+
+
 @pytest.mark.parametrize(
     "case, message",
     [
         (
             "lone mesh",
-            r"ply shape from file 'a.ply' \(no id, BSDF 'chrome', around \(0.5, 0.5, 0\)\): BSDF 'chrome' of "
-            r"type RoughConductor is not diffuse .*give the shape a diffuse BSDF, or parameter diffuse_approx",
+            r"ply shape from file 'a.ply' \(no id, BSDF 'chrome', around \(0.5, 0.5, 0\)\): reflectance above 1",
         ),
         (
             # An optimised load merges the meshes that share a BSDF, ids and all.
             "merged meshes",
             r"the mesh Mitsuba merged from 2 meshes that share a BSDF \('[ab].ply', '[ab].ply', BSDF 'chrome', "
             r"around \(0.5, 0.5, 0.5\); the merge drops their ids: mi.load_file\(..., optimize=False\) keeps "
-            r"them apart\): BSDF 'chrome'",
+            r"them apart\): reflectance above 1",
         ),
         (
             "curve",
@@ -281,7 +284,7 @@ def test_refusals_name_the_shape_as_the_xml_does(tmp_path, case, message):
     _triangle_ply(tmp_path / "b.ply", 1.0)
     (tmp_path / "curve.txt").write_text("0 0 0 0.1\n1 0 0 0.1\n1 1 0 0.1\n")
     xml = tmp_path / "scene.xml"
-    xml.write_text(f'<scene version="3.0.0"><bsdf type="roughconductor" id="chrome"/>{_SHAPES[case]}</scene>')
+    xml.write_text(f'<scene version="3.0.0">{_CHROME}{_SHAPES[case]}</scene>')
     with pytest.raises(AtlasError, match=message):
         build_atlas(mi.load_file(str(xml)))
 
