@@ -74,7 +74,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - The old switch: |true| is ``display="gather"``, |false| ``"patch"``.
      * - diffuse_approximation
        - |bool|
-       - Take non-diffuse BSDFs by their diffuse reflectance instead of refusing them. (Default: |false|)
+       - Take non-diffuse BSDFs by their diffuse reflectance (the paper's setting). (Default: |false|)
      * - render_steps
        - |int|
        - Steps one ``mi.render`` takes before its image (0: none). (Default: 1)

@@ -1,6 +1,7 @@
 """Delta surfaces: ideal mirrors (``conductor`` without roughness), smooth
 and thin dielectrics and ``null`` surfaces, through which lines and camera
-paths go on (docs/design.md section 5.14).
+paths go on (docs/design.md section 5.14); and glossy surfaces, whose light
+lines gather by BSDF sampling (section 5.15).
 
 A delta surface holds no radiance of its own (its BSDF has no finite
 density), so the atlas gives it no patches; a line that meets it continues
@@ -21,9 +22,28 @@ takes at most ``MAX_DELTA_VERTICES`` vertices, and a line at most
 is cut, or the sample fails (the back of a one-sided mirror), the hit is an
 opaque black surface without patches.
 
-What it leaves out: the light of chains longer than the cap; the ``eta^2``
+Glossy surfaces (docs/design.md section 5.15; :func:`surface_kind`): a
+BSDF without a diffuse-reflection lobe the patches could keep is
+:data:`GLOSSY` (no patches), one with such a lobe beside others that it
+samples apart is :data:`MIXED` (its patches keep the lobe's albedo,
+:func:`diffuse_lobe_albedo`). At a glossy or mixed hit a line first gathers,
+for the patch it left, the light the surface reflects by its non-diffuse
+lobes (a chain by ``bsdf.sample`` to the next diffuse hit, one sense, the
+weight doubled; :meth:`DeltaSurfaces.gathered_walk`), then goes on
+straight.
+
+Public names another module may use: :data:`DELTA`, :data:`GLOSSY`,
+:data:`MIXED`, :data:`KIND_NAMES`, :func:`surface_kind`,
+:func:`specular_context`, :func:`diffuse_lobe_albedo`,
+:class:`DeltaShape` (``kind``), :class:`DeltaSurfaces` (``glossy``,
+``kind_at``, ``names(kinds)``), :data:`MAX_GLOSSY_VERTICES`,
+:data:`MAX_CAMERA_VERTICES`.
+
+What it leaves out: the light of chains longer than the caps; the ``eta^2``
 of a diffuse surface *inside* a dielectric (its patches are treated as if
-they were in vacuum); emitters on delta surfaces (refused by name).
+they were in vacuum); the angular dependence of a mixed surface's diffuse
+lobe (its patches keep the albedo); emitters on delta and glossy surfaces
+(refused by name).
 """
 
 from __future__ import annotations

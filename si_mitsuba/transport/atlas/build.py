@@ -28,10 +28,15 @@ see :mod:`si_mitsuba.transport.atlas.first_shot`).
 A shape whose BSDF is delta (an ideal mirror, a smooth or thin dielectric,
 ``null``; :mod:`si_mitsuba.transport.delta`) gets no patches: the lines go
 on through it (``atlas.delta``), unless ``diffuse_approximation`` takes its
-diffuse part as before.
+diffuse part as before. A glossy BSDF without a diffuse-reflection lobe
+(``GLOSSY``: rough conductors and dielectrics, ``principled``) gets no
+patches either; one with such a lobe beside others (``MIXED``: plastic,
+rough plastic, a blend or mask over a diffuse BSDF) gets patches whose
+``rho`` is that lobe's albedo (:func:`~si_mitsuba.transport.delta.diffuse_lobe_albedo`);
+the lines gather the rest (:mod:`si_mitsuba.transport.delta`).
 
-What it leaves out: non-diffuse BSDFs that are not delta (refused unless
-``diffuse_approximation``), instances, curves, SDF grids and ellipsoids
+What it leaves out: an area emitter on a delta or ``GLOSSY`` surface
+(refused by name), instances, curves, SDF grids and ellipsoids
 (refused when they reflect or emit), spectral variants (RGB only).
 A uniform material (an ``rgb`` value; also vertex colours, linear per
 triangle, whose centroid value is the exact average) is evaluated once, at

@@ -68,6 +68,12 @@ is diffuse at the patch (its reflectance is the patch's, not the texture at
 diffuse part there). Needs strategy ``directions`` (the direct part is
 carried along its lines); not differentiable (refused by name).
 
+In a scene with glossy surfaces (kinds ``GLOSSY`` and ``MIXED`` of
+:mod:`~si_mitsuba.transport.delta`) ``nee`` follows camera paths through
+them as ``path`` does and reads the solution where a diffuse lobe was
+sampled (:func:`camera_path`; docs/design.md section 5.15); ``patch``,
+``gather`` and ``smooth`` are refused there.
+
 Rays that leave the scene show the environment emitter. ``gather``,
 ``nee`` and ``smooth`` draw their directions from the *sensor's* sampler,
 never the transport's: ``gather`` two values per sample, ``nee`` five (an
