@@ -24,6 +24,7 @@ TABLE = {
     "bench_delta": "glossy ",
     "bench_display": "[direct] one step with the direct-part accumulator",
     "bench_display_limits": "solution",
+    "bench_glossy": "| cornell-sheen |",
     "bench_generators": "pcg32",
     "bench_gradient_gap": "gather",
     "bench_integrator": "[offset] two plates",

@@ -17,7 +17,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
-from test_delta import _diffuse, _solve, mirror_room
+from test_delta import T, _diffuse, _solve, _square, mirror_room
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import AtlasError, ParameterError, TransportError
@@ -88,19 +88,54 @@ def test_a_mixed_surface_keeps_the_albedo_of_its_diffuse_lobe():
 
 
 # ------------------------------------------------------------ exact checks
-def test_a_rough_mirror_of_vanishing_roughness_transports_what_the_mirror_does():
-    # The gathered walk (one sense, doubled; BSDF sampling) against the delta walk (both senses, the
-    # mirror map) on the same room: alpha = 0.001 is a mirror to well below the noise. Measured over seeds
-    # 0-2 (200 steps, 200 patches): per-wall means within 1.5 % of each other; tolerance 5 %.
-    def walls(bsdf, seed):
-        integ = _solve(_set_bsdf(mirror_room(), "mirror", bsdf), 200, seed=seed, patches=200, line_budget=6 * 48**2)
-        L = integ.patch_radiance()
-        return {r.name: L[r.first : r.first + r.total].mean(axis=0) for r in integ.atlas.shapes if r.name != "lamp"}
+def glossy_furnace(alpha: float = 0.05) -> mi.Scene:
+    """The closed cube [-1, 1]^3, walls facing in: four diffuse walls (rho 1/2, Le 1), the wall x = 1 a
+    rough mirror (``GLOSSY``, reflectance 1, no emission) and the floor a blend (``MIXED``) of a diffuse
+    lobe (weight 3/4, rho 1/3) and the rough mirror (1/4), albedo 1/2, Le 1. The mirror doubles the
+    furnace into a closed one of albedo 1/2 and Le 1 everywhere, so L = Le / (1 - rho) = 2 on every
+    patch and every pixel (exactly for a lossless mirror; the rough one loses what single-scattering
+    microfacets lose at ``alpha``)."""
+    mirror = {"type": "roughconductor", "material": "none", "alpha": alpha}
+    glow = {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}
+    walls = {
+        "ceiling": ([0, 0, 1], [0, 0, -1]),
+        "back": ([-1, 0, 0], [1, 0, 0]),
+        "left": ([0, -1, 0], [0, 1, 0]),
+        "right": ([0, 1, 0], [0, -1, 0]),
+    }
+    d = {"type": "scene"}
+    for name, (c, n) in walls.items():
+        d[name] = {"type": "rectangle", "to_world": _square(c, n, 1), "bsdf": _diffuse(0.5), "emitter": glow}
+    blend = {"type": "blendbsdf", "weight": 0.25, "a": _diffuse(1 / 3), "b": mirror}
+    d["floor"] = {"type": "rectangle", "to_world": _square([0, 0, -1], [0, 0, 1], 1), "bsdf": blend, "emitter": glow}
+    d["mirror"] = {"type": "rectangle", "to_world": _square([1, 0, 0], [-1, 0, 0], 1), "bsdf": mirror}
+    d["sensor"] = {
+        "type": "perspective",
+        "fov": 80,
+        "to_world": T().look_at(origin=[-0.7, -0.2, 0.1], target=[1, 0.3, -0.4], up=[0, 0, 1]),
+        "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent"},
+    }
+    return mi.load_dict(d, optimize=False)
 
-    ideal = walls({"type": "conductor", "material": "none"}, 0)
-    rough = walls({"type": "roughconductor", "material": "none", "alpha": 0.001}, 1)
-    for name in ideal:
-        assert rough[name] == pytest.approx(ideal[name], rel=0.05), name
+
+def test_closed_furnace_with_a_rough_mirror_and_a_glossy_blend_gives_le_over_one_minus_rho():
+    # The gathered chains (one sense, doubled) and the mixed floor's split against the exact answer: every
+    # surface sends L = 2; the floor's patches hold its emission and diffuse part only, 1 + (3/4)(1/3) 2 =
+    # 1.5 (its mirror part is gathered by the patches that see it). Measured over seeds 0-3: MEASURED;
+    # tolerances TOL.
+    scene = glossy_furnace()
+    integ = _solve(scene, 100, patches=96, line_budget=6 * 32 * 32)
+    assert sorted((s.name, s.kind) for s in integ.atlas.delta.shapes) == [("floor", MIXED), ("mirror", GLOSSY)]
+    L = integ.patch_radiance()
+    exact = np.full(len(L), 2.0)
+    floor = next(r for r in integ.atlas.shapes if r.name == "floor")
+    exact[floor.first : floor.first + floor.total] = 1.5
+    error = L.mean(axis=1) / exact - 1
+    assert abs(error.mean()) < 0.02
+    assert np.abs(error).max() < 0.1
+    img = np.asarray(integ.render_mean(scene, spp=64, seed=1))
+    assert img.mean() == pytest.approx(2.0, rel=0.02)
 
 
 def test_glossy_room_image_matches_path():
