@@ -227,9 +227,13 @@ class DeltaSurfaces:
         the receiver of its lines half the time. Then the line resumes at
         ``g`` (its search restarts where it left, finds ``g`` again and
         visits it). The visitor is called as ``visit(ray, pi, hit, t, state,
-        gathered=(on_chain, escaped))``: on lanes ``on_chain`` only the
-        receiver gets ``t`` times the light met (``escaped``: the
-        environment along ``ray``), and the visitor's state stays.
+        gathered=(on_chain, escaped, light))``: on lanes ``on_chain`` only
+        the receiver gets ``t`` times the light met (``escaped``: the
+        environment along ``ray``), and the visitor's state stays; on every
+        lane the receiver also gets ``light``, the light of point, spot and
+        directional emitters a chain's vertex reflects toward it (one
+        emitter sample there, kept where it picked such an emitter: no line
+        can meet them, and area emitters are met by the chains).
         Returns ``(state, t, w)`` as :meth:`delta_walk`."""
         t = mi.Float(0)
         o, w = mi.Point3f(o), mi.Vector3f(w)
@@ -245,6 +249,8 @@ class DeltaSurfaces:
         state = state
         ctx_line = mi.BSDFContext(mi.TransportMode.Importance)
         ctx_all, ctx_spec = mi.BSDFContext(), specular_context()
+        delta_light = int(mi.EmitterFlags.DeltaPosition) | int(mi.EmitterFlags.DeltaDirection)
+        lights = any(int(e.flags()) & delta_light for e in scene.emitters())
 
         while active:
             ray = mi.Ray3f(dr.fma(w, t, o), w)
@@ -261,11 +267,26 @@ class DeltaSurfaces:
             sample = turn | start | go_on
             u1 = rng.next_float32(sample)
             u2 = mi.Point2f(rng.next_float32(sample), rng.next_float32(sample))
+            gather = start | go_on
+            u_light = mi.Point2f(rng.next_float32(gather), rng.next_float32(gather)) if lights else None
             ok, weight, o_new, w_new = mi.Bool(False), mi.Color3f(0), mi.Point3f(o), mi.Vector3f(w)
+            light = mi.Color3f(0)
             if sample:
                 si = pi.compute_surface_interaction(ray, mi.RayFlags.All, sample)
                 bsdf = si.bsdf(ray)
                 spec = sample & (kind == MIXED)
+                if lights:
+                    # The light of point, spot and directional emitters the vertex reflects to the receiver
+                    # (which no line can meet; a mixed surface's diffuse part holds it in its first shot).
+                    nee = gather & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+                    ds, em_weight = scene.sample_emitter_direction(si, u_light, True, nee)
+                    nee &= ds.delta & (ds.pdf != 0)
+                    wl = si.to_local(ds.d)
+                    f = dr.select(
+                        spec, bsdf.eval(ctx_spec, si, wl, nee & spec), bsdf.eval(ctx_all, si, wl, nee & ~spec)
+                    )
+                    reach = dr.select(start, 2.0 * throughput, side_t)
+                    light = dr.select(nee, reach * mi.Color3f(mi.unpolarized_spectrum(f)) * em_weight, 0.0)
                 bs_a, v_a = bsdf.sample(ctx_line, si, u1, u2, turn)
                 bs_b, v_b = bsdf.sample(ctx_all, si, u1, u2, sample & ~turn & ~spec)
                 bs_c, v_c = bsdf.sample(ctx_spec, si, u1, u2, spec)
@@ -279,7 +300,9 @@ class DeltaSurfaces:
             # The line's surfaces (a failed delta sample: opaque and black; a gathered hit: visited on the
             # way back), and the chains' diffuse hits.
             ends = line & hit & ~((turn | start) & ok)
-            state = visit(ray, pi, ends | read, dr.select(side, side_t, throughput), state, gathered=(side, escaped))
+            state = visit(
+                ray, pi, ends | read, dr.select(side, side_t, throughput), state, gathered=(side, escaped, light)
+            )
             enter = start & ok
             moves = (turn | enter | go_on) & ok
             leave = side & ~(go_on & ok)

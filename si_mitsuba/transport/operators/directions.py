@@ -398,6 +398,10 @@ class RandomDirections:
                     escaped = gathered[1] & prev_ok
                     receive(prev, throughput * environment_radiance(self.environment, ray.d, escaped) * dA, escaped)
 
+            if gathered is not None:  # point lights reflected to the receiver by a chain's vertex
+                light = gathered[2]
+                receive(prev, light * dA, prev_ok & dr.any(light > 0))
+
             # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(line, ahead, prev)
             prev_ok = dr.select(line, ahead_ok, prev_ok)
