@@ -103,36 +103,49 @@ def honours_lobe_mask(bsdf) -> bool:
     return not bool(dr.any(diffuse))
 
 
-# The diffuse lobe's albedo (diffuse_lobe_albedo): ALBEDO_SIDE^2 stratified incident directions.
+# The diffuse lobe's albedo (diffuse_lobe_albedo): ALBEDO_SIDE^2 stratified incident directions, and
+# about ALBEDO_POINTS samples a call.
 ALBEDO_SIDE = 8
+ALBEDO_POINTS = 1 << 22
+
+
+def _fraction(x):
+    return x - dr.floor(x)
 
 
 def diffuse_lobe_albedo(bsdf, si: mi.SurfaceInteraction3f) -> mi.Color3f:
     """The bihemispherical albedo of the diffuse-reflection lobe of ``bsdf`` at
     ``si`` (on the side of ``si.wi``), ``(1/pi) int int f_d cos_i cos_o``:
-    the mean over ``ALBEDO_SIDE^2`` stratified cosine-distributed incident
-    directions of the weight of one sample of that lobe alone (a fixed
-    point set: deterministic). What a :data:`MIXED` surface's patches
+    the mean over ``K`` of ``ALBEDO_SIDE^2`` stratified cosine-distributed
+    incident directions of the weight of one sample of that lobe alone (a
+    fixed point set: deterministic). ``K = ALBEDO_SIDE^2`` for up to
+    ``ALBEDO_POINTS / ALBEDO_SIDE^2`` points, fewer (down to 1) for more, the
+    points taking consecutive directions of the set in turn: a textured
+    patch's many points then share out the set, and the cost stays at about
+    ``ALBEDO_POINTS`` samples. What a :data:`MIXED` surface's patches
     reflect: the patch model keeps the lobe's mean, not its dependence on
     the angles (plastic's Fresnel factors)."""
     ctx = mi.BSDFContext()
     ctx.type_mask = _DIFFUSE
     m = ALBEDO_SIDE
+    n = dr.width(si)
+    rounds = max(1, min(m * m, ALBEDO_POINTS // max(n, 1)))
     side = dr.sign(si.wi.z)
-    total = dr.zeros(mi.Color3f, dr.width(si))
-    for k in range(m * m):
-        u = mi.Point2f(dr.opaque(mi.Float, (k % m + 0.5) / m), dr.opaque(mi.Float, (k // m + 0.5) / m))
+    lane = dr.arange(mi.UInt32, n)
+    total = dr.zeros(mi.Color3f, n)
+    for k in range(rounds):
+        index = (lane * rounds + dr.opaque(mi.UInt32, k)) % (m * m)
+        x = mi.Float(index) + 0.5
+        u = mi.Point2f((mi.Float(index % m) + 0.5) / m, (mi.Float(index // m) + 0.5) / m)
         wi = mi.warp.square_to_cosine_hemisphere(u)
         s = mi.SurfaceInteraction3f(si)
         s.wi = mi.Vector3f(wi.x, wi.y, wi.z * side)
-        u1 = dr.opaque(mi.Float, ((k + 0.5) * 0.6180340) % 1.0)
-        u2 = mi.Point2f(
-            dr.opaque(mi.Float, ((k + 0.5) * 0.7548777) % 1.0), dr.opaque(mi.Float, ((k + 0.5) * 0.5698403) % 1.0)
-        )
+        u1 = _fraction(x * 0.6180340)
+        u2 = mi.Point2f(_fraction(x * 0.7548777), _fraction(x * 0.5698403))
         bs, weight = bsdf.sample(ctx, s, u1, u2)
         total += dr.select(bs.pdf > 0, mi.Color3f(mi.unpolarized_spectrum(weight)), 0.0)
         dr.eval(total)
-    return total / (m * m)
+    return total / rounds
 
 
 def surface_kind(bsdf) -> int:
