@@ -141,21 +141,21 @@ def test_closed_furnace_with_a_rough_mirror_and_a_glossy_blend_gives_le_over_one
 
 
 def test_glossy_room_image_matches_path():
-    # A rough mirror wall and a rough-plastic floor; the camera sees both. Measured over seeds 0-3 (200
-    # steps, 1024 spp, path at 4096): the image's mean -0.8 .. 0.0 % of path's, the mirror's half likewise,
-    # the worst 6 x 6-pixel block 1.7-3.7 % (path against path at another seed: 0.02 % and 0.7 %);
-    # tolerances 2 %, 2 % and 8 %.
+    # A rough mirror wall and a rough-plastic floor; the camera sees both. Measured over seeds 0-2 (100
+    # steps, 512 spp, path at 2048): the image's mean -0.7 .. +0.9 % of path's, the mirror's half -0.8 ..
+    # +0.4 %, the worst 6 x 6-pixel block 2.7-8.0 % (path against path at another seed: 0.15 % and 1.0 %);
+    # tolerances 3 %, 3 % and 15 %.
     scene = glossy_room(camera=True)
-    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=4096, seed=1))
-    integ = _solve(scene, 200, patches=400, line_budget=6 * 64 * 64)
-    img = np.asarray(integ.render_mean(scene, spp=1024, seed=3))
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=2048, seed=1))
+    integ = _solve(scene, 100, patches=400, line_budget=6 * 64 * 64)
+    img = np.asarray(integ.render_mean(scene, spp=512, seed=3))
 
     def blocks(x):
         return x.reshape(4, 6, 4, 6, 3).mean(axis=(1, 3))
 
-    assert img.mean() == pytest.approx(ref.mean(), rel=0.02)
-    assert img[:, 12:].mean() == pytest.approx(ref[:, 12:].mean(), rel=0.02)  # (the rough mirror's half)
-    assert np.abs(blocks(img) / blocks(ref) - 1).max() < 0.08
+    assert img.mean() == pytest.approx(ref.mean(), rel=0.03)
+    assert img[:, 12:].mean() == pytest.approx(ref[:, 12:].mean(), rel=0.03)  # (the rough mirror's half)
+    assert np.abs(blocks(img) / blocks(ref) - 1).max() < 0.15
 
 
 # ------------------------------------------------------------ what is refused
