@@ -141,9 +141,9 @@ def test_closed_furnace_with_a_rough_mirror_and_a_glossy_blend_gives_le_over_one
 
 
 def test_glossy_room_image_matches_path():
-    # A rough mirror wall and a rough-plastic floor; the camera sees both. Measured over seeds 0-2 (100
-    # steps, 512 spp, path at 2048): the image's mean -0.7 .. +0.9 % of path's, the mirror's half -0.8 ..
-    # +0.4 %, the worst 6 x 6-pixel block 2.7-8.0 % (path against path at another seed: 0.15 % and 1.0 %);
+    # A rough mirror wall and a rough-plastic floor; the camera sees both. Measured over seeds 0-3 (100
+    # steps, 512 spp, path at 2048): the image's mean -0.7 .. +1.0 % of path's, the mirror's half -0.8 ..
+    # +0.8 %, the worst 6 x 6-pixel block 2.7-8.0 % (path against path at another seed: 0.15 % and 1.0 %);
     # tolerances 3 %, 3 % and 15 %.
     scene = glossy_room(camera=True)
     ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=2048, seed=1))
