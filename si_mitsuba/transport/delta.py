@@ -106,7 +106,7 @@ def honours_lobe_mask(bsdf) -> bool:
 # The diffuse lobe's albedo (diffuse_lobe_albedo): ALBEDO_SIDE^2 stratified incident directions, and
 # about ALBEDO_POINTS samples a call.
 ALBEDO_SIDE = 8
-ALBEDO_POINTS = 1 << 22
+ALBEDO_POINTS = 1 << 20
 
 
 def _fraction(x):
