@@ -206,18 +206,19 @@ def _refuse_delta(strategy: str, atlas: PatchAtlas, volume, control: str = "none
     the control variate's escape rays stop at them (its expected term would be biased)."""
     if atlas.delta is None:
         return
+    what = "delta or glossy surfaces" if atlas.delta.glossy else "delta surfaces"
     if control != "none":
         raise TransportError(
-            f"control {control!r}: its escape rays do not follow the delta surfaces {atlas.delta.names()} "
+            f"control {control!r}: its escape rays do not follow the {what} {atlas.delta.names()} "
             "(the expected term would be biased); use control 'none' in a scene with mirrors or glass"
         )
     if volume is not None:
         raise TransportError(
-            f"stochastic_iteration: delta surfaces {atlas.delta.names()} in a scene with a medium are not "
+            f"stochastic_iteration: {what} {atlas.delta.names()} in a scene with a medium are not "
             "supported (the media operator's lines do not follow them)"
         )
     if strategy != "directions":
         raise TransportError(
-            f"strategy {strategy!r}: shooting's shadow rays cannot pass the delta surfaces "
+            f"strategy {strategy!r}: shooting's shadow rays cannot pass the {what} "
             f"{atlas.delta.names()}; use strategy 'directions', whose lines go on through them"
         )
