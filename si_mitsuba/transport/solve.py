@@ -71,8 +71,9 @@ class Solve:
         self.display: Display = self.named_display if self.volume is None else MediaView(self.operator)
         if self.atlas.delta is not None and not self.display.delta:
             raise ParameterError(
-                f"stochastic_iteration: parameter 'display' ({self.settings.display!r}) cannot show the delta "
-                f"surfaces {self.atlas.delta.names()} (its direct light misses what they reflect or transmit); "
+                f"stochastic_iteration: parameter 'display' ({self.settings.display!r}) cannot show the "
+                f"{'delta or glossy' if self.atlas.delta.glossy else 'delta'} surfaces {self.atlas.delta.names()} "
+                "(its direct light misses what they reflect or transmit); "
                 "use display 'nee'"
             )
         if self.atlas.delta is not None and self.atlas.delta.glossy and not self.display.glossy:
