@@ -6,9 +6,10 @@ beside others (``MIXED``) keeps that lobe in its patches; the lines gather
 the rest by BSDF sampling, and the ``nee`` display samples camera paths
 through them.
 
-Exact answers: a rough conductor of vanishing roughness transports what the
-ideal mirror transports (the mirror room of ``tests/test_delta.py``, patch
-by patch within the noise); a small glossy room's image against Mitsuba's
+Exact answers: a closed furnace whose wall is a rough mirror and whose
+floor a glossy blend (the mirror doubles it into a furnace of uniform albedo
+and emission: ``L = Le / (1 - rho)`` everywhere, the floor's patches
+holding their diffuse part); a small glossy room's image against Mitsuba's
 ``path`` at ``max_depth`` -1 and high spp, within the noise measured over
 seeds (stated at each test).
 """
