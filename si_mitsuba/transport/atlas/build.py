@@ -31,7 +31,12 @@ see :mod:`si_mitsuba.transport.atlas.first_shot`).
 A shape whose BSDF is delta (an ideal mirror, a smooth or thin dielectric,
 ``null``; :mod:`si_mitsuba.transport.delta`) gets no patches: the lines go
 on through it (``atlas.delta``), unless ``diffuse_approximation`` takes its
-diffuse part as before.
+diffuse part as before. A glossy BSDF without a diffuse-reflection lobe
+(``GLOSSY``: rough conductors and dielectrics, ``principled``) gets no
+patches either; one with such a lobe beside others (``MIXED``: plastic,
+rough plastic, a blend or mask over a diffuse BSDF) gets patches whose
+``rho`` is that lobe's albedo (:func:`~si_mitsuba.transport.delta.diffuse_lobe_albedo`);
+the lines gather the rest (:mod:`si_mitsuba.transport.delta`).
 
 The shapes of a shape group get patches per instance (one set each, in
 the slots of :class:`~si_mitsuba.transport.lines.ShapeSlots`): a mesh's
@@ -39,9 +44,9 @@ vertices are mapped by the instance's ``to_world`` before it is cut, an
 analytic shape's frame is the instance's ``to_world`` times its own, and
 its materials are evaluated through the instance.
 
-What it leaves out: non-diffuse BSDFs that are not delta (refused unless
-``diffuse_approximation``), curves, SDF grids and ellipsoids (refused when
-they reflect or emit, in a group or not), medium boundaries in a group
+What it leaves out: an area emitter on a delta or ``GLOSSY`` surface
+(refused by name), curves, SDF grids and ellipsoids (refused when they
+reflect or emit, in a group or not), medium boundaries in a group
 (refused), spectral variants (RGB only).
 A uniform material (an ``rgb`` value; also vertex colours, linear per
 triangle, whose centroid value is the exact average) is evaluated once, at
@@ -71,7 +76,7 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import AtlasError
-from ..delta import DeltaShape, DeltaSurfaces, is_delta_bsdf
+from ..delta import KIND_NAMES, MIXED, DeltaShape, DeltaSurfaces, diffuse_lobe_albedo, is_delta_bsdf, surface_kind
 from ..lines import ShapeSlots, is_instance, shape_label, shape_name
 from ..media.volume import is_medium_boundary
 from ..textures import check_data, data_parameters, is_spatially_varying, texel_count
@@ -137,6 +142,7 @@ def build_atlas(
         atlas = PatchAtlas(
             link or scene, _assemble(scene, entries, _target_area(entries, patches), group_triangles), patches
         )
+        atlas.delta = surfaces = DeltaSurfaces(atlas.slots, delta) if delta else None
         rho, le = _evaluate_materials(atlas, entries)
         kept, dropped_area = _drop_black_layers(atlas, entries, rho, le)
         total_area = sum(e.area * len(e.layers) for e in entries)
@@ -149,7 +155,7 @@ def build_atlas(
     _validate(atlas, rho, le, {e.name: e.approximated for e in entries if e.approximated})
     irradiance = first_shot_irradiance(scene, atlas, first_shot_points) if first_shot else None
     atlas.set_materials(rho, le, irradiance)
-    atlas.delta = DeltaSurfaces(atlas.slots, delta) if delta else None
+    atlas.delta = surfaces
     if atlas.count > 2 * patches:
         # Every triangle gets at least one patch (without grouping).
         warnings.warn(
@@ -227,22 +233,25 @@ def _classify(scene, diffuse_approximation):
                     "(copies of the group's shapes, each with to_world = the instance's to_world times its own)"
                 )
             continue  # an index-matched medium boundary: lines pass it
-        if bsdf is not None and not diffuse_approximation and is_delta_bsdf(bsdf):
-            record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}")
-            if emitter is not None:
-                raise AtlasError(
-                    f"{label}: an area emitter on a delta surface ({record.bsdf}) is not supported; "
-                    "put the emitter on a shape of its own"
-                )
+        surface = surface_kind(bsdf) if bsdf is not None and not diffuse_approximation else 0
+        if surface:
+            record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}", surface)
             delta.append(record)
-            continue
+            if surface != MIXED:
+                if emitter is not None:
+                    raise AtlasError(
+                        f"{label}: an area emitter on a {KIND_NAMES[surface]} surface ({record.bsdf}, which "
+                        "has no diffuse reflection the patches could hold) is not supported; put the emitter "
+                        "on a shape of its own"
+                    )
+                continue
         kind = _SHAPE_KINDS.get(shape.shape_type())
         if kind is None:
             if bsdf is not None or emitter is not None:
                 raise AtlasError(f"{label}: {_unsupported(shape)}")
             continue
         flags = int(bsdf.flags()) if bsdf is not None else 0
-        if bsdf is not None and flags & NON_DIFFUSE_LOBES:
+        if bsdf is not None and flags & NON_DIFFUSE_LOBES and not surface:
             bsdf_name = _bsdf_phrase(bsdf)
             lobes = [
                 k
@@ -268,7 +277,7 @@ def _classify(scene, diffuse_approximation):
             if not diffuse_approximation:
                 raise AtlasError(message)
             warnings.warn(message.replace("parameter diffuse_approximation=True uses", "using"), stacklevel=3)
-        approximated = _bsdf_phrase(bsdf) if bsdf is not None and flags & NON_DIFFUSE_LOBES else None
+        approximated = _bsdf_phrase(bsdf) if bsdf is not None and flags & NON_DIFFUSE_LOBES and not surface else None
         layers = ["front"]
         if bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.BackSide):
             layers.append("back")
@@ -566,7 +575,7 @@ def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
     build (or a BSDF became two-sided), which new materials can only bring
     back by a rebuild."""
     have = {rec.index: len(rec.layers) for rec in atlas.shapes}
-    delta = set() if atlas.delta is None else {s.index for s in atlas.delta.shapes}
+    delta = set() if atlas.delta is None else {s.index for s in atlas.delta.shapes if s.kind != MIXED}
     for index, shape, _ in _surfaces(scene, atlas.slots):
         if index in delta:
             continue  # (no patches: the lines sample its BSDF as it is)
@@ -615,13 +624,22 @@ def material_arrays(scene: mi.Scene, atlas: PatchAtlas) -> tuple[mi.Color3f, mi.
             start = rec.first + k * rec.count
             index = dr.arange(mi.UInt32, start, start + rec.count)
             if bsdf is not None and rec.count:
-                dr.scatter(rho, _patch_means_dr(atlas, e, start, rec.count, bsdf, bsdf.eval_diffuse_reflectance), index)
+                dr.scatter(rho, _patch_means_dr(atlas, e, start, rec.count, bsdf, _reflectance(atlas, e, bsdf)), index)
             if emitter is not None and rec.count:
                 dr.scatter(le, _patch_means_dr(atlas, e, start, rec.count, emitter, emitter.eval), index)
     return rho, le
 
 
 # ------------------------------------------------------------ materials
+def _reflectance(atlas: PatchAtlas, e: _Entry, bsdf):
+    """What gives a patch's ``rho`` at a SurfaceInteraction: the albedo of the diffuse lobe alone on a
+    ``MIXED`` surface (:func:`~si_mitsuba.transport.delta.diffuse_lobe_albedo`), else the BSDF's
+    diffuse reflectance."""
+    if atlas.delta is not None and any(s.index == e.index and s.kind == MIXED for s in atlas.delta.shapes):
+        return lambda si: diffuse_lobe_albedo(bsdf, si)
+    return bsdf.eval_diffuse_reflectance
+
+
 def _evaluate_materials(atlas: PatchAtlas, entries):
     """rho and Le (numpy (P, 3) float64) per patch: at the patch centre for
     uniform materials, the patch's average of the texture otherwise
@@ -639,7 +657,7 @@ def _evaluate_materials(atlas: PatchAtlas, entries):
             start = rec.first + k * rec.count
             sl = slice(start, start + rec.count)
             if bsdf is not None:
-                rho[sl] = _patch_means(atlas, e, start, rec.count, bsdf, bsdf.eval_diffuse_reflectance)
+                rho[sl] = _patch_means(atlas, e, start, rec.count, bsdf, _reflectance(atlas, e, bsdf))
             if emitter is not None:
                 le[sl] = _patch_means(atlas, e, start, rec.count, emitter, emitter.eval)
     return rho, le
