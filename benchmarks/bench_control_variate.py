@@ -6,7 +6,11 @@ table, every ratio measured in one run:
   ``--burn`` steps): of each patch's step value (area-weighted over the
   patches) and of the area mean (what drives the iterate's AR(1) swing in a
   stiff scene), over ``--steps`` steps of each operator;
-* the cost of a step, the two operators interleaved.
+* the cost of a step, the operators interleaved;
+
+for the two modes of the control (``mean``: the area-mean control radiance;
+``optimal``: the per-patch weight learned from the earlier steps, which the
+``--steps`` steps here include from its first step).
 
 Scenes: the closed furnace at rho 0.9, 0.99, 0.999, the closed room, the
 Cornell box (open at the front), the Sierpinski scene and the two plates
@@ -81,33 +85,37 @@ def main() -> None:
     if args.tiny:
         args.patches, args.lines, args.steps, args.burn = 64, 16, 8, 8
 
-    print(f"{'scene':<20} {'patch var ratio':>16} {'mean var ratio':>15} {'cost ratio':>11}")
+    modes = ("mean", "optimal")
+    head = "".join(f" {'patch var ' + m:>18} {'mean var ' + m:>17} {'cost ' + m:>13}" for m in modes)
+    print(f"{'scene':<20}{head}  (ratios to the plain operator; optimal: escape rays per step)")
     for name, file, params in cases:
         scene = mi.load_file(str(SCENES / file), **params)
         atlas = build_atlas(scene, args.patches)
-        plain = RandomDirections(scene, atlas, args.lines, 6)
-        control = ControlVariate(RandomDirections(scene, atlas, args.lines, 6))
-        integ = load_integrator(patches=args.patches, lines=args.lines, directions=6)
+        ops = {"plain": RandomDirections(scene, atlas, args.lines, 6)}
+        for m in modes:
+            ops[m] = ControlVariate(RandomDirections(scene, atlas, args.lines, 6), m)
+        integ = load_integrator(patches=args.patches, lines=args.lines, directions=6, control="none")
         integ.step(scene, args.burn)
         Lnp = integ.patch_radiance().astype(np.float32)
         L = mi.Color3f(*(mi.Float(Lnp[:, k]) for k in range(3)))
         A = np.asarray(atlas.area64)
         var, mean_var = {}, {}
-        for key, op in (("plain", plain), ("control", control)):
+        for key, op in ops.items():
             values = step_values(op, L, args.steps)
             var[key] = float(A @ values.var(axis=0) / A.sum())
             mean_var[key] = float((values @ A / A.sum()).var())
         cost = interleaved(
-            {"plain": one_step(plain, L), "control": one_step(control, L)},
+            {key: one_step(op, L) for key, op in ops.items()},
             rounds=3,
             reps=max(2, args.steps // 10),
             reduce=min,
         )
 
-        def ratio(d):
-            return d["control"] / d["plain"] if d["plain"] > 0 else float("nan")
+        def ratio(d, key):
+            return d[key] / d["plain"] if d["plain"] > 0 else float("nan")
 
-        print(f"{name:<20} {ratio(var):>16.3g} {ratio(mean_var):>15.3g} {ratio(cost):>11.2f}", flush=True)
+        cells = "".join(f" {ratio(var, m):>18.3g} {ratio(mean_var, m):>17.3g} {ratio(cost, m):>13.2f}" for m in modes)
+        print(f"{name:<20}{cells}  ({ops['optimal'].rays_per_step} rays of {atlas.count} patches)", flush=True)
 
 
 if __name__ == "__main__":

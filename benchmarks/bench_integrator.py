@@ -4,6 +4,12 @@ measured in one run (the machine is shared and noisy), printed as it comes:
   walk      a step's time against a bare walk of the same bundle through all
             its hits (no patches, no transport); ACCEPTANCE: at most 2x at
             the default patch budget (Cornell box)
+  stepcost  a whole step of the integrator (``integ.step``: draw, walk,
+            control variate, mean, burn-in, change watch) with one bundle
+            (``directions = 1``, 256^2 lines, Cornell box) against the bare
+            walk of a bundle of the same lines, and the walk with the
+            transport alone (``flux`` on a fixed bundle); with the old
+            default (no control) and the new (``control = auto``); aim 1.3x
   rays      line hits per second against Mitsuba's coherent
             ray_intersect_preliminary rays per second on the same bundle
   patches   a step's time and the integrator's memory against patches
@@ -132,6 +138,26 @@ def bench_walk(sc):
         f"[walk] Cornell box, {atlas.count} patches, {op.directions} x {op.lines}^2 lines: step "
         f"{t['step'] * 1e3:.2f} ms, bare walk {t['bare'] * 1e3:.2f} ms: step / bare = {ratio:.2f} "
         f"({'PASS' if ratio <= 2 else 'FAIL'}: acceptance <= 2)"
+    )
+
+
+def bench_stepcost(sc):
+    scene = cornell()
+    size = {"patches": sc["bundle"]["patches"], "lines": sc["bundle"]["lines"], "directions": 1}
+    integs = {c: load_integrator(control=c, **size) for c in ("none", "auto")}
+    for integ in integs.values():
+        integ.step(scene, 2)
+    op = integs["none"].operator.bundles
+    o, w, active = op.bundle(*op.draw(transport_sampler()))
+    dr.eval(o, w, active)
+    fns = {f"step ({c})": (lambda i=i: i.step(scene, 1)) for c, i in integs.items()}
+    fns["flux"] = step_fn(op, integs["none"].atlas, (o, w, active))
+    fns["bare"] = lambda: op.hit_counts(o, w, active)
+    t = interleaved(fns, 5, 4 * sc["reps"], np.median)
+    cells = ", ".join(f"{k} {t[k] * 1e3:.2f} ms = x{t[k] / t['bare']:.2f}" for k in fns if k != "bare")
+    print(
+        f"[stepcost] Cornell box, {integs['none'].atlas.count} patches, 1 x {op.lines}^2 lines: bare walk "
+        f"{t['bare'] * 1e3:.2f} ms; {cells} (aim: step <= 1.3x)"
     )
 
 
@@ -306,6 +332,7 @@ def bench_offset(sc):
 
 SECTIONS = {
     "walk": bench_walk,
+    "stepcost": bench_stepcost,
     "rays": bench_rays,
     "patches": bench_patches,
     "lines": bench_lines,

@@ -83,8 +83,10 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - Steps of the adjoint or tangent iteration per derivative pass; design 5.13. (Default: 16)
      * - control
        - |string|
-       - ``mean``: a control variate for ``directions`` (the area-mean radiance; unbiased), or ``none``;
-         design 5.4.1. (Default: ``none``)
+       - The control variate of ``directions`` (unbiased; design 5.4.1): ``optimal`` (a per-patch weight
+         learned from the earlier steps), ``mean`` (the area-mean radiance), ``none``, or ``auto``: ``optimal``
+         with strategy ``directions`` in a scene without a medium or delta surfaces, else ``none``.
+         (Default: ``auto``)
      * - (nested sampler)
        - |sampler|
        - The transport's sequence, seeded once. (Default: ``pcg32``, else ``independent``)

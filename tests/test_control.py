@@ -27,9 +27,10 @@ def _sampler(seed=0):
     return s
 
 
-def _operators(scene, patches, lines):
+def _operators(scene, patches, lines, mode="optimal"):
     atlas = build_atlas(scene, patches)
-    return atlas, RandomDirections(scene, atlas, lines, 6), ControlVariate(RandomDirections(scene, atlas, lines, 6))
+    plain = RandomDirections(scene, atlas, lines, 6)
+    return atlas, plain, ControlVariate(RandomDirections(scene, atlas, lines, 6), mode)
 
 
 def _steps(op, L, count, seed=0):
@@ -42,11 +43,13 @@ def _steps(op, L, count, seed=0):
     return np.array(out)
 
 
-def test_uniform_closed_furnace_steps_have_no_spread():
+@pytest.mark.parametrize("mode", ["mean", "optimal"])
+def test_uniform_closed_furnace_steps_have_no_spread(mode):
     # L uniform in a closed furnace: L - c = 0 and every escape ray meets a patch (e = 0),
-    # so each step is rho * L exactly, whatever the lines; the plain step swings by percents.
+    # so each step is rho * L exactly, whatever the lines (optimal: its learned weight is 1 to
+    # rounding there, the centred moments of X and V being equal); the plain step swings by percents.
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9")
-    atlas, plain, cv = _operators(scene, 256, 32)
+    atlas, plain, cv = _operators(scene, 256, 32, mode)
     L = mi.Color3f(dr.full(mi.Float, 10.0, atlas.count), dr.full(mi.Float, 10.0, atlas.count), 0.0)
     rho = float(np.float32(0.9))
     with_cv, without = _steps(cv, L, 20), _steps(plain, L, 20)
@@ -54,8 +57,9 @@ def test_uniform_closed_furnace_steps_have_no_spread():
     assert np.std(without) / np.mean(without) > 0.05
 
 
+@pytest.mark.parametrize("mode", ["mean", "optimal"])
 @pytest.mark.parametrize("scene_name", ["two_plates", "furnace"])
-def test_steps_are_unbiased(scene_name):
+def test_steps_are_unbiased(scene_name, mode):
     # The mean of 400 steps on a fixed L against the exact expected step: on the two plates
     # (open: the receiver's area mean is rho F L_source) and in the furnace with a
     # non-uniform L (closed: the area mean of T L is rho times the area mean of L, since the
@@ -63,7 +67,7 @@ def test_steps_are_unbiased(scene_name):
     # within 4 standard errors of their own steps (the means are over independent steps).
     if scene_name == "two_plates":
         scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
-        atlas, plain, cv = _operators(scene, 64, 32)
+        atlas, plain, cv = _operators(scene, 64, 32, mode)
         rec = next(s for s in atlas.shapes if s.name == "receiver")
         part = np.zeros(atlas.count, bool)
         part[rec.first : rec.first + rec.total] = True
@@ -71,7 +75,7 @@ def test_steps_are_unbiased(scene_name):
         exact = 0.5 * PLATES_F
     else:
         scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9")
-        atlas, plain, cv = _operators(scene, 96, 24)
+        atlas, plain, cv = _operators(scene, 96, 24, mode)
         part = np.ones(atlas.count, bool)
         ramp = mi.Float(np.linspace(1.0, 3.0, atlas.count).astype(np.float32))
         L = mi.Color3f(ramp, ramp, ramp)
@@ -113,6 +117,74 @@ def test_integrator_with_the_control_converges_in_the_closed_furnace():
         L = integ.patch_radiance()[:, 0]
         errors[control] = float(np.max(np.abs(L / exact - 1)))
     assert errors["mean"] < 1e-3 < errors["none"]
+
+
+def test_escape_estimate_is_unbiased_and_cheap_where_closed():
+    # Cornell box (open at the front): the mean of ehat over 300 steps, area-weighted, against a
+    # dense estimate of e (256 cosine rays a patch, another seed), within 4 standard errors of
+    # both; the window's closed patches are weighted n_closed / w. In the closed furnace every
+    # patch is closed: a step casts only the window's ceil(P / 64) rays and ehat is 0 exactly.
+    from si_mitsuba.transport.iteration.start import landing_patches
+
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"))
+    atlas, _, cv = _operators(scene, 256, 16)
+    A = np.asarray(atlas.area64) / np.asarray(atlas.area64).sum()
+    per_step = np.array([A @ np.asarray(cv.escape_fractions(m), np.float64) for m in range(300)])
+    dense = (landing_patches(scene, atlas, np.arange(atlas.count), 256) < 0).mean(axis=1)
+    stderr = np.hypot(per_step.std(ddof=1) / np.sqrt(len(per_step)), np.sqrt(A**2 @ (dense * (1 - dense)) / 256))
+    assert abs(per_step.mean() - A @ dense) < 4 * stderr
+    assert 0.1 < A @ dense < 0.9 and cv.rays_per_step < atlas.count + cv.window
+    furnace = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9")
+    atlas, _, cv = _operators(furnace, 1024, 16)
+    assert cv.open.size == 0 and cv.rays_per_step == cv.window == int(np.ceil(atlas.count / 64))
+    assert all(float(dr.max(cv.escape_fractions(m))[0]) == 0.0 for m in range(5))
+
+
+def test_optimal_weight_does_no_harm_on_an_open_scene():
+    # The two plates (open, one bright plate and one dark): the mean control's c is far from
+    # both, and its step has about 2.7x the plain step's area-weighted patch variance; the
+    # learned weight brings it below the plain step's (measured 0.965-0.979 over six seeds,
+    # spread about 0.005: 1 is over 4 spreads above).
+    scene = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
+    atlas = build_atlas(scene, 64)
+    A = np.asarray(atlas.area64)
+    L = mi.Color3f(atlas.emission)
+    var = {}
+    for mode in ("plain", "mean", "optimal"):
+        op = RandomDirections(scene, atlas, 32, 6)
+        op = op if mode == "plain" else ControlVariate(op, mode)
+        var[mode] = float(A @ _steps(op, L, 200).var(axis=0) / A.sum())
+    assert var["optimal"] < var["plain"] < var["mean"] / 2
+
+
+def test_auto_is_the_default_where_the_control_applies():
+    # control = auto: the learned control for directions on a scene without a medium or delta
+    # surfaces; the plain operator for shooting and beside a mirror (no refusal), and in PAPER.
+    from si_mitsuba.transport.settings import PAPER
+
+    assert IntegratorSettings().control == "auto" and PAPER["control"] == "none"
+    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.5")
+    for props, kind in (({}, ControlVariate), ({"strategy": "shooting"}, None), (dict(PAPER), RandomDirections)):
+        integ = mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 8, **props})
+        integ.step(scene, 1)
+        if kind is None:
+            assert not isinstance(integ.operator, ControlVariate)
+        else:
+            assert type(integ.operator) is kind
+    assert integ.operator.bundles is integ.operator
+    mirror = mi.load_dict(
+        {
+            "type": "scene",
+            "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"}},
+            "mirror": {"type": "sphere", "center": [0, 0, 1], "radius": 0.3, "bsdf": {"type": "conductor"}},
+            "light": {"type": "constant"},
+        }
+    )
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 8})
+    integ.step(mirror, 1)
+    assert not isinstance(integ.operator, ControlVariate)
+    cv = ControlVariate(RandomDirections(scene, build_atlas(scene, 64), 8, 6))
+    assert cv.follower().mode == "mean" and cv.follower().seed != cv.seed
 
 
 @pytest.mark.parametrize("strategy", ["shooting", "combined"])

@@ -84,7 +84,7 @@ class IntegratorSettings:
     diffuse_approximation: bool = False
     render_steps: int = 1
     adjoint_steps: int = 16
-    control: str = "none"
+    control: str = "auto"
     gather: dataclasses.InitVar[bool | str | None] = None
 
     def __post_init__(self, gather):
@@ -112,7 +112,7 @@ class IntegratorSettings:
             "adjoint_steps": check_int(self.adjoint_steps, _name("adjoint_steps"), 1),
             "control": check_choice(self.control, _name("control"), CONTROLS),
         }
-        if values["control"] != "none" and values["strategy"] != "directions":
+        if values["control"] not in ("none", "auto") and values["strategy"] != "directions":
             raise ParameterError(
                 f"{_name('control')} {values['control']!r} needs strategy 'directions' (the control variate is "
                 f"the random-directions operator's), got strategy {values['strategy']!r}"
@@ -181,9 +181,10 @@ class IntegratorSettings:
 
     @property
     def paper(self) -> bool:
-        """Whether the iteration is the paper's: ``L_0 = Le`` and a plain mean
-        from the first step (``start = "emission"``, ``burn_in = 0``)."""
-        return self.start == "emission" and self.burn_in == 0
+        """Whether the iteration is the paper's: ``L_0 = Le``, a plain mean
+        from the first step and the plain operator (``start = "emission"``,
+        ``burn_in = 0``, ``control = "none"``)."""
+        return self.start == "emission" and self.burn_in == 0 and self.control == "none"
 
     @property
     def casts_bundles(self) -> bool:
@@ -253,9 +254,9 @@ FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(IntegratorSet
 ``traverse`` and the state files derive from."""
 
 
-PAPER = {"start": "emission", "burn_in": 0}
+PAPER = {"start": "emission", "burn_in": 0, "control": "none"}
 """The settings of the paper's iteration (``L_0 = Le``, every iterate in the
-mean); the studies that reproduce the paper's figures pin them."""
+mean, the plain operator); the studies that reproduce the paper's figures pin them."""
 
 
 def check_display(display, gather=None) -> str:

@@ -32,6 +32,7 @@ from .lines import SceneLink
 from .live import DELTA, GEOMETRY, MEDIA, SceneWatch
 from .media.volume import scene_media
 from .operators.build import make_transport, operator_for
+from .operators.control import ControlVariate
 
 
 class Solve:
@@ -156,8 +157,8 @@ class Solve:
         else:
             self.follow_changes(scene)
             self.iteration, self._warm = self._new_iteration(scene), False
-        if self.settings.control != "none":  # its escape rays' stream restarts with the sequence
-            self.operator = operator_for(self.link.scene, self.atlas, self.settings)
+        if isinstance(self.operator, ControlVariate):  # its escape rays' stream and its sums restart
+            self.operator.restart()
         self.sampler.seed(0, 1)
 
     def make_iteration(self, start=None) -> StochasticIteration:

@@ -322,6 +322,18 @@ class Gradients:
         self.chain = None  # the gradient chain (module docstring): a StochasticIteration
         self.chain_sampler = None
         self._follows = None  # the primal iteration the chain is in step with
+        self._follower = self._follower_of = None  # the chain's and the tangent's operator, and whose
+
+    def follower(self):
+        """The operator the gradient chain and the tangent iteration step:
+        the primal operator's ``follower()`` (the plain operator itself; a
+        control variate's linear ``mean`` mode on its own escape stream, which
+        neither learns from nor disturbs the primal's weights), made once per
+        primal operator."""
+        op = self.solve.operator
+        if self._follower_of is not op:
+            self._follower, self._follower_of = op.follower(), op
+        return self._follower
 
     def reset(self) -> None:
         """Forget the iterates: the adjoint's, the tangent's and the gradient
@@ -329,6 +341,7 @@ class Gradients:
         self.adjoint.clear()
         self.tangent.reset()
         self.chain = self.chain_sampler = self._follows = None
+        self._follower = self._follower_of = None
 
     # ------------------------------------------------------------ the gradient chain
     def chain_mean(self) -> mi.Color3f:
@@ -348,7 +361,7 @@ class Gradients:
             missing = primal.iterations - self.chain.iterations
             if missing > 0:
                 with dr.suspend_grad():
-                    self.chain.step(it.operator, self.chain_sampler, missing)
+                    self.chain.step(self.follower(), self.chain_sampler, missing)
         except GeneratorError as e:
             # A finite sequence (pi_powers) cannot reach the chain's offset: say why it is needed.
             self.chain_sampler = None
@@ -462,7 +475,7 @@ class Gradients:
     def forward(self, integrator, scene, sensor, seed, spp) -> mi.TensorXf:
         """The image's derivative along the parameters' gradients (set by
         the caller with ``dr.set_grad``)."""
-        it, op, sampler = self.solve, self.solve.operator, self.solve.sampler
+        it, op, sampler = self.solve, self.follower(), self.solve.sampler
         rho, _, le = self._materials(scene)
         d_rho, d_le = _tangent(rho), _tangent(le)
         with dr.suspend_grad():

@@ -28,8 +28,24 @@ from .protocol import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
 
 STRATEGIES = ("directions", "shooting", "combined")
-CONTROLS = ("none", "mean")
-"""The control variates of ``directions``: none, or the area-mean control (:mod:`.control`)."""
+CONTROLS = ("auto", "none", "mean", "optimal")
+"""The control variates of ``directions`` (:mod:`.control`): none, the
+area-mean control (``mean``), the per-patch least-squares weight learned from
+the earlier steps (``optimal``); ``auto`` (the integrator's default):
+``optimal`` where the control applies (strategy ``directions``, no medium,
+no delta surface), else none (:func:`resolve_control`)."""
+
+
+def resolve_control(control: str, strategy: str, atlas: PatchAtlas, volume) -> str:
+    """The control a setting ``control`` gives on this scene: ``auto`` is
+    ``optimal`` with strategy ``directions`` on a scene without a medium and
+    without delta surfaces (where its escape rays and weight are exact), else
+    ``none``; the other values are themselves."""
+    check_choice(control, "parameter control", CONTROLS)
+    if control != "auto":
+        return control
+    applies = strategy == "directions" and volume is None and atlas.delta is None
+    return "optimal" if applies else "none"
 
 
 def make_operator(
@@ -60,12 +76,13 @@ def make_operator(
     (in [0, 1]); ``bound``: the
     shooting operator's G clamp; ``media_directions``: the media operator's
     axes per step (its lines follow the voxel size); ``control``: ``mean``
-    wraps ``directions`` in the control variate
-    (:class:`~si_mitsuba.transport.operators.control.ControlVariate`). Bad
+    or ``optimal`` wraps ``directions`` in the control variate
+    (:class:`~si_mitsuba.transport.operators.control.ControlVariate`),
+    ``auto`` as :func:`resolve_control` says. Bad
     values raise a ``ValueError`` naming the parameter.
     """
     check_choice(strategy, "parameter strategy", STRATEGIES)
-    check_choice(control, "parameter control", CONTROLS)
+    control = resolve_control(control, strategy, atlas, volume)
     _refuse_delta(strategy, atlas, volume, control)
     if volume is not None:
         _refuse_in_media(strategy)
@@ -79,7 +96,7 @@ def make_operator(
     if strategy == "directions":
         kind = RandomDirections if atlas.delta is None else DeltaDirections
         op = kind(scene, atlas, lines, directions, offset)
-        return op if control == "none" else ControlVariate(op)
+        return op if control == "none" else ControlVariate(op, control)
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
     return Combined(

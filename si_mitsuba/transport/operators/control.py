@@ -2,64 +2,178 @@
 section 5.4.1), a :class:`~si_mitsuba.transport.operators.protocol.TransportOperator`
 around :class:`~si_mitsuba.transport.operators.directions.RandomDirections`.
 
-A step ``T*_m L`` carries the variance of ``L`` itself, and most of ``L`` in a
-closed bright scene is its mean. With a control radiance ``c`` (one value
-per channel),
+The control. A step's lines estimate, besides ``X = T*_m L``, the transport
+of the unit radiance: ``z_i = (T*_m 1)_i / rho_i``, the step's share of patch
+``i``'s hemisphere that sees a patch (:meth:`RandomDirections.apply_unit`:
+the fourth float of the packet the walk already carries, no access of its
+own). Its expectation is known up to the escape fraction ``e_i``, the
+cosine-weighted fraction of the hemisphere that sees no patch:
+``E[z_i] = 1 - e_i``. With ``ehat_m`` an unbiased estimate of ``e`` drawn
+independently of the step's lines,
 
-    T*_m L = T*_m (L - c) + T*_m c,     E[(T*_m c)_i] = rho_i (1 - e_i) c,
+    U_i = z_i - (1 - ehat_i),     E[U_i | L] = 0,
 
-``e_i`` the cosine-weighted fraction of patch ``i``'s hemisphere that sees no
-patch (the escape fraction of :func:`~si_mitsuba.transport.iteration.start.escape_fractions`).
-The step is ``T*_m (L - c) + rho (1 - ehat_m) c`` with ``ehat_m`` an estimate
-of ``e`` drawn anew each step from rays of a counter-based PCG32 seeded by the
-step's number, never the transport's sampler: independent of the step's
-lines and unbiased, so ``E[step | L] = T L`` exactly, whatever ``c``. In a
-closed scene ``ehat = e = 0`` exactly, and in a closed furnace of uniform
-radiance ``L - c = 0``: the step's spread is zero to rounding.
+and every step ``S = X - h U`` with a weight ``h`` per patch and channel that
+is fixed before the step's lines are drawn has ``E[S | L] = T L``: the step
+stays unbiased whatever ``h``.
 
-The control: ``c`` the area-weighted mean of ``L`` over the patches, per
-channel, a reduction on the device (no host read). It minimises the
-transported radiance's area-weighted second moment ``sum_i A_i (L_i - c)^2``,
-the part of the step's variance that ``c`` can reach (a bundle's estimate of
-``Phi_i`` is a sum of the radiances its lines bring, so its variance grows
-with their spread about ``c``). Where light escapes, the estimate ``ehat``
-adds its own binomial noise, ``rho^2 c^2 e (1 - e) / n`` per patch with ``n``
-rays a patch a step: on an open scene the control can cost more than it
-saves, which the benchmark ``bench_control_variate.py`` measures.
+The weight. ``Var(S_i) = Var(X_i) - 2 h Cov(X_i, U_i) + h^2 Var(U_i)`` is least
+at ``h* = Cov(X_i, U_i) / Var(U_i)`` (per channel), where it is ``Var(X_i) (1 -
+corr^2)``: never above the plain step's. Two modes:
+
+* ``mean``: ``h = rho c``, ``c`` the area-weighted mean of ``L`` per channel
+  (a device reduction): ``S = T*(L - c) + rho (1 - ehat) c``, the constant
+  control radiance ``c``. Exact where ``L`` is uniform: in a closed furnace
+  of uniform radiance ``X = rho c z`` and ``S = rho c`` to rounding. Where
+  ``L`` is far from uniform (an open scene of one bright and one dark
+  plate) ``h`` is far from ``h*`` and the step can be noisier than the plain
+  one.
+* ``optimal`` (the default, ``control = "auto"``): ``h = beta rho c``, one
+  weight ``beta`` per channel that minimises the area-weighted variance of
+  the step over the patches, ``sum_i A_i Var(S_i)``:
+
+      beta = sum_i A_i Cov(X_i, V_i) / sum_i A_i Var(V_i),   V = rho c U,
+
+  (``V`` the ``mean`` mode's correction: ``beta = 1`` is ``mean``, ``beta =
+  0`` the plain step), the moments per patch from float64 running sums over
+  the *previous* steps (sample moments, centred per patch), then pooled by
+  area; ``beta = 1`` before :data:`MIN_LEARNED` steps. ``beta`` depends only
+  on earlier steps, so ``E[beta V_m | past] = beta E[V_m | past] = 0`` and
+  the step stays exactly unbiased; as the sums grow ``beta`` tends to the
+  best weight of this family, whose variance is not above the plain step's
+  (``beta = 0``) nor the ``mean`` mode's (``beta = 1``). One weight pooled
+  over all patches, not one per patch: a small patch's lines meet it in few
+  steps, and a per-patch slope from those few is a ratio of noisy moments
+  with a heavy tail. The centring keeps the uniform closed furnace exact:
+  there ``X - Xbar = V - Vbar`` per patch, so ``beta = 1`` to rounding. The
+  sums are the operator's own state: a new operator (a change of
+  materials) or :meth:`ControlVariate.restart` (a reset) starts them anew.
+
+The escape estimate. ``ehat`` never uses the transport's sampler: a survey
+at construction casts :data:`SURVEY_RAYS` cosine rays from every patch (a
+PCG32 of the fixed :data:`SURVEY_SEED`) and splits the patches into *open*
+ones (a survey ray escaped) and *closed* ones (none did). Each step then
+casts ``rays`` cosine rays from every open patch, and from a window of
+``w = ceil(SPOT_SHARE n_closed)`` consecutive closed patches (cyclically,
+at a uniform random start) with the weight ``n_closed / w``: each closed
+patch is in the window with probability ``w / n_closed`` exactly, so
+``E[ehat_i] = e_i`` for every patch, the survey's classification
+notwithstanding (a closed patch that does see an opening is still
+estimated without bias, with more noise). The step's rays come from the
+PCG32 of :data:`SEED` on the stream of the step's number: independent of the
+step's lines. In a closed scene every ray meets a patch, ``ehat = e = 0``
+exactly, and a step casts only the window's rays.
+
+The tangent and the gradients' chain (:meth:`follower`) take the ``mean``
+mode on their own escape stream: linear in what it transports (the
+tangent iteration needs that) and without the primal's sums.
 """
 
 from __future__ import annotations
+
+import math
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ...checks import check_int
+from ...checks import check_choice, check_int
+
+MODES = ("mean", "optimal")
+"""The weight ``h`` of the control (module docstring)."""
 
 ESCAPE_RAYS = 1
-"""Rays per patch and step of the escape estimate ``ehat_m``."""
+"""Rays per open patch and step of the escape estimate ``ehat_m``."""
+
+SURVEY_RAYS = 64
+"""Rays per patch of the survey that tells open patches from closed ones."""
+
+SURVEY_MAX_RAYS = 1 << 21
+"""At most this many survey rays in all (fewer per patch in huge atlases, at least one each)."""
+
+SPOT_SHARE = 1.0 / 64.0
+"""The share of the closed patches a step casts escape rays from (the window)."""
 
 SEED = 0xC0E7
-"""The seed of the escape rays' own PCG32 (its stream is the step's number)."""
+"""The seed of the step's escape rays' PCG32 (its stream is the step's number)."""
+
+SURVEY_SEED = 0xC0E8
+"""The seed of the survey's PCG32."""
+
+MIN_LEARNED = 8
+"""Steps in the sums before the learned weight is used (before: ``beta = 1``,
+the ``mean`` mode)."""
+
+FOLLOWER_SEED = 0xC0E9
+"""The seed of a :meth:`ControlVariate.follower`'s escape rays."""
 
 
 class ControlVariate:
-    """``T*_m (L - c) + rho (1 - ehat_m) c`` (module docstring) around the
-    random-directions operator ``directions``; ``rays``: escape rays per
-    patch and step. The protocol's ``draw``, ``values_per_step`` and
-    ``emission`` are the inner operator's: the transport's sequence is
-    consumed exactly as without the control."""
+    """``X - h U`` (module docstring) around the random-directions operator
+    ``directions``; ``mode``: one of :data:`MODES`; ``rays``: escape rays per
+    open patch and step; ``seed``: of the step's escape rays. The protocol's
+    ``draw``, ``values_per_step`` and ``emission`` are the inner operator's:
+    the transport's sequence is consumed exactly as without the control."""
 
     pairs = True
 
-    def __init__(self, directions, rays: int = ESCAPE_RAYS):
+    def __init__(self, directions, mode: str = "optimal", rays: int = ESCAPE_RAYS, seed: int = SEED):
         self.directions = directions
         self.atlas = directions.atlas
+        self.mode = check_choice(mode, "ControlVariate: mode", MODES)
         self.rays = check_int(rays, "ControlVariate: rays per patch and step", 1)
+        self.seed = seed
         area = np.asarray(self.atlas.area64, np.float64)
         self._weights = mi.Float((area / area.sum() if area.sum() > 0 else area).astype(np.float32))
+        self._survey()
+        self.restart()
+
+    def restart(self) -> None:
+        """Back to step 0: the escape rays' stream from its start, the running sums empty."""
         self.steps = 0
-        dr.eval(self._weights)
+        self.learned = 0  # steps in the running sums (mode optimal)
+        count = int(self.atlas.count)
+        # Per patch and channel: sums of X, V, X V and V^2 over the learned steps.
+        self._sums = [dr.zeros(mi.Array3f64, count) for _ in range(4)]
+        dr.eval(self._weights, *self._sums)
+
+    # ------------------------------------------------------------ the survey
+    def _survey(self) -> None:
+        """Open and closed patches (module docstring) and the fixed index
+        arrays of a step's escape rays."""
+        count = int(self.atlas.count)
+        n = max(1, min(SURVEY_RAYS, SURVEY_MAX_RAYS // max(count, 1)))
+        escaped = np.zeros(count, bool)
+        if count:
+            index = dr.arange(mi.UInt32, count * n)
+            rng = mi.PCG32(size=count * n, initstate=mi.UInt64(SURVEY_SEED))
+            u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
+            _, valid = self.atlas.cosine_landing(
+                index // n, u_point, mi.Point2f(rng.next_float32(), rng.next_float32())
+            )
+            escaped = ~np.asarray(valid).reshape(count, n).all(axis=1)
+        self.open = np.flatnonzero(escaped).astype(np.uint32)
+        closed = np.flatnonzero(~escaped).astype(np.uint32)
+        self.window = 0 if closed.size == 0 else max(1, math.ceil(SPOT_SHARE * closed.size))
+        self._closed = mi.UInt32(closed)
+        self._n_closed = int(closed.size)
+        # Slot s of a step's rays (rays per slot): open patch s, or the window's entry s - n_open.
+        r, n_open = self.rays, int(self.open.size)
+        slots = n_open + self.window
+        slot = np.repeat(np.arange(slots, dtype=np.uint32), r)
+        self._slot_open = mi.Bool(slot < n_open)
+        self._open_patch = mi.UInt32(
+            self.open[np.minimum(slot, max(n_open - 1, 0))] if n_open else np.zeros(slot.size, np.uint32)
+        )
+        self._window_pos = mi.UInt32(np.where(slot < n_open, 0, slot - n_open).astype(np.uint32))
+        weight = np.where(slot < n_open, 1.0 / r, self._n_closed / max(self.window, 1) / r)
+        self._ray_weight = mi.Float(weight.astype(np.float32))
+        dr.eval(self._closed, self._slot_open, self._open_patch, self._window_pos, self._ray_weight)
+
+    @property
+    def rays_per_step(self) -> int:
+        """The escape rays a step casts."""
+        return (int(self.open.size) + self.window) * self.rays
 
     @property
     def bundles(self):
@@ -76,47 +190,90 @@ class ControlVariate:
         self.steps += 1
         return self.directions.draw(sampler)
 
+    def follower(self) -> ControlVariate:
+        """The control for the tangent iteration and the gradients' chain:
+        ``mean`` mode (linear in what it transports), its own escape stream."""
+        return ControlVariate(self.directions, "mean", self.rays, FOLLOWER_SEED)
+
     # ------------------------------------------------------------ the step
     def control(self, L: mi.Color3f) -> mi.Color3f:
         """``c``: the area-weighted mean of ``L`` per channel (one entry)."""
         return mi.Color3f(*(dr.sum(self._weights * L[k]) for k in range(3)))
 
-    def expected(self, c: mi.Color3f, step: int) -> mi.Color3f:
-        """``rho (1 - ehat) c`` per patch, ``ehat`` from step ``step``'s escape rays."""
-        return self.atlas.rho * self.stay_fractions(step) * c
+    def escape_fractions(self, step: int) -> mi.Float:
+        """``ehat`` per patch from step ``step``'s escape rays: from every open
+        patch ``rays`` cosine rays, from the window of closed patches as many
+        with the weight ``n_closed / w`` (module docstring); PCG32 of the
+        seed on the stream ``step``, independent of the transport."""
+        atlas, count, total = self.atlas, int(self.atlas.count), self.rays_per_step
+        escapes = dr.zeros(mi.Float, count)
+        if total == 0:
+            return escapes
+        # The step's number as an opaque value: a literal would compile a kernel of its own every step.
+        stream = dr.opaque(mi.UInt64, step)
+        start_rng = mi.PCG32(size=1, initstate=mi.UInt64(self.seed ^ 0x5EED), initseq=stream)
+        n_closed = max(self._n_closed, 1)
+        start = dr.minimum(mi.UInt32(start_rng.next_float32() * n_closed), n_closed - 1)
+        index = dr.arange(mi.UInt32, total)
+        rng = mi.PCG32(size=total, initstate=mi.UInt64(self.seed), initseq=stream * total + mi.UInt64(index))
+        patch = self._open_patch
+        if self._n_closed:
+            in_window = dr.gather(mi.UInt32, self._closed, (start + self._window_pos) % n_closed, ~self._slot_open)
+            patch = dr.select(self._slot_open, patch, in_window)
+        u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
+        _, valid = atlas.cosine_landing(patch, u_point, mi.Point2f(rng.next_float32(), rng.next_float32()))
+        dr.scatter_reduce(dr.ReduceOp.Add, escapes, self._ray_weight, patch, ~valid)
+        return escapes
 
     def stay_fractions(self, step: int) -> mi.Float:
-        """``1 - ehat`` per patch: the share of ``rays`` cosine rays from a
-        uniform point of each patch that meet a patch, from the PCG32 of
-        :data:`SEED` on the stream ``step`` (independent of the transport)."""
-        atlas, n = self.atlas, self.rays
-        count = int(atlas.count)
-        index = dr.arange(mi.UInt32, count * n)
-        # The step's number as an opaque value: a literal would compile a kernel of its own every step.
-        stream = dr.opaque(mi.UInt64, step) * (count * n) + mi.UInt64(index)
-        rng = mi.PCG32(size=count * n, initstate=mi.UInt64(SEED), initseq=stream)
-        u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
-        patch = index // n
-        _, valid = atlas.cosine_landing(patch, u_point, mi.Point2f(rng.next_float32(), rng.next_float32()))
-        stays = dr.zeros(mi.Float, count)
-        dr.scatter_reduce(dr.ReduceOp.Add, stays, dr.select(valid, 1.0 / n, 0.0), patch)
-        return stays
+        """``1 - ehat`` per patch (:meth:`escape_fractions`)."""
+        return 1.0 - self.escape_fractions(step)
+
+    def weight(self) -> mi.Color3f:
+        """``beta`` per channel (one entry): the area-pooled ratio of the
+        per-patch centred moments ``cov(X, V) / var(V)`` over the steps
+        learned so far (module docstring); 1 before :data:`MIN_LEARNED`
+        steps, 0 where ``V`` has not varied."""
+        n = self.learned
+        if self.mode != "optimal" or n < MIN_LEARNED:
+            return mi.Color3f(1.0)
+        inv_n = dr.opaque(mi.Float64, 1.0 / n)
+        sx, sv, sxv, svv = self._sums
+        mean_v = sv * inv_n
+        cov = sxv * inv_n - sx * inv_n * mean_v
+        var = svv * inv_n - mean_v * mean_v
+        area = mi.Float64(self._weights)
+        num = [dr.sum(area * cov[k]) for k in range(3)]
+        den = [dr.sum(area * dr.maximum(var[k], 0.0)) for k in range(3)]
+        return mi.Color3f(*(dr.select(d > 0, n_ / dr.select(d > 0, d, 1.0), 0.0) for n_, d in zip(num, den)))
+
+    def _learn(self, X: mi.Color3f, V: mi.Color3f) -> None:
+        if self.mode != "optimal":
+            return
+        x64, v64 = mi.Array3f64(X), mi.Array3f64(V)
+        self._sums = [total + add for total, add in zip(self._sums, (x64, v64, x64 * v64, v64 * v64))]
+        self.learned += 1
+        dr.eval(*self._sums)
+
+    def _controlled(self, X: mi.Color3f, z: mi.Float, L: mi.Color3f, step: int) -> mi.Color3f:
+        V = self.atlas.rho * self.control(L) * (z - self.stay_fractions(step))
+        out = X - self.weight() * V  # the weight of the earlier steps only
+        self._learn(X, V)
+        return out
 
     def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         if self.atlas.count == 0:
             return self.directions.apply(L, sampler)
-        c = self.control(L)
         step = self.steps
-        out = self.directions.apply(L - c, sampler) + self.expected(c, step)
+        X, z = self.directions.apply_unit(L, sampler)
         self.steps = step + 1
-        return out
+        return self._controlled(X, z, L, step)
 
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)`` along one step's lines, the control on ``L`` only."""
         if self.atlas.count == 0:
             return self.directions.apply_pair(L, direct, sampler)
-        c = self.control(L)
         step = self.steps
-        reflected, transported = self.directions.apply_pair(L - c, direct, sampler)
+        X, transported, z = self.directions.apply_unit(L, sampler, direct)
         self.steps = step + 1
-        return reflected + self.expected(c, step), transported
+        return self._controlled(X, z, L, step), transported

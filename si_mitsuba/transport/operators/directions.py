@@ -249,8 +249,10 @@ class RandomDirections:
         area64 = np.asarray(atlas.area64, dtype=np.float64)
         inv = np.divide(2.0 / self.directions, area64, out=np.zeros_like(area64), where=area64 > 0)
         inv = np.minimum(inv, np.finfo(np.float32).max)
-        self.gain = atlas.rho * mi.Float(inv.astype(np.float32))
-        dr.eval(self.gain)
+        # 2 / (D A) alone (the unit radiance's gain: it carries no rho).
+        self.line_gain = mi.Float(inv.astype(np.float32))
+        self.gain = atlas.rho * self.line_gain
+        dr.eval(self.gain, self.line_gain)
 
     pairs = True  # apply_pair
 
@@ -261,6 +263,10 @@ class RandomDirections:
     @property
     def scene(self) -> mi.Scene:
         return self.link.scene
+
+    def follower(self) -> RandomDirections:
+        """The operator for the tangent iteration and the gradients' chain: this one."""
+        return self
 
     @property
     def values_per_step(self) -> int:
@@ -322,14 +328,36 @@ class RandomDirections:
         phi, phi_direct = self.flux(L, *self.bundle(*self.draw(sampler)), direct=direct)
         return self.gain * phi, self.gain * phi_direct
 
+    def apply_unit(self, L: mi.Color3f, sampler: mi.Sampler, direct: mi.Color3f | None = None):
+        """``(T* L, z)`` (with ``direct``: ``(T* L, T* direct, z)``) along one
+        step's lines: ``z = 2 Phi_1 / (D A)`` per patch, the step's estimate
+        of ``1 - e`` (``E[z_i] = 1 - e_i``, the cosine-weighted share of the
+        patch's hemisphere that sees a patch), from the same walk
+        (:meth:`flux` with ``unit``)."""
+        out = self.flux(L, *self.bundle(*self.draw(sampler)), direct=direct, unit=True)
+        return (*(self.gain * phi for phi in out[:-1]), self.line_gain * out[-1])
+
     # ------------------------------------------------------------ the line walk
 
-    def flux(self, L: mi.Color3f, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, direct: mi.Color3f | None = None):
+    def flux(
+        self,
+        L: mi.Color3f,
+        o: mi.Point3f,
+        w: mi.Vector3f,
+        active: mi.Bool,
+        direct: mi.Color3f | None = None,
+        unit: bool = False,
+    ):
         """``Phi`` per patch: the radiance each patch receives along the lines,
         times the cell area. With ``direct`` (a second radiance over the
         patches), ``(Phi, Phi_direct)``: the same lines carry both, in one
-        walk (:meth:`apply_pair`)."""
-        return self._flux(L, o, w, active, direct, self._walk)
+        walk (:meth:`apply_pair`). With ``unit``, also (last) ``Phi_1``
+        (``mi.Float``): the flux of the unit radiance on every patch along
+        the same lines, i.e. ``dA`` times the lines that reach the patch
+        from another patch, carried in the fourth float of the packet
+        ``L`` already fills (no access of its own; the control variate's
+        ``T* 1``, :mod:`.control`)."""
+        return self._flux(L, o, w, active, direct, self._walk, unit)
 
     def _walk(self, o, w, active, visit, state):
         """``(state, throughput, w)`` after the straight walk of the lines
@@ -340,12 +368,14 @@ class RandomDirections:
 
         return walk_lines(self.scene, o, w, active, self.eps, straight, state), None, w
 
-    def _flux(self, L, o, w, active, direct, walk):
+    def _flux(self, L, o, w, active, direct, walk, unit=False):
         """:meth:`flux` along the walk ``walk`` (:meth:`_walk`'s signature)."""
         atlas, dA = self.atlas, self.cell_area
         if atlas.count == 0:  # nothing reflects or emits: nothing to carry
             empty = dr.zeros(mi.Color3f, 0)
-            return empty if direct is None else (empty, dr.zeros(mi.Color3f, 0))
+            out = (empty,) if direct is None else (empty, dr.zeros(mi.Color3f, 0))
+            out += (dr.zeros(mi.Float, 0),) if unit else ()
+            return out[0] if len(out) == 1 else out
         # Inside the walk the radiance (times dA) and Phi are kept packed, four
         # floats per patch: each gather and scatter-add of a hit is then one
         # packet access of a patch's colour instead of three separate ones
@@ -355,7 +385,8 @@ class RandomDirections:
         # second radiance the two are interleaved (row 2p: L, row 2p + 1:
         # direct), so a hit's two packets lie side by side in memory.
         rows = 1 if direct is None else 2
-        L4 = pack_rgb(L * dA) if direct is None else pack_rgb_pair(L * dA, direct * dA)
+        fourth = dA if unit else 0.0  # the unit radiance rides in the packet's spare float
+        L4 = pack_rgb(L * dA, fourth) if direct is None else pack_rgb_pair(L * dA, direct * dA, fourth)
         phi = dr.zeros(mi.Float, 4 * rows * atlas.count)
         env = self.environment is not None
         env_behind = environment_radiance(self.environment, -w, active) * dA if env else None
@@ -411,9 +442,12 @@ class RandomDirections:
             _, prev, prev_ok = state
             L_ahead = environment_radiance(self.environment, w_end, prev_ok) * dA
             receive(prev, weighted(throughput, L_ahead), prev_ok)
-        if direct is None:
-            return unpack_rgb(phi, atlas.count)
-        return unpack_rgb(phi, atlas.count, rows=2, row=0), unpack_rgb(phi, atlas.count, rows=2, row=1)
+        out = (unpack_rgb(phi, atlas.count, rows, 0),)
+        if direct is not None:
+            out += (unpack_rgb(phi, atlas.count, rows, 1),)
+        if unit:
+            out += (dr.gather(mi.Float, phi, dr.arange(mi.UInt32, atlas.count) * (4 * rows) + 3),)
+        return out[0] if len(out) == 1 else out
 
     def hit_counts(self, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.UInt32:
         """The bare walk: the number of hits of each line (no patches, no transport)."""
@@ -443,35 +477,36 @@ class DeltaDirections(RandomDirections):
         """Origins, directions, mask and the seed of the lines' random numbers."""
         return (*super().bundle(dirs, jitter), seed)
 
-    def flux(self, L, o, w, active, seed, direct=None):
+    def flux(self, L, o, w, active, seed, direct=None, unit=False):
         def walk(o, w, active, visit, state):
             rng = lane_streams(clamp_unit(seed), dr.width(o))
             return self.atlas.delta.walk(self.scene, o, w, active, self.eps, rng, visit, state)
 
-        return self._flux(L, o, w, active, direct, walk)
+        return self._flux(L, o, w, active, direct, walk, unit)
 
 
 # ------------------------------------------------------------ packed colours
-def _rgb0(c) -> mi.Vector4f:
-    return mi.Vector4f(c[0], c[1], c[2], 0.0)
+def _rgb0(c, fourth=0.0) -> mi.Vector4f:
+    return mi.Vector4f(c[0], c[1], c[2], fourth)
 
 
-def pack_rgb(c: mi.Color3f) -> mi.Float:
-    """``c`` as one flat array of four floats per entry (r, g, b, 0), the
-    layout of a packet gather or scatter of ``mi.Vector4f``."""
+def pack_rgb(c: mi.Color3f, fourth=0.0) -> mi.Float:
+    """``c`` as one flat array of four floats per entry (r, g, b, ``fourth``),
+    the layout of a packet gather or scatter of ``mi.Vector4f``."""
     n = dr.width(c)
     flat = dr.zeros(mi.Float, 4 * n)
-    dr.scatter(flat, _rgb0(c), dr.arange(mi.UInt32, n))
+    dr.scatter(flat, _rgb0(c, fourth), dr.arange(mi.UInt32, n))
     return flat
 
 
-def pack_rgb_pair(a: mi.Color3f, b: mi.Color3f) -> mi.Float:
+def pack_rgb_pair(a: mi.Color3f, b: mi.Color3f, fourth=0.0) -> mi.Float:
     """``a`` and ``b`` interleaved in the :func:`pack_rgb` layout: entry ``i``
-    of ``a`` in packet ``2 i``, of ``b`` in packet ``2 i + 1``."""
+    of ``a`` in packet ``2 i`` (``fourth`` in its spare float), of ``b`` in
+    packet ``2 i + 1``."""
     n = dr.width(a)
     flat = dr.zeros(mi.Float, 8 * n)
     index = dr.arange(mi.UInt32, n)
-    dr.scatter(flat, _rgb0(a), 2 * index)
+    dr.scatter(flat, _rgb0(a, fourth), 2 * index)
     dr.scatter(flat, _rgb0(b), 2 * index + 1)
     return flat
 
