@@ -102,7 +102,7 @@ def test_escape_estimate_is_independent_of_the_transport_sequence():
     cv.apply(L, s1)
     plain.apply(L, s2)
     assert float(mi.Float(s1.next_1d())[0]) == float(mi.Float(s2.next_1d())[0])
-    assert cv.values_per_step == plain.values_per_step and cv.bundles is cv.directions
+    assert cv.values_per_step == plain.values_per_step and cv.bundles is cv.inner
 
 
 def test_integrator_with_the_control_converges_in_the_closed_furnace():

@@ -68,7 +68,7 @@ def test_defaults_and_one_list_of_fields():
         "diffuse_approximation": False,
         "render_steps": 1,
         "adjoint_steps": 16,
-        "control": "none",
+        "control": "auto",
     }
     integ = mi.load_dict({"type": "stochastic_iteration", "lines": 64, "gather": True})
     assert integ.settings == IntegratorSettings(lines=64, gather=True) == IntegratorSettings(lines=64, display="gather")

@@ -248,6 +248,14 @@ def _check_fields(meta: dict, data: dict, path: Path) -> None:
 _DIRECT_KEYS = ("direct_current", "direct_total", "auto_direct_snapshot")
 
 
+def _control(integrator):
+    """The integrator's control variate, or None (its operator has none)."""
+    from ..transport.operators.control import ControlVariate
+
+    operator = integrator.operator
+    return operator if isinstance(operator, ControlVariate) else None
+
+
 def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -> Path:
     """Write the integrator's state for ``scene`` to ``path`` (.npz,
     atomically). ``extra``: the caller's own data to keep with it (a dict
@@ -279,13 +287,20 @@ def save_state(integrator, scene, path: Path | str, extra: dict | None = None) -
     for key in _DIRECT_KEYS:  # the direct part (display smooth), where the iteration keeps one
         if key in state:
             arrays[key] = state[key]
+    control = _control(integrator)
+    if control is not None:  # its escape stream and learned sums
+        meta["control"], arrays["control_sums"] = control.state()
     if meta["replayable"] and _has_state(sampler):
         meta["sampler_state"], sampler_arrays = _split_sampler_state(sampler.state)
         arrays.update(sampler_arrays)
     extra = dict(extra or {})
     extra_json = extra.pop("json", None)
     for k, v in extra.items():
-        if k in arrays or k in ("meta", "extra_json", "auto_snapshot", *_DIRECT_KEYS) or k.startswith(_SAMPLER_PREFIX):
+        if (
+            k in arrays
+            or k in ("meta", "extra_json", "auto_snapshot", "control_sums", *_DIRECT_KEYS)
+            or k.startswith(_SAMPLER_PREFIX)
+        ):
             raise StateError(f"save_state: extra key {k!r} is reserved")
         arrays[k] = np.asarray(v)
     meta["extra_keys"] = sorted(extra)
@@ -385,6 +400,16 @@ def load_state(integrator, scene, path: Path | str, *, max_replay_steps: int = R
         restored.update(auto=meta["auto"], auto_snapshot=data["auto_snapshot"])
     restored.update({key: data[key] for key in _DIRECT_KEYS if key in data})
     it.set_state(restored)
+    control = _control(integrator)
+    if control is not None:
+        if "control" not in meta or "control_sums" not in data:
+            raise StateError(
+                f"load_state: {path} holds no control variate state, which this integrator's operator needs"
+            )
+        try:
+            control.set_state(meta["control"], data["control_sums"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise StateError(f"load_state: the control variate state in {path} does not fit ({e})") from e
     extra = {k: data[k] for k in meta["extra_keys"]}
     extra["json"] = json.loads(str(data["extra_json"]))
     return {"iterations": steps, "exact": exact, "extra": extra}

@@ -78,6 +78,7 @@ import mitsuba as mi
 import numpy as np
 
 from ...checks import check_choice, check_int
+from ...errors import ParameterError
 
 MODES = ("mean", "optimal")
 """The weight ``h`` of the control (module docstring)."""
@@ -110,15 +111,17 @@ FOLLOWER_SEED = 0xC0E9
 
 class ControlVariate:
     """``X - h U`` (module docstring) around the random-directions operator
-    ``directions``; ``mode``: one of :data:`MODES`; ``rays``: escape rays per
-    open patch and step; ``seed``: of the step's escape rays. The protocol's
+    ``directions`` (its ``inner``; what the wrapper does not define is read
+    from it: ``lines``, ``directions``, ``gain``, ``bundle``, ...);
+    ``mode``: one of :data:`MODES`; ``rays``: escape rays per open patch and
+    step; ``seed``: of the step's escape rays. The protocol's
     ``draw``, ``values_per_step`` and ``emission`` are the inner operator's:
     the transport's sequence is consumed exactly as without the control."""
 
     pairs = True
 
     def __init__(self, directions, mode: str = "optimal", rays: int = ESCAPE_RAYS, seed: int = SEED):
-        self.directions = directions
+        self.inner = directions
         self.atlas = directions.atlas
         self.mode = check_choice(mode, "ControlVariate: mode", MODES)
         self.rays = check_int(rays, "ControlVariate: rays per patch and step", 1)
@@ -136,6 +139,28 @@ class ControlVariate:
         # Per patch and channel: sums of X, V, X V and V^2 over the learned steps.
         self._sums = [dr.zeros(mi.Array3f64, count) for _ in range(4)]
         dr.eval(self._weights, *self._sums)
+
+    def state(self) -> tuple[dict, np.ndarray]:
+        """``({"steps", "learned"}, sums)``: the step count (the escape
+        rays' stream) and the running sums, numpy ``(4, 3, P)`` float64 (X,
+        V, X V, V^2): what :meth:`set_state` restores, so a resumed run
+        steps as an unbroken one."""
+        sums = np.stack([np.stack([np.asarray(t[k], np.float64) for k in range(3)]) for t in self._sums])
+        return {"steps": int(self.steps), "learned": int(self.learned)}, sums
+
+    def set_state(self, counts: dict, sums: np.ndarray) -> None:
+        """Restore a :meth:`state` of a control of the same atlas (raises
+        :class:`~si_mitsuba.errors.ParameterError` on another shape)."""
+        count = int(self.atlas.count)
+        sums = np.asarray(sums, np.float64)
+        if sums.shape != (4, 3, count):
+            raise ParameterError(
+                f"ControlVariate.set_state: sums have shape {sums.shape}, this control needs (4, 3, {count})"
+            )
+        self.steps = check_int(counts["steps"], "ControlVariate.set_state: steps", 0)
+        self.learned = check_int(counts["learned"], "ControlVariate.set_state: learned", 0)
+        self._sums = [mi.Array3f64(*(mi.Float64(t[k]) for k in range(3))) for t in sums]
+        dr.eval(*self._sums)
 
     # ------------------------------------------------------------ the survey
     def _survey(self) -> None:
@@ -175,25 +200,31 @@ class ControlVariate:
         """The escape rays a step casts."""
         return (int(self.open.size) + self.window) * self.rays
 
+    def __getattr__(self, name):
+        # What the wrapper does not define is the inner operator's (lines, directions, gain, bundle, flux, ...).
+        if name == "inner":  # not yet set: no inner operator to ask
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
     @property
     def bundles(self):
-        return self.directions
+        return self.inner
 
     @property
     def values_per_step(self) -> int:
-        return self.directions.values_per_step
+        return self.inner.values_per_step
 
     def emission(self) -> mi.Color3f:
-        return self.directions.emission()
+        return self.inner.emission()
 
     def draw(self, sampler: mi.Sampler):
         self.steps += 1
-        return self.directions.draw(sampler)
+        return self.inner.draw(sampler)
 
     def follower(self) -> ControlVariate:
         """The control for the tangent iteration and the gradients' chain:
         ``mean`` mode (linear in what it transports), its own escape stream."""
-        return ControlVariate(self.directions, "mean", self.rays, FOLLOWER_SEED)
+        return ControlVariate(self.inner, "mean", self.rays, FOLLOWER_SEED)
 
     # ------------------------------------------------------------ the step
     def control(self, L: mi.Color3f) -> mi.Color3f:
@@ -263,17 +294,17 @@ class ControlVariate:
 
     def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         if self.atlas.count == 0:
-            return self.directions.apply(L, sampler)
+            return self.inner.apply(L, sampler)
         step = self.steps
-        X, z = self.directions.apply_unit(L, sampler)
+        X, z = self.inner.apply_unit(L, sampler)
         self.steps = step + 1
         return self._controlled(X, z, L, step)
 
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)`` along one step's lines, the control on ``L`` only."""
         if self.atlas.count == 0:
-            return self.directions.apply_pair(L, direct, sampler)
+            return self.inner.apply_pair(L, direct, sampler)
         step = self.steps
-        X, transported, z = self.directions.apply_unit(L, sampler, direct)
+        X, transported, z = self.inner.apply_unit(L, sampler, direct)
         self.steps = step + 1
         return self._controlled(X, z, L, step), transported
