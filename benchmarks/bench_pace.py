@@ -119,12 +119,12 @@ class IndependentDirections(RandomDirections):
         return dirs, jitter
 
 
-def make(scene, budget, lines, directions, seed, variant="rule"):
+def make(scene, budget, lines, directions, seed, variant="rule", **settings):
     """A warm integrator of the defaults but ``lines``, ``directions`` (None:
-    the rule's) and the variant: ``independent`` directions, or the
-    ``halton`` transport sampler instead of ``pcg32``."""
+    the rule's), ``settings`` and the variant: ``independent`` directions, or
+    the ``halton`` transport sampler instead of ``pcg32``."""
     transport = {"type": "halton" if variant == "halton" else "pcg32", "seed": seed}
-    props = integrator_dict(patches=budget, lines=lines, directions=directions, sampler=transport)
+    props = integrator_dict(patches=budget, lines=lines, directions=directions, sampler=transport, **settings)
 
     def swap(integ):
         if variant == "independent":
@@ -236,34 +236,41 @@ PEER = ((3.4, 0.054), (12.0, 0.019), (57.0, 0.006))
 AIMS = ((3.4, 0.03), (12.0, 0.01))
 
 
+# The defaults the peer comparison runs side by side: today's, and the previous round's (no control variate).
+PEER_DEFAULTS = {"defaults": {}, "old defaults (control none)": {"control": "none"}}
+
+
 def bench_peer(seeds, out, rays, log, seconds=12.0):
-    """The defaults only on the Cornell box at the peer's patch count: the
-    seeds' integrators interleaved, the error at the aims' times."""
+    """The defaults (and the previous defaults, :data:`PEER_DEFAULTS`) on
+    the Cornell box at the peer's patch count: every seed's integrators
+    interleaved, the error at the aims' times."""
     file, params, scene, budget, _ = load("cornell")
-    integs = [make(scene, budget, None, None, seed) for seed in seeds]
+    labels = list(PEER_DEFAULTS)
+    integs = [make(scene, budget, None, None, seed, **PEER_DEFAULTS[k]) for k in labels for seed in seeds]
     ref, keep, ref_info = reference("cornell", scene, integs[0], out, rays)
     A = integs[0].patch_areas()
     marks = [t for t, _ in AIMS if t <= seconds]
     runs = run_interleaved(
         scene, integs, seconds, marks, lambda i: patch_relative_l1(i.patch_radiance()[keep], ref[keep], A[keep])
     )
-    errors = np.array([r["values"] for r in runs])
+    errors = np.array([r["values"] for r in runs]).reshape(len(labels), len(seeds), len(marks))
     log(
         f"[peer] Cornell box, {integs[0].atlas.count} patches, defaults ({integs[0].pace}), seeds {list(seeds)}, "
         f"interleaved; reference error estimate {100 * (ref_info.get('relative_error_estimate') or 0):.2f} %"
     )
-    for j, (t, aim) in enumerate(AIMS[: len(marks)]):
-        med = float(np.median(errors[:, j]))
-        peer = dict(PEER).get(t)
-        per_seed = ", ".join(f"{100 * e:.2f}" for e in errors[:, j])
-        steps = np.median([r["at_steps"][j] for r in runs])
-        log(
-            f"[peer] after {t:5.1f} s: median {100 * med:.2f} % (seeds {per_seed}; {steps:.0f} steps); "
-            f"aim <= {100 * aim:.1f} %: "
-            f"{'MET' if med <= aim else 'NOT met'}; peer {100 * peer:.1f} %"
-        )
+    for li, label in enumerate(labels):
+        for j, (t, aim) in enumerate(AIMS[: len(marks)]):
+            med = float(np.median(errors[li, :, j]))
+            peer = dict(PEER).get(t)
+            per_seed = ", ".join(f"{100 * e:.2f}" for e in errors[li, :, j])
+            steps = np.median([r["at_steps"][j] for r in runs[li * len(seeds) : (li + 1) * len(seeds)]])
+            log(
+                f"[peer] {label}: after {t:5.1f} s: median {100 * med:.2f} % (seeds {per_seed}; {steps:.0f} "
+                f"steps); aim <= {100 * aim:.1f} %: {'MET' if med <= aim else 'NOT met'}; peer {100 * peer:.1f} %"
+            )
     return {
         "seeds": list(seeds),
+        "labels": labels,
         "seconds": marks,
         "errors": errors.tolist(),
         "aims": AIMS,

@@ -12,6 +12,7 @@ the furnace for the same time: its image-mean and median-pixel relative
 errors. One seed per cell: the numbers carry their noise.
 
     .venv/bin/python benchmarks/bench_stiff.py [--seconds 10] [--long 60] [--patches 16384] [--only room cornell]
+    .venv/bin/python benchmarks/bench_stiff.py --defaults   # the old and the new defaults only
     .venv/bin/python benchmarks/bench_stiff.py --tiny   # 0.01 s a cell, 64 patches: a check that it runs
 """
 
@@ -25,17 +26,23 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {"seconds": 0.01, "long": 0.01, "patches": 64, "lines": 8}  # --tiny: a check that it runs
 SETTINGS = {
-    "paper (emission, burn_in 0)": {"start": "emission", "burn_in": 0},
-    "emission, burn_in auto": {"start": "emission", "burn_in": "auto"},
-    "ambient, burn_in 0": {"start": "ambient", "burn_in": 0},
-    "default (ambient, auto)": {"start": "ambient", "burn_in": "auto"},
+    "paper (emission, burn_in 0)": {"start": "emission", "burn_in": 0, "control": "none"},
+    "emission, burn_in auto": {"start": "emission", "burn_in": "auto", "control": "none"},
+    "ambient, burn_in 0": {"start": "ambient", "burn_in": 0, "control": "none"},
+    "old default (ambient, auto)": {"start": "ambient", "burn_in": "auto", "control": "none"},
+    "default (+ control auto)": {"start": "ambient", "burn_in": "auto", "control": "auto"},
 }
+DEFAULTS = ("old default (ambient, auto)", "default (+ control auto)")
+"""The settings ``--defaults`` runs: the previous round's defaults and today's."""
 
 
 def fixed(rho: float) -> dict:
     """Fixed burn-ins of 3 and 6 memories 1/(1-rho) from the paper's start."""
     tau = 1.0 / (1.0 - rho)
-    return {f"emission, burn_in {int(k * tau)}": {"start": "emission", "burn_in": int(k * tau)} for k in (3, 6)}
+    return {
+        f"emission, burn_in {int(k * tau)}": {"start": "emission", "burn_in": int(k * tau), "control": "none"}
+        for k in (3, 6)
+    }
 
 
 def si_error(scene, reference, opts, seconds, lines, patches):
@@ -95,6 +102,7 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--only", nargs="*", choices=("furnace", "room", "cornell"), help="run only these scenes (default: all)"
     )
+    ap.add_argument("--defaults", action="store_true", help="only the old and the new defaults, no path")
     ap.add_argument("--tiny", action="store_true", help="a tiny scale, seconds (a check that it runs)")
     a = ap.parse_args(argv)
     if a.tiny:
@@ -120,11 +128,13 @@ def main(argv=None) -> None:
             reference = float(1.0 / (1.0 - np.float32(params["rho"])))
         else:
             reference = patch_reference(scene, xml, params)
+        if a.defaults:
+            sets = {k: SETTINGS[k] for k in DEFAULTS}
         for label, opts in sets.items():
             err, steps, auto = si_error(scene, reference, opts, seconds, a.lines, a.patches)
             rule = "" if auto is None else f"{auto['decision']} restart={auto['restart']} at {auto['decided_at']}"
             print(f"{name:24s} {label:32s} {seconds:5.0f} {steps:7d} {err:9.3%}  {rule}", flush=True)
-        if "furnace" in name:
+        if "furnace" in name and not a.defaults:
             mean_err, median_err, spp = path_errors(scene, 1.0 / (1.0 - params["rho"]), a.seconds)
             print(
                 f"{name:24s} {'path (max_depth -1)':32s} {a.seconds:5.0f} {spp:7d} {mean_err:9.3%}  "

@@ -73,6 +73,7 @@ def _piece(scene_ref, sc, seed, out: Path):
         A = rule.patch_areas()
         cells = _grid(op.lines, op.lines_per_step)
         integs = [warm_integrator(props(lines=n, directions=d), scene) for n, d in cells] + [rule]
+        integs.append(warm_integrator(props(control="none"), scene))  # the rule with the old defaults
         marks = [f * sc.seconds for f in sc.fractions]
         runs = run_interleaved(
             scene, integs, sc.seconds, marks, lambda i: patch_relative_l1(i.patch_radiance()[keep], ref[keep], A[keep])
@@ -82,13 +83,14 @@ def _piece(scene_ref, sc, seed, out: Path):
             {
                 "lines": n,
                 "directions": dd,
-                "rule": i == len(cells),
+                "rule": i >= len(cells),
+                "old": i > len(cells),
                 "k": n * h / d,
                 "ms_per_step": 1e3 * r["seconds"] / r["steps"],
                 "errors": r["values"],
                 "steps": r["at_steps"],
             }
-            for i, ((n, dd), r) in enumerate(zip(cells + [(op.lines, op.directions)], runs))
+            for i, ((n, dd), r) in enumerate(zip(cells + [(op.lines, op.directions)] * 2, runs, strict=True))
         ]
         return {
             "rows": rows,
@@ -123,11 +125,14 @@ def run(out: Path, full: bool) -> list[Section]:
     res = run_pieces(out / "grids", pieces, desc="pace grid", scale=sc, settings={k: {"seed": k} for k in pieces})
     first = res["grid_s1"]
     marks = first["seconds"]
-    keys = [(r["lines"], r["directions"], r["rule"]) for r in first["rows"]]
+    # The rows: the grid, the rule's pick, and (rows marked "old") the rule with the old defaults (no control).
+    old_rows = [i for i, r in enumerate(first["rows"]) if r.get("old")]
+    keys = [(r["lines"], r["directions"], r["rule"]) for r in first["rows"] if not r.get("old")]
     med = {}
     for i, k in enumerate(keys):
         med[k] = np.median(np.array([res[p]["rows"][i]["errors"] for p in pieces]), axis=0)
     rule = [k for k in keys if k[2]][0]
+    old = np.median(np.array([res[p]["rows"][old_rows[0]]["errors"] for p in pieces]), axis=0) if old_rows else None
     best = min((k for k in keys if not k[2]), key=lambda k: med[k][-1])
     rows = []
     for k in sorted(keys):
@@ -142,11 +147,25 @@ def run(out: Path, full: bool) -> list[Section]:
                 *[float(e) for e in med[k]],
             )
         )
+    if old is not None:
+        r = first["rows"][old_rows[0]]
+        rows.append(
+            (
+                rule[0],
+                rule[1],
+                "rule, old defaults",
+                round(r["k"], 2),
+                round(r["ms_per_step"], 2),
+                *[float(e) for e in old],
+            )
+        )
     fig, ax = plt.subplots(figsize=(6, 4))
     ks = sorted(keys, key=lambda k: k[0])
     kx = {k: next(x["k"] for x in first["rows"] if (x["lines"], x["directions"], x["rule"]) == k) for k in keys}
     ax.semilogy([kx[k] for k in ks if not k[2]], [med[k][-1] for k in ks if not k[2]], "o-", label="grid")
     ax.semilogy([kx[rule]], [med[rule][-1]], "r*", ms=12, label=f"rule ({rule[0]} x {rule[1]})")
+    if old is not None:
+        ax.semilogy([kx[rule]], [old[-1]], "kx", ms=10, label="rule, old defaults (no control variate)")
     ax.set_xlabel("lines per patch edge k = lines h / d")
     ax.set_ylabel(f"relative L1 error after {marks[-1]:.1f} s")
     ax.grid(True, which="both", alpha=0.3)
@@ -160,6 +179,7 @@ def run(out: Path, full: bool) -> list[Section]:
             "rule": list(rule[:2]),
             "best": list(best[:2]),
             "ratio": ratio,
+            "old_defaults": None if old is None else [float(e) for e in old],
             "rows": rows,
             "seconds": marks,
         },
@@ -181,12 +201,21 @@ def run(out: Path, full: bool) -> list[Section]:
         f"{med[best][-1]:.2%} after {marks[-1]:.1f} s",
         f"x{ratio:.2f} of the best ({'within' if ratio <= 1.15 else 'NOT within'} 15 %)",
     )
+    findings = [finding]
+    if old is not None:
+        findings.append(
+            Finding(
+                "The defaults against the previous round's (no control variate) at the rule's pick?",
+                f"{med[rule][-1]:.2%} against {old[-1]:.2%} after {marks[-1]:.1f} s",
+                f"x{med[rule][-1] / old[-1]:.2f} of the old defaults' error",
+            )
+        )
     return [
         Section(
             "Pace: bundle resolution and directions at equal time",
             text,
             [Figure(f, "Error after the last checkpoint against lines per patch edge; the star: the rule.")],
             [table],
-            findings=[finding],
+            findings=findings,
         )
     ]

@@ -61,15 +61,17 @@ def scale(full: bool) -> FurnaceScale:
 def settings(rho: float, steps: int) -> dict:
     """The curves: the paper's setting (D = 1, fixed offset, ``L_0 = Le``, a
     plain mean), the defaults with the paper's iteration (``L_0 = Le``,
-    burn_in 0), with a fixed burn-in, and the integrator's defaults (the
-    ambient start, burn_in auto)."""
+    burn_in 0), with a fixed burn-in, the previous round's defaults (the
+    ambient start, burn_in auto, no control variate) and the integrator's
+    defaults (those with the control variate, ``control = auto``)."""
     # The fixed burn-in: a few time constants 1/(1-rho) of the start-up, at
     # most a third of the run.
     burn = int(min(steps // 3, round(3.0 / (1.0 - rho))))
     return {
         "paper (D=1, fixed)": {"directions": 1, "offset": "fixed", **PAPER},
         "D=6, L_0 = Le": dict(PAPER),
-        f"D=6, L_0 = Le, burn_in {burn}": {"start": "emission", "burn_in": burn},
+        f"D=6, L_0 = Le, burn_in {burn}": {"start": "emission", "burn_in": burn, "control": "none"},
+        "old defaults (no control)": {"control": "none"},
         "defaults": {},
     }
 
