@@ -17,6 +17,7 @@ Cornell box (open at the front), the Sierpinski scene and the two plates
 (open: the control should do little there, or harm).
 
     python benchmarks/bench_control_variate.py [--patches 1024] [--lines 64] [--steps 100] [--tiny]
+    python benchmarks/bench_control_variate.py --solve 400   # and the solver's error, old vs new defaults
 """
 
 from __future__ import annotations
@@ -73,17 +74,60 @@ def one_step(op, L):
     return step
 
 
+def solve_errors(cases, patches, lines, steps, seeds, rays):
+    """The solver's error at equal steps, the previous defaults (``control
+    = none``) beside today's (``control = auto``), and the cost of their
+    steps measured interleaved: the error at equal time follows from both
+    (a mean's error falls like ``1 / sqrt(steps)`` once its start is
+    forgotten, so a cost ratio ``r`` weighs as an error ratio ``sqrt(r)``).
+    Per scene the area-weighted relative L1 of the patch mean over
+    ``seeds`` pcg32 seeds (median) against the exact answer (furnace) or
+    the direct patch solve with ``rays`` rays a patch."""
+    from si_mitsuba.study.metrics import patch_relative_l1
+    from si_mitsuba.study.patch_solve import converged_patch_solution
+    from si_mitsuba.study.scaffold import sampler as named_sampler
+
+    print(f"{'scene':<20} {'steps':>6} {'error old':>10} {'error new':>10} {'new / old':>10} {'cost new/old':>13}")
+    for name, file, params in cases:
+        scene = mi.load_file(str(SCENES / file), **params)
+        errs, integs = {}, {}
+        for control in ("none", "auto"):
+            errs[control] = []
+            for seed in seeds:
+                integ = load_integrator(
+                    patches=patches, lines=lines, control=control, sampler=named_sampler("pcg32", seed)
+                )
+                integ.step(scene, steps)
+                L, A = integ.patch_radiance(), integ.patch_areas()
+                if "rho" in params:
+                    ref = np.full_like(L, 1.0 / (1.0 - float(np.float32(params["rho"]))))
+                else:
+                    ref, _ = converged_patch_solution(scene, integ.atlas, rays_per_patch=rays)
+                errs[control].append(patch_relative_l1(L, ref, A))
+                integs[control] = integ
+        cost = interleaved({c: (lambda i=i: i.step(scene, 1)) for c, i in integs.items()}, rounds=3, reps=4, reduce=min)
+        old, new = float(np.median(errs["none"])), float(np.median(errs["auto"]))
+        print(
+            f"{name:<20} {steps:>6} {old:>10.3%} {new:>10.3%} {new / old:>10.3f} {cost['auto'] / cost['none']:>13.2f}",
+            flush=True,
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--patches", type=int, default=1024)
     ap.add_argument("--lines", type=int, default=64)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--burn", type=int, default=200)
+    ap.add_argument("--solve", type=int, default=0, help="also the solver's error after this many steps, old vs new")
+    ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2], help="seeds of --solve")
+    ap.add_argument("--rays", type=int, default=256, help="rays per patch of --solve's reference (a square)")
     ap.add_argument("--tiny", action="store_true", help="two scenes, a few steps (the test suite's run)")
     args = ap.parse_args()
     cases = CASES[:1] + CASES[-1:] if args.tiny else CASES
     if args.tiny:
         args.patches, args.lines, args.steps, args.burn = 64, 16, 8, 8
+        args.solve, args.seeds, args.rays = 4, [1], 16
 
     modes = ("mean", "optimal")
     head = "".join(f" {'patch var ' + m:>18} {'mean var ' + m:>17} {'cost ' + m:>13}" for m in modes)
@@ -116,6 +160,8 @@ def main() -> None:
 
         cells = "".join(f" {ratio(var, m):>18.3g} {ratio(mean_var, m):>17.3g} {ratio(cost, m):>13.2f}" for m in modes)
         print(f"{name:<20}{cells}  ({ops['optimal'].rays_per_step} rays of {atlas.count} patches)", flush=True)
+    if args.solve:
+        solve_errors(cases, args.patches, args.lines, args.solve, args.seeds, args.rays)
 
 
 if __name__ == "__main__":

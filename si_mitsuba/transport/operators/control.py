@@ -229,7 +229,7 @@ class ControlVariate:
     # ------------------------------------------------------------ the step
     def control(self, L: mi.Color3f) -> mi.Color3f:
         """``c``: the area-weighted mean of ``L`` per channel (one entry)."""
-        return mi.Color3f(*(dr.sum(self._weights * L[k]) for k in range(3)))
+        return mi.Color3f(dr.sum(self._weights * L, axis=1))  # the three channels in one reduction
 
     def escape_fractions(self, step: int) -> mi.Float:
         """``ehat`` per patch from step ``step``'s escape rays: from every open
@@ -274,9 +274,9 @@ class ControlVariate:
         cov = sxv * inv_n - sx * inv_n * mean_v
         var = svv * inv_n - mean_v * mean_v
         area = mi.Float64(self._weights)
-        num = [dr.sum(area * cov[k]) for k in range(3)]
-        den = [dr.sum(area * dr.maximum(var[k], 0.0)) for k in range(3)]
-        return mi.Color3f(*(dr.select(d > 0, n_ / dr.select(d > 0, d, 1.0), 0.0) for n_, d in zip(num, den)))
+        num = dr.sum(area * cov, axis=1)  # per channel, one reduction each for all three
+        den = dr.sum(area * dr.maximum(var, 0.0), axis=1)
+        return mi.Color3f(dr.select(den > 0, num / dr.select(den > 0, den, 1.0), 0.0))
 
     def _learn(self, X: mi.Color3f, V: mi.Color3f) -> None:
         if self.mode != "optimal":
