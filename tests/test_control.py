@@ -184,7 +184,10 @@ def test_auto_is_the_default_where_the_control_applies():
     integ.step(mirror, 1)
     assert not isinstance(integ.operator, ControlVariate)
     cv = ControlVariate(RandomDirections(scene, build_atlas(scene, 64), 8, 6))
-    assert cv.follower().mode == "mean" and cv.follower().seed != cv.seed
+    assert cv.follower().mode == "mean" and cv.follower().seed != cv.seed  # closed: the mean mode
+    plates = mi.load_file(str(SCENES / "two_plates.xml"), rho="0.5")
+    inner = RandomDirections(plates, build_atlas(plates, 64), 8, 6)
+    assert ControlVariate(inner).follower() is inner  # open: the plain operator
 
 
 @pytest.mark.parametrize("strategy", ["shooting", "combined"])

@@ -37,7 +37,10 @@ corr^2)``: never above the plain step's. Two modes:
   (``V`` the ``mean`` mode's correction: ``beta = 1`` is ``mean``, ``beta =
   0`` the plain step), the moments per patch from float64 running sums over
   the *previous* steps (sample moments, centred per patch), then pooled by
-  area; ``beta = 1`` before :data:`MIN_LEARNED` steps. ``beta`` depends only
+  area; before :data:`MIN_LEARNED` steps ``beta`` is its prior, 1 where
+  the survey below finds the scene closed and 0 elsewhere (``ehat``'s noise,
+  one ray a patch, can outweigh the gain of a step whose many directions
+  already estimate ``z`` well: the first steps stay plain there). ``beta`` depends only
   on earlier steps, so ``E[beta V_m | past] = beta E[V_m | past] = 0`` and
   the step stays exactly unbiased; as the sums grow ``beta`` tends to the
   best weight of this family, whose variance is not above the plain step's
@@ -65,8 +68,9 @@ step's lines. In a closed scene every ray meets a patch, ``ehat = e = 0``
 exactly, and a step casts only the window's rays.
 
 The tangent and the gradients' chain (:meth:`follower`) take the ``mean``
-mode on their own escape stream: linear in what it transports (the
-tangent iteration needs that) and without the primal's sums.
+mode on their own escape stream where the scene is closed (linear in what
+it transports, which the tangent iteration needs, and without the primal's
+sums), the plain operator elsewhere.
 """
 
 from __future__ import annotations
@@ -102,8 +106,8 @@ SURVEY_SEED = 0xC0E8
 """The seed of the survey's PCG32."""
 
 MIN_LEARNED = 8
-"""Steps in the sums before the learned weight is used (before: ``beta = 1``,
-the ``mean`` mode)."""
+"""Steps in the sums before the learned weight is used (before: the prior,
+``ControlVariate.prior``)."""
 
 FOLLOWER_SEED = 0xC0E9
 """The seed of a :meth:`ControlVariate.follower`'s escape rays."""
@@ -178,6 +182,9 @@ class ControlVariate:
             )
             escaped = ~np.asarray(valid).reshape(count, n).all(axis=1)
         self.open = np.flatnonzero(escaped).astype(np.uint32)
+        # beta before it is learned: 1 where the survey found the scene closed (ehat is 0 there and the
+        # mean control exact for a uniform L), else 0 (the plain step: ehat's noise can outweigh the gain).
+        self.prior = 0.0 if self.open.size else 1.0
         closed = np.flatnonzero(~escaped).astype(np.uint32)
         self.window = 0 if closed.size == 0 else max(1, math.ceil(SPOT_SHARE * closed.size))
         self._closed = mi.UInt32(closed)
@@ -221,10 +228,14 @@ class ControlVariate:
         self.steps += 1
         return self.inner.draw(sampler)
 
-    def follower(self) -> ControlVariate:
-        """The control for the tangent iteration and the gradients' chain:
-        ``mean`` mode (linear in what it transports), its own escape stream."""
-        return ControlVariate(self.inner, "mean", self.rays, FOLLOWER_SEED)
+    def follower(self):
+        """The operator for the tangent iteration and the gradients' chain:
+        where the survey found the scene closed, the ``mean`` mode (linear in
+        what it transports) on its own escape stream; elsewhere the plain
+        inner operator (the ``optimal`` weight is not linear, and the
+        ``mean`` mode's escape noise can outweigh its gain there: the
+        :attr:`prior` rule)."""
+        return ControlVariate(self.inner, "mean", self.rays, FOLLOWER_SEED) if self.prior == 1.0 else self.inner
 
     # ------------------------------------------------------------ the step
     def control(self, L: mi.Color3f) -> mi.Color3f:
@@ -263,11 +274,13 @@ class ControlVariate:
     def weight(self) -> mi.Color3f:
         """``beta`` per channel (one entry): the area-pooled ratio of the
         per-patch centred moments ``cov(X, V) / var(V)`` over the steps
-        learned so far (module docstring); 1 before :data:`MIN_LEARNED`
-        steps, 0 where ``V`` has not varied."""
+        learned so far (module docstring); :attr:`prior` before
+        :data:`MIN_LEARNED` steps, 0 where ``V`` has not varied."""
         n = self.learned
-        if self.mode != "optimal" or n < MIN_LEARNED:
+        if self.mode != "optimal":
             return mi.Color3f(1.0)
+        if n < MIN_LEARNED:
+            return mi.Color3f(self.prior)
         inv_n = dr.opaque(mi.Float64, 1.0 / n)
         sx, sv, sxv, svv = self._sums
         mean_v = sv * inv_n
