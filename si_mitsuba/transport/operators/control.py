@@ -105,6 +105,11 @@ SEED = 0xC0E7
 SURVEY_SEED = 0xC0E8
 """The seed of the survey's PCG32."""
 
+UPDATE_EVERY = 8
+"""The weight is fitted anew every this many learned steps (it then stays,
+still a function of earlier steps only), which spares the fit's reduction
+at the other steps."""
+
 MIN_LEARNED = 8
 """Steps in the sums before the learned weight is used (before: the prior,
 ``ControlVariate.prior``)."""
@@ -142,15 +147,17 @@ class ControlVariate:
         count = int(self.atlas.count)
         # Per patch and channel: sums of X, V, X V and V^2 over the learned steps.
         self._sums = [dr.zeros(mi.Array3f64, count) for _ in range(4)]
+        self._beta = None  # the weight of the latest fit (weight())
         dr.eval(self._weights, *self._sums)
 
     def state(self) -> tuple[dict, np.ndarray]:
-        """``({"steps", "learned"}, sums)``: the step count (the escape
-        rays' stream) and the running sums, numpy ``(4, 3, P)`` float64 (X,
+        """``({"steps", "learned", "beta"}, sums)``: the step count (the
+        escape rays' stream), the latest fitted weight and the running sums, numpy ``(4, 3, P)`` float64 (X,
         V, X V, V^2): what :meth:`set_state` restores, so a resumed run
         steps as an unbroken one."""
         sums = np.stack([np.stack([np.asarray(t[k], np.float64) for k in range(3)]) for t in self._sums])
-        return {"steps": int(self.steps), "learned": int(self.learned)}, sums
+        beta = None if self._beta is None else [float(self._beta[k][0]) for k in range(3)]
+        return {"steps": int(self.steps), "learned": int(self.learned), "beta": beta}, sums
 
     def set_state(self, counts: dict, sums: np.ndarray) -> None:
         """Restore a :meth:`state` of a control of the same atlas (raises
@@ -164,6 +171,8 @@ class ControlVariate:
         self.steps = check_int(counts["steps"], "ControlVariate.set_state: steps", 0)
         self.learned = check_int(counts["learned"], "ControlVariate.set_state: learned", 0)
         self._sums = [mi.Array3f64(*(mi.Float64(t[k]) for k in range(3))) for t in sums]
+        beta = counts.get("beta")
+        self._beta = None if beta is None else mi.Color3f(*(float(b) for b in beta))
         dr.eval(*self._sums)
 
     # ------------------------------------------------------------ the survey
@@ -240,7 +249,7 @@ class ControlVariate:
     # ------------------------------------------------------------ the step
     def control(self, L: mi.Color3f) -> mi.Color3f:
         """``c``: the area-weighted mean of ``L`` per channel (one entry)."""
-        return mi.Color3f(dr.sum(self._weights * L, axis=1))  # the three channels in one reduction
+        return mi.Color3f(*_sums(mi.Float, [self._weights * L[k] for k in range(3)]))
 
     def escape_fractions(self, step: int) -> mi.Float:
         """``ehat`` per patch from step ``step``'s escape rays: from every open
@@ -281,14 +290,23 @@ class ControlVariate:
             return mi.Color3f(1.0)
         if n < MIN_LEARNED:
             return mi.Color3f(self.prior)
+        if self._beta is None or n % UPDATE_EVERY == 0:
+            self._beta = self._fit(n)
+            dr.eval(self._beta)
+        return self._beta
+
+    def _fit(self, n: int) -> mi.Color3f:
+        """``beta`` from the sums of ``n`` steps (:meth:`weight`), one kernel."""
         inv_n = dr.opaque(mi.Float64, 1.0 / n)
         sx, sv, sxv, svv = self._sums
         mean_v = sv * inv_n
         cov = sxv * inv_n - sx * inv_n * mean_v
         var = svv * inv_n - mean_v * mean_v
         area = mi.Float64(self._weights)
-        num = dr.sum(area * cov, axis=1)  # per channel, one reduction each for all three
-        den = dr.sum(area * dr.maximum(var, 0.0), axis=1)
+        totals = _sums(
+            mi.Float64, [area * cov[k] for k in range(3)] + [area * dr.maximum(var[k], 0.0) for k in range(3)]
+        )
+        num, den = mi.Array3f64(*totals[:3]), mi.Array3f64(*totals[3:])
         return mi.Color3f(dr.select(den > 0, num / dr.select(den > 0, den, 1.0), 0.0))
 
     def _learn(self, X: mi.Color3f, V: mi.Color3f) -> None:
@@ -321,3 +339,15 @@ class ControlVariate:
         X, transported, z = self.inner.apply_unit(L, sampler, direct)
         self.steps = step + 1
         return self._controlled(X, z, L, step), transported
+
+
+def _sums(kind, values: list):
+    """The sums of the arrays ``values`` (of one width), as entries of type
+    ``kind`` (one each): one kernel for all of them (scatter-adds into one
+    small array, reduced within each SIMD packet first), where a
+    ``dr.sum`` each would launch two."""
+    target = dr.zeros(kind, len(values))
+    for k, v in enumerate(values):
+        dr.scatter_reduce(dr.ReduceOp.Add, target, v, mi.UInt32(k), mode=dr.ReduceMode.Local)
+    dr.eval(target)
+    return [dr.gather(kind, target, mi.UInt32(k)) for k in range(len(values))]
