@@ -216,3 +216,26 @@ def test_control_is_refused_beside_delta_surfaces():
     integ = mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 16, "control": "mean"})
     with pytest.raises(TransportError, match="control 'mean'.*delta surfaces.*'mirror'"):
         integ.step(scene, 1)
+
+
+def test_a_resumed_run_steps_as_an_unbroken_one(tmp_path):
+    # The open Cornell box, where the learned weight and the escape rays' stream matter: 20 steps,
+    # a state file, 21 more (the weight fitted at 24 and 32 in between, 20 % 8 != 0) against 41 in a row.
+    from si_mitsuba.study.state import load_state, save_state
+
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"))
+
+    def integ():
+        return mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 16, "directions": 2})
+
+    whole = integ()
+    whole.step(scene, 41)
+    first = integ()
+    first.step(scene, 20)
+    assert isinstance(first.operator, ControlVariate) and first.operator.learned == 20
+    save_state(first, scene, tmp_path / "s.npz")
+    resumed = integ()
+    load_state(resumed, scene, tmp_path / "s.npz")
+    resumed.step(scene, 21)
+    np.testing.assert_array_equal(resumed.patch_radiance(), whole.patch_radiance())
+    assert np.array_equal(np.asarray(resumed.operator.weight()), np.asarray(whole.operator.weight()))
