@@ -239,3 +239,23 @@ def test_a_resumed_run_steps_as_an_unbroken_one(tmp_path):
     resumed.step(scene, 21)
     np.testing.assert_array_equal(resumed.patch_radiance(), whole.patch_radiance())
     assert np.array_equal(np.asarray(resumed.operator.weight()), np.asarray(whole.operator.weight()))
+
+
+def test_the_control_switches_itself_off_where_it_does_not_pay():
+    # At 64 learned steps the control compares the share R of the step's variance its weight removes
+    # with its cost (escape rays per line): in the closed furnace R is 1 (on, beta 1); in the open
+    # Cornell box it is near 0 (measured under 0.001 at 1024 patches) and the control goes off for good:
+    # its steps are then the plain operator's (no escape rays), one for one.
+    cases = {"furnace": (mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9"), False)}
+    cases["cornell"] = (mi.load_file(str(SCENES / "cornell_box.xml")), True)
+    for name, (scene, off) in cases.items():
+        integ = mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 16, "directions": 3})
+        integ.step(scene, 63)
+        assert integ.operator.decision is None and not integ.operator.off
+        integ.step(scene, 2)
+        op = integ.operator
+        assert op.off is off and (op.decision["removed_share"] > 0.99) is (not off), (name, op.decision)
+    if op.off:
+        s1, s2 = _sampler(5), _sampler(5)
+        L = mi.Color3f(op.atlas.emission)
+        assert np.array_equal(np.asarray(op.apply(L, s1)[0]), np.asarray(op.inner.apply(L, s2)[0]))

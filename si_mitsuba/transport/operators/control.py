@@ -110,6 +110,15 @@ UPDATE_EVERY = 8
 still a function of earlier steps only), which spares the fit's reduction
 at the other steps."""
 
+SUMS = 5
+"""Running sums per patch and channel: X, V, X V, V^2, X^2."""
+
+DECIDE_AT = 64
+"""Learned steps at which the control decides, once, whether it pays (:meth:`ControlVariate._decide`)."""
+
+FIXED_COST = 0.1
+"""The control's fixed kernels a step (its reductions, the sums' update), as a share of a step, in the decision."""
+
 MIN_LEARNED = 8
 """Steps in the sums before the learned weight is used (before: the prior,
 ``ControlVariate.prior``)."""
@@ -145,34 +154,38 @@ class ControlVariate:
         self.steps = 0
         self.learned = 0  # steps in the running sums (mode optimal)
         count = int(self.atlas.count)
-        # Per patch and channel: sums of X, V, X V and V^2 over the learned steps.
-        self._sums = [dr.zeros(mi.Array3f64, count) for _ in range(4)]
+        # Per patch and channel: sums of X, V, X V, V^2 and X^2 over the learned steps.
+        self._sums = [dr.zeros(mi.Array3f64, count) for _ in range(SUMS)]
         self._beta = None  # the weight of the latest fit (weight())
+        self.off = False  # switched off for good by the decision (DECIDE_AT)
+        self.decision = None  # what the decision saw (a diagnostic)
         dr.eval(self._weights, *self._sums)
 
     def state(self) -> tuple[dict, np.ndarray]:
         """``({"steps", "learned", "beta"}, sums)``: the step count (the
-        escape rays' stream), the latest fitted weight and the running sums, numpy ``(4, 3, P)`` float64 (X,
-        V, X V, V^2): what :meth:`set_state` restores, so a resumed run
+        escape rays' stream), the latest fitted weight, whether the decision
+        switched the control off, and the running sums, numpy ``(5, 3, P)``
+        float64 (X, V, X V, V^2, X^2): what :meth:`set_state` restores, so a resumed run
         steps as an unbroken one."""
         sums = np.stack([np.stack([np.asarray(t[k], np.float64) for k in range(3)]) for t in self._sums])
         beta = None if self._beta is None else [float(self._beta[k][0]) for k in range(3)]
-        return {"steps": int(self.steps), "learned": int(self.learned), "beta": beta}, sums
+        return {"steps": int(self.steps), "learned": int(self.learned), "beta": beta, "off": self.off}, sums
 
     def set_state(self, counts: dict, sums: np.ndarray) -> None:
         """Restore a :meth:`state` of a control of the same atlas (raises
         :class:`~si_mitsuba.errors.ParameterError` on another shape)."""
         count = int(self.atlas.count)
         sums = np.asarray(sums, np.float64)
-        if sums.shape != (4, 3, count):
+        if sums.shape != (SUMS, 3, count):
             raise ParameterError(
-                f"ControlVariate.set_state: sums have shape {sums.shape}, this control needs (4, 3, {count})"
+                f"ControlVariate.set_state: sums have shape {sums.shape}, this control needs ({SUMS}, 3, {count})"
             )
         self.steps = check_int(counts["steps"], "ControlVariate.set_state: steps", 0)
         self.learned = check_int(counts["learned"], "ControlVariate.set_state: learned", 0)
         self._sums = [mi.Array3f64(*(mi.Float64(t[k]) for k in range(3))) for t in sums]
         beta = counts.get("beta")
         self._beta = None if beta is None else mi.Color3f(*(float(b) for b in beta))
+        self.off = bool(counts.get("off", False))
         dr.eval(*self._sums)
 
     # ------------------------------------------------------------ the survey
@@ -291,29 +304,56 @@ class ControlVariate:
         if n < MIN_LEARNED:
             return mi.Color3f(self.prior)
         if self._beta is None or n % UPDATE_EVERY == 0:
-            self._beta = self._fit(n)
-            dr.eval(self._beta)
+            self._beta, gain = self._fit(n)
+            dr.eval(self._beta, gain)
+            if n == DECIDE_AT:
+                self._decide(gain)
         return self._beta
 
+    def _decide(self, gain: mi.Float64) -> None:
+        """At :data:`DECIDE_AT` learned steps (one host read in the run):
+        switch the control off for good where the share ``R`` of the step's
+        variance its weight removes does not pay for its cost, ``1 / (1 -
+        R) < 1 + rays / lines + FIXED_COST`` (escape rays against the step's
+        lines, plus its fixed kernels); the step is then the plain one (a
+        decision from earlier steps: still unbiased)."""
+        R = min(max(float(gain[0]), 0.0), 1.0 - 1e-12)
+        cost = 1.0 + self.rays_per_step / max(self.inner.lines_per_step, 1) + FIXED_COST
+        self.off = 1.0 / (1.0 - R) < cost
+        self.decision = {"removed_share": R, "cost": cost, "off": self.off}
+
     def _fit(self, n: int) -> mi.Color3f:
-        """``beta`` from the sums of ``n`` steps (:meth:`weight`), one kernel."""
+        """``(beta, R)`` from the sums of ``n`` steps (:meth:`weight`), one
+        kernel: ``R = sum_k cov_k^2 / var(V)_k / sum_k var(X)_k``, the share of
+        the plain step's area-weighted variance the weight removes."""
         inv_n = dr.opaque(mi.Float64, 1.0 / n)
-        sx, sv, sxv, svv = self._sums
+        sx, sv, sxv, svv, sxx = self._sums
+        mean_x = sx * inv_n
         mean_v = sv * inv_n
         cov = sxv * inv_n - sx * inv_n * mean_v
         var = svv * inv_n - mean_v * mean_v
         area = mi.Float64(self._weights)
+        var_x = dr.maximum(sxx * inv_n - mean_x * mean_x, 0.0)
         totals = _sums(
-            mi.Float64, [area * cov[k] for k in range(3)] + [area * dr.maximum(var[k], 0.0) for k in range(3)]
+            mi.Float64,
+            [area * cov[k] for k in range(3)]
+            + [area * dr.maximum(var[k], 0.0) for k in range(3)]
+            + [area * var_x[k] for k in range(3)],
         )
-        num, den = mi.Array3f64(*totals[:3]), mi.Array3f64(*totals[3:])
-        return mi.Color3f(dr.select(den > 0, num / dr.select(den > 0, den, 1.0), 0.0))
+        num, den, plain = (mi.Array3f64(*totals[3 * j : 3 * j + 3]) for j in range(3))
+        ok = den > 0
+        beta = dr.select(ok, num / dr.select(ok, den, 1.0), 0.0)
+        removed = dr.select(ok, num * beta, 0.0)
+        total = plain[0] + plain[1] + plain[2]
+        gain = dr.select(total > 0, (removed[0] + removed[1] + removed[2]) / dr.select(total > 0, total, 1.0), 0.0)
+        return mi.Color3f(beta), gain
 
     def _learn(self, X: mi.Color3f, V: mi.Color3f) -> None:
         if self.mode != "optimal":
             return
         x64, v64 = mi.Array3f64(X), mi.Array3f64(V)
-        self._sums = [total + add for total, add in zip(self._sums, (x64, v64, x64 * v64, v64 * v64))]
+        adds = (x64, v64, x64 * v64, v64 * v64, x64 * x64)
+        self._sums = [total + add for total, add in zip(self._sums, adds)]
         self.learned += 1
         dr.eval(*self._sums)
 
@@ -324,7 +364,8 @@ class ControlVariate:
         return out
 
     def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
-        if self.atlas.count == 0:
+        if self.atlas.count == 0 or self.off:
+            self.steps += 1
             return self.inner.apply(L, sampler)
         step = self.steps
         X, z = self.inner.apply_unit(L, sampler)
@@ -333,7 +374,8 @@ class ControlVariate:
 
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)`` along one step's lines, the control on ``L`` only."""
-        if self.atlas.count == 0:
+        if self.atlas.count == 0 or self.off:
+            self.steps += 1
             return self.inner.apply_pair(L, direct, sampler)
         step = self.steps
         X, transported, z = self.inner.apply_unit(L, sampler, direct)
