@@ -52,6 +52,19 @@ corr^2)``: never above the plain step's. Two modes:
   sums are the operator's own state: a new operator (a change of
   materials) or :meth:`ControlVariate.restart` (a reset) starts them anew.
 
+The decision. At :data:`DECIDE_AT` learned steps (one host read in the
+run) the control weighs what it removes against what it costs: ``R``, the
+share of the plain step's area-weighted variance that the fitted weight
+removes (``sum_k cov_k^2 / var(V)_k`` over ``sum_k var(X)_k``, from the same
+sums), buys ``1 / (1 - R)`` times the steps' worth of variance, and a step
+with the control costs about ``1 + rays / lines + FIXED_COST`` plain ones
+(its escape rays against the step's lines, its fixed kernels). Where the
+first is the smaller, the control switches itself off for good: the steps
+are the plain operator's, without escape rays; elsewhere the weight of
+the decision stays for good and the sums stop (decisions from earlier
+steps: still unbiased). ``var(X)`` over the steps includes the drift of the
+iterate, so ``R`` errs low: towards off.
+
 The escape estimate. ``ehat`` never uses the transport's sampler: a survey
 at construction casts :data:`SURVEY_RAYS` cosine rays from every patch (a
 PCG32 of the fixed :data:`SURVEY_SEED`) and splits the patches into *open*
@@ -159,6 +172,7 @@ class ControlVariate:
         self._beta = None  # the weight of the latest fit (weight())
         self.off = False  # switched off for good by the decision (DECIDE_AT)
         self.decision = None  # what the decision saw (a diagnostic)
+        self.settled = False  # decided: the weight (or off) stays, the sums stop
         dr.eval(self._weights, *self._sums)
 
     def state(self) -> tuple[dict, np.ndarray]:
@@ -169,7 +183,8 @@ class ControlVariate:
         steps as an unbroken one."""
         sums = np.stack([np.stack([np.asarray(t[k], np.float64) for k in range(3)]) for t in self._sums])
         beta = None if self._beta is None else [float(self._beta[k][0]) for k in range(3)]
-        return {"steps": int(self.steps), "learned": int(self.learned), "beta": beta, "off": self.off}, sums
+        counts = {"steps": int(self.steps), "learned": int(self.learned), "beta": beta, "off": self.off}
+        return {**counts, "settled": self.settled}, sums
 
     def set_state(self, counts: dict, sums: np.ndarray) -> None:
         """Restore a :meth:`state` of a control of the same atlas (raises
@@ -186,6 +201,7 @@ class ControlVariate:
         beta = counts.get("beta")
         self._beta = None if beta is None else mi.Color3f(*(float(b) for b in beta))
         self.off = bool(counts.get("off", False))
+        self.settled = bool(counts.get("settled", False))
         dr.eval(*self._sums)
 
     # ------------------------------------------------------------ the survey
@@ -303,6 +319,8 @@ class ControlVariate:
             return mi.Color3f(1.0)
         if n < MIN_LEARNED:
             return mi.Color3f(self.prior)
+        if self.settled:  # the weight of the decision, for good
+            return self._beta
         if self._beta is None or n % UPDATE_EVERY == 0:
             self._beta, gain = self._fit(n)
             dr.eval(self._beta, gain)
@@ -320,6 +338,7 @@ class ControlVariate:
         R = min(max(float(gain[0]), 0.0), 1.0 - 1e-12)
         cost = 1.0 + self.rays_per_step / max(self.inner.lines_per_step, 1) + FIXED_COST
         self.off = 1.0 / (1.0 - R) < cost
+        self.settled = True
         self.decision = {"removed_share": R, "cost": cost, "off": self.off}
 
     def _fit(self, n: int) -> mi.Color3f:
@@ -349,7 +368,7 @@ class ControlVariate:
         return mi.Color3f(beta), gain
 
     def _learn(self, X: mi.Color3f, V: mi.Color3f) -> None:
-        if self.mode != "optimal":
+        if self.mode != "optimal" or self.settled:
             return
         x64, v64 = mi.Array3f64(X), mi.Array3f64(V)
         adds = (x64, v64, x64 * v64, v64 * v64, x64 * x64)
