@@ -89,6 +89,7 @@ sums), the plain operator elsewhere.
 from __future__ import annotations
 
 import math
+import weakref
 
 import drjit as dr
 import mitsuba as mi
@@ -138,6 +139,12 @@ MIN_LEARNED = 8
 
 FOLLOWER_SEED = 0xC0E9
 """The seed of a :meth:`ControlVariate.follower`'s escape rays."""
+
+
+_SURVEYS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Each atlas's survey (``escaped`` per patch), made once: the operator made
+anew on the same patches after a change of materials reuses it (a change of
+geometry builds a new atlas)."""
 
 
 class ControlVariate:
@@ -210,8 +217,10 @@ class ControlVariate:
         arrays of a step's escape rays."""
         count = int(self.atlas.count)
         n = max(1, min(SURVEY_RAYS, SURVEY_MAX_RAYS // max(count, 1)))
-        escaped = np.zeros(count, bool)
-        if count:
+        escaped = _SURVEYS.get(self.atlas)
+        if escaped is not None and escaped.shape == (count,):
+            pass  # this atlas's survey (its geometry is fixed; a change of materials keeps the atlas)
+        elif count:
             index = dr.arange(mi.UInt32, count * n)
             rng = mi.PCG32(size=count * n, initstate=mi.UInt64(SURVEY_SEED))
             u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
@@ -219,6 +228,9 @@ class ControlVariate:
                 index // n, u_point, mi.Point2f(rng.next_float32(), rng.next_float32())
             )
             escaped = ~np.asarray(valid).reshape(count, n).all(axis=1)
+            _SURVEYS[self.atlas] = escaped
+        else:
+            escaped = np.zeros(0, bool)
         self.open = np.flatnonzero(escaped).astype(np.uint32)
         # beta before it is learned: 1 where the survey found the scene closed (ehat is 0 there and the
         # mean control exact for a uniform L), else 0 (the plain step: ehat's noise can outweigh the gain).
