@@ -9,7 +9,8 @@ measured in one run (the machine is shared and noisy), printed as it comes:
             (``directions = 1``, 256^2 lines, Cornell box) against the bare
             walk of a bundle of the same lines, and the walk with the
             transport alone (``flux`` on a fixed bundle); with the old
-            default (no control) and the new (``control = auto``); aim 1.3x
+            default (no control) and the new (``control = auto``, while it
+            learns and once it has decided); aim 1.3x
   rays      line hits per second against Mitsuba's coherent
             ray_intersect_preliminary rays per second on the same bundle
   patches   a step's time and the integrator's memory against patches
@@ -144,9 +145,10 @@ def bench_walk(sc):
 def bench_stepcost(sc):
     scene = cornell()
     size = {"patches": sc["bundle"]["patches"], "lines": sc["bundle"]["lines"], "directions": 1}
-    integs = {c: load_integrator(control=c, **size) for c in ("none", "auto")}
+    integs = {c: load_integrator(control=c.split(",")[0], **size) for c in ("none", "auto", "auto, settled")}
     for integ in integs.values():
         integ.step(scene, 2)
+    integs["auto, settled"].step(scene, 70)  # past the control's decision (at 64 learned steps)
     op = integs["none"].operator.bundles
     o, w, active = op.bundle(*op.draw(transport_sampler()))
     dr.eval(o, w, active)
