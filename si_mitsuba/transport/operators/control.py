@@ -130,7 +130,7 @@ SUMS = 5
 DECIDE_AT = 64
 """Learned steps at which the control decides, once, whether it pays (:meth:`ControlVariate._decide`)."""
 
-FIXED_COST = 0.1
+FIXED_COST = 0.25
 """The control's fixed kernels a step (its reductions, the sums' update), as a share of a step, in the decision."""
 
 MIN_LEARNED = 8
