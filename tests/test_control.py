@@ -219,7 +219,8 @@ def test_control_is_refused_beside_delta_surfaces():
 
 
 def test_a_resumed_run_steps_as_an_unbroken_one(tmp_path):
-    # The open Cornell box, where the learned weight and the escape rays' stream matter: 20 steps,
+    # The open Cornell box, where the learned weight and the escape rays' stream matter (without the
+    # saved sums the weight would be its prior 0 for 8 more steps, far beyond rounding): 20 steps,
     # a state file, 21 more (the weight fitted at 24 and 32 in between, 20 % 8 != 0) against 41 in a row.
     from si_mitsuba.study.state import load_state, save_state
 
@@ -237,8 +238,9 @@ def test_a_resumed_run_steps_as_an_unbroken_one(tmp_path):
     resumed = integ()
     load_state(resumed, scene, tmp_path / "s.npz")
     resumed.step(scene, 21)
-    np.testing.assert_array_equal(resumed.patch_radiance(), whole.patch_radiance())
-    assert np.array_equal(np.asarray(resumed.operator.weight()), np.asarray(whole.operator.weight()))
+    # To rounding: the scatter-adds of the walk and of the channel sums add in the threads' order.
+    np.testing.assert_allclose(resumed.patch_radiance(), whole.patch_radiance(), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(resumed.operator.weight()), np.asarray(whole.operator.weight()), rtol=1e-5)
 
 
 def test_the_control_switches_itself_off_where_it_does_not_pay():
