@@ -23,7 +23,9 @@ corr^2)``: never above the plain step's. Two modes:
 
 * ``mean``: ``h = rho c``, ``c`` the area-weighted mean of ``L`` per channel
   (a device reduction): ``S = T*(L - c) + rho (1 - ehat) c``, the constant
-  control radiance ``c``. Exact where ``L`` is uniform: in a closed furnace
+  control radiance ``c``. (Patches of reflectance 1 in a channel take no correction there, ``h =
+  0``: they may form a lossless enclosure, where zero-mean noise never
+  decays.) Exact where ``L`` is uniform: in a closed furnace
   of uniform radiance ``X = rho c z`` and ``S = rho c`` to rounding. Where
   ``L`` is far from uniform (an open scene of one bright and one dark
   plate) ``h`` is far from ``h*`` and the step can be noisier than the plain
@@ -166,6 +168,12 @@ class ControlVariate:
         self.seed = seed
         area = np.asarray(self.atlas.area64, np.float64)
         self._weights = mi.Float((area / area.sum() if area.sum() > 0 else area).astype(np.float32))
+        # rho where it is below 1, else 0: a patch of reflectance 1 may belong to a lossless enclosure
+        # (contraction 1, allowed where it emits nothing), where the control's zero-mean noise would
+        # never decay; those patches take no correction (a fixed choice: the step stays unbiased).
+        rho = self.atlas.rho
+        self._rho = mi.Color3f(*(dr.select(rho[k] < 1.0, rho[k], 0.0) for k in range(3)))
+        dr.eval(self._rho)
         self._survey()
         self.restart()
 
@@ -389,7 +397,7 @@ class ControlVariate:
         dr.eval(*self._sums)
 
     def _controlled(self, X: mi.Color3f, z: mi.Float, L: mi.Color3f, step: int) -> mi.Color3f:
-        V = self.atlas.rho * self.control(L) * (z - self.stay_fractions(step))
+        V = self._rho * self.control(L) * (z - self.stay_fractions(step))
         out = X - self.weight() * V  # the weight of the earlier steps only
         self._learn(X, V)
         return out
