@@ -24,5 +24,6 @@ from . import (
     plugins,  # noqa: E402,F401  (registers the Mitsuba plugins)
     scalar,  # noqa: E402,F401
 )
+from .transport.gradients.surface import SurfaceRadiance, surface_radiance  # noqa: E402,F401
 
 __version__ = "0.1.0"

@@ -101,6 +101,13 @@ class SceneLink:
             self._scene = before
 
 
+def view_key(view):
+    """The key of a view in a round and of its adjoint iterate: a Sensor by
+    its identity, anything else (a surface objective's ``("surface", names)``)
+    by its value."""
+    return id(view) if isinstance(view, mi.Sensor) else view
+
+
 def shape_name(shape) -> str:
     """A short name of ``shape`` (its record's ``name``): its id; else the
     file it was loaded from; for a mesh Mitsuba merged from meshes that share

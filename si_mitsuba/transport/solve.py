@@ -28,7 +28,7 @@ from .atlas.build import layers_unchanged, refresh_materials
 from .display.displays import Display, MediaView, display_named
 from .iteration.start import start_radiance
 from .iteration.stochastic import StochasticIteration
-from .lines import SceneLink
+from .lines import SceneLink, view_key
 from .live import DELTA, GEOMETRY, MEDIA, SceneWatch
 from .media.volume import scene_media
 from .operators.build import make_transport, operator_for
@@ -115,16 +115,17 @@ class Solve:
         self.watch.mark()
 
     # ------------------------------------------------------------ the iteration
-    def render_steps(self, sensor) -> int:
-        """The steps a render through ``sensor`` (a Sensor) takes first: the
-        ``render_steps`` setting, except for a sensor not yet rendered in the
+    def render_steps(self, view) -> int:
+        """The steps a render through ``view`` takes first: the
+        ``render_steps`` setting, except for a view not yet rendered in the
         current round, which shares that round's steps. A round begins with
         the first render after a change of the parameters, a reset, or a
-        render of a sensor the round has already shown: so a loop over
+        render of a view the round has already shown: so a loop over
         ``mi.render(scene, params, sensor=k)`` for K views of one optimiser
         iteration takes one step, and a loop rendering one sensor takes one
-        a render, as before."""
-        key = id(sensor)
+        a render, as before. ``view``: a Sensor, or the hashable key of a view
+        without a camera (a surface objective's: ``lines.view_key``)."""
+        key = view_key(view)
         if self._round is not None and key not in self._round:
             self._round.add(key)
             return 0

@@ -102,7 +102,7 @@ from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
 from ..atlas.build import NON_DIFFUSE_LOBES
 from ..delta import is_delta_bsdf
-from ..lines import SceneLink, shape_name
+from ..lines import SceneLink, shape_name, view_key
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
 
@@ -410,7 +410,6 @@ class Gradients:
     def backward(self, integrator, scene, grad_in, sensor, seed, spp) -> None:
         """Accumulate ``dl/dtheta`` into the scene parameters' gradients for
         the image's adjoint ``grad_in`` (module docstring)."""
-        op, sampler = self.solve.operator.bundles, self.solve.sampler
         # The gradient chain's mean, not the primal one that made the image (module docstring).
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
@@ -424,12 +423,20 @@ class Gradients:
         dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
         g = mi.Color3f(dr.grad(L))
         dr.eval(g)
+        self.backward_source(scene, g, SceneLink.sensor(scene, sensor), image)
+
+    def backward_source(self, scene, g: mi.Color3f, view, *spent) -> None:
+        """Accumulate ``mu . (drho w + dLe)`` into the scene parameters'
+        gradients, ``mu`` the adjoint of the per-patch source ``g = dl/dL``
+        (``mi.Color3f`` over the patches) on the adjoint iterate of ``view``
+        (a Sensor, or a surface objective's key: ``lines.view_key``).
+        ``spent``: AD graphs whose gradients were spent with their edges kept
+        (the image's), cleared by the same traversal."""
+        op, sampler = self.solve.operator.bundles, self.solve.sampler
         # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
         # traced into the AD scope and compiled anew).
         with dr.suspend_grad():
-            mu = self._view_adjoint(scene, sensor).solve(
-                lambda x, s: transposed_apply(op, x, s), g, sampler, self._view_steps()
-            )
+            mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, self._view_steps())
             w = self._weight(sampler)
         self.last_adjoint, self.last_gradient_source = mu, g
         # rho's part of the emission (the first shot) is in w already.
@@ -438,12 +445,12 @@ class Gradients:
         dr.set_grad(second, 1.0)
         # One traversal from both: the second pass, and the image's graph (its gradient spent, zero now) so
         # that the edges the first traversal kept are cleared with the default flags.
-        dr.enqueue(dr.ADMode.Backward, second, image)
+        dr.enqueue(dr.ADMode.Backward, second, *spent)
         dr.traverse(dr.ADMode.Backward)
 
-    def _view_adjoint(self, scene, sensor) -> LinearIteration:
-        """The adjoint iterate of the view ``sensor`` (an index or a Sensor)."""
-        key = id(SceneLink.sensor(scene, sensor))
+    def _view_adjoint(self, view) -> LinearIteration:
+        """The adjoint iterate of ``view`` (a Sensor or a surface objective's key)."""
+        key = view_key(view)
         if key not in self.adjoint:
             self.adjoint[key] = LinearIteration(self.atlas.count)
         return self.adjoint[key]
@@ -462,6 +469,18 @@ class Gradients:
     def forward(self, integrator, scene, sensor, seed, spp) -> mi.TensorXf:
         """The image's derivative along the parameters' gradients (set by
         the caller with ``dr.set_grad``)."""
+        dL = self.tangent_solution(scene)
+        L = mi.Color3f(dr.detach(self.chain_mean()))
+        dr.enable_grad(L)
+        dr.set_grad(L, dL)
+        image = self._display(integrator, scene, sensor, seed, spp, L)
+        dr.forward_to(image)
+        return dr.grad(image)
+
+    def tangent_solution(self, scene) -> mi.Color3f:
+        """``dL`` over the patches along the parameters' gradients (set by
+        the caller with ``dr.set_grad``): ``adjoint_steps`` steps of the
+        tangent iteration (module docstring)."""
         it, op, sampler = self.solve, self.solve.operator, self.solve.sampler
         rho, _, le = self._materials(scene)
         d_rho, d_le = _tangent(rho), _tangent(le)
@@ -469,13 +488,7 @@ class Gradients:
             w = self._weight(sampler)
             source = mi.Color3f(d_le + d_rho * w)
             dr.eval(source)
-            dL = self.tangent.solve(op.apply, source, sampler, it.settings.adjoint_steps)
-        L = mi.Color3f(dr.detach(self.chain_mean()))
-        dr.enable_grad(L)
-        dr.set_grad(L, dL)
-        image = self._display(integrator, scene, sensor, seed, spp, L)
-        dr.forward_to(image)
-        return dr.grad(image)
+            return self.tangent.solve(op.apply, source, sampler, it.settings.adjoint_steps)
 
 
 def _tangent(x: mi.Color3f) -> mi.Color3f:
