@@ -1,0 +1,154 @@
+"""Lighting design on the Cornell box: recover the lamp's radiance (RGB) from
+a target on the floor, two ways, timed in lockstep in one process.
+
+* ours: the surface objective (``si_mitsuba.surface_radiance``): the
+  area-weighted MSE of the floor's patch radiance against the floor's patch
+  solution at the true radiance (a long run of the same integrator), its
+  gradient by the adjoint iteration with the loss gradient on the patches
+  as its source; no camera.
+* ``prb`` (``max_depth`` -1), as its user would do it: an orthographic
+  sensor looking down at the floor from just below the lamp, the image MSE
+  against ``path`` (``max_depth`` -1) through the same sensor.
+
+Both start at the same wrong radiance, take ``mi.ad.Adam`` steps of the
+same learning rate, one iteration of each in turn (so the load of a shared
+machine hits both alike; every clock read after ``dr.sync_thread()``).
+Reported: the parameter error ``|theta - theta*| / |theta*|`` over time,
+the time until it stays below 2 %, the final error, and the ratio of the
+times to 2 %.
+
+    python benchmarks/bench_surface.py [--iterations 60] [--res 64] [--spp 4] [--patches 1024] [--tiny]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+import si_mitsuba  # noqa: F401  (libLLVM, variant)
+from si_mitsuba import surface_radiance
+from si_mitsuba.study.timing import timed
+
+SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
+KEY = "light.emitter.radiance.value"
+START = 0.6  # the first guess: this fraction of the true radiance
+THRESHOLD = 0.02
+
+
+def orthographic(res: int) -> dict:
+    """A sensor at y = 0.95 (below the lamp at 0.99) looking down at the whole floor (y = -1)."""
+    return {
+        "type": "orthographic",
+        "near_clip": 0.001,
+        "far_clip": 10.0,
+        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0.95, 0], target=[0, -1, 0], up=[0, 0, -1]),
+        "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent"},
+    }
+
+
+def stays_below(errors: np.ndarray, times: np.ndarray, threshold: float) -> float:
+    """The time from which the error stays below ``threshold`` to the end (NaN if it never does)."""
+    above = np.flatnonzero(errors >= threshold)
+    first = 0 if above.size == 0 else above[-1] + 1
+    return float(times[first]) if first < errors.size else float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iterations", type=int, default=60)
+    ap.add_argument("--res", type=int, default=64, help="prb's orthographic image, res x res")
+    ap.add_argument("--spp", type=int, default=4)
+    ap.add_argument("--patches", type=int, default=1024)
+    ap.add_argument("--lines", type=int, default=64)
+    ap.add_argument("--adjoint-steps", type=int, default=4)
+    ap.add_argument("--reference-steps", type=int, default=2000)
+    ap.add_argument("--reference-spp", type=int, default=1024)
+    ap.add_argument("--lr", type=float, default=0.5)
+    ap.add_argument("--tiny", action="store_true", help="3 iterations at 8 px, 64 patches (the test suite's run)")
+    args = ap.parse_args()
+    if args.tiny:
+        args.iterations, args.res, args.patches, args.lines = 3, 8, 64, 16
+        args.reference_steps, args.reference_spp = 20, 16
+
+    scene = mi.load_file(str(SCENE), resx=16, resy=16, optimize=False)
+    sensor = mi.load_dict(orthographic(args.res))
+    params = mi.traverse(scene)
+    truth = np.asarray(params[KEY], np.float64).ravel()
+    settings = {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}
+    ours = mi.load_dict({**settings, "adjoint_steps": args.adjoint_steps})
+
+    # The targets at the true radiance: the floor's patch solution (ours), path's image (prb).
+    reference = mi.load_dict(settings)
+    reference.step(scene, args.reference_steps)
+    floor_target = surface_radiance(scene, None, ["floor"], integrator=reference).radiance
+    floor_target = mi.Color3f(dr.detach(floor_target))
+    path = mi.load_dict({"type": "path", "max_depth": -1})
+    image_target = mi.render(scene, sensor=sensor, integrator=path, spp=args.reference_spp, seed=12345)
+    prb = mi.load_dict({"type": "prb", "max_depth": -1})
+
+    def optimiser():
+        opt = mi.ad.Adam(lr=args.lr)
+        opt[KEY] = mi.Color3f(*(float(START * v) for v in truth))
+        return opt
+
+    runs = {"ours": optimiser(), "prb": optimiser()}
+    errors = {name: [] for name in runs}
+    clocks = {name: [0.0] for name in runs}
+
+    def step_ours(i):
+        params.update(runs["ours"])
+        floor = surface_radiance(scene, params, ["floor"], integrator=ours)
+        loss = dr.sum(floor.area * dr.square(floor.radiance - floor_target), axis=None) / dr.sum(floor.area)
+        dr.backward(loss)
+        runs["ours"].step()
+        return runs["ours"][KEY]
+
+    def step_prb(i):
+        params.update(runs["prb"])
+        image = mi.render(scene, params, sensor=sensor, integrator=prb, spp=args.spp, seed=i)
+        dr.backward(dr.mean(dr.square(image - image_target), axis=None))
+        runs["prb"].step()
+        return runs["prb"][KEY]
+
+    steps = {"ours": step_ours, "prb": step_prb}
+    for i in range(args.iterations):
+        for name, step in steps.items():
+            value, seconds = timed(lambda: step(i))
+            clocks[name].append(clocks[name][-1] + seconds)
+            x = np.asarray(value, np.float64).ravel()
+            errors[name].append(float(np.linalg.norm(x - truth) / np.linalg.norm(truth)))
+    # leave the scene at its true radiance
+    params[KEY] = mi.Color3f(*(float(v) for v in truth))
+    params.update()
+
+    print(f"lighting design on the Cornell box: the lamp's radiance from the floor, start {START} x the truth")
+    print(
+        f"ours: {args.patches} patches, {args.lines}^2 lines x 6, {args.adjoint_steps} adjoint steps; "
+        f"prb: max_depth -1, orthographic {args.res}^2 at {args.spp} spp; Adam lr {args.lr}, {args.iterations} its"
+    )
+    print(f"{'iteration':>9} {'ours err':>9} {'ours s':>8} {'prb err':>9} {'prb s':>8}")
+    for i in range(args.iterations):
+        if i % max(1, args.iterations // 10) == 0 or i == args.iterations - 1:
+            print(
+                f"{i:>9} {errors['ours'][i]:>9.4f} {clocks['ours'][i + 1]:>8.2f} "
+                f"{errors['prb'][i]:>9.4f} {clocks['prb'][i + 1]:>8.2f}"
+            )
+    to = {}
+    for name in runs:
+        e, t = np.asarray(errors[name]), np.asarray(clocks[name][1:])
+        to[name] = stays_below(e, t, THRESHOLD)
+        print(
+            f"{name:>5}: below {THRESHOLD:.0%} from {to[name]:.2f} s, final error {e[-1]:.4f}, "
+            f"{t[-1] / len(e):.3f} s per iteration"
+        )
+    ratio = to["prb"] / to["ours"] if np.isfinite(to["ours"]) and to["ours"] > 0 else float("nan")
+    print(f"time to {THRESHOLD:.0%}: prb / ours = {ratio:.2f}")
+
+
+if __name__ == "__main__":
+    main()
