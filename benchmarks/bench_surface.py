@@ -11,13 +11,14 @@ a target on the floor, two ways, timed in lockstep in one process.
   against ``path`` (``max_depth`` -1) through the same sensor.
 
 Both start at the same wrong radiance, take ``mi.ad.Adam`` steps of the
-same learning rate, one iteration of each in turn (so the load of a shared
+same learning-rate schedule (the inverse study's decay), one iteration of each in turn (so the load of a shared
 machine hits both alike; every clock read after ``dr.sync_thread()``).
 Reported: the parameter error ``|theta - theta*| / |theta*|`` over time,
 the time until it stays below 2 %, the final error, and the ratio of the
 times to 2 %.
 
-    python benchmarks/bench_surface.py [--iterations 60] [--res 64] [--spp 4] [--patches 1024] [--tiny]
+    python benchmarks/bench_surface.py [--iterations 80] [--res 64] [--spp 4] [--patches 1024]
+        [--render-steps 8] [--adjoint-steps 8] [--methods ours prb] [--tiny]
 """
 
 from __future__ import annotations
@@ -60,15 +61,18 @@ def stays_below(errors: np.ndarray, times: np.ndarray, threshold: float) -> floa
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--iterations", type=int, default=60)
+    ap.add_argument("--iterations", type=int, default=80)
     ap.add_argument("--res", type=int, default=64, help="prb's orthographic image, res x res")
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--patches", type=int, default=1024)
     ap.add_argument("--lines", type=int, default=64)
-    ap.add_argument("--adjoint-steps", type=int, default=4)
+    ap.add_argument("--adjoint-steps", type=int, default=8)
+    ap.add_argument("--render-steps", type=int, default=8)
+    ap.add_argument("--methods", nargs="+", default=["ours", "prb"], choices=["ours", "prb"])
     ap.add_argument("--reference-steps", type=int, default=2000)
     ap.add_argument("--reference-spp", type=int, default=1024)
     ap.add_argument("--lr", type=float, default=0.5)
+    ap.add_argument("--lr-decay", type=float, default=0.1, help="the learning rate's factor over the run")
     ap.add_argument("--tiny", action="store_true", help="3 iterations at 8 px, 64 patches (the test suite's run)")
     args = ap.parse_args()
     if args.tiny:
@@ -80,7 +84,7 @@ def main() -> None:
     params = mi.traverse(scene)
     truth = np.asarray(params[KEY], np.float64).ravel()
     settings = {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}
-    ours = mi.load_dict({**settings, "adjoint_steps": args.adjoint_steps})
+    ours = mi.load_dict({**settings, "adjoint_steps": args.adjoint_steps, "render_steps": args.render_steps})
 
     # The targets at the true radiance: the floor's patch solution (ours), path's image (prb).
     reference = mi.load_dict(settings)
@@ -96,7 +100,7 @@ def main() -> None:
         opt[KEY] = mi.Color3f(*(float(START * v) for v in truth))
         return opt
 
-    runs = {"ours": optimiser(), "prb": optimiser()}
+    runs = {name: optimiser() for name in args.methods}
     errors = {name: [] for name in runs}
     clocks = {name: [0.0] for name in runs}
 
@@ -105,6 +109,7 @@ def main() -> None:
         floor = surface_radiance(scene, params, ["floor"], integrator=ours)
         loss = dr.sum(floor.area * dr.square(floor.radiance - floor_target), axis=None) / dr.sum(floor.area)
         dr.backward(loss)
+        runs["ours"].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
         runs["ours"].step()
         return runs["ours"][KEY]
 
@@ -112,10 +117,11 @@ def main() -> None:
         params.update(runs["prb"])
         image = mi.render(scene, params, sensor=sensor, integrator=prb, spp=args.spp, seed=i)
         dr.backward(dr.mean(dr.square(image - image_target), axis=None))
+        runs["prb"].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
         runs["prb"].step()
         return runs["prb"][KEY]
 
-    steps = {"ours": step_ours, "prb": step_prb}
+    steps = {name: {"ours": step_ours, "prb": step_prb}[name] for name in runs}
     for i in range(args.iterations):
         for name, step in steps.items():
             value, seconds = timed(lambda: step(i))
@@ -129,15 +135,13 @@ def main() -> None:
     print(f"lighting design on the Cornell box: the lamp's radiance from the floor, start {START} x the truth")
     print(
         f"ours: {args.patches} patches, {args.lines}^2 lines x 6, {args.adjoint_steps} adjoint steps; "
-        f"prb: max_depth -1, orthographic {args.res}^2 at {args.spp} spp; Adam lr {args.lr}, {args.iterations} its"
+        f"{args.render_steps} primal step(s) per iteration; prb: max_depth -1, orthographic {args.res}^2 at "
+        f"{args.spp} spp; Adam lr {args.lr} decayed by {args.lr_decay} over {args.iterations} iterations"
     )
-    print(f"{'iteration':>9} {'ours err':>9} {'ours s':>8} {'prb err':>9} {'prb s':>8}")
+    print(f"{'iteration':>9}" + "".join(f" {n + ' err':>9} {n + ' s':>8}" for n in runs))
     for i in range(args.iterations):
         if i % max(1, args.iterations // 10) == 0 or i == args.iterations - 1:
-            print(
-                f"{i:>9} {errors['ours'][i]:>9.4f} {clocks['ours'][i + 1]:>8.2f} "
-                f"{errors['prb'][i]:>9.4f} {clocks['prb'][i + 1]:>8.2f}"
-            )
+            print(f"{i:>9}" + "".join(f" {errors[n][i]:>9.4f} {clocks[n][i + 1]:>8.2f}" for n in runs))
     to = {}
     for name in runs:
         e, t = np.asarray(errors[name]), np.asarray(clocks[name][1:])
@@ -146,6 +150,8 @@ def main() -> None:
             f"{name:>5}: below {THRESHOLD:.0%} from {to[name]:.2f} s, final error {e[-1]:.4f}, "
             f"{t[-1] / len(e):.3f} s per iteration"
         )
+    if len(to) < 2:
+        return
     ratio = to["prb"] / to["ours"] if np.isfinite(to["ours"]) and to["ours"] > 0 else float("nan")
     print(f"time to {THRESHOLD:.0%}: prb / ours = {ratio:.2f}")
 

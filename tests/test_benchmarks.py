@@ -34,6 +34,8 @@ TABLE = {
     "bench_scene_loads": "one live load holds",
     "bench_shooting": "c =  0.001: relative error",
     "bench_stiff": "open Cornell box",
+    "bench_step": "SI optimise s",
+    "bench_surface": "time to 2%: prb / ours",
     "bench_views": "    2 ",
 }
 

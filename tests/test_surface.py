@@ -153,6 +153,35 @@ def test_forward_mode_agrees_with_reverse_mode():
     assert reverse == pytest.approx(exact, rel=0.02)
 
 
+# ------------------------------------------------------------ the warm start across optimiser steps
+@pytest.mark.parametrize("warm", [True, False])
+def test_warm_started_adjoint_is_unbiased_where_a_cold_start_is_not(warm):
+    # The closed furnace at rho = 0.8, l = sum_i A_i L_i / A: dl/drho = Le / (1 - rho)^2 = 25 per channel.
+    # With 4 adjoint steps a call, the warm-started iterate carries mu = g / (1 - rho) from call to call;
+    # a cold start (the iterate forgotten before each call) averages mu_1..mu_4 = g (1 + ... + rho^m),
+    # 0.52 of the answer: the truncated series. The mean of the last 20 of 40 calls.
+    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.8")
+    integ = _integrator(patches=96, lines=32, adjoint_steps=4)
+    params = mi.traverse(scene)
+    key = "furnace.bsdf.reflectance.value"
+    dr.enable_grad(params[key])
+    params.update()
+    integ.step(scene, 99)
+    grads = []
+    for i in range(40):
+        if not warm and integ.gradients is not None:
+            integ.gradients.adjoint.clear()
+        s = surface_radiance(scene, params, ["furnace"], integrator=integ)
+        dr.backward(dr.sum(s.area * s.radiance, axis=None) / 24.0)
+        grads.append(np.asarray(dr.grad(params[key])).ravel())
+        dr.set_grad(params[key], 0.0)
+    mean = np.mean(grads[20:], axis=0)
+    if warm:
+        assert np.allclose(mean, 25.0, rtol=0.02), mean
+    else:
+        assert np.all(mean < 0.6 * 25.0), mean
+
+
 # ------------------------------------------------------------ refusals
 @pytest.mark.parametrize(
     "shapes,match",
