@@ -86,7 +86,11 @@ class InverseScale(Scale):
     the learning rate and the patch budgets (``walls``: ``iterations``,
     ``lr_decay``, ``patches``, the first also run with the ``patch``
     display; ``texture``: ``texture_iterations``, ``texture_lr_decay``,
-    ``texture_patches``)."""
+    ``texture_patches``); the numbers of views of the walls' cases
+    (``view_counts``) and of the texture's (``texture_views``); and the
+    surface objective's (``surface_*``: Adam steps and learning rate,
+    patches, lines, primal and adjoint steps per optimiser step, the steps
+    of the floor's reference solution, prb's orthographic image size)."""
 
     res: int
     spp: int
@@ -101,12 +105,22 @@ class InverseScale(Scale):
     texture_lr_decay: float
     texture_patches: tuple
     render_steps: int = 1
+    view_counts: tuple = (1, 4, 8, 16)
+    texture_views: int = 8
+    surface_iterations: int = 80
+    surface_lr: float = 0.5
+    surface_patches: int = 1024
+    surface_lines: int = 64
+    surface_render_steps: int = 8
+    surface_adjoint_steps: int = 8
+    surface_reference_steps: int = 2000
+    surface_res: int = 64
 
 
 QUICK = InverseScale(
-    res=64,
+    res=32,
     spp=4,
-    iterations=150,
+    iterations=100,
     lr=0.05,
     lr_decay=0.1,
     target_spp=1024,
@@ -114,12 +128,13 @@ QUICK = InverseScale(
     lines=32,
     adjoint_steps=2,
     render_steps=4,
-    texture_iterations=150,
+    texture_iterations=100,
     # The texture's error levels off near 2 % for stochastic iteration (prb's near 0.5 %), so its
     # runs end at a tenth of the walls' last rate: at 0.1 stochastic iteration's noise keeps it at 3 %.
     texture_lr_decay=0.01,
     # 648 patches: the back wall's triangles cut 8 x 8, on the texel grid (back_wall_cells)
     texture_patches=(700,),
+    surface_iterations=60,
 )
 FULL = InverseScale(
     res=128,
@@ -135,6 +150,7 @@ FULL = InverseScale(
     texture_iterations=400,
     texture_lr_decay=0.01,
     texture_patches=(700, 2600),  # 648 and 2578 patches: 8 x 8 and 16 x 16, on the texel grid
+    surface_iterations=200,
 )
 
 
@@ -146,7 +162,12 @@ def scale(full: bool) -> InverseScale:
 @dataclass(frozen=True)
 class Case:
     """One inverse problem: the scene, the parameters recovered (``keys`` of
-    ``mi.traverse``), and which of the scale's budgets it runs at."""
+    ``mi.traverse``), and which of the scale's budgets it runs at; ``views``
+    sensors (the scene's own, then copies moved around it:
+    :func:`view_offsets`), ``objective`` ``image`` (the image MSE summed over
+    the views) or ``surface`` (the floor's patch radiance: the lamp's
+    radiance recovered, prb through an orthographic view of the floor), and
+    the aim of the speed-up over prb its finding checks."""
 
     name: str  # prefix of its pieces' keys and files ("" for walls: their names from before the second case)
     title: str  # what is recovered, in words
@@ -154,45 +175,138 @@ class Case:
     keys: tuple
     textured: bool  # the back wall with the bitmap TEXTURE (else the scene file as it is)
     patch_display: bool  # also a run with the patch display at the first budget (its floor)
+    views: int = 1
+    objective: str = "image"
+    aim: float = 1.0
 
     def key(self, base: str) -> str:
         return f"{self.name}_{base}" if self.name else base
 
     def patches(self, sc) -> tuple:
+        if self.objective == "surface":
+            return (sc.surface_patches,)
         return sc.texture_patches if self.textured else sc.patches
 
     def iterations(self, sc) -> int:
+        if self.objective == "surface":
+            return sc.surface_iterations
         return sc.texture_iterations if self.textured else sc.iterations
+
+    def lr(self, sc) -> float:
+        return sc.surface_lr if self.objective == "surface" else sc.lr
 
     def lr_decay(self, sc) -> float:
         return sc.texture_lr_decay if self.textured else sc.lr_decay
 
     def scene(self, sc):
-        from si_mitsuba.study.references import load_scene
+        import mitsuba as mi
 
-        return textured_scene(sc.res) if self.textured else load_scene(SCENE, {"resx": sc.res, "resy": sc.res})
-
-
-WALLS = Case(
-    "",
-    "the Cornell box's reflectances",
-    "the 9 reflectances",
-    ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value"),
-    textured=False,
-    patch_display=True,
-)
-BACK_TEXTURE = Case(
-    "texture",
-    "the back wall's 4x4 texture",
-    f"the {TEXELS * TEXELS * 3} texel values",
-    (f"{BACK}.bsdf.reflectance.data",),  # a nested BSDF is named after its shape
-    textured=True,
-    patch_display=False,
-)
-CASES = (WALLS, BACK_TEXTURE)
+        if self.objective == "surface":  # the shapes keep their ids (no merged meshes)
+            return mi.load_file(str(SCENE), resx=str(sc.res), resy=str(sc.res), optimize=False)
+        return scene_with(sc.res, self.textured, self.views)
 
 
-def textured_scene(res: int):
+SURFACE_KEY = "light.emitter.radiance.value"
+SURFACE_START = 0.6  # the surface objective's start: this fraction of the lamp's radiance
+SURFACE_SHAPE = "floor"
+
+
+def cases(sc) -> tuple:
+    """The cases of scale ``sc``: the walls from each of ``view_counts``
+    views (the first from one: the case of the study's first round), the
+    texture from ``texture_views``, the surface objective."""
+    walls = ("red.reflectance.value", "green.reflectance.value", "white.reflectance.value")
+    out = [
+        Case(
+            "" if k == 1 else f"views{k}",
+            "the Cornell box's reflectances" + ("" if k == 1 else f" from {k} views"),
+            "the 9 reflectances",
+            walls,
+            textured=False,
+            patch_display=k == 1,
+            views=k,
+            aim={1: 1.0, 8: 3.0, 16: 5.0}.get(k, 1.0),
+        )
+        for k in sc.view_counts
+    ]
+    views = sc.texture_views
+    out.append(
+        Case(
+            "texture",
+            "the back wall's 4x4 texture" + ("" if views == 1 else f" from {views} views"),
+            f"the {TEXELS * TEXELS * 3} texel values",
+            (f"{BACK}.bsdf.reflectance.data",),  # a nested BSDF is named after its shape
+            textured=True,
+            patch_display=False,
+            views=views,
+        )
+    )
+    out.append(
+        Case(
+            "surface",
+            "the lamp's radiance from the floor (a surface objective)",
+            "the lamp's 3 radiance values",
+            (SURFACE_KEY,),
+            textured=False,
+            patch_display=False,
+            objective="surface",
+            aim=5.0,
+        )
+    )
+    return tuple(out)
+
+
+WALLS = cases(QUICK)[0]
+
+
+VIEW_STEP = 0.25  # the spacing of the views' origins (scene units; the box is 2 wide, the camera 3.9 away)
+
+
+def view_offsets(views: int) -> list:
+    """``(dx, dy)`` of the ``views`` sensors' origins from the scene's own
+    (the first, ``(0, 0)``): the points of a 5 x 5 grid of spacing
+    :data:`VIEW_STEP`, nearest first; every sensor looks at the scene's
+    target."""
+    grid = [(i, j) for i in range(-2, 3) for j in range(-2, 3)]
+    grid.sort(key=lambda p: (p[0] ** 2 + p[1] ** 2, np.arctan2(p[1], p[0])))
+    if views > len(grid):
+        from si_mitsuba.errors import StudyError
+
+        raise StudyError(f"view_offsets: at most {len(grid)} views, got {views}")
+    return [(VIEW_STEP * i, VIEW_STEP * j) for i, j in grid[:views]]
+
+
+def scene_with(res: int, textured: bool, views: int = 1):
+    """The Cornell box of :data:`SCENE` at ``res`` x ``res``, textured
+    (:func:`textured_scene`) or as in the file, seen by ``views`` sensors:
+    the file's, then copies at :func:`view_offsets`."""
+    import copy
+    import tempfile
+    import xml.etree.ElementTree as ET
+
+    import mitsuba as mi
+
+    import si_mitsuba  # noqa: F401  (registers the plugins the XML names)
+    from si_mitsuba.errors import StudyError
+
+    root = ET.parse(SCENE).getroot()
+    sensor = root.find("sensor")
+    lookat = None if sensor is None else sensor.find("transform/lookat")
+    if lookat is None:
+        raise StudyError(f"scene_with: {SCENE} has no <sensor> with a <lookat> to copy")
+    origin = [float(v) for v in lookat.get("origin").split(",")]
+    at = list(root).index(sensor)
+    for k, (dx, dy) in enumerate(view_offsets(views)[1:], start=1):
+        view = copy.deepcopy(sensor)
+        view.find("transform/lookat").set("origin", f"{origin[0] + dx:.4f}, {origin[1] + dy:.4f}, {origin[2]:.4f}")
+        root.insert(at + k, view)
+    with tempfile.TemporaryDirectory() as tmp:
+        if textured:
+            _texture_root(root, Path(tmp) / "back.exr")
+        return mi.load_string(ET.tostring(root, encoding="unicode"), resx=str(res), resy=str(res))
+
+
+def textured_scene(res: int, views: int = 1):
     """The Cornell box of :data:`SCENE` at ``res`` x ``res`` with the back
     wall's ``<ref id="white"/>`` replaced by its own diffuse BSDF
     (``back.bsdf`` in ``mi.traverse``) whose reflectance is the bitmap :data:`TEXTURE`
@@ -204,15 +318,18 @@ def textured_scene(res: int):
     be timed to. The XML is edited in memory (the file is shared with other
     studies), and the texture written to a temporary EXR for the loader,
     which reads it at load."""
-    import tempfile
+    return scene_with(res, True, views)
+
+
+def _texture_root(root, exr: Path) -> None:
+    """Edit the scene's XML ``root`` in place for :func:`textured_scene`,
+    the texture written to ``exr`` (read when the scene loads)."""
     import xml.etree.ElementTree as ET
 
     import mitsuba as mi
 
-    import si_mitsuba  # noqa: F401  (registers the plugins the XML names)
     from si_mitsuba.errors import StudyError
 
-    root = ET.parse(SCENE).getroot()
     for box in BOXES:
         shape = root.find(f"shape[@id='{box}']")
         if shape is None:
@@ -225,13 +342,10 @@ def textured_scene(res: int):
     back.remove(ref)
     bsdf = ET.SubElement(back, "bsdf", type="diffuse")
     texture = ET.SubElement(bsdf, "texture", type="bitmap", name="reflectance")
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "back.exr"
-        mi.Bitmap(TEXTURE).write(str(path))
-        ET.SubElement(texture, "string", name="filename", value=str(path))
-        ET.SubElement(texture, "string", name="filter_type", value="nearest")
-        ET.SubElement(texture, "boolean", name="raw", value="true")
-        return mi.load_string(ET.tostring(root, encoding="unicode"), resx=str(res), resy=str(res))
+    mi.Bitmap(TEXTURE).write(str(exr))
+    ET.SubElement(texture, "string", name="filename", value=str(exr))
+    ET.SubElement(texture, "string", name="filter_type", value="nearest")
+    ET.SubElement(texture, "boolean", name="raw", value="true")
 
 
 def back_wall_cells(integrator) -> int:
@@ -255,50 +369,98 @@ def _truth(scene, case: Case) -> np.ndarray:
     return _values(mi.traverse(scene), case.keys)
 
 
+def orthographic_floor(res: int) -> dict:
+    """The surface case's sensor for prb: orthographic, at y = 0.95 (below
+    the lamp at 0.99) looking down at the whole floor (y = -1)."""
+    import mitsuba as mi
+
+    return {
+        "type": "orthographic",
+        "near_clip": 0.001,
+        "far_clip": 10.0,
+        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0.95, 0], target=[0, -1, 0], up=[0, 0, -1]),
+        "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent"},
+    }
+
+
 def _target_piece(sc, case: Case):
     def compute(key, ckpt):
         import mitsuba as mi
 
         scene = case.scene(sc)
         path = mi.load_dict({"type": "path", "max_depth": -1})
-        image, seconds = timed(lambda: mi.render(scene, integrator=path, spp=sc.target_spp, seed=TARGET_SEED))
-        return {
-            "image": np.asarray(image, np.float32).tolist(),
-            "seconds": seconds,
-            "truth": _truth(scene, case).tolist(),
-        }
+        if case.objective == "surface":
+            from si_mitsuba import surface_radiance
+
+            sensor = mi.load_dict(orthographic_floor(sc.surface_res))
+            image, seconds = timed(
+                lambda: mi.render(scene, sensor=sensor, integrator=path, spp=sc.target_spp, seed=TARGET_SEED)
+            )
+            reference = mi.load_dict(integrator_dict("si", sc, sc.surface_patches, objective="surface"))
+            reference.step(scene, sc.surface_reference_steps)
+            floor = surface_radiance(scene, None, [SURFACE_SHAPE], integrator=reference).radiance
+            return {
+                "images": [np.asarray(image, np.float32).tolist()],
+                "floor": np.asarray(floor, np.float64).tolist(),
+                "seconds": seconds,
+                "truth": _truth(scene, case).tolist(),
+            }
+        images, seconds = [], 0.0
+        for k in range(case.views):
+            image, dt = timed(
+                lambda k=k: mi.render(scene, sensor=k, integrator=path, spp=sc.target_spp, seed=TARGET_SEED + k)
+            )
+            images.append(np.asarray(image, np.float32).tolist())
+            seconds += dt
+        return {"images": images, "seconds": seconds, "truth": _truth(scene, case).tolist()}
 
     return compute
 
 
-def integrator_dict(method: str, sc, patches: int | None = None, display: str | None = None) -> dict:
+def integrator_dict(
+    method: str, sc, patches: int | None = None, display: str | None = None, objective: str = "image"
+) -> dict:
     """The integrator of a run: ``prb`` (unbounded depth, Mitsuba's Russian
     roulette) or ``stochastic_iteration`` with ``patches`` and ``display``
-    (``nee``, the default, or the piecewise-constant ``patch``)."""
+    (``nee``, the default, or the piecewise-constant ``patch``); for the
+    surface objective with the scale's ``surface_*`` lines and steps."""
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
+    surface = objective == "surface"
     return si_integrator_dict(
         patches=int(patches),
-        lines=sc.lines,
+        lines=sc.surface_lines if surface else sc.lines,
         display=display or "nee",
-        adjoint_steps=sc.adjoint_steps,
-        render_steps=sc.render_steps,
+        adjoint_steps=sc.surface_adjoint_steps if surface else sc.adjoint_steps,
+        render_steps=sc.surface_render_steps if surface else sc.render_steps,
         sampler=sampler("pcg32", 0),
     )
 
 
-def run_settings(method: str, sc, patches: int | None = None, display: str | None = None) -> dict:
+def run_settings(method: str, sc, patches: int | None = None, display: str | None = None, case=None) -> dict:
     """A run piece's settings (its signature, :func:`si_mitsuba.study.runner.signature`):
-    the method, the display its record names (``None`` for prb) and the
-    integrator. Pieces stored before the record named its display (a
-    boolean ``gather``) have another signature, so they are recomputed."""
-    return {"method": method, "display": display, "integrator": integrator_dict(method, sc, patches, display)}
+    the method, the display its record names (``None`` for prb), the
+    integrator, and the case's views and objective. Pieces stored before the
+    record named its display (a boolean ``gather``) have another signature,
+    so they are recomputed."""
+    objective = "image" if case is None else case.objective
+    return {
+        "method": method,
+        "display": display,
+        "integrator": integrator_dict(method, sc, patches, display, objective),
+        "views": 1 if case is None else case.views,
+        "objective": objective,
+    }
 
 
-def _start(value):
-    """``value``'s type and shape, every number :data:`START`."""
+def _start(value, case: Case):
+    """``value``'s type and shape, every number :data:`START` (the surface
+    case: :data:`SURFACE_START` times its own)."""
     import mitsuba as mi
 
+    if case.objective == "surface":
+        return type(value)(*(float(SURFACE_START * v) for v in np.asarray(value, np.float64).ravel()))
     if isinstance(value, mi.TensorXf):
         return mi.TensorXf(np.full(value.shape, START, np.float32))
     return type(value)(START)
@@ -312,23 +474,31 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None):
         scene = case.scene(sc)
         truth = _truth(scene, case)
         params = mi.traverse(scene)
-        integrator = mi.load_dict(integrator_dict(method, sc, patches, display))
-        ref = mi.TensorXf(np.asarray(target, np.float32))
-        opt = mi.ad.Adam(lr=sc.lr)
+        integrator = mi.load_dict(integrator_dict(method, sc, patches, display, case.objective))
+        refs = [mi.TensorXf(np.asarray(image, np.float32)) for image in target["images"]]
+        opt = mi.ad.Adam(lr=case.lr(sc))
         for k in case.keys:
-            opt[k] = _start(params[k])
+            opt[k] = _start(params[k], case)
         params.update(opt)
         iterations = case.iterations(sc)
         seconds, errors, losses = [], [], []
+        loss_of = _surface_loss(scene, params, integrator, method, sc, target) if case.objective == "surface" else None
 
         def optimiser_step(i):
-            image = mi.render(scene, params, integrator=integrator, spp=sc.spp, seed=i, seed_grad=GRAD_SEED + i)
-            loss = dr.mean(dr.square(image - ref), axis=None)
+            if loss_of is not None:
+                loss = loss_of(i)
+            else:
+                loss = 0.0
+                for view, ref in enumerate(refs):  # one round: the views share the primal step
+                    image = mi.render(
+                        scene, params, integrator=integrator, sensor=view, spp=sc.spp, seed=i, seed_grad=GRAD_SEED + i
+                    )
+                    loss = loss + dr.mean(dr.square(image - ref), axis=None) / len(refs)
             dr.backward(loss)
-            opt.set_learning_rate(sc.lr * case.lr_decay(sc) ** (i / iterations))
+            opt.set_learning_rate(case.lr(sc) * case.lr_decay(sc) ** (i / iterations))
             opt.step()
             for k in case.keys:
-                opt[k] = dr.clip(opt[k], 1e-3, 0.999)
+                opt[k] = dr.maximum(opt[k], 0.0) if case.objective == "surface" else dr.clip(opt[k], 1e-3, 0.999)
             params.update(opt)
             dr.eval(loss, [params[k] for k in case.keys])
             return loss
@@ -343,6 +513,8 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None):
             "method": method,
             "patches": patches,
             "display": display,
+            "views": case.views,
+            "objective": case.objective,
             "step_seconds": seconds,
             "param_error": errors,
             "loss": losses,
@@ -355,6 +527,36 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None):
         return rec
 
     return compute
+
+
+def _surface_loss(scene, params, integrator, method: str, sc, target):
+    """``loss(i)`` of the surface case: for stochastic iteration the
+    area-weighted MSE of the floor's patch radiance against the reference
+    solution (``si_mitsuba.surface_radiance``, no camera); for prb the image
+    MSE through :func:`orthographic_floor` against path's image."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if method == "prb":
+        sensor = mi.load_dict(orthographic_floor(sc.surface_res))
+        ref = mi.TensorXf(np.asarray(target["images"][0], np.float32))
+
+        def image_loss(i):
+            image = mi.render(
+                scene, params, integrator=integrator, sensor=sensor, spp=sc.spp, seed=i, seed_grad=GRAD_SEED + i
+            )
+            return dr.mean(dr.square(image - ref), axis=None)
+
+        return image_loss
+    from si_mitsuba import surface_radiance
+
+    floor_target = mi.Color3f(np.asarray(target["floor"], np.float32))
+
+    def surface_loss(i):
+        floor = surface_radiance(scene, params, [SURFACE_SHAPE], integrator=integrator)
+        return dr.sum(floor.area * dr.square(floor.radiance - floor_target), axis=None) / dr.sum(floor.area)
+
+    return surface_loss
 
 
 def time_to(threshold: float, run: dict, first: bool = False, stay: bool = True) -> tuple[float, int | None]:
@@ -385,7 +587,7 @@ def _label(key: str, run: dict) -> str:
 
 # ------------------------------------------------------------ the study
 def study(out: Path, sc, progress: bool = True) -> list[Section]:
-    """One section per case (:data:`CASES`): its target, its runs, a figure,
+    """One section per case (:func:`cases`): its target, its runs, a figure,
     a table and findings; both cases' summaries in ``summary.json``."""
     import si_mitsuba  # noqa: F401
     from si_mitsuba.study.output import write_json
@@ -393,7 +595,7 @@ def study(out: Path, sc, progress: bool = True) -> list[Section]:
     sc = InverseScale.of(sc)
     out = Path(out)
     sections, summary = [], {"scale": sc.as_dict(), "cases": {}}
-    for case in CASES:
+    for case in cases(sc):
         section, summary["cases"][case.name or "walls"] = _case_study(out, sc, case, progress)
         sections.append(section)
     write_json(out / "summary.json", summary)
@@ -417,16 +619,24 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         desc=f"inverse ({name}): target",
         progress=progress,
         scale=sc,
-        settings={case.key("target"): {"integrator": "path", "seed": TARGET_SEED, "case": name}},
+        settings={
+            case.key("target"): {
+                "integrator": "path",
+                "seed": TARGET_SEED,
+                "case": name,
+                "views": case.views,
+                "objective": case.objective,
+            }
+        },
     )[case.key("target")]
-    pieces = {case.key("prb"): _run_piece(sc, case, target["image"], "prb")}
-    settings = {case.key("prb"): run_settings("prb", sc)}
+    pieces = {case.key("prb"): _run_piece(sc, case, target, "prb")}
+    settings = {case.key("prb"): run_settings("prb", sc, case=case)}
     for i, p in enumerate(case.patches(sc)):
         for display in ("nee", "patch") if i == 0 and case.patch_display else ("nee",):
             # (the patch display's file keeps the name of the old records, which a rerun recomputes)
             key = case.key(f"si_p{p}" + ("" if display == "nee" else "_nogather"))
-            pieces[key] = _run_piece(sc, case, target["image"], "si", p, display)
-            settings[key] = run_settings("si", sc, p, display)
+            pieces[key] = _run_piece(sc, case, target, "si", p, display)
+            settings[key] = run_settings("si", sc, p, display, case=case)
     runs = run_pieces(
         out / "pieces", pieces, desc=f"inverse ({name}): runs", progress=progress, scale=sc, settings=settings
     )
@@ -442,7 +652,7 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         ax2.semilogy(t, run["loss"], style, color=color, label=_label(key, run))
     ax1.axhline(THRESHOLD, color="grey", lw=0.8, ls=":")
     ax1.set_ylabel(f"parameter error (relative L1 of {case.unknowns})")
-    ax2.set_ylabel("image loss (MSE against the path target)")
+    ax2.set_ylabel("loss (MSE against the target)")
     for ax in (ax1, ax2):
         ax.set_xlabel("wall time, s (first step excluded)")
         ax.grid(True, which="both", alpha=0.3)
@@ -522,19 +732,44 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
                 "neighbouring texels (a blur the display's indirect light carries)."
             )
         )
+    elif case.objective == "surface":
+        what = (
+            "Lighting design: the lamp's radiance (3 numbers) recovered from the floor's radiance, stochastic "
+            "iteration by a surface objective (si_mitsuba.surface_radiance: the area-weighted MSE of the floor's "
+            f"patch radiance against its solution at the true radiance, {sc.surface_reference_steps} steps; "
+            "no camera), prb as its user would, through an orthographic view of the floor "
+            f"({sc.surface_res}x{sc.surface_res}) against a path-traced image of it "
+        )
+        patches_text = ""
     else:
         what = f"Inverse rendering of the Cornell box's three diffuse colours (red, green, white: {case.unknowns[4:]}) "
         patches_text = (
-            " The patch display shows each patch's mean radiance as a constant: its image differs from the "
-            "path-traced one, and the colours that fit it best are off the scene's by the floor the dashed "
-            "curve shows."
+            (
+                " The patch display shows each patch's mean radiance as a constant: its image differs from the "
+                "path-traced one, and the colours that fit it best are off the scene's by the floor the dashed "
+                "curve shows."
+            )
+            if case.patch_display
+            else ""
         )
+    if case.views > 1:
+        what += (
+            f"from {case.views} views (the scene's sensor and {case.views - 1} copies moved around it, "
+            f"{VIEW_STEP} apart; the loss the mean of the views' image MSEs, one dr.backward per optimiser step; "
+            "stochastic iteration's views share one primal step and their adjoints the adjoint steps) "
+        )
+    surface = case.objective == "surface"
+    lines = sc.surface_lines if surface else sc.lines
+    render_steps = sc.surface_render_steps if surface else sc.render_steps
+    adjoint_steps = sc.surface_adjoint_steps if surface else sc.adjoint_steps
+    start = f"from {SURFACE_START} x the true radiance" if surface else f"from every unknown at {START}"
+    clip = "values kept >= 0" if surface else "values clipped to [0.001, 0.999]"
     text = (
-        what + f"from a path-traced target ({sc.res}x{sc.res}, {sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
-        f"(lr {sc.lr}, decayed by {case.lr_decay(sc)} over {iterations} steps, values clipped to [0.001, 0.999]) "
-        f"on the image MSE at {sc.spp} spp per step, from every unknown at {START}. Stochastic iteration: "
-        f"{sc.lines}x{sc.lines} lines x 6 directions, {sc.render_steps} primal step(s) per optimiser step "
-        f"(the mean warm-starts from the current iterate), {sc.adjoint_steps} adjoint steps, the default "
+        what + f"from a path-traced target ({sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
+        f"(lr {case.lr(sc)}, decayed by {case.lr_decay(sc)} over {iterations} steps, {clip}) "
+        f"at {sc.spp} spp per step ({sc.res}x{sc.res} images), {start}. Stochastic iteration: "
+        f"{lines}x{lines} lines x 6 directions, {render_steps} primal step(s) per optimiser step "
+        f"(the mean warm-starts from the current iterate), {adjoint_steps} adjoint steps, the default "
         f"display (nee); prb: max_depth -1. "
         f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
         f"process, so their ratio is of one run on one machine." + patches_text
@@ -576,12 +811,12 @@ def findings(runs: dict, case: Case = WALLS) -> list[Finding]:
         )
         if not n_prb:
             verdict = "confirmed (prb did not reach the threshold)"
-        elif ratio >= 5:
-            verdict = f"confirmed: {ratio:.1f}x faster (aim: 5x)"
+        elif ratio >= case.aim:
+            verdict = f"confirmed: {ratio:.1f}x faster (aim: {case.aim:g}x)"
         elif ratio > 1:
-            verdict = f"partly: {ratio:.1f}x faster, short of the 5x aim"
+            verdict = f"partly: {ratio:.1f}x faster, short of the {case.aim:g}x aim"
         else:
-            verdict = f"not confirmed: prb {1 / ratio:.1f}x faster"
+            verdict = f"not confirmed: prb {1 / ratio:.1f}x faster (aim: {case.aim:g}x)"
     else:
         measured = (
             f"no stochastic-iteration run stayed at or below {THRESHOLD:.0%} (final errors "

@@ -1,5 +1,6 @@
-"""The inverse-rendering study (experiments/inverse.py) at a tiny scale, both
-cases (the walls' colours, the back wall's texture): it writes its pieces,
+"""The inverse-rendering study (experiments/inverse.py) at a tiny scale, every
+case (the walls' colours from one and two views, the back wall's texture from
+two, the lamp from the floor by a surface objective): it writes its pieces,
 figures and summary, its tables and findings, and reuses its pieces when run
 again."""
 
@@ -26,6 +27,15 @@ TINY = dict(
     texture_iterations=6,
     texture_lr_decay=0.5,
     texture_patches=(128,),
+    view_counts=(1, 2),
+    texture_views=2,
+    surface_iterations=4,
+    surface_patches=64,
+    surface_lines=16,
+    surface_render_steps=2,
+    surface_adjoint_steps=2,
+    surface_reference_steps=20,
+    surface_res=8,
 )
 
 
@@ -39,10 +49,32 @@ def test_writes_pieces_figure_table_and_findings(tiny_run):
     out, sections = tiny_run
     pieces = sorted(p.name for p in (out / "pieces").glob("*.json"))
     walls = ["target.json", "prb.json", "si_p128.json", "si_p128_nogather.json"]
-    assert pieces == sorted(walls + ["texture_target.json", "texture_prb.json", "texture_si_p128.json"])
-    for name in ("inverse_error.png", "inverse_texture_error.png", "summary.json"):
+    views = ["views2_target.json", "views2_prb.json", "views2_si_p128.json"]
+    texture = ["texture_target.json", "texture_prb.json", "texture_si_p128.json"]
+    surface = ["surface_target.json", "surface_prb.json", "surface_si_p64.json"]
+    assert pieces == sorted(walls + views + texture + surface)
+    for name in (
+        "inverse_error.png",
+        "inverse_views2_error.png",
+        "inverse_texture_error.png",
+        "inverse_surface_error.png",
+        "summary.json",
+    ):
         assert (out / name).stat().st_size > 0, name
-    section, texture = sections
+    assert [s.title for s in sections] == [
+        "Inverse rendering: the Cornell box's reflectances, stochastic iteration against prb",
+        "Inverse rendering: the Cornell box's reflectances from 2 views, stochastic iteration against prb",
+        "Inverse rendering: the back wall's 4x4 texture from 2 views, stochastic iteration against prb",
+        "Inverse rendering: the lamp's radiance from the floor (a surface objective), stochastic iteration against prb",
+    ]
+    for extra in sections[1], sections[3]:
+        rows = extra.tables[0].rows
+        assert [r[0] for r in rows][0] == "prb" and len(rows) == 2, rows
+        for r in rows:
+            assert r[1] > 0 and r[2] > 0 and 0 <= r[7] < 1 and math.isfinite(r[9]), r
+        assert extra.findings[0].measured and extra.findings[0].verdict
+    assert "from 2 views" in sections[1].text and "orthographic" in sections[3].text
+    section, _, texture, _ = sections
     assert section.figures and all(Path(f.path).is_file() and f.caption for f in section.figures)
     rows = section.tables[0].rows
     labels = [r[0] for r in rows]
@@ -60,7 +92,7 @@ def test_writes_pieces_figure_table_and_findings(tiny_run):
     for r in rows:
         assert r[1] > 0 and r[2] > 0 and 0 <= r[7] < 1 and math.isfinite(r[9]), r
     assert [f.claim for f in texture.findings] == [
-        "Stochastic iteration's gradients recover the back wall's 4x4 texture faster than prb"
+        "Stochastic iteration's gradients recover the back wall's 4x4 texture from 2 views faster than prb"
     ]
     assert texture.findings[0].measured and texture.findings[0].verdict
     assert "every patch lies inside one texel" in texture.text
@@ -101,7 +133,7 @@ def test_textured_scene():
 
     scene = inverse.textured_scene(8)
     params = mi.traverse(scene)
-    (key,) = inverse.BACK_TEXTURE.keys
+    (key,) = inverse.cases(inverse.scale(False))[-2].keys
     np.testing.assert_array_equal(np.asarray(params[key]), inverse.TEXTURE)
     assert len(np.unique(inverse.TEXTURE.reshape(-1, 3), axis=0)) == 16
     assert 0.2 <= inverse.TEXTURE.min() and inverse.TEXTURE.max() <= 0.8
@@ -117,6 +149,33 @@ def test_textured_scene():
 
     boxes = 6 * 0.6**2 + 2 * (0.6 * 0.6 + 2 * 0.6 * 1.22)  # the small box 0.6^3, the large 0.6 x 1.22 x 0.6
     assert area(base_scene) - area(scene) == pytest.approx(boxes, rel=1e-5)
+
+
+def test_views_and_surface_runs_move_toward_the_truth(tiny_run):
+    out, _ = tiny_run
+    from si_mitsuba.study.output import read_json
+
+    target = read_json(out / "pieces" / "views2_target.json")
+    assert len(target["images"]) == 2 and np.asarray(target["images"]).shape == (2, 16, 16, 3)
+    # the two views see the box from different places
+    assert not np.allclose(target["images"][0], target["images"][1])
+    for name in ("views2_prb", "views2_si_p128"):
+        run = read_json(out / "pieces" / f"{name}.json")
+        assert run["views"] == 2 and run["param_error"][-1] < run["param_error"][0] < 0.77, run["param_error"]
+    surface = read_json(out / "pieces" / "surface_target.json")
+    assert np.asarray(surface["floor"]).shape[0] == 3 and np.all(np.asarray(surface["floor"]) > 0)
+    for name in ("surface_prb", "surface_si_p64"):
+        run = read_json(out / "pieces" / f"{name}.json")
+        # from 0.6 x the truth: the error is 0.4 before the first step, and every gradient's sign is clear
+        assert run["objective"] == "surface" and run["param_error"][-1] < run["param_error"][0] < 0.4, run
+
+
+def test_view_offsets():
+    offsets = inverse.view_offsets(16)
+    assert offsets[0] == (0.0, 0.0) and len(set(offsets)) == 16
+    assert max(np.hypot(*o) for o in offsets) <= 2 * np.sqrt(2) * inverse.VIEW_STEP
+    with pytest.raises(ValueError, match="at most 25 views"):
+        inverse.view_offsets(26)
 
 
 def test_pieces_are_reused(tiny_run):
