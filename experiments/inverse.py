@@ -87,7 +87,8 @@ class InverseScale(Scale):
     ``lr_decay``, ``patches``, the first also run with the ``patch``
     display; ``texture``: ``texture_iterations``, ``texture_lr_decay``,
     ``texture_patches``); the numbers of views of the walls' cases
-    (``view_counts``) and of the texture's (``texture_views``); and the
+    (``view_counts``) and of the texture's (``texture_views``), and the spp
+    per view of a case of several (``views_spp``); and the
     surface objective's (``surface_*``: Adam steps and learning rate,
     patches, lines, primal and adjoint steps per optimiser step, the steps
     of the floor's reference solution, prb's orthographic image size)."""
@@ -106,6 +107,7 @@ class InverseScale(Scale):
     texture_patches: tuple
     render_steps: int = 1
     view_counts: tuple = (1, 4, 8, 16)
+    views_spp: int = 1
     texture_views: int = 8
     surface_iterations: int = 80
     surface_lr: float = 0.5
@@ -118,9 +120,9 @@ class InverseScale(Scale):
 
 
 QUICK = InverseScale(
-    res=32,
+    res=64,
     spp=4,
-    iterations=100,
+    iterations=150,
     lr=0.05,
     lr_decay=0.1,
     target_spp=1024,
@@ -128,13 +130,13 @@ QUICK = InverseScale(
     lines=32,
     adjoint_steps=2,
     render_steps=4,
-    texture_iterations=100,
+    texture_iterations=150,
     # The texture's error levels off near 2 % for stochastic iteration (prb's near 0.5 %), so its
     # runs end at a tenth of the walls' last rate: at 0.1 stochastic iteration's noise keeps it at 3 %.
     texture_lr_decay=0.01,
     # 648 patches: the back wall's triangles cut 8 x 8, on the texel grid (back_wall_cells)
     texture_patches=(700,),
-    surface_iterations=60,
+    surface_iterations=40,
 )
 FULL = InverseScale(
     res=128,
@@ -150,6 +152,7 @@ FULL = InverseScale(
     texture_iterations=400,
     texture_lr_decay=0.01,
     texture_patches=(700, 2600),  # 648 and 2578 patches: 8 x 8 and 16 x 16, on the texel grid
+    views_spp=4,
     surface_iterations=200,
 )
 
@@ -481,6 +484,7 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None):
             opt[k] = _start(params[k], case)
         params.update(opt)
         iterations = case.iterations(sc)
+        spp = sc.spp if case.views == 1 else sc.views_spp
         seconds, errors, losses = [], [], []
         loss_of = _surface_loss(scene, params, integrator, method, sc, target) if case.objective == "surface" else None
 
@@ -491,7 +495,7 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None):
                 loss = 0.0
                 for view, ref in enumerate(refs):  # one round: the views share the primal step
                     image = mi.render(
-                        scene, params, integrator=integrator, sensor=view, spp=sc.spp, seed=i, seed_grad=GRAD_SEED + i
+                        scene, params, integrator=integrator, sensor=view, spp=spp, seed=i, seed_grad=GRAD_SEED + i
                     )
                     loss = loss + dr.mean(dr.square(image - ref), axis=None) / len(refs)
             dr.backward(loss)
@@ -767,7 +771,8 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
     text = (
         what + f"from a path-traced target ({sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
         f"(lr {case.lr(sc)}, decayed by {case.lr_decay(sc)} over {iterations} steps, {clip}) "
-        f"at {sc.spp} spp per step ({sc.res}x{sc.res} images), {start}. Stochastic iteration: "
+        f"at {sc.spp if case.views == 1 else sc.views_spp} spp per step and view ({sc.res}x{sc.res} images), "
+        f"{start}. Stochastic iteration: "
         f"{lines}x{lines} lines x 6 directions, {render_steps} primal step(s) per optimiser step "
         f"(the mean warm-starts from the current iterate), {adjoint_steps} adjoint steps, the default "
         f"display (nee); prb: max_depth -1. "
