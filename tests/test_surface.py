@@ -168,7 +168,7 @@ def test_warm_started_adjoint_is_unbiased_where_a_cold_start_is_not(warm):
     params.update()
     integ.step(scene, 99)
     grads = []
-    for i in range(40):
+    for _ in range(40):
         if not warm and integ.gradients is not None:
             integ.gradients.adjoint.clear()
         s = surface_radiance(scene, params, ["furnace"], integrator=integ)

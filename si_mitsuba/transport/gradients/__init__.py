@@ -3,4 +3,6 @@
 ``adjoint.py``  the adjoint and tangent iterations of the fixed point, the
                 transposed line walk, what can be differentiated, and the two
                 derivative passes of ``mi.render`` (``Gradients``)
+``surface.py``  objectives on surfaces: ``surface_radiance``, the patch radiance
+                of named shapes as a differentiable array (no camera)
 """
