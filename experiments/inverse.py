@@ -87,8 +87,9 @@ class InverseScale(Scale):
     ``lr_decay``, ``patches``, the first also run with the ``patch``
     display; ``texture``: ``texture_iterations``, ``texture_lr_decay``,
     ``texture_patches``); the numbers of views of the walls' cases
-    (``view_counts``) and of the texture's (``texture_views``), and the spp
-    per view of a case of several (``views_spp``); and the
+    (``view_counts``) and of the texture's (``texture_views``), the spp
+    per view of a case of several (``views_spp``) and of its targets
+    (``views_target_spp``, 0: ``target_spp``); and the
     surface objective's (``surface_*``: Adam steps and learning rate,
     patches, lines, primal and adjoint steps per optimiser step, the steps
     of the floor's reference solution, prb's orthographic image size)."""
@@ -108,6 +109,7 @@ class InverseScale(Scale):
     render_steps: int = 1
     view_counts: tuple = (1, 4, 8, 16)
     views_spp: int = 1
+    views_target_spp: int = 0  # 0: target_spp
     texture_views: int = 8
     surface_iterations: int = 80
     surface_lr: float = 0.5
@@ -136,6 +138,9 @@ QUICK = InverseScale(
     texture_lr_decay=0.01,
     # 648 patches: the back wall's triangles cut 8 x 8, on the texel grid (back_wall_cells)
     texture_patches=(700,),
+    # The quick scale's views: 1 and 8 (4 and 16 at the full scale), their targets at 256 spp a view.
+    view_counts=(1, 8),
+    views_target_spp=256,
     surface_iterations=40,
 )
 FULL = InverseScale(
@@ -410,10 +415,9 @@ def _target_piece(sc, case: Case):
                 "truth": _truth(scene, case).tolist(),
             }
         images, seconds = [], 0.0
+        spp = sc.target_spp if case.views == 1 or not sc.views_target_spp else sc.views_target_spp
         for k in range(case.views):
-            image, dt = timed(
-                lambda k=k: mi.render(scene, sensor=k, integrator=path, spp=sc.target_spp, seed=TARGET_SEED + k)
-            )
+            image, dt = timed(lambda k=k: mi.render(scene, sensor=k, integrator=path, spp=spp, seed=TARGET_SEED + k))
             images.append(np.asarray(image, np.float32).tolist())
             seconds += dt
         return {"images": images, "seconds": seconds, "truth": _truth(scene, case).tolist()}
@@ -763,13 +767,14 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
             "stochastic iteration's views share one primal step and their adjoints the adjoint steps) "
         )
     surface = case.objective == "surface"
+    target_spp = sc.target_spp if case.views == 1 or not sc.views_target_spp else sc.views_target_spp
     lines = sc.surface_lines if surface else sc.lines
     render_steps = sc.surface_render_steps if surface else sc.render_steps
     adjoint_steps = sc.surface_adjoint_steps if surface else sc.adjoint_steps
     start = f"from {SURFACE_START} x the true radiance" if surface else f"from every unknown at {START}"
     clip = "values kept >= 0" if surface else "values clipped to [0.001, 0.999]"
     text = (
-        what + f"from a path-traced target ({sc.target_spp} spp, max_depth -1), by mi.ad.Adam "
+        what + f"from a path-traced target ({target_spp} spp a view, max_depth -1), by mi.ad.Adam "
         f"(lr {case.lr(sc)}, decayed by {case.lr_decay(sc)} over {iterations} steps, {clip}) "
         f"at {sc.spp if case.views == 1 else sc.views_spp} spp per step and view ({sc.res}x{sc.res} images), "
         f"{start}. Stochastic iteration: "
