@@ -17,7 +17,13 @@ one: computed once, when the atlas is built, and held by it.
 
 :func:`shape_name` and :func:`shape_label` name a shape as the user finds
 it in the scene's XML: its id, else its file, type, BSDF and place (a mesh
-Mitsuba merged by its parts' files).
+Mitsuba merged by its parts' files); :func:`member_label` a shape of a
+shape group with its group and the instance that places it.
+
+:class:`ShapeSlots` numbers the surfaces a hit can be on: the scene's
+shapes, then the shapes of every instance's group, instance by instance
+(a hit on an instance reports the shape's index within its group), so that
+tables indexed by shape give each instance entries of its own.
 """
 
 from __future__ import annotations
@@ -200,6 +206,132 @@ def shape_kind(shape) -> str:
         if kind.endswith(suffix) and kind != suffix:
             kind = kind[: -len(suffix)]
     return kind.lower()
+
+
+# ------------------------------------------------------------ instances
+def group_members(scene: mi.Scene) -> dict:
+    """``{group id: its shapes}`` of every shape group of the scene, each in
+    the group's own order (the order Mitsuba gives them in its ray tracing
+    scene, so the ``k``-th is the one a hit on an instance of the group
+    reports as ``pi.shape_index = k``): a group has no accessor for its
+    shapes, and ``mi.traverse`` visits them in that order."""
+    params = mi.traverse(scene)
+    groups = {}
+    for _, _, node, _ in params.properties.values():
+        parent = params.hierarchy.get(node, (None, 0))[0]
+        if isinstance(node, mi.Shape) and parent is not None and parent.class_name().startswith("ShapeGroup"):
+            groups.setdefault(parent.id(), {}).setdefault(id(node), node)
+    return {group: list(members.values()) for group, members in groups.items()}
+
+
+def member_label(instance, member) -> str:
+    """How messages name the shape ``member`` of a shape group as the
+    instance ``instance`` places it: the shape, its group and the instance."""
+    placed = f"instance '{instance.id()}'" if instance.id() else shape_label(instance)
+    return f"{shape_label(member)} in shape group '{plugin_name(instance)}', as placed by {placed}"
+
+
+def registry_id(shape) -> int:
+    """The Dr.Jit registry id of ``shape``: what a ``mi.ShapePtr`` holding it
+    reads as, reinterpreted as an integer (0 is no shape)."""
+    return int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0])
+
+
+@dataclass(frozen=True)
+class InstanceSlot:
+    """One shape of a shape group as one instance places it."""
+
+    slot: int  # its slot (ShapeSlots.of)
+    instance: object  # the Instance shape (a shape of the scene)
+    instance_index: int  # the instance's index into scene.shapes()
+    member: object  # the group's shape
+    member_index: int  # its index in the group (a hit's pi.shape_index)
+
+    @property
+    def label(self) -> str:
+        """How messages name it (:func:`member_label`)."""
+        return member_label(self.instance, self.member)
+
+    @property
+    def name(self) -> str:
+        """A short name (a record's ``name``): the instance's and the shape's."""
+        return f"{shape_name(self.instance)} / {shape_name(self.member)}"
+
+
+class ShapeSlots:
+    """The surfaces a hit can be on, numbered: slot ``i < len(scene.shapes())``
+    is the scene's shape ``i``; then every instance's group members follow,
+    instance by instance (:class:`InstanceSlot`), one slot each, so that the
+    same group instanced twice has two sets of slots.
+
+    On Mitsuba 3.9.1 (LLVM, Embree) a hit on an instance reports
+    ``pi.instance`` = the instance, ``pi.shape`` = None and
+    ``pi.shape_index`` = the hit shape's index *within its group* (not into
+    ``scene.shapes()``), ``pi.prim_index`` its triangle within that shape.
+    On OptiX (``cuda_*`` variants) ``pi.shape_index`` is always 0 and
+    ``pi.shape`` is the hit shape (a group's member on an instance): so
+    :meth:`of` reads no index from the hit, only registry ids: the hit
+    shape's (a table to its slot, or to its index within its group) and the
+    instance's (a table to its first slot)."""
+
+    def __init__(self, scene: mi.Scene):
+        shapes = scene.shapes()
+        self.shape_count = len(shapes)
+        self.instances = []
+        bases = {}
+        slot = self.shape_count
+        groups = group_members(scene) if any(is_instance(shape) for shape in shapes) else {}
+        for index, shape in enumerate(shapes):
+            if not is_instance(shape):
+                continue
+            group = plugin_name(shape)
+            members = groups.get(group, [])
+            found = sum(int(m.primitive_count()) for m in members)
+            # (the group's count as the instance prints it: its primitive_count() reads 1)
+            counted = re.search(r"prim_count = (\d+)", str(shape))
+            expected = int(counted.group(1)) if counted else found
+            if found != expected:
+                raise TransportError(
+                    f"{shape_label(shape)}: of the {expected} primitives of its shape group "
+                    f"'{group}', only {found} were found among the group's shapes; give the group an id of its own "
+                    '(<shape type="shapegroup" id="...">) or flatten it into plain shapes'
+                )
+            bases[registry_id(shape)] = slot
+            for k, member in enumerate(members):
+                self.instances.append(InstanceSlot(slot + k, shape, index, member, k))
+            slot += len(members)
+        self.count = slot
+        # Registry id of a shape -> its slot (the scene's shapes), or its index
+        # within its group (the members of a group).
+        local = {registry_id(shape): index for index, shape in enumerate(shapes)}
+        for member in self.instances:
+            local[registry_id(member.member)] = member.member_index
+        table = np.zeros(max(local, default=0) + 1, np.uint32)
+        for rid, index in local.items():
+            table[rid] = index
+        self._local = mi.UInt32(table)
+        dr.make_opaque(self._local)
+        self._base = None
+        if bases:
+            table = np.zeros(max(bases) + 1, np.uint32)
+            for rid, base in bases.items():
+                table[rid] = base
+            self._base = mi.UInt32(table)
+            dr.make_opaque(self._base)
+
+    def of(self, pi: mi.PreliminaryIntersection3f, active) -> mi.UInt32:
+        """The slot of each hit (0 where ``active`` is False)."""
+        active = mi.Bool(active)
+        rid = dr.reinterpret_array(mi.UInt32, pi.shape)
+        # (Embree reports no shape on an instance's hit, but its index in the group)
+        plain = dr.select(rid != 0, dr.gather(mi.UInt32, self._local, rid, active & (rid != 0)), pi.shape_index)
+        plain = dr.select(active, plain, 0)
+        if self._base is None:
+            return plain
+        rid = dr.reinterpret_array(mi.UInt32, pi.instance)
+        on_instance = active & (rid != 0)
+        base = dr.gather(mi.UInt32, self._base, rid, on_instance)
+        return dr.select(on_instance, base + pi.shape_index, plain)
 
 
 # ------------------------------------------------------------ its extent
