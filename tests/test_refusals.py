@@ -268,8 +268,8 @@ _CHROME = '<bsdf type="diffuse" id="chrome"><spectrum name="reflectance" value="
             # A shape of a group: named with its group and the instance that places it.
             "instance",
             r"ply shape from file 'a.ply' \(no id, BSDF 'chrome', around \(0.5, 0.5, 0\)\) in shape group "
-            r"'group', as placed by instance of shape group 'group' \(no id, around \(0.5, 0.5, 0\)\): BSDF "
-            r"'chrome' of type RoughConductor is not diffuse .*give the shape a diffuse BSDF",
+            r"'group', as placed by instance of shape group 'group' \(no id, around \(0.5, 0.5, 0\)\): "
+            r"reflectance above 1",
         ),
         (
             "curve in a group",
