@@ -227,7 +227,10 @@ def test_a_resumed_run_steps_as_an_unbroken_one(tmp_path):
     scene = mi.load_file(str(SCENES / "cornell_box.xml"))
 
     def integ():
-        return mi.load_dict({"type": "stochastic_iteration", "patches": 64, "lines": 16, "directions": 2})
+        # (control optimal: auto is off from the start on an open scene)
+        return mi.load_dict(
+            {"type": "stochastic_iteration", "patches": 64, "lines": 16, "directions": 2, "control": "optimal"}
+        )
 
     whole = integ()
     whole.step(scene, 41)
@@ -251,7 +254,9 @@ def test_the_control_switches_itself_off_where_it_does_not_pay():
     cases = {"furnace": (mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9"), False)}
     cases["cornell"] = (mi.load_file(str(SCENES / "cornell_box.xml")), True)
     for name, (scene, off) in cases.items():
-        integ = mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 16, "directions": 3})
+        integ = mi.load_dict(
+            {"type": "stochastic_iteration", "patches": 128, "lines": 16, "directions": 3, "control": "optimal"}
+        )
         integ.step(scene, 63)
         assert integ.operator.decision is None and not integ.operator.off
         integ.step(scene, 2)
@@ -261,3 +266,21 @@ def test_the_control_switches_itself_off_where_it_does_not_pay():
         s1, s2 = _sampler(5), _sampler(5)
         L = mi.Color3f(op.atlas.emission)
         assert np.array_equal(np.asarray(op.apply(L, s1)[0]), np.asarray(op.inner.apply(L, s2)[0]))
+
+
+def test_auto_is_off_from_the_start_on_an_open_scene():
+    # The open Cornell box: auto's survey finds openings, so the control is off before its first
+    # step (its pooled weight would add noise of the mean radiance's scale to the dim patches),
+    # and the steps are the plain operator's, one for one; the closed furnace keeps it.
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"))
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 16, "directions": 3})
+    integ.step(scene, 1)
+    op = integ.operator
+    assert isinstance(op, ControlVariate) and op.off and op.decision["open_patches"] > 0
+    s1, s2 = _sampler(5), _sampler(5)
+    L = mi.Color3f(op.atlas.emission)
+    assert np.array_equal(np.asarray(op.apply(L, s1)[0]), np.asarray(op.inner.apply(L, s2)[0]))
+    furnace = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.9")
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 16, "directions": 3})
+    integ.step(furnace, 1)
+    assert isinstance(integ.operator, ControlVariate) and not integ.operator.off

@@ -40,7 +40,9 @@ def resolve_control(control: str, strategy: str, atlas: PatchAtlas, volume) -> s
     """The control a setting ``control`` gives on this scene: ``auto`` is
     ``optimal`` with strategy ``directions`` on a scene without a medium and
     without delta surfaces (where its escape rays and weight are exact), else
-    ``none``; the other values are themselves."""
+    ``none`` (and :class:`ControlVariate` turns ``auto``'s off before the
+    first step where its survey finds the scene open); the other values are
+    themselves."""
     check_choice(control, "parameter control", CONTROLS)
     if control != "auto":
         return control
@@ -82,7 +84,7 @@ def make_operator(
     values raise a ``ValueError`` naming the parameter.
     """
     check_choice(strategy, "parameter strategy", STRATEGIES)
-    control = resolve_control(control, strategy, atlas, volume)
+    requested, control = control, resolve_control(control, strategy, atlas, volume)
     _refuse_delta(strategy, atlas, volume, control)
     if volume is not None:
         _refuse_in_media(strategy)
@@ -96,7 +98,7 @@ def make_operator(
     if strategy == "directions":
         kind = RandomDirections if atlas.delta is None else DeltaDirections
         op = kind(scene, atlas, lines, directions, offset)
-        return op if control == "none" else ControlVariate(op, control)
+        return op if control == "none" else ControlVariate(op, control, closed_only=requested == "auto")
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
     return Combined(

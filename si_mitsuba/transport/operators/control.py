@@ -160,8 +160,11 @@ class ControlVariate:
 
     pairs = True
 
-    def __init__(self, directions, mode: str = "optimal", rays: int = ESCAPE_RAYS, seed: int = SEED):
+    def __init__(
+        self, directions, mode: str = "optimal", rays: int = ESCAPE_RAYS, seed: int = SEED, closed_only: bool = False
+    ):
         self.inner = directions
+        self.closed_only = bool(closed_only)  # (control = auto) off from the start where the survey finds an opening
         self.atlas = directions.atlas
         self.mode = check_choice(mode, "ControlVariate: mode", MODES)
         self.rays = check_int(rays, "ControlVariate: rays per patch and step", 1)
@@ -188,6 +191,12 @@ class ControlVariate:
         self.off = False  # switched off for good by the decision (DECIDE_AT)
         self.decision = None  # what the decision saw (a diagnostic)
         self.settled = False  # decided: the weight (or off) stays, the sums stop
+        if self.closed_only and self.open.size:
+            # An open scene: the pooled weight, fitted to the bright patches, adds to the dim ones a
+            # noise of the scale of the mean radiance (their means can go below 0), and the decision
+            # turned it off on every open scene measured: off before any step.
+            self.off = self.settled = True
+            self.decision = {"removed_share": None, "cost": None, "off": True, "open_patches": int(self.open.size)}
         dr.eval(self._weights, *self._sums)
 
     def state(self) -> tuple[dict, np.ndarray]:
