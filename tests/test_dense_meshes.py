@@ -217,6 +217,23 @@ def test_sampling_a_group_picks_its_triangles_by_area(sphere_obj):
     assert np.all(np.abs(observed - expected) < 5 * sigma)
 
 
+def test_a_group_locates_its_corners(sphere_obj):
+    # The corners of the unit triangle (s, t) that a texture's strata reach: Mitsuba's inverse warp
+    # divides by 1 - s, so s = 1 gave 0 / 0 and a NaN point (Mitsuba's bsdf_spheres scenes with a
+    # wood.jpg sphere were refused for a NaN reflectance); every corner lands on the group's members.
+    obj, _, _ = sphere_obj
+    atlas = build_atlas(outside_scene(obj), patches=1024, first_shot=False)
+    members, _ = atlas.patch_triangles()
+    groups = np.flatnonzero(members[:, 1] >= 2)
+    s = np.tile(np.array([0.0, 1.0, 0.0, 0.5, 1.0], np.float32), groups.size)
+    t = np.tile(np.array([0.0, 0.0, 1.0, 0.5, 0.0], np.float32), groups.size)
+    patch = mi.UInt32(np.repeat(groups, 5))
+    point = atlas.locate(patch, mi.Float(s), mi.Float(t))
+    p = np.asarray(point.p, np.float64)
+    assert groups.size > 10 and np.isfinite(p).all()
+    assert np.allclose(np.linalg.norm(p, axis=0), 1.0, atol=0.02)  # on the unit icosphere
+
+
 def test_image_of_a_dense_mesh_matches_path(sphere_obj):
     # The open scene against Mitsuba's path (max_depth -1, 512 spp), on 6 x 6
     # blocks of 4 x 4 pixels. Measured over 5 transport seeds (40 steps, 64

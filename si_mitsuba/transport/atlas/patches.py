@@ -281,7 +281,10 @@ class PatchAtlas:
         ``_group_steps`` fixed steps (usable in symbolic loops)."""
         members = dr.gather(mi.Vector2u, self._patch_members, patch, active)
         grouped = active & (members.y > 0)
+        # (Mitsuba's inverse warp divides by 1 - s: at the vertex s = 1, which a texture's
+        # strata reach, it gives 0 / 0; any square.y is that vertex)
         square = mi.warp.uniform_triangle_to_square(mi.Point2f(s, t))
+        square = mi.Point2f(square.x, dr.select(s < 1.0, dr.clip(square.y, 0.0, 1.0), 0.0))
         lo, hi = mi.UInt32(members.x), members.x + dr.maximum(members.y, 1) - 1
         for _ in range(self._group_steps):
             mid = (lo + hi) >> 1
