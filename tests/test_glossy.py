@@ -51,6 +51,8 @@ def glossy_room(camera: bool = False) -> mi.Scene:
         ({"type": "roughdielectric"}, GLOSSY),
         ({"type": "principled"}, GLOSSY),  # (it samples its diffuse lobe whatever the context's mask)
         ({"type": "plastic"}, MIXED),
+        # (its diffuse lobe sampled alone has weights that are not the lobe's: albedo 1.03 at 0.2)
+        ({"type": "pplastic", "diffuse_reflectance": {"type": "rgb", "value": 0.2}}, GLOSSY),
         ({"type": "roughplastic"}, MIXED),
         ({"type": "twosided", "bsdf": {"type": "roughplastic"}}, MIXED),
         ({"type": "blendbsdf", "weight": 0.5, "a": {"type": "diffuse"}, "b": {"type": "roughconductor"}}, MIXED),

@@ -157,9 +157,16 @@ def surface_kind(bsdf) -> int:
         return 0
     if is_delta_bsdf(bsdf):
         return DELTA
-    if lobes & _DIFFUSE and honours_lobe_mask(bsdf):
+    if lobes & _DIFFUSE and bsdf.class_name() not in SAMPLED_WHOLE and honours_lobe_mask(bsdf):
         return MIXED
     return GLOSSY
+
+
+SAMPLED_WHOLE = frozenset({"PolarizedPlastic"})
+"""BSDFs with a diffuse lobe that are :data:`GLOSSY` all the same (every lobe sampled): ``pplastic``
+samples its diffuse lobe alone (a ``type_mask``) with weights that are not that lobe's (Mitsuba
+3.9.1, RGB variants: albedo 1.03 for a ``diffuse_reflectance`` of 0.2, 1.29 at its default), while
+its whole-BSDF samples are right."""
 
 
 def is_delta_bsdf(bsdf) -> bool:
