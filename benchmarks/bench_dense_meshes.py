@@ -25,17 +25,15 @@ import argparse
 import functools
 import sys
 import tempfile
-import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant, plugins)
 from si_mitsuba.study.scaffold import load_integrator
-from si_mitsuba.study.timing import timed
+from si_mitsuba.study.timing import step_for, timed
 from si_mitsuba.transport.atlas.build import build_atlas
 from si_mitsuba.transport.operators import build as operators_build
 
@@ -118,14 +116,9 @@ def atlas_costs(scene, patches: int, approximate: bool, group: bool, repeat: int
 
 
 def run_for(scene, sensor, integ, seconds: float, spp: int):
-    start = time.perf_counter()
-    steps = 0
-    while time.perf_counter() - start < seconds or steps < 2:
-        integ.step(scene, 1)
-        dr.sync_thread()
-        steps += 1
-    image, _ = timed(lambda: integ.render_mean(scene, sensor=sensor, spp=spp))
-    return np.asarray(image)[..., :3], steps, time.perf_counter() - start
+    steps, stepped = step_for(integ, scene, seconds, min_steps=2)
+    image, shown = timed(lambda: integ.render_mean(scene, sensor=sensor, spp=spp))
+    return np.asarray(image)[..., :3], steps, stepped + shown
 
 
 def main() -> None:

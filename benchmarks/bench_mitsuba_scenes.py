@@ -29,18 +29,16 @@ from __future__ import annotations
 
 import argparse
 import re
-import time
 import traceback
 from pathlib import Path
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant, plugins)
 from si_mitsuba.errors import SiMitsubaError
 from si_mitsuba.study.scaffold import load_integrator
-from si_mitsuba.study.timing import timed
+from si_mitsuba.study.timing import step_for, timed
 from si_mitsuba.transport.media.volume import scene_media
 
 FOLDERS = ("scenes", "tests/scenes", "docs/scenes")
@@ -134,14 +132,9 @@ def rmse(a, b, scale):
 
 def measure(scene, seconds: float, ref_spp: int, spp: int) -> dict:
     integ = load_integrator()
-    start = time.perf_counter()
-    steps = 0
-    while time.perf_counter() - start < seconds or steps < 4:
-        integ.step(scene, 1)
-        dr.sync_thread()
-        steps += 1
-    ours, _ = timed(lambda: integ.render_mean(scene, spp=spp))
-    spent = time.perf_counter() - start
+    steps, stepped = step_for(integ, scene, seconds, min_steps=4)
+    ours, shown = timed(lambda: integ.render_mean(scene, spp=spp))
+    spent = stepped + shown
     ours = np.asarray(ours)[..., :3]
     if not np.isfinite(ours).all():
         return {"class": "silent wrong", "note": "non-finite pixels"}

@@ -31,6 +31,7 @@ import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
+from experiments.inverse import orthographic_floor
 from si_mitsuba import surface_radiance
 from si_mitsuba.study.timing import timed
 
@@ -38,18 +39,6 @@ SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEY = "light.emitter.radiance.value"
 START = 0.6  # the first guess: this fraction of the true radiance
 THRESHOLD = 0.02
-
-
-def orthographic(res: int) -> dict:
-    """A sensor at y = 0.95 (below the lamp at 0.99) looking down at the whole floor (y = -1)."""
-    return {
-        "type": "orthographic",
-        "near_clip": 0.001,
-        "far_clip": 10.0,
-        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0.95, 0], target=[0, -1, 0], up=[0, 0, -1]),
-        "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
-        "sampler": {"type": "independent"},
-    }
 
 
 def stays_below(errors: np.ndarray, times: np.ndarray, threshold: float) -> float:
@@ -80,7 +69,7 @@ def main() -> None:
         args.reference_steps, args.reference_spp = 20, 16
 
     scene = mi.load_file(str(SCENE), resx=16, resy=16, optimize=False)
-    sensor = mi.load_dict(orthographic(args.res))
+    sensor = mi.load_dict(orthographic_floor(args.res))
     params = mi.traverse(scene)
     truth = np.asarray(params[KEY], np.float64).ravel()
     settings = {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}

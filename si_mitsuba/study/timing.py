@@ -70,3 +70,18 @@ def _evaluated(value):
 
         dr.eval(value)
     return value
+
+
+def step_for(integrator, scene, seconds: float, min_steps: int = 1) -> tuple[int, float]:
+    """``(steps, wall seconds)``: single steps of ``integrator`` on ``scene``,
+    each synchronised, until ``seconds`` have passed and at least
+    ``min_steps`` were taken."""
+    import drjit as dr
+
+    start = time.perf_counter()
+    steps = 0
+    while time.perf_counter() - start < seconds or steps < min_steps:
+        integrator.step(scene, 1)
+        dr.sync_thread()
+        steps += 1
+    return steps, time.perf_counter() - start

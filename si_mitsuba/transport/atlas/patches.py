@@ -176,20 +176,7 @@ class PatchAtlas:
         cdf = layout.member_cdf if self._has_groups else np.zeros(0)
         self._member_cdf = mi.Float(cdf.astype(np.float32))
         dr.make_opaque(self._patch_members, self._member_tri, self._member_cdf)
-        dr.make_opaque(
-            self.area,
-            self._patch_shape,
-            self._patch_elem,
-            self._patch_code,
-            self._shape_table,
-            self._grid_table,
-            self._tri_table,
-            self._tri_normal,
-            self._tri_p0,
-            self._tri_e1,
-            self._tri_e2,
-            self._frames,
-        )
+        dr.make_opaque(*self._tables())
         self.rho = self.emission_area = self.emission = None
         self.first_shot_irradiance = None
         # The scene's delta surfaces (transport.delta.DeltaSurfaces), None without any: the build sets it.
@@ -508,10 +495,9 @@ class PatchAtlas:
         members = np.asarray(self._patch_members).reshape(-1, 2).astype(np.int64)
         return members, np.asarray(self._member_tri).astype(np.int64)
 
-    def device_bytes(self) -> int:
-        """Bytes of the atlas's device tables (geometry, numbering, groups and
-        materials; not the scene's own meshes)."""
-        arrays = [
+    def _tables(self) -> tuple:
+        """The atlas's device tables of geometry, numbering and groups (4-byte entries)."""
+        return (
             self.area,
             self._patch_shape,
             self._patch_elem,
@@ -527,8 +513,12 @@ class PatchAtlas:
             self._patch_members,
             self._member_tri,
             self._member_cdf,
-        ]
-        total = sum(4 * dr.width(x) for x in arrays)
+        )
+
+    def device_bytes(self) -> int:
+        """Bytes of the atlas's device tables (geometry, numbering, groups and
+        materials; not the scene's own meshes)."""
+        total = sum(4 * dr.width(x) for x in self._tables())
         for colour in (self.rho, self.emission_area, self.emission):
             total += 0 if colour is None else 12 * dr.width(colour)
         return int(total)
