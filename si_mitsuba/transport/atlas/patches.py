@@ -175,7 +175,6 @@ class PatchAtlas:
         self._member_tri = mi.UInt32(layout.member_tri if self._has_groups else np.zeros(0, np.uint32))
         cdf = layout.member_cdf if self._has_groups else np.zeros(0)
         self._member_cdf = mi.Float(cdf.astype(np.float32))
-        dr.make_opaque(self._patch_members, self._member_tri, self._member_cdf)
         dr.make_opaque(*self._tables())
         self.rho = self.emission_area = self.emission = None
         self.first_shot_irradiance = None
