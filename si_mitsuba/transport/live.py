@@ -11,8 +11,9 @@ iteration converges to the old scene's solution without a sign of it.
 each key of ``mi.traverse(scene)`` the Dr.Jit variable ids of its value
 (``dr.detail.collect_indices``, JIT and AD ids both: assigning a value, a
 scatter into it, or enabling its gradient makes new ones), or the value
-itself when it is no Dr.Jit array. No value is read from the device, so a
-check costs one traversal of the scene graph, on the host.
+itself when it is no Dr.Jit array. No value is read from the device; the
+scene graph is traversed once per mark, and a check reads the watched
+values through the handles the mark kept (:class:`SceneWatch`).
 
 Dr.Jit reuses the id of a freed variable: ``params[key] = new; params.update()``
 frees the old value, and the new one often gets its very id, so comparing ids
@@ -75,20 +76,23 @@ def classify(node, hierarchy: dict) -> str | None:
     return None
 
 
-def fingerprint(params: mi.SceneParameters, keys) -> tuple[dict, list]:
-    """``({key: ids}, held)`` of ``keys`` of ``params`` (module docstring):
-    the Dr.Jit variable ids of each value, or the value where it has none;
-    ``held`` holds references to those variables, which keeps their ids
-    from being reused while the fingerprint is kept."""
+def fingerprint(handles, hold: bool) -> tuple[dict, list]:
+    """``({key: ids}, held)`` of ``handles``, ``(key, value, value_type,
+    node)`` as ``params.properties`` gives them (``value_type`` None:
+    ``value`` is the value; else a handle through which ``mi.get_property``
+    reads the member's current value): the Dr.Jit variable ids of each
+    value, or the value where it has none (module docstring). With
+    ``hold``, ``held`` holds references to those variables, which keeps
+    their ids from being reused while the fingerprint is kept."""
     out, held = {}, []
-    for key in keys:
-        value, value_type, node, _ = params.properties[key]
+    for key, value, value_type, node in handles:
         if value_type is not None:
-            value = params.get_property(value, value_type, node)
+            value = mi.get_property(value, value_type, node)
         ids = dr.detail.collect_indices(value) if _is_jit(value) else []
         if ids:
             out[key] = tuple(ids)
-            held.append(dr.detail.update_indices(value, ids))
+            if hold:
+                held.append(dr.detail.update_indices(value, ids))
         else:  # no Dr.Jit variable (a scalar transform, a list of numbers): its content
             out[key] = _plain(value)
     return out, held
@@ -99,22 +103,26 @@ class SceneWatch:
     taken when the transport was built or refreshed. ``changes()``
     compares the scene now against it and returns the classes of what
     changed (an empty set: nothing); ``mark()`` takes the fingerprint
-    anew."""
+    anew.
+
+    ``mark()`` traverses the scene and keeps, for each watched key, the
+    handle through which ``mi.get_property`` reads the member's current
+    value (and the object that holds it: a BSDF, emitter, shape or medium,
+    never the scene or the integrator, so no reference cycle through the
+    scene's own integrator). ``changes()`` reads the values through those
+    handles: no traversal, which cost a whole check's time again (a step
+    checks once). The keys are those of the objects the scene was loaded
+    with: ``SceneParameters`` sets values, it never adds or removes an
+    object, and every rebuild of the transport marks anew."""
 
     def __init__(self, scene):
         self.link = SceneLink.of(scene)  # the scene, or a transport's link to it
         self.mark()
 
     def changes(self) -> set:
-        """The classes of the watched parameters that differ from the
-        fingerprint (keys that appeared or vanished count as ``geometry``)."""
-        params = mi.traverse(self.link.scene)
-        keys = [k for k in params.properties if k in self.classes]
-        now, _ = fingerprint(params, keys)
-        changed = {self.classes[k] for k in keys if now[k] != self._print.get(k)}
-        if len(keys) != len(self._print):
-            changed.add(GEOMETRY)
-        return changed
+        """The classes of the watched parameters that differ from the fingerprint."""
+        now, _ = fingerprint(self._handles, hold=False)
+        return {self.classes[k] for k in self.classes if now[k] != self._print[k]}
 
     def mark(self) -> None:
         """Take the fingerprint (and the classes of the keys) of the scene as it is now."""
@@ -124,7 +132,8 @@ class SceneWatch:
             kind = classify(node, params.hierarchy)
             if kind is not None:
                 self.classes[key] = kind
-        self._print, self._held = fingerprint(params, self.classes)
+        self._handles = [(key, *params.properties[key][:3]) for key in self.classes]
+        self._print, self._held = fingerprint(self._handles, hold=True)
 
 
 def _is_jit(value) -> bool:
