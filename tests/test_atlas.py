@@ -419,6 +419,83 @@ def test_lookup_sides_in_a_symbolic_loop_matches_an_eager_walk():
     assert e_count.max() >= 8
 
 
+def _rays_through(scene, n, seed):
+    """``n`` rays from a sphere around the scene's box aimed across it."""
+    box = scene.bbox()
+    centre = 0.5 * (np.asarray(box.min) + np.asarray(box.max))
+    radius = 0.6 * np.linalg.norm(np.asarray(box.max) - np.asarray(box.min))
+    rng = np.random.default_rng(seed)
+    o = rng.normal(size=(n, 3))
+    o = centre + radius * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = centre + rng.uniform(-0.4, 0.4, (n, 3)) * radius - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+
+
+@pytest.mark.parametrize("which", ["cornell", "grouped", "instances"])
+def test_the_fused_mesh_lookup_equals_the_general_one_at_every_hit(tmp_path, which):
+    # lookup_sides in a scene of meshes alone reads the fused per-triangle records
+    # (_mesh_sides) and the hit's shape_index as its slot; the general lookup reads the
+    # shape's, the triangle's and the normal's tables apart, and the slot by registry id
+    # (what OptiX needs). Hit by hit along lines through all their hits, both sides, they
+    # agree: one-sided and twosided walls, emitters, triangles grouped into patches
+    # (a dense mesh), a zero-area triangle, instances of a group.
+    from pathlib import Path
+
+    if which == "cornell":
+        scene = mi.load_file(str(Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"))
+        patches = 4096
+    elif which == "grouped":
+        rows = [f"v {x} {y} {0.1 * ((x * y) % 3)}" for y in range(11) for x in range(11)]
+        faces = [f"f {1 + x + 11 * y} {2 + x + 11 * y} {13 + x + 11 * y}" for y in range(10) for x in range(10)]
+        faces += [f"f {1 + x + 11 * y} {13 + x + 11 * y} {12 + x + 11 * y}" for y in range(10) for x in range(10)]
+        (tmp_path / "grid.obj").write_text("\n".join(rows + faces + ["v 0 0 3", "f 1 1 122"]) + "\n")
+        scene = load(
+            g={"type": "obj", "filename": str(tmp_path / "grid.obj"), "bsdf": TWOSIDED},
+            r={"type": "rectangle", "to_world": T().translate([5, 5, 1]).scale(5)},
+        )
+        patches = 30
+    else:
+        room = {"type": "shapegroup", "walls": {"type": "cube", "flip_normals": True, "bsdf": TWOSIDED}}
+        scene = mi.load_dict(
+            {
+                "type": "scene",
+                "room": room,
+                "near": {"type": "instance", "shapegroup": {"type": "ref", "id": "room"}},
+                "far": {
+                    "type": "instance",
+                    "shapegroup": {"type": "ref", "id": "room"},
+                    "to_world": T().translate([3, 0, 0]).rotate([0, 0, 1], 30),
+                },
+                "lamp": {"type": "rectangle", "emitter": {"type": "area"}, "to_world": T().translate([1.5, 0, 0])},
+            }
+        )
+        patches = 2000
+    atlas = build_atlas(scene, patches=patches)
+    assert not atlas._has_analytic
+    if which == "grouped":
+        assert atlas._has_groups and atlas.skipped_zero_area == 1
+    ray = _rays_through(scene, 4000, seed=7)
+    hits, arrive, ahead = 0, 0, 0
+    for _ in range(12):  # every hit of every ray, eagerly
+        pi = scene.ray_intersect_preliminary(ray)
+        hit = pi.is_valid()
+        fused, general = atlas._mesh_sides(pi, ray, hit), atlas._general_sides(pi, ray, hit)
+        for a, b in zip(fused, general):
+            assert np.array_equal(np.asarray(a), np.asarray(b))
+        by_index = np.asarray(atlas.slots.of(pi, hit))
+        atlas.slots._index_is_slot = False  # the slot from the registry id, as on OptiX
+        assert np.array_equal(np.asarray(atlas.slots.of(pi, hit)), by_index)
+        atlas.slots._index_is_slot = True
+        hits += int(np.asarray(hit).sum())
+        arrive += int(np.asarray(fused.arrive_ok).sum())
+        ahead += int(np.asarray(fused.ahead_ok).sum())
+        ray.o = mi.Point3f(dr.select(hit, ray(pi.t) + ray.d * 1e-4, ray.o))
+        if not np.asarray(hit).any():
+            break
+    assert not np.asarray(hit).any() and hits > 4000 and arrive > 1000 and ahead > 1000
+
+
 def test_lookup_with_a_bare_direction_needs_the_ray_for_analytic_shapes():
     scene = load(sph={"type": "sphere"})
     atlas = build_atlas(scene, patches=100)

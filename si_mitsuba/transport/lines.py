@@ -301,6 +301,9 @@ class ShapeSlots:
                 self.instances.append(InstanceSlot(slot + k, shape, index, member, k))
             slot += len(members)
         self.count = slot
+        # Whether a hit's pi.shape_index is its shape's index into scene.shapes() (Embree, the CPU
+        # backend, for a hit on a plain shape; on OptiX it is always 0).
+        self._index_is_slot = mi.variant().startswith(("llvm_", "scalar_"))
         # Registry id of a shape -> its slot (the scene's shapes), or its index
         # within its group (the members of a group).
         local = {registry_id(shape): index for index, shape in enumerate(shapes)}
@@ -320,8 +323,14 @@ class ShapeSlots:
             dr.make_opaque(self._base)
 
     def of(self, pi: mi.PreliminaryIntersection3f, active) -> mi.UInt32:
-        """The slot of each hit (0 where ``active`` is False)."""
+        """The slot of each hit (0 where ``active`` is False). On the CPU
+        backend in a scene without instances that is ``pi.shape_index``
+        itself (Embree's geometry id, the shape's index into
+        ``scene.shapes()``), which spares the lookup of the shape's
+        registry id (a gather) that Mitsuba makes for ``pi.shape``."""
         active = mi.Bool(active)
+        if self._base is None and self._index_is_slot:
+            return dr.select(active, pi.shape_index, 0)
         rid = dr.reinterpret_array(mi.UInt32, pi.shape)
         # (Embree reports no shape on an instance's hit, but its index in the group)
         plain = dr.select(rid != 0, dr.gather(mi.UInt32, self._local, rid, active & (rid != 0)), pi.shape_index)

@@ -429,7 +429,7 @@ def _assemble(scene, entries, target_area, group: bool = True) -> PatchLayout:
     to_local = np.zeros((n_shapes, 3, 4))
     normal_m = np.zeros((n_shapes, 3, 4))
     flipped = np.zeros(n_shapes, np.uint32)
-    tri_n, tri_first, tri_normal, tri_p = [], [], [], []
+    tri_n, tri_first, tri_normal, tri_p, tri_shape = [], [], [], [], []
     p_shape, p_elem, p_code, p_area = [], [], [], []
     p_members, member_tri, member_cdf = [], [], []
     member_count = 0
@@ -448,6 +448,7 @@ def _assemble(scene, entries, target_area, group: bool = True) -> PatchLayout:
             tri_n.append(grid.n)
             tri_first.append(grid.first)
             tri_normal.append(grid.normal)
+            tri_shape.append(np.full(grid.n.size, i, np.uint32))
             tri_p.append(np.stack([v[f[:, 0]], v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]], axis=1))
             count = grid.count
             elem = grid.patch_tri.astype(np.int64) + tri_count
@@ -516,6 +517,7 @@ def _assemble(scene, entries, target_area, group: bool = True) -> PatchLayout:
         grid_table=np.stack([n_u, n_v, flipped, np.zeros_like(n_u)], 1),
         tri_table=np.stack([cat(tri_n, np.uint32), cat(tri_first, np.uint32)], 1),
         tri_normal=cat(tri_normal, np.float64, (0, 3)),
+        tri_shape=cat(tri_shape, np.uint32),
         tri_p=tp,
         frames=np.concatenate([to_world, normal_m, to_local], axis=1),
         kinds=frozenset(int(e.kind) for e in entries),

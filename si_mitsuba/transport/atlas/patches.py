@@ -86,6 +86,7 @@ class PatchLayout:
     grid_table: np.ndarray  # (S, 4) n_u, n_v, flipped normals, 0
     tri_table: np.ndarray  # (T, 2) resolution n, first patch within the layer
     tri_normal: np.ndarray  # (T, 3) unit normal of the front side
+    tri_shape: np.ndarray  # (T,) slot of the triangle's shape
     tri_p: np.ndarray  # (T, 3, 3) p0, p1 - p0, p2 - p0
     frames: np.ndarray  # (S, 9, 4) to_world, normal matrix, to_local
     kinds: frozenset  # the geometry.KIND_* present
@@ -160,6 +161,9 @@ class PatchAtlas:
         self._tri_p0 = _vector(layout.tri_p[:, 0])
         self._tri_e1 = _vector(layout.tri_p[:, 1])
         self._tri_e2 = _vector(layout.tri_p[:, 2])
+        # What a line hit on a mesh needs, fused: per slot its first triangle, per
+        # triangle one record of two packets (lookup_sides: two gathers a hit).
+        self._slot_tri, self._tri_sides = _mesh_records(layout)
         # Rows of the analytic shapes' affine maps, _FRAME_ROWS per shape:
         # to_world (3 rows), normal matrix (3, w = 0), to_local (3).
         self._frames = mi.Float(layout.frames.astype(np.float32).ravel())
@@ -371,8 +375,39 @@ class PatchAtlas:
         """Both sides of a hit in one lookup: ``(patch, valid)`` of the side
         the ray arrives on (as :meth:`lookup`), then of the opposite side
         (the patch that faces the segment beyond the hit)."""
+        if not self._has_analytic:  # meshes alone: the fused records (_mesh_records)
+            return self._mesh_sides(pi, ray, active)
+        return self._general_sides(pi, ray, active)
+
+    def _general_sides(self, pi, ray, active=True) -> SideLookup:
+        """:meth:`lookup_sides` by the shape's record, its triangle's and its
+        grid's (any shapes)."""
         record, local, front, active = self._hit(pi, ray, active)
         return SideLookup(*_on_side(record, local, front, active), *_on_side(record, local, ~front, active))
+
+    def _mesh_sides(self, pi, ray, active=True) -> SideLookup:
+        """:meth:`lookup_sides` where every shape with patches is a mesh: the
+        slot's first triangle (one word), then the triangle's fused record
+        (two packets of four words: :func:`_mesh_records`), where the
+        general lookup gathers the shape's record, the triangle's record and
+        its normal apart."""
+        d = ray.d if isinstance(ray, mi.Ray3f) else mi.Vector3f(ray)
+        active = mi.Bool(active) & pi.is_valid()
+        offset = dr.gather(mi.UInt32, self._slot_tri, self.slots.of(pi, active), active)
+        active &= offset != INVALID
+        tri = 2 * (offset + pi.prim_index)
+        head = dr.gather(mi.Vector4u, self._tri_sides, tri, active)
+        bits = dr.gather(mi.Vector4u, self._tri_sides, tri + 1, active)
+        normal = mi.Vector3f(*(dr.reinterpret_array(mi.Float, bits[k]) for k in range(3)))
+        front = dr.dot(normal, d) < 0
+        local = g.subtriangle_index(pi.prim_uv.x, pi.prim_uv.y, head.x)
+        arrive = dr.select(front, head.y, head.z)
+        ahead = dr.select(front, head.z, head.y)
+        arrive_ok = active & (arrive != INVALID)
+        ahead_ok = active & (ahead != INVALID)
+        return SideLookup(
+            dr.select(arrive_ok, arrive + local, 0), arrive_ok, dr.select(ahead_ok, ahead + local, 0), ahead_ok
+        )
 
     def _hit(self, pi, ray, active, lattice: bool = False):
         """Shape record, patch within the layer, side and mask of hits; with
@@ -508,6 +543,8 @@ class PatchAtlas:
             self._tri_p0,
             self._tri_e1,
             self._tri_e2,
+            self._slot_tri,
+            self._tri_sides,
             self._frames,
             self._patch_members,
             self._member_tri,
@@ -529,6 +566,27 @@ class PatchAtlas:
 
     def __repr__(self):
         return f"PatchAtlas[count={self.count}, shapes={len(self.shapes)}, skipped_zero_area={self.skipped_zero_area}]"
+
+
+def _mesh_records(layout: PatchLayout) -> tuple[mi.UInt32, mi.UInt32]:
+    """``(slot_tri, tri_sides)`` of :meth:`PatchAtlas._mesh_sides`: per slot
+    the first triangle of a mesh with patches (INVALID for any other
+    shape); per triangle eight words, the resolution ``n``, the first patch
+    of its sub-triangles on the front layer and on the back layer (the
+    layer's first patch plus the triangle's first within the layer;
+    INVALID where the side has no layer or the triangle no patches), 0,
+    then the front normal's three floats (as bits), 0."""
+    kind, tri_offset, front, back = layout.shape_table.astype(np.int64).T
+    res, first = layout.tri_table.astype(np.int64).T
+    shape = layout.tri_shape.astype(np.int64)
+    rows = np.zeros((res.size, 8), np.uint32)
+    rows[:, 0] = res
+    for column, base in ((1, front), (2, back)):
+        b = base[shape]
+        rows[:, column] = np.where((b != INVALID) & (res > 0), (b + first) % 2**32, INVALID)
+    rows[:, 4:7] = np.ascontiguousarray(layout.tri_normal, np.float32).reshape(-1, 3).view(np.uint32)
+    slot_tri = np.where(kind == g.KIND_MESH, tri_offset, INVALID).astype(np.uint32)
+    return mi.UInt32(slot_tri), mi.UInt32(rows.ravel())
 
 
 def _on_side(record, local, front, active):
