@@ -7,10 +7,11 @@ measured in one run (the machine is shared and noisy), printed as it comes:
   stepcost  a whole step of the integrator (``integ.step``: draw, walk,
             control variate, mean, burn-in, change watch) with one bundle
             (``directions = 1``, 256^2 lines, Cornell box) against the bare
-            walk of a bundle of the same lines, and the walk with the
-            transport alone (``flux`` on a fixed bundle); with the old
-            default (no control) and the new (``control = auto``, while it
-            learns and once it has decided); aim 1.3x
+            walk of the very lines the step casts, the walk that also finds
+            each hit's patches (``walk + lookups``: what no step can skip)
+            and the walk with the transport (``flux``); control ``none``
+            and the default ``auto`` (off from the first step on this open
+            box); aim 1.3x of the bare walk
   rays      line hits per second against Mitsuba's coherent
             ray_intersect_preliminary rays per second on the same bundle
   patches   a step's time and the integrator's memory against patches
@@ -41,6 +42,7 @@ import si_mitsuba  # noqa: F401
 from si_mitsuba.study.scaffold import load_integrator
 from si_mitsuba.study.timing import best, interleaved, timed
 from si_mitsuba.transport.atlas.build import build_atlas
+from si_mitsuba.transport.lines import walk_lines
 from si_mitsuba.transport.operators.directions import DEFAULT_DIRECTIONS, RandomDirections
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -143,24 +145,57 @@ def bench_walk(sc):
 
 
 def bench_stepcost(sc):
+    """A whole step against walks of the very lines the step casts: every timed
+    callable walks, at its k-th call, the bundle of the k-th draw of one
+    sampler sequence (the integrators' samplers start at the same position,
+    and the walks take their bundles from a clone of it), so the ratios hold
+    no difference of directions between them."""
     scene = cornell()
     size = {"patches": sc["bundle"]["patches"], "lines": sc["bundle"]["lines"], "directions": 1}
-    integs = {c: load_integrator(control=c.split(",")[0], **size) for c in ("none", "auto", "auto, settled")}
+    integs = {c: load_integrator(control=c, **size) for c in ("none", "auto")}
     for integ in integs.values():
-        integ.step(scene, 2)
-    integs["auto, settled"].step(scene, 70)  # past the control's decision (at 64 learned steps)
+        integ.step(scene, 72)  # past the control's decision (at 64 learned steps) where it runs
     op = integs["none"].operator.bundles
-    o, w, active = op.bundle(*op.draw(transport_sampler()))
-    dr.eval(o, w, active)
+    calls = 1 + 5 * 4 * sc["reps"]  # what interleaved() below makes of each callable
+    twin = integs["none"].transport_sampler.clone()
+    draws = []
+    for _ in range(calls):
+        draws.append(op.draw(twin))
+        twin.advance()
+    emission = mi.Color3f(integs["none"].atlas.emission)
+    walks = {
+        "walk + lookups": lambda b: patch_walk(op, *b),
+        "flux": lambda b: op.gain * op.flux(emission, *b),
+        "bare": lambda b: op.hit_counts(*b),
+    }
     fns = {f"step ({c})": (lambda i=i: i.step(scene, 1)) for c, i in integs.items()}
-    fns["flux"] = step_fn(op, integs["none"].atlas, (o, w, active))
-    fns["bare"] = lambda: op.hit_counts(o, w, active)
+    fns.update({k: _in_turn(fn, op, draws) for k, fn in walks.items()})
     t = interleaved(fns, 5, 4 * sc["reps"], np.median)
     cells = ", ".join(f"{k} {t[k] * 1e3:.2f} ms = x{t[k] / t['bare']:.2f}" for k in fns if k != "bare")
+    lookups = ", ".join(f"{k} x{t[k] / t['walk + lookups']:.2f}" for k in fns if k.startswith("step"))
     print(
         f"[stepcost] Cornell box, {integs['none'].atlas.count} patches, 1 x {op.lines}^2 lines: bare walk "
-        f"{t['bare'] * 1e3:.2f} ms; {cells} (aim: step <= 1.3x)"
+        f"{t['bare'] * 1e3:.2f} ms; {cells} (aim: step <= 1.3x); against the walk with the patch lookups: {lookups}"
     )
+
+
+def _in_turn(walk, op, draws):
+    """``walk(bundle)`` of the bundle of ``draws[k]`` at the k-th call."""
+    calls = iter(draws)
+    return lambda: walk(op.bundle(*next(calls)))
+
+
+def patch_walk(op, o, w, active):
+    """The bare walk plus what every step must find at each hit: the patch on
+    either side (``atlas.lookup_sides``); the patch numbers summed per line
+    (no transport)."""
+    atlas = op.atlas
+
+    def visit(ray, pi, hit, total):
+        arrive, arrive_ok, ahead, ahead_ok = atlas.lookup_sides(pi, ray, hit)
+        return total + dr.select(arrive_ok, arrive, 0) + dr.select(ahead_ok, ahead, 0)
+
+    return walk_lines(op.scene, o, w, active, op.eps, visit, mi.UInt32(0))
 
 
 def bench_rays(sc):

@@ -419,22 +419,30 @@ def walk_lines(scene: mi.Scene, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool, 
     is the lane mask; ``pi`` the preliminary intersection of ``ray``). ``Ray3f`` has no
     ``mint``: each lane restarts at ``o + (t_hit + eps) w`` measured from its
     fixed origin, so hits within ``eps`` of the previous one are skipped and
-    rounding does not accumulate along the line."""
+    rounding does not accumulate along the line.
+
+    The loop is traced once: Dr.Jit's loop optimisation
+    (``JitFlag.OptimizeLoops``) traces a body twice to find state that the
+    loop leaves unchanged, and the walk's state changes at every hit
+    (a visitor's state that stays put costs a loop variable, never a
+    wrong result), so the second trace would only double the Python
+    time of every step's walk."""
     # ------------------------------------------------------------ loop state
     t = mi.Float(0)  # distance along the line where the search resumes
     active = mi.Bool(active)  # lines that may have further hits
     state = state  # the visitor's state
 
-    while active:
-        ray = mi.Ray3f(dr.fma(w, t, o), w)
-        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
-        hit = active & pi.is_valid()
-        state = visit(ray, pi, hit, state)
-        # Resume past the hit; never by less than 8 ulps of the distance, so
-        # the walk ends whatever eps is.
-        t_hit = t + pi.t
-        t = dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0**-20), t)
-        active = hit
+    with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
+        while active:
+            ray = mi.Ray3f(dr.fma(w, t, o), w)
+            pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
+            hit = active & pi.is_valid()
+            state = visit(ray, pi, hit, state)
+            # Resume past the hit; never by less than 8 ulps of the distance, so
+            # the walk ends whatever eps is.
+            t_hit = t + pi.t
+            t = dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0**-20), t)
+            active = hit
     return state
 
 

@@ -436,11 +436,12 @@ class RandomDirections:
             # ------------------------------------------------------------ the hit becomes the segment's start
             prev = dr.select(line, ahead, prev)
             prev_ok = dr.select(line, ahead_ok, prev_ok)
-            first = first & ~line
+            if env:
+                first = first & ~line
             return first, prev, prev_ok
 
         state = (
-            mi.Bool(True),  # no hit yet on this line
+            mi.Bool(True) if env else None,  # no hit yet on this line (read only with an environment)
             mi.UInt32(0),  # patch facing the segment ahead of the last hit
             mi.Bool(False),
         )  # ... and whether that side has a patch
