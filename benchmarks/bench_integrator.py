@@ -11,7 +11,8 @@ measured in one run (the machine is shared and noisy), printed as it comes:
             each hit's patches (``walk + lookups``: what no step can skip)
             and the walk with the transport (``flux``); control ``none``
             and the default ``auto`` (off from the first step on this open
-            box); aim 1.3x of the bare walk
+            box); the same in the closed furnace at rho 0.99, where the
+            default control runs; aim 1.3x of the bare walk
   rays      line hits per second against Mitsuba's coherent
             ray_intersect_preliminary rays per second on the same bundle
   patches   a step's time and the integrator's memory against patches
@@ -149,8 +150,15 @@ def bench_stepcost(sc):
     callable walks, at its k-th call, the bundle of the k-th draw of one
     sampler sequence (the integrators' samplers start at the same position,
     and the walks take their bundles from a clone of it), so the ratios hold
-    no difference of directions between them."""
-    scene = cornell()
+    no difference of directions between them. On the open Cornell box the
+    default control is off from the first step; in the closed furnace it
+    runs (its escape rays, its mean, its kernels), settled after its
+    decision."""
+    for name, scene in (("Cornell box", cornell()), ("closed furnace rho 0.99", furnace(0.99))):
+        _stepcost(sc, name, scene)
+
+
+def _stepcost(sc, name, scene):
     size = {"patches": sc["bundle"]["patches"], "lines": sc["bundle"]["lines"], "directions": 1}
     integs = {c: load_integrator(control=c, **size) for c in ("none", "auto")}
     for integ in integs.values():
@@ -173,9 +181,12 @@ def bench_stepcost(sc):
     t = interleaved(fns, 5, 4 * sc["reps"], np.median)
     cells = ", ".join(f"{k} {t[k] * 1e3:.2f} ms = x{t[k] / t['bare']:.2f}" for k in fns if k != "bare")
     lookups = ", ".join(f"{k} x{t[k] / t['walk + lookups']:.2f}" for k in fns if k.startswith("step"))
+    control = "on" if getattr(integs["auto"].operator, "off", True) is False else "off"
     print(
-        f"[stepcost] Cornell box, {integs['none'].atlas.count} patches, 1 x {op.lines}^2 lines: bare walk "
-        f"{t['bare'] * 1e3:.2f} ms; {cells} (aim: step <= 1.3x); against the walk with the patch lookups: {lookups}"
+        f"[stepcost] {name}, {integs['none'].atlas.count} patches, 1 x {op.lines}^2 lines, control auto {control}: "
+        f"bare walk {t['bare'] * 1e3:.2f} ms; {cells} (aim: step <= 1.3x); against the walk with the patch "
+        f"lookups: {lookups}",
+        flush=True,
     )
 
 

@@ -173,6 +173,18 @@ def test_rule_on_synthetic_series():
     assert rule.decide(10.0 + x - 10.0 * phi ** np.arange(n))[0] == rule.RESTART
     assert rule.decide(np.arange(64.0))[0] == rule.WAIT  # a ramp: not stationary yet
     assert rule.decide(np.full(64, 3.0))[0] == rule.KEEP
+    # Constant to float32 rounding (a closed furnace's control-variate steps started at the answer:
+    # the iterate maps to itself, the per-step scalar moves by an ulp or two): stationary, kept,
+    # whatever pattern the rounding takes; the fit alone had restarted it on one such pattern.
+    # The series of that run, in ulps of its float32 sum (300.0003): 0, 1, 2, then 3 for good, which
+    # the fit took for a transient; and random patterns of one or two ulps.
+    level = np.float32(300.0003)
+    patterns = [np.minimum(np.arange(64), 3)] + [np.random.default_rng(k).integers(0, 3, 64) for k in range(8)]
+    for ulps in patterns:
+        series = (level + ulps.astype(np.float32) * np.spacing(level)).astype(np.float64) / 3.0
+        assert np.ptp(series) > 0 and rule.decide(series)[0] == rule.KEEP
+    # ... and a transient above rounding is the fit's to judge.
+    assert rule.decide(100.0 + 1e-3 * (x - 10.0 * phi ** np.arange(n)))[0] == rule.RESTART
 
 
 def test_auto_state_round_trips_through_state_files(tmp_path):

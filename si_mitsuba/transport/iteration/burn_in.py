@@ -18,6 +18,8 @@ steps, ``sigma_eta^2 / ((1 - phi)^2 N)``.
 The rule, at the checks ``n = 64, 128, 256, ...`` (doubling), until it has
 decided:
 
+0. keep everything when the series is constant to rounding (its range
+   within :data:`ROUNDING` of its magnitude): decided for good;
 1. wait while the fit is not stationary (``phi`` outside ``(-1, 1)``, e.g. a
    ramp from a start far below the answer) or the transient has not had
    time to die within the first half (``n / 2 < 4 tau``);
@@ -57,6 +59,14 @@ SIGNIFICANCE = 4.0
 """``|s_1 - s*|`` must exceed this many of its standard deviations under
 stationarity for a restart to be considered."""
 
+ROUNDING = 2.0**-16
+"""A series whose range is within this share of its magnitude is constant
+to the rounding of float32 iterates (a step that maps the iterate to
+itself, e.g. the control variate in a closed furnace of uniform radiance
+started at its answer): stationary from the first step, never restarted.
+The rule's fit on such a series fits rounding, and decided by the order of
+a sum's terms."""
+
 WAIT, KEEP, RESTART = "wait", "keep", "restart"
 
 
@@ -94,6 +104,8 @@ def decide(s) -> tuple[str, dict]:
     n, h = len(s), len(s) // 2
     if n < 3 or not np.all(np.isfinite(s)):
         return WAIT, {"n": n}
+    if np.ptp(s) <= ROUNDING * float(np.abs(s).max()):  # constant, or constant to rounding: stationary
+        return KEEP, {"n": n, "reason": "constant"}
     fit = fit_ar1(s)
     if fit is None:  # constant: stationary from the first step
         return KEEP, {"n": n, "reason": "constant"}

@@ -212,8 +212,11 @@ class StochasticIteration:
             keep = self.iterations > self.burn_point
             for acc, t in zip(self.accumulators, transported, strict=True):
                 acc.advance(t, keep)
+            watching = self._watching
+            if watching:  # queued before the evaluation: computed in the same kernel as the iterate
+                self._pending.append(self._auto_scalar())
             dr.eval(*self._arrays())
-            if self._watching:
+            if watching:
                 self._auto_step()
         self._mean32 = self._indirect32 = None
 
@@ -286,14 +289,23 @@ class StochasticIteration:
         if self.auto and self.size == 0:  # nothing to watch
             self._auto.update(decision=auto_rule.KEEP, decided_at=0)
 
-    def _auto_step(self) -> None:
-        """After a step: the per-step scalar (one reduction, left on the
-        device), then at the checks the rule; the host reads the scalars
-        only at the checks, so there is no sync per step."""
+    def _auto_scalar(self) -> mi.Float:
+        """The per-step scalar of the latest iterate, ``sum_i w_i (r + g + b)_i``
+        (one entry, left on the device): a scatter-add into a one-entry
+        array, reduced within each SIMD packet first, which the step's
+        ``dr.eval`` of the iterate computes in the iterate's own kernel (a
+        ``dr.sum`` is a kernel and a block reduction of its own)."""
         c = self.current
-        s = dr.sum(self._weights * (c[0] + c[1] + c[2]))
-        dr.eval(s)
-        self._pending.append(s)
+        s = dr.zeros(mi.Float, 1)
+        dr.scatter_reduce(
+            dr.ReduceOp.Add, s, self._weights * (c[0] + c[1] + c[2]), mi.UInt32(0), mode=dr.ReduceMode.Local
+        )
+        return s
+
+    def _auto_step(self) -> None:
+        """After a step (its scalar pending, :meth:`_auto_scalar`): at the
+        checks the rule; the host reads the scalars only at the checks, so
+        there is no sync per step."""
         m = self.iterations
         if auto_rule.is_check_step(m):
             self._flush()

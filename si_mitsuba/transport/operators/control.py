@@ -171,6 +171,8 @@ class ControlVariate:
         self.seed = seed
         area = np.asarray(self.atlas.area64, np.float64)
         self._weights = mi.Float((area / area.sum() if area.sum() > 0 else area).astype(np.float32))
+        self._zero = dr.zeros(mi.UInt32, int(self.atlas.count))  # the index of _spread
+        dr.make_opaque(self._zero)
         # rho where it is below 1, else 0: a patch of reflectance 1 may belong to a lossless enclosure
         # (contraction 1, allowed where it emits nothing), where the control's zero-mean noise would
         # never decay; those patches take no correction (a fixed choice: the step stays unbiased).
@@ -309,6 +311,22 @@ class ControlVariate:
         """``c``: the area-weighted mean of ``L`` per channel (one entry)."""
         return mi.Color3f(*_sums(mi.Float, [self._weights * L[k] for k in range(3)]))
 
+    def _pending_control(self, L: mi.Color3f) -> mi.Float:
+        """:meth:`control` left pending: the three sums scatter-added into a
+        three-entry array and not evaluated, so that the step's first
+        kernel over the patches (the walk's packing of ``L``) computes them
+        too; :meth:`_spread` reads them."""
+        target = dr.zeros(mi.Float, 3)
+        for k in range(3):
+            dr.scatter_reduce(dr.ReduceOp.Add, target, self._weights * L[k], mi.UInt32(k), mode=dr.ReduceMode.Local)
+        return target
+
+    def _spread(self, target: mi.Float) -> mi.Color3f:
+        """The entries of :meth:`_pending_control`'s array at every patch (a
+        gather by a fixed opaque index: no copy of its own, as a gather by a
+        literal index makes)."""
+        return mi.Color3f(*(dr.gather(mi.Float, target, self._zero + k) for k in range(3)))
+
     def escape_fractions(self, step: int) -> mi.Float:
         """``ehat`` per patch from step ``step``'s escape rays: from every open
         patch ``rays`` cosine rays, from the window of closed patches as many
@@ -331,7 +349,10 @@ class ControlVariate:
             patch = dr.select(self._slot_open, patch, in_window)
         u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
         _, valid = atlas.cosine_landing(patch, u_point, mi.Point2f(rng.next_float32(), rng.next_float32()))
-        dr.scatter_reduce(dr.ReduceOp.Add, escapes, self._ray_weight, patch, ~valid)
+        # Atomic adds (Direct): a few rays into an array of every patch, where the default (a copy of
+        # the array per thread, then their sum) would clear and add whole arrays. Deterministic: a
+        # patch's rays all carry its one weight, and adding equal values gives one sum in any order.
+        dr.scatter_reduce(dr.ReduceOp.Add, escapes, self._ray_weight, patch, ~valid, mode=dr.ReduceMode.Direct)
         return escapes
 
     def stay_fractions(self, step: int) -> mi.Float:
@@ -397,16 +418,18 @@ class ControlVariate:
         return mi.Color3f(beta), gain
 
     def _learn(self, X: mi.Color3f, V: mi.Color3f) -> None:
+        """The step's terms added to the running sums, scheduled (computed in
+        the kernel that evaluates the step's result)."""
         if self.mode != "optimal" or self.settled:
             return
         x64, v64 = mi.Array3f64(X), mi.Array3f64(V)
         adds = (x64, v64, x64 * v64, v64 * v64, x64 * x64)
         self._sums = [total + add for total, add in zip(self._sums, adds)]
         self.learned += 1
-        dr.eval(*self._sums)
+        dr.schedule(*self._sums)
 
-    def _controlled(self, X: mi.Color3f, z: mi.Float, L: mi.Color3f, step: int) -> mi.Color3f:
-        V = self._rho * self.control(L) * (z - self.stay_fractions(step))
+    def _controlled(self, X: mi.Color3f, z: mi.Float, c: mi.Float, step: int) -> mi.Color3f:
+        V = self._rho * self._spread(c) * (z - self.stay_fractions(step))
         out = X - self.weight() * V  # the weight of the earlier steps only
         self._learn(X, V)
         return out
@@ -416,9 +439,11 @@ class ControlVariate:
             self.steps += 1
             return self.inner.apply(L, sampler)
         step = self.steps
-        X, z = self.inner.apply_unit(L, sampler)
+        drawn = self.inner.draw(sampler)
+        c = self._pending_control(L)  # (computed in the walk's packing of L, after the draw's kernels)
+        X, z = self.inner.transport_unit(L, drawn)
         self.steps = step + 1
-        return self._controlled(X, z, L, step)
+        return self._controlled(X, z, c, step)
 
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)`` along one step's lines, the control on ``L`` only."""
@@ -426,9 +451,11 @@ class ControlVariate:
             self.steps += 1
             return self.inner.apply_pair(L, direct, sampler)
         step = self.steps
-        X, transported, z = self.inner.apply_unit(L, sampler, direct)
+        drawn = self.inner.draw(sampler)
+        c = self._pending_control(L)
+        X, transported, z = self.inner.transport_unit(L, drawn, direct)
         self.steps = step + 1
-        return self._controlled(X, z, L, step), transported
+        return self._controlled(X, z, c, step), transported
 
 
 def _sums(kind, values: list):

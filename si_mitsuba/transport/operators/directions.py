@@ -334,7 +334,14 @@ class RandomDirections:
         of ``1 - e`` (``E[z_i] = 1 - e_i``, the cosine-weighted share of the
         patch's hemisphere that sees a patch), from the same walk
         (:meth:`flux` with ``unit``)."""
-        out = self.flux(L, *self.bundle(*self.draw(sampler)), direct=direct, unit=True)
+        return self.transport_unit(L, self.draw(sampler), direct)
+
+    def transport_unit(self, L: mi.Color3f, drawn, direct: mi.Color3f | None = None):
+        """:meth:`apply_unit` along the lines of ``drawn`` (what :meth:`draw`
+        returned): the walk after the draw, for a caller that queues work
+        between the two (what is pending then is computed in the walk's
+        first kernel over the patches)."""
+        out = self.flux(L, *self.bundle(*drawn), direct=direct, unit=True)
         return (*(self.gain * phi for phi in out[:-1]), self.line_gain * out[-1])
 
     # ------------------------------------------------------------ the line walk
