@@ -258,6 +258,43 @@ def test_mean_compiles_one_kernel_whatever_the_number_of_kept_iterates():
     assert hashes[0] and hashes[0] == hashes[1] == hashes[2], hashes
 
 
+@pytest.mark.parametrize("scene_file, control_on", [("cornell_box.xml", False), ("furnace_cube.xml", True)])
+def test_a_step_reads_nothing_on_the_host_and_two_kernels_run_over_the_patches(scene_file, control_on):
+    # Between the rule's checks a step reads nothing back (the auto burn-in's scalar, the
+    # control's mean and sums stay on the device: a read would fail under ForbidSynchronization),
+    # and its work over the patches is two kernels: the packing of L dA (with the control's
+    # mean) and the update of the iterate and its float64 sum (with the burn-in's scalar and
+    # the control's sums); apart, they were up to five. Open box: the control is off; closed
+    # furnace: it runs, learning (steps 11-14, no refit) and settled (steps 71-74).
+    scene = mi.load_file(str(SCENES / scene_file))
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 1024, "lines": 32, "directions": 1})
+    integ.step(scene, 10)
+    assert integ.iteration.auto_state["decision"] is None  # the burn-in still watches
+    count = integ.atlas.count
+    assert count not in (32 * 32, integ.operator.rays_per_step)
+
+    def kernels_over_patches(steps):
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            dr.kernel_history()
+            per_step = []
+            for _ in range(steps):
+                with dr.scoped_set_flag(dr.JitFlag.ForbidSynchronization, True):
+                    integ.step(scene, 1)
+                dr.sync_thread()
+                history = dr.kernel_history()
+                per_step.append(sum(k["type"] == dr.KernelType.JIT and k["size"] == count for k in history))
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+        return per_step
+
+    assert kernels_over_patches(4) == [2] * 4
+    assert (integ.operator.off, integ.operator.settled) == (not control_on, not control_on)
+    integ.step(scene, 56)  # past the control's decision and the burn-in's first check (64)
+    assert integ.operator.settled and integ.operator.off == (not control_on)
+    assert kernels_over_patches(4) == [2] * 4
+
+
 # ------------------------------------------------------------ extreme cases
 def test_tiny_patches_and_a_small_bright_emitter_stay_finite():
     T = mi.ScalarTransform4f
