@@ -27,12 +27,13 @@ measured in one run (the machine is shared and noisy), printed as it comes:
             furnace against cost (step time measured interleaved)
   offset    the bias of the fixed grid offset on the two-plate form factor
 
-    .venv/bin/python benchmarks/bench_integrator.py [--only walk rays ...] [--quick | --tiny]
+    .venv/bin/python benchmarks/bench_integrator.py [--only walk rays ...] [--quick | --tiny] [--cpu]
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 import drjit as dr
@@ -164,7 +165,10 @@ def _stepcost(sc, name, scene):
     for integ in integs.values():
         integ.step(scene, 72)  # past the control's decision (at 64 learned steps) where it runs
     op = integs["none"].operator.bundles
-    calls = 1 + 5 * 4 * sc["reps"]  # what interleaved() below makes of each callable
+    # Wall clock: 5 rounds of 4 reps calls in a row, the median round. CPU time (--cpu): every
+    # call timed alone, the 20th percentile (the calls least disturbed by other processes).
+    rounds, reps, reduce = (12 * sc["reps"], 1, _p20) if sc["cpu"] else (5, 4 * sc["reps"], np.median)
+    calls = 1 + rounds * reps  # what interleaved() below makes of each callable
     twin = integs["none"].transport_sampler.clone()
     draws = []
     for _ in range(calls):
@@ -178,16 +182,21 @@ def _stepcost(sc, name, scene):
     }
     fns = {f"step ({c})": (lambda i=i: i.step(scene, 1)) for c, i in integs.items()}
     fns.update({k: _in_turn(fn, op, draws) for k, fn in walks.items()})
-    t = interleaved(fns, 5, 4 * sc["reps"], np.median)
+    t = interleaved(fns, rounds, reps, reduce, clock=time.thread_time if sc["cpu"] else time.perf_counter)
     cells = ", ".join(f"{k} {t[k] * 1e3:.2f} ms = x{t[k] / t['bare']:.2f}" for k in fns if k != "bare")
     lookups = ", ".join(f"{k} x{t[k] / t['walk + lookups']:.2f}" for k in fns if k.startswith("step"))
     control = "on" if getattr(integs["auto"].operator, "off", True) is False else "off"
     print(
-        f"[stepcost] {name}, {integs['none'].atlas.count} patches, 1 x {op.lines}^2 lines, control auto {control}: "
+        f"[stepcost{' cpu' if sc['cpu'] else ''}] {name}, {integs['none'].atlas.count} patches, 1 x {op.lines}^2 "
+        f"lines, control auto {control}: "
         f"bare walk {t['bare'] * 1e3:.2f} ms; {cells} (aim: step <= 1.3x); against the walk with the patch "
         f"lookups: {lookups}",
         flush=True,
     )
+
+
+def _p20(values):
+    return float(np.percentile(values, 20))
 
 
 def _in_turn(walk, op, draws):
@@ -396,8 +405,16 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", choices=list(SECTIONS), help="run only these sections")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions, smaller sizes")
     ap.add_argument("--tiny", action="store_true", help="one repetition, tiny sizes (a check that it runs)")
+    ap.add_argument(
+        "--cpu",
+        action="store_true",
+        help="stepcost: CPU time of the one thread that does all the work (Dr.Jit's thread pool emptied), "
+        "each call alone, instead of the wall clock: on a loaded machine it counts the work, not the wait",
+    )
     args = ap.parse_args(argv)
-    sc = SCALES["tiny" if args.tiny else "quick" if args.quick else "full"]
+    sc = {**SCALES["tiny" if args.tiny else "quick" if args.quick else "full"], "cpu": args.cpu}
+    if args.cpu:
+        dr.set_thread_count(0)
     print(f"variant {mi.variant()}, mitsuba {mi.__version__}, drjit {dr.__version__}", flush=True)
     for name, fn in SECTIONS.items():
         if args.only and name not in args.only:

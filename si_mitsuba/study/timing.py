@@ -2,7 +2,11 @@
 kernels run asynchronously, so every clock read comes after
 ``dr.sync_thread()``; and interleaved comparisons, the callables timed in
 turn, round after round, so that the load of a shared machine hits them
-alike."""
+alike. Every clock is ``time.perf_counter`` unless ``clock`` names another
+(``time.thread_time``: the CPU time of the calling thread, which on a
+loaded machine counts the work and not the wait for a core; with Dr.Jit's
+thread pool emptied, ``dr.set_thread_count(0)``, the kernels run on the
+calling thread and count too)."""
 
 from __future__ import annotations
 
@@ -11,27 +15,27 @@ from collections.abc import Callable, Hashable, Mapping
 from typing import Any
 
 
-def timed(fn: Callable[[], Any]) -> tuple[Any, float]:
+def timed(fn: Callable[[], Any], clock: Callable[[], float] = time.perf_counter) -> tuple[Any, float]:
     """``(value, seconds)`` of ``fn()``: the thread synchronised before the
     first clock read, and the value evaluated (``dr.eval``, when not
     ``None``) and the thread synchronised before the second."""
     import drjit as dr
 
     dr.sync_thread()
-    t0 = time.perf_counter()
+    t0 = clock()
     value = _evaluated(fn())
     dr.sync_thread()
-    return value, time.perf_counter() - t0
+    return value, clock() - t0
 
 
-def seconds(fn: Callable[[], Any], reps: int = 1) -> float:
+def seconds(fn: Callable[[], Any], reps: int = 1, clock: Callable[[], float] = time.perf_counter) -> float:
     """Seconds per call of ``reps`` calls of ``fn`` in a row, timed as one (:func:`timed`)."""
 
     def calls():
         for _ in range(reps):
             _evaluated(fn())
 
-    return timed(calls)[1] / reps
+    return timed(calls, clock)[1] / reps
 
 
 def best(fn: Callable[[], Any], repeat: int, reps: int = 1, warm: bool = False) -> float:
@@ -48,6 +52,7 @@ def interleaved(
     reps: int = 1,
     reduce: Callable | None = None,
     warm: bool = True,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> dict:
     """Time each of ``fns`` in turn, ``rounds`` rounds of :func:`seconds`
     (``reps`` calls) each, after one warm-up call each (``warm``: the JIT
@@ -55,11 +60,11 @@ def interleaved(
     ``{key: reduce(those)}`` (e.g. ``np.median``)."""
     if warm:
         for fn in fns.values():
-            timed(fn)
+            timed(fn, clock)
     times = {k: [] for k in fns}
     for _ in range(rounds):
         for k, fn in fns.items():
-            times[k].append(seconds(fn, reps))
+            times[k].append(seconds(fn, reps, clock))
     return times if reduce is None else {k: float(reduce(v)) for k, v in times.items()}
 
 
