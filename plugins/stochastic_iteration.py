@@ -92,7 +92,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - The transport's sequence, seeded once. (Default: ``pcg32``, else ``independent``)
 
     Scene parameters are live (design 5.12) and the image is differentiable
-    in diffuse reflectance and area-emitter radiance (design 5.13). The
+    in diffuse reflectance and area-emitter radiance, delta and glossy surfaces in the scene or not
+    (design 5.13). The
     Python API (``step``, ``render_mean``, ``patch_radiance``, ``reset``,
     ...) is in design 5.11.
     """

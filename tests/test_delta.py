@@ -11,7 +11,6 @@ Mitsuba's ``path``. Tolerances are the measured spread (over seeds of the
 transport sampler) with a margin, stated at each test.
 """
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -291,7 +290,8 @@ def test_an_emitter_on_a_delta_surface_is_refused_by_name():
         build_atlas(scene, patches=10)
 
 
-def test_shooting_smooth_and_gradients_are_refused_with_delta_surfaces():
+def test_shooting_and_smooth_are_refused_with_delta_surfaces():
+    # (Gradients are not: tests/test_nondiffuse_gradients.py; the delta BSDFs' own parameters are, by name.)
     scene = mirror_room()
     atlas = build_atlas(scene, patches=60)
     for strategy in ("shooting", "combined"):
@@ -299,14 +299,6 @@ def test_shooting_smooth_and_gradients_are_refused_with_delta_surfaces():
             make_operator(strategy, scene, atlas)
     with pytest.raises(ParameterError, match=r"'smooth'.*'mirror'"):
         mi.load_dict({"type": "stochastic_iteration", "display": "smooth"}).step(scene)
-    params = mi.traverse(scene)
-    key = next(k for k in params.keys() if k.endswith("reflectance.value"))
-    dr.enable_grad(params[key])
-    params.update()
-    integ = mi.load_dict({"type": "stochastic_iteration"})
-    with pytest.raises(TransportError, match=r"delta surfaces \('mirror'"):
-        integ.prepare(scene)
-        integ.solve.gradients_for(scene)
 
 
 def test_a_change_of_materials_keeps_the_atlas_of_a_scene_with_delta_surfaces():

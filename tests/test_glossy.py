@@ -21,7 +21,7 @@ import pytest
 from test_delta import T, _diffuse, _solve, _square, mirror_room
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.errors import AtlasError, ParameterError, TransportError
+from si_mitsuba.errors import AtlasError, ParameterError
 from si_mitsuba.transport.atlas.build import build_atlas
 from si_mitsuba.transport.delta import DELTA, GLOSSY, MIXED, diffuse_lobe_albedo, surface_kind
 from si_mitsuba.transport.operators.build import make_operator
@@ -173,16 +173,9 @@ def test_an_emitter_on_a_glossy_surface_is_refused_by_name():
         build_atlas(scene, patches=10)
 
 
-def test_displays_that_read_patches_and_gradients_are_refused_with_glossy_surfaces():
+def test_displays_that_read_patches_are_refused_with_glossy_surfaces():
+    # (Gradients are not: tests/test_nondiffuse_gradients.py; the glossy BSDFs' own parameters are, by name.)
     scene = glossy_room()
     for display in ("patch", "gather", "smooth"):
         with pytest.raises(ParameterError, match=rf"'{display}'.*'mirror'.*'nee'"):
             mi.load_dict({"type": "stochastic_iteration", "display": display}).step(scene)
-    params = mi.traverse(scene)
-    key = next(k for k in params.keys() if k.endswith("reflectance.value"))
-    dr.enable_grad(params[key])
-    params.update()
-    integ = mi.load_dict({"type": "stochastic_iteration"})
-    with pytest.raises(TransportError, match=r"gradients of a scene with .*glossy surfaces \('(mirror|floor)'"):
-        integ.prepare(scene)
-        integ.solve.gradients_for(scene)

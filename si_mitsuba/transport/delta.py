@@ -396,7 +396,6 @@ class DeltaSurfaces:
             active = hit
         return state, throughput, w
 
-    @dr.syntax
     def follow(self, scene, ray: mi.Ray3f, active, sampler: mi.Sampler, coherent: bool = True):
         """A camera path from ``ray`` through delta vertices (Mitsuba's
         ``bsdf.sample`` in ``Radiance`` mode, values from ``sampler`` as
@@ -404,7 +403,17 @@ class DeltaSurfaces:
         ``(ray, pi, active, hit, throughput, through)`` with ``ray`` the last
         segment, ``active`` False where the path died (a failed sample, or
         longer than ``MAX_DELTA_VERTICES``: black) and ``through`` where it
-        passed a delta vertex."""
+        passed a delta vertex. Nothing of it carries gradients (the loop runs
+        with AD suspended): the parameters of delta BSDFs are not
+        differentiated (``adjoint.check_gradients`` refuses them), and a
+        BSDF call inside the loop would otherwise record the other BSDFs'
+        parameters (a virtual call traces every callee), which reverse-mode
+        AD cannot take through a symbolic loop."""
+        with dr.suspend_grad():
+            return self._follow(scene, ray, active, sampler, coherent)
+
+    @dr.syntax
+    def _follow(self, scene, ray: mi.Ray3f, active, sampler: mi.Sampler, coherent: bool):
         ray = mi.Ray3f(ray)
         active = mi.Bool(active)
         throughput = mi.Color3f(1)

@@ -371,7 +371,9 @@ def camera_path(scene, atlas, values: mi.Color3f, ray: mi.Ray3f, active: mi.Bool
     lobes of a ``MIXED`` surface whose diffuse part was just read
     (:func:`~si_mitsuba.transport.delta.specular_context`). A path ends at
     ``MAX_CAMERA_VERTICES`` vertices (reading the patch met there). At a
-    diffuse first vertex this is the ``nee`` estimator exactly."""
+    diffuse first vertex this is the ``nee`` estimator exactly. Where
+    ``values`` carries gradients (a derivative pass) the loop runs evaluated,
+    so that reverse-mode AD records each iteration."""
     surfaces = atlas.delta
     patches = atlas.count > 0
     R = values - atlas.emission_area if patches else None
@@ -387,7 +389,11 @@ def camera_path(scene, atlas, values: mi.Color3f, ray: mi.Ray3f, active: mi.Bool
     prev_delta = mi.Bool(True)
     ctx_all, ctx_spec = mi.BSDFContext(), specular_context()
 
-    while active:
+    # A derivative pass (the solution carries gradients) runs the loop evaluated, each iteration recorded
+    # for AD: Dr.Jit differentiates a symbolic loop in reverse mode only from a stored trajectory, which
+    # fails on the loop's gathers from the patch solution.
+    mode = "evaluated" if dr.grad_enabled(values) else None
+    while dr.hint(active, mode=mode):
         pi = scene.ray_intersect_preliminary(ray, coherent=False, active=active)
         si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
         hit = active & si.is_valid()

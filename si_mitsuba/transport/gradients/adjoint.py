@@ -43,10 +43,32 @@ on the step's lines. Every segment carries light both ways (``L_j`` to
 the transpose is the same walk along the same lines, carrying ``k mu``, with
 ``rho`` (and ``1 / A``) applied at the source end instead of the receiving
 end, and no environment term (the environment is part of ``b``, not of the
-linear map: on a scene with one, ``Phi(k mu) - Phi(0)`` on the same lines).
+linear map: ``transposed_flux`` leaves it out).
+
+*Through delta surfaces* (mirrors, glass, thin dielectrics, ``null``,
+``mask``; design 5.14) a segment is a chain of free segments joined by
+delta vertices, and its patches exchange ``t L`` both ways with the
+chain's one weight ``t`` (a line's own random branch choices: the same
+chains for ``k mu`` as for ``L`` on the same lines), so ``S`` stays
+symmetric line by line and the transpose is still the walk itself. (That
+one chain may serve both senses is reciprocity: the delta samples'
+probability times weight is the same traversed either way, Fresnel and
+colours depending on the angles alone; ``tests/test_nondiffuse_gradients.py``.)
+
+*Through glossy surfaces* (design 5.15) a line that meets a glossy hit also
+gathers for the patch ``i`` it left along a sampled chain to a diffuse (or
+mixed) hit ``k``: ``Phi = dA (S + G) L`` with ``G_ik = 2 t``, one sense only,
+so ``G`` is not symmetric and the transpose carries it backwards: on each
+gathered chain ``k`` receives ``2 t (k mu)_i`` (``transposed_flux``; the
+point lights a chain's vertex reflects are part of ``b`` and left out too).
+
 ``E[(T*)^T] = (E[T*])^T = T^T``, so ``mu_m = g + (T*_m)^T mu_{m-1}``
 converges in mean to ``mu`` as the primal does to ``L``, at the same rate
-(``T`` and ``T^T`` have the same spectrum). Only ``directions`` has it:
+(``T`` and ``T^T`` have the same spectrum). ``T = diag(rho) F`` with every
+chain in ``F``, and ``F`` holds no differentiated parameter: the delta and
+glossy BSDFs' own parameters are refused (:func:`check_gradients`), as are
+those of a diffuse BSDF nested in one (the mixed surface's patches keep
+its lobe's albedo). Only ``directions`` has a transpose:
 shooting's operator picks its shooter from the current iterate, so its
 steps are not linear maps of a fixed distribution, and gradients refuse
 ``shooting`` and ``combined``; media are refused too.
@@ -101,8 +123,8 @@ import numpy as np
 from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
 from ..atlas.build import NON_DIFFUSE_LOBES
-from ..delta import KIND_NAMES, surface_kind
-from ..lines import SceneLink, shape_name, view_key
+from ..delta import DELTA, KIND_NAMES, surface_kind
+from ..lines import SceneLink, view_key
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
 
@@ -126,11 +148,7 @@ def transposed_apply(operator: BundleOperator, mu: mi.Color3f, sampler: mi.Sampl
     """``(T*)^T mu`` for one step of ``operator`` (module docstring): the
     step's lines from ``sampler``, carrying ``k mu``; without the
     environment's light."""
-    lines = operator.bundle(*operator.draw(sampler))
-    out = operator.flux(operator.gain * mu, *lines)
-    if operator.environment is not None:
-        out -= operator.flux(dr.zeros(mi.Color3f, dr.width(mu)), *lines)
-    return out
+    return operator.transposed_flux(operator.gain * mu, *operator.bundle(*operator.draw(sampler)))
 
 
 def _gather_factor(operator: BundleOperator) -> mi.Float:
@@ -201,26 +219,19 @@ class LinearIteration:
 def check_gradients(scene: mi.Scene, settings) -> list:
     """The keys of ``mi.traverse(scene)`` whose values have gradients
     enabled; raises :class:`~si_mitsuba.errors.ParameterError` naming the
-    first one the integrator cannot differentiate (anything but a diffuse
-    BSDF's reflectance and an area emitter's radiance: geometry, a
-    non-diffuse BSDF's parameters, a delta emitter, a medium, the sensor),
-    and :class:`~si_mitsuba.errors.TransportError` for a strategy or scene
-    without the adjoint (module docstring)."""
+    first one the integrator cannot differentiate (anything but the
+    reflectance of a diffuse BSDF and an area emitter's radiance: geometry,
+    the parameters of a delta, glossy or other non-diffuse BSDF and of the
+    BSDFs nested in one, a delta emitter, a medium, the sensor), and
+    :class:`~si_mitsuba.errors.TransportError` for a strategy without the
+    adjoint (module docstring). Delta and glossy surfaces are no reason to
+    refuse: the adjoint walks the lines' chains through them
+    (``transposed_flux``) and the displays' backward pass follows the camera
+    paths."""
     if settings.strategy != "directions":
         raise TransportError(
             f"stochastic_iteration: gradients need strategy 'directions' (its line bundles are "
             f"their own transpose); strategy {settings.strategy!r} has no adjoint"
-        )
-    shapes = [] if settings.diffuse_approximation else scene.shapes()
-    delta = [(s, surface_kind(s.bsdf())) for s in shapes if s.bsdf() is not None]
-    delta = [(s, kind) for s, kind in delta if kind]
-    if delta:
-        shape, kind = delta[0]
-        raise TransportError(
-            f"stochastic_iteration: gradients of a scene with {KIND_NAMES[kind]} surfaces ('{shape_name(shape)}', "
-            f"BSDF of type {shape.bsdf().class_name()}) are not supported (the adjoint does not follow the lines' "
-            "chains through them, nor the camera paths); use diffuse_approximation=True for the paper's diffuse "
-            "setting"
         )
     params = mi.traverse(scene)
     enabled = []
@@ -231,7 +242,7 @@ def check_gradients(scene: mi.Scene, settings) -> list:
             value = params.get_property(value, value_type, node)
         if not (dr.is_array_v(value) or dr.is_struct_v(value)) or not dr.grad_enabled(value):
             continue
-        why = _not_differentiable(key, node, params.hierarchy)
+        why = _not_differentiable(key, node, params.hierarchy, settings.diffuse_approximation)
         if why:
             raise ParameterError(
                 f"stochastic_iteration: parameter {key!r} has gradients enabled, but {why}; "
@@ -242,7 +253,7 @@ def check_gradients(scene: mi.Scene, settings) -> list:
     return enabled
 
 
-def _not_differentiable(key: str, node, hierarchy) -> str | None:
+def _not_differentiable(key: str, node, hierarchy, diffuse_approximation: bool = False) -> str | None:
     """Why ``key`` cannot be differentiated, or None when it can."""
     kind = classify(node, hierarchy)
     parts = key.split(".")
@@ -251,7 +262,10 @@ def _not_differentiable(key: str, node, hierarchy) -> str | None:
         owner = hierarchy.get(owner, (None, 0))[0]
     if kind == MATERIAL:
         if int(owner.flags()) & NON_DIFFUSE_LOBES:
-            return f"it belongs to the non-diffuse BSDF {owner.class_name()} (the patches keep its diffuse part only)"
+            return f"it belongs to {_non_diffuse(owner, diffuse_approximation)}"
+        outer = _enclosing_non_diffuse(owner, hierarchy)
+        if outer is not None and not diffuse_approximation:
+            return f"its diffuse BSDF is nested in {_non_diffuse(outer, False)}"
         return None if "reflectance" in parts else "it is no reflectance of the diffuse BSDF"
     if kind == EMISSION and isinstance(owner, mi.Emitter) and mi.has_flag(owner.flags(), mi.EmitterFlags.Surface):
         return None if "radiance" in parts else "it is no radiance of the area emitter"
@@ -264,6 +278,34 @@ def _not_differentiable(key: str, node, hierarchy) -> str | None:
         "geometry": "geometry moves the patches (the transport is rebuilt, not differentiated)",
         "media": "media are not differentiated",
     }[kind]
+
+
+def _enclosing_non_diffuse(bsdf, hierarchy):
+    """The outermost BSDF above ``bsdf`` (a blend, mask or two-sided BSDF holding it) with a lobe that is
+    not diffuse reflection, or None."""
+    found, node = None, hierarchy.get(bsdf, (None, 0))[0]
+    while isinstance(node, mi.BSDF):
+        if int(node.flags()) & NON_DIFFUSE_LOBES:
+            found = node
+        node = hierarchy.get(node, (None, 0))[0]
+    return found
+
+
+def _non_diffuse(bsdf, diffuse_approximation: bool) -> str:
+    """The non-diffuse BSDF ``bsdf`` as a refusal names it, and why its parameters have no derivative."""
+    name = f"the non-diffuse BSDF {bsdf.class_name()}" + (f" '{bsdf.id()}'" if bsdf.id() else "")
+    if diffuse_approximation:
+        return f"{name} (the patches keep its diffuse part only)"
+    kind = surface_kind(bsdf)
+    if kind == DELTA:
+        return (
+            f"{name} (a delta BSDF: its weights enter the lines' chains and the camera paths, which carry "
+            "no derivative of them)"
+        )
+    return (
+        f"{name} ({KIND_NAMES[kind]}: its patches keep only its diffuse lobe's albedo, and the chains and "
+        "camera paths sampled through its other lobes carry no derivative of them)"
+    )
 
 
 # ------------------------------------------------------------ the differentiable image

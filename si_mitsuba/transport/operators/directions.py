@@ -359,6 +359,20 @@ class RandomDirections:
         ``T* 1``, :mod:`.control`)."""
         return self._flux(L, o, w, active, direct, self._walk, unit)
 
+    def transposed_flux(self, L: mi.Color3f, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.Color3f:
+        """``Phi^T`` along the lines: the transpose of :meth:`flux`'s linear
+        part, ``dA (S + G)^T L``, on the same lines (the gradients' adjoint
+        step, :mod:`~si_mitsuba.transport.gradients.adjoint`). ``S`` (the
+        free segments, straight or through delta chains, which carry light
+        both ways with one weight) is symmetric; ``G`` (a glossy hit's
+        gathered chain: its receiver ``i`` gets ``t L_k`` from the diffuse
+        or mixed hit ``k`` it reads, one sense only) is not, so on a gathered
+        chain ``k`` receives ``t L_i`` instead. What does not depend on ``L``
+        (the environment's light, the point lights a chain's vertex
+        reflects) is left out: it belongs to the source, not to the linear
+        map."""
+        return self._flux(L, o, w, active, None, self._walk, transposed=True)
+
     def _walk(self, o, w, active, visit, state):
         """``(state, throughput, w)`` after the straight walk of the lines
         (``throughput`` None: the lines carry radiance unchanged)."""
@@ -368,8 +382,9 @@ class RandomDirections:
 
         return walk_lines(self.scene, o, w, active, self.eps, straight, state), None, w
 
-    def _flux(self, L, o, w, active, direct, walk, unit=False):
-        """:meth:`flux` along the walk ``walk`` (:meth:`_walk`'s signature)."""
+    def _flux(self, L, o, w, active, direct, walk, unit=False, transposed=False):
+        """:meth:`flux` along the walk ``walk`` (:meth:`_walk`'s signature);
+        with ``transposed``, :meth:`transposed_flux` (no ``direct``, no ``unit``)."""
         atlas, dA = self.atlas, self.cell_area
         if atlas.count == 0:  # nothing reflects or emits: nothing to carry
             empty = dr.zeros(mi.Color3f, 0)
@@ -388,7 +403,7 @@ class RandomDirections:
         fourth = dA if unit else 0.0  # the unit radiance rides in the packet's spare float
         L4 = pack_rgb(L * dA, fourth) if direct is None else pack_rgb_pair(L * dA, direct * dA, fourth)
         phi = dr.zeros(mi.Float, 4 * rows * atlas.count)
-        env = self.environment is not None
+        env = self.environment is not None and not transposed
         env_behind = environment_radiance(self.environment, -w, active) * dA if env else None
         # The direct row moves only what emitting patches send (few of them): its gather and
         # scatter-add are masked to those, so the second row costs little beyond a lookup.
@@ -421,15 +436,19 @@ class RandomDirections:
 
             # ------------------------------------------------------------ exchange across the segment behind
             pair = arrive_ok & prev_ok
-            exchange(prev, arrive, pair, throughput)
-            exchange(arrive, prev, pair & line, throughput)
+            if transposed:  # a gathered chain's hit receives from its receiver instead
+                exchange(prev, arrive, pair & line, throughput)
+                exchange(arrive, prev, pair, throughput)
+            else:
+                exchange(prev, arrive, pair, throughput)
+                exchange(arrive, prev, pair & line, throughput)
             if env:
                 receive(arrive, weighted(throughput, env_behind), arrive_ok & first & line)
                 if gathered is not None:
                     escaped = gathered[1] & prev_ok
                     receive(prev, throughput * environment_radiance(self.environment, ray.d, escaped) * dA, escaped)
 
-            if gathered is not None:  # point lights reflected to the receiver by a chain's vertex
+            if gathered is not None and not transposed:  # point lights reflected to the receiver by a chain's vertex
                 light = gathered[2]
                 receive(prev, light * dA, prev_ok & dr.any(light > 0))
 
@@ -487,11 +506,20 @@ class DeltaDirections(RandomDirections):
         return (*super().bundle(dirs, jitter), seed)
 
     def flux(self, L, o, w, active, seed, direct=None, unit=False):
+        return self._flux(L, o, w, active, direct, self._delta_walk(seed), unit)
+
+    def transposed_flux(self, L, o, w, active, seed):
+        return self._flux(L, o, w, active, None, self._delta_walk(seed), transposed=True)
+
+    def _delta_walk(self, seed):
+        """The walk through the delta and glossy surfaces (``DeltaSurfaces.walk``), the lines' random numbers
+        from ``seed``: the same chains for every call with the same lines."""
+
         def walk(o, w, active, visit, state):
             rng = lane_streams(clamp_unit(seed), dr.width(o))
             return self.atlas.delta.walk(self.scene, o, w, active, self.eps, rng, visit, state)
 
-        return self._flux(L, o, w, active, direct, walk, unit)
+        return walk
 
 
 # ------------------------------------------------------------ packed colours

@@ -112,6 +112,10 @@ class BundleOperator(TransportOperator, Protocol):
         """``Phi`` per patch along the lines (with ``direct``: ``(Phi, Phi_direct)``)."""
         ...
 
+    def transposed_flux(self, L: mi.Color3f, o, w, active):
+        """The transpose of ``flux``'s linear part along the same lines (the environment's light left out)."""
+        ...
+
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)`` along one step's lines."""
         ...
