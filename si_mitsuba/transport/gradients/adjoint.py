@@ -25,8 +25,9 @@ the irradiance-like term ``E_i``: the radiance patch ``i`` gathers (what it
 reflects, ``(T L)_i + rho_i E_env_i = L_i - Le_i - rho_i E_fs_i / pi``, over
 ``rho_i``). With the mean ``Lbar`` for ``L`` it is ``(Lbar_i - emission_i) /
 rho_i``, free from the primal iteration; where ``rho_i = 0`` the primal
-steps see nothing of it and the adjoint steps gather it on their own lines
-(``2 Phi_i(Lbar) / (D A_i)``). A parameter ``theta`` of the materials then
+steps see nothing of it and, where that reflectance is differentiated, the
+adjoint steps gather it on their own lines (``2 Phi_i(Lbar) / (D A_i)``;
+elsewhere ``w_i`` meets no derivative). A parameter ``theta`` of the materials then
 gets ``dl/dtheta`` by Dr.Jit's AD from ``sum_i mu_i . (rho_i(theta) w_i +
 Le_i(theta))``, ``w_i = E_i + E_fs_i / pi`` held fixed: a bitmap's texels
 through the patches' averages of the texture.
@@ -122,7 +123,7 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
-from ..atlas.build import NON_DIFFUSE_LOBES
+from ..atlas.build import NON_DIFFUSE_LOBES, atlas_entries, has_gradients
 from ..delta import DELTA, KIND_NAMES, surface_kind
 from ..lines import SceneLink, view_key
 from ..live import EMISSION, MATERIAL, classify
@@ -426,12 +427,15 @@ class Gradients:
             return None
         return mi.Color3f((irradiance / np.pi).T.astype(np.float32))
 
-    def _weight(self, sampler) -> mi.Color3f:
+    def _weight(self, scene, sampler) -> mi.Color3f:
         """``w = E + E_fs / pi`` (module docstring) from the gradient chain's
-        mean; on channels of ``rho = 0`` ``E`` from ``adjoint_steps`` steps of lines."""
+        mean; on channels of ``rho = 0`` whose reflectance is differentiated
+        ``E`` from ``adjoint_steps`` steps of lines (elsewhere ``w`` meets no
+        derivative: a black emitter's ``E`` is not needed)."""
         atlas, op = self.atlas, self.solve.operator.bundles
         mean = self.chain_mean()
         w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
+        missing &= self._differentiated_reflectance(scene)
         if dr.any(missing[0] | missing[1] | missing[2], axis=None):
             total = dr.zeros(mi.Array3f64, atlas.count)
             steps = self.solve.settings.adjoint_steps
@@ -442,6 +446,14 @@ class Gradients:
             w = dr.select(missing, w + mi.Color3f(total / steps), w)
         dr.eval(w)
         return w
+
+    def _differentiated_reflectance(self, scene) -> mi.Bool:
+        """Per patch, whether its shape's BSDF has a parameter with gradients enabled."""
+        mask = np.zeros(self.atlas.count, bool)
+        for rec, e in zip(self.atlas.shapes, atlas_entries(scene, self.atlas)):
+            if has_gradients(e.shape.bsdf()):
+                mask[rec.first : rec.first + rec.total] = True
+        return mi.Bool(mask)
 
     def _materials(self, scene):
         """``(rho, emission, emission_area)`` of the patches with the scene
@@ -495,7 +507,7 @@ class Gradients:
         # traced into the AD scope and compiled anew).
         with dr.suspend_grad():
             mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, self._view_steps())
-            w = self._weight(sampler)
+            w = self._weight(scene, sampler)
         self.last_adjoint, self.last_gradient_source = mu, g
         # rho's part of the emission (the first shot) is in w already.
         rho, _, le = self._materials(scene)
@@ -543,7 +555,7 @@ class Gradients:
         rho, _, le = self._materials(scene)
         d_rho, d_le = _tangent(rho), _tangent(le)
         with dr.suspend_grad():
-            w = self._weight(sampler)
+            w = self._weight(scene, sampler)
             source = mi.Color3f(d_le + d_rho * w)
             dr.eval(source)
             return self.tangent.solve(op.apply, source, sampler, it.settings.adjoint_steps)
