@@ -7,8 +7,10 @@ by patch, the room doubled by reflection across that wall (no mirror); two
 plates with a thin dielectric pane between them exchange the form-factor
 integral weighted by the pane's angular transmittance (integrated here with
 numpy, apart from the transport code); the mirror room's image against
-Mitsuba's ``path``. Tolerances are the measured spread (over seeds of the
-transport sampler) with a margin, stated at each test.
+Mitsuba's ``path``; a white plate in a well between two facing mirrors keeps
+the white furnace's ``L = 1`` through chains of dozens of vertices.
+Tolerances are the measured spread (over seeds of the transport sampler)
+with a margin, stated at each test.
 """
 
 import drjit as dr
@@ -258,6 +260,41 @@ def test_white_furnace_through_every_delta_surface():
     assert np.abs(L - 1).max() < 0.12
     img = np.asarray(integ.render_mean(scene, spp=64, seed=1))
     assert np.abs(img - 1).max() < 0.01
+
+
+def light_well(mirror=MIRROR) -> mi.Scene:
+    """A white plate (rho = 1, 0.3 x 2) at the bottom of a well between two facing mirrors (two-sided,
+    ``mirror``, 2 high, standing on the plate's long edges) under a unit constant sky, and a camera
+    looking down into it. What leaves the plate nearly level crosses the well dozens of times: of
+    cosine-distributed directions from the plate, 8.3 % take more than 8 mirror vertices, 0.26 % more than
+    32 (a level one, never ends but by the roulette beyond ``ROULETTE_DEPTH``)."""
+    plate = {"type": "rectangle", "to_world": T().scale([0.15, 1, 1]), "bsdf": _diffuse(1.0)}
+    d = {"type": "scene", "sky": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}}, "plate": plate}
+    for name, x in (("west", -0.15), ("east", 0.15)):
+        wall = T().translate([x, 0, 1]) @ T().rotate([0, 1, 0], 90)
+        d[name] = {"type": "rectangle", "to_world": wall, "bsdf": {"type": "twosided", "bsdf": mirror}}
+    d["sensor"] = {
+        "type": "perspective",
+        "fov": 12,
+        "to_world": T().look_at(origin=[0.1, -0.6, 3.0], target=[0, 0, 0.5], up=[0, 0, 1]),
+        "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent"},
+    }
+    return mi.load_dict(d, optimize=False)
+
+
+def test_a_well_of_facing_mirrors_keeps_the_white_furnace_through_long_chains():
+    # Lossless mirrors and a white plate under a unit sky: L = 1 on every patch and every pixel. Measured
+    # over seeds 0-4: the patches' mean -0.3 .. +0.2 %, the worst patch 4.1-8.3 %, the image's mean -0.3 ..
+    # +0.4 %; tolerances 1.5 %, 15 % and 1.5 %. (With chains cut at 8 vertices, as before the roulette, the
+    # cut lines and paths end black: the patches' mean -8.6 %, the image's -8.4 %.)
+    scene = light_well()
+    integ = _solve(scene, 300, patches=64, line_budget=6 * 64 * 64)
+    L = integ.patch_radiance()
+    assert L.mean() == pytest.approx(1.0, rel=0.015)
+    assert np.abs(L - 1).max() < 0.15
+    img = np.asarray(integ.render_mean(scene, spp=64, seed=1))
+    assert img.mean() == pytest.approx(1.0, rel=0.015)
 
 
 def test_mirror_room_image_matches_path():

@@ -18,7 +18,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
-from test_delta import T, _diffuse, _solve, _square, mirror_room
+from test_delta import T, _diffuse, _solve, _square, light_well, mirror_room
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import AtlasError, ParameterError, TransportError
@@ -88,6 +88,10 @@ def test_a_mixed_surface_keeps_the_albedo_of_its_diffuse_lobe():
     assert diffuse == pytest.approx(0.5, rel=1e-5)
     plastic = np.asarray(diffuse_lobe_albedo(mi.load_dict({"type": "plastic"}), si))
     assert 0.3 < plastic.max() < 0.5
+    # A mask's diffuse lobe is opacity x rho (Mitsuba 3.9.1's mask asked to sample that lobe alone samples
+    # its null lobe, weight 1: albedo 1 by sampling, the docs' bsdf_mask_after 9 % too bright).
+    mask = {"type": "mask", "opacity": 0.3, "bsdf": _diffuse(0.5)}
+    assert np.asarray(diffuse_lobe_albedo(mi.load_dict(mask), si)) == pytest.approx(0.15, rel=1e-5)
 
 
 # ------------------------------------------------------------ exact checks
@@ -159,6 +163,23 @@ def test_glossy_room_image_matches_path():
     assert img.mean() == pytest.approx(ref.mean(), rel=0.03)
     assert img[:, 12:].mean() == pytest.approx(ref[:, 12:].mean(), rel=0.03)  # (the rough mirror's half)
     assert np.abs(blocks(img) / blocks(ref) - 1).max() < 0.15
+
+
+def test_a_well_of_facing_rough_mirrors_matches_path_through_long_chains():
+    # test_delta's light well with rough mirrors (alpha 0.2): camera paths and gathered chains that cross
+    # it dozens of times end by the roulette only. Measured over seeds 0-4 (100 steps, 64 spp, path at
+    # 2048 spp): the image's mean -0.7 .. +0.2 % of path's, the worst 4 x 4-pixel block 2.0-4.0 %; tolerances
+    # 2 % and 10 %. (Cut at 8 vertices, as before the roulette: the mean -18 %, a block 28 %.)
+    scene = light_well({"type": "roughconductor", "material": "none", "alpha": 0.2})
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": -1}), spp=2048, seed=1))
+    integ = _solve(scene, 100, patches=64, line_budget=6 * 64 * 64)
+    img = np.asarray(integ.render_mean(scene, spp=64, seed=1))
+
+    def blocks(x):
+        return x.reshape(4, 4, 4, 4, 3).mean(axis=(1, 3))
+
+    assert img.mean() == pytest.approx(ref.mean(), rel=0.02)
+    assert np.abs(blocks(img) / blocks(ref) - 1).max() < 0.1
 
 
 # ------------------------------------------------------------ what is refused

@@ -16,11 +16,13 @@ scaling, which cancels for a line that enters and leaves a dielectric).
 The branch of a dielectric (reflect or refract) is chosen at random with
 Mitsuba's own probability (the Fresnel reflectance): the weight is then 1
 and the choice unbiased; carrying both branches would double a line at each
-vertex, which one symbolic loop over a fixed set of lanes cannot. A chain
-takes at most ``MAX_DELTA_VERTICES`` vertices, and a line at most
-``MAX_LINE_VERTICES`` in all (two mirrors facing each other); where a chain
-is cut, or the sample fails (the back of a one-sided mirror), the hit is an
-opaque black surface without patches.
+vertex, which one symbolic loop over a fixed set of lanes cannot. Where
+the sample fails (the back of a one-sided mirror) the hit is an opaque
+black surface without patches. Beyond ``ROULETTE_DEPTH`` vertices a chain
+goes on by Russian roulette (:func:`roulette`): a line that loses it ends,
+one that goes on carries ``1 / q`` on all it exchanges from there on
+(docs/design.md 5.14); ``MAX_DELTA_VERTICES`` a chain and
+``MAX_LINE_VERTICES`` a line bound the loops.
 
 Glossy surfaces (docs/design.md section 5.15; :func:`surface_kind`): a
 BSDF without a diffuse-reflection lobe the patches could keep is
@@ -37,9 +39,10 @@ Public names another module may use: :data:`DELTA`, :data:`GLOSSY`,
 :func:`specular_context`, :func:`diffuse_lobe_albedo`,
 :class:`DeltaShape` (``kind``), :class:`DeltaSurfaces` (``glossy``,
 ``kind_at``, ``names(kinds)``), :data:`MAX_GLOSSY_VERTICES`,
-:data:`MAX_CAMERA_VERTICES`.
+:data:`MAX_CAMERA_VERTICES`, :data:`ROULETTE_DEPTH`, :func:`roulette`.
 
-What it leaves out: the light of chains longer than the caps; the ``eta^2``
+What it leaves out: the light of chains beyond the loops' bounds (the
+roulette ends them long before); the ``eta^2``
 of a diffuse surface *inside* a dielectric (its patches are treated as if
 they were in vacuum); the angular dependence of a mixed surface's diffuse
 lobe (its patches keep the albedo); emitters on delta and glossy surfaces
@@ -54,9 +57,15 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-# Delta vertices a chain (between two surfaces that are not delta) takes, and a line in all.
-MAX_DELTA_VERTICES = 8
-MAX_LINE_VERTICES = 32
+# Vertices of a chain or camera path after which it goes on by Russian roulette (roulette), and the
+# most probability it goes on with there.
+ROULETTE_DEPTH = 8
+ROULETTE_MAX = 0.95
+
+# Delta vertices a chain (between two surfaces that are not delta) takes at most, and a line in all: safety
+# bounds of the loops (beyond ROULETTE_DEPTH a chain reaches them with probability below 0.95^248).
+MAX_DELTA_VERTICES = 256
+MAX_LINE_VERTICES = 1024
 
 # The lobes of a BSDF (sides and modifiers apart).
 _LOBES = int(mi.BSDFFlags.All)
@@ -69,9 +78,28 @@ GLOSSY = 2  # no diffuse-reflection lobe the patches could keep: no patches; lin
 MIXED = 3  # a diffuse-reflection lobe (the patches keep it) beside non-diffuse ones (gathered by sampling)
 KIND_NAMES = {DELTA: "delta", GLOSSY: "glossy", MIXED: "diffuse + glossy"}
 
-# Vertices a gathered chain (from a glossy surface, docs/design.md section 5.15) and a camera path take.
-MAX_GLOSSY_VERTICES = 8
-MAX_CAMERA_VERTICES = 8
+# Vertices a gathered chain (from a glossy surface, docs/design.md section 5.15) and a camera path take at
+# most (safety bounds, as MAX_DELTA_VERTICES).
+MAX_GLOSSY_VERTICES = 256
+MAX_CAMERA_VERTICES = 256
+
+
+def roulette(weight: mi.Color3f, eta, depth: mi.UInt32, u: mi.Float, active: mi.Bool) -> tuple:
+    """Russian roulette at the vertex after ``depth`` vertices of a chain or
+    path: ``(goes_on, factor)``. Up to ``ROULETTE_DEPTH`` vertices it goes
+    on, factor 1; beyond, with probability ``q = min(max(weight) eta^2,
+    ROULETTE_MAX)`` (``u < q``; ``weight`` the vertex's sample weight,
+    ``eta`` its relative index, 1 in ``Importance`` mode, so that a
+    dielectric's radiance scaling does not end paths inside it), and whoever
+    goes on carries ``factor = 1 / q``: unbiased, as ``path``'s roulette,
+    and a chain that a dielectric or two facing mirrors keep alive ends in
+    a few dozen vertices (``u`` drawn only where ``depth >= ROULETTE_DEPTH``
+    keeps the random numbers of shorter chains as they were)."""
+    rr = active & (depth >= ROULETTE_DEPTH)
+    q = dr.minimum(dr.max(weight) * eta * eta, ROULETTE_MAX)
+    on = active & (~rr | (u < q))
+    factor = dr.select(rr & on, dr.rcp(dr.maximum(q, 1e-30)), 1.0)
+    return on, factor
 
 
 def specular_context(mode=mi.TransportMode.Radiance) -> mi.BSDFContext:
@@ -116,15 +144,21 @@ def _fraction(x):
 def diffuse_lobe_albedo(bsdf, si: mi.SurfaceInteraction3f) -> mi.Color3f:
     """The bihemispherical albedo of the diffuse-reflection lobe of ``bsdf`` at
     ``si`` (on the side of ``si.wi``), ``(1/pi) int int f_d cos_i cos_o``:
-    the mean over ``K`` of ``ALBEDO_SIDE^2`` stratified cosine-distributed
-    incident directions of the weight of one sample of that lobe alone (a
-    fixed point set: deterministic). ``K = ALBEDO_SIDE^2`` for up to
-    ``ALBEDO_POINTS / ALBEDO_SIDE^2`` points, fewer (down to 1) for more, the
-    points taking consecutive directions of the set in turn: a textured
-    patch's many points then share out the set, and the cost stays at about
-    ``ALBEDO_POINTS`` samples. What a :data:`MIXED` surface's patches
-    reflect: the patch model keeps the lobe's mean, not its dependence on
-    the angles (plastic's Fresnel factors)."""
+    the mean over ``K`` pairs of directions of ``pi f_d``, that is of
+    ``bsdf.eval`` (``f_d cos_o``, the lobe alone by a ``type_mask``) over
+    the cosine density of ``wo``, the incident directions ``ALBEDO_SIDE^2``
+    stratified cosine-distributed ones and the outgoing ones a
+    cosine-warped R2 sequence (a fixed point set: deterministic; a
+    Lambertian lobe gives its ``rho`` exactly). ``K = ALBEDO_SIDE^2`` for
+    up to ``ALBEDO_POINTS / ALBEDO_SIDE^2`` points, fewer (down to 1) for
+    more, the points taking consecutive pairs of the set in turn: a
+    textured patch's many points then share out the set, and the cost stays
+    at about ``ALBEDO_POINTS`` evaluations. By ``eval``, not ``sample``:
+    Mitsuba 3.9.1's ``mask`` asked to sample its diffuse lobe alone returns
+    its null lobe (weight 1), while its ``eval`` is the lobe's, opacity
+    included. What a :data:`MIXED` surface's patches reflect: the patch
+    model keeps the lobe's mean, not its dependence on the angles
+    (plastic's Fresnel factors)."""
     ctx = mi.BSDFContext()
     ctx.type_mask = _DIFFUSE
     m = ALBEDO_SIDE
@@ -138,12 +172,12 @@ def diffuse_lobe_albedo(bsdf, si: mi.SurfaceInteraction3f) -> mi.Color3f:
         x = mi.Float(index) + 0.5
         u = mi.Point2f((mi.Float(index % m) + 0.5) / m, (mi.Float(index // m) + 0.5) / m)
         wi = mi.warp.square_to_cosine_hemisphere(u)
+        wo = mi.warp.square_to_cosine_hemisphere(mi.Point2f(_fraction(x * 0.7548777), _fraction(x * 0.5698403)))
         s = mi.SurfaceInteraction3f(si)
         s.wi = mi.Vector3f(wi.x, wi.y, wi.z * side)
-        u1 = _fraction(x * 0.6180340)
-        u2 = mi.Point2f(_fraction(x * 0.7548777), _fraction(x * 0.5698403))
-        bs, weight = bsdf.sample(ctx, s, u1, u2)
-        total += dr.select(bs.pdf > 0, mi.Color3f(mi.unpolarized_spectrum(weight)), 0.0)
+        f = mi.Color3f(mi.unpolarized_spectrum(bsdf.eval(ctx, s, mi.Vector3f(wo.x, wo.y, wo.z * side))))
+        pdf = mi.warp.square_to_cosine_hemisphere_pdf(wo)  # > 0: the points lie inside the square
+        total += dr.select(pdf > 0, f / dr.maximum(pdf, 1e-12), 0.0)
         dr.eval(total)
     return total / rounds
 
@@ -255,12 +289,16 @@ class DeltaSurfaces:
         lane the receiver also gets ``light``, the light of point, spot and
         directional emitters a chain's vertex reflects toward it (one
         emitter sample there, kept where it picked such an emitter: no line
-        can meet them, and area emitters are met by the chains).
-        Returns ``(state, t, w)`` as :meth:`delta_walk`."""
+        can meet them, and area emitters are met by the chains). Beyond
+        ``ROULETTE_DEPTH`` vertices the line's delta chains and the gathered
+        chains go on by :func:`roulette` (a gathered chain that loses it
+        ends and the line resumes; a line that loses it ends, as in
+        :meth:`delta_walk`). Returns ``(state, t, w)`` as :meth:`delta_walk`."""
         t = mi.Float(0)
         o, w = mi.Point3f(o), mi.Vector3f(w)
         active = mi.Bool(active)
         throughput = mi.Color3f(1)
+        carried = mi.Float(1)  # the line's roulette factors so far (delta_walk)
         chain, total = mi.UInt32(0), mi.UInt32(0)
         side = mi.Bool(False)  # on a gathered chain
         side_t = mi.Color3f(0)  # its weight (times 2: one sense)
@@ -281,7 +319,8 @@ class DeltaSurfaces:
             kind = self.kind_at(pi, hit)
             capped = total < MAX_LINE_VERTICES
             line = active & ~side
-            turn = line & hit & (kind == DELTA) & (chain < MAX_DELTA_VERTICES) & capped
+            at_delta = line & hit & (kind == DELTA)
+            turn = at_delta & (chain < MAX_DELTA_VERTICES) & capped
             start = line & hit & ((kind == GLOSSY) | (kind == MIXED)) & ~skip & capped
             read = side & hit & ((kind == 0) | (kind == MIXED))
             escaped = side & ~hit
@@ -290,8 +329,10 @@ class DeltaSurfaces:
             u1 = rng.next_float32(sample)
             u2 = mi.Point2f(rng.next_float32(sample), rng.next_float32(sample))
             gather = start | go_on
+            u_rr = rng.next_float32((turn & (chain >= ROULETTE_DEPTH)) | (go_on & (depth >= ROULETTE_DEPTH)))
             u_light = mi.Point2f(rng.next_float32(gather), rng.next_float32(gather)) if lights else None
             ok, weight, o_new, w_new = mi.Bool(False), mi.Color3f(0), mi.Point3f(o), mi.Vector3f(w)
+            eta = mi.Float(1)
             light = mi.Color3f(0)
             if sample:
                 si = pi.compute_surface_interaction(ray, mi.RayFlags.All, sample)
@@ -316,19 +357,28 @@ class DeltaSurfaces:
                 wo = dr.select(turn, bs_a.wo, dr.select(spec, bs_c.wo, bs_b.wo))
                 value = dr.select(turn, v_a, dr.select(spec, v_c, v_b))
                 weight = mi.Color3f(mi.unpolarized_spectrum(value))
+                eta = dr.select(turn, 1.0, dr.select(spec, bs_c.eta, bs_b.eta))
                 ok = sample & (pdf > 0) & dr.any(weight > 0) & dr.all(dr.isfinite(weight))
                 w_new = si.to_world(wo)
                 o_new = si.spawn_ray(w_new).o
+            # Roulette beyond ROULETTE_DEPTH vertices, as in delta_walk: a line's chain that loses it (or meets a
+            # bound) ends the line; a gathered chain that loses it ends, and the line resumes.
+            on, factor = roulette(weight, eta, dr.select(turn, chain, depth), u_rr, (turn | go_on) & ok)
+            stop = (turn & ok & ~on) | (at_delta & ~turn)
+            ok &= start | on
+            weight *= factor
             # The line's surfaces (a failed delta sample: opaque and black; a gathered hit: visited on the
             # way back), and the chains' diffuse hits.
-            ends = line & hit & ~((turn | start) & ok)
+            ends = line & hit & ~((turn | start) & ok) & ~stop
             state = visit(
                 ray, pi, ends | read, dr.select(side, side_t, throughput), state, gathered=(side, escaped, light)
             )
             enter = start & ok
             moves = (turn | enter | go_on) & ok
             leave = side & ~(go_on & ok)
-            throughput = dr.select(turn & ok, throughput * weight, dr.select(ends, 1.0, throughput))
+            carried = dr.select(turn & ok, carried * factor, carried)
+            throughput = dr.select(turn & ok, throughput * weight, dr.select(ends, mi.Color3f(carried), throughput))
+            throughput = dr.select(stop, 0.0, throughput)
             chain = dr.select(turn & ok, chain + 1, dr.select(ends, 0, chain))
             total = dr.select(moves, total + 1, total)
             side_t = dr.select(enter, 2.0 * throughput * weight, dr.select(go_on & ok, side_t * weight, side_t))
@@ -343,7 +393,7 @@ class DeltaSurfaces:
             )
             o = dr.select(moves, o_new, dr.select(leave, mo, o))
             w = dr.select(moves, w_new, dr.select(leave, mw, w))
-            active = (line & hit) | side
+            active = ((line & hit) | side) & ~stop
             side = (side | enter) & ~leave
         return state, throughput, w
 
@@ -354,13 +404,17 @@ class DeltaSurfaces:
         """The line walk (:func:`~si_mitsuba.transport.lines.walk_lines`)
         through delta vertices: ``state = visit(ray, pi, hit, t, state)`` at
         every hit that is not a delta vertex, ``t`` the chain's throughput
-        since the last such hit (or the line's start). Returns ``(state, t,
-        w)``: the throughput and direction of the segment after the last.
-        ``rng``: the lines' random numbers (one stream a line)."""
+        since the last such hit (or the line's start) times the line's
+        :func:`roulette` factors so far. A line that loses the roulette, or
+        meets a bound (``MAX_DELTA_VERTICES``, ``MAX_LINE_VERTICES``), ends
+        at that delta hit with ``t = 0``. Returns ``(state, t, w)``: the
+        throughput and direction of the segment after the last. ``rng``:
+        the lines' random numbers (one stream a line)."""
         t = mi.Float(0)  # distance along the segment where the search resumes
         o, w = mi.Point3f(o), mi.Vector3f(w)
         active = mi.Bool(active)
         throughput = mi.Color3f(1)
+        carried = mi.Float(1)  # the line's roulette factors so far: the weight of all it exchanges from here
         chain, total = mi.UInt32(0), mi.UInt32(0)
         rng = rng
         state = state
@@ -370,9 +424,11 @@ class DeltaSurfaces:
             ray = mi.Ray3f(dr.fma(w, t, o), w)
             pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
             hit = active & pi.is_valid()
-            delta = self.at(pi, hit) & (chain < MAX_DELTA_VERTICES) & (total < MAX_LINE_VERTICES)
+            at_delta = self.at(pi, hit)
+            delta = at_delta & (chain < MAX_DELTA_VERTICES) & (total < MAX_LINE_VERTICES)
             u1 = rng.next_float32(delta)
             u2 = mi.Point2f(rng.next_float32(delta), rng.next_float32(delta))
+            u_rr = rng.next_float32(delta & (chain >= ROULETTE_DEPTH))
             # The sample where a lane meets a delta surface (a symbolic branch: skipped where none does).
             turn, weight, o_turn, w_turn = mi.Bool(False), mi.Color3f(1), mi.Point3f(o), mi.Vector3f(w)
             if delta:
@@ -382,10 +438,17 @@ class DeltaSurfaces:
                 turn = delta & (bs.pdf > 0) & dr.any(weight > 0)
                 w_turn = si.to_world(bs.wo)
                 o_turn = si.spawn_ray(w_turn).o
+            # Beyond ROULETTE_DEPTH a chain goes on by roulette; a line that loses it, or meets a bound,
+            # ends there (all it would have exchanged from here is what the factor carries on the others).
+            on, factor = roulette(weight, 1.0, chain, u_rr, turn)
+            stop = (turn & ~on) | (at_delta & ~delta)
+            turn &= on
             # Anything else is a surface of the walk (a failed delta sample: opaque and black).
-            ends = hit & ~turn
+            ends = hit & ~turn & ~stop
             state = visit(ray, pi, ends, throughput, state)
-            throughput = dr.select(turn, throughput * weight, dr.select(ends, 1.0, throughput))
+            carried = dr.select(turn, carried * factor, carried)
+            throughput = dr.select(turn, throughput * weight * factor, dr.select(ends, mi.Color3f(carried), throughput))
+            throughput = dr.select(stop, 0.0, throughput)  # nothing for the environment after the last hit
             chain = dr.select(turn, chain + 1, dr.select(ends, 0, chain))
             total = dr.select(turn, total + 1, total)
             # A turn starts a new segment at the hit; otherwise resume past it, as walk_lines does.
@@ -393,7 +456,7 @@ class DeltaSurfaces:
             o = dr.select(turn, o_turn, o)
             w = dr.select(turn, w_turn, w)
             t = dr.select(turn, 0.0, dr.select(hit, t_hit + dr.maximum(eps, t_hit * 2.0**-20), t))
-            active = hit
+            active = hit & ~stop
         return state, throughput, w
 
     @dr.syntax
@@ -402,9 +465,10 @@ class DeltaSurfaces:
         ``bsdf.sample`` in ``Radiance`` mode, values from ``sampler`` as
         ``path`` takes them) to the first vertex that is not delta:
         ``(ray, pi, active, hit, throughput, through)`` with ``ray`` the last
-        segment, ``active`` False where the path died (a failed sample, or
-        longer than ``MAX_DELTA_VERTICES``: black) and ``through`` where it
-        passed a delta vertex."""
+        segment, ``active`` False where the path died (a failed sample, a
+        lost :func:`roulette` beyond ``ROULETTE_DEPTH`` vertices, or longer
+        than ``MAX_DELTA_VERTICES``: black) and ``through`` where it passed
+        a delta vertex."""
         ray = mi.Ray3f(ray)
         active = mi.Bool(active)
         throughput = mi.Color3f(1)
@@ -419,8 +483,10 @@ class DeltaSurfaces:
             bs, weight = si.bsdf(ray).sample(ctx, si, sampler.next_1d(turn), sampler.next_2d(turn), turn)
             weight = mi.Color3f(mi.unpolarized_spectrum(weight))
             ok = turn & (bs.pdf > 0) & dr.any(weight > 0) & (depth < MAX_DELTA_VERTICES)
+            on, factor = roulette(weight, bs.eta, depth, sampler.next_1d(ok & (depth >= ROULETTE_DEPTH)), ok)
+            ok &= on
             active &= ~turn | ok
-            throughput = dr.select(ok, throughput * weight, throughput)
+            throughput = dr.select(ok, throughput * weight * factor, throughput)
             through |= ok
             depth = dr.select(ok, depth + 1, depth)
             ray = dr.select(ok, si.spawn_ray(si.to_world(bs.wo)), ray)

@@ -87,7 +87,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..delta import MAX_CAMERA_VERTICES, MIXED, specular_context, weighted
+from ..delta import MAX_CAMERA_VERTICES, MIXED, ROULETTE_DEPTH, roulette, specular_context, weighted
 from ..environment import environment_radiance
 from .smooth import vertex_shading
 
@@ -369,7 +369,9 @@ def camera_path(scene, atlas, values: mi.Color3f, ray: mi.Ray3f, active: mi.Bool
     diffuse; else one emitter sample and one BSDF sample at ``x`` (MIS, the
     values in ``path``'s order: 2, then 1 + 2), with only the non-diffuse
     lobes of a ``MIXED`` surface whose diffuse part was just read
-    (:func:`~si_mitsuba.transport.delta.specular_context`). A path ends at
+    (:func:`~si_mitsuba.transport.delta.specular_context`). Beyond
+    ``ROULETTE_DEPTH`` vertices a path goes on by Russian roulette
+    (:func:`~si_mitsuba.transport.delta.roulette`), and it ends at
     ``MAX_CAMERA_VERTICES`` vertices (reading the patch met there). At a
     diffuse first vertex this is the ``nee`` estimator exactly."""
     surfaces = atlas.delta
@@ -423,7 +425,10 @@ def camera_path(scene, atlas, values: mi.Color3f, ray: mi.Ray3f, active: mi.Bool
         sampled = dr.select(spec, bs_s.sampled_type, bs_a.sampled_type)
         weight = mi.Color3f(mi.unpolarized_spectrum(dr.select(spec, v_s, v_a)))
         ok = shade & (pdf > 0) & dr.any(weight > 0) & dr.all(dr.isfinite(weight))
-        beta = beta * weight
+        eta = dr.select(spec, bs_s.eta, bs_a.eta)
+        on, factor = roulette(weight, eta, depth, sampler.next_1d(ok & (depth >= ROULETTE_DEPTH)), ok)
+        ok &= on
+        beta = beta * weight * factor
         read = ok & (mi.has_flag(sampled, mi.BSDFFlags.Diffuse) | (depth + 1 >= MAX_CAMERA_VERTICES))
         prev_si = si
         prev_pdf = pdf
