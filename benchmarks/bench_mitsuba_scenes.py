@@ -4,7 +4,9 @@
 replaced by ``stochastic_iteration`` at its defaults, the film at most
 ``--res`` pixels on a side, classified as
 
-* ``renders``: a finite image; then its error against a path-traced
+* ``renders``: a finite image, with the kinds of its surfaces that are not
+  diffuse (``delta``, ``glossy``, ``diffuse + glossy``: docs/design.md
+  5.14-5.15; none: every surface diffuse); then its error against a path-traced
   reference (``path``, or ``volpath`` for a scene with a medium, both at
   ``max_depth`` -1, ``--ref-spp`` samples) after ``--seconds`` of steps: the
   mean's bias, the relative RMSE, the reference's own noise (from its two
@@ -39,6 +41,7 @@ import si_mitsuba  # noqa: F401  (libLLVM, variant, plugins)
 from si_mitsuba.errors import SiMitsubaError
 from si_mitsuba.study.scaffold import load_integrator
 from si_mitsuba.study.timing import step_for, timed
+from si_mitsuba.transport.delta import KIND_NAMES
 from si_mitsuba.transport.media.volume import scene_media
 
 FOLDERS = ("scenes", "tests/scenes", "docs/scenes")
@@ -150,8 +153,11 @@ def measure(scene, seconds: float, ref_spp: int, spp: int) -> dict:
     equal, _ = timed(lambda: mi.render(scene, integrator=peer, spp=min(spp, ref_spp), seed=14))
     ours_err = rmse(ours, ref, scale)
     path_err = rmse(np.asarray(equal)[..., :3], ref, scale)
+    delta = integ.atlas.delta
+    kinds = sorted({s.kind for s in delta.shapes}) if delta is not None else []
     return {
         "class": "renders",
+        "surfaces": ", ".join(KIND_NAMES[k] for k in kinds) or "diffuse",
         "patches": int(integ.atlas.count),
         "steps": steps,
         "seconds": spent,
@@ -183,10 +189,10 @@ def classify(path: Path, args) -> dict:
 def row(name: str, r: dict) -> str:
     if r["class"] == "renders":
         return (
-            f"| {name} | renders | {r['patches']} | {r['bias']:+.1%} | {r['rmse']:.1%} | {r['ref_noise']:.1%} "
-            f"| {r['ratio']:.2f} ({r['path_spp']} spp) | |"
+            f"| {name} | renders | {r['surfaces']} | {r['patches']} | {r['bias']:+.1%} | {r['rmse']:.1%} "
+            f"| {r['ref_noise']:.1%} | {r['ratio']:.2f} ({r['path_spp']} spp) | |"
         )
-    return f"| {name} | {r['class']} | | | | | | {r.get('note', '').replace('|', '/')} |"
+    return f"| {name} | {r['class']} | | | | | | | {r.get('note', '').replace('|', '/')} |"
 
 
 def main() -> None:
@@ -206,8 +212,9 @@ def main() -> None:
         ap.error("DATA_ROOT (a checkout of mitsuba-data) is needed without --tiny")
 
     lines = [
-        "| scene | class | patches | mean bias | rel. RMSE | reference noise | equal-time RMSE ratio | note |",
-        "|---|---|---|---|---|---|---|---|",
+        "| scene | class | surfaces | patches | mean bias | rel. RMSE | reference noise "
+        "| equal-time RMSE ratio | note |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     counts = {}
     for path in scene_files(args.root, args.only):

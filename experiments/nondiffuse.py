@@ -1,13 +1,21 @@
 """Study: non-diffuse surfaces (issue 22, item 6): the image of stochastic
-iteration through ideal mirrors and glass against Mitsuba's ``path``, its
+iteration through ideal mirrors, glass and glossy materials against
+Mitsuba's ``path``, its
 converged error and its error against wall time at equal time, with the
 caustic under the glass sphere measured on its own.
 
-For each scene of the scale (:func:`_scenes`; today the Cornell box with a
-glass and a mirror sphere, ``scenes/cornell_spheres.xml``): one run of the
+For each scene of the scale (:func:`_scenes`: the Cornell box with a glass
+and a mirror sphere, ``scenes/cornell_spheres.xml``; and the glossy scenes
+of Mitsuba's collection, :func:`_collection`: the material preview and four
+``tests/scenes/bsdf_spheres`` scenes, measured where the environment
+variable :data:`DATA_VARIABLE` names the collection's root and skipped,
+named in the section's text, where it does not): one run of the
 ``stochastic_iteration`` integrator at its defaults but for the study's
 patch and line counts (delta surfaces followed in the transport and in the
-image, docs/design.md 5.14), shown by each display of :data:`DISPLAYS`. At
+image, docs/design.md 5.14; glossy ones gathered, 5.15), shown by each
+display of the scene's (:data:`DISPLAYS`; ``nee`` alone with glossy
+surfaces), at the scale with the scene's overrides (the collection's
+scenes smaller and shorter at the quick scale). At
 each checkpoint of steps the mean is shown at each display spp of the
 scale, then at one *balanced* spp whose display takes about as long as the
 steps so far (the display study's rule,
@@ -68,8 +76,10 @@ the caustic crops below) and ``error_time.png``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -91,16 +101,91 @@ CAUSTIC = ("glass-sphere", "light")
 the light, by their XML ids."""
 
 
+class SceneEntry(NamedTuple):
+    """One scene of the study: its ``name``, its ``file`` (in this checkout's
+    ``scenes/``, or an absolute path), its XML ``params``, its caustic
+    region (:data:`CAUSTIC`, or None: none measured apart), the
+    ``displays`` shown of its run (a subset of :data:`DISPLAYS`: a scene
+    with glossy surfaces refuses ``patch``), ``overrides`` of the scale's
+    fields for it (a dict) and whether the :data:`AIMS` are judged on it."""
+
+    name: str
+    file: str
+    params: dict
+    caustic: tuple | None = None
+    displays: tuple = DISPLAYS
+    overrides: dict | None = None
+    aims: bool = True
+
+
 def _scenes(res: int) -> tuple:
-    """``(name, scene file, XML parameters, caustic)`` per scene; ``caustic``
-    is :data:`CAUSTIC` or None (no region measured apart)."""
+    """The scale's own scenes (:class:`SceneEntry`), in this checkout."""
+    return (SceneEntry("cornell_spheres", "cornell_spheres.xml", {"resx": res, "resy": res, "spp": 4}, CAUSTIC),)
+
+
+DATA_VARIABLE = "MITSUBA_DATA"
+"""The environment variable naming the root of Mitsuba's scene collection
+(a checkout of ``mitsuba-renderer/mitsuba-data``: ``scenes/``,
+``tests/scenes/``, ``docs/scenes/``; the main job's ``--mitsuba-data``
+sets it)."""
+
+DATA_HOW = (
+    f"get Mitsuba's scene collection (git clone https://github.com/mitsuba-renderer/mitsuba-data) and set "
+    f"{DATA_VARIABLE} to its root, or pass --mitsuba-data DIR to scripts/main.sh"
+)
+
+
+def _collection(res: int, overrides: dict) -> tuple:
+    """The glossy scenes of Mitsuba's collection the study measures, each
+    :class:`SceneEntry` with its file relative to the collection's root (the
+    material preview, a plastic shell over a diffuse core on a checkered
+    floor under an environment map, at ``res`` pixels wide; four
+    ``tests/scenes/bsdf_spheres`` scenes at their own 48 x 48: a rough glass
+    sphere, four rough-plastic spheres, a normal-mapped anisotropic rough
+    metal, a textured principled; each lit by an environment map, an area
+    light and a point light). ``nee`` only (glossy surfaces refuse
+    ``patch``); no aims judged (the issue's aims are the Cornell box's)."""
+    spheres = "tests/scenes/bsdf_spheres"
+    glossy = dict(displays=("nee",), overrides=overrides, aims=False)
     return (
-        ("cornell_spheres", "cornell_spheres.xml", {"resx": res, "resy": res, "spp": 4}, CAUSTIC),
-        # Glossy scenes join here, one line each, once the transport keeps glossy light (issue 22, item 2; a
-        # file may be an absolute path into Mitsuba's collection, mitsuba-data), e.g.
-        # ("matpreview", f"{DATA}/scenes/matpreview/matpreview.xml", {"width": res, "height": res}, None),
-        # ("roughdielectric", f"{DATA}/tests/scenes/bsdf_spheres/test_roughdielectric_path.xml", {}, None),
+        SceneEntry("matpreview", "scenes/matpreview/matpreview.xml", {"width": res, "height": res * 3 // 4}, **glossy),
+        SceneEntry("roughdielectric", f"{spheres}/test_roughdielectric_path.xml", {}, **glossy),
+        SceneEntry("roughplastic", f"{spheres}/test_roughplastic_linear_path.xml", {}, **glossy),
+        SceneEntry("normalmap_roughconductor", f"{spheres}/test_normalmap_roughconductor_path.xml", {}, **glossy),
+        SceneEntry("texturedprincipled", f"{spheres}/test_texturedprincipled1_path.xml", {}, **glossy),
     )
+
+
+def collection_root() -> Path | None:
+    """The collection's root from :data:`DATA_VARIABLE`, or None where it is
+    unset or empty. A value that is not a folder is a
+    :class:`~si_mitsuba.errors.StudyError` naming it."""
+    value = os.environ.get(DATA_VARIABLE, "").strip()
+    if not value:
+        return None
+    root = Path(value).expanduser()
+    if not root.is_dir():
+        from si_mitsuba.errors import StudyError
+
+        raise StudyError(f"{DATA_VARIABLE}={value!r} is not a folder; {DATA_HOW}")
+    return root
+
+
+def scene_entries(sc) -> tuple[list, list]:
+    """``(entries, skipped)``: the scale's scenes and those of its
+    ``collection`` found under :func:`collection_root` (their files made
+    absolute), and the names of the collection's scenes left out with why
+    (no root, or a file missing there)."""
+    entries, skipped = list(sc.scenes), []
+    root = collection_root()
+    for e in sc.collection:
+        if root is None:
+            skipped.append((e.name, f"{DATA_VARIABLE} is not set"))
+        elif not (root / e.file).is_file():
+            skipped.append((e.name, f"{root / e.file} is missing"))
+        else:
+            entries.append(e._replace(file=str(root / e.file)))
+    return entries, skipped
 
 
 @dataclass(frozen=True)
@@ -110,7 +195,9 @@ class NonDiffuseScale(Scale):
     (checkpoints at ``per_decade`` per decade); the display spp at each
     checkpoint, the most spp of its balanced point, and the converged
     image's; the reference's spp (two halves);
-    path's spp and seeds."""
+    path's spp and seeds; and the scenes of Mitsuba's collection
+    (:func:`_collection`, measured where :func:`collection_root` finds them,
+    each at the scale with its ``overrides``)."""
 
     scenes: tuple
     patches: int
@@ -123,6 +210,20 @@ class NonDiffuseScale(Scale):
     ref_spp: int
     path_spps: tuple
     path_seeds: int
+    collection: tuple = ()
+
+
+# The collection's scenes at the quick scale: small, short and few spp (the main job's time), so that their
+# converged error is a 30-step mean's; the full scale and `main --steps` take them further.
+QUICK_COLLECTION = dict(
+    patches=4096,
+    steps=30,
+    display_spps=(4, 16),
+    balanced_max_spp=256,
+    converged_spp=64,
+    ref_spp=512,
+    path_spps=tuple(2**k for k in range(8)),
+)
 
 
 QUICK = NonDiffuseScale(
@@ -137,6 +238,7 @@ QUICK = NonDiffuseScale(
     ref_spp=4096,
     path_spps=tuple(2**k for k in range(11)),
     path_seeds=1,
+    collection=_collection(48, QUICK_COLLECTION),
 )
 FULL = NonDiffuseScale(
     scenes=_scenes(256),
@@ -150,6 +252,9 @@ FULL = NonDiffuseScale(
     ref_spp=16384,
     path_spps=tuple(2**k for k in range(14)),
     path_seeds=1,
+    collection=_collection(
+        128, dict(patches=16384, steps=1000, ref_spp=8192, path_spps=tuple(2**k for k in range(12)))
+    ),
 )
 
 AIMS = (
@@ -236,6 +341,13 @@ def errors(image, reference, mask) -> dict:
     return out
 
 
+def net_error(error: float, floor: float) -> float:
+    """``sqrt(error^2 - floor^2)`` (0 where the error is below the floor):
+    an error against a reference whose own independent error is ``floor``,
+    net of it."""
+    return float(np.sqrt(max(error * error - floor * floor, 0.0)))
+
+
 def reference_noise(ref: dict, mask) -> dict:
     """The reference's own relative errors (:func:`errors` of its noise
     estimate against it)."""
@@ -290,8 +402,8 @@ def path_front(path: dict, field: str) -> tuple[list, list]:
     return front_t, front_e
 
 
-def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path):
-    """Our points on ``scene_file``, per display of :data:`DISPLAYS` (one
+def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path, displays=DISPLAYS):
+    """Our points on ``scene_file``, per display of ``displays`` (one
     run; the ``patch`` display shows a copy of its mean): at each
     checkpoint and display spp the metrics with the steps' cumulative
     seconds and the display's, then the converged image (written as
@@ -302,13 +414,13 @@ def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mas
     from si_mitsuba.study.references import load_scene
 
     scene = load_scene(scene_file, params)
-    integs = {d: load_integrator(lines=sc.lines, patches=sc.patches, display=d) for d in DISPLAYS}
-    main = integs[DISPLAYS[0]]
+    integs = {d: load_integrator(lines=sc.lines, patches=sc.patches, display=d) for d in displays}
+    main = integs[displays[0]]
     _, first = timed(lambda: main.step(scene, 1))  # atlas build and JIT compilation
     for integ in integs.values():
         integ.prepare(scene)
         timed(lambda i=integ: i.render_mean(scene, spp=1, seed=1))  # the display's compilation
-    shown = {d: {"rows": []} for d in DISPLAYS}
+    shown = {d: {"rows": []} for d in displays}
     done, elapsed = 1, 0.0
 
     def show(spps: dict, seed):
@@ -326,18 +438,18 @@ def si_curve(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mas
             _, t = timed(lambda n=c - done: main.step(scene, n))
             elapsed, done = elapsed + t, c
         for spp in sc.display_spps:
-            for d, _, row in show(dict.fromkeys(DISPLAYS, spp), c):
+            for d, _, row in show(dict.fromkeys(displays, spp), c):
                 shown[d]["rows"].append(row)
         # One balanced point: the display about as long as the steps so far (experiments.display's rule),
         # the split that pays once the display's noise is what is left.
         extra = {}
-        for d in DISPLAYS:
+        for d in displays:
             last = shown[d]["rows"][-1]  # the largest fixed spp
             extra[d] = balanced_spp(elapsed, last["display_seconds"] / last["spp"], last["spp"], sc.balanced_max_spp)
         for d, _, row in show(extra, c):
             shown[d]["rows"].append({**row, "balanced": True})
         yield
-    for d, image, row in show(dict.fromkeys(DISPLAYS, sc.converged_spp), sc.steps + 1):
+    for d, image, row in show(dict.fromkeys(displays, sc.converged_spp), sc.steps + 1):
         write_exr(out / f"{scene_file.stem}_si_{d}.exr", image)
         shown[d]["converged"] = row
     return {
@@ -364,11 +476,12 @@ def interleave(*runs) -> list:
     return results
 
 
-def curves(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path) -> dict:
+def curves(scene_file: Path, params: dict, sc: NonDiffuseScale, reference, mask, out: Path, displays=DISPLAYS) -> dict:
     """Path's curve and ours on one scene, interleaved (:func:`interleave`):
     ``{"path": ..., "si": ...}``."""
     path, si = interleave(
-        path_curve(scene_file, params, sc, reference, mask, out), si_curve(scene_file, params, sc, reference, mask, out)
+        path_curve(scene_file, params, sc, reference, mask, out),
+        si_curve(scene_file, params, sc, reference, mask, out, displays),
     )
     return {"path": path, "si": si}
 
@@ -415,7 +528,7 @@ def aim_rows(si: dict, path: dict, ref_noise: dict, full: bool) -> list[tuple]:
             continue
         if kind == "converged":
             e, floor = si["converged"][field], ref_noise[field]
-            beyond = float(np.sqrt(max(e * e - floor * floor, 0.0)))
+            beyond = net_error(e, floor)
             measured = (
                 f"relative RMSE {e:.4f} after {si['converged']['steps']} steps at {si['converged']['spp']} spp; "
                 f"the reference's own {floor:.4f}; beyond it {beyond:.4f}"
@@ -456,13 +569,16 @@ def aim_rows(si: dict, path: dict, ref_noise: dict, full: bool) -> list[tuple]:
 
 
 # ------------------------------------------------------------ the study
-def scene_results(entry, sc: NonDiffuseScale, out: Path) -> dict:
+def scene_results(entry: SceneEntry, sc: NonDiffuseScale, out: Path) -> dict:
     """Everything one scene gives: its reference, region, reference noise
-    and the two curves (pieces, resumable)."""
+    and the two curves (pieces, resumable), at the scale ``sc`` with the
+    entry's ``overrides`` (``scale``: that scale)."""
     from si_mitsuba.study.references import load_scene
     from si_mitsuba.study.runner import run_pieces
 
-    name, file, params, caustic = entry
+    entry = SceneEntry(*entry)
+    name, file, params, caustic = entry.name, entry.file, entry.params, entry.caustic
+    sc = sc.replace(**(entry.overrides or {}))
     ref = references(file, params, sc, out)
     mask = None if caustic is None else caustic_mask(load_scene(SCENE_DIR / file, params), *caustic)
     if mask is not None and not mask.any():
@@ -470,8 +586,10 @@ def scene_results(entry, sc: NonDiffuseScale, out: Path) -> dict:
 
         raise StudyError(f"{name}: the caustic region of {caustic} holds no pixel at this resolution")
     key = f"curves_{name}"
-    pieces = {key: lambda key, ckpt: curves(SCENE_DIR / file, params, sc, ref["image"], mask, out)}
-    settings = {key: {"scene": file, "params": params, "caustic": caustic}}
+    pieces = {key: lambda key, ckpt: curves(SCENE_DIR / file, params, sc, ref["image"], mask, out, entry.displays)}
+    # (the scene by its name within its folder: a collection moved elsewhere keeps its pieces)
+    scene_id = file if not Path(file).is_absolute() else "/".join(Path(file).parts[-3:])
+    settings = {key: {"scene": scene_id, "params": params, "caustic": caustic, "displays": list(entry.displays)}}
     (run,) = run_pieces(out, pieces, desc=f"non-diffuse {name}", scale=sc, settings=settings).values()
     return {
         "reference": ref,
@@ -480,6 +598,8 @@ def scene_results(entry, sc: NonDiffuseScale, out: Path) -> dict:
         "path": run["path"],
         "si": run["si"],
         "reused": run["reused"],
+        "scale": sc,
+        "entry": entry,
     }
 
 
@@ -492,14 +612,15 @@ def run_scale(out: Path, sc: NonDiffuseScale, full: bool) -> list[Section]:
     verdicts count, or are indicative)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results = {entry[0]: scene_results(entry, sc, out) for entry in sc.scenes}
-    figures = [_images(name, file, results[name], out) for name, file, _, _ in sc.scenes]
-    figures.append(_plot(sc, results, out))
+    entries, skipped = scene_entries(sc)
+    results = {e.name: scene_results(e, sc, out) for e in entries}
+    figures = [_images(e.name, e.file, results[e.name], out) for e in entries]
+    figures.append(_plot(entries, results, out))
     converged, timing, findings = [], [], []
-    for name, _, _, _ in sc.scenes:
-        r = results[name]
+    for e in entries:
+        r = results[e.name]
         n = r["noise"]
-        for d in DISPLAYS:
+        for d in e.displays:
             si = r["si"]["displays"][d]
             c = si["converged"]
             for region, field in (("image", "rmse"), ("caustic", "caustic_rmse")):
@@ -507,12 +628,23 @@ def run_scale(out: Path, sc: NonDiffuseScale, full: bool) -> list[Section]:
                     continue
                 l1 = field.replace("rmse", "l1")
                 converged.append(
-                    (name, d, region, f"{c[field]:.4f}", f"{c[l1]:.4f}", f"{n[field]:.4f}", f"{n[l1]:.4f}")
+                    (
+                        e.name,
+                        d,
+                        region,
+                        f"{c['steps']} / {c['spp']}",
+                        f"{c[field]:.4f}",
+                        f"{net_error(c[field], n[field]):.4f}",
+                        f"{c[l1]:.4f}",
+                        f"{n[field]:.4f}",
+                        f"{n[l1]:.4f}",
+                    )
                 )
                 for t, ours, theirs, ratio in _sampled(equal_time(points(si), r["path"], field)):
-                    timing.append((name, d, region, f"{t:.2g}", f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}"))
-            for aim, measured, verdict in aim_rows(si, r["path"], n, full):
-                findings.append(Finding(f"{name}, {d} display: {aim}", measured, verdict))
+                    timing.append((e.name, d, region, f"{t:.2g}", f"{ours:.4f}", f"{theirs:.4f}", f"{ratio:.2f}"))
+            if e.aims:
+                for aim, measured, verdict in aim_rows(si, r["path"], n, full):
+                    findings.append(Finding(f"{e.name}, {d} display: {aim}", measured, verdict))
     text = (
         "Stochastic iteration through ideal mirrors and glass (docs/design.md 5.14: lines continue through "
         "delta surfaces with the BSDF's weight, the display follows the camera path through them to the first "
@@ -527,18 +659,38 @@ def run_scale(out: Path, sc: NonDiffuseScale, full: bool) -> list[Section]:
         "(the default) reads the solution only at the vertex after the visible point, so on the floor under the "
         "glass it gathers the caustic itself by its BSDF sample through the sphere, as path does; patch shows "
         "each visible patch's mean, which holds the caustic the lines carried through the glass. Glossy scenes "
-        "(the collection's bsdf_spheres and material preview) are not in the study yet: the transport does not "
-        "keep glossy light."
+        "of Mitsuba's collection (docs/design.md 5.15: the lines gather what a glossy surface reflects by "
+        "BSDF-sampled chains, the camera paths go on through glossy vertices; nee only, patch being refused "
+        "there): the material preview and four bsdf_spheres scenes, at the scale with the overrides of the "
+        "converged table's steps / spp column. The converged table's 'beyond the reference' is "
+        "sqrt(error^2 - reference's^2), the error net of the reference's own noise."
     )
+    if skipped:
+        text += (
+            " Skipped this run: "
+            + ", ".join(f"{name} ({why})" for name, why in skipped)
+            + f"; to measure them, {DATA_HOW}."
+        )
     return [
         Section(
-            "Non-diffuse surfaces: mirrors and glass against path",
+            "Non-diffuse surfaces: mirrors, glass and glossy materials against path",
             text,
             figures,
             [
                 Table(
-                    "Converged error of the last mean at its converged spp, and the reference's own error",
-                    ("scene", "display", "region", "rel. RMSE", "rel. L1", "reference's RMSE", "reference's L1"),
+                    "Converged error of the last mean at its converged spp, net of the reference's own error, "
+                    "and the reference's",
+                    (
+                        "scene",
+                        "display",
+                        "region",
+                        "steps / spp",
+                        "rel. RMSE",
+                        "beyond the reference",
+                        "rel. L1",
+                        "reference's RMSE",
+                        "reference's L1",
+                    ),
                     converged,
                 ),
                 Table(
@@ -594,10 +746,11 @@ def _images(name: str, file: str, r: dict, out: Path) -> Figure:
 
     mask = r["mask"]
     shown = r["si"]["displays"]
-    c0 = shown[DISPLAYS[0]]["converged"]
+    displays = tuple(shown)
+    c0 = shown[displays[0]]["converged"]
     theirs, spp = _equal_time_image(file, r["path"], c0["seconds"], out)
     panels = [(r["reference"]["image"], f"path reference ({r['reference']['seconds']:.0f} s)", None)]
-    for d in DISPLAYS:
+    for d in displays:
         c = shown[d]["converged"]
         image, _ = read_exr(out / f"{Path(file).stem}_si_{d}.exr")
         title = f"ours, {d}: {c['steps']} steps, {c['spp']} spp ({c['seconds']:.1f} s)\nrel. RMSE {c['rmse']:.3f}"
@@ -637,7 +790,7 @@ def _images(name: str, file: str, r: dict, out: Path) -> Figure:
     path = save_figure(fig, out / f"images_{name}.png")
     return Figure(
         path,
-        f"{name}: path's reference, our converged images ({', '.join(DISPLAYS)} displays of one run), path at "
+        f"{name}: path's reference, our converged images ({', '.join(displays)} displays of one run), path at "
         "about the nee image's total time, and the caustic region; below, the caustic crop of each.",
     )
 
@@ -647,7 +800,10 @@ def _path_error(path: dict, spp: int, field: str) -> float:
     return next(r[field] for r in path["rows"] if r["spp"] == spp and r["seed"] == first)
 
 
-def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
+PLOT_COLUMNS = 4
+
+
+def _plot(entries, results: dict, out: Path) -> Figure:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -656,17 +812,24 @@ def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
     from si_mitsuba.study.output import save_figure
 
     panels = [
-        (name, region, field)
-        for name, _, _, caustic in sc.scenes
+        (e.name, region, field)
+        for e in entries
         for region, field in (("whole image", "rmse"), ("caustic region", "caustic_rmse"))
-        if field == "rmse" or caustic is not None
+        if field == "rmse" or e.caustic is not None
     ]
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.6), layout="constrained", squeeze=False)
-    for ax, (name, region, field) in zip(axes[0], panels):
+    cols = min(len(panels), PLOT_COLUMNS)
+    rows_ = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(5.5 * cols, 4.6 * rows_ + 0.8), layout="constrained", squeeze=False)
+    for ax in axes.ravel()[len(panels) :]:
+        ax.axis("off")
+    for ax, (name, region, field) in zip(axes.ravel(), panels):
         r = results[name]
+        sc = r["scale"]
         ax.loglog(*median_curve(r["path"], field), "ko", ms=3, label="path, each spp")
         ax.loglog(*path_front(r["path"], field), "k-", lw=1.8, label="path, least by then")
         for d, colour in zip(DISPLAYS, ("tab:blue", "tab:orange")):
+            if d not in r["si"]["displays"]:
+                continue
             rows = r["si"]["displays"][d]["rows"]
             for spp, marker in zip(sc.display_spps, "os^vD"):
                 pts = sorted((p["seconds"], p[field]) for p in rows if p["spp"] == spp and not p.get("balanced"))
@@ -691,17 +854,29 @@ def _plot(sc: NonDiffuseScale, results: dict, out: Path) -> Figure:
     path = save_figure(fig, out / "error_time.png")
     return Figure(
         path,
-        "Relative RMSE against total wall time, whole image and caustic region: ours (steps plus display, "
+        "Relative RMSE against total wall time, whole image (each scene) and caustic region (the Cornell box's): "
+        "ours (steps plus display, "
         "each display and display spp, and the least error reached by then; the star: the last mean at the "
         "converged spp) beside path at powers of two spp (each render, and the least error reached by then); "
         "dotted: the reference's own error.",
     )
 
 
+def with_collection(sc: NonDiffuseScale, **changes) -> NonDiffuseScale:
+    """``sc`` with the entries of its ``collection`` given ``changes`` to
+    their overrides (the scale's own scenes left as they are)."""
+    entries = tuple(e._replace(overrides={**(e.overrides or {}), **changes}) for e in sc.collection)
+    return sc.replace(collection=entries)
+
+
 def main(argv=None) -> None:
     """Run the study outside the main job, at the quick (or ``--full``)
-    scale with ``--steps`` and path's largest spp changed, and print its
-    findings and tables."""
+    scale with ``--steps`` and path's largest spp changed (for the
+    collection's scenes ``--collection-steps``, ``--collection-spp``,
+    ``--collection-ref-spp``, ``--collection-path-max-spp`` and
+    ``--collection-patches``; the
+    collection from ``--mitsuba-data`` or :data:`DATA_VARIABLE`), and print
+    its findings and tables."""
     import argparse
 
     ap = argparse.ArgumentParser(description="The non-diffuse study at a changed scale; prints findings and tables.")
@@ -709,12 +884,36 @@ def main(argv=None) -> None:
     ap.add_argument("--full", action="store_true", help="start from the full scale instead of the quick one")
     ap.add_argument("--steps", type=int, help="steps of the run")
     ap.add_argument("--path-max-spp", type=int, help="path's largest spp (powers of two from 1)")
+    ap.add_argument("--mitsuba-data", type=Path, help=f"the root of Mitsuba's scene collection (else ${DATA_VARIABLE})")
+    ap.add_argument("--only", nargs="+", metavar="NAME", help="only these scenes (by name)")
+    ap.add_argument("--collection-steps", type=int, help="steps of the collection scenes' runs")
+    ap.add_argument("--collection-spp", type=int, help="the collection scenes' converged spp")
+    ap.add_argument("--collection-ref-spp", type=int, help="the collection scenes' reference spp (two halves)")
+    ap.add_argument("--collection-path-max-spp", type=int, help="path's largest spp on the collection scenes")
+    ap.add_argument("--collection-patches", type=int, help="the collection scenes' patch budget")
     args = ap.parse_args(argv)
+    if args.mitsuba_data is not None:
+        os.environ[DATA_VARIABLE] = str(args.mitsuba_data)
     sc = scale(args.full)
     if args.steps is not None:
         sc = sc.replace(steps=args.steps)
     if args.path_max_spp is not None:
-        sc = sc.replace(path_spps=tuple(2**k for k in range(int(np.log2(args.path_max_spp)) + 1)))
+        sc = sc.replace(path_spps=_powers(args.path_max_spp))
+    for value, field in (
+        (args.collection_steps, "steps"),
+        (args.collection_spp, "converged_spp"),
+        (args.collection_ref_spp, "ref_spp"),
+        (None if args.collection_path_max_spp is None else _powers(args.collection_path_max_spp), "path_spps"),
+        (args.collection_patches, "patches"),
+    ):
+        if value is not None:
+            sc = with_collection(sc, **{field: value})
+    if args.only:
+        keep = set(args.only)
+        sc = sc.replace(
+            scenes=tuple(e for e in sc.scenes if e.name in keep),
+            collection=tuple(e for e in sc.collection if e.name in keep),
+        )
     for section in run_scale(args.out, sc, args.full):
         for f in section.findings:
             print(f"{f.claim}\n    {f.measured}\n    -> {f.verdict}")
@@ -722,6 +921,11 @@ def main(argv=None) -> None:
             print(f"\n{t.caption}\n  " + " | ".join(t.header))
             for row in t.rows:
                 print("  " + " | ".join(str(c) for c in row))
+
+
+def _powers(most: int) -> tuple:
+    """The powers of two from 1 to ``most``."""
+    return tuple(2**k for k in range(int(np.log2(most)) + 1))
 
 
 if __name__ == "__main__":

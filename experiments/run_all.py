@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import os
 import platform
 import shutil
 import sys
@@ -54,6 +55,13 @@ def main(argv=None) -> int:
     names = [module for module, _ in STUDIES]
     ap.add_argument("--only", nargs="+", metavar="NAME", help=f"run only these studies: {', '.join(names)}")
     ap.add_argument("--fresh", action="store_true", help="discard saved results and recompute")
+    ap.add_argument(
+        "--mitsuba-data",
+        type=Path,
+        metavar="DIR",
+        help="the root of Mitsuba's scene collection (mitsuba-renderer/mitsuba-data), for the studies that measure "
+        "its scenes (else $MITSUBA_DATA; without either they are skipped, and the report says which)",
+    )
     where = ap.add_mutually_exclusive_group()
     where.add_argument(
         "--workers",
@@ -67,6 +75,10 @@ def main(argv=None) -> int:
         help="run the studies' pieces on a running Dask cluster: its address (tcp://host:8786) or scheduler file",
     )
     args = ap.parse_args(argv)
+    if args.mitsuba_data is not None:
+        if not args.mitsuba_data.is_dir():
+            ap.error(f"--mitsuba-data: {args.mitsuba_data} is not a folder")
+        os.environ["MITSUBA_DATA"] = str(args.mitsuba_data.resolve())
     if args.workers is not None and args.workers < 1:
         ap.error(f"--workers must be >= 1, got {args.workers}")
     unknown = [n for n in args.only or () if n not in names]

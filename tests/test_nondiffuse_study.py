@@ -174,8 +174,12 @@ def test_the_tiny_studys_error_falls_with_the_steps_and_its_section_is_whole(tin
         assert si["converged"]["rmse"] < 0.7 * one["rmse"], d
         assert 0 < r["noise"]["rmse"] < si["converged"]["rmse"], d
     monkeypatch.setattr(nd, "QUICK", sc)
+    monkeypatch.delenv(nd.DATA_VARIABLE, raising=False)
     (section,) = nd.run(out, full=False)
     assert all(Path(f.path).is_file() for f in section.figures) and len(section.figures) == 2
+    # the collection's scenes, without MITSUBA_DATA: named in one line with how to get them
+    assert "Skipped this run: matpreview (MITSUBA_DATA is not set), roughdielectric (" in section.text
+    assert "git clone https://github.com/mitsuba-renderer/mitsuba-data" in section.text
     assert [f.claim.split(": ")[0] for f in section.findings] == [
         f"cornell_spheres, {d} display" for d in nd.DISPLAYS for _ in ("image", "caustic")
     ]
@@ -187,3 +191,74 @@ def test_the_study_is_in_the_main_job():
     from experiments.run_all import STUDIES
 
     assert ("nondiffuse", "nondiffuse") in STUDIES
+
+
+# ------------------------------------------------------------ Mitsuba's collection
+def test_the_collections_scenes_are_found_under_mitsuba_data_or_named_as_skipped(tmp_path, monkeypatch):
+    sc = nd.QUICK
+    names = [e.name for e in sc.collection]
+    assert names == ["matpreview", "roughdielectric", "roughplastic", "normalmap_roughconductor", "texturedprincipled"]
+    monkeypatch.delenv(nd.DATA_VARIABLE, raising=False)
+    entries, skipped = nd.scene_entries(sc)
+    assert [e.name for e in entries] == ["cornell_spheres"]
+    assert skipped == [(n, "MITSUBA_DATA is not set") for n in names]
+    # a root holding two of the files: those two are measured (absolute paths), the others named as missing
+    for e in sc.collection[1:3]:
+        (tmp_path / e.file).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / e.file).write_text("<scene version='3.0.0'/>")
+    monkeypatch.setenv(nd.DATA_VARIABLE, str(tmp_path))
+    entries, skipped = nd.scene_entries(sc)
+    assert [e.name for e in entries] == ["cornell_spheres", "roughdielectric", "roughplastic"]
+    assert entries[1].file == str(tmp_path / sc.collection[1].file) and entries[1].displays == ("nee",)
+    assert [n for n, _ in skipped] == ["matpreview", "normalmap_roughconductor", "texturedprincipled"]
+    assert skipped[0][1] == f"{tmp_path / 'scenes/matpreview/matpreview.xml'} is missing"
+    monkeypatch.setenv(nd.DATA_VARIABLE, str(tmp_path / "nowhere"))
+    with pytest.raises(ValueError, match="MITSUBA_DATA=.*nowhere.*is not a folder.*mitsuba-data"):
+        nd.scene_entries(sc)
+
+
+# A glossy scene standing in for the collection's rough-plastic spheres: a rough-plastic sphere on a diffuse
+# floor under a small area light and a constant sky, 16 x 16 (the collection is not in this checkout).
+GLOSSY_SCENE = """<scene version="3.0.0">
+    <default name="spp" value="4"/>
+    <shape type="rectangle">
+        <transform name="to_world"><scale value="3"/></transform>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.5, 0.4, 0.3"/></bsdf>
+    </shape>
+    <shape type="sphere">
+        <point name="center" x="0" y="0" z="0.6"/><float name="radius" value="0.6"/>
+        <bsdf type="roughplastic"><float name="alpha" value="0.2"/></bsdf>
+    </shape>
+    <shape type="rectangle">
+        <transform name="to_world"><scale value="0.4"/><rotate x="1" angle="180"/><translate z="2.5"/></transform>
+        <emitter type="area"><rgb name="radiance" value="20"/></emitter>
+    </shape>
+    <emitter type="constant"><rgb name="radiance" value="0.3"/></emitter>
+    <sensor type="perspective">
+        <float name="fov" value="45"/>
+        <transform name="to_world"><lookat origin="0, -4, 2.5" target="0, 0, 0.5" up="0, 0, 1"/></transform>
+        <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="16"/>
+            <rfilter type="box"/></film>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+    </sensor>
+</scene>
+"""
+
+
+def test_a_glossy_collection_scene_runs_with_nee_alone_at_its_overrides(tmp_path, monkeypatch):
+    root = tmp_path / "data"
+    (entry,) = (e for e in nd.QUICK.collection if e.name == "roughplastic")
+    (root / entry.file).parent.mkdir(parents=True)
+    (root / entry.file).write_text(GLOSSY_SCENE)
+    monkeypatch.setenv(nd.DATA_VARIABLE, str(root))
+    tiny = dict(patches=64, steps=6, display_spps=(1,), balanced_max_spp=16, converged_spp=8, ref_spp=64)
+    collection = (entry._replace(overrides={**tiny, "path_spps": (1, 4)}),)
+    sc = nd.QUICK.replace(**{**TINY, "scenes": (), "collection": collection})
+    (section,) = nd.run_scale(tmp_path / "out", sc, full=False)
+    (conv,) = section.tables[0].rows
+    assert conv[:4] == ("roughplastic", "nee", "image", "6 / 8")  # its overrides, not the scale's 10 steps
+    rmse, beyond, ref_rmse = (float(conv[k]) for k in (4, 5, 7))
+    assert 0 < ref_rmse < rmse < 1 and beyond == pytest.approx(math.sqrt(rmse**2 - ref_rmse**2), abs=1e-4)
+    assert not section.findings  # the aims are the Cornell box's
+    assert "Skipped this run" not in section.text
+    assert all(Path(f.path).is_file() for f in section.figures)
