@@ -264,6 +264,59 @@ def test_non_absorbing_cloud_under_a_constant_sky_is_the_sky_everywhere():
     assert np.abs(img / sky - 1).max() < 0.02
 
 
+def _ball_in_sky(sigma_t):
+    # A non-absorbing ball behind an index-matched boundary under a sky of 1:
+    # nothing emits (the start Le is 0 everywhere), the answer is 1 in every
+    # voxel and pixel, and the light reaches the centre through many orders of
+    # scattering (the collection's media scenes, lit by an environment map).
+    medium = {"type": "homogeneous", "sigma_t": sigma_t, "albedo": 1.0}
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "sky": {"type": "constant", "radiance": 1.0},
+            "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": medium},
+            "sensor": {
+                "type": "perspective",
+                "fov": 40,
+                "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, -4], target=[0, 0, 0], up=[0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": 8, "height": 8},
+            },
+        }
+    )
+
+
+@pytest.mark.parametrize("start", ["ambient", "emission"])
+def test_coarse_start_takes_a_medium_near_its_answer_in_a_few_steps(start):
+    # The integrator's default start with a medium (start = "ambient") is the
+    # coarse start: after 4 steps the ball's voxels are within 3 % of the sky
+    # (measured over 8 seeds: 0.983 +- 0.002, min 0.976). From Le (start =
+    # "emission", the paper's) the same 4 steps' mean is half the answer: the
+    # start-up bias, which decays like 1 / steps.
+    scene = _ball_in_sky(2.0)
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "media_resolution": 6,
+            "media_directions": 32,
+            "burn_in": 0,
+            "start": start,
+            "sampler": {"type": "independent"},
+        }
+    )
+    integ.step(scene, 4)
+    inside = np.linalg.norm(_voxel_centres(integ.volume), axis=1) < 0.8
+    voxels = integ.voxel_radiance()[inside]
+    image = np.asarray(integ.render_mean(scene, spp=4))
+    if start == "emission":
+        assert voxels.mean() < 0.6 and image.min() < 0.7
+        return
+    assert abs(voxels.mean() - 1) < 0.03 and voxels.min() > 0.95 and image.min() > 0.95
+    # A reset goes back to the same start.
+    first = np.asarray(integ.iteration.start)
+    integ.reset(scene)
+    assert integ.iterations == 0 and np.array_equal(np.asarray(integ.iteration.start), first)
+
+
 def test_cloud_scene_matches_volpath():
     # scenes/cloud.xml (albedo 0.9, sky and area light), the file's own
     # voxels: the pixels that see the cloud against volpath at 4096 spp.

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.errors import AtlasError, MediaError, StiffnessWarning
+from si_mitsuba.errors import AtlasError, MediaError, StiffnessWarning, TransportError
 from si_mitsuba.transport.atlas.build import build_atlas, patch_samples
 from si_mitsuba.transport.media.volume import VolumeElements
 from si_mitsuba.transport.textures import data_parameters
@@ -373,6 +373,10 @@ def test_no_stiffness_warning_on_the_open_cornell_box_or_with_directions():
 
 # ------------------------------------------------------------ a sensor in a medium no shape carries
 def _fog_sphere(carried, side="exterior", sensor_in_fog=True):
+    return mi.load_dict(_fog_sphere_dict(carried, side, sensor_in_fog))
+
+
+def _fog_sphere_dict(carried=True, side="exterior", sensor_in_fog=True):
     # A closed black sphere emitting 1 inward (flip_normals), the fog on its ``side``
     # (exterior: the side the normals face, inside); the sensor inside names the fog.
     walls = {
@@ -390,9 +394,7 @@ def _fog_sphere(carried, side="exterior", sensor_in_fog=True):
     }
     if sensor_in_fog:
         cam["medium"] = {"type": "ref", "id": "fog"}
-    return mi.load_dict(
-        {"type": "scene", "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5}, "walls": walls, "cam": cam}
-    )
+    return {"type": "scene", "fog": {"type": "homogeneous", "sigma_t": 2.0, "albedo": 0.5}, "walls": walls, "cam": cam}
 
 
 def test_sensor_in_a_medium_no_shape_carries_is_refused_naming_both():
@@ -419,7 +421,7 @@ def test_sensor_in_the_fog_that_the_shapes_put_outside_is_refused_as_ambiguous()
         match=r"sensor 'cam' sits in medium 'fog' \(its 'medium' parameter\), but the shapes put the camera "
         r"outside it: its rays first meet shape 'walls' on its exterior \(the side its normals face\), which "
         r"carries no medium \('fog' is its interior\)\. .*ambiguous: if the camera sits in 'fog', make 'fog' "
-        r"the exterior of 'walls'; if not, drop the sensor's medium",
+        r"the exterior of shape 'walls'; if not, drop the sensor's medium",
     ):
         integrator.prepare(_fog_sphere(carried=True, side="interior"))
 
@@ -431,6 +433,44 @@ def test_sensor_without_the_fog_the_shapes_put_around_it_is_refused_as_ambiguous
         MediaError,
         match=r"sensor 'cam' names no medium, but the shapes put the camera in 'fog': its rays first meet shape "
         r"'walls' on its exterior \(the side its normals face\), which carries 'fog'\. .*ambiguous: give the "
-        r"sensor the medium 'fog' \(<ref name=\"medium\" id=\"fog\"/>\), or take 'fog' off the exterior of 'walls'",
+        r"sensor the medium 'fog' \(<ref name=\"medium\" id=\"fog\"/>\), or take 'fog' off the exterior of "
+        r"shape 'walls'",
     ):
         integrator.prepare(_fog_sphere(carried=True, sensor_in_fog=False))
+
+
+# ------------------------------------------------------------ glass in a medium
+def _glass_in_fog(z):
+    # Two unnamed shapes sharing the glass BSDF, at depth z in the fog sphere: Mitsuba merges them
+    # into one mesh without an id (as in the collection's participating_media scenes).
+    T = mi.ScalarTransform4f
+    glass = {"type": "ref", "id": "glass"}
+    scene = mi.load_dict(
+        {
+            **_fog_sphere_dict(),
+            "glass": {"type": "dielectric", "id": "glass"},
+            "a": {"type": "rectangle", "id": "", "to_world": T().translate([0, 0, z]).scale(0.1), "bsdf": glass},
+            "b": {"type": "cube", "id": "", "to_world": T().translate([0, 0.3, z]).scale(0.1), "bsdf": glass},
+        }
+    )
+    assert sum(not s.id() for s in scene.shapes()) == 1
+    return scene
+
+
+MERGED = r"the mesh Mitsuba merged from 2 meshes that share a BSDF \(.*BSDF 'glass', .*optimize=False"
+
+
+def test_unnamed_glass_in_a_medium_is_refused_naming_the_merged_meshes_and_what_to_do():
+    # Behind the camera (which looks along +z from z = -0.6): the media operator refuses the glass,
+    # naming the merge (not "merged mesh") and saying what to do.
+    integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 64})
+    with pytest.raises(
+        TransportError,
+        match=rf"delta surfaces {MERGED}.* in a scene with a medium are not supported .*; give them a diffuse "
+        r"BSDF, or a null BSDF where one bounds the medium .*or render the scene with volpath",
+    ):
+        integrator.prepare(_glass_in_fog(-0.8))
+    # In view, the sensor's check finds the camera's rays meeting glass that carries no medium; it
+    # names the merge too (it printed '' before).
+    with pytest.raises(MediaError, match=rf"its rays first meet {MERGED}.* on its exterior"):
+        integrator.prepare(_glass_in_fog(0.5))

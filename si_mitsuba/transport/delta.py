@@ -180,6 +180,11 @@ def weighted(throughput, value):
     return value if throughput is None else throughput * value
 
 
+def _quoted(name: str) -> str:
+    """``'name'``, as messages quote a shape's id."""
+    return f"'{name}'"
+
+
 class DeltaShape(NamedTuple):
     """A shape whose BSDF is not only diffuse (``kind``: :data:`DELTA`, :data:`GLOSSY` or :data:`MIXED`)."""
 
@@ -187,6 +192,7 @@ class DeltaShape(NamedTuple):
     name: str
     bsdf: str  # the BSDF's id and type, for messages
     kind: int = DELTA
+    label: str = ""  # lines.shape_label where the shape has no id (its name is then not in the XML), else ""
 
 
 class DeltaSurfaces:
@@ -209,8 +215,9 @@ class DeltaSurfaces:
         """Whether any shape is :data:`GLOSSY` or :data:`MIXED` (the gathered walk and camera path)."""
 
     def names(self, kinds=(DELTA, GLOSSY, MIXED)) -> str:
-        """The shapes (of ``kinds``), for messages."""
-        return ", ".join(f"'{s.name}' ({s.bsdf})" for s in self.shapes if s.kind in kinds)
+        """The shapes (of ``kinds``), for messages: ``'id'``, or the label of a
+        shape without one (its file, a merged mesh's parts, where it is)."""
+        return ", ".join(f"{s.label or _quoted(s.name)} ({s.bsdf})" for s in self.shapes if s.kind in kinds)
 
     def kind_at(self, pi: mi.PreliminaryIntersection3f, active) -> mi.UInt32:
         """The kind of the hit ``pi`` (0: diffuse, or no hit)."""

@@ -27,7 +27,7 @@ from ..errors import ParameterError, TransportError
 from .atlas.build import layers_unchanged, refresh_materials
 from .delta import GLOSSY, MIXED
 from .display.displays import Display, MediaView, display_named
-from .iteration.start import start_radiance
+from .iteration.start import coarse_start, start_radiance
 from .iteration.stochastic import StochasticIteration
 from .lines import SceneLink, view_key
 from .live import DELTA, GEOMETRY, MEDIA, SceneWatch
@@ -50,6 +50,8 @@ class Solve:
         self._warm = self._start_pending = False
         # The sensors rendered since the last render that stepped: the views of one round share its step.
         self._round = None
+        # The coarse start of a scene with a medium, with the operator it belongs to (_media_start).
+        self._coarse = None
         settings.check_scene(scene)  # the atlas's size, before building it
         # The display the settings name, looked up once (a scene with a medium is shown by the media view).
         self.named_display = display_named(settings.display)
@@ -178,8 +180,8 @@ class Solve:
 
     def _new_iteration(self, scene, start=None, direct=True) -> StochasticIteration:
         """The iteration from the start and burn-in settings: the ambient
-        start on the patches of a scene without a medium (with a medium,
-        ``L_0 = Le``: the ambient model has no medium term); the auto rule
+        start on the patches of a scene without a medium, the coarse start
+        with one (:meth:`_media_start`); the auto rule
         weighs the patches by area and leaves the voxels out. ``start``: a
         given ``L_0`` instead (the warm start of a change of materials).
         The direct part is kept where the display reads it, unless
@@ -187,8 +189,10 @@ class Solve:
         s, count = self.settings, int(self.atlas.count)
         emission = self.operator.emission()
         surfaces_only = self.volume is None
-        if start is None:
-            start = start_radiance(s.start if surfaces_only else "emission", scene, self.atlas, emission)
+        if start is None and surfaces_only:
+            start = start_radiance(s.start, scene, self.atlas, emission)
+        elif start is None:
+            start = self._media_start(emission)
         weights = None
         if s.burn_in == "auto":
             weights = np.zeros(dr.width(emission))
@@ -198,6 +202,18 @@ class Solve:
         return StochasticIteration(
             emission, s.burn_in, start=start, weights=weights, direct=self.atlas.emission_area if keep_direct else None
         )
+
+    def _media_start(self, emission: mi.Color3f) -> mi.Color3f:
+        """``L_0`` with a medium: for ``start = "ambient"`` the coarse start
+        (:func:`~si_mitsuba.transport.iteration.start.coarse_start`; the
+        ambient model has no medium term), made once per operator (a reset
+        reuses it: it depends on the scene and the settings alone), else
+        ``Le``."""
+        if self.settings.start != "ambient":
+            return emission
+        if self._coarse is None or self._coarse[0] is not self.operator:
+            self._coarse = (self.operator, coarse_start(self.operator, emission))
+        return self._coarse[1]
 
     # ------------------------------------------------------------ what is read
     def radiance(self, scene, ray, sampler, active) -> mi.Color3f:

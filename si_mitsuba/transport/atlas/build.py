@@ -235,7 +235,8 @@ def _classify(scene, diffuse_approximation):
             continue  # an index-matched medium boundary: lines pass it
         surface = surface_kind(bsdf) if bsdf is not None and not diffuse_approximation else 0
         if surface:
-            record = DeltaShape(index, name, f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}", surface)
+            kind_of = f"BSDF '{bsdf.id() or '(no id)'}' of type {bsdf.class_name()}"
+            record = DeltaShape(index, name, kind_of, surface, "" if shape.id() and instance is None else label)
             delta.append(record)
             if surface != MIXED:
                 if emitter is not None:

@@ -102,7 +102,7 @@ from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
 from ..atlas.build import NON_DIFFUSE_LOBES
 from ..delta import KIND_NAMES, surface_kind
-from ..lines import SceneLink, shape_name, view_key
+from ..lines import SceneLink, shape_label, view_key
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
 
@@ -216,8 +216,9 @@ def check_gradients(scene: mi.Scene, settings) -> list:
     delta = [(s, kind) for s, kind in delta if kind]
     if delta:
         shape, kind = delta[0]
+        named = f"'{shape.id()}'" if shape.id() else shape_label(shape)
         raise TransportError(
-            f"stochastic_iteration: gradients of a scene with {KIND_NAMES[kind]} surfaces ('{shape_name(shape)}', "
+            f"stochastic_iteration: gradients of a scene with {KIND_NAMES[kind]} surfaces ({named}, "
             f"BSDF of type {shape.bsdf().class_name()}) are not supported (the adjoint does not follow the lines' "
             "chains through them, nor the camera paths); use diffuse_approximation=True for the paper's diffuse "
             "setting"

@@ -40,6 +40,20 @@ term (Cohen et al. 1988), generalised to scenes that let light escape:
   sampler, so the studied sequence is untouched and a scene always gets the
   same start.
 
+The coarse start (:func:`coarse_start`), for an operator whose steps are
+costly and whose transport forgets slowly (a medium: the mean-field model
+above has no medium term): the mean of the second half of
+:data:`COARSE_STEPS` steps of a cheaper operator of the same conditional
+mean (the operator's ``coarse(directions)``, :data:`COARSE_SHARE` of its
+axes) from the emission, so that the start has already propagated the light
+through about ``COARSE_STEPS`` orders of scattering. Its error is the
+coarse steps' noise and the rest of their own start-up (``T^(COARSE_STEPS /
+2) (E - L)``), which the iteration forgets at its own rate; the fixed point
+does not change. It costs about ``COARSE_STEPS / COARSE_SHARE`` of the
+operator's steps, and its random values come from a sampler of its own
+(Mitsuba's ``ldsampler``, stratified across the coarse steps, a fixed
+seed), never from the transport's.
+
 Reflectance 1 (:func:`check_solvable`): patches of reflectance 1 in a
 channel whose rays all land on such patches again keep all their light
 (contraction 1). If they emit there, ``L = Le + T L`` has no finite
@@ -50,11 +64,14 @@ emitted is never held there.
 
 from __future__ import annotations
 
+import math
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from ...errors import TransportError
+from .stochastic import StochasticIteration
 
 STARTS = ("ambient", "emission")
 """``ambient``: ``L_0 = E + rho (1 - e) a`` (this module); ``emission``: ``L_0 = E`` (the paper)."""
@@ -72,6 +89,16 @@ SEED = 0x5171A
 """The fixed seed of the escape rays' own PCG32."""
 
 CHANNELS = ("red", "green", "blue")
+
+COARSE_STEPS = 32
+"""Steps of the coarse start; the mean of the second half is the start."""
+
+COARSE_SHARE = 32
+"""The coarse start's operator takes ``max(1, D // COARSE_SHARE)`` of the
+operator's ``D`` axes per step (so its steps cost about one of the operator's)."""
+
+COARSE_SEED = 0xC0A25E
+"""The fixed seed of the coarse start's own sampler."""
 
 
 # ------------------------------------------------------------ escape fractions
@@ -137,6 +164,25 @@ def start_radiance(start: str, scene: mi.Scene, atlas, emission: mi.Color3f) -> 
     full = E.copy()
     full[:count] = L0
     return mi.Color3f(*(mi.Float(full[:, k].astype(np.float32)) for k in range(3)))
+
+
+def coarse_start(operator, emission: mi.Color3f, steps: int = COARSE_STEPS) -> mi.Color3f:
+    """The coarse start (module docstring): the mean of the iterates ``steps
+    // 2 + 1 .. steps`` of ``L_m = E + T*_m L_{m-1}`` from ``L_0 = E``
+    (``emission``) under ``operator.coarse(max(1, D // COARSE_SHARE))``
+    (``D = operator.directions``), its values drawn from Mitsuba's
+    ``ldsampler`` (stratified across the steps) of the fixed :data:`COARSE_SEED`."""
+    steps = max(int(steps), 1)
+    cheap = operator.coarse(max(1, int(operator.directions) // COARSE_SHARE))
+    # The steps' values stratified across the steps (a (0, 2)-sequence per pair of dimensions, of
+    # 4^k >= steps samples): the few directions of each coarse step then cover the sphere evenly over
+    # the run, where a bright patch of an environment map is otherwise hit by chance.
+    samples = 4 ** math.ceil(math.log(steps, 4)) if steps > 1 else 1
+    sampler = mi.load_dict({"type": "ldsampler", "sample_count": samples})
+    sampler.seed(COARSE_SEED, 1)
+    run = StochasticIteration(emission, burn_in=steps // 2)
+    run.step(cheap, sampler, steps)
+    return mi.Color3f(run.mean())
 
 
 # ------------------------------------------------------------ scenes without a solution

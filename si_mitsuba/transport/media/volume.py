@@ -187,19 +187,19 @@ def _check_camera_side(scene: mi.Scene, sensor, index: int, medium) -> None:
         where = "its rays leave the scene without meeting a shape"
         fix = f"if the camera sits in '{fog}', enclose it in a shape carrying '{fog}' on the side facing it"
     else:
-        culprit = shapes[int(shape[first])].id()
+        culprit = shape_label(shapes[int(shape[first])])  # (its id, or where a shape without one is)
         side, other = ("exterior", "interior") if front[first] else ("interior", "exterior")
         facing = "the side its normals face" if side == "exterior" else "behind its normals"
         held = f"carries '{fog}'" if inside[first] else f"carries no medium ('{fog}' is its {other})"
-        where = f"its rays first meet shape '{culprit}' on its {side} ({facing}), which {held}"
-        fix = f"if the camera sits in '{fog}', make '{fog}' the {side} of '{culprit}'"
+        where = f"its rays first meet {culprit} on its {side} ({facing}), which {held}"
+        fix = f"if the camera sits in '{fog}', make '{fog}' the {side} of {culprit}"
     if named:
         said = f"sits in medium '{fog}' (its 'medium' parameter), but the shapes put the camera outside it: {where}"
         fix += "; if not, drop the sensor's medium"
     else:
         said = f"names no medium, but the shapes put the camera in '{fog}': {where}"
         ref = f'<ref name="medium" id="{fog}"/>'
-        fix = f"give the sensor the medium '{fog}' ({ref}), or take '{fog}' off the {side} of '{culprit}'"
+        fix = f"give the sensor the medium '{fog}' ({ref}), or take '{fog}' off the {side} of {culprit}"
     raise MediaError(
         f"sensor '{sensor_name}' {said}. Mitsuba's volpath starts camera rays in the sensor's medium and the "
         f"transport where the shapes put it, so the scene is ambiguous: {fix}"

@@ -234,7 +234,8 @@ def _refuse_delta(strategy: str, atlas: PatchAtlas, volume, control: str = "none
     if volume is not None:
         raise TransportError(
             f"stochastic_iteration: {what} {atlas.delta.names()} in a scene with a medium are not "
-            "supported (the media operator's lines do not follow them)"
+            "supported (the media operator's lines do not follow them); give them a diffuse BSDF, or a null "
+            "BSDF where one bounds the medium (an index-matched boundary), or render the scene with volpath"
         )
     if strategy != "directions":
         raise TransportError(

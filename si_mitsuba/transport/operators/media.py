@@ -224,6 +224,16 @@ class MediaTransport:
             dr.eval(self._emission, self._lights)
         return self._emission
 
+    def coarse(self, directions: int) -> MediaTransport:
+        """The same operator with ``directions`` axes per step instead of
+        ``D`` (the same lines per axis, voxels, patches and emission): a step
+        of it costs about ``directions / D`` of one of this operator's and
+        has the same conditional mean, with more noise. The coarse start's
+        (:func:`~si_mitsuba.transport.iteration.start.coarse_start`)."""
+        twin = MediaTransport(self.scene, self.atlas, self.volume, lines=self.lines, directions=directions)
+        twin._emission, twin._lights = self.emission(), self._lights
+        return twin
+
     def draw(self, sampler: mi.Sampler):
         """The rotated axes and the grid offset: the surface operator's draw."""
         return self.surface.draw(sampler)
