@@ -10,6 +10,11 @@ replaced by ``stochastic_iteration`` at its defaults, the film at most
   mean's bias, the relative RMSE, the reference's own noise (from its two
   halves) and the equal-time ratio (our RMSE over ``path``'s at the spp that
   takes the same time);
+  With ``--converge SECONDS``, a scene whose surfaces are all diffuse is
+  also run ``SECONDS`` more and shown at the reference's spp in two halves:
+  its *converged error* is the relative RMSE net of both images' own noise,
+  ``sqrt(max(rmse^2 - ref_noise^2 - display_noise^2, 0))`` (the solution's
+  error, not the display's noise at ``--spp``);
 * ``refused``: a ``SiMitsubaError`` (its message, which must name the culprit);
 * ``crash``: any other exception (a defect);
 * ``not loaded``: Mitsuba itself cannot load it in this variant (a spectral
@@ -18,16 +23,21 @@ replaced by ``stochastic_iteration`` at its defaults, the film at most
 Get the collection (the repository on GitHub; a few of its large files are
 stored as absent blobs) and run:
 
-    python benchmarks/bench_mitsuba_scenes.py DATA_ROOT [--only cbox] [--seconds 6] [--res 64]
-        [--ref-spp 1024] [--spp 64] [--out table.md]
+    git clone https://github.com/mitsuba-renderer/mitsuba-data DATA_ROOT
+    python benchmarks/bench_mitsuba_scenes.py DATA_ROOT [--only cbox,hello] [--seconds 6] [--res 64]
+        [--ref-spp 1024] [--spp 64] [--converge 30] [--out table.md]
 
-The table is printed and, with ``--out FILE``, written as Markdown.
+The table is printed and, with ``--out FILE``, written as Markdown (a
+refusal's whole message is printed, the table keeps its first 200
+characters). ``surfaces``: ``diffuse``, ``delta`` or ``glossy`` (the atlas's
+delta surfaces, glossy ones among them).
 ``--tiny`` runs this checkout's own two plates instead (the test suite's run).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import traceback
 from pathlib import Path
@@ -53,7 +63,7 @@ def scene_files(root: Path, only: str | None):
         for path in sorted((root / folder).rglob("*.xml")):
             if any(part in SKIP for part in path.relative_to(root).parts):
                 continue
-            if only is None or only in str(path.relative_to(root)):
+            if only is None or any(part in str(path.relative_to(root)) for part in only.split(",")):
                 yield path
 
 
@@ -114,7 +124,7 @@ def load(path: Path, res: int):
     """The scene with a small film (a copy of the XML beside it, its
     includes inlined, so that its relative paths resolve), or raises what
     Mitsuba raised."""
-    probe = path.with_name(f".si_probe_{path.name}")
+    probe = path.with_name(f".si_probe_{os.getpid()}_{path.name}")  # (runs side by side do not collide)
     probe.write_text(small_film(inlined(path.read_text(), path.parent), res))
     try:
         return mi.load_file(str(probe))
@@ -130,7 +140,12 @@ def rmse(a, b, scale):
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)) / scale) if scale > 0 else float("nan")
 
 
-def measure(scene, seconds: float, ref_spp: int, spp: int) -> dict:
+def surfaces(atlas) -> str:
+    """``diffuse``, ``delta`` or ``glossy``: the scene's non-diffuse surfaces."""
+    return "diffuse" if atlas.delta is None else "glossy" if atlas.delta.glossy else "delta"
+
+
+def measure(scene, seconds: float, ref_spp: int, spp: int, converge: float = 0.0) -> dict:
     integ = load_integrator()
     steps, stepped = step_for(integ, scene, seconds, min_steps=4)
     ours, shown = timed(lambda: integ.render_mean(scene, spp=spp))
@@ -150,14 +165,26 @@ def measure(scene, seconds: float, ref_spp: int, spp: int) -> dict:
     equal, _ = timed(lambda: mi.render(scene, integrator=peer, spp=min(spp, ref_spp), seed=14))
     ours_err = rmse(ours, ref, scale)
     path_err = rmse(np.asarray(equal)[..., :3], ref, scale)
+    ref_noise = rmse(a, b, scale) / 2
+    kind = surfaces(integ.atlas)
+    converged = None
+    if converge > 0 and kind == "diffuse":
+        more, _ = step_for(integ, scene, converge, min_steps=1)
+        steps += more
+        c = [np.asarray(integ.render_mean(scene, seed=21 + k, spp=half))[..., :3] for k in range(2)]
+        shown_noise = rmse(c[0], c[1], scale) / 2
+        net = rmse(0.5 * (c[0] + c[1]), ref, scale) ** 2 - ref_noise**2 - shown_noise**2
+        converged = float(np.sqrt(max(net, 0.0)))
     return {
         "class": "renders",
+        "surfaces": kind,
+        "converged": converged,
         "patches": int(integ.atlas.count),
         "steps": steps,
         "seconds": spent,
         "bias": float(ours.mean()) / scale - 1 if scale > 0 else float("nan"),
         "rmse": ours_err,
-        "ref_noise": rmse(a, b, scale) / 2,
+        "ref_noise": ref_noise,
         "path_spp": spp,
         "ratio": ours_err / path_err if path_err > 0 else float("nan"),
     }
@@ -169,9 +196,9 @@ def classify(path: Path, args) -> dict:
     except Exception as e:  # Mitsuba's own refusal: another variant, a missing file
         return {"class": "not loaded", "note": str(e).splitlines()[0][:160]}
     try:
-        return measure(scene, args.seconds, args.ref_spp, args.spp)
+        return measure(scene, args.seconds, args.ref_spp, args.spp, args.converge)
     except SiMitsubaError as e:
-        return {"class": "refused", "note": str(e).splitlines()[0][:200]}
+        return {"class": "refused", "note": str(e).splitlines()[0][:200], "message": str(e)}
     except Exception as e:
         return {
             "class": "crash",
@@ -182,32 +209,41 @@ def classify(path: Path, args) -> dict:
 
 def row(name: str, r: dict) -> str:
     if r["class"] == "renders":
+        converged = "" if r["converged"] is None else f"{r['converged']:.1%}"
         return (
-            f"| {name} | renders | {r['patches']} | {r['bias']:+.1%} | {r['rmse']:.1%} | {r['ref_noise']:.1%} "
-            f"| {r['ratio']:.2f} ({r['path_spp']} spp) | |"
+            f"| {name} | renders | {r['surfaces']} | {r['patches']} | {r['bias']:+.1%} | {r['rmse']:.1%} "
+            f"| {r['ref_noise']:.1%} | {r['ratio']:.2f} ({r['path_spp']} spp) | {converged} | |"
         )
-    return f"| {name} | {r['class']} | | | | | | {r.get('note', '').replace('|', '/')} |"
+    return f"| {name} | {r['class']} | | | | | | | | {r.get('note', '').replace('|', '/')} |"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", type=Path, nargs="?", help="a checkout of mitsuba-data")
-    ap.add_argument("--only", help="scenes whose path contains this")
+    ap.add_argument("--only", help="scenes whose path contains this (or one of these, comma-separated)")
     ap.add_argument("--seconds", type=float, default=6.0, help="our steps' wall time per scene")
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--ref-spp", type=int, default=1024)
     ap.add_argument("--spp", type=int, default=64, help="our display's samples per pixel (its own noise)")
+    ap.add_argument(
+        "--converge",
+        type=float,
+        default=0.0,
+        help="seconds more of steps for the converged error of scenes with diffuse surfaces (0: none)",
+    )
     ap.add_argument("--out", type=Path)
     ap.add_argument("--tiny", action="store_true", help="this checkout's two plates, briefly")
     args = ap.parse_args()
     if args.tiny:
         args.root, args.only, args.seconds, args.ref_spp, args.spp, args.res = REPO, "two_plates", 0.2, 8, 2, 16
+        args.converge = 0.2
     elif args.root is None:
         ap.error("DATA_ROOT (a checkout of mitsuba-data) is needed without --tiny")
 
     lines = [
-        "| scene | class | patches | mean bias | rel. RMSE | reference noise | equal-time RMSE ratio | note |",
-        "|---|---|---|---|---|---|---|---|",
+        "| scene | class | surfaces | patches | mean bias | rel. RMSE | reference noise | equal-time RMSE ratio "
+        "| converged error | note |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     counts = {}
     for path in scene_files(args.root, args.only):
@@ -218,6 +254,8 @@ def main() -> None:
         print(lines[-1], flush=True)
         if r["class"] == "crash":
             print(r["tb"], flush=True)
+        if r["class"] == "refused":
+            print(f"    refused: {r['message']}", flush=True)
     summary = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
     print(summary)
     if args.out:
