@@ -171,6 +171,23 @@ def test_heterogeneous_grid_is_resampled_at_voxel_centres(tmp_path):
     assert np.allclose(vol.albedo_numpy, 0.8, atol=1e-6)
 
 
+def test_default_voxels_are_the_grids_own_cells_where_its_box_is_offset(tmp_path):
+    # A 12^3 grid (cells of 0.2) over [-0.8, 1.6]^3, the carrier the cube [-1, 1]^3: by default the
+    # voxels are the grid's cells over the cube's box cut to the grid's box ([-0.8, 1.0]: 9 cells a
+    # side) and hold the grid's values exactly. (They were 12 voxels of 1/6 over the cube's box,
+    # resampling the grid between its points: Mitsuba's participating_media scenes, whose grid is
+    # offset from the cube by 2/3 of a cell, came out up to 13 % bright in red.)
+    rng = np.random.default_rng(3)
+    data = rng.uniform(0.0, 4.0, (12, 12, 12))
+    path = write_vol(tmp_path / "d.vol", data, ((-0.8, -0.8, -0.8), (1.6, 1.6, 1.6)))
+    vol = VolumeElements(_medium_scene(_grid_medium(path)))
+    assert tuple(vol.resolution) == (9, 9, 9)
+    assert np.allclose(vol.lo, -0.8) and np.allclose(vol.cell, 0.2)
+    assert np.allclose(vol.sigma_t_numpy, data[:9, :9, :9].ravel(), rtol=1e-5)  # x fastest: [z, y, x]
+    # An explicit media_resolution keeps the carriers' box.
+    assert tuple(VolumeElements(_medium_scene(_grid_medium(path)), resolution=8).resolution) == (8, 8, 8)
+
+
 # ------------------------------------------------------------ bad input
 def test_bad_density_is_refused_naming_it():
     nan = np.ones((2, 2, 2, 1), dtype=np.float32)
@@ -317,6 +334,54 @@ def test_coarse_start_takes_a_medium_near_its_answer_in_a_few_steps(start):
     assert integ.iterations == 0 and np.array_equal(np.asarray(integ.iteration.start), first)
 
 
+def test_a_diffuse_box_standing_in_the_fog_without_naming_it_matches_volpath():
+    # A dark diffuse box inside a fog ball, naming no medium (no medium transition: volpath's rays
+    # keep the fog when they leave it), under a sky of 1. The lines leaving the box took the fog
+    # around it for vacuum: the ball's pixels 17 % bright. Measured now: -4.3 % with 8^3 voxels
+    # (-2.7 % with 16^3, -1.9 % with 24^3: the voxels cut by the box), the spread over seeds 0.1 %.
+    T = mi.ScalarTransform4f
+    desc = {
+        "type": "scene",
+        "sky": {"type": "constant", "radiance": 1.0},
+        "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 3.0, "albedo": 0.95},
+        "ball": {"type": "sphere", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+        "box": {"type": "cube", "to_world": T().scale(0.45), "bsdf": {"type": "diffuse", "reflectance": 0.2}},
+        "sensor": {
+            "type": "perspective",
+            "fov": 40,
+            "to_world": T().look_at(origin=[0, 1.5, -3.5], target=[0, 0, 0], up=[0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+        },
+    }
+    scene = mi.load_dict(desc)
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}), spp=2048, seed=3))
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 256,
+            "media_resolution": 8,
+            "media_directions": 32,
+            "burn_in": 10,
+            "sampler": {"type": "independent"},
+        }
+    )
+    integ.step(scene, 60)
+    image = np.asarray(integ.render_mean(scene, spp=64))
+    ball = np.abs(ref - 1).max(axis=-1) > 0.02
+    assert ball.sum() > 100
+    assert abs(image[ball].mean() / ref[ball].mean() - 1) < 0.08
+    # A camera in the fog (its 'medium') looking at the box: the box is passed when finding where the
+    # camera is (it was refused as ambiguous: the first surface its rays meet carries no medium), and
+    # the view starts in the fog. Measured: -2.8 .. -3.5 % over 3 seeds (against 8192 spp).
+    inside = dict(desc, sensor={**desc["sensor"], "medium": {"type": "ref", "id": "fog"}})
+    inside["sensor"]["to_world"] = T().look_at(origin=[0, 0.2, -0.85], target=[0, 0, 0], up=[0, 1, 0])
+    scene = mi.load_dict(inside)
+    ref = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "volpath", "max_depth": -1}), spp=1024, seed=3))
+    integ.step(scene, 60)
+    image = np.asarray(integ.render_mean(scene, spp=64))
+    assert abs(image.mean() / ref.mean() - 1) < 0.08
+
+
 def test_cloud_scene_matches_volpath():
     # scenes/cloud.xml (albedo 0.9, sky and area light), the file's own
     # voxels: the pixels that see the cloud against volpath at 4096 spp.
@@ -335,7 +400,9 @@ def test_spectrally_varying_extinction_is_refused_naming_the_medium():
     medium = mi.load_dict(
         {"type": "homogeneous", "albedo": 0.5, "scale": 4.0, "sigma_t": {"type": "rgb", "value": [0.2, 0.5, 0.9]}}
     )
-    with pytest.raises(MediaError, match="medium 'interior'.*sigma_t varies between colour channels"):
+    with pytest.raises(
+        MediaError, match="medium 'interior'.*sigma_t varies between colour channels.*give it a grey sigma_t"
+    ):
         VolumeElements(_medium_scene(medium), resolution=4)
 
 

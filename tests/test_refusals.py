@@ -470,7 +470,31 @@ def test_unnamed_glass_in_a_medium_is_refused_naming_the_merged_meshes_and_what_
         r"BSDF, or a null BSDF where one bounds the medium .*or render the scene with volpath",
     ):
         integrator.prepare(_glass_in_fog(-0.8))
-    # In view, the sensor's check finds the camera's rays meeting glass that carries no medium; it
-    # names the merge too (it printed '' before).
-    with pytest.raises(MediaError, match=rf"its rays first meet {MERGED}.* on its exterior"):
+    # In view and naming no medium, the glass is no medium transition: the camera's rays pass it and
+    # meet the walls, which put the camera in the fog, as the sensor says (the glass is refused).
+    with pytest.raises(TransportError, match=rf"delta surfaces {MERGED}"):
         integrator.prepare(_glass_in_fog(0.5))
+
+
+def test_the_sensor_check_names_an_unnamed_shape_by_its_label():
+    # An unnamed cube in view with the fog inside it: the camera in the fog (its 'medium') meets its
+    # exterior, which carries none. The message named it '' before.
+    scene = mi.load_dict(
+        {
+            **_fog_sphere_dict(),
+            "c": {
+                "type": "cube",
+                "id": "",
+                "to_world": mi.ScalarTransform4f().translate([0, 0, 0.5]).scale(0.2),
+                "bsdf": {"type": "diffuse"},
+                "interior": {"type": "ref", "id": "fog"},
+            },
+        }
+    )
+    integrator = mi.load_dict({"type": "stochastic_iteration", "patches": 64})
+    with pytest.raises(
+        MediaError,
+        match=r"its rays first meet cube shape \(no id, BSDF 'bsdf', around \(0, 0, 0.5\)\) on its "
+        r"exterior .*make 'fog' the exterior of cube shape \(no id",
+    ):
+        integrator.prepare(scene)

@@ -215,9 +215,10 @@ class DeltaSurfaces:
         """Whether any shape is :data:`GLOSSY` or :data:`MIXED` (the gathered walk and camera path)."""
 
     def names(self, kinds=(DELTA, GLOSSY, MIXED)) -> str:
-        """The shapes (of ``kinds``), for messages: ``'id'``, or the label of a
-        shape without one (its file, a merged mesh's parts, where it is)."""
-        return ", ".join(f"{s.label or _quoted(s.name)} ({s.bsdf})" for s in self.shapes if s.kind in kinds)
+        """The shapes (of ``kinds``), for messages: ``'id' (its BSDF)``, or the
+        label of a shape without one (its file or a merged mesh's parts, its
+        BSDF, where it is)."""
+        return ", ".join(s.label or f"{_quoted(s.name)} ({s.bsdf})" for s in self.shapes if s.kind in kinds)
 
     def kind_at(self, pi: mi.PreliminaryIntersection3f, active) -> mi.UInt32:
         """The kind of the hit ``pi`` (0: diffuse, or no hit)."""

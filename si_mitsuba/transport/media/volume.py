@@ -14,10 +14,15 @@ unchanged and the atlas gives it no patches. A shape inside a medium must
 therefore name the medium on its outer side, as in Mitsuba.
 
 **The voxels.** The medium is discretised on a regular grid of cubic voxels,
-``resolution`` along the longest axis (cell size ``h``; by default the
-``gridvolume``'s own resolution, else ``DEFAULT_RESOLUTION``: a grid whose
-box is the carrier's box then gets exactly its own voxels) over the
-bounding box of the carriers. Each voxel holds ``sigma_t`` and the
+``resolution`` along the longest axis (cell size ``h``; else
+``DEFAULT_RESOLUTION``) over the bounding box of the carriers. By default
+(no ``resolution``), a ``gridvolume`` extinction of cubic cells gives the
+voxels its own cells instead: side and lattice the grid's, over the
+carriers' box cut to the grid's box (the medium is empty outside it), so
+every voxel centre is a grid point and a ``nearest`` grid is held exactly
+(a grid offset from the carriers' box by part of a cell, as Mitsuba's
+``participating_media`` test scenes, was otherwise resampled between its
+points, a bias where the grid varies from cell to cell). Each voxel holds ``sigma_t`` and the
 single-scattering ``albedo`` (RGB), read from Mitsuba by
 ``Medium.get_scattering_coefficients`` at the voxel centre (a resampling of
 a gridvolume: the midpoint rule), and the phase function's direction bins
@@ -53,7 +58,7 @@ import numpy as np
 
 from ...checks import check_int
 from ...errors import MediaError
-from ..lines import ShapeSlots, is_instance, shape_label
+from ..lines import ShapeSlots, is_instance, shape_label, walk_lines
 from ..textures import check_data, data_parameters
 from .phase import DEFAULT_PHASE_BINS, PhaseKernel, describe_phase
 
@@ -87,6 +92,42 @@ def is_medium_boundary(shape) -> bool:
         return False
     sides = int(mi.BSDFFlags.FrontSide) | int(mi.BSDFFlags.BackSide)
     return int(bsdf.flags()) & ~sides == int(mi.BSDFFlags.Null)
+
+
+def medium_sides(scene: mi.Scene) -> mi.Vector3u:
+    """Per shape of ``scene.shapes()``: whether its interior carries a medium,
+    whether its exterior does, and whether it is an index-matched boundary
+    (:func:`is_medium_boundary`), as 0 / 1."""
+    table = np.zeros((len(scene.shapes()), 3), dtype=np.uint32)
+    for i, shape in enumerate(scene.shapes()):
+        table[i] = (shape.interior_medium() is not None, shape.exterior_medium() is not None, is_medium_boundary(shape))
+    return mi.Vector3u(table[:, 0], table[:, 1], table[:, 2])
+
+
+def first_transition(scene: mi.Scene, sides: mi.Vector3u, o: mi.Point3f, w: mi.Vector3f, active, eps: float):
+    """``(found, inside, slot, front)`` along the rays ``o + t w``: whether
+    they meet a medium transition (a surface that names a medium on either
+    side, as Mitsuba's ``is_medium_transition``; surfaces naming none are
+    passed: ``volpath``'s rays keep their medium at them), whether the side
+    of the first one that they arrive on carries the medium (so whether
+    ``o`` lies in it), its slot (``lines.ShapeSlots``) and whether that side
+    is its exterior (the side its normal faces). ``sides``: :func:`medium_sides`."""
+    slots = ShapeSlots(scene)
+
+    def visit(ray, pi, hit, state):
+        found, inside, slot, front = state
+        index = slots.of(pi, hit)
+        carries = dr.gather(mi.Vector3u, sides, index, hit)
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
+        arrives_front = dr.dot(si.n, ray.d) < 0
+        first = hit & ~found & ((carries.x != 0) | (carries.y != 0))
+        inside = dr.select(first, dr.select(arrives_front, carries.y, carries.x) != 0, inside)
+        slot = dr.select(first, index, slot)
+        front = dr.select(first, arrives_front, front)
+        return found | first, inside, slot, front
+
+    state = (mi.Bool(False), mi.Bool(False), mi.UInt32(0), mi.Bool(False))
+    return walk_lines(scene, mi.Point3f(o), mi.Vector3f(w), mi.Bool(active), eps, visit, state)
 
 
 def scene_media(scene: mi.Scene):
@@ -165,17 +206,11 @@ def _check_camera_side(scene: mi.Scene, sensor, index: int, medium) -> None:
     v = ((np.arange(n * n) // n + 0.5) / n).astype(np.float32)
     ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(u, v), mi.Point2f(0.5, 0.5))
     ray = mi.Ray3f(ray)
-    pi = scene.ray_intersect_preliminary(ray)
-    hit = pi.is_valid()
-    si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
-    hit = np.asarray(hit)
-    shape = np.where(hit, np.asarray(ShapeSlots(scene).of(pi, hit)), 0)
-    front = np.asarray(dr.dot(si.n, ray.d)) < 0  # the ray arrives on the side the normal faces
+    eps = 1e-5 * max(float(dr.norm(scene.bbox().extents())), 1e-6)
+    found, inside, slot, front = first_transition(scene, medium_sides(scene), ray.o, ray.d, True, eps)
+    # (the first surface that names a medium; surfaces naming none are passed, as volpath's rays do)
+    hit, inside, shape, front = (np.asarray(x) for x in (found, inside, slot, front))
     shapes = scene.shapes()
-    carries = np.array(
-        [[s.interior_medium() is not None, s.exterior_medium() is not None] for s in shapes], bool
-    ).reshape(-1, 2)
-    inside = hit & carries[shape, front.astype(int)] if len(shapes) else np.zeros(n * n, bool)
     named = sensor.get_medium() is not None
     wrong = np.flatnonzero(inside != named)
     if wrong.size == 0:
@@ -184,7 +219,7 @@ def _check_camera_side(scene: mi.Scene, sensor, index: int, medium) -> None:
     fog = medium.id() or medium.class_name()
     first = wrong[0]
     if not hit[first]:
-        where = "its rays leave the scene without meeting a shape"
+        where = "its rays leave the scene without meeting a shape that names a medium"
         fix = f"if the camera sits in '{fog}', enclose it in a shape carrying '{fog}' on the side facing it"
     else:
         culprit = shape_label(shapes[int(shape[first])])  # (its id, or where a shape without one is)
@@ -214,6 +249,39 @@ def grid_resolution(medium) -> int | None:
         return None
     shape = params["sigma_t.data"].shape
     return int(max(shape[:3])) if len(shape) == 4 else None
+
+
+def grid_lattice(medium):
+    """``(lo, hi, resolution)`` of the medium's ``sigma_t`` grid (a
+    ``gridvolume``: its box in world space and its voxels per axis, numpy),
+    or None when its extinction is not a grid."""
+    params = mi.traverse(medium)
+    if "sigma_t.data" not in params.keys():
+        return None
+    shape = params["sigma_t.data"].shape
+    volume = params.properties["sigma_t.data"][2]  # (the GridVolume holding the data)
+    if len(shape) != 4 or not hasattr(volume, "bbox"):
+        return None
+    box = volume.bbox()
+    res = np.array([shape[2], shape[1], shape[0]], dtype=np.int64)  # the data is [z, y, x, channels]
+    return np.array(box.min, np.float64), np.array(box.max, np.float64), res
+
+
+def _aligned(lo, hi, grid_lo, grid_hi, grid_res):
+    """``(lo, h, res)``: voxels that are the grid's own cells (side ``h``,
+    corners on its lattice) over the carriers' box ``lo``..``hi`` cut to
+    the grid's box (outside it the medium is empty), or None when the grid's
+    cells are not cubes or the boxes do not overlap."""
+    cell = (grid_hi - grid_lo) / grid_res
+    h = float(cell.max())
+    if not (h > 0 and np.allclose(cell, h, rtol=1e-5)):
+        return None
+    a, b = np.maximum(lo, grid_lo), np.minimum(hi, grid_hi)
+    if np.any(b <= a):
+        return None
+    first = np.floor((a - grid_lo) / h + 1e-6)
+    last = np.ceil((b - grid_lo) / h - 1e-6)
+    return grid_lo + first * h, h, np.maximum(last - first, 1).astype(np.int64)
 
 
 def state_bytes(res, bins: int = 1) -> int:
@@ -274,6 +342,7 @@ class VolumeElements:
         medium, carriers = scene_media(scene)
         if medium is None:
             raise MediaError("scene: no medium (attach one to a shape as interior or exterior)")
+        own_resolution = resolution is None
         if resolution is None:
             resolution = grid_resolution(medium) or DEFAULT_RESOLUTION
         resolution = check_int(resolution, "parameter media_resolution", 1, error=MediaError)
@@ -294,6 +363,9 @@ class VolumeElements:
             raise MediaError(f"medium '{name}': the shapes carrying it have an empty or infinite bounding box")
         h = float(extent.max()) / int(resolution)
         res = np.maximum(np.ceil(extent / h - 1e-9).astype(np.int64), 1)
+        lattice = grid_lattice(medium) if own_resolution else None
+        if lattice is not None:
+            lo, h, res = _aligned(lo, hi, *lattice) or (lo, h, res)
         size = state_bytes(res, bins)
         if size > int(max_bytes):
             state = (
@@ -331,7 +403,8 @@ class VolumeElements:
         if np.ptp(st, axis=1).max(initial=0.0) > 1e-6 * max(st.max(initial=0.0), 1e-30):
             raise MediaError(
                 f"medium '{name}': sigma_t varies between colour channels; the volume elements "
-                f"need one extinction per voxel (a grey sigma_t)"
+                f"need one extinction per voxel: give it a grey sigma_t (one value for all channels; "
+                f"a colour can go into the albedo), or render the scene with volpath"
             )
         sig = st[:, 0]
         alb = np.divide(ss, st, out=np.zeros_like(ss), where=st > 0)

@@ -67,8 +67,11 @@ senses of the ``D`` axes).
 
 Where the medium is (:mod:`si_mitsuba.transport.media.volume`): a line segment
 between two consecutive hits is in the medium when the side of the first
-hit facing it carries the medium; lines cross index-matched boundaries
-unchanged (:meth:`MediaTransport.crossing`).
+hit facing it carries the medium, or, where that hit names no medium on
+either side (no medium transition, as Mitsuba's ``is_medium_transition``:
+a diffuse object standing in the fog without naming it), when the segment
+before it was (``volpath``'s rays keep their medium there); lines cross
+index-matched boundaries unchanged (:meth:`MediaTransport.crossing`).
 
 **Delta emitters** (point, spot, the directional sun) no line can hit
 enter as first-shot emission (``si_mitsuba.transport.atlas.first_shot``): their
@@ -112,7 +115,7 @@ from ..atlas.first_shot import first_shot_irradiance, first_shot_voxels, reflect
 from ..environment import environment_radiance
 from ..lines import ShapeSlots, walk_lines
 from ..media.phase import hg
-from ..media.volume import DEFAULT_MAX_BYTES, VolumeElements, is_medium_boundary, state_bytes
+from ..media.volume import DEFAULT_MAX_BYTES, VolumeElements, first_transition, medium_sides, state_bytes
 from .directions import RandomDirections
 
 __all__ = ["DEFAULT_MEDIA_DIRECTIONS", "MediaError", "MediaTransport", "view_radiance"]
@@ -171,14 +174,7 @@ class MediaTransport:
 
         # Which side of each shape lies in the medium (interior, exterior)
         # and whether lines pass it (an index-matched boundary).
-        table = np.zeros((len(scene.shapes()), 3), dtype=np.uint32)
-        for i, shape in enumerate(scene.shapes()):
-            table[i] = (
-                shape.interior_medium() is not None,
-                shape.exterior_medium() is not None,
-                is_medium_boundary(shape),
-            )
-        self._inside_table = mi.Vector3u(table[:, 0], table[:, 1], table[:, 2])
+        self._inside_table = medium_sides(scene)
         self._slots = ShapeSlots(scene)  # (the table above is indexed by shape, as every hit reads it)
 
     # ------------------------------------------------------------ the protocol
@@ -341,22 +337,23 @@ class MediaTransport:
         """``(opaque, inside_ahead)`` at the hits ``pi`` of lines along
         ``ray.d``: whether the surface hit stops the line (not an
         index-matched boundary), and whether the segment beyond it lies in
-        the medium (``inside`` where there is no hit)."""
+        the medium (``inside``, the segment's behind, where there is no hit
+        or the surface names no medium on either side)."""
         sides = dr.gather(mi.Vector3u, self._inside_table, self._slots.of(pi, hit), hit)
         si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
         # The ray goes on to the normal's side: the shape's exterior.
-        ahead = dr.select(hit, dr.select(dr.dot(si.n, ray.d) > 0, sides.y, sides.x) != 0, inside)
+        # A surface that names no medium on either side is no medium transition (Mitsuba's
+        # is_medium_transition): the line keeps the medium it was in, as volpath's rays do.
+        transition = (sides.x != 0) | (sides.y != 0)
+        ahead = dr.select(hit & transition, dr.select(dr.dot(si.n, ray.d) > 0, sides.y, sides.x) != 0, inside)
         return hit & (sides.z == 0), ahead
 
     def starts_inside(self, o: mi.Point3f, w: mi.Vector3f, active: mi.Bool) -> mi.Bool:
         """Whether the points ``o`` lie in the medium: the side of the first
-        surface along ``w`` that the ray arrives on."""
-        ray = mi.Ray3f(o, w)
-        pi = self.scene.ray_intersect_preliminary(ray, coherent=False, active=active)
-        hit = active & pi.is_valid()
-        si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, hit)
-        sides = dr.gather(mi.Vector3u, self._inside_table, self._slots.of(pi, hit), hit)
-        return hit & (dr.select(dr.dot(si.n, w) < 0, sides.y, sides.x) != 0)
+        medium transition along ``w`` that the ray arrives on (surfaces that
+        name no medium are passed: :func:`~si_mitsuba.transport.media.volume.first_transition`)."""
+        found, inside, _, _ = first_transition(self.scene, self._inside_table, o, w, active, self.surface.eps)
+        return found & inside
 
     def transmittance(self, o: mi.Point3f, w: mi.Vector3f, t_max: mi.Float, active=True):
         """``(T, in_medium)``: the transmittance of the medium (its voxels)
