@@ -239,6 +239,10 @@ def main() -> None:
         args.converge = 0.2
     elif args.root is None:
         ap.error("DATA_ROOT (a checkout of mitsuba-data) is needed without --tiny")
+    if (args.root / "common").is_dir():
+        # common/ on the file resolver's path: docs/scenes' include/sensor_scene.xml sets no <path>
+        # and names common/'s textures and meshes as if it did.
+        mi.Thread.thread().file_resolver().append(str(args.root / "common"))
 
     lines = [
         "| scene | class | surfaces | patches | mean bias | rel. RMSE | reference noise | equal-time RMSE ratio "
