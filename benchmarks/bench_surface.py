@@ -33,19 +33,13 @@ import numpy as np
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
 from experiments.inverse import orthographic_floor
 from si_mitsuba import surface_radiance
+from si_mitsuba.study.metrics import stays_below
 from si_mitsuba.study.timing import timed
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEY = "light.emitter.radiance.value"
 START = 0.6  # the first guess: this fraction of the true radiance
 THRESHOLD = 0.02
-
-
-def stays_below(errors: np.ndarray, times: np.ndarray, threshold: float) -> float:
-    """The time from which the error stays below ``threshold`` to the end (NaN if it never does)."""
-    above = np.flatnonzero(errors >= threshold)
-    first = 0 if above.size == 0 else above[-1] + 1
-    return float(times[first]) if first < errors.size else float("nan")
 
 
 def main() -> None:
@@ -134,7 +128,8 @@ def main() -> None:
     to = {}
     for name in runs:
         e, t = np.asarray(errors[name]), np.asarray(clocks[name][1:])
-        to[name] = stays_below(e, t, THRESHOLD)
+        below = stays_below(e, THRESHOLD)  # the step from which the error stays below the threshold
+        to[name] = float("nan") if below is None else float(t[below])
         print(
             f"{name:>5}: below {THRESHOLD:.0%} from {to[name]:.2f} s, final error {e[-1]:.4f}, "
             f"{t[-1] / len(e):.3f} s per iteration"

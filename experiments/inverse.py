@@ -568,23 +568,20 @@ def _surface_loss(scene, params, integrator, method: str, sc, target):
 
 
 def time_to(threshold: float, run: dict, first: bool = False, stay: bool = True) -> tuple[float, int | None]:
-    """``(seconds, step)`` when ``run``'s parameter error reaches
-    ``threshold`` and, with ``stay``, stays at or below it to the run's end
-    (without: its first touch, which a noisy curve may leave again): the
+    """``(seconds, step)`` when ``run``'s parameter error gets below
+    ``threshold`` and, with ``stay``, stays below it to the run's end
+    (without: its first touch, which a noisy curve may leave again;
+    :func:`si_mitsuba.study.metrics.stays_below`, strictly below): the
     step times summed from the second step on (with ``first``, from the
     first: JIT compilation and the atlas build included); ``(nan, None)``
     when it never does."""
+    from si_mitsuba.study.metrics import stays_below
+
     t = np.cumsum(run["step_seconds"]) - (0.0 if first else run["step_seconds"][0])
-    below = np.asarray(run["param_error"]) <= threshold
-    if stay:
-        above = np.flatnonzero(~below)
-        start = 0 if above.size == 0 else int(above[-1]) + 1
-        hit = np.arange(start, below.size)
-    else:
-        hit = np.flatnonzero(below)
-    if hit.size == 0:
+    hit = stays_below(run["param_error"], threshold, stay=stay)
+    if hit is None:
         return float("nan"), None
-    return float(t[hit[0]]), int(hit[0]) + 1
+    return float(t[hit]), hit + 1
 
 
 def _label(key: str, run: dict) -> str:
@@ -704,7 +701,7 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
     summary["findings"] = [f.__dict__ for f in found]
     table = Table(
         f"Each run: seconds per optimiser step, the first step (JIT compilation, atlas build), the time "
-        f"and step from which the parameter error stays at or below {THRESHOLD:.0%} to the end (first "
+        f"and step from which the parameter error stays below {THRESHOLD:.0%} to the end (first "
         f"step excluded, and included), the step it first touches it, the final error, the mean error "
         f"over the last tenth of the steps, the final loss",
         (
@@ -829,7 +826,7 @@ def findings(runs: dict, case: Case = WALLS) -> list[Finding]:
             verdict = f"not confirmed: prb {1 / ratio:.1f}x faster (aim: {case.aim:g}x)"
     else:
         measured = (
-            f"no stochastic-iteration run stayed at or below {THRESHOLD:.0%} (final errors "
+            f"no stochastic-iteration run stayed below {THRESHOLD:.0%} (final errors "
             + ", ".join(f"{runs[k]['param_error'][-1]:.3f}" for k in si)
             + ")"
             + (f"; prb from {t_prb:.2f} s on" if n_prb else "; nor did prb")

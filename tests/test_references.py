@@ -24,6 +24,7 @@ from si_mitsuba.study.metrics import (
     patch_relative_l1,
     relative_l1,
     relative_rmse,
+    stays_below,
 )
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -87,6 +88,22 @@ def test_png_tone_mapping_by_hand(tmp_path):
 
 
 # ------------------------------------------------------------ metrics
+def test_stays_below_is_strict_and_to_the_end():
+    e = [0.5, 0.01, 0.03, 0.01, 0.015]
+    assert stays_below(e, 0.02) == 3  # below from index 3 to the end
+    assert stays_below(e, 0.02, stay=False) == 1  # its first touch
+    assert stays_below(e, 0.001) is None and stays_below(e, 0.001, stay=False) is None
+    assert stays_below([0.01, 0.03], 0.02) is None  # touched, then left
+    # strictly below: an error equal to the threshold is not below it
+    assert stays_below([0.5, 0.02, 0.01], 0.02) == 2
+    assert stays_below([0.5, 0.02], 0.02) is None and stays_below([0.02], 0.02, stay=False) is None
+    assert stays_below([0.5, np.nan, 0.01], 0.02) == 2  # a NaN is not below
+    with pytest.raises(MetricError, match="infinite"):
+        stays_below([0.1, np.inf], 0.02)
+    with pytest.raises(MetricError, match="1-D"):
+        stays_below([[0.1]], 0.02)
+
+
 def test_relative_l1_by_hand():
     i = np.array([1.0, 2.0, 3.0]).reshape(1, 1, 3)
     r = np.full((1, 1, 3), 2.0)

@@ -6,6 +6,9 @@
   way (the root-mean-square error relative to the reference's).
 * :func:`patch_relative_l1` — patch radiance: the same, area-weighted,
   ``sum_i A_i sum_c |L_ic - R_ic| / sum_i A_i sum_c |R_ic|``.
+* :func:`stays_below` — a run's error curve: the first step from which the
+  error is below a threshold to the run's end (strictly below: an error equal
+  to the threshold is not below it), or its first touch.
 * :func:`batch_means_stderr` and :class:`BatchMeans` — the standard error of
   a running mean estimated from the run itself (batch means), so a study can
   show the error its run estimates without a reference beside the true one.
@@ -150,6 +153,35 @@ def area_weighted_luminance(radiance, areas) -> float:
     else:
         raise MetricError(f"radiance must have 1 or 3 channels, got {l.shape[1]}")
     return float(a @ lum) / total
+
+
+# ------------------------------------------------------------ error curves
+
+
+def stays_below(errors, threshold: float, stay: bool = True) -> int | None:
+    """The index of the first of ``errors`` (a run's error after each step,
+    in order) from which every error to the end is below ``threshold``
+    (strictly: ``error < threshold``), or, without ``stay``, the index of the
+    first error below it (a noisy curve may leave it again); None when there
+    is none. A NaN error is not below any threshold."""
+    e = _finite_or_nan("errors", errors)
+    below = e < float(threshold)
+    if stay:
+        above = np.flatnonzero(~below)
+        start = 0 if above.size == 0 else int(above[-1]) + 1
+        return start if start < below.size else None
+    hit = np.flatnonzero(below)
+    return int(hit[0]) if hit.size else None
+
+
+def _finite_or_nan(name, a) -> np.ndarray:
+    """``a`` as a 1-D float64 array (NaN allowed: a step without an error), checked."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 1:
+        raise MetricError(f"{name} must be one error per step (1-D), got shape {a.shape}")
+    if np.isinf(a).any():
+        raise MetricError(f"{name} has {int(np.count_nonzero(np.isinf(a)))} infinite values")
+    return a
 
 
 # ------------------------------------------------------------ batch means
