@@ -45,7 +45,8 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          (Default: the pace rule, design 5.4; the resolved value is ``integrator.pace``)
      * - patches
        - |int|
-       - The patch budget for the whole scene. (Default: 16384)
+       - The patch budget for the whole scene. (Default: 16384; with gradients enabled the optimisation
+         pace, design 5.13)
      * - offset
        - |string|
        - A bundle's grid offset: ``jitter`` (unbiased) or ``fixed`` (the paper's). (Default: ``jitter``)
@@ -54,7 +55,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - ``D`` bundles per step. (Default: the pace rule fills ``line_budget``; 6 with ``lines`` given)
      * - line_budget
        - |int|
-       - Lines per step the pace rule fills. (Default: 6 x 256^2)
+       - Lines per step the pace rule fills. (Default: 6 x 256^2; with gradients enabled the optimisation pace)
      * - media_directions, media_resolution, media_phase_bins
        - |int|
        - A medium's axes per step (128), voxels along its longest axis (the
@@ -77,10 +78,12 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - Take non-diffuse BSDFs by their diffuse reflectance (the paper's setting). (Default: |false|)
      * - render_steps
        - |int|
-       - Steps one ``mi.render`` takes before its image (0: none). (Default: 1)
+       - Steps one ``mi.render`` takes before its image (0: none). (Default: 1; with gradients enabled the
+         optimisation pace's, by the film and ``spp``)
      * - adjoint_steps
        - |int|
-       - Steps of the adjoint or tangent iteration per derivative pass; design 5.13. (Default: 16)
+       - Steps of the adjoint or tangent iteration per derivative pass; design 5.13. (Default: 16; with
+         gradients enabled half the round's render steps)
      * - control
        - |string|
        - The control variate of ``directions`` (unbiased; design 5.4.1): ``optimal`` (a per-patch weight
@@ -230,7 +233,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
         if self._rendering:  # the base class's render dispatches back to this override once
             return super().render(scene, sensor, seed, spp, develop, evaluate)
         with self.in_scene(scene):  # the views of one round share its steps (Solve.render_steps)
-            self._solve.step(self._solve.render_steps(SceneLink.sensor(scene, sensor)))
+            self._solve.step(self._solve.render_steps(SceneLink.sensor(scene, sensor), spp))
             return self._image(scene, sensor, seed, spp, develop, evaluate)
 
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0) -> None:

@@ -55,10 +55,10 @@ def test_defaults_and_one_list_of_fields():
         "shooting_probability": 0.5,
         "bound": 0.01,
         "lines": None,
-        "patches": 16384,
+        "patches": None,
         "offset": "jitter",
         "directions": None,
-        "line_budget": 6 * 256**2,
+        "line_budget": None,
         "media_directions": 128,
         "media_resolution": None,
         "media_phase_bins": 4,
@@ -66,10 +66,14 @@ def test_defaults_and_one_list_of_fields():
         "burn_in": "auto",
         "display": "nee",
         "diffuse_approximation": False,
-        "render_steps": 1,
-        "adjoint_steps": 16,
+        "render_steps": None,
+        "adjoint_steps": None,
         "control": "auto",
     }
+    # unset (None): the plain defaults, or an optimisation's pace (test_optimisation_pace.py)
+    plain = s.resolved()
+    assert (plain.patches, plain.line_budget, plain.render_steps, plain.adjoint_steps) == (16384, 6 * 256**2, 1, 16)
+    assert s.leaves_unset and not plain.leaves_unset
     integ = mi.load_dict({"type": "stochastic_iteration", "lines": 64, "gather": True})
     assert integ.settings == IntegratorSettings(lines=64, gather=True) == IntegratorSettings(lines=64, display="gather")
     assert str(integ) == f"StochasticIterationIntegrator[{integ.settings.describe()}, iterations=0]"

@@ -27,9 +27,10 @@ import mitsuba as mi
 from ..checks import check_allocation, check_bool, check_choice, check_entries, check_float, check_int
 from ..errors import ParameterError
 from .display.displays import DISPLAY_NAMES, display_named
+from .gradients.pace import OptimisationPace
 from .iteration.start import STARTS
 from .media.phase import DEFAULT_PHASE_BINS
-from .operators.build import CONTROLS, STRATEGIES
+from .operators.build import CONTROLS, DEFAULT_PATCHES, STRATEGIES
 from .operators.directions import DEFAULT_DIRECTIONS, DEFAULT_LINE_BUDGET, LINES_MAX, OFFSETS
 from .operators.media import DEFAULT_MEDIA_DIRECTIONS
 from .operators.shooting import DEFAULT_BOUND
@@ -71,10 +72,10 @@ class IntegratorSettings:
     shooting_probability: float = 0.5
     bound: float = DEFAULT_BOUND
     lines: int | None = None
-    patches: int = 16384
+    patches: int | None = None
     offset: str = "jitter"
     directions: int | None = None
-    line_budget: int = DEFAULT_LINE_BUDGET
+    line_budget: int | None = None
     media_directions: int = DEFAULT_MEDIA_DIRECTIONS
     media_resolution: int | None = None
     media_phase_bins: int = DEFAULT_PHASE_BINS
@@ -82,8 +83,8 @@ class IntegratorSettings:
     burn_in: int | str = "auto"
     display: str | None = None
     diffuse_approximation: bool = False
-    render_steps: int = 1
-    adjoint_steps: int = 16
+    render_steps: int | None = None
+    adjoint_steps: int | None = None
     control: str = "auto"
     gather: dataclasses.InitVar[bool | str | None] = None
 
@@ -93,10 +94,10 @@ class IntegratorSettings:
             "shooting_probability": check_float(self.shooting_probability, _name("shooting_probability"), 0.0, 1.0),
             "bound": check_float(self.bound, _name("bound"), 0.0, None, lo_open=True),
             "lines": None if self.lines is None else check_int(self.lines, _name("lines"), 1),
-            "patches": check_int(self.patches, _name("patches"), 1),
+            "patches": _maybe_int(self.patches, "patches", 1),
             "offset": check_choice(self.offset, _name("offset"), OFFSETS),
             "directions": None if self.directions is None else check_int(self.directions, _name("directions"), 1),
-            "line_budget": check_int(self.line_budget, _name("line_budget"), 1),
+            "line_budget": _maybe_int(self.line_budget, "line_budget", 1),
             "media_directions": check_int(self.media_directions, _name("media_directions"), 1),
             "media_resolution": (
                 None
@@ -108,8 +109,8 @@ class IntegratorSettings:
             "burn_in": check_burn_in(self.burn_in, _name("burn_in")),
             "display": check_display(self.display, gather),
             "diffuse_approximation": check_bool(self.diffuse_approximation, _name("diffuse_approximation")),
-            "render_steps": check_int(self.render_steps, _name("render_steps"), 0),
-            "adjoint_steps": check_int(self.adjoint_steps, _name("adjoint_steps"), 1),
+            "render_steps": _maybe_int(self.render_steps, "render_steps", 0),
+            "adjoint_steps": _maybe_int(self.adjoint_steps, "adjoint_steps", 1),
             "control": check_choice(self.control, _name("control"), CONTROLS),
         }
         if values["control"] not in ("none", "auto") and values["strategy"] != "directions":
@@ -170,6 +171,34 @@ class IntegratorSettings:
             changes["display"] = None  # the alias decides, not this object's display
         return dataclasses.replace(self, **changes)
 
+    def resolved(self, pace: OptimisationPace | None = None) -> IntegratorSettings:
+        """These settings with the values left unset (None) that a solve
+        needs filled: without ``pace`` the plain defaults (``patches``
+        16384, ``line_budget`` 6 x 256^2, ``render_steps`` 1,
+        ``adjoint_steps`` 16); with an optimisation's ``pace``
+        (:class:`~si_mitsuba.transport.gradients.pace.OptimisationPace`)
+        its ``patches`` and ``line_budget``, while ``render_steps`` and
+        ``adjoint_steps`` stay None (the solve picks them per render:
+        :meth:`~si_mitsuba.transport.solve.Solve.render_steps`). A value the
+        user set is kept. ``lines`` and ``directions`` stay the pace rule's
+        (None) either way."""
+        fill = {}
+        if self.patches is None:
+            fill["patches"] = DEFAULT_PATCHES if pace is None else pace.patches
+        if self.line_budget is None:
+            fill["line_budget"] = DEFAULT_LINE_BUDGET if pace is None else pace.line_budget
+        if pace is None and self.render_steps is None:
+            fill["render_steps"] = DEFAULT_RENDER_STEPS
+        if pace is None and self.adjoint_steps is None:
+            fill["adjoint_steps"] = DEFAULT_ADJOINT_STEPS
+        return self.replace(**fill) if fill else self
+
+    @property
+    def leaves_unset(self) -> bool:
+        """Whether a value the optimisation pace would pick is unset
+        (``patches``, ``line_budget``, ``render_steps``, ``adjoint_steps``)."""
+        return None in (self.patches, self.line_budget, self.render_steps, self.adjoint_steps)
+
     # ------------------------------------------------------------ views
     def as_dict(self) -> dict:
         """``{name: value}`` in :data:`FIELDS` order; JSON-able."""
@@ -207,7 +236,8 @@ class IntegratorSettings:
         n2 = LINES_MAX * LINES_MAX
         if self.directions is not None:
             return n2 * self.directions
-        return max(n2, self.line_budget + n2 // 2)
+        budget = DEFAULT_LINE_BUDGET if self.line_budget is None else self.line_budget
+        return max(n2, budget + n2 // 2)
 
     # ------------------------------------------------------------ size guards
     def step_bytes(self) -> float:
@@ -234,12 +264,12 @@ class IntegratorSettings:
             step = f"{PLUGIN}: a step's {n}^2 x {d} lines" + (f" (at most {self.lines_per_step})" if ruled else "")
             check_allocation(self.step_bytes(), step, lines)
             check_entries(self.lines_per_step, step, lines)
-        count = self.patches + int(triangles)
+        patches = DEFAULT_PATCHES if self.patches is None else self.patches  # the most the rules give
+        count = patches + int(triangles)
         what = (
-            f"{PLUGIN}: the patch atlas of {self.patches} patches"
+            f"{PLUGIN}: the patch atlas of {patches} patches"
             if not triangles
-            else f"{PLUGIN}: the patch atlas of {self.patches} patches and {int(triangles)} triangles "
-            "(each gets a patch)"
+            else f"{PLUGIN}: the patch atlas of {patches} patches and {int(triangles)} triangles (each gets a patch)"
         )
         check_allocation(self.patch_bytes(count), what, f"parameter 'patches' ({self.patches})")
         check_entries(count, what, f"parameter 'patches' ({self.patches})")
@@ -252,6 +282,13 @@ class IntegratorSettings:
 FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(IntegratorSettings))
 """The settings' names, in order: the one list that ``to_string``,
 ``traverse`` and the state files derive from."""
+
+
+DEFAULT_RENDER_STEPS = 1
+"""A render's primal steps without gradients (``render_steps`` unset)."""
+
+DEFAULT_ADJOINT_STEPS = 16
+"""A derivative pass's steps where no optimisation pace picks them (``adjoint_steps`` unset)."""
 
 
 PAPER = {"start": "emission", "burn_in": 0, "control": "none"}
@@ -273,6 +310,11 @@ def check_display(display, gather=None) -> str:
             )
         return alias
     return "nee" if display is None else check_choice(display, _name("display"), DISPLAY_NAMES)
+
+
+def _maybe_int(value, field: str, lo: int) -> int | None:
+    """None (the rule picks it), or :func:`~si_mitsuba.checks.check_int` of the parameter ``field``."""
+    return None if value is None else check_int(value, _name(field), lo)
 
 
 def check_burn_in(value, name: str) -> int | str:

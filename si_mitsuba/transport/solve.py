@@ -27,6 +27,7 @@ from ..errors import ParameterError, TransportError
 from .atlas.build import layers_unchanged, refresh_materials
 from .delta import GLOSSY, MIXED
 from .display.displays import Display, MediaView, display_named
+from .gradients.pace import SURFACE_STEPS, OptimisationPace
 from .iteration.start import start_radiance
 from .iteration.stochastic import StochasticIteration
 from .lines import SceneLink, view_key
@@ -43,14 +44,19 @@ class Solve:
     belongs to (the link then holds the scene only during calls)."""
 
     def __init__(self, settings, sampler: mi.Sampler, scene: mi.Scene, owned: bool = False):
-        self.settings, self.sampler = settings, sampler
+        # What the user asked (None: a rule picks it), the optimisation pace where the scene has a parameter
+        # with gradients enabled (design 5.13), and the settings resolved by it or by the plain defaults.
+        self.requested, self.sampler = settings, sampler
+        self.optimisation = OptimisationPace.of(scene) if settings.leaves_unset else None
+        self.settings = settings.resolved(self.optimisation)
         self.gradients = None  # made by the first derivative pass (gradients_for())
         # Whether the iteration began at a warm start (a change of materials), and whether a
         # reset without the scene left the start setting's L_0 to the next call (reset()).
         self._warm = self._start_pending = False
-        # The sensors rendered since the last render that stepped: the views of one round share its step.
-        self._round = None
-        settings.check_scene(scene)  # the atlas's size, before building it
+        # The sensors rendered since the last render that stepped: the views of one round share its step;
+        # the primal steps the round's first view took (the optimisation pace's adjoint steps follow them).
+        self._round, self._round_steps = None, 1
+        self.settings.check_scene(scene)  # the atlas's size, before building it
         # The display the settings name, looked up once (a scene with a medium is shown by the media view).
         self.named_display = display_named(settings.display)
         if not self.named_display.media and scene_media(scene)[0] is not None:
@@ -109,6 +115,8 @@ class Solve:
         changes = self.watch.changes()
         if changes:
             self._round = None  # new parameters: the next render steps, whatever its sensor
+            if self._begin_optimisation(scene):
+                return
         if not changes:
             if self._start_pending:
                 self.iteration, self._warm, self._start_pending = self._new_iteration(scene), False, False
@@ -123,23 +131,62 @@ class Solve:
         self.iteration = self._new_iteration(scene, self.iteration.current if self._warm else None)
         self.watch.mark()
 
+    def _begin_optimisation(self, scene) -> bool:
+        """Where a parameter has got gradients since the build (and the user
+        left a value of the optimisation pace unset), resolve the settings by
+        the pace; rebuild the transport when its patches or lines change
+        (returns True then). Once an optimisation's, a solve stays one."""
+        if self.optimisation is not None or not self.requested.leaves_unset:
+            return False
+        pace = OptimisationPace.of(scene)
+        if pace is None:
+            return False
+        settings = self.requested.resolved(pace)
+        rebuild = (settings.patches, settings.line_budget) != (self.settings.patches, self.settings.line_budget)
+        self.optimisation, self.settings = pace, settings
+        if rebuild:
+            self.settings.check_scene(scene)
+            self._build(scene)
+        return rebuild
+
     # ------------------------------------------------------------ the iteration
-    def render_steps(self, view) -> int:
-        """The steps a render through ``view`` takes first: the
-        ``render_steps`` setting, except for a view not yet rendered in the
-        current round, which shares that round's steps. A round begins with
-        the first render after a change of the parameters, a reset, or a
-        render of a view the round has already shown: so a loop over
-        ``mi.render(scene, params, sensor=k)`` for K views of one optimiser
-        iteration takes one step, and a loop rendering one sensor takes one
-        a render, as before. ``view``: a Sensor, or the hashable key of a view
-        without a camera (a surface objective's: ``lines.view_key``)."""
+    def render_steps(self, view, spp: int = 0) -> int:
+        """The steps a render through ``view`` at ``spp`` samples per pixel
+        (0: its sampler's) takes first: the ``render_steps`` setting (unset:
+        1, or in an optimisation the pace's for the render's film and
+        ``spp``: :class:`~si_mitsuba.transport.gradients.pace.OptimisationPace`),
+        except for a view not yet rendered in the current round, which
+        shares that round's steps. A round begins with the first render
+        after a change of the parameters, a reset, or a render of a view the
+        round has already shown: so a loop over ``mi.render(scene, params,
+        sensor=k)`` for K views of one optimiser iteration takes the steps
+        of one render, and a loop rendering one sensor takes them every
+        render. ``view``: a Sensor, or the hashable key of a view without a
+        camera (a surface objective's: ``lines.view_key``)."""
         key = view_key(view)
         if self._round is not None and key not in self._round:
             self._round.add(key)
             return 0
         self._round = {key}
-        return self.settings.render_steps
+        steps = self.settings.render_steps
+        if steps is None:  # the optimisation pace (resolved settings leave it unset only then)
+            if isinstance(view, mi.Sensor):
+                size = view.film().crop_size()
+                samples = int(spp) if spp else int(view.sampler().sample_count())
+                steps = self.optimisation.render_steps(int(size[0]) * int(size[1]), samples, self.settings.line_budget)
+            else:
+                steps = SURFACE_STEPS
+        self._round_steps = steps
+        return steps
+
+    @property
+    def adjoint_steps(self) -> int:
+        """The steps of one derivative pass: the ``adjoint_steps`` setting
+        (unset: 16, or in an optimisation the pace's for the current round's
+        primal steps)."""
+        if self.settings.adjoint_steps is not None:
+            return self.settings.adjoint_steps
+        return self.optimisation.adjoint_steps(self._round_steps)
 
     @property
     def round_size(self) -> int:

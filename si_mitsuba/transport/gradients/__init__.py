@@ -3,6 +3,8 @@
 ``adjoint.py``  the adjoint and tangent iterations of the fixed point, the
                 transposed line walk, what can be differentiated, and the two
                 derivative passes of ``mi.render`` (``Gradients``)
+``pace.py``     the optimisation pace: patches, lines and steps for an
+                optimisation (where the user left them unset)
 ``surface.py``  objectives on surfaces: ``surface_radiance``, the patch radiance
                 of named shapes as a differentiable array (no camera)
 """

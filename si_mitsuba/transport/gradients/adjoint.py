@@ -326,6 +326,7 @@ class Gradients:
         self.chain_sampler = None
         self._follows = None  # the primal iteration the chain is in step with
         self._follower = self._follower_of = None  # the chain's and the tangent's operator, and whose
+        self._share = self._share_of = None  # a view's share of the adjoint lines (view_share), and whose
 
     def follower(self):
         """The operator the gradient chain and the tangent iteration step:
@@ -344,7 +345,7 @@ class Gradients:
         self.adjoint.clear()
         self.tangent.reset()
         self.chain = self.chain_sampler = self._follows = None
-        self._follower = self._follower_of = None
+        self._follower = self._follower_of = self._share = self._share_of = None
 
     # ------------------------------------------------------------ the gradient chain
     def chain_mean(self) -> mi.Color3f:
@@ -392,7 +393,7 @@ class Gradients:
         w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
         if dr.any(missing[0] | missing[1] | missing[2], axis=None):
             total = dr.zeros(mi.Array3f64, atlas.count)
-            steps = self.solve.settings.adjoint_steps
+            steps = self.solve.adjoint_steps
             for _ in range(steps):
                 total += mi.Array3f64(gathered_irradiance(op, mean, sampler))
                 sampler.advance()
@@ -410,10 +411,11 @@ class Gradients:
         fs = self._first_shot()
         return rho, (le if fs is None else le + rho * fs), le
 
-    def _display(self, integrator, scene, sensor, seed, spp, L):
+    def _display(self, integrator, scene, sensor, seed, spp, L, materials=None):
         """The image of the patch solution ``L`` (a Dr.Jit leaf) through the
-        solve's display, its materials carrying gradients."""
-        rho, emission, le = self._materials(scene)
+        solve's display, its materials (``materials``, else
+        :meth:`_materials`) carrying gradients."""
+        rho, emission, le = self._materials(scene) if materials is None else materials
         view = _MaterialView(self.atlas, rho, emission, le)
         display = self.solve.display
 
@@ -429,7 +431,8 @@ class Gradients:
         # The gradient chain's mean, not the primal one that made the image (module docstring).
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
-        image = self._display(integrator, scene, sensor, seed, spp, L)
+        materials = self._materials(scene)  # one evaluation for both passes (the first keeps its edges)
+        image = self._display(integrator, scene, sensor, seed, spp, L, materials)
         # The display's own dependence on the parameters reaches them here;
         # the solution's, g = dl/dL, stays on L.
         dr.set_grad(image, grad_in)
@@ -439,24 +442,27 @@ class Gradients:
         dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
         g = mi.Color3f(dr.grad(L))
         dr.eval(g)
-        self.backward_source(scene, g, SceneLink.sensor(scene, sensor), image)
+        self.backward_source(scene, g, SceneLink.sensor(scene, sensor), image, materials=materials)
 
-    def backward_source(self, scene, g: mi.Color3f, view, *spent) -> None:
+    def backward_source(self, scene, g: mi.Color3f, view, *spent, materials=None) -> None:
         """Accumulate ``mu . (drho w + dLe)`` into the scene parameters'
         gradients, ``mu`` the adjoint of the per-patch source ``g = dl/dL``
         (``mi.Color3f`` over the patches) on the adjoint iterate of ``view``
         (a Sensor, or a surface objective's key: ``lines.view_key``).
         ``spent``: AD graphs whose gradients were spent with their edges kept
-        (the image's), cleared by the same traversal."""
-        op, sampler = self.solve.operator.bundles, self.solve.sampler
+        (the image's), cleared by the same traversal; ``materials``: the
+        :meth:`_materials` of the image's pass, its edges kept (else evaluated
+        here)."""
+        sampler = self.solve.sampler
+        steps, op = self.view_share()
         # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
         # traced into the AD scope and compiled anew).
         with dr.suspend_grad():
-            mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, self._view_steps())
+            mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, steps)
             w = self._weight(sampler)
         self.last_adjoint, self.last_gradient_source = mu, g
         # rho's part of the emission (the first shot) is in w already.
-        rho, _, le = self._materials(scene)
+        rho, _, le = self._materials(scene) if materials is None else materials
         second = dr.sum(mu * (rho * w + le), axis=None)
         dr.set_grad(second, 1.0)
         # One traversal from both: the second pass, and the image's graph (its gradient spent, zero now) so
@@ -471,15 +477,28 @@ class Gradients:
             self.adjoint[key] = LinearIteration(self.atlas.count)
         return self.adjoint[key]
 
-    def _view_steps(self) -> int:
-        """``adjoint_steps`` shared by the views of the round (at least one
-        each): K views of one optimiser iteration cost one view's adjoint
-        steps in all. By linearity the sum of the K means has the noise of
-        one solve of the summed source over ``adjoint_steps`` steps (each
-        view's mean over ``S / K`` steps has K times the variance, for a
+    def view_share(self) -> tuple:
+        """``(steps, operator)``: the view's share of the round's adjoint
+        lines, ``adjoint_steps`` steps of the primal operator's bundles among
+        the K views of the round. Each view's iterate takes ``ceil(S / K)``
+        steps of that operator where ``K <= S``, else one step of the same
+        lines with ``D' = max(1, round(D S / K))`` directions (an operator of
+        its own, unbiased as any number of directions is): K views of one
+        optimiser iteration cost one view's adjoint lines in all, plus a
+        step's fixed kernels a view. By linearity the sum of the K means has
+        the noise of one solve of the summed source over those lines (each
+        view's mean over ``1 / K`` of them has K times the variance, for a
         source K times smaller), and each view's warm start is its own."""
-        views = self.solve.round_size
-        return max(1, -(-self.solve.settings.adjoint_steps // views))
+        views, steps, op = self.solve.round_size, self.solve.adjoint_steps, self.solve.operator.bundles
+        if views <= steps:
+            return -(-steps // views), op
+        directions = max(1, int(round(op.directions * steps / views)))
+        if directions == op.directions:
+            return 1, op
+        if self._share_of is not op or self._share.directions != directions:
+            self._share = type(op)(op.link.scene, op.atlas, op.lines, directions, op.offset)
+            self._share_of = op
+        return 1, self._share
 
     # ------------------------------------------------------------ forward mode
     def forward(self, integrator, scene, sensor, seed, spp) -> mi.TensorXf:
@@ -504,7 +523,7 @@ class Gradients:
             w = self._weight(sampler)
             source = mi.Color3f(d_le + d_rho * w)
             dr.eval(source)
-            return self.tangent.solve(op.apply, source, sampler, it.settings.adjoint_steps)
+            return self.tangent.solve(op.apply, source, sampler, it.adjoint_steps)
 
 
 def _tangent(x: mi.Color3f) -> mi.Color3f:

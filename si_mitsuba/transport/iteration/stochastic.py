@@ -215,7 +215,8 @@ class StochasticIteration:
             dr.eval(*self._arrays())
             if self._watching:
                 self._auto_step()
-        self._mean32 = self._indirect32 = None
+        if count:  # the cached float32 means stay valid through a call of no step (a view of the round)
+            self._mean32 = self._indirect32 = None
 
     def mean(self) -> mi.Array3f64:
         """The mean of the kept iterates; before any iterate is kept (no step

@@ -94,7 +94,8 @@ def make_operator(
     if strategy != "directions":
         warn_if_stiff(strategy, scene, atlas)
     if strategy != "shooting":
-        lines, directions = scene_pace(scene, atlas, line_budget, lines=lines, directions=directions)
+        budget = DEFAULT_LINE_BUDGET if line_budget is None else line_budget  # None: the default budget
+        lines, directions = scene_pace(scene, atlas, budget, lines=lines, directions=directions)
     if strategy == "directions":
         kind = RandomDirections if atlas.delta is None else DeltaDirections
         op = kind(scene, atlas, lines, directions, offset)
@@ -104,6 +105,11 @@ def make_operator(
     return Combined(
         RandomDirections(scene, atlas, lines, directions, offset), Shooting(scene, atlas, bound), shooting_probability
     )
+
+
+DEFAULT_PATCHES = 16384
+"""The patch budget of settings that leave ``patches`` unset and pick no other
+(the integrator's plain default; an optimisation's pace picks its own)."""
 
 
 @dataclass(frozen=True)
@@ -141,7 +147,7 @@ def make_transport(scene: mi.Scene, settings, link=None) -> Transport:
     check_sensor_media(scene, medium)
     atlas = build_atlas(
         scene,
-        patches=settings.patches,
+        patches=DEFAULT_PATCHES if settings.patches is None else settings.patches,  # None: the plain default
         diffuse_approximation=settings.diffuse_approximation,
         first_shot=medium is None,
         link=link,
