@@ -2,14 +2,18 @@
 sensors (the scene's own, and K - 1 more around it), one iteration a plain
 loop ``for k: image = mi.render(scene, params, sensor=k)`` then one
 ``dr.backward`` of the summed loss, as a Mitsuba user writes it. The views
-of one round share the primal step (``Solve.render_steps``); every view's
-backward pass still runs its own adjoint solve and display.
+of one round share the primal steps (``Solve.render_steps``) and the
+adjoint's lines (``Gradients.view_share``); every view's backward pass
+runs its own display and its share of the adjoint.
 
+Two settings: ``hand``, the previous round's (``--patches`` 4096, 4 adjoint
+steps, the plain ``6 x 256^2`` lines a step and 1 render step, all set),
+and ``pace``, nothing set (the optimisation pace, design 5.13).
 Reported: seconds per optimiser iteration, forward alone and forward with
 the backward pass, per K, and their ratio to K = 1 (interleaved rounds, the
 best of each: the machines are shared).
 
-    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--tiny]
+    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--settings hand pace] [--tiny]
 """
 
 from __future__ import annotations
@@ -70,26 +74,34 @@ def main() -> None:
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--patches", type=int, default=4096)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--settings", nargs="+", default=["hand", "pace"], choices=["hand", "pace"])
     ap.add_argument("--tiny", action="store_true", help="K = 1 and 2 at 8 px (the test suite's run)")
     args = ap.parse_args()
     if args.tiny:
         args.views, args.res, args.patches, args.rounds = [1, 2], 8, 128, 1
 
+    chosen = {
+        "hand": {"patches": args.patches, "adjoint_steps": 4, "line_budget": 6 * 256**2, "render_steps": 1},
+        "pace": {"patches": args.patches} if args.tiny else {},
+    }
     fns = {}
     for K in args.views:
         scene = scene_with_views(K, args.res)
         params = mi.traverse(scene)
         dr.enable_grad(params[KEY])
         params.update()
-        for backward in (False, True):
-            integrator = load_integrator(patches=args.patches, adjoint_steps=4)
-            fns[(K, backward)] = iteration(scene, params, integrator, K, backward)
+        for name in args.settings:
+            for backward in (False, True):
+                integrator = load_integrator(**chosen[name])
+                fns[(name, K, backward)] = iteration(scene, params, integrator, K, backward)
     t = interleaved(fns, rounds=args.rounds, reduce=min)
-    base = {b: t[(args.views[0], b)] for b in (False, True)}
-    print(f"{'views':>5} {'forward s':>10} {'x K=1':>6} {'fwd+bwd s':>10} {'x K=1':>6}")
-    for K in args.views:
-        f, b = t[(K, False)], t[(K, True)]
-        print(f"{K:>5} {f:>10.3f} {f / base[False]:>6.2f} {b:>10.3f} {b / base[True]:>6.2f}")
+    for name in args.settings:
+        base = {b: t[(name, args.views[0], b)] for b in (False, True)}
+        print(f"{name}: {chosen[name] or 'nothing set'}")
+        print(f"{'views':>5} {'forward s':>10} {'x K=1':>6} {'fwd+bwd s':>10} {'x K=1':>6}")
+        for K in args.views:
+            f, b = t[(name, K, False)], t[(name, K, True)]
+            print(f"{K:>5} {f:>10.3f} {f / base[False]:>6.2f} {b:>10.3f} {b / base[True]:>6.2f}")
 
 
 if __name__ == "__main__":

@@ -92,7 +92,10 @@ class InverseScale(Scale):
     (``views_target_spp``, 0: ``target_spp``); and the
     surface objective's (``surface_*``: Adam steps and learning rate,
     patches, lines, primal and adjoint steps per optimiser step, the steps
-    of the floor's reference solution, prb's orthographic image size)."""
+    of the floor's reference solution, prb's orthographic image size);
+    ``pace``: the walls' cases also run stochastic iteration at the
+    optimisation pace (patches, lines and steps left to the rule, design
+    5.13)."""
 
     res: int
     spp: int
@@ -119,6 +122,7 @@ class InverseScale(Scale):
     surface_adjoint_steps: int = 8
     surface_reference_steps: int = 2000
     surface_res: int = 64
+    pace: bool = True
 
 
 QUICK = InverseScale(
@@ -431,9 +435,12 @@ def integrator_dict(
     """The integrator of a run: ``prb`` (unbounded depth, Mitsuba's Russian
     roulette) or ``stochastic_iteration`` with ``patches`` and ``display``
     (``nee``, the default, or the piecewise-constant ``patch``); for the
-    surface objective with the scale's ``surface_*`` lines and steps."""
+    surface objective with the scale's ``surface_*`` lines and steps;
+    ``patches`` None: the optimisation pace (nothing but the display set)."""
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
+    if patches is None:  # the optimisation pace: patches, lines, render and adjoint steps by the rule
+        return si_integrator_dict(display=display or "nee", sampler=sampler("pcg32", 0))
     surface = objective == "surface"
     return si_integrator_dict(
         patches=int(patches),
@@ -587,6 +594,8 @@ def time_to(threshold: float, run: dict, first: bool = False, stay: bool = True)
 def _label(key: str, run: dict) -> str:
     if run["method"] == "prb":
         return "prb"
+    if run.get("patches", 0) is None:
+        return f"SI pace ({run['patch_count']} patches)"
     return f"SI {run['patch_count']} patches" + ("" if run["display"] == "nee" else f", {run['display']} display")
 
 
@@ -642,6 +651,9 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
             key = case.key(f"si_p{p}" + ("" if display == "nee" else "_nogather"))
             pieces[key] = _run_piece(sc, case, target, "si", p, display)
             settings[key] = run_settings("si", sc, p, display, case=case)
+    if sc.pace and case.objective == "image" and not case.textured:
+        pieces[case.key("si_pace")] = _run_piece(sc, case, target, "si", None, "nee")
+        settings[case.key("si_pace")] = run_settings("si", sc, None, "nee", case=case)
     runs = run_pieces(
         out / "pieces", pieces, desc=f"inverse ({name}): runs", progress=progress, scale=sc, settings=settings
     )
@@ -777,9 +789,16 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         f"{start}. Stochastic iteration: "
         f"{lines}x{lines} lines x 6 directions, {render_steps} primal step(s) per optimiser step "
         f"(the mean warm-starts from the current iterate), {adjoint_steps} adjoint steps, the default "
-        f"display (nee); prb: max_depth -1. "
-        f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
-        f"process, so their ratio is of one run on one machine." + patches_text
+        f"display (nee)"
+        + (
+            "; and at the optimisation pace (nothing set: patches, lines a step, render and adjoint steps "
+            "picked from the film and spp, design 5.13)"
+            if sc.pace and not surface and not case.textured
+            else ""
+        )
+        + "; prb: max_depth -1. "
+        "Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
+        "process, so their ratio is of one run on one machine." + patches_text
     )
     caption = (
         f"Parameter error (left) and image loss (right) against wall time for each run; dotted: the "

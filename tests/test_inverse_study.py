@@ -48,8 +48,8 @@ def tiny_run(tmp_path_factory):
 def test_writes_pieces_figure_table_and_findings(tiny_run):
     out, sections = tiny_run
     pieces = sorted(p.name for p in (out / "pieces").glob("*.json"))
-    walls = ["target.json", "prb.json", "si_p128.json", "si_p128_nogather.json"]
-    views = ["views2_target.json", "views2_prb.json", "views2_si_p128.json"]
+    walls = ["target.json", "prb.json", "si_p128.json", "si_p128_nogather.json", "si_pace.json"]
+    views = ["views2_target.json", "views2_prb.json", "views2_si_p128.json", "views2_si_pace.json"]
     texture = ["texture_target.json", "texture_prb.json", "texture_si_p128.json"]
     surface = ["surface_target.json", "surface_prb.json", "surface_si_p64.json"]
     assert pieces == sorted(walls + views + texture + surface)
@@ -67,9 +67,9 @@ def test_writes_pieces_figure_table_and_findings(tiny_run):
         "Inverse rendering: the back wall's 4x4 texture from 2 views, stochastic iteration against prb",
         "Inverse rendering: the lamp's radiance from the floor (a surface objective), stochastic iteration against prb",
     ]
-    for extra in sections[1], sections[3]:
+    for extra, count in (sections[1], 3), (sections[3], 2):  # the views' case also at the pace
         rows = extra.tables[0].rows
-        assert [r[0] for r in rows][0] == "prb" and len(rows) == 2, rows
+        assert [r[0] for r in rows][0] == "prb" and len(rows) == count, rows
         for r in rows:
             assert r[1] > 0 and r[2] > 0 and 0 <= r[7] < 1 and math.isfinite(r[9]), r
         assert extra.findings[0].measured and extra.findings[0].verdict
@@ -78,7 +78,8 @@ def test_writes_pieces_figure_table_and_findings(tiny_run):
     assert section.figures and all(Path(f.path).is_file() and f.caption for f in section.figures)
     rows = section.tables[0].rows
     labels = [r[0] for r in rows]
-    assert len(rows) == 3 and labels[0] == "prb" and labels[1].startswith("SI ") and labels[2].endswith("patch display")
+    assert len(rows) == 4 and labels[0] == "prb" and labels[1].startswith("SI ") and labels[2].endswith("patch display")
+    assert labels[3] == "SI pace (1090 patches)"  # 16 x 16 px: the pace's floor of 1024 patches
     for r in rows:
         assert r[1] > 0 and r[2] > 0 and 0 <= r[7] < 1 and math.isfinite(r[9]), r
     claims = [f.claim for f in section.findings]
@@ -102,7 +103,7 @@ def test_the_runs_move_toward_the_truth(tiny_run):
     out, _ = tiny_run
     from si_mitsuba.study.output import read_json
 
-    for name in ("prb", "si_p128"):
+    for name in ("prb", "si_p128", "si_pace"):
         run = read_json(out / "pieces" / f"{name}.json")
         assert len(run["param_error"]) == TINY["iterations"] and len(run["step_seconds"]) == TINY["iterations"]
         # From grey 0.5 the error is 0.77 (the first entry is after one step); Adam moves each number by
@@ -159,7 +160,7 @@ def test_views_and_surface_runs_move_toward_the_truth(tiny_run):
     assert len(target["images"]) == 2 and np.asarray(target["images"]).shape == (2, 16, 16, 3)
     # the two views see the box from different places
     assert not np.allclose(target["images"][0], target["images"][1])
-    for name in ("views2_prb", "views2_si_p128"):
+    for name in ("views2_prb", "views2_si_p128", "views2_si_pace"):
         run = read_json(out / "pieces" / f"{name}.json")
         assert run["views"] == 2 and run["param_error"][-1] < run["param_error"][0] < 0.77, run["param_error"]
     surface = read_json(out / "pieces" / "surface_target.json")
