@@ -90,6 +90,11 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          learned from the earlier steps), ``mean`` (the area-mean radiance), ``none``, or ``auto``: ``optimal``
          with strategy ``directions`` in a scene without a medium or delta surfaces, else ``none``.
          (Default: ``auto``)
+     * - emitter_shot
+       - |bool|
+       - The first shot of area lights: the emitting patches' light carried by one shadow ray a patch every
+         step instead of by the lines (unbiased; design 5.4.2; ``directions`` without a control variate,
+         delta surfaces or media). (Default: |false|)
      * - (nested sampler)
        - |sampler|
        - The transport's sequence, seeded once. (Default: ``pcg32``, else ``independent``)

@@ -674,7 +674,7 @@ def test_views_beyond_the_adjoint_steps_share_its_lines():
 
     shared, g_shared = run(2)
     share = shared.gradients.view_share()
-    assert share[0] == 1 and share[1].directions == 3 and share[1].lines == 32
+    assert share[0] == 1 and share[1].bundles.directions == 3 and share[1].bundles.lines == 32
     assert all(it.steps == 6 for it in shared.gradients.adjoint.values()) and len(shared.gradients.adjoint) == views
     whole, g_whole = run(8)
     assert whole.gradients.view_share() == (2, whole.operator.bundles)

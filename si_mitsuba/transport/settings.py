@@ -86,6 +86,7 @@ class IntegratorSettings:
     render_steps: int | None = None
     adjoint_steps: int | None = None
     control: str = "auto"
+    emitter_shot: bool = False
     gather: dataclasses.InitVar[bool | str | None] = None
 
     def __post_init__(self, gather):
@@ -112,7 +113,18 @@ class IntegratorSettings:
             "render_steps": _maybe_int(self.render_steps, "render_steps", 0),
             "adjoint_steps": _maybe_int(self.adjoint_steps, "adjoint_steps", 1),
             "control": check_choice(self.control, _name("control"), CONTROLS),
+            "emitter_shot": check_bool(self.emitter_shot, _name("emitter_shot")),
         }
+        if values["emitter_shot"] and (values["strategy"] != "directions" or values["control"] not in ("none", "auto")):
+            raise ParameterError(
+                f"{_name('emitter_shot')} (the first shot of area lights) needs strategy 'directions' and control "
+                f"'none' or 'auto', got strategy {values['strategy']!r}, control {values['control']!r}"
+            )
+        if values["emitter_shot"] and display_named(values["display"]).needs_direct:
+            raise ParameterError(
+                f"{_name('emitter_shot')} (the first shot of area lights) does not carry the direct part apart that "
+                f"display {values['display']!r} reads; use display 'nee'"
+            )
         if values["control"] not in ("none", "auto") and values["strategy"] != "directions":
             raise ParameterError(
                 f"{_name('control')} {values['control']!r} needs strategy 'directions' (the control variate is "

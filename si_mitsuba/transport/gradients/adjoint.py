@@ -122,15 +122,13 @@ __all__ = [
 
 
 # ------------------------------------------------------------ the transposed operator
-def transposed_apply(operator: BundleOperator, mu: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
-    """``(T*)^T mu`` for one step of ``operator`` (module docstring): the
-    step's lines from ``sampler``, carrying ``k mu``; without the
+def transposed_apply(operator, mu: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+    """``(T*)^T mu`` for one step of ``operator`` (module docstring): its
+    ``adjoint_operator``'s ``apply_transposed`` (the plain bundles: the
+    step's lines from ``sampler``, carrying ``k mu``; with a first shot of
+    area lights its shadow rays read backwards too); without the
     environment's light."""
-    lines = operator.bundle(*operator.draw(sampler))
-    out = operator.flux(operator.gain * mu, *lines)
-    if operator.environment is not None:
-        out -= operator.flux(dr.zeros(mi.Color3f, dr.width(mu)), *lines)
-    return out
+    return operator.adjoint_operator.apply_transposed(mu, sampler)
 
 
 def _gather_factor(operator: BundleOperator) -> mi.Float:
@@ -479,7 +477,8 @@ class Gradients:
 
     def view_share(self) -> tuple:
         """``(steps, operator)``: the view's share of the round's adjoint
-        lines, ``adjoint_steps`` steps of the primal operator's bundles among
+        lines, ``adjoint_steps`` steps of the primal operator's
+        ``adjoint_operator`` (its bundles, or a first shot of area lights) among
         the K views of the round. Each view's iterate takes ``ceil(S / K)``
         steps of that operator where ``K <= S``, else one step of the same
         lines with ``D' = max(1, round(D S / K))`` directions (an operator of
@@ -489,15 +488,14 @@ class Gradients:
         the noise of one solve of the summed source over those lines (each
         view's mean over ``1 / K`` of them has K times the variance, for a
         source K times smaller), and each view's warm start is its own."""
-        views, steps, op = self.solve.round_size, self.solve.adjoint_steps, self.solve.operator.bundles
+        views, steps, op = self.solve.round_size, self.solve.adjoint_steps, self.solve.operator.adjoint_operator
         if views <= steps:
             return -(-steps // views), op
-        directions = max(1, int(round(op.directions * steps / views)))
-        if directions == op.directions:
+        directions = max(1, int(round(op.bundles.directions * steps / views)))
+        if directions == op.bundles.directions:
             return 1, op
-        if self._share_of is not op or self._share.directions != directions:
-            self._share = type(op)(op.link.scene, op.atlas, op.lines, directions, op.offset)
-            self._share_of = op
+        if self._share_of is not op or self._share.bundles.directions != directions:
+            self._share, self._share_of = op.with_directions(directions), op
         return 1, self._share
 
     # ------------------------------------------------------------ forward mode

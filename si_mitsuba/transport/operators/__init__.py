@@ -7,6 +7,7 @@
 ``shooting.py``    ``Shooting``: radiance-proportional shooting
 ``combined.py``    ``Combined``: a random choice between the two
 ``control.py``     ``ControlVariate``: random directions with the area-mean control variate
+``emitter_shot.py`` ``EmitterShot``: random directions with the emitting patches' light by shadow rays
 ``media.py``       ``MediaTransport``: the bundles through a medium's voxels, and the view
 ``build.py``       the one builder: the operator and transport of the settings
 """

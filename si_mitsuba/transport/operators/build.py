@@ -23,6 +23,7 @@ from .combined import Combined
 from .control import ControlVariate
 from .directions import DEFAULT_LINE_BUDGET, DeltaDirections, RandomDirections, scene_pace
 from .directions import values_per_step as bundle_values
+from .emitter_shot import EmitterShot
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .protocol import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
@@ -64,6 +65,7 @@ def make_operator(
     media_directions: int = DEFAULT_MEDIA_DIRECTIONS,
     line_budget: int = DEFAULT_LINE_BUDGET,
     control: str = "none",
+    emitter_shot: bool = False,
 ) -> TransportOperator:
     """The operator of ``strategy`` on ``atlas``, or with ``volume`` (the
     scene's voxels) the media operator, which needs ``directions``.
@@ -80,11 +82,18 @@ def make_operator(
     axes per step (its lines follow the voxel size); ``control``: ``mean``
     or ``optimal`` wraps ``directions`` in the control variate
     (:class:`~si_mitsuba.transport.operators.control.ControlVariate`),
-    ``auto`` as :func:`resolve_control` says. Bad
-    values raise a ``ValueError`` naming the parameter.
+    ``auto`` as :func:`resolve_control` says (``none`` with ``emitter_shot``);
+    ``emitter_shot``: ``directions`` with the emitting patches' light carried
+    by shadow rays (:class:`~si_mitsuba.transport.operators.emitter_shot.EmitterShot`;
+    refused with another strategy, a control variate, delta or glossy
+    surfaces, or a medium). Bad values raise a ``ValueError`` naming the
+    parameter.
     """
     check_choice(strategy, "parameter strategy", STRATEGIES)
-    requested, control = control, resolve_control(control, strategy, atlas, volume)
+    requested = control
+    control = "none" if emitter_shot and control == "auto" else resolve_control(control, strategy, atlas, volume)
+    if emitter_shot:
+        _refuse_emitter_shot(strategy, atlas, volume, control)
     _refuse_delta(strategy, atlas, volume, control)
     if volume is not None:
         _refuse_in_media(strategy)
@@ -99,6 +108,8 @@ def make_operator(
     if strategy == "directions":
         kind = RandomDirections if atlas.delta is None else DeltaDirections
         op = kind(scene, atlas, lines, directions, offset)
+        if emitter_shot:
+            return EmitterShot(op)
         return op if control == "none" else ControlVariate(op, control, closed_only=requested == "auto")
     if strategy == "shooting":
         return Shooting(scene, atlas, bound)
@@ -179,6 +190,7 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         media_directions=settings.media_directions,
         line_budget=settings.line_budget,
         control=settings.control,
+        emitter_shot=settings.emitter_shot,
     )
     if volume is not None:  # the first shot through the medium is the operator's
         check_solvable(scene, atlas, operator.emission(), volume)
@@ -215,6 +227,23 @@ def warn_if_stiff(strategy: str, scene: mi.Scene, atlas: PatchAtlas) -> None:
             StiffnessWarning,
             stacklevel=3,
         )
+
+
+def _refuse_emitter_shot(strategy: str, atlas: PatchAtlas, volume, control: str) -> None:
+    """The first shot of area lights is the plain ``directions`` operator's, on surfaces that shadow rays see through
+    (no delta or glossy surface), without a medium or a control variate."""
+    why = None
+    if strategy != "directions":
+        why = f"needs strategy 'directions', got {strategy!r}"
+    elif volume is not None:
+        why = "does not handle participating media (its shadow rays carry no transmittance)"
+    elif atlas.delta is not None:
+        what = "delta or glossy surfaces" if atlas.delta.glossy else "delta surfaces"
+        why = f"cannot pass the {what} {atlas.delta.names()} (its shadow rays stop at them)"
+    elif control != "none":
+        why = f"does not combine with control {control!r} (use control 'none' or 'auto')"
+    if why:
+        raise TransportError(f"stochastic_iteration: parameter 'emitter_shot' (the first shot of area lights) {why}")
 
 
 def _refuse_in_media(strategy: str) -> None:

@@ -269,6 +269,15 @@ class RandomDirections:
         return self
 
     @property
+    def adjoint_operator(self) -> RandomDirections:
+        """The operator whose :meth:`apply_transposed` the adjoint iteration steps: this one."""
+        return self
+
+    def with_directions(self, directions: int) -> RandomDirections:
+        """This operator with ``directions`` bundles a step (the same lines, offset and scene)."""
+        return type(self)(self.scene, self.atlas, self.lines, directions, self.offset)
+
+    @property
     def values_per_step(self) -> int:
         return values_per_step(self.directions, self.offset)
 
@@ -317,6 +326,19 @@ class RandomDirections:
 
     def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         return self.gain * self.flux(L, *self.bundle(*self.draw(sampler)))
+
+    def apply_transposed(self, mu: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+        """``(T*)^T mu`` for one step (:mod:`~si_mitsuba.transport.gradients.adjoint`):
+        the step's lines from ``sampler``, carrying ``k mu``; without the
+        environment's light."""
+        return self.transposed_flux(mu, self.bundle(*self.draw(sampler)))
+
+    def transposed_flux(self, mu: mi.Color3f, lines) -> mi.Color3f:
+        """``Phi(k mu)`` along ``lines`` (:meth:`bundle`'s), less the environment's light."""
+        out = self.flux(self.gain * mu, *lines)
+        if self.environment is not None:
+            out -= self.flux(dr.zeros(mi.Color3f, dr.width(mu)), *lines)
+        return out
 
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)``: one step's operator applied to ``L`` and to
