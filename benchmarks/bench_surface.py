@@ -6,6 +6,9 @@ a target on the floor, two ways, timed in lockstep in one process.
   solution at the true radiance (a long run of the same integrator), its
   gradient by the adjoint iteration with the loss gradient on the patches
   as its source; no camera.
+* shot: the same with the first shot of area lights (``emitter_shot``:
+  the lamp's light by one shadow ray a patch every step, in the primal and
+  the adjoint, design 5.4.2).
 * ``prb`` (``max_depth`` -1), as its user would do it: an orthographic
   sensor looking down at the floor from just below the lamp, the image MSE
   against ``path`` (``max_depth`` -1) through the same sensor.
@@ -18,7 +21,7 @@ the time until it stays below 2 %, the final error, and the ratio of the
 times to 2 %.
 
     python benchmarks/bench_surface.py [--iterations 80] [--res 64] [--spp 4] [--patches 1024]
-        [--render-steps 8] [--adjoint-steps 8] [--methods ours prb] [--tiny]
+        [--render-steps 8] [--adjoint-steps 8] [--methods ours shot prb] [--tiny]
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ def main() -> None:
     ap.add_argument("--lines", type=int, default=64)
     ap.add_argument("--adjoint-steps", type=int, default=8)
     ap.add_argument("--render-steps", type=int, default=8)
-    ap.add_argument("--methods", nargs="+", default=["ours", "prb"], choices=["ours", "prb"])
+    ap.add_argument("--methods", nargs="+", default=["ours", "shot", "prb"], choices=["ours", "shot", "prb"])
     ap.add_argument("--reference-steps", type=int, default=2000)
     ap.add_argument("--reference-spp", type=int, default=1024)
     ap.add_argument("--lr", type=float, default=0.5)
@@ -67,7 +70,11 @@ def main() -> None:
     params = mi.traverse(scene)
     truth = np.asarray(params[KEY], np.float64).ravel()
     settings = {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}
-    ours = mi.load_dict({**settings, "adjoint_steps": args.adjoint_steps, "render_steps": args.render_steps})
+    steps = {"adjoint_steps": args.adjoint_steps, "render_steps": args.render_steps}
+    ours = {
+        "ours": mi.load_dict({**settings, **steps}),
+        "shot": mi.load_dict({**settings, **steps, "emitter_shot": True}),  # the first shot of area lights
+    }
 
     # The targets at the true radiance: the floor's patch solution (ours), path's image (prb).
     reference = mi.load_dict(settings)
@@ -87,14 +94,14 @@ def main() -> None:
     errors = {name: [] for name in runs}
     clocks = {name: [0.0] for name in runs}
 
-    def step_ours(i):
-        params.update(runs["ours"])
-        floor = surface_radiance(scene, params, ["floor"], integrator=ours)
+    def step_ours(i, name):
+        params.update(runs[name])
+        floor = surface_radiance(scene, params, ["floor"], integrator=ours[name])
         loss = dr.sum(floor.area * dr.square(floor.radiance - floor_target), axis=None) / dr.sum(floor.area)
         dr.backward(loss)
-        runs["ours"].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
-        runs["ours"].step()
-        return runs["ours"][KEY]
+        runs[name].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
+        runs[name].step()
+        return runs[name][KEY]
 
     def step_prb(i):
         params.update(runs["prb"])
@@ -104,10 +111,9 @@ def main() -> None:
         runs["prb"].step()
         return runs["prb"][KEY]
 
-    steps = {name: {"ours": step_ours, "prb": step_prb}[name] for name in runs}
     for i in range(args.iterations):
-        for name, step in steps.items():
-            value, seconds = timed(lambda: step(i))
+        for name in runs:
+            value, seconds = timed(lambda: step_prb(i) if name == "prb" else step_ours(i, name))
             clocks[name].append(clocks[name][-1] + seconds)
             x = np.asarray(value, np.float64).ravel()
             errors[name].append(float(np.linalg.norm(x - truth) / np.linalg.norm(truth)))
@@ -117,7 +123,8 @@ def main() -> None:
 
     print(f"lighting design on the Cornell box: the lamp's radiance from the floor, start {START} x the truth")
     print(
-        f"ours: {args.patches} patches, {args.lines}^2 lines x 6, {args.adjoint_steps} adjoint steps; "
+        f"ours and shot (the first shot of area lights): {args.patches} patches, {args.lines}^2 lines x 6, "
+        f"{args.adjoint_steps} adjoint steps; "
         f"{args.render_steps} primal step(s) per iteration; prb: max_depth -1, orthographic {args.res}^2 at "
         f"{args.spp} spp; Adam lr {args.lr} decayed by {args.lr_decay} over {args.iterations} iterations"
     )
@@ -134,10 +141,11 @@ def main() -> None:
             f"{name:>5}: below {THRESHOLD:.0%} from {to[name]:.2f} s, final error {e[-1]:.4f}, "
             f"{t[-1] / len(e):.3f} s per iteration"
         )
-    if len(to) < 2:
+    if "prb" not in to:
         return
-    ratio = to["prb"] / to["ours"] if np.isfinite(to["ours"]) and to["ours"] > 0 else float("nan")
-    print(f"time to {THRESHOLD:.0%}: prb / ours = {ratio:.2f}")
+    for name in (n for n in to if n != "prb"):
+        ratio = to["prb"] / to[name] if np.isfinite(to[name]) and to[name] > 0 else float("nan")
+        print(f"time to {THRESHOLD:.0%}: prb / {name} = {ratio:.2f}")
 
 
 if __name__ == "__main__":
