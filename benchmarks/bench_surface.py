@@ -3,7 +3,8 @@ a target on the floor, two ways, timed in lockstep in one process.
 
 * ours: the surface objective (``si_mitsuba.surface_radiance``): the
   area-weighted MSE of the floor's patch radiance against the floor's patch
-  solution at the true radiance (a long run of the same integrator), its
+  solution at the true radiance (a long run of the same integrator with the
+  first shot of area lights, whose floor is the least noisy), its
   gradient by the adjoint iteration with the loss gradient on the patches
   as its source; no camera.
 * shot: the same with the first shot of area lights (``emitter_shot``:
@@ -77,7 +78,8 @@ def main() -> None:
     }
 
     # The targets at the true radiance: the floor's patch solution (ours), path's image (prb).
-    reference = mi.load_dict(settings)
+    # (with the first shot of area lights: the same solution, unbiased either way, with far less noise on the floor)
+    reference = mi.load_dict({**settings, "emitter_shot": True})
     reference.step(scene, args.reference_steps)
     floor_target = surface_radiance(scene, None, ["floor"], integrator=reference).radiance
     floor_target = mi.Color3f(dr.detach(floor_target))

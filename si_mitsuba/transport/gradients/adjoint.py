@@ -453,15 +453,18 @@ class Gradients:
         here)."""
         sampler = self.solve.sampler
         steps, op = self.view_share()
+        rho, _, le = self._materials(scene) if materials is None else materials
+        # w only where a reflectance has gradients (the emission's need mu alone): the gradient chain's
+        # steps are the second half of an optimiser step's cost, and a lamp's radiance does without them.
+        reflectance = dr.grad_enabled(rho)
         # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
         # traced into the AD scope and compiled anew).
         with dr.suspend_grad():
             mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, steps)
-            w = self._weight(sampler)
+            w = self._weight(sampler) if reflectance else None
         self.last_adjoint, self.last_gradient_source = mu, g
         # rho's part of the emission (the first shot) is in w already.
-        rho, _, le = self._materials(scene) if materials is None else materials
-        second = dr.sum(mu * (rho * w + le), axis=None)
+        second = dr.sum(mu * (rho * w + le) if reflectance else mu * le, axis=None)
         dr.set_grad(second, 1.0)
         # One traversal from both: the second pass, and the image's graph (its gradient spent, zero now) so
         # that the edges the first traversal kept are cleared with the default flags.

@@ -13,7 +13,12 @@ the parameters, so here it is estimated every step, unbiased, by next-event
 estimation from every patch.
 
 **The split.** With ``e`` the emitting patches (area emission above zero in
-some channel),
+some channel) of the lamps, the emitting shapes of at most
+:data:`LAMP_SHARE` of the scene's patch area (a larger emitter is met by
+enough lines; in a closed furnace, where every patch emits and touches
+emitting neighbours, the shot's ``1 / r^2`` would make every estimate
+heavy-tailed, so there it carries nothing and the steps are the plain
+operator's),
 
     (T L)_i = rho_i sum_{j not in e} F_ij L_j  +  rho_i sum_{j in e} F_ij L_j.
 
@@ -59,10 +64,26 @@ from .directions import RandomDirections, clamp_unit
 from .protocol import lane_streams
 
 
+LAMP_SHARE = 1 / 16
+"""The largest share of the scene's patch area an emitting shape may have for
+its light to go by shadow rays (a lamp); a larger emitter is met by enough
+lines, and the shot would make its neighbours' estimates heavy-tailed."""
+
+
 def emitting_patches(atlas) -> np.ndarray:
-    """The indices of the patches whose area emission is above zero in some channel."""
+    """The indices of the patches whose area emission is above zero in some
+    channel, of the shapes whose patch area is at most :data:`LAMP_SHARE`
+    of the scene's (the lamps; module docstring)."""
     le = atlas.to_numpy(atlas.emission_area).reshape(-1, 3)
-    return np.flatnonzero((le > 0).any(axis=1)).astype(np.uint32)
+    emits = (le > 0).any(axis=1)
+    area = np.asarray(atlas.area64, np.float64)
+    total = float(area.sum())
+    lamp = np.zeros(atlas.count, bool)
+    for rec in atlas.shapes:
+        rows = slice(rec.first, rec.first + rec.total)
+        if total > 0 and float(area[rows].sum()) <= LAMP_SHARE * total:
+            lamp[rows] = True
+    return np.flatnonzero(emits & lamp).astype(np.uint32)
 
 
 class EmitterShot:

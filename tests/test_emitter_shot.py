@@ -1,0 +1,119 @@
+"""The first shot of area lights (si_mitsuba.transport.operators.emitter_shot,
+design 5.4.2): the lamps' light carried by one shadow ray a patch every step.
+Its transpose is exact step by step; it converges to the plain operator's
+solution on the Cornell box with far less noise on the floor; the closed
+furnace (every patch emits: no lamp) keeps the plain steps; the refusals."""
+
+from pathlib import Path
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import si_mitsuba  # noqa: F401  (variant, plugins)
+from si_mitsuba.errors import ParameterError, TransportError
+from si_mitsuba.transport.operators.directions import RandomDirections
+from si_mitsuba.transport.operators.emitter_shot import EmitterShot, emitting_patches
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+
+
+def _cornell():
+    return mi.load_file(str(SCENES / "cornell_box.xml"), resx=16, resy=16, optimize=False)
+
+
+def _integrator(seed=0, **kw):
+    settings = {"patches": 1024, "lines": 64, "directions": 6, "control": "none", **kw}
+    return mi.load_dict({"type": "stochastic_iteration", **settings, "sampler": {"type": "pcg32", "seed": seed}})
+
+
+def _sampler(seed):
+    s = mi.load_dict({"type": "independent"})
+    s.seed(seed, 1)
+    return s
+
+
+def test_the_lamp_is_shot_and_its_transpose_is_exact_step_by_step():
+    # <mu, T* x> = <(T*)^T mu, x> for the same draws (the same lines and the same shadow rays), to rounding.
+    scene = _cornell()
+    integ = _integrator(patches=256, lines=32, emitter_shot=True)
+    integ.step(scene, 1)
+    op = integ.operator
+    assert isinstance(op, EmitterShot) and isinstance(op.bundles, RandomDirections)
+    names = {r.name for r in integ.atlas.shapes if r.first <= int(emitting_patches(integ.atlas)[0]) < r.first + r.total}
+    assert names == {"light"} and op.count == len(emitting_patches(integ.atlas)) > 0
+    assert op.values_per_step == op.bundles.values_per_step + 1
+    rng = np.random.default_rng(3)
+    n = integ.atlas.count
+    x = mi.Color3f(rng.uniform(0.1, 1.0, (3, n)).astype(np.float32))
+    mu = mi.Color3f(rng.uniform(0.1, 1.0, (3, n)).astype(np.float32))
+    with integ.in_scene(scene):
+        for seed in range(3):
+            forward = op.apply(x, _sampler(seed))
+            backward = op.apply_transposed(mu, _sampler(seed))
+            a = float(np.sum(np.asarray(mu, np.float64) * np.asarray(forward, np.float64)))
+            b = float(np.sum(np.asarray(x, np.float64) * np.asarray(backward, np.float64)))
+            assert a == pytest.approx(b, rel=1e-4), seed
+            # the lamp's own entries of the transpose come from the shadow rays alone (the lines' are masked)
+            plain = op.bundles.apply_transposed(mu, _sampler(seed))
+            assert not np.allclose(np.asarray(backward[0])[emitting_patches(integ.atlas)], 0.0)
+            assert not np.allclose(np.asarray(plain[0]), np.asarray(backward[0]))
+
+
+def test_the_shot_converges_to_the_lines_solution_with_less_noise_on_the_floor():
+    # Both operators are unbiased for the same T. Measured over transport seeds 0-3 at 200 steps (1024
+    # patches, 64^2 lines x 6): the area mean of all patches 0.1719-0.1732 (lines) and 0.1723-0.1725
+    # (shot); the floor's 0.0878-0.0931 and 0.0920-0.0921; the floor patches' spread between seeds 19 %
+    # (lines) and 1.7 % (shot) of their radiance.
+    scene = _cornell()
+    runs = {}
+    for shot in (False, True):
+        for seed in (0, 1):
+            integ = _integrator(seed, emitter_shot=shot)
+            integ.step(scene, 200)
+            rec = next(r for r in integ.atlas.shapes if r.name == "floor")
+            runs[shot, seed] = integ.patch_radiance(), integ.patch_areas(), slice(rec.first, rec.first + rec.total)
+    scene_mean = {k: float((a[:, None] * L).sum() / (3 * a.sum())) for k, (L, a, _) in runs.items()}
+    floor_mean = {k: float((a[f, None] * L[f]).sum() / (3 * a[f].sum())) for k, (L, a, f) in runs.items()}
+    assert scene_mean[True, 0] == pytest.approx(scene_mean[False, 0], rel=0.015)
+    assert floor_mean[True, 0] == pytest.approx(floor_mean[False, 0], rel=0.12)  # the lines' floor: 3 % a seed
+    assert floor_mean[True, 0] == pytest.approx(floor_mean[True, 1], rel=0.005)
+    floor = runs[True, 0][2]
+    spread = {
+        shot: float(np.abs(runs[shot, 0][0][floor] - runs[shot, 1][0][floor]).mean() / runs[shot, 0][0][floor].mean())
+        for shot in (False, True)
+    }
+    assert spread[True] < spread[False] / 4, spread
+
+
+def test_a_closed_furnace_has_no_lamp_and_keeps_the_plain_steps():
+    # Every patch emits and touches emitting neighbours: no shape is a lamp (LAMP_SHARE), nothing is shot.
+    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.5")
+    settings = {"patches": 1536, "line_budget": 6 * 64 * 64, "emitter_shot": True}
+    integ = mi.load_dict({"type": "stochastic_iteration", **settings})
+    integ.step(scene, 200)  # measured over transport seeds 0-2: 0.41-0.45 % relative L1 error
+    assert isinstance(integ.operator, EmitterShot) and integ.operator.count == 0
+    L, A = integ.patch_radiance(), integ.patch_areas()
+    assert float(np.sum(A[:, None] * np.abs(L - 2.0)) / (3 * np.sum(A) * 2.0)) < 0.01
+
+
+@pytest.mark.parametrize(
+    "settings,match",
+    [
+        ({"control": "optimal"}, "control 'none' or 'auto'"),
+        ({"strategy": "shooting"}, "strategy 'directions'"),
+        ({"display": "smooth"}, "display 'nee'"),
+    ],
+)
+def test_refusals_of_the_settings(settings, match):
+    from si_mitsuba.transport.settings import IntegratorSettings
+
+    with pytest.raises(ParameterError, match=match):
+        IntegratorSettings(emitter_shot=True, **settings)
+
+
+def test_delta_surfaces_are_refused_by_name():
+    scene = mi.load_file(str(SCENES / "cornell_spheres.xml"), resx=8, resy=8)
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "emitter_shot": True})
+    with pytest.raises(TransportError, match="emitter_shot.*shadow rays stop at them"):
+        integ.step(scene, 1)
