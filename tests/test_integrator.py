@@ -106,6 +106,17 @@ def test_cornell_box_xml_renders_close_to_path(transport, cornell_reference):
     assert image.mean(axis=(0, 1)) == pytest.approx(ref_mean, rel=0.03)
 
 
+def test_cornell_box_with_the_first_shot_of_area_lights_renders_close_to_path(cornell_reference):
+    # The lamp's light by shadow rays every step (design 5.4.2), unbiased as the lines are: the same 3 %.
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx="64", resy="64", spp="16")
+    integ = mi.load_dict({"type": "stochastic_iteration", "emitter_shot": True})
+    integ.step(scene, 199)
+    assert integ.operator.count > 0  # the lamp's patches are shot
+    image = np.asarray(mi.render(scene, integrator=integ, spp=64))
+    assert np.all(np.isfinite(image))
+    assert image.mean(axis=(0, 1)) == pytest.approx(cornell_reference.mean(axis=(0, 1)), rel=0.03)
+
+
 def test_cornell_box_with_final_gather(cornell_reference):
     scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx="64", resy="64", spp="16")
     integ = mi.load_dict({"type": "stochastic_iteration", "gather": True})

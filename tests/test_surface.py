@@ -22,6 +22,8 @@ TARGET = 0.3  # the floor's target radiance of the Cornell loss
 # Primal and adjoint steps of the Cornell case. Measured over transport seeds 0-3 (64 patches, 64 lines x 6):
 # the gradient's spread is 1.4 % (red wall) and 3.6 % (the light's radiance) of the central difference, the
 # mean's offset -2.7 % and +2.0 % (the reference's form factors and the line transport against ray-cast ones).
+# With the first shot of area lights (emitter_shot, the lamp's light by shadow rays) the gradients lie within
+# -1.9 % .. +1.6 % (red wall) and -0.3 % .. +3.4 % (the light) of the central difference over seeds 0-3.
 STEPS = 1000
 RAYS = 16384  # form-factor rays per patch and replica (two replicas pooled)
 TOLERANCE = {"red.reflectance.value": 0.08, "light.emitter.radiance.value": 0.16}  # offset + 4 sigma, rounded up
@@ -77,10 +79,10 @@ def test_closed_furnace_surface_gradient(rho):
 
 
 # ------------------------------------------------------------ against central differences of the patch solve
-@pytest.fixture(scope="module")
-def cornell():
+@pytest.fixture(scope="module", params=[False, True], ids=["lines", "emitter_shot"])
+def cornell(request):
     scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx=16, resy=16, optimize=False)
-    integ = _integrator(adjoint_steps=STEPS)
+    integ = _integrator(adjoint_steps=STEPS, emitter_shot=request.param)
     params = mi.traverse(scene)
     for key in SHAPE:
         dr.enable_grad(params[key])

@@ -190,7 +190,7 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         media_directions=settings.media_directions,
         line_budget=settings.line_budget,
         control=settings.control,
-        emitter_shot=settings.emitter_shot,
+        emitter_shot=bool(settings.emitter_shot),  # None (unset, unresolved): off
     )
     if volume is not None:  # the first shot through the medium is the operator's
         check_solvable(scene, atlas, operator.emission(), volume)

@@ -63,7 +63,6 @@ from ...errors import TransportError
 from .directions import RandomDirections, clamp_unit
 from .protocol import lane_streams
 
-
 LAMP_SHARE = 1 / 16
 """The largest share of the scene's patch area an emitting shape may have for
 its light to go by shadow rays (a lamp); a larger emitter is met by enough
