@@ -73,7 +73,7 @@ def main() -> None:
     settings = {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}
     steps = {"adjoint_steps": args.adjoint_steps, "render_steps": args.render_steps}
     ours = {
-        "ours": mi.load_dict({**settings, **steps}),
+        "ours": mi.load_dict({**settings, **steps, "emitter_shot": False}),  # (the pace would turn it on)
         "shot": mi.load_dict({**settings, **steps, "emitter_shot": True}),  # the first shot of area lights
     }
 
