@@ -26,10 +26,20 @@ from si_mitsuba.transport.settings import IntegratorSettings
 KEY = "receiver.bsdf.reflectance.value"
 
 
-def _plates(width=8, height=8, spp=4):
-    """Two facing plates (the lower one lit by the upper, an area emitter), one sensor."""
+def _plates(width=8, height=8, spp=4, views=1):
+    """Two facing plates (the lower one lit by the upper, an area emitter), ``views`` sensors."""
+    extra = {
+        f"view{k}": {
+            "type": "perspective",
+            "to_world": mi.ScalarTransform4f().look_at(origin=[-0.3, 0.1 * k, 0.5], target=[0, 0, 0], up=[0, 0, 1]),
+            "film": {"type": "hdrfilm", "width": width, "height": height},
+            "sampler": {"type": "independent", "sample_count": spp},
+        }
+        for k in range(1, views)
+    }
     return mi.load_dict(
         {
+            **extra,
             "type": "scene",
             "receiver": {
                 "type": "rectangle",
@@ -145,6 +155,20 @@ def test_without_gradients_the_plain_defaults_then_the_pace_once_they_come():
     params.update()
     mi.render(scene, params, integrator=integ, spp=4)
     assert integ.atlas is atlas  # an optimiser's step refreshes the materials on the same patches
+
+
+def test_a_round_of_views_takes_the_steps_of_the_previous_rounds_samples():
+    # 32^2 px at 32 spp: 8 x 1024 x 32 / 24576 = 10.7 -> 11 steps for one view; a round of 3 views, once the
+    # first round has shown there are 3: 8 x 1024 x 32 x 3 / 24576 = 32 steps, adjoint 16.
+    scene = _plates(width=32, height=32, views=3)
+    params = _with_gradient(scene)
+    integ = mi.load_dict({"type": "stochastic_iteration"})
+    counts = []
+    for _ in range(2):
+        for k in range(3):
+            mi.render(scene, params, integrator=integ, sensor=k, spp=32)
+        counts.append(integ.iterations)
+    assert counts == [11, 11 + 32] and integ.solve.adjoint_steps == 16
 
 
 def test_a_surface_view_begins_its_round_with_the_surface_steps():

@@ -55,7 +55,7 @@ class Solve:
         self._warm = self._start_pending = False
         # The sensors rendered since the last render that stepped: the views of one round share its step;
         # the primal steps the round's first view took (the optimisation pace's adjoint steps follow them).
-        self._round, self._round_steps = None, 1
+        self._round, self._round_steps, self._last_views = None, 1, 1
         self.settings.check_scene(scene)  # the atlas's size, before building it
         # The display the settings name, looked up once (a scene with a medium is shown by the media view).
         self.named_display = display_named(settings.display)
@@ -114,7 +114,7 @@ class Solve:
         rebuilds the transport as for a new scene."""
         changes = self.watch.changes()
         if changes:
-            self._round = None  # new parameters: the next render steps, whatever its sensor
+            self._end_round()  # new parameters: the next render steps, whatever its sensor
             if self._begin_optimisation(scene):
                 return
         if not changes:
@@ -154,7 +154,8 @@ class Solve:
         """The steps a render through ``view`` at ``spp`` samples per pixel
         (0: its sampler's) takes first: the ``render_steps`` setting (unset:
         1, or in an optimisation the pace's for the render's film and
-        ``spp``: :class:`~si_mitsuba.transport.gradients.pace.OptimisationPace`),
+        ``spp``, times the views of the previous round:
+        :class:`~si_mitsuba.transport.gradients.pace.OptimisationPace`),
         except for a view not yet rendered in the current round, which
         shares that round's steps. A round begins with the first render
         after a change of the parameters, a reset, or a render of a view the
@@ -167,12 +168,15 @@ class Solve:
         if self._round is not None and key not in self._round:
             self._round.add(key)
             return 0
+        self._end_round()
         self._round = {key}
         steps = self.settings.render_steps
         if steps is None:  # the optimisation pace (resolved settings leave it unset only then)
             if isinstance(view, mi.Sensor):
                 size = view.film().crop_size()
-                samples = int(spp) if spp else int(view.sampler().sample_count())
+                # the round's camera samples: this view's, times the views of the round before (a loop over
+                # K sensors renders them all every optimiser step; the first round counts one)
+                samples = (int(spp) if spp else int(view.sampler().sample_count())) * self._last_views
                 steps = self.optimisation.render_steps(int(size[0]) * int(size[1]), samples, self.settings.line_budget)
             else:
                 steps = SURFACE_STEPS
@@ -187,6 +191,11 @@ class Solve:
         if self.settings.adjoint_steps is not None:
             return self.settings.adjoint_steps
         return self.optimisation.adjoint_steps(self._round_steps)
+
+    def _end_round(self) -> None:
+        """Close the current round, keeping its number of views (the pace's next round counts them)."""
+        if self._round is not None:
+            self._last_views, self._round = len(self._round), None
 
     @property
     def round_size(self) -> int:

@@ -27,8 +27,10 @@ numbers): :data:`LINES_PER_SAMPLE`. The rule:
   kernels cost more than its lines); the pace rule then picks the bundle
   resolution from the patch size and fills this budget with directions;
 * ``render_steps`` (a render's primal steps, taken by the round's first
-  view): ``max(1, round(LINES_PER_SAMPLE x pixels x spp / line_budget))``
-  for the render's own film and samples per pixel, so that ``Lambda = k S``;
+  view): ``max(1, round(LINES_PER_SAMPLE x pixels x spp x K / line_budget))``
+  for the render's own film and samples per pixel and the ``K`` views of
+  the previous round (their summed loss has ``K`` times the samples), so
+  that ``Lambda = k S``;
 * ``adjoint_steps``: ``max(1, ceil(ADJOINT_SHARE x render_steps))`` of the
   round (its noise comes second, above);
 * ``patches``: the film's pixels over :data:`PIXELS_PER_PATCH`, clamped to
@@ -155,8 +157,8 @@ class OptimisationPace:
         return int(min(max(LINES_PER_SAMPLE * self.pixels, LINE_BUDGET_MIN), DEFAULT_LINE_BUDGET))
 
     def render_steps(self, pixels: int, spp: int, line_budget: int) -> int:
-        """The primal steps of a render of ``pixels`` pixels at ``spp`` samples
-        per pixel, ``line_budget`` lines a step (the solve's)."""
+        """The primal steps of a round of ``pixels`` pixels at ``spp`` samples
+        per pixel (times the round's views), ``line_budget`` lines a step (the solve's)."""
         return max(1, int(round(LINES_PER_SAMPLE * int(pixels) * int(spp) / max(int(line_budget), 1))))
 
     @staticmethod

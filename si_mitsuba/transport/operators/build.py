@@ -204,7 +204,7 @@ def values_per_step(settings) -> int:
     exactly once built (``values_per_step``)."""
     bundles = bundle_values(2 if settings.directions is None else settings.directions, settings.offset)
     if settings.strategy == "directions":
-        return bundles
+        return bundles + (1 if settings.emitter_shot else 0)  # the shot's seed (unset: as the pace decides)
     if settings.strategy == "shooting":
         return Shooting.values_per_step
     return 1 + max(bundles, Shooting.values_per_step)
