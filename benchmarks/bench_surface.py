@@ -22,7 +22,7 @@ the time until it stays below 2 %, the final error, and the ratio of the
 times to 2 %.
 
     python benchmarks/bench_surface.py [--iterations 80] [--res 64] [--spp 4] [--patches 1024]
-        [--render-steps 8] [--adjoint-steps 8] [--methods ours shot prb] [--tiny]
+        [--render-steps 2] [--adjoint-steps 2] [--methods ours shot prb] [--tiny]
 """
 
 from __future__ import annotations
@@ -53,8 +53,8 @@ def main() -> None:
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--patches", type=int, default=1024)
     ap.add_argument("--lines", type=int, default=64)
-    ap.add_argument("--adjoint-steps", type=int, default=8)
-    ap.add_argument("--render-steps", type=int, default=8)
+    ap.add_argument("--adjoint-steps", type=int, default=2)
+    ap.add_argument("--render-steps", type=int, default=2)
     ap.add_argument("--methods", nargs="+", default=["ours", "shot", "prb"], choices=["ours", "shot", "prb"])
     ap.add_argument("--reference-steps", type=int, default=2000)
     ap.add_argument("--reference-spp", type=int, default=1024)

@@ -118,8 +118,8 @@ class InverseScale(Scale):
     surface_lr: float = 0.5
     surface_patches: int = 1024
     surface_lines: int = 64
-    surface_render_steps: int = 8
-    surface_adjoint_steps: int = 8
+    surface_render_steps: int = 2
+    surface_adjoint_steps: int = 2
     surface_reference_steps: int = 2000
     surface_res: int = 64
     pace: bool = True
@@ -409,7 +409,10 @@ def _target_piece(sc, case: Case):
             image, seconds = timed(
                 lambda: mi.render(scene, sensor=sensor, integrator=path, spp=sc.target_spp, seed=TARGET_SEED)
             )
-            reference = mi.load_dict(integrator_dict("si", sc, sc.surface_patches, objective="surface"))
+            # (with the first shot of area lights, as the optimisation's pace has it: the least noisy floor)
+            reference = mi.load_dict(
+                {**integrator_dict("si", sc, sc.surface_patches, objective="surface"), "emitter_shot": True}
+            )
             reference.step(scene, sc.surface_reference_steps)
             floor = surface_radiance(scene, None, [SURFACE_SHAPE], integrator=reference).radiance
             return {

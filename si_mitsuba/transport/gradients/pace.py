@@ -85,7 +85,7 @@ PATCHES_MIN = 1024
 ADJOINT_SHARE = 0.5
 """Adjoint steps per primal step of the round."""
 
-SURFACE_STEPS = 4
+SURFACE_STEPS = 2
 """Primal steps of a round begun by a view without a camera (a surface objective)."""
 
 
