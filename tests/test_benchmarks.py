@@ -37,7 +37,7 @@ TABLE = {
     "bench_scene_loads": "one live load holds",
     "bench_shooting": "c =  0.001: relative error",
     "bench_stiff": "open Cornell box",
-    "bench_step": "SI optimise s",
+    "bench_step": "SI pace s",
     "bench_surface": "time to 2%: prb / ours",
     "bench_views": "    2 ",
 }
