@@ -135,6 +135,16 @@ class EmitterShot:
         return self.link.scene
 
     @property
+    def lines(self) -> int:
+        """``N`` of the wrapped operator's bundles."""
+        return self.inner.lines
+
+    @property
+    def directions(self) -> int:
+        """``D``: the wrapped operator's bundles a step."""
+        return self.inner.directions
+
+    @property
     def adjoint_operator(self) -> EmitterShot:
         return self
 
