@@ -3,9 +3,13 @@ a target on the floor, two ways, timed in lockstep in one process.
 
 * ours: the surface objective (``si_mitsuba.surface_radiance``): the
   area-weighted MSE of the floor's patch radiance against the floor's patch
-  solution at the true radiance (a long run of the same integrator), its
+  solution at the true radiance (a long run of the same integrator with the
+  first shot of area lights, whose floor is the least noisy), its
   gradient by the adjoint iteration with the loss gradient on the patches
   as its source; no camera.
+* shot: the same with the first shot of area lights (``emitter_shot``:
+  the lamp's light by one shadow ray a patch every step, in the primal and
+  the adjoint, design 5.4.2).
 * ``prb`` (``max_depth`` -1), as its user would do it: an orthographic
   sensor looking down at the floor from just below the lamp, the image MSE
   against ``path`` (``max_depth`` -1) through the same sensor.
@@ -18,7 +22,7 @@ the time until it stays below 2 %, the final error, and the ratio of the
 times to 2 %.
 
     python benchmarks/bench_surface.py [--iterations 80] [--res 64] [--spp 4] [--patches 1024]
-        [--render-steps 8] [--adjoint-steps 8] [--methods ours prb] [--tiny]
+        [--render-steps 2] [--adjoint-steps 2] [--methods ours shot prb] [--tiny]
 """
 
 from __future__ import annotations
@@ -33,19 +37,13 @@ import numpy as np
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
 from experiments.inverse import orthographic_floor
 from si_mitsuba import surface_radiance
+from si_mitsuba.study.metrics import stays_below
 from si_mitsuba.study.timing import timed
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEY = "light.emitter.radiance.value"
 START = 0.6  # the first guess: this fraction of the true radiance
 THRESHOLD = 0.02
-
-
-def stays_below(errors: np.ndarray, times: np.ndarray, threshold: float) -> float:
-    """The time from which the error stays below ``threshold`` to the end (NaN if it never does)."""
-    above = np.flatnonzero(errors >= threshold)
-    first = 0 if above.size == 0 else above[-1] + 1
-    return float(times[first]) if first < errors.size else float("nan")
 
 
 def main() -> None:
@@ -55,9 +53,9 @@ def main() -> None:
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--patches", type=int, default=1024)
     ap.add_argument("--lines", type=int, default=64)
-    ap.add_argument("--adjoint-steps", type=int, default=8)
-    ap.add_argument("--render-steps", type=int, default=8)
-    ap.add_argument("--methods", nargs="+", default=["ours", "prb"], choices=["ours", "prb"])
+    ap.add_argument("--adjoint-steps", type=int, default=2)
+    ap.add_argument("--render-steps", type=int, default=2)
+    ap.add_argument("--methods", nargs="+", default=["ours", "shot", "prb"], choices=["ours", "shot", "prb"])
     ap.add_argument("--reference-steps", type=int, default=2000)
     ap.add_argument("--reference-spp", type=int, default=1024)
     ap.add_argument("--lr", type=float, default=0.5)
@@ -73,10 +71,15 @@ def main() -> None:
     params = mi.traverse(scene)
     truth = np.asarray(params[KEY], np.float64).ravel()
     settings = {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}
-    ours = mi.load_dict({**settings, "adjoint_steps": args.adjoint_steps, "render_steps": args.render_steps})
+    steps = {"adjoint_steps": args.adjoint_steps, "render_steps": args.render_steps}
+    ours = {
+        "ours": mi.load_dict({**settings, **steps, "emitter_shot": False}),  # (the pace would turn it on)
+        "shot": mi.load_dict({**settings, **steps, "emitter_shot": True}),  # the first shot of area lights
+    }
 
     # The targets at the true radiance: the floor's patch solution (ours), path's image (prb).
-    reference = mi.load_dict(settings)
+    # (with the first shot of area lights: the same solution, unbiased either way, with far less noise on the floor)
+    reference = mi.load_dict({**settings, "emitter_shot": True})
     reference.step(scene, args.reference_steps)
     floor_target = surface_radiance(scene, None, ["floor"], integrator=reference).radiance
     floor_target = mi.Color3f(dr.detach(floor_target))
@@ -93,14 +96,14 @@ def main() -> None:
     errors = {name: [] for name in runs}
     clocks = {name: [0.0] for name in runs}
 
-    def step_ours(i):
-        params.update(runs["ours"])
-        floor = surface_radiance(scene, params, ["floor"], integrator=ours)
+    def step_ours(i, name):
+        params.update(runs[name])
+        floor = surface_radiance(scene, params, ["floor"], integrator=ours[name])
         loss = dr.sum(floor.area * dr.square(floor.radiance - floor_target), axis=None) / dr.sum(floor.area)
         dr.backward(loss)
-        runs["ours"].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
-        runs["ours"].step()
-        return runs["ours"][KEY]
+        runs[name].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
+        runs[name].step()
+        return runs[name][KEY]
 
     def step_prb(i):
         params.update(runs["prb"])
@@ -110,10 +113,9 @@ def main() -> None:
         runs["prb"].step()
         return runs["prb"][KEY]
 
-    steps = {name: {"ours": step_ours, "prb": step_prb}[name] for name in runs}
     for i in range(args.iterations):
-        for name, step in steps.items():
-            value, seconds = timed(lambda: step(i))
+        for name in runs:
+            value, seconds = timed(lambda: step_prb(i) if name == "prb" else step_ours(i, name))
             clocks[name].append(clocks[name][-1] + seconds)
             x = np.asarray(value, np.float64).ravel()
             errors[name].append(float(np.linalg.norm(x - truth) / np.linalg.norm(truth)))
@@ -123,7 +125,8 @@ def main() -> None:
 
     print(f"lighting design on the Cornell box: the lamp's radiance from the floor, start {START} x the truth")
     print(
-        f"ours: {args.patches} patches, {args.lines}^2 lines x 6, {args.adjoint_steps} adjoint steps; "
+        f"ours and shot (the first shot of area lights): {args.patches} patches, {args.lines}^2 lines x 6, "
+        f"{args.adjoint_steps} adjoint steps; "
         f"{args.render_steps} primal step(s) per iteration; prb: max_depth -1, orthographic {args.res}^2 at "
         f"{args.spp} spp; Adam lr {args.lr} decayed by {args.lr_decay} over {args.iterations} iterations"
     )
@@ -134,15 +137,17 @@ def main() -> None:
     to = {}
     for name in runs:
         e, t = np.asarray(errors[name]), np.asarray(clocks[name][1:])
-        to[name] = stays_below(e, t, THRESHOLD)
+        below = stays_below(e, THRESHOLD)  # the step from which the error stays below the threshold
+        to[name] = float("nan") if below is None else float(t[below])
         print(
             f"{name:>5}: below {THRESHOLD:.0%} from {to[name]:.2f} s, final error {e[-1]:.4f}, "
             f"{t[-1] / len(e):.3f} s per iteration"
         )
-    if len(to) < 2:
+    if "prb" not in to:
         return
-    ratio = to["prb"] / to["ours"] if np.isfinite(to["ours"]) and to["ours"] > 0 else float("nan")
-    print(f"time to {THRESHOLD:.0%}: prb / ours = {ratio:.2f}")
+    for name in (n for n in to if n != "prb"):
+        ratio = to["prb"] / to[name] if np.isfinite(to[name]) and to[name] > 0 else float("nan")
+        print(f"time to {THRESHOLD:.0%}: prb / {name} = {ratio:.2f}")
 
 
 if __name__ == "__main__":

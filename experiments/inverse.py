@@ -92,7 +92,10 @@ class InverseScale(Scale):
     (``views_target_spp``, 0: ``target_spp``); and the
     surface objective's (``surface_*``: Adam steps and learning rate,
     patches, lines, primal and adjoint steps per optimiser step, the steps
-    of the floor's reference solution, prb's orthographic image size)."""
+    of the floor's reference solution, prb's orthographic image size);
+    ``pace``: the walls' cases also run stochastic iteration at the
+    optimisation pace (patches, lines and steps left to the rule, design
+    5.13)."""
 
     res: int
     spp: int
@@ -115,10 +118,11 @@ class InverseScale(Scale):
     surface_lr: float = 0.5
     surface_patches: int = 1024
     surface_lines: int = 64
-    surface_render_steps: int = 8
-    surface_adjoint_steps: int = 8
+    surface_render_steps: int = 2
+    surface_adjoint_steps: int = 2
     surface_reference_steps: int = 2000
     surface_res: int = 64
+    pace: bool = True
 
 
 QUICK = InverseScale(
@@ -405,7 +409,10 @@ def _target_piece(sc, case: Case):
             image, seconds = timed(
                 lambda: mi.render(scene, sensor=sensor, integrator=path, spp=sc.target_spp, seed=TARGET_SEED)
             )
-            reference = mi.load_dict(integrator_dict("si", sc, sc.surface_patches, objective="surface"))
+            # (with the first shot of area lights, as the optimisation's pace has it: the least noisy floor)
+            reference = mi.load_dict(
+                {**integrator_dict("si", sc, sc.surface_patches, objective="surface"), "emitter_shot": True}
+            )
             reference.step(scene, sc.surface_reference_steps)
             floor = surface_radiance(scene, None, [SURFACE_SHAPE], integrator=reference).radiance
             return {
@@ -431,9 +438,12 @@ def integrator_dict(
     """The integrator of a run: ``prb`` (unbounded depth, Mitsuba's Russian
     roulette) or ``stochastic_iteration`` with ``patches`` and ``display``
     (``nee``, the default, or the piecewise-constant ``patch``); for the
-    surface objective with the scale's ``surface_*`` lines and steps."""
+    surface objective with the scale's ``surface_*`` lines and steps;
+    ``patches`` None: the optimisation pace (nothing but the display set)."""
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
+    if patches is None:  # the optimisation pace: patches, lines, render and adjoint steps by the rule
+        return si_integrator_dict(display=display or "nee", sampler=sampler("pcg32", 0))
     surface = objective == "surface"
     return si_integrator_dict(
         patches=int(patches),
@@ -568,28 +578,27 @@ def _surface_loss(scene, params, integrator, method: str, sc, target):
 
 
 def time_to(threshold: float, run: dict, first: bool = False, stay: bool = True) -> tuple[float, int | None]:
-    """``(seconds, step)`` when ``run``'s parameter error reaches
-    ``threshold`` and, with ``stay``, stays at or below it to the run's end
-    (without: its first touch, which a noisy curve may leave again): the
+    """``(seconds, step)`` when ``run``'s parameter error gets below
+    ``threshold`` and, with ``stay``, stays below it to the run's end
+    (without: its first touch, which a noisy curve may leave again;
+    :func:`si_mitsuba.study.metrics.stays_below`, strictly below): the
     step times summed from the second step on (with ``first``, from the
     first: JIT compilation and the atlas build included); ``(nan, None)``
     when it never does."""
+    from si_mitsuba.study.metrics import stays_below
+
     t = np.cumsum(run["step_seconds"]) - (0.0 if first else run["step_seconds"][0])
-    below = np.asarray(run["param_error"]) <= threshold
-    if stay:
-        above = np.flatnonzero(~below)
-        start = 0 if above.size == 0 else int(above[-1]) + 1
-        hit = np.arange(start, below.size)
-    else:
-        hit = np.flatnonzero(below)
-    if hit.size == 0:
+    hit = stays_below(run["param_error"], threshold, stay=stay)
+    if hit is None:
         return float("nan"), None
-    return float(t[hit[0]]), int(hit[0]) + 1
+    return float(t[hit]), hit + 1
 
 
 def _label(key: str, run: dict) -> str:
     if run["method"] == "prb":
         return "prb"
+    if run.get("patches", 0) is None:
+        return f"SI pace ({run['patch_count']} patches)"
     return f"SI {run['patch_count']} patches" + ("" if run["display"] == "nee" else f", {run['display']} display")
 
 
@@ -645,6 +654,9 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
             key = case.key(f"si_p{p}" + ("" if display == "nee" else "_nogather"))
             pieces[key] = _run_piece(sc, case, target, "si", p, display)
             settings[key] = run_settings("si", sc, p, display, case=case)
+    if sc.pace and case.objective == "image" and not case.textured:
+        pieces[case.key("si_pace")] = _run_piece(sc, case, target, "si", None, "nee")
+        settings[case.key("si_pace")] = run_settings("si", sc, None, "nee", case=case)
     runs = run_pieces(
         out / "pieces", pieces, desc=f"inverse ({name}): runs", progress=progress, scale=sc, settings=settings
     )
@@ -704,7 +716,7 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
     summary["findings"] = [f.__dict__ for f in found]
     table = Table(
         f"Each run: seconds per optimiser step, the first step (JIT compilation, atlas build), the time "
-        f"and step from which the parameter error stays at or below {THRESHOLD:.0%} to the end (first "
+        f"and step from which the parameter error stays below {THRESHOLD:.0%} to the end (first "
         f"step excluded, and included), the step it first touches it, the final error, the mean error "
         f"over the last tenth of the steps, the final loss",
         (
@@ -780,9 +792,16 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         f"{start}. Stochastic iteration: "
         f"{lines}x{lines} lines x 6 directions, {render_steps} primal step(s) per optimiser step "
         f"(the mean warm-starts from the current iterate), {adjoint_steps} adjoint steps, the default "
-        f"display (nee); prb: max_depth -1. "
-        f"Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
-        f"process, so their ratio is of one run on one machine." + patches_text
+        f"display (nee)"
+        + (
+            "; and at the optimisation pace (nothing set: patches, lines a step, render and adjoint steps "
+            "picked from the film and spp, design 5.13)"
+            if sc.pace and not surface and not case.textured
+            else ""
+        )
+        + "; prb: max_depth -1. "
+        "Every step's time is read after dr.sync_thread(); the two methods ran one after the other in this "
+        "process, so their ratio is of one run on one machine." + patches_text
     )
     caption = (
         f"Parameter error (left) and image loss (right) against wall time for each run; dotted: the "
@@ -829,7 +848,7 @@ def findings(runs: dict, case: Case = WALLS) -> list[Finding]:
             verdict = f"not confirmed: prb {1 / ratio:.1f}x faster (aim: {case.aim:g}x)"
     else:
         measured = (
-            f"no stochastic-iteration run stayed at or below {THRESHOLD:.0%} (final errors "
+            f"no stochastic-iteration run stayed below {THRESHOLD:.0%} (final errors "
             + ", ".join(f"{runs[k]['param_error'][-1]:.3f}" for k in si)
             + ")"
             + (f"; prb from {t_prb:.2f} s on" if n_prb else "; nor did prb")

@@ -269,6 +269,15 @@ class RandomDirections:
         return self
 
     @property
+    def adjoint_operator(self) -> RandomDirections:
+        """The operator whose :meth:`apply_transposed` the adjoint iteration steps: this one."""
+        return self
+
+    def with_directions(self, directions: int) -> RandomDirections:
+        """This operator with ``directions`` bundles a step (the same lines, offset and scene)."""
+        return type(self)(self.scene, self.atlas, self.lines, directions, self.offset)
+
+    @property
     def values_per_step(self) -> int:
         return values_per_step(self.directions, self.offset)
 
@@ -317,6 +326,12 @@ class RandomDirections:
 
     def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         return self.gain * self.flux(L, *self.bundle(*self.draw(sampler)))
+
+    def apply_transposed(self, mu: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
+        """``(T*)^T mu`` for one step (:mod:`~si_mitsuba.transport.gradients.adjoint`):
+        the step's lines from ``sampler``, carrying ``k mu`` by
+        :meth:`transposed_flux` (without the environment's light)."""
+        return self.transposed_flux(self.gain * mu, *self.bundle(*self.draw(sampler)))
 
     def apply_pair(self, L: mi.Color3f, direct: mi.Color3f, sampler: mi.Sampler):
         """``(T* L, T* direct)``: one step's operator applied to ``L`` and to
