@@ -289,3 +289,28 @@ def test_gradients_through_the_mirror_match_path(glossy):
     mean, grads = _gradients(make, seed=0)
     assert np.all(np.abs(grads[BACK] / expected - 1) < 0.09), (grads[BACK], expected)
     assert np.all(np.abs(grads[LAMP] * LAMP_RADIANCE / mean - 1) < 0.1), (grads[LAMP] * LAMP_RADIANCE, mean)
+
+
+def test_a_scene_with_gradients_records_nothing_in_another_scenes_steps():
+    # A BSDF call traces every live BSDF of the process (Dr.Jit's virtual calls), so a scene whose
+    # reflectance has gradients enabled made the lines' walk of any other scene with delta surfaces record
+    # AD nodes: its iterate carried gradients, and the walk's symbolic loop, left in the AD graph, crashed
+    # the process at exit (test_adjoint's forward test and test_delta's white furnace in one process). The
+    # steps run with AD suspended.
+    first = mirror_room(mirror=False)
+    params = mi.traverse(first)
+    dr.enable_grad(params[BACK])
+    params.update()
+    mi.load_dict({"type": "stochastic_iteration", "patches": 60, "line_budget": 6 * 32 * 32}).step(first, 2)
+    second = mi.load_dict(
+        {
+            "type": "scene",
+            "sky": {"type": "constant"},
+            "plate": {"type": "rectangle", "bsdf": {"type": "diffuse"}},
+            "ball": {"type": "sphere", "center": [0, 0, 1.2], "radius": 0.5, "bsdf": MIRROR},
+        }
+    )
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 60, "line_budget": 6 * 32 * 32})
+    integ.step(second, 2)
+    assert dr.grad_enabled(params[BACK])
+    assert not dr.grad_enabled(integ.solve.iteration.current)

@@ -147,8 +147,14 @@ class Solve:
         return 1 if self._round is None else len(self._round)
 
     def step(self, count: int) -> None:
-        """``count`` steps of the iteration (the scene bound by the caller)."""
-        self.iteration.step(self.operator, self.sampler, count)
+        """``count`` steps of the iteration (the scene bound by the caller),
+        with AD suspended: the iteration is never differentiated (the
+        gradients solve the adjoint, 5.13), and a BSDF or emitter call in its
+        walks would otherwise record any other live scene's parameters that
+        have gradients enabled (a virtual call traces every registered
+        instance), leaving AD nodes of the walk's symbolic loop behind."""
+        with dr.suspend_grad():
+            self.iteration.step(self.operator, self.sampler, count)
 
     def reset(self, scene: mi.Scene | None) -> None:
         """Back to ``L_0`` of the scene as it is now, the sampler reseeded.
