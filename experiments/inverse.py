@@ -409,10 +409,8 @@ def _target_piece(sc, case: Case):
             image, seconds = timed(
                 lambda: mi.render(scene, sensor=sensor, integrator=path, spp=sc.target_spp, seed=TARGET_SEED)
             )
-            # (with the first shot of area lights, as the optimisation's pace has it: the least noisy floor)
-            reference = mi.load_dict(
-                {**integrator_dict("si", sc, sc.surface_patches, objective="surface"), "emitter_shot": True}
-            )
+            # (with the first shot of area lights, as the run has it: the least noisy floor)
+            reference = mi.load_dict(integrator_dict("si", sc, sc.surface_patches, objective="surface"))
             reference.step(scene, sc.surface_reference_steps)
             floor = surface_radiance(scene, None, [SURFACE_SHAPE], integrator=reference).radiance
             return {
@@ -438,7 +436,8 @@ def integrator_dict(
     """The integrator of a run: ``prb`` (unbounded depth, Mitsuba's Russian
     roulette) or ``stochastic_iteration`` with ``patches`` and ``display``
     (``nee``, the default, or the piecewise-constant ``patch``); for the
-    surface objective with the scale's ``surface_*`` lines and steps;
+    surface objective with the scale's ``surface_*`` lines and steps and the
+    first shot of area lights;
     ``patches`` None: the optimisation pace (nothing but the display set)."""
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
@@ -451,6 +450,7 @@ def integrator_dict(
         display=display or "nee",
         adjoint_steps=sc.surface_adjoint_steps if surface else sc.adjoint_steps,
         render_steps=sc.surface_render_steps if surface else sc.render_steps,
+        emitter_shot=surface,  # the lamp's light by shadow rays (design 5.4.2): what the surface objective needs
         sampler=sampler("pcg32", 0),
     )
 

@@ -94,7 +94,7 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
        - |bool|
        - The first shot of area lights: the emitting patches' light carried by one shadow ray a patch every
          step instead of by the lines (unbiased; design 5.4.2; ``directions`` without a control variate,
-         delta surfaces or media). (Default: |false|; with gradients enabled on where it applies)
+         delta surfaces or media). (Default: |false|)
      * - (nested sampler)
        - |sampler|
        - The transport's sequence, seeded once. (Default: ``pcg32``, else ``independent``)

@@ -57,6 +57,9 @@ def test_mse_gradient_has_no_covariance_bias():
             "start": "ambient",
             "burn_in": "auto",
             "adjoint_steps": ADJOINT_STEPS,
+            # one primal iterate per call, the lines alone (set: the optimisation pace would pick its own steps)
+            "render_steps": 1,
+            "emitter_shot": False,
             # The image is the solution itself (the piecewise-constant display), so the exact derivative of
             # the discrete system is the whole derivative; nee adds its own term by AD (tests/test_display.py).
             "display": "patch",

@@ -105,7 +105,7 @@ def test_an_optimisation_takes_the_pace_and_the_user_settings_win():
     assert solve.optimisation == OptimisationPace(1024)
     assert (solve.settings.patches, solve.settings.line_budget) == (PATCHES_MIN, LINE_BUDGET_MIN)
     assert integ.settings.patches is None  # the user's settings keep what was asked
-    assert solve.settings.emitter_shot is True  # the first shot of area lights, where it applies
+    assert solve.settings.emitter_shot is False  # the first shot of area lights stays the user's choice
     lines, directions = integ.pace["lines"], integ.pace["directions"]
     assert directions == round(LINE_BUDGET_MIN / lines**2)  # the pace rule fills the pace's budget
     assert integ.iterations == 1 and solve.adjoint_steps == 1  # 8 x 1024 x 4 / 24576 = 1.3 -> 1 step
@@ -123,14 +123,10 @@ def test_an_optimisation_takes_the_pace_and_the_user_settings_win():
     assert (s.patches, s.adjoint_steps, s.line_budget, s.render_steps) == (300, 3, LINE_BUDGET_MIN, None)
     assert integ.solve.adjoint_steps == 3
     # all of them set: no pace
-    full = {"patches": 300, "line_budget": 5000, "render_steps": 2, "adjoint_steps": 3, "emitter_shot": False}
+    full = {"patches": 300, "line_budget": 5000, "render_steps": 2, "adjoint_steps": 3}
     integ = mi.load_dict({"type": "stochastic_iteration", **full})
     mi.render(scene, params, integrator=integ, spp=4)
     assert integ.solve.optimisation is None and integ.iterations == 2 and integ.solve.adjoint_steps == 3
-    # a control variate set by the user: no first shot of area lights (they do not combine)
-    integ = mi.load_dict({"type": "stochastic_iteration", "control": "optimal", "patches": 300})
-    mi.render(scene, params, integrator=integ, spp=4)
-    assert integ.solve.optimisation is not None and integ.solve.settings.emitter_shot is False
 
 
 def test_without_gradients_the_plain_defaults_then_the_pace_once_they_come():
@@ -141,7 +137,6 @@ def test_without_gradients_the_plain_defaults_then_the_pace_once_they_come():
     assert solve.optimisation is None and integ.iterations == 1
     s = solve.settings
     assert (s.patches, s.line_budget, s.render_steps, s.adjoint_steps) == (DEFAULT_PATCHES, DEFAULT_LINE_BUDGET, 1, 16)
-    assert s.emitter_shot is False
     plain = integ.atlas.count
     # gradients enabled later (params.update of an optimiser): rebuilt once with the pace's patches and lines
     params = _with_gradient(scene)

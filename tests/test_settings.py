@@ -70,12 +70,11 @@ def test_defaults_and_one_list_of_fields():
         "render_steps": None,
         "adjoint_steps": None,
         "control": "auto",
-        "emitter_shot": None,
+        "emitter_shot": False,
     }
     # unset (None): the plain defaults, or an optimisation's pace (test_optimisation_pace.py)
     plain = s.resolved()
     assert (plain.patches, plain.line_budget, plain.render_steps, plain.adjoint_steps) == (16384, 6 * 256**2, 1, 16)
-    assert plain.emitter_shot is False
     assert s.leaves_unset and not plain.leaves_unset
     integ = mi.load_dict({"type": "stochastic_iteration", "lines": 64, "gather": True})
     assert integ.settings == IntegratorSettings(lines=64, gather=True) == IntegratorSettings(lines=64, display="gather")

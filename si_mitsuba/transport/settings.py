@@ -86,7 +86,7 @@ class IntegratorSettings:
     render_steps: int | None = None
     adjoint_steps: int | None = None
     control: str = "auto"
-    emitter_shot: bool | None = None
+    emitter_shot: bool = False
     gather: dataclasses.InitVar[bool | str | None] = None
 
     def __post_init__(self, gather):
@@ -113,7 +113,7 @@ class IntegratorSettings:
             "render_steps": _maybe_int(self.render_steps, "render_steps", 0),
             "adjoint_steps": _maybe_int(self.adjoint_steps, "adjoint_steps", 1),
             "control": check_choice(self.control, _name("control"), CONTROLS),
-            "emitter_shot": None if self.emitter_shot is None else check_bool(self.emitter_shot, _name("emitter_shot")),
+            "emitter_shot": check_bool(self.emitter_shot, _name("emitter_shot")),
         }
         if values["emitter_shot"] and (values["strategy"] != "directions" or values["control"] not in ("none", "auto")):
             raise ParameterError(
@@ -187,9 +187,9 @@ class IntegratorSettings:
         """These settings with the values left unset (None) that a solve
         needs filled: without ``pace`` the plain defaults (``patches``
         16384, ``line_budget`` 6 x 256^2, ``render_steps`` 1,
-        ``adjoint_steps`` 16, ``emitter_shot`` False); with an optimisation's ``pace``
+        ``adjoint_steps`` 16); with an optimisation's ``pace``
         (:class:`~si_mitsuba.transport.gradients.pace.OptimisationPace`)
-        its ``patches``, ``line_budget`` and ``emitter_shot``, while ``render_steps`` and
+        its ``patches`` and ``line_budget``, while ``render_steps`` and
         ``adjoint_steps`` stay None (the solve picks them per render:
         :meth:`~si_mitsuba.transport.solve.Solve.render_steps`). A value the
         user set is kept. ``lines`` and ``directions`` stay the pace rule's
@@ -203,15 +203,13 @@ class IntegratorSettings:
             fill["render_steps"] = DEFAULT_RENDER_STEPS
         if pace is None and self.adjoint_steps is None:
             fill["adjoint_steps"] = DEFAULT_ADJOINT_STEPS
-        if self.emitter_shot is None:
-            fill["emitter_shot"] = pace is not None and pace.emitter_shot(self)
         return self.replace(**fill) if fill else self
 
     @property
     def leaves_unset(self) -> bool:
         """Whether a value the optimisation pace would pick is unset
-        (``patches``, ``line_budget``, ``render_steps``, ``adjoint_steps``, ``emitter_shot``)."""
-        return None in (self.patches, self.line_budget, self.render_steps, self.adjoint_steps, self.emitter_shot)
+        (``patches``, ``line_budget``, ``render_steps``, ``adjoint_steps``)."""
+        return None in (self.patches, self.line_budget, self.render_steps, self.adjoint_steps)
 
     # ------------------------------------------------------------ views
     def as_dict(self) -> dict:

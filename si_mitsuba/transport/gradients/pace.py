@@ -41,10 +41,6 @@ numbers): :data:`LINES_PER_SAMPLE`. The rule:
   optimiser step) and of the discretisation the display shows, which an
   image of that many pixels cannot resolve much finer.
 
-* ``emitter_shot``: on where it applies (:meth:`OptimisationPace.emitter_shot`):
-  a lamp's light by shadow rays every step, which takes most of the noise
-  off the patches near a small lamp and off the lamp's adjoint.
-
 A view without a camera (a surface objective) takes :data:`SURFACE_STEPS`
 primal steps when it begins a round.
 
@@ -63,9 +59,6 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from ..delta import surface_kind
-from ..display.displays import display_named
-from ..media.volume import scene_media
 from ..operators.build import DEFAULT_PATCHES
 from ..operators.directions import DEFAULT_LINE_BUDGET
 
@@ -116,37 +109,14 @@ def gradients_enabled(scene: mi.Scene) -> bool:
 
 @dataclass(frozen=True)
 class OptimisationPace:
-    """The rule's values for a scene whose film has ``pixels`` pixels
-    (module docstring); ``delta_surfaces``, ``medium``: whether the scene has
-    delta or glossy surfaces, a medium (where the first shot of area lights
-    does not apply)."""
+    """The rule's values for a scene whose film has ``pixels`` pixels (module docstring)."""
 
     pixels: int
-    delta_surfaces: bool = False
-    medium: bool = False
 
     @classmethod
     def of(cls, scene: mi.Scene) -> OptimisationPace | None:
         """The pace of ``scene`` when it has a parameter with gradients enabled, else None."""
-        if not gradients_enabled(scene):
-            return None
-        delta = any(s.bsdf() is not None and surface_kind(s.bsdf()) for s in scene.shapes())
-        return cls(film_pixels(scene), delta, scene_media(scene)[0] is not None)
-
-    def emitter_shot(self, settings) -> bool:
-        """Whether the first shot of area lights (design 5.4.2) applies to the
-        scene under ``settings`` (strategy ``directions``, control ``none``
-        or ``auto``, a display without a direct part, no medium, no delta or
-        glossy surface unless ``diffuse_approximation``): the pace turns it on
-        there (its noise on a lamp's neighbours is what an optimiser's step
-        is limited by, at a few percent of a step's cost)."""
-        return (
-            settings.strategy == "directions"
-            and settings.control in ("none", "auto")
-            and not display_named(settings.display).needs_direct
-            and not self.medium
-            and (not self.delta_surfaces or bool(settings.diffuse_approximation))
-        )
+        return cls(film_pixels(scene)) if gradients_enabled(scene) else None
 
     @property
     def patches(self) -> int:

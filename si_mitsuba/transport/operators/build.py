@@ -190,7 +190,7 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         media_directions=settings.media_directions,
         line_budget=settings.line_budget,
         control=settings.control,
-        emitter_shot=bool(settings.emitter_shot),  # None (unset, unresolved): off
+        emitter_shot=settings.emitter_shot,
     )
     if volume is not None:  # the first shot through the medium is the operator's
         check_solvable(scene, atlas, operator.emission(), volume)
@@ -204,7 +204,7 @@ def values_per_step(settings) -> int:
     exactly once built (``values_per_step``)."""
     bundles = bundle_values(2 if settings.directions is None else settings.directions, settings.offset)
     if settings.strategy == "directions":
-        return bundles + (1 if settings.emitter_shot else 0)  # the shot's seed (unset: as the pace decides)
+        return bundles + (1 if settings.emitter_shot else 0)  # the shot's seed
     if settings.strategy == "shooting":
         return Shooting.values_per_step
     return 1 + max(bundles, Shooting.values_per_step)

@@ -193,7 +193,8 @@ class EmitterShot:
         return out
 
     def _rays(self, seed: mi.Float):
-        """``(j, A_j G V / (pi p_j))`` per patch: its emitter and the shadow ray's weight."""
+        """``(j, A_j G V / (pi p_j))`` per patch: its emitter and the shadow ray's weight
+        (``V``: the ray's first hit lies at the lamp's point)."""
         atlas = self.atlas
         rng = lane_streams(seed, atlas.count)
         pick = clamp_unit(rng.next_float32())
@@ -208,12 +209,16 @@ class EmitterShot:
         cos_x = dr.maximum(dr.dot(n_x, d) * inv_r, 0.0)
         cos_y = dr.maximum(-dr.dot(n_y, d) * inv_r, 0.0)
         sees = (cos_x > 0) & (cos_y > 0) & (self.index != j) & (r2 > 0)
+        # Visible where the ray's first hit is the lamp's point itself (within a few offsets): a shadow ray
+        # that grazes a closed room's wall and slips through the crack where two of its faces meet would
+        # pass a ray_test up to the lamp and bring a lamp of another room in.
         o = x + n_x * self.offset
-        to = (y + n_y * self.offset) - o
+        to = y - o
         dist = dr.norm(to)
         ray = mi.Ray3f(o, to / dr.maximum(dist, 1e-30))
-        ray.maxt = dr.maximum(dist - self.offset, 0.0)
-        sees &= ~self.scene.ray_test(ray, sees)
+        ray.maxt = dist + 4 * self.offset
+        pi = self.scene.ray_intersect_preliminary(ray, active=sees)
+        sees &= pi.is_valid() & (dr.abs(pi.t - dist) <= 4 * self.offset + 1e-4 * dist)
         area_over_p = dr.gather(mi.Float, self.area_over_p, k)
         weight = dr.select(sees, area_over_p * cos_x * cos_y / dr.maximum(r2, 1e-30) * dr.inv_pi, 0.0)
         return j, weight
