@@ -11,10 +11,14 @@ replaced by ``stochastic_iteration`` at its defaults, the film at most
   halves) and the equal-time ratio (our RMSE over ``path``'s at the spp that
   takes the same time);
   With ``--converge SECONDS``, a scene whose surfaces are all diffuse is
-  also run ``SECONDS`` more and shown at the reference's spp in two halves:
-  its *converged error* is the relative RMSE net of both images' own noise,
-  ``sqrt(max(rmse^2 - ref_noise^2 - display_noise^2, 0))`` (the solution's
-  error, not the display's noise at ``--spp``);
+  also run ``SECONDS`` more; then two images of ours (``c0``, ``c1``) and
+  two of ``path`` (``a``, ``b``), each at half of ``--converge-spp``, all of
+  independent samples, give its *converged error*: the relative RMSE of the
+  solution net of every image's own noise, ``sqrt(mean((c0 - a) (c1 - b) +
+  (c0 - b) (c1 - a)) / 2) / mean(ref)`` (the noise terms of the products
+  have mean 0, so no noise is subtracted; a negative mean reads 0), and its
+  resolution, ``sqrt(2 SE)`` of that mean (an error below it is not
+  resolved);
 * ``refused``: a ``SiMitsubaError`` (its message, which must name the culprit);
 * ``crash``: any other exception (a defect);
 * ``not loaded``: Mitsuba itself cannot load it in this variant (a spectral
@@ -25,7 +29,7 @@ stored as absent blobs) and run:
 
     git clone https://github.com/mitsuba-renderer/mitsuba-data DATA_ROOT
     python benchmarks/bench_mitsuba_scenes.py DATA_ROOT [--only cbox,hello] [--seconds 6] [--res 64]
-        [--ref-spp 1024] [--spp 64] [--converge 30] [--out table.md]
+        [--ref-spp 1024] [--spp 64] [--converge 30 --converge-spp 2048] [--out table.md]
 
 The table is printed and, with ``--out FILE``, written as Markdown (a
 refusal's whole message is printed, the table keeps its first 200
@@ -145,7 +149,17 @@ def surfaces(atlas) -> str:
     return "diffuse" if atlas.delta is None else "glossy" if atlas.delta.glossy else "delta"
 
 
-def measure(scene, seconds: float, ref_spp: int, spp: int, converge: float = 0.0) -> dict:
+def converged_error(ours, refs, scale: float) -> tuple[float, float]:
+    """``(error, resolution)`` of two images of ours and two references,
+    all of independent samples (module docstring): the relative RMSE of what
+    they share, from the cross products of their differences."""
+    (c0, c1), (a, b) = ours, refs
+    cross = 0.5 * ((c0 - a) * (c1 - b) + (c0 - b) * (c1 - a))
+    mean, se = float(cross.mean()), float(cross.std() / np.sqrt(cross.size))
+    return float(np.sqrt(max(mean, 0.0))) / scale, float(np.sqrt(2 * se)) / scale
+
+
+def measure(scene, seconds: float, ref_spp: int, spp: int, converge: float = 0.0, converge_spp: int = 0) -> dict:
     integ = load_integrator()
     steps, stepped = step_for(integ, scene, seconds, min_steps=4)
     ours, shown = timed(lambda: integ.render_mean(scene, spp=spp))
@@ -171,10 +185,10 @@ def measure(scene, seconds: float, ref_spp: int, spp: int, converge: float = 0.0
     if converge > 0 and kind == "diffuse":
         more, _ = step_for(integ, scene, converge, min_steps=1)
         steps += more
-        c = [np.asarray(integ.render_mean(scene, seed=21 + k, spp=half))[..., :3] for k in range(2)]
-        shown_noise = rmse(c[0], c[1], scale) / 2
-        net = rmse(0.5 * (c[0] + c[1]), ref, scale) ** 2 - ref_noise**2 - shown_noise**2
-        converged = float(np.sqrt(max(net, 0.0)))
+        n = max(converge_spp // 2, 1)
+        c = [np.asarray(integ.render_mean(scene, seed=21 + k, spp=n))[..., :3] for k in range(2)]
+        r = [np.asarray(mi.render(scene, integrator=peer, spp=n, seed=31 + k))[..., :3] for k in range(2)]
+        converged = converged_error(c, r, float(np.mean(r)))
     return {
         "class": "renders",
         "surfaces": kind,
@@ -196,7 +210,7 @@ def classify(path: Path, args) -> dict:
     except Exception as e:  # Mitsuba's own refusal: another variant, a missing file
         return {"class": "not loaded", "note": str(e).splitlines()[0][:160]}
     try:
-        return measure(scene, args.seconds, args.ref_spp, args.spp, args.converge)
+        return measure(scene, args.seconds, args.ref_spp, args.spp, args.converge, args.converge_spp)
     except SiMitsubaError as e:
         return {"class": "refused", "note": str(e).splitlines()[0][:200], "message": str(e)}
     except Exception as e:
@@ -209,7 +223,7 @@ def classify(path: Path, args) -> dict:
 
 def row(name: str, r: dict) -> str:
     if r["class"] == "renders":
-        converged = "" if r["converged"] is None else f"{r['converged']:.1%}"
+        converged = "" if r["converged"] is None else f"{r['converged'][0]:.1%} (res. {r['converged'][1]:.1%})"
         return (
             f"| {name} | renders | {r['surfaces']} | {r['patches']} | {r['bias']:+.1%} | {r['rmse']:.1%} "
             f"| {r['ref_noise']:.1%} | {r['ratio']:.2f} ({r['path_spp']} spp) | {converged} | |"
@@ -231,6 +245,7 @@ def main() -> None:
         default=0.0,
         help="seconds more of steps for the converged error of scenes with diffuse surfaces (0: none)",
     )
+    ap.add_argument("--converge-spp", type=int, help="spp of the converged error's images (default 4 x --ref-spp)")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--tiny", action="store_true", help="this checkout's two plates, briefly")
     args = ap.parse_args()
@@ -239,10 +254,12 @@ def main() -> None:
         args.converge = 0.2
     elif args.root is None:
         ap.error("DATA_ROOT (a checkout of mitsuba-data) is needed without --tiny")
+    if args.converge_spp is None:
+        args.converge_spp = 4 * args.ref_spp
     if (args.root / "common").is_dir():
         # common/ on the file resolver's path: docs/scenes' include/sensor_scene.xml sets no <path>
         # and names common/'s textures and meshes as if it did.
-        mi.Thread.thread().file_resolver().append(str(args.root / "common"))
+        mi.file_resolver().append(str(args.root / "common"))
 
     lines = [
         "| scene | class | surfaces | patches | mean bias | rel. RMSE | reference noise | equal-time RMSE ratio "
