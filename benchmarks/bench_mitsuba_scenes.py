@@ -159,8 +159,10 @@ def converged_error(ours, refs, scale: float) -> tuple[float, float]:
     return float(np.sqrt(max(mean, 0.0))) / scale, float(np.sqrt(2 * se)) / scale
 
 
-def measure(scene, seconds: float, ref_spp: int, spp: int, converge: float = 0.0, converge_spp: int = 0) -> dict:
-    integ = load_integrator()
+def measure(
+    scene, seconds: float, ref_spp: int, spp: int, converge: float = 0.0, converge_spp: int = 0, settings=None
+) -> dict:
+    integ = load_integrator(**(settings or {}))
     steps, stepped = step_for(integ, scene, seconds, min_steps=4)
     ours, shown = timed(lambda: integ.render_mean(scene, spp=spp))
     spent = stepped + shown
@@ -210,7 +212,7 @@ def classify(path: Path, args) -> dict:
     except Exception as e:  # Mitsuba's own refusal: another variant, a missing file
         return {"class": "not loaded", "note": str(e).splitlines()[0][:160]}
     try:
-        return measure(scene, args.seconds, args.ref_spp, args.spp, args.converge, args.converge_spp)
+        return measure(scene, args.seconds, args.ref_spp, args.spp, args.converge, args.converge_spp, args.set)
     except SiMitsubaError as e:
         return {"class": "refused", "note": str(e).splitlines()[0][:200], "message": str(e)}
     except Exception as e:
@@ -231,6 +233,17 @@ def row(name: str, r: dict) -> str:
     return f"| {name} | {r['class']} | | | | | | | | {r.get('note', '').replace('|', '/')} |"
 
 
+def setting(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` of ``--set``: the value as an int or float where it reads as one."""
+    name, _, value = text.partition("=")
+    for kind in (int, float):
+        try:
+            return name, kind(value)
+        except ValueError:
+            pass
+    return name, value
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", type=Path, nargs="?", help="a checkout of mitsuba-data")
@@ -246,9 +259,18 @@ def main() -> None:
         help="seconds more of steps for the converged error of scenes with diffuse surfaces (0: none)",
     )
     ap.add_argument("--converge-spp", type=int, help="spp of the converged error's images (default 4 x --ref-spp)")
+    ap.add_argument(
+        "--set",
+        type=setting,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an integrator setting instead of its default (e.g. media_resolution=32); repeatable",
+    )
     ap.add_argument("--out", type=Path)
     ap.add_argument("--tiny", action="store_true", help="this checkout's two plates, briefly")
     args = ap.parse_args()
+    args.set = dict(args.set)
     if args.tiny:
         args.root, args.only, args.seconds, args.ref_spp, args.spp, args.res = REPO, "two_plates", 0.2, 8, 2, 16
         args.converge = 0.2
