@@ -184,7 +184,11 @@ def test_default_voxels_are_the_grids_own_cells_where_its_box_is_offset(tmp_path
     assert tuple(vol.resolution) == (9, 9, 9)
     assert np.allclose(vol.lo, -0.8) and np.allclose(vol.cell, 0.2)
     assert np.allclose(vol.sigma_t_numpy, data[:9, :9, :9].ravel(), rtol=1e-5)  # x fastest: [z, y, x]
-    # An explicit media_resolution keeps the carriers' box.
+    # Twice the grid's resolution cuts each cell into 8; another resolution keeps the carriers' box.
+    fine = VolumeElements(_medium_scene(_grid_medium(path)), resolution=24)
+    assert tuple(fine.resolution) == (18, 18, 18) and np.allclose(fine.lo, -0.8) and np.allclose(fine.cell, 0.1)
+    c = np.floor((_voxel_centres(fine) + 0.8) / 0.2).astype(int)
+    assert np.allclose(fine.sigma_t_numpy, data[c[:, 2], c[:, 1], c[:, 0]], rtol=1e-5)
     assert tuple(VolumeElements(_medium_scene(_grid_medium(path)), resolution=8).resolution) == (8, 8, 8)
 
 

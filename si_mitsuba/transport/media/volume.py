@@ -14,12 +14,14 @@ unchanged and the atlas gives it no patches. A shape inside a medium must
 therefore name the medium on its outer side, as in Mitsuba.
 
 **The voxels.** The medium is discretised on a regular grid of cubic voxels,
-``resolution`` along the longest axis (cell size ``h``; else
-``DEFAULT_RESOLUTION``) over the bounding box of the carriers. By default
-(no ``resolution``), a ``gridvolume`` extinction of cubic cells gives the
-voxels its own cells instead: side and lattice the grid's, over the
+``resolution`` along the longest axis (cell size ``h``; by default the
+``gridvolume``'s own resolution, else ``DEFAULT_RESOLUTION``) over the
+bounding box of the carriers. A ``gridvolume`` extinction of cubic cells
+at its own resolution (or ``k`` times it) gives the voxels its own cells
+instead (each cut into ``k^3``): side and lattice the grid's, over the
 carriers' box cut to the grid's box (the medium is empty outside it), so
-every voxel centre is a grid point and a ``nearest`` grid is held exactly
+a ``nearest`` grid is held exactly (every voxel centre is a grid point at
+``k = 1``)
 (a grid offset from the carriers' box by part of a cell, as Mitsuba's
 ``participating_media`` test scenes, was otherwise resampled between its
 points, a bias where the grid varies from cell to cell). Each voxel holds ``sigma_t`` and the
@@ -267,15 +269,15 @@ def grid_lattice(medium):
     return np.array(box.min, np.float64), np.array(box.max, np.float64), res
 
 
-def _aligned(lo, hi, grid_lo, grid_hi, grid_res):
-    """``(lo, h, res)``: voxels that are the grid's own cells (side ``h``,
-    corners on its lattice) over the carriers' box ``lo``..``hi`` cut to
-    the grid's box (outside it the medium is empty), or None when the grid's
-    cells are not cubes or the boxes do not overlap."""
+def _aligned(lo, hi, grid_lo, grid_hi, grid_res, k: int = 1):
+    """``(lo, h, res)``: voxels that are the grid's own cells cut into ``k^3``
+    (side ``h``, corners on its lattice) over the carriers' box ``lo``..``hi``
+    cut to the grid's box (outside it the medium is empty), or None when the
+    grid's cells are not cubes or the boxes do not overlap."""
     cell = (grid_hi - grid_lo) / grid_res
-    h = float(cell.max())
-    if not (h > 0 and np.allclose(cell, h, rtol=1e-5)):
+    if not (cell.max() > 0 and np.allclose(cell, cell.max(), rtol=1e-5)):
         return None
+    h = float(cell.max()) / k
     a, b = np.maximum(lo, grid_lo), np.minimum(hi, grid_hi)
     if np.any(b <= a):
         return None
@@ -342,7 +344,6 @@ class VolumeElements:
         medium, carriers = scene_media(scene)
         if medium is None:
             raise MediaError("scene: no medium (attach one to a shape as interior or exterior)")
-        own_resolution = resolution is None
         if resolution is None:
             resolution = grid_resolution(medium) or DEFAULT_RESOLUTION
         resolution = check_int(resolution, "parameter media_resolution", 1, error=MediaError)
@@ -363,9 +364,12 @@ class VolumeElements:
             raise MediaError(f"medium '{name}': the shapes carrying it have an empty or infinite bounding box")
         h = float(extent.max()) / int(resolution)
         res = np.maximum(np.ceil(extent / h - 1e-9).astype(np.int64), 1)
-        lattice = grid_lattice(medium) if own_resolution else None
+        lattice = grid_lattice(medium)
         if lattice is not None:
-            lo, h, res = _aligned(lo, hi, *lattice) or (lo, h, res)
+            # the grid's own cells, or each cut into k^3 where the resolution is k times the grid's
+            k, rest = divmod(int(resolution), int(lattice[2].max()))
+            if k >= 1 and rest == 0:
+                lo, h, res = _aligned(lo, hi, *lattice, k) or (lo, h, res)
         size = state_bytes(res, bins)
         if size > int(max_bytes):
             state = (
