@@ -20,7 +20,9 @@ replaced by ``stochastic_iteration`` at its defaults, the film at most
   (c0 - b) (c1 - a)) / 2) / mean(ref)`` (the noise terms of the products
   have mean 0, so no noise is subtracted; a negative mean reads 0), and its
   resolution, ``sqrt(2 SE)`` of that mean (an error below it is not
-  resolved);
+  resolved); ``a`` and ``b`` are the reference's two halves where
+  ``--converge-spp`` is ``--ref-spp`` (the same seeds: independent of
+  ours all the same);
 * ``refused``: a ``SiMitsubaError`` (its message, which must name the culprit);
 * ``crash``: any other exception (a defect);
 * ``not loaded``: Mitsuba itself cannot load it in this variant (a spectral
@@ -33,7 +35,10 @@ stored as absent blobs) and run:
     python benchmarks/bench_mitsuba_scenes.py DATA_ROOT [--only cbox,hello] [--seconds 6] [--res 64]
         [--ref-spp 1024] [--spp 64] [--converge 30 --converge-spp 2048] [--out table.md]
 
-The table is printed and, with ``--out FILE``, written as Markdown (a
+With ``--cache DIR`` the references' images are kept there (EXR, named by
+a hash of the XML loaded, the integrator, spp and seed), so that a second
+run, or one with ``--only`` the scenes to look at again, renders none of
+them anew. The table is printed and, with ``--out FILE``, written as Markdown (a
 refusal's whole message is printed, the table keeps its first 200
 characters). ``surfaces``: ``diffuse``, ``delta`` or ``glossy`` (the atlas's
 delta surfaces, glossy ones among them).
@@ -43,6 +48,7 @@ delta surfaces, glossy ones among them).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import re
 import traceback
@@ -53,6 +59,8 @@ import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant, plugins)
 from si_mitsuba.errors import SiMitsubaError
+from si_mitsuba.study.images import write_exr
+from si_mitsuba.study.references import read_cached_image
 from si_mitsuba.study.scaffold import load_integrator
 from si_mitsuba.study.timing import step_for, timed
 from si_mitsuba.transport.delta import KIND_NAMES
@@ -68,8 +76,8 @@ def scene_files(root: Path, only: str | None):
         if not (root / folder).is_dir():
             continue
         for path in sorted((root / folder).rglob("*.xml")):
-            if any(part in SKIP for part in path.relative_to(root).parts):
-                continue
+            if any(part in SKIP for part in path.relative_to(root).parts) or path.name.startswith(".si_probe"):
+                continue  # (a probe is another run's copy of a scene: load)
             if only is None or any(part in str(path.relative_to(root)) for part in only.split(",")):
                 yield path
 
@@ -128,15 +136,50 @@ def inlined(text: str, folder: Path) -> str:
 
 
 def load(path: Path, res: int):
-    """The scene with a small film (a copy of the XML beside it, its
-    includes inlined, so that its relative paths resolve), or raises what
-    Mitsuba raised."""
+    """``(scene, text)``: the scene with a small film (a copy of the XML
+    beside it, its includes inlined, so that its relative paths resolve) and
+    that XML's text, or raises what Mitsuba raised."""
     probe = path.with_name(f".si_probe_{os.getpid()}_{path.name}")  # (runs side by side do not collide)
-    probe.write_text(small_film(inlined(path.read_text(), path.parent), res))
+    text = small_film(inlined(path.read_text(), path.parent), res)
+    probe.write_text(text)
     try:
-        return mi.load_file(str(probe))
+        return mi.load_file(str(probe)), text
     finally:
         probe.unlink()
+
+
+class Peer:
+    """The reference integrator of a scene (``path``, or ``volpath`` with a
+    medium, at ``max_depth`` -1) and its images, kept in ``cache`` (a
+    folder, or None) as EXR files whose header names the scene's XML (a hash
+    of the text loaded), the integrator, spp, seed and Mitsuba's version: a
+    second run of the benchmark renders none of them again."""
+
+    def __init__(self, scene, text: str, cache: Path | None):
+        self.scene, self.cache = scene, cache
+        self.name = "volpath" if has_medium(scene) else "path"
+        self.integrator = mi.load_dict({"type": self.name, "max_depth": -1})
+        self.key = hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def image(self, spp: int, seed: int) -> np.ndarray:
+        wanted = {
+            "bench.scene": self.key,
+            "bench.integrator": self.name,
+            "bench.spp": str(spp),
+            "bench.seed": str(seed),
+            "bench.mitsuba": mi.__version__,
+        }
+        file = None if self.cache is None else self.cache / f"{self.key}_{self.name}_{spp}_{seed}.exr"
+        cached = None if file is None else read_cached_image(file, wanted)
+        if cached is not None:
+            return cached[0][..., :3]
+        render = lambda: np.asarray(mi.render(self.scene, integrator=self.integrator, spp=spp, seed=seed))
+        image, seconds = timed(render)
+        image = np.asarray(image, dtype=np.float32)[..., :3]
+        if file is not None:
+            file.parent.mkdir(parents=True, exist_ok=True)
+            write_exr(file, image, {**wanted, "si_mitsuba.seconds": repr(seconds)})
+        return image
 
 
 def has_medium(scene) -> bool:
@@ -164,7 +207,14 @@ def converged_error(ours, refs, scale: float) -> tuple[float, float]:
 
 
 def measure(
-    scene, seconds: float, ref_spp: int, spp: int, converge: float = 0.0, converge_spp: int = 0, settings=None
+    scene,
+    peer: Peer,
+    seconds: float,
+    ref_spp: int,
+    spp: int,
+    converge: float = 0.0,
+    converge_spp: int = 0,
+    settings=None,
 ) -> dict:
     integ = load_integrator(**(settings or {}))
     steps, stepped = step_for(integ, scene, seconds, min_steps=4)
@@ -173,16 +223,14 @@ def measure(
     ours = np.asarray(ours)[..., :3]
     if not np.isfinite(ours).all():
         return {"class": "silent wrong", "note": "non-finite pixels"}
-    peer = mi.load_dict({"type": "volpath" if has_medium(scene) else "path", "max_depth": -1})
     half = max(ref_spp // 2, 1)
-    a = np.asarray(mi.render(scene, integrator=peer, spp=half, seed=11))[..., :3]
-    b = np.asarray(mi.render(scene, integrator=peer, spp=half, seed=12))[..., :3]
+    a, b = peer.image(half, 11), peer.image(half, 12)
     ref = 0.5 * (a + b)
     scale = float(ref.mean())
     # path at equal time: spp from the time one sample per pixel takes
-    _, t1 = timed(lambda: mi.render(scene, integrator=peer, spp=4, seed=13))
+    _, t1 = timed(lambda: mi.render(scene, integrator=peer.integrator, spp=4, seed=13))
     spp = max(1, int(round(4 * spent / max(t1, 1e-9))))
-    equal, _ = timed(lambda: mi.render(scene, integrator=peer, spp=min(spp, ref_spp), seed=14))
+    equal, _ = timed(lambda: mi.render(scene, integrator=peer.integrator, spp=min(spp, ref_spp), seed=14))
     ours_err = rmse(ours, ref, scale)
     path_err = rmse(np.asarray(equal)[..., :3], ref, scale)
     ref_noise = rmse(a, b, scale) / 2
@@ -193,7 +241,7 @@ def measure(
         steps += more
         n = max(converge_spp // 2, 1)
         c = [np.asarray(integ.render_mean(scene, seed=21 + k, spp=n))[..., :3] for k in range(2)]
-        r = [np.asarray(mi.render(scene, integrator=peer, spp=n, seed=31 + k))[..., :3] for k in range(2)]
+        r = [peer.image(n, 11 + k) for k in range(2)]  # (a and b again where n is their spp)
         converged = converged_error(c, r, float(np.mean(r)))
     return {
         "class": "renders",
@@ -212,11 +260,12 @@ def measure(
 
 def classify(path: Path, args) -> dict:
     try:
-        scene = load(path, args.res)
+        scene, text = load(path, args.res)
     except Exception as e:  # Mitsuba's own refusal: another variant, a missing file
         return {"class": "not loaded", "note": str(e).splitlines()[0][:160]}
     try:
-        return measure(scene, args.seconds, args.ref_spp, args.spp, args.converge, args.converge_spp, args.set)
+        peer = Peer(scene, text, args.cache)
+        return measure(scene, peer, args.seconds, args.ref_spp, args.spp, args.converge, args.converge_spp, args.set)
     except SiMitsubaError as e:
         return {"class": "refused", "note": str(e).splitlines()[0][:200], "message": str(e)}
     except Exception as e:
@@ -272,6 +321,7 @@ def main() -> None:
         help="an integrator setting instead of its default (e.g. media_resolution=32); repeatable",
     )
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--cache", type=Path, help="a folder that keeps the references' images between runs")
     ap.add_argument("--tiny", action="store_true", help="this checkout's two plates, briefly")
     args = ap.parse_args()
     args.set = dict(args.set)
