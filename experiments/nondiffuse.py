@@ -788,10 +788,11 @@ def _images(name: str, file: str, r: dict, out: Path) -> Figure:
         ax.set_xticks([])
         ax.set_yticks([])
     path = save_figure(fig, out / f"images_{name}.png")
+    caustic = ", and the caustic region; below, the caustic crop of each" if mask is not None else ""
     return Figure(
         path,
-        f"{name}: path's reference, our converged images ({', '.join(displays)} displays of one run), path at "
-        "about the nee image's total time, and the caustic region; below, the caustic crop of each.",
+        f"{name}: path's reference, our converged images ({', '.join(displays)} displays of one run) and path at "
+        f"about the {displays[0]} image's total time{caustic}.",
     )
 
 

@@ -262,3 +262,6 @@ def test_a_glossy_collection_scene_runs_with_nee_alone_at_its_overrides(tmp_path
     assert not section.findings  # the aims are the Cornell box's
     assert "Skipped this run" not in section.text
     assert all(Path(f.path).is_file() for f in section.figures)
+    strip = next(f for f in section.figures if Path(f.path).name == "images_roughplastic.png")
+    # a scene without a caustic region: its strip's caption names the display shown and no caustic crop
+    assert "about the nee image's total time." in strip.caption and "caustic" not in strip.caption
