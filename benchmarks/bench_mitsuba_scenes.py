@@ -97,6 +97,9 @@ def small_film(text: str, res: int) -> str:
     return text[: h.start(1)] + str(nh) + text[h.end(1) :]
 
 
+# A scene's own integrator elements (the key of its references leaves them out: the peer replaces them, so
+# scenes that differ in their integrator alone, as docs/scenes' integrator_depth_*, share their references).
+INTEGRATOR = re.compile(r"<integrator\b[^>]*/>|<integrator\b.*?</integrator>", re.S)
 INCLUDE = re.compile(r'<include\s+filename="([^"]+)"\s*/>')
 SCENE = re.compile(r"<scene\b[^>]*>")
 DEFAULT = re.compile(r"<default\s[^>]*?name=\"([^\"]+)\"[^>]*/>")
@@ -152,14 +155,15 @@ class Peer:
     """The reference integrator of a scene (``path``, or ``volpath`` with a
     medium, at ``max_depth`` -1) and its images, kept in ``cache`` (a
     folder, or None) as EXR files whose header names the scene's XML (a hash
-    of the text loaded), the integrator, spp, seed and Mitsuba's version: a
-    second run of the benchmark renders none of them again."""
+    of the text loaded, its own integrator left out), the integrator, spp,
+    seed and Mitsuba's version: a second run of the benchmark renders none
+    of them again."""
 
     def __init__(self, scene, text: str, cache: Path | None):
         self.scene, self.cache = scene, cache
         self.name = "volpath" if has_medium(scene) else "path"
         self.integrator = mi.load_dict({"type": self.name, "max_depth": -1})
-        self.key = hashlib.sha256(text.encode()).hexdigest()[:16]
+        self.key = hashlib.sha256(INTEGRATOR.sub("", text).encode()).hexdigest()[:16]
 
     def image(self, spp: int, seed: int) -> np.ndarray:
         wanted = {
