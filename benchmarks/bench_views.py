@@ -11,15 +11,20 @@ steps, the plain ``6 x 256^2`` lines a step and 1 render step, all set),
 and ``pace``, nothing set (the optimisation pace, design 5.13).
 Reported: seconds per optimiser iteration, forward alone and forward with
 the backward pass, per K, and their ratio to K = 1 (interleaved rounds, the
-best of each: the machines are shared).
+best of each: the machines are shared). With ``--profile``, also each
+part of an iteration (fwd+bwd, ``--rounds`` iterations after a warm-up,
+mean seconds per iteration): each part's own time, the thread synchronised
+(``dr.sync_thread()``) at its entry and exit, the parts it calls left out.
 
-    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--settings hand pace] [--tiny]
+    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--settings hand pace] [--profile] [--tiny]
 """
 
 from __future__ import annotations
 
 import argparse
 import re
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import drjit as dr
@@ -68,6 +73,83 @@ def iteration(scene, params, integrator, views: int, backward: bool):
     return run
 
 
+PARTS = {
+    # (module, class, method): the part's name
+    ("si_mitsuba.transport.solve", "Solve", "step"): "primal steps",
+    ("si_mitsuba.transport.solve", "Solve", "follow_changes"): "material refresh",
+    ("si_mitsuba.plugins.stochastic_iteration", "StochasticIterationIntegrator", "_image"): "display forward",
+    ("si_mitsuba.transport.gradients.adjoint", "Gradients", "backward"): "display backward",
+    ("si_mitsuba.transport.gradients.adjoint", "Gradients", "_materials"): "materials (AD)",
+    ("si_mitsuba.transport.gradients.adjoint", "Gradients", "chain_mean"): "gradient chain",
+    ("si_mitsuba.transport.gradients.adjoint", "LinearIteration", "solve"): "adjoint solve",
+    ("si_mitsuba.transport.gradients.adjoint", "Gradients", "_weight"): "weight w",
+    ("si_mitsuba.transport.gradients.adjoint", "Gradients", "backward_source"): "second pass",
+}
+
+
+@contextmanager
+def profiled(totals: dict):
+    """Each method of :data:`PARTS` timed into ``totals[name]`` (its own
+    seconds: the thread synchronised at entry and exit, its callees' time
+    left out) while the context is open."""
+    import importlib
+    import sys
+
+    stack, saved = [], []
+
+    def wrap(name, fn):
+        def timed_part(*args, **kwargs):
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            stack.append(0.0)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dr.sync_thread()
+                spent = time.perf_counter() - t0
+                inner = stack.pop()
+                totals[name] = totals.get(name, 0.0) + spent - inner
+                if stack:
+                    stack[-1] += spent
+
+        return timed_part
+
+    for (module, cls, method), name in PARTS.items():
+        mod = sys.modules.get(module) or importlib.import_module(module)
+        owner = getattr(mod, cls)
+        saved.append((owner, method, owner.__dict__[method]))
+        setattr(owner, method, wrap(name, owner.__dict__[method]))
+    try:
+        yield totals
+    finally:
+        for owner, method, fn in saved:
+            setattr(owner, method, fn)
+
+
+def profile(fns: dict, settings, views, rounds: int) -> None:
+    """Print each part's seconds per iteration (fwd+bwd) per setting and K."""
+    table = {}
+    for name in settings:
+        for K in views:
+            run = fns[(name, K, True)]
+            run()  # warm-up (the JIT compilation)
+            totals = {}
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            with profiled(totals):
+                for _ in range(rounds):
+                    run()
+            dr.sync_thread()
+            totals["whole iteration"] = time.perf_counter() - t0
+            table[(name, K)] = {k: v / rounds for k, v in totals.items()}
+    parts = [*dict.fromkeys(PARTS.values()), "whole iteration"]
+    for name in settings:
+        print(f"profile, {name}: seconds per iteration (fwd+bwd), each part's own")
+        print(f"{'part':>18} " + " ".join(f"{'K=' + str(K):>8}" for K in views))
+        for part in parts:
+            print(f"{part:>18} " + " ".join(f"{table[(name, K)].get(part, 0.0):>8.4f}" for K in views))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, nargs="+", default=[1, 4, 8])
@@ -75,6 +157,7 @@ def main() -> None:
     ap.add_argument("--patches", type=int, default=4096)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--settings", nargs="+", default=["hand", "pace"], choices=["hand", "pace"])
+    ap.add_argument("--profile", action="store_true", help="also time each part of an iteration")
     ap.add_argument("--tiny", action="store_true", help="K = 1 and 2 at 8 px (the test suite's run)")
     args = ap.parse_args()
     if args.tiny:
@@ -94,6 +177,8 @@ def main() -> None:
             for backward in (False, True):
                 integrator = load_integrator(**chosen[name])
                 fns[(name, K, backward)] = iteration(scene, params, integrator, K, backward)
+    if args.profile:
+        profile(fns, args.settings, args.views, args.rounds)
     t = interleaved(fns, rounds=args.rounds, reduce=min)
     for name in args.settings:
         base = {b: t[(name, args.views[0], b)] for b in (False, True)}

@@ -369,7 +369,8 @@ class Gradients:
         self.last_gradient_source = None
         self.chain = None  # the gradient chain (module docstring): a StochasticIteration
         self.chain_sampler = None
-        self._follows = None  # the primal iteration the chain is in step with
+        self._follows, self._followed = None, 0  # the primal iteration the chain follows, and its steps followed
+        self._w = self._w_of = None  # the latest w (_weight), and the chain state and primal iteration it is of
         self._follower = self._follower_of = None  # the chain's and the tangent's operator, and whose
         self._share = self._share_of = None  # a view's share of the adjoint lines (view_share), and whose
 
@@ -389,7 +390,7 @@ class Gradients:
         chain's (its sampler seeded again), as the integrator's ``reset``."""
         self.adjoint.clear()
         self.tangent.reset()
-        self.chain = self.chain_sampler = self._follows = None
+        self.chain = self.chain_sampler = self._follows = self._w = self._w_of = None
         self._follower = self._follower_of = self._share = self._share_of = None
 
     # ------------------------------------------------------------ the gradient chain
@@ -406,11 +407,12 @@ class Gradients:
                 self.chain_sampler.seed(GRADIENT_STREAM, 1)
             if self._follows is not primal:
                 self.chain = it.make_iteration(None if self.chain is None else self.chain.current)
-                self._follows = primal
-            missing = primal.iterations - self.chain.iterations
-            if missing > 0:
+                self._follows, self._followed = primal, 0
+            steps = it.chain_steps(primal.iterations - self._followed)
+            self._followed = primal.iterations
+            if steps > 0:
                 with dr.suspend_grad():
-                    self.chain.step(self.follower(), self.chain_sampler, missing)
+                    self.chain.step(self.follower(), self.chain_sampler, steps)
         except GeneratorError as e:
             # A finite sequence (pi_powers) cannot reach the chain's offset: say why it is needed.
             self.chain_sampler = None
@@ -437,6 +439,10 @@ class Gradients:
         derivative: a black emitter's ``E`` is not needed)."""
         atlas, op = self.atlas, self.solve.operator.bundles
         mean = self.chain_mean()
+        # The views of one round read the same chain mean and materials: one w for all of them.
+        key = (self.chain, self.chain.iterations, self.solve.iteration, self.solve.operator)
+        if self._w_of is not None and all(a is b for a, b in zip(self._w_of, key)) and self._w_of[1] == key[1]:
+            return self._w
         w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
         missing &= self._differentiated_reflectance(scene)
         if dr.any(missing[0] | missing[1] | missing[2], axis=None):
@@ -448,6 +454,7 @@ class Gradients:
                 dr.eval(total)
             w = dr.select(missing, w + mi.Color3f(total / steps), w)
         dr.eval(w)
+        self._w, self._w_of = w, key
         return w
 
     def _differentiated_reflectance(self, scene) -> mi.Bool:
