@@ -11,12 +11,14 @@ steps, the plain ``6 x 256^2`` lines a step and 1 render step, all set),
 and ``pace``, nothing set (the optimisation pace, design 5.13).
 Reported: seconds per optimiser iteration, forward alone and forward with
 the backward pass, per K, and their ratio to K = 1 (interleaved rounds, the
-best of each: the machines are shared). With ``--profile``, also each
+best of each: the machines are shared; with ``--clock cpu`` the seconds are
+the calling thread's CPU time, Dr.Jit's thread pool emptied so that its
+kernels run on that thread: the work, not the wait for a loaded core). With ``--profile``, also each
 part of an iteration (fwd+bwd, ``--rounds`` iterations after a warm-up,
 mean seconds per iteration): each part's own time, the thread synchronised
 (``dr.sync_thread()``) at its entry and exit, the parts it calls left out.
 
-    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--settings hand pace] [--profile] [--tiny]
+    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--settings hand pace] [--profile] [--clock wall|cpu] [--tiny]
 """
 
 from __future__ import annotations
@@ -73,6 +75,8 @@ def iteration(scene, params, integrator, views: int, backward: bool):
     return run
 
 
+CLOCK = [time.perf_counter]  # the clock of every reading (--clock)
+
 PARTS = {
     # (module, class, method): the part's name
     ("si_mitsuba.transport.solve", "Solve", "step"): "primal steps",
@@ -100,13 +104,13 @@ def profiled(totals: dict):
     def wrap(name, fn):
         def timed_part(*args, **kwargs):
             dr.sync_thread()
-            t0 = time.perf_counter()
+            t0 = CLOCK[0]()
             stack.append(0.0)
             try:
                 return fn(*args, **kwargs)
             finally:
                 dr.sync_thread()
-                spent = time.perf_counter() - t0
+                spent = CLOCK[0]() - t0
                 inner = stack.pop()
                 totals[name] = totals.get(name, 0.0) + spent - inner
                 if stack:
@@ -135,12 +139,12 @@ def profile(fns: dict, settings, views, rounds: int) -> None:
             run()  # warm-up (the JIT compilation)
             totals = {}
             dr.sync_thread()
-            t0 = time.perf_counter()
+            t0 = CLOCK[0]()
             with profiled(totals):
                 for _ in range(rounds):
                     run()
             dr.sync_thread()
-            totals["whole iteration"] = time.perf_counter() - t0
+            totals["whole iteration"] = CLOCK[0]() - t0
             table[(name, K)] = {k: v / rounds for k, v in totals.items()}
     parts = [*dict.fromkeys(PARTS.values()), "whole iteration"]
     for name in settings:
@@ -157,11 +161,15 @@ def main() -> None:
     ap.add_argument("--patches", type=int, default=4096)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--settings", nargs="+", default=["hand", "pace"], choices=["hand", "pace"])
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall", help="wall time, or the thread's CPU time")
     ap.add_argument("--profile", action="store_true", help="also time each part of an iteration")
     ap.add_argument("--tiny", action="store_true", help="K = 1 and 2 at 8 px (the test suite's run)")
     args = ap.parse_args()
     if args.tiny:
         args.views, args.res, args.patches, args.rounds = [1, 2], 8, 128, 1
+    if args.clock == "cpu":
+        dr.set_thread_count(0)  # the kernels on the calling thread, so that its CPU time counts them
+        CLOCK[0] = time.thread_time
 
     chosen = {
         "hand": {"patches": args.patches, "adjoint_steps": 4, "line_budget": 6 * 256**2, "render_steps": 1},
@@ -179,7 +187,7 @@ def main() -> None:
                 fns[(name, K, backward)] = iteration(scene, params, integrator, K, backward)
     if args.profile:
         profile(fns, args.settings, args.views, args.rounds)
-    t = interleaved(fns, rounds=args.rounds, reduce=min)
+    t = interleaved(fns, rounds=args.rounds, reduce=min, clock=CLOCK[0])
     for name in args.settings:
         base = {b: t[(name, args.views[0], b)] for b in (False, True)}
         print(f"{name}: {chosen[name] or 'nothing set'}")

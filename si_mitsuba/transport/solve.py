@@ -57,6 +57,7 @@ class Solve:
         # the primal steps the round's first view took (the optimisation pace's adjoint steps follow them).
         # The pace's steps for one view's samples (_view_steps): the adjoint's and the gradient chain's follow them.
         self._round, self._round_steps, self._view_steps, self._last_views = None, 1, 1, 1
+        self.rounds = 0  # the rounds begun so far (a round's derivative passes share what is computed once a round)
         # The coarse start of a scene with a medium, with the operator it belongs to (_media_start).
         self._coarse = None
         self.settings.check_scene(scene)  # the atlas's size, before building it
@@ -172,7 +173,7 @@ class Solve:
             self._round.add(key)
             return 0
         self._end_round()
-        self._round = {key}
+        self._round, self.rounds = {key}, self.rounds + 1
         steps = one = self.settings.render_steps
         if steps is None:  # the optimisation pace (resolved settings leave it unset only then)
             if isinstance(view, mi.Sensor):

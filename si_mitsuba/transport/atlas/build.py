@@ -612,17 +612,31 @@ def refresh_materials(
     atlas.set_materials(rho, le, irradiance)
 
 
-def material_arrays(scene: mi.Scene, atlas: PatchAtlas) -> tuple[mi.Color3f, mi.Color3f]:
+def material_arrays(
+    scene: mi.Scene, atlas: PatchAtlas, only_differentiated: bool = False
+) -> tuple[mi.Color3f, mi.Color3f]:
     """``(rho, Le)`` of every patch as Dr.Jit ``mi.Color3f``, evaluated at the
     same points as the build's (:func:`_patch_points`) but kept on the
     device, so that gradients of the scene's parameters flow through the
     patch means (a bitmap's texels receive theirs through each patch's
-    average)."""
+    average). With ``only_differentiated``, a shape whose BSDF (emitter)
+    has no parameter with gradients enabled (:func:`has_gradients`) keeps
+    the atlas's own ``rho`` (``Le``) instead, with nothing for AD to record
+    (the same means, refreshed with the materials, summed in float64)."""
     rho, le = dr.zeros(mi.Color3f, atlas.count), dr.zeros(mi.Color3f, atlas.count)
+    kept = {"rho": [], "le": []}  # the patches that keep the atlas's rho, and Le (only_differentiated)
     for rec, e in zip(atlas.shapes, atlas_entries(scene, atlas)):
         bsdf, emitter = e.shape.bsdf(), e.shape.emitter()
         if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None
+        if only_differentiated and rec.count:
+            whole = np.arange(rec.first, rec.first + len(rec.layers) * rec.count, dtype=np.uint32)
+            if bsdf is not None and not has_gradients(bsdf):
+                kept["rho"].append(whole)
+                bsdf = None
+            if emitter is not None and not has_gradients(emitter):
+                kept["le"].append(whole)
+                emitter = None
         for k in range(len(rec.layers)):
             start = rec.first + k * rec.count
             index = dr.arange(mi.UInt32, start, start + rec.count)
@@ -630,6 +644,10 @@ def material_arrays(scene: mi.Scene, atlas: PatchAtlas) -> tuple[mi.Color3f, mi.
                 dr.scatter(rho, _patch_means_dr(atlas, e, start, rec.count, bsdf, _reflectance(atlas, e, bsdf)), index)
             if emitter is not None and rec.count:
                 dr.scatter(le, _patch_means_dr(atlas, e, start, rec.count, emitter, emitter.eval), index)
+    for target, source, parts in ((rho, atlas.rho, kept["rho"]), (le, atlas.emission_area, kept["le"])):
+        if parts:  # one gather and scatter for all the kept patches
+            index = mi.UInt32(np.concatenate(parts))
+            dr.scatter(target, dr.gather(mi.Color3f, source, index), index)
     return rho, le
 
 

@@ -371,6 +371,9 @@ class Gradients:
         self.chain_sampler = None
         self._follows, self._followed = None, 0  # the primal iteration the chain follows, and its steps followed
         self._w = self._w_of = None  # the latest w (_weight), and the chain state and primal iteration it is of
+        # The round's materials (_round_materials), whose, and the derivative passes that have used them.
+        self._round_mats = self._materials_of = None
+        self._passes, self._spent = 0, []
         self._follower = self._follower_of = None  # the chain's and the tangent's operator, and whose
         self._share = self._share_of = None  # a view's share of the adjoint lines (view_share), and whose
 
@@ -391,6 +394,7 @@ class Gradients:
         self.adjoint.clear()
         self.tangent.reset()
         self.chain = self.chain_sampler = self._follows = self._w = self._w_of = None
+        self._drop_round_materials()
         self._follower = self._follower_of = self._share = self._share_of = None
 
     # ------------------------------------------------------------ the gradient chain
@@ -467,12 +471,38 @@ class Gradients:
 
     def _materials(self, scene):
         """``(rho, emission, emission_area)`` of the patches with the scene
-        parameters' gradients (:func:`~si_mitsuba.transport.atlas.build.material_arrays`)."""
+        parameters' gradients (:func:`~si_mitsuba.transport.atlas.build.material_arrays`;
+        the shapes whose materials have none keep the atlas's values)."""
         from ..atlas.build import material_arrays
 
-        rho, le = material_arrays(scene, self.atlas)
+        rho, le = material_arrays(scene, self.atlas, only_differentiated=True)
         fs = self._first_shot()
         return rho, (le if fs is None else le + rho * fs), le
+
+    def _round_materials(self, scene):
+        """:meth:`_materials` once a round (``Solve.rounds``) of unchanged
+        materials (the same primal iteration and operator): the derivative
+        passes of the round's views all record their gradients through the
+        same AD graph, whose edges their traversals keep until
+        :meth:`_drop_round_materials` (after as many passes as the round has
+        views, or when another round or a forward pass comes)."""
+        key = (self.solve.rounds, self.solve.iteration, self.solve.operator)
+        cached = self._materials_of
+        if cached is None or cached[0] != key[0] or cached[1] is not key[1] or cached[2] is not key[2]:
+            self._drop_round_materials()
+            self._materials_of, self._round_mats, self._passes = key, self._materials(scene), 0
+        return self._round_mats
+
+    def _drop_round_materials(self) -> None:
+        """Forget the round's materials, clearing the edges their passes kept
+        and those of the round's spent images (a traversal of zero gradients
+        with the default flags), so that no later derivative pass (a forward
+        one from the same parameters) finds them."""
+        if self._round_mats is not None or self._spent:
+            dr.enqueue(dr.ADMode.Backward, *(self._round_mats or ()), *self._spent)
+            dr.traverse(dr.ADMode.Backward)
+        self._round_mats = self._materials_of = None
+        self._spent = []
 
     def _display(self, integrator, scene, sensor, seed, spp, L, materials=None):
         """The image of the patch solution ``L`` (a Dr.Jit leaf) through the
@@ -494,7 +524,7 @@ class Gradients:
         # The gradient chain's mean, not the primal one that made the image (module docstring).
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
-        materials = self._materials(scene)  # one evaluation for both passes (the first keeps its edges)
+        materials = self._round_materials(scene)  # one evaluation for the round's passes (they keep its edges)
         image = self._display(integrator, scene, sensor, seed, spp, L, materials)
         # The display's own dependence on the parameters reaches them here;
         # the solution's, g = dl/dL, stays on L.
@@ -513,12 +543,13 @@ class Gradients:
         (``mi.Color3f`` over the patches) on the adjoint iterate of ``view``
         (a Sensor, or a surface objective's key: ``lines.view_key``).
         ``spent``: AD graphs whose gradients were spent with their edges kept
-        (the image's), cleared by the same traversal; ``materials``: the
-        :meth:`_materials` of the image's pass, its edges kept (else evaluated
-        here)."""
+        (the image's), cleared with the round's materials' once every view of
+        the round has had its pass (:meth:`_drop_round_materials`);
+        ``materials``: the :meth:`_round_materials` of the image's pass (else
+        taken here)."""
         sampler = self.solve.sampler
         steps, op = self.view_share()
-        rho, _, le = self._materials(scene) if materials is None else materials
+        rho, _, le = self._round_materials(scene) if materials is None else materials
         # w only where a reflectance has gradients (the emission's need mu alone): the gradient chain's
         # steps are the second half of an optimiser step's cost, and a lamp's radiance does without them.
         reflectance = dr.grad_enabled(rho)
@@ -531,10 +562,14 @@ class Gradients:
         # rho's part of the emission (the first shot) is in w already.
         second = dr.sum(mu * (rho * w + le) if reflectance else mu * le, axis=None)
         dr.set_grad(second, 1.0)
-        # One traversal from both: the second pass, and the image's graph (its gradient spent, zero now) so
-        # that the edges the first traversal kept are cleared with the default flags.
-        dr.enqueue(dr.ADMode.Backward, second, *spent)
-        dr.traverse(dr.ADMode.Backward)
+        # The edges stay: the round's materials (_round_materials) carry the next view's passes too. The
+        # spent graphs (their gradients zero now) are cleared with the materials' when the round's passes end.
+        dr.enqueue(dr.ADMode.Backward, second)
+        dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
+        self._spent.extend(spent)
+        self._passes += 1
+        if self._passes >= self.solve.round_size:  # every view of the round has had its pass
+            self._drop_round_materials()
 
     def _view_adjoint(self, view) -> LinearIteration:
         """The adjoint iterate of ``view`` (a Sensor or a surface objective's key)."""
@@ -582,6 +617,7 @@ class Gradients:
         """``dL`` over the patches along the parameters' gradients (set by
         the caller with ``dr.set_grad``): ``adjoint_steps`` steps of the
         tangent iteration (module docstring)."""
+        self._drop_round_materials()  # (the kept edges would carry the tangent into the reverse passes' graph)
         it, op, sampler = self.solve, self.follower(), self.solve.sampler
         rho, _, le = self._materials(scene)
         d_rho, d_le = _tangent(rho), _tangent(le)
