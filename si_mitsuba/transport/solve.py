@@ -174,6 +174,8 @@ class Solve:
             return 0
         self._end_round()
         self._round, self.rounds = {key}, self.rounds + 1
+        if self.gradients is not None:  # the last round's materials and their kept edges go (a view without a pass)
+            self.gradients.drop_round_materials()
         steps = one = self.settings.render_steps
         if steps is None:  # the optimisation pace (resolved settings leave it unset only then)
             if isinstance(view, mi.Sensor):

@@ -394,7 +394,7 @@ class Gradients:
         self.adjoint.clear()
         self.tangent.reset()
         self.chain = self.chain_sampler = self._follows = self._w = self._w_of = None
-        self._drop_round_materials()
+        self.drop_round_materials()
         self._follower = self._follower_of = self._share = self._share_of = None
 
     # ------------------------------------------------------------ the gradient chain
@@ -484,16 +484,16 @@ class Gradients:
         materials (the same primal iteration and operator): the derivative
         passes of the round's views all record their gradients through the
         same AD graph, whose edges their traversals keep until
-        :meth:`_drop_round_materials` (after as many passes as the round has
+        :meth:`drop_round_materials` (after as many passes as the round has
         views, or when another round or a forward pass comes)."""
         key = (self.solve.rounds, self.solve.iteration, self.solve.operator)
         cached = self._materials_of
         if cached is None or cached[0] != key[0] or cached[1] is not key[1] or cached[2] is not key[2]:
-            self._drop_round_materials()
+            self.drop_round_materials()
             self._materials_of, self._round_mats, self._passes = key, self._materials(scene), 0
         return self._round_mats
 
-    def _drop_round_materials(self) -> None:
+    def drop_round_materials(self) -> None:
         """Forget the round's materials, clearing the edges their passes kept
         and those of the round's spent images (a traversal of zero gradients
         with the default flags), so that no later derivative pass (a forward
@@ -544,7 +544,7 @@ class Gradients:
         (a Sensor, or a surface objective's key: ``lines.view_key``).
         ``spent``: AD graphs whose gradients were spent with their edges kept
         (the image's), cleared with the round's materials' once every view of
-        the round has had its pass (:meth:`_drop_round_materials`);
+        the round has had its pass (:meth:`drop_round_materials`);
         ``materials``: the :meth:`_round_materials` of the image's pass (else
         taken here)."""
         sampler = self.solve.sampler
@@ -569,7 +569,7 @@ class Gradients:
         self._spent.extend(spent)
         self._passes += 1
         if self._passes >= self.solve.round_size:  # every view of the round has had its pass
-            self._drop_round_materials()
+            self.drop_round_materials()
 
     def _view_adjoint(self, view) -> LinearIteration:
         """The adjoint iterate of ``view`` (a Sensor or a surface objective's key)."""
@@ -617,7 +617,7 @@ class Gradients:
         """``dL`` over the patches along the parameters' gradients (set by
         the caller with ``dr.set_grad``): ``adjoint_steps`` steps of the
         tangent iteration (module docstring)."""
-        self._drop_round_materials()  # (the kept edges would carry the tangent into the reverse passes' graph)
+        self.drop_round_materials()  # (the kept edges would carry the tangent into the reverse passes' graph)
         it, op, sampler = self.solve, self.follower(), self.solve.sampler
         rho, _, le = self._materials(scene)
         d_rho, d_le = _tangent(rho), _tangent(le)
