@@ -18,7 +18,8 @@ part of an iteration (fwd+bwd, ``--rounds`` iterations after a warm-up,
 mean seconds per iteration): each part's own time, the thread synchronised
 (``dr.sync_thread()``) at its entry and exit, the parts it calls left out.
 
-    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--settings hand pace] [--profile] [--clock wall|cpu] [--tiny]
+    python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--settings hand pace]
+        [--profile] [--clock wall|cpu] [--tiny]
 """
 
 from __future__ import annotations

@@ -317,3 +317,47 @@ def test_a_change_of_a_value_without_jit_variables_is_seen():
     params[key] = mi.ScalarTransform3f().scale(2.0)  # the same content assigned again
     params.update()
     assert watch.changes() == set()
+
+
+# ------------------------------------------------------------ the warm start of a change of materials
+def test_rescaled_start_carries_each_patch_s_reflected_light_to_its_new_reflectance():
+    from si_mitsuba.transport.iteration.start import rescaled_start
+
+    # x = e + rho G: the start is e' + rho' G exactly; where rho was 0 the reflected part is kept as it is.
+    G = mi.Color3f([0.7, 1.3, 0.2], [2.0, 0.1, 0.5], [0.4, 0.9, 1.1])
+    rho, rho_new = mi.Color3f([0.5, 0.2, 0.0], [0.8, 0.3, 0.6], [0.1, 0.9, 0.4]), mi.Color3f(0.3)
+    e, e_new = mi.Color3f([1.0, 0.0, 0.0], 0.0, 0.0), mi.Color3f([2.0, 0.5, 0.0], 0.0, 0.0)
+    x = e + rho * G + mi.Color3f([0, 0, 0.25], 0, 0)  # the third patch's rho = 0 (red): reflected 0.25 kept
+    start = np.asarray(rescaled_start(x, rho, e, rho_new, e_new))
+    expected = np.asarray(e_new + rho_new * G)
+    expected[0, 2] = 0.0 + 0.25
+    assert np.allclose(start, expected, rtol=1e-6, atol=1e-7)
+
+
+def test_a_change_of_materials_warm_starts_from_the_iterate_carried_to_them():
+    # The red wall turned blue after 200 steps: the new iteration starts from the old iterate with each
+    # patch's reflected light carried to its new reflectance (Solve.warm_start), which on the wall is
+    # closer to the new scene's solution (200 steps' mean) than the old iterate itself.
+    scene, integ = _cornell(), _integrator()
+    integ.step(scene, STEPS)
+    old = np.asarray(integ.solve.iteration.current)
+    params = mi.traverse(scene)
+    params["red.reflectance.value"] = mi.Color3f(0.05, 0.05, 0.9)
+    params.update()
+    integ.prepare(scene)
+    start = np.asarray(integ.solve.iteration.start)
+    atlas = integ.atlas
+    wall = np.zeros(atlas.count, bool)
+    for rec in atlas.shapes:
+        if "red" in rec.name:
+            wall[rec.first : rec.first + rec.total] = True
+    assert wall.any()
+    assert not np.allclose(start[:, wall], old[:, wall])
+    integ.step(scene, STEPS)
+    new = integ.patch_radiance().T  # (3, P)
+    area = np.asarray(atlas.area64)[wall]
+
+    def error(x):
+        return float(np.sum(area * np.abs(x[:, wall] - new[:, wall])) / np.sum(area * np.abs(new[:, wall])))
+
+    assert error(start) < 0.5 * error(old)

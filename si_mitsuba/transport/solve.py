@@ -28,7 +28,7 @@ from .atlas.build import layers_unchanged, refresh_materials
 from .delta import GLOSSY, MIXED
 from .display.displays import Display, MediaView, display_named
 from .gradients.pace import SURFACE_STEPS, OptimisationPace
-from .iteration.start import coarse_start, start_radiance
+from .iteration.start import coarse_start, rescaled_start, start_radiance
 from .iteration.stochastic import StochasticIteration
 from .lines import SceneLink, view_key
 from .live import DELTA, GEOMETRY, MEDIA, SceneWatch
@@ -128,12 +128,27 @@ class Solve:
         if self.volume is not None or changes & {GEOMETRY, MEDIA} or not layers_unchanged(scene, self.atlas):
             self._build(scene)
             return
+        before = self.materials()
         refresh_materials(scene, self.atlas, first_shot=True, delta_changed=DELTA in changes)
         self.operator = operator_for(scene, self.atlas, self.settings)
-        # A warm start from the current iterate, unless a reset asked for the start setting's.
+        # A warm start from the current iterate carried to the new materials, unless a reset asked for the
+        # start setting's.
         self._warm, self._start_pending = not self._start_pending, False
-        self.iteration = self._new_iteration(scene, self.iteration.current if self._warm else None)
+        self.iteration = self._new_iteration(
+            scene, self.warm_start(self.iteration.current, before) if self._warm else None
+        )
         self.watch.mark()
+
+    def materials(self) -> tuple:
+        """``(rho, emission)`` of the patches now (the atlas's ``rho`` and the
+        operator's emission): what an iterate is of, for :meth:`warm_start`."""
+        return self.atlas.rho, self.operator.emission()
+
+    def warm_start(self, current: mi.Color3f, before: tuple) -> mi.Color3f:
+        """``current``, an iterate of the patches' materials ``before``
+        (:meth:`materials`), carried to the materials now
+        (:func:`~si_mitsuba.transport.iteration.start.rescaled_start`)."""
+        return rescaled_start(current, *before, *self.materials())
 
     def _begin_optimisation(self, scene) -> bool:
         """Where a parameter has got gradients since the build (and the user

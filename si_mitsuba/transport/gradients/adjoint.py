@@ -370,6 +370,7 @@ class Gradients:
         self.chain = None  # the gradient chain (module docstring): a StochasticIteration
         self.chain_sampler = None
         self._follows, self._followed = None, 0  # the primal iteration the chain follows, and its steps followed
+        self._chain_materials = None  # the materials the chain steps with (Solve.materials)
         self._w = self._w_of = None  # the latest w (_weight), and the chain state and primal iteration it is of
         # The round's materials (_round_materials), whose, and the derivative passes that have used them.
         self._round_mats = self._materials_of = None
@@ -410,8 +411,10 @@ class Gradients:
                 self.chain_sampler = it.sampler.fork()
                 self.chain_sampler.seed(GRADIENT_STREAM, 1)
             if self._follows is not primal:
-                self.chain = it.make_iteration(None if self.chain is None else self.chain.current)
-                self._follows, self._followed = primal, 0
+                # warm-started from its own iterate, carried to the new materials as the primal is
+                start = None if self.chain is None else it.warm_start(self.chain.current, self._chain_materials)
+                self.chain = it.make_iteration(start)
+                self._follows, self._followed, self._chain_materials = primal, 0, it.materials()
             steps = it.chain_steps(primal.iterations - self._followed)
             self._followed = primal.iterations
             if steps > 0:

@@ -262,3 +262,18 @@ def check_solvable(scene: mi.Scene, atlas, emission: mi.Color3f, volume=None) ->
         f"(contraction 1) and the mean would grow without bound; lower the reflectance below 1 (at 1 - d "
         f"the answer is about 1 / d times the emission) or open the enclosure"
     )
+
+
+def rescaled_start(current: mi.Color3f, rho_old: mi.Color3f, emission_old: mi.Color3f, rho, emission) -> mi.Color3f:
+    """The warm start of a change of materials: the iterate ``current``
+    (of reflectance ``rho_old`` and emission ``emission_old``, per patch and
+    channel) carried to the new ``rho`` and ``emission``. A patch's iterate
+    is its emission plus what it reflects, ``x_i = e_i + rho_i G_i`` (``G_i``
+    the light it gathers, the environment's included), and a change of the
+    patch's own materials changes ``G_i`` only through the other patches, so
+    ``x0_i = e_i' + (rho_i' / rho_i) (x_i - e_i)`` carries the first-order
+    change at once and leaves the mean's start-up bias to the rest (where
+    ``rho_i = 0`` the reflected part is kept as it is)."""
+    kept = rho_old > 0
+    ratio = dr.select(kept, rho / dr.select(kept, rho_old, 1.0), 1.0)
+    return mi.Color3f(emission + ratio * (current - emission_old))
