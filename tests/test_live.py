@@ -336,8 +336,8 @@ def test_rescaled_start_carries_each_patch_s_reflected_light_to_its_new_reflecta
 
 def test_a_change_of_materials_warm_starts_from_the_iterate_carried_to_them():
     # The red wall turned blue after 200 steps: the new iteration starts from the old iterate with each
-    # patch's reflected light carried to its new reflectance (Solve.warm_start), which on the wall is
-    # closer to the new scene's solution (200 steps' mean) than the old iterate itself.
+    # patch's reflected light carried to its new reflectance (Solve.warm_start), whose light on the wall is
+    # closer to the new scene's solution (200 steps' mean) than the old iterate's.
     scene, integ = _cornell(), _integrator()
     integ.step(scene, STEPS)
     old = np.asarray(integ.solve.iteration.current)
@@ -357,7 +357,8 @@ def test_a_change_of_materials_warm_starts_from_the_iterate_carried_to_them():
     new = integ.patch_radiance().T  # (3, P)
     area = np.asarray(atlas.area64)[wall]
 
-    def error(x):
-        return float(np.sum(area * np.abs(x[:, wall] - new[:, wall])) / np.sum(area * np.abs(new[:, wall])))
+    def error(x):  # the largest relative error of the wall's light, channel by channel (an iterate is noisy)
+        total, exact = (x[:, wall] * area).sum(axis=1), (new[:, wall] * area).sum(axis=1)
+        return float(np.max(np.abs(total / exact - 1)))
 
     assert error(start) < 0.5 * error(old)

@@ -154,22 +154,16 @@ def test_without_gradients_the_plain_defaults_then_the_pace_once_they_come():
 
 def test_a_round_of_views_takes_the_steps_of_the_previous_rounds_samples():
     # 32^2 px at 32 spp: 8 x 1024 x 32 / 24576 = 10.7 -> 11 steps for one view; a round of 3 views, once the
-    # first round has shown there are 3: 8 x 1024 x 32 x 3 / 24576 = 32 steps. The adjoint and the gradient
-    # chain follow one view's 11 steps whatever the views: adjoint ceil(11 / 2) = 6, the chain
-    # ceil(32 x 11 / 32) = 11 for the round's 32 primal steps.
+    # first round has shown there are 3: 8 x 1024 x 32 x 3 / 24576 = 32 steps, adjoint 16.
     scene = _plates(width=32, height=32, views=3)
     params = _with_gradient(scene)
     integ = mi.load_dict({"type": "stochastic_iteration"})
-    counts, chain = [], []
+    counts = []
     for _ in range(2):
-        loss = 0
         for k in range(3):
-            loss += dr.mean(mi.render(scene, params, integrator=integ, sensor=k, spp=32), axis=None)
+            mi.render(scene, params, integrator=integ, sensor=k, spp=32)
         counts.append(integ.iterations)
-        dr.backward(loss)
-        chain.append(integ.solve.gradients.chain.iterations)
-    assert counts == [11, 11 + 32] and integ.solve.adjoint_steps == 6
-    assert chain == [11, 11 + 11]
+    assert counts == [11, 11 + 32] and integ.solve.adjoint_steps == 16
 
 
 def test_a_surface_view_begins_its_round_with_the_surface_steps():

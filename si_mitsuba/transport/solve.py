@@ -55,8 +55,7 @@ class Solve:
         self._warm = self._start_pending = False
         # The sensors rendered since the last render that stepped: the views of one round share its step;
         # the primal steps the round's first view took (the optimisation pace's adjoint steps follow them).
-        # The pace's steps for one view's samples (_view_steps): the adjoint's and the gradient chain's follow them.
-        self._round, self._round_steps, self._view_steps, self._last_views = None, 1, 1, 1
+        self._round, self._round_steps, self._last_views = None, 1, 1
         self.rounds = 0  # the rounds begun so far (a round's derivative passes share what is computed once a round)
         # The coarse start of a scene with a medium, with the operator it belongs to (_media_start).
         self._coarse = None
@@ -191,7 +190,7 @@ class Solve:
         self._round, self.rounds = {key}, self.rounds + 1
         if self.gradients is not None:  # the last round's materials and their kept edges go (a view without a pass)
             self.gradients.drop_round_materials()
-        steps = one = self.settings.render_steps
+        steps = self.settings.render_steps
         if steps is None:  # the optimisation pace (resolved settings leave it unset only then)
             if isinstance(view, mi.Sensor):
                 pixels = int(view.film().crop_size()[0]) * int(view.film().crop_size()[1])
@@ -200,33 +199,19 @@ class Solve:
                 samples = int(spp) if spp else int(view.sampler().sample_count())
                 pace, budget = self.optimisation, self.settings.line_budget
                 steps = pace.render_steps(pixels, samples * self._last_views, budget)
-                one = pace.render_steps(pixels, samples, budget)
             else:
-                steps = one = SURFACE_STEPS
-        self._round_steps, self._view_steps = steps, one
+                steps = SURFACE_STEPS
+        self._round_steps = steps
         return steps
 
     @property
     def adjoint_steps(self) -> int:
-        """The steps of one derivative pass (shared by the views of a round:
-        ``Gradients.view_share``): the ``adjoint_steps`` setting (unset: 16,
-        or in an optimisation the pace's for the primal steps of one view of
-        the current round, whatever the round's number of views:
-        :class:`~si_mitsuba.transport.gradients.pace.OptimisationPace`)."""
+        """The steps of one derivative pass: the ``adjoint_steps`` setting
+        (unset: 16, or in an optimisation the pace's for the current round's
+        primal steps)."""
         if self.settings.adjoint_steps is not None:
             return self.settings.adjoint_steps
-        return self.optimisation.adjoint_steps(self._view_steps)
-
-    def chain_steps(self, primal_steps: int) -> int:
-        """The gradient chain's steps for ``primal_steps`` new steps of the
-        primal iteration: as many (the ``render_steps`` setting), or in an
-        optimisation the pace's share of one view, ``ceil(primal_steps x
-        one view's steps / the round's)`` (0 for none)."""
-        if primal_steps <= 0:
-            return 0
-        if self.settings.render_steps is not None or self._round_steps <= self._view_steps:
-            return int(primal_steps)
-        return max(1, -(-int(primal_steps) * self._view_steps // self._round_steps))
+        return self.optimisation.adjoint_steps(self._round_steps)
 
     def _end_round(self) -> None:
         """Close the current round, keeping its number of views (the pace's next round counts them)."""

@@ -369,7 +369,7 @@ class Gradients:
         self.last_gradient_source = None
         self.chain = None  # the gradient chain (module docstring): a StochasticIteration
         self.chain_sampler = None
-        self._follows, self._followed = None, 0  # the primal iteration the chain follows, and its steps followed
+        self._follows = None  # the primal iteration the chain is in step with
         self._chain_materials = None  # the materials the chain steps with (Solve.materials)
         self._w = self._w_of = None  # the latest w (_weight), and the chain state and primal iteration it is of
         # The round's materials (_round_materials), whose, and the derivative passes that have used them.
@@ -414,12 +414,11 @@ class Gradients:
                 # warm-started from its own iterate, carried to the new materials as the primal is
                 start = None if self.chain is None else it.warm_start(self.chain.current, self._chain_materials)
                 self.chain = it.make_iteration(start)
-                self._follows, self._followed, self._chain_materials = primal, 0, it.materials()
-            steps = it.chain_steps(primal.iterations - self._followed)
-            self._followed = primal.iterations
-            if steps > 0:
+                self._follows, self._chain_materials = primal, it.materials()
+            missing = primal.iterations - self.chain.iterations
+            if missing > 0:
                 with dr.suspend_grad():
-                    self.chain.step(self.follower(), self.chain_sampler, steps)
+                    self.chain.step(self.follower(), self.chain_sampler, missing)
         except GeneratorError as e:
             # A finite sequence (pi_powers) cannot reach the chain's offset: say why it is needed.
             self.chain_sampler = None

@@ -31,13 +31,8 @@ numbers): :data:`LINES_PER_SAMPLE`. The rule:
   for the render's own film and samples per pixel and the ``K`` views of
   the previous round (their summed loss has ``K`` times the samples), so
   that ``Lambda = k S``;
-* ``adjoint_steps``: ``max(1, ceil(ADJOINT_SHARE x s_1))``, ``s_1`` the
-  render steps of one view of the round (``K = 1``), whatever its views;
-  the gradient chain's steps follow ``s_1`` too (``Solve.chain_steps``):
-  their noise multiplies the gradient (``mu`` is linear in the summed
-  source, ``w`` multiplies an ``mu`` that near the optimum is noise), so
-  its relative share does not grow with K, as the primal's does once the
-  K views' pixel noise has fallen;
+* ``adjoint_steps``: ``max(1, ceil(ADJOINT_SHARE x render_steps))`` of the
+  round (its noise comes second, above);
 * ``patches``: the film's pixels over :data:`PIXELS_PER_PATCH`, clamped to
   ``[PATCHES_MIN, DEFAULT_PATCHES]``: the noise of a gradient summed over
   many patches does not depend on their number (a patch's variance grows
@@ -138,8 +133,7 @@ class OptimisationPace:
 
     @staticmethod
     def adjoint_steps(render_steps: int) -> int:
-        """The adjoint steps of a derivative pass of a round whose one view
-        takes ``render_steps`` primal steps (``K = 1``: module docstring)."""
+        """The adjoint steps of a derivative pass of a round of ``render_steps`` primal steps."""
         return max(1, math.ceil(ADJOINT_SHARE * int(render_steps)))
 
     def as_dict(self) -> dict:
