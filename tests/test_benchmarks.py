@@ -40,6 +40,7 @@ TABLE = {
     "bench_step": "SI pace s",
     "bench_surface": "time to 2%: prb / ours",
     "bench_views": "    2 ",
+    "bench_walls_gradient": "SI pace's spread over prb's",
 }
 
 

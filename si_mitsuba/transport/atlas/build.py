@@ -625,16 +625,23 @@ def material_arrays(
     (the same means, refreshed with the materials, summed in float64)."""
     rho, le = dr.zeros(mi.Color3f, atlas.count), dr.zeros(mi.Color3f, atlas.count)
     kept = {"rho": [], "le": []}  # the patches that keep the atlas's rho, and Le (only_differentiated)
+    differentiated = {}  # has_gradients by object (shapes share BSDFs): mi.traverse is slow
+
+    def has(obj) -> bool:
+        if id(obj) not in differentiated:
+            differentiated[id(obj)] = has_gradients(obj)
+        return differentiated[id(obj)]
+
     for rec, e in zip(atlas.shapes, atlas_entries(scene, atlas)):
         bsdf, emitter = e.shape.bsdf(), e.shape.emitter()
         if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None
         if only_differentiated and rec.count:
             whole = np.arange(rec.first, rec.first + len(rec.layers) * rec.count, dtype=np.uint32)
-            if bsdf is not None and not has_gradients(bsdf):
+            if bsdf is not None and not has(bsdf):
                 kept["rho"].append(whole)
                 bsdf = None
-            if emitter is not None and not has_gradients(emitter):
+            if emitter is not None and not has(emitter):
                 kept["le"].append(whole)
                 emitter = None
         for k in range(len(rec.layers)):

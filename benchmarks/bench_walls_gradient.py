@@ -1,0 +1,80 @@
+"""The gradient at the truth in the inverse study's walls case (one view,
+its quick scale: the Cornell box at 64^2, 4 spp, the image MSE against the
+study's ``path`` target), ``prb`` (``max_depth`` -1) against stochastic
+iteration at the optimisation pace: over ``--steps`` optimiser-like steps
+(the 9 wall reflectances set to the truth times ``1 +- 1e-4`` in turn, so
+that every step is a change of the parameters, a new round and a restart
+of the mean, as in an optimisation; ``seed`` and ``seed_grad`` new each
+step), per method the spread (standard deviation over the steps) and the
+mean of each of the 9 derivatives, and the mean's distance from zero in
+its standard errors (``z``). The spread is the gradient's noise per
+optimiser step; a mean far from zero at the truth is a bias of the
+gradient (prb's too: the target is itself a finite-sample image), which
+moves the optimum the optimiser settles at.
+
+    python benchmarks/bench_walls_gradient.py [--steps 60] [--tiny]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+import si_mitsuba  # noqa: F401  (libLLVM, variant)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments import inverse as inv  # noqa: E402
+
+
+def gradients(method: str, sc, case, ref, steps: int) -> np.ndarray:
+    """``(steps, 9)``: the derivatives of the image MSE at the truth, one row a step."""
+    scene = case.scene(sc)
+    params = mi.traverse(scene)
+    integrator = mi.load_dict(inv.integrator_dict(method, sc, None, "nee"))
+    truth = {k: mi.Color3f(params[k]) for k in case.keys}
+    rows = []
+    for i in range(steps + 1):  # the first step (the atlas, JIT compilation) left out
+        for k in case.keys:
+            params[k] = truth[k] * (1 + (1e-4 if i % 2 else -1e-4))
+            dr.enable_grad(params[k])
+        params.update()
+        image = mi.render(scene, params, integrator=integrator, spp=sc.spp, seed=i, seed_grad=inv.GRAD_SEED + i)
+        dr.backward(dr.mean(dr.square(image - ref), axis=None))
+        if i:
+            rows.append(np.concatenate([np.asarray(dr.grad(params[k]), np.float64).ravel() for k in case.keys]))
+    return np.array(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--tiny", action="store_true", help="8 px, a 16 spp target, 3 steps (the test suite's run)")
+    args = ap.parse_args()
+    sc = inv.QUICK
+    if args.tiny:
+        sc, args.steps = dataclasses.replace(sc, res=8, target_spp=16), 3
+    case = inv.cases(sc)[0]
+    target = inv._target_piece(sc, case)("target", None)
+    ref = mi.TensorXf(np.asarray(target["images"][0], np.float32))
+    g = {m: gradients(m, sc, case, ref, args.steps) for m in ("prb", "si")}
+    print(f"walls case, {sc.res}^2, {sc.spp} spp, gradient at the truth over {args.steps} steps")
+    print(f"{'':>10} {'rms spread':>11} {'rms mean':>10} {'max |z|':>8}  mean / spread per derivative")
+    for m, rows in g.items():
+        mean, sd = rows.mean(axis=0), rows.std(axis=0, ddof=1)
+        z = mean / np.maximum(sd / np.sqrt(len(rows)), np.finfo(float).tiny)
+        name = "prb" if m == "prb" else "SI pace"
+        rms_sd, rms_mean, worst = np.sqrt(np.mean(sd**2)), np.sqrt(np.mean(mean**2)), np.max(np.abs(z))
+        ratios = " ".join(f"{a:+.2f}" for a in mean / np.maximum(sd, np.finfo(float).tiny))
+        print(f"{name:>10} {rms_sd:>11.3e} {rms_mean:>10.3e} {worst:>8.1f}  {ratios}")
+    spread = {m: np.sqrt(np.mean(rows.std(axis=0, ddof=1) ** 2)) for m, rows in g.items()}
+    print(f"SI pace's spread over prb's: {spread['si'] / spread['prb']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
