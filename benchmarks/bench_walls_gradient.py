@@ -29,7 +29,7 @@ import numpy as np
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments import inverse as inv  # noqa: E402
+from experiments import inverse as inv
 
 
 def gradients(method: str, sc, case, ref, steps: int) -> np.ndarray:
