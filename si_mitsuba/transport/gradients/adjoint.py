@@ -564,14 +564,20 @@ class Gradients:
         # rho's part of the emission (the first shot) is in w already.
         second = dr.sum(mu * (rho * w + le) if reflectance else mu * le, axis=None)
         dr.set_grad(second, 1.0)
+        self._passes += 1
+        if self._passes >= self.solve.round_size:
+            # The round's last pass: one traversal with the default flags clears every graph its passes kept
+            # (the spent images', this one's, the materials'), whose gradients are spent (zero) but this one's.
+            dr.enqueue(dr.ADMode.Backward, second, *spent, *self._spent, *(self._round_mats or ()))
+            dr.traverse(dr.ADMode.Backward)
+            self._round_mats = self._materials_of = None
+            self._spent = []
+            return
         # The edges stay: the round's materials (_round_materials) carry the next view's passes too. The
         # spent graphs (their gradients zero now) are cleared with the materials' when the round's passes end.
         dr.enqueue(dr.ADMode.Backward, second)
         dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
         self._spent.extend(spent)
-        self._passes += 1
-        if self._passes >= self.solve.round_size:  # every view of the round has had its pass
-            self.drop_round_materials()
 
     def _view_adjoint(self, view) -> LinearIteration:
         """The adjoint iterate of ``view`` (a Sensor or a surface objective's key)."""
