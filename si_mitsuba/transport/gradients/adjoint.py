@@ -485,9 +485,9 @@ class Gradients:
         """:meth:`_materials` once a round (``Solve.rounds``) of unchanged
         materials (the same primal iteration and operator): the derivative
         passes of the round's views all record their gradients through the
-        same AD graph, whose edges their traversals keep until
-        :meth:`drop_round_materials` (after as many passes as the round has
-        views, or when another round or a forward pass comes)."""
+        same AD graph, whose edges their traversals keep until the pass that
+        completes the round (as many passes as it has views) clears them, or
+        :meth:`drop_round_materials` does (another round, a forward pass, a reset)."""
         key = (self.solve.rounds, self.solve.iteration, self.solve.operator)
         cached = self._materials_of
         if cached is None or cached[0] != key[0] or cached[1] is not key[1] or cached[2] is not key[2]:
