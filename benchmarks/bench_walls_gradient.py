@@ -10,9 +10,13 @@ mean of each of the 9 derivatives, and the mean's distance from zero in
 its standard errors (``z``). The spread is the gradient's noise per
 optimiser step; a mean far from zero at the truth is a bias of the
 gradient (prb's too: the target is itself a finite-sample image), which
-moves the optimum the optimiser settles at.
+moves the optimum the optimiser settles at. With ``--race``, also the
+study's own runs of the case (``experiments.inverse``'s run pieces, not
+stored: ``prb`` and the pace, 150 Adam steps at the quick scale), each's
+seconds a step, the step from which its parameter error stays below 2 %
+and the time to it (``inverse.time_to``), and its final error.
 
-    python benchmarks/bench_walls_gradient.py [--steps 60] [--tiny]
+    python benchmarks/bench_walls_gradient.py [--steps 60] [--race] [--tiny]
 """
 
 from __future__ import annotations
@@ -54,11 +58,12 @@ def gradients(method: str, sc, case, ref, steps: int) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--tiny", action="store_true", help="8 px, a 16 spp target, 3 steps (the test suite's run)")
+    ap.add_argument("--race", action="store_true", help="also the study's runs of the case: time to 2 %%")
+    ap.add_argument("--tiny", action="store_true", help="8 px, a 16 spp target, 3 steps, a race of 3 (the suite's)")
     args = ap.parse_args()
     sc = inv.QUICK
     if args.tiny:
-        sc, args.steps = dataclasses.replace(sc, res=8, target_spp=16), 3
+        sc, args.steps, args.race = dataclasses.replace(sc, res=8, target_spp=16, iterations=3), 3, True
     case = inv.cases(sc)[0]
     target = inv._target_piece(sc, case)("target", None)
     ref = mi.TensorXf(np.asarray(target["images"][0], np.float32))
@@ -74,6 +79,19 @@ def main() -> None:
         print(f"{name:>10} {rms_sd:>11.3e} {rms_mean:>10.3e} {worst:>8.1f}  {ratios}")
     spread = {m: np.sqrt(np.mean(rows.std(axis=0, ddof=1) ** 2)) for m, rows in g.items()}
     print(f"SI pace's spread over prb's: {spread['si'] / spread['prb']:.2f}")
+    if args.race:
+        race(sc, case, target)
+
+
+def race(sc, case, target) -> None:
+    """The study's runs of the case, ``prb`` and the pace, in this process (:func:`inv._run_piece`)."""
+    print(f"the walls case's runs ({sc.iterations} Adam steps): time to {inv.THRESHOLD:.0%}")
+    print(f"{'':>10} {'s a step':>9} {'stays below from step':>22} {'after s':>8} {'final error':>12}")
+    for name, method in (("prb", "prb"), ("SI pace", "si")):
+        run = inv._run_piece(sc, case, target, method, None, "nee" if method == "si" else None)(name, None)
+        seconds, step = inv.time_to(inv.THRESHOLD, run)
+        per = float(np.mean(run["step_seconds"][1:])) if len(run["step_seconds"]) > 1 else float("nan")
+        print(f"{name:>10} {per:>9.4f} {str(step):>22} {seconds:>8.2f} {run['param_error'][-1]:>12.2%}")
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ TABLE = {
     "bench_step": "SI pace s",
     "bench_surface": "time to 2%: prb / ours",
     "bench_views": "    2 ",
-    "bench_walls_gradient": "SI pace's spread over prb's",
+    "bench_walls_gradient": "stays below from step",
 }
 
 
