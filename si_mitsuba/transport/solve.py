@@ -28,7 +28,7 @@ from .atlas.build import layers_unchanged, refresh_materials
 from .delta import GLOSSY, MIXED
 from .display.displays import Display, MediaView, display_named
 from .gradients.pace import SURFACE_STEPS, OptimisationPace
-from .iteration.start import coarse_start, start_radiance
+from .iteration.start import coarse_start, rescaled_start, start_radiance
 from .iteration.stochastic import StochasticIteration
 from .lines import SceneLink, view_key
 from .live import DELTA, GEOMETRY, MEDIA, SceneWatch
@@ -56,6 +56,7 @@ class Solve:
         # The sensors rendered since the last render that stepped: the views of one round share its step;
         # the primal steps the round's first view took (the optimisation pace's adjoint steps follow them).
         self._round, self._round_steps, self._last_views = None, 1, 1
+        self.rounds = 0  # the rounds begun so far (a round's derivative passes share what is computed once a round)
         # The coarse start of a scene with a medium, with the operator it belongs to (_media_start).
         self._coarse = None
         self.settings.check_scene(scene)  # the atlas's size, before building it
@@ -126,12 +127,27 @@ class Solve:
         if self.volume is not None or changes & {GEOMETRY, MEDIA} or not layers_unchanged(scene, self.atlas):
             self._build(scene)
             return
+        before = self.materials()
         refresh_materials(scene, self.atlas, first_shot=True, delta_changed=DELTA in changes)
         self.operator = operator_for(scene, self.atlas, self.settings)
-        # A warm start from the current iterate, unless a reset asked for the start setting's.
+        # A warm start from the current iterate carried to the new materials, unless a reset asked for the
+        # start setting's.
         self._warm, self._start_pending = not self._start_pending, False
-        self.iteration = self._new_iteration(scene, self.iteration.current if self._warm else None)
+        self.iteration = self._new_iteration(
+            scene, self.warm_start(self.iteration.current, before) if self._warm else None
+        )
         self.watch.mark()
+
+    def materials(self) -> tuple:
+        """``(rho, emission)`` of the patches now (the atlas's ``rho`` and the
+        operator's emission): what an iterate is of, for :meth:`warm_start`."""
+        return self.atlas.rho, self.operator.emission()
+
+    def warm_start(self, current: mi.Color3f, before: tuple) -> mi.Color3f:
+        """``current``, an iterate of the patches' materials ``before``
+        (:meth:`materials`), carried to the materials now
+        (:func:`~si_mitsuba.transport.iteration.start.rescaled_start`)."""
+        return rescaled_start(current, *before, *self.materials())
 
     def _begin_optimisation(self, scene) -> bool:
         """Where a parameter has got gradients since the build (and the user
@@ -171,15 +187,18 @@ class Solve:
             self._round.add(key)
             return 0
         self._end_round()
-        self._round = {key}
+        self._round, self.rounds = {key}, self.rounds + 1
+        if self.gradients is not None:  # the last round's materials and their kept edges go (a view without a pass)
+            self.gradients.drop_round_materials()
         steps = self.settings.render_steps
         if steps is None:  # the optimisation pace (resolved settings leave it unset only then)
             if isinstance(view, mi.Sensor):
-                size = view.film().crop_size()
+                pixels = int(view.film().crop_size()[0]) * int(view.film().crop_size()[1])
                 # the round's camera samples: this view's, times the views of the round before (a loop over
                 # K sensors renders them all every optimiser step; the first round counts one)
-                samples = (int(spp) if spp else int(view.sampler().sample_count())) * self._last_views
-                steps = self.optimisation.render_steps(int(size[0]) * int(size[1]), samples, self.settings.line_budget)
+                samples = int(spp) if spp else int(view.sampler().sample_count())
+                pace, budget = self.optimisation, self.settings.line_budget
+                steps = pace.render_steps(pixels, samples * self._last_views, budget)
             else:
                 steps = SURFACE_STEPS
         self._round_steps = steps
