@@ -82,19 +82,34 @@ def scene_files(root: Path, only: str | None):
                 yield path
 
 
+def film_size(text: str, name: str):
+    """``(match, value)`` of the film's ``<integer name="width|height">``:
+    its value, or that of the ``<default>`` its ``$name`` refers to (as
+    ``scenes/cbox`` and ``matpreview`` give their size); None if neither is
+    a number."""
+    m = re.search(rf'<integer\s+name="{name}"\s+value="(\$?\w+)"', text)
+    if m is None:
+        return None
+    value = m.group(1)
+    if value.startswith("$"):
+        d = re.search(rf'<default\s+name="{value[1:]}"\s+value="(\d+)"', text)
+        value = d.group(1) if d else ""
+    return (m, int(value)) if value.isdigit() else None
+
+
 def small_film(text: str, res: int) -> str:
     """The scene's XML with its film at most ``res`` pixels on a side (the
-    aspect kept) and its integrator left to the caller."""
-    w = re.search(r'<integer\s+name="width"\s+value="(\d+)"', text)
-    h = re.search(r'<integer\s+name="height"\s+value="(\d+)"', text)
+    aspect kept; written as numbers where the scene gave ``$defaults``) and
+    its integrator left to the caller."""
+    w, h = film_size(text, "width"), film_size(text, "height")
     if not (w and h):
         return text
-    W, H = int(w.group(1)), int(h.group(1))
+    (wm, W), (_, H) = w, h
     scale = min(1.0, res / max(W, H))
     nw, nh = max(1, round(W * scale)), max(1, round(H * scale))
-    text = text[: w.start(1)] + str(nw) + text[w.end(1) :]
-    h = re.search(r'<integer\s+name="height"\s+value="(\d+)"', text)
-    return text[: h.start(1)] + str(nh) + text[h.end(1) :]
+    text = text[: wm.start(1)] + str(nw) + text[wm.end(1) :]
+    hm, _ = film_size(text, "height")
+    return text[: hm.start(1)] + str(nh) + text[hm.end(1) :]
 
 
 # A scene's own integrator elements (the key of its references leaves them out: the peer replaces them, so
@@ -111,11 +126,13 @@ def inlined(text: str, folder: Path) -> str:
     ``docs/scenes`` does, is seen by :func:`small_film`), their
     ``<default>`` elements moved to the top (a default holds from where it
     is declared); an include that cannot be read is left to Mitsuba."""
-    defaults = {}
+    defaults, top = {}, folder
 
     def body(text: str, folder: Path, depth: int) -> str:
         def child(match):
             file = folder / match.group(1)
+            if not file.is_file():  # (Mitsuba's resolver also looks beside the scene file itself)
+                file = top / match.group(1)
             if depth > 8 or not file.is_file():
                 return match.group(0)
             inner = file.read_text()
