@@ -6,6 +6,7 @@ furnace (every patch emits: no lamp) keeps the plain steps; the refusals."""
 
 from pathlib import Path
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.transport.operators.directions import RandomDirections
 from si_mitsuba.transport.operators.emitter_shot import EmitterShot, emitting_patches
+from si_mitsuba.transport.operators.protocol import lane_streams
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -117,3 +119,27 @@ def test_delta_surfaces_are_refused_by_name():
     integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "emitter_shot": True})
     with pytest.raises(TransportError, match="emitter_shot.*shadow rays stop at them"):
         integ.step(scene, 1)
+
+
+def test_the_lanes_streams_are_uncorrelated_lane_to_lane():
+    # The shot's (and shooting's) per-patch random numbers come from lane_streams: one PCG32 stream a lane,
+    # seeded from one value of the transport's sampler. Unhashed (state floor(u 2^32) for every lane,
+    # sequence i) some pairs of lanes were correlated across seeds up to 0.34 (lanes i and i + 23, ...),
+    # which correlated the patches' shadow rays of one step. Over 1000 seeds (fixed), every pair of 278
+    # lanes' values for each of the first five draws: correlation within 5.5 standard errors (the most of
+    # 38503 independent pairs exceeds 4.4 of them in a typical draw; 5.5 by chance: about 0.0015 pairs).
+    # Measured unhashed: 73-953 pairs a draw beyond 5 standard errors, the largest 21 of them.
+    lanes, seeds, draws = 278, 1000, 5
+    values = np.empty((seeds, draws, lanes))
+    for k, u in enumerate(np.random.default_rng(0).random(seeds)):
+        seed = mi.Float(float(u))
+        dr.make_opaque(seed)
+        rng = lane_streams(seed, lanes)
+        out = [rng.next_float32() for _ in range(draws)]
+        dr.eval(out)
+        values[k] = np.stack([np.asarray(v) for v in out])
+    assert 0.49 < values.mean() < 0.51
+    upper = np.triu_indices(lanes, 1)
+    for d in range(draws):
+        corr = np.corrcoef(values[:, d, :].T)[upper]
+        assert np.abs(corr).max() * np.sqrt(seeds) < 5.5, d

@@ -122,7 +122,17 @@ class BundleOperator(TransportOperator, Protocol):
 
 
 def lane_streams(u: mi.Float, count: int) -> mi.PCG32:
-    """``count`` PCG32 streams (stream ``i`` for lane ``i``) whose state is
-    ``floor(u 2^32)``, ``u`` one value of the transport's sampler: per-lane
-    random numbers that keep a step's randomization point one value wide."""
-    return mi.PCG32(count, mi.UInt64(mi.UInt32(dr.clip(mi.Float64(u) * 2.0**32, 0, 2.0**32 - 1))))
+    """``count`` PCG32 streams, one a lane, seeded from ``u`` (one value of
+    the transport's sampler, so that a step's randomization point stays one
+    value wide): with ``s = floor(u 2^32)`` lane ``i`` takes the state
+    ``tea64(s, i)`` and the sequence ``tea64(i, s)`` (TEA, as Mitsuba's
+    ``independent`` sampler scrambles its lanes' seeds).
+
+    Why hashed: PCG32 streams that share their state and differ only in
+    consecutive sequence numbers (``mi.PCG32(count, s)``) are correlated
+    lane to lane (correlations up to about 0.3 between some pairs of lanes'
+    values, e.g. lanes ``i`` and ``i + 23``), which leaves every lane's
+    expectation alone but correlates the patches' estimates of one step."""
+    s = mi.UInt32(dr.clip(mi.Float64(u) * 2.0**32, 0, 2.0**32 - 1))
+    lane = dr.arange(mi.UInt32, count)
+    return mi.PCG32(count, mi.sample_tea_64(s, lane), mi.sample_tea_64(lane, s))
