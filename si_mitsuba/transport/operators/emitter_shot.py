@@ -63,10 +63,23 @@ from ...errors import TransportError
 from .directions import RandomDirections, clamp_unit
 from .protocol import lane_streams
 
+RAY_SHARE = 1 / 16
+"""The shadow rays of a step, :func:`rays_per_patch`, as a share of the
+step's lines: ``k`` rays a patch, ``k = max(1, round(RAY_SHARE N_lines /
+P))``. One ray a patch is noisier than the lines where a step's lines are
+many per patch (each patch then meets the lamp along many lines); ``k``
+rays keep the shot's noise below the lines' at a fixed share of a step's
+cost."""
+
 LAMP_SHARE = 1 / 16
 """The largest share of the scene's patch area an emitting shape may have for
 its light to go by shadow rays (a lamp); a larger emitter is met by enough
 lines, and the shot would make its neighbours' estimates heavy-tailed."""
+
+
+def rays_per_patch(lines_per_step: int, patches: int) -> int:
+    """``k``, the shadow rays a patch a step (:data:`RAY_SHARE`)."""
+    return max(1, int(round(RAY_SHARE * lines_per_step / max(patches, 1))))
 
 
 def emitting_patches(atlas) -> np.ndarray:
@@ -104,7 +117,9 @@ class EmitterShot:
         self.link, self.offset = atlas.link, atlas.extent.offset
         emitters = emitting_patches(atlas)
         self.count = int(emitters.size)
-        self.index = dr.arange(mi.UInt32, atlas.count)
+        self.rays = rays_per_patch(directions.lines_per_step, atlas.count)
+        # Lane l of the shadow rays belongs to patch l // k (k consecutive lanes a patch).
+        self.index = dr.arange(mi.UInt32, atlas.count * self.rays) // self.rays
         if self.count == 0:
             return
         area = np.asarray(atlas.area64, np.float64)[emitters]
@@ -179,7 +194,10 @@ class EmitterShot:
         lines = inner.bundle(*inner.draw(sampler))
         out = inner.gain * inner.flux(L * self.keep, *lines)
         j, weight = self._rays(self._seed(sampler))
-        return out + self.atlas.rho * weight * dr.gather(mi.Color3f, L, j)
+        shot = weight * dr.gather(mi.Color3f, L, j)
+        if self.rays > 1:
+            shot = dr.block_sum(shot, self.rays)
+        return out + self.atlas.rho * shot
 
     def apply_transposed(self, mu: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         """``(T*)^T mu`` of one step (module docstring), without the environment's light."""
@@ -189,14 +207,17 @@ class EmitterShot:
         lines = inner.bundle(*inner.draw(sampler))
         out = inner.transposed_flux(inner.gain * mu, *lines) * self.keep
         j, weight = self._rays(self._seed(sampler))
-        dr.scatter_reduce(dr.ReduceOp.Add, out, self.atlas.rho * weight * mu, j)
+        source = self.atlas.rho * mu
+        if self.rays > 1:
+            source = dr.gather(mi.Color3f, source, self.index)
+        dr.scatter_reduce(dr.ReduceOp.Add, out, weight * source, j)
         return out
 
     def _rays(self, seed: mi.Float):
-        """``(j, A_j G V / (pi p_j))`` per patch: its emitter and the shadow ray's weight
-        (``V``: the ray's first hit lies at the lamp's point)."""
+        """``(j, A_j G V / (pi p_j k))`` per lane (``k`` lanes a patch): its emitter and the
+        shadow ray's weight (``V``: the ray's first hit lies at the lamp's point)."""
         atlas = self.atlas
-        rng = lane_streams(seed, atlas.count)
+        rng = lane_streams(seed, dr.width(self.index))
         pick = clamp_unit(rng.next_float32())
         k = dr.binary_search(0, self.count - 1, lambda m: dr.gather(mi.Float, self.cdf, m) <= pick)
         k = mi.UInt32(dr.minimum(k, self.count - 1))
@@ -219,6 +240,6 @@ class EmitterShot:
         ray.maxt = dist + 4 * self.offset
         pi = self.scene.ray_intersect_preliminary(ray, active=sees)
         sees &= pi.is_valid() & (dr.abs(pi.t - dist) <= 4 * self.offset + 1e-4 * dist)
-        area_over_p = dr.gather(mi.Float, self.area_over_p, k)
+        area_over_p = dr.gather(mi.Float, self.area_over_p, k) / self.rays
         weight = dr.select(sees, area_over_p * cos_x * cos_y / dr.maximum(r2, 1e-30) * dr.inv_pi, 0.0)
         return j, weight
