@@ -15,6 +15,10 @@ the bias check beside it: the relative L1 between the two configurations'
 seed means at the last checkpoint over what their noise alone gives
 (``sqrt(e_shot^2 + e_lines^2) / sqrt(2)``, in the same normal model): about 1
 when both have the same expectation, well above 1 when one is biased.
+With ``--reference-seconds T`` a reference run (the shot, seed 99, ``T``
+seconds of steps) gives the error against it too, start-up bias included
+(the reference's own noise, its pair estimate scaled by the square root of
+the step counts, is printed beside it).
 Steps per second and the error at equal steps (the equal-time error
 scaled by the square root of the step counts' ratio) give the per-step
 cost apart from the load on the machine.
@@ -72,7 +76,7 @@ SCENE_TABLE = {
 TINY = {"scenes": ["cornell"], "seconds": 0.4, "marks": [0.2, 0.4], "slice": 0.1, "patches": 256}
 
 
-def bench_scene(name, seconds, marks, slice_s, patches, log):
+def bench_scene(name, seconds, marks, slice_s, patches, log, reference_seconds=0.0):
     loader, budget = SCENE_TABLE[name]
     scene = loader()
     budget = patches or budget
@@ -89,6 +93,18 @@ def bench_scene(name, seconds, marks, slice_s, patches, log):
     emission = np.asarray(atlas.to_numpy(atlas.emission), np.float64).reshape(atlas.count, 3)
     keep = ~(emission > 0).any(axis=1)
     runs = run_interleaved(scene, integs, seconds, marks, lambda i: i.patch_radiance()[keep].copy(), slice_s)
+    ref = None
+    if reference_seconds > 0:
+        props = integrator_dict(patches=budget, sampler={"type": "pcg32", "seed": 99}, emitter_shot=True)
+        (r,) = run_interleaved(
+            scene,
+            [warm_integrator(props, scene)],
+            reference_seconds,
+            [reference_seconds],
+            lambda i: i.patch_radiance()[keep].copy(),
+            slice_s,
+        )
+        ref, ref_steps = r["values"][0], r["steps"]
     log(f"[{name}] {atlas.count} patches, lamp patches shot: {lamps}, pace {integs[0].pace}, seeds {list(SEEDS)}")
     result = {"patches": int(atlas.count), "lamp_patches": int(lamps), "marks": list(marks), "configs": {}}
     err = {}
@@ -98,8 +114,18 @@ def bench_scene(name, seconds, marks, slice_s, patches, log):
         rate = float(np.mean([r["steps"] / r["seconds"] for r in rs]))
         e = [patch_relative_l1(rs[0]["values"][k], rs[1]["values"][k], A[keep]) / np.sqrt(2) for k in range(len(marks))]
         at = [float(np.mean([r["at_steps"][k] for r in rs])) for k in range(len(marks))]
+        if ref is not None:
+            against = [
+                patch_relative_l1(0.5 * (rs[0]["values"][k] + rs[1]["values"][k]), ref, A[keep])
+                for k in range(len(marks))
+            ]
+            result["configs"][label] = {"error_against_reference_of_seed_mean": against}
+            log(
+                f"[{name}] {label:5s}: the two seeds' mean against the reference: "
+                + ", ".join(f"{100 * v:.2f} %" for v in against)
+            )
         err[label] = (e, at, rs)
-        result["configs"][label] = {"steps_per_s": rate, "steps": steps, "error": e, "at_steps": at}
+        result["configs"].setdefault(label, {}).update(steps_per_s=rate, steps=steps, error=e, at_steps=at)
         log(
             f"[{name}] {label:5s}: {rate:6.2f} steps/s; per-patch error "
             + ", ".join(f"{100 * v:.2f} % at {t:g} s ({s:.0f} steps)" for v, t, s in zip(e, marks, at))
@@ -112,6 +138,9 @@ def bench_scene(name, seconds, marks, slice_s, patches, log):
     mean_s = (rs_[0]["values"][-1] + rs_[1]["values"][-1]) / 2
     noise = float(np.sqrt(es[-1] ** 2 + el[-1] ** 2) / np.sqrt(2))
     bias = patch_relative_l1(mean_s, mean_l, A[keep]) / max(noise, 1e-30)
+    if ref is not None:
+        own = es[-1] * np.sqrt(as_[-1] / ref_steps)
+        log(f"[{name}] reference: {ref_steps} steps of the shot, its own noise about {100 * own:.2f} %")
     result.update(error_ratio_equal_time=ratio_t, error_ratio_equal_steps=ratio_s, step_cost_ratio=cost, bias=bias)
     log(
         f"[{name}] shot / lines: error at equal time "
@@ -130,6 +159,7 @@ def main(argv=None) -> int:
     ap.add_argument("--marks", nargs="*", type=float, default=[3.4, 6.0, 12.0], help="checkpoints (s)")
     ap.add_argument("--slice", type=float, default=0.25, help="interleaving slice in seconds (default 0.25)")
     ap.add_argument("--patches", type=int, default=None, help="patch budget (default: the scene's)")
+    ap.add_argument("--reference-seconds", type=float, default=0.0, help="a reference run of the shot (s)")
     ap.add_argument("--tiny", action="store_true", help="the Cornell box, 256 patches, 0.4 s (a check that it runs)")
     args = ap.parse_args(argv)
     if args.tiny:
@@ -141,7 +171,8 @@ def main(argv=None) -> int:
         flush=True,
     )
     for name in args.scenes:
-        bench_scene(name, args.seconds, marks, args.slice, args.patches, lambda m: print(m, flush=True))
+        log = lambda m: print(m, flush=True)
+        bench_scene(name, args.seconds, marks, args.slice, args.patches, log, args.reference_seconds)
     return 0
 
 

@@ -49,8 +49,15 @@ def test_the_lamp_is_shot_and_its_transpose_is_exact_step_by_step():
     n = integ.atlas.count
     x = mi.Color3f(rng.uniform(0.1, 1.0, (3, n)).astype(np.float32))
     mu = mi.Color3f(rng.uniform(0.1, 1.0, (3, n)).astype(np.float32))
+    assert op.with_directions(64).rays > op.rays  # more rays a patch where the lines are more a patch
     with integ.in_scene(scene):
         for seed in range(3):
+            many = op.with_directions(64)
+            a = float(np.sum(np.asarray(mu, np.float64) * np.asarray(many.apply(x, _sampler(seed)), np.float64)))
+            b = float(
+                np.sum(np.asarray(x, np.float64) * np.asarray(many.apply_transposed(mu, _sampler(seed)), np.float64))
+            )
+            assert a == pytest.approx(b, rel=1e-4), seed
             forward = op.apply(x, _sampler(seed))
             backward = op.apply_transposed(mu, _sampler(seed))
             a = float(np.sum(np.asarray(mu, np.float64) * np.asarray(forward, np.float64)))
@@ -143,3 +150,84 @@ def test_the_lanes_streams_are_uncorrelated_lane_to_lane():
     for d in range(draws):
         corr = np.corrcoef(values[:, d, :].T)[upper]
         assert np.abs(corr).max() * np.sqrt(seeds) < 5.5, d
+
+
+def _rooms_scene():
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from test_instances import _room_with_camera
+
+    return _room_with_camera(0.5)
+
+
+def test_on_instanced_rooms_the_shots_step_has_the_lines_expectation():
+    # Two instanced rooms with a sphere lamp each (tests/test_instances.py): the mean of 200 steps of the
+    # shot and of its own lines alone, applied to one fixed radiance, per shape (area means), within 4 of
+    # their standard errors (estimated from the same steps). Measured over 5000 steps: the rooms' walls
+    # -0.5 % (1.6 standard errors) and -0.03 %; the lamps' rows are the lines' own in both.
+    scene = _rooms_scene()
+    integ = _integrator(patches=256, lines=32, emitter_shot=True)
+    integ.step(scene, 40)
+    op = integ.operator
+    assert isinstance(op, EmitterShot) and op.count > 0
+    L = mi.Color3f(np.asarray(integ.patch_radiance(), np.float32).T)
+    A = integ.patch_areas()
+    steps = 200
+    sums = {k: [np.zeros((integ.atlas.count, 3)), np.zeros((integ.atlas.count, 3))] for k in ("shot", "lines")}
+    with integ.in_scene(scene):
+        for s in range(steps):
+            for key, o in (("shot", op), ("lines", op.bundles)):
+                y = np.asarray(o.apply(L, _sampler(100 + s)), np.float64).T
+                sums[key][0] += y
+                sums[key][1] += y * y
+    for rec in integ.atlas.shapes:
+        rows = slice(rec.first, rec.first + rec.total)
+        a = A[rows, None] / A[rows].sum()
+        per_step = {}
+        for key, (total, _) in sums.items():
+            per_step[key] = (a * total[rows] / steps).sum()
+        # the area mean's standard error from the per-patch variances (the patches' estimates of one step are
+        # independent given the lines only approximately, so also check against the steps' own spread below)
+        var = sum(((a**2) * (sq[rows] / steps - (t[rows] / steps) ** 2)).sum() / steps for t, sq in sums.values())
+        assert abs(per_step["shot"] - per_step["lines"]) <= 4 * np.sqrt(var) + 1e-12, rec.name
+
+
+def _operator(scene, **settings):
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 256, "lines": 16, "directions": 2, **settings})
+    integ.step(scene, 1)
+    return integ.operator
+
+
+def test_auto_takes_the_shot_where_it_applies_and_the_users_setting_wins():
+    from si_mitsuba.transport.operators.control import ControlVariate
+    from si_mitsuba.transport.settings import PAPER, IntegratorSettings
+
+    cornell = _cornell()
+    assert IntegratorSettings().emitter_shot == "auto"
+    assert isinstance(_operator(cornell), EmitterShot)  # the default: a lamp, directions, no delta surface
+    assert isinstance(_operator(cornell, emitter_shot="auto", control="none"), EmitterShot)
+    assert not isinstance(_operator(cornell, emitter_shot=False), EmitterShot)  # the user's choice
+    assert not isinstance(_operator(cornell, **PAPER), EmitterShot)  # the paper's iteration
+    assert not isinstance(_operator(cornell, control="optimal"), EmitterShot)  # a control variate asked for
+    assert not isinstance(_operator(cornell, display="smooth"), EmitterShot)  # reads the direct part apart
+    assert not isinstance(_operator(cornell, strategy="shooting"), EmitterShot)
+    # delta surfaces: off, not refused (an explicit True is: test_delta_surfaces_are_refused_by_name)
+    spheres = mi.load_file(str(SCENES / "cornell_spheres.xml"), resx=8, resy=8)
+    assert not isinstance(_operator(spheres), EmitterShot)
+    # a closed furnace (everything emits, no lamp) keeps its control variate
+    furnace = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.5")
+    assert isinstance(_operator(furnace), ControlVariate)
+    # an open scene lit by the environment alone: no lamp, no shot
+    T = mi.ScalarTransform4f
+    sky = mi.load_dict(
+        {
+            "type": "scene",
+            "sky": {"type": "constant"},
+            "floor": {"type": "rectangle", "to_world": T().scale(3.0)},
+            "box": {"type": "cube", "to_world": T().translate([0, 0, 0.5]).scale(0.5)},
+        }
+    )
+    assert not isinstance(_operator(sky), EmitterShot)
+    with pytest.raises(ParameterError, match="emitter_shot.*'auto'"):
+        IntegratorSettings(emitter_shot="sometimes")

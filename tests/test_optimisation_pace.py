@@ -105,7 +105,7 @@ def test_an_optimisation_takes_the_pace_and_the_user_settings_win():
     assert solve.optimisation == OptimisationPace(1024)
     assert (solve.settings.patches, solve.settings.line_budget) == (PATCHES_MIN, LINE_BUDGET_MIN)
     assert integ.settings.patches is None  # the user's settings keep what was asked
-    assert solve.settings.emitter_shot is False  # the first shot of area lights stays the user's choice
+    assert solve.settings.emitter_shot == "auto"  # the first shot of area lights: the operator decides (auto)
     lines, directions = integ.pace["lines"], integ.pace["directions"]
     assert directions == round(LINE_BUDGET_MIN / lines**2)  # the pace rule fills the pace's budget
     assert integ.iterations == 1 and solve.adjoint_steps == 1  # 8 x 1024 x 4 / 24576 = 1.3 -> 1 step

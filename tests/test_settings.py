@@ -70,7 +70,7 @@ def test_defaults_and_one_list_of_fields():
         "render_steps": None,
         "adjoint_steps": None,
         "control": "auto",
-        "emitter_shot": False,
+        "emitter_shot": "auto",
     }
     # unset (None): the plain defaults, or an optimisation's pace (test_optimisation_pace.py)
     plain = s.resolved()

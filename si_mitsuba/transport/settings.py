@@ -86,7 +86,7 @@ class IntegratorSettings:
     render_steps: int | None = None
     adjoint_steps: int | None = None
     control: str = "auto"
-    emitter_shot: bool = False
+    emitter_shot: bool | str = "auto"
     gather: dataclasses.InitVar[bool | str | None] = None
 
     def __post_init__(self, gather):
@@ -113,14 +113,16 @@ class IntegratorSettings:
             "render_steps": _maybe_int(self.render_steps, "render_steps", 0),
             "adjoint_steps": _maybe_int(self.adjoint_steps, "adjoint_steps", 1),
             "control": check_choice(self.control, _name("control"), CONTROLS),
-            "emitter_shot": check_bool(self.emitter_shot, _name("emitter_shot")),
+            "emitter_shot": check_emitter_shot(self.emitter_shot, _name("emitter_shot")),
         }
-        if values["emitter_shot"] and (values["strategy"] != "directions" or values["control"] not in ("none", "auto")):
+        if values["emitter_shot"] is True and (
+            values["strategy"] != "directions" or values["control"] not in ("none", "auto")
+        ):
             raise ParameterError(
                 f"{_name('emitter_shot')} (the first shot of area lights) needs strategy 'directions' and control "
                 f"'none' or 'auto', got strategy {values['strategy']!r}, control {values['control']!r}"
             )
-        if values["emitter_shot"] and display_named(values["display"]).needs_direct:
+        if values["emitter_shot"] is True and display_named(values["display"]).needs_direct:
             raise ParameterError(
                 f"{_name('emitter_shot')} (the first shot of area lights) does not carry the direct part apart that "
                 f"display {values['display']!r} reads; use display 'nee'"
@@ -228,6 +230,11 @@ class IntegratorSettings:
         return self.start == "emission" and self.burn_in == 0 and self.control == "none"
 
     @property
+    def reads_direct(self) -> bool:
+        """Whether the display reads the direct part of the solution apart (``smooth``)."""
+        return display_named(self.display).needs_direct
+
+    @property
     def casts_bundles(self) -> bool:
         """Whether a step casts line bundles (``directions``, ``combined``)."""
         return self.strategy in _BUNDLE_STRATEGIES
@@ -303,9 +310,10 @@ DEFAULT_ADJOINT_STEPS = 16
 """A derivative pass's steps where no optimisation pace picks them (``adjoint_steps`` unset)."""
 
 
-PAPER = {"start": "emission", "burn_in": 0, "control": "none"}
+PAPER = {"start": "emission", "burn_in": 0, "control": "none", "emitter_shot": False}
 """The settings of the paper's iteration (``L_0 = Le``, every iterate in the
-mean, the plain operator); the studies that reproduce the paper's figures pin them."""
+mean, the plain operator: no control variate, no first shot of area lights);
+the studies that reproduce the paper's figures pin them."""
 
 
 def check_display(display, gather=None) -> str:
@@ -327,6 +335,17 @@ def check_display(display, gather=None) -> str:
 def _maybe_int(value, field: str, lo: int) -> int | None:
     """None (the rule picks it), or :func:`~si_mitsuba.checks.check_int` of the parameter ``field``."""
     return None if value is None else check_int(value, _name(field), lo)
+
+
+def check_emitter_shot(value, name: str) -> bool | str:
+    """``emitter_shot``: a boolean (as :func:`~si_mitsuba.checks.check_bool`)
+    or the string ``"auto"`` exactly: on where it applies
+    (:func:`~si_mitsuba.transport.operators.build.resolve_emitter_shot`)."""
+    if isinstance(value, str) and value == "auto":
+        return value
+    if isinstance(value, str) and value not in ("true", "false"):
+        raise ParameterError(f"{name} must be a boolean (true or false) or 'auto', got {value!r}")
+    return check_bool(value, name)
 
 
 def check_burn_in(value, name: str) -> int | str:

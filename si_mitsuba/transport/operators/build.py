@@ -23,7 +23,7 @@ from .combined import Combined
 from .control import ControlVariate
 from .directions import DEFAULT_LINE_BUDGET, DeltaDirections, RandomDirections, scene_pace
 from .directions import values_per_step as bundle_values
-from .emitter_shot import EmitterShot
+from .emitter_shot import EmitterShot, emitting_patches
 from .media import DEFAULT_MEDIA_DIRECTIONS, MediaTransport
 from .protocol import TransportOperator
 from .shooting import CONTRACTION_RAYS, DEFAULT_BOUND, STIFF_CONTRACTION, Shooting, contraction
@@ -49,6 +49,28 @@ def resolve_control(control: str, strategy: str, atlas: PatchAtlas, volume) -> s
         return control
     applies = strategy == "directions" and volume is None and atlas.delta is None
     return "optimal" if applies else "none"
+
+
+def resolve_emitter_shot(settings, atlas: PatchAtlas, volume) -> bool:
+    """Whether the ``settings``' operator on ``atlas`` (and ``volume``) takes
+    the first shot of area lights: ``emitter_shot`` itself where it is a
+    boolean (the user's choice, refused by :func:`make_operator` where it
+    cannot apply); ``auto``: on where it applies, that is strategy
+    ``directions``, control ``none`` or ``auto``, a display that does not
+    read the direct part apart, no medium, no delta or glossy surface, and
+    lamps (emitting shapes within
+    :data:`~si_mitsuba.transport.operators.emitter_shot.LAMP_SHARE`) in the
+    atlas; else off."""
+    if settings.emitter_shot != "auto":
+        return bool(settings.emitter_shot)
+    return (
+        settings.strategy == "directions"
+        and settings.control in ("none", "auto")
+        and not settings.reads_direct
+        and volume is None
+        and atlas.delta is None
+        and emitting_patches(atlas).size > 0
+    )
 
 
 def make_operator(
@@ -190,7 +212,7 @@ def operator_for(scene: mi.Scene, atlas: PatchAtlas, settings, volume: VolumeEle
         media_directions=settings.media_directions,
         line_budget=settings.line_budget,
         control=settings.control,
-        emitter_shot=settings.emitter_shot,
+        emitter_shot=resolve_emitter_shot(settings, atlas, volume),
     )
     if volume is not None:  # the first shot through the medium is the operator's
         check_solvable(scene, atlas, operator.emission(), volume)
@@ -204,7 +226,7 @@ def values_per_step(settings) -> int:
     exactly once built (``values_per_step``)."""
     bundles = bundle_values(2 if settings.directions is None else settings.directions, settings.offset)
     if settings.strategy == "directions":
-        return bundles + (1 if settings.emitter_shot else 0)  # the shot's seed
+        return bundles + (0 if settings.emitter_shot is False else 1)  # the shot's seed (auto: the most)
     if settings.strategy == "shooting":
         return Shooting.values_per_step
     return 1 + max(bundles, Shooting.values_per_step)
