@@ -91,10 +91,11 @@ class StochasticIterationIntegrator(mi.SamplingIntegrator):
          with strategy ``directions`` in a scene without a medium or delta surfaces, else ``none``.
          (Default: ``auto``)
      * - emitter_shot
-       - |bool|
-       - The first shot of area lights: the emitting patches' light carried by one shadow ray a patch every
-         step instead of by the lines (unbiased; design 5.4.2; ``directions`` without a control variate,
-         delta surfaces or media). (Default: |false|)
+       - |bool| or |string|
+       - The first shot of area lights: the lamps' light carried by shadow rays from every patch every step
+         instead of by the lines (unbiased; design 5.4.2; ``directions`` without a control variate, delta
+         surfaces or media). ``auto``: on where it applies (and the scene has lamps), else off; |true| or
+         |false|: the user's choice. (Default: ``auto``)
      * - (nested sampler)
        - |sampler|
        - The transport's sequence, seeded once. (Default: ``pcg32``, else ``independent``)
