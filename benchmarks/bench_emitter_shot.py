@@ -1,7 +1,9 @@
 """The first shot of area lights (``emitter_shot``, docs/design.md 5.4.2)
 against the lines alone, at equal wall time, in one run.
 
-Per scene, integrators with and without the shot (the defaults otherwise;
+Per scene, integrators with and without the shot (``emitter_shot`` true
+and false, the defaults otherwise, so that "lines" is the previous default:
+with the control variate where ``auto`` keeps it, the closed room;
 the transport sampler ``pcg32``, two seeds each) run INTERLEAVED in slices
 of wall time (:func:`~si_mitsuba.study.equal_time.run_interleaved`, steps
 timed between ``dr.sync_thread()`` calls), and their patch radiance is read
@@ -23,7 +25,7 @@ Steps per second and the error at equal steps (the equal-time error
 scaled by the square root of the step counts' ratio) give the per-step
 cost apart from the load on the machine.
 
-    .venv/bin/python benchmarks/bench_emitter_shot.py                       # cornell, sierpinski, open; 12 s
+    .venv/bin/python benchmarks/bench_emitter_shot.py   # cornell, sierpinski, closed_room, open; 12 s
     .venv/bin/python benchmarks/bench_emitter_shot.py --scenes cornell --seconds 15 --marks 3.4 6 12 15
     .venv/bin/python benchmarks/bench_emitter_shot.py --tiny                # a check that it runs
 """
@@ -71,6 +73,7 @@ def _open_scene():
 SCENE_TABLE = {
     "cornell": (lambda: mi.load_file(str(SCENES / "cornell_box.xml")), 4608),
     "sierpinski": (lambda: mi.load_file(str(SCENES / "sierpinski.xml"), transport="pcg32"), 4096),
+    "closed_room": (lambda: mi.load_file(str(SCENES / "closed_room.xml")), 4096),
     "open": (_open_scene, 1024),
 }
 TINY = {"scenes": ["cornell"], "seconds": 0.4, "marks": [0.2, 0.4], "slice": 0.1, "patches": 256}

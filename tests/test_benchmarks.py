@@ -25,6 +25,7 @@ TABLE = {
     "bench_dense_meshes": "grouped / per triangle: patches",
     "bench_display": "[direct] one step with the direct-part accumulator",
     "bench_display_limits": "solution",
+    "bench_emitter_shot": "shot / lines: error at equal time",
     "bench_glossy": "| cornell-sheen |",
     "bench_generators": "pcg32",
     "bench_gradient_gap": "gather",
