@@ -239,6 +239,10 @@ def test_gradient_of_a_shape_in_a_group_matches_central_differences_of_path():
             "lines": 32,
             "directions": 6,
             "adjoint_steps": 100,
+            # The lines alone (the measurements above): the first shot of area lights (auto: on here) picks
+            # each ray's lamp by power, three in four from the near room to the far room's lamp, and its
+            # gradient's spread a seed is 3.8-4.8 % here (mean +0.9 % +- 0.8 % over 24 seeds: design 5.4.2).
+            "emitter_shot": False,
             "sampler": {"type": "independent", "seed": 0},
         }
     )
