@@ -74,6 +74,18 @@ many per patch (each patch then meets the lamp along many lines); ``k``
 rays keep the shot's noise below the lines' at a fixed share of a step's
 cost."""
 
+MAX_LAMPS = 32
+"""The most lamp shapes a patch chooses between by what it sees
+(:meth:`EmitterShot.lamp_choice`); with more, every patch chooses by power."""
+
+PROBES = 8
+"""Probe rays a patch and lamp shape that estimate what the patch sees of the lamp (:meth:`EmitterShot.lamp_choice`)."""
+
+DEFENSIVE = 1 / 4
+"""The share of a patch's lamp choice kept by power alone (``beta``), so that
+every lamp a patch might see keeps a probability of at least ``beta`` times
+its share of the power (:meth:`EmitterShot.lamp_choice`)."""
+
 LAMP_SHARE = 1 / 16
 """The largest share of the scene's patch area an emitting shape may have for
 its light to go by shadow rays (a lamp); a larger emitter is met by enough
@@ -132,6 +144,20 @@ class EmitterShot:
         cdf[-1] = 1.0
         self.emitters = mi.UInt32(emitters)
         self.cdf = mi.Float(cdf.astype(np.float32))
+        # The lamp shapes (emitters are sorted by patch, so each shape's are contiguous): their
+        # emitters' range [first, last] and cumulative power [lo, hi) in the global CDF.
+        shape_of = np.zeros(self.count, np.int64)
+        for n, rec in enumerate(atlas.shapes):
+            shape_of[(emitters >= rec.first) & (emitters < rec.first + rec.total)] = n
+        starts = np.flatnonzero(np.r_[True, shape_of[1:] != shape_of[:-1]])
+        ends = np.r_[starts[1:], self.count] - 1
+        self.lamps = int(starts.size)
+        lo = np.r_[0.0, cdf[:-1]][starts]
+        hi = cdf[ends]
+        self.lamp_share = hi - lo  # pi_s: the lamp's share of the power
+        self.lamp_first, self.lamp_last = mi.UInt32(starts.astype(np.uint32)), mi.UInt32(ends.astype(np.uint32))
+        self.lamp_lo, self.lamp_hi = mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32))
+        self.shape_cdf = self.shape_ratio = None  # the patches' lamp choice (lamp_choice), made at the first step
         # A_j / p_j per emitter (p_j = w_j / W), float64 on the host then float32.
         self.area_over_p = mi.Float((area * w.sum() / w).astype(np.float32))
         keep = np.ones(atlas.count, np.float32)
@@ -216,23 +242,69 @@ class EmitterShot:
         dr.scatter_reduce(dr.ReduceOp.Add, out, weight * source, j)
         return out
 
-    def _rays(self, seed: mi.Float):
-        """``(j, A_j G V / (pi p_j k))`` per lane (``k`` lanes a patch): its emitter and the
-        shadow ray's weight (``V``: the ray's first hit lies at the lamp's point)."""
-        atlas = self.atlas
-        rng = lane_streams(seed, dr.width(self.index))
-        pick = clamp_unit(rng.next_float32())
+    def lamp_choice(self) -> None:
+        """Each patch's choice of lamp (a lamp: one emitting shape), made once
+        from probe rays: with ``S`` lamps (``1 < S <= MAX_LAMPS``) patch ``i``
+        picks lamp ``s`` with probability
+
+            p_is = (1 - beta) q_is + beta pi_s,   q_is = pi_s g_is / sum_t pi_t g_t,
+
+        ``pi_s`` the lamp's share of the power (``sum_{j in s} A_j Le_j / W``),
+        ``g_is`` the mean ``G V`` of :data:`PROBES` probe rays from patch ``i``
+        to lamp ``s`` (points as the shot's, from a PCG32 of a fixed seed,
+        never the transport's sampler), ``beta`` :data:`DEFENSIVE`; ``q_i =
+        pi`` where the probes see no lamp. Then its emitter ``j`` within the
+        lamp by power (``p_j / pi_s``), so a ray's ``A_j / p_ij`` is ``A_j /
+        p_j`` times ``pi_s / p_is``. ``p_is >= beta pi_s > 0`` wherever the
+        lamp has power, so the estimate stays unbiased whatever the probes
+        saw; they only move the rays toward the lamps a patch sees (in a scene
+        of several rooms, its own room's). One lamp, or more than
+        :data:`MAX_LAMPS`: the choice by power alone (``p_is = pi_s``)."""
+        if self.shape_cdf is not None or not self.count:
+            return
+        count, lamps = self.atlas.count, self.lamps
+        if lamps == 1 or lamps > MAX_LAMPS:
+            self.shape_cdf = self.shape_ratio = ()
+            return
+        lanes = count * lamps * PROBES
+        lane = dr.arange(mi.UInt32, lanes)
+        patch, lamp = lane // (lamps * PROBES), (lane // PROBES) % lamps
+        rng = lane_streams(mi.Float(0.5), lanes)
+        k = self._emitter_in(lamp, clamp_unit(rng.next_float32()))
+        gv = self._geometry(patch, dr.gather(mi.UInt32, self.emitters, k), rng)
+        g = np.asarray(gv, np.float64).reshape(count, lamps, PROBES).mean(axis=2)
+        share = np.asarray(self.lamp_share, np.float64)
+        seen = g * share[None, :]
+        total = seen.sum(axis=1, keepdims=True)
+        q = np.where(total > 0, seen / np.where(total > 0, total, 1.0), share[None, :])
+        p = (1 - DEFENSIVE) * q + DEFENSIVE * share[None, :]
+        p /= p.sum(axis=1, keepdims=True)
+        cdf = np.cumsum(p, axis=1)
+        cdf[:, -1] = 1.0
+        self.shape_cdf = mi.Float(cdf.ravel().astype(np.float32))
+        self.shape_ratio = mi.Float((share[None, :] / p).ravel().astype(np.float32))
+        dr.eval(self.shape_cdf, self.shape_ratio)
+
+    def _emitter_in(self, lamp: mi.UInt32, u: mi.Float) -> mi.UInt32:
+        """The emitter (an index into ``emitters``) of ``lamp`` at ``u`` in [0, 1), by power within the lamp."""
+        lo, hi = dr.gather(mi.Float, self.lamp_lo, lamp), dr.gather(mi.Float, self.lamp_hi, lamp)
+        pick = lo + u * (hi - lo)
         k = dr.binary_search(0, self.count - 1, lambda m: dr.gather(mi.Float, self.cdf, m) <= pick)
-        k = mi.UInt32(dr.minimum(k, self.count - 1))
-        j = dr.gather(mi.UInt32, self.emitters, k)
-        x, n_x = atlas.sample(self.index, mi.Point2f(rng.next_float32(), rng.next_float32()))
+        first, last = dr.gather(mi.UInt32, self.lamp_first, lamp), dr.gather(mi.UInt32, self.lamp_last, lamp)
+        return mi.UInt32(dr.clip(k, first, last))  # (rounding at the lamp's ends)
+
+    def _geometry(self, patch: mi.UInt32, j: mi.UInt32, rng) -> mi.Float:
+        """``G V`` of a uniform point of ``patch`` and one of patch ``j`` (``rng``'s next four values;
+        ``V``: the ray's first hit lies at the lamp's point)."""
+        atlas = self.atlas
+        x, n_x = atlas.sample(patch, mi.Point2f(rng.next_float32(), rng.next_float32()))
         y, n_y = atlas.sample(j, mi.Point2f(rng.next_float32(), rng.next_float32()))
         d = y - x
         r2 = dr.squared_norm(d)
         inv_r = dr.rsqrt(dr.maximum(r2, 1e-30))
         cos_x = dr.maximum(dr.dot(n_x, d) * inv_r, 0.0)
         cos_y = dr.maximum(-dr.dot(n_y, d) * inv_r, 0.0)
-        sees = (cos_x > 0) & (cos_y > 0) & (self.index != j) & (r2 > 0)
+        sees = (cos_x > 0) & (cos_y > 0) & (patch != j) & (r2 > 0)
         # Visible where the ray's first hit is the lamp's point itself (within a few offsets): a shadow ray
         # that grazes a closed room's wall and slips through the crack where two of its faces meet would
         # pass a ray_test up to the lamp and bring a lamp of another room in.
@@ -243,6 +315,27 @@ class EmitterShot:
         ray.maxt = dist + 4 * self.offset
         pi = self.scene.ray_intersect_preliminary(ray, active=sees)
         sees &= pi.is_valid() & (dr.abs(pi.t - dist) <= 4 * self.offset + 1e-4 * dist)
-        area_over_p = dr.gather(mi.Float, self.area_over_p, k) / self.rays
-        weight = dr.select(sees, area_over_p * cos_x * cos_y / dr.maximum(r2, 1e-30) * dr.inv_pi, 0.0)
-        return j, weight
+        return dr.select(sees, cos_x * cos_y / dr.maximum(r2, 1e-30), 0.0)
+
+    def _rays(self, seed: mi.Float):
+        """``(j, A_j G V / (pi p_ij k))`` per lane (``k`` lanes a patch): its emitter and the
+        shadow ray's weight (:meth:`lamp_choice`)."""
+        self.lamp_choice()
+        rng = lane_streams(seed, dr.width(self.index))
+        if isinstance(self.shape_cdf, mi.Float):
+            lamps = self.lamps
+            row = self.index * lamps
+            u = clamp_unit(rng.next_float32())
+            lamp = dr.binary_search(0, lamps - 1, lambda m: dr.gather(mi.Float, self.shape_cdf, row + m) <= u)
+            lamp = mi.UInt32(dr.minimum(lamp, lamps - 1))
+            k = self._emitter_in(lamp, clamp_unit(rng.next_float32()))
+            ratio = dr.gather(mi.Float, self.shape_ratio, row + lamp)
+        else:
+            pick = clamp_unit(rng.next_float32())
+            k = dr.binary_search(0, self.count - 1, lambda m: dr.gather(mi.Float, self.cdf, m) <= pick)
+            k = mi.UInt32(dr.minimum(k, self.count - 1))
+            ratio = 1.0
+        j = dr.gather(mi.UInt32, self.emitters, k)
+        gv = self._geometry(self.index, j, rng)
+        area_over_p = dr.gather(mi.Float, self.area_over_p, k) * ratio / self.rays
+        return j, area_over_p * gv * dr.inv_pi
