@@ -239,9 +239,9 @@ def test_gradient_of_a_shape_in_a_group_matches_central_differences_of_path():
             "lines": 32,
             "directions": 6,
             "adjoint_steps": 100,
-            # The lines alone (the measurements above): the first shot of area lights (auto: on here) picks
-            # each ray's lamp by power, three in four from the near room to the far room's lamp, and its
-            # gradient's spread a seed is 3.8-4.8 % here (mean +0.9 % +- 0.8 % over 24 seeds: design 5.4.2).
+            # The lines alone (the measurements above): with the first shot of area lights (auto: on here)
+            # the gradient's spread a seed is 2.6 % here (one ray a patch on a sphere lamp of three patches;
+            # mean -1.0 % +- 0.8 % over 12 seeds: design 5.4.2), too wide for this tolerance.
             "emitter_shot": False,
             "sampler": {"type": "independent", "seed": 0},
         }
