@@ -25,11 +25,14 @@ operator's),
 The step's lines carry the first sum: the wrapped operator applied to ``L``
 with the entries of ``e`` set to zero (so no line carries an emitting
 patch's light). The second is estimated by ``k`` shadow rays a patch
-(:func:`rays_per_patch`), each: ``j in e`` with probability ``p_j = w_j / W``, ``w_j = A_j sum_c Le_jc`` (fixed per
-operator: a change of the emission makes the operator anew), ``x`` uniform
-on patch ``i``, ``y`` uniform on patch ``j``,
+(:func:`rays_per_patch`), each: ``j in e`` with probability ``p_ij``
+(:meth:`EmitterShot.lamp_choice`: a lamp by what the patch sees of it,
+then the emitter within it by power; with one lamp ``p_j = w_j / W``,
+``w_j = A_j sum_c Le_jc``; fixed per operator: a change of the emission
+makes the operator anew), ``x`` uniform on patch ``i``, ``y`` uniform on
+patch ``j``,
 
-    S_i = rho_i L_j A_j G(x, y) V(x, y) / (pi p_j k),   G = cos_x^+ cos_y^+ / r^2,
+    S_i = rho_i L_j A_j G(x, y) V(x, y) / (pi p_ij k),   G = cos_x^+ cos_y^+ / r^2,
 
 summed over the patch's ``k`` rays, so ``E[S_i] = rho_i sum_{j in e} F_ij L_j`` (``F_ij = E_{x,y}[A_j G V] /
 pi``): the sum of the two parts has the expectation ``(T L)_i`` exactly,
@@ -42,16 +45,13 @@ surfaces, as lamps usually are, has none.
 ``T^T mu = M Phi(k mu) + N^T mu``: the lines' transposed walk
 (``RandomDirections.apply_transposed``) with its entries of ``e`` set to
 zero (the transpose of masking what the lines carry), and the shadow rays
-read backwards: each of patch ``i``'s rays adds ``rho_i mu_i A_j G V / (pi p_j
+read backwards: each of patch ``i``'s rays adds ``rho_i mu_i A_j G V / (pi p_ij
 k)`` to the patch ``j`` it chose. So the lamp's adjoint gathers a loss on the
 patches from every patch's ray each step.
 
 Values per step: the wrapped operator's, then one (the seed of the rays'
 PCG32 streams, :func:`~.protocol.lane_streams`, one lane a ray). What it
-leaves out: ``p_j`` is the same for every patch, so a patch whose view of
-some lamps is blocked (a scene of several rooms) spends its rays on them in
-proportion to their power; the
-control variate (refused), delta and glossy surfaces (the shadow rays stop
+leaves out: the control variate (refused), delta and glossy surfaces (the shadow rays stop
 at them: refused), media (refused), the direct part of the ``smooth``
 display (``pairs`` is False: refused by the settings).
 """
