@@ -231,3 +231,20 @@ def test_auto_takes_the_shot_where_it_applies_and_the_users_setting_wins():
     assert not isinstance(_operator(sky), EmitterShot)
     with pytest.raises(ParameterError, match="emitter_shot.*'auto'"):
         IntegratorSettings(emitter_shot="sometimes")
+
+
+def test_a_step_of_the_shot_reads_nothing_on_the_host():
+    # After its first step (the lamp choice's probes are read once), a step of the shot and of its
+    # transpose runs on the device alone: a read back would fail under ForbidSynchronization.
+    scene = _rooms_scene()
+    integ = _integrator(patches=256, lines=32, emitter_shot=True)
+    integ.step(scene, 2)
+    assert isinstance(integ.operator, EmitterShot) and integ.operator.lamps == 2
+    with dr.scoped_set_flag(dr.JitFlag.ForbidSynchronization, True):
+        integ.step(scene, 2)
+    mu = mi.Color3f(np.ones((3, integ.atlas.count), np.float32))
+    with integ.in_scene(scene):
+        with dr.scoped_set_flag(dr.JitFlag.ForbidSynchronization, True):
+            out = integ.operator.apply_transposed(mu, _sampler(1))
+            dr.eval(out)
+    assert np.all(np.isfinite(np.asarray(out)))

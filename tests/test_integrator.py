@@ -278,7 +278,10 @@ def test_a_step_reads_nothing_on_the_host_and_two_kernels_run_over_the_patches(s
     # the control's sums); apart, they were up to five. Open box: the control is off; closed
     # furnace: it runs, learning (steps 11-14, no refit) and settled (steps 71-74).
     scene = mi.load_file(str(SCENES / scene_file))
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 1024, "lines": 32, "directions": 1})
+    # The lines' step (the first shot of area lights, on by default in the box, adds its own kernels over
+    # the patches; that it reads nothing on the host either: tests/test_emitter_shot.py).
+    settings = {"patches": 1024, "lines": 32, "directions": 1, "emitter_shot": False}
+    integ = mi.load_dict({"type": "stochastic_iteration", **settings})
     integ.step(scene, 10)
     assert integ.iteration.auto_state["decision"] is None  # the burn-in still watches
     count = integ.atlas.count
