@@ -272,8 +272,10 @@ def test_auto_is_off_from_the_start_on_an_open_scene():
     # The open Cornell box: auto's survey finds openings, so the control is off before its first
     # step (its pooled weight would add noise of the mean radiance's scale to the dim patches),
     # and the steps are the plain operator's, one for one; the closed furnace keeps it.
+    # (The first shot of area lights, on by default where there is a lamp, takes the control's place: off here.)
     scene = mi.load_file(str(SCENES / "cornell_box.xml"))
-    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 128, "lines": 16, "directions": 3})
+    settings = {"patches": 128, "lines": 16, "directions": 3, "emitter_shot": False}
+    integ = mi.load_dict({"type": "stochastic_iteration", **settings})
     integ.step(scene, 1)
     op = integ.operator
     assert isinstance(op, ControlVariate) and op.off and op.decision["open_patches"] > 0
