@@ -236,8 +236,9 @@ PEER = ((3.4, 0.054), (12.0, 0.019), (57.0, 0.006))
 AIMS = ((3.4, 0.03), (12.0, 0.01))
 
 
-# The defaults the peer comparison runs side by side: today's, and the previous round's (no control variate).
-PEER_DEFAULTS = {"defaults": {}, "old defaults (control none)": {"control": "none"}}
+# The defaults the peer comparison runs side by side: today's, and the previous round's (no first shot of area
+# lights: the lines alone, the control variate's auto).
+PEER_DEFAULTS = {"defaults": {}, "old defaults (emitter_shot false)": {"emitter_shot": False}}
 
 
 def bench_peer(seeds, out, rays, log, seconds=12.0):
