@@ -132,14 +132,16 @@ def test_nee_without_reflected_light_is_within_the_noise_of_path_with_max_depth_
 # ------------------------------------------------------------ converged solutions against path
 # The Cornell box at 64^2: 100 steps of the defaults, nee at 256 spp against path (full depth) at 1024 spp.
 # Measured: 0.022 (path's own 256 spp image: 0.022; two 2048 spp path images differ by 0.010); the plain
-# patch display of the same number of steps: 0.104 at 64 spp. Bounds: 0.035, and 0.6 x the patch display's.
+# patch display of the same number of steps with the lines alone: 0.104 at 64 spp. Bounds: 0.035, and 0.6 x
+# that patch display's. (With the first shot of area lights, the default since: nee 0.018, and the patch
+# display 0.024, its solution's noise mostly gone, the piecewise-constant patches left.)
 def test_nee_of_a_converged_cornell_box_is_close_to_path():
     scene = _cornell(64)
     integ = mi.load_dict({"type": "stochastic_iteration"})
     integ.step(scene, 100)
     reference = _path(scene, 1024, seed=11)
     nee = _relative_l1(np.asarray(integ.render_mean(scene, spp=256, seed=5)), reference)
-    plain = mi.load_dict({"type": "stochastic_iteration", "display": "patch"})
+    plain = mi.load_dict({"type": "stochastic_iteration", "display": "patch", "emitter_shot": False})
     plain.step(scene, 100)
     patch = _relative_l1(np.asarray(plain.render_mean(scene, spp=64, seed=5)), reference)
     assert nee < 0.035
