@@ -13,10 +13,12 @@ replaced by ``stochastic_iteration`` at its defaults, the film at most
   halves) and the equal-time ratio (our RMSE over ``path``'s at the spp that
   takes the same time);
   With ``--converge SECONDS``, a scene whose surfaces are all diffuse is
-  also run ``SECONDS`` more; then two images of ours (``c0``, ``c1``) and
-  two of ``path`` (``a``, ``b``), each at half of ``--converge-spp``, all of
-  independent samples, give its *converged error*: the relative RMSE of the
-  solution net of every image's own noise, ``sqrt(mean((c0 - a) (c1 - b) +
+  also run ``SECONDS / 2`` more, and a twin solve of another seed
+  ``SECONDS / 2``; then an image of each (``c0``, ``c1``: two solutions
+  whose own noise is independent too) and two of ``path`` (``a``, ``b``),
+  each at half of ``--converge-spp``, all of independent samples, give its
+  *converged error*: the relative RMSE of the solution net of every
+  image's and every solve's own noise, ``sqrt(mean((c0 - a) (c1 - b) +
   (c0 - b) (c1 - a)) / 2) / mean(ref)`` (the noise terms of the products
   have mean 0, so no noise is subtracted; a negative mean reads 0), and its
   resolution, ``sqrt(2 SE)`` of that mean (an error below it is not
@@ -61,7 +63,7 @@ import si_mitsuba  # noqa: F401  (libLLVM, variant, plugins)
 from si_mitsuba.errors import SiMitsubaError
 from si_mitsuba.study.images import write_exr
 from si_mitsuba.study.references import read_cached_image
-from si_mitsuba.study.scaffold import load_integrator
+from si_mitsuba.study.scaffold import load_integrator, sampler
 from si_mitsuba.study.timing import step_for, timed
 from si_mitsuba.transport.delta import KIND_NAMES
 from si_mitsuba.transport.media.volume import scene_media
@@ -69,6 +71,7 @@ from si_mitsuba.transport.media.volume import scene_media
 FOLDERS = ("scenes", "tests/scenes", "docs/scenes")
 REPO = Path(__file__).resolve().parents[1]
 SKIP = ("fragments", "include")
+TWIN_SEED = 7  # the converged error's second solve (the first is the default sampler's)
 
 
 def scene_files(root: Path, only: str | None):
@@ -258,10 +261,12 @@ def measure(
     kind = surfaces(integ.atlas)
     converged = None
     if converge > 0 and kind == "diffuse":
-        more, _ = step_for(integ, scene, converge, min_steps=1)
+        twin = load_integrator(sampler=sampler("pcg32", TWIN_SEED), **(settings or {}))
+        more, _ = step_for(integ, scene, converge / 2, min_steps=1)
         steps += more
+        step_for(twin, scene, converge / 2, min_steps=1)
         n = max(converge_spp // 2, 1)
-        c = [np.asarray(integ.render_mean(scene, seed=21 + k, spp=n))[..., :3] for k in range(2)]
+        c = [np.asarray(solve.render_mean(scene, seed=21 + k, spp=n))[..., :3] for k, solve in enumerate((integ, twin))]
         r = [peer.image(n, 11 + k) for k in range(2)]  # (a and b again where n is their spp)
         converged = converged_error(c, r, float(np.mean(r)))
     return {
