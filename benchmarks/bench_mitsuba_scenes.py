@@ -22,7 +22,9 @@ replaced by ``stochastic_iteration`` at its defaults, the film at most
   (c0 - b) (c1 - a)) / 2) / mean(ref)`` (the noise terms of the products
   have mean 0, so no noise is subtracted; a negative mean reads 0), and its
   resolution, ``sqrt(2 SE)`` of that mean (an error below it is not
-  resolved); ``a`` and ``b`` are the reference's two halves where
+  resolved), and the same over the pixels where no camera sample sees an
+  emitter directly (where some do: a bright lamp's edge is the noisiest
+  part of both images); ``a`` and ``b`` are the reference's two halves where
   ``--converge-spp`` is ``--ref-spp`` (the same seeds: independent of
   ours all the same);
 * ``refused``: a ``SiMitsubaError`` (its message, which must name the culprit);
@@ -220,14 +222,28 @@ def surfaces(atlas) -> str:
     return ", ".join(KIND_NAMES[k] for k in kinds) or "diffuse"
 
 
-def converged_error(ours, refs, scale: float) -> tuple[float, float]:
+def converged_error(ours, refs, scale: float, keep=None) -> tuple[float, float]:
     """``(error, resolution)`` of two images of ours and two references,
     all of independent samples (module docstring): the relative RMSE of what
-    they share, from the cross products of their differences."""
+    they share, from the cross products of their differences (over the
+    pixels ``keep`` (H x W booleans) where given)."""
     (c0, c1), (a, b) = ours, refs
     cross = 0.5 * ((c0 - a) * (c1 - b) + (c0 - b) * (c1 - a))
+    if keep is not None:
+        cross = cross[keep]
     mean, se = float(cross.mean()), float(cross.std() / np.sqrt(cross.size))
     return float(np.sqrt(max(mean, 0.0))) / scale, float(np.sqrt(2 * se)) / scale
+
+
+def off_emitters(scene) -> np.ndarray | None:
+    """The pixels where no camera sample sees an emitter directly (``path``
+    at ``max_depth`` 1 gives them 0), or None where every pixel is such.
+    An emitter seen directly is exact in both images, but the edge of a
+    bright lamp, as a box filter's random positions cover more or less of
+    it, gives the pixels there a noise that can hide the transport's error."""
+    direct = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": 1}), spp=64, seed=41))
+    keep = np.all(direct[..., :3] == 0, axis=-1)
+    return None if keep.all() or not keep.any() else keep
 
 
 def measure(
@@ -268,7 +284,11 @@ def measure(
         n = max(converge_spp // 2, 1)
         c = [np.asarray(solve.render_mean(scene, seed=21 + k, spp=n))[..., :3] for k, solve in enumerate((integ, twin))]
         r = [peer.image(n, 11 + k) for k in range(2)]  # (a and b again where n is their spp)
-        converged = converged_error(c, r, float(np.mean(r)))
+        scale = float(np.mean(r))
+        converged = converged_error(c, r, scale)
+        keep = off_emitters(scene)
+        if keep is not None:
+            converged += converged_error(c, r, scale, keep[..., None] & np.ones(3, bool))
     return {
         "class": "renders",
         "surfaces": kind,
@@ -305,6 +325,8 @@ def classify(path: Path, args) -> dict:
 def row(name: str, r: dict) -> str:
     if r["class"] == "renders":
         converged = "" if r["converged"] is None else f"{r['converged'][0]:.1%} (res. {r['converged'][1]:.1%})"
+        if r["converged"] is not None and len(r["converged"]) > 2:
+            converged += f"; off the emitters {r['converged'][2]:.1%} (res. {r['converged'][3]:.1%})"
         return (
             f"| {name} | renders | {r['surfaces']} | {r['patches']} | {r['bias']:+.1%} | {r['rmse']:.1%} "
             f"| {r['ref_noise']:.1%} | {r['ratio']:.2f} ({r['path_spp']} spp) | {converged} | |"
