@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from test_delta import LAMP_RADIANCE, MIRROR, T, mirror_room
 from test_glossy import glossy_room
+from test_optimisation_pace import KEY, _plates, _with_gradient
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba.errors import ParameterError
@@ -234,6 +235,46 @@ def test_forward_mode_agrees_with_reverse_mode(glossy):
     reverse = float(np.dot(np.asarray(dr.grad(params[BACK])).ravel(), [0.3, -0.5, 0.8]))
     assert forward == pytest.approx(reverse, rel=0.05)
 
+
+
+def _mirror_tangent():
+    """The image's derivative along the back wall's reflectance through the mirror (a few steps, seeded)."""
+    scene = mirror_room(camera=True)
+    integ = mi.load_dict(
+        {
+            "type": "stochastic_iteration",
+            "patches": 100,
+            "line_budget": 6 * 32 * 32,
+            "adjoint_steps": 16,
+            "sampler": {"type": "pcg32", "seed": 0},
+        }
+    )
+    params = mi.traverse(scene)
+    dr.enable_grad(params[BACK])
+    params.update()
+    integ.step(scene, 2)
+    dr.set_grad(params[BACK], mi.Color3f(0.3, -0.5, 0.8))
+    return np.asarray(integ.render_forward(scene, params, spp=4, seed=2), np.float64)
+
+
+def test_a_forward_pass_after_another_scenes_unfinished_round_of_views():
+    # A round of two views whose loss reads one (one derivative pass of two) keeps its materials' AD edges
+    # for the other view's pass. A forward pass on another scene then meets them in the display's virtual
+    # calls, which trace every registered BSDF, the first scene's too (design 5.13): it clears every solve's
+    # kept edges first, and its derivative is the one it has without the other scene (the same seeds: equal
+    # up to the order of the sums, far below 1e-4).
+    reference = _mirror_tangent()
+    scene = _plates(width=8, height=8, views=2)
+    params = _with_gradient(scene)
+    integ = mi.load_dict({"type": "stochastic_iteration", "sampler": {"type": "pcg32", "seed": 0}})
+    first = mi.render(scene, params, integrator=integ, sensor=0, spp=4)
+    mi.render(scene, params, integrator=integ, sensor=1, spp=4)
+    dr.backward(dr.mean(first, axis=None))
+    del first
+    assert dr.all(dr.grad(params[KEY]) > 0, axis=None)
+    tangent = _mirror_tangent()
+    assert np.abs(reference).max() > 0
+    np.testing.assert_allclose(tangent, reference, rtol=1e-4, atol=1e-4 * np.abs(reference).max())
 
 # ------------------------------------------------------------ what stays refused
 @pytest.mark.parametrize(

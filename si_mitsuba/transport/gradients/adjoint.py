@@ -117,6 +117,8 @@ small when the source has changed little since the last call.
 
 from __future__ import annotations
 
+import weakref
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -348,6 +350,23 @@ def _image(integrator, scene: mi.Scene, sensor, seed, spp: int, radiance) -> mi.
 
 
 # ------------------------------------------------------------ gradients of the integrator
+# The Gradients of every live solve whose round's materials keep AD edges (Gradients._round_materials).
+_KEEPING: weakref.WeakSet = weakref.WeakSet()
+
+
+def drop_kept_edges() -> None:
+    """Clear the AD edges that the round of every live solve of the process
+    keeps (:meth:`Gradients.drop_round_materials`), as a forward pass does
+    first: a virtual call of its traversal (the display's BSDF and emitter
+    calls) traces every registered instance, another scene's too, and
+    forward-propagates from their parameters, so it would meet another
+    solve's kept edges outside its ``dr.isolate_grad()`` scope. A round whose
+    materials are dropped evaluates them anew at its next pass (its
+    gradients are the same)."""
+    for gradients in list(_KEEPING):
+        gradients.drop_round_materials()
+
+
 class Gradients:
     """The adjoint and tangent iterations of one solve's transport (module
     docstring), and the two derivative passes ``mi.render`` asks for:
@@ -493,18 +512,21 @@ class Gradients:
         if cached is None or cached[0] != key[0] or cached[1] is not key[1] or cached[2] is not key[2]:
             self.drop_round_materials()
             self._materials_of, self._round_mats, self._passes = key, self._materials(scene), 0
+            _KEEPING.add(self)
         return self._round_mats
 
     def drop_round_materials(self) -> None:
         """Forget the round's materials, clearing the edges their passes kept
         and those of the round's spent images (a traversal of zero gradients
         with the default flags), so that no later derivative pass (a forward
-        one from the same parameters) finds them."""
+        one from the same parameters, or any forward pass of the process:
+        :func:`drop_kept_edges`) finds them."""
         if self._round_mats is not None or self._spent:
             dr.enqueue(dr.ADMode.Backward, *(self._round_mats or ()), *self._spent)
             dr.traverse(dr.ADMode.Backward)
         self._round_mats = self._materials_of = None
         self._spent = []
+        _KEEPING.discard(self)
 
     def _display(self, integrator, scene, sensor, seed, spp, L, materials=None):
         """The image of the patch solution ``L`` (a Dr.Jit leaf) through the
@@ -572,6 +594,7 @@ class Gradients:
             dr.traverse(dr.ADMode.Backward)
             self._round_mats = self._materials_of = None
             self._spent = []
+            _KEEPING.discard(self)
             return
         # The edges stay: the round's materials (_round_materials) carry the next view's passes too. The
         # spent graphs (their gradients zero now) are cleared with the materials' when the round's passes end.
@@ -625,7 +648,9 @@ class Gradients:
         """``dL`` over the patches along the parameters' gradients (set by
         the caller with ``dr.set_grad``): ``adjoint_steps`` steps of the
         tangent iteration (module docstring)."""
-        self.drop_round_materials()  # (the kept edges would carry the tangent into the reverse passes' graph)
+        # Every solve's kept edges go: this one's would carry the tangent into the reverse passes' graph, and
+        # another scene's would be met by the display's virtual calls (drop_kept_edges).
+        drop_kept_edges()
         it, op, sampler = self.solve, self.follower(), self.solve.sampler
         rho, _, le = self._materials(scene)
         d_rho, d_le = _tangent(rho), _tangent(le)
