@@ -236,7 +236,6 @@ def test_forward_mode_agrees_with_reverse_mode(glossy):
     assert forward == pytest.approx(reverse, rel=0.05)
 
 
-
 def _mirror_tangent():
     """The image's derivative along the back wall's reflectance through the mirror (a few steps, seeded)."""
     scene = mirror_room(camera=True)
@@ -275,6 +274,7 @@ def test_a_forward_pass_after_another_scenes_unfinished_round_of_views():
     tangent = _mirror_tangent()
     assert np.abs(reference).max() > 0
     np.testing.assert_allclose(tangent, reference, rtol=1e-4, atol=1e-4 * np.abs(reference).max())
+
 
 # ------------------------------------------------------------ what stays refused
 @pytest.mark.parametrize(
