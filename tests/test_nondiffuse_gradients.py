@@ -276,6 +276,28 @@ def test_a_forward_pass_after_another_scenes_unfinished_round_of_views():
     np.testing.assert_allclose(tangent, reference, rtol=1e-4, atol=1e-4 * np.abs(reference).max())
 
 
+def test_a_forward_pass_after_the_operators_walk_ran_while_another_scene_had_gradients():
+    # The operator's walk called directly (not through a solve's steps, which suspend AD) while another
+    # live scene has a parameter with gradients enabled: a delta chain's BSDF call traces every registered
+    # BSDF, that scene's too, and the walk records nothing for AD (design 5.13), so a later forward pass
+    # meets no node of it and its derivative is the one it has without the walk (equal up to the order of
+    # the sums, far below 1e-4).
+    reference = _mirror_tangent()
+    scene = _plates(width=8, height=8)
+    params = _with_gradient(scene)
+    del params
+    mirrors = _every_surface_scene("delta")
+    atlas = build_atlas(mirrors, patches=150)
+    op = make_operator("directions", mirrors, atlas, lines=48, directions=3)
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(0, 1)
+    phi = op.flux(dr.ones(mi.Color3f, atlas.count), *op.bundle(*op.draw(sampler)))
+    tangent = _mirror_tangent()
+    assert not dr.grad_enabled(phi) and dr.all(dr.isfinite(phi), axis=None)
+    assert np.abs(reference).max() > 0
+    np.testing.assert_allclose(tangent, reference, rtol=1e-4, atol=1e-4 * np.abs(reference).max())
+
+
 # ------------------------------------------------------------ what stays refused
 @pytest.mark.parametrize(
     "make, key, match",

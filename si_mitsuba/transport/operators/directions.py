@@ -406,7 +406,18 @@ class RandomDirections:
 
     def _flux(self, L, o, w, active, direct, walk, unit=False, transposed=False):
         """:meth:`flux` along the walk ``walk`` (:meth:`_walk`'s signature);
-        with ``transposed``, :meth:`transposed_flux` (no ``direct``, no ``unit``)."""
+        with ``transposed``, :meth:`transposed_flux` (no ``direct``, no ``unit``).
+        The walk records nothing for AD, whoever calls it (the operator is
+        never differentiated, design 5.13): its BSDF calls (a delta or glossy
+        chain's) trace every registered instance, and would otherwise record
+        any live scene's parameters that have gradients enabled into nodes
+        of the walk's loop that outlive it, which a later forward pass then
+        meets outside its virtual calls' ``dr.isolate_grad()`` scope."""
+        with dr.suspend_grad():
+            return self._walked_flux(L, o, w, active, direct, walk, unit, transposed)
+
+    def _walked_flux(self, L, o, w, active, direct, walk, unit, transposed):
+        """:meth:`_flux`'s walk, AD suspended by the caller."""
         atlas, dA = self.atlas, self.cell_area
         if atlas.count == 0:  # nothing reflects or emits: nothing to carry
             empty = dr.zeros(mi.Color3f, 0)

@@ -284,7 +284,14 @@ class MediaTransport:
     def flux(self, L, o, w, active):
         """``Phi`` per patch, and the voxels' collided light ``sum C dA`` per
         bin of incidence (``V K`` entries) and optical depth ``sum tau dA``
-        (``V``) along the lines."""
+        (``V``) along the lines. The walk records nothing for AD, whoever
+        calls it (as ``RandomDirections``' flux: the operator is never
+        differentiated)."""
+        with dr.suspend_grad():
+            return self._walked_flux(L, o, w, active)
+
+    def _walked_flux(self, L, o, w, active):
+        """:meth:`flux`'s walk, AD suspended by the caller."""
         atlas, vol, dA = self.atlas, self.volume, self.cell_area
         P, K = self.patches, self.phase.count
         phi = dr.zeros(mi.Color3f, max(P, 1))
