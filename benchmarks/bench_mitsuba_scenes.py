@@ -181,7 +181,7 @@ class Peer:
     seed and Mitsuba's version: a second run of the benchmark renders none
     of them again."""
 
-    def __init__(self, scene, text: str, cache: Path | None):
+    def __init__(self, scene, text: str = "", cache: Path | None = None):
         self.scene, self.cache = scene, cache
         self.name = "volpath" if has_medium(scene) else "path"
         self.integrator = mi.load_dict({"type": self.name, "max_depth": -1})
@@ -248,14 +248,15 @@ def off_emitters(scene) -> np.ndarray | None:
 
 def measure(
     scene,
-    peer: Peer,
     seconds: float,
     ref_spp: int,
     spp: int,
     converge: float = 0.0,
     converge_spp: int = 0,
     settings=None,
+    peer: Peer | None = None,
 ) -> dict:
+    peer = Peer(scene) if peer is None else peer
     integ = load_integrator(**(settings or {}))
     steps, stepped = step_for(integ, scene, seconds, min_steps=4)
     ours, shown = timed(lambda: integ.render_mean(scene, spp=spp))
@@ -311,7 +312,7 @@ def classify(path: Path, args) -> dict:
         return {"class": "not loaded", "note": str(e).splitlines()[0][:160]}
     try:
         peer = Peer(scene, text, args.cache)
-        return measure(scene, peer, args.seconds, args.ref_spp, args.spp, args.converge, args.converge_spp, args.set)
+        return measure(scene, args.seconds, args.ref_spp, args.spp, args.converge, args.converge_spp, args.set, peer)
     except SiMitsubaError as e:
         return {"class": "refused", "note": str(e).splitlines()[0][:200], "message": str(e)}
     except Exception as e:
