@@ -128,7 +128,7 @@ def make(scene, budget, lines, directions, seed, variant="rule", **settings):
 
     def swap(integ):
         if variant == "independent":
-            op = integ.operator
+            op = integ.operator.bundles
             integ._operator = IndependentDirections(scene, integ.atlas, op.lines, op.directions, op.offset)
 
     return warm_integrator(props, scene, swap)
@@ -139,7 +139,7 @@ def bench_scene(name, lines_set, seeds, seconds, slice_s, budget_lines, out, ray
     rule = make(scene, budget, None, None, seeds[0])
     ref, keep, ref_info = reference(name, scene, rule, out, rays)
     A = rule.patch_areas()
-    op = rule.operator
+    op = rule.operator.bundles  # (the lines' operator, inside a control or the first shot)
     h, d = typical_patch_edge(rule.atlas.area64), 2 * op.radius
     log(
         f"[scene] {name}: {rule.atlas.count} patches, edge h {h:.4f}, diameter d {d:.3f} (d/h {d / h:.1f}); "

@@ -64,7 +64,7 @@ def _piece(scene_ref, sc, seed, out: Path):
             return integrator_dict(patches=sc.patches, sampler=sampler("pcg32", seed), **kw)
 
         rule = warm_integrator(props(), scene)
-        atlas, op = rule.atlas, rule.operator
+        atlas, op = rule.atlas, rule.operator.bundles  # (the lines' operator, inside a control or the first shot)
         ref, info = converged_patch_solution(
             scene, atlas, rays_per_patch=sc.solve_rays, cache_dir=out, scene_file=SCENE
         )
@@ -73,7 +73,7 @@ def _piece(scene_ref, sc, seed, out: Path):
         A = rule.patch_areas()
         cells = _grid(op.lines, op.lines_per_step)
         integs = [warm_integrator(props(lines=n, directions=d), scene) for n, d in cells] + [rule]
-        integs.append(warm_integrator(props(control="none"), scene))  # the rule with the old defaults
+        integs.append(warm_integrator(props(control="none", emitter_shot=False), scene))  # old defaults: lines alone
         marks = [f * sc.seconds for f in sc.fractions]
         runs = run_interleaved(
             scene, integs, sc.seconds, marks, lambda i: patch_relative_l1(i.patch_radiance()[keep], ref[keep], A[keep])
@@ -125,7 +125,8 @@ def run(out: Path, full: bool) -> list[Section]:
     res = run_pieces(out / "grids", pieces, desc="pace grid", scale=sc, settings={k: {"seed": k} for k in pieces})
     first = res["grid_s1"]
     marks = first["seconds"]
-    # The rows: the grid, the rule's pick, and (rows marked "old") the rule with the old defaults (no control).
+    # The rows: the grid, the rule's pick, and (rows marked "old") the rule with the old defaults (the lines alone:
+    # no control variate, no first shot of area lights).
     old_rows = [i for i, r in enumerate(first["rows"]) if r.get("old")]
     keys = [(r["lines"], r["directions"], r["rule"]) for r in first["rows"] if not r.get("old")]
     med = {}
@@ -165,7 +166,7 @@ def run(out: Path, full: bool) -> list[Section]:
     ax.semilogy([kx[k] for k in ks if not k[2]], [med[k][-1] for k in ks if not k[2]], "o-", label="grid")
     ax.semilogy([kx[rule]], [med[rule][-1]], "r*", ms=12, label=f"rule ({rule[0]} x {rule[1]})")
     if old is not None:
-        ax.semilogy([kx[rule]], [old[-1]], "kx", ms=10, label="rule, old defaults (no control variate)")
+        ax.semilogy([kx[rule]], [old[-1]], "kx", ms=10, label="rule, old defaults (the lines alone)")
     ax.set_xlabel("lines per patch edge k = lines h / d")
     ax.set_ylabel(f"relative L1 error after {marks[-1]:.1f} s")
     ax.grid(True, which="both", alpha=0.3)
@@ -205,7 +206,7 @@ def run(out: Path, full: bool) -> list[Section]:
     if old is not None:
         findings.append(
             Finding(
-                "The defaults against the previous round's (no control variate) at the rule's pick?",
+                "The defaults against the lines alone (no control variate, no first shot) at the rule's pick?",
                 f"{med[rule][-1]:.2%} against {old[-1]:.2%} after {marks[-1]:.1f} s",
                 f"x{med[rule][-1] / old[-1]:.2f} of the old defaults' error",
             )
