@@ -45,12 +45,12 @@ def _steps(gen: str, setting: str, steps: int) -> int:
     """The Cornell box piece's steps: pi_powers's are capped by its exact stream."""
     from experiments import cornell_box as cb
     from si_mitsuba.generators import PI_POWERS_MAX
-    from si_mitsuba.transport.operators.directions import DEFAULT_DIRECTIONS, values_per_step
+    from si_mitsuba.transport.operators.build import values_per_step
+    from si_mitsuba.transport.settings import IntegratorSettings
 
     if gen != "pi_powers":
         return steps
-    opts = cb.SETTINGS[setting]
-    vps = values_per_step(opts.get("directions", DEFAULT_DIRECTIONS), opts.get("offset", "jitter"))
+    vps = values_per_step(IntegratorSettings().replace(**cb.SETTINGS[setting]))  # (the first shot's seed too)
     return min(steps, PI_POWERS_MAX // vps - 2)
 
 

@@ -103,16 +103,15 @@ def scale(full: bool) -> CornellScale:
 
 
 def make_integrator(gen: str, seed: int, setting: str, sc: CornellScale):
-    from si_mitsuba.transport.operators.directions import DEFAULT_DIRECTIONS, values_per_step
+    from si_mitsuba.transport.operators.build import values_per_step
+    from si_mitsuba.transport.settings import IntegratorSettings
 
-    opts = dict(SETTINGS[setting])
-    params = {}
-    if gen == "pi_powers":  # one lane: a step's values are one block of the stream
-        params["block"] = values_per_step(opts.get("directions", DEFAULT_DIRECTIONS), opts.get("offset", "jitter"))
     # display: the paper's (each hit shows its patch's mean), which its Fig. 4 images show.
-    return load_integrator(
-        lines=sc.lines, patches=sc.patches, display="patch", sampler=sampler(gen, seed, **params), **opts
-    )
+    opts = dict(SETTINGS[setting], lines=sc.lines, patches=sc.patches, display="patch")
+    params = {}
+    if gen == "pi_powers":  # one lane: a step's values are one block of the stream (the first shot's seed too)
+        params["block"] = values_per_step(IntegratorSettings().replace(**opts))
+    return load_integrator(sampler=sampler(gen, seed, **params), **opts)
 
 
 def _curve_piece(scene_ref, sc, gen, seed, setting, solution, path_image, out):
