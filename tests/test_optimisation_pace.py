@@ -61,11 +61,9 @@ def _plates(width=8, height=8, spp=4, views=1):
     )
 
 
-def _with_gradient(scene, keys=(KEY,)):
-    """The scene's parameters with gradients enabled on ``keys``, updated."""
+def _with_gradient(scene):
     params = mi.traverse(scene)
-    for key in keys:
-        dr.enable_grad(params[key])
+    dr.enable_grad(params[KEY])
     params.update()
     return params
 

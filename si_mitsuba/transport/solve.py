@@ -193,8 +193,7 @@ class Solve:
         steps = self.settings.render_steps
         if steps is None:  # the optimisation pace (resolved settings leave it unset only then)
             if isinstance(view, mi.Sensor):
-                size = view.film().crop_size()
-                pixels = int(size[0]) * int(size[1])
+                pixels = int(view.film().crop_size()[0]) * int(view.film().crop_size()[1])
                 # the round's camera samples: this view's, times the views of the round before (a loop over
                 # K sensors renders them all every optimiser step; the first round counts one)
                 samples = int(spp) if spp else int(view.sampler().sample_count())

@@ -354,13 +354,6 @@ def _image(integrator, scene: mi.Scene, sensor, seed, spp: int, radiance) -> mi.
 _KEEPING: weakref.WeakSet = weakref.WeakSet()
 
 
-def _same(kept: tuple | None, key: tuple) -> bool:
-    """Whether a cache's ``kept`` key is ``key``: its counters equal, its
-    objects the very same (an int compared by identity would miss beyond
-    Python's small-int cache)."""
-    return kept is not None and all(a == b if isinstance(b, int) else a is b for a, b in zip(kept, key, strict=True))
-
-
 def drop_kept_edges() -> None:
     """Clear the AD edges that the round of every live solve of the process
     keeps (:meth:`Gradients.drop_round_materials`), as a forward pass does
@@ -473,7 +466,7 @@ class Gradients:
         mean = self.chain_mean()
         # The views of one round read the same chain mean and materials: one w for all of them.
         key = (self.chain, self.chain.iterations, self.solve.iteration, self.solve.operator)
-        if _same(self._w_of, key):
+        if self._w_of is not None and all(a is b for a, b in zip(self._w_of, key)) and self._w_of[1] == key[1]:
             return self._w
         w, missing = reflected_weight(mean, atlas.emission, atlas.rho, self._first_shot())
         missing &= self._differentiated_reflectance(scene)
@@ -515,21 +508,21 @@ class Gradients:
         completes the round (as many passes as it has views) clears them, or
         :meth:`drop_round_materials` does (another round, a forward pass, a reset)."""
         key = (self.solve.rounds, self.solve.iteration, self.solve.operator)
-        if not _same(self._materials_of, key):
+        cached = self._materials_of
+        if cached is None or cached[0] != key[0] or cached[1] is not key[1] or cached[2] is not key[2]:
             self.drop_round_materials()
             self._materials_of, self._round_mats, self._passes = key, self._materials(scene), 0
             _KEEPING.add(self)
         return self._round_mats
 
-    def drop_round_materials(self, *roots) -> None:
+    def drop_round_materials(self) -> None:
         """Forget the round's materials, clearing the edges their passes kept
         and those of the round's spent images (a traversal of zero gradients
         with the default flags), so that no later derivative pass (a forward
         one from the same parameters, or any forward pass of the process:
-        :func:`drop_kept_edges`) finds them; ``roots``: graphs whose
-        gradients that same traversal carries (the round's last pass)."""
-        if roots or self._round_mats is not None or self._spent:
-            dr.enqueue(dr.ADMode.Backward, *roots, *(self._round_mats or ()), *self._spent)
+        :func:`drop_kept_edges`) finds them."""
+        if self._round_mats is not None or self._spent:
+            dr.enqueue(dr.ADMode.Backward, *(self._round_mats or ()), *self._spent)
             dr.traverse(dr.ADMode.Backward)
         self._round_mats = self._materials_of = None
         self._spent = []
@@ -597,7 +590,11 @@ class Gradients:
         if self._passes >= self.solve.round_size:
             # The round's last pass: one traversal with the default flags clears every graph its passes kept
             # (the spent images', this one's, the materials'), whose gradients are spent (zero) but this one's.
-            self.drop_round_materials(second, *spent)
+            dr.enqueue(dr.ADMode.Backward, second, *spent, *self._spent, *(self._round_mats or ()))
+            dr.traverse(dr.ADMode.Backward)
+            self._round_mats = self._materials_of = None
+            self._spent = []
+            _KEEPING.discard(self)
             return
         # The edges stay: the round's materials (_round_materials) carry the next view's passes too. The
         # spent graphs (their gradients zero now) are cleared with the materials' when the round's passes end.
