@@ -47,6 +47,7 @@ import numpy as np  # noqa: E402
 import si_mitsuba  # noqa: E402,F401
 from si_mitsuba.study.equal_time import run_interleaved, warm_integrator  # noqa: E402
 from si_mitsuba.study.metrics import patch_relative_l1  # noqa: E402
+from si_mitsuba.study.patch_solve import non_emitting  # noqa: E402
 from si_mitsuba.study.scaffold import integrator_dict  # noqa: E402
 from si_mitsuba.transport.operators.emitter_shot import EmitterShot  # noqa: E402
 
@@ -93,8 +94,7 @@ def bench_scene(name, seconds, marks, slice_s, patches, log, reference_seconds=0
     lamps = shot.count if isinstance(shot, EmitterShot) else 0
     atlas = integs[0].atlas
     A = integs[0].patch_areas()
-    emission = np.asarray(atlas.to_numpy(atlas.emission), np.float64).reshape(atlas.count, 3)
-    keep = ~(emission > 0).any(axis=1)
+    keep = non_emitting(atlas)
     runs = run_interleaved(scene, integs, seconds, marks, lambda i: i.patch_radiance()[keep].copy(), slice_s)
     ref = None
     if reference_seconds > 0:

@@ -44,7 +44,7 @@ import si_mitsuba  # noqa: E402,F401
 from si_mitsuba.study.equal_time import run_interleaved, warm_integrator  # noqa: E402
 from si_mitsuba.study.metrics import patch_relative_l1  # noqa: E402
 from si_mitsuba.study.output import write_json  # noqa: E402
-from si_mitsuba.study.patch_solve import converged_patch_solution  # noqa: E402
+from si_mitsuba.study.patch_solve import converged_patch_solution, non_emitting  # noqa: E402
 from si_mitsuba.study.scaffold import integrator_dict  # noqa: E402
 from si_mitsuba.study.timing import timed  # noqa: E402
 from si_mitsuba.transport.operators.directions import (  # noqa: E402
@@ -80,8 +80,7 @@ def reference(name, scene, integ, out: Path | None, rays: int):
     file, params, _, exact, own_rays = SCENE_TABLE[name]
     rays = own_rays or rays
     atlas = integ.atlas
-    emission = np.asarray(atlas.to_numpy(atlas.emission), dtype=np.float64).reshape(atlas.count, 3)
-    keep = ~(emission > 0).any(axis=1)
+    keep = non_emitting(atlas)
     if exact is not None:
         return np.full((atlas.count, 3), exact), np.ones(atlas.count, bool), {"exact": exact}
     (L, info), seconds = timed(

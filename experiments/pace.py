@@ -54,7 +54,7 @@ def _grid(rule_lines: int, budget: int) -> list[tuple[int, int]]:
 def _piece(scene_ref, sc, seed, out: Path):
     from si_mitsuba.study.equal_time import run_interleaved, warm_integrator
     from si_mitsuba.study.metrics import patch_relative_l1
-    from si_mitsuba.study.patch_solve import converged_patch_solution
+    from si_mitsuba.study.patch_solve import converged_patch_solution, non_emitting
     from si_mitsuba.transport.operators.directions import typical_patch_edge
 
     def compute(key, ckpt):
@@ -68,8 +68,7 @@ def _piece(scene_ref, sc, seed, out: Path):
         ref, info = converged_patch_solution(
             scene, atlas, rays_per_patch=sc.solve_rays, cache_dir=out, scene_file=SCENE
         )
-        emission = np.asarray(atlas.to_numpy(atlas.emission), np.float64).reshape(atlas.count, 3)
-        keep = ~(emission > 0).any(axis=1)
+        keep = non_emitting(atlas)
         A = rule.patch_areas()
         cells = _grid(op.lines, op.lines_per_step)
         integs = [warm_integrator(props(lines=n, directions=d), scene) for n, d in cells] + [rule]

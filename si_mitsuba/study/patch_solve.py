@@ -213,6 +213,12 @@ def _rgb(atlas, values) -> np.ndarray:
     return a.reshape(atlas.count, 3)
 
 
+def non_emitting(atlas) -> np.ndarray:
+    """The mask of the patches that emit in no channel (a per-patch error's
+    patches: an emitter's radiance is its own, not the solution's)."""
+    return ~(_rgb(atlas, atlas.emission) > 0).any(axis=1)
+
+
 def solve_patch_system(
     F: FormFactors,
     rho: np.ndarray,
