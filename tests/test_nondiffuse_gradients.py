@@ -178,11 +178,9 @@ def _path_difference(make, key, h, spp):
     return (means[0] - means[1]) / (2 * h)
 
 
-def _gradients(make, seed, steps=200, adjoint_steps=256, spp=64):
-    """The image mean, and its gradients for the back wall's reflectance and the lamp's radiance
-    (per channel, the mean taken over the channels too)."""
-    scene = make(camera=True)
-    integ = mi.load_dict(
+def _integrator(adjoint_steps: int, seed: int = 0):
+    """The gradient tests' integrator: 100 patches, 6 x 32^2 lines a step, seeded pcg32."""
+    return mi.load_dict(
         {
             "type": "stochastic_iteration",
             "patches": 100,
@@ -191,10 +189,14 @@ def _gradients(make, seed, steps=200, adjoint_steps=256, spp=64):
             "sampler": {"type": "pcg32", "seed": seed},
         }
     )
-    params = mi.traverse(scene)
-    for key in (BACK, LAMP):
-        dr.enable_grad(params[key])
-    params.update()
+
+
+def _gradients(make, seed, steps=200, adjoint_steps=256, spp=64):
+    """The image mean, and its gradients for the back wall's reflectance and the lamp's radiance
+    (per channel, the mean taken over the channels too)."""
+    scene = make(camera=True)
+    integ = _integrator(adjoint_steps, seed)
+    params = _with_gradient(scene, BACK, LAMP)
     integ.step(scene, steps - 1)
     image = mi.render(scene, params, integrator=integ, spp=spp, seed=seed)
     dr.backward(dr.mean(image, axis=None))
@@ -212,18 +214,8 @@ def test_forward_mode_agrees_with_reverse_mode(glossy):
     # sigma 0.9 %; tolerance 5 %.
     make = glossy_room if glossy else mirror_room
     scene = make(camera=True)
-    integ = mi.load_dict(
-        {
-            "type": "stochastic_iteration",
-            "patches": 100,
-            "line_budget": 6 * 32 * 32,
-            "adjoint_steps": 256,
-            "sampler": {"type": "pcg32", "seed": 0},
-        }
-    )
-    params = mi.traverse(scene)
-    dr.enable_grad(params[BACK])
-    params.update()
+    integ = _integrator(256)
+    params = _with_gradient(scene, BACK)
     integ.step(scene, 20)
     v = mi.Color3f(0.3, -0.5, 0.8)
     dr.set_grad(params[BACK], v)
@@ -239,18 +231,8 @@ def test_forward_mode_agrees_with_reverse_mode(glossy):
 def _mirror_tangent():
     """The image's derivative along the back wall's reflectance through the mirror (a few steps, seeded)."""
     scene = mirror_room(camera=True)
-    integ = mi.load_dict(
-        {
-            "type": "stochastic_iteration",
-            "patches": 100,
-            "line_budget": 6 * 32 * 32,
-            "adjoint_steps": 16,
-            "sampler": {"type": "pcg32", "seed": 0},
-        }
-    )
-    params = mi.traverse(scene)
-    dr.enable_grad(params[BACK])
-    params.update()
+    integ = _integrator(16)
+    params = _with_gradient(scene, BACK)
     integ.step(scene, 2)
     dr.set_grad(params[BACK], mi.Color3f(0.3, -0.5, 0.8))
     return np.asarray(integ.render_forward(scene, params, spp=4, seed=2), np.float64)
@@ -310,9 +292,7 @@ def test_a_forward_pass_after_the_operators_walk_ran_while_another_scene_had_gra
 )
 def test_the_parameters_of_non_diffuse_bsdfs_are_refused_by_name(make, key, match):
     scene = make()
-    params = mi.traverse(scene)
-    dr.enable_grad(params[key])
-    params.update()
+    _with_gradient(scene, key)
     integ = mi.load_dict({"type": "stochastic_iteration"})
     integ.prepare(scene)
     with pytest.raises(ParameterError, match=rf"'{key}'.*{match}"):

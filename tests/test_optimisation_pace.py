@@ -61,9 +61,11 @@ def _plates(width=8, height=8, spp=4, views=1):
     )
 
 
-def _with_gradient(scene):
+def _with_gradient(scene, *keys):
+    """``mi.traverse(scene)`` with gradients enabled on ``keys`` (the plates' :data:`KEY` by default), updated."""
     params = mi.traverse(scene)
-    dr.enable_grad(params[KEY])
+    for key in keys or (KEY,):
+        dr.enable_grad(params[key])
     params.update()
     return params
 
