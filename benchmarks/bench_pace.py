@@ -92,7 +92,7 @@ def reference(name, scene, integ, out: Path | None, rays: int):
         L,
         keep,
         {
-            "relative_error_estimate": info.get("relative_error_estimate"),
+            "relative_error_estimate": info.get("relative_error_estimate_non_emitting"),
             "seconds": seconds,
             "cached": info.get("cached"),
         },

@@ -97,7 +97,7 @@ def _piece(scene_ref, sc, seed, out: Path):
             "patches": int(atlas.count),
             "edge": h,
             "diameter": d,
-            "reference_error": info.get("relative_error_estimate"),
+            "reference_error": info.get("relative_error_estimate_non_emitting"),
             "integrator": str(rule),
             "seed": seed,
         }

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.study.patch_solve import PatchSolveError, converged_patch_solution, form_factors, solve_patch_system
+from si_mitsuba.study.patch_solve import (
+    PatchSolveError,
+    converged_patch_solution,
+    form_factors,
+    non_emitting,
+    solve_patch_system,
+)
 from si_mitsuba.transport.atlas.build import build_atlas
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -67,6 +73,12 @@ def test_replica_error_estimate_against_many_rays():
     actual = float(A @ np.abs(L - Lr).sum(axis=1) / (A @ Lr.sum(axis=1)))
     assert 0.5 * actual < info["relative_error_estimate"] < 2.0 * actual
     assert info["relative_error_bound"] > actual
+    # over the patches that do not emit (a per-patch error without the lamp): the lamp's radiance, 0.9 % of
+    # the area, fills most of the all-patch figure's denominator, which is why that figure is the lower one
+    lit = non_emitting(atlas)
+    lit_actual = float(A[lit] @ np.abs(L - Lr)[lit].sum(axis=1) / (A[lit] @ Lr[lit].sum(axis=1)))
+    assert 0.5 * lit_actual < info["relative_error_estimate_non_emitting"] < 2.0 * lit_actual
+    assert info["relative_error_estimate_non_emitting"] > 1.5 * info["relative_error_estimate"]
 
 
 def test_jacobi_equals_dense_and_cache(tmp_path):

@@ -25,7 +25,10 @@ traces two independent replicas of ``rays_per_patch`` rays per patch,
 solves with their pooled ``F`` (``2 rays_per_patch`` rays) and with each
 alone: half their difference, ``info["error_estimate"]`` (P x 3), estimates
 the pooled solution's error, and ``info["relative_error_estimate"]`` its
-area-weighted relative L1 error. A conservative figure,
+area-weighted relative L1 error (``info["relative_error_estimate_non_emitting"]``
+the same over the patches that emit in no channel, :func:`non_emitting`:
+an error without the lamps must be judged by it, since a bright lamp's
+radiance fills the other's denominator). A conservative figure,
 ``info["stderr_bound"]`` / ``info["relative_error_bound"]``, propagates the
 per-patch standard error of ``(F L)_i`` through the solve — at most
 ``sqrt(var_i / N)``, ``var_i`` the spread of the radiance the rays of i see
@@ -300,6 +303,21 @@ def solve_patch_system(
     return L, info
 
 
+def _relative_errors(info: dict, L: np.ndarray, areas: np.ndarray, emission: np.ndarray) -> None:
+    """The area-weighted relative figures of ``info``'s per-patch errors
+    (module docstring): over every patch, and the estimate over the patches
+    that emit in no channel (:func:`non_emitting`), as a per-patch error
+    without the lamps counts (a bright lamp's radiance would otherwise fill
+    the denominator)."""
+    den = float(areas @ np.abs(L).sum(axis=1))
+    for k, name in (("stderr_bound", "relative_error_bound"), ("error_estimate", "relative_error_estimate")):
+        info[name] = float(areas @ info[k].sum(axis=1)) / den if den > 0 else 0.0
+    lit = ~(emission > 0).any(axis=1)
+    den = float(areas[lit] @ np.abs(L[lit]).sum(axis=1))
+    errors = info["error_estimate"][lit]
+    info["relative_error_estimate_non_emitting"] = float(areas[lit] @ errors.sum(axis=1)) / den if den > 0 else 0.0
+
+
 def _read_cache(cache_file: Path, key: str) -> tuple[np.ndarray, dict] | None:
     """The cached ``(L, info)`` of ``key``, or None when the file is missing,
     of another key, or damaged: the archive's CRC-32 per array catches
@@ -371,6 +389,7 @@ def converged_patch_solution(
         cache_file = Path(cache_dir) / f"{Path(scene_file).stem}_patch_solution_{key[:16]}.npz"
         cached = _read_cache(cache_file, key)
         if cached is not None:
+            _relative_errors(cached[1], cached[0], areas, emission)  # (a file written before a figure was added)
             return cached
 
     t0 = time.perf_counter()
@@ -385,9 +404,7 @@ def converged_patch_solution(
     # The pooled solution's error is about half the replicas' difference
     # (two independent estimates of equal variance).
     info["error_estimate"] = np.abs(La - Lb) / 2.0
-    den = float(areas @ np.abs(L).sum(axis=1))
-    for k, name in (("stderr_bound", "relative_error_bound"), ("error_estimate", "relative_error_estimate")):
-        info[name] = float(areas @ info[k].sum(axis=1)) / den if den > 0 else 0.0
+    _relative_errors(info, L, areas, emission)
     info["cached"] = False
     if cache_file is not None:
         meta = {k: v for k, v in info.items() if k not in _ARRAYS}
