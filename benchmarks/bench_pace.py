@@ -229,10 +229,12 @@ def table(name, rows, marks, log):
     )
 
 
-# The peer: RenderPark's non-hierarchical stochastic Jacobi radiosity, one core, Cornell box of
-# 4608 patches: per-patch error after each wall time; and our aims at two of those times.
-PEER = ((3.4, 0.054), (12.0, 0.019), (57.0, 0.006))
-AIMS = ((3.4, 0.03), (12.0, 0.01))
+# The peer: RenderPark's non-hierarchical stochastic Jacobi radiosity at its best setting (bidirectional
+# lines), one core, user CPU time, on the same pre-meshed Cornell box, against its own converged solution:
+# per-patch error after each time (issue 25); and our aims on this machine's 2 cores, 6 s and 15 s being
+# the peer's 12 s and 31 s per core-second.
+PEER = ((3.5, 0.034), (12.0, 0.0138), (31.0, 0.0084))
+AIMS = ((3.4, 0.03), (6.0, 0.014), (12.0, 0.01), (15.0, 0.0085))
 
 
 # The defaults the peer comparison runs side by side: today's, and the previous round's (no first shot of area
@@ -240,7 +242,13 @@ AIMS = ((3.4, 0.03), (12.0, 0.01))
 PEER_DEFAULTS = {"defaults": {}, "old defaults (emitter_shot false)": {"emitter_shot": False}}
 
 
-def bench_peer(seeds, out, rays, log, seconds=12.0):
+def _peer_at(t: float) -> tuple:
+    """The peer's measurement (one core) nearest to ``t`` seconds on this
+    machine's cores, per core-second: ``(seconds, error)``."""
+    return min(PEER, key=lambda p: abs(p[0] - t * (os.cpu_count() or 1)))
+
+
+def bench_peer(seeds, out, rays, log, seconds=15.0):
     """The defaults (and the previous defaults, :data:`PEER_DEFAULTS`) on
     the Cornell box at the peer's patch count: every seed's integrators
     interleaved, the error at the aims' times."""
@@ -256,17 +264,19 @@ def bench_peer(seeds, out, rays, log, seconds=12.0):
     errors = np.array([r["values"] for r in runs]).reshape(len(labels), len(seeds), len(marks))
     log(
         f"[peer] Cornell box, {integs[0].atlas.count} patches, defaults ({integs[0].pace}), seeds {list(seeds)}, "
-        f"interleaved; reference error estimate {100 * (ref_info.get('relative_error_estimate') or 0):.2f} %"
+        f"interleaved; the reference's own error estimate {100 * (ref_info.get('relative_error_estimate') or 0):.2f} % "
+        f"(measured against it, an error is about the root of the sum of the squares of its own and this)"
     )
     for li, label in enumerate(labels):
         for j, (t, aim) in enumerate(AIMS[: len(marks)]):
             med = float(np.median(errors[li, :, j]))
-            peer = dict(PEER).get(t)
+            peer = _peer_at(t)
             per_seed = ", ".join(f"{100 * e:.2f}" for e in errors[li, :, j])
             steps = np.median([r["at_steps"][j] for r in runs[li * len(seeds) : (li + 1) * len(seeds)]])
             log(
                 f"[peer] {label}: after {t:5.1f} s: median {100 * med:.2f} % (seeds {per_seed}; {steps:.0f} "
-                f"steps); aim <= {100 * aim:.1f} %: {'MET' if med <= aim else 'NOT met'}; peer {100 * peer:.1f} %"
+                f"steps); aim <= {100 * aim:.2f} %: {'MET' if med <= aim else 'NOT met'}; peer {100 * peer[1]:.2f} % "
+                f"after {peer[0]:g} s of one core"
             )
     return {
         "seeds": list(seeds),
@@ -300,7 +310,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--peer",
         action="store_true",
-        help="only the defaults on the Cornell box against the peer's times (12 s per seed)",
+        help="only the defaults on the Cornell box against the peer's times (15 s per seed)",
     )
     ap.add_argument(
         "--variants",
