@@ -105,6 +105,29 @@ def test_escape_estimate_is_independent_of_the_transport_sequence():
     assert cv.values_per_step == plain.values_per_step and cv.bundles is cv.inner
 
 
+def test_escape_rays_cast_in_blocks_are_each_steps_own():
+    # The rays of a block of steps, cast in one kernel, are those each step casts alone (the same
+    # patches, the same escapes, bit for bit), for a step at any place in its block: the Cornell box
+    # (open at the front, with a window of closed patches), three rays a patch. A step's escape
+    # estimate from the block is the weighted count of its own rays that escaped.
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"))
+    atlas = build_atlas(scene, 256)
+    cv = ControlVariate(RandomDirections(scene, atlas, 16, 6), rays=3)
+    total, steps = cv.rays_per_step, cv.escape_block_steps
+    assert cv.open.size > 0 and cv.window > 0 and 3 <= steps <= 64
+    first = 2 * steps  # the third block
+    block = [np.asarray(x) for x in cv.escape_rays(first, steps)]
+    assert 0 < block[1].mean() < 1  # some rays escape, others land
+    weight = np.asarray(cv._ray_weight)
+    for m in (first, first + 1, first + steps - 1):
+        own = [np.asarray(x) for x in cv.escape_rays(m, 1)]
+        lanes = slice((m - first) * total, (m - first + 1) * total)
+        assert all(np.array_equal(a[lanes], b) for a, b in zip(block, own))
+        expected = np.bincount(own[0], weights=weight * own[1], minlength=atlas.count)
+        np.testing.assert_allclose(np.asarray(cv.escape_fractions(m)), expected, rtol=1e-6)
+    assert not np.array_equal(np.asarray(cv.escape_rays(first, 1)[1]), np.asarray(cv.escape_rays(first + 1, 1)[1]))
+
+
 def test_integrator_with_the_control_converges_in_the_closed_furnace():
     # Le / (1 - rho) = 10 at rho 0.9: with the control the mean sits on it within 0.1 % after
     # 50 steps from the ambient start (exact in a furnace), the plain operator's swings more.

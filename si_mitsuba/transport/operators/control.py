@@ -139,6 +139,13 @@ MIN_LEARNED = 8
 """Steps in the sums before the learned weight is used (before: the prior,
 ``ControlVariate.prior``)."""
 
+ESCAPE_BLOCK = 64
+"""The steps whose escape rays one kernel casts (:meth:`ControlVariate.escape_fractions`):
+a step's few rays, traced alone, cost the tracing of their program, not their work."""
+
+ESCAPE_BLOCK_RAYS = 1 << 16
+"""At most this many escape rays cast together (fewer steps a block where a step casts many)."""
+
 FOLLOWER_SEED = 0xC0E9
 """The seed of a :meth:`ControlVariate.follower`'s escape rays."""
 
@@ -193,6 +200,7 @@ class ControlVariate:
         self.off = False  # switched off for good by the decision (DECIDE_AT)
         self.decision = None  # what the decision saw (a diagnostic)
         self.settled = False  # decided: the weight (or off) stays, the sums stop
+        self._escape_block = None  # (first step, patch, escaped) of the latest block's escape rays
         if self.closed_only and self.open.size:
             # An open scene: the pooled weight, fitted to the bright patches, adds to the dim ones a
             # noise of the scale of the mean radiance (their means can go below 0), and the decision
@@ -331,29 +339,66 @@ class ControlVariate:
         """``ehat`` per patch from step ``step``'s escape rays: from every open
         patch ``rays`` cosine rays, from the window of closed patches as many
         with the weight ``n_closed / w`` (module docstring); PCG32 of the
-        seed on the stream ``step``, independent of the transport."""
-        atlas, count, total = self.atlas, int(self.atlas.count), self.rays_per_step
+        seed on the stream ``step``, independent of the transport. The rays
+        of :meth:`escape_block_steps` consecutive steps are cast together
+        (:meth:`escape_rays`) and kept; a step adds its own."""
+        count, total = int(self.atlas.count), self.rays_per_step
         escapes = dr.zeros(mi.Float, count)
         if total == 0:
             return escapes
-        # The step's number as an opaque value: a literal would compile a kernel of its own every step.
-        stream = dr.opaque(mi.UInt64, step)
-        start_rng = mi.PCG32(size=1, initstate=mi.UInt64(self.seed ^ 0x5EED), initseq=stream)
-        n_closed = max(self._n_closed, 1)
-        start = dr.minimum(mi.UInt32(start_rng.next_float32() * n_closed), n_closed - 1)
-        index = dr.arange(mi.UInt32, total)
-        rng = mi.PCG32(size=total, initstate=mi.UInt64(self.seed), initseq=stream * total + mi.UInt64(index))
-        patch = self._open_patch
-        if self._n_closed:
-            in_window = dr.gather(mi.UInt32, self._closed, (start + self._window_pos) % n_closed, ~self._slot_open)
-            patch = dr.select(self._slot_open, patch, in_window)
-        u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
-        _, valid = atlas.cosine_landing(patch, u_point, mi.Point2f(rng.next_float32(), rng.next_float32()))
+        steps = self.escape_block_steps
+        first = step - step % steps
+        if self._escape_block is None or self._escape_block[0] != first:
+            self._escape_block = (first, *self.escape_rays(first, steps))
+        _, patches, escaped = self._escape_block
+        # The step's rays within the block, at an opaque offset (one kernel for every step).
+        lane = dr.opaque(mi.UInt32, (step - first) * total) + dr.arange(mi.UInt32, total)
+        patch, out = dr.gather(mi.UInt32, patches, lane), dr.gather(mi.Bool, escaped, lane)
         # Atomic adds (Direct): a few rays into an array of every patch, where the default (a copy of
         # the array per thread, then their sum) would clear and add whole arrays. Deterministic: a
         # patch's rays all carry its one weight, and adding equal values gives one sum in any order.
-        dr.scatter_reduce(dr.ReduceOp.Add, escapes, self._ray_weight, patch, ~valid, mode=dr.ReduceMode.Direct)
+        dr.scatter_reduce(dr.ReduceOp.Add, escapes, self._ray_weight, patch, out, mode=dr.ReduceMode.Direct)
         return escapes
+
+    @property
+    def escape_block_steps(self) -> int:
+        """How many steps' escape rays one kernel casts: :data:`ESCAPE_BLOCK`,
+        fewer where their rays would exceed :data:`ESCAPE_BLOCK_RAYS` (at
+        least one)."""
+        return max(1, min(ESCAPE_BLOCK, ESCAPE_BLOCK_RAYS // max(self.rays_per_step, 1)))
+
+    def escape_rays(self, first: int, steps: int):
+        """``(patch, escaped)`` of the escape rays of the ``steps`` steps from
+        ``first`` on, step after step (``T = rays_per_step`` lanes each): the
+        patch each ray leaves and whether it met no patch. Step ``m``'s rays
+        take the PCG32 streams of ``mi.PCG32(size=T, initstate=seed,
+        initseq=m T + arange(T))`` (lane ``i``: state ``seed + i``, sequence
+        ``m T + 2 i``), the window's start that of ``mi.PCG32(size=1,
+        initstate=seed ^ 0x5EED, initseq=m)``: the same rays however many
+        steps are cast together."""
+        atlas, total = self.atlas, self.rays_per_step
+        lanes = total * steps
+        lane = dr.arange(mi.UInt32, lanes)
+        which, index = lane // total, lane % total
+        # The first step's number as an opaque value: a literal would compile a kernel of its own every block.
+        stream = dr.opaque(mi.UInt64, first) + mi.UInt64(which)
+        n_closed = max(self._n_closed, 1)
+        # (seeded explicitly: the constructor adds the lane's number, here the block's, to both words)
+        start_rng = mi.PCG32(lanes)
+        start_rng.seed(mi.UInt64(self.seed ^ 0x5EED), stream)
+        start = dr.minimum(mi.UInt32(start_rng.next_float32() * n_closed), n_closed - 1)
+        rng = mi.PCG32(lanes)
+        rng.seed(mi.UInt64(self.seed) + mi.UInt64(index), stream * total + mi.UInt64(index) * 2)
+        slot_open = dr.gather(mi.Bool, self._slot_open, index)
+        patch = dr.gather(mi.UInt32, self._open_patch, index)
+        if self._n_closed:
+            window = (start + dr.gather(mi.UInt32, self._window_pos, index)) % n_closed
+            patch = dr.select(slot_open, patch, dr.gather(mi.UInt32, self._closed, window, ~slot_open))
+        u_point = mi.Point2f(rng.next_float32(), rng.next_float32())
+        _, valid = atlas.cosine_landing(patch, u_point, mi.Point2f(rng.next_float32(), rng.next_float32()))
+        escaped = ~valid
+        dr.eval(patch, escaped)
+        return patch, escaped
 
     def stay_fractions(self, step: int) -> mi.Float:
         """``1 - ehat`` per patch (:meth:`escape_fractions`)."""
