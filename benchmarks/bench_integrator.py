@@ -45,7 +45,9 @@ from si_mitsuba.study.scaffold import load_integrator
 from si_mitsuba.study.timing import best, interleaved, timed
 from si_mitsuba.transport.atlas.build import build_atlas
 from si_mitsuba.transport.lines import walk_lines
+from si_mitsuba.transport.operators.control import ControlVariate
 from si_mitsuba.transport.operators.directions import DEFAULT_DIRECTIONS, RandomDirections
+from si_mitsuba.transport.operators.emitter_shot import EmitterShot
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 FORM_FACTOR_PLATES = 0.199825
@@ -182,17 +184,59 @@ def _stepcost(sc, name, scene):
     }
     fns = {f"step ({c})": (lambda i=i: i.step(scene, 1)) for c, i in integs.items()}
     fns.update({k: _in_turn(fn, op, draws) for k, fn in walks.items()})
-    t = interleaved(fns, rounds, reps, reduce, clock=time.thread_time if sc["cpu"] else time.perf_counter)
+    fns.update(_own_rays(integs["auto"], calls))
+    clock = time.thread_time if sc["cpu"] else time.perf_counter
+    t = interleaved(fns, rounds, reps, reduce, clock=clock)
     cells = ", ".join(f"{k} {t[k] * 1e3:.2f} ms = x{t[k] / t['bare']:.2f}" for k in fns if k != "bare")
     lookups = ", ".join(f"{k} x{t[k] / t['walk + lookups']:.2f}" for k in fns if k.startswith("step"))
     control = "on" if getattr(integs["auto"].operator, "off", True) is False else "off"
+    kernels, host = _host_share(integs["auto"], scene, 4 * sc["reps"], clock)
     print(
         f"[stepcost{' cpu' if sc['cpu'] else ''}] {name}, {integs['none'].atlas.count} patches, 1 x {op.lines}^2 "
         f"lines, control auto {control}: "
         f"bare walk {t['bare'] * 1e3:.2f} ms; {cells} (aim: step <= 1.3x); against the walk with the patch "
-        f"lookups: {lookups}",
+        f"lookups: {lookups}; step (auto) in its kernels {kernels * 1e3:.2f} ms, on the host (tracing, "
+        f"launches) {host * 1e3:.2f} ms = x{host / t['bare']:.2f}",
         flush=True,
     )
+
+
+def _own_rays(integ, calls):
+    """What a step casts beside its lines, timed alone: the first shot's
+    shadow rays (``shot``: their weights and the gather of the iterate at
+    their lamps' patches) or the control's escape estimate (``escape``, of
+    consecutive steps: one kernel casts the rays of a block of steps, whose
+    cost the 20th percentile of ``--cpu`` leaves out)."""
+    operator, L = integ.operator, integ.iteration.current
+    if isinstance(operator, EmitterShot) and operator.count:
+        seeds = iter([dr.opaque(mi.Float, (k + 0.5) / calls) for k in range(calls)])
+
+        def shot():
+            j, weight = operator._rays(next(seeds))
+            return operator.atlas.rho * (weight * dr.gather(mi.Color3f, L, j))
+
+        return {"shot": shot}
+    if isinstance(operator, ControlVariate) and not operator.off:
+        # A control of its own (the same rays): the step's keeps its block of rays.
+        twin = ControlVariate(operator.inner, operator.mode, operator.rays, operator.seed)
+        steps = iter(range(operator.steps, operator.steps + calls))
+        return {"escape": lambda: twin.escape_fractions(next(steps))}
+    return {}
+
+
+def _host_share(integ, scene, steps, clock):
+    """``(kernels, host)``: seconds a step spends in its kernels (Dr.Jit's
+    kernel history) and beside them (tracing the step, compiling-or-finding
+    its kernels, launching them), the mean over ``steps`` steps."""
+    integ.step(scene, 1)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    try:
+        _, total = timed(lambda: integ.step(scene, steps), clock)
+        kernels = sum(k.get("execution_time", 0.0) for k in dr.kernel_history()) * 1e-3
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return kernels / steps, max(total - kernels, 0.0) / steps
 
 
 def _p20(values):

@@ -107,6 +107,19 @@ def clamp_unit(u):
     return dr.clip(u, 0.0, _ONE_MINUS_EPS)
 
 
+def opaque_literals(*values) -> None:
+    """Make opaque those of ``values`` (Dr.Jit arrays or None) that hold a
+    literal in some component (a sampler of wavefront 1 may hand those out:
+    arithmetic on them would be folded into the kernels, one kernel per
+    value); the others are left pending."""
+    for value in values:
+        if value is None:
+            continue
+        parts = [value[k] for k in range(len(value))] if dr.depth_v(value) > 1 else [value]
+        if any(p.state == dr.VarState.Literal for p in parts):
+            dr.make_opaque(value)
+
+
 def uniform_direction(u: mi.Point2f) -> mi.Vector3f:
     """A uniform direction on the sphere from ``u`` in [0, 1]^2."""
     return mi.warp.square_to_uniform_sphere(clamp_unit(u))
@@ -291,23 +304,32 @@ class RandomDirections:
     # ------------------------------------------------------------ the step
     def draw(self, sampler: mi.Sampler):
         """One step's random values: the ``D`` directions and the grid offset,
-        made opaque so that the compiled kernels are reused every step."""
-        # A sampler of wavefront 1 may hand out literals: make them opaque
-        # before any arithmetic, or each step compiles its own kernel.
+        evaluated in one kernel with the sampler's next state and opaque, so
+        that the compiled kernels are reused every step."""
+        dirs, jitter = drawn = self.draw_pending(sampler)
+        dr.eval(dirs, jitter)
+        return drawn
+
+    def draw_pending(self, sampler: mi.Sampler):
+        """:meth:`draw` not yet evaluated: for a wrapper that draws more
+        values after these and evaluates them all in one kernel (what is
+        pending is the sampler's scheduled state and arithmetic on it)."""
         u = mi.Point2f(sampler.next_2d())
         u3 = mi.Float(sampler.next_1d()) if self.directions > 1 else None
         jitter = mi.Point2f(sampler.next_2d()) if self.offset == "jitter" else mi.Point2f(0.5, 0.5)
         # The sampler's state must be evaluated with its values, or the next
         # step's kernel replays every earlier draw.
         sampler.schedule_state()
-        dr.make_opaque(u, u3, jitter)
+        # A sampler of wavefront 1 may hand out literals: made opaque before
+        # any arithmetic, or each step compiles its own kernel. Values that
+        # are not literals are computed in the kernel that evaluates the
+        # directions (an opaque copy of them would be a kernel of its own).
+        opaque_literals(u, u3, jitter)
         if self.directions == 1:
             dirs = uniform_direction(u)
         else:
             dirs = uniform_rotation(u, u3) @ self.axes
-        dirs, jitter = mi.Vector3f(dirs), clamp_unit(jitter)
-        dr.eval(dirs, jitter)
-        return dirs, jitter
+        return mi.Vector3f(dirs), clamp_unit(jitter)
 
     def bundle(self, dirs: mi.Vector3f, jitter: mi.Point2f):
         """Origins, directions and mask of the ``D * N * N`` lines of one step."""
@@ -529,10 +551,11 @@ class DeltaDirections(RandomDirections):
         return values_per_step(self.directions, self.offset) + 1
 
     def draw(self, sampler: mi.Sampler):
-        dirs, jitter = super().draw(sampler)
+        dirs, jitter = super().draw_pending(sampler)
         seed = mi.Float(sampler.next_1d())
         sampler.schedule_state()
-        dr.make_opaque(seed)
+        opaque_literals(seed)
+        dr.eval(dirs, jitter, seed)
         return dirs, jitter, seed
 
     def bundle(self, dirs: mi.Vector3f, jitter: mi.Point2f, seed: mi.Float):
@@ -563,9 +586,10 @@ def _rgb0(c, fourth=0.0) -> mi.Vector4f:
 
 def pack_rgb(c: mi.Color3f, fourth=0.0) -> mi.Float:
     """``c`` as one flat array of four floats per entry (r, g, b, ``fourth``),
-    the layout of a packet gather or scatter of ``mi.Vector4f``."""
+    the layout of a packet gather or scatter of ``mi.Vector4f``. Every float
+    is written, so the array starts uncleared (no memset of its own)."""
     n = dr.width(c)
-    flat = dr.zeros(mi.Float, 4 * n)
+    flat = dr.empty(mi.Float, 4 * n)
     dr.scatter(flat, _rgb0(c, fourth), dr.arange(mi.UInt32, n))
     return flat
 
@@ -573,9 +597,9 @@ def pack_rgb(c: mi.Color3f, fourth=0.0) -> mi.Float:
 def pack_rgb_pair(a: mi.Color3f, b: mi.Color3f, fourth=0.0) -> mi.Float:
     """``a`` and ``b`` interleaved in the :func:`pack_rgb` layout: entry ``i``
     of ``a`` in packet ``2 i`` (``fourth`` in its spare float), of ``b`` in
-    packet ``2 i + 1``."""
+    packet ``2 i + 1`` (every float written, as :func:`pack_rgb`'s)."""
     n = dr.width(a)
-    flat = dr.zeros(mi.Float, 8 * n)
+    flat = dr.empty(mi.Float, 8 * n)
     index = dr.arange(mi.UInt32, n)
     dr.scatter(flat, _rgb0(a, fourth), 2 * index)
     dr.scatter(flat, _rgb0(b), 2 * index + 1)

@@ -63,7 +63,7 @@ import mitsuba as mi
 import numpy as np
 
 from ...errors import TransportError
-from .directions import RandomDirections, clamp_unit
+from .directions import RandomDirections, clamp_unit, opaque_literals
 from .protocol import lane_streams
 
 RAY_SHARE = 1 / 16
@@ -204,25 +204,25 @@ class EmitterShot:
         return self.inner.emission()
 
     def draw(self, sampler: mi.Sampler):
-        """The wrapped operator's values, then the seed of the shadow rays' streams."""
-        point = self.inner.draw(sampler)
-        return point if not self.count else (point, self._seed(sampler))
-
-    @staticmethod
-    def _seed(sampler: mi.Sampler) -> mi.Float:
-        u = mi.Float(sampler.next_1d())
+        """The wrapped operator's values, then the seed of the shadow rays'
+        streams (all evaluated in one kernel)."""
+        if not self.count:
+            return self.inner.draw(sampler)
+        point = self.inner.draw_pending(sampler)
+        seed = mi.Float(sampler.next_1d())
         sampler.schedule_state()
-        dr.make_opaque(u)
-        return u
+        opaque_literals(seed)
+        dr.eval(point, seed)
+        return point, seed
 
     # ------------------------------------------------------------ the step
     def apply(self, L: mi.Color3f, sampler: mi.Sampler) -> mi.Color3f:
         inner = self.inner
         if not self.count:
             return inner.apply(L, sampler)
-        lines = inner.bundle(*inner.draw(sampler))
-        out = inner.gain * inner.flux(L * self.keep, *lines)
-        j, weight = self._rays(self._seed(sampler))
+        point, seed = self.draw(sampler)
+        out = inner.gain * inner.flux(L * self.keep, *inner.bundle(*point))
+        j, weight = self._rays(seed)
         shot = weight * dr.gather(mi.Color3f, L, j)
         if self.rays > 1:
             shot = dr.block_sum(shot, self.rays)
@@ -233,9 +233,9 @@ class EmitterShot:
         inner = self.inner
         if not self.count:
             return inner.apply_transposed(mu, sampler)
-        lines = inner.bundle(*inner.draw(sampler))
-        out = inner.transposed_flux(inner.gain * mu, *lines) * self.keep
-        j, weight = self._rays(self._seed(sampler))
+        point, seed = self.draw(sampler)
+        out = inner.transposed_flux(inner.gain * mu, *inner.bundle(*point)) * self.keep
+        j, weight = self._rays(seed)
         source = self.atlas.rho * mu
         if self.rays > 1:
             source = dr.gather(mi.Color3f, source, self.index)
