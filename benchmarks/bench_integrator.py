@@ -166,6 +166,10 @@ def _stepcost(sc, name, scene):
     integs = {c: load_integrator(control=c, **size) for c in ("none", "auto")}
     for integ in integs.values():
         integ.step(scene, 72)  # past the control's decision (at 64 learned steps) where it runs
+    if isinstance(integs["auto"].operator, EmitterShot) and integs["auto"].operator.count:
+        # The default's first shot of area lights casts rays of its own: the step without it beside.
+        integs["auto, no shot"] = load_integrator(control="auto", emitter_shot=False, **size)
+        integs["auto, no shot"].step(scene, 72)
     op = integs["none"].operator.bundles
     # Wall clock: 5 rounds of 4 reps calls in a row, the median round. CPU time (--cpu): every
     # call timed alone, the 20th percentile (the calls least disturbed by other processes).
