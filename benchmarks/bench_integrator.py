@@ -194,13 +194,13 @@ def _stepcost(sc, name, scene):
     cells = ", ".join(f"{k} {t[k] * 1e3:.2f} ms = x{t[k] / t['bare']:.2f}" for k in fns if k != "bare")
     lookups = ", ".join(f"{k} x{t[k] / t['walk + lookups']:.2f}" for k in fns if k.startswith("step"))
     control = "on" if getattr(integs["auto"].operator, "off", True) is False else "off"
-    kernels, host = _host_share(integs["auto"], scene, 4 * sc["reps"], clock)
+    kernels, host = _host_share(integs["auto"], scene, 4 * sc["reps"])
     print(
         f"[stepcost{' cpu' if sc['cpu'] else ''}] {name}, {integs['none'].atlas.count} patches, 1 x {op.lines}^2 "
         f"lines, control auto {control}: "
         f"bare walk {t['bare'] * 1e3:.2f} ms; {cells} (aim: step <= 1.3x); against the walk with the patch "
-        f"lookups: {lookups}; step (auto) in its kernels {kernels * 1e3:.2f} ms, on the host (tracing, "
-        f"launches) {host * 1e3:.2f} ms = x{host / t['bare']:.2f}",
+        f"lookups: {lookups}; step (auto), wall clock: in its kernels {kernels * 1e3:.2f} ms, on the host "
+        f"(tracing, launches) {host * 1e3:.2f} ms",
         flush=True,
     )
 
@@ -228,15 +228,17 @@ def _own_rays(integ, calls):
     return {}
 
 
-def _host_share(integ, scene, steps, clock):
+def _host_share(integ, scene, steps):
     """``(kernels, host)``: seconds a step spends in its kernels (Dr.Jit's
     kernel history) and beside them (tracing the step, compiling-or-finding
-    its kernels, launching them), the mean over ``steps`` steps."""
+    its kernels, launching them), the mean over ``steps`` steps, both by the
+    wall clock (the history's: CPU time would count less than the kernels'
+    wall time on a loaded machine)."""
     integ.step(scene, 1)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()
     try:
-        _, total = timed(lambda: integ.step(scene, steps), clock)
+        _, total = timed(lambda: integ.step(scene, steps))
         kernels = sum(k.get("execution_time", 0.0) for k in dr.kernel_history()) * 1e-3
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
