@@ -85,6 +85,36 @@ def test_values_per_step_is_what_a_step_takes(directions, offset):
     assert op.values_per_step == values_per_step(directions, offset)
 
 
+@pytest.mark.parametrize("directions, offset", [(1, "jitter"), (6, "jitter"), (6, "fixed")])
+def test_a_draw_is_one_kernel_of_the_samplers_own_values(directions, offset):
+    # The directions and the offset, computed with the sampler's next state in one kernel per width
+    # (one lane; with D > 1 the D directions apart), are the maps of the sampler's values (bit for
+    # bit); the next step's draw takes the values after them.
+    import drjit as dr
+
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"))
+    op = RandomDirections(scene, build_atlas(scene, 64), 8, directions, offset)
+    sampler, twin = _sampler(3), _sampler(3)
+    for _ in range(2):
+        u = mi.Point2f(twin.next_2d())
+        u3 = mi.Float(twin.next_1d()) if directions > 1 else None
+        jitter = mi.Point2f(twin.next_2d()) if offset == "jitter" else mi.Point2f(0.5, 0.5)
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        dr.kernel_history()
+        try:
+            dirs, drawn_jitter = op.draw(sampler)
+            kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+        assert sorted(k["size"] for k in kernels) == sorted({1, directions})
+        expected = uniform_direction(u) if directions == 1 else uniform_rotation(u, u3) @ op.axes
+        assert np.array_equal(_np3(dirs), _np3(mi.Vector3f(expected)))
+        assert np.array_equal(np.asarray(drawn_jitter.x), np.asarray(jitter.x))
+        assert np.array_equal(np.asarray(drawn_jitter.y), np.asarray(jitter.y))
+        sampler.advance()
+        twin.advance()
+
+
 def test_bad_operator_arguments():
     scene = mi.load_file(str(SCENES / "two_plates.xml"))
     atlas = build_atlas(scene, 64)

@@ -35,6 +35,30 @@ def _sampler(seed):
     return s
 
 
+def test_the_draw_takes_the_shots_seed_in_the_lines_kernel():
+    # One bundle: the direction, the offset and the shadow rays' seed (the fifth value) in one kernel,
+    # the values the plain operator's draw and one more value of the same sampler give, bit for bit.
+    from si_mitsuba.transport.atlas.build import build_atlas
+
+    scene = _cornell()
+    plain = RandomDirections(scene, build_atlas(scene, 256), 16, 1)
+    shot = EmitterShot(plain)
+    assert shot.count > 0 and shot.values_per_step == 5
+    a, b = _sampler(2), _sampler(2)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    try:
+        (dirs, jitter), seed = shot.draw(a)
+        kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert len(kernels) == 1
+    dirs_b, jitter_b = plain.draw(b)
+    assert float(mi.Float(seed)[0]) == float(mi.Float(b.next_1d())[0])
+    for x, y in ((dirs, dirs_b), (jitter, jitter_b)):
+        assert all(np.array_equal(np.asarray(x[k]), np.asarray(y[k])) for k in range(len(x)))
+
+
 def test_the_lamp_is_shot_and_its_transpose_is_exact_step_by_step():
     # <mu, T* x> = <(T*)^T mu, x> for the same draws (the same lines and the same shadow rays), to rounding.
     scene = _cornell()

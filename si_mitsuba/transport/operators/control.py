@@ -79,7 +79,8 @@ patch is in the window with probability ``w / n_closed`` exactly, so
 notwithstanding (a closed patch that does see an opening is still
 estimated without bias, with more noise). The step's rays come from the
 PCG32 of :data:`SEED` on the stream of the step's number: independent of the
-step's lines. In a closed scene every ray meets a patch, ``ehat = e = 0``
+step's lines, and of when they are cast (those of :data:`ESCAPE_BLOCK` steps
+are cast together, :meth:`ControlVariate.escape_rays`). In a closed scene every ray meets a patch, ``ehat = e = 0``
 exactly, and a step casts only the window's rays.
 
 The tangent and the gradients' chain (:meth:`follower`) take the ``mean``

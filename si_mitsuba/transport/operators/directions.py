@@ -304,8 +304,9 @@ class RandomDirections:
     # ------------------------------------------------------------ the step
     def draw(self, sampler: mi.Sampler):
         """One step's random values: the ``D`` directions and the grid offset,
-        evaluated in one kernel with the sampler's next state and opaque, so
-        that the compiled kernels are reused every step."""
+        evaluated with the sampler's next state (one kernel a width: one
+        lane, and with ``D > 1`` the ``D`` directions), so that the compiled
+        kernels are reused every step."""
         dirs, jitter = drawn = self.draw_pending(sampler)
         dr.eval(dirs, jitter)
         return drawn
