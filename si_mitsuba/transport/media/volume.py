@@ -129,7 +129,10 @@ def first_transition(scene: mi.Scene, sides: mi.Vector3u, o: mi.Point3f, w: mi.V
         return found | first, inside, slot, front
 
     state = (mi.Bool(False), mi.Bool(False), mi.UInt32(0), mi.Bool(False))
-    return walk_lines(scene, mi.Point3f(o), mi.Vector3f(w), mi.Bool(active), eps, visit, state)
+    # (nothing of it is differentiated: a shape's interaction would otherwise record another live scene's
+    # parameters with gradients, as the operators' walks would, design 5.13)
+    with dr.suspend_grad():
+        return walk_lines(scene, mi.Point3f(o), mi.Vector3f(w), mi.Bool(active), eps, visit, state)
 
 
 def scene_media(scene: mi.Scene):
