@@ -6,6 +6,12 @@ of one round share the primal steps (``Solve.render_steps``) and the
 adjoint's lines (``Gradients.view_share``); every view's backward pass
 runs its own display and its share of the adjoint.
 
+Two loops (``--loop``): ``plain``, that loop, and ``views``, the helper
+:func:`~si_mitsuba.transport.gradients.views.render_views` (the same
+renders, one derivative pass for the K views: one adjoint solve of the
+summed source and one second pass); ``x plain`` is its fwd+bwd time over the
+plain loop's at the same K.
+
 Two settings: ``hand``, the previous round's (``--patches`` 4096, 4 adjoint
 steps, the plain ``6 x 256^2`` lines a step and 1 render step, all set),
 and ``pace``, nothing set (the optimisation pace, design 5.13).
@@ -19,6 +25,7 @@ mean seconds per iteration): each part's own time, the thread synchronised
 (``dr.sync_thread()``) at its entry and exit, the parts it calls left out.
 
     python benchmarks/bench_views.py [--views 1 4 8] [--res 64] [--patches 4096] [--settings hand pace]
+        [--loop plain views]
         [--profile] [--clock wall|cpu] [--tiny]
 """
 
@@ -36,6 +43,7 @@ import mitsuba as mi
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
 from si_mitsuba.study.scaffold import load_integrator
 from si_mitsuba.study.timing import interleaved
+from si_mitsuba.transport.gradients.views import render_views
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "cornell_box.xml"
 KEY = "red.reflectance.value"
@@ -59,11 +67,14 @@ def scene_with_views(views: int, res: int):
         probe.unlink()
 
 
-def iteration(scene, params, integrator, views: int, backward: bool):
+def iteration(scene, params, integrator, views: int, backward: bool, loop: str = "plain"):
     def run():
         loss = 0
-        for k in range(views):
-            image = mi.render(scene, params, integrator=integrator, sensor=k, spp=1)
+        if loop == "views":  # the helper: one derivative pass for the K views
+            images = render_views(scene, params, sensors=range(views), integrator=integrator, spp=1)
+        else:
+            images = [mi.render(scene, params, integrator=integrator, sensor=k, spp=1) for k in range(views)]
+        for image in images:
             loss = loss + dr.mean(image, axis=None)
         if backward:
             dr.backward(loss)
@@ -76,6 +87,8 @@ def iteration(scene, params, integrator, views: int, backward: bool):
     return run
 
 
+LOOPS = {"plain": "a loop of mi.render", "views": "render_views (one derivative pass for the K views)"}
+
 CLOCK = [time.perf_counter]  # the clock of every reading (--clock)
 
 PARTS = {
@@ -84,6 +97,7 @@ PARTS = {
     ("si_mitsuba.transport.solve", "Solve", "follow_changes"): "material refresh",
     ("si_mitsuba.plugins.stochastic_iteration", "StochasticIterationIntegrator", "_image"): "display forward",
     ("si_mitsuba.transport.gradients.adjoint", "Gradients", "backward"): "display backward",
+    ("si_mitsuba.transport.gradients.adjoint", "Gradients", "backward_views"): "display backward",
     ("si_mitsuba.transport.gradients.adjoint", "Gradients", "_materials"): "materials (AD)",
     ("si_mitsuba.transport.gradients.adjoint", "Gradients", "chain_mean"): "gradient chain",
     ("si_mitsuba.transport.gradients.adjoint", "LinearIteration", "solve"): "adjoint solve",
@@ -162,6 +176,13 @@ def main() -> None:
     ap.add_argument("--patches", type=int, default=4096)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--settings", nargs="+", default=["hand", "pace"], choices=["hand", "pace"])
+    ap.add_argument(
+        "--loop",
+        nargs="+",
+        default=["plain", "views"],
+        choices=["plain", "views"],
+        help="plain: a loop of mi.render; views: render_views (one derivative pass for the K views)",
+    )
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall", help="wall time, or the thread's CPU time")
     ap.add_argument("--profile", action="store_true", help="also time each part of an iteration")
     ap.add_argument("--tiny", action="store_true", help="K = 1 and 2 at 8 px (the test suite's run)")
@@ -176,26 +197,31 @@ def main() -> None:
         "hand": {"patches": args.patches, "adjoint_steps": 4, "line_budget": 6 * 256**2, "render_steps": 1},
         "pace": {"patches": args.patches} if args.tiny else {},
     }
+    runs = [f"{name}/{loop}" for name in args.settings for loop in args.loop]
     fns = {}
     for K in args.views:
         scene = scene_with_views(K, args.res)
         params = mi.traverse(scene)
         dr.enable_grad(params[KEY])
         params.update()
-        for name in args.settings:
+        for run in runs:
+            name, loop = run.split("/")
             for backward in (False, True):
                 integrator = load_integrator(**chosen[name])
-                fns[(name, K, backward)] = iteration(scene, params, integrator, K, backward)
+                fns[(run, K, backward)] = iteration(scene, params, integrator, K, backward, loop)
     if args.profile:
-        profile(fns, args.settings, args.views, args.rounds)
+        profile(fns, runs, args.views, args.rounds)
     t = interleaved(fns, rounds=args.rounds, reduce=min, clock=CLOCK[0])
-    for name in args.settings:
-        base = {b: t[(name, args.views[0], b)] for b in (False, True)}
-        print(f"{name}: {chosen[name] or 'nothing set'}")
-        print(f"{'views':>5} {'forward s':>10} {'x K=1':>6} {'fwd+bwd s':>10} {'x K=1':>6}")
+    for run in runs:
+        name, loop = run.split("/")
+        base = {b: t[(run, args.views[0], b)] for b in (False, True)}
+        print(f"{run}: {chosen[name] or 'nothing set'}, {LOOPS[loop]}")
+        print(f"{'views':>5} {'forward s':>10} {'x K=1':>6} {'fwd+bwd s':>10} {'x K=1':>6} {'x plain':>8}")
         for K in args.views:
-            f, b = t[(name, K, False)], t[(name, K, True)]
-            print(f"{K:>5} {f:>10.3f} {f / base[False]:>6.2f} {b:>10.3f} {b / base[True]:>6.2f}")
+            f, b = t[(run, K, False)], t[(run, K, True)]
+            plain = t.get((f"{name}/plain", K, True))
+            versus = f"{b / plain:>8.2f}" if plain else f"{'':>8}"
+            print(f"{K:>5} {f:>10.3f} {f / base[False]:>6.2f} {b:>10.3f} {b / base[True]:>6.2f} {versus}")
 
 
 if __name__ == "__main__":

@@ -571,21 +571,9 @@ class Gradients:
         the round has had its pass (:meth:`drop_round_materials`);
         ``materials``: the :meth:`_round_materials` of the image's pass (else
         taken here)."""
-        sampler = self.solve.sampler
         steps, op = self.view_share()
         rho, _, le = self._round_materials(scene) if materials is None else materials
-        # w only where a reflectance has gradients (the emission's need mu alone): the gradient chain's
-        # steps are the second half of an optimiser step's cost, and a lamp's radiance does without them.
-        reflectance = dr.grad_enabled(rho)
-        # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
-        # traced into the AD scope and compiled anew).
-        with dr.suspend_grad():
-            mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, steps)
-            w = self._weight(scene, sampler) if reflectance else None
-        self.last_adjoint, self.last_gradient_source = mu, g
-        # rho's part of the emission (the first shot) is in w already.
-        second = dr.sum(mu * (rho * w + le) if reflectance else mu * le, axis=None)
-        dr.set_grad(second, 1.0)
+        second = self._second_term(scene, g, view, steps, op, rho, le)
         self._passes += 1
         if self._passes >= self.solve.round_size:
             # The round's last pass: one traversal with the default flags clears every graph its passes kept
@@ -601,6 +589,57 @@ class Gradients:
         dr.enqueue(dr.ADMode.Backward, second)
         dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
         self._spent.extend(spent)
+
+    def _second_term(self, scene, g: mi.Color3f, view, steps: int, op, rho, le) -> mi.Float:
+        """``sum_i mu_i . (rho_i w_i + Le_i)`` with its gradient set to one,
+        ``mu`` the mean of ``steps`` steps of ``op``'s transpose on the
+        adjoint iterate of ``view`` from the source ``g``, ``w`` (held fixed)
+        from the gradient chain: the second pass's node, for the caller to
+        traverse."""
+        sampler = self.solve.sampler
+        # w only where a reflectance has gradients (the emission's need mu alone): the gradient chain's
+        # steps are the second half of an optimiser step's cost, and a lamp's radiance does without them.
+        reflectance = dr.grad_enabled(rho)
+        # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
+        # traced into the AD scope and compiled anew).
+        with dr.suspend_grad():
+            mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, steps)
+            w = self._weight(scene, sampler) if reflectance else None
+        self.last_adjoint, self.last_gradient_source = mu, g
+        # rho's part of the emission (the first shot) is in w already.
+        second = dr.sum(mu * (rho * w + le) if reflectance else mu * le, axis=None)
+        dr.set_grad(second, 1.0)
+        return second
+
+    def backward_views(self, integrator, scene, grads, sensors, seed, spp) -> None:
+        """Accumulate ``dl/dtheta`` for the adjoints ``grads`` of the images
+        of ``sensors`` (a round's views, all rendered:
+        :func:`~si_mitsuba.transport.gradients.views.render_views`) in one
+        pass: every view's display on the gradient chain's mean, one
+        traversal for their ``g`` (summed on the patches), one adjoint solve
+        of the summed source (``adjoint_steps`` steps of the whole
+        operator, on the views' one iterate) and one second pass. By
+        linearity its mean is that of the sum of the views' own solves
+        (:meth:`backward`); the materials are this pass's own, and its last
+        traversal (the default flags) clears every edge it recorded."""
+        L = mi.Color3f(dr.detach(self.chain_mean()))
+        dr.enable_grad(L)
+        rho, emission, le = materials = self._materials(scene)
+        images = []
+        for sensor, grad_in in zip(sensors, grads):
+            image = self._display(integrator, scene, sensor, seed, spp, L, materials)
+            dr.set_grad(image, grad_in)
+            images.append(image)
+        dr.enqueue(dr.ADMode.Backward, *images)
+        # Keep the edges: the materials (a bitmap's interior nodes) carry the second pass below too.
+        dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
+        g = mi.Color3f(dr.grad(L))
+        dr.eval(g)
+        view = ("views", tuple(view_key(s) for s in sensors))
+        op = self.solve.operator.adjoint_operator
+        second = self._second_term(scene, g, view, self.solve.adjoint_steps, op, rho, le)
+        dr.enqueue(dr.ADMode.Backward, second, *images, rho, emission, le)
+        dr.traverse(dr.ADMode.Backward)
 
     def _view_adjoint(self, view) -> LinearIteration:
         """The adjoint iterate of ``view`` (a Sensor or a surface objective's key)."""
