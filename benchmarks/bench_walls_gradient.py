@@ -11,12 +11,14 @@ its standard errors (``z``). The spread is the gradient's noise per
 optimiser step; a mean far from zero at the truth is a bias of the
 gradient (prb's too: the target is itself a finite-sample image), which
 moves the optimum the optimiser settles at. With ``--race``, also the
-study's own runs of the case (``experiments.inverse``'s run pieces, not
+study's own runs of the case (from ``--views`` views; from several, also
+stochastic iteration through ``render_views``, one derivative pass for the
+views) (``experiments.inverse``'s run pieces, not
 stored: ``prb`` and the pace, 150 Adam steps at the quick scale), each's
 seconds a step, the step from which its parameter error stays below 2 %
 and the time to it (``inverse.time_to``), and its final error.
 
-    python benchmarks/bench_walls_gradient.py [--steps 60] [--race] [--tiny]
+    python benchmarks/bench_walls_gradient.py [--steps 60] [--race] [--views 1] [--tiny]
 """
 
 from __future__ import annotations
@@ -59,16 +61,33 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--race", action="store_true", help="also the study's runs of the case: time to 2 %%")
+    ap.add_argument(
+        "--views",
+        type=int,
+        default=1,
+        help="the walls case from this many views (the race's; with 2 or more "
+        "also SI through render_views); --steps 0 leaves out the spread at the truth",
+    )
     ap.add_argument("--tiny", action="store_true", help="8 px, a 16 spp target, 3 steps, a race of 3 (the suite's)")
     args = ap.parse_args()
     sc = inv.QUICK
     if args.tiny:
         sc, args.steps, args.race = dataclasses.replace(sc, res=8, target_spp=16, iterations=3), 3, True
-    case = inv.cases(sc)[0]
+    if args.views != 1:
+        sc = dataclasses.replace(sc, view_counts=tuple(sorted({*sc.view_counts, args.views})))
+    case = next(c for c in inv.cases(sc) if c.objective == "image" and not c.textured and c.views == args.views)
     target = inv._target_piece(sc, case)("target", None)
+    if args.steps:
+        spread(sc, case, target, args.steps)
+    if args.race:
+        race(sc, case, target)
+
+
+def spread(sc, case, target, steps: int) -> None:
+    """The gradient's spread and mean at the truth, one view (:func:`gradients`)."""
     ref = mi.TensorXf(np.asarray(target["images"][0], np.float32))
-    g = {m: gradients(m, sc, case, ref, args.steps) for m in ("prb", "si")}
-    print(f"walls case, {sc.res}^2, {sc.spp} spp, gradient at the truth over {args.steps} steps")
+    g = {m: gradients(m, sc, case, ref, steps) for m in ("prb", "si")}
+    print(f"walls case, {sc.res}^2, {sc.spp} spp, gradient at the truth over {steps} steps")
     print(f"{'':>10} {'rms spread':>11} {'rms mean':>10} {'max |z|':>8}  mean / spread per derivative")
     for m, rows in g.items():
         mean, sd = rows.mean(axis=0), rows.std(axis=0, ddof=1)
@@ -79,19 +98,27 @@ def main() -> None:
         print(f"{name:>10} {rms_sd:>11.3e} {rms_mean:>10.3e} {worst:>8.1f}  {ratios}")
     spread = {m: np.sqrt(np.mean(rows.std(axis=0, ddof=1) ** 2)) for m, rows in g.items()}
     print(f"SI pace's spread over prb's: {spread['si'] / spread['prb']:.2f}")
-    if args.race:
-        race(sc, case, target)
 
 
 def race(sc, case, target) -> None:
     """The study's runs of the case, ``prb`` and the pace, in this process (:func:`inv._run_piece`)."""
-    print(f"the walls case's runs ({sc.iterations} Adam steps): time to {inv.THRESHOLD:.0%}")
-    print(f"{'':>10} {'s a step':>9} {'stays below from step':>22} {'after s':>8} {'final error':>12}")
-    for name, method in (("prb", "prb"), ("SI pace", "si")):
-        run = inv._run_piece(sc, case, target, method, None, "nee" if method == "si" else None)(name, None)
+    print(
+        f"the walls case's runs from {case.views} view(s) ({case.iterations(sc)} Adam steps): time to "
+        f"{inv.THRESHOLD:.0%}; 'speed-up': prb's time to it over this run's"
+    )
+    print(f"{'':>16} {'s a step':>9} {'stays below from step':>22} {'after s':>8} {'speed-up':>8} {'final error':>12}")
+    runs = [("prb", "prb", False), ("SI pace", "si", False)]
+    if case.views > 1:  # the helper: one derivative pass for the views
+        runs.append(("SI render_views", "si", True))
+    base = None
+    for name, method, one_pass in runs:
+        display = "nee" if method == "si" else None
+        run = inv._run_piece(sc, case, target, method, None, display, one_pass=one_pass)(name, None)
         seconds, step = inv.time_to(inv.THRESHOLD, run)
         per = float(np.mean(run["step_seconds"][1:])) if len(run["step_seconds"]) > 1 else float("nan")
-        print(f"{name:>10} {per:>9.4f} {str(step):>22} {seconds:>8.2f} {run['param_error'][-1]:>12.2%}")
+        base = seconds if base is None else base
+        speed = base / seconds if step is not None and seconds > 0 else float("nan")
+        print(f"{name:>16} {per:>9.4f} {str(step):>22} {seconds:>8.2f} {speed:>8.2f} {run['param_error'][-1]:>12.2%}")
 
 
 if __name__ == "__main__":

@@ -483,7 +483,13 @@ def _start(value, case: Case):
     return type(value)(START)
 
 
-def _run_piece(sc, case: Case, target, method, patches=None, display=None):
+def _run_piece(sc, case: Case, target, method, patches=None, display=None, one_pass: bool = False):
+    """The run of ``method`` on ``case`` (a piece's ``compute``); ``one_pass``:
+    the views' images from ``render_views`` (one derivative pass for all of
+    them, ``si_mitsuba.transport.gradients.views``) instead of the study's
+    loop of ``mi.render`` (``benchmarks/bench_walls_gradient.py`` compares
+    the two; the study runs the loop)."""
+
     def compute(key, ckpt):
         import drjit as dr
         import mitsuba as mi
@@ -507,10 +513,20 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None):
                 loss = loss_of(i)
             else:
                 loss = 0.0
-                for view, ref in enumerate(refs):  # one round: the views share the primal step
-                    image = mi.render(
-                        scene, params, integrator=integrator, sensor=view, spp=spp, seed=i, seed_grad=GRAD_SEED + i
+                if one_pass:
+                    from si_mitsuba.transport.gradients.views import render_views
+
+                    images = render_views(
+                        scene, params, range(len(refs)), integrator, seed=i, seed_grad=GRAD_SEED + i, spp=spp
                     )
+                else:  # one round: the views share the primal step
+                    images = [
+                        mi.render(
+                            scene, params, integrator=integrator, sensor=v, spp=spp, seed=i, seed_grad=GRAD_SEED + i
+                        )
+                        for v in range(len(refs))
+                    ]
+                for image, ref in zip(images, refs):
                     loss = loss + dr.mean(dr.square(image - ref), axis=None) / len(refs)
             dr.backward(loss)
             opt.set_learning_rate(case.lr(sc) * case.lr_decay(sc) ** (i / iterations))

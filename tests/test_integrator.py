@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
-from si_mitsuba.errors import TransportError
+from si_mitsuba.errors import ParameterError, TransportError
 from si_mitsuba.plugins.stochastic_iteration import StochasticIterationIntegrator
 from si_mitsuba.transport.iteration.stochastic import StochasticIteration
 from si_mitsuba.transport.settings import PAPER
@@ -730,3 +730,58 @@ def test_views_beyond_the_adjoint_steps_share_its_lines():
     whole, g_whole = run(8)
     assert whole.gradients.view_share() == (2, whole.operator.bundles)
     assert g_shared == pytest.approx(g_whole, rel=0.02)
+
+
+def test_render_views_one_pass_agrees_with_the_plain_loop():
+    # render_views: the same renders as a loop of mi.render over 4 views, one derivative pass (one adjoint
+    # solve of the summed source, on one iterate: 2 steps a round of the whole operator, where the loop's
+    # views take one step of 3 directions each). The summed gradient, averaged over the last 4 of 6 rounds,
+    # against the plain loop's on the same integrator seed: measured over seeds 0-7 the paired difference is
+    # 0.06 % +- 0.50 % (each one's spread between seeds 1.3 %); the tolerance is 2.5 % (5 sigma).
+    from si_mitsuba.transport.gradients.views import render_views
+
+    key = "receiver.bsdf.reflectance.value"
+    views = 4
+
+    def run(helper):
+        scene = _plates_with_views(views, target=(0, 0, 1))
+        params = mi.traverse(scene)
+        dr.enable_grad(params[key])
+        params.update()
+        settings = {"patches": 64, "lines": 32, "directions": 6, "adjoint_steps": 2, "render_steps": 8}
+        integ = mi.load_dict({"type": "stochastic_iteration", **settings, "sampler": {"type": "pcg32", "seed": 1}})
+        grads = []
+        for r in range(6):
+            if helper:
+                images = render_views(scene, params, integrator=integ, spp=4, seed=r)
+            else:
+                images = [mi.render(scene, params, integrator=integ, sensor=k, spp=4, seed=r) for k in range(views)]
+            dr.backward(sum(dr.mean(image, axis=None) for image in images))
+            grads.append(float(np.sum(dr.grad(params[key]))))
+            dr.set_grad(params[key], 0.0)
+        return integ, float(np.mean(grads[2:]))
+
+    plain, g_plain = run(False)
+    helper, g_helper = run(True)
+    assert helper.iterations == plain.iterations == 8  # one round a step: the views shared the primal steps
+    (iterate,) = helper.gradients.adjoint.values()  # the views' one iterate, 2 steps a round
+    assert iterate.steps == 12 and len(plain.gradients.adjoint) == views
+    assert g_helper == pytest.approx(g_plain, rel=0.025)
+
+
+def test_render_views_is_the_plain_loop_for_another_integrator_and_refuses_bad_arguments():
+    from si_mitsuba.transport.gradients.views import render_views
+
+    scene = _plates_with_views(2, target=(0, 0, 1))
+    path = mi.load_dict({"type": "path", "max_depth": -1})
+    images = render_views(scene, integrator=path, spp=4, seed=3)
+    assert len(images) == 2
+    for k, image in enumerate(images):
+        assert np.array_equal(np.asarray(image), np.asarray(mi.render(scene, integrator=path, sensor=k, spp=4, seed=3)))
+    integ = mi.load_dict({"type": "stochastic_iteration", "patches": 32, "lines": 16})
+    with pytest.raises(ParameterError, match="seed_grad"):
+        render_views(scene, integrator=integ, seed=5, seed_grad=5)
+    with pytest.raises(ParameterError, match="no sensor 2"):
+        render_views(scene, sensors=[0, 2], integrator=integ)
+    with pytest.raises(ParameterError, match="'params'"):
+        render_views(scene, {}, integrator=integ)

@@ -629,10 +629,11 @@ class Gradients:
         for sensor, grad_in in zip(sensors, grads):
             image = self._display(integrator, scene, sensor, seed, spp, L, materials)
             dr.set_grad(image, grad_in)
+            # A traversal a view (one of all the views' graphs makes larger kernels, slower to assemble); the
+            # edges stay: the materials (a bitmap's interior nodes) carry the second pass below too.
+            dr.enqueue(dr.ADMode.Backward, image)
+            dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
             images.append(image)
-        dr.enqueue(dr.ADMode.Backward, *images)
-        # Keep the edges: the materials (a bitmap's interior nodes) carry the second pass below too.
-        dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
         g = mi.Color3f(dr.grad(L))
         dr.eval(g)
         view = ("views", tuple(view_key(s) for s in sensors))
