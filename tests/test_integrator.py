@@ -763,7 +763,7 @@ def test_render_views_one_pass_agrees_with_the_plain_loop():
 
     plain, g_plain = run(False)
     helper, g_helper = run(True)
-    assert helper.iterations == plain.iterations == 8  # one round a step: the views shared the primal steps
+    assert helper.iterations == plain.iterations == 6 * 8  # a round of 8 steps an iteration, the views sharing it
     (iterate,) = helper.gradients.adjoint.values()  # the views' one iterate, 2 steps a round
     assert iterate.steps == 12 and len(plain.gradients.adjoint) == views
     assert g_helper == pytest.approx(g_plain, rel=0.025)
