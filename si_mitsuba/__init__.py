@@ -25,5 +25,6 @@ from . import (
     scalar,  # noqa: E402,F401
 )
 from .transport.gradients.surface import SurfaceRadiance, surface_radiance  # noqa: E402,F401
+from .transport.gradients.views import render_views  # noqa: E402,F401
 
 __version__ = "0.1.0"

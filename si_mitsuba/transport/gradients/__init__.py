@@ -7,4 +7,6 @@
                 optimisation (where the user left them unset)
 ``surface.py``  objectives on surfaces: ``surface_radiance``, the patch radiance
                 of named shapes as a differentiable array (no camera)
+``views.py``    ``render_views``: K views of one optimiser iteration in one
+                derivative pass (one adjoint solve of the summed source)
 """

@@ -615,10 +615,10 @@ class Gradients:
         """Accumulate ``dl/dtheta`` for the adjoints ``grads`` of the images
         of ``sensors`` (a round's views, all rendered:
         :func:`~si_mitsuba.transport.gradients.views.render_views`) in one
-        pass: every view's display on the gradient chain's mean, one
-        traversal for their ``g`` (summed on the patches), one adjoint solve
-        of the summed source (``adjoint_steps`` steps of the whole
-        operator, on the views' one iterate) and one second pass. By
+        pass: every view's display on the gradient chain's mean and its
+        traversal (their ``g`` summed on the patches), one adjoint solve of
+        the summed source (``adjoint_steps`` steps of the whole operator, on
+        the views' one iterate) and one second pass. By
         linearity its mean is that of the sum of the views' own solves
         (:meth:`backward`); the materials are this pass's own, and its last
         traversal (the default flags) clears every edge it recorded."""

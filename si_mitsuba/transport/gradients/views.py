@@ -7,15 +7,18 @@ its primal steps: ``Solve.render_steps``) and returns the images, attached
 to the scene parameters as ``mi.render``'s are. What differs is the reverse
 pass: one node for all the views, so one pass
 (:meth:`~si_mitsuba.transport.gradients.adjoint.Gradients.backward_views`)
-runs every view's display on the gradient chain's mean, one traversal for
-the summed source ``g = sum_k J_k^T grad_k`` on the patches, one adjoint
-solve of it (the round's ``adjoint_steps`` steps of the whole operator) and
-one second pass, where a plain loop's passes take a view's share of the
-adjoint lines each, with a step's fixed kernels and two traversals a view.
-By linearity the two have the same expectation (the sum of the views'
-adjoints is the adjoint of the summed source); the helper's iterate is the
-views' one (keyed by the tuple of sensors), warm-started from its last
-solution as a view's is.
+runs every view's display on the gradient chain's mean (each traversed
+for its part of the summed source ``g = sum_k J_k^T grad_k`` on the
+patches), then one adjoint solve of ``g`` (the round's ``adjoint_steps``
+steps of the whole operator) and one second pass, where a plain loop's
+passes take a view's share of the adjoint lines each, with a step's fixed
+kernels, a second pass and its traversal a view. By linearity the two have
+the same expectation (the sum of the views' adjoints is the adjoint of the
+summed source); the helper's iterate is the views' one (keyed by the tuple
+of sensors), warm-started from its last solution as a view's is. The pass
+evaluates the materials with their derivatives for itself and its last
+traversal clears every edge it recorded (none is kept across passes, as
+the plain loop's rounds keep them).
 
 Usage::
 
