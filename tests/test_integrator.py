@@ -785,3 +785,34 @@ def test_render_views_is_the_plain_loop_for_another_integrator_and_refuses_bad_a
         render_views(scene, sensors=[0, 2], integrator=integ)
     with pytest.raises(ParameterError, match="'params'"):
         render_views(scene, {}, integrator=integ)
+
+
+def test_render_views_forward_mode_solves_the_tangent_once_for_the_views():
+    # dr.forward through render_views: one tangent solve (adjoint_steps steps) for the 3 views, then each
+    # view's display. The first view's derivative is the plain loop's to rounding (the same transport draws);
+    # the loop's later views each run 4 more tangent steps of the warm-started iterate (less start-up bias):
+    # measured over seeds 0-7 the helper's means are 1.0 % +- 0.37 % below theirs; the tolerance is 3 %.
+    from si_mitsuba.transport.gradients.views import render_views
+
+    key = "receiver.bsdf.reflectance.value"
+
+    def run(helper):
+        scene = _plates_with_views(3, target=(0, 0, 1))
+        params = mi.traverse(scene)
+        dr.enable_grad(params[key])
+        params.update()
+        settings = {"patches": 64, "lines": 32, "adjoint_steps": 4, "render_steps": 8}
+        integ = mi.load_dict({"type": "stochastic_iteration", **settings, "sampler": {"type": "pcg32", "seed": 1}})
+        if helper:
+            images = render_views(scene, params, integrator=integ, spp=4, seed=2)
+        else:
+            images = [mi.render(scene, params, integrator=integ, sensor=k, spp=4, seed=2) for k in range(3)]
+        dr.forward(params[key])
+        return integ, [np.asarray(dr.grad(image), np.float64) for image in images]
+
+    _, plain = run(False)
+    helper, ours = run(True)
+    assert helper.gradients.tangent.steps == 4
+    assert np.allclose(ours[0], plain[0], rtol=1e-5, atol=1e-7) and ours[0].mean() > 0.05
+    for k in (1, 2):
+        assert ours[k].mean() == pytest.approx(plain[k].mean(), rel=0.03)

@@ -684,6 +684,24 @@ class Gradients:
         dr.forward_to(image)
         return dr.grad(image)
 
+    def forward_views(self, integrator, scene, sensors, seed, spp) -> list:
+        """The derivatives of the images of ``sensors`` along the parameters'
+        gradients (:func:`~si_mitsuba.transport.gradients.views.render_views`):
+        one tangent ``dL`` for all (it is view-independent), then each view's
+        display, the parameters' gradients kept for the next view's (its own
+        materials) until the last."""
+        dL = self.tangent_solution(scene)
+        out = []
+        for k, sensor in enumerate(sensors):
+            L = mi.Color3f(dr.detach(self.chain_mean()))
+            dr.enable_grad(L)
+            dr.set_grad(L, dL)
+            image = self._display(integrator, scene, sensor, seed, spp, L)
+            last = k == len(sensors) - 1
+            dr.forward_to(image, flags=dr.ADFlag.Default if last else dr.ADFlag.ClearEdges | dr.ADFlag.ClearInterior)
+            out.append(dr.grad(image))
+        return out
+
     def tangent_solution(self, scene) -> mi.Color3f:
         """``dL`` over the patches along the parameters' gradients (set by
         the caller with ``dr.set_grad``): ``adjoint_steps`` steps of the

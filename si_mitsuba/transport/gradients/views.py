@@ -32,8 +32,8 @@ Usage::
 For an integrator other than ``stochastic_iteration`` (``prb``) it is the
 plain loop of ``mi.render`` calls, so one study's code serves both.
 What it leaves out: an image whose gradient is never read still has its
-display run in the pass (its adjoint is zero); forward mode runs each view's
-tangent display as ``mi.render``'s does.
+display run in the pass (its adjoint is zero). Forward mode solves the
+tangent once for all the views, then runs each view's display.
 """
 
 from __future__ import annotations
@@ -141,7 +141,7 @@ class _ViewsOp(dr.CustomOp):
         with bound:
             gradients = solve.gradients_for(self.scene)
             self.set_grad_out(
-                [gradients.forward(self.integrator, self.scene, s, self.seed[1], self.spp[1]) for s in self.sensors]
+                gradients.forward_views(self.integrator, self.scene, self.sensors, *self.seed[1:], self.spp[1])
             )
 
     def name(self):
