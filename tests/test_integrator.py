@@ -696,38 +696,42 @@ def test_the_views_of_one_round_share_the_adjoint_steps_and_agree_with_separate_
     assert together == pytest.approx(apart, rel=0.05)
 
 
+def _views_round_gradient(views: int, adjoint_steps: int, render=None):
+    """``(integrator, gradient)``: 6 optimiser rounds of ``views`` views of the plates (64 patches, 32^2 lines x 6,
+    8 render steps a round, pcg32 seed 1), the summed image means' gradient for the receiver's reflectance
+    averaged over the last 4. ``render(scene, params, integrator, r)`` gives a round's images (default: the
+    plain loop of ``mi.render`` over the sensors, seed ``r``; a render of view 0 again begins the next round)."""
+    key = "receiver.bsdf.reflectance.value"
+    scene = _plates_with_views(views, target=(0, 0, 1))
+    params = mi.traverse(scene)
+    dr.enable_grad(params[key])
+    params.update()
+    settings = {"patches": 64, "lines": 32, "directions": 6, "adjoint_steps": adjoint_steps, "render_steps": 8}
+    integ = mi.load_dict({"type": "stochastic_iteration", **settings, "sampler": {"type": "pcg32", "seed": 1}})
+    grads = []
+    for r in range(6):
+        if render is None:
+            images = [mi.render(scene, params, integrator=integ, sensor=k, spp=4, seed=r) for k in range(views)]
+        else:
+            images = render(scene, params, integ, r)
+        dr.backward(sum(dr.mean(image, axis=None) for image in images))
+        grads.append(float(np.sum(dr.grad(params[key]))))
+        dr.set_grad(params[key], 0.0)
+    return integ, float(np.mean(grads[2:]))
+
+
 def test_views_beyond_the_adjoint_steps_share_its_lines():
     # Four views and adjoint_steps 2: each view's adjoint takes one step of the same lines with
     # D' = 6 x 2 / 4 = 3 directions (the round's adjoint lines are those of 2 steps, whatever K).
     # Its summed gradient, averaged over the last 4 of 6 rounds, against the same with 8 adjoint steps
     # (2 whole steps a view) on the same primal: measured over seeds 0-5 the paired difference is
     # 0.10 % +- 0.25 % (each setting's spread between seeds 1.2 %); the tolerance is 2 %.
-    key = "receiver.bsdf.reflectance.value"
     views = 4
-
-    def run(adjoint_steps):
-        scene = _plates_with_views(views, target=(0, 0, 1))
-        params = mi.traverse(scene)
-        dr.enable_grad(params[key])
-        params.update()
-        settings = {"patches": 64, "lines": 32, "directions": 6, "adjoint_steps": adjoint_steps, "render_steps": 8}
-        integ = mi.load_dict({"type": "stochastic_iteration", **settings, "sampler": {"type": "pcg32", "seed": 1}})
-        grads = []
-        for r in range(6):  # a render of view 0 again begins the next round
-            loss = sum(
-                dr.mean(mi.render(scene, params, integrator=integ, sensor=k, spp=4, seed=r), axis=None)
-                for k in range(views)
-            )
-            dr.backward(loss)
-            grads.append(float(np.sum(dr.grad(params[key]))))
-            dr.set_grad(params[key], 0.0)
-        return integ, float(np.mean(grads[2:]))
-
-    shared, g_shared = run(2)
+    shared, g_shared = _views_round_gradient(views, 2)
     share = shared.gradients.view_share()
     assert share[0] == 1 and share[1].bundles.directions == 3 and share[1].bundles.lines == 32
     assert all(it.steps == 6 for it in shared.gradients.adjoint.values()) and len(shared.gradients.adjoint) == views
-    whole, g_whole = run(8)
+    whole, g_whole = _views_round_gradient(views, 8)
     assert whole.gradients.view_share() == (2, whole.operator.bundles)
     assert g_shared == pytest.approx(g_whole, rel=0.02)
 
@@ -740,29 +744,11 @@ def test_render_views_one_pass_agrees_with_the_plain_loop():
     # 0.06 % +- 0.50 % (each one's spread between seeds 1.3 %); the tolerance is 2.5 % (5 sigma).
     from si_mitsuba.transport.gradients.views import render_views
 
-    key = "receiver.bsdf.reflectance.value"
     views = 4
-
-    def run(helper):
-        scene = _plates_with_views(views, target=(0, 0, 1))
-        params = mi.traverse(scene)
-        dr.enable_grad(params[key])
-        params.update()
-        settings = {"patches": 64, "lines": 32, "directions": 6, "adjoint_steps": 2, "render_steps": 8}
-        integ = mi.load_dict({"type": "stochastic_iteration", **settings, "sampler": {"type": "pcg32", "seed": 1}})
-        grads = []
-        for r in range(6):
-            if helper:
-                images = render_views(scene, params, integrator=integ, spp=4, seed=r)
-            else:
-                images = [mi.render(scene, params, integrator=integ, sensor=k, spp=4, seed=r) for k in range(views)]
-            dr.backward(sum(dr.mean(image, axis=None) for image in images))
-            grads.append(float(np.sum(dr.grad(params[key]))))
-            dr.set_grad(params[key], 0.0)
-        return integ, float(np.mean(grads[2:]))
-
-    plain, g_plain = run(False)
-    helper, g_helper = run(True)
+    plain, g_plain = _views_round_gradient(views, 2)
+    helper, g_helper = _views_round_gradient(
+        views, 2, lambda scene, params, integ, r: render_views(scene, params, integrator=integ, spp=4, seed=r)
+    )
     assert helper.iterations == plain.iterations == 6 * 8  # a round of 8 steps an iteration, the views sharing it
     (iterate,) = helper.gradients.adjoint.values()  # the views' one iterate, 2 steps a round
     assert iterate.steps == 12 and len(plain.gradients.adjoint) == views
