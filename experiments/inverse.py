@@ -115,7 +115,10 @@ class InverseScale(Scale):
     views_target_spp: int = 0  # 0: target_spp
     texture_views: int = 8
     surface_iterations: int = 80
-    surface_lr: float = 0.5
+    # A tenth of the lamp's largest start value, as the walls' lr is of theirs (0.05 on 0.5): Adam's steps are about
+    # lr in size, so at 0.5 the red channel's 7 units took most of 40 steps for either method, which measured
+    # nothing but the travel.
+    surface_lr: float = 1.5
     surface_patches: int = 1024
     surface_lines: int = 64
     surface_render_steps: int = 2
@@ -145,7 +148,7 @@ QUICK = InverseScale(
     # The quick scale's views: 1 and 8 (4 and 16 at the full scale), their targets at 256 spp a view.
     view_counts=(1, 8),
     views_target_spp=256,
-    surface_iterations=40,
+    surface_iterations=80,
 )
 FULL = InverseScale(
     res=128,
