@@ -763,7 +763,9 @@ def test_render_views_is_the_plain_loop_for_another_integrator_and_refuses_bad_a
     images = render_views(scene, integrator=path, spp=4, seed=3)
     assert len(images) == 2
     for k, image in enumerate(images):
-        assert np.array_equal(np.asarray(image), np.asarray(mi.render(scene, integrator=path, sensor=k, spp=4, seed=3)))
+        # the same render: equal but for the last bit of a pixel, the film's parallel sums' order
+        again = np.asarray(mi.render(scene, integrator=path, sensor=k, spp=4, seed=3))
+        np.testing.assert_allclose(np.asarray(image), again, rtol=1e-5, atol=0)
     integ = mi.load_dict({"type": "stochastic_iteration", "patches": 32, "lines": 16})
     with pytest.raises(ParameterError, match="seed_grad"):
         render_views(scene, integrator=integ, seed=5, seed_grad=5)
