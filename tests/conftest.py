@@ -23,7 +23,7 @@ def one_thread():
 
 # ------------------------------------------------------------ the process's exit
 # A defect left open (README, "Known limitations"): after a whole suite has passed, the interpreter's
-# finalisation sometimes crashes in Dr.Jit (a segmentation fault, rc 139, after the summary; in 5 of 7
+# finalisation sometimes crashes in Dr.Jit (a segmentation fault, rc 139, after the summary; in 6 of 7
 # fresh-clone runs of this round, none in a run of any part of the suite), which is the symptom of a JIT or
 # AD variable still alive when Dr.Jit shuts down. Until its cause is found, the session ends the process
 # itself once pytest has reported, with pytest's own exit status: the tests' verdict, not the teardown's.
