@@ -54,6 +54,16 @@ import numpy as np
 
 from ...errors import ParameterError
 
+
+def bound_solve(integrator, scene) -> tuple:
+    """``(bound, solve)`` for a custom op's derivative pass: ``integrator``
+    held in ``scene`` (a context manager, made with AD suspended) and
+    its solve."""
+    with dr.suspend_grad():
+        bound = integrator.in_scene(scene)
+    return bound, integrator.solve
+
+
 __all__ = ["SurfaceRadiance", "surface_patches", "surface_radiance"]
 
 
@@ -132,13 +142,8 @@ class _SurfaceOp(dr.CustomOp):
             solve.step(solve.render_steps(view))
             return dr.gather(mi.Color3f, solve.iteration.mean32(), patches)
 
-    def _gradients(self):
-        with dr.suspend_grad():
-            bound = self.integrator.in_scene(self.scene)
-        return bound, self.integrator.solve
-
     def backward(self):
-        bound, solve = self._gradients()
+        bound, solve = bound_solve(self.integrator, self.scene)
         with bound:
             gradients = solve.gradients_for(self.scene)
             g = dr.zeros(mi.Color3f, solve.atlas.count)
@@ -146,7 +151,7 @@ class _SurfaceOp(dr.CustomOp):
             gradients.backward_source(self.scene, g, self.view)
 
     def forward(self):
-        bound, solve = self._gradients()
+        bound, solve = bound_solve(self.integrator, self.scene)
         with bound:
             dL = solve.gradients_for(self.scene).tangent_solution(self.scene)
             self.set_grad_out(dr.gather(mi.Color3f, dL, self.patches))

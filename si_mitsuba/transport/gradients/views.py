@@ -43,6 +43,7 @@ import mitsuba as mi
 
 from ...errors import ParameterError
 from ..lines import SceneLink
+from .surface import bound_solve
 
 __all__ = ["render_views"]
 
@@ -123,13 +124,8 @@ class _ViewsOp(dr.CustomOp):
                 sensor.sampler().seed(0, 1)  # (as mi.render's node: the sampler's state left plain)
         return images
 
-    def _bound(self):
-        with dr.suspend_grad():
-            bound = self.integrator.in_scene(self.scene)
-        return bound, self.integrator.solve
-
     def backward(self):
-        bound, solve = self._bound()
+        bound, solve = bound_solve(self.integrator, self.scene)
         with bound:
             gradients = solve.gradients_for(self.scene)
             gradients.backward_views(
@@ -137,7 +133,7 @@ class _ViewsOp(dr.CustomOp):
             )
 
     def forward(self):
-        bound, solve = self._bound()
+        bound, solve = bound_solve(self.integrator, self.scene)
         with bound:
             gradients = solve.gradients_for(self.scene)
             self.set_grad_out(
