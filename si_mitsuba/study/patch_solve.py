@@ -219,7 +219,12 @@ def _rgb(atlas, values) -> np.ndarray:
 def non_emitting(atlas) -> np.ndarray:
     """The mask of the patches that emit in no channel (a per-patch error's
     patches: an emitter's radiance is its own, not the solution's)."""
-    return ~(_rgb(atlas, atlas.emission) > 0).any(axis=1)
+    return _emit_nothing(_rgb(atlas, atlas.emission))
+
+
+def _emit_nothing(emission: np.ndarray) -> np.ndarray:
+    """The rows of a (P, 3) emission that are zero (or below) in every channel."""
+    return ~(emission > 0).any(axis=1)
 
 
 def solve_patch_system(
@@ -312,7 +317,7 @@ def _relative_errors(info: dict, L: np.ndarray, areas: np.ndarray, emission: np.
     den = float(areas @ np.abs(L).sum(axis=1))
     for k, name in (("stderr_bound", "relative_error_bound"), ("error_estimate", "relative_error_estimate")):
         info[name] = float(areas @ info[k].sum(axis=1)) / den if den > 0 else 0.0
-    lit = ~(emission > 0).any(axis=1)
+    lit = _emit_nothing(emission)
     den = float(areas[lit] @ np.abs(L[lit]).sum(axis=1))
     errors = info["error_estimate"][lit]
     info["relative_error_estimate_non_emitting"] = float(areas[lit] @ errors.sum(axis=1)) / den if den > 0 else 0.0
