@@ -696,11 +696,12 @@ def test_the_views_of_one_round_share_the_adjoint_steps_and_agree_with_separate_
     assert together == pytest.approx(apart, rel=0.05)
 
 
-def _views_round_gradient(views: int, adjoint_steps: int, render=None):
+def _views_round_gradient(views: int, adjoint_steps: int, render=None, spp: int = 4):
     """``(integrator, gradient)``: 6 optimiser rounds of ``views`` views of the plates (64 patches, 32^2 lines x 6,
     8 render steps a round, pcg32 seed 1), the summed image means' gradient for the receiver's reflectance
     averaged over the last 4. ``render(scene, params, integrator, r)`` gives a round's images (default: the
-    plain loop of ``mi.render`` over the sensors, seed ``r``; a render of view 0 again begins the next round)."""
+    plain loop of ``mi.render`` over the sensors at ``spp``, seed ``r``; a render of view 0 again begins the
+    next round)."""
     key = "receiver.bsdf.reflectance.value"
     scene = _plates_with_views(views, target=(0, 0, 1))
     params = mi.traverse(scene)
@@ -711,7 +712,7 @@ def _views_round_gradient(views: int, adjoint_steps: int, render=None):
     grads = []
     for r in range(6):
         if render is None:
-            images = [mi.render(scene, params, integrator=integ, sensor=k, spp=4, seed=r) for k in range(views)]
+            images = [mi.render(scene, params, integrator=integ, sensor=k, spp=spp, seed=r) for k in range(views)]
         else:
             images = render(scene, params, integ, r)
         dr.backward(sum(dr.mean(image, axis=None) for image in images))
@@ -737,22 +738,23 @@ def test_views_beyond_the_adjoint_steps_share_its_lines():
 
 
 def test_render_views_one_pass_agrees_with_the_plain_loop():
-    # render_views: the same renders as a loop of mi.render over 4 views, one derivative pass (one adjoint
-    # solve of the summed source, on one iterate: 2 steps a round of the whole operator, where the loop's
-    # views take one step of 3 directions each). The summed gradient, averaged over the last 4 of 6 rounds,
-    # against the plain loop's on the same integrator seed: measured over seeds 0-7 the paired difference is
-    # 0.06 % +- 0.50 % (each one's spread between seeds 1.3 %); the tolerance is 2.5 % (5 sigma).
+    # render_views: the renders of a loop of mi.render over 4 views (the views' rays in one wavefront), one
+    # derivative pass (one adjoint solve of the summed source, on one iterate: 2 steps a round of the whole
+    # operator, where the loop's views take one step of 3 directions each). The summed gradient, averaged
+    # over the last 4 of 6 rounds at 64 spp, against the plain loop's on the same integrator seed (the views
+    # after the first have other camera samples): measured over seeds 0-9, the camera seeds varied with them,
+    # the difference is +0.13 % +- 0.26 % (spread between seeds 0.81 %); the tolerance is 4 % (5 spreads).
     from si_mitsuba.transport.gradients.views import render_views
 
     views = 4
-    plain, g_plain = _views_round_gradient(views, 2)
+    plain, g_plain = _views_round_gradient(views, 2, spp=64)
     helper, g_helper = _views_round_gradient(
-        views, 2, lambda scene, params, integ, r: render_views(scene, params, integrator=integ, spp=4, seed=r)
+        views, 2, lambda scene, params, integ, r: render_views(scene, params, integrator=integ, spp=64, seed=r)
     )
     assert helper.iterations == plain.iterations == 6 * 8  # a round of 8 steps an iteration, the views sharing it
     (iterate,) = helper.gradients.adjoint.values()  # the views' one iterate, 2 steps a round
     assert iterate.steps == 12 and len(plain.gradients.adjoint) == views
-    assert g_helper == pytest.approx(g_plain, rel=0.025)
+    assert g_helper == pytest.approx(g_plain, rel=0.04)
 
 
 def test_render_views_is_the_plain_loop_for_another_integrator_and_refuses_bad_arguments():
@@ -776,31 +778,35 @@ def test_render_views_is_the_plain_loop_for_another_integrator_and_refuses_bad_a
 
 
 def test_render_views_forward_mode_solves_the_tangent_once_for_the_views():
-    # dr.forward through render_views: one tangent solve (adjoint_steps steps) for the 3 views, then each
-    # view's display. The first view's derivative is the plain loop's to rounding (the same transport draws);
-    # the loop's later views each run 4 more tangent steps of the warm-started iterate (less start-up bias):
-    # measured over seeds 0-7 the helper's means are 1.0 % +- 0.37 % below theirs; the tolerance is 3 %.
+    # dr.forward through render_views: one tangent solve (adjoint_steps steps) for the 3 views, then their
+    # displays in one wavefront. The first view's derivative is the plain loop's to rounding (the same
+    # transport draws, the same camera lanes). Each later view's is that of the same view rendered alone
+    # from the same transport draws (the same tangent) but for its camera samples (other lanes of the
+    # wavefront): at 256 spp measured over seeds 0-7 the means' ratios are 1.001 +- 0.006 and 1.001 +- 0.008
+    # (spread between seeds); the tolerance is 4 % (5 of those spreads).
     from si_mitsuba.transport.gradients.views import render_views
 
     key = "receiver.bsdf.reflectance.value"
 
-    def run(helper):
+    def run(sensors, spp=4):
         scene = _plates_with_views(3, target=(0, 0, 1))
         params = mi.traverse(scene)
         dr.enable_grad(params[key])
         params.update()
         settings = {"patches": 64, "lines": 32, "adjoint_steps": 4, "render_steps": 8}
         integ = mi.load_dict({"type": "stochastic_iteration", **settings, "sampler": {"type": "pcg32", "seed": 1}})
-        if helper:
-            images = render_views(scene, params, integrator=integ, spp=4, seed=2)
+        if sensors is None:
+            images = [mi.render(scene, params, integrator=integ, sensor=k, spp=spp, seed=2) for k in range(3)]
         else:
-            images = [mi.render(scene, params, integrator=integ, sensor=k, spp=4, seed=2) for k in range(3)]
+            images = render_views(scene, params, sensors, integrator=integ, spp=spp, seed=2)
         dr.forward(params[key])
         return integ, [np.asarray(dr.grad(image), np.float64) for image in images]
 
-    _, plain = run(False)
-    helper, ours = run(True)
+    _, plain = run(None)
+    helper, ours = run([0, 1, 2])
     assert helper.gradients.tangent.steps == 4
     assert np.allclose(ours[0], plain[0], rtol=1e-5, atol=1e-7) and ours[0].mean() > 0.05
+    _, ours = run([0, 1, 2], spp=256)
     for k in (1, 2):
-        assert ours[k].mean() == pytest.approx(plain[k].mean(), rel=0.03)
+        _, (alone,) = run([k], spp=256)
+        assert ours[k].mean() == pytest.approx(alone.mean(), rel=0.04) and alone.mean() > 0.05

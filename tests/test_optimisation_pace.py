@@ -154,9 +154,9 @@ def test_without_gradients_the_plain_defaults_then_the_pace_once_they_come():
     assert integ.atlas is atlas  # an optimiser's step refreshes the materials on the same patches
 
 
-def test_a_round_of_views_takes_the_steps_of_the_previous_rounds_samples():
-    # 32^2 px at 32 spp: 8 x 1024 x 32 / 24576 = 10.7 -> 11 steps for one view; a round of 3 views, once the
-    # first round has shown there are 3: 8 x 1024 x 32 x 3 / 24576 = 32 steps, adjoint 16.
+def test_a_round_of_views_takes_the_steps_of_one_view():
+    # 32^2 px at 32 spp: 8 x 1024 x 32 / 24576 = 10.7 -> 11 steps for one view, adjoint 6; a round of 3
+    # views takes them once, whatever the number of views (pace.py, "Views"): 11 more steps a round.
     scene = _plates(width=32, height=32, views=3)
     params = _with_gradient(scene)
     integ = mi.load_dict({"type": "stochastic_iteration"})
@@ -165,7 +165,7 @@ def test_a_round_of_views_takes_the_steps_of_the_previous_rounds_samples():
         for k in range(3):
             mi.render(scene, params, integrator=integ, sensor=k, spp=32)
         counts.append(integ.iterations)
-    assert counts == [11, 11 + 32] and integ.solve.adjoint_steps == 16
+    assert counts == [11, 22] and integ.solve.adjoint_steps == 6
 
 
 def test_a_surface_view_begins_its_round_with_the_surface_steps():

@@ -55,7 +55,7 @@ class Solve:
         self._warm = self._start_pending = False
         # The sensors rendered since the last render that stepped: the views of one round share its step;
         # the primal steps the round's first view took (the optimisation pace's adjoint steps follow them).
-        self._round, self._round_steps, self._last_views = None, 1, 1
+        self._round, self._round_steps = None, 1
         self.rounds = 0  # the rounds begun so far (a round's derivative passes share what is computed once a round)
         # The coarse start of a scene with a medium, with the operator it belongs to (_media_start).
         self._coarse = None
@@ -172,8 +172,8 @@ class Solve:
         """The steps a render through ``view`` at ``spp`` samples per pixel
         (0: its sampler's) takes first: the ``render_steps`` setting (unset:
         1, or in an optimisation the pace's for the render's film and
-        ``spp``, times the views of the previous round:
-        :class:`~si_mitsuba.transport.gradients.pace.OptimisationPace`),
+        ``spp``: :class:`~si_mitsuba.transport.gradients.pace.OptimisationPace`,
+        whatever the number of views),
         except for a view not yet rendered in the current round, which
         shares that round's steps. A round begins with the first render
         after a change of the parameters, a reset, or a render of a view the
@@ -194,11 +194,10 @@ class Solve:
         if steps is None:  # the optimisation pace (resolved settings leave it unset only then)
             if isinstance(view, mi.Sensor):
                 pixels = int(view.film().crop_size()[0]) * int(view.film().crop_size()[1])
-                # the round's camera samples: this view's, times the views of the round before (a loop over
-                # K sensors renders them all every optimiser step; the first round counts one)
+                # this view's camera samples: the round's other views share the steps (pace.py, "Views")
                 samples = int(spp) if spp else int(view.sampler().sample_count())
                 pace, budget = self.optimisation, self.settings.line_budget
-                steps = pace.render_steps(pixels, samples * self._last_views, budget)
+                steps = pace.render_steps(pixels, samples, budget)
             else:
                 steps = SURFACE_STEPS
         self._round_steps = steps
@@ -214,9 +213,8 @@ class Solve:
         return self.optimisation.adjoint_steps(self._round_steps)
 
     def _end_round(self) -> None:
-        """Close the current round, keeping its number of views (the pace's next round counts them)."""
-        if self._round is not None:
-            self._last_views, self._round = len(self._round), None
+        """Close the current round."""
+        self._round = None
 
     @property
     def round_size(self) -> int:

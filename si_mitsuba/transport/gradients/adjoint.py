@@ -127,6 +127,7 @@ from ...checks import check_int
 from ...errors import GeneratorError, ParameterError, TransportError
 from ..atlas.build import NON_DIFFUSE_LOBES, atlas_entries, has_gradients
 from ..delta import DELTA, KIND_NAMES, surface_kind
+from ..display.wavefront import view_images
 from ..lines import SceneLink, view_key
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
@@ -327,28 +328,6 @@ class _MaterialView:
         return getattr(self._atlas, name)
 
 
-def _image(integrator, scene: mi.Scene, sensor, seed, spp: int, radiance) -> mi.TensorXf:
-    """The image through ``sensor`` with Dr.Jit's AD recording what
-    ``radiance(ray, sampler, active) -> mi.Color3f`` depends on (Mitsuba's
-    ``ADIntegrator`` steps: the sensor's sampler, its rays, the film's
-    block and development)."""
-    from mitsuba.ad.integrators.common import ADIntegrator
-
-    sensor = SceneLink.sensor(scene, sensor)
-    film = sensor.film()
-    with dr.suspend_grad():
-        sampler, spp = ADIntegrator.prepare(integrator, sensor, seed, spp, [])
-        ray, weight, pos = ADIntegrator.sample_rays(integrator, scene, sensor, sampler)
-        with dr.resume_grad():
-            L = mi.Color3f(radiance(ray, sampler, mi.Bool(True))) * weight
-            block = film.create_block()
-            block.set_coalesce(block.coalesce() and spp >= 4)
-            channels = [L.x, L.y, L.z] + ([mi.Float(1.0)] if mi.has_flag(film.flags(), mi.FilmFlags.Alpha) else [])
-            block.put(pos, channels + [mi.Float(1.0)])
-            film.put_block(block)
-            return film.develop()
-
-
 # ------------------------------------------------------------ gradients of the integrator
 # The Gradients of every live solve whose round's materials keep AD edges (Gradients._round_materials).
 _KEEPING: weakref.WeakSet = weakref.WeakSet()
@@ -528,10 +507,11 @@ class Gradients:
         self._spent = []
         _KEEPING.discard(self)
 
-    def _display(self, integrator, scene, sensor, seed, spp, L, materials=None):
-        """The image of the patch solution ``L`` (a Dr.Jit leaf) through the
-        solve's display, its materials (``materials``, else
-        :meth:`_materials`) carrying gradients."""
+    def _displays(self, integrator, scene, sensors, seed, spp, L, materials=None) -> list:
+        """The images of the patch solution ``L`` (a Dr.Jit leaf) through
+        ``sensors`` and the solve's display, its materials (``materials``,
+        else :meth:`_materials`) carrying gradients, the display traced once
+        for views that share a wavefront (:func:`~si_mitsuba.transport.display.wavefront.view_images`)."""
         rho, emission, le = self._materials(scene) if materials is None else materials
         view = _MaterialView(self.atlas, rho, emission, le)
         display = self.solve.display
@@ -539,7 +519,7 @@ class Gradients:
         def radiance(ray, sampler, active):
             return display.radiance(scene, view, L, mi.Ray3f(ray), active, sampler)[0]
 
-        return _image(integrator, scene, sensor, seed, spp, radiance)
+        return view_images(integrator, scene, sensors, seed, spp, radiance, record=True)
 
     # ------------------------------------------------------------ reverse mode
     def backward(self, integrator, scene, grad_in, sensor, seed, spp) -> None:
@@ -549,7 +529,7 @@ class Gradients:
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
         materials = self._round_materials(scene)  # one evaluation for the round's passes (they keep its edges)
-        image = self._display(integrator, scene, sensor, seed, spp, L, materials)
+        (image,) = self._displays(integrator, scene, [sensor], seed, spp, L, materials)
         # The display's own dependence on the parameters reaches them here;
         # the solution's, g = dl/dL, stays on L.
         dr.set_grad(image, grad_in)
@@ -625,15 +605,12 @@ class Gradients:
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
         rho, emission, le = materials = self._materials(scene)
-        images = []
-        for sensor, grad_in in zip(sensors, grads):
-            image = self._display(integrator, scene, sensor, seed, spp, L, materials)
+        images = self._displays(integrator, scene, sensors, seed, spp, L, materials)
+        for image, grad_in in zip(images, grads):
             dr.set_grad(image, grad_in)
-            # A traversal a view (one of all the views' graphs makes larger kernels, slower to assemble); the
-            # edges stay: the materials (a bitmap's interior nodes) carry the second pass below too.
-            dr.enqueue(dr.ADMode.Backward, image)
-            dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
-            images.append(image)
+        # The edges stay: the materials (a bitmap's interior nodes) carry the second pass below too.
+        dr.enqueue(dr.ADMode.Backward, *images)
+        dr.traverse(dr.ADMode.Backward, flags=dr.ADFlag.ClearInput | dr.ADFlag.ClearInterior)
         g = mi.Color3f(dr.grad(L))
         dr.eval(g)
         view = ("views", tuple(view_key(s) for s in sensors))
@@ -680,27 +657,23 @@ class Gradients:
         L = mi.Color3f(dr.detach(self.chain_mean()))
         dr.enable_grad(L)
         dr.set_grad(L, dL)
-        image = self._display(integrator, scene, sensor, seed, spp, L)
+        (image,) = self._displays(integrator, scene, [sensor], seed, spp, L)
         dr.forward_to(image)
         return dr.grad(image)
 
     def forward_views(self, integrator, scene, sensors, seed, spp) -> list:
         """The derivatives of the images of ``sensors`` along the parameters'
         gradients (:func:`~si_mitsuba.transport.gradients.views.render_views`):
-        one tangent ``dL`` for all (it is view-independent), then each view's
-        display, the parameters' gradients kept for the next view's (its own
-        materials) until the last."""
+        one tangent ``dL`` for all (it is view-independent), then the views'
+        displays (traced once for views that share a wavefront) and one
+        forward propagation."""
         dL = self.tangent_solution(scene)
-        out = []
-        for k, sensor in enumerate(sensors):
-            L = mi.Color3f(dr.detach(self.chain_mean()))
-            dr.enable_grad(L)
-            dr.set_grad(L, dL)
-            image = self._display(integrator, scene, sensor, seed, spp, L)
-            last = k == len(sensors) - 1
-            dr.forward_to(image, flags=dr.ADFlag.Default if last else dr.ADFlag.ClearEdges | dr.ADFlag.ClearInterior)
-            out.append(dr.grad(image))
-        return out
+        L = mi.Color3f(dr.detach(self.chain_mean()))
+        dr.enable_grad(L)
+        dr.set_grad(L, dL)
+        images = self._displays(integrator, scene, sensors, seed, spp, L)
+        dr.forward_to(*images)
+        return [dr.grad(image) for image in images]
 
     def tangent_solution(self, scene) -> mi.Color3f:
         """``dL`` over the patches along the parameters' gradients (set by

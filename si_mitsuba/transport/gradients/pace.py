@@ -27,10 +27,10 @@ numbers): :data:`LINES_PER_SAMPLE`. The rule:
   kernels cost more than its lines); the pace rule then picks the bundle
   resolution from the patch size and fills this budget with directions;
 * ``render_steps`` (a render's primal steps, taken by the round's first
-  view): ``max(1, round(LINES_PER_SAMPLE x pixels x spp x K / line_budget))``
-  for the render's own film and samples per pixel and the ``K`` views of
-  the previous round (their summed loss has ``K`` times the samples), so
-  that ``Lambda = k S``;
+  view and shared by the round's other views):
+  ``max(1, round(LINES_PER_SAMPLE x pixels x spp / line_budget))`` for the
+  render's own film and samples per pixel, so that ``Lambda = k S`` for one
+  view, whatever the number of views (below, "Views");
 * ``adjoint_steps``: ``max(1, ceil(ADJOINT_SHARE x render_steps))`` of the
   round (its noise comes second, above);
 * ``patches``: the film's pixels over :data:`PIXELS_PER_PATCH`, clamped to
@@ -43,6 +43,18 @@ numbers): :data:`LINES_PER_SAMPLE`. The rule:
 
 A view without a camera (a surface objective) takes :data:`SURFACE_STEPS`
 primal steps when it begins a round.
+
+**Views.** With K views of one scene the loss sums K images: their pixel
+noise falls as ``1 / K``, and the model would scale ``Lambda`` with ``K
+S``. But the views read one patch solution, whose error moves every
+view's gradient alike, and Adam's momentum averages it over the
+iterations, since each iteration's primal lines are new: measured on the
+inverse study's walls (quick scale, 1 spp a view, ``render_views``), the
+steps of one view shared by the K views reached 2 % parameter error
+sooner *and* at a lower cost than K times as many (8 views: step 107
+after 7.2 s against step 106 after 13.2 s, ``prb`` 26.2 s; 16 views:
+10.3 s against 19.2 s, ``prb`` 84.7 s; the README's race). So a round's
+steps are one view's.
 
 What it leaves out: the constants are the Cornell box's; the model holds
 near the optimum (far from it any gradient of the right sign serves);
@@ -127,8 +139,8 @@ class OptimisationPace:
         return int(min(max(LINES_PER_SAMPLE * self.pixels, LINE_BUDGET_MIN), DEFAULT_LINE_BUDGET))
 
     def render_steps(self, pixels: int, spp: int, line_budget: int) -> int:
-        """The primal steps of a round of ``pixels`` pixels at ``spp`` samples
-        per pixel (times the round's views), ``line_budget`` lines a step (the solve's)."""
+        """The primal steps of a round whose view has ``pixels`` pixels at
+        ``spp`` samples per pixel, ``line_budget`` lines a step (the solve's)."""
         return max(1, int(round(LINES_PER_SAMPLE * int(pixels) * int(spp) / max(int(line_budget), 1))))
 
     @staticmethod

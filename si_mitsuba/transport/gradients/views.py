@@ -4,21 +4,26 @@
 :func:`render_views` renders the sensors ``sensors`` of ``scene`` as a loop
 of ``mi.render(scene, params, sensor=k)`` does (the views of one round share
 its primal steps: ``Solve.render_steps``) and returns the images, attached
-to the scene parameters as ``mi.render``'s are. What differs is the reverse
-pass: one node for all the views, so one pass
+to the scene parameters as ``mi.render``'s are. What differs is that the
+views are one wavefront (:mod:`~si_mitsuba.transport.display.wavefront`:
+the display traced once for all of them, in the primal images and in the
+derivative pass), and that the reverse pass is one node for all the views,
+so one pass
 (:meth:`~si_mitsuba.transport.gradients.adjoint.Gradients.backward_views`)
-runs every view's display on the gradient chain's mean (each traversed
-for its part of the summed source ``g = sum_k J_k^T grad_k`` on the
-patches), then one adjoint solve of ``g`` (the round's ``adjoint_steps``
+runs the views' display on the gradient chain's mean (each view's image
+traversed for its part of the summed source ``g = sum_k J_k^T grad_k`` on
+the patches), then one adjoint solve of ``g`` (the round's ``adjoint_steps``
 steps of the whole operator) and one second pass, where a plain loop's
 passes take a view's share of the adjoint lines each, with a step's fixed
-kernels, a second pass and its traversal a view. By linearity the two have
-the same expectation (the sum of the views' adjoints is the adjoint of the
-summed source); the helper's iterate is the views' one (keyed by the tuple
-of sensors), warm-started from its last solution as a view's is. The pass
-evaluates the materials with their derivatives for itself and its last
-traversal clears every edge it recorded (none is kept across passes, as
-the plain loop's rounds keep them).
+kernels, a display, a second pass and its traversal a view. By linearity
+the two have the same expectation (the sum of the views' adjoints is the
+adjoint of the summed source); the helper's iterate is the views' one
+(keyed by the tuple of sensors), warm-started from its last solution as a
+view's is. The first view's camera samples are the loop's; the others'
+are other lanes of the wavefront's sampler. The pass evaluates the
+materials with their derivatives for itself and its last traversal clears
+every edge it recorded (none is kept across passes, as the plain loop's
+rounds keep them).
 
 Usage::
 
@@ -33,7 +38,7 @@ For an integrator other than ``stochastic_iteration`` (``prb``) it is the
 plain loop of ``mi.render`` calls, so one study's code serves both.
 What it leaves out: an image whose gradient is never read still has its
 display run in the pass (its adjoint is zero). Forward mode solves the
-tangent once for all the views, then runs each view's display.
+tangent once for all the views, then runs the views' display once.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ...errors import ParameterError
+from ..display.wavefront import view_images
 from ..lines import SceneLink
 from .surface import bound_solve
 
@@ -115,14 +121,15 @@ class _ViewsOp(dr.CustomOp):
         # `_`: the parameters as a detached dict (their gradients connect this node); `params` attached.
         self.integrator, self.scene, self.sensors, self.params = integrator, scene, sensors, params
         self.seed, self.spp = seed, spp
-        images = []
-        with dr.suspend_grad():
-            for sensor in sensors:
-                images.append(
-                    integrator.render(scene, sensor=sensor, seed=seed[0], spp=spp[0], develop=True, evaluate=False)
-                )
-                sensor.sampler().seed(0, 1)  # (as mi.render's node: the sampler's state left plain)
-        return images
+        with dr.suspend_grad(), integrator.in_scene(scene):
+            solve = integrator.solve
+            for sensor in sensors:  # as a loop of mi.render: the round's first view takes its steps
+                solve.step(solve.render_steps(sensor, spp[0]))
+
+            def radiance(ray, sampler, active):
+                return solve.radiance(scene, ray, sampler, active)
+
+            return view_images(integrator, scene, sensors, seed[0], spp[0], radiance, record=False)
 
     def backward(self):
         bound, solve = bound_solve(self.integrator, self.scene)
