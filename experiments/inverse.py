@@ -471,6 +471,8 @@ def run_settings(method: str, sc, patches: int | None = None, display: str | Non
         "integrator": integrator_dict(method, sc, patches, display, objective),
         "views": 1 if case is None else case.views,
         "objective": objective,
+        # several views: stochastic iteration through render_views (pieces of the plain loop are recomputed)
+        "one_pass": method != "prb" and case is not None and case.views > 1,
     }
 
 
@@ -489,9 +491,9 @@ def _start(value, case: Case):
 def _run_piece(sc, case: Case, target, method, patches=None, display=None, one_pass: bool = False):
     """The run of ``method`` on ``case`` (a piece's ``compute``); ``one_pass``:
     the views' images from ``render_views`` (one derivative pass for all of
-    them, ``si_mitsuba.transport.gradients.views``) instead of the study's
-    loop of ``mi.render`` (``benchmarks/bench_walls_gradient.py`` compares
-    the two; the study runs the loop)."""
+    them, ``si_mitsuba.transport.gradients.views``) instead of a loop of
+    ``mi.render`` (``benchmarks/bench_walls_gradient.py`` compares the two;
+    the study's stochastic-iteration runs of several views use the helper)."""
 
     def compute(key, ckpt):
         import drjit as dr
@@ -671,10 +673,10 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         for display in ("nee", "patch") if i == 0 and case.patch_display else ("nee",):
             # (the patch display's file keeps the name of the old records, which a rerun recomputes)
             key = case.key(f"si_p{p}" + ("" if display == "nee" else "_nogather"))
-            pieces[key] = _run_piece(sc, case, target, "si", p, display)
+            pieces[key] = _run_piece(sc, case, target, "si", p, display, one_pass=case.views > 1)
             settings[key] = run_settings("si", sc, p, display, case=case)
     if sc.pace and case.objective == "image" and not case.textured:
-        pieces[case.key("si_pace")] = _run_piece(sc, case, target, "si", None, "nee")
+        pieces[case.key("si_pace")] = _run_piece(sc, case, target, "si", None, "nee", one_pass=case.views > 1)
         settings[case.key("si_pace")] = run_settings("si", sc, None, "nee", case=case)
     runs = run_pieces(
         out / "pieces", pieces, desc=f"inverse ({name}): runs", progress=progress, scale=sc, settings=settings
@@ -795,7 +797,9 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         what += (
             f"from {case.views} views (the scene's sensor and {case.views - 1} copies moved around it, "
             f"{VIEW_STEP} apart; the loss the mean of the views' image MSEs, one dr.backward per optimiser step; "
-            "stochastic iteration's views share one primal step and their adjoints the adjoint steps) "
+            "stochastic iteration's views rendered by si_mitsuba.render_views: one wavefront for the views' rays, "
+            "one primal round and one derivative pass with one adjoint solve of the summed source; prb's a loop "
+            "of mi.render) "
         )
     surface = case.objective == "surface"
     target_spp = sc.target_spp if case.views == 1 or not sc.views_target_spp else sc.views_target_spp

@@ -9,8 +9,8 @@ import numpy as np
 from si_mitsuba.transport.display.wavefront import view_groups, view_images
 
 
-def _scene(films=None):
-    """Four perspective sensors 0.5 apart along x, looking down -z; ``films``: each one's film dict."""
+def _scene(films=None, samplers=None):
+    """Four perspective sensors 0.5 apart along x, looking down -z; ``films``, ``samplers``: each one's."""
     scene = {"type": "scene"}
     for k in range(4):
         film = {"type": "hdrfilm", "width": 8, "height": 6, "rfilter": {"type": "box"}}
@@ -23,6 +23,8 @@ def _scene(films=None):
             ),
             "film": film if films is None else films[k],
         }
+        if samplers is not None:
+            scene[f"view{k}"]["sampler"] = samplers[k]
     return mi.load_dict(scene)
 
 
@@ -56,12 +58,17 @@ def test_each_view_of_one_wavefront_is_its_own_sensors_image():
 
 
 def test_views_of_other_grids_form_groups_of_their_own():
-    # A film of another size or another spp cannot share the lanes' map: its own group, rendered alone.
+    # A film of another size, another spp or another kind of sampler cannot share the lanes' map or the
+    # sampler: its own group, rendered alone.
     films = [{"type": "hdrfilm", "width": 8, "height": 6} for _ in range(4)]
     films[2] = {"type": "hdrfilm", "width": 5, "height": 6}
     scene = _scene(films)
     sensors = list(scene.sensors())
     assert view_groups(scene, sensors, 4) == [[0, 1, 3], [2]]
+    assert view_groups(scene, sensors, 0) == [[0, 1, 3], [2]]  # every sampler's 4 spp (its default)
+    stratified = {"type": "stratified", "sample_count": 4}
+    other = _scene(samplers=[{"type": "independent", "sample_count": 4}] * 3 + [stratified])
+    assert view_groups(other, list(other.sensors()), 4) == [[0, 1, 2], [3]]
     images = view_images(mi.load_dict({"type": "path"}), scene, sensors, 1, 4, _origin_and_direction, record=False)
     assert [tuple(i.shape) for i in images] == [(6, 8, 3), (6, 8, 3), (6, 5, 3), (6, 8, 3)]
     for k, image in enumerate(images):

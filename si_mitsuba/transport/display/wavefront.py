@@ -3,18 +3,20 @@ section 5.13, "Views of one round").
 
 :func:`view_images` renders the images of K sensors of one scene through a
 per-ray ``radiance(ray, sampler, active)`` (a display), tracing the display
-once for all of them: the views whose films sample the same grid (crop
-size and offset, border, samples per pixel, shutter, aperture) form one
-wavefront of ``K n`` camera samples, ``n`` a view's, as one film K times as
-large would: lane ``k n + j`` is sample ``j`` of view ``k``, its ray drawn
-through the ``k``-th sensor by a virtual call (``mi.SensorPtr``), its
-random numbers from one sampler (a clone of the first view's, seeded with
-``seed`` for the ``K n`` lanes, as Mitsuba's ``ADIntegrator.prepare`` seeds
-one view's for ``n``; so the first view's camera samples are those
-``mi.render`` draws for it). Each view's slice is then gathered and
-splatted into its own film (``ADIntegrator._splat_to_block``) and
-developed. A view alone in its group is rendered exactly as Mitsuba's
-``ADIntegrator.render`` does (its own ``prepare`` and ``sample_rays``).
+once for all of them. The views whose films sample the same grid (crop
+size and offset, border, samples per pixel, shutter, aperture, the kind of
+sampler) form one wavefront of ``K n`` camera samples, ``n`` a view's, as
+one film K times as large would: lane ``k n + j`` is sample ``j`` of view
+``k``, its ray drawn through the ``k``-th sensor by a virtual call
+(``mi.SensorPtr``), its random numbers from one sampler (a clone of the
+first view's, seeded with ``seed`` for the ``K n`` lanes, as Mitsuba's
+``ADIntegrator.prepare`` seeds one view's for ``n``; so the first view's
+camera samples are those ``mi.render`` draws for it). Each view's slice is
+then gathered and splatted into its own film
+(``ADIntegrator._splat_to_block``), the film prepared just before (views
+may share a film object: Mitsuba merges equal ones), and developed. A view
+alone in its group is rendered exactly as Mitsuba's ``ADIntegrator.render``
+does (its own ``prepare`` and ``sample_rays``).
 
 What it buys: the display's program (its intersections, BSDF and emitter
 calls, patch lookups) is recorded and, with AD, transposed once for the K
@@ -35,8 +37,9 @@ __all__ = ["view_groups", "view_images"]
 
 
 def _grid(sensor: mi.Sensor, spp: int) -> tuple:
-    """What fixes the map from a view's lanes to its camera samples: views
-    with equal values can share a wavefront."""
+    """What fixes the map from a view's lanes to its camera samples and their
+    values: views with equal values can share a wavefront (and the first's
+    sampler)."""
     film = sensor.film()
     samples = int(spp) if spp else int(sensor.sampler().sample_count())
     return (
@@ -48,6 +51,7 @@ def _grid(sensor: mi.Sensor, spp: int) -> tuple:
         float(sensor.shutter_open()),
         float(sensor.shutter_open_time()),
         bool(sensor.needs_aperture_sample()),
+        str(sensor.sampler()).split("[")[0].strip(),  # the sampler's kind (IndependentSampler, ...)
     )
 
 
