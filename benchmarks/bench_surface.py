@@ -28,6 +28,7 @@ times to 2 %.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import drjit as dr
@@ -35,6 +36,8 @@ import mitsuba as mi
 import numpy as np
 
 import si_mitsuba  # noqa: F401  (libLLVM, variant)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # (run as a script: the checkout's experiments)
 from experiments.inverse import orthographic_floor
 from si_mitsuba import surface_radiance
 from si_mitsuba.study.metrics import stays_below
@@ -58,7 +61,8 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["ours", "shot", "prb"], choices=["ours", "shot", "prb"])
     ap.add_argument("--reference-steps", type=int, default=2000)
     ap.add_argument("--reference-spp", type=int, default=1024)
-    ap.add_argument("--lr", type=float, default=0.5)
+    # a tenth of the lamp's largest value, the inverse study's (at 0.5 both methods only travelled)
+    ap.add_argument("--lr", type=float, default=1.5)
     ap.add_argument("--lr-decay", type=float, default=0.1, help="the learning rate's factor over the run")
     ap.add_argument("--tiny", action="store_true", help="3 iterations at 8 px, 64 patches (the test suite's run)")
     args = ap.parse_args()

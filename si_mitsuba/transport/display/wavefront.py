@@ -31,6 +31,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ...errors import ParameterError
 from ..lines import SceneLink
 
 __all__ = ["view_groups", "view_images"]
@@ -85,7 +86,7 @@ def _prepare(sensors: list, seed, spp: int):
         size += 2 * film.rfilter().border_size()
     n = int(dr.prod(size)) * spp
     if n * len(sensors) > 2**32:
-        raise ValueError(
+        raise ParameterError(
             f"view_images: {len(sensors)} views of {n} camera samples each exceed 2^32 in one wavefront; "
             "render fewer views at once or fewer samples per pixel"
         )
@@ -95,8 +96,9 @@ def _prepare(sensors: list, seed, spp: int):
 
 def _sample_rays(scene: mi.Scene, sensors: list, sampler: mi.Sampler, n: int):
     """Mitsuba's ``ADIntegrator.sample_rays`` for the wavefront of
-    ``sensors`` (module docstring): ``(ray, weight, pos)`` over the ``K n``
-    lanes, ``pos`` each lane's position on its own film."""
+    ``sensors`` (module docstring): ``(ray, weight, pixel, pos)`` over the
+    ``K n`` lanes, ``pixel`` each lane's pixel on its own film and ``pos``
+    its continuous position (a box filter splats at the pixel)."""
     film = sensors[0].film()
     film_size, border = film.crop_size(), film.rfilter().border_size()
     if film.sample_border():
