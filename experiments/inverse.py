@@ -86,7 +86,7 @@ class InverseScale(Scale):
     the learning rate and the patch budgets (``walls``: ``iterations``,
     ``lr_decay``, ``patches``, the first also run with the ``patch``
     display; ``texture``: ``texture_iterations``, ``texture_lr_decay``,
-    ``texture_patches``); the numbers of views of the walls' cases
+    ``texture_patches``, ``texture_render_steps``, ``texture_adjoint_steps``); the numbers of views of the walls' cases
     (``view_counts``) and of the texture's (``texture_views``), the spp
     per view of a case of several (``views_spp``) and of its targets
     (``views_target_spp``, 0: ``target_spp``); and the
@@ -114,6 +114,10 @@ class InverseScale(Scale):
     views_spp: int = 1
     views_target_spp: int = 0  # 0: target_spp
     texture_views: int = 8
+    # 48 unknowns, each seen by a few patches: at the walls' 4 / 2 steps the texel values' noise kept the error
+    # at 2.1 %; at 12 / 6 (0.17 s a step, still half of prb's) it stayed below 2 % from step 107 (final 1.0 %)
+    texture_render_steps: int = 12
+    texture_adjoint_steps: int = 6
     surface_iterations: int = 80
     # A tenth of the lamp's largest start value, as the walls' lr is of theirs (0.05 on 0.5): Adam's steps are about
     # lr in size, so at 0.5 the red channel's 7 units took most of 40 steps for either method, which measured
@@ -209,6 +213,14 @@ class Case:
 
     def lr(self, sc) -> float:
         return sc.surface_lr if self.objective == "surface" else sc.lr
+
+    def steps(self, sc) -> tuple:
+        """Stochastic iteration's ``(render_steps, adjoint_steps)`` per optimiser step (its hand settings)."""
+        if self.objective == "surface":
+            return sc.surface_render_steps, sc.surface_adjoint_steps
+        if self.textured:
+            return sc.texture_render_steps, sc.texture_adjoint_steps
+        return sc.render_steps, sc.adjoint_steps
 
     def lr_decay(self, sc) -> float:
         return sc.texture_lr_decay if self.textured else sc.lr_decay
@@ -434,25 +446,28 @@ def _target_piece(sc, case: Case):
 
 
 def integrator_dict(
-    method: str, sc, patches: int | None = None, display: str | None = None, objective: str = "image"
+    method: str, sc, patches: int | None = None, display: str | None = None, objective: str = "image", steps=None
 ) -> dict:
     """The integrator of a run: ``prb`` (unbounded depth, Mitsuba's Russian
     roulette) or ``stochastic_iteration`` with ``patches`` and ``display``
-    (``nee``, the default, or the piecewise-constant ``patch``); for the
-    surface objective with the scale's ``surface_*`` lines and steps and the
-    first shot of area lights;
-    ``patches`` None: the optimisation pace (nothing but the display set)."""
+    (``nee``, the default, or the piecewise-constant ``patch``), ``steps``
+    ``(render_steps, adjoint_steps)`` (None: the scale's for ``objective``);
+    for the surface objective with the scale's ``surface_*`` lines and the
+    first shot of area lights; ``patches`` None: the optimisation pace
+    (nothing but the display set)."""
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
     if patches is None:  # the optimisation pace: patches, lines, render and adjoint steps by the rule
         return si_integrator_dict(display=display or "nee", sampler=sampler("pcg32", 0))
     surface = objective == "surface"
+    if steps is None:
+        steps = (sc.surface_render_steps, sc.surface_adjoint_steps) if surface else (sc.render_steps, sc.adjoint_steps)
     return si_integrator_dict(
         patches=int(patches),
         lines=sc.surface_lines if surface else sc.lines,
         display=display or "nee",
-        adjoint_steps=sc.surface_adjoint_steps if surface else sc.adjoint_steps,
-        render_steps=sc.surface_render_steps if surface else sc.render_steps,
+        adjoint_steps=int(steps[1]),
+        render_steps=int(steps[0]),
         emitter_shot=surface,  # the lamp's light by shadow rays (design 5.4.2): what the surface objective needs
         sampler=sampler("pcg32", 0),
     )
@@ -468,7 +483,9 @@ def run_settings(method: str, sc, patches: int | None = None, display: str | Non
     return {
         "method": method,
         "display": display,
-        "integrator": integrator_dict(method, sc, patches, display, objective),
+        "integrator": integrator_dict(
+            method, sc, patches, display, objective, None if case is None else case.steps(sc)
+        ),
         "views": 1 if case is None else case.views,
         "objective": objective,
         # several views: stochastic iteration through render_views (pieces of the plain loop are recomputed)
@@ -502,7 +519,7 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None, one_p
         scene = case.scene(sc)
         truth = _truth(scene, case)
         params = mi.traverse(scene)
-        integrator = mi.load_dict(integrator_dict(method, sc, patches, display, case.objective))
+        integrator = mi.load_dict(integrator_dict(method, sc, patches, display, case.objective, case.steps(sc)))
         refs = [mi.TensorXf(np.asarray(image, np.float32)) for image in target["images"]]
         opt = mi.ad.Adam(lr=case.lr(sc))
         for k in case.keys:
@@ -804,8 +821,7 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
     surface = case.objective == "surface"
     target_spp = sc.target_spp if case.views == 1 or not sc.views_target_spp else sc.views_target_spp
     lines = sc.surface_lines if surface else sc.lines
-    render_steps = sc.surface_render_steps if surface else sc.render_steps
-    adjoint_steps = sc.surface_adjoint_steps if surface else sc.adjoint_steps
+    render_steps, adjoint_steps = case.steps(sc)
     start = f"from {SURFACE_START} x the true radiance" if surface else f"from every unknown at {START}"
     clip = "values kept >= 0" if surface else "values clipped to [0.001, 0.999]"
     text = (

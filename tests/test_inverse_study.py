@@ -27,6 +27,8 @@ TINY = dict(
     texture_iterations=6,
     texture_lr_decay=0.5,
     texture_patches=(128,),
+    texture_render_steps=4,
+    texture_adjoint_steps=2,
     view_counts=(1, 2),
     texture_views=2,
     surface_iterations=4,
@@ -162,7 +164,11 @@ def test_views_and_surface_runs_move_toward_the_truth(tiny_run):
     assert not np.allclose(target["images"][0], target["images"][1])
     for name in ("views2_prb", "views2_si_p128", "views2_si_pace"):
         run = read_json(out / "pieces" / f"{name}.json")
-        assert run["views"] == 2 and run["param_error"][-1] < run["param_error"][0] < 0.77, run["param_error"]
+        # Six Adam steps of about lr each from 0.5: the first step's error takes one of a few values by how
+        # many of the 9 tiny-scale gradients have the right sign (0.64 all, 0.70 one wrong, 0.79 two), so the
+        # check is the travel: the runs measured 0.15-0.18 down, ending at 0.51-0.60
+        errors = run["param_error"]
+        assert run["views"] == 2 and errors[-1] < errors[0] - 0.1 and errors[-1] < 0.65, errors
     surface = read_json(out / "pieces" / "surface_target.json")
     assert np.asarray(surface["floor"]).shape[0] == 3 and np.all(np.asarray(surface["floor"]) > 0)
     for name in ("surface_prb", "surface_si_p64"):
