@@ -16,9 +16,13 @@ stochastic iteration through ``render_views``, one derivative pass for the
 views) (``experiments.inverse``'s run pieces, not
 stored: ``prb`` and the pace, 150 Adam steps at the quick scale), each's
 seconds a step, the step from which its parameter error stays below 2 %
-and the time to it (``inverse.time_to``), and its final error.
+and the time to it (``inverse.time_to``), its final error and its mean
+error after step 60. With ``--seed-sets N`` the race runs N times, every
+image's seed offset by 1000 a time: near the 2 % line the step from
+which a run stays below moves more with the camera samples than between
+the methods.
 
-    python benchmarks/bench_walls_gradient.py [--steps 60] [--race] [--views 1] [--tiny]
+    python benchmarks/bench_walls_gradient.py [--steps 60] [--race] [--views 1] [--seed-sets 1] [--tiny]
 """
 
 from __future__ import annotations
@@ -68,6 +72,13 @@ def main() -> None:
         help="the walls case from this many views (the race's; with 2 or more "
         "also SI through render_views); --steps 0 leaves out the spread at the truth",
     )
+    ap.add_argument(
+        "--seed-sets",
+        type=int,
+        default=1,
+        help="the race over this many sets of camera samples (every image's seed offset by 1000 a set): "
+        "the step from which a run stays below 2 %% moves with them",
+    )
     ap.add_argument("--tiny", action="store_true", help="8 px, a 16 spp target, 3 steps, a race of 3 (the suite's)")
     args = ap.parse_args()
     sc = inv.QUICK
@@ -80,7 +91,8 @@ def main() -> None:
     if args.steps:
         spread(sc, case, target, args.steps)
     if args.race:
-        race(sc, case, target)
+        for k in range(args.seed_sets):
+            race(sc, case, target, 1000 * k)
 
 
 def spread(sc, case, target, steps: int) -> None:
@@ -100,25 +112,36 @@ def spread(sc, case, target, steps: int) -> None:
     print(f"SI pace's spread over prb's: {spread['si'] / spread['prb']:.2f}")
 
 
-def race(sc, case, target) -> None:
-    """The study's runs of the case, ``prb`` and the pace, in this process (:func:`inv._run_piece`)."""
+def race(sc, case, target, seed_offset: int = 0) -> None:
+    """The study's runs of the case, ``prb`` and the pace, in this process
+    (:func:`inv._run_piece`), every image's seed offset by ``seed_offset``."""
     print(
-        f"the walls case's runs from {case.views} view(s) ({case.iterations(sc)} Adam steps): time to "
-        f"{inv.THRESHOLD:.0%}; 'speed-up': prb's time to it over this run's"
+        f"the walls case's runs from {case.views} view(s) ({case.iterations(sc)} Adam steps, camera seeds from "
+        f"{seed_offset}): time to {inv.THRESHOLD:.0%}; 'speed-up': prb's time to it over this run's; "
+        "'mean error': over the steps after the 60th"
     )
-    print(f"{'':>16} {'s a step':>9} {'stays below from step':>22} {'after s':>8} {'speed-up':>8} {'final error':>12}")
+    print(
+        f"{'':>16} {'s a step':>9} {'stays below from step':>22} {'after s':>8} {'speed-up':>8} {'final error':>12}"
+        f" {'mean error':>11}"
+    )
     runs = [("prb", "prb", False), ("SI pace", "si", False)]
     if case.views > 1:  # the helper: one derivative pass for the views
         runs.append(("SI render_views", "si", True))
     base = None
     for name, method, one_pass in runs:
         display = "nee" if method == "si" else None
-        run = inv._run_piece(sc, case, target, method, None, display, one_pass=one_pass)(name, None)
+        run = inv._run_piece(sc, case, target, method, None, display, one_pass=one_pass, seed_offset=seed_offset)(
+            name, None
+        )
         seconds, step = inv.time_to(inv.THRESHOLD, run)
         per = float(np.mean(run["step_seconds"][1:])) if len(run["step_seconds"]) > 1 else float("nan")
         base = seconds if base is None else base
         speed = base / seconds if step is not None and seconds > 0 else float("nan")
-        print(f"{name:>16} {per:>9.4f} {str(step):>22} {seconds:>8.2f} {speed:>8.2f} {run['param_error'][-1]:>12.2%}")
+        late = float(np.mean(run["param_error"][60:])) if len(run["param_error"]) > 60 else float("nan")
+        print(
+            f"{name:>16} {per:>9.4f} {str(step):>22} {seconds:>8.2f} {speed:>8.2f} {run['param_error'][-1]:>12.2%}"
+            f" {late:>11.2%}"
+        )
 
 
 if __name__ == "__main__":

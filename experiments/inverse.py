@@ -505,12 +505,16 @@ def _start(value, case: Case):
     return type(value)(START)
 
 
-def _run_piece(sc, case: Case, target, method, patches=None, display=None, one_pass: bool = False):
+def _run_piece(
+    sc, case: Case, target, method, patches=None, display=None, one_pass: bool = False, seed_offset: int = 0
+):
     """The run of ``method`` on ``case`` (a piece's ``compute``); ``one_pass``:
     the views' images from ``render_views`` (one derivative pass for all of
     them, ``si_mitsuba.transport.gradients.views``) instead of a loop of
     ``mi.render`` (``benchmarks/bench_walls_gradient.py`` compares the two;
-    the study's stochastic-iteration runs of several views use the helper)."""
+    the study's stochastic-iteration runs of several views use the helper);
+    ``seed_offset``: added to every image's ``seed`` and ``seed_grad`` (the
+    study's runs: 0; the benchmark's other sets of camera samples)."""
 
     def compute(key, ckpt):
         import drjit as dr
@@ -531,6 +535,7 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None, one_p
         loss_of = _surface_loss(scene, params, integrator, method, sc, target) if case.objective == "surface" else None
 
         def optimiser_step(i):
+            seed = i + seed_offset
             if loss_of is not None:
                 loss = loss_of(i)
             else:
@@ -539,12 +544,18 @@ def _run_piece(sc, case: Case, target, method, patches=None, display=None, one_p
                     from si_mitsuba.transport.gradients.views import render_views
 
                     images = render_views(
-                        scene, params, range(len(refs)), integrator, seed=i, seed_grad=GRAD_SEED + i, spp=spp
+                        scene, params, range(len(refs)), integrator, seed=seed, seed_grad=GRAD_SEED + seed, spp=spp
                     )
                 else:  # one round: the views share the primal step
                     images = [
                         mi.render(
-                            scene, params, integrator=integrator, sensor=v, spp=spp, seed=i, seed_grad=GRAD_SEED + i
+                            scene,
+                            params,
+                            integrator=integrator,
+                            sensor=v,
+                            spp=spp,
+                            seed=seed,
+                            seed_grad=GRAD_SEED + seed,
                         )
                         for v in range(len(refs))
                     ]
