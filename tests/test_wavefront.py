@@ -69,6 +69,13 @@ def test_views_of_other_grids_form_groups_of_their_own():
     stratified = {"type": "stratified", "sample_count": 4}
     other = _scene(samplers=[{"type": "independent", "sample_count": 4}] * 3 + [stratified])
     assert view_groups(other, list(other.sensors()), 4) == [[0, 1, 2], [3]]
+    # a sensor of another scene (a virtual call reaches only the scene's own): alone, rendered as mi.render does
+    outside = _scene().sensors()[1]
+    mixed = [sensors[0], outside, sensors[1]]
+    assert view_groups(scene, mixed, 4) == [[0, 2], [1]]
+    images = view_images(mi.load_dict({"type": "path"}), scene, mixed, 1, 4, _origin_and_direction, record=False)
+    for image, x in zip(images, (0.0, 0.5, 0.5)):
+        np.testing.assert_allclose(np.asarray(image)[..., 0], x, atol=1e-4)
     images = view_images(mi.load_dict({"type": "path"}), scene, sensors, 1, 4, _origin_and_direction, record=False)
     assert [tuple(i.shape) for i in images] == [(6, 8, 3), (6, 8, 3), (6, 5, 3), (6, 8, 3)]
     for k, image in enumerate(images):
