@@ -26,9 +26,9 @@ def one_thread():
 # sometimes crashes in Dr.Jit (a segmentation fault, rc 139, after the summary; in 6 of 7 fresh-clone runs of
 # last round's code, none in a run of any part of the suite). Under gdb: Dr.Jit's AD state, destroyed by the C
 # exit handlers after Python has finalised, still holds a differentiable symbolic loop's node (LoopOp), whose
-# edges' release calls into freed memory; no module alone, nor half of them, leaves one. Until its cause is found, the session
-# ends the process itself once pytest has reported, with pytest's own exit status: the tests' verdict, not the
-# teardown's.
+# edges' release calls into freed memory; no module alone, nor half of them, leaves one. Until its cause is
+# found, the session ends the process itself once pytest has reported, with pytest's own exit status: the
+# tests' verdict, not the teardown's.
 _EXIT_STATUS = []
 
 
