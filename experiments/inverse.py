@@ -425,7 +425,7 @@ def _target_piece(sc, case: Case):
                 lambda: mi.render(scene, sensor=sensor, integrator=path, spp=sc.target_spp, seed=TARGET_SEED)
             )
             # (with the first shot of area lights, as the run has it: the least noisy floor)
-            reference = mi.load_dict(integrator_dict("si", sc, sc.surface_patches, objective="surface"))
+            reference = mi.load_dict(integrator_dict("si", sc, sc.surface_patches, case=case))
             reference.step(scene, sc.surface_reference_steps)
             floor = surface_radiance(scene, None, [SURFACE_SHAPE], integrator=reference).radiance
             return {
@@ -445,29 +445,26 @@ def _target_piece(sc, case: Case):
     return compute
 
 
-def integrator_dict(
-    method: str, sc, patches: int | None = None, display: str | None = None, objective: str = "image", steps=None
-) -> dict:
+def integrator_dict(method: str, sc, patches: int | None = None, display: str | None = None, case=None) -> dict:
     """The integrator of a run: ``prb`` (unbounded depth, Mitsuba's Russian
     roulette) or ``stochastic_iteration`` with ``patches`` and ``display``
-    (``nee``, the default, or the piecewise-constant ``patch``), ``steps``
-    ``(render_steps, adjoint_steps)`` (None: the scale's for ``objective``);
-    for the surface objective with the scale's ``surface_*`` lines and the
-    first shot of area lights; ``patches`` None: the optimisation pace
-    (nothing but the display set)."""
+    (``nee``, the default, or the piecewise-constant ``patch``) and the
+    primal and adjoint steps of ``case`` (:meth:`Case.steps`; None: the
+    walls'); for the surface objective with the scale's ``surface_*`` lines
+    and the first shot of area lights; ``patches`` None: the optimisation
+    pace (nothing but the display set)."""
     if method == "prb":
         return {"type": "prb", "max_depth": -1}
     if patches is None:  # the optimisation pace: patches, lines, render and adjoint steps by the rule
         return si_integrator_dict(display=display or "nee", sampler=sampler("pcg32", 0))
-    surface = objective == "surface"
-    if steps is None:
-        steps = (sc.surface_render_steps, sc.surface_adjoint_steps) if surface else (sc.render_steps, sc.adjoint_steps)
+    surface = case is not None and case.objective == "surface"
+    render_steps, adjoint_steps = (sc.render_steps, sc.adjoint_steps) if case is None else case.steps(sc)
     return si_integrator_dict(
         patches=int(patches),
         lines=sc.surface_lines if surface else sc.lines,
         display=display or "nee",
-        adjoint_steps=int(steps[1]),
-        render_steps=int(steps[0]),
+        adjoint_steps=int(adjoint_steps),
+        render_steps=int(render_steps),
         emitter_shot=surface,  # the lamp's light by shadow rays (design 5.4.2): what the surface objective needs
         sampler=sampler("pcg32", 0),
     )
@@ -483,9 +480,7 @@ def run_settings(method: str, sc, patches: int | None = None, display: str | Non
     return {
         "method": method,
         "display": display,
-        "integrator": integrator_dict(
-            method, sc, patches, display, objective, None if case is None else case.steps(sc)
-        ),
+        "integrator": integrator_dict(method, sc, patches, display, case),
         "views": 1 if case is None else case.views,
         "objective": objective,
         # several views: stochastic iteration through render_views (pieces of the plain loop are recomputed)
@@ -523,7 +518,7 @@ def _run_piece(
         scene = case.scene(sc)
         truth = _truth(scene, case)
         params = mi.traverse(scene)
-        integrator = mi.load_dict(integrator_dict(method, sc, patches, display, case.objective, case.steps(sc)))
+        integrator = mi.load_dict(integrator_dict(method, sc, patches, display, case))
         refs = [mi.TensorXf(np.asarray(image, np.float32)) for image in target["images"]]
         opt = mi.ad.Adam(lr=case.lr(sc))
         for k in case.keys:

@@ -154,21 +154,21 @@ def view_images(integrator, scene: mi.Scene, sensors: list, seed, spp: int, radi
             if len(members) == 1:
                 sampler, used = ADIntegrator.prepare(integrator, members[0], seed, spp, [])
                 ray, weight, pos = ADIntegrator.sample_rays(integrator, scene, members[0], sampler)
-                positions, n = [pos], None
+                slices, positions = None, [pos]
             else:
                 sampler, used, n = _prepare(members, seed, spp)
                 ray, weight, pos_i, pos_f = _sample_rays(scene, members, sampler, n)
-                positions = []
-                for k, sensor in enumerate(members):
-                    lanes = dr.arange(mi.UInt32, n) + k * n
-                    box = sensor.film().rfilter().is_box_filter()
-                    positions.append(_lanes(mi.Vector2f(pos_i) if box else pos_f, lanes))
+                slices = [dr.arange(mi.UInt32, n) + k * n for k in range(len(members))]  # each view's lanes
+                positions = [
+                    _lanes(mi.Vector2f(pos_i) if sensor.film().rfilter().is_box_filter() else pos_f, lanes)
+                    for sensor, lanes in zip(members, slices)
+                ]
         with dr.resume_grad() if record else dr.suspend_grad():
             L = mi.Color3f(radiance(ray, sampler, mi.Bool(True))) * weight
             for k, (sensor, pos) in enumerate(zip(members, positions)):
-                Lk = L if n is None else _lanes(L, dr.arange(mi.UInt32, n) + k * n)
+                Lk = L if slices is None else _lanes(L, slices[k])
                 film = sensor.film()
-                if n is not None:  # (a new storage: an earlier view's image keeps reading its own)
+                if slices is not None:  # (a new storage: an earlier view's image keeps reading its own)
                     film.prepare([])
                 block = film.create_block()
                 block.set_coalesce(block.coalesce() and used >= 4)

@@ -595,8 +595,9 @@ class Gradients:
         """Accumulate ``dl/dtheta`` for the adjoints ``grads`` of the images
         of ``sensors`` (a round's views, all rendered:
         :func:`~si_mitsuba.transport.gradients.views.render_views`) in one
-        pass: every view's display on the gradient chain's mean and its
-        traversal (their ``g`` summed on the patches), one adjoint solve of
+        pass: the views' display on the gradient chain's mean (one wavefront
+        where their films allow: :meth:`_displays`) and one traversal of
+        their images (their ``g`` summed on the patches), one adjoint solve of
         the summed source (``adjoint_steps`` steps of the whole operator, on
         the views' one iterate) and one second pass. By
         linearity its mean is that of the sum of the views' own solves
