@@ -334,6 +334,113 @@ def test_rescaled_start_carries_each_patch_s_reflected_light_to_its_new_reflecta
     assert np.allclose(start, expected, rtol=1e-6, atol=1e-7)
 
 
+def test_rescaled_start_scales_the_reflected_light_with_a_scaled_emission():
+    from si_mitsuba.transport.iteration.start import emission_scale, rescaled_start
+
+    # x = e + rho G: a lamp scaled by s per channel scales every G by s (linearity), so the start is e' + rho' s G;
+    # a change that is no scaling of the whole emission (one emitter of two) keeps s = 1 (the start of the test above)
+    G = mi.Color3f([0.7, 1.3, 0.2], [2.0, 0.1, 0.5], [0.4, 0.9, 1.1])
+    rho, rho_new = mi.Color3f([0.5, 0.2, 0.3], [0.8, 0.3, 0.6], [0.1, 0.9, 0.4]), mi.Color3f(0.3)
+    e = mi.Color3f([4.0, 0.0, 1.0], [3.0, 0.0, 0.5], [2.0, 0.0, 0.25])
+    s = np.array([1.5, 0.8, 2.0])
+    e_new = mi.Color3f(*(mi.Float(s[c] * np.asarray(e)[c]) for c in range(3)))
+    x = e + rho * G
+    assert np.allclose(np.asarray(emission_scale(e, e_new)).ravel(), s, rtol=1e-6)
+    start = np.asarray(rescaled_start(x, rho, e, rho_new, e_new))
+    assert np.allclose(start, np.asarray(e_new) + s[:, None] * np.asarray(rho_new * G), rtol=1e-6, atol=1e-6)
+    one_of_two = mi.Color3f([8.0, 0.0, 1.0], [6.0, 0.0, 0.5], [4.0, 0.0, 0.25])
+    assert emission_scale(e, one_of_two) is None and emission_scale(mi.Color3f(0.0), mi.Color3f(1.0)) is None
+    assert np.allclose(rescaled_start(x, rho, e, rho_new, one_of_two), one_of_two + rho_new * G, rtol=1e-6)
+
+
+def test_a_brighter_lamp_warm_starts_from_the_iterate_scaled_with_it():
+    # The lamp's radiance x 1.5 after 200 steps (the Cornell box's only emitter): the start is the old
+    # iterate scaled by 1.5 (the light every patch gathers scales with the lamp), whose light on the walls
+    # is off the new solution by an iterate's noise only, where the start without the scaling (the
+    # emission's difference added) is low by a third of the reflected light.
+    scene, integ = _cornell(), _integrator()
+    integ.step(scene, STEPS)
+    old = np.asarray(integ.solve.iteration.current)
+    e_old = np.asarray(integ.solve.operator.emission())
+    params = mi.traverse(scene)
+    (key,) = [k for k in params.keys() if k.endswith("emitter.radiance.value")]
+    params[key] = params[key] * 1.5
+    params.update()
+    integ.prepare(scene)
+    start = np.asarray(integ.solve.iteration.start)
+    e_new = np.asarray(integ.solve.operator.emission())
+    assert np.allclose(e_new, 1.5 * e_old, rtol=1e-6)
+    unscaled = e_new + (old - e_old)
+    integ.step(scene, STEPS)
+    new = integ.patch_radiance().T  # (3, P)
+    lit = ~(e_new > 0).any(axis=0)
+    area = np.asarray(integ.atlas.area64)[lit]
+
+    def error(x):  # the largest relative error of the light off the lamp, channel by channel
+        total, exact = (x[:, lit] * area).sum(axis=1), (new[:, lit] * area).sum(axis=1)
+        return float(np.max(np.abs(total / exact - 1)))
+
+    assert np.allclose(start, 1.5 * old, rtol=1e-5, atol=1e-6 * np.abs(old).max())
+    assert error(unscaled) > 0.25 and error(start) < 0.2 * error(unscaled)
+
+
+def test_a_scaled_lamp_carries_the_mean_as_if_the_lamp_had_been_so_bright_from_the_start():
+    # The Cornell box's only lamp x (1.5, 0.8, 2) after 100 steps, then 100 more: the mean goes on over all
+    # 200 steps, scaled (Solve._source_scale, StochasticIteration.carry), and equals, to float32 rounding,
+    # the mean of 200 steps of the same seed with the lamp that bright from the start (the same lines; the
+    # steps are linear in the light's sources). A reflectance change restarts it (the test below).
+    s = np.array([1.5, 0.8, 2.0])
+
+    def scaled(params, key):
+        value = np.asarray(params[key], np.float64).ravel()
+        params[key] = mi.Color3f(*(float(v) for v in s * value))
+        params.update()
+
+    scene, integ = _cornell(), _integrator()
+    params = mi.traverse(scene)
+    (key,) = [k for k in params.keys() if k.endswith("emitter.radiance.value")]
+    integ.step(scene, 100)
+    before = integ.patch_radiance()
+    scaled(params, key)
+    integ.prepare(scene)
+    assert integ.solve.iteration.iterations == 100
+    assert np.allclose(integ.patch_radiance(), s * before, rtol=1e-5, atol=1e-7)
+    integ.step(scene, 100)
+    carried = integ.patch_radiance()
+    scene_b = _cornell()
+    scaled(mi.traverse(scene_b), key)
+    integ_b = _integrator()
+    integ_b.step(scene_b, 200)
+    assert integ_b.solve.iteration.iterations == 200
+    np.testing.assert_allclose(carried, integ_b.patch_radiance(), rtol=2e-4, atol=1e-6 * np.abs(carried).max())
+
+
+def test_a_carried_auto_rule_goes_on_with_its_series_scaled():
+    from si_mitsuba.transport.iteration.stochastic import StochasticIteration
+
+    # 40 steps of a toy iteration (a fixed operator, x -> 0.5 x + 1): its auto rule is undecided (first
+    # check at 64) and has a snapshot (at 32); carried with the scale (2, 2, 2) every array and the series
+    # double, and the steps after it go on as the old iteration's would with the doubled source.
+    class Half:
+        pairs = False
+
+        def apply(self, x, sampler):
+            return 0.5 * x
+
+    sampler = mi.load_dict({"type": "independent"})
+    one = StochasticIteration(mi.Color3f(1.0, 2.0, 3.0), "auto", start=mi.Color3f(0.0), weights=[1.0])
+    one.step(Half(), sampler, 40)
+    two = StochasticIteration(mi.Color3f(2.0, 4.0, 6.0), "auto", start=mi.Color3f(0.0), weights=[1.0])
+    two.carry(one, mi.Color3f(2.0))
+    assert two.iterations == 40 and two.auto_state == one.auto_state and two._auto["snapshot_at"] == 32
+    assert np.allclose(two._auto["series"], 2 * np.asarray(one._auto["series"]), rtol=1e-6)
+    assert np.allclose(two.mean_numpy(), 2 * one.mean_numpy(), rtol=1e-6)
+    one.step(Half(), sampler, 30)
+    two.step(Half(), sampler, 30)
+    assert two.auto_state == one.auto_state and one.auto_state["decision"] is not None
+    assert np.allclose(two.mean_numpy(), 2 * one.mean_numpy(), rtol=1e-6)
+
+
 def test_a_change_of_materials_warm_starts_from_the_iterate_carried_to_them():
     # The red wall turned blue after 200 steps: the new iteration starts from the old iterate with each
     # patch's reflected light carried to its new reflectance (Solve.warm_start), whose light on the wall is

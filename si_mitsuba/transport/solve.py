@@ -28,10 +28,10 @@ from .atlas.build import layers_unchanged, refresh_materials
 from .delta import GLOSSY, MIXED
 from .display.displays import Display, MediaView, display_named
 from .gradients.pace import SURFACE_STEPS, OptimisationPace
-from .iteration.start import coarse_start, rescaled_start, start_radiance
+from .iteration.start import coarse_start, emission_scale, rescaled_start, start_radiance
 from .iteration.stochastic import StochasticIteration
 from .lines import SceneLink, view_key
-from .live import DELTA, GEOMETRY, MEDIA, SceneWatch
+from .live import DELTA, EMISSION, GEOMETRY, MEDIA, SceneWatch
 from .media.volume import scene_media
 from .operators.build import make_transport, operator_for
 from .operators.control import ControlVariate
@@ -131,12 +131,34 @@ class Solve:
         refresh_materials(scene, self.atlas, first_shot=True, delta_changed=DELTA in changes)
         self.operator = operator_for(scene, self.atlas, self.settings)
         # A warm start from the current iterate carried to the new materials, unless a reset asked for the
-        # start setting's.
+        # start setting's; where the change only scaled the light's sources, the mean goes on, scaled.
         self._warm, self._start_pending = not self._start_pending, False
-        self.iteration = self._new_iteration(
-            scene, self.warm_start(self.iteration.current, before) if self._warm else None
-        )
+        scale = self._source_scale(scene, changes, before) if self._warm else None
+        previous = self.iteration
+        self.iteration = self._new_iteration(scene, self.warm_start(previous.current, before) if self._warm else None)
+        if scale is not None:
+            self.iteration.carry(previous, scale)
         self.watch.mark()
+
+    def _source_scale(self, scene, changes, before: tuple) -> mi.Color3f | None:
+        """``s`` per channel where a change of emission (area or delta
+        emitters) scaled every source of the scene's light by ``s`` and left
+        the reflectance as it was (no environment's light, which is no
+        patch's emission; no medium; an iteration without a direct part),
+        else None. Then the fixed point is ``s`` times the old one
+        (linearity) and the mean goes on scaled
+        (:meth:`~si_mitsuba.transport.iteration.stochastic.StochasticIteration.carry`)
+        instead of restarting: a lamp's radiance under optimisation keeps
+        all its steps."""
+        if changes - {EMISSION, DELTA} or scene.environment() is not None or self.volume is not None:
+            return None
+        if len(self.iteration.accumulators) > 1:
+            return None
+        rho_old, emission_old = before
+        rho, emission = self.materials()
+        if not np.array_equal(np.asarray(rho_old), np.asarray(rho)):
+            return None
+        return emission_scale(emission_old, emission)
 
     def materials(self) -> tuple:
         """``(rho, emission)`` of the patches now (the atlas's ``rho`` and the

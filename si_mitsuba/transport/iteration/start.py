@@ -271,9 +271,35 @@ def rescaled_start(current: mi.Color3f, rho_old: mi.Color3f, emission_old: mi.Co
     is its emission plus what it reflects, ``x_i = e_i + rho_i G_i`` (``G_i``
     the light it gathers, the environment's included), and a change of the
     patch's own materials changes ``G_i`` only through the other patches, so
-    ``x0_i = e_i' + (rho_i' / rho_i) (x_i - e_i)`` carries the first-order
+    ``x0_i = e_i' + (rho_i' / rho_i) s (x_i - e_i)`` carries the first-order
     change at once and leaves the mean's start-up bias to the rest (where
-    ``rho_i = 0`` the reflected part is kept as it is)."""
+    ``rho_i = 0`` the reflected part is kept as it is). ``s`` per channel
+    (:func:`emission_scale`): where the new emission is the old one scaled
+    (one lamp's radiance changed, or every emitter's alike), the light every
+    patch gathers scales with it by linearity (exactly, without an
+    environment's light), so it is that factor; else 1 (where one emitter of
+    several changed, no one factor is right for every patch)."""
     kept = rho_old > 0
     ratio = dr.select(kept, rho / dr.select(kept, rho_old, 1.0), 1.0)
-    return mi.Color3f(emission + ratio * (current - emission_old))
+    scale = emission_scale(emission_old, emission)
+    return mi.Color3f(emission + ratio * (1.0 if scale is None else scale) * (current - emission_old))
+
+
+def emission_scale(emission_old: mi.Color3f, emission: mi.Color3f) -> mi.Color3f | None:
+    """``s`` per channel with ``emission = s emission_old`` on every patch (to
+    float32 rounding: :data:`SCALE_TOLERANCE` of the largest emission; 1 in a
+    channel that emits neither before nor after), or None where the change
+    is no such scaling."""
+    old = np.asarray(emission_old, np.float64).reshape(3, -1)
+    new = np.asarray(emission, np.float64).reshape(3, -1)
+    total = old.sum(axis=1)
+    s = np.divide(new.sum(axis=1), total, out=np.ones(3), where=total > 0)
+    largest = max(float(np.abs(new).max(initial=0.0)), float(np.abs(old).max(initial=0.0)))
+    if not np.isfinite(s).all() or np.abs(new - s[:, None] * old).max(initial=0.0) > SCALE_TOLERANCE * largest:
+        return None
+    return mi.Color3f(*(float(v) for v in s))
+
+
+SCALE_TOLERANCE = 1e-5
+"""The largest departure from ``s emission_old``, relative to the largest
+emission, that :func:`emission_scale` still takes for a scaling."""

@@ -390,6 +390,42 @@ class StochasticIteration:
             self._set_auto_state(state)
         dr.eval(*self._arrays())
 
+    def carry(self, old: StochasticIteration, scale: mi.Color3f) -> None:
+        """Go on with ``old``'s steps as this iteration's own, its iterate,
+        sum and auto rule's snapshot scaled by ``scale`` per channel: what
+        ``old`` would hold had every source of the light been ``scale``
+        times as bright from its start (the iteration is linear in its
+        sources and start, so the same lines give exactly that mean; a
+        change that scales every source so scales the fixed point, and the
+        scaled mean is an estimate of the new one with ``old``'s steps). The
+        auto rule's per-step series (a trend, read only for its decision)
+        is scaled by the ratio of the weighted sums of the iterate. Both
+        iterations keep no direct part and have the same size and burn-in."""
+        if len(self.accumulators) > 1 or len(old.accumulators) > 1 or (old.size, old.auto) != (self.size, self.auto):
+            raise ParameterError(
+                "StochasticIteration.carry: both iterations must be of one size and burn-in, without a direct part"
+            )
+        factor = [float(v) for v in np.asarray(scale, np.float64).ravel()]
+        src, dst = old._mean, self._mean
+        dst.current = mi.Color3f(*(src.current[c] * factor[c] for c in range(3)))
+        dst.total = mi.Array3f64(*(src.total[c] * factor[c] for c in range(3)))
+        dst.snapshot = None if src.snapshot is None else mi.Array3f64(*(src.snapshot[c] * factor[c] for c in range(3)))
+        self.iterations = old.iterations
+        self._mean32 = self._indirect32 = None
+        if self.auto:
+            old._flush()
+            series = old._auto["series"]
+            if series:  # the weighted sums of the iterate's channels, read once
+                sums = np.asarray(
+                    dr.sum(mi.Array3f64(src.current) * mi.Float64(self._weights), axis=1), np.float64
+                ).ravel()
+                before = float(sums.sum())
+                ratio = float(np.dot(sums, factor)) / before if before > 0 else 1.0
+                series = [ratio * x for x in series]
+            self._auto = {**old._auto, "series": list(series)}
+            self._pending = []
+        dr.eval(*self._arrays(), *([dst.snapshot] if dst.snapshot is not None else []))
+
     def _set_auto_state(self, state: dict) -> None:
         """The auto rule's part of :meth:`set_state`; a state without it (saved
         by another burn-in setting) is refused, not guessed."""
