@@ -1,6 +1,7 @@
 """Live scene parameters (si_mitsuba.transport.live): after params.update()
 the next step uses the scene's new reflectance, emission and geometry."""
 
+import gc
 import re
 from pathlib import Path
 
@@ -439,6 +440,51 @@ def test_a_carried_auto_rule_goes_on_with_its_series_scaled():
     two.step(Half(), sampler, 30)
     assert two.auto_state == one.auto_state and one.auto_state["decision"] is not None
     assert np.allclose(two.mean_numpy(), 2 * one.mean_numpy(), rtol=1e-6)
+
+
+def test_a_lamp_scaled_at_every_step_compiles_no_kernel_again():
+    # The scale of each change (emission_scale, carry) is opaque: a literal would be baked into the kernels
+    # that scale the iterate and the sums, one compilation a change (about 25 ms each). After the first
+    # changes (the kernels' first shapes) the changes of other scales compile none again (the kernels'
+    # misses as test_integrator's test counts them; the collector held off, as there).
+    scene, integ = _cornell(), _integrator()
+    params = mi.traverse(scene)
+    (key,) = [k for k in params.keys() if k.endswith("emitter.radiance.value")]
+    truth = np.asarray(params[key], np.float64).ravel()
+
+    def change_and_step(i):
+        params[key] = mi.Color3f(*(float(v) for v in truth * (1.0 + 0.01 * i)))
+        params.update()
+        integ.step(scene, 1)
+
+    gc.collect()
+    gc.disable()
+    try:
+        for i in range(1, 9):
+            change_and_step(i)
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            dr.kernel_history()
+            for i in range(9, 17):
+                change_and_step(i)
+            kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+    finally:
+        gc.enable()
+    assert integ.solve.iteration.iterations == 16  # the mean was carried through every change
+    # The kernels over the patches (what a change's scale reaches): a literal scale compiles at least one of
+    # them at each of the 8 changes; Dr.Jit compiles the same code again now and then for an input's
+    # alignment (a fresh one-entry array's), which two misses allow (measured: none or one).
+    patches = integ.atlas.count
+    shape = ("hash", "size", "operation_count")
+    misses = [
+        tuple(k.get(f) for f in shape)
+        for k in kernels
+        if k.get("size") == patches and (not k["cache_hit"] or k.get("cache_disk"))
+    ]
+    assert sum(k.get("size") == patches for k in kernels) >= 4
+    assert len(misses) <= 2, f"{len(misses)} of {len(kernels)} kernels compiled again {shape}: {misses}"
 
 
 def test_a_change_of_materials_warm_starts_from_the_iterate_carried_to_them():

@@ -297,7 +297,9 @@ def emission_scale(emission_old: mi.Color3f, emission: mi.Color3f) -> mi.Color3f
     largest = max(float(np.abs(new).max(initial=0.0)), float(np.abs(old).max(initial=0.0)))
     if not np.isfinite(s).all() or np.abs(new - s[:, None] * old).max(initial=0.0) > SCALE_TOLERANCE * largest:
         return None
-    return mi.Color3f(*(float(v) for v in s))
+    scale = mi.Color3f(*(float(v) for v in s))
+    dr.make_opaque(scale)  # a literal would be baked into the kernels that read it: one compilation a change
+    return scale
 
 
 SCALE_TOLERANCE = 1e-5

@@ -406,10 +406,12 @@ class StochasticIteration:
                 "StochasticIteration.carry: both iterations must be of one size and burn-in, without a direct part"
             )
         factor = [float(v) for v in np.asarray(scale, np.float64).ravel()]
+        f32, f64 = mi.Color3f(*factor), mi.Array3f64(*factor)
+        dr.make_opaque(f32, f64)  # a literal factor would be baked into the kernels: one compilation a change
         src, dst = old._mean, self._mean
-        dst.current = mi.Color3f(*(src.current[c] * factor[c] for c in range(3)))
-        dst.total = mi.Array3f64(*(src.total[c] * factor[c] for c in range(3)))
-        dst.snapshot = None if src.snapshot is None else mi.Array3f64(*(src.snapshot[c] * factor[c] for c in range(3)))
+        dst.current = mi.Color3f(src.current * f32)
+        dst.total = mi.Array3f64(src.total * f64)
+        dst.snapshot = None if src.snapshot is None else mi.Array3f64(src.snapshot * f64)
         self.iterations = old.iterations
         self._mean32 = self._indirect32 = None
         if self.auto:
