@@ -10,6 +10,9 @@ a target on the floor, two ways, timed in lockstep in one process.
 * shot: the same with the first shot of area lights (``emitter_shot``:
   the lamp's light by one shadow ray a patch every step, in the primal and
   the adjoint, design 5.4.2).
+* restart: shot with its mean restarting at every change of the radiance
+  (from the warm start), as it did before a change that only scales the
+  light's sources carried the mean on, scaled (design 5.12).
 * ``prb`` (``max_depth`` -1), as its user would do it: an orthographic
   sensor looking down at the floor from just below the lamp, the image MSE
   against ``path`` (``max_depth`` -1) through the same sensor.
@@ -22,13 +25,14 @@ the time until it stays below 2 %, the final error, and the ratio of the
 times to 2 %.
 
     python benchmarks/bench_surface.py [--iterations 80] [--res 64] [--spp 4] [--patches 1024]
-        [--render-steps 2] [--adjoint-steps 2] [--methods ours shot prb] [--tiny]
+        [--render-steps 2] [--adjoint-steps 2] [--methods ours shot restart prb] [--lr 1.5] [--tiny]
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import drjit as dr
@@ -49,6 +53,19 @@ START = 0.6  # the first guess: this fraction of the true radiance
 THRESHOLD = 0.02
 
 
+@contextmanager
+def _no_carry():
+    """Every change of the sources restarts the mean (``Solve._source_scale`` finds no scaling)."""
+    from si_mitsuba.transport.solve import Solve
+
+    found = Solve._source_scale
+    Solve._source_scale = lambda self, *args: None
+    try:
+        yield
+    finally:
+        Solve._source_scale = found
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iterations", type=int, default=80)
@@ -58,7 +75,9 @@ def main() -> None:
     ap.add_argument("--lines", type=int, default=64)
     ap.add_argument("--adjoint-steps", type=int, default=2)
     ap.add_argument("--render-steps", type=int, default=2)
-    ap.add_argument("--methods", nargs="+", default=["ours", "shot", "prb"], choices=["ours", "shot", "prb"])
+    ap.add_argument(
+        "--methods", nargs="+", default=["ours", "shot", "restart", "prb"], choices=["ours", "shot", "restart", "prb"]
+    )
     ap.add_argument("--reference-steps", type=int, default=2000)
     ap.add_argument("--reference-spp", type=int, default=1024)
     # a tenth of the lamp's largest value, the inverse study's (at 0.5 both methods only travelled)
@@ -79,6 +98,7 @@ def main() -> None:
     ours = {
         "ours": mi.load_dict({**settings, **steps, "emitter_shot": False}),  # (the pace would turn it on)
         "shot": mi.load_dict({**settings, **steps, "emitter_shot": True}),  # the first shot of area lights
+        "restart": mi.load_dict({**settings, **steps, "emitter_shot": True}),  # its mean restarting at each change
     }
 
     # The targets at the true radiance: the floor's patch solution (ours), path's image (prb).
@@ -102,7 +122,11 @@ def main() -> None:
 
     def step_ours(i, name):
         params.update(runs[name])
-        floor = surface_radiance(scene, params, ["floor"], integrator=ours[name])
+        if name == "restart":  # the change seen as one that is no scaling of the sources: the mean restarts
+            with _no_carry():
+                floor = surface_radiance(scene, params, ["floor"], integrator=ours[name])
+        else:
+            floor = surface_radiance(scene, params, ["floor"], integrator=ours[name])
         loss = dr.sum(floor.area * dr.square(floor.radiance - floor_target), axis=None) / dr.sum(floor.area)
         dr.backward(loss)
         runs[name].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
