@@ -120,20 +120,34 @@ class SceneWatch:
         self.mark()
 
     def changes(self) -> set:
-        """The classes of the watched parameters that differ from the fingerprint."""
+        """The classes of the watched parameters that differ from the
+        fingerprint (their keys: :attr:`changed`)."""
         now, _ = fingerprint(self._handles, hold=False)
-        return {self.classes[k] for k in self.classes if now[k] != self._print[k]}
+        self.changed = [k for k in self.classes if now[k] != self._print[k]]
+        return {self.classes[k] for k in self.changed}
 
-    def mark(self) -> None:
-        """Take the fingerprint (and the classes of the keys) of the scene as it is now."""
-        params = mi.traverse(self.link.scene)
-        self.classes = {}
-        for key, (_, _, node, _) in params.properties.items():
-            kind = classify(node, params.hierarchy)
-            if kind is not None:
-                self.classes[key] = kind
-        self._handles = [(key, *params.properties[key][:3]) for key in self.classes]
+    def changed_objects(self) -> list:
+        """The Mitsuba objects that hold the parameters the last
+        :meth:`changes` found changed (a texture, a BSDF, an emitter):
+        what a refresh of the materials must evaluate again."""
+        nodes = {key: node for key, _, _, node in self._handles}
+        return [nodes[k] for k in self.changed]
+
+    def mark(self, traverse: bool = True) -> None:
+        """Take the fingerprint (and the classes of the keys) of the scene as
+        it is now; with ``traverse`` False through the handles the last mark
+        kept (the same objects: ``SceneParameters`` sets values, it never adds
+        or removes one), without traversing the scene again."""
+        if traverse:
+            params = mi.traverse(self.link.scene)
+            self.classes = {}
+            for key, (_, _, node, _) in params.properties.items():
+                kind = classify(node, params.hierarchy)
+                if kind is not None:
+                    self.classes[key] = kind
+            self._handles = [(key, *params.properties[key][:3]) for key in self.classes]
         self._print, self._held = fingerprint(self._handles, hold=True)
+        self.changed = []
 
 
 def _is_jit(value) -> bool:

@@ -17,6 +17,7 @@ Every public method that touches the scene takes it and runs inside
 
 from __future__ import annotations
 
+import weakref
 from contextlib import contextmanager
 
 import drjit as dr
@@ -53,6 +54,8 @@ class Solve:
         # Whether the iteration began at a warm start (a change of materials), and whether a
         # reset without the scene left the start setting's L_0 to the next call (reset()).
         self._warm = self._start_pending = False
+        # The last change's carry (carried_scale): the old and new primal iterations (weak references) and the scale.
+        self._carried = None
         # The sensors rendered since the last render that stepped: the views of one round share its step;
         # the primal steps the round's first view took (the optimisation pace's adjoint steps follow them).
         self._round, self._round_steps = None, 1
@@ -128,7 +131,9 @@ class Solve:
             self._build(scene)
             return
         before = self.materials()
-        refresh_materials(scene, self.atlas, first_shot=True, delta_changed=DELTA in changes)
+        refresh_materials(
+            scene, self.atlas, first_shot=True, delta_changed=DELTA in changes, changed=self.watch.changed_objects()
+        )
         self.operator = operator_for(scene, self.atlas, self.settings)
         # A warm start from the current iterate carried to the new materials, unless a reset asked for the
         # start setting's; where the change only scaled the light's sources, the mean goes on, scaled.
@@ -136,9 +141,20 @@ class Solve:
         scale = self._source_scale(scene, changes, before) if self._warm else None
         previous = self.iteration
         self.iteration = self._new_iteration(scene, self.warm_start(previous.current, before) if self._warm else None)
+        self._carried = None
         if scale is not None:
             self.iteration.carry(previous, scale)
-        self.watch.mark()
+            self._carried = (weakref.ref(previous), weakref.ref(self.iteration), scale)
+        self.watch.mark(traverse=False)
+
+    def carried_scale(self, old: StochasticIteration) -> mi.Color3f | None:
+        """``s`` where the primal iteration now goes on with ``old``'s steps
+        scaled by ``s`` (the last change only scaled the light's sources:
+        :meth:`_source_scale`), else None: what the gradient chain, in step
+        with ``old``, carries its own mean by."""
+        if self._carried is None or self._carried[0]() is not old or self._carried[1]() is not self.iteration:
+            return None
+        return self._carried[2]
 
     def _source_scale(self, scene, changes, before: tuple) -> mi.Color3f | None:
         """``s`` per channel where a change of emission (area or delta

@@ -596,15 +596,30 @@ def layers_unchanged(scene: mi.Scene, atlas: PatchAtlas) -> bool:
 
 
 def refresh_materials(
-    scene: mi.Scene, atlas: PatchAtlas, first_shot: bool, delta_changed: bool, first_shot_points: int = 4
+    scene: mi.Scene,
+    atlas: PatchAtlas,
+    first_shot: bool,
+    delta_changed: bool,
+    first_shot_points: int = 4,
+    changed: list | None = None,
 ) -> None:
     """Evaluate ``rho`` and ``Le`` again on the same patches (the scene's
     materials changed, not its geometry: check :func:`layers_unchanged`
     first), with the build's checks, and set them on ``atlas``; the first
     shot's irradiance is computed again when a delta emitter changed
-    (``delta_changed``), else kept (it does not depend on ``rho``)."""
+    (``delta_changed``), else kept (it does not depend on ``rho``).
+    ``changed``: the Mitsuba objects whose parameters changed
+    (:meth:`~si_mitsuba.transport.live.SceneWatch.changed_objects`); where
+    given, only the shapes whose BSDF or area emitter reads one of them
+    (:func:`material_objects`) are evaluated again, the others keep the
+    atlas's values (an optimiser's lamp: one shape of the scene's)."""
     with dr.suspend_grad():
-        rho, le = _evaluate_materials(atlas, atlas_entries(scene, atlas))
+        entries = atlas_entries(scene, atlas)
+        stale = None
+        if changed is not None:
+            reads = material_objects(atlas, entries)
+            stale = [any(o is c for o in objects for c in changed) for objects in reads]
+        rho, le = _evaluate_materials(atlas, entries, stale)
         _validate(atlas, rho, le, {})
         irradiance = atlas.first_shot_irradiance
         if first_shot and delta_changed:
@@ -668,13 +683,39 @@ def _reflectance(atlas: PatchAtlas, e: _Entry, bsdf):
     return bsdf.eval_diffuse_reflectance
 
 
-def _evaluate_materials(atlas: PatchAtlas, entries):
+def material_objects(atlas: PatchAtlas, entries) -> list:
+    """Per shape of ``atlas`` (``entries``: :func:`atlas_entries`), the Mitsuba
+    objects its materials read: its BSDF and area emitter and every object
+    below them (nested BSDFs, textures, a texture shared with another
+    material's included). Found once per atlas (``SceneParameters`` sets
+    values, it never adds or removes an object) and kept on it, which keeps
+    the objects' Python handles, and so their identity, alive."""
+    if getattr(atlas, "_material_objects", None) is None:
+        reads = []
+        for e in entries:
+            objects = []
+            for top in (e.shape.bsdf(), e.shape.emitter()):
+                if top is not None:
+                    objects.append(top)
+                    objects.extend(node for _, _, node, _ in mi.traverse(top).properties.values())
+            reads.append(tuple(objects))
+        atlas._material_objects = reads
+    return atlas._material_objects
+
+
+def _evaluate_materials(atlas: PatchAtlas, entries, stale=None):
     """rho and Le (numpy (P, 3) float64) per patch: at the patch centre for
     uniform materials, the patch's average of the texture otherwise
-    (:func:`patch_samples`)."""
-    rho = np.zeros((atlas.count, 3))
-    le = np.zeros((atlas.count, 3))
-    for rec, e in zip(atlas.shapes, entries):
+    (:func:`patch_samples`). ``stale``: per shape, whether to evaluate it
+    (else it keeps the atlas's values); None: every shape."""
+    if stale is None:
+        rho, le = np.zeros((atlas.count, 3)), np.zeros((atlas.count, 3))
+    else:
+        rho = np.asarray(atlas.rho, np.float64).T.copy()
+        le = np.asarray(atlas.emission_area, np.float64).T.copy()
+    for i, (rec, e) in enumerate(zip(atlas.shapes, entries)):
+        if stale is not None and not stale[i]:
+            continue
         bsdf, emitter = e.shape.bsdf(), e.shape.emitter()
         if emitter is not None and not mi.has_flag(emitter.flags(), mi.EmitterFlags.Surface):
             emitter = None

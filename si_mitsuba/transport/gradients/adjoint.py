@@ -131,6 +131,7 @@ from ..display.wavefront import view_images
 from ..lines import SceneLink, view_key
 from ..live import EMISSION, MATERIAL, classify
 from ..operators.protocol import BundleOperator
+from .one_source import one_source, source_tangent, source_weight
 
 GRADIENT_STREAM = 1 << 20
 """The seed ``s`` of the gradient chain's sampler (``fork().seed(s, 1)``):
@@ -409,9 +410,16 @@ class Gradients:
                 self.chain_sampler = it.sampler.fork()
                 self.chain_sampler.seed(GRADIENT_STREAM, 1)
             if self._follows is not primal:
-                # warm-started from its own iterate, carried to the new materials as the primal is
-                start = None if self.chain is None else it.warm_start(self.chain.current, self._chain_materials)
-                self.chain = it.make_iteration(start)
+                scale = None if self.chain is None else it.carried_scale(self._follows)
+                if scale is not None:
+                    # the primal mean went on scaled (a change that only scaled the light's sources): so does this
+                    chain = it.make_iteration(self.chain.current)
+                    chain.carry(self.chain, scale)
+                    self.chain = chain
+                else:
+                    # warm-started from its own iterate, carried to the new materials as the primal is
+                    start = None if self.chain is None else it.warm_start(self.chain.current, self._chain_materials)
+                    self.chain = it.make_iteration(start)
                 self._follows, self._chain_materials = primal, it.materials()
             missing = primal.iterations - self.chain.iterations
             if missing > 0:
@@ -583,7 +591,11 @@ class Gradients:
         # The iterations record nothing for AD (inside a derivative pass each step would otherwise be
         # traced into the AD scope and compiled anew).
         with dr.suspend_grad():
-            mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, steps)
+            if not reflectance and one_source(scene, le, self.solve.volume):
+                # The lamp's parameters scale the one source: mu . dLe = g . dL, no adjoint iterate (one_source).
+                mu = source_weight(g, self.chain_mean(), le)
+            else:
+                mu = self._view_adjoint(view).solve(lambda x, s: transposed_apply(op, x, s), g, sampler, steps)
             w = self._weight(scene, sampler) if reflectance else None
         self.last_adjoint, self.last_gradient_source = mu, g
         # rho's part of the emission (the first shot) is in w already.
@@ -685,8 +697,12 @@ class Gradients:
         drop_kept_edges()
         it, op, sampler = self.solve, self.follower(), self.solve.sampler
         rho, _, le = self._materials(scene)
+        reflectance = dr.grad_enabled(rho)  # (asked before the tangents, whose propagation clears the edges)
         d_rho, d_le = _tangent(rho), _tangent(le)
         with dr.suspend_grad():
+            if not reflectance and one_source(scene, le, it.volume):
+                # a change of the one source scales the solution with it (one_source)
+                return source_tangent(d_le, self.chain_mean(), le)
             w = self._weight(scene, sampler)
             source = mi.Color3f(d_le + d_rho * w)
             dr.eval(source)
