@@ -1,31 +1,38 @@
 """Lighting design on the Cornell box: recover the lamp's radiance (RGB) from
-a target on the floor, two ways, timed in lockstep in one process.
+a target on the floor, several ways, timed in lockstep in one process.
 
 * ours: the surface objective (``si_mitsuba.surface_radiance``): the
   area-weighted MSE of the floor's patch radiance against the floor's patch
   solution at the true radiance (a long run of the same integrator with the
-  first shot of area lights, whose floor is the least noisy), its
-  gradient by the adjoint iteration with the loss gradient on the patches
-  as its source; no camera.
+  first shot of area lights, whose floor is the least noisy); no camera.
+  The lamp is the scene's one source of light, so the gradient is ``(g .
+  L) / Le`` from the gradient chain's mean (design 5.13, "One source of
+  light"), and the primal and chain means go on scaled across the lamp's
+  changes (design 5.12).
 * shot: the same with the first shot of area lights (``emitter_shot``:
-  the lamp's light by one shadow ray a patch every step, in the primal and
-  the adjoint, design 5.4.2).
-* restart: shot with its mean restarting at every change of the radiance
-  (from the warm start), as it did before a change that only scales the
-  light's sources carried the mean on, scaled (design 5.12).
+  the lamp's light by one shadow ray a patch every step, design 5.4.2).
+* adjoint: shot with its gradient by the adjoint iteration
+  (``adjoint_steps`` fresh steps a round, as for any other parameter), the
+  means still carried.
+* restart: shot with its means restarting at every change of the radiance
+  (from the warm start), as before a change that only scales the light's
+  sources carried them on.
 * ``prb`` (``max_depth`` -1), as its user would do it: an orthographic
   sensor looking down at the floor from just below the lamp, the image MSE
   against ``path`` (``max_depth`` -1) through the same sensor.
 
-Both start at the same wrong radiance, take ``mi.ad.Adam`` steps of the
-same learning-rate schedule (the inverse study's decay), one iteration of each in turn (so the load of a shared
-machine hits both alike; every clock read after ``dr.sync_thread()``).
-Reported: the parameter error ``|theta - theta*| / |theta*|`` over time,
-the time until it stays below 2 %, the final error, and the ratio of the
-times to 2 %.
+All start at the same wrong radiance, take ``mi.ad.Adam`` steps of the
+same learning-rate schedule (the inverse study's decay), one iteration of
+each in turn (so the load of a shared machine hits all alike; every clock
+read after ``dr.sync_thread()``), over ``--seeds`` sets of random numbers
+(the transport samplers' seeds and prb's camera seeds). Reported: the
+parameter error ``|theta - theta*| / |theta*|`` over time (the first set),
+the time until it stays below 2 % and the final error per set, and the
+ratio of the median times to 2 %.
 
     python benchmarks/bench_surface.py [--iterations 80] [--res 64] [--spp 4] [--patches 1024]
-        [--render-steps 2] [--adjoint-steps 2] [--methods ours shot restart prb] [--lr 1.5] [--tiny]
+        [--lines 32] [--render-steps 1] [--adjoint-steps 2] [--seeds 1]
+        [--methods ours shot adjoint restart prb] [--lr 1.5] [--tiny]
 """
 
 from __future__ import annotations
@@ -54,16 +61,29 @@ THRESHOLD = 0.02
 
 
 @contextmanager
-def _no_carry():
-    """Every change of the sources restarts the mean (``Solve._source_scale`` finds no scaling)."""
+def _patched(name: str):
+    """``restart``: every change of the sources restarts the means (``Solve._source_scale`` finds no scaling);
+    ``adjoint``: the one source's identity never applies (``one_source`` answers no), the adjoint iteration
+    serves; any other name: as it is."""
+    from si_mitsuba.transport.gradients import adjoint
     from si_mitsuba.transport.solve import Solve
 
-    found = Solve._source_scale
-    Solve._source_scale = lambda self, *args: None
+    owner, attribute, value = {
+        "restart": (Solve, "_source_scale", lambda self, *args: None),
+        "adjoint": (adjoint, "one_source", lambda *args: False),
+    }.get(name, (None, None, None))
+    if owner is None:
+        yield
+        return
+    found = getattr(owner, attribute)
+    setattr(owner, attribute, value)
     try:
         yield
     finally:
-        Solve._source_scale = found
+        setattr(owner, attribute, found)
+
+
+METHODS = ["ours", "shot", "adjoint", "restart", "prb"]
 
 
 def main() -> None:
@@ -72,12 +92,11 @@ def main() -> None:
     ap.add_argument("--res", type=int, default=64, help="prb's orthographic image, res x res")
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--patches", type=int, default=1024)
-    ap.add_argument("--lines", type=int, default=64)
+    ap.add_argument("--lines", type=int, default=32)
     ap.add_argument("--adjoint-steps", type=int, default=2)
-    ap.add_argument("--render-steps", type=int, default=2)
-    ap.add_argument(
-        "--methods", nargs="+", default=["ours", "shot", "restart", "prb"], choices=["ours", "shot", "restart", "prb"]
-    )
+    ap.add_argument("--render-steps", type=int, default=1)
+    ap.add_argument("--seeds", type=int, default=1, help="sets of random numbers (transport and camera seeds)")
+    ap.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
     ap.add_argument("--reference-steps", type=int, default=2000)
     ap.add_argument("--reference-spp", type=int, default=1024)
     # a tenth of the lamp's largest value, the inverse study's (at 0.5 both methods only travelled)
@@ -95,11 +114,6 @@ def main() -> None:
     truth = np.asarray(params[KEY], np.float64).ravel()
     settings = {"type": "stochastic_iteration", "patches": args.patches, "lines": args.lines, "directions": 6}
     steps = {"adjoint_steps": args.adjoint_steps, "render_steps": args.render_steps}
-    ours = {
-        "ours": mi.load_dict({**settings, **steps, "emitter_shot": False}),  # (the pace would turn it on)
-        "shot": mi.load_dict({**settings, **steps, "emitter_shot": True}),  # the first shot of area lights
-        "restart": mi.load_dict({**settings, **steps, "emitter_shot": True}),  # its mean restarting at each change
-    }
 
     # The targets at the true radiance: the floor's patch solution (ours), path's image (prb).
     # (with the first shot of area lights: the same solution, unbiased either way, with far less noise on the floor)
@@ -116,66 +130,79 @@ def main() -> None:
         opt[KEY] = mi.Color3f(*(float(START * v) for v in truth))
         return opt
 
-    runs = {name: optimiser() for name in args.methods}
-    errors = {name: [] for name in runs}
-    clocks = {name: [0.0] for name in runs}
+    def run(seed: int) -> tuple:
+        """One set of random numbers: every method's errors and clocks, in lockstep."""
+        transport = {"sampler": {"type": "pcg32", "seed": seed}}
+        ours = {  # (the pace would turn the first shot on)
+            name: mi.load_dict({**settings, **steps, **transport, "emitter_shot": name != "ours"})
+            for name in args.methods
+            if name != "prb"
+        }
+        runs = {name: optimiser() for name in args.methods}
+        errors = {name: [] for name in runs}
+        clocks = {name: [0.0] for name in runs}
 
-    def step_ours(i, name):
-        params.update(runs[name])
-        if name == "restart":  # the change seen as one that is no scaling of the sources: the mean restarts
-            with _no_carry():
+        def step_ours(i, name):
+            params.update(runs[name])
+            with _patched(name):
                 floor = surface_radiance(scene, params, ["floor"], integrator=ours[name])
-        else:
-            floor = surface_radiance(scene, params, ["floor"], integrator=ours[name])
-        loss = dr.sum(floor.area * dr.square(floor.radiance - floor_target), axis=None) / dr.sum(floor.area)
-        dr.backward(loss)
-        runs[name].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
-        runs[name].step()
-        return runs[name][KEY]
+                loss = dr.sum(floor.area * dr.square(floor.radiance - floor_target), axis=None) / dr.sum(floor.area)
+                dr.backward(loss)
+            runs[name].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
+            runs[name].step()
+            return runs[name][KEY]
 
-    def step_prb(i):
-        params.update(runs["prb"])
-        image = mi.render(scene, params, sensor=sensor, integrator=prb, spp=args.spp, seed=i)
-        dr.backward(dr.mean(dr.square(image - image_target), axis=None))
-        runs["prb"].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
-        runs["prb"].step()
-        return runs["prb"][KEY]
+        def step_prb(i):
+            params.update(runs["prb"])
+            image = mi.render(scene, params, sensor=sensor, integrator=prb, spp=args.spp, seed=i + 100_000 * seed)
+            dr.backward(dr.mean(dr.square(image - image_target), axis=None))
+            runs["prb"].set_learning_rate(args.lr * args.lr_decay ** (i / args.iterations))
+            runs["prb"].step()
+            return runs["prb"][KEY]
 
-    for i in range(args.iterations):
-        for name in runs:
-            value, seconds = timed(lambda: step_prb(i) if name == "prb" else step_ours(i, name))
-            clocks[name].append(clocks[name][-1] + seconds)
-            x = np.asarray(value, np.float64).ravel()
-            errors[name].append(float(np.linalg.norm(x - truth) / np.linalg.norm(truth)))
-    # leave the scene at its true radiance
-    params[KEY] = mi.Color3f(*(float(v) for v in truth))
-    params.update()
+        for i in range(args.iterations):
+            for name in runs:
+                value, seconds = timed(lambda: step_prb(i) if name == "prb" else step_ours(i, name))
+                clocks[name].append(clocks[name][-1] + seconds)
+                x = np.asarray(value, np.float64).ravel()
+                errors[name].append(float(np.linalg.norm(x - truth) / np.linalg.norm(truth)))
+        # leave the scene at its true radiance
+        params[KEY] = mi.Color3f(*(float(v) for v in truth))
+        params.update()
+        return errors, clocks
+
+    sets = [run(seed) for seed in range(args.seeds)]
+    names = list(sets[0][0])
 
     print(f"lighting design on the Cornell box: the lamp's radiance from the floor, start {START} x the truth")
     print(
-        f"ours and shot (the first shot of area lights): {args.patches} patches, {args.lines}^2 lines x 6, "
-        f"{args.adjoint_steps} adjoint steps; "
-        f"{args.render_steps} primal step(s) per iteration; prb: max_depth -1, orthographic {args.res}^2 at "
-        f"{args.spp} spp; Adam lr {args.lr} decayed by {args.lr_decay} over {args.iterations} iterations"
+        f"ours, shot (the first shot of area lights), adjoint, restart: {args.patches} patches, "
+        f"{args.lines}^2 lines x 6, {args.render_steps} primal step(s) per iteration (adjoint: "
+        f"{args.adjoint_steps} adjoint steps); prb: max_depth -1, orthographic {args.res}^2 at {args.spp} spp; "
+        f"Adam lr {args.lr} decayed by {args.lr_decay} over {args.iterations} iterations; {args.seeds} seed set(s)"
     )
-    print(f"{'iteration':>9}" + "".join(f" {n + ' err':>9} {n + ' s':>8}" for n in runs))
+    errors, clocks = sets[0]
+    print(f"{'iteration':>9}" + "".join(f" {n + ' err':>11} {n + ' s':>9}" for n in names))
     for i in range(args.iterations):
         if i % max(1, args.iterations // 10) == 0 or i == args.iterations - 1:
-            print(f"{i:>9}" + "".join(f" {errors[n][i]:>9.4f} {clocks[n][i + 1]:>8.2f}" for n in runs))
-    to = {}
-    for name in runs:
-        e, t = np.asarray(errors[name]), np.asarray(clocks[name][1:])
-        below = stays_below(e, THRESHOLD)  # the step from which the error stays below the threshold
-        to[name] = float("nan") if below is None else float(t[below])
-        print(
-            f"{name:>5}: below {THRESHOLD:.0%} from {to[name]:.2f} s, final error {e[-1]:.4f}, "
-            f"{t[-1] / len(e):.3f} s per iteration"
-        )
+            print(f"{i:>9}" + "".join(f" {errors[n][i]:>11.4f} {clocks[n][i + 1]:>9.2f}" for n in names))
+    to = {name: [] for name in names}
+    for seed, (errors, clocks) in enumerate(sets):
+        for name in names:
+            e, t = np.asarray(errors[name]), np.asarray(clocks[name][1:])
+            below = stays_below(e, THRESHOLD)  # the step from which the error stays below the threshold
+            to[name].append(float("nan") if below is None else float(t[below]))
+            print(
+                f"set {seed} {name:>7}: below {THRESHOLD:.0%} from step {below} after {to[name][-1]:.2f} s, "
+                f"final error {e[-1]:.4f}, {t[-1] / len(e) * 1000:.1f} ms per iteration"
+            )
     if "prb" not in to:
         return
-    for name in (n for n in to if n != "prb"):
-        ratio = to["prb"] / to[name] if np.isfinite(to[name]) and to[name] > 0 else float("nan")
-        print(f"time to {THRESHOLD:.0%}: prb / {name} = {ratio:.2f}")
+    # a set that never stays below counts as the slowest (the median of nan-free times would hide it)
+    median = {name: float(np.median([v if np.isfinite(v) else np.inf for v in to[name]])) for name in names}
+    for name in (n for n in names if n != "prb"):
+        ratio = median["prb"] / median[name] if 0 < median[name] < np.inf else float("nan")
+        print(f"time to {THRESHOLD:.0%} (median over {args.seeds} set(s)): prb / {name} = {ratio:.2f}")
 
 
 if __name__ == "__main__":

@@ -124,8 +124,12 @@ class InverseScale(Scale):
     # nothing but the travel.
     surface_lr: float = 1.5
     surface_patches: int = 1024
-    surface_lines: int = 64
-    surface_render_steps: int = 2
+    # The lamp is the scene's one source of light: its gradient is (g . L) / Le from the gradient chain's mean,
+    # which goes on scaled across the lamp's changes (design 5.13, "One source of light"), so one primal step of
+    # 32^2 x 6 lines an optimiser step is enough (benchmarks/bench_surface.py: Adam below 2 % from steps 32-33 in
+    # 3 of 4 seed sets, as with exact gradients); the adjoint steps serve where the identity does not.
+    surface_lines: int = 32
+    surface_render_steps: int = 1
     surface_adjoint_steps: int = 2
     surface_reference_steps: int = 2000
     surface_res: int = 64

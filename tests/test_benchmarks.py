@@ -39,7 +39,7 @@ TABLE = {
     "bench_shooting": "c =  0.001: relative error",
     "bench_stiff": "open Cornell box",
     "bench_step": "SI pace s",
-    "bench_surface": "time to 2%: prb / ours",
+    "bench_surface": "set(s)): prb / shot =",
     "bench_views": "    2 ",
     "bench_walls_gradient": "stays below from step",
 }

@@ -3,6 +3,8 @@
 ``adjoint.py``  the adjoint and tangent iterations of the fixed point, the
                 transposed line walk, what can be differentiated, and the two
                 derivative passes of ``mi.render`` (``Gradients``)
+``one_source.py`` a lamp's gradient without an adjoint iterate, where the
+                scene's light has one source (``g . L / Le``)
 ``pace.py``     the optimisation pace: patches, lines and steps for an
                 optimisation (where the user left them unset)
 ``surface.py``  objectives on surfaces: ``surface_radiance``, the patch radiance
