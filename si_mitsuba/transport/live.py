@@ -133,19 +133,15 @@ class SceneWatch:
         nodes = {key: node for key, _, _, node in self._handles}
         return [nodes[k] for k in self.changed]
 
-    def mark(self, traverse: bool = True) -> None:
-        """Take the fingerprint (and the classes of the keys) of the scene as
-        it is now; with ``traverse`` False through the handles the last mark
-        kept (the same objects: ``SceneParameters`` sets values, it never adds
-        or removes one), without traversing the scene again."""
-        if traverse:
-            params = mi.traverse(self.link.scene)
-            self.classes = {}
-            for key, (_, _, node, _) in params.properties.items():
-                kind = classify(node, params.hierarchy)
-                if kind is not None:
-                    self.classes[key] = kind
-            self._handles = [(key, *params.properties[key][:3]) for key in self.classes]
+    def mark(self) -> None:
+        """Take the fingerprint (and the classes of the keys) of the scene as it is now."""
+        params = mi.traverse(self.link.scene)
+        self.classes = {}
+        for key, (_, _, node, _) in params.properties.items():
+            kind = classify(node, params.hierarchy)
+            if kind is not None:
+                self.classes[key] = kind
+        self._handles = [(key, *params.properties[key][:3]) for key in self.classes]
         self._print, self._held = fingerprint(self._handles, hold=True)
         self.changed = []
 

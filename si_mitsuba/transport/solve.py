@@ -145,7 +145,7 @@ class Solve:
         if scale is not None:
             self.iteration.carry(previous, scale)
             self._carried = (weakref.ref(previous), weakref.ref(self.iteration), scale)
-        self.watch.mark(traverse=False)
+        self.watch.mark()
 
     def carried_scale(self, old: StochasticIteration) -> mi.Color3f | None:
         """``s`` where the primal iteration now goes on with ``old``'s steps
