@@ -74,11 +74,15 @@ def test_mse_gradient_has_no_covariance_bias():
     new, old, sources = [], [], []
     for call in range(CALLS):
         for key in KEYS:
-            # Assigned anew (the same value): the mean restarts from the current iterate, as in an optimiser.
-            params[key] = dr.detach(params[key])
+            # Assigned anew (the same value, new variables made from the host's copy, as an optimiser's step
+            # makes new ones): the mean restarts from the current iterate. (`dr.detach` keeps the JIT variables
+            # and its gradient's AD variable can take a freed one's id, so the change watch sometimes saw no
+            # change and the mean ran on over calls, as the garbage collector's timing had it.)
+            params[key] = type(params[key])(np.asarray(params[key], np.float64).ravel().tolist())
             dr.enable_grad(params[key])
         params.update()
         image = mi.render(scene, params, integrator=integ, spp=4, seed=call)
+        assert integ.iteration.iterations == 1  # the mean restarted: one primal iterate per call
         dr.backward(dr.mean(dr.square(image - target), axis=None))
         atlas, grads = integ.atlas, integ.gradients
         mu = _rows(grads.last_adjoint)
@@ -100,8 +104,10 @@ def test_mse_gradient_has_no_covariance_bias():
     new, old = totals(new), totals(old)
     se_new = new.std() / np.sqrt(CALLS)  # the standard error of the new estimator's mean
     tolerance = 2.5 * se_new
-    # Measured (seed 0, 600 calls), in units of se_new: new -0.27 off the exact derivative, old +4.46
-    # (its covariance, old - new per call, +4.73: paired, it is 4.46 of its own standard errors).
+    # Measured (seed 0, 600 calls, every call a restarted mean), in units of se_new: new +0.49 off the exact
+    # derivative, old +69.9; paired (old - new per call) 24.6 of its own standard errors. (Before the calls made
+    # new variables, the mean ran on over some calls: old +4.46, and a new test module's mere collection, which
+    # moved the garbage collector's timing, took the paired difference below 3.)
     assert abs(new.mean() - exact.sum()) < tolerance, (new.mean(), exact.sum(), se_new)
     assert old.mean() - exact.sum() > tolerance, (old.mean(), exact.sum(), se_new)
     paired = old - new
