@@ -2,15 +2,15 @@
 where the differentiated parameters only scale the scene's one source of light, the reverse pass's term
 is ``(g . L) / sum(Le)`` per channel and the tangent ``L dLe / Le``, from the gradient chain's mean,
 which goes on scaled across an optimiser's changes of the lamp (as the primal mean does). Against the
-closed furnace's closed form, central differences of the direct patch solve, forward against reverse
-mode; which scenes have one source; the chain carried; the materials refreshed shape by shape."""
+direct patch solve's central differences (the closed furnace's closed form and forward against reverse
+mode: tests/test_surface.py); which scenes have one source; the chain carried; the materials refreshed
+shape by shape."""
 
 from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
-import pytest
 
 import si_mitsuba  # noqa: F401  (variant, plugins)
 from si_mitsuba import surface_radiance
@@ -32,23 +32,6 @@ def _rows(c):
 
 
 # ------------------------------------------------------------ exact answers
-@pytest.mark.parametrize("rho", [0.5, 0.8])
-def test_closed_furnace_emission_gradient_without_an_adjoint(rho):
-    # L = Le / (1 - rho); l = sum_i A_i (L_i - t)^2 / A: dl/dLe = 2 (L - t) / (1 - rho) per channel.
-    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
-    integ = _integrator(patches=96, lines=32, adjoint_steps=400)
-    params = mi.traverse(scene)
-    key = "furnace.emitter.radiance.value"
-    dr.enable_grad(params[key])
-    params.update()
-    integ.step(scene, 99)
-    s = surface_radiance(scene, params, "furnace", integrator=integ)
-    L, t = 1.0 / (1 - rho), 1.0
-    dr.backward(dr.sum(s.area * dr.square(s.radiance - t), axis=None) / dr.sum(s.area))
-    assert integ.gradients.adjoint == {}  # no adjoint iterate was made: the one source's identity served
-    assert np.allclose(np.asarray(dr.grad(params[key])).ravel(), 2 * (L - t) / (1 - rho), rtol=0.02)
-
-
 def test_lamp_gradient_matches_central_differences():
     # The Cornell box's lamp alone differentiated, with the first shot of area lights; the floor's MSE
     # against 0.3. Over transport seeds 0-3 the gradient lies +0.2 .. +2.2 % from the central difference of
@@ -83,28 +66,6 @@ def test_lamp_gradient_matches_central_differences():
             values.append(float(np.sum(area * (L[patches] - 0.3) ** 2)))
         fd[c] = (values[0] - values[1]) / (2 * h)
     assert np.all(np.abs(grad / fd - 1) < 0.04), (grad, fd)
-
-
-def test_forward_mode_of_the_one_source_agrees_with_reverse_mode():
-    # The closed furnace at rho = 0.7, l = sum A L: dl/dLe = A / (1 - rho) per channel (A = 24).
-    scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.7")
-    integ = _integrator(patches=96, lines=32)
-    params = mi.traverse(scene)
-    key = "furnace.emitter.radiance.value"
-    dr.enable_grad(params[key])
-    params.update()
-    integ.step(scene, 99)
-    s = surface_radiance(scene, params, ["furnace"], integrator=integ)
-    dr.backward(dr.sum(s.area * s.radiance, axis=None))
-    v = np.array([0.3, -0.5, 0.8])
-    reverse = float(np.dot(np.asarray(dr.grad(params[key])).ravel(), v))
-    dr.set_grad(params[key], mi.Color3f(*(float(x) for x in v)))
-    s = surface_radiance(scene, params, ["furnace"], integrator=integ)
-    dr.forward_to(s.radiance)
-    forward = float(np.sum(np.asarray(dr.sum(s.area * dr.grad(s.radiance), axis=None))))
-    assert integ.gradients.tangent.current is None  # the tangent iteration never ran
-    assert forward == pytest.approx(reverse, rel=0.02)
-    assert reverse == pytest.approx(float(np.sum(v)) * 24 / 0.3, rel=0.02)
 
 
 # ------------------------------------------------------------ which scenes have one source

@@ -54,14 +54,17 @@ def _floor_loss(floor):
 
 
 # ------------------------------------------------------------ the closed furnace
+@pytest.mark.parametrize("lamp_alone", [False, True], ids=["adjoint", "one_source"])
 @pytest.mark.parametrize("rho", [0.5, 0.8])
-def test_closed_furnace_surface_gradient(rho):
+def test_closed_furnace_surface_gradient(rho, lamp_alone):
     # L = Le / (1 - rho) on every patch; l = sum_i A_i (L_i - t)^2 / A: dl/drho = 2 (L - t) Le / (1 - rho)^2
-    # and dl/dLe = 2 (L - t) / (1 - rho), per channel.
+    # and dl/dLe = 2 (L - t) / (1 - rho), per channel. The lamp alone is the scene's one source of light: its
+    # gradient comes from the solution (si_mitsuba.transport.gradients.one_source), no adjoint iterate.
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho=str(rho))
     integ = _integrator(patches=96, lines=32, adjoint_steps=400)
     params = mi.traverse(scene)
-    keys = ["furnace.bsdf.reflectance.value", "furnace.emitter.radiance.value"]
+    rho_key, le_key = "furnace.bsdf.reflectance.value", "furnace.emitter.radiance.value"
+    keys = [le_key] if lamp_alone else [rho_key, le_key]
     for key in keys:
         dr.enable_grad(params[key])
     params.update()
@@ -74,8 +77,10 @@ def test_closed_furnace_surface_gradient(rho):
     t = 1.0
     loss = dr.sum(s.area * dr.square(s.radiance - t), axis=None) / dr.sum(s.area)
     dr.backward(loss)
-    assert np.allclose(np.asarray(dr.grad(params[keys[0]])).ravel(), 2 * (L - t) / (1 - rho) ** 2, rtol=0.02)
-    assert np.allclose(np.asarray(dr.grad(params[keys[1]])).ravel(), 2 * (L - t) / (1 - rho), rtol=0.02)
+    assert (integ.gradients.adjoint == {}) == lamp_alone
+    if not lamp_alone:
+        assert np.allclose(np.asarray(dr.grad(params[rho_key])).ravel(), 2 * (L - t) / (1 - rho) ** 2, rtol=0.02)
+    assert np.allclose(np.asarray(dr.grad(params[le_key])).ravel(), 2 * (L - t) / (1 - rho), rtol=0.02)
 
 
 # ------------------------------------------------------------ against central differences of the patch solve
@@ -132,12 +137,17 @@ def test_surface_gradient_matches_central_differences(cornell, key):
     assert np.all(np.abs(cornell["grads"][key] / fd - 1) < TOLERANCE[key]), (cornell["grads"][key], fd)
 
 
-def test_forward_mode_agrees_with_reverse_mode():
-    # <v, dl/dtheta> (reverse) against dl along v (forward: the tangent iteration), for the linear l = sum A L.
+# dl/dtheta of the furnace's closed form per channel, l = A Le / (1 - rho), A = 24: the reflectance's A Le /
+# (1 - rho)^2 (the tangent iteration); the lamp's A / (1 - rho), the scene's one source of light (the tangent
+# L dLe / Le, no iteration: si_mitsuba.transport.gradients.one_source).
+@pytest.mark.parametrize(
+    "key,exact", [("furnace.bsdf.reflectance.value", 24 / 0.3**2), ("furnace.emitter.radiance.value", 24 / 0.3)]
+)
+def test_forward_mode_agrees_with_reverse_mode(key, exact):
+    # <v, dl/dtheta> (reverse) against dl along v (forward), for the linear l = sum A L.
     scene = mi.load_file(str(SCENES / "furnace_cube.xml"), rho="0.7")
     integ = _integrator(patches=96, lines=32, adjoint_steps=400)
     params = mi.traverse(scene)
-    key = "furnace.bsdf.reflectance.value"
     dr.enable_grad(params[key])
     params.update()
     integ.step(scene, 99)
@@ -149,10 +159,9 @@ def test_forward_mode_agrees_with_reverse_mode():
     s = surface_radiance(scene, params, ["furnace"], integrator=integ)
     dr.forward_to(s.radiance)
     forward = float(np.sum(np.asarray(dr.sum(s.area * dr.grad(s.radiance), axis=None))))
-    # the furnace's closed form: l = A Le / (1 - rho) per channel, dl/drho = A Le / (1 - rho)^2
-    exact = float(np.sum(v) * 6 * 4 / 0.3**2)
+    assert (integ.gradients.tangent.current is None) == ("emitter" in key)  # the one source needs no iteration
     assert forward == pytest.approx(reverse, rel=0.02)
-    assert reverse == pytest.approx(exact, rel=0.02)
+    assert reverse == pytest.approx(float(np.sum(v)) * exact, rel=0.02)
 
 
 # ------------------------------------------------------------ the warm start across optimiser steps
