@@ -840,8 +840,14 @@ def _case_study(out: Path, sc: InverseScale, case: Case, progress: bool) -> tupl
         f"at {sc.spp if case.views == 1 else sc.views_spp} spp per step and view ({sc.res}x{sc.res} images), "
         f"{start}. Stochastic iteration: "
         f"{lines}x{lines} lines x 6 directions, {render_steps} primal step(s) per optimiser step "
-        f"(the mean warm-starts from the current iterate), {adjoint_steps} adjoint steps, the default "
-        f"display (nee)"
+        + (
+            "(the lamp is the scene's one source of light: its change scales every source, so the primal and "
+            "gradient chain's means go on scaled instead of restarting, and its gradient is (g . L) / Le from "
+            "the chain's mean, no adjoint iterate: design 5.12, 5.13), the first shot of area lights"
+            if surface
+            else f"(the mean warm-starts from the current iterate), {adjoint_steps} adjoint steps, the default "
+            f"display (nee)"
+        )
         + (
             "; and at the optimisation pace (nothing set: patches, lines a step, render and adjoint steps "
             "picked from the film and spp, design 5.13)"
