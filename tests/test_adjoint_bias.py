@@ -75,9 +75,9 @@ def test_mse_gradient_has_no_covariance_bias():
     for call in range(CALLS):
         for key in KEYS:
             # Assigned anew (the same value, new variables made from the host's copy, as an optimiser's step
-            # makes new ones): the mean restarts from the current iterate. (`dr.detach` keeps the JIT variables
-            # and its gradient's AD variable can take a freed one's id, so the change watch sometimes saw no
-            # change and the mean ran on over calls, as the garbage collector's timing had it.)
+            # makes new ones): the mean restarts from the current iterate. (With `dr.detach` + `dr.enable_grad`
+            # the change watch, whose mark inside mi.render held no AD variables, saw the first call's change
+            # only, and the mean ran on over the others: tests/test_live.py, fixed.)
             params[key] = type(params[key])(np.asarray(params[key], np.float64).ravel().tolist())
             dr.enable_grad(params[key])
         params.update()

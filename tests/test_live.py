@@ -320,6 +320,23 @@ def test_a_change_of_a_value_without_jit_variables_is_seen():
     assert watch.changes() == set()
 
 
+def test_a_new_gradient_variable_is_seen_when_the_mark_was_taken_inside_a_render():
+    # mi.render marks inside dr.suspend_grad. The mark held the JIT variables but not the AD ones there, so
+    # `dr.detach` + `dr.enable_grad` (the same JIT variables, a new AD one) could take the freed AD ids and the
+    # change went unseen from the second such assignment on (the AD ids alternated 1-3, 4-6, 1-3: seen once).
+    scene = mi.load_file(str(SCENES / "cornell_box.xml"), resx=16, resy=16)
+    watch = SceneWatch(scene)
+    params = mi.traverse(scene)
+    key = "red.reflectance.value"
+    for _ in range(4):
+        params[key] = dr.detach(params[key])
+        dr.enable_grad(params[key])
+        params.update()
+        with dr.suspend_grad():
+            assert watch.changes() == {MATERIAL}
+            watch.mark()
+
+
 # ------------------------------------------------------------ the warm start of a change of materials
 def test_rescaled_start_carries_each_patch_s_reflected_light_to_its_new_reflectance():
     from si_mitsuba.transport.iteration.start import rescaled_start

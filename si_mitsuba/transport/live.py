@@ -142,7 +142,10 @@ class SceneWatch:
             if kind is not None:
                 self.classes[key] = kind
         self._handles = [(key, *params.properties[key][:3]) for key in self.classes]
-        self._print, self._held = fingerprint(self._handles, hold=True)
+        # Held with gradients resumed: a mark inside mi.render (dr.suspend_grad) held the JIT variables but not
+        # the AD ones, so a value given a new gradient variable could take the old one's id and look unchanged.
+        with dr.resume_grad():
+            self._print, self._held = fingerprint(self._handles, hold=True)
         self.changed = []
 
 
