@@ -62,14 +62,14 @@ THRESHOLD = 0.02
 
 @contextmanager
 def _patched(name: str):
-    """``restart``: every change of the sources restarts the means (``Solve._source_scale`` finds no scaling);
+    """``restart``: every change of the sources restarts the means (``Solve._carries`` answers no);
     ``adjoint``: the one source's identity never applies (``one_source`` answers no), the adjoint iteration
     serves; any other name: as it is."""
     from si_mitsuba.transport.gradients import adjoint
     from si_mitsuba.transport.solve import Solve
 
     owner, attribute, value = {
-        "restart": (Solve, "_source_scale", lambda self, *args: None),
+        "restart": (Solve, "_carries", lambda self, *args: False),
         "adjoint": (adjoint, "one_source", lambda *args: False),
     }.get(name, (None, None, None))
     if owner is None:

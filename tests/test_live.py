@@ -404,7 +404,7 @@ def test_a_brighter_lamp_warm_starts_from_the_iterate_scaled_with_it():
 
 def test_a_scaled_lamp_carries_the_mean_as_if_the_lamp_had_been_so_bright_from_the_start():
     # The Cornell box's only lamp x (1.5, 0.8, 2) after 100 steps, then 100 more: the mean goes on over all
-    # 200 steps, scaled (Solve._source_scale, StochasticIteration.carry), and equals, to float32 rounding,
+    # 200 steps, scaled (Solve._carries, StochasticIteration.carry), and equals, to float32 rounding,
     # the mean of 200 steps of the same seed with the lamp that bright from the start (the same lines; the
     # steps are linear in the light's sources). A reflectance change restarts it (the test below).
     s = np.array([1.5, 0.8, 2.0])

@@ -138,11 +138,13 @@ class Solve:
         # A warm start from the current iterate carried to the new materials, unless a reset asked for the
         # start setting's; where the change only scaled the light's sources, the mean goes on, scaled.
         self._warm, self._start_pending = not self._start_pending, False
-        scale = self._source_scale(scene, changes, before) if self._warm else None
+        # The change's scaling of the emission, found once: the warm start's and the carry's.
+        scale = emission_scale(before[1], self.operator.emission()) if self._warm else None
         previous = self.iteration
-        self.iteration = self._new_iteration(scene, self.warm_start(previous.current, before) if self._warm else None)
+        start = self.warm_start(previous.current, before, 1.0 if scale is None else scale) if self._warm else None
+        self.iteration = self._new_iteration(scene, start)
         self._carried = None
-        if scale is not None:
+        if scale is not None and self._carries(scene, changes, before):
             self.iteration.carry(previous, scale)
             self._carried = (weakref.ref(previous), weakref.ref(self.iteration), scale)
         self.watch.mark()
@@ -150,42 +152,39 @@ class Solve:
     def carried_scale(self, old: StochasticIteration) -> mi.Color3f | None:
         """``s`` where the primal iteration now goes on with ``old``'s steps
         scaled by ``s`` (the last change only scaled the light's sources:
-        :meth:`_source_scale`), else None: what the gradient chain, in step
+        :meth:`_carries`), else None: what the gradient chain, in step
         with ``old``, carries its own mean by."""
         if self._carried is None or self._carried[0]() is not old or self._carried[1]() is not self.iteration:
             return None
         return self._carried[2]
 
-    def _source_scale(self, scene, changes, before: tuple) -> mi.Color3f | None:
-        """``s`` per channel where a change of emission (area or delta
-        emitters) scaled every source of the scene's light by ``s`` and left
-        the reflectance as it was (no environment's light, which is no
-        patch's emission; no medium; an iteration without a direct part),
-        else None. Then the fixed point is ``s`` times the old one
+    def _carries(self, scene, changes, before: tuple) -> bool:
+        """Whether a change whose emission is the old one scaled (by ``s``
+        per channel, area or delta emitters) scaled every source of the
+        scene's light and left the reflectance as it was (no environment's
+        light, which is no patch's emission; no medium; an iteration without
+        a direct part). Then the fixed point is ``s`` times the old one
         (linearity) and the mean goes on scaled
         (:meth:`~si_mitsuba.transport.iteration.stochastic.StochasticIteration.carry`)
         instead of restarting: a lamp's radiance under optimisation keeps
         all its steps."""
         if changes - {EMISSION, DELTA} or scene.environment() is not None or self.volume is not None:
-            return None
+            return False
         if len(self.iteration.accumulators) > 1:
-            return None
-        rho_old, emission_old = before
-        rho, emission = self.materials()
-        if not np.array_equal(np.asarray(rho_old), np.asarray(rho)):
-            return None
-        return emission_scale(emission_old, emission)
+            return False
+        return bool(np.array_equal(np.asarray(before[0]), np.asarray(self.atlas.rho)))
 
     def materials(self) -> tuple:
         """``(rho, emission)`` of the patches now (the atlas's ``rho`` and the
         operator's emission): what an iterate is of, for :meth:`warm_start`."""
         return self.atlas.rho, self.operator.emission()
 
-    def warm_start(self, current: mi.Color3f, before: tuple) -> mi.Color3f:
+    def warm_start(self, current: mi.Color3f, before: tuple, scale=None) -> mi.Color3f:
         """``current``, an iterate of the patches' materials ``before``
         (:meth:`materials`), carried to the materials now
-        (:func:`~si_mitsuba.transport.iteration.start.rescaled_start`)."""
-        return rescaled_start(current, *before, *self.materials())
+        (:func:`~si_mitsuba.transport.iteration.start.rescaled_start`, with
+        the change's emission ``scale`` where the caller found it)."""
+        return rescaled_start(current, *before, *self.materials(), scale)
 
     def _begin_optimisation(self, scene) -> bool:
         """Where a parameter has got gradients since the build (and the user

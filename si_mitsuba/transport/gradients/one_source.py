@@ -20,7 +20,7 @@ the per-channel weight ``lambda_c = (g . L)_c / (sum_i Le_i)_c`` in place of
 chain's mean (independent of the primal mean behind ``g``, as the adjoint's
 ``w`` is, so ``E[g . L]`` is the product of the expectations): where an
 optimiser changes only the lamp, the primal mean goes on scaled across its
-steps (``Solve._source_scale``) and the chain with it
+steps (``Solve._carries``) and the chain with it
 (``Gradients.chain_mean``), so the gradient's noise falls with every step
 the optimisation has taken, where the adjoint's ``adjoint_steps`` fresh
 iterates keep theirs. A channel in which the source is black (``sum_i Le_ic

@@ -264,7 +264,9 @@ def check_solvable(scene: mi.Scene, atlas, emission: mi.Color3f, volume=None) ->
     )
 
 
-def rescaled_start(current: mi.Color3f, rho_old: mi.Color3f, emission_old: mi.Color3f, rho, emission) -> mi.Color3f:
+def rescaled_start(
+    current: mi.Color3f, rho_old: mi.Color3f, emission_old: mi.Color3f, rho, emission, scale=None
+) -> mi.Color3f:
     """The warm start of a change of materials: the iterate ``current``
     (of reflectance ``rho_old`` and emission ``emission_old``, per patch and
     channel) carried to the new ``rho`` and ``emission``. A patch's iterate
@@ -278,11 +280,15 @@ def rescaled_start(current: mi.Color3f, rho_old: mi.Color3f, emission_old: mi.Co
     (one lamp's radiance changed, or every emitter's alike), the light every
     patch gathers scales with it by linearity (exactly, without an
     environment's light), so it is that factor; else 1 (where one emitter of
-    several changed, no one factor is right for every patch)."""
+    several changed, no one factor is right for every patch). ``scale``:
+    that ``s`` where the caller has it already (1.0 for no scaling), else
+    found here."""
     kept = rho_old > 0
     ratio = dr.select(kept, rho / dr.select(kept, rho_old, 1.0), 1.0)
-    scale = emission_scale(emission_old, emission)
-    return mi.Color3f(emission + ratio * (1.0 if scale is None else scale) * (current - emission_old))
+    if scale is None:
+        found = emission_scale(emission_old, emission)
+        scale = 1.0 if found is None else found
+    return mi.Color3f(emission + ratio * scale * (current - emission_old))
 
 
 def emission_scale(emission_old: mi.Color3f, emission: mi.Color3f) -> mi.Color3f | None:
